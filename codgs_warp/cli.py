@@ -1,0 +1,60 @@
+"""The ``codgs-warp`` command: subcommands registered by the modules that implement them."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import sys
+import warnings
+
+# (subcommand module, which exposes register(subparsers))
+_SUBCOMMANDS = [
+    "codgs_warp.synth.cli",  # synth
+    "codgs_warp.stream_cli",  # run
+    "codgs_warp.bench",  # bench
+    "codgs_warp.codec.cli",  # encode, mvs
+    "codgs_warp.render_cli",  # render
+]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="codgs-warp", description="Codec-driven 3D Gaussian Splatting streaming (CoDGS) on Warp.")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for mod in _SUBCOMMANDS:
+        try:
+            m = importlib.import_module(mod)
+        except ModuleNotFoundError as e:
+            if e.name == mod:  # that subcommand is not built yet
+                continue
+            raise
+        m.register(sub)
+    return parser
+
+
+def _warning_line(message, category, filename, lineno, file=None, line=None):
+    sys.stderr.write(f"codgs-warp: warning: {message}\n")
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    if os.environ.get("CODGS_WARP_DEBUG") == "1":
+        return int(args.func(args) or 0)
+    warnings.showwarning = _warning_line
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        sys.stderr.write("codgs-warp: interrupted\n")
+        return 130
+    except (ValueError, OSError, RuntimeError) as e:
+        msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        sys.stderr.write(f"codgs-warp: error: {msg}\n")
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
