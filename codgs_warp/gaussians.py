@@ -152,7 +152,9 @@ class Gaussians:
         device = wp.get_device(device)
         means = np.ascontiguousarray(means, dtype=np.float32).reshape(-1, 3)
         n = means.shape[0]
-        sh = np.ascontiguousarray(sh, dtype=np.float32).reshape(n, -1, 3)
+        sh = np.ascontiguousarray(sh, dtype=np.float32)
+        k = sh.shape[1] if sh.ndim == 3 else (sh.size // (3 * n) if n else 1)
+        sh = sh.reshape(n, k, 3)
         return cls(
             means=wp.array(means, dtype=wp.vec3, device=device),
             quats=wp.array(np.ascontiguousarray(quats, dtype=np.float32).reshape(n, 4), dtype=wp.vec4, device=device),
@@ -202,7 +204,7 @@ class Gaussians:
 
     def sh_numpy(self) -> np.ndarray:
         """[N,K,3] float32 SH coefficients."""
-        return self.sh.numpy().reshape(self.count, -1, 3)
+        return self.sh.numpy().reshape(self.count, self.sh.shape[1], 3)
 
     def colors_numpy(self) -> np.ndarray:
         """[N,3] view-independent (degree-0) RGB, clamped at 0."""
