@@ -1,0 +1,160 @@
+"""Image and motion metrics of the streaming loop: PSNR, SSIM and the Gaussians' motion error.
+
+Images are RGB ``[..., H, W, 3]``: float in [0, 1], or uint8 (divided by 255). The leading dimensions are a
+batch (e.g. the test cameras of one frame); the functions return one value per image (a Python float for a
+single ``[H, W, 3]`` image, a float64 array of the leading shape otherwise).
+
+SSIM is the standard one of Wang et al. (2004) as 3DGS papers report it: an 11x11 Gaussian window of
+sigma 1.5 (the 1-D kernel ``exp(-x^2 / 2 sigma^2)``, x in -5..5, normalised), K1 = 0.01, K2 = 0.03, data range 1,
+population (not sample) covariances, the SSIM map over the windows that lie wholly inside the image ("valid"),
+averaged per channel and then over the three channels. This equals scikit-image's
+``structural_similarity(a, b, gaussian_weights=True, sigma=1.5, use_sample_covariance=False, data_range=1,
+channel_axis=-1)``, which crops the same 5-pixel border.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["psnr", "ssim", "mse", "motion_error_mm", "gaussian_window", "SSIM_WINDOW", "SSIM_SIGMA"]
+
+SSIM_WINDOW = 11
+"""Side of the SSIM window, pixels."""
+SSIM_SIGMA = 1.5
+"""Standard deviation of the SSIM Gaussian window, pixels."""
+_K1 = 0.01
+_K2 = 0.03
+
+
+def gaussian_window(size: int = SSIM_WINDOW, sigma: float = SSIM_SIGMA) -> np.ndarray:
+    """The normalised 1-D Gaussian kernel ``[size]`` float64 (the SSIM window is its outer product)."""
+    if size < 1 or size % 2 == 0:
+        raise ValueError(f"gaussian_window: size must be a positive odd integer, got {size}")
+    x = np.arange(size, dtype=np.float64) - (size - 1) / 2.0
+    g = np.exp(-(x * x) / (2.0 * sigma * sigma))
+    return g / g.sum()
+
+
+def _as_float_images(a, b, where: str) -> tuple[np.ndarray, np.ndarray]:
+    """Both images as float64 in [0,1] with matching shapes [..., H, W, 3]."""
+    arrs = []
+    for name, x in (("a", a), ("b", b)):
+        x = np.asarray(x)
+        if x.dtype == np.uint8:
+            x = x.astype(np.float64) / 255.0
+        elif np.issubdtype(x.dtype, np.floating) or np.issubdtype(x.dtype, np.integer):
+            x = x.astype(np.float64)
+        else:
+            raise ValueError(f"{where}: image '{name}' has dtype {x.dtype}, expected uint8 or float")
+        if x.ndim < 3 or x.shape[-1] != 3:
+            raise ValueError(f"{where}: image '{name}' has shape {x.shape}, expected [..., H, W, 3] RGB")
+        arrs.append(x)
+    if arrs[0].shape != arrs[1].shape:
+        raise ValueError(f"{where}: image shapes differ: {arrs[0].shape} vs {arrs[1].shape}")
+    return arrs[0], arrs[1]
+
+
+def _result(values: np.ndarray):
+    values = np.asarray(values, dtype=np.float64)
+    return float(values) if values.ndim == 0 else values
+
+
+def mse(a, b):
+    """Mean squared error over pixels and channels per image, on [0,1] RGB ``[..., H, W, 3]``."""
+    a, b = _as_float_images(a, b, "mse")
+    return _result(np.mean((a - b) ** 2, axis=(-3, -2, -1)))
+
+
+def psnr(a, b):
+    """Peak signal-to-noise ratio in dB per image, data range 1: ``-10 log10(MSE)`` (inf for identical images).
+
+    Args:
+        a, b: RGB images ``[..., H, W, 3]``, float in [0, 1] or uint8.
+    Returns:
+        float (one image) or float64 ``[...]`` (a batch), decibels.
+    """
+    a, b = _as_float_images(a, b, "psnr")
+    m = np.mean((a - b) ** 2, axis=(-3, -2, -1))
+    with np.errstate(divide="ignore"):
+        out = np.where(m > 0, -10.0 * np.log10(np.maximum(m, 1e-300)), np.inf)
+    return _result(out)
+
+
+def _filter_valid(x: np.ndarray, g: np.ndarray) -> np.ndarray:
+    """Separable 'valid' correlation of [B, H, W, C] with the kernel g along H and W -> [B, H-k+1, W-k+1, C]."""
+    k = g.shape[0]
+    H, W = x.shape[1], x.shape[2]
+    Ho, Wo = H - k + 1, W - k + 1
+    tmp = np.zeros((x.shape[0], Ho, W, x.shape[3]), dtype=np.float64)
+    for i in range(k):
+        tmp += g[i] * x[:, i : i + Ho]
+    out = np.zeros((x.shape[0], Ho, Wo, x.shape[3]), dtype=np.float64)
+    for j in range(k):
+        out += g[j] * tmp[:, :, j : j + Wo]
+    return out
+
+
+def ssim(a, b, *, return_map: bool = False):
+    """Structural similarity per image (11x11 Gaussian window, sigma 1.5, K1 0.01, K2 0.03, data range 1).
+
+    Args:
+        a, b: RGB images ``[..., H, W, 3]``, float in [0, 1] or uint8; H and W at least 11.
+        return_map: also return the SSIM map ``[..., H-10, W-10, 3]`` (the valid windows).
+    Returns:
+        float (one image) or float64 ``[...]`` (a batch): the mean over valid windows of each channel, averaged
+        over the channels; with ``return_map`` a tuple (value, map).
+    """
+    a, b = _as_float_images(a, b, "ssim")
+    lead = a.shape[:-3]
+    H, W = a.shape[-3], a.shape[-2]
+    if H < SSIM_WINDOW or W < SSIM_WINDOW:
+        raise ValueError(f"ssim: images of {W}x{H} pixels are smaller than the {SSIM_WINDOW}x{SSIM_WINDOW} window")
+    a = a.reshape((-1, H, W, 3))
+    b = b.reshape((-1, H, W, 3))
+    g = gaussian_window()
+    mu_a = _filter_valid(a, g)
+    mu_b = _filter_valid(b, g)
+    var_a = _filter_valid(a * a, g) - mu_a * mu_a
+    var_b = _filter_valid(b * b, g) - mu_b * mu_b
+    cov = _filter_valid(a * b, g) - mu_a * mu_b
+    c1 = _K1**2
+    c2 = _K2**2
+    smap = ((2.0 * mu_a * mu_b + c1) * (2.0 * cov + c2)) / ((mu_a * mu_a + mu_b * mu_b + c1) * (var_a + var_b + c2))
+    value = smap.mean(axis=(1, 2)).mean(axis=-1).reshape(lead)
+    if return_map:
+        return _result(value), smap.reshape(lead + smap.shape[1:])
+    return _result(value)
+
+
+def motion_error_mm(means, gt_means, mask=None) -> tuple[float, float]:
+    """Mean and 95th-percentile distance of Gaussian centres from their true positions, in millimetres.
+
+    Args:
+        means: [N,3] centres, metres (numpy, or a ``wp.array`` of vec3).
+        gt_means: [N,3] true centres, metres, same order.
+        mask: optional bool [N]; only the Gaussians where it is True count.
+    Returns:
+        (mean_mm, p95_mm); (nan, nan) when no Gaussian is selected.
+    """
+    means = _as_points(means, "means")
+    gt = _as_points(gt_means, "gt_means")
+    if means.shape != gt.shape:
+        raise ValueError(f"motion_error_mm: means {means.shape} and gt_means {gt.shape} differ in shape")
+    d = np.linalg.norm(means - gt, axis=1) * 1000.0
+    if mask is not None:
+        mask = np.asarray(mask, dtype=bool).reshape(-1)
+        if mask.shape[0] != d.shape[0]:
+            raise ValueError(f"motion_error_mm: mask has {mask.shape[0]} entries for {d.shape[0]} Gaussians")
+        d = d[mask]
+    if d.size == 0:
+        return float("nan"), float("nan")
+    return float(d.mean()), float(np.percentile(d, 95.0))
+
+
+def _as_points(x, name: str) -> np.ndarray:
+    if hasattr(x, "numpy") and not isinstance(x, np.ndarray):
+        x = x.numpy()
+    x = np.asarray(x, dtype=np.float64)
+    if x.size % 3 != 0:
+        raise ValueError(f"motion_error_mm: '{name}' has {x.size} values, not a multiple of 3 ([N,3] expected)")
+    return x.reshape(-1, 3)
