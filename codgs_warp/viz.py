@@ -1,0 +1,717 @@
+"""Matplotlib figures of the CoDGS pipeline: the rig, codec motion vectors, lifted correspondences, the voxel
+motion field of each scale, the per-Gaussian scale selection, the GOP metrics and the speed-accuracy trade.
+
+Every function takes what the library already produces (a :class:`~codgs_warp.cameras.CameraRig`, a
+``FrameMotion``, the arrays of ``MotionUpdater.correspondences()``, a ``VoxelField``, ``selected_scale()``
+arrays, a ``metrics.json`` dict, a bench JSON) and returns a :class:`matplotlib.figure.Figure`; nothing here
+recomputes the pipeline. The figures are built with the object-oriented API on a non-interactive canvas, so
+the module works headless (no display, no ``pyplot`` state) and a figure is saved with ``fig.savefig(path)``.
+Inside a notebook, a returned figure displays itself as the cell's value.
+
+World coordinates are metres; a "top" view projects onto the two world axes other than ``up``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Mapping, Sequence
+from typing import Literal
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.colors import BoundaryNorm, ListedColormap, Normalize
+from matplotlib.figure import Figure
+
+__all__ = [
+    "new_figure",
+    "plot_rig",
+    "plot_motion_vectors",
+    "plot_correspondences",
+    "plot_voxel_field",
+    "plot_scale_selection",
+    "plot_gaussian_motion",
+    "plot_images",
+    "plot_kabsch_precision",
+    "plot_gop_metrics",
+    "plot_pareto",
+    "voxel_displacements",
+]
+
+Axis = Literal["x", "y", "z"]
+_AXIS = {"x": 0, "y": 1, "z": 2}
+_INVALID_GREY = (0.62, 0.62, 0.62)
+_SCALE_COLOURS = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2"]
+
+
+# ----------------------------------------------------------------------------------------------- helpers
+def new_figure(width: float = 6.4, height: float = 4.8, *, dpi: int = 100) -> Figure:
+    """A figure attached to an Agg canvas (headless; no pyplot global state). Size in inches."""
+    fig = Figure(figsize=(width, height), dpi=dpi, layout="constrained")
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _np(x, dtype=None) -> np.ndarray:
+    """A numpy copy of a numpy / Warp array (anything with ``.numpy()``) or a sequence."""
+    if x is None:
+        return None
+    if hasattr(x, "numpy") and not isinstance(x, np.ndarray):
+        x = x.numpy()
+    return np.asarray(x, dtype=dtype)
+
+
+def _plane(up: Axis) -> tuple[int, int]:
+    """The two world axes a top view shows when ``up`` points at the viewer (right-handed order)."""
+    if up not in _AXIS:
+        raise ValueError(f"viz: up must be 'x', 'y' or 'z', got {up!r}")
+    return {"x": (1, 2), "y": (2, 0), "z": (0, 1)}[up]
+
+
+def _subsample(n: int, max_n: int | None, seed: int = 0) -> np.ndarray:
+    """Indices of at most ``max_n`` of ``n`` items (a fixed random subset, sorted), all if ``max_n`` is None."""
+    if max_n is None or n <= max_n:
+        return np.arange(n)
+    return np.sort(np.random.default_rng(seed).choice(n, size=max_n, replace=False))
+
+
+def _set_equal_3d(ax, pts: np.ndarray) -> None:
+    """Equal metric aspect on a 3D axis around the points ``[P,3]``."""
+    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    if len(pts) == 0:
+        return
+    lo, hi = pts.min(0), pts.max(0)
+    c, r = (lo + hi) / 2, max(float((hi - lo).max()) / 2, 1e-6) * 1.05
+    ax.set_xlim(c[0] - r, c[0] + r)
+    ax.set_ylim(c[1] - r, c[1] + r)
+    ax.set_zlim(c[2] - r, c[2] + r)
+    ax.set_box_aspect((1, 1, 1))
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_zlabel("z (m)")
+
+
+def _label_plane(ax, up: Axis) -> None:
+    a, b = _plane(up)
+    ax.set_xlabel(f"{'xyz'[a]} (m)")
+    ax.set_ylabel(f"{'xyz'[b]} (m)")
+    ax.set_aspect("equal", adjustable="box")
+
+
+def _segments3d(ax, a: np.ndarray, b: np.ndarray, colors, lw: float = 1.0, alpha: float = 1.0):
+    from mpl_toolkits.mplot3d.art3d import Line3DCollection
+
+    segs = np.stack([a, b], axis=1)
+    lc = Line3DCollection(segs, colors=colors, linewidths=lw, alpha=alpha)
+    ax.add_collection3d(lc)
+    return lc
+
+
+def _load_json(obj) -> dict:
+    if isinstance(obj, Mapping):
+        return dict(obj)
+    if isinstance(obj, (str, os.PathLike)):
+        with open(obj) as f:
+            return json.load(f)
+    raise TypeError(f"viz: expected a dict or a path to a JSON file, got {type(obj).__name__}")
+
+
+# ----------------------------------------------------------------------------------------------- rig
+def plot_rig(
+    rig,
+    *,
+    points=None,
+    highlight: Sequence[int] | None = None,
+    frustum_depth: float | None = None,
+    max_points: int = 5000,
+    labels: bool = True,
+    title: str | None = None,
+    fig: Figure | None = None,
+) -> Figure:
+    """The camera rig in 3D: each camera's centre, its viewing frustum and optionally the scene points.
+
+    Args:
+        rig: a CameraRig (``Ks`` [C,3,3] px, ``viewmats`` [C,4,4] world->camera, ``width``/``height`` px).
+        points: optional ``[N,3]`` metres, world (e.g. ``gaussians.means_numpy()``), drawn as a point cloud
+            (a fixed random subset of at most ``max_points``).
+        highlight: camera indices drawn in red (e.g. the held-out test cameras, or the camera of a later plot).
+        frustum_depth: frustum length in metres; default 15 % of the rig's extent (or of the points').
+        labels: write each camera's name beside its centre.
+    """
+    fig = fig or new_figure(6.4, 5.6)
+    ax = fig.add_subplot(projection="3d")
+    Ks, V = np.asarray(rig.Ks, np.float64), np.asarray(rig.viewmats, np.float64)
+    C = Ks.shape[0]
+    c2w = np.linalg.inv(V) if C else np.zeros((0, 4, 4))
+    centres = c2w[:, :3, 3]
+    allpts = [centres]
+    P = None
+    if points is not None:
+        P = _np(points, np.float64).reshape(-1, 3)
+        P = P[_subsample(len(P), max_points)]
+        allpts.append(P)
+    span = np.concatenate(allpts) if allpts else np.zeros((1, 3))
+    extent = float(np.ptp(span, axis=0).max()) if len(span) > 1 else 1.0
+    d = frustum_depth if frustum_depth is not None else 0.15 * max(extent, 1e-3)
+    hl = set(int(i) for i in (highlight or ()))
+    W, H = rig.width, rig.height
+    corners_px = np.array([[0, 0, 1], [W, 0, 1], [W, H, 1], [0, H, 1]], np.float64)
+    for i in range(C):
+        col = "tab:red" if i in hl else "tab:blue"
+        rays = (np.linalg.inv(Ks[i]) @ corners_px.T).T * d  # camera frame, at depth d
+        world = (c2w[i, :3, :3] @ rays.T).T + centres[i]
+        o = np.repeat(centres[i][None], 4, 0)
+        _segments3d(ax, o, world, col, lw=0.8)
+        _segments3d(ax, world, np.roll(world, -1, axis=0), col, lw=0.8)
+        if labels and len(rig.names) == C:
+            ax.text(*centres[i], f" {rig.names[i]}", fontsize=6, color=col)
+    ax.scatter(*centres.T, s=12, c=["tab:red" if i in hl else "tab:blue" for i in range(C)], depthshade=False)
+    if P is not None and len(P):
+        ax.scatter(*P.T, s=1, c="0.3", alpha=0.4, depthshade=False)
+    _set_equal_3d(ax, span)
+    ax.set_title(title or f"camera rig: {C} cameras, {W}x{H} px")
+    return fig
+
+
+# ----------------------------------------------------------------------------------------------- 2-D MVs
+def plot_motion_vectors(
+    frame_motion,
+    image=None,
+    *,
+    min_magnitude: float = 0.0,
+    max_arrows: int | None = 3000,
+    arrow_scale: float = 1.0,
+    title: str | None = None,
+    fig: Figure | None = None,
+) -> Figure:
+    """One camera's codec motion vectors over its decoded image, as arrows coloured by magnitude.
+
+    Each arrow starts at the block's source pixel in frame t-1 (``src``) and ends at its destination in frame t
+    (``dst``): it shows where the content moved (the codec's vector is the backward one, dst -> src).
+
+    Args:
+        frame_motion: a ``FrameMotion`` (``dst``/``src`` float32 [M,2] continuous pixels, ``size`` int32 [M,2]
+            block w,h px, ``image`` uint8 [H,W,3] or None, ``index``, ``kind``).
+        image: uint8 [H,W,3] (or float [0,1]) drawn below the arrows; default ``frame_motion.image``.
+        min_magnitude: blocks moving less than this many pixels are drawn as dots only.
+        max_arrows: at most this many arrows (a fixed random subset), None for all.
+        arrow_scale: arrows are drawn ``arrow_scale`` times their length (1 = true pixel length).
+    """
+    dst = _np(frame_motion.dst, np.float64).reshape(-1, 2)
+    src = _np(frame_motion.src, np.float64).reshape(-1, 2)
+    img = image if image is not None else getattr(frame_motion, "image", None)
+    img = _np(img)
+    fig = fig or new_figure(7.0, 4.6)
+    ax = fig.add_subplot()
+    if img is not None:
+        H, W = img.shape[:2]
+        ax.imshow(img, extent=(0, W, H, 0), interpolation="nearest")
+    else:
+        ext = np.concatenate([dst, src]) if len(dst) else np.ones((1, 2))
+        W, H = float(np.ceil(ext[:, 0].max())), float(np.ceil(ext[:, 1].max()))
+        ax.set_facecolor("0.92")
+    mv = dst - src
+    mag = np.linalg.norm(mv, axis=1)
+    moving = mag > min_magnitude
+    sel = np.flatnonzero(moving)[_subsample(int(moving.sum()), max_arrows)]
+    if len(sel):
+        norm = Normalize(0.0, max(float(mag[sel].max()), 1e-6))
+        q = ax.quiver(src[sel, 0], src[sel, 1], arrow_scale * mv[sel, 0], arrow_scale * mv[sel, 1], mag[sel],
+                      cmap="viridis", norm=norm, angles="xy", scale_units="xy", scale=1.0, width=0.003)
+        fig.colorbar(q, ax=ax, label="|motion| (px)", shrink=0.8)
+    still = np.flatnonzero(~moving)
+    if len(still):
+        still = still[_subsample(len(still), max_arrows)]
+        ax.scatter(dst[still, 0], dst[still, 1], s=1, c="white", alpha=0.5, linewidths=0)
+    ax.set_xlim(0, W)
+    ax.set_ylim(H, 0)
+    ax.set_aspect("equal")
+    ax.set_xlabel("u (px)")
+    ax.set_ylabel("v (px)")
+    kind = getattr(frame_motion, "kind", "?")
+    idx = getattr(frame_motion, "index", "?")
+    med = float(np.median(mag[moving])) if moving.any() else 0.0
+    ax.set_title(title or f"frame {idx} ({kind}): {len(dst)} blocks, {int(moving.sum())} moving, "
+                 f"median {med:.2f} px" + (f", arrows x{arrow_scale:g}" if arrow_scale != 1 else ""))
+    return fig
+
+
+# ----------------------------------------------------------------------------------------------- 3-D correspondences
+def plot_correspondences(
+    p_s,
+    p_d,
+    cam,
+    *,
+    rig=None,
+    view: Literal["3d", "top"] = "3d",
+    up: Axis = "z",
+    max_points: int | None = 4000,
+    arrow_scale: float = 1.0,
+    camera_names: Sequence[str] | None = None,
+    title: str | None = None,
+    fig: Figure | None = None,
+) -> Figure:
+    """The lifted 3D correspondences p_s -> p_d, one segment each, coloured by the camera that produced it.
+
+    Args:
+        p_s, p_d: ``[P,3]`` metres, world: positions at t-1 and t (``MotionUpdater.correspondences()``).
+        cam: ``[P]`` int camera index of each correspondence.
+        rig: optional CameraRig, to mark the camera centres and name the cameras in the legend.
+        view: "3d" or "top" (projection onto the plane normal to ``up``).
+        max_points: at most this many correspondences (fixed random subset), None for all.
+        arrow_scale: segments drawn ``arrow_scale`` times their length (displacements are often millimetres).
+    """
+    p_s = _np(p_s, np.float64).reshape(-1, 3)
+    p_d = _np(p_d, np.float64).reshape(-1, 3)
+    cam = _np(cam, np.int64).reshape(-1)
+    if not (len(p_s) == len(p_d) == len(cam)):
+        raise ValueError(f"plot_correspondences: p_s {p_s.shape}, p_d {p_d.shape} and cam {cam.shape} disagree")
+    sel = _subsample(len(p_s), max_points)
+    a, b, c = p_s[sel], p_d[sel], cam[sel]
+    tip = a + arrow_scale * (b - a)
+    names = camera_names or (tuple(rig.names) if rig is not None else None)
+    cams = np.unique(cam)
+    cmap = ListedColormap(_tab_colours(max(len(cams), 1)))
+    colour_of = {int(k): cmap(i) for i, k in enumerate(cams)}
+    cols = [colour_of[int(k)] for k in c]
+    fig = fig or new_figure(6.4, 5.4)
+    if view == "3d":
+        ax = fig.add_subplot(projection="3d")
+        if len(a):
+            _segments3d(ax, a, tip, cols, lw=0.8)
+            ax.scatter(*tip.T, s=2, c=cols, depthshade=False)
+        pts = [a, tip]
+        if rig is not None:
+            cen = np.asarray(rig.centers)
+            ax.scatter(*cen.T, marker="^", s=25, c="k", depthshade=False)
+            pts.append(cen)
+        _set_equal_3d(ax, np.concatenate(pts) if len(a) or rig is not None else np.zeros((1, 3)))
+    elif view == "top":
+        i, j = _plane(up)
+        ax = fig.add_subplot()
+        from matplotlib.collections import LineCollection
+
+        if len(a):
+            ax.add_collection(LineCollection(np.stack([a[:, [i, j]], tip[:, [i, j]]], 1), colors=cols, linewidths=0.8))
+            ax.scatter(tip[:, i], tip[:, j], s=2, c=cols)
+        if rig is not None:
+            cen = np.asarray(rig.centers)
+            ax.scatter(cen[:, i], cen[:, j], marker="^", s=25, c="k")
+        ax.autoscale_view()
+        _label_plane(ax, up)
+    else:
+        raise ValueError(f"plot_correspondences: view must be '3d' or 'top', got {view!r}")
+    from matplotlib.lines import Line2D
+
+    handles = [Line2D([], [], color=colour_of[int(k)], lw=2,
+                      label=(names[int(k)] if names is not None and int(k) < len(names) else f"cam {int(k)}")
+                      + f" ({int((cam == k).sum())})") for k in cams[:12]]
+    if handles:
+        ax.legend(handles=handles, fontsize=6, loc="upper left", title="camera (count)", title_fontsize=6)
+    disp = np.linalg.norm(p_d - p_s, axis=1)
+    med = float(np.median(disp)) * 1e3 if len(disp) else 0.0
+    ax.set_title(title or f"{len(p_s)} correspondences from {len(cams)} cameras, median |p_d - p_s| {med:.2f} mm"
+                 + (f", drawn x{arrow_scale:g}" if arrow_scale != 1 else ""), fontsize=9)
+    return fig
+
+
+def _tab_colours(n: int):
+    from matplotlib import colormaps
+
+    base = colormaps["tab10" if n <= 10 else "tab20"]
+    return [base(i % base.N) for i in range(n)]
+
+
+# ----------------------------------------------------------------------------------------------- voxel field
+def voxel_displacements(field) -> np.ndarray:
+    """``[V,3]`` metres: how each voxel's transform moves its own centre, ``R c + t - c``.
+
+    ``field`` is a VoxelField (``centres`` [V,3] m, ``R`` [V,3,3], ``t`` [V,3] m).
+    """
+    c = _np(field.centres, np.float64).reshape(-1, 3)
+    R = _np(field.R, np.float64).reshape(-1, 3, 3)
+    t = _np(field.t, np.float64).reshape(-1, 3)
+    return np.einsum("vij,vj->vi", R, c) + t - c
+
+
+_COLOR_BY = {
+    "rho": ("fit residual rho (mm)", 1e3, "magma_r"),
+    "eta": ("inlier ratio eta", 1.0, "viridis"),
+    "count": ("correspondences", 1.0, "cividis"),
+    "n_cams": ("cameras", 1.0, "plasma"),
+    "motion": ("|R c + t - c| (mm)", 1e3, "viridis"),
+}
+
+
+def plot_voxel_field(
+    field,
+    *,
+    color_by: Literal["rho", "eta", "count", "n_cams", "motion"] = "rho",
+    view: Literal["3d", "top"] = "3d",
+    up: Axis = "z",
+    arrow_scale: float | Literal["auto"] = "auto",
+    show_invalid: bool = True,
+    title: str | None = None,
+    fig: Figure | None = None,
+) -> Figure:
+    """The voxel motion field of one or several scales: voxel centres with their displacement arrows.
+
+    Valid voxels (Eq. 9) are coloured by ``color_by``; invalid ones are grey (their fits are not used).
+
+    Args:
+        field: a VoxelField, or a sequence of them (one panel per scale, side by side). A VoxelField has
+            ``centres`` [V,3] m, ``R`` [V,3,3], ``t`` [V,3] m, ``rho`` [V] m, ``eta`` [V] in [0,1], ``count`` [V],
+            ``n_cams`` [V], ``valid`` bool [V], ``scale`` (voxel edge, m).
+        color_by: "rho" (RMS fit residual, shown in mm), "eta" (inlier ratio), "count" (correspondences),
+            "n_cams" (distinct cameras) or "motion" (length of the centre's displacement, mm).
+        view: "3d", or "top" (projection onto the plane normal to ``up``).
+        arrow_scale: arrows are drawn ``arrow_scale`` times the true displacement; "auto" makes the longest
+            valid arrow of each panel as long as that panel's voxel edge. The factor is written in the title.
+        show_invalid: draw the invalid voxels (grey dots) too.
+    """
+    fields = list(field) if isinstance(field, (list, tuple)) else [field]
+    if color_by not in _COLOR_BY:
+        raise ValueError(f"plot_voxel_field: color_by must be one of {sorted(_COLOR_BY)}, got {color_by!r}")
+    if view not in ("3d", "top"):
+        raise ValueError(f"plot_voxel_field: view must be '3d' or 'top', got {view!r}")
+    n = len(fields)
+    fig = fig or new_figure(4.6 * n + 0.6, 4.4)
+    label, unit, cmap = _COLOR_BY[color_by]
+    for k, f in enumerate(fields):
+        c = _np(f.centres, np.float64).reshape(-1, 3)
+        d = voxel_displacements(f)
+        valid = _np(f.valid, bool).reshape(-1)
+        if color_by == "motion":
+            val = np.linalg.norm(d, axis=1) * unit
+        else:
+            val = _np(getattr(f, color_by), np.float64).reshape(-1) * unit
+        s = float(f.scale)
+        dl = np.linalg.norm(d[valid], axis=1) if valid.any() else np.zeros(0)
+        if arrow_scale == "auto":
+            k_arrow = s / float(dl.max()) if len(dl) and dl.max() > 0 else 1.0
+        else:
+            k_arrow = float(arrow_scale)
+        tip = c + k_arrow * d
+        vv = val[valid]
+        norm = Normalize(float(vv.min()) if len(vv) else 0.0, float(vv.max()) if len(vv) and vv.max() > vv.min() else (float(vv.min()) + 1 if len(vv) else 1.0))
+        from matplotlib import colormaps
+
+        cm = colormaps[cmap]
+        cols = cm(norm(vv))
+        inv = ~valid
+        if view == "3d":
+            ax = fig.add_subplot(1, n, k + 1, projection="3d")
+            if show_invalid and inv.any():
+                ax.scatter(*c[inv].T, s=3, c=[_INVALID_GREY], alpha=0.35, depthshade=False)
+            if valid.any():
+                _segments3d(ax, c[valid], tip[valid], cols, lw=1.2)
+                sc = ax.scatter(*c[valid].T, s=8, c=vv, cmap=cm, norm=norm, depthshade=False)
+            pts = np.concatenate([c, tip[valid]]) if len(c) else np.zeros((1, 3))
+            _set_equal_3d(ax, pts)
+        else:
+            i, j = _plane(up)
+            ax = fig.add_subplot(1, n, k + 1)
+            if show_invalid and inv.any():
+                ax.scatter(c[inv, i], c[inv, j], s=4, c=[_INVALID_GREY], alpha=0.4, linewidths=0)
+            if valid.any():
+                order = np.argsort(c[valid][:, 3 - i - j])  # draw low voxels first
+                cv, dv = c[valid][order], d[valid][order]
+                ax.quiver(cv[:, i], cv[:, j], k_arrow * dv[:, i], k_arrow * dv[:, j], color=cols[order],
+                          angles="xy", scale_units="xy", scale=1.0, width=0.004)
+                sc = ax.scatter(cv[:, i], cv[:, j], s=6, c=vv[order], cmap=cm, norm=norm, linewidths=0)
+            if len(c):
+                ax.set_xlim(c[:, i].min() - s, c[:, i].max() + s)
+                ax.set_ylim(c[:, j].min() - s, c[:, j].max() + s)
+            _label_plane(ax, up)
+        if valid.any():
+            fig.colorbar(sc, ax=ax, label=label, shrink=0.7, pad=0.12 if view == "3d" else 0.02)
+        ax.set_title(title if (title and n == 1) else
+                     f"s = {s:g} m: {int(valid.sum())}/{len(valid)} valid, arrows x{k_arrow:.3g}", fontsize=9)
+    if title and n > 1:
+        fig.suptitle(title)
+    return fig
+
+
+# ----------------------------------------------------------------------------------------------- selection
+def plot_scale_selection(
+    means,
+    selections: Mapping[str, np.ndarray],
+    scales: Sequence[float],
+    *,
+    up: Axis = "z",
+    max_points: int | None = 20000,
+    title: str | None = None,
+    fig: Figure | None = None,
+) -> Figure:
+    """Which voxel scale each Gaussian chose, one top-view panel per selection rule (e.g. FF, FR, IR), with a bar
+    chart of how many Gaussians took each scale.
+
+    Args:
+        means: ``[N,3]`` metres, world: the Gaussians' centres at t-1 (where the selection was made).
+        selections: rule name -> int ``[N]`` index into ``scales`` of the chosen scale, -1 where no scale was valid
+            (``MotionUpdater.selected_scale()`` of an updater run with that rule).
+        scales: the voxel edges, metres, in the config's order (s1 > s2 > ...).
+    """
+    means = _np(means, np.float64).reshape(-1, 3)
+    scales = [float(s) for s in scales]
+    L = len(scales)
+    if L > len(_SCALE_COLOURS):
+        raise ValueError(f"plot_scale_selection: at most {len(_SCALE_COLOURS)} scales, got {L}")
+    rules = list(selections)
+    n = len(rules)
+    fig = fig or new_figure(3.8 * n + 0.8, 6.2)
+    gs = fig.add_gridspec(2, n, height_ratios=[3, 1.2])
+    cmap = ListedColormap([_INVALID_GREY] + _SCALE_COLOURS[:L])
+    norm = BoundaryNorm(np.arange(-1.5, L + 0.5), cmap.N)
+    sel_pts = _subsample(len(means), max_points)
+    i, j = _plane(up)
+    bar_ax = None
+    counts_all = {}
+    for k, rule in enumerate(rules):
+        s = _np(selections[rule], np.int64).reshape(-1)
+        if len(s) != len(means):
+            raise ValueError(f"plot_scale_selection: selection '{rule}' has {len(s)} entries for {len(means)} Gaussians")
+        if s.max(initial=-1) >= L or s.min(initial=0) < -1:
+            raise ValueError(f"plot_scale_selection: selection '{rule}' has indices outside -1..{L - 1}")
+        ax = fig.add_subplot(gs[0, k])
+        m, ss = means[sel_pts], s[sel_pts]
+        order = np.argsort(m[:, 3 - i - j])
+        ax.scatter(m[order, i], m[order, j], c=ss[order], cmap=cmap, norm=norm, s=2, linewidths=0)
+        _label_plane(ax, up)
+        ax.set_title(f"{rule.upper()}: {int((s >= 0).sum())}/{len(s)} moved", fontsize=9)
+        counts_all[rule] = np.array([(s == q).sum() for q in range(-1, L)])
+    bar_ax = fig.add_subplot(gs[1, :])
+    width = 0.8 / max(n, 1)
+    x = np.arange(L + 1)
+    for k, rule in enumerate(rules):
+        bar_ax.bar(x + (k - (n - 1) / 2) * width, counts_all[rule], width, label=rule.upper(),
+                   color=[_INVALID_GREY] + _SCALE_COLOURS[:L], edgecolor="k", hatch=["", "//", "..", "xx"][k % 4])
+    bar_ax.set_xticks(x, ["none"] + [f"s{q + 1} = {s:g} m" for q, s in enumerate(scales)])
+    bar_ax.set_ylabel("Gaussians")
+    bar_ax.legend(fontsize=7)
+    if title:
+        fig.suptitle(title)
+    return fig
+
+
+# ----------------------------------------------------------------------------------------------- moved Gaussians
+def plot_gaussian_motion(
+    before,
+    after,
+    *,
+    truth=None,
+    up: Axis = "z",
+    max_arrows: int | None = 3000,
+    min_motion: float = 1e-5,
+    title: str | None = None,
+    fig: Figure | None = None,
+) -> Figure:
+    """How the update moved the Gaussians (top view, arrows before -> after coloured by distance), and, when the
+    true positions are known, the motion error before and after the update.
+
+    Args:
+        before, after: ``[N,3]`` metres, the centres at t-1 and after the update to t.
+        truth: optional ``[N,3]`` metres, the true centres at t (synthetic scenes).
+        min_motion: Gaussians moved less than this (m) are shown as grey dots.
+    """
+    b = _np(before, np.float64).reshape(-1, 3)
+    a = _np(after, np.float64).reshape(-1, 3)
+    d = a - b
+    dist = np.linalg.norm(d, axis=1)
+    ncol = 2 if truth is not None else 1
+    fig = fig or new_figure(5.2 * ncol + 0.6, 4.6)
+    ax = fig.add_subplot(1, ncol, 1)
+    i, j = _plane(up)
+    moved = dist > min_motion
+    ax.scatter(b[~moved, i], b[~moved, j], s=1, c=[_INVALID_GREY], linewidths=0)
+    sel = np.flatnonzero(moved)[_subsample(int(moved.sum()), max_arrows)]
+    if len(sel):
+        k = 1.0
+        q = ax.quiver(b[sel, i], b[sel, j], d[sel, i], d[sel, j], dist[sel] * 1e3, cmap="viridis",
+                      angles="xy", scale_units="xy", scale=k, width=0.003)
+        fig.colorbar(q, ax=ax, label="moved (mm)", shrink=0.8)
+    _label_plane(ax, up)
+    ax.set_title(f"{int(moved.sum())}/{len(b)} Gaussians moved, max {dist.max(initial=0) * 1e3:.1f} mm", fontsize=9)
+    if truth is not None:
+        t = _np(truth, np.float64).reshape(-1, 3)
+        e0 = np.linalg.norm(b - t, axis=1) * 1e3
+        e1 = np.linalg.norm(a - t, axis=1) * 1e3
+        ax2 = fig.add_subplot(1, ncol, 2)
+        hi = max(float(np.percentile(np.concatenate([e0, e1]), 99.5)), 1e-3)
+        bins = np.linspace(0, hi, 40)
+        ax2.hist(e0, bins=bins, alpha=0.6, label=f"before (static): mean {e0.mean():.2f} mm")
+        ax2.hist(e1, bins=bins, alpha=0.6, label=f"after update: mean {e1.mean():.2f} mm")
+        ax2.set_yscale("log")
+        ax2.set_xlabel("distance to the true centre (mm)")
+        ax2.set_ylabel("Gaussians")
+        ax2.legend(fontsize=7)
+        ax2.set_title("motion error", fontsize=9)
+    if title:
+        fig.suptitle(title)
+    return fig
+
+
+# ----------------------------------------------------------------------------------------------- images
+def plot_images(
+    images: Sequence,
+    titles: Sequence[str] | None = None,
+    *,
+    ncols: int | None = None,
+    width: float = 3.2,
+    title: str | None = None,
+    fig: Figure | None = None,
+) -> Figure:
+    """A grid of images (uint8 [H,W,3], float RGB in [0,1] or a float [H,W] map drawn with a colour bar)."""
+    imgs = [_np(im) for im in images]
+    n = len(imgs)
+    ncols = ncols or min(n, 4)
+    nrows = int(np.ceil(n / max(ncols, 1)))
+    h0 = imgs[0].shape[0] / imgs[0].shape[1] if n else 1.0
+    fig = fig or new_figure(width * ncols, width * h0 * nrows + 0.5 * nrows)
+    for k, im in enumerate(imgs):
+        ax = fig.add_subplot(nrows, ncols, k + 1)
+        if im.ndim == 2:
+            m = ax.imshow(im, cmap="magma")
+            fig.colorbar(m, ax=ax, shrink=0.7)
+        else:
+            ax.imshow(np.clip(im, 0, 1) if im.dtype != np.uint8 else im)
+        ax.set_axis_off()
+        if titles is not None and k < len(titles):
+            ax.set_title(titles[k], fontsize=8)
+    if title:
+        fig.suptitle(title)
+    return fig
+
+
+# ----------------------------------------------------------------------------------------------- Kabsch precision
+def plot_kabsch_precision(
+    errors: Mapping[str, Mapping[str, np.ndarray]],
+    *,
+    quantity: str = "rotation error (rad)",
+    floor: float = 1e-16,
+    title: str | None = None,
+    fig: Figure | None = None,
+) -> Figure:
+    """Error distributions of Kabsch solvers on named test cases: one group per case, one box per solver path.
+
+    Args:
+        errors: case name -> {path name (e.g. "float32", "float64") -> [T] errors of T trials}.
+        quantity: the y-axis label (what the errors measure, with its unit).
+        floor: errors are clipped below at this value so that exact results show on the log axis.
+    """
+    cases = list(errors)
+    paths = sorted({p for c in cases for p in errors[c]})
+    fig = fig or new_figure(max(6.0, 1.5 * len(cases) + 1.5), 4.2)
+    ax = fig.add_subplot()
+    w = 0.8 / max(len(paths), 1)
+    cols = _tab_colours(max(len(paths), 1))
+    for k, p in enumerate(paths):
+        data, pos = [], []
+        for ci, c in enumerate(cases):
+            if p in errors[c]:
+                data.append(np.maximum(np.asarray(errors[c][p], np.float64).reshape(-1), floor))
+                pos.append(ci + (k - (len(paths) - 1) / 2) * w)
+        if data:
+            bp = ax.boxplot(data, positions=pos, widths=w * 0.9, patch_artist=True, whis=(0, 100), manage_ticks=False)
+            for patch in bp["boxes"]:
+                patch.set_facecolor(cols[k])
+                patch.set_alpha(0.7)
+            ax.plot([], [], color=cols[k], lw=6, alpha=0.7, label=p)
+    ax.set_yscale("log")
+    ax.set_xticks(range(len(cases)), cases, rotation=20, ha="right", fontsize=8)
+    ax.set_ylabel(quantity)
+    ax.legend(fontsize=8)
+    ax.grid(True, axis="y", which="major", alpha=0.3)
+    ax.set_title(title or "Kabsch precision per case (whiskers: min..max)", fontsize=9)
+    return fig
+
+
+# ----------------------------------------------------------------------------------------------- GOP and Pareto
+def plot_gop_metrics(metrics, *, path: str | os.PathLike | None = None, baseline: str = "static") -> Figure:
+    """PSNR and SSIM over the GOP for every method of a ``metrics.json`` (the paper's figure 3): raw values on the
+    left, the gain over ``baseline`` on the right.
+
+    Delegates to :func:`codgs_warp.plots.plot_gop` when the streaming module provides it, so that
+    ``codgs-warp run`` and the notebooks draw the same figure.
+
+    Args:
+        metrics: the ``metrics.json`` dict (or its path): ``{"methods": {name: {"psnr": [F], "ssim": [F], ...}}}``,
+            frame 0 being the keyframe.
+        path: if given, the figure is also saved there (PNG).
+        baseline: the method the deltas are taken against (the right-hand panels are left out if it is absent).
+    """
+    m = _load_json(metrics)
+    plots = _plots_module()
+    if plots is not None and hasattr(plots, "plot_gop"):
+        fig = plots.plot_gop(m)
+    else:
+        fig = _plot_gop(m, baseline=baseline)
+    if path is not None:
+        fig.savefig(path, dpi=110)
+    return fig
+
+
+def _plots_module():
+    try:
+        from codgs_warp import plots
+    except ModuleNotFoundError as e:
+        if e.name != "codgs_warp.plots":
+            raise
+        return None
+    return plots
+
+
+def _plot_gop(m: dict, *, baseline: str = "static") -> Figure:
+    methods = m.get("methods") or {}
+    if not methods:
+        raise ValueError("plot_gop_metrics: metrics has no 'methods'")
+    has_base = baseline in methods
+    ncol = 2 if has_base else 1
+    fig = new_figure(5.0 * ncol + 0.5, 5.6)
+    cols = _tab_colours(max(len(methods), 1))
+    for r, key in enumerate(("psnr", "ssim")):
+        ax = fig.add_subplot(2, ncol, r * ncol + 1)
+        for k, (name, d) in enumerate(methods.items()):
+            y = np.asarray(d.get(key, []), np.float64)
+            if len(y):
+                ax.plot(np.arange(len(y)), y, "-o", ms=3, color=cols[k], label=name)
+        ax.set_ylabel("PSNR (dB)" if key == "psnr" else "SSIM")
+        ax.set_xlabel("frame in GOP")
+        ax.grid(alpha=0.3)
+        if r == 0:
+            ax.legend(fontsize=7)
+        if has_base:
+            ax2 = fig.add_subplot(2, ncol, r * ncol + 2)
+            yb = np.asarray(methods[baseline].get(key, []), np.float64)
+            for k, (name, d) in enumerate(methods.items()):
+                y = np.asarray(d.get(key, []), np.float64)
+                if name == baseline or not len(y):
+                    continue
+                n = min(len(y), len(yb))
+                ax2.plot(np.arange(n), y[:n] - yb[:n], "-o", ms=3, color=cols[k], label=name)
+            ax2.axhline(0, color="k", lw=0.8)
+            ax2.set_ylabel(("Δ PSNR (dB)" if key == "psnr" else "Δ SSIM") + f" vs {baseline}")
+            ax2.set_xlabel("frame in GOP")
+            ax2.grid(alpha=0.3)
+    fig.suptitle(f"held-out views over {m.get('frames', '?')} frames ({m.get('device', '?')})", fontsize=10)
+    return fig
+
+
+def plot_pareto(bench, *, path: str | os.PathLike | None = None) -> Figure:
+    """The speed-accuracy trade of a bench JSON: end-to-end ms per frame against PSNR, with the Pareto front and
+    the presets marked.
+
+    Delegates to :func:`codgs_warp.plots.plot_pareto` (the figure ``python -m codgs_warp.bench`` writes).
+
+    Args:
+        bench: the bench JSON dict or its path.
+        path: if given, the figure is also saved there (PNG).
+    """
+    b = _load_json(bench)
+    plots = _plots_module()
+    if plots is None or not hasattr(plots, "plot_pareto"):
+        raise RuntimeError("plot_pareto: codgs_warp.plots.plot_pareto is not available in this build")
+    fig = plots.plot_pareto(b)
+    if path is not None:
+        fig.savefig(path, dpi=110)
+    return fig
