@@ -627,91 +627,41 @@ def plot_kabsch_precision(
 
 
 # ----------------------------------------------------------------------------------------------- GOP and Pareto
-def plot_gop_metrics(metrics, *, path: str | os.PathLike | None = None, baseline: str = "static") -> Figure:
-    """PSNR and SSIM over the GOP for every method of a ``metrics.json`` (the paper's figure 3): raw values on the
-    left, the gain over ``baseline`` on the right.
-
-    Delegates to :func:`codgs_warp.plots.plot_gop` when the streaming module provides it, so that
-    ``codgs-warp run`` and the notebooks draw the same figure.
+# The GOP and Pareto figures are drawn by codgs_warp.plots (the module `codgs-warp run` and the bench use), so
+# that the notebooks and the command line show the same figure; these wrappers only add JSON-path loading.
+def plot_gop_metrics(metrics, *, path: str | os.PathLike | None = None, title: str | None = None) -> Figure:
+    """PSNR and SSIM over the GOP for every method of a run (the paper's figure 3): raw values, and the gain over
+    the static baseline when it ran. Draws with :func:`codgs_warp.plots.plot_gop`.
 
     Args:
-        metrics: the ``metrics.json`` dict (or its path): ``{"methods": {name: {"psnr": [F], "ssim": [F], ...}}}``,
-            frame 0 being the keyframe.
-        path: if given, the figure is also saved there (PNG).
-        baseline: the method the deltas are taken against (the right-hand panels are left out if it is absent).
+        metrics: the ``metrics.json`` dict of ``codgs-warp run`` (or its path): ``{"methods": {name: {"psnr": [F],
+            "ssim": [F], ...}}, ...}``, frame 0 being the keyframe.
+        path: if given, the figure is also written there as PNG.
     """
-    m = _load_json(metrics)
-    plots = _plots_module()
-    if plots is not None and hasattr(plots, "plot_gop"):
-        fig = plots.plot_gop(m)
-    else:
-        fig = _plot_gop(m, baseline=baseline)
+    from codgs_warp import plots
+
+    fig = plots.plot_gop(_load_json(metrics), title=title)
+    FigureCanvasAgg(fig)
     if path is not None:
-        fig.savefig(path, dpi=110)
+        plots.save_figure(fig, path)
     return fig
 
 
-def _plots_module():
-    try:
-        from codgs_warp import plots
-    except ModuleNotFoundError as e:
-        if e.name != "codgs_warp.plots":
-            raise
-        return None
-    return plots
-
-
-def _plot_gop(m: dict, *, baseline: str = "static") -> Figure:
-    methods = m.get("methods") or {}
-    if not methods:
-        raise ValueError("plot_gop_metrics: metrics has no 'methods'")
-    has_base = baseline in methods
-    ncol = 2 if has_base else 1
-    fig = new_figure(5.0 * ncol + 0.5, 5.6)
-    cols = _tab_colours(max(len(methods), 1))
-    for r, key in enumerate(("psnr", "ssim")):
-        ax = fig.add_subplot(2, ncol, r * ncol + 1)
-        for k, (name, d) in enumerate(methods.items()):
-            y = np.asarray(d.get(key, []), np.float64)
-            if len(y):
-                ax.plot(np.arange(len(y)), y, "-o", ms=3, color=cols[k], label=name)
-        ax.set_ylabel("PSNR (dB)" if key == "psnr" else "SSIM")
-        ax.set_xlabel("frame in GOP")
-        ax.grid(alpha=0.3)
-        if r == 0:
-            ax.legend(fontsize=7)
-        if has_base:
-            ax2 = fig.add_subplot(2, ncol, r * ncol + 2)
-            yb = np.asarray(methods[baseline].get(key, []), np.float64)
-            for k, (name, d) in enumerate(methods.items()):
-                y = np.asarray(d.get(key, []), np.float64)
-                if name == baseline or not len(y):
-                    continue
-                n = min(len(y), len(yb))
-                ax2.plot(np.arange(n), y[:n] - yb[:n], "-o", ms=3, color=cols[k], label=name)
-            ax2.axhline(0, color="k", lw=0.8)
-            ax2.set_ylabel(("Δ PSNR (dB)" if key == "psnr" else "Δ SSIM") + f" vs {baseline}")
-            ax2.set_xlabel("frame in GOP")
-            ax2.grid(alpha=0.3)
-    fig.suptitle(f"held-out views over {m.get('frames', '?')} frames ({m.get('device', '?')})", fontsize=10)
-    return fig
-
-
-def plot_pareto(bench, *, path: str | os.PathLike | None = None) -> Figure:
-    """The speed-accuracy trade of a bench JSON: end-to-end ms per frame against PSNR, with the Pareto front and
-    the presets marked.
-
-    Delegates to :func:`codgs_warp.plots.plot_pareto` (the figure ``python -m codgs_warp.bench`` writes).
+def plot_pareto(bench, *, x: str = "end_to_end_ms", y: str = "psnr", path: str | os.PathLike | None = None,
+                title: str | None = None) -> Figure:
+    """The speed-accuracy trade of a benchmark: ms per frame against PSNR, Pareto front joined, one colour per row
+    group (the presets, each swept knob). Draws with :func:`codgs_warp.plots.plot_pareto`.
 
     Args:
-        bench: the bench JSON dict or its path.
-        path: if given, the figure is also saved there (PNG).
+        bench: the JSON dict of ``python -m codgs_warp.bench`` (or its path, or its list of rows).
+        x, y: the row keys plotted (default end-to-end ms per frame and PSNR in dB).
+        path: if given, the figure is also written there as PNG.
     """
-    b = _load_json(bench)
-    plots = _plots_module()
-    if plots is None or not hasattr(plots, "plot_pareto"):
-        raise RuntimeError("plot_pareto: codgs_warp.plots.plot_pareto is not available in this build")
-    fig = plots.plot_pareto(b)
+    from codgs_warp import plots
+
+    b = bench if isinstance(bench, (list, tuple)) else _load_json(bench)
+    fig = plots.plot_pareto(b, x=x, y=y, title=title)
+    FigureCanvasAgg(fig)
     if path is not None:
-        fig.savefig(path, dpi=110)
+        plots.save_figure(fig, path)
     return fig
