@@ -1,0 +1,289 @@
+"""Low-delay H.264 encoding (libx264 through PyAV) with a check of what was written.
+
+Low delay here means what CoDGS assumes (paper, Sec. 3.1-3.2): only I- and P-frames, every P-frame
+predicted from frame t-1 alone (one reference frame), no scene-cut I-frames, and I-frames exactly at the
+multiples of the GOP length. The options go through ``x264-params``: libx264 ignores a plain
+``bframes=0`` PyAV option (DESIGN.md, codec facts).
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import tempfile
+from dataclasses import dataclass
+from typing import Iterable, Iterator
+
+import av
+import numpy as np
+
+from .errors import CorruptVideoError, EncodeError, VideoFileError
+from .probe import av_message, check_low_delay, fps_fraction, open_input
+
+# Keys that make a stream low delay; encode_video sets them and refuses conflicting user values.
+_RESERVED = ("bframes", "ref", "scenecut", "keyint", "min-keyint", "open-gop", "b-pyramid", "intra-refresh")
+_ME_METHODS = ("dia", "hex", "umh", "esa", "tesa")
+PRESETS = ("ultrafast", "superfast", "veryfast", "faster", "fast", "medium", "slow", "slower", "veryslow", "placebo")
+_CONTAINERS = {".mp4": "mp4", ".m4v": "mp4", ".mov": "mov", ".mkv": "matroska", ".h264": "h264", ".264": "h264"}
+
+
+@dataclass(frozen=True)
+class EncodeSummary:
+    """What :func:`encode_video` wrote (after its decode check passed)."""
+
+    path: str
+    frames: int
+    """Number of frames in the stream."""
+    width: int
+    """Encoded width in pixels (the input width, plus one padded column where ``pad_odd`` applied)."""
+    height: int
+    """Encoded height in pixels."""
+    i_frames: list[int]
+    """Indices of the I-frames: [0, gop, 2 gop, ...] or [0]."""
+    bytes: int
+    """File size in bytes."""
+    fps: float
+    gop: int | None
+    x264_params: str
+    """The ``x264-params`` string passed to libx264."""
+
+    @property
+    def bytes_per_frame(self) -> float:
+        return self.bytes / max(self.frames, 1)
+
+
+def _parse_params(x264_params) -> dict[str, str]:
+    if x264_params is None:
+        return {}
+    if isinstance(x264_params, str):
+        out = {}
+        for item in filter(None, x264_params.split(":")):
+            key, sep, value = item.partition("=")
+            out[key.strip()] = value.strip() if sep else "1"
+        return out
+    if isinstance(x264_params, dict):
+        return {str(k).strip(): str(v).strip() for k, v in x264_params.items()}
+    raise EncodeError(f"x264_params must be a dict or an 'a=b:c=d' string, got {type(x264_params).__name__}")
+
+
+def low_delay_params(gop: int | None, x264_params=None) -> str:
+    """The ``x264-params`` string of a low-delay stream with I-frames every ``gop`` frames (None: first only).
+
+    ``x264_params`` (dict or ``"a=b:c=d"`` string) adds libx264 options, notably the sender-side motion
+    search: ``me`` (dia | hex | umh | esa | tesa), ``subme`` (0-11, sub-pixel refinement; 0 = full-pel
+    only), ``merange`` (search range in pixels, >= 4). Values that would break low delay are refused.
+    """
+    if gop is not None:
+        if isinstance(gop, bool) or not isinstance(gop, (int, np.integer)) or gop < 1:
+            raise EncodeError(f"gop must be a positive integer or None, got {gop!r}")
+        gop = int(gop)
+    user = _parse_params(x264_params)
+    keyint = "infinite" if gop is None else str(gop)
+    fixed = {"bframes": "0", "ref": "1", "scenecut": "0", "keyint": keyint, "min-keyint": keyint if gop else "1",
+             "open-gop": "0", "b-pyramid": "none", "intra-refresh": "0"}
+    for key in _RESERVED:
+        if key in user and user[key] != fixed[key]:
+            raise EncodeError(
+                f"x264 option {key}={user[key]} breaks the low-delay stream (set by encode_video: {key}={fixed[key]})"
+            )
+    if "me" in user and user["me"] not in _ME_METHODS:
+        raise EncodeError(f"x264 option me={user['me']}: not one of {', '.join(_ME_METHODS)}")
+    for key, lo, hi in (("subme", 0, 11), ("merange", 4, 1024)):
+        if key in user:
+            try:
+                v = int(user[key])
+            except ValueError:
+                raise EncodeError(f"x264 option {key}={user[key]}: not an integer") from None
+            if not lo <= v <= hi:
+                raise EncodeError(f"x264 option {key}={v}: outside [{lo}, {hi}]")
+    for key, value in user.items():
+        if not re.fullmatch(r"[a-z0-9][a-z0-9-]*", key) or not re.fullmatch(r"[A-Za-z0-9.,+/_-]*", value):
+            raise EncodeError(f"x264 option {key}={value}: not a valid option name / value")
+    merged = {**fixed, **{k: v for k, v in user.items() if k not in fixed}}
+    if gop is None:
+        merged.pop("min-keyint")  # x264 derives it; with keyint=infinite and scenecut=0 only frame 0 is I
+    return ":".join(f"{k}={v}" for k, v in merged.items())
+
+
+def _check_frame(frame, i: int, path: str, shape) -> np.ndarray:
+    a = np.asarray(frame)
+    if a.dtype != np.uint8:
+        raise EncodeError(f"{path}: frame {i} has dtype {a.dtype}; expected uint8 [H,W,3] RGB")
+    if a.ndim != 3 or a.shape[2] != 3:
+        raise EncodeError(f"{path}: frame {i} has shape {a.shape}; expected uint8 [H,W,3] RGB")
+    if shape is not None and a.shape != shape:
+        raise EncodeError(f"{path}: frame {i} has shape {a.shape}, frame 0 had {shape}; all frames must match")
+    return np.ascontiguousarray(a)
+
+
+def _pad_even(a: np.ndarray) -> np.ndarray:
+    h, w = a.shape[:2]
+    if h % 2 == 0 and w % 2 == 0:
+        return a
+    return np.pad(a, ((0, h % 2), (0, w % 2), (0, 0)), mode="edge")
+
+
+def encode_video(
+    frames: Iterable[np.ndarray],
+    path,
+    *,
+    fps=30,
+    gop: int | None = None,
+    crf: float = 23,
+    preset: str = "veryfast",
+    x264_params=None,
+    pad_odd: bool = False,
+) -> EncodeSummary:
+    """Encode RGB frames as a low-delay H.264 stream and check it by decoding.
+
+    frames:      iterable of uint8 [H, W, 3] RGB images, all the same size. yuv420p needs even H and W:
+                 odd sizes are refused unless ``pad_odd`` (then one edge-replicated column / row is added at
+                 the right / bottom, so pixel coordinates of the original image are unchanged).
+    path:        output file; the container follows the suffix (.mp4, .mov, .mkv, .h264). Written to a
+                 temporary file in the same folder and renamed on success. mp4 / mov get ``faststart`` (index
+                 first), so a truncated file still decodes up to the cut.
+    fps:         frames per second (int, float or Fraction).
+    gop:         I-frame every ``gop`` frames (frames 0, gop, 2 gop, ...); None: only frame 0 is an I-frame.
+    crf:         x264 constant rate factor (0-51, lower = better quality).
+    preset:      x264 preset (ultrafast ... placebo); it sets the default motion search.
+    x264_params: extra libx264 options, dict or "a=b:c=d" string, e.g. {"me": "umh", "subme": 7,
+                 "merange": 24} for the sender-side motion search. Options that would break low delay
+                 (bframes, ref, scenecut, keyint, ...) are refused.
+
+    Returns an :class:`EncodeSummary`. Raises EncodeError on bad input or when the written stream has a
+    frame that is not I or P, or I-frames elsewhere than asked; VideoFileError when it cannot write.
+    """
+    out_path = os.fspath(path)
+    params = low_delay_params(gop, x264_params)
+    if preset not in PRESETS:
+        raise EncodeError(f"{out_path}: unknown x264 preset {preset!r} (one of {', '.join(PRESETS)})")
+    if not 0 <= float(crf) <= 51:
+        raise EncodeError(f"{out_path}: crf {crf} outside [0, 51]")
+    rate = fps_fraction(fps)
+    suffix = os.path.splitext(out_path)[1].lower()
+    fmt = _CONTAINERS.get(suffix)
+    if fmt is None:
+        raise EncodeError(f"{out_path}: unknown container suffix {suffix!r} (use one of {', '.join(_CONTAINERS)})")
+    folder = os.path.dirname(os.path.abspath(out_path))
+    if not os.path.isdir(folder):
+        raise VideoFileError(f"{out_path}: folder {folder} does not exist")
+
+    fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(out_path) + ".", suffix=".part" + suffix, dir=folder)
+    os.close(fd)
+    try:
+        n, width, height = _write(frames, tmp, out_path, fmt, rate, crf, preset, params, pad_odd)
+        check = check_low_delay(tmp)
+        expected = list(range(0, n, gop)) if gop else [0]
+        problem = check.problem()
+        if check.frames != n:
+            problem = f"{check.frames} frames decode, {n} were encoded"
+        elif problem is None and check.i_frames != expected:
+            problem = f"I-frames at {check.i_frames[:12]}, expected {expected[:12]}"
+        if problem:
+            raise EncodeError(f"{out_path}: the encoded stream is not low delay: {problem} (x264-params {params})")
+        os.replace(tmp, out_path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return EncodeSummary(out_path, n, width, height, check.i_frames, os.path.getsize(out_path), float(rate), gop, params)
+
+
+def _write(frames, tmp, out_path, fmt, rate, crf, preset, params, pad_odd):
+    options = {"movflags": "+faststart"} if fmt in ("mp4", "mov") else {}
+    try:
+        container = av.open(tmp, mode="w", format=fmt, options=options)
+    except (av.error.FFmpegError, OSError) as e:
+        raise VideoFileError(f"{out_path}: cannot write ({av_message(e)})") from e
+    n, shape, width, height = 0, None, 0, 0
+    ok = False
+    try:
+        stream = None
+        for i, frame in enumerate(frames):
+            a = _check_frame(frame, i, out_path, shape)
+            if shape is None:
+                shape = a.shape
+                h, w = shape[:2]
+                if (h % 2 or w % 2) and not pad_odd:
+                    raise EncodeError(
+                        f"{out_path}: frame size {w}x{h} is odd; yuv420p H.264 needs even width and height "
+                        "(crop the frames, or pass pad_odd=True / --pad-odd to pad one pixel at the right/bottom)"
+                    )
+                if h < 16 or w < 16:
+                    raise EncodeError(f"{out_path}: frame size {w}x{h} is smaller than one 16x16 macroblock")
+                height, width = h + h % 2, w + w % 2
+                stream = container.add_stream("libx264", rate=rate)
+                stream.width, stream.height, stream.pix_fmt = width, height, "yuv420p"
+                stream.codec_context.time_base = 1 / rate
+                stream.options = {"preset": preset, "crf": f"{float(crf):g}", "x264-params": params}
+            vf = av.VideoFrame.from_ndarray(_pad_even(a), format="rgb24")
+            vf.pts = i
+            for packet in stream.encode(vf):
+                container.mux(packet)
+            n += 1
+        if stream is None:
+            raise EncodeError(f"{out_path}: no frames to encode")
+        for packet in stream.encode(None):
+            container.mux(packet)
+        ok = True
+    except av.error.FFmpegError as e:
+        raise EncodeError(f"{out_path}: libx264 / muxer failed at frame {n} ({av_message(e)})") from e
+    finally:
+        try:
+            container.close()
+        except av.error.FFmpegError as e:
+            if ok:
+                raise VideoFileError(f"{out_path}: cannot finish writing ({av_message(e)})") from e
+    return n, width, height
+
+
+# --- frame sources for the command line and the dataset loaders ------------------------------------------
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
+
+
+def list_images(folder) -> list[str]:
+    """Image files of ``folder`` sorted by name (numbers compared as numbers: 2.png before 10.png)."""
+    d = os.fspath(folder)
+    if not os.path.isdir(d):
+        raise VideoFileError(f"{d}: not a folder")
+    names = [f for f in os.listdir(d) if f.lower().endswith(IMAGE_SUFFIXES) and not f.startswith(".")]
+    if not names:
+        raise VideoFileError(f"{d}: holds no images ({', '.join(IMAGE_SUFFIXES)})")
+
+    def key(name):
+        return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", name)]
+
+    return [os.path.join(d, f) for f in sorted(names, key=key)]
+
+
+def iter_images(paths) -> Iterator[np.ndarray]:
+    """Read image files as uint8 [H, W, 3] RGB, one at a time."""
+    import cv2
+
+    for p in paths:
+        img = cv2.imread(os.fspath(p), cv2.IMREAD_COLOR)
+        if img is None:
+            raise VideoFileError(f"{p}: cannot read as an image")
+        yield np.ascontiguousarray(img[:, :, ::-1])
+
+
+def iter_video_frames(path) -> Iterator[np.ndarray]:
+    """Decode a video file as uint8 [H, W, 3] RGB frames in display order."""
+    container, stream = open_input(path)
+    try:
+        try:
+            for frame in container.decode(stream):
+                yield frame.to_ndarray(format="rgb24")
+        except av.error.FFmpegError as e:
+            raise CorruptVideoError(f"{os.fspath(path)}: decoding failed ({av_message(e)})") from e
+    finally:
+        container.close()
+
+
+def iter_source_frames(source) -> Iterator[np.ndarray]:
+    """Frames of ``source``: a folder of images (sorted by name) or a video file."""
+    s = os.fspath(source)
+    if os.path.isdir(s):
+        return iter_images(list_images(s))
+    return iter_video_frames(s)

@@ -1,0 +1,320 @@
+"""Decode an H.264 file with motion-vector export and turn each frame's vectors into arrays.
+
+FFmpeg exports one record per inter-predicted block (16x16, 16x8, 8x16, 8x8 in H.264; skip and zero-motion
+blocks included, intra blocks absent): ``dst_x, dst_y`` the block centre in the current frame t,
+``motion_x / motion_scale`` the backward vector in pixels (quarter-pel: motion_scale is 4), ``source`` < 0
+for a past reference. With one reference frame (our low-delay encodes) the source block lies in frame t-1:
+
+    src = dst + motion                  (paper, Eq. 1: u_s = u_d + m_b)
+
+i.e. the content of block ``dst`` in frame t came FROM ``src`` in frame t-1. ``src_x`` (an integer) is not
+used: it drops the quarter-pel part.
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+from dataclasses import dataclass
+from typing import Iterator, Literal
+
+import av
+import numpy as np
+
+from .errors import RE_ENCODE_HINT, CorruptVideoError, NotLowDelayError
+from .probe import PICT_TYPES, av_message, h264_max_ref_frames, open_input, stream_fps
+
+# Decoders whose motion vectors FFmpeg exports (HEVC's decoder exports none).
+MV_CODECS = ("h264", "mpeg4", "mpeg2video", "mpeg1video", "h263")
+
+_EMPTY_F = np.zeros((0, 2), np.float32)
+_EMPTY_I = np.zeros((0, 2), np.int32)
+
+
+@dataclass(frozen=True, eq=False)
+class FrameMotion:
+    """The motion vectors of one decoded frame of one camera.
+
+    index: frame number in display order (0 = first frame of the file).
+    kind:  "I" (no vectors, M = 0) or "P".
+    dst:   float32 [M, 2] continuous pixel coordinates (u, v) of the block centres in frame t
+           (pixel (row i, col j) has its centre at (j + 0.5, i + 0.5); a 16x16 block at x = 0..15 has u = 8).
+    src:   float32 [M, 2] where that block's content was in frame t-1: src = dst + motion, quarter-pel.
+    size:  int32 [M, 2] block (width, height) in pixels.
+    image: uint8 [H, W, 3] RGB decoded frame when the reader was asked for images, else None.
+    """
+
+    index: int
+    kind: Literal["I", "P"]
+    dst: np.ndarray
+    src: np.ndarray
+    size: np.ndarray
+    image: np.ndarray | None = None
+
+    @property
+    def motion(self) -> np.ndarray:
+        """float32 [M, 2] backward motion src - dst in pixels."""
+        return self.src - self.dst
+
+    @property
+    def num_blocks(self) -> int:
+        return int(self.dst.shape[0])
+
+    @property
+    def area(self) -> int:
+        """Pixels covered by the exported blocks."""
+        return int(np.prod(self.size, axis=1).sum()) if self.num_blocks else 0
+
+
+def motion_from_side_data(mvs: np.ndarray, index: int, kind: str = "P", image=None) -> FrameMotion:
+    """A FrameMotion from FFmpeg's exported AVMotionVector records (structured array; see module doc).
+
+    Records with ``source > 0`` (a future reference: B-frames only) are dropped.
+    """
+    mvs = mvs[mvs["source"] < 0]
+    if mvs.shape[0] == 0:
+        return FrameMotion(index, kind, _EMPTY_F, _EMPTY_F, _EMPTY_I, image)
+    dst = np.empty((mvs.shape[0], 2), np.float32)
+    dst[:, 0] = mvs["dst_x"]
+    dst[:, 1] = mvs["dst_y"]
+    scale = np.maximum(mvs["motion_scale"], 1).astype(np.float32)
+    src = dst.copy()
+    src[:, 0] += mvs["motion_x"] / scale
+    src[:, 1] += mvs["motion_y"] / scale
+    size = np.empty((mvs.shape[0], 2), np.int32)
+    size[:, 0] = mvs["w"]
+    size[:, 1] = mvs["h"]
+    return FrameMotion(index, kind, dst, src, size, image)
+
+
+class MotionVectorReader:
+    """Iterate the frames of one video file as :class:`FrameMotion`, in display order.
+
+    path:           the video (H.264 in mp4 / mkv / mov / Annex B; MPEG-4 Part 2 works too).
+    with_images:    also decode each frame to uint8 [H, W, 3] RGB (``FrameMotion.image``).
+    on_error:       what to do with a frame that does not decode (truncated or corrupt data): "warn" (a
+                    warning per skipped frame, then go on) or "raise" (CorruptVideoError after the frames
+                    that decoded). Frames that the container index lists but the file no longer holds (a cut
+                    file) are reported the same way once, at the end.
+    decoder_threads: FFmpeg decoder threads for this file (1: none; the multi-view reader parallelises
+                    over cameras instead).
+
+    Raises VideoFileError / CorruptVideoError when the file cannot be opened, NotLowDelayError at the first
+    B-frame (or other non-I/P frame: MVs to future frames are useless to a streaming update). Warns once
+    when the H.264 stream uses more than one reference frame (an MV may then point past t-1).
+
+    Attributes: ``path``, ``width``, ``height``, ``fps``, ``num_frames`` (from the container, None if
+    unknown), ``codec``, ``refs`` (H.264 max_num_ref_frames or None), ``skipped`` (indices of frames that did
+    not decode), ``frames_read``. Use as a context manager or call ``close()``.
+    """
+
+    def __init__(self, path, *, with_images: bool = False, on_error: Literal["warn", "raise"] = "warn",
+                 decoder_threads: int = 1):
+        if on_error not in ("warn", "raise"):
+            raise ValueError(f"on_error must be 'warn' or 'raise', got {on_error!r}")
+        self.path = os.fspath(path)
+        self.with_images = bool(with_images)
+        self.on_error = on_error
+        self.refs = h264_max_ref_frames(self.path)
+        self._container, self._stream = open_input(self.path)
+        cc = self._stream.codec_context
+        self.codec = cc.name
+        if self.codec not in MV_CODECS:
+            self.close()
+            raise NotLowDelayError(
+                f"{self.path}: codec {self.codec} has no motion-vector export in FFmpeg; {RE_ENCODE_HINT}"
+            )
+        if self.refs is not None and self.refs > 1:
+            warnings.warn(
+                f"{self.path}: H.264 stream uses {self.refs} reference frames; a motion vector may point past "
+                f"frame t-1 (FFmpeg does not say which); {RE_ENCODE_HINT}",
+                stacklevel=2,
+            )
+        cc.options = {"flags2": "+export_mvs"}
+        cc.thread_count = max(int(decoder_threads), 1)
+        self.width, self.height = int(cc.width), int(cc.height)
+        self.fps = stream_fps(self._stream)
+        s = self._stream
+        self.num_frames = int(s.frames) if s.frames and s.frames > 0 else None
+        self.skipped: list[int] = []
+        self.frames_read = 0
+        self._gen = self._frames()
+
+    # -- iteration
+    def __iter__(self) -> Iterator[FrameMotion]:
+        return self
+
+    def __next__(self) -> FrameMotion:
+        return next(self._gen)
+
+    def read(self) -> FrameMotion | None:
+        """The next frame, or None at the end of the file."""
+        return next(self._gen, None)
+
+    def close(self) -> None:
+        gen = getattr(self, "_gen", None)
+        if gen is not None:
+            gen.close()
+        c = getattr(self, "_container", None)
+        if c is not None:
+            self._container = None
+            try:
+                c.close()
+            except av.error.FFmpegError:
+                pass
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:
+            pass
+
+    def __repr__(self):
+        return f"MotionVectorReader({self.path!r}, {self.width}x{self.height}, frames={self.num_frames})"
+
+    # -- internals
+    def _skip(self, index: int, why: str) -> None:
+        self.skipped.append(index)
+        msg = f"{self.path}: frame {index} skipped: {why}"
+        if self.on_error == "raise":
+            raise CorruptVideoError(msg)
+        warnings.warn(msg, stacklevel=3)
+
+    def _pts_index(self, pts, first_pts) -> int | None:
+        if pts is None or first_pts is None or not self.fps:
+            return None
+        return int(round(float((pts - first_pts) * self._stream.time_base) * self.fps))
+
+    def _frames(self) -> Iterator[FrameMotion]:
+        container, stream = self._container, self._stream
+        first_pts = None
+        next_index = 0
+        try:
+            packets = container.demux(stream)
+            while True:
+                try:
+                    packet = next(packets)
+                except StopIteration:
+                    break
+                except av.error.FFmpegError as e:
+                    raise CorruptVideoError(
+                        f"{self.path}: cannot read past frame {next_index} ({av_message(e)}); truncated or corrupt"
+                    ) from e
+                if first_pts is None and packet.pts is not None:
+                    first_pts = packet.pts
+                try:
+                    frames = packet.decode()
+                except av.error.FFmpegError as e:
+                    if packet.size == 0:  # the flush at the end
+                        break
+                    idx = self._pts_index(packet.pts, first_pts)
+                    idx = next_index if idx is None or idx < next_index else idx
+                    for k in range(next_index, idx):  # frames the decoder dropped before this packet
+                        self._skip(k, "missing from the decoder output")
+                    self._skip(idx, f"does not decode ({av_message(e)})")
+                    next_index = idx + 1
+                    continue
+                for frame in frames:
+                    code = int(frame.pict_type)
+                    kind = PICT_TYPES.get(code, "?")
+                    idx = self._pts_index(frame.pts, first_pts)
+                    idx = next_index if idx is None or idx < next_index else idx
+                    if kind not in ("I", "P"):
+                        if kind in ("B", "b"):
+                            raise NotLowDelayError(
+                                f"{self.path}: frame {idx} is a B-frame; CoDGS needs a low-delay stream of I- "
+                                f"and P-frames only; {RE_ENCODE_HINT}"
+                            )
+                        if kind == "?":
+                            for k in range(next_index, idx + 1):
+                                self._skip(k, "decoder gave a frame of no picture type")
+                            next_index = idx + 1
+                            continue
+                        raise NotLowDelayError(
+                            f"{self.path}: frame {idx} has picture type {kind!r}, not I or P; {RE_ENCODE_HINT}"
+                        )
+                    for k in range(next_index, idx):
+                        if k not in self.skipped:
+                            self._skip(k, "missing from the decoder output")
+                    next_index = idx + 1
+                    image = frame.to_ndarray(format="rgb24") if self.with_images else None
+                    sd = frame.side_data.get("MOTION_VECTORS") if kind == "P" else None
+                    if sd is None:
+                        fm = FrameMotion(idx, kind, _EMPTY_F, _EMPTY_F, _EMPTY_I, image)
+                    else:
+                        fm = motion_from_side_data(sd.to_ndarray(), idx, kind, image)
+                    self.frames_read += 1
+                    yield fm
+            if self.num_frames is not None and next_index < self.num_frames:
+                self.skipped.extend(range(next_index, self.num_frames))
+                msg = (
+                    f"{self.path}: its index lists {self.num_frames} frames but the file ends at frame {next_index}: "
+                    f"frames {next_index}-{self.num_frames - 1} missing (truncated file?)"
+                )
+                if self.on_error == "raise":
+                    raise CorruptVideoError(msg)
+                warnings.warn(msg, stacklevel=2)
+            if self.frames_read == 0:
+                raise CorruptVideoError(f"{self.path}: no frame decodes (truncated or corrupt file)")
+        finally:
+            c = self._container
+            if c is not None:
+                self._container = None
+                try:
+                    c.close()
+                except av.error.FFmpegError:
+                    pass
+
+
+def read_motion(path, *, with_images: bool = False, on_error: Literal["warn", "raise"] = "warn") -> list[FrameMotion]:
+    """All frames of ``path`` as a list of FrameMotion (see MotionVectorReader)."""
+    with MotionVectorReader(path, with_images=with_images, on_error=on_error) as r:
+        return list(r)
+
+
+# --- npz storage -------------------------------------------------------------------------------------------
+
+
+def save_motion_npz(path, motions: list[FrameMotion]) -> None:
+    """Store frames' motion vectors in one npz (no images).
+
+    Arrays: ``index`` int32 [F], ``kind`` <U1 [F], ``offsets`` int64 [F+1] (frame f owns rows
+    offsets[f]:offsets[f+1]), ``dst``, ``src`` float32 [sum M, 2], ``size`` int32 [sum M, 2].
+    """
+    counts = [m.num_blocks for m in motions]
+    offsets = np.concatenate([[0], np.cumsum(counts, dtype=np.int64)]).astype(np.int64)
+    cat = lambda name, empty: np.concatenate([getattr(m, name) for m in motions]) if motions else empty  # noqa: E731
+    np.savez_compressed(
+        os.fspath(path),
+        index=np.array([m.index for m in motions], np.int32),
+        kind=np.array([m.kind for m in motions], "<U1"),
+        offsets=offsets,
+        dst=cat("dst", _EMPTY_F).astype(np.float32),
+        src=cat("src", _EMPTY_F).astype(np.float32),
+        size=cat("size", _EMPTY_I).astype(np.int32),
+    )
+
+
+def load_motion_npz(path) -> list[FrameMotion]:
+    """Read what :func:`save_motion_npz` wrote. Raises CorruptVideoError naming the file and key if malformed."""
+    p = os.fspath(path)
+    try:
+        with np.load(p) as z:
+            data = {k: z[k] for k in ("index", "kind", "offsets", "dst", "src", "size")}
+    except KeyError as e:
+        raise CorruptVideoError(f"{p}: motion npz lacks array {e.args[0]!r}") from None
+    except (OSError, ValueError) as e:
+        raise CorruptVideoError(f"{p}: not a motion npz ({e})") from e
+    off = data["offsets"]
+    if off.shape != (len(data["index"]) + 1,) or off[-1] != len(data["dst"]):
+        raise CorruptVideoError(f"{p}: motion npz 'offsets' does not match 'index' / 'dst'")
+    return [
+        FrameMotion(int(i), str(k), data["dst"][a:b], data["src"][a:b], data["size"][a:b])
+        for i, k, a, b in zip(data["index"], data["kind"], off[:-1], off[1:])
+    ]
