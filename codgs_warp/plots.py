@@ -1,0 +1,153 @@
+"""Plots of a streaming run and of a benchmark, as plain functions returning a matplotlib ``Figure``.
+
+* :func:`plot_gop` — PSNR and SSIM of every method over the frames of a run, and their gain over the static
+  baseline (the layout of the paper's figure 3), from a ``metrics.json``-like dict.
+* :func:`plot_pareto` — end-to-end ms per frame against PSNR for the rows of a benchmark, the Pareto front marked.
+
+Nothing here draws on screen: the figures use the object-oriented API (no pyplot state), so they work headless.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+from matplotlib.figure import Figure
+
+__all__ = ["plot_gop", "plot_pareto", "pareto_front", "save_figure", "METHOD_STYLE"]
+
+METHOD_STYLE = {
+    "codec": {"color": "#d62728", "label": "codec MVs (CoDGS)", "marker": "o"},
+    "static": {"color": "#7f7f7f", "label": "static keyframe", "marker": "s"},
+    "oracle": {"color": "#2ca02c", "label": "oracle (true motion)", "marker": "^"},
+    "flow": {"color": "#1f77b4", "label": "optical flow (DIS)", "marker": "D"},
+}
+
+
+def _series(values) -> np.ndarray:
+    return np.array([np.nan if v is None else float(v) for v in values], dtype=np.float64)
+
+
+def plot_gop(metrics: Mapping[str, Any], *, title: str | None = None) -> Figure:
+    """PSNR / SSIM over the frames for every method, and the gain over ``static`` when it ran.
+
+    Args:
+        metrics: a dict shaped like ``metrics.json``: ``{"methods": {name: {"psnr": [T], "ssim": [T]}}, ...}``,
+            optionally ``"kinds"`` [T] ("I" / "P", I-frames are marked by vertical lines) and ``"frame_indices"``.
+        title: figure title (default: the dataset name when present).
+    Returns:
+        a Figure with 2 axes (PSNR, SSIM) or 4 (plus Delta PSNR, Delta SSIM over static).
+    """
+    methods = metrics.get("methods") or {}
+    if not methods:
+        raise ValueError("plot_gop: the metrics hold no method")
+    T = max(len(m.get("psnr", [])) for m in methods.values())
+    x = np.asarray(metrics.get("frame_indices") or list(range(T)), dtype=np.float64)[:T]
+    kinds = metrics.get("kinds") or []
+    has_static = "static" in methods
+    ncols = 2 if has_static and len(methods) > 1 else 1
+    fig = Figure(figsize=(5.0 * ncols, 6.5), layout="constrained")
+    axes = fig.subplots(2, ncols, squeeze=False)
+    for row, key, unit in ((0, "psnr", "PSNR (dB)"), (1, "ssim", "SSIM")):
+        ax = axes[row, 0]
+        for name, m in methods.items():
+            y = _series(m.get(key, []))
+            style = METHOD_STYLE.get(name, {"label": name})
+            ax.plot(x[: len(y)], y, marker=style.get("marker", "."), ms=3, color=style.get("color"), label=style["label"])
+        ax.set_ylabel(unit)
+        if ncols == 2:
+            ax2 = axes[row, 1]
+            base = _series(methods["static"].get(key, []))
+            for name, m in methods.items():
+                if name == "static":
+                    continue
+                y = _series(m.get(key, []))
+                n = min(len(y), len(base))
+                style = METHOD_STYLE.get(name, {"label": name})
+                ax2.plot(x[:n], y[:n] - base[:n], marker=style.get("marker", "."), ms=3, color=style.get("color"), label=style["label"])
+            ax2.axhline(0.0, color="k", lw=0.8)
+            ax2.set_ylabel(f"Δ{unit.split()[0]} over static")
+    for ax in axes.ravel():
+        for xi, k in zip(x, kinds):
+            if k == "I":
+                ax.axvline(xi, color="k", ls=":", lw=0.8)
+        ax.grid(alpha=0.3)
+    for ax in axes[-1]:
+        ax.set_xlabel("frame")
+    axes[0, 0].legend(fontsize=8)
+    fig.suptitle(title if title is not None else str(metrics.get("dataset", "")))
+    return fig
+
+
+def pareto_front(ms: Sequence[float], quality: Sequence[float]) -> list[int]:
+    """Indices of the points not dominated by another (lower or equal ms and higher or equal quality, one strictly),
+    sorted by ms. NaN points are never on the front."""
+    ms = np.asarray(ms, dtype=np.float64)
+    q = np.asarray(quality, dtype=np.float64)
+    front = []
+    for i in range(ms.size):
+        if not (math.isfinite(ms[i]) and math.isfinite(q[i])):
+            continue
+        dominated = False
+        for j in range(ms.size):
+            if j == i or not (math.isfinite(ms[j]) and math.isfinite(q[j])):
+                continue
+            if ms[j] <= ms[i] and q[j] >= q[i] and (ms[j] < ms[i] or q[j] > q[i]):
+                dominated = True
+                break
+        if not dominated:
+            front.append(i)
+    return sorted(front, key=lambda i: (ms[i], -q[i]))
+
+
+def plot_pareto(rows: Sequence[Mapping[str, Any]] | Mapping[str, Any], *, x: str = "end_to_end_ms", y: str = "psnr", title: str | None = None) -> Figure:
+    """Speed against quality for benchmark rows, Pareto front joined.
+
+    Args:
+        rows: a list of dicts with ``"label"``, ``x`` (ms per frame) and ``y`` (dB), optionally ``"group"`` (one
+            colour per group, e.g. "preset" / "sweep:scales"); or a bench JSON dict with ``"rows"``. Reference
+            rows of the baselines may carry ``"method"`` ("static", "oracle", "flow").
+        x, y: the keys plotted.
+    Returns:
+        a Figure with one axis.
+    """
+    if isinstance(rows, Mapping):
+        title = title if title is not None else str(rows.get("scene", ""))
+        rows = rows.get("rows", [])
+    rows = [r for r in rows if r.get(x) is not None and r.get(y) is not None]
+    if not rows:
+        raise ValueError(f"plot_pareto: no row has both '{x}' and '{y}'")
+    fig = Figure(figsize=(7.0, 5.0), layout="constrained")
+    ax = fig.add_subplot(1, 1, 1)
+    groups: dict[str, list[Mapping[str, Any]]] = {}
+    for r in rows:
+        groups.setdefault(str(r.get("group", r.get("method", ""))), []).append(r)
+    for gname, grows in groups.items():
+        method = grows[0].get("method")
+        style = METHOD_STYLE.get(method, {}) if method and method != "codec" else {}
+        ax.scatter([float(r[x]) for r in grows], [float(r[y]) for r in grows], s=28, marker=style.get("marker", "o"), color=style.get("color"), label=gname or None, zorder=3)
+        for r in grows:
+            ax.annotate(str(r.get("label", "")), (float(r[x]), float(r[y])), fontsize=7, xytext=(3, 3), textcoords="offset points")
+    xs = [float(r[x]) for r in rows]
+    ys = [float(r[y]) for r in rows]
+    front = pareto_front(xs, ys)
+    if len(front) > 1:
+        ax.step([xs[i] for i in front], [ys[i] for i in front], where="post", color="k", lw=1.0, alpha=0.6, label="Pareto front")
+    ax.set_xlabel("end-to-end ms per frame" if x == "end_to_end_ms" else x)
+    ax.set_ylabel("PSNR (dB)" if y == "psnr" else y)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    if title:
+        ax.set_title(title)
+    return fig
+
+
+def save_figure(fig: Figure, path, *, dpi: int = 120) -> None:
+    """Write a figure as PNG atomically (temporary file renamed into place)."""
+    import os
+
+    path = os.fspath(path)
+    tmp = path + ".tmp.png"
+    fig.savefig(tmp, dpi=dpi)
+    os.replace(tmp, path)

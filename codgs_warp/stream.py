@@ -1,0 +1,661 @@
+"""The streaming loop: GOP control, keyframes, per-stage timing, decode overlap, baselines and metrics.
+
+:class:`StreamController` plays a multi-view H.264 dataset (``codgs_warp.io.open_dataset``) frame by frame:
+
+* **I-frame** — the Gaussians of every method are replaced by that frame's keyframe (a PLY ``%06d.ply`` in the
+  ``keyframes`` folder when given, else the dataset's own keyframe source). With no keyframe for an I-frame the
+  stream stops with an error, or (``on_missing_keyframe="propagate"``) warns and keeps propagating.
+* **P-frame** — the codec method (``"codec"``) is moved by :class:`codgs_warp.motion.MotionUpdater` from the
+  frame's motion vectors. If the update leaves a NaN/Inf in the Gaussians, the frame's update is skipped with a
+  warning and the previous state restored: a NaN never propagates.
+* decode of frame t+1 runs on the CPU threads of :class:`codgs_warp.codec.MultiViewReader` while the device
+  works on frame t.
+
+Baselines, run in the same pass on the same frames:
+
+* ``"static"`` — the keyframe frozen for the whole GOP;
+* ``"oracle"`` — the true motion: the ground-truth state of every frame (synthetic datasets only);
+* ``"flow"`` — dense optical flow (OpenCV DIS) between the decoded train-camera frames t and t-1, one
+  FrameMotion per camera with one sample per 4x4 block, lifted through the same MotionUpdater configuration;
+  the flow time is counted in its ``flow`` stage and its end-to-end time.
+
+Per frame and method it records (milliseconds) ``decode`` (wall time of the multi-camera decode), ``flow``,
+``depth``, ``lift``, ``voxels``, ``kabsch``, ``update`` (device-synchronised, from the updater),
+``render`` (the test views, device-synchronised), ``keyframe`` (loading an I-frame's keyframe) and
+``end_to_end`` = their sum: the latency of the frame when decode, update and render run one after the other
+(the paper's unified protocol). ``loop`` is the wall time the codec path spent on the frame including the wait
+for the prefetched decode; with baselines or metrics running between frames the prefetch gets extra time, so
+:mod:`codgs_warp.bench` measures throughput in a separate pass with ``evaluate=False`` and no baselines.
+
+Metrics per frame on the test cameras: PSNR and SSIM (:mod:`codgs_warp.metrics`) against
+``dataset.reference_images(t)``, and on synthetic datasets the motion error (mean, p95, mm) of all
+Gaussians, of those seen by some train camera at frame 0 and of the rest.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import time
+import warnings
+from dataclasses import dataclass, field
+from typing import Any, Iterator, Literal, Sequence
+
+import numpy as np
+import warp as wp
+
+from . import metrics as _metrics
+from ._warp import get_device
+from .gaussians import Gaussians
+
+__all__ = ["StreamController", "FrameResult", "MethodFrame", "StreamResult", "flow_motions", "METHODS", "STAGES", "run_info"]
+
+METHODS = ("codec", "static", "oracle", "flow")
+"""Every method a run can report: ``codec`` always, the others as baselines."""
+
+STAGES = ("decode", "flow", "keyframe", "depth", "lift", "voxels", "kabsch", "update", "render", "end_to_end", "loop")
+"""Per-frame timer names (ms); see the module docstring."""
+
+_UPDATE_STAGES = ("depth", "lift", "voxels", "kabsch", "update")
+_E2E_STAGES = ("decode", "flow", "keyframe", "depth", "lift", "voxels", "kabsch", "update", "render")
+
+FLOW_BLOCK = 4
+"""Side of the blocks (pixels) at which the optical-flow baseline samples its dense flow."""
+
+
+@dataclass
+class MethodFrame:
+    """What one method produced at one frame.
+
+    Attributes:
+        psnr, ssim: mean over the test cameras (nan when the frame has no reference images).
+        psnr_per_camera, ssim_per_camera: [C_test] values.
+        motion_error_mm, motion_error_p95_mm: over all Gaussians (nan without ground truth).
+        motion_error_seen_mm / _seen_p95_mm: Gaussians seen by some train camera at frame 0.
+        motion_error_unseen_mm / _unseen_p95_mm: the rest.
+        ms: stage name -> milliseconds (see :data:`STAGES`).
+        skipped: True when the update produced NaN/Inf and was rolled back.
+        stats: the updater's statistics of this frame as a dict (codec and flow, P-frames), else None.
+        render: float32 [C_test,H,W,3] rendered test views in [0,1] (None with ``keep_renders=False``).
+    """
+
+    psnr: float = math.nan
+    ssim: float = math.nan
+    psnr_per_camera: list[float] = field(default_factory=list)
+    ssim_per_camera: list[float] = field(default_factory=list)
+    motion_error_mm: float = math.nan
+    motion_error_p95_mm: float = math.nan
+    motion_error_seen_mm: float = math.nan
+    motion_error_seen_p95_mm: float = math.nan
+    motion_error_unseen_mm: float = math.nan
+    motion_error_unseen_p95_mm: float = math.nan
+    ms: dict[str, float] = field(default_factory=dict)
+    skipped: bool = False
+    stats: dict | None = None
+    render: np.ndarray | None = None
+
+
+@dataclass
+class FrameResult:
+    """One frame of the stream: ``index``, ``kind`` ("I" | "P"), ``methods`` name -> :class:`MethodFrame`,
+    ``reference`` uint8 [C_test,H,W,3] (or None), ``keyframe`` True when the Gaussians were reset here."""
+
+    index: int
+    kind: str
+    methods: dict[str, MethodFrame]
+    reference: np.ndarray | None = None
+    keyframe: bool = False
+
+
+_MF_SERIES = (
+    "psnr",
+    "ssim",
+    "motion_error_mm",
+    "motion_error_p95_mm",
+    "motion_error_seen_mm",
+    "motion_error_seen_p95_mm",
+    "motion_error_unseen_mm",
+    "motion_error_unseen_p95_mm",
+)
+
+
+def _json_number(v):
+    if v is None:
+        return None
+    v = float(v)
+    return v if math.isfinite(v) else None
+
+
+def _nanmean(values) -> float | None:
+    a = np.array([np.nan if v is None else float(v) for v in values], dtype=np.float64)
+    a = a[np.isfinite(a)]
+    return float(a.mean()) if a.size else None
+
+
+@dataclass
+class StreamResult:
+    """All frames of a run plus its description; :meth:`to_dict` gives the ``metrics.json`` structure."""
+
+    frames: list[FrameResult]
+    info: dict[str, Any]
+    methods: tuple[str, ...]
+
+    def series(self, method: str, key: str) -> list[float]:
+        """Per-frame values of one :class:`MethodFrame` attribute (or ``ms:<stage>``)."""
+        if key.startswith("ms:"):
+            return [f.methods[method].ms.get(key[3:], 0.0) for f in self.frames]
+        return [getattr(f.methods[method], key) for f in self.frames]
+
+    def to_dict(self) -> dict[str, Any]:
+        """The ``metrics.json`` dict: frames, device, versions, config, methods{psnr, ssim, motion_error_mm, ms{...}}.
+
+        Non-finite values (no reference, no ground truth, identical images) are written as null.
+        """
+        out = dict(self.info)
+        out["frames"] = len(self.frames)
+        out["frame_indices"] = [f.index for f in self.frames]
+        out["kinds"] = [f.kind for f in self.frames]
+        out["keyframes_used"] = [f.index for f in self.frames if f.keyframe]
+        has_gt = bool(self.info.get("has_ground_truth"))
+        methods: dict[str, Any] = {}
+        for name in self.methods:
+            m: dict[str, Any] = {}
+            for key in _MF_SERIES:
+                if key.startswith("motion_error") and not has_gt:
+                    continue
+                m[key] = [_json_number(v) for v in self.series(name, key)]
+            m["psnr_per_camera"] = [[_json_number(v) for v in f.methods[name].psnr_per_camera] for f in self.frames]
+            m["ssim_per_camera"] = [[_json_number(v) for v in f.methods[name].ssim_per_camera] for f in self.frames]
+            stages = [s for s in STAGES if any(s in f.methods[name].ms for f in self.frames)]
+            m["ms"] = {s: [round(float(f.methods[name].ms.get(s, 0.0)), 4) for f in self.frames] for s in stages}
+            p_frames = [f for f in self.frames if f.kind == "P"]
+            m["ms_mean_p_frames"] = {s: _nanmean([f.methods[name].ms.get(s, 0.0) for f in p_frames]) for s in stages}
+            m["skipped_frames"] = [f.index for f in self.frames if f.methods[name].skipped]
+            if any(f.methods[name].stats for f in self.frames):
+                m["stats"] = [f.methods[name].stats for f in self.frames]
+            e2e = m["ms_mean_p_frames"].get("end_to_end")
+            m["fps_serial"] = (1000.0 / e2e) if e2e else None
+            loop = m["ms_mean_p_frames"].get("loop")
+            if loop:
+                m["fps_loop"] = 1000.0 / loop
+            m["summary"] = self.summary(name)
+            methods[name] = m
+        out["methods"] = methods
+        return out
+
+    def summary(self, method: str) -> dict[str, Any]:
+        """Means over the P-frames, the last frame's values and the gains over static / share of the oracle's gain."""
+        p = [f for f in self.frames if f.kind == "P"]
+        last = self.frames[-1].methods[method] if self.frames else MethodFrame()
+        s: dict[str, Any] = {
+            "psnr_mean_p": _nanmean([f.methods[method].psnr for f in p]),
+            "ssim_mean_p": _nanmean([f.methods[method].ssim for f in p]),
+            "psnr_last": _json_number(last.psnr),
+            "ssim_last": _json_number(last.ssim),
+            "end_to_end_ms_mean_p": _nanmean([f.methods[method].ms.get("end_to_end", 0.0) for f in p]),
+        }
+        if self.info.get("has_ground_truth"):
+            s["motion_error_mm_mean_p"] = _nanmean([f.methods[method].motion_error_mm for f in p])
+            s["motion_error_mm_last"] = _json_number(last.motion_error_mm)
+            s["motion_error_seen_mm_last"] = _json_number(last.motion_error_seen_mm)
+            s["motion_error_unseen_mm_last"] = _json_number(last.motion_error_unseen_mm)
+        if "static" in self.methods and self.frames:
+            st = self.frames[-1].methods["static"]
+            s["delta_psnr_last_vs_static"] = _json_number(last.psnr - st.psnr)
+            s["delta_ssim_last_vs_static"] = _json_number(last.ssim - st.ssim)
+            s["delta_psnr_mean_p_vs_static"] = _nanmean([f.methods[method].psnr - f.methods["static"].psnr for f in p])
+            if "oracle" in self.methods:
+                orc = self.frames[-1].methods["oracle"]
+                gain = orc.psnr - st.psnr
+                s["oracle_gain_share_last"] = _json_number((last.psnr - st.psnr) / gain) if abs(gain) > 1e-6 else None
+                gains = [(f.methods[method].psnr - f.methods["static"].psnr, f.methods["oracle"].psnr - f.methods["static"].psnr) for f in p]
+                num = sum(g for g, o in gains if math.isfinite(g) and math.isfinite(o))
+                den = sum(o for g, o in gains if math.isfinite(g) and math.isfinite(o))
+                s["oracle_gain_share_mean_p"] = (num / den) if abs(den) > 1e-6 else None
+        return s
+
+
+def flow_motions(images_t: Sequence[np.ndarray], images_prev: Sequence[np.ndarray], index: int, *, block: int = FLOW_BLOCK, preset: str = "medium", dis=None):
+    """Dense optical flow (OpenCV DIS) from frame t to frame t-1 per camera, as FrameMotion-like samples.
+
+    For every camera the flow ``f`` with ``I_t(x) ~ I_{t-1}(x + f(x))`` is averaged over ``block`` x ``block``
+    pixel blocks; each block gives one sample, dst = the block centre in frame t, src = dst + mean flow (the
+    codec's convention: src in the previous frame), size = (block, block).
+
+    Args:
+        images_t, images_prev: per camera uint8 [H,W,3] RGB decoded frames t and t-1.
+        index: the frame number t.
+        block: block side, pixels (H and W are cropped to multiples of it).
+        preset: DIS preset "ultrafast" | "fast" | "medium".
+    Returns:
+        a list of ``codgs_warp.codec.FrameMotion`` (kind "P"), one per camera.
+    """
+    import cv2
+
+    from .codec import FrameMotion
+
+    presets = {"ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST, "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST, "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM}
+    if dis is None:
+        dis = cv2.DISOpticalFlow_create(presets[preset])
+    out = []
+    for cam, (a, b) in enumerate(zip(images_t, images_prev)):
+        if a is None or b is None:
+            raise ValueError(f"optical flow baseline: camera {cam} has no decoded image at frame {index}")
+        ga = cv2.cvtColor(np.ascontiguousarray(a), cv2.COLOR_RGB2GRAY)
+        gb = cv2.cvtColor(np.ascontiguousarray(b), cv2.COLOR_RGB2GRAY)
+        flow = dis.calc(ga, gb, None)  # [H,W,2] (dx, dy): ga(x) ~ gb(x + flow)
+        H, W = ga.shape
+        hb, wb = H // block, W // block
+        f = flow[: hb * block, : wb * block].reshape(hb, block, wb, block, 2).mean(axis=(1, 3))
+        jj, ii = np.meshgrid(np.arange(wb), np.arange(hb))
+        dst = np.stack([jj * block + block / 2.0, ii * block + block / 2.0], -1).reshape(-1, 2).astype(np.float32)
+        src = (dst + f.reshape(-1, 2)).astype(np.float32)
+        size = np.full((dst.shape[0], 2), block, np.int32)
+        out.append(FrameMotion(index=index, kind="P", dst=dst, src=src, size=size))
+    return out
+
+
+def run_info(device=None) -> dict[str, Any]:
+    """Versions (python, codgs_warp, warp, numpy, av, opencv), the git commit of the package and the device's name."""
+    import platform
+    import subprocess
+
+    from . import __version__
+
+    versions = {"python": platform.python_version(), "codgs_warp": __version__, "warp": wp.config.version, "numpy": np.__version__}
+    for mod, key in (("av", "av"), ("cv2", "opencv")):
+        try:
+            versions[key] = __import__(mod).__version__
+        except Exception:  # noqa: BLE001 - a missing optional module is reported as absent
+            versions[key] = None
+    commit = None
+    try:
+        here = os.path.dirname(os.path.abspath(__file__))
+        r = subprocess.run(["git", "-C", here, "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5)
+        if r.returncode == 0:
+            commit = r.stdout.strip()
+            dirty = subprocess.run(["git", "-C", here, "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True, timeout=5)
+            if dirty.returncode == 0 and dirty.stdout.strip():
+                commit += "+dirty"
+    except (OSError, subprocess.SubprocessError):
+        pass
+    dev = get_device(device)
+    return {
+        "device": str(dev),
+        "card": getattr(dev, "name", str(dev)),
+        "versions": versions,
+        "commit": commit,
+    }
+
+
+def _config_dict(config) -> dict[str, Any]:
+    if dataclasses.is_dataclass(config):
+        d = dataclasses.asdict(config)
+    else:
+        d = dict(getattr(config, "__dict__", {}))
+    return {k: (list(v) if isinstance(v, tuple) else v) for k, v in d.items()}
+
+
+def _stats_dict(stats) -> dict | None:
+    if stats is None:
+        return None
+    if dataclasses.is_dataclass(stats):
+        d = dataclasses.asdict(stats)
+    elif isinstance(stats, dict):
+        d = dict(stats)
+    else:
+        d = {k: v for k, v in vars(stats).items() if not k.startswith("_")}
+
+    def clean(v):
+        if isinstance(v, np.ndarray):
+            return v.tolist()
+        if isinstance(v, (np.integer, np.floating)):
+            return v.item()
+        if isinstance(v, (list, tuple)):
+            return [clean(x) for x in v]
+        return v
+
+    return {k: clean(v) for k, v in d.items()}
+
+
+class StreamController:
+    """Plays a dataset's train-camera streams through the CoDGS update and renders the test cameras.
+
+    Args:
+        dataset: a ``codgs_warp.io.Dataset`` (or a path, opened with ``open_dataset``).
+        config: ``codgs_warp.config.UpdateConfig`` (or a preset name "light" | "medium" | "heavy").
+        device: Warp device (None: CUDA when present, else CPU).
+        keyframes: folder of INRIA PLYs ``%06d.ply`` named by I-frame index, overriding the dataset's keyframes.
+        on_missing_keyframe: "error" (stop with a ValueError) or "propagate" (warn, keep the current Gaussians).
+            Frame 0 always needs a keyframe.
+        baselines: any of "static", "oracle" (needs ground truth), "flow".
+        evaluate: compute PSNR/SSIM/motion error (False: only the timings, e.g. for throughput).
+        keep_renders: keep the rendered test views in each :class:`MethodFrame` (for videos).
+        threads: decoder threads of the MultiViewReader (None: its default).
+        flow_preset: DIS preset of the flow baseline.
+    """
+
+    def __init__(
+        self,
+        dataset,
+        config,
+        *,
+        device=None,
+        keyframes=None,
+        on_missing_keyframe: Literal["error", "propagate"] = "error",
+        baselines: Sequence[str] = (),
+        evaluate: bool = True,
+        keep_renders: bool = False,
+        threads: int | None = None,
+        flow_preset: str = "medium",
+    ):
+        from .config import UpdateConfig
+
+        if isinstance(dataset, (str, os.PathLike)):
+            from .io import open_dataset
+
+            dataset = open_dataset(dataset)
+        if isinstance(config, str):
+            config = UpdateConfig.preset(config)
+        if on_missing_keyframe not in ("error", "propagate"):
+            raise ValueError(f"on_missing_keyframe must be 'error' or 'propagate', got {on_missing_keyframe!r}")
+        baselines = tuple(dict.fromkeys(b.strip() for b in baselines if b and b.strip()))
+        for b in baselines:
+            if b not in ("static", "oracle", "flow"):
+                raise ValueError(f"unknown baseline {b!r}: choose from static, oracle, flow")
+        root = getattr(dataset, "root", "dataset")
+        if "oracle" in baselines and not getattr(dataset, "has_ground_truth", False):
+            raise ValueError(f"{root}: the oracle baseline needs ground truth (a synthetic dataset)")
+        self.dataset = dataset
+        self.config = config
+        self.device = get_device(device)
+        self.keyframes_dir = os.fspath(keyframes) if keyframes is not None else None
+        if self.keyframes_dir is not None and not os.path.isdir(self.keyframes_dir):
+            raise OSError(f"{self.keyframes_dir}: keyframe folder not found")
+        self.on_missing_keyframe = on_missing_keyframe
+        self.baselines = baselines
+        self.methods = ("codec",) + baselines
+        self.evaluate = evaluate
+        self.keep_renders = keep_renders
+        self.threads = threads
+        self.flow_preset = flow_preset
+        self._check_streams()
+        self.train = dataset.train
+        self.test = dataset.test
+        self.background = tuple(getattr(dataset, "background", (0.0, 0.0, 0.0)))
+        self.states: dict[str, Gaussians] = {}
+        self._backup: Gaussians | None = None
+        self._visible: np.ndarray | None = None
+        self._gt_ok = False
+        self._updater = None
+        self._flow_updater = None
+        self._rasterizer = None
+        self.result: StreamResult | None = None
+
+    # ------------------------------------------------------------------ checks
+    def _check_streams(self) -> None:
+        ds = self.dataset
+        root = getattr(ds, "root", "dataset")
+        videos = list(ds.train_videos)
+        C = ds.train.count
+        if len(videos) != C:
+            raise ValueError(f"{root}: {len(videos)} train-camera streams but the calibration has {C} train cameras; every calibrated camera needs exactly one stream")
+        try:
+            from .codec.probe import open_input
+        except ImportError:  # pragma: no cover - the codec package always has it
+            open_input = None
+        for name, path in zip(ds.train.names, videos):
+            if not os.path.isfile(path):
+                raise OSError(f"{path}: stream of train camera {name} not found")
+            if open_input is None:
+                continue
+            container, stream = open_input(path)
+            try:
+                w, h = stream.codec_context.width, stream.codec_context.height
+            finally:
+                container.close()
+            if (w, h) != (ds.train.width, ds.train.height):
+                raise ValueError(f"{path}: stream of camera {name} is {w}x{h} but its calibration is {ds.train.width}x{ds.train.height}")
+
+    # ------------------------------------------------------------------ state
+    @property
+    def gaussians(self) -> Gaussians | None:
+        """The codec method's current Gaussians (those of the frame last yielded by :meth:`stream`)."""
+        return self.states.get("codec")
+
+    def _load_keyframe(self, t: int) -> Gaussians | None:
+        if self.keyframes_dir is not None:
+            path = os.path.join(self.keyframes_dir, f"{t:06d}.ply")
+            if os.path.isfile(path):
+                return Gaussians.load_ply(path, device=self.device)
+            return None
+        if t in set(self.dataset.keyframe_indices):
+            g = self.dataset.load_keyframe(t, device=self.device)
+            return g.to(self.device) if g is not None and g.device != self.device else g
+        return None
+
+    def _reset(self, g: Gaussians) -> None:
+        self.states = {"codec": g}
+        for b in self.baselines:
+            self.states[b] = g.copy()
+        self._backup = g.copy()
+        if self._updater is not None and hasattr(self._updater, "reset"):
+            self._updater.reset(g)
+        if self._flow_updater is not None and hasattr(self._flow_updater, "reset"):
+            self._flow_updater.reset(g)
+        ds = self.dataset
+        self._gt_ok = False
+        self._visible = None
+        if getattr(ds, "has_ground_truth", False):
+            gt_means, _ = ds.ground_truth(0)
+            if gt_means.shape[0] == g.count:
+                self._gt_ok = True
+                vis = ds.ground_truth_visible()
+                self._visible = None if vis is None else np.asarray(vis, dtype=bool).reshape(-1)
+            elif "oracle" in self.baselines or self.evaluate:
+                warnings.warn(f"{getattr(ds, 'root', 'dataset')}: the keyframe has {g.count} Gaussians but the ground truth {gt_means.shape[0]}: no motion error, no oracle")
+
+    # ------------------------------------------------------------------ building blocks
+    def _build(self) -> None:
+        from .motion import MotionUpdater
+        from .render import Rasterizer
+
+        self._updater = MotionUpdater(self.config, self.train, device=self.device, timing=True)
+        if "flow" in self.baselines:
+            self._flow_updater = MotionUpdater(self.config, self.train, device=self.device, timing=True)
+        self._rasterizer = Rasterizer(device=self.device)
+
+    def _sync(self) -> None:
+        wp.synchronize_device(self.device)
+
+    def _render(self, g: Gaussians) -> tuple[np.ndarray, float]:
+        self._sync()
+        t0 = time.perf_counter()
+        buf = self._rasterizer.render(g, self.test, mode="rgb", background=self.background)
+        self._sync()
+        ms = (time.perf_counter() - t0) * 1000.0
+        rgb = buf.rgb.numpy().reshape(self.test.count, self.test.height, self.test.width, 3)
+        return np.clip(rgb, 0.0, 1.0).astype(np.float32), ms
+
+    def _step(self, updater, g: Gaussians, motions, what: str, t: int) -> tuple[dict[str, float], bool, Any]:
+        """Run one update on ``g``; roll back on NaN/Inf. Returns (stage ms, skipped, stats)."""
+        self._backup.assign(g)
+        self._sync()
+        t0 = time.perf_counter()
+        stats = updater.step(g, motions)
+        self._sync()
+        wall = (time.perf_counter() - t0) * 1000.0
+        ms = {s: float(v) for s, v in (getattr(updater, "stage_ms", None) or {}).items() if s in _UPDATE_STAGES}
+        if not ms:
+            ms = {"update": wall}
+        means = g.means_numpy()
+        quats = g.quats_numpy()
+        if not (np.isfinite(means).all() and np.isfinite(quats).all()):
+            bad = int((~np.isfinite(means).all(1) | ~np.isfinite(quats).all(1)).sum())
+            warnings.warn(f"frame {t}: the {what} update produced NaN/Inf in {bad} Gaussians; update skipped, previous state kept")
+            g.assign(self._backup)
+            return ms, True, _stats_dict(stats)
+        return ms, False, _stats_dict(stats)
+
+    def _evaluate(self, mf: MethodFrame, g: Gaussians, rgb: np.ndarray, ref: np.ndarray | None, gt_means: np.ndarray | None) -> None:
+        if ref is not None:
+            if ref.shape != rgb.shape:
+                raise ValueError(f"{getattr(self.dataset, 'root', 'dataset')}: reference images have shape {ref.shape}, renders {rgb.shape}")
+            p = np.atleast_1d(_metrics.psnr(rgb, ref))
+            s = np.atleast_1d(_metrics.ssim(rgb, ref))
+            mf.psnr_per_camera = [float(v) for v in p]
+            mf.ssim_per_camera = [float(v) for v in s]
+            finite = p[np.isfinite(p)]
+            mf.psnr = float(finite.mean()) if finite.size else (math.inf if p.size else math.nan)
+            mf.ssim = float(s.mean())
+        if gt_means is not None:
+            means = g.means_numpy()
+            mf.motion_error_mm, mf.motion_error_p95_mm = _metrics.motion_error_mm(means, gt_means)
+            if self._visible is not None and self._visible.shape[0] == means.shape[0]:
+                mf.motion_error_seen_mm, mf.motion_error_seen_p95_mm = _metrics.motion_error_mm(means, gt_means, self._visible)
+                mf.motion_error_unseen_mm, mf.motion_error_unseen_p95_mm = _metrics.motion_error_mm(means, gt_means, ~self._visible)
+
+    def _set_oracle(self, t: int) -> tuple[np.ndarray | None, float]:
+        """Move the oracle to the ground truth of frame t; returns (gt means [N,3], upload ms)."""
+        if not self._gt_ok:
+            return None, 0.0
+        means, quats = self.dataset.ground_truth(t)
+        means = np.ascontiguousarray(means, dtype=np.float32).reshape(-1, 3)
+        if "oracle" in self.states:
+            g = self.states["oracle"]
+            t0 = time.perf_counter()
+            g.means.assign(wp.array(means, dtype=wp.vec3, device=self.device))
+            g.quats.assign(wp.array(np.ascontiguousarray(quats, dtype=np.float32).reshape(-1, 4), dtype=wp.vec4, device=self.device))
+            self._sync()
+            return means, (time.perf_counter() - t0) * 1000.0
+        return means, 0.0
+
+    # ------------------------------------------------------------------ the loop
+    def stream(self, frames: int | None = None) -> Iterator[FrameResult]:
+        """Play the stream, yielding one :class:`FrameResult` per decoded frame (frames 0 .. frames-1).
+
+        While a result is being handled by the caller, :attr:`gaussians` holds the codec state of that frame and
+        the reader decodes the next frame. After the last frame, :attr:`result` holds the :class:`StreamResult`.
+        """
+        from .codec import MultiViewReader
+
+        ds = self.dataset
+        root = getattr(ds, "root", "dataset")
+        total = int(ds.num_frames) if frames is None else min(int(frames), int(ds.num_frames))
+        if total <= 0:
+            raise ValueError(f"{root}: nothing to stream ({total} frames)")
+        if self._rasterizer is None:
+            self._build()
+        info = run_info(self.device)
+        info.update(
+            dataset=str(root),
+            layout=getattr(ds, "layout", None),
+            fps=getattr(ds, "fps", None),
+            train_cameras=int(self.train.count),
+            test_cameras=int(self.test.count),
+            resolution=[int(self.train.width), int(self.train.height)],
+            config=_config_dict(self.config),
+            baselines=list(self.baselines),
+            has_ground_truth=bool(getattr(ds, "has_ground_truth", False)),
+            keyframe_source=self.keyframes_dir if self.keyframes_dir is not None else "dataset",
+        )
+        results: list[FrameResult] = []
+        self.result = StreamResult(frames=results, info=info, methods=self.methods)
+        with_images = "flow" in self.baselines
+        reader = MultiViewReader(list(ds.train_videos), with_images=with_images, threads=self.threads)
+        prev_images = None
+        dis = None
+        it = iter(reader)
+        try:
+            for t in range(total):
+                loop_t0 = time.perf_counter()
+                try:
+                    frame = next(it)
+                except StopIteration:
+                    raise ValueError(f"{root}: the train streams end after {t} frames, {total} were expected") from None
+                if frame.index != t:
+                    raise ValueError(f"{root}: decoded frame {frame.index} where frame {t} was expected")
+                decode_ms = float(frame.decode_ms)
+                kind = frame.kind
+                mfs = {m: MethodFrame() for m in self.methods}
+                is_key = False
+                if kind == "I" or t == 0:
+                    t0 = time.perf_counter()
+                    g = self._load_keyframe(t)
+                    key_ms = (time.perf_counter() - t0) * 1000.0
+                    if g is None:
+                        if t == 0 or self.on_missing_keyframe == "error":
+                            src = self.keyframes_dir or f"{root} (keyframes at {list(ds.keyframe_indices)[:8]})"
+                            raise ValueError(f"{src}: frame {t} is an I-frame but has no keyframe; give --keyframes DIR or let the stream propagate (on_missing_keyframe='propagate')")
+                        warnings.warn(f"{root}: no keyframe for I-frame {t}; propagating the current Gaussians")
+                        for m in self.methods:
+                            mfs[m].ms.update(decode=decode_ms)
+                    else:
+                        self._reset(g)
+                        is_key = True
+                        for m in self.methods:
+                            mfs[m].ms.update(decode=decode_ms, keyframe=key_ms)
+                else:
+                    mfs["codec"].ms["decode"] = decode_ms
+                    ms, skipped, stats = self._step(self._updater, self.states["codec"], frame.motions, "codec", t)
+                    mfs["codec"].ms.update(ms)
+                    mfs["codec"].skipped, mfs["codec"].stats = skipped, stats
+                rgb_codec, render_ms = self._render(self.states["codec"])
+                mfs["codec"].ms["render"] = render_ms
+                mfs["codec"].ms["loop"] = (time.perf_counter() - loop_t0) * 1000.0
+
+                # ---- baselines (outside the codec loop's wall time)
+                images = [m.image for m in frame.motions] if with_images else None
+                renders = {"codec": rgb_codec}
+                gt_means = None
+                if self._gt_ok and (self.evaluate or "oracle" in self.baselines):
+                    gt_means, oracle_ms = self._set_oracle(t)
+                    if "oracle" in self.states:
+                        mfs["oracle"].ms.setdefault("decode", decode_ms)
+                        mfs["oracle"].ms["update"] = oracle_ms
+                for b in self.baselines:
+                    if kind == "P" and not is_key and b == "flow":
+                        mfs[b].ms["decode"] = decode_ms
+                        if prev_images is None:
+                            raise ValueError(f"{root}: the flow baseline has no previous frame at frame {t}")
+                        t0 = time.perf_counter()
+                        if dis is None:
+                            import cv2
+
+                            presets = {"ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST, "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST, "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM}
+                            dis = cv2.DISOpticalFlow_create(presets[self.flow_preset])
+                        fm = flow_motions(images, prev_images, t, dis=dis)
+                        mfs[b].ms["flow"] = (time.perf_counter() - t0) * 1000.0
+                        ms, skipped, stats = self._step(self._flow_updater, self.states[b], fm, "flow", t)
+                        mfs[b].ms.update(ms)
+                        mfs[b].skipped, mfs[b].stats = skipped, stats
+                    elif kind == "P" and not is_key:
+                        mfs[b].ms["decode"] = decode_ms
+                    renders[b], mfs[b].ms["render"] = self._render(self.states[b])
+                prev_images = images
+                for m in self.methods:
+                    mfs[m].ms["end_to_end"] = sum(mfs[m].ms.get(s, 0.0) for s in _E2E_STAGES)
+
+                ref = None
+                if self.evaluate:
+                    ref = ds.reference_images(t)
+                    ref = None if ref is None else np.asarray(ref)
+                    for m in self.methods:
+                        self._evaluate(mfs[m], self.states[m], renders[m], ref, gt_means)
+                if self.keep_renders:
+                    for m in self.methods:
+                        mfs[m].render = renders[m]
+                fr = FrameResult(index=t, kind=kind, methods=mfs, reference=ref if self.keep_renders else None, keyframe=is_key)
+                results.append(fr)
+                yield fr
+        finally:
+            close = getattr(reader, "close", None)
+            if close is not None:
+                close()
+
+    def run(self, frames: int | None = None) -> StreamResult:
+        """Play the whole stream (or its first ``frames`` frames) and return the :class:`StreamResult`."""
+        for _ in self.stream(frames):
+            pass
+        return self.result

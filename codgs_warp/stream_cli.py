@@ -1,0 +1,338 @@
+"""``codgs-warp run``: stream a dataset through the CoDGS update, with baselines, metrics, videos and plots.
+
+Writes into ``--out``:
+
+* ``metrics.json`` — :meth:`codgs_warp.stream.StreamResult.to_dict` (frames, device, versions, config, methods);
+* ``frames.csv`` — one row per frame and method: PSNR, SSIM, motion errors, ms per stage;
+* ``videos/<test camera>.mp4`` — the codec method's rendering beside the reference, per test camera;
+* ``gop_psnr_ssim.png`` — PSNR / SSIM over the frames for every method and the gain over static (paper fig. 3);
+* with ``--save-gaussians``: ``gaussians/%06d.ply``, the codec Gaussians of every frame (keyframe order).
+
+Every file is written atomically (temporary name, then renamed); if the stream stops early, what was computed
+up to then is still written (``metrics.json`` then says ``"complete": false``).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import os
+import sys
+import warnings
+
+import numpy as np
+
+__all__ = ["register", "run_command", "demo_dataset", "cache_dir", "write_json", "write_frames_csv", "SideBySideVideo", "summary_table", "DEFAULT_BASELINES"]
+
+DEFAULT_BASELINES = "static,oracle,flow"
+DEMO_FRAMES = 12
+DEMO_GOP = 8
+
+
+# ---------------------------------------------------------------------- files
+def _atomic_write_text(path: str, text: str) -> None:
+    tmp = f"{path}.tmp{os.getpid()}"
+    with open(tmp, "w", encoding="utf-8", newline="") as f:
+        f.write(text)
+    os.replace(tmp, path)
+
+
+def _clean_json(v):
+    if isinstance(v, float):
+        return v if math.isfinite(v) else None
+    if isinstance(v, dict):
+        return {str(k): _clean_json(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_clean_json(x) for x in v]
+    if isinstance(v, np.ndarray):
+        return _clean_json(v.tolist())
+    if isinstance(v, (np.integer,)):
+        return int(v)
+    if isinstance(v, (np.floating,)):
+        return _clean_json(float(v))
+    if isinstance(v, np.bool_):
+        return bool(v)
+    return v
+
+
+def write_json(obj, path) -> None:
+    """Write ``obj`` as indented JSON atomically; NaN/Inf become null."""
+    _atomic_write_text(os.fspath(path), json.dumps(_clean_json(obj), indent=1) + "\n")
+
+
+_CSV_METRICS = (
+    "psnr",
+    "ssim",
+    "motion_error_mm",
+    "motion_error_p95_mm",
+    "motion_error_seen_mm",
+    "motion_error_seen_p95_mm",
+    "motion_error_unseen_mm",
+    "motion_error_unseen_p95_mm",
+)
+
+
+def write_frames_csv(metrics: dict, path) -> None:
+    """One row per (frame, method) of a ``metrics.json`` dict: frame, kind, method, metrics, ms per stage, skipped."""
+    methods = metrics["methods"]
+    stages = []
+    for m in methods.values():
+        for s in m.get("ms", {}):
+            if s not in stages:
+                stages.append(s)
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(["frame", "kind", "method", *_CSV_METRICS, *[f"{s}_ms" for s in stages], "skipped"])
+    idx = metrics.get("frame_indices") or list(range(metrics["frames"]))
+    kinds = metrics.get("kinds") or [""] * len(idx)
+    for i, (t, k) in enumerate(zip(idx, kinds)):
+        for name, m in methods.items():
+            row = [t, k, name]
+            for key in _CSV_METRICS:
+                v = m.get(key, [None] * len(idx))[i] if key in m else None
+                row.append("" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{v:.6g}")
+            for s in stages:
+                v = m.get("ms", {}).get(s)
+                row.append("" if v is None else f"{v[i]:.4f}")
+            row.append(int(t in m.get("skipped_frames", [])))
+            w.writerow(row)
+    _atomic_write_text(os.fspath(path), buf.getvalue())
+
+
+class SideBySideVideo:
+    """An H.264 mp4 of [rendering | reference] frames, written to a temporary file and renamed on :meth:`close`."""
+
+    def __init__(self, path, fps: float = 30.0):
+        self.path = os.fspath(path)
+        self.tmp = self.path + ".partial.mp4"
+        self.fps = fps
+        self._container = None
+        self._stream = None
+
+    def write(self, render: np.ndarray, reference: np.ndarray | None) -> None:
+        """Append one frame: render float [H,W,3] in [0,1] (or uint8), reference uint8 [H,W,3] or None (black)."""
+        import av
+
+        a = render if render.dtype == np.uint8 else (np.clip(render, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+        b = np.zeros_like(a) if reference is None else np.asarray(reference, dtype=np.uint8)
+        img = np.concatenate([a, b], axis=1)
+        H, W = img.shape[:2]
+        img = np.pad(img, ((0, H % 2), (0, W % 2), (0, 0)), mode="edge")
+        if self._container is None:
+            self._container = av.open(self.tmp, "w", format="mp4")
+            rate = max(1, int(round(self.fps or 30)))
+            self._stream = self._container.add_stream("libx264", rate=rate)
+            self._stream.width, self._stream.height = img.shape[1], img.shape[0]
+            self._stream.pix_fmt = "yuv420p"
+            self._stream.options = {"crf": "18", "preset": "veryfast"}
+        frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(img), format="rgb24")
+        for pkt in self._stream.encode(frame):
+            self._container.mux(pkt)
+
+    def close(self) -> None:
+        if self._container is None:
+            return
+        for pkt in self._stream.encode():
+            self._container.mux(pkt)
+        self._container.close()
+        self._container = None
+        os.replace(self.tmp, self.path)
+
+
+def summary_table(metrics: dict) -> str:
+    """A plain-text table: per method PSNR/SSIM (P-frame mean and last frame), gain over static, motion error, ms."""
+    head = ["method", "PSNR P", "SSIM P", "PSNR last", "dPSNR last", "oracle share", "err mm last", "seen", "unseen", "e2e ms", "fps"]
+    rows = []
+
+    def f(v, fmt):
+        return "-" if v is None or (isinstance(v, float) and not math.isfinite(v)) else format(v, fmt)
+
+    for name, m in metrics["methods"].items():
+        s = m.get("summary", {})
+        rows.append(
+            [
+                name,
+                f(s.get("psnr_mean_p"), ".2f"),
+                f(s.get("ssim_mean_p"), ".4f"),
+                f(s.get("psnr_last"), ".2f"),
+                f(s.get("delta_psnr_last_vs_static"), "+.2f") if name != "static" else "",
+                f(s.get("oracle_gain_share_last"), ".0%") if name not in ("static", "oracle") else "",
+                f(s.get("motion_error_mm_last"), ".1f"),
+                f(s.get("motion_error_seen_mm_last"), ".1f"),
+                f(s.get("motion_error_unseen_mm_last"), ".1f"),
+                f(s.get("end_to_end_ms_mean_p"), ".1f"),
+                f(m.get("fps_serial"), ".1f"),
+            ]
+        )
+    widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(head)]
+    lines = ["  ".join(h.rjust(w) for h, w in zip(head, widths))]
+    lines += ["  ".join(c.rjust(w) for c, w in zip(r, widths)) for r in rows]
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------- demo dataset
+def cache_dir() -> str:
+    """The cache folder of synthetic scenes: $CODGS_WARP_CACHE, else $XDG_CACHE_HOME/codgs_warp, else ~/.cache/codgs_warp."""
+    if os.environ.get("CODGS_WARP_CACHE"):
+        return os.environ["CODGS_WARP_CACHE"]
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "codgs_warp")
+
+
+def synthetic_dataset(preset: str, *, frames: int, gop: int | None, seed: int = 0, device=None, root: str | None = None, name: str | None = None) -> str:
+    """Path of the cached synthetic dataset ``<cache>/<name>`` (default ``<preset>-f<frames>-g<gop>-s<seed>``),
+    generated once.
+
+    Generation writes to a temporary sibling folder renamed into place, so an interrupted run leaves no half
+    dataset behind.
+    """
+    import shutil
+
+    from .synth import write_dataset
+
+    root = root or cache_dir()
+    name = name or f"{preset}-f{frames}-g{gop or 0}-s{seed}"
+    path = os.path.join(root, name)
+    if os.path.isfile(os.path.join(path, "dataset.json")):
+        return path
+    os.makedirs(root, exist_ok=True)
+    tmp = f"{path}.partial{os.getpid()}"
+    if os.path.exists(tmp):
+        shutil.rmtree(tmp)
+    try:
+        write_dataset(tmp, preset=preset, frames=frames, gop=gop, seed=seed, device=device)
+        if os.path.isfile(os.path.join(path, "dataset.json")):  # another process finished first
+            shutil.rmtree(tmp, ignore_errors=True)
+        else:
+            if os.path.exists(path):
+                shutil.rmtree(path)
+            os.replace(tmp, path)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return path
+
+
+def demo_dataset(device=None) -> str:
+    """The demo: the tiny synthetic scene, DEMO_FRAMES frames with an I-frame every DEMO_GOP, cached as ``demo-tiny``."""
+    return synthetic_dataset("tiny", frames=DEMO_FRAMES, gop=DEMO_GOP, seed=0, device=device, name="demo-tiny")
+
+
+# ---------------------------------------------------------------------- the command
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "run",
+        help="stream a dataset: decode, update from codec MVs, render the test views; metrics, baselines, videos",
+        description="Stream a multi-view H.264 dataset through the CoDGS update; writes metrics.json, frames.csv, "
+        "videos/<cam>.mp4, gop_psnr_ssim.png (and gaussians/%%06d.ply) into --out.",
+    )
+    p.add_argument("dataset", nargs="?", help="dataset folder (synthetic, PanopticSports or N3DV layout)")
+    p.add_argument("--preset", default="light", choices=["light", "medium", "heavy"], help="update preset (default light)")
+    p.add_argument("--device", default=None, help="Warp device, e.g. cuda:0 or cpu (default: CUDA when present)")
+    p.add_argument("--frames", type=int, default=None, help="stream only the first N frames")
+    p.add_argument("--out", default=None, help="output folder (default: runs/<dataset>-<preset>)")
+    p.add_argument("--keyframes", default=None, help="folder of keyframe PLYs %%06d.ply (overrides the dataset's)")
+    p.add_argument("--baselines", default=DEFAULT_BASELINES, help=f"comma list of static, oracle, flow, or 'none' (default {DEFAULT_BASELINES}; oracle only where there is ground truth)")
+    p.add_argument("--save-gaussians", action="store_true", help="write the codec Gaussians of every frame as gaussians/%%06d.ply")
+    p.add_argument("--propagate", action="store_true", help="at an I-frame without keyframe keep propagating instead of stopping")
+    p.add_argument("--threads", type=int, default=None, help="decoder threads")
+    p.add_argument("--no-video", action="store_true", help="do not write the side-by-side mp4s")
+    p.add_argument("--demo", action="store_true", help="synthesize the tiny scene into the cache (once) and stream it")
+    p.set_defaults(func=run_command)
+
+
+def _parse_baselines(text: str, has_gt: bool, explicit: bool) -> list[str]:
+    if text is None or text.strip().lower() in ("", "none"):
+        return []
+    out = [b.strip() for b in text.split(",") if b.strip()]
+    for b in out:
+        if b not in ("static", "oracle", "flow"):
+            raise ValueError(f"--baselines: unknown baseline {b!r}; choose from static, oracle, flow")
+    if "oracle" in out and not has_gt:
+        if explicit:
+            raise ValueError("--baselines: the oracle baseline needs ground truth (a synthetic dataset)")
+        out.remove("oracle")
+    return out
+
+
+def run_command(args) -> int:
+    from tqdm import tqdm
+
+    from .config import UpdateConfig
+    from .io import open_dataset
+    from .plots import plot_gop, save_figure
+    from .stream import StreamController
+
+    if args.demo:
+        if args.dataset:
+            raise ValueError("run: give a DATASET or --demo, not both")
+        sys.stderr.write(f"codgs-warp: demo scene in {os.path.join(cache_dir(), 'demo-tiny')}\n")
+        path = demo_dataset(device=args.device)
+    elif args.dataset:
+        path = args.dataset
+    else:
+        raise ValueError("run: give a DATASET folder or --demo")
+    if args.frames is not None and args.frames <= 0:
+        raise ValueError(f"--frames must be positive, got {args.frames}")
+    ds = open_dataset(path)
+    explicit = args.baselines != DEFAULT_BASELINES
+    baselines = _parse_baselines(args.baselines, bool(getattr(ds, "has_ground_truth", False)), explicit)
+    config = UpdateConfig.preset(args.preset)
+    name = os.path.basename(os.path.normpath(os.fspath(ds.root)))
+    out = args.out or os.path.join("runs", f"{name}-{args.preset}")
+    os.makedirs(out, exist_ok=True)
+    ctl = StreamController(
+        ds,
+        config,
+        device=args.device,
+        keyframes=args.keyframes,
+        on_missing_keyframe="propagate" if args.propagate else "error",
+        baselines=baselines,
+        keep_renders=not args.no_video,
+        threads=args.threads,
+    )
+    total = ds.num_frames if args.frames is None else min(args.frames, ds.num_frames)
+    videos = {}
+    if not args.no_video:
+        os.makedirs(os.path.join(out, "videos"), exist_ok=True)
+        videos = {c: SideBySideVideo(os.path.join(out, "videos", f"{cam}.mp4"), fps=ds.fps or 30) for c, cam in enumerate(ds.test.names)}
+    if args.save_gaussians:
+        os.makedirs(os.path.join(out, "gaussians"), exist_ok=True)
+    complete = False
+    try:
+        with tqdm(total=total, desc="stream", unit="frame", file=sys.stderr, disable=None) as bar:
+            for fr in ctl.stream(total):
+                codec = fr.methods["codec"]
+                for c, v in videos.items():
+                    ref = None if fr.reference is None else fr.reference[c]
+                    v.write(codec.render[c], ref)
+                if args.save_gaussians:
+                    ply = os.path.join(out, "gaussians", f"{fr.index:06d}.ply")
+                    ctl.gaussians.save_ply(ply)
+                bar.set_postfix_str(f"{fr.kind} psnr {codec.psnr:.2f} e2e {codec.ms.get('end_to_end', 0):.0f}ms", refresh=False)
+                bar.update(1)
+                codec.render = None  # written; free the memory
+                for m in fr.methods.values():
+                    m.render = None
+                fr.reference = None
+        complete = True
+    finally:
+        for v in videos.values():
+            try:
+                v.close()
+            except Exception as e:  # noqa: BLE001 - never lose the metrics over a video
+                warnings.warn(f"{v.path}: could not finish the video ({e})")
+        if ctl.result is not None and ctl.result.frames:
+            metrics = ctl.result.to_dict()
+            metrics["complete"] = complete
+            metrics["preset"] = args.preset
+            write_json(metrics, os.path.join(out, "metrics.json"))
+            write_frames_csv(metrics, os.path.join(out, "frames.csv"))
+            if complete:
+                fig = plot_gop(metrics, title=f"{name} — {args.preset}")
+                save_figure(fig, os.path.join(out, "gop_psnr_ssim.png"))
+    print(summary_table(metrics))
+    print(f"wrote {out}: metrics.json, frames.csv, gop_psnr_ssim.png" + (", videos/" if videos else "") + (", gaussians/" if args.save_gaussians else ""))
+    return 0

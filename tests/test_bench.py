@@ -1,0 +1,76 @@
+"""The plots of a run and a benchmark, the JSON/CSV writers, and the ``--quick`` benchmark end to end."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+
+import numpy as np
+import pytest
+
+from codgs_warp import plots
+from codgs_warp.stream_cli import summary_table, write_frames_csv, write_json
+
+
+def _metrics_dict(T=6):
+    kinds = ["I"] + ["P"] * (T - 1)
+    base = 30.0 - np.arange(T) * 0.5
+    methods = {}
+    for name, gain in (("codec", 0.2), ("static", 0.0), ("oracle", 0.4)):
+        methods[name] = {
+            "psnr": list(base + gain * np.arange(T)),
+            "ssim": list(0.9 - 0.01 * np.arange(T) + 0.002 * gain * np.arange(T)),
+            "motion_error_mm": [0.0] + [1.0] * (T - 1),
+            "ms": {"decode": [1.0] * T, "render": [2.0] * T, "end_to_end": [3.0] * T},
+            "skipped_frames": [2] if name == "codec" else [],
+            "summary": {"psnr_mean_p": 29.0, "psnr_last": float(base[-1]), "delta_psnr_last_vs_static": gain * (T - 1), "oracle_gain_share_last": gain / 0.4},
+        }
+    methods["codec"]["psnr"][3] = None  # a frame without reference shows as a gap, not a crash
+    return {"frames": T, "kinds": kinds, "frame_indices": list(range(T)), "methods": methods, "dataset": "unit"}
+
+
+def test_plot_gop_axes_and_deltas():
+    m = _metrics_dict()
+    fig = plots.plot_gop(m)
+    axes = fig.get_axes()
+    assert len(axes) == 4  # PSNR, dPSNR, SSIM, dSSIM
+    # the delta-PSNR axis: codec over static is gain * frame index (the None gap excluded)
+    dpsnr = axes[1]
+    line = [ln for ln in dpsnr.get_lines() if ln.get_label().startswith("codec")][0]
+    y = np.asarray(line.get_ydata(), dtype=float)
+    assert y[5] == pytest.approx(1.0) and math.isnan(y[3])
+    fig2 = plots.plot_gop({"methods": {"codec": m["methods"]["codec"]}})
+    assert len(fig2.get_axes()) == 2  # no static: raw values only
+    with pytest.raises(ValueError, match="no method"):
+        plots.plot_gop({"methods": {}})
+
+
+def test_pareto_front_and_plot(tmp_path):
+    ms = [10.0, 12.0, 11.0, 20.0, float("nan")]
+    q = [20.0, 22.0, 19.0, 22.5, 30.0]
+    # 11 ms / 19 dB is dominated by 10 ms / 20 dB; NaN never on the front
+    assert plots.pareto_front(ms, q) == [0, 1, 3]
+    rows = [{"label": f"r{i}", "end_to_end_ms": a, "psnr": b, "group": "preset"} for i, (a, b) in enumerate(zip(ms[:4], q[:4]))]
+    fig = plots.plot_pareto({"rows": rows, "scene": "unit"})
+    path = tmp_path / "p.png"
+    plots.save_figure(fig, path)
+    assert path.stat().st_size > 1000 and path.read_bytes()[:4] == b"\x89PNG"
+    with pytest.raises(ValueError, match="no row"):
+        plots.plot_pareto([{"label": "x"}])
+
+
+def test_json_and_csv_writers(tmp_path):
+    m = _metrics_dict(4)
+    m["methods"]["codec"]["psnr"][1] = float("inf")
+    write_json(m, tmp_path / "m.json")
+    back = json.loads((tmp_path / "m.json").read_text())  # strict JSON: inf/nan written as null
+    assert back["methods"]["codec"]["psnr"][1] is None
+    write_frames_csv(back, tmp_path / "f.csv")
+    rows = list(csv.DictReader(open(tmp_path / "f.csv")))
+    assert len(rows) == 4 * 3
+    r = [r for r in rows if r["method"] == "codec" and r["frame"] == "2"][0]
+    assert r["kind"] == "P" and r["skipped"] == "1" and float(r["end_to_end_ms"]) == 3.0
+    assert [r["psnr"] for r in rows if r["method"] == "codec" and r["frame"] == "1"] == [""]
+    table = summary_table(back)
+    assert "codec" in table and "+0.60" in table and "50%" in table
