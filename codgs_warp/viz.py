@@ -35,6 +35,7 @@ __all__ = [
     "plot_kabsch_precision",
     "plot_gop_metrics",
     "plot_pareto",
+    "plot_stage_times",
     "voxel_displacements",
 ]
 
@@ -664,4 +665,48 @@ def plot_pareto(bench, *, x: str = "end_to_end_ms", y: str = "psnr", path: str |
     FigureCanvasAgg(fig)
     if path is not None:
         plots.save_figure(fig, path)
+    return fig
+
+
+_STAGE_ORDER = ("decode", "flow", "keyframe", "depth", "lift", "voxels", "kabsch", "update", "render")
+
+
+def plot_stage_times(metrics, *, method: str = "codec", title: str | None = None, fig: Figure | None = None) -> Figure:
+    """Where the time of each frame goes: stacked bars of the per-stage milliseconds of one method of a run.
+
+    Args:
+        metrics: the ``metrics.json`` dict of ``codgs-warp run`` (or its path); reads
+            ``methods[method]["ms"][stage]`` ([F] ms per frame, stages ``decode``, ``depth``, ``lift``, ``voxels``,
+            ``kabsch``, ``update``, ``render``, ...) and ``kinds`` ([F] "I" | "P", written under the bars).
+        method: which method's timings ("codec", "static", "oracle", "flow").
+    """
+    m = _load_json(metrics)
+    methods = m.get("methods") or {}
+    if method not in methods:
+        raise ValueError(f"plot_stage_times: no method {method!r} in the metrics (have {sorted(methods)})")
+    ms = methods[method].get("ms") or {}
+    stages = [s for s in _STAGE_ORDER if s in ms] + [s for s in ms if s not in _STAGE_ORDER and s not in ("end_to_end", "loop")]
+    if not stages:
+        raise ValueError(f"plot_stage_times: method {method!r} has no stage timings")
+    F = max(len(ms[s]) for s in stages)
+    x = np.asarray(m.get("frame_indices") or range(F))[:F]
+    kinds = list(m.get("kinds") or [])[:F]
+    fig = fig or new_figure(7.0, 3.8)
+    ax = fig.add_subplot()
+    bottom = np.zeros(F)
+    cols = _tab_colours(len(stages))
+    for k, s in enumerate(stages):
+        v = np.array([np.nan if a is None else float(a) for a in ms[s]] + [0.0] * (F - len(ms[s])))
+        v = np.nan_to_num(v)
+        ax.bar(x, v, bottom=bottom, color=cols[k], label=s, width=0.8)
+        bottom += v
+    if kinds:
+        ax.set_xticks(x, [f"{i}\n{k}" for i, k in zip(x, kinds)], fontsize=7)
+    ax.set_xlabel("frame (kind)")
+    ax.set_ylabel("ms")
+    ax.legend(fontsize=7, ncols=min(len(stages), 5))
+    ax.grid(alpha=0.3, axis="y")
+    p = [i for i, k in enumerate(kinds) if k == "P"]
+    mean_p = float(np.mean(bottom[p])) if p else float(np.mean(bottom))
+    ax.set_title(title or f"{method}: {mean_p:.1f} ms per P-frame (sum of stages) on {m.get('device', '?')}", fontsize=9)
     return fig

@@ -207,3 +207,17 @@ def test_gop_and_pareto_from_json_files(tmp_path):
             {"label": "heavy", "group": "preset", "end_to_end_ms": 5.0, "psnr": 31.0}]
     fig = viz.plot_pareto({"rows": rows}, path=tmp_path / "pareto.png")
     assert (tmp_path / "pareto.png").exists() and fig.axes[0].get_xlabel().startswith("end-to-end")
+
+
+def test_plot_stage_times_stacks_every_stage():
+    metrics = {"device": "cpu", "kinds": ["I", "P", "P"], "methods": {"codec": {"ms": {
+        "decode": [1.0, 1.0, 1.5], "depth": [0.0, 2.0, 2.5], "lift": [0.0, 0.5, 0.5], "render": [1.0, 1.0, 1.0],
+        "end_to_end": [2.0, 4.5, 5.5]}}}}
+    fig = viz.plot_stage_times(metrics)
+    ax = fig.axes[0]
+    assert [t.get_text() for t in ax.get_legend().get_texts()] == ["decode", "depth", "lift", "render"]
+    tops = np.array([[p.get_y() + p.get_height() for p in c] for c in ax.containers])
+    np.testing.assert_allclose(tops[-1], [2.0, 4.5, 5.5])
+    assert "5.0 ms per P-frame" in ax.get_title()
+    with pytest.raises(ValueError, match="no method"):
+        viz.plot_stage_times(metrics, method="flow")
