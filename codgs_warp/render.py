@@ -1,0 +1,350 @@
+"""Tile-binned rendering of colour, expected depth and alpha for every camera of a rig in one pass.
+
+:class:`Rasterizer` owns the buffers (grown when a scene needs more, reused across calls) and launches the
+kernels of ``codgs_warp.kernels.raster``; :func:`render` is the one-call numpy front end.  The conventions
+(EWA projection, 0.3 px^2 low-pass, 3-sigma tile rectangles, front-to-back alpha compositing) are written out
+in the docstring of ``codgs_warp.kernels.raster`` and pinned by ``tests/reference_raster.py``.
+
+All cameras are projected, binned, sorted and composited together: the work of a render is a fixed sequence of
+launches (project -> scan -> emit -> pad -> radix sort -> tile ranges -> composite) whose sizes depend only on
+``N``, ``C``, the image size and the intersection capacity, with the intersection count kept on the device.
+
+Intersection capacity: the sort runs over a fixed capacity (unused entries hold a key that sorts last).
+If a scene produces more camera-tile intersections than the capacity, the emit kernel drops the excess and
+the device-side total records the overflow.  With ``check_overflow=True`` (default) :meth:`Rasterizer.render`
+reads that one int64 counter back after all launches are queued (the only host read of a render); on
+overflow it grows the capacity to 1.25x the total and redoes binning and compositing (the projection is kept).
+With ``check_overflow=False`` nothing is read back (a render can then be captured into a CUDA graph); call
+:meth:`Rasterizer.overflowed` afterwards (a host read) to learn whether the last render dropped intersections,
+and :meth:`Rasterizer.reserve` to size the capacity up front.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+import warp as wp
+
+from ._warp import get_device
+from .cameras import CameraRig
+from .gaussians import Gaussians
+from .kernels import raster as _k
+
+__all__ = ["Rasterizer", "RenderBuffers", "RenderOutput", "render", "RenderMode"]
+
+RenderMode = Literal["rgb+depth", "depth", "rgb"]
+_MODES = ("rgb+depth", "depth", "rgb")
+
+
+@dataclass
+class RenderBuffers:
+    """Device results of one :meth:`Rasterizer.render` (owned by the rasterizer, overwritten by the next call).
+
+    Attributes:
+        rgb: ``wp.vec3`` [C,H,W] colour in [0, 1] (background added); None in "depth" mode.
+        depth: ``float32`` [C,H,W] expected depth sum(w z)/sum(w), metres along the camera z axis,
+            0 where nothing is hit; None in "rgb" mode.
+        alpha: ``float32`` [C,H,W] accumulated opacity 1 - T.
+    """
+
+    rgb: wp.array | None
+    depth: wp.array | None
+    alpha: wp.array
+
+
+@dataclass
+class RenderOutput:
+    """Host copies of a render.
+
+    Attributes:
+        rgb: float32 [C,H,W,3] in [0, 1], or None in "depth" mode.
+        depth: float32 [C,H,W] metres (0 where nothing is hit), or None in "rgb" mode.
+        alpha: float32 [C,H,W].
+    """
+
+    rgb: np.ndarray | None
+    depth: np.ndarray | None
+    alpha: np.ndarray
+
+
+def _grow(n: int) -> int:
+    """Allocation size for ``n`` elements: the next power of two (at least 1), so that buffers are reused."""
+    return 1 << max(0, int(n - 1).bit_length())
+
+
+class Rasterizer:
+    """Renders :class:`~codgs_warp.gaussians.Gaussians` for a :class:`~codgs_warp.cameras.CameraRig`.
+
+    Args:
+        device: Warp device (None: CUDA if present, else CPU).
+        check_overflow: read the device-side intersection total back after each render and, if it exceeded
+            the capacity, grow and re-render (see the module docstring).  Turn off for CUDA graph capture.
+        initial_capacity: intersections (camera x tile x Gaussian) to allocate for before the first render.
+    """
+
+    def __init__(self, device=None, *, check_overflow: bool = True, initial_capacity: int = 1 << 16):
+        self.device = get_device(device)
+        self.check_overflow = bool(check_overflow)
+        self._capacity = max(1024, int(initial_capacity))
+        self._splat_cap = 0  # C*N buffers
+        self._tile_cap = 0  # C*T buffers
+        self._isect_alloc = 0
+        self._out_shape = None
+        self._out_rgb = None
+        self._out_depth = None
+        self._out_alpha = None
+        self._counts = wp.zeros(2, dtype=wp.int64, device=self.device)
+        self._dummy_sh = wp.zeros((1, 1), dtype=wp.vec3, device=self.device)
+        self._dummy_rgb = wp.zeros((1, 1, 1), dtype=wp.vec3, device=self.device)
+        self._dummy_depth = wp.zeros((1, 1, 1), dtype=wp.float32, device=self.device)
+        self._last = None  # (C, T, M, width, height, mode) of the last render, for overflowed()
+        self.renders = 0
+        """Number of renders; ``regrows`` counts those that overflowed and were redone."""
+        self.regrows = 0
+
+    # ------------------------------------------------------------------ buffers
+    @property
+    def capacity(self) -> int:
+        """Current intersection capacity (entries the sort covers)."""
+        return self._capacity
+
+    def reserve(self, intersections: int) -> None:
+        """Make the intersection capacity at least ``intersections`` (no host read needed afterwards)."""
+        self._capacity = max(self._capacity, int(intersections))
+        self._ensure_isect()
+
+    def _ensure_splats(self, m: int) -> None:
+        if m > self._splat_cap:
+            cap = _grow(m)
+            d = self.device
+            self._splats = wp.zeros(cap, dtype=_k.vec8, device=d)
+            self._colors = wp.zeros(cap, dtype=wp.vec3, device=d)
+            self._touched = wp.zeros(cap, dtype=wp.int64, device=d)
+            self._offsets = wp.zeros(cap, dtype=wp.int64, device=d)
+            self._splat_cap = cap
+
+    def _ensure_tiles(self, n: int) -> None:
+        if n > self._tile_cap:
+            cap = _grow(n)
+            self._tile_start = wp.zeros(cap, dtype=wp.int32, device=self.device)
+            self._tile_end = wp.zeros(cap, dtype=wp.int32, device=self.device)
+            self._tile_cap = cap
+
+    def _ensure_isect(self) -> None:
+        if self._capacity > self._isect_alloc:
+            self._keys = wp.zeros(2 * self._capacity, dtype=wp.int64, device=self.device)
+            self._values = wp.zeros(2 * self._capacity, dtype=wp.int32, device=self.device)
+            self._isect_alloc = self._capacity
+
+    def _ensure_outputs(self, C: int, H: int, W: int, mode: str) -> None:
+        d = self.device
+        if self._out_shape != (C, H, W):
+            self._out_rgb = self._out_depth = None
+            self._out_alpha = wp.zeros((C, H, W), dtype=wp.float32, device=d)
+            self._out_shape = (C, H, W)
+        if "rgb" in mode and self._out_rgb is None:
+            self._out_rgb = wp.zeros((C, H, W), dtype=wp.vec3, device=d)
+        if "depth" in mode and self._out_depth is None:
+            self._out_depth = wp.zeros((C, H, W), dtype=wp.float32, device=d)
+
+    # ------------------------------------------------------------------ checks
+    def _check(self, gaussians, cameras, mode, near, background):
+        if not isinstance(gaussians, Gaussians):
+            raise ValueError(f"render: 'gaussians' must be a codgs_warp.Gaussians, got {type(gaussians).__name__}")
+        if not isinstance(cameras, CameraRig):
+            raise ValueError(f"render: 'cameras' must be a codgs_warp.CameraRig, got {type(cameras).__name__}")
+        if mode not in _MODES:
+            raise ValueError(f"render: 'mode' must be one of {_MODES}, got {mode!r}")
+        if not (np.isfinite(near) and near > 0):
+            raise ValueError(f"render: 'near' must be a positive finite distance in metres, got {near!r}")
+        bg = np.asarray(background, dtype=np.float64).reshape(-1)
+        if bg.size != 3 or not np.all(np.isfinite(bg)):
+            raise ValueError(f"render: 'background' must be 3 finite values (RGB), got {background!r}")
+        if gaussians.device != self.device:
+            raise ValueError(f"render: the Gaussians live on {gaussians.device}, the rasterizer on {self.device}; use gaussians.to(device)")
+        if len(cameras) == 0:
+            raise ValueError("render: 'cameras' holds no camera")
+        return bg
+
+    # ------------------------------------------------------------------ render
+    def render(
+        self,
+        gaussians: Gaussians,
+        cameras: CameraRig,
+        *,
+        mode: RenderMode = "rgb+depth",
+        near: float = 0.01,
+        background=(0.0, 0.0, 0.0),
+        camera_arrays: tuple[wp.array, wp.array] | None = None,
+    ) -> RenderBuffers:
+        """Render every camera of ``cameras``.
+
+        Args:
+            gaussians: the scene, on this rasterizer's device.
+            cameras: C cameras sharing one image size W x H.
+            mode: "rgb+depth", "depth" (no colour work) or "rgb".
+            near: near plane, metres; Gaussians with camera depth z < near are culled.
+            background: RGB in [0, 1] composited behind the Gaussians.
+            camera_arrays: optional ``cameras.warp_arrays(device)`` computed once by the caller (skips the
+                per-call upload, e.g. for graph capture).
+
+        Returns:
+            :class:`RenderBuffers` owned by the rasterizer (overwritten by the next render).
+        """
+        bg = self._check(gaussians, cameras, mode, near, background)
+        d = self.device
+        C, W, H, N = len(cameras), int(cameras.width), int(cameras.height), gaussians.count
+        tiles_x = (W + _k.TILE_SIZE - 1) // _k.TILE_SIZE
+        tiles_y = (H + _k.TILE_SIZE - 1) // _k.TILE_SIZE
+        T = tiles_x * tiles_y
+        if C * T >= 2**31 - 1:
+            raise ValueError(f"render: {C} cameras x {T} tiles exceed the 31-bit tile id of the sort key")
+        M = C * N
+        if M >= 2**31 - 1:
+            raise ValueError(f"render: {C} cameras x {N} Gaussians exceed the int32 splat index")
+        if camera_arrays is None:
+            Ks, viewmats = cameras.warp_arrays(d)
+        else:
+            Ks, viewmats = camera_arrays
+            if Ks.shape[0] != C or viewmats.shape[0] != C:
+                raise ValueError(f"render: 'camera_arrays' hold {Ks.shape[0]} cameras, the rig {C}")
+        self._ensure_splats(max(M, 1))
+        self._ensure_tiles(C * T)
+        self._ensure_isect()
+        self._ensure_outputs(C, H, W, mode)
+        with_rgb = "rgb" in mode
+        with_depth = "depth" in mode
+
+        if M > 0:
+            kernel = _k.project_gaussians_rgb if with_rgb else _k.project_gaussians_depth
+            sh = gaussians.sh if with_rgb else self._dummy_sh
+            wp.launch(
+                kernel,
+                dim=M,
+                inputs=[gaussians.means, gaussians.quats, gaussians.log_scales, gaussians.opacity_logits, sh, Ks, viewmats, N, W, H, tiles_x, tiles_y, float(near)],
+                outputs=[self._splats, self._colors, self._touched],
+                device=d,
+            )
+            wp.utils.array_scan(self._touched[:M], self._offsets[:M], inclusive=True)
+        self._bin_and_composite(C, T, M, N, W, H, tiles_x, tiles_y, mode, bg)
+        self._last = (C, T, M)
+        self.renders += 1
+        if self.check_overflow and M > 0:
+            total = int(self._counts.numpy()[0])
+            if total > self._capacity:
+                self._capacity = int(total * 1.25) + 1024
+                self._ensure_isect()
+                self.regrows += 1
+                self._bin_and_composite(C, T, M, N, W, H, tiles_x, tiles_y, mode, bg)
+        return RenderBuffers(
+            rgb=self._out_rgb if with_rgb else None,
+            depth=self._out_depth if with_depth else None,
+            alpha=self._out_alpha,
+        )
+
+    def _bin_and_composite(self, C, T, M, N, W, H, tiles_x, tiles_y, mode, bg) -> None:
+        d = self.device
+        cap = self._capacity
+        self._tile_start.zero_()
+        self._tile_end.zero_()
+        if M > 0:
+            wp.launch(
+                _k.emit_intersections,
+                dim=M,
+                inputs=[self._splats, self._touched, self._offsets, N, tiles_x, tiles_y, wp.int64(cap)],
+                outputs=[self._keys, self._values],
+                device=d,
+            )
+            ctiles = C * T
+            sentinel = (ctiles << 32) | 0xFFFFFFFF
+            wp.launch(
+                _k.pad_intersections,
+                dim=cap,
+                inputs=[self._offsets[:M], wp.int64(cap), wp.int64(sentinel)],
+                outputs=[self._keys, self._values, self._counts],
+                device=d,
+            )
+            wp.utils.radix_sort_pairs(self._keys, self._values, cap, 0, 32 + int(ctiles).bit_length())
+            wp.launch(_k.find_tile_ranges, dim=cap, inputs=[self._keys, self._counts], outputs=[self._tile_start, self._tile_end], device=d)
+        else:
+            self._counts.zero_()
+        with_rgb = "rgb" in mode
+        with_depth = "depth" in mode
+        kernel = {"rgb+depth": _k.composite_tiles_rgb_depth, "rgb": _k.composite_tiles_rgb, "depth": _k.composite_tiles_depth}[mode]
+        wp.launch_tiled(
+            kernel,
+            dim=[C * T],
+            inputs=[
+                self._tile_start,
+                self._tile_end,
+                self._values,
+                self._splats,
+                self._colors,
+                W,
+                H,
+                tiles_x,
+                T,
+                wp.vec3(*(float(x) for x in bg)),
+            ],
+            outputs=[
+                self._out_rgb if with_rgb else self._dummy_rgb,
+                self._out_depth if with_depth else self._dummy_depth,
+                self._out_alpha,
+            ],
+            block_dim=_k.BLOCK_DIM,
+            device=d,
+        )
+
+    def overflowed(self) -> bool:
+        """Whether the last render produced more intersections than the capacity (a host read)."""
+        if self._last is None or self._last[2] == 0:
+            return False
+        return int(self._counts.numpy()[0]) > self._capacity
+
+    def intersection_count(self) -> int:
+        """Camera-tile-Gaussian intersections of the last render (a host read)."""
+        return int(self._counts.numpy()[0]) if self._last is not None else 0
+
+
+_default_rasterizers: dict[str, Rasterizer] = {}
+
+
+def render(
+    gaussians: Gaussians,
+    cameras: CameraRig,
+    *,
+    mode: RenderMode = "rgb+depth",
+    device=None,
+    near: float = 0.01,
+    background=(0.0, 0.0, 0.0),
+) -> RenderOutput:
+    """Render ``gaussians`` for every camera of ``cameras`` and return numpy copies.
+
+    Args:
+        gaussians: the scene (moved to ``device`` if it lives elsewhere).
+        cameras: C cameras sharing one image size W x H.
+        mode: "rgb+depth", "depth" or "rgb".
+        device: Warp device (None: the Gaussians' device).
+        near: near plane, metres.
+        background: RGB in [0, 1].
+
+    Returns:
+        :class:`RenderOutput` with rgb [C,H,W,3], depth [C,H,W] (metres), alpha [C,H,W] (None where not computed).
+    """
+    if not isinstance(gaussians, Gaussians):
+        raise ValueError(f"render: 'gaussians' must be a codgs_warp.Gaussians, got {type(gaussians).__name__}")
+    dev = get_device(device if device is not None else gaussians.device)
+    if gaussians.device != dev:
+        gaussians = gaussians.to(dev)
+    key = str(dev)
+    if key not in _default_rasterizers:
+        _default_rasterizers[key] = Rasterizer(dev)
+    out = _default_rasterizers[key].render(gaussians, cameras, mode=mode, near=near, background=background)
+    C, H, W = len(cameras), cameras.height, cameras.width
+    return RenderOutput(
+        rgb=None if out.rgb is None else out.rgb.numpy().reshape(C, H, W, 3).copy(),
+        depth=None if out.depth is None else out.depth.numpy().copy(),
+        alpha=out.alpha.numpy().copy(),
+    )

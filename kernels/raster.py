@@ -1,0 +1,351 @@
+"""Tile-binned 3D Gaussian splatting for many cameras in one pass (projection, binning, compositing).
+
+Conventions (docs/INTERFACES.md, "Rendering"; the NumPy twin is ``tests/reference_raster.py``):
+
+* Camera c has intrinsics ``K_c`` (pixels) and world->camera ``V_c = [R | t]`` (OpenCV axes). A Gaussian with
+  centre ``g`` lands at camera point ``p = R g + t`` with depth ``z = p.z`` (metres); it is culled when
+  ``z < near``.
+* 3D covariance ``Sigma = Rq S S^T Rq^T`` with ``Rq`` from the wxyz quaternion (normalised here too) and
+  ``S = diag(exp(log_scales))``.  EWA: ``J = [[fx/z, 0, -fx tx/z], [0, fy/z, -fy ty/z]]`` with
+  ``tx = clamp(p.x/z, -1.3 tan(fovx/2), +1.3 tan(fovx/2))`` (likewise ty), ``tan(fovx/2) = W / (2 fx)``;
+  ``cov2d = J R Sigma R^T J^T + 0.3 I`` (px^2).  Mean ``(u, v) = (fx p.x/z + cx, fy p.y/z + cy)``.
+  A Gaussian with ``det(cov2d) <= 0`` is culled.
+* Radius ``r = ceil(3 sqrt(lambda_max(cov2d)))`` px; tile rectangle (16x16 px tiles)
+  ``[floor((u-r)/16), floor((u+r)/16)]`` x ``[floor((v-r)/16), floor((v+r)/16)]`` clipped to the image's tiles;
+  an empty rectangle culls the Gaussian (off screen).  A Gaussian contributes only to the pixels of its tiles.
+* Pixel (row i, col j) is sampled at ``(j + 0.5, i + 0.5)``; with ``d = (u, v) - pixel`` the Gaussian's
+  ``sigma = 0.5 (A dx^2 + C dy^2) + B dx dy`` (conic ``(A, B, C)`` = inverse of cov2d), skipped if
+  ``sigma < 0``; ``alpha = min(0.99, o exp(-sigma))``, skipped if ``alpha < 1/255``.
+* Front-to-back by depth (ties: lower camera-major index first); compositing stops, without the Gaussian,
+  when ``T (1 - alpha) < 1e-4``.  Outputs: ``rgb = sum w c + T bg``, ``alpha = 1 - T``,
+  ``depth = sum w z / sum w`` (0 where ``sum w = 0``) with ``w = alpha T``.
+
+Pipeline (orchestrated by ``codgs_warp.render.Rasterizer``): ``project_gaussians_*`` (one thread per camera x
+Gaussian) -> inclusive ``wp.utils.array_scan`` of the tile counts -> ``emit_intersections`` (int64 keys: camera
+tile id ``cam * tiles_per_cam + ty * tiles_x + tx`` in the high 32 bits, depth float bits low; values: the
+camera-major splat index) -> ``pad_intersections`` (device-side count, sentinel keys past it) ->
+``wp.utils.radix_sort_pairs`` -> ``find_tile_ranges`` -> ``composite_tiles_*`` (``wp.launch_tiled``, one block per
+camera tile, shared-memory batches of :data:`BATCH` splats).
+"""
+
+from __future__ import annotations
+
+import warp as wp
+
+from .sh import eval_sh_color
+
+TILE_SIZE = 16
+"""Tile edge in pixels."""
+TILE_PIXELS = TILE_SIZE * TILE_SIZE
+BATCH = 256
+"""Splats loaded into shared memory per compositing batch."""
+BLOCK_DIM = 256
+"""Threads per compositing block on CUDA (one per tile pixel)."""
+LOWPASS = 0.3
+"""Screen-space low-pass added to the 2D covariance diagonal, px^2."""
+FOV_CLAMP = 1.3
+"""EWA Jacobian clamp, in units of tan(fov/2)."""
+ALPHA_MIN = 1.0 / 255.0
+ALPHA_MAX = 0.99
+T_MIN = 1.0e-4
+
+vec8 = wp.types.vector(length=8, dtype=wp.float32)
+"""A projected splat: (u, v, conic_A, conic_B, conic_C, opacity, depth z, radius)."""
+
+
+@wp.func
+def quat_to_rotation(q: wp.vec4) -> wp.mat33:
+    """Rotation matrix of the wxyz quaternion ``q`` (normalised here; a zero quaternion gives identity)."""
+    n = wp.length(q)
+    w = float(1.0)
+    x = float(0.0)
+    y = float(0.0)
+    z = float(0.0)
+    if n > 0.0:
+        w = q[0] / n
+        x = q[1] / n
+        y = q[2] / n
+        z = q[3] / n
+    return wp.mat33(
+        1.0 - 2.0 * (y * y + z * z),
+        2.0 * (x * y - w * z),
+        2.0 * (x * z + w * y),
+        2.0 * (x * y + w * z),
+        1.0 - 2.0 * (x * x + z * z),
+        2.0 * (y * z - w * x),
+        2.0 * (x * z - w * y),
+        2.0 * (y * z + w * x),
+        1.0 - 2.0 * (x * x + y * y),
+    )
+
+
+@wp.func
+def tile_rect(u: float, v: float, r: float, tiles_x: int, tiles_y: int) -> wp.vec4i:
+    """Tiles ``[x0, x1) x [y0, y1)`` touched by the square of half-size ``r`` px around ``(u, v)``."""
+    ts = float(TILE_SIZE)
+    fx0 = wp.clamp(wp.floor((u - r) / ts), -1.0, float(tiles_x) + 1.0)
+    fx1 = wp.clamp(wp.floor((u + r) / ts) + 1.0, -1.0, float(tiles_x) + 1.0)
+    fy0 = wp.clamp(wp.floor((v - r) / ts), -1.0, float(tiles_y) + 1.0)
+    fy1 = wp.clamp(wp.floor((v + r) / ts) + 1.0, -1.0, float(tiles_y) + 1.0)
+    x0 = wp.clamp(int(fx0), 0, tiles_x)
+    x1 = wp.clamp(int(fx1), 0, tiles_x)
+    y0 = wp.clamp(int(fy0), 0, tiles_y)
+    y1 = wp.clamp(int(fy1), 0, tiles_y)
+    return wp.vec4i(x0, x1, y0, y1)
+
+
+def _make_project_kernel(with_color: bool):
+    @wp.kernel(enable_backward=False)
+    def project_gaussians(
+        means: wp.array(dtype=wp.vec3),  # [N] metres, world
+        quats: wp.array(dtype=wp.vec4),  # [N] wxyz
+        log_scales: wp.array(dtype=wp.vec3),  # [N] log metres
+        opacity_logits: wp.array(dtype=wp.float32),  # [N]
+        sh: wp.array2d(dtype=wp.vec3),  # [N, K]
+        Ks: wp.array(dtype=wp.mat33),  # [C] pixels
+        viewmats: wp.array(dtype=wp.mat44),  # [C] world->camera
+        num_gaussians: int,
+        width: int,
+        height: int,
+        tiles_x: int,
+        tiles_y: int,
+        near: float,
+        splats: wp.array(dtype=vec8),  # [C*N] out
+        colors: wp.array(dtype=wp.vec3),  # [C*N] out (written only when with_color)
+        tiles_touched: wp.array(dtype=wp.int64),  # [C*N] out: tiles of the rectangle, 0 = culled
+    ):
+        i = wp.tid()
+        cam = i // num_gaussians
+        n = i - cam * num_gaussians
+        V = viewmats[cam]
+        R = wp.mat33(V[0, 0], V[0, 1], V[0, 2], V[1, 0], V[1, 1], V[1, 2], V[2, 0], V[2, 1], V[2, 2])
+        t = wp.vec3(V[0, 3], V[1, 3], V[2, 3])
+        g = means[n]
+        p = R * g + t
+        z = p[2]
+        count = wp.int64(0)
+        if z >= near:
+            K = Ks[cam]
+            fx = K[0, 0]
+            fy = K[1, 1]
+            cx = K[0, 2]
+            cy = K[1, 2]
+            Rq = quat_to_rotation(quats[n])
+            ls = log_scales[n]
+            M = Rq * wp.diag(wp.vec3(wp.exp(ls[0]), wp.exp(ls[1]), wp.exp(ls[2])))
+            cov_w = M * wp.transpose(M)
+            cov_c = R * cov_w * wp.transpose(R)
+            lim_x = float(FOV_CLAMP) * 0.5 * float(width) / fx
+            lim_y = float(FOV_CLAMP) * 0.5 * float(height) / fy
+            txz = wp.clamp(p[0] / z, -lim_x, lim_x)
+            tyz = wp.clamp(p[1] / z, -lim_y, lim_y)
+            j0 = wp.vec3(fx / z, 0.0, -fx * txz / z)
+            j1 = wp.vec3(0.0, fy / z, -fy * tyz / z)
+            a = wp.dot(j0, cov_c * j0) + float(LOWPASS)
+            b = wp.dot(j0, cov_c * j1)
+            c = wp.dot(j1, cov_c * j1) + float(LOWPASS)
+            det = a * c - b * b
+            if det > 0.0:
+                u = fx * p[0] / z + cx
+                v = fy * p[1] / z + cy
+                mid = 0.5 * (a + c)
+                lam = mid + wp.sqrt(wp.max(mid * mid - det, 0.0))
+                r = wp.ceil(3.0 * wp.sqrt(lam))
+                rect = tile_rect(u, v, r, tiles_x, tiles_y)
+                count = wp.int64((rect[1] - rect[0]) * (rect[3] - rect[2]))
+                if count > wp.int64(0):
+                    opacity = 1.0 / (1.0 + wp.exp(-opacity_logits[n]))
+                    inv = 1.0 / det
+                    s = vec8()
+                    s[0] = u
+                    s[1] = v
+                    s[2] = c * inv
+                    s[3] = -b * inv
+                    s[4] = a * inv
+                    s[5] = opacity
+                    s[6] = z
+                    s[7] = r
+                    splats[i] = s
+                    if wp.static(with_color):
+                        # camera centre -R^T t; view direction normalize(mean - centre)
+                        centre = -(wp.transpose(R) * t)
+                        d = wp.normalize(g - centre)
+                        colors[i] = eval_sh_color(sh, n, sh.shape[1], d)
+        tiles_touched[i] = count
+
+    return project_gaussians
+
+
+project_gaussians_rgb = _make_project_kernel(True)
+"""Projection that also evaluates the SH colour per camera (rgb modes)."""
+project_gaussians_depth = _make_project_kernel(False)
+"""Projection without colour work (depth mode)."""
+
+
+@wp.kernel(enable_backward=False)
+def emit_intersections(
+    splats: wp.array(dtype=vec8),  # [C*N]
+    tiles_touched: wp.array(dtype=wp.int64),  # [C*N]
+    tile_offsets: wp.array(dtype=wp.int64),  # [C*N] inclusive scan of tiles_touched
+    num_gaussians: int,
+    tiles_x: int,
+    tiles_y: int,
+    capacity: wp.int64,
+    keys: wp.array(dtype=wp.int64),  # [2*capacity] out: (cam tile id << 32) | depth bits
+    values: wp.array(dtype=wp.int32),  # [2*capacity] out: splat index
+):
+    """Write one (key, value) per tile of each splat's rectangle; entries at or past ``capacity`` are dropped
+    (the caller detects that from the total in ``tile_offsets[-1]``)."""
+    i = wp.tid()
+    cnt = tiles_touched[i]
+    if cnt == wp.int64(0):
+        return
+    k = tile_offsets[i] - cnt
+    if k >= capacity:
+        return
+    s = splats[i]
+    cam = i // num_gaussians
+    rect = tile_rect(s[0], s[1], s[7], tiles_x, tiles_y)
+    depth_bits = wp.int64(wp.cast(s[6], wp.int32))  # z > 0: its IEEE bits order like the floats
+    tile_base = cam * tiles_x * tiles_y
+    for ty in range(rect[2], rect[3]):
+        for tx in range(rect[0], rect[1]):
+            if k < capacity:
+                tid = wp.int64(tile_base + ty * tiles_x + tx)
+                keys[k] = (tid << wp.int64(32)) | depth_bits
+                values[k] = i
+            k += wp.int64(1)
+
+
+@wp.kernel(enable_backward=False)
+def pad_intersections(
+    tile_offsets: wp.array(dtype=wp.int64),  # [M] inclusive scan (M >= 1)
+    capacity: wp.int64,
+    sentinel_key: wp.int64,
+    keys: wp.array(dtype=wp.int64),  # [2*capacity] in/out
+    values: wp.array(dtype=wp.int32),  # [2*capacity] in/out
+    counts: wp.array(dtype=wp.int64),  # [2] out: (total intersections, used = min(total, capacity))
+):
+    """Fill entries ``[used, capacity)`` with a key that sorts last; record the device-side counts."""
+    i = wp.tid()
+    total = tile_offsets[tile_offsets.shape[0] - 1]
+    used = wp.min(total, capacity)
+    if i == 0:
+        counts[0] = total
+        counts[1] = used
+    if wp.int64(i) >= used:
+        keys[i] = sentinel_key
+        values[i] = -1
+
+
+@wp.kernel(enable_backward=False)
+def find_tile_ranges(
+    keys: wp.array(dtype=wp.int64),  # [>= capacity] sorted
+    counts: wp.array(dtype=wp.int64),  # [2] (total, used)
+    tile_start: wp.array(dtype=wp.int32),  # [C*T] out (zeroed before)
+    tile_end: wp.array(dtype=wp.int32),  # [C*T] out (zeroed before)
+):
+    """Per camera tile, the range ``[start, end)`` of its sorted intersections."""
+    i = wp.tid()
+    used = int(counts[1])
+    if i >= used:
+        return
+    tile = int(keys[i] >> wp.int64(32))
+    if i == 0:
+        tile_start[tile] = 0
+    else:
+        prev = int(keys[i - 1] >> wp.int64(32))
+        if prev != tile:
+            tile_start[tile] = i
+            tile_end[prev] = i
+    if i == used - 1:
+        tile_end[tile] = used
+
+
+def _make_composite_kernel(with_rgb: bool, with_depth: bool):
+    @wp.kernel(enable_backward=False)
+    def composite_tiles(
+        tile_start: wp.array(dtype=wp.int32),  # [C*T]
+        tile_end: wp.array(dtype=wp.int32),  # [C*T]
+        values: wp.array(dtype=wp.int32),  # [>= capacity] sorted splat indices
+        splats: wp.array(dtype=vec8),  # [C*N]
+        colors: wp.array(dtype=wp.vec3),  # [C*N]
+        width: int,
+        height: int,
+        tiles_x: int,
+        tiles_per_cam: int,
+        background: wp.vec3,
+        out_rgb: wp.array3d(dtype=wp.vec3),  # [C, H, W]
+        out_depth: wp.array3d(dtype=wp.float32),  # [C, H, W] metres
+        out_alpha: wp.array3d(dtype=wp.float32),  # [C, H, W]
+    ):
+        blk, lane = wp.tid()
+        bd = wp.block_dim()
+        cam = blk // tiles_per_cam
+        t = blk - cam * tiles_per_cam
+        ty = t // tiles_x
+        tx = t - ty * tiles_x
+        start = tile_start[blk]
+        end = tile_end[blk]
+        num_batches = (end - start + BATCH - 1) // BATCH
+        groups = (TILE_PIXELS + bd - 1) // bd  # 1 on CUDA (bd = 256); 256 on the CPU without blocks
+        for grp in range(groups):
+            p = grp * bd + lane
+            px = tx * TILE_SIZE + p % TILE_SIZE
+            py = ty * TILE_SIZE + p // TILE_SIZE
+            inside = p < TILE_PIXELS and px < width and py < height
+            fpx = float(px) + 0.5
+            fpy = float(py) + 0.5
+            T = float(1.0)
+            acc_rgb = wp.vec3(0.0, 0.0, 0.0)
+            acc_z = float(0.0)
+            acc_w = float(0.0)
+            done = int(0)
+            if not inside:
+                done = 1
+            for b in range(num_batches):
+                # block-uniform exit: every lane reaches the tile ops of every iteration it runs
+                if wp.tile_sum(wp.tile(done))[0] == bd:
+                    break
+                base = start + b * BATCH
+                ids = wp.tile_load(values, shape=BATCH, offset=base, storage="shared")
+                batch = wp.tile_load_indexed(splats, indices=ids, shape=(BATCH,), storage="shared")
+                if wp.static(with_rgb):
+                    batch_rgb = wp.tile_load_indexed(colors, indices=ids, shape=(BATCH,), storage="shared")
+                n_here = wp.min(BATCH, end - base)
+                if done == 0:
+                    for j in range(n_here):
+                        s = batch[j]
+                        dx = s[0] - fpx
+                        dy = s[1] - fpy
+                        sigma = 0.5 * (s[2] * dx * dx + s[4] * dy * dy) + s[3] * dx * dy
+                        if sigma >= 0.0:
+                            alpha = wp.min(float(ALPHA_MAX), s[5] * wp.exp(-sigma))
+                            if alpha >= float(ALPHA_MIN):
+                                next_T = T * (1.0 - alpha)
+                                if next_T < float(T_MIN):
+                                    done = 1
+                                    break
+                                w = alpha * T
+                                if wp.static(with_rgb):
+                                    acc_rgb = acc_rgb + w * batch_rgb[j]
+                                if wp.static(with_depth):
+                                    acc_z = acc_z + w * s[6]
+                                    acc_w = acc_w + w
+                                T = next_T
+            if inside:
+                out_alpha[cam, py, px] = 1.0 - T
+                if wp.static(with_rgb):
+                    out_rgb[cam, py, px] = acc_rgb + T * background
+                if wp.static(with_depth):
+                    d = float(0.0)
+                    if acc_w > 0.0:
+                        d = acc_z / acc_w
+                    out_depth[cam, py, px] = d
+
+    return composite_tiles
+
+
+composite_tiles_rgb_depth = _make_composite_kernel(True, True)
+composite_tiles_rgb = _make_composite_kernel(True, False)
+composite_tiles_depth = _make_composite_kernel(False, True)
