@@ -1,0 +1,300 @@
+"""Write the example notebooks from the cell sources below and execute them, saving their outputs.
+
+    python notebooks/make_notebooks.py                 # all notebooks, executed in place (outputs saved)
+    python notebooks/make_notebooks.py 02 04           # only those whose name starts with 02 or 04
+    python notebooks/make_notebooks.py --no-execute    # write the cells only
+
+The notebooks are generated, never hand-edited: change a cell here and regenerate. They import everything from
+the package (no kernels are defined in them) and run on the Warp device named by ``CODGS_WARP_DEVICE`` (CUDA when
+present otherwise); the tests execute them on the CPU. The tiny synthetic scene they use is written once into the
+cache folder (``CODGS_WARP_CACHE``, else ``~/.cache/codgs_warp``), the same one ``codgs-warp run --demo`` streams.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+import nbformat
+from nbclient import NotebookClient
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+
+# Shared first code cell: device, inline PNG figures at a modest resolution (small committed notebooks).
+SETUP = """\
+%matplotlib inline
+%config InlineBackend.figure_formats = ["png"]
+%config InlineBackend.print_figure_kwargs = {"dpi": 72, "bbox_inches": "tight"}
+import os
+import numpy as np
+import codgs_warp as cw
+from codgs_warp import viz
+
+DEVICE = os.environ.get("CODGS_WARP_DEVICE") or None  # None: CUDA when present, else the CPU
+print("codgs_warp", cw.__version__, "on", cw._warp.get_device(DEVICE))"""
+
+# The cached tiny dataset: synthesized once (about half a minute on 2 CPU cores), then reused.
+DATASET = """\
+from codgs_warp.io import open_dataset
+from codgs_warp.stream_cli import demo_dataset
+
+path = demo_dataset(device=DEVICE)  # the tiny synthetic scene of `codgs-warp run --demo`, cached
+ds = open_dataset(path)
+print(f"{ds.layout} dataset: {ds.train.count} train + {ds.test.count} test cameras at "
+      f"{ds.train.width}x{ds.train.height}, {ds.num_frames} frames, keyframes at {ds.keyframe_indices}")"""
+
+
+def md(text: str):
+    return nbformat.v4.new_markdown_cell(text.strip("\n"))
+
+
+def code(text: str):
+    return nbformat.v4.new_code_cell(text.strip("\n"))
+
+
+# ================================================================================================ 01 quickstart
+NB01 = [
+    md("""
+# 01 — Quickstart: stream a tiny dynamic scene from its H.264 motion vectors
+
+CoDGS keeps a 3D Gaussian Splatting scene in step with a multi-view video **without any training**: at every
+P-frame it reads the motion vectors the H.264 decoder already produces, lifts them to 3D with the depth rendered
+from the current Gaussians, fits a rigid motion per voxel (Kabsch) at several voxel scales and moves every
+Gaussian with the best-fitting voxel of the scales that are valid for it. At an I-frame the Gaussians are replaced
+by that frame's keyframe.
+
+This notebook synthesizes the tiny scene (textured moving objects seen by a ring of cameras, with ground truth),
+streams it with the `light` preset next to the static-keyframe and oracle baselines, and plots what came out.
+"""),
+    code(SETUP),
+    md("## The dataset\nA cached synthetic scene: one low-delay H.264 stream per train camera, keyframe PLYs, ground-truth trajectories and renders of the held-out test cameras."),
+    code(DATASET),
+    code("""
+keyframe = ds.load_keyframe(0, device=DEVICE)
+print(f"keyframe 0: {keyframe.count} Gaussians")
+viz.plot_rig(ds.train, points=keyframe.means_numpy(), title=f"{ds.train.count} train cameras around {keyframe.count} Gaussians")
+"""),
+    md("## Stream it\n`StreamController` decodes the train streams, updates the Gaussians at each P-frame and renders the test cameras; the baselines run on the same frames: `static` freezes the keyframe for the whole GOP, `oracle` moves the Gaussians to their true positions (the upper bound of any motion update)."),
+    code("""
+from codgs_warp.stream import StreamController
+
+ctl = StreamController(ds, cw.UpdateConfig.preset("light"), device=DEVICE, baselines=("static", "oracle"), keep_renders=True)
+result = ctl.run()
+metrics = result.to_dict()  # the metrics.json of `codgs-warp run`
+for name in result.methods:
+    s = metrics["methods"][name]["summary"]
+    print(f"{name:>7}: PSNR last {s['psnr_last']:.2f} dB, mean over P-frames {s['psnr_mean_p']:.2f} dB, "
+          f"SSIM last {s['ssim_last']:.4f}, motion error last {s.get('motion_error_mm_last') or float('nan'):.2f} mm")
+s = metrics["methods"]["codec"]["summary"]
+print(f"codec vs static at the last frame: {s['delta_psnr_last_vs_static']:+.2f} dB; "
+      f"share of the oracle's gain: {s.get('oracle_gain_share_last')}")
+"""),
+    md("## PSNR and SSIM over the GOP\nThe figure `codgs-warp run` writes as `gop_psnr_ssim.png` (the layout of the paper's figure 3): held-out views, every method, and the gain over the static keyframe. Dotted lines mark I-frames, where every method is reset to the keyframe."),
+    code("viz.plot_gop_metrics(metrics)"),
+    md("## Where the time goes\nPer-stage milliseconds of the codec path in this run (on this device; the CPU device is for correctness, not speed)."),
+    code("viz.plot_stage_times(metrics)"),
+    md("## The last frame\nA test camera's view at the end of the stream: reference (ground-truth render), the codec-MV update and the static keyframe."),
+    code("""
+from codgs_warp.metrics import psnr
+
+last = result.frames[-1]
+cam = 0
+ref = last.reference[cam]
+imgs = [ref] + [last.methods[m].render[cam] for m in ("codec", "static")]
+titles = [f"reference, frame {last.index} ({ds.test.names[cam]})"] + [
+    f"{m}: {psnr(last.methods[m].render[cam], ref):.2f} dB" for m in ("codec", "static")]
+viz.plot_images(imgs, titles)
+"""),
+]
+
+# ================================================================================================ 02 voxel field
+NB02 = [
+    md("""
+# 02 — One P-frame dissected: motion vectors → 3D correspondences → voxel motion field → selection → moved Gaussians
+
+We take the keyframe G(0) of the tiny scene and the motion vectors of frame 1 and follow one update of the
+`medium` preset through its stages (paper, Algorithm 1 and sections 3.3–3.6). Every figure shows an intermediate
+result the `MotionUpdater` kept from that one `step` — nothing is recomputed for the plots.
+"""),
+    code(SETUP),
+    code(DATASET),
+    md("## The motion vectors of frame 1\nThe decoder exports, per camera, one vector per inter block: the block's centre `dst` in frame t and its source `src` in frame t−1 (quarter-pel). Arrows go from where the content was to where it is."),
+    code("""
+from codgs_warp.codec import MultiViewReader
+
+with MultiViewReader(ds.train_videos, with_images=True) as reader:
+    for frame in reader:
+        if frame.index == 1:
+            break
+motions = frame.motions
+print(f"frame {frame.index} ({frame.kind}): {sum(len(m.dst) for m in motions)} blocks over {len(motions)} cameras, decoded in {frame.decode_ms:.1f} ms")
+busiest = int(np.argmax([np.count_nonzero(np.linalg.norm(m.dst - m.src, axis=1) > 0.25) for m in motions]))
+viz.plot_motion_vectors(motions[busiest], min_magnitude=0.25, arrow_scale=4,
+                        title=f"camera {ds.train.names[busiest]}: blocks moving > 0.25 px (arrows x4)")
+"""),
+    md("## The update, one step\nThe `medium` preset has two voxel scales. One `step` renders the depth of G(0) for every train camera, lifts the MVs, accumulates the voxels of every scale, solves Kabsch per voxel, selects a scale per Gaussian and moves it."),
+    code("""
+config = cw.UpdateConfig.preset("medium")
+g0 = ds.load_keyframe(0, device=DEVICE)
+g = g0.copy()
+updater = cw.MotionUpdater(config, ds.train, device=DEVICE)
+stats = updater.step(g, motions)
+print(stats)
+"""),
+    md("## Lifted correspondences\nEach MV sample, back-projected at the depth of G(0) at its source pixel: p_s (frame 0) → p_d (frame 1), coloured by camera. Samples on the background or moving more than τ_mot were dropped."),
+    code("""
+p_s, p_d, cam = updater.correspondences()
+moving = np.linalg.norm(p_d - p_s, axis=1) > 1e-3
+print(f"{len(p_s)} correspondences, {moving.sum()} moving more than 1 mm")
+viz.plot_correspondences(p_s[moving], p_d[moving], cam[moving], rig=ds.train, view="top", arrow_scale=10,
+                         title="moving correspondences (> 1 mm), top view, drawn x10")
+"""),
+    md("## The voxel motion field of each scale\nVoxel centres with the displacement their rigid fit gives them, coloured by the RMS fit residual ρ; grey voxels failed the observation floor or the multi-view consensus (Eq. 9) and are not used."),
+    code("""
+fields = [updater.voxel_field(i) for i in range(len(config.scales))]
+for f in fields:
+    print(f"s = {f.scale:.3f} m: {len(f.valid)} occupied voxels, {int(np.sum(f.valid))} valid")
+viz.plot_voxel_field(fields, color_by="rho", view="top")
+"""),
+    code('viz.plot_voxel_field(fields, color_by="eta", view="3d")'),
+    md("## Which scale each Gaussian chose: FF vs FR vs IR\nThe same frame updated three times, once per selection rule (Eq. 11): finest-first, lowest fit residual, highest inlier ratio. Grey Gaussians had no valid voxel and stay where they are."),
+    code("""
+import dataclasses
+
+scales = [f.scale for f in fields]
+selections = {}
+for rule in ("ff", "fr", "ir"):
+    u = cw.MotionUpdater(dataclasses.replace(config, rule=rule), ds.train, device=DEVICE)
+    u.step(g0.copy(), motions)
+    selections[rule] = u.selected_scale()
+viz.plot_scale_selection(g0.means_numpy(), selections, scales)
+"""),
+    md("## The moved Gaussians\nLeft: how the update moved the Gaussians. Right: their distance to the true positions at frame 1 before (the static keyframe) and after the update."),
+    code("""
+gt_means, _ = ds.ground_truth(1)
+viz.plot_gaussian_motion(g0.means_numpy(), g.means_numpy(), truth=gt_means)
+"""),
+    md("## Rendered view before and after\nA held-out test camera at frame 1: the reference, G(0) unchanged, and G(1) after the update."),
+    code("""
+from codgs_warp.metrics import psnr
+
+ref = ds.reference_images(1)
+before = cw.render(g0, ds.test, mode="rgb").rgb
+after = cw.render(g, ds.test, mode="rgb").rgb
+cam = 0
+viz.plot_images([ref[cam], before[cam], after[cam]],
+                ["reference, frame 1", f"G(0), static: {psnr(before[cam], ref[cam]):.2f} dB",
+                 f"G(1), updated: {psnr(after[cam], ref[cam]):.2f} dB"])
+"""),
+]
+
+# ================================================================================================ 03 speed/accuracy
+NB03 = [
+    md("""
+# 03 — Speed against accuracy
+
+The update has knobs that trade milliseconds for quality: the number of voxel scales (the presets `light`,
+`medium`, `heavy` have 1, 2 and 3), MV samples per block, the depth resolution, the consensus K, the selection rule
+and the observation floor. `python -m codgs_warp.bench --sweep` measures them. Here we run the bench on the tiny scene (its quick mode, with all
+three presets) on this device and, where a GPU measurement is committed under `benchmarks/results/`, plot that too:
+timings on the CPU device show the shape of the trade, not the real-time speed.
+"""),
+    code(SETUP),
+    code("""
+import glob, json
+from codgs_warp.bench import QUICK_FRAMES, run_bench, format_table
+
+# the quick mode of the bench (the tiny scene), with all three presets, on DEVICE
+bench = run_bench("tiny", presets=("light", "medium", "heavy"), frames=QUICK_FRAMES, device=DEVICE,
+                  flow=False, timing_pass=False, progress=False)
+print(f"{bench['frames']} frames of the tiny scene ({bench['train_cameras']} train / {bench['test_cameras']} test cameras, "
+      f"{bench['gaussians']} Gaussians) on {bench['card']}")
+print(format_table(bench["rows"]))
+"""),
+    md("## The Pareto plot of the quick run\nEnd-to-end milliseconds per P-frame against PSNR on the held-out cameras, one colour per group of rows (the presets, each swept knob); the black line joins the rows no other row beats on both."),
+    code("viz.plot_pareto(bench)"),
+    md("## Committed GPU measurements\nThe JSON files under `benchmarks/results/`, measured on the GPU machine at PanopticSports- and N3DV-like scale."),
+    code("""
+repo = os.path.dirname(os.path.dirname(os.path.abspath(cw.__file__)))  # a source checkout (editable install)
+results = sorted(glob.glob(os.path.join(repo, "benchmarks", "results", "*.json")))
+print("\\n".join(os.path.relpath(p, repo) for p in results) or "no committed bench JSON")
+for p in results:
+    with open(p) as f:
+        b = json.load(f)
+    if b.get("rows"):
+        display(viz.plot_pareto(b, title=f"{os.path.basename(p)}: {b.get('scene', '')} on {b.get('card', b.get('device', '?'))}"))
+"""),
+]
+
+# ================================================================================================ 04 stability
+NB04 = [
+    md("""
+# 04 — Numerical stability of the per-voxel Kabsch fit
+
+Every voxel's rigid motion comes from the SVD of a 3×3 cross-covariance (paper, Eq. 6–7). That is benign for a
+well-spread cloud of points, but voxels in a real scene are often **planar** (a patch of surface), nearly
+**collinear** (an edge), **far from the origin** (scene coordinates in the thousands of metres cancel in the
+centred moments) or hardly moving (**tiny motion**, static content at codec-noise level). Here we feed such point
+sets with a known rigid motion through `codgs_warp.kabsch` — the same Warp kernels the updater uses — in float32 and
+float64, and compare the recovered rotation and translation with the truth.
+"""),
+    code(SETUP),
+]
+
+NOTEBOOKS = {
+    "01_quickstart": NB01,
+    "02_voxel_motion_field": NB02,
+    "03_speed_vs_accuracy": NB03,
+    "04_numerical_stability": NB04,
+}
+
+
+def build(name: str) -> nbformat.NotebookNode:
+    """The notebook ``name`` with its cells (no outputs)."""
+    nb = nbformat.v4.new_notebook()
+    nb.cells = [nbformat.from_dict(dict(c)) for c in NOTEBOOKS[name]]
+    nb.metadata["kernelspec"] = {"name": "python3", "display_name": "Python 3", "language": "python"}
+    nb.metadata["language_info"] = {"name": "python"}
+    return nb
+
+
+def execute(nb: nbformat.NotebookNode, *, cwd: str, timeout: int = 600) -> nbformat.NotebookNode:
+    """Run every cell of ``nb`` in a fresh kernel started in ``cwd``; raises on the first failing cell."""
+    client = NotebookClient(nb, timeout=timeout, kernel_name="python3", resources={"metadata": {"path": cwd}})
+    client.execute()
+    return nb
+
+
+def _strip_volatile(nb: nbformat.NotebookNode) -> None:
+    """Drop execution timestamps so that regenerating an unchanged notebook changes little."""
+    for c in nb.cells:
+        c.metadata.pop("execution", None)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("names", nargs="*", help="notebook name prefixes (default: all)")
+    ap.add_argument("--no-execute", action="store_true", help="write the cells without running them")
+    ap.add_argument("--timeout", type=int, default=600, help="seconds per cell")
+    args = ap.parse_args(argv)
+    names = [n for n in NOTEBOOKS if not args.names or any(n.startswith(p) for p in args.names)]
+    if not names:
+        ap.error(f"no notebook matches {args.names}; have {list(NOTEBOOKS)}")
+    for name in names:
+        nb = build(name)
+        t0 = time.perf_counter()
+        if not args.no_execute:
+            execute(nb, cwd=HERE, timeout=args.timeout)
+            _strip_volatile(nb)
+        path = os.path.join(HERE, f"{name}.ipynb")
+        nbformat.write(nb, path)
+        size = os.path.getsize(path) / 1024
+        how = "written" if args.no_execute else f"executed in {time.perf_counter() - t0:.1f} s"
+        print(f"{name}.ipynb {how}, {size:.0f} KB")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
