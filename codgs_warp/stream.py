@@ -23,7 +23,8 @@ Per frame and method it records (milliseconds) ``decode`` (wall time of the mult
 ``depth``, ``lift``, ``voxels``, ``kabsch``, ``update`` (device-synchronised, from the updater),
 ``render`` (the test views, device-synchronised), ``keyframe`` (loading an I-frame's keyframe) and
 ``end_to_end`` = their sum: the latency of the frame when decode, update and render run one after the other
-(the paper's unified protocol). ``loop`` is the wall time the codec path spent on the frame including the wait
+(the paper's unified protocol). ``decode_wait`` is how long the codec path blocked for the prefetched decode
+(not in ``end_to_end``). ``loop`` is the wall time the codec path spent on the frame including the wait
 for the prefetched decode; with baselines or metrics running between frames the prefetch gets extra time, so
 :mod:`codgs_warp.bench` measures throughput in a separate pass with ``evaluate=False`` and no baselines.
 
@@ -54,7 +55,7 @@ __all__ = ["StreamController", "FrameResult", "MethodFrame", "StreamResult", "fl
 METHODS = ("codec", "static", "oracle", "flow")
 """Every method a run can report: ``codec`` always, the others as baselines."""
 
-STAGES = ("decode", "flow", "keyframe", "depth", "lift", "voxels", "kabsch", "update", "render", "end_to_end", "loop")
+STAGES = ("decode", "decode_wait", "flow", "keyframe", "depth", "lift", "voxels", "kabsch", "update", "render", "end_to_end", "loop")
 """Per-frame timer names (ms); see the module docstring."""
 
 _UPDATE_STAGES = ("depth", "lift", "voxels", "kabsch", "update")
@@ -332,7 +333,8 @@ class StreamController:
         baselines: any of "static", "oracle" (needs ground truth), "flow".
         evaluate: compute PSNR/SSIM/motion error (False: only the timings, e.g. for throughput).
         keep_renders: keep the rendered test views in each :class:`MethodFrame` (for videos).
-        threads: decoder threads of the MultiViewReader (None: its default).
+        threads: decoder threads (or processes) of the MultiViewReader (None: its default).
+        decode_backend: "thread" or "process" (spawned decoder processes; see ``codgs_warp.codec.multiview``).
         flow_preset: DIS preset of the flow baseline.
     """
 
@@ -348,6 +350,7 @@ class StreamController:
         evaluate: bool = True,
         keep_renders: bool = False,
         threads: int | None = None,
+        decode_backend: Literal["thread", "process"] = "thread",
         flow_preset: str = "medium",
     ):
         from .config import UpdateConfig
@@ -379,6 +382,7 @@ class StreamController:
         self.evaluate = evaluate
         self.keep_renders = keep_renders
         self.threads = threads
+        self.decode_backend = decode_backend
         self.flow_preset = flow_preset
         self._check_streams()
         self.train = dataset.train
@@ -401,22 +405,14 @@ class StreamController:
         C = ds.train.count
         if len(videos) != C:
             raise ValueError(f"{root}: {len(videos)} train-camera streams but the calibration has {C} train cameras; every calibrated camera needs exactly one stream")
-        try:
-            from .codec.probe import open_input
-        except ImportError:  # pragma: no cover - the codec package always has it
-            open_input = None
+        from .codec import probe
+
         for name, path in zip(ds.train.names, videos):
             if not os.path.isfile(path):
                 raise OSError(f"{path}: stream of train camera {name} not found")
-            if open_input is None:
-                continue
-            container, stream = open_input(path)
-            try:
-                w, h = stream.codec_context.width, stream.codec_context.height
-            finally:
-                container.close()
-            if (w, h) != (ds.train.width, ds.train.height):
-                raise ValueError(f"{path}: stream of camera {name} is {w}x{h} but its calibration is {ds.train.width}x{ds.train.height}")
+            info = probe(path)
+            if (info.width, info.height) != (ds.train.width, ds.train.height):
+                raise ValueError(f"{path}: stream of camera {name} is {info.width}x{info.height} but its calibration is {ds.train.width}x{ds.train.height}")
 
     # ------------------------------------------------------------------ state
     @property
@@ -465,6 +461,7 @@ class StreamController:
         if "flow" in self.baselines:
             self._flow_updater = MotionUpdater(self.config, self.train, device=self.device, timing=True)
         self._rasterizer = Rasterizer(device=self.device)
+        self._test_arrays = self.test.warp_arrays(self.device)
 
     def _sync(self) -> None:
         wp.synchronize_device(self.device)
@@ -472,7 +469,7 @@ class StreamController:
     def _render(self, g: Gaussians) -> tuple[np.ndarray, float]:
         self._sync()
         t0 = time.perf_counter()
-        buf = self._rasterizer.render(g, self.test, mode="rgb", background=self.background)
+        buf = self._rasterizer.render(g, self.test, mode="rgb", background=self.background, camera_arrays=self._test_arrays)
         self._sync()
         ms = (time.perf_counter() - t0) * 1000.0
         rgb = buf.rgb.numpy().reshape(self.test.count, self.test.height, self.test.width, 3)
@@ -563,7 +560,7 @@ class StreamController:
         results: list[FrameResult] = []
         self.result = StreamResult(frames=results, info=info, methods=self.methods)
         with_images = "flow" in self.baselines
-        reader = MultiViewReader(list(ds.train_videos), with_images=with_images, threads=self.threads)
+        reader = MultiViewReader(list(ds.train_videos), names=list(self.train.names), with_images=with_images, threads=self.threads, prefetch=True, backend=self.decode_backend)
         prev_images = None
         dis = None
         it = iter(reader)
@@ -577,6 +574,7 @@ class StreamController:
                 if frame.index != t:
                     raise ValueError(f"{root}: decoded frame {frame.index} where frame {t} was expected")
                 decode_ms = float(frame.decode_ms)
+                wait_ms = float(getattr(frame, "wait_ms", 0.0))
                 kind = frame.kind
                 mfs = {m: MethodFrame() for m in self.methods}
                 is_key = False
@@ -604,6 +602,7 @@ class StreamController:
                 rgb_codec, render_ms = self._render(self.states["codec"])
                 mfs["codec"].ms["render"] = render_ms
                 mfs["codec"].ms["loop"] = (time.perf_counter() - loop_t0) * 1000.0
+                mfs["codec"].ms["decode_wait"] = wait_ms
 
                 # ---- baselines (outside the codec loop's wall time)
                 images = [m.image for m in frame.motions] if with_images else None

@@ -1,0 +1,331 @@
+"""``python -m codgs_warp.bench``: the speed-accuracy trade of the CoDGS update on synthetic scenes.
+
+For each scene (generated once by :mod:`codgs_warp.synth` and cached, see :func:`codgs_warp.stream_cli.cache_dir`),
+one I-frame followed by P-frames:
+
+1. the baselines once — static keyframe, oracle (true motion) and optical flow (OpenCV DIS, lifted through the
+   ``light`` configuration);
+2. every preset (``--presets``) and, with ``--sweep``, every knob of :class:`codgs_warp.config.UpdateConfig` varied
+   one at a time around the ``medium`` preset: voxel scales, MV samples per block, depth resolution, consensus K,
+   selection rule, fixed vs auto observation floor, significance test on/off. Each configuration runs a quality pass
+   (PSNR / SSIM on the test cameras, motion error against the ground truth, device-synchronised ms per stage); every
+   preset also runs a timing pass with nothing else in the loop (throughput with decode overlapped);
+3. a table (ms per stage, end-to-end ms, PSNR, SSIM, ΔPSNR over static, share of the oracle's gain recovered, motion
+   error), a JSON with versions, card and commit, and a Pareto plot (end-to-end ms against PSNR) as PNG.
+
+Before timing, a short warm-up stream compiles the kernels; times are medians over the P-frames with the 10th and
+90th percentiles as spread. PSNR / SSIM / ΔPSNR are means over the P-frames; ``*_last`` the last frame's.
+``--quick`` runs the tiny scene on the CPU (about a minute): the CI smoke test.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+import time
+import warnings
+from typing import Any
+
+import numpy as np
+
+__all__ = ["main", "register", "run_bench", "sweep_configs", "SCENES", "UPDATE_STAGES"]
+
+SCENES = ("panoptic-like", "n3dv-like", "tiny")
+UPDATE_STAGES = ("decode", "flow", "depth", "lift", "voxels", "kabsch", "update", "render")
+DEFAULT_FRAMES = 16  # one I-frame + 15 P-frames, as in the paper's experiments
+QUICK_FRAMES = 6
+WARMUP_FRAMES = 3
+
+
+def sweep_configs(base) -> list[tuple[str, str, Any]]:
+    """(group, label, UpdateConfig) for every knob varied one at a time around ``base`` (the base itself excluded).
+
+    Knobs: ``scales`` (relative to the scene length), ``samples_per_block``, ``depth_factor``, ``consensus`` (K),
+    ``rule``, ``tau_obs`` (fixed / auto), ``significance`` (on / off).
+    """
+    variants = {
+        "scales": [(0.1,), (0.05,), (0.2, 0.1, 0.05), (0.3, 0.15, 0.075), (0.2, 0.1), (0.1, 0.05)],
+        "samples_per_block": [1, 4, 16, "all"],
+        "depth_factor": [1.0, 0.5, 0.25],
+        "consensus": [1, 2, 3],
+        "rule": ["ff", "fr", "ir"],
+        "tau_obs": ["fixed", "auto"],
+        "significance": [None, 1e-3],
+    }
+    out = []
+    for knob, values in variants.items():
+        for v in values:
+            cur = getattr(base, knob)
+            if (tuple(cur) if isinstance(cur, (list, tuple)) else cur) == v:
+                continue
+            cfg = base.with_(**{knob: v})
+            label = f"{knob}={'x'.join(f'{s:g}' for s in v) if isinstance(v, tuple) else v}"
+            out.append((f"sweep:{knob}", label, cfg))
+    return out
+
+
+def _stats(values) -> tuple[float | None, float | None, float | None]:
+    a = np.asarray([v for v in values if v is not None and math.isfinite(v)], dtype=np.float64)
+    if a.size == 0:
+        return None, None, None
+    return float(np.median(a)), float(np.percentile(a, 10)), float(np.percentile(a, 90))
+
+
+def _mean(values) -> float | None:
+    a = np.asarray([v for v in values if v is not None and math.isfinite(v)], dtype=np.float64)
+    return float(a.mean()) if a.size else None
+
+
+def _row(result, method: str, *, label: str, group: str, config, static=None, oracle=None) -> dict[str, Any]:
+    """One table row from a StreamResult's method: medians of ms per stage, mean quality over the P-frames."""
+    p = [f for f in result.frames if f.kind == "P"]
+    row: dict[str, Any] = {"label": label, "group": group, "method": method}
+    if config is not None:
+        from .stream import _config_dict
+
+        row["config"] = _config_dict(config)
+    ms, spread = {}, {}
+    for s in UPDATE_STAGES + ("end_to_end", "loop"):
+        vals = [f.methods[method].ms[s] for f in p if s in f.methods[method].ms]
+        if vals:
+            med, lo, hi = _stats(vals)
+            ms[s], spread[s] = med, [lo, hi]
+    row["ms"], row["ms_p10_p90"] = ms, spread
+    row["end_to_end_ms"] = ms.get("end_to_end")
+    mf = [f.methods[method] for f in p]
+    last = result.frames[-1].methods[method]
+    row["psnr"] = _mean([m.psnr for m in mf])
+    row["ssim"] = _mean([m.ssim for m in mf])
+    row["psnr_last"] = last.psnr if math.isfinite(last.psnr) else None
+    row["ssim_last"] = last.ssim if math.isfinite(last.ssim) else None
+    for key in ("motion_error_mm", "motion_error_p95_mm", "motion_error_seen_mm", "motion_error_unseen_mm"):
+        row[key] = _mean([getattr(m, key) for m in mf])
+        v = getattr(last, key)
+        row[key + "_last"] = v if math.isfinite(v) else None
+    row["skipped_frames"] = sum(m.skipped for m in mf)
+    if static is not None:
+        sp = static["psnr_p"]
+        row["delta_psnr"] = _mean([m.psnr - s for m, s in zip(mf, sp)])
+        row["delta_ssim"] = _mean([m.ssim - s for m, s in zip(mf, static["ssim_p"])])
+        row["delta_psnr_last"] = (last.psnr - static["psnr_last"]) if math.isfinite(last.psnr - static["psnr_last"]) else None
+        if oracle is not None:
+            gains = [(m.psnr - s, o - s) for m, s, o in zip(mf, sp, oracle["psnr_p"]) if math.isfinite(m.psnr - s) and math.isfinite(o - s)]
+            den = sum(g[1] for g in gains)
+            row["oracle_share"] = (sum(g[0] for g in gains) / den) if abs(den) > 1e-6 else None
+            dl = oracle["psnr_last"] - static["psnr_last"]
+            row["oracle_share_last"] = (row["delta_psnr_last"] / dl) if row["delta_psnr_last"] is not None and abs(dl) > 1e-6 else None
+    return row
+
+
+def _method_series(result, method: str) -> dict[str, Any]:
+    p = [f for f in result.frames if f.kind == "P"]
+    return {
+        "psnr_p": [f.methods[method].psnr for f in p],
+        "ssim_p": [f.methods[method].ssim for f in p],
+        "psnr_last": result.frames[-1].methods[method].psnr,
+    }
+
+
+def _timing_pass(ds, cfg, device, frames, threads) -> dict[str, Any]:
+    """Stream with nothing else in the loop (no metrics, no baselines): loop ms and throughput."""
+    from .stream import StreamController
+
+    ctl = StreamController(ds, cfg, device=device, evaluate=False, threads=threads)
+    t0 = time.perf_counter()
+    res = ctl.run(frames)
+    wall = time.perf_counter() - t0
+    p = [f.methods["codec"] for f in res.frames if f.kind == "P"]
+    loop_med, lo, hi = _stats([m.ms.get("loop") for m in p])
+    return {
+        "loop_ms": loop_med,
+        "loop_ms_p10_p90": [lo, hi],
+        "decode_wait_ms": _stats([m.ms.get("decode_wait") for m in p])[0],
+        "throughput_fps": (1000.0 / loop_med) if loop_med else None,
+        "wall_s": wall,
+    }
+
+
+def _fmt(v, spec):
+    return "-" if v is None or (isinstance(v, float) and not math.isfinite(v)) else format(v, spec)
+
+
+def format_table(rows: list[dict[str, Any]]) -> str:
+    """The benchmark table: one line per row, ms per stage (medians over the P-frames) and quality."""
+    head = ["label", *UPDATE_STAGES, "e2e", "fps", "PSNR", "SSIM", "dPSNR", "oracle%", "err mm", "seen", "unseen"]
+    lines = []
+    for r in rows:
+        ms = r.get("ms", {})
+        fps = r.get("throughput_fps") or ((1000.0 / r["end_to_end_ms"]) if r.get("end_to_end_ms") else None)
+        lines.append(
+            [
+                str(r["label"]),
+                *[_fmt(ms.get(s), ".2f") for s in UPDATE_STAGES],
+                _fmt(r.get("end_to_end_ms"), ".2f"),
+                _fmt(fps, ".1f"),
+                _fmt(r.get("psnr"), ".2f"),
+                _fmt(r.get("ssim"), ".4f"),
+                _fmt(r.get("delta_psnr"), "+.2f"),
+                _fmt(None if r.get("oracle_share") is None else 100 * r["oracle_share"], ".0f"),
+                _fmt(r.get("motion_error_mm"), ".1f"),
+                _fmt(r.get("motion_error_seen_mm"), ".1f"),
+                _fmt(r.get("motion_error_unseen_mm"), ".1f"),
+            ]
+        )
+    widths = [max(len(h), *(len(ln[i]) for ln in lines)) if lines else len(h) for i, h in enumerate(head)]
+    out = ["  ".join(h.rjust(w) if i else h.ljust(w) for i, (h, w) in enumerate(zip(head, widths)))]
+    out += ["  ".join(c.rjust(w) if i else c.ljust(w) for i, (c, w) in enumerate(zip(ln, widths))) for ln in lines]
+    return "\n".join(out)
+
+
+def run_bench(
+    scene: str = "tiny",
+    *,
+    presets=("light", "medium", "heavy"),
+    sweep: bool = False,
+    device=None,
+    frames: int = DEFAULT_FRAMES,
+    threads: int | None = None,
+    flow: bool = True,
+    timing_pass: bool = True,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Run the benchmark of one synthetic scene; returns the JSON dict (``rows`` hold the table).
+
+    Args:
+        scene: "panoptic-like" | "n3dv-like" | "tiny".
+        presets: UpdateConfig presets to run.
+        sweep: also vary every knob around the medium preset.
+        device: Warp device (None: CUDA when present).
+        frames: frames streamed (frame 0 the only I-frame).
+        threads: decoder threads.
+        flow: run the optical-flow baseline.
+        timing_pass: measure the throughput of every preset in a pass without metrics or baselines.
+    """
+    from .config import UpdateConfig
+    from .io import open_dataset
+    from .stream import StreamController, run_info
+    from .stream_cli import synthetic_dataset
+
+    if scene not in SCENES:
+        raise ValueError(f"bench: unknown scene {scene!r}; choose from {', '.join(SCENES)}")
+    say = (lambda msg: sys.stderr.write(f"[bench {scene}] {msg}\n")) if progress else (lambda msg: None)
+    t_start = time.perf_counter()
+    say(f"dataset: {frames} frames (cached after the first run)")
+    path = synthetic_dataset(scene, frames=frames, gop=None, seed=0, device=device)
+    ds = open_dataset(path)
+    frames = min(frames, ds.num_frames)
+
+    say("warm-up (kernel compilation)")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        StreamController(ds, UpdateConfig.preset("medium"), device=device, evaluate=False, threads=threads).run(min(WARMUP_FRAMES, frames))
+
+    baselines = ("static", "oracle") + (("flow",) if flow else ())
+    say(f"baselines: {', '.join(baselines)} (through the light preset)")
+    light = UpdateConfig.preset("light")
+    base_res = StreamController(ds, light, device=device, baselines=baselines, threads=threads).run(frames)
+    static = _method_series(base_res, "static")
+    oracle = _method_series(base_res, "oracle")
+    rows = [
+        _row(base_res, "static", label="static", group="baseline", config=None, static=static, oracle=oracle),
+        _row(base_res, "oracle", label="oracle", group="baseline", config=None, static=static, oracle=oracle),
+    ]
+    if flow:
+        rows.append(_row(base_res, "flow", label="flow (DIS, light)", group="baseline", config=light, static=static, oracle=oracle))
+
+    configs = [("preset", name, UpdateConfig.preset(name)) for name in presets]
+    if sweep:
+        configs += sweep_configs(UpdateConfig.preset("medium"))
+    for i, (group, label, cfg) in enumerate(configs):
+        say(f"[{i + 1}/{len(configs)}] {label}")
+        if group == "preset" and label == "light":
+            res = base_res  # the codec method of the baseline run is the light preset
+        else:
+            res = StreamController(ds, cfg, device=device, threads=threads).run(frames)
+        row = _row(res, "codec", label=label, group=group, config=cfg, static=static, oracle=oracle)
+        if group == "preset" and timing_pass:
+            row.update(_timing_pass(ds, cfg, device, frames, threads))
+        rows.append(row)
+
+    info = run_info(device)
+    return {
+        "scene": scene,
+        "frames": frames,
+        "p_frames": frames - 1,
+        "train_cameras": int(ds.train.count),
+        "test_cameras": int(ds.test.count),
+        "resolution": [int(ds.train.width), int(ds.train.height)],
+        "gaussians": int(ds.load_keyframe(0).count) if hasattr(ds, "load_keyframe") else None,
+        **{k: info[k] for k in ("device", "card", "versions", "commit")},
+        "threads": threads,
+        "wall_s": time.perf_counter() - t_start,
+        "rows": rows,
+        "notes": "ms: medians over the P-frames (p10/p90 in ms_p10_p90), device-synchronised per stage, decode as wall "
+        "time; end_to_end = decode + update stages + render, run one after the other; loop_ms/throughput_fps from a "
+        "pass with nothing else in the loop (decode of t+1 overlapped). psnr/ssim/delta_psnr: means over the P-frames "
+        "on the test cameras; oracle_share = sum of the PSNR gain over static / sum of the oracle's.",
+    }
+
+
+def _add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scene", default=None, help=f"comma list of {', '.join(SCENES)} (default panoptic-like; --quick: tiny)")
+    p.add_argument("--presets", default="light,medium,heavy", help="comma list of presets (default light,medium,heavy)")
+    p.add_argument("--sweep", action="store_true", help="vary every UpdateConfig knob around the medium preset")
+    p.add_argument("--device", default=None, help="Warp device (default CUDA when present; --quick: cpu)")
+    p.add_argument("--frames", type=int, default=None, help=f"frames per stream (default {DEFAULT_FRAMES}; --quick {QUICK_FRAMES})")
+    p.add_argument("--threads", type=int, default=None, help="decoder threads")
+    p.add_argument("--no-flow", action="store_true", help="skip the optical-flow baseline")
+    p.add_argument("--json", default=None, help="JSON output (default bench-<scene>.json); the Pareto PNG is written beside it")
+    p.add_argument("--quick", action="store_true", help="the tiny scene on the CPU, light and medium presets (about a minute)")
+
+
+def bench_command(args) -> int:
+    from .plots import plot_pareto, save_figure
+    from .stream_cli import write_json
+
+    scenes = [s.strip() for s in (args.scene or ("tiny" if args.quick else "panoptic-like")).split(",") if s.strip()]
+    presets = [s.strip() for s in args.presets.split(",") if s.strip()]
+    if args.quick and args.presets == "light,medium,heavy":
+        presets = ["light", "medium"]
+    device = args.device or ("cpu" if args.quick else None)
+    frames = args.frames or (QUICK_FRAMES if args.quick else DEFAULT_FRAMES)
+    if frames < 2:
+        raise ValueError(f"--frames must be at least 2 (one I-frame and a P-frame), got {frames}")
+    for s in scenes:
+        if s not in SCENES:
+            raise ValueError(f"--scene: unknown scene {s!r}; choose from {', '.join(SCENES)}")
+    for pr in presets:
+        if pr not in ("light", "medium", "heavy"):
+            raise ValueError(f"--presets: unknown preset {pr!r}; choose from light, medium, heavy")
+    for scene in scenes:
+        out = run_bench(scene, presets=presets, sweep=args.sweep, device=device, frames=frames, threads=args.threads, flow=not args.no_flow)
+        json_path = args.json if args.json and len(scenes) == 1 else (args.json.replace(".json", f"-{scene}.json") if args.json else f"bench-{scene}.json")
+        d = os.path.dirname(json_path)
+        if d:
+            os.makedirs(d, exist_ok=True)
+        write_json(out, json_path)
+        png = os.path.splitext(json_path)[0] + ".png"
+        fig = plot_pareto(out, title=f"{scene}: {out['card']}, {out['frames']} frames")
+        save_figure(fig, png)
+        print(f"\n{scene} on {out['card']} ({out['train_cameras']} train / {out['test_cameras']} test cameras, {out['resolution'][0]}x{out['resolution'][1]}, {out['gaussians']} Gaussians, {out['p_frames']} P-frames)")
+        print(format_table(out["rows"]))
+        print(f"wrote {json_path} and {png}")
+    return 0
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("bench", help="speed-accuracy benchmark of the update on synthetic scenes", description=__doc__.split("\n\n")[0])
+    _add_arguments(p)
+    p.set_defaults(func=bench_command)
+
+
+def main(argv=None) -> int:
+    from .cli import main as cli_main
+
+    return cli_main(["bench", *(sys.argv[1:] if argv is None else list(argv))])
+
+
+if __name__ == "__main__":
+    sys.exit(main())
