@@ -21,7 +21,7 @@ from typing import Iterator, Literal
 import av
 import numpy as np
 
-from .errors import RE_ENCODE_HINT, CorruptVideoError, NotLowDelayError
+from .errors import RE_ENCODE_HINT, CorruptVideoError, NotLowDelayError, VideoFileError
 from .probe import PICT_TYPES, av_message, h264_max_ref_frames, open_input, stream_fps
 
 # Decoders whose motion vectors FFmpeg exports (HEVC's decoder exports none).
@@ -94,7 +94,8 @@ class MotionVectorReader:
     with_images:    also decode each frame to uint8 [H, W, 3] RGB (``FrameMotion.image``).
     on_error:       what to do with a frame that does not decode (truncated or corrupt data): "warn" (a
                     warning per skipped frame, then go on) or "raise" (CorruptVideoError after the frames
-                    that decoded). Frames that the container index lists but the file no longer holds (a cut
+                    that decoded). A frame that decodes with concealed errors (FFmpeg's corrupt flag) is
+                    yielded with a warning, or raises. Frames that the container index lists but the file no longer holds (a cut
                     file) are reported the same way once, at the end.
     decoder_threads: FFmpeg decoder threads for this file (1: none; the multi-view reader parallelises
                     over cameras instead).
@@ -137,6 +138,7 @@ class MotionVectorReader:
         s = self._stream
         self.num_frames = int(s.frames) if s.frames and s.frames > 0 else None
         self.skipped: list[int] = []
+        self.corrupt: list[int] = []
         self.frames_read = 0
         self._gen = self._frames()
 
@@ -243,6 +245,13 @@ class MotionVectorReader:
                         if k not in self.skipped:
                             self._skip(k, "missing from the decoder output")
                     next_index = idx + 1
+                    if getattr(frame, "is_corrupt", False):
+                        self.corrupt.append(idx)
+                        msg = (f"{self.path}: frame {idx} decoded with errors (damaged data concealed by FFmpeg); "
+                               "its motion vectors may be wrong")
+                        if self.on_error == "raise":
+                            raise CorruptVideoError(msg)
+                        warnings.warn(msg, stacklevel=2)
                     image = frame.to_ndarray(format="rgb24") if self.with_images else None
                     sd = frame.side_data.get("MOTION_VECTORS") if kind == "P" else None
                     if sd is None:
@@ -254,8 +263,8 @@ class MotionVectorReader:
             if self.num_frames is not None and next_index < self.num_frames:
                 self.skipped.extend(range(next_index, self.num_frames))
                 msg = (
-                    f"{self.path}: its index lists {self.num_frames} frames but the file ends at frame {next_index}: "
-                    f"frames {next_index}-{self.num_frames - 1} missing (truncated file?)"
+                    f"{self.path}: its index lists {self.num_frames} frames but the file holds no data for frames "
+                    f"{next_index}-{self.num_frames - 1} (truncated file?)"
                 )
                 if self.on_error == "raise":
                     raise CorruptVideoError(msg)
@@ -306,10 +315,15 @@ def load_motion_npz(path) -> list[FrameMotion]:
     p = os.fspath(path)
     try:
         with np.load(p) as z:
-            data = {k: z[k] for k in ("index", "kind", "offsets", "dst", "src", "size")}
-    except KeyError as e:
-        raise CorruptVideoError(f"{p}: motion npz lacks array {e.args[0]!r}") from None
+            for k in ("index", "kind", "offsets", "dst", "src", "size"):
+                if k not in z.files:
+                    raise CorruptVideoError(f"{p}: motion npz lacks array {k!r}")
+            data = {k: z[k] for k in z.files}
+    except FileNotFoundError:
+        raise VideoFileError(f"{p}: no such motion npz") from None
     except (OSError, ValueError) as e:
+        if isinstance(e, CorruptVideoError):
+            raise
         raise CorruptVideoError(f"{p}: not a motion npz ({e})") from e
     off = data["offsets"]
     if off.shape != (len(data["index"]) + 1,) or off[-1] != len(data["dst"]):

@@ -18,12 +18,12 @@ def make_texture(height: int, width: int, *, seed: int = 0, octaves: int = 6, ed
     rng = np.random.default_rng(seed)
     tex = np.zeros((height, width), np.float32)
     for o in range(octaves):
-        step = 2 ** (o + 1)  # coarser octaves get more weight: amplitude ~ step^0.6
+        step = 2 ** (o + 1)  # coarser octaves weigh more: amplitude ~ step^0.35
         gh, gw = height // step + 3, width // step + 3
         noise = rng.standard_normal((gh, gw)).astype(np.float32)
         up = cv2.resize(noise, (gw * step, gh * step), interpolation=cv2.INTER_CUBIC)
-        tex += up[step : step + height, step : step + width] * step**0.6
-    tex = (tex - tex.mean()) / (tex.std() + 1e-6) * 0.12 + 0.5
+        tex += up[step : step + height, step : step + width] * step**0.35
+    tex = (tex - tex.mean()) / (tex.std() + 1e-6) * 0.16 + 0.5
     for _ in range(edges):
         value = float(rng.uniform(0.0, 1.0))
         if rng.random() < 0.5:
