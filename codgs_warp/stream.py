@@ -436,10 +436,9 @@ class StreamController:
         for b in self.baselines:
             self.states[b] = g.copy()
         self._backup = g.copy()
-        if self._updater is not None and hasattr(self._updater, "reset"):
-            self._updater.reset(g)
-        if self._flow_updater is not None and hasattr(self._flow_updater, "reset"):
-            self._flow_updater.reset(g)
+        for up in (self._updater, self._flow_updater):
+            if up is not None:
+                up.set_keyframe(g)  # scene length scale, voxel grid origins and floor from this keyframe
         ds = self.dataset
         self._gt_ok = False
         self._visible = None
@@ -581,7 +580,6 @@ class StreamController:
                 if kind == "I" or t == 0:
                     t0 = time.perf_counter()
                     g = self._load_keyframe(t)
-                    key_ms = (time.perf_counter() - t0) * 1000.0
                     if g is None:
                         if t == 0 or self.on_missing_keyframe == "error":
                             src = self.keyframes_dir or f"{root} (keyframes at {list(ds.keyframe_indices)[:8]})"
@@ -591,6 +589,8 @@ class StreamController:
                             mfs[m].ms.update(decode=decode_ms)
                     else:
                         self._reset(g)
+                        self._sync()
+                        key_ms = (time.perf_counter() - t0) * 1000.0
                         is_key = True
                         for m in self.methods:
                             mfs[m].ms.update(decode=decode_ms, keyframe=key_ms)
