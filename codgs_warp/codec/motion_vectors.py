@@ -22,7 +22,7 @@ import av
 import numpy as np
 
 from .errors import RE_ENCODE_HINT, CorruptVideoError, NotLowDelayError, VideoFileError
-from .probe import PICT_TYPES, av_message, h264_max_ref_frames, open_input, stream_fps
+from .probe import PICT_TYPES, av_message, open_input, stream_fps, stream_max_ref_frames
 
 # Decoders whose motion vectors FFmpeg exports (HEVC's decoder exports none).
 MV_CODECS = ("h264", "mpeg4", "mpeg2video", "mpeg1video", "h263")
@@ -116,8 +116,8 @@ class MotionVectorReader:
         self.path = os.fspath(path)
         self.with_images = bool(with_images)
         self.on_error = on_error
-        self.refs = h264_max_ref_frames(self.path)
         self._container, self._stream = open_input(self.path)
+        self.refs = stream_max_ref_frames(self._stream)
         cc = self._stream.codec_context
         self.codec = cc.name
         if self.codec not in MV_CODECS:

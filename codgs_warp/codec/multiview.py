@@ -24,7 +24,6 @@ from typing import Literal, Sequence
 
 from .errors import CameraMismatchError, CodecError
 from .motion_vectors import FrameMotion, MotionVectorReader
-from .probe import probe
 
 
 @dataclass(frozen=True, eq=False)
@@ -73,6 +72,7 @@ class _ThreadBackend:
         except BaseException:
             self.close()
             raise
+        self.infos = [_info(r) for r in self.readers]
         self.pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="codgs-decode")
 
     def submit(self):
@@ -91,6 +91,10 @@ class _ThreadBackend:
         self.readers = []
 
 
+def _info(reader: MotionVectorReader):
+    return reader.num_frames, reader.width, reader.height, reader.fps
+
+
 def _process_worker(conn, items, with_images, on_error):
     """Body of a spawned decode process: owns the readers of ``items`` [(camera index, path)]."""
     readers = {}
@@ -100,7 +104,7 @@ def _process_worker(conn, items, with_images, on_error):
             try:
                 for c, p in items:
                     readers[c] = MotionVectorReader(p, with_images=with_images, on_error=on_error)
-                conn.send(("ok", None, [str(w.message) for w in caught]))
+                conn.send(("ok", {c: _info(r) for c, r in readers.items()}, [str(w.message) for w in caught]))
             except BaseException as e:
                 conn.send(("error", _picklable(e), [str(w.message) for w in caught]))
                 return
@@ -146,12 +150,15 @@ class _ProcessBackend:
                 child.close()
                 self.procs.append(proc)
                 self.conns.append(parent)
+            self.infos = [None] * self.n
             for conn in self.conns:
-                status, exc, msgs = self._recv(conn)
+                status, payload, msgs = self._recv(conn)
                 for m in msgs:
                     warnings.warn(m, stacklevel=4)
                 if status == "error":
-                    raise exc
+                    raise payload
+                for c, info in payload.items():
+                    self.infos[c] = info
         except BaseException:
             self.close()
             raise
@@ -232,19 +239,25 @@ class MultiViewReader:
         self._pending = None
         self._done = False
 
-        infos = [probe(p) for p in self.paths]
-        counts = [i.frames for i in infos]
-        if None not in counts and len(set(counts)) > 1:
-            raise CameraMismatchError(f"cameras disagree on frame count: {_group(self.names, [f'{c} frames' for c in counts])}")
-        self.num_frames = counts[0] if None not in counts else None
-        self.sizes = [(i.width, i.height) for i in infos]
-        fps = {round(i.fps, 3) for i in infos if i.fps}
-        if len(fps) > 1:
-            warnings.warn(f"cameras disagree on fps: {_group(self.names, [i.fps for i in infos])}", stacklevel=2)
-        self.fps = infos[0].fps
-
         cls = _ThreadBackend if backend == "thread" else _ProcessBackend
         self._backend = cls(self.paths, with_images, on_error, self.threads)
+        try:
+            counts = [i[0] for i in self._backend.infos]
+            if None not in counts and len(set(counts)) > 1:
+                raise CameraMismatchError(
+                    f"cameras disagree on frame count: {_group(self.names, [f'{c} frames' for c in counts])}"
+                )
+        except BaseException:
+            self.close()
+            raise
+        self.num_frames = counts[0] if None not in counts else None
+        """Frame count that all cameras' containers list (None where some container does not say)."""
+        self.sizes = [(i[1], i[2]) for i in self._backend.infos]
+        """(width, height) per camera."""
+        fps = [i[3] for i in self._backend.infos]
+        if len({round(f, 3) for f in fps if f}) > 1:
+            warnings.warn(f"cameras disagree on fps: {_group(self.names, fps)}", stacklevel=2)
+        self.fps = fps[0]
 
     def __iter__(self):
         return self

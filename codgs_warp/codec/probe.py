@@ -207,6 +207,20 @@ def _sps_from_annexb(data: bytes) -> bytes | None:
         i = start
 
 
+def stream_max_ref_frames(stream) -> int | None:
+    """``max_num_ref_frames`` from the SPS in an open PyAV H.264 stream's extradata (None if absent)."""
+    cc = stream.codec_context
+    if cc.name != "h264":
+        return None
+    sps = _sps_from_extradata(bytes(cc.extradata or b""))
+    if sps is None:
+        return None
+    try:
+        return parse_sps_max_ref_frames(sps)
+    except (EOFError, ValueError):
+        return None
+
+
 def h264_max_ref_frames(path) -> int | None:
     """``max_num_ref_frames`` from the SPS of an H.264 file (1 for our low-delay encodes).
 
@@ -215,14 +229,15 @@ def h264_max_ref_frames(path) -> int | None:
     """
     container, stream = open_input(path)
     try:
-        cc = stream.codec_context
-        if cc.name != "h264":
+        if stream.codec_context.name != "h264":
             return None
-        sps = _sps_from_extradata(bytes(cc.extradata or b""))
-        if sps is None:  # Annex B elementary stream: the SPS travels in the first packet
-            for packet in container.demux(stream):
-                sps = _sps_from_annexb(bytes(packet))
-                break
+        refs = stream_max_ref_frames(stream)
+        if refs is not None:
+            return refs
+        sps = None  # no extradata (Annex B elementary stream): the SPS travels in the first packet
+        for packet in container.demux(stream):
+            sps = _sps_from_annexb(bytes(packet))
+            break
         if sps is None:
             return None
         try:
