@@ -1,0 +1,190 @@
+"""Frozen configuration dataclasses and presets.
+
+:class:`UpdateConfig` configures the CoDGS motion update (paper sections 3.3-3.6, Algorithm 1).
+
+Lengths are given *relative to a scene length scale* ``L`` so that one preset serves scenes of different size;
+every relative length has an absolute override in metres (``*_m``; ``None`` = use the relative one).
+``L`` is measured from the keyframe Gaussians by :func:`scene_length_scale`: the largest per-axis spread between
+the 5th and 95th percentiles of the Gaussian means (a robust extent that ignores stray floaters), in metres.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+from typing import Literal, Union
+
+import numpy as np
+
+__all__ = ["UpdateConfig", "PRESETS", "scene_length_scale", "chi2_quantile"]
+
+SamplesPerBlock = Union[Literal[1, 4, 16], Literal["all"]]
+
+
+def scene_length_scale(means: np.ndarray, *, max_points: int = 200_000) -> float:
+    """Robust extent of a point set, metres: ``max_k (q95_k - q5_k)`` over the axes k of ``means`` [N,3].
+
+    A deterministic stride subsample of at most ``max_points`` points is used. Returns 1.0 for an empty set
+    and never less than 1e-6.
+    """
+    m = np.asarray(means, dtype=np.float64).reshape(-1, 3)
+    if m.shape[0] == 0:
+        return 1.0
+    if m.shape[0] > max_points:
+        m = m[:: int(math.ceil(m.shape[0] / max_points))]
+    q = np.percentile(m, [5.0, 95.0], axis=0)
+    return float(max(np.max(q[1] - q[0]), 1e-6))
+
+
+def chi2_quantile(p_false: float, dof: int) -> float:
+    """Upper ``p_false`` quantile of the chi-square distribution with ``dof`` degrees of freedom.
+
+    Wilson-Hilferty approximation (relative error < 1 % for dof >= 3 and p_false >= 1e-6), with the normal
+    quantile from Acklam's rational approximation; no SciPy needed.
+    """
+    if not 0.0 < p_false < 1.0:
+        raise ValueError(f"chi2_quantile: p_false must lie in (0, 1), got {p_false}")
+    z = _normal_upper_quantile(p_false)
+    k = float(dof)
+    return k * (1.0 - 2.0 / (9.0 * k) + z * math.sqrt(2.0 / (9.0 * k))) ** 3
+
+
+def _normal_upper_quantile(p: float) -> float:
+    # Acklam's approximation of the inverse normal CDF at 1 - p (|error| < 1.2e-9).
+    a = [-3.969683028665376e01, 2.209460984245205e02, -2.759285104469687e02, 1.383577518672690e02, -3.066479806614716e01, 2.506628277459239e00]
+    b = [-5.447609879822406e01, 1.615858368580409e02, -1.556989798598866e02, 6.680131188771972e01, -1.328068155288572e01]
+    c = [-7.784894002430293e-03, -3.223964580411365e-01, -2.400758277161838e00, -2.549732539343734e00, 4.374664141464968e00, 2.938163982698783e00]
+    d = [7.784695709041462e-03, 3.224671290700398e-01, 2.445134137142996e00, 3.754408661907416e00]
+    q = 1.0 - p
+    if q < 0.02425:
+        r = math.sqrt(-2.0 * math.log(q))
+        return (((((c[0] * r + c[1]) * r + c[2]) * r + c[3]) * r + c[4]) * r + c[5]) / ((((d[0] * r + d[1]) * r + d[2]) * r + d[3]) * r + 1.0)
+    if q > 1.0 - 0.02425:
+        r = math.sqrt(-2.0 * math.log(1.0 - q))
+        return -(((((c[0] * r + c[1]) * r + c[2]) * r + c[3]) * r + c[4]) * r + c[5]) / ((((d[0] * r + d[1]) * r + d[2]) * r + d[3]) * r + 1.0)
+    r = q - 0.5
+    t = r * r
+    return (((((a[0] * t + a[1]) * t + a[2]) * t + a[3]) * t + a[4]) * t + a[5]) * r / (((((b[0] * t + b[1]) * t + b[2]) * t + b[3]) * t + b[4]) * t + 1.0)
+
+
+@dataclass(frozen=True)
+class UpdateConfig:
+    """Configuration of one CoDGS P-frame update (lift -> voxels -> Kabsch -> select -> apply).
+
+    Relative lengths are fractions of the scene length scale ``L`` (see the module docstring); set the
+    matching ``*_m`` field to give the length in metres instead.
+    """
+
+    scales: tuple[float, ...] = (0.1,)
+    """Voxel sizes s_1 > s_2 > ..., as fractions of L (dimensionless). Sorted descending on use."""
+    scales_m: tuple[float, ...] | None = None
+    """Absolute voxel sizes, metres; overrides ``scales`` when set."""
+
+    tau_obs: Literal["auto", "fixed"] = "auto"
+    """Observation floor: "fixed" is the paper's Eq. 8, max(tau_min, tau_0 (s/s_1)^2); "auto" derives it from the
+    camera geometry (see :meth:`codgs_warp.motion.MotionUpdater.observation_floor`)."""
+    tau_min: float = 8.0
+    """Lower bound of the observation floor, correspondences (both modes)."""
+    tau_0: float = 64.0
+    """Floor at the coarsest scale s_1 in "fixed" mode, correspondences."""
+    auto_fraction: float = 0.5
+    """"auto" mode: the floor is this fraction of the expected correspondence count of a patch of size s
+    (dimensionless)."""
+    nominal_block_px: float = 256.0
+    """"auto" mode: the mean codec block area assumed for the expected count, pixels (16x16 macroblocks)."""
+
+    consensus: int = 2
+    """K: minimum number of distinct cameras contributing to a valid voxel (Eq. 9)."""
+    tau_mot: float = 0.05
+    """Largest accepted correspondence length |p_d - p_s|, fraction of L (dimensionless)."""
+    tau_mot_m: float | None = None
+    """Absolute tau_mot, metres; overrides ``tau_mot`` when set."""
+    tau_in: float = 0.005
+    """Inlier tolerance on the fit residual r_i (Eq. 10), fraction of L (dimensionless)."""
+    tau_in_m: float | None = None
+    """Absolute tau_in, metres; overrides ``tau_in`` when set."""
+
+    rule: Literal["ff", "fr", "ir"] = "fr"
+    """Per-Gaussian scale selection (Eq. 11): finest-first, fit-residual or inlier-ratio; ties go to the finer scale."""
+    samples_per_block: SamplesPerBlock = 4
+    """MV samples per codec block: 1 (centre), 4 (2x2 grid), 16 (4x4 grid) or "all" (every pixel)."""
+    depth_factor: float = 1.0
+    """Depth is rendered on ``cameras.resized(depth_factor)`` and sampled at scaled pixel coordinates (dimensionless)."""
+    alpha_threshold: float = 0.5
+    """A depth sample whose accumulated alpha is below this counts as background and is dropped (dimensionless)."""
+
+    significance: float | None = 1e-3
+    """Beyond the paper: false-alarm probability of the test that a valid voxel moves at all. A voxel whose rigid
+    fit does not explain significantly more than "static" (chi-square test on the residual drop, with the noise
+    estimated from the rigid fit's residual and the samples of one block counted as one observation) gets the
+    identity transform, so static content does not drift from codec noise. None = off (the paper's behaviour)."""
+    svd: Literal["float64", "float32"] = "float64"
+    """Kabsch SVD precision: float64 ``wp.svd3``, or float32 ``wp.svd3`` followed by two float64 Newton polar steps."""
+    max_voxels: int = 1 << 18
+    """Capacity of the voxel arrays per scale (voxels); more occupied voxels count as failed inserts."""
+    max_probes: int = 64
+    """Longest linear-probe sequence of the voxel hash table before an insert counts as failed."""
+
+    def __post_init__(self):
+        sc = self.scales_m if self.scales_m is not None else self.scales
+        if len(sc) == 0 or any(not (float(s) > 0) for s in sc):
+            raise ValueError(f"UpdateConfig: scales must be a non-empty tuple of positive sizes, got {sc}")
+        if self.tau_obs not in ("auto", "fixed"):
+            raise ValueError(f"UpdateConfig: tau_obs must be 'auto' or 'fixed', got {self.tau_obs!r}")
+        if self.rule not in ("ff", "fr", "ir"):
+            raise ValueError(f"UpdateConfig: rule must be 'ff', 'fr' or 'ir', got {self.rule!r}")
+        if self.samples_per_block not in (1, 4, 16, "all"):
+            raise ValueError(f"UpdateConfig: samples_per_block must be 1, 4, 16 or 'all', got {self.samples_per_block!r}")
+        if self.svd not in ("float64", "float32"):
+            raise ValueError(f"UpdateConfig: svd must be 'float64' or 'float32', got {self.svd!r}")
+        if not (self.depth_factor > 0):
+            raise ValueError(f"UpdateConfig: depth_factor must be > 0, got {self.depth_factor}")
+        if self.consensus < 1:
+            raise ValueError(f"UpdateConfig: consensus must be >= 1, got {self.consensus}")
+        if self.significance is not None and not 0.0 < self.significance < 1.0:
+            raise ValueError(f"UpdateConfig: significance must be None or in (0, 1), got {self.significance}")
+        if self.max_voxels < 1 or self.max_probes < 1:
+            raise ValueError("UpdateConfig: max_voxels and max_probes must be >= 1")
+
+    # ------------------------------------------------------------------ resolved lengths
+    def scales_metres(self, length_scale: float) -> tuple[float, ...]:
+        """Voxel sizes in metres, sorted descending (s_1 > s_2 > ...), for scene length scale L (metres)."""
+        sc = self.scales_m if self.scales_m is not None else tuple(float(s) * length_scale for s in self.scales)
+        return tuple(sorted((float(s) for s in sc), reverse=True))
+
+    def tau_mot_metres(self, length_scale: float) -> float:
+        """tau_mot in metres for scene length scale L (metres)."""
+        return float(self.tau_mot_m) if self.tau_mot_m is not None else float(self.tau_mot) * length_scale
+
+    def tau_in_metres(self, length_scale: float) -> float:
+        """tau_in in metres for scene length scale L (metres)."""
+        return float(self.tau_in_m) if self.tau_in_m is not None else float(self.tau_in) * length_scale
+
+    def fixed_floor(self, scales_m: tuple[float, ...]) -> tuple[float, ...]:
+        """Eq. 8: max(tau_min, tau_0 (s/s_1)^2) per scale, correspondences."""
+        s1 = scales_m[0]
+        return tuple(max(float(self.tau_min), float(self.tau_0) * (s / s1) ** 2) for s in scales_m)
+
+    @property
+    def samples_per_axis(self) -> int:
+        """Samples per block along each axis: 1, 2, 4, or 0 for "all" (every pixel)."""
+        return {1: 1, 4: 2, 16: 4, "all": 0}[self.samples_per_block]
+
+    def with_(self, **changes) -> "UpdateConfig":
+        """A copy with ``changes`` applied (``dataclasses.replace``)."""
+        return replace(self, **changes)
+
+    @classmethod
+    def preset(cls, name: Literal["light", "medium", "heavy"], **overrides) -> "UpdateConfig":
+        """The presets of the paper: "light" one scale, "medium" adds a coarser one (2x), "heavy" also a finer one (0.5x)."""
+        if name not in PRESETS:
+            raise ValueError(f"UpdateConfig.preset: unknown preset {name!r}; choose one of {sorted(PRESETS)}")
+        return replace(PRESETS[name], **overrides)
+
+
+PRESETS: dict[str, UpdateConfig] = {
+    "light": UpdateConfig(scales=(0.1,)),
+    "medium": UpdateConfig(scales=(0.2, 0.1)),
+    "heavy": UpdateConfig(scales=(0.2, 0.1, 0.05)),
+}
+"""The three presets of the paper (1, 2, 3 scales), relative to the scene length scale L."""

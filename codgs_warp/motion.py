@@ -1,0 +1,571 @@
+"""The CoDGS P-frame motion update (paper sections 3.3-3.6, Algorithm 1) on Warp kernels.
+
+:class:`MotionUpdater` owns preallocated device buffers and runs, per P-frame::
+
+    depth of G(t-1) per camera (codgs_warp.render, depth mode, on cameras.resized(depth_factor))
+    lift          kernels/lift.py        MV samples -> 3D correspondences (p_s, p_d, camera), Eq. 2-4
+    voxels        kernels/voxel_hash.py  per scale: hash voxel floor(p_d / s), float64 moments, Eq. 6 inputs
+    kabsch        kernels/kabsch.py      per voxel: R, t (Eq. 7), rho (closed form), validity (Eq. 8-9),
+                                         significance test, eta (second pass over the correspondences)
+    update        kernels/update.py      per Gaussian: rule FF / FR / IR (Eq. 11), g' = R g + t, q' = q(R) q (Eq. 12)
+
+Precision: correspondences are float64 world points (the lift back-projects in float64), moments are float64
+sums relative to each voxel's own centre, and the update is applied relative to the voxel centre, so a scene
+1e4 m from the origin loses nothing beyond the float32 storage of the Gaussian means themselves.
+
+Host synchronisation: between the upload of the motion vectors (a host->device copy of this frame's blocks) and
+the final read of the small counter array that fills :class:`UpdateStats`, ``step_with_depth`` performs no host
+read: every launch has a fixed dimension (the buffer capacities) and reads its element counts from device arrays,
+so that part can be captured in a CUDA graph. What blocks capturing the whole step: (1) the MV upload, whose size
+changes every frame (a graph would copy from a pinned staging buffer of fixed capacity instead), (2) a capacity
+growth when a frame brings more MV samples than any before (reallocation; the first frames settle it), (3) the
+stats read-back at the end (one 4(1 + 5 S)-byte copy), and (4) the first step measuring the scene length scale from
+the keyframe (one read of the means; call :meth:`MotionUpdater.set_keyframe` ahead to move it out of the loop).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+from ._warp import get_device
+from .cameras import CameraRig
+from .config import UpdateConfig, chi2_quantile, scene_length_scale
+
+__all__ = ["MotionUpdater", "UpdateStats", "VoxelField", "kabsch"]
+
+_MAX_CAMERAS = 64
+
+
+def _kernels():
+    from .kernels import kabsch as k_kabsch
+    from .kernels import lift as k_lift
+    from .kernels import update as k_update
+    from .kernels import voxel_hash as k_hash
+
+    return k_lift, k_hash, k_kabsch, k_update
+
+
+def _next_pow2(n: int) -> int:
+    return 1 << max(0, int(n - 1).bit_length())
+
+
+@dataclass(frozen=True)
+class UpdateStats:
+    """What one :meth:`MotionUpdater.step` did.
+
+    Attributes:
+        samples: MV samples lifted (blocks x samples per block).
+        correspondences: correspondences kept after the background and tau_mot tests.
+        occupied_voxels: per scale, voxels holding at least one correspondence.
+        valid_voxels: per scale, voxels passing the floor and consensus tests (Eq. 9).
+        moving_voxels: per scale, valid voxels that also pass the significance test (= valid when it is off).
+        moved_gaussians: per scale, Gaussians moved by a voxel of that scale.
+        failed_inserts: per scale, correspondences not accumulated (hash probe limit, voxel capacity, key range).
+        scales_m: the voxel sizes, metres, descending.
+        floor: the observation floor per scale, correspondences.
+    """
+
+    samples: int
+    correspondences: int
+    occupied_voxels: tuple[int, ...]
+    valid_voxels: tuple[int, ...]
+    moving_voxels: tuple[int, ...]
+    moved_gaussians: tuple[int, ...]
+    failed_inserts: tuple[int, ...]
+    scales_m: tuple[float, ...]
+    floor: tuple[float, ...]
+
+
+@dataclass(frozen=True)
+class VoxelField:
+    """The rigid motion field of one scale, for plots (numpy, one row per occupied voxel).
+
+    Attributes:
+        scale: voxel size, metres.
+        centers: [V,3] float64 voxel centres, metres, world.
+        R: [V,3,3] float64 rotations (identity for invalid, static or fewer-than-3 voxels).
+        t: [V,3] float64 world translations (p_d = R p_s + t), metres.
+        rho: [V] float64 RMS fit residual, metres (of the transform stored, identity for static voxels).
+        eta: [V] float64 inlier ratio in [0, 1].
+        count: [V] int32 correspondences.
+        n_cams: [V] int32 distinct cameras.
+        valid: [V] bool, passes floor and consensus (Eq. 9).
+        moving: [V] bool, valid and significantly moving (the transform applied is not the identity).
+    """
+
+    scale: float
+    centers: np.ndarray
+    R: np.ndarray
+    t: np.ndarray
+    rho: np.ndarray
+    eta: np.ndarray
+    count: np.ndarray
+    n_cams: np.ndarray
+    valid: np.ndarray
+    moving: np.ndarray
+
+
+class MotionUpdater:
+    """Moves Gaussians in place from the codec motion vectors of one P-frame (Algorithm 1).
+
+    Args:
+        config: the :class:`~codgs_warp.config.UpdateConfig`.
+        cameras: the input rig (at most 64 cameras); MVs come one list entry per camera, rig order.
+        device: Warp device (None: CUDA when present, else CPU).
+        timing: when True, :attr:`stage_ms` holds device-synchronised stage times of the last step
+            (``depth``, ``lift``, ``voxels``, ``kabsch``, ``update``, ms).
+    """
+
+    def __init__(self, config: UpdateConfig, cameras: CameraRig, *, device=None, timing: bool = False):
+        if len(cameras) > _MAX_CAMERAS:
+            raise ValueError(f"MotionUpdater: the rig has {len(cameras)} cameras; the camera set of a voxel is a 64-bit mask, so at most {_MAX_CAMERAS} are supported")
+        if len(cameras) == 0:
+            raise ValueError("MotionUpdater: the rig has no cameras")
+        self.config = config
+        self.cameras = cameras
+        self.device = get_device(device)
+        self.timing = bool(timing)
+        self.stage_ms: dict[str, float] = {}
+        self._k = _kernels()
+        d = self.device
+        K_inv = np.linalg.inv(cameras.Ks)
+        c2w = cameras.cam_to_world
+        self._K_inv = wp.array(K_inv, dtype=wp.mat33d, device=d)
+        self._cam_R = wp.array(np.ascontiguousarray(c2w[:, :3, :3]), dtype=wp.mat33d, device=d)
+        self._cam_c = wp.array(np.ascontiguousarray(c2w[:, :3, 3]), dtype=wp.vec3d, device=d)
+        self._rasterizer = None
+        self._depth_rig = cameras.resized(config.depth_factor) if config.depth_factor != 1.0 else cameras
+        self.length_scale: float | None = None
+        self.reference: np.ndarray | None = None
+        self._S = 0
+        self._block_cap = 0
+        self._corr_cap = 0
+        self._num_samples = 0
+        self._selected = None
+        self._has_run = False
+
+    # ------------------------------------------------------------------ keyframe-derived parameters
+    def set_keyframe(self, gaussians) -> None:
+        """Measure the scene length scale L (robust extent of the means, :func:`~codgs_warp.config.scene_length_scale`)
+        and a reference point (median of the means) from a keyframe, and derive voxel sizes, thresholds, grid origins
+        and the observation floor. Reads the means back to the host once. Called by the first :meth:`step`."""
+        means = gaussians.means.numpy().reshape(-1, 3).astype(np.float64) if hasattr(gaussians, "means") else np.asarray(gaussians, np.float64).reshape(-1, 3)
+        cfg = self.config
+        self.length_scale = scene_length_scale(means)
+        self.reference = np.median(means, axis=0) if means.shape[0] else np.zeros(3)
+        L = self.length_scale
+        self.scales_m = cfg.scales_metres(L)
+        self.tau_mot_m = cfg.tau_mot_metres(L)
+        self.tau_in_m = cfg.tau_in_metres(L)
+        self.floor = self.observation_floor(means) if cfg.tau_obs == "auto" else cfg.fixed_floor(self.scales_m)
+        S = len(self.scales_m)
+        origins = np.stack([np.floor(self.reference / s) * s for s in self.scales_m])
+        d = self.device
+        self._grid_origin = wp.array(origins, dtype=wp.vec3d, device=d)
+        self._grid_size = wp.array(np.asarray(self.scales_m, np.float64), dtype=wp.float64, device=d)
+        self._floor = wp.array(np.asarray(self.floor, np.float64), dtype=wp.float64, device=d)
+        if S != self._S:
+            self._S = S
+            self._corr_cap = 0  # reallocate the per-scale buffers
+            self._counters = wp.zeros(1 + 5 * S, dtype=wp.int32, device=d)
+        self._frame_params = wp.ones(1, dtype=wp.float64, device=d)
+
+    def expected_correspondences(self, means: np.ndarray, scale_m: float) -> float:
+        """Expected correspondences that a surface patch of side ``scale_m`` (metres) receives in one frame.
+
+        E(s) = 1/4 * sum_c (fx_c fy_c s^2 / z_c^2) * rho_samples, where z_c is the median z-depth (metres) of the
+        keyframe means that camera c sees (in front of it and inside its image), fx fy s^2 / z^2 the patch's image
+        area in pixels when it faces the camera, rho_samples = samples_per_block / nominal_block_px the MV samples
+        per pixel (1 for "all"), and 1/4 the mean over patch orientations of the facing fraction (1/2) times the
+        mean foreshortening cos(theta) of a facing patch (1/2). Cameras that see no means contribute 0.
+        """
+        cfg = self.config
+        dens = 1.0 if cfg.samples_per_block == "all" else float(cfg.samples_per_block) / float(cfg.nominal_block_px)
+        m = np.asarray(means, np.float64).reshape(-1, 3)
+        if m.shape[0] > 100_000:
+            m = m[:: int(math.ceil(m.shape[0] / 100_000))]
+        total = 0.0
+        cams = self.cameras
+        for c in range(len(cams)):
+            V = cams.viewmats[c]
+            X = m @ V[:3, :3].T + V[:3, 3]
+            z = X[:, 2]
+            front = z > 1e-6
+            if not front.any():
+                continue
+            K = cams.Ks[c]
+            uv = (X[front] @ K.T)[:, :2] / z[front, None]
+            inside = (uv[:, 0] >= 0) & (uv[:, 0] < cams.width) & (uv[:, 1] >= 0) & (uv[:, 1] < cams.height)
+            if not inside.any():
+                continue
+            zc = float(np.median(z[front][inside]))
+            total += K[0, 0] * K[1, 1] * scale_m * scale_m / (zc * zc) * dens
+        return 0.25 * total
+
+    def observation_floor(self, means: np.ndarray) -> tuple[float, ...]:
+        """tau_obs(s) of "auto" mode per scale: max(tau_min, auto_fraction * E(s)), E from
+        :meth:`expected_correspondences` (correspondences). Like Eq. 8 it grows as s^2, but its constant follows
+        the rig's intrinsics, camera distances and samples per block instead of being calibrated per dataset."""
+        cfg = self.config
+        return tuple(max(float(cfg.tau_min), float(cfg.auto_fraction) * self.expected_correspondences(means, s)) for s in self.scales_m)
+
+    # ------------------------------------------------------------------ buffers
+    def _ensure_capacity(self, blocks: int, samples: int) -> None:
+        d = self.device
+        S = self._S
+        if blocks > self._block_cap:
+            self._block_cap = _next_pow2(max(blocks, 256))
+            B = self._block_cap
+            self._mv_dst = wp.zeros(B, dtype=wp.vec2, device=d)
+            self._mv_src = wp.zeros(B, dtype=wp.vec2, device=d)
+            self._mv_size = wp.zeros(B, dtype=wp.vec2i, device=d)
+            self._mv_cam = wp.zeros(B, dtype=wp.int32, device=d)
+            self._mv_offset = wp.zeros(B, dtype=wp.int32, device=d)
+            self._num_blocks = wp.zeros(1, dtype=wp.int32, device=d)
+        if samples > self._corr_cap or not hasattr(self, "_corr_ps"):
+            P = _next_pow2(max(samples, 1024))
+            self._corr_cap = P
+            T = _next_pow2(2 * P)  # load <= 0.5 even if every correspondence had its own voxel
+            V = min(P, int(self.config.max_voxels))
+            self._corr_ps = wp.zeros(P, dtype=wp.vec3d, device=d)
+            self._corr_pd = wp.zeros(P, dtype=wp.vec3d, device=d)
+            self._corr_cam = wp.zeros(P, dtype=wp.int32, device=d)
+            self._corr_valid = wp.zeros(P, dtype=wp.int32, device=d)
+            self._num_corr = wp.zeros(1, dtype=wp.int32, device=d)
+            self._corr_slot = wp.zeros((S, P), dtype=wp.int32, device=d)
+            self._corr_vid = wp.zeros((S, P), dtype=wp.int32, device=d)
+            self._table_keys = wp.full((S, T), -1, dtype=wp.int64, device=d)
+            self._table_vid = wp.zeros((S, T), dtype=wp.int32, device=d)
+            self._v = {
+                "center": wp.zeros((S, V), dtype=wp.vec3d, device=d),
+                "cell": wp.zeros((S, V), dtype=wp.vec3l, device=d),
+                "count": wp.zeros((S, V), dtype=wp.int32, device=d),
+                "mask": wp.zeros((S, V), dtype=wp.int64, device=d),
+                "sum_a": wp.zeros((S, V), dtype=wp.vec3d, device=d),
+                "sum_b": wp.zeros((S, V), dtype=wp.vec3d, device=d),
+                "sum_ab": wp.zeros((S, V), dtype=wp.mat33d, device=d),
+                "sum_sq": wp.zeros((S, V), dtype=wp.vec2d, device=d),
+                "R": wp.zeros((S, V), dtype=wp.mat33d, device=d),
+                "t": wp.zeros((S, V), dtype=wp.vec3d, device=d),
+                "rho": wp.zeros((S, V), dtype=wp.float64, device=d),
+                "valid": wp.zeros((S, V), dtype=wp.int32, device=d),
+                "ncams": wp.zeros((S, V), dtype=wp.int32, device=d),
+                "inliers": wp.zeros((S, V), dtype=wp.int32, device=d),
+            }
+
+    def _upload_motions(self, motions) -> None:
+        C = len(self.cameras)
+        if len(motions) != C:
+            raise ValueError(f"MotionUpdater: got motion vectors for {len(motions)} cameras, the rig has {C}")
+        dst, src, size, cam = [], [], [], []
+        for c, m in enumerate(motions):
+            md = np.asarray(m.dst, np.float32).reshape(-1, 2)
+            ms = np.asarray(m.src, np.float32).reshape(-1, 2)
+            mz = np.asarray(m.size, np.int32).reshape(-1, 2)
+            if not (md.shape == ms.shape == mz.shape):
+                raise ValueError(f"MotionUpdater: camera {c}: dst {md.shape}, src {ms.shape} and size {mz.shape} must all be [M,2]")
+            if mz.size and mz.min() <= 0:
+                raise ValueError(f"MotionUpdater: camera {c}: block sizes must be positive")
+            dst.append(md)
+            src.append(ms)
+            size.append(mz)
+            cam.append(np.full(md.shape[0], c, np.int32))
+        dst = np.concatenate(dst) if dst else np.zeros((0, 2), np.float32)
+        src = np.concatenate(src)
+        size = np.concatenate(size)
+        cam = np.concatenate(cam)
+        spa = self.config.samples_per_axis
+        per_block = (size[:, 0].astype(np.int64) * size[:, 1]) if spa == 0 else np.full(size.shape[0], spa * spa, np.int64)
+        offsets = np.zeros(size.shape[0], np.int64)
+        if size.shape[0]:
+            offsets[1:] = np.cumsum(per_block)[:-1]
+        total = int(per_block.sum())
+        if total >= 2**31:
+            raise ValueError(f"MotionUpdater: {total} MV samples exceed the int32 slot range")
+        B = dst.shape[0]
+        self._ensure_capacity(B, total)
+        self._num_samples = total
+        d = self.device
+        if B:
+            wp.copy(self._mv_dst, wp.array(dst, dtype=wp.vec2, device="cpu"), count=B)
+            wp.copy(self._mv_src, wp.array(src, dtype=wp.vec2, device="cpu"), count=B)
+            wp.copy(self._mv_size, wp.array(size, dtype=wp.vec2i, device="cpu"), count=B)
+            wp.copy(self._mv_cam, wp.array(cam, dtype=wp.int32, device="cpu"), count=B)
+            wp.copy(self._mv_offset, wp.array(offsets.astype(np.int32), dtype=wp.int32, device="cpu"), count=B)
+        spb = float(total) / B if (spa == 0 and B) else float(max(spa * spa, 1))
+        wp.copy(self._num_blocks, wp.array([B], dtype=wp.int32, device="cpu"))
+        wp.copy(self._num_corr, wp.array([total], dtype=wp.int32, device="cpu"))
+        wp.copy(self._frame_params, wp.array([max(spb, 1.0)], dtype=wp.float64, device="cpu"))
+        del d
+
+    # ------------------------------------------------------------------ the update
+    def step(self, gaussians, motions) -> UpdateStats:
+        """One P-frame: render depth of ``gaussians`` (G(t-1)) for every camera, then :meth:`step_with_depth`.
+
+        ``motions``: one object per camera (rig order) with ``dst``, ``src`` float32 [M,2] block centres (pixels)
+        and ``size`` int32 [M,2] block (w, h) (e.g. ``codgs_warp.codec.FrameMotion``). Moves ``gaussians`` in place.
+        """
+        t0 = time.perf_counter()
+        if self._rasterizer is None:
+            from .render import Rasterizer
+
+            self._rasterizer = Rasterizer(self.device)
+        buf = self._rasterizer.render(gaussians, self._depth_rig, mode="depth")
+        if self.timing:
+            wp.synchronize_device(self.device)
+        depth_ms = (time.perf_counter() - t0) * 1e3
+        stats = self.step_with_depth(gaussians, motions, buf.depth, buf.alpha)
+        if self.timing:
+            self.stage_ms["depth"] = depth_ms
+        return stats
+
+    def step_with_depth(self, gaussians, motions, depth, alpha) -> UpdateStats:
+        """The update after the depth rendering: lift -> voxels -> Kabsch -> select/apply, in place.
+
+        Args:
+            gaussians: G(t-1), moved in place (means, quats; scales, opacity and colour untouched).
+            motions: as in :meth:`step`.
+            depth: float32 [C, Hd, Wd] z-depth of G(t-1), metres (0 where nothing is hit); Warp array or numpy.
+                Any resolution: full-resolution pixel u is read at depth pixel floor(u * (Wd / W, Hd / H)).
+            alpha: float32 [C, Hd, Wd] accumulated opacity, same layout.
+        """
+        cfg = self.config
+        k_lift, k_hash, k_kabsch, k_update = self._k
+        d = self.device
+        if self.length_scale is None:
+            self.set_keyframe(gaussians)
+        depth = self._as_depth(depth, "depth")
+        alpha = self._as_depth(alpha, "alpha")
+        if depth.shape != alpha.shape or depth.shape[0] != len(self.cameras):
+            raise ValueError(f"MotionUpdater: depth {depth.shape} and alpha {alpha.shape} must both be [C={len(self.cameras)}, H, W]")
+        timing = self.timing
+        times = {}
+
+        def mark(name, t):
+            if timing:
+                wp.synchronize_device(d)
+                now = time.perf_counter()
+                times[name] = (now - t) * 1e3
+                return now
+            return t
+
+        t = time.perf_counter()
+        self._upload_motions(motions)
+        S = self._S
+        P = self._corr_cap
+        v = self._v
+        self._counters.zero_()
+        self._table_keys.fill_(-1)
+        depth_scale = wp.vec2d(depth.shape[2] / self.cameras.width, depth.shape[1] / self.cameras.height)
+        wp.launch(
+            k_lift.lift_motion_vectors,
+            dim=self._block_cap,
+            inputs=[self._mv_dst, self._mv_src, self._mv_size, self._mv_cam, self._mv_offset, self._num_blocks, cfg.samples_per_axis,
+                    self._K_inv, self._cam_R, self._cam_c, depth, alpha, depth_scale, float(cfg.alpha_threshold), float(self.tau_mot_m)],
+            outputs=[self._corr_ps, self._corr_pd, self._corr_cam, self._corr_valid, self._counters],
+            device=d,
+        )  # fmt: skip
+        t = mark("lift", t)
+        base = 1
+        wp.launch(
+            k_hash.insert_voxel_keys,
+            dim=(S, P),
+            inputs=[self._corr_pd, self._corr_valid, self._num_corr, self._grid_origin, self._grid_size, int(cfg.max_probes), base],
+            outputs=[self._table_keys, self._table_vid, self._corr_slot, v["center"], v["cell"], v["count"], v["mask"], v["sum_a"], v["sum_b"],
+                     v["sum_ab"], v["sum_sq"], self._counters],
+            device=d,
+        )  # fmt: skip
+        wp.launch(
+            k_hash.accumulate_voxel_moments,
+            dim=(S, P),
+            inputs=[self._corr_ps, self._corr_pd, self._corr_cam, self._num_corr, self._corr_slot, self._table_vid, v["center"], base],
+            outputs=[self._corr_vid, v["count"], v["mask"], v["sum_a"], v["sum_b"], v["sum_ab"], v["sum_sq"], self._counters],
+            device=d,
+        )  # fmt: skip
+        t = mark("voxels", t)
+        self._launch_kabsch(base, significance=cfg.significance, consensus=cfg.consensus, floor=self._floor)
+        wp.launch(
+            k_kabsch.count_voxel_inliers,
+            dim=(S, P),
+            inputs=[self._corr_ps, self._corr_pd, self._num_corr, self._corr_vid, v["center"], v["R"], v["t"], float(self.tau_in_m)],
+            outputs=[v["inliers"]],
+            device=d,
+        )  # fmt: skip
+        t = mark("kabsch", t)
+        N = gaussians.count
+        if self._selected is None or self._selected.shape[0] != N or self._selected.device != d:
+            self._selected = wp.zeros(N, dtype=wp.int32, device=d)
+        if N:
+            wp.launch(
+                k_update.select_and_apply_voxel_motion,
+                dim=N,
+                inputs=[gaussians.means, gaussians.quats, self._grid_origin, self._grid_size, self._table_keys, self._table_vid, int(cfg.max_probes),
+                        v["center"], v["R"], v["t"], v["rho"], v["valid"], v["count"], v["inliers"], {"ff": 0, "fr": 1, "ir": 2}[cfg.rule], base,
+                        self._counters],
+                outputs=[self._selected],
+                device=d,
+            )  # fmt: skip
+        t = mark("update", t)
+        self._has_run = True
+        cnt = self._counters.numpy()
+        V = v["count"].shape[1]
+        per = cnt[1:].reshape(S, 5)
+        stats = UpdateStats(
+            samples=self._num_samples,
+            correspondences=int(cnt[0]),
+            occupied_voxels=tuple(int(min(x, V)) for x in per[:, 0]),
+            valid_voxels=tuple(int(x) for x in per[:, 1]),
+            moving_voxels=tuple(int(x) for x in per[:, 4]),
+            moved_gaussians=tuple(int(x) for x in per[:, 2]),
+            failed_inserts=tuple(int(x) for x in per[:, 3]),
+            scales_m=tuple(self.scales_m),
+            floor=tuple(float(f) for f in self.floor),
+        )
+        if any(stats.failed_inserts):
+            warnings.warn(f"MotionUpdater: {stats.failed_inserts} correspondences per scale could not be inserted into the voxel hash "
+                          f"(probe limit {cfg.max_probes}, voxel capacity {V}, or keys beyond +-2^20 cells); raise UpdateConfig.max_voxels",
+                          RuntimeWarning, stacklevel=2)  # fmt: skip
+        if timing:
+            self.stage_ms = times
+        return stats
+
+    def _launch_kabsch(self, base, *, significance, consensus, floor):
+        k_kabsch = self._k[2]
+        v = self._v
+        S = v["count"].shape[0]
+        V = v["count"].shape[1]
+        use_sig = 1 if significance is not None else 0
+        p = significance if significance is not None else 1e-3
+        wp.launch(
+            k_kabsch.solve_voxel_kabsch,
+            dim=(S, V),
+            inputs=[self._counters, base, v["count"], v["mask"], v["sum_a"], v["sum_b"], v["sum_ab"], v["sum_sq"], floor, int(consensus), use_sig,
+                    float(chi2_quantile(p, 3)), float(chi2_quantile(p, 6)), self._frame_params, 1 if self.config.svd == "float32" else 0],
+            outputs=[v["R"], v["t"], v["rho"], v["valid"], v["ncams"], v["inliers"]],
+            device=self.device,
+        )  # fmt: skip
+
+    def _as_depth(self, a, name):
+        if isinstance(a, wp.array):
+            if a.ndim != 3 or a.dtype != wp.float32:
+                raise ValueError(f"MotionUpdater: {name} must be a float32 [C,H,W] array, got {a.dtype} with {a.ndim} dims")
+            return a if a.device == self.device else a.to(self.device)
+        arr = np.ascontiguousarray(a, dtype=np.float32)
+        if arr.ndim != 3:
+            raise ValueError(f"MotionUpdater: {name} must be [C,H,W], got shape {arr.shape}")
+        return wp.array(arr, dtype=wp.float32, device=self.device)
+
+    # ------------------------------------------------------------------ inspection (host reads)
+    def _require_run(self, what):
+        if not self._has_run:
+            raise RuntimeError(f"MotionUpdater.{what}: no step has run yet")
+
+    def voxel_field(self, scale_index: int) -> VoxelField:
+        """The voxel field of scale ``scale_index`` (0 = coarsest) of the last step (numpy copies)."""
+        self._require_run("voxel_field")
+        if not 0 <= scale_index < self._S:
+            raise IndexError(f"MotionUpdater.voxel_field: scale index {scale_index} out of range [0, {self._S})")
+        s = scale_index
+        v = self._v
+        V = v["count"].shape[1]
+        n = min(int(self._counters.numpy()[1 + 5 * s]), V)
+        c = v["center"].numpy()[s, :n].astype(np.float64)
+        R = v["R"].numpy()[s, :n].reshape(n, 3, 3)
+        t_rel = v["t"].numpy()[s, :n].reshape(n, 3)
+        t = c + t_rel - np.einsum("nij,nj->ni", R, c)
+        count = v["count"].numpy()[s, :n].astype(np.int32)
+        valid = v["valid"].numpy()[s, :n]
+        return VoxelField(
+            scale=float(self.scales_m[s]),
+            centers=c,
+            R=R,
+            t=t,
+            rho=v["rho"].numpy()[s, :n].astype(np.float64),
+            eta=v["inliers"].numpy()[s, :n] / np.maximum(count, 1),
+            count=count,
+            n_cams=v["ncams"].numpy()[s, :n].astype(np.int32),
+            valid=valid != 0,
+            moving=valid == 2,
+        )
+
+    def correspondences(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The kept correspondences of the last step: (p_s [P,3], p_d [P,3] float64 metres world, camera [P] int32),
+        in slot order (camera, block, sample)."""
+        self._require_run("correspondences")
+        n = self._num_samples
+        valid = self._corr_valid.numpy()[:n] != 0
+        ps = self._corr_ps.numpy()[:n].reshape(n, 3)[valid]
+        pd = self._corr_pd.numpy()[:n].reshape(n, 3)[valid]
+        cam = self._corr_cam.numpy()[:n][valid].astype(np.int32)
+        return ps, pd, cam
+
+    def selected_scale(self) -> np.ndarray:
+        """int32 [N]: the scale index each Gaussian took in the last step, -1 where none was valid."""
+        self._require_run("selected_scale")
+        return self._selected.numpy().astype(np.int32)
+
+
+def kabsch(src, dst, *, svd: str = "float64", device=None) -> tuple[np.ndarray, np.ndarray]:
+    """Best rigid fit dst ~ R src + t (Eq. 5-7) through the voxel kernels of the update (one voxel).
+
+    Args:
+        src, dst: [N,3] points, any units (metres in the library). N = 0 gives (I, 0); N < 3 a translation.
+        svd: "float64" or "float32" (float32 SVD + refinement), as ``UpdateConfig.svd``.
+        device: Warp device (None: CUDA when present).
+
+    Returns:
+        (R [3,3] float64 proper rotation, t [3] float64). The inputs are offset by a float64 reference
+        (the mean of ``src``) before the kernels, so coordinates far from the origin lose no precision.
+    """
+    src = np.asarray(src, np.float64).reshape(-1, 3)
+    dst = np.asarray(dst, np.float64).reshape(-1, 3)
+    if src.shape != dst.shape:
+        raise ValueError(f"kabsch: src {src.shape} and dst {dst.shape} must both be [N,3]")
+    n = src.shape[0]
+    if n == 0:
+        return np.eye(3), np.zeros(3)
+    if not (np.all(np.isfinite(src)) and np.all(np.isfinite(dst))):
+        raise ValueError("kabsch: src and dst must be finite")
+    device = get_device(device)
+    k_lift, k_hash, k_kabsch, k_update = _kernels()
+    ref = src.mean(axis=0)
+    d = device
+    ps = wp.array(src - ref, dtype=wp.vec3d, device=d)
+    pd = wp.array(dst - ref, dtype=wp.vec3d, device=d)
+    cam = wp.zeros(n, dtype=wp.int32, device=d)
+    num = wp.array([n], dtype=wp.int32, device=d)
+    slot = wp.zeros((1, n), dtype=wp.int32, device=d)
+    table_vid = wp.zeros((1, 1), dtype=wp.int32, device=d)
+    center = wp.zeros((1, 1), dtype=wp.vec3d, device=d)
+    counters = wp.array([0, 1, 0, 0, 0, 0], dtype=wp.int32, device=d)
+    vid = wp.zeros((1, n), dtype=wp.int32, device=d)
+    m = {k: wp.zeros((1, 1), dtype=t, device=d) for k, t in (("count", wp.int32), ("mask", wp.int64), ("sum_a", wp.vec3d), ("sum_b", wp.vec3d),
+                                                            ("sum_ab", wp.mat33d), ("sum_sq", wp.vec2d))}  # fmt: skip
+    wp.launch(
+        k_hash.accumulate_voxel_moments,
+        dim=(1, n),
+        inputs=[ps, pd, cam, num, slot, table_vid, center, 1],
+        outputs=[vid, m["count"], m["mask"], m["sum_a"], m["sum_b"], m["sum_ab"], m["sum_sq"], counters],
+        device=d,
+    )
+    R = wp.zeros((1, 1), dtype=wp.mat33d, device=d)
+    t = wp.zeros((1, 1), dtype=wp.vec3d, device=d)
+    out = [R, t] + [wp.zeros((1, 1), dtype=x, device=d) for x in (wp.float64, wp.int32, wp.int32, wp.int32)]
+    wp.launch(
+        k_kabsch.solve_voxel_kabsch,
+        dim=(1, 1),
+        inputs=[counters, 1, m["count"], m["mask"], m["sum_a"], m["sum_b"], m["sum_ab"], m["sum_sq"], wp.zeros(1, dtype=wp.float64, device=d), 1, 0,
+                1.0, 1.0, wp.ones(1, dtype=wp.float64, device=d), 1 if svd == "float32" else 0],
+        outputs=out,
+        device=d,
+    )  # fmt: skip
+    Rn = R.numpy().reshape(3, 3).astype(np.float64)
+    tn = t.numpy().reshape(3).astype(np.float64)
+    # p_d - ref = R (p_s - ref) + t_rel  =>  t = t_rel + ref - R ref
+    return Rn, tn + ref - Rn @ ref

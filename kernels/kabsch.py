@@ -1,0 +1,254 @@
+"""Per-voxel Kabsch fits, fit statistics and validity (CoDGS Eq. 5-10).
+
+All quantities are float64 and relative to the voxel centre c: a = p_s - c, b = p_d - c, and the fitted motion
+is b = R a + t_rel (world: p_d = R p_s + (c + t_rel - R c)).
+
+Reflection handling for Warp's SVD convention. ``wp.svd3(H)`` returns H = U diag(sigma) V^T with U, V proper
+rotations (det +1), sigma sorted by decreasing magnitude and the sign of det(H) carried by sigma_3. Eq. 5 maximises
+tr(R H) over R in SO(3) (H = sum a' b'^T, centred). Put Q = V^T R U, which is in SO(3) because U and V are; then
+tr(R H) = tr(Q diag(sigma)) = sum_i Q_ii sigma_i. The diagonals of SO(3) fill the convex hull of the sign vectors
+with an even number of -1 (Horn's lemma), so the maximum is at a diagonal Q = diag(q), q_i = sign(sigma_i), with the
+q of the smallest |sigma_i| flipped when prod(q) = -1. With Warp's convention this is always Q = I, i.e. R = V U^T,
+including the case det(H) < 0 whose best fit would be a reflection (the textbook diag(1, 1, det(V U^T)) fix must
+not be applied on top: det(V U^T) is always +1 here). :func:`rotation_from_svd` implements the general rule, so it
+stays correct should the convention change.
+"""
+
+from __future__ import annotations
+
+import warp as wp
+
+VALID_NONE = wp.constant(0)
+VALID_STATIC = wp.constant(1)
+VALID_MOVING = wp.constant(2)
+
+
+@wp.func
+def rotation_from_svd(U: wp.mat33d, sigma: wp.vec3d, V: wp.mat33d) -> wp.mat33d:
+    """argmax_{R in SO(3)} tr(R H) for H = U diag(sigma) V^T with U, V in SO(3): R = V diag(q) U^T (module doc)."""
+    q = wp.vec3d(wp.float64(1.0), wp.float64(1.0), wp.float64(1.0))
+    kmin = int(0)
+    amin = wp.abs(sigma[0])
+    for k in range(3):
+        if sigma[k] < wp.float64(0.0):
+            q[k] = wp.float64(-1.0)
+        if wp.abs(sigma[k]) < amin:
+            amin = wp.abs(sigma[k])
+            kmin = k
+    if q[0] * q[1] * q[2] < wp.float64(0.0):
+        q[kmin] = -q[kmin]
+    D = wp.mat33d(q[0], wp.float64(0.0), wp.float64(0.0), wp.float64(0.0), q[1], wp.float64(0.0), wp.float64(0.0), wp.float64(0.0), q[2])
+    return V * D * wp.transpose(U)
+
+
+@wp.func
+def rotation_from_svd_f32(U: wp.mat33, sigma: wp.vec3, V: wp.mat33) -> wp.mat33:
+    """float32 twin of :func:`rotation_from_svd`."""
+    q = wp.vec3(1.0, 1.0, 1.0)
+    kmin = int(0)
+    amin = wp.abs(sigma[0])
+    for k in range(3):
+        if sigma[k] < 0.0:
+            q[k] = -1.0
+        if wp.abs(sigma[k]) < amin:
+            amin = wp.abs(sigma[k])
+            kmin = k
+    if q[0] * q[1] * q[2] < 0.0:
+        q[kmin] = -q[kmin]
+    return V * wp.diag(q) * wp.transpose(U)
+
+
+@wp.func
+def rodrigues(w: wp.vec3d) -> wp.mat33d:
+    """Rotation matrix exp([w]x) of rotation vector ``w`` (radians)."""
+    th = wp.length(w)
+    I = wp.identity(n=3, dtype=wp.float64)
+    K = wp.skew(w)
+    if th < wp.float64(1e-12):
+        return I + K
+    return I + K * (wp.sin(th) / th) + (K * K) * ((wp.float64(1.0) - wp.cos(th)) / (th * th))
+
+
+@wp.func
+def kabsch_rotation_f64(H: wp.mat33d) -> wp.mat33d:
+    """Eq. 7 with a float64 SVD: proper rotation maximising tr(R H)."""
+    U = wp.mat33d()
+    sig = wp.vec3d()
+    V = wp.mat33d()
+    wp.svd3(H, U, sig, V)
+    return rotation_from_svd(U, sig, V)
+
+
+@wp.func
+def refine_rotation(R0: wp.mat33d, H: wp.mat33d, iters: int) -> wp.mat33d:
+    """Newton steps towards argmax_{R in SO(3)} tr(R H) from a nearby proper rotation ``R0``.
+
+    Stationarity is "A = R H symmetric". With S = sym(A), a = vee(A - A^T) and R <- exp([w]x) R, linearising
+    gives (tr(S) I - S) w = -a (since [w]x S + S [w]x = [(tr(S) I - S) w]x for symmetric S); convergence is
+    quadratic. A step whose system is singular (collinear points: rotation about the line is free) is skipped.
+    """
+    R = R0
+    for _it in range(iters):
+        A = R * H
+        S = (A + wp.transpose(A)) * wp.float64(0.5)
+        a = wp.vec3d(A[2, 1] - A[1, 2], A[0, 2] - A[2, 0], A[1, 0] - A[0, 1])
+        M = wp.identity(n=3, dtype=wp.float64) * wp.trace(S) - S
+        det = wp.determinant(M)
+        w = wp.vec3d()
+        if wp.abs(det) > wp.float64(1e-9):
+            w = -(wp.inverse(M) * a)
+        R = rodrigues(w) * R
+    return R
+
+
+@wp.func
+def mat33_to_f64(m: wp.mat33) -> wp.mat33d:
+    """float32 -> float64 3x3 matrix."""
+    return wp.mat33d(
+        wp.float64(m[0, 0]), wp.float64(m[0, 1]), wp.float64(m[0, 2]),
+        wp.float64(m[1, 0]), wp.float64(m[1, 1]), wp.float64(m[1, 2]),
+        wp.float64(m[2, 0]), wp.float64(m[2, 1]), wp.float64(m[2, 2]),
+    )  # fmt: skip
+
+
+@wp.func
+def mat33_to_f32(m: wp.mat33d) -> wp.mat33:
+    """float64 -> float32 3x3 matrix."""
+    return wp.mat33(
+        wp.float32(m[0, 0]), wp.float32(m[0, 1]), wp.float32(m[0, 2]),
+        wp.float32(m[1, 0]), wp.float32(m[1, 1]), wp.float32(m[1, 2]),
+        wp.float32(m[2, 0]), wp.float32(m[2, 1]), wp.float32(m[2, 2]),
+    )  # fmt: skip
+
+
+@wp.func
+def kabsch_rotation_f32(H: wp.mat33d) -> wp.mat33d:
+    """Eq. 7 with a float32 SVD of H / |H|_F: the float32 rotation is made orthonormal in float64 by two polar
+    steps, then refined by two float64 Newton steps (:func:`refine_rotation`)."""
+    nrm = wp.sqrt(wp.ddot(H, H))
+    if nrm == wp.float64(0.0):
+        return wp.identity(n=3, dtype=wp.float64)
+    Hn = H / nrm
+    U = wp.mat33()
+    sig = wp.vec3()
+    V = wp.mat33()
+    wp.svd3(mat33_to_f32(Hn), U, sig, V)
+    R = mat33_to_f64(rotation_from_svd_f32(U, sig, V))
+    for _k in range(2):  # float32 rounding leaves R 3e-7 off orthonormal: polar steps R <- (R + R^-T) / 2
+        R = (R + wp.transpose(wp.inverse(R))) * wp.float64(0.5)
+    return refine_rotation(R, Hn, 2)
+
+
+@wp.func
+def popcount64(m: wp.int64) -> int:
+    """Number of set bits of ``m``."""
+    n = int(0)
+    for k in range(64):
+        n += int((m >> wp.int64(k)) & wp.int64(1))
+    return n
+
+
+@wp.kernel
+def solve_voxel_kabsch(
+    counters: wp.array(dtype=wp.int32),  # reads voxels allocated [base + 4 s], adds valid voxels [base + 4 s + 1]
+    counter_base: int,
+    voxel_count: wp.array2d(dtype=wp.int32),  # [S, V]
+    voxel_mask: wp.array2d(dtype=wp.int64),  # [S, V] camera bitmask
+    voxel_sum_a: wp.array2d(dtype=wp.vec3d),  # [S, V] metres (relative to the voxel centre)
+    voxel_sum_b: wp.array2d(dtype=wp.vec3d),  # [S, V] metres
+    voxel_sum_ab: wp.array2d(dtype=wp.mat33d),  # [S, V] m^2
+    voxel_sum_sq: wp.array2d(dtype=wp.vec2d),  # [S, V] m^2
+    floor: wp.array(dtype=wp.float64),  # [S] observation floor tau_obs(s), correspondences
+    consensus: int,  # K
+    use_significance: int,  # 0 = paper (no test)
+    chi2_trans: wp.float64,  # chi-square threshold, 3 dof (translation-only voxels)
+    chi2_rigid: wp.float64,  # chi-square threshold, 6 dof
+    frame_params: wp.array(dtype=wp.float64),  # [1] correspondences per independent observation (samples/block)
+    use_f32: int,  # 1 = float32 SVD + refinement
+    voxel_R: wp.array2d(dtype=wp.mat33d),  # [S, V] out
+    voxel_t: wp.array2d(dtype=wp.vec3d),  # [S, V] out: t_rel, metres
+    voxel_rho: wp.array2d(dtype=wp.float64),  # [S, V] out: RMS residual (Eq. 10), metres
+    voxel_valid: wp.array2d(dtype=wp.int32),  # [S, V] out: 0 invalid, 1 valid static (identity), 2 valid moving
+    voxel_ncams: wp.array2d(dtype=wp.int32),  # [S, V] out: distinct cameras
+    voxel_inliers: wp.array2d(dtype=wp.int32),  # [S, V] out: zeroed for the eta pass
+):
+    s, v = wp.tid()
+    nvox = wp.min(counters[counter_base + 5 * s], voxel_count.shape[1])
+    if v >= nvox:
+        return
+    n = voxel_count[s, v]
+    voxel_inliers[s, v] = 0
+    fn = wp.float64(n)
+    ncam = popcount64(voxel_mask[s, v])
+    voxel_ncams[s, v] = ncam
+    R = wp.identity(n=3, dtype=wp.float64)
+    t = wp.vec3d()
+    rho = wp.float64(0.0)
+    valid = VALID_NONE
+    if n > 0:
+        ma = voxel_sum_a[s, v] / fn
+        mb = voxel_sum_b[s, v] / fn
+        sab = voxel_sum_ab[s, v]
+        sq = voxel_sum_sq[s, v]
+        H = sab - wp.outer(ma, mb) * fn  # Eq. 6, centred cross-covariance
+        saa = wp.max(sq[0] - fn * wp.dot(ma, ma), wp.float64(0.0))
+        sbb = wp.max(sq[1] - fn * wp.dot(mb, mb), wp.float64(0.0))
+        if n >= 3:
+            if use_f32 == 1:
+                R = kabsch_rotation_f32(H)
+            else:
+                R = kabsch_rotation_f64(H)
+        t = mb - R * ma  # Eq. 7 (R = I for fewer than three correspondences)
+        # Eq. 10 in closed form: sum |R a'_i - b'_i|^2 = S_aa + S_bb - 2 tr(R H)
+        ss1 = wp.max(saa + sbb - wp.float64(2.0) * wp.trace(R * H), wp.float64(0.0))
+        rho = wp.sqrt(ss1 / fn)
+        if fn >= floor[s] and ncam >= consensus:
+            valid = VALID_MOVING
+            if use_significance == 1:
+                # residual of "static" (R = I, t = 0): sum |a_i - b_i|^2 from the raw moments
+                ss0 = wp.max(sq[0] + sq[1] - wp.float64(2.0) * wp.trace(sab), wp.float64(0.0))
+                dof = wp.float64(6.0)
+                thr = chi2_rigid
+                if n < 3:
+                    dof = wp.float64(3.0)
+                    thr = chi2_trans
+                dof_res = wp.max(wp.float64(3.0) * fn - dof, wp.float64(1.0))
+                sigma2 = ss1 / dof_res
+                gain = ss0 - ss1
+                if not (gain > thr * sigma2 * frame_params[0] and ss0 > wp.float64(0.0)):
+                    valid = VALID_STATIC
+                    R = wp.identity(n=3, dtype=wp.float64)
+                    t = wp.vec3d()
+                    rho = wp.sqrt(ss0 / fn)
+    voxel_R[s, v] = R
+    voxel_t[s, v] = t
+    voxel_rho[s, v] = rho
+    voxel_valid[s, v] = valid
+    if valid != VALID_NONE:
+        wp.atomic_add(counters, counter_base + 5 * s + 1, 1)
+    if valid == VALID_MOVING:
+        wp.atomic_add(counters, counter_base + 5 * s + 4, 1)
+
+
+@wp.kernel
+def count_voxel_inliers(
+    corr_ps: wp.array(dtype=wp.vec3d),  # [P] metres, world
+    corr_pd: wp.array(dtype=wp.vec3d),  # [P] metres, world
+    num_corr: wp.array(dtype=wp.int32),  # [1]
+    corr_vid: wp.array2d(dtype=wp.int32),  # [S, P] voxel id (-1: none)
+    voxel_center: wp.array2d(dtype=wp.vec3d),  # [S, V] metres, world
+    voxel_R: wp.array2d(dtype=wp.mat33d),  # [S, V]
+    voxel_t: wp.array2d(dtype=wp.vec3d),  # [S, V] t_rel, metres
+    tau_in: wp.float64,  # inlier tolerance, metres
+    voxel_inliers: wp.array2d(dtype=wp.int32),  # [S, V] += 1 per r_i < tau_in (Eq. 10)
+):
+    s, i = wp.tid()
+    if i >= num_corr[0]:
+        return
+    vid = corr_vid[s, i]
+    if vid < 0:
+        return
+    c = voxel_center[s, vid]
+    r = voxel_R[s, vid] * (corr_ps[i] - c) + voxel_t[s, vid] - (corr_pd[i] - c)
+    if wp.length(r) < tau_in:
+        wp.atomic_add(voxel_inliers, s, vid, 1)

@@ -1,0 +1,107 @@
+"""Per-Gaussian scale selection and rigid update (CoDGS Eq. 11-12).
+
+For each Gaussian g: look up its voxel at every scale (the hash tables of :mod:`voxel_hash`), keep the valid ones,
+pick one by the rule (0 = FF finest-first, 1 = FR min rho, 2 = IR max eta; ties go to the finer scale), and apply
+g' = R g + t, q' = q(R) (x) q renormalised, computed in float64 relative to the voxel centre c:
+g' = c + t_rel + R (g - c). A Gaussian without a valid scale, or whose selected voxel is valid but static
+(significance test), is left bit-for-bit unchanged. Quaternions are (w, x, y, z).
+"""
+
+from __future__ import annotations
+
+import warp as wp
+
+from .kabsch import VALID_MOVING, VALID_NONE
+from .voxel_hash import cell_in_range, find_voxel, pack_cell, point_cell
+
+
+@wp.func
+def quat_wxyz_from_rotation(R: wp.mat33d) -> wp.vec4d:
+    """Unit quaternion (w, x, y, z) with w >= 0 of a proper rotation matrix (Shepperd's method: the largest
+    diagonal term picks the branch, so rotations near 180 degrees stay accurate)."""
+    tr = R[0, 0] + R[1, 1] + R[2, 2]
+    one = wp.float64(1.0)
+    q = wp.vec4d()
+    if tr > wp.float64(0.0):
+        S = wp.sqrt(tr + one) * wp.float64(2.0)
+        q = wp.vec4d(wp.float64(0.25) * S, (R[2, 1] - R[1, 2]) / S, (R[0, 2] - R[2, 0]) / S, (R[1, 0] - R[0, 1]) / S)
+    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
+        S = wp.sqrt(one + R[0, 0] - R[1, 1] - R[2, 2]) * wp.float64(2.0)
+        q = wp.vec4d((R[2, 1] - R[1, 2]) / S, wp.float64(0.25) * S, (R[0, 1] + R[1, 0]) / S, (R[0, 2] + R[2, 0]) / S)
+    elif R[1, 1] > R[2, 2]:
+        S = wp.sqrt(one + R[1, 1] - R[0, 0] - R[2, 2]) * wp.float64(2.0)
+        q = wp.vec4d((R[0, 2] - R[2, 0]) / S, (R[0, 1] + R[1, 0]) / S, wp.float64(0.25) * S, (R[1, 2] + R[2, 1]) / S)
+    else:
+        S = wp.sqrt(one + R[2, 2] - R[0, 0] - R[1, 1]) * wp.float64(2.0)
+        q = wp.vec4d((R[1, 0] - R[0, 1]) / S, (R[0, 2] + R[2, 0]) / S, (R[1, 2] + R[2, 1]) / S, wp.float64(0.25) * S)
+    if q[0] < wp.float64(0.0):
+        q = -q
+    return wp.normalize(q)
+
+
+@wp.func
+def quat_wxyz_multiply(a: wp.vec4d, b: wp.vec4d) -> wp.vec4d:
+    """Hamilton product a (x) b of (w, x, y, z) quaternions (apply b, then a)."""
+    va = wp.vec3d(a[1], a[2], a[3])
+    vb = wp.vec3d(b[1], b[2], b[3])
+    w = a[0] * b[0] - wp.dot(va, vb)
+    v = vb * a[0] + va * b[0] + wp.cross(va, vb)
+    return wp.vec4d(w, v[0], v[1], v[2])
+
+
+@wp.kernel
+def select_and_apply_voxel_motion(
+    means: wp.array(dtype=wp.vec3),  # [N] in/out, metres, world
+    quats: wp.array(dtype=wp.vec4),  # [N] in/out, unit wxyz
+    grid_origin: wp.array(dtype=wp.vec3d),  # [S] metres
+    grid_size: wp.array(dtype=wp.float64),  # [S] voxel size, metres, descending
+    table_keys: wp.array2d(dtype=wp.int64),  # [S, T]
+    table_vid: wp.array2d(dtype=wp.int32),  # [S, T]
+    max_probes: int,
+    voxel_center: wp.array2d(dtype=wp.vec3d),  # [S, V] metres, world
+    voxel_R: wp.array2d(dtype=wp.mat33d),  # [S, V]
+    voxel_t: wp.array2d(dtype=wp.vec3d),  # [S, V] t_rel, metres
+    voxel_rho: wp.array2d(dtype=wp.float64),  # [S, V] metres
+    voxel_valid: wp.array2d(dtype=wp.int32),  # [S, V] 0 / 1 static / 2 moving
+    voxel_count: wp.array2d(dtype=wp.int32),  # [S, V]
+    voxel_inliers: wp.array2d(dtype=wp.int32),  # [S, V]
+    rule: int,  # 0 ff, 1 fr, 2 ir
+    counter_base: int,
+    counters: wp.array(dtype=wp.int32),  # [base + 4 s + 2] += Gaussians moved at scale s
+    selected: wp.array(dtype=wp.int32),  # [N] out: selected scale index, -1 = none
+):
+    i = wp.tid()
+    gf = means[i]
+    g = wp.vec3d(wp.float64(gf[0]), wp.float64(gf[1]), wp.float64(gf[2]))
+    S = grid_size.shape[0]
+    best_s = int(-1)
+    best_v = int(-1)
+    best_score = wp.float64(0.0)
+    for s in range(S):
+        cell = point_cell(g, grid_origin[s], grid_size[s])
+        if cell_in_range(cell):
+            vid = find_voxel(table_keys, table_vid, s, pack_cell(cell), max_probes)
+            if vid >= 0:
+                if voxel_valid[s, vid] != VALID_NONE:
+                    score = wp.float64(0.0)
+                    if rule == 1:
+                        score = -voxel_rho[s, vid]
+                    elif rule == 2:
+                        score = wp.float64(voxel_inliers[s, vid]) / wp.float64(wp.max(voxel_count[s, vid], 1))
+                    # scales are descending, so a later s is finer: ">=" sends ties to the finer scale
+                    if best_s < 0 or score >= best_score:
+                        best_s = s
+                        best_v = vid
+                        best_score = score
+    selected[i] = best_s
+    if best_s >= 0:
+        if voxel_valid[best_s, best_v] == VALID_MOVING:
+            c = voxel_center[best_s, best_v]
+            R = voxel_R[best_s, best_v]
+            gn = c + voxel_t[best_s, best_v] + R * (g - c)
+            means[i] = wp.vec3(wp.float32(gn[0]), wp.float32(gn[1]), wp.float32(gn[2]))
+            qf = quats[i]
+            q = wp.vec4d(wp.float64(qf[0]), wp.float64(qf[1]), wp.float64(qf[2]), wp.float64(qf[3]))
+            qn = wp.normalize(quat_wxyz_multiply(quat_wxyz_from_rotation(R), q))
+            quats[i] = wp.vec4(wp.float32(qn[0]), wp.float32(qn[1]), wp.float32(qn[2]), wp.float32(qn[3]))
+            wp.atomic_add(counters, counter_base + 5 * best_s + 2, 1)

@@ -1,0 +1,204 @@
+"""Multi-scale voxel hash table and per-voxel moment accumulation (CoDGS section 3.4, Eq. 6 inputs).
+
+Per scale s (one row of every 2D array), voxels are the cells ``floor((p - grid_origin[s]) / s)`` where
+``grid_origin[s]`` is a multiple of s near the scene (so the grid is the world-aligned ``floor(p / s)`` grid,
+indexed relative to a cell near the data). The cell index is packed into a non-negative int64 key
+(21 bits per axis, range +-2^20 cells around the origin cell); ``EMPTY_KEY = -1`` marks a free slot.
+The table is open-addressed with linear probing over a power-of-two capacity T (load <= 0.5 by construction:
+T >= 2 x the correspondence capacity). A new key takes the next compact voxel id from a device counter.
+
+Moments are accumulated in float64, relative to the voxel's own centre (computed from its key), so a scene far
+from the world origin loses no precision: count, camera bitmask (int64, cameras 0..63), sum a, sum b,
+sum a b^T, sum |a|^2, sum |b|^2 with a = p_s - centre, b = p_d - centre.
+
+Counters (int32, ``counters[base + 5 s + k]``): k = 0 voxels allocated (may exceed the voxel capacity V),
+k = 1 valid voxels, k = 2 Gaussians moved, k = 3 failed inserts (correspondences not accumulated at s),
+k = 4 valid voxels that move (significance test passed).
+"""
+
+from __future__ import annotations
+
+import warp as wp
+
+EMPTY_KEY = wp.constant(wp.int64(-1))
+KEY_BIAS = wp.constant(wp.int64(1 << 20))
+KEY_RANGE = wp.constant(wp.int64(1 << 21))
+KEY_MASK = wp.constant(wp.int64((1 << 21) - 1))
+
+
+@wp.func
+def point_cell(p: wp.vec3d, origin: wp.vec3d, s: wp.float64) -> wp.vec3l:
+    """Integer cell (relative to the origin cell) holding world point ``p`` (metres) at voxel size ``s`` (m)."""
+    q = (p - origin) / s
+    return wp.vec3l(wp.int64(wp.floor(q[0])), wp.int64(wp.floor(q[1])), wp.int64(wp.floor(q[2])))
+
+
+@wp.func
+def cell_in_range(cell: wp.vec3l) -> bool:
+    """True when every component of ``cell`` fits the 21-bit packed key."""
+    ok = True
+    for k in range(3):
+        v = cell[k] + KEY_BIAS
+        if v < wp.int64(0) or v >= KEY_RANGE:
+            ok = False
+    return ok
+
+
+@wp.func
+def pack_cell(cell: wp.vec3l) -> wp.int64:
+    """Non-negative int64 key of an in-range cell: 21 bits per axis, x in the high bits."""
+    return ((cell[0] + KEY_BIAS) << wp.int64(42)) | ((cell[1] + KEY_BIAS) << wp.int64(21)) | (cell[2] + KEY_BIAS)
+
+
+@wp.func
+def unpack_key(key: wp.int64) -> wp.vec3l:
+    """Inverse of :func:`pack_cell`."""
+    return wp.vec3l(
+        ((key >> wp.int64(42)) & KEY_MASK) - KEY_BIAS,
+        ((key >> wp.int64(21)) & KEY_MASK) - KEY_BIAS,
+        (key & KEY_MASK) - KEY_BIAS,
+    )
+
+
+@wp.func
+def cell_center(cell: wp.vec3l, origin: wp.vec3d, s: wp.float64) -> wp.vec3d:
+    """World centre (metres) of ``cell``."""
+    h = wp.float64(0.5)
+    return origin + wp.vec3d(wp.float64(cell[0]) + h, wp.float64(cell[1]) + h, wp.float64(cell[2]) + h) * s
+
+
+@wp.func
+def hash_slot(key: wp.int64, capacity_mask: wp.int64) -> int:
+    """Home slot of ``key`` in a table of capacity ``capacity_mask + 1`` (splitmix64 finaliser)."""
+    x = wp.uint64(key)
+    x = (x ^ (x >> wp.uint64(30))) * wp.uint64(0xBF58476D1CE4E5B9)
+    x = (x ^ (x >> wp.uint64(27))) * wp.uint64(0x94D049BB133111EB)
+    x = x ^ (x >> wp.uint64(31))
+    return int(wp.int64(x >> wp.uint64(1)) & capacity_mask)
+
+
+@wp.func
+def find_voxel(table_keys: wp.array2d(dtype=wp.int64), table_vid: wp.array2d(dtype=wp.int32), s: int, key: wp.int64, max_probes: int) -> int:
+    """Compact voxel id of ``key`` at scale row ``s``, or -1 when absent."""
+    T = table_keys.shape[1]
+    mask = wp.int64(T - 1)
+    slot = hash_slot(key, mask)
+    vid = int(-1)
+    for _p in range(max_probes):
+        k = table_keys[s, slot]
+        if k == key:
+            vid = table_vid[s, slot]
+            break
+        if k == EMPTY_KEY:
+            break
+        slot = (slot + 1) & (T - 1)
+    return vid
+
+
+@wp.kernel
+def insert_voxel_keys(
+    corr_pd: wp.array(dtype=wp.vec3d),  # [P] p_d, metres, world (voxels are indexed by p_d, as the paper)
+    corr_valid: wp.array(dtype=wp.int32),  # [P] 1 = kept correspondence
+    num_corr: wp.array(dtype=wp.int32),  # [1] correspondence slots in use this frame
+    grid_origin: wp.array(dtype=wp.vec3d),  # [S] origin of each scale's grid (a multiple of s), metres
+    grid_size: wp.array(dtype=wp.float64),  # [S] voxel size s, metres
+    max_probes: int,
+    counter_base: int,
+    table_keys: wp.array2d(dtype=wp.int64),  # [S, T] in/out, EMPTY_KEY = free
+    table_vid: wp.array2d(dtype=wp.int32),  # [S, T] out: compact voxel id of the slot's key (-1: over capacity)
+    corr_slot: wp.array2d(dtype=wp.int32),  # [S, P] out: table slot of the correspondence's voxel (-1: none)
+    voxel_center: wp.array2d(dtype=wp.vec3d),  # [S, V] out: voxel centre, metres, world
+    voxel_cell: wp.array2d(dtype=wp.vec3l),  # [S, V] out: voxel cell index relative to grid_origin
+    voxel_count: wp.array2d(dtype=wp.int32),  # [S, V] zeroed for new voxels
+    voxel_mask: wp.array2d(dtype=wp.int64),
+    voxel_sum_a: wp.array2d(dtype=wp.vec3d),
+    voxel_sum_b: wp.array2d(dtype=wp.vec3d),
+    voxel_sum_ab: wp.array2d(dtype=wp.mat33d),
+    voxel_sum_sq: wp.array2d(dtype=wp.vec2d),
+    counters: wp.array(dtype=wp.int32),
+):
+    s, i = wp.tid()
+    if i >= num_corr[0]:
+        return
+    corr_slot[s, i] = -1
+    if corr_valid[i] == 0:
+        return
+    origin = grid_origin[s]
+    size = grid_size[s]
+    cell = point_cell(corr_pd[i], origin, size)
+    if not cell_in_range(cell):
+        wp.atomic_add(counters, counter_base + 5 * s + 3, 1)
+        return
+    key = pack_cell(cell)
+    T = table_keys.shape[1]
+    V = voxel_count.shape[1]
+    slot = hash_slot(key, wp.int64(T - 1))
+    found = int(-1)
+    for _p in range(max_probes):
+        old = wp.atomic_cas(table_keys, s, slot, EMPTY_KEY, key)
+        if old == EMPTY_KEY:
+            # this thread created the voxel: allocate its compact id and clear its moments
+            vid = wp.atomic_add(counters, counter_base + 5 * s + 0, 1)
+            if vid < V:
+                table_vid[s, slot] = vid
+                voxel_center[s, vid] = cell_center(cell, origin, size)
+                voxel_cell[s, vid] = cell
+                voxel_count[s, vid] = 0
+                voxel_mask[s, vid] = wp.int64(0)
+                voxel_sum_a[s, vid] = wp.vec3d()
+                voxel_sum_b[s, vid] = wp.vec3d()
+                voxel_sum_ab[s, vid] = wp.mat33d()
+                voxel_sum_sq[s, vid] = wp.vec2d()
+            else:
+                table_vid[s, slot] = -1
+            found = slot
+            break
+        if old == key:
+            found = slot
+            break
+        slot = (slot + 1) & (T - 1)
+    if found < 0:
+        wp.atomic_add(counters, counter_base + 5 * s + 3, 1)
+    corr_slot[s, i] = found
+
+
+@wp.kernel
+def accumulate_voxel_moments(
+    corr_ps: wp.array(dtype=wp.vec3d),  # [P] p_s, metres, world
+    corr_pd: wp.array(dtype=wp.vec3d),  # [P] p_d, metres, world
+    corr_cam: wp.array(dtype=wp.int32),  # [P] camera index, 0..63
+    num_corr: wp.array(dtype=wp.int32),  # [1]
+    corr_slot: wp.array2d(dtype=wp.int32),  # [S, P] table slot (-1: not inserted)
+    table_vid: wp.array2d(dtype=wp.int32),  # [S, T]
+    voxel_center: wp.array2d(dtype=wp.vec3d),  # [S, V] metres, world
+    counter_base: int,
+    corr_vid: wp.array2d(dtype=wp.int32),  # [S, P] out: voxel id (-1: none)
+    voxel_count: wp.array2d(dtype=wp.int32),  # [S, V] += 1
+    voxel_mask: wp.array2d(dtype=wp.int64),  # [S, V] |= 1 << cam
+    voxel_sum_a: wp.array2d(dtype=wp.vec3d),  # [S, V] += a, a = p_s - centre
+    voxel_sum_b: wp.array2d(dtype=wp.vec3d),  # [S, V] += b, b = p_d - centre
+    voxel_sum_ab: wp.array2d(dtype=wp.mat33d),  # [S, V] += a b^T
+    voxel_sum_sq: wp.array2d(dtype=wp.vec2d),  # [S, V] += (|a|^2, |b|^2)
+    counters: wp.array(dtype=wp.int32),
+):
+    s, i = wp.tid()
+    if i >= num_corr[0]:
+        return
+    slot = corr_slot[s, i]
+    vid = int(-1)
+    if slot >= 0:
+        vid = table_vid[s, slot]
+        if vid < 0:
+            wp.atomic_add(counters, counter_base + 5 * s + 3, 1)
+    corr_vid[s, i] = vid
+    if vid < 0:
+        return
+    c = voxel_center[s, vid]
+    a = corr_ps[i] - c
+    b = corr_pd[i] - c
+    wp.atomic_add(voxel_count, s, vid, 1)
+    wp.atomic_or(voxel_mask, s, vid, wp.int64(1) << wp.int64(corr_cam[i]))
+    wp.atomic_add(voxel_sum_a, s, vid, a)
+    wp.atomic_add(voxel_sum_b, s, vid, b)
+    wp.atomic_add(voxel_sum_ab, s, vid, wp.outer(a, b))
+    wp.atomic_add(voxel_sum_sq, s, vid, wp.vec2d(wp.dot(a, a), wp.dot(b, b)))

@@ -1,0 +1,215 @@
+"""NumPy reference twins of the motion-update kernels (kernels/lift.py, voxel_hash.py, kabsch.py, update.py).
+
+Written as the plain per-element loops of the paper's equations, in float64, with no attempt at speed; the tests
+compare the Warp kernels against them on fresh random inputs. Quaternions are (w, x, y, z).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+KEY_BIAS = 1 << 20
+
+
+# ----------------------------------------------------------------------------------------------- lift (Eq. 2-4)
+def block_sample_offsets(w: int, h: int, samples_per_axis: int) -> list[tuple[float, float]]:
+    """Offsets (pixels) of a block's samples from its centre: n x n cell centres, or every pixel (n = 0)."""
+    nx, ny = (w, h) if samples_per_axis == 0 else (samples_per_axis, samples_per_axis)
+    out = []
+    for j in range(nx * ny):
+        kx, ky = j % nx, j // nx
+        out.append(((kx + 0.5) * w / nx - 0.5 * w, (ky + 0.5) * h / ny - 0.5 * h))
+    return out
+
+
+def lift_reference(dst, src, size, cam, samples_per_axis, Ks, c2w, depth, alpha, alpha_threshold, tau_mot, width, height):
+    """Per block, per sample: (p_s, p_d, camera, kept) in slot order (block, sample).
+
+    dst/src float [B,2] pixels, size int [B,2], cam int [B], Ks [C,3,3], c2w [C,4,4], depth/alpha [C,Hd,Wd],
+    tau_mot metres; full-resolution image ``width`` x ``height``. Returns ps [P,3], pd [P,3], cam [P], kept [P] bool.
+    """
+    Hd, Wd = depth.shape[1], depth.shape[2]
+    sx, sy = Wd / width, Hd / height
+    ps_all, pd_all, cam_all, kept_all = [], [], [], []
+    for b in range(len(dst)):
+        c = int(cam[b])
+        Kinv = np.linalg.inv(Ks[c])
+        Rc, tc = c2w[c][:3, :3], c2w[c][:3, 3]
+        mv = np.asarray(src[b], np.float64) - np.asarray(dst[b], np.float64)
+        for ox, oy in block_sample_offsets(int(size[b][0]), int(size[b][1]), samples_per_axis):
+            ud = np.array([float(dst[b][0]) + ox, float(dst[b][1]) + oy])
+            us = ud + mv
+            ps = pd = np.zeros(3)
+            ok = False
+            ix, iy = math.floor(us[0] * sx), math.floor(us[1] * sy)
+            if 0 <= ix < Wd and 0 <= iy < Hd:
+                d = float(depth[c, iy, ix])
+                if d > 0 and alpha[c, iy, ix] >= alpha_threshold:
+                    ps = Rc @ (d * (Kinv @ np.array([us[0], us[1], 1.0]))) + tc  # Eq. 2 at the source pixel
+                    pd = Rc @ (d * (Kinv @ np.array([ud[0], ud[1], 1.0]))) + tc  # same depth at the destination (Eq. 4)
+                    ok = np.linalg.norm(pd - ps) <= tau_mot
+            ps_all.append(ps)
+            pd_all.append(pd)
+            cam_all.append(c)
+            kept_all.append(ok)
+    n = len(ps_all)
+    return (np.asarray(ps_all, np.float64).reshape(n, 3), np.asarray(pd_all, np.float64).reshape(n, 3),
+            np.asarray(cam_all, np.int32), np.asarray(kept_all, bool))  # fmt: skip
+
+
+# ----------------------------------------------------------------------------------------------- voxels (Eq. 6 inputs)
+def voxel_cell_reference(p, origin, s):
+    """Cell index (tuple of ints) of point p relative to the grid origin (a multiple of s)."""
+    return tuple(int(math.floor((float(p[k]) - float(origin[k])) / s)) for k in range(3))
+
+
+def accumulate_reference(ps, pd, cam, kept, origin, s):
+    """Voxels of one scale: dict cell -> {count, cams (set), center, sum_a, sum_b, sum_ab, sum_aa, sum_bb, members}.
+
+    Moments are relative to the voxel centre; ``members`` lists the correspondence indices."""
+    vox = {}
+    for i in range(len(ps)):
+        if not kept[i]:
+            continue
+        cell = voxel_cell_reference(pd[i], origin, s)
+        if cell not in vox:
+            center = np.asarray(origin, np.float64) + (np.asarray(cell, np.float64) + 0.5) * s
+            vox[cell] = dict(count=0, cams=set(), center=center, sum_a=np.zeros(3), sum_b=np.zeros(3), sum_ab=np.zeros((3, 3)),
+                             sum_aa=0.0, sum_bb=0.0, members=[])  # fmt: skip
+        v = vox[cell]
+        a = ps[i] - v["center"]
+        b = pd[i] - v["center"]
+        v["count"] += 1
+        v["cams"].add(int(cam[i]))
+        v["sum_a"] += a
+        v["sum_b"] += b
+        v["sum_ab"] += np.outer(a, b)
+        v["sum_aa"] += a @ a
+        v["sum_bb"] += b @ b
+        v["members"].append(i)
+    return vox
+
+
+# ----------------------------------------------------------------------------------------------- Kabsch (Eq. 5-10)
+def kabsch_reference(src, dst):
+    """Textbook Kabsch with float64 ``np.linalg.svd``: R = V diag(1, 1, det(V U^T)) U^T, t = mean_d - R mean_s.
+    Fewer than three points: translation only."""
+    src = np.asarray(src, np.float64).reshape(-1, 3)
+    dst = np.asarray(dst, np.float64).reshape(-1, 3)
+    if len(src) == 0:
+        return np.eye(3), np.zeros(3)
+    ms, md = src.mean(0), dst.mean(0)
+    if len(src) < 3:
+        return np.eye(3), md - ms
+    H = (src - ms).T @ (dst - md)
+    U, _, Vt = np.linalg.svd(H)
+    V = Vt.T
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(V @ U.T)) or 1.0])
+    R = V @ D @ U.T
+    return R, md - R @ ms
+
+
+def chi2_threshold_reference(p_false, dof):
+    """Wilson-Hilferty chi-square upper quantile (same approximation as codgs_warp.config)."""
+    from statistics import NormalDist
+
+    z = NormalDist().inv_cdf(1.0 - p_false)
+    return dof * (1.0 - 2.0 / (9.0 * dof) + z * math.sqrt(2.0 / (9.0 * dof))) ** 3
+
+
+def solve_voxel_reference(v, ps, pd, floor, consensus, significance, samples_per_obs, tau_in):
+    """One voxel: R, t_rel (relative to the centre), rho, eta, valid (0/1/2), n_cams, from its member points.
+
+    Eq. 7 by :func:`kabsch_reference` on the centre-relative points; rho and eta directly from the residuals
+    (Eq. 10); validity Eq. 9; significance: the voxel is static (identity, valid = 1) unless
+    sum|a-b|^2 - sum r^2 > chi2(p, dof) * sum r^2 / max(3n - dof, 1) * samples_per_obs."""
+    idx = v["members"]
+    a = ps[idx] - v["center"]
+    b = pd[idx] - v["center"]
+    n = len(idx)
+    R, t = kabsch_reference(a, b)
+    r2 = np.sum((a @ R.T + t - b) ** 2, axis=1)
+    rho = math.sqrt(r2.mean())
+    valid = 0
+    if n >= floor and len(v["cams"]) >= consensus:
+        valid = 2
+        if significance is not None:
+            dof = 6 if n >= 3 else 3
+            ss0 = float(np.sum((a - b) ** 2))
+            ss1 = float(r2.sum())
+            sigma2 = ss1 / max(3 * n - dof, 1)
+            if not (ss0 - ss1 > chi2_threshold_reference(significance, dof) * sigma2 * samples_per_obs and ss0 > 0):
+                valid = 1
+                R, t = np.eye(3), np.zeros(3)
+                r2 = np.sum((a - b) ** 2, axis=1)
+                rho = math.sqrt(r2.mean())
+    eta = float(np.mean(np.sqrt(r2) < tau_in))
+    return dict(R=R, t=t, rho=rho, eta=eta, valid=valid, n_cams=len(v["cams"]), count=n)
+
+
+# ----------------------------------------------------------------------------------------------- update (Eq. 11-12)
+def quat_from_rotation_reference(R):
+    """(w, x, y, z), w >= 0, of a rotation matrix: the eigenvector of Horn's symmetric 4x4 matrix."""
+    R = np.asarray(R, np.float64)
+    K = np.array([
+        [R[0, 0] + R[1, 1] + R[2, 2], R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]],
+        [R[2, 1] - R[1, 2], R[0, 0] - R[1, 1] - R[2, 2], R[0, 1] + R[1, 0], R[0, 2] + R[2, 0]],
+        [R[0, 2] - R[2, 0], R[0, 1] + R[1, 0], R[1, 1] - R[0, 0] - R[2, 2], R[1, 2] + R[2, 1]],
+        [R[1, 0] - R[0, 1], R[0, 2] + R[2, 0], R[1, 2] + R[2, 1], R[2, 2] - R[0, 0] - R[1, 1]],
+    ]) / 3.0  # fmt: skip
+    w, vecs = np.linalg.eigh(K)
+    q = vecs[:, np.argmax(w)]
+    return q * (1.0 if q[0] >= 0 else -1.0)
+
+
+def quat_multiply_reference(a, b):
+    """Hamilton product a (x) b, (w, x, y, z)."""
+    w1, x1, y1, z1 = a
+    w2, x2, y2, z2 = b
+    return np.array([
+        w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+        w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+        w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+        w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+    ])  # fmt: skip
+
+
+def rotation_from_quat_reference(q):
+    """Rotation matrix of a (w, x, y, z) quaternion."""
+    w, x, y, z = np.asarray(q, np.float64) / np.linalg.norm(q)
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ])  # fmt: skip
+
+
+def select_and_apply_reference(means, quats, scales, origins, fields, rule):
+    """Per Gaussian: valid scales, rule (ties to the finer scale), g' = c + t + R (g - c), q' = q(R) q.
+
+    ``fields[s]``: dict cell -> solved voxel (with ``center``). Returns (means', quats', selected)."""
+    N = len(means)
+    out_m = np.asarray(means, np.float64).copy()
+    out_q = np.asarray(quats, np.float64).copy()
+    sel = np.full(N, -1, np.int32)
+    for i in range(N):
+        g = np.asarray(means[i], np.float64)
+        best, best_score = -1, 0.0
+        for s in range(len(scales)):
+            v = fields[s].get(voxel_cell_reference(g, origins[s], scales[s]))
+            if v is None or v["valid"] == 0:
+                continue
+            score = {"ff": 0.0, "fr": -v["rho"], "ir": v["eta"]}[rule]
+            if best < 0 or score >= best_score:
+                best, best_score = s, score
+        sel[i] = best
+        if best >= 0:
+            v = fields[best].get(voxel_cell_reference(g, origins[best], scales[best]))
+            if v["valid"] == 2:
+                c = v["center"]
+                out_m[i] = c + v["t"] + v["R"] @ (g - c)
+                q = quat_multiply_reference(quat_from_rotation_reference(v["R"]), out_q[i])
+                out_q[i] = q / np.linalg.norm(q)
+    return out_m, out_q, sel

@@ -1,0 +1,180 @@
+"""Kabsch per voxel (kernels/kabsch.py through codgs_warp.motion.kabsch) against float64 np.linalg.svd.
+
+Every output rotation is checked for det(R) = +1 and |R^T R - I| < 1e-5. Tolerances are stated per case.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from codgs_warp.motion import kabsch
+from tests.reference_motion import kabsch_reference
+
+SVDS = ["float64", "float32"]
+
+
+def random_rotation(rng, angle=None):
+    """A uniformly random rotation, or one of ``angle`` radians about a random axis."""
+    if angle is None:
+        q = rng.standard_normal(4)
+        q /= np.linalg.norm(q)
+        w, x, y, z = q
+        return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                         [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                         [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])  # fmt: skip
+    axis = rng.standard_normal(3)
+    axis /= np.linalg.norm(axis)
+    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * K @ K
+
+
+def rotation_angle(Ra, Rb):
+    """Geodesic angle between two rotations, radians (robust near 0)."""
+    D = Ra.T @ Rb
+    s = np.linalg.norm([D[2, 1] - D[1, 2], D[0, 2] - D[2, 0], D[1, 0] - D[0, 1]]) / 2
+    c = (np.trace(D) - 1) / 2
+    return float(np.arctan2(s, c))
+
+
+def check_proper(R):
+    assert abs(np.linalg.det(R) - 1.0) < 1e-5
+    assert np.abs(R.T @ R - np.eye(3)).max() < 1e-5
+
+
+@pytest.mark.parametrize("svd", SVDS)
+def test_random_fits_match_numpy_svd(device, rng, svd):
+    # fresh random clouds with noise: the kernel's R, t equal the float64 np.linalg.svd Kabsch to 1e-9
+    for _ in range(12):
+        n = int(rng.integers(3, 60))
+        src = rng.standard_normal((n, 3)) * rng.uniform(0.01, 2.0)
+        R0 = random_rotation(rng)
+        dst = src @ R0.T + rng.standard_normal(3) + rng.standard_normal((n, 3)) * rng.uniform(0, 0.3)
+        R, t = kabsch(src, dst, svd=svd, device=device)
+        Rr, tr = kabsch_reference(src, dst)
+        check_proper(R)
+        assert np.abs(R - Rr).max() < 1e-9
+        assert np.abs(t - tr).max() < 1e-9
+
+
+@pytest.mark.parametrize("svd", SVDS)
+def test_known_rigid_motion_recovered(device, rng, svd):
+    # noise-free correspondences of a known motion: rotation recovered to < 1e-4 rad (holds to ~1e-12)
+    for angle in (1e-3, 0.3, 2.0):
+        src = rng.uniform(-1, 1, (40, 3))
+        R0 = random_rotation(rng, angle)
+        t0 = rng.uniform(-1, 1, 3)
+        R, t = kabsch(src, src @ R0.T + t0, svd=svd, device=device)
+        check_proper(R)
+        assert rotation_angle(R, R0) < 1e-4
+        assert np.abs(t - t0).max() < 1e-9
+
+
+@pytest.mark.parametrize("svd", SVDS)
+def test_rotation_near_180_degrees(device, rng, svd):
+    # pins the SVD and the reflection rule when the rotation is 180 deg - 1e-6 (trace(R) ~ -1): angle error < 1e-6 rad
+    src = rng.uniform(-1, 1, (30, 3))
+    R0 = random_rotation(rng, np.pi - 1e-6)
+    R, t = kabsch(src, src @ R0.T, svd=svd, device=device)
+    check_proper(R)
+    assert rotation_angle(R, R0) < 1e-6
+
+
+@pytest.mark.parametrize("svd", SVDS)
+def test_reflection_best_fit_gives_proper_rotation(device, rng, svd):
+    # dst = mirror(src) + noise: det(H) < 0, the unconstrained best fit is a reflection. Warp's svd3 puts the sign
+    # on sigma_3; the result must be the best *proper* rotation, equal to the textbook fix on np.linalg.svd (1e-9)
+    for _ in range(5):
+        src = rng.standard_normal((25, 3)) * np.array([1.0, 0.7, 0.4])
+        M = np.diag([1.0, 1.0, -1.0]) @ random_rotation(rng)
+        dst = src @ M.T + rng.standard_normal((25, 3)) * 0.05
+        a, b = src - src.mean(0), dst - dst.mean(0)
+        assert np.linalg.det(a.T @ b) < 0
+        R, t = kabsch(src, dst, svd=svd, device=device)
+        Rr, tr = kabsch_reference(src, dst)
+        check_proper(R)
+        assert np.abs(R - Rr).max() < 1e-9
+        # and no proper rotation fits better (the objective at R is the maximum of tr(R H))
+        assert np.trace(R @ (a.T @ b)) >= np.trace(Rr @ (a.T @ b)) - 1e-9
+
+
+@pytest.mark.parametrize("svd", SVDS)
+def test_coplanar_points(device, rng, svd):
+    # all points in one plane (sigma_3 = 0 exactly): the rotation is still determined; < 1e-4 rad (float32 SVD tail case)
+    for _ in range(5):
+        xy = rng.uniform(-1, 1, (30, 2))
+        P = random_rotation(rng)
+        src = np.c_[xy, np.zeros(30)] @ P.T
+        R0 = random_rotation(rng, rng.uniform(0, 3))
+        R, t = kabsch(src, src @ R0.T + 0.2, svd=svd, device=device)
+        check_proper(R)
+        assert rotation_angle(R, R0) < 1e-4
+
+
+@pytest.mark.parametrize("svd", SVDS)
+def test_collinear_points(device, rng, svd):
+    # collinear points: rotation about the line is free; whatever R comes back must be proper and map src onto dst (1e-6)
+    d = rng.standard_normal(3)
+    src = np.outer(np.linspace(-1, 1, 20), d / np.linalg.norm(d))
+    R0 = random_rotation(rng, 0.5)
+    dst = src @ R0.T + np.array([0.1, -0.2, 0.3])
+    R, t = kabsch(src, dst, svd=svd, device=device)
+    check_proper(R)
+    assert np.abs(src @ R.T + t - dst).max() < 1e-6
+
+
+@pytest.mark.parametrize("n", [0, 1, 2])
+def test_fewer_than_three_points_translation_only(device, rng, n):
+    # 0 points: identity; 1-2 points: R = I and t = mean(dst) - mean(src) (paper section 3.4), exact to 1e-12
+    src = rng.standard_normal((n, 3))
+    dst = src @ random_rotation(rng).T + 1.0
+    R, t = kabsch(src, dst, device=device)
+    assert np.array_equal(R, np.eye(3))
+    expect = (dst.mean(0) - src.mean(0)) if n else np.zeros(3)
+    assert np.abs(t - expect).max() < 1e-12
+
+
+@pytest.mark.parametrize("svd", SVDS)
+def test_far_from_origin_and_tiny_motion(device, rng, svd):
+    # points 1e4 m from the origin moved by 1e-6 m (and a 1e-6 rad turn): the float64 reference offset keeps the
+    # translation to 1e-9 m and the rotation to 1e-4 rad
+    src = rng.uniform(-1, 1, (50, 3)) + 1e4
+    R0 = random_rotation(rng, 1e-6)
+    c = src.mean(0)
+    dst = (src - c) @ R0.T + c + np.array([1e-6, 0.0, -1e-6])
+    R, t = kabsch(src, dst, svd=svd, device=device)
+    check_proper(R)
+    assert rotation_angle(R, R0) < 1e-4
+    assert np.abs(src @ R.T + t - dst).max() < 1e-8
+
+
+@pytest.mark.parametrize("svd", SVDS)
+def test_large_motion(device, rng, svd):
+    # a 1 m translation with a 1 rad turn: exact to 1e-9
+    src = rng.uniform(-0.5, 0.5, (50, 3))
+    R0 = random_rotation(rng, 1.0)
+    t0 = np.array([1.0, 0.0, 0.0])
+    R, t = kabsch(src, src @ R0.T + t0, svd=svd, device=device)
+    assert rotation_angle(R, R0) < 1e-9
+    assert np.abs(t - t0).max() < 1e-9
+
+
+def test_float32_svd_accuracy_on_near_planar_voxels(device, rng):
+    # the float32 tail case of DESIGN.md (near-planar voxels): float32 SVD + refinement and float64 agree with
+    # np.linalg.svd to 1e-9 on 200 random thin clouds (the choice between them is then made on speed)
+    worst = {"float64": 0.0, "float32": 0.0}
+    for _ in range(200):
+        src = rng.standard_normal((12, 3)) * np.array([1.0, 0.5, 10 ** rng.uniform(-6, -2)])
+        src = src @ random_rotation(rng).T
+        dst = src @ random_rotation(rng, rng.uniform(0, 0.1)).T + rng.standard_normal((12, 3)) * 1e-4
+        Rr, _ = kabsch_reference(src, dst)
+        for svd in worst:
+            R, _ = kabsch(src, dst, svd=svd, device=device)
+            worst[svd] = max(worst[svd], rotation_angle(R, Rr))
+    assert worst["float64"] < 1e-9
+    assert worst["float32"] < 1e-9
+
+
+def test_rejects_mismatched_shapes(device):
+    with pytest.raises(ValueError, match="must both be"):
+        kabsch(np.zeros((3, 3)), np.zeros((4, 3)), device=device)
