@@ -101,13 +101,17 @@ def pareto_front(ms: Sequence[float], quality: Sequence[float]) -> list[int]:
     return sorted(front, key=lambda i: (ms[i], -q[i]))
 
 
+_REFERENCE_METHODS = ("static", "oracle")
+
+
 def plot_pareto(rows: Sequence[Mapping[str, Any]] | Mapping[str, Any], *, x: str = "end_to_end_ms", y: str = "psnr", title: str | None = None) -> Figure:
     """Speed against quality for benchmark rows, Pareto front joined.
 
     Args:
         rows: a list of dicts with ``"label"``, ``x`` (ms per frame) and ``y`` (dB), optionally ``"group"`` (one
-            colour per group, e.g. "preset" / "sweep:scales"); or a bench JSON dict with ``"rows"``. Reference
-            rows of the baselines may carry ``"method"`` ("static", "oracle", "flow").
+            colour per group, e.g. "preset" / "sweep:scales"); or a bench JSON dict with ``"rows"``. Rows with
+            ``"method"`` "static" or "oracle" are drawn as horizontal reference levels (no ms needed), not as
+            operating points; "flow" rows are points of their own colour. The front joins the operating points.
         x, y: the keys plotted.
     Returns:
         a Figure with one axis.
@@ -115,22 +119,39 @@ def plot_pareto(rows: Sequence[Mapping[str, Any]] | Mapping[str, Any], *, x: str
     if isinstance(rows, Mapping):
         title = title if title is not None else str(rows.get("scene", ""))
         rows = rows.get("rows", [])
-    rows = [r for r in rows if r.get(x) is not None and r.get(y) is not None]
-    if not rows:
+    rows = [r for r in rows if r.get(y) is not None and (r.get(x) is not None or r.get("method") in _REFERENCE_METHODS)]
+    points = [r for r in rows if r.get("method") not in _REFERENCE_METHODS and r.get(x) is not None]
+    if not points:
         raise ValueError(f"plot_pareto: no row has both '{x}' and '{y}'")
     fig = Figure(figsize=(7.0, 5.0), layout="constrained")
     ax = fig.add_subplot(1, 1, 1)
+    refs = [r for r in rows if r.get("method") in _REFERENCE_METHODS]
+    vals = [float(r[y]) for r in points] + [float(r[y]) for r in refs if r["method"] == "static"]
+    lo, hi = min(vals), max(vals)
+    pad = max(0.1 * (hi - lo), 0.05 * max(abs(hi), 1e-3) if hi == lo else 0.0, 1e-3)
+    ylim = (lo - pad, hi + pad)
+    notes = []
+    for r in refs:  # static and oracle: reference levels, not operating points
+        style = METHOD_STYLE[r["method"]]
+        v = float(r[y])
+        if ylim[0] <= v <= ylim[1] + 2 * (ylim[1] - ylim[0]):
+            ax.axhline(v, color=style["color"], ls="--", lw=1.0, label=f"{style['label']} ({v:.2f})")
+            ylim = (ylim[0], max(ylim[1], v + pad))
+        else:
+            notes.append(f"{style['label']}: {v:.2f}, off the axis")
+    ax.set_ylim(*ylim)
+    if notes:
+        ax.text(0.01, 0.99, "\n".join(notes), transform=ax.transAxes, va="top", fontsize=7)
     groups: dict[str, list[Mapping[str, Any]]] = {}
-    for r in rows:
-        groups.setdefault(str(r.get("group", r.get("method", ""))), []).append(r)
+    for r in points:
+        groups.setdefault(str(r.get("group", r.get("method", ""))) if r.get("method") != "flow" else "flow", []).append(r)
     for gname, grows in groups.items():
-        method = grows[0].get("method")
-        style = METHOD_STYLE.get(method, {}) if method and method != "codec" else {}
-        ax.scatter([float(r[x]) for r in grows], [float(r[y]) for r in grows], s=28, marker=style.get("marker", "o"), color=style.get("color"), label=gname or None, zorder=3)
+        style = METHOD_STYLE["flow"] if gname == "flow" else {}
+        ax.scatter([float(r[x]) for r in grows], [float(r[y]) for r in grows], s=28, marker=style.get("marker", "o"), color=style.get("color"), label=(style.get("label") if gname == "flow" else gname) or None, zorder=3)
         for r in grows:
             ax.annotate(str(r.get("label", "")), (float(r[x]), float(r[y])), fontsize=7, xytext=(3, 3), textcoords="offset points")
-    xs = [float(r[x]) for r in rows]
-    ys = [float(r[y]) for r in rows]
+    xs = [float(r[x]) for r in points]
+    ys = [float(r[y]) for r in points]
     front = pareto_front(xs, ys)
     if len(front) > 1:
         ax.step([xs[i] for i in front], [ys[i] for i in front], where="post", color="k", lw=1.0, alpha=0.6, label="Pareto front")

@@ -485,14 +485,21 @@ class StreamController:
         ms = {s: float(v) for s, v in (getattr(updater, "stage_ms", None) or {}).items() if s in _UPDATE_STAGES}
         if not ms:
             ms = {"update": wall}
-        means = g.means_numpy()
-        quats = g.quats_numpy()
-        if not (np.isfinite(means).all() and np.isfinite(quats).all()):
+        if not self._all_finite(g):
+            means, quats = g.means_numpy(), g.quats_numpy()
             bad = int((~np.isfinite(means).all(1) | ~np.isfinite(quats).all(1)).sum())
             warnings.warn(f"frame {t}: the {what} update produced NaN/Inf in {bad} Gaussians; update skipped, previous state kept")
             g.assign(self._backup)
             return ms, True, _stats_dict(stats)
         return ms, False, _stats_dict(stats)
+
+    @staticmethod
+    def _all_finite(g: Gaussians) -> bool:
+        """True when no mean or quaternion holds NaN/Inf: a device-side sum (one NaN/Inf makes it non-finite),
+        so only two small vectors come back to the host."""
+        if g.count == 0:
+            return True
+        return bool(np.isfinite(np.asarray(wp.utils.array_sum(g.means))).all() and np.isfinite(np.asarray(wp.utils.array_sum(g.quats))).all())
 
     def _evaluate(self, mf: MethodFrame, g: Gaussians, rgb: np.ndarray, ref: np.ndarray | None, gt_means: np.ndarray | None) -> None:
         if ref is not None:
