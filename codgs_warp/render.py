@@ -21,6 +21,7 @@ and :meth:`Rasterizer.reserve` to size the capacity up front.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 from typing import Literal
 
@@ -82,11 +83,18 @@ class Rasterizer:
         check_overflow: read the device-side intersection total back after each render and, if it exceeded
             the capacity, grow and re-render (see the module docstring).  Turn off for CUDA graph capture.
         initial_capacity: intersections (camera x tile x Gaussian) to allocate for before the first render.
+        timing: record per-stage device times of each render in :attr:`stage_ms` (CUDA events on a GPU,
+            synchronise + wall clock on the CPU); for benchmarks, off by default.
     """
 
-    def __init__(self, device=None, *, check_overflow: bool = True, initial_capacity: int = 1 << 16):
+    def __init__(self, device=None, *, check_overflow: bool = True, initial_capacity: int = 1 << 16, timing: bool = False):
         self.device = get_device(device)
         self.check_overflow = bool(check_overflow)
+        self.timing = bool(timing)
+        self.stage_ms: dict[str, float] = {}
+        """Milliseconds per stage of the last render (``timing=True``): project, scan, emit, sort, ranges,
+        composite, readback (the overflow check); a re-render after an overflow adds to the same keys."""
+        self._marks: list = []
         self._capacity = max(1024, int(initial_capacity))
         self._splat_cap = 0  # C*N buffers
         self._tile_cap = 0  # C*T buffers
@@ -216,7 +224,8 @@ class Rasterizer:
         self._ensure_outputs(C, H, W, mode)
         with_rgb = "rgb" in mode
         with_depth = "depth" in mode
-
+        self._marks = []
+        self._mark("start")
         if M > 0:
             kernel = _k.project_gaussians_rgb if with_rgb else _k.project_gaussians_depth
             sh = gaussians.sh if with_rgb else self._dummy_sh
@@ -227,17 +236,21 @@ class Rasterizer:
                 outputs=[self._splats, self._colors, self._touched],
                 device=d,
             )
+            self._mark("project")
             wp.utils.array_scan(self._touched[:M], self._offsets[:M], inclusive=True)
+            self._mark("scan")
         self._bin_and_composite(C, T, M, N, W, H, tiles_x, tiles_y, mode, bg)
         self._last = (C, T, M)
         self.renders += 1
         if self.check_overflow and M > 0:
             total = int(self._counts.numpy()[0])
+            self._mark("readback")
             if total > self._capacity:
                 self._capacity = int(total * 1.25) + 1024
                 self._ensure_isect()
                 self.regrows += 1
                 self._bin_and_composite(C, T, M, N, W, H, tiles_x, tiles_y, mode, bg)
+        self._finish_marks()
         return RenderBuffers(
             rgb=self._out_rgb if with_rgb else None,
             depth=self._out_depth if with_depth else None,
@@ -266,8 +279,11 @@ class Rasterizer:
                 outputs=[self._keys, self._values, self._counts],
                 device=d,
             )
+            self._mark("emit")
             wp.utils.radix_sort_pairs(self._keys, self._values, cap, 0, 32 + int(ctiles).bit_length())
+            self._mark("sort")
             wp.launch(_k.find_tile_ranges, dim=cap, inputs=[self._keys, self._counts], outputs=[self._tile_start, self._tile_end], device=d)
+            self._mark("ranges")
         else:
             self._counts.zero_()
         with_rgb = "rgb" in mode
@@ -296,6 +312,27 @@ class Rasterizer:
             block_dim=_k.BLOCK_DIM,
             device=d,
         )
+        self._mark("composite")
+
+    # ------------------------------------------------------------------ timing
+    def _mark(self, name: str) -> None:
+        if not self.timing:
+            return
+        if self.device.is_cuda:
+            ev = wp.Event(self.device, enable_timing=True)
+            wp.record_event(ev)
+            self._marks.append((name, ev))
+        else:
+            wp.synchronize_device(self.device)
+            self._marks.append((name, time.perf_counter()))
+
+    def _finish_marks(self) -> None:
+        if not self.timing:
+            return
+        self.stage_ms = {}
+        for (_, a), (name, b) in zip(self._marks[:-1], self._marks[1:]):
+            ms = wp.get_event_elapsed_time(a, b) if self.device.is_cuda else (b - a) * 1e3
+            self.stage_ms[name] = self.stage_ms.get(name, 0.0) + float(ms)
 
     def overflowed(self) -> bool:
         """Whether the last render produced more intersections than the capacity (a host read)."""
