@@ -410,3 +410,46 @@ def test_bad_input_raises(device, rng):
         render(g, "cam", device=device)
     with pytest.raises(ValueError, match="gaussians"):
         render(np.zeros((3, 3)), rig, device=device)
+
+
+def test_graph_capture_replays_the_render(device, rng):
+    # pins the no-host-read property: with check_overflow=False and camera arrays given, a whole render is
+    # captured into a graph (CPU APIC or CUDA graph) and replaying it reproduces the eager render exactly
+    g = _random_scene(rng, 200, device)
+    rig = _rig(3, rng)
+    ref = render(g, rig, device=device)
+    ras = Rasterizer(device, check_overflow=False)
+    ras.reserve(100_000)
+    cams = rig.warp_arrays(device)
+    ras.render(g, rig, camera_arrays=cams)  # allocate, load the kernels
+    ras._out_alpha.zero_()
+    with wp.ScopedCapture(device=device) as cap:
+        bufs = ras.render(g, rig, camera_arrays=cams)
+    bufs.alpha.zero_()
+    wp.capture_launch(cap.graph)
+    assert not ras.overflowed()
+    np.testing.assert_array_equal(bufs.alpha.numpy(), ref.alpha)
+    np.testing.assert_array_equal(bufs.depth.numpy(), ref.depth)
+    np.testing.assert_array_equal(bufs.rgb.numpy().reshape(ref.rgb.shape), ref.rgb)
+
+
+def test_stage_timing(device, rng):
+    g = _random_scene(rng, 50, device)
+    ras = Rasterizer(device, timing=True)
+    ras.render(g, _rig(2, rng), mode="depth")
+    assert set(ras.stage_ms) == {"project", "scan", "emit", "sort", "ranges", "composite", "readback"}
+    assert all(v >= 0 for v in ras.stage_ms.values())
+
+
+def test_render_cli_writes_pngs(tmp_path):
+    import cv2
+
+    from codgs_warp.cli import main
+
+    rc = main(["render", "--out", str(tmp_path), "--device", "cpu", "--cameras", "2", "--width", "64", "--height", "40", "--gaussians", "1500"])
+    assert rc == 0
+    files = sorted(p.name for p in tmp_path.iterdir())
+    assert files == ["cam00_depth.png", "cam00_rgb.png", "cam01_depth.png", "cam01_rgb.png"]
+    im = cv2.imread(str(tmp_path / "cam00_rgb.png"))
+    assert im.shape == (40, 64, 3) and im.std() > 10  # the scene is in view and textured
+    assert main(["render", "--out", str(tmp_path), "--device", "cpu", "--gaussians", "5"]) == 2  # one-line error
