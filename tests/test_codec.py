@@ -238,6 +238,47 @@ def test_src_points_to_where_the_content_was_in_the_previous_decoded_frame(tmp_p
         assert np.median(err_mc) < 4.0
 
 
+def _ffmpeg_mv_records(rng, n):
+    """Random AVMotionVector records in FFmpeg's memory layout (the dtype PyAV's to_ndarray gives)."""
+    dtype = np.dtype({"names": ["source", "w", "h", "src_x", "src_y", "dst_x", "dst_y", "flags", "motion_x",
+                                "motion_y", "motion_scale"],
+                      "formats": ["<i4", "u1", "u1", "<i2", "<i2", "<i2", "<i2", "<u8", "<i4", "<i4", "<u2"],
+                      "offsets": [0, 4, 5, 6, 8, 10, 12, 16, 24, 28, 32], "itemsize": 40, "aligned": True})
+    a = np.zeros(n, dtype)
+    a["source"] = rng.choice([-1, -1, -1, 1], n)  # +1: a future reference (B-frames), to be dropped
+    a["w"], a["h"] = rng.choice([8, 16], n), rng.choice([8, 16], n)
+    a["dst_x"], a["dst_y"] = rng.integers(0, 640, n), rng.integers(0, 360, n)
+    a["motion_x"], a["motion_y"] = rng.integers(-200, 200, n), rng.integers(-200, 200, n)
+    a["motion_scale"] = rng.choice([2, 4, 8], n)
+    return a
+
+
+def test_motion_from_side_data_matches_a_per_record_loop(rng):
+    import numpy.lib.recfunctions as rfn
+
+    from codgs_warp.codec import motion_from_side_data
+
+    a = _ffmpeg_mv_records(rng, 500)
+    fast = motion_from_side_data(a, 7)  # FFmpeg layout: the byte-view path
+    reordered = rfn.repack_fields(a[["motion_x", "source", "dst_y", "w", "dst_x", "h", "motion_y", "motion_scale"]])
+    slow = motion_from_side_data(reordered, 7)  # any other layout: the field-by-field path
+    rows = [r for r in a if r["source"] < 0]
+    ref_dst = np.array([[r["dst_x"], r["dst_y"]] for r in rows], np.float32)
+    ref_src = np.array([[r["dst_x"] + r["motion_x"] / r["motion_scale"], r["dst_y"] + r["motion_y"] / r["motion_scale"]]
+                        for r in rows], np.float32)
+    ref_size = np.array([[r["w"], r["h"]] for r in rows], np.int32)
+    for m in (fast, slow):
+        assert m.index == 7 and m.kind == "P" and m.num_blocks == len(rows)
+        assert m.dst.dtype == m.src.dtype == np.float32 and m.size.dtype == np.int32
+        np.testing.assert_array_equal(m.dst, ref_dst)
+        np.testing.assert_allclose(m.src, ref_src, rtol=0, atol=1e-4)
+        np.testing.assert_array_equal(m.size, ref_size)
+    # edge cases: no records at all; only future-reference records
+    assert motion_from_side_data(a[:0], 0).num_blocks == 0
+    only_future = a[a["source"] > 0]
+    assert motion_from_side_data(only_future, 0).dst.shape == (0, 2)
+
+
 def test_static_content_gives_zero_motion(tmp_path):
     tex = (make_texture(H, W, seed=1) * 255).astype(np.uint8)
     frames = np.repeat(np.repeat(tex[None, ..., None], 3, axis=3), 6, axis=0)

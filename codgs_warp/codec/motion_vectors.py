@@ -66,11 +66,49 @@ class FrameMotion:
         return int(np.prod(self.size, axis=1).sum()) if self.num_blocks else 0
 
 
+def _pair_offsets(dtype: np.dtype) -> tuple | None:
+    """Byte offsets of (source, w|h, dst_x|dst_y, motion_x|motion_y, motion_scale) when the pairs are adjacent."""
+    f = dtype.fields
+    try:
+        o = {n: f[n][1] for n in ("source", "w", "h", "dst_x", "dst_y", "motion_x", "motion_y", "motion_scale")}
+        kinds = [f[n][0].str for n in ("source", "w", "dst_x", "motion_x", "motion_scale")]
+    except (KeyError, TypeError):
+        return None
+    if kinds != ["<i4", "|u1", "<i2", "<i4", "<u2"]:
+        return None
+    if o["h"] != o["w"] + 1 or o["dst_y"] != o["dst_x"] + 2 or o["motion_y"] != o["motion_x"] + 4:
+        return None
+    return o["source"], o["w"], o["dst_x"], o["motion_x"], o["motion_scale"]
+
+
+_LAYOUTS: dict = {}
+
+
 def motion_from_side_data(mvs: np.ndarray, index: int, kind: str = "P", image=None) -> FrameMotion:
     """A FrameMotion from FFmpeg's exported AVMotionVector records (structured array; see module doc).
 
     Records with ``source > 0`` (a future reference: B-frames only) are dropped.
     """
+    n = mvs.shape[0]
+    if n == 0:
+        return FrameMotion(index, kind, _EMPTY_F, _EMPTY_F, _EMPTY_I, image)
+    layout = _LAYOUTS.get(mvs.dtype)
+    if layout is None:
+        layout = _LAYOUTS[mvs.dtype] = _pair_offsets(mvs.dtype) or ()
+    if layout:  # fast path: column pairs read straight from the record bytes (4x fewer NumPy calls)
+        o_src, o_wh, o_dst, o_mot, o_scale = layout
+        b = np.ascontiguousarray(mvs).view(np.uint8).reshape(n, mvs.dtype.itemsize)
+        past = b[:, o_src : o_src + 4].view("<i4")[:, 0] < 0
+        if not past.all():
+            b = b[past]
+            if b.shape[0] == 0:
+                return FrameMotion(index, kind, _EMPTY_F, _EMPTY_F, _EMPTY_I, image)
+        dst = b[:, o_dst : o_dst + 4].view("<i2").astype(np.float32)
+        motion = b[:, o_mot : o_mot + 8].view("<i4").astype(np.float32)
+        scale = np.maximum(b[:, o_scale : o_scale + 2].view("<u2"), 1)
+        src = dst + motion / scale
+        size = b[:, o_wh : o_wh + 2].astype(np.int32)
+        return FrameMotion(index, kind, dst, src.astype(np.float32, copy=False), size, image)
     mvs = mvs[mvs["source"] < 0]
     if mvs.shape[0] == 0:
         return FrameMotion(index, kind, _EMPTY_F, _EMPTY_F, _EMPTY_I, image)
@@ -135,6 +173,8 @@ class MotionVectorReader:
         cc.thread_count = max(int(decoder_threads), 1)
         self.width, self.height = int(cc.width), int(cc.height)
         self.fps = stream_fps(self._stream)
+        tb = self._stream.time_base
+        self._frames_per_tick = float(tb) * self.fps if tb and self.fps else None  # pts tick -> frame index
         s = self._stream
         self.num_frames = int(s.frames) if s.frames and s.frames > 0 else None
         self.skipped: list[int] = []
@@ -189,9 +229,9 @@ class MotionVectorReader:
         warnings.warn(msg, stacklevel=3)
 
     def _pts_index(self, pts, first_pts) -> int | None:
-        if pts is None or first_pts is None or not self.fps:
+        if pts is None or first_pts is None or not self._frames_per_tick:
             return None
-        return int(round(float((pts - first_pts) * self._stream.time_base) * self.fps))
+        return int(round((pts - first_pts) * self._frames_per_tick))
 
     def _frames(self) -> Iterator[FrameMotion]:
         container, stream = self._container, self._stream

@@ -73,13 +73,22 @@ class _ThreadBackend:
             self.close()
             raise
         self.infos = [_info(r) for r in self.readers]
+        # camera c is always decoded by task c % workers: one task per worker and frame, not one per camera
+        self.groups = [list(range(w, len(self.readers), workers)) for w in range(workers)]
         self.pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="codgs-decode")
 
+    def _read_group(self, cams):
+        return [(c, _read_one(self.readers[c])) for c in cams]
+
     def submit(self):
-        return [self.pool.submit(_read_one, r) for r in self.readers]
+        return [self.pool.submit(self._read_group, g) for g in self.groups]
 
     def wait(self, batch):
-        return [f.result() for f in batch]
+        results = [None] * len(self.readers)
+        for fut in batch:
+            for c, r in fut.result():
+                results[c] = r
+        return results
 
     def close(self):
         pool = getattr(self, "pool", None)
