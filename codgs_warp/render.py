@@ -13,7 +13,8 @@ Intersection capacity: the sort runs over a fixed capacity (unused entries hold 
 If a scene produces more camera-tile intersections than the capacity, the emit kernel drops the excess and
 the device-side total records the overflow.  With ``check_overflow=True`` (default) :meth:`Rasterizer.render`
 reads that one int64 counter back after all launches are queued (the only host read of a render); on
-overflow it grows the capacity to 1.25x the total and redoes binning and compositing (the projection is kept).
+overflow it grows the capacity to 1.15x the total and redoes binning and compositing (the projection is kept);
+when a render needs less than half the capacity, later renders sort a smaller capacity (the memory is kept).
 With ``check_overflow=False`` nothing is read back (a render can then be captured into a CUDA graph); call
 :meth:`Rasterizer.overflowed` afterwards (a host read) to learn whether the last render dropped intersections,
 and :meth:`Rasterizer.reserve` to size the capacity up front.
@@ -70,6 +71,10 @@ class RenderOutput:
     alpha: np.ndarray
 
 
+_GROW = 1.15
+"""Capacity after an overflow, as a multiple of the intersection count (plus 1024)."""
+
+
 def _grow(n: int) -> int:
     """Allocation size for ``n`` elements: the next power of two (at least 1), so that buffers are reused."""
     return 1 << max(0, int(n - 1).bit_length())
@@ -96,6 +101,7 @@ class Rasterizer:
         composite, readback (the overflow check); a re-render after an overflow adds to the same keys."""
         self._marks: list = []
         self._capacity = max(1024, int(initial_capacity))
+        self._min_capacity = self._capacity
         self._splat_cap = 0  # C*N buffers
         self._tile_cap = 0  # C*T buffers
         self._isect_alloc = 0
@@ -119,8 +125,9 @@ class Rasterizer:
         return self._capacity
 
     def reserve(self, intersections: int) -> None:
-        """Make the intersection capacity at least ``intersections`` (no host read needed afterwards)."""
+        """Make the intersection capacity at least ``intersections`` from now on (it no longer shrinks below)."""
         self._capacity = max(self._capacity, int(intersections))
+        self._min_capacity = max(self._min_capacity, int(intersections))
         self._ensure_isect()
 
     def _ensure_splats(self, m: int) -> None:
@@ -246,10 +253,13 @@ class Rasterizer:
             total = int(self._counts.numpy()[0])
             self._mark("readback")
             if total > self._capacity:
-                self._capacity = int(total * 1.25) + 1024
+                self._capacity = int(total * _GROW) + 1024
                 self._ensure_isect()
                 self.regrows += 1
                 self._bin_and_composite(C, T, M, N, W, H, tiles_x, tiles_y, mode, bg)
+            elif total * _GROW + 1024 < 0.5 * self._capacity and self._capacity > self._min_capacity:
+                # far fewer intersections than sorted: sort less from the next render on (memory is kept)
+                self._capacity = max(self._min_capacity, int(total * _GROW) + 1024)
         self._finish_marks()
         return RenderBuffers(
             rgb=self._out_rgb if with_rgb else None,

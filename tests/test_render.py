@@ -385,6 +385,13 @@ def test_overflow_grows_and_rerenders(device, rng):
     out2 = lazy.render(g, rig)
     assert not lazy.overflowed()
     np.testing.assert_array_equal(out2.rgb.numpy().reshape(ref.rgb.shape), ref.rgb)
+    # a much smaller scene afterwards: the sorted capacity shrinks (not below the reserve) and stays correct
+    big = ras.capacity
+    small = Gaussians.from_arrays(means=g.means_numpy()[:20], quats=g.quats_numpy()[:20], scales=g.scales_numpy()[:20], opacities=g.opacities_numpy()[:20], sh=g.sh_numpy()[:20], device=device)
+    ras.render(small, rig)
+    assert ras.capacity < big
+    _assert_close_to_twin(render(small, rig, device=device), _ref(small, rig))
+    np.testing.assert_array_equal(ras.render(small, rig).alpha.numpy(), render(small, rig, device=device).alpha)
 
 
 def test_buffers_reused_across_calls(device, rng):
