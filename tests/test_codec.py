@@ -492,8 +492,24 @@ def test_multiview_process_backend_matches(tmp_path):
     paths = _cameras(tmp_path)
     singles = [read_motion(p) for p in paths]
     with MultiViewReader(paths, threads=2, backend="process") as mv:
+        assert mv.num_frames == 10 and mv.sizes == [(W, H)] * 3
         frames = list(mv)
     _assert_same(frames, singles)
+    # a worker's warnings and errors reach the caller: a cut camera warns (its file ends early), then the
+    # cameras disagree; a B-frame camera raises NotLowDelayError
+    cut = tmp_path / "cut.mp4"
+    data = paths[0].read_bytes()
+    cut.write_bytes(data[: int(len(data) * 0.75)])
+    bframes = tmp_path / "bframes.mp4"
+    _plain_pyav_encode(_frames(10), bframes)
+    with pytest.warns(UserWarning, match="cut.mp4"):
+        with MultiViewReader([paths[1], cut], threads=2, backend="process") as mv:
+            with pytest.raises(CameraMismatchError, match="cut"):
+                list(mv)
+    with pytest.warns(UserWarning, match="reference frames"):
+        with MultiViewReader([paths[1], bframes], threads=2, backend="process") as mv:
+            with pytest.raises(NotLowDelayError, match="bframes.mp4.*B-frame"):
+                list(mv)
 
 
 def test_multiview_reports_disagreeing_cameras_by_name(tmp_path):

@@ -22,7 +22,7 @@ import av
 import numpy as np
 
 from .errors import RE_ENCODE_HINT, CorruptVideoError, NotLowDelayError, VideoFileError
-from .probe import PICT_TYPES, av_message, open_input, stream_fps, stream_max_ref_frames
+from .probe import PICT_TYPES, av_message, open_input, rational_float, stream_fps, stream_max_ref_frames
 
 # Decoders whose motion vectors FFmpeg exports (HEVC's decoder exports none).
 MV_CODECS = ("h264", "mpeg4", "mpeg2video", "mpeg1video", "h263")
@@ -173,8 +173,8 @@ class MotionVectorReader:
         cc.thread_count = max(int(decoder_threads), 1)
         self.width, self.height = int(cc.width), int(cc.height)
         self.fps = stream_fps(self._stream)
-        tb = self._stream.time_base
-        self._frames_per_tick = float(tb) * self.fps if tb and self.fps else None  # pts tick -> frame index
+        tb = rational_float(self._stream.time_base)
+        self._frames_per_tick = tb * self.fps if tb and self.fps else None  # pts tick -> frame index
         s = self._stream
         self.num_frames = int(s.frames) if s.frames and s.frames > 0 else None
         self.skipped: list[int] = []

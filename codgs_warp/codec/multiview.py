@@ -176,7 +176,10 @@ class _ProcessBackend:
         try:
             return conn.recv()
         except (EOFError, OSError) as e:
-            raise RuntimeError("a decode worker process died (see its output above)") from e
+            raise RuntimeError(
+                "a decode worker process died (see its output above); with backend='process' the main script "
+                "must guard its code with `if __name__ == '__main__':` (workers are spawned, not forked)"
+            ) from e
 
     def submit(self):
         for conn in self.conns:

@@ -66,12 +66,22 @@ def open_input(path):
     return container, container.streams.video[0]
 
 
+def rational_float(x) -> float | None:
+    """A PyAV rational (Fraction in av 18, av.AVRational in av 19, where unset is a falsy 0/1) as float, or None."""
+    if x is None or not x:
+        return None
+    try:
+        return float(x)
+    except TypeError:
+        return x.numerator / x.denominator if x.denominator else None
+
+
 def stream_fps(stream) -> float | None:
     """Frames per second of a PyAV video stream (average rate, else guessed / base rate), None if unknown."""
     for name in ("average_rate", "guessed_rate", "base_rate"):
-        rate = getattr(stream, name, None)
+        rate = rational_float(getattr(stream, name, None))
         if rate:
-            return float(rate)
+            return rate
     return None
 
 
