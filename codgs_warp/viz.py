@@ -327,12 +327,19 @@ def _tab_colours(n: int):
 def voxel_displacements(field) -> np.ndarray:
     """``[V,3]`` metres: how each voxel's transform moves its own centre, ``R c + t - c``.
 
-    ``field`` is a VoxelField (``centres`` [V,3] m, ``R`` [V,3,3], ``t`` [V,3] m).
+    ``field`` is a VoxelField (``centers`` [V,3] m, ``R`` [V,3,3], ``t`` [V,3] m, world: p_d = R p_s + t).
     """
-    c = _np(field.centres, np.float64).reshape(-1, 3)
+    c = _centers(field)
     R = _np(field.R, np.float64).reshape(-1, 3, 3)
     t = _np(field.t, np.float64).reshape(-1, 3)
     return np.einsum("vij,vj->vi", R, c) + t - c
+
+
+def _centers(field) -> np.ndarray:
+    c = getattr(field, "centers", None)
+    if c is None:
+        c = field.centres
+    return _np(c, np.float64).reshape(-1, 3)
 
 
 _COLOR_BY = {
@@ -361,8 +368,9 @@ def plot_voxel_field(
 
     Args:
         field: a VoxelField, or a sequence of them (one panel per scale, side by side). A VoxelField has
-            ``centres`` [V,3] m, ``R`` [V,3,3], ``t`` [V,3] m, ``rho`` [V] m, ``eta`` [V] in [0,1], ``count`` [V],
-            ``n_cams`` [V], ``valid`` bool [V], ``scale`` (voxel edge, m).
+            ``centers`` [V,3] m, ``R`` [V,3,3], ``t`` [V,3] m, ``rho`` [V] m, ``eta`` [V] in [0,1], ``count`` [V],
+            ``n_cams`` [V], ``valid`` bool [V], optionally ``moving`` bool [V] (valid and significantly moving),
+            ``scale`` (voxel edge, m): what ``MotionUpdater.voxel_field(i)`` returns.
         color_by: "rho" (RMS fit residual, shown in mm), "eta" (inlier ratio), "count" (correspondences),
             "n_cams" (distinct cameras) or "motion" (length of the centre's displacement, mm).
         view: "3d", or "top" (projection onto the plane normal to ``up``).
@@ -379,7 +387,7 @@ def plot_voxel_field(
     fig = fig or new_figure(4.6 * n + 0.6, 4.4)
     label, unit, cmap = _COLOR_BY[color_by]
     for k, f in enumerate(fields):
-        c = _np(f.centres, np.float64).reshape(-1, 3)
+        c = _centers(f)
         d = voxel_displacements(f)
         valid = _np(f.valid, bool).reshape(-1)
         if color_by == "motion":
@@ -426,8 +434,10 @@ def plot_voxel_field(
             _label_plane(ax, up)
         if valid.any():
             fig.colorbar(sc, ax=ax, label=label, shrink=0.7, pad=0.12 if view == "3d" else 0.02)
+        mv = getattr(f, "moving", None)
+        moving = f", {int(np.sum(mv))} moving" if mv is not None else ""
         ax.set_title(title if (title and n == 1) else
-                     f"s = {s:g} m: {int(valid.sum())}/{len(valid)} valid, arrows x{k_arrow:.3g}", fontsize=9)
+                     f"s = {s:.3g} m: {int(valid.sum())}/{len(valid)} valid{moving}, arrows x{k_arrow:.3g}", fontsize=9)
     if title and n > 1:
         fig.suptitle(title)
     return fig

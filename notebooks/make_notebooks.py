@@ -29,11 +29,14 @@ SETUP = """\
 %config InlineBackend.print_figure_kwargs = {"dpi": 72, "bbox_inches": "tight"}
 import os
 import numpy as np
+import warp as wp
 import codgs_warp as cw
 from codgs_warp import viz
 
 DEVICE = os.environ.get("CODGS_WARP_DEVICE") or None  # None: CUDA when present, else the CPU
-print("codgs_warp", cw.__version__, "on", cw._warp.get_device(DEVICE))"""
+wp.config.log_level = wp.LOG_WARNING  # no start-up banner, no per-module load lines
+wp.init()
+print(f"codgs_warp {cw.__version__} on {wp.get_device(DEVICE) if DEVICE else wp.get_preferred_device()}")"""
 
 # The cached tiny dataset: synthesized once (about half a minute on 2 CPU cores), then reused.
 DATASET = """\
@@ -236,11 +239,130 @@ NB04 = [
 Every voxel's rigid motion comes from the SVD of a 3×3 cross-covariance (paper, Eq. 6–7). That is benign for a
 well-spread cloud of points, but voxels in a real scene are often **planar** (a patch of surface), nearly
 **collinear** (an edge), **far from the origin** (scene coordinates in the thousands of metres cancel in the
-centred moments) or hardly moving (**tiny motion**, static content at codec-noise level). Here we feed such point
+centred moments) or hardly moving (**tiny motion**: static content at codec-noise level). Here we feed such point
 sets with a known rigid motion through `codgs_warp.kabsch` — the same Warp kernels the updater uses — in float32 and
-float64, and compare the recovered rotation and translation with the truth.
+float64, and compare the recovered motion with the truth.
 """),
     code(SETUP),
+    md("""
+## The test cases
+Each trial draws 64 points in a 10 cm voxel, moves them by a random rotation of up to 0.2 rad and a translation of
+about 1 cm, and fits (R, t) from the exact correspondences; nothing is noisy, so every error below is numerical.
+Errors: the rotation angle between the fitted and the true rotation, `2 asin(‖R − R_true‖_F / 2√2)` (exact to
+rounding, unlike `acos` of the trace), and the RMS residual `‖R p_s + t − p_d‖` over the points. For collinear points
+the rotation about the line is not determined by the data: only the residual is meaningful there.
+"""),
+    code("""
+def random_rotation(rng, max_angle):
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    a = rng.uniform(0.0, max_angle)
+    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    return np.eye(3) + np.sin(a) * K + (1 - np.cos(a)) * (K @ K)
+
+
+def make_case(case, rng, n=64, half=0.05):
+    \"\"\"(src [n,3], dst [n,3], R_true [3,3], t_true [3]) float64, metres.\"\"\"
+    centre = rng.uniform(-1.0, 1.0, 3)
+    a = rng.uniform(-half, half, (n, 3))
+    if case == "planar":          # a surface patch: 10 cm x 10 cm, 1 um thick
+        a[:, 2] *= 1e-5
+        a = a @ random_rotation(rng, np.pi).T
+    elif case == "collinear":     # an edge: 10 cm long, 1 um across
+        a[:, 1:] *= 1e-5
+        a = a @ random_rotation(rng, np.pi).T
+    elif case == "far (1e4 m)":   # a voxel 10 km from the world origin
+        centre = centre + np.array([1e4, -6e3, 3e3])
+    R = random_rotation(rng, 1e-6 if case == "tiny motion" else 0.2)
+    t = rng.normal(size=3) * (1e-6 if case == "tiny motion" else 0.01)
+    src = centre + a
+    dst = src @ R.T + t
+    return src, dst, R, t
+
+
+def rotation_angle(R, R_true):
+    return 2.0 * np.arcsin(min(1.0, np.linalg.norm(R - R_true) / (2.0 * np.sqrt(2.0))))
+
+
+CASES = ["well spread", "planar", "collinear", "far (1e4 m)", "tiny motion"]
+TRIALS = 40
+"""),
+    md("""
+## Fit every case in float32 and float64
+`cw.kabsch` runs the voxel kernels of the update on one voxel; `svd` selects the float64 SVD or the float32 SVD
+followed by a refinement (the `UpdateConfig.svd` switch of the updater).
+"""),
+    code("""
+import inspect
+print("kabsch" + str(inspect.signature(cw.kabsch)))
+
+rng = np.random.default_rng(0)
+PATHS = ("float32", "float64")
+rot_err = {c: {p: [] for p in PATHS} for c in CASES}
+res_err = {c: {p: [] for p in PATHS} for c in CASES}
+proper = {p: [] for p in PATHS}
+for case in CASES:
+    for _ in range(TRIALS):
+        src, dst, R_true, t_true = make_case(case, rng)
+        for p in PATHS:
+            R, t = cw.kabsch(src, dst, svd=p, device=DEVICE)
+            rot_err[case][p].append(rotation_angle(R, R_true))
+            res_err[case][p].append(np.sqrt(np.mean(np.sum((src @ R.T + t - dst) ** 2, axis=1))))
+            proper[p].append((np.linalg.det(R), np.abs(R.T @ R - np.eye(3)).max()))
+for p in PATHS:
+    d = np.array(proper[p])
+    print(f"{p}: det(R) in [{d[:, 0].min():.9f}, {d[:, 0].max():.9f}], max |R^T R - I| = {d[:, 1].max():.2e}")
+print(f"\\n{'case':>14} | {'rotation error, max (rad)':^29} | {'RMS residual, max (m)':^29}")
+print(f"{'':>14} | {'float32':>13} {'float64':>13}  | {'float32':>13} {'float64':>13}")
+for c in CASES:
+    r, e = rot_err[c], res_err[c]
+    print(f"{c:>14} | {max(r['float32']):13.2e} {max(r['float64']):13.2e}  | {max(e['float32']):13.2e} {max(e['float64']):13.2e}")
+"""),
+    code("""
+well_posed = {c: rot_err[c] for c in CASES if c != "collinear"}
+viz.plot_kabsch_precision(well_posed, quantity="rotation error (rad)",
+                          title=f"rotation error over {TRIALS} trials per case (collinear: undetermined, left out)")
+"""),
+    code("""
+viz.plot_kabsch_precision(res_err, quantity="RMS residual (m)",
+                          title=f"RMS residual of the fitted motion over {TRIALS} trials per case")
+"""),
+    md("""
+## Far from the origin
+The same well-spread voxel moved ever further from the world origin. `cw.kabsch`, like the updater (which keeps its
+moments relative to each voxel's centre), subtracts a float64 reference point near the data before the kernels: its
+error grows only with the float64 rounding of the input coordinates themselves (about 1e-16 of the offset, over a
+10 cm lever arm). For contrast, the textbook fit done naively in float32 world coordinates (NumPy, `np.linalg.svd`):
+the points are rounded to float32's 6e-8 relative precision before anything is fitted, and at 1e5 m that rounding
+(several mm) is as large as the motion.
+"""),
+    code("""
+def naive_float32_kabsch(src, dst):
+    \"\"\"Textbook Kabsch (Eq. 6-7) in float32 world coordinates, NumPy: the precision trap the kernels avoid.\"\"\"
+    a, b = src.astype(np.float32), dst.astype(np.float32)
+    ca, cb = a.mean(0), b.mean(0)
+    H = (a - ca).T @ (b - cb)
+    U, S, Vt = np.linalg.svd(H)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))]).astype(np.float32)
+    R = Vt.T @ D @ U.T
+    return R.astype(np.float64), (cb - R @ ca).astype(np.float64)
+
+
+offsets = [1e0, 1e2, 1e3, 1e4, 1e5]
+far = {}
+for off in offsets:
+    errs = {p: [] for p in PATHS + ("naive float32 (world)",)}
+    for _ in range(TRIALS):
+        src, dst, R_true, t_true = make_case("well spread", rng)
+        shift = np.array([off, -0.6 * off, 0.3 * off])
+        for p in PATHS:
+            R, t = cw.kabsch(src + shift, dst + shift, svd=p, device=DEVICE)
+            errs[p].append(rotation_angle(R, R_true))
+        R, t = naive_float32_kabsch(src + shift, dst + shift)
+        errs["naive float32 (world)"].append(rotation_angle(R, R_true))
+    far[f"{off:g} m"] = errs
+viz.plot_kabsch_precision(far, quantity="rotation error (rad)", title="rotation error against the distance from the origin")
+"""),
 ]
 
 NOTEBOOKS = {

@@ -40,11 +40,12 @@ def _field(rng, V: int = 40, scale: float = 0.25):
     angles = rng.normal(size=V) * 0.05
     R = np.stack([[[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]] for a in angles])
     t = rng.normal(size=(V, 3)) * 0.01
+    valid = rng.uniform(size=V) > 0.3
     return SimpleNamespace(
-        centres=centres.astype(np.float32), R=R.astype(np.float32), t=t.astype(np.float32),
+        centers=centres.astype(np.float32), R=R.astype(np.float32), t=t.astype(np.float32),
         rho=rng.uniform(0, 2e-3, V).astype(np.float32), eta=rng.uniform(0, 1, V).astype(np.float32),
         count=rng.integers(1, 200, V).astype(np.int32), n_cams=rng.integers(1, 5, V).astype(np.int32),
-        valid=rng.uniform(size=V) > 0.3, scale=scale,
+        valid=valid, moving=valid & (rng.uniform(size=V) > 0.5), scale=scale,
     )
 
 
@@ -55,7 +56,7 @@ def _quivers(fig: Figure) -> list[Quiver]:
 def test_voxel_displacements_of_known_transforms(rng):
     # a rotation about the voxel's own centre leaves the centre in place; a pure translation moves it by t
     f = _field(rng, V=6)
-    c = f.centres.astype(np.float64)
+    c = f.centers.astype(np.float64)
     R = f.R.astype(np.float64)
     f.t = (c - np.einsum("vij,vj->vi", R, c)).astype(np.float64)  # R c + t = c
     np.testing.assert_allclose(viz.voxel_displacements(f), 0.0, atol=1e-6)
