@@ -222,3 +222,75 @@ def test_plot_stage_times_stacks_every_stage():
     assert "5.0 ms per P-frame" in ax.get_title()
     with pytest.raises(ValueError, match="no method"):
         viz.plot_stage_times(metrics, method="flow")
+
+
+# ----------------------------------------------------------------------------------------------- real pipeline objects
+@pytest.fixture(scope="module")
+def plane_step():
+    """One real MotionUpdater step (CPU device) on a textured 2 m plane of Gaussians at z = 0 translating by 2 cm
+    along x, seen by 5 ring cameras; the MVs are the exact backward block vectors of that motion."""
+    from codgs_warp.config import UpdateConfig
+    from codgs_warp.gaussians import Gaussians
+    from codgs_warp.motion import MotionUpdater
+
+    rig = _ring_rig(5, radius=3.0, W=96, H=64)
+    shift = np.array([0.02, 0.0, 0.0])
+    g = np.linspace(-0.95, 0.95, 28)
+    x, y = np.meshgrid(g, g)
+    means = np.c_[x.ravel(), y.ravel(), np.zeros(x.size)]
+    N = len(means)
+    gauss = Gaussians.from_arrays(means=means, quats=np.tile([1.0, 0, 0, 0], (N, 1)), scales=np.tile([0.05, 0.05, 0.005], (N, 1)),
+                                  opacities=np.full(N, 0.99), colors=np.full((N, 3), 0.5), device="cpu")
+    motions = []
+    gx, gy = np.meshgrid(np.arange(4, rig.width, 8) + 0.0, np.arange(4, rig.height, 8) + 0.0)
+    dst = np.c_[gx.ravel(), gy.ravel()]
+    for c in range(len(rig)):
+        c2w = np.linalg.inv(rig.viewmats[c])
+        rays = (c2w[:3, :3] @ (np.linalg.inv(rig.Ks[c]) @ np.c_[dst, np.ones(len(dst))].T)).T
+        lam = -c2w[2, 3] / rays[:, 2]
+        X = c2w[:3, 3] + lam[:, None] * rays  # where dst sees the plane z = 0 at frame t
+        hit = (lam > 0) & (np.abs(X[:, 0] - shift[0]) < 0.95) & (np.abs(X[:, 1]) < 0.95)
+        X0 = X[hit] - shift
+        Xc = X0 @ rig.viewmats[c][:3, :3].T + rig.viewmats[c][:3, 3]
+        uv = Xc @ rig.Ks[c].T
+        src = uv[:, :2] / uv[:, 2:3]
+        m = int(hit.sum())
+        motions.append(SimpleNamespace(index=1, kind="P", dst=dst[hit].astype(np.float32), src=src.astype(np.float32),
+                                       size=np.full((m, 2), 8, np.int32), image=None))
+    cfg = UpdateConfig(scales_m=(0.5, 0.25), tau_obs="fixed", tau_min=3, tau_0=6, significance=None)
+    before = gauss.means_numpy().copy()
+    up = MotionUpdater(cfg, rig, device="cpu")
+    stats = up.step(gauss, motions)
+    return SimpleNamespace(rig=rig, up=up, stats=stats, motions=motions, before=before, after=gauss.means_numpy(), shift=shift, cfg=cfg)
+
+
+def test_real_voxel_field_and_correspondences(plane_step):
+    s = plane_step
+    assert s.stats.correspondences > 0 and s.stats.valid_voxels[0] > 0
+    fields = [s.up.voxel_field(i) for i in range(2)]
+    fig = viz.plot_voxel_field(fields, color_by="count", view="top", arrow_scale=1.0)
+    quivers = _quivers(fig)
+    assert [q.N for q in quivers] == [int(f.valid.sum()) for f in fields if f.valid.any()]
+    # the arrows are the fitted displacements of the valid voxel centres; they point along the shift (+x). Their
+    # length is below the true 2 cm: Eq. 4 lifts both endpoints at the source depth, so only the part of the motion
+    # across each camera's viewing rays is recovered (here about two thirds)
+    q = quivers[0]
+    np.testing.assert_allclose(np.sort(q.U), np.sort(viz.voxel_displacements(fields[0])[fields[0].valid][:, 0]), atol=1e-9)
+    assert 0.3 * s.shift[0] < np.median(q.U) < 1.2 * s.shift[0]
+    assert abs(np.median(q.V)) < 0.2 * s.shift[0]
+    assert isinstance(viz.plot_voxel_field(fields[0], color_by="rho", view="3d"), Figure)
+    p_s, p_d, cam = s.up.correspondences()
+    fig = viz.plot_correspondences(p_s, p_d, cam, rig=s.rig, view="top", arrow_scale=10)
+    assert fig.axes[0].get_title().startswith(f"{len(p_s)} correspondences from {len(np.unique(cam))} cameras")
+
+
+def test_real_motion_vectors_selection_and_moved_gaussians(plane_step):
+    s = plane_step
+    fig = viz.plot_motion_vectors(s.motions[0], min_magnitude=0.0, max_arrows=None)
+    (q,) = _quivers(fig)
+    assert q.N == int((np.linalg.norm(s.motions[0].dst - s.motions[0].src, axis=1) > 0).sum())
+    sel = s.up.selected_scale()
+    fig = viz.plot_scale_selection(s.before, {"fr": sel}, s.stats.scales_m)
+    assert fig.axes[0].get_title() == f"FR: {(sel >= 0).sum()}/{len(sel)} moved"
+    fig = viz.plot_gaussian_motion(s.before, s.after, truth=s.before + s.shift)
+    assert _quivers(fig)[0].N == int((np.linalg.norm(s.after - s.before, axis=1) > 1e-5).sum())
