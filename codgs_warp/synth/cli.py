@@ -1,0 +1,49 @@
+"""``codgs-warp synth OUT --preset NAME --frames N``: write a synthetic dataset folder."""
+
+from __future__ import annotations
+
+import time
+
+from .presets import PRESETS
+
+__all__ = ["register"]
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "synth",
+        help="write a synthetic dynamic multi-view dataset with ground truth",
+        description="Render and encode a procedural dynamic scene (static set, rigid objects, an articulated figure, "
+                    "a waving flag, an object entering mid-sequence) for every camera of a preset rig: PanopticSports "
+                    "calibration, one low-delay H.264 mp4 per camera, keyframe PLYs at the I-frames, ground-truth "
+                    "states per frame and ground-truth images of the test cameras.",
+    )
+    p.add_argument("out", help="output folder")
+    p.add_argument("--preset", default="tiny", choices=sorted(PRESETS),
+                   help="scene and rig: " + "; ".join(f"{k}: {v.num_cameras} cameras {v.width}x{v.height}, ~{v.num_gaussians} Gaussians"
+                                                     for k, v in PRESETS.items()))
+    p.add_argument("--frames", type=int, required=True, help="number of frames")
+    p.add_argument("--gop", type=int, default=None, help="I-frame interval (default: only frame 0 is an I-frame)")
+    p.add_argument("--seed", type=int, default=0, help="scene seed (default 0)")
+    p.add_argument("--device", default=None, help="Warp device for rendering (default: cuda:0 if present, else cpu)")
+    p.add_argument("--crf", type=float, default=20, help="x264 constant rate factor (default 20)")
+    p.add_argument("--x264-preset", default="veryfast", help="x264 preset (default veryfast)")
+    p.add_argument("--images", action="store_true", help="also write every camera's frames as ims/<cam>/%%06d.jpg")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing dataset in OUT")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_run)
+
+
+def _run(args) -> int:
+    from .dataset import write_dataset
+
+    if args.frames < 1:
+        raise ValueError(f"--frames must be >= 1, got {args.frames}")
+    if args.gop is not None and args.gop < 1:
+        raise ValueError(f"--gop must be >= 1, got {args.gop}")
+    t0 = time.perf_counter()
+    out = write_dataset(args.out, preset=args.preset, frames=args.frames, gop=args.gop, seed=args.seed, device=args.device,
+                        crf=args.crf, x264_preset=args.x264_preset, images=args.images, overwrite=args.overwrite,
+                        progress=not args.quiet)
+    print(f"{out}: {args.frames} frames of '{args.preset}' in {time.perf_counter() - t0:.1f} s")
+    return 0

@@ -1,0 +1,300 @@
+"""Write a synthetic scene as a dataset folder (the layout ``codgs_warp.io`` reads as "synthetic").
+
+::
+
+    OUT/
+      dataset.json                 layout, preset, seed, frames, gop, fps, crf, cameras, parts
+      train_meta.json test_meta.json   PanopticSports (Dynamic 3D Gaussians) calibration: w, h, k, w2c, fn, cam_id
+      videos/<cam>.mp4             one low-delay H.264 stream per camera (train and test), frame t = render of state t
+      keyframes/%06d.ply           INRIA 3DGS PLY of the ground truth at every I-frame (0, gop, 2 gop, ...)
+      gt/%06d.npz                  means [N,3], quats [N,4] (float32, keyframe order), visible [N] bool
+      gt/labels.npz                kind [N] int8 (index into MOTION_KINDS), part [N] int32 (index into dataset.json parts)
+      gt_images/<cam>/%06d.png     the test cameras' renders (lossless), the reference of the held-out views
+      ims/<cam>/%06d.jpg           every camera's frames as JPEG, only with ``images=True`` (a full PanopticSports set)
+
+``fn`` in the meta files names ``<cam>/%06d.jpg`` as in PanopticSports; without ``images=True`` the train frames
+exist only in ``videos/`` and the test frames in ``gt_images/``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import threading
+import time
+
+import numpy as np
+
+from .scene import MOTION_KINDS, SynthScene, make_scene
+
+__all__ = ["write_dataset", "visible_mask"]
+
+_END = object()
+
+
+class _EncoderThread:
+    """Feeds frames to ``encode_video`` on a thread through a short queue (frames are streamed, not held)."""
+
+    def __init__(self, path: str, *, fps, gop, crf, preset, x264_params):
+        self.path = path
+        self.q: queue.Queue = queue.Queue(maxsize=3)
+        self.error: BaseException | None = None
+        self.summary = None
+        self.seconds = 0.0
+        self.kw = dict(fps=fps, gop=gop, crf=crf, preset=preset, x264_params=x264_params)
+        self.thread = threading.Thread(target=self._run, name=f"encode {os.path.basename(path)}", daemon=True)
+        self.thread.start()
+
+    def _frames(self):
+        while True:
+            f = self.q.get()
+            if f is _END:
+                return
+            t0 = time.perf_counter()
+            yield f
+            self.seconds += time.perf_counter() - t0
+
+    def _run(self):
+        from ..codec import encode_video
+
+        try:
+            self.summary = encode_video(self._frames(), self.path, **self.kw)
+        except BaseException as e:  # reported by put()/close() on the main thread
+            self.error = e
+            while True:  # drain so that the producer never blocks
+                try:
+                    if self.q.get(timeout=0.1) is _END:
+                        break
+                except queue.Empty:
+                    if not self.thread.is_alive():
+                        break
+
+    def put(self, frame) -> None:
+        while True:
+            if self.error is not None:
+                raise self.error
+            try:
+                self.q.put(frame, timeout=0.2)
+                return
+            except queue.Full:
+                continue
+
+    def close(self):
+        if self.error is None:
+            self.put(_END)
+        else:
+            try:
+                self.q.put_nowait(_END)
+            except queue.Full:
+                pass
+        self.thread.join()
+        if self.error is not None:
+            raise self.error
+        return self.summary
+
+
+def visible_mask(means: np.ndarray, scales: np.ndarray, rig, depth: np.ndarray, alpha: np.ndarray) -> np.ndarray:
+    """bool [N]: Gaussians whose centre some camera of ``rig`` sees (in the image, in front, not occluded).
+
+    Args:
+        means: [N,3] world, metres; scales: [N,3] metres.
+        rig: the C cameras of ``depth``.
+        depth: [C,H,W] expected depth of a render of these Gaussians, metres; alpha: [C,H,W].
+
+    A centre counts as seen by camera c where it projects inside the image, the render is opaque there
+    (alpha > 0.5) and its camera depth is within ``2 cm + 3 x its largest scale + 1% of the depth`` of the
+    rendered depth (the surface it lies on is the visible one).
+    """
+    means = np.asarray(means, dtype=np.float64)
+    tol_g = 0.02 + 3.0 * np.asarray(scales, dtype=np.float64).max(1)
+    vis = np.zeros(means.shape[0], bool)
+    H, W = rig.height, rig.width
+    for c in range(rig.count):
+        V, K = rig.viewmats[c], rig.Ks[c]
+        pc = means @ V[:3, :3].T + V[:3, 3]
+        z = pc[:, 2]
+        ok = z > 0.01
+        zs = np.where(ok, z, 1.0)
+        u = K[0, 0] * pc[:, 0] / zs + K[0, 1] * pc[:, 1] / zs + K[0, 2]
+        v = K[1, 1] * pc[:, 1] / zs + K[1, 2]
+        ok &= (u >= 0) & (u < W) & (v >= 0) & (v < H)
+        idx = np.flatnonzero(ok)
+        j = np.clip(u[idx].astype(np.int64), 0, W - 1)
+        i = np.clip(v[idx].astype(np.int64), 0, H - 1)
+        d = depth[c, i, j]
+        a = alpha[c, i, j]
+        seen = (a > 0.5) & (z[idx] <= d + tol_g[idx] + 0.01 * d)
+        vis[idx[seen]] = True
+    return vis
+
+
+def _check_out(out: str, overwrite: bool) -> None:
+    if os.path.exists(out) and not os.path.isdir(out):
+        raise ValueError(f"{out}: exists and is not a folder")
+    if os.path.isdir(out):
+        entries = [e for e in os.listdir(out) if not e.startswith(".")]
+        if entries and not os.path.isfile(os.path.join(out, "dataset.json")):
+            raise ValueError(f"{out}: the folder is not empty and holds no dataset.json; refusing to write a dataset into it")
+        if entries and not overwrite:
+            raise ValueError(f"{out}: a dataset is already there (dataset.json); pass overwrite=True / --overwrite to replace it")
+
+
+def write_dataset(
+    out,
+    *,
+    preset="tiny",
+    frames: int,
+    gop: int | None = None,
+    seed: int = 0,
+    device=None,
+    crf: float = 20,
+    x264_preset: str = "veryfast",
+    x264_params=None,
+    images: bool = False,
+    overwrite: bool = False,
+    progress: bool = True,
+) -> str:
+    """Render and encode ``frames`` frames of the synthetic scene ``preset`` into the folder ``out``.
+
+    Every frame renders all C cameras in one batched call on ``device`` (None: CUDA if present, else CPU) and
+    streams each camera's image into its own low-delay encoder (no B-frames, one reference, I-frames exactly
+    at 0, gop, 2 gop, ...; ``gop=None``: only frame 0), so memory stays at a few frames. The ground truth of
+    frame t (``gt/%06d.npz``) is the state that renders to frame t of every video.
+
+    Args:
+        out: output folder (created; an existing dataset is replaced only with ``overwrite``).
+        preset: a name in :data:`~codgs_warp.synth.PRESETS` or a :class:`~codgs_warp.synth.SynthPreset`.
+        frames: number of frames T >= 1.
+        gop: I-frame interval in frames, or None for a single I-frame.
+        seed: scene seed.
+        crf: x264 constant rate factor (lower = better); ``x264_preset`` / ``x264_params``: the encoder's
+            preset and extra options (motion search: ``me``, ``subme``, ``merange``).
+        images: also write every camera's frames as ``ims/<cam>/%06d.jpg`` (a complete PanopticSports set).
+        progress: show a tqdm bar over frames (render + encode).
+
+    Returns:
+        ``out`` as a string.
+    """
+    from tqdm import tqdm
+
+    from .._warp import get_device
+    from ..io.panoptic import write_meta
+    from ..render import Rasterizer
+
+    out = os.fspath(out)
+    if isinstance(frames, bool) or not isinstance(frames, (int, np.integer)) or frames < 1:
+        raise ValueError(f"write_dataset: 'frames' must be a positive integer, got {frames!r}")
+    if gop is not None and (isinstance(gop, bool) or not isinstance(gop, (int, np.integer)) or gop < 1):
+        raise ValueError(f"write_dataset: 'gop' must be a positive integer or None, got {gop!r}")
+    frames = int(frames)
+    gop = None if gop is None else int(gop)
+    _check_out(out, overwrite)
+    scene: SynthScene = make_scene(preset, seed=seed)
+    p = scene.preset
+    dev = get_device(device)
+    rig = scene.rig
+    names = list(rig.names)
+    for sub in ("videos", "keyframes", "gt"):
+        os.makedirs(os.path.join(out, sub), exist_ok=True)
+    test_names = [names[i] for i in scene.test_indices]
+    for n in test_names:
+        os.makedirs(os.path.join(out, "gt_images", n), exist_ok=True)
+    if images:
+        for n in names:
+            os.makedirs(os.path.join(out, "ims", n), exist_ok=True)
+    if os.path.isfile(os.path.join(out, "dataset.json")):
+        os.unlink(os.path.join(out, "dataset.json"))  # written last: its presence marks a complete dataset
+
+    for fname, idx in (("train_meta.json", scene.train_indices), ("test_meta.json", scene.test_indices)):
+        write_meta(os.path.join(out, fname), rig.subset(idx), frames=frames, cam_ids=[int(names[i]) for i in idx],
+                   fn_pattern="{cam}/{frame:06d}.jpg")
+    kind_code = np.zeros(scene.num_gaussians, np.int8)
+    part_code = np.zeros(scene.num_gaussians, np.int32)
+    for i, part in enumerate(scene.parts):
+        kind_code[part.start:part.stop] = MOTION_KINDS.index(part.kind)
+        part_code[part.start:part.stop] = i
+    np.savez(os.path.join(out, "gt", "labels.npz"), kind=kind_code, part=part_code)
+
+    import cv2
+
+    g = scene.gaussians_at(0, dev)
+    raster = Rasterizer(dev)
+    cam_arrays = rig.warp_arrays(dev)
+    train_rig = scene.train_rig
+    train_idx = np.asarray(scene.train_indices)
+    i_frames = [t for t in range(frames) if (t == 0 if gop is None else t % gop == 0)]
+    encoders = [
+        _EncoderThread(os.path.join(out, "videos", f"{n}.mp4"), fps=p.fps, gop=gop, crf=crf, preset=x264_preset,
+                       x264_params=x264_params)
+        for n in names
+    ]
+    render_s = 0.0
+    bar = tqdm(total=frames, desc=f"synth {p.name}: render + encode {len(names)} cameras", unit="frame", disable=not progress)
+    ok = False
+    try:
+        for t in range(frames):
+            means, quats = scene.state(t)
+            g.means.assign(means)
+            g.quats.assign(quats)
+            t0 = time.perf_counter()
+            buf = raster.render(g, rig, mode="rgb+depth", camera_arrays=cam_arrays)
+            rgb = buf.rgb.numpy().reshape(len(names), rig.height, rig.width, 3)
+            depth = buf.depth.numpy()
+            alpha = buf.alpha.numpy()
+            render_s += time.perf_counter() - t0
+            img = (np.clip(rgb, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+            for c, enc in enumerate(encoders):
+                enc.put(img[c])
+            visible = visible_mask(means, scene.scales, train_rig, depth[train_idx], alpha[train_idx])
+            np.savez(os.path.join(out, "gt", f"{t:06d}.npz"), means=means, quats=quats, visible=visible)
+            for c in scene.test_indices:
+                cv2.imwrite(os.path.join(out, "gt_images", names[c], f"{t:06d}.png"), img[c][:, :, ::-1])
+            if images:
+                for c, n in enumerate(names):
+                    cv2.imwrite(os.path.join(out, "ims", n, f"{t:06d}.jpg"), img[c][:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, 95])
+            if t in i_frames:
+                g.save_ply(os.path.join(out, "keyframes", f"{t:06d}.ply"))
+            bar.update(1)
+            bar.set_postfix(render_ms=f"{1000 * render_s / (t + 1):.0f}")
+        summaries = []
+        for enc in encoders:
+            summaries.append(enc.close())
+        ok = True
+    finally:
+        bar.close()
+        if not ok:
+            for enc in encoders:
+                try:
+                    enc.close()
+                except BaseException:
+                    pass
+    info = {
+        "layout": "synthetic",
+        "preset": p.name,
+        "seed": int(seed),
+        "frames": frames,
+        "gop": gop,
+        "fps": p.fps,
+        "crf": float(crf),
+        "x264_preset": x264_preset,
+        "x264_params": summaries[0].x264_params,
+        "width": rig.width,
+        "height": rig.height,
+        "cameras": names,
+        "train_cameras": [names[i] for i in scene.train_indices],
+        "test_cameras": test_names,
+        "i_frames": i_frames,
+        "num_gaussians": scene.num_gaussians,
+        "background": [0.0, 0.0, 0.0],
+        "motion_kinds": list(MOTION_KINDS),
+        "parts": [{"name": q.name, "kind": q.kind, "start": q.start, "stop": q.stop} for q in scene.parts],
+        "bytes_per_frame": {n: s.bytes_per_frame for n, s in zip(names, summaries)},
+        "device": str(dev),
+        "render_s": render_s,
+    }
+    tmp = os.path.join(out, ".dataset.json.tmp")
+    with open(tmp, "w") as f:
+        json.dump(info, f, indent=1)
+    os.replace(tmp, os.path.join(out, "dataset.json"))
+    return out

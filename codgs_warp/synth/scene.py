@@ -1,0 +1,465 @@
+"""Procedural dynamic multi-view scenes with exact ground truth.
+
+:func:`make_scene` builds a :class:`SynthScene`: a camera rig, flat Gaussians on the surfaces of a static set
+(floor, walls or a capture dome's interior, props) and of dynamic content of every kind the motion update has to
+handle, and the ground-truth state of every Gaussian at every frame:
+
+========== ======================================================================================
+kind       content
+========== ======================================================================================
+static     floor, dome / back wall, crates, barrel, bench, table, shelves, a flag pole (never moves)
+rigid      a crate sliding on a circle while spinning, a rolling ball, a spinning propeller
+articulated a dancing humanoid (15 limbs turning about their joints, Gaussians attached to limb frames)
+deforming  a waving flag (dome) or curtain (room): non-rigid, each Gaussian follows the surface frame
+entering   a ball thrown in from outside every camera's frustum, visible from ``preset.enter_frame``
+========== ======================================================================================
+
+Gaussian means and quaternions at frame ``t`` are exact: a rigid part moves its Gaussians as
+``g' = R g_local + x`` and ``q' = q(R) ⊗ q_local``; the flag's Gaussians follow its analytic surface frame.
+Scales, opacities and colours never change. The number of Gaussians N is constant over the sequence.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from ..cameras import CameraRig
+from .geometry import quat_from_matrix, quat_mul, rot_z
+from .motion import ClothWave, FlyInMotion, Figure, OrbitMotion, RollMotion, SlideMotion, SpinMotion
+from .presets import SynthPreset, get_preset
+from .rigs import make_rig
+from .surfaces import (
+    SurfaceSamples, concat_samples, sample_box, sample_capsule, sample_cylinder, sample_disk, sample_dome,
+    sample_rect, sample_sphere, splats_from_samples,
+)
+from .textures import make_texture
+
+__all__ = ["SynthScene", "Part", "make_scene", "MOTION_KINDS"]
+
+MOTION_KINDS = ("static", "rigid", "articulated", "deforming", "entering")
+
+
+@dataclass
+class Part:
+    """A group of Gaussians that moves as one (a rigid body, a limb, the flag, or static).
+
+    Attributes:
+        name: a label ("floor", "figure.forearm_l", "flag", ...).
+        kind: one of :data:`MOTION_KINDS`.
+        start, stop: the part's Gaussians are ``[start, stop)`` in keyframe order.
+        pose: frame ``t`` -> (R [3,3], x [3]) local->world, for static / rigid / articulated / entering parts.
+        deform: frame ``t`` -> (points [n,3] world, rotations [n,3,3]) for deforming parts.
+        uv: [n,2] rest sheet coordinates of a deforming part's Gaussians, metres.
+    """
+
+    name: str
+    kind: str
+    start: int
+    stop: int
+    pose: Callable | None = None
+    deform: Callable | None = None
+    uv: np.ndarray | None = None
+
+
+@dataclass
+class SynthScene:
+    """A synthetic dynamic scene (see the module docstring).
+
+    Attributes:
+        preset: the :class:`SynthPreset` it was built from; seed: its random seed.
+        rig: all C cameras (train and test), names "0".."C-1".
+        train_indices, test_indices: camera indices into ``rig``.
+        local_means: [N,3] float64 Gaussian centres in their part's local frame, metres.
+        local_quats: [N,4] float64 wxyz orientations in the part's local frame.
+        scales: [N,3] float32 per-axis standard deviations, metres (fixed over time).
+        opacities: [N] float32 in (0,1); colors: [N,3] float32 RGB in [0,1] (fixed).
+        parts: the :class:`Part` list, covering [0, N) in order.
+    """
+
+    preset: SynthPreset
+    seed: int
+    rig: CameraRig
+    train_indices: tuple[int, ...]
+    test_indices: tuple[int, ...]
+    local_means: np.ndarray
+    local_quats: np.ndarray
+    scales: np.ndarray
+    opacities: np.ndarray
+    colors: np.ndarray
+    parts: list[Part] = field(default_factory=list)
+
+    # ------------------------------------------------------------------ queries
+    @property
+    def num_gaussians(self) -> int:
+        """N."""
+        return self.local_means.shape[0]
+
+    @property
+    def fps(self) -> float:
+        return self.preset.fps
+
+    @property
+    def train_rig(self) -> CameraRig:
+        return self.rig.subset(self.train_indices)
+
+    @property
+    def test_rig(self) -> CameraRig:
+        return self.rig.subset(self.test_indices)
+
+    def kind_mask(self, kind: str) -> np.ndarray:
+        """bool [N]: the Gaussians of parts of ``kind`` (one of :data:`MOTION_KINDS`)."""
+        if kind not in MOTION_KINDS:
+            raise ValueError(f"unknown motion kind '{kind}', expected one of {MOTION_KINDS}")
+        m = np.zeros(self.num_gaussians, bool)
+        for p in self.parts:
+            if p.kind == kind:
+                m[p.start:p.stop] = True
+        return m
+
+    def part_mask(self, name: str) -> np.ndarray:
+        """bool [N]: the Gaussians of the parts named ``name`` or ``name.*``."""
+        m = np.zeros(self.num_gaussians, bool)
+        for p in self.parts:
+            if p.name == name or p.name.startswith(name + "."):
+                m[p.start:p.stop] = True
+        if not m.any():
+            raise ValueError(f"no part named '{name}' (parts: {sorted({p.name.split('.')[0] for p in self.parts})})")
+        return m
+
+    # ------------------------------------------------------------------ ground truth
+    def state(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """Ground truth at frame ``t`` -> (means [N,3] float32 metres, quats [N,4] float32 unit wxyz), keyframe order."""
+        means = np.empty((self.num_gaussians, 3))
+        quats = np.empty((self.num_gaussians, 4))
+        for p in self.parts:
+            sl = slice(p.start, p.stop)
+            if p.deform is not None:
+                pts, R = p.deform(t, p.uv)
+                means[sl] = pts
+                quats[sl] = quat_mul(quat_from_matrix(R), self.local_quats[sl])
+            else:
+                R, x = p.pose(t)
+                means[sl] = self.local_means[sl] @ R.T + x
+                quats[sl] = quat_mul(quat_from_matrix(R), self.local_quats[sl])
+        quats /= np.linalg.norm(quats, axis=1, keepdims=True)
+        quats *= np.where(quats[:, :1] < 0, -1.0, 1.0)
+        return means.astype(np.float32), quats.astype(np.float32)
+
+    def gaussians_at(self, t: float, device=None):
+        """The :class:`~codgs_warp.gaussians.Gaussians` of frame ``t`` on ``device`` (None: CUDA if present)."""
+        from .._warp import get_device
+        from ..gaussians import Gaussians
+
+        means, quats = self.state(t)
+        return Gaussians.from_arrays(means=means, quats=quats, scales=self.scales, opacities=self.opacities,
+                                     colors=self.colors, device=get_device(device))
+
+    def keyframe(self, device=None):
+        """The keyframe Gaussians of frame 0 (the ground truth of frame 0) on ``device``."""
+        return self.gaussians_at(0, device)
+
+    def in_frustum(self, points: np.ndarray, *, radius: float = 0.0, cameras=None) -> np.ndarray:
+        """bool [C,M]: whether a sphere of ``radius`` (metres) around each point [M,3] overlaps camera c's image
+        (in front of the camera, projected disc touching the image rectangle); ``cameras``: indices (default all)."""
+        rig = self.rig if cameras is None else self.rig.subset(cameras)
+        return _in_frustum(rig, np.asarray(points, dtype=np.float64), radius)
+
+
+def _in_frustum(rig: CameraRig, pts: np.ndarray, radius: float) -> np.ndarray:
+    out = np.zeros((rig.count, pts.shape[0]), bool)
+    for c in range(rig.count):
+        V, K = rig.viewmats[c], rig.Ks[c]
+        pc = pts @ V[:3, :3].T + V[:3, 3]
+        z = pc[:, 2]
+        front = z > 0.01 - radius
+        zs = np.maximum(z, 0.01)
+        u = K[0, 0] * pc[:, 0] / zs + K[0, 2]
+        v = K[1, 1] * pc[:, 1] / zs + K[1, 2]
+        r = K[0, 0] * radius / zs
+        out[c] = front & (u > -r) & (u < rig.width + r) & (v > -r) & (v < rig.height + r)
+    return out
+
+
+# ---------------------------------------------------------------------------------------------------------
+# scene building
+
+
+class _Builder:
+    """Collects surfaces into parts, with one spacing per density class."""
+
+    def __init__(self, rng: np.random.Generator, spacing: float):
+        self.rng = rng
+        self.s0 = spacing
+        self.means, self.quats, self.scales, self.opac, self.cols = [], [], [], [], []
+        self.parts: list[Part] = []
+        self.n = 0
+
+    def add(self, name: str, kind: str, samples: SurfaceSamples, texture, *, pose=None, deform=None, uv=None,
+            tex_points: np.ndarray | None = None) -> None:
+        q, s, o = splats_from_samples(samples, self.rng)
+        tp = samples.points if tex_points is None else tex_points
+        col = texture(tp, min_wavelength=2.0 * samples.spacing)
+        n = len(samples)
+        self.means.append(samples.points)
+        self.quats.append(q)
+        self.scales.append(s)
+        self.opac.append(o)
+        self.cols.append(col)
+        self.parts.append(Part(name, kind, self.n, self.n + n, pose=pose, deform=deform, uv=uv))
+        self.n += n
+
+
+def _static_pose(R=None, x=None):
+    R = np.eye(3) if R is None else np.asarray(R, dtype=np.float64)
+    x = np.zeros(3) if x is None else np.asarray(x, dtype=np.float64)
+    return lambda t: (R, x)
+
+
+def _figure_parts(b: _Builder, fig: Figure, spacing: float, prefix: str, textures: dict, *, extra=None) -> None:
+    """Add the figure's limbs as articulated parts (FK evaluated once per frame, shared by the limbs)."""
+    cache: dict = {}
+
+    def poses(t):
+        if cache.get("t") != t:
+            cache["t"] = t
+            cache["p"] = fig.bone_poses(t)
+        return cache["p"]
+
+    for bone in fig.bones:
+        rng = b.rng
+        if bone.shape == "capsule":
+            s = sample_capsule(bone.radius, bone.length, spacing, rng)
+        elif bone.shape == "capsule_up":  # the torso: turned upwards (180 deg about x), flattened front to back
+            s = sample_capsule(bone.radius, bone.length, spacing, rng)
+            S = np.diag([1.0, 0.7, 1.0]) @ np.diag([1.0, -1.0, -1.0])
+            nrm = s.frames[:, :, 2] @ np.linalg.inv(S)  # normals transform with the inverse transpose
+            s = _fix_frames(SurfaceSamples(s.points @ S.T, np.concatenate([s.frames[:, :, :2], nrm[:, :, None]], 2), spacing))
+        elif bone.shape == "sphere":
+            s = sample_sphere(bone.radius, spacing, rng)
+            s = SurfaceSamples(s.points + np.array([0.0, 0.0, bone.length]), s.frames, spacing)
+        elif bone.shape == "box":
+            s = sample_box((2.2 * bone.radius * 1.2, bone.length, 2 * bone.radius), spacing, rng)
+            s = SurfaceSamples(s.points + np.array([0.0, bone.length / 2 - 0.05, -bone.radius]), s.frames, spacing)
+        else:
+            raise ValueError(f"unknown bone shape '{bone.shape}'")
+        name = bone.name
+
+        def pose(t, name=name):
+            return poses(t)[name]
+
+        b.add(f"{prefix}.{name}", "articulated", s, textures[bone.texture], pose=pose)
+    for name, parent, samples, tex in extra or ():
+        def pose(t, parent=parent):
+            return poses(t)[parent]
+
+        b.add(f"{prefix}.{name}", "articulated", samples, tex, pose=pose)
+
+
+def _fix_frames(s: SurfaceSamples) -> SurfaceSamples:
+    """Re-derive proper tangent frames after a non-uniform scaling / mirroring of the points: the normal is
+    kept from the (mirrored) frame's third column, the tangents rebuilt around it."""
+    n = s.frames[:, :, 2]
+    n = n / np.linalg.norm(n, axis=1, keepdims=True)
+    ref = np.where(np.abs(n[:, 2:3]) < 0.9, np.array([[0.0, 0.0, 1.0]]), np.array([[1.0, 0.0, 0.0]]))
+    t1 = np.cross(ref, n)
+    t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
+    t2 = np.cross(n, t1)
+    return SurfaceSamples(s.points, np.stack([t1, t2, n], 2), s.spacing, s.uv)
+
+
+def _area_estimate(kind: str) -> list[tuple[float, float]]:
+    """(area m^2, spacing multiplier) of the surface classes of a scene, to size the base spacing for N."""
+    figure = 2.3
+    if kind == "dome":
+        return [(2 * np.pi * 6.0**2 * 1.05, 4.0), (np.pi * 3.0**2, 1.3), (np.pi * (6.0**2 - 3.0**2), 3.0), (9.0, 1.0), (figure + 2.4, 0.8)]
+    return [(9.0 * 3.6, 1.6), (9.0 * 4.2, 1.6), (9.0, 1.0), (figure + 2.8, 0.8)]
+
+
+def _entering_time(rig: CameraRig, land: np.ndarray, incoming: np.ndarray, radius: float, speed_m_per_frame: float,
+                   enter_frame: int) -> float:
+    """The landing frame such that the object flying along ``incoming`` is outside every frustum before
+    ``enter_frame`` and inside one at ``enter_frame``."""
+    d = incoming / np.linalg.norm(incoming)
+    dist = np.arange(0.0, 25.0, 0.01)
+    seen = _in_frustum(rig, land[None] + dist[:, None] * d[None], radius * 1.05).any(0)
+    if not seen.any():
+        raise ValueError("the entering object's landing point is seen by no camera")
+    d_in = dist[np.flatnonzero(seen).max()]  # beyond d_in no camera sees it
+    return enter_frame + (d_in - 0.5 * speed_m_per_frame) / speed_m_per_frame
+
+
+def _build_dome(p: SynthPreset, rig: CameraRig, rng: np.random.Generator, correction: float = 1.0) -> _Builder:
+    s0 = correction * float(np.sqrt(sum(a / m**2 for a, m in _area_estimate("dome")) / p.num_gaussians))
+    b = _Builder(rng, s0)
+    fps = p.fps
+    tex = lambda kind, scale: make_texture(kind, rng, scale=scale)  # noqa: E731
+    # ---- static set
+    b.add("dome", "static", sample_dome(6.0, 4.0 * s0, rng), tex("panels", 0.9), pose=_static_pose())
+    floor_tex = tex("tiles", 0.5)
+    b.add("floor", "static", sample_disk(3.0, 1.3 * s0, rng), floor_tex, pose=_static_pose())
+    outer = sample_disk(6.0, 3.0 * s0, rng)
+    keep = np.linalg.norm(outer.points[:, :2], axis=1) > 3.0
+    b.add("floor_outer", "static", SurfaceSamples(outer.points[keep], outer.frames[keep], outer.spacing), floor_tex,
+          pose=_static_pose())
+    for name, size, xy, yaw, kind in (("crate_a", (0.5, 0.5, 0.5), (2.2, -1.1), 0.3, "wood"),
+                                       ("crate_b", (0.4, 0.6, 0.8), (-1.3, -2.0), -0.5, "stripes"),
+                                       ("bench", (1.2, 0.35, 0.45), (-2.0, 0.6), 1.2, "wood")):
+        s = sample_box(size, s0, rng, bottom=False)
+        R = rot_z(yaw)
+        x = np.array([xy[0], xy[1], size[2] / 2])
+        b.add(name, "static", s.transformed(R, x), tex(kind, 0.3), tex_points=s.points, pose=_static_pose())
+    s = sample_cylinder(0.25, 0.7, s0, rng)
+    b.add("barrel", "static", s.transformed(np.eye(3), [1.1, 2.1, 0.0]), tex("marble", 0.3), tex_points=s.points,
+          pose=_static_pose())
+    pole_xy = np.array([-2.0, 1.7])
+    s = sample_cylinder(0.03, 2.0, s0, rng)
+    b.add("pole", "static", s.transformed(np.eye(3), [pole_xy[0], pole_xy[1], 0.0]), tex("stripes", 0.2),
+          tex_points=s.points, pose=_static_pose())
+    s = sample_cylinder(0.04, 1.2, s0, rng)
+    b.add("mast", "static", s.transformed(np.eye(3), [2.2, 0.9, 0.0]), tex("stripes", 0.2), tex_points=s.points,
+          pose=_static_pose())
+    # ---- rigid: a crate on a circle, a rolling ball, a propeller
+    sd = 0.8 * s0
+    s = sample_box((0.35, 0.35, 0.35), sd, rng)
+    b.add("slider", "rigid", s, tex("stripes", 0.12),
+          pose=OrbitMotion(center=(0.0, 0.0, 0.175), radius=1.5, speed=0.6, spin=1.2, wobble=0.05, phase=0.4, fps=fps).pose)
+    s = sample_sphere(0.15, sd, rng)
+    b.add("ball", "rigid", s, tex("blobs", 0.09),
+          pose=RollMotion(center=(0.0, 0.8, 0.15), direction=(1.0, 0.15, 0.0), amplitude=0.7, period=3.5, radius=0.15,
+                          fps=fps).pose)
+    blade = concat_samples([sample_box((0.8, 0.08, 0.02), sd, rng), sample_box((0.08, 0.8, 0.02), sd, rng)])
+    b.add("propeller", "rigid", blade, tex("plaid", 0.1),
+          pose=SpinMotion(center=(2.2, 0.9, 1.22), axis=(0.0, 0.0, 1.0), rate=1.6, fps=fps).pose)
+    # ---- articulated figure at the centre
+    fig = Figure(placement_R=rot_z(0.3), placement_x=np.array([0.0, 0.0, 0.0]), tempo=0.6, fps=fps)
+    ftex = {"shirt": tex("stripes", 0.08), "skin": tex("skin", 0.1), "pants": tex("fabric", 0.15), "shoe": tex("blobs", 0.05)}
+    _figure_parts(b, fig, sd, "figure", ftex)
+    # ---- deforming flag on the pole
+    L, H = 1.0, 0.65
+    flag_R = rot_z(-0.5)
+    cloth = ClothWave(placement_R=flag_R, placement_x=np.array([pole_xy[0] + 0.03, pole_xy[1], 1.3]), length=L, height=H,
+                      amplitude=0.08, wavelength=0.9, freq=0.8, fps=fps)
+    _add_cloth(b, cloth, sd, tex("plaid", 0.12))
+    # ---- entering: a ball thrown in from above, landing near the figure and rolling on
+    r = 0.13
+    land = np.array([0.7, -0.6, r])
+    incoming = np.array([0.35, -0.25, 1.0])
+    v = 2.4  # m/s, 8 cm per frame
+    t_land = _entering_time(rig, land, incoming, r, v / fps, p.enter_frame)
+    s = sample_sphere(r, sd, rng)
+    b.add("thrown_ball", "entering", s, tex("blobs", 0.07),
+          pose=FlyInMotion(land=tuple(land), incoming=tuple(incoming), speed=v, t_land=t_land, spin_axis=(1.0, 0.3, 0.2),
+                           spin=4.0, roll_direction=(-0.8, -0.6, 0.0), roll_speed=0.8, radius=r, fps=fps).pose)
+    return b
+
+
+def _add_cloth(b: _Builder, cloth: ClothWave, spacing: float, texture) -> None:
+    s = sample_rect(cloth.length, cloth.height, spacing, b.rng)
+    uv = s.uv.copy()
+    uv[:, 0] = np.clip(uv[:, 0], 0.0, cloth.length)
+    local = np.stack([uv[:, 0], np.zeros(len(uv)), uv[:, 1]], 1)
+    F0 = cloth.rest_frame()
+    frames = np.einsum("ij,njk->nik", F0, s.frames)  # rect frame (x, y, z) -> flag plane (x, z, -y)
+    b.add("flag", "deforming", SurfaceSamples(local, frames, spacing), texture, deform=cloth.deform, uv=uv)
+
+
+def _build_room(p: SynthPreset, rig: CameraRig, rng: np.random.Generator, correction: float = 1.0) -> _Builder:
+    s0 = correction * float(np.sqrt(sum(a / m**2 for a, m in _area_estimate("room")) / p.num_gaussians))
+    b = _Builder(rng, s0)
+    fps = p.fps
+    tex = lambda kind, scale: make_texture(kind, rng, scale=scale)  # noqa: E731
+    wall_y = 2.6
+    # ---- static set: back wall (normal -y), floor, table with things, shelves
+    s = sample_rect(9.0, 3.6, 1.6 * s0, rng)
+    Rw = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])  # rect (x,y,z) -> (x, z, -y)
+    b.add("wall", "static", s.transformed(Rw, [0.0, wall_y, 1.8]), tex("tiles", 0.3), tex_points=s.points, pose=_static_pose())
+    s = sample_rect(9.0, 4.2, 1.6 * s0, rng)
+    b.add("floor", "static", s.transformed(np.eye(3), [0.0, wall_y - 2.1, 0.0]), tex("wood", 0.6), tex_points=s.points,
+          pose=_static_pose())
+    table_c = np.array([0.0, 0.35, 0.0])
+    s = sample_box((1.8, 0.8, 0.05), s0, rng)
+    b.add("table_top", "static", s.transformed(np.eye(3), table_c + [0, 0, 0.8]), tex("marble", 0.4), tex_points=s.points,
+          pose=_static_pose())
+    for i, (dx, dy) in enumerate(((-0.85, -0.35), (0.85, -0.35), (-0.85, 0.35), (0.85, 0.35))):
+        s = sample_box((0.05, 0.05, 0.78), s0, rng, bottom=False)
+        b.add(f"table_leg_{i}", "static", s.transformed(np.eye(3), table_c + [dx, dy, 0.39]), tex("wood", 0.2),
+              tex_points=s.points, pose=_static_pose())
+    for i, (x, y, rad, h, kind) in enumerate(((-0.7, 0.55, 0.06, 0.22, "stripes"), (-0.5, 0.6, 0.08, 0.15, "blobs"),
+                                               (0.65, 0.55, 0.05, 0.3, "marble"))):
+        s = sample_cylinder(rad, h, s0, rng)
+        b.add(f"jar_{i}", "static", s.transformed(np.eye(3), [x, y, 0.825]), tex(kind, 0.05), tex_points=s.points,
+              pose=_static_pose())
+    s = sample_box((0.4, 0.25, 0.02), s0, rng, bottom=False)
+    b.add("board", "static", s.transformed(rot_z(0.2), [0.3, 0.15, 0.835]), tex("wood", 0.1), tex_points=s.points,
+          pose=_static_pose())
+    for i, (x, z, w, h) in enumerate(((-2.4, 1.6, 1.4, 0.04), (-2.4, 2.1, 1.4, 0.04), (-0.9, 2.4, 1.0, 0.04))):
+        s = sample_box((w, 0.3, h), s0, rng)
+        b.add(f"shelf_{i}", "static", s.transformed(np.eye(3), [x, wall_y - 0.15, z]), tex("wood", 0.2), tex_points=s.points,
+              pose=_static_pose())
+        s = sample_box((0.25, 0.2, 0.3), s0, rng, bottom=False)
+        b.add(f"shelf_box_{i}", "static", s.transformed(rot_z(0.1 * i), [x - 0.3, wall_y - 0.15, z + 0.17]),
+              tex("stripes", 0.06), tex_points=s.points, pose=_static_pose())
+    rod_R = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])  # local z -> world x, local x -> world -z
+    s = sample_cylinder(0.025, 1.7, s0, rng)
+    b.add("curtain_rod", "static", s.transformed(rod_R, [1.0, wall_y - 0.35, 2.6]), tex("stripes", 0.2), tex_points=s.points,
+          pose=_static_pose())
+    # ---- articulated person behind the table, facing the cameras, holding a pan
+    sd = 0.8 * s0
+    fig = Figure(placement_R=rot_z(np.pi), placement_x=np.array([0.1, 1.15, 0.0]), tempo=0.45, fps=fps)
+    ftex = {"shirt": tex("plaid", 0.08), "skin": tex("skin", 0.1), "pants": tex("fabric", 0.15), "shoe": tex("blobs", 0.05)}
+    pan = concat_samples([sample_cylinder(0.12, 0.04, sd, rng), sample_box((0.03, 0.25, 0.02), sd, rng).transformed(np.eye(3), [0, -0.22, 0.03])])
+    pan = pan.transformed(np.eye(3), [0.0, 0.25, -0.26])  # held in front of the right hand, frame of forearm_r
+    _figure_parts(b, fig, sd, "person", ftex, extra=[("pan", "forearm_r", pan, tex("blobs", 0.05))])
+    # ---- rigid: a bowl-like box pushed on the table, a small turntable
+    s = sample_box((0.22, 0.22, 0.12), sd, rng, bottom=False)
+    b.add("bowl", "rigid", s, tex("stripes", 0.05),
+          pose=SlideMotion(center=(-0.15, 0.25, 0.885), direction=(1.0, 0.2, 0.0), amplitude=0.25, period=2.5, yaw=0.5, fps=fps).pose)
+    s = sample_cylinder(0.15, 0.03, sd, rng)
+    b.add("turntable", "rigid", s, tex("blobs", 0.05),
+          pose=SpinMotion(center=(0.6, 0.2, 0.825), axis=(0.0, 0.0, 1.0), rate=1.5, fps=fps).pose)
+    # ---- deforming curtain hanging from the rod (pinned along its top edge: the flag turned on its side)
+    cloth = ClothWave(placement_R=rod_R, placement_x=np.array([1.1, wall_y - 0.35, 2.6]), length=1.6, height=1.4,
+                      amplitude=0.1, wavelength=1.2, freq=0.5, fps=fps)
+    _add_cloth(b, cloth, sd, tex("plaid", 0.15))
+    # ---- entering: a ball thrown in from the left, landing on the floor in front of the table
+    r = 0.09
+    land = np.array([-0.55, 0.1, 0.825 + r])  # on the table top
+    incoming = np.array([-1.0, -0.15, 0.3])
+    v = 2.4
+    t_land = _entering_time(rig, land, incoming, r, v / fps, p.enter_frame)
+    s = sample_sphere(r, sd, rng)
+    b.add("thrown_ball", "entering", s, tex("blobs", 0.06),
+          pose=FlyInMotion(land=tuple(land), incoming=tuple(incoming), speed=v, t_land=t_land, spin_axis=(0.2, 1.0, 0.3),
+                           spin=5.0, roll_direction=(1.0, -0.1, 0.0), roll_speed=0.25, radius=r, fps=fps).pose)
+    return b
+
+
+def make_scene(preset="tiny", *, seed: int = 0) -> SynthScene:
+    """Build the synthetic scene of ``preset`` (a name in :data:`~codgs_warp.synth.presets.PRESETS` or a
+    :class:`SynthPreset`) deterministically from ``seed``."""
+    p = get_preset(preset)
+    build = _build_dome if p.scene == "dome" else _build_room
+    # first pass at the estimated spacing, second at the spacing corrected for the count it gave
+    rng = np.random.default_rng(seed)
+    rig = make_rig(p, rng)
+    b = build(p, rig, rng, 1.0)
+    correction = float(np.sqrt(b.n / p.num_gaussians))
+    if abs(correction - 1.0) > 0.01:
+        rng = np.random.default_rng(seed)
+        rig = make_rig(p, rng)
+        b = build(p, rig, rng, correction)
+    local_means = np.concatenate(b.means)
+    local_quats = np.concatenate(b.quats)
+    test = tuple(int(i) for i in p.test_cameras)
+    if any(not 0 <= i < p.num_cameras for i in test):
+        raise ValueError(f"preset '{p.name}': test camera indices {test} outside 0..{p.num_cameras - 1}")
+    train = tuple(i for i in range(p.num_cameras) if i not in test)
+    return SynthScene(
+        preset=p, seed=int(seed), rig=rig, train_indices=train, test_indices=test,
+        local_means=local_means, local_quats=local_quats,
+        scales=np.concatenate(b.scales).astype(np.float32), opacities=np.concatenate(b.opac).astype(np.float32),
+        colors=np.concatenate(b.cols).astype(np.float32), parts=b.parts,
+    )
