@@ -13,6 +13,7 @@ Conventions (docs/INTERFACES.md, "Rendering"; the NumPy twin is ``tests/referenc
 * Radius ``r = ceil(3 sqrt(lambda_max(cov2d)))`` px; tile rectangle (16x16 px tiles)
   ``[floor((u-r)/16), floor((u+r)/16)]`` x ``[floor((v-r)/16), floor((v+r)/16)]`` clipped to the image's tiles;
   an empty rectangle culls the Gaussian (off screen).  A Gaussian contributes only to the pixels of its tiles.
+  The kernels bin to a tighter rectangle that provably gives the same pixels (:func:`splat_tile_rect`).
 * Pixel (row i, col j) is sampled at ``(j + 0.5, i + 0.5)``; with ``d = (u, v) - pixel`` the Gaussian's
   ``sigma = 0.5 (A dx^2 + C dy^2) + B dx dy`` (conic ``(A, B, C)`` = inverse of cov2d), skipped if
   ``sigma < 0``; ``alpha = min(0.99, o exp(-sigma))``, skipped if ``alpha < 1/255``.
@@ -80,18 +81,28 @@ def quat_to_rotation(q: wp.vec4) -> wp.mat33:
 
 
 @wp.func
-def tile_rect(u: float, v: float, r: float, tiles_x: int, tiles_y: int) -> wp.vec4i:
-    """Tiles ``[x0, x1) x [y0, y1)`` touched by the square of half-size ``r`` px around ``(u, v)``."""
+def splat_tile_rect(s: vec8, tiles_x: int, tiles_y: int) -> wp.vec4i:
+    """Tiles ``[x0, x1) x [y0, y1)`` a projected splat is binned to: its 3-sigma square, tightened without
+    changing any pixel.  A pixel receives the splat only if ``alpha = o exp(-sigma) >= 1/255``, i.e. inside the
+    ellipse ``sigma <= L = ln(255 o)``, whose bounding box has half-widths ``sqrt(2 L cov_xx)``,
+    ``sqrt(2 L cov_yy)``; the rectangle is that box (L + 0.01 for float rounding) clipped to the square, and
+    empty when ``255 o <= 1``.  See the module docstring for the 3-sigma rule."""
+    r = s[7]
+    L = wp.log(255.0 * s[5]) + 0.01
+    if L <= 0.01:
+        return wp.vec4i(0, 0, 0, 0)
+    det_conic = s[2] * s[4] - s[3] * s[3]
+    ex = r
+    ey = r
+    if det_conic > 0.0:
+        ex = wp.min(r, wp.sqrt(2.0 * L * s[4] / det_conic))
+        ey = wp.min(r, wp.sqrt(2.0 * L * s[2] / det_conic))
     ts = float(TILE_SIZE)
-    fx0 = wp.clamp(wp.floor((u - r) / ts), -1.0, float(tiles_x) + 1.0)
-    fx1 = wp.clamp(wp.floor((u + r) / ts) + 1.0, -1.0, float(tiles_x) + 1.0)
-    fy0 = wp.clamp(wp.floor((v - r) / ts), -1.0, float(tiles_y) + 1.0)
-    fy1 = wp.clamp(wp.floor((v + r) / ts) + 1.0, -1.0, float(tiles_y) + 1.0)
-    x0 = wp.clamp(int(fx0), 0, tiles_x)
-    x1 = wp.clamp(int(fx1), 0, tiles_x)
-    y0 = wp.clamp(int(fy0), 0, tiles_y)
-    y1 = wp.clamp(int(fy1), 0, tiles_y)
-    return wp.vec4i(x0, x1, y0, y1)
+    fx0 = wp.clamp(wp.floor((s[0] - ex) / ts), -1.0, float(tiles_x) + 1.0)
+    fx1 = wp.clamp(wp.floor((s[0] + ex) / ts) + 1.0, -1.0, float(tiles_x) + 1.0)
+    fy0 = wp.clamp(wp.floor((s[1] - ey) / ts), -1.0, float(tiles_y) + 1.0)
+    fy1 = wp.clamp(wp.floor((s[1] + ey) / ts) + 1.0, -1.0, float(tiles_y) + 1.0)
+    return wp.vec4i(wp.clamp(int(fx0), 0, tiles_x), wp.clamp(int(fx1), 0, tiles_x), wp.clamp(int(fy0), 0, tiles_y), wp.clamp(int(fy1), 0, tiles_y))
 
 
 def _make_project_kernel(with_color: bool):
@@ -151,20 +162,19 @@ def _make_project_kernel(with_color: bool):
                 mid = 0.5 * (a + c)
                 lam = mid + wp.sqrt(wp.max(mid * mid - det, 0.0))
                 r = wp.ceil(3.0 * wp.sqrt(lam))
-                rect = tile_rect(u, v, r, tiles_x, tiles_y)
+                inv = 1.0 / det
+                s = vec8()
+                s[0] = u
+                s[1] = v
+                s[2] = c * inv
+                s[3] = -b * inv
+                s[4] = a * inv
+                s[5] = 1.0 / (1.0 + wp.exp(-opacity_logits[n]))
+                s[6] = z
+                s[7] = r
+                rect = splat_tile_rect(s, tiles_x, tiles_y)
                 count = wp.int64((rect[1] - rect[0]) * (rect[3] - rect[2]))
                 if count > wp.int64(0):
-                    opacity = 1.0 / (1.0 + wp.exp(-opacity_logits[n]))
-                    inv = 1.0 / det
-                    s = vec8()
-                    s[0] = u
-                    s[1] = v
-                    s[2] = c * inv
-                    s[3] = -b * inv
-                    s[4] = a * inv
-                    s[5] = opacity
-                    s[6] = z
-                    s[7] = r
                     splats[i] = s
                     if wp.static(with_color):
                         # camera centre -R^T t; view direction normalize(mean - centre)
@@ -205,7 +215,7 @@ def emit_intersections(
         return
     s = splats[i]
     cam = i // num_gaussians
-    rect = tile_rect(s[0], s[1], s[7], tiles_x, tiles_y)
+    rect = splat_tile_rect(s, tiles_x, tiles_y)
     depth_bits = wp.int64(wp.cast(s[6], wp.int32))  # z > 0: its IEEE bits order like the floats
     tile_base = cam * tiles_x * tiles_y
     for ty in range(rect[2], rect[3]):

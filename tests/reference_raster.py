@@ -102,15 +102,32 @@ def project_reference(means, quats, log_scales, opacity_logits, sh, K, viewmat, 
         if (x1 - x0) * (y1 - y0) <= 0:
             out.append(None)
             continue
+        opacity = 1.0 / (1.0 + math.exp(-float(opacity_logits[n])))
         rec = dict(
-            u=u, v=v, conic=(c / det, -b / det, a / det), opacity=1.0 / (1.0 + math.exp(-float(opacity_logits[n]))),
-            z=z, radius=r, rect=(x0, x1, y0, y1),
+            u=u, v=v, conic=(c / det, -b / det, a / det), opacity=opacity, z=z, radius=r, rect=(x0, x1, y0, y1),
+            rect_tight=tight_rect_reference(u, v, r, a, c, opacity, tiles_x, tiles_y),
         )
         if with_color:
             d = g - centre
             rec["color"] = sh_color_reference(np.asarray(sh[n], np.float64), d / np.linalg.norm(d))
         out.append(rec)
     return out
+
+
+def tight_rect_reference(u, v, r, cov_xx, cov_yy, opacity, tiles_x, tiles_y):
+    """The tiles the kernels bin a splat to: the bounding box of its alpha >= 1/255 ellipse
+    (sigma <= ln(255 o) + 0.01), clipped to the 3-sigma square ``r``; (0, 0, 0, 0) when 255 o <= 1.
+
+    Compositing (below) uses the 3-sigma ``rect``; the two give the same pixels, which the render tests check."""
+    L = math.log(255.0 * opacity) + 0.01
+    if L <= 0.01:
+        return (0, 0, 0, 0)
+    ex, ey = min(r, math.sqrt(2 * L * cov_xx)), min(r, math.sqrt(2 * L * cov_yy))
+    x0 = min(max(math.floor((u - ex) / TILE), 0), tiles_x)
+    x1 = min(max(math.floor((u + ex) / TILE) + 1, 0), tiles_x)
+    y0 = min(max(math.floor((v - ey) / TILE), 0), tiles_y)
+    y1 = min(max(math.floor((v + ey) / TILE) + 1, 0), tiles_y)
+    return (x0, x1, y0, y1)
 
 
 def composite_pixel_reference(splats, i, j, background=(0.0, 0.0, 0.0)):

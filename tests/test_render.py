@@ -27,6 +27,7 @@ from reference_raster import (
     project_reference,
     render_reference,
     sh_color_reference,
+    tight_rect_reference,
 )
 
 W, H = 48, 32
@@ -163,11 +164,13 @@ def test_projection_kernel_matches_twin(device, rng):
             if r is None:
                 assert cnt[c, n] == 0
                 continue
-            x0, x1, y0, y1 = r["rect"]
-            visible += 1
+            x0, x1, y0, y1 = r["rect_tight"]
             assert abs(s[c, n, 7] - r["radius"]) <= 1  # ceil() of a float32 vs float64 value
             if s[c, n, 7] == r["radius"]:
                 assert cnt[c, n] == (x1 - x0) * (y1 - y0)
+            if cnt[c, n] == 0:  # binned nowhere (all its pixels would get alpha < 1/255)
+                continue
+            visible += 1
             np.testing.assert_allclose(s[c, n, :2], [r["u"], r["v"]], rtol=1e-5, atol=1e-3)
             np.testing.assert_allclose(s[c, n, 2:5], r["conic"], rtol=1e-3, atol=1e-5)
             np.testing.assert_allclose(s[c, n, 5:7], [r["opacity"], r["z"]], rtol=1e-5)
@@ -193,9 +196,9 @@ def test_binning_sorted_by_tile_then_depth(device, rng):
     for i in range(M):
         if touched[i] == 0:
             continue
-        u, v, z, r = (float(x) for x in splats[i, [0, 1, 6, 7]])
-        x0, x1 = (min(max(math.floor((u + k * r) / TILE) + (k > 0), 0), 3) for k in (-1, 1))
-        y0, y1 = (min(max(math.floor((v + k * r) / TILE) + (k > 0), 0), 2) for k in (-1, 1))
+        u, v, A, B, Cc, o, z, r = (float(x) for x in splats[i])
+        det = A * Cc - B * B
+        x0, x1, y0, y1 = tight_rect_reference(u, v, r, Cc / det, A / det, o, 3, 2)
         assert touched[i] == (x1 - x0) * (y1 - y0)
         for ty in range(y0, y1):
             for tx in range(x0, x1):
@@ -460,3 +463,24 @@ def test_render_cli_writes_pngs(tmp_path):
     im = cv2.imread(str(tmp_path / "cam00_rgb.png"))
     assert im.shape == (40, 64, 3) and im.std() > 10  # the scene is in view and textured
     assert main(["render", "--out", str(tmp_path), "--device", "cpu", "--gaussians", "5"]) == 2  # one-line error
+
+
+def test_tight_binning_keeps_every_pixel(device, rng):
+    # pins splat_tile_rect: binning to the bounding box of the alpha >= 1/255 ellipse (instead of the 3-sigma
+    # square) changes no pixel.  Single elongated, tilted, faint-to-opaque Gaussians (opacity 0.003 is below
+    # 1/255 everywhere and is binned nowhere) against the twin's 3-sigma rule; tolerance 1e-5 everywhere.
+    rig = _identity_rig()
+    ras = Rasterizer(device)
+    for k in range(16):
+        o = [0.003, 0.01, 0.05, 0.3, 0.9, 1.0][k % 6]
+        ang = rng.uniform(0, np.pi)
+        g = Gaussians.from_arrays(
+            means=[(rng.uniform(-0.6, 0.6), rng.uniform(-0.4, 0.4), rng.uniform(2.0, 4.0))],
+            quats=[(np.cos(ang / 2), 0.0, 0.0, np.sin(ang / 2))], scales=[(rng.uniform(0.1, 0.5), rng.uniform(0.005, 0.03), 0.01)],
+            opacities=[o], colors=[(1.0, 1.0, 1.0)], device=device,
+        )
+        out = ras.render(g, rig, mode="depth")
+        _, _, alpha_r = _ref(g, rig)
+        np.testing.assert_allclose(out.alpha.numpy(), alpha_r, atol=1e-5, err_msg=f"opacity {o}")
+        if o < 1 / 255:
+            assert ras.intersection_count() == 0
