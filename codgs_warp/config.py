@@ -39,7 +39,7 @@ def scene_length_scale(means: np.ndarray, *, max_points: int = 200_000) -> float
 def chi2_quantile(p_false: float, dof: int) -> float:
     """Upper ``p_false`` quantile of the chi-square distribution with ``dof`` degrees of freedom.
 
-    Wilson-Hilferty approximation (relative error < 1 % for dof >= 3 and p_false >= 1e-6), with the normal
+    Wilson-Hilferty approximation (relative error < 2 % for dof >= 3 and p_false >= 1e-6), with the normal
     quantile from Acklam's rational approximation; no SciPy needed.
     """
     if not 0.0 < p_false < 1.0:

@@ -95,6 +95,7 @@ class VoxelField:
         eta: [V] float64 inlier ratio in [0, 1].
         count: [V] int32 correspondences.
         n_cams: [V] int32 distinct cameras.
+        camera_mask: [V] int64 bitmask of the contributing cameras (bit c = camera c of the rig).
         valid: [V] bool, passes floor and consensus (Eq. 9).
         moving: [V] bool, valid and significantly moving (the transform applied is not the identity).
     """
@@ -107,6 +108,7 @@ class VoxelField:
     eta: np.ndarray
     count: np.ndarray
     n_cams: np.ndarray
+    camera_mask: np.ndarray
     valid: np.ndarray
     moving: np.ndarray
 
@@ -215,11 +217,18 @@ class MotionUpdater:
         cfg = self.config
         return tuple(max(float(cfg.tau_min), float(cfg.auto_fraction) * self.expected_correspondences(means, s)) for s in self.scales_m)
 
+    @property
+    def grid_origins(self) -> np.ndarray:
+        """[S,3] float64 origin of each scale's voxel grid (a multiple of that voxel size near the scene), metres."""
+        if self.length_scale is None:
+            raise RuntimeError("MotionUpdater.grid_origins: no keyframe yet (call set_keyframe or step)")
+        return self._grid_origin.numpy().reshape(-1, 3).astype(np.float64)
+
     # ------------------------------------------------------------------ buffers
     def _ensure_capacity(self, blocks: int, samples: int) -> None:
         d = self.device
         S = self._S
-        if blocks > self._block_cap:
+        if blocks > self._block_cap or not hasattr(self, "_mv_dst"):
             self._block_cap = _next_pow2(max(blocks, 256))
             B = self._block_cap
             self._mv_dst = wp.zeros(B, dtype=wp.vec2, device=d)
@@ -372,6 +381,25 @@ class MotionUpdater:
             device=d,
         )  # fmt: skip
         t = mark("lift", t)
+        return self._run_from_correspondences(gaussians, mark, t, times)
+
+    def _run_from_correspondences(self, gaussians, mark=None, t=None, times=None) -> UpdateStats:
+        """voxels -> Kabsch -> select/apply on the correspondence buffers as the lift left them."""
+        cfg = self.config
+        k_lift, k_hash, k_kabsch, k_update = self._k
+        d = self.device
+        S = self._S
+        P = self._corr_cap
+        v = self._v
+        if mark is None:
+            times = {}
+            t = time.perf_counter()
+            self._counters.zero_()
+            self._table_keys.fill_(-1)
+
+            def mark(name, t):
+                return t
+
         base = 1
         wp.launch(
             k_hash.insert_voxel_keys,
@@ -431,7 +459,7 @@ class MotionUpdater:
             warnings.warn(f"MotionUpdater: {stats.failed_inserts} correspondences per scale could not be inserted into the voxel hash "
                           f"(probe limit {cfg.max_probes}, voxel capacity {V}, or keys beyond +-2^20 cells); raise UpdateConfig.max_voxels",
                           RuntimeWarning, stacklevel=2)  # fmt: skip
-        if timing:
+        if self.timing and times:
             self.stage_ms = times
         return stats
 
@@ -490,6 +518,7 @@ class MotionUpdater:
             eta=v["inliers"].numpy()[s, :n] / np.maximum(count, 1),
             count=count,
             n_cams=v["ncams"].numpy()[s, :n].astype(np.int32),
+            camera_mask=v["mask"].numpy()[s, :n].astype(np.int64),
             valid=valid != 0,
             moving=valid == 2,
         )
