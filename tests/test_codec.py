@@ -334,11 +334,14 @@ def test_b_frame_stream_is_refused_with_a_re_encode_hint(tmp_path):
         with MultiViewReader([path, path], names=["a", "b"]) as mv:
             with pytest.raises(NotLowDelayError, match="B-frame"):
                 list(mv)
-    # re-encoding it with the encoder fixes it
-    from codgs_warp.codec import iter_source_frames
+    # re-encoding it fixes it (here also halving the size, as the N3DV loader does)
+    from codgs_warp.codec import reencode_low_delay, scaled_size
 
-    s = encode_video(iter_source_frames(path), tmp_path / "fixed.mp4")
-    assert s.frames == 12 and check_low_delay(tmp_path / "fixed.mp4").low_delay
+    size = scaled_size(W, H, 0.5)
+    s = reencode_low_delay(path, tmp_path / "fixed.mp4", size=size, gop=6)
+    assert (s.frames, s.width, s.height, s.i_frames) == (12, 64, 48, [0, 6])
+    assert check_low_delay(tmp_path / "fixed.mp4").low_delay
+    assert scaled_size(1352, 1014, 0.5) == (676, 508) and scaled_size(2704, 2028, 0.5) == (1352, 1014)
 
 
 def test_multi_reference_stream_warns(tmp_path):
@@ -565,9 +568,10 @@ def test_cli_encode_and_mvs(tmp_path, capsys):
 
     st = json.loads((tmp_path / "mv.json").read_text())
     assert st["i_frames"] == [0, 4] and st["p_frames"] == 6 and st["mvs_per_p_frame_mean"] > 0
-    # video → low-delay video
-    assert main(["encode", str(out), str(tmp_path / "again.mkv")]) == 0
+    # video → low-delay video, resized
+    assert main(["encode", str(out), str(tmp_path / "again.mkv"), "--scale", "0.5"]) == 0
     capsys.readouterr()
+    assert probe(tmp_path / "again.mkv")[:2] == (64, 48)
     # errors: one line, exit status 2
     assert main(["mvs", str(tmp_path / "missing.mp4")]) == 2
     err = capsys.readouterr().err

@@ -8,7 +8,16 @@
         for frame in mv: ...
 """
 
-from .encode import EncodeSummary, encode_video, iter_source_frames, list_images, low_delay_params
+from .encode import (
+    EncodeSummary,
+    encode_video,
+    iter_source_frames,
+    list_images,
+    low_delay_params,
+    reencode_low_delay,
+    resize_frames,
+    scaled_size,
+)
 from .errors import (
     CameraMismatchError,
     CodecError,
@@ -52,5 +61,8 @@ __all__ = [
     "motion_from_side_data",
     "probe",
     "read_motion",
+    "reencode_low_delay",
+    "resize_frames",
+    "scaled_size",
     "save_motion_npz",
 ]

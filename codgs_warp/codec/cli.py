@@ -28,6 +28,8 @@ def register(subparsers) -> None:
     p.add_argument("--x264-params", default=None, help="further libx264 options, 'a=b:c=d'")
     p.add_argument("--pad-odd", action="store_true", help="pad odd frame sizes by one pixel at the right/bottom")
     p.add_argument("--max-frames", type=int, default=None, help="encode at most this many frames")
+    p.add_argument("--scale", type=float, default=None,
+                   help="resize by this factor (e.g. 0.5; rounded to even sizes)")
     p.set_defaults(func=_encode)
 
     q = subparsers.add_parser(
@@ -45,7 +47,8 @@ def register(subparsers) -> None:
 def _encode(args) -> int:
     import itertools
 
-    from .encode import encode_video, iter_source_frames
+    from .encode import encode_video, iter_source_frames, resize_frames, scaled_size
+    from .errors import EncodeError
     from .probe import probe
 
     fps = args.fps
@@ -64,6 +67,12 @@ def _encode(args) -> int:
     frames = iter_source_frames(args.src)
     if args.max_frames is not None:
         frames = itertools.islice(frames, args.max_frames)
+    if args.scale is not None and args.scale != 1:
+        first = next(frames, None)
+        if first is None:
+            raise EncodeError(f"{args.src}: no frames")
+        size = scaled_size(first.shape[1], first.shape[0], args.scale)
+        frames = resize_frames(itertools.chain([first], frames), size)
     try:
         from tqdm import tqdm
 

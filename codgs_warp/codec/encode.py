@@ -18,7 +18,7 @@ import av
 import numpy as np
 
 from .errors import CorruptVideoError, EncodeError, VideoFileError
-from .probe import av_message, check_low_delay, fps_fraction, open_input
+from .probe import av_message, check_low_delay, fps_fraction, open_input, probe
 
 # Keys that make a stream low delay; encode_video sets them and refuses conflicting user values.
 _RESERVED = ("bframes", "ref", "scenecut", "keyint", "min-keyint", "open-gop", "b-pyramid", "intra-refresh")
@@ -287,3 +287,43 @@ def iter_source_frames(source) -> Iterator[np.ndarray]:
     if os.path.isdir(s):
         return iter_images(list_images(s))
     return iter_video_frames(s)
+
+
+def resize_frames(frames: Iterable[np.ndarray], size) -> Iterator[np.ndarray]:
+    """Resize uint8 [H, W, 3] frames to ``size`` = (width, height) (area averaging when shrinking)."""
+    import cv2
+
+    w, h = int(size[0]), int(size[1])
+    for f in frames:
+        if f.shape[1] == w and f.shape[0] == h:
+            yield f
+        else:
+            interp = cv2.INTER_AREA if w < f.shape[1] else cv2.INTER_CUBIC
+            yield cv2.resize(f, (w, h), interpolation=interp)
+
+
+def scaled_size(width: int, height: int, scale: float) -> tuple[int, int]:
+    """(width, height) times ``scale``, rounded to the nearest even numbers (yuv420p), at least 16."""
+    if not scale > 0:
+        raise EncodeError(f"scale must be > 0, got {scale}")
+    return (max(16, 2 * int(round(width * scale / 2))), max(16, 2 * int(round(height * scale / 2))))
+
+
+def reencode_low_delay(src, dst, *, size=None, fps=None, gop: int | None = None, crf: float = 23,
+                       preset: str = "veryfast", x264_params=None, max_frames: int | None = None) -> EncodeSummary:
+    """Decode the video ``src`` and encode it as low-delay H.264 at ``dst`` (see :func:`encode_video`).
+
+    size: (width, height) to resize to (None: keep; odd sizes are padded by one pixel). fps: None keeps the
+    source's (30 if unknown). Use it for camera videos with B-frames or several reference frames, which the
+    motion-vector reader refuses or warns about (``check_low_delay(src).low_delay`` tells).
+    """
+    import itertools
+
+    info = probe(src)
+    frames = iter_video_frames(src)
+    if max_frames is not None:
+        frames = itertools.islice(frames, max_frames)
+    if size is not None:
+        frames = resize_frames(frames, size)
+    return encode_video(frames, dst, fps=fps or info.fps or 30, gop=gop, crf=crf, preset=preset,
+                        x264_params=x264_params, pad_odd=True)
