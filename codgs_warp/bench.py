@@ -104,6 +104,8 @@ def _row(result, method: str, *, label: str, group: str, config, static=None, or
         row[key] = _mean([getattr(m, key) for m in mf])
         v = getattr(last, key)
         row[key + "_last"] = v if math.isfinite(v) else None
+    if last.motion_error_kinds_mm:
+        row["motion_error_kinds_mm_last"] = {k: (v if math.isfinite(v) else None) for k, v in last.motion_error_kinds_mm.items()}
     row["skipped_frames"] = sum(m.skipped for m in mf)
     if static is not None:
         sp = static["psnr_p"]
@@ -213,7 +215,7 @@ def run_bench(
     say = (lambda msg: sys.stderr.write(f"[bench {scene}] {msg}\n")) if progress else (lambda msg: None)
     t_start = time.perf_counter()
     say(f"dataset: {frames} frames (cached after the first run)")
-    path = synthetic_dataset(scene, frames=frames, gop=None, seed=0, device=device)
+    path = synthetic_dataset(scene, frames=frames, gop=None, seed=0, device=device, progress=progress)
     ds = open_dataset(path)
     frames = min(frames, ds.num_frames)
 
@@ -240,10 +242,8 @@ def run_bench(
         configs += sweep_configs(UpdateConfig.preset("medium"))
     for i, (group, label, cfg) in enumerate(configs):
         say(f"[{i + 1}/{len(configs)}] {label}")
-        if group == "preset" and label == "light":
-            res = base_res  # the codec method of the baseline run is the light preset
-        else:
-            res = StreamController(ds, cfg, device=device, threads=threads).run(frames)
+        # a run of its own (not the codec method of the baseline run, whose decode also converts images for the flow)
+        res = StreamController(ds, cfg, device=device, threads=threads).run(frames)
         row = _row(res, "codec", label=label, group=group, config=cfg, static=static, oracle=oracle)
         if group == "preset" and timing_pass:
             row.update(_timing_pass(ds, cfg, device, frames, threads))

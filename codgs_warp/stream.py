@@ -17,7 +17,8 @@ Baselines, run in the same pass on the same frames:
 * ``"oracle"`` — the true motion: the ground-truth state of every frame (synthetic datasets only);
 * ``"flow"`` — dense optical flow (OpenCV DIS) between the decoded train-camera frames t and t-1, one
   FrameMotion per camera with one sample per 4x4 block, lifted through the same MotionUpdater configuration;
-  the flow time is counted in its ``flow`` stage and its end-to-end time.
+  the flow time is counted in its ``flow`` stage and its end-to-end time. The flow needs the decoded images, so in a
+  run with this baseline every method's ``decode`` also includes the conversion of the frames to RGB.
 
 Per frame and method it records (milliseconds) ``decode`` (wall time of the multi-camera decode), ``flow``,
 ``depth``, ``lift``, ``voxels``, ``kabsch``, ``update`` (device-synchronised, from the updater),
@@ -75,6 +76,8 @@ class MethodFrame:
         motion_error_mm, motion_error_p95_mm: over all Gaussians (nan without ground truth).
         motion_error_seen_mm / _seen_p95_mm: Gaussians seen by some train camera at frame 0.
         motion_error_unseen_mm / _unseen_p95_mm: the rest.
+        motion_error_kinds_mm: mean error per motion kind of the synthetic scene ("static", "rigid", ...), when the
+            dataset labels them (``ground_truth_kinds()``): the static drift is the "static" entry.
         ms: stage name -> milliseconds (see :data:`STAGES`).
         skipped: True when the update produced NaN/Inf and was rolled back.
         stats: the updater's statistics of this frame as a dict (codec and flow, P-frames), else None.
@@ -91,6 +94,7 @@ class MethodFrame:
     motion_error_seen_p95_mm: float = math.nan
     motion_error_unseen_mm: float = math.nan
     motion_error_unseen_p95_mm: float = math.nan
+    motion_error_kinds_mm: dict[str, float] = field(default_factory=dict)
     ms: dict[str, float] = field(default_factory=dict)
     skipped: bool = False
     stats: dict | None = None
@@ -166,6 +170,9 @@ class StreamResult:
                 if key.startswith("motion_error") and not has_gt:
                     continue
                 m[key] = [_json_number(v) for v in self.series(name, key)]
+            if has_gt and any(f.methods[name].motion_error_kinds_mm for f in self.frames):
+                kinds = sorted({k for f in self.frames for k in f.methods[name].motion_error_kinds_mm})
+                m["motion_error_kinds_mm"] = {k: [_json_number(f.methods[name].motion_error_kinds_mm.get(k)) for f in self.frames] for k in kinds}
             m["psnr_per_camera"] = [[_json_number(v) for v in f.methods[name].psnr_per_camera] for f in self.frames]
             m["ssim_per_camera"] = [[_json_number(v) for v in f.methods[name].ssim_per_camera] for f in self.frames]
             stages = [s for s in STAGES if any(s in f.methods[name].ms for f in self.frames)]
@@ -201,6 +208,8 @@ class StreamResult:
             s["motion_error_mm_last"] = _json_number(last.motion_error_mm)
             s["motion_error_seen_mm_last"] = _json_number(last.motion_error_seen_mm)
             s["motion_error_unseen_mm_last"] = _json_number(last.motion_error_unseen_mm)
+            if last.motion_error_kinds_mm:
+                s["motion_error_kinds_mm_last"] = {k: _json_number(v) for k, v in last.motion_error_kinds_mm.items()}
         if "static" in self.methods and self.frames:
             st = self.frames[-1].methods["static"]
             s["delta_psnr_last_vs_static"] = _json_number(last.psnr - st.psnr)
@@ -391,6 +400,7 @@ class StreamController:
         self.states: dict[str, Gaussians] = {}
         self._backup: Gaussians | None = None
         self._visible: np.ndarray | None = None
+        self._kinds: dict[str, np.ndarray] | None = None
         self._gt_ok = False
         self._updater = None
         self._flow_updater = None
@@ -442,12 +452,18 @@ class StreamController:
         ds = self.dataset
         self._gt_ok = False
         self._visible = None
+        self._kinds = None
         if getattr(ds, "has_ground_truth", False):
             gt_means, _ = ds.ground_truth(0)
             if gt_means.shape[0] == g.count:
                 self._gt_ok = True
                 vis = ds.ground_truth_visible()
                 self._visible = None if vis is None else np.asarray(vis, dtype=bool).reshape(-1)
+                if hasattr(ds, "ground_truth_kinds"):
+                    try:
+                        self._kinds = {str(k): np.asarray(v, dtype=bool).reshape(-1) for k, v in ds.ground_truth_kinds().items()}
+                    except (OSError, ValueError) as e:
+                        warnings.warn(f"{getattr(ds, 'root', 'dataset')}: no motion-kind labels ({e}); motion error per kind not reported")
             elif "oracle" in self.baselines or self.evaluate:
                 warnings.warn(f"{getattr(ds, 'root', 'dataset')}: the keyframe has {g.count} Gaussians but the ground truth {gt_means.shape[0]}: no motion error, no oracle")
 
@@ -518,6 +534,9 @@ class StreamController:
             if self._visible is not None and self._visible.shape[0] == means.shape[0]:
                 mf.motion_error_seen_mm, mf.motion_error_seen_p95_mm = _metrics.motion_error_mm(means, gt_means, self._visible)
                 mf.motion_error_unseen_mm, mf.motion_error_unseen_p95_mm = _metrics.motion_error_mm(means, gt_means, ~self._visible)
+            for kind, mask in (self._kinds or {}).items():
+                if mask.shape[0] == means.shape[0] and mask.any():
+                    mf.motion_error_kinds_mm[kind] = _metrics.motion_error_mm(means, gt_means, mask)[0]
 
     def _set_oracle(self, t: int) -> tuple[np.ndarray | None, float]:
         """Move the oracle to the ground truth of frame t; returns (gt means [N,3], upload ms)."""

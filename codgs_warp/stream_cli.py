@@ -183,7 +183,7 @@ def cache_dir() -> str:
     return os.path.join(base, "codgs_warp")
 
 
-def synthetic_dataset(preset: str, *, frames: int, gop: int | None, seed: int = 0, device=None, root: str | None = None, name: str | None = None) -> str:
+def synthetic_dataset(preset: str, *, frames: int, gop: int | None, seed: int = 0, device=None, root: str | None = None, name: str | None = None, progress: bool = True) -> str:
     """Path of the cached synthetic dataset ``<cache>/<name>`` (default ``<preset>-f<frames>-g<gop>-s<seed>``),
     generated once.
 
@@ -204,7 +204,7 @@ def synthetic_dataset(preset: str, *, frames: int, gop: int | None, seed: int = 
     if os.path.exists(tmp):
         shutil.rmtree(tmp)
     try:
-        write_dataset(tmp, preset=preset, frames=frames, gop=gop, seed=seed, device=device)
+        write_dataset(tmp, preset=preset, frames=frames, gop=gop, seed=seed, device=device, progress=progress)
         if os.path.isfile(os.path.join(path, "dataset.json")):  # another process finished first
             shutil.rmtree(tmp, ignore_errors=True)
         else:

@@ -74,3 +74,46 @@ def test_json_and_csv_writers(tmp_path):
     assert [r["psnr"] for r in rows if r["method"] == "codec" and r["frame"] == "1"] == [""]
     table = summary_table(back)
     assert "codec" in table and "+0.60" in table and "50%" in table
+
+
+def test_sweep_configs_vary_one_knob_each():
+    from codgs_warp.bench import sweep_configs
+    from codgs_warp.config import UpdateConfig
+
+    base = UpdateConfig.preset("medium")
+    out = sweep_configs(base)
+    knobs = {g.split(":", 1)[1] for g, _, _ in out}
+    assert knobs == {"scales", "samples_per_block", "depth_factor", "consensus", "rule", "tau_obs", "significance"}
+    fields = [f for f in base.__dataclass_fields__]
+    for group, label, cfg in out:
+        knob = group.split(":", 1)[1]
+        changed = [f for f in fields if getattr(cfg, f) != getattr(base, f)]
+        assert changed == [knob], (label, changed)  # exactly the swept knob differs, and the base is not repeated
+
+
+def test_quick_bench_smoke(tmp_path, monkeypatch, capsys):
+    """`python -m codgs_warp.bench --quick`: the tiny scene on the CPU, real pipeline, JSON + PNG + table."""
+    monkeypatch.setenv("CODGS_WARP_CACHE", str(tmp_path / "cache"))
+    from codgs_warp.bench import main
+
+    path = tmp_path / "bench" / "quick.json"
+    rc = main(["--quick", "--json", str(path)])
+    out = capsys.readouterr()
+    assert rc == 0, out.err
+    b = json.loads(path.read_text())
+    assert b["scene"] == "tiny" and b["device"] == "cpu" and b["p_frames"] == b["frames"] - 1
+    assert {"versions", "card", "commit"} <= set(b) and b["versions"]["warp"]
+    rows = {r["label"]: r for r in b["rows"]}
+    assert {"static", "oracle", "light", "medium"} <= set(rows) and any(k.startswith("flow") for k in rows)
+    assert rows["static"]["delta_psnr"] == pytest.approx(0.0) and rows["oracle"]["oracle_share"] == pytest.approx(1.0)
+    assert rows["oracle"]["motion_error_mm"] == pytest.approx(0.0, abs=1e-3)
+    for name in ("light", "medium"):
+        r = rows[name]
+        assert set(r["ms"]) >= {"decode", "depth", "lift", "voxels", "kabsch", "update", "render", "end_to_end"}
+        assert r["end_to_end_ms"] > 0 and r["throughput_fps"] > 0
+        assert math.isfinite(r["psnr"]) and 0 < r["ssim"] <= 1 and r["delta_psnr"] is not None and "oracle_share" in r
+        assert r["config"]["scales"]
+    flow = [r for k, r in rows.items() if k.startswith("flow")][0]
+    assert flow["ms"]["flow"] > 0
+    assert path.with_suffix(".png").read_bytes()[:4] == b"\x89PNG"
+    assert "PSNR" in out.out and "light" in out.out

@@ -1,0 +1,238 @@
+"""The stream controller and ``codgs-warp run`` on the real pipeline (tiny synthetic scene, CPU device).
+
+The tiny scene is synthesised once per test session (6 frames, an I-frame every 3: frames 0 and 3) and shared.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import warnings
+
+import numpy as np
+import pytest
+
+from codgs_warp import metrics
+from codgs_warp.gaussians import Gaussians
+
+FRAMES = 6
+GOP = 3
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    from codgs_warp.synth import write_dataset
+
+    root = tmp_path_factory.mktemp("tiny") / "scene"
+    write_dataset(str(root), preset="tiny", frames=FRAMES, gop=GOP, seed=0, device="cpu")
+    return str(root)
+
+
+@pytest.fixture(scope="module")
+def two_gop_run(tiny):
+    """One real run over both GOPs with the static and oracle baselines, renders kept."""
+    from codgs_warp.io import open_dataset
+    from codgs_warp.stream import StreamController
+
+    ds = open_dataset(tiny)
+    ctl = StreamController(ds, "light", device="cpu", baselines=("static", "oracle"), keep_renders=True)
+    states = []
+    for fr in ctl.stream():
+        states.append(ctl.gaussians.means_numpy().copy())
+    return ds, ctl, ctl.result, states
+
+
+def test_gop_structure_and_reset(two_gop_run):
+    ds, ctl, res, states = two_gop_run
+    assert [f.kind for f in res.frames] == ["I", "P", "P", "I", "P", "P"]
+    assert [f.keyframe for f in res.frames] == [True, False, False, True, False, False]
+    # the state at every I-frame is exactly that frame's keyframe: the update of frames 1-2 is discarded at 3
+    for t in (0, 3):
+        kf = ds.load_keyframe(t, device="cpu")
+        np.testing.assert_array_equal(states[t], kf.means_numpy())
+        f = res.frames[t]
+        assert f.methods["codec"].psnr == f.methods["static"].psnr
+        assert f.methods["codec"].motion_error_mm == f.methods["static"].motion_error_mm
+    # the static baseline keeps the keyframe of its GOP
+    np.testing.assert_array_equal(res.frames[2].methods["static"].render, res.frames[1].methods["static"].render)
+    # the codec method moved something on a P-frame (the scene moves)
+    assert np.abs(states[2] - states[0]).max() > 1e-5  # metres
+
+
+def test_metrics_recomputed_from_renders(two_gop_run):
+    ds, ctl, res, _ = two_gop_run
+    for f in res.frames:
+        ref = ds.reference_images(f.index)
+        np.testing.assert_array_equal(f.reference, ref)
+        for name, mf in f.methods.items():
+            assert mf.render.shape == ref.shape
+            assert mf.psnr == pytest.approx(float(np.mean(metrics.psnr(mf.render, ref))))
+            assert mf.ssim == pytest.approx(float(np.mean(metrics.ssim(mf.render, ref))))
+    # the oracle holds the true state: zero motion error; the static keyframe drifts away from it
+    assert all(f.methods["oracle"].motion_error_mm < 1e-3 for f in res.frames)
+    assert res.frames[2].methods["static"].motion_error_mm > res.frames[2].methods["oracle"].motion_error_mm
+    # seen / unseen split covers every Gaussian
+    vis = ds.ground_truth_visible()
+    assert 0 < vis.sum() <= vis.size
+    f = res.frames[2].methods["static"]
+    assert np.isfinite(f.motion_error_seen_mm)
+
+
+def test_timings_recorded(two_gop_run):
+    _, _, res, _ = two_gop_run
+    for f in res.frames:
+        ms = f.methods["codec"].ms
+        need = ["decode", "render", "end_to_end"] + (["depth", "lift", "voxels", "kabsch", "update"] if f.kind == "P" else ["keyframe"])
+        for s in need:
+            assert s in ms and ms[s] >= 0.0, (f.index, s)
+        parts = sum(v for k, v in ms.items() if k not in ("end_to_end", "loop", "decode_wait"))
+        assert ms["end_to_end"] == pytest.approx(parts)
+    d = res.to_dict()
+    json.dumps(d)  # serialisable
+    assert d["frames"] == FRAMES and set(d["methods"]) == {"codec", "static", "oracle"}
+    for m in d["methods"].values():
+        assert len(m["psnr"]) == FRAMES and len(m["ssim"]) == FRAMES and len(m["motion_error_mm"]) == FRAMES
+        for s in ("decode", "depth", "lift", "voxels", "kabsch", "update", "render", "end_to_end"):
+            assert len(m["ms"].get(s, [0.0] * FRAMES)) == FRAMES
+
+
+def test_missing_keyframe_error_and_propagate(tiny, tmp_path):
+    from codgs_warp.io import open_dataset
+    from codgs_warp.stream import StreamController
+
+    ds = open_dataset(tiny)
+    kdir = tmp_path / "kf"
+    kdir.mkdir()
+    ds.load_keyframe(0, device="cpu").save_ply(str(kdir / "000000.ply"))  # no keyframe for the I-frame at 3
+    with pytest.raises(ValueError, match="frame 3 is an I-frame but has no keyframe"):
+        StreamController(ds, "light", device="cpu", keyframes=kdir, evaluate=False).run(5)
+    ctl = StreamController(ds, "light", device="cpu", keyframes=kdir, on_missing_keyframe="propagate", evaluate=False)
+    with pytest.warns(UserWarning, match="no keyframe for I-frame 3"):
+        res = ctl.run(5)
+    assert [f.keyframe for f in res.frames] == [True, False, False, False, False]
+
+
+def test_nan_update_is_rolled_back(tiny):
+    """The guard alone, with an updater stand-in that writes NaN (the real updater has no input that does)."""
+    import warp as wp
+
+    from codgs_warp.io import open_dataset
+    from codgs_warp.stream import StreamController
+
+    class NaNUpdater:
+        stage_ms = {"depth": 0.0, "lift": 0.0, "voxels": 0.0, "kabsch": 0.0, "update": 0.0}
+
+        def step(self, g, motions):
+            m = g.means.numpy()
+            m[0, 0] = np.nan
+            g.means.assign(wp.array(m, dtype=wp.vec3, device=g.device))
+
+    ds = open_dataset(tiny)
+    ctl = StreamController(ds, "light", device="cpu", evaluate=False)
+    g = ds.load_keyframe(0, device="cpu")
+    ctl._reset(g)
+    before = g.means_numpy().copy()
+    with pytest.warns(UserWarning, match="NaN/Inf"):
+        _, skipped, _ = ctl._step(NaNUpdater(), g, [], "codec", 1)
+    assert skipped
+    np.testing.assert_array_equal(g.means_numpy(), before)
+
+
+def _run_cli(argv, capsys):
+    from codgs_warp.cli import main
+
+    rc = main(argv)
+    out = capsys.readouterr()
+    return rc, out.out, out.err
+
+
+def test_cli_writes_every_file(tiny, tmp_path, capsys):
+    import av
+
+    out = tmp_path / "run"
+    rc, stdout, err = _run_cli(["run", tiny, "--device", "cpu", "--frames", "4", "--out", str(out), "--baselines", "static,oracle,flow", "--save-gaussians"], capsys)
+    assert rc == 0, err
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["frames"] == 4 and m["complete"] is True and isinstance(m["device"], str)
+    assert {"versions", "config", "methods"} <= set(m)
+    assert set(m["methods"]) == {"codec", "static", "oracle", "flow"}
+    for name, mm in m["methods"].items():
+        assert len(mm["psnr"]) == 4 and len(mm["ssim"]) == 4 and len(mm["motion_error_mm"]) == 4
+        assert set(mm["ms"]) >= {"decode", "render", "end_to_end"}
+    assert set(m["methods"]["codec"]["ms"]) >= {"decode", "depth", "lift", "voxels", "kabsch", "update", "render", "end_to_end"}
+    assert m["methods"]["flow"]["ms"]["flow"][1] > 0.0  # the flow time is counted
+    rows = (out / "frames.csv").read_text().strip().splitlines()
+    assert len(rows) == 1 + 4 * 4
+    assert (out / "gop_psnr_ssim.png").read_bytes()[:4] == b"\x89PNG"
+    from codgs_warp.io import open_dataset
+
+    ds = open_dataset(tiny)
+    for cam in ds.test.names:
+        with av.open(str(out / "videos" / f"{cam}.mp4")) as c:
+            frames = [f.to_ndarray(format="rgb24") for f in c.decode(video=0)]
+        assert len(frames) == 4 and frames[0].shape[1] >= 2 * ds.test.width
+    for t in range(4):
+        g = Gaussians.load_ply(str(out / "gaussians" / f"{t:06d}.ply"))
+        assert g.count == ds.load_keyframe(0).count
+    assert "codec" in stdout and "static" in stdout
+    assert not list(out.rglob("*.tmp*")) and not list(out.rglob("*.partial*"))
+
+
+def test_camera_count_mismatch_refused(tiny, tmp_path, capsys):
+    bad = tmp_path / "bad"
+    shutil.copytree(tiny, bad)
+    from codgs_warp.io import open_dataset
+
+    ds = open_dataset(str(bad))
+    victim = ds.train_videos[-1]
+    os.remove(victim)
+    from codgs_warp.stream import StreamController
+
+    with pytest.raises((ValueError, OSError)) as e:
+        StreamController(open_dataset(str(bad)), "light", device="cpu")
+    assert os.path.basename(victim) in str(e.value) or "camera" in str(e.value)
+    rc, _, err = _run_cli(["run", str(bad), "--device", "cpu", "--out", str(tmp_path / "o")], capsys)
+    assert rc == 2 and err.startswith("codgs-warp: error:") and "Traceback" not in err
+
+
+def test_controller_refuses_fewer_streams_than_cameras(tiny):
+    """The controller's own check, for a dataset whose stream list lost a camera (the loader's files are intact)."""
+    from codgs_warp.io import open_dataset
+    from codgs_warp.stream import StreamController
+
+    ds = open_dataset(tiny)
+    full = list(ds.train_videos)
+
+    class OneStreamShort(type(ds)):
+        @property
+        def train_videos(self):
+            return full[:-1]
+
+    ds.__class__ = OneStreamShort
+    with pytest.raises(ValueError, match=f"{len(full) - 1} train-camera streams but the calibration has {len(full)} train cameras"):
+        StreamController(ds, "light", device="cpu")
+
+
+def test_demo_synthesises_once_and_streams(tmp_path, monkeypatch, capsys):
+    """`codgs-warp run --demo`: the tiny scene synthesised into the cache folder (once), then streamed."""
+    cache = tmp_path / "cache"
+    monkeypatch.setenv("CODGS_WARP_CACHE", str(cache))
+    out = tmp_path / "demo"
+    rc, stdout, err = _run_cli(["run", "--demo", "--device", "cpu", "--frames", "3", "--baselines", "static", "--no-video", "--out", str(out)], capsys)
+    assert rc == 0, err
+    assert (cache / "demo-tiny" / "dataset.json").is_file()
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["frames"] == 3 and set(m["methods"]) == {"codec", "static"}
+    stamp = (cache / "demo-tiny" / "dataset.json").stat().st_mtime_ns
+    rc, _, err = _run_cli(["run", "--demo", "--device", "cpu", "--frames", "2", "--baselines", "none", "--no-video", "--out", str(out)], capsys)
+    assert rc == 0, err
+    assert (cache / "demo-tiny" / "dataset.json").stat().st_mtime_ns == stamp  # reused, not regenerated
+    assert not [p for p in cache.iterdir() if "partial" in p.name]
+
+
+def test_cli_bad_arguments(tmp_path, capsys):
+    rc, _, err = _run_cli(["run", str(tmp_path / "nowhere"), "--device", "cpu"], capsys)
+    assert rc == 2 and err.startswith("codgs-warp: error:")
+    rc, _, err = _run_cli(["run", "--device", "cpu"], capsys)
+    assert rc == 2 and "--demo" in err
