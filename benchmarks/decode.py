@@ -95,8 +95,10 @@ def check_streams(paths, frames, gop):
                 if not np.array_equal(f.motions[c].src, singles[c][f.index].src):
                     raise SystemExit(f"check failed: multi-view frame {f.index} camera {c} differs from its single reader")
     p_counts = [m.num_blocks for ms in singles for m in ms if m.kind == "P"]
+    all_counts = [m.num_blocks for ms in singles for m in ms]
     moving = [float(np.mean(np.any(m.motion != 0, axis=1))) for ms in singles for m in ms if m.kind == "P"]
-    return {"mvs_per_camera_per_p_frame_mean": float(np.mean(p_counts)),
+    return {"mvs_per_camera_per_frame_mean": float(np.mean(all_counts)),
+            "mvs_per_camera_per_p_frame_mean": float(np.mean(p_counts)),
             "mvs_per_camera_per_p_frame_min": int(np.min(p_counts)),
             "mvs_per_camera_per_p_frame_max": int(np.max(p_counts)),
             "moving_block_fraction_mean": float(np.mean(moving))}
