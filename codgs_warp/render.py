@@ -14,7 +14,7 @@ If a scene produces more camera-tile intersections than the capacity, the emit k
 the device-side total records the overflow.  With ``check_overflow=True`` (default) :meth:`Rasterizer.render`
 reads that one int64 counter back after all launches are queued (the only host read of a render); on
 overflow it grows the capacity to 1.15x the total and redoes binning and compositing (the projection is kept);
-when a render needs less than half the capacity, later renders sort a smaller capacity (the memory is kept).
+when a render needs under 0.65x the capacity, later renders sort a smaller one (1.15x; the memory is kept).
 With ``check_overflow=False`` nothing is read back (a render can then be captured into a CUDA graph); call
 :meth:`Rasterizer.overflowed` afterwards (a host read) to learn whether the last render dropped intersections,
 and :meth:`Rasterizer.reserve` to size the capacity up front.
@@ -257,7 +257,7 @@ class Rasterizer:
                 self._ensure_isect()
                 self.regrows += 1
                 self._bin_and_composite(C, T, M, N, W, H, tiles_x, tiles_y, mode, bg)
-            elif total * _GROW + 1024 < 0.5 * self._capacity and self._capacity > self._min_capacity:
+            elif total * _GROW + 1024 < 0.75 * self._capacity and self._capacity > self._min_capacity:
                 # far fewer intersections than sorted: sort less from the next render on (memory is kept)
                 self._capacity = max(self._min_capacity, int(total * _GROW) + 1024)
         self._finish_marks()
