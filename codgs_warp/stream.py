@@ -590,14 +590,22 @@ class StreamController:
         dis = None
         it = iter(reader)
         try:
-            for t in range(total):
+            expected = 0
+            while expected < total:
                 loop_t0 = time.perf_counter()
-                try:
-                    frame = next(it)
-                except StopIteration:
-                    raise ValueError(f"{root}: the train streams end after {t} frames, {total} were expected") from None
-                if frame.index != t:
-                    raise ValueError(f"{root}: decoded frame {frame.index} where frame {t} was expected")
+                frame = next(it, None)
+                if frame is None:
+                    warnings.warn(f"{root}: the train streams end after frame {expected - 1}; {total} frames were expected, stopping there")
+                    break
+                t = int(frame.index)
+                if t >= total:
+                    break
+                if t < expected:
+                    raise ValueError(f"{root}: the reader went back from frame {expected - 1} to frame {t}")
+                if t > expected:
+                    gap = f"frame {expected}" if t == expected + 1 else f"frames {expected}..{t - 1}"
+                    warnings.warn(f"{root}: {gap} did not decode and {'is' if t == expected + 1 else 'are'} skipped; frame {t} is applied to the last state")
+                expected = t + 1
                 decode_ms = float(frame.decode_ms)
                 wait_ms = float(getattr(frame, "wait_ms", 0.0))
                 kind = frame.kind
