@@ -32,7 +32,8 @@ class SynthPreset:
     fps: float = 30.0
     """Capture rate, frames per second (sets the per-frame motion of every moving part)."""
     enter_frame: int = 8
-    """First frame at which the entering object is inside some camera's frustum (outside all of them before)."""
+    """First frame at which the entering object's splats (to 3 sigma) reach into some camera's image; before it, the
+    object is outside every camera's frustum."""
     camera_distance: float = 4.5
     """Dome radius / rig-to-scene distance, metres."""
 

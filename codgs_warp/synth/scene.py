@@ -278,13 +278,18 @@ def _area_estimate(kind: str) -> list[tuple[float, float]]:
     return [(9.0 * 3.6, 1.6), (9.0 * 4.2, 1.6), (9.0, 1.0), (figure + 2.8, 0.8)]
 
 
+_SPLAT_REACH = 3.0 * 0.7 * 1.25
+"""How far a splat reaches beyond its centre, in spacings: 3 sigma of the largest tangent scale
+(:func:`splats_from_samples`: 0.7 spacing x up to 1.25)."""
+
+
 def _entering_time(rig: CameraRig, land: np.ndarray, incoming: np.ndarray, radius: float, speed_m_per_frame: float,
                    enter_frame: int) -> float:
     """The landing frame such that the object flying along ``incoming`` is outside every frustum before
     ``enter_frame`` and inside one at ``enter_frame``."""
     d = incoming / np.linalg.norm(incoming)
     dist = np.arange(0.0, 25.0, 0.01)
-    seen = _in_frustum(rig, land[None] + dist[:, None] * d[None], radius * 1.05).any(0)
+    seen = _in_frustum(rig, land[None] + dist[:, None] * d[None], radius * 1.02).any(0)
     if not seen.any():
         raise ValueError("the entering object's landing point is seen by no camera")
     d_in = dist[np.flatnonzero(seen).max()]  # beyond d_in no camera sees it
@@ -348,7 +353,7 @@ def _build_dome(p: SynthPreset, rig: CameraRig, rng: np.random.Generator, correc
     land = np.array([0.7, -0.6, r])
     incoming = np.array([0.35, -0.25, 1.0])
     v = 2.4  # m/s, 8 cm per frame
-    t_land = _entering_time(rig, land, incoming, r, v / fps, p.enter_frame)
+    t_land = _entering_time(rig, land, incoming, r + _SPLAT_REACH * sd, v / fps, p.enter_frame)
     s = sample_sphere(r, sd, rng)
     b.add("thrown_ball", "entering", s, tex("blobs", 0.07),
           pose=FlyInMotion(land=tuple(land), incoming=tuple(incoming), speed=v, t_land=t_land, spin_axis=(1.0, 0.3, 0.2),
@@ -429,7 +434,7 @@ def _build_room(p: SynthPreset, rig: CameraRig, rng: np.random.Generator, correc
     land = np.array([-0.55, 0.1, 0.825 + r])  # on the table top
     incoming = np.array([-1.0, -0.15, 0.3])
     v = 2.4
-    t_land = _entering_time(rig, land, incoming, r, v / fps, p.enter_frame)
+    t_land = _entering_time(rig, land, incoming, r + _SPLAT_REACH * sd, v / fps, p.enter_frame)
     s = sample_sphere(r, sd, rng)
     b.add("thrown_ball", "entering", s, tex("blobs", 0.06),
           pose=FlyInMotion(land=tuple(land), incoming=tuple(incoming), speed=v, t_land=t_land, spin_axis=(0.2, 1.0, 0.3),
