@@ -353,6 +353,34 @@ def test_multi_reference_stream_warns(tmp_path):
     assert all(m.kind in "IP" for m in ms)
 
 
+def _encode_with(codec, frames, path, options):
+    with av.open(str(path), "w") as out:
+        st = out.add_stream(codec, rate=30)
+        st.width, st.height, st.pix_fmt = frames.shape[2], frames.shape[1], "yuv420p"
+        st.options = options
+        for f in frames:
+            for p in st.encode(av.VideoFrame.from_ndarray(f, format="rgb24")):
+                out.mux(p)
+        for p in st.encode():
+            out.mux(p)
+
+
+def test_other_codecs_mpeg4_read_hevc_refused(tmp_path):
+    frames = _frames(6, (1.5, -0.5))
+    _encode_with("mpeg4", frames, tmp_path / "part2.mp4", {"bf": "0"})  # MPEG-4 Part 2: half-pel MVs
+    ms = read_motion(tmp_path / "part2.mp4")
+    assert [m.kind for m in ms] == list("IPPPPP")
+    assert np.allclose(np.median(np.concatenate([m.motion for m in ms[1:]]), axis=0), (-1.5, 0.5), atol=0.25)
+    try:
+        av.codec.Codec("libx265", "w")
+    except Exception:
+        pytest.skip("this FFmpeg has no libx265 encoder")
+    _encode_with("libx265", frames, tmp_path / "hevc.mp4", {"x265-params": "log-level=none:bframes=0"})
+    assert "no motion-vector export" in check_low_delay(tmp_path / "hevc.mp4").problem()
+    with pytest.raises(NotLowDelayError, match="hevc.mp4: codec hevc has no motion-vector export.*codgs-warp encode"):
+        MotionVectorReader(tmp_path / "hevc.mp4")
+
+
 # --- bad files ----------------------------------------------------------------------------------------------
 
 

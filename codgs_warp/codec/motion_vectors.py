@@ -22,10 +22,8 @@ import av
 import numpy as np
 
 from .errors import RE_ENCODE_HINT, CorruptVideoError, NotLowDelayError, VideoFileError
-from .probe import PICT_TYPES, av_message, open_input, rational_float, stream_fps, stream_max_ref_frames
+from .probe import MV_CODECS, PICT_TYPES, av_message, open_input, rational_float, stream_fps, stream_max_ref_frames
 
-# Decoders whose motion vectors FFmpeg exports (HEVC's decoder exports none).
-MV_CODECS = ("h264", "mpeg4", "mpeg2video", "mpeg1video", "h263")
 
 _EMPTY_F = np.zeros((0, 2), np.float32)
 _EMPTY_I = np.zeros((0, 2), np.int32)

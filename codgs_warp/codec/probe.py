@@ -16,6 +16,9 @@ import av
 
 from .errors import CorruptVideoError, VideoFileError
 
+# Decoders whose motion vectors FFmpeg exports with flags2=+export_mvs (HEVC's decoder exports none).
+MV_CODECS = ("h264", "mpeg4", "mpeg2video", "mpeg1video", "h263")
+
 # AVPictureType values (libavutil/avutil.h); int(frame.pict_type) gives one of these in PyAV 18 and 19.
 PICT_TYPES = {0: "?", 1: "I", 2: "P", 3: "B", 4: "S", 5: "i", 6: "p", 7: "b"}
 """Letter per FFmpeg picture type: I, P, B; S (S(GMC)-VOP), i / p (SI / SP), b (BI); ? (none)."""
@@ -298,7 +301,10 @@ class StreamCheck:
         )
 
     def problem(self) -> str | None:
-        """Why the stream is not low delay, or None when it is."""
+        """Why the motion-vector reader cannot use the stream as it is (not low delay, or a codec without MV
+        export such as HEVC), or None when it can."""
+        if self.codec not in MV_CODECS:
+            return f"codec {self.codec} has no motion-vector export in FFmpeg"
         if not self.kinds:
             return "no frame decodes"
         bad = sorted(set(self.kinds) - {"I", "P"})
