@@ -172,9 +172,16 @@ class Rasterizer:
             raise ValueError(f"render: 'cameras' must be a codgs_warp.CameraRig, got {type(cameras).__name__}")
         if mode not in _MODES:
             raise ValueError(f"render: 'mode' must be one of {_MODES}, got {mode!r}")
+        try:
+            near = float(near)
+        except (TypeError, ValueError):
+            raise ValueError(f"render: 'near' must be a distance in metres, got {near!r}") from None
         if not (np.isfinite(near) and near > 0):
             raise ValueError(f"render: 'near' must be a positive finite distance in metres, got {near!r}")
-        bg = np.asarray(background, dtype=np.float64).reshape(-1)
+        try:
+            bg = np.asarray(background, dtype=np.float64).reshape(-1)
+        except (TypeError, ValueError):
+            raise ValueError(f"render: 'background' must be 3 finite values (RGB), got {background!r}") from None
         if bg.size != 3 or not np.all(np.isfinite(bg)):
             raise ValueError(f"render: 'background' must be 3 finite values (RGB), got {background!r}")
         if gaussians.device != self.device:

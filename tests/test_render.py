@@ -414,8 +414,15 @@ def test_bad_input_raises(device, rng):
         render(g, rig, mode="normals", device=device)
     with pytest.raises(ValueError, match="near"):
         render(g, rig, near=0.0, device=device)
+    with pytest.raises(ValueError, match="near"):
+        render(g, rig, near="far", device=device)
     with pytest.raises(ValueError, match="background"):
         render(g, rig, background=(1, 2), device=device)
+    with pytest.raises(ValueError, match="background"):
+        render(g, rig, background="black", device=device)
+    if device != "cpu":  # Gaussians on another device than the rasterizer's
+        with pytest.raises(ValueError, match="live on"):
+            Rasterizer("cpu").render(g, rig)
     with pytest.raises(ValueError, match="cameras"):
         render(g, "cam", device=device)
     with pytest.raises(ValueError, match="gaussians"):
