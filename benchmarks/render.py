@@ -366,8 +366,10 @@ def versions(device) -> dict:
     dev = {"name": d.name, "alias": d.alias, "is_cuda": d.is_cuda}
     if d.is_cuda:
         dev.update(arch=d.arch, sm_count=getattr(d, "sm_count", None), total_memory_gib=round(d.total_memory / 2**30, 1))
-        info["cuda_driver"] = ".".join(map(str, wp.context.runtime.driver_version)) if hasattr(wp.context.runtime, "driver_version") else None
-        info["cuda_toolkit"] = ".".join(map(str, wp.context.runtime.toolkit_version)) if hasattr(wp.context.runtime, "toolkit_version") else None
+        dev["mempool"] = d.is_mempool_enabled
+        for key, fn in (("cuda_driver", wp.get_cuda_driver_version), ("cuda_toolkit", wp.get_cuda_toolkit_version)):
+            v = fn()
+            info[key] = ".".join(map(str, v)) if v else None
     else:
         dev["cpu"] = platform.processor() or platform.machine()
         dev["cpu_count"] = os.cpu_count()
