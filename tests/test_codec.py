@@ -517,6 +517,13 @@ def test_multiview_prefetch_reads_one_frame_ahead(tmp_path):
                 read = [r.frames_read for r in mv._backend.readers]
                 assert read == [min(t + 1 + ahead, 4)] * 2
             assert mv.read() is None
+    # leaving early with a read-ahead in flight: close() waits for it and releases every decoder
+    mv = MultiViewReader(paths, threads=2, prefetch=True)
+    readers = list(mv._backend.readers)
+    assert next(mv).index == 0
+    _run_with_timeout(mv.close, timeout=20)
+    assert all(r._container is None for r in readers)
+    assert mv.read() is None
 
 
 def test_multiview_process_backend_matches(tmp_path):
@@ -526,21 +533,20 @@ def test_multiview_process_backend_matches(tmp_path):
         assert mv.num_frames == 10 and mv.sizes == [(W, H)] * 3
         frames = list(mv)
     _assert_same(frames, singles)
-    # a worker's warnings and errors reach the caller: a cut camera warns (its file ends early), then the
-    # cameras disagree; a B-frame camera raises NotLowDelayError
-    cut = tmp_path / "cut.mp4"
-    data = paths[0].read_bytes()
-    cut.write_bytes(data[: int(len(data) * 0.75)])
+    # a worker's warnings and errors reach the caller: a B-frame camera warns (several references) when its
+    # worker opens it, then raises NotLowDelayError from the worker
     bframes = tmp_path / "bframes.mp4"
     _plain_pyav_encode(_frames(10), bframes)
-    with pytest.warns(UserWarning, match="cut.mp4"):
-        with MultiViewReader([paths[1], cut], threads=2, backend="process") as mv:
-            with pytest.raises(CameraMismatchError, match="cut"):
-                list(mv)
-    with pytest.warns(UserWarning, match="reference frames"):
+    with pytest.warns(UserWarning, match="bframes.mp4: H.264 stream uses .* reference frames"):
         with MultiViewReader([paths[1], bframes], threads=2, backend="process") as mv:
             with pytest.raises(NotLowDelayError, match="bframes.mp4.*B-frame"):
                 list(mv)
+    # leaving early with a read-ahead in flight stops the worker processes
+    mv = MultiViewReader(paths, threads=2, backend="process", prefetch=True)
+    procs = list(mv._backend.procs)
+    assert next(mv).index == 0
+    _run_with_timeout(mv.close, timeout=30)
+    assert not any(p.is_alive() for p in procs)
 
 
 def test_multiview_reports_disagreeing_cameras_by_name(tmp_path):
