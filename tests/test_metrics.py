@@ -52,14 +52,17 @@ def _pair(rng, H=19, W=23, noise=0.1):
 def test_ssim_matches_per_window_loop(rng):
     for noise in (0.02, 0.2):
         a, b = _pair(rng, noise=noise)
-        assert metrics.ssim(a, b) == pytest.approx(_ssim_reference(a, b), abs=1e-10)
+        ref = _ssim_reference(a, b)
+        assert metrics.ssim(a, b, precision="float64") == pytest.approx(ref, abs=1e-12)
+        assert metrics.ssim(a, b) == pytest.approx(ref, abs=1e-6)  # the float32 default
 
 
 def test_ssim_matches_skimage(rng):
     skm = pytest.importorskip("skimage.metrics")
     a, b = _pair(rng, H=40, W=57, noise=0.1)
     ref = skm.structural_similarity(a, b, gaussian_weights=True, sigma=1.5, use_sample_covariance=False, data_range=1.0, channel_axis=-1)
-    assert metrics.ssim(a, b) == pytest.approx(ref, abs=1e-9)
+    assert metrics.ssim(a, b, precision="float64") == pytest.approx(ref, abs=1e-12)
+    assert metrics.ssim(a, b) == pytest.approx(ref, abs=1e-6)
 
 
 def test_ssim_identity_batch_and_uint8(rng):
@@ -70,10 +73,17 @@ def test_ssim_identity_batch_and_uint8(rng):
     assert batch[0] == pytest.approx(1.0) and batch[1] == pytest.approx(metrics.ssim(a, b))
     a8 = (a * 255).round().astype(np.uint8)
     b8 = (b * 255).round().astype(np.uint8)
-    assert metrics.ssim(a8, b8) == pytest.approx(metrics.ssim(a8 / 255.0, b8 / 255.0))
-    value, smap = metrics.ssim(a, b, return_map=True)
+    assert metrics.ssim(a8, b8) == pytest.approx(metrics.ssim(a8 / 255.0, b8 / 255.0), abs=1e-6)
+    value, smap = metrics.ssim(a, b, return_map=True, precision="float64")
     assert smap.shape == (a.shape[0] - 10, a.shape[1] - 10, 3)
     assert value == pytest.approx(smap.mean())
+
+
+def test_filter_paths_agree(rng):
+    # the OpenCV separable filter with its border cropped equals the plain NumPy loop over the taps
+    x = rng.random((17, 29, 3))
+    g = metrics.gaussian_window()
+    np.testing.assert_allclose(metrics._filter_valid(x, g), metrics._filter_valid_numpy(x, g), rtol=0, atol=1e-14)
 
 
 def test_ssim_window_is_the_standard_one():
