@@ -75,9 +75,11 @@ _GROW = 1.15
 """Capacity after an overflow, as a multiple of the intersection count (plus 1024)."""
 
 
-def _grow(n: int) -> int:
-    """Allocation size for ``n`` elements: the next power of two (at least 1), so that buffers are reused."""
-    return 1 << max(0, int(n - 1).bit_length())
+def _grow(n: int, old: int) -> int:
+    """Allocation size for ``n`` elements when ``old`` are held: at least 1.25x the old size (so that a slowly
+    growing scene does not reallocate every call), rounded up to a multiple of 4096."""
+    n = max(int(n), int(old * 1.25), 1)
+    return -(-n // 4096) * 4096
 
 
 class Rasterizer:
@@ -132,7 +134,7 @@ class Rasterizer:
 
     def _ensure_splats(self, m: int) -> None:
         if m > self._splat_cap:
-            cap = _grow(m)
+            cap = _grow(m, self._splat_cap)
             d = self.device
             self._splats = wp.zeros(cap, dtype=_k.vec8, device=d)
             self._colors = wp.zeros(cap, dtype=wp.vec3, device=d)
@@ -142,7 +144,7 @@ class Rasterizer:
 
     def _ensure_tiles(self, n: int) -> None:
         if n > self._tile_cap:
-            cap = _grow(n)
+            cap = _grow(n, self._tile_cap)
             self._tile_start = wp.zeros(cap, dtype=wp.int32, device=self.device)
             self._tile_end = wp.zeros(cap, dtype=wp.int32, device=self.device)
             self._tile_cap = cap
