@@ -103,11 +103,11 @@ def visible_mask(means: np.ndarray, scales: np.ndarray, rig, depth: np.ndarray, 
         depth: [C,H,W] expected depth of a render of these Gaussians, metres; alpha: [C,H,W].
 
     A centre counts as seen by camera c where it projects inside the image, the render is opaque there
-    (alpha > 0.5) and its camera depth is within ``2 cm + 3 x its largest scale + 1% of the depth`` of the
-    rendered depth (the surface it lies on is the visible one).
+    (alpha > 0.5) and its camera depth is within ``1 cm + its largest scale + 1% of the depth`` of the rendered
+    depth (the surface it lies on is the visible one).
     """
     means = np.asarray(means, dtype=np.float64)
-    tol_g = 0.02 + 3.0 * np.asarray(scales, dtype=np.float64).max(1)
+    tol_g = 0.01 + np.asarray(scales, dtype=np.float64).max(1)
     vis = np.zeros(means.shape[0], bool)
     H, W = rig.height, rig.width
     for c in range(rig.count):
