@@ -292,6 +292,17 @@ def test_static_content_gives_zero_motion(tmp_path):
         assert m.area == W * H  # skip blocks are exported too: the whole frame is covered
 
 
+def test_blocks_tile_the_macroblock_grid_past_an_odd_multiple_of_16(tmp_path):
+    # 120x88 is 7.5 x 5.5 macroblocks: the coded grid is 128x96 and its last row/column passes the border
+    frames = translating_frames(88, 120, 4, (1.0, 0.5))
+    encode_video(frames, tmp_path / "grid.mp4")
+    for m in read_motion(tmp_path / "grid.mp4")[1:]:
+        corner = m.dst - m.size / 2
+        assert np.all(corner >= 0) and np.all(corner + m.size <= [128, 96])
+        assert (corner + m.size).max(axis=0).tolist() == [128, 96]
+        assert m.area >= 0.9 * 128 * 96  # translated texture: (almost) every block inter-coded
+
+
 def test_reader_images_iteration_and_npz_round_trip(tmp_path):
     frames = _frames(6)
     encode_video(frames, tmp_path / "cam.mp4", crf=12)

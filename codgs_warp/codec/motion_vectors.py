@@ -40,6 +40,11 @@ class FrameMotion:
     src:   float32 [M, 2] where that block's content was in frame t-1: src = dst + motion, quarter-pel.
     size:  int32 [M, 2] block (width, height) in pixels.
     image: uint8 [H, W, 3] RGB decoded frame when the reader was asked for images, else None.
+
+    Blocks tile the coded macroblock grid, which is the image rounded up to multiples of 16: where W or H is
+    not one (360 = 22.5 x 16), the last row / column of blocks extends past the image and their centres may
+    lie on or outside its border; src may also point outside the image (content that entered the view).
+    Intra-coded blocks of a P-frame have no vector and are absent.
     """
 
     index: int
