@@ -49,6 +49,8 @@ FOV_CLAMP = 1.3
 ALPHA_MIN = 1.0 / 255.0
 ALPHA_MAX = 0.99
 T_MIN = 1.0e-4
+SIGMA_MAX = 5.5413 + 1.0e-3
+"""ln(255) plus a margin: splats with a larger Mahalanobis term cannot reach alpha = 1/255."""
 
 vec8 = wp.types.vector(length=8, dtype=wp.float32)
 """A projected splat: (u, v, conic_A, conic_B, conic_C, opacity, depth z, radius)."""
@@ -329,7 +331,9 @@ def _make_composite_kernel(with_rgb: bool, with_depth: bool):
                         dx = s[0] - fpx
                         dy = s[1] - fpy
                         sigma = 0.5 * (s[2] * dx * dx + s[4] * dy * dy) + s[3] * dx * dy
-                        if sigma >= 0.0:
+                        # sigma > ln(255) (+ rounding margin) gives o exp(-sigma) < 1/255 for any o <= 1:
+                        # skip the exp for the many far splats of a tile
+                        if sigma >= 0.0 and sigma <= float(SIGMA_MAX):
                             alpha = wp.min(float(ALPHA_MAX), s[5] * wp.exp(-sigma))
                             if alpha >= float(ALPHA_MIN):
                                 next_T = T * (1.0 - alpha)
