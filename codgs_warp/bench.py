@@ -26,11 +26,11 @@ import os
 import sys
 import time
 import warnings
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 
-__all__ = ["main", "register", "run_bench", "sweep_configs", "SCENES", "UPDATE_STAGES"]
+__all__ = ["main", "register", "run_bench", "sweep_configs", "format_table", "SCENES", "SWEEP_KNOBS", "ENCODER_VARIANTS", "UPDATE_STAGES"]
 
 SCENES = ("panoptic-like", "n3dv-like", "tiny")
 UPDATE_STAGES = ("decode", "flow", "depth", "lift", "voxels", "kabsch", "update", "render")
@@ -39,7 +39,18 @@ QUICK_FRAMES = 6
 WARMUP_FRAMES = 3
 
 
-def sweep_configs(base) -> list[tuple[str, str, Any]]:
+SWEEP_KNOBS = ("scales", "samples_per_block", "depth_factor", "consensus", "rule", "tau_obs", "significance")
+"""The UpdateConfig knobs ``--sweep`` varies (one at a time around the medium preset)."""
+
+ENCODER_VARIANTS = {
+    "ultrafast": {"x264_preset": "ultrafast"},
+    "medium+umh": {"x264_preset": "medium", "x264_params": {"me": "umh", "subme": 7, "merange": 24}},
+}
+"""Sender-side knob ``--sweep encoder``: the x264 motion search of the train streams (the base is ``veryfast``,
+the synthetic writer's default); each variant is a dataset of its own (same scene, re-encoded)."""
+
+
+def sweep_configs(base, knobs=SWEEP_KNOBS) -> list[tuple[str, str, Any]]:
     """(group, label, UpdateConfig) for every knob varied one at a time around ``base`` (the base itself excluded).
 
     Knobs: ``scales`` (relative to the scene length), ``samples_per_block``, ``depth_factor``, ``consensus`` (K),
@@ -55,8 +66,10 @@ def sweep_configs(base) -> list[tuple[str, str, Any]]:
         "significance": [None, 1e-3],
     }
     out = []
-    for knob, values in variants.items():
-        for v in values:
+    for knob in knobs:
+        if knob not in variants:
+            raise ValueError(f"bench: unknown sweep knob {knob!r}; choose from {', '.join(SWEEP_KNOBS)}, encoder")
+        for v in variants[knob]:
             cur = getattr(base, knob)
             if (tuple(cur) if isinstance(cur, (list, tuple)) else cur) == v:
                 continue
@@ -154,12 +167,13 @@ def _fmt(v, spec):
 
 
 def format_table(rows: list[dict[str, Any]]) -> str:
-    """The benchmark table: one line per row, ms per stage (medians over the P-frames) and quality."""
+    """The benchmark table: one line per row, ms per stage (medians over the P-frames), end-to-end ms, the
+    throughput of the timing pass (presets only), and quality (means over the P-frames)."""
     head = ["label", *UPDATE_STAGES, "e2e", "fps", "PSNR", "SSIM", "dPSNR", "oracle%", "err mm", "seen", "unseen"]
     lines = []
     for r in rows:
         ms = r.get("ms", {})
-        fps = r.get("throughput_fps") or ((1000.0 / r["end_to_end_ms"]) if r.get("end_to_end_ms") else None)
+        fps = r.get("throughput_fps")  # measured in the timing pass (presets); none for the other rows
         lines.append(
             [
                 str(r["label"]),
@@ -185,25 +199,29 @@ def run_bench(
     scene: str = "tiny",
     *,
     presets=("light", "medium", "heavy"),
-    sweep: bool = False,
+    sweep: bool | Sequence[str] = False,
     device=None,
     frames: int = DEFAULT_FRAMES,
     threads: int | None = None,
     flow: bool = True,
     timing_pass: bool = True,
     progress: bool = True,
+    on_row=None,
 ) -> dict[str, Any]:
     """Run the benchmark of one synthetic scene; returns the JSON dict (``rows`` hold the table).
 
     Args:
         scene: "panoptic-like" | "n3dv-like" | "tiny".
         presets: UpdateConfig presets to run.
-        sweep: also vary every knob around the medium preset.
+        sweep: True (every knob of :data:`SWEEP_KNOBS` and the encoder) or a list of knob names ("encoder" for the
+            sender-side motion search, :data:`ENCODER_VARIANTS`), varied one at a time around the medium preset.
         device: Warp device (None: CUDA when present).
         frames: frames streamed (frame 0 the only I-frame).
         threads: decoder threads.
         flow: run the optical-flow baseline.
         timing_pass: measure the throughput of every preset in a pass without metrics or baselines.
+        on_row: called with the partial result dict after every row (e.g. to write the JSON as it grows, so that
+            an interrupted run keeps its rows).
     """
     from .config import UpdateConfig
     from .io import open_dataset
@@ -212,6 +230,11 @@ def run_bench(
 
     if scene not in SCENES:
         raise ValueError(f"bench: unknown scene {scene!r}; choose from {', '.join(SCENES)}")
+    for name in presets:
+        UpdateConfig.preset(name)  # an unknown preset fails now, not after the baselines
+    knobs = list(SWEEP_KNOBS) + ["encoder"] if sweep is True else list(sweep or [])
+    configs = [("preset", name, UpdateConfig.preset(name)) for name in presets]
+    configs += sweep_configs(UpdateConfig.preset("medium"), [k for k in knobs if k != "encoder"])
     say = (lambda msg: sys.stderr.write(f"[bench {scene}] {msg}\n")) if progress else (lambda msg: None)
     t_start = time.perf_counter()
     say(f"dataset: {frames} frames (cached after the first run)")
@@ -237,9 +260,32 @@ def run_bench(
     if flow:
         rows.append(_row(base_res, "flow", label="flow (DIS, light)", group="baseline", config=light, static=static, oracle=oracle))
 
-    configs = [("preset", name, UpdateConfig.preset(name)) for name in presets]
-    if sweep:
-        configs += sweep_configs(UpdateConfig.preset("medium"))
+    info = run_info(device)
+    out = {
+        "scene": scene,
+        "frames": frames,
+        "p_frames": frames - 1,
+        "train_cameras": int(ds.train.count),
+        "test_cameras": int(ds.test.count),
+        "resolution": [int(ds.train.width), int(ds.train.height)],
+        "gaussians": int(ds.load_keyframe(0).count),
+        **{k: info[k] for k in ("device", "card", "versions", "commit")},
+        "threads": threads,
+        "complete": False,
+        "wall_s": None,
+        "rows": rows,
+        "notes": "ms: medians over the P-frames (p10/p90 in ms_p10_p90), device-synchronised per stage, decode as wall "
+        "time; end_to_end = decode + update stages + render, run one after the other; loop_ms/throughput_fps from a "
+        "pass with nothing else in the loop (decode of t+1 overlapped). psnr/ssim/delta_psnr: means over the P-frames "
+        "on the test cameras; oracle_share = sum of the PSNR gain over static / sum of the oracle's.",
+    }
+
+    def done_row():
+        out["wall_s"] = time.perf_counter() - t_start
+        if on_row is not None:
+            on_row(out)
+
+    done_row()
     for i, (group, label, cfg) in enumerate(configs):
         say(f"[{i + 1}/{len(configs)}] {label}")
         # a run of its own (not the codec method of the baseline run, whose decode also converts images for the flow)
@@ -248,31 +294,28 @@ def run_bench(
         if group == "preset" and timing_pass:
             row.update(_timing_pass(ds, cfg, device, frames, threads))
         rows.append(row)
+        done_row()
+    if "encoder" in knobs:
+        medium = UpdateConfig.preset("medium")
+        for name, enc in ENCODER_VARIANTS.items():
+            say(f"encoder {name}: re-encoded dataset (cached)")
+            p_enc = synthetic_dataset(scene, frames=frames, gop=None, seed=0, device=device, progress=progress, name=f"{scene}-f{frames}-g0-s0-x264{name}", **enc)
+            res = StreamController(open_dataset(p_enc), medium, device=device, threads=threads).run(frames)
+            row = _row(res, "codec", label=f"encoder={name}", group="sweep:encoder", config=medium, static=static, oracle=oracle)
+            row["encoder"] = {k: v for k, v in enc.items()}
+            rows.append(row)
+            done_row()
 
-    info = run_info(device)
-    return {
-        "scene": scene,
-        "frames": frames,
-        "p_frames": frames - 1,
-        "train_cameras": int(ds.train.count),
-        "test_cameras": int(ds.test.count),
-        "resolution": [int(ds.train.width), int(ds.train.height)],
-        "gaussians": int(ds.load_keyframe(0).count) if hasattr(ds, "load_keyframe") else None,
-        **{k: info[k] for k in ("device", "card", "versions", "commit")},
-        "threads": threads,
-        "wall_s": time.perf_counter() - t_start,
-        "rows": rows,
-        "notes": "ms: medians over the P-frames (p10/p90 in ms_p10_p90), device-synchronised per stage, decode as wall "
-        "time; end_to_end = decode + update stages + render, run one after the other; loop_ms/throughput_fps from a "
-        "pass with nothing else in the loop (decode of t+1 overlapped). psnr/ssim/delta_psnr: means over the P-frames "
-        "on the test cameras; oracle_share = sum of the PSNR gain over static / sum of the oracle's.",
-    }
+    out["complete"] = True
+    out["wall_s"] = time.perf_counter() - t_start
+    return out
 
 
 def _add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scene", default=None, help=f"comma list of {', '.join(SCENES)} (default panoptic-like; --quick: tiny)")
-    p.add_argument("--presets", default="light,medium,heavy", help="comma list of presets (default light,medium,heavy)")
-    p.add_argument("--sweep", action="store_true", help="vary every UpdateConfig knob around the medium preset")
+    p.add_argument("--presets", default="light,medium,heavy", help="comma list of presets, or none (default light,medium,heavy)")
+    p.add_argument("--sweep", nargs="?", const="all", default=None, metavar="KNOBS",
+                   help=f"vary knobs one at a time around the medium preset: all (default) or a comma list of {', '.join(SWEEP_KNOBS)}, encoder")
     p.add_argument("--device", default=None, help="Warp device (default CUDA when present; --quick: cpu)")
     p.add_argument("--frames", type=int, default=None, help=f"frames per stream (default {DEFAULT_FRAMES}; --quick {QUICK_FRAMES})")
     p.add_argument("--threads", type=int, default=None, help="decoder threads")
@@ -286,7 +329,7 @@ def bench_command(args) -> int:
     from .stream_cli import write_json
 
     scenes = [s.strip() for s in (args.scene or ("tiny" if args.quick else "panoptic-like")).split(",") if s.strip()]
-    presets = [s.strip() for s in args.presets.split(",") if s.strip()]
+    presets = [s.strip() for s in args.presets.split(",") if s.strip() and s.strip().lower() != "none"]
     if args.quick and args.presets == "light,medium,heavy":
         presets = ["light", "medium"]
     device = args.device or ("cpu" if args.quick else None)
@@ -299,12 +342,18 @@ def bench_command(args) -> int:
     for pr in presets:
         if pr not in ("light", "medium", "heavy"):
             raise ValueError(f"--presets: unknown preset {pr!r}; choose from light, medium, heavy")
+    sweep = True if args.sweep == "all" else ([k.strip() for k in args.sweep.split(",") if k.strip()] if args.sweep else False)
+    if sweep and sweep is not True:
+        from .config import UpdateConfig
+
+        sweep_configs(UpdateConfig.preset("medium"), [k for k in sweep if k != "encoder"])  # unknown knobs fail now
     for scene in scenes:
-        out = run_bench(scene, presets=presets, sweep=args.sweep, device=device, frames=frames, threads=args.threads, flow=not args.no_flow)
         json_path = args.json if args.json and len(scenes) == 1 else (args.json.replace(".json", f"-{scene}.json") if args.json else f"bench-{scene}.json")
         d = os.path.dirname(json_path)
         if d:
             os.makedirs(d, exist_ok=True)
+        out = run_bench(scene, presets=presets, sweep=sweep, device=device, frames=frames, threads=args.threads, flow=not args.no_flow,
+                        on_row=lambda partial, path=json_path: write_json(partial, path))
         write_json(out, json_path)
         png = os.path.splitext(json_path)[0] + ".png"
         fig = plot_pareto(out, title=f"{scene}: {out['card']}, {out['frames']} frames")

@@ -183,9 +183,9 @@ def cache_dir() -> str:
     return os.path.join(base, "codgs_warp")
 
 
-def synthetic_dataset(preset: str, *, frames: int, gop: int | None, seed: int = 0, device=None, root: str | None = None, name: str | None = None, progress: bool = True) -> str:
+def synthetic_dataset(preset: str, *, frames: int, gop: int | None, seed: int = 0, device=None, root: str | None = None, name: str | None = None, progress: bool = True, **encoder) -> str:
     """Path of the cached synthetic dataset ``<cache>/<name>`` (default ``<preset>-f<frames>-g<gop>-s<seed>``),
-    generated once.
+    generated once. ``encoder``: ``x264_preset`` / ``x264_params`` / ``crf`` passed to the synthetic writer.
 
     Generation writes to a temporary sibling folder renamed into place, so an interrupted run leaves no half
     dataset behind.
@@ -204,7 +204,7 @@ def synthetic_dataset(preset: str, *, frames: int, gop: int | None, seed: int = 
     if os.path.exists(tmp):
         shutil.rmtree(tmp)
     try:
-        write_dataset(tmp, preset=preset, frames=frames, gop=gop, seed=seed, device=device, progress=progress)
+        write_dataset(tmp, preset=preset, frames=frames, gop=gop, seed=seed, device=device, progress=progress, **encoder)
         if os.path.isfile(os.path.join(path, "dataset.json")):  # another process finished first
             shutil.rmtree(tmp, ignore_errors=True)
         else:

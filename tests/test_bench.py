@@ -117,3 +117,11 @@ def test_quick_bench_smoke(tmp_path, monkeypatch, capsys):
     assert flow["ms"]["flow"] > 0
     assert path.with_suffix(".png").read_bytes()[:4] == b"\x89PNG"
     assert "PSNR" in out.out and "light" in out.out
+
+
+def test_bench_refuses_unknown_names(capsys):
+    from codgs_warp.bench import main
+
+    for argv, what in ((["--quick", "--sweep", "colour"], "unknown sweep knob"), (["--quick", "--presets", "ultra"], "unknown preset"), (["--scene", "moon"], "unknown scene")):
+        assert main(argv) == 2
+        assert what in capsys.readouterr().err
