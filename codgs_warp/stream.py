@@ -60,6 +60,7 @@ STAGES = ("decode", "decode_wait", "flow", "keyframe", "depth", "lift", "voxels"
 """Per-frame timer names (ms); see the module docstring."""
 
 _UPDATE_STAGES = ("depth", "lift", "voxels", "kabsch", "update")
+_REQUIRED_MS = ("decode", "depth", "lift", "voxels", "kabsch", "update", "render", "end_to_end")  # always in metrics.json (0 where not run)
 _E2E_STAGES = ("decode", "flow", "keyframe", "depth", "lift", "voxels", "kabsch", "update", "render")
 
 FLOW_BLOCK = 4
@@ -175,7 +176,7 @@ class StreamResult:
                 m["motion_error_kinds_mm"] = {k: [_json_number(f.methods[name].motion_error_kinds_mm.get(k)) for f in self.frames] for k in kinds}
             m["psnr_per_camera"] = [[_json_number(v) for v in f.methods[name].psnr_per_camera] for f in self.frames]
             m["ssim_per_camera"] = [[_json_number(v) for v in f.methods[name].ssim_per_camera] for f in self.frames]
-            stages = [s for s in STAGES if any(s in f.methods[name].ms for f in self.frames)]
+            stages = [s for s in STAGES if s in _REQUIRED_MS or any(s in f.methods[name].ms for f in self.frames)]
             m["ms"] = {s: [round(float(f.methods[name].ms.get(s, 0.0)), 4) for f in self.frames] for s in stages}
             p_frames = [f for f in self.frames if f.kind == "P"]
             m["ms_mean_p_frames"] = {s: _nanmean([f.methods[name].ms.get(s, 0.0) for f in p_frames]) for s in stages}

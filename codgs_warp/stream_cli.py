@@ -303,6 +303,7 @@ def run_command(args) -> int:
     if args.save_gaussians:
         os.makedirs(os.path.join(out, "gaussians"), exist_ok=True)
     complete = False
+    metrics = None
     try:
         with tqdm(total=total, desc="stream", unit="frame", file=sys.stderr, disable=None) as bar:
             for fr in ctl.stream(total):
@@ -335,6 +336,8 @@ def run_command(args) -> int:
             if complete:
                 fig = plot_gop(metrics, title=f"{name} — {args.preset}")
                 save_figure(fig, os.path.join(out, "gop_psnr_ssim.png"))
+    if metrics is None:
+        raise ValueError(f"{ds.root}: no frame could be streamed")
     print(summary_table(metrics))
     print(f"wrote {out}: metrics.json, frames.csv, gop_psnr_ssim.png" + (", videos/" if videos else "") + (", gaussians/" if args.save_gaussians else ""))
     return 0

@@ -94,7 +94,7 @@ def test_timings_recorded(two_gop_run):
     for m in d["methods"].values():
         assert len(m["psnr"]) == FRAMES and len(m["ssim"]) == FRAMES and len(m["motion_error_mm"]) == FRAMES
         for s in ("decode", "depth", "lift", "voxels", "kabsch", "update", "render", "end_to_end"):
-            assert len(m["ms"].get(s, [0.0] * FRAMES)) == FRAMES
+            assert len(m["ms"][s]) == FRAMES  # the structure: every stage, 0 where it did not run
 
 
 def test_missing_keyframe_error_and_propagate(tiny, tmp_path):
