@@ -13,6 +13,7 @@ World coordinates are metres; a "top" view projects onto the two world axes othe
 
 from __future__ import annotations
 
+import io
 import json
 import os
 from collections.abc import Mapping, Sequence
@@ -25,6 +26,8 @@ from matplotlib.figure import Figure
 
 __all__ = [
     "new_figure",
+    "figure_png",
+    "enable_notebook_png",
     "plot_rig",
     "plot_motion_vectors",
     "plot_correspondences",
@@ -37,6 +40,7 @@ __all__ = [
     "plot_pareto",
     "plot_stage_times",
     "voxel_displacements",
+    "bounds_of",
 ]
 
 Axis = Literal["x", "y", "z"]
@@ -51,6 +55,36 @@ def new_figure(width: float = 6.4, height: float = 4.8, *, dpi: int = 100) -> Fi
     fig = Figure(figsize=(width, height), dpi=dpi, layout="constrained")
     FigureCanvasAgg(fig)
     return fig
+
+
+def figure_png(fig: Figure, *, dpi: int = 64, colors: int | None = 256) -> bytes:
+    """The figure as PNG bytes (tight box, white background). With ``colors`` the image is reduced to a palette of
+    that many colours (no dithering), which about halves the size of a plot: what keeps committed notebooks small."""
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight", facecolor="white")
+    if not colors:
+        return buf.getvalue()
+    from PIL import Image
+
+    buf.seek(0)
+    im = Image.open(buf).convert("RGB").quantize(colors=int(colors), dither=Image.Dither.NONE)
+    out = io.BytesIO()
+    im.save(out, format="png", optimize=True)
+    return out.getvalue()
+
+
+def enable_notebook_png(*, dpi: int = 64, colors: int | None = 256) -> bool:
+    """In IPython / Jupyter, display every matplotlib Figure (those returned here and by :mod:`codgs_warp.plots`) as
+    a :func:`figure_png` image. Returns False outside IPython (nothing to do)."""
+    try:
+        from IPython import get_ipython
+    except ImportError:
+        return False
+    ip = get_ipython()
+    if ip is None:
+        return False
+    ip.display_formatter.formatters["image/png"].for_type(Figure, lambda f: figure_png(f, dpi=dpi, colors=colors))
+    return True
 
 
 def _np(x, dtype=None) -> np.ndarray:
@@ -74,6 +108,25 @@ def _subsample(n: int, max_n: int | None, seed: int = 0) -> np.ndarray:
     if max_n is None or n <= max_n:
         return np.arange(n)
     return np.sort(np.random.default_rng(seed).choice(n, size=max_n, replace=False))
+
+
+def _inside(points: np.ndarray, bounds) -> np.ndarray:
+    """bool [P]: which points ``[P,3]`` lie inside ``bounds`` ([2,3] lower and upper corner, metres; None = all)."""
+    if bounds is None:
+        return np.ones(len(points), bool)
+    b = np.asarray(bounds, np.float64).reshape(2, 3)
+    return np.all((points >= b[0]) & (points <= b[1]), axis=1)
+
+
+def bounds_of(points, *, margin: float = 0.1):
+    """``[2,3]`` box around the points ``[P,3]`` (metres) grown by ``margin`` times its largest side on every face:
+    the ``bounds`` to zoom a plot onto, e.g. the Gaussians that move. None for no points."""
+    P = _np(points, np.float64).reshape(-1, 3)
+    if len(P) == 0:
+        return None
+    lo, hi = P.min(0), P.max(0)
+    pad = margin * max(float((hi - lo).max()), 1e-6)
+    return np.stack([lo - pad, hi + pad])
 
 
 def _set_equal_3d(ax, pts: np.ndarray) -> None:
@@ -249,6 +302,7 @@ def plot_correspondences(
     max_points: int | None = 4000,
     arrow_scale: float = 1.0,
     camera_names: Sequence[str] | None = None,
+    bounds=None,
     title: str | None = None,
     fig: Figure | None = None,
 ) -> Figure:
@@ -261,13 +315,16 @@ def plot_correspondences(
         view: "3d" or "top" (projection onto the plane normal to ``up``).
         max_points: at most this many correspondences (fixed random subset), None for all.
         arrow_scale: segments drawn ``arrow_scale`` times their length (displacements are often millimetres).
+        bounds: optional ``[2,3]`` box (metres, see :func:`bounds_of`): only correspondences whose p_d lies inside
+            are drawn (the counts in the legend and title are of all of them).
     """
     p_s = _np(p_s, np.float64).reshape(-1, 3)
     p_d = _np(p_d, np.float64).reshape(-1, 3)
     cam = _np(cam, np.int64).reshape(-1)
     if not (len(p_s) == len(p_d) == len(cam)):
         raise ValueError(f"plot_correspondences: p_s {p_s.shape}, p_d {p_d.shape} and cam {cam.shape} disagree")
-    sel = _subsample(len(p_s), max_points)
+    inside = np.flatnonzero(_inside(p_d, bounds))
+    sel = inside[_subsample(len(inside), max_points)]
     a, b, c = p_s[sel], p_d[sel], cam[sel]
     tip = a + arrow_scale * (b - a)
     names = camera_names or (tuple(rig.names) if rig is not None else None)
@@ -282,7 +339,7 @@ def plot_correspondences(
             _segments3d(ax, a, tip, cols, lw=0.8)
             ax.scatter(*tip.T, s=2, c=cols, depthshade=False)
         pts = [a, tip]
-        if rig is not None:
+        if rig is not None and bounds is None:
             cen = np.asarray(rig.centers)
             ax.scatter(*cen.T, marker="^", s=25, c="k", depthshade=False)
             pts.append(cen)
@@ -295,7 +352,7 @@ def plot_correspondences(
         if len(a):
             ax.add_collection(LineCollection(np.stack([a[:, [i, j]], tip[:, [i, j]]], 1), colors=cols, linewidths=0.8))
             ax.scatter(tip[:, i], tip[:, j], s=2, c=cols)
-        if rig is not None:
+        if rig is not None and bounds is None:
             cen = np.asarray(rig.centers)
             ax.scatter(cen[:, i], cen[:, j], marker="^", s=25, c="k")
         ax.autoscale_view()
@@ -343,8 +400,8 @@ def _centers(field) -> np.ndarray:
 
 
 _COLOR_BY = {
-    "rho": ("fit residual rho (mm)", 1e3, "magma_r"),
-    "eta": ("inlier ratio eta", 1.0, "viridis"),
+    "rho": ("fit residual rho (mm)", 1e3, "viridis"),
+    "eta": ("inlier ratio eta", 1.0, "plasma"),
     "count": ("correspondences", 1.0, "cividis"),
     "n_cams": ("cameras", 1.0, "plasma"),
     "motion": ("|R c + t - c| (mm)", 1e3, "viridis"),
@@ -359,6 +416,7 @@ def plot_voxel_field(
     up: Axis = "z",
     arrow_scale: float | Literal["auto"] = "auto",
     show_invalid: bool = True,
+    bounds=None,
     title: str | None = None,
     fig: Figure | None = None,
 ) -> Figure:
@@ -377,6 +435,8 @@ def plot_voxel_field(
         arrow_scale: arrows are drawn ``arrow_scale`` times the true displacement; "auto" makes the longest
             valid arrow of each panel as long as that panel's voxel edge. The factor is written in the title.
         show_invalid: draw the invalid voxels (grey dots) too.
+        bounds: optional ``[2,3]`` box (metres, see :func:`bounds_of`): only voxels whose centre lies inside are
+            drawn (the counts in the titles are of all of them).
     """
     fields = list(field) if isinstance(field, (list, tuple)) else [field]
     if color_by not in _COLOR_BY:
@@ -387,13 +447,16 @@ def plot_voxel_field(
     fig = fig or new_figure(4.6 * n + 0.6, 4.4)
     label, unit, cmap = _COLOR_BY[color_by]
     for k, f in enumerate(fields):
-        c = _centers(f)
-        d = voxel_displacements(f)
-        valid = _np(f.valid, bool).reshape(-1)
+        c_all = _centers(f)
+        valid_all = _np(f.valid, bool).reshape(-1)
+        keep = _inside(c_all, bounds)
+        c = c_all[keep]
+        d = voxel_displacements(f)[keep]
+        valid = valid_all[keep]
         if color_by == "motion":
             val = np.linalg.norm(d, axis=1) * unit
         else:
-            val = _np(getattr(f, color_by), np.float64).reshape(-1) * unit
+            val = _np(getattr(f, color_by), np.float64).reshape(-1)[keep] * unit
         s = float(f.scale)
         dl = np.linalg.norm(d[valid], axis=1) if valid.any() else np.zeros(0)
         if arrow_scale == "auto":
@@ -414,7 +477,7 @@ def plot_voxel_field(
                 ax.scatter(*c[inv].T, s=3, c=[_INVALID_GREY], alpha=0.35, depthshade=False)
             if valid.any():
                 _segments3d(ax, c[valid], tip[valid], cols, lw=1.2)
-                sc = ax.scatter(*c[valid].T, s=8, c=vv, cmap=cm, norm=norm, depthshade=False)
+                sc = ax.scatter(*c[valid].T, s=14, c=vv, cmap=cm, norm=norm, depthshade=False, edgecolors="k", linewidths=0.3)
             pts = np.concatenate([c, tip[valid]]) if len(c) else np.zeros((1, 3))
             _set_equal_3d(ax, pts)
         else:
@@ -427,7 +490,7 @@ def plot_voxel_field(
                 cv, dv = c[valid][order], d[valid][order]
                 ax.quiver(cv[:, i], cv[:, j], k_arrow * dv[:, i], k_arrow * dv[:, j], color=cols[order],
                           angles="xy", scale_units="xy", scale=1.0, width=0.004)
-                sc = ax.scatter(cv[:, i], cv[:, j], s=6, c=vv[order], cmap=cm, norm=norm, linewidths=0)
+                sc = ax.scatter(cv[:, i], cv[:, j], s=16, c=vv[order], cmap=cm, norm=norm, edgecolors="k", linewidths=0.3)
             if len(c):
                 ax.set_xlim(c[:, i].min() - s, c[:, i].max() + s)
                 ax.set_ylim(c[:, j].min() - s, c[:, j].max() + s)
@@ -437,7 +500,7 @@ def plot_voxel_field(
         mv = getattr(f, "moving", None)
         moving = f", {int(np.sum(mv))} moving" if mv is not None else ""
         ax.set_title(title if (title and n == 1) else
-                     f"s = {s:.3g} m: {int(valid.sum())}/{len(valid)} valid{moving}, arrows x{k_arrow:.3g}", fontsize=9)
+                     f"s = {s:.3g} m: {int(valid_all.sum())}/{len(valid_all)} valid{moving}, arrows x{k_arrow:.3g}", fontsize=9)
     if title and n > 1:
         fig.suptitle(title)
     return fig
@@ -450,7 +513,8 @@ def plot_scale_selection(
     scales: Sequence[float],
     *,
     up: Axis = "z",
-    max_points: int | None = 20000,
+    max_points: int | None = 1500,
+    bounds=None,
     title: str | None = None,
     fig: Figure | None = None,
 ) -> Figure:
@@ -462,6 +526,8 @@ def plot_scale_selection(
         selections: rule name -> int ``[N]`` index into ``scales`` of the chosen scale, -1 where no scale was valid
             (``MotionUpdater.selected_scale()`` of an updater run with that rule).
         scales: the voxel edges, metres, in the config's order (s1 > s2 > ...).
+        max_points: at most this many Gaussians drawn per panel (a fixed random subset); the bars count all.
+        bounds: optional ``[2,3]`` box (metres, see :func:`bounds_of`): only Gaussians inside are drawn.
     """
     means = _np(means, np.float64).reshape(-1, 3)
     scales = [float(s) for s in scales]
@@ -470,11 +536,12 @@ def plot_scale_selection(
         raise ValueError(f"plot_scale_selection: at most {len(_SCALE_COLOURS)} scales, got {L}")
     rules = list(selections)
     n = len(rules)
-    fig = fig or new_figure(3.8 * n + 0.8, 6.2)
+    fig = fig or new_figure(3.0 * n + 0.6, 4.8)
     gs = fig.add_gridspec(2, n, height_ratios=[3, 1.2])
     cmap = ListedColormap([_INVALID_GREY] + _SCALE_COLOURS[:L])
     norm = BoundaryNorm(np.arange(-1.5, L + 0.5), cmap.N)
-    sel_pts = _subsample(len(means), max_points)
+    inside = np.flatnonzero(_inside(means, bounds))
+    sel_pts = inside[_subsample(len(inside), max_points)]
     i, j = _plane(up)
     bar_ax = None
     counts_all = {}
@@ -487,19 +554,21 @@ def plot_scale_selection(
         ax = fig.add_subplot(gs[0, k])
         m, ss = means[sel_pts], s[sel_pts]
         order = np.argsort(m[:, 3 - i - j])
-        ax.scatter(m[order, i], m[order, j], c=ss[order], cmap=cmap, norm=norm, s=2, linewidths=0)
+        ax.scatter(m[order, i], m[order, j], c=ss[order], cmap=cmap, norm=norm, s=3, linewidths=0)
         _label_plane(ax, up)
-        ax.set_title(f"{rule.upper()}: {int((s >= 0).sum())}/{len(s)} moved", fontsize=9)
+        ax.set_title(f"{rule.upper()}: {int((s >= 0).sum())}/{len(s)} with a valid scale", fontsize=9)
         counts_all[rule] = np.array([(s == q).sum() for q in range(-1, L)])
     bar_ax = fig.add_subplot(gs[1, :])
     width = 0.8 / max(n, 1)
     x = np.arange(L + 1)
     for k, rule in enumerate(rules):
-        bar_ax.bar(x + (k - (n - 1) / 2) * width, counts_all[rule], width, label=rule.upper(),
-                   color=[_INVALID_GREY] + _SCALE_COLOURS[:L], edgecolor="k", hatch=["", "//", "..", "xx"][k % 4])
-    bar_ax.set_xticks(x, ["none"] + [f"s{q + 1} = {s:g} m" for q, s in enumerate(scales)])
+        xs = x + (k - (n - 1) / 2) * width
+        bar_ax.bar(xs, counts_all[rule], width, color=[_INVALID_GREY] + _SCALE_COLOURS[:L], edgecolor="k", linewidth=0.5)
+        for xi, h in zip(xs, counts_all[rule]):
+            bar_ax.text(xi, h, rule.upper(), ha="center", va="bottom", fontsize=7)
+    bar_ax.set_xticks(x, ["none valid"] + [f"s{q + 1} = {s:.3g} m" for q, s in enumerate(scales)])
     bar_ax.set_ylabel("Gaussians")
-    bar_ax.legend(fontsize=7)
+    bar_ax.margins(y=0.15)
     if title:
         fig.suptitle(title)
     return fig
@@ -513,50 +582,74 @@ def plot_gaussian_motion(
     truth=None,
     up: Axis = "z",
     max_arrows: int | None = 3000,
-    min_motion: float = 1e-5,
+    min_motion: float = 1e-4,
+    arrow_scale: float = 1.0,
+    bounds=None,
     title: str | None = None,
     fig: Figure | None = None,
 ) -> Figure:
-    """How the update moved the Gaussians (top view, arrows before -> after coloured by distance), and, when the
-    true positions are known, the motion error before and after the update.
+    """How the update moved the Gaussians (top view: arrows before -> after coloured by distance, the true motion as
+    black arrows beneath), and, when the true positions are known, the motion error of the Gaussians that truly
+    moved, before and after the update.
 
     Args:
         before, after: ``[N,3]`` metres, the centres at t-1 and after the update to t.
         truth: optional ``[N,3]`` metres, the true centres at t (synthetic scenes).
-        min_motion: Gaussians moved less than this (m) are shown as grey dots.
+        min_motion: metres; Gaussians the update moved less than this are grey dots, and only Gaussians whose true
+            motion exceeds it enter the error panel.
+        arrow_scale: arrows drawn ``arrow_scale`` times the displacement.
+        bounds: optional ``[2,3]`` box (metres, see :func:`bounds_of`): only Gaussians inside are drawn in the
+            top view (the error panel counts all).
     """
     b = _np(before, np.float64).reshape(-1, 3)
     a = _np(after, np.float64).reshape(-1, 3)
     d = a - b
     dist = np.linalg.norm(d, axis=1)
-    ncol = 2 if truth is not None else 1
-    fig = fig or new_figure(5.2 * ncol + 0.6, 4.6)
+    t = _np(truth, np.float64).reshape(-1, 3) if truth is not None else None
+    ncol = 2 if t is not None else 1
+    fig = fig or new_figure(4.8 * ncol + 0.6, 4.2)
     ax = fig.add_subplot(1, ncol, 1)
     i, j = _plane(up)
+    inside = _inside(b, bounds)
     moved = dist > min_motion
-    ax.scatter(b[~moved, i], b[~moved, j], s=1, c=[_INVALID_GREY], linewidths=0)
-    sel = np.flatnonzero(moved)[_subsample(int(moved.sum()), max_arrows)]
+    still = ~moved & inside
+    ax.scatter(b[still, i], b[still, j], s=1, c=[_INVALID_GREY], linewidths=0)
+    if t is not None:
+        td = t - b
+        true_moving = np.flatnonzero((np.linalg.norm(td, axis=1) > min_motion) & inside)
+        true_moving = true_moving[_subsample(len(true_moving), max_arrows)]
+        if len(true_moving):
+            ax.quiver(b[true_moving, i], b[true_moving, j], arrow_scale * td[true_moving, i], arrow_scale * td[true_moving, j],
+                      color="k", alpha=0.35, angles="xy", scale_units="xy", scale=1.0, width=0.002)
+    sel = np.flatnonzero(moved & inside)
+    sel = sel[_subsample(len(sel), max_arrows)]
     if len(sel):
-        k = 1.0
-        q = ax.quiver(b[sel, i], b[sel, j], d[sel, i], d[sel, j], dist[sel] * 1e3, cmap="viridis",
-                      angles="xy", scale_units="xy", scale=k, width=0.003)
-        fig.colorbar(q, ax=ax, label="moved (mm)", shrink=0.8)
+        q = ax.quiver(b[sel, i], b[sel, j], arrow_scale * d[sel, i], arrow_scale * d[sel, j], dist[sel] * 1e3, cmap="viridis",
+                      angles="xy", scale_units="xy", scale=1.0, width=0.003)
+        fig.colorbar(q, ax=ax, label="moved by the update (mm)", shrink=0.8)
     _label_plane(ax, up)
-    ax.set_title(f"{int(moved.sum())}/{len(b)} Gaussians moved, max {dist.max(initial=0) * 1e3:.1f} mm", fontsize=9)
-    if truth is not None:
-        t = _np(truth, np.float64).reshape(-1, 3)
-        e0 = np.linalg.norm(b - t, axis=1) * 1e3
-        e1 = np.linalg.norm(a - t, axis=1) * 1e3
+    ax.set_title(f"{int(moved.sum())}/{len(b)} Gaussians moved, max {dist.max(initial=0) * 1e3:.1f} mm"
+                 + (f", arrows x{arrow_scale:g}" if arrow_scale != 1 else "") + ("; true motion in black" if t is not None else ""),
+                 fontsize=8)
+    if t is not None:
+        td = t - b
+        tn = np.linalg.norm(td, axis=1)
+        mv = tn > min_motion
         ax2 = fig.add_subplot(1, ncol, 2)
-        hi = max(float(np.percentile(np.concatenate([e0, e1]), 99.5)), 1e-3)
-        bins = np.linspace(0, hi, 40)
-        ax2.hist(e0, bins=bins, alpha=0.6, label=f"before (static): mean {e0.mean():.2f} mm")
-        ax2.hist(e1, bins=bins, alpha=0.6, label=f"after update: mean {e1.mean():.2f} mm")
-        ax2.set_yscale("log")
+        if mv.any():
+            e0 = tn[mv] * 1e3
+            e1 = np.linalg.norm(a[mv] - t[mv], axis=1) * 1e3
+            share = float(np.sum(np.einsum("ij,ij->i", d[mv], td[mv])) / np.sum(tn[mv] ** 2))
+            bins = np.linspace(0, max(float(np.percentile(np.concatenate([e0, e1]), 99.5)), 1e-3), 30)
+            ax2.hist(e0, bins=bins, alpha=0.6, label=f"static (no update): mean {e0.mean():.2f} mm")
+            ax2.hist(e1, bins=bins, alpha=0.6, label=f"after the update: mean {e1.mean():.2f} mm")
+            ax2.legend(fontsize=7)
+            ax2.set_title(f"{int(mv.sum())} Gaussians truly moved; the update recovered {100 * share:.0f} % of their motion",
+                          fontsize=8)
+        else:
+            ax2.set_title("no Gaussian truly moved", fontsize=8)
         ax2.set_xlabel("distance to the true centre (mm)")
         ax2.set_ylabel("Gaussians")
-        ax2.legend(fontsize=7)
-        ax2.set_title("motion error", fontsize=9)
     if title:
         fig.suptitle(title)
     return fig
@@ -568,7 +661,7 @@ def plot_images(
     titles: Sequence[str] | None = None,
     *,
     ncols: int | None = None,
-    width: float = 3.2,
+    width: float = 2.4,
     title: str | None = None,
     fig: Figure | None = None,
 ) -> Figure:

@@ -163,7 +163,7 @@ def test_plot_scale_selection_counts(rng):
     sel = {r: rng.integers(-1, 3, N) for r in ("ff", "fr", "ir")}
     fig = viz.plot_scale_selection(means, sel, [1.0, 0.5, 0.25])
     titles = [a.get_title() for a in fig.axes[:3]]
-    assert titles == [f"{r.upper()}: {(s >= 0).sum()}/{N} moved" for r, s in sel.items()]
+    assert titles == [f"{r.upper()}: {(s >= 0).sum()}/{N} with a valid scale" for r, s in sel.items()]
     bars = fig.axes[3].patches
     heights = np.array([b.get_height() for b in bars]).reshape(3, 4)
     for k, s in enumerate(sel.values()):
@@ -178,9 +178,10 @@ def test_plot_gaussian_motion_and_images(rng):
     after[:100] += [0.02, 0.0, 0.0]
     truth = before + [0.02, 0.0, 0.0]
     fig = viz.plot_gaussian_motion(before, after, truth=truth)
-    (q,) = _quivers(fig)
-    assert q.N == 100
+    q_true, q = _quivers(fig)
+    assert q.N == 100 and q_true.N == 400
     assert "100/400" in fig.axes[0].get_title()
+    assert "recovered 25 %" in fig.axes[2].get_title()  # 100 of 400 moved by the full 2 cm
     imgs = [rng.integers(0, 255, (24, 32, 3), dtype=np.uint8), rng.uniform(size=(24, 32, 3)), rng.uniform(size=(24, 32))]
     fig = viz.plot_images(imgs, ["u8", "f", "depth"])
     assert len([a for a in fig.axes if a.images]) == 3
@@ -291,6 +292,35 @@ def test_real_motion_vectors_selection_and_moved_gaussians(plane_step):
     assert q.N == int((np.linalg.norm(s.motions[0].dst - s.motions[0].src, axis=1) > 0).sum())
     sel = s.up.selected_scale()
     fig = viz.plot_scale_selection(s.before, {"fr": sel}, s.stats.scales_m)
-    assert fig.axes[0].get_title() == f"FR: {(sel >= 0).sum()}/{len(sel)} moved"
+    assert fig.axes[0].get_title() == f"FR: {(sel >= 0).sum()}/{len(sel)} with a valid scale"
     fig = viz.plot_gaussian_motion(s.before, s.after, truth=s.before + s.shift)
-    assert _quivers(fig)[0].N == int((np.linalg.norm(s.after - s.before, axis=1) > 1e-5).sum())
+    assert _quivers(fig)[1].N == int((np.linalg.norm(s.after - s.before, axis=1) > 1e-4).sum())
+
+
+def test_bounds_zoom_onto_a_region(rng):
+    pts = rng.uniform(-5, 5, (1000, 3))
+    box = viz.bounds_of(pts[:10], margin=0.0)
+    np.testing.assert_allclose(box, [pts[:10].min(0), pts[:10].max(0)])
+    assert viz.bounds_of(np.zeros((0, 3))) is None
+    f = _field(rng, 60)
+    inside = np.all((f.centers >= -1) & (f.centers <= 1), axis=1)
+    fig = viz.plot_voxel_field(f, view="top", bounds=[[-1, -1, -1], [1, 1, 1]], arrow_scale=1.0)
+    qs = _quivers(fig)
+    assert (qs[0].N if qs else 0) == int((inside & f.valid).sum())
+    sel = {"fr": rng.integers(-1, 2, 1000)}
+    fig = viz.plot_scale_selection(pts, sel, [1.0, 0.5], bounds=box)
+    drawn = [c for c in fig.axes[0].collections if isinstance(c, PathCollection)][0]
+    assert len(drawn.get_offsets()) == int(np.all((pts >= box[0]) & (pts <= box[1]), axis=1).sum())
+
+
+def test_figure_png_palette_is_smaller_and_valid(rng):
+    from PIL import Image
+    import io
+
+    fig = viz.plot_correspondences(rng.normal(size=(500, 3)), rng.normal(size=(500, 3)), rng.integers(0, 3, 500), view="top")
+    full = viz.figure_png(fig, colors=None)
+    small = viz.figure_png(fig)
+    assert small[:8] == b"\x89PNG\r\n\x1a\n" and len(small) < len(full)
+    a, b = Image.open(io.BytesIO(full)), Image.open(io.BytesIO(small))
+    assert a.size == b.size and b.mode == "P"
+    assert viz.enable_notebook_png() is False  # not inside IPython here
