@@ -34,7 +34,7 @@ from .cameras import CameraRig
 from .gaussians import Gaussians
 from .kernels import raster as _k
 
-__all__ = ["Rasterizer", "RenderBuffers", "RenderOutput", "render", "RenderMode"]
+__all__ = ["Rasterizer", "RenderBuffers", "RenderOutput", "SampleBuffers", "render", "RenderMode"]
 
 RenderMode = Literal["rgb+depth", "depth", "rgb"]
 _MODES = ("rgb+depth", "depth", "rgb")
@@ -53,6 +53,19 @@ class RenderBuffers:
 
     rgb: wp.array | None
     depth: wp.array | None
+    alpha: wp.array
+
+
+@dataclass
+class SampleBuffers:
+    """Device results of :meth:`Rasterizer.sample_depth` (owned by the rasterizer, overwritten by the next call).
+
+    Attributes:
+        depth: ``float32`` [P] expected depth at each point, metres (0 where nothing is hit).
+        alpha: ``float32`` [P] accumulated opacity at each point.
+    """
+
+    depth: wp.array
     alpha: wp.array
 
 
@@ -115,6 +128,7 @@ class Rasterizer:
         self._dummy_sh = wp.zeros((1, 1), dtype=wp.vec3, device=self.device)
         self._dummy_rgb = wp.zeros((1, 1, 1), dtype=wp.vec3, device=self.device)
         self._dummy_depth = wp.zeros((1, 1, 1), dtype=wp.float32, device=self.device)
+        self._sample_cap = 0
         self._last = None  # (C, T, M, width, height, mode) of the last render, for overflowed()
         self.renders = 0
         """Number of renders; ``regrows`` counts those that overflowed and were redone."""
@@ -218,6 +232,104 @@ class Rasterizer:
             :class:`RenderBuffers` owned by the rasterizer (overwritten by the next render).
         """
         bg = self._check(gaussians, cameras, mode, near, background)
+        C, W, H = len(cameras), int(cameras.width), int(cameras.height)
+        self._ensure_outputs(C, H, W, mode)
+        with_rgb = "rgb" in mode
+        with_depth = "depth" in mode
+        kernel = {"rgb+depth": _k.composite_tiles_rgb_depth, "rgb": _k.composite_tiles_rgb, "depth": _k.composite_tiles_depth}[mode]
+        bgv = wp.vec3(*(float(x) for x in bg))
+
+        def composite(tiles_x: int, T: int) -> None:
+            wp.launch_tiled(
+                kernel,
+                dim=[C * T],
+                inputs=[self._tile_start, self._tile_end, self._values, self._splats, self._colors, W, H, tiles_x, T, bgv],
+                outputs=[
+                    self._out_rgb if with_rgb else self._dummy_rgb,
+                    self._out_depth if with_depth else self._dummy_depth,
+                    self._out_alpha,
+                ],
+                block_dim=_k.BLOCK_DIM,
+                device=self.device,
+            )
+            self._mark("composite")
+
+        self._run(gaussians, cameras, with_rgb, float(near), camera_arrays, composite)
+        return RenderBuffers(
+            rgb=self._out_rgb if with_rgb else None,
+            depth=self._out_depth if with_depth else None,
+            alpha=self._out_alpha,
+        )
+
+    def sample_depth(
+        self,
+        gaussians: Gaussians,
+        cameras: CameraRig,
+        points,
+        camera_index,
+        *,
+        near: float = 0.01,
+        camera_arrays: tuple[wp.array, wp.array] | None = None,
+    ) -> SampleBuffers:
+        """Expected depth and alpha at P continuous image points, without rendering whole images.
+
+        The same projection, binning and compositing as :meth:`render`, evaluated at ``(u, v)`` itself instead
+        of at pixel centres: at ``(j + 0.5, i + 0.5)`` it gives the depth and alpha of pixel (i, j) of a
+        render.  Binning costs what it costs for a render; compositing scales with P instead of C x H x W.
+
+        Args:
+            gaussians: the scene, on this rasterizer's device.
+            cameras: C cameras sharing one image size.
+            points: [P, 2] continuous pixel coordinates (u, v) (``wp.vec2`` array on this device, or array-like).
+            camera_index: [P] int32 camera of each point (``wp.int32`` array on this device, or array-like).
+                Points outside the image or with a camera index outside [0, C) get depth 0 and alpha 0.
+            near: near plane, metres.
+            camera_arrays: optional ``cameras.warp_arrays(device)`` computed once.
+
+        Returns:
+            :class:`SampleBuffers` (depth, alpha: float32 [P]) owned by the rasterizer.
+        """
+        self._check(gaussians, cameras, "depth", near, (0.0, 0.0, 0.0))
+        d = self.device
+        if not isinstance(points, wp.array):
+            pts = np.asarray(points, dtype=np.float32)
+            if pts.ndim != 2 or pts.shape[1] != 2 or not np.all(np.isfinite(pts)):
+                raise ValueError(f"sample_depth: 'points' must be finite [P, 2] (u, v) pixel coordinates, got shape {pts.shape}")
+            points = wp.array(pts, dtype=wp.vec2, device=d)
+        elif points.dtype != wp.vec2 or points.ndim != 1 or points.device != d:
+            raise ValueError(f"sample_depth: 'points' must be a 1-d wp.vec2 array on {d}")
+        if not isinstance(camera_index, wp.array):
+            ci = np.asarray(camera_index)
+            if ci.shape != (points.shape[0],) or not np.issubdtype(ci.dtype, np.integer):
+                raise ValueError(f"sample_depth: 'camera_index' must be [P] = [{points.shape[0]}] integers, got {ci.dtype} {ci.shape}")
+            if ci.size and (ci.min() < 0 or ci.max() >= len(cameras)):
+                raise ValueError(f"sample_depth: 'camera_index' values must lie in [0, {len(cameras)})")
+            camera_index = wp.array(ci.astype(np.int32), dtype=wp.int32, device=d)
+        elif camera_index.dtype != wp.int32 or camera_index.shape != (points.shape[0],) or camera_index.device != d:
+            raise ValueError(f"sample_depth: 'camera_index' must be a wp.int32 array of shape [{points.shape[0]}] on {d}")
+        P = points.shape[0]
+        if P > self._sample_cap:
+            self._sample_cap = _grow(P, self._sample_cap)
+            self._sample_depth = wp.zeros(self._sample_cap, dtype=wp.float32, device=d)
+            self._sample_alpha = wp.zeros(self._sample_cap, dtype=wp.float32, device=d)
+        C, W, H = len(cameras), int(cameras.width), int(cameras.height)
+
+        def sample(tiles_x: int, T: int) -> None:
+            if P > 0:
+                wp.launch(
+                    _k.sample_depth_points,
+                    dim=P,
+                    inputs=[self._tile_start, self._tile_end, self._values, self._splats, points, camera_index, C, W, H, tiles_x, T],
+                    outputs=[self._sample_depth, self._sample_alpha],
+                    device=d,
+                )
+            self._mark("composite")
+
+        self._run(gaussians, cameras, False, float(near), camera_arrays, sample)
+        return SampleBuffers(depth=self._sample_depth[:P], alpha=self._sample_alpha[:P])
+
+    def _run(self, gaussians, cameras, with_rgb, near, camera_arrays, finish) -> None:
+        """Project, bin and sort every camera's splats, then ``finish(tiles_x, tiles_per_cam)``; handle overflow."""
         d = self.device
         C, W, H, N = len(cameras), int(cameras.width), int(cameras.height), gaussians.count
         tiles_x = (W + _k.TILE_SIZE - 1) // _k.TILE_SIZE
@@ -237,9 +349,6 @@ class Rasterizer:
         self._ensure_splats(max(M, 1))
         self._ensure_tiles(C * T)
         self._ensure_isect()
-        self._ensure_outputs(C, H, W, mode)
-        with_rgb = "rgb" in mode
-        with_depth = "depth" in mode
         self._marks = []
         self._mark("start")
         if M > 0:
@@ -248,14 +357,15 @@ class Rasterizer:
             wp.launch(
                 kernel,
                 dim=M,
-                inputs=[gaussians.means, gaussians.quats, gaussians.log_scales, gaussians.opacity_logits, sh, Ks, viewmats, N, W, H, tiles_x, tiles_y, float(near)],
+                inputs=[gaussians.means, gaussians.quats, gaussians.log_scales, gaussians.opacity_logits, sh, Ks, viewmats, N, W, H, tiles_x, tiles_y, near],
                 outputs=[self._splats, self._colors, self._touched],
                 device=d,
             )
             self._mark("project")
             wp.utils.array_scan(self._touched[:M], self._offsets[:M], inclusive=True)
             self._mark("scan")
-        self._bin_and_composite(C, T, M, N, W, H, tiles_x, tiles_y, mode, bg)
+        self._bin(C, T, M, N, tiles_x, tiles_y)
+        finish(tiles_x, T)
         self._last = (C, T, M)
         self.renders += 1
         if self.check_overflow and M > 0:
@@ -265,73 +375,42 @@ class Rasterizer:
                 self._capacity = int(total * _GROW) + 1024
                 self._ensure_isect()
                 self.regrows += 1
-                self._bin_and_composite(C, T, M, N, W, H, tiles_x, tiles_y, mode, bg)
+                self._bin(C, T, M, N, tiles_x, tiles_y)
+                finish(tiles_x, T)
             elif total * _GROW + 1024 < 0.75 * self._capacity and self._capacity > self._min_capacity:
                 # far fewer intersections than sorted: sort less from the next render on (memory is kept)
                 self._capacity = max(self._min_capacity, int(total * _GROW) + 1024)
         self._finish_marks()
-        return RenderBuffers(
-            rgb=self._out_rgb if with_rgb else None,
-            depth=self._out_depth if with_depth else None,
-            alpha=self._out_alpha,
-        )
 
-    def _bin_and_composite(self, C, T, M, N, W, H, tiles_x, tiles_y, mode, bg) -> None:
+    def _bin(self, C, T, M, N, tiles_x, tiles_y) -> None:
         d = self.device
         cap = self._capacity
         self._tile_start.zero_()
         self._tile_end.zero_()
-        if M > 0:
-            wp.launch(
-                _k.emit_intersections,
-                dim=M,
-                inputs=[self._splats, self._touched, self._offsets, N, tiles_x, tiles_y, wp.int64(cap)],
-                outputs=[self._keys, self._values],
-                device=d,
-            )
-            ctiles = C * T
-            sentinel = (ctiles << 32) | 0xFFFFFFFF
-            wp.launch(
-                _k.pad_intersections,
-                dim=cap,
-                inputs=[self._offsets[:M], wp.int64(cap), wp.int64(sentinel)],
-                outputs=[self._keys, self._values, self._counts],
-                device=d,
-            )
-            self._mark("emit")
-            wp.utils.radix_sort_pairs(self._keys, self._values, cap, 0, 32 + int(ctiles).bit_length())
-            self._mark("sort")
-            wp.launch(_k.find_tile_ranges, dim=cap, inputs=[self._keys, self._counts], outputs=[self._tile_start, self._tile_end], device=d)
-            self._mark("ranges")
-        else:
+        if M == 0:
             self._counts.zero_()
-        with_rgb = "rgb" in mode
-        with_depth = "depth" in mode
-        kernel = {"rgb+depth": _k.composite_tiles_rgb_depth, "rgb": _k.composite_tiles_rgb, "depth": _k.composite_tiles_depth}[mode]
-        wp.launch_tiled(
-            kernel,
-            dim=[C * T],
-            inputs=[
-                self._tile_start,
-                self._tile_end,
-                self._values,
-                self._splats,
-                self._colors,
-                W,
-                H,
-                tiles_x,
-                T,
-                wp.vec3(*(float(x) for x in bg)),
-            ],
-            outputs=[
-                self._out_rgb if with_rgb else self._dummy_rgb,
-                self._out_depth if with_depth else self._dummy_depth,
-                self._out_alpha,
-            ],
-            block_dim=_k.BLOCK_DIM,
+            return
+        wp.launch(
+            _k.emit_intersections,
+            dim=M,
+            inputs=[self._splats, self._touched, self._offsets, N, tiles_x, tiles_y, wp.int64(cap)],
+            outputs=[self._keys, self._values],
             device=d,
         )
-        self._mark("composite")
+        ctiles = C * T
+        sentinel = (ctiles << 32) | 0xFFFFFFFF
+        wp.launch(
+            _k.pad_intersections,
+            dim=cap,
+            inputs=[self._offsets[:M], wp.int64(cap), wp.int64(sentinel)],
+            outputs=[self._keys, self._values, self._counts],
+            device=d,
+        )
+        self._mark("emit")
+        wp.utils.radix_sort_pairs(self._keys, self._values, cap, 0, 32 + int(ctiles).bit_length())
+        self._mark("sort")
+        wp.launch(_k.find_tile_ranges, dim=cap, inputs=[self._keys, self._counts], outputs=[self._tile_start, self._tile_end], device=d)
+        self._mark("ranges")
 
     # ------------------------------------------------------------------ timing
     def _mark(self, name: str) -> None:

@@ -274,6 +274,68 @@ def find_tile_ranges(
         tile_end[tile] = used
 
 
+@wp.func
+def splat_alpha(s: vec8, x: float, y: float) -> float:
+    """Opacity of splat ``s`` at image point (x, y): ``min(0.99, o exp(-sigma))``, or 0 where it is skipped
+    (``sigma < 0`` or ``alpha < 1/255``)."""
+    dx = s[0] - x
+    dy = s[1] - y
+    sigma = 0.5 * (s[2] * dx * dx + s[4] * dy * dy) + s[3] * dx * dy
+    alpha = float(0.0)
+    # sigma > ln(255) (+ rounding margin) gives o exp(-sigma) < 1/255 for any o <= 1: no exp for far splats
+    if sigma >= 0.0 and sigma <= float(SIGMA_MAX):
+        a = wp.min(float(ALPHA_MAX), s[5] * wp.exp(-sigma))
+        if a >= float(ALPHA_MIN):
+            alpha = a
+    return alpha
+
+
+@wp.kernel(enable_backward=False)
+def sample_depth_points(
+    tile_start: wp.array(dtype=wp.int32),  # [C*T]
+    tile_end: wp.array(dtype=wp.int32),  # [C*T]
+    values: wp.array(dtype=wp.int32),  # [>= capacity] sorted splat indices
+    splats: wp.array(dtype=vec8),  # [C*N]
+    points: wp.array(dtype=wp.vec2),  # [P] continuous pixel coordinates (u, v)
+    camera_index: wp.array(dtype=wp.int32),  # [P]
+    num_cameras: int,
+    width: int,
+    height: int,
+    tiles_x: int,
+    tiles_per_cam: int,
+    out_depth: wp.array(dtype=wp.float32),  # [P] metres, 0 where nothing is hit
+    out_alpha: wp.array(dtype=wp.float32),  # [P]
+):
+    """Expected depth and alpha at arbitrary image points: the compositing of ``composite_tiles_*`` at (u, v),
+    one thread per point, walking the sorted list of the tile that contains the point."""
+    k = wp.tid()
+    p = points[k]
+    cam = camera_index[k]
+    d = float(0.0)
+    T = float(1.0)
+    if cam >= 0 and cam < num_cameras and p[0] >= 0.0 and p[0] < float(width) and p[1] >= 0.0 and p[1] < float(height):
+        tx = wp.min(int(p[0]) // TILE_SIZE, tiles_x - 1)
+        ty = int(p[1]) // TILE_SIZE
+        blk = cam * tiles_per_cam + ty * tiles_x + tx
+        acc_z = float(0.0)
+        acc_w = float(0.0)
+        for j in range(tile_start[blk], tile_end[blk]):
+            s = splats[values[j]]
+            alpha = splat_alpha(s, p[0], p[1])
+            if alpha > 0.0:
+                next_T = T * (1.0 - alpha)
+                if next_T < float(T_MIN):
+                    break
+                w = alpha * T
+                acc_z = acc_z + w * s[6]
+                acc_w = acc_w + w
+                T = next_T
+        if acc_w > 0.0:
+            d = acc_z / acc_w
+    out_depth[k] = d
+    out_alpha[k] = 1.0 - T
+
+
 def _make_composite_kernel(with_rgb: bool, with_depth: bool):
     @wp.kernel(enable_backward=False)
     def composite_tiles(
@@ -328,25 +390,19 @@ def _make_composite_kernel(with_rgb: bool, with_depth: bool):
                 if done == 0:
                     for j in range(n_here):
                         s = batch[j]
-                        dx = s[0] - fpx
-                        dy = s[1] - fpy
-                        sigma = 0.5 * (s[2] * dx * dx + s[4] * dy * dy) + s[3] * dx * dy
-                        # sigma > ln(255) (+ rounding margin) gives o exp(-sigma) < 1/255 for any o <= 1:
-                        # skip the exp for the many far splats of a tile
-                        if sigma >= 0.0 and sigma <= float(SIGMA_MAX):
-                            alpha = wp.min(float(ALPHA_MAX), s[5] * wp.exp(-sigma))
-                            if alpha >= float(ALPHA_MIN):
-                                next_T = T * (1.0 - alpha)
-                                if next_T < float(T_MIN):
-                                    done = 1
-                                    break
-                                w = alpha * T
-                                if wp.static(with_rgb):
-                                    acc_rgb = acc_rgb + w * batch_rgb[j]
-                                if wp.static(with_depth):
-                                    acc_z = acc_z + w * s[6]
-                                    acc_w = acc_w + w
-                                T = next_T
+                        alpha = splat_alpha(s, fpx, fpy)
+                        if alpha > 0.0:
+                            next_T = T * (1.0 - alpha)
+                            if next_T < float(T_MIN):
+                                done = 1
+                                break
+                            w = alpha * T
+                            if wp.static(with_rgb):
+                                acc_rgb = acc_rgb + w * batch_rgb[j]
+                            if wp.static(with_depth):
+                                acc_z = acc_z + w * s[6]
+                                acc_w = acc_w + w
+                            T = next_T
             if inside:
                 out_alpha[cam, py, px] = 1.0 - T
                 if wp.static(with_rgb):

@@ -131,14 +131,19 @@ def tight_rect_reference(u, v, r, cov_xx, cov_yy, opacity, tiles_x, tiles_y):
 
 
 def composite_pixel_reference(splats, i, j, background=(0.0, 0.0, 0.0)):
-    """Scalar front-to-back compositing of pixel (row i, col j).
+    """Scalar front-to-back compositing of pixel (row i, col j), sampled at its centre (j + 0.5, i + 0.5).
 
     ``splats``: the projected records of one camera (None entries skipped), composited in stable depth order.
     Returns (rgb [3], depth, alpha).
     """
+    return composite_point_reference(splats, j + 0.5, i + 0.5, background)
+
+
+def composite_point_reference(splats, px, py, background=(0.0, 0.0, 0.0)):
+    """Scalar front-to-back compositing at the continuous image point (px, py) inside the image: the splats
+    binned to the tile containing the point.  Returns (rgb [3], depth, alpha)."""
     order = sorted((k for k, s in enumerate(splats) if s is not None), key=lambda k: (splats[k]["z"], k))
-    px, py = j + 0.5, i + 0.5
-    tx, ty = j // TILE, i // TILE
+    tx, ty = int(math.floor(px)) // TILE, int(math.floor(py)) // TILE
     T = 1.0
     rgb = np.zeros(3)
     wz = 0.0

@@ -24,6 +24,7 @@ from codgs_warp.render import Rasterizer, render
 from reference_raster import (
     TILE,
     composite_pixel_reference,
+    composite_point_reference,
     project_reference,
     render_reference,
     sh_color_reference,
@@ -491,3 +492,44 @@ def test_tight_binning_keeps_every_pixel(device, rng):
         np.testing.assert_allclose(out.alpha.numpy(), alpha_r, atol=1e-5, err_msg=f"opacity {o}")
         if o < 1 / 255:
             assert ras.intersection_count() == 0
+
+
+def test_sample_depth_at_pixel_centres_equals_render(device, rng):
+    # pins sample_depth against render: at (j + 0.5, i + 0.5) a point gets its pixel's depth and alpha (1e-6)
+    g = _random_scene(rng, 200, device)
+    rig = _rig(3, rng)
+    full = render(g, rig, mode="depth", device=device)
+    cam = rng.integers(0, 3, 400)
+    ii, jj = rng.integers(0, H, 400), rng.integers(0, W, 400)
+    ras = Rasterizer(device)
+    out = ras.sample_depth(g, rig, np.stack([jj + 0.5, ii + 0.5], 1), cam)
+    np.testing.assert_allclose(out.depth.numpy(), full.depth[cam, ii, jj], atol=1e-6)
+    np.testing.assert_allclose(out.alpha.numpy(), full.alpha[cam, ii, jj], atol=1e-6)
+
+
+def test_sample_depth_subpixel_matches_twin(device, rng):
+    # pins compositing at arbitrary continuous points (quarter-pel MV sources) against the scalar twin
+    # (random-scene tolerances: 1e-4 almost everywhere); points outside the image give 0
+    g = _random_scene(rng, 200, device)
+    rig = _rig(2, rng)
+    P = 300
+    pts = np.stack([rng.uniform(0, W, P), rng.uniform(0, H, P)], 1).astype(np.float32)
+    pts[:5] = [(-0.25, 3.0), (W, 5.0), (10.0, H + 0.1), (5.0, -1.0), (1e9, 1e9)]
+    cam = rng.integers(0, 2, P)
+    ras = Rasterizer(device)
+    out = ras.sample_depth(g, rig, pts, cam)
+    depth, alpha = out.depth.numpy(), out.alpha.numpy()
+    assert np.all(depth[:5] == 0) and np.all(alpha[:5] == 0)
+    projected = [
+        project_reference(g.means_numpy(), g.quats_numpy(), g.log_scales.numpy(), g.opacity_logits.numpy(), g.sh_numpy(), rig.Ks[c], rig.viewmats[c], W, H, 0.01, with_color=False)
+        for c in range(2)
+    ]
+    ref = np.array([composite_point_reference(projected[cam[k]], float(pts[k, 0]), float(pts[k, 1]))[1:] for k in range(5, P)])
+    da, dd = np.abs(alpha[5:] - ref[:, 1]), np.abs(depth[5:] - ref[:, 0])[ref[:, 1] > 0.01]
+    assert np.mean(da <= 1e-4) >= 0.99 and da.max() <= 0.05
+    assert np.mean(dd <= 1e-4) >= 0.99 and dd.max() <= 0.5
+    assert ref[:, 1].mean() > 0.2
+    with pytest.raises(ValueError, match="camera_index"):
+        ras.sample_depth(g, rig, pts, np.full(P, 2))
+    with pytest.raises(ValueError, match="points"):
+        ras.sample_depth(g, rig, pts[:, :1], cam)
