@@ -9,6 +9,7 @@ Configurations (the issue's sizes; --quick shrinks them):
   panoptic_rgbdepth27   the same, colour + depth
   panoptic_rgb4         200k Gaussians, 4 cameras 640x360, colour
   n3dv_depth19          150k Gaussians, 19 cameras 1352x1014, depth only
+  panoptic_samples27    the panoptic scene, depth at 2x2 points per 16x16 block only (Rasterizer.sample_depth)
 
 Scenes look like captures: Gaussians on surfaces (floor, people-sized cylinders, boxes; a back wall for
 N3DV), 1-3 cm tangential scale, 2 mm thick, opacity 0.5-1, SH degree 3; cameras 5 m from the scene centre.
@@ -338,6 +339,40 @@ def run_config(name, g, rig, mode, device, runs, warmup, rng, *, loop=False, gra
     return res
 
 
+def run_samples(name, g, rig, device, runs, warmup):
+    """Depth at 2x2 points per 16x16 block of every camera (where the MV lift reads it) via sample_depth."""
+    C, W, H, N = len(rig), rig.width, rig.height, g.count
+    bx, by = np.meshgrid(np.arange(W // 16), np.arange(H // 16), indexing="xy")
+    offs = np.array([(4.5, 4.5), (12.5, 4.5), (4.5, 12.5), (12.5, 12.5)])
+    pts = (np.stack([bx.ravel() * 16, by.ravel() * 16], 1)[:, None, :] + offs[None]).reshape(-1, 2)
+    P1 = len(pts)
+    pts_all = np.tile(pts, (C, 1)).astype(np.float32)
+    cams = np.repeat(np.arange(C), P1).astype(np.int32)
+    ras = Rasterizer(device)
+    full = ras.render(g, rig, mode="depth")
+    ref_d, ref_a = full.depth.numpy(), full.alpha.numpy()
+    wpts = wp.array(pts_all, dtype=wp.vec2, device=device)
+    wcam = wp.array(cams, dtype=wp.int32, device=device)
+    out = ras.sample_depth(g, rig, wpts, wcam)
+    ii, jj = (pts_all[:, 1] - 0.5).astype(int), (pts_all[:, 0] - 0.5).astype(int)
+    err = max(float(np.abs(out.depth.numpy() - ref_d[cams, ii, jj]).max()), float(np.abs(out.alpha.numpy() - ref_a[cams, ii, jj]).max()))
+    if err > 1e-5:
+        raise RuntimeError(f"validation: sample_depth differs from the depth render at pixel centres by {err}")
+    res = {"name": name, "gaussians": N, "cameras": C, "width": W, "height": H, "mode": "sample_depth", "points": int(len(cams)),
+           "validation": {"sample_vs_render_max_abs": err}, "intersections": ras.intersection_count(), "capacity": ras.capacity}
+    cam_arrays = rig.warp_arrays(device)
+    res["ms"] = _time(lambda: ras.sample_depth(g, rig, wpts, wcam, camera_arrays=cam_arrays), device, runs, warmup)
+    res["gaussian_pixels_per_s"] = N * len(cams) / (res["ms"]["median"] * 1e-3)
+    ras.timing = True
+    stages: dict[str, list] = {}
+    for _ in range(max(runs, 20)):
+        ras.sample_depth(g, rig, wpts, wcam, camera_arrays=cam_arrays)
+        for k, v in ras.stage_ms.items():
+            stages.setdefault(k, []).append(v)
+    res["stage_ms_median"] = {k: float(np.median(v)) for k, v in stages.items()}
+    return res
+
+
 def _graph(g, rig, mode, device, cam_arrays, eager: Rasterizer, runs, warmup):
     """The same render captured once (no overflow readback) and replayed; checked against the eager render."""
     try:
@@ -409,13 +444,17 @@ def main(argv=None) -> int:
         ("panoptic_rgbdepth27", g_pan, rig_pan, "rgb+depth", False),
         ("panoptic_rgb4", g_pan, rig_pan.subset(range(0, pan["C"], max(1, pan["C"] // pan["C4"]))[: pan["C4"]]), "rgb", False),
         ("n3dv_depth19", g_n3, rig_n3, "depth", False),
+        ("panoptic_samples27", g_pan, rig_pan, "samples", False),
     ]
     only = set(args.only.split(",")) if args.only else None
     results = []
     for name, g, rig, mode, loop in configs:
         if only and name not in only:
             continue
-        r = run_config(name, g, rig, mode, device, runs, args.warmup, rng, loop=loop, graph=not args.no_graph)
+        if mode == "samples":
+            r = run_samples(name, g, rig, device, runs, args.warmup)
+        else:
+            r = run_config(name, g, rig, mode, device, runs, args.warmup, rng, loop=loop, graph=not args.no_graph)
         results.append(r)
         gr = r.get("graph", {})
         gtxt = f", graph {gr['ms']['median']:.3f} ms" if "ms" in gr else (f", graph: {gr['error']}" if gr else "")
