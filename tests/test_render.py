@@ -14,9 +14,8 @@ import numpy as np
 import pytest
 import warp as wp
 
-import codgs_warp as cw
 from codgs_warp.cameras import CameraRig
-from codgs_warp.gaussians import SH_C0, Gaussians
+from codgs_warp.gaussians import Gaussians
 from codgs_warp.kernels import raster as kr
 from codgs_warp.kernels import sh as ksh
 from codgs_warp.render import Rasterizer, render
