@@ -482,12 +482,15 @@ class StreamController:
     def _sync(self) -> None:
         wp.synchronize_device(self.device)
 
-    def _render(self, g: Gaussians) -> tuple[np.ndarray, float]:
+    def _render(self, g: Gaussians) -> tuple[np.ndarray | None, float]:
+        """Render the test views: (float32 [C_test,H,W,3] in [0,1], or None when nothing needs them on the host; ms)."""
         self._sync()
         t0 = time.perf_counter()
         buf = self._rasterizer.render(g, self.test, mode="rgb", background=self.background, camera_arrays=self._test_arrays)
         self._sync()
         ms = (time.perf_counter() - t0) * 1000.0
+        if not (self.evaluate or self.keep_renders):
+            return None, ms  # a timing run: the views stay on the device, as a viewer would display them
         rgb = buf.rgb.numpy().reshape(self.test.count, self.test.height, self.test.width, 3)
         return np.clip(rgb, 0.0, 1.0).astype(np.float32), ms
 
