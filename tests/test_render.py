@@ -432,6 +432,9 @@ def test_bad_input_raises(device, rng):
 def test_graph_capture_replays_the_render(device, rng):
     # pins the no-host-read property: with check_overflow=False and camera arrays given, a whole render is
     # captured into a graph (CPU APIC or CUDA graph) and replaying it reproduces the eager render exactly
+    dev = wp.get_device(device)
+    if dev.is_cuda and not dev.is_mempool_enabled:
+        pytest.skip("CUDA graph capture of the scan/sort temporaries needs the stream-ordered memory pool")
     g = _random_scene(rng, 200, device)
     rig = _rig(3, rng)
     ref = render(g, rig, device=device)
