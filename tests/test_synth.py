@@ -5,12 +5,20 @@ from __future__ import annotations
 import json
 import os
 
+import functools
+
 import numpy as np
 import pytest
+import warp as wp
 
-from codgs_warp.synth import MOTION_KINDS, PRESETS, make_scene
+from codgs_warp.synth import MOTION_KINDS, PRESETS
+from codgs_warp.synth import make_scene as _make_scene
 from codgs_warp.synth.geometry import look_at_viewmat, matrix_from_quat, quat_from_matrix, quat_mul
 from codgs_warp.synth.textures import TEXTURE_KINDS, make_texture
+
+
+_DEVICES = ["cpu"] + (["cuda:0"] if wp.is_cuda_available() else [])
+make_scene = functools.lru_cache(maxsize=8)(_make_scene)  # scenes are deterministic: build each once per session
 
 
 @pytest.fixture(scope="module")
@@ -98,7 +106,7 @@ def test_quaternion_helpers(rng):
 
 def test_state_is_deterministic_and_unit(tiny):
     m0, q0 = tiny.state(0)
-    again = make_scene("tiny", seed=0)
+    again = _make_scene("tiny", seed=0)
     m1, q1 = again.state(0)
     assert np.array_equal(m0, m1) and np.array_equal(q0, q1)
     assert m0.dtype == np.float32 and m0.shape == (tiny.num_gaussians, 3) and q0.shape == (tiny.num_gaussians, 4)
@@ -241,19 +249,21 @@ def test_textures_have_natural_image_statistics(kind):
 # the dataset writer
 
 
-@pytest.fixture(scope="module")
-def written(tmp_path_factory):
+@pytest.fixture(scope="module", params=_DEVICES)
+def written(request, tmp_path_factory):
+    """(folder, device) of a tiny dataset of 5 frames, I-frames every 3, rendered on each device."""
     from codgs_warp.synth import write_dataset
 
     out = tmp_path_factory.mktemp("synth") / "tiny"
-    write_dataset(out, preset="tiny", frames=5, gop=3, device="cpu", progress=False)
-    return str(out)
+    write_dataset(out, preset="tiny", frames=5, gop=3, device=request.param, progress=False)
+    return str(out), request.param
 
 
 def test_write_dataset_layout(written, tiny):
+    written, dev = written
     info = json.load(open(os.path.join(written, "dataset.json")))
     assert info["layout"] == "synthetic" and info["preset"] == "tiny" and info["frames"] == 5 and info["gop"] == 3
-    assert info["i_frames"] == [0, 3] and info["fps"] == 30
+    assert info["i_frames"] == [0, 3] and info["fps"] == 30 and info["device"] == dev
     md = json.load(open(os.path.join(written, "train_meta.json")))
     assert set(md) >= {"w", "h", "k", "w2c", "fn", "cam_id"}
     assert len(md["k"]) == 5 and len(md["k"][0]) == len(tiny.train_indices)
@@ -277,6 +287,7 @@ def test_write_dataset_layout(written, tiny):
 def test_written_streams_are_low_delay_with_i_frames_at_the_gop(written, tiny):
     from codgs_warp.codec import check_low_delay
 
+    written, _ = written
     for n in tiny.rig.names[:2]:
         chk = check_low_delay(os.path.join(written, "videos", f"{n}.mp4"))
         assert chk.problem() is None and chk.kinds == "IPPIP"
@@ -285,6 +296,7 @@ def test_written_streams_are_low_delay_with_i_frames_at_the_gop(written, tiny):
 def test_keyframes_are_the_ground_truth(written, tiny):
     from codgs_warp.gaussians import Gaussians
 
+    written, _ = written
     for t in (0, 3):
         g = Gaussians.load_ply(os.path.join(written, "keyframes", f"{t:06d}.ply"), device="cpu")
         m, q = tiny.state(t)
@@ -297,17 +309,18 @@ def test_ground_truth_at_t_renders_to_the_encoded_frame_t(written, tiny, t):
     from codgs_warp.codec import MotionVectorReader
     from codgs_warp.render import render
 
+    written, dev = written
     cams = [tiny.test_indices[0], tiny.train_indices[2]]
     for c in cams:
         with MotionVectorReader(os.path.join(written, "videos", f"{tiny.rig.names[c]}.mp4"), with_images=True) as r:
             frames = {fm.index: fm for fm in r}
         fm = frames[t]
         assert fm.kind == ("I" if t in (0, 3) else "P")
-        ref = np.clip(render(tiny.gaussians_at(t, "cpu"), tiny.rig.subset([c]), mode="rgb").rgb[0], 0, 1)
+        ref = np.clip(render(tiny.gaussians_at(t, dev), tiny.rig.subset([c]), mode="rgb").rgb[0], 0, 1)
         mse = np.mean((fm.image.astype(np.float64) / 255 - ref) ** 2)
         assert 10 * np.log10(1 / mse) >= 30.0
         # and not some other frame's state: the frame next to it renders worse where things move
-        other = np.clip(render(tiny.gaussians_at(t + 6, "cpu"), tiny.rig.subset([c]), mode="rgb").rgb[0], 0, 1)
+        other = np.clip(render(tiny.gaussians_at(t + 6, dev), tiny.rig.subset([c]), mode="rgb").rgb[0], 0, 1)
         assert np.mean((fm.image.astype(np.float64) / 255 - other) ** 2) > 1.5 * mse
 
 
