@@ -197,7 +197,8 @@ def synthetic_dataset(preset: str, *, frames: int, gop: int | None, seed: int = 
     root = root or cache_dir()
     name = name or f"{preset}-f{frames}-g{gop or 0}-s{seed}"
     path = os.path.join(root, name)
-    if os.path.isfile(os.path.join(path, "dataset.json")):
+    x264_preset = encoder.get("x264_preset")
+    if _cached_dataset_ok(path, preset=preset, frames=frames, gop=gop, seed=seed, x264_preset=x264_preset):
         return path
     os.makedirs(root, exist_ok=True)
     tmp = f"{path}.partial{os.getpid()}"
@@ -205,7 +206,7 @@ def synthetic_dataset(preset: str, *, frames: int, gop: int | None, seed: int = 
         shutil.rmtree(tmp)
     try:
         write_dataset(tmp, preset=preset, frames=frames, gop=gop, seed=seed, device=device, progress=progress, **encoder)
-        if os.path.isfile(os.path.join(path, "dataset.json")):  # another process finished first
+        if _cached_dataset_ok(path, preset=preset, frames=frames, gop=gop, seed=seed, warn=False, x264_preset=x264_preset):  # another process finished first
             shutil.rmtree(tmp, ignore_errors=True)
         else:
             if os.path.exists(path):
@@ -215,6 +216,31 @@ def synthetic_dataset(preset: str, *, frames: int, gop: int | None, seed: int = 
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return path
+
+
+def _cached_dataset_ok(path: str, *, preset: str, frames: int, gop, seed: int, warn: bool = True, x264_preset: str | None = None) -> bool:
+    """Whether ``path`` holds a complete dataset written with these settings and readable by ``open_dataset``
+    (a stale or damaged cache entry is regenerated, with a warning)."""
+    djson = os.path.join(path, "dataset.json")
+    if not os.path.isfile(djson):
+        return False
+    try:
+        with open(djson, encoding="utf-8") as f:
+            info = json.load(f)
+        want = {"preset": preset, "frames": frames, "gop": gop, "seed": seed}
+        if x264_preset is not None:
+            want["x264_preset"] = x264_preset
+        got = {k: info.get(k) for k in want}
+        if got != want:
+            raise ValueError(f"written with {got}, wanted {want}")
+        from .io import open_dataset
+
+        open_dataset(path)
+        return True
+    except (OSError, ValueError) as e:
+        if warn:
+            warnings.warn(f"{path}: cached dataset not usable ({str(e).splitlines()[0] if str(e) else type(e).__name__}); regenerating it")
+        return False
 
 
 def demo_dataset(device=None) -> str:
