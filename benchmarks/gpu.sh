@@ -13,8 +13,8 @@ for step in "$@"; do
   case "$step" in
     smoke)  python -m pytest -q -x tests/test_render.py tests/test_kabsch.py tests/test_motion.py -k "cuda" -p no:cacheprovider ;;
     render) python benchmarks/render.py --device cuda:0 --json "$OUT/render.json" ;;
-    decode) python benchmarks/decode.py --cams 27 --width 640 --height 360 --frames 30 --threads 1,4,8,16 --json "$OUT/decode.json" ;;
-    motion) python benchmarks/motion.py --device cuda:0 --json "$OUT/motion.json" ;;
+    decode) python benchmarks/decode.py --cams 27 --width 640 --height 360 --frames 30 --threads 1,4,8,16 --backend thread,process --consumer-ms 10 --json "$OUT/decode.json" ;;
+    motion) python benchmarks/motion.py --device cuda:0 --no-cpu-check --json "$OUT/motion.json" ;;
     bench)  python -m codgs_warp.bench --scene panoptic-like --presets light,medium,heavy --device cuda:0 --json "$OUT/bench_panoptic.json" ;;
     bench-n3dv) python -m codgs_warp.bench --scene n3dv-like --presets light,medium,heavy --device cuda:0 --json "$OUT/bench_n3dv.json" ;;
     *) echo "unknown step $step"; continue ;;
