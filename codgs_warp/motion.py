@@ -463,7 +463,7 @@ class MotionUpdater:
             self.stage_ms = times
         return stats
 
-    def _launch_kabsch(self, base, *, significance, consensus, floor):
+    def _launch_kabsch(self, base, *, significance, consensus, floor, use_f32=None):
         k_kabsch = self._k[2]
         v = self._v
         S = v["count"].shape[0]
@@ -474,7 +474,8 @@ class MotionUpdater:
             k_kabsch.solve_voxel_kabsch,
             dim=(S, V),
             inputs=[self._counters, base, v["count"], v["mask"], v["sum_a"], v["sum_b"], v["sum_ab"], v["sum_sq"], floor, int(consensus), use_sig,
-                    float(chi2_quantile(p, 3)), float(chi2_quantile(p, 6)), self._frame_params, 1 if self.config.svd == "float32" else 0],
+                    float(chi2_quantile(p, 3)), float(chi2_quantile(p, 6)), self._frame_params,
+                    int(use_f32) if use_f32 is not None else (1 if self.config.svd == "float32" else 0)],
             outputs=[v["R"], v["t"], v["rho"], v["valid"], v["ncams"], v["inliers"]],
             device=self.device,
         )  # fmt: skip
