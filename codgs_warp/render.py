@@ -357,7 +357,7 @@ class Rasterizer:
             wp.launch(
                 kernel,
                 dim=M,
-                inputs=[gaussians.means, gaussians.quats, gaussians.log_scales, gaussians.opacity_logits, sh, Ks, viewmats, N, W, H, tiles_x, tiles_y, near],
+                inputs=[gaussians.means, gaussians.quats, gaussians.log_scales, gaussians.opacity_logits, sh, Ks, viewmats, C, W, H, tiles_x, tiles_y, near],
                 outputs=[self._splats, self._colors, self._touched],
                 device=d,
             )
@@ -393,7 +393,7 @@ class Rasterizer:
         wp.launch(
             _k.emit_intersections,
             dim=M,
-            inputs=[self._splats, self._touched, self._offsets, N, tiles_x, tiles_y, wp.int64(cap)],
+            inputs=[self._splats, self._touched, self._offsets, C, tiles_x, tiles_y, wp.int64(cap)],
             outputs=[self._keys, self._values],
             device=d,
         )

@@ -17,14 +17,14 @@ Conventions (docs/INTERFACES.md, "Rendering"; the NumPy twin is ``tests/referenc
 * Pixel (row i, col j) is sampled at ``(j + 0.5, i + 0.5)``; with ``d = (u, v) - pixel`` the Gaussian's
   ``sigma = 0.5 (A dx^2 + C dy^2) + B dx dy`` (conic ``(A, B, C)`` = inverse of cov2d), skipped if
   ``sigma < 0``; ``alpha = min(0.99, o exp(-sigma))``, skipped if ``alpha < 1/255``.
-* Front-to-back by depth (ties: lower camera-major index first); compositing stops, without the Gaussian,
+* Front-to-back by depth (ties: lower Gaussian index first); compositing stops, without the Gaussian,
   when ``T (1 - alpha) < 1e-4``.  Outputs: ``rgb = sum w c + T bg``, ``alpha = 1 - T``,
   ``depth = sum w z / sum w`` (0 where ``sum w = 0``) with ``w = alpha T``.
 
 Pipeline (orchestrated by ``codgs_warp.render.Rasterizer``): ``project_gaussians_*`` (one thread per camera x
 Gaussian) -> inclusive ``wp.utils.array_scan`` of the tile counts -> ``emit_intersections`` (int64 keys: camera
 tile id ``cam * tiles_per_cam + ty * tiles_x + tx`` in the high 32 bits, depth float bits low; values: the
-camera-major splat index) -> ``pad_intersections`` (device-side count, sentinel keys past it) ->
+Gaussian-major splat index ``n * C + cam``) -> ``pad_intersections`` (device-side count, sentinel keys past it) ->
 ``wp.utils.radix_sort_pairs`` -> ``find_tile_ranges`` -> ``composite_tiles_*`` (``wp.launch_tiled``, one block per
 camera tile, shared-memory batches of :data:`BATCH` splats).
 """
@@ -117,19 +117,19 @@ def _make_project_kernel(with_color: bool):
         sh: wp.array2d(dtype=wp.vec3),  # [N, K]
         Ks: wp.array(dtype=wp.mat33),  # [C] pixels
         viewmats: wp.array(dtype=wp.mat44),  # [C] world->camera
-        num_gaussians: int,
+        num_cameras: int,
         width: int,
         height: int,
         tiles_x: int,
         tiles_y: int,
         near: float,
-        splats: wp.array(dtype=vec8),  # [C*N] out
-        colors: wp.array(dtype=wp.vec3),  # [C*N] out (written only when with_color)
-        tiles_touched: wp.array(dtype=wp.int64),  # [C*N] out: tiles of the rectangle, 0 = culled
+        splats: wp.array(dtype=vec8),  # [N*C] out, index n * C + cam
+        colors: wp.array(dtype=wp.vec3),  # [N*C] out (written only when with_color)
+        tiles_touched: wp.array(dtype=wp.int64),  # [N*C] out: tiles of the rectangle, 0 = culled
     ):
-        i = wp.tid()
-        cam = i // num_gaussians
-        n = i - cam * num_gaussians
+        i = wp.tid()  # Gaussian-major: the C threads of one Gaussian are adjacent (its SH is read once per warp)
+        n = i // num_cameras
+        cam = i - n * num_cameras
         V = viewmats[cam]
         R = wp.mat33(V[0, 0], V[0, 1], V[0, 2], V[1, 0], V[1, 1], V[1, 2], V[2, 0], V[2, 1], V[2, 2])
         t = wp.vec3(V[0, 3], V[1, 3], V[2, 3])
@@ -199,7 +199,7 @@ def emit_intersections(
     splats: wp.array(dtype=vec8),  # [C*N]
     tiles_touched: wp.array(dtype=wp.int64),  # [C*N]
     tile_offsets: wp.array(dtype=wp.int64),  # [C*N] inclusive scan of tiles_touched
-    num_gaussians: int,
+    num_cameras: int,
     tiles_x: int,
     tiles_y: int,
     capacity: wp.int64,
@@ -216,7 +216,7 @@ def emit_intersections(
     if k >= capacity:
         return
     s = splats[i]
-    cam = i // num_gaussians
+    cam = i % num_cameras
     rect = splat_tile_rect(s, tiles_x, tiles_y)
     depth_bits = wp.int64(wp.cast(s[6], wp.int32))  # z > 0: its IEEE bits order like the floats
     tile_base = cam * tiles_x * tiles_y

@@ -153,10 +153,13 @@ def test_projection_kernel_matches_twin(device, rng):
     touched = wp.zeros(C * N, dtype=wp.int64, device=device)
     wp.launch(
         kr.project_gaussians_rgb, dim=C * N,
-        inputs=[g.means, g.quats, g.log_scales, g.opacity_logits, g.sh, Ks, Vs, N, W, H, tiles_x, tiles_y, 0.01],
+        inputs=[g.means, g.quats, g.log_scales, g.opacity_logits, g.sh, Ks, Vs, C, W, H, tiles_x, tiles_y, 0.01],
         outputs=[splats, colors, touched], device=device,
     )
-    s, col, cnt = splats.numpy().reshape(C, N, 8), colors.numpy().reshape(C, N, 3), touched.numpy().reshape(C, N)
+    # Gaussian-major layout: index n * C + cam
+    s = splats.numpy().reshape(N, C, 8).transpose(1, 0, 2)
+    col = colors.numpy().reshape(N, C, 3).transpose(1, 0, 2)
+    cnt = touched.numpy().reshape(N, C).T
     visible = 0
     for c in range(C):
         ref = project_reference(g.means_numpy(), g.quats_numpy(), g.log_scales.numpy(), g.opacity_logits.numpy(), g.sh_numpy(), rig.Ks[c], rig.viewmats[c], W, H, 0.01)
@@ -202,7 +205,7 @@ def test_binning_sorted_by_tile_then_depth(device, rng):
         assert touched[i] == (x1 - x0) * (y1 - y0)
         for ty in range(y0, y1):
             for tx in range(x0, x1):
-                expect.append(((i // g.count) * T + ty * 3 + tx, np.float32(z), i))
+                expect.append(((i % 2) * T + ty * 3 + tx, np.float32(z), i))  # splat i = n * C + cam
     assert len(expect) > 100
     expect.sort(key=lambda e: (e[0], e[1], e[2]))
     assert used == len(expect)
