@@ -51,7 +51,7 @@ from . import metrics as _metrics
 from ._warp import get_device
 from .gaussians import Gaussians
 
-__all__ = ["StreamController", "FrameResult", "MethodFrame", "StreamResult", "flow_motions", "METHODS", "STAGES", "run_info"]
+__all__ = ["StreamController", "FrameResult", "MethodFrame", "StreamResult", "FlowEstimator", "flow_motions", "METHODS", "STAGES", "run_info"]
 
 METHODS = ("codec", "static", "oracle", "flow")
 """Every method a run can report: ``codec`` always, the others as baselines."""
@@ -227,35 +227,62 @@ class StreamResult:
         return s
 
 
-def flow_motions(images_t: Sequence[np.ndarray], images_prev: Sequence[np.ndarray], index: int, *, block: int = FLOW_BLOCK, preset: str = "medium", dis=None):
-    """Dense optical flow (OpenCV DIS) from frame t to frame t-1 per camera, as FrameMotion-like samples.
+_DIS_PRESETS = ("ultrafast", "fast", "medium")
 
-    For every camera the flow ``f`` with ``I_t(x) ~ I_{t-1}(x + f(x))`` is averaged over ``block`` x ``block``
-    pixel blocks; each block gives one sample, dst = the block centre in frame t, src = dst + mean flow (the
-    codec's convention: src in the previous frame), size = (block, block).
+
+class FlowEstimator:
+    """Dense optical flow (OpenCV DIS) between consecutive decoded frames of every camera, as FrameMotion samples.
+
+    One DIS object per camera (they are not thread-safe); cameras run in parallel on a thread pool (OpenCV
+    releases the interpreter lock), as a client would run it.
 
     Args:
-        images_t, images_prev: per camera uint8 [H,W,3] RGB decoded frames t and t-1.
-        index: the frame number t.
-        block: block side, pixels (H and W are cropped to multiples of it).
+        cameras: number of cameras C.
         preset: DIS preset "ultrafast" | "fast" | "medium".
-    Returns:
-        a list of ``codgs_warp.codec.FrameMotion`` (kind "P"), one per camera.
+        block: block side, pixels: the flow is averaged over ``block`` x ``block`` blocks, one sample each.
+        threads: worker threads (None: min(C, CPU count)).
     """
-    import cv2
 
-    from .codec import FrameMotion
+    def __init__(self, cameras: int, *, preset: str = "medium", block: int = FLOW_BLOCK, threads: int | None = None):
+        import cv2
 
-    presets = {"ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST, "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST, "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM}
-    if dis is None:
-        dis = cv2.DISOpticalFlow_create(presets[preset])
-    out = []
-    for cam, (a, b) in enumerate(zip(images_t, images_prev)):
+        if preset not in _DIS_PRESETS:
+            raise ValueError(f"optical flow baseline: unknown DIS preset {preset!r}; choose from {', '.join(_DIS_PRESETS)}")
+        code = {"ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST, "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST, "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM}[preset]
+        self._dis = [cv2.DISOpticalFlow_create(code) for _ in range(cameras)]
+        self.block = int(block)
+        self.threads = max(1, min(cameras, threads or os.cpu_count() or 1))
+        self._pool = None
+
+    def __call__(self, images_t: Sequence[np.ndarray], images_prev: Sequence[np.ndarray], index: int):
+        """Flow from frame t to t-1 per camera -> list of ``codgs_warp.codec.FrameMotion`` (kind "P").
+
+        For camera c the flow ``f`` with ``I_t(x) ~ I_{t-1}(x + f(x))`` is averaged per block; each block gives
+        dst = the block centre in frame t, src = dst + mean flow (the codec's convention: src in frame t-1),
+        size = (block, block). ``images_t`` / ``images_prev``: per camera uint8 [H,W,3] RGB.
+        """
+        if len(images_t) != len(self._dis) or len(images_prev) != len(self._dis):
+            raise ValueError(f"optical flow baseline: {len(images_t)} / {len(images_prev)} images for {len(self._dis)} cameras")
+        jobs = list(range(len(self._dis)))
+        if self.threads > 1:
+            if self._pool is None:
+                from concurrent.futures import ThreadPoolExecutor
+
+                self._pool = ThreadPoolExecutor(max_workers=self.threads, thread_name_prefix="codgs-flow")
+            return list(self._pool.map(lambda c: self._one(c, images_t[c], images_prev[c], index), jobs))
+        return [self._one(c, images_t[c], images_prev[c], index) for c in jobs]
+
+    def _one(self, cam: int, a, b, index: int):
+        import cv2
+
+        from .codec import FrameMotion
+
         if a is None or b is None:
             raise ValueError(f"optical flow baseline: camera {cam} has no decoded image at frame {index}")
         ga = cv2.cvtColor(np.ascontiguousarray(a), cv2.COLOR_RGB2GRAY)
         gb = cv2.cvtColor(np.ascontiguousarray(b), cv2.COLOR_RGB2GRAY)
-        flow = dis.calc(ga, gb, None)  # [H,W,2] (dx, dy): ga(x) ~ gb(x + flow)
+        flow = self._dis[cam].calc(ga, gb, None)  # [H,W,2] (dx, dy): ga(x) ~ gb(x + flow)
+        block = self.block
         H, W = ga.shape
         hb, wb = H // block, W // block
         f = flow[: hb * block, : wb * block].reshape(hb, block, wb, block, 2).mean(axis=(1, 3))
@@ -263,8 +290,17 @@ def flow_motions(images_t: Sequence[np.ndarray], images_prev: Sequence[np.ndarra
         dst = np.stack([jj * block + block / 2.0, ii * block + block / 2.0], -1).reshape(-1, 2).astype(np.float32)
         src = (dst + f.reshape(-1, 2)).astype(np.float32)
         size = np.full((dst.shape[0], 2), block, np.int32)
-        out.append(FrameMotion(index=index, kind="P", dst=dst, src=src, size=size))
-    return out
+        return FrameMotion(index=index, kind="P", dst=dst, src=src, size=size)
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
+
+
+def flow_motions(images_t: Sequence[np.ndarray], images_prev: Sequence[np.ndarray], index: int, *, block: int = FLOW_BLOCK, preset: str = "medium"):
+    """One-shot :class:`FlowEstimator` (single thread): per camera FrameMotion samples of the flow t -> t-1."""
+    return FlowEstimator(len(images_t), preset=preset, block=block, threads=1)(images_t, images_prev, index)
 
 
 def run_info(device=None) -> dict[str, Any]:
@@ -393,6 +429,8 @@ class StreamController:
         self.keep_renders = keep_renders
         self.threads = threads
         self.decode_backend = decode_backend
+        if flow_preset not in _DIS_PRESETS:
+            raise ValueError(f"unknown DIS preset {flow_preset!r}: choose from {', '.join(_DIS_PRESETS)}")
         self.flow_preset = flow_preset
         self._check_streams()
         self.train = dataset.train
@@ -591,7 +629,7 @@ class StreamController:
         with_images = "flow" in self.baselines
         reader = MultiViewReader(list(ds.train_videos), names=list(self.train.names), with_images=with_images, threads=self.threads, prefetch=True, backend=self.decode_backend)
         prev_images = None
-        dis = None
+        flow = None
         it = iter(reader)
         try:
             expected = 0
@@ -657,12 +695,9 @@ class StreamController:
                         if prev_images is None:
                             raise ValueError(f"{root}: the flow baseline has no previous frame at frame {t}")
                         t0 = time.perf_counter()
-                        if dis is None:
-                            import cv2
-
-                            presets = {"ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST, "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST, "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM}
-                            dis = cv2.DISOpticalFlow_create(presets[self.flow_preset])
-                        fm = flow_motions(images, prev_images, t, dis=dis)
+                        if flow is None:
+                            flow = FlowEstimator(self.train.count, preset=self.flow_preset, threads=self.threads)
+                        fm = flow(images, prev_images, t)
                         mfs[b].ms["flow"] = (time.perf_counter() - t0) * 1000.0
                         ms, skipped, stats = self._step(self._flow_updater, self.states[b], fm, "flow", t)
                         mfs[b].ms.update(ms)
@@ -690,6 +725,8 @@ class StreamController:
             close = getattr(reader, "close", None)
             if close is not None:
                 close()
+            if flow is not None:
+                flow.close()
 
     def run(self, frames: int | None = None) -> StreamResult:
         """Play the whole stream (or its first ``frames`` frames) and return the :class:`StreamResult`."""

@@ -236,3 +236,28 @@ def test_cli_bad_arguments(tmp_path, capsys):
     assert rc == 2 and err.startswith("codgs-warp: error:")
     rc, _, err = _run_cli(["run", "--device", "cpu"], capsys)
     assert rc == 2 and "--demo" in err
+
+
+def test_flow_estimator_recovers_a_known_shift(rng):
+    """The flow baseline's samples follow the codec convention: src (frame t-1) = dst (frame t) + motion."""
+    import cv2
+
+    from codgs_warp.stream import FlowEstimator, flow_motions
+
+    tex = cv2.GaussianBlur(rng.random((140, 200)).astype(np.float32), (0, 0), 2.0)
+    tex = (255 * (tex - tex.min()) / (tex.max() - tex.min())).astype(np.uint8)
+    prev = np.repeat(tex[20:116, 20:180, None], 3, axis=2)
+    cur = np.repeat(tex[20 - 1 : 116 - 1, 20 - 2 : 180 - 2, None], 3, axis=2)  # content moved by (+2, +1) px
+    fe = FlowEstimator(2, preset="medium", threads=2)
+    try:
+        out = fe([cur, cur], [prev, prev], 7)
+    finally:
+        fe.close()
+    assert len(out) == 2 and out[0].kind == "P" and out[0].index == 7
+    fm = out[0]
+    assert fm.dst.shape == fm.src.shape == (24 * 40, 2) and (fm.size == 4).all()
+    np.testing.assert_array_equal(fm.dst[0], [2.0, 2.0])  # centre of the block at pixels 0..3
+    inner = (fm.dst[:, 0] > 16) & (fm.dst[:, 0] < 144) & (fm.dst[:, 1] > 16) & (fm.dst[:, 1] < 80)
+    motion = np.median(fm.src[inner] - fm.dst[inner], axis=0)
+    np.testing.assert_allclose(motion, [-2.0, -1.0], atol=0.25)
+    np.testing.assert_allclose(flow_motions([cur], [prev], 7)[0].src, out[1].src, atol=1e-5)  # threads change nothing
