@@ -355,13 +355,13 @@ def run_command(args) -> int:
                 warnings.warn(f"{v.path}: could not finish the video ({e})")
         if ctl.result is not None and ctl.result.frames:
             metrics = ctl.result.to_dict()
-            metrics["complete"] = complete
+            metrics["frames_requested"] = total
+            metrics["complete"] = bool(complete and len(ctl.result.frames) == total)
             metrics["preset"] = args.preset
             write_json(metrics, os.path.join(out, "metrics.json"))
             write_frames_csv(metrics, os.path.join(out, "frames.csv"))
-            if complete:
-                fig = plot_gop(metrics, title=f"{name} — {args.preset}")
-                save_figure(fig, os.path.join(out, "gop_psnr_ssim.png"))
+            fig = plot_gop(metrics, title=f"{name} — {args.preset}" + ("" if metrics["complete"] else f" (stopped after {len(ctl.result.frames)} of {total} frames)"))
+            save_figure(fig, os.path.join(out, "gop_psnr_ssim.png"))
     if metrics is None:
         raise ValueError(f"{ds.root}: no frame could be streamed")
     print(summary_table(metrics))

@@ -261,3 +261,24 @@ def test_flow_estimator_recovers_a_known_shift(rng):
     motion = np.median(fm.src[inner] - fm.dst[inner], axis=0)
     np.testing.assert_allclose(motion, [-2.0, -1.0], atol=0.25)
     np.testing.assert_allclose(flow_motions([cur], [prev], 7)[0].src, out[1].src, atol=1e-5)  # threads change nothing
+
+
+def test_cli_keeps_what_was_computed_when_the_stream_stops(tiny, tmp_path, capsys):
+    """An error mid-stream (no keyframe for the I-frame at 3) still leaves metrics, CSV, plot and videos of frames 0-2."""
+    import av
+
+    from codgs_warp.io import open_dataset
+
+    ds = open_dataset(tiny)
+    kdir = tmp_path / "kf"
+    kdir.mkdir()
+    ds.load_keyframe(0, device="cpu").save_ply(str(kdir / "000000.ply"))
+    out = tmp_path / "run"
+    rc, _, err = _run_cli(["run", tiny, "--device", "cpu", "--keyframes", str(kdir), "--baselines", "static", "--out", str(out)], capsys)
+    assert rc == 2 and "frame 3 is an I-frame but has no keyframe" in err
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["frames"] == 3 and m["complete"] is False and m["frames_requested"] == FRAMES
+    assert len((out / "frames.csv").read_text().strip().splitlines()) == 1 + 3 * 2
+    assert (out / "gop_psnr_ssim.png").is_file()
+    with av.open(str(out / "videos" / f"{ds.test.names[0]}.mp4")) as c:
+        assert sum(1 for _ in c.decode(video=0)) == 3
