@@ -24,15 +24,13 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 
 # Shared first code cell: device, inline PNG figures at a modest resolution (small committed notebooks).
 SETUP = """\
-%matplotlib inline
-%config InlineBackend.figure_formats = ["png"]
-%config InlineBackend.print_figure_kwargs = {"dpi": 72, "bbox_inches": "tight"}
 import os
 import numpy as np
 import warp as wp
 import codgs_warp as cw
 from codgs_warp import viz
 
+viz.enable_notebook_png(dpi=80)  # figures show as compact PNGs (small notebooks)
 DEVICE = os.environ.get("CODGS_WARP_DEVICE") or None  # None: CUDA when present, else the CPU
 wp.config.log_level = wp.LOG_WARNING  # no start-up banner, no per-module load lines
 wp.init()
@@ -77,7 +75,7 @@ streams it with the `light` preset next to the static-keyframe and oracle baseli
     code("""
 keyframe = ds.load_keyframe(0, device=DEVICE)
 print(f"keyframe 0: {keyframe.count} Gaussians")
-viz.plot_rig(ds.train, points=keyframe.means_numpy(), title=f"{ds.train.count} train cameras around {keyframe.count} Gaussians")
+viz.plot_rig(ds.train, points=keyframe.means_numpy(), max_points=2000, title=f"{ds.train.count} train cameras around {keyframe.count} Gaussians")
 """),
     md("## Stream it\n`StreamController` decodes the train streams, updates the Gaussians at each P-frame and renders the test cameras; the baselines run on the same frames: `static` freezes the keyframe for the whole GOP, `oracle` moves the Gaussians to their true positions (the upper bound of any motion update)."),
     code("""
@@ -89,13 +87,13 @@ metrics = result.to_dict()  # the metrics.json of `codgs-warp run`
 for name in result.methods:
     s = metrics["methods"][name]["summary"]
     print(f"{name:>7}: PSNR last {s['psnr_last']:.2f} dB, mean over P-frames {s['psnr_mean_p']:.2f} dB, "
-          f"SSIM last {s['ssim_last']:.4f}, motion error last {s.get('motion_error_mm_last') or float('nan'):.2f} mm")
+          f"SSIM last {s['ssim_last']:.4f}, motion error last {s['motion_error_mm_last']:.2f} mm")
 s = metrics["methods"]["codec"]["summary"]
-print(f"codec vs static at the last frame: {s['delta_psnr_last_vs_static']:+.2f} dB; "
-      f"share of the oracle's gain: {s.get('oracle_gain_share_last')}")
+print(f"codec vs static at the last frame: {s['delta_psnr_last_vs_static']:+.2f} dB, "
+      f"{100 * s['oracle_gain_share_last']:.1f} % of the oracle's gain")
 """),
     md("## PSNR and SSIM over the GOP\nThe figure `codgs-warp run` writes as `gop_psnr_ssim.png` (the layout of the paper's figure 3): held-out views, every method, and the gain over the static keyframe. Dotted lines mark I-frames, where every method is reset to the keyframe."),
-    code("viz.plot_gop_metrics(metrics)"),
+    code('viz.plot_gop_metrics(metrics, title="tiny scene, light preset: held-out camera")'),
     md("## Where the time goes\nPer-stage milliseconds of the codec path in this run (on this device; the CPU device is for correctness, not speed)."),
     code("viz.plot_stage_times(metrics)"),
     md("## The last frame\nA test camera's view at the end of the stream: reference (ground-truth render), the codec-MV update and the static keyframe."),
@@ -144,24 +142,33 @@ g0 = ds.load_keyframe(0, device=DEVICE)
 g = g0.copy()
 updater = cw.MotionUpdater(config, ds.train, device=DEVICE)
 stats = updater.step(g, motions)
-print(stats)
+print(f"{stats.samples} MV samples -> {stats.correspondences} correspondences")
+for k, s in enumerate(stats.scales_m):
+    print(f"scale {k} ({s:.3f} m, floor {stats.floor[k]:.1f}): {stats.occupied_voxels[k]} occupied voxels, "
+          f"{stats.valid_voxels[k]} valid, {stats.moving_voxels[k]} significantly moving, {stats.moved_gaussians[k]} Gaussians moved")
+
+# the plots below zoom onto the part of the scene that truly moves between frames 0 and 1 (ground truth)
+gt_means, _ = ds.ground_truth(1)
+truly_moving = np.linalg.norm(gt_means - g0.means_numpy(), axis=1) > 1e-4
+zoom = viz.bounds_of(g0.means_numpy()[truly_moving], margin=0.15)
+print(f"{truly_moving.sum()} of {g0.count} Gaussians truly move; zoom box {np.round(zoom, 2).tolist()} m")
 """),
     md("## Lifted correspondences\nEach MV sample, back-projected at the depth of G(0) at its source pixel: p_s (frame 0) → p_d (frame 1), coloured by camera. Samples on the background or moving more than τ_mot were dropped."),
     code("""
 p_s, p_d, cam = updater.correspondences()
 moving = np.linalg.norm(p_d - p_s, axis=1) > 1e-3
 print(f"{len(p_s)} correspondences, {moving.sum()} moving more than 1 mm")
-viz.plot_correspondences(p_s[moving], p_d[moving], cam[moving], rig=ds.train, view="top", arrow_scale=10,
-                         title="moving correspondences (> 1 mm), top view, drawn x10")
+viz.plot_correspondences(p_s[moving], p_d[moving], cam[moving], rig=ds.train, view="top", arrow_scale=10, bounds=zoom,
+                         title="moving correspondences (> 1 mm) in the zoom box, top view, drawn x10")
 """),
-    md("## The voxel motion field of each scale\nVoxel centres with the displacement their rigid fit gives them, coloured by the RMS fit residual ρ; grey voxels failed the observation floor or the multi-view consensus (Eq. 9) and are not used."),
+    md("## The voxel motion field of each scale\nVoxel centres with the displacement their rigid fit gives them, coloured by the RMS fit residual ρ (top view, every scale) and by the number of correspondences (3D, the finest scale); grey voxels failed the observation floor or the multi-view consensus (Eq. 9) and are not used. Valid voxels whose fit does not explain significantly more than \"no motion\" (the significance test, beyond the paper) keep the identity: no arrow."),
     code("""
 fields = [updater.voxel_field(i) for i in range(len(config.scales))]
 for f in fields:
     print(f"s = {f.scale:.3f} m: {len(f.valid)} occupied voxels, {int(np.sum(f.valid))} valid")
-viz.plot_voxel_field(fields, color_by="rho", view="top")
+viz.plot_voxel_field(fields, color_by="rho", view="top", bounds=zoom)
 """),
-    code('viz.plot_voxel_field(fields, color_by="eta", view="3d")'),
+    code('viz.plot_voxel_field(fields[-1], color_by="count", view="3d", bounds=zoom, title=f"finest scale, s = {fields[-1].scale:.3g} m, in 3D: coloured by correspondence count")'),
     md("## Which scale each Gaussian chose: FF vs FR vs IR\nThe same frame updated three times, once per selection rule (Eq. 11): finest-first, lowest fit residual, highest inlier ratio. Grey Gaussians had no valid voxel and stay where they are."),
     code("""
 import dataclasses
@@ -172,20 +179,20 @@ for rule in ("ff", "fr", "ir"):
     u = cw.MotionUpdater(dataclasses.replace(config, rule=rule), ds.train, device=DEVICE)
     u.step(g0.copy(), motions)
     selections[rule] = u.selected_scale()
-viz.plot_scale_selection(g0.means_numpy(), selections, scales)
+viz.plot_scale_selection(g0.means_numpy(), selections, scales, bounds=zoom)
 """),
-    md("## The moved Gaussians\nLeft: how the update moved the Gaussians. Right: their distance to the true positions at frame 1 before (the static keyframe) and after the update."),
+    md("## The moved Gaussians\nLeft: how the update moved the Gaussians (coloured arrows) and how they truly moved (black). Right: for the Gaussians that truly moved, their distance to the true positions at frame 1 without (the static keyframe) and with the update."),
     code("""
-gt_means, _ = ds.ground_truth(1)
-viz.plot_gaussian_motion(g0.means_numpy(), g.means_numpy(), truth=gt_means)
+viz.plot_gaussian_motion(g0.means_numpy(), g.means_numpy(), truth=gt_means, arrow_scale=10, bounds=zoom)
 """),
     md("## Rendered view before and after\nA held-out test camera at frame 1: the reference, G(0) unchanged, and G(1) after the update."),
     code("""
 from codgs_warp.metrics import psnr
+from codgs_warp.render import render
 
 ref = ds.reference_images(1)
-before = cw.render(g0, ds.test, mode="rgb").rgb
-after = cw.render(g, ds.test, mode="rgb").rgb
+before = render(g0, ds.test, mode="rgb", background=ds.background).rgb
+after = render(g, ds.test, mode="rgb", background=ds.background).rgb
 cam = 0
 viz.plot_images([ref[cam], before[cam], after[cam]],
                 ["reference, frame 1", f"G(0), static: {psnr(before[cam], ref[cam]):.2f} dB",
@@ -207,16 +214,17 @@ timings on the CPU device show the shape of the trade, not the real-time speed.
     code(SETUP),
     code("""
 import glob, json
-from codgs_warp.bench import QUICK_FRAMES, run_bench, format_table
+from codgs_warp.bench import QUICK_FRAMES, SWEEP_KNOBS, run_bench, format_table
 
-# the quick mode of the bench (the tiny scene), with all three presets, on DEVICE
-bench = run_bench("tiny", presets=("light", "medium", "heavy"), frames=QUICK_FRAMES, device=DEVICE,
-                  flow=False, timing_pass=False, progress=False)
+# the bench on the tiny scene at its quick-mode length: all three presets, and every update knob of the sweep
+# varied one at a time around the medium preset (the encoder variants, which re-encode the videos, are left out)
+bench = run_bench("tiny", presets=("light", "medium", "heavy"), sweep=list(SWEEP_KNOBS), frames=QUICK_FRAMES,
+                  device=DEVICE, flow=False, timing_pass=False, progress=False)
 print(f"{bench['frames']} frames of the tiny scene ({bench['train_cameras']} train / {bench['test_cameras']} test cameras, "
       f"{bench['gaussians']} Gaussians) on {bench['card']}")
 print(format_table(bench["rows"]))
 """),
-    md("## The Pareto plot of the quick run\nEnd-to-end milliseconds per P-frame against PSNR on the held-out cameras, one colour per group of rows (the presets, each swept knob); the black line joins the rows no other row beats on both."),
+    md("## The Pareto plot of the tiny-scene sweep\nEnd-to-end milliseconds per P-frame against PSNR on the held-out cameras (means over the P-frames), one colour per group of rows (the presets, each swept knob); the black line joins the rows no other row beats on both; the static keyframe is the dashed reference level. On the CPU device the milliseconds are those of a machine shared with other work: read the order of magnitude, not the last digit."),
     code("viz.plot_pareto(bench)"),
     md("## Committed GPU measurements\nThe JSON files under `benchmarks/results/`, measured on the GPU machine at PanopticSports- and N3DV-like scale."),
     code("""
