@@ -390,3 +390,16 @@ def test_open_dataset_refuses_an_unknown_folder(tmp_path):
         open_dataset(tmp_path)
     with pytest.raises(OSError, match="not a dataset folder"):
         open_dataset(tmp_path / "missing")
+
+
+def test_synthetic_with_images_is_a_panoptic_dataset(tmp_path, scene):
+    """With images=True the synthetic folder is also a complete PanopticSports set (fn names real files)."""
+    from codgs_warp.synth import write_dataset
+
+    out = write_dataset(tmp_path / "s", preset="tiny", frames=2, device="cpu", images=True, progress=False)
+    as_synth = open_dataset(out)
+    as_pan = open_dataset(out, layout="panoptic", progress=False)
+    _same_rig(as_pan.train, as_synth.train)
+    _same_rig(as_pan.test, as_synth.test)
+    assert np.abs(as_pan.reference_images(1).astype(int) - as_synth.reference_images(1)).mean() < 3  # JPEG vs PNG
+    assert len(as_pan.train_videos) == as_pan.train.count

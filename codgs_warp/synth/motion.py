@@ -204,7 +204,7 @@ class Figure:
 
     The motion is a dance in place at ``tempo`` Hz: arms swing and lift (shoulders about x and y), elbows and
     knees flex, hips swing, the torso twists and the whole figure sways and turns slowly about the vertical.
-    At tempo 0.6 Hz the hands move about 3-4 cm per frame at 30 fps.
+    At tempo 0.75 Hz the hands move up to about 5 cm per frame at 30 fps.
 
     Attributes:
         placement_R: [3,3] and placement_x: [3] place the figure frame (z up, facing +y) in the world.

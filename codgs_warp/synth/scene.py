@@ -339,20 +339,20 @@ def _build_dome(p: SynthPreset, rig: CameraRig, rng: np.random.Generator, correc
     b.add("propeller", "rigid", blade, tex("plaid", 0.1),
           pose=SpinMotion(center=(2.2, 0.9, 1.22), axis=(0.0, 0.0, 1.0), rate=1.6, fps=fps).pose)
     # ---- articulated figure at the centre
-    fig = Figure(placement_R=rot_z(0.3), placement_x=np.array([0.0, 0.0, 0.0]), tempo=0.6, fps=fps)
+    fig = Figure(placement_R=rot_z(0.3), placement_x=np.array([0.0, 0.0, 0.0]), tempo=0.75, fps=fps)
     ftex = {"shirt": tex("stripes", 0.08), "skin": tex("skin", 0.1), "pants": tex("fabric", 0.15), "shoe": tex("blobs", 0.05)}
     _figure_parts(b, fig, sd, "figure", ftex)
     # ---- deforming flag on the pole
     L, H = 1.0, 0.65
     flag_R = rot_z(-0.5)
     cloth = ClothWave(placement_R=flag_R, placement_x=np.array([pole_xy[0] + 0.03, pole_xy[1], 1.3]), length=L, height=H,
-                      amplitude=0.08, wavelength=0.9, freq=0.8, fps=fps)
+                      amplitude=0.12, wavelength=0.9, freq=1.2, fps=fps)
     _add_cloth(b, cloth, sd, tex("plaid", 0.12))
     # ---- entering: a ball thrown in from above, landing near the figure and rolling on
     r = 0.13
     land = np.array([0.7, -0.6, r])
     incoming = np.array([0.35, -0.25, 1.0])
-    v = 2.4  # m/s, 8 cm per frame
+    v = 2.0  # m/s, 6.7 cm per frame (about 10 px at 640x360)
     t_land = _entering_time(rig, land, incoming, r + _SPLAT_REACH * sd, v / fps, p.enter_frame)
     s = sample_sphere(r, sd, rng)
     b.add("thrown_ball", "entering", s, tex("blobs", 0.07),
@@ -413,7 +413,7 @@ def _build_room(p: SynthPreset, rig: CameraRig, rng: np.random.Generator, correc
           pose=_static_pose())
     # ---- articulated person behind the table, facing the cameras, holding a pan
     sd = 0.8 * s0
-    fig = Figure(placement_R=rot_z(np.pi), placement_x=np.array([0.1, 1.15, 0.0]), tempo=0.45, fps=fps)
+    fig = Figure(placement_R=rot_z(np.pi), placement_x=np.array([0.1, 1.15, 0.0]), tempo=0.6, fps=fps)
     ftex = {"shirt": tex("plaid", 0.08), "skin": tex("skin", 0.1), "pants": tex("fabric", 0.15), "shoe": tex("blobs", 0.05)}
     pan = concat_samples([sample_cylinder(0.12, 0.04, sd, rng), sample_box((0.03, 0.25, 0.02), sd, rng).transformed(np.eye(3), [0, -0.22, 0.03])])
     pan = pan.transformed(np.eye(3), [0.0, 0.25, -0.26])  # held in front of the right hand, frame of forearm_r
@@ -427,13 +427,13 @@ def _build_room(p: SynthPreset, rig: CameraRig, rng: np.random.Generator, correc
           pose=SpinMotion(center=(0.6, 0.2, 0.825), axis=(0.0, 0.0, 1.0), rate=1.5, fps=fps).pose)
     # ---- deforming curtain hanging from the rod (pinned along its top edge: the flag turned on its side)
     cloth = ClothWave(placement_R=rod_R, placement_x=np.array([1.1, wall_y - 0.35, 2.6]), length=1.6, height=1.4,
-                      amplitude=0.1, wavelength=1.2, freq=0.5, fps=fps)
+                      amplitude=0.12, wavelength=1.2, freq=0.8, fps=fps)
     _add_cloth(b, cloth, sd, tex("plaid", 0.15))
     # ---- entering: a ball thrown in from the left, landing on the floor in front of the table
     r = 0.09
     land = np.array([-0.55, 0.1, 0.825 + r])  # on the table top
     incoming = np.array([-1.0, -0.15, 0.3])
-    v = 2.4
+    v = 1.0  # m/s, 3.3 cm per frame (about 15 px at 1352x1014, 2.5 m away)
     t_land = _entering_time(rig, land, incoming, r + _SPLAT_REACH * sd, v / fps, p.enter_frame)
     s = sample_sphere(r, sd, rng)
     b.add("thrown_ball", "entering", s, tex("blobs", 0.06),
