@@ -332,6 +332,9 @@ def test_synth_cli(tmp_path):
     info = json.load(open(os.path.join(out, "dataset.json")))
     assert info["frames"] == 2 and info["gop"] is None and info["i_frames"] == [0]
     assert main(["synth", out, "--preset", "tiny", "--frames", "2", "--quiet", "--device", "cpu"]) == 2  # exists
+    assert main(["synth", out, "--preset", "tiny", "--frames", "1", "--gop", "1", "--quiet", "--device", "cpu", "--overwrite"]) == 0
+    assert sorted(os.listdir(os.path.join(out, "gt"))) == ["000000.npz", "labels.npz"]  # nothing stale survives
+    assert json.load(open(os.path.join(out, "dataset.json")))["frames"] == 1
     assert main(["synth", str(tmp_path / "x"), "--preset", "tiny", "--frames", "0"]) == 2
 
 

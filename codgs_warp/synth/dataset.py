@@ -138,6 +138,15 @@ def _check_out(out: str, overwrite: bool) -> None:
             raise ValueError(f"{out}: the folder is not empty and holds no dataset.json; refusing to write a dataset into it")
         if entries and not overwrite:
             raise ValueError(f"{out}: a dataset is already there (dataset.json); pass overwrite=True / --overwrite to replace it")
+        if entries:  # replace: remove what a previous run wrote, so that no stale frame survives
+            import shutil
+
+            os.unlink(os.path.join(out, "dataset.json"))
+            for sub in ("videos", "keyframes", "gt", "gt_images", "ims", ".codgs_cache"):
+                shutil.rmtree(os.path.join(out, sub), ignore_errors=True)
+            for f in ("train_meta.json", "test_meta.json"):
+                if os.path.isfile(os.path.join(out, f)):
+                    os.unlink(os.path.join(out, f))
 
 
 def write_dataset(
@@ -189,8 +198,8 @@ def write_dataset(
         raise ValueError(f"write_dataset: 'gop' must be a positive integer or None, got {gop!r}")
     frames = int(frames)
     gop = None if gop is None else int(gop)
-    _check_out(out, overwrite)
     scene: SynthScene = make_scene(preset, seed=seed)
+    _check_out(out, overwrite)  # dataset.json is written last: its presence marks a complete dataset
     p = scene.preset
     dev = get_device(device)
     rig = scene.rig
@@ -203,8 +212,6 @@ def write_dataset(
     if images:
         for n in names:
             os.makedirs(os.path.join(out, "ims", n), exist_ok=True)
-    if os.path.isfile(os.path.join(out, "dataset.json")):
-        os.unlink(os.path.join(out, "dataset.json"))  # written last: its presence marks a complete dataset
 
     for fname, idx in (("train_meta.json", scene.train_indices), ("test_meta.json", scene.test_indices)):
         write_meta(os.path.join(out, fname), rig.subset(idx), frames=frames, cam_ids=[int(names[i]) for i in idx],
