@@ -181,6 +181,12 @@ def test_panoptic_layout_reads_back(panoptic, scene, frames):
     assert os.path.getmtime(vids[0]) != stamp[0] and os.path.getmtime(vids[1]) == stamp[1]  # a changed input re-encodes
 
 
+def test_panoptic_cache_dir_option(panoptic, tmp_path):
+    ds = open_dataset(panoptic, cache_dir=tmp_path / "cache", progress=False)
+    vids = ds.train_videos
+    assert all(v.startswith(str(tmp_path / "cache")) and os.path.isfile(v) for v in vids)
+
+
 def test_panoptic_without_params_has_no_keyframes(tmp_path, scene, frames):
     root = str(tmp_path / "p")
     _write_panoptic(root, scene, frames, params=False)
