@@ -176,11 +176,11 @@ def summary_table(metrics: dict) -> str:
 
 # ---------------------------------------------------------------------- demo dataset
 def cache_dir() -> str:
-    """The cache folder of synthetic scenes: $CODGS_WARP_CACHE, else $XDG_CACHE_HOME/codgs_warp, else ~/.cache/codgs_warp."""
-    if os.environ.get("CODGS_WARP_CACHE"):
-        return os.environ["CODGS_WARP_CACHE"]
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return os.path.join(base, "codgs_warp")
+    """The cache folder of synthetic scenes: ``codgs_warp.io.user_cache_dir()`` ($CODGS_WARP_CACHE, else
+    $XDG_CACHE_HOME/codgs_warp, else ~/.cache/codgs_warp)."""
+    from .io import user_cache_dir
+
+    return user_cache_dir()
 
 
 def synthetic_dataset(preset: str, *, frames: int, gop: int | None, seed: int = 0, device=None, root: str | None = None, name: str | None = None, progress: bool = True, **encoder) -> str:
@@ -257,6 +257,7 @@ def register(subparsers) -> None:
         "videos/<cam>.mp4, gop_psnr_ssim.png (and gaussians/%%06d.ply) into --out.",
     )
     p.add_argument("dataset", nargs="?", help="dataset folder (synthetic, PanopticSports or N3DV layout)")
+    p.add_argument("--layout", default=None, choices=["synthetic", "panoptic", "n3dv"], help="force the dataset layout (default: detected)")
     p.add_argument("--preset", default="light", choices=["light", "medium", "heavy"], help="update preset (default light)")
     p.add_argument("--device", default=None, help="Warp device, e.g. cuda:0 or cpu (default: CUDA when present)")
     p.add_argument("--frames", type=int, default=None, help="stream only the first N frames")
@@ -304,7 +305,7 @@ def run_command(args) -> int:
         raise ValueError("run: give a DATASET folder or --demo")
     if args.frames is not None and args.frames <= 0:
         raise ValueError(f"--frames must be positive, got {args.frames}")
-    ds = open_dataset(path)
+    ds = open_dataset(path, layout=args.layout)
     explicit = args.baselines != DEFAULT_BASELINES
     baselines = _parse_baselines(args.baselines, bool(getattr(ds, "has_ground_truth", False)), explicit)
     config = UpdateConfig.preset(args.preset)

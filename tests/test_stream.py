@@ -282,3 +282,22 @@ def test_cli_keeps_what_was_computed_when_the_stream_stops(tiny, tmp_path, capsy
     assert (out / "gop_psnr_ssim.png").is_file()
     with av.open(str(out / "videos" / f"{ds.test.names[0]}.mp4")) as c:
         assert sum(1 for _ in c.decode(video=0)) == 3
+
+
+def test_cli_on_a_panoptic_layout_without_ground_truth(tmp_path, capsys):
+    """The PanopticSports layout (images, no ground truth): keyframes from --keyframes, metrics against the images of
+    the test cameras, no oracle and no motion error."""
+    from codgs_warp.synth import write_dataset
+
+    root = tmp_path / "pano"
+    write_dataset(str(root), preset="tiny", frames=3, gop=None, seed=1, device="cpu", images=True, progress=False)
+    out = tmp_path / "run"
+    rc, stdout, err = _run_cli(["run", str(root), "--layout", "panoptic", "--keyframes", str(root / "keyframes"), "--device", "cpu", "--no-video", "--out", str(out)], capsys)
+    assert rc == 0, err
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["layout"] == "panoptic" and m["has_ground_truth"] is False
+    assert set(m["methods"]) == {"codec", "static", "flow"}  # the default oracle needs ground truth: left out
+    assert "motion_error_mm" not in m["methods"]["codec"]
+    assert all(v is not None and v > 20 for v in m["methods"]["codec"]["psnr"])  # against the test cameras' JPEGs
+    rc, _, err = _run_cli(["run", str(root), "--layout", "panoptic", "--keyframes", str(root / "keyframes"), "--baselines", "oracle", "--device", "cpu", "--out", str(out)], capsys)
+    assert rc == 2 and "ground truth" in err
