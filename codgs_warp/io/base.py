@@ -6,7 +6,6 @@ import hashlib
 import json
 import os
 import tempfile
-import warnings
 from concurrent.futures import ThreadPoolExecutor
 from typing import Callable, Sequence
 
@@ -97,6 +96,7 @@ class Dataset:
         raise ValueError(f"{self.root}: the {self.layout} layout has no ground truth")
 
     def check_frame(self, t: int) -> int:
+        """``t`` as an int, or ``ValueError`` when it is outside 0..num_frames-1."""
         t = int(t)
         if not 0 <= t < self.num_frames:
             raise ValueError(f"{self.root}: frame {t} outside 0..{self.num_frames - 1}")
@@ -206,7 +206,3 @@ def encode_cached(jobs: Sequence[tuple[str, Sequence[str], Callable[[], object]]
             for _ in ex.map(run, todo):
                 bar.update(1)
     return paths
-
-
-def warn_once(msg: str) -> None:
-    warnings.warn(msg, stacklevel=3)
