@@ -174,6 +174,7 @@ def _load_json(obj) -> dict:
 def plot_rig(
     rig,
     *,
+    test=None,
     points=None,
     highlight: Sequence[int] | None = None,
     frustum_depth: float | None = None,
@@ -185,45 +186,50 @@ def plot_rig(
     """The camera rig in 3D: each camera's centre, its viewing frustum and optionally the scene points.
 
     Args:
-        rig: a CameraRig (``Ks`` [C,3,3] px, ``viewmats`` [C,4,4] world->camera, ``width``/``height`` px).
+        rig: a CameraRig (``Ks`` [C,3,3] px, ``viewmats`` [C,4,4] world->camera, ``width``/``height`` px), drawn
+            in blue (the input / train cameras).
+        test: optional second CameraRig drawn in red (the held-out test cameras).
         points: optional ``[N,3]`` metres, world (e.g. ``gaussians.means_numpy()``), drawn as a point cloud
             (a fixed random subset of at most ``max_points``).
-        highlight: camera indices drawn in red (e.g. the held-out test cameras, or the camera of a later plot).
-        frustum_depth: frustum length in metres; default 15 % of the rig's extent (or of the points').
+        highlight: indices into ``rig`` drawn in orange (e.g. the camera of a later plot).
+        frustum_depth: frustum length in metres; default 15 % of the extent of the cameras and points.
         labels: write each camera's name beside its centre.
     """
     fig = fig or new_figure(6.4, 5.6)
     ax = fig.add_subplot(projection="3d")
-    Ks, V = np.asarray(rig.Ks, np.float64), np.asarray(rig.viewmats, np.float64)
-    C = Ks.shape[0]
-    c2w = np.linalg.inv(V) if C else np.zeros((0, 4, 4))
-    centres = c2w[:, :3, 3]
-    allpts = [centres]
+    rigs = [(rig, "tab:blue")] + ([(test, "tab:red")] if test is not None else [])
+    centres_of = [np.asarray(r.centers, np.float64).reshape(-1, 3) for r, _ in rigs]
+    allpts = list(centres_of)
     P = None
     if points is not None:
         P = _np(points, np.float64).reshape(-1, 3)
         P = P[_subsample(len(P), max_points)]
         allpts.append(P)
-    span = np.concatenate(allpts) if allpts else np.zeros((1, 3))
+    span = np.concatenate(allpts)
     extent = float(np.ptp(span, axis=0).max()) if len(span) > 1 else 1.0
     d = frustum_depth if frustum_depth is not None else 0.15 * max(extent, 1e-3)
     hl = set(int(i) for i in (highlight or ()))
-    W, H = rig.width, rig.height
-    corners_px = np.array([[0, 0, 1], [W, 0, 1], [W, H, 1], [0, H, 1]], np.float64)
-    for i in range(C):
-        col = "tab:red" if i in hl else "tab:blue"
-        rays = (np.linalg.inv(Ks[i]) @ corners_px.T).T * d  # camera frame, at depth d
-        world = (c2w[i, :3, :3] @ rays.T).T + centres[i]
-        o = np.repeat(centres[i][None], 4, 0)
-        _segments3d(ax, o, world, col, lw=0.8)
-        _segments3d(ax, world, np.roll(world, -1, axis=0), col, lw=0.8)
-        if labels and len(rig.names) == C:
-            ax.text(*centres[i], f" {rig.names[i]}", fontsize=6, color=col)
-    ax.scatter(*centres.T, s=12, c=["tab:red" if i in hl else "tab:blue" for i in range(C)], depthshade=False)
+    for k, ((r, colour), centres) in enumerate(zip(rigs, centres_of)):
+        Ks = np.asarray(r.Ks, np.float64)
+        c2w = np.linalg.inv(np.asarray(r.viewmats, np.float64)) if len(Ks) else np.zeros((0, 4, 4))
+        W, H = r.width, r.height
+        corners_px = np.array([[0, 0, 1], [W, 0, 1], [W, H, 1], [0, H, 1]], np.float64)
+        cols = ["tab:orange" if (k == 0 and i in hl) else colour for i in range(len(Ks))]
+        for i in range(len(Ks)):
+            rays = (np.linalg.inv(Ks[i]) @ corners_px.T).T * d  # camera frame, at depth d
+            world = (c2w[i, :3, :3] @ rays.T).T + centres[i]
+            _segments3d(ax, np.repeat(centres[i][None], 4, 0), world, cols[i], lw=0.8)
+            _segments3d(ax, world, np.roll(world, -1, axis=0), cols[i], lw=0.8)
+            if labels and len(r.names) == len(Ks):
+                ax.text(*centres[i], f" {r.names[i]}", fontsize=6, color=cols[i])
+        if len(Ks):
+            ax.scatter(*centres.T, s=12, c=cols, depthshade=False, label=("train" if k == 0 else "test") + f" ({len(Ks)})")
     if P is not None and len(P):
         ax.scatter(*P.T, s=1, c="0.3", alpha=0.4, depthshade=False)
     _set_equal_3d(ax, span)
-    ax.set_title(title or f"camera rig: {C} cameras, {W}x{H} px")
+    if test is not None:
+        ax.legend(fontsize=7, loc="upper left")
+    ax.set_title(title or f"camera rig: {len(rig)} cameras, {rig.width}x{rig.height} px")
     return fig
 
 
@@ -235,6 +241,7 @@ def plot_motion_vectors(
     min_magnitude: float = 0.0,
     max_arrows: int | None = 3000,
     arrow_scale: float = 1.0,
+    image_alpha: float = 0.55,
     title: str | None = None,
     fig: Figure | None = None,
 ) -> Figure:
@@ -250,6 +257,7 @@ def plot_motion_vectors(
         min_magnitude: blocks moving less than this many pixels are drawn as dots only.
         max_arrows: at most this many arrows (a fixed random subset), None for all.
         arrow_scale: arrows are drawn ``arrow_scale`` times their length (1 = true pixel length).
+        image_alpha: opacity of the image under the arrows (dimmed so that the arrows stand out).
     """
     dst = _np(frame_motion.dst, np.float64).reshape(-1, 2)
     src = _np(frame_motion.src, np.float64).reshape(-1, 2)
@@ -259,7 +267,7 @@ def plot_motion_vectors(
     ax = fig.add_subplot()
     if img is not None:
         H, W = img.shape[:2]
-        ax.imshow(img, extent=(0, W, H, 0), interpolation="nearest")
+        ax.imshow(img, extent=(0, W, H, 0), interpolation="nearest", alpha=image_alpha)
     else:
         ext = np.concatenate([dst, src]) if len(dst) else np.ones((1, 2))
         W, H = float(np.ceil(ext[:, 0].max())), float(np.ceil(ext[:, 1].max()))
@@ -271,7 +279,8 @@ def plot_motion_vectors(
     if len(sel):
         norm = Normalize(0.0, max(float(mag[sel].max()), 1e-6))
         q = ax.quiver(src[sel, 0], src[sel, 1], arrow_scale * mv[sel, 0], arrow_scale * mv[sel, 1], mag[sel],
-                      cmap="viridis", norm=norm, angles="xy", scale_units="xy", scale=1.0, width=0.003)
+                      cmap="plasma", norm=norm, angles="xy", scale_units="xy", scale=1.0, width=0.005,
+                      edgecolor="k", linewidth=0.3)
         fig.colorbar(q, ax=ax, label="|motion| (px)", shrink=0.8)
     still = np.flatnonzero(~moving)
     if len(still):
@@ -780,7 +789,8 @@ def plot_stage_times(metrics, *, method: str = "codec", title: str | None = None
     Args:
         metrics: the ``metrics.json`` dict of ``codgs-warp run`` (or its path); reads
             ``methods[method]["ms"][stage]`` ([F] ms per frame, stages ``decode``, ``depth``, ``lift``, ``voxels``,
-            ``kabsch``, ``update``, ``render``, ...) and ``kinds`` ([F] "I" | "P", written under the bars).
+            ``kabsch``, ``update``, ``render``, ...; the bars stack the stages ``end_to_end`` sums, those that never took
+            time left out) and ``kinds`` ([F] "I" | "P", written under the bars).
         method: which method's timings ("codec", "static", "oracle", "flow").
     """
     m = _load_json(metrics)
@@ -788,7 +798,7 @@ def plot_stage_times(metrics, *, method: str = "codec", title: str | None = None
     if method not in methods:
         raise ValueError(f"plot_stage_times: no method {method!r} in the metrics (have {sorted(methods)})")
     ms = methods[method].get("ms") or {}
-    stages = [s for s in _STAGE_ORDER if s in ms] + [s for s in ms if s not in _STAGE_ORDER and s not in ("end_to_end", "loop")]
+    stages = [s for s in _STAGE_ORDER if s in ms and any(v for v in ms[s])]  # the stages end_to_end sums
     if not stages:
         raise ValueError(f"plot_stage_times: method {method!r} has no stage timings")
     F = max(len(ms[s]) for s in stages)

@@ -75,7 +75,8 @@ streams it with the `light` preset next to the static-keyframe and oracle baseli
     code("""
 keyframe = ds.load_keyframe(0, device=DEVICE)
 print(f"keyframe 0: {keyframe.count} Gaussians")
-viz.plot_rig(ds.train, points=keyframe.means_numpy(), max_points=2000, title=f"{ds.train.count} train cameras around {keyframe.count} Gaussians")
+viz.plot_rig(ds.train, test=ds.test, points=keyframe.means_numpy(), max_points=2000,
+             title=f"{ds.train.count} train and {ds.test.count} held-out cameras around {keyframe.count} Gaussians")
 """),
     md("## Stream it\n`StreamController` decodes the train streams, updates the Gaussians at each P-frame and renders the test cameras; the baselines run on the same frames: `static` freezes the keyframe for the whole GOP, `oracle` moves the Gaussians to their true positions (the upper bound of any motion update)."),
     code("""
@@ -132,8 +133,8 @@ with MultiViewReader(ds.train_videos, with_images=True) as reader:
 motions = frame.motions
 print(f"frame {frame.index} ({frame.kind}): {sum(len(m.dst) for m in motions)} blocks over {len(motions)} cameras, decoded in {frame.decode_ms:.1f} ms")
 busiest = int(np.argmax([np.count_nonzero(np.linalg.norm(m.dst - m.src, axis=1) > 0.25) for m in motions]))
-viz.plot_motion_vectors(motions[busiest], min_magnitude=0.25, arrow_scale=4,
-                        title=f"camera {ds.train.names[busiest]}: blocks moving > 0.25 px (arrows x4)")
+viz.plot_motion_vectors(motions[busiest], min_magnitude=0.25, arrow_scale=6,
+                        title=f"camera {ds.train.names[busiest]}: blocks moving more than 0.25 px (arrows x6)")
 """),
     md("## The update, one step\nThe `medium` preset has two voxel scales. One `step` renders the depth of G(0) for every train camera, lifts the MVs, accumulates the voxels of every scale, solves Kabsch per voxel, selects a scale per Gaussian and moves it."),
     code("""
@@ -185,6 +186,15 @@ viz.plot_scale_selection(g0.means_numpy(), selections, scales, bounds=zoom)
     code("""
 viz.plot_gaussian_motion(g0.means_numpy(), g.means_numpy(), truth=gt_means, arrow_scale=10, bounds=zoom)
 """),
+    md("## The same frame without the significance test\nThe update above leaves a valid voxel static unless its rigid fit explains its correspondences significantly better than no motion (`UpdateConfig.significance`, beyond the paper), so that static content does not drift from codec noise. With the test off (`significance=None`, the paper's behaviour) every valid voxel applies its fit:"),
+    code("""
+g_paper = g0.copy()
+paper = cw.MotionUpdater(config.with_(significance=None), ds.train, device=DEVICE)
+st = paper.step(g_paper, motions)
+print("moving voxels per scale:", st.moving_voxels, "- Gaussians moved per scale:", st.moved_gaussians)
+viz.plot_gaussian_motion(g0.means_numpy(), g_paper.means_numpy(), truth=gt_means, arrow_scale=10, bounds=zoom,
+                         title="significance test off (the paper's rule)")
+"""),
     md("## Rendered view before and after\nA held-out test camera at frame 1: the reference, G(0) unchanged, and G(1) after the update."),
     code("""
 from codgs_warp.metrics import psnr
@@ -229,13 +239,19 @@ print(format_table(bench["rows"]))
     md("## Committed GPU measurements\nThe JSON files under `benchmarks/results/`, measured on the GPU machine at PanopticSports- and N3DV-like scale."),
     code("""
 repo = os.path.dirname(os.path.dirname(os.path.abspath(cw.__file__)))  # a source checkout (editable install)
-results = sorted(glob.glob(os.path.join(repo, "benchmarks", "results", "*.json")))
-print("\\n".join(os.path.relpath(p, repo) for p in results) or "no committed bench JSON")
-for p in results:
+found = 0
+for p in sorted(glob.glob(os.path.join(repo, "benchmarks", "results", "*.json"))):
     with open(p) as f:
         b = json.load(f)
-    if b.get("rows"):
-        display(viz.plot_pareto(b, title=f"{os.path.basename(p)}: {b.get('scene', '')} on {b.get('card', b.get('device', '?'))}"))
+    rows = b.get("rows") if isinstance(b, dict) else None
+    if not (isinstance(rows, list) and any(isinstance(r, dict) and "psnr" in r and "end_to_end_ms" in r for r in rows)):
+        continue  # another benchmark's result (rasterizer, decoder)
+    found += 1
+    print(f"{os.path.relpath(p, repo)}: {b.get('scene')} on {b.get('card', b.get('device'))}, {len(rows)} rows")
+    print(format_table(rows))
+    display(viz.plot_pareto(b, title=f"{b.get('scene', '')} on {b.get('card', b.get('device', '?'))}"))
+if not found:
+    print("no result of python -m codgs_warp.bench is committed under benchmarks/results/ yet")
 """),
 ]
 

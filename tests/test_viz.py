@@ -73,6 +73,8 @@ def test_plot_rig_draws_every_camera(tmp_path, rng):
     centres = [c for c in ax.collections if isinstance(c, PathCollection)][0]
     assert len(centres.get_offsets()) == 5
     assert len(ax.texts) == 5 and ax.texts[0].get_text().strip() == rig.names[0]
+    fig = viz.plot_rig(rig, test=_ring_rig(2, radius=4.0))
+    assert [t.get_text() for t in fig.axes[0].get_legend().get_texts()] == ["train (5)", "test (2)"]
     fig.savefig(tmp_path / "rig.png")
     assert (tmp_path / "rig.png").stat().st_size > 1000
 
@@ -197,7 +199,6 @@ def test_plot_kabsch_precision(rng):
 
 
 def test_gop_and_pareto_from_json_files(tmp_path):
-    pytest.importorskip("codgs_warp.plots")
     metrics = {"frames": 4, "device": "cpu", "methods": {
         "codec": {"psnr": [30.0, 29.0, 28.5, 28.0], "ssim": [0.9, 0.89, 0.88, 0.87]},
         "static": {"psnr": [30.0, 28.0, 27.0, 26.0], "ssim": [0.9, 0.87, 0.85, 0.84]}}}
