@@ -624,6 +624,7 @@ class StreamController:
             has_ground_truth=bool(getattr(ds, "has_ground_truth", False)),
             keyframe_source=self.keyframes_dir if self.keyframes_dir is not None else "dataset",
         )
+        self.states = {}  # a second stream() starts again from the first keyframe
         results: list[FrameResult] = []
         self.result = StreamResult(frames=results, info=info, methods=self.methods)
         with_images = "flow" in self.baselines
@@ -653,12 +654,14 @@ class StreamController:
                 kind = frame.kind
                 mfs = {m: MethodFrame() for m in self.methods}
                 is_key = False
-                if kind == "I" or t == 0:
+                if kind == "I" or not self.states:
                     t0 = time.perf_counter()
                     g = self._load_keyframe(t)
                     if g is None:
-                        if t == 0 or self.on_missing_keyframe == "error":
-                            src = self.keyframes_dir or f"{root} (keyframes at {list(ds.keyframe_indices)[:8]})"
+                        src = self.keyframes_dir or f"{root} (keyframes at {list(ds.keyframe_indices)[:8]})"
+                        if not self.states:
+                            raise ValueError(f"{src}: no keyframe for frame {t}, the first frame of the stream; the stream needs one to start from")
+                        if self.on_missing_keyframe == "error":
                             raise ValueError(f"{src}: frame {t} is an I-frame but has no keyframe; give --keyframes DIR or let the stream propagate (on_missing_keyframe='propagate')")
                         warnings.warn(f"{root}: no keyframe for I-frame {t}; propagating the current Gaussians")
                         for m in self.methods:

@@ -301,3 +301,14 @@ def test_cli_on_a_panoptic_layout_without_ground_truth(tmp_path, capsys):
     assert all(v is not None and v > 20 for v in m["methods"]["codec"]["psnr"])  # against the test cameras' JPEGs
     rc, _, err = _run_cli(["run", str(root), "--layout", "panoptic", "--keyframes", str(root / "keyframes"), "--baselines", "oracle", "--device", "cpu", "--out", str(out)], capsys)
     assert rc == 2 and "ground truth" in err
+
+
+def test_stream_needs_a_first_keyframe(tiny, tmp_path):
+    from codgs_warp.io import open_dataset
+    from codgs_warp.stream import StreamController
+
+    empty = tmp_path / "nokf"
+    empty.mkdir()
+    ctl = StreamController(open_dataset(tiny), "light", device="cpu", keyframes=empty, on_missing_keyframe="propagate", evaluate=False)
+    with pytest.raises(ValueError, match="no keyframe for frame 0"):
+        ctl.run(2)
