@@ -309,12 +309,14 @@ def rotation_angle(R, R_true):
 
 
 CASES = ["well spread", "planar", "collinear", "far (1e4 m)", "tiny motion"]
-TRIALS = 40
+TRIALS = 100
 """),
     md("""
 ## Fit every case in float32 and float64
-`cw.kabsch` runs the voxel kernels of the update on one voxel; `svd` selects the float64 SVD or the float32 SVD
-followed by a refinement (the `UpdateConfig.svd` switch of the updater).
+`cw.kabsch` runs the voxel kernels of the update on one voxel; `svd` selects the float64 `wp.svd3` or the float32
+`wp.svd3` followed by two float64 Newton polar steps (the `UpdateConfig.svd` switch of the updater). A bare float32
+`wp.svd3` has tail errors (DESIGN.md measured up to 2° on near-planar voxels); the refinement is what the float32
+path is checked for here.
 """),
     code("""
 import inspect
