@@ -14,7 +14,8 @@ Validation before timing (per preset, on the timed device): no failed hash inser
 device gives the same update (means within 1e-5 m for >= 99.9 % of the Gaussians); cylinders move towards
 their true position (median error below the static error) and static Gaussians stay (>= 90 % bit-exact: the
 coarse voxels at the cylinders' feet carry some floor along);
-float32-refined and float64 Kabsch fields agree to 1e-9.
+float32-refined and float64 Kabsch fields agree to 1e-9. Each preset runs with the paper's Kabsch fit and with the
+ray fit (``--fits``); the moving parts' median error is printed next to their median displacement.
 Timing: median, p10 and p90 of >= 20 device-synchronised runs after warm-up of the stages ``depth``, ``lift``,
 ``voxels`` (hash insert + moment accumulation), ``kabsch`` (fits, validity, eta pass) and ``update``
 (select + apply), the whole ``step`` without stage syncs, and the voxel solve alone with the float64 and the
@@ -323,6 +324,7 @@ def main(argv=None) -> int:
     p.add_argument("--runs", type=int, default=None, help="timed runs per measurement (>= 20 unless --quick)")
     p.add_argument("--presets", default="light,medium,heavy")
     p.add_argument("--samples", default="4", help="MV samples per block: 1, 4, 16 or all")
+    p.add_argument("--fits", default="kabsch,ray", help="voxel motion models to run (UpdateConfig.fit)")
     p.add_argument("--no-cpu-check", action="store_true", help="skip the CUDA-vs-CPU agreement check")
     a = p.parse_args(argv)
     wp.config.quiet = True
@@ -344,17 +346,19 @@ def main(argv=None) -> int:
     motions = synth_motion_vectors(rig, dt, pm, np.random.default_rng(2))
     result = {"versions": versions(device), "scene": {"cameras": C, "width": W, "height": H, "gaussians": N,
               "blocks_per_camera": float(np.mean([len(m.dst) for m in motions])), "samples_per_block": spb}, "presets": []}  # fmt: skip
-    for name in a.presets.split(","):
-        cfg = UpdateConfig.preset(name, samples_per_block=spb)
-        val = validate(cfg, rig, g0, part, m_true, motions, device, check_cpu=not a.no_cpu_check)
-        res = time_preset(name, cfg, rig, g0, motions, device, runs, warmup)
-        res["validation"] = val
-        result["presets"].append(res)
-        sm = res["stage_ms"]
-        print(f"{name:6s} corr {res['counts']['correspondences']:7d} voxels {res['counts']['occupied_voxels']} valid {res['counts']['valid_voxels']} | "
-              + " ".join(f"{k} {v['median']:.3f}" for k, v in sm.items())
-              + f" | step {res['step_ms']['median']:.3f} (no depth {res['step_with_depth_ms']['median']:.3f}) ms"
-              + f" | solve f64 {res['voxel_solve_ms']['float64']['median']:.3f} f32r {res['voxel_solve_ms']['float32_refined']['median']:.3f} ms")  # fmt: skip
+    for fit in a.fits.split(","):
+        for name in a.presets.split(","):
+            cfg = UpdateConfig.preset(name, samples_per_block=spb, fit=fit)
+            val = validate(cfg, rig, g0, part, m_true, motions, device, check_cpu=not a.no_cpu_check)
+            res = time_preset(name, cfg, rig, g0, motions, device, runs, warmup)
+            res["fit"] = fit
+            res["validation"] = val
+            result["presets"].append(res)
+            sm = res["stage_ms"]
+            print(f"{fit:6s} {name:6s} err {val['moving_median_error_m'] * 1e3:.1f}/{val['moving_median_displacement_m'] * 1e3:.1f} mm corr {res['counts']['correspondences']:7d} voxels {res['counts']['occupied_voxels']} valid {res['counts']['valid_voxels']} | "
+                  + " ".join(f"{k} {v['median']:.3f}" for k, v in sm.items())
+                  + f" | step {res['step_ms']['median']:.3f} (no depth {res['step_with_depth_ms']['median']:.3f}) ms"
+                  + f" | solve f64 {res['voxel_solve_ms']['float64']['median']:.3f} f32r {res['voxel_solve_ms']['float32_refined']['median']:.3f} ms")  # fmt: skip
     if a.json:
         os.makedirs(os.path.dirname(os.path.abspath(a.json)), exist_ok=True)
         with open(a.json, "w") as f:

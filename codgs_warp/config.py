@@ -118,6 +118,12 @@ class UpdateConfig:
     fit does not explain significantly more than "static" (chi-square test on the residual drop, with the noise
     estimated from the rigid fit's residual and the samples of one block counted as one observation) gets the
     identity transform, so static content does not drift from codec noise. None = off (the paper's behaviour)."""
+    fit: Literal["kabsch", "ray"] = "kabsch"
+    """Per-voxel motion model: "kabsch" is the paper's Eq. 5-7; "ray" (beyond the paper) fits R, t to the
+    correspondences across their view rays only, removing the bias of Eq. 4's constant-depth lift (see
+    kernels/kabsch.py); linearised at R = I, so meant for per-frame motions (rotations of a few degrees)."""
+    ray_epsilon: float = 0.05
+    """"ray" fit: weight kept on the along-ray residual (dimensionless, in (0, 1]; 1 = Kabsch's objective)."""
     svd: Literal["float64", "float32"] = "float64"
     """Kabsch SVD precision: float64 ``wp.svd3``, or float32 ``wp.svd3`` followed by two float64 Newton polar steps."""
     max_voxels: int = 1 << 18
@@ -135,6 +141,10 @@ class UpdateConfig:
             raise ValueError(f"UpdateConfig: rule must be 'ff', 'fr' or 'ir', got {self.rule!r}")
         if self.samples_per_block not in (1, 4, 16, "all"):
             raise ValueError(f"UpdateConfig: samples_per_block must be 1, 4, 16 or 'all', got {self.samples_per_block!r}")
+        if self.fit not in ("kabsch", "ray"):
+            raise ValueError(f"UpdateConfig: fit must be 'kabsch' or 'ray', got {self.fit!r}")
+        if not 0.0 < self.ray_epsilon <= 1.0:
+            raise ValueError(f"UpdateConfig: ray_epsilon must lie in (0, 1], got {self.ray_epsilon}")
         if self.svd not in ("float64", "float32"):
             raise ValueError(f"UpdateConfig: svd must be 'float64' or 'float32', got {self.svd!r}")
         if not (self.depth_factor > 0):

@@ -266,6 +266,7 @@ class MotionUpdater:
                 "valid": wp.zeros((S, V), dtype=wp.int32, device=d),
                 "ncams": wp.zeros((S, V), dtype=wp.int32, device=d),
                 "inliers": wp.zeros((S, V), dtype=wp.int32, device=d),
+                "ray": wp.zeros((S, V if self.config.fit == "ray" else 1, 43), dtype=wp.float64, device=d),
             }
 
     def _upload_motions(self, motions) -> None:
@@ -401,19 +402,21 @@ class MotionUpdater:
                 return t
 
         base = 1
+        use_ray = 1 if cfg.fit == "ray" else 0
         wp.launch(
             k_hash.insert_voxel_keys,
             dim=(S, P),
             inputs=[self._corr_pd, self._corr_valid, self._num_corr, self._grid_origin, self._grid_size, int(cfg.max_probes), base],
             outputs=[self._table_keys, self._table_vid, self._corr_slot, v["center"], v["cell"], v["count"], v["mask"], v["sum_a"], v["sum_b"],
-                     v["sum_ab"], v["sum_sq"], self._counters],
+                     v["sum_ab"], v["sum_sq"], use_ray, v["ray"], self._counters],
             device=d,
         )  # fmt: skip
         wp.launch(
             k_hash.accumulate_voxel_moments,
             dim=(S, P),
-            inputs=[self._corr_ps, self._corr_pd, self._corr_cam, self._num_corr, self._corr_slot, self._table_vid, v["center"], base],
-            outputs=[self._corr_vid, v["count"], v["mask"], v["sum_a"], v["sum_b"], v["sum_ab"], v["sum_sq"], self._counters],
+            inputs=[self._corr_ps, self._corr_pd, self._corr_cam, self._num_corr, self._corr_slot, self._table_vid, v["center"], base,
+                    self._cam_c, use_ray, float(cfg.ray_epsilon)],
+            outputs=[self._corr_vid, v["count"], v["mask"], v["sum_a"], v["sum_b"], v["sum_ab"], v["sum_sq"], v["ray"], self._counters],
             device=d,
         )  # fmt: skip
         t = mark("voxels", t)
@@ -421,7 +424,8 @@ class MotionUpdater:
         wp.launch(
             k_kabsch.count_voxel_inliers,
             dim=(S, P),
-            inputs=[self._corr_ps, self._corr_pd, self._num_corr, self._corr_vid, v["center"], v["R"], v["t"], float(self.tau_in_m)],
+            inputs=[self._corr_ps, self._corr_pd, self._num_corr, self._corr_vid, v["center"], v["R"], v["t"], float(self.tau_in_m),
+                    self._corr_cam, self._cam_c, use_ray, float(cfg.ray_epsilon)],
             outputs=[v["inliers"]],
             device=d,
         )  # fmt: skip
@@ -475,7 +479,8 @@ class MotionUpdater:
             dim=(S, V),
             inputs=[self._counters, base, v["count"], v["mask"], v["sum_a"], v["sum_b"], v["sum_ab"], v["sum_sq"], floor, int(consensus), use_sig,
                     float(chi2_quantile(p, 3)), float(chi2_quantile(p, 6)), self._frame_params,
-                    int(use_f32) if use_f32 is not None else (1 if self.config.svd == "float32" else 0)],
+                    int(use_f32) if use_f32 is not None else (1 if self.config.svd == "float32" else 0),
+                    1 if self.config.fit == "ray" else 0, v["ray"]],
             outputs=[v["R"], v["t"], v["rho"], v["valid"], v["ncams"], v["inliers"]],
             device=self.device,
         )  # fmt: skip
@@ -577,11 +582,13 @@ def kabsch(src, dst, *, svd: str = "float64", device=None) -> tuple[np.ndarray, 
     vid = wp.zeros((1, n), dtype=wp.int32, device=d)
     m = {k: wp.zeros((1, 1), dtype=t, device=d) for k, t in (("count", wp.int32), ("mask", wp.int64), ("sum_a", wp.vec3d), ("sum_b", wp.vec3d),
                                                             ("sum_ab", wp.mat33d), ("sum_sq", wp.vec2d))}  # fmt: skip
+    ray = wp.zeros((1, 1, 43), dtype=wp.float64, device=d)
+    cam_c = wp.zeros(1, dtype=wp.vec3d, device=d)
     wp.launch(
         k_hash.accumulate_voxel_moments,
         dim=(1, n),
-        inputs=[ps, pd, cam, num, slot, table_vid, center, 1],
-        outputs=[vid, m["count"], m["mask"], m["sum_a"], m["sum_b"], m["sum_ab"], m["sum_sq"], counters],
+        inputs=[ps, pd, cam, num, slot, table_vid, center, 1, cam_c, 0, 1.0],
+        outputs=[vid, m["count"], m["mask"], m["sum_a"], m["sum_b"], m["sum_ab"], m["sum_sq"], ray, counters],
         device=d,
     )
     R = wp.zeros((1, 1), dtype=wp.mat33d, device=d)
@@ -591,7 +598,7 @@ def kabsch(src, dst, *, svd: str = "float64", device=None) -> tuple[np.ndarray, 
         k_kabsch.solve_voxel_kabsch,
         dim=(1, 1),
         inputs=[counters, 1, m["count"], m["mask"], m["sum_a"], m["sum_b"], m["sum_ab"], m["sum_sq"], wp.zeros(1, dtype=wp.float64, device=d), 1, 0,
-                1.0, 1.0, wp.ones(1, dtype=wp.float64, device=d), 1 if svd == "float32" else 0],
+                1.0, 1.0, wp.ones(1, dtype=wp.float64, device=d), 1 if svd == "float32" else 0, 0, ray],
         outputs=out,
         device=d,
     )  # fmt: skip

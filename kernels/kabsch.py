@@ -3,6 +3,14 @@
 All quantities are float64 and relative to the voxel centre c: a = p_s - c, b = p_d - c, and the fitted motion
 is b = R a + t_rel (world: p_d = R p_s + (c + t_rel - R c)).
 
+Ray fit (beyond the paper, ``use_ray = 1``): Eq. 4 puts p_d at the source depth, so each correspondence is wrong
+along its view ray by the depth change of the motion, and pooling cameras does not cancel that bias. The ray fit
+minimises sum |P_i (R a_i + t - b_i)|^2 with P_i = I - (1 - eps) r_i r_i^T (r_i the unit view ray of p_d), i.e. it
+trusts each correspondence across its ray only (eps keeps a little of the along-ray term so a voxel seen from one
+direction stays determined), linearised at R = I (per-frame rotations are small): 6x6 normal equations from the
+moments, R = exp([omega]x). rho and the significance test then use the ray-projected residuals (2 dof per
+correspondence).
+
 Reflection handling for Warp's SVD convention. ``wp.svd3(H)`` returns H = U diag(sigma) V^T with U, V proper
 rotations (det +1), sigma sorted by decreasing magnitude and the sign of det(H) carried by sigma_3. Eq. 5 maximises
 tr(R H) over R in SO(3) (H = sum a' b'^T, centred). Put Q = V^T R U, which is in SO(3) because U and V are; then
@@ -17,6 +25,11 @@ stays correct should the convention change.
 from __future__ import annotations
 
 import warp as wp
+
+from .voxel_hash import ray_projector
+
+mat66d = wp.types.matrix(shape=(6, 6), dtype=wp.float64)
+vec6d = wp.types.vector(length=6, dtype=wp.float64)
 
 VALID_NONE = wp.constant(0)
 VALID_STATIC = wp.constant(1)
@@ -140,6 +153,37 @@ def kabsch_rotation_f32(H: wp.mat33d) -> wp.mat33d:
 
 
 @wp.func
+def cholesky_solve6(A: mat66d, y: vec6d) -> vec6d:
+    """Solve A x = y for a symmetric positive (semi-)definite 6x6 A (Cholesky; pivots floored at 1e-300)."""
+    L = mat66d()
+    for j in range(6):
+        d = A[j, j]
+        for k in range(j):
+            d -= L[j, k] * L[j, k]
+        d = wp.sqrt(wp.max(d, wp.float64(1e-300)))
+        L[j, j] = d
+        for i in range(j + 1, 6):
+            v = A[i, j]
+            for k in range(j):
+                v -= L[i, k] * L[j, k]
+            L[i, j] = v / d
+    z = vec6d()
+    for i in range(6):
+        v = y[i]
+        for k in range(i):
+            v -= L[i, k] * z[k]
+        z[i] = v / L[i, i]
+    x = vec6d()
+    for ii in range(6):
+        i = 5 - ii
+        v = z[i]
+        for k in range(i + 1, 6):
+            v -= L[k, i] * x[k]
+        x[i] = v / L[i, i]
+    return x
+
+
+@wp.func
 def popcount64(m: wp.int64) -> int:
     """Number of set bits of ``m``."""
     n = int(0)
@@ -165,6 +209,8 @@ def solve_voxel_kabsch(
     chi2_rigid: wp.float64,  # chi-square threshold, 6 dof
     frame_params: wp.array(dtype=wp.float64),  # [1] correspondences per independent observation (samples/block)
     use_f32: int,  # 1 = float32 SVD + refinement
+    use_ray: int,  # 1 = ray-projected fit from voxel_ray instead of Kabsch (beyond the paper)
+    voxel_ray: wp.array3d(dtype=wp.float64),  # [S, V, 43] ray normal equations (voxel_hash docstring)
     voxel_R: wp.array2d(dtype=wp.mat33d),  # [S, V] out
     voxel_t: wp.array2d(dtype=wp.vec3d),  # [S, V] out: t_rel, metres
     voxel_rho: wp.array2d(dtype=wp.float64),  # [S, V] out: RMS residual (Eq. 10), metres
@@ -193,26 +239,55 @@ def solve_voxel_kabsch(
         H = sab - wp.outer(ma, mb) * fn  # Eq. 6, centred cross-covariance
         saa = wp.max(sq[0] - fn * wp.dot(ma, ma), wp.float64(0.0))
         sbb = wp.max(sq[1] - fn * wp.dot(mb, mb), wp.float64(0.0))
-        if n >= 3:
-            if use_f32 == 1:
-                R = kabsch_rotation_f32(H)
-            else:
-                R = kabsch_rotation_f64(H)
-        t = mb - R * ma  # Eq. 7 (R = I for fewer than three correspondences)
-        # Eq. 10 in closed form: sum |R a'_i - b'_i|^2 = S_aa + S_bb - 2 tr(R H)
-        ss1 = wp.max(saa + sbb - wp.float64(2.0) * wp.trace(R * H), wp.float64(0.0))
+        # residual of "static" (R = I, t = 0): sum |a_i - b_i|^2 from the raw moments
+        ss0 = wp.max(sq[0] + sq[1] - wp.float64(2.0) * wp.trace(sab), wp.float64(0.0))
+        ss1 = wp.float64(0.0)
+        obs_dims = wp.float64(3.0)  # residual dimensions per correspondence
+        if use_ray == 1:
+            # minimise sum |P_i (R a_i + t - b_i)|^2 linearised at R = I: A x = y, x = (omega, t)
+            A = mat66d()
+            y = vec6d()
+            tr = wp.float64(0.0)
+            for ii in range(6):
+                y[ii] = voxel_ray[s, v, 36 + ii]
+                for jj in range(6):
+                    A[ii, jj] = voxel_ray[s, v, ii * 6 + jj]
+                tr += A[ii, ii]
+            x = vec6d()
+            if n >= 3:
+                for ii in range(6):
+                    A[ii, ii] = A[ii, ii] + wp.float64(1e-12) * tr
+                x = cholesky_solve6(A, y)
+                R = rodrigues(wp.vec3d(x[0], x[1], x[2]))
+                t = wp.vec3d(x[3], x[4], x[5])
+            else:  # translation only: the t-block A22 t = y2
+                A22 = wp.mat33d(A[3, 3], A[3, 4], A[3, 5], A[4, 3], A[4, 4], A[4, 5], A[5, 3], A[5, 4], A[5, 5])
+                t = wp.inverse(A22) * wp.vec3d(y[3], y[4], y[5])
+                for ii in range(3):
+                    x[3 + ii] = t[ii]
+            c0 = voxel_ray[s, v, 42]
+            ss0 = c0
+            ss1 = wp.max(c0 - wp.float64(2.0) * wp.dot(x, y) + wp.dot(x, A * x), wp.float64(0.0))
+            obs_dims = wp.float64(2.0)
+        else:
+            if n >= 3:
+                if use_f32 == 1:
+                    R = kabsch_rotation_f32(H)
+                else:
+                    R = kabsch_rotation_f64(H)
+            t = mb - R * ma  # Eq. 7 (R = I for fewer than three correspondences)
+            # Eq. 10 in closed form: sum |R a'_i - b'_i|^2 = S_aa + S_bb - 2 tr(R H)
+            ss1 = wp.max(saa + sbb - wp.float64(2.0) * wp.trace(R * H), wp.float64(0.0))
         rho = wp.sqrt(ss1 / fn)
         if fn >= floor[s] and ncam >= consensus:
             valid = VALID_MOVING
             if use_significance == 1:
-                # residual of "static" (R = I, t = 0): sum |a_i - b_i|^2 from the raw moments
-                ss0 = wp.max(sq[0] + sq[1] - wp.float64(2.0) * wp.trace(sab), wp.float64(0.0))
                 dof = wp.float64(6.0)
                 thr = chi2_rigid
                 if n < 3:
                     dof = wp.float64(3.0)
                     thr = chi2_trans
-                dof_res = wp.max(wp.float64(3.0) * fn - dof, wp.float64(1.0))
+                dof_res = wp.max(obs_dims * fn - dof, wp.float64(1.0))
                 sigma2 = ss1 / dof_res
                 gain = ss0 - ss1
                 if not (gain > thr * sigma2 * frame_params[0] and ss0 > wp.float64(0.0)):
@@ -240,6 +315,10 @@ def count_voxel_inliers(
     voxel_R: wp.array2d(dtype=wp.mat33d),  # [S, V]
     voxel_t: wp.array2d(dtype=wp.vec3d),  # [S, V] t_rel, metres
     tau_in: wp.float64,  # inlier tolerance, metres
+    corr_cam: wp.array(dtype=wp.int32),  # [P] camera index (ray fit)
+    cam_center: wp.array(dtype=wp.vec3d),  # [C] metres, world (ray fit)
+    use_ray: int,  # 1: the residual is the ray-projected P r_i
+    ray_eps: wp.float64,
     voxel_inliers: wp.array2d(dtype=wp.int32),  # [S, V] += 1 per r_i < tau_in (Eq. 10)
 ):
     s, i = wp.tid()
@@ -250,5 +329,7 @@ def count_voxel_inliers(
         return
     c = voxel_center[s, vid]
     r = voxel_R[s, vid] * (corr_ps[i] - c) + voxel_t[s, vid] - (corr_pd[i] - c)
+    if use_ray == 1:
+        r = ray_projector(wp.normalize(corr_pd[i] - cam_center[corr_cam[i]]), ray_eps) * r
     if wp.length(r) < tau_in:
         wp.atomic_add(voxel_inliers, s, vid, 1)

@@ -11,6 +11,12 @@ Moments are accumulated in float64, relative to the voxel's own centre (computed
 from the world origin loses no precision: count, camera bitmask (int64, cameras 0..63), sum a, sum b,
 sum a b^T, sum |a|^2, sum |b|^2 with a = p_s - centre, b = p_d - centre.
 
+With the ray fit (``use_ray = 1``, beyond the paper) each correspondence also adds its ray-projected normal
+equations to ``voxel_ray[s, v, :]`` (float64 [43]: the 6x6 A row-major, then y [6], then c): with a, b as above,
+delta = b - a, r the unit ray from the camera centre to p_d, P = I - (1 - eps) r r^T and J = [-[a]x, I] (3x6),
+A += J^T P J, y += J^T P delta, c += delta^T P delta (the linearised least squares of sum |P (R a + t - b)|^2 in
+x = (omega, t), R = exp([omega]x)).
+
 Counters (int32, ``counters[base + 5 s + k]``): k = 0 voxels allocated (may exceed the voxel capacity V),
 k = 1 valid voxels, k = 2 Gaussians moved, k = 3 failed inserts (correspondences not accumulated at s),
 k = 4 valid voxels that move (significance test passed).
@@ -95,6 +101,15 @@ def find_voxel(table_keys: wp.array2d(dtype=wp.int64), table_vid: wp.array2d(dty
     return vid
 
 
+RAY_MOMENTS = wp.constant(43)
+
+
+@wp.func
+def ray_projector(r: wp.vec3d, eps: wp.float64) -> wp.mat33d:
+    """P = I - (1 - eps) r r^T for a unit ray r: keeps the components across the ray, eps of the one along it."""
+    return wp.identity(n=3, dtype=wp.float64) - wp.outer(r, r) * (wp.float64(1.0) - eps)
+
+
 @wp.kernel
 def insert_voxel_keys(
     corr_pd: wp.array(dtype=wp.vec3d),  # [P] p_d, metres, world (voxels are indexed by p_d, as the paper)
@@ -115,6 +130,8 @@ def insert_voxel_keys(
     voxel_sum_b: wp.array2d(dtype=wp.vec3d),
     voxel_sum_ab: wp.array2d(dtype=wp.mat33d),
     voxel_sum_sq: wp.array2d(dtype=wp.vec2d),
+    use_ray: int,
+    voxel_ray: wp.array3d(dtype=wp.float64),  # [S, V, 43] zeroed for new voxels when use_ray (else [S, 1, 43])
     counters: wp.array(dtype=wp.int32),
 ):
     s, i = wp.tid()
@@ -149,6 +166,9 @@ def insert_voxel_keys(
                 voxel_sum_b[s, vid] = wp.vec3d()
                 voxel_sum_ab[s, vid] = wp.mat33d()
                 voxel_sum_sq[s, vid] = wp.vec2d()
+                if use_ray == 1:
+                    for k in range(RAY_MOMENTS):
+                        voxel_ray[s, vid, k] = wp.float64(0.0)
             else:
                 table_vid[s, slot] = -1
             found = slot
@@ -172,6 +192,9 @@ def accumulate_voxel_moments(
     table_vid: wp.array2d(dtype=wp.int32),  # [S, T]
     voxel_center: wp.array2d(dtype=wp.vec3d),  # [S, V] metres, world
     counter_base: int,
+    cam_center: wp.array(dtype=wp.vec3d),  # [C] camera centres, metres, world (ray fit)
+    use_ray: int,
+    ray_eps: wp.float64,
     corr_vid: wp.array2d(dtype=wp.int32),  # [S, P] out: voxel id (-1: none)
     voxel_count: wp.array2d(dtype=wp.int32),  # [S, V] += 1
     voxel_mask: wp.array2d(dtype=wp.int64),  # [S, V] |= 1 << cam
@@ -179,6 +202,7 @@ def accumulate_voxel_moments(
     voxel_sum_b: wp.array2d(dtype=wp.vec3d),  # [S, V] += b, b = p_d - centre
     voxel_sum_ab: wp.array2d(dtype=wp.mat33d),  # [S, V] += a b^T
     voxel_sum_sq: wp.array2d(dtype=wp.vec2d),  # [S, V] += (|a|^2, |b|^2)
+    voxel_ray: wp.array3d(dtype=wp.float64),  # [S, V, 43] += ray normal equations (use_ray)
     counters: wp.array(dtype=wp.int32),
 ):
     s, i = wp.tid()
@@ -202,3 +226,21 @@ def accumulate_voxel_moments(
     wp.atomic_add(voxel_sum_b, s, vid, b)
     wp.atomic_add(voxel_sum_ab, s, vid, wp.outer(a, b))
     wp.atomic_add(voxel_sum_sq, s, vid, wp.vec2d(wp.dot(a, a), wp.dot(b, b)))
+    if use_ray == 1:
+        r = wp.normalize(corr_pd[i] - cam_center[corr_cam[i]])
+        P = ray_projector(r, ray_eps)
+        K = -wp.skew(a)
+        PK = P * K
+        KtPK = wp.transpose(K) * PK
+        delta = b - a
+        Pd = P * delta
+        KtPd = wp.transpose(K) * Pd
+        for ii in range(3):
+            for jj in range(3):
+                wp.atomic_add(voxel_ray, s, vid, ii * 6 + jj, KtPK[ii, jj])
+                wp.atomic_add(voxel_ray, s, vid, ii * 6 + 3 + jj, PK[jj, ii])
+                wp.atomic_add(voxel_ray, s, vid, (ii + 3) * 6 + jj, PK[ii, jj])
+                wp.atomic_add(voxel_ray, s, vid, (ii + 3) * 6 + 3 + jj, P[ii, jj])
+            wp.atomic_add(voxel_ray, s, vid, 36 + ii, KtPd[ii])
+            wp.atomic_add(voxel_ray, s, vid, 39 + ii, Pd[ii])
+        wp.atomic_add(voxel_ray, s, vid, 42, wp.dot(delta, Pd))

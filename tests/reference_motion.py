@@ -149,6 +149,65 @@ def solve_voxel_reference(v, ps, pd, floor, consensus, significance, samples_per
     return dict(R=R, t=t, rho=rho, eta=eta, valid=valid, n_cams=len(v["cams"]), count=n)
 
 
+def _skew(w):
+    return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+
+
+def _rodrigues(w):
+    th = np.linalg.norm(w)
+    K = _skew(w)
+    if th < 1e-12:
+        return np.eye(3) + K
+    return np.eye(3) + K * (np.sin(th) / th) + K @ K * ((1 - np.cos(th)) / th**2)
+
+
+def solve_voxel_ray_reference(v, ps, pd, cam, cam_centers, eps, floor, consensus, significance, samples_per_obs, tau_in):
+    """The ray fit of one voxel (kernels/kabsch.py): minimise sum |P_i (R a_i + t - b_i)|^2, P_i = I - (1-eps) r r^T,
+    linearised at R = I (x = (omega, t), J_i = [-[a_i]x, I]), solved with np.linalg.solve; R = exp([omega]x).
+    rho, eta and the significance test on the ray-projected residuals (2 dof per correspondence)."""
+    idx = v["members"]
+    n = len(idx)
+    A = np.zeros((6, 6))
+    y = np.zeros(6)
+    c0 = 0.0
+    Ps, As, Bs = [], [], []
+    for i in idx:
+        a = ps[i] - v["center"]
+        b = pd[i] - v["center"]
+        r = pd[i] - cam_centers[cam[i]]
+        r = r / np.linalg.norm(r)
+        P = np.eye(3) - (1 - eps) * np.outer(r, r)
+        J = np.c_[-_skew(a), np.eye(3)]
+        A += J.T @ P @ J
+        y += J.T @ P @ (b - a)
+        c0 += (b - a) @ P @ (b - a)
+        Ps.append(P)
+        As.append(a)
+        Bs.append(b)
+    if n >= 3:
+        x = np.linalg.solve(A + 1e-12 * np.trace(A) * np.eye(6), y)
+        R, t = _rodrigues(x[:3]), x[3:]
+    else:
+        x = np.r_[np.zeros(3), np.linalg.solve(A[3:, 3:], y[3:])]
+        R, t = np.eye(3), x[3:]
+    res = [P @ (R @ a + t - b) for P, a, b in zip(Ps, As, Bs)]
+    ss1_lin = max(c0 - 2 * x @ y + x @ A @ x, 0.0)  # what the kernel's closed form gives (linearised residual)
+    rho = math.sqrt(ss1_lin / n)
+    valid = 0
+    if n >= floor and len(v["cams"]) >= consensus:
+        valid = 2
+        if significance is not None:
+            dof = 6 if n >= 3 else 3
+            sigma2 = ss1_lin / max(2 * n - dof, 1)
+            if not (c0 - ss1_lin > chi2_threshold_reference(significance, dof) * sigma2 * samples_per_obs and c0 > 0):
+                valid = 1
+                R, t = np.eye(3), np.zeros(3)
+                res = [P @ (a - b) for P, a, b in zip(Ps, As, Bs)]
+                rho = math.sqrt(c0 / n)
+    eta = float(np.mean([np.linalg.norm(r) < tau_in for r in res]))
+    return dict(R=R, t=t, rho=rho, eta=eta, valid=valid, n_cams=len(v["cams"]), count=n)
+
+
 # ----------------------------------------------------------------------------------------------- update (Eq. 11-12)
 def quat_from_rotation_reference(R):
     """(w, x, y, z), w >= 0, of a rotation matrix: the eigenvector of Horn's symmetric 4x4 matrix."""

@@ -12,7 +12,6 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-import warp as wp
 
 from codgs_warp.cameras import CameraRig
 from codgs_warp.config import UpdateConfig, chi2_quantile, scene_length_scale
@@ -164,7 +163,11 @@ def reference_pipeline(up, cfg, rig, motions, depth, alpha, means, quats):
         vox = ref.accumulate_reference(ps, pd, pc, kept, up.grid_origins[s_i], s)
         solved = {}
         for cell, v in vox.items():
-            r = ref.solve_voxel_reference(v, ps, pd, up.floor[s_i], cfg.consensus, cfg.significance, spo, up.tau_in_m)
+            if cfg.fit == "ray":
+                r = ref.solve_voxel_ray_reference(v, ps, pd, pc, rig.centers, cfg.ray_epsilon, up.floor[s_i], cfg.consensus, cfg.significance, spo,
+                                                  up.tau_in_m)  # fmt: skip
+            else:
+                r = ref.solve_voxel_reference(v, ps, pd, up.floor[s_i], cfg.consensus, cfg.significance, spo, up.tau_in_m)
             r["center"] = v["center"]
             r["mask"] = sum(1 << c for c in v["cams"])
             solved[cell] = r
@@ -258,15 +261,15 @@ def test_lift_sample_positions_and_tau_mot(device):
 
 
 # ----------------------------------------------------------------------------------------------- voxels + Kabsch
-@pytest.mark.parametrize("significance", [None, 1e-3])
-def test_voxel_moments_and_fits_match_reference(device, rng, significance):
-    # a plane turning 2 deg + 3 cm with 0.3 px MV noise, three scales: per voxel the exact count, camera set,
+@pytest.mark.parametrize("fit,significance", [("kabsch", None), ("kabsch", 1e-3), ("ray", None), ("ray", 1e-3)])
+def test_voxel_moments_and_fits_match_reference(device, rng, fit, significance):
+    # a plane turning 2 deg + 3 cm with 0.3 px MV noise, three scales, Kabsch or ray fit: per voxel the exact count, camera set,
     # validity and the R, t (1e-9), rho and eta (exact) of the twin; rho to 1e-7 m: its closed form from the moments
     # (Eq. 10 via S_aa + S_bb - 2 tr(R H)) cancels, leaving sqrt(eps * spread^2) ~ 1e-9 m on perfectly fit voxels
     rig = make_rig(4)
     depth, alpha = plane_depth(rig)
     cfg = UpdateConfig(scales_m=(1.0, 0.5, 0.25), tau_obs="fixed", tau_min=3, tau_0=20, samples_per_block=4, significance=significance,
-                       tau_in_m=0.01)  # fmt: skip
+                       tau_in_m=0.01, fit=fit)  # fmt: skip
     up = MotionUpdater(cfg, rig, device=device)
     g = plane_gaussians(16, device=device, rng=rng)
     R, t = rigid(0.035, (0.03, 0.0, 0.0))
@@ -546,14 +549,16 @@ def test_moving_plane_end_to_end(device, rng):
         assert min(np.abs(qt - q).max(), np.abs(qt + q).max()) < 1e-5
 
 
-def test_oblique_views_lift_bias(device, rng):
+@pytest.mark.parametrize("fit", ["kabsch", "ray"])
+def test_oblique_views_lift_bias(device, rng, fit):
     # the same plane seen obliquely (57 deg elevation) moving in its plane: Eq. 4 takes the source depth for the
     # destination, so each correspondence is off by the depth change along its view ray, and pooling 5 views does not
-    # cancel it. This pins the size of that bias of the paper's lift (a characterisation, not a target): the Gaussians
-    # move most of the way, median error < 40 % and 90th percentile < 60 % of the true displacement
+    # cancel it. This pins the size of that bias of the paper's lift (a characterisation, not a target): with Kabsch
+    # the Gaussians move most of the way, median error < 40 % and 90th percentile < 60 % of the true displacement;
+    # the ray fit (fit="ray") trusts each correspondence across its ray only: median < 20 %, p90 < 30 %
     rig = make_rig(5)
     depth, alpha = plane_depth(rig)
-    up = MotionUpdater(UpdateConfig(scales_m=(1.0, 0.5), tau_obs="fixed", tau_min=5, tau_0=40), rig, device=device)
+    up = MotionUpdater(UpdateConfig(scales_m=(1.0, 0.5), tau_obs="fixed", tau_min=5, tau_0=40, fit=fit), rig, device=device)
     g = plane_gaussians(20, device=device, rng=rng)
     R, t = rigid(math.radians(2.0), (0.03, -0.01, 0.0))
     m0 = g.means_numpy().astype(np.float64)
@@ -562,7 +567,10 @@ def test_oblique_views_lift_bias(device, rng):
     assert moved.mean() > 0.8
     truth = m0 @ R.T + t
     ratio = np.linalg.norm(g.means_numpy() - truth, axis=1)[moved] / np.linalg.norm(truth - m0, axis=1)[moved]
-    assert np.median(ratio) < 0.4 and np.percentile(ratio, 90) < 0.6
+    if fit == "kabsch":
+        assert np.median(ratio) < 0.4 and np.percentile(ratio, 90) < 0.6
+    else:  # the ray fit removes most of the bias (measured here: median 0.11, p90 0.21, vs 0.33 and 0.42)
+        assert np.median(ratio) < 0.2 and np.percentile(ratio, 90) < 0.3
 
 
 def test_step_renders_depth_with_the_rasterizer(device, rng):
