@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from types import SimpleNamespace
 
@@ -14,6 +15,8 @@ from matplotlib.quiver import Quiver
 
 from codgs_warp import viz
 from codgs_warp.cameras import CameraRig
+from codgs_warp.codec import FrameMotion
+from codgs_warp.motion import VoxelField
 
 
 def _ring_rig(C: int = 5, radius: float = 3.0, W: int = 160, H: int = 96) -> CameraRig:
@@ -34,18 +37,19 @@ def _ring_rig(C: int = 5, radius: float = 3.0, W: int = 160, H: int = 96) -> Cam
     return CameraRig.from_arrays(Ks=Ks, viewmats=np.array(V), width=W, height=H)
 
 
-def _field(rng, V: int = 40, scale: float = 0.25):
-    """A voxel field of the documented shapes: centres [V,3] m, R [V,3,3], t [V,3] m, rho/eta/count/n_cams [V]."""
+def _field(rng, V: int = 40, scale: float = 0.25) -> VoxelField:
+    """A VoxelField of V voxels on the grid of ``scale`` with small random rotations about z and translations."""
     centres = (np.floor(rng.normal(size=(V, 3)) / scale) + 0.5) * scale
     angles = rng.normal(size=V) * 0.05
     R = np.stack([[[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]] for a in angles])
     t = rng.normal(size=(V, 3)) * 0.01
     valid = rng.uniform(size=V) > 0.3
-    return SimpleNamespace(
-        centers=centres.astype(np.float32), R=R.astype(np.float32), t=t.astype(np.float32),
-        rho=rng.uniform(0, 2e-3, V).astype(np.float32), eta=rng.uniform(0, 1, V).astype(np.float32),
-        count=rng.integers(1, 200, V).astype(np.int32), n_cams=rng.integers(1, 5, V).astype(np.int32),
-        valid=valid, moving=valid & (rng.uniform(size=V) > 0.5), scale=scale,
+    n_cams = rng.integers(1, 5, V).astype(np.int32)
+    return VoxelField(
+        scale=scale, centers=centres, R=R, t=t,
+        rho=rng.uniform(0, 2e-3, V), eta=rng.uniform(0, 1, V),
+        count=rng.integers(1, 200, V).astype(np.int32), n_cams=n_cams,
+        camera_mask=((1 << n_cams.astype(np.int64)) - 1), valid=valid, moving=valid & (rng.uniform(size=V) > 0.5),
     )
 
 
@@ -56,12 +60,10 @@ def _quivers(fig: Figure) -> list[Quiver]:
 def test_voxel_displacements_of_known_transforms(rng):
     # a rotation about the voxel's own centre leaves the centre in place; a pure translation moves it by t
     f = _field(rng, V=6)
-    c = f.centers.astype(np.float64)
-    R = f.R.astype(np.float64)
-    f.t = (c - np.einsum("vij,vj->vi", R, c)).astype(np.float64)  # R c + t = c
-    np.testing.assert_allclose(viz.voxel_displacements(f), 0.0, atol=1e-6)
-    f.R = np.tile(np.eye(3), (6, 1, 1))
-    f.t = rng.normal(size=(6, 3))
+    c, R = f.centers, f.R
+    f = dataclasses.replace(f, t=c - np.einsum("vij,vj->vi", R, c))  # R c + t = c
+    np.testing.assert_allclose(viz.voxel_displacements(f), 0.0, atol=1e-12)
+    f = dataclasses.replace(f, R=np.tile(np.eye(3), (6, 1, 1)), t=rng.normal(size=(6, 3)))
     np.testing.assert_allclose(viz.voxel_displacements(f), f.t, atol=1e-12)
 
 
@@ -84,8 +86,8 @@ def test_plot_motion_vectors_arrows_go_from_src_to_dst(rng):
     dst = rng.uniform(0, [W, H], (M, 2)).astype(np.float32)
     src = (dst + rng.normal(size=(M, 2))).astype(np.float32)
     src[:10] = dst[:10]  # ten still blocks: dots, no arrows
-    fm = SimpleNamespace(index=3, kind="P", dst=dst, src=src, size=np.full((M, 2), 16, np.int32),
-                         image=rng.integers(0, 255, (H, W, 3), dtype=np.uint8))
+    fm = FrameMotion(index=3, kind="P", dst=dst, src=src, size=np.full((M, 2), 16, np.int32),
+                     image=rng.integers(0, 255, (H, W, 3), dtype=np.uint8))
     fig = viz.plot_motion_vectors(fm, min_magnitude=1e-6, max_arrows=None)
     (q,) = _quivers(fig)
     assert q.N == M - 10
@@ -95,14 +97,14 @@ def test_plot_motion_vectors_arrows_go_from_src_to_dst(rng):
     np.testing.assert_allclose(np.stack([q.U, q.V], 1)[order], (dst - src)[10:][ref], atol=1e-5)
     assert fig.axes[0].images[0].get_extent() == [0, W, H, 0]  # pixel centres at half-integers
     # the image may come separately (decoded elsewhere), or not at all
-    fm.image = None
+    fm = dataclasses.replace(fm, image=None)
     assert isinstance(viz.plot_motion_vectors(fm), Figure)
     assert viz.plot_motion_vectors(fm, image=np.zeros((H, W, 3), np.uint8)).axes[0].images
 
 
 def test_plot_motion_vectors_of_an_i_frame_is_empty_but_valid():
-    fm = SimpleNamespace(index=0, kind="I", dst=np.zeros((0, 2), np.float32), src=np.zeros((0, 2), np.float32),
-                         size=np.zeros((0, 2), np.int32), image=np.zeros((16, 16, 3), np.uint8))
+    fm = FrameMotion(index=0, kind="I", dst=np.zeros((0, 2), np.float32), src=np.zeros((0, 2), np.float32),
+                     size=np.zeros((0, 2), np.int32), image=np.zeros((16, 16, 3), np.uint8))
     fig = viz.plot_motion_vectors(fm)
     assert not _quivers(fig)
 
@@ -151,7 +153,7 @@ def test_plot_voxel_field_one_panel_per_scale_3d(color_by, rng):
 
 def test_plot_voxel_field_with_no_valid_voxel_and_bad_options(rng):
     f = _field(rng, 10)
-    f.valid = np.zeros(10, bool)
+    f = dataclasses.replace(f, valid=np.zeros(10, bool), moving=np.zeros(10, bool))
     assert isinstance(viz.plot_voxel_field(f, view="top"), Figure)
     with pytest.raises(ValueError, match="color_by"):
         viz.plot_voxel_field(f, color_by="colour")
@@ -257,8 +259,8 @@ def plane_step():
         uv = Xc @ rig.Ks[c].T
         src = uv[:, :2] / uv[:, 2:3]
         m = int(hit.sum())
-        motions.append(SimpleNamespace(index=1, kind="P", dst=dst[hit].astype(np.float32), src=src.astype(np.float32),
-                                       size=np.full((m, 2), 8, np.int32), image=None))
+        motions.append(FrameMotion(index=1, kind="P", dst=dst[hit].astype(np.float32), src=src.astype(np.float32),
+                                   size=np.full((m, 2), 8, np.int32)))
     cfg = UpdateConfig(scales_m=(0.5, 0.25), tau_obs="fixed", tau_min=3, tau_0=6, significance=None)
     before = gauss.means_numpy().copy()
     up = MotionUpdater(cfg, rig, device="cpu")
