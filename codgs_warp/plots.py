@@ -51,23 +51,33 @@ def plot_gop(metrics: Mapping[str, Any], *, title: str | None = None) -> Figure:
     axes = fig.subplots(2, ncols, squeeze=False)
     for row, key, unit in ((0, "psnr", "PSNR (dB)"), (1, "ssim", "SSIM")):
         ax = axes[row, 0]
-        for name, m in methods.items():
-            y = _series(m.get(key, []))
+        series = {name: _series(m.get(key, [])) for name, m in methods.items()}
+        off = _off_axis(series)
+        for name, y in series.items():
+            if name in off:
+                continue
             style = METHOD_STYLE.get(name, {"label": name})
             ax.plot(x[: len(y)], y, marker=style.get("marker", "."), ms=3, color=style.get("color"), label=style["label"])
         ax.set_ylabel(unit)
+        _note_off_axis(ax, {n: series[n] for n in off}, "")
         if ncols == 2:
             ax2 = axes[row, 1]
-            base = _series(methods["static"].get(key, []))
-            for name, m in methods.items():
+            base = series["static"]
+            deltas = {}
+            for name, y in series.items():
                 if name == "static":
                     continue
-                y = _series(m.get(key, []))
                 n = min(len(y), len(base))
+                deltas[name] = (x[:n], y[:n] - base[:n])
+            off_d = _off_axis({k: v[1] for k, v in deltas.items()}, around_zero=True)
+            for name, (xx, d) in deltas.items():
+                if name in off_d:
+                    continue
                 style = METHOD_STYLE.get(name, {"label": name})
-                ax2.plot(x[:n], y[:n] - base[:n], marker=style.get("marker", "."), ms=3, color=style.get("color"), label=style["label"])
+                ax2.plot(xx, d, marker=style.get("marker", "."), ms=3, color=style.get("color"), label=style["label"])
             ax2.axhline(0.0, color="k", lw=0.8)
             ax2.set_ylabel(f"Δ{unit.split()[0]} over static")
+            _note_off_axis(ax2, {n: deltas[n][1] for n in off_d}, "+")
     for ax in axes.ravel():
         for xi, k in zip(x, kinds):
             if k == "I":
@@ -78,6 +88,33 @@ def plot_gop(metrics: Mapping[str, Any], *, title: str | None = None) -> Figure:
     axes[0, 0].legend(fontsize=8)
     fig.suptitle(title if title is not None else str(metrics.get("dataset", "")))
     return fig
+
+
+def _off_axis(series: Mapping[str, np.ndarray], *, around_zero: bool = False) -> list[str]:
+    """The reference curves ("oracle") so far from the others that drawing them would flatten the others: their
+    range exceeds the others' span by more than 3 spans. Only "oracle" is ever left out (it is an upper bound)."""
+    if "oracle" not in series or len(series) < 2:
+        return []
+    rest = np.concatenate([v for k, v in series.items() if k != "oracle"] + ([np.zeros(1)] if around_zero else []))
+    rest = rest[np.isfinite(rest)]
+    o = series["oracle"]
+    o = o[np.isfinite(o)]
+    if rest.size == 0 or o.size == 0:
+        return []
+    lo, hi = rest.min(), rest.max()
+    span = max(hi - lo, 1e-9)
+    return ["oracle"] if (o.max() > hi + 3 * span or o.min() < lo - 3 * span) else []
+
+
+def _note_off_axis(ax, series: Mapping[str, np.ndarray], sign: str) -> None:
+    lines = []
+    for name, y in series.items():
+        y = y[np.isfinite(y)]
+        if y.size:
+            label = METHOD_STYLE.get(name, {"label": name})["label"]
+            lines.append(f"{label}: {y[1:].mean() if y.size > 1 else y.mean():{sign}.3g} on the P-frames (off the axis)")
+    if lines:
+        ax.text(0.99, 0.02, "\n".join(lines), transform=ax.transAxes, ha="right", va="bottom", fontsize=7, color=METHOD_STYLE["oracle"]["color"])
 
 
 def pareto_front(ms: Sequence[float], quality: Sequence[float]) -> list[int]:

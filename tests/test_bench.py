@@ -125,3 +125,15 @@ def test_bench_refuses_unknown_names(capsys):
     for argv, what in ((["--quick", "--sweep", "colour"], "unknown sweep knob"), (["--quick", "--presets", "ultra"], "unknown preset"), (["--scene", "moon"], "unknown scene")):
         assert main(argv) == 2
         assert what in capsys.readouterr().err
+
+
+def test_plot_gop_keeps_a_far_oracle_off_the_axes():
+    m = _metrics_dict()
+    m["methods"]["oracle"]["psnr"] = [58.9] * 6  # a pixel-exact oracle, 30 dB above the rest
+    fig = plots.plot_gop(m)
+    psnr_ax, dpsnr_ax = fig.get_axes()[0], fig.get_axes()[1]
+    for ax in (psnr_ax, dpsnr_ax):
+        assert not [ln for ln in ax.get_lines() if ln.get_label().startswith("oracle")]
+        assert any("off the axis" in t.get_text() for t in ax.texts)
+    # SSIM of the oracle is close to the others here: drawn
+    assert [ln for ln in fig.get_axes()[2].get_lines() if ln.get_label().startswith("oracle")]
