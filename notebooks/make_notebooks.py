@@ -78,11 +78,11 @@ print(f"keyframe 0: {keyframe.count} Gaussians")
 viz.plot_rig(ds.train, test=ds.test, points=keyframe.means_numpy(), max_points=2000,
              title=f"{ds.train.count} train and {ds.test.count} held-out cameras around {keyframe.count} Gaussians")
 """),
-    md("## Stream it\n`StreamController` decodes the train streams, updates the Gaussians at each P-frame and renders the test cameras; the baselines run on the same frames: `static` freezes the keyframe for the whole GOP, `oracle` moves the Gaussians to their true positions (the upper bound of any motion update)."),
+    md("## Stream it\n`StreamController` decodes the train streams, updates the Gaussians at each P-frame and renders the test cameras; the baselines run on the same frames: `static` freezes the keyframe for the whole GOP, `oracle` moves the Gaussians to their true positions (the upper bound of any motion update), `flow` replaces the codec MVs by dense optical flow (OpenCV DIS) on the decoded frames, lifted through the same voxel pipeline."),
     code("""
 from codgs_warp.stream import StreamController
 
-ctl = StreamController(ds, cw.UpdateConfig.preset("light"), device=DEVICE, baselines=("static", "oracle"), keep_renders=True)
+ctl = StreamController(ds, cw.UpdateConfig.preset("light"), device=DEVICE, baselines=("static", "oracle", "flow"), keep_renders=True)
 result = ctl.run()
 metrics = result.to_dict()  # the metrics.json of `codgs-warp run`
 for name in result.methods:
@@ -90,24 +90,26 @@ for name in result.methods:
     print(f"{name:>7}: PSNR last {s['psnr_last']:.2f} dB, mean over P-frames {s['psnr_mean_p']:.2f} dB, "
           f"SSIM last {s['ssim_last']:.4f}, motion error last {s['motion_error_mm_last']:.2f} mm")
 s = metrics["methods"]["codec"]["summary"]
+share = s["oracle_gain_share_last"]
 print(f"codec vs static at the last frame: {s['delta_psnr_last_vs_static']:+.2f} dB, "
-      f"{100 * s['oracle_gain_share_last']:.1f} % of the oracle's gain")
+      + (f"{100 * share:.1f} % of the oracle's gain" if share is not None else "no oracle gain to share"))
 """),
     md("## PSNR and SSIM over the GOP\nThe figure `codgs-warp run` writes as `gop_psnr_ssim.png` (the layout of the paper's figure 3): held-out views, every method, and the gain over the static keyframe. Dotted lines mark I-frames, where every method is reset to the keyframe."),
     code('viz.plot_gop_metrics(metrics, title="tiny scene, light preset: held-out camera")'),
     md("## Where the time goes\nPer-stage milliseconds of the codec path in this run (on this device; the CPU device is for correctness, not speed)."),
     code("viz.plot_stage_times(metrics)"),
-    md("## The last frame\nA test camera's view at the end of the stream: reference (ground-truth render), the codec-MV update and the static keyframe."),
+    md("## The last frame\nA test camera's view at the end of the stream: reference (ground-truth render), the codec-MV update, the optical-flow baseline and the static keyframe."),
     code("""
 from codgs_warp.metrics import psnr
 
 last = result.frames[-1]
 cam = 0
 ref = last.reference[cam]
-imgs = [ref] + [last.methods[m].render[cam] for m in ("codec", "static")]
-titles = [f"reference, frame {last.index} ({ds.test.names[cam]})"] + [
-    f"{m}: {psnr(last.methods[m].render[cam], ref):.2f} dB" for m in ("codec", "static")]
-viz.plot_images(imgs, titles)
+shown = ("codec", "flow", "static")
+imgs = [ref] + [last.methods[m].render[cam] for m in shown]
+titles = [f"reference, frame {last.index} (camera {ds.test.names[cam]})"] + [
+    f"{m}: {psnr(last.methods[m].render[cam], ref):.2f} dB" for m in shown]
+viz.plot_images(imgs, titles, ncols=2)
 """),
 ]
 
