@@ -197,6 +197,25 @@ print("moving voxels per scale:", st.moving_voxels, "- Gaussians moved per scale
 viz.plot_gaussian_motion(g0.means_numpy(), g_paper.means_numpy(), truth=gt_means, arrow_scale=10, bounds=zoom,
                          title="significance test off (the paper's rule)")
 """),
+    md("## Four variants of the update on this frame\nHow much of the true motion of the moving Gaussians each variant recovers (the projection of the update onto the true displacement, summed over them, over the true displacement's squared length), and how far it drags the Gaussians that do not move (static drift): the paper's update (Kabsch fit, `significance=None`), with the significance test, and the ray-projected fit (`fit=\"ray\"`, beyond the paper: it fits the motion across the view rays only, removing the bias of the constant-depth lift of Eq. 4)."),
+    code("""
+b0 = g0.means_numpy()
+true_d = gt_means - b0
+static_gt = ~truly_moving
+sig = config.significance or 1e-3  # the preset's false-alarm probability of the significance test
+print(f"{'variant':>38} | {'recovered':>9} | {'error of moving (mm)':>20} | {'static drift (mm)':>17}")
+for fit in ("kabsch", "ray"):
+    for significance in (None, sig):
+        cfg = config.with_(fit=fit, significance=significance)
+        name = f"fit={fit}, significance={significance}" + (" (the paper)" if fit == "kabsch" and significance is None else "")
+        gv = g0.copy()
+        cw.MotionUpdater(cfg, ds.train, device=DEVICE).step(gv, motions)
+        d = gv.means_numpy() - b0
+        share = np.sum(d[truly_moving] * true_d[truly_moving]) / np.sum(true_d[truly_moving] ** 2)
+        err = np.linalg.norm(gv.means_numpy()[truly_moving] - gt_means[truly_moving], axis=1).mean() * 1e3
+        drift = np.linalg.norm(d[static_gt], axis=1).mean() * 1e3
+        print(f"{name:>38} | {100 * share:8.1f}% | {err:20.2f} | {drift:17.3f}")
+"""),
     md("## Rendered view before and after\nA held-out test camera at frame 1: the reference, G(0) unchanged, and G(1) after the update."),
     code("""
 from codgs_warp.metrics import psnr
