@@ -117,6 +117,9 @@ def _row(result, method: str, *, label: str, group: str, config, static=None, or
         row[key] = _mean([getattr(m, key) for m in mf])
         v = getattr(last, key)
         row[key + "_last"] = v if math.isfinite(v) else None
+    if any(m.motion_error_kinds_mm for m in mf):
+        kinds = sorted({k for m in mf for k in m.motion_error_kinds_mm})
+        row["motion_error_kinds_mm"] = {k: _mean([m.motion_error_kinds_mm.get(k) for m in mf]) for k in kinds}
     if last.motion_error_kinds_mm:
         row["motion_error_kinds_mm_last"] = {k: (v if math.isfinite(v) else None) for k, v in last.motion_error_kinds_mm.items()}
     row["skipped_frames"] = sum(m.skipped for m in mf)
@@ -125,6 +128,12 @@ def _row(result, method: str, *, label: str, group: str, config, static=None, or
         row["delta_psnr"] = _mean([m.psnr - s for m, s in zip(mf, sp)])
         row["delta_ssim"] = _mean([m.ssim - s for m, s in zip(mf, static["ssim_p"])])
         row["delta_psnr_last"] = (last.psnr - static["psnr_last"]) if math.isfinite(last.psnr - static["psnr_last"]) else None
+        mv = [(m.motion_error_kinds_mm.get("moving"), e) for m, e in zip(mf, static.get("moving_err_p", []))]
+        mv = [(a, b) for a, b in mv if a is not None and b is not None and b > 1e-9]
+        if mv:
+            row["displacement_recovered"] = float(np.mean([1.0 - a / b for a, b in mv]))
+            a, b = mv[-1]
+            row["displacement_recovered_last"] = 1.0 - a / b
         if oracle is not None:
             gains = [(m.psnr - s, o - s) for m, s, o in zip(mf, sp, oracle["psnr_p"]) if math.isfinite(m.psnr - s) and math.isfinite(o - s)]
             den = sum(g[1] for g in gains)
@@ -140,6 +149,7 @@ def _method_series(result, method: str) -> dict[str, Any]:
         "psnr_p": [f.methods[method].psnr for f in p],
         "ssim_p": [f.methods[method].ssim for f in p],
         "psnr_last": result.frames[-1].methods[method].psnr,
+        "moving_err_p": [f.methods[method].motion_error_kinds_mm.get("moving") for f in p],
     }
 
 
@@ -169,7 +179,7 @@ def _fmt(v, spec):
 def format_table(rows: list[dict[str, Any]]) -> str:
     """The benchmark table: one line per row, ms per stage (medians over the P-frames), end-to-end ms, the
     throughput of the timing pass (presets only), and quality (means over the P-frames)."""
-    head = ["label", *UPDATE_STAGES, "e2e", "fps", "PSNR", "SSIM", "dPSNR", "oracle%", "err mm", "seen", "unseen"]
+    head = ["label", *UPDATE_STAGES, "e2e", "fps", "PSNR", "SSIM", "dPSNR", "oracle%", "disp%", "err mm", "seen", "unseen", "drift"]
     lines = []
     for r in rows:
         ms = r.get("ms", {})
@@ -184,9 +194,11 @@ def format_table(rows: list[dict[str, Any]]) -> str:
                 _fmt(r.get("ssim"), ".4f"),
                 _fmt(r.get("delta_psnr"), "+.2f"),
                 _fmt(None if r.get("oracle_share") is None else 100 * r["oracle_share"], ".0f"),
+                _fmt(None if r.get("displacement_recovered") is None else 100 * r["displacement_recovered"], ".0f"),
                 _fmt(r.get("motion_error_mm"), ".1f"),
                 _fmt(r.get("motion_error_seen_mm"), ".1f"),
                 _fmt(r.get("motion_error_unseen_mm"), ".1f"),
+                _fmt((r.get("motion_error_kinds_mm_last") or {}).get("static"), ".2f"),
             ]
         )
     widths = [max(len(h), *(len(ln[i]) for ln in lines)) if lines else len(h) for i, h in enumerate(head)]
@@ -277,7 +289,9 @@ def run_bench(
         "notes": "ms: medians over the P-frames (p10/p90 in ms_p10_p90), device-synchronised per stage, decode as wall "
         "time; end_to_end = decode + update stages + render, run one after the other; loop_ms/throughput_fps from a "
         "pass with nothing else in the loop (decode of t+1 overlapped). psnr/ssim/delta_psnr: means over the P-frames "
-        "on the test cameras; oracle_share = sum of the PSNR gain over static / sum of the oracle's.",
+        "on the test cameras; oracle_share = sum of the PSNR gain over static / sum of the oracle's; displacement_recovered = "
+        "1 - motion error of the moving parts / that of the static keyframe (mean over the P-frames); the table's "
+        "'drift' column is the error of the static content at the last frame, mm.",
     }
 
     def done_row():

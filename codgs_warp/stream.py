@@ -78,7 +78,8 @@ class MethodFrame:
         motion_error_seen_mm / _seen_p95_mm: Gaussians seen by some train camera at frame 0.
         motion_error_unseen_mm / _unseen_p95_mm: the rest.
         motion_error_kinds_mm: mean error per motion kind of the synthetic scene ("static", "rigid", ...), when the
-            dataset labels them (``ground_truth_kinds()``): the static drift is the "static" entry.
+            dataset labels them (``ground_truth_kinds()``): the static drift is the "static" entry; "moving" is every
+            Gaussian not labelled static.
         ms: stage name -> milliseconds (see :data:`STAGES`).
         skipped: True when the update produced NaN/Inf and was rolled back.
         stats: the updater's statistics of this frame as a dict (codec and flow, P-frames), else None.
@@ -216,6 +217,9 @@ class StreamResult:
             s["delta_psnr_last_vs_static"] = _json_number(last.psnr - st.psnr)
             s["delta_ssim_last_vs_static"] = _json_number(last.ssim - st.ssim)
             s["delta_psnr_mean_p_vs_static"] = _nanmean([f.methods[method].psnr - f.methods["static"].psnr for f in p])
+            mv, ms_ = last.motion_error_kinds_mm.get("moving"), st.motion_error_kinds_mm.get("moving")
+            if mv is not None and ms_ is not None and ms_ > 1e-9:
+                s["displacement_recovered_last"] = _json_number(1.0 - mv / ms_)  # of the moving parts' true displacement
             if "oracle" in self.methods:
                 orc = self.frames[-1].methods["oracle"]
                 gain = orc.psnr - st.psnr
@@ -501,6 +505,8 @@ class StreamController:
                 if hasattr(ds, "ground_truth_kinds"):
                     try:
                         self._kinds = {str(k): np.asarray(v, dtype=bool).reshape(-1) for k, v in ds.ground_truth_kinds().items()}
+                        if "static" in self._kinds:
+                            self._kinds["moving"] = ~self._kinds["static"]  # every part that moves, for the share recovered
                     except (OSError, ValueError) as e:
                         warnings.warn(f"{getattr(ds, 'root', 'dataset')}: no motion-kind labels ({e}); motion error per kind not reported")
             elif "oracle" in self.baselines or self.evaluate:

@@ -107,6 +107,8 @@ def test_quick_bench_smoke(tmp_path, monkeypatch, capsys):
     assert {"static", "oracle", "light", "medium"} <= set(rows) and any(k.startswith("flow") for k in rows)
     assert rows["static"]["delta_psnr"] == pytest.approx(0.0) and rows["oracle"]["oracle_share"] == pytest.approx(1.0)
     assert rows["oracle"]["motion_error_mm"] == pytest.approx(0.0, abs=1e-3)
+    assert rows["oracle"]["displacement_recovered"] == pytest.approx(1.0) and rows["static"]["displacement_recovered"] == pytest.approx(0.0)
+    assert rows["static"]["motion_error_kinds_mm"]["static"] == pytest.approx(0.0, abs=1e-6)  # the frozen keyframe: no drift
     for name in ("light", "medium"):
         r = rows[name]
         assert set(r["ms"]) >= {"decode", "depth", "lift", "voxels", "kabsch", "update", "render", "end_to_end"}
