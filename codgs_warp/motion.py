@@ -5,8 +5,9 @@
     depth of G(t-1) per camera (codgs_warp.render, depth mode, on cameras.resized(depth_factor))
     lift          kernels/lift.py        MV samples -> 3D correspondences (p_s, p_d, camera), Eq. 2-4
     voxels        kernels/voxel_hash.py  per scale: hash voxel floor(p_d / s), float64 moments, Eq. 6 inputs
-    kabsch        kernels/kabsch.py      per voxel: R, t (Eq. 7), rho (closed form), validity (Eq. 8-9),
-                                         significance test, eta (second pass over the correspondences)
+    kabsch        kernels/kabsch.py      per voxel: R, t (Eq. 7; or the ray-projected fit, UpdateConfig.fit),
+                                         rho (closed form), validity (Eq. 8-9), significance test,
+                                         eta (second pass over the correspondences)
     update        kernels/update.py      per Gaussian: rule FF / FR / IR (Eq. 11), g' = R g + t, q' = q(R) q (Eq. 12)
 
 Precision: correspondences are float64 world points (the lift back-projects in float64), moments are float64
@@ -120,8 +121,9 @@ class MotionUpdater:
         config: the :class:`~codgs_warp.config.UpdateConfig`.
         cameras: the input rig (at most 64 cameras); MVs come one list entry per camera, rig order.
         device: Warp device (None: CUDA when present, else CPU).
-        timing: when True, :attr:`stage_ms` holds device-synchronised stage times of the last step
-            (``depth``, ``lift``, ``voxels``, ``kabsch``, ``update``, ms).
+        timing: when True, :attr:`stage_ms` holds device-synchronised stage times of the last step, ms:
+            ``depth`` (render), ``lift`` (MV upload + lift), ``voxels`` (hash insert + moments), ``kabsch``
+            (fits, validity, eta pass), ``update`` (select + apply). The synchronisations cost a little.
     """
 
     def __init__(self, config: UpdateConfig, cameras: CameraRig, *, device=None, timing: bool = False):

@@ -315,7 +315,7 @@ def test_select_and_apply_matches_reference(device, rng, rule):
     st = up.step_with_depth(g, motions, depth, alpha)
     rp = reference_pipeline(up, cfg, rig, motions, depth, alpha, means0, quats0)
     sel = up.selected_scale()
-    assert (sel >= 0).any() and (sel == -1).any() or (sel >= 0).all()
+    assert (sel >= 0).mean() > 0.5 and len(set(sel.tolist()) - {-1}) >= 2  # several scales in use
     same = sel == rp["selected"]
     for i in np.flatnonzero(~same):  # only float ties may differ
         vals = []
