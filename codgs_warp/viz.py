@@ -431,7 +431,8 @@ def plot_voxel_field(
 ) -> Figure:
     """The voxel motion field of one or several scales: voxel centres with their displacement arrows.
 
-    Valid voxels (Eq. 9) are coloured by ``color_by``; invalid ones are grey (their fits are not used).
+    Valid voxels (Eq. 9) are coloured by ``color_by``: circles where the voxel moves, squares where it is valid but
+    keeps the identity (``moving`` False: its fit is not significant); invalid ones are grey (their fits are unused).
 
     Args:
         field: a VoxelField, or a sequence of them (one panel per scale, side by side). A VoxelField has
@@ -462,6 +463,8 @@ def plot_voxel_field(
         c = c_all[keep]
         d = voxel_displacements(f)[keep]
         valid = valid_all[keep]
+        mv_all = getattr(f, "moving", None)
+        moving_v = (_np(mv_all, bool).reshape(-1)[keep] if mv_all is not None else valid)[valid]  # [valid] bool
         if color_by == "motion":
             val = np.linalg.norm(d, axis=1) * unit
         else:
@@ -486,7 +489,11 @@ def plot_voxel_field(
                 ax.scatter(*c[inv].T, s=3, c=[_INVALID_GREY], alpha=0.35, depthshade=False)
             if valid.any():
                 _segments3d(ax, c[valid], tip[valid], cols, lw=1.2)
-                sc = ax.scatter(*c[valid].T, s=14, c=vv, cmap=cm, norm=norm, depthshade=False, edgecolors="k", linewidths=0.3)
+                cv = c[valid]
+                for sel_m, marker in ((moving_v, "o"), (~moving_v, "s")):
+                    if sel_m.any():
+                        sc = ax.scatter(*cv[sel_m].T, s=14, c=vv[sel_m], cmap=cm, norm=norm, marker=marker,
+                                        depthshade=False, edgecolors="k", linewidths=0.3)
             pts = np.concatenate([c, tip[valid]]) if len(c) else np.zeros((1, 3))
             _set_equal_3d(ax, pts)
         else:
@@ -496,16 +503,26 @@ def plot_voxel_field(
                 ax.scatter(c[inv, i], c[inv, j], s=4, c=[_INVALID_GREY], alpha=0.4, linewidths=0)
             if valid.any():
                 order = np.argsort(c[valid][:, 3 - i - j])  # draw low voxels first
-                cv, dv = c[valid][order], d[valid][order]
+                cv, dv, mo = c[valid][order], d[valid][order], moving_v[order]
                 ax.quiver(cv[:, i], cv[:, j], k_arrow * dv[:, i], k_arrow * dv[:, j], color=cols[order],
                           angles="xy", scale_units="xy", scale=1.0, width=0.004)
-                sc = ax.scatter(cv[:, i], cv[:, j], s=16, c=vv[order], cmap=cm, norm=norm, edgecolors="k", linewidths=0.3)
+                for sel_m, marker in ((mo, "o"), (~mo, "s")):
+                    if sel_m.any():
+                        sc = ax.scatter(cv[sel_m, i], cv[sel_m, j], s=16, c=vv[order][sel_m], cmap=cm, norm=norm,
+                                        marker=marker, edgecolors="k", linewidths=0.3)
             if len(c):
                 ax.set_xlim(c[:, i].min() - s, c[:, i].max() + s)
                 ax.set_ylim(c[:, j].min() - s, c[:, j].max() + s)
             _label_plane(ax, up)
         if valid.any():
             fig.colorbar(sc, ax=ax, label=label, shrink=0.7, pad=0.12 if view == "3d" else 0.02)
+        if k == 0:
+            from matplotlib.lines import Line2D
+
+            ax.legend(handles=[Line2D([], [], ls="", marker="o", mfc="w", mec="k", label="valid, moving"),
+                               Line2D([], [], ls="", marker="s", mfc="w", mec="k", label="valid, static (identity)"),
+                               Line2D([], [], ls="", marker="o", mfc=_INVALID_GREY, mec=_INVALID_GREY, ms=4, label="invalid")],
+                      fontsize=6, loc="upper left")
         mv = getattr(f, "moving", None)
         moving = f", {int(np.sum(mv))} moving" if mv is not None else ""
         ax.set_title(title if (title and n == 1) else
