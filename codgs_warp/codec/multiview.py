@@ -257,7 +257,7 @@ class MultiViewReader:
             counts = [i[0] for i in self._backend.infos]
             if None not in counts and len(set(counts)) > 1:
                 raise CameraMismatchError(
-                    f"cameras disagree on frame count: {_group(self.names, [f'{c} frames' for c in counts])}"
+                    f"{self._odd_paths(counts)}: cameras disagree on frame count: {_group(self.names, [f'{c} frames' for c in counts])}"
                 )
         except BaseException:
             self.close()
@@ -298,6 +298,15 @@ class MultiViewReader:
         """The next frame of all cameras, or None at the end."""
         return next(self, None)
 
+    def _odd_paths(self, values) -> str:
+        """The files of the cameras whose value differs from the most common one (the first when tied), for
+        messages that name the file at fault."""
+        counts: dict = {}
+        for v in values:
+            counts[v] = counts.get(v, 0) + 1
+        common = max(counts, key=lambda v: counts[v])
+        return ", ".join(p for p, v in zip(self.paths, values) if v != common)
+
     def _assemble(self, results, wait_ms) -> MultiViewFrame | None:
         for name, (fm, exc, _, _) in zip(self.names, results):
             if exc is not None:
@@ -310,18 +319,18 @@ class MultiViewReader:
             return None
         if any(ended):
             raise CameraMismatchError(
-                "cameras disagree on frame count: "
+                f"{self._odd_paths(ended)}: cameras disagree on frame count: "
                 + _group(self.names, ["ended" if e else f"have frame {fm.index}" for e, fm in zip(ended, fms)])
             )
         indices = [fm.index for fm in fms]
         if len(set(indices)) > 1:
             raise CameraMismatchError(
-                f"cameras out of step (a frame was skipped?): {_group(self.names, [f'frame {i}' for i in indices])}"
+                f"{self._odd_paths(indices)}: cameras out of step (a frame was skipped?): {_group(self.names, [f'frame {i}' for i in indices])}"
             )
         kinds = [fm.kind for fm in fms]
         if len(set(kinds)) > 1:
             raise CameraMismatchError(
-                f"cameras disagree on the I/P pattern at frame {indices[0]}: "
+                f"{self._odd_paths(kinds)}: cameras disagree on the I/P pattern at frame {indices[0]}: "
                 + _group(self.names, [f"{k}-frame" for k in kinds])
             )
         t0 = min(r[2] for r in results)

@@ -54,7 +54,10 @@ def open_input(path):
     """
     p = check_input_file(path)
     try:
-        container = av.open(p, mode="r")
+        # metadata_errors="replace": a damaged tag string must not stop the decode (strict raises UnicodeDecodeError)
+        container = av.open(p, mode="r", metadata_errors="replace")
+    except UnicodeDecodeError as e:  # a PyAV that decodes some other string strictly
+        raise CorruptVideoError(f"{p}: cannot open as a video (undecodable metadata text: {e.reason}); the file is corrupt") from e
     except av.error.FFmpegError as e:
         if isinstance(e, OSError) and not isinstance(e, (av.error.EOFError, av.error.InvalidDataError)):
             raise VideoFileError(f"{p}: cannot open ({av_message(e)})") from e
@@ -66,7 +69,11 @@ def open_input(path):
     if not container.streams.video:
         container.close()
         raise CorruptVideoError(f"{p}: holds no video stream (truncated, corrupt or not a video)")
-    return container, container.streams.video[0]
+    stream = container.streams.video[0]
+    if stream.codec_context is None:  # e.g. a damaged sample description: FFmpeg knows no decoder for it
+        container.close()
+        raise CorruptVideoError(f"{p}: its video stream has an unknown or damaged codec tag (corrupt file?)")
+    return container, stream
 
 
 def rational_float(x) -> float | None:
