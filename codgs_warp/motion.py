@@ -178,7 +178,8 @@ class MotionUpdater:
             self._S = S
             self._corr_cap = 0  # reallocate the per-scale buffers
             self._counters = wp.zeros(1 + 5 * S, dtype=wp.int32, device=d)
-        self._frame_params = wp.ones(1, dtype=wp.float64, device=d)
+        if not hasattr(self, "_frame_params"):
+            self._frame_params = wp.ones(1, dtype=wp.float64, device=d)  # [1] correspondences per independent observation
 
     def expected_correspondences(self, means: np.ndarray, scale_m: float) -> float:
         """Expected correspondences that a surface patch of side ``scale_m`` (metres) receives in one frame.
@@ -238,7 +239,18 @@ class MotionUpdater:
             self._mv_size = wp.zeros(B, dtype=wp.vec2i, device=d)
             self._mv_cam = wp.zeros(B, dtype=wp.int32, device=d)
             self._mv_offset = wp.zeros(B, dtype=wp.int32, device=d)
-            self._num_blocks = wp.zeros(1, dtype=wp.int32, device=d)
+            # host staging (pinned on CUDA, so the per-frame copies are asynchronous; on the CPU device the
+            # device arrays are written directly)
+            pinned = d.is_cuda
+            self._mv_dev = (self._mv_dst, self._mv_src, self._mv_size, self._mv_cam, self._mv_offset)
+            self._mv_host = tuple(wp.empty(B, dtype=a.dtype, device="cpu", pinned=pinned) if d.is_cuda else a for a in self._mv_dev)
+        if not hasattr(self, "_frame_ints"):
+            pinned = d.is_cuda
+            self._frame_ints = wp.zeros(2, dtype=wp.int32, device=d)  # (blocks, MV samples) of this frame
+            self._num_blocks = self._frame_ints[0:1]
+            self._num_corr = self._frame_ints[1:2]
+            self._frame_ints_host = wp.zeros(2, dtype=wp.int32, device="cpu", pinned=pinned) if d.is_cuda else self._frame_ints
+            self._frame_params_host = wp.zeros(1, dtype=wp.float64, device="cpu", pinned=pinned) if d.is_cuda else self._frame_params
         if samples > self._corr_cap or not hasattr(self, "_corr_ps"):
             P = _next_pow2(max(samples, 1024))
             self._corr_cap = P
@@ -248,7 +260,6 @@ class MotionUpdater:
             self._corr_pd = wp.zeros(P, dtype=wp.vec3d, device=d)
             self._corr_cam = wp.zeros(P, dtype=wp.int32, device=d)
             self._corr_valid = wp.zeros(P, dtype=wp.int32, device=d)
-            self._num_corr = wp.zeros(1, dtype=wp.int32, device=d)
             self._corr_slot = wp.zeros((S, P), dtype=wp.int32, device=d)
             self._corr_vid = wp.zeros((S, P), dtype=wp.int32, device=d)
             self._table_keys = wp.full((S, T), -1, dtype=wp.int64, device=d)
@@ -303,18 +314,18 @@ class MotionUpdater:
         B = dst.shape[0]
         self._ensure_capacity(B, total)
         self._num_samples = total
-        d = self.device
+        cuda = self.device.is_cuda
         if B:
-            wp.copy(self._mv_dst, wp.array(dst, dtype=wp.vec2, device="cpu"), count=B)
-            wp.copy(self._mv_src, wp.array(src, dtype=wp.vec2, device="cpu"), count=B)
-            wp.copy(self._mv_size, wp.array(size, dtype=wp.vec2i, device="cpu"), count=B)
-            wp.copy(self._mv_cam, wp.array(cam, dtype=wp.int32, device="cpu"), count=B)
-            wp.copy(self._mv_offset, wp.array(offsets.astype(np.int32), dtype=wp.int32, device="cpu"), count=B)
+            for host, dev, val in zip(self._mv_host, self._mv_dev, (dst, src, size, cam, offsets.astype(np.int32))):
+                host.numpy().reshape(host.shape[0], -1)[:B] = val.reshape(B, -1)
+                if cuda:
+                    wp.copy(dev, host, count=B)
         spb = float(total) / B if (spa == 0 and B) else float(max(spa * spa, 1))
-        wp.copy(self._num_blocks, wp.array([B], dtype=wp.int32, device="cpu"))
-        wp.copy(self._num_corr, wp.array([total], dtype=wp.int32, device="cpu"))
-        wp.copy(self._frame_params, wp.array([max(spb, 1.0)], dtype=wp.float64, device="cpu"))
-        del d
+        self._frame_ints_host.numpy()[:] = (B, total)
+        self._frame_params_host.numpy()[0] = max(spb, 1.0)
+        if cuda:
+            wp.copy(self._frame_ints, self._frame_ints_host)
+            wp.copy(self._frame_params, self._frame_params_host)
 
     # ------------------------------------------------------------------ the update
     def step(self, gaussians, motions) -> UpdateStats:
