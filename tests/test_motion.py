@@ -469,6 +469,23 @@ def test_failed_inserts_are_counted(device, rng):
     assert st.failed_inserts[0] == st.correspondences - int(f.count.sum()) > 0
 
 
+def test_keys_beyond_the_packed_range_fail_cleanly(device):
+    # pins the 21-bit key range: with 1 mm voxels, points 500 m from the grid origin (5e5 cells) are stored and fitted,
+    # points 2 km away (2e6 cells > 2^20) are counted as failed inserts, never aliased into another voxel
+    up = MotionUpdater(UpdateConfig(scales_m=(1e-3,), tau_obs="fixed", tau_min=1, tau_0=1, consensus=1, significance=None), _two_camera_rig(),
+                       device=device)  # fmt: skip
+    g = _one_gaussian([0.0, 0.0, 0.0], [1.0, 0, 0, 0], device)
+    near = np.array([[500.0002, 0.0002, 0.0002]] * 3)
+    far = np.array([[2000.0002, 0.0002, 0.0002]] * 4)
+    ps = np.r_[near, far]
+    with pytest.warns(RuntimeWarning):
+        st = _drive_correspondences(up, g, ps, ps + 1e-5)
+    assert st.failed_inserts == (4,) and st.occupied_voxels == (1,)
+    f = up.voxel_field(0)
+    assert f.count[0] == 3
+    np.testing.assert_allclose(f.centers[0], [500.0005, 0.0005, 0.0005], atol=1e-9)
+
+
 def test_far_from_origin_scene_loses_no_precision(device, rng):
     # the same scene and motion 1e4 m from the origin: the voxel fits (R, rho) agree with the near-origin run to
     # 1e-6, and the Gaussians' displacement to 2 float32 ulps at 1e4 m (2e-3 m)
