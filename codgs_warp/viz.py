@@ -39,6 +39,7 @@ __all__ = [
     "plot_gop_metrics",
     "plot_pareto",
     "plot_stage_times",
+    "plot_motion_error",
     "voxel_displacements",
     "bounds_of",
 ]
@@ -839,4 +840,48 @@ def plot_stage_times(metrics, *, method: str = "codec", title: str | None = None
     p = [i for i, k in enumerate(kinds) if k == "P"]
     mean_p = float(np.mean(bottom[p])) if p else float(np.mean(bottom))
     ax.set_title(title or f"{method}: {mean_p:.1f} ms per P-frame (sum of stages) on {m.get('device', '?')}", fontsize=9)
+    return fig
+
+
+def plot_motion_error(metrics, *, title: str | None = None, fig: Figure | None = None) -> Figure:
+    """Distance of the Gaussians from their true positions over the frames of a run (synthetic scenes), per method:
+    mean over all Gaussians, over those some train camera saw at frame 0, and over the rest (the far faces that no
+    correspondence reaches), one panel each.
+
+    Args:
+        metrics: the ``metrics.json`` dict of ``codgs-warp run`` (or its path); reads ``methods[name]`` series
+            ``motion_error_mm``, ``motion_error_seen_mm`` and ``motion_error_unseen_mm`` ([F] mm, null where absent)
+            and ``frame_indices`` / ``kinds`` (I-frames dotted).
+    """
+    from codgs_warp.plots import METHOD_STYLE
+
+    m = _load_json(metrics)
+    methods = {k: v for k, v in (m.get("methods") or {}).items() if v.get("motion_error_mm")}
+    if not methods:
+        raise ValueError("plot_motion_error: no method has a motion error (a dataset without ground truth?)")
+    panels = [("motion_error_mm", "all Gaussians"), ("motion_error_seen_mm", "seen by a train camera"),
+              ("motion_error_unseen_mm", "seen by none")]
+    panels = [p for p in panels if any(v.get(p[0]) for v in methods.values())]
+    fig = fig or new_figure(3.6 * len(panels) + 0.4, 3.4)
+    kinds = list(m.get("kinds") or [])
+    for k, (key, name) in enumerate(panels):
+        ax = fig.add_subplot(1, len(panels), k + 1)
+        for meth, v in methods.items():
+            y = np.array([np.nan if a is None else float(a) for a in v.get(key) or []])
+            if not len(y):
+                continue
+            x = np.asarray(m.get("frame_indices") or range(len(y)))[: len(y)]
+            st = METHOD_STYLE.get(meth, {"label": meth})
+            ax.plot(x, y, marker=st.get("marker", "."), ms=3, color=st.get("color"), label=st["label"])
+        for xi, kd in zip(np.asarray(m.get("frame_indices") or range(len(kinds))), kinds):
+            if kd == "I":
+                ax.axvline(xi, color="k", ls=":", lw=0.8)
+        ax.set_title(name, fontsize=9)
+        ax.set_xlabel("frame")
+        ax.grid(alpha=0.3)
+        if k == 0:
+            ax.set_ylabel("mean distance to the true centre (mm)")
+            ax.legend(fontsize=7)
+    if title:
+        fig.suptitle(title)
     return fig

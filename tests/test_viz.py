@@ -330,3 +330,17 @@ def test_figure_png_palette_is_smaller_and_valid(rng):
     a, b = Image.open(io.BytesIO(full)), Image.open(io.BytesIO(small))
     assert a.size == b.size and b.mode == "P"
     assert viz.enable_notebook_png() is False  # not inside IPython here
+
+
+def test_plot_motion_error_panels_and_lines():
+    metrics = {"frame_indices": [0, 1, 2], "kinds": ["I", "P", "P"], "methods": {
+        "codec": {"motion_error_mm": [0.0, 1.0, 2.0], "motion_error_seen_mm": [0.0, 0.5, 1.0], "motion_error_unseen_mm": [0.0, 2.0, 4.0]},
+        "static": {"motion_error_mm": [0.0, 2.0, 4.0], "motion_error_seen_mm": [0.0, 2.0, 4.0], "motion_error_unseen_mm": [0.0, 2.0, None]},
+        "flow": {"psnr": [30.0, 29.0, 28.0]}}}  # no motion error: left out
+    fig = viz.plot_motion_error(metrics)
+    assert [a.get_title() for a in fig.axes] == ["all Gaussians", "seen by a train camera", "seen by none"]
+    lines = [l for l in fig.axes[2].get_lines() if l.get_linestyle() == "-"]
+    assert len(lines) == 2
+    np.testing.assert_array_equal(lines[1].get_ydata(), [0.0, 2.0, np.nan])
+    with pytest.raises(ValueError, match="no method"):
+        viz.plot_motion_error({"methods": {"codec": {"psnr": [1.0]}}})
