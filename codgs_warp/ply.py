@@ -107,6 +107,12 @@ def read_ply_vertices(path: str) -> dict[str, np.ndarray]:
     return {name: arr[name].astype(np.float32) for name, _ in props}
 
 
+def _umask() -> int:
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
 def write_ply_vertices(path: str, columns: dict[str, np.ndarray]) -> None:
     """Write float32 columns as a binary little-endian PLY vertex element, atomically (temp file + rename)."""
     names = list(columns)
@@ -125,6 +131,7 @@ def write_ply_vertices(path: str, columns: dict[str, np.ndarray]) -> None:
         with os.fdopen(fd, "wb") as f:
             f.write(("\n".join(header) + "\n").encode("ascii"))
             f.write(arr.tobytes())
+        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; give the file the permissions open() would
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
