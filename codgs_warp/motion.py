@@ -10,8 +10,13 @@
                                          eta (second pass over the correspondences)
     update        kernels/update.py      per Gaussian: rule FF / FR / IR (Eq. 11), g' = R g + t, q' = q(R) q (Eq. 12)
 
+Beyond the paper (config knobs): the significance test (``UpdateConfig.significance``, on by default; None is the
+paper) leaves a valid voxel static unless its fit explains significantly more than "no motion"; the observation
+floor ``tau_obs="auto"`` follows the rig (:meth:`MotionUpdater.expected_correspondences`); the ray fit
+(``fit="ray"``; default "kabsch" is the paper) removes the bias of Eq. 4's constant-depth lift.
+
 Precision: correspondences are float64 world points (the lift back-projects in float64), moments are float64
-sums relative to each voxel's own centre, and the update is applied relative to the voxel centre, so a scene
+sums (float64 atomics) relative to each voxel's own centre, and the update is applied relative to the voxel centre, so a scene
 1e4 m from the origin loses nothing beyond the float32 storage of the Gaussian means themselves.
 
 Host synchronisation: between the upload of the motion vectors (a host->device copy of this frame's blocks) and
