@@ -6,7 +6,9 @@ Every function takes what the library already produces (a :class:`~codgs_warp.ca
 arrays, a ``metrics.json`` dict, a bench JSON) and returns a :class:`matplotlib.figure.Figure`; nothing here
 recomputes the pipeline. The figures are built with the object-oriented API on a non-interactive canvas, so
 the module works headless (no display, no ``pyplot`` state) and a figure is saved with ``fig.savefig(path)``.
-Inside a notebook, a returned figure displays itself as the cell's value.
+Inside a notebook, a returned figure displays itself as the cell's value (:func:`enable_notebook_png` makes that a
+compact PNG). The GOP and Pareto figures are those of :mod:`codgs_warp.plots` (what ``codgs-warp run`` and the bench
+write); the functions here only load them from a JSON path.
 
 World coordinates are metres; a "top" view projects onto the two world axes other than ``up``.
 """
@@ -570,7 +572,6 @@ def plot_scale_selection(
     inside = np.flatnonzero(_inside(means, bounds))
     sel_pts = inside[_subsample(len(inside), max_points)]
     i, j = _plane(up)
-    bar_ax = None
     counts_all = {}
     for k, rule in enumerate(rules):
         s = _np(selections[rule], np.int64).reshape(-1)

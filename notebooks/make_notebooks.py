@@ -259,7 +259,7 @@ print(format_table(bench["rows"]))
 """),
     md("## The Pareto plot of the tiny-scene sweep\nEnd-to-end milliseconds per P-frame against PSNR on the held-out cameras (means over the P-frames), one colour per group of rows (the presets, each swept knob); the black line joins the rows no other row beats on both; the static keyframe is the dashed reference level. On the CPU device the milliseconds are those of a machine shared with other work: read the order of magnitude, not the last digit."),
     code("viz.plot_pareto(bench)"),
-    md("## Committed GPU measurements\nThe JSON files under `benchmarks/results/`, measured on the GPU machine at PanopticSports- and N3DV-like scale."),
+    md("## Committed GPU measurements\nThe results of `python -m codgs_warp.bench` committed under `benchmarks/results/` (the GPU machine's runs at PanopticSports- and N3DV-like scale), where a source checkout has them."),
     code("""
 repo = os.path.dirname(os.path.dirname(os.path.abspath(cw.__file__)))  # a source checkout (editable install)
 found = 0
