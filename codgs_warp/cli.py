@@ -37,6 +37,10 @@ def _warning_line(message, category, filename, lineno, file=None, line=None):
 
 
 def main(argv=None) -> int:
+    if os.environ.get("CODGS_WARP_VERBOSE", "0") != "1":
+        import warp as wp
+
+        wp.config.quiet = True  # before any module initialises Warp: no banner on the command line
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
