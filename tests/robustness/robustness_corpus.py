@@ -259,11 +259,13 @@ def write_corpus(tiny_root, out) -> list[str]:
     for seed in FLIP_SEEDS:
         d = fresh(f"flip-{seed:03d}")
         p = os.path.join(d, "videos", camera_for_seed(cams, seed) + ".mp4")
-        open(p, "wb").write(flip_bytes(open(p, "rb").read(), seed)[0])
+        data = open(p, "rb").read()
+        open(p, "wb").write(flip_bytes(data, seed)[0])
     for seed in TRUNCATE_SEEDS:
         d = fresh(f"truncate-{seed:03d}")
         p = os.path.join(d, "videos", camera_for_seed(cams, seed) + ".mp4")
-        open(p, "wb").write(truncate_bytes(open(p, "rb").read(), seed)[0])
+        data = open(p, "rb").read()
+        open(p, "wb").write(truncate_bytes(data, seed)[0])
     for case in META_CASES:
         damage_meta(fresh(f"meta-{case}"), case)
     for case, (fn, _, _) in PLY_CASES.items():

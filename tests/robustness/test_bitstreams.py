@@ -124,10 +124,11 @@ def test_undecodable_metadata_text(tiny_dataset, tmp_path):
     assert err is None and len(frames) == 12, (err, msgs)
 
 
-@pytest.mark.parametrize("seed", [3, 8, 29, 43])
+@pytest.mark.parametrize("seed", [0, 3, 26, 43])
 def test_flipped_bytes_cli(seed, dataset_copy, tiny_cameras, tmp_path):
-    """A handful of flip seeds through ``codgs-warp run``: completes (skipped frames warned) or one clean error;
-    whatever it wrote is a readable metrics.json."""
+    """A handful of flip seeds through ``codgs-warp run``: completes with a warning per damaged frame (seed 3),
+    or one clean error naming the file: at open (43: no video stream) or mid-stream (0 and 26: one camera's frame
+    does not decode, the cameras go out of step), the frames before it kept in metrics.json."""
     ds = dataset_copy()
     cam = camera_for_seed(tiny_cameras, seed)
     p = ds / "videos" / f"{cam}.mp4"
@@ -140,6 +141,7 @@ def test_flipped_bytes_cli(seed, dataset_copy, tiny_cameras, tmp_path):
     if (out / "metrics.json").exists():
         m = json.loads((out / "metrics.json").read_text())
         assert m["frames"] >= 1
+        assert m["complete"] is (res == "ok")
 
 
 def test_truncated_cli(dataset_copy, tiny_cameras, tmp_path):
