@@ -224,8 +224,9 @@ class MultiViewReader:
     on_error:    per-camera handling of frames that do not decode ("warn" | "raise", see MotionVectorReader).
 
     Raises CameraMismatchError, naming the cameras, when their containers list different frame counts (at
-    construction) or when, at some frame, cameras end early, give different frame indices, or disagree on
-    I/P. Errors of one camera's decoder (they name its file) are raised in the caller's thread.
+    construction) or when, at some frame, cameras end early or disagree on I/P. A frame that some camera's
+    reader skipped (it did not decode) is dropped from every camera with a warning naming the files that lack
+    it: the frame indices then jump, and the cameras stay in step. Errors of one camera's decoder (they name its file) are raised in the caller's thread.
     Use as a context manager or call ``close()``.
     """
 
@@ -277,22 +278,78 @@ class MultiViewReader:
     def __next__(self) -> MultiViewFrame:
         if self._done or self._backend is None:
             raise StopIteration
-        batch = self._pending if self._pending is not None else self._backend.submit()
-        self._pending = None
-        t = time.monotonic()
-        results = self._backend.wait(batch)
-        wait_ms = (time.monotonic() - t) * 1e3
         try:
-            frame = self._assemble(results, wait_ms)
+            frame = self._next_aligned()
         except BaseException:
             self._done = True
             raise
         if frame is None:
             self._done = True
             raise StopIteration
-        if self.prefetch:
+        if self.prefetch and self._pending is None:
             self._pending = self._backend.submit()
         return frame
+
+    def _read_batch(self) -> None:
+        """Decode one more frame of every camera into the per-camera queues (ended cameras read None)."""
+        batch = self._pending if self._pending is not None else self._backend.submit()
+        self._pending = None
+        t = time.monotonic()
+        results = self._backend.wait(batch)
+        self._wait_ms += (time.monotonic() - t) * 1e3
+        for name, (fm, exc, _, _) in zip(self.names, results):
+            if exc is not None:
+                if isinstance(exc, CodecError):
+                    raise exc
+                raise RuntimeError(f"camera {name}: decoding failed: {type(exc).__name__}: {exc}") from exc
+        for c, (fm, _, _, _) in enumerate(results):
+            if fm is None:
+                self._ended[c] = True
+            elif not self._ended[c]:
+                self._queues[c].append(fm)
+        self._span = (min(r[2] for r in results), max(r[3] for r in results))
+
+    def _next_aligned(self) -> MultiViewFrame | None:
+        """The next frame index that every camera has. A frame that did not decode in some camera (its reader
+        skipped it with a warning) is dropped from the others with a warning naming the files that lack it, and
+        the cameras that are ahead wait in their queues."""
+        if not hasattr(self, "_queues"):
+            self._queues = [[] for _ in self.paths]
+            self._ended = [False] * len(self.paths)
+        self._wait_ms = 0.0
+        while True:
+            if any(not q and not e for q, e in zip(self._queues, self._ended)):
+                self._read_batch()
+                continue
+            heads = [q[0] if q else None for q in self._queues]
+            if all(h is None for h in heads):
+                return None
+            ended = [h is None for h in heads]
+            if any(ended):
+                raise CameraMismatchError(
+                    f"{self._odd_paths(ended)}: cameras disagree on frame count: "
+                    + _group(self.names, ["ended" if e else f"have frame {h.index}" for e, h in zip(ended, heads)])
+                )
+            indices = [h.index for h in heads]
+            t = min(indices)
+            if max(indices) != t:
+                lacking = [p for p, i in zip(self.paths, indices) if i != t]
+                having = [n for n, i in zip(self.names, indices) if i == t]
+                warnings.warn(f"{', '.join(lacking)}: frame {t} did not decode; dropped from cameras {', '.join(having)} "
+                              "as well (the cameras must stay in step)", stacklevel=3)
+                for q, i in zip(self._queues, indices):
+                    if i == t:
+                        q.pop(0)
+                continue
+            kinds = [h.kind for h in heads]
+            if len(set(kinds)) > 1:
+                raise CameraMismatchError(
+                    f"{self._odd_paths(kinds)}: cameras disagree on the I/P pattern at frame {t}: "
+                    + _group(self.names, [f"{k}-frame" for k in kinds])
+                )
+            fms = [q.pop(0) for q in self._queues]
+            t0, t1 = self._span
+            return MultiViewFrame(t, kinds[0], fms, (t1 - t0) * 1e3, self._wait_ms)
 
     def read(self) -> MultiViewFrame | None:
         """The next frame of all cameras, or None at the end."""
@@ -306,36 +363,6 @@ class MultiViewReader:
             counts[v] = counts.get(v, 0) + 1
         common = max(counts, key=lambda v: counts[v])
         return ", ".join(p for p, v in zip(self.paths, values) if v != common)
-
-    def _assemble(self, results, wait_ms) -> MultiViewFrame | None:
-        for name, (fm, exc, _, _) in zip(self.names, results):
-            if exc is not None:
-                if isinstance(exc, CodecError):
-                    raise exc
-                raise RuntimeError(f"camera {name}: decoding failed: {type(exc).__name__}: {exc}") from exc
-        fms = [r[0] for r in results]
-        ended = [fm is None for fm in fms]
-        if all(ended):
-            return None
-        if any(ended):
-            raise CameraMismatchError(
-                f"{self._odd_paths(ended)}: cameras disagree on frame count: "
-                + _group(self.names, ["ended" if e else f"have frame {fm.index}" for e, fm in zip(ended, fms)])
-            )
-        indices = [fm.index for fm in fms]
-        if len(set(indices)) > 1:
-            raise CameraMismatchError(
-                f"{self._odd_paths(indices)}: cameras out of step (a frame was skipped?): {_group(self.names, [f'frame {i}' for i in indices])}"
-            )
-        kinds = [fm.kind for fm in fms]
-        if len(set(kinds)) > 1:
-            raise CameraMismatchError(
-                f"{self._odd_paths(kinds)}: cameras disagree on the I/P pattern at frame {indices[0]}: "
-                + _group(self.names, [f"{k}-frame" for k in kinds])
-            )
-        t0 = min(r[2] for r in results)
-        t1 = max(r[3] for r in results)
-        return MultiViewFrame(indices[0], kinds[0], fms, (t1 - t0) * 1e3, wait_ms)
 
     def close(self) -> None:
         """Stop the decoders (waits for a read-ahead in flight) and release the files."""

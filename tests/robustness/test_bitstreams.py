@@ -126,9 +126,9 @@ def test_undecodable_metadata_text(tiny_dataset, tmp_path):
 
 @pytest.mark.parametrize("seed", [0, 3, 26, 43])
 def test_flipped_bytes_cli(seed, dataset_copy, tiny_cameras, tmp_path):
-    """A handful of flip seeds through ``codgs-warp run``: completes with a warning per damaged frame (seed 3),
-    or one clean error naming the file: at open (43: no video stream) or mid-stream (0 and 26: one camera's frame
-    does not decode, the cameras go out of step), the frames before it kept in metrics.json."""
+    """A handful of flip seeds through ``codgs-warp run``: completes with a warning per damaged frame (seed 3:
+    frames concealed by FFmpeg; 0 and 26: one camera's frame 7 / 4 does not decode, it is dropped from every
+    camera with a warning and the stream goes on), or one clean error naming the file (43: no video stream)."""
     ds = dataset_copy()
     cam = camera_for_seed(tiny_cameras, seed)
     p = ds / "videos" / f"{cam}.mp4"
@@ -141,7 +141,14 @@ def test_flipped_bytes_cli(seed, dataset_copy, tiny_cameras, tmp_path):
     if (out / "metrics.json").exists():
         m = json.loads((out / "metrics.json").read_text())
         assert m["frames"] >= 1
-        assert m["complete"] is (res == "ok")
+        if res != "ok":
+            assert m["complete"] is False
+    if seed in (0, 26):  # the frame that did not decode in one camera is skipped, with warnings naming the file
+        lost = {0: 7, 26: 4}[seed]
+        assert res == "ok", proc.stderr[-3000:]
+        assert f"{cam}.mp4: frame {lost} did not decode" in proc.stderr, proc.stderr[-3000:]
+        m = json.loads((out / "metrics.json").read_text())
+        assert lost not in m["frame_indices"] and m["frames"] == 11
 
 
 def test_truncated_cli(dataset_copy, tiny_cameras, tmp_path):
@@ -205,3 +212,23 @@ def test_not_a_video_cli(dataset_copy, tiny_cameras, tmp_path):
     ds = dataset_copy()
     (ds / "videos" / f"{tiny_cameras[0]}.mp4").write_bytes(b"this is not an mp4 file\n" * 50)
     assert_clean_error(run_stream(ds, tmp_path / "out"), f"{tiny_cameras[0]}.mp4")
+
+
+def test_multiview_drops_a_frame_one_camera_lost(tiny_dataset, tiny_cameras, tmp_path):
+    """MultiViewReader keeps the cameras in step when one camera's frame does not decode: that frame index is
+    dropped from all cameras with a warning naming the file (it raised 'cameras out of step' and stopped the
+    stream; fixed in codec/multiview.py)."""
+    from codgs_warp.codec import MultiViewReader
+
+    paths = []
+    for c in tiny_cameras:
+        p = tmp_path / f"{c}.mp4"
+        data = (tiny_dataset / "videos" / f"{c}.mp4").read_bytes()
+        p.write_bytes(flip_bytes(data, 0)[0] if c == camera_for_seed(tiny_cameras, 0) else data)
+        paths.append(p)
+    with pytest.warns(UserWarning, match=r"frame 7 did not decode; dropped"):
+        with MultiViewReader(paths, threads=2) as mv:
+            frames = list(mv)
+    assert [f.index for f in frames] == [0, 1, 2, 3, 4, 5, 6, 8, 9, 10, 11]
+    for f in frames:
+        assert len(f.motions) == len(paths) and {m.index for m in f.motions} == {f.index}
