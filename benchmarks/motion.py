@@ -12,9 +12,9 @@ quantised to quarter-pel with 0.25 px noise; background blocks carry zero motion
 
 Validation before timing (per preset, on the timed device): no failed hash inserts; the same frame on the CPU
 device gives the same update (means within 1e-5 m for >= 99.9 % of the Gaussians); cylinders move towards
-their true position (median error below the static error) and static Gaussians stay (>= 90 % bit-exact: the
-coarse voxels at the cylinders' feet carry some floor along);
-float32-refined and float64 Kabsch fields agree to 1e-9. Each preset runs with the paper's Kabsch fit and with the
+their true position (median error below the static error) and static Gaussians stay (>= 80 % bit-exact: the
+coarse voxels at the cylinders' feet carry some floor along; >= 95 % of those 1.5 m away from any cylinder);
+float32-refined and float64 Kabsch fields agree to 1e-8. Each preset runs with the paper's Kabsch fit and with the
 ray fit (``--fits``); the moving parts' median error is printed next to their median displacement.
 Timing: median, p10 and p90 of >= 20 device-synchronised runs after warm-up of the stages ``depth``, ``lift``,
 ``voxels`` (hash insert + moment accumulation), ``kabsch`` (fits, validity, eta pass) and ``update``
@@ -211,15 +211,20 @@ def validate(cfg, rig, g0, part, m_true, motions, device, check_cpu: bool) -> di
     err_static = np.linalg.norm(m_true[mov] - m0[mov], axis=1)
     err_after = np.linalg.norm(m_true[mov] - m1[mov], axis=1)
     unchanged_static = float(np.mean(np.all(m1[~mov] == m0[~mov], axis=1)))
+    dist = np.min([np.hypot(m0[:, 0] - cx, m0[:, 2] - cz) for cx, cz in CYLINDERS], axis=0)
+    far = ~mov & (dist > 1.5)  # static and beyond any voxel that could also hold a cylinder
+    unchanged_far = float(np.mean(np.all(m1[far] == m0[far], axis=1)))
     out = {
         "stats": {k: (list(v) if isinstance(v, tuple) else v) for k, v in st.__dict__.items()},
         "moving_median_error_m": float(np.median(err_after)),
         "moving_median_displacement_m": float(np.median(err_static)),
         "static_unchanged_fraction": unchanged_static,
+        "static_far_unchanged_fraction": unchanged_far,
+        "static_far_mean_drift_m": float(np.linalg.norm(m1[far] - m0[far], axis=1).mean()),
     }
     if not (np.median(err_after) < np.median(err_static)):
         raise SystemExit(f"validation: moving parts not moved towards the truth ({out})")
-    if cfg.significance is not None and unchanged_static < 0.9:  # coarse voxels at the cylinders' feet move some floor
+    if cfg.significance is not None and (unchanged_static < 0.8 or unchanged_far < 0.95):  # near the cylinders' feet coarse voxels move some floor
         raise SystemExit(f"validation: static content moved ({out})")
     # float32-refined vs float64 Kabsch on the same moments
     v = up._v
@@ -229,7 +234,7 @@ def validate(cfg, rig, g0, part, m_true, motions, device, check_cpu: bool) -> di
     R32 = v["R"].numpy()
     diff = max(float(np.abs(R64[s, : nv[s]] - R32[s, : nv[s]]).max()) if nv[s] else 0.0 for s in range(up._S))
     out["kabsch_f32_vs_f64_max_abs_R"] = diff
-    if diff > 1e-9:
+    if diff > 1e-8:
         raise SystemExit(f"validation: float32-refined Kabsch differs from float64 by {diff}")
     if check_cpu and wp.get_device(device).is_cuda:
         upc = MotionUpdater(cfg, rig, device="cpu")

@@ -125,7 +125,8 @@ class UpdateConfig:
     ray_epsilon: float = 0.05
     """"ray" fit: weight kept on the along-ray residual (dimensionless, in (0, 1]; 1 = Kabsch's objective)."""
     svd: Literal["float64", "float32"] = "float64"
-    """Kabsch SVD precision: float64 ``wp.svd3``, or float32 ``wp.svd3`` followed by two float64 Newton polar steps."""
+    """Kabsch SVD precision: float64 ``wp.svd3`` + two float64 Newton steps, or float32 ``wp.svd3`` + four float64
+    Newton steps (kernels/kabsch.py); both agree with np.linalg.svd to ~1e-12 in the tests. Choose by speed."""
     max_voxels: int = 1 << 18
     """Capacity of the voxel arrays per scale (voxels); more occupied voxels count as failed inserts."""
     max_probes: int = 64

@@ -83,16 +83,6 @@ def rodrigues(w: wp.vec3d) -> wp.mat33d:
 
 
 @wp.func
-def kabsch_rotation_f64(H: wp.mat33d) -> wp.mat33d:
-    """Eq. 7 with a float64 SVD: proper rotation maximising tr(R H)."""
-    U = wp.mat33d()
-    sig = wp.vec3d()
-    V = wp.mat33d()
-    wp.svd3(H, U, sig, V)
-    return rotation_from_svd(U, sig, V)
-
-
-@wp.func
 def refine_rotation(R0: wp.mat33d, H: wp.mat33d, iters: int) -> wp.mat33d:
     """Newton steps towards argmax_{R in SO(3)} tr(R H) from a nearby proper rotation ``R0``.
 
@@ -135,9 +125,25 @@ def mat33_to_f32(m: wp.mat33d) -> wp.mat33:
 
 
 @wp.func
+def kabsch_rotation_f64(H: wp.mat33d) -> wp.mat33d:
+    """Eq. 7 with a float64 SVD: proper rotation maximising tr(R H), polished by two Newton steps
+    (:func:`refine_rotation`; float64 ``svd3`` alone is off by up to ~4e-9 on near-collinear voxels)."""
+    nrm = wp.sqrt(wp.ddot(H, H))
+    if nrm == wp.float64(0.0):
+        return wp.identity(n=3, dtype=wp.float64)
+    Hn = H / nrm
+    U = wp.mat33d()
+    sig = wp.vec3d()
+    V = wp.mat33d()
+    wp.svd3(Hn, U, sig, V)
+    return refine_rotation(rotation_from_svd(U, sig, V), Hn, 2)
+
+
+@wp.func
 def kabsch_rotation_f32(H: wp.mat33d) -> wp.mat33d:
     """Eq. 7 with a float32 SVD of H / |H|_F: the float32 rotation is made orthonormal in float64 by two polar
-    steps, then refined by two float64 Newton steps (:func:`refine_rotation`)."""
+    steps, then refined by four float64 Newton steps (:func:`refine_rotation`; two are not enough on
+    near-collinear voxels, where the float32 start is ~1e-3 rad off about the weak axis)."""
     nrm = wp.sqrt(wp.ddot(H, H))
     if nrm == wp.float64(0.0):
         return wp.identity(n=3, dtype=wp.float64)
@@ -146,10 +152,14 @@ def kabsch_rotation_f32(H: wp.mat33d) -> wp.mat33d:
     sig = wp.vec3()
     V = wp.mat33()
     wp.svd3(mat33_to_f32(Hn), U, sig, V)
+    if wp.abs(sig[1]) < 1e-5 * wp.abs(sig[0]):
+        # near-collinear voxel: the directions across the line are below float32 resolution, the float32 start can
+        # be far from the optimum about the line and Newton may not recover it: solve in float64 instead
+        return kabsch_rotation_f64(H)
     R = mat33_to_f64(rotation_from_svd_f32(U, sig, V))
     for _k in range(2):  # float32 rounding leaves R 3e-7 off orthonormal: polar steps R <- (R + R^-T) / 2
         R = (R + wp.transpose(wp.inverse(R))) * wp.float64(0.5)
-    return refine_rotation(R, Hn, 2)
+    return refine_rotation(R, Hn, 4)
 
 
 @wp.func

@@ -175,6 +175,32 @@ def test_float32_svd_accuracy_on_near_planar_voxels(device, rng):
     assert worst["float32"] < 1e-9
 
 
+@pytest.mark.parametrize("svd", SVDS)
+def test_near_collinear_points(device, rng, svd):
+    # points within 1e-3 (then 1e-4) of a 1 m line, sigma_2 / sigma_1 ~ 1e-6 (1e-8), noise 1e-4 of the spread. At 1e-3
+    # the rotation about the line is determined: within 1e-8 of np.linalg.svd (measured 4e-10); pins the float32
+    # path's fallback to float64 below sigma_2 / sigma_1 = 1e-5 (without it the float32 start is arbitrary about the
+    # line and the result can be another rotation entirely). At 1e-4 the rotation about the line is undetermined at
+    # float64 rounding: the objective tr(R H) must equal the reference's to 1e-15 relative
+    for spread in (1e-3, 1e-4):
+        worst = 0.0
+        for _ in range(100):
+            n = int(rng.integers(3, 12))
+            d = rng.standard_normal(3)
+            src = np.outer(rng.uniform(-0.5, 0.5, n), d / np.linalg.norm(d)) + rng.standard_normal((n, 3)) * spread
+            dst = src @ random_rotation(rng, rng.uniform(0, 0.3)).T + rng.standard_normal((n, 3)) * spread * 1e-4
+            R, _ = kabsch(src, dst, svd=svd, device=device)
+            Rr = kabsch_reference(src, dst)[0]
+            check_proper(R)
+            if spread == 1e-3:
+                worst = max(worst, np.abs(R - Rr).max())
+            else:
+                H = (src - src.mean(0)).T @ (dst - dst.mean(0))
+                assert np.trace(R @ H) >= np.trace(Rr @ H) - 1e-15 * np.linalg.norm(H)
+        if spread == 1e-3:
+            assert worst < 1e-8
+
+
 def test_rejects_mismatched_shapes(device):
     with pytest.raises(ValueError, match="must both be"):
         kabsch(np.zeros((3, 3)), np.zeros((4, 3)), device=device)
