@@ -346,3 +346,32 @@ def test_write_dataset_refuses_a_foreign_folder(tmp_path):
         write_dataset(tmp_path, preset="tiny", frames=1, device="cpu", progress=False)
     with pytest.raises(ValueError, match="unknown synthetic preset"):
         make_scene("huge")
+
+
+def test_codec_motion_vectors_follow_the_true_image_motion(written, tiny):
+    """The codec's motion search on the synthetic textures finds the true image motion of the moving content
+    (the textures behave as real video does), and zero on the static set."""
+    from codgs_warp.codec import MotionVectorReader
+    from codgs_warp.render import render
+    from codgs_warp.synth.truth import true_block_motion
+
+    written, dev = written
+    moving, static, mags = [], [], []
+    for c in tiny.train_indices:
+        with MotionVectorReader(os.path.join(written, "videos", f"{tiny.rig.names[c]}.mp4")) as r:
+            for fm in r:
+                if fm.kind != "P":
+                    continue
+                out = render(tiny.gaussians_at(fm.index, dev), tiny.rig.subset([c]), mode="rgb+depth")
+                true, n = true_block_motion(tiny, fm.index, c, fm.dst, fm.size, depth=out.depth[0], alpha=out.alpha[0])
+                ok = np.isfinite(true[:, 0])
+                err = np.linalg.norm((fm.src - fm.dst)[ok] - true[ok], axis=1)
+                mag = np.linalg.norm(true[ok], axis=1)
+                moving.append(err[mag > 0.5])
+                mags.append(mag[mag > 0.5])
+                static.append(err[mag < 1e-6])
+    moving, static = np.concatenate(moving), np.concatenate(static)
+    assert moving.size > 20 and static.size > 200
+    assert np.median(np.concatenate(mags)) > 0.5
+    assert np.median(moving) < 0.6  # quarter-pel MVs within about half a pixel of the truth
+    assert np.median(static) < 0.05 and np.mean(static < 0.3) > 0.85
