@@ -5,7 +5,8 @@
     means, quats = scene.state(5)               # ground truth of frame 5, keyframe order
     write_dataset("out/tiny", preset="tiny", frames=10)   # PanopticSports layout + videos + ground truth
 
-See :mod:`codgs_warp.synth.scene` for the content and :data:`PRESETS` for the presets.
+See :mod:`codgs_warp.synth.scene` for the content, :data:`PRESETS` for the presets, :mod:`codgs_warp.synth.dataset`
+for the folder layout and :mod:`codgs_warp.synth.truth` for the true image motion of codec MV blocks.
 """
 
 from .presets import PRESETS, SynthPreset, get_preset
