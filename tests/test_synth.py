@@ -375,3 +375,27 @@ def test_codec_motion_vectors_follow_the_true_image_motion(written, tiny):
     assert np.median(np.concatenate(mags)) > 0.5
     assert np.median(moving) < 0.6  # quarter-pel MVs within about half a pixel of the truth
     assert np.median(static) < 0.05 and np.mean(static < 0.3) > 0.85
+
+
+def test_sensor_noise_is_on_the_captured_frames_only(tmp_path):
+    """noise > 0 perturbs the captured frames (ims/, videos) but not the ground-truth images."""
+    from codgs_warp.synth import write_dataset
+
+    diffs = {}
+    for noise in (0.0, 4.0):
+        out = write_dataset(tmp_path / f"n{noise:g}", preset="tiny", frames=1, device="cpu", images=True, noise=noise, progress=False)
+        cap = cv2_read(os.path.join(out, "ims", "0", "000000.jpg"))
+        ref = cv2_read(os.path.join(out, "gt_images", "0", "000000.png"))
+        diffs[noise] = np.std(cap.astype(float) - ref.astype(float))
+        assert json.load(open(os.path.join(out, "dataset.json")))["noise"] == noise
+    assert diffs[4.0] ** 2 - diffs[0.0] ** 2 > 8.0  # the noise adds its variance (16 levels^2, less what JPEG smooths)
+    with pytest.raises(ValueError, match="noise"):
+        write_dataset(tmp_path / "bad", preset="tiny", frames=1, device="cpu", noise=-1.0, progress=False)
+
+
+def cv2_read(path):
+    import cv2
+
+    img = cv2.imread(path, cv2.IMREAD_COLOR)
+    assert img is not None, path
+    return img

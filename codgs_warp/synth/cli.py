@@ -29,6 +29,8 @@ def register(subparsers) -> None:
     p.add_argument("--crf", type=float, default=20, help="x264 constant rate factor (default 20)")
     p.add_argument("--x264-preset", default="veryfast", help="x264 preset (default veryfast)")
     p.add_argument("--images", action="store_true", help="also write every camera's frames as ims/<cam>/%%06d.jpg")
+    p.add_argument("--noise", type=float, default=1.0,
+                   help="sensor noise of the captured frames, std in 8-bit levels (default 1; 0: noise-free)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing dataset in OUT")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_run)
@@ -43,7 +45,7 @@ def _run(args) -> int:
         raise ValueError(f"--gop must be >= 1, got {args.gop}")
     t0 = time.perf_counter()
     out = write_dataset(args.out, preset=args.preset, frames=args.frames, gop=args.gop, seed=args.seed, device=args.device,
-                        crf=args.crf, x264_preset=args.x264_preset, images=args.images, overwrite=args.overwrite,
+                        crf=args.crf, x264_preset=args.x264_preset, images=args.images, noise=args.noise, overwrite=args.overwrite,
                         progress=not args.quiet)
     print(f"{out}: {args.frames} frames of '{args.preset}' in {time.perf_counter() - t0:.1f} s")
     return 0

@@ -161,6 +161,7 @@ def write_dataset(
     x264_preset: str = "veryfast",
     x264_params=None,
     images: bool = False,
+    noise: float = 1.0,
     overwrite: bool = False,
     progress: bool = True,
 ) -> str:
@@ -180,6 +181,10 @@ def write_dataset(
         crf: x264 constant rate factor (lower = better); ``x264_preset`` / ``x264_params``: the encoder's
             preset and extra options (motion search: ``me``, ``subme``, ``merange``).
         images: also write every camera's frames as ``ims/<cam>/%06d.jpg`` (a complete PanopticSports set).
+        noise: standard deviation of the sensor noise added to the captured frames (videos and ``ims/``), in 8-bit
+            levels, Gaussian, independent per pixel, channel and frame (seeded): real cameras are never noise-free,
+            and without noise the codec's motion search returns exact zeros on the static set. The ground-truth
+            images ``gt_images/`` stay clean renders. 0 disables it.
         progress: show a tqdm bar over frames (render + encode).
 
     Returns:
@@ -198,6 +203,9 @@ def write_dataset(
         raise ValueError(f"write_dataset: 'gop' must be a positive integer or None, got {gop!r}")
     frames = int(frames)
     gop = None if gop is None else int(gop)
+    if not (np.isfinite(noise) and noise >= 0):
+        raise ValueError(f"write_dataset: 'noise' must be a finite standard deviation >= 0 (8-bit levels), got {noise!r}")
+    noise_rng = np.random.default_rng([int(seed), 0x5E2501])
     scene: SynthScene = make_scene(preset, seed=seed)
     _check_out(out, overwrite)  # dataset.json is written last: its presence marks a complete dataset
     p = scene.preset
@@ -250,16 +258,21 @@ def write_dataset(
             depth = buf.depth.numpy()
             alpha = buf.alpha.numpy()
             render_s += time.perf_counter() - t0
-            img = (np.clip(rgb, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+            clean = np.clip(rgb, 0.0, 1.0) * 255.0
+            img = (clean + 0.5).astype(np.uint8)
+            if noise > 0:
+                cap = (np.clip(clean + noise_rng.normal(0.0, noise, clean.shape).astype(np.float32), 0, 255) + 0.5).astype(np.uint8)
+            else:
+                cap = img
             for c, enc in enumerate(encoders):
-                enc.put(img[c])
+                enc.put(cap[c])
             visible = visible_mask(means, scene.scales, train_rig, depth[train_idx], alpha[train_idx])
             np.savez(os.path.join(out, "gt", f"{t:06d}.npz"), means=means, quats=quats, visible=visible)
             for c in scene.test_indices:
                 cv2.imwrite(os.path.join(out, "gt_images", names[c], f"{t:06d}.png"), img[c][:, :, ::-1])
             if images:
                 for c, n in enumerate(names):
-                    cv2.imwrite(os.path.join(out, "ims", n, f"{t:06d}.jpg"), img[c][:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, 95])
+                    cv2.imwrite(os.path.join(out, "ims", n, f"{t:06d}.jpg"), cap[c][:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, 95])
             if t in i_frames:
                 g.save_ply(os.path.join(out, "keyframes", f"{t:06d}.ply"))
             bar.update(1)
@@ -284,6 +297,7 @@ def write_dataset(
         "gop": gop,
         "fps": p.fps,
         "crf": float(crf),
+        "noise": float(noise),
         "x264_preset": x264_preset,
         "x264_params": summaries[0].x264_params,
         "width": rig.width,
