@@ -39,7 +39,7 @@ QUICK_FRAMES = 6
 WARMUP_FRAMES = 3
 
 
-SWEEP_KNOBS = ("scales", "samples_per_block", "depth_factor", "consensus", "rule", "tau_obs", "significance")
+SWEEP_KNOBS = ("scales", "samples_per_block", "depth_factor", "consensus", "rule", "tau_obs", "significance", "fit")
 """The UpdateConfig knobs ``--sweep`` varies (one at a time around the medium preset)."""
 
 ENCODER_VARIANTS = {
@@ -54,7 +54,7 @@ def sweep_configs(base, knobs=SWEEP_KNOBS) -> list[tuple[str, str, Any]]:
     """(group, label, UpdateConfig) for every knob varied one at a time around ``base`` (the base itself excluded).
 
     Knobs: ``scales`` (relative to the scene length), ``samples_per_block``, ``depth_factor``, ``consensus`` (K),
-    ``rule``, ``tau_obs`` (fixed / auto), ``significance`` (on / off).
+    ``rule``, ``tau_obs`` (fixed / auto), ``significance`` (on / off), ``fit`` (Kabsch / ray-projected).
     """
     variants = {
         "scales": [(0.1,), (0.05,), (0.2, 0.1, 0.05), (0.3, 0.15, 0.075), (0.2, 0.1), (0.1, 0.05)],
@@ -64,6 +64,7 @@ def sweep_configs(base, knobs=SWEEP_KNOBS) -> list[tuple[str, str, Any]]:
         "rule": ["ff", "fr", "ir"],
         "tau_obs": ["fixed", "auto"],
         "significance": [None, 1e-3],
+        "fit": ["kabsch", "ray"],
     }
     out = []
     for knob in knobs:

@@ -83,7 +83,7 @@ def test_sweep_configs_vary_one_knob_each():
     base = UpdateConfig.preset("medium")
     out = sweep_configs(base)
     knobs = {g.split(":", 1)[1] for g, _, _ in out}
-    assert knobs == {"scales", "samples_per_block", "depth_factor", "consensus", "rule", "tau_obs", "significance"}
+    assert knobs == {"scales", "samples_per_block", "depth_factor", "consensus", "rule", "tau_obs", "significance", "fit"}
     fields = [f for f in base.__dataclass_fields__]
     for group, label, cfg in out:
         knob = group.split(":", 1)[1]
