@@ -4,7 +4,8 @@
 # Each step writes $OUT/<step>.json and a log (bundled in $OUT/logs.tgz); a failing step does not stop the others.
 set -u
 OUT=${OUT:-out/gpu}
-mkdir -p "$OUT/logs"
+LOGS=$(mktemp -d)/logs
+mkdir -p "$OUT" "$LOGS"
 export PYTHONUNBUFFERED=1
 card=$(python -c "import warp as wp; wp.config.quiet=True; wp.init(); print(wp.get_device('cuda:0').name.replace(' ', '_'))" 2>/dev/null || echo unknown)
 echo "card: $card"
@@ -19,8 +20,8 @@ for step in "$@"; do
     bench-n3dv) python -m codgs_warp.bench --scene n3dv-like --presets light,medium,heavy --device cuda:0 --json "$OUT/bench_n3dv.json" ;;
     sweep)  python -m codgs_warp.bench --scene panoptic-like --presets none --sweep all --no-flow --device cuda:0 --json "$OUT/sweep_panoptic.json" ;;
     *) echo "unknown step $step"; continue ;;
-  esac > "$OUT/logs/$step.log" 2>&1
+  esac > "$LOGS/$step.log" 2>&1
   echo "$step: rc=$? $(( $(date +%s) - t0 )) s"
-  tail -n 25 "$OUT/logs/$step.log"
-  tar -C "$OUT" -czf "$OUT/logs.tgz" logs  # logs travel as one file (few files come back)
+  tail -n 25 "$LOGS/$step.log"
+  tar -C "$(dirname "$LOGS")" -czf "$OUT/logs.tgz" logs  # logs travel as one file (few files come back)
 done
