@@ -205,7 +205,7 @@ b0 = g0.means_numpy()
 true_d = gt_means - b0
 static_gt = ~truly_moving
 sig = config.significance or 1e-3  # the preset's false-alarm probability of the significance test
-print(f"{'variant':>38} | {'recovered':>9} | {'error of moving (mm)':>20} | {'static drift (mm)':>17}")
+print(f"{'variant':>42} | {'recovered':>9} | {'error of moving (mm)':>20} | {'static drift (mm)':>17}")
 for fit in ("kabsch", "ray"):
     for significance in (None, sig):
         cfg = config.with_(fit=fit, significance=significance)
@@ -216,7 +216,7 @@ for fit in ("kabsch", "ray"):
         share = np.sum(d[truly_moving] * true_d[truly_moving]) / np.sum(true_d[truly_moving] ** 2)
         err = np.linalg.norm(gv.means_numpy()[truly_moving] - gt_means[truly_moving], axis=1).mean() * 1e3
         drift = np.linalg.norm(d[static_gt], axis=1).mean() * 1e3
-        print(f"{name:>38} | {100 * share:8.1f}% | {err:20.2f} | {drift:17.3f}")
+        print(f"{name:>42} | {100 * share:8.1f}% | {err:20.2f} | {drift:17.3f}")
 """),
     md("## Rendered view before and after\nA held-out test camera at frame 1: the reference, G(0) unchanged, and G(1) after the update."),
     code("""
