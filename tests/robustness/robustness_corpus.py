@@ -39,6 +39,35 @@ def truncate_bytes(data: bytes, seed: int) -> tuple[bytes, int]:
     return data[:n], n
 
 
+def find_lost_frame_seed(data: bytes, frames: int, seeds=range(2000)) -> tuple[int, list[int]] | None:
+    """The first flip seed after which ``data`` (one camera's mp4) still opens and decodes but loses frames in the
+    middle (the reader skips them with a warning; the last frame survives) -> (seed, skipped indices), or None.
+
+    The outcome of a given seed depends on the encoder's bytes, which change with the x264 build and settings, so
+    the tests search for the case instead of pinning a seed."""
+    import tempfile
+    import warnings
+
+    from codgs_warp.codec import CodecError, MotionVectorReader
+
+    with tempfile.TemporaryDirectory() as d:
+        p = os.path.join(d, "probe.mp4")
+        for seed in seeds:
+            with open(p, "wb") as f:
+                f.write(flip_bytes(data, seed)[0])
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                try:
+                    with MotionVectorReader(p) as r:
+                        got = [fm.index for fm in r]
+                        skipped = list(r.skipped)
+                except CodecError:
+                    continue
+            if skipped and got and got[0] == 0 and got[-1] == frames - 1 and 0 < min(skipped) and len(got) + len(skipped) == frames:
+                return seed, skipped
+    return None
+
+
 def camera_for_seed(cameras: list[str], seed: int) -> str:
     """The camera whose stream a seed damages (cycles through them)."""
     return cameras[seed % len(cameras)]

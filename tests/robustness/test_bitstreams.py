@@ -17,6 +17,7 @@ from robustness_corpus import (
     TRUNCATE_SEEDS,
     camera_for_seed,
     decode_images,
+    find_lost_frame_seed,
     encode_resized,
     encode_with_bframes,
     flip_bytes,
@@ -124,11 +125,19 @@ def test_undecodable_metadata_text(tiny_dataset, tmp_path):
     assert err is None and len(frames) == 12, (err, msgs)
 
 
+@pytest.fixture(scope="module")
+def lost_frame(tiny_dataset, tiny_cameras):
+    """(camera, seed, skipped frame indices): a flip seed after which one camera loses frames in the middle."""
+    cam = tiny_cameras[0]
+    found = find_lost_frame_seed((tiny_dataset / "videos" / f"{cam}.mp4").read_bytes(), 12)
+    assert found is not None, "no flip seed loses a middle frame of this stream"
+    return cam, found[0], found[1]
+
+
 @pytest.mark.parametrize("seed", [0, 3, 26, 43])
 def test_flipped_bytes_cli(seed, dataset_copy, tiny_cameras, tmp_path):
-    """A handful of flip seeds through ``codgs-warp run``: completes with a warning per damaged frame (seed 3:
-    frames concealed by FFmpeg; 0 and 26: one camera's frame 7 / 4 does not decode, it is dropped from every
-    camera with a warning and the stream goes on), or one clean error naming the file (43: no video stream)."""
+    """A handful of flip seeds through ``codgs-warp run``: completes with a warning per damaged frame, or one
+    clean error naming the file; metrics.json of a stopped run says it is incomplete."""
     ds = dataset_copy()
     cam = camera_for_seed(tiny_cameras, seed)
     p = ds / "videos" / f"{cam}.mp4"
@@ -143,12 +152,22 @@ def test_flipped_bytes_cli(seed, dataset_copy, tiny_cameras, tmp_path):
         assert m["frames"] >= 1
         if res != "ok":
             assert m["complete"] is False
-    if seed in (0, 26):  # the frame that did not decode in one camera is skipped, with warnings naming the file
-        lost = {0: 7, 26: 4}[seed]
-        assert res == "ok", proc.stderr[-3000:]
-        assert f"{cam}.mp4: frame {lost} did not decode" in proc.stderr, proc.stderr[-3000:]
-        m = json.loads((out / "metrics.json").read_text())
-        assert lost not in m["frame_indices"] and m["frames"] == 11
+
+
+def test_lost_frame_cli(lost_frame, dataset_copy, tmp_path):
+    """One camera loses a middle frame (it does not decode): the frame is dropped from every camera with a
+    warning naming the file and the stream goes on to the end (it stopped with 'cameras out of step')."""
+    cam, seed, skipped = lost_frame
+    ds = dataset_copy()
+    p = ds / "videos" / f"{cam}.mp4"
+    p.write_bytes(flip_bytes(p.read_bytes(), seed)[0])
+    out = tmp_path / "out"
+    proc = run_stream(ds, out)
+    assert assert_ok_or_clean_error(proc) == "ok", proc.stderr[-3000:]
+    assert f"{cam}.mp4: frame {skipped[0]} did not decode" in proc.stderr, proc.stderr[-3000:]
+    m = json.loads((out / "metrics.json").read_text())
+    assert not set(skipped) & set(m["frame_indices"]) and m["frames"] == 12 - len(skipped)
+    assert m["frame_indices"][-1] == 11
 
 
 def test_truncated_cli(dataset_copy, tiny_cameras, tmp_path):
@@ -214,7 +233,7 @@ def test_not_a_video_cli(dataset_copy, tiny_cameras, tmp_path):
     assert_clean_error(run_stream(ds, tmp_path / "out"), f"{tiny_cameras[0]}.mp4")
 
 
-def test_multiview_drops_a_frame_one_camera_lost(tiny_dataset, tiny_cameras, tmp_path):
+def test_multiview_drops_a_frame_one_camera_lost(lost_frame, tiny_dataset, tiny_cameras, tmp_path):
     """MultiViewReader keeps the cameras in step when one camera's frame does not decode: that frame index is
     dropped from all cameras with a warning naming the file (it raised 'cameras out of step' and stopped the
     stream; fixed in codec/multiview.py)."""
@@ -224,11 +243,12 @@ def test_multiview_drops_a_frame_one_camera_lost(tiny_dataset, tiny_cameras, tmp
     for c in tiny_cameras:
         p = tmp_path / f"{c}.mp4"
         data = (tiny_dataset / "videos" / f"{c}.mp4").read_bytes()
-        p.write_bytes(flip_bytes(data, 0)[0] if c == camera_for_seed(tiny_cameras, 0) else data)
+        p.write_bytes(flip_bytes(data, lost_frame[1])[0] if c == lost_frame[0] else data)
         paths.append(p)
-    with pytest.warns(UserWarning, match=r"frame 7 did not decode; dropped"):
+    skipped = lost_frame[2]
+    with pytest.warns(UserWarning, match=rf"{lost_frame[0]}.mp4: frame {skipped[0]} did not decode; dropped"):
         with MultiViewReader(paths, threads=2) as mv:
             frames = list(mv)
-    assert [f.index for f in frames] == [0, 1, 2, 3, 4, 5, 6, 8, 9, 10, 11]
+    assert [f.index for f in frames] == [i for i in range(12) if i not in skipped]
     for f in frames:
         assert len(f.motions) == len(paths) and {m.index for m in f.motions} == {f.index}
