@@ -194,6 +194,14 @@ def meta_ragged_k(md: dict) -> dict:
     return {**md, "k": k}
 
 
+def _per_camera(md: dict, key: str, camera: int, fn) -> dict:
+    """Apply ``fn`` to camera ``camera``'s matrix of ``key`` in every frame."""
+    a = json.loads(json.dumps(md[key]))
+    for frame in a:
+        frame[camera] = fn(frame[camera])
+    return {**md, key: a}
+
+
 META_CASES = {
     # name: (file, function dict -> dict, words the error must contain)
     "train_missing_k": ("train_meta.json", lambda m: meta_missing_key(m, "k"), ["train_meta.json", "'k'"]),
@@ -203,6 +211,13 @@ META_CASES = {
     "train_singular_k": ("train_meta.json", meta_singular_k, ["train_meta.json", "'k'", "invertible"]),
     "train_ragged_k": ("train_meta.json", meta_ragged_k, ["train_meta.json", "'k'"]),
     "train_camera_dropped": ("train_meta.json", meta_drop_camera, ["train"]),
+    "train_nan_w2c": ("train_meta.json", lambda m: _per_camera(m, "w2c", 0, lambda M: [[float("nan")] + r[1:] if i == 0 else r for i, r in enumerate(M)]),
+                      ["train_meta.json", "non-finite"]),
+    "train_scaled_w2c": ("train_meta.json", lambda m: _per_camera(m, "w2c", 2, lambda M: [[2 * v for v in r[:3]] + r[3:] for r in M[:3]] + M[3:]),
+                         ["train_meta.json", "camera 2", "rotation"]),
+    "train_nan_k": ("train_meta.json", lambda m: _per_camera(m, "k", 1, lambda M: [M[0][:2] + [float("nan")]] + M[1:]), ["train_meta.json", "'k'"]),
+    "train_w_string": ("train_meta.json", lambda m: {**m, "w": str(m["w"])}, ["train_meta.json", "'w'"]),
+    "train_h_differs_from_videos": ("train_meta.json", lambda m: {**m, "h": m["h"] + 4}, ["mp4", "160x96", "160x100"]),
     "dataset_missing_frames": ("dataset.json", lambda m: meta_missing_key(m, "frames"), ["dataset.json", "'frames'"]),
     "dataset_frames_disagree": ("dataset.json", lambda m: {**m, "frames": m["frames"] + 5}, ["frames"]),
     "dataset_fps_zero": ("dataset.json", lambda m: {**m, "fps": 0}, ["dataset.json", "'fps'"]),

@@ -146,3 +146,15 @@ def test_failed_run_keeps_earlier_outputs(dataset_copy, tiny_dataset, tmp_path):
     for p in sorted((out / "gaussians").iterdir()):
         assert_finite_gaussians(Gaussians.load_ply(p, device="cpu"), p.name)  # each PLY complete and loadable
     assert not [p for p in out.rglob("*") if ".tmp" in p.name or "partial" in p.name]
+
+
+def test_reference_image_missing_mid_stream(dataset_copy, tmp_path):
+    """A held-out view's ground-truth PNG of frame 5 is gone: the run stops there with one error line naming the
+    PNG, and metrics.json keeps frames 0-4 ("complete": false)."""
+    ds = dataset_copy()
+    test_cam = json.loads((ds / "test_meta.json").read_text())["cam_id"][0][0]
+    (ds / "gt_images" / str(test_cam) / "000005.png").unlink()
+    out = tmp_path / "out"
+    assert_clean_error(run_stream(ds, out), "000005.png")
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["complete"] is False and m["frame_indices"] == [0, 1, 2, 3, 4]
