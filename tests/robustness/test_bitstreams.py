@@ -11,7 +11,7 @@ import warnings
 
 import numpy as np
 import pytest
-from conftest import assert_clean_error, assert_ok_or_clean_error, run_stream
+from robustness_cli import assert_clean_error, assert_ok_or_clean_error, run_stream
 from robustness_corpus import (
     FLIP_SEEDS,
     TRUNCATE_SEEDS,

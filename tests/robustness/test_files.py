@@ -9,7 +9,7 @@ import os
 
 import numpy as np
 import pytest
-from conftest import assert_clean_error, assert_finite_gaussians, run_stream
+from robustness_cli import assert_clean_error, assert_finite_gaussians, run_stream
 from robustness_corpus import META_CASES, PLY_CASES, damage_meta, read_ply_columns, shifted_motions, truncated_ply, write_ply_columns
 
 from codgs_warp.gaussians import Gaussians

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import assert_finite_gaussians
+from robustness_cli import assert_finite_gaussians
 from robustness_corpus import FakeMotion, far_outside_motions, nan_motions, no_motions, shifted_motions
 
 from codgs_warp.config import UpdateConfig

@@ -8,7 +8,7 @@ import sys
 
 import numpy as np
 import pytest
-from conftest import HERE, cli_env
+from robustness_cli import HERE, cli_env
 
 DETERMINISM_TOL_M = 1e-6
 """Two runs of the same stream on the CPU device must agree to 1 micrometre (measured: bit-identical; the CPU
