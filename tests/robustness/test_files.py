@@ -158,3 +158,18 @@ def test_reference_image_missing_mid_stream(dataset_copy, tmp_path):
     assert_clean_error(run_stream(ds, out), "000005.png")
     m = json.loads((out / "metrics.json").read_text())
     assert m["complete"] is False and m["frame_indices"] == [0, 1, 2, 3, 4]
+
+
+def test_damaged_keyframe_mid_stream_cli(dataset_copy, keyframe_columns, tmp_path):
+    """--keyframes DIR whose I-frame 8 PLY holds a NaN: the run stops at frame 8 with one error line naming that
+    PLY and the property; frames 0-7 are kept. A --keyframes folder that does not exist is refused up front."""
+    ds = dataset_copy()
+    kf = tmp_path / "kf"
+    kf.mkdir()
+    (kf / "000000.ply").write_bytes((ds / "keyframes" / "000000.ply").read_bytes())
+    write_ply_columns(kf / "000008.ply", PLY_CASES["nan_mean"][0](keyframe_columns))
+    out = tmp_path / "out"
+    assert_clean_error(run_stream(ds, out, "--keyframes", kf), "000008.ply", "'x'")
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["complete"] is False and m["frame_indices"] == list(range(8))
+    assert_clean_error(run_stream(ds, tmp_path / "out2", "--keyframes", tmp_path / "absent"), "absent", "not found")
