@@ -55,7 +55,9 @@ def read_ply_vertices(path: str) -> dict[str, np.ndarray]:
                 if not elements:
                     raise ValueError(f"{path}: PLY property before any element")
                 if words[1] == "list":
-                    elements[-1][2].append(("list", " ".join(words[2:])))
+                    if len(words) != 5:
+                        raise ValueError(f"{path}: malformed PLY property line {line!r}")
+                    elements[-1][2].append((words[4], "list"))  # (name, type) like the scalar properties
                 else:
                     if len(words) != 3 or words[1] not in _TYPES:
                         raise ValueError(f"{path}: malformed PLY property line {line!r}")

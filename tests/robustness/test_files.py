@@ -55,6 +55,37 @@ def test_ply_truncated(tiny_dataset, tmp_path):
     assert str(e.value).startswith(str(p))
 
 
+@pytest.mark.parametrize("case", ["list_in_vertex", "inflated_count", "negative_count", "ascii_claim", "no_end_header"])
+def test_ply_header_damage(case, tiny_dataset, tmp_path):
+    """A damaged header: a ValueError naming the file (a list property in the vertex element raised TypeError
+    from NumPy, which the CLI does not catch: fixed in ply.read_ply_vertices)."""
+    import re
+
+    data = (tiny_dataset / "keyframes" / "000000.ply").read_bytes()
+    i = data.index(b"end_header\n") + len(b"end_header\n")
+    hdr, body = data[:i].decode(), data[i:]
+    hdr = {
+        "list_in_vertex": lambda h: h.replace("property float x\n", "property list uchar int x\n"),
+        "inflated_count": lambda h: re.sub(r"element vertex \d+", "element vertex 999999999999", h),
+        "negative_count": lambda h: re.sub(r"element vertex \d+", "element vertex -5", h),
+        "ascii_claim": lambda h: h.replace("binary_little_endian", "ascii"),
+        "no_end_header": lambda h: h.replace("end_header\n", ""),
+    }[case](hdr)
+    p = tmp_path / "h.ply"
+    p.write_bytes(hdr.encode() + (b"" if case == "no_end_header" else body))
+    with pytest.raises(ValueError) as e:
+        Gaussians.load_ply(p)
+    assert str(e.value).startswith(str(p)), e.value
+
+
+def test_ply_with_a_face_element_after_the_vertices(tiny_dataset, tmp_path):
+    data = (tiny_dataset / "keyframes" / "000000.ply").read_bytes()
+    i = data.index(b"end_header\n")
+    p = tmp_path / "mesh.ply"
+    p.write_bytes(data[:i] + b"element face 1\nproperty list uchar int vertex_indices\n" + data[i:] + bytes([3]) + (1).to_bytes(4, "little") * 3)
+    assert Gaussians.load_ply(p).count == Gaussians.load_ply(tiny_dataset / "keyframes" / "000000.ply").count
+
+
 def test_ply_not_a_ply_and_missing(tmp_path):
     p = tmp_path / "x.ply"
     p.write_bytes(b"\x00\x01garbage" * 10)
