@@ -12,6 +12,8 @@ is. Every ``--every`` frames (and at the last) the codec Gaussians are read back
 * ``static_mm``: mean distance (mm) of the static Gaussians (ground-truth label "static") from where they are in
   the ground truth, i.e. their accumulated drift; ``static_drift_mm_per_100`` is the least-squares slope of it
   per 100 frames; ``motion_error_mm``: mean distance over all Gaussians from the ground truth;
+* with ``--determinism-frames N``: the first N frames streamed twice more from the keyframe, and the largest
+  difference between the two results (``summary.determinism``: ``max_abs_means_m``, ``max_abs_quats``);
 * ``rss_mb``: resident set size of the process; ``warp_mb``: bytes held by live owning Warp arrays (all devices;
   a leak of device buffers shows here), and on CUDA ``device_used_mb`` (total - free memory of the device).
   ``rss_growth_mb_per_100`` / ``warp_growth_mb_per_100`` are slopes over the second half of the run (after the
@@ -149,6 +151,22 @@ def run(args) -> dict:
                 series["device_used_mb"].append(device_used_mb(device))
             caught = [str(x.message).splitlines()[0] for x in w]
         wall = time.perf_counter() - t0
+        determinism = None
+        if args.determinism_frames:
+            n_det = min(args.determinism_frames, frames)
+            finals = []
+            for _ in range(2):
+                c2 = StreamController(ds, args.config, device=device, baselines=(), evaluate=False, keep_renders=False)
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")
+                    for _fr in c2.stream(n_det):
+                        pass
+                finals.append((c2.gaussians.means_numpy().astype(np.float64), c2.gaussians.quats_numpy().astype(np.float64)))
+            determinism = {
+                "frames": n_det,
+                "max_abs_means_m": float(np.abs(finals[0][0] - finals[1][0]).max()),
+                "max_abs_quats": float(np.abs(finals[0][1] - finals[1][1]).max()),
+            }
     finally:
         if tmp is not None and not args.keep:
             shutil.rmtree(tmp, ignore_errors=True)
@@ -176,6 +194,7 @@ def run(args) -> dict:
         "step_ms_median": float(np.median(step_ms)) if step_ms else None,
         "wall_s": wall,
         "synth_s": t_synth,
+        "determinism": determinism,
         "warnings": len(caught),
         "first_warnings": caught[:5],
     }
@@ -225,6 +244,8 @@ def main(argv=None) -> int:
     p.add_argument("--dataset", default=None, help="stream this dataset instead of synthesizing one")
     p.add_argument("--workdir", default=None, help="write (and keep) the synthetic dataset here")
     p.add_argument("--keep", action="store_true", help="keep the temporary dataset")
+    p.add_argument("--determinism-frames", type=int, default=0,
+                   help="also stream the first N frames twice more and report the max difference of the Gaussians")
     p.add_argument("--json", default=None, help="write the result here")
     p.add_argument("--check", action="store_true", help="exit 1 when a stability limit is broken")
     p.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -46,7 +46,7 @@ def test_longrun_script_tiny(tmp_path):
     Warp allocations."""
     out = tmp_path / "longrun.json"
     cmd = [sys.executable, str(HERE / "longrun.py"), "--preset", "tiny", "--frames", "24", "--every", "4", "--device", "cpu",
-           "--json", str(out), "--check", "--quiet", "--workdir", str(tmp_path / "work")]
+           "--json", str(out), "--check", "--quiet", "--determinism-frames", "6", "--workdir", str(tmp_path / "work")]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=cli_env())
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-3000:]
     r = json.loads(out.read_text())
@@ -57,3 +57,4 @@ def test_longrun_script_tiny(tmp_path):
     assert s["static_mm_final"] is not None and s["static_mm_final"] < 20.0  # mm; the 1000-frame figure is in docs/robustness.md
     assert s["warp_growth_mb_per_100"] is not None and s["warp_growth_mb_per_100"] < 1.0
     assert len(r["series"]["frame"]) == 7 and r["series"]["frame"][-1] == 23
+    assert s["determinism"]["frames"] == 6 and s["determinism"]["max_abs_means_m"] <= DETERMINISM_TOL_M
