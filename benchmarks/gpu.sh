@@ -12,7 +12,7 @@ echo "card: $card"
 for step in "$@"; do
   t0=$(date +%s)
   case "$step" in
-    smoke)  PYTHONSAFEPATH=1 python -m pytest -q tests/test_render.py tests/test_kabsch.py tests/test_motion.py tests/test_synth.py -k "cuda" -p no:cacheprovider ;;
+    smoke)  python -m pytest -q tests/test_render.py tests/test_kabsch.py tests/test_motion.py tests/test_synth.py -k "cuda" -p no:cacheprovider ;;
     render) python benchmarks/render.py --device cuda:0 --json "$OUT/render.json" ;;
     decode) python benchmarks/decode.py --cams 27 --width 640 --height 360 --frames 30 --threads 1,4,8,16 --backend thread,process --consumer-ms 10 --json "$OUT/decode.json" ;;
     motion) python benchmarks/motion.py --device cuda:0 --no-cpu-check --json "$OUT/motion.json" ;;

@@ -46,6 +46,15 @@ def check_input_file(path) -> str:
     return p
 
 
+def _av_open(p: str):
+    """``av.open`` for reading. PyAV 18 takes ``metadata_errors="replace"`` (a damaged tag string must not stop
+    the decode; strict raises UnicodeDecodeError); PyAV 19 dropped that argument."""
+    try:
+        return av.open(p, mode="r", metadata_errors="replace")
+    except TypeError:
+        return av.open(p, mode="r")
+
+
 def open_input(path):
     """Open ``path`` for reading: returns (container, first video stream).
 
@@ -54,8 +63,7 @@ def open_input(path):
     """
     p = check_input_file(path)
     try:
-        # metadata_errors="replace": a damaged tag string must not stop the decode (strict raises UnicodeDecodeError)
-        container = av.open(p, mode="r", metadata_errors="replace")
+        container = _av_open(p)
     except UnicodeDecodeError as e:  # a PyAV that decodes some other string strictly
         raise CorruptVideoError(f"{p}: cannot open as a video (undecodable metadata text: {e.reason}); the file is corrupt") from e
     except av.error.FFmpegError as e:

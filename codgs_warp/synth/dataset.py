@@ -42,6 +42,7 @@ class _EncoderThread:
         self.error: BaseException | None = None
         self.summary = None
         self.seconds = 0.0
+        self.ended = False  # the encoder has taken the end-of-stream marker
         self.kw = dict(fps=fps, gop=gop, crf=crf, preset=preset, x264_params=x264_params)
         self.thread = threading.Thread(target=self._run, name=f"encode {os.path.basename(path)}", daemon=True)
         self.thread.start()
@@ -50,6 +51,7 @@ class _EncoderThread:
         while True:
             f = self.q.get()
             if f is _END:
+                self.ended = True
                 return
             t0 = time.perf_counter()
             yield f
@@ -62,13 +64,14 @@ class _EncoderThread:
             self.summary = encode_video(self._frames(), self.path, **self.kw)
         except BaseException as e:  # reported by put()/close() on the main thread
             self.error = e
-            while True:  # drain so that the producer never blocks
+            # drain so that the producer never blocks, until the end-of-stream marker (which the encoder may
+            # already have taken: then the error came after the last frame, e.g. from the check of the file)
+            while not self.ended:
                 try:
                     if self.q.get(timeout=0.1) is _END:
                         break
                 except queue.Empty:
-                    if not self.thread.is_alive():
-                        break
+                    continue
 
     def put(self, frame) -> None:
         while True:
