@@ -118,10 +118,12 @@ class UpdateConfig:
     fit does not explain significantly more than "static" (chi-square test on the residual drop, with the noise
     estimated from the rigid fit's residual and the samples of one block counted as one observation) gets the
     identity transform, so static content does not drift from codec noise. None = off (the paper's behaviour)."""
-    fit: Literal["kabsch", "ray"] = "kabsch"
-    """Per-voxel motion model: "kabsch" is the paper's Eq. 5-7; "ray" (beyond the paper) fits R, t to the
-    correspondences across their view rays only, removing the bias of Eq. 4's constant-depth lift (see
-    kernels/kabsch.py); linearised at R = I, so meant for per-frame motions (rotations of a few degrees)."""
+    fit: Literal["kabsch", "ray"] = "ray"
+    """Per-voxel motion model: "kabsch" is the paper's Eq. 5-7; "ray" (beyond the paper, the default) fits R, t to
+    the correspondences across their view rays only, removing the bias of Eq. 4's constant-depth lift (see
+    kernels/kabsch.py); linearised at R = I, so meant for per-frame motions (rotations of a few degrees).
+    Measured (benchmarks/results/motion_H100_80GB_HBM3.json, panoptic-like scale): moving-part error 4.2-4.5 mm
+    against Kabsch's 12.5-13.3 mm for 22.1 mm of true motion, at the same cost; ``fit="kabsch"`` reproduces the paper."""
     ray_epsilon: float = 0.05
     """"ray" fit: weight kept on the along-ray residual (dimensionless, in (0, 1]; 1 = Kabsch's objective)."""
     svd: Literal["float64", "float32"] = "float64"

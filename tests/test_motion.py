@@ -195,7 +195,7 @@ def test_config_presets_and_lengths():
         cfg.rule = "ff"
     for bad in (dict(rule="xx"), dict(samples_per_block=3), dict(scales=()), dict(significance=2.0), dict(svd="half")):
         with pytest.raises(ValueError):
-            UpdateConfig(**bad)
+            UpdateConfig(fit="kabsch", **bad)
     with pytest.raises(ValueError, match="unknown preset"):
         UpdateConfig.preset("ultra")
 
@@ -214,7 +214,7 @@ def test_scene_length_scale_and_chi2():
 def test_more_than_64_cameras_is_refused(device):
     rig = make_rig(65)
     with pytest.raises(ValueError, match="64"):
-        MotionUpdater(UpdateConfig(), rig, device=device)
+        MotionUpdater(UpdateConfig(fit="kabsch"), rig, device=device)
 
 
 # ----------------------------------------------------------------------------------------------- lift
@@ -225,7 +225,7 @@ def test_lift_matches_reference(device, rng, spb, factor):
     rig = make_rig(3)
     depth, alpha = plane_depth(rig.resized(factor))
     alpha[:, ::5, ::3] = 0.2  # background holes below the 0.5 threshold
-    cfg = UpdateConfig(samples_per_block=spb, tau_mot_m=0.08, significance=None)
+    cfg = UpdateConfig(fit="kabsch", samples_per_block=spb, tau_mot_m=0.08, significance=None)
     up = MotionUpdater(cfg, rig, device=device)
     g = plane_gaussians(8, device=device, rng=rng)
     motions = random_motions(rig, rng)
@@ -247,7 +247,7 @@ def test_lift_sample_positions_and_tau_mot(device):
     rig = CameraRig.from_arrays(Ks=K[None], viewmats=np.eye(4)[None], width=W, height=H)
     depth = np.full((1, H, W), 3.0, np.float32)
     alpha = np.ones_like(depth)
-    up = MotionUpdater(UpdateConfig(samples_per_block=4, tau_mot_m=0.06, consensus=1), rig, device=device)
+    up = MotionUpdater(UpdateConfig(fit="kabsch", samples_per_block=4, tau_mot_m=0.06, consensus=1), rig, device=device)
     g = plane_gaussians(4, device=device)
     mv = SimpleNamespace(dst=np.array([[20.0, 20.0], [40.0, 30.0]], np.float32), src=np.array([[21.0, 20.0], [40.0, 32.0]], np.float32),
                          size=np.array([[16, 8], [16, 8]], np.int32))  # fmt: skip
@@ -306,7 +306,7 @@ def test_select_and_apply_matches_reference(device, rng, rule):
     # at float ties of rho / eta (then the two candidates must agree to 1e-9), means to 1e-5 m, quats to 1e-5
     rig = make_rig(4)
     depth, alpha = plane_depth(rig)
-    cfg = UpdateConfig(scales_m=(1.0, 0.5, 0.25), tau_obs="fixed", tau_min=3, tau_0=30, rule=rule, samples_per_block=4, tau_in_m=0.01)
+    cfg = UpdateConfig(fit="kabsch", scales_m=(1.0, 0.5, 0.25), tau_obs="fixed", tau_min=3, tau_0=30, rule=rule, samples_per_block=4, tau_in_m=0.01)
     up = MotionUpdater(cfg, rig, device=device)
     g = plane_gaussians(20, device=device, rng=rng)
     R, t = rigid(0.05, (0.02, -0.01, 0.0))
@@ -359,7 +359,7 @@ def _one_gaussian(mean, quat, device):
 def test_quaternion_update_of_a_half_turn(device):
     # Eq. 12 for 180 deg about x through the voxel centre c (trace -1: Shepperd's x branch): g' = c + R (g - c) to
     # 1e-5 m and q' = (0,1,0,0) (x) q to 1e-6; pins the quaternion path at the half turn
-    up = MotionUpdater(UpdateConfig(scales_m=(4.0,), tau_obs="fixed", tau_min=3, tau_0=3, significance=None), _two_camera_rig(), device=device)
+    up = MotionUpdater(UpdateConfig(fit="kabsch", scales_m=(4.0,), tau_obs="fixed", tau_min=3, tau_0=3, significance=None), _two_camera_rig(), device=device)
     q0 = [math.cos(0.3), 0.0, 0.0, math.sin(0.3)]
     g = _one_gaussian([1.2, 0.7, 0.4], q0, device)
     up.set_keyframe(g)
@@ -379,7 +379,7 @@ def test_tiny_and_large_motions(device, rng, shift):
     # the Kabsch twin to 1e-9, and a Gaussian near the origin moves by the same transform to 1e-3 of the motion
     from tests.test_kabsch import random_rotation
 
-    up = MotionUpdater(UpdateConfig(scales_m=(4.0,), tau_obs="fixed", tau_min=3, tau_0=3, significance=None), _two_camera_rig(), device=device)
+    up = MotionUpdater(UpdateConfig(fit="kabsch", scales_m=(4.0,), tau_obs="fixed", tau_min=3, tau_0=3, significance=None), _two_camera_rig(), device=device)
     g = _one_gaussian([0.01, 0.02, 0.01], [1.0, 0, 0, 0], device)
     R0 = random_rotation(rng, 1e-6 if shift < 1e-3 else 0.5)
     t0 = np.array([shift, -shift, shift]) / math.sqrt(3)
@@ -419,7 +419,7 @@ def test_all_correspondences_in_one_voxel(device, rng):
     off = np.array([8.0, 8.0, 8.0])
     rig = make_down_rig(4, offset=off)
     depth, alpha = plane_depth(rig, offset=off)
-    cfg = UpdateConfig(scales_m=(16.0,), tau_obs="fixed", tau_min=3, tau_0=3, significance=None, samples_per_block=1)
+    cfg = UpdateConfig(fit="kabsch", scales_m=(16.0,), tau_obs="fixed", tau_min=3, tau_0=3, significance=None, samples_per_block=1)
     up = MotionUpdater(cfg, rig, device=device)
     g = plane_gaussians(10, offset=off, device=device, rng=rng)
     R, t = rigid(math.radians(1.0), (0.02, 0.0, 0.0))
@@ -437,7 +437,7 @@ def test_one_and_two_point_voxels_translate_only(device):
     rig = CameraRig.from_arrays(Ks=np.repeat(K[None], 2, 0), viewmats=np.stack([np.eye(4), np.eye(4)]), width=W, height=H)
     depth = np.full((2, H, W), 3.0, np.float32)
     alpha = np.ones_like(depth)
-    cfg = UpdateConfig(scales_m=(4.0,), tau_obs="fixed", tau_min=1, tau_0=1, samples_per_block=1, tau_mot_m=1.0, significance=None)
+    cfg = UpdateConfig(fit="kabsch", scales_m=(4.0,), tau_obs="fixed", tau_min=1, tau_0=1, samples_per_block=1, tau_mot_m=1.0, significance=None)
     g = Gaussians.from_arrays(means=[[0.01, 0.0, 3.0]], quats=[[1, 0, 0, 0]], scales=[[0.1] * 3], opacities=[0.9], colors=[[0.5] * 3], device=device)
     up = MotionUpdater(cfg, rig, device=device)
     mk = lambda d, s: SimpleNamespace(dst=np.array([d], np.float32), src=np.array([s], np.float32), size=np.array([[8, 8]], np.int32))  # noqa: E731
@@ -460,7 +460,7 @@ def test_failed_inserts_are_counted(device, rng):
     # reported in the stats with a RuntimeWarning
     rig = make_rig(3)
     depth, alpha = plane_depth(rig)
-    up = MotionUpdater(UpdateConfig(scales_m=(0.1,), max_voxels=3), rig, device=device)
+    up = MotionUpdater(UpdateConfig(fit="kabsch", scales_m=(0.1,), max_voxels=3), rig, device=device)
     g = plane_gaussians(6, device=device, rng=rng)
     with pytest.warns(RuntimeWarning, match="could not be inserted"):
         st = up.step_with_depth(g, plane_motion_vectors(rig, *rigid(0.0, (0.01, 0, 0))), depth, alpha)
@@ -472,7 +472,7 @@ def test_failed_inserts_are_counted(device, rng):
 def test_keys_beyond_the_packed_range_fail_cleanly(device):
     # pins the 21-bit key range: with 1 mm voxels, points 500 m from the grid origin (5e5 cells) are stored and fitted,
     # points 2 km away (2e6 cells > 2^20) are counted as failed inserts, never aliased into another voxel
-    up = MotionUpdater(UpdateConfig(scales_m=(1e-3,), tau_obs="fixed", tau_min=1, tau_0=1, consensus=1, significance=None), _two_camera_rig(),
+    up = MotionUpdater(UpdateConfig(fit="kabsch", scales_m=(1e-3,), tau_obs="fixed", tau_min=1, tau_0=1, consensus=1, significance=None), _two_camera_rig(),
                        device=device)  # fmt: skip
     g = _one_gaussian([0.0, 0.0, 0.0], [1.0, 0, 0, 0], device)
     near = np.array([[500.0002, 0.0002, 0.0002]] * 3)
@@ -494,7 +494,7 @@ def test_far_from_origin_scene_loses_no_precision(device, rng):
     for off in (np.full(3, 8.0), np.array([1e4, -1e4, 1e4]) + 8.0):  # the plane inside one 16 m cell
         rig = make_rig(4, offset=off)
         depth, alpha = plane_depth(rig, offset=off)
-        up = MotionUpdater(UpdateConfig(scales_m=(16.0,), tau_obs="fixed", tau_min=3, tau_0=3, significance=None), rig, device=device)
+        up = MotionUpdater(UpdateConfig(fit="kabsch", scales_m=(16.0,), tau_obs="fixed", tau_min=3, tau_0=3, significance=None), rig, device=device)
         g = plane_gaussians(10, offset=off, device=device)
         m0 = g.means_numpy().astype(np.float64)
         up.step_with_depth(g, plane_motion_vectors(rig, R, t, offset=off), depth, alpha)
@@ -513,7 +513,7 @@ def test_static_content_does_not_drift_under_noisy_mvs(device, rng):
     depth, alpha = plane_depth(rig)
     drift = {}
     for sig in (1e-3, None):
-        up = MotionUpdater(UpdateConfig(scales_m=(0.5, 0.25), tau_obs="fixed", tau_min=3, tau_0=10, significance=sig), rig, device=device)
+        up = MotionUpdater(UpdateConfig(fit="kabsch", scales_m=(0.5, 0.25), tau_obs="fixed", tau_min=3, tau_0=10, significance=sig), rig, device=device)
         g = plane_gaussians(12, device=device, rng=np.random.default_rng(5))
         m0 = g.means_numpy().copy()
         noise_rng = np.random.default_rng(11)
@@ -533,7 +533,7 @@ def test_auto_floor_formula(device):
     rig = CameraRig.from_arrays(Ks=K[None], viewmats=np.eye(4)[None], width=W, height=H)
     g = Gaussians.from_arrays(means=np.c_[np.random.default_rng(0).uniform(-0.2, 0.2, (200, 2)), np.full(200, 5.0)], quats=np.tile([1.0, 0, 0, 0], (200, 1)),
                               scales=np.full((200, 3), 0.01), opacities=np.full(200, 0.9), colors=np.full((200, 3), 0.5), device=device)  # fmt: skip
-    cfg = UpdateConfig(scales_m=(0.4, 0.1, 0.01), samples_per_block=16, tau_min=2.0, auto_fraction=0.5)
+    cfg = UpdateConfig(fit="kabsch", scales_m=(0.4, 0.1, 0.01), samples_per_block=16, tau_min=2.0, auto_fraction=0.5)
     up = MotionUpdater(cfg, rig, device=device)
     up.set_keyframe(g)
     for s, fl in zip((0.4, 0.1, 0.01), up.floor):
@@ -549,7 +549,7 @@ def test_moving_plane_end_to_end(device, rng):
     # every Gaussian that some valid voxel covers moves to its true position to 1e-4 m, its quaternion to 1e-5
     rig = make_down_rig(5)
     depth, alpha = plane_depth(rig)
-    cfg = UpdateConfig(scales_m=(1.0, 0.5), tau_obs="fixed", tau_min=5, tau_0=10, samples_per_block=1)
+    cfg = UpdateConfig(fit="kabsch", scales_m=(1.0, 0.5), tau_obs="fixed", tau_min=5, tau_0=10, samples_per_block=1)
     up = MotionUpdater(cfg, rig, device=device)
     g = plane_gaussians(20, device=device, rng=rng)
     R, t = rigid(math.radians(3.0), (0.03, -0.01, 0.0))
@@ -595,7 +595,7 @@ def test_step_renders_depth_with_the_rasterizer(device, rng):
     # in-plane moves by 2 cm +- 6 mm where selected (rendered expected depth is smooth, not analytic)
     pytest.importorskip("codgs_warp.render")
     rig = make_rig(4)
-    cfg = UpdateConfig(scales_m=(1.0,), tau_obs="fixed", tau_min=5, tau_0=20, depth_factor=0.5)
+    cfg = UpdateConfig(fit="kabsch", scales_m=(1.0,), tau_obs="fixed", tau_min=5, tau_0=20, depth_factor=0.5)
     up = MotionUpdater(cfg, rig, device=device, timing=True)
     g = plane_gaussians(40, device=device)
     m0 = g.means_numpy().astype(np.float64)
