@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import os
+import signal
 import sys
 import warnings
 
@@ -32,6 +33,14 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised like Ctrl-C so that a command's clean-up (writing what was computed) runs."""
+
+
+def _on_sigterm(signum, frame):
+    raise Terminated()
+
+
 def _warning_line(message, category, filename, lineno, file=None, line=None):
     sys.stderr.write(f"codgs-warp: warning: {message}\n")
 
@@ -50,7 +59,14 @@ def main(argv=None) -> int:
         return int(args.func(args) or 0)
     warnings.showwarning = _warning_line
     try:
+        signal.signal(signal.SIGTERM, _on_sigterm)
+    except ValueError:  # not the main thread (called from library code): leave the handler alone
+        pass
+    try:
         return int(args.func(args) or 0)
+    except Terminated:
+        sys.stderr.write("codgs-warp: terminated (outputs of the frames done were kept)\n")
+        return 143
     except KeyboardInterrupt:
         sys.stderr.write("codgs-warp: interrupted\n")
         return 130

@@ -66,12 +66,11 @@ def test_sigterm_leaves_complete_files(tiny_dataset, tmp_path):
     assert not [f for f in os.listdir(out) if ".tmp" in f]
 
 
-@pytest.mark.xfail(strict=True, reason="codgs_warp/cli.py (or stream_cli.py): SIGTERM kills `codgs-warp run` without "
-                   "writing metrics.json / frames.csv for the frames already streamed; handle SIGTERM like Ctrl-C (raise "
-                   "in a signal handler so run_command's finally block writes them, then exit 143)")
 def test_sigterm_keeps_metrics(tiny_dataset, tmp_path):
     out = tmp_path / "out"
+    # SIGTERM is handled like Ctrl-C (codgs_warp/cli.py): the frames already streamed keep their metrics
     rc, err = _run_and_signal(tiny_dataset, out, signal.SIGTERM)
     assert "Traceback" not in err
+    assert rc == 143, (rc, err)
     m = json.loads((out / "metrics.json").read_text())
     assert m["complete"] is False and m["frames"] >= 3
