@@ -62,16 +62,7 @@ def write_json(obj, path) -> None:
     _atomic_write_text(os.fspath(path), json.dumps(_clean_json(obj), indent=1) + "\n")
 
 
-_CSV_METRICS = (
-    "psnr",
-    "ssim",
-    "motion_error_mm",
-    "motion_error_p95_mm",
-    "motion_error_seen_mm",
-    "motion_error_seen_p95_mm",
-    "motion_error_unseen_mm",
-    "motion_error_unseen_p95_mm",
-)
+from .stream import _MF_SERIES as _CSV_METRICS  # the per-frame metric series, one CSV column each
 
 
 def write_frames_csv(metrics: dict, path) -> None:
