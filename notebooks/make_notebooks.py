@@ -62,7 +62,8 @@ NB01 = [
 
 CoDGS keeps a 3D Gaussian Splatting scene in step with a multi-view video **without any training**: at every
 P-frame it reads the motion vectors the H.264 decoder already produces, lifts them to 3D with the depth rendered
-from the current Gaussians, fits a rigid motion per voxel (Kabsch) at several voxel scales and moves every
+from the current Gaussians, fits a rigid motion per voxel (Kabsch, or the ray-projected fit that removes the bias of
+the constant-depth lift) at several voxel scales and moves every
 Gaussian with the best-fitting voxel of the scales that are valid for it. At an I-frame the Gaussians are replaced
 by that frame's keyframe.
 
@@ -140,13 +141,14 @@ busiest = int(np.argmax([np.count_nonzero(np.linalg.norm(m.dst - m.src, axis=1) 
 viz.plot_motion_vectors(motions[busiest], min_magnitude=0.25, arrow_scale=6,
                         title=f"camera {ds.train.names[busiest]}: blocks moving more than 0.25 px (arrows x6)")
 """),
-    md("## The update, one step\nThe `medium` preset has two voxel scales. One `step` renders the depth of G(0) for every train camera, lifts the MVs, accumulates the voxels of every scale, solves Kabsch per voxel, selects a scale per Gaussian and moves it."),
+    md("## The update, one step\nThe `medium` preset has two voxel scales. One `step` renders the depth of G(0) for every train camera, lifts the MVs, accumulates the voxels of every scale, fits a rigid motion per voxel (the preset's `fit`: Kabsch as in the paper, or the ray-projected fit), selects a scale per Gaussian and moves it."),
     code("""
 config = cw.UpdateConfig.preset("medium")
 g0 = ds.load_keyframe(0, device=DEVICE)
 g = g0.copy()
 updater = cw.MotionUpdater(config, ds.train, device=DEVICE)
 stats = updater.step(g, motions)
+print(f"fit={config.fit!r}, rule={config.rule!r}, significance={config.significance}")
 print(f"{stats.samples} MV samples -> {stats.correspondences} correspondences")
 for k, s in enumerate(stats.scales_m):
     print(f"scale {k} ({s:.3f} m, floor {stats.floor[k]:.1f}): {stats.occupied_voxels[k]} occupied voxels, "
