@@ -332,7 +332,7 @@ def main(argv=None) -> int:
     p.add_argument("--fits", default="kabsch,ray", help="voxel motion models to run (UpdateConfig.fit)")
     p.add_argument("--no-cpu-check", action="store_true", help="skip the CUDA-vs-CPU agreement check")
     a = p.parse_args(argv)
-    wp.config.quiet = True
+    wp.config.log_level = wp.LOG_WARNING
     wp.init()
     if a.quick:
         device = a.device or "cpu"

@@ -421,7 +421,7 @@ def main(argv=None) -> int:
     ap.add_argument("--only", default=None, help="comma-separated configuration names")
     ap.add_argument("--no-graph", action="store_true", help="skip the CUDA-graph replay measurement")
     args = ap.parse_args(argv)
-    wp.config.quiet = True
+    wp.config.log_level = wp.LOG_WARNING
     wp.init()
     device = args.device or ("cuda:0" if wp.is_cuda_available() else "cpu")
     runs = args.runs or (20 if args.quick else 30)

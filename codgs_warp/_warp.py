@@ -10,10 +10,11 @@ _initialised = False
 
 
 def init() -> None:
-    """Initialise Warp once, quietly (set CODGS_WARP_VERBOSE=1 to see kernel compilation)."""
+    """Initialise Warp once, quietly (set CODGS_WARP_VERBOSE=1 to see the banner and kernel compilation)."""
     global _initialised
     if not _initialised:
-        wp.config.quiet = os.environ.get("CODGS_WARP_VERBOSE", "0") != "1"
+        if os.environ.get("CODGS_WARP_VERBOSE", "0") != "1":
+            wp.config.log_level = wp.LOG_WARNING  # no start-up banner or per-module load lines
         wp.init()
         _initialised = True
 

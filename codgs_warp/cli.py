@@ -49,7 +49,7 @@ def main(argv=None) -> int:
     if os.environ.get("CODGS_WARP_VERBOSE", "0") != "1":
         import warp as wp
 
-        wp.config.quiet = True  # before any module initialises Warp: no banner on the command line
+        wp.config.log_level = wp.LOG_WARNING  # before any module initialises Warp: no banner on the command line
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):

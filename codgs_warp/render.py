@@ -22,7 +22,9 @@ and :meth:`Rasterizer.reserve` to size the capacity up front.
 
 from __future__ import annotations
 
+import sys
 import time
+import types
 from dataclasses import dataclass
 from typing import Literal
 
@@ -483,3 +485,15 @@ def render(
         depth=None if out.depth is None else out.depth.numpy().copy(),
         alpha=out.alpha.numpy().copy(),
     )
+
+
+class _RenderModule(types.ModuleType):
+    """``codgs_warp.render`` names both this module and the function :func:`render`: once the module is imported,
+    Python binds the package attribute to the module, so the module itself forwards calls to the function and
+    ``codgs_warp.render(gaussians, cameras, ...)`` works either way."""
+
+    def __call__(self, *args, **kwargs) -> RenderOutput:
+        return render(*args, **kwargs)
+
+
+sys.modules[__name__].__class__ = _RenderModule

@@ -10,7 +10,7 @@ import pytest
 import warp as wp
 
 os.environ.setdefault("MPLBACKEND", "Agg")
-wp.config.quiet = True
+wp.config.log_level = wp.LOG_WARNING
 wp.init()
 
 DEVICES = ["cpu"] + (["cuda:0"] if wp.is_cuda_available() else [])

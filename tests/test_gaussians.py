@@ -204,3 +204,15 @@ def test_rig_refuses_mixed_sizes_and_bad_matrices():
         CameraRig.from_arrays(Ks=Ks, viewmats=Vs[:, :3], width=64, height=48)
     with pytest.raises(ValueError, match="2 intrinsics but 1"):
         CameraRig.from_arrays(Ks=Ks, viewmats=Vs[:1], width=64, height=48)
+
+
+def test_codgs_warp_render_is_callable_after_the_submodule_is_imported():
+    # pins the public call codgs_warp.render(...): the submodule codgs_warp.render shares the name
+    import codgs_warp as cw
+    import codgs_warp.render  # noqa: F401  binds the package attribute to the module
+
+    g = Gaussians.from_arrays(means=[[0.0, 0.0, 2.0]], quats=[[1, 0, 0, 0]], scales=[[0.1, 0.1, 0.1]], opacities=[0.9], colors=[[1, 0, 0]], device="cpu")
+    Ks, Vs = _rig_arrays(1)
+    out = cw.render(g, CameraRig.from_arrays(Ks=Ks, viewmats=Vs, width=64, height=48), mode="rgb+depth", device="cpu")
+    assert out.rgb.shape == (1, 48, 64, 3) and out.alpha.max() > 0.5
+    assert abs(float(out.depth[0, 24, 32]) - 2.0) < 1e-3

@@ -87,7 +87,7 @@ def slope_per_100(x, y) -> float | None:
 def run(args) -> dict:
     import warp as wp
 
-    wp.config.quiet = True
+    wp.config.log_level = wp.LOG_WARNING
     from codgs_warp._warp import get_device
     from codgs_warp.io import open_dataset
     from codgs_warp.stream import StreamController
