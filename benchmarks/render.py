@@ -38,7 +38,7 @@ from codgs_warp.cameras import CameraRig
 from codgs_warp.gaussians import Gaussians, rgb_to_sh
 from codgs_warp.render import Rasterizer
 
-GSPLAT_H100_MS = {  # gsplat 1.5.3 on an H100, same kind of scene (docs: ../shared/DESIGN.md)
+GSPLAT_H100_MS = {  # gsplat 1.5.3 on an H100, same kind of scene (from the design brief)
     "panoptic_depth27": 4.07,
     "panoptic_depth27_loop": 11.85,
     "panoptic_rgbdepth27": 4.72,
