@@ -75,7 +75,7 @@ class UpdateConfig:
     matching ``*_m`` field to give the length in metres instead.
     """
 
-    scales: tuple[float, ...] = (0.1,)
+    scales: tuple[float, ...] = (0.05,)
     """Voxel sizes s_1 > s_2 > ..., as fractions of L (dimensionless). Sorted descending on use."""
     scales_m: tuple[float, ...] | None = None
     """Absolute voxel sizes, metres; overrides ``scales`` when set."""
@@ -199,8 +199,16 @@ class UpdateConfig:
 
 
 PRESETS: dict[str, UpdateConfig] = {
-    "light": UpdateConfig(scales=(0.1,)),
-    "medium": UpdateConfig(scales=(0.2, 0.1)),
-    "heavy": UpdateConfig(scales=(0.2, 0.1, 0.05)),
+    "light": UpdateConfig(scales=(0.05,)),
+    "medium": UpdateConfig(scales=(0.05, 0.025)),
+    "heavy": UpdateConfig(scales=(0.1, 0.05, 0.025)),
 }
-"""The three presets of the paper (1, 2, 3 scales), relative to the scene length scale L."""
+"""The three presets of the paper (1, 2, 3 scales), relative to the scene length scale L.
+
+L spans the whole static set, so the voxels must be small fractions of it to separate moving parts from their
+surroundings. Measured on the synthetic panoptic-like stream (1 I + 15 P-frames, CPU device,
+benchmarks/results/panoptic-like_cpu_scales.json): medium at (0.2, 0.1) L lost 0.59 dB to the static keyframe at
+the last frame; at (0.05, 0.025) L it gains +0.38 dB there (+1.28 dB over the P-frames) and the mean motion error
+falls from 15.5 mm (static) to 12.5 mm. With perfect correspondences on the tiny scene the share of the motion
+recovered rises from 27 % at (0.2, 0.1) to 69 % at (0.05, 0.025). Light and heavy follow the same finer ladder
+(not yet measured end to end)."""

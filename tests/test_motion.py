@@ -187,7 +187,7 @@ def test_config_presets_and_lengths():
     # presets carry 1, 2, 3 scales; relative lengths scale with L; absolute overrides win; fields are frozen
     assert [len(UpdateConfig.preset(p).scales) for p in ("light", "medium", "heavy")] == [1, 2, 3]
     cfg = UpdateConfig.preset("heavy")
-    assert cfg.scales_metres(10.0) == (2.0, 1.0, 0.5)
+    assert cfg.scales_metres(10.0) == pytest.approx((1.0, 0.5, 0.25))
     assert cfg.with_(scales_m=(0.3, 0.6)).scales_metres(10.0) == (0.6, 0.3)
     assert cfg.tau_mot_metres(4.0) == pytest.approx(0.2) and cfg.with_(tau_mot_m=0.5).tau_mot_metres(4.0) == 0.5
     assert cfg.fixed_floor((2.0, 1.0, 0.5)) == (64.0, 16.0, 8.0)  # Eq. 8 with tau_0 = 64, tau_min = 8
