@@ -267,10 +267,7 @@ class Gaussians:
             for j in range(k_rest):
                 sh[:, 1 + j, c] = props[f"f_rest_{c * k_rest + j}"]
         quats = np.stack([props[f"rot_{i}"] for i in range(4)], 1)
-        try:
-            quats = normalize_quats(quats, what=f"{path}: property 'rot_0..3'")
-        except ValueError as e:
-            raise ValueError(str(e)) from None
+        quats = normalize_quats(quats, what=f"{path}: property 'rot_0..3'")
         log_scales = np.stack([props[f"scale_{i}"] for i in range(3)], 1)
         return cls.from_native(means=means, quats=quats, log_scales=log_scales, opacity_logits=props["opacity"], sh=sh, device=device)
 

@@ -91,15 +91,12 @@ def read_ply_vertices(path: str) -> dict[str, np.ndarray]:
         except ValueError:
             raise ValueError(f"{path}: a vertex row of the ASCII PLY is malformed") from None
         return {name: data[:, i].astype(np.float32) for i, (name, _) in enumerate(props)}
-    if vi != 0 and any(True for _ in elements[:vi]):
-        # elements before the vertex element: only fixed-size ones can be skipped
-        offset = 0
-        for _, cnt, pr in elements[:vi]:
-            if any(t == "list" for _, t in pr):
-                raise ValueError(f"{path}: cannot skip a list element before the vertex element")
-            offset += cnt * sum(np.dtype(t).itemsize for _, t in pr)
-    else:
-        offset = 0
+    # elements before the vertex element: only fixed-size ones can be skipped
+    offset = 0
+    for _, cnt, pr in elements[:vi]:
+        if any(t == "list" for _, t in pr):
+            raise ValueError(f"{path}: cannot skip a list element before the vertex element")
+        offset += cnt * sum(np.dtype(t).itemsize for _, t in pr)
     endian = "<" if fmt == "binary_little_endian" else ">"
     dtype = np.dtype([(name, endian + t) for name, t in props])
     need = offset + n * dtype.itemsize
