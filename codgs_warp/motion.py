@@ -271,7 +271,6 @@ class MotionUpdater:
             self._table_vid = wp.zeros((S, T), dtype=wp.int32, device=d)
             self._v = {
                 "center": wp.zeros((S, V), dtype=wp.vec3d, device=d),
-                "cell": wp.zeros((S, V), dtype=wp.vec3l, device=d),
                 "count": wp.zeros((S, V), dtype=wp.int32, device=d),
                 "mask": wp.zeros((S, V), dtype=wp.int64, device=d),
                 "sum_a": wp.zeros((S, V), dtype=wp.vec3d, device=d),
@@ -284,7 +283,7 @@ class MotionUpdater:
                 "valid": wp.zeros((S, V), dtype=wp.int32, device=d),
                 "ncams": wp.zeros((S, V), dtype=wp.int32, device=d),
                 "inliers": wp.zeros((S, V), dtype=wp.int32, device=d),
-                "ray": wp.zeros((S, V if self.config.fit == "ray" else 1, 43), dtype=wp.float64, device=d),
+                "ray": wp.zeros((S, V if self.config.fit == "ray" else 1, self._k[1].RAY_MOMENTS), dtype=wp.float64, device=d),
             }
 
     def _upload_motions(self, motions) -> None:
@@ -364,7 +363,7 @@ class MotionUpdater:
             alpha: float32 [C, Hd, Wd] accumulated opacity, same layout.
         """
         cfg = self.config
-        k_lift, k_hash, k_kabsch, k_update = self._k
+        k_lift = self._k[0]
         d = self.device
         if self.length_scale is None:
             self.set_keyframe(gaussians)
@@ -385,9 +384,6 @@ class MotionUpdater:
 
         t = time.perf_counter()
         self._upload_motions(motions)
-        S = self._S
-        P = self._corr_cap
-        v = self._v
         self._counters.zero_()
         self._table_keys.fill_(-1)
         depth_scale = wp.vec2d(depth.shape[2] / self.cameras.width, depth.shape[1] / self.cameras.height)
@@ -405,7 +401,7 @@ class MotionUpdater:
     def _run_from_correspondences(self, gaussians, mark=None, t=None, times=None) -> UpdateStats:
         """voxels -> Kabsch -> select/apply on the correspondence buffers as the lift left them."""
         cfg = self.config
-        k_lift, k_hash, k_kabsch, k_update = self._k
+        _, k_hash, k_kabsch, k_update = self._k
         d = self.device
         S = self._S
         P = self._corr_cap
@@ -425,7 +421,7 @@ class MotionUpdater:
             k_hash.insert_voxel_keys,
             dim=(S, P),
             inputs=[self._corr_pd, self._corr_valid, self._num_corr, self._grid_origin, self._grid_size, int(cfg.max_probes), base],
-            outputs=[self._table_keys, self._table_vid, self._corr_slot, v["center"], v["cell"], v["count"], v["mask"], v["sum_a"], v["sum_b"],
+            outputs=[self._table_keys, self._table_vid, self._corr_slot, v["center"], v["count"], v["mask"], v["sum_a"], v["sum_b"],
                      v["sum_ab"], v["sum_sq"], use_ray, v["ray"], self._counters],
             device=d,
         )  # fmt: skip
@@ -600,7 +596,7 @@ def kabsch(src, dst, *, svd: str = "float64", device=None) -> tuple[np.ndarray, 
     vid = wp.zeros((1, n), dtype=wp.int32, device=d)
     m = {k: wp.zeros((1, 1), dtype=t, device=d) for k, t in (("count", wp.int32), ("mask", wp.int64), ("sum_a", wp.vec3d), ("sum_b", wp.vec3d),
                                                             ("sum_ab", wp.mat33d), ("sum_sq", wp.vec2d))}  # fmt: skip
-    ray = wp.zeros((1, 1, 43), dtype=wp.float64, device=d)
+    ray = wp.zeros((1, 1, k_hash.RAY_MOMENTS), dtype=wp.float64, device=d)
     cam_c = wp.zeros(1, dtype=wp.vec3d, device=d)
     wp.launch(
         k_hash.accumulate_voxel_moments,

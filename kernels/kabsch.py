@@ -204,7 +204,7 @@ def popcount64(m: wp.int64) -> int:
 
 @wp.kernel
 def solve_voxel_kabsch(
-    counters: wp.array(dtype=wp.int32),  # reads voxels allocated [base + 4 s], adds valid voxels [base + 4 s + 1]
+    counters: wp.array(dtype=wp.int32),  # reads voxels allocated [base + 5 s], adds valid [base + 5 s + 1] and moving [base + 5 s + 4] voxels
     counter_base: int,
     voxel_count: wp.array2d(dtype=wp.int32),  # [S, V]
     voxel_mask: wp.array2d(dtype=wp.int64),  # [S, V] camera bitmask

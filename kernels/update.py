@@ -67,7 +67,7 @@ def select_and_apply_voxel_motion(
     voxel_inliers: wp.array2d(dtype=wp.int32),  # [S, V]
     rule: int,  # 0 ff, 1 fr, 2 ir
     counter_base: int,
-    counters: wp.array(dtype=wp.int32),  # [base + 4 s + 2] += Gaussians moved at scale s
+    counters: wp.array(dtype=wp.int32),  # [base + 5 s + 2] += Gaussians moved at scale s
     selected: wp.array(dtype=wp.int32),  # [N] out: selected scale index, -1 = none
 ):
     i = wp.tid()

@@ -29,7 +29,6 @@ import warp as wp
 EMPTY_KEY = wp.constant(wp.int64(-1))
 KEY_BIAS = wp.constant(wp.int64(1 << 20))
 KEY_RANGE = wp.constant(wp.int64(1 << 21))
-KEY_MASK = wp.constant(wp.int64((1 << 21) - 1))
 
 
 @wp.func
@@ -54,16 +53,6 @@ def cell_in_range(cell: wp.vec3l) -> bool:
 def pack_cell(cell: wp.vec3l) -> wp.int64:
     """Non-negative int64 key of an in-range cell: 21 bits per axis, x in the high bits."""
     return ((cell[0] + KEY_BIAS) << wp.int64(42)) | ((cell[1] + KEY_BIAS) << wp.int64(21)) | (cell[2] + KEY_BIAS)
-
-
-@wp.func
-def unpack_key(key: wp.int64) -> wp.vec3l:
-    """Inverse of :func:`pack_cell`."""
-    return wp.vec3l(
-        ((key >> wp.int64(42)) & KEY_MASK) - KEY_BIAS,
-        ((key >> wp.int64(21)) & KEY_MASK) - KEY_BIAS,
-        (key & KEY_MASK) - KEY_BIAS,
-    )
 
 
 @wp.func
@@ -123,7 +112,6 @@ def insert_voxel_keys(
     table_vid: wp.array2d(dtype=wp.int32),  # [S, T] out: compact voxel id of the slot's key (-1: over capacity)
     corr_slot: wp.array2d(dtype=wp.int32),  # [S, P] out: table slot of the correspondence's voxel (-1: none)
     voxel_center: wp.array2d(dtype=wp.vec3d),  # [S, V] out: voxel centre, metres, world
-    voxel_cell: wp.array2d(dtype=wp.vec3l),  # [S, V] out: voxel cell index relative to grid_origin
     voxel_count: wp.array2d(dtype=wp.int32),  # [S, V] zeroed for new voxels
     voxel_mask: wp.array2d(dtype=wp.int64),
     voxel_sum_a: wp.array2d(dtype=wp.vec3d),
@@ -159,7 +147,6 @@ def insert_voxel_keys(
             if vid < V:
                 table_vid[s, slot] = vid
                 voxel_center[s, vid] = cell_center(cell, origin, size)
-                voxel_cell[s, vid] = cell
                 voxel_count[s, vid] = 0
                 voxel_mask[s, vid] = wp.int64(0)
                 voxel_sum_a[s, vid] = wp.vec3d()
