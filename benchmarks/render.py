@@ -37,6 +37,7 @@ import codgs_warp
 from codgs_warp.cameras import CameraRig
 from codgs_warp.gaussians import Gaussians, rgb_to_sh
 from codgs_warp.render import Rasterizer
+from codgs_warp.synth.geometry import look_at_viewmat, quat_from_matrix
 
 GSPLAT_H100_MS = {  # gsplat 1.5.3 on an H100, same kind of scene (from the design brief)
     "panoptic_depth27": 4.07,
@@ -54,28 +55,6 @@ def _frame(normals):
     t1 = np.cross(normals, a)
     t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
     return t1, np.cross(normals, t1)
-
-
-def _quats_from_frames(t1, t2, n):
-    """wxyz quaternions of the rotations with columns (t1, t2, n)."""
-    R = np.stack([t1, t2, n], axis=2)
-    q = np.zeros((len(R), 4))
-    tr = np.trace(R, axis1=1, axis2=2)
-    for i in range(len(R)):  # Shepperd's method, per rotation
-        m = R[i]
-        if tr[i] > 0:
-            s = 2 * math.sqrt(tr[i] + 1)
-            q[i] = [0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s]
-        else:
-            k = int(np.argmax(np.diag(m)))
-            j, l = (k + 1) % 3, (k + 2) % 3
-            s = 2 * math.sqrt(1 + m[k, k] - m[j, j] - m[l, l])
-            v = np.zeros(3)
-            v[k] = 0.25 * s
-            v[j] = (m[j, k] + m[k, j]) / s
-            v[l] = (m[l, k] + m[k, l]) / s
-            q[i] = [(m[l, j] - m[j, l]) / s, *v]
-    return q
 
 
 def capture_scene(n: int, *, wall: bool, seed: int = 0, device=None) -> Gaussians:
@@ -125,24 +104,13 @@ def capture_scene(n: int, *, wall: bool, seed: int = 0, device=None) -> Gaussian
     t1, t2 = _frame(normals)
     ang = rng.uniform(0, 2 * np.pi, n)[:, None]
     t1, t2 = np.cos(ang) * t1 + np.sin(ang) * t2, -np.sin(ang) * t1 + np.cos(ang) * t2
-    quats = _quats_from_frames(t1, t2, normals)
+    quats = quat_from_matrix(np.stack([t1, t2, normals], axis=2))  # rotations with columns (t1, t2, n)
     scales = np.stack([rng.uniform(0.01, 0.03, n), rng.uniform(0.01, 0.03, n), np.full(n, 0.002)], 1)
     base = 0.5 + 0.35 * np.sin(means @ np.array([[3.1, 1.3, 0.2], [0.7, 2.9, 1.1], [1.9, 0.3, 3.7]]))
     sh = np.zeros((n, 16, 3), np.float32)
     sh[:, 0] = rgb_to_sh(base)
     sh[:, 1:] = rng.normal(0, 0.05, (n, 15, 3))
     return Gaussians.from_arrays(means=means, quats=quats, scales=scales, opacities=rng.uniform(0.5, 1.0, n), sh=sh, device=device)
-
-
-def _look_at(eye, target):
-    z = np.asarray(target, float) - eye
-    z /= np.linalg.norm(z)
-    y = -(np.array([0.0, 1.0, 0.0]) - z[1] * z)
-    y /= np.linalg.norm(y)
-    V = np.eye(4)
-    V[:3, :3] = np.stack([np.cross(y, z), y, z])
-    V[:3, 3] = -V[:3, :3] @ eye
-    return V
 
 
 def dome_rig(C, W, H, *, radius=5.0, focal=0.8) -> CameraRig:
@@ -153,7 +121,7 @@ def dome_rig(C, W, H, *, radius=5.0, focal=0.8) -> CameraRig:
         a = 2 * np.pi * c / C
         el = np.radians(10 + 25 * ((c * 7) % 5) / 4)
         eye = np.array([0.0, 0.9, 0.0]) + radius * np.array([np.cos(el) * np.cos(a), np.sin(el), np.cos(el) * np.sin(a)])
-        Vs.append(_look_at(eye, (0.0, 0.9, 0.0)))
+        Vs.append(look_at_viewmat(eye, (0.0, 0.9, 0.0), up=(0.0, 1.0, 0.0)))
     return CameraRig.from_arrays(Ks=np.stack([K] * C), viewmats=np.stack(Vs), width=W, height=H)
 
 
@@ -165,7 +133,7 @@ def forward_rig(C, W, H, *, radius=5.0, focal=0.6) -> CameraRig:
         a = np.radians(-25 + 50 * c / max(C - 1, 1))
         el = np.radians(5 + 6 * ((c * 3) % 4) / 3)
         eye = np.array([0.0, 0.9, 0.0]) + radius * np.array([np.sin(a) * np.cos(el), np.sin(el), -np.cos(a) * np.cos(el)])
-        Vs.append(_look_at(eye, (0.0, 0.9, 0.0)))
+        Vs.append(look_at_viewmat(eye, (0.0, 0.9, 0.0), up=(0.0, 1.0, 0.0)))
     return CameraRig.from_arrays(Ks=np.stack([K] * C), viewmats=np.stack(Vs), width=W, height=H)
 
 

@@ -131,7 +131,7 @@ class Rasterizer:
         self._dummy_rgb = wp.zeros((1, 1, 1), dtype=wp.vec3, device=self.device)
         self._dummy_depth = wp.zeros((1, 1, 1), dtype=wp.float32, device=self.device)
         self._sample_cap = 0
-        self._last = None  # (C, T, M, width, height, mode) of the last render, for overflowed()
+        self._last = None  # (C, T, M) of the last render, for overflowed() / intersection_count()
         self.renders = 0
         """Number of renders; ``regrows`` counts those that overflowed and were redone."""
         self.regrows = 0
@@ -366,7 +366,7 @@ class Rasterizer:
             self._mark("project")
             wp.utils.array_scan(self._touched[:M], self._offsets[:M], inclusive=True)
             self._mark("scan")
-        self._bin(C, T, M, N, tiles_x, tiles_y)
+        self._bin(C, T, M, tiles_x, tiles_y)
         finish(tiles_x, T)
         self._last = (C, T, M)
         self.renders += 1
@@ -377,14 +377,14 @@ class Rasterizer:
                 self._capacity = int(total * _GROW) + 1024
                 self._ensure_isect()
                 self.regrows += 1
-                self._bin(C, T, M, N, tiles_x, tiles_y)
+                self._bin(C, T, M, tiles_x, tiles_y)
                 finish(tiles_x, T)
             elif total * _GROW + 1024 < 0.75 * self._capacity and self._capacity > self._min_capacity:
                 # far fewer intersections than sorted: sort less from the next render on (memory is kept)
                 self._capacity = max(self._min_capacity, int(total * _GROW) + 1024)
         self._finish_marks()
 
-    def _bin(self, C, T, M, N, tiles_x, tiles_y) -> None:
+    def _bin(self, C, T, M, tiles_x, tiles_y) -> None:
         d = self.device
         cap = self._capacity
         self._tile_start.zero_()

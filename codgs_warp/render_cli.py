@@ -18,20 +18,6 @@ from .gaussians import Gaussians, rgb_to_sh
 __all__ = ["demo_scene", "demo_rig", "register"]
 
 
-def _look_at(eye, target, up=(0.0, 1.0, 0.0)) -> np.ndarray:
-    """world->camera [4,4] (OpenCV axes) for a camera at ``eye`` looking at ``target`` with world ``up``."""
-    eye, target, up = (np.asarray(v, np.float64) for v in (eye, target, up))
-    z = target - eye
-    z /= np.linalg.norm(z)
-    y = -(up - np.dot(up, z) * z)
-    y /= np.linalg.norm(y)
-    x = np.cross(y, z)
-    V = np.eye(4)
-    V[:3, :3] = np.stack([x, y, z])
-    V[:3, 3] = -V[:3, :3] @ eye
-    return V
-
-
 def _quat_z_to(normals: np.ndarray) -> np.ndarray:
     """wxyz quaternions [N,4] rotating local +z onto the unit ``normals`` [N,3]."""
     z = np.array([0.0, 0.0, 1.0])
@@ -105,6 +91,8 @@ def demo_scene(num_gaussians: int = 6000, *, seed: int = 0, device=None) -> Gaus
 
 def demo_rig(num_cameras: int = 4, *, width: int = 320, height: int = 180, fov_deg: float = 60.0) -> CameraRig:
     """``num_cameras`` cameras on an arc (radius 4 m, 1.2 m high) facing the demo scene."""
+    from .synth.geometry import look_at_viewmat  # lazy: keeps `codgs-warp` start-up free of the synth package
+
     if num_cameras < 1:
         raise ValueError(f"demo_rig: 'num_cameras' must be >= 1, got {num_cameras}")
     if width < 1 or height < 1:
@@ -112,7 +100,7 @@ def demo_rig(num_cameras: int = 4, *, width: int = 320, height: int = 180, fov_d
     f = 0.5 * width / np.tan(np.radians(fov_deg) / 2)
     K = np.array([[f, 0, width / 2], [0, f, height / 2], [0, 0, 1.0]])
     angles = np.linspace(-0.6, 0.6, num_cameras) if num_cameras > 1 else np.zeros(1)
-    Vs = [_look_at((4 * np.sin(a), 1.2, -4 * np.cos(a)), (0.0, 0.5, 0.5)) for a in angles]
+    Vs = [look_at_viewmat((4 * np.sin(a), 1.2, -4 * np.cos(a)), (0.0, 0.5, 0.5), up=(0.0, 1.0, 0.0)) for a in angles]
     return CameraRig.from_arrays(Ks=np.stack([K] * num_cameras), viewmats=np.stack(Vs), width=width, height=height)
 
 
