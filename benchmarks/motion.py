@@ -41,6 +41,7 @@ from codgs_warp.cameras import CameraRig
 from codgs_warp.config import UpdateConfig
 from codgs_warp.gaussians import Gaussians
 from codgs_warp.motion import MotionUpdater
+from codgs_warp.synth.geometry import look_at_viewmat
 
 CYLINDERS = [(-1.0, -0.5), (0.6, -0.8), (0.2, 0.9), (-0.9, 1.0)]
 
@@ -120,15 +121,7 @@ def make_rig(C: int, W: int, H: int) -> CameraRig:
     target = np.array([0.0, 0.9, 0.0])
     for a in np.linspace(0, 2 * np.pi, C, endpoint=False):
         eye = np.array([5.0 * math.cos(a), 2.0, 5.0 * math.sin(a)])
-        z = target - eye
-        z /= np.linalg.norm(z)
-        x = np.cross(z, [0.0, -1.0, 0.0])  # image y points down = world -Y
-        x /= np.linalg.norm(x)
-        y = np.cross(z, x)
-        M = np.eye(4)
-        M[:3, :3] = np.stack([x, y, z])
-        M[:3, 3] = -M[:3, :3] @ eye
-        V.append(M)
+        V.append(look_at_viewmat(eye, target, up=(0.0, -1.0, 0.0)))  # image x = forward x (-Y), as before
     f = 0.8 * W
     K = np.array([[f, 0, W / 2], [0, f, H / 2], [0, 0, 1.0]])
     return CameraRig.from_arrays(Ks=np.repeat(K[None], C, 0), viewmats=np.stack(V), width=W, height=H)
