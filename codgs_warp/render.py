@@ -481,10 +481,17 @@ def render(
     out = _default_rasterizers[key].render(gaussians, cameras, mode=mode, near=near, background=background)
     C, H, W = len(cameras), cameras.height, cameras.width
     return RenderOutput(
-        rgb=None if out.rgb is None else out.rgb.numpy().reshape(C, H, W, 3).copy(),
-        depth=None if out.depth is None else out.depth.numpy().copy(),
-        alpha=out.alpha.numpy().copy(),
+        rgb=None if out.rgb is None else _to_host(out.rgb).reshape(C, H, W, 3),
+        depth=None if out.depth is None else _to_host(out.depth),
+        alpha=_to_host(out.alpha),
     )
+
+
+def _to_host(a: wp.array) -> np.ndarray:
+    """A numpy copy of ``a`` that the next render does not overwrite: ``.numpy()`` of a CUDA array is already
+    a fresh host copy; of a CPU array it is a view of the rasterizer's buffer, so that one is copied."""
+    host = a.numpy()
+    return host.copy() if a.device.is_cpu else host
 
 
 class _RenderModule(types.ModuleType):

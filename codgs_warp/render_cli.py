@@ -149,7 +149,7 @@ def register(subparsers) -> None:
 
 def _run(args) -> int:
     from ._warp import get_device
-    from .render import Rasterizer
+    from .render import render
 
     device = get_device(args.device)
     if args.ply:
@@ -160,11 +160,9 @@ def _run(args) -> int:
             g.save_ply(args.save_ply)
     rig = demo_rig(args.cameras, width=args.width, height=args.height)
     os.makedirs(args.out, exist_ok=True)
-    ras = Rasterizer(device)
     t0 = time.perf_counter()
-    out = ras.render(g, rig, mode=args.mode, background=tuple(args.background))
-    rgb = None if out.rgb is None else out.rgb.numpy().reshape(len(rig), rig.height, rig.width, 3)
-    depth = None if out.depth is None else out.depth.numpy()
+    out = render(g, rig, mode=args.mode, device=device, background=tuple(args.background))
+    rgb, depth = out.rgb, out.depth
     ms = (time.perf_counter() - t0) * 1e3
     written = []
     for c, name in enumerate(rig.names):

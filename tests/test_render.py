@@ -25,6 +25,7 @@ from reference_raster import (
     composite_pixel_reference,
     composite_point_reference,
     project_reference,
+    quat_to_rotation_reference,
     render_reference,
     sh_color_reference,
     tight_rect_reference,
@@ -538,3 +539,32 @@ def test_sample_depth_subpixel_matches_twin(device, rng):
         ras.sample_depth(g, rig, pts, np.full(P, 2))
     with pytest.raises(ValueError, match="points"):
         ras.sample_depth(g, rig, pts[:, :1], cam)
+
+
+def test_render_output_owns_its_arrays(device, rng):
+    # pins the numpy front end's copies: a later render (same default rasterizer, same shapes) leaves the
+    # arrays of an earlier one untouched (exact)
+    rig = _rig(2, rng)
+    first = render(_random_scene(rng, 100, device), rig, device=device)
+    kept = (first.rgb.copy(), first.depth.copy(), first.alpha.copy())
+    render(_random_scene(rng, 100, device), rig, device=device)
+    for a, b in zip((first.rgb, first.depth, first.alpha), kept):
+        np.testing.assert_array_equal(a, b)
+
+
+@wp.kernel
+def _quat_to_rotation_kernel(q: wp.array(dtype=wp.vec4), out: wp.array(dtype=wp.mat33)):
+    i = wp.tid()
+    out[i] = kr.quat_to_rotation(q[i])
+
+
+def test_quat_to_rotation_matches_twin(device, rng):
+    # kr.quat_to_rotation against quat_to_rotation_reference on unnormalised random quaternions, plus the zero
+    # quaternion (pins: identity); float32 rounding, 1e-6
+    q = rng.normal(size=(64, 4)) * rng.uniform(0.1, 10.0, (64, 1))
+    q[0] = 0.0
+    out = wp.zeros(64, dtype=wp.mat33, device=device)
+    wp.launch(_quat_to_rotation_kernel, dim=64, inputs=[wp.array(q.astype(np.float32), dtype=wp.vec4, device=device)], outputs=[out], device=device)
+    ref = np.stack([quat_to_rotation_reference(qi) for qi in q.astype(np.float32)])
+    np.testing.assert_allclose(out.numpy(), ref, atol=1e-6)
+    np.testing.assert_array_equal(out.numpy()[0], np.eye(3))
