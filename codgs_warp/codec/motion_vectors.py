@@ -22,7 +22,16 @@ import av
 import numpy as np
 
 from .errors import RE_ENCODE_HINT, CorruptVideoError, NotLowDelayError, VideoFileError
-from .probe import MV_CODECS, PICT_TYPES, av_message, open_input, rational_float, stream_fps, stream_max_ref_frames
+from .probe import (
+    MV_CODECS,
+    PICT_TYPES,
+    av_message,
+    open_input,
+    rational_float,
+    stream_fps,
+    stream_frame_count,
+    stream_max_ref_frames,
+)
 
 
 _EMPTY_F = np.zeros((0, 2), np.float32)
@@ -87,6 +96,11 @@ def _pair_offsets(dtype: np.dtype) -> tuple | None:
 _LAYOUTS: dict = {}
 
 
+def _no_blocks(index: int, kind: str, image) -> FrameMotion:
+    """A FrameMotion with M = 0 (an I-frame, or a P-frame without past-referenced blocks)."""
+    return FrameMotion(index, kind, _EMPTY_F, _EMPTY_F, _EMPTY_I, image)
+
+
 def motion_from_side_data(mvs: np.ndarray, index: int, kind: str = "P", image=None) -> FrameMotion:
     """A FrameMotion from FFmpeg's exported AVMotionVector records (structured array; see module doc).
 
@@ -94,7 +108,7 @@ def motion_from_side_data(mvs: np.ndarray, index: int, kind: str = "P", image=No
     """
     n = mvs.shape[0]
     if n == 0:
-        return FrameMotion(index, kind, _EMPTY_F, _EMPTY_F, _EMPTY_I, image)
+        return _no_blocks(index, kind, image)
     layout = _LAYOUTS.get(mvs.dtype)
     if layout is None:
         layout = _LAYOUTS[mvs.dtype] = _pair_offsets(mvs.dtype) or ()
@@ -105,7 +119,7 @@ def motion_from_side_data(mvs: np.ndarray, index: int, kind: str = "P", image=No
         if not past.all():
             b = b[past]
             if b.shape[0] == 0:
-                return FrameMotion(index, kind, _EMPTY_F, _EMPTY_F, _EMPTY_I, image)
+                return _no_blocks(index, kind, image)
         dst = b[:, o_dst : o_dst + 4].view("<i2").astype(np.float32)
         motion = b[:, o_mot : o_mot + 8].view("<i4").astype(np.float32)
         scale = np.maximum(b[:, o_scale : o_scale + 2].view("<u2"), 1)
@@ -114,7 +128,7 @@ def motion_from_side_data(mvs: np.ndarray, index: int, kind: str = "P", image=No
         return FrameMotion(index, kind, dst, src.astype(np.float32, copy=False), size, image)
     mvs = mvs[mvs["source"] < 0]
     if mvs.shape[0] == 0:
-        return FrameMotion(index, kind, _EMPTY_F, _EMPTY_F, _EMPTY_I, image)
+        return _no_blocks(index, kind, image)
     dst = np.empty((mvs.shape[0], 2), np.float32)
     dst[:, 0] = mvs["dst_x"]
     dst[:, 1] = mvs["dst_y"]
@@ -178,8 +192,7 @@ class MotionVectorReader:
         self.fps = stream_fps(self._stream)
         tb = rational_float(self._stream.time_base)
         self._frames_per_tick = tb * self.fps if tb and self.fps else None  # pts tick -> frame index
-        s = self._stream
-        self.num_frames = int(s.frames) if s.frames and s.frames > 0 else None
+        self.num_frames = stream_frame_count(self._stream)
         self.skipped: list[int] = []
         self.corrupt: list[int] = []
         self.frames_read = 0
@@ -200,6 +213,9 @@ class MotionVectorReader:
         gen = getattr(self, "_gen", None)
         if gen is not None:
             gen.close()
+        self._close_container()
+
+    def _close_container(self) -> None:
         c = getattr(self, "_container", None)
         if c is not None:
             self._container = None
@@ -298,7 +314,7 @@ class MotionVectorReader:
                     image = frame.to_ndarray(format="rgb24") if self.with_images else None
                     sd = frame.side_data.get("MOTION_VECTORS") if kind == "P" else None
                     if sd is None:
-                        fm = FrameMotion(idx, kind, _EMPTY_F, _EMPTY_F, _EMPTY_I, image)
+                        fm = _no_blocks(idx, kind, image)
                     else:
                         fm = motion_from_side_data(sd.to_ndarray(), idx, kind, image)
                     self.frames_read += 1
@@ -315,13 +331,7 @@ class MotionVectorReader:
             if self.frames_read == 0:
                 raise CorruptVideoError(f"{self.path}: no frame decodes (truncated or corrupt file)")
         finally:
-            c = self._container
-            if c is not None:
-                self._container = None
-                try:
-                    c.close()
-                except av.error.FFmpegError:
-                    pass
+            self._close_container()
 
 
 def read_motion(path, *, with_images: bool = False, on_error: Literal["warn", "raise"] = "warn") -> list[FrameMotion]:

@@ -103,6 +103,11 @@ def stream_fps(stream) -> float | None:
     return None
 
 
+def stream_frame_count(stream) -> int | None:
+    """Frame count that the container index lists for a PyAV stream, None where it records none."""
+    return int(stream.frames) if stream.frames and stream.frames > 0 else None
+
+
 class VideoInfo(NamedTuple):
     """What :func:`probe` tells about a video file without decoding it all."""
 
@@ -123,8 +128,8 @@ def probe(path) -> VideoInfo:
     container, stream = open_input(path)
     try:
         cc = stream.codec_context
-        frames = int(stream.frames) if stream.frames and stream.frames > 0 else None
-        return VideoInfo(int(cc.width), int(cc.height), frames, stream_fps(stream), bool(cc.has_b_frames))
+        return VideoInfo(int(cc.width), int(cc.height), stream_frame_count(stream), stream_fps(stream),
+                         bool(cc.has_b_frames))
     finally:
         container.close()
 
@@ -209,6 +214,16 @@ def parse_sps_max_ref_frames(sps: bytes) -> int:
     return r.ue()  # max_num_ref_frames
 
 
+def _sps_max_ref_frames(sps: bytes | None) -> int | None:
+    """:func:`parse_sps_max_ref_frames` of ``sps``, None when there is none or it does not parse."""
+    if sps is None:
+        return None
+    try:
+        return parse_sps_max_ref_frames(sps)
+    except (EOFError, ValueError):
+        return None
+
+
 def _sps_from_extradata(extradata: bytes) -> bytes | None:
     if not extradata:
         return None
@@ -240,13 +255,7 @@ def stream_max_ref_frames(stream) -> int | None:
     cc = stream.codec_context
     if cc.name != "h264":
         return None
-    sps = _sps_from_extradata(bytes(cc.extradata or b""))
-    if sps is None:
-        return None
-    try:
-        return parse_sps_max_ref_frames(sps)
-    except (EOFError, ValueError):
-        return None
+    return _sps_max_ref_frames(_sps_from_extradata(bytes(cc.extradata or b"")))
 
 
 def h264_max_ref_frames(path) -> int | None:
@@ -266,12 +275,7 @@ def h264_max_ref_frames(path) -> int | None:
         for packet in container.demux(stream):
             sps = _sps_from_annexb(bytes(packet))
             break
-        if sps is None:
-            return None
-        try:
-            return parse_sps_max_ref_frames(sps)
-        except (EOFError, ValueError):
-            return None
+        return _sps_max_ref_frames(sps)
     except av.error.FFmpegError as e:
         raise CorruptVideoError(f"{os.fspath(path)}: cannot read the stream header ({av_message(e)})") from e
     finally:
