@@ -204,3 +204,75 @@ def test_near_collinear_points(device, rng, svd):
 def test_rejects_mismatched_shapes(device):
     with pytest.raises(ValueError, match="must both be"):
         kabsch(np.zeros((3, 3)), np.zeros((4, 3)), device=device)
+
+
+# ----------------------------------------------------------------------------------------------- @wp.func twins
+# The helper functions of kernels/kabsch.py and kernels/update.py, called one element per thread and compared with
+# their NumPy twins on fresh random inputs (the pipeline tests in test_motion.py cover them only through the fits).
+def _func_kernels():
+    import warp as wp
+
+    from codgs_warp.kernels import kabsch as kk
+    from codgs_warp.kernels import update as ku
+
+    @wp.kernel
+    def eval_funcs(
+        w: wp.array(dtype=wp.vec3d),  # [N] rotation vectors, radians
+        qa: wp.array(dtype=wp.vec4d),  # [N] unit quaternions (w, x, y, z)
+        qb: wp.array(dtype=wp.vec4d),  # [N] unit quaternions (w, x, y, z)
+        mask: wp.array(dtype=wp.int64),  # [N] camera bitmasks
+        A: wp.array(dtype=kk.mat66d),  # [N] symmetric positive definite 6x6
+        y: wp.array(dtype=kk.vec6d),  # [N]
+        out_R: wp.array(dtype=wp.mat33d),  # [N] rodrigues(w)
+        out_q: wp.array(dtype=wp.vec4d),  # [N] quat_wxyz_from_rotation(rodrigues(w))
+        out_qq: wp.array(dtype=wp.vec4d),  # [N] quat_wxyz_multiply(qa, qb)
+        out_pop: wp.array(dtype=wp.int32),  # [N] popcount64(mask)
+        out_x: wp.array(dtype=kk.vec6d),  # [N] cholesky_solve6(A, y)
+    ):
+        i = wp.tid()
+        R = kk.rodrigues(w[i])
+        out_R[i] = R
+        out_q[i] = ku.quat_wxyz_from_rotation(R)
+        out_qq[i] = ku.quat_wxyz_multiply(qa[i], qb[i])
+        out_pop[i] = kk.popcount64(mask[i])
+        out_x[i] = kk.cholesky_solve6(A[i], y[i])
+
+    return eval_funcs, kk
+
+
+def test_helper_funcs_match_numpy_twins(device, rng):
+    import warp as wp
+
+    from tests import reference_motion as ref
+
+    eval_funcs, kk = _func_kernels()
+    n = 64
+    # rotation vectors from tiny to near a half turn (the Shepperd branches of quat_wxyz_from_rotation)
+    axis = rng.standard_normal((n, 3))
+    axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+    angle = np.concatenate([[0.0, 1e-13, 1e-6, np.pi - 1e-6], rng.uniform(0.0, np.pi, n - 4)])
+    w = axis * angle[:, None]
+    qa = rng.standard_normal((n, 4))
+    qa /= np.linalg.norm(qa, axis=1, keepdims=True)
+    qb = rng.standard_normal((n, 4))
+    qb /= np.linalg.norm(qb, axis=1, keepdims=True)
+    mask = rng.integers(-(2**63), 2**63 - 1, n, dtype=np.int64)
+    mask[:2] = (0, -1)  # empty and full camera sets
+    M = rng.standard_normal((n, 6, 6))
+    A = M @ M.transpose(0, 2, 1) + 0.1 * np.eye(6)
+    y = rng.standard_normal((n, 6))
+    d = device
+    outs = [wp.zeros(n, dtype=t, device=d) for t in (wp.mat33d, wp.vec4d, wp.vec4d, wp.int32, kk.vec6d)]
+    ins = [wp.array(w, dtype=wp.vec3d, device=d), wp.array(qa, dtype=wp.vec4d, device=d), wp.array(qb, dtype=wp.vec4d, device=d),
+           wp.array(mask, dtype=wp.int64, device=d), wp.array(A, dtype=kk.mat66d, device=d), wp.array(y, dtype=kk.vec6d, device=d)]  # fmt: skip
+    wp.launch(eval_funcs, dim=n, inputs=ins, outputs=outs, device=d)
+    R, q, qq, pop, x = (o.numpy() for o in outs)
+    for i in range(n):
+        np.testing.assert_allclose(R[i], ref._rodrigues(w[i]), atol=1e-12)
+        q_ref = ref.quat_from_rotation_reference(R[i])
+        # near a half turn w ~ 0 and the sign of q is free: compare up to sign
+        s = 1.0 if np.dot(q[i], q_ref) >= 0 else -1.0
+        np.testing.assert_allclose(s * q[i], q_ref, atol=1e-7)
+        np.testing.assert_allclose(qq[i], ref.quat_multiply_reference(qa[i], qb[i]), atol=1e-12)
+        assert pop[i] == bin(int(mask[i]) & (2**64 - 1)).count("1")
+        np.testing.assert_allclose(x[i], np.linalg.solve(A[i], y[i]), rtol=1e-8, atol=1e-8)
