@@ -192,7 +192,8 @@ class UpdateConfig:
 
     @classmethod
     def preset(cls, name: Literal["light", "medium", "heavy"], **overrides) -> "UpdateConfig":
-        """The presets of the paper: "light" one scale, "medium" adds a coarser one (2x), "heavy" also a finer one (0.5x)."""
+        """The presets of the paper: "light" one scale, "medium" adds a finer one (0.5x), "heavy" also a coarser one (2x)
+        (:data:`PRESETS`); ``overrides`` replace fields of the preset."""
         if name not in PRESETS:
             raise ValueError(f"UpdateConfig.preset: unknown preset {name!r}; choose one of {sorted(PRESETS)}")
         return replace(PRESETS[name], **overrides)
