@@ -409,3 +409,14 @@ def test_synthetic_with_images_is_a_panoptic_dataset(tmp_path, scene):
     _same_rig(as_pan.test, as_synth.test)
     assert np.abs(as_pan.reference_images(1).astype(int) - as_synth.reference_images(1)).mean() < 3  # JPEG vs PNG
     assert len(as_pan.train_videos) == as_pan.train.count
+
+
+def test_cache_tag_names_the_settings():
+    # pins the cache folder names of existing caches (panoptic / n3dv re-encodes): a change would re-encode them
+    from codgs_warp.io.base import cache_tag
+
+    s = dict(gop=None, crf=20.0, preset="veryfast", x264_params=None)
+    assert cache_tag("panoptic", s) == "panoptic-g0-crf20-veryfast"
+    assert cache_tag("n3dv-x0.5", dict(s, gop=30, crf=18.5)) == "n3dv-x0.5-g30-crf18.5-veryfast"
+    tagged = cache_tag("panoptic", dict(s, x264_params={"me": "umh"}))
+    assert tagged.startswith("panoptic-g0-crf20-veryfast-") and len(tagged) == len("panoptic-g0-crf20-veryfast-") + 8

@@ -13,7 +13,7 @@ import numpy as np
 
 from ..cameras import CameraRig
 
-__all__ = ["Dataset", "cache_root", "encode_cached", "load_json", "require", "user_cache_dir"]
+__all__ = ["Dataset", "cache_root", "cache_tag", "encode_cached", "load_json", "require", "user_cache_dir"]
 
 
 def load_json(path: str) -> dict:
@@ -142,6 +142,15 @@ def cache_root(root: str, cache_dir: str | None = None) -> str:
         return local
     digest = hashlib.sha1(os.path.abspath(root).encode()).hexdigest()[:12]
     return os.path.join(user_cache_dir(), "datasets", f"{os.path.basename(os.path.abspath(root))}-{digest}")
+
+
+def cache_tag(prefix: str, encode: dict) -> str:
+    """Cache folder name of the encoder settings ``encode`` (keys gop, crf, preset, x264_params) after ``prefix``:
+    ``<prefix>-g<gop>-crf<crf>-<preset>``, plus a hash of the x264 options when there are any."""
+    tag = f"{prefix}-g{encode['gop'] or 0}-crf{encode['crf']:g}-{encode['preset']}"
+    if encode["x264_params"]:
+        tag += "-" + hashlib.sha1(repr(encode["x264_params"]).encode()).hexdigest()[:8]
+    return tag
 
 
 def _fingerprint(sources: Sequence[str]) -> list:

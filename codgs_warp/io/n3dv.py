@@ -33,8 +33,8 @@ import warnings
 import numpy as np
 
 from ..cameras import CameraRig
-from .base import Dataset, cache_root, encode_cached
-from .panoptic import ply_keyframes
+from .base import Dataset, cache_root, cache_tag, encode_cached
+from .panoptic import load_ply_keyframe, ply_keyframes
 
 __all__ = ["N3DVDataset", "read_poses_bounds", "write_poses_bounds", "llff_to_opencv", "opencv_to_llff"]
 
@@ -237,14 +237,9 @@ class N3DVDataset(Dataset):
                 else:
                     jobs.append((name, [self._sources[name]], lambda name=name: self._frames(name)))
             if jobs:
-                s = self._encode
-                tag = f"n3dv-x{self.downsample:g}-g{s['gop'] or 0}-crf{s['crf']:g}-{s['preset']}"
-                if s["x264_params"]:
-                    import hashlib
-
-                    tag += "-" + hashlib.sha1(repr(s["x264_params"]).encode()).hexdigest()[:8]
+                tag = cache_tag(f"n3dv-x{self.downsample:g}", self._encode)
                 folder = os.path.join(cache_root(self.root, self._cache_dir), tag)
-                settings = dict(s, layout="n3dv", downsample=self.downsample, frames=self.num_frames,
+                settings = dict(self._encode, layout="n3dv", downsample=self.downsample, frames=self.num_frames,
                                 size=[self.train.width, self.train.height])
                 paths = encode_cached(jobs, folder, settings, progress=self._progress,
                                       desc=f"re-encode {os.path.basename(os.path.abspath(self.root))} low delay (once, cached)")
@@ -264,13 +259,7 @@ class N3DVDataset(Dataset):
 
     # ------------------------------------------------------------------ content
     def load_keyframe(self, t: int, device=None):
-        t = self.check_frame(t)
-        if t not in self._plys:
-            return None
-        from .._warp import get_device
-        from ..gaussians import Gaussians
-
-        return Gaussians.load_ply(self._plys[t], device=get_device(device))
+        return load_ply_keyframe(self._plys, self.check_frame(t), device)
 
     def reference_images(self, t: int) -> np.ndarray:
         """uint8 [C_test,H,W,3]: the test cameras' original frames ``t`` at the working size (decoded in order;

@@ -26,7 +26,7 @@ import os
 import numpy as np
 
 from ..cameras import CameraRig
-from .base import Dataset, cache_root, encode_cached, load_json, require
+from .base import Dataset, cache_root, cache_tag, encode_cached, load_json, require
 
 __all__ = ["PanopticDataset", "read_meta", "write_meta", "load_params_keyframe", "params_keyframe_count"]
 
@@ -216,6 +216,16 @@ def ply_keyframes(folder: str) -> dict[int, str]:
     return out
 
 
+def load_ply_keyframe(plys: dict[int, str], t: int, device=None):
+    """The Gaussians of ``plys[t]`` (a :func:`ply_keyframes` dict) on ``device``, or None when frame ``t`` has none."""
+    if t not in plys:
+        return None
+    from .._warp import get_device
+    from ..gaussians import Gaussians
+
+    return Gaussians.load_ply(plys[t], device=get_device(device))
+
+
 def read_image(path: str, width: int, height: int, where: str) -> np.ndarray:
     """uint8 [H,W,3] RGB of an image file, checked against the calibrated size."""
     import cv2
@@ -284,14 +294,8 @@ class PanopticDataset(Dataset):
                         yield read_image(f, W, H, meta)
 
                 jobs.append((name, files, frames))
-            s = self._encode
-            tag = f"panoptic-g{s['gop'] or 0}-crf{s['crf']:g}-{s['preset']}"
-            if s["x264_params"]:
-                import hashlib
-
-                tag += "-" + hashlib.sha1(repr(s["x264_params"]).encode()).hexdigest()[:8]
-            folder = os.path.join(cache_root(self.root, self._cache_dir), tag)
-            self._videos = encode_cached(jobs, folder, dict(s, layout="panoptic"), progress=self._progress,
+            folder = os.path.join(cache_root(self.root, self._cache_dir), cache_tag("panoptic", self._encode))
+            self._videos = encode_cached(jobs, folder, dict(self._encode, layout="panoptic"), progress=self._progress,
                                          desc=f"encode {os.path.basename(self.root)} (once, cached)")
         return list(self._videos)
 
@@ -299,11 +303,10 @@ class PanopticDataset(Dataset):
         t = self.check_frame(t)
         if t not in self.keyframe_indices:
             return None
-        from .._warp import get_device
-        from ..gaussians import Gaussians
-
         if self._plys:
-            return Gaussians.load_ply(self._plys[t], device=get_device(device))
+            return load_ply_keyframe(self._plys, t, device)
+        from .._warp import get_device
+
         return load_params_keyframe(self._params, t, device=get_device(device))
 
     def reference_images(self, t: int) -> np.ndarray:

@@ -13,7 +13,7 @@ import os
 import numpy as np
 
 from .base import Dataset, load_json, require
-from .panoptic import ply_keyframes, read_image, read_meta
+from .panoptic import load_ply_keyframe, ply_keyframes, read_image, read_meta
 
 __all__ = ["SyntheticDataset"]
 
@@ -86,13 +86,7 @@ class SyntheticDataset(Dataset):
         return list(self._test_videos)
 
     def load_keyframe(self, t: int, device=None):
-        t = self.check_frame(t)
-        if t not in self._plys:
-            return None
-        from .._warp import get_device
-        from ..gaussians import Gaussians
-
-        return Gaussians.load_ply(self._plys[t], device=get_device(device))
+        return load_ply_keyframe(self._plys, self.check_frame(t), device)
 
     def reference_images(self, t: int) -> np.ndarray:
         t = self.check_frame(t)
