@@ -87,18 +87,13 @@ def _stats(values) -> tuple[float | None, float | None, float | None]:
     return float(np.median(a)), float(np.percentile(a, 10)), float(np.percentile(a, 90))
 
 
-def _mean(values) -> float | None:
-    a = np.asarray([v for v in values if v is not None and math.isfinite(v)], dtype=np.float64)
-    return float(a.mean()) if a.size else None
-
-
 def _row(result, method: str, *, label: str, group: str, config, static=None, oracle=None) -> dict[str, Any]:
     """One table row from a StreamResult's method: medians of ms per stage, mean quality over the P-frames."""
+    from .stream import _config_dict, _json_number, _nanmean as _mean  # the finite-only mean and null of metrics.json
+
     p = [f for f in result.frames if f.kind == "P"]
     row: dict[str, Any] = {"label": label, "group": group, "method": method}
     if config is not None:
-        from .stream import _config_dict
-
         row["config"] = _config_dict(config)
     ms, spread = {}, {}
     for s in UPDATE_STAGES + ("end_to_end", "loop"):
@@ -112,23 +107,22 @@ def _row(result, method: str, *, label: str, group: str, config, static=None, or
     last = result.frames[-1].methods[method]
     row["psnr"] = _mean([m.psnr for m in mf])
     row["ssim"] = _mean([m.ssim for m in mf])
-    row["psnr_last"] = last.psnr if math.isfinite(last.psnr) else None
-    row["ssim_last"] = last.ssim if math.isfinite(last.ssim) else None
+    row["psnr_last"] = _json_number(last.psnr)
+    row["ssim_last"] = _json_number(last.ssim)
     for key in ("motion_error_mm", "motion_error_p95_mm", "motion_error_seen_mm", "motion_error_unseen_mm"):
         row[key] = _mean([getattr(m, key) for m in mf])
-        v = getattr(last, key)
-        row[key + "_last"] = v if math.isfinite(v) else None
+        row[key + "_last"] = _json_number(getattr(last, key))
     if any(m.motion_error_kinds_mm for m in mf):
         kinds = sorted({k for m in mf for k in m.motion_error_kinds_mm})
         row["motion_error_kinds_mm"] = {k: _mean([m.motion_error_kinds_mm.get(k) for m in mf]) for k in kinds}
     if last.motion_error_kinds_mm:
-        row["motion_error_kinds_mm_last"] = {k: (v if math.isfinite(v) else None) for k, v in last.motion_error_kinds_mm.items()}
+        row["motion_error_kinds_mm_last"] = {k: _json_number(v) for k, v in last.motion_error_kinds_mm.items()}
     row["skipped_frames"] = sum(m.skipped for m in mf)
     if static is not None:
         sp = static["psnr_p"]
         row["delta_psnr"] = _mean([m.psnr - s for m, s in zip(mf, sp)])
         row["delta_ssim"] = _mean([m.ssim - s for m, s in zip(mf, static["ssim_p"])])
-        row["delta_psnr_last"] = (last.psnr - static["psnr_last"]) if math.isfinite(last.psnr - static["psnr_last"]) else None
+        row["delta_psnr_last"] = _json_number(last.psnr - static["psnr_last"])
         mv = [(m.motion_error_kinds_mm.get("moving"), e) for m, e in zip(mf, static.get("moving_err_p", []))]
         mv = [(a, b) for a, b in mv if a is not None and b is not None and b > 1e-9]
         if mv:

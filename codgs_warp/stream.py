@@ -535,8 +535,8 @@ class StreamController:
         ms = (time.perf_counter() - t0) * 1000.0
         if not (self.evaluate or self.keep_renders):
             return None, ms  # a timing run: the views stay on the device, as a viewer would display them
-        rgb = buf.rgb.numpy().reshape(self.test.count, self.test.height, self.test.width, 3)
-        return np.clip(rgb, 0.0, 1.0).astype(np.float32), ms
+        rgb = buf.rgb.numpy().reshape(self.test.count, self.test.height, self.test.width, 3)  # float32
+        return np.clip(rgb, 0.0, 1.0).astype(np.float32, copy=False), ms  # clip makes the only copy (off the rasterizer's buffer)
 
     def _step(self, updater, g: Gaussians, motions, what: str, t: int) -> tuple[dict[str, float], bool, Any]:
         """Run one update on ``g``; roll back on NaN/Inf. Returns (stage ms, skipped, stats)."""

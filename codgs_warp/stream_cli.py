@@ -82,7 +82,7 @@ def write_frames_csv(metrics: dict, path) -> None:
         for name, m in methods.items():
             row = [t, k, name]
             for key in _CSV_METRICS:
-                v = m.get(key, [None] * len(idx))[i] if key in m else None
+                v = m[key][i] if key in m else None
                 row.append("" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{v:.6g}")
             for s in stages:
                 v = m.get("ms", {}).get(s)
@@ -215,17 +215,17 @@ def _cached_dataset_ok(path: str, *, preset: str, frames: int, gop, seed: int, w
     djson = os.path.join(path, "dataset.json")
     if not os.path.isfile(djson):
         return False
+    from .io import open_dataset
+    from .io.base import load_json
+
     try:
-        with open(djson, encoding="utf-8") as f:
-            info = json.load(f)
+        info = load_json(djson)
         want = {"preset": preset, "frames": frames, "gop": gop, "seed": seed}
         if x264_preset is not None:
             want["x264_preset"] = x264_preset
         got = {k: info.get(k) for k in want}
         if got != want:
             raise ValueError(f"written with {got}, wanted {want}")
-        from .io import open_dataset
-
         open_dataset(path)
         return True
     except (OSError, ValueError) as e:

@@ -799,9 +799,6 @@ def plot_pareto(bench, *, x: str = "end_to_end_ms", y: str = "psnr", path: str |
     return fig
 
 
-_STAGE_ORDER = ("decode", "flow", "keyframe", "depth", "lift", "voxels", "kabsch", "update", "render")
-
-
 def plot_stage_times(metrics, *, method: str = "codec", title: str | None = None, fig: Figure | None = None) -> Figure:
     """Where the time of each frame goes: stacked bars of the per-stage milliseconds of one method of a run.
 
@@ -812,12 +809,14 @@ def plot_stage_times(metrics, *, method: str = "codec", title: str | None = None
             time left out) and ``kinds`` ([F] "I" | "P", written under the bars).
         method: which method's timings ("codec", "static", "oracle", "flow").
     """
+    from codgs_warp.stream import _E2E_STAGES  # the stages end_to_end sums, in pipeline order
+
     m = _load_json(metrics)
     methods = m.get("methods") or {}
     if method not in methods:
         raise ValueError(f"plot_stage_times: no method {method!r} in the metrics (have {sorted(methods)})")
     ms = methods[method].get("ms") or {}
-    stages = [s for s in _STAGE_ORDER if s in ms and any(v for v in ms[s])]  # the stages end_to_end sums
+    stages = [s for s in _E2E_STAGES if s in ms and any(v for v in ms[s])]
     if not stages:
         raise ValueError(f"plot_stage_times: method {method!r} has no stage timings")
     F = max(len(ms[s]) for s in stages)

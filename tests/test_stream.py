@@ -312,3 +312,14 @@ def test_stream_needs_a_first_keyframe(tiny, tmp_path):
     ctl = StreamController(open_dataset(tiny), "light", device="cpu", keyframes=empty, on_missing_keyframe="propagate", evaluate=False)
     with pytest.raises(ValueError, match="no keyframe for frame 0"):
         ctl.run(2)
+
+
+@pytest.mark.parametrize("text", ["{not json", "[1, 2]", json.dumps({"preset": "tiny", "frames": 3, "gop": None, "seed": 1})])
+def test_damaged_or_stale_cache_entry_is_not_reused(tmp_path, text):
+    # pins: invalid JSON, a non-object top level and other settings each make the cache entry unusable (regenerated)
+    from codgs_warp.stream_cli import _cached_dataset_ok
+
+    (tmp_path / "dataset.json").write_text(text)
+    with pytest.warns(UserWarning, match="cached dataset not usable"):
+        assert not _cached_dataset_ok(str(tmp_path), preset="tiny", frames=3, gop=None, seed=0)
+    assert not _cached_dataset_ok(str(tmp_path), preset="tiny", frames=3, gop=None, seed=0, warn=False)
