@@ -251,6 +251,8 @@ class MultiViewReader:
         self._backend = None
         self._pending = None
         self._done = False
+        self._queues: list[list[FrameMotion]] = [[] for _ in self.paths]  # decoded, not yet handed out, per camera
+        self._ended = [False] * len(self.paths)
 
         cls = _ThreadBackend if backend == "thread" else _ProcessBackend
         self._backend = cls(self.paths, with_images, on_error, self.threads)
@@ -297,7 +299,7 @@ class MultiViewReader:
         t = time.monotonic()
         results = self._backend.wait(batch)
         self._wait_ms += (time.monotonic() - t) * 1e3
-        for name, (fm, exc, _, _) in zip(self.names, results):
+        for name, (_, exc, _, _) in zip(self.names, results):
             if exc is not None:
                 if isinstance(exc, CodecError):
                     raise exc
@@ -313,9 +315,6 @@ class MultiViewReader:
         """The next frame index that every camera has. A frame that did not decode in some camera (its reader
         skipped it with a warning) is dropped from the others with a warning naming the files that lack it, and
         the cameras that are ahead wait in their queues."""
-        if not hasattr(self, "_queues"):
-            self._queues = [[] for _ in self.paths]
-            self._ended = [False] * len(self.paths)
         self._wait_ms = 0.0
         while True:
             if any(not q and not e for q, e in zip(self._queues, self._ended)):
