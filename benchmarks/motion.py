@@ -329,7 +329,7 @@ def main(argv=None) -> int:
     wp.init()
     if a.quick:
         device = a.device or "cpu"
-        C, W, H, N, runs, warmup = 16, 320, 180, 20_000, a.runs or 3, 1
+        C, W, H, N, runs, warmup = 8, 640, 360, 20_000, a.runs or 3, 1  # full resolution: the finer presets need blocks smaller than a cylinder
     else:
         device = a.device or ("cuda:0" if wp.is_cuda_available() else "cpu")
         C, W, H, N, runs, warmup = 27, 640, 360, 200_000, max(a.runs or 20, 20), 3
