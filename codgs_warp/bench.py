@@ -148,11 +148,12 @@ def _method_series(result, method: str) -> dict[str, Any]:
     }
 
 
-def _timing_pass(ds, cfg, device, frames, threads) -> dict[str, Any]:
-    """Stream with nothing else in the loop (no metrics, no baselines): loop ms and throughput."""
+def _timing_pass(ds, cfg, device, frames, decode: dict[str, Any]) -> dict[str, Any]:
+    """Stream with nothing else in the loop (no metrics, no baselines): loop ms and throughput. ``decode``: the
+    StreamController's decoder arguments (threads, decode_backend)."""
     from .stream import StreamController
 
-    ctl = StreamController(ds, cfg, device=device, evaluate=False, threads=threads)
+    ctl = StreamController(ds, cfg, device=device, evaluate=False, **decode)
     t0 = time.perf_counter()
     res = ctl.run(frames)
     wall = time.perf_counter() - t0
@@ -210,6 +211,7 @@ def run_bench(
     device=None,
     frames: int = DEFAULT_FRAMES,
     threads: int | None = None,
+    decode_backend: str = "thread",
     flow: bool = True,
     timing_pass: bool = True,
     progress: bool = True,
@@ -224,7 +226,8 @@ def run_bench(
             sender-side motion search, :data:`ENCODER_VARIANTS`), varied one at a time around the medium preset.
         device: Warp device (None: CUDA when present).
         frames: frames streamed (frame 0 the only I-frame).
-        threads: decoder threads.
+        threads: decoder threads (or processes).
+        decode_backend: "thread" or "process" (the MultiViewReader backend; processes scale past 8 cores).
         flow: run the optical-flow baseline.
         timing_pass: measure the throughput of every preset in a pass without metrics or baselines.
         on_row: called with the partial result dict after every row (e.g. to write the JSON as it grows, so that
@@ -244,6 +247,7 @@ def run_bench(
     configs += sweep_configs(UpdateConfig.preset("medium"), [k for k in knobs if k != "encoder"])
     say = (lambda msg: sys.stderr.write(f"[bench {scene}] {msg}\n")) if progress else (lambda msg: None)
     t_start = time.perf_counter()
+    decode = {"threads": threads, "decode_backend": decode_backend}
     say(f"dataset: {frames} frames (cached after the first run)")
     path = synthetic_dataset(scene, frames=frames, gop=None, seed=0, device=device, progress=progress)
     ds = open_dataset(path)
@@ -252,12 +256,12 @@ def run_bench(
     say("warm-up (kernel compilation)")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        StreamController(ds, UpdateConfig.preset("medium"), device=device, evaluate=False, threads=threads).run(min(WARMUP_FRAMES, frames))
+        StreamController(ds, UpdateConfig.preset("medium"), device=device, evaluate=False, **decode).run(min(WARMUP_FRAMES, frames))
 
     baselines = ("static", "oracle") + (("flow",) if flow else ())
     say(f"baselines: {', '.join(baselines)} (through the light preset)")
     light = UpdateConfig.preset("light")
-    base_res = StreamController(ds, light, device=device, baselines=baselines, threads=threads).run(frames)
+    base_res = StreamController(ds, light, device=device, baselines=baselines, **decode).run(frames)
     static = _method_series(base_res, "static")
     oracle = _method_series(base_res, "oracle")
     rows = [
@@ -278,6 +282,7 @@ def run_bench(
         "gaussians": int(ds.load_keyframe(0).count),
         **{k: info[k] for k in ("device", "card", "versions", "commit")},
         "threads": threads,
+        "decode_backend": decode_backend,
         "complete": False,
         "wall_s": None,
         "rows": rows,
@@ -298,10 +303,10 @@ def run_bench(
     for i, (group, label, cfg) in enumerate(configs):
         say(f"[{i + 1}/{len(configs)}] {label}")
         # a run of its own (not the codec method of the baseline run, whose decode also converts images for the flow)
-        res = StreamController(ds, cfg, device=device, threads=threads).run(frames)
+        res = StreamController(ds, cfg, device=device, **decode).run(frames)
         row = _row(res, "codec", label=label, group=group, config=cfg, static=static, oracle=oracle)
         if group == "preset" and timing_pass:
-            row.update(_timing_pass(ds, cfg, device, frames, threads))
+            row.update(_timing_pass(ds, cfg, device, frames, decode))
         rows.append(row)
         done_row()
     if "encoder" in knobs:
@@ -309,7 +314,7 @@ def run_bench(
         for name, enc in ENCODER_VARIANTS.items():
             say(f"encoder {name}: re-encoded dataset (cached)")
             p_enc = synthetic_dataset(scene, frames=frames, gop=None, seed=0, device=device, progress=progress, name=f"{scene}-f{frames}-g0-s0-x264{name}", **enc)
-            res = StreamController(open_dataset(p_enc), medium, device=device, threads=threads).run(frames)
+            res = StreamController(open_dataset(p_enc), medium, device=device, **decode).run(frames)
             row = _row(res, "codec", label=f"encoder={name}", group="sweep:encoder", config=medium, static=static, oracle=oracle)
             row["encoder"] = {k: v for k, v in enc.items()}
             rows.append(row)
@@ -327,7 +332,9 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
                    help=f"vary knobs one at a time around the medium preset: all (default) or a comma list of {', '.join(SWEEP_KNOBS)}, encoder")
     p.add_argument("--device", default=None, help="Warp device (default CUDA when present; --quick: cpu)")
     p.add_argument("--frames", type=int, default=None, help=f"frames per stream (default {DEFAULT_FRAMES}; --quick {QUICK_FRAMES})")
-    p.add_argument("--threads", type=int, default=None, help="decoder threads")
+    p.add_argument("--threads", type=int, default=None, help="decoder threads (or processes)")
+    p.add_argument("--decode-backend", default="thread", choices=["thread", "process"],
+                   help="decoder backend: threads, or spawned processes (faster on many-core hosts)")
     p.add_argument("--no-flow", action="store_true", help="skip the optical-flow baseline")
     p.add_argument("--json", default=None, help="JSON output (default bench-<scene>.json); the Pareto PNG is written beside it")
     p.add_argument("--quick", action="store_true", help="the tiny scene on the CPU, light and medium presets (about a minute)")
@@ -361,7 +368,7 @@ def bench_command(args) -> int:
         d = os.path.dirname(json_path)
         if d:
             os.makedirs(d, exist_ok=True)
-        out = run_bench(scene, presets=presets, sweep=sweep, device=device, frames=frames, threads=args.threads, flow=not args.no_flow,
+        out = run_bench(scene, presets=presets, sweep=sweep, device=device, frames=frames, threads=args.threads, decode_backend=args.decode_backend, flow=not args.no_flow,
                         on_row=lambda partial, path=json_path: write_json(partial, path))
         write_json(out, json_path)
         png = os.path.splitext(json_path)[0] + ".png"
