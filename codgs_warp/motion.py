@@ -150,6 +150,9 @@ class MotionUpdater:
         self._cam_c = wp.array(np.ascontiguousarray(c2w[:, :3, 3]), dtype=wp.vec3d, device=d)
         self._rasterizer = None
         self._depth_rig = cameras.resized(config.depth_factor) if config.depth_factor != 1.0 else cameras
+        # the rig is fixed: its K and view matrices go to the device once (a per-frame upload from pageable memory
+        # would also wait for the device's earlier work)
+        self._depth_arrays = self._depth_rig.warp_arrays(d)
         self.length_scale: float | None = None
         self.reference: np.ndarray | None = None
         self._S = 0
@@ -343,7 +346,7 @@ class MotionUpdater:
             from .render import Rasterizer
 
             self._rasterizer = Rasterizer(self.device)
-        buf = self._rasterizer.render(gaussians, self._depth_rig, mode="depth")
+        buf = self._rasterizer.render(gaussians, self._depth_rig, mode="depth", camera_arrays=self._depth_arrays)
         if self.timing:
             wp.synchronize_device(self.device)
         depth_ms = (time.perf_counter() - t0) * 1e3
