@@ -178,8 +178,8 @@ def synthetic_dataset(preset: str, *, frames: int, gop: int | None, seed: int = 
     """Path of the cached synthetic dataset ``<cache>/<name>`` (default ``<preset>-f<frames>-g<gop>-s<seed>``),
     generated once. ``encoder``: ``x264_preset`` / ``x264_params`` / ``crf`` passed to the synthetic writer.
 
-    Generation writes to a temporary sibling folder renamed into place, so an interrupted run leaves no half
-    dataset behind.
+    Generation writes to a temporary sibling folder ``<name>.partial<pid>`` renamed into place, so an interrupted
+    run leaves no half dataset behind; the folders of killed runs (their process gone) are removed here.
     """
     import shutil
 
@@ -192,6 +192,7 @@ def synthetic_dataset(preset: str, *, frames: int, gop: int | None, seed: int = 
     if _cached_dataset_ok(path, preset=preset, frames=frames, gop=gop, seed=seed, x264_preset=x264_preset):
         return path
     os.makedirs(root, exist_ok=True)
+    _remove_stale_partials(root, name)
     tmp = f"{path}.partial{os.getpid()}"
     if os.path.exists(tmp):
         shutil.rmtree(tmp)
@@ -207,6 +208,28 @@ def synthetic_dataset(preset: str, *, frames: int, gop: int | None, seed: int = 
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return path
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OSError):
+        return True  # exists (another user's) or cannot tell: keep its folder
+    return True
+
+
+def _remove_stale_partials(root: str, name: str) -> None:
+    """Remove ``<root>/<name>.partial<pid>`` folders left by runs that were killed (no process with that pid)."""
+    import shutil
+
+    prefix = f"{name}.partial"
+    for entry in os.listdir(root):
+        if entry.startswith(prefix) and entry[len(prefix):].isdigit():
+            pid = int(entry[len(prefix):])
+            if pid != os.getpid() and not _pid_alive(pid):
+                shutil.rmtree(os.path.join(root, entry), ignore_errors=True)
 
 
 def _cached_dataset_ok(path: str, *, preset: str, frames: int, gop, seed: int, warn: bool = True, x264_preset: str | None = None) -> bool:

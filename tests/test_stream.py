@@ -231,6 +231,26 @@ def test_demo_synthesises_once_and_streams(tmp_path, monkeypatch, capsys):
     assert not [p for p in cache.iterdir() if "partial" in p.name]
 
 
+def test_synthetic_cache_removes_partials_of_killed_runs(tmp_path, monkeypatch):
+    """A generation killed without cleanup leaves ``<name>.partial<pid>``; the next call removes it when that
+    process is gone, and keeps the folder of a live process (a concurrent generation)."""
+    import subprocess
+    import sys
+
+    from codgs_warp.stream_cli import synthetic_dataset
+
+    proc = subprocess.Popen([sys.executable, "-c", "pass"])
+    proc.wait()  # a pid that is no longer running
+    stale = tmp_path / f"tiny-f2-g0-s0.partial{proc.pid}"
+    live = tmp_path / f"tiny-f2-g0-s0.partial{os.getppid()}"
+    other = tmp_path / f"other.partial{proc.pid}"
+    for d in (stale, live, other):
+        (d / "videos").mkdir(parents=True)
+    path = synthetic_dataset("tiny", frames=2, gop=None, seed=0, device="cpu", root=str(tmp_path), progress=False)
+    assert os.path.isfile(os.path.join(path, "dataset.json"))
+    assert not stale.exists() and live.exists() and other.exists()
+
+
 def test_cli_bad_arguments(tmp_path, capsys):
     rc, _, err = _run_cli(["run", str(tmp_path / "nowhere"), "--device", "cpu"], capsys)
     assert rc == 2 and err.startswith("codgs-warp: error:")
