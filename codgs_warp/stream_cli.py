@@ -272,7 +272,9 @@ def register(subparsers) -> None:
     )
     p.add_argument("dataset", nargs="?", help="dataset folder (synthetic, PanopticSports or N3DV layout)")
     p.add_argument("--layout", default=None, choices=["synthetic", "panoptic", "n3dv"], help="force the dataset layout (default: detected)")
-    p.add_argument("--preset", default="light", choices=["light", "medium", "heavy"], help="update preset (default light)")
+    p.add_argument("--preset", default="medium", choices=["light", "medium", "heavy"],
+                   help="update preset (default medium: on the panoptic-like bench it costs what light costs and is the one "
+                   "that beats the static keyframe at the end of the GOP)")
     p.add_argument("--device", default=None, help="Warp device, e.g. cuda:0 or cpu (default: CUDA when present)")
     p.add_argument("--frames", type=int, default=None, help="stream only the first N frames")
     p.add_argument("--out", default=None, help="output folder (default: runs/<dataset>-<preset>)")
@@ -280,7 +282,9 @@ def register(subparsers) -> None:
     p.add_argument("--baselines", default=DEFAULT_BASELINES, help=f"comma list of static, oracle, flow, or 'none' (default {DEFAULT_BASELINES}; oracle only where there is ground truth)")
     p.add_argument("--save-gaussians", action="store_true", help="write the codec Gaussians of every frame as gaussians/%%06d.ply")
     p.add_argument("--propagate", action="store_true", help="at an I-frame without keyframe keep propagating instead of stopping")
-    p.add_argument("--threads", type=int, default=None, help="decoder threads")
+    p.add_argument("--threads", type=int, default=None, help="decoder threads (or processes)")
+    p.add_argument("--decode-backend", default="thread", choices=["thread", "process"],
+                   help="decoder backend: threads, or spawned processes (faster on many-core hosts)")
     p.add_argument("--no-video", action="store_true", help="do not write the side-by-side mp4s")
     p.add_argument("--demo", action="store_true", help="synthesize the tiny scene into the cache (once) and stream it")
     p.set_defaults(func=run_command)
@@ -335,6 +339,7 @@ def run_command(args) -> int:
         baselines=baselines,
         keep_renders=not args.no_video,
         threads=args.threads,
+        decode_backend=args.decode_backend,
     )
     total = ds.num_frames if args.frames is None else min(args.frames, ds.num_frames)
     videos = {}

@@ -231,6 +231,19 @@ def test_demo_synthesises_once_and_streams(tmp_path, monkeypatch, capsys):
     assert not [p for p in cache.iterdir() if "partial" in p.name]
 
 
+def test_cli_process_decode_matches_threads(tiny, tmp_path, capsys):
+    """`--decode-backend process` (spawned decoders) streams the same frames as the thread backend: the codec
+    method's PSNR per frame agrees exactly (same motion vectors, same update)."""
+    runs = {}
+    for backend in ("thread", "process"):
+        out = tmp_path / backend
+        rc, _, err = _run_cli(["run", tiny, "--device", "cpu", "--frames", "3", "--baselines", "none", "--no-video",
+                               "--decode-backend", backend, "--threads", "2", "--out", str(out)], capsys)
+        assert rc == 0, err
+        runs[backend] = json.loads((out / "metrics.json").read_text())
+    assert runs["thread"]["methods"]["codec"]["psnr"] == runs["process"]["methods"]["codec"]["psnr"]
+
+
 def test_synthetic_cache_removes_partials_of_killed_runs(tmp_path, monkeypatch):
     """A generation killed without cleanup leaves ``<name>.partial<pid>``; the next call removes it when that
     process is gone, and keeps the folder of a live process (a concurrent generation)."""
