@@ -118,15 +118,16 @@ class UpdateConfig:
     fit does not explain significantly more than "static" (chi-square test on the residual drop, with the noise
     estimated from the rigid fit's residual and the samples of one block counted as one observation) gets the
     identity transform, so static content does not drift from codec noise. None = off (the paper's behaviour)."""
-    fit: Literal["kabsch", "ray"] = "kabsch"
-    """Per-voxel motion model: "kabsch" is the paper's Eq. 5-7 (the default); "ray" (beyond the paper) fits R, t to
-    the correspondences across their view rays only, removing the bias of Eq. 4's constant-depth lift (see
-    kernels/kabsch.py); linearised at R = I, so meant for per-frame motions (rotations of a few degrees).
-    Measured: with simulated MVs at panoptic-like scale (benchmarks/results/motion_H100_80GB_HBM3.json) "ray" halves
-    the moving-part error (4.2-4.5 mm against 12.5-13.3 mm for 22.1 mm of motion) at the same cost, but on the
-    synthetic panoptic-like stream with real x264 MVs (benchmarks/results/bench_panoptic-like_cpu_quality.json)
-    it recovers more displacement (18 % against 11 %) and still loses more PSNR at the GOP's end (-1.27 against
-    -0.59 dB vs static), so Kabsch stays the default until the fit is fixed where it over-moves."""
+    fit: Literal["kabsch", "ray"] = "ray"
+    """Per-voxel motion model: "ray" (beyond the paper; the default) fits R, t to the correspondences across their
+    view rays only, removing the bias of Eq. 4's constant-depth lift (see kernels/kabsch.py); linearised at R = I,
+    so meant for per-frame motions (rotations of a few degrees). "kabsch" is the paper's Eq. 5-7.
+    Measured on the synthetic panoptic-like stream with real x264 MVs (1 I + 15 P-frames, medium scales;
+    benchmarks/results/sweep_panoptic-like_cpu_quality.json): "ray" gains +2.87 dB over the static keyframe on
+    average and +1.66 dB at the last frame, against +1.28 / +0.38 dB for "kabsch"; motion error 10.5 against
+    12.5 mm. With simulated MVs at the same scale (benchmarks/results/motion_H100_80GB_HBM3.json) it costs what
+    Kabsch costs on the GPU (step 7.3 ms) and cuts the moving-part error from 14.6 to 5.7 mm. (With the former,
+    four times coarser voxels the ray fit lost PSNR by the GOP's end; it wins at the current preset sizes.)"""
     ray_epsilon: float = 0.05
     """"ray" fit: weight kept on the along-ray residual (dimensionless, in (0, 1]; 1 = Kabsch's objective)."""
     svd: Literal["float64", "float32"] = "float64"

@@ -13,7 +13,7 @@
 Beyond the paper (config knobs): the significance test (``UpdateConfig.significance``, on by default; None is the
 paper) leaves a valid voxel static unless its fit explains significantly more than "no motion"; the observation
 floor ``tau_obs="auto"`` follows the rig (:meth:`MotionUpdater.expected_correspondences`); the ray fit
-(``fit="ray"``; default "kabsch" is the paper) removes the bias of Eq. 4's constant-depth lift.
+(``fit="ray"``, the default; "kabsch" is the paper) removes the bias of Eq. 4's constant-depth lift.
 
 Precision: correspondences are float64 world points (the lift back-projects in float64), moments are float64
 sums (float64 atomics) relative to each voxel's own centre, and the update is applied relative to the voxel centre, so a scene

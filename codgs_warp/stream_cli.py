@@ -273,8 +273,8 @@ def register(subparsers) -> None:
     p.add_argument("dataset", nargs="?", help="dataset folder (synthetic, PanopticSports or N3DV layout)")
     p.add_argument("--layout", default=None, choices=["synthetic", "panoptic", "n3dv"], help="force the dataset layout (default: detected)")
     p.add_argument("--preset", default="medium", choices=["light", "medium", "heavy"],
-                   help="update preset (default medium: on the panoptic-like bench it costs what light costs and is the one "
-                   "that beats the static keyframe at the end of the GOP)")
+                   help="update preset (default medium: on the panoptic-like bench it costs what light costs and gains the "
+                   "most over the static keyframe)")
     p.add_argument("--device", default=None, help="Warp device, e.g. cuda:0 or cpu (default: CUDA when present)")
     p.add_argument("--frames", type=int, default=None, help="stream only the first N frames")
     p.add_argument("--out", default=None, help="output folder (default: runs/<dataset>-<preset>)")
