@@ -326,15 +326,15 @@ def run_bench(
 
 
 def _add_arguments(p: argparse.ArgumentParser) -> None:
+    from .stream_cli import add_decoder_arguments
+
     p.add_argument("--scene", default=None, help=f"comma list of {', '.join(SCENES)} (default panoptic-like; --quick: tiny)")
     p.add_argument("--presets", default="light,medium,heavy", help="comma list of presets, or none (default light,medium,heavy)")
     p.add_argument("--sweep", nargs="?", const="all", default=None, metavar="KNOBS",
                    help=f"vary knobs one at a time around the medium preset: all (default) or a comma list of {', '.join(SWEEP_KNOBS)}, encoder")
     p.add_argument("--device", default=None, help="Warp device (default CUDA when present; --quick: cpu)")
     p.add_argument("--frames", type=int, default=None, help=f"frames per stream (default {DEFAULT_FRAMES}; --quick {QUICK_FRAMES})")
-    p.add_argument("--threads", type=int, default=None, help="decoder threads (or processes)")
-    p.add_argument("--decode-backend", default="thread", choices=["thread", "process"],
-                   help="decoder backend: threads, or spawned processes (faster on many-core hosts)")
+    add_decoder_arguments(p)
     p.add_argument("--no-flow", action="store_true", help="skip the optical-flow baseline")
     p.add_argument("--json", default=None, help="JSON output (default bench-<scene>.json); the Pareto PNG is written beside it")
     p.add_argument("--quick", action="store_true", help="the tiny scene on the CPU, light and medium presets (about a minute)")

@@ -212,5 +212,7 @@ surroundings. Measured on the synthetic panoptic-like stream (1 I + 15 P-frames,
 benchmarks/results/panoptic-like_cpu_scales.json): medium at (0.2, 0.1) L lost 0.59 dB to the static keyframe at
 the last frame; at (0.05, 0.025) L it gains +0.38 dB there (+1.28 dB over the P-frames) and the mean motion error
 falls from 15.5 mm (static) to 12.5 mm. With perfect correspondences on the tiny scene the share of the motion
-recovered rises from 27 % at (0.2, 0.1) to 69 % at (0.05, 0.025). Light and heavy follow the same finer ladder
-(not yet measured end to end)."""
+recovered rises from 27 % at (0.2, 0.1) to 69 % at (0.05, 0.025). End to end on the H100 with the Kabsch fit
+(benchmarks/results/bench_panoptic-like_H100_80GB_HBM3.json) light / medium / heavy gain -0.18 / +0.35 / +0.15 dB
+over static at the last frame; with the ray fit, the default (benchmarks/results/presets_ray_panoptic-like_cpu_quality.json),
++0.20 / +1.66 / +1.03 dB."""

@@ -215,7 +215,7 @@ def _pid_alive(pid: int) -> bool:
         os.kill(pid, 0)
     except ProcessLookupError:
         return False
-    except (PermissionError, OSError):
+    except OSError:
         return True  # exists (another user's) or cannot tell: keep its folder
     return True
 
@@ -263,6 +263,13 @@ def demo_dataset(device=None) -> str:
 
 
 # ---------------------------------------------------------------------- the command
+def add_decoder_arguments(p) -> None:
+    """``--threads`` and ``--decode-backend``: the MultiViewReader options of ``run`` and ``bench``."""
+    p.add_argument("--threads", type=int, default=None, help="decoder threads (or processes)")
+    p.add_argument("--decode-backend", default="thread", choices=["thread", "process"],
+                   help="decoder backend: threads, or spawned processes (faster on many-core hosts)")
+
+
 def register(subparsers) -> None:
     p = subparsers.add_parser(
         "run",
@@ -282,9 +289,7 @@ def register(subparsers) -> None:
     p.add_argument("--baselines", default=DEFAULT_BASELINES, help=f"comma list of static, oracle, flow, or 'none' (default {DEFAULT_BASELINES}; oracle only where there is ground truth)")
     p.add_argument("--save-gaussians", action="store_true", help="write the codec Gaussians of every frame as gaussians/%%06d.ply")
     p.add_argument("--propagate", action="store_true", help="at an I-frame without keyframe keep propagating instead of stopping")
-    p.add_argument("--threads", type=int, default=None, help="decoder threads (or processes)")
-    p.add_argument("--decode-backend", default="thread", choices=["thread", "process"],
-                   help="decoder backend: threads, or spawned processes (faster on many-core hosts)")
+    add_decoder_arguments(p)
     p.add_argument("--no-video", action="store_true", help="do not write the side-by-side mp4s")
     p.add_argument("--demo", action="store_true", help="synthesize the tiny scene into the cache (once) and stream it")
     p.set_defaults(func=run_command)
