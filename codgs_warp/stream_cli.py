@@ -243,7 +243,9 @@ def _cached_dataset_ok(path: str, *, preset: str, frames: int, gop, seed: int, w
 
     try:
         info = load_json(djson)
-        want = {"preset": preset, "frames": frames, "gop": gop, "seed": seed}
+        from .synth.dataset import DATASET_FORMAT
+
+        want = {"preset": preset, "frames": frames, "gop": gop, "seed": seed, "format": DATASET_FORMAT}
         if x264_preset is not None:
             want["x264_preset"] = x264_preset
         got = {k: info.get(k) for k in want}

@@ -138,6 +138,40 @@ def test_encoder_motion_search_knobs_and_refusals(tmp_path):
     assert sorted(os.listdir(tmp_path)) == ["a.mp4", "fullpel.mp4"]
 
 
+_ENCODE_ONE = """
+import hashlib, sys
+import numpy as np
+from codgs_warp.codec import encode_video
+rng = np.random.default_rng(0)
+base = (rng.random((360, 640, 3)) * 255).astype(np.uint8)
+frames = [np.roll(base, (i, 2 * i), axis=(0, 1)) for i in range(8)]
+encode_video(frames, sys.argv[1], gop=None, crf=20)
+print(hashlib.sha1(open(sys.argv[1], "rb").read()).hexdigest())
+"""
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_setaffinity") or len(os.sched_getaffinity(0)) < 2, reason="needs 2+ CPU cores and sched_setaffinity")
+def test_encoder_bitstream_does_not_depend_on_the_core_count(tmp_path):
+    # pins the default threads=1: x264's automatic thread count follows the cores it may use, and its motion search
+    # (so every MV) changes with the thread count; at 640x360 one core and two cores gave different files before.
+    import subprocess
+    import sys
+
+    script = tmp_path / "enc.py"
+    script.write_text(_ENCODE_ONE)
+    cores = sorted(os.sched_getaffinity(0))
+
+    def run(cpus, name):
+        def pin():
+            os.sched_setaffinity(0, cpus)
+
+        r = subprocess.run([sys.executable, str(script), str(tmp_path / name)], capture_output=True, text=True, preexec_fn=pin, timeout=120)
+        assert r.returncode == 0, r.stderr
+        return r.stdout.strip()
+
+    assert run(cores[:1], "one.mp4") == run(cores, "all.mp4")
+
+
 def test_encoder_odd_sizes_refused_or_padded(tmp_path):
     frames = translating_frames(H + 1, W - 1, 4, (1.0, 0.0))
     with pytest.raises(EncodeError, match=r"127x97 is odd.*pad_odd"):

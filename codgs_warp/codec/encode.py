@@ -133,6 +133,7 @@ def encode_video(
     preset: str = "veryfast",
     x264_params=None,
     pad_odd: bool = False,
+    threads: int = 1,
 ) -> EncodeSummary:
     """Encode RGB frames as a low-delay H.264 stream and check it by decoding.
 
@@ -149,12 +150,20 @@ def encode_video(
     x264_params: extra libx264 options, dict or "a=b:c=d" string, e.g. {"me": "umh", "subme": 7,
                  "merange": 24} for the sender-side motion search. Options that would break low delay
                  (bframes, ref, scenecut, keyint, ...) are refused.
+    threads:     libx264 worker threads (>= 1; a ``threads`` key in ``x264_params`` takes precedence). x264's
+                 motion search depends on its thread count, and its default follows the machine's core count, so
+                 the default of 1 makes the bitstream (and every motion vector) the same on every machine; encode
+                 several cameras in parallel instead.
 
     Returns an :class:`EncodeSummary`. Raises EncodeError on bad input or when the written stream has a
     frame that is not I or P, or I-frames elsewhere than asked; VideoFileError when it cannot write.
     """
     out_path = os.fspath(path)
-    params = low_delay_params(gop, x264_params)
+    if isinstance(threads, bool) or not isinstance(threads, (int, np.integer)) or threads < 1:
+        raise EncodeError(f"{out_path}: threads must be a positive integer, got {threads!r}")
+    user = _parse_params(x264_params)
+    user.setdefault("threads", str(int(threads)))
+    params = low_delay_params(gop, user)
     if preset not in PRESETS:
         raise EncodeError(f"{out_path}: unknown x264 preset {preset!r} (one of {', '.join(PRESETS)})")
     if not 0 <= float(crf) <= 51:

@@ -28,7 +28,11 @@ import numpy as np
 
 from .scene import MOTION_KINDS, SynthScene, make_scene
 
-__all__ = ["write_dataset", "visible_mask"]
+__all__ = ["write_dataset", "visible_mask", "DATASET_FORMAT"]
+
+DATASET_FORMAT = 2
+"""Version of what :func:`write_dataset` writes, recorded as ``format`` in dataset.json; caches of another version are
+regenerated. 2: the streams are encoded with one x264 thread (machine-independent bitstreams)."""
 
 _END = object()
 
@@ -298,6 +302,7 @@ def write_dataset(
                     pass
     info = {
         "layout": "synthetic",
+        "format": DATASET_FORMAT,
         "preset": p.name,
         "seed": int(seed),
         "frames": frames,
