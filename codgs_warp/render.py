@@ -38,8 +38,8 @@ from .kernels import raster as _k
 
 __all__ = ["Rasterizer", "RenderBuffers", "RenderOutput", "SampleBuffers", "render", "RenderMode"]
 
-RenderMode = Literal["rgb+depth", "depth", "rgb"]
-_MODES = ("rgb+depth", "depth", "rgb")
+RenderMode = Literal["rgb+depth", "depth", "rgb", "depth+id"]
+_MODES = ("rgb+depth", "depth", "rgb", "depth+id")
 
 
 @dataclass
@@ -51,11 +51,14 @@ class RenderBuffers:
         depth: ``float32`` [C,H,W] expected depth sum(w z)/sum(w), metres along the camera z axis,
             0 where nothing is hit; None in "rgb" mode.
         alpha: ``float32`` [C,H,W] accumulated opacity 1 - T.
+        gaussian_id: ``int32`` [C,H,W] index of the Gaussian with the largest compositing weight at each pixel
+            (-1 where none contributes); only in "depth+id" mode, else None.
     """
 
     rgb: wp.array | None
     depth: wp.array | None
     alpha: wp.array
+    gaussian_id: wp.array | None = None
 
 
 @dataclass
@@ -76,14 +79,16 @@ class RenderOutput:
     """Host copies of a render.
 
     Attributes:
-        rgb: float32 [C,H,W,3] in [0, 1], or None in "depth" mode.
+        rgb: float32 [C,H,W,3] in [0, 1], or None in the depth modes.
         depth: float32 [C,H,W] metres (0 where nothing is hit), or None in "rgb" mode.
         alpha: float32 [C,H,W].
+        gaussian_id: int32 [C,H,W] Gaussian of the largest weight (-1: none), "depth+id" mode only.
     """
 
     rgb: np.ndarray | None
     depth: np.ndarray | None
     alpha: np.ndarray
+    gaussian_id: np.ndarray | None = None
 
 
 _GROW = 1.15
@@ -126,10 +131,12 @@ class Rasterizer:
         self._out_rgb = None
         self._out_depth = None
         self._out_alpha = None
+        self._out_id = None
         self._counts = wp.zeros(2, dtype=wp.int64, device=self.device)
         self._dummy_sh = wp.zeros((1, 1), dtype=wp.vec3, device=self.device)
         self._dummy_rgb = wp.zeros((1, 1, 1), dtype=wp.vec3, device=self.device)
         self._dummy_depth = wp.zeros((1, 1, 1), dtype=wp.float32, device=self.device)
+        self._dummy_id = wp.zeros((1, 1, 1), dtype=wp.int32, device=self.device)
         self._sample_cap = 0
         self._last = None  # (C, T, M) of the last render, for overflowed() / intersection_count()
         self.renders = 0
@@ -174,13 +181,15 @@ class Rasterizer:
     def _ensure_outputs(self, C: int, H: int, W: int, mode: str) -> None:
         d = self.device
         if self._out_shape != (C, H, W):
-            self._out_rgb = self._out_depth = None
+            self._out_rgb = self._out_depth = self._out_id = None
             self._out_alpha = wp.zeros((C, H, W), dtype=wp.float32, device=d)
             self._out_shape = (C, H, W)
         if "rgb" in mode and self._out_rgb is None:
             self._out_rgb = wp.zeros((C, H, W), dtype=wp.vec3, device=d)
         if "depth" in mode and self._out_depth is None:
             self._out_depth = wp.zeros((C, H, W), dtype=wp.float32, device=d)
+        if "id" in mode and self._out_id is None:
+            self._out_id = wp.zeros((C, H, W), dtype=wp.int32, device=d)
 
     # ------------------------------------------------------------------ checks
     def _check(self, gaussians, cameras, mode, near, background):
@@ -224,7 +233,8 @@ class Rasterizer:
         Args:
             gaussians: the scene, on this rasterizer's device.
             cameras: C cameras sharing one image size W x H.
-            mode: "rgb+depth", "depth" (no colour work) or "rgb".
+            mode: "rgb+depth", "depth" (no colour work), "rgb", or "depth+id" (depth, alpha and the index of the
+                Gaussian with the largest compositing weight per pixel).
             near: near plane, metres; Gaussians with camera depth z < near are culled.
             background: RGB in [0, 1] composited behind the Gaussians.
             camera_arrays: optional ``cameras.warp_arrays(device)`` computed once by the caller (skips the
@@ -238,18 +248,21 @@ class Rasterizer:
         self._ensure_outputs(C, H, W, mode)
         with_rgb = "rgb" in mode
         with_depth = "depth" in mode
-        kernel = {"rgb+depth": _k.composite_tiles_rgb_depth, "rgb": _k.composite_tiles_rgb, "depth": _k.composite_tiles_depth}[mode]
+        with_id = mode == "depth+id"
+        kernel = {"rgb+depth": _k.composite_tiles_rgb_depth, "rgb": _k.composite_tiles_rgb, "depth": _k.composite_tiles_depth,
+                  "depth+id": _k.composite_tiles_depth_id}[mode]  # fmt: skip
         bgv = wp.vec3(*(float(x) for x in bg))
 
         def composite(tiles_x: int, T: int) -> None:
             wp.launch_tiled(
                 kernel,
                 dim=[C * T],
-                inputs=[self._tile_start, self._tile_end, self._values, self._splats, self._colors, W, H, tiles_x, T, bgv],
+                inputs=[self._tile_start, self._tile_end, self._values, self._splats, self._colors, W, H, tiles_x, T, C, bgv],
                 outputs=[
                     self._out_rgb if with_rgb else self._dummy_rgb,
                     self._out_depth if with_depth else self._dummy_depth,
                     self._out_alpha,
+                    self._out_id if with_id else self._dummy_id,
                 ],
                 block_dim=_k.BLOCK_DIM,
                 device=self.device,
@@ -261,6 +274,7 @@ class Rasterizer:
             rgb=self._out_rgb if with_rgb else None,
             depth=self._out_depth if with_depth else None,
             alpha=self._out_alpha,
+            gaussian_id=self._out_id if with_id else None,
         )
 
     def sample_depth(
@@ -462,13 +476,14 @@ def render(
     Args:
         gaussians: the scene (moved to ``device`` if it lives elsewhere).
         cameras: C cameras sharing one image size W x H.
-        mode: "rgb+depth", "depth" or "rgb".
+        mode: "rgb+depth", "depth", "rgb" or "depth+id".
         device: Warp device (None: the Gaussians' device).
         near: near plane, metres.
         background: RGB in [0, 1].
 
     Returns:
-        :class:`RenderOutput` with rgb [C,H,W,3], depth [C,H,W] (metres), alpha [C,H,W] (None where not computed).
+        :class:`RenderOutput` with rgb [C,H,W,3], depth [C,H,W] (metres), alpha [C,H,W], gaussian_id [C,H,W]
+        (None where not computed).
     """
     if not isinstance(gaussians, Gaussians):
         raise ValueError(f"render: 'gaussians' must be a codgs_warp.Gaussians, got {type(gaussians).__name__}")
@@ -484,6 +499,7 @@ def render(
         rgb=None if out.rgb is None else _to_host(out.rgb).reshape(C, H, W, 3),
         depth=None if out.depth is None else _to_host(out.depth),
         alpha=_to_host(out.alpha),
+        gaussian_id=None if out.gaussian_id is None else _to_host(out.gaussian_id),
     )
 
 

@@ -19,7 +19,8 @@ Conventions (docs/INTERFACES.md, "Rendering"; the NumPy twin is ``tests/referenc
   ``sigma < 0``; ``alpha = min(0.99, o exp(-sigma))``, skipped if ``alpha < 1/255``.
 * Front-to-back by depth (ties: lower Gaussian index first); compositing stops, without the Gaussian,
   when ``T (1 - alpha) < 1e-4``.  Outputs: ``rgb = sum w c + T bg``, ``alpha = 1 - T``,
-  ``depth = sum w z / sum w`` (0 where ``sum w = 0``) with ``w = alpha T``.
+  ``depth = sum w z / sum w`` (0 where ``sum w = 0``) with ``w = alpha T``, and (depth+id mode) the index of the
+  Gaussian of the largest ``w`` (the first in depth order among equal weights; -1 where none contributes).
 
 Pipeline (orchestrated by ``codgs_warp.render.Rasterizer``): ``project_gaussians_*`` (one thread per camera x
 Gaussian) -> inclusive ``wp.utils.array_scan`` of the tile counts -> ``emit_intersections`` (int64 keys: camera
@@ -336,7 +337,7 @@ def sample_depth_points(
     out_alpha[k] = 1.0 - T
 
 
-def _make_composite_kernel(with_rgb: bool, with_depth: bool):
+def _make_composite_kernel(with_rgb: bool, with_depth: bool, with_id: bool = False):
     @wp.kernel(enable_backward=False)
     def composite_tiles(
         tile_start: wp.array(dtype=wp.int32),  # [C*T]
@@ -348,10 +349,12 @@ def _make_composite_kernel(with_rgb: bool, with_depth: bool):
         height: int,
         tiles_x: int,
         tiles_per_cam: int,
+        num_cameras: int,
         background: wp.vec3,
         out_rgb: wp.array3d(dtype=wp.vec3),  # [C, H, W]
         out_depth: wp.array3d(dtype=wp.float32),  # [C, H, W] metres
         out_alpha: wp.array3d(dtype=wp.float32),  # [C, H, W]
+        out_id: wp.array3d(dtype=wp.int32),  # [C, H, W] Gaussian of the largest weight w (-1: none); with_id only
     ):
         blk, lane = wp.tid()
         bd = wp.block_dim()
@@ -374,6 +377,8 @@ def _make_composite_kernel(with_rgb: bool, with_depth: bool):
             acc_rgb = wp.vec3(0.0, 0.0, 0.0)
             acc_z = float(0.0)
             acc_w = float(0.0)
+            best_w = float(0.0)
+            best_id = int(-1)
             done = int(0)
             if not inside:
                 done = 1
@@ -402,6 +407,10 @@ def _make_composite_kernel(with_rgb: bool, with_depth: bool):
                             if wp.static(with_depth):
                                 acc_z = acc_z + w * s[6]
                                 acc_w = acc_w + w
+                            if wp.static(with_id):
+                                if w > best_w:  # strict: of equal weights the front-most wins
+                                    best_w = w
+                                    best_id = ids[j] // num_cameras
                             T = next_T
             if inside:
                 out_alpha[cam, py, px] = 1.0 - T
@@ -412,6 +421,8 @@ def _make_composite_kernel(with_rgb: bool, with_depth: bool):
                     if acc_w > 0.0:
                         d = acc_z / acc_w
                     out_depth[cam, py, px] = d
+                if wp.static(with_id):
+                    out_id[cam, py, px] = best_id
 
     return composite_tiles
 
@@ -419,3 +430,6 @@ def _make_composite_kernel(with_rgb: bool, with_depth: bool):
 composite_tiles_rgb_depth = _make_composite_kernel(True, True)
 composite_tiles_rgb = _make_composite_kernel(True, False)
 composite_tiles_depth = _make_composite_kernel(False, True)
+composite_tiles_depth_id = _make_composite_kernel(False, True, True)
+"""Depth, alpha and the index of the Gaussian with the largest compositing weight ``w = alpha T`` per pixel (the
+Gaussian that "owns" the pixel, -1 where none contributes): the keyframe maps of the anchored update."""

@@ -172,8 +172,11 @@ def composite_point_reference(splats, px, py, background=(0.0, 0.0, 0.0)):
     return rgb + T * np.asarray(background, np.float64), (wz / wsum if wsum > 0 else 0.0), 1.0 - T
 
 
-def render_reference(means, quats, log_scales, opacity_logits, sh, Ks, viewmats, width, height, *, near=0.01, background=(0.0, 0.0, 0.0)):
-    """All cameras, all pixels: rgb [C,H,W,3], depth [C,H,W], alpha [C,H,W] (float64).
+def render_reference(means, quats, log_scales, opacity_logits, sh, Ks, viewmats, width, height, *, near=0.01, background=(0.0, 0.0, 0.0),
+                     return_id=False):
+    """All cameras, all pixels: rgb [C,H,W,3], depth [C,H,W], alpha [C,H,W] (float64); with ``return_id`` also
+    ids [C,H,W] int (the Gaussian of the largest compositing weight w, the first in depth order among equal ones;
+    -1 where none contributes) and that weight [C,H,W].
 
     The loop of :func:`composite_pixel_reference`, run for every pixel at once (numpy masks per pixel).
     """
@@ -181,6 +184,8 @@ def render_reference(means, quats, log_scales, opacity_logits, sh, Ks, viewmats,
     rgb = np.zeros((C, height, width, 3))
     depth = np.zeros((C, height, width))
     alpha_out = np.zeros((C, height, width))
+    ids = np.full((C, height, width), -1, np.int64)
+    best = np.zeros((C, height, width))
     ii, jj = np.meshgrid(np.arange(height), np.arange(width), indexing="ij")
     px, py = jj + 0.5, ii + 0.5
     tx, ty = jj // TILE, ii // TILE
@@ -205,6 +210,9 @@ def render_reference(means, quats, log_scales, opacity_logits, sh, Ks, viewmats,
             done |= stop
             live &= ~stop
             w = np.where(live, alpha * T, 0.0)
+            take = w > best[c]
+            best[c] = np.where(take, w, best[c])
+            ids[c] = np.where(take, k, ids[c])
             acc += w[..., None] * s["color"]
             wz += w * s["z"]
             ws += w
@@ -212,4 +220,6 @@ def render_reference(means, quats, log_scales, opacity_logits, sh, Ks, viewmats,
         rgb[c] = acc + T[..., None] * np.asarray(background, np.float64)
         depth[c] = np.where(ws > 0, wz / np.where(ws > 0, ws, 1.0), 0.0)
         alpha_out[c] = 1.0 - T
+    if return_id:
+        return rgb, depth, alpha_out, ids, best
     return rgb, depth, alpha_out

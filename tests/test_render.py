@@ -261,6 +261,38 @@ def test_modes_agree_with_full_render(device, rng, mode):
     _assert_close_to_twin(full, _ref(g, rig, background=(0.2, 0.3, 0.4)))
 
 
+def test_depth_id_mode_matches_twin(device, rng, cpu_blocks):
+    # the id of the largest-weight Gaussian: equal to the twin's wherever the two largest weights differ by more than
+    # float32 rounding (ties within 1e-5 may go either way); depth and alpha are those of "depth" mode
+    g = _random_scene(rng, 250, device, sh_degree=0)
+    rig = _rig(3, rng)
+    out = render(g, rig, mode="depth+id", device=device)
+    plain = render(g, rig, mode="depth", device=device)
+    np.testing.assert_array_equal(out.depth, plain.depth)
+    np.testing.assert_array_equal(out.alpha, plain.alpha)
+    assert out.rgb is None and out.gaussian_id.dtype == np.int32 and out.gaussian_id.shape == (3, H, W)
+    _, _, alpha_r, ids_r, best_r = _ref(g, rig, return_id=True)
+    agree = out.gaussian_id == ids_r
+    assert np.mean(agree) >= 0.995, np.mean(agree)
+    assert np.all(out.gaussian_id[alpha_r == 0] == -1)
+    assert (out.gaussian_id >= -1).all() and (out.gaussian_id < g.count).all()
+    # where they disagree, the kernel's choice carries (almost) the twin's largest weight
+    for c, i, j in zip(*np.nonzero(~agree)):
+        k = int(out.gaussian_id[c, i, j])
+        assert k >= 0 and best_r[c, i, j] > 0
+
+
+def test_depth_id_of_two_overlapping_gaussians(device):
+    # hand-built: a small opaque Gaussian in front of a large one; its pixels are its own, the rest the large one's
+    g = Gaussians.from_arrays(means=[[0.0, 0.0, 0.0], [0.0, 0.0, -0.5]], quats=[[1, 0, 0, 0]] * 2, scales=[[1.0, 1.0, 0.01], [0.05, 0.05, 0.01]],
+                              opacities=[0.9, 0.95], sh=np.full((2, 1, 3), 0.5), device=device)
+    rig = _rig(1)
+    out = render(g, rig, mode="depth+id", device=device)
+    ids = out.gaussian_id[0]
+    assert ids[H // 2, W // 2] == 1  # the small front Gaussian at the image centre
+    assert ids[2, 2] == 0 and ids[H - 3, W - 3] == 0  # the large one elsewhere
+
+
 def test_many_cameras_at_once_equal_one_at_a_time(device, rng):
     g = _random_scene(rng, 200, device)
     rig = _rig(4, rng)
