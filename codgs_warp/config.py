@@ -128,6 +128,18 @@ class UpdateConfig:
     12.5 mm. With simulated MVs at the same scale (benchmarks/results/motion_H100_80GB_HBM3.json) it costs what
     Kabsch costs on the GPU (step 7.3 ms) and cuts the moving-part error from 14.6 to 5.7 mm. (With the former,
     four times coarser voxels the ray fit lost PSNR by the GOP's end; it wins at the current preset sizes.)"""
+    anchor: Literal["previous", "keyframe"] = "previous"
+    """Where each frame's motion vectors are lifted (see kernels/anchor.py). "previous": at the depth of the current
+    Gaussians G(t-1), frame t's vectors only (the paper's Eq. 3-4). "keyframe" (beyond the paper): every pixel is
+    traced back to the keyframe image through the GOP's vectors, lifted at the keyframe's own depth, carried to where
+    the model has it now by its owning Gaussian's motion, and fitted against its view ray at frame t (needs
+    ``fit="ray"``): a lag of the model is observed, and corrected, the next frame, and no depth is rendered per P-frame."""
+    static_vote: float | None = None
+    """Beyond the paper: a valid voxel is held static (identity) when at least this fraction of its correspondences
+    show no image motion at all (dimensionless, in (0, 1]; None = off): with ``anchor="previous"`` the sample's codec
+    vector is exactly zero, with ``anchor="keyframe"`` its origin is the pixel itself (every vector of its chain was
+    zero). The codec gives static content exact zero vectors, so this holds it still where the chains' quarter-pel
+    noise would otherwise move it."""
     ray_epsilon: float = 0.05
     """"ray" fit: weight kept on the along-ray residual (dimensionless, in (0, 1]; 1 = Kabsch's objective)."""
     svd: Literal["float64", "float32"] = "float64"
@@ -150,6 +162,12 @@ class UpdateConfig:
             raise ValueError(f"UpdateConfig: samples_per_block must be 1, 4, 16 or 'all', got {self.samples_per_block!r}")
         if self.fit not in ("kabsch", "ray"):
             raise ValueError(f"UpdateConfig: fit must be 'kabsch' or 'ray', got {self.fit!r}")
+        if self.anchor not in ("previous", "keyframe"):
+            raise ValueError(f"UpdateConfig: anchor must be 'previous' or 'keyframe', got {self.anchor!r}")
+        if self.anchor == "keyframe" and self.fit != "ray":
+            raise ValueError("UpdateConfig: anchor='keyframe' needs fit='ray' (its correspondences are known across their view rays only)")
+        if self.static_vote is not None and not 0.0 < self.static_vote <= 1.0:
+            raise ValueError(f"UpdateConfig: static_vote must be None or in (0, 1], got {self.static_vote}")
         if not 0.0 < self.ray_epsilon <= 1.0:
             raise ValueError(f"UpdateConfig: ray_epsilon must lie in (0, 1], got {self.ray_epsilon}")
         if self.svd not in ("float64", "float32"):

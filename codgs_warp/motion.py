@@ -57,6 +57,12 @@ def _kernels():
     return k_lift, k_hash, k_kabsch, k_update
 
 
+def _anchor_kernels():
+    from .kernels import anchor as k_anchor
+
+    return k_anchor
+
+
 def _next_pow2(n: int) -> int:
     return 1 << max(0, int(n - 1).bit_length())
 
@@ -161,12 +167,19 @@ class MotionUpdater:
         self._num_samples = 0
         self._selected = None
         self._has_run = False
+        self._key = None  # keyframe maps of the anchored update (set_keyframe)
+        self.keyframe_ms = 0.0
+        """Milliseconds of the last keyframe's maps (anchored update; device-synchronised only with ``timing``)."""
 
     # ------------------------------------------------------------------ keyframe-derived parameters
     def set_keyframe(self, gaussians) -> None:
         """Measure the scene length scale L (robust extent of the means, :func:`~codgs_warp.config.scene_length_scale`)
         and a reference point (median of the means) from a keyframe, and derive voxel sizes, thresholds, grid origins
-        and the observation floor. Reads the means back to the host once. Called by the first :meth:`step`."""
+        and the observation floor. Reads the means back to the host once. Called by the first :meth:`step`.
+
+        With ``anchor="keyframe"`` ``gaussians`` must be the keyframe :class:`~codgs_warp.gaussians.Gaussians`: its
+        depth, alpha and owning Gaussian are rendered once for every input camera (on ``cameras.resized(depth_factor)``),
+        its means and quaternions copied, and the origin maps reset to the identity (kernels/anchor.py)."""
         means = gaussians.means.numpy().reshape(-1, 3).astype(np.float64) if hasattr(gaussians, "means") else np.asarray(gaussians, np.float64).reshape(-1, 3)
         cfg = self.config
         self.length_scale = scene_length_scale(means)
@@ -188,6 +201,47 @@ class MotionUpdater:
             self._counters = wp.zeros(1 + 5 * S, dtype=wp.int32, device=d)
         if not hasattr(self, "_frame_params"):
             self._frame_params = wp.ones(1, dtype=wp.float64, device=d)  # [1] correspondences per independent observation
+        if cfg.anchor == "keyframe":
+            if not hasattr(gaussians, "means"):
+                raise ValueError("MotionUpdater.set_keyframe: anchor='keyframe' needs the keyframe Gaussians (their depth is rendered), not only means")
+            self._set_keyframe_maps(gaussians)
+
+    def _set_keyframe_maps(self, gaussians) -> None:
+        """Keyframe depth / alpha / owning Gaussian per input camera, the keyframe pose of every Gaussian, and the
+        origin maps O_0(u) = u (anchored update)."""
+        k_anchor = _anchor_kernels()
+        d = self.device
+        t0 = time.perf_counter()
+        if self._rasterizer is None:
+            from .render import Rasterizer
+
+            self._rasterizer = Rasterizer(self.device)
+        buf = self._rasterizer.render(gaussians, self._depth_rig, mode="depth+id", camera_arrays=self._depth_arrays)
+        C, W, H = len(self.cameras), int(self.cameras.width), int(self.cameras.height)
+        key = self._key
+        if key is None or key["depth"].shape != buf.depth.shape or key["means"].shape[0] != gaussians.count:
+            key = {
+                "depth": wp.empty_like(buf.depth),
+                "alpha": wp.empty_like(buf.alpha),
+                "id": wp.empty_like(buf.gaussian_id),
+                "means": wp.empty(gaussians.count, dtype=wp.vec3, device=d),
+                "quats": wp.empty(gaussians.count, dtype=wp.vec4, device=d),
+                "origin": wp.empty((C, H, W), dtype=wp.vec2, device=d),
+                "origin_next": wp.empty((C, H, W), dtype=wp.vec2, device=d),
+                "pixel_mv": wp.zeros((C, H, W), dtype=wp.vec2, device=d),
+                "covered": wp.zeros((C, H, W), dtype=wp.int32, device=d),
+            }
+        wp.copy(key["depth"], buf.depth)
+        wp.copy(key["alpha"], buf.alpha)
+        wp.copy(key["id"], buf.gaussian_id)
+        if gaussians.count:
+            wp.copy(key["means"], gaussians.means)
+            wp.copy(key["quats"], gaussians.quats)
+        wp.launch(k_anchor.reset_origin_map, dim=(C, H, W), inputs=[], outputs=[key["origin"]], device=d)
+        self._key = key
+        if self.timing:
+            wp.synchronize_device(d)
+        self.keyframe_ms = (time.perf_counter() - t0) * 1e3
 
     def expected_correspondences(self, means: np.ndarray, scale_m: float) -> float:
         """Expected correspondences that a surface patch of side ``scale_m`` (metres) receives in one frame.
@@ -268,6 +322,7 @@ class MotionUpdater:
             self._corr_pd = wp.zeros(P, dtype=wp.vec3d, device=d)
             self._corr_cam = wp.zeros(P, dtype=wp.int32, device=d)
             self._corr_valid = wp.zeros(P, dtype=wp.int32, device=d)
+            self._corr_static = wp.zeros(P, dtype=wp.int32, device=d)
             self._corr_slot = wp.zeros((S, P), dtype=wp.int32, device=d)
             self._corr_vid = wp.zeros((S, P), dtype=wp.int32, device=d)
             self._table_keys = wp.full((S, T), -1, dtype=wp.int64, device=d)
@@ -286,6 +341,7 @@ class MotionUpdater:
                 "valid": wp.zeros((S, V), dtype=wp.int32, device=d),
                 "ncams": wp.zeros((S, V), dtype=wp.int32, device=d),
                 "inliers": wp.zeros((S, V), dtype=wp.int32, device=d),
+                "votes": wp.zeros((S, V), dtype=wp.int32, device=d),
                 "ray": wp.zeros((S, V if self.config.fit == "ray" else 1, self._k[1].RAY_MOMENTS), dtype=wp.float64, device=d),
             }
 
@@ -336,11 +392,14 @@ class MotionUpdater:
 
     # ------------------------------------------------------------------ the update
     def step(self, gaussians, motions) -> UpdateStats:
-        """One P-frame: render depth of ``gaussians`` (G(t-1)) for every camera, then :meth:`step_with_depth`.
+        """One P-frame: render depth of ``gaussians`` (G(t-1)) for every camera, then :meth:`step_with_depth`
+        (``anchor="previous"``), or chain the origin maps and lift at the keyframe (``anchor="keyframe"``, no render).
 
         ``motions``: one object per camera (rig order) with ``dst``, ``src`` float32 [M,2] block centres (pixels)
         and ``size`` int32 [M,2] block (w, h) (e.g. ``codgs_warp.codec.FrameMotion``). Moves ``gaussians`` in place.
         """
+        if self.config.anchor == "keyframe":
+            return self._step_anchored(gaussians, motions)
         t0 = time.perf_counter()
         if self._rasterizer is None:
             from .render import Rasterizer
@@ -395,13 +454,110 @@ class MotionUpdater:
             dim=self._block_cap,
             inputs=[self._mv_dst, self._mv_src, self._mv_size, self._mv_cam, self._mv_offset, self._num_blocks, cfg.samples_per_axis,
                     self._K_inv, self._cam_R, self._cam_c, depth, alpha, depth_scale, float(cfg.alpha_threshold), float(self.tau_mot_m)],
-            outputs=[self._corr_ps, self._corr_pd, self._corr_cam, self._corr_valid, self._counters],
+            outputs=[self._corr_ps, self._corr_pd, self._corr_cam, self._corr_valid, self._corr_static, self._counters],
             device=d,
         )  # fmt: skip
         t = mark("lift", t)
         return self._run_from_correspondences(gaussians, mark, t, times)
 
-    def _run_from_correspondences(self, gaussians, mark=None, t=None, times=None) -> UpdateStats:
+    def _step_anchored(self, gaussians, motions) -> UpdateStats:
+        """The anchored P-frame (kernels/anchor.py): paint the blocks' vectors, chain the origin maps, lift at the
+        keyframe, then voxels -> fit -> select/apply as the paper's update (voxels indexed by p_s, where the model is)."""
+        cfg = self.config
+        k_anchor = _anchor_kernels()
+        d = self.device
+        if self._key is None or self.length_scale is None:
+            self.set_keyframe(gaussians)
+        key = self._key
+        if key["means"].shape[0] != gaussians.count:
+            raise ValueError(f"MotionUpdater: the Gaussians have {gaussians.count} entries, the keyframe had {key['means'].shape[0]}; call set_keyframe on a new keyframe")
+        timing = self.timing
+        times = {}
+
+        def mark(name, t):
+            if timing:
+                wp.synchronize_device(d)
+                now = time.perf_counter()
+                times[name] = (now - t) * 1e3
+                return now
+            return t
+
+        t = time.perf_counter()
+        self._upload_motions(motions)
+        self._counters.zero_()
+        self._table_keys.fill_(-1)
+        C, H, W = key["origin"].shape
+        key["covered"].zero_()
+        wp.launch(k_anchor.fill_block_motion, dim=self._block_cap, inputs=[self._mv_dst, self._mv_src, self._mv_size, self._mv_cam, self._num_blocks],
+                  outputs=[key["pixel_mv"], key["covered"]], device=d)  # fmt: skip
+        wp.launch(k_anchor.chain_origin_map, dim=(C, H, W), inputs=[key["origin"], key["pixel_mv"], key["covered"]], outputs=[key["origin_next"]], device=d)
+        key["origin"], key["origin_next"] = key["origin_next"], key["origin"]
+        kd = key["depth"]
+        depth_scale = wp.vec2d(kd.shape[2] / self.cameras.width, kd.shape[1] / self.cameras.height)
+        wp.launch(
+            k_anchor.lift_anchored_samples,
+            dim=self._block_cap,
+            inputs=[self._mv_dst, self._mv_size, self._mv_cam, self._mv_offset, self._num_blocks, cfg.samples_per_axis, key["origin"], kd, key["alpha"],
+                    key["id"], depth_scale, float(cfg.alpha_threshold), self._K_inv, self._cam_R, self._cam_c, key["means"], key["quats"], gaussians.means,
+                    gaussians.quats, float(self.tau_mot_m)],
+            outputs=[self._corr_ps, self._corr_pd, self._corr_cam, self._corr_valid, self._corr_static, self._counters],
+            device=d,
+        )  # fmt: skip
+        t = mark("lift", t)
+        times["depth"] = 0.0
+        return self._run_from_correspondences(gaussians, mark, t, times, index_points=self._corr_ps)
+
+    def step_from_correspondences(self, gaussians, ps, pd, cameras, *, index_by: str | None = None) -> UpdateStats:
+        """The update after the lift, on given correspondences: voxels -> fit -> select/apply, in place.
+
+        For tests, benchmarks and the loss ladder (benchmarks/loss_ladder.py): correspondences that no lift of codec
+        vectors produces (exact 3D motion, true 2D motion).
+
+        Args:
+            gaussians: G(t-1), moved in place.
+            ps, pd: [P,3] float64 p_s (where a surface point was at t-1) and p_d (where it is at t), metres, world.
+            cameras: [P] int camera index of each correspondence (rig order; the ray fit reads its view ray, the
+                consensus test its camera).
+            index_by: "pd" (the paper) or "ps" (the anchored update): the point that picks a correspondence's voxel;
+                None: as this updater's ``anchor`` does.
+        """
+        ps = np.asarray(ps, np.float64).reshape(-1, 3)
+        pd = np.asarray(pd, np.float64).reshape(-1, 3)
+        cam = np.asarray(cameras).reshape(-1)
+        if ps.shape != pd.shape or cam.shape[0] != ps.shape[0]:
+            raise ValueError(f"MotionUpdater.step_from_correspondences: ps {ps.shape}, pd {pd.shape} and cameras {cam.shape} must be [P,3], [P,3], [P]")
+        if cam.size and (cam.min() < 0 or cam.max() >= len(self.cameras)):
+            raise ValueError(f"MotionUpdater.step_from_correspondences: camera indices must lie in [0, {len(self.cameras)})")
+        if not (np.isfinite(ps).all() and np.isfinite(pd).all()):
+            raise ValueError("MotionUpdater.step_from_correspondences: ps and pd must be finite")
+        if index_by is None:
+            index_by = "ps" if self.config.anchor == "keyframe" else "pd"
+        if index_by not in ("ps", "pd"):
+            raise ValueError(f"MotionUpdater.step_from_correspondences: index_by must be 'ps' or 'pd', got {index_by!r}")
+        if self.length_scale is None:
+            self.set_keyframe(gaussians)
+        n = ps.shape[0]
+        self._ensure_capacity(1, n)
+        self._num_samples = n
+        P = self._corr_cap
+        self._num_corr.assign(np.array([n], np.int32))
+        self._corr_ps.assign(np.pad(ps, ((0, P - n), (0, 0))))
+        self._corr_pd.assign(np.pad(pd, ((0, P - n), (0, 0))))
+        self._corr_cam.assign(np.pad(cam.astype(np.int32), (0, P - n)))
+        self._corr_valid.assign(np.pad(np.ones(n, np.int32), (0, P - n)))
+        self._corr_static.zero_()
+        return self._run_from_correspondences(gaussians, index_points=self._corr_ps if index_by == "ps" else None)
+
+    def origin_maps(self) -> np.ndarray:
+        """float32 [C,H,W,2]: the keyframe pixel of every pixel's content after the last step (NaN where unknown);
+        anchored update only (a host read)."""
+        if self._key is None:
+            raise RuntimeError("MotionUpdater.origin_maps: no keyframe maps (anchor='keyframe' and a keyframe are needed)")
+        o = self._key["origin"].numpy().reshape(*self._key["origin"].shape, 2).copy()
+        o[o[..., 0] < -0.5e9] = np.nan
+        return o
+
+    def _run_from_correspondences(self, gaussians, mark=None, t=None, times=None, index_points=None) -> UpdateStats:
         """voxels -> Kabsch -> select/apply on the correspondence buffers as the lift left them."""
         cfg = self.config
         _, k_hash, k_kabsch, k_update = self._k
@@ -423,17 +579,17 @@ class MotionUpdater:
         wp.launch(
             k_hash.insert_voxel_keys,
             dim=(S, P),
-            inputs=[self._corr_pd, self._corr_valid, self._num_corr, self._grid_origin, self._grid_size, int(cfg.max_probes), base],
+            inputs=[self._corr_pd if index_points is None else index_points, self._corr_valid, self._num_corr, self._grid_origin, self._grid_size, int(cfg.max_probes), base],
             outputs=[self._table_keys, self._table_vid, self._corr_slot, v["center"], v["count"], v["mask"], v["sum_a"], v["sum_b"],
-                     v["sum_ab"], v["sum_sq"], use_ray, v["ray"], self._counters],
+                     v["sum_ab"], v["sum_sq"], use_ray, v["ray"], v["votes"], self._counters],
             device=d,
         )  # fmt: skip
         wp.launch(
             k_hash.accumulate_voxel_moments,
             dim=(S, P),
             inputs=[self._corr_ps, self._corr_pd, self._corr_cam, self._num_corr, self._corr_slot, self._table_vid, v["center"], base,
-                    self._cam_c, use_ray, float(cfg.ray_epsilon)],
-            outputs=[self._corr_vid, v["count"], v["mask"], v["sum_a"], v["sum_b"], v["sum_ab"], v["sum_sq"], v["ray"], self._counters],
+                    self._cam_c, use_ray, float(cfg.ray_epsilon), self._corr_static],
+            outputs=[self._corr_vid, v["count"], v["mask"], v["sum_a"], v["sum_b"], v["sum_ab"], v["sum_sq"], v["ray"], v["votes"], self._counters],
             device=d,
         )  # fmt: skip
         t = mark("voxels", t)
@@ -497,7 +653,7 @@ class MotionUpdater:
             inputs=[self._counters, base, v["count"], v["mask"], v["sum_a"], v["sum_b"], v["sum_ab"], v["sum_sq"], floor, int(consensus), use_sig,
                     float(chi2_quantile(p, 3)), float(chi2_quantile(p, 6)), self._frame_params,
                     int(use_f32) if use_f32 is not None else (1 if self.config.svd == "float32" else 0),
-                    1 if self.config.fit == "ray" else 0, v["ray"]],
+                    1 if self.config.fit == "ray" else 0, v["ray"], v["votes"], float(self.config.static_vote or 0.0)],
             outputs=[v["R"], v["t"], v["rho"], v["valid"], v["ncams"], v["inliers"]],
             device=self.device,
         )  # fmt: skip
@@ -600,12 +756,13 @@ def kabsch(src, dst, *, svd: str = "float64", device=None) -> tuple[np.ndarray, 
     m = {k: wp.zeros((1, 1), dtype=t, device=d) for k, t in (("count", wp.int32), ("mask", wp.int64), ("sum_a", wp.vec3d), ("sum_b", wp.vec3d),
                                                             ("sum_ab", wp.mat33d), ("sum_sq", wp.vec2d))}  # fmt: skip
     ray = wp.zeros((1, 1, k_hash.RAY_MOMENTS), dtype=wp.float64, device=d)
+    votes = wp.zeros((1, 1), dtype=wp.int32, device=d)
     cam_c = wp.zeros(1, dtype=wp.vec3d, device=d)
     wp.launch(
         k_hash.accumulate_voxel_moments,
         dim=(1, n),
-        inputs=[ps, pd, cam, num, slot, table_vid, center, 1, cam_c, 0, 1.0],
-        outputs=[vid, m["count"], m["mask"], m["sum_a"], m["sum_b"], m["sum_ab"], m["sum_sq"], ray, counters],
+        inputs=[ps, pd, cam, num, slot, table_vid, center, 1, cam_c, 0, 1.0, wp.zeros(n, dtype=wp.int32, device=d)],
+        outputs=[vid, m["count"], m["mask"], m["sum_a"], m["sum_b"], m["sum_ab"], m["sum_sq"], ray, votes, counters],
         device=d,
     )
     R = wp.zeros((1, 1), dtype=wp.mat33d, device=d)
@@ -615,7 +772,7 @@ def kabsch(src, dst, *, svd: str = "float64", device=None) -> tuple[np.ndarray, 
         k_kabsch.solve_voxel_kabsch,
         dim=(1, 1),
         inputs=[counters, 1, m["count"], m["mask"], m["sum_a"], m["sum_b"], m["sum_ab"], m["sum_sq"], wp.zeros(1, dtype=wp.float64, device=d), 1, 0,
-                1.0, 1.0, wp.ones(1, dtype=wp.float64, device=d), 1 if svd == "float32" else 0, 0, ray],
+                1.0, 1.0, wp.ones(1, dtype=wp.float64, device=d), 1 if svd == "float32" else 0, 0, ray, votes, 0.0],
         outputs=out,
         device=d,
     )  # fmt: skip

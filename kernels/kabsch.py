@@ -221,6 +221,8 @@ def solve_voxel_kabsch(
     use_f32: int,  # 1 = float32 SVD + refinement
     use_ray: int,  # 1 = ray-projected fit from voxel_ray instead of Kabsch (beyond the paper)
     voxel_ray: wp.array3d(dtype=wp.float64),  # [S, V, 43] ray normal equations (voxel_hash docstring)
+    voxel_votes: wp.array2d(dtype=wp.int32),  # [S, V] correspondences without image motion
+    static_vote: wp.float64,  # a valid voxel with votes >= static_vote * count is held static; 0 = off
     voxel_R: wp.array2d(dtype=wp.mat33d),  # [S, V] out
     voxel_t: wp.array2d(dtype=wp.vec3d),  # [S, V] out: t_rel, metres
     voxel_rho: wp.array2d(dtype=wp.float64),  # [S, V] out: RMS residual (Eq. 10), metres
@@ -291,7 +293,12 @@ def solve_voxel_kabsch(
         rho = wp.sqrt(ss1 / fn)
         if fn >= floor[s] and ncam >= consensus:
             valid = VALID_MOVING
-            if use_significance == 1:
+            if static_vote > wp.float64(0.0) and wp.float64(voxel_votes[s, v]) >= static_vote * fn:
+                valid = VALID_STATIC
+                R = wp.identity(n=3, dtype=wp.float64)
+                t = wp.vec3d()
+                rho = wp.sqrt(ss0 / fn)
+            elif use_significance == 1:
                 dof = wp.float64(6.0)
                 thr = chi2_rigid
                 if n < 3:

@@ -68,6 +68,7 @@ def lift_motion_vectors(
     corr_pd: wp.array(dtype=wp.vec3d),  # [P] out: p_d, metres, world
     corr_cam: wp.array(dtype=wp.int32),  # [P] out: camera index
     corr_valid: wp.array(dtype=wp.int32),  # [P] out: 1 = kept
+    corr_static: wp.array(dtype=wp.int32),  # [P] out: 1 where the block's vector is exactly zero (static vote)
     counters: wp.array(dtype=wp.int32),  # [>=1] counters[0] += kept correspondences
 ):
     b = wp.tid()
@@ -78,6 +79,9 @@ def lift_motion_vectors(
     c = mv_cam[b]
     dst_c = wp.vec2d(wp.float64(mv_dst[b][0]), wp.float64(mv_dst[b][1]))
     mv = wp.vec2d(wp.float64(mv_src[b][0]), wp.float64(mv_src[b][1])) - dst_c
+    zero = int(0)
+    if mv[0] == wp.float64(0.0) and mv[1] == wp.float64(0.0):
+        zero = 1
     Hd = depth.shape[1]
     Wd = depth.shape[2]
     base = block_offset[b]
@@ -106,6 +110,7 @@ def lift_motion_vectors(
                     corr_pd[slot] = pd
                     ok = 1
         corr_valid[slot] = ok
+        corr_static[slot] = zero
         kept += ok
     if kept > 0:
         wp.atomic_add(counters, 0, kept)

@@ -101,7 +101,7 @@ def ray_projector(r: wp.vec3d, eps: wp.float64) -> wp.mat33d:
 
 @wp.kernel
 def insert_voxel_keys(
-    corr_pd: wp.array(dtype=wp.vec3d),  # [P] p_d, metres, world (voxels are indexed by p_d, as the paper)
+    corr_pd: wp.array(dtype=wp.vec3d),  # [P] the point each correspondence is indexed by, metres, world: p_d as the paper (p_s in the anchored update)
     corr_valid: wp.array(dtype=wp.int32),  # [P] 1 = kept correspondence
     num_corr: wp.array(dtype=wp.int32),  # [1] correspondence slots in use this frame
     grid_origin: wp.array(dtype=wp.vec3d),  # [S] origin of each scale's grid (a multiple of s), metres
@@ -120,6 +120,7 @@ def insert_voxel_keys(
     voxel_sum_sq: wp.array2d(dtype=wp.vec2d),
     use_ray: int,
     voxel_ray: wp.array3d(dtype=wp.float64),  # [S, V, 43] zeroed for new voxels when use_ray (else [S, 1, 43])
+    voxel_votes: wp.array2d(dtype=wp.int32),  # [S, V] zeroed for new voxels
     counters: wp.array(dtype=wp.int32),
 ):
     s, i = wp.tid()
@@ -153,6 +154,7 @@ def insert_voxel_keys(
                 voxel_sum_b[s, vid] = wp.vec3d()
                 voxel_sum_ab[s, vid] = wp.mat33d()
                 voxel_sum_sq[s, vid] = wp.vec2d()
+                voxel_votes[s, vid] = 0
                 if use_ray == 1:
                     for k in range(RAY_MOMENTS):
                         voxel_ray[s, vid, k] = wp.float64(0.0)
@@ -182,6 +184,7 @@ def accumulate_voxel_moments(
     cam_center: wp.array(dtype=wp.vec3d),  # [C] camera centres, metres, world (ray fit)
     use_ray: int,
     ray_eps: wp.float64,
+    corr_static: wp.array(dtype=wp.int32),  # [P] 1 = the correspondence shows no image motion (static vote)
     corr_vid: wp.array2d(dtype=wp.int32),  # [S, P] out: voxel id (-1: none)
     voxel_count: wp.array2d(dtype=wp.int32),  # [S, V] += 1
     voxel_mask: wp.array2d(dtype=wp.int64),  # [S, V] |= 1 << cam
@@ -190,6 +193,7 @@ def accumulate_voxel_moments(
     voxel_sum_ab: wp.array2d(dtype=wp.mat33d),  # [S, V] += a b^T
     voxel_sum_sq: wp.array2d(dtype=wp.vec2d),  # [S, V] += (|a|^2, |b|^2)
     voxel_ray: wp.array3d(dtype=wp.float64),  # [S, V, 43] += ray normal equations (use_ray)
+    voxel_votes: wp.array2d(dtype=wp.int32),  # [S, V] += static votes
     counters: wp.array(dtype=wp.int32),
 ):
     s, i = wp.tid()
@@ -208,6 +212,8 @@ def accumulate_voxel_moments(
     a = corr_ps[i] - c
     b = corr_pd[i] - c
     wp.atomic_add(voxel_count, s, vid, 1)
+    if corr_static[i] != 0:
+        wp.atomic_add(voxel_votes, s, vid, 1)
     wp.atomic_or(voxel_mask, s, vid, wp.int64(1) << wp.int64(corr_cam[i]))
     wp.atomic_add(voxel_sum_a, s, vid, a)
     wp.atomic_add(voxel_sum_b, s, vid, b)

@@ -1,0 +1,292 @@
+"""The loss ladder of the motion update: where the motion that the codec vectors carry is lost.
+
+On a synthetic scene (ground truth known), for each update configuration, every P-frame t is updated from the *true*
+state of frame t-1 with correspondences of decreasing quality, and the share of frame t's true motion that the update
+applies is measured; the last rung accumulates over the GOP as the stream does:
+
+=================  ===================================================================================================
+rung               correspondences fed to voxels -> fit -> select/apply
+=================  ===================================================================================================
+3d_all             exact 3D motion of every Gaussian (t-1 -> t), seen or not: the voxel model's own ceiling
+3d_visible         exact 3D motion of the surface seen at the codec vectors' sample pixels of frame t (the owning
+                   Gaussian of the true frame-t render, moved back to t-1 by its true rigid motion)
+ray_visible        the same p_s, with p_d only known across the sample's view ray (the ray fit's input)
+2d_true_depth      anchor="previous" only: the true 2D motion of those samples lifted by Eq. 2-4 at the true depth of
+                   frame t-1 (the paper's lift with perfect vectors: its constant-depth bias)
+codec              the codec vectors through the configured lift (depth of the true state t-1, or the keyframe-anchored
+                   origin maps chained from frame 0), model at the true state t-1
+codec_loose        the same with the validity tests relaxed (floor 3, K = 1, no significance test)
+codec_gop          the stream itself: the codec vectors applied frame after frame from the keyframe (lag compounds)
+=================  ===================================================================================================
+
+Per rung and frame: ``share`` = 1 - mean |g' - g_t| / mean |g_{t-1} - g_t| over the moving Gaussians (for codec_gop
+over the GOP: 1 - its error / the static keyframe's, the displacement recovered); ``share_seen`` the same over the
+moving Gaussians some train camera sees at t-1 (the entering object and hidden faces excluded); ``drift_mm`` the mean
+error of the static Gaussians; ``dpsnr`` the PSNR of the test views against the frame-t references minus that of the
+state the rung started from (t-1's truth; the keyframe for codec_gop).
+
+    python benchmarks/loss_ladder.py --scene tiny --device cpu --json benchmarks/results/loss_ladder_tiny.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+import warnings
+
+import numpy as np
+
+RUNGS = ("3d_all", "3d_visible", "ray_visible", "2d_true_depth", "codec", "codec_loose", "codec_gop")
+
+
+def _quat_to_rot(q: np.ndarray) -> np.ndarray:
+    """[N,4] wxyz -> [N,3,3] float64 rotations."""
+    q = np.asarray(q, np.float64)
+    q = q / np.linalg.norm(q, axis=1, keepdims=True)
+    w, x, y, z = q.T
+    return np.stack([
+        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+    ], axis=1).reshape(-1, 3, 3)  # fmt: skip
+
+
+def _samples(motions, spa: int):
+    """Sample pixels of the codec blocks of every camera (the lift's sampling): (u [P,2] float64, camera [P])."""
+    us, cams = [], []
+    for c, m in enumerate(motions):
+        dst = np.asarray(m.dst, np.float64).reshape(-1, 2)
+        size = np.asarray(m.size, np.float64).reshape(-1, 2)
+        if dst.shape[0] == 0:
+            continue
+        n = max(spa, 1)
+        k = (np.arange(n) + 0.5) / n - 0.5
+        ox, oy = np.meshgrid(k, k)
+        off = np.stack([ox.ravel(), oy.ravel()], 1)  # [n*n, 2] fractions of the block
+        u = dst[:, None, :] + off[None] * size[:, None, :]
+        us.append(u.reshape(-1, 2))
+        cams.append(np.full(u.shape[0] * u.shape[1], c))
+    return (np.concatenate(us), np.concatenate(cams)) if us else (np.zeros((0, 2)), np.zeros(0, int))
+
+
+def _back_project(rig, cams, u, depth):
+    K_inv = np.linalg.inv(rig.Ks)[cams]
+    c2w = rig.cam_to_world[cams]
+    ray = np.einsum("pij,pj->pi", K_inv, np.concatenate([u, np.ones((u.shape[0], 1))], 1))
+    return np.einsum("pij,pj->pi", c2w[:, :3, :3], ray * depth[:, None]) + c2w[:, :3, 3]
+
+
+def _project(rig, cams, p):
+    V = rig.viewmats[cams]
+    x = np.einsum("pij,pj->pi", V[:, :3, :3], p) + V[:, :3, 3]
+    uv = np.einsum("pij,pj->pi", rig.Ks[cams], x)
+    return uv[:, :2] / uv[:, 2:3], x[:, 2]
+
+
+def _ray_foot(rig, cams, u, p):
+    """Point of the view ray of pixel u nearest to p."""
+    c2w = rig.cam_to_world[cams]
+    C = c2w[:, :3, 3]
+    r = np.einsum("pij,pj->pi", c2w[:, :3, :3], np.einsum("pij,pj->pi", np.linalg.inv(rig.Ks)[cams], np.concatenate([u, np.ones((u.shape[0], 1))], 1)))
+    r /= np.linalg.norm(r, axis=1, keepdims=True)
+    return C + r * np.sum((p - C) * r, axis=1, keepdims=True)
+
+
+def _lookup(img, cams, u, scale=(1.0, 1.0)):
+    """Nearest-pixel read of [C,H,W] maps at continuous pixels u (scaled to the map), and an in-image mask."""
+    C, H, W = img.shape[:3]
+    x = np.floor(u[:, 0] * scale[0]).astype(np.int64)
+    y = np.floor(u[:, 1] * scale[1]).astype(np.int64)
+    ok = (x >= 0) & (y >= 0) & (x < W) & (y < H)
+    out = np.zeros(u.shape[0], img.dtype)
+    out[ok] = img[cams[ok], y[ok], x[ok]]
+    return out, ok
+
+
+def run_ladder(scene: str, configs, *, frames: int = 16, device="cpu", progress: bool = True) -> dict:
+    """The ladder of ``configs`` (label -> UpdateConfig) on ``scene``; returns the JSON dict."""
+    import warp as wp
+
+    from codgs_warp import metrics
+    from codgs_warp.codec import MultiViewReader
+    from codgs_warp.io import open_dataset
+    from codgs_warp.motion import MotionUpdater
+    from codgs_warp.render import Rasterizer
+    from codgs_warp.stream import run_info
+    from codgs_warp.stream_cli import synthetic_dataset
+
+    say = (lambda m: sys.stderr.write(f"[ladder {scene}] {m}\n")) if progress else (lambda m: None)
+    t_start = time.perf_counter()
+    ds = open_dataset(synthetic_dataset(scene, frames=frames, gop=None, seed=0, device=device, progress=progress))
+    frames = min(frames, ds.num_frames)
+    key = ds.load_keyframe(0, device=device)
+    train, test = ds.train, ds.test
+    kinds = ds.ground_truth_kinds()
+    static = kinds["static"]
+    moving = ~static
+    gts = [ds.ground_truth(t) for t in range(frames)]
+    with MultiViewReader(list(ds.train_videos), names=list(train.names)) as reader:
+        motions = [f.motions for f in reader]
+    motions = motions[:frames]
+    raster = Rasterizer(device)
+    refs = [np.asarray(ds.reference_images(t)) for t in range(frames)]
+
+    def state(means, quats):
+        g = key.copy()
+        g.means.assign(wp.array(np.ascontiguousarray(means, np.float32), dtype=wp.vec3, device=g.device))
+        g.quats.assign(wp.array(np.ascontiguousarray(quats, np.float32), dtype=wp.vec4, device=g.device))
+        return g
+
+    def psnr(g, t):
+        out = raster.render(g, test, mode="rgb", background=ds.background)
+        rgb = np.clip(out.rgb.numpy().reshape(test.count, test.height, test.width, 3), 0, 1)
+        return float(np.mean(metrics.psnr(rgb, refs[t])))
+
+    def err(means, t, mask):
+        d = np.linalg.norm(np.asarray(means, np.float64)[mask] - gts[t][0][mask].astype(np.float64), axis=1)
+        return float(d.mean()) if d.size else math.nan
+
+    static_psnr = [psnr(key, t) for t in range(frames)]
+    prev_psnr = [math.nan] + [psnr(state(*gts[t - 1]), t) for t in range(1, frames)]
+    out_cfgs = {}
+    for label, cfg in configs.items():
+        say(f"{label}: per-frame rungs")
+        rows = {r: [] for r in RUNGS}
+        up = {r: MotionUpdater(cfg, train, device=device) for r in RUNGS}
+        loose = cfg.with_(tau_obs="fixed", tau_min=3.0, tau_0=3.0, consensus=1, significance=None)
+        up["codec_loose"] = MotionUpdater(loose, train, device=device)
+        for u in up.values():
+            u.set_keyframe(key)
+        g_gop = key.copy()
+        for t in range(1, frames):
+            m0, q0 = gts[t - 1]
+            m1, q1 = gts[t]
+            seen = np.zeros(key.count, bool)
+            # true frame-t surface at the sample pixels
+            truth_t = state(m1, q1)
+            buf = raster.render(truth_t, train, mode="depth+id")
+            D1, A1, I1 = buf.depth.numpy(), buf.alpha.numpy(), buf.gaussian_id.numpy()
+            buf0 = raster.render(state(m0, q0), train, mode="depth+id")
+            D0, A0, I0 = buf0.depth.numpy(), buf0.alpha.numpy(), buf0.gaussian_id.numpy()
+            ids0 = I0[I0 >= 0]
+            seen[np.unique(ids0)] = True
+            mseen = moving & seen
+            u, cams = _samples(motions[t], cfg.samples_per_axis if cfg.samples_per_axis else 4)
+            gid, ok = _lookup(I1, cams, u)
+            a, _ = _lookup(A1, cams, u)
+            d, _ = _lookup(D1, cams, u)
+            ok &= (gid >= 0) & (a >= cfg.alpha_threshold) & (d > 0)
+            u_v, c_v, g_v, d_v = u[ok], cams[ok], gid[ok], d[ok]
+            pd = _back_project(train, c_v, u_v, d_v)
+            R01 = _quat_to_rot(q1[g_v]) @ np.transpose(_quat_to_rot(q0[g_v]), (0, 2, 1))
+            ps = np.einsum("pji,pj->pi", R01, pd - m1[g_v]) + m0[g_v]
+            feeds = {
+                "3d_all": (m0.astype(np.float64), m1.astype(np.float64), np.arange(key.count) % train.count),
+                "3d_visible": (ps, pd, c_v),
+                "ray_visible": (ps, _ray_foot(train, c_v, u_v, ps), c_v),
+            }
+            if cfg.anchor == "previous":
+                us, _z = _project(train, c_v, ps)
+                ds_, okd = _lookup(D0, c_v, us)
+                keep = okd & (ds_ > 0)
+                feeds["2d_true_depth"] = (_back_project(train, c_v[keep], us[keep], ds_[keep]), _back_project(train, c_v[keep], u_v[keep], ds_[keep]), c_v[keep])
+            for rung in RUNGS:
+                if rung == "codec_gop":
+                    g, start_err, start_psnr = g_gop, err(key.means_numpy(), t, moving), static_psnr[t]
+                    with warnings.catch_warnings():
+                        warnings.simplefilter("ignore")
+                        st = up[rung].step(g, motions[t])
+                else:
+                    if rung not in feeds and rung not in ("codec", "codec_loose"):
+                        continue
+                    g = state(m0, q0)
+                    start_err, start_psnr = err(m0, t, moving), prev_psnr[t]
+                    with warnings.catch_warnings():
+                        warnings.simplefilter("ignore")
+                        if rung in ("codec", "codec_loose"):
+                            st = up[rung].step(g, motions[t])
+                        else:
+                            ps_, pd_, c_ = feeds[rung]
+                            st = up[rung].step_from_correspondences(g, ps_, pd_, c_)
+                mg = g.means_numpy()
+                e_mov = err(mg, t, moving)
+                seen_start = err(m0 if rung != "codec_gop" else key.means_numpy(), t, mseen)
+                rows[rung].append({
+                    "frame": t,
+                    "share": 1.0 - e_mov / start_err if start_err > 1e-12 else None,
+                    "share_seen": 1.0 - err(mg, t, mseen) / seen_start if seen_start > 1e-12 else None,
+                    "moving_err_mm": 1e3 * e_mov,
+                    "drift_mm": 1e3 * err(mg, t, static),
+                    "dpsnr": psnr(g, t) - start_psnr,
+                    "correspondences": int(st.correspondences),
+                    "moving_voxels": list(st.moving_voxels),
+                })
+            say(f"  frame {t}: " + " ".join(f"{r} {rows[r][-1]['share']:.2f}" for r in RUNGS if rows[r]))
+        summary = {}
+        for r in RUNGS:
+            if not rows[r]:
+                continue
+            sh = [x["share"] for x in rows[r] if x["share"] is not None]
+            shs = [x["share_seen"] for x in rows[r] if x["share_seen"] is not None]
+            summary[r] = {
+                "share_mean": float(np.mean(sh)) if sh else None,
+                "share_seen_mean": float(np.mean(shs)) if shs else None,
+                "share_last": rows[r][-1]["share"],
+                "dpsnr_mean": float(np.mean([x["dpsnr"] for x in rows[r]])),
+                "dpsnr_last": rows[r][-1]["dpsnr"],
+                "drift_mm_last": rows[r][-1]["drift_mm"],
+            }
+        out_cfgs[label] = {"config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in cfg.__dict__.items()}, "rows": rows, "summary": summary}
+    info = run_info(device)
+    return {
+        "scene": scene,
+        "frames": frames,
+        "train_cameras": int(train.count),
+        "gaussians": int(key.count),
+        **{k: info[k] for k in ("device", "card", "versions", "commit")},
+        "rungs": list(RUNGS),
+        "configs": out_cfgs,
+        "wall_s": time.perf_counter() - t_start,
+        "notes": __doc__.split("\n\n")[1],
+    }
+
+
+def main(argv=None) -> int:
+    from codgs_warp.config import UpdateConfig
+
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--scene", default="tiny")
+    p.add_argument("--frames", type=int, default=16)
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--configs", default="medium,medium:anchor=keyframe", help="comma list of PRESET[:knob=value[;knob=value]]")
+    p.add_argument("--json", default=None)
+    args = p.parse_args(argv)
+    configs = {}
+    for spec in args.configs.split(","):
+        name, _, rest = spec.partition(":")
+        ov = {}
+        for kv in filter(None, rest.split(";")):
+            k, _, v = kv.partition("=")
+            ov[k] = json.loads(v) if v[:1] in "0123456789-[{tfn" and v not in ("keyframe", "previous") else v
+        configs[spec] = UpdateConfig.preset(name, **ov)
+    out = run_ladder(args.scene, configs, frames=args.frames, device=args.device)
+    path = args.json or f"loss_ladder_{args.scene}.json"
+    with open(path, "w") as f:
+        json.dump(out, f, indent=1, default=lambda o: None)
+    for label, c in out["configs"].items():
+        print(f"\n{args.scene}: {label}")
+        print(f"{'rung':16s} {'share':>6s} {'seen':>6s} {'last':>6s} {'dPSNR':>7s} {'last':>7s} {'drift mm':>8s}")
+        for r, s in c["summary"].items():
+            f = lambda v, spec: "-" if v is None else format(v, spec)  # noqa: E731
+            print(f"{r:16s} {f(s['share_mean'], '6.2f')} {f(s['share_seen_mean'], '6.2f')} {f(s['share_last'], '6.2f')} {f(s['dpsnr_mean'], '+7.2f')} "
+                  f"{f(s['dpsnr_last'], '+7.2f')} {f(s['drift_mm_last'], '8.2f')}")
+    print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
