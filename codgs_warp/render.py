@@ -18,6 +18,14 @@ when a render needs under 0.65x the capacity, later renders sort a smaller one (
 With ``check_overflow=False`` nothing is read back (a render can then be captured into a CUDA graph); call
 :meth:`Rasterizer.overflowed` afterwards (a host read) to learn whether the last render dropped intersections,
 and :meth:`Rasterizer.reserve` to size the capacity up front.
+
+Near plane: Gaussians closer to a camera than ``near`` (metres along its z axis) are culled. The fixed default
+(:data:`DEFAULT_NEAR`, 1 cm) suits metre-scale captures; a scene in other units, or cameras millimetres from it,
+needs one that follows the scene: :func:`scene_near_plane` gives a fraction (:data:`NEAR_FRACTION`) of the
+cameras' distance to it, and the stream sets it from every keyframe.  The projection counts the camera-Gaussian
+pairs that lie in front of a camera but before its near plane; with ``check_overflow=True`` that count comes back
+with the intersection total (no extra read), and a render that loses more than half of all pairs to the near plane
+warns (once per rasterizer and near value); :meth:`Rasterizer.near_culled` reads it otherwise.
 """
 
 from __future__ import annotations
@@ -25,6 +33,7 @@ from __future__ import annotations
 import sys
 import time
 import types
+import warnings
 from dataclasses import dataclass
 from typing import Literal
 
@@ -36,7 +45,7 @@ from .cameras import CameraRig
 from .gaussians import Gaussians
 from .kernels import raster as _k
 
-__all__ = ["Rasterizer", "RenderBuffers", "RenderOutput", "SampleBuffers", "render", "RenderMode"]
+__all__ = ["Rasterizer", "RenderBuffers", "RenderOutput", "SampleBuffers", "render", "RenderMode", "scene_near_plane", "DEFAULT_NEAR", "NEAR_FRACTION"]
 
 RenderMode = Literal["rgb+depth", "depth", "rgb"]
 _MODES = ("rgb+depth", "depth", "rgb")
@@ -86,6 +95,72 @@ class RenderOutput:
     alpha: np.ndarray
 
 
+DEFAULT_NEAR = 0.01
+"""Near plane of a render that is given none, metres: 1 cm, for metre-scale captures (cameras metres away)."""
+
+NEAR_FRACTION = 0.002
+""":func:`scene_near_plane`: the near plane as a fraction of the cameras' (median) depth to the scene; 1/500 gives the
+1 cm of :data:`DEFAULT_NEAR` for cameras 5 m from it, and 10 um for cameras 5 mm from it."""
+
+NEAR_LOSS_WARN = 0.5
+"""A render warns when more than this fraction of its camera-Gaussian pairs lie in front of the camera but before the
+near plane (culled by the near plane rather than by the view)."""
+
+
+def _as_near(near, where: str = "render") -> float:
+    try:
+        value = float(near)
+    except (TypeError, ValueError):
+        raise ValueError(f"{where}: 'near' must be a distance in metres, got {near!r}") from None
+    if not (np.isfinite(value) and value > 0):
+        raise ValueError(f"{where}: 'near' must be a positive finite distance in metres, got {near!r}")
+    return value
+
+
+def scene_near_plane(means, cameras: CameraRig, *, fraction: float = NEAR_FRACTION) -> float:
+    """A near plane that follows the scene: ``fraction`` times the smallest, over cameras, of the median z-depth of the
+    points each camera sees.
+
+    Args:
+        means: [N,3] points, metres, world (a keyframe's means), or a :class:`~codgs_warp.gaussians.Gaussians`
+            (one host read of its means).
+        cameras: the rig (or rigs' union) that will render them.
+        fraction: of the depth, dimensionless in (0, 1).
+
+    Returns:
+        the near plane, metres. Cameras that see no point (in front and inside the image) do not count; where no
+        camera sees any, the median distance of the points from the camera centres stands in; with no finite
+        point, :data:`DEFAULT_NEAR`. The median makes it robust to a few points close to a camera; the fraction
+        keeps every Gaussian beyond 1/``fraction`` of the scene's depth.
+    """
+    if not 0.0 < float(fraction) < 1.0:
+        raise ValueError(f"scene_near_plane: 'fraction' must lie in (0, 1), got {fraction!r}")
+    if isinstance(means, Gaussians):
+        means = means.means_numpy()
+    m = np.asarray(means, dtype=np.float64).reshape(-1, 3)
+    m = m[np.isfinite(m).all(axis=1)]
+    if m.shape[0] == 0 or len(cameras) == 0:
+        return DEFAULT_NEAR
+    if m.shape[0] > 100_000:
+        m = m[:: -(-m.shape[0] // 100_000)]
+    depths, dists = [], []
+    for c in range(len(cameras)):
+        V = cameras.viewmats[c]
+        X = m @ V[:3, :3].T + V[:3, 3]
+        dists.append(float(np.median(np.linalg.norm(X, axis=1))))
+        z = X[:, 2]
+        front = z > 0
+        if not front.any():
+            continue
+        uv = (X[front] @ cameras.Ks[c].T)[:, :2] / z[front, None]
+        inside = (uv[:, 0] >= 0) & (uv[:, 0] < cameras.width) & (uv[:, 1] >= 0) & (uv[:, 1] < cameras.height)
+        if inside.any():
+            depths.append(float(np.median(z[front][inside])))
+    d = min(depths) if depths else min(dists)
+    near = float(fraction) * d
+    return near if np.isfinite(near) and near > 0 else DEFAULT_NEAR
+
+
 _GROW = 1.15
 """Capacity after an overflow, as a multiple of the intersection count (plus 1024)."""
 
@@ -107,10 +182,14 @@ class Rasterizer:
         initial_capacity: intersections (camera x tile x Gaussian) to allocate for before the first render.
         timing: record per-stage device times of each render in :attr:`stage_ms` (CUDA events on a GPU,
             synchronise + wall clock on the CPU); for benchmarks, off by default.
+        near: the near plane of renders that are given none, metres (:attr:`near`, settable; see the module
+            docstring and :func:`scene_near_plane`).
     """
 
-    def __init__(self, device=None, *, check_overflow: bool = True, initial_capacity: int = 1 << 16, timing: bool = False):
+    def __init__(self, device=None, *, check_overflow: bool = True, initial_capacity: int = 1 << 16, timing: bool = False,
+                 near: float = DEFAULT_NEAR):
         self.device = get_device(device)
+        self.near = near
         self.check_overflow = bool(check_overflow)
         self.timing = bool(timing)
         self.stage_ms: dict[str, float] = {}
@@ -126,7 +205,8 @@ class Rasterizer:
         self._out_rgb = None
         self._out_depth = None
         self._out_alpha = None
-        self._counts = wp.zeros(2, dtype=wp.int64, device=self.device)
+        self._counts = wp.zeros(3, dtype=wp.int64, device=self.device)  # total, used intersections; pairs before the near plane
+        self._near_warned: set[float] = set()
         self._dummy_sh = wp.zeros((1, 1), dtype=wp.vec3, device=self.device)
         self._dummy_rgb = wp.zeros((1, 1, 1), dtype=wp.vec3, device=self.device)
         self._dummy_depth = wp.zeros((1, 1, 1), dtype=wp.float32, device=self.device)
@@ -135,6 +215,16 @@ class Rasterizer:
         self.renders = 0
         """Number of renders; ``regrows`` counts those that overflowed and were redone."""
         self.regrows = 0
+
+    # ------------------------------------------------------------------ settings
+    @property
+    def near(self) -> float:
+        """Near plane of the renders that are given none, metres (positive, finite)."""
+        return self._near
+
+    @near.setter
+    def near(self, value) -> None:
+        self._near = _as_near(value, "Rasterizer")
 
     # ------------------------------------------------------------------ buffers
     @property
@@ -190,12 +280,7 @@ class Rasterizer:
             raise ValueError(f"render: 'cameras' must be a codgs_warp.CameraRig, got {type(cameras).__name__}")
         if mode not in _MODES:
             raise ValueError(f"render: 'mode' must be one of {_MODES}, got {mode!r}")
-        try:
-            near = float(near)
-        except (TypeError, ValueError):
-            raise ValueError(f"render: 'near' must be a distance in metres, got {near!r}") from None
-        if not (np.isfinite(near) and near > 0):
-            raise ValueError(f"render: 'near' must be a positive finite distance in metres, got {near!r}")
+        near = self._near if near is None else _as_near(near)
         try:
             bg = np.asarray(background, dtype=np.float64).reshape(-1)
         except (TypeError, ValueError):
@@ -206,7 +291,7 @@ class Rasterizer:
             raise ValueError(f"render: the Gaussians live on {gaussians.device}, the rasterizer on {self.device}; use gaussians.to(device)")
         if len(cameras) == 0:
             raise ValueError("render: 'cameras' holds no camera")
-        return bg
+        return bg, near
 
     # ------------------------------------------------------------------ render
     def render(
@@ -215,7 +300,7 @@ class Rasterizer:
         cameras: CameraRig,
         *,
         mode: RenderMode = "rgb+depth",
-        near: float = 0.01,
+        near: float | None = None,
         background=(0.0, 0.0, 0.0),
         camera_arrays: tuple[wp.array, wp.array] | None = None,
     ) -> RenderBuffers:
@@ -225,7 +310,7 @@ class Rasterizer:
             gaussians: the scene, on this rasterizer's device.
             cameras: C cameras sharing one image size W x H.
             mode: "rgb+depth", "depth" (no colour work) or "rgb".
-            near: near plane, metres; Gaussians with camera depth z < near are culled.
+            near: near plane, metres; Gaussians with camera depth z < near are culled (None: :attr:`near`).
             background: RGB in [0, 1] composited behind the Gaussians.
             camera_arrays: optional ``cameras.warp_arrays(device)`` computed once by the caller (skips the
                 per-call upload, e.g. for graph capture).
@@ -233,7 +318,7 @@ class Rasterizer:
         Returns:
             :class:`RenderBuffers` owned by the rasterizer (overwritten by the next render).
         """
-        bg = self._check(gaussians, cameras, mode, near, background)
+        bg, near = self._check(gaussians, cameras, mode, near, background)
         C, W, H = len(cameras), int(cameras.width), int(cameras.height)
         self._ensure_outputs(C, H, W, mode)
         with_rgb = "rgb" in mode
@@ -270,7 +355,7 @@ class Rasterizer:
         points,
         camera_index,
         *,
-        near: float = 0.01,
+        near: float | None = None,
         camera_arrays: tuple[wp.array, wp.array] | None = None,
     ) -> SampleBuffers:
         """Expected depth and alpha at P continuous image points, without rendering whole images.
@@ -285,13 +370,13 @@ class Rasterizer:
             points: [P, 2] continuous pixel coordinates (u, v) (``wp.vec2`` array on this device, or array-like).
             camera_index: [P] int32 camera of each point (``wp.int32`` array on this device, or array-like).
                 Points outside the image or with a camera index outside [0, C) get depth 0 and alpha 0.
-            near: near plane, metres.
+            near: near plane, metres (None: :attr:`near`).
             camera_arrays: optional ``cameras.warp_arrays(device)`` computed once.
 
         Returns:
             :class:`SampleBuffers` (depth, alpha: float32 [P]) owned by the rasterizer.
         """
-        self._check(gaussians, cameras, "depth", near, (0.0, 0.0, 0.0))
+        _, near = self._check(gaussians, cameras, "depth", near, (0.0, 0.0, 0.0))
         d = self.device
         if not isinstance(points, wp.array):
             pts = np.asarray(points, dtype=np.float32)
@@ -356,11 +441,12 @@ class Rasterizer:
         if M > 0:
             kernel = _k.project_gaussians_rgb if with_rgb else _k.project_gaussians_depth
             sh = gaussians.sh if with_rgb else self._dummy_sh
+            self._counts.zero_()
             wp.launch(
                 kernel,
                 dim=M,
                 inputs=[gaussians.means, gaussians.quats, gaussians.log_scales, gaussians.opacity_logits, sh, Ks, viewmats, C, W, H, tiles_x, tiles_y, near],
-                outputs=[self._splats, self._colors, self._touched],
+                outputs=[self._splats, self._colors, self._touched, self._counts],
                 device=d,
             )
             self._mark("project")
@@ -371,8 +457,18 @@ class Rasterizer:
         self._last = (C, T, M)
         self.renders += 1
         if self.check_overflow and M > 0:
-            total = int(self._counts.numpy()[0])
+            counts = self._counts.numpy()
+            total, near_lost = int(counts[0]), int(counts[2])
             self._mark("readback")
+            if near_lost > NEAR_LOSS_WARN * M and near not in self._near_warned:
+                self._near_warned.add(near)
+                warnings.warn(
+                    f"render: {near_lost / M:.0%} of the {M} camera-Gaussian pairs lie in front of the camera but closer than the "
+                    f"near plane ({near:g} m) and are culled: the near plane does not fit the scene (other units, or cameras very "
+                    f"close to it); pass near= (codgs_warp.render.scene_near_plane(means, cameras) follows the scene)",
+                    RuntimeWarning,
+                    stacklevel=3,
+                )
             if total > self._capacity:
                 self._capacity = int(total * _GROW) + 1024
                 self._ensure_isect()
@@ -444,6 +540,10 @@ class Rasterizer:
         """Camera-tile-Gaussian intersections of the last render (a host read)."""
         return int(self._counts.numpy()[0]) if self._last is not None else 0
 
+    def near_culled(self) -> int:
+        """Camera-Gaussian pairs of the last render in front of the camera but before the near plane (a host read)."""
+        return int(self._counts.numpy()[2]) if self._last is not None and self._last[2] > 0 else 0
+
 
 _default_rasterizers: dict[str, Rasterizer] = {}
 
@@ -454,7 +554,7 @@ def render(
     *,
     mode: RenderMode = "rgb+depth",
     device=None,
-    near: float = 0.01,
+    near: float | None = None,
     background=(0.0, 0.0, 0.0),
 ) -> RenderOutput:
     """Render ``gaussians`` for every camera of ``cameras`` and return numpy copies.
@@ -464,7 +564,7 @@ def render(
         cameras: C cameras sharing one image size W x H.
         mode: "rgb+depth", "depth" or "rgb".
         device: Warp device (None: the Gaussians' device).
-        near: near plane, metres.
+        near: near plane, metres (None: :data:`DEFAULT_NEAR`; :func:`scene_near_plane` follows the scene).
         background: RGB in [0, 1].
 
     Returns:

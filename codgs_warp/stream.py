@@ -386,6 +386,10 @@ class StreamController:
         threads: decoder threads (or processes) of the MultiViewReader (None: its default).
         decode_backend: "thread" or "process" (spawned decoder processes; see ``codgs_warp.codec.multiview``).
         flow_preset: DIS preset of the flow baseline.
+        near: near plane of every render (the updates' depth and the test views), metres, or "auto": at every
+            keyframe, :func:`codgs_warp.render.scene_near_plane` of that keyframe for the train and test cameras
+            (a fraction of their distance to the scene, so that a scene in millimetres renders as one in metres).
+            :attr:`near_m` holds the value in use.
     """
 
     def __init__(
@@ -402,6 +406,7 @@ class StreamController:
         threads: int | None = None,
         decode_backend: Literal["thread", "process"] = "thread",
         flow_preset: str = "medium",
+        near: float | Literal["auto"] = "auto",
     ):
         from .config import UpdateConfig
 
@@ -436,6 +441,13 @@ class StreamController:
         if flow_preset not in _DIS_PRESETS:
             raise ValueError(f"unknown DIS preset {flow_preset!r}: choose from {', '.join(_DIS_PRESETS)}")
         self.flow_preset = flow_preset
+        if near != "auto":
+            from .render import _as_near
+
+            near = _as_near(near, "StreamController")
+        self.near = near
+        self.near_m: float | None = None
+        """The near plane in use, metres (set at every keyframe)."""
         self._check_streams()
         self.train = dataset.train
         self.test = dataset.test
@@ -489,6 +501,7 @@ class StreamController:
         for b in self.baselines:
             self.states[b] = g.copy()
         self._backup = g.copy()
+        self._set_near(g)
         for up in (self._updater, self._flow_updater):
             if up is not None:
                 up.set_keyframe(g)  # scene length scale, voxel grid origins and floor from this keyframe
@@ -511,6 +524,26 @@ class StreamController:
                         warnings.warn(f"{getattr(ds, 'root', 'dataset')}: no motion-kind labels ({e}); motion error per kind not reported")
             elif "oracle" in self.baselines or self.evaluate:
                 warnings.warn(f"{getattr(ds, 'root', 'dataset')}: the keyframe has {g.count} Gaussians but the ground truth {gt_means.shape[0]}: no motion error, no oracle")
+
+    def _set_near(self, g: Gaussians) -> None:
+        """The near plane of every render from this keyframe on: fixed, or a fraction of the cameras' distance to it."""
+        from .render import Rasterizer, scene_near_plane
+
+        if self.near == "auto":
+            means = g.means_numpy()
+            near = min(scene_near_plane(means, self.train), scene_near_plane(means, self.test))
+        else:
+            near = float(self.near)
+        self.near_m = near
+        if self.result is not None:
+            self.result.info["near_m"] = near  # the last keyframe's
+        self._rasterizer.near = near
+        for up in (self._updater, self._flow_updater):
+            if up is not None:
+                # MotionUpdater.step renders depth with its own Rasterizer at that rasterizer's near plane
+                if up._rasterizer is None:
+                    up._rasterizer = Rasterizer(up.device)
+                up._rasterizer.near = near
 
     # ------------------------------------------------------------------ building blocks
     def _build(self) -> None:

@@ -2,13 +2,16 @@
 
 Conventions (docs/INTERFACES.md, "Rendering"; the NumPy twin is ``tests/reference_raster.py``):
 
-* Camera c has intrinsics ``K_c`` (pixels) and world->camera ``V_c = [R | t]`` (OpenCV axes). A Gaussian with
-  centre ``g`` lands at camera point ``p = R g + t`` with depth ``z = p.z`` (metres); it is culled when
-  ``z < near``.
+* Camera c has intrinsics ``K_c`` (pixels; last row ``[0, 0, 1]``, any skew) and world->camera
+  ``V_c = [R | t]`` (OpenCV axes). A Gaussian with centre ``g`` lands at camera point ``p = R g + t`` with depth
+  ``z = p.z`` (metres); it is culled when ``z < near``; those with ``0 < z < near`` are counted (``counts[2]``) so
+  that the caller can tell when the near plane, not the view, removed the scene.
 * 3D covariance ``Sigma = Rq S S^T Rq^T`` with ``Rq`` from the wxyz quaternion (normalised here too) and
-  ``S = diag(exp(log_scales))``.  EWA: ``J = [[fx/z, 0, -fx tx/z], [0, fy/z, -fy ty/z]]`` with
-  ``tx = clamp(p.x/z, -1.3 tan(fovx/2), +1.3 tan(fovx/2))`` (likewise ty), ``tan(fovx/2) = W / (2 fx)``;
-  ``cov2d = J R Sigma R^T J^T + 0.3 I`` (px^2).  Mean ``(u, v) = (fx p.x/z + cx, fy p.y/z + cy)``.
+  ``S = diag(exp(log_scales))``.  The full K projects: with ``A = K[:2, :2]`` (``[[fx, s], [k10, fy]]``, skew ``s``)
+  the mean is ``(u, v) = A (p.x/z, p.y/z) + (cx, cy)`` and the EWA Jacobian ``J = A [[1/z, 0, -tx/z], [0, 1/z, -ty/z]]``
+  with ``tx = clamp(p.x/z, -1.3 tan(fovx/2), +1.3 tan(fovx/2))`` (likewise ty), ``tan(fovx/2) = W / (2 fx)``,
+  ``tan(fovy/2) = H / (2 fy)``; ``cov2d = J R Sigma R^T J^T + 0.3 I`` (px^2).  Without skew this is the usual
+  ``J = [[fx/z, 0, -fx tx/z], [0, fy/z, -fy ty/z]]``, ``(u, v) = (fx p.x/z + cx, fy p.y/z + cy)``.
   A Gaussian with ``det(cov2d) <= 0`` is culled.
 * Radius ``r = ceil(3 sqrt(lambda_max(cov2d)))`` px; tile rectangle (16x16 px tiles)
   ``[floor((u-r)/16), floor((u+r)/16)]`` x ``[floor((v-r)/16), floor((v+r)/16)]`` clipped to the image's tiles;
@@ -126,6 +129,7 @@ def _make_project_kernel(with_color: bool):
         splats: wp.array(dtype=vec8),  # [N*C] out, index n * C + cam
         colors: wp.array(dtype=wp.vec3),  # [N*C] out (written only when with_color)
         tiles_touched: wp.array(dtype=wp.int64),  # [N*C] out: tiles of the rectangle, 0 = culled
+        counts: wp.array(dtype=wp.int64),  # [3] in/out: counts[2] += pairs with 0 < z < near (zeroed by the caller)
     ):
         i = wp.tid()  # Gaussian-major: the C threads of one Gaussian are adjacent (its SH is read once per warp)
         n = i // num_cameras
@@ -137,10 +141,14 @@ def _make_project_kernel(with_color: bool):
         p = R * g + t
         z = p[2]
         count = wp.int64(0)
+        if z > 0.0 and z < near:
+            wp.atomic_add(counts, 2, wp.int64(1))  # rare unless the near plane does not fit the scene
         if z >= near:
             K = Ks[cam]
             fx = K[0, 0]
             fy = K[1, 1]
+            sk = K[0, 1]  # skew
+            k10 = K[1, 0]
             cx = K[0, 2]
             cy = K[1, 2]
             Rq = quat_to_rotation(quats[n])
@@ -152,15 +160,16 @@ def _make_project_kernel(with_color: bool):
             lim_y = float(FOV_CLAMP) * 0.5 * float(height) / fy
             txz = wp.clamp(p[0] / z, -lim_x, lim_x)
             tyz = wp.clamp(p[1] / z, -lim_y, lim_y)
-            j0 = wp.vec3(fx / z, 0.0, -fx * txz / z)
-            j1 = wp.vec3(0.0, fy / z, -fy * tyz / z)
+            # J = A Jn, A = K[:2, :2], Jn = [[1/z, 0, -tx/z], [0, 1/z, -ty/z]] (= the skew-free J when sk = k10 = 0)
+            j0 = wp.vec3(fx / z, sk / z, -(fx * txz + sk * tyz) / z)
+            j1 = wp.vec3(k10 / z, fy / z, -(k10 * txz + fy * tyz) / z)
             a = wp.dot(j0, cov_c * j0) + float(LOWPASS)
             b = wp.dot(j0, cov_c * j1)
             c = wp.dot(j1, cov_c * j1) + float(LOWPASS)
             det = a * c - b * b
             if det > 0.0:
-                u = fx * p[0] / z + cx
-                v = fy * p[1] / z + cy
+                u = (fx * p[0] + sk * p[1]) / z + cx  # skew-free: fx p.x / z + cx, bit for bit
+                v = (k10 * p[0] + fy * p[1]) / z + cy
                 mid = 0.5 * (a + c)
                 lam = mid + wp.sqrt(wp.max(mid * mid - det, 0.0))
                 r = wp.ceil(3.0 * wp.sqrt(lam))
@@ -236,7 +245,7 @@ def pad_intersections(
     sentinel_key: wp.int64,
     keys: wp.array(dtype=wp.int64),  # [2*capacity] in/out
     values: wp.array(dtype=wp.int32),  # [2*capacity] in/out
-    counts: wp.array(dtype=wp.int64),  # [2] out: (total intersections, used = min(total, capacity))
+    counts: wp.array(dtype=wp.int64),  # [>= 2] out: (total intersections, used = min(total, capacity))
 ):
     """Fill entries ``[used, capacity)`` with a key that sorts last; record the device-side counts."""
     i = wp.tid()

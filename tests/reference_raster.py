@@ -58,7 +58,8 @@ def quat_to_rotation_reference(q) -> np.ndarray:
 
 
 def project_reference(means, quats, log_scales, opacity_logits, sh, K, viewmat, width, height, near, with_color=True):
-    """Project N Gaussians into one camera, one Gaussian at a time.
+    """Project N Gaussians into one camera, one Gaussian at a time, with the full K (skew included): the mean is
+    ``K @ [x/z, y/z, 1]`` and the EWA Jacobian ``K[:2, :2] @ d(x/z, y/z)/dp``.
 
     Returns a list of N dicts (None for a culled Gaussian) with u, v (px), conic (A, B, C), opacity, z (m),
     radius (px), rect (x0, x1, y0, y1) in tiles, and color [3] when ``with_color``.
@@ -67,7 +68,9 @@ def project_reference(means, quats, log_scales, opacity_logits, sh, K, viewmat, 
     tiles_y = (height + TILE - 1) // TILE
     R = np.asarray(viewmat, np.float64)[:3, :3]
     t = np.asarray(viewmat, np.float64)[:3, 3]
-    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    K = np.asarray(K, np.float64)
+    A = K[:2, :2]  # [[fx, skew], [k10, fy]]: the full K projects
+    fx, fy = K[0, 0], K[1, 1]
     centre = -R.T @ t
     out = []
     for n in range(len(means)):
@@ -84,15 +87,14 @@ def project_reference(means, quats, log_scales, opacity_logits, sh, K, viewmat, 
         lim_y = 1.3 * 0.5 * height / fy
         tx = z * min(max(p[0] / z, -lim_x), lim_x)
         ty = z * min(max(p[1] / z, -lim_y), lim_y)
-        J = np.array([[fx / z, 0.0, -fx * tx / (z * z)], [0.0, fy / z, -fy * ty / (z * z)]])
+        J = A @ np.array([[1.0 / z, 0.0, -tx / (z * z)], [0.0, 1.0 / z, -ty / (z * z)]])
         cov2 = J @ cov_c @ J.T + 0.3 * np.eye(2)
         a, b, c = cov2[0, 0], cov2[0, 1], cov2[1, 1]
         det = a * c - b * b
         if not det > 0:
             out.append(None)
             continue
-        u = fx * p[0] / z + cx
-        v = fy * p[1] / z + cy
+        u, v = K[:2] @ np.array([p[0] / z, p[1] / z, 1.0])
         lam = 0.5 * (a + c) + math.sqrt(max(0.25 * (a + c) ** 2 - det, 0.0))
         r = math.ceil(3.0 * math.sqrt(lam))
         x0 = min(max(math.floor((u - r) / TILE), 0), tiles_x)

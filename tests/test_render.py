@@ -143,19 +143,27 @@ def test_sh_sign_conventions(device):
 
 
 # ---------------------------------------------------------------------------------------------- projection and binning
-def test_projection_kernel_matches_twin(device, rng):
+@pytest.mark.parametrize("skew", [False, True], ids=["K", "skewed_K"])
+def test_projection_kernel_matches_twin(device, rng, skew):
+    # with skew: random K[0,1] and K[1,0] up to 0.5 fx (the full K projects, in the kernel as in the twin)
     g = _random_scene(rng, 200, device)
     rig = _rig(2, rng)
+    if skew:
+        Ks = rig.Ks.copy()
+        Ks[:, 0, 1] = rng.uniform(-0.5, 0.5, 2) * F
+        Ks[:, 1, 0] = rng.uniform(-0.2, 0.2, 2) * F
+        rig = CameraRig.from_arrays(Ks=Ks, viewmats=rig.viewmats, width=W, height=H)
     C, N = 2, g.count
     tiles_x, tiles_y = (W + 15) // 16, (H + 15) // 16
     Ks, Vs = rig.warp_arrays(device)
     splats = wp.zeros(C * N, dtype=kr.vec8, device=device)
     colors = wp.zeros(C * N, dtype=wp.vec3, device=device)
     touched = wp.zeros(C * N, dtype=wp.int64, device=device)
+    counts = wp.zeros(3, dtype=wp.int64, device=device)
     wp.launch(
         kr.project_gaussians_rgb, dim=C * N,
         inputs=[g.means, g.quats, g.log_scales, g.opacity_logits, g.sh, Ks, Vs, C, W, H, tiles_x, tiles_y, 0.01],
-        outputs=[splats, colors, touched], device=device,
+        outputs=[splats, colors, touched, counts], device=device,
     )
     # Gaussian-major layout: index n * C + cam
     s = splats.numpy().reshape(N, C, 8).transpose(1, 0, 2)

@@ -24,6 +24,7 @@ from .errors import (
     CorruptVideoError,
     EncodeError,
     NotLowDelayError,
+    ResolutionChangeError,
     VideoFileError,
 )
 from .motion_vectors import (
@@ -48,6 +49,7 @@ __all__ = [
     "MultiViewFrame",
     "MultiViewReader",
     "NotLowDelayError",
+    "ResolutionChangeError",
     "StreamCheck",
     "VideoFileError",
     "VideoInfo",

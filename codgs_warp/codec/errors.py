@@ -28,6 +28,10 @@ class EncodeError(CodecError, ValueError):
     """Bad input to the encoder, or the written stream failed its low-delay check."""
 
 
+class ResolutionChangeError(CodecError, ValueError):
+    """A stream's frames change size part way (its motion vectors would be read in the wrong pixel grid)."""
+
+
 class CameraMismatchError(CodecError, ValueError):
     """The cameras of a multi-view set disagree on frame count or on the I/P pattern."""
 

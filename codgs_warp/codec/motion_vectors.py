@@ -21,13 +21,12 @@ from typing import Iterator, Literal
 import av
 import numpy as np
 
-from .errors import RE_ENCODE_HINT, CorruptVideoError, NotLowDelayError, VideoFileError
+from .errors import RE_ENCODE_HINT, CorruptVideoError, NotLowDelayError, ResolutionChangeError, VideoFileError
 from .probe import (
     MV_CODECS,
     PICT_TYPES,
     av_message,
     open_input,
-    rational_float,
     stream_fps,
     stream_frame_count,
     stream_max_ref_frames,
@@ -156,12 +155,19 @@ class MotionVectorReader:
                     over cameras instead).
 
     Raises VideoFileError / CorruptVideoError when the file cannot be opened, NotLowDelayError at the first
-    B-frame (or other non-I/P frame: MVs to future frames are useless to a streaming update). Warns once
-    when the H.264 stream uses more than one reference frame (an MV may then point past t-1).
+    B-frame (or other non-I/P frame: MVs to future frames are useless to a streaming update),
+    ResolutionChangeError at the first frame whose size differs from the frames before it (whatever
+    ``on_error`` says: its motion vectors are in another pixel grid). Warns once when the H.264 stream uses more
+    than one reference frame (an MV may then point past t-1).
+
+    Frame indices count the stream's packets in decode order, which is display order in a low-delay stream:
+    frame k is the k-th packet's picture, whatever its timestamp says, so a variable-frame-rate file keeps
+    consecutive indices and a frame is reported missing only when its packet gave no picture.
 
     Attributes: ``path``, ``width``, ``height``, ``fps``, ``num_frames`` (from the container, None if
     unknown), ``codec``, ``refs`` (H.264 max_num_ref_frames or None), ``skipped`` (indices of frames that did
-    not decode), ``frames_read``. Use as a context manager or call ``close()``.
+    not decode), ``frames_read``. ``width`` and ``height`` are those of the first decoded frame (the header's until
+    then; the header of a raw H.264 stream may describe a later part). Use as a context manager or call ``close()``.
     """
 
     def __init__(self, path, *, with_images: bool = False, on_error: Literal["warn", "raise"] = "warn",
@@ -190,8 +196,6 @@ class MotionVectorReader:
         cc.thread_count = max(int(decoder_threads), 1)
         self.width, self.height = int(cc.width), int(cc.height)
         self.fps = stream_fps(self._stream)
-        tb = rational_float(self._stream.time_base)
-        self._frames_per_tick = tb * self.fps if tb and self.fps else None  # pts tick -> frame index
         self.num_frames = stream_frame_count(self._stream)
         self.skipped: list[int] = []
         self.corrupt: list[int] = []
@@ -247,14 +251,11 @@ class MotionVectorReader:
             raise CorruptVideoError(msg)
         warnings.warn(msg, stacklevel=3)
 
-    def _pts_index(self, pts, first_pts) -> int | None:
-        if pts is None or first_pts is None or not self._frames_per_tick:
-            return None
-        return int(round((pts - first_pts) * self._frames_per_tick))
-
     def _frames(self) -> Iterator[FrameMotion]:
         container, stream = self._container, self._stream
-        first_pts = None
+        ordinal: dict[int, int] = {}  # packet pts -> its position in decode order (= the frame index, low delay)
+        demuxed = 0
+        first_size = None
         next_index = 0
         try:
             packets = container.demux(stream)
@@ -267,14 +268,16 @@ class MotionVectorReader:
                     raise CorruptVideoError(
                         f"{self.path}: cannot read past frame {next_index} ({av_message(e)}); truncated or corrupt"
                     ) from e
-                if first_pts is None and packet.pts is not None:
-                    first_pts = packet.pts
+                if packet.size > 0:
+                    if packet.pts is not None and packet.pts not in ordinal:
+                        ordinal[packet.pts] = demuxed
+                    demuxed += 1
                 try:
                     frames = packet.decode()
                 except av.error.FFmpegError as e:
                     if packet.size == 0:  # the flush at the end
                         break
-                    idx = self._pts_index(packet.pts, first_pts)
+                    idx = ordinal.pop(packet.pts, None) if packet.pts is not None else None
                     idx = next_index if idx is None or idx < next_index else idx
                     for k in range(next_index, idx):  # frames the decoder dropped before this packet
                         self._skip(k, "missing from the decoder output")
@@ -284,7 +287,7 @@ class MotionVectorReader:
                 for frame in frames:
                     code = int(frame.pict_type)
                     kind = PICT_TYPES.get(code, "?")
-                    idx = self._pts_index(frame.pts, first_pts)
+                    idx = ordinal.pop(frame.pts, None) if frame.pts is not None else None
                     idx = next_index if idx is None or idx < next_index else idx
                     if kind not in ("I", "P"):
                         if kind in ("B", "b"):
@@ -304,6 +307,16 @@ class MotionVectorReader:
                         if k not in self.skipped:
                             self._skip(k, "missing from the decoder output")
                     next_index = idx + 1
+                    size = (int(frame.width), int(frame.height))
+                    if first_size is None:
+                        first_size = size
+                        self.width, self.height = size
+                    elif size != first_size:
+                        raise ResolutionChangeError(
+                            f"{self.path}: frame {idx} is {size[0]}x{size[1]} but the frames before it are "
+                            f"{first_size[0]}x{first_size[1]}: the resolution changes inside the stream, and motion "
+                            "vectors of another pixel grid cannot be used; split the file or re-encode it at one size"
+                        )
                     if getattr(frame, "is_corrupt", False):
                         self.corrupt.append(idx)
                         msg = (f"{self.path}: frame {idx} decoded with errors (damaged data concealed by FFmpeg); "

@@ -107,6 +107,86 @@ def encode_resized(frames, path, *, width: int, height: int, fps: int = 30) -> N
     encode_video([f[iy][:, ix] for f in frames], path, fps=fps, gop=8)
 
 
+def encode_resolution_change(first, second, path, *, fps: int = 30, gop: int = 8) -> None:
+    """One mp4 whose first ``len(first)`` frames are of one size and the rest (``second``) of another: two
+    low-delay Annex B encodes concatenated, then remuxed into mp4 (its header describes the first part)."""
+    import tempfile
+    from fractions import Fraction
+
+    import av
+
+    from codgs_warp.codec import encode_video
+
+    with tempfile.TemporaryDirectory() as d:
+        a, b = os.path.join(d, "a.h264"), os.path.join(d, "b.h264")
+        encode_video(first, a, fps=fps, gop=gop)
+        encode_video(second, b, fps=fps, gop=gop)
+        raw = os.path.join(d, "ab.h264")
+        with open(raw, "wb") as f:
+            f.write(open(a, "rb").read() + open(b, "rb").read())
+        with av.open(raw) as src, av.open(os.fspath(path), "w", format="mp4") as dst:
+            s = src.streams.video[0]
+            o = dst.add_stream_from_template(s) if hasattr(dst, "add_stream_from_template") else dst.add_stream(template=s)
+            for i, pkt in enumerate(p for p in src.demux(s) if p.size > 0):
+                pkt.pts = pkt.dts = i
+                pkt.time_base = Fraction(1, fps)
+                pkt.stream = o
+                dst.mux(pkt)
+
+
+def encode_variable_rate(frames, path, pts_ms) -> None:
+    """A low-delay mp4 whose frames carry the timestamps ``pts_ms`` (milliseconds): a variable frame rate."""
+    from fractions import Fraction
+
+    import av
+
+    from codgs_warp.codec.encode import low_delay_params
+
+    H, W = frames[0].shape[:2]
+    with av.open(os.fspath(path), "w", format="mp4") as c:
+        s = c.add_stream("libx264", rate=30)
+        s.width, s.height, s.pix_fmt = W, H, "yuv420p"
+        s.codec_context.time_base = Fraction(1, 1000)
+        s.time_base = Fraction(1, 1000)
+        s.options = {"preset": "veryfast", "crf": "20", "x264-params": low_delay_params(None)}
+        for img, t in zip(frames, pts_ms):
+            vf = av.VideoFrame.from_ndarray(np.ascontiguousarray(img), format="rgb24")
+            vf.pts, vf.time_base = int(t), Fraction(1, 1000)
+            for p in s.encode(vf):
+                c.mux(p)
+        for p in s.encode():
+            c.mux(p)
+
+
+# ------------------------------------------------------------------------------------------- units and offsets
+def transform_dataset(root, scale: float = 1.0, offset=(0.0, 0.0, 0.0)) -> None:
+    """Move a synthetic dataset in place to world coordinates ``x' = scale x + offset`` (metres): the camera poses
+    (w2c of both meta files), the keyframe PLYs (means; log-scales + log(scale)) and the ground truth. Intrinsics
+    and images stay: every view is the same picture, so every metric should be too."""
+    import glob
+
+    from codgs_warp.gaussians import Gaussians
+
+    off = np.asarray(offset, np.float64)
+    for name in ("train_meta.json", "test_meta.json"):
+        p = os.path.join(root, name)
+        md = _load(p)
+        w2c = np.asarray(md["w2c"], np.float64)
+        R = w2c[..., :3, :3]
+        w2c[..., :3, 3] = scale * w2c[..., :3, 3] - np.einsum("...ij,j->...i", R, off)
+        _dump(p, {**md, "w2c": w2c.tolist()})
+    for p in sorted(glob.glob(os.path.join(root, "keyframes", "*.ply"))):
+        g = Gaussians.load_ply(p, device="cpu")
+        g.means.assign((g.means_numpy().astype(np.float64) * scale + off).astype(np.float32))
+        g.log_scales.assign(g.log_scales.numpy() + np.float32(np.log(scale)))
+        g.save_ply(p)
+    for p in sorted(glob.glob(os.path.join(root, "gt", "[0-9]*.npz"))):
+        with np.load(p) as z:
+            arrays = {k: z[k] for k in z.files}
+        arrays["means"] = (arrays["means"].astype(np.float64) * scale + off).astype(np.float32)
+        np.savez(p, **arrays)
+
+
 # ------------------------------------------------------------------------------------------- PLYs
 def read_ply_columns(path) -> dict[str, np.ndarray]:
     from codgs_warp.ply import read_ply_vertices

@@ -1,0 +1,167 @@
+"""Runs that used to finish with exit 0 and a wrong number, and no word to the user (issue 16).
+
+Each test reproduces one case on the tiny synthetic scene (CPU device) and pins its outcome now: the right number,
+a warning that names the reason, or a clear error naming the file and the frame. docs/robustness.md lists them.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import warnings
+
+import numpy as np
+import pytest
+from robustness_corpus import decode_images, encode_resolution_change, encode_variable_rate, transform_dataset
+
+from codgs_warp.cameras import CameraRig
+from codgs_warp.gaussians import Gaussians
+from codgs_warp.io import open_dataset
+from codgs_warp.render import DEFAULT_NEAR, Rasterizer, scene_near_plane
+from codgs_warp.stream import StreamController
+
+
+def _psnr_series(result, method):
+    return np.array([f.methods[method].psnr for f in result.frames], np.float64)
+
+
+@pytest.fixture(scope="module")
+def metre_run(tiny_dataset):
+    """The tiny stream as written (metres), 4 frames, medium preset, with the static baseline."""
+    ctl = StreamController(tiny_dataset, "medium", device="cpu", baselines=("static",))
+    return ctl, ctl.run(4)
+
+
+# ------------------------------------------------------------------------------------------- 1. near plane
+def test_millimetre_scene_streams_like_the_metre_one(dataset_copy, metre_run):
+    # the scene and cameras in millimetres (x 1e-3, cameras ~5 mm from the scene): the images are the same pictures,
+    # so PSNR of the codec update and of the static keyframe must be the metre run's (tolerance 0.05 dB). With the
+    # fixed 1 cm near plane every Gaussian was culled: 10.7 dB for both, exit 0, no warning.
+    ctl_m, res_m = metre_run
+    root = dataset_copy("mm")
+    transform_dataset(root, scale=1e-3)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)  # the near-plane warning must not fire: the plane follows
+        ctl = StreamController(root, "medium", device="cpu", baselines=("static",))
+        res = ctl.run(4)
+    for method in ("codec", "static"):
+        np.testing.assert_allclose(_psnr_series(res, method), _psnr_series(res_m, method), atol=0.05, err_msg=method)
+    assert math.isclose(ctl.near_m, 1e-3 * ctl_m.near_m, rel_tol=1e-4)
+    assert res.to_dict()["near_m"] == pytest.approx(ctl.near_m)
+
+
+def test_near_plane_is_settable_and_reaches_the_update(tiny_dataset):
+    # pins "settable": a fixed near plane is used by the test render and by the update's depth render
+    ctl = StreamController(tiny_dataset, "light", device="cpu", near=0.25, evaluate=False)
+    next(ctl.stream(1))
+    assert ctl.near_m == 0.25 and ctl._rasterizer.near == 0.25 and ctl._updater._rasterizer.near == 0.25
+    with pytest.raises(ValueError, match="near"):
+        StreamController(tiny_dataset, "light", device="cpu", near=-1.0)
+
+
+def test_render_that_loses_the_scene_to_the_near_plane_warns(tiny_dataset):
+    # the keyframe and test cameras in millimetres: with the default 1 cm plane all pairs are culled, and the render
+    # says so (once per rasterizer and near value); scene_near_plane gives the metre render's alpha back (1e-4: float32 rounding of the scaled inputs)
+    ds = open_dataset(tiny_dataset)
+    g = ds.load_keyframe(0, device="cpu")
+    rig = ds.test
+    s = 1e-3
+    g_mm = Gaussians.from_native(means=g.means_numpy() * np.float32(s), quats=g.quats_numpy(), log_scales=g.log_scales.numpy() + np.float32(math.log(s)),
+                                 opacity_logits=g.opacity_logits.numpy(), sh=g.sh_numpy(), device="cpu")
+    V = rig.viewmats.copy()
+    V[:, :3, 3] *= s
+    rig_mm = CameraRig.from_arrays(Ks=rig.Ks, viewmats=V, width=rig.width, height=rig.height)
+    ras = Rasterizer("cpu")
+    assert ras.near == DEFAULT_NEAR
+    with pytest.warns(RuntimeWarning, match=r"near plane \(0.01 m\)"):
+        lost = ras.render(g_mm, rig_mm).alpha.numpy().copy()
+    assert lost.mean() < 0.2 and ras.near_culled() > 0.5 * g.count * len(rig)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        ras.render(g_mm, rig_mm)  # warned once already
+        ref = ras.render(g, rig).alpha.numpy().copy()
+        ras.near = scene_near_plane(g_mm, rig_mm)
+        got = ras.render(g_mm, rig_mm).alpha.numpy()
+    assert ras.near == pytest.approx(s * scene_near_plane(g, rig), rel=1e-4)
+    assert np.abs(got - ref).max() < 1e-4 and ref.mean() > 0.9
+
+
+# ------------------------------------------------------------------------------------------- 2. skew in K
+def test_skewed_K_projects_with_the_full_K(device):
+    # a small Gaussian at (0.3, -0.2, 3) m seen by a camera at the origin with K[0,1] = 30: its image must sit at
+    # K p / z (89.8, 25.3) px, where the lift's K^-1 puts it; the rasterizer ignored the skew and drew it at u = 91.5.
+    # Tolerance 0.05 px on the alpha-weighted centroid (a 1 mm Gaussian: the footprint is the 0.3 px^2 low-pass).
+    W, H = 128, 64
+    K = np.array([[100.0, 30.0, 64.0], [0.0, 100.0, 32.0], [0.0, 0.0, 1.0]])
+    rig = CameraRig.from_arrays(Ks=K, viewmats=np.eye(4), width=W, height=H)
+    p = np.array([0.3, -0.2, 3.0])
+    g = Gaussians.from_arrays(means=[p], quats=[(1, 0, 0, 0)], scales=[(1e-3,) * 3], opacities=[0.9], colors=[(1, 1, 1)], device=device)
+    a = Rasterizer(device).render(g, rig, mode="depth").alpha.numpy()[0].astype(np.float64)
+    ii, jj = np.mgrid[0:H, 0:W]
+    centroid = np.array([(a * (jj + 0.5)).sum(), (a * (ii + 0.5)).sum()]) / a.sum()
+    expect = (K @ p / p[2])[:2]
+    np.testing.assert_allclose(centroid, expect, atol=0.05)
+    # and the lift's inverse: the rendered depth at that pixel back-projects with K^-1 onto the Gaussian (1 mm)
+    i, j = np.unravel_index(np.argmax(a), a.shape)
+    depth = Rasterizer(device).render(g, rig, mode="depth").depth.numpy()[0, i, j]
+    ray = np.linalg.inv(K) @ np.array([expect[0], expect[1], 1.0])
+    np.testing.assert_allclose(ray * depth, p, atol=1e-3)
+
+
+# ------------------------------------------------------------------------------------------- 3. resolution change
+def _two_sizes(tiny_dataset, cam, tmp_path, n_first=6):
+    """Camera ``cam``'s stream: its first ``n_first`` frames at 160x96, the rest at 128x80."""
+    frames = decode_images(tiny_dataset / "videos" / f"{cam}.mp4")
+    small = [np.ascontiguousarray(f[8:88, 16:144]) for f in frames[n_first:]]
+    out = tmp_path / f"{cam}.mp4"
+    encode_resolution_change(frames[:n_first], small, out, gop=6)
+    return out, len(frames)
+
+
+def test_resolution_change_inside_a_stream_stops_at_that_frame(tiny_dataset, tiny_cameras, tmp_path):
+    # the reader yielded 160x96 frames, then 128x80 ones, reported 128x80 and warned of nothing; now it stops at the
+    # first frame of the other size with an error naming the file, the frame and both sizes
+    from codgs_warp.codec import MotionVectorReader, ResolutionChangeError
+
+    path, _ = _two_sizes(tiny_dataset, tiny_cameras[0], tmp_path)
+    got = []
+    with pytest.raises(ResolutionChangeError) as e, MotionVectorReader(path) as r:
+        for fm in r:
+            got.append(fm.index)
+    msg = str(e.value)
+    assert msg.startswith(str(path)) and "frame 6 is 128x80" in msg and "160x96" in msg, msg
+    assert got == list(range(6)) and (r.width, r.height) == (160, 96)
+
+
+def test_resolution_change_through_the_cli_keeps_the_frames_before(dataset_copy, tiny_cameras, tmp_path):
+    import json
+
+    from robustness_cli import assert_clean_error, run_stream
+
+    root = dataset_copy()
+    cam = tiny_cameras[1]
+    path, _ = _two_sizes(root, cam, tmp_path)
+    os.replace(path, root / "videos" / f"{cam}.mp4")
+    out = tmp_path / "out"
+    proc = run_stream(root, out, "--propagate")
+    assert_clean_error(proc, f"{cam}.mp4", "frame 6 is 128x80")
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["frames"] == 6 and metrics["complete"] is False
+
+
+# ------------------------------------------------------------------------------------------- 8. variable frame rate
+def test_variable_frame_rate_file_reports_every_frame(tiny_dataset, tiny_cameras, tmp_path):
+    # timestamps 33 ms apart except one gap of 100 ms: every frame decodes, so none may be reported missing and the
+    # indices are 0..11 (the index used to follow the timestamp: "frame 4 skipped: missing", and an index 12)
+    from codgs_warp.codec import MotionVectorReader
+
+    frames = decode_images(tiny_dataset / "videos" / f"{tiny_cameras[0]}.mp4")
+    pts = [0, 33, 67, 100, 200, 233, 267, 300, 333, 367, 400, 433]
+    path = tmp_path / "vfr.mp4"
+    encode_variable_rate(frames, path, pts)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with MotionVectorReader(path) as r:
+            got = [(fm.index, fm.kind) for fm in r]
+    assert [i for i, _ in got] == list(range(12)) and r.skipped == []
+    assert got[0][1] == "I" and all(k == "P" for _, k in got[1:])
