@@ -567,26 +567,68 @@ def kabsch(src, dst, *, svd: str = "float64", device=None) -> tuple[np.ndarray, 
     """Best rigid fit dst ~ R src + t (Eq. 5-7) through the voxel kernels of the update (one voxel).
 
     Args:
-        src, dst: [N,3] points, any units (metres in the library). N = 0 gives (I, 0); N < 3 a translation.
+        src, dst: [N,3] points (exactly that shape: nothing is reshaped, a [3,N] array is refused), finite, any units
+            (metres in the library). N = 0 gives (I, 0); N < 3 a translation.
         svd: "float64" or "float32" (float32 SVD + refinement), as ``UpdateConfig.svd``.
         device: Warp device (None: CUDA when present).
 
+    Supported magnitude: every |coordinate| <= 1e30, and an extent of the points about their mean (the largest
+    |p - mean(src)|) of 0 or >= 1e-30; beyond either, ValueError. Why: the kernels hold float64 moments of the centred
+    points (their squares) and the SVD of the cross-covariance works in products of those, which overflow past about
+    1e76 (measured: a rotation 59 degrees off from 1e77, NaN from 1e154) and underflow below about 1e-77 (35 degrees
+    off at 1e-100); 1e+-30 leaves a wide margin. Far from the origin the float64 centring keeps about 16 digits: the
+    rotation is good to about 1e-16 x (|mean| / extent) rad (measured 4.5e-6 rad at a ratio of 4e11, 1.4e-3 at 4e13),
+    and a RuntimeWarning says so past a ratio of 1e12.
+
     Returns:
         (R [3,3] float64 proper rotation, t [3] float64). The inputs are offset by a float64 reference
-        (the mean of ``src``) before the kernels, so coordinates far from the origin lose no precision.
+        (the mean of ``src``) before the kernels, so coordinates far from the origin lose no precision beyond
+        float64's own.
+
+    Raises:
+        ValueError: a shape other than [N,3], shapes that differ, non-numeric, non-finite or out-of-range values, an
+            unknown ``svd``.
     """
-    src = np.asarray(src, np.float64).reshape(-1, 3)
-    dst = np.asarray(dst, np.float64).reshape(-1, 3)
+    max_coord, min_extent, offset_warn = 1e30, 1e-30, 1e12
+    if not isinstance(svd, str) or svd not in ("float64", "float32"):
+        raise ValueError(f"kabsch: 'svd' must be 'float64' or 'float32', got {svd!r}")
+
+    def points(a, name: str) -> np.ndarray:
+        try:
+            arr = np.asarray(a)
+        except Exception as e:  # noqa: BLE001 - ragged or otherwise unconvertible input
+            raise ValueError(f"kabsch: '{name}' must be an [N,3] array of points ({e})") from None
+        if not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)):
+            raise ValueError(f"kabsch: '{name}' must be an [N,3] array of real numbers, got dtype {arr.dtype}")
+        if arr.ndim != 2 or arr.shape[1] != 3:
+            hint = " (a [3,N] array? pass its transpose)" if arr.ndim == 2 and arr.shape[0] == 3 else ""
+            raise ValueError(f"kabsch: '{name}' must have shape [N,3], got {list(arr.shape)}{hint}")
+        return arr.astype(np.float64)
+
+    src = points(src, "src")
+    dst = points(dst, "dst")
     if src.shape != dst.shape:
-        raise ValueError(f"kabsch: src {src.shape} and dst {dst.shape} must both be [N,3]")
+        raise ValueError(f"kabsch: src {list(src.shape)} and dst {list(dst.shape)} must both be [N,3] with the same N")
     n = src.shape[0]
     if n == 0:
         return np.eye(3), np.zeros(3)
     if not (np.all(np.isfinite(src)) and np.all(np.isfinite(dst))):
         raise ValueError("kabsch: src and dst must be finite")
+    big = max(float(np.abs(src).max()), float(np.abs(dst).max()))
+    if big > max_coord:
+        raise ValueError(f"kabsch: a coordinate of {big:.3g} is beyond the supported magnitude {max_coord:g} (float64 moments "
+                         "and their SVD overflow); express the points in larger units or relative to a nearby origin")
+    ref = src.mean(axis=0)
+    extent = max(float(np.abs(src - ref).max()), float(np.abs(dst - ref).max()))
+    if 0.0 < extent < min_extent:
+        raise ValueError(f"kabsch: the points span {extent:.3g} about their mean, below the supported {min_extent:g} "
+                         "(float64 products underflow); express them in smaller units")
+    ratio = float(np.abs(ref).max()) / extent if extent > 0.0 else 0.0
+    if ratio > offset_warn:
+        warnings.warn(f"kabsch: the points lie {ratio:.2g} times their extent from the origin; float64 keeps about 16 digits, "
+                      f"so the rotation is good to about {1e-16 * ratio:.1g} rad", RuntimeWarning, stacklevel=2)
     device = get_device(device)
     k_lift, k_hash, k_kabsch, k_update = _kernels()
-    ref = src.mean(axis=0)
     d = device
     ps = wp.array(src - ref, dtype=wp.vec3d, device=d)
     pd = wp.array(dst - ref, dtype=wp.vec3d, device=d)

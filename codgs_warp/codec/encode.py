@@ -105,6 +105,62 @@ def low_delay_params(gop: int | None, x264_params=None) -> str:
     return ":".join(f"{k}={v}" for k, v in merged.items())
 
 
+# --- temporary files: unique per writer, and removed once their writer is gone --------------------------------------
+
+_TEMP_RE = re.compile(r"^\.(?P<name>.+)\.(?P<pid>\d+)\.[A-Za-z0-9_]+\.(?:part\.[A-Za-z0-9]+|tmp)$")
+
+
+def temporary_file(path, suffix: str = ".tmp") -> str:
+    """Create an empty, uniquely named temporary file beside ``path`` and return its name:
+    ``.<name>.<pid>.<random><suffix>`` in the same folder (so that :func:`os.replace` onto ``path`` is atomic and
+    two writers of one ``path`` never share a temporary). The pid lets :func:`remove_stale_temporaries` tell the
+    temporaries of a killed writer from those of a live one. ``suffix`` starts with ``.part.`` or is ``.tmp``. The file
+    has the permissions :func:`open` would give it (umask), not mkstemp's 0600."""
+    from ..ply import _umask
+
+    out = os.fspath(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{os.path.basename(out)}.{os.getpid()}.", suffix=suffix, dir=os.path.dirname(os.path.abspath(out)))
+    os.close(fd)
+    os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; the renamed file gets the permissions open() would give
+    return tmp
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:
+        return True  # exists (another user's) or cannot tell: keep its files
+    return True
+
+
+def remove_stale_temporaries(folder, name: str | None = None) -> list[str]:
+    """Remove the temporaries of :func:`temporary_file` in ``folder`` whose writer process is gone (a ``kill -9``
+    during an encode leaves its ``.part.mp4``); those of live processes (this one included) are kept. ``name``: only
+    the temporaries of that output file name. Returns the paths removed."""
+    folder = os.fspath(folder)
+    try:
+        entries = os.listdir(folder)
+    except OSError:
+        return []
+    removed = []
+    for entry in entries:
+        m = _TEMP_RE.match(entry)
+        if m is None or (name is not None and m.group("name") != name):
+            continue
+        pid = int(m.group("pid"))
+        if pid == os.getpid() or _pid_alive(pid):
+            continue
+        p = os.path.join(folder, entry)
+        try:
+            os.unlink(p)
+            removed.append(p)
+        except OSError:
+            pass
+    return removed
+
+
 def _check_frame(frame, i: int, path: str, shape) -> np.ndarray:
     a = np.asarray(frame)
     if a.dtype != np.uint8:
@@ -140,8 +196,9 @@ def encode_video(
                  odd sizes are refused unless ``pad_odd`` (then one edge-replicated column / row is added at
                  the right / bottom, so pixel coordinates of the original image are unchanged).
     path:        output file; the container follows the suffix (.mp4, .mov, .mkv, .h264). Written to a
-                 temporary file in the same folder and renamed on success. mp4 / mov get ``faststart`` (index
-                 first), so a truncated file still decodes up to the cut.
+                 temporary file in the same folder (``.<name>.<pid>.<random>.part<suffix>``, unique per call) and
+                 renamed on success; the temporaries of earlier writers of ``path`` that were killed are removed
+                 first. mp4 / mov get ``faststart`` (index first), so a truncated file still decodes up to the cut.
     fps:         frames per second (int, float or Fraction).
     gop:         I-frame every ``gop`` frames (frames 0, gop, 2 gop, ...); None: only frame 0 is an I-frame.
     crf:         x264 constant rate factor (0-51, lower = better quality).
@@ -168,8 +225,11 @@ def encode_video(
     if not os.path.isdir(folder):
         raise VideoFileError(f"{out_path}: folder {folder} does not exist")
 
-    fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(out_path) + ".", suffix=".part" + suffix, dir=folder)
-    os.close(fd)
+    remove_stale_temporaries(folder, os.path.basename(out_path))
+    try:
+        tmp = temporary_file(out_path, ".part" + suffix)
+    except OSError as e:
+        raise VideoFileError(f"{out_path}: cannot write in {folder} ({e.strerror or e})") from e
     try:
         n, width, height = _write(frames, tmp, out_path, fmt, rate, crf, preset, params, pad_odd)
         check = check_low_delay(tmp)

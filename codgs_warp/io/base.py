@@ -120,15 +120,20 @@ def user_cache_dir() -> str:
     return os.path.join(base, "codgs_warp")
 
 
-def _writable(folder: str) -> bool:
+def _write_problem(folder: str) -> str | None:
+    """Why files cannot be created in ``folder`` (created if missing), or None when they can."""
     try:
         os.makedirs(folder, exist_ok=True)
         fd, p = tempfile.mkstemp(dir=folder, prefix=".probe")
         os.close(fd)
         os.unlink(p)
-        return True
-    except OSError:
-        return False
+        return None
+    except OSError as e:
+        return e.strerror or str(e)
+
+
+def _writable(folder: str) -> bool:
+    return _write_problem(folder) is None
 
 
 def cache_root(root: str, cache_dir: str | None = None) -> str:
@@ -173,12 +178,22 @@ def encode_cached(jobs: Sequence[tuple[str, Sequence[str], Callable[[], object]]
             e.g. a downsampling factor); a change of settings or sources re-encodes.
     Returns:
         the mp4 paths in ``jobs`` order.
+
+    Several processes may fill one cache at once: every file is written under a temporary name of its own
+    (``.<name>.<pid>.<random>.part.mp4`` / ``.tmp``) and renamed into place, so the last writer wins with a complete
+    file; the temporaries of writers that were killed are removed here. A folder that cannot be written raises
+    ``OSError`` saying it is the encode cache and how to move it.
     """
     from tqdm import tqdm
 
     from ..codec import encode_video
+    from ..codec.encode import remove_stale_temporaries, temporary_file
 
-    os.makedirs(folder, exist_ok=True)
+    problem = _write_problem(folder)
+    if problem is not None:
+        raise OSError(f"{folder}: cannot write the encode cache (the low-delay H.264 re-encodes of the dataset's camera streams): "
+                      f"{problem}; pass cache_dir= to open_dataset or set CODGS_WARP_CACHE to a writable folder")
+    remove_stale_temporaries(folder)
     enc_kw = {k: settings[k] for k in ("fps", "gop", "crf", "preset", "x264_params") if k in settings}
     paths, todo = [], []
     for name, sources, factory in jobs:
@@ -204,9 +219,15 @@ def encode_cached(jobs: Sequence[tuple[str, Sequence[str], Callable[[], object]]
         name, mp4, meta, want, factory = item
         summary = encode_video(factory(), mp4, **enc_kw)
         want = dict(want, frames=summary.frames, width=summary.width, height=summary.height)
-        with open(meta + ".tmp", "w") as f:
-            json.dump(want, f)
-        os.replace(meta + ".tmp", meta)
+        tmp = temporary_file(meta)
+        try:
+            with open(tmp, "w") as f:
+                json.dump(want, f)
+            os.replace(tmp, meta)
+        except BaseException:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+            raise
         return name
 
     workers = workers or max(1, min(len(todo), os.cpu_count() or 1))

@@ -165,3 +165,195 @@ def test_variable_frame_rate_file_reports_every_frame(tiny_dataset, tiny_cameras
             got = [(fm.index, fm.kind) for fm in r]
     assert [i for i, _ in got] == list(range(12)) and r.skipped == []
     assert got[0][1] == "I" and all(k == "P" for _, k in got[1:])
+
+
+# ------------------------------------------------------------------------------------------- 4. kabsch input
+def _rotation(rng, angle):
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    Kx = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    return np.eye(3) + math.sin(angle) * Kx + (1 - math.cos(angle)) * Kx @ Kx
+
+
+def _angle(Ra, Rb):
+    return math.acos(min(1.0, max(-1.0, (np.trace(Ra.T @ Rb) - 1) / 2)))
+
+
+def test_kabsch_refuses_shapes_other_than_n_by_3(rng):
+    # [3,N] arrays were reshaped to [-1,3] and gave a rotation 37.7 degrees off; [2,50,3] was flattened; float16 as
+    # the SVD precision was accepted: each is now a ValueError naming the argument
+    from codgs_warp.motion import kabsch
+
+    src = rng.normal(size=(50, 3))
+    dst = src @ _rotation(rng, 0.4).T
+    with pytest.raises(ValueError, match=r"'src' must have shape \[N,3\], got \[3, 50\].*transpose"):
+        kabsch(src.T, dst.T, device="cpu")
+    with pytest.raises(ValueError, match=r"'dst' must have shape \[N,3\], got \[2, 25, 3\]"):
+        kabsch(src, dst.reshape(2, 25, 3), device="cpu")
+    with pytest.raises(ValueError, match=r"'src' must have shape \[N,3\], got \[150\]"):
+        kabsch(src.ravel(), dst, device="cpu")
+    with pytest.raises(ValueError, match="'svd' must be 'float64' or 'float32', got 'float16'"):
+        kabsch(src, dst, svd="float16", device="cpu")
+    with pytest.raises(ValueError, match="real numbers"):
+        kabsch(src.astype(complex), dst, device="cpu")
+    R, t = kabsch(np.zeros((0, 3)), np.zeros((0, 3)), device="cpu")  # N = 0 stays (I, 0)
+    assert np.array_equal(R, np.eye(3)) and np.array_equal(t, np.zeros(3))
+
+
+@pytest.mark.parametrize("svd", ["float64", "float32"])
+def test_kabsch_magnitude_limits(rng, svd):
+    # the stated range holds at both ends (rotation to 1e-6 rad, translation to 1e-9 of the scale) and is refused past
+    # them: coordinates of 1e78 gave a rotation 60 degrees off and 1e154 NaN; an extent of 1e-100 35 degrees off
+    from codgs_warp.motion import kabsch
+
+    src = rng.uniform(-1, 1, (40, 3))
+    R0 = _rotation(rng, 0.3)
+    t0 = np.array([0.1, -0.2, 0.3])
+    for s in (1e-30, 1e30 / 1.8):  # extent ~1e-30, |coordinate| just under 1e30
+        R, t = kabsch(src * s, (src @ R0.T + t0) * s, svd=svd, device="cpu")
+        assert _angle(R, R0) < 1e-6 and np.abs(t / s - t0).max() < 1e-9, s
+    for s in (1e78, 1e154, 1e31):
+        with pytest.raises(ValueError, match="beyond the supported magnitude 1e\\+30"):
+            kabsch(src * s, (src @ R0.T + t0) * s, svd=svd, device="cpu")
+    for s in (1e-31, 1e-100):
+        with pytest.raises(ValueError, match="below the supported 1e-30"):
+            kabsch(src * s, (src @ R0.T + t0) * s, svd=svd, device="cpu")
+    # coinciding points (extent 0) are a translation, not an error
+    R, t = kabsch(np.ones((5, 3)), np.ones((5, 3)) * 2, svd=svd, device="cpu")
+    assert _angle(R, np.eye(3)) < 1e-12 and np.abs(t - 1).max() < 1e-12
+    # far from the origin: fine to 1e-5 rad at 1e10 times the extent, a warning past 1e12 times
+    R, _ = kabsch(src + 1e10, src @ R0.T + t0 + 1e10, svd=svd, device="cpu")
+    assert _angle(R, R0) < 1e-5
+    with pytest.warns(RuntimeWarning, match="times their extent from the origin"):
+        kabsch(src + 1e14, src @ R0.T + t0 + 1e14, svd=svd, device="cpu")
+
+
+# ------------------------------------------------------------------------------------------- 5. encode cache
+_SETTINGS = {"fps": 30, "gop": None, "crf": 20, "preset": "veryfast", "x264_params": None}
+
+
+def _small_frames(n=3):
+    return [np.full((32, 32, 3), 40 * i, np.uint8) for i in range(n)]
+
+
+def test_two_writers_of_one_encode_cache_do_not_collide(tmp_path, monkeypatch):
+    # two runs fill one fresh cache at once; the second writer's fingerprint JSON is written and renamed while the
+    # first one is delayed after json.dump: with one fixed '<cam>.json.tmp' the delayed rename found no file
+    # (FileNotFoundError). Each writer now has a temporary of its own; both finish and the cache is complete.
+    import json
+    import threading
+    import time
+
+    import codgs_warp.io.base as base
+
+    real_dump = json.dump
+    both_dumped = threading.Barrier(2, timeout=60)
+
+    def dump(obj, f, *a, **k):
+        real_dump(obj, f, *a, **k)
+        f.flush()
+        both_dumped.wait()
+        if threading.current_thread().name == "delayed":
+            time.sleep(0.3)
+
+    monkeypatch.setattr(base.json, "dump", dump)
+    errors = []
+
+    def run():
+        try:
+            base.encode_cached([("cam0", [], _small_frames)], str(tmp_path / "cache"), _SETTINGS, progress=False)
+        except Exception as e:  # noqa: BLE001 - the failure is the finding
+            errors.append(e)
+
+    threads = [threading.Thread(target=run, name=n) for n in ("prompt", "delayed")]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(120)
+    assert errors == []
+    assert sorted(os.listdir(tmp_path / "cache")) == ["cam0.json", "cam0.mp4"]
+    monkeypatch.setattr(base.json, "dump", real_dump)
+    with open(tmp_path / "cache" / "cam0.json") as f:
+        assert json.load(f)["frames"] == 3
+
+
+def test_kill_during_an_encode_leaves_no_part_file_for_good(tmp_path):
+    # a process killed (SIGKILL) while it encodes into the cache leaves its '.part.mp4'; the next encode into that
+    # cache removes it (its writer is gone) and writes the stream; nothing but the finished files remains
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from codgs_warp.io.base import encode_cached
+
+    cache = tmp_path / "cache"
+    script = (
+        "import time, numpy as np\n"
+        "from codgs_warp.io.base import encode_cached\n"
+        "def frames():\n"
+        "    for i in range(100000):\n"
+        "        time.sleep(0.01)\n"
+        "        yield np.full((32, 32, 3), i % 250, np.uint8)\n"
+        f"encode_cached([('cam0', [], frames)], {str(cache)!r}, {_SETTINGS!r}, progress=False)\n"
+    )
+    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 120
+        parts = []
+        while time.monotonic() < deadline and not parts:
+            time.sleep(0.2)
+            parts = [f for f in (os.listdir(cache) if cache.is_dir() else []) if ".part." in f]
+            assert proc.poll() is None, "the writer ended before it was killed"
+        assert parts, "no .part file appeared"
+        time.sleep(0.5)  # frames reach the muxer
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(30)
+    assert any(".part." in f for f in os.listdir(cache))  # what the kill left
+    paths = encode_cached([("cam0", [], _small_frames)], str(cache), _SETTINGS, progress=False)
+    assert sorted(os.listdir(cache)) == ["cam0.json", "cam0.mp4"] and os.path.isfile(paths[0])
+
+
+# ------------------------------------------------------------------------------------------- 8. cache errors
+def test_an_unwritable_encode_cache_says_it_is_the_encode_cache(tmp_path):
+    # a cache folder that cannot be created (a file where its parent should be) gave a bare "[Errno 20] Not a
+    # directory"; the message now names the folder and says it is the encode cache and how to move it
+    from codgs_warp.io.base import encode_cached
+
+    (tmp_path / "blocker").write_text("a file, not a folder")
+    folder = tmp_path / "blocker" / "cache"
+    with pytest.raises(OSError) as e:
+        encode_cached([("cam0", [], _small_frames)], str(folder), _SETTINGS, progress=False)
+    msg = str(e.value)
+    assert msg.startswith(str(folder)) and "encode cache" in msg and "CODGS_WARP_CACHE" in msg, msg
+
+
+@pytest.mark.skipif(hasattr(os, "geteuid") and os.geteuid() == 0, reason="root writes into read-only folders")
+def test_a_read_only_encode_cache_says_it_is_the_encode_cache(tmp_path):
+    from codgs_warp.io.base import encode_cached
+
+    folder = tmp_path / "ro"
+    folder.mkdir()
+    folder.chmod(0o555)
+    try:
+        with pytest.raises(OSError, match="cannot write the encode cache") as e:
+            encode_cached([("cam0", [], _small_frames)], str(folder), _SETTINGS, progress=False)
+        assert str(e.value).startswith(str(folder))
+    finally:
+        folder.chmod(0o755)
+
+
+def test_cli_names_the_encode_cache_it_cannot_write(tmp_path, monkeypatch):
+    # a PanopticSports-layout folder whose streams must be encoded, with neither the dataset's '.codgs_cache' nor the
+    # user cache writable: one error line naming the cache folder as the encode cache
+    from robustness_cli import assert_clean_error, run_stream
+
+    from codgs_warp.synth import write_dataset
+
+    root = write_dataset(tmp_path / "pan", preset="tiny", frames=2, device="cpu", images=True, progress=False)
+    (tmp_path / "pan" / ".codgs_cache").write_text("in the way")
+    (tmp_path / "blocker").write_text("a file")
+    monkeypatch.setenv("CODGS_WARP_CACHE", str(tmp_path / "blocker" / "cache"))
+    proc = run_stream(root, tmp_path / "out", "--layout", "panoptic")
+    assert_clean_error(proc, str(tmp_path / "blocker" / "cache"), "cannot write the encode cache")
