@@ -545,6 +545,26 @@ class StreamController:
                     up._rasterizer = Rasterizer(up.device)
                 up._rasterizer.near = near
 
+    def _warn_configuration(self, g: Gaussians) -> None:
+        """Warn once, at the stream's first keyframe, of what makes the update unable to move anything
+        (:func:`codgs_warp.checks.configuration_warnings`)."""
+        from .checks import configuration_warnings
+
+        root = getattr(self.dataset, "root", "dataset")
+        for msg in configuration_warnings(self.train, self.test, self.config, g, near=self.near_m or 0.01):
+            warnings.warn(f"{root}: {msg}", stacklevel=3)
+
+    def _drop_oracle(self, mfs: dict) -> None:
+        """Remove the oracle baseline from this run (the keyframe is not the ground truth's): no oracle row, rather
+        than one that shows the keyframe under the oracle's name."""
+        self.baselines = tuple(b for b in self.baselines if b != "oracle")
+        self.methods = ("codec",) + self.baselines
+        self.states.pop("oracle", None)
+        mfs.pop("oracle", None)
+        if self.result is not None:
+            self.result.methods = self.methods
+            self.result.info["baselines"] = list(self.baselines)
+
     # ------------------------------------------------------------------ building blocks
     def _build(self) -> None:
         from .motion import MotionUpdater
@@ -620,11 +640,20 @@ class StreamController:
                     mf.motion_error_kinds_mm[kind] = _metrics.motion_error_mm(means, gt_means, mask)[0]
 
     def _set_oracle(self, t: int) -> tuple[np.ndarray | None, float]:
-        """Move the oracle to the ground truth of frame t; returns (gt means [N,3], upload ms)."""
+        """Move the oracle to the ground truth of frame t; returns (gt means [N,3], upload ms), or (None, 0) where
+        the ground truth of frame t holds NaN/Inf (warned: that frame has no motion error and no oracle value)."""
         if not self._gt_ok:
             return None, 0.0
         means, quats = self.dataset.ground_truth(t)
         means = np.ascontiguousarray(means, dtype=np.float32).reshape(-1, 3)
+        bad = ~(np.isfinite(means).all(axis=1) & np.isfinite(np.asarray(quats, dtype=np.float32).reshape(-1, 4)).all(axis=1))
+        if bad.any():
+            ds = self.dataset
+            root = getattr(ds, "root", "dataset")
+            src = os.path.join(root, "gt", f"{t:06d}.npz") if getattr(ds, "layout", None) == "synthetic" else f"{root}: ground truth"
+            warnings.warn(f"{src}: the ground truth of frame {t} has NaN/Inf in {int(bad.sum())} of {bad.size} Gaussians; "
+                          f"frame {t} is left out of the motion error and the oracle")
+            return None, 0.0
         if "oracle" in self.states:
             g = self.states["oracle"]
             t0 = time.perf_counter()
@@ -694,6 +723,7 @@ class StreamController:
                 mfs = {m: MethodFrame() for m in self.methods}
                 is_key = False
                 if kind == "I" or not self.states:
+                    first = not self.states
                     t0 = time.perf_counter()
                     g = self._load_keyframe(t)
                     if g is None:
@@ -709,6 +739,10 @@ class StreamController:
                         self._reset(g)
                         self._sync()
                         key_ms = (time.perf_counter() - t0) * 1000.0
+                        if first:
+                            self._warn_configuration(g)
+                            if "oracle" in self.baselines and not self._gt_ok:
+                                self._drop_oracle(mfs)  # warned in _reset: the keyframe is not the ground truth's
                         is_key = True
                         for m in self.methods:
                             mfs[m].ms.update(decode=decode_ms, keyframe=key_ms)
@@ -732,6 +766,8 @@ class StreamController:
                         mfs["oracle"].ms.setdefault("decode", decode_ms)
                         mfs["oracle"].ms["update"] = oracle_ms
                 for b in self.baselines:
+                    if b == "oracle" and gt_means is None:
+                        continue  # no usable ground truth at this frame (warned): no oracle value, not the keyframe's
                     if kind == "P" and not is_key and b == "flow":
                         mfs[b].ms["decode"] = decode_ms
                         if prev_images is None:
@@ -756,10 +792,11 @@ class StreamController:
                     ref = ds.reference_images(t)
                     ref = None if ref is None else np.asarray(ref)
                     for m in self.methods:
-                        self._evaluate(mfs[m], self.states[m], renders[m], ref, gt_means)
+                        if m in renders:
+                            self._evaluate(mfs[m], self.states[m], renders[m], ref, gt_means)
                 if self.keep_renders:
                     for m in self.methods:
-                        mfs[m].render = renders[m]
+                        mfs[m].render = renders.get(m)
                 fr = FrameResult(index=t, kind=kind, methods=mfs, reference=ref if self.keep_renders else None, keyframe=is_key)
                 results.append(fr)
                 yield fr

@@ -309,6 +309,16 @@ def _parse_baselines(text: str, has_gt: bool, explicit: bool) -> list[str]:
     return out
 
 
+def _check_out(out) -> None:
+    """``--out`` must name a folder (existing or not), before anything runs: not an empty string, not a file."""
+    if out is None:
+        return
+    if not str(out).strip():
+        raise ValueError("--out: the output folder is an empty string; name a folder, or leave --out away for runs/<dataset>-<preset>")
+    if os.path.exists(out) and not os.path.isdir(out):
+        raise ValueError(f"{out}: --out names a file, not a folder; the run writes metrics.json, frames.csv and more into a folder")
+
+
 def run_command(args) -> int:
     from tqdm import tqdm
 
@@ -328,13 +338,17 @@ def run_command(args) -> int:
         raise ValueError("run: give a DATASET folder or --demo")
     if args.frames is not None and args.frames <= 0:
         raise ValueError(f"--frames must be positive, got {args.frames}")
+    _check_out(args.out)
     ds = open_dataset(path, layout=args.layout)
     explicit = args.baselines != DEFAULT_BASELINES
     baselines = _parse_baselines(args.baselines, bool(getattr(ds, "has_ground_truth", False)), explicit)
     config = UpdateConfig.preset(args.preset)
     name = os.path.basename(os.path.normpath(os.fspath(ds.root)))
-    out = args.out or os.path.join("runs", f"{name}-{args.preset}")
-    os.makedirs(out, exist_ok=True)
+    out = args.out if args.out is not None else os.path.join("runs", f"{name}-{args.preset}")
+    try:
+        os.makedirs(out, exist_ok=True)
+    except OSError as e:
+        raise OSError(f"{out}: cannot create the output folder (--out): {e.strerror or e}") from None
     ctl = StreamController(
         ds,
         config,

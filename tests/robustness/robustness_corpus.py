@@ -187,6 +187,44 @@ def transform_dataset(root, scale: float = 1.0, offset=(0.0, 0.0, 0.0)) -> None:
         np.savez(p, **arrays)
 
 
+def keep_train_cameras(root, indices) -> list[str]:
+    """Reduce the synthetic dataset at ``root`` in place to the train cameras at ``indices`` (meta file and
+    dataset.json; the other streams stay on disk, unused). Returns the kept camera names."""
+    p = os.path.join(root, "train_meta.json")
+    md = _load(p)
+    idx = [int(i) for i in indices]
+    _dump(p, {**md, **{key: [[row[i] for i in idx] for row in md[key]] for key in ("k", "w2c", "fn", "cam_id")}})
+    dj = os.path.join(root, "dataset.json")
+    info = _load(dj)
+    names = [str(info["train_cameras"][i]) for i in idx]
+    _dump(dj, {**info, "train_cameras": names})
+    return names
+
+
+def duplicate_train_camera(root, src: int, dst: int) -> None:
+    """Make train camera ``dst`` a copy of camera ``src`` (same K, pose and stream): two cameras, one view."""
+    p = os.path.join(root, "train_meta.json")
+    md = _load(p)
+    for key in ("k", "w2c"):
+        for row in md[key]:
+            row[dst] = row[src]
+    _dump(p, md)
+    names = [str(n) for n in _load(os.path.join(root, "dataset.json"))["train_cameras"]]
+    shutil.copyfile(os.path.join(root, "videos", f"{names[src]}.mp4"), os.path.join(root, "videos", f"{names[dst]}.mp4"))
+
+
+def edit_keyframes(root, fn) -> None:
+    """Apply ``fn(Gaussians) -> None`` (in place) to every keyframe PLY of the dataset at ``root``."""
+    import glob
+
+    from codgs_warp.gaussians import Gaussians
+
+    for p in sorted(glob.glob(os.path.join(root, "keyframes", "*.ply"))):
+        g = Gaussians.load_ply(p, device="cpu")
+        fn(g)
+        g.save_ply(p)
+
+
 # ------------------------------------------------------------------------------------------- PLYs
 def read_ply_columns(path) -> dict[str, np.ndarray]:
     from codgs_warp.ply import read_ply_vertices

@@ -89,8 +89,9 @@ def test_render_that_loses_the_scene_to_the_near_plane_warns(tiny_dataset):
 # ------------------------------------------------------------------------------------------- 2. skew in K
 def test_skewed_K_projects_with_the_full_K(device):
     # a small Gaussian at (0.3, -0.2, 3) m seen by a camera at the origin with K[0,1] = 30: its image must sit at
-    # K p / z (89.8, 25.3) px, where the lift's K^-1 puts it; the rasterizer ignored the skew and drew it at u = 91.5.
-    # Tolerance 0.05 px on the alpha-weighted centroid (a 1 mm Gaussian: the footprint is the 0.3 px^2 low-pass).
+    # K p / z = (72.0, 25.3) px, where the lift's K^-1 puts it; the rasterizer ignored the skew and drew it at u = 74.0
+    # (issue 16's K: 91.5 against 89.8). Tolerance 0.05 px on the alpha-weighted centroid (a 1 mm Gaussian: the
+    # footprint is the 0.3 px^2 low-pass).
     W, H = 128, 64
     K = np.array([[100.0, 30.0, 64.0], [0.0, 100.0, 32.0], [0.0, 0.0, 1.0]])
     rig = CameraRig.from_arrays(Ks=K, viewmats=np.eye(4), width=W, height=H)
@@ -357,3 +358,124 @@ def test_cli_names_the_encode_cache_it_cannot_write(tmp_path, monkeypatch):
     monkeypatch.setenv("CODGS_WARP_CACHE", str(tmp_path / "blocker" / "cache"))
     proc = run_stream(root, tmp_path / "out", "--layout", "panoptic")
     assert_clean_error(proc, str(tmp_path / "blocker" / "cache"), "cannot write the encode cache")
+
+
+# ------------------------------------------------------------------------------------------- 6. nothing can move
+def _stream_warnings(root, frames=3, baselines=("static",)):
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        res = StreamController(root, "medium", device="cpu", baselines=baselines).run(frames)
+    return res, [str(w.message) for w in caught]
+
+
+def test_one_train_camera_warns_that_nothing_can_move(dataset_copy):
+    # one train camera can never meet the K = 2 consensus: the codec update equals the static keyframe exactly
+    # (delta PSNR 0), and the run said nothing. It now warns once, at the start, with the reason.
+    from robustness_corpus import keep_train_cameras
+
+    root = dataset_copy()
+    keep_train_cameras(root, [0])
+    res, msgs = _stream_warnings(root)
+    hits = [m for m in msgs if "1 train camera" in m and "never move" in m]
+    assert len(hits) == 1 and hits[0].startswith(str(root)), msgs
+    np.testing.assert_array_equal(_psnr_series(res, "codec"), _psnr_series(res, "static"))  # the finding itself
+
+
+def test_identical_train_cameras_are_named(dataset_copy):
+    # a rig of two cameras that are one view (same K, pose and stream): one physical view passes the consensus
+    from robustness_corpus import duplicate_train_camera, keep_train_cameras
+
+    root = dataset_copy()
+    names = keep_train_cameras(root, [0, 1])
+    duplicate_train_camera(root, 0, 1)
+    _, msgs = _stream_warnings(root, frames=2)
+    hits = [m for m in msgs if "are one view" in m]
+    assert len(hits) == 1 and f"{names[0]}, {names[1]}" in hits[0] and "1 distinct view" in hits[0], msgs
+
+
+@pytest.mark.parametrize("case", ["behind", "transparent"])
+def test_keyframe_nobody_can_see_warns(dataset_copy, case):
+    # every Gaussian 1 km above the dome (behind every camera), or all with opacity ~2e-9: 10 dB, exit 0, no word;
+    # now one warning per reason at the start (train cameras: nothing to lift; test cameras: background only)
+    import warp as wp
+
+    from robustness_corpus import edit_keyframes
+
+    def move(g):
+        g.means.assign(wp.array(g.means_numpy() + np.float32([0.0, 0.0, 1000.0]), dtype=wp.vec3, device="cpu"))
+
+    def fade(g):
+        g.opacity_logits.fill_(-20.0)
+
+    root = dataset_copy()
+    edit_keyframes(root, move if case == "behind" else fade)
+    res, msgs = _stream_warnings(root, frames=2)
+    if case == "behind":
+        for who in ("train", "test"):
+            hits = [m for m in msgs if f"inside the image of any {who} camera" in m]
+            assert len(hits) == 1, (who, msgs)
+    else:
+        assert len([m for m in msgs if "transparent" in m]) == 1, msgs
+    assert np.nanmax(_psnr_series(res, "codec")) < 15  # the numbers are as bad as before: the run now says why
+
+
+def test_a_sound_configuration_warns_of_nothing(tiny_dataset):
+    # the checks stay quiet on the tiny scene as written (no false alarm)
+    from codgs_warp.checks import configuration_warnings
+    from codgs_warp.config import UpdateConfig
+
+    ds = open_dataset(tiny_dataset)
+    assert configuration_warnings(ds.train, ds.test, UpdateConfig.preset("medium"), ds.load_keyframe(0, device="cpu")) == []
+
+
+# ------------------------------------------------------------------------------------------- 8. smaller ones
+def test_keyframe_of_another_size_prints_no_oracle_row(tiny_dataset, tmp_path):
+    # --keyframes whose PLYs hold half the Gaussians: the run said "no oracle" yet reported an oracle whose numbers
+    # were the static keyframe's; the oracle is now left out of the run (metrics.json and the summary table)
+    from codgs_warp.stream_cli import summary_table
+
+    kd = tmp_path / "keyframes"
+    kd.mkdir()
+    for t in (0, 8):
+        g = Gaussians.load_ply(tiny_dataset / "keyframes" / f"{t:06d}.ply", device="cpu")
+        n = g.count // 2
+        Gaussians.from_native(means=g.means_numpy()[:n], quats=g.quats_numpy()[:n], log_scales=g.log_scales.numpy()[:n],
+                              opacity_logits=g.opacity_logits.numpy()[:n], sh=g.sh_numpy()[:n], device="cpu").save_ply(kd / f"{t:06d}.ply")
+    with pytest.warns(UserWarning, match="no oracle"):
+        res = StreamController(tiny_dataset, "light", device="cpu", keyframes=kd, baselines=("static", "oracle")).run(3)
+    d = res.to_dict()
+    assert list(d["methods"]) == ["codec", "static"] and d["baselines"] == ["static"]
+    assert not any(row.startswith("oracle") for row in summary_table(d).splitlines())
+
+
+def test_nan_in_one_ground_truth_frame_is_skipped_with_a_warning(dataset_copy):
+    # NaN means in gt/000002.npz: frame 2's motion error was dropped from the means without a word (and the oracle was
+    # drawn from NaN positions); now a warning names the file and the frame, and frame 2 has neither value
+    root = dataset_copy()
+    p = root / "gt" / "000002.npz"
+    with np.load(p) as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays["means"][5:9] = np.nan
+    np.savez(p, **arrays)
+    with pytest.warns(UserWarning, match=r"000002\.npz: the ground truth of frame 2 has NaN/Inf in 4 of"):
+        res = StreamController(root, "light", device="cpu", baselines=("static", "oracle")).run(4)
+    d = res.to_dict()
+    assert d["methods"]["codec"]["motion_error_mm"][2] is None and d["methods"]["oracle"]["psnr"][2] is None
+    assert all(d["methods"]["codec"]["motion_error_mm"][i] is not None for i in (0, 1, 3))
+    assert d["methods"]["oracle"]["psnr"][3] > 50  # the next frame has its oracle again
+
+
+@pytest.mark.parametrize("case", ["file", "empty", "under_a_file"])
+def test_out_must_name_a_folder(tiny_dataset, tmp_path, case):
+    # --out naming a file gave a bare "[Errno 17] File exists"; --out '' silently wrote to runs/<dataset>-<preset>
+    from robustness_cli import assert_clean_error, run_cli
+
+    (tmp_path / "a_file").write_text("not a folder")
+    out = {"file": tmp_path / "a_file", "empty": "", "under_a_file": tmp_path / "a_file" / "run"}[case]
+    proc = run_cli("run", tiny_dataset, "--device", "cpu", "--out", out, "--no-video", "--baselines", "none", "--frames", "2", cwd=tmp_path)
+    line = assert_clean_error(proc, "--out")
+    assert "Errno" not in line
+    if case == "empty":
+        assert "empty" in line and not (tmp_path / "runs").exists()
+    else:
+        assert str(tmp_path / "a_file") in line and (tmp_path / "a_file").read_text() == "not a folder"
