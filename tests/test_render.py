@@ -9,6 +9,7 @@ float32, the twin in float64; a pixel can only differ beyond rounding where a Ga
 from __future__ import annotations
 
 import math
+import warnings
 
 import numpy as np
 import pytest
@@ -333,8 +334,15 @@ def test_behind_camera_and_near_plane(device):
     # the twin (tolerance as in the random-scene test).
     rig = _identity_rig()
     for mean in [(0.0, 0.0, -2.0), (0.0, 0.0, 0.005), (0.3, 0.2, 0.0)]:
-        out = render(_one(mean, (0.5, 0.5, 0.5), 0.99, device=device), rig, device=device)
-        assert np.all(out.alpha == 0) and np.all(out.depth == 0) and np.all(out.rgb == 0), mean
+        ras = Rasterizer(device)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            out = ras.render(_one(mean, (0.5, 0.5, 0.5), 0.99, device=device), rig)
+        assert np.all(out.alpha.numpy() == 0) and np.all(out.depth.numpy() == 0) and np.all(out.rgb.numpy() == 0), mean
+        # the one Gaussian in front of the camera but before the near plane is counted, and the render says so
+        near_lost = mean[2] == 0.005
+        assert ras.near_culled() == int(near_lost)
+        assert len([w for w in caught if "near plane" in str(w.message)]) == int(near_lost), mean
     g = Gaussians.from_arrays(
         means=[(0.05, 0.0, 0.02), (0.0, 0.01, 0.011), (0.0, 0.0, 2.0)], quats=[(1, 0, 0, 0)] * 3,
         scales=[(0.1, 0.1, 0.1), (0.02, 0.05, 0.01), (0.3, 0.3, 0.3)], opacities=[0.7, 0.6, 0.9],

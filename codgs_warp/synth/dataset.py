@@ -120,7 +120,7 @@ def visible_mask(means: np.ndarray, scales: np.ndarray, rig, depth: np.ndarray, 
         ok = z > 0.01
         zs = np.where(ok, z, 1.0)
         u = K[0, 0] * pc[:, 0] / zs + K[0, 1] * pc[:, 1] / zs + K[0, 2]
-        v = K[1, 1] * pc[:, 1] / zs + K[1, 2]
+        v = K[1, 0] * pc[:, 0] / zs + K[1, 1] * pc[:, 1] / zs + K[1, 2]
         ok &= (u >= 0) & (u < W) & (v >= 0) & (v < H)
         idx = np.flatnonzero(ok)
         j = np.clip(u[idx].astype(np.int64), 0, W - 1)

@@ -176,8 +176,8 @@ def _in_frustum(rig: CameraRig, pts: np.ndarray, radius: float) -> np.ndarray:
         z = pc[:, 2]
         front = z > 0.01 - radius
         zs = np.maximum(z, 0.01)
-        u = K[0, 0] * pc[:, 0] / zs + K[0, 2]
-        v = K[1, 1] * pc[:, 1] / zs + K[1, 2]
+        u = (K[0, 0] * pc[:, 0] + K[0, 1] * pc[:, 1]) / zs + K[0, 2]  # the full K, as the rasterizer projects
+        v = (K[1, 0] * pc[:, 0] + K[1, 1] * pc[:, 1]) / zs + K[1, 2]
         r = K[0, 0] * radius / zs
         out[c] = front & (u > -r) & (u < rig.width + r) & (v > -r) & (v < rig.height + r)
     return out

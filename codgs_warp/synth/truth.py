@@ -21,7 +21,7 @@ def project(rig, c: int, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     p = np.asarray(points, dtype=np.float64) @ V[:3, :3].T + V[:3, 3]
     z = p[:, 2]
     zs = np.where(np.abs(z) > 1e-9, z, 1e-9)
-    uv = np.stack([K[0, 0] * p[:, 0] / zs + K[0, 1] * p[:, 1] / zs + K[0, 2], K[1, 1] * p[:, 1] / zs + K[1, 2]], 1)
+    uv = np.stack([K[0, 0] * p[:, 0] / zs + K[0, 1] * p[:, 1] / zs + K[0, 2], K[1, 0] * p[:, 0] / zs + K[1, 1] * p[:, 1] / zs + K[1, 2]], 1)
     return uv, z
 
 

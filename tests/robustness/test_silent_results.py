@@ -50,6 +50,63 @@ def test_millimetre_scene_streams_like_the_metre_one(dataset_copy, metre_run):
     assert res.to_dict()["near_m"] == pytest.approx(ctl.near_m)
 
 
+@pytest.mark.parametrize("scale", [1e-4, 1e5])
+def test_stream_is_unchanged_at_the_ends_of_the_scale_range(dataset_copy, metre_run, scale):
+    # the ends of the range docs/robustness.md states for a whole stream (update and renderer): the tiny scene in
+    # units 1e-4 and 1e5 times the metre streams to the metre run's PSNR (codec and static, 0.05 dB)
+    _, res_m = metre_run
+    root = dataset_copy(f"s{scale:g}")
+    transform_dataset(root, scale=scale)
+    res = StreamController(root, "medium", device="cpu", baselines=("static",)).run(4)
+    for method in ("codec", "static"):
+        np.testing.assert_allclose(_psnr_series(res, method), _psnr_series(res_m, method), atol=0.05, err_msg=method)
+
+
+def _moved(g, rig, scale=1.0, offset=(0.0, 0.0, 0.0)):
+    """The keyframe ``g`` and the rig in world coordinates ``scale x + offset``: the same pictures."""
+    off = np.asarray(offset, np.float64)
+    m = (g.means_numpy().astype(np.float64) * scale + off).astype(np.float32)
+    g2 = Gaussians.from_native(means=m, quats=g.quats_numpy(), log_scales=g.log_scales.numpy() + np.float32(math.log(scale)),
+                               opacity_logits=g.opacity_logits.numpy(), sh=g.sh_numpy(), device=g.device)
+    V = rig.viewmats.copy()
+    V[:, :3, 3] = scale * V[:, :3, 3] - np.einsum("cij,j->ci", V[:, :3, :3], off)
+    return g2, CameraRig.from_arrays(Ks=rig.Ks, viewmats=V, width=rig.width, height=rig.height)
+
+
+@pytest.mark.parametrize("scale", [1e-12, 1e12])
+def test_renderer_scale_limits(tiny_dataset, scale):
+    # the renderer's stated scale range (docs/robustness.md): the keyframe and test cameras in units 1e-12 and 1e12
+    # times the metre, near plane from scene_near_plane, render the metre picture (alpha to 1e-4, colour to 60 dB);
+    # float32 squares of the log-scales' exponentials limit it near 1e+-19
+    from codgs_warp.metrics import psnr
+
+    ds = open_dataset(tiny_dataset)
+    g, rig = ds.load_keyframe(0, device="cpu"), ds.test
+    ras = Rasterizer("cpu")
+    ref = ras.render(g, rig, near=scene_near_plane(g, rig))
+    ref_a, ref_rgb = ref.alpha.numpy().copy(), ref.rgb.numpy().copy()
+    g2, rig2 = _moved(g, rig, scale=scale)
+    out = ras.render(g2, rig2, near=scene_near_plane(g2, rig2))
+    assert np.abs(out.alpha.numpy() - ref_a).max() < 1e-4
+    assert np.all(psnr(np.clip(out.rgb.numpy(), 0, 1), np.clip(ref_rgb, 0, 1)) > 60)
+
+
+@pytest.mark.parametrize("offset, floor_db", [(1e4, 50.0), (1e5, 40.0)])
+def test_renderer_offset_limits(tiny_dataset, offset, floor_db):
+    # the scene and cameras moved 1e4 / 1e5 m from the origin (along (1, -0.5, 0.3)): the render stays within
+    # floor_db of the one at the origin (measured 58.0 and 44.5 dB); the float32 means and view matrices are the
+    # limit (their spacing is 1 mm at 1e4 m, 8 mm at 1e5 m), and at 1e6 m it falls to ~32 dB
+    from codgs_warp.metrics import psnr
+
+    ds = open_dataset(tiny_dataset)
+    g, rig = ds.load_keyframe(0, device="cpu"), ds.test
+    ras = Rasterizer("cpu")
+    ref = ras.render(g, rig).rgb.numpy().copy()
+    g2, rig2 = _moved(g, rig, offset=offset * np.array([1.0, -0.5, 0.3]))
+    out = ras.render(g2, rig2).rgb.numpy()
+    assert np.all(psnr(np.clip(out, 0, 1), np.clip(ref, 0, 1)) > floor_db)
+
+
 def test_near_plane_is_settable_and_reaches_the_update(tiny_dataset):
     # pins "settable": a fixed near plane is used by the test render and by the update's depth render
     ctl = StreamController(tiny_dataset, "light", device="cpu", near=0.25, evaluate=False)
