@@ -537,7 +537,8 @@ class StreamController:
         self.near_m = near
         if self.result is not None:
             self.result.info["near_m"] = near  # the last keyframe's
-        self._rasterizer.near = near
+        if self._rasterizer is not None:
+            self._rasterizer.near = near
         for up in (self._updater, self._flow_updater):
             if up is not None:
                 # MotionUpdater.step renders depth with its own Rasterizer at that rasterizer's near plane
