@@ -137,25 +137,28 @@ def scene_near_plane(means, cameras: CameraRig, *, fraction: float = NEAR_FRACTI
         raise ValueError(f"scene_near_plane: 'fraction' must lie in (0, 1), got {fraction!r}")
     if isinstance(means, Gaussians):
         means = means.means_numpy()
-    m = np.asarray(means, dtype=np.float64).reshape(-1, 3)
+    m = np.asarray(means).reshape(-1, 3)
+    if m.shape[0] > 8192:  # a median needs no more (and this runs on the host at every keyframe)
+        m = m[:: -(-m.shape[0] // 8192)]
+    m = m.astype(np.float64)
     m = m[np.isfinite(m).all(axis=1)]
     if m.shape[0] == 0 or len(cameras) == 0:
         return DEFAULT_NEAR
-    if m.shape[0] > 100_000:
-        m = m[:: -(-m.shape[0] // 100_000)]
     depths, dists = [], []
     for c in range(len(cameras)):
-        V = cameras.viewmats[c]
-        X = m @ V[:3, :3].T + V[:3, 3]
-        dists.append(float(np.median(np.linalg.norm(X, axis=1))))
+        V, K = cameras.viewmats[c], cameras.Ks[c]
+        X = np.einsum("ij,nj->ni", V[:3, :3], m) + V[:3, 3]  # einsum: no BLAS threads for a [n,3] x [3,3] product
+        dists.append(float(np.median(np.sqrt(np.einsum("ni,ni->n", X, X)))))
         z = X[:, 2]
         front = z > 0
         if not front.any():
             continue
-        uv = (X[front] @ cameras.Ks[c].T)[:, :2] / z[front, None]
-        inside = (uv[:, 0] >= 0) & (uv[:, 0] < cameras.width) & (uv[:, 1] >= 0) & (uv[:, 1] < cameras.height)
+        Xf, zf = X[front], z[front]
+        u = (K[0, 0] * Xf[:, 0] + K[0, 1] * Xf[:, 1]) / zf + K[0, 2]
+        v = (K[1, 0] * Xf[:, 0] + K[1, 1] * Xf[:, 1]) / zf + K[1, 2]
+        inside = (u >= 0) & (u < cameras.width) & (v >= 0) & (v < cameras.height)
         if inside.any():
-            depths.append(float(np.median(z[front][inside])))
+            depths.append(float(np.median(zf[inside])))
     d = min(depths) if depths else min(dists)
     near = float(fraction) * d
     return near if np.isfinite(near) and near > 0 else DEFAULT_NEAR
