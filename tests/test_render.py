@@ -9,6 +9,7 @@ float32, the twin in float64; a pixel can only differ beyond rounding where a Ga
 from __future__ import annotations
 
 import math
+import warnings
 
 import numpy as np
 import pytest
@@ -143,19 +144,27 @@ def test_sh_sign_conventions(device):
 
 
 # ---------------------------------------------------------------------------------------------- projection and binning
-def test_projection_kernel_matches_twin(device, rng):
+@pytest.mark.parametrize("skew", [False, True], ids=["K", "skewed_K"])
+def test_projection_kernel_matches_twin(device, rng, skew):
+    # with skew: random K[0,1] and K[1,0] up to 0.5 fx (the full K projects, in the kernel as in the twin)
     g = _random_scene(rng, 200, device)
     rig = _rig(2, rng)
+    if skew:
+        Ks = rig.Ks.copy()
+        Ks[:, 0, 1] = rng.uniform(-0.5, 0.5, 2) * F
+        Ks[:, 1, 0] = rng.uniform(-0.2, 0.2, 2) * F
+        rig = CameraRig.from_arrays(Ks=Ks, viewmats=rig.viewmats, width=W, height=H)
     C, N = 2, g.count
     tiles_x, tiles_y = (W + 15) // 16, (H + 15) // 16
     Ks, Vs = rig.warp_arrays(device)
     splats = wp.zeros(C * N, dtype=kr.vec8, device=device)
     colors = wp.zeros(C * N, dtype=wp.vec3, device=device)
     touched = wp.zeros(C * N, dtype=wp.int64, device=device)
+    counts = wp.zeros(3, dtype=wp.int64, device=device)
     wp.launch(
         kr.project_gaussians_rgb, dim=C * N,
         inputs=[g.means, g.quats, g.log_scales, g.opacity_logits, g.sh, Ks, Vs, C, W, H, tiles_x, tiles_y, 0.01],
-        outputs=[splats, colors, touched], device=device,
+        outputs=[splats, colors, touched, counts], device=device,
     )
     # Gaussian-major layout: index n * C + cam
     s = splats.numpy().reshape(N, C, 8).transpose(1, 0, 2)
@@ -357,8 +366,15 @@ def test_behind_camera_and_near_plane(device):
     # the twin (tolerance as in the random-scene test).
     rig = _identity_rig()
     for mean in [(0.0, 0.0, -2.0), (0.0, 0.0, 0.005), (0.3, 0.2, 0.0)]:
-        out = render(_one(mean, (0.5, 0.5, 0.5), 0.99, device=device), rig, device=device)
-        assert np.all(out.alpha == 0) and np.all(out.depth == 0) and np.all(out.rgb == 0), mean
+        ras = Rasterizer(device)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            out = ras.render(_one(mean, (0.5, 0.5, 0.5), 0.99, device=device), rig)
+        assert np.all(out.alpha.numpy() == 0) and np.all(out.depth.numpy() == 0) and np.all(out.rgb.numpy() == 0), mean
+        # the one Gaussian in front of the camera but before the near plane is counted, and the render says so
+        near_lost = mean[2] == 0.005
+        assert ras.near_culled() == int(near_lost)
+        assert len([w for w in caught if "near plane" in str(w.message)]) == int(near_lost), mean
     g = Gaussians.from_arrays(
         means=[(0.05, 0.0, 0.02), (0.0, 0.01, 0.011), (0.0, 0.0, 2.0)], quats=[(1, 0, 0, 0)] * 3,
         scales=[(0.1, 0.1, 0.1), (0.02, 0.05, 0.01), (0.3, 0.3, 0.3)], opacities=[0.7, 0.6, 0.9],
