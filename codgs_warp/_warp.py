@@ -20,8 +20,20 @@ def init() -> None:
 
 
 def get_device(device=None):
-    """Resolve ``device`` (None: CUDA if present, else CPU) to a ``wp.context.Device``."""
+    """Resolve ``device`` (None: CUDA if present, else CPU) to a ``wp.context.Device``.
+
+    A device that does not exist raises ``ValueError`` naming the devices there are (and, for a CUDA device on a
+    machine without one, that no CUDA device was found)."""
     init()
     if device is None:
         return wp.get_device("cuda:0" if wp.is_cuda_available() else "cpu")
+    if isinstance(device, str):
+        have = [d.alias for d in wp.get_devices()]
+        if device not in have and device != "cuda":
+            if device.startswith("cuda") and not wp.is_cuda_available():
+                raise ValueError(f"device {device!r}: no CUDA device was found (no NVIDIA driver or GPU visible to Warp); devices here: "
+                                 f"{', '.join(have)} (use --device cpu)")
+            raise ValueError(f"device {device!r}: no such device; devices here: {', '.join(have)}")
+        if device == "cuda" and not wp.is_cuda_available():
+            raise ValueError(f"device 'cuda': no CUDA device was found (no NVIDIA driver or GPU visible to Warp); devices here: {', '.join(have)}")
     return wp.get_device(device)

@@ -20,7 +20,10 @@ _SUBCOMMANDS = [
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from . import __version__
+
     parser = argparse.ArgumentParser(prog="codgs-warp", description="Codec-driven 3D Gaussian Splatting streaming (CoDGS) on Warp.")
+    parser.add_argument("--version", action="version", version=f"codgs-warp {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for mod in _SUBCOMMANDS:
         importlib.import_module(mod).register(sub)

@@ -2,9 +2,13 @@
 
 :class:`StreamController` plays a multi-view H.264 dataset (``codgs_warp.io.open_dataset``) frame by frame:
 
-* **I-frame** — the Gaussians of every method are replaced by that frame's keyframe (a PLY ``%06d.ply`` in the
-  ``keyframes`` folder when given, else the dataset's own keyframe source). With no keyframe for an I-frame the
-  stream stops with an error, or (``on_missing_keyframe="propagate"``) warns and keeps propagating.
+* **I-frame** — the Gaussians of every method are replaced by that frame's keyframe (from ``keyframes`` when
+  given: any form :func:`codgs_warp.io.keyframes.open_keyframes` takes, a ``%06d.ply`` folder, a single PLY, an
+  INRIA output folder or a ``params.npz``; else the dataset's own keyframe source). With no keyframe for an I-frame
+  the stream stops with an error, or (``on_missing_keyframe="propagate"``) warns and keeps propagating.
+* **before frame 0** — the Warp kernels are loaded (compiled on a first run) before the clock starts, timed apart
+  as ``warmup_ms``; the alignment check (:mod:`codgs_warp.alignment`) renders frame 0's keyframe at the train
+  cameras and compares it with their decoded frame 0, warning with the PSNR and the likely causes when it fails.
 * **P-frame** — the codec method (``"codec"``) is moved by :class:`codgs_warp.motion.MotionUpdater` from the
   frame's motion vectors. If the update leaves a NaN/Inf in the Gaussians, the frame's update is skipped with a
   warning and the previous state restored: a NaN never propagates.
@@ -377,7 +381,9 @@ class StreamController:
         dataset: a ``codgs_warp.io.Dataset`` (or a path, opened with ``open_dataset``).
         config: ``codgs_warp.config.UpdateConfig`` (or a preset name "light" | "medium" | "heavy").
         device: Warp device (None: CUDA when present, else CPU).
-        keyframes: folder of INRIA PLYs ``%06d.ply`` named by I-frame index, overriding the dataset's keyframes.
+        keyframes: a keyframe source overriding the dataset's: a path in any form of
+            :func:`codgs_warp.io.keyframes.open_keyframes` (a ``%06d.ply`` folder, one PLY for frame 0, an INRIA 3DGS
+            output folder, a Dynamic 3D Gaussians ``params.npz``) or a :class:`~codgs_warp.io.keyframes.KeyframeSource`.
         on_missing_keyframe: "error" (stop with a ValueError) or "propagate" (warn, keep the current Gaussians).
             Frame 0 always needs a keyframe.
         baselines: any of "static", "oracle" (needs ground truth), "flow".
@@ -386,6 +392,8 @@ class StreamController:
         threads: decoder threads (or processes) of the MultiViewReader (None: its default).
         decode_backend: "thread" or "process" (spawned decoder processes; see ``codgs_warp.codec.multiview``).
         flow_preset: DIS preset of the flow baseline.
+        alignment_check: run the alignment check before streaming (default True); min_alignment_psnr: its threshold (dB).
+        warmup: load the Warp kernels before the first frame (default True), so that compilation is not timed.
     """
 
     def __init__(
@@ -402,6 +410,9 @@ class StreamController:
         threads: int | None = None,
         decode_backend: Literal["thread", "process"] = "thread",
         flow_preset: str = "medium",
+        alignment_check: bool = True,
+        min_alignment_psnr: float | None = None,
+        warmup: bool = True,
     ):
         from .config import UpdateConfig
 
@@ -423,9 +434,19 @@ class StreamController:
         self.dataset = dataset
         self.config = config
         self.device = get_device(device)
-        self.keyframes_dir = os.fspath(keyframes) if keyframes is not None else None
-        if self.keyframes_dir is not None and not os.path.isdir(self.keyframes_dir):
-            raise OSError(f"{self.keyframes_dir}: keyframe folder not found")
+        from .io.keyframes import KeyframeSource, open_keyframes
+
+        if keyframes is None or isinstance(keyframes, KeyframeSource):
+            self.keyframe_source = keyframes
+        else:
+            self.keyframe_source = open_keyframes(keyframes)
+        self.keyframes_dir = None if self.keyframe_source is None else self.keyframe_source.path  # the path read
+        from .alignment import DEFAULT_MIN_PSNR
+
+        self.alignment_check = bool(alignment_check)
+        self.min_alignment_psnr = DEFAULT_MIN_PSNR if min_alignment_psnr is None else float(min_alignment_psnr)
+        self.warmup = bool(warmup)
+        self.alignment = None  # the AlignmentReport of the last stream(), when the check ran
         self.on_missing_keyframe = on_missing_keyframe
         self.baselines = baselines
         self.methods = ("codec",) + baselines
@@ -474,11 +495,8 @@ class StreamController:
         return self.states.get("codec")
 
     def _load_keyframe(self, t: int) -> Gaussians | None:
-        if self.keyframes_dir is not None:
-            path = os.path.join(self.keyframes_dir, f"{t:06d}.ply")
-            if os.path.isfile(path):
-                return Gaussians.load_ply(path, device=self.device)
-            return None
+        if self.keyframe_source is not None:
+            return self.keyframe_source.load(t, device=self.device)
         if t in set(self.dataset.keyframe_indices):
             g = self.dataset.load_keyframe(t, device=self.device)
             return g.to(self.device) if g is not None and g.device != self.device else g
@@ -511,6 +529,59 @@ class StreamController:
                         warnings.warn(f"{getattr(ds, 'root', 'dataset')}: no motion-kind labels ({e}); motion error per kind not reported")
             elif "oracle" in self.baselines or self.evaluate:
                 warnings.warn(f"{getattr(ds, 'root', 'dataset')}: the keyframe has {g.count} Gaussians but the ground truth {gt_means.shape[0]}: no motion error, no oracle")
+
+    def _missing_keyframe_message(self, t: int, *, i_frame: bool = False) -> str:
+        """The error for a frame without keyframe: which source was read and every form a keyframe can take."""
+        from .io.keyframes import KEYFRAME_FORMS
+
+        ds = self.dataset
+        root = getattr(ds, "root", "dataset")
+        if self.keyframe_source is not None:
+            src = self.keyframe_source.describe()
+        else:
+            src = f"{root} (the dataset's keyframes: {'frames ' + str(list(ds.keyframe_indices)[:8]) if ds.keyframe_indices else 'none'})"
+        how = f"give --keyframes PATH (keyframes=...): {KEYFRAME_FORMS}; the keyframe is a 3DGS trained on frame 0 in the calibration's coordinate frame"
+        if not i_frame:
+            return f"{src}: no keyframe for frame {t}, the first frame of the stream; the stream needs one to start from: {how}"
+        return (f"{src}: frame {t} is an I-frame but has no keyframe; {how}; or let the stream propagate through it "
+                "(--propagate, on_missing_keyframe='propagate'), or re-encode with a longer I-frame period (--gop)")
+
+    def _warm_up(self) -> float:
+        """Load (and on a first run compile) every Warp kernel module of the pipeline on the device; returns ms.
+
+        Run before the first frame so that no stage's time includes compilation or module loading.
+        """
+        import importlib
+        import pkgutil
+
+        from . import kernels as _kernels
+
+        if self._rasterizer is None:
+            self._build()
+        t0 = time.perf_counter()
+        mods = [importlib.import_module(f"{_kernels.__name__}.{m.name}") for m in pkgutil.iter_modules(_kernels.__path__)]
+        for m in mods:
+            wp.load_module(m, device=self.device)
+        self._sync()
+        return (time.perf_counter() - t0) * 1000.0
+
+    def _check_alignment(self):
+        """The alignment check of frame 0's keyframe against frame 0 of the train streams (None when frame 0 has no
+        keyframe: the loop then stops with the missing-keyframe error). Warns when it fails."""
+        from .alignment import check_alignment, first_frames
+
+        g = self._load_keyframe(0)
+        if g is None:
+            return None
+        if self._rasterizer is None:
+            self._build()
+        images = first_frames(list(self.dataset.train_videos))
+        cams = getattr(self.keyframe_source, "cameras", None)
+        report = check_alignment(g, self.train, images, background=self.background, min_psnr=self.min_alignment_psnr,
+                                 rasterizer=self._rasterizer, training_cameras=cams)
+        if not report.ok:
+            warnings.warn(f"{getattr(self.dataset, 'root', 'dataset')}: {report.message()}")
+        return report
 
     # ------------------------------------------------------------------ building blocks
     def _build(self) -> None:
@@ -628,8 +699,13 @@ class StreamController:
             config=_config_dict(self.config),
             baselines=list(self.baselines),
             has_ground_truth=bool(getattr(ds, "has_ground_truth", False)),
-            keyframe_source=self.keyframes_dir if self.keyframes_dir is not None else "dataset",
+            keyframe_source=self.keyframe_source.describe() if self.keyframe_source is not None else "dataset",
         )
+        info["warmup_ms"] = self._warm_up() if self.warmup else None
+        if self.alignment_check:
+            self.alignment = self._check_alignment()
+            if self.alignment is not None:
+                info["alignment"] = self.alignment.to_dict()
         self.states = {}  # a second stream() starts again from the first keyframe
         results: list[FrameResult] = []
         self.result = StreamResult(frames=results, info=info, methods=self.methods)
@@ -664,11 +740,10 @@ class StreamController:
                     t0 = time.perf_counter()
                     g = self._load_keyframe(t)
                     if g is None:
-                        src = self.keyframes_dir or f"{root} (keyframes at {list(ds.keyframe_indices)[:8]})"
                         if not self.states:
-                            raise ValueError(f"{src}: no keyframe for frame {t}, the first frame of the stream; the stream needs one to start from")
+                            raise ValueError(self._missing_keyframe_message(t))
                         if self.on_missing_keyframe == "error":
-                            raise ValueError(f"{src}: frame {t} is an I-frame but has no keyframe; give --keyframes DIR or let the stream propagate (on_missing_keyframe='propagate')")
+                            raise ValueError(self._missing_keyframe_message(t, i_frame=True))
                         warnings.warn(f"{root}: no keyframe for I-frame {t}; propagating the current Gaussians")
                         for m in self.methods:
                             mfs[m].ms.update(decode=decode_ms)

@@ -4,12 +4,15 @@ Writes into ``--out``:
 
 * ``metrics.json`` — :meth:`codgs_warp.stream.StreamResult.to_dict` (frames, device, versions, config, methods);
 * ``frames.csv`` — one row per frame and method: PSNR, SSIM, motion errors, ms per stage;
-* ``videos/<test camera>.mp4`` — the codec method's rendering beside the reference, per test camera;
+* ``videos/<test camera>.mp4`` — the codec method's rendering beside the reference, per test camera, captioned
+  with the method, the frame (index and I/P) and its PSNR;
 * ``gop_psnr_ssim.png`` — PSNR / SSIM over the frames for every method and the gain over static (paper fig. 3);
 * with ``--save-gaussians``: ``gaussians/%06d.ply``, the codec Gaussians of every frame (keyframe order).
 
 Every file is written atomically (temporary name, then renamed); if the stream stops early, what was computed
-up to then is still written (``metrics.json`` then says ``"complete": false``).
+up to then is still written (``metrics.json`` then says ``"complete": false``); an error before the first frame
+leaves no output folder behind. Before the first frame the Warp kernels are loaded (not timed) and the alignment
+check runs (:mod:`codgs_warp.alignment`); its result is printed under the summary and kept in ``metrics.json``.
 """
 
 from __future__ import annotations
@@ -24,7 +27,7 @@ import warnings
 
 import numpy as np
 
-__all__ = ["register", "run_command", "demo_dataset", "cache_dir", "write_json", "write_frames_csv", "SideBySideVideo", "summary_table", "DEFAULT_BASELINES"]
+__all__ = ["register", "run_command", "demo_dataset", "cache_dir", "write_json", "write_frames_csv", "SideBySideVideo", "caption_strip", "summary_table", "DEFAULT_BASELINES"]
 
 DEFAULT_BASELINES = "static,oracle,flow"
 DEMO_FRAMES = 12
@@ -92,8 +95,29 @@ def write_frames_csv(metrics: dict, path) -> None:
     _atomic_write_text(os.fspath(path), buf.getvalue())
 
 
+def caption_strip(texts, widths, *, height: int | None = None) -> np.ndarray:
+    """uint8 [h, sum(widths), 3] a black strip with ``texts[i]`` written in white over the ``widths[i]`` pixels of
+    panel i (the font scaled down to fit; ``height`` default: about a twelfth of the width, 12 to 28 px)."""
+    import cv2
+
+    W = int(sum(widths))
+    h = int(height or min(28, max(12, round(max(widths) / 12))))
+    strip = np.zeros((h, W, 3), np.uint8)
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    x0 = 0
+    for text, w in zip(texts, widths):
+        (tw, th), _ = cv2.getTextSize(text, font, 1.0, 1)
+        scale = min(0.8 * h / max(th, 1), 0.94 * w / max(tw, 1))
+        (tw, th), base = cv2.getTextSize(text, font, scale, 1)
+        y = (h + th) // 2
+        cv2.putText(strip, text, (x0 + max(2, int(0.03 * w)), y), font, scale, (255, 255, 255), 1, cv2.LINE_AA)
+        x0 += int(w)
+    return strip
+
+
 class SideBySideVideo:
-    """An H.264 mp4 of [rendering | reference] frames, written to a temporary file and renamed on :meth:`close`."""
+    """An H.264 mp4 of [rendering | reference] frames under a caption strip, written to a temporary file and
+    renamed on :meth:`close`."""
 
     def __init__(self, path, fps: float = 30.0):
         self.path = os.fspath(path)
@@ -102,13 +126,17 @@ class SideBySideVideo:
         self._container = None
         self._stream = None
 
-    def write(self, render: np.ndarray, reference: np.ndarray | None) -> None:
-        """Append one frame: render float [H,W,3] in [0,1] (or uint8), reference uint8 [H,W,3] or None (black)."""
+    def write(self, render: np.ndarray, reference: np.ndarray | None, captions: tuple[str, str] | None = None) -> None:
+        """Append one frame: render float [H,W,3] in [0,1] (or uint8), reference uint8 [H,W,3] or None (black);
+        ``captions`` (left, right) are written in a strip above the two panels (keep them the same length over
+        the frames: the strip's font follows the text's width)."""
         import av
 
         a = render if render.dtype == np.uint8 else (np.clip(render, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
         b = np.zeros_like(a) if reference is None else np.asarray(reference, dtype=np.uint8)
         img = np.concatenate([a, b], axis=1)
+        if captions is not None:
+            img = np.concatenate([caption_strip(captions, (a.shape[1], b.shape[1])), img], axis=0)
         H, W = img.shape[:2]
         img = np.pad(img, ((0, H % 2), (0, W % 2), (0, 0)), mode="edge")
         if self._container is None:
@@ -162,6 +190,31 @@ def summary_table(metrics: dict) -> str:
         return "  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(cells, widths)))
 
     lines = [line(head)] + [line(r) for r in rows]
+    return "\n".join(lines)
+
+
+def run_notes(metrics: dict) -> str:
+    """The lines printed under the summary table: frames streamed of those asked, kernel warm-up, alignment check."""
+    lines = []
+    n, req = metrics.get("frames"), metrics.get("frames_requested")
+    avail = metrics.get("frames_available")
+    line = f"frames: {n} streamed"
+    if req is not None and req != n:
+        line += f" of {req} requested" + (f" (the stream has {avail})" if avail is not None and avail < req else " (stopped early)")
+    lines.append(line + "; PSNR/SSIM on the held-out cameras, ms per P-frame (mean)")
+    w = metrics.get("warmup_ms")
+    if w is not None:
+        lines.append(f"Warp kernels loaded (compiled on a first run) in {w / 1000:.1f} s before the first frame; not in the timings")
+    a = metrics.get("alignment")
+    if a:
+        psnr = a.get("psnr")
+        fig = "-" if psnr is None else f"{psnr:.1f} dB"
+        if a.get("ok"):
+            lines.append(f"alignment check: keyframe vs decoded frame {a.get('frame', 0)} of the train cameras {fig} PSNR (ok, >= {a.get('threshold'):g} dB)")
+        else:
+            lines.append(f"alignment check FAILED: {fig} PSNR (< {a.get('threshold'):g} dB, or a camera far below the others): the keyframe "
+                         "does not match this calibration and videos, so the numbers above do not mean what they say. "
+                         + " ".join(a.get("causes") or []))
     return "\n".join(lines)
 
 
@@ -277,15 +330,28 @@ def register(subparsers) -> None:
         description="Stream a multi-view H.264 dataset through the CoDGS update; writes metrics.json, frames.csv, "
         "videos/<cam>.mp4, gop_psnr_ssim.png (and gaussians/%%06d.ply) into --out.",
     )
-    p.add_argument("dataset", nargs="?", help="dataset folder (synthetic, PanopticSports or N3DV layout)")
-    p.add_argument("--layout", default=None, choices=["synthetic", "panoptic", "n3dv"], help="force the dataset layout (default: detected)")
+    p.add_argument("dataset", nargs="?", help="dataset folder (synthetic, PanopticSports, N3DV or COLMAP capture layout)")
+    p.add_argument("--layout", default=None, choices=["synthetic", "panoptic", "n3dv", "colmap"], help="force the dataset layout (default: detected)")
     p.add_argument("--preset", default="medium", choices=["light", "medium", "heavy"],
                    help="update preset (default medium: on the panoptic-like bench it costs what light costs and gains the "
                    "most over the static keyframe)")
     p.add_argument("--device", default=None, help="Warp device, e.g. cuda:0 or cpu (default: CUDA when present)")
     p.add_argument("--frames", type=int, default=None, help="stream only the first N frames")
     p.add_argument("--out", default=None, help="output folder (default: runs/<dataset>-<preset>)")
-    p.add_argument("--keyframes", default=None, help="folder of keyframe PLYs %%06d.ply (overrides the dataset's)")
+    p.add_argument("--keyframes", default=None, metavar="PATH",
+                   help="keyframe source (overrides the dataset's): a folder of %%06d.ply named by frame, one .ply (frame 0), an INRIA "
+                        "3DGS output folder (point_cloud/iteration_<N>/point_cloud.ply, the highest N) or a Dynamic 3D Gaussians params.npz")
+    p.add_argument("--test-cameras", default=None, metavar="NAMES",
+                   help="held-out cameras, comma-separated names or indices into the cameras sorted by name (COLMAP and N3DV "
+                        "layouts; default: the first camera, cam00 for N3DV); the others stream")
+    p.add_argument("--gop", type=int, default=None, metavar="N",
+                   help="I-frame period of the low-delay re-encode of the input videos (COLMAP, N3DV, PanopticSports; default: "
+                        "frame 0 only); every I-frame needs a keyframe")
+    p.add_argument("--downsample", type=float, default=None, metavar="F",
+                   help="working resolution as a factor of the calibrated image size (COLMAP default 1, N3DV default 0.5)")
+    p.add_argument("--min-alignment-psnr", type=float, default=None, metavar="DB",
+                   help="threshold of the alignment check of frame 0's keyframe against the decoded frame 0 (default 20 dB)")
+    p.add_argument("--no-alignment-check", action="store_true", help="skip the alignment check before streaming")
     p.add_argument("--baselines", default=DEFAULT_BASELINES, help=f"comma list of static, oracle, flow, or 'none' (default {DEFAULT_BASELINES}; oracle only where there is ground truth)")
     p.add_argument("--save-gaussians", action="store_true", help="write the codec Gaussians of every frame as gaussians/%%06d.ply")
     p.add_argument("--propagate", action="store_true", help="at an I-frame without keyframe keep propagating instead of stopping")
@@ -309,11 +375,57 @@ def _parse_baselines(text: str, has_gt: bool, explicit: bool) -> list[str]:
     return out
 
 
+def _dataset_options(args, layout: str) -> dict:
+    """open_dataset options from --test-cameras, --gop, --downsample, refused where the layout has no such choice."""
+    opts = {}
+    if getattr(args, "test_cameras", None) is not None:
+        if layout not in ("colmap", "n3dv"):
+            raise ValueError(f"--test-cameras: the {layout} layout fixes its held-out cameras (test_meta.json); the option applies to "
+                             "COLMAP and N3DV captures")
+        tokens = [t.strip() for t in args.test_cameras.split(",") if t.strip()]
+        if not tokens:
+            raise ValueError("--test-cameras: give at least one camera name or index")
+        opts["test_cameras"] = tokens
+    if getattr(args, "gop", None) is not None:
+        if args.gop < 1:
+            raise ValueError(f"--gop must be a positive integer, got {args.gop}")
+        if layout == "synthetic":
+            raise ValueError("--gop: a synthetic dataset's streams are already low delay (their GOP is in dataset.json); --gop sets the "
+                             "re-encode of COLMAP, N3DV and PanopticSports inputs")
+        opts["gop"] = args.gop
+    if getattr(args, "downsample", None) is not None:
+        if layout not in ("colmap", "n3dv"):
+            raise ValueError(f"--downsample: the {layout} layout streams at its calibrated size; the option applies to COLMAP and N3DV captures")
+        if not args.downsample > 0:
+            raise ValueError(f"--downsample must be positive, got {args.downsample}")
+        opts["downsample"] = args.downsample
+    return opts
+
+
+def _remove_if_empty(folder: str) -> None:
+    """Remove ``folder`` (created by this run) when no file was written under it."""
+    import shutil
+
+    if os.path.isdir(folder) and not any(files for _, _, files in os.walk(folder)):
+        shutil.rmtree(folder, ignore_errors=True)
+
+
+def _captions(fr, c: int, cam: str, method: str = "codec") -> tuple[str, str]:
+    from .plots import METHOD_STYLE
+
+    m = fr.methods[method]
+    p = m.psnr_per_camera[c] if c < len(m.psnr_per_camera) else m.psnr
+    ps = f"{p:5.2f} dB" if p is not None and math.isfinite(p) else "  -   dB"
+    label = METHOD_STYLE.get(method, {"label": method})["label"].split(" (")[0]
+    return (f"{label} | frame {fr.index:4d} {fr.kind} | PSNR {ps}", f"reference | camera {cam} (held out)")
+
+
 def run_command(args) -> int:
     from tqdm import tqdm
 
+    from ._warp import get_device
     from .config import UpdateConfig
-    from .io import open_dataset
+    from .io import detect_layout, open_dataset
     from .plots import plot_gop, save_figure
     from .stream import StreamController
 
@@ -328,18 +440,21 @@ def run_command(args) -> int:
         raise ValueError("run: give a DATASET folder or --demo")
     if args.frames is not None and args.frames <= 0:
         raise ValueError(f"--frames must be positive, got {args.frames}")
-    ds = open_dataset(path, layout=args.layout)
+    device = get_device(args.device)  # an unknown device fails here, before anything is written
+    layout = args.layout or detect_layout(path if os.path.isdir(path) else os.path.dirname(os.path.abspath(path)))
+    ds = open_dataset(path, layout=layout, **_dataset_options(args, layout))
     explicit = args.baselines != DEFAULT_BASELINES
     baselines = _parse_baselines(args.baselines, bool(getattr(ds, "has_ground_truth", False)), explicit)
     config = UpdateConfig.preset(args.preset)
     name = os.path.basename(os.path.normpath(os.fspath(ds.root)))
     out = args.out or os.path.join("runs", f"{name}-{args.preset}")
-    os.makedirs(out, exist_ok=True)
     ctl = StreamController(
         ds,
         config,
-        device=args.device,
+        device=device,
         keyframes=args.keyframes,
+        alignment_check=not getattr(args, "no_alignment_check", False),
+        min_alignment_psnr=getattr(args, "min_alignment_psnr", None),
         on_missing_keyframe="propagate" if args.propagate else "error",
         baselines=baselines,
         keep_renders=not args.no_video,
@@ -347,6 +462,11 @@ def run_command(args) -> int:
         decode_backend=args.decode_backend,
     )
     total = ds.num_frames if args.frames is None else min(args.frames, ds.num_frames)
+    if args.frames is not None and args.frames > ds.num_frames:
+        warnings.warn(f"--frames {args.frames}: the stream has only {ds.num_frames} frames; streaming all {ds.num_frames} "
+                      "(metrics.json records both: frames_requested and frames)")
+    created = not os.path.exists(out)
+    os.makedirs(out, exist_ok=True)
     videos = {}
     if not args.no_video:
         os.makedirs(os.path.join(out, "videos"), exist_ok=True)
@@ -361,7 +481,7 @@ def run_command(args) -> int:
                 codec = fr.methods["codec"]
                 for c, v in videos.items():
                     ref = None if fr.reference is None else fr.reference[c]
-                    v.write(codec.render[c], ref)
+                    v.write(codec.render[c], ref, captions=_captions(fr, c, ds.test.names[c]))
                 if args.save_gaussians:
                     ply = os.path.join(out, "gaussians", f"{fr.index:06d}.ply")
                     ctl.gaussians.save_ply(ply)
@@ -380,15 +500,19 @@ def run_command(args) -> int:
                 warnings.warn(f"{v.path}: could not finish the video ({e})")
         if ctl.result is not None and ctl.result.frames:
             metrics = ctl.result.to_dict()
-            metrics["frames_requested"] = total
+            metrics["frames_requested"] = args.frames if args.frames is not None else ds.num_frames
+            metrics["frames_available"] = ds.num_frames
             metrics["complete"] = bool(complete and len(ctl.result.frames) == total)
             metrics["preset"] = args.preset
             write_json(metrics, os.path.join(out, "metrics.json"))
             write_frames_csv(metrics, os.path.join(out, "frames.csv"))
             fig = plot_gop(metrics, title=f"{name} — {args.preset}" + ("" if metrics["complete"] else f" (stopped after {len(ctl.result.frames)} of {total} frames)"))
             save_figure(fig, os.path.join(out, "gop_psnr_ssim.png"))
+        if metrics is None and created:
+            _remove_if_empty(out)  # an error before the first frame leaves no empty output folder
     if metrics is None:
         raise ValueError(f"{ds.root}: no frame could be streamed")
     print(summary_table(metrics))
+    print(run_notes(metrics))
     print(f"wrote {out}: metrics.json, frames.csv, gop_psnr_ssim.png" + (", videos/" if videos else "") + (", gaussians/" if args.save_gaussians else ""))
     return 0

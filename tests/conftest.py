@@ -16,6 +16,21 @@ wp.init()
 DEVICES = ["cpu"] + (["cuda:0"] if wp.is_cuda_available() else [])
 
 
+@pytest.fixture(scope="session", autouse=True)
+def _user_cache(tmp_path_factory):
+    """Encoded streams and synthetic scenes go to the user cache: a folder of this test session unless
+    CODGS_WARP_CACHE names one (the tests never write into the home folder's cache)."""
+    if os.environ.get("CODGS_WARP_CACHE"):
+        yield os.environ["CODGS_WARP_CACHE"]
+        return
+    path = str(tmp_path_factory.mktemp("user_cache"))
+    os.environ["CODGS_WARP_CACHE"] = path
+    try:
+        yield path
+    finally:
+        os.environ.pop("CODGS_WARP_CACHE", None)
+
+
 @pytest.fixture(params=DEVICES)
 def device(request):
     """A Warp device name: 'cpu' always, 'cuda:0' when present."""

@@ -167,10 +167,13 @@ def test_panoptic_layout_reads_back(panoptic, scene, frames):
     assert np.abs(g.colors_numpy() - scene.colors).max() < 1e-5
     ref = ds.reference_images(2)
     assert ref.shape == (1, 96, 160, 3) and np.abs(ref.astype(int) - frames[2, scene.test_indices[0]]).mean() < 3
-    # each train camera encoded once to a low-delay stream, cached in the dataset folder
+    # each train camera encoded once to a low-delay stream, cached in the user cache, not in the dataset folder
+    from codgs_warp.io import user_cache_dir
+
     vids = ds.train_videos
     assert len(vids) == ds.train.count
-    assert all(os.path.dirname(v).startswith(os.path.join(panoptic, ".codgs_cache")) for v in vids)
+    assert all(os.path.dirname(v).startswith(os.path.join(user_cache_dir(), "datasets")) for v in vids)
+    assert not os.path.exists(os.path.join(panoptic, ".codgs_cache"))
     chk = check_low_delay(vids[0])
     assert chk.problem() is None and chk.frames == T and (chk.width, chk.height) == (160, 96)
     stamp = [os.path.getmtime(v) for v in vids]
@@ -330,7 +333,9 @@ def test_n3dv_layout_reads_back(n3dv, scene):
     vids = ds.train_videos
     # low-delay inputs at full size are used as they are; the B-frame camera is re-encoded into the cache
     assert vids[1] == os.path.join(n3dv, "cam02.mp4")
-    assert vids[0] != os.path.join(n3dv, "cam01.mp4") and ".codgs_cache" in vids[0]
+    from codgs_warp.io import user_cache_dir
+
+    assert vids[0] != os.path.join(n3dv, "cam01.mp4") and vids[0].startswith(user_cache_dir())
     chk = check_low_delay(vids[0])
     assert chk.problem() is None and chk.frames == N3DV_FRAMES
     from codgs_warp.codec.encode import iter_video_frames

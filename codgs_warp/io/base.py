@@ -120,26 +120,12 @@ def user_cache_dir() -> str:
     return os.path.join(base, "codgs_warp")
 
 
-def _writable(folder: str) -> bool:
-    try:
-        os.makedirs(folder, exist_ok=True)
-        fd, p = tempfile.mkstemp(dir=folder, prefix=".probe")
-        os.close(fd)
-        os.unlink(p)
-        return True
-    except OSError:
-        return False
-
-
 def cache_root(root: str, cache_dir: str | None = None) -> str:
     """Where encoded streams of the dataset at ``root`` are cached: ``cache_dir`` if given, else
-    ``<root>/.codgs_cache`` when the dataset folder is writable, else
-    ``<user cache>/datasets/<name>-<hash of the absolute path>`` (see :func:`user_cache_dir`)."""
+    ``<user cache>/datasets/<name>-<hash of the absolute path>`` (see :func:`user_cache_dir`): never inside the
+    dataset folder, which may be read-only or shared."""
     if cache_dir is not None:
         return os.fspath(cache_dir)
-    local = os.path.join(root, ".codgs_cache")
-    if _writable(local):
-        return local
     digest = hashlib.sha1(os.path.abspath(root).encode()).hexdigest()[:12]
     return os.path.join(user_cache_dir(), "datasets", f"{os.path.basename(os.path.abspath(root))}-{digest}")
 

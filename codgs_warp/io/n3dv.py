@@ -19,7 +19,7 @@ principal point at the image centre, scaled by the downsampling factor (pixel-co
 Streams. At ``downsample`` != 1 (default 0.5: N3DV evaluated at 1352x1014) every camera is decoded, resized
 (``cv2.INTER_AREA``) and re-encoded once as low delay; at 1 a camera's file is used as it is when it is already
 low delay (only I/P frames, one reference; checked by decoding its frame types once) and re-encoded otherwise.
-Re-encoded streams go to ``<root>/.codgs_cache/n3dv-<settings>/camXX.mp4`` or the user cache
+Re-encoded streams go to the user cache, ``<cache>/datasets/<name>-<hash>/n3dv-<settings>/camXX.mp4``
 (:func:`codgs_warp.io.base.cache_root`). The reference images of the test camera are its original video's
 frames, resized (not the lossy re-encode).
 """
@@ -124,7 +124,7 @@ class N3DVDataset(Dataset):
     Args:
         root: the dataset folder.
         downsample: resolution factor (default 0.5); the working size is rounded to even numbers.
-        test_cameras: names of the held-out cameras (default ``("cam00",)``).
+        test_cameras: the held-out cameras, names or indices into the camXX order (default ``("cam00",)``).
         gop, crf, preset, x264_params: settings of the low-delay re-encoding.
         cache_dir: where re-encoded streams go; progress: show a progress bar while encoding.
     """
@@ -172,11 +172,11 @@ class N3DVDataset(Dataset):
             Ks[:, 1, :] *= H / H0
             Ks[:, 2, :] = [0.0, 0.0, 1.0]
             full = CameraRig(Ks=Ks, viewmats=full.viewmats, width=W, height=H, names=full.names)
-        test_cameras = [str(t).lower() for t in test_cameras]
-        missing = [t for t in test_cameras if t not in names]
-        if missing:
-            raise ValueError(f"{root}: test camera(s) {missing} have no video (cameras: {names[:6]}...)")
-        test_idx = [names.index(t) for t in test_cameras]
+        from .capture import select_cameras
+
+        test_idx = select_cameras(test_cameras, names, root)  # names (camXX) or indices into the camXX order
+        if len(test_idx) >= len(names):
+            raise ValueError(f"{root}: every camera ({len(names)}) is a test camera; at least one must stream")
         train_idx = [i for i in range(len(names)) if i not in test_idx]
         counts = [i.frames for i in infos]
         known = [c for c in counts if c is not None]

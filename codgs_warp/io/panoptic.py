@@ -14,9 +14,9 @@
 ``k`` and ``w2c`` are per frame; CoDGS needs static cameras, so every frame must repeat frame 0's matrices.
 ``w2c`` is world->camera with OpenCV axes, as the rig's viewmats. Camera names are ``str(cam_id)``.
 
-Each train camera's frames are encoded once to a low-delay H.264 stream and cached in
-``<root>/.codgs_cache/panoptic-<settings>/<cam>.mp4`` (or the user cache, see
-:func:`codgs_warp.io.base.cache_root`); a change of images or encoder settings re-encodes.
+Each train camera's frames are encoded once to a low-delay H.264 stream and cached in the user cache,
+``<cache>/datasets/<name>-<hash>/panoptic-<settings>/<cam>.mp4`` (:func:`codgs_warp.io.base.cache_root`); a change of
+images or encoder settings re-encodes.
 """
 
 from __future__ import annotations

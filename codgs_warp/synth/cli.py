@@ -1,4 +1,5 @@
-"""``codgs-warp synth OUT --preset NAME --frames N``: write a synthetic dataset folder."""
+"""``codgs-warp synth OUT --preset NAME --frames N [--layout synthetic|colmap|panoptic|n3dv]``: write a synthetic
+dataset folder, or export the scene in a layout users bring (:mod:`codgs_warp.synth.export`)."""
 
 from __future__ import annotations
 
@@ -31,6 +32,12 @@ def register(subparsers) -> None:
     p.add_argument("--images", action="store_true", help="also write every camera's frames as ims/<cam>/%%06d.jpg")
     p.add_argument("--noise", type=float, default=1.0,
                    help="sensor noise of the captured frames, std in 8-bit levels (default 1; 0: noise-free)")
+    p.add_argument("--layout", default="synthetic", choices=["synthetic", "colmap", "panoptic", "n3dv"],
+                   help="synthetic (default: the dataset with ground truth) or an export as users have their data: a COLMAP "
+                        "capture, a PanopticSports folder or an N3DV folder, each with the keyframe of frame 0 as a trainer "
+                        "leaves it in OUT/model (INRIA output folder, or params.npz for panoptic)")
+    p.add_argument("--colmap-format", default="bin", choices=["bin", "txt"], help="--layout colmap: binary or text model (default bin)")
+    p.add_argument("--camera-model", default="PINHOLE", choices=["PINHOLE", "SIMPLE_PINHOLE"], help="--layout colmap: COLMAP camera model (default PINHOLE)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing dataset in OUT")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_run)
@@ -44,6 +51,16 @@ def _run(args) -> int:
     if args.gop is not None and args.gop < 1:
         raise ValueError(f"--gop must be >= 1, got {args.gop}")
     t0 = time.perf_counter()
+    if args.layout != "synthetic":
+        from .export import export_layout
+
+        summary = export_layout(args.out, layout=args.layout, preset=args.preset, frames=args.frames, gop=args.gop, seed=args.seed,
+                                device=args.device, crf=args.crf, x264_preset=args.x264_preset, noise=args.noise,
+                                colmap_format=args.colmap_format, camera_model=args.camera_model, overwrite=args.overwrite,
+                                progress=not args.quiet)
+        print(f"{args.out}: {args.frames} frames of '{args.preset}' as a {args.layout} capture in {time.perf_counter() - t0:.1f} s; "
+              f"keyframe of frame 0 in {summary['keyframes']}; stream it with:\n  {summary['command']}")
+        return 0
     out = write_dataset(args.out, preset=args.preset, frames=args.frames, gop=args.gop, seed=args.seed, device=args.device,
                         crf=args.crf, x264_preset=args.x264_preset, images=args.images, noise=args.noise, overwrite=args.overwrite,
                         progress=not args.quiet)

@@ -1,0 +1,321 @@
+"""Your own capture: a COLMAP model of the rig and one video per camera, straight from the cameras.
+
+::
+
+    CAPTURE/
+      sparse/0/{cameras,images,points3D}.{bin|txt}   the COLMAP model (binary or text; sparse/ itself works too)
+      videos/<name>.<mp4|mov|mkv|m4v|avi>            one video per camera
+      keyframes/%06d.ply                             optional; usually the keyframe is given apart (--keyframes)
+
+Cameras. Each registered COLMAP image is one camera; its video is ``videos/<name>`` where ``<name>`` is the image
+name without its extension (``cam03.png`` -> ``videos/cam03.mp4``; ``cam03/000000.png`` -> ``videos/cam03/000000.mp4``,
+else ``videos/cam03.mp4``). Images without a video and videos without an image are left out with a warning.
+Cameras are ordered by name (numbers compared as numbers); ``test_cameras`` (names, or indices into that order)
+are held out for evaluation, the first camera by default, and the others stream.
+
+Intrinsics. Every camera must share one image size (COLMAP's ``width``, ``height``; the videos may be of another
+resolution of the same aspect ratio, they are resized to it). SIMPLE_PINHOLE and PINHOLE are used as they are;
+SIMPLE_RADIAL, RADIAL, OPENCV and FULL_OPENCV are undistorted once, during the re-encode, to the pinhole camera
+of the same fx, fy, cx, cy and size (pixels the lens did not see are black); the other models are refused with
+the reason. Give the model of the raw cameras (what COLMAP's mapper wrote, with its distortion): a keyframe
+trained on COLMAP's undistorted images (image_undistorter) lives in the same world frame and aligns with it.
+
+Streams. A video is streamed as it is when it is already what the update needs: low-delay H.264 (only I/P
+frames, one reference), I-frames only at the multiples of ``gop`` (frame 0 only by default), the calibrated size
+and no distortion. Any other (B-frames, several references, scene cuts, HEVC, distortion, another size) is
+re-encoded once, with a progress bar and a one-line notice, into the user cache
+(``$CODGS_WARP_CACHE``, see :func:`codgs_warp.io.base.cache_root`), never into the capture folder, which may be
+read-only. The reference images of the test cameras are their original frames, transformed the same way (not
+the lossy re-encode).
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import sys
+import warnings
+from typing import Callable, Sequence
+
+import numpy as np
+
+from ..cameras import CameraRig
+from .base import Dataset, cache_root, cache_tag, encode_cached
+from .colmap import ColmapModel, find_model, read_model
+from .videos import VIDEO_SUFFIXES, FrameTransform, SequentialFrames, stream_problem
+
+__all__ = ["ColmapDataset", "select_cameras", "natural_key", "is_colmap_capture"]
+
+
+def natural_key(name: str):
+    """Sort key comparing the digit runs of a name as numbers (cam2 before cam10)."""
+    return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", name)]
+
+
+def is_colmap_capture(path: str) -> bool:
+    """Whether ``path`` holds a COLMAP model (sparse/0 or sparse) and a ``videos`` folder."""
+    try:
+        d = find_model(path)
+    except OSError:
+        return False
+    return d != os.fspath(path) and os.path.isdir(os.path.join(path, "videos"))
+
+
+def select_cameras(tokens: Sequence[str | int] | None, names: Sequence[str], where: str, *, default: Sequence[str] = ()) -> list[int]:
+    """Indices into ``names`` of the cameras ``tokens`` name: each a camera name, or an index into ``names``
+    (an int, or a string of digits that is not itself a name). ``default`` (names) when ``tokens`` is None.
+    ``ValueError`` naming the unknown entries and the cameras there are."""
+    names = [str(n) for n in names]
+    if tokens is None:
+        tokens = list(default)
+    if isinstance(tokens, (str, int)):
+        tokens = [tokens]
+    out, bad = [], []
+    for tok in tokens:
+        s = str(tok).strip()
+        if s in names:
+            i = names.index(s)
+        elif s.lower() in [n.lower() for n in names]:
+            i = [n.lower() for n in names].index(s.lower())
+        elif s.lstrip("-").isdigit() and -len(names) <= int(s) < len(names):
+            i = int(s) % len(names)
+        else:
+            bad.append(s)
+            continue
+        if i not in out:
+            out.append(i)
+    if bad:
+        shown = ", ".join(names[:12]) + (" ..." if len(names) > 12 else "")
+        raise ValueError(f"{where}: test camera(s) {bad} are neither a camera name nor an index 0..{len(names) - 1} (cameras: {shown})")
+    return out
+
+
+def _even(n: float) -> int:
+    n = max(16, int(round(n)))
+    return n - (n % 2)
+
+
+class ColmapDataset(Dataset):
+    """A capture in the COLMAP layout (see the module docstring).
+
+    Args:
+        root: the capture folder.
+        test_cameras: held-out cameras, names or indices into the name order (default: the first camera).
+        gop: I-frame period of the re-encoded streams (None: frame 0 only); a stream whose I-frames are elsewhere
+            is re-encoded.
+        crf, preset, x264_params: the re-encode's x264 settings.
+        downsample: working resolution as a factor of the COLMAP image size (rounded to even numbers).
+        cache_dir: where re-encoded streams go (default: the user cache, :func:`~codgs_warp.io.base.cache_root`).
+        progress: progress bars and the one-line notice of a re-encode (on stderr).
+        notify: called with each notice instead of writing it to stderr.
+    """
+
+    layout = "colmap"
+
+    def __init__(self, root, *, test_cameras: Sequence[str | int] | None = None, gop: int | None = None, crf: float = 20,
+                 preset: str = "veryfast", x264_params=None, downsample: float = 1.0, cache_dir=None, progress: bool = True,
+                 notify: Callable[[str], None] | None = None):
+        from ..codec import probe
+
+        root = os.fspath(root)
+        if not downsample > 0:
+            raise ValueError(f"{root}: downsample must be positive, got {downsample!r}")
+        if gop is not None and (isinstance(gop, bool) or int(gop) != gop or gop < 1):
+            raise ValueError(f"{root}: gop must be a positive integer or None, got {gop!r}")
+        self.model: ColmapModel = read_model(find_model(root), points=False)
+        mpath = self.model.path
+        vdir = os.path.join(root, "videos")
+        if not os.path.isdir(vdir):
+            raise OSError(f"{vdir}: not found; the COLMAP layout needs one video per camera in {vdir} (named as the COLMAP images)")
+        videos = self._list_videos(vdir)
+        if not videos:
+            raise OSError(f"{vdir}: holds no video ({', '.join(VIDEO_SUFFIXES)})")
+        cams = []  # (name, image, video)
+        used = {}
+        missing = []
+        for im in sorted(self.model.images.values(), key=lambda im: natural_key(im.name)):
+            stem = os.path.splitext(im.name)[0].replace("\\", "/")
+            cands = [stem, stem.split("/")[0], os.path.basename(stem)]
+            key = next((c for c in cands if c in videos), None)
+            if key is None:
+                missing.append(im.name)
+                continue
+            if key in used:
+                raise ValueError(f"{mpath}: COLMAP images {used[key]} and {im.name} both map to video {videos[key]}; one image per camera "
+                                 "(a model of frame 0 of the rig) is expected")
+            used[key] = im.name
+            cams.append((key, im, videos[key]))
+        if not cams:
+            raise ValueError(f"{mpath}: none of its {len(self.model.images)} images ({', '.join(sorted(im.name for im in self.model.images.values())[:4])} ...) "
+                             f"has a video in {vdir} ({', '.join(sorted(videos)[:4])} ...); name each video as its COLMAP image without the extension")
+        if missing:
+            warnings.warn(f"{mpath}: {len(missing)} COLMAP image(s) have no video in {vdir} and are left out: {', '.join(missing[:6])}"
+                          + (" ..." if len(missing) > 6 else ""))
+        extra = sorted(set(videos) - set(used), key=natural_key)
+        if extra:
+            warnings.warn(f"{vdir}: {len(extra)} video(s) are not in the COLMAP model and are left out: {', '.join(extra[:6])}")
+        cams.sort(key=lambda c: natural_key(c[0]))
+        names = [c[0] for c in cams]
+        sizes = {(self.model.cameras[im.camera_id].width, self.model.cameras[im.camera_id].height) for _, im, _ in cams}
+        if len(sizes) > 1:
+            raise ValueError(f"{mpath}: the cameras have different image sizes {sorted(sizes)}; all cameras of a capture must share one size")
+        Wc, Hc = sizes.pop()
+        W, H = _even(Wc * downsample), _even(Hc * downsample)  # yuv420p H.264 needs even sizes (K follows the resize)
+        Ks, Vs, transforms, infos = [], [], [], []
+        self.distortion: dict[str, str] = {}
+        for name, im, video in cams:
+            cam = self.model.cameras[im.camera_id]
+            try:
+                dist = cam.opencv_distortion()
+            except ValueError as e:
+                raise ValueError(f"{mpath}: {e} (image {im.name})") from None
+            info = probe(video)
+            infos.append(info)
+            aspect_v, aspect_c = info.width / info.height, Wc / Hc
+            if abs(aspect_v / aspect_c - 1) > 0.01:
+                raise ValueError(f"{video}: video is {info.width}x{info.height} but COLMAP camera {cam.camera_id} (image {im.name}) is {Wc}x{Hc}: "
+                                 "not the same aspect ratio, so the calibration does not describe this video (cropped or another camera?)")
+            K = cam.K
+            Kw = K.copy()
+            Kw[0] *= W / Wc
+            Kw[1] *= H / Hc
+            Kw[2] = [0.0, 0.0, 1.0]
+            if dist is not None:
+                Ksrc = K.copy()
+                Ksrc[0] *= info.width / Wc
+                Ksrc[1] *= info.height / Hc
+                Ksrc[2] = [0.0, 0.0, 1.0]
+                tf = FrameTransform((info.width, info.height), (W, H), K_src=Ksrc, distortion=dist, K_dst=Kw)
+                self.distortion[name] = f"{cam.model} " + ", ".join(f"{p}={v:.4g}" for p, v in zip(_param_names(cam.model), cam.params)
+                                                                     if p not in ("f", "fx", "fy", "cx", "cy"))
+            else:
+                tf = FrameTransform((info.width, info.height), (W, H))
+            transforms.append(tf)
+            Ks.append(Kw)
+            Vs.append(im.viewmat)
+        rig = CameraRig.from_arrays(Ks=np.stack(Ks), viewmats=np.stack(Vs), width=W, height=H, names=names, where=mpath)
+        test_idx = select_cameras(test_cameras, names, root, default=names[:1])
+        if len(test_idx) >= len(names):
+            raise ValueError(f"{root}: every camera ({len(names)}) is a test camera; at least one must stream")
+        train_idx = [i for i in range(len(names)) if i not in test_idx]
+        counts = [i.frames for i in infos]
+        if any(c is None for c in counts):
+            from ..codec import check_low_delay
+
+            counts = [c if c is not None else check_low_delay(v).frames for c, (_, _, v) in zip(counts, cams)]
+        T = min(counts)
+        if len(set(counts)) > 1:
+            warnings.warn(f"{vdir}: the videos disagree on frame count ({min(counts)}..{max(counts)}); using the first {T} frames")
+        fps = next((i.fps for i in infos if i.fps), 30.0)
+        from .panoptic import ply_keyframes
+
+        self._plys = ply_keyframes(os.path.join(root, "keyframes"))
+        super().__init__(root, train=rig.subset(train_idx), test=rig.subset(test_idx), num_frames=T, fps=fps,
+                         keyframe_indices=[t for t in self._plys if t < T])
+        self.colmap_size = (Wc, Hc)
+        self.downsample = float(downsample)
+        self.notes: list[str] = []
+        self._sources = {n: c[2] for n, c in zip(names, cams)}
+        self._transforms = dict(zip(names, transforms))
+        self._encode = dict(fps=float(fps), gop=None if gop is None else int(gop), crf=float(crf), preset=preset, x264_params=x264_params)
+        self._cache_dir = cache_dir
+        self._progress = progress
+        self._notify = notify
+        self._videos: dict[str, str] | None = None
+        self._refs: SequentialFrames | None = None
+        if self.distortion:
+            self._note(f"{mpath}: {len(self.distortion)} camera(s) with lens distortion ({next(iter(self.distortion.values()))} ...) are "
+                       "undistorted once to the pinhole camera of the same fx, fy, cx, cy")
+
+    @staticmethod
+    def _list_videos(vdir: str) -> dict[str, str]:
+        out: dict[str, str] = {}
+        for dirpath, _, files in os.walk(vdir):
+            for f in files:
+                stem, ext = os.path.splitext(f)
+                if ext.lower() not in VIDEO_SUFFIXES or f.startswith("."):
+                    continue
+                rel = os.path.relpath(os.path.join(dirpath, stem), vdir).replace(os.sep, "/")
+                if rel in out:
+                    raise ValueError(f"{vdir}: two videos for camera {rel}: {os.path.basename(out[rel])} and {f}")
+                out[rel] = os.path.join(dirpath, f)
+        return out
+
+    def _note(self, msg: str) -> None:
+        self.notes.append(msg)
+        if self._notify is not None:
+            self._notify(msg)
+        elif self._progress:
+            sys.stderr.write(f"{msg}\n")
+
+    # ------------------------------------------------------------------ streams
+    def _cache_folder(self) -> str:
+        return cache_root(self.root, self._cache_dir)
+
+    def _streams(self) -> dict[str, str]:
+        if self._videos is not None:
+            return self._videos
+        out, jobs, why = {}, [], []
+        checks = os.path.join(self._cache_folder(), "checks")
+        for name in self.train.names:
+            src, tf = self._sources[name], self._transforms[name]
+            reason = tf.describe() if not tf.identity else None
+            if reason is None:
+                reason = stream_problem(src, frames=self.num_frames, gop=self._encode["gop"], check_cache=checks)
+            if reason is None:
+                out[name] = src
+                continue
+            why.append(f"{name}: {reason}")
+
+            def frames(src=src, tf=tf, T=self.num_frames):
+                from ..codec.encode import iter_video_frames
+
+                for t, img in enumerate(iter_video_frames(src)):
+                    if t >= T:
+                        break
+                    yield tf(img)
+
+            jobs.append((name, [src], frames))
+        if jobs:
+            tag = cache_tag(f"colmap-x{self.downsample:g}", self._encode)
+            folder = os.path.join(self._cache_folder(), tag)
+            settings = dict(self._encode, layout="colmap", frames=self.num_frames, size=[self.train.width, self.train.height],
+                            transforms={n: self._transforms[n].key() for n, _, _ in jobs})
+            gop = self._encode["gop"]
+            self._note(f"{self.root}: {len(jobs)} of {self.train.count} train videos are re-encoded once to low-delay H.264 "
+                       f"(I/P frames, one reference, I-frames {'every ' + str(gop) if gop else 'at frame 0 only'}; "
+                       f"{'; '.join(why[:3])}{' ...' if len(why) > 3 else ''}); kept in {folder}")
+            paths = encode_cached(jobs, folder, settings, progress=self._progress,
+                                  desc=f"re-encode {os.path.basename(os.path.abspath(self.root))} low delay (once, cached)")
+            out.update({name: p for (name, _, _), p in zip(jobs, paths)})
+        self._videos = out
+        return out
+
+    @property
+    def train_videos(self) -> list[str]:
+        s = self._streams()
+        return [s[n] for n in self.train.names]
+
+    @property
+    def test_videos(self) -> list[str]:
+        """The test cameras' original videos (references; they are not streamed)."""
+        return [self._sources[n] for n in self.test.names]
+
+    # ------------------------------------------------------------------ content
+    def load_keyframe(self, t: int, device=None):
+        from .panoptic import load_ply_keyframe
+
+        return load_ply_keyframe(self._plys, self.check_frame(t), device)
+
+    def reference_images(self, t: int) -> np.ndarray:
+        """uint8 [C_test,H,W,3]: the test cameras' original frames ``t``, undistorted / resized as the streams."""
+        t = self.check_frame(t)
+        if self._refs is None:
+            self._refs = SequentialFrames([self._sources[n] for n in self.test.names], [self._transforms[n] for n in self.test.names], self.num_frames)
+        return self._refs.get(t)
+
+
+def _param_names(model: str) -> tuple[str, ...]:
+    from .colmap import CAMERA_MODELS
+
+    return CAMERA_MODELS[model][1]

@@ -1,0 +1,220 @@
+"""Camera videos as they come: why a stream cannot be used as it is, the per-frame transform to the calibrated
+pinhole camera (undistortion, resizing), and sequential reads of transformed frames.
+
+The motion-vector update needs low-delay H.264 (codgs_warp.codec): only I- and P-frames, one reference frame,
+I-frames exactly where the GOP puts them, frames of the calibrated size and pinhole geometry. Camera files
+rarely are: B-frames, several references, scene-cut I-frames, HEVC (no motion-vector export), lens distortion or
+another resolution. :func:`stream_problem` names the first such reason; the layouts re-encode those streams once.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+__all__ = ["FrameTransform", "stream_problem", "SequentialFrames", "VIDEO_SUFFIXES"]
+
+VIDEO_SUFFIXES = (".mp4", ".mov", ".mkv", ".m4v", ".avi")
+
+_MAPS: dict = {}  # undistortion maps by FrameTransform.key(), computed once per camera
+
+
+@dataclass(frozen=True)
+class FrameTransform:
+    """From a decoded frame (``src_size`` = (W, H)) to the calibrated pinhole frame (``dst_size``).
+
+    Attributes:
+        src_size, dst_size: (width, height) in pixels.
+        K_src: [3,3] intrinsics of the distorted camera at ``src_size`` (None without distortion).
+        distortion: OpenCV coefficients (None: no undistortion, only a resize).
+        K_dst: [3,3] the pinhole intrinsics at ``dst_size`` (with distortion: the same fx, fy, cx, cy scaled).
+    """
+
+    src_size: tuple[int, int]
+    dst_size: tuple[int, int]
+    K_src: np.ndarray | None = None
+    distortion: np.ndarray | None = None
+    K_dst: np.ndarray | None = None
+
+    @property
+    def identity(self) -> bool:
+        return self.distortion is None and tuple(self.src_size) == tuple(self.dst_size)
+
+    def describe(self) -> str:
+        parts = []
+        if self.distortion is not None:
+            parts.append("undistorted")
+        if tuple(self.src_size) != tuple(self.dst_size):
+            parts.append(f"resized {self.src_size[0]}x{self.src_size[1]} -> {self.dst_size[0]}x{self.dst_size[1]}")
+        return ", ".join(parts)
+
+    def key(self) -> dict:
+        """What identifies the transform in a cache entry."""
+        return {"src": list(self.src_size), "dst": list(self.dst_size),
+                "K_src": None if self.K_src is None else np.round(self.K_src, 9).tolist(),
+                "dist": None if self.distortion is None else np.round(self.distortion, 12).tolist(),
+                "K_dst": None if self.K_dst is None else np.round(self.K_dst, 9).tolist()}
+
+    def maps(self):
+        """cv2.remap maps (x, y float32 [H_dst, W_dst]) in OpenCV pixel indices; pixel centres at half-integers in
+        the calibration (COLMAP's and codgs_warp's convention) are handled by shifting both principal points."""
+        import cv2
+
+        Ks = np.asarray(self.K_src, np.float64).copy()
+        Kd = np.asarray(self.K_dst, np.float64).copy()
+        for K in (Ks, Kd):
+            K[0, 2] -= 0.5
+            K[1, 2] -= 0.5
+        return cv2.initUndistortRectifyMap(Ks, np.asarray(self.distortion, np.float64), None, Kd, tuple(int(v) for v in self.dst_size), cv2.CV_32FC1)
+
+    def __call__(self, frame: np.ndarray) -> np.ndarray:
+        """uint8 [H_src,W_src,3] -> uint8 [H_dst,W_dst,3]."""
+        import cv2
+
+        if frame.shape[1] != self.src_size[0] or frame.shape[0] != self.src_size[1]:
+            raise ValueError(f"frame of {frame.shape[1]}x{frame.shape[0]}, expected {self.src_size[0]}x{self.src_size[1]}")
+        if self.distortion is None:
+            if tuple(self.src_size) == tuple(self.dst_size):
+                return frame
+            w, h = self.dst_size
+            return cv2.resize(frame, (w, h), interpolation=cv2.INTER_AREA if w < frame.shape[1] else cv2.INTER_CUBIC)
+        k = json.dumps(self.key())
+        m = _MAPS.get(k)
+        if m is None:
+            m = _MAPS[k] = self.maps()
+            if len(_MAPS) > 64:
+                _MAPS.pop(next(iter(_MAPS)))
+        return cv2.remap(frame, m[0], m[1], interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+
+
+def _fingerprint(path: str) -> list:
+    st = os.stat(path)
+    return [os.path.abspath(path), st.st_size, int(st.st_mtime_ns)]
+
+
+def _atomic_json(path: str, obj) -> None:
+    fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".part", dir=os.path.dirname(path))
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(obj, f)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def stream_problem(path: str, *, frames: int | None, gop: int | None, check_cache: str | None = None) -> str | None:
+    """Why the video ``path`` cannot be streamed as it is (None when it can): not low delay (B-frames, several
+    references, no leading I-frame), a codec without motion-vector export, I-frames elsewhere than at the
+    multiples of ``gop`` (``gop=None``: frame 0 only; scene-cut I-frames count) or fewer than ``frames`` frames.
+
+    The header checks (codec, B-frames flag, reference count) are cheap; the frame types need a decode of every
+    frame, whose result is kept in ``check_cache`` (a folder) keyed by the file's size and time, so a capture is
+    decoded once for it.
+    """
+    from ..codec import check_low_delay, h264_max_ref_frames, probe
+    from ..codec.probe import MV_CODECS, open_input
+
+    container, stream = open_input(path)
+    try:
+        codec = stream.codec_context.name
+    finally:
+        container.close()
+    if codec not in MV_CODECS:
+        return f"codec {codec} has no motion-vector export"
+    if probe(path).has_b_frames:
+        return "has B-frames"
+    refs = h264_max_ref_frames(path) if codec == "h264" else None
+    if refs is not None and refs > 1:
+        return f"uses {refs} reference frames"
+    entry = None
+    if check_cache:
+        os.makedirs(check_cache, exist_ok=True)
+        import hashlib
+
+        entry = os.path.join(check_cache, hashlib.sha1(os.path.abspath(path).encode()).hexdigest()[:16] + ".json")
+        try:
+            with open(entry) as f:
+                cached = json.load(f)
+            if cached.get("source") == _fingerprint(path):
+                kinds = cached["kinds"]
+            else:
+                kinds = None
+        except (OSError, ValueError, KeyError):
+            kinds = None
+    else:
+        kinds = None
+    if kinds is None:
+        chk = check_low_delay(path)
+        problem = chk.problem()
+        kinds = chk.kinds if problem is None else None
+        if entry is not None and kinds is not None:
+            _atomic_json(entry, {"source": _fingerprint(path), "kinds": kinds})
+        if problem is not None:
+            return problem
+    n = len(kinds)
+    if frames is not None and n < frames:
+        return f"has {n} frames, {frames} expected"
+    used = kinds if frames is None else kinds[:frames]
+    i_frames = [i for i, k in enumerate(used) if k == "I"]
+    expected = list(range(0, len(used), gop)) if gop else [0]
+    if i_frames != expected:
+        extra = [i for i in i_frames if i not in expected]
+        if extra:
+            return f"has I-frames at {extra[:6]} (scene cuts or another GOP), expected {'every ' + str(gop) if gop else 'only frame 0'}"
+        return f"has I-frames at {i_frames[:6]}, expected every {gop}"
+    return None
+
+
+class SequentialFrames:
+    """Frame ``t`` of several videos, transformed, decoded in order (a request for an earlier frame restarts).
+
+    Args:
+        paths: one video per camera; transforms: one :class:`FrameTransform` per camera (or None: as decoded).
+        num_frames: frames that may be requested (0..num_frames-1).
+    """
+
+    def __init__(self, paths: Sequence[str], transforms: Sequence[FrameTransform | None], num_frames: int):
+        self.paths = list(paths)
+        self.transforms = list(transforms)
+        self.num_frames = int(num_frames)
+        self._state = None  # [next frame, iterators, last frames]
+
+    def _frames(self, c: int):
+        from ..codec.encode import iter_video_frames
+
+        tf = self.transforms[c]
+        for t, img in enumerate(iter_video_frames(self.paths[c])):
+            if t >= self.num_frames:
+                break
+            yield img if tf is None else tf(img)
+
+    def get(self, t: int) -> np.ndarray:
+        """uint8 [C,H,W,3] frame ``t`` of every video."""
+        t = int(t)
+        if self._state is None or self._state[0] > t + 1:
+            self.close()
+            self._state = [0, [self._frames(c) for c in range(len(self.paths))], None]
+        st = self._state
+        while st[0] <= t:
+            frames = []
+            for c, it in enumerate(st[1]):
+                f = next(it, None)
+                if f is None:
+                    raise ValueError(f"{self.paths[c]}: ends before frame {st[0]}")
+                frames.append(f)
+            st[2] = frames
+            st[0] += 1
+        return np.stack(st[2])
+
+    def close(self) -> None:
+        if self._state is not None:
+            for it in self._state[1]:
+                it.close()
+            self._state = None
