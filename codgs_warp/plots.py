@@ -32,9 +32,15 @@ def _series(values) -> np.ndarray:
 def plot_gop(metrics: Mapping[str, Any], *, title: str | None = None) -> Figure:
     """PSNR / SSIM over the frames for every method, and the gain over ``static`` when it ran.
 
+    The curves join the P-frames of each GOP; the I-frames (where every method is reset to the keyframe, and scores
+    far higher) are hollow markers with a dotted vertical line ("I-frame (keyframe)" in the legend), and the axis
+    range follows the P-frames so that the I-frames do not flatten the curves: an I-frame point above it sits on the
+    top edge with its value written beside it. A reference curve far off the others' range (the oracle's) is left
+    out and its mean over the P-frames written in the corner.
+
     Args:
         metrics: a dict shaped like ``metrics.json``: ``{"methods": {name: {"psnr": [T], "ssim": [T]}}, ...}``,
-            optionally ``"kinds"`` [T] ("I" / "P", I-frames are marked by vertical lines) and ``"frame_indices"``.
+            optionally ``"kinds"`` [T] ("I" / "P") and ``"frame_indices"``.
         title: figure title (default: the dataset name when present).
     Returns:
         a Figure with 2 axes (PSNR, SSIM) or 4 (plus Delta PSNR, Delta SSIM over static).
@@ -44,50 +50,80 @@ def plot_gop(metrics: Mapping[str, Any], *, title: str | None = None) -> Figure:
         raise ValueError("plot_gop: the metrics hold no method")
     T = max(len(m.get("psnr", [])) for m in methods.values())
     x = np.asarray(metrics.get("frame_indices") or list(range(T)), dtype=np.float64)[:T]
-    kinds = metrics.get("kinds") or []
+    kinds = list(metrics.get("kinds") or [])[:T]
+    is_i = np.array([k == "I" for k in kinds] + [False] * (T - len(kinds)), dtype=bool)
     has_static = "static" in methods
     ncols = 2 if has_static and len(methods) > 1 else 1
     fig = Figure(figsize=(5.0 * ncols, 6.5), layout="constrained")
     axes = fig.subplots(2, ncols, squeeze=False)
     for row, key, unit in ((0, "psnr", "PSNR (dB)"), (1, "ssim", "SSIM")):
-        ax = axes[row, 0]
         series = {name: _series(m.get(key, [])) for name, m in methods.items()}
-        off = _off_axis(series)
-        for name, y in series.items():
-            if name in off:
-                continue
-            style = METHOD_STYLE.get(name, {"label": name})
-            ax.plot(x[: len(y)], y, marker=style.get("marker", "."), ms=3, color=style.get("color"), label=style["label"])
-        ax.set_ylabel(unit)
-        _note_off_axis(ax, {n: series[n] for n in off}, "")
+        _draw_gop_axis(axes[row, 0], x, is_i, series, sign="")
+        axes[row, 0].set_ylabel(unit)
         if ncols == 2:
-            ax2 = axes[row, 1]
             base = series["static"]
             deltas = {}
             for name, y in series.items():
                 if name == "static":
                     continue
                 n = min(len(y), len(base))
-                deltas[name] = (x[:n], y[:n] - base[:n])
-            off_d = _off_axis({k: v[1] for k, v in deltas.items()}, around_zero=True)
-            for name, (xx, d) in deltas.items():
-                if name in off_d:
-                    continue
-                style = METHOD_STYLE.get(name, {"label": name})
-                ax2.plot(xx, d, marker=style.get("marker", "."), ms=3, color=style.get("color"), label=style["label"])
-            ax2.axhline(0.0, color="k", lw=0.8)
-            ax2.set_ylabel(f"Δ{unit.split()[0]} over static")
-            _note_off_axis(ax2, {n: deltas[n][1] for n in off_d}, "+")
+                deltas[name] = y[:n] - base[:n]
+            _draw_gop_axis(axes[row, 1], x, is_i, deltas, sign="+", around_zero=True)
+            axes[row, 1].axhline(0.0, color="k", lw=0.8)
+            axes[row, 1].set_ylabel(f"Δ{unit.split()[0]} over static")
     for ax in axes.ravel():
-        for xi, k in zip(x, kinds):
-            if k == "I":
-                ax.axvline(xi, color="k", ls=":", lw=0.8)
+        first = ax is axes[0, 0]
+        for xi in x[is_i]:
+            ax.axvline(xi, color="k", ls=":", lw=0.8, label="I-frame (keyframe)" if first else None)
+            first = False
         ax.grid(alpha=0.3)
+    from matplotlib.ticker import MaxNLocator
+
+    for ax in axes.ravel():
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     for ax in axes[-1]:
         ax.set_xlabel("frame")
     axes[0, 0].legend(fontsize=8)
     fig.suptitle(title if title is not None else str(metrics.get("dataset", "")))
     return fig
+
+
+def _draw_gop_axis(ax, x: np.ndarray, is_i: np.ndarray, series: Mapping[str, np.ndarray], *, sign: str, around_zero: bool = False) -> None:
+    """One panel of :func:`plot_gop`: P-frame curves per GOP, I-frames as hollow markers, the range from the P-frames."""
+    p_mask = ~is_i
+    has_p = bool(p_mask[: max((len(y) for y in series.values()), default=0)].any())
+    on_p = {k: (v[p_mask[: len(v)]] if has_p else v) for k, v in series.items()}
+    off = _off_axis(on_p, around_zero=around_zero)
+    shown = {k: v for k, v in series.items() if k not in off}
+    vals = np.concatenate([v for v in on_p.values() if v.size] + [np.zeros(1)] * around_zero) if on_p else np.zeros(0)
+    vals = np.concatenate([on_p[k] for k in shown if on_p[k].size] + ([np.zeros(1)] if around_zero else [])) if shown else vals
+    vals = vals[np.isfinite(vals)]
+    for name, y in shown.items():
+        style = METHOD_STYLE.get(name, {"label": name})
+        n = len(y)
+        line = y.copy()
+        if has_p:
+            line[is_i[:n]] = np.nan  # break the curve at the I-frames: each GOP's P-frames join
+        ax.plot(x[:n], line, marker=style.get("marker", "."), ms=3, color=style.get("color"), label=style["label"])
+        ii = np.flatnonzero(is_i[:n] & np.isfinite(y))
+        if has_p and ii.size:
+            ax.plot(x[ii], y[ii], ls="none", marker=style.get("marker", "o"), ms=5, mfc="none", color=style.get("color"))
+    if vals.size:
+        lo, hi = float(vals.min()), float(vals.max())
+        pad = max(0.08 * (hi - lo), 1e-3 * max(abs(hi), 1.0), 1e-6)
+        lo, hi = lo - pad, hi + pad
+        ax.set_ylim(lo, hi)
+        if has_p:  # I-frame points outside the P-frames' range: on the edge, value written beside
+            notes = {}
+            for name, y in shown.items():
+                for i in np.flatnonzero(is_i[: len(y)] & np.isfinite(y)):
+                    if y[i] > hi or y[i] < lo:
+                        notes.setdefault(int(i), []).append(y[i])
+            for i, v in notes.items():
+                edge = hi if v[0] > hi else lo
+                ax.plot([x[i]], [edge], ls="none", marker="^" if edge == hi else "v", ms=6, color="k", clip_on=False)
+                ax.annotate(f"I {np.mean(v):{sign}.3g}", (x[i], edge), xytext=(3, -9 if edge == hi else 3), textcoords="offset points", fontsize=7)
+    _note_off_axis(ax, {n: on_p[n] for n in off}, sign)
 
 
 def _off_axis(series: Mapping[str, np.ndarray], *, around_zero: bool = False) -> list[str]:
@@ -107,12 +143,13 @@ def _off_axis(series: Mapping[str, np.ndarray], *, around_zero: bool = False) ->
 
 
 def _note_off_axis(ax, series: Mapping[str, np.ndarray], sign: str) -> None:
+    """Write the mean of each left-out curve (its P-frame values, as the caller passes them) in the corner."""
     lines = []
     for name, y in series.items():
         y = y[np.isfinite(y)]
         if y.size:
             label = METHOD_STYLE.get(name, {"label": name})["label"]
-            lines.append(f"{label}: {y[1:].mean() if y.size > 1 else y.mean():{sign}.3g} on the P-frames (off the axis)")
+            lines.append(f"{label}: {y.mean():{sign}.3g} on the P-frames (mean; off the axis)")
     if lines:
         ax.text(0.99, 0.02, "\n".join(lines), transform=ax.transAxes, ha="right", va="bottom", fontsize=7, color=METHOD_STYLE["oracle"]["color"])
 

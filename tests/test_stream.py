@@ -340,10 +340,17 @@ def test_stream_needs_a_first_keyframe(tiny, tmp_path):
     from codgs_warp.io import open_dataset
     from codgs_warp.stream import StreamController
 
+    ds = open_dataset(tiny)
     empty = tmp_path / "nokf"
     empty.mkdir()
-    ctl = StreamController(open_dataset(tiny), "light", device="cpu", keyframes=empty, on_missing_keyframe="propagate", evaluate=False)
-    with pytest.raises(ValueError, match="no keyframe for frame 0"):
+    with pytest.raises(ValueError, match="nokf: holds no keyframe; give a folder of %06d.ply .*INRIA 3DGS output folder .*params.npz"):
+        StreamController(ds, "light", device="cpu", keyframes=empty)
+    later = tmp_path / "later"
+    later.mkdir()
+    ds.load_keyframe(3, device="cpu").save_ply(str(later / "000003.ply"))  # a keyframe, but not for frame 0
+    ctl = StreamController(ds, "light", device="cpu", keyframes=later, on_missing_keyframe="propagate", evaluate=False)
+    with pytest.raises(ValueError, match=r"PLY folder .*later \(frames 3\): no keyframe for frame 0, the first frame of the stream; .*"
+                                         r"--keyframes PATH .*single \.ply \(frame 0\).*INRIA 3DGS output folder.*params\.npz"):
         ctl.run(2)
 
 
