@@ -95,22 +95,46 @@ def write_frames_csv(metrics: dict, path) -> None:
     _atomic_write_text(os.fspath(path), buf.getvalue())
 
 
-def caption_strip(texts, widths, *, height: int | None = None) -> np.ndarray:
+def _caption_line_height(widths, line_height: int | None = None) -> int:
+    return int(line_height or min(28, max(12, round(max(widths) / 12))))
+
+
+def caption_strip(texts, widths, *, line_height: int | None = None, num_lines: int | None = None) -> np.ndarray:
     """uint8 [h, sum(widths), 3] a black strip with ``texts[i]`` written in white over the ``widths[i]`` pixels of
-    panel i (the font scaled down to fit; ``height`` default: about a twelfth of the width, 12 to 28 px)."""
+    panel i. The font is sized to the line height (default about a twelfth of the widest panel, 12 to 28 px);
+    a caption too wide for its panel wraps at its " | " separators, and every panel gets the lines of the
+    longest, so that the text stays legible on small images. ``num_lines`` fixes the number of lines (a longer
+    caption's last line takes the rest, in a smaller font), for the frames of one video."""
     import cv2
 
-    W = int(sum(widths))
-    h = int(height or min(28, max(12, round(max(widths) / 12))))
-    strip = np.zeros((h, W, 3), np.uint8)
     font = cv2.FONT_HERSHEY_SIMPLEX
-    x0 = 0
+    lh = _caption_line_height(widths, line_height)
+    (_, th1), _ = cv2.getTextSize("Ag", font, 1.0, 1)
+    scale = 0.62 * lh / th1
+
+    def fits(t, w):
+        return cv2.getTextSize(t, font, scale, 1)[0][0] <= 0.94 * w
+
+    panels = []
     for text, w in zip(texts, widths):
-        (tw, th), _ = cv2.getTextSize(text, font, 1.0, 1)
-        scale = min(0.8 * h / max(th, 1), 0.94 * w / max(tw, 1))
-        (tw, th), base = cv2.getTextSize(text, font, scale, 1)
-        y = (h + th) // 2
-        cv2.putText(strip, text, (x0 + max(2, int(0.03 * w)), y), font, scale, (255, 255, 255), 1, cv2.LINE_AA)
+        lines: list[str] = []
+        for part in str(text).split(" | "):
+            if lines and fits(lines[-1] + " | " + part, w):
+                lines[-1] += " | " + part
+            else:
+                lines.append(part)
+        if num_lines is not None and len(lines) > max(1, num_lines):
+            k = max(1, num_lines)
+            lines = lines[: k - 1] + [" | ".join(lines[k - 1:])]
+        panels.append(lines)
+    n = max(len(p) for p in panels) if num_lines is None else max(1, num_lines)
+    strip = np.zeros((n * lh, int(sum(widths)), 3), np.uint8)
+    x0 = 0
+    for lines, w in zip(panels, widths):
+        for k, line in enumerate(lines):
+            sc = scale if fits(line, w) else scale * 0.94 * w / max(cv2.getTextSize(line, font, scale, 1)[0][0], 1)
+            (_, th), _ = cv2.getTextSize(line, font, sc, 1)
+            cv2.putText(strip, line, (x0 + max(2, int(0.03 * w)), k * lh + (lh + th) // 2), font, sc, (255, 255, 255), 1, cv2.LINE_AA)
         x0 += int(w)
     return strip
 
@@ -123,20 +147,24 @@ class SideBySideVideo:
         self.path = os.fspath(path)
         self.tmp = self.path + ".partial.mp4"
         self.fps = fps
+        self._caption_lines: int | None = None
         self._container = None
         self._stream = None
 
     def write(self, render: np.ndarray, reference: np.ndarray | None, captions: tuple[str, str] | None = None) -> None:
         """Append one frame: render float [H,W,3] in [0,1] (or uint8), reference uint8 [H,W,3] or None (black);
-        ``captions`` (left, right) are written in a strip above the two panels (keep them the same length over
-        the frames: the strip's font follows the text's width)."""
+        ``captions`` (left, right) are written in a strip above the two panels (:func:`caption_strip`; keep their
+        line count the same over the frames: the video's size is fixed by its first frame)."""
         import av
 
         a = render if render.dtype == np.uint8 else (np.clip(render, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
         b = np.zeros_like(a) if reference is None else np.asarray(reference, dtype=np.uint8)
         img = np.concatenate([a, b], axis=1)
         if captions is not None:
-            img = np.concatenate([caption_strip(captions, (a.shape[1], b.shape[1])), img], axis=0)
+            strip = caption_strip(captions, (a.shape[1], b.shape[1]), num_lines=self._caption_lines)
+            if self._caption_lines is None:  # the first frame sets the strip's line count (the video's size)
+                self._caption_lines = strip.shape[0] // _caption_line_height((a.shape[1], b.shape[1]))
+            img = np.concatenate([strip, img], axis=0)
         H, W = img.shape[:2]
         img = np.pad(img, ((0, H % 2), (0, W % 2), (0, 0)), mode="edge")
         if self._container is None:
@@ -415,9 +443,9 @@ def _captions(fr, c: int, cam: str, method: str = "codec") -> tuple[str, str]:
 
     m = fr.methods[method]
     p = m.psnr_per_camera[c] if c < len(m.psnr_per_camera) else m.psnr
-    ps = f"{p:5.2f} dB" if p is not None and math.isfinite(p) else "  -   dB"
+    ps = f"{p:.2f} dB" if p is not None and math.isfinite(p) else "- dB"
     label = METHOD_STYLE.get(method, {"label": method})["label"].split(" (")[0]
-    return (f"{label} | frame {fr.index:4d} {fr.kind} | PSNR {ps}", f"reference | camera {cam} (held out)")
+    return (f"{label} | frame {fr.index} {fr.kind} | PSNR {ps}", f"reference | camera {cam} (held out)")
 
 
 def run_command(args) -> int:
