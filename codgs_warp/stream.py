@@ -446,7 +446,8 @@ class StreamController:
         self.alignment_check = bool(alignment_check)
         self.min_alignment_psnr = DEFAULT_MIN_PSNR if min_alignment_psnr is None else float(min_alignment_psnr)
         self.warmup = bool(warmup)
-        self.alignment = None  # the AlignmentReport of the last stream(), when the check ran
+        self.alignment = None  # the AlignmentReport of prepare(), when the check ran
+        self._prepared: dict | None = None
         self.on_missing_keyframe = on_missing_keyframe
         self.baselines = baselines
         self.methods = ("codec",) + baselines
@@ -545,6 +546,16 @@ class StreamController:
             return f"{src}: no keyframe for frame {t}, the first frame of the stream; the stream needs one to start from: {how}"
         return (f"{src}: frame {t} is an I-frame but has no keyframe; {how}; or let the stream propagate through it "
                 "(--propagate, on_missing_keyframe='propagate'), or re-encode with a longer I-frame period (--gop)")
+
+    def prepare(self) -> dict:
+        """What :meth:`stream` does once before its first frame: load the kernels (``warmup=True``) and run the
+        alignment check (``alignment_check=True``). Call it first to do that outside a progress bar; a later
+        ``stream()`` reuses the result. Returns {"warmup_ms": float | None, "alignment": AlignmentReport | None}."""
+        if self._prepared is None:
+            warm = self._warm_up() if self.warmup else None
+            self.alignment = self._check_alignment() if self.alignment_check else None
+            self._prepared = {"warmup_ms": warm, "alignment": self.alignment}
+        return self._prepared
 
     def _warm_up(self) -> float:
         """Load (and on a first run compile) every Warp kernel module of the pipeline on the device; returns ms.
@@ -701,11 +712,10 @@ class StreamController:
             has_ground_truth=bool(getattr(ds, "has_ground_truth", False)),
             keyframe_source=self.keyframe_source.describe() if self.keyframe_source is not None else "dataset",
         )
-        info["warmup_ms"] = self._warm_up() if self.warmup else None
-        if self.alignment_check:
-            self.alignment = self._check_alignment()
-            if self.alignment is not None:
-                info["alignment"] = self.alignment.to_dict()
+        prep = self.prepare()
+        info["warmup_ms"] = prep["warmup_ms"]
+        if prep["alignment"] is not None:
+            info["alignment"] = prep["alignment"].to_dict()
         self.states = {}  # a second stream() starts again from the first keyframe
         results: list[FrameResult] = []
         self.result = StreamResult(frames=results, info=info, methods=self.methods)

@@ -457,18 +457,18 @@ def run_command(args) -> int:
     from .plots import plot_gop, save_figure
     from .stream import StreamController
 
+    device = get_device(args.device)  # an unknown device fails here, before anything is written
     if args.demo:
         if args.dataset:
             raise ValueError("run: give a DATASET or --demo, not both")
         sys.stderr.write(f"codgs-warp: demo scene in {os.path.join(cache_dir(), 'demo-tiny')}\n")
-        path = demo_dataset(device=args.device)
+        path = demo_dataset(device=device)
     elif args.dataset:
         path = args.dataset
     else:
         raise ValueError("run: give a DATASET folder or --demo")
     if args.frames is not None and args.frames <= 0:
         raise ValueError(f"--frames must be positive, got {args.frames}")
-    device = get_device(args.device)  # an unknown device fails here, before anything is written
     layout = args.layout or detect_layout(path if os.path.isdir(path) else os.path.dirname(os.path.abspath(path)))
     ds = open_dataset(path, layout=layout, **_dataset_options(args, layout))
     explicit = args.baselines != DEFAULT_BASELINES
@@ -494,6 +494,10 @@ def run_command(args) -> int:
         warnings.warn(f"--frames {args.frames}: the stream has only {ds.num_frames} frames; streaming all {ds.num_frames} "
                       "(metrics.json records both: frames_requested and frames)")
     created = not os.path.exists(out)
+    if ctl.warmup or ctl.alignment_check:
+        sys.stderr.write("codgs-warp: loading the Warp kernels (compiled on a first run, then cached) and checking the keyframe "
+                         "against frame 0 of the train cameras\n")
+    ctl.prepare()  # warnings (a failed alignment check) come before the progress bar, not inside it
     os.makedirs(out, exist_ok=True)
     videos = {}
     if not args.no_video:

@@ -127,6 +127,8 @@ def test_device_without_a_gpu_names_the_devices_and_leaves_no_folder(tiny, tmp_p
     assert not out.exists()
     rc, _, err = _cli(["run", tiny, "--device", "tpu", "--out", out], capsys)
     assert rc == 2 and "device 'tpu': no such device; devices here: cpu" in err and not out.exists()
+    rc, _, err = _cli(["run", "--demo", "--device", "cuda:0", "--out", out], capsys)  # refused before the demo is synthesised
+    assert rc == 2 and "no CUDA device was found" in err and "demo scene" not in err and not out.exists()
 
 
 def test_version(capsys):
