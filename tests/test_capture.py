@@ -457,3 +457,52 @@ def test_alignment_diagnoses_swapped_videos_and_a_foreign_calibration(export_col
     with pytest.raises(ValueError, match="alignment check: 4 frames"):
         check_alignment(g, ds.train, imgs[:4])
     assert isinstance(g, Gaussians)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# which camera videos stream as they are
+
+
+def _encode(path, frames, codec="libx264", options=None, fps=30):
+    import av
+
+    with av.open(str(path), "w") as c:
+        s = c.add_stream(codec, rate=fps)
+        s.width, s.height, s.pix_fmt = frames[0].shape[1], frames[0].shape[0], "yuv420p"
+        s.options = options or {}
+        for i, f in enumerate(frames):
+            vf = av.VideoFrame.from_ndarray(np.ascontiguousarray(f), format="rgb24")
+            vf.pts = i
+            for pk in s.encode(vf):
+                c.mux(pk)
+        for pk in s.encode(None):
+            c.mux(pk)
+
+
+def test_stream_problem_names_why_a_video_is_re_encoded(tmp_path):
+    """pins: each reason a camera file cannot stream as it is (B-frames, several references, scene-cut I-frames,
+    HEVC, another frame count) and the low-delay file that can; the frame-type check is cached by size and time."""
+    from codgs_warp.codec import encode_video
+    from codgs_warp.codec.synthetic import translating_frames
+    from codgs_warp.io.videos import stream_problem
+
+    fr = list(translating_frames(96, 160, 6, (1.5, 0.5), seed=0))
+    encode_video(fr, tmp_path / "ok.mp4")
+    encode_video(fr, tmp_path / "gop2.mp4", gop=2)
+    checks = tmp_path / "checks"
+    assert stream_problem(str(tmp_path / "ok.mp4"), frames=6, gop=None, check_cache=str(checks)) is None
+    assert len(os.listdir(checks)) == 1  # the frame types, kept for the next run
+    assert stream_problem(str(tmp_path / "ok.mp4"), frames=6, gop=None, check_cache=str(checks)) is None
+    assert stream_problem(str(tmp_path / "ok.mp4"), frames=5, gop=None) == "has 6 frames, the capture streams 5"
+    assert stream_problem(str(tmp_path / "gop2.mp4"), frames=6, gop=2) is None
+    assert stream_problem(str(tmp_path / "gop2.mp4"), frames=6, gop=None) == "has I-frames at [2, 4] (scene cuts or another GOP), expected only frame 0"
+    assert stream_problem(str(tmp_path / "ok.mp4"), frames=6, gop=3) == "has I-frames at [0], expected every 3"
+    _bframes(tmp_path / "b.mp4", fr)
+    assert stream_problem(str(tmp_path / "b.mp4"), frames=6, gop=None) == "has B-frames"
+    _encode(tmp_path / "refs.mp4", fr, options={"x264-params": "bframes=0:ref=3:scenecut=0:keyint=100"})
+    assert stream_problem(str(tmp_path / "refs.mp4"), frames=6, gop=None) == "uses 3 reference frames"
+    import av
+
+    if "libx265" in av.codecs_available:
+        _encode(tmp_path / "hevc.mp4", fr, codec="libx265", options={"x265-params": "log-level=none"})
+        assert stream_problem(str(tmp_path / "hevc.mp4"), frames=6, gop=None) == "codec hevc has no motion-vector export"

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import os
 import re
+import sys
 import warnings
 
 import numpy as np
@@ -200,6 +201,7 @@ class N3DVDataset(Dataset):
         self._progress = progress
         self._videos: dict[str, str] | None = None
         self._ref_reader = None
+        self.notes: list[str] = []  # one-line notices (a re-encode: why and where), also written to stderr with progress
 
     # ------------------------------------------------------------------ streams
     def _frames(self, name: str):
@@ -216,31 +218,36 @@ class N3DVDataset(Dataset):
                 img = cv2.resize(img, (W, H), interpolation=cv2.INTER_AREA)
             yield img
 
-    def _usable_as_is(self, name: str) -> bool:
-        from ..codec import check_low_delay
+    def _problem(self, name: str) -> str | None:
+        """Why camera ``name``'s file cannot stream as it is (None: it can); see :func:`codgs_warp.io.videos.stream_problem`."""
+        from .videos import stream_problem
 
         if (self.train.width, self.train.height) != self.source_size:
-            return False
-        chk = check_low_delay(self._sources[name])
-        if chk.problem() is not None:
-            return False
-        gop = self._encode["gop"]
-        expected = list(range(0, chk.frames, gop)) if gop else [0]
-        return chk.i_frames == expected and chk.frames == self.num_frames
+            return f"resized {self.source_size[0]}x{self.source_size[1]} -> {self.train.width}x{self.train.height}"
+        return stream_problem(self._sources[name], frames=self.num_frames, gop=self._encode["gop"],
+                              check_cache=os.path.join(cache_root(self.root, self._cache_dir), "checks"))
 
     def _streams(self) -> dict[str, str]:
         if self._videos is None:
-            out, jobs = {}, []
+            out, jobs, why = {}, [], []
             for name in list(self.train.names) + list(self.test.names):
-                if self._usable_as_is(name):
+                problem = self._problem(name)
+                if problem is None:
                     out[name] = self._sources[name]
                 else:
+                    why.append(f"{name}: {problem}")
                     jobs.append((name, [self._sources[name]], lambda name=name: self._frames(name)))
             if jobs:
                 tag = cache_tag(f"n3dv-x{self.downsample:g}", self._encode)
                 folder = os.path.join(cache_root(self.root, self._cache_dir), tag)
                 settings = dict(self._encode, layout="n3dv", downsample=self.downsample, frames=self.num_frames,
                                 size=[self.train.width, self.train.height])
+                gop = self._encode["gop"]
+                self.notes.append(f"{self.root}: {len(jobs)} of {len(self._sources)} videos are re-encoded once to low-delay H.264 "
+                                  f"(I/P frames, one reference, I-frames {'every ' + str(gop) if gop else 'at frame 0 only'}; "
+                                  f"{'; '.join(why[:3])}{' ...' if len(why) > 3 else ''}); kept in {folder}")
+                if self._progress:
+                    sys.stderr.write(self.notes[-1] + "\n")
                 paths = encode_cached(jobs, folder, settings, progress=self._progress,
                                       desc=f"re-encode {os.path.basename(os.path.abspath(self.root))} low delay (once, cached)")
                 out.update({name: p for (name, _, _), p in zip(jobs, paths)})

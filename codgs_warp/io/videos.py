@@ -112,7 +112,8 @@ def _atomic_json(path: str, obj) -> None:
 def stream_problem(path: str, *, frames: int | None, gop: int | None, check_cache: str | None = None) -> str | None:
     """Why the video ``path`` cannot be streamed as it is (None when it can): not low delay (B-frames, several
     references, no leading I-frame), a codec without motion-vector export, I-frames elsewhere than at the
-    multiples of ``gop`` (``gop=None``: frame 0 only; scene-cut I-frames count) or fewer than ``frames`` frames.
+    multiples of ``gop`` (``gop=None``: frame 0 only; scene-cut I-frames count) or another frame count than
+    ``frames`` (the streams of a capture must end together: a longer one is trimmed by the re-encode).
 
     The header checks (codec, B-frames flag, reference count) are cheap; the frame types need a decode of every
     frame, whose result is kept in ``check_cache`` (a folder) keyed by the file's size and time, so a capture is
@@ -159,9 +160,9 @@ def stream_problem(path: str, *, frames: int | None, gop: int | None, check_cach
         if problem is not None:
             return problem
     n = len(kinds)
-    if frames is not None and n < frames:
-        return f"has {n} frames, {frames} expected"
-    used = kinds if frames is None else kinds[:frames]
+    if frames is not None and n != frames:  # every camera's stream must end at the same frame (the reader checks)
+        return f"has {n} frames, the capture streams {frames}"
+    used = kinds
     i_frames = [i for i, k in enumerate(used) if k == "I"]
     expected = list(range(0, len(used), gop)) if gop else [0]
     if i_frames != expected:
