@@ -37,3 +37,20 @@ def get_device(device=None):
         if device == "cuda" and not wp.is_cuda_available():
             raise ValueError(f"device 'cuda': no CUDA device was found (no NVIDIA driver or GPU visible to Warp); devices here: {', '.join(have)}")
     return wp.get_device(device)
+
+
+def load_kernels(device) -> list[str]:
+    """Load (on a first run: compile, then cache on disk) every Warp module of ``codgs_warp.kernels`` on ``device``;
+    returns their names. A launch then never pays for compilation or loading: call it before timing anything."""
+    import importlib
+    import pkgutil
+
+    from . import kernels
+
+    init()
+    names = []
+    for info in pkgutil.iter_modules(kernels.__path__):
+        mod = importlib.import_module(f"{kernels.__name__}.{info.name}")
+        wp.load_module(mod, device=device)
+        names.append(mod.__name__)
+    return names

@@ -558,21 +558,14 @@ class StreamController:
         return self._prepared
 
     def _warm_up(self) -> float:
-        """Load (and on a first run compile) every Warp kernel module of the pipeline on the device; returns ms.
-
-        Run before the first frame so that no stage's time includes compilation or module loading.
-        """
-        import importlib
-        import pkgutil
-
-        from . import kernels as _kernels
+        """Load (on a first run compile) every kernel module on the device (:func:`codgs_warp._warp.load_kernels`)
+        before the first frame, so that no stage's time includes it; returns ms."""
+        from ._warp import load_kernels
 
         if self._rasterizer is None:
             self._build()
         t0 = time.perf_counter()
-        mods = [importlib.import_module(f"{_kernels.__name__}.{m.name}") for m in pkgutil.iter_modules(_kernels.__path__)]
-        for m in mods:
-            wp.load_module(m, device=self.device)
+        load_kernels(self.device)
         self._sync()
         return (time.perf_counter() - t0) * 1000.0
 
