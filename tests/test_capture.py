@@ -171,6 +171,20 @@ def test_videos_and_images_that_do_not_pair_up(export_colmap, tmp_path):
     assert any("1 COLMAP image(s) have no video" in m and "cam05.png" in m for m in msgs)
     assert any("1 video(s) are not in the COLMAP model and are left out: extra" in m for m in msgs)
     assert ds.train.names == ("cam01", "cam02", "cam03", "cam04")
+    # images of several frames of one camera in a folder per camera: the first by name calibrates it
+    from codgs_warp.io.colmap import ColmapImage, read_model, write_model
+
+    m = read_model(cap / "sparse" / "0")
+    ims = {}
+    for k, im in m.images.items():
+        stem = os.path.splitext(im.name)[0]
+        ims[k] = ColmapImage(k, im.qvec, im.tvec, im.camera_id, f"{stem}/000000.png", im.xys, im.point3d_ids)
+        ims[100 + k] = ColmapImage(100 + k, im.qvec, im.tvec + 0.5, im.camera_id, f"{stem}/000001.png")
+    m.images = ims
+    write_model(cap / "sparse" / "0", m)
+    with pytest.warns(UserWarning, match=r"COLMAP images cam01/000000.png and cam01/000001.png all map to video .*cam01.mp4; its calibration is cam01/000000.png's"):
+        ds2 = open_dataset(cap, progress=False)
+    np.testing.assert_allclose(ds2.train.viewmats, ds.train.viewmats)
     shutil.rmtree(cap / "videos")
     os.makedirs(cap / "videos")
     (cap / "videos" / "notes.txt").write_text("no videos")

@@ -9,7 +9,9 @@
 
 Cameras. Each registered COLMAP image is one camera; its video is ``videos/<name>`` where ``<name>`` is the image
 name without its extension (``cam03.png`` -> ``videos/cam03.mp4``; ``cam03/000000.png`` -> ``videos/cam03/000000.mp4``,
-else ``videos/cam03.mp4``). Images without a video and videos without an image are left out with a warning.
+else ``videos/cam03.mp4``, else ``videos/000000.mp4``). Images without a video and videos without an image are
+left out with a warning; of several images that map to one video (a model over several frames) the first by name
+calibrates the camera, with a warning.
 Cameras are ordered by name (numbers compared as numbers); ``test_cameras`` (names, or indices into that order)
 are held out for evaluation, the first camera by default, and the others stream.
 
@@ -131,7 +133,8 @@ class ColmapDataset(Dataset):
         if not videos:
             raise OSError(f"{vdir}: holds no video ({', '.join(VIDEO_SUFFIXES)})")
         cams = []  # (name, image, video)
-        used = {}
+        used: dict[str, str] = {}
+        dupes: dict[str, list[str]] = {}
         missing = []
         for im in sorted(self.model.images.values(), key=lambda im: natural_key(im.name)):
             stem = os.path.splitext(im.name)[0].replace("\\", "/")
@@ -140,14 +143,17 @@ class ColmapDataset(Dataset):
             if key is None:
                 missing.append(im.name)
                 continue
-            if key in used:
-                raise ValueError(f"{mpath}: COLMAP images {used[key]} and {im.name} both map to video {videos[key]}; one image per camera "
-                                 "(a model of frame 0 of the rig) is expected")
+            if key in used:  # several images of one camera (a model over several frames): the first by name calibrates it
+                dupes.setdefault(key, []).append(im.name)
+                continue
             used[key] = im.name
             cams.append((key, im, videos[key]))
         if not cams:
             raise ValueError(f"{mpath}: none of its {len(self.model.images)} images ({', '.join(sorted(im.name for im in self.model.images.values())[:4])} ...) "
                              f"has a video in {vdir} ({', '.join(sorted(videos)[:4])} ...); name each video as its COLMAP image without the extension")
+        for key, names_ in dupes.items():
+            warnings.warn(f"{mpath}: COLMAP images {used[key]} and {', '.join(names_[:3])}{' ...' if len(names_) > 3 else ''} all map to video "
+                          f"{videos[key]}; its calibration is {used[key]}'s (the first by name)")
         if missing:
             warnings.warn(f"{mpath}: {len(missing)} COLMAP image(s) have no video in {vdir} and are left out: {', '.join(missing[:6])}"
                           + (" ..." if len(missing) > 6 else ""))
