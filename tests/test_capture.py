@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
-import warnings
 
 import numpy as np
 import pytest
@@ -79,14 +79,32 @@ def bframe_capture(export_colmap, tmp_path_factory):
     return cap
 
 
+@pytest.fixture(scope="module", params=["bin", "txt"])
+def bframe_capture_form(request, bframe_capture, tmp_path_factory):
+    """The B-frame capture with its model in binary form, or converted to the text form (the .bin files removed)."""
+    if request.param == "bin":
+        return bframe_capture
+    from codgs_warp.io.colmap import read_model, write_model
+
+    cap = tmp_path_factory.mktemp("capture") / "bframes_txt"
+    shutil.copytree(bframe_capture, cap)
+    model = read_model(cap)
+    for f in ("cameras", "images", "points3D"):
+        os.remove(cap / "sparse" / "0" / f"{f}.bin")
+    write_model(cap / "sparse" / "0", model, text=True)
+    return cap
+
+
 # ---------------------------------------------------------------------------------------------------------
 # the issue's "done when": a COLMAP capture with B-frame videos and an INRIA output folder streams
 
 
-def test_colmap_capture_with_bframes_streams_and_reports_the_held_out_camera(bframe_capture, tmp_path, capsys):
+def test_colmap_capture_with_bframes_streams_and_reports_the_held_out_camera(bframe_capture_form, tmp_path, capsys):
     from codgs_warp.codec import check_low_delay
     from codgs_warp.io import user_cache_dir
 
+    bframe_capture = bframe_capture_form
+    assert os.path.isfile(bframe_capture / "sparse" / "0" / ("cameras.txt" if "txt" in bframe_capture.name else "cameras.bin"))
     before = _listing(bframe_capture)
     out = tmp_path / "run"
     rc, stdout, err = _cli(["run", bframe_capture, "--keyframes", bframe_capture / "model", "--test-cameras", "cam00", "--device", "cpu",
@@ -182,8 +200,11 @@ def test_videos_and_images_that_do_not_pair_up(export_colmap, tmp_path):
         ims[100 + k] = ColmapImage(100 + k, im.qvec, im.tvec + 0.5, im.camera_id, f"{stem}/000001.png")
     m.images = ims
     write_model(cap / "sparse" / "0", m)
-    with pytest.warns(UserWarning, match=r"COLMAP images cam01/000000.png and cam01/000001.png all map to video .*cam01.mp4; its calibration is cam01/000000.png's"):
+    with pytest.warns(UserWarning) as rec:
         ds2 = open_dataset(cap, progress=False)
+    msgs = [str(w.message) for w in rec]
+    assert any(re.search(r"5 video\(s\) match several COLMAP images \(cam00/000000.png and cam00/000001.png -> cam00.mp4; .*\); each camera is "
+                         r"calibrated by its first image by name", m) for m in msgs), msgs
     np.testing.assert_allclose(ds2.train.viewmats, ds.train.viewmats)
     shutil.rmtree(cap / "videos")
     os.makedirs(cap / "videos")

@@ -151,9 +151,11 @@ class ColmapDataset(Dataset):
         if not cams:
             raise ValueError(f"{mpath}: none of its {len(self.model.images)} images ({', '.join(sorted(im.name for im in self.model.images.values())[:4])} ...) "
                              f"has a video in {vdir} ({', '.join(sorted(videos)[:4])} ...); name each video as its COLMAP image without the extension")
-        for key, names_ in dupes.items():
-            warnings.warn(f"{mpath}: COLMAP images {used[key]} and {', '.join(names_[:3])}{' ...' if len(names_) > 3 else ''} all map to video "
-                          f"{videos[key]}; its calibration is {used[key]}'s (the first by name)")
+        if dupes:
+            shown = "; ".join(f"{used[k]} and {', '.join(v[:2])}{' ...' if len(v) > 2 else ''} -> {os.path.basename(videos[k])}"
+                              for k, v in list(dupes.items())[:3])
+            warnings.warn(f"{mpath}: {len(dupes)} video(s) match several COLMAP images ({shown}{' ...' if len(dupes) > 3 else ''}); each "
+                          "camera is calibrated by its first image by name")
         if missing:
             warnings.warn(f"{mpath}: {len(missing)} COLMAP image(s) have no video in {vdir} and are left out: {', '.join(missing[:6])}"
                           + (" ..." if len(missing) > 6 else ""))
