@@ -245,9 +245,7 @@ def test_distorted_cameras_are_undistorted_once(export_colmap, tmp_path, model, 
     originals = {}
     for cid, c in list(m.cameras.items()):
         fx, fy, cx, cy = c.params
-        params = (fx, cx, cy, *extra) if model == "SIMPLE_RADIAL" else (fx, fy, cx, cy, *extra)
-        if model == "SIMPLE_RADIAL":
-            params = ((fx + fy) / 2, cx, cy, *extra)
+        params = (fx, cx, cy, *extra) if model == "SIMPLE_RADIAL" else (fx, fy, cx, cy, *extra)  # the tiny rig has fx = fy
         m.cameras[cid] = ColmapCamera(cid, model, c.width, c.height, params)
     write_model(cap / "sparse" / "0", m)
     for im in m.images.values():
@@ -260,7 +258,7 @@ def test_distorted_cameras_are_undistorted_once(export_colmap, tmp_path, model, 
         _bframes(v, [_distort_frame(f, cam.K, dist) for f in frames], size=(320, 192) if name == "cam02" else None)
     notes = []
     ds = open_dataset(cap, progress=False, notify=notes.append)
-    assert any(f"are undistorted once to the pinhole camera of the same fx, fy, cx, cy" in n and model in n for n in notes)
+    assert any("are undistorted once to the pinhole camera of the same fx, fy, cx, cy" in n and model in n for n in notes)
     vids = ds.train_videos
     assert any("re-encoded once" in n and "undistorted" in n and "resized 320x192 -> 160x96" in n for n in notes)
     g = Gaussians.load_ply(str(cap / "model" / "point_cloud" / "iteration_30000" / "point_cloud.ply"), device="cpu")
