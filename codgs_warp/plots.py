@@ -128,7 +128,8 @@ def _draw_gop_axis(ax, x: np.ndarray, is_i: np.ndarray, series: Mapping[str, np.
 
 def _off_axis(series: Mapping[str, np.ndarray], *, around_zero: bool = False) -> list[str]:
     """The reference curves ("oracle") so far from the others that drawing them would flatten the others: their
-    range exceeds the others' span by more than 3 spans. Only "oracle" is ever left out (it is an upper bound)."""
+    range lies more than one span of the others beyond them (the others would get less than half of the axis).
+    Only "oracle" is ever left out (it is an upper bound)."""
     if "oracle" not in series or len(series) < 2:
         return []
     rest = np.concatenate([v for k, v in series.items() if k != "oracle"] + ([np.zeros(1)] if around_zero else []))
@@ -139,7 +140,7 @@ def _off_axis(series: Mapping[str, np.ndarray], *, around_zero: bool = False) ->
         return []
     lo, hi = rest.min(), rest.max()
     span = max(hi - lo, 1e-9)
-    return ["oracle"] if (o.max() > hi + 3 * span or o.min() < lo - 3 * span) else []
+    return ["oracle"] if (o.max() > hi + span or o.min() < lo - span) else []
 
 
 def _note_off_axis(ax, series: Mapping[str, np.ndarray], sign: str) -> None:
