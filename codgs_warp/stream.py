@@ -678,7 +678,8 @@ class StreamController:
 
     # ------------------------------------------------------------------ the loop
     def stream(self, frames: int | None = None) -> Iterator[FrameResult]:
-        """Play the stream, yielding one :class:`FrameResult` per decoded frame (frames 0 .. frames-1).
+        """Play the stream, yielding one :class:`FrameResult` per decoded frame (frames 0 .. frames-1; more frames than
+        the stream has warn, and ``metrics.json`` keeps both counts: ``frames_requested``, ``frames``).
 
         While a result is being handled by the caller, :attr:`gaussians` holds the codec state of that frame and
         the reader decodes the next frame. After the last frame, :attr:`result` holds the :class:`StreamResult`.
@@ -688,6 +689,8 @@ class StreamController:
         ds = self.dataset
         root = getattr(ds, "root", "dataset")
         total = int(ds.num_frames) if frames is None else min(int(frames), int(ds.num_frames))
+        if frames is not None and int(frames) > int(ds.num_frames):
+            warnings.warn(f"{root}: {int(frames)} frames requested but the stream has {ds.num_frames}; streaming {ds.num_frames}")
         if total <= 0:
             raise ValueError(f"{root}: nothing to stream ({total} frames)")
         if self._rasterizer is None:
@@ -704,6 +707,8 @@ class StreamController:
             baselines=list(self.baselines),
             has_ground_truth=bool(getattr(ds, "has_ground_truth", False)),
             keyframe_source=self.keyframe_source.describe() if self.keyframe_source is not None else "dataset",
+            frames_requested=int(ds.num_frames) if frames is None else int(frames),
+            frames_available=int(ds.num_frames),
         )
         prep = self.prepare()
         info["warmup_ms"] = prep["warmup_ms"]

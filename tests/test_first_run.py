@@ -208,3 +208,13 @@ def test_readme_explains_every_console_column_and_metrics_field(full_run):
     keys -= set(m.get("config", {}))  # the update's configuration fields are documented with UpdateConfig
     missing = sorted(k for k in keys if k not in documented)
     assert not missing, f"metrics.json fields without a README row: {missing}"
+
+
+def test_library_stream_beyond_its_end_warns_and_keeps_both_counts(tiny):
+    from codgs_warp.stream import StreamController
+
+    ctl = StreamController(str(tiny), "light", device="cpu", evaluate=False, alignment_check=False)
+    with pytest.warns(UserWarning, match=f"9 frames requested but the stream has {FRAMES}; streaming {FRAMES}"):
+        d = ctl.run(9).to_dict()
+    assert d["frames"] == FRAMES and d["frames_requested"] == 9 and d["frames_available"] == FRAMES
+    assert "alignment" not in d and d["warmup_ms"] is not None
