@@ -567,18 +567,19 @@ def write_model(folder, model: ColmapModel, *, text: bool = False) -> str:
 # undistortion
 
 
-def undistort_maps(K: np.ndarray, distortion: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
-    """``cv2.remap`` maps (float32 [H,W] x and y) that undistort an image of the camera (``K``, OpenCV
-    ``distortion``) to the pinhole camera of the same ``K`` and size.
+def undistort_maps(K: np.ndarray, distortion: np.ndarray, width: int, height: int, *, K_new: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """``cv2.remap`` maps (float32 [height, width] x and y) that undistort an image of the camera (``K``, OpenCV
+    ``distortion``) to the pinhole camera ``K_new`` (default ``K``) of ``width`` x ``height``.
 
-    COLMAP puts pixel centres at half-integers and OpenCV at integers: the principal point is shifted by -0.5
+    COLMAP puts pixel centres at half-integers and OpenCV at integers: both principal points are shifted by -0.5
     for OpenCV and the maps are in OpenCV's pixel indices, so that pixel (i, j) of the output is the pinhole
     image at continuous coordinate (j + 0.5, i + 0.5) of :mod:`codgs_warp.cameras`.
     """
     import cv2
 
-    Kc = np.asarray(K, dtype=np.float64).copy()
-    Kc[0, 2] -= 0.5
-    Kc[1, 2] -= 0.5
-    mx, my = cv2.initUndistortRectifyMap(Kc, np.asarray(distortion, np.float64), None, Kc, (int(width), int(height)), cv2.CV_32FC1)
-    return mx, my
+    Ks = np.asarray(K, dtype=np.float64).copy()
+    Kd = Ks.copy() if K_new is None else np.asarray(K_new, dtype=np.float64).copy()
+    for M in (Ks, Kd):
+        M[0, 2] -= 0.5
+        M[1, 2] -= 0.5
+    return cv2.initUndistortRectifyMap(Ks, np.asarray(distortion, np.float64), None, Kd, (int(width), int(height)), cv2.CV_32FC1)

@@ -61,16 +61,11 @@ class FrameTransform:
                 "K_dst": None if self.K_dst is None else np.round(self.K_dst, 9).tolist()}
 
     def maps(self):
-        """cv2.remap maps (x, y float32 [H_dst, W_dst]) in OpenCV pixel indices; pixel centres at half-integers in
-        the calibration (COLMAP's and codgs_warp's convention) are handled by shifting both principal points."""
-        import cv2
+        """cv2.remap maps (x, y float32 [H_dst, W_dst]): :func:`codgs_warp.io.colmap.undistort_maps` from ``K_src`` to
+        ``K_dst``."""
+        from .colmap import undistort_maps
 
-        Ks = np.asarray(self.K_src, np.float64).copy()
-        Kd = np.asarray(self.K_dst, np.float64).copy()
-        for K in (Ks, Kd):
-            K[0, 2] -= 0.5
-            K[1, 2] -= 0.5
-        return cv2.initUndistortRectifyMap(Ks, np.asarray(self.distortion, np.float64), None, Kd, tuple(int(v) for v in self.dst_size), cv2.CV_32FC1)
+        return undistort_maps(self.K_src, self.distortion, *self.dst_size, K_new=self.K_dst)
 
     def __call__(self, frame: np.ndarray) -> np.ndarray:
         """uint8 [H_src,W_src,3] -> uint8 [H_dst,W_dst,3]."""
