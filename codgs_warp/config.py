@@ -134,6 +134,10 @@ class UpdateConfig:
     traced back to the keyframe image through the GOP's vectors, lifted at the keyframe's own depth, carried to where
     the model has it now by its owning Gaussian's motion, and fitted against its view ray at frame t (needs
     ``fit="ray"``): a lag of the model is observed, and corrected, the next frame, and no depth is rendered per P-frame."""
+    index_by: Literal["pd", "ps"] = "pd"
+    """The point that picks a correspondence's voxel: "pd" its destination (the paper, Sec. 3.4) or "ps" its source,
+    the surface of G(t-1) that the lift read (beyond the paper: the Gaussians are looked up at their t-1 positions, so
+    the voxel then holds the Gaussians that rendered the observation). The anchored update always uses "ps"."""
     static_vote: float | None = None
     """Beyond the paper: a valid voxel is held static (identity) when at least this fraction of its correspondences
     show no image motion at all (dimensionless, in (0, 1]; None = off): with ``anchor="previous"`` the sample's codec
@@ -166,6 +170,8 @@ class UpdateConfig:
             raise ValueError(f"UpdateConfig: anchor must be 'previous' or 'keyframe', got {self.anchor!r}")
         if self.anchor == "keyframe" and self.fit != "ray":
             raise ValueError("UpdateConfig: anchor='keyframe' needs fit='ray' (its correspondences are known across their view rays only)")
+        if self.index_by not in ("pd", "ps"):
+            raise ValueError(f"UpdateConfig: index_by must be 'pd' or 'ps', got {self.index_by!r}")
         if self.static_vote is not None and not 0.0 < self.static_vote <= 1.0:
             raise ValueError(f"UpdateConfig: static_vote must be None or in (0, 1], got {self.static_vote}")
         if not 0.0 < self.ray_epsilon <= 1.0:

@@ -458,7 +458,7 @@ class MotionUpdater:
             device=d,
         )  # fmt: skip
         t = mark("lift", t)
-        return self._run_from_correspondences(gaussians, mark, t, times)
+        return self._run_from_correspondences(gaussians, mark, t, times, index_points=self._corr_ps if cfg.index_by == "ps" else None)
 
     def _step_anchored(self, gaussians, motions) -> UpdateStats:
         """The anchored P-frame (kernels/anchor.py): paint the blocks' vectors, chain the origin maps, lift at the
@@ -531,7 +531,7 @@ class MotionUpdater:
         if not (np.isfinite(ps).all() and np.isfinite(pd).all()):
             raise ValueError("MotionUpdater.step_from_correspondences: ps and pd must be finite")
         if index_by is None:
-            index_by = "ps" if self.config.anchor == "keyframe" else "pd"
+            index_by = "ps" if self.config.anchor == "keyframe" else self.config.index_by
         if index_by not in ("ps", "pd"):
             raise ValueError(f"MotionUpdater.step_from_correspondences: index_by must be 'ps' or 'pd', got {index_by!r}")
         if self.length_scale is None:

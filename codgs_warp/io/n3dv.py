@@ -19,7 +19,7 @@ principal point at the image centre, scaled by the downsampling factor (pixel-co
 Streams. At ``downsample`` != 1 (default 0.5: N3DV evaluated at 1352x1014) every camera is decoded, resized
 (``cv2.INTER_AREA``) and re-encoded once as low delay; at 1 a camera's file is used as it is when it is already
 low delay (only I/P frames, one reference; checked by decoding its frame types once) and re-encoded otherwise.
-Re-encoded streams go to ``<root>/.codgs_cache/n3dv-<settings>/camXX.mp4`` or the user cache
+Re-encoded streams go to the user cache, ``<cache>/datasets/<name>-<hash>/n3dv-<settings>/camXX.mp4``
 (:func:`codgs_warp.io.base.cache_root`). The reference images of the test camera are its original video's
 frames, resized (not the lossy re-encode).
 """
@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import os
 import re
+import sys
 import warnings
 
 import numpy as np
@@ -124,7 +125,7 @@ class N3DVDataset(Dataset):
     Args:
         root: the dataset folder.
         downsample: resolution factor (default 0.5); the working size is rounded to even numbers.
-        test_cameras: names of the held-out cameras (default ``("cam00",)``).
+        test_cameras: the held-out cameras, names or indices into the camXX order (default ``("cam00",)``).
         gop, crf, preset, x264_params: settings of the low-delay re-encoding.
         cache_dir: where re-encoded streams go; progress: show a progress bar while encoding.
     """
@@ -172,11 +173,11 @@ class N3DVDataset(Dataset):
             Ks[:, 1, :] *= H / H0
             Ks[:, 2, :] = [0.0, 0.0, 1.0]
             full = CameraRig(Ks=Ks, viewmats=full.viewmats, width=W, height=H, names=full.names)
-        test_cameras = [str(t).lower() for t in test_cameras]
-        missing = [t for t in test_cameras if t not in names]
-        if missing:
-            raise ValueError(f"{root}: test camera(s) {missing} have no video (cameras: {names[:6]}...)")
-        test_idx = [names.index(t) for t in test_cameras]
+        from .capture import select_cameras
+
+        test_idx = select_cameras(test_cameras, names, root)  # names (camXX) or indices into the camXX order
+        if len(test_idx) >= len(names):
+            raise ValueError(f"{root}: every camera ({len(names)}) is a test camera; at least one must stream")
         train_idx = [i for i in range(len(names)) if i not in test_idx]
         counts = [i.frames for i in infos]
         known = [c for c in counts if c is not None]
@@ -200,6 +201,7 @@ class N3DVDataset(Dataset):
         self._progress = progress
         self._videos: dict[str, str] | None = None
         self._ref_reader = None
+        self.notes: list[str] = []  # one-line notices (a re-encode: why and where), also written to stderr with progress
 
     # ------------------------------------------------------------------ streams
     def _frames(self, name: str):
@@ -216,31 +218,36 @@ class N3DVDataset(Dataset):
                 img = cv2.resize(img, (W, H), interpolation=cv2.INTER_AREA)
             yield img
 
-    def _usable_as_is(self, name: str) -> bool:
-        from ..codec import check_low_delay
+    def _problem(self, name: str) -> str | None:
+        """Why camera ``name``'s file cannot stream as it is (None: it can); see :func:`codgs_warp.io.videos.stream_problem`."""
+        from .videos import stream_problem
 
         if (self.train.width, self.train.height) != self.source_size:
-            return False
-        chk = check_low_delay(self._sources[name])
-        if chk.problem() is not None:
-            return False
-        gop = self._encode["gop"]
-        expected = list(range(0, chk.frames, gop)) if gop else [0]
-        return chk.i_frames == expected and chk.frames == self.num_frames
+            return f"resized {self.source_size[0]}x{self.source_size[1]} -> {self.train.width}x{self.train.height}"
+        return stream_problem(self._sources[name], frames=self.num_frames, gop=self._encode["gop"],
+                              check_cache=os.path.join(cache_root(self.root, self._cache_dir), "checks"))
 
     def _streams(self) -> dict[str, str]:
         if self._videos is None:
-            out, jobs = {}, []
+            out, jobs, why = {}, [], []
             for name in list(self.train.names) + list(self.test.names):
-                if self._usable_as_is(name):
+                problem = self._problem(name)
+                if problem is None:
                     out[name] = self._sources[name]
                 else:
+                    why.append(f"{name}: {problem}")
                     jobs.append((name, [self._sources[name]], lambda name=name: self._frames(name)))
             if jobs:
                 tag = cache_tag(f"n3dv-x{self.downsample:g}", self._encode)
                 folder = os.path.join(cache_root(self.root, self._cache_dir), tag)
                 settings = dict(self._encode, layout="n3dv", downsample=self.downsample, frames=self.num_frames,
                                 size=[self.train.width, self.train.height])
+                gop = self._encode["gop"]
+                self.notes.append(f"{self.root}: {len(jobs)} of {len(self._sources)} videos are re-encoded once to low-delay H.264 "
+                                  f"(I/P frames, one reference, I-frames {'every ' + str(gop) if gop else 'at frame 0 only'}; "
+                                  f"{'; '.join(why[:3])}{' ...' if len(why) > 3 else ''}); kept in {folder}")
+                if self._progress:
+                    sys.stderr.write(self.notes[-1] + "\n")
                 paths = encode_cached(jobs, folder, settings, progress=self._progress,
                                       desc=f"re-encode {os.path.basename(os.path.abspath(self.root))} low delay (once, cached)")
                 out.update({name: p for (name, _, _), p in zip(jobs, paths)})
