@@ -138,6 +138,14 @@ class UpdateConfig:
     """The point that picks a correspondence's voxel: "pd" its destination (the paper, Sec. 3.4) or "ps" its source,
     the surface of G(t-1) that the lift read (beyond the paper: the Gaussians are looked up at their t-1 positions, so
     the voxel then holds the Gaussians that rendered the observation). The anchored update always uses "ps"."""
+    refine_passes: int = 0
+    """Beyond the paper, ray fit only: Gauss-Newton passes after the first solve, each re-linearised at the motion
+    found so far (one more pass over the correspondences each): large per-voxel rotations (a rolling ball turns ~20
+    degrees a frame) are then fitted exactly instead of to first order. 0 = the single linearised solve."""
+    robust_k: float | None = None
+    """Beyond the paper, with ``refine_passes``: Huber weights in the refinement passes, min(1, k rho / |r_i|) with
+    rho the voxel's RMS ray residual of the previous pass (dimensionless; None = plain least squares): correspondences
+    that disagree with their voxel (a keyframe surface revealed behind a moving object) count less."""
     static_vote: float | None = None
     """Beyond the paper: a valid voxel is held static (identity) when at least this fraction of its correspondences
     show no image motion at all (dimensionless, in (0, 1]; None = off): with ``anchor="previous"`` the sample's codec
@@ -170,6 +178,12 @@ class UpdateConfig:
             raise ValueError(f"UpdateConfig: anchor must be 'previous' or 'keyframe', got {self.anchor!r}")
         if self.anchor == "keyframe" and self.fit != "ray":
             raise ValueError("UpdateConfig: anchor='keyframe' needs fit='ray' (its correspondences are known across their view rays only)")
+        if isinstance(self.refine_passes, bool) or not isinstance(self.refine_passes, int) or not 0 <= self.refine_passes <= 8:
+            raise ValueError(f"UpdateConfig: refine_passes must be an integer in 0..8, got {self.refine_passes!r}")
+        if self.refine_passes and self.fit != "ray":
+            raise ValueError("UpdateConfig: refine_passes refines the ray fit; it needs fit='ray'")
+        if self.robust_k is not None and not self.robust_k > 0:
+            raise ValueError(f"UpdateConfig: robust_k must be None or > 0, got {self.robust_k}")
         if self.index_by not in ("pd", "ps"):
             raise ValueError(f"UpdateConfig: index_by must be 'pd' or 'ps', got {self.index_by!r}")
         if self.static_vote is not None and not 0.0 < self.static_vote <= 1.0:

@@ -342,6 +342,7 @@ class MotionUpdater:
                 "ncams": wp.zeros((S, V), dtype=wp.int32, device=d),
                 "inliers": wp.zeros((S, V), dtype=wp.int32, device=d),
                 "votes": wp.zeros((S, V), dtype=wp.int32, device=d),
+                "weight": wp.zeros((S, V if self.config.refine_passes else 1), dtype=wp.float64, device=d),
                 "ray": wp.zeros((S, V if self.config.fit == "ray" else 1, self._k[1].RAY_MOMENTS), dtype=wp.float64, device=d),
             }
 
@@ -594,6 +595,18 @@ class MotionUpdater:
         )  # fmt: skip
         t = mark("voxels", t)
         self._launch_kabsch(base, significance=cfg.significance, consensus=cfg.consensus, floor=self._floor)
+        for _ in range(cfg.refine_passes):
+            wp.launch(k_hash.zero_voxel_refinement, dim=(S, v["count"].shape[1]), inputs=[self._counters, base], outputs=[v["ray"], v["weight"]], device=d)
+            wp.launch(
+                k_hash.accumulate_voxel_refinement,
+                dim=(S, P),
+                inputs=[self._corr_ps, self._corr_pd, self._corr_cam, self._num_corr, self._corr_vid, v["center"], v["valid"], v["R"], v["t"], v["rho"],
+                        self._cam_c, float(cfg.ray_epsilon), float(cfg.robust_k or 0.0)],
+                outputs=[v["ray"], v["weight"]],
+                device=d,
+            )  # fmt: skip
+            wp.launch(k_kabsch.refine_voxel_ray, dim=(S, v["count"].shape[1]), inputs=[self._counters, base, v["count"], v["valid"], v["ray"], v["weight"]],
+                      outputs=[v["R"], v["t"], v["rho"]], device=d)  # fmt: skip
         wp.launch(
             k_kabsch.count_voxel_inliers,
             dim=(S, P),

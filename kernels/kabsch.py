@@ -194,6 +194,23 @@ def cholesky_solve6(A: mat66d, y: vec6d) -> vec6d:
 
 
 @wp.func
+def regularized_ray_system(A: mat66d) -> mat66d:
+    """The ray fit's normal matrix with each diagonal block lifted by 1e-12 of its own trace: the rotation block
+    (rows 0-2) is in m^2, the translation block (rows 3-5) dimensionless, so one shared trace would mix units and the
+    fit would change with the scene's scale; per block it is invariant to the unit of length."""
+    tr_r = A[0, 0] + A[1, 1] + A[2, 2]
+    tr_t = A[3, 3] + A[4, 4] + A[5, 5]
+    B = mat66d()
+    for ii in range(6):
+        for jj in range(6):
+            B[ii, jj] = A[ii, jj]
+    for ii in range(3):
+        B[ii, ii] = B[ii, ii] + wp.float64(1e-12) * tr_r
+        B[ii + 3, ii + 3] = B[ii + 3, ii + 3] + wp.float64(1e-12) * tr_t
+    return B
+
+
+@wp.func
 def popcount64(m: wp.int64) -> int:
     """Number of set bits of ``m``."""
     n = int(0)
@@ -259,17 +276,13 @@ def solve_voxel_kabsch(
             # minimise sum |P_i (R a_i + t - b_i)|^2 linearised at R = I: A x = y, x = (omega, t)
             A = mat66d()
             y = vec6d()
-            tr = wp.float64(0.0)
             for ii in range(6):
                 y[ii] = voxel_ray[s, v, 36 + ii]
                 for jj in range(6):
                     A[ii, jj] = voxel_ray[s, v, ii * 6 + jj]
-                tr += A[ii, ii]
             x = vec6d()
             if n >= 3:
-                for ii in range(6):
-                    A[ii, ii] = A[ii, ii] + wp.float64(1e-12) * tr
-                x = cholesky_solve6(A, y)
+                x = cholesky_solve6(regularized_ray_system(A), y)
                 R = rodrigues(wp.vec3d(x[0], x[1], x[2]))
                 t = wp.vec3d(x[3], x[4], x[5])
             else:  # translation only: the t-block A22 t = y2
@@ -350,3 +363,37 @@ def count_voxel_inliers(
         r = ray_projector(wp.normalize(corr_pd[i] - cam_center[corr_cam[i]]), ray_eps) * r
     if wp.length(r) < tau_in:
         wp.atomic_add(voxel_inliers, s, vid, 1)
+
+
+@wp.kernel
+def refine_voxel_ray(
+    counters: wp.array(dtype=wp.int32),  # reads voxels allocated [base + 5 s]
+    counter_base: int,
+    voxel_count: wp.array2d(dtype=wp.int32),  # [S, V]
+    voxel_valid: wp.array2d(dtype=wp.int32),  # [S, V] only moving voxels (2) are refined
+    voxel_ray: wp.array3d(dtype=wp.float64),  # [S, V, 43] the pass's weighted normal equations
+    voxel_weight: wp.array2d(dtype=wp.float64),  # [S, V] sum of the weights
+    voxel_R: wp.array2d(dtype=wp.mat33d),  # [S, V] in/out
+    voxel_t: wp.array2d(dtype=wp.vec3d),  # [S, V] in/out, t_rel metres
+    voxel_rho: wp.array2d(dtype=wp.float64),  # [S, V] out: weighted RMS ray residual after the pass, metres
+):
+    """Compose the pass's increment with the previous motion: b = dR (R a + t) + dt, so R <- dR R, t <- dR t + dt."""
+    s, v = wp.tid()
+    nvox = wp.min(counters[counter_base + 5 * s], voxel_count.shape[1])
+    if v >= nvox:
+        return
+    if voxel_valid[s, v] != 2 or voxel_count[s, v] < 3:
+        return
+    A = mat66d()
+    y = vec6d()
+    for ii in range(6):
+        y[ii] = voxel_ray[s, v, 36 + ii]
+        for jj in range(6):
+            A[ii, jj] = voxel_ray[s, v, ii * 6 + jj]
+    x = cholesky_solve6(regularized_ray_system(A), y)
+    dR = rodrigues(wp.vec3d(x[0], x[1], x[2]))
+    dt = wp.vec3d(x[3], x[4], x[5])
+    voxel_R[s, v] = dR * voxel_R[s, v]
+    voxel_t[s, v] = dR * voxel_t[s, v] + dt
+    ss = wp.max(voxel_ray[s, v, 42] - wp.float64(2.0) * wp.dot(x, y) + wp.dot(x, A * x), wp.float64(0.0))
+    voxel_rho[s, v] = wp.sqrt(ss / wp.max(voxel_weight[s, v], wp.float64(1e-300)))

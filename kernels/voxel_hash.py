@@ -237,3 +237,76 @@ def accumulate_voxel_moments(
             wp.atomic_add(voxel_ray, s, vid, 36 + ii, KtPd[ii])
             wp.atomic_add(voxel_ray, s, vid, 39 + ii, Pd[ii])
         wp.atomic_add(voxel_ray, s, vid, 42, wp.dot(delta, Pd))
+
+
+@wp.kernel
+def accumulate_voxel_refinement(
+    corr_ps: wp.array(dtype=wp.vec3d),  # [P] p_s, metres, world
+    corr_pd: wp.array(dtype=wp.vec3d),  # [P] p_d, metres, world
+    corr_cam: wp.array(dtype=wp.int32),  # [P] camera index
+    num_corr: wp.array(dtype=wp.int32),  # [1]
+    corr_vid: wp.array2d(dtype=wp.int32),  # [S, P] voxel id (-1: none)
+    voxel_center: wp.array2d(dtype=wp.vec3d),  # [S, V] metres, world
+    voxel_valid: wp.array2d(dtype=wp.int32),  # [S, V] 2 = moving: only those are refined
+    voxel_R: wp.array2d(dtype=wp.mat33d),  # [S, V] the previous pass's rotation
+    voxel_t: wp.array2d(dtype=wp.vec3d),  # [S, V] the previous pass's t_rel, metres
+    voxel_rho: wp.array2d(dtype=wp.float64),  # [S, V] the previous pass's RMS ray residual, metres
+    cam_center: wp.array(dtype=wp.vec3d),  # [C] metres, world
+    ray_eps: wp.float64,
+    robust_k: wp.float64,  # Huber threshold in units of the voxel's rho (0: plain least squares)
+    voxel_ray: wp.array3d(dtype=wp.float64),  # [S, V, 43] += weighted normal equations around the previous pass (zeroed before)
+    voxel_weight: wp.array2d(dtype=wp.float64),  # [S, V] += sum of the weights (zeroed before)
+):
+    """One Gauss-Newton / IRLS pass of the ray fit: the normal equations of sum w_i |P_i (dR a'_i + dt - b_i)|^2 at
+    a'_i = R a_i + t (the previous pass's motion), with Huber weights w_i = min(1, k rho / |P_i (a'_i - b_i)|)."""
+    s, i = wp.tid()
+    if i >= num_corr[0]:
+        return
+    vid = corr_vid[s, i]
+    if vid < 0:
+        return
+    if voxel_valid[s, vid] != 2:
+        return
+    c = voxel_center[s, vid]
+    a = voxel_R[s, vid] * (corr_ps[i] - c) + voxel_t[s, vid]
+    b = corr_pd[i] - c
+    r = wp.normalize(corr_pd[i] - cam_center[corr_cam[i]])
+    P = ray_projector(r, ray_eps)
+    delta = b - a
+    Pd = P * delta
+    w = wp.float64(1.0)
+    if robust_k > wp.float64(0.0):
+        res = wp.length(Pd)
+        lim = robust_k * voxel_rho[s, vid]
+        if res > lim:
+            w = lim / res
+    K = -wp.skew(a)
+    PK = P * K
+    KtPK = wp.transpose(K) * PK
+    KtPd = wp.transpose(K) * Pd
+    for ii in range(3):
+        for jj in range(3):
+            wp.atomic_add(voxel_ray, s, vid, ii * 6 + jj, w * KtPK[ii, jj])
+            wp.atomic_add(voxel_ray, s, vid, ii * 6 + 3 + jj, w * PK[jj, ii])
+            wp.atomic_add(voxel_ray, s, vid, (ii + 3) * 6 + jj, w * PK[ii, jj])
+            wp.atomic_add(voxel_ray, s, vid, (ii + 3) * 6 + 3 + jj, w * P[ii, jj])
+        wp.atomic_add(voxel_ray, s, vid, 36 + ii, w * KtPd[ii])
+        wp.atomic_add(voxel_ray, s, vid, 39 + ii, w * Pd[ii])
+    wp.atomic_add(voxel_ray, s, vid, 42, w * wp.dot(delta, Pd))
+    wp.atomic_add(voxel_weight, s, vid, w)
+
+
+@wp.kernel
+def zero_voxel_refinement(
+    counters: wp.array(dtype=wp.int32),  # reads voxels allocated [base + 5 s]
+    counter_base: int,
+    voxel_ray: wp.array3d(dtype=wp.float64),  # [S, V, 43] out: zeroed rows of the allocated voxels
+    voxel_weight: wp.array2d(dtype=wp.float64),  # [S, V] out: zeroed
+):
+    """Clear the refinement moments of the voxels in use (not the whole capacity)."""
+    s, v = wp.tid()
+    if v >= wp.min(counters[counter_base + 5 * s], voxel_weight.shape[1]):
+        return
+    voxel_weight[s, v] = wp.float64(0.0)
+    for k in range(RAY_MOMENTS):
+        voxel_ray[s, v, k] = wp.float64(0.0)

@@ -185,7 +185,8 @@ def solve_voxel_ray_reference(v, ps, pd, cam, cam_centers, eps, floor, consensus
         As.append(a)
         Bs.append(b)
     if n >= 3:
-        x = np.linalg.solve(A + 1e-12 * np.trace(A) * np.eye(6), y)
+        reg = np.diag(np.r_[np.full(3, 1e-12 * np.trace(A[:3, :3])), np.full(3, 1e-12 * np.trace(A[3:, 3:]))])
+        x = np.linalg.solve(A + reg, y)
         R, t = _rodrigues(x[:3]), x[3:]
     else:
         x = np.r_[np.zeros(3), np.linalg.solve(A[3:, 3:], y[3:])]
