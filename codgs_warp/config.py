@@ -134,10 +134,13 @@ class UpdateConfig:
     traced back to the keyframe image through the GOP's vectors, lifted at the keyframe's own depth, carried to where
     the model has it now by its owning Gaussian's motion, and fitted against its view ray at frame t (needs
     ``fit="ray"``): a lag of the model is observed, and corrected, the next frame, and no depth is rendered per P-frame."""
-    index_by: Literal["pd", "ps"] = "pd"
-    """The point that picks a correspondence's voxel: "pd" its destination (the paper, Sec. 3.4) or "ps" its source,
-    the surface of G(t-1) that the lift read (beyond the paper: the Gaussians are looked up at their t-1 positions, so
-    the voxel then holds the Gaussians that rendered the observation). The anchored update always uses "ps"."""
+    index_by: Literal["auto", "pd", "ps", "owner"] = "auto"
+    """The point that picks a correspondence's voxel: "pd" its destination (the paper, Sec. 3.4), "ps" its source
+    (the surface of G(t-1) that the lift read: the Gaussians are looked up at their t-1 positions, so the voxel then
+    holds the Gaussians that rendered the observation), or "owner" (``anchor="keyframe"`` only) the current mean of the
+    Gaussian that owns the observation in the keyframe, so an observation always reaches its own Gaussian's voxel
+    (its surface point can lie a Gaussian's size away, across a cell border). "auto": "pd" for ``anchor="previous"``,
+    "owner" for ``anchor="keyframe"``."""
     refine_passes: int = 0
     """Beyond the paper, ray fit only: Gauss-Newton passes after the first solve, each re-linearised at the motion
     found so far (one more pass over the correspondences each): large per-voxel rotations (a rolling ball turns ~20
@@ -148,10 +151,9 @@ class UpdateConfig:
     that disagree with their voxel (a keyframe surface revealed behind a moving object) count less."""
     static_vote: float | None = None
     """Beyond the paper: a valid voxel is held static (identity) when at least this fraction of its correspondences
-    show no image motion at all (dimensionless, in (0, 1]; None = off): with ``anchor="previous"`` the sample's codec
-    vector is exactly zero, with ``anchor="keyframe"`` its origin is the pixel itself (every vector of its chain was
-    zero). The codec gives static content exact zero vectors, so this holds it still where the chains' quarter-pel
-    noise would otherwise move it."""
+    show no image motion in this frame: their block's codec vector is exactly zero (dimensionless, in (0, 1]; None =
+    off). The codec gives static content exact zero vectors, so this holds it still where the quarter-pel noise of the
+    vectors (and, anchored, of the chains they build) would otherwise move it."""
     ray_epsilon: float = 0.05
     """"ray" fit: weight kept on the along-ray residual (dimensionless, in (0, 1]; 1 = Kabsch's objective)."""
     svd: Literal["float64", "float32"] = "float64"
@@ -184,8 +186,10 @@ class UpdateConfig:
             raise ValueError("UpdateConfig: refine_passes refines the ray fit; it needs fit='ray'")
         if self.robust_k is not None and not self.robust_k > 0:
             raise ValueError(f"UpdateConfig: robust_k must be None or > 0, got {self.robust_k}")
-        if self.index_by not in ("pd", "ps"):
-            raise ValueError(f"UpdateConfig: index_by must be 'pd' or 'ps', got {self.index_by!r}")
+        if self.index_by not in ("auto", "pd", "ps", "owner"):
+            raise ValueError(f"UpdateConfig: index_by must be 'auto', 'pd', 'ps' or 'owner', got {self.index_by!r}")
+        if self.index_by == "owner" and self.anchor != "keyframe":
+            raise ValueError("UpdateConfig: index_by='owner' needs anchor='keyframe' (only the anchored lift knows each observation's Gaussian)")
         if self.static_vote is not None and not 0.0 < self.static_vote <= 1.0:
             raise ValueError(f"UpdateConfig: static_vote must be None or in (0, 1], got {self.static_vote}")
         if not 0.0 < self.ray_epsilon <= 1.0:
@@ -219,6 +223,13 @@ class UpdateConfig:
         """Eq. 8: max(tau_min, tau_0 (s/s_1)^2) per scale, correspondences."""
         s1 = scales_m[0]
         return tuple(max(float(self.tau_min), float(self.tau_0) * (s / s1) ** 2) for s in scales_m)
+
+    @property
+    def voxel_key(self) -> str:
+        """The resolved ``index_by``: "pd", "ps" or "owner"."""
+        if self.index_by != "auto":
+            return self.index_by
+        return "owner" if self.anchor == "keyframe" else "pd"
 
     @property
     def samples_per_axis(self) -> int:

@@ -323,6 +323,7 @@ class MotionUpdater:
             self._corr_cam = wp.zeros(P, dtype=wp.int32, device=d)
             self._corr_valid = wp.zeros(P, dtype=wp.int32, device=d)
             self._corr_static = wp.zeros(P, dtype=wp.int32, device=d)
+            self._corr_owner = wp.zeros(P if self.config.anchor == "keyframe" else 1, dtype=wp.vec3d, device=d)
             self._corr_slot = wp.zeros((S, P), dtype=wp.int32, device=d)
             self._corr_vid = wp.zeros((S, P), dtype=wp.int32, device=d)
             self._table_keys = wp.full((S, T), -1, dtype=wp.int64, device=d)
@@ -459,7 +460,7 @@ class MotionUpdater:
             device=d,
         )  # fmt: skip
         t = mark("lift", t)
-        return self._run_from_correspondences(gaussians, mark, t, times, index_points=self._corr_ps if cfg.index_by == "ps" else None)
+        return self._run_from_correspondences(gaussians, mark, t, times, index_points=self._index_points())
 
     def _step_anchored(self, gaussians, motions) -> UpdateStats:
         """The anchored P-frame (kernels/anchor.py): paint the blocks' vectors, chain the origin maps, lift at the
@@ -498,15 +499,16 @@ class MotionUpdater:
         wp.launch(
             k_anchor.lift_anchored_samples,
             dim=self._block_cap,
-            inputs=[self._mv_dst, self._mv_size, self._mv_cam, self._mv_offset, self._num_blocks, cfg.samples_per_axis, key["origin"], kd, key["alpha"],
+            inputs=[self._mv_dst, self._mv_src, self._mv_size, self._mv_cam, self._mv_offset, self._num_blocks, cfg.samples_per_axis, key["origin"], kd,
+                    key["alpha"],
                     key["id"], depth_scale, float(cfg.alpha_threshold), self._K_inv, self._cam_R, self._cam_c, key["means"], key["quats"], gaussians.means,
                     gaussians.quats, float(self.tau_mot_m)],
-            outputs=[self._corr_ps, self._corr_pd, self._corr_cam, self._corr_valid, self._corr_static, self._counters],
+            outputs=[self._corr_ps, self._corr_pd, self._corr_cam, self._corr_valid, self._corr_static, self._corr_owner, self._counters],
             device=d,
         )  # fmt: skip
         t = mark("lift", t)
         times["depth"] = 0.0
-        return self._run_from_correspondences(gaussians, mark, t, times, index_points=self._corr_ps)
+        return self._run_from_correspondences(gaussians, mark, t, times, index_points=self._index_points())
 
     def step_from_correspondences(self, gaussians, ps, pd, cameras, *, index_by: str | None = None) -> UpdateStats:
         """The update after the lift, on given correspondences: voxels -> fit -> select/apply, in place.
@@ -532,7 +534,7 @@ class MotionUpdater:
         if not (np.isfinite(ps).all() and np.isfinite(pd).all()):
             raise ValueError("MotionUpdater.step_from_correspondences: ps and pd must be finite")
         if index_by is None:
-            index_by = "ps" if self.config.anchor == "keyframe" else self.config.index_by
+            index_by = "ps" if self.config.voxel_key == "owner" else self.config.voxel_key
         if index_by not in ("ps", "pd"):
             raise ValueError(f"MotionUpdater.step_from_correspondences: index_by must be 'ps' or 'pd', got {index_by!r}")
         if self.length_scale is None:
@@ -548,6 +550,10 @@ class MotionUpdater:
         self._corr_valid.assign(np.pad(np.ones(n, np.int32), (0, P - n)))
         self._corr_static.zero_()
         return self._run_from_correspondences(gaussians, index_points=self._corr_ps if index_by == "ps" else None)
+
+    def _index_points(self):
+        """The correspondence points that pick the voxels (``UpdateConfig.voxel_key``)."""
+        return {"pd": self._corr_pd, "ps": self._corr_ps, "owner": self._corr_owner}[self.config.voxel_key]
 
     def origin_maps(self) -> np.ndarray:
         """float32 [C,H,W,2]: the keyframe pixel of every pixel's content after the last step (NaN where unknown);

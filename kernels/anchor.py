@@ -28,9 +28,6 @@ from .lift import back_project, block_sample_count, block_sample_offset
 
 UNKNOWN = wp.constant(-1.0e9)
 """Origin-map value (both coordinates) of a pixel whose keyframe origin is unknown."""
-STILL_PX = wp.constant(1.0e-3)
-"""A sample whose origin is within this many pixels of itself has not moved in the image since the keyframe (a chain
-of zero vectors keeps the origin exact): its static vote (``UpdateConfig.static_vote``)."""
 CONSISTENT_PX = wp.constant(0.5)
 """Bilinear chaining needs the origins of the four neighbours to keep their pixel spacing to within this many pixels;
 otherwise (an object edge, a block border with two motions) the nearest neighbour's origin is taken."""
@@ -164,6 +161,7 @@ def vec3_f64(v: wp.vec3) -> wp.vec3d:
 @wp.kernel
 def lift_anchored_samples(
     mv_dst: wp.array(dtype=wp.vec2),  # [B] block centre in frame t, pixels
+    mv_src: wp.array(dtype=wp.vec2),  # [B] block centre in frame t-1, pixels (for the static vote)
     mv_size: wp.array(dtype=wp.vec2i),  # [B] block (w, h), pixels
     mv_cam: wp.array(dtype=wp.int32),  # [B] camera index
     block_offset: wp.array(dtype=wp.int32),  # [B] first correspondence slot of the block
@@ -187,7 +185,8 @@ def lift_anchored_samples(
     corr_pd: wp.array(dtype=wp.vec3d),  # [P] out: the point of the sample's view ray nearest to p_s, metres
     corr_cam: wp.array(dtype=wp.int32),  # [P] out: camera index
     corr_valid: wp.array(dtype=wp.int32),  # [P] out: 1 = kept
-    corr_static: wp.array(dtype=wp.int32),  # [P] out: 1 where the origin is the sample itself (no image motion since the keyframe)
+    corr_static: wp.array(dtype=wp.int32),  # [P] out: 1 where the block's vector of frame t is exactly zero (static vote)
+    corr_owner: wp.array(dtype=wp.vec3d),  # [P] out: the current mean of the owning Gaussian, metres (its voxel key)
     counters: wp.array(dtype=wp.int32),  # [>= 1] counters[0] += kept correspondences
 ):
     """One thread per codec block of frame t: for each of its samples u, the keyframe surface point at O_t(u) carried
@@ -199,6 +198,9 @@ def lift_anchored_samples(
     n = block_sample_count(size, samples_per_axis)
     c = mv_cam[b]
     dst_c = wp.vec2d(wp.float64(mv_dst[b][0]), wp.float64(mv_dst[b][1]))
+    still = int(0)
+    if mv_src[b][0] == mv_dst[b][0] and mv_src[b][1] == mv_dst[b][1]:
+        still = 1
     H = origin.shape[1]
     W = origin.shape[2]
     Hd = key_depth.shape[1]
@@ -213,7 +215,6 @@ def lift_anchored_samples(
         ud = dst_c + block_sample_offset(size, samples_per_axis, j)
         corr_cam[slot] = c
         ok = int(0)
-        still = int(0)
         ix = int(wp.floor(ud[0]))
         iy = int(wp.floor(ud[1]))
         if ix >= 0 and iy >= 0 and ix < W and iy < H:
@@ -221,8 +222,6 @@ def lift_anchored_samples(
             if origin_known(o):
                 ox = wp.float64(o[0]) + ud[0] - (wp.float64(ix) + wp.float64(0.5))
                 oy = wp.float64(o[1]) + ud[1] - (wp.float64(iy) + wp.float64(0.5))
-                if wp.abs(ox - ud[0]) < wp.float64(STILL_PX) and wp.abs(oy - ud[1]) < wp.float64(STILL_PX):
-                    still = 1
                 xs = wp.floor(ox * depth_scale[0])
                 ys = wp.floor(oy * depth_scale[1])
                 if xs >= wp.float64(0.0) and ys >= wp.float64(0.0) and xs < wp.float64(Wd) and ys < wp.float64(Hd):
@@ -240,6 +239,7 @@ def lift_anchored_samples(
                         if wp.length(pd - ps) <= tau_mot:
                             corr_ps[slot] = ps
                             corr_pd[slot] = pd
+                            corr_owner[slot] = vec3_f64(means[g])
                             ok = 1
         corr_valid[slot] = ok
         corr_static[slot] = still

@@ -273,3 +273,126 @@ def select_and_apply_reference(means, quats, scales, origins, fields, rule):
                 q = quat_multiply_reference(quat_from_rotation_reference(v["R"]), out_q[i])
                 out_q[i] = q / np.linalg.norm(q)
     return out_m, out_q, sel
+
+
+# ----------------------------------------------------------------------------------------------- anchored lift (kernels/anchor.py)
+UNKNOWN = -1.0e9
+CONSISTENT_PX = 0.5
+
+
+def fill_block_motion_reference(dst, src, size, cam, C, H, W):
+    """Per-pixel vector (src - dst) of the block covering each pixel, and the covered mask ([C,H,W,2], [C,H,W] bool).
+    A block spans the pixels x0 .. x0 + w - 1 with x0 = floor(dst_x - w/2 + 0.5) (likewise y); later blocks win."""
+    mv = np.zeros((C, H, W, 2))
+    cov = np.zeros((C, H, W), bool)
+    for b in range(len(dst)):
+        w, h = int(size[b][0]), int(size[b][1])
+        x0 = math.floor(float(dst[b][0]) - 0.5 * w + 0.5)
+        y0 = math.floor(float(dst[b][1]) - 0.5 * h + 0.5)
+        for yy in range(y0, y0 + h):
+            for xx in range(x0, x0 + w):
+                if 0 <= yy < H and 0 <= xx < W:
+                    mv[cam[b], yy, xx] = np.asarray(src[b], np.float64) - np.asarray(dst[b], np.float64)
+                    cov[cam[b], yy, xx] = True
+    return mv, cov
+
+
+def sample_origin_reference(origin, c, s):
+    """The origin map of camera c at continuous pixel s: bilinear between the four surrounding pixel centres when all
+    are known and keep their unit spacing within CONSISTENT_PX, else the nearest pixel's origin + (s - its centre)."""
+    H, W = origin.shape[1], origin.shape[2]
+    if not (0.0 <= s[0] < W and 0.0 <= s[1] < H):
+        return None
+    fx, fy = s[0] - 0.5, s[1] - 0.5
+    x0, y0 = math.floor(fx), math.floor(fy)
+    ax, ay = fx - x0, fy - y0
+    if x0 >= 0 and y0 >= 0 and x0 + 1 < W and y0 + 1 < H:
+        o = [origin[c, y0, x0], origin[c, y0, x0 + 1], origin[c, y0 + 1, x0], origin[c, y0 + 1, x0 + 1]]
+        if all(v[0] > UNKNOWN * 0.5 for v in o):
+            e = max(np.linalg.norm(o[1] - o[0] - [1, 0]), np.linalg.norm(o[2] - o[0] - [0, 1]), np.linalg.norm(o[3] - o[0] - [1, 1]))
+            if e <= CONSISTENT_PX:
+                return (o[0] * (1 - ax) + o[1] * ax) * (1 - ay) + (o[2] * (1 - ax) + o[3] * ax) * ay
+    nx, ny = math.floor(s[0]), math.floor(s[1])
+    v = origin[c, ny, nx]
+    if v[0] <= UNKNOWN * 0.5:
+        return None
+    return v + (np.asarray(s, np.float64) - [nx + 0.5, ny + 0.5])
+
+
+def chain_origin_reference(origin_prev, pixel_mv, covered):
+    """O_t(u) = O_{t-1}(u + mv(u)) per pixel (UNKNOWN where uncovered or lost): [C,H,W,2] float64."""
+    C, H, W = covered.shape
+    out = np.full((C, H, W, 2), UNKNOWN)
+    for c in range(C):
+        for y in range(H):
+            for x in range(W):
+                if covered[c, y, x]:
+                    o = sample_origin_reference(origin_prev, c, np.array([x + 0.5, y + 0.5]) + pixel_mv[c, y, x])
+                    if o is not None:
+                        out[c, y, x] = o
+    return out
+
+
+def lift_anchored_reference(dst, src, size, cam, samples_per_axis, origin, key_depth, key_alpha, key_id, alpha_threshold, Ks, c2w, key_means,
+                            key_quats, means, quats, tau_mot, width, height):
+    """Per block, per sample (slot order): (p_s, p_d, camera, kept, still, owner mean) of the anchored lift (kernels/anchor.py)."""
+    Hd, Wd = key_depth.shape[1], key_depth.shape[2]
+    sx, sy = Wd / width, Hd / height
+    H, W = origin.shape[1], origin.shape[2]
+    out = []
+    for b in range(len(dst)):
+        c = int(cam[b])
+        Kinv = np.linalg.inv(Ks[c])
+        Rc, C = c2w[c][:3, :3], c2w[c][:3, 3]
+        still = bool(np.all(np.asarray(src[b]) == np.asarray(dst[b])))  # the block's vector of frame t is zero
+        for ox, oy in block_sample_offsets(int(size[b][0]), int(size[b][1]), samples_per_axis):
+            ud = np.array([float(dst[b][0]) + ox, float(dst[b][1]) + oy])
+            ps = pd = owner = np.zeros(3)
+            ok = False
+            ix, iy = math.floor(ud[0]), math.floor(ud[1])
+            if 0 <= ix < W and 0 <= iy < H and origin[c, iy, ix][0] > UNKNOWN * 0.5:
+                o = np.asarray(origin[c, iy, ix], np.float64) + ud - [ix + 0.5, iy + 0.5]
+                kx, ky = math.floor(o[0] * sx), math.floor(o[1] * sy)
+                if 0 <= kx < Wd and 0 <= ky < Hd:
+                    d, a, g = float(key_depth[c, ky, kx]), float(key_alpha[c, ky, kx]), int(key_id[c, ky, kx])
+                    if d > 0 and a >= alpha_threshold and g >= 0:
+                        pk = Rc @ (d * (Kinv @ np.array([o[0], o[1], 1.0]))) + C
+                        Rg = rotation_from_quat_reference(quats[g]) @ rotation_from_quat_reference(key_quats[g]).T
+                        ps = np.asarray(means[g], np.float64) + Rg @ (pk - np.asarray(key_means[g], np.float64))
+                        r = Rc @ (Kinv @ np.array([ud[0], ud[1], 1.0]))
+                        r /= np.linalg.norm(r)
+                        pd = C + r * np.dot(ps - C, r)
+                        ok = np.linalg.norm(pd - ps) <= tau_mot
+                        owner = np.asarray(means[g], np.float64)
+            out.append((ps, pd, c, ok, still, owner))
+    return out
+
+
+def refine_ray_reference(fit, v, ps, pd, cam, cam_centers, eps, robust_k):
+    """One Gauss-Newton / IRLS pass of the ray fit of voxel ``v`` around ``fit`` (R, t): weighted normal equations at
+    a' = R a + t, Huber weights min(1, k rho / |P (a' - b)|) (k = 0: none); returns the composed (R, t, rho)."""
+    A = np.zeros((6, 6))
+    y = np.zeros(6)
+    c0 = wsum = 0.0
+    for i in v["members"]:
+        a = fit["R"] @ (ps[i] - v["center"]) + fit["t"]
+        b = pd[i] - v["center"]
+        r = pd[i] - cam_centers[cam[i]]
+        r = r / np.linalg.norm(r)
+        P = np.eye(3) - (1 - eps) * np.outer(r, r)
+        w = 1.0
+        if robust_k > 0:
+            res = np.linalg.norm(P @ (b - a))
+            lim = robust_k * fit["rho"]
+            if res > lim:
+                w = lim / res
+        J = np.c_[-_skew(a), np.eye(3)]
+        A += w * J.T @ P @ J
+        y += w * J.T @ P @ (b - a)
+        c0 += w * (b - a) @ P @ (b - a)
+        wsum += w
+    reg = np.diag(np.r_[np.full(3, 1e-12 * np.trace(A[:3, :3])), np.full(3, 1e-12 * np.trace(A[3:, 3:]))])
+    x = np.linalg.solve(A + reg, y)
+    dR = _rodrigues(x[:3])
+    ss = max(c0 - 2 * x @ y + x @ A @ x, 0.0)
+    return dR @ fit["R"], dR @ fit["t"] + x[3:], math.sqrt(ss / wsum)
