@@ -356,8 +356,10 @@ def bench_command(args) -> int:
         if s not in SCENES:
             raise ValueError(f"--scene: unknown scene {s!r}; choose from {', '.join(SCENES)}")
     for pr in presets:
-        if pr not in ("light", "medium", "heavy"):
-            raise ValueError(f"--presets: unknown preset {pr!r}; choose from light, medium, heavy")
+        from .config import PRESETS
+
+        if pr not in PRESETS:
+            raise ValueError(f"--presets: unknown preset {pr!r}; choose from {', '.join(PRESETS)}")
     sweep = True if args.sweep == "all" else ([k.strip() for k in args.sweep.split(",") if k.strip()] if args.sweep else False)
     if sweep and sweep is not True:
         from .config import UpdateConfig

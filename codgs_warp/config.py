@@ -241,18 +241,23 @@ class UpdateConfig:
         return replace(self, **changes)
 
     @classmethod
-    def preset(cls, name: Literal["light", "medium", "heavy"], **overrides) -> "UpdateConfig":
-        """The presets of the paper: "light" one scale, "medium" adds a finer one (0.5x), "heavy" also a coarser one (2x)
-        (:data:`PRESETS`); ``overrides`` replace fields of the preset."""
+    def preset(cls, name: str, **overrides) -> "UpdateConfig":
+        """A preset of :data:`PRESETS` ("light" | "medium" | "heavy", or the paper's own "paper-light" |
+        "paper-medium" | "paper-heavy"); ``overrides`` replace fields of the preset."""
         if name not in PRESETS:
             raise ValueError(f"UpdateConfig.preset: unknown preset {name!r}; choose one of {sorted(PRESETS)}")
         return replace(PRESETS[name], **overrides)
 
 
+_PAPER = dict(fit="kabsch", significance=None, tau_obs="fixed", anchor="previous", index_by="pd", static_vote=None, refine_passes=0)
+
 PRESETS: dict[str, UpdateConfig] = {
     "light": UpdateConfig(scales=(0.05,)),
     "medium": UpdateConfig(scales=(0.05, 0.025)),
     "heavy": UpdateConfig(scales=(0.1, 0.05, 0.025)),
+    "paper-light": UpdateConfig(scales=(0.2,), **_PAPER),
+    "paper-medium": UpdateConfig(scales=(0.2, 0.1), **_PAPER),
+    "paper-heavy": UpdateConfig(scales=(0.4, 0.2, 0.1), **_PAPER),
 }
 """The three presets of the paper (1, 2, 3 scales), relative to the scene length scale L.
 

@@ -362,9 +362,11 @@ def register(subparsers) -> None:
     )
     p.add_argument("dataset", nargs="?", help="dataset folder (synthetic, PanopticSports, N3DV or COLMAP capture layout)")
     p.add_argument("--layout", default=None, choices=["synthetic", "panoptic", "n3dv", "colmap"], help="force the dataset layout (default: detected)")
-    p.add_argument("--preset", default="medium", choices=["light", "medium", "heavy"],
-                   help="update preset (default medium: on the panoptic-like bench it costs what light costs and gains the "
-                   "most over the static keyframe)")
+    from .config import PRESETS
+
+    p.add_argument("--preset", default="medium", choices=list(PRESETS),
+                   help="update preset: light | medium | heavy (ours, default medium), or the paper's own update paper-light | "
+                   "paper-medium | paper-heavy (codgs_warp.config.PRESETS)")
     p.add_argument("--device", default=None, help="Warp device, e.g. cuda:0 or cpu (default: CUDA when present)")
     p.add_argument("--frames", type=int, default=None, help="stream only the first N frames")
     p.add_argument("--out", default=None, help="output folder (default: runs/<dataset>-<preset>)")
