@@ -16,6 +16,7 @@ _SUBCOMMANDS = [
     "codgs_warp.bench",  # bench
     "codgs_warp.codec.cli",  # encode, mvs
     "codgs_warp.render_cli",  # render
+    "codgs_warp.viewer.cli",  # view
 ]
 
 

@@ -449,6 +449,7 @@ class StreamController:
         self._flow_updater = None
         self._rasterizer = None
         self.result: StreamResult | None = None
+        self._motions: list | None = None
 
     # ------------------------------------------------------------------ checks
     def _check_streams(self) -> None:
@@ -472,6 +473,18 @@ class StreamController:
     def gaussians(self) -> Gaussians | None:
         """The codec method's current Gaussians (those of the frame last yielded by :meth:`stream`)."""
         return self.states.get("codec")
+
+    @property
+    def motions(self) -> list | None:
+        """The decoded ``FrameMotion`` of every train camera (rig order) of the frame last yielded by :meth:`stream`
+        (not kept for earlier frames)."""
+        return self._motions
+
+    @property
+    def updater(self):
+        """The codec method's :class:`~codgs_warp.motion.MotionUpdater` (None before the first :meth:`stream`): its
+        ``voxel_field()``, ``correspondences()`` and ``selected_scale()`` describe the last P-frame's update."""
+        return self._updater
 
     def _load_keyframe(self, t: int) -> Gaussians | None:
         if self.keyframes_dir is not None:
@@ -602,8 +615,11 @@ class StreamController:
         return means, 0.0
 
     # ------------------------------------------------------------------ the loop
-    def stream(self, frames: int | None = None) -> Iterator[FrameResult]:
-        """Play the stream, yielding one :class:`FrameResult` per decoded frame (frames 0 .. frames-1).
+    def stream(self, frames: int | None = None, *, start: int = 0) -> Iterator[FrameResult]:
+        """Play the stream, yielding one :class:`FrameResult` per decoded frame (frames start .. frames-1).
+
+        ``start``: frames before it are decoded but neither updated, rendered nor evaluated, and the stream begins
+        at frame ``start``, which needs a keyframe (an I-frame): a restart from a later I-frame.
 
         While a result is being handled by the caller, :attr:`gaussians` holds the codec state of that frame and
         the reader decodes the next frame. After the last frame, :attr:`result` holds the :class:`StreamResult`.
@@ -615,6 +631,8 @@ class StreamController:
         total = int(ds.num_frames) if frames is None else min(int(frames), int(ds.num_frames))
         if total <= 0:
             raise ValueError(f"{root}: nothing to stream ({total} frames)")
+        if not 0 <= int(start) < total:
+            raise ValueError(f"{root}: cannot start the stream at frame {start}: it has frames 0..{total - 1}")
         if self._rasterizer is None:
             self._build()
         info = run_info(self.device)
@@ -655,6 +673,8 @@ class StreamController:
                     gap = f"frame {expected}" if t == expected + 1 else f"frames {expected}..{t - 1}"
                     warnings.warn(f"{root}: {gap} did not decode and {'is' if t == expected + 1 else 'are'} skipped; frame {t} is applied to the last state")
                 expected = t + 1
+                if t < start:
+                    continue  # decoded only: the stream begins at the keyframe `start`
                 decode_ms = float(frame.decode_ms)
                 wait_ms = float(getattr(frame, "wait_ms", 0.0))
                 kind = frame.kind
@@ -729,6 +749,7 @@ class StreamController:
                         mfs[m].render = renders[m]
                 fr = FrameResult(index=t, kind=kind, methods=mfs, reference=ref if self.keep_renders else None, keyframe=is_key)
                 results.append(fr)
+                self._motions = frame.motions
                 yield fr
         finally:
             close = getattr(reader, "close", None)

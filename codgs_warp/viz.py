@@ -43,6 +43,9 @@ __all__ = [
     "plot_stage_times",
     "plot_motion_error",
     "voxel_displacements",
+    "voxel_values",
+    "voxel_colours",
+    "camera_colours",
     "bounds_of",
 ]
 
@@ -420,6 +423,50 @@ _COLOR_BY = {
 }
 
 
+def voxel_values(field, color_by: Literal["rho", "eta", "count", "n_cams", "motion"] = "rho") -> np.ndarray:
+    """``[V]`` float64: what :func:`plot_voxel_field` colours each voxel of one field by, in the colour bar's units
+    (``rho`` and ``motion`` in mm, the others as stored; ``motion`` is ``|R c + t - c|``, :func:`voxel_displacements`)."""
+    if color_by not in _COLOR_BY:
+        raise ValueError(f"voxel_values: color_by must be one of {sorted(_COLOR_BY)}, got {color_by!r}")
+    unit = _COLOR_BY[color_by][1]
+    if color_by == "motion":
+        return np.linalg.norm(voxel_displacements(field), axis=1) * unit
+    return _np(getattr(field, color_by), np.float64).reshape(-1) * unit
+
+
+def _value_norm(values: np.ndarray) -> Normalize:
+    """The colour scale of :func:`plot_voxel_field` over the valid voxels' values (a unit span when they agree)."""
+    v = np.asarray(values, np.float64)
+    if not len(v):
+        return Normalize(0.0, 1.0)
+    lo, hi = float(v.min()), float(v.max())
+    return Normalize(lo, hi if hi > lo else lo + 1)
+
+
+def voxel_colours(field, color_by: Literal["rho", "eta", "count", "n_cams", "motion"] = "rho") -> tuple[np.ndarray, tuple[float, float], str]:
+    """The colours :func:`plot_voxel_field` gives the voxels of one field, for other renderers (the browser viewer).
+
+    Returns ``(rgb [V,3] float in [0,1], (vmin, vmax), label)``: valid voxels on the figure's colour map over the
+    valid voxels' range of :func:`voxel_values`, invalid ones grey; the range and colour-bar label of that scale.
+    """
+    from matplotlib import colormaps
+
+    val = voxel_values(field, color_by)  # checks color_by
+    label, _, cmap = _COLOR_BY[color_by]
+    valid = _np(field.valid, bool).reshape(-1)
+    norm = _value_norm(val[valid])
+    rgb = np.tile(np.asarray(_INVALID_GREY, np.float64), (len(val), 1))
+    if valid.any():
+        rgb[valid] = colormaps[cmap](norm(val[valid]))[:, :3]
+    return rgb, (float(norm.vmin), float(norm.vmax)), label
+
+
+def camera_colours(n: int) -> np.ndarray:
+    """``[n,3]`` RGB in [0,1]: one distinct colour per camera index (tab10, tab20 past ten cameras), the palette the
+    figures here use for cameras."""
+    return np.asarray(_tab_colours(max(int(n), 1)), np.float64)[: int(n), :3]
+
+
 def plot_voxel_field(
     field,
     *,
@@ -458,7 +505,7 @@ def plot_voxel_field(
         raise ValueError(f"plot_voxel_field: view must be '3d' or 'top', got {view!r}")
     n = len(fields)
     fig = fig or new_figure(4.6 * n + 0.6, 4.4)
-    label, unit, cmap = _COLOR_BY[color_by]
+    label, _, cmap = _COLOR_BY[color_by]
     for k, f in enumerate(fields):
         c_all = _centers(f)
         valid_all = _np(f.valid, bool).reshape(-1)
@@ -468,10 +515,7 @@ def plot_voxel_field(
         valid = valid_all[keep]
         mv_all = getattr(f, "moving", None)
         moving_v = (_np(mv_all, bool).reshape(-1)[keep] if mv_all is not None else valid)[valid]  # [valid] bool
-        if color_by == "motion":
-            val = np.linalg.norm(d, axis=1) * unit
-        else:
-            val = _np(getattr(f, color_by), np.float64).reshape(-1)[keep] * unit
+        val = voxel_values(f, color_by)[keep]
         s = float(f.scale)
         dl = np.linalg.norm(d[valid], axis=1) if valid.any() else np.zeros(0)
         if arrow_scale == "auto":
@@ -480,7 +524,7 @@ def plot_voxel_field(
             k_arrow = float(arrow_scale)
         tip = c + k_arrow * d
         vv = val[valid]
-        norm = Normalize(float(vv.min()) if len(vv) else 0.0, float(vv.max()) if len(vv) and vv.max() > vv.min() else (float(vv.min()) + 1 if len(vv) else 1.0))
+        norm = _value_norm(vv)
         from matplotlib import colormaps
 
         cm = colormaps[cmap]

@@ -1,0 +1,612 @@
+"""The browser viewer's server: a viser page with the novel view rendered by our rasterizer, panels and overlays.
+
+Each browser tab (viser client) gets a render thread that reads the tab's camera (pose, vertical field of view,
+canvas size), renders the frame on display with :class:`~codgs_warp.viewer.compose.ViewRenderer` and sends it
+as the page's background image (JPEG), with its depth so that the 3D overlays are hidden behind the splats.
+While the camera moves or the stream plays, it renders at the resolution that fits ``moving_ms`` per frame (from
+the measured cost per pixel); once both rest, at the canvas size (at most ``max_size`` on the long side).
+Bandwidth thus follows the canvas, not the number of Gaussians (the nerfview pattern).
+
+Everything else is shared by all tabs: the playhead (:class:`~codgs_warp.viewer.player.StreamPlayer`), the GUI
+panel and the scene: the rig's cameras as frustums (held-out ones red; a click looks through one), and the
+current P-frame's overlays from :mod:`codgs_warp.viewer.compose`. Closing a tab stops only its render thread.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import math
+import socket
+import sys
+import threading
+import time
+
+import numpy as np
+
+from .camera import fit_size, viewer_camera, viewer_pose
+from .compose import ViewRenderer, correspondence_segments, fit_cover, motion_vector_image, put_label, side_by_side, voxel_overlay
+from .history import HistoryFrame
+from .player import PRESET_NAMES, StreamPlayer
+
+__all__ = ["ViewerServer", "PortInUseError", "check_port_free", "SHOW_MODES", "VISER_VERSION"]
+
+VISER_VERSION = "1.1.1"
+"""The viser release the viewer is built and tested against (pinned by the ``view`` extra)."""
+
+SHOW_MODES = ("stream", "stream | keyframe", "stream | reference")
+"""What the main view shows: the streamed Gaussians; beside them the GOP's static keyframe at the same camera; or
+beside them the reference image of a held-out camera (to compare, look through that camera)."""
+
+_TRAIN_COLOUR = (40, 110, 220)
+_TEST_COLOUR = (220, 40, 40)
+_REST_S = 0.25  # seconds without camera motion before the full-resolution render
+
+
+class PortInUseError(OSError):
+    """The address the viewer should listen on is taken (or cannot be used)."""
+
+
+def check_port_free(host: str, port: int) -> None:
+    """Raise :class:`PortInUseError` (one line) when nothing can listen on ``host:port``; port 0 (any) passes."""
+    if int(port) == 0:
+        return
+    if not 0 < int(port) < 65536:
+        raise PortInUseError(f"--port {port}: not a TCP port (1..65535, or 0 for any free one)")
+    try:
+        infos = socket.getaddrinfo(host, int(port), type=socket.SOCK_STREAM)
+    except socket.gaierror as e:
+        raise PortInUseError(f"--host {host}: not an address of this machine ({e.strerror})") from None
+    fam, _, _, _, addr = infos[0]
+    with socket.socket(fam, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as the server will: a closed port in TIME_WAIT is free
+        try:
+            s.bind(addr)
+        except OSError as e:
+            if e.errno in (98, 48, 10048):  # EADDRINUSE (Linux, macOS, Windows)
+                raise PortInUseError(f"{host}:{port} is already in use (another codgs-warp view?); stop it or choose another --port") from None
+            raise PortInUseError(f"{host}:{port}: cannot listen there ({e.strerror})") from None
+
+
+def _world_up(rig) -> np.ndarray:
+    """Unit world vector most cameras call up (-y of the camera axes), snapped to a world axis within 15 degrees."""
+    ups = -np.asarray(rig.viewmats)[:, 1, :3]  # row 1 of R_cw = camera y axis in world coordinates
+    u = ups.mean(0)
+    n = np.linalg.norm(u)
+    if not n > 1e-9:
+        return np.array([0.0, 0.0, 1.0])
+    u = u / n
+    k = int(np.argmax(np.abs(u)))
+    if abs(u[k]) > math.cos(math.radians(15)):
+        u = np.zeros(3)
+        u[k] = 1.0 if ups.mean(0)[k] > 0 else -1.0
+    return u
+
+
+def _fmt(v, spec: str, unit: str = "") -> str:
+    try:
+        v = float(v)
+    except (TypeError, ValueError):
+        return "–"
+    return format(v, spec) + unit if math.isfinite(v) else "–"
+
+
+class _ClientView(threading.Thread):
+    """The render loop of one browser tab."""
+
+    def __init__(self, app: "ViewerServer", client):
+        super().__init__(name=f"codgs-view-client{client.client_id}", daemon=True)
+        self.app = app
+        self.client = client
+        self.renderer = ViewRenderer(app.player.device, app.player.background, lock=app.player.device_lock)
+        self.wake = threading.Event()
+        self.running = True
+        self.moved_at = time.monotonic()
+        self.last_key = None
+        self.ms_per_px: float | None = None
+        self.renders = 0
+        self._failed = None
+
+        @client.camera.on_update
+        def _(_cam) -> None:
+            self.moved_at = time.monotonic()
+            self.wake.set()
+
+    def run(self) -> None:
+        while self.running:
+            self.wake.wait(0.1)
+            self.wake.clear()
+            if not self.running:
+                break
+            try:
+                self.render_once()
+                self._failed = None
+            except Exception as e:  # noqa: BLE001 - one tab's failure is reported once, the others go on
+                msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+                if msg != self._failed:
+                    sys.stderr.write(f"codgs-warp: warning: view: render for tab {self.client.client_id} failed: {msg}\n")
+                    self._failed = msg
+                time.sleep(0.2)
+
+    def _camera_state(self):
+        cam = self.client.camera
+        try:
+            return np.array(cam.wxyz, dtype=np.float64), np.array(cam.position, dtype=np.float64), float(cam.fov), int(cam.image_width), int(cam.image_height)
+        except AssertionError:  # no camera message from this tab yet
+            return None
+
+    def render_once(self) -> None:
+        app = self.app
+        frame = app.player.current
+        state = self._camera_state()
+        if frame is None or state is None:
+            return
+        wxyz, pos, fov, Wc, Hc = state
+        if Wc <= 0 or Hc <= 0:
+            return
+        now = time.monotonic()
+        active = (now - self.moved_at) < _REST_S or app.player.playing
+        full_w, full_h = fit_size(Wc, Hc, app.max_size)
+        w, h = full_w, full_h
+        if active:
+            budget_px = app.moving_ms / self.ms_per_px if self.ms_per_px else 160 * 100
+            s = min(1.0, math.sqrt(budget_px / float(full_w * full_h)))
+            s = max(s, min(1.0, 96.0 / max(full_w, full_h)))  # never below ~96 px on the long side
+            w, h = max(2, int(full_w * s)), max(2, int(full_h * s))
+        mode = app.show_mode
+        key = (id(frame), mode, tuple(np.round(wxyz, 7)), tuple(np.round(pos, 7)), round(fov, 7), w, h, app.reference_index, app.version)
+        if key == self.last_key:
+            return
+        t0 = time.perf_counter()
+        depth = None
+        if mode == "stream":
+            img, depth = self.renderer.render(frame, viewer_camera(wxyz, pos, fov, w, h), depth=app.depth_composite)
+        else:
+            hw = max(1, w // 2)
+            cam = viewer_camera(wxyz, pos, fov, hw, h)
+            left, _ = self.renderer.render(frame, cam)
+            put_label(left, f"stream, frame {frame.index} ({frame.kind})")
+            if mode == "stream | keyframe":
+                right, _ = self.renderer.render(frame, cam, static=True)
+                put_label(right, f"static keyframe {frame.keyframe[1]}")
+            else:
+                ref, name = app.reference_image(frame.index)
+                bg = tuple(int(round(255 * c)) for c in app.player.background)
+                right = fit_cover(ref, hw, h, bg) if ref is not None else np.zeros((h, hw, 3), np.uint8)
+                put_label(right, f"reference, held-out {name}" if ref is not None else "no reference image")
+            img = side_by_side(left, right)
+        ms = (time.perf_counter() - t0) * 1000.0
+        px = float(img.shape[0] * img.shape[1])
+        self.ms_per_px = ms / px if self.ms_per_px is None else 0.7 * self.ms_per_px + 0.3 * ms / px
+        self.client.scene.set_background_image(img, format="jpeg", jpeg_quality=80 if active else 92, depth=depth)
+        self.client.flush()
+        self.last_key = key
+        self.renders += 1
+
+
+class ViewerServer:
+    """Serves the viewer of ``player`` on ``http://host:port``.
+
+    Args:
+        player: the :class:`StreamPlayer` to show (started by the caller).
+        host: interface to listen on (127.0.0.1: this machine only).
+        port: TCP port; 0 picks a free one (see :attr:`port`). A taken port raises :class:`PortInUseError`.
+        max_size: longest side (pixels) of a full-resolution render; larger canvases are upscaled by the browser.
+        moving_ms: time budget of one render while the camera moves or the stream plays (sets its resolution).
+        depth_composite: send the render's depth so that overlays and frustums hide behind the splats.
+    """
+
+    def __init__(self, player: StreamPlayer, *, host: str = "127.0.0.1", port: int = 8080, max_size: int = 1280,
+                 moving_ms: float = 80.0, depth_composite: bool = True):
+        import viser
+
+        if int(max_size) < 16:
+            raise ValueError(f"--max-size must be at least 16 pixels, got {max_size}")
+        check_port_free(host, port)
+        self.player = player
+        self.host = host
+        self.max_size = int(max_size)
+        self.moving_ms = float(moving_ms)
+        self.depth_composite = bool(depth_composite)
+        self.show_mode = SHOW_MODES[0]
+        self.reference_index = 0
+        self.version = 0  # bumped when a setting changes what a tab renders
+        self._views: dict[int, _ClientView] = {}
+        self._views_lock = threading.Lock()
+        self._ref_cache: tuple | None = None
+        self._ref_lock = threading.Lock()
+        self._dirty = threading.Event()
+        self._stopping = False
+        self._overlay_handles: dict[str, object] = {}
+        self._overlay_key = None
+        self._mv_key = None
+        self._mv_renderer = ViewRenderer(player.device, player.background, lock=player.device_lock)
+
+        with contextlib.redirect_stdout(io.StringIO()):  # viser prints its own address box; the command prints ours
+            self.server = viser.ViserServer(host=host, port=int(port), verbose=False, label="codgs-warp view")
+        self.port = int(self.server.get_port())
+        if int(port) != 0 and self.port != int(port):  # taken between the check and the bind: viser moved on
+            with contextlib.redirect_stdout(io.StringIO()):
+                self.server.stop()
+            raise PortInUseError(f"{host}:{port} is already in use (another codgs-warp view?); stop it or choose another --port")
+        shown = f"[{host}]" if ":" in host else host
+        self.url = f"http://{shown}:{self.port}"
+
+        self._setup_scene()
+        self._setup_gui()
+        self.server.on_client_connect(self._on_connect)
+        self.server.on_client_disconnect(self._on_disconnect)
+        player.add_listener(self._dirty.set)
+        self._ui = threading.Thread(target=self._ui_loop, name="codgs-view-ui", daemon=True)
+        self._ui.start()
+
+    # ------------------------------------------------------------------ scene
+    def _setup_scene(self) -> None:
+        p = self.player
+        sc = self.server.scene
+        self.up = _world_up(p.train)
+        sc.set_up_direction(tuple(float(x) for x in self.up))
+        centres = np.concatenate([p.train.centers, p.test.centers]) if p.test.count else p.train.centers
+        pts = p.first_keyframe_means()
+        pts = pts if pts is not None and len(pts) else centres
+        self.scene_centre = np.median(pts, axis=0)
+        self.extent = float(max(np.ptp(np.concatenate([pts, centres]), axis=0).max(), 1e-3))
+        self.rigs = {"train": p.train, "held-out": p.test}
+        self.frustums = []
+        scale = 0.06 * self.extent
+        for kind, rig, colour in (("train", p.train, _TRAIN_COLOUR), ("held-out", p.test, _TEST_COLOUR)):
+            for i in range(rig.count):
+                wxyz, pos, fov, aspect = viewer_pose(rig[i])
+                h = sc.add_camera_frustum(f"/cameras/{kind}/{rig.names[i]}", fov=fov, aspect=aspect, scale=scale, color=colour,
+                                          wxyz=wxyz, position=pos, thickness=2.0, thickness_units="screen")
+                h.on_click(lambda ev, kind=kind, i=i: self.look_through(ev.client, kind, i))
+                self.frustums.append(h)
+                if kind == "held-out":
+                    self.frustums.append(sc.add_label(f"/cameras/{kind}/{rig.names[i]}/label", f"held-out {rig.names[i]}", position=(0.0, 0.0, 0.0)))
+        # the browser's first view (and its "Reset View"): the first held-out camera, else the first train camera
+        kind, i = ("held-out", 0) if p.test.count else ("train", 0)
+        wxyz, pos, fov, _ = viewer_pose(self.rigs[kind][i])
+        ic = self.server.initial_camera
+        ic.position = tuple(float(x) for x in pos)
+        ic.look_at = tuple(float(x) for x in self._look_at(pos, wxyz))
+        ic.up = tuple(float(x) for x in self.up)
+        ic.fov = float(fov)
+
+    def _look_at(self, pos, wxyz) -> np.ndarray:
+        from .camera import quat_to_matrix
+
+        fwd = quat_to_matrix(wxyz)[:, 2]
+        d = float(np.dot(self.scene_centre - pos, fwd))
+        return np.asarray(pos) + fwd * max(d, 0.05 * self.extent)
+
+    def look_through(self, client, kind: str, index: int) -> None:
+        """Put ``client``'s camera at camera ``index`` of the ``kind`` rig ("train" | "held-out")."""
+        if client is None:
+            return
+        cam = self.rigs[kind][index]
+        wxyz, pos, fov, _ = viewer_pose(cam)
+        with client.atomic():
+            client.camera.fov = float(fov)
+            client.camera.position = pos
+            client.camera.wxyz = wxyz
+            client.camera.look_at = self._look_at(pos, wxyz)
+        if kind == "held-out":
+            self.reference_index = int(index)
+            self.version += 1
+        with self._views_lock:
+            v = self._views.get(client.client_id)
+        if v is not None:
+            v.moved_at = time.monotonic()
+            v.wake.set()
+
+    # ------------------------------------------------------------------ GUI
+    def _setup_gui(self) -> None:
+        p = self.player
+        gui = self.server.gui
+        gui.configure_theme(control_width="medium", show_share_button=False)
+        gui.set_panel_label("codgs-warp view")
+        with gui.add_folder("Playback"):
+            self.play_button = gui.add_button("Play", icon=None, visible=not p.playing, hint="play the stream")
+            self.pause_button = gui.add_button("Pause", visible=p.playing, hint="pause (the stream waits too)")
+            self.step_back = gui.add_button("Step back", hint="previous frame held")
+            self.step_fwd = gui.add_button("Step forward", hint="next frame (streamed if needed)")
+            self.frame_slider = gui.add_slider("Frame", min=0, max=max(1, p.num_frames - 1), step=1, initial_value=0,
+                                               hint="frames already streamed (kept up to --history-mb)")
+            self.speed_slider = gui.add_slider("Speed", min=0.1, max=4.0, step=0.1, initial_value=float(min(max(p.speed, 0.1), 4.0)),
+                                               hint="x the dataset's frame rate")
+            self.loop_box = gui.add_checkbox("Loop", initial_value=p.loop)
+            self.status_md = gui.add_markdown("starting…")
+        with gui.add_folder("View"):
+            self.show_dd = gui.add_dropdown("Show", SHOW_MODES, initial_value=SHOW_MODES[0])
+            names = ["free"] + [f"train {n}" for n in p.train.names] + [f"held-out {n}" for n in p.test.names]
+            self.through_dd = gui.add_dropdown("Look through", names, initial_value="free", hint="or click a frustum")
+            if p.test.count:
+                self.ref_dd = gui.add_dropdown("Reference", [f"held-out {n}" for n in p.test.names], initial_value=f"held-out {p.test.names[0]}",
+                                               hint="held-out camera of 'stream | reference'")
+            else:
+                self.ref_dd = None
+            self.size_slider = gui.add_slider("Max size", min=64, max=2048, step=32, initial_value=int(min(max(self.max_size, 64), 2048)),
+                                              hint="longest side of a full-resolution render, px")
+            self.frustum_box = gui.add_checkbox("Frustums", initial_value=True)
+        with gui.add_folder("Overlays"):
+            self.corr_box = gui.add_checkbox("Correspondences", initial_value=False, hint="lifted MV correspondences p_s -> p_d, by camera")
+            self.voxel_box = gui.add_checkbox("Voxel motion field", initial_value=False, hint="valid voxels coloured by motion")
+            self.scale_dd = gui.add_dropdown("Voxel scale", ["all"], initial_value="all")
+            self.invalid_box = gui.add_checkbox("Invalid voxels", initial_value=False)
+            self.exaggerate = gui.add_slider("Exaggerate", min=1, max=200, step=1, initial_value=20, hint="motion drawn this many times its length")
+            self.mv_box = gui.add_checkbox("Motion vectors", initial_value=False, hint="the codec's vectors of one train camera")
+            self.mv_dd = gui.add_dropdown("MV camera", [f"train {n}" for n in p.train.names], initial_value=f"train {p.train.names[0]}")
+            self.mv_image = gui.add_image(np.full((8, 8, 3), 40, np.uint8), label="motion vectors", visible=False)
+            self.overlay_md = gui.add_markdown("")
+        with gui.add_folder("Stream"):
+            self.preset_dd = gui.add_dropdown("Preset", PRESET_NAMES, initial_value=p.preset, hint="restarts from the last I-frame")
+            self.stats_md = gui.add_markdown("waiting for the first frame…")
+
+        @self.play_button.on_click
+        def _(ev) -> None:
+            p.play()
+
+        @self.pause_button.on_click
+        def _(ev) -> None:
+            p.pause()
+
+        @self.step_back.on_click
+        def _(ev) -> None:
+            p.step(-1)
+
+        @self.step_fwd.on_click
+        def _(ev) -> None:
+            p.step(+1)
+
+        @self.frame_slider.on_update
+        def _(ev) -> None:
+            if ev.client is not None:  # a user's move, not the playhead's echo
+                p.seek(int(self.frame_slider.value))
+
+        @self.speed_slider.on_update
+        def _(ev) -> None:
+            p.speed = float(self.speed_slider.value)
+
+        @self.loop_box.on_update
+        def _(ev) -> None:
+            p.loop = bool(self.loop_box.value)
+
+        @self.show_dd.on_update
+        def _(ev) -> None:
+            self.show_mode = self.show_dd.value
+            self.version += 1
+            if self.show_mode == "stream | reference" and ev.client is not None and p.test.count:
+                self.look_through(ev.client, "held-out", self.reference_index)
+            self._wake_views()
+
+        @self.through_dd.on_update
+        def _(ev) -> None:
+            v = self.through_dd.value
+            if ev.client is None or v == "free":
+                return
+            kind, _, name = v.partition(" ")
+            rig = self.rigs[kind]
+            self.look_through(ev.client, kind, list(rig.names).index(name))
+
+        if self.ref_dd is not None:
+            @self.ref_dd.on_update
+            def _(ev) -> None:
+                self.reference_index = list(p.test.names).index(self.ref_dd.value.partition(" ")[2])
+                self.version += 1
+                if ev.client is not None and self.show_mode == "stream | reference":
+                    self.look_through(ev.client, "held-out", self.reference_index)
+                self._wake_views()
+
+        @self.size_slider.on_update
+        def _(ev) -> None:
+            self.max_size = int(self.size_slider.value)
+            self._wake_views()
+
+        @self.frustum_box.on_update
+        def _(ev) -> None:
+            for h in self.frustums:
+                h.visible = bool(self.frustum_box.value)
+
+        for box in (self.corr_box, self.voxel_box, self.scale_dd, self.invalid_box, self.exaggerate, self.mv_box, self.mv_dd):
+            box.on_update(lambda ev: self._dirty.set())
+
+        @self.preset_dd.on_update
+        def _(ev) -> None:
+            if ev.client is not None:
+                p.set_preset(self.preset_dd.value)
+
+    # ------------------------------------------------------------------ clients
+    def _on_connect(self, client) -> None:
+        v = _ClientView(self, client)
+        with self._views_lock:
+            if self._stopping:
+                return
+            self._views[client.client_id] = v
+        v.start()
+        v.wake.set()
+
+    def _on_disconnect(self, client) -> None:
+        with self._views_lock:
+            v = self._views.pop(client.client_id, None)
+        if v is not None:
+            v.running = False
+            v.wake.set()
+
+    def _wake_views(self) -> None:
+        with self._views_lock:
+            views = list(self._views.values())
+        for v in views:
+            v.wake.set()
+
+    @property
+    def clients(self) -> int:
+        """Tabs connected now."""
+        with self._views_lock:
+            return len(self._views)
+
+    def reference_image(self, t: int) -> tuple[np.ndarray | None, str]:
+        """(uint8 [H,W,3] reference image of the selected held-out camera at frame ``t`` or None, camera name)."""
+        p = self.player
+        if not p.test.count:
+            return None, ""
+        c = min(self.reference_index, p.test.count - 1)
+        with self._ref_lock:
+            if self._ref_cache is None or self._ref_cache[0] != t:
+                refs = p.dataset.reference_images(t)
+                self._ref_cache = (t, None if refs is None else np.asarray(refs))
+            refs = self._ref_cache[1]
+        return (None if refs is None else refs[c]), p.test.names[c]
+
+    # ------------------------------------------------------------------ panels and overlays
+    def _ui_loop(self) -> None:
+        last_frame = None
+        while not self._stopping:
+            self._dirty.wait(0.5)
+            self._dirty.clear()
+            if self._stopping:
+                break
+            try:
+                frame = self.player.current
+                self._update_controls(frame)
+                if frame is not last_frame:
+                    last_frame = frame
+                    self._wake_views()
+                    self._update_stats(frame)
+                self._update_overlays(frame)
+            except Exception as e:  # noqa: BLE001 - the panel must not take the server down
+                sys.stderr.write(f"codgs-warp: warning: view: panel update failed: {str(e).splitlines()[0] if str(e) else type(e).__name__}\n")
+                time.sleep(0.2)
+
+    def _update_controls(self, frame: HistoryFrame | None) -> None:
+        p = self.player
+        st = p.status()
+        self.play_button.visible = not st["playing"]
+        self.pause_button.visible = st["playing"]
+        if frame is not None:
+            self.frame_slider.value = int(frame.index)
+        if self.preset_dd.value != st["preset"]:
+            self.preset_dd.value = st["preset"]
+        lines = []
+        what = f"playing at {st['speed']:.1f}×" if st["playing"] else "paused"
+        fr = "–" if st["frame"] is None else str(st["frame"])
+        lines.append(f"**frame {fr}** of 0–{st['num_frames'] - 1} · {what}")
+        if st["kept"]:
+            lo, hi, n = st["kept"]
+            lines.append(f"kept: {n} frames ({lo}–{hi}), {st['history_bytes'] / 2**20:.1f} of {st['history_limit'] / 2**20:.0f} MiB"
+                         + (f", {st['evicted']} dropped" if st["evicted"] else ""))
+        if st["restarting_from"] is not None:
+            lines.append(f"restarting from I-frame {st['restarting_from']} with **{st['preset']}**…")
+        elif st["target"] != st["frame"] and st["frame"] is not None:
+            lines.append(f"streaming frame {st['target']}…")
+        if st["error"]:
+            lines.append(f"**stream stopped:** {st['error']}")
+        self.status_md.content = "  \n".join(lines)
+
+    def _update_stats(self, frame: HistoryFrame | None) -> None:
+        if frame is None:
+            return
+        p = self.player
+        ms = frame.ms
+        rows = [(k, ms[k]) for k in ("decode", "keyframe", "depth", "lift", "voxels", "kabsch", "update", "render", "end_to_end") if k in ms]
+        out = [f"**frame {frame.index}** ({frame.kind}) · preset **{frame.preset}** · {frame.means.shape[0]:,} Gaussians"
+               + (" · update rolled back (NaN)" if frame.skipped else ""), "",
+               "| stage | ms |", "|---|---:|"]
+        out += [f"| {k.replace('_', ' ')} | {v:.1f} |" for k, v in rows]
+        m = frame.metrics
+        out.append("")
+        if math.isfinite(m.get("psnr", math.nan)):
+            per = ", ".join(f"{n} {_fmt(v, '.2f')}" for n, v in zip(p.test.names, m.get("psnr_per_camera", [])))
+            out.append(f"PSNR **{_fmt(m['psnr'], '.2f', ' dB')}** · SSIM **{_fmt(m.get('ssim'), '.4f')}** on the held-out cameras ({per})")
+        else:
+            out.append("PSNR / SSIM: no reference image for this frame")
+        if math.isfinite(m.get("motion_error_mm", math.nan)):
+            out.append("")
+            out.append(f"motion error {_fmt(m['motion_error_mm'], '.2f', ' mm')} (against the ground truth)")
+        self.stats_md.content = "\n".join(out)
+
+    def _update_overlays(self, frame: HistoryFrame | None) -> None:
+        p = self.player
+        sc = self.server.scene
+        fields = frame.voxel_fields if frame is not None else None
+        if fields:
+            opts = ["all"] + [f"s{k + 1} = {f.scale:.3g} m" for k, f in enumerate(fields)]
+            if tuple(self.scale_dd.options) != tuple(opts):
+                keep = self.scale_dd.value if self.scale_dd.value in opts else "all"
+                self.scale_dd.options = opts
+                self.scale_dd.value = keep
+        key = (id(frame), self.corr_box.value, self.voxel_box.value, self.scale_dd.value, self.invalid_box.value, float(self.exaggerate.value))
+        if key != self._overlay_key:
+            self._overlay_key = key
+            k = float(self.exaggerate.value)
+            want: dict[str, tuple] = {}
+            notes = []
+            if frame is not None and frame.kind != "P":
+                notes.append(f"frame {frame.index} is an I-frame: the keyframe, no motion")
+            if self.corr_box.value and frame is not None and frame.correspondences is not None:
+                ps, pd, cam = frame.correspondences
+                pts, col = correspondence_segments(ps, pd, cam, p.train.count, exaggerate=k)
+                if len(pts):
+                    want["/overlays/correspondences"] = ("lines", pts, col)
+                notes.append(f"{len(ps):,} correspondences (x{k:g}, coloured by camera)")
+            if self.voxel_box.value and fields:
+                sel = self.scale_dd.value
+                for s, f in enumerate(fields):
+                    if sel != "all" and not sel.startswith(f"s{s + 1} "):
+                        continue
+                    ov = voxel_overlay(f, exaggerate=k, show_invalid=bool(self.invalid_box.value))
+                    if len(ov["points"]):
+                        want[f"/overlays/voxels/s{s + 1}"] = ("points", ov["points"], ov["colors"], 0.35 * ov["scale"])
+                    if len(ov["segments"]):
+                        want[f"/overlays/voxels/s{s + 1}_motion"] = ("lines", ov["segments"], ov["segment_colors"])
+                    lo, hi = ov["range_mm"]
+                    notes.append(f"s{s + 1} = {ov['scale']:.3g} m: {ov['valid']} valid of {ov['occupied']} voxels, "
+                                 f"{ov['moving']} moving; colour {lo:.2f}–{hi:.2f} mm (viridis)")
+            for name in [n for n in self._overlay_handles if n not in want]:
+                self._overlay_handles.pop(name).remove()
+            for name, spec in want.items():
+                if spec[0] == "lines":
+                    self._overlay_handles[name] = sc.add_line_segments(name, spec[1], spec[2], thickness=2.0, thickness_units="screen")
+                else:
+                    self._overlay_handles[name] = sc.add_point_cloud(name, spec[1], spec[2], point_size=spec[3], point_shape="rounded",
+                                                                     point_shading="flat")
+            self.overlay_md.content = "  \n".join(notes)
+        self._update_motion_vectors(frame)
+
+    def _update_motion_vectors(self, frame: HistoryFrame | None) -> None:
+        p = self.player
+        on = bool(self.mv_box.value)
+        self.mv_image.visible = on
+        if not on or frame is None:
+            return
+        c = list(p.train.names).index(self.mv_dd.value.partition(" ")[2])
+        key = (id(frame), c)
+        if key == self._mv_key:
+            return
+        self._mv_key = key
+        if frame.motions is None or c >= len(frame.motions):
+            img = np.full((60, 200, 3), 235, np.uint8)
+            put_label(img, "I-frame: no vectors")
+        else:
+            under, _ = self._mv_renderer.render(frame, p.train[c])
+            img = motion_vector_image(frame.motions[c], under, title=f"train {p.train.names[c]}, frame {frame.index}: "
+                                      f"{frame.motions[c].num_blocks} blocks")
+        self.mv_image.image = img
+
+    # ------------------------------------------------------------------ shutdown
+    def stop(self) -> None:
+        """Stop the render threads, the panel thread and the server (idempotent)."""
+        if self._stopping:
+            return
+        self._stopping = True
+        self._dirty.set()
+        with self._views_lock:
+            views = list(self._views.values())
+            self._views.clear()
+        for v in views:
+            v.running = False
+            v.wake.set()
+        for v in views:
+            v.join(2.0)
+        self._ui.join(2.0)
+        with contextlib.redirect_stdout(io.StringIO()):  # and "(viser) Server stopped"
+            self.server.stop()

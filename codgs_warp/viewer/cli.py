@@ -1,0 +1,124 @@
+"""``codgs-warp view``: watch the live free-viewpoint video in a browser (needs the ``view`` extra: viser)."""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+
+__all__ = ["register", "view_command", "require_viser"]
+
+DEFAULT_HISTORY_MB = 1024
+
+
+def require_viser():
+    """Import viser, or raise a one-line RuntimeError that says how to install the viewer."""
+    try:
+        import viser
+    except ImportError:
+        raise RuntimeError('view: the browser viewer needs viser; install it with  pip install -e ".[view]"  (or pip install "codgs-warp[view]")') from None
+    return viser
+
+
+def register(subparsers) -> None:
+    from ..config import PRESETS
+    from ..stream_cli import add_decoder_arguments
+
+    p = subparsers.add_parser(
+        "view",
+        help="watch the stream in a browser from any viewpoint (viser page: orbit, timeline, overlays)",
+        description="Stream a dataset through the CoDGS update and serve a browser viewer: the novel view is rendered "
+        "at the browser camera's pose by our rasterizer and sent as an image; play/pause/step, a frame slider over the "
+        "frames already streamed, the rig as frustums, side by side with the static keyframe or a held-out reference, "
+        "overlays of the P-frame's motion vectors, correspondences and voxel motion field, and a panel of timings and "
+        "PSNR/SSIM. Ctrl-C (or SIGTERM) stops it; closing the browser does not.",
+    )
+    p.add_argument("dataset", nargs="?", help="dataset folder (synthetic, PanopticSports or N3DV layout)")
+    p.add_argument("--demo", action="store_true", help="the built-in tiny synthetic scene (synthesised into the cache once)")
+    p.add_argument("--layout", default=None, choices=["synthetic", "panoptic", "n3dv"], help="force the dataset layout (default: detected)")
+    p.add_argument("--preset", default="medium", choices=list(PRESETS), help="update preset (default medium; the page can change it)")
+    p.add_argument("--device", default=None, help="Warp device, e.g. cuda:0 or cpu (default: CUDA when present)")
+    p.add_argument("--host", default="127.0.0.1", help="interface to serve on (default 127.0.0.1: this machine only; 0.0.0.0 for every interface)")
+    p.add_argument("--port", type=int, default=8080, help="TCP port (default 8080; 0 picks a free one); a taken port is an error")
+    p.add_argument("--keyframes", default=None, help="folder of keyframe PLYs %%06d.ply (overrides the dataset's)")
+    p.add_argument("--frames", type=int, default=None, help="stream only the first N frames")
+    p.add_argument("--history-mb", type=float, default=DEFAULT_HISTORY_MB,
+                   help=f"memory for the frames kept for the frame slider, MiB (default {DEFAULT_HISTORY_MB}): 28 bytes per "
+                   "Gaussian and frame (means, quaternions) plus one full copy of each keyframe held and the frame's "
+                   "overlays; the oldest frames are dropped first (they are streamed again when revisited)")
+    p.add_argument("--max-size", type=int, default=None,
+                   help="longest side of a full-resolution render, px (default 1280 on CUDA, 512 on the CPU device)")
+    p.add_argument("--speed", type=float, default=1.0, help="playback speed, x the dataset's frame rate (default 1)")
+    p.add_argument("--paused", action="store_true", help="start paused on the first frame")
+    p.add_argument("--no-loop", action="store_true", help="stop at the last frame instead of starting again")
+    p.add_argument("--propagate", action="store_true", help="at an I-frame without keyframe keep propagating instead of stopping")
+    add_decoder_arguments(p)
+    p.set_defaults(func=view_command)
+
+
+def view_command(args) -> int:
+    require_viser()
+    import warnings
+
+    from ..io import open_dataset
+    from .app import ViewerServer, check_port_free
+    from .player import StreamPlayer
+
+    check_port_free(args.host, args.port)  # before any work: a second server on a taken port stops here
+    # a tab that closes while its frame is in flight: viser warns that the frame went nowhere, which is expected
+    warnings.filterwarnings("ignore", message="Queued a .* on a closed connection")
+
+    if args.demo:
+        if args.dataset:
+            raise ValueError("view: give a DATASET or --demo, not both")
+        from ..stream_cli import cache_dir, demo_dataset
+
+        sys.stderr.write(f"codgs-warp: demo scene in {os.path.join(cache_dir(), 'demo-tiny')}\n")
+        path = demo_dataset(device=args.device)
+    elif args.dataset:
+        path = args.dataset
+    else:
+        raise ValueError("view: give a DATASET folder or --demo")
+    if args.frames is not None and args.frames <= 0:
+        raise ValueError(f"--frames must be positive, got {args.frames}")
+    if not args.speed > 0:
+        raise ValueError(f"--speed must be positive, got {args.speed}")
+    ds = open_dataset(path, layout=args.layout)
+    player = server = None
+    try:
+        player = StreamPlayer(
+            ds,
+            args.preset,
+            device=args.device,
+            keyframes=args.keyframes,
+            frames=args.frames,
+            history_mb=args.history_mb,
+            speed=args.speed,
+            loop=not args.no_loop,
+            playing=not args.paused,
+            threads=args.threads,
+            decode_backend=args.decode_backend,
+            on_missing_keyframe="propagate" if args.propagate else "error",
+        )
+        max_size = args.max_size if args.max_size is not None else (1280 if player.device.is_cuda else 512)
+        server = ViewerServer(player, host=args.host, port=args.port, max_size=max_size)
+        player.start()
+        where = "this machine only" if args.host in ("127.0.0.1", "localhost", "::1") else f"listening on {args.host}"
+        print(f"codgs-warp view: {server.url}  ({where}; {ds.num_frames} frames, preset {args.preset}, "
+              f"device {player.device}; Ctrl-C stops)", flush=True)
+        while True:
+            time.sleep(0.25)
+    except KeyboardInterrupt as e:  # Ctrl-C, or SIGTERM (raised as a KeyboardInterrupt subclass by the CLI)
+        how = "terminated" if type(e).__name__ == "Terminated" else "interrupted"
+        _shutdown(server, player)
+        sys.stderr.write(f"codgs-warp: view: {how}, server stopped\n")
+        return 0
+    finally:
+        _shutdown(server, player)
+
+
+def _shutdown(server, player) -> None:
+    if server is not None:
+        server.stop()
+    if player is not None:
+        player.stop(timeout=10.0)
