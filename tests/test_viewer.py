@@ -300,6 +300,9 @@ def test_player_streams_steps_seeks_loops_and_restarts_with_another_preset(demo_
         want = render_fn(ctl.gaussians, ds.train.subset([0]), mode="rgb", background=ds.background).rgb[0]
         assert np.abs(img.astype(float) - np.clip(want, 0, 1) * 255).max() <= 0.5 + 1e-3
         assert depth.shape == img.shape[:2] and (depth > 0).all()
+        p.step(+1)
+        p.step(+1)  # paused, steps add up even before the first one has streamed its frame
+        assert p.wait_for(lambda: p.current.index == 3, 60)
         static, _ = r.render(f1, ds.train[0], static=True)  # the keyframe as loaded
         key = render_fn(ds.load_keyframe(0, device="cpu"), ds.train.subset([0]), mode="rgb", background=ds.background).rgb[0]
         assert np.abs(static.astype(float) - np.clip(key, 0, 1) * 255).max() <= 0.5 + 1e-3
@@ -344,10 +347,11 @@ def test_player_memory_limit_drops_old_frames_and_streams_them_again(demo_cache)
     p = StreamPlayer(ds, "light", device="cpu", playing=True, speed=4.0, loop=False, history_mb=limit_mb)
     p.start()
     try:
-        assert p.wait_for(lambda: p.status()["produced"] == ds.num_frames - 1 and p.current is not None and p.current.index == ds.num_frames - 1, 180)
+        # no loop: playback stops on the last frame (one frame period after showing it)
+        assert p.wait_for(lambda: p.current is not None and p.current.index == ds.num_frames - 1 and not p.playing, 180)
         st = p.status()
-        assert st["evicted"] > 0 and st["history_bytes"] <= p.history.limit_bytes
-        assert 0 not in p.history and not p.playing  # no loop: stopped at the end
+        assert st["produced"] == ds.num_frames - 1
+        assert st["evicted"] > 0 and st["history_bytes"] <= p.history.limit_bytes and 0 not in p.history
         p.seek(0)  # the nearest held frame
         first = p.history.indices()[0]
         assert p.wait_for(lambda: p.current.index == first, 10)

@@ -36,7 +36,9 @@ VISER_VERSION = "1.1.1"
 
 SHOW_MODES = ("stream", "stream | keyframe", "stream | reference")
 """What the main view shows: the streamed Gaussians; beside them the GOP's static keyframe at the same camera; or
-beside them the reference image of a held-out camera (to compare, look through that camera)."""
+beside them the reference image of a held-out camera (choosing it looks through that camera). Each half keeps the
+browser camera's vertical field of view (a centred crop); the 3D scene (frustums, overlays) is hidden in the two
+side-by-side modes, where it would not line up with the halves."""
 
 _TRAIN_COLOUR = (40, 110, 220)
 _TEST_COLOUR = (220, 40, 40)
@@ -303,7 +305,7 @@ class ViewerServer:
     def _setup_gui(self) -> None:
         p = self.player
         gui = self.server.gui
-        gui.configure_theme(control_width="medium", show_share_button=False)
+        gui.configure_theme(control_width="large", show_share_button=False)
         gui.set_panel_label("codgs-warp view")
         with gui.add_folder("Playback"):
             self.play_button = gui.add_button("Play", icon=None, visible=not p.playing, hint="play the stream")
@@ -329,7 +331,8 @@ class ViewerServer:
                                               hint="longest side of a full-resolution render, px")
             self.frustum_box = gui.add_checkbox("Frustums", initial_value=True)
         with gui.add_folder("Overlays"):
-            self.corr_box = gui.add_checkbox("Correspondences", initial_value=False, hint="lifted MV correspondences p_s -> p_d, by camera")
+            self.corr_box = gui.add_checkbox("Lifted MVs", initial_value=False,
+                                             hint="the 3D correspondences p_s -> p_d lifted from the motion vectors, coloured by camera")
             self.voxel_box = gui.add_checkbox("Voxel motion field", initial_value=False, hint="valid voxels coloured by motion")
             self.scale_dd = gui.add_dropdown("Voxel scale", ["all"], initial_value="all")
             self.invalid_box = gui.add_checkbox("Invalid voxels", initial_value=False)
@@ -375,6 +378,8 @@ class ViewerServer:
         def _(ev) -> None:
             self.show_mode = self.show_dd.value
             self.version += 1
+            # frustums and overlays are drawn for the whole canvas: they would not line up with the halves
+            self.server.scene.set_global_visibility(self.show_mode == SHOW_MODES[0])
             if self.show_mode == "stream | reference" and ev.client is not None and p.test.count:
                 self.look_through(ev.client, "held-out", self.reference_index)
             self._wake_views()
@@ -515,8 +520,8 @@ class ViewerServer:
         m = frame.metrics
         out.append("")
         if math.isfinite(m.get("psnr", math.nan)):
-            per = ", ".join(f"{n} {_fmt(v, '.2f')}" for n, v in zip(p.test.names, m.get("psnr_per_camera", [])))
-            out.append(f"PSNR **{_fmt(m['psnr'], '.2f', ' dB')}** · SSIM **{_fmt(m.get('ssim'), '.4f')}** on the held-out cameras ({per})")
+            per = ", ".join(f"{n}: {_fmt(v, '.2f', ' dB')}" for n, v in zip(p.test.names, m.get("psnr_per_camera", [])))
+            out.append(f"PSNR **{_fmt(m['psnr'], '.2f', ' dB')}** · SSIM **{_fmt(m.get('ssim'), '.4f')}** on the held-out cameras (PSNR of {per})")
         else:
             out.append("PSNR / SSIM: no reference image for this frame")
         if math.isfinite(m.get("motion_error_mm", math.nan)):
@@ -555,12 +560,13 @@ class ViewerServer:
                         continue
                     ov = voxel_overlay(f, exaggerate=k, show_invalid=bool(self.invalid_box.value))
                     if len(ov["points"]):
-                        want[f"/overlays/voxels/s{s + 1}"] = ("points", ov["points"], ov["colors"], 0.35 * ov["scale"])
+                        want[f"/overlays/voxels/s{s + 1}"] = ("points", ov["points"], ov["colors"], 0.12 * ov["scale"])
                     if len(ov["segments"]):
                         want[f"/overlays/voxels/s{s + 1}_motion"] = ("lines", ov["segments"], ov["segment_colors"])
                     lo, hi = ov["range_mm"]
+                    colour = f"motion {lo:.2f}–{hi:.2f} mm (viridis)" if hi > lo else f"all move {hi:.2f} mm"
                     notes.append(f"s{s + 1} = {ov['scale']:.3g} m: {ov['valid']} valid of {ov['occupied']} voxels, "
-                                 f"{ov['moving']} moving; colour {lo:.2f}–{hi:.2f} mm (viridis)")
+                                 f"{ov['moving']} moving; {colour}")
             for name in [n for n in self._overlay_handles if n not in want]:
                 self._overlay_handles.pop(name).remove()
             for name, spec in want.items():

@@ -195,14 +195,15 @@ def voxel_overlay(field, *, exaggerate: float = 1.0, show_invalid: bool = False)
 
     Returns:
         dict with ``points`` float32 [V',3] m, ``colors`` uint8 [V',3], ``segments`` float32 [Vv,2,3] (valid voxels),
-        ``segment_colors`` uint8 [Vv,2,3], ``range_mm`` (min, max motion of the valid voxels), ``valid`` and
+        ``segment_colors`` uint8 [Vv,2,3], ``range_mm`` (min, max of the valid voxels' motion, mm), ``valid`` and
         ``occupied`` counts, ``moving`` count and ``scale`` (m).
     """
     from ..viz import voxel_colours, voxel_displacements
 
     c = np.asarray(field.centers, np.float64).reshape(-1, 3)
     valid = np.asarray(field.valid, bool).reshape(-1)
-    rgb, rng, _ = voxel_colours(field, "motion")
+    rgb, _, _ = voxel_colours(field, "motion")
+    mm = np.linalg.norm(voxel_displacements(field), axis=1)[valid] * 1e3
     col = (rgb * 255.0 + 0.5).astype(np.uint8)
     d = voxel_displacements(field)
     keep = valid | bool(show_invalid)
@@ -212,7 +213,7 @@ def voxel_overlay(field, *, exaggerate: float = 1.0, show_invalid: bool = False)
         "colors": col[keep],
         "segments": seg,
         "segment_colors": np.repeat(col[valid][:, None, :], 2, axis=1),
-        "range_mm": rng,
+        "range_mm": (float(mm.min()), float(mm.max())) if len(mm) else (0.0, 0.0),
         "valid": int(valid.sum()),
         "occupied": int(len(valid)),
         "moving": int(np.asarray(getattr(field, "moving", valid), bool).sum()),

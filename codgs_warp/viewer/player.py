@@ -251,8 +251,9 @@ class StreamPlayer:
         """Pause and move ``delta`` frames (forward ones are streamed when not held yet; backward ones go to the
         nearest earlier frame held)."""
         with self._cond:
+            # paused, steps add up from the frame asked for last (clicks can come faster than frames are streamed)
+            cur = self._current.index if self._current is not None and self._playing else self._target
             self._playing = False
-            cur = self._current.index if self._current is not None else self._target
             if delta > 0:
                 self._target = min(cur + int(delta), self.num_frames - 1)
             else:
