@@ -607,6 +607,19 @@ def test_browser_overlays_draw_on_a_p_frame(page):
         page.click(*page.element_centre(_control(lab)))
 
 
+def test_browser_side_by_side_with_the_static_keyframe(page):
+    page.choose(_control("Show"), "stream | keyframe")
+    shot = _settled(page)
+    H, W = shot.shape[:2]
+    rows = slice(H // 4, H - 40)
+    divider = shot[rows, W // 2 - 1: W // 2 + 1].min(axis=(1, 2))  # the white line between the halves
+    assert (divider > 200).mean() > 0.9
+    assert _colourful(shot[rows, 60: W // 2 - 10].astype(float)) > 0.2 and _colourful(shot[rows, W // 2 + 10: W // 2 + 120].astype(float)) > 0.2
+    page.choose(_control("Show"), "stream")
+    back = _settled(page)
+    assert (back[rows, W // 2 - 1: W // 2 + 1].min(axis=(1, 2)) > 200).mean() < 0.5
+
+
 def test_browser_second_tab_sees_the_same_stream_and_closing_it_stops_nothing(page, server):
     from browser import Browser
 

@@ -221,6 +221,7 @@ class ViewerServer:
         self._stopping = False
         self._overlay_handles: dict[str, object] = {}
         self._overlay_key = None
+        self._md_text: dict[int, str] = {}
         self._mv_key = None
         self._mv_renderer = ViewRenderer(player.device, player.background, lock=player.device_lock)
 
@@ -392,6 +393,7 @@ class ViewerServer:
             kind, _, name = v.partition(" ")
             rig = self.rigs[kind]
             self.look_through(ev.client, kind, list(rig.names).index(name))
+            self.through_dd.value = "free"  # an action, not a state: the same camera can be chosen again
 
         if self.ref_dd is not None:
             @self.ref_dd.on_update
@@ -482,6 +484,12 @@ class ViewerServer:
                 sys.stderr.write(f"codgs-warp: warning: view: panel update failed: {str(e).splitlines()[0] if str(e) else type(e).__name__}\n")
                 time.sleep(0.2)
 
+    def _set_content(self, md, text: str) -> None:
+        """Set a markdown panel only when its text changes (each assignment is a message to every tab)."""
+        if self._md_text.get(id(md)) != text:
+            md.content = text
+            self._md_text[id(md)] = text
+
     def _update_controls(self, frame: HistoryFrame | None) -> None:
         p = self.player
         st = p.status()
@@ -505,7 +513,7 @@ class ViewerServer:
             lines.append(f"streaming frame {st['target']}…")
         if st["error"]:
             lines.append(f"**stream stopped:** {st['error']}")
-        self.status_md.content = "  \n".join(lines)
+        self._set_content(self.status_md, "  \n".join(lines))
 
     def _update_stats(self, frame: HistoryFrame | None) -> None:
         if frame is None:
@@ -527,7 +535,7 @@ class ViewerServer:
         if math.isfinite(m.get("motion_error_mm", math.nan)):
             out.append("")
             out.append(f"motion error {_fmt(m['motion_error_mm'], '.2f', ' mm')} (against the ground truth)")
-        self.stats_md.content = "\n".join(out)
+        self._set_content(self.stats_md, "\n".join(out))
 
     def _update_overlays(self, frame: HistoryFrame | None) -> None:
         p = self.player
@@ -575,7 +583,7 @@ class ViewerServer:
                 else:
                     self._overlay_handles[name] = sc.add_point_cloud(name, spec[1], spec[2], point_size=spec[3], point_shape="rounded",
                                                                      point_shading="flat")
-            self.overlay_md.content = "  \n".join(notes)
+            self._set_content(self.overlay_md, "  \n".join(notes))
         self._update_motion_vectors(frame)
 
     def _update_motion_vectors(self, frame: HistoryFrame | None) -> None:
