@@ -184,6 +184,10 @@ def test_history_keeps_the_newest_frame_whatever_the_limit():
     h.add(_frame(0))
     h.add(_frame(1))
     assert h.indices() == [1]
+    h.add(_frame(2), keep=(1,))  # the frame on display is not dropped for the one streamed ahead
+    assert h.indices() == [1, 2]
+    h.add(_frame(3), keep=(2, None))
+    assert h.indices() == [2, 3]
     with pytest.raises(ValueError):
         FrameHistory(0)
 
@@ -559,7 +563,7 @@ def test_browser_look_through_a_train_camera_shows_that_cameras_render(page, dem
     target = list(ds.train.names).index("3")
     mine = psnr(shot, canvas_view(target))
     others = [psnr(shot, canvas_view(i)) for i in range(ds.train.count) if i != target]
-    assert mine > 22.0 and mine > max(others) + 4.0, (mine, others)
+    assert mine > 30.0 and mine > max(others) + 10.0, (mine, others)  # measured 43 dB against 17 dB
     page.click(*page.element_centre(_control("Frustums")))
 
 

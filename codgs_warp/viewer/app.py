@@ -156,7 +156,7 @@ class _ClientView(threading.Thread):
             s = max(s, min(1.0, 96.0 / max(full_w, full_h)))  # never below ~96 px on the long side
             w, h = max(2, int(full_w * s)), max(2, int(full_h * s))
         mode = app.show_mode
-        key = (id(frame), mode, tuple(np.round(wxyz, 7)), tuple(np.round(pos, 7)), round(fov, 7), w, h, app.reference_index, app.version)
+        key = (frame, mode, tuple(np.round(wxyz, 7)), tuple(np.round(pos, 7)), round(fov, 7), w, h, app.reference_index, app.version)
         if key == self.last_key:
             return
         t0 = time.perf_counter()
@@ -547,7 +547,7 @@ class ViewerServer:
                 keep = self.scale_dd.value if self.scale_dd.value in opts else "all"
                 self.scale_dd.options = opts
                 self.scale_dd.value = keep
-        key = (id(frame), self.corr_box.value, self.voxel_box.value, self.scale_dd.value, self.invalid_box.value, float(self.exaggerate.value))
+        key = (frame, self.corr_box.value, self.voxel_box.value, self.scale_dd.value, self.invalid_box.value, float(self.exaggerate.value))
         if key != self._overlay_key:
             self._overlay_key = key
             k = float(self.exaggerate.value)
@@ -593,7 +593,7 @@ class ViewerServer:
         if not on or frame is None:
             return
         c = list(p.train.names).index(self.mv_dd.value.partition(" ")[2])
-        key = (id(frame), c)
+        key = (frame, c)
         if key == self._mv_key:
             return
         self._mv_key = key

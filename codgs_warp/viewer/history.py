@@ -92,8 +92,8 @@ class FrameHistory:
     """Frames by index plus the keyframes they share, within ``limit_bytes`` (thread-safe).
 
     Args:
-        limit_bytes: memory for the frames and keyframes held; at least the newest frame and its keyframe are kept
-            whatever the limit.
+        limit_bytes: memory for the frames and keyframes held; the newest frame (and those :meth:`add` is asked to
+            keep) and their keyframes stay whatever the limit.
     """
 
     def __init__(self, limit_bytes: float):
@@ -107,9 +107,11 @@ class FrameHistory:
         self.evicted = 0
         """Frames dropped for the limit so far."""
 
-    def add(self, frame: HistoryFrame) -> None:
-        """Insert (or replace) ``frame``, then drop the oldest frames until the limit holds."""
+    def add(self, frame: HistoryFrame, *, keep=()) -> None:
+        """Insert (or replace) ``frame``, then drop the oldest frames until the limit holds, never ``frame`` itself nor
+        the frames whose indices are in ``keep`` (the one on display, the one the playhead heads for)."""
         n = frame.nbytes
+        keep = {int(i) for i in keep if i is not None} | {frame.index}
         with self._lock:
             self._remove(frame.index)
             self._frames[frame.index] = (frame, n)
@@ -118,8 +120,11 @@ class FrameHistory:
             if ref[0] == 0:
                 self._bytes += ref[1]
             ref[0] += 1
-            while self._bytes > self.limit_bytes and len(self._frames) > 1:
-                self._remove(next(iter(self._frames)))
+            while self._bytes > self.limit_bytes:
+                victim = next((i for i in self._frames if i not in keep), None)
+                if victim is None:
+                    break
+                self._remove(victim)
                 self.evicted += 1
 
     def _remove(self, index: int) -> None:

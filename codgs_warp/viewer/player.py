@@ -387,7 +387,7 @@ class StreamPlayer:
                 with self._cond:
                     if self._restart is not None or self._stopping:
                         return
-                    self.history.add(entry)
+                    self.history.add(entry, keep=(self._target, None if self._current is None else self._current.index))
                     self._produced = fr.index
                     self._restarting_from = None
                     self._cond.notify_all()
