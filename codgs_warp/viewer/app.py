@@ -159,17 +159,19 @@ class _ClientView(threading.Thread):
         key = (frame, mode, tuple(np.round(wxyz, 7)), tuple(np.round(pos, 7)), round(fov, 7), w, h, app.reference_index, app.version)
         if key == self.last_key:
             return
-        t0 = time.perf_counter()
         depth = None
         if mode == "stream":
             img, depth = self.renderer.render(frame, viewer_camera(wxyz, pos, fov, w, h), depth=app.depth_composite)
+            ms = self.renderer.last_ms
         else:
             hw = max(1, w // 2)
             cam = viewer_camera(wxyz, pos, fov, hw, h)
             left, _ = self.renderer.render(frame, cam)
+            ms = self.renderer.last_ms
             put_label(left, f"stream, frame {frame.index} ({frame.kind})")
             if mode == "stream | keyframe":
                 right, _ = self.renderer.render(frame, cam, static=True)
+                ms += self.renderer.last_ms
                 put_label(right, f"static keyframe {frame.keyframe[1]}")
             else:
                 ref, name = app.reference_image(frame.index)
@@ -177,7 +179,6 @@ class _ClientView(threading.Thread):
                 right = fit_cover(ref, hw, h, bg) if ref is not None else np.zeros((h, hw, 3), np.uint8)
                 put_label(right, f"reference, held-out {name}" if ref is not None else "no reference image")
             img = side_by_side(left, right)
-        ms = (time.perf_counter() - t0) * 1000.0
         px = float(img.shape[0] * img.shape[1])
         self.ms_per_px = ms / px if self.ms_per_px is None else 0.7 * self.ms_per_px + 0.3 * ms / px
         self.client.scene.set_background_image(img, format="jpeg", jpeg_quality=80 if active else 92, depth=depth)

@@ -62,7 +62,7 @@ class ViewRenderer:
         self._work_base = None
         self._work_frame = None
         self.last_ms = 0.0
-        """Wall time of the last :meth:`render` (device-synchronised), ms."""
+        """Wall time of the last :meth:`render` once it held the device (upload, render, read-back), ms."""
 
     def gaussians_of(self, frame: HistoryFrame, *, static: bool = False):
         """The Gaussians of ``frame`` on the device (``static``: its keyframe as loaded, the static baseline)."""
@@ -90,21 +90,21 @@ class ViewRenderer:
             (uint8 [H,W,3] RGB, float32 [H,W] z-depth in metres with :data:`FAR_DEPTH` where nothing is hit, or None
             without ``depth``).
         """
-        t0 = time.perf_counter()
         rig = CameraRig.from_arrays(Ks=camera.K, viewmats=camera.viewmat, width=camera.width, height=camera.height,
                                     names=[camera.name or "view"], where="viewer camera")
         H, W = camera.height, camera.width
         d = alpha = None
         with self._lock:
+            t0 = time.perf_counter()  # after the lock: the cost of the render, not of waiting for the stream's frame
             g = self.gaussians_of(frame, static=static)
             buf = self.rasterizer.render(g, rig, mode="rgb+depth" if depth else "rgb", background=self.background)
             img = to_uint8(buf.rgb.numpy().reshape(H, W, 3))
             if depth:
                 d = np.array(buf.depth.numpy().reshape(H, W), dtype=np.float32, copy=True)
                 alpha = np.array(buf.alpha.numpy().reshape(H, W), copy=True)
+            self.last_ms = (time.perf_counter() - t0) * 1000.0
         if depth:
             d[(alpha < 0.5) | ~np.isfinite(d) | (d <= 0)] = FAR_DEPTH
-        self.last_ms = (time.perf_counter() - t0) * 1000.0
         return img, d
 
 
