@@ -440,7 +440,9 @@ class ViewServer:
         self.port = _free_port()
         env = dict(os.environ, CODGS_WARP_CACHE=cache_root, PYTHONUNBUFFERED="1", CUDA_VISIBLE_DEVICES="")
         self.cmd = [sys.executable, "-m", "codgs_warp", "view", "--demo", "--device", "cpu", "--port", str(self.port), *extra]
-        self.proc = subprocess.Popen(self.cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=ROOT)
+        # Ctrl-C must reach it even when this run's shell ignores SIGINT for background jobs
+        self.proc = subprocess.Popen(self.cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=ROOT,
+                                     preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
         self.env = env
         line = ""
         end = time.monotonic() + 120
@@ -455,9 +457,9 @@ class ViewServer:
         self.proc.kill()
         raise AssertionError(f"the viewer did not start: {line!r} {self.proc.stderr.read()}")
 
-    def stop(self) -> tuple[int, str]:
+    def stop(self, sig=signal.SIGTERM) -> tuple[int, str]:
         if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
+            self.proc.send_signal(sig)
         try:
             _, err = self.proc.communicate(timeout=30)
         except subprocess.TimeoutExpired:
@@ -662,3 +664,12 @@ def test_second_server_on_the_same_port_refuses_and_sigterm_stops_cleanly(server
     with socket.socket() as s:  # the port is free again
         s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         s.bind(("127.0.0.1", server.port))
+
+
+def test_ctrl_c_stops_the_viewer_cleanly(demo_cache):
+    s = ViewServer(demo_cache[0], "--paused")
+    rc, err = s.stop(signal.SIGINT)
+    assert rc == 0 and "interrupted, server stopped" in err and "Traceback" not in err, err
+    with socket.socket() as sock:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        sock.bind(("127.0.0.1", s.port))
