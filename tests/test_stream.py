@@ -356,3 +356,24 @@ def test_damaged_or_stale_cache_entry_is_not_reused(tmp_path, text):
     with pytest.warns(UserWarning, match="cached dataset not usable"):
         assert not _cached_dataset_ok(str(tmp_path), preset="tiny", frames=3, gop=None, seed=0)
     assert not _cached_dataset_ok(str(tmp_path), preset="tiny", frames=3, gop=None, seed=0, warn=False)
+
+
+def test_stream_can_start_at_a_later_keyframe(two_gop_run):
+    """stream(start=3) (the viewer's restart from an I-frame): frames 0..2 are only decoded, the stream begins with
+    keyframe 3 and reproduces the full run's second GOP exactly; .motions / .updater describe the frame yielded."""
+    from codgs_warp.stream import StreamController
+
+    ds, _, _, states = two_gop_run
+    ctl = StreamController(ds, "light", device="cpu")
+    got = []
+    for fr in ctl.stream(start=GOP):
+        got.append((fr.index, fr.kind, fr.keyframe, ctl.gaussians.means_numpy().copy()))
+        assert len(ctl.motions) == ds.train.count and ctl.motions[0].index == fr.index
+        assert ctl.updater is not None
+    assert [g[:3] for g in got] == [(3, "I", True), (4, "P", False), (5, "P", False)]
+    for (t, _, _, means) in got:
+        np.testing.assert_array_equal(means, states[t])  # bit-identical to the run from frame 0
+    with pytest.raises(ValueError, match="no keyframe for frame 1"):
+        next(StreamController(ds, "light", device="cpu").stream(start=1))
+    with pytest.raises(ValueError, match="cannot start the stream at frame 6"):
+        next(StreamController(ds, "light", device="cpu").stream(start=FRAMES))
