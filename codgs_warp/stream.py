@@ -483,6 +483,7 @@ class StreamController:
         self._flow_updater = None
         self._rasterizer = None
         self.result: StreamResult | None = None
+        self._motions: list | None = None
 
     # ------------------------------------------------------------------ checks
     def _check_streams(self) -> None:
@@ -506,6 +507,18 @@ class StreamController:
     def gaussians(self) -> Gaussians | None:
         """The codec method's current Gaussians (those of the frame last yielded by :meth:`stream`)."""
         return self.states.get("codec")
+
+    @property
+    def motions(self) -> list | None:
+        """The decoded ``FrameMotion`` of every train camera (rig order) of the frame last yielded by :meth:`stream`
+        (not kept for earlier frames)."""
+        return self._motions
+
+    @property
+    def updater(self):
+        """The codec method's :class:`~codgs_warp.motion.MotionUpdater` (None before the first :meth:`stream`): its
+        ``voxel_field()``, ``correspondences()`` and ``selected_scale()`` describe the last P-frame's update."""
+        return self._updater
 
     def _load_keyframe(self, t: int) -> Gaussians | None:
         if self.keyframe_source is not None:
@@ -741,9 +754,12 @@ class StreamController:
         return means, 0.0
 
     # ------------------------------------------------------------------ the loop
-    def stream(self, frames: int | None = None) -> Iterator[FrameResult]:
-        """Play the stream, yielding one :class:`FrameResult` per decoded frame (frames 0 .. frames-1; more frames than
-        the stream has warn, and ``metrics.json`` keeps both counts: ``frames_requested``, ``frames``).
+    def stream(self, frames: int | None = None, *, start: int = 0) -> Iterator[FrameResult]:
+        """Play the stream, yielding one :class:`FrameResult` per decoded frame (frames start .. frames-1; more frames
+        than the stream has warn, and ``metrics.json`` keeps both counts: ``frames_requested``, ``frames``).
+
+        ``start``: frames before it are decoded but neither updated, rendered nor evaluated, and the stream begins
+        at frame ``start``, which needs a keyframe (an I-frame): a restart from a later I-frame.
 
         While a result is being handled by the caller, :attr:`gaussians` holds the codec state of that frame and
         the reader decodes the next frame. After the last frame, :attr:`result` holds the :class:`StreamResult`.
@@ -757,6 +773,8 @@ class StreamController:
             warnings.warn(f"{root}: {int(frames)} frames requested but the stream has {ds.num_frames}; streaming {ds.num_frames}")
         if total <= 0:
             raise ValueError(f"{root}: nothing to stream ({total} frames)")
+        if not 0 <= int(start) < total:
+            raise ValueError(f"{root}: cannot start the stream at frame {start}: it has frames 0..{total - 1}")
         if self._rasterizer is None:
             self._build()
         info = run_info(self.device)
@@ -803,6 +821,8 @@ class StreamController:
                     gap = f"frame {expected}" if t == expected + 1 else f"frames {expected}..{t - 1}"
                     warnings.warn(f"{root}: {gap} did not decode and {'is' if t == expected + 1 else 'are'} skipped; frame {t} is applied to the last state")
                 expected = t + 1
+                if t < start:
+                    continue  # decoded only: the stream begins at the keyframe `start`
                 decode_ms = float(frame.decode_ms)
                 wait_ms = float(getattr(frame, "wait_ms", 0.0))
                 kind = frame.kind
@@ -884,6 +904,7 @@ class StreamController:
                         mfs[m].render = renders.get(m)
                 fr = FrameResult(index=t, kind=kind, methods=mfs, reference=ref if self.keep_renders else None, keyframe=is_key)
                 results.append(fr)
+                self._motions = frame.motions
                 yield fr
         finally:
             close = getattr(reader, "close", None)
