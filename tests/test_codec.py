@@ -659,3 +659,104 @@ def test_cli_encode_and_mvs(tmp_path, capsys):
     _plain_pyav_encode(_frames(8), bframes)
     assert main(["mvs", str(bframes)]) == 2
     assert "codgs-warp encode" in capsys.readouterr().err
+
+
+# --- process backend: shared memory -------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("prefetch", [True, False])
+def test_multiview_process_zero_copy_views(tmp_path, prefetch):
+    """copy=False hands out read-only views of the workers' shared slots: each frame equals its single reader's
+    while it is the current frame (the worker meanwhile decodes the next one into the other slot)."""
+    paths = _cameras(tmp_path)
+    singles = [read_motion(p) for p in paths]
+    seen = 0
+    with MultiViewReader(paths, threads=2, backend="process", copy=False, prefetch=prefetch) as mv:
+        for f in mv:
+            _assert_same_frame(f, singles, f.index)
+            for m in f.motions:
+                if m.num_blocks:
+                    assert not m.dst.flags.writeable  # a write would go into the worker's slot
+            seen += 1
+    assert seen == 10
+
+
+def _assert_same_frame(f, singles, t):
+    for c, m in enumerate(f.motions):
+        ref = singles[c][t]
+        assert m.index == t and m.kind == ref.kind
+        np.testing.assert_array_equal(m.src, ref.src)
+        np.testing.assert_array_equal(m.dst, ref.dst)
+        np.testing.assert_array_equal(m.size, ref.size)
+        assert m.src.dtype == np.float32 and m.size.dtype == np.int32 and m.src.shape == (ref.num_blocks, 2)
+
+
+def test_multiview_process_shared_memory_grows_and_leaves_no_name(tmp_path, monkeypatch):
+    """A slot too small for a frame makes the worker create a larger block (named in that batch's header); the
+    frames stay identical, images included; no shared-memory name is left once the reader is open."""
+    import codgs_warp.codec.multiview as mvmod
+
+    paths = _cameras(tmp_path, n_cams=3, n=6)
+    singles = [read_motion(p, with_images=True) for p in paths]
+    monkeypatch.setattr(mvmod, "_SLOT_BYTES", 4096)  # far less than one 128x96 RGB frame plus its vectors
+    with MultiViewReader(paths, threads=2, backend="process", with_images=True) as mv:
+        names = [b.name for b in mv._backend.blocks]
+        first = list(mv._backend.slot_bytes)
+        frames = list(mv)  # copy=True: kept frames stay valid
+        grown = list(mv._backend.slot_bytes)
+    assert first == [4096, 4096] and all(g > 4096 for g in grown)
+    for t, f in enumerate(frames):
+        _assert_same_frame(f, singles, t)
+        for c, m in enumerate(f.motions):
+            np.testing.assert_array_equal(m.image, singles[c][t].image)
+    if os.path.isdir("/dev/shm"):
+        left = set(os.listdir("/dev/shm"))
+        assert not any(n.lstrip("/") in left for n in names)
+
+
+def test_multiview_process_protect_copies_queued_views(tmp_path):
+    """A frame still queued (some camera lost a frame) when the batch that rewrites its slot is submitted is
+    copied out first; a frame of the other slot is left as a view."""
+    paths = _cameras(tmp_path, n_cams=2, n=4)
+    with MultiViewReader(paths, threads=2, backend="process", copy=False, prefetch=False) as mv:
+        assert next(mv).kind == "I"  # batch 0 -> slot 0
+        f1 = next(mv)  # batch 1 -> slot 1 (a P-frame: it has vectors)
+        m1 = f1.motions[0]
+        assert f1.kind == "P" and m1.num_blocks > 0
+        q = [[m1]]
+        mv._backend.protect(q)  # the next batch (2) writes slot 0: nothing to copy
+        assert q[0][0] is m1
+        f2 = next(mv)  # batch 2 -> slot 0; the next batch writes slot 1
+        m2 = f2.motions[1]
+        q = [[m1], [m2]]
+        mv._backend.protect(q)
+        assert q[0][0] is not m1 and q[1][0] is m2
+        np.testing.assert_array_equal(q[0][0].src, m1.src)
+        assert not np.may_share_memory(q[0][0].src, m1.src)
+
+
+def test_skip_loop_filter_keeps_motion_vectors(tmp_path):
+    """The decoders skip deblocking unless images are wanted; the vectors are the same bit for bit, the pictures
+    are not (the filter's work is skipped, so they differ somewhere)."""
+    from codgs_warp.codec import MotionVectorReader
+
+    p = tmp_path / "cam.mp4"
+    encode_video(translating_frames(96, 160, 12, (1.25, -0.5), seed=3), p, gop=6, crf=30)
+    assert MotionVectorReader(p).skip_loop_filter and not MotionVectorReader(p, with_images=True).skip_loop_filter
+    with MotionVectorReader(p, with_images=True, skip_loop_filter=False) as r:
+        ref = list(r)
+    with MotionVectorReader(p, with_images=True, skip_loop_filter=True) as r:
+        fast = list(r)
+    assert len(ref) == len(fast) == 12 and sum(m.num_blocks for m in ref) > 0
+    for a, b in zip(ref, fast):
+        assert a.kind == b.kind
+        np.testing.assert_array_equal(a.src, b.src)
+        np.testing.assert_array_equal(a.dst, b.dst)
+        np.testing.assert_array_equal(a.size, b.size)
+    assert any(not np.array_equal(a.image, b.image) for a, b in zip(ref, fast))
+    for backend in ("thread", "process"):
+        with MultiViewReader([p], backend=backend) as mv:
+            assert mv.skip_loop_filter
+            got = list(mv)
+        for a, f in zip(ref, got):
+            np.testing.assert_array_equal(f.motions[0].src, a.src)

@@ -95,6 +95,19 @@ def _pair_offsets(dtype: np.dtype) -> tuple | None:
 _LAYOUTS: dict = {}
 
 
+def decoder_options(skip_loop_filter: bool = False) -> dict[str, str]:
+    """FFmpeg decoder options of a motion-vector reader: MV export, and optionally no deblocking.
+
+    ``skip_loop_filter`` is the one skip option that saves time with identical vectors (measured with
+    ``benchmarks/decode.py --skip both``; ``skip_idct`` and ``flags=+gray`` are not honoured by FFmpeg's H.264
+    decoder, and ``skip_frame`` at any level that drops P-frames drops their vectors too).
+    """
+    opts = {"flags2": "+export_mvs"}
+    if skip_loop_filter:
+        opts["skip_loop_filter"] = "all"
+    return opts
+
+
 def _no_blocks(index: int, kind: str, image) -> FrameMotion:
     """A FrameMotion with M = 0 (an I-frame, or a P-frame without past-referenced blocks)."""
     return FrameMotion(index, kind, _EMPTY_F, _EMPTY_F, _EMPTY_I, image)
@@ -153,6 +166,11 @@ class MotionVectorReader:
                     file) are reported the same way once, at the end.
     decoder_threads: FFmpeg decoder threads for this file (1: none; the multi-view reader parallelises
                     over cameras instead).
+    skip_loop_filter: have FFmpeg skip the H.264 deblocking filter (its ``skip_loop_filter=all`` option).
+                    The motion vectors are parsed from the bitstream before any reconstruction, so they are
+                    the same bit for bit (``tests/test_codec.py`` checks it); the pictures are not (no
+                    deblocking, and the error feeds the later P-frames' references). None (default): skip it
+                    exactly when ``with_images`` is False, i.e. when nothing looks at the pictures.
 
     Raises VideoFileError / CorruptVideoError when the file cannot be opened, NotLowDelayError at the first
     B-frame (or other non-I/P frame: MVs to future frames are useless to a streaming update),
@@ -164,18 +182,19 @@ class MotionVectorReader:
     frame k is the k-th packet's picture, whatever its timestamp says, so a variable-frame-rate file keeps
     consecutive indices and a frame is reported missing only when its packet gave no picture.
 
-    Attributes: ``path``, ``width``, ``height``, ``fps``, ``num_frames`` (from the container, None if
+    Attributes: ``path``, ``width``, ``height``, ``fps``, ``skip_loop_filter``, ``num_frames`` (from the container, None if
     unknown), ``codec``, ``refs`` (H.264 max_num_ref_frames or None), ``skipped`` (indices of frames that did
     not decode), ``frames_read``. ``width`` and ``height`` are those of the first decoded frame (the header's until
     then; the header of a raw H.264 stream may describe a later part). Use as a context manager or call ``close()``.
     """
 
     def __init__(self, path, *, with_images: bool = False, on_error: Literal["warn", "raise"] = "warn",
-                 decoder_threads: int = 1):
+                 decoder_threads: int = 1, skip_loop_filter: bool | None = None):
         if on_error not in ("warn", "raise"):
             raise ValueError(f"on_error must be 'warn' or 'raise', got {on_error!r}")
         self.path = os.fspath(path)
         self.with_images = bool(with_images)
+        self.skip_loop_filter = (not self.with_images) if skip_loop_filter is None else bool(skip_loop_filter)
         self.on_error = on_error
         self._container, self._stream = open_input(self.path)
         self.refs = stream_max_ref_frames(self._stream)
@@ -192,7 +211,7 @@ class MotionVectorReader:
                 f"frame t-1 (FFmpeg does not say which); {RE_ENCODE_HINT}",
                 stacklevel=2,
             )
-        cc.options = {"flags2": "+export_mvs"}
+        cc.options = decoder_options(self.skip_loop_filter)
         cc.thread_count = max(int(decoder_threads), 1)
         self.width, self.height = int(cc.width), int(cc.height)
         self.fps = stream_fps(self._stream)
