@@ -11,6 +11,11 @@ Configurations (the issue's sizes; --quick shrinks them):
   n3dv_depth19          150k Gaussians, 19 cameras 1352x1014, depth only
   panoptic_samples27    the panoptic scene, depth at 2x2 points per 16x16 block only (Rasterizer.sample_depth)
 
+With ``--gsplat`` each configuration is also rendered and timed by gsplat (``gsplat.rasterization``, PyTorch CUDA
+tensors; a benchmark dependency only) on the same Gaussians and cameras in the same process, checked to agree with
+ours (see :data:`AGREEMENT`), and the ratio ours / gsplat goes into the JSON (``gsplat``); where torch, CUDA or
+gsplat are absent it says why and goes on without it.
+
 Scenes look like captures: Gaussians on surfaces (floor, people-sized cylinders, boxes; a back wall for
 N3DV), 1-3 cm tangential scale, 2 mm thick, opacity 0.5-1, SH degree 3; cameras 5 m from the scene centre.
 Every configuration is validated before it is timed: the batched render must equal one render per camera,
@@ -46,6 +51,245 @@ GSPLAT_H100_MS = {  # gsplat 1.5.3 on an H100, same kind of scene (from the desi
     "panoptic_rgb4": 0.99,
     "n3dv_depth19": None,  # gsplat was measured with 16 cameras at this size: 4.54 ms
 }
+
+
+# ---------------------------------------------------------------------------------------------- gsplat side by side
+GSPLAT_MODES = {"depth": "ED", "rgb+depth": "RGB+ED", "rgb": "RGB"}
+"""Our render mode -> gsplat's ``render_mode`` (expected depth sum(w z)/sum(w), as ours)."""
+
+AGREEMENT = {
+    "rgb_psnr_min_db": 35.0,
+    "alpha_mean_abs_max": 2e-3,
+    "alpha_p999_abs_max": 0.05,
+    "depth_median_abs_max_m": 1e-3,
+    "depth_within_1cm_min": 0.99,
+}
+"""What "the images agree" means, ours against gsplat's, per configuration (all cameras together).
+
+The two rasterizers compute the same model (EWA projection with the 0.3 px^2 low-pass and the 1.3 tan(fov/2)
+clamp, SH colour + 0.5 clamped at 0, 16 px tiles, front-to-back compositing, alpha >= 1/255, stop at T < 1e-4,
+expected depth normalised by the weights) and differ in three conventions: gsplat caps a splat's alpha at 0.999
+where ours caps it at 0.99 (on the CPU device, 40k Gaussians of these scenes at 0.99 vs 0.999: 117-127 dB,
+|alpha| differences <= 2.3e-4: opacities above 0.99 at a splat's centre are rare); gsplat bins a splat to an
+axis-aligned box of 3.33 sigma per axis (opacity-aware) where ours bins to the tiles of a 3-sigma circle, so pixels
+between the two bounds see a splat in one and not the other (alpha there <= o exp(-4.5) ~ 0.011: a few pixels at
+tile borders); and float32 arithmetic in another order. None of these moves a whole image: PSNR >= 35 dB on
+colour (an RMS error under 1.8 % of the range), the mean |alpha| difference under 2e-3 with 99.9 % of pixels within
+0.05, and on pixels both call covered (alpha > 0.5) the median depth difference under 1 mm with 99 % within 1 cm
+(silhouette pixels, where the depth jumps between surfaces, take the rest). A failed check is reported (``agree``:
+false, and every number) and the timing is kept: it is a finding about the comparison, not a broken render."""
+
+
+def gsplat_arrays(g: Gaussians, rig: CameraRig, mode: str) -> dict:
+    """The inputs of ``gsplat.rasterization`` as NumPy arrays (float32, C-contiguous), for our Gaussians and rig.
+
+    means [N,3] metres; quats [N,4] wxyz (normalised here as our kernels do; gsplat normalises too); scales [N,3]
+    linear metres (ours store their logs); opacities [N] in (0,1) (ours store logits); viewmats [C,4,4]
+    world->camera, OpenCV axes (gsplat's convention as ours); Ks [C,3,3] pixels. colors: the SH coefficients
+    [N,K,3] with sh_degree = sqrt(K) - 1 in the rgb modes; in "depth" mode gsplat renders the depth in place of
+    the colours, so a [N,1] stand-in (never read into the image) keeps it from evaluating SH, as ours does not.
+    """
+    if mode not in GSPLAT_MODES:
+        raise ValueError(f"gsplat comparison: mode {mode!r} has no gsplat render_mode")
+    q = g.quats_numpy().astype(np.float64)
+    q = q / np.linalg.norm(q, axis=1, keepdims=True)
+    out = {
+        "means": g.means_numpy(),
+        "quats": q,
+        "scales": g.scales_numpy(),
+        "opacities": g.opacities_numpy(),
+        "viewmats": rig.viewmats,
+        "Ks": rig.Ks,
+    }
+    if mode == "depth":
+        out["colors"] = np.ones((g.count, 1), np.float32)
+    else:
+        out["colors"] = g.sh_numpy()
+    return {k: np.ascontiguousarray(v, dtype=np.float32) for k, v in out.items()}
+
+
+def gsplat_kwargs(tensors: dict, rig: CameraRig, mode: str, *, near: float, packed: bool, sh_degree: int | None) -> dict:
+    """Keyword arguments of ``gsplat.rasterization`` (gsplat 1.5) for ``tensors`` (the arrays of
+    :func:`gsplat_arrays`, as tensors): our conventions spelled in gsplat's options."""
+    return dict(
+        means=tensors["means"],
+        quats=tensors["quats"],
+        scales=tensors["scales"],
+        opacities=tensors["opacities"],
+        colors=tensors["colors"],
+        viewmats=tensors["viewmats"],
+        Ks=tensors["Ks"],
+        width=int(rig.width),
+        height=int(rig.height),
+        near_plane=float(near),
+        eps2d=0.3,  # our LOWPASS
+        sh_degree=sh_degree if mode != "depth" else None,
+        packed=bool(packed),
+        tile_size=16,
+        backgrounds=None,  # black, as our default background
+        render_mode=GSPLAT_MODES[mode],
+        rasterize_mode="classic",
+    )
+
+
+def gsplat_images(colors: np.ndarray, alphas: np.ndarray, mode: str) -> dict:
+    """gsplat's outputs (NumPy: colors [C,H,W,X], alphas [C,H,W,1]) as ours: rgb [C,H,W,3] | None,
+    depth [C,H,W] | None (0 where nothing is hit, as ours), alpha [C,H,W]."""
+    colors = np.asarray(colors, dtype=np.float32)
+    alpha = np.asarray(alphas, dtype=np.float32)[..., 0]
+    rgb = depth = None
+    if mode in ("rgb", "rgb+depth"):
+        rgb = colors[..., :3]
+    if mode in ("depth", "rgb+depth"):
+        depth = np.where(alpha > 0, colors[..., -1], 0.0).astype(np.float32)
+    return {"rgb": rgb, "depth": depth, "alpha": alpha}
+
+
+def psnr_db(a: np.ndarray, b: np.ndarray) -> float:
+    """PSNR of two images in [0, 1] (clipped), dB; inf when equal."""
+    mse = float(np.mean((np.clip(a, 0, 1).astype(np.float64) - np.clip(b, 0, 1)) ** 2))
+    return math.inf if mse == 0 else 10.0 * math.log10(1.0 / mse)
+
+
+def compare_to_gsplat(ours: dict, theirs: dict, limits: dict = AGREEMENT) -> dict:
+    """Agreement of two renders (dicts of rgb / depth / alpha NumPy arrays, [C,H,W,(3)]) against :data:`AGREEMENT`."""
+    rep: dict = {"limits": dict(limits)}
+    ok = True
+    da = np.abs(ours["alpha"].astype(np.float64) - theirs["alpha"])
+    rep["alpha_mean_abs"] = float(da.mean())
+    rep["alpha_p999_abs"] = float(np.percentile(da, 99.9))
+    ok &= rep["alpha_mean_abs"] <= limits["alpha_mean_abs_max"] and rep["alpha_p999_abs"] <= limits["alpha_p999_abs_max"]
+    if ours.get("rgb") is not None and theirs.get("rgb") is not None:
+        per_cam = [psnr_db(a, b) for a, b in zip(ours["rgb"], theirs["rgb"])]
+        rep["rgb_psnr_db"] = psnr_db(ours["rgb"], theirs["rgb"])
+        rep["rgb_psnr_db_min_camera"] = float(min(per_cam))
+        ok &= rep["rgb_psnr_db"] >= limits["rgb_psnr_min_db"]
+    if ours.get("depth") is not None and theirs.get("depth") is not None:
+        both = (ours["alpha"] > 0.5) & (theirs["alpha"] > 0.5)
+        rep["depth_pixels_compared"] = int(both.sum())
+        if both.any():
+            dd = np.abs(ours["depth"][both].astype(np.float64) - theirs["depth"][both])
+            rep["depth_median_abs_m"] = float(np.median(dd))
+            rep["depth_within_1cm"] = float(np.mean(dd < 0.01))
+            ok &= rep["depth_median_abs_m"] <= limits["depth_median_abs_max_m"] and rep["depth_within_1cm"] >= limits["depth_within_1cm_min"]
+        else:
+            ok = False
+    for k, v in list(rep.items()):
+        if isinstance(v, float) and not math.isfinite(v):
+            rep[k] = None if math.isnan(v) else ("inf" if v > 0 else "-inf")
+    rep["agree"] = bool(ok)
+    return rep
+
+
+def gsplat_unavailable() -> str | None:
+    """Why gsplat cannot run here (a sentence), or None when torch with CUDA and gsplat import."""
+    try:
+        import torch
+    except Exception as e:  # noqa: BLE001 - any import failure means: no comparison
+        return f"PyTorch does not import ({type(e).__name__}: {e})"
+    if not torch.cuda.is_available():
+        return "PyTorch sees no CUDA device (gsplat's rasterizer is CUDA only)"
+    try:
+        import gsplat  # noqa: F401
+        from gsplat import rasterization  # noqa: F401
+    except Exception as e:  # noqa: BLE001
+        return f"gsplat does not import ({type(e).__name__}: {e})"
+    return None
+
+
+class GsplatSide:
+    """Renders and times one configuration with gsplat.
+
+    ``rasterization``, ``to_device`` (NumPy -> tensor), ``to_numpy`` (tensor -> NumPy) and ``synchronize`` are
+    passed in: :func:`torch_side` gives the real ones; the tests pass NumPy stand-ins, so that everything but the
+    gsplat call itself runs on a machine without a GPU.
+    """
+
+    def __init__(self, rasterization, to_device, to_numpy, synchronize, *, version: str | None = None):
+        self.rasterization = rasterization
+        self.to_device = to_device
+        self.to_numpy = to_numpy
+        self.synchronize = synchronize
+        self.version = version
+
+    def prepare(self, g: Gaussians, rig: CameraRig, mode: str) -> dict:
+        return {k: self.to_device(v) for k, v in gsplat_arrays(g, rig, mode).items()}
+
+    def call(self, tensors, rig, mode, *, near, packed, sh_degree, cams=None):
+        """One gsplat render of all cameras (or the camera indices ``cams``, for the per-camera loop)."""
+        if cams is not None:
+            tensors = dict(tensors, viewmats=tensors["viewmats"][cams], Ks=tensors["Ks"][cams])
+        return self.rasterization(**gsplat_kwargs(tensors, rig, mode, near=near, packed=packed, sh_degree=sh_degree))
+
+    def run(self, g: Gaussians, rig: CameraRig, mode: str, *, near: float, ours: dict, ours_ms: float, runs: int,
+            warmup: int, loop: bool = False, graph_ms: float | None = None) -> dict:
+        """Check gsplat's render against ``ours`` (rgb / depth / alpha NumPy), then time it packed and unpacked.
+
+        Returns the JSON entry: agreement, ``ms`` per packing, the faster one, ``ratio`` = ours / gsplat (and
+        ``ratio_graph`` for our CUDA-graph replay when given)."""
+        t = self.prepare(g, rig, mode)
+        sh_degree = g.sh_degree if mode != "depth" else None
+        C = len(rig)
+        res: dict = {"version": self.version, "render_mode": GSPLAT_MODES[mode], "call": "loop over cameras" if loop else "batched"}
+        timings = {}
+        for packed in (True, False):
+            if loop:
+                def fn(packed=packed):
+                    for c in range(C):
+                        self.call(t, rig, mode, near=near, packed=packed, sh_degree=sh_degree, cams=slice(c, c + 1))
+            else:
+                def fn(packed=packed):
+                    self.call(t, rig, mode, near=near, packed=packed, sh_degree=sh_degree)
+            if not loop:
+                colors, alphas, _ = self.call(t, rig, mode, near=near, packed=packed, sh_degree=sh_degree)
+                self.synchronize()
+                res[f"agreement_packed_{str(packed).lower()}"] = compare_to_gsplat(ours, gsplat_images(self.to_numpy(colors), self.to_numpy(alphas), mode))
+                del colors, alphas
+            timings["packed" if packed else "unpacked"] = _time_host(fn, self.synchronize, runs, warmup)
+        res["ms"] = timings
+        best = min(timings, key=lambda k: timings[k]["median"])
+        res["best"] = best
+        res["best_ms"] = timings[best]["median"]
+        res["ratio"] = ours_ms / res["best_ms"]
+        if graph_ms is not None:
+            res["ratio_graph"] = graph_ms / res["best_ms"]
+        if not loop:
+            res["agree"] = all(v["agree"] for k, v in res.items() if k.startswith("agreement_"))
+        return res
+
+
+def torch_side() -> GsplatSide:
+    """The real gsplat side (PyTorch CUDA tensors); call only when :func:`gsplat_unavailable` returned None."""
+    import gsplat
+    import torch
+
+    dev = torch.device("cuda:0")
+    return GsplatSide(gsplat.rasterization, lambda a: torch.from_numpy(a).to(dev), lambda x: x.detach().float().cpu().numpy(),
+                      torch.cuda.synchronize, version=getattr(gsplat, "__version__", None))
+
+
+def _time_host(fn, synchronize, runs, warmup):
+    """Median (p10, p90, min) wall time of ``fn`` synchronised with ``synchronize``, as :func:`_time` for ours."""
+    for _ in range(warmup):
+        fn()
+    synchronize()
+    ts = []
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        fn()
+        synchronize()
+        ts.append((time.perf_counter() - t0) * 1e3)
+    ts = np.array(ts)
+    return {"median": float(np.median(ts)), "p10": float(np.percentile(ts, 10)), "p90": float(np.percentile(ts, 90)), "min": float(ts.min()), "runs": int(runs)}
+
+
+def our_images(ras: Rasterizer, g: Gaussians, rig: CameraRig, mode: str) -> dict:
+    """Our render as NumPy (rgb [C,H,W,3] | None, depth [C,H,W] | None, alpha [C,H,W])."""
+    out = ras.render(g, rig, mode=mode)
+    C, H, W = len(rig), rig.height, rig.width
+    return {"rgb": None if out.rgb is None else out.rgb.numpy().reshape(C, H, W, 3),
+            "depth": None if out.depth is None else out.depth.numpy().reshape(C, H, W),
+            "alpha": out.alpha.numpy().reshape(C, H, W)}
 
 
 # ---------------------------------------------------------------------------------------------- scenes
@@ -271,7 +515,7 @@ def _time(fn, device, runs, warmup):
     return {"median": float(np.median(ts)), "p10": float(np.percentile(ts, 10)), "p90": float(np.percentile(ts, 90)), "min": float(ts.min()), "runs": int(runs)}
 
 
-def run_config(name, g, rig, mode, device, runs, warmup, rng, *, loop=False, graph=True):
+def run_config(name, g, rig, mode, device, runs, warmup, rng, *, loop=False, graph=True, gsplat: GsplatSide | None = None):
     C, W, H, N = len(rig), rig.width, rig.height, g.count
     ras = Rasterizer(device)
     res = {"name": name, "gaussians": N, "cameras": C, "width": W, "height": H, "mode": mode, "batched": not loop}
@@ -304,6 +548,13 @@ def run_config(name, g, rig, mode, device, runs, warmup, rng, *, loop=False, gra
         res["stage_ms_median"] = {k: float(np.median(v)) for k, v in stages.items()}
         if graph:
             res["graph"] = _graph(g, rig, mode, device, cam_arrays, ras, runs, warmup)
+    if gsplat is not None:
+        try:
+            gms = res.get("graph", {}).get("ms", {}).get("median")
+            res["gsplat"] = gsplat.run(g, rig, mode, near=ras.near, ours=our_images(ras, g, rig, mode), ours_ms=res["ms"]["median"],
+                                       runs=runs, warmup=warmup, loop=loop, graph_ms=gms)
+        except Exception as e:  # noqa: BLE001 - the comparison must not cost the run its own numbers
+            res["gsplat"] = {"error": f"{type(e).__name__}: {e}"}
     return res
 
 
@@ -388,6 +639,8 @@ def main(argv=None) -> int:
     ap.add_argument("--warmup", type=int, default=3)
     ap.add_argument("--only", default=None, help="comma-separated configuration names")
     ap.add_argument("--no-graph", action="store_true", help="skip the CUDA-graph replay measurement")
+    ap.add_argument("--gsplat", action="store_true", help="also render and time gsplat (torch + CUDA + gsplat) on the same "
+                    "scenes and cameras, check the images agree and report ours / gsplat; skipped with a message where absent")
     args = ap.parse_args(argv)
     wp.config.log_level = wp.LOG_WARNING
     wp.init()
@@ -415,6 +668,16 @@ def main(argv=None) -> int:
         ("panoptic_samples27", g_pan, rig_pan, "samples", False),
     ]
     only = set(args.only.split(",")) if args.only else None
+    gs, gsplat_note = None, None
+    if args.gsplat:
+        gsplat_note = gsplat_unavailable()
+        if gsplat_note is None and not wp.get_device(device).is_cuda:
+            gsplat_note = f"our render runs on {device}, gsplat on CUDA only: no side-by-side comparison"
+        if gsplat_note is None:
+            gs = torch_side()
+            print(f"gsplat {gs.version}: side by side with ours (its CUDA compiles at the first call)")
+        else:
+            print(f"--gsplat: skipped: {gsplat_note}")
     results = []
     for name, g, rig, mode, loop in configs:
         if only and name not in only:
@@ -422,7 +685,7 @@ def main(argv=None) -> int:
         if mode == "samples":
             r = run_samples(name, g, rig, device, runs, args.warmup)
         else:
-            r = run_config(name, g, rig, mode, device, runs, args.warmup, rng, loop=loop, graph=not args.no_graph)
+            r = run_config(name, g, rig, mode, device, runs, args.warmup, rng, loop=loop, graph=not args.no_graph, gsplat=gs)
         results.append(r)
         gr = r.get("graph", {})
         gtxt = f", graph {gr['ms']['median']:.3f} ms" if "ms" in gr else (f", graph: {gr['error']}" if gr else "")
@@ -432,8 +695,21 @@ def main(argv=None) -> int:
               f"{r['gaussian_pixels_per_s']:.3g} G*px/s, {r['intersections']} isects{gtxt}")
         if st:
             print(f"{'':22s} stages ms: {st}")
+        gsr = r.get("gsplat")
+        if gsr:
+            if "error" in gsr:
+                print(f"{'':22s} gsplat: error: {gsr['error']}")
+            else:
+                agree = "" if "agree" not in gsr else ("images agree" if gsr["agree"] else "IMAGES DISAGREE (see agreement_* in the JSON)")
+                print(f"{'':22s} gsplat {gsr['best_ms']:.3f} ms ({gsr['best']}); ours / gsplat = {gsr['ratio']:.2f}"
+                      + (f", graph / gsplat = {gsr['ratio_graph']:.2f}" if "ratio_graph" in gsr else "") + (f"; {agree}" if agree else ""))
     doc = {"benchmark": "render", "command": " ".join(sys.argv), "quick": bool(args.quick),
            "timestamp": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"), **versions(device), "results": results}
+    if args.gsplat:
+        doc["gsplat"] = {"ran": gs is not None, "version": None if gs is None else gs.version, "skipped": gsplat_note,
+                         "agreement_limits": AGREEMENT}
+        if gs is not None:
+            doc["gsplat"]["ratios"] = {r["name"]: r["gsplat"].get("ratio") for r in results if "gsplat" in r}
     if args.json:
         os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
         with open(args.json, "w") as f:
