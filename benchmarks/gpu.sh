@@ -1,7 +1,10 @@
 #!/usr/bin/env bash
 # Runs the project's GPU measurements on a one-GPU machine and writes JSON/PNG/logs under $OUT.
 # Usage: bash benchmarks/gpu.sh STEP[:SECONDS] [STEP[:SECONDS] ...]
-#   STEP in: smoke tests render decode motion bench bench-proc bench-n3dv sweep longrun
+#   STEP in: smoke tests render render-gsplat decode launches motion bench bench-proc bench-n3dv sweep longrun
+#   render-gsplat: render.py with --gsplat (ours and gsplat side by side); gsplat comes from .gpu/c/gsplat-*.whl
+#     (GSPLAT=1 ../shared/gpu/stage-wheels.sh; carry .gpu/c) unless it imports already, and compiles its CUDA at the
+#     first call (~90 s with MAX_JOBS=16); without it the step still writes our render numbers and says why.
 #   LONGRUN_FRAMES: frames of the long run (default 300)
 #   SECONDS: a time limit for that step (default 900); a step past it is stopped, its JSON keeps the rows done so far.
 # Each step writes $OUT/<name>.json and a log (all logs bundled in $OUT/logs.tgz after every step); a failing step
@@ -11,6 +14,15 @@ OUT=${OUT:-out/gpu}
 LOGS=$(mktemp -d)/logs
 mkdir -p "$OUT" "$LOGS"
 export PYTHONUNBUFFERED=1
+gsplat_site() {  # installs the carried gsplat wheel into a folder of its own and puts it on PYTHONPATH
+  python -c "import gsplat" >/dev/null 2>&1 && return 0
+  local whl
+  whl=$(ls .gpu/c/gsplat-*.whl 2>/dev/null | head -n 1)
+  if [ -z "$whl" ]; then echo "render-gsplat: no gsplat wheel in .gpu/c and none installed (the step runs without it)"; return 0; fi
+  local site=${GSPLAT_SITE:-${TMPDIR:-/tmp}/gsplat-site}
+  python -m pip install -q --no-deps --no-index --target "$site" "$whl" && export PYTHONPATH="$site${PYTHONPATH:+:$PYTHONPATH}" \
+    || echo "render-gsplat: pip could not install $whl (the step runs without gsplat)"
+}
 card=$(python -c "import warp as wp; wp.config.log_level = wp.LOG_WARNING; wp.init(); print(wp.get_device('cuda:0').name.replace(' ', '_'))" 2>/dev/null || echo unknown)
 echo "card: $card"
 for spec in "$@"; do
@@ -22,7 +34,12 @@ for spec in "$@"; do
     smoke)  cmd=(python -m pytest -q tests/test_render.py tests/test_kabsch.py tests/test_motion.py tests/test_synth.py -k cuda -p no:cacheprovider) ;;
     tests)  cmd=(python -m pytest -q tests --ignore=tests/test_notebooks.py -k cuda -p no:cacheprovider -o faulthandler_timeout=120) ;;
     render) cmd=(python benchmarks/render.py --device cuda:0 --json "$OUT/render.json") ;;
-    decode) cmd=(python benchmarks/decode.py --cams 27 --width 640 --height 360 --frames 30 --threads 1,4,8,16 --backend thread,process --consumer-ms 10 --json "$OUT/decode.json") ;;
+    render-gsplat) gsplat_site
+            cmd=(env MAX_JOBS="${MAX_JOBS:-16}" TORCH_CUDA_ARCH_LIST="${TORCH_CUDA_ARCH_LIST:-9.0}" \
+                 TORCH_EXTENSIONS_DIR="${TORCH_EXTENSIONS_DIR:-${TMPDIR:-/tmp}/torch_extensions}" \
+                 python benchmarks/render.py --device cuda:0 --gsplat --json "$OUT/render_gsplat.json") ;;
+    decode) cmd=(python benchmarks/decode.py --cams 27 --width 640 --height 360 --frames 30 --threads 1,4,8,16 --backend thread,process --skip both --copy false --consumer-ms 10 --json "$OUT/decode.json") ;;
+    launches) cmd=(python benchmarks/launches.py --device cuda:0 --json "$OUT/launches.json") ;;
     motion) cmd=(python benchmarks/motion.py --device cuda:0 --no-cpu-check --json "$OUT/motion.json") ;;
     bench)  cmd=(python -m codgs_warp.bench --scene panoptic-like --presets light,medium,heavy --device cuda:0 --json "$OUT/bench_panoptic.json") ;;
     bench-proc) cmd=(python -m codgs_warp.bench --scene panoptic-like --presets light,medium --no-flow --decode-backend process --threads 16 --device cuda:0 --json "$OUT/bench_panoptic_process.json") ;;

@@ -181,8 +181,11 @@ def compare_to_gsplat(ours: dict, theirs: dict, limits: dict = AGREEMENT) -> dic
     return rep
 
 
-def gsplat_unavailable() -> str | None:
-    """Why gsplat cannot run here (a sentence), or None when torch with CUDA and gsplat import."""
+def gsplat_unavailable(device) -> str | None:
+    """Why gsplat cannot run beside our render on ``device`` (a sentence), or None when our render is on CUDA and
+    torch with CUDA and gsplat import."""
+    if not wp.get_device(device).is_cuda:
+        return f"our render runs on {device}, gsplat on CUDA only: no side-by-side comparison"
     try:
         import torch
     except Exception as e:  # noqa: BLE001 - any import failure means: no comparison
@@ -670,9 +673,7 @@ def main(argv=None) -> int:
     only = set(args.only.split(",")) if args.only else None
     gs, gsplat_note = None, None
     if args.gsplat:
-        gsplat_note = gsplat_unavailable()
-        if gsplat_note is None and not wp.get_device(device).is_cuda:
-            gsplat_note = f"our render runs on {device}, gsplat on CUDA only: no side-by-side comparison"
+        gsplat_note = gsplat_unavailable(device)
         if gsplat_note is None:
             gs = torch_side()
             print(f"gsplat {gs.version}: side by side with ours (its CUDA compiles at the first call)")
@@ -698,7 +699,8 @@ def main(argv=None) -> int:
         gsr = r.get("gsplat")
         if gsr:
             if "error" in gsr:
-                print(f"{'':22s} gsplat: error: {gsr['error']}")
+                print(f"{'':22s} gsplat: error: {gsr['error']}; no gsplat for the remaining configurations")
+                gs, gsplat_note = None, f"failed at {name}: {gsr['error']}"  # e.g. its CUDA did not compile: do not retry
             else:
                 agree = "" if "agree" not in gsr else ("images agree" if gsr["agree"] else "IMAGES DISAGREE (see agreement_* in the JSON)")
                 print(f"{'':22s} gsplat {gsr['best_ms']:.3f} ms ({gsr['best']}); ours / gsplat = {gsr['ratio']:.2f}"
@@ -706,10 +708,10 @@ def main(argv=None) -> int:
     doc = {"benchmark": "render", "command": " ".join(sys.argv), "quick": bool(args.quick),
            "timestamp": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"), **versions(device), "results": results}
     if args.gsplat:
-        doc["gsplat"] = {"ran": gs is not None, "version": None if gs is None else gs.version, "skipped": gsplat_note,
-                         "agreement_limits": AGREEMENT}
-        if gs is not None:
-            doc["gsplat"]["ratios"] = {r["name"]: r["gsplat"].get("ratio") for r in results if "gsplat" in r}
+        ran = [r for r in results if "gsplat" in r and "error" not in r["gsplat"]]
+        doc["gsplat"] = {"ran": bool(ran), "version": next((r["gsplat"]["version"] for r in ran), None), "skipped": gsplat_note,
+                         "agreement_limits": AGREEMENT, "ratios": {r["name"]: r["gsplat"]["ratio"] for r in ran},
+                         "agree": {r["name"]: r["gsplat"]["agree"] for r in ran if "agree" in r["gsplat"]}}
     if args.json:
         os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
         with open(args.json, "w") as f:

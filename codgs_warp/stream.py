@@ -8,8 +8,9 @@
 * **P-frame** — the codec method (``"codec"``) is moved by :class:`codgs_warp.motion.MotionUpdater` from the
   frame's motion vectors. If the update leaves a NaN/Inf in the Gaussians, the frame's update is skipped with a
   warning and the previous state restored: a NaN never propagates.
-* decode of frame t+1 runs on the CPU threads of :class:`codgs_warp.codec.MultiViewReader` while the device
-  works on frame t.
+* decode of frame t+1 runs on the CPU threads (or spawned processes, whose vectors come back through shared
+  memory) of :class:`codgs_warp.codec.MultiViewReader` while the device works on frame t; the train cameras'
+  decoders skip deblocking unless the flow baseline needs their pictures.
 
 Baselines, run in the same pass on the same frames:
 
@@ -697,7 +698,9 @@ class StreamController:
         results: list[FrameResult] = []
         self.result = StreamResult(frames=results, info=info, methods=self.methods)
         with_images = "flow" in self.baselines
-        reader = MultiViewReader(list(ds.train_videos), names=list(self.train.names), with_images=with_images, threads=self.threads, prefetch=True, backend=self.decode_backend)
+        # copy=False: with the process backend the vectors are views of the decoders' shared memory, read before the
+        # next frame is (the flow baseline keeps the previous frame's images, so it needs frames of their own)
+        reader = MultiViewReader(list(ds.train_videos), names=list(self.train.names), with_images=with_images, threads=self.threads, prefetch=True, backend=self.decode_backend, copy=with_images)
         prev_images = None
         flow = None
         it = iter(reader)

@@ -199,5 +199,31 @@ def test_compare_limits():
 
 
 def test_gsplat_unavailable_says_why():
-    why = rb.gsplat_unavailable()
-    assert why is None or isinstance(why, str) and why
+    why = rb.gsplat_unavailable("cpu")
+    assert isinstance(why, str) and "cpu" in why
+
+
+def test_main_with_gsplat_writes_ratios_and_stops_after_an_error(tmp_path, monkeypatch, capsys):
+    """render.py --gsplat end to end (main, printing, JSON) with the stand-in in gsplat's place; then a gsplat whose
+    call fails: the error is recorded once and the remaining configurations run without it."""
+    monkeypatch.setattr(rb, "gsplat_unavailable", lambda device: None)
+    monkeypatch.setattr(rb, "torch_side", lambda: _side(FakeGsplat()))
+    out = tmp_path / "render.json"
+    assert rb.main(["--device", "cpu", "--quick", "--gsplat", "--only", "panoptic_rgb4", "--no-graph", "--json", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    assert doc["gsplat"]["ran"] and doc["gsplat"]["agree"] == {"panoptic_rgb4": True}
+    r = doc["results"][0]["gsplat"]
+    assert math.isclose(doc["gsplat"]["ratios"]["panoptic_rgb4"], doc["results"][0]["ms"]["median"] / r["best_ms"])
+    assert "images agree" in capsys.readouterr().out
+
+    class Broken(FakeGsplat):
+        def __call__(self, **kw):
+            raise RuntimeError("Error building extension 'gsplat_cuda'")
+
+    monkeypatch.setattr(rb, "torch_side", lambda: _side(Broken()))
+    assert rb.main(["--device", "cpu", "--quick", "--gsplat", "--only", "panoptic_rgb4,panoptic_rgbdepth27", "--no-graph",
+                    "--json", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    first, second = doc["results"]
+    assert "gsplat_cuda" in first["gsplat"]["error"] and "gsplat" not in second
+    assert not doc["gsplat"]["ran"] and "gsplat_cuda" in doc["gsplat"]["skipped"]
