@@ -633,6 +633,24 @@ def versions(device) -> dict:
     return {"versions": info, "device": dev}
 
 
+def write_doc(args, device, results, gsplat_note, *, final: bool) -> dict:
+    """The JSON document of the configurations done so far (``complete``: all of them), written to ``--json``."""
+    doc = {"benchmark": "render", "command": " ".join(sys.argv), "quick": bool(args.quick), "complete": bool(final),
+           "timestamp": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"), **versions(device), "results": results}
+    if args.gsplat:
+        ran = [r for r in results if "gsplat" in r and "error" not in r["gsplat"]]
+        doc["gsplat"] = {"ran": bool(ran), "version": next((r["gsplat"]["version"] for r in ran), None), "skipped": gsplat_note,
+                         "agreement_limits": AGREEMENT, "ratios": {r["name"]: r["gsplat"]["ratio"] for r in ran},
+                         "agree": {r["name"]: r["gsplat"]["agree"] for r in ran if "agree" in r["gsplat"]}}
+    if args.json:
+        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
+        tmp = args.json + ".part"
+        with open(tmp, "w") as f:
+            json.dump(doc, f, indent=2)
+        os.replace(tmp, args.json)
+    return doc
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--device", default=None, help="Warp device (default: cuda:0 if present, else cpu)")
@@ -705,17 +723,9 @@ def main(argv=None) -> int:
                 agree = "" if "agree" not in gsr else ("images agree" if gsr["agree"] else "IMAGES DISAGREE (see agreement_* in the JSON)")
                 print(f"{'':22s} gsplat {gsr['best_ms']:.3f} ms ({gsr['best']}); ours / gsplat = {gsr['ratio']:.2f}"
                       + (f", graph / gsplat = {gsr['ratio_graph']:.2f}" if "ratio_graph" in gsr else "") + (f"; {agree}" if agree else ""))
-    doc = {"benchmark": "render", "command": " ".join(sys.argv), "quick": bool(args.quick),
-           "timestamp": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"), **versions(device), "results": results}
-    if args.gsplat:
-        ran = [r for r in results if "gsplat" in r and "error" not in r["gsplat"]]
-        doc["gsplat"] = {"ran": bool(ran), "version": next((r["gsplat"]["version"] for r in ran), None), "skipped": gsplat_note,
-                         "agreement_limits": AGREEMENT, "ratios": {r["name"]: r["gsplat"]["ratio"] for r in ran},
-                         "agree": {r["name"]: r["gsplat"]["agree"] for r in ran if "agree" in r["gsplat"]}}
+        write_doc(args, device, results, gsplat_note, final=False)  # a run stopped by a time limit keeps the rows done
+    write_doc(args, device, results, gsplat_note, final=True)
     if args.json:
-        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
-        with open(args.json, "w") as f:
-            json.dump(doc, f, indent=2)
         print(f"wrote {args.json}")
     return 0
 

@@ -211,7 +211,7 @@ def test_main_with_gsplat_writes_ratios_and_stops_after_an_error(tmp_path, monke
     out = tmp_path / "render.json"
     assert rb.main(["--device", "cpu", "--quick", "--gsplat", "--only", "panoptic_rgb4", "--no-graph", "--json", str(out)]) == 0
     doc = json.loads(out.read_text())
-    assert doc["gsplat"]["ran"] and doc["gsplat"]["agree"] == {"panoptic_rgb4": True}
+    assert doc["complete"] and doc["gsplat"]["ran"] and doc["gsplat"]["agree"] == {"panoptic_rgb4": True}
     r = doc["results"][0]["gsplat"]
     assert math.isclose(doc["gsplat"]["ratios"]["panoptic_rgb4"], doc["results"][0]["ms"]["median"] / r["best_ms"])
     assert "images agree" in capsys.readouterr().out
