@@ -40,6 +40,7 @@ import warnings
 
 import numpy as np
 
+DATASET_FRAMES = 16
 RUNGS = ("3d_all", "3d_visible", "ray_visible", "2d_true_depth", "codec", "codec_loose", "codec_gop")
 
 
@@ -63,7 +64,15 @@ def _samples(motions, spa: int):
         size = np.asarray(m.size, np.float64).reshape(-1, 2)
         if dst.shape[0] == 0:
             continue
-        n = max(spa, 1)
+        if spa == 0:  # every pixel of every block
+            for w, h in {(int(a), int(b)) for a, b in size}:
+                sel = (size[:, 0] == w) & (size[:, 1] == h)
+                ox, oy = np.meshgrid(np.arange(w) + 0.5 - w / 2, np.arange(h) + 0.5 - h / 2)
+                u = dst[sel][:, None, :] + np.stack([ox.ravel(), oy.ravel()], 1)[None]
+                us.append(u.reshape(-1, 2))
+                cams.append(np.full(u.shape[0] * u.shape[1], c))
+            continue
+        n = spa
         k = (np.arange(n) + 0.5) / n - 0.5
         ox, oy = np.meshgrid(k, k)
         off = np.stack([ox.ravel(), oy.ravel()], 1)  # [n*n, 2] fractions of the block
@@ -107,8 +116,8 @@ def _lookup(img, cams, u, scale=(1.0, 1.0)):
     return out, ok
 
 
-def run_ladder(scene: str, configs, *, frames: int = 16, device="cpu", progress: bool = True) -> dict:
-    """The ladder of ``configs`` (label -> UpdateConfig) on ``scene``; returns the JSON dict."""
+def run_ladder(scene: str, configs, *, frames: int = 16, device="cpu", rungs=RUNGS, progress: bool = True) -> dict:
+    """The ladder of ``configs`` (label -> UpdateConfig) on ``scene`` (the rungs ``rungs``); returns the JSON dict."""
     import warp as wp
 
     from codgs_warp import metrics
@@ -121,7 +130,8 @@ def run_ladder(scene: str, configs, *, frames: int = 16, device="cpu", progress:
 
     say = (lambda m: sys.stderr.write(f"[ladder {scene}] {m}\n")) if progress else (lambda m: None)
     t_start = time.perf_counter()
-    ds = open_dataset(synthetic_dataset(scene, frames=frames, gop=None, seed=0, device=device, progress=progress))
+    # the benchmark's dataset (1 I + 15 P-frames, as the bench streams it); ``frames`` only limits how many are used
+    ds = open_dataset(synthetic_dataset(scene, frames=DATASET_FRAMES, gop=None, seed=0, device=device, progress=progress))
     frames = min(frames, ds.num_frames)
     key = ds.load_keyframe(0, device=device)
     train, test = ds.train, ds.test
@@ -175,7 +185,7 @@ def run_ladder(scene: str, configs, *, frames: int = 16, device="cpu", progress:
             ids0 = I0[I0 >= 0]
             seen[np.unique(ids0)] = True
             mseen = moving & seen
-            u, cams = _samples(motions[t], cfg.samples_per_axis if cfg.samples_per_axis else 4)
+            u, cams = _samples(motions[t], cfg.samples_per_axis)
             gid, ok = _lookup(I1, cams, u)
             a, _ = _lookup(A1, cams, u)
             d, _ = _lookup(D1, cams, u)
@@ -194,7 +204,7 @@ def run_ladder(scene: str, configs, *, frames: int = 16, device="cpu", progress:
                 ds_, okd = _lookup(D0, c_v, us)
                 keep = okd & (ds_ > 0)
                 feeds["2d_true_depth"] = (_back_project(train, c_v[keep], us[keep], ds_[keep]), _back_project(train, c_v[keep], u_v[keep], ds_[keep]), c_v[keep])
-            for rung in RUNGS:
+            for rung in rungs:
                 if rung == "codec_gop":
                     g, start_err, start_psnr = g_gop, err(key.means_numpy(), t, moving), static_psnr[t]
                     with warnings.catch_warnings():
@@ -225,7 +235,7 @@ def run_ladder(scene: str, configs, *, frames: int = 16, device="cpu", progress:
                     "correspondences": int(st.correspondences),
                     "moving_voxels": list(st.moving_voxels),
                 })
-            say(f"  frame {t}: " + " ".join(f"{r} {rows[r][-1]['share']:.2f}" for r in RUNGS if rows[r]))
+            say(f"  frame {t}: " + " ".join(f"{r} {rows[r][-1]['share']:.2f}" for r in rungs if rows[r]))
         summary = {}
         for r in RUNGS:
             if not rows[r]:
@@ -262,18 +272,27 @@ def main(argv=None) -> int:
     p.add_argument("--scene", default="tiny")
     p.add_argument("--frames", type=int, default=16)
     p.add_argument("--device", default="cpu")
-    p.add_argument("--configs", default="medium,medium:anchor=keyframe", help="comma list of PRESET[:knob=value[;knob=value]]")
+    p.add_argument("--configs", default="medium|medium:anchor=keyframe", help="'|'-separated list of PRESET[:knob=value[;knob=value]] (values as JSON, "
+                   "e.g. scales=[0.05,0.025])")
+    p.add_argument("--rungs", default=",".join(RUNGS), help=f"comma list of {', '.join(RUNGS)}")
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
+    rungs = [r.strip() for r in args.rungs.split(",") if r.strip()]
+    for r in rungs:
+        if r not in RUNGS:
+            p.error(f"--rungs: unknown rung {r!r}; choose from {', '.join(RUNGS)}")
     configs = {}
-    for spec in args.configs.split(","):
+    for spec in args.configs.split("|"):
         name, _, rest = spec.partition(":")
         ov = {}
         for kv in filter(None, rest.split(";")):
             k, _, v = kv.partition("=")
-            ov[k] = json.loads(v) if v[:1] in "0123456789-[{tfn" and v not in ("keyframe", "previous") else v
+            try:
+                ov[k] = json.loads(v)
+            except json.JSONDecodeError:
+                ov[k] = v  # a bare word: a string option (fixed, keyframe, all)
         configs[spec] = UpdateConfig.preset(name, **ov)
-    out = run_ladder(args.scene, configs, frames=args.frames, device=args.device)
+    out = run_ladder(args.scene, configs, frames=args.frames, device=args.device, rungs=rungs)
     path = args.json or f"loss_ladder_{args.scene}.json"
     with open(path, "w") as f:
         json.dump(out, f, indent=1, default=lambda o: None)

@@ -149,6 +149,15 @@ class UpdateConfig:
     """Beyond the paper, with ``refine_passes``: Huber weights in the refinement passes, min(1, k rho / |r_i|) with
     rho the voxel's RMS ray residual of the previous pass (dimensionless; None = plain least squares): correspondences
     that disagree with their voxel (a keyframe surface revealed behind a moving object) count less."""
+    gaussian_prior: float | None = None
+    """Beyond the paper, ``anchor="keyframe"`` only: per-Gaussian attribution (kernels/attribution.py). After the voxel
+    motion, every Gaussian that it moved is translated by what its own observations still show across their rays,
+    shrunk to the voxel's motion by a prior worth this many observations (dimensionless, > 0; None = off): a part that
+    shares a voxel with another motion follows its own observations."""
+    static_vote_by: Literal["voxel", "gaussian"] = "voxel"
+    """Where ``static_vote`` is counted: per voxel (a voxel is held static), or, ``anchor="keyframe"`` only, per
+    Gaussian over the observations it owns: a Gaussian held still neither moves nor enters the voxel fits, so a voxel
+    that holds a moving part and static content fits the moving part alone and the static content stays bit for bit."""
     static_vote: float | None = None
     """Beyond the paper: a valid voxel is held static (identity) when at least this fraction of its correspondences
     show no image motion in this frame: their block's codec vector is exactly zero (dimensionless, in (0, 1]; None =
@@ -190,6 +199,12 @@ class UpdateConfig:
             raise ValueError(f"UpdateConfig: index_by must be 'auto', 'pd', 'ps' or 'owner', got {self.index_by!r}")
         if self.index_by == "owner" and self.anchor != "keyframe":
             raise ValueError("UpdateConfig: index_by='owner' needs anchor='keyframe' (only the anchored lift knows each observation's Gaussian)")
+        if self.gaussian_prior is not None and (self.anchor != "keyframe" or not self.gaussian_prior > 0):
+            raise ValueError(f"UpdateConfig: gaussian_prior must be None or > 0 and needs anchor='keyframe', got {self.gaussian_prior!r}")
+        if self.static_vote_by not in ("voxel", "gaussian"):
+            raise ValueError(f"UpdateConfig: static_vote_by must be 'voxel' or 'gaussian', got {self.static_vote_by!r}")
+        if self.static_vote_by == "gaussian" and self.anchor != "keyframe":
+            raise ValueError("UpdateConfig: static_vote_by='gaussian' needs anchor='keyframe' (only the anchored lift knows each observation's Gaussian)")
         if self.static_vote is not None and not 0.0 < self.static_vote <= 1.0:
             raise ValueError(f"UpdateConfig: static_vote must be None or in (0, 1], got {self.static_vote}")
         if not 0.0 < self.ray_epsilon <= 1.0:

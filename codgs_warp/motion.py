@@ -323,7 +323,10 @@ class MotionUpdater:
             self._corr_cam = wp.zeros(P, dtype=wp.int32, device=d)
             self._corr_valid = wp.zeros(P, dtype=wp.int32, device=d)
             self._corr_static = wp.zeros(P, dtype=wp.int32, device=d)
-            self._corr_owner = wp.zeros(P if self.config.anchor == "keyframe" else 1, dtype=wp.vec3d, device=d)
+            anchored = self.config.anchor == "keyframe"
+            self._corr_owner = wp.zeros(P if anchored else 1, dtype=wp.vec3d, device=d)
+            self._corr_gid = wp.full(P if anchored else 1, -1, dtype=wp.int32, device=d)
+            self._corr_pk = wp.zeros(P if anchored else 1, dtype=wp.vec3d, device=d)
             self._corr_slot = wp.zeros((S, P), dtype=wp.int32, device=d)
             self._corr_vid = wp.zeros((S, P), dtype=wp.int32, device=d)
             self._table_keys = wp.full((S, T), -1, dtype=wp.int64, device=d)
@@ -503,12 +506,35 @@ class MotionUpdater:
                     key["alpha"],
                     key["id"], depth_scale, float(cfg.alpha_threshold), self._K_inv, self._cam_R, self._cam_c, key["means"], key["quats"], gaussians.means,
                     gaussians.quats, float(self.tau_mot_m)],
-            outputs=[self._corr_ps, self._corr_pd, self._corr_cam, self._corr_valid, self._corr_static, self._corr_owner, self._counters],
+            outputs=[self._corr_ps, self._corr_pd, self._corr_cam, self._corr_valid, self._corr_static, self._corr_owner, self._corr_gid, self._corr_pk,
+                     self._counters],
             device=d,
         )  # fmt: skip
+        if cfg.static_vote is not None and cfg.static_vote_by == "gaussian":
+            self._vote_gaussians(gaussians)
         t = mark("lift", t)
         times["depth"] = 0.0
         return self._run_from_correspondences(gaussians, mark, t, times, index_points=self._index_points())
+
+    def _vote_gaussians(self, gaussians) -> None:
+        """Per-Gaussian static votes (kernels/attribution.py): Gaussians whose own observations mostly show no image
+        motion are held still this frame and their observations leave the voxel fits."""
+        from .kernels import attribution as k_attr
+
+        d = self.device
+        N = gaussians.count
+        if getattr(self, "_gauss_obs", None) is None or self._gauss_obs.shape[0] != N:
+            self._gauss_obs = wp.zeros(N, dtype=wp.int32, device=d)
+            self._gauss_still = wp.zeros(N, dtype=wp.int32, device=d)
+            self._hold = wp.zeros(N, dtype=wp.int32, device=d)
+        self._gauss_obs.zero_()
+        self._gauss_still.zero_()
+        wp.launch(k_attr.count_gaussian_votes, dim=self._corr_cap, inputs=[self._corr_gid, self._corr_valid, self._corr_static, self._num_corr],
+                  outputs=[self._gauss_obs, self._gauss_still], device=d)  # fmt: skip
+        wp.launch(k_attr.hold_still_gaussians, dim=N, inputs=[self._gauss_obs, self._gauss_still, float(self.config.static_vote)], outputs=[self._hold],
+                  device=d)  # fmt: skip
+        wp.launch(k_attr.drop_held_observations, dim=self._corr_cap, inputs=[self._corr_gid, self._num_corr, self._hold],
+                  outputs=[self._corr_valid, self._counters], device=d)  # fmt: skip
 
     def step_from_correspondences(self, gaussians, ps, pd, cameras, *, index_by: str | None = None) -> UpdateStats:
         """The update after the lift, on given correspondences: voxels -> fit -> select/apply, in place.
@@ -625,16 +651,19 @@ class MotionUpdater:
         N = gaussians.count
         if self._selected is None or self._selected.shape[0] != N or self._selected.device != d:
             self._selected = wp.zeros(N, dtype=wp.int32, device=d)
+            self._moved = wp.zeros(N, dtype=wp.int32, device=d)
         if N:
             wp.launch(
                 k_update.select_and_apply_voxel_motion,
                 dim=N,
                 inputs=[gaussians.means, gaussians.quats, self._grid_origin, self._grid_size, self._table_keys, self._table_vid, int(cfg.max_probes),
                         v["center"], v["R"], v["t"], v["rho"], v["valid"], v["count"], v["inliers"], {"ff": 0, "fr": 1, "ir": 2}[cfg.rule], base,
-                        self._counters],
-                outputs=[self._selected],
+                        self._counters, *self._hold_args(N)],
+                outputs=[self._selected, self._moved],
                 device=d,
             )  # fmt: skip
+            if cfg.gaussian_prior is not None and index_points is not None and index_points is self._corr_owner:
+                self._correct_gaussians(gaussians)
         t = mark("update", t)
         self._has_run = True
         cnt = self._counters.numpy()
@@ -659,6 +688,37 @@ class MotionUpdater:
             self.stage_ms = times
         return stats
 
+    def _hold_args(self, N):
+        """(hold, use_hold) of select_and_apply: the per-Gaussian static votes of this frame, or a dummy."""
+        cfg = self.config
+        if cfg.static_vote is not None and cfg.static_vote_by == "gaussian" and getattr(self, "_hold", None) is not None and self._hold.shape[0] == N:
+            return self._hold, 1
+        if getattr(self, "_no_hold", None) is None:
+            self._no_hold = wp.zeros(1, dtype=wp.int32, device=self.device)
+        return self._no_hold, 0
+
+    def _correct_gaussians(self, gaussians) -> None:
+        """Per-Gaussian attribution after the voxel motion (kernels/attribution.py): each moved Gaussian follows what its
+        own anchored observations still show, shrunk to its voxel's motion by ``UpdateConfig.gaussian_prior``."""
+        from .kernels import attribution as k_attr
+
+        d = self.device
+        N = gaussians.count
+        if getattr(self, "_gauss_A", None) is None or self._gauss_A.shape[0] != N:
+            self._gauss_A = wp.zeros(N, dtype=wp.mat33d, device=d)
+            self._gauss_b = wp.zeros(N, dtype=wp.vec3d, device=d)
+            self._gauss_n = wp.zeros(1, dtype=wp.int32, device=d)
+        self._gauss_A.zero_()
+        self._gauss_b.zero_()
+        self._gauss_n.zero_()
+        key = self._key
+        wp.launch(k_attr.accumulate_gaussian_residuals, dim=self._corr_cap,
+                  inputs=[self._corr_pk, self._corr_pd, self._corr_cam, self._corr_gid, self._corr_valid, self._num_corr, key["means"], key["quats"],
+                          gaussians.means, gaussians.quats, self._moved, self._cam_c, float(self.config.ray_epsilon)],
+                  outputs=[self._gauss_A, self._gauss_b], device=d)  # fmt: skip
+        wp.launch(k_attr.apply_gaussian_corrections, dim=N, inputs=[self._gauss_A, self._gauss_b, self._moved, float(self.config.gaussian_prior),
+                  float(self.tau_mot_m)], outputs=[gaussians.means, self._gauss_n], device=d)  # fmt: skip
+
     def _launch_kabsch(self, base, *, significance, consensus, floor, use_f32=None):
         k_kabsch = self._k[2]
         v = self._v
@@ -672,7 +732,7 @@ class MotionUpdater:
             inputs=[self._counters, base, v["count"], v["mask"], v["sum_a"], v["sum_b"], v["sum_ab"], v["sum_sq"], floor, int(consensus), use_sig,
                     float(chi2_quantile(p, 3)), float(chi2_quantile(p, 6)), self._frame_params,
                     int(use_f32) if use_f32 is not None else (1 if self.config.svd == "float32" else 0),
-                    1 if self.config.fit == "ray" else 0, v["ray"], v["votes"], float(self.config.static_vote or 0.0)],
+                    1 if self.config.fit == "ray" else 0, v["ray"], v["votes"], float(self.config.static_vote or 0.0) if self.config.static_vote_by == "voxel" else 0.0],
             outputs=[v["R"], v["t"], v["rho"], v["valid"], v["ncams"], v["inliers"]],
             device=self.device,
         )  # fmt: skip

@@ -187,6 +187,8 @@ def lift_anchored_samples(
     corr_valid: wp.array(dtype=wp.int32),  # [P] out: 1 = kept
     corr_static: wp.array(dtype=wp.int32),  # [P] out: 1 where the block's vector of frame t is exactly zero (static vote)
     corr_owner: wp.array(dtype=wp.vec3d),  # [P] out: the current mean of the owning Gaussian, metres (its voxel key)
+    corr_gid: wp.array(dtype=wp.int32),  # [P] out: the owning Gaussian (per-Gaussian attribution)
+    corr_pk: wp.array(dtype=wp.vec3d),  # [P] out: the keyframe surface point, metres (per-Gaussian attribution)
     counters: wp.array(dtype=wp.int32),  # [>= 1] counters[0] += kept correspondences
 ):
     """One thread per codec block of frame t: for each of its samples u, the keyframe surface point at O_t(u) carried
@@ -240,6 +242,8 @@ def lift_anchored_samples(
                             corr_ps[slot] = ps
                             corr_pd[slot] = pd
                             corr_owner[slot] = vec3_f64(means[g])
+                            corr_gid[slot] = g
+                            corr_pk[slot] = pk
                             ok = 1
         corr_valid[slot] = ok
         corr_static[slot] = still

@@ -68,7 +68,10 @@ def select_and_apply_voxel_motion(
     rule: int,  # 0 ff, 1 fr, 2 ir
     counter_base: int,
     counters: wp.array(dtype=wp.int32),  # [base + 5 s + 2] += Gaussians moved at scale s
+    hold: wp.array(dtype=wp.int32),  # [N] 1 = keep the Gaussian where it is (per-Gaussian static vote); [1] when unused
+    use_hold: int,
     selected: wp.array(dtype=wp.int32),  # [N] out: selected scale index, -1 = none
+    moved: wp.array(dtype=wp.int32),  # [N] out: 1 where a moving voxel moved the Gaussian
 ):
     i = wp.tid()
     gf = means[i]
@@ -94,7 +97,11 @@ def select_and_apply_voxel_motion(
                         best_v = vid
                         best_score = score
     selected[i] = best_s
-    if best_s >= 0:
+    moved[i] = 0
+    held = False
+    if use_hold == 1:
+        held = hold[i] != 0
+    if best_s >= 0 and not held:
         if voxel_valid[best_s, best_v] == VALID_MOVING:
             c = voxel_center[best_s, best_v]
             R = voxel_R[best_s, best_v]
@@ -105,3 +112,4 @@ def select_and_apply_voxel_motion(
             qn = wp.normalize(quat_wxyz_multiply(quat_wxyz_from_rotation(R), q))
             quats[i] = wp.vec4(wp.float32(qn[0]), wp.float32(qn[1]), wp.float32(qn[2]), wp.float32(qn[3]))
             wp.atomic_add(counters, counter_base + 5 * best_s + 2, 1)
+            moved[i] = 1

@@ -149,7 +149,7 @@ def test_anchored_lift_matches_twin(device, rng):
     offset = np.r_[0, np.cumsum(per_block)[:-1]].astype(np.int32)
     P = int(per_block.sum())
     outs = [wp.zeros(P, dtype=wp.vec3d, device=device), wp.zeros(P, dtype=wp.vec3d, device=device), wp.zeros(P, dtype=wp.int32, device=device),
-            wp.zeros(P, dtype=wp.int32, device=device), wp.zeros(P, dtype=wp.int32, device=device), wp.zeros(P, dtype=wp.vec3d, device=device), wp.zeros(1, dtype=wp.int32, device=device)]
+            wp.zeros(P, dtype=wp.int32, device=device), wp.zeros(P, dtype=wp.int32, device=device), wp.zeros(P, dtype=wp.vec3d, device=device), wp.zeros(P, dtype=wp.int32, device=device), wp.zeros(P, dtype=wp.vec3d, device=device), wp.zeros(1, dtype=wp.int32, device=device)]
     d = device
     wp.launch(ka.lift_anchored_samples, dim=len(dst) + 3, inputs=[
         wp.array(dst, dtype=wp.vec2, device=d), wp.array(src, dtype=wp.vec2, device=d), wp.array(size, dtype=wp.vec2i, device=d),
@@ -173,7 +173,7 @@ def test_anchored_lift_matches_twin(device, rng):
     np.testing.assert_allclose(outs[0].numpy()[kept], ps_w, atol=1e-6)
     np.testing.assert_allclose(outs[1].numpy()[kept], pd_w, atol=1e-6)
     np.testing.assert_array_equal(outs[5].numpy()[kept], np.array([w[5] for w in want])[kept])
-    assert int(outs[6].numpy()[0]) == kept.sum() and 0.2 < kept.mean() < 0.95 and still.sum() >= 4
+    assert int(outs[8].numpy()[0]) == kept.sum() and 0.2 < kept.mean() < 0.95 and still.sum() >= 4
 
 
 @pytest.mark.parametrize("robust_k", [0.0, 1.5])

@@ -1,0 +1,145 @@
+"""Per-Gaussian attribution (beyond the paper; anchored update): observations reach the Gaussians that produced them,
+with the voxel fit as their prior.
+
+A voxel's rigid fit is a compromise where one voxel holds two motions (a box on the floor, a forearm beside the
+torso), and it is the same compromise every frame, so a closed loop cannot remove it. But every anchored observation
+knows its owner, the Gaussian of the largest weight at its keyframe pixel. After the voxel motion is applied, each
+observation's keyframe point is carried again by its owner (now moved), and what is left across the view ray is that
+Gaussian's own residual. Per Gaussian g, with its observations i (P_i the ray projector of kernels/voxel_hash.py):
+
+    delta_g = argmin sum_i |P_i (p_s,i + delta - p_d,i)|^2 + lambda |delta|^2 = (sum_i P_i + lambda I)^-1 sum_i P_i (p_d,i - p_s,i)
+
+``lambda`` (in observations) shrinks a Gaussian seen by few pixels to its voxel's motion; one seen by many, from
+several directions, follows its own observations. Only Gaussians that their voxel moved this frame are corrected
+(static content stays bit for bit), and the correction is translation only (the Gaussian keeps its voxel's rotation).
+"""
+
+from __future__ import annotations
+
+import warp as wp
+
+from .anchor import quat_wxyz_to_rotation_f64, vec3_f64
+from .voxel_hash import ray_projector
+
+
+@wp.kernel
+def accumulate_gaussian_residuals(
+    corr_pk: wp.array(dtype=wp.vec3d),  # [P] keyframe surface point of the observation, metres
+    corr_pd: wp.array(dtype=wp.vec3d),  # [P] nearest point of its view ray at frame t, metres
+    corr_cam: wp.array(dtype=wp.int32),  # [P] camera index
+    corr_gid: wp.array(dtype=wp.int32),  # [P] owning Gaussian (-1: none)
+    corr_valid: wp.array(dtype=wp.int32),  # [P] 1 = kept
+    num_corr: wp.array(dtype=wp.int32),  # [1]
+    key_means: wp.array(dtype=wp.vec3),  # [N] keyframe means, metres
+    key_quats: wp.array(dtype=wp.vec4),  # [N] keyframe quaternions wxyz
+    means: wp.array(dtype=wp.vec3),  # [N] means after the voxel motion, metres
+    quats: wp.array(dtype=wp.vec4),  # [N] quaternions after the voxel motion
+    moved: wp.array(dtype=wp.int32),  # [N] 1 where a moving voxel moved the Gaussian this frame
+    cam_center: wp.array(dtype=wp.vec3d),  # [C] metres, world
+    ray_eps: wp.float64,
+    gauss_A: wp.array(dtype=wp.mat33d),  # [N] += P_i (zeroed before)
+    gauss_b: wp.array(dtype=wp.vec3d),  # [N] += P_i (p_d - p_s), metres (zeroed before)
+):
+    i = wp.tid()
+    if i >= num_corr[0]:
+        return
+    if corr_valid[i] == 0:
+        return
+    g = corr_gid[i]
+    if g < 0:
+        return
+    if moved[g] == 0:
+        return
+    Rg = quat_wxyz_to_rotation_f64(quats[g]) * wp.transpose(quat_wxyz_to_rotation_f64(key_quats[g]))
+    ps = vec3_f64(means[g]) + Rg * (corr_pk[i] - vec3_f64(key_means[g]))
+    r = wp.normalize(corr_pd[i] - cam_center[corr_cam[i]])
+    P = ray_projector(r, ray_eps)
+    wp.atomic_add(gauss_A, g, P)
+    wp.atomic_add(gauss_b, g, P * (corr_pd[i] - ps))
+
+
+@wp.kernel
+def apply_gaussian_corrections(
+    gauss_A: wp.array(dtype=wp.mat33d),  # [N] sum of P_i
+    gauss_b: wp.array(dtype=wp.vec3d),  # [N] sum of P_i (p_d - p_s), metres
+    moved: wp.array(dtype=wp.int32),  # [N] 1 where a moving voxel moved the Gaussian this frame
+    prior: wp.float64,  # lambda, observations
+    max_step: wp.float64,  # largest correction, metres (tau_mot)
+    means: wp.array(dtype=wp.vec3),  # [N] in/out, metres
+    corrected: wp.array(dtype=wp.int32),  # [1] += Gaussians corrected
+):
+    """delta = (A + lambda I)^-1 b, clamped to ``max_step``, added to the mean (module docstring)."""
+    g = wp.tid()
+    if moved[g] == 0:
+        return
+    A = gauss_A[g]
+    tr = A[0, 0] + A[1, 1] + A[2, 2]
+    if tr == wp.float64(0.0):
+        return
+    M = A + wp.identity(n=3, dtype=wp.float64) * prior
+    d = wp.inverse(M) * gauss_b[g]
+    n = wp.length(d)
+    if n > max_step:
+        d = d * (max_step / n)
+    m = vec3_f64(means[g]) + d
+    means[g] = wp.vec3(wp.float32(m[0]), wp.float32(m[1]), wp.float32(m[2]))
+    wp.atomic_add(corrected, 0, 1)
+
+
+@wp.kernel
+def count_gaussian_votes(
+    corr_gid: wp.array(dtype=wp.int32),  # [P] owning Gaussian (-1: none)
+    corr_valid: wp.array(dtype=wp.int32),  # [P] 1 = kept
+    corr_static: wp.array(dtype=wp.int32),  # [P] 1 = the observation's block vector is zero
+    num_corr: wp.array(dtype=wp.int32),  # [1]
+    gauss_obs: wp.array(dtype=wp.int32),  # [N] += observations owned (zeroed before)
+    gauss_still: wp.array(dtype=wp.int32),  # [N] += of them without image motion (zeroed before)
+):
+    """Per-Gaussian static votes: how many of a Gaussian's own observations show no image motion this frame."""
+    i = wp.tid()
+    if i >= num_corr[0]:
+        return
+    if corr_valid[i] == 0:
+        return
+    g = corr_gid[i]
+    if g < 0:
+        return
+    wp.atomic_add(gauss_obs, g, 1)
+    if corr_static[i] != 0:
+        wp.atomic_add(gauss_still, g, 1)
+
+
+@wp.kernel
+def hold_still_gaussians(
+    gauss_obs: wp.array(dtype=wp.int32),  # [N] observations owned
+    gauss_still: wp.array(dtype=wp.int32),  # [N] of them without image motion
+    fraction: float,  # a Gaussian is held still when still >= fraction * obs (obs > 0)
+    hold: wp.array(dtype=wp.int32),  # [N] out: 1 = keep the Gaussian where it is this frame
+):
+    g = wp.tid()
+    n = gauss_obs[g]
+    h = int(0)
+    if n > 0 and float(gauss_still[g]) >= fraction * float(n):
+        h = 1
+    hold[g] = h
+
+
+@wp.kernel
+def drop_held_observations(
+    corr_gid: wp.array(dtype=wp.int32),  # [P] owning Gaussian
+    num_corr: wp.array(dtype=wp.int32),  # [1]
+    hold: wp.array(dtype=wp.int32),  # [N] 1 = held still
+    corr_valid: wp.array(dtype=wp.int32),  # [P] in/out: observations of held Gaussians are no longer kept
+    counters: wp.array(dtype=wp.int32),  # [>= 1] counters[0] -= dropped observations
+):
+    """The voxels then fit only what moves: the observations of Gaussians held still leave the fit."""
+    i = wp.tid()
+    if i >= num_corr[0]:
+        return
+    if corr_valid[i] == 0:
+        return
+    g = corr_gid[i]
+    if g >= 0:
+        if hold[g] != 0:
+            corr_valid[i] = 0
+            wp.atomic_add(counters, 0, -1)
