@@ -104,8 +104,10 @@ class UpdateConfig:
     tau_in_m: float | None = None
     """Absolute tau_in, metres; overrides ``tau_in`` when set."""
 
-    rule: Literal["ff", "fr", "ir"] = "fr"
-    """Per-Gaussian scale selection (Eq. 11): finest-first, fit-residual or inlier-ratio; ties go to the finer scale."""
+    rule: Literal["ff", "fr", "ir", "own"] = "fr"
+    """Per-Gaussian scale selection (Eq. 11): finest-first, fit-residual or inlier-ratio; ties go to the finer scale.
+    Beyond the paper, "own" (``anchor="keyframe"``, voxels keyed by owner): the fit-residual rule evaluated on each
+    Gaussian's own observations, not its voxel's average (FR for Gaussians that own none)."""
     samples_per_block: SamplesPerBlock = 4
     """MV samples per codec block: 1 (centre), 4 (2x2 grid), 16 (4x4 grid) or "all" (every pixel)."""
     depth_factor: float = 1.0
@@ -155,14 +157,20 @@ class UpdateConfig:
     shrunk to the voxel's motion by a prior worth this many observations (dimensionless, > 0; None = off): a part that
     shares a voxel with another motion follows its own observations."""
     static_vote_by: Literal["voxel", "gaussian"] = "voxel"
-    """Where ``static_vote`` is counted: per voxel (a voxel is held static), or, ``anchor="keyframe"`` only, per
-    Gaussian over the observations it owns: a Gaussian held still neither moves nor enters the voxel fits, so a voxel
-    that holds a moving part and static content fits the moving part alone and the static content stays bit for bit."""
+    """Where ``static_vote`` is counted: per voxel (a voxel is held static), or, ``anchor="keyframe"`` only, per voxel
+    and also per Gaussian over the observations it owns: a Gaussian observed still is held where it is (static content
+    stays bit for bit), one observed moving takes no static voxel (in a voxel it shares with the floor it falls to a
+    scale that moves), one not observed takes its voxels as the rule says."""
     static_vote: float | None = None
     """Beyond the paper: a valid voxel is held static (identity) when at least this fraction of its correspondences
     show no image motion in this frame: their block's codec vector is exactly zero (dimensionless, in (0, 1]; None =
     off). The codec gives static content exact zero vectors, so this holds it still where the quarter-pel noise of the
     vectors (and, anchored, of the chains they build) would otherwise move it."""
+    mv_smoothing: int = 0
+    """Beyond the paper, ``anchor="keyframe"``: before chaining, the block-constant vectors are interpolated across
+    each block from the 3 x 3 taps this many pixels apart that agree with the pixel's own vector (kernels/anchor.py,
+    smooth_block_motion; pixels, 0 = off, 8 = half a macroblock): a turning part's vectors then vary inside a block
+    as its motion does, and the chains drift less."""
     ray_epsilon: float = 0.05
     """"ray" fit: weight kept on the along-ray residual (dimensionless, in (0, 1]; 1 = Kabsch's objective)."""
     svd: Literal["float64", "float32"] = "float64"
@@ -179,8 +187,10 @@ class UpdateConfig:
             raise ValueError(f"UpdateConfig: scales must be a non-empty tuple of positive sizes, got {sc}")
         if self.tau_obs not in ("auto", "fixed"):
             raise ValueError(f"UpdateConfig: tau_obs must be 'auto' or 'fixed', got {self.tau_obs!r}")
-        if self.rule not in ("ff", "fr", "ir"):
-            raise ValueError(f"UpdateConfig: rule must be 'ff', 'fr' or 'ir', got {self.rule!r}")
+        if self.rule not in ("ff", "fr", "ir", "own"):
+            raise ValueError(f"UpdateConfig: rule must be 'ff', 'fr', 'ir' or 'own', got {self.rule!r}")
+        if self.rule == "own" and (self.anchor != "keyframe" or self.index_by not in ("auto", "owner")):
+            raise ValueError("UpdateConfig: rule='own' needs anchor='keyframe' with voxels keyed by owner (index_by 'auto' or 'owner')")
         if self.samples_per_block not in (1, 4, 16, "all"):
             raise ValueError(f"UpdateConfig: samples_per_block must be 1, 4, 16 or 'all', got {self.samples_per_block!r}")
         if self.fit not in ("kabsch", "ray"):
@@ -205,6 +215,8 @@ class UpdateConfig:
             raise ValueError(f"UpdateConfig: static_vote_by must be 'voxel' or 'gaussian', got {self.static_vote_by!r}")
         if self.static_vote_by == "gaussian" and self.anchor != "keyframe":
             raise ValueError("UpdateConfig: static_vote_by='gaussian' needs anchor='keyframe' (only the anchored lift knows each observation's Gaussian)")
+        if isinstance(self.mv_smoothing, bool) or not isinstance(self.mv_smoothing, int) or not 0 <= self.mv_smoothing <= 64:
+            raise ValueError(f"UpdateConfig: mv_smoothing must be an integer number of pixels in 0..64, got {self.mv_smoothing!r}")
         if self.static_vote is not None and not 0.0 < self.static_vote <= 1.0:
             raise ValueError(f"UpdateConfig: static_vote must be None or in (0, 1], got {self.static_vote}")
         if not 0.0 < self.ray_epsilon <= 1.0:

@@ -495,7 +495,14 @@ class MotionUpdater:
         key["covered"].zero_()
         wp.launch(k_anchor.fill_block_motion, dim=self._block_cap, inputs=[self._mv_dst, self._mv_src, self._mv_size, self._mv_cam, self._num_blocks],
                   outputs=[key["pixel_mv"], key["covered"]], device=d)  # fmt: skip
-        wp.launch(k_anchor.chain_origin_map, dim=(C, H, W), inputs=[key["origin"], key["pixel_mv"], key["covered"]], outputs=[key["origin_next"]], device=d)
+        field = key["pixel_mv"]
+        if cfg.mv_smoothing:
+            if "smooth_mv" not in key:
+                key["smooth_mv"] = wp.zeros_like(key["pixel_mv"])
+            wp.launch(k_anchor.smooth_block_motion, dim=(C, H, W), inputs=[key["pixel_mv"], key["covered"], int(cfg.mv_smoothing), 1.0],
+                      outputs=[key["smooth_mv"]], device=d)  # fmt: skip
+            field = key["smooth_mv"]
+        wp.launch(k_anchor.chain_origin_map, dim=(C, H, W), inputs=[key["origin"], field, key["covered"]], outputs=[key["origin_next"]], device=d)
         key["origin"], key["origin_next"] = key["origin_next"], key["origin"]
         kd = key["depth"]
         depth_scale = wp.vec2d(kd.shape[2] / self.cameras.width, kd.shape[1] / self.cameras.height)
@@ -518,7 +525,7 @@ class MotionUpdater:
 
     def _vote_gaussians(self, gaussians) -> None:
         """Per-Gaussian static votes (kernels/attribution.py): Gaussians whose own observations mostly show no image
-        motion are held still this frame and their observations leave the voxel fits."""
+        motion are held still this frame; those observed moving take no static voxel."""
         from .kernels import attribution as k_attr
 
         d = self.device
@@ -531,10 +538,8 @@ class MotionUpdater:
         self._gauss_still.zero_()
         wp.launch(k_attr.count_gaussian_votes, dim=self._corr_cap, inputs=[self._corr_gid, self._corr_valid, self._corr_static, self._num_corr],
                   outputs=[self._gauss_obs, self._gauss_still], device=d)  # fmt: skip
-        wp.launch(k_attr.hold_still_gaussians, dim=N, inputs=[self._gauss_obs, self._gauss_still, float(self.config.static_vote)], outputs=[self._hold],
+        wp.launch(k_attr.classify_gaussians, dim=N, inputs=[self._gauss_obs, self._gauss_still, float(self.config.static_vote)], outputs=[self._hold],
                   device=d)  # fmt: skip
-        wp.launch(k_attr.drop_held_observations, dim=self._corr_cap, inputs=[self._corr_gid, self._num_corr, self._hold],
-                  outputs=[self._corr_valid, self._counters], device=d)  # fmt: skip
 
     def step_from_correspondences(self, gaussians, ps, pd, cameras, *, index_by: str | None = None) -> UpdateStats:
         """The update after the lift, on given correspondences: voxels -> fit -> select/apply, in place.
@@ -657,8 +662,8 @@ class MotionUpdater:
                 k_update.select_and_apply_voxel_motion,
                 dim=N,
                 inputs=[gaussians.means, gaussians.quats, self._grid_origin, self._grid_size, self._table_keys, self._table_vid, int(cfg.max_probes),
-                        v["center"], v["R"], v["t"], v["rho"], v["valid"], v["count"], v["inliers"], {"ff": 0, "fr": 1, "ir": 2}[cfg.rule], base,
-                        self._counters, *self._hold_args(N)],
+                        v["center"], v["R"], v["t"], v["rho"], v["valid"], v["count"], v["inliers"], {"ff": 0, "fr": 1, "ir": 2, "own": 3}[cfg.rule], base,
+                        self._counters, *self._hold_args(N), *self._own_scores(gaussians)],
                 outputs=[self._selected, self._moved],
                 device=d,
             )  # fmt: skip
@@ -687,6 +692,28 @@ class MotionUpdater:
         if self.timing and times:
             self.stage_ms = times
         return stats
+
+    def _own_scores(self, gaussians):
+        """(gauss_score, gauss_count) of select_and_apply: rule "own" scores each scale by the Gaussian's own
+        observations (kernels/attribution.py), else [1, 1] dummies."""
+        d = self.device
+        if self.config.rule != "own":
+            if getattr(self, "_no_score", None) is None:
+                self._no_score = (wp.zeros((1, 1), dtype=wp.float64, device=d), wp.zeros((1, 1), dtype=wp.int32, device=d))
+            return self._no_score
+        from .kernels import attribution as k_attr
+
+        N, S, v = gaussians.count, self._S, self._v
+        if getattr(self, "_gauss_score", None) is None or self._gauss_score.shape != (N, S):
+            self._gauss_score = wp.zeros((N, S), dtype=wp.float64, device=d)
+            self._gauss_count = wp.zeros((N, S), dtype=wp.int32, device=d)
+        self._gauss_score.zero_()
+        self._gauss_count.zero_()
+        wp.launch(k_attr.score_gaussian_scales, dim=(S, self._corr_cap),
+                  inputs=[self._corr_ps, self._corr_pd, self._corr_cam, self._corr_gid, self._num_corr, self._corr_vid, v["center"], v["R"], v["t"], v["valid"],
+                          self._cam_c, float(self.config.ray_epsilon)],
+                  outputs=[self._gauss_score, self._gauss_count], device=d)  # fmt: skip
+        return self._gauss_score, self._gauss_count
 
     def _hold_args(self, N):
         """(hold, use_hold) of select_and_apply: the per-Gaussian static votes of this frame, or a dummy."""
@@ -732,7 +759,7 @@ class MotionUpdater:
             inputs=[self._counters, base, v["count"], v["mask"], v["sum_a"], v["sum_b"], v["sum_ab"], v["sum_sq"], floor, int(consensus), use_sig,
                     float(chi2_quantile(p, 3)), float(chi2_quantile(p, 6)), self._frame_params,
                     int(use_f32) if use_f32 is not None else (1 if self.config.svd == "float32" else 0),
-                    1 if self.config.fit == "ray" else 0, v["ray"], v["votes"], float(self.config.static_vote or 0.0) if self.config.static_vote_by == "voxel" else 0.0],
+                    1 if self.config.fit == "ray" else 0, v["ray"], v["votes"], float(self.config.static_vote or 0.0)],
             outputs=[v["R"], v["t"], v["rho"], v["valid"], v["ncams"], v["inliers"]],
             device=self.device,
         )  # fmt: skip

@@ -77,6 +77,45 @@ def fill_block_motion(
                     pixel_covered[c, py, px] = 1
 
 
+@wp.kernel
+def smooth_block_motion(
+    pixel_mv: wp.array3d(dtype=wp.vec2),  # [C, H, W] block-constant vectors (fill_block_motion), pixels
+    pixel_covered: wp.array3d(dtype=wp.int32),  # [C, H, W]
+    radius: int,  # tap spacing, pixels (half a macroblock: 8)
+    agree_px: float,  # a tap is used where its vector is within this of the pixel's own
+    smoothed: wp.array3d(dtype=wp.vec2),  # [C, H, W] out
+):
+    """Edge-preserving interpolation of the block-constant field: a tent-weighted mean over the 3 x 3 taps at
+    +-``radius`` that carry a vector within ``agree_px`` of the pixel's own. Inside a moving part that turns or
+    deforms, the field then varies across a block as the motion does (a block's single vector is right at its centre
+    only, and the error at its edges, up to half the block times the rotation per frame, adds up along a chain); at a
+    motion boundary the taps of the other motion are left out, so the boundary stays sharp."""
+    c, y, x = wp.tid()
+    m0 = pixel_mv[c, y, x]
+    out = m0
+    if pixel_covered[c, y, x] != 0:
+        H = pixel_mv.shape[1]
+        W = pixel_mv.shape[2]
+        acc = wp.vec2(0.0, 0.0)
+        wsum = float(0.0)
+        for j in range(3):
+            for i in range(3):
+                dx = (i - 1) * radius
+                dy = (j - 1) * radius
+                xx = x + dx
+                yy = y + dy
+                if xx >= 0 and yy >= 0 and xx < W and yy < H:
+                    if pixel_covered[c, yy, xx] != 0:
+                        m = pixel_mv[c, yy, xx]
+                        if wp.length(m - m0) <= agree_px:
+                            w = (1.0 - wp.abs(float(dx)) / (2.0 * float(radius))) * (1.0 - wp.abs(float(dy)) / (2.0 * float(radius)))
+                            acc = acc + m * w
+                            wsum = wsum + w
+        if wsum > 0.0:
+            out = acc / wsum
+    smoothed[c, y, x] = out
+
+
 @wp.func
 def sample_origin(origin: wp.array3d(dtype=wp.vec2), c: int, s: wp.vec2) -> wp.vec2:
     """The origin map of camera ``c`` at the continuous pixel ``s``: bilinear between the four pixel centres around

@@ -109,37 +109,64 @@ def count_gaussian_votes(
         wp.atomic_add(gauss_still, g, 1)
 
 
+GAUSS_UNSEEN = wp.constant(0)
+GAUSS_STILL = wp.constant(1)
+GAUSS_MOVING = wp.constant(2)
+
+
 @wp.kernel
-def hold_still_gaussians(
+def classify_gaussians(
     gauss_obs: wp.array(dtype=wp.int32),  # [N] observations owned
     gauss_still: wp.array(dtype=wp.int32),  # [N] of them without image motion
-    fraction: float,  # a Gaussian is held still when still >= fraction * obs (obs > 0)
-    hold: wp.array(dtype=wp.int32),  # [N] out: 1 = keep the Gaussian where it is this frame
+    fraction: float,  # still when still >= fraction * obs
+    state: wp.array(dtype=wp.int32),  # [N] out: GAUSS_UNSEEN (no observation), GAUSS_STILL, GAUSS_MOVING
 ):
+    """What a Gaussian's own observations say this frame: nothing (unseen), still (held where it is), or moving (it
+    then takes no static voxel's identity: in a voxel shared with static content it falls to a moving scale)."""
     g = wp.tid()
     n = gauss_obs[g]
-    h = int(0)
-    if n > 0 and float(gauss_still[g]) >= fraction * float(n):
-        h = 1
-    hold[g] = h
+    s = GAUSS_UNSEEN
+    if n > 0:
+        s = GAUSS_MOVING
+        if float(gauss_still[g]) >= fraction * float(n):
+            s = GAUSS_STILL
+    state[g] = s
 
 
 @wp.kernel
-def drop_held_observations(
-    corr_gid: wp.array(dtype=wp.int32),  # [P] owning Gaussian
+def score_gaussian_scales(
+    corr_ps: wp.array(dtype=wp.vec3d),  # [P] p_s, metres
+    corr_pd: wp.array(dtype=wp.vec3d),  # [P] p_d, metres
+    corr_cam: wp.array(dtype=wp.int32),  # [P] camera index
+    corr_gid: wp.array(dtype=wp.int32),  # [P] owning Gaussian (-1: none)
     num_corr: wp.array(dtype=wp.int32),  # [1]
-    hold: wp.array(dtype=wp.int32),  # [N] 1 = held still
-    corr_valid: wp.array(dtype=wp.int32),  # [P] in/out: observations of held Gaussians are no longer kept
-    counters: wp.array(dtype=wp.int32),  # [>= 1] counters[0] -= dropped observations
+    corr_vid: wp.array2d(dtype=wp.int32),  # [S, P] voxel of the observation (keyed by its owner: the owner's voxel)
+    voxel_center: wp.array2d(dtype=wp.vec3d),  # [S, V] metres
+    voxel_R: wp.array2d(dtype=wp.mat33d),  # [S, V]
+    voxel_t: wp.array2d(dtype=wp.vec3d),  # [S, V] t_rel, metres
+    voxel_valid: wp.array2d(dtype=wp.int32),  # [S, V]
+    cam_center: wp.array(dtype=wp.vec3d),  # [C] metres
+    ray_eps: wp.float64,
+    gauss_score: wp.array2d(dtype=wp.float64),  # [N, S] += squared ray residual of the scale's motion on the Gaussian's own observations, m^2
+    gauss_count: wp.array2d(dtype=wp.int32),  # [N, S] += observations scored
 ):
-    """The voxels then fit only what moves: the observations of Gaussians held still leave the fit."""
-    i = wp.tid()
+    """Per Gaussian and scale, how well the motion of its own voxel at that scale explains its own observations (the
+    fit-residual rule of Eq. 11 evaluated on the Gaussian's evidence instead of the whole voxel's: a voxel shared with
+    a large static surface scores its average well even where it fails the moving part)."""
+    s, i = wp.tid()
     if i >= num_corr[0]:
         return
-    if corr_valid[i] == 0:
-        return
     g = corr_gid[i]
-    if g >= 0:
-        if hold[g] != 0:
-            corr_valid[i] = 0
-            wp.atomic_add(counters, 0, -1)
+    if g < 0:
+        return
+    vid = corr_vid[s, i]
+    if vid < 0:
+        return
+    if voxel_valid[s, vid] == 0:
+        return
+    c = voxel_center[s, vid]
+    r = voxel_R[s, vid] * (corr_ps[i] - c) + voxel_t[s, vid] - (corr_pd[i] - c)
+    P = ray_projector(wp.normalize(corr_pd[i] - cam_center[corr_cam[i]]), ray_eps)
+    rr = P * r
+    wp.atomic_add(gauss_score, g, s, wp.dot(rr, rr))
+    wp.atomic_add(gauss_count, g, s, 1)

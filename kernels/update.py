@@ -65,11 +65,13 @@ def select_and_apply_voxel_motion(
     voxel_valid: wp.array2d(dtype=wp.int32),  # [S, V] 0 / 1 static / 2 moving
     voxel_count: wp.array2d(dtype=wp.int32),  # [S, V]
     voxel_inliers: wp.array2d(dtype=wp.int32),  # [S, V]
-    rule: int,  # 0 ff, 1 fr, 2 ir
+    rule: int,  # 0 ff, 1 fr, 2 ir, 3 own (anchored: each Gaussian's own observations; FR for those without)
     counter_base: int,
     counters: wp.array(dtype=wp.int32),  # [base + 5 s + 2] += Gaussians moved at scale s
-    hold: wp.array(dtype=wp.int32),  # [N] 1 = keep the Gaussian where it is (per-Gaussian static vote); [1] when unused
-    use_hold: int,
+    gauss_state: wp.array(dtype=wp.int32),  # [N] per-Gaussian vote: 0 unseen, 1 still (kept where it is), 2 moving (no static voxel); [1] unused
+    use_state: int,
+    gauss_score: wp.array2d(dtype=wp.float64),  # [N, S] own-observation residual per scale (rule 3); [1, 1] unused
+    gauss_count: wp.array2d(dtype=wp.int32),  # [N, S] observations scored
     selected: wp.array(dtype=wp.int32),  # [N] out: selected scale index, -1 = none
     moved: wp.array(dtype=wp.int32),  # [N] out: 1 where a moving voxel moved the Gaussian
 ):
@@ -85,10 +87,18 @@ def select_and_apply_voxel_motion(
         if cell_in_range(cell):
             vid = find_voxel(table_keys, table_vid, s, pack_cell(cell), max_probes)
             if vid >= 0:
-                if voxel_valid[s, vid] != VALID_NONE:
+                skip = False
+                if use_state == 1:
+                    skip = gauss_state[i] == 2 and voxel_valid[s, vid] != VALID_MOVING
+                if voxel_valid[s, vid] != VALID_NONE and not skip:
                     score = wp.float64(0.0)
                     if rule == 1:
                         score = -voxel_rho[s, vid]
+                    elif rule == 3:
+                        # own: the mean residual of this scale's motion on the Gaussian's own observations (FR without them)
+                        score = -voxel_rho[s, vid]
+                        if gauss_count[i, s] > 0:
+                            score = -wp.sqrt(gauss_score[i, s] / wp.float64(gauss_count[i, s]))
                     elif rule == 2:
                         score = wp.float64(voxel_inliers[s, vid]) / wp.float64(wp.max(voxel_count[s, vid], 1))
                     # scales are descending, so a later s is finer: ">=" sends ties to the finer scale
@@ -99,8 +109,8 @@ def select_and_apply_voxel_motion(
     selected[i] = best_s
     moved[i] = 0
     held = False
-    if use_hold == 1:
-        held = hold[i] != 0
+    if use_state == 1:
+        held = gauss_state[i] == 1
     if best_s >= 0 and not held:
         if voxel_valid[best_s, best_v] == VALID_MOVING:
             c = voxel_center[best_s, best_v]

@@ -396,3 +396,66 @@ def refine_ray_reference(fit, v, ps, pd, cam, cam_centers, eps, robust_k):
     dR = _rodrigues(x[:3])
     ss = max(c0 - 2 * x @ y + x @ A @ x, 0.0)
     return dR @ fit["R"], dR @ fit["t"] + x[3:], math.sqrt(ss / wsum)
+
+
+# ----------------------------------------------------------------------------------------------- per-Gaussian attribution (kernels/attribution.py)
+def smooth_block_motion_reference(mv, covered, radius, agree_px):
+    """Tent-weighted mean of the 3x3 taps at +-radius whose vector is within agree_px of the pixel's own: [C,H,W,2]."""
+    C, H, W = covered.shape
+    out = mv.copy()
+    for c in range(C):
+        for y in range(H):
+            for x in range(W):
+                if not covered[c, y, x]:
+                    continue
+                m0 = mv[c, y, x]
+                acc, ws = np.zeros(2), 0.0
+                for dy in (-radius, 0, radius):
+                    for dx in (-radius, 0, radius):
+                        xx, yy = x + dx, y + dy
+                        if 0 <= xx < W and 0 <= yy < H and covered[c, yy, xx] and np.linalg.norm(mv[c, yy, xx] - m0) <= agree_px:
+                            w = (1 - abs(dx) / (2 * radius)) * (1 - abs(dy) / (2 * radius))
+                            acc += w * mv[c, yy, xx]
+                            ws += w
+                if ws > 0:
+                    out[c, y, x] = acc / ws
+    return out
+
+
+def gaussian_votes_reference(gid, kept, still, N, fraction):
+    """Per Gaussian: observations owned, of them still, and the state 0 unseen / 1 still / 2 moving."""
+    obs = np.zeros(N, int)
+    st = np.zeros(N, int)
+    for g, k, s in zip(gid, kept, still):
+        if k and g >= 0:
+            obs[g] += 1
+            st[g] += int(s)
+    state = np.where(obs == 0, 0, np.where(st >= fraction * obs, 1, 2))
+    return obs, st, state
+
+
+def gaussian_corrections_reference(pk, pd, cam, gid, kept, key_means, key_quats, means, quats, moved, cam_centers, eps, prior, max_step):
+    """delta_g = (sum P_i + prior I)^-1 sum P_i (p_d - p_s'), p_s' the keyframe point carried by the moved owner; clamped."""
+    N = len(means)
+    A = np.zeros((N, 3, 3))
+    b = np.zeros((N, 3))
+    for i in range(len(pk)):
+        g = gid[i]
+        if not kept[i] or g < 0 or not moved[g]:
+            continue
+        Rg = rotation_from_quat_reference(quats[g]) @ rotation_from_quat_reference(key_quats[g]).T
+        ps = np.asarray(means[g], np.float64) + Rg @ (pk[i] - np.asarray(key_means[g], np.float64))
+        r = pd[i] - cam_centers[cam[i]]
+        r = r / np.linalg.norm(r)
+        P = np.eye(3) - (1 - eps) * np.outer(r, r)
+        A[g] += P
+        b[g] += P @ (pd[i] - ps)
+    out = np.asarray(means, np.float64).copy()
+    for g in range(N):
+        if moved[g] and np.trace(A[g]) > 0:
+            d = np.linalg.solve(A[g] + prior * np.eye(3), b[g])
+            n = np.linalg.norm(d)
+            if n > max_step:
+                d *= max_step / n
+            out[g] += d
+    return out

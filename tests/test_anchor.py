@@ -299,3 +299,107 @@ def test_anchor_needs_the_ray_fit_and_keyframe_gaussians(device):
     up = MotionUpdater(UpdateConfig(anchor="keyframe"), make_rig(2), device=device)
     with pytest.raises(ValueError, match="keyframe Gaussians"):
         up.set_keyframe(np.zeros((10, 3)))
+
+
+def test_smooth_block_motion_matches_twin(device, rng):
+    # two motions (a left and a right region) with block-wise noise: taps of the other motion are left out (the
+    # boundary stays sharp), the rest is tent-weighted (1e-5 px)
+    from codgs_warp.kernels import anchor as ka_
+
+    C = 2
+    motions = _tiled_blocks(rng, C, drop=0.1, max_mv=0.3)
+    for m in motions:
+        m.src = (m.src + np.where(m.dst[:, :1] > W / 2, 3.0, 0.0)).astype(np.float32)
+    dst, src, size, cam = _concat(motions)
+    mv, cov = ref.fill_block_motion_reference(dst, src, size, cam, C, H, W)
+    out = wp.zeros((C, H, W), dtype=wp.vec2, device=device)
+    wp.launch(ka_.smooth_block_motion, dim=(C, H, W), inputs=[wp.array(mv.astype(np.float32), dtype=wp.vec2, device=device),
+              wp.array(cov.astype(np.int32), dtype=wp.int32, device=device), 8, 1.0], outputs=[out], device=device)  # fmt: skip
+    want = ref.smooth_block_motion_reference(mv, cov, 8, 1.0)
+    np.testing.assert_allclose(out.numpy().reshape(C, H, W, 2), want, atol=1e-5)
+
+
+def test_gaussian_votes_and_corrections_match_twin(device, rng):
+    # the per-Gaussian static votes (state 0 / 1 / 2) and the attribution correction equal their twins (exact; 1e-6 m)
+    from codgs_warp.kernels import attribution as kat
+
+    d = device
+    N, P = 30, 400
+    gid = rng.integers(-1, N, P).astype(np.int32)
+    kept = (rng.random(P) < 0.9).astype(np.int32)
+    still = (rng.random(P) < 0.4).astype(np.int32)
+    obs = wp.zeros(N, dtype=wp.int32, device=d)
+    st = wp.zeros(N, dtype=wp.int32, device=d)
+    state = wp.zeros(N, dtype=wp.int32, device=d)
+    num = wp.array([P], dtype=wp.int32, device=d)
+    gid_w = wp.array(gid, dtype=wp.int32, device=d)
+    kept_w = wp.array(kept, dtype=wp.int32, device=d)
+    wp.launch(kat.count_gaussian_votes, dim=P + 3, inputs=[gid_w, kept_w, wp.array(still, dtype=wp.int32, device=d), num], outputs=[obs, st], device=d)
+    wp.launch(kat.classify_gaussians, dim=N, inputs=[obs, st, 0.5], outputs=[state], device=d)
+    o_r, s_r, state_r = ref.gaussian_votes_reference(gid, kept, still, N, 0.5)
+    np.testing.assert_array_equal(obs.numpy(), o_r)
+    np.testing.assert_array_equal(st.numpy(), s_r)
+    np.testing.assert_array_equal(state.numpy(), state_r)
+
+    rig = make_rig(3)
+    cams = rng.integers(0, 3, P).astype(np.int32)
+    key_means = rng.normal(0, 0.5, (N, 3)).astype(np.float32)
+    key_quats = rng.normal(size=(N, 4)).astype(np.float32)
+    key_quats /= np.linalg.norm(key_quats, axis=1, keepdims=True)
+    means = (key_means + rng.normal(0, 0.05, (N, 3))).astype(np.float32)
+    quats = np.array([ref.quat_multiply_reference(ref.quat_from_rotation_reference(rigid(rng.uniform(-0.2, 0.2), axis=rng.normal(size=3))[0]), q)
+                      for q in key_quats], np.float32)  # fmt: skip
+    pk = key_means[np.maximum(gid, 0)] + rng.normal(0, 0.02, (P, 3))
+    pd = rng.normal(0, 0.5, (P, 3))
+    moved = (rng.random(N) < 0.7).astype(np.int32)
+    A = wp.zeros(N, dtype=wp.mat33d, device=d)
+    b = wp.zeros(N, dtype=wp.vec3d, device=d)
+    means_w = wp.array(means, dtype=wp.vec3, device=d)
+    quats_w = wp.array(quats, dtype=wp.vec4, device=d)
+    moved_w = wp.array(moved, dtype=wp.int32, device=d)
+    wp.launch(kat.accumulate_gaussian_residuals, dim=P, inputs=[wp.array(pk, dtype=wp.vec3d, device=d), wp.array(pd, dtype=wp.vec3d, device=d),
+              wp.array(cams, dtype=wp.int32, device=d), gid_w, kept_w, num, wp.array(key_means, dtype=wp.vec3, device=d),
+              wp.array(key_quats, dtype=wp.vec4, device=d), means_w, quats_w, moved_w, wp.array(rig.centers, dtype=wp.vec3d, device=d), 0.05],
+              outputs=[A, b], device=d)  # fmt: skip
+    n_corr = wp.zeros(1, dtype=wp.int32, device=d)
+    wp.launch(kat.apply_gaussian_corrections, dim=N, inputs=[A, b, moved_w, 3.0, 0.1], outputs=[means_w, n_corr], device=d)
+    want = ref.gaussian_corrections_reference(pk, pd, cams, gid, kept, key_means, key_quats, means, quats, moved, rig.centers, 0.05, 3.0, 0.1)
+    np.testing.assert_allclose(means_w.numpy(), want, atol=1e-6)
+    assert 0 < int(n_corr.numpy()[0]) <= moved.sum()
+
+
+def _half_moving_plane_step(device, rng, cfg, t=np.array([0.03, 0.0, 0.0]), edge=0.5, noise_px=0.3):
+    """One anchored step of the plane whose part x > ``edge`` slides by ``t`` while the rest stays, block vectors with
+    ``noise_px`` of noise. Returns (state per Gaussian or None, means before, after, mask of the moving part)."""
+    from tests.test_motion import plane_hits, project
+
+    rig = make_rig(5)  # oblique views: each ray constrains the motion across it, together all three axes
+    g = plane_gaussians(24, device=device, rng=np.random.default_rng(3))
+    up = MotionUpdater(cfg, rig, device=device)
+    up.set_keyframe(g)
+    m0 = g.means_numpy().copy()
+    mv = []
+    for c, m in enumerate(plane_motion_vectors(rig, np.eye(3), np.zeros(3), block=8)):
+        _, X = plane_hits(rig, c, m.dst)
+        src = m.dst.astype(np.float64).copy()
+        mov = X[:, 0] > edge + t[0]  # the content seen at dst at frame t came from X - t
+        src[mov] = project(rig, c, X[mov] - t) + rng.normal(0, noise_px, (int(mov.sum()), 2))
+        mv.append(SimpleNamespace(dst=m.dst, src=src.astype(np.float32), size=m.size))
+    up.step(g, mv)
+    state = up._hold.numpy() if cfg.static_vote_by == "gaussian" else None
+    return state, m0, g.means_numpy(), m0[:, 0] > edge + 0.05
+
+
+def test_per_gaussian_votes_hold_static_content_and_track_the_moving_part(device, rng):
+    # a plane whose quarter x > 0.5 slides 3 cm, vectors with 0.1 px noise, two scales (the coarse voxel spans the plane):
+    # with per-Gaussian votes and the "own" rule the Gaussians observed still are held bit for bit, fewer static
+    # Gaussians move than with the voxel vote alone, and the moving quarter's median error is under 45 % of its motion
+    base = dict(anchor="keyframe", scales_m=(2.0, 0.25), tau_obs="fixed", tau_min=6, tau_0=6, samples_per_block=4, significance=None, static_vote=0.5)
+    t = np.array([0.03, 0.0, 0.0])
+    state, m0, own, right = _half_moving_plane_step(device, rng, UpdateConfig(**base, static_vote_by="gaussian", rule="own"), t, noise_px=0.1)
+    _, _, vox, _ = _half_moving_plane_step(device, rng, UpdateConfig(**base, static_vote_by="voxel", rule="fr"), t, noise_px=0.1)
+    assert np.all(own[state == 1] == m0[state == 1]) and (state == 1).sum() > 100
+    moved_static = lambda m: np.mean(np.any(m[~right] != m0[~right], axis=1))  # noqa: E731
+    assert moved_static(own) <= moved_static(vox), (moved_static(own), moved_static(vox))
+    e_own = np.median(np.linalg.norm(own[right] - (m0[right] + t), axis=1))
+    assert e_own < 0.45 * 0.03, e_own
