@@ -39,8 +39,13 @@ QUICK_FRAMES = 6
 WARMUP_FRAMES = 3
 
 
-SWEEP_KNOBS = ("scales", "samples_per_block", "depth_factor", "consensus", "rule", "tau_obs", "significance", "fit")
+SWEEP_KNOBS = ("anchor", "scales", "samples_per_block", "depth_factor", "consensus", "rule", "tau_obs", "tau_mot", "significance", "static_vote",
+               "static_vote_by", "gaussian_prior", "refine_passes", "robust_k", "mv_smoothing", "index_by", "fit")
 """The UpdateConfig knobs ``--sweep`` varies (one at a time around the medium preset)."""
+
+_ANCHORED_ONLY = {"gaussian_prior": None, "static_vote_by": "voxel", "index_by": "auto", "mv_smoothing": 0}
+"""What a variant that leaves the anchored update (``anchor="previous"``, ``fit="kabsch"``) resets: the knobs that
+need ``anchor="keyframe"`` (rule "own" becomes "fr")."""
 
 ENCODER_VARIANTS = {
     "ultrafast": {"x264_preset": "ultrafast"},
@@ -57,13 +62,22 @@ def sweep_configs(base, knobs=SWEEP_KNOBS) -> list[tuple[str, str, Any]]:
     ``rule``, ``tau_obs`` (fixed / auto), ``significance`` (on / off), ``fit`` (Kabsch / ray-projected).
     """
     variants = {
-        "scales": [(0.1,), (0.05,), (0.2, 0.1, 0.05), (0.3, 0.15, 0.075), (0.2, 0.1), (0.1, 0.05)],
+        "anchor": ["previous", "keyframe"],
+        "scales": [(0.05,), (0.05, 0.025), (0.1, 0.05, 0.025, 0.0125), (0.025, 0.0125, 0.00625), (0.2, 0.1), (0.1, 0.05)],
         "samples_per_block": [1, 4, 16, "all"],
         "depth_factor": [1.0, 0.5, 0.25],
         "consensus": [1, 2, 3],
-        "rule": ["ff", "fr", "ir"],
+        "rule": ["ff", "fr", "ir", "own"],
         "tau_obs": ["fixed", "auto"],
+        "tau_mot": [0.005, 0.01, 0.02, 0.05],
         "significance": [None, 1e-3],
+        "static_vote": [None, 0.3, 0.5, 0.7],
+        "static_vote_by": ["voxel", "gaussian"],
+        "gaussian_prior": [None, 1.0, 4.0, 16.0],
+        "refine_passes": [0, 1, 2],
+        "robust_k": [None, 2.0],
+        "mv_smoothing": [0, 8],
+        "index_by": ["ps", "owner"],
         "fit": ["kabsch", "ray"],
     }
     out = []
@@ -74,10 +88,32 @@ def sweep_configs(base, knobs=SWEEP_KNOBS) -> list[tuple[str, str, Any]]:
             cur = getattr(base, knob)
             if (tuple(cur) if isinstance(cur, (list, tuple)) else cur) == v:
                 continue
-            cfg = base.with_(**{knob: v})
+            cfg = _variant(base, knob, v)
+            if cfg is None:
+                continue
             label = f"{knob}={'x'.join(f'{s:g}' for s in v) if isinstance(v, tuple) else v}"
             out.append((f"sweep:{knob}", label, cfg))
     return out
+
+
+def _variant(base, knob, value):
+    """``base`` with ``knob = value``; leaving the anchored update also resets what needs it (:data:`_ANCHORED_ONLY`),
+    and robust weights come with a refinement pass. None where the combination cannot exist (a knob of the anchored
+    update around a base that is not anchored)."""
+    changes = {knob: value}
+    if (knob == "anchor" and value == "previous") or (knob == "fit" and value == "kabsch"):
+        changes.update({k: v for k, v in _ANCHORED_ONLY.items() if k != knob})
+        changes["anchor"] = "previous"
+        if base.rule == "own":
+            changes["rule"] = "fr"
+        if knob == "fit":
+            changes["refine_passes"] = 0
+    if knob == "robust_k" and value is not None and base.refine_passes == 0:
+        changes["refine_passes"] = 1
+    try:
+        return base.with_(**changes)
+    except ValueError:
+        return None
 
 
 def _stats(values) -> tuple[float | None, float | None, float | None]:
@@ -123,12 +159,13 @@ def _row(result, method: str, *, label: str, group: str, config, static=None, or
         row["delta_psnr"] = _mean([m.psnr - s for m, s in zip(mf, sp)])
         row["delta_ssim"] = _mean([m.ssim - s for m, s in zip(mf, static["ssim_p"])])
         row["delta_psnr_last"] = _json_number(last.psnr - static["psnr_last"])
-        mv = [(m.motion_error_kinds_mm.get("moving"), e) for m, e in zip(mf, static.get("moving_err_p", []))]
-        mv = [(a, b) for a, b in mv if a is not None and b is not None and b > 1e-9]
-        if mv:
-            row["displacement_recovered"] = float(np.mean([1.0 - a / b for a, b in mv]))
-            a, b = mv[-1]
-            row["displacement_recovered_last"] = 1.0 - a / b
+        for kind, key in (("moving", "displacement_recovered"), ("moving_seen", "displacement_recovered_visible")):
+            mv = [(m.motion_error_kinds_mm.get(kind), e) for m, e in zip(mf, static.get(f"{kind}_err_p", []))]
+            mv = [(a, b) for a, b in mv if a is not None and b is not None and b > 1e-9]
+            if mv:
+                row[key] = float(np.mean([1.0 - a / b for a, b in mv]))
+                a, b = mv[-1]
+                row[key + "_last"] = 1.0 - a / b
         if oracle is not None:
             gains = [(m.psnr - s, o - s) for m, s, o in zip(mf, sp, oracle["psnr_p"]) if math.isfinite(m.psnr - s) and math.isfinite(o - s)]
             den = sum(g[1] for g in gains)
@@ -145,6 +182,7 @@ def _method_series(result, method: str) -> dict[str, Any]:
         "ssim_p": [f.methods[method].ssim for f in p],
         "psnr_last": result.frames[-1].methods[method].psnr,
         "moving_err_p": [f.methods[method].motion_error_kinds_mm.get("moving") for f in p],
+        "moving_seen_err_p": [f.methods[method].motion_error_kinds_mm.get("moving_seen") for f in p],
     }
 
 

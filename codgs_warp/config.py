@@ -161,6 +161,9 @@ class UpdateConfig:
     and also per Gaussian over the observations it owns: a Gaussian observed still is held where it is (static content
     stays bit for bit), one observed moving takes no static voxel (in a voxel it shares with the floor it falls to a
     scale that moves), one not observed takes its voxels as the rule says."""
+    moving_frames: int = 1
+    """With ``static_vote_by="gaussian"``: frames in a row a Gaussian must be observed moving before it moves (>= 1;
+    1 = at once). The codec's quarter-pel noise on static content comes and goes, real motion persists."""
     static_vote: float | None = None
     """Beyond the paper: a valid voxel is held static (identity) when at least this fraction of its correspondences
     show no image motion in this frame: their block's codec vector is exactly zero (dimensionless, in (0, 1]; None =
@@ -217,6 +220,8 @@ class UpdateConfig:
             raise ValueError("UpdateConfig: static_vote_by='gaussian' needs anchor='keyframe' (only the anchored lift knows each observation's Gaussian)")
         if isinstance(self.mv_smoothing, bool) or not isinstance(self.mv_smoothing, int) or not 0 <= self.mv_smoothing <= 64:
             raise ValueError(f"UpdateConfig: mv_smoothing must be an integer number of pixels in 0..64, got {self.mv_smoothing!r}")
+        if isinstance(self.moving_frames, bool) or not isinstance(self.moving_frames, int) or self.moving_frames < 1:
+            raise ValueError(f"UpdateConfig: moving_frames must be an integer >= 1, got {self.moving_frames!r}")
         if self.static_vote is not None and not 0.0 < self.static_vote <= 1.0:
             raise ValueError(f"UpdateConfig: static_vote must be None or in (0, 1], got {self.static_vote}")
         if not 0.0 < self.ray_epsilon <= 1.0:

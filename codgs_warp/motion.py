@@ -239,6 +239,8 @@ class MotionUpdater:
             wp.copy(key["quats"], gaussians.quats)
         wp.launch(k_anchor.reset_origin_map, dim=(C, H, W), inputs=[], outputs=[key["origin"]], device=d)
         self._key = key
+        if getattr(self, "_moving_run", None) is not None:
+            self._moving_run.zero_()
         if self.timing:
             wp.synchronize_device(d)
         self.keyframe_ms = (time.perf_counter() - t0) * 1e3
@@ -326,6 +328,7 @@ class MotionUpdater:
             anchored = self.config.anchor == "keyframe"
             self._corr_owner = wp.zeros(P if anchored else 1, dtype=wp.vec3d, device=d)
             self._corr_gid = wp.full(P if anchored else 1, -1, dtype=wp.int32, device=d)
+            self._corr_home = wp.zeros(P if anchored else 1, dtype=wp.int32, device=d)
             self._corr_pk = wp.zeros(P if anchored else 1, dtype=wp.vec3d, device=d)
             self._corr_slot = wp.zeros((S, P), dtype=wp.int32, device=d)
             self._corr_vid = wp.zeros((S, P), dtype=wp.int32, device=d)
@@ -513,8 +516,8 @@ class MotionUpdater:
                     key["alpha"],
                     key["id"], depth_scale, float(cfg.alpha_threshold), self._K_inv, self._cam_R, self._cam_c, key["means"], key["quats"], gaussians.means,
                     gaussians.quats, float(self.tau_mot_m)],
-            outputs=[self._corr_ps, self._corr_pd, self._corr_cam, self._corr_valid, self._corr_static, self._corr_owner, self._corr_gid, self._corr_pk,
-                     self._counters],
+            outputs=[self._corr_ps, self._corr_pd, self._corr_cam, self._corr_valid, self._corr_static, self._corr_owner, self._corr_gid, self._corr_home,
+                     self._corr_pk, self._counters],
             device=d,
         )  # fmt: skip
         if cfg.static_vote is not None and cfg.static_vote_by == "gaussian":
@@ -534,12 +537,15 @@ class MotionUpdater:
             self._gauss_obs = wp.zeros(N, dtype=wp.int32, device=d)
             self._gauss_still = wp.zeros(N, dtype=wp.int32, device=d)
             self._hold = wp.zeros(N, dtype=wp.int32, device=d)
+            self._moving_run = wp.zeros(N, dtype=wp.int32, device=d)
+            self._gauss_home = wp.zeros(N, dtype=wp.int32, device=d)
         self._gauss_obs.zero_()
         self._gauss_still.zero_()
-        wp.launch(k_attr.count_gaussian_votes, dim=self._corr_cap, inputs=[self._corr_gid, self._corr_valid, self._corr_static, self._num_corr],
-                  outputs=[self._gauss_obs, self._gauss_still], device=d)  # fmt: skip
-        wp.launch(k_attr.classify_gaussians, dim=N, inputs=[self._gauss_obs, self._gauss_still, float(self.config.static_vote)], outputs=[self._hold],
-                  device=d)  # fmt: skip
+        self._gauss_home.zero_()
+        wp.launch(k_attr.count_gaussian_votes, dim=self._corr_cap, inputs=[self._corr_gid, self._corr_valid, self._corr_static, self._corr_home, self._num_corr],
+                  outputs=[self._gauss_obs, self._gauss_still, self._gauss_home], device=d)  # fmt: skip
+        wp.launch(k_attr.classify_gaussians, dim=N, inputs=[self._gauss_obs, self._gauss_still, self._gauss_home, float(self.config.static_vote),
+                  int(self.config.moving_frames)], outputs=[self._moving_run, self._hold], device=d)  # fmt: skip
 
     def step_from_correspondences(self, gaussians, ps, pd, cameras, *, index_by: str | None = None) -> UpdateStats:
         """The update after the lift, on given correspondences: voxels -> fit -> select/apply, in place.
@@ -663,7 +669,7 @@ class MotionUpdater:
                 dim=N,
                 inputs=[gaussians.means, gaussians.quats, self._grid_origin, self._grid_size, self._table_keys, self._table_vid, int(cfg.max_probes),
                         v["center"], v["R"], v["t"], v["rho"], v["valid"], v["count"], v["inliers"], {"ff": 0, "fr": 1, "ir": 2, "own": 3}[cfg.rule], base,
-                        self._counters, *self._hold_args(N), *self._own_scores(gaussians)],
+                        self._counters, *self._hold_args(N), *self._own_scores(gaussians), *self._key_pose_args(N)],
                 outputs=[self._selected, self._moved],
                 device=d,
             )  # fmt: skip
@@ -716,13 +722,21 @@ class MotionUpdater:
         return self._gauss_score, self._gauss_count
 
     def _hold_args(self, N):
-        """(hold, use_hold) of select_and_apply: the per-Gaussian static votes of this frame, or a dummy."""
+        """(state, use_state) of select_and_apply: the per-Gaussian votes of this frame, or a dummy."""
         cfg = self.config
         if cfg.static_vote is not None and cfg.static_vote_by == "gaussian" and getattr(self, "_hold", None) is not None and self._hold.shape[0] == N:
             return self._hold, 1
         if getattr(self, "_no_hold", None) is None:
             self._no_hold = wp.zeros(1, dtype=wp.int32, device=self.device)
         return self._no_hold, 0
+
+    def _key_pose_args(self, N):
+        """(key_means, key_quats) of select_and_apply: the keyframe pose (state "home"), or dummies."""
+        if self._key is not None and self._key["means"].shape[0] == N:
+            return self._key["means"], self._key["quats"]
+        if getattr(self, "_no_pose", None) is None:
+            self._no_pose = (wp.zeros(1, dtype=wp.vec3, device=self.device), wp.zeros(1, dtype=wp.vec4, device=self.device))
+        return self._no_pose
 
     def _correct_gaussians(self, gaussians) -> None:
         """Per-Gaussian attribution after the voxel motion (kernels/attribution.py): each moved Gaussian follows what its

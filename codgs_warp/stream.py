@@ -225,6 +225,9 @@ class StreamResult:
             mv, ms_ = last.motion_error_kinds_mm.get("moving"), st.motion_error_kinds_mm.get("moving")
             if mv is not None and ms_ is not None and ms_ > 1e-9:
                 s["displacement_recovered_last"] = _json_number(1.0 - mv / ms_)  # of the moving parts' true displacement
+            mv, ms_ = last.motion_error_kinds_mm.get("moving_seen"), st.motion_error_kinds_mm.get("moving_seen")
+            if mv is not None and ms_ is not None and ms_ > 1e-9:
+                s["displacement_recovered_seen_last"] = _json_number(1.0 - mv / ms_)  # of the parts seen at the keyframe (entering excluded)
             if "oracle" in self.methods:
                 orc = self.frames[-1].methods["oracle"]
                 gain = orc.psnr - st.psnr
@@ -553,6 +556,9 @@ class StreamController:
                         self._kinds = {str(k): np.asarray(v, dtype=bool).reshape(-1) for k, v in ds.ground_truth_kinds().items()}
                         if "static" in self._kinds:
                             self._kinds["moving"] = ~self._kinds["static"]  # every part that moves, for the share recovered
+                            if self._visible is not None and self._visible.shape == self._kinds["moving"].shape:
+                                # what motion vectors can move at all: moving, seen at the keyframe, not entering the view later
+                                self._kinds["moving_seen"] = self._kinds["moving"] & self._visible & ~self._kinds.get("entering", np.zeros_like(self._visible))
                     except (OSError, ValueError) as e:
                         warnings.warn(f"{getattr(ds, 'root', 'dataset')}: no motion-kind labels ({e}); motion error per kind not reported")
             elif "oracle" in self.baselines or self.evaluate:

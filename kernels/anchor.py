@@ -28,6 +28,9 @@ from .lift import back_project, block_sample_count, block_sample_offset
 
 UNKNOWN = wp.constant(-1.0e9)
 """Origin-map value (both coordinates) of a pixel whose keyframe origin is unknown."""
+HOME_PX = wp.constant(1.0e-3)
+"""A sample whose origin is within this many pixels of itself shows the content of its own keyframe pixel (a chain of
+zero vectors keeps the origin exact): it votes that its Gaussian is where the keyframe has it."""
 CONSISTENT_PX = wp.constant(0.5)
 """Bilinear chaining needs the origins of the four neighbours to keep their pixel spacing to within this many pixels;
 otherwise (an object edge, a block border with two motions) the nearest neighbour's origin is taken."""
@@ -227,6 +230,7 @@ def lift_anchored_samples(
     corr_static: wp.array(dtype=wp.int32),  # [P] out: 1 where the block's vector of frame t is exactly zero (static vote)
     corr_owner: wp.array(dtype=wp.vec3d),  # [P] out: the current mean of the owning Gaussian, metres (its voxel key)
     corr_gid: wp.array(dtype=wp.int32),  # [P] out: the owning Gaussian (per-Gaussian attribution)
+    corr_home: wp.array(dtype=wp.int32),  # [P] out: 1 where the origin is the sample itself (no image motion since the keyframe)
     corr_pk: wp.array(dtype=wp.vec3d),  # [P] out: the keyframe surface point, metres (per-Gaussian attribution)
     counters: wp.array(dtype=wp.int32),  # [>= 1] counters[0] += kept correspondences
 ):
@@ -256,6 +260,7 @@ def lift_anchored_samples(
         ud = dst_c + block_sample_offset(size, samples_per_axis, j)
         corr_cam[slot] = c
         ok = int(0)
+        home = int(0)
         ix = int(wp.floor(ud[0]))
         iy = int(wp.floor(ud[1]))
         if ix >= 0 and iy >= 0 and ix < W and iy < H:
@@ -263,6 +268,8 @@ def lift_anchored_samples(
             if origin_known(o):
                 ox = wp.float64(o[0]) + ud[0] - (wp.float64(ix) + wp.float64(0.5))
                 oy = wp.float64(o[1]) + ud[1] - (wp.float64(iy) + wp.float64(0.5))
+                if wp.abs(ox - ud[0]) < wp.float64(HOME_PX) and wp.abs(oy - ud[1]) < wp.float64(HOME_PX):
+                    home = 1
                 xs = wp.floor(ox * depth_scale[0])
                 ys = wp.floor(oy * depth_scale[1])
                 if xs >= wp.float64(0.0) and ys >= wp.float64(0.0) and xs < wp.float64(Wd) and ys < wp.float64(Hd):
@@ -286,6 +293,7 @@ def lift_anchored_samples(
                             ok = 1
         corr_valid[slot] = ok
         corr_static[slot] = still
+        corr_home[slot] = home
         kept += ok
     if kept > 0:
         wp.atomic_add(counters, 0, kept)

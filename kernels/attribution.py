@@ -91,9 +91,11 @@ def count_gaussian_votes(
     corr_gid: wp.array(dtype=wp.int32),  # [P] owning Gaussian (-1: none)
     corr_valid: wp.array(dtype=wp.int32),  # [P] 1 = kept
     corr_static: wp.array(dtype=wp.int32),  # [P] 1 = the observation's block vector is zero
+    corr_home: wp.array(dtype=wp.int32),  # [P] 1 = the observation's origin is its own pixel
     num_corr: wp.array(dtype=wp.int32),  # [1]
     gauss_obs: wp.array(dtype=wp.int32),  # [N] += observations owned (zeroed before)
     gauss_still: wp.array(dtype=wp.int32),  # [N] += of them without image motion (zeroed before)
+    gauss_home: wp.array(dtype=wp.int32),  # [N] += of them showing their own keyframe pixel (zeroed before)
 ):
     """Per-Gaussian static votes: how many of a Gaussian's own observations show no image motion this frame."""
     i = wp.tid()
@@ -107,29 +109,47 @@ def count_gaussian_votes(
     wp.atomic_add(gauss_obs, g, 1)
     if corr_static[i] != 0:
         wp.atomic_add(gauss_still, g, 1)
+    if corr_home[i] != 0:
+        wp.atomic_add(gauss_home, g, 1)
 
 
 GAUSS_UNSEEN = wp.constant(0)
 GAUSS_STILL = wp.constant(1)
 GAUSS_MOVING = wp.constant(2)
+GAUSS_HOME = wp.constant(3)
 
 
 @wp.kernel
 def classify_gaussians(
     gauss_obs: wp.array(dtype=wp.int32),  # [N] observations owned
     gauss_still: wp.array(dtype=wp.int32),  # [N] of them without image motion
-    fraction: float,  # still when still >= fraction * obs
+    gauss_home: wp.array(dtype=wp.int32),  # [N] of them showing their own keyframe pixel
+    fraction: float,  # still when still >= fraction * obs; home when home >= fraction * obs
+    moving_frames: int,  # frames in a row a Gaussian must be observed moving before it is "moving"
+    moving_run: wp.array(dtype=wp.int32),  # [N] in/out: frames in a row observed moving (reset at the keyframe)
     state: wp.array(dtype=wp.int32),  # [N] out: GAUSS_UNSEEN (no observation), GAUSS_STILL, GAUSS_MOVING
 ):
     """What a Gaussian's own observations say this frame: nothing (unseen), still (held where it is), or moving (it
-    then takes no static voxel's identity: in a voxel shared with static content it falls to a moving scale)."""
+    then takes no static voxel's identity: in a voxel shared with static content it falls to a moving scale). A
+    Gaussian observed moving for fewer than ``moving_frames`` frames in a row is still held: the quarter-pel noise of
+    the vectors of static content is sporadic, real motion is not. A Gaussian whose observations show their own
+    keyframe pixels is home: it is put back to its keyframe pose (what a noisy frame moved is undone)."""
     g = wp.tid()
     n = gauss_obs[g]
     s = GAUSS_UNSEEN
     if n > 0:
-        s = GAUSS_MOVING
-        if float(gauss_still[g]) >= fraction * float(n):
+        if float(gauss_home[g]) >= fraction * float(n):
+            s = GAUSS_HOME
+            moving_run[g] = 0
+        elif float(gauss_still[g]) >= fraction * float(n):
             s = GAUSS_STILL
+            moving_run[g] = 0
+        else:
+            run = moving_run[g] + 1
+            moving_run[g] = run
+            s = GAUSS_MOVING
+            if run < moving_frames:
+                s = GAUSS_STILL
     state[g] = s
 
 

@@ -68,10 +68,12 @@ def select_and_apply_voxel_motion(
     rule: int,  # 0 ff, 1 fr, 2 ir, 3 own (anchored: each Gaussian's own observations; FR for those without)
     counter_base: int,
     counters: wp.array(dtype=wp.int32),  # [base + 5 s + 2] += Gaussians moved at scale s
-    gauss_state: wp.array(dtype=wp.int32),  # [N] per-Gaussian vote: 0 unseen, 1 still (kept where it is), 2 moving (no static voxel); [1] unused
+    gauss_state: wp.array(dtype=wp.int32),  # [N] per-Gaussian vote: 0 unseen, 1 still (kept where it is), 2 moving (no static voxel), 3 home (back to the keyframe pose); [1] unused
     use_state: int,
     gauss_score: wp.array2d(dtype=wp.float64),  # [N, S] own-observation residual per scale (rule 3); [1, 1] unused
     gauss_count: wp.array2d(dtype=wp.int32),  # [N, S] observations scored
+    key_means: wp.array(dtype=wp.vec3),  # [N] keyframe means (state 3, home: put back); [1] unused
+    key_quats: wp.array(dtype=wp.vec4),  # [N] keyframe quaternions
     selected: wp.array(dtype=wp.int32),  # [N] out: selected scale index, -1 = none
     moved: wp.array(dtype=wp.int32),  # [N] out: 1 where a moving voxel moved the Gaussian
 ):
@@ -110,7 +112,10 @@ def select_and_apply_voxel_motion(
     moved[i] = 0
     held = False
     if use_state == 1:
-        held = gauss_state[i] == 1
+        held = gauss_state[i] == 1 or gauss_state[i] == 3
+        if gauss_state[i] == 3:
+            means[i] = key_means[i]
+            quats[i] = key_quats[i]
     if best_s >= 0 and not held:
         if voxel_valid[best_s, best_v] == VALID_MOVING:
             c = voxel_center[best_s, best_v]

@@ -335,7 +335,7 @@ def chain_origin_reference(origin_prev, pixel_mv, covered):
 
 def lift_anchored_reference(dst, src, size, cam, samples_per_axis, origin, key_depth, key_alpha, key_id, alpha_threshold, Ks, c2w, key_means,
                             key_quats, means, quats, tau_mot, width, height):
-    """Per block, per sample (slot order): (p_s, p_d, camera, kept, still, owner mean) of the anchored lift (kernels/anchor.py)."""
+    """Per block, per sample (slot order): (p_s, p_d, camera, kept, still, owner mean, home) of the anchored lift (kernels/anchor.py)."""
     Hd, Wd = key_depth.shape[1], key_depth.shape[2]
     sx, sy = Wd / width, Hd / height
     H, W = origin.shape[1], origin.shape[2]
@@ -348,10 +348,11 @@ def lift_anchored_reference(dst, src, size, cam, samples_per_axis, origin, key_d
         for ox, oy in block_sample_offsets(int(size[b][0]), int(size[b][1]), samples_per_axis):
             ud = np.array([float(dst[b][0]) + ox, float(dst[b][1]) + oy])
             ps = pd = owner = np.zeros(3)
-            ok = False
+            ok = home = False
             ix, iy = math.floor(ud[0]), math.floor(ud[1])
             if 0 <= ix < W and 0 <= iy < H and origin[c, iy, ix][0] > UNKNOWN * 0.5:
                 o = np.asarray(origin[c, iy, ix], np.float64) + ud - [ix + 0.5, iy + 0.5]
+                home = bool(np.all(np.abs(o - ud) < 1e-3))
                 kx, ky = math.floor(o[0] * sx), math.floor(o[1] * sy)
                 if 0 <= kx < Wd and 0 <= ky < Hd:
                     d, a, g = float(key_depth[c, ky, kx]), float(key_alpha[c, ky, kx]), int(key_id[c, ky, kx])
@@ -364,7 +365,7 @@ def lift_anchored_reference(dst, src, size, cam, samples_per_axis, origin, key_d
                         pd = C + r * np.dot(ps - C, r)
                         ok = np.linalg.norm(pd - ps) <= tau_mot
                         owner = np.asarray(means[g], np.float64)
-            out.append((ps, pd, c, ok, still, owner))
+            out.append((ps, pd, c, ok, still, owner, home))
     return out
 
 
@@ -422,16 +423,19 @@ def smooth_block_motion_reference(mv, covered, radius, agree_px):
     return out
 
 
-def gaussian_votes_reference(gid, kept, still, N, fraction):
-    """Per Gaussian: observations owned, of them still, and the state 0 unseen / 1 still / 2 moving."""
+def gaussian_votes_reference(gid, kept, still, home, N, fraction):
+    """Per Gaussian: observations owned, of them still, home, and the state 0 unseen / 1 still / 2 moving / 3 home
+    (moving_frames = 1)."""
     obs = np.zeros(N, int)
     st = np.zeros(N, int)
-    for g, k, s in zip(gid, kept, still):
+    hm = np.zeros(N, int)
+    for g, k, s, h in zip(gid, kept, still, home):
         if k and g >= 0:
             obs[g] += 1
             st[g] += int(s)
-    state = np.where(obs == 0, 0, np.where(st >= fraction * obs, 1, 2))
-    return obs, st, state
+            hm[g] += int(h)
+    state = np.where(obs == 0, 0, np.where(hm >= fraction * obs, 3, np.where(st >= fraction * obs, 1, 2)))
+    return obs, st, hm, state
 
 
 def gaussian_corrections_reference(pk, pd, cam, gid, kept, key_means, key_quats, means, quats, moved, cam_centers, eps, prior, max_step):

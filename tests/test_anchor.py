@@ -149,7 +149,7 @@ def test_anchored_lift_matches_twin(device, rng):
     offset = np.r_[0, np.cumsum(per_block)[:-1]].astype(np.int32)
     P = int(per_block.sum())
     outs = [wp.zeros(P, dtype=wp.vec3d, device=device), wp.zeros(P, dtype=wp.vec3d, device=device), wp.zeros(P, dtype=wp.int32, device=device),
-            wp.zeros(P, dtype=wp.int32, device=device), wp.zeros(P, dtype=wp.int32, device=device), wp.zeros(P, dtype=wp.vec3d, device=device), wp.zeros(P, dtype=wp.int32, device=device), wp.zeros(P, dtype=wp.vec3d, device=device), wp.zeros(1, dtype=wp.int32, device=device)]
+            wp.zeros(P, dtype=wp.int32, device=device), wp.zeros(P, dtype=wp.int32, device=device), wp.zeros(P, dtype=wp.vec3d, device=device), wp.zeros(P, dtype=wp.int32, device=device), wp.zeros(P, dtype=wp.int32, device=device), wp.zeros(P, dtype=wp.vec3d, device=device), wp.zeros(1, dtype=wp.int32, device=device)]
     d = device
     wp.launch(ka.lift_anchored_samples, dim=len(dst) + 3, inputs=[
         wp.array(dst, dtype=wp.vec2, device=d), wp.array(src, dtype=wp.vec2, device=d), wp.array(size, dtype=wp.vec2i, device=d),
@@ -173,7 +173,8 @@ def test_anchored_lift_matches_twin(device, rng):
     np.testing.assert_allclose(outs[0].numpy()[kept], ps_w, atol=1e-6)
     np.testing.assert_allclose(outs[1].numpy()[kept], pd_w, atol=1e-6)
     np.testing.assert_array_equal(outs[5].numpy()[kept], np.array([w[5] for w in want])[kept])
-    assert int(outs[8].numpy()[0]) == kept.sum() and 0.2 < kept.mean() < 0.95 and still.sum() >= 4
+    np.testing.assert_array_equal(outs[7].numpy() != 0, np.array([w[6] for w in want]))
+    assert int(outs[9].numpy()[0]) == kept.sum() and 0.2 < kept.mean() < 0.95 and still.sum() >= 4
 
 
 @pytest.mark.parametrize("robust_k", [0.0, 1.5])
@@ -328,15 +329,20 @@ def test_gaussian_votes_and_corrections_match_twin(device, rng):
     gid = rng.integers(-1, N, P).astype(np.int32)
     kept = (rng.random(P) < 0.9).astype(np.int32)
     still = (rng.random(P) < 0.4).astype(np.int32)
+    home = (still * (rng.random(P) < 0.5)).astype(np.int32)
     obs = wp.zeros(N, dtype=wp.int32, device=d)
     st = wp.zeros(N, dtype=wp.int32, device=d)
+    hm = wp.zeros(N, dtype=wp.int32, device=d)
     state = wp.zeros(N, dtype=wp.int32, device=d)
     num = wp.array([P], dtype=wp.int32, device=d)
     gid_w = wp.array(gid, dtype=wp.int32, device=d)
     kept_w = wp.array(kept, dtype=wp.int32, device=d)
-    wp.launch(kat.count_gaussian_votes, dim=P + 3, inputs=[gid_w, kept_w, wp.array(still, dtype=wp.int32, device=d), num], outputs=[obs, st], device=d)
-    wp.launch(kat.classify_gaussians, dim=N, inputs=[obs, st, 0.5], outputs=[state], device=d)
-    o_r, s_r, state_r = ref.gaussian_votes_reference(gid, kept, still, N, 0.5)
+    wp.launch(kat.count_gaussian_votes, dim=P + 3, inputs=[gid_w, kept_w, wp.array(still, dtype=wp.int32, device=d), wp.array(home, dtype=wp.int32, device=d),
+              num], outputs=[obs, st, hm], device=d)  # fmt: skip
+    wp.launch(kat.classify_gaussians, dim=N, inputs=[obs, st, hm, 0.3, 1], outputs=[wp.zeros(N, dtype=wp.int32, device=d), state], device=d)
+    o_r, s_r, h_r, state_r = ref.gaussian_votes_reference(gid, kept, still, home, N, 0.3)
+    np.testing.assert_array_equal(hm.numpy(), h_r)
+    assert {1, 2, 3} <= set(state_r.tolist())
     np.testing.assert_array_equal(obs.numpy(), o_r)
     np.testing.assert_array_equal(st.numpy(), s_r)
     np.testing.assert_array_equal(state.numpy(), state_r)
@@ -398,7 +404,8 @@ def test_per_gaussian_votes_hold_static_content_and_track_the_moving_part(device
     t = np.array([0.03, 0.0, 0.0])
     state, m0, own, right = _half_moving_plane_step(device, rng, UpdateConfig(**base, static_vote_by="gaussian", rule="own"), t, noise_px=0.1)
     _, _, vox, _ = _half_moving_plane_step(device, rng, UpdateConfig(**base, static_vote_by="voxel", rule="fr"), t, noise_px=0.1)
-    assert np.all(own[state == 1] == m0[state == 1]) and (state == 1).sum() > 100
+    held = (state == 1) | (state == 3)
+    assert np.all(own[held] == m0[held]) and held.sum() > 100
     moved_static = lambda m: np.mean(np.any(m[~right] != m0[~right], axis=1))  # noqa: E731
     assert moved_static(own) <= moved_static(vox), (moved_static(own), moved_static(vox))
     e_own = np.median(np.linalg.norm(own[right] - (m0[right] + t), axis=1))

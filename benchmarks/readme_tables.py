@@ -1,0 +1,165 @@
+"""The README's tables of measured numbers, generated from the committed JSON in benchmarks/results/.
+
+Every number in the README's result sections comes from here: a block ::
+
+    <!-- BEGIN generated: NAME -->
+    ...
+    <!-- END generated: NAME -->
+
+is replaced by the table that :data:`TABLES` names NAME for. ``python benchmarks/readme_tables.py`` rewrites the README;
+``--check`` exits 1 (and names the blocks) when the README differs from what the JSON gives, which the tests run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import re
+import sys
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+RESULTS = os.path.join(ROOT, "benchmarks", "results")
+README = os.path.join(ROOT, "README.md")
+
+
+def _load(name: str) -> dict:
+    with open(os.path.join(RESULTS, name)) as f:
+        return json.load(f)
+
+
+def _f(v, spec: str, dash: str = "—") -> str:
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return dash
+    return format(v, spec)
+
+
+def _pct(v) -> str:
+    return _f(None if v is None else 100.0 * v, ".0f") + ("" if v is None else " %")
+
+
+def _table(head: list[str], rows: list[list[str]]) -> str:
+    out = ["| " + " | ".join(head) + " |", "|" + "|".join("---" for _ in head) + "|"]
+    out += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(out)
+
+
+# ---------------------------------------------------------------------------------------------------- tables
+def quality_table(name: str) -> str:
+    """Quality rows of a bench JSON (``python -m codgs_warp.bench``): one row per method / configuration."""
+    d = _load(name)
+    head = ["method", "PSNR mean / last", "ΔPSNR mean / last vs static", "SSIM last", "displacement recovered (visible at the keyframe)",
+            "static drift", "motion error"]
+    rows = []
+    for r in d["rows"]:
+        if r.get("group") not in ("baseline", "preset", "paper"):
+            continue
+        kinds = r.get("motion_error_kinds_mm_last") or {}
+        rows.append([
+            r["label"],
+            f"{_f(r.get('psnr'), '.2f')} / {_f(r.get('psnr_last'), '.2f')}",
+            "—" if r["label"] == "static" else f"{_f(r.get('delta_psnr'), '+.2f')} / {_f(r.get('delta_psnr_last'), '+.2f')}",
+            _f(r.get("ssim_last"), ".4f"),
+            f"{_pct(r.get('displacement_recovered_last'))} ({_pct(r.get('displacement_recovered_visible_last'))})",
+            _f(kinds.get("static"), ".2f") + " mm",
+            _f(r.get("motion_error_mm_last"), ".1f") + " mm",
+        ])  # fmt: skip
+    return _table(head, rows)
+
+
+def sweep_table(name: str) -> str:
+    """The knob sweep of a bench JSON (``--sweep``): every knob varied one at a time around the medium preset."""
+    d = _load(name)
+    head = ["configuration", "update ms", "ΔPSNR mean / last", "SSIM last", "displacement recovered", "static drift"]
+    rows = []
+    for r in d["rows"]:
+        if not (r.get("group", "").startswith("sweep") or r.get("label") == "medium"):
+            continue
+        ms = r.get("ms", {})
+        upd = sum(ms.get(s, 0.0) for s in ("depth", "lift", "voxels", "kabsch", "update"))
+        rows.append([
+            r["label"],
+            _f(upd, ".2f") if d.get("device", "cpu") != "cpu" else "(CPU)",
+            f"{_f(r.get('delta_psnr'), '+.2f')} / {_f(r.get('delta_psnr_last'), '+.2f')}",
+            _f(r.get("ssim_last"), ".4f"),
+            _pct(r.get("displacement_recovered_last")),
+            _f((r.get("motion_error_kinds_mm_last") or {}).get("static"), ".2f") + " mm",
+        ])  # fmt: skip
+    return _table(head, rows)
+
+
+def ladder_table(name: str) -> str:
+    """The loss ladder (benchmarks/loss_ladder.py): per configuration, the share of each frame's true motion applied
+    from the true state of frame t-1, rung by rung, and the GOP rung."""
+    d = _load(name)
+    labels = list(d["configs"])
+    head = ["rung"] + [f"{lab}: share (seen) / ΔPSNR" for lab in labels]
+    rows = []
+    for rung in d["rungs"]:
+        cells = []
+        for lab in labels:
+            s = d["configs"][lab]["summary"].get(rung)
+            cells.append("—" if s is None else f"{_pct(s['share_mean'])} ({_pct(s['share_seen_mean'])}) / {_f(s['dpsnr_mean'], '+.2f')} dB")
+        rows.append([rung] + cells)
+    return _table(head, rows)
+
+
+TABLES = {
+    # NAME: (function, JSON file under benchmarks/results)
+}
+"""README block name -> (table function, results file)."""
+
+
+def _register():
+    for scene in ("panoptic-like", "n3dv-like", "tiny"):
+        for kind, fn, fname in (("quality", quality_table, f"bench_{scene}_cpu_quality.json"), ("sweep", sweep_table, f"sweep_{scene}_cpu_quality.json"),
+                                ("ladder", ladder_table, f"loss_ladder_{scene}.json")):  # fmt: skip
+            TABLES[f"{kind}:{scene}"] = (fn, fname)
+
+
+_register()
+_BLOCK = re.compile(r"(<!-- BEGIN generated: (?P<name>[^ ]+) -->\n)(?P<body>.*?)(<!-- END generated: (?P=name) -->)", re.S)
+
+
+def render(text: str) -> tuple[str, list[str]]:
+    """The README text with every generated block rebuilt; and the names of blocks whose JSON is missing."""
+    missing = []
+
+    def sub(m):
+        name = m.group("name")
+        if name not in TABLES:
+            raise ValueError(f"README.md: unknown generated block {name!r}; known: {', '.join(sorted(TABLES))}")
+        fn, fname = TABLES[name]
+        if not os.path.isfile(os.path.join(RESULTS, fname)):
+            missing.append(name)
+            return m.group(0)
+        return m.group(1) + fn(fname) + "\n" + m.group(4)
+
+    return _BLOCK.sub(sub, text), missing
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--check", action="store_true", help="exit 1 when the README's tables differ from the JSON (nothing written)")
+    args = p.parse_args(argv)
+    with open(README) as f:
+        text = f.read()
+    new, missing = render(text)
+    for name in missing:
+        print(f"readme_tables: {TABLES[name][1]} is missing: block {name} left as it is", file=sys.stderr)
+    if args.check:
+        if new != text:
+            changed = [m.group("name") for m in _BLOCK.finditer(text) if m.group(0) not in new]
+            print(f"readme_tables: README.md is out of date in {', '.join(changed) or 'some block'}; run python benchmarks/readme_tables.py", file=sys.stderr)
+            return 1
+        return 0
+    if new != text:
+        with open(README, "w") as f:
+            f.write(new)
+        print("readme_tables: README.md updated")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
