@@ -116,8 +116,8 @@ def run_ladder(scene: str, configs, *, frames: int = 16, device="cpu", progress:
     from codgs_warp.io import open_dataset
     from codgs_warp.motion import MotionUpdater
     from codgs_warp.render import Rasterizer
-    from codgs_warp.stream import run_info
-    from codgs_warp.stream_cli import synthetic_dataset
+    from codgs_warp.results import run_info
+    from codgs_warp.io.synthetic_cache import synthetic_dataset
 
     say = (lambda m: sys.stderr.write(f"[ladder {scene}] {m}\n")) if progress else (lambda m: None)
     t_start = time.perf_counter()

@@ -7,7 +7,8 @@ Public names are imported lazily from the module that defines them (one import p
     out = cw.render(g, rig, mode="rgb+depth")
 
 Sub-packages: ``codgs_warp.codec`` (H.264 encode / motion vectors), ``codgs_warp.io`` (dataset layouts),
-``codgs_warp.synth`` (synthetic scenes), ``codgs_warp.metrics``, ``codgs_warp.viz``, ``codgs_warp.bench``.
+``codgs_warp.synth`` (synthetic scenes), ``codgs_warp.metrics``, ``codgs_warp.viz``, ``codgs_warp.benchmark``; the command
+line is ``codgs_warp.cli`` (on top: the library never imports it).
 """
 
 from __future__ import annotations

@@ -106,7 +106,9 @@ def read_ply_vertices(path: str) -> dict[str, np.ndarray]:
     return {name: arr[name].astype(np.float32) for name, _ in props}
 
 
-def _umask() -> int:
+def current_umask() -> int:
+    """The process's umask (read by setting and restoring it): what a file made by mkstemp (0600) is chmod-ed by to
+    get the permissions :func:`open` would give it."""
     mask = os.umask(0o022)
     os.umask(mask)
     return mask
@@ -130,7 +132,7 @@ def write_ply_vertices(path: str, columns: dict[str, np.ndarray]) -> None:
         with os.fdopen(fd, "wb") as f:
             f.write(("\n".join(header) + "\n").encode("ascii"))
             f.write(arr.tobytes())
-        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; give the file the permissions open() would
+        os.chmod(tmp, 0o666 & ~current_umask())  # mkstemp makes 0600; give the file the permissions open() would
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

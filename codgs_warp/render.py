@@ -45,7 +45,7 @@ from .cameras import CameraRig
 from .gaussians import Gaussians
 from .kernels import raster as _k
 
-__all__ = ["Rasterizer", "RenderBuffers", "RenderOutput", "SampleBuffers", "render", "RenderMode", "scene_near_plane", "DEFAULT_NEAR", "NEAR_FRACTION"]
+__all__ = ["Rasterizer", "RenderBuffers", "RenderOutput", "SampleBuffers", "render", "RenderMode", "scene_near_plane", "check_near", "DEFAULT_NEAR", "NEAR_FRACTION"]
 
 RenderMode = Literal["rgb+depth", "depth", "rgb", "depth+id"]
 _MODES = ("rgb+depth", "depth", "rgb", "depth+id")
@@ -112,7 +112,8 @@ NEAR_LOSS_WARN = 0.5
 near plane (culled by the near plane rather than by the view)."""
 
 
-def _as_near(near, where: str = "render") -> float:
+def check_near(near, where: str = "render") -> float:
+    """``near`` as a float, metres; ValueError naming ``where`` unless it is a positive finite distance."""
     try:
         value = float(near)
     except (TypeError, ValueError):
@@ -234,7 +235,7 @@ class Rasterizer:
 
     @near.setter
     def near(self, value) -> None:
-        self._near = _as_near(value, "Rasterizer")
+        self._near = check_near(value, "Rasterizer")
 
     # ------------------------------------------------------------------ buffers
     @property
@@ -292,7 +293,7 @@ class Rasterizer:
             raise ValueError(f"render: 'cameras' must be a codgs_warp.CameraRig, got {type(cameras).__name__}")
         if mode not in _MODES:
             raise ValueError(f"render: 'mode' must be one of {_MODES}, got {mode!r}")
-        near = self._near if near is None else _as_near(near)
+        near = self._near if near is None else check_near(near)
         try:
             bg = np.asarray(background, dtype=np.float64).reshape(-1)
         except (TypeError, ValueError):

@@ -853,14 +853,14 @@ def plot_stage_times(metrics, *, method: str = "codec", title: str | None = None
             time left out) and ``kinds`` ([F] "I" | "P", written under the bars).
         method: which method's timings ("codec", "static", "oracle", "flow").
     """
-    from codgs_warp.stream import _E2E_STAGES  # the stages end_to_end sums, in pipeline order
+    from codgs_warp.stages import END_TO_END_STAGES  # the stages end_to_end sums, in pipeline order
 
     m = _load_json(metrics)
     methods = m.get("methods") or {}
     if method not in methods:
         raise ValueError(f"plot_stage_times: no method {method!r} in the metrics (have {sorted(methods)})")
     ms = methods[method].get("ms") or {}
-    stages = [s for s in _E2E_STAGES if s in ms and any(v for v in ms[s])]
+    stages = [s for s in END_TO_END_STAGES if s in ms and any(v for v in ms[s])]
     if not stages:
         raise ValueError(f"plot_stage_times: method {method!r} has no stage timings")
     F = max(len(ms[s]) for s in stages)

@@ -39,7 +39,7 @@ print(f"codgs_warp {cw.__version__} on {wp.get_device(DEVICE) if DEVICE else wp.
 # The cached tiny dataset: synthesized once (about half a minute on 2 CPU cores), then reused.
 DATASET = """\
 from codgs_warp.io import open_dataset
-from codgs_warp.stream_cli import demo_dataset
+from codgs_warp.io.synthetic_cache import demo_dataset
 
 path = demo_dataset(device=DEVICE)  # the tiny synthetic scene of `codgs-warp run --demo`, cached
 ds = open_dataset(path)
@@ -249,7 +249,7 @@ timings on the CPU device show the shape of the trade, not the real-time speed.
     code(SETUP),
     code("""
 import glob, json
-from codgs_warp.bench import QUICK_FRAMES, SWEEP_KNOBS, run_bench, format_table
+from codgs_warp.benchmark import QUICK_FRAMES, SWEEP_KNOBS, run_bench, format_table
 
 # the bench on the tiny scene at its quick-mode length: all three presets, and every update knob of the sweep
 # varied one at a time around the medium preset (the encoder variants, which re-encode the videos, are left out)

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from codgs_warp import plots
-from codgs_warp.stream_cli import summary_table, write_frames_csv, write_json
+from codgs_warp.cli.run import summary_table
+from codgs_warp.outputs import write_frames_csv, write_json
 
 
 def _metrics_dict(T=6):
@@ -77,7 +78,7 @@ def test_json_and_csv_writers(tmp_path):
 
 
 def test_sweep_configs_vary_one_knob_each():
-    from codgs_warp.bench import sweep_configs
+    from codgs_warp.benchmark import sweep_configs
     from codgs_warp.config import UpdateConfig
 
     base = UpdateConfig.preset("medium")

@@ -103,11 +103,12 @@ def test_side_by_side_videos_are_captioned(full_run):
 
 
 def test_captions_name_method_frame_and_psnr():
-    from codgs_warp.stream import FrameResult, MethodFrame
-    from codgs_warp.stream_cli import _captions, caption_strip
+    from codgs_warp.results import FrameResult, MethodFrame
+    from codgs_warp.cli.run import video_captions
+    from codgs_warp.outputs import caption_strip
 
     fr = FrameResult(index=7, kind="P", methods={"codec": MethodFrame(psnr=27.0, psnr_per_camera=[27.25, 26.75])})
-    assert _captions(fr, 1, "cam03") == ("codec MVs | frame 7 P | PSNR 26.75 dB", "reference | camera cam03 (held out)")
+    assert video_captions(fr, 1, "cam03") == ("codec MVs | frame 7 P | PSNR 26.75 dB", "reference | camera cam03 (held out)")
     s = caption_strip(["codec MVs | frame 7 P | PSNR 26.75 dB", "reference"], (640, 640))
     assert s.shape == (28, 1280, 3) and s.dtype == np.uint8 and s[:, :640].max() > 200 and s[:, 640:].max() > 200  # one line
     s = caption_strip(["codec MVs | frame 7 P | PSNR 26.75 dB", "reference"], (160, 160))
@@ -192,7 +193,7 @@ def _readme_fields_table():
 def test_readme_explains_every_console_column_and_metrics_field(full_run):
     """pins: every column of the console summary and every field of a real metrics.json (top level, per method,
     summary, ms stages, alignment) has a row in the README's table."""
-    from codgs_warp.stream_cli import summary_table
+    from codgs_warp.cli.run import summary_table
 
     rc, out, stdout, err = full_run
     table = _readme_fields_table()

@@ -113,30 +113,62 @@ def test_missing_keyframe_error_and_propagate(tiny, tmp_path):
     assert [f.keyframe for f in res.frames] == [True, False, False, False, False]
 
 
-def test_nan_update_is_rolled_back(tiny):
-    """The guard alone, with an updater stand-in that writes NaN (the real updater has no input that does)."""
+def test_nan_update_is_rolled_back(tiny, monkeypatch):
+    """The stream's guard, with the real updater made to leave a NaN at frame 2 (no real input does): the frame is
+    skipped with a warning, marked in the result, and the codec state after it is the state of frame 1; the next
+    frame updates from there."""
     import warp as wp
 
     from codgs_warp.io import open_dataset
+    from codgs_warp.motion import MotionUpdater
     from codgs_warp.stream import StreamController
 
-    class NaNUpdater:
-        stage_ms = {"depth": 0.0, "lift": 0.0, "voxels": 0.0, "kabsch": 0.0, "update": 0.0}
+    real_step = MotionUpdater.step
+    calls = []
 
-        def step(self, g, motions):
+    def step(self, g, motions):
+        stats = real_step(self, g, motions)
+        calls.append(1)
+        if len(calls) == 2:  # the second P-frame: frame 2
             m = g.means.numpy()
             m[0, 0] = np.nan
             g.means.assign(wp.array(m, dtype=wp.vec3, device=g.device))
+        return stats
 
-    ds = open_dataset(tiny)
-    ctl = StreamController(ds, "light", device="cpu", evaluate=False)
-    g = ds.load_keyframe(0, device="cpu")
-    ctl._reset(g)
+    monkeypatch.setattr(MotionUpdater, "step", step)
+    ctl = StreamController(open_dataset(tiny), "light", device="cpu", evaluate=False, alignment_check=False)
+    means = {}
+    with pytest.warns(UserWarning, match="frame 2: the codec update produced NaN/Inf in 1 Gaussians"):
+        for fr in ctl.stream(3 + 1):
+            means[fr.index] = ctl.gaussians.means_numpy().copy()
+    assert [f.methods["codec"].skipped for f in ctl.result.frames] == [False, False, True, False]
+    np.testing.assert_array_equal(means[2], means[1])
+    assert np.isfinite(means[3]).all()
+    assert ctl.result.to_dict()["methods"]["codec"]["skipped_frames"] == [2]
+
+
+def test_double_buffer_commits_only_what_is_committed(tiny):
+    """DoubleBufferedGaussians: the scratch starts from the current means/quats and shares the arrays the update never
+    moves; an uncommitted scratch changes nothing; a commit swaps the two states."""
+    import warp as wp
+
+    from codgs_warp.io import open_dataset
+    from codgs_warp.stream import DoubleBufferedGaussians
+
+    g = open_dataset(tiny).load_keyframe(0, device="cpu")
     before = g.means_numpy().copy()
-    with pytest.warns(UserWarning, match="NaN/Inf"):
-        _, skipped, _ = ctl._step(NaNUpdater(), g, [], "codec", 1)
-    assert skipped
+    buf = DoubleBufferedGaussians(g)
+    s = buf.prepare()
+    assert s is not g and s.log_scales is g.log_scales and s.opacity_logits is g.opacity_logits and s.sh is g.sh
+    s.means.assign(wp.array(np.full_like(before, np.nan), dtype=wp.vec3, device="cpu"))
+    assert buf.current is g  # not committed: the bad state is simply not used
     np.testing.assert_array_equal(g.means_numpy(), before)
+    s = buf.prepare()
+    np.testing.assert_array_equal(s.means_numpy(), before)  # the next frame starts again from the current state
+    s.means.assign(wp.array(before + 1.0, dtype=wp.vec3, device="cpu"))
+    assert buf.commit() is s and buf.current is s
+    np.testing.assert_array_equal(buf.current.means_numpy(), before + 1.0)
+    np.testing.assert_array_equal(buf.prepare().means_numpy(), before + 1.0)  # the old state is now the scratch, refreshed
 
 
 def _run_cli(argv, capsys):
@@ -250,7 +282,7 @@ def test_synthetic_cache_removes_partials_of_killed_runs(tmp_path, monkeypatch):
     import subprocess
     import sys
 
-    from codgs_warp.stream_cli import synthetic_dataset
+    from codgs_warp.io.synthetic_cache import synthetic_dataset
 
     proc = subprocess.Popen([sys.executable, "-c", "pass"])
     proc.wait()  # a pid that is no longer running
@@ -275,7 +307,7 @@ def test_flow_estimator_recovers_a_known_shift(rng):
     """The flow baseline's samples follow the codec convention: src (frame t-1) = dst (frame t) + motion."""
     import cv2
 
-    from codgs_warp.stream import FlowEstimator, flow_motions
+    from codgs_warp.baselines import FlowEstimator, flow_motions
 
     tex = cv2.GaussianBlur(rng.random((140, 200)).astype(np.float32), (0, 0), 2.0)
     tex = (255 * (tex - tex.min()) / (tex.max() - tex.min())).astype(np.uint8)
@@ -357,12 +389,12 @@ def test_stream_needs_a_first_keyframe(tiny, tmp_path):
 @pytest.mark.parametrize("text", ["{not json", "[1, 2]", json.dumps({"preset": "tiny", "frames": 3, "gop": None, "seed": 1})])
 def test_damaged_or_stale_cache_entry_is_not_reused(tmp_path, text):
     # pins: invalid JSON, a non-object top level and other settings each make the cache entry unusable (regenerated)
-    from codgs_warp.stream_cli import _cached_dataset_ok
+    from codgs_warp.io.synthetic_cache import cached_dataset_ok
 
     (tmp_path / "dataset.json").write_text(text)
     with pytest.warns(UserWarning, match="cached dataset not usable"):
-        assert not _cached_dataset_ok(str(tmp_path), preset="tiny", frames=3, gop=None, seed=0)
-    assert not _cached_dataset_ok(str(tmp_path), preset="tiny", frames=3, gop=None, seed=0, warn=False)
+        assert not cached_dataset_ok(str(tmp_path), preset="tiny", frames=3, gop=None, seed=0)
+    assert not cached_dataset_ok(str(tmp_path), preset="tiny", frames=3, gop=None, seed=0, warn=False)
 
 
 def test_stream_can_start_at_a_later_keyframe(two_gop_run):

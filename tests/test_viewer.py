@@ -260,7 +260,7 @@ def test_fit_cover_and_side_by_side():
 @pytest.fixture(scope="module")
 def demo_cache(tmp_path_factory):
     """The demo dataset (tiny scene, 12 frames, GOP 8) in a private cache folder, as `view --demo` makes it."""
-    from codgs_warp.stream_cli import DEMO_FRAMES, DEMO_GOP, synthetic_dataset
+    from codgs_warp.io.synthetic_cache import DEMO_FRAMES, DEMO_GOP, synthetic_dataset
 
     root = tmp_path_factory.mktemp("viewer-cache")
     path = synthetic_dataset("tiny", frames=DEMO_FRAMES, gop=DEMO_GOP, seed=0, device="cpu", root=str(root), name="demo-tiny", progress=False)
@@ -399,18 +399,6 @@ def test_view_without_viser_says_how_to_install_it(monkeypatch, capsys):
     rc = cli.main(["view", "--demo"])
     err = capsys.readouterr().err
     assert rc == 2 and err.count("\n") == 1 and 'pip install -e ".[view]"' in err
-
-
-def test_library_never_imports_the_viewer():
-    """The library imports no viewer module; the command line only the viewer's thin cli module (no viser)."""
-    code = ("import sys, codgs_warp, codgs_warp.stream, codgs_warp.stream_cli, codgs_warp.viz, codgs_warp.render, codgs_warp.motion,"
-            " codgs_warp.io, codgs_warp.codec, codgs_warp.bench;"
-            "lib = [m for m in sys.modules if m.startswith('codgs_warp.viewer')];"
-            "import codgs_warp.cli; codgs_warp.cli.build_parser();"
-            "cli = [m for m in sys.modules if m.startswith('codgs_warp.viewer') or m == 'viser'];"
-            "print(lib, cli); sys.exit(1 if lib or sorted(cli) != ['codgs_warp.viewer', 'codgs_warp.viewer.cli'] else 0)")
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
-    assert r.returncode == 0, r.stdout + r.stderr
 
 
 # ------------------------------------------------------------------------------------------- the real server

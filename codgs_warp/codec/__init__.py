@@ -32,6 +32,7 @@ from .motion_vectors import (
     MotionVectorReader,
     load_motion_npz,
     motion_from_side_data,
+    motion_stats,
     read_motion,
     save_motion_npz,
 )
@@ -61,6 +62,7 @@ __all__ = [
     "load_motion_npz",
     "low_delay_params",
     "motion_from_side_data",
+    "motion_stats",
     "probe",
     "read_motion",
     "reencode_low_delay",

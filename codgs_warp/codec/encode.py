@@ -116,12 +116,12 @@ def temporary_file(path, suffix: str = ".tmp") -> str:
     two writers of one ``path`` never share a temporary). The pid lets :func:`remove_stale_temporaries` tell the
     temporaries of a killed writer from those of a live one. ``suffix`` starts with ``.part.`` or is ``.tmp``. The file
     has the permissions :func:`open` would give it (umask), not mkstemp's 0600."""
-    from ..ply import _umask
+    from ..ply import current_umask
 
     out = os.fspath(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{os.path.basename(out)}.{os.getpid()}.", suffix=suffix, dir=os.path.dirname(os.path.abspath(out)))
     os.close(fd)
-    os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; the renamed file gets the permissions open() would give
+    os.chmod(tmp, 0o666 & ~current_umask())  # mkstemp makes 0600; the renamed file gets the permissions open() would give
     return tmp
 
 

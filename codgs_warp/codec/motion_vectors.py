@@ -417,3 +417,30 @@ def load_motion_npz(path) -> list[FrameMotion]:
         FrameMotion(int(i), str(k), data["dst"][a:b], data["src"][a:b], data["size"][a:b])
         for i, k, a, b in zip(data["index"], data["kind"], off[:-1], off[1:])
     ]
+
+
+def motion_stats(motions) -> dict:
+    """Statistics of a list of :class:`FrameMotion` (what ``codgs-warp mvs`` prints): frame and I-frame counts, vectors
+    per P-frame, motion length in pixels (median, p90, max), the share of zero and sub-pixel motions, block sizes."""
+    p = [m for m in motions if m.kind == "P"]
+    counts = np.array([m.num_blocks for m in p], np.int64)
+    mags = np.concatenate([np.linalg.norm(m.motion, axis=1) for m in p]) if p else np.zeros(0)
+    sizes = np.concatenate([m.size for m in p]) if p else np.zeros((0, 2), np.int32)
+    hist = {}
+    for (w, h), c in zip(*np.unique(sizes, axis=0, return_counts=True)) if len(sizes) else []:
+        hist[f"{w}x{h}"] = int(c)
+    frac = mags - np.floor(mags) if len(mags) else mags
+    return {
+        "frames": len(motions),
+        "i_frames": [m.index for m in motions if m.kind == "I"],
+        "p_frames": len(p),
+        "mvs_per_p_frame_mean": float(counts.mean()) if len(counts) else 0.0,
+        "mvs_per_p_frame_min": int(counts.min()) if len(counts) else 0,
+        "mvs_per_p_frame_max": int(counts.max()) if len(counts) else 0,
+        "motion_px_median": float(np.median(mags)) if len(mags) else 0.0,
+        "motion_px_p90": float(np.percentile(mags, 90)) if len(mags) else 0.0,
+        "motion_px_max": float(mags.max()) if len(mags) else 0.0,
+        "zero_motion_fraction": float(np.mean(mags == 0)) if len(mags) else 0.0,
+        "subpel_fraction": float(np.mean(frac > 0)) if len(mags) else 0.0,
+        "block_sizes": hist,
+    }

@@ -8,6 +8,7 @@ The library never imports this package. Its modules, bottom to top:
 * :mod:`codgs_warp.viewer.player` — the stream on a background thread and the shared playhead;
 * :mod:`codgs_warp.viewer.compose` — renders of held frames at any camera, side-by-side images, overlay geometry;
 * :mod:`codgs_warp.viewer.app` — the viser server: per-tab render threads, panels, frustums, overlays
-  (needs the ``view`` extra);
-* :mod:`codgs_warp.viewer.cli` — the ``view`` subcommand.
+  (needs the ``view`` extra).
+
+The ``view`` subcommand that starts it is :mod:`codgs_warp.cli.view`.
 """

@@ -489,7 +489,7 @@ def test_a_sound_configuration_warns_of_nothing(tiny_dataset):
 def test_keyframe_of_another_size_prints_no_oracle_row(tiny_dataset, tmp_path):
     # --keyframes whose PLYs hold half the Gaussians: the run said "no oracle" yet reported an oracle whose numbers
     # were the static keyframe's; the oracle is now left out of the run (metrics.json and the summary table)
-    from codgs_warp.stream_cli import summary_table
+    from codgs_warp.cli.run import summary_table
 
     kd = tmp_path / "keyframes"
     kd.mkdir()

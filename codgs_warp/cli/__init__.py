@@ -1,4 +1,11 @@
-"""The ``codgs-warp`` command: subcommands registered by the modules that implement them."""
+"""The ``codgs-warp`` command line: one module per subcommand, on top of the library.
+
+Each module of this package exposes ``register(subparsers)``, which adds its parser with
+``set_defaults(func=callable(args) -> int)``. The package imports the library; nothing in the library imports it
+(``tests/test_layering.py`` walks the imports). :func:`main` turns library errors (``ValueError``, ``OSError``,
+``RuntimeError``) into one line ``codgs-warp: error: <message>`` and exit status 2, Ctrl-C into 130 and SIGTERM into
+143 (after the command's own clean-up has written what it computed).
+"""
 
 from __future__ import annotations
 
@@ -9,25 +16,20 @@ import signal
 import sys
 import warnings
 
-# (subcommand module, which exposes register(subparsers))
-_SUBCOMMANDS = [
-    "codgs_warp.synth.cli",  # synth
-    "codgs_warp.stream_cli",  # run
-    "codgs_warp.bench",  # bench
-    "codgs_warp.codec.cli",  # encode, mvs
-    "codgs_warp.render_cli",  # render
-    "codgs_warp.viewer.cli",  # view
-]
+__all__ = ["main", "build_parser", "SUBCOMMANDS", "Terminated"]
+
+SUBCOMMANDS = ("synth", "run", "bench", "encode", "mvs", "render", "view")
+"""The subcommands, in the order of the help; each is the module ``codgs_warp.cli.<name>``."""
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from . import __version__
+    from .. import __version__
 
     parser = argparse.ArgumentParser(prog="codgs-warp", description="Codec-driven 3D Gaussian Splatting streaming (CoDGS) on Warp.")
     parser.add_argument("--version", action="version", version=f"codgs-warp {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for mod in _SUBCOMMANDS:
-        importlib.import_module(mod).register(sub)
+    for name in SUBCOMMANDS:
+        importlib.import_module(f"{__name__}.{name}").register(sub)
     return parser
 
 
@@ -73,6 +75,3 @@ def main(argv=None) -> int:
         sys.stderr.write(f"codgs-warp: error: {msg}\n")
         return 2
 
-
-if __name__ == "__main__":
-    sys.exit(main())

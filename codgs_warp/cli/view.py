@@ -22,7 +22,7 @@ def require_viser():
 
 def register(subparsers) -> None:
     from ..config import PRESETS
-    from ..stream_cli import add_decoder_arguments
+    from .options import add_decoder_arguments
 
     p = subparsers.add_parser(
         "view",
@@ -61,8 +61,8 @@ def view_command(args) -> int:
     import warnings
 
     from ..io import open_dataset
-    from .app import ViewerServer, check_port_free
-    from .player import StreamPlayer
+    from ..viewer.app import ViewerServer, check_port_free
+    from ..viewer.player import StreamPlayer
 
     check_port_free(args.host, args.port)  # before any work: a second server on a taken port stops here
     # a tab that closes while its frame is in flight: viser warns that the frame went nowhere, which is expected
@@ -71,9 +71,10 @@ def view_command(args) -> int:
     if args.demo:
         if args.dataset:
             raise ValueError("view: give a DATASET or --demo, not both")
-        from ..stream_cli import cache_dir, demo_dataset
+        from ..io import user_cache_dir
+        from ..io.synthetic_cache import DEMO_NAME, demo_dataset
 
-        sys.stderr.write(f"codgs-warp: demo scene in {os.path.join(cache_dir(), 'demo-tiny')}\n")
+        sys.stderr.write(f"codgs-warp: demo scene in {os.path.join(user_cache_dir(), DEMO_NAME)}\n")
         path = demo_dataset(device=args.device)
     elif args.dataset:
         path = args.dataset

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import time
 
-from .presets import PRESETS
+from ..synth.presets import PRESETS
 
 __all__ = ["register"]
 
@@ -44,7 +44,7 @@ def register(subparsers) -> None:
 
 
 def _run(args) -> int:
-    from .dataset import write_dataset
+    from ..synth.dataset import write_dataset
 
     if args.frames < 1:
         raise ValueError(f"--frames must be >= 1, got {args.frames}")
@@ -52,7 +52,7 @@ def _run(args) -> int:
         raise ValueError(f"--gop must be >= 1, got {args.gop}")
     t0 = time.perf_counter()
     if args.layout != "synthetic":
-        from .export import export_layout
+        from ..synth.export import export_layout
 
         summary = export_layout(args.out, layout=args.layout, preset=args.preset, frames=args.frames, gop=args.gop, seed=args.seed,
                                 device=args.device, crf=args.crf, x264_preset=args.x264_preset, noise=args.noise,

@@ -12,8 +12,8 @@ import time
 
 import numpy as np
 
-from .cameras import CameraRig
-from .gaussians import Gaussians, rgb_to_sh
+from ..cameras import CameraRig
+from ..gaussians import Gaussians, rgb_to_sh
 
 __all__ = ["demo_scene", "demo_rig", "register"]
 
@@ -91,7 +91,7 @@ def demo_scene(num_gaussians: int = 6000, *, seed: int = 0, device=None) -> Gaus
 
 def demo_rig(num_cameras: int = 4, *, width: int = 320, height: int = 180, fov_deg: float = 60.0) -> CameraRig:
     """``num_cameras`` cameras on an arc (radius 4 m, 1.2 m high) facing the demo scene."""
-    from .synth.geometry import look_at_viewmat  # lazy: keeps `codgs-warp` start-up free of the synth package
+    from ..synth.geometry import look_at_viewmat  # lazy: keeps `codgs-warp` start-up free of the synth package
 
     if num_cameras < 1:
         raise ValueError(f"demo_rig: 'num_cameras' must be >= 1, got {num_cameras}")
@@ -148,8 +148,8 @@ def register(subparsers) -> None:
 
 
 def _run(args) -> int:
-    from ._warp import get_device
-    from .render import render
+    from .._warp import get_device
+    from ..render import render
 
     device = get_device(args.device)
     if args.ply:

@@ -1,0 +1,393 @@
+"""The benchmark runner: the speed-accuracy trade of the CoDGS update on synthetic scenes (``codgs-warp bench``,
+``python -m codgs_warp.bench``).
+
+For each scene (generated once by :mod:`codgs_warp.synth` and cached: :mod:`codgs_warp.io.synthetic_cache`),
+one I-frame followed by P-frames:
+
+1. the baselines once — static keyframe, oracle (true motion) and optical flow (OpenCV DIS, lifted through the
+   ``light`` configuration);
+2. every preset (``--presets``) and, with ``--sweep``, every knob of :class:`codgs_warp.config.UpdateConfig` varied
+   one at a time around the ``medium`` preset: voxel scales, MV samples per block, depth resolution, consensus K,
+   selection rule, fixed vs auto observation floor, significance test on/off. Each configuration runs a quality pass
+   (PSNR / SSIM on the test cameras, motion error against the ground truth, device-synchronised ms per stage); every
+   preset also runs a timing pass with nothing else in the loop (throughput with decode overlapped);
+3. a table (ms per stage, end-to-end ms, PSNR, SSIM, ΔPSNR over static, share of the oracle's gain recovered, motion
+   error), a JSON with versions, card and commit, and a Pareto plot (end-to-end ms against PSNR) as PNG.
+
+Before timing, a short warm-up stream compiles the kernels; times are medians over the P-frames with the 10th and
+90th percentiles as spread. PSNR / SSIM / ΔPSNR are means over the P-frames; ``*_last`` the last frame's.
+``--quick`` runs the tiny scene on the CPU: the CI smoke test.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+import warnings
+from typing import Any, Sequence
+
+import numpy as np
+
+from .results import config_dict, json_number, nanmean
+from .stages import P_FRAME_STAGES
+
+__all__ = ["run_bench", "sweep_configs", "bench_row", "method_series", "format_table", "SCENES", "SWEEP_KNOBS", "ENCODER_VARIANTS",
+           "DEFAULT_FRAMES", "QUICK_FRAMES", "ROW_STAGES"]
+
+SCENES = ("panoptic-like", "n3dv-like", "tiny")
+"""The synthetic scenes the bench runs (presets of :mod:`codgs_warp.synth`)."""
+DEFAULT_FRAMES = 16
+"""Frames per stream: one I-frame + 15 P-frames, as in the paper's experiments."""
+QUICK_FRAMES = 6
+"""Frames per stream of ``--quick``."""
+WARMUP_FRAMES = 3
+"""Frames of the warm-up stream that compiles the kernels before anything is timed."""
+ROW_STAGES = P_FRAME_STAGES + ("end_to_end", "loop")
+"""The stages a row reports (medians over the P-frames): the summed P-frame stages, their sum and the loop's wall time."""
+
+
+
+SWEEP_KNOBS = ("scales", "samples_per_block", "depth_factor", "consensus", "rule", "tau_obs", "significance", "fit")
+"""The UpdateConfig knobs ``--sweep`` varies (one at a time around the medium preset)."""
+
+ENCODER_VARIANTS = {
+    "ultrafast": {"x264_preset": "ultrafast"},
+    "medium+umh": {"x264_preset": "medium", "x264_params": {"me": "umh", "subme": 7, "merange": 24}},
+}
+"""Sender-side knob ``--sweep encoder``: the x264 motion search of the train streams (the base is ``veryfast``,
+the synthetic writer's default); each variant is a dataset of its own (same scene, re-encoded)."""
+
+
+def sweep_configs(base, knobs=SWEEP_KNOBS) -> list[tuple[str, str, Any]]:
+    """(group, label, UpdateConfig) for every knob varied one at a time around ``base`` (the base itself excluded).
+
+    Knobs: ``scales`` (relative to the scene length), ``samples_per_block``, ``depth_factor``, ``consensus`` (K),
+    ``rule``, ``tau_obs`` (fixed / auto), ``significance`` (on / off), ``fit`` (Kabsch / ray-projected).
+    """
+    variants = {
+        "scales": [(0.1,), (0.05,), (0.2, 0.1, 0.05), (0.3, 0.15, 0.075), (0.2, 0.1), (0.1, 0.05)],
+        "samples_per_block": [1, 4, 16, "all"],
+        "depth_factor": [1.0, 0.5, 0.25],
+        "consensus": [1, 2, 3],
+        "rule": ["ff", "fr", "ir"],
+        "tau_obs": ["fixed", "auto"],
+        "significance": [None, 1e-3],
+        "fit": ["kabsch", "ray"],
+    }
+    out = []
+    for knob in knobs:
+        if knob not in variants:
+            raise ValueError(f"bench: unknown sweep knob {knob!r}; choose from {', '.join(SWEEP_KNOBS)}, encoder")
+        for v in variants[knob]:
+            cur = getattr(base, knob)
+            if (tuple(cur) if isinstance(cur, (list, tuple)) else cur) == v:
+                continue
+            cfg = base.with_(**{knob: v})
+            label = f"{knob}={'x'.join(f'{s:g}' for s in v) if isinstance(v, tuple) else v}"
+            out.append((f"sweep:{knob}", label, cfg))
+    return out
+
+
+def _stats(values) -> tuple[float | None, float | None, float | None]:
+    """(median, p10, p90) of the finite values, or Nones."""
+    a = np.asarray([v for v in values if v is not None and math.isfinite(v)], dtype=np.float64)
+    if a.size == 0:
+        return None, None, None
+    return float(np.median(a)), float(np.percentile(a, 10)), float(np.percentile(a, 90))
+
+
+def bench_row(result, method: str, *, label: str, group: str, config, static=None, oracle=None) -> dict[str, Any]:
+    """One table row of a :class:`~codgs_warp.results.StreamResult`'s method: medians (and p10/p90) of ms per stage of
+    :data:`ROW_STAGES` over the P-frames, quality means over the P-frames and at the last frame, and with the
+    :func:`method_series` of ``static`` (and ``oracle``) the gains over static and the share of the oracle's."""
+    p = [f for f in result.frames if f.kind == "P"]
+    row: dict[str, Any] = {"label": label, "group": group, "method": method}
+    if config is not None:
+        row["config"] = config_dict(config)
+    ms, spread = {}, {}
+    for s in ROW_STAGES:
+        vals = [f.methods[method].ms[s] for f in p if s in f.methods[method].ms]
+        if vals:
+            med, lo, hi = _stats(vals)
+            ms[s], spread[s] = med, [lo, hi]
+    row["ms"], row["ms_p10_p90"] = ms, spread
+    row["end_to_end_ms"] = ms.get("end_to_end")
+    mf = [f.methods[method] for f in p]
+    last = result.frames[-1].methods[method]
+    row["psnr"] = nanmean([m.psnr for m in mf])
+    row["ssim"] = nanmean([m.ssim for m in mf])
+    row["psnr_last"] = json_number(last.psnr)
+    row["ssim_last"] = json_number(last.ssim)
+    for key in ("motion_error_mm", "motion_error_p95_mm", "motion_error_seen_mm", "motion_error_unseen_mm"):
+        row[key] = nanmean([getattr(m, key) for m in mf])
+        row[key + "_last"] = json_number(getattr(last, key))
+    if any(m.motion_error_kinds_mm for m in mf):
+        kinds = sorted({k for m in mf for k in m.motion_error_kinds_mm})
+        row["motion_error_kinds_mm"] = {k: nanmean([m.motion_error_kinds_mm.get(k) for m in mf]) for k in kinds}
+    if last.motion_error_kinds_mm:
+        row["motion_error_kinds_mm_last"] = {k: json_number(v) for k, v in last.motion_error_kinds_mm.items()}
+    row["skipped_frames"] = sum(m.skipped for m in mf)
+    if static is not None:
+        row.update(_gains(mf, last, static, oracle))
+    return row
+
+
+def _gains(mf, last, static: dict[str, Any], oracle: dict[str, Any] | None) -> dict[str, Any]:
+    """A row's comparisons with the static keyframe's (and the oracle's) :func:`method_series`: ΔPSNR / ΔSSIM over the
+    P-frames and at the last frame, the share of the moving parts' displacement recovered, the share of the oracle's gain."""
+    row: dict[str, Any] = {}
+    sp = static["psnr_p"]
+    row["delta_psnr"] = nanmean([m.psnr - s for m, s in zip(mf, sp)])
+    row["delta_ssim"] = nanmean([m.ssim - s for m, s in zip(mf, static["ssim_p"])])
+    row["delta_psnr_last"] = json_number(last.psnr - static["psnr_last"])
+    mv = [(m.motion_error_kinds_mm.get("moving"), e) for m, e in zip(mf, static.get("moving_err_p", []))]
+    mv = [(a, b) for a, b in mv if a is not None and b is not None and b > 1e-9]
+    if mv:
+        row["displacement_recovered"] = float(np.mean([1.0 - a / b for a, b in mv]))
+        a, b = mv[-1]
+        row["displacement_recovered_last"] = 1.0 - a / b
+    if oracle is not None:
+        gains = [(m.psnr - s, o - s) for m, s, o in zip(mf, sp, oracle["psnr_p"]) if math.isfinite(m.psnr - s) and math.isfinite(o - s)]
+        den = sum(g[1] for g in gains)
+        row["oracle_share"] = (sum(g[0] for g in gains) / den) if abs(den) > 1e-6 else None
+        dl = oracle["psnr_last"] - static["psnr_last"]
+        row["oracle_share_last"] = (row["delta_psnr_last"] / dl) if row["delta_psnr_last"] is not None and abs(dl) > 1e-6 else None
+    return row
+
+
+def method_series(result, method: str) -> dict[str, Any]:
+    """What :func:`bench_row` compares other rows with: a method's PSNR, SSIM and moving parts' error per P-frame
+    (``psnr_p``, ``ssim_p``, ``moving_err_p``) and its last frame's PSNR (``psnr_last``)."""
+    p = [f for f in result.frames if f.kind == "P"]
+    return {
+        "psnr_p": [f.methods[method].psnr for f in p],
+        "ssim_p": [f.methods[method].ssim for f in p],
+        "psnr_last": result.frames[-1].methods[method].psnr,
+        "moving_err_p": [f.methods[method].motion_error_kinds_mm.get("moving") for f in p],
+    }
+
+
+def _timing_pass(ds, cfg, device, frames, decode: dict[str, Any]) -> dict[str, Any]:
+    """Stream with nothing else in the loop (no metrics, no baselines): loop ms and throughput. ``decode``: the
+    StreamController's decoder arguments (threads, decode_backend)."""
+    from .stream import StreamController
+
+    ctl = StreamController(ds, cfg, device=device, evaluate=False, **decode)
+    t0 = time.perf_counter()
+    res = ctl.run(frames)
+    wall = time.perf_counter() - t0
+    p = [f.methods["codec"] for f in res.frames if f.kind == "P"]
+    loop_med, lo, hi = _stats([m.ms.get("loop") for m in p])
+    return {
+        "loop_ms": loop_med,
+        "loop_ms_p10_p90": [lo, hi],
+        "decode_wait_ms": _stats([m.ms.get("decode_wait") for m in p])[0],
+        "throughput_fps": (1000.0 / loop_med) if loop_med else None,
+        "wall_s": wall,
+    }
+
+
+def _fmt(v, spec):
+    return "-" if v is None or (isinstance(v, float) and not math.isfinite(v)) else format(v, spec)
+
+
+def format_table(rows: list[dict[str, Any]]) -> str:
+    """The benchmark table: one line per row, ms per stage (medians over the P-frames), end-to-end ms, the
+    throughput of the timing pass (presets only), and quality (means over the P-frames)."""
+    head = ["label", *P_FRAME_STAGES, "e2e", "fps", "PSNR", "SSIM", "dPSNR", "oracle%", "disp%", "err mm", "seen", "unseen", "drift"]
+    lines = []
+    for r in rows:
+        ms = r.get("ms", {})
+        fps = r.get("throughput_fps")  # measured in the timing pass (presets); none for the other rows
+        lines.append(
+            [
+                str(r["label"]),
+                *[_fmt(ms.get(s), ".2f") for s in P_FRAME_STAGES],
+                _fmt(r.get("end_to_end_ms"), ".2f"),
+                _fmt(fps, ".1f"),
+                _fmt(r.get("psnr"), ".2f"),
+                _fmt(r.get("ssim"), ".4f"),
+                _fmt(r.get("delta_psnr"), "+.2f"),
+                _fmt(None if r.get("oracle_share") is None else 100 * r["oracle_share"], ".0f"),
+                _fmt(None if r.get("displacement_recovered") is None else 100 * r["displacement_recovered"], ".0f"),
+                _fmt(r.get("motion_error_mm"), ".1f"),
+                _fmt(r.get("motion_error_seen_mm"), ".1f"),
+                _fmt(r.get("motion_error_unseen_mm"), ".1f"),
+                _fmt((r.get("motion_error_kinds_mm_last") or {}).get("static"), ".2f"),
+            ]
+        )
+    widths = [max(len(h), *(len(ln[i]) for ln in lines)) if lines else len(h) for i, h in enumerate(head)]
+    out = ["  ".join(h.rjust(w) if i else h.ljust(w) for i, (h, w) in enumerate(zip(head, widths)))]
+    out += ["  ".join(c.rjust(w) if i else c.ljust(w) for i, (c, w) in enumerate(zip(ln, widths))) for ln in lines]
+    return "\n".join(out)
+
+
+def run_bench(
+    scene: str = "tiny",
+    *,
+    presets=("light", "medium", "heavy"),
+    sweep: bool | Sequence[str] = False,
+    device=None,
+    frames: int = DEFAULT_FRAMES,
+    threads: int | None = None,
+    decode_backend: str = "thread",
+    flow: bool = True,
+    timing_pass: bool = True,
+    progress: bool = True,
+    on_row=None,
+) -> dict[str, Any]:
+    """Run the benchmark of one synthetic scene; returns the JSON dict (``rows`` hold the table).
+
+    Args:
+        scene: "panoptic-like" | "n3dv-like" | "tiny".
+        presets: UpdateConfig presets to run.
+        sweep: True (every knob of :data:`SWEEP_KNOBS` and the encoder) or a list of knob names ("encoder" for the
+            sender-side motion search, :data:`ENCODER_VARIANTS`), varied one at a time around the medium preset.
+        device: Warp device (None: CUDA when present).
+        frames: frames streamed (frame 0 the only I-frame).
+        threads: decoder threads (or processes).
+        decode_backend: "thread" or "process" (the MultiViewReader backend; processes scale past 8 cores).
+        flow: run the optical-flow baseline.
+        timing_pass: measure the throughput of every preset in a pass without metrics or baselines.
+        on_row: called with the partial result dict after every row (e.g. to write the JSON as it grows, so that
+            an interrupted run keeps its rows).
+    """
+    from .io import open_dataset
+    from .io.synthetic_cache import synthetic_dataset
+
+    if scene not in SCENES:
+        raise ValueError(f"bench: unknown scene {scene!r}; choose from {', '.join(SCENES)}")
+    configs, knobs = _configs(presets, sweep)
+    say = (lambda msg: sys.stderr.write(f"[bench {scene}] {msg}\n")) if progress else (lambda msg: None)
+    t_start = time.perf_counter()
+    decode = {"threads": threads, "decode_backend": decode_backend}
+    say(f"dataset: {frames} frames (cached after the first run)")
+    ds = open_dataset(synthetic_dataset(scene, frames=frames, gop=None, seed=0, device=device, progress=progress))
+    frames = min(frames, ds.num_frames)
+    run = _Runner(ds, device, frames, decode, say)
+    run.warm_up()
+    rows, static, oracle = run.baseline_rows(flow)
+    out = _header(scene, ds, frames, device, decode, rows)
+
+    def done_row():
+        out["wall_s"] = time.perf_counter() - t_start
+        if on_row is not None:
+            on_row(out)
+
+    done_row()
+    for i, (group, label, cfg) in enumerate(configs):
+        say(f"[{i + 1}/{len(configs)}] {label}")
+        rows.append(run.config_row(group, label, cfg, static, oracle, timing=group == "preset" and timing_pass))
+        done_row()
+    if "encoder" in knobs:
+        for row in run.encoder_rows(scene, progress, static, oracle):
+            rows.append(row)
+            done_row()
+    out["complete"] = True
+    out["wall_s"] = time.perf_counter() - t_start
+    return out
+
+
+def _configs(presets, sweep) -> tuple[list[tuple[str, str, Any]], list[str]]:
+    """(group, label, UpdateConfig) of every preset and swept knob (an unknown preset or knob fails now, not after the
+    baselines), and the knobs swept ("encoder" among them when the encoder is)."""
+    from .config import UpdateConfig
+
+    knobs = list(SWEEP_KNOBS) + ["encoder"] if sweep is True else list(sweep or [])
+    configs = [("preset", name, UpdateConfig.preset(name)) for name in presets]
+    configs += sweep_configs(UpdateConfig.preset("medium"), [k for k in knobs if k != "encoder"])
+    return configs, knobs
+
+
+class _Runner:
+    """The streams of one bench scene: the warm-up, the baselines' run, one run per configuration, the encoder variants."""
+
+    def __init__(self, ds, device, frames: int, decode: dict[str, Any], say):
+        self.ds, self.device, self.frames, self.decode, self.say = ds, device, frames, decode, say
+
+    def stream(self, cfg, *, ds=None, **options):
+        """One :class:`~codgs_warp.stream.StreamController` run of ``cfg`` over the bench's frames."""
+        from .stream import StreamController
+
+        return StreamController(ds or self.ds, cfg, device=self.device, **self.decode, **options).run(self.frames)
+
+    def warm_up(self) -> None:
+        """A short stream without metrics that loads (on a first run compiles) the kernels before anything is timed."""
+        from .config import UpdateConfig
+        from .stream import StreamController
+
+        self.say("warm-up (kernel compilation)")
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            StreamController(self.ds, UpdateConfig.preset("medium"), device=self.device, evaluate=False, **self.decode).run(min(WARMUP_FRAMES, self.frames))
+
+    def config_row(self, group: str, label: str, cfg, static, oracle, *, timing: bool) -> dict[str, Any]:
+        """The row of one configuration: a run of its own (not the codec method of the baselines' run, whose decode
+        also converts images for the flow), and with ``timing`` the throughput of a pass with nothing else in the loop."""
+        row = bench_row(self.stream(cfg), "codec", label=label, group=group, config=cfg, static=static, oracle=oracle)
+        if timing:
+            row.update(_timing_pass(self.ds, cfg, self.device, self.frames, self.decode))
+        return row
+
+    def baseline_rows(self, flow: bool):
+        """The baselines' run (through the light preset): rows of static, oracle (and flow), and the static and
+        oracle :func:`method_series` every other row is compared with."""
+        from .config import UpdateConfig
+
+        baselines = ("static", "oracle") + (("flow",) if flow else ())
+        self.say(f"baselines: {', '.join(baselines)} (through the light preset)")
+        light = UpdateConfig.preset("light")
+        res = self.stream(light, baselines=baselines)
+        static, oracle = method_series(res, "static"), method_series(res, "oracle")
+        rows = [
+            bench_row(res, "static", label="static", group="baseline", config=None, static=static, oracle=oracle),
+            bench_row(res, "oracle", label="oracle", group="baseline", config=None, static=static, oracle=oracle),
+        ]
+        if flow:
+            rows.append(bench_row(res, "flow", label="flow (DIS, light)", group="baseline", config=light, static=static, oracle=oracle))
+        return rows, static, oracle
+
+    def encoder_rows(self, scene: str, progress: bool, static, oracle):
+        """One row per :data:`ENCODER_VARIANTS` entry: the medium preset on the scene re-encoded with that motion search."""
+        from .config import UpdateConfig
+        from .io import open_dataset
+        from .io.synthetic_cache import synthetic_dataset
+
+        medium = UpdateConfig.preset("medium")
+        for name, enc in ENCODER_VARIANTS.items():
+            self.say(f"encoder {name}: re-encoded dataset (cached)")
+            path = synthetic_dataset(scene, frames=self.frames, gop=None, seed=0, device=self.device, progress=progress,
+                                     name=f"{scene}-f{self.frames}-g0-s0-x264{name}", **enc)
+            res = self.stream(medium, ds=open_dataset(path))
+            row = bench_row(res, "codec", label=f"encoder={name}", group="sweep:encoder", config=medium, static=static, oracle=oracle)
+            row["encoder"] = {k: v for k, v in enc.items()}
+            yield row
+
+
+def _header(scene: str, ds, frames: int, device, decode: dict[str, Any], rows: list) -> dict[str, Any]:
+    """The bench JSON around its rows: the scene, its size, the device and versions, the decoder settings, the notes."""
+    from .results import run_info
+
+    info = run_info(device)
+    return {
+        "scene": scene,
+        "frames": frames,
+        "p_frames": frames - 1,
+        "train_cameras": int(ds.train.count),
+        "test_cameras": int(ds.test.count),
+        "resolution": [int(ds.train.width), int(ds.train.height)],
+        "gaussians": int(ds.load_keyframe(0).count),
+        **{k: info[k] for k in ("device", "card", "versions", "commit")},
+        "threads": decode["threads"],
+        "decode_backend": decode["decode_backend"],
+        "complete": False,
+        "wall_s": None,
+        "rows": rows,
+        "notes": "ms: medians over the P-frames (p10/p90 in ms_p10_p90), device-synchronised per stage, decode as wall "
+        "time; end_to_end = decode + update stages + render, run one after the other; loop_ms/throughput_fps from a "
+        "pass with nothing else in the loop (decode of t+1 overlapped). psnr/ssim/delta_psnr: means over the P-frames "
+        "on the test cameras; oracle_share = sum of the PSNR gain over static / sum of the oracle's; displacement_recovered = "
+        "1 - motion error of the moving parts / that of the static keyframe (mean over the P-frames); the table's "
+        "'drift' column is the error of the static content at the last frame, mm.",
+    }

@@ -1,0 +1,76 @@
+"""``codgs-warp bench`` (also ``python -m codgs_warp.bench``): run :func:`codgs_warp.benchmark.run_bench` on one or more
+scenes, write its JSON (as it grows, row by row) and the Pareto plot beside it, print the table."""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+from ..benchmark import DEFAULT_FRAMES, QUICK_FRAMES, SCENES, SWEEP_KNOBS, format_table, run_bench, sweep_configs
+from .options import add_decoder_arguments
+
+__all__ = ["register", "bench_command"]
+
+
+def _add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scene", default=None, help=f"comma list of {', '.join(SCENES)} (default panoptic-like; --quick: tiny)")
+    p.add_argument("--presets", default="light,medium,heavy", help="comma list of presets, or none (default light,medium,heavy)")
+    p.add_argument("--sweep", nargs="?", const="all", default=None, metavar="KNOBS",
+                   help=f"vary knobs one at a time around the medium preset: all (default) or a comma list of {', '.join(SWEEP_KNOBS)}, encoder")
+    p.add_argument("--device", default=None, help="Warp device (default CUDA when present; --quick: cpu)")
+    p.add_argument("--frames", type=int, default=None, help=f"frames per stream (default {DEFAULT_FRAMES}; --quick {QUICK_FRAMES})")
+    add_decoder_arguments(p)
+    p.add_argument("--no-flow", action="store_true", help="skip the optical-flow baseline")
+    p.add_argument("--json", default=None, help="JSON output (default bench-<scene>.json); the Pareto PNG is written beside it")
+    p.add_argument("--quick", action="store_true", help="the tiny scene on the CPU, light and medium presets: the smoke test")
+
+
+def bench_command(args) -> int:
+    from ..outputs import write_json
+    from ..plots import plot_pareto, save_figure
+
+    scenes = [s.strip() for s in (args.scene or ("tiny" if args.quick else "panoptic-like")).split(",") if s.strip()]
+    presets = [s.strip() for s in args.presets.split(",") if s.strip() and s.strip().lower() != "none"]
+    if args.quick and args.presets == "light,medium,heavy":
+        presets = ["light", "medium"]
+    device = args.device or ("cpu" if args.quick else None)
+    frames = args.frames or (QUICK_FRAMES if args.quick else DEFAULT_FRAMES)
+    if frames < 2:
+        raise ValueError(f"--frames must be at least 2 (one I-frame and a P-frame), got {frames}")
+    for s in scenes:
+        if s not in SCENES:
+            raise ValueError(f"--scene: unknown scene {s!r}; choose from {', '.join(SCENES)}")
+    for pr in presets:
+        from ..config import PRESETS
+
+        if pr not in PRESETS:
+            raise ValueError(f"--presets: unknown preset {pr!r}; choose from {', '.join(PRESETS)}")
+    sweep = True if args.sweep == "all" else ([k.strip() for k in args.sweep.split(",") if k.strip()] if args.sweep else False)
+    if sweep and sweep is not True:
+        from ..config import UpdateConfig
+
+        sweep_configs(UpdateConfig.preset("medium"), [k for k in sweep if k != "encoder"])  # unknown knobs fail now
+    for scene in scenes:
+        json_path = args.json if args.json and len(scenes) == 1 else (args.json.replace(".json", f"-{scene}.json") if args.json else f"bench-{scene}.json")
+        d = os.path.dirname(json_path)
+        if d:
+            os.makedirs(d, exist_ok=True)
+        out = run_bench(scene, presets=presets, sweep=sweep, device=device, frames=frames, threads=args.threads, decode_backend=args.decode_backend, flow=not args.no_flow,
+                        on_row=lambda partial, path=json_path: write_json(partial, path))
+        write_json(out, json_path)
+        png = os.path.splitext(json_path)[0] + ".png"
+        fig = plot_pareto(out, title=f"{scene}: {out['card']}, {out['frames']} frames")
+        save_figure(fig, png)
+        print(f"\n{scene} on {out['card']} ({out['train_cameras']} train / {out['test_cameras']} test cameras, {out['resolution'][0]}x{out['resolution'][1]}, {out['gaussians']} Gaussians, {out['p_frames']} P-frames)")
+        print(format_table(out["rows"]))
+        print(f"wrote {json_path} and {png}")
+    return 0
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("bench", help="speed-accuracy benchmark of the update on synthetic scenes",
+                              description="The speed-accuracy trade of the CoDGS update on synthetic scenes: baselines, presets and "
+                              "(--sweep) knobs varied one at a time; a table, a JSON and a Pareto plot.")
+    _add_arguments(p)
+    p.set_defaults(func=bench_command)
+

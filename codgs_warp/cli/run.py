@@ -1,0 +1,345 @@
+"""``codgs-warp run``: stream a dataset through the CoDGS update, with baselines, metrics, videos and plots.
+
+Writes into ``--out``:
+
+* ``metrics.json`` — :meth:`codgs_warp.results.StreamResult.to_dict` (frames, device, versions, config, methods);
+* ``frames.csv`` — one row per frame and method: PSNR, SSIM, motion errors, ms per stage;
+* ``videos/<test camera>.mp4`` — the codec method's rendering beside the reference, per test camera, captioned
+  with the method, the frame (index and I/P) and its PSNR;
+* ``gop_psnr_ssim.png`` — PSNR / SSIM over the frames for every method and the gain over static (paper fig. 3);
+* with ``--save-gaussians``: ``gaussians/%06d.ply``, the codec Gaussians of every frame (keyframe order).
+
+Every file is written atomically (temporary name, then renamed); if the stream stops early, what was computed
+up to then is still written (``metrics.json`` then says ``"complete": false``); an error before the first frame
+leaves no output folder behind. Before the first frame the Warp kernels are loaded (not timed) and the alignment
+check runs (:mod:`codgs_warp.alignment`); its result is printed under the summary and kept in ``metrics.json``.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import sys
+import warnings
+
+from .options import add_decoder_arguments
+
+__all__ = ["register", "run_command", "summary_table", "run_notes", "video_captions", "DEFAULT_BASELINES"]
+
+DEFAULT_BASELINES = "static,oracle,flow"
+"""The ``--baselines`` default (the oracle is dropped where there is no ground truth)."""
+
+
+def summary_table(metrics: dict) -> str:
+    """A plain-text table: per method PSNR/SSIM (P-frame mean and last frame), gain over static, motion error, ms."""
+    head = ["method", "PSNR P", "SSIM P", "PSNR last", "dPSNR last", "oracle share", "err mm last", "seen", "unseen", "e2e ms", "fps"]
+    rows = []
+
+    def f(v, fmt):
+        return "-" if v is None or (isinstance(v, float) and not math.isfinite(v)) else format(v, fmt)
+
+    for name, m in metrics["methods"].items():
+        s = m.get("summary", {})
+        rows.append(
+            [
+                name,
+                f(s.get("psnr_mean_p"), ".2f"),
+                f(s.get("ssim_mean_p"), ".4f"),
+                f(s.get("psnr_last"), ".2f"),
+                f(s.get("delta_psnr_last_vs_static"), "+.2f") if name != "static" else "",
+                f(s.get("oracle_gain_share_last"), ".0%") if name not in ("static", "oracle") else "",
+                f(s.get("motion_error_mm_last"), ".1f"),
+                f(s.get("motion_error_seen_mm_last"), ".1f"),
+                f(s.get("motion_error_unseen_mm_last"), ".1f"),
+                f(s.get("end_to_end_ms_mean_p"), ".1f"),
+                f(m.get("fps_serial"), ".1f"),
+            ]
+        )
+    widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(head)]
+    def line(cells):
+        return "  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(cells, widths)))
+
+    lines = [line(head)] + [line(r) for r in rows]
+    return "\n".join(lines)
+
+
+def run_notes(metrics: dict) -> str:
+    """The lines printed under the summary table: frames streamed of those asked, kernel warm-up, alignment check."""
+    lines = []
+    n, req = metrics.get("frames"), metrics.get("frames_requested")
+    avail = metrics.get("frames_available")
+    line = f"frames: {n} streamed"
+    if req is not None and req != n:
+        line += f" of {req} requested" + (f" (the stream has {avail})" if avail is not None and avail < req else " (stopped early)")
+    lines.append(line + "; PSNR/SSIM on the held-out cameras, ms per P-frame (mean)")
+    w = metrics.get("warmup_ms")
+    if w is not None:
+        lines.append(f"Warp kernels loaded (compiled on a first run) in {w / 1000:.1f} s before the first frame; not in the timings")
+    a = metrics.get("alignment")
+    if a:
+        psnr = a.get("psnr")
+        fig = "-" if psnr is None else f"{psnr:.1f} dB"
+        if a.get("ok"):
+            lines.append(f"alignment check: keyframe vs decoded frame {a.get('frame', 0)} of the train cameras {fig} PSNR (ok, >= {a.get('threshold'):g} dB)")
+        else:
+            lines.append(f"alignment check FAILED: {fig} PSNR (< {a.get('threshold'):g} dB, or a camera far below the others): the keyframe "
+                         "does not match this calibration and videos, so the numbers above do not mean what they say. "
+                         + " ".join(a.get("causes") or []))
+    return "\n".join(lines)
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "run",
+        help="stream a dataset: decode, update from codec MVs, render the test views; metrics, baselines, videos",
+        description="Stream a multi-view H.264 dataset through the CoDGS update; writes metrics.json, frames.csv, "
+        "videos/<cam>.mp4, gop_psnr_ssim.png (and gaussians/%%06d.ply) into --out.",
+    )
+    p.add_argument("dataset", nargs="?", help="dataset folder (synthetic, PanopticSports, N3DV or COLMAP capture layout)")
+    p.add_argument("--layout", default=None, choices=["synthetic", "panoptic", "n3dv", "colmap"], help="force the dataset layout (default: detected)")
+    from ..config import PRESETS
+
+    p.add_argument("--preset", default="medium", choices=list(PRESETS),
+                   help="update preset: light | medium | heavy (ours, default medium), or the paper's own update paper-light | "
+                   "paper-medium | paper-heavy (codgs_warp.config.PRESETS)")
+    p.add_argument("--device", default=None, help="Warp device, e.g. cuda:0 or cpu (default: CUDA when present)")
+    p.add_argument("--frames", type=int, default=None, help="stream only the first N frames")
+    p.add_argument("--out", default=None, help="output folder (default: runs/<dataset>-<preset>)")
+    p.add_argument("--keyframes", default=None, metavar="PATH",
+                   help="keyframe source (overrides the dataset's): a folder of %%06d.ply named by frame, one .ply (frame 0), an INRIA "
+                        "3DGS output folder (point_cloud/iteration_<N>/point_cloud.ply, the highest N) or a Dynamic 3D Gaussians params.npz")
+    p.add_argument("--test-cameras", default=None, metavar="NAMES",
+                   help="held-out cameras, comma-separated names or indices into the cameras sorted by name (COLMAP and N3DV "
+                        "layouts; default: the first camera, cam00 for N3DV); the others stream")
+    p.add_argument("--gop", type=int, default=None, metavar="N",
+                   help="I-frame period of the low-delay re-encode of the input videos (COLMAP, N3DV, PanopticSports; default: "
+                        "frame 0 only); every I-frame needs a keyframe")
+    p.add_argument("--downsample", type=float, default=None, metavar="F",
+                   help="working resolution as a factor of the calibrated image size (COLMAP default 1, N3DV default 0.5)")
+    p.add_argument("--min-alignment-psnr", type=float, default=None, metavar="DB",
+                   help="threshold of the alignment check of frame 0's keyframe against the decoded frame 0 (default 20 dB)")
+    p.add_argument("--no-alignment-check", action="store_true", help="skip the alignment check before streaming")
+    p.add_argument("--baselines", default=DEFAULT_BASELINES, help=f"comma list of static, oracle, flow, or 'none' (default {DEFAULT_BASELINES}; oracle only where there is ground truth)")
+    p.add_argument("--save-gaussians", action="store_true", help="write the codec Gaussians of every frame as gaussians/%%06d.ply")
+    p.add_argument("--propagate", action="store_true", help="at an I-frame without keyframe keep propagating instead of stopping")
+    add_decoder_arguments(p)
+    p.add_argument("--no-video", action="store_true", help="do not write the side-by-side mp4s")
+    p.add_argument("--demo", action="store_true", help="synthesize the tiny scene into the cache (once) and stream it")
+    p.set_defaults(func=run_command)
+
+
+def _parse_baselines(text: str, has_gt: bool, explicit: bool) -> list[str]:
+    """``--baselines`` as a list ('none' or empty: none); the oracle is refused without ground truth when asked for
+    explicitly, and dropped from the default."""
+    from ..baselines import check_baselines
+
+    if text is None or text.strip().lower() in ("", "none"):
+        return []
+    out = list(check_baselines(text.split(","), where="--baselines"))
+    if "oracle" in out and not has_gt:
+        if explicit:
+            raise ValueError("--baselines: the oracle baseline needs ground truth (a synthetic dataset)")
+        out.remove("oracle")
+    return out
+
+
+def _check_out(out) -> None:
+    """``--out`` must name a folder (existing or not), before anything runs: not an empty string, not a file."""
+    if out is None:
+        return
+    if not str(out).strip():
+        raise ValueError("--out: the output folder is an empty string; name a folder, or leave --out away for runs/<dataset>-<preset>")
+    if os.path.exists(out) and not os.path.isdir(out):
+        raise ValueError(f"{out}: --out names a file, not a folder; the run writes metrics.json, frames.csv and more into a folder")
+
+
+def _dataset_options(args, layout: str) -> dict:
+    """open_dataset options from --test-cameras, --gop, --downsample, refused where the layout has no such choice."""
+    opts = {}
+    if getattr(args, "test_cameras", None) is not None:
+        if layout not in ("colmap", "n3dv"):
+            raise ValueError(f"--test-cameras: the {layout} layout fixes its held-out cameras (test_meta.json); the option applies to "
+                             "COLMAP and N3DV captures")
+        tokens = [t.strip() for t in args.test_cameras.split(",") if t.strip()]
+        if not tokens:
+            raise ValueError("--test-cameras: give at least one camera name or index")
+        opts["test_cameras"] = tokens
+    if getattr(args, "gop", None) is not None:
+        if args.gop < 1:
+            raise ValueError(f"--gop must be a positive integer, got {args.gop}")
+        if layout == "synthetic":
+            raise ValueError("--gop: a synthetic dataset's streams are already low delay (their GOP is in dataset.json); --gop sets the "
+                             "re-encode of COLMAP, N3DV and PanopticSports inputs")
+        opts["gop"] = args.gop
+    if getattr(args, "downsample", None) is not None:
+        if layout not in ("colmap", "n3dv"):
+            raise ValueError(f"--downsample: the {layout} layout streams at its calibrated size; the option applies to COLMAP and N3DV captures")
+        if not args.downsample > 0:
+            raise ValueError(f"--downsample must be positive, got {args.downsample}")
+        opts["downsample"] = args.downsample
+    return opts
+
+
+def _remove_if_empty(folder: str) -> None:
+    """Remove ``folder`` (created by this run) when no file was written under it."""
+    import shutil
+
+    if os.path.isdir(folder) and not any(files for _, _, files in os.walk(folder)):
+        shutil.rmtree(folder, ignore_errors=True)
+
+
+def video_captions(fr, c: int, cam: str, method: str = "codec") -> tuple[str, str]:
+    """The (left, right) captions of test camera ``c``'s video frame: the method, the frame and its PSNR; the reference."""
+    from ..plots import METHOD_STYLE
+
+    m = fr.methods[method]
+    p = m.psnr_per_camera[c] if c < len(m.psnr_per_camera) else m.psnr
+    ps = f"{p:.2f} dB" if p is not None and math.isfinite(p) else "- dB"
+    label = METHOD_STYLE.get(method, {"label": method})["label"].split(" (")[0]
+    return (f"{label} | frame {fr.index} {fr.kind} | PSNR {ps}", f"reference | camera {cam} (held out)")
+
+
+
+def run_command(args) -> int:
+    """``codgs-warp run``: open the dataset (or the demo), stream it, write the outputs, print the summary."""
+    from .._warp import get_device
+
+    device = get_device(args.device)  # an unknown device fails here, before anything is written
+    path = _dataset_path(args, device)
+    if args.frames is not None and args.frames <= 0:
+        raise ValueError(f"--frames must be positive, got {args.frames}")
+    _check_out(args.out)
+    ds, ctl, name, out = _controller(args, path, device)
+    total = ds.num_frames if args.frames is None else min(args.frames, ds.num_frames)
+    if args.frames is not None and args.frames > ds.num_frames:
+        warnings.warn(f"--frames {args.frames}: the stream has only {ds.num_frames} frames; streaming all {ds.num_frames} "
+                      "(metrics.json records both: frames_requested and frames)")
+    created = not os.path.exists(out)
+    if ctl.warmup or ctl.alignment_check:
+        sys.stderr.write("codgs-warp: loading the Warp kernels (compiled on a first run, then cached) and checking the keyframe "
+                         "against frame 0 of the train cameras\n")
+    ctl.prepare()  # warnings (a failed alignment check) come before the progress bar, not inside it
+    try:
+        os.makedirs(out, exist_ok=True)
+    except OSError as e:
+        raise OSError(f"{out}: cannot create the output folder (--out): {e.strerror or e}") from None
+    videos = _open_videos(args, ds, out)
+    complete = False
+    metrics = None
+    try:
+        _stream_to(ctl, total, videos, args, ds, out)
+        complete = True
+    finally:
+        _close_videos(videos)
+        if ctl.result is not None and ctl.result.frames:
+            metrics = _write_results(ctl.result, args, ds, out, name, total, complete)
+        if metrics is None and created:
+            _remove_if_empty(out)  # an error before the first frame leaves no empty output folder
+    if metrics is None:
+        raise ValueError(f"{ds.root}: no frame could be streamed")
+    print(summary_table(metrics))
+    print(run_notes(metrics))
+    print(f"wrote {out}: metrics.json, frames.csv, gop_psnr_ssim.png" + (", videos/" if videos else "") + (", gaussians/" if args.save_gaussians else ""))
+    return 0
+
+
+def _dataset_path(args, device) -> str:
+    """The DATASET argument, or the demo scene (generated into the cache once) with ``--demo``."""
+    if args.demo:
+        from ..io import user_cache_dir
+        from ..io.synthetic_cache import DEMO_NAME, demo_dataset
+
+        if args.dataset:
+            raise ValueError("run: give a DATASET or --demo, not both")
+        sys.stderr.write(f"codgs-warp: demo scene in {os.path.join(user_cache_dir(), DEMO_NAME)}\n")
+        return demo_dataset(device=device)
+    if args.dataset:
+        return args.dataset
+    raise ValueError("run: give a DATASET folder or --demo")
+
+
+def _controller(args, path: str, device):
+    """(dataset, StreamController, dataset name, output folder) from the command's options."""
+    from ..config import UpdateConfig
+    from ..io import detect_layout, open_dataset
+    from ..stream import StreamController
+
+    layout = args.layout or detect_layout(path if os.path.isdir(path) else os.path.dirname(os.path.abspath(path)))
+    ds = open_dataset(path, layout=layout, **_dataset_options(args, layout))
+    explicit = args.baselines != DEFAULT_BASELINES
+    baselines = _parse_baselines(args.baselines, bool(getattr(ds, "has_ground_truth", False)), explicit)
+    config = UpdateConfig.preset(args.preset)
+    name = os.path.basename(os.path.normpath(os.fspath(ds.root)))
+    out = args.out if args.out is not None else os.path.join("runs", f"{name}-{args.preset}")
+    ctl = StreamController(
+        ds,
+        config,
+        device=device,
+        keyframes=args.keyframes,
+        alignment_check=not getattr(args, "no_alignment_check", False),
+        min_alignment_psnr=getattr(args, "min_alignment_psnr", None),
+        on_missing_keyframe="propagate" if args.propagate else "error",
+        baselines=baselines,
+        keep_renders=not args.no_video,
+        threads=args.threads,
+        decode_backend=args.decode_backend,
+    )
+    return ds, ctl, name, out
+
+
+def _open_videos(args, ds, out: str) -> dict:
+    """One side-by-side video per test camera (none with ``--no-video``); the ``gaussians/`` folder when asked for."""
+    from ..outputs import SideBySideVideo
+
+    videos = {}
+    if not args.no_video:
+        os.makedirs(os.path.join(out, "videos"), exist_ok=True)
+        videos = {c: SideBySideVideo(os.path.join(out, "videos", f"{cam}.mp4"), fps=ds.fps or 30) for c, cam in enumerate(ds.test.names)}
+    if args.save_gaussians:
+        os.makedirs(os.path.join(out, "gaussians"), exist_ok=True)
+    return videos
+
+
+def _close_videos(videos: dict) -> None:
+    """Finish every video; a video that cannot be finished is warned about, never at the cost of the metrics."""
+    for v in videos.values():
+        try:
+            v.close()
+        except Exception as e:  # noqa: BLE001 - never lose the metrics over a video
+            warnings.warn(f"{v.path}: could not finish the video ({e})")
+
+
+def _stream_to(ctl, total: int, videos: dict, args, ds, out: str) -> None:
+    """Stream ``total`` frames under a progress bar, writing each frame's video frames (and PLY) as it comes."""
+    from tqdm import tqdm
+
+    with tqdm(total=total, desc="stream", unit="frame", file=sys.stderr, disable=None) as bar:
+        for fr in ctl.stream(total):
+            codec = fr.methods["codec"]
+            for c, v in videos.items():
+                ref = None if fr.reference is None else fr.reference[c]
+                v.write(codec.render[c], ref, captions=video_captions(fr, c, ds.test.names[c]))
+            if args.save_gaussians:
+                ctl.gaussians.save_ply(os.path.join(out, "gaussians", f"{fr.index:06d}.ply"))
+            bar.set_postfix_str(f"{fr.kind} psnr {codec.psnr:.2f} e2e {codec.ms.get('end_to_end', 0):.0f}ms", refresh=False)
+            bar.update(1)
+            for m in fr.methods.values():
+                m.render = None  # written; free the memory
+            fr.reference = None
+
+
+def _write_results(result, args, ds, out: str, name: str, total: int, complete: bool) -> dict:
+    """Write ``metrics.json``, ``frames.csv`` and the GOP plot of the frames streamed; returns the metrics dict."""
+    from ..outputs import write_frames_csv, write_json
+    from ..plots import plot_gop, save_figure
+
+    metrics = result.to_dict()
+    metrics["frames_requested"] = args.frames if args.frames is not None else ds.num_frames
+    metrics["frames_available"] = ds.num_frames
+    metrics["complete"] = bool(complete and len(result.frames) == total)
+    metrics["preset"] = args.preset
+    write_json(metrics, os.path.join(out, "metrics.json"))
+    write_frames_csv(metrics, os.path.join(out, "frames.csv"))
+    stopped = "" if metrics["complete"] else f" (stopped after {len(result.frames)} of {total} frames)"
+    save_figure(plot_gop(metrics, title=f"{name} — {args.preset}{stopped}"), os.path.join(out, "gop_psnr_ssim.png"))
+    return metrics

@@ -1,0 +1,116 @@
+"""Synthetic datasets generated once and kept in the user cache: the demo scene of ``codgs-warp run --demo`` and
+``codgs-warp view --demo``, the bench's scenes, and any preset / length / seed / encoder setting asked for.
+
+A cached dataset is reused when its ``dataset.json`` records the settings asked for and it opens; otherwise it is
+regenerated (with a warning when a damaged or stale one is replaced). Generation writes to a temporary sibling folder
+renamed into place, so that an interrupted run leaves no half dataset under the final name.
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+
+from .base import user_cache_dir
+
+__all__ = ["synthetic_dataset", "cached_dataset_ok", "demo_dataset", "DEMO_FRAMES", "DEMO_GOP", "DEMO_NAME"]
+
+DEMO_FRAMES = 12
+"""Frames of the demo scene."""
+DEMO_GOP = 8
+"""I-frame period of the demo scene."""
+DEMO_NAME = "demo-tiny"
+"""Folder of the demo scene in the cache."""
+
+
+def synthetic_dataset(preset: str, *, frames: int, gop: int | None, seed: int = 0, device=None, root: str | None = None, name: str | None = None, progress: bool = True, **encoder) -> str:
+    """Path of the cached synthetic dataset ``<root>/<name>``, generated once (``root`` default
+    :func:`codgs_warp.io.user_cache_dir`, ``name`` default ``<preset>-f<frames>-g<gop>-s<seed>``). ``encoder``:
+    ``x264_preset`` / ``x264_params`` / ``crf`` passed to the synthetic writer.
+
+    Generation writes to a temporary sibling folder ``<name>.partial<pid>`` renamed into place, so an interrupted
+    run leaves no half dataset behind; the folders of killed runs (their process gone) are removed here.
+    """
+    import shutil
+
+    from ..synth import write_dataset
+
+    root = root or user_cache_dir()
+    name = name or f"{preset}-f{frames}-g{gop or 0}-s{seed}"
+    path = os.path.join(root, name)
+    x264_preset = encoder.get("x264_preset")
+    if cached_dataset_ok(path, preset=preset, frames=frames, gop=gop, seed=seed, x264_preset=x264_preset):
+        return path
+    os.makedirs(root, exist_ok=True)
+    _remove_stale_partials(root, name)
+    tmp = f"{path}.partial{os.getpid()}"
+    if os.path.exists(tmp):
+        shutil.rmtree(tmp)
+    try:
+        write_dataset(tmp, preset=preset, frames=frames, gop=gop, seed=seed, device=device, progress=progress, **encoder)
+        if cached_dataset_ok(path, preset=preset, frames=frames, gop=gop, seed=seed, warn=False, x264_preset=x264_preset):  # another process finished first
+            shutil.rmtree(tmp, ignore_errors=True)
+        else:
+            if os.path.exists(path):
+                shutil.rmtree(path)
+            os.replace(tmp, path)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return path
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:
+        return True  # exists (another user's) or cannot tell: keep its folder
+    return True
+
+
+def _remove_stale_partials(root: str, name: str) -> None:
+    """Remove ``<root>/<name>.partial<pid>`` folders left by runs that were killed (no process with that pid)."""
+    import shutil
+
+    prefix = f"{name}.partial"
+    for entry in os.listdir(root):
+        if entry.startswith(prefix) and entry[len(prefix):].isdigit():
+            pid = int(entry[len(prefix):])
+            if pid != os.getpid() and not _pid_alive(pid):
+                shutil.rmtree(os.path.join(root, entry), ignore_errors=True)
+
+
+def cached_dataset_ok(path: str, *, preset: str, frames: int, gop, seed: int, warn: bool = True, x264_preset: str | None = None) -> bool:
+    """Whether ``path`` holds a complete dataset written with these settings and readable by ``open_dataset``
+    (a stale or damaged cache entry is regenerated, with a warning)."""
+    djson = os.path.join(path, "dataset.json")
+    if not os.path.isfile(djson):
+        return False
+    from . import open_dataset
+    from .base import load_json
+
+    try:
+        info = load_json(djson)
+        from ..synth.dataset import DATASET_FORMAT
+
+        want = {"preset": preset, "frames": frames, "gop": gop, "seed": seed, "format": DATASET_FORMAT}
+        if x264_preset is not None:
+            want["x264_preset"] = x264_preset
+        got = {k: info.get(k) for k in want}
+        if got != want:
+            raise ValueError(f"written with {got}, wanted {want}")
+        open_dataset(path)
+        return True
+    except (OSError, ValueError) as e:
+        if warn:
+            warnings.warn(f"{path}: cached dataset not usable ({str(e).splitlines()[0] if str(e) else type(e).__name__}); regenerating it")
+        return False
+
+
+def demo_dataset(device=None, *, root: str | None = None, progress: bool = True) -> str:
+    """The demo: the tiny synthetic scene, :data:`DEMO_FRAMES` frames with an I-frame every :data:`DEMO_GOP`, cached as
+    :data:`DEMO_NAME` under ``root`` (default the user cache)."""
+    return synthetic_dataset("tiny", frames=DEMO_FRAMES, gop=DEMO_GOP, seed=0, device=device, root=root, name=DEMO_NAME, progress=progress)
+

@@ -1,0 +1,117 @@
+"""The package's layers, read from its source: the command line (``codgs_warp.cli``) sits on top and the library
+never imports it; the browser viewer is application code the library never imports; no private name
+(``_something``) is imported from another module of the package.
+
+The walk reads every ``import`` statement of every module, those inside functions included (the package imports
+lazily), and resolves relative imports against the module's own package.
+"""
+
+from __future__ import annotations
+
+import ast
+import os
+import subprocess
+import sys
+
+import pytest
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(HERE)
+PACKAGE = os.path.join(ROOT, "codgs_warp")
+
+ENTRY_SHIMS = {"codgs_warp.__main__", "codgs_warp.bench"}
+"""Entry points that only forward to the command line (``python -m codgs_warp``, ``python -m codgs_warp.bench``, the
+README's commands): they import it and nothing imports them."""
+
+
+def _modules() -> dict[str, str]:
+    """Module name -> file of every module under codgs_warp/ (the kernels live in kernels/, installed beside)."""
+    out = {}
+    for folder, _, files in os.walk(PACKAGE):
+        for name in files:
+            if not name.endswith(".py"):
+                continue
+            rel = os.path.relpath(os.path.join(folder, name), ROOT)[:-3].split(os.sep)
+            if rel[-1] == "__init__":
+                rel = rel[:-1]
+            out[".".join(rel)] = os.path.join(folder, name)
+    return out
+
+
+def _imports(module: str, path: str) -> list[tuple[int, str, list[str]]]:
+    """(line, absolute module imported, names imported from it) for every import statement of the file."""
+    with open(path, encoding="utf-8") as f:
+        tree = ast.parse(f.read(), path)
+    package = module if path.endswith("__init__.py") else module.rpartition(".")[0]
+    out = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            out += [(node.lineno, a.name, []) for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = package.split(".")
+                base = base[: len(base) - (node.level - 1)]
+                target = ".".join(base + ([node.module] if node.module else []))
+            else:
+                target = node.module or ""
+            out.append((node.lineno, target, [a.name for a in node.names]))
+    return out
+
+
+def _in(name: str, package: str) -> bool:
+    return name == package or name.startswith(package + ".")
+
+
+MODULES = _modules()
+
+
+def test_the_walk_sees_the_whole_package():
+    for name in ("codgs_warp", "codgs_warp.stream", "codgs_warp.cli", "codgs_warp.cli.run", "codgs_warp.viewer.app", "codgs_warp.io.synthetic_cache"):
+        assert name in MODULES
+    # a lazy import inside a function is seen too
+    assert any(t == "codgs_warp.stream" for _, t, _ in _imports("codgs_warp.cli.run", MODULES["codgs_warp.cli.run"]))
+
+
+@pytest.mark.parametrize("layer", ["codgs_warp.cli", "codgs_warp.viewer"])
+def test_the_library_never_imports_the_layers_on_top(layer):
+    """Nothing below the command line imports it; nothing but the command line (and the viewer itself) imports the viewer."""
+    above = {"codgs_warp.cli": ("codgs_warp.cli",), "codgs_warp.viewer": ("codgs_warp.cli", "codgs_warp.viewer")}[layer]
+    bad = []
+    for module, path in MODULES.items():
+        if module in ENTRY_SHIMS or any(_in(module, a) for a in above):
+            continue
+        for line, target, names in _imports(module, path):
+            hits = [target] if _in(target, layer) else [f"{target}.{n}" for n in names if _in(f"{target}.{n}", layer)]
+            bad += [f"{os.path.relpath(path, ROOT)}:{line} imports {h}" for h in hits]
+    assert not bad, "\n".join(bad)
+
+
+def test_no_private_name_crosses_modules():
+    """``from codgs_warp.x import _y`` outside x: a name another module needs is public, or its user lives beside it."""
+    bad = []
+    for module, path in MODULES.items():
+        for line, target, names in _imports(module, path):
+            if not _in(target, "codgs_warp") or target == module:
+                continue
+            bad += [f"{os.path.relpath(path, ROOT)}:{line} imports {target}.{n}" for n in names if n.startswith("_") and not n.startswith("__")]
+    assert not bad, "\n".join(bad)
+
+
+def test_entry_shims_only_forward():
+    """The shims import nothing of the package but the command line (and the version, for --version)."""
+    for module in ENTRY_SHIMS:
+        for line, target, _ in _imports(module, MODULES[module]):
+            assert not _in(target, "codgs_warp") or _in(target, "codgs_warp.cli"), f"{module}:{line} imports {target}"
+
+
+def test_building_the_command_line_loads_no_viewer_module():
+    """The library's modules load none of the command line or the viewer; building the parser loads no viewer
+    module and not viser (the view subcommand imports them when it runs)."""
+    code = ("import sys, codgs_warp, codgs_warp.stream, codgs_warp.viz, codgs_warp.render, codgs_warp.motion, codgs_warp.benchmark,"
+            " codgs_warp.io, codgs_warp.io.synthetic_cache, codgs_warp.codec, codgs_warp.outputs;"
+            "lib = [m for m in sys.modules if m.startswith(('codgs_warp.viewer', 'codgs_warp.cli'))];"
+            "import codgs_warp.cli; codgs_warp.cli.build_parser();"
+            "ui = [m for m in sys.modules if m.startswith('codgs_warp.viewer') or m == 'viser'];"
+            "print(lib, ui); sys.exit(1 if lib or ui else 0)")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert r.returncode == 0, r.stdout + r.stderr
