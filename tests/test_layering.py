@@ -115,3 +115,14 @@ def test_building_the_command_line_loads_no_viewer_module():
             "print(lib, ui); sys.exit(1 if lib or ui else 0)")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_every_package_is_installed():
+    """pyproject.toml lists the packages explicitly: every folder of codgs_warp/ with an __init__.py is among them (a
+    package missing there is absent from an installed copy, and its imports fail only there)."""
+    import tomllib
+
+    with open(os.path.join(ROOT, "pyproject.toml"), "rb") as f:
+        listed = set(tomllib.load(f)["tool"]["setuptools"]["packages"])
+    found = {m for m, p in MODULES.items() if p.endswith("__init__.py")}
+    assert found <= listed, f"not in pyproject.toml [tool.setuptools] packages: {sorted(found - listed)}"
