@@ -100,7 +100,7 @@ class Counter:
 
     def install(self):
         from codgs_warp.motion import MotionUpdater
-        from codgs_warp.render import Rasterizer
+        from codgs_warp.rendering import Rasterizer
         from codgs_warp.stream import StreamController
 
         def launch_event(kernel, *a, **k):

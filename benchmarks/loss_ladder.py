@@ -115,7 +115,7 @@ def run_ladder(scene: str, configs, *, frames: int = 16, device="cpu", progress:
     from codgs_warp.codec import MultiViewReader
     from codgs_warp.io import open_dataset
     from codgs_warp.motion import MotionUpdater
-    from codgs_warp.render import Rasterizer
+    from codgs_warp.rendering import Rasterizer
     from codgs_warp.results import run_info
     from codgs_warp.io.synthetic_cache import synthetic_dataset
 

@@ -256,7 +256,7 @@ def time_preset(name, cfg, rig, g0, motions, device, runs, warmup) -> dict:
     up_total = MotionUpdater(cfg, rig, device=device, timing=False)
     total, total_nodepth = [], []
     depth = up_total._depth_rig
-    from codgs_warp.render import Rasterizer
+    from codgs_warp.rendering import Rasterizer
 
     ras = Rasterizer(device)
     buf = ras.render(g0, depth, mode="depth")
@@ -338,7 +338,7 @@ def main(argv=None) -> int:
     rig = make_rig(C, W, H)
     pm = part_motions()
     g1, m_true = moved_gaussians(g0, part, pm, device)
-    from codgs_warp.render import Rasterizer
+    from codgs_warp.rendering import Rasterizer
 
     dt = Rasterizer(device).render(g1, rig, mode="depth").depth.numpy()
     motions = synth_motion_vectors(rig, dt, pm, np.random.default_rng(2))

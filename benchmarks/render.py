@@ -41,7 +41,7 @@ import warp as wp
 import codgs_warp
 from codgs_warp.cameras import CameraRig
 from codgs_warp.gaussians import Gaussians, rgb_to_sh
-from codgs_warp.render import Rasterizer
+from codgs_warp.rendering import Rasterizer
 from codgs_warp.synth.geometry import look_at_viewmat, quat_from_matrix
 
 GSPLAT_H100_MS = {  # gsplat 1.5.3 on an H100, same kind of scene (from the design brief)

@@ -102,7 +102,7 @@ def check_alignment(gaussians, rig, images: np.ndarray, *, background=(0.0, 0.0,
         images: uint8 [C,H,W,3] their decoded frame ``frame``, rig order.
         background: RGB in [0,1] of the dataset.
         min_psnr: the threshold, dB.
-        rasterizer: a :class:`~codgs_warp.render.Rasterizer` to reuse (None: a new one on the keyframe's device).
+        rasterizer: a :class:`~codgs_warp.rendering.Rasterizer` to reuse (None: a new one on the keyframe's device).
         training_cameras: the cameras the keyframe was trained with, as :func:`codgs_warp.io.keyframes.read_inria_cameras`
             returns them (an INRIA ``cameras.json``), to tell a keyframe of another coordinate frame apart.
     Returns:
@@ -111,7 +111,7 @@ def check_alignment(gaussians, rig, images: np.ndarray, *, background=(0.0, 0.0,
         a keyframe that covers little of the views, and the general causes (another coordinate frame, another
         image scale).
     """
-    from .render import Rasterizer
+    from .rendering import Rasterizer
 
     images = np.asarray(images)
     C, H, W = rig.count, rig.height, rig.width

@@ -105,7 +105,7 @@ class StreamController:
         decode_backend: "thread" or "process" (spawned decoder processes; see ``codgs_warp.codec.multiview``).
         flow_preset: DIS preset of the flow baseline.
         near: near plane of every render (the updates' depth and the test views), metres, or "auto": at every
-            keyframe, :func:`codgs_warp.render.scene_near_plane` of that keyframe for the train and test cameras
+            keyframe, :func:`codgs_warp.rendering.scene_near_plane` of that keyframe for the train and test cameras
             (a fraction of their distance to the scene, so that a scene in millimetres renders as one in metres).
             :attr:`near_m` holds the value in use.
         alignment_check: run the alignment check before streaming (default True); min_alignment_psnr: its threshold (dB).
@@ -153,7 +153,7 @@ class StreamController:
         self.evaluate, self.keep_renders = evaluate, keep_renders
         self.threads, self.decode_backend, self.flow_preset = threads, decode_backend, flow_preset
         if near != "auto":
-            from .render import check_near
+            from .rendering import check_near
 
             near = check_near(near, "StreamController")
         self.near = near
@@ -258,7 +258,7 @@ class StreamController:
 
     def _set_near(self, g: Gaussians) -> None:
         """The near plane of every render from this keyframe on: fixed, or a fraction of the cameras' distance to it."""
-        from .render import Rasterizer, scene_near_plane
+        from .rendering import Rasterizer, scene_near_plane
 
         if self.near == "auto":
             means = g.means_numpy()
@@ -359,7 +359,7 @@ class StreamController:
     def _build(self) -> None:
         """The updaters (codec, and flow when it runs), the test views' rasterizer and their camera arrays."""
         from .motion import MotionUpdater
-        from .render import Rasterizer
+        from .rendering import Rasterizer
 
         self._updater = MotionUpdater(self.config, self.train, device=self.device, timing=True)
         if "flow" in self.baselines:

@@ -25,7 +25,7 @@ Conventions (docs/INTERFACES.md, "Rendering"; the NumPy twin is ``tests/referenc
   ``depth = sum w z / sum w`` (0 where ``sum w = 0``) with ``w = alpha T``, and (depth+id mode) the index of the
   Gaussian of the largest ``w`` (the first in depth order among equal weights; -1 where none contributes).
 
-Pipeline (orchestrated by ``codgs_warp.render.Rasterizer``): ``project_gaussians_*`` (one thread per camera x
+Pipeline (one launcher per stage in ``codgs_warp.rendering``, sequenced by its ``Rasterizer``): ``project_gaussians_*`` (one thread per camera x
 Gaussian) -> inclusive ``wp.utils.array_scan`` of the tile counts -> ``emit_intersections`` (int64 keys: camera
 tile id ``cam * tiles_per_cam + ty * tiles_x + tx`` in the high 32 bits, depth float bits low; values: the
 Gaussian-major splat index ``n * C + cam``) -> ``pad_intersections`` (device-side count, sentinel keys past it) ->
@@ -112,25 +112,28 @@ def splat_tile_rect(s: vec8, tiles_x: int, tiles_y: int) -> wp.vec4i:
 
 
 def _make_project_kernel(with_color: bool):
+    # Longer than 60 lines: one thread's whole projection (camera transform, covariance, EWA Jacobian, conic, radius,
+    # tile rectangle, SH colour) reads as the formula it implements, step by step, each a @wp.func where it has a
+    # NumPy twin of its own; cutting the rest into functions would only pass a dozen registers back and forth.
     @wp.kernel(enable_backward=False)
     def project_gaussians(
-        means: wp.array(dtype=wp.vec3),  # [N] metres, world
-        quats: wp.array(dtype=wp.vec4),  # [N] wxyz
-        log_scales: wp.array(dtype=wp.vec3),  # [N] log metres
-        opacity_logits: wp.array(dtype=wp.float32),  # [N]
-        sh: wp.array2d(dtype=wp.vec3),  # [N, K]
-        Ks: wp.array(dtype=wp.mat33),  # [C] pixels
-        viewmats: wp.array(dtype=wp.mat44),  # [C] world->camera
+        means: wp.array[wp.vec3],  # [N] metres, world
+        quats: wp.array[wp.vec4],  # [N] wxyz
+        log_scales: wp.array[wp.vec3],  # [N] log metres
+        opacity_logits: wp.array[wp.float32],  # [N]
+        sh: wp.array2d[wp.vec3],  # [N, K]
+        Ks: wp.array[wp.mat33],  # [C] pixels
+        viewmats: wp.array[wp.mat44],  # [C] world->camera
         num_cameras: int,
         width: int,
         height: int,
         tiles_x: int,
         tiles_y: int,
         near: float,
-        splats: wp.array(dtype=vec8),  # [N*C] out, index n * C + cam
-        colors: wp.array(dtype=wp.vec3),  # [N*C] out (written only when with_color)
-        tiles_touched: wp.array(dtype=wp.int64),  # [N*C] out: tiles of the rectangle, 0 = culled
-        counts: wp.array(dtype=wp.int64),  # [3] in/out: counts[2] += pairs with 0 < z < near (zeroed by the caller)
+        splats: wp.array[vec8],  # [N*C] out, index n * C + cam
+        colors: wp.array[wp.vec3],  # [N*C] out (written only when with_color)
+        tiles_touched: wp.array[wp.int64],  # [N*C] out: tiles of the rectangle, 0 = culled
+        counts: wp.array[wp.int64],  # [3] in/out: counts[2] += pairs with 0 < z < near (zeroed by the caller)
     ):
         i = wp.tid()  # Gaussian-major: the C threads of one Gaussian are adjacent (its SH is read once per warp)
         n = i // num_cameras
@@ -206,15 +209,15 @@ project_gaussians_depth = _make_project_kernel(False)
 
 @wp.kernel(enable_backward=False)
 def emit_intersections(
-    splats: wp.array(dtype=vec8),  # [C*N]
-    tiles_touched: wp.array(dtype=wp.int64),  # [C*N]
-    tile_offsets: wp.array(dtype=wp.int64),  # [C*N] inclusive scan of tiles_touched
+    splats: wp.array[vec8],  # [C*N]
+    tiles_touched: wp.array[wp.int64],  # [C*N]
+    tile_offsets: wp.array[wp.int64],  # [C*N] inclusive scan of tiles_touched
     num_cameras: int,
     tiles_x: int,
     tiles_y: int,
     capacity: wp.int64,
-    keys: wp.array(dtype=wp.int64),  # [2*capacity] out: (cam tile id << 32) | depth bits
-    values: wp.array(dtype=wp.int32),  # [2*capacity] out: splat index
+    keys: wp.array[wp.int64],  # [2*capacity] out: (cam tile id << 32) | depth bits
+    values: wp.array[wp.int32],  # [2*capacity] out: splat index
 ):
     """Write one (key, value) per tile of each splat's rectangle; entries at or past ``capacity`` are dropped
     (the caller detects that from the total in ``tile_offsets[-1]``)."""
@@ -241,12 +244,12 @@ def emit_intersections(
 
 @wp.kernel(enable_backward=False)
 def pad_intersections(
-    tile_offsets: wp.array(dtype=wp.int64),  # [M] inclusive scan (M >= 1)
+    tile_offsets: wp.array[wp.int64],  # [M] inclusive scan (M >= 1)
     capacity: wp.int64,
     sentinel_key: wp.int64,
-    keys: wp.array(dtype=wp.int64),  # [2*capacity] in/out
-    values: wp.array(dtype=wp.int32),  # [2*capacity] in/out
-    counts: wp.array(dtype=wp.int64),  # [>= 2] out: (total intersections, used = min(total, capacity))
+    keys: wp.array[wp.int64],  # [2*capacity] in/out
+    values: wp.array[wp.int32],  # [2*capacity] in/out
+    counts: wp.array[wp.int64],  # [>= 2] out: (total intersections, used = min(total, capacity))
 ):
     """Fill entries ``[used, capacity)`` with a key that sorts last; record the device-side counts."""
     i = wp.tid()
@@ -262,10 +265,10 @@ def pad_intersections(
 
 @wp.kernel(enable_backward=False)
 def find_tile_ranges(
-    keys: wp.array(dtype=wp.int64),  # [>= capacity] sorted
-    counts: wp.array(dtype=wp.int64),  # [2] (total, used)
-    tile_start: wp.array(dtype=wp.int32),  # [C*T] out (zeroed before)
-    tile_end: wp.array(dtype=wp.int32),  # [C*T] out (zeroed before)
+    keys: wp.array[wp.int64],  # [>= capacity] sorted
+    counts: wp.array[wp.int64],  # [2] (total, used)
+    tile_start: wp.array[wp.int32],  # [C*T] out (zeroed before)
+    tile_end: wp.array[wp.int32],  # [C*T] out (zeroed before)
 ):
     """Per camera tile, the range ``[start, end)`` of its sorted intersections."""
     i = wp.tid()
@@ -302,19 +305,19 @@ def splat_alpha(s: vec8, x: float, y: float) -> float:
 
 @wp.kernel(enable_backward=False)
 def sample_depth_points(
-    tile_start: wp.array(dtype=wp.int32),  # [C*T]
-    tile_end: wp.array(dtype=wp.int32),  # [C*T]
-    values: wp.array(dtype=wp.int32),  # [>= capacity] sorted splat indices
-    splats: wp.array(dtype=vec8),  # [C*N]
-    points: wp.array(dtype=wp.vec2),  # [P] continuous pixel coordinates (u, v)
-    camera_index: wp.array(dtype=wp.int32),  # [P]
+    tile_start: wp.array[wp.int32],  # [C*T]
+    tile_end: wp.array[wp.int32],  # [C*T]
+    values: wp.array[wp.int32],  # [>= capacity] sorted splat indices
+    splats: wp.array[vec8],  # [C*N]
+    points: wp.array[wp.vec2],  # [P] continuous pixel coordinates (u, v)
+    camera_index: wp.array[wp.int32],  # [P]
     num_cameras: int,
     width: int,
     height: int,
     tiles_x: int,
     tiles_per_cam: int,
-    out_depth: wp.array(dtype=wp.float32),  # [P] metres, 0 where nothing is hit
-    out_alpha: wp.array(dtype=wp.float32),  # [P]
+    out_depth: wp.array[wp.float32],  # [P] metres, 0 where nothing is hit
+    out_alpha: wp.array[wp.float32],  # [P]
 ):
     """Expected depth and alpha at arbitrary image points: the compositing of ``composite_tiles_*`` at (u, v),
     one thread per point, walking the sorted list of the tile that contains the point."""
@@ -347,23 +350,26 @@ def sample_depth_points(
 
 
 def _make_composite_kernel(with_rgb: bool, with_depth: bool, with_id: bool = False):
+    # Longer than 60 lines: the per-tile loop (shared-memory batch load, per-pixel front-to-back compositing, the
+    # block-uniform stop) must stay in one kernel body: every lane has to reach every tile operation, which a split
+    # into functions that return early would break.
     @wp.kernel(enable_backward=False)
     def composite_tiles(
-        tile_start: wp.array(dtype=wp.int32),  # [C*T]
-        tile_end: wp.array(dtype=wp.int32),  # [C*T]
-        values: wp.array(dtype=wp.int32),  # [>= capacity] sorted splat indices
-        splats: wp.array(dtype=vec8),  # [C*N]
-        colors: wp.array(dtype=wp.vec3),  # [C*N]
+        tile_start: wp.array[wp.int32],  # [C*T]
+        tile_end: wp.array[wp.int32],  # [C*T]
+        values: wp.array[wp.int32],  # [>= capacity] sorted splat indices
+        splats: wp.array[vec8],  # [C*N]
+        colors: wp.array[wp.vec3],  # [C*N]
         width: int,
         height: int,
         tiles_x: int,
         tiles_per_cam: int,
         num_cameras: int,
         background: wp.vec3,
-        out_rgb: wp.array3d(dtype=wp.vec3),  # [C, H, W]
-        out_depth: wp.array3d(dtype=wp.float32),  # [C, H, W] metres
-        out_alpha: wp.array3d(dtype=wp.float32),  # [C, H, W]
-        out_id: wp.array3d(dtype=wp.int32),  # [C, H, W] Gaussian of the largest weight w (-1: none); with_id only
+        out_rgb: wp.array3d[wp.vec3],  # [C, H, W]
+        out_depth: wp.array3d[wp.float32],  # [C, H, W] metres
+        out_alpha: wp.array3d[wp.float32],  # [C, H, W]
+        out_id: wp.array3d[wp.int32],  # [C, H, W] Gaussian of the largest weight w (-1: none); with_id only
     ):
         blk, lane = wp.tid()
         bd = wp.block_dim()

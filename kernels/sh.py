@@ -28,7 +28,7 @@ SH_C3_6 = -0.5900435899266435
 
 
 @wp.func
-def eval_sh_color(sh: wp.array2d(dtype=wp.vec3), n: int, num_coeffs: int, d: wp.vec3) -> wp.vec3:
+def eval_sh_color(sh: wp.array2d[wp.vec3], n: int, num_coeffs: int, d: wp.vec3) -> wp.vec3:
     """RGB of Gaussian ``n`` along the unit direction ``d`` (world frame); uses the first ``num_coeffs``
     coefficients (1, 4, 9 or 16 -> degree 0..3); clamped at 0, not above."""
     c = float(SH_C0) * sh[n, 0]
@@ -69,9 +69,9 @@ def eval_sh_color(sh: wp.array2d(dtype=wp.vec3), n: int, num_coeffs: int, d: wp.
 
 @wp.kernel(enable_backward=False)
 def evaluate_sh_colors(
-    sh: wp.array2d(dtype=wp.vec3),  # [N, K] SH coefficients
-    dirs: wp.array(dtype=wp.vec3),  # [N] view directions (normalised here)
-    colors: wp.array(dtype=wp.vec3),  # [N] out: RGB, >= 0
+    sh: wp.array2d[wp.vec3],  # [N, K] SH coefficients
+    dirs: wp.array[wp.vec3],  # [N] view directions (normalised here)
+    colors: wp.array[wp.vec3],  # [N] out: RGB, >= 0
 ):
     """Per-Gaussian SH colour for one direction each (a standalone entry point of :func:`eval_sh_color`)."""
     n = wp.tid()

@@ -223,7 +223,7 @@ for fit in ("kabsch", "ray"):
     md("## Rendered view before and after\nA held-out test camera at frame 1: the reference, G(0) unchanged, and G(1) after the update."),
     code("""
 from codgs_warp.metrics import psnr
-from codgs_warp.render import render
+from codgs_warp.rendering import render
 
 ref = ds.reference_images(1)
 before = render(g0, ds.test, mode="rgb", background=ds.background).rgb

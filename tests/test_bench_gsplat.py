@@ -22,7 +22,7 @@ import pytest
 
 from codgs_warp.cameras import CameraRig
 from codgs_warp.gaussians import Gaussians
-from codgs_warp.render import Rasterizer
+from codgs_warp.rendering import Rasterizer
 
 _HERE = os.path.dirname(os.path.abspath(__file__))
 

@@ -206,10 +206,12 @@ def test_rig_refuses_mixed_sizes_and_bad_matrices():
         CameraRig.from_arrays(Ks=Ks, viewmats=Vs[:1], width=64, height=48)
 
 
-def test_codgs_warp_render_is_callable_after_the_submodule_is_imported():
-    # pins the public call codgs_warp.render(...): the submodule codgs_warp.render shares the name
+def test_codgs_warp_render_is_callable_after_the_submodules_are_imported():
+    # pins the public call codgs_warp.render(...): the rasterizer's module is codgs_warp.rendering; the transitional
+    # module codgs_warp.render (imported by codgs_warp.motion) shares the function's name and forwards calls
     import codgs_warp as cw
     import codgs_warp.render  # noqa: F401  binds the package attribute to the module
+    import codgs_warp.rendering  # noqa: F401
 
     g = Gaussians.from_arrays(means=[[0.0, 0.0, 2.0]], quats=[[1, 0, 0, 0]], scales=[[0.1, 0.1, 0.1]], opacities=[0.9], colors=[[1, 0, 0]], device="cpu")
     Ks, Vs = _rig_arrays(1)

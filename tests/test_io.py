@@ -27,7 +27,7 @@ def scene():
 @pytest.fixture(scope="module")
 def frames(scene):
     """uint8 [T,C,H,W,3] renders of the scene's first frames, for every camera."""
-    from codgs_warp.render import render
+    from codgs_warp.rendering import render
 
     out = []
     for t in range(T):

@@ -107,7 +107,7 @@ def test_entry_shims_only_forward():
 def test_building_the_command_line_loads_no_viewer_module():
     """The library's modules load none of the command line or the viewer; building the parser loads no viewer
     module and not viser (the view subcommand imports them when it runs)."""
-    code = ("import sys, codgs_warp, codgs_warp.stream, codgs_warp.viz, codgs_warp.render, codgs_warp.motion, codgs_warp.benchmark,"
+    code = ("import sys, codgs_warp, codgs_warp.stream, codgs_warp.viz, codgs_warp.rendering, codgs_warp.motion, codgs_warp.benchmark,"
             " codgs_warp.io, codgs_warp.io.synthetic_cache, codgs_warp.codec, codgs_warp.outputs;"
             "lib = [m for m in sys.modules if m.startswith(('codgs_warp.viewer', 'codgs_warp.cli'))];"
             "import codgs_warp.cli; codgs_warp.cli.build_parser();"

@@ -19,7 +19,7 @@ from codgs_warp.cameras import CameraRig
 from codgs_warp.gaussians import Gaussians
 from codgs_warp.kernels import raster as kr
 from codgs_warp.kernels import sh as ksh
-from codgs_warp.render import Rasterizer, render
+from codgs_warp.rendering import Rasterizer, render
 
 from reference_raster import (
     TILE,
@@ -199,11 +199,12 @@ def test_binning_sorted_by_tile_then_depth(device, rng):
     ras = Rasterizer(device)
     ras.render(g, rig, mode="depth")
     used = ras.intersection_count()
-    keys = ras._keys.numpy()[:used]
-    vals = ras._values.numpy()[:used]
+    buf = ras.buffers
+    keys = buf.keys.numpy()[:used]
+    vals = buf.values.numpy()[:used]
     M = 2 * g.count
-    splats = ras._splats.numpy()[:M]
-    touched = ras._touched.numpy()[:M]
+    splats = buf.splats.numpy()[:M]
+    touched = buf.tiles_touched.numpy()[:M]
     T = ((W + 15) // 16) * ((H + 15) // 16)
     expect = []
     for i in range(M):
@@ -221,7 +222,7 @@ def test_binning_sorted_by_tile_then_depth(device, rng):
     assert used == len(expect)
     np.testing.assert_array_equal(keys >> 32, [e[0] for e in expect])
     np.testing.assert_array_equal(vals, [e[2] for e in expect])
-    starts, ends = ras._tile_start.numpy()[: 2 * T], ras._tile_end.numpy()[: 2 * T]
+    starts, ends = buf.tile_start.numpy()[: 2 * T], buf.tile_end.numpy()[: 2 * T]
     tiles = keys >> 32
     for t in range(2 * T):
         sel = np.flatnonzero(tiles == t)
@@ -454,9 +455,9 @@ def test_buffers_reused_across_calls(device, rng):
     rig = _rig(2, rng)
     ras = Rasterizer(device)
     a = ras.render(g, rig)
-    first = (a.rgb.ptr, a.depth.ptr, a.alpha.ptr, ras._keys.ptr)
+    first = (a.rgb.ptr, a.depth.ptr, a.alpha.ptr, ras.buffers.keys.ptr)
     b = ras.render(g, rig)
-    assert (b.rgb.ptr, b.depth.ptr, b.alpha.ptr, ras._keys.ptr) == first
+    assert (b.rgb.ptr, b.depth.ptr, b.alpha.ptr, ras.buffers.keys.ptr) == first
 
 
 def test_bad_input_raises(device, rng):
@@ -475,10 +476,12 @@ def test_bad_input_raises(device, rng):
     if device != "cpu":  # Gaussians on another device than the rasterizer's
         with pytest.raises(ValueError, match="live on"):
             Rasterizer("cpu").render(g, rig)
-    with pytest.raises(ValueError, match="cameras"):
+    with pytest.raises(TypeError, match="cameras"):
         render(g, "cam", device=device)
-    with pytest.raises(ValueError, match="gaussians"):
+    with pytest.raises(TypeError, match="gaussians"):
         render(np.zeros((3, 3)), rig, device=device)
+    with pytest.raises(TypeError, match="gaussians"):
+        Rasterizer(device).render(np.zeros((3, 3)), rig)
 
 
 def test_graph_capture_replays_the_render(device, rng):
@@ -587,6 +590,12 @@ def test_sample_depth_subpixel_matches_twin(device, rng):
         ras.sample_depth(g, rig, pts, np.full(P, 2))
     with pytest.raises(ValueError, match="points"):
         ras.sample_depth(g, rig, pts[:, :1], cam)
+    with pytest.raises(TypeError, match="camera_index"):
+        ras.sample_depth(g, rig, pts, np.zeros(P, np.float32))
+    with pytest.raises(TypeError, match="points"):
+        ras.sample_depth(g, rig, wp.zeros(P, dtype=wp.vec3, device=device), cam)
+    with pytest.raises(TypeError, match="camera_index"):
+        ras.sample_depth(g, rig, pts, wp.zeros(P, dtype=wp.int64, device=device))
 
 
 def test_render_output_owns_its_arrays(device, rng):

@@ -307,7 +307,7 @@ def test_keyframes_are_the_ground_truth(written, tiny):
 def test_ground_truth_at_t_renders_to_the_encoded_frame_t(written, tiny, t):
     """Decode frame t of a camera's stream and compare with a fresh render of the ground truth of frame t."""
     from codgs_warp.codec import MotionVectorReader
-    from codgs_warp.render import render
+    from codgs_warp.rendering import render
 
     written, dev = written
     cams = [tiny.test_indices[0], tiny.train_indices[2]]
@@ -352,7 +352,7 @@ def test_codec_motion_vectors_follow_the_true_image_motion(written, tiny):
     """The codec's motion search on the synthetic textures finds the true image motion of the moving content
     (the textures behave as real video does), and zero on the static set."""
     from codgs_warp.codec import MotionVectorReader
-    from codgs_warp.render import render
+    from codgs_warp.rendering import render
     from codgs_warp.synth.truth import true_block_motion
 
     written, dev = written

@@ -149,7 +149,7 @@ def register(subparsers) -> None:
 
 def _run(args) -> int:
     from .._warp import get_device
-    from ..render import render
+    from ..rendering import render
 
     device = get_device(args.device)
     if args.ply:

@@ -201,7 +201,7 @@ def write_dataset(
 
     from .._warp import get_device
     from ..io.panoptic import write_meta
-    from ..render import Rasterizer
+    from ..rendering import Rasterizer
 
     out = os.fspath(out)
     if isinstance(frames, bool) or not isinstance(frames, (int, np.integer)) or frames < 1:

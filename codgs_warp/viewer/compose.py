@@ -37,7 +37,7 @@ def to_uint8(rgb: np.ndarray) -> np.ndarray:
 
 
 class ViewRenderer:
-    """Renders held frames with the library's :class:`~codgs_warp.render.Rasterizer` at arbitrary cameras.
+    """Renders held frames with the library's :class:`~codgs_warp.rendering.Rasterizer` at arbitrary cameras.
 
     One instance per render thread: it owns a rasterizer and a working copy of the frame's keyframe Gaussians
     whose means and quaternions are replaced by the frame's (only those change within a GOP).
@@ -52,7 +52,7 @@ class ViewRenderer:
     def __init__(self, device=None, background=(0.0, 0.0, 0.0), *, lock=None):
         import contextlib
 
-        from ..render import Rasterizer
+        from ..rendering import Rasterizer
 
         self._lock = lock if lock is not None else contextlib.nullcontext()
         self.rasterizer = Rasterizer(device)

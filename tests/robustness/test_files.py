@@ -37,7 +37,7 @@ def test_ply_case(case, keyframe_columns, tiny_dataset, tmp_path):
     # what loads must render and update without NaN (a huge or vanishing scale is the risk)
     from codgs_warp.config import UpdateConfig
     from codgs_warp.motion import MotionUpdater
-    from codgs_warp.render import render
+    from codgs_warp.rendering import render
 
     ds = open_dataset(tiny_dataset)
     out = render(g, ds.train, mode="rgb+depth")

@@ -68,7 +68,7 @@ def test_sigterm_leaves_complete_files(tiny_dataset, tmp_path):
 
 def test_sigterm_keeps_metrics(tiny_dataset, tmp_path):
     out = tmp_path / "out"
-    # SIGTERM is handled like Ctrl-C (codgs_warp/cli.py): the frames already streamed keep their metrics
+    # SIGTERM is handled like Ctrl-C (codgs_warp/cli/__init__.py): the frames already streamed keep their metrics
     rc, err = _run_and_signal(tiny_dataset, out, signal.SIGTERM)
     assert "Traceback" not in err
     assert rc == 143, (rc, err)

@@ -17,7 +17,7 @@ from robustness_corpus import decode_images, encode_resolution_change, encode_va
 from codgs_warp.cameras import CameraRig
 from codgs_warp.gaussians import Gaussians
 from codgs_warp.io import open_dataset
-from codgs_warp.render import DEFAULT_NEAR, Rasterizer, scene_near_plane
+from codgs_warp.rendering import DEFAULT_NEAR, Rasterizer, scene_near_plane
 from codgs_warp.stream import StreamController
 
 
