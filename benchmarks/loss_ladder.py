@@ -109,6 +109,8 @@ def _lookup(img, cams, u, scale=(1.0, 1.0)):
 
 def run_ladder(scene: str, configs, *, frames: int = 16, device="cpu", progress: bool = True) -> dict:
     """The ladder of ``configs`` (label -> UpdateConfig) on ``scene``; returns the JSON dict."""
+    # Longer than 60 lines: one experiment over shared per-frame state (renders of the true surfaces, the feeds of
+    # every rung, the rows); it measures the motion update that is being rewritten and is split together with it.
     import warp as wp
 
     from codgs_warp import metrics

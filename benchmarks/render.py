@@ -652,6 +652,8 @@ def write_doc(args, device, results, gsplat_note, *, final: bool) -> dict:
 
 
 def main(argv=None) -> int:
+    # Longer than 60 lines: the script's options, then each configuration measured and written in turn; a flat
+    # sequence, read top to bottom like the README's description of it.
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--device", default=None, help="Warp device (default: cuda:0 if present, else cpu)")
     ap.add_argument("--json", default=None, help="write the results here")

@@ -130,35 +130,44 @@ def check_alignment(gaussians, rig, images: np.ndarray, *, background=(0.0, 0.0,
     med = float(np.median(finite)) if finite else math.inf
     outliers = [c for c in range(C) if psnr[c] < min(min_psnr, med - 10.0)]
     ok = mean >= min_psnr and not outliers
-    causes: list[str] = []
-    if not ok:
-        bad = [c for c in range(C) if psnr[c] < min_psnr] or outliers
-        swaps = []
-        for c in bad:
-            scores = [(_psnr(rgb[c], ref[d]), d) for d in range(C) if d != c]
-            if scores:
-                best, d = max(scores)
-                if best >= min_psnr and best > psnr[c] + 3.0:
-                    swaps.append(f"{rig.names[c]}'s render matches the video of {rig.names[d]} ({best:.1f} dB)")
-        if swaps:
-            causes.append("wrong camera order: " + "; ".join(swaps[:4]) + " — the videos are assigned to the wrong cameras "
-                          "(check the video names against the calibration's camera / image names).")
-        if training_cameras:
-            common = [n for n in rig.names if n in training_cameras]
-            if common:
-                centers = rig.centers
-                extent = max(float(np.ptp(centers, axis=0).max()), 1e-6)
-                d = [float(np.linalg.norm(training_cameras[n]["center"] - centers[rig.names.index(n)])) for n in common]
-                if max(d) > 0.01 * extent:
-                    causes.append(f"the keyframe's cameras.json places the cameras up to {max(d):.3g} units from the calibration's "
-                                  f"({len(common)} cameras compared, rig extent {extent:.3g}): the keyframe was trained with another "
-                                  "calibration or in another coordinate frame.")
-        if len(bad) > C // 2 or not swaps:
-            cov = float(np.mean(coverage))
-            where = f" (it covers {cov:.0%} of the views on average)" if cov < 0.05 else ""
-            causes.append(f"keyframe trained in another coordinate frame{where}: train it on frame 0 in this calibration's frame "
-                          "(the same COLMAP model; no re-centring, re-orientation or re-scaling by the trainer).")
-            causes.append("wrong image scale: the calibration's intrinsics describe another resolution than the keyframe was "
-                          "trained at or the videos show (e.g. a model of downsampled images).")
+    causes = [] if ok else _likely_causes(rig, rgb, ref, psnr, coverage, outliers, min_psnr, training_cameras)
     return AlignmentReport(frame=int(frame), names=list(rig.names), psnr_per_camera=psnr, coverage_per_camera=coverage,
                            psnr=mean, threshold=float(min_psnr), ok=bool(ok), causes=causes)
+
+
+def _likely_causes(rig, rgb: np.ndarray, ref: np.ndarray, psnr: list[float], coverage: list[float], outliers: list[int],
+                   min_psnr: float, training_cameras: dict | None) -> list[str]:
+    """Why a failed check failed, most specific first: renders that match another camera's video (swapped videos), a
+    training ``cameras.json`` that places the cameras elsewhere, and the general causes (another coordinate frame,
+    little coverage, another image scale)."""
+    C = rig.count
+    causes: list[str] = []
+    bad = [c for c in range(C) if psnr[c] < min_psnr] or outliers
+    swaps = []
+    for c in bad:
+        scores = [(_psnr(rgb[c], ref[d]), d) for d in range(C) if d != c]
+        if scores:
+            best, d = max(scores)
+            if best >= min_psnr and best > psnr[c] + 3.0:
+                swaps.append(f"{rig.names[c]}'s render matches the video of {rig.names[d]} ({best:.1f} dB)")
+    if swaps:
+        causes.append("wrong camera order: " + "; ".join(swaps[:4]) + " — the videos are assigned to the wrong cameras "
+                      "(check the video names against the calibration's camera / image names).")
+    if training_cameras:
+        common = [n for n in rig.names if n in training_cameras]
+        if common:
+            centers = rig.centers
+            extent = max(float(np.ptp(centers, axis=0).max()), 1e-6)
+            d = [float(np.linalg.norm(training_cameras[n]["center"] - centers[rig.names.index(n)])) for n in common]
+            if max(d) > 0.01 * extent:
+                causes.append(f"the keyframe's cameras.json places the cameras up to {max(d):.3g} units from the calibration's "
+                              f"({len(common)} cameras compared, rig extent {extent:.3g}): the keyframe was trained with another "
+                              "calibration or in another coordinate frame.")
+    if len(bad) > C // 2 or not swaps:
+        cov = float(np.mean(coverage))
+        where = f" (it covers {cov:.0%} of the views on average)" if cov < 0.05 else ""
+        causes.append(f"keyframe trained in another coordinate frame{where}: train it on frame 0 in this calibration's frame "
+                      "(the same COLMAP model; no re-centring, re-orientation or re-scaling by the trainer).")
+        causes.append("wrong image scale: the calibration's intrinsics describe another resolution than the keyframe was "
+                      "trained at or the videos show (e.g. a model of downsampled images).")
+    return causes

@@ -29,43 +29,7 @@ def read_ply_vertices(path: str) -> dict[str, np.ndarray]:
         first = f.readline()
         if first.strip() != b"ply":
             raise ValueError(f"{path}: not a PLY file (first line is not 'ply')")
-        fmt = None
-        elements: list[tuple[str, int, list[tuple[str, str]]]] = []
-        while True:
-            line = f.readline()
-            if not line:
-                raise ValueError(f"{path}: PLY header has no 'end_header'")
-            try:
-                words = line.decode("ascii").split()
-            except UnicodeDecodeError:
-                raise ValueError(f"{path}: PLY header is not ASCII") from None
-            if not words or words[0] in ("comment", "obj_info"):
-                continue
-            if words[0] == "end_header":
-                break
-            if words[0] == "format":
-                if len(words) < 2 or words[1] not in ("ascii", "binary_little_endian", "binary_big_endian"):
-                    raise ValueError(f"{path}: unknown PLY format line {line!r}")
-                fmt = words[1]
-            elif words[0] == "element":
-                if len(words) != 3 or not words[2].isdigit():
-                    raise ValueError(f"{path}: malformed PLY element line {line!r}")
-                elements.append((words[1], int(words[2]), []))
-            elif words[0] == "property":
-                if not elements:
-                    raise ValueError(f"{path}: PLY property before any element")
-                if words[1] == "list":
-                    if len(words) != 5:
-                        raise ValueError(f"{path}: malformed PLY property line {line!r}")
-                    elements[-1][2].append((words[4], "list"))  # (name, type) like the scalar properties
-                else:
-                    if len(words) != 3 or words[1] not in _TYPES:
-                        raise ValueError(f"{path}: malformed PLY property line {line!r}")
-                    elements[-1][2].append((words[2], _TYPES[words[1]]))
-            else:
-                raise ValueError(f"{path}: unexpected PLY header line {line!r}")
-        if fmt is None:
-            raise ValueError(f"{path}: PLY header has no 'format' line")
+        fmt, elements = _read_header(f, path)
         names = [e[0] for e in elements]
         if "vertex" not in names:
             raise ValueError(f"{path}: PLY has no 'vertex' element")
@@ -80,18 +44,71 @@ def read_ply_vertices(path: str) -> dict[str, np.ndarray]:
             seen.add(name)
         body = f.read()
     if fmt == "ascii":
-        lines = body.decode("ascii", errors="replace").splitlines()
-        # skip the elements before the vertex element (one line per item)
-        start = sum(e[1] for e in elements[:vi])
-        rows = lines[start:start + n]
-        if len(rows) < n:
-            raise ValueError(f"{path}: PLY is truncated: {len(rows)} of {n} vertex rows present")
+        return _ascii_vertices(body, elements, vi, path)
+    return _binary_vertices(body, elements, vi, fmt, path)
+
+
+def _read_header(f, path: str) -> tuple[str, list[tuple[str, int, list[tuple[str, str]]]]]:
+    """The PLY header after its first line, up to ``end_header``: (format, [(element, count, [(property, numpy type
+    or "list")])]); ValueError naming the file and the line for anything malformed."""
+    fmt = None
+    elements: list[tuple[str, int, list[tuple[str, str]]]] = []
+    while True:
+        line = f.readline()
+        if not line:
+            raise ValueError(f"{path}: PLY header has no 'end_header'")
         try:
-            data = np.array([[float(v) for v in r.split()[: len(props)]] for r in rows], dtype=np.float64).reshape(n, len(props))
-        except ValueError:
-            raise ValueError(f"{path}: a vertex row of the ASCII PLY is malformed") from None
-        return {name: data[:, i].astype(np.float32) for i, (name, _) in enumerate(props)}
-    # elements before the vertex element: only fixed-size ones can be skipped
+            words = line.decode("ascii").split()
+        except UnicodeDecodeError:
+            raise ValueError(f"{path}: PLY header is not ASCII") from None
+        if not words or words[0] in ("comment", "obj_info"):
+            continue
+        if words[0] == "end_header":
+            break
+        if words[0] == "format":
+            if len(words) < 2 or words[1] not in ("ascii", "binary_little_endian", "binary_big_endian"):
+                raise ValueError(f"{path}: unknown PLY format line {line!r}")
+            fmt = words[1]
+        elif words[0] == "element":
+            if len(words) != 3 or not words[2].isdigit():
+                raise ValueError(f"{path}: malformed PLY element line {line!r}")
+            elements.append((words[1], int(words[2]), []))
+        elif words[0] == "property":
+            if not elements:
+                raise ValueError(f"{path}: PLY property before any element")
+            if words[1] == "list":
+                if len(words) != 5:
+                    raise ValueError(f"{path}: malformed PLY property line {line!r}")
+                elements[-1][2].append((words[4], "list"))  # (name, type) like the scalar properties
+            else:
+                if len(words) != 3 or words[1] not in _TYPES:
+                    raise ValueError(f"{path}: malformed PLY property line {line!r}")
+                elements[-1][2].append((words[2], _TYPES[words[1]]))
+        else:
+            raise ValueError(f"{path}: unexpected PLY header line {line!r}")
+    if fmt is None:
+        raise ValueError(f"{path}: PLY header has no 'format' line")
+    return fmt, elements
+
+
+def _ascii_vertices(body: bytes, elements, vi: int, path: str) -> dict[str, np.ndarray]:
+    """The vertex rows of an ASCII PLY body (element ``vi``; the elements before it take one line per item)."""
+    _, n, props = elements[vi]
+    lines = body.decode("ascii", errors="replace").splitlines()
+    start = sum(e[1] for e in elements[:vi])
+    rows = lines[start:start + n]
+    if len(rows) < n:
+        raise ValueError(f"{path}: PLY is truncated: {len(rows)} of {n} vertex rows present")
+    try:
+        data = np.array([[float(v) for v in r.split()[: len(props)]] for r in rows], dtype=np.float64).reshape(n, len(props))
+    except ValueError:
+        raise ValueError(f"{path}: a vertex row of the ASCII PLY is malformed") from None
+    return {name: data[:, i].astype(np.float32) for i, (name, _) in enumerate(props)}
+
+
+def _binary_vertices(body: bytes, elements, vi: int, fmt: str, path: str) -> dict[str, np.ndarray]:
+    """The vertices of a binary PLY body (element ``vi``; only fixed-size elements before it can be skipped)."""
+    _, n, props = elements[vi]
     offset = 0
     for _, cnt, pr in elements[:vi]:
         if any(t == "list" for _, t in pr):

@@ -7,8 +7,8 @@ arrays, a ``metrics.json`` dict, a bench JSON) and returns a :class:`matplotlib.
 recomputes the pipeline. The figures are built with the object-oriented API on a non-interactive canvas, so
 the module works headless (no display, no ``pyplot`` state) and a figure is saved with ``fig.savefig(path)``.
 Inside a notebook, a returned figure displays itself as the cell's value (:func:`enable_notebook_png` makes that a
-compact PNG). The GOP and Pareto figures are those of :mod:`codgs_warp.plots` (what ``codgs-warp run`` and the bench
-write); the functions here only load them from a JSON path.
+compact PNG). It is the one plotting module: the GOP and Pareto figures that ``codgs-warp run`` and the bench write,
+the notebooks' figures and the viewer's colours are all drawn here.
 
 World coordinates are metres; a "top" view projects onto the two world axes other than ``up``.
 """
@@ -17,9 +17,10 @@ from __future__ import annotations
 
 import io
 import json
+import math
 import os
 from collections.abc import Mapping, Sequence
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -38,8 +39,11 @@ __all__ = [
     "plot_gaussian_motion",
     "plot_images",
     "plot_kabsch_precision",
-    "plot_gop_metrics",
+    "plot_gop",
     "plot_pareto",
+    "pareto_front",
+    "save_figure",
+    "METHOD_STYLE",
     "plot_stage_times",
     "plot_motion_error",
     "voxel_displacements",
@@ -80,7 +84,7 @@ def figure_png(fig: Figure, *, dpi: int = 64, colors: int | None = 256) -> bytes
 
 
 def enable_notebook_png(*, dpi: int = 64, colors: int | None = 256) -> bool:
-    """In IPython / Jupyter, display every matplotlib Figure (those returned here and by :mod:`codgs_warp.plots`) as
+    """In IPython / Jupyter, display every matplotlib Figure (those returned here) as
     a :func:`figure_png` image. Returns False outside IPython (nothing to do)."""
     try:
         from IPython import get_ipython
@@ -278,6 +282,24 @@ def plot_motion_vectors(
         ext = np.concatenate([dst, src]) if len(dst) else np.ones((1, 2))
         W, H = float(np.ceil(ext[:, 0].max())), float(np.ceil(ext[:, 1].max()))
         ax.set_facecolor("0.92")
+    mag, moving = _draw_block_motion(fig, ax, dst, src, min_magnitude=min_magnitude, max_arrows=max_arrows, arrow_scale=arrow_scale)
+    ax.set_xlim(0, W)
+    ax.set_ylim(H, 0)
+    ax.set_aspect("equal")
+    ax.set_xlabel("u (px)")
+    ax.set_ylabel("v (px)")
+    kind = getattr(frame_motion, "kind", "?")
+    idx = getattr(frame_motion, "index", "?")
+    med = float(np.median(mag[moving])) if moving.any() else 0.0
+    ax.set_title(title or f"frame {idx} ({kind}): {len(dst)} blocks, {int(moving.sum())} moving, "
+                 f"median {med:.2f} px" + (f", arrows x{arrow_scale:g}" if arrow_scale != 1 else ""))
+    return fig
+
+
+def _draw_block_motion(fig, ax, dst: np.ndarray, src: np.ndarray, *, min_magnitude: float, max_arrows: int | None,
+                       arrow_scale: float) -> tuple[np.ndarray, np.ndarray]:
+    """Arrows src -> dst coloured by |motion| (px) for the blocks moving more than ``min_magnitude``, dots for the
+    others; returns (|motion| [M], moving bool [M])."""
     mv = dst - src
     mag = np.linalg.norm(mv, axis=1)
     moving = mag > min_magnitude
@@ -292,17 +314,7 @@ def plot_motion_vectors(
     if len(still):
         still = still[_subsample(len(still), max_arrows)]
         ax.scatter(dst[still, 0], dst[still, 1], s=1, c="white", alpha=0.5, linewidths=0)
-    ax.set_xlim(0, W)
-    ax.set_ylim(H, 0)
-    ax.set_aspect("equal")
-    ax.set_xlabel("u (px)")
-    ax.set_ylabel("v (px)")
-    kind = getattr(frame_motion, "kind", "?")
-    idx = getattr(frame_motion, "index", "?")
-    med = float(np.median(mag[moving])) if moving.any() else 0.0
-    ax.set_title(title or f"frame {idx} ({kind}): {len(dst)} blocks, {int(moving.sum())} moving, "
-                 f"median {med:.2f} px" + (f", arrows x{arrow_scale:g}" if arrow_scale != 1 else ""))
-    return fig
+    return mag, moving
 
 
 # ----------------------------------------------------------------------------------------------- 3-D correspondences
@@ -348,32 +360,9 @@ def plot_correspondences(
     colour_of = {int(k): cmap(i) for i, k in enumerate(cams)}
     cols = [colour_of[int(k)] for k in c]
     fig = fig or new_figure(6.4, 5.4)
-    if view == "3d":
-        ax = fig.add_subplot(projection="3d")
-        if len(a):
-            _segments3d(ax, a, tip, cols, lw=0.8)
-            ax.scatter(*tip.T, s=2, c=cols, depthshade=False)
-        pts = [a, tip]
-        if rig is not None and bounds is None:
-            cen = np.asarray(rig.centers)
-            ax.scatter(*cen.T, marker="^", s=25, c="k", depthshade=False)
-            pts.append(cen)
-        _set_equal_3d(ax, np.concatenate(pts) if len(a) or rig is not None else np.zeros((1, 3)))
-    elif view == "top":
-        i, j = _plane(up)
-        ax = fig.add_subplot()
-        from matplotlib.collections import LineCollection
-
-        if len(a):
-            ax.add_collection(LineCollection(np.stack([a[:, [i, j]], tip[:, [i, j]]], 1), colors=cols, linewidths=0.8))
-            ax.scatter(tip[:, i], tip[:, j], s=2, c=cols)
-        if rig is not None and bounds is None:
-            cen = np.asarray(rig.centers)
-            ax.scatter(cen[:, i], cen[:, j], marker="^", s=25, c="k")
-        ax.autoscale_view()
-        _label_plane(ax, up)
-    else:
+    if view not in ("3d", "top"):
         raise ValueError(f"plot_correspondences: view must be '3d' or 'top', got {view!r}")
+    ax = _draw_segments(fig, view, up, a, tip, cols, rig.centers if rig is not None and bounds is None else None)
     from matplotlib.lines import Line2D
 
     handles = [Line2D([], [], color=colour_of[int(k)], lw=2,
@@ -386,6 +375,36 @@ def plot_correspondences(
     ax.set_title(title or f"{len(p_s)} correspondences from {len(cams)} cameras, median |p_d - p_s| {med:.2f} mm"
                  + (f", drawn x{arrow_scale:g}" if arrow_scale != 1 else ""), fontsize=9)
     return fig
+
+
+def _draw_segments(fig, view: str, up: Axis, a: np.ndarray, tip: np.ndarray, cols, centers):
+    """Segments a -> tip (one colour each) with a dot at the tip, in 3D or in the top view; the camera centres as
+    black triangles when given. Returns the axis."""
+    if view == "3d":
+        ax = fig.add_subplot(projection="3d")
+        if len(a):
+            _segments3d(ax, a, tip, cols, lw=0.8)
+            ax.scatter(*tip.T, s=2, c=cols, depthshade=False)
+        pts = [a, tip]
+        if centers is not None:
+            cen = np.asarray(centers)
+            ax.scatter(*cen.T, marker="^", s=25, c="k", depthshade=False)
+            pts.append(cen)
+        _set_equal_3d(ax, np.concatenate(pts) if len(a) or centers is not None else np.zeros((1, 3)))
+        return ax
+    from matplotlib.collections import LineCollection
+
+    i, j = _plane(up)
+    ax = fig.add_subplot()
+    if len(a):
+        ax.add_collection(LineCollection(np.stack([a[:, [i, j]], tip[:, [i, j]]], 1), colors=cols, linewidths=0.8))
+        ax.scatter(tip[:, i], tip[:, j], s=2, c=cols)
+    if centers is not None:
+        cen = np.asarray(centers)
+        ax.scatter(cen[:, i], cen[:, j], marker="^", s=25, c="k")
+    ax.autoscale_view()
+    _label_plane(ax, up)
+    return ax
 
 
 def _tab_colours(n: int):
@@ -507,61 +526,12 @@ def plot_voxel_field(
     fig = fig or new_figure(4.6 * n + 0.6, 4.4)
     label, _, cmap = _COLOR_BY[color_by]
     for k, f in enumerate(fields):
-        c_all = _centers(f)
-        valid_all = _np(f.valid, bool).reshape(-1)
-        keep = _inside(c_all, bounds)
-        c = c_all[keep]
-        d = voxel_displacements(f)[keep]
-        valid = valid_all[keep]
-        mv_all = getattr(f, "moving", None)
-        moving_v = (_np(mv_all, bool).reshape(-1)[keep] if mv_all is not None else valid)[valid]  # [valid] bool
-        val = voxel_values(f, color_by)[keep]
-        s = float(f.scale)
-        dl = np.linalg.norm(d[valid], axis=1) if valid.any() else np.zeros(0)
-        if arrow_scale == "auto":
-            k_arrow = s / float(dl.max()) if len(dl) and dl.max() > 0 else 1.0
-        else:
-            k_arrow = float(arrow_scale)
-        tip = c + k_arrow * d
-        vv = val[valid]
-        norm = _value_norm(vv)
-        from matplotlib import colormaps
-
-        cm = colormaps[cmap]
-        cols = cm(norm(vv))
-        inv = ~valid
+        v = _voxel_panel_data(f, color_by, cmap, arrow_scale, bounds)
         if view == "3d":
-            ax = fig.add_subplot(1, n, k + 1, projection="3d")
-            if show_invalid and inv.any():
-                ax.scatter(*c[inv].T, s=3, c=[_INVALID_GREY], alpha=0.35, depthshade=False)
-            if valid.any():
-                _segments3d(ax, c[valid], tip[valid], cols, lw=1.2)
-                cv = c[valid]
-                for sel_m, marker in ((moving_v, "o"), (~moving_v, "s")):
-                    if sel_m.any():
-                        sc = ax.scatter(*cv[sel_m].T, s=14, c=vv[sel_m], cmap=cm, norm=norm, marker=marker,
-                                        depthshade=False, edgecolors="k", linewidths=0.3)
-            pts = np.concatenate([c, tip[valid]]) if len(c) else np.zeros((1, 3))
-            _set_equal_3d(ax, pts)
+            ax, sc = _voxel_panel_3d(fig.add_subplot(1, n, k + 1, projection="3d"), v, show_invalid)
         else:
-            i, j = _plane(up)
-            ax = fig.add_subplot(1, n, k + 1)
-            if show_invalid and inv.any():
-                ax.scatter(c[inv, i], c[inv, j], s=4, c=[_INVALID_GREY], alpha=0.4, linewidths=0)
-            if valid.any():
-                order = np.argsort(c[valid][:, 3 - i - j])  # draw low voxels first
-                cv, dv, mo = c[valid][order], d[valid][order], moving_v[order]
-                ax.quiver(cv[:, i], cv[:, j], k_arrow * dv[:, i], k_arrow * dv[:, j], color=cols[order],
-                          angles="xy", scale_units="xy", scale=1.0, width=0.004)
-                for sel_m, marker in ((mo, "o"), (~mo, "s")):
-                    if sel_m.any():
-                        sc = ax.scatter(cv[sel_m, i], cv[sel_m, j], s=16, c=vv[order][sel_m], cmap=cm, norm=norm,
-                                        marker=marker, edgecolors="k", linewidths=0.3)
-            if len(c):
-                ax.set_xlim(c[:, i].min() - s, c[:, i].max() + s)
-                ax.set_ylim(c[:, j].min() - s, c[:, j].max() + s)
-            _label_plane(ax, up)
-        if valid.any():
+            ax, sc = _voxel_panel_top(fig.add_subplot(1, n, k + 1), v, show_invalid, up)
+        if v.valid.any():
             fig.colorbar(sc, ax=ax, label=label, shrink=0.7, pad=0.12 if view == "3d" else 0.02)
         if k == 0:
             from matplotlib.lines import Line2D
@@ -573,10 +543,83 @@ def plot_voxel_field(
         mv = getattr(f, "moving", None)
         moving = f", {int(np.sum(mv))} moving" if mv is not None else ""
         ax.set_title(title if (title and n == 1) else
-                     f"s = {s:.3g} m: {int(valid_all.sum())}/{len(valid_all)} valid{moving}, arrows x{k_arrow:.3g}", fontsize=9)
+                     f"s = {v.s:.3g} m: {int(v.valid_all.sum())}/{len(v.valid_all)} valid{moving}, arrows x{v.k_arrow:.3g}", fontsize=9)
     if title and n > 1:
         fig.suptitle(title)
     return fig
+
+
+def _voxel_panel_data(f, color_by: str, cmap: str, arrow_scale, bounds):
+    """What one panel of :func:`plot_voxel_field` draws: the voxels inside ``bounds`` (centres ``c``, displacements
+    ``d``, ``valid``; of the valid ones ``moving_v`` and the values ``vv`` with their ``norm``, colour map ``cm`` and
+    colours ``cols``), the arrow factor ``k_arrow`` and tips ``tip``, the edge ``s`` and ``valid_all`` (all voxels)."""
+    from types import SimpleNamespace
+
+    from matplotlib import colormaps
+
+    c_all = _centers(f)
+    valid_all = _np(f.valid, bool).reshape(-1)
+    keep = _inside(c_all, bounds)
+    c = c_all[keep]
+    d = voxel_displacements(f)[keep]
+    valid = valid_all[keep]
+    mv_all = getattr(f, "moving", None)
+    moving_v = (_np(mv_all, bool).reshape(-1)[keep] if mv_all is not None else valid)[valid]  # [valid] bool
+    val = voxel_values(f, color_by)[keep]
+    s = float(f.scale)
+    dl = np.linalg.norm(d[valid], axis=1) if valid.any() else np.zeros(0)
+    if arrow_scale == "auto":
+        k_arrow = s / float(dl.max()) if len(dl) and dl.max() > 0 else 1.0
+    else:
+        k_arrow = float(arrow_scale)
+    vv = val[valid]
+    norm = _value_norm(vv)
+    cm = colormaps[cmap]
+    return SimpleNamespace(c=c, d=d, valid=valid, valid_all=valid_all, moving_v=moving_v, vv=vv, s=s, k_arrow=k_arrow,
+                           tip=c + k_arrow * d, norm=norm, cm=cm, cols=cm(norm(vv)))
+
+
+def _voxel_panel_3d(ax, v, show_invalid: bool):
+    """A 3D panel of :func:`plot_voxel_field`: invalid voxels grey, valid ones with their arrows (circles moving,
+    squares static). Returns (axis, the last scatter, for the colour bar)."""
+    c, valid, sc = v.c, v.valid, None
+    inv = ~valid
+    if show_invalid and inv.any():
+        ax.scatter(*c[inv].T, s=3, c=[_INVALID_GREY], alpha=0.35, depthshade=False)
+    if valid.any():
+        _segments3d(ax, c[valid], v.tip[valid], v.cols, lw=1.2)
+        cv = c[valid]
+        for sel_m, marker in ((v.moving_v, "o"), (~v.moving_v, "s")):
+            if sel_m.any():
+                sc = ax.scatter(*cv[sel_m].T, s=14, c=v.vv[sel_m], cmap=v.cm, norm=v.norm, marker=marker,
+                                depthshade=False, edgecolors="k", linewidths=0.3)
+    pts = np.concatenate([c, v.tip[valid]]) if len(c) else np.zeros((1, 3))
+    _set_equal_3d(ax, pts)
+    return ax, sc
+
+
+def _voxel_panel_top(ax, v, show_invalid: bool, up: Axis):
+    """A top-view panel of :func:`plot_voxel_field` (projection onto the plane normal to ``up``, low voxels drawn
+    first). Returns (axis, the last scatter, for the colour bar)."""
+    c, valid, s, sc = v.c, v.valid, v.s, None
+    inv = ~valid
+    i, j = _plane(up)
+    if show_invalid and inv.any():
+        ax.scatter(c[inv, i], c[inv, j], s=4, c=[_INVALID_GREY], alpha=0.4, linewidths=0)
+    if valid.any():
+        order = np.argsort(c[valid][:, 3 - i - j])  # draw low voxels first
+        cv, dv, mo = c[valid][order], v.d[valid][order], v.moving_v[order]
+        ax.quiver(cv[:, i], cv[:, j], v.k_arrow * dv[:, i], v.k_arrow * dv[:, j], color=v.cols[order],
+                  angles="xy", scale_units="xy", scale=1.0, width=0.004)
+        for sel_m, marker in ((mo, "o"), (~mo, "s")):
+            if sel_m.any():
+                sc = ax.scatter(cv[sel_m, i], cv[sel_m, j], s=16, c=v.vv[order][sel_m], cmap=v.cm, norm=v.norm,
+                                marker=marker, edgecolors="k", linewidths=0.3)
+    if len(c):
+        ax.set_xlim(c[:, i].min() - s, c[:, i].max() + s)
+        ax.set_ylim(c[:, j].min() - s, c[:, j].max() + s)
+    _label_plane(ax, up)
+    return ax, sc
 
 
 # ----------------------------------------------------------------------------------------------- selection
@@ -630,7 +673,16 @@ def plot_scale_selection(
         _label_plane(ax, up)
         ax.set_title(f"{rule.upper()}: {int((s >= 0).sum())}/{len(s)} with a valid scale", fontsize=9)
         counts_all[rule] = np.array([(s == q).sum() for q in range(-1, L)])
-    bar_ax = fig.add_subplot(gs[1, :])
+    _selection_bars(fig.add_subplot(gs[1, :]), counts_all, scales)
+    if title:
+        fig.suptitle(title)
+    return fig
+
+
+def _selection_bars(bar_ax, counts_all: Mapping[str, np.ndarray], scales: list[float]) -> None:
+    """The bar chart under :func:`plot_scale_selection`'s panels: per rule, the Gaussians that took each scale (or none)."""
+    rules, L = list(counts_all), len(scales)
+    n = len(rules)
     width = 0.8 / max(n, 1)
     x = np.arange(L + 1)
     for k, rule in enumerate(rules):
@@ -641,9 +693,6 @@ def plot_scale_selection(
     bar_ax.set_xticks(x, ["none valid"] + [f"s{q + 1} = {s:.3g} m" for q, s in enumerate(scales)])
     bar_ax.set_ylabel("Gaussians")
     bar_ax.margins(y=0.15)
-    if title:
-        fig.suptitle(title)
-    return fig
 
 
 # ----------------------------------------------------------------------------------------------- moved Gaussians
@@ -704,27 +753,32 @@ def plot_gaussian_motion(
                  + (f", arrows x{arrow_scale:g}" if arrow_scale != 1 else "") + ("; true motion in black" if t is not None else ""),
                  fontsize=8)
     if t is not None:
-        td = t - b
-        tn = np.linalg.norm(td, axis=1)
-        mv = tn > min_motion
-        ax2 = fig.add_subplot(1, ncol, 2)
-        if mv.any():
-            e0 = tn[mv] * 1e3
-            e1 = np.linalg.norm(a[mv] - t[mv], axis=1) * 1e3
-            share = float(np.sum(np.einsum("ij,ij->i", d[mv], td[mv])) / np.sum(tn[mv] ** 2))
-            bins = np.linspace(0, max(float(np.percentile(np.concatenate([e0, e1]), 99.5)), 1e-3), 30)
-            ax2.hist(e0, bins=bins, alpha=0.6, label=f"static (no update): mean {e0.mean():.2f} mm")
-            ax2.hist(e1, bins=bins, alpha=0.6, label=f"after the update: mean {e1.mean():.2f} mm")
-            ax2.legend(fontsize=7)
-            ax2.set_title(f"{int(mv.sum())} Gaussians truly moved; the update recovered {100 * share:.0f} % of their motion",
-                          fontsize=8)
-        else:
-            ax2.set_title("no Gaussian truly moved", fontsize=8)
-        ax2.set_xlabel("distance to the true centre (mm)")
-        ax2.set_ylabel("Gaussians")
+        _motion_error_histogram(fig.add_subplot(1, ncol, 2), b, a, t, min_motion)
     if title:
         fig.suptitle(title)
     return fig
+
+
+def _motion_error_histogram(ax2, b: np.ndarray, a: np.ndarray, t: np.ndarray, min_motion: float) -> None:
+    """The error panel of :func:`plot_gaussian_motion`: for the Gaussians whose true motion exceeds ``min_motion``,
+    the distance to the true centre without the update and after it (mm), and the share of their motion recovered."""
+    d, td = a - b, t - b
+    tn = np.linalg.norm(td, axis=1)
+    mv = tn > min_motion
+    if mv.any():
+        e0 = tn[mv] * 1e3
+        e1 = np.linalg.norm(a[mv] - t[mv], axis=1) * 1e3
+        share = float(np.sum(np.einsum("ij,ij->i", d[mv], td[mv])) / np.sum(tn[mv] ** 2))
+        bins = np.linspace(0, max(float(np.percentile(np.concatenate([e0, e1]), 99.5)), 1e-3), 30)
+        ax2.hist(e0, bins=bins, alpha=0.6, label=f"static (no update): mean {e0.mean():.2f} mm")
+        ax2.hist(e1, bins=bins, alpha=0.6, label=f"after the update: mean {e1.mean():.2f} mm")
+        ax2.legend(fontsize=7)
+        ax2.set_title(f"{int(mv.sum())} Gaussians truly moved; the update recovered {100 * share:.0f} % of their motion",
+                      fontsize=8)
+    else:
+        ax2.set_title("no Gaussian truly moved", fontsize=8)
+    ax2.set_xlabel("distance to the true centre (mm)")
+    ax2.set_ylabel("Gaussians")
 
 
 # ----------------------------------------------------------------------------------------------- images
@@ -803,44 +857,263 @@ def plot_kabsch_precision(
 
 
 # ----------------------------------------------------------------------------------------------- GOP and Pareto
-# The GOP and Pareto figures are drawn by codgs_warp.plots (the module `codgs-warp run` and the bench use), so
-# that the notebooks and the command line show the same figure; these wrappers only add JSON-path loading.
-def plot_gop_metrics(metrics, *, path: str | os.PathLike | None = None, title: str | None = None) -> Figure:
-    """PSNR and SSIM over the GOP for every method of a run (the paper's figure 3): raw values, and the gain over
-    the static baseline when it ran. Draws with :func:`codgs_warp.plots.plot_gop`.
+# The figures `codgs-warp run` and the bench write (gop_psnr_ssim.png, the Pareto PNG), shown as they are in the notebooks.
+METHOD_STYLE = {
+    "codec": {"color": "#d62728", "label": "codec MVs (CoDGS)", "marker": "o"},
+    "static": {"color": "#7f7f7f", "label": "static keyframe", "marker": "s"},
+    "oracle": {"color": "#2ca02c", "label": "oracle (true motion)", "marker": "^"},
+    "flow": {"color": "#1f77b4", "label": "optical flow (DIS)", "marker": "D"},
+}
+
+
+def _series(values) -> np.ndarray:
+    return np.array([np.nan if v is None else float(v) for v in values], dtype=np.float64)
+
+
+def plot_gop(metrics, *, title: str | None = None, path: str | os.PathLike | None = None) -> Figure:
+    """PSNR / SSIM over the frames for every method, and the gain over ``static`` when it ran (the layout of the
+    paper's figure 3): the figure ``codgs-warp run`` writes as ``gop_psnr_ssim.png``.
+
+    The curves join the P-frames of each GOP; the I-frames (where every method is reset to the keyframe, and scores
+    far higher) are hollow markers with a dotted vertical line ("I-frame (keyframe)" in the legend), and the axis
+    range follows the P-frames so that the I-frames do not flatten the curves: an I-frame point above it sits on the
+    top edge with its value written beside it. A reference curve far off the others' range (the oracle's) is left
+    out and its mean over the P-frames written in the corner.
 
     Args:
-        metrics: the ``metrics.json`` dict of ``codgs-warp run`` (or its path): ``{"methods": {name: {"psnr": [F],
-            "ssim": [F], ...}}, ...}``, frame 0 being the keyframe.
-        path: if given, the figure is also written there as PNG.
+        metrics: the ``metrics.json`` dict of a run (or its path): ``{"methods": {name: {"psnr": [T], "ssim": [T]}},
+            ...}``, optionally ``"kinds"`` [T] ("I" / "P") and ``"frame_indices"``.
+        title: figure title (default: the dataset name when present).
+        path: if given, the figure is also written there as PNG (:func:`save_figure`).
+    Returns:
+        a Figure with 2 axes (PSNR, SSIM) or 4 (plus Delta PSNR, Delta SSIM over static).
     """
-    from codgs_warp import plots
-
-    fig = plots.plot_gop(_load_json(metrics), title=title)
-    FigureCanvasAgg(fig)
+    metrics = _load_json(metrics)
+    methods = metrics.get("methods") or {}
+    if not methods:
+        raise ValueError("plot_gop: the metrics hold no method")
+    T = max(len(m.get("psnr", [])) for m in methods.values())
+    x = np.asarray(metrics.get("frame_indices") or list(range(T)), dtype=np.float64)[:T]
+    kinds = list(metrics.get("kinds") or [])[:T]
+    is_i = np.array([k == "I" for k in kinds] + [False] * (T - len(kinds)), dtype=bool)
+    has_static = "static" in methods
+    ncols = 2 if has_static and len(methods) > 1 else 1
+    fig = new_figure(5.0 * ncols, 6.5)
+    axes = fig.subplots(2, ncols, squeeze=False)
+    for row, key, unit in ((0, "psnr", "PSNR (dB)"), (1, "ssim", "SSIM")):
+        series = {name: _series(m.get(key, [])) for name, m in methods.items()}
+        _draw_gop_axis(axes[row, 0], x, is_i, series, sign="")
+        axes[row, 0].set_ylabel(unit)
+        if ncols == 2:
+            base = series["static"]
+            deltas = {}
+            for name, y in series.items():
+                if name == "static":
+                    continue
+                n = min(len(y), len(base))
+                deltas[name] = y[:n] - base[:n]
+            _draw_gop_axis(axes[row, 1], x, is_i, deltas, sign="+", around_zero=True)
+            axes[row, 1].axhline(0.0, color="k", lw=0.8)
+            axes[row, 1].set_ylabel(f"Δ{unit.split()[0]} over static")
+    _mark_i_frames(axes, x[is_i])
+    fig.suptitle(title if title is not None else str(metrics.get("dataset", "")))
     if path is not None:
-        plots.save_figure(fig, path)
+        save_figure(fig, path)
     return fig
 
 
-def plot_pareto(bench, *, x: str = "end_to_end_ms", y: str = "psnr", path: str | os.PathLike | None = None,
-                title: str | None = None) -> Figure:
-    """The speed-accuracy trade of a benchmark: ms per frame against PSNR, Pareto front joined, one colour per row
-    group (the presets, each swept knob). Draws with :func:`codgs_warp.plots.plot_pareto`.
+def _mark_i_frames(axes, x_i: np.ndarray) -> None:
+    """The GOP figure's common decoration: a dotted line at every I-frame (in the first panel's legend), a grid,
+    integer frame ticks, "frame" under the bottom row."""
+    from matplotlib.ticker import MaxNLocator
+
+    for ax in axes.ravel():
+        first = ax is axes[0, 0]
+        for xi in x_i:
+            ax.axvline(xi, color="k", ls=":", lw=0.8, label="I-frame (keyframe)" if first else None)
+            first = False
+        ax.grid(alpha=0.3)
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    for ax in axes[-1]:
+        ax.set_xlabel("frame")
+    axes[0, 0].legend(fontsize=8)
+
+
+def _draw_gop_axis(ax, x: np.ndarray, is_i: np.ndarray, series: Mapping[str, np.ndarray], *, sign: str, around_zero: bool = False) -> None:
+    """One panel of :func:`plot_gop`: P-frame curves per GOP, I-frames as hollow markers, the range from the P-frames."""
+    p_mask = ~is_i
+    has_p = bool(p_mask[: max((len(y) for y in series.values()), default=0)].any())
+    on_p = {k: (v[p_mask[: len(v)]] if has_p else v) for k, v in series.items()}
+    off = _off_axis(on_p, around_zero=around_zero)
+    shown = {k: v for k, v in series.items() if k not in off}
+    vals = np.concatenate([v for v in on_p.values() if v.size] + [np.zeros(1)] * around_zero) if on_p else np.zeros(0)
+    vals = np.concatenate([on_p[k] for k in shown if on_p[k].size] + ([np.zeros(1)] if around_zero else [])) if shown else vals
+    vals = vals[np.isfinite(vals)]
+    for name, y in shown.items():
+        style = METHOD_STYLE.get(name, {"label": name})
+        n = len(y)
+        line = y.copy()
+        if has_p:
+            line[is_i[:n]] = np.nan  # break the curve at the I-frames: each GOP's P-frames join
+        ax.plot(x[:n], line, marker=style.get("marker", "."), ms=3, color=style.get("color"), label=style["label"])
+        ii = np.flatnonzero(is_i[:n] & np.isfinite(y))
+        if has_p and ii.size:
+            ax.plot(x[ii], y[ii], ls="none", marker=style.get("marker", "o"), ms=5, mfc="none", color=style.get("color"))
+    if vals.size:
+        lo, hi = float(vals.min()), float(vals.max())
+        pad = max(0.08 * (hi - lo), 1e-3 * max(abs(hi), 1.0), 1e-6)
+        lo, hi = lo - pad, hi + pad
+        ax.set_ylim(lo, hi)
+        if has_p:  # I-frame points outside the P-frames' range: on the edge, value written beside
+            notes = {}
+            for name, y in shown.items():
+                for i in np.flatnonzero(is_i[: len(y)] & np.isfinite(y)):
+                    if y[i] > hi or y[i] < lo:
+                        notes.setdefault(int(i), []).append(y[i])
+            for i, v in notes.items():
+                edge = hi if v[0] > hi else lo
+                ax.plot([x[i]], [edge], ls="none", marker="^" if edge == hi else "v", ms=6, color="k", clip_on=False)
+                ax.annotate(f"I {np.mean(v):{sign}.3g}", (x[i], edge), xytext=(3, -9 if edge == hi else 3), textcoords="offset points", fontsize=7)
+    _note_off_axis(ax, {n: on_p[n] for n in off}, sign)
+
+
+def _off_axis(series: Mapping[str, np.ndarray], *, around_zero: bool = False) -> list[str]:
+    """The reference curves ("oracle") so far from the others that drawing them would flatten the others: their
+    range lies more than one span of the others beyond them (the others would get less than half of the axis).
+    Only "oracle" is ever left out (it is an upper bound)."""
+    if "oracle" not in series or len(series) < 2:
+        return []
+    rest = np.concatenate([v for k, v in series.items() if k != "oracle"] + ([np.zeros(1)] if around_zero else []))
+    rest = rest[np.isfinite(rest)]
+    o = series["oracle"]
+    o = o[np.isfinite(o)]
+    if rest.size == 0 or o.size == 0:
+        return []
+    lo, hi = rest.min(), rest.max()
+    span = max(hi - lo, 1e-9)
+    return ["oracle"] if (o.max() > hi + span or o.min() < lo - span) else []
+
+
+def _note_off_axis(ax, series: Mapping[str, np.ndarray], sign: str) -> None:
+    """Write the mean of each left-out curve (its P-frame values, as the caller passes them) in the corner."""
+    lines = []
+    for name, y in series.items():
+        y = y[np.isfinite(y)]
+        if y.size:
+            label = METHOD_STYLE.get(name, {"label": name})["label"]
+            lines.append(f"{label}: {y.mean():{sign}.3g} on the P-frames (mean; off the axis)")
+    if lines:
+        ax.text(0.99, 0.02, "\n".join(lines), transform=ax.transAxes, ha="right", va="bottom", fontsize=7, color=METHOD_STYLE["oracle"]["color"])
+
+
+def pareto_front(ms: Sequence[float], quality: Sequence[float]) -> list[int]:
+    """Indices of the points not dominated by another (lower or equal ms and higher or equal quality, one strictly),
+    sorted by ms. NaN points are never on the front."""
+    ms = np.asarray(ms, dtype=np.float64)
+    q = np.asarray(quality, dtype=np.float64)
+    front = []
+    for i in range(ms.size):
+        if not (math.isfinite(ms[i]) and math.isfinite(q[i])):
+            continue
+        dominated = False
+        for j in range(ms.size):
+            if j == i or not (math.isfinite(ms[j]) and math.isfinite(q[j])):
+                continue
+            if ms[j] <= ms[i] and q[j] >= q[i] and (ms[j] < ms[i] or q[j] > q[i]):
+                dominated = True
+                break
+        if not dominated:
+            front.append(i)
+    return sorted(front, key=lambda i: (ms[i], -q[i]))
+
+
+_REFERENCE_METHODS = ("static", "oracle")
+
+
+def plot_pareto(bench, *, x: str = "end_to_end_ms", y: str = "psnr", title: str | None = None,
+                path: str | os.PathLike | None = None) -> Figure:
+    """The speed-accuracy trade of a benchmark: ms per frame against PSNR, one colour per row group (the presets,
+    each swept knob), the Pareto front joined: the figure the bench writes beside its JSON.
 
     Args:
-        bench: the JSON dict of ``python -m codgs_warp.bench`` (or its path, or its list of rows).
+        bench: the JSON dict of the bench (or its path), or its list of rows: dicts with ``"label"``, ``x`` (ms per
+            frame) and ``y`` (dB), optionally ``"group"``. Rows with ``"method"`` "static" or "oracle" are drawn as
+            horizontal reference levels (no ms needed), not as operating points; "flow" rows are points of their own
+            colour. The front joins the operating points.
         x, y: the row keys plotted (default end-to-end ms per frame and PSNR in dB).
-        path: if given, the figure is also written there as PNG.
+        path: if given, the figure is also written there as PNG (:func:`save_figure`).
+    Returns:
+        a Figure with one axis.
     """
-    from codgs_warp import plots
-
-    b = bench if isinstance(bench, (list, tuple)) else _load_json(bench)
-    fig = plots.plot_pareto(b, x=x, y=y, title=title)
-    FigureCanvasAgg(fig)
+    rows = bench if isinstance(bench, (list, tuple)) else _load_json(bench)
+    if isinstance(rows, Mapping):
+        title = title if title is not None else str(rows.get("scene", ""))
+        rows = rows.get("rows", [])
+    rows = [r for r in rows if r.get(y) is not None and (r.get(x) is not None or r.get("method") in _REFERENCE_METHODS)]
+    points = [r for r in rows if r.get("method") not in _REFERENCE_METHODS and r.get(x) is not None]
+    if not points:
+        raise ValueError(f"plot_pareto: no row has both '{x}' and '{y}'")
+    fig = new_figure(7.0, 5.0)
+    ax = fig.add_subplot(1, 1, 1)
+    refs = [r for r in rows if r.get("method") in _REFERENCE_METHODS]
+    _reference_levels(ax, refs, [float(r[y]) for r in points], y)
+    _operating_points(ax, points, x, y)
+    ax.set_xlabel("end-to-end ms per frame" if x == "end_to_end_ms" else x)
+    ax.set_ylabel("PSNR (dB)" if y == "psnr" else y)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    if title:
+        ax.set_title(title)
     if path is not None:
-        plots.save_figure(fig, path)
+        save_figure(fig, path)
     return fig
+
+
+def _reference_levels(ax, refs, point_values: list[float], y: str) -> None:
+    """Static and oracle as horizontal levels (not operating points); the y range spans the points and static, and
+    a level far above it is written in the corner instead."""
+    vals = point_values + [float(r[y]) for r in refs if r["method"] == "static"]
+    lo, hi = min(vals), max(vals)
+    pad = max(0.1 * (hi - lo), 0.05 * max(abs(hi), 1e-3) if hi == lo else 0.0, 1e-3)
+    ylim = (lo - pad, hi + pad)
+    notes = []
+    for r in refs:
+        style = METHOD_STYLE[r["method"]]
+        v = float(r[y])
+        if ylim[0] <= v <= ylim[1] + 2 * (ylim[1] - ylim[0]):
+            ax.axhline(v, color=style["color"], ls="--", lw=1.0, label=f"{style['label']} ({v:.2f})")
+            ylim = (ylim[0], max(ylim[1], v + pad))
+        else:
+            notes.append(f"{style['label']}: {v:.2f}, off the axis")
+    ax.set_ylim(*ylim)
+    if notes:
+        ax.text(0.01, 0.99, "\n".join(notes), transform=ax.transAxes, va="top", fontsize=7)
+
+
+def _operating_points(ax, points, x: str, y: str) -> None:
+    """One scatter per row group (flow in its own style), each point labelled, and the Pareto front as a step line."""
+    groups: dict[str, list[Mapping[str, Any]]] = {}
+    for r in points:
+        groups.setdefault(str(r.get("group", r.get("method", ""))) if r.get("method") != "flow" else "flow", []).append(r)
+    for gname, grows in groups.items():
+        style = METHOD_STYLE["flow"] if gname == "flow" else {}
+        ax.scatter([float(r[x]) for r in grows], [float(r[y]) for r in grows], s=28, marker=style.get("marker", "o"), color=style.get("color"),
+                   label=(style.get("label") if gname == "flow" else gname) or None, zorder=3)
+        for r in grows:
+            ax.annotate(str(r.get("label", "")), (float(r[x]), float(r[y])), fontsize=7, xytext=(3, 3), textcoords="offset points")
+    xs = [float(r[x]) for r in points]
+    ys = [float(r[y]) for r in points]
+    front = pareto_front(xs, ys)
+    if len(front) > 1:
+        ax.step([xs[i] for i in front], [ys[i] for i in front], where="post", color="k", lw=1.0, alpha=0.6, label="Pareto front")
+
+
+def save_figure(fig: Figure, path, *, dpi: int = 120) -> None:
+    """Write a figure as PNG atomically (temporary file renamed into place)."""
+    path = os.fspath(path)
+    tmp = path + ".tmp.png"
+    fig.savefig(tmp, dpi=dpi)
+    os.replace(tmp, path)
 
 
 def plot_stage_times(metrics, *, method: str = "codec", title: str | None = None, fig: Figure | None = None) -> Figure:
@@ -897,8 +1170,6 @@ def plot_motion_error(metrics, *, title: str | None = None, fig: Figure | None =
             ``motion_error_mm``, ``motion_error_seen_mm`` and ``motion_error_unseen_mm`` ([F] mm, null where absent)
             and ``frame_indices`` / ``kinds`` (I-frames dotted).
     """
-    from codgs_warp.plots import METHOD_STYLE
-
     m = _load_json(metrics)
     methods = {k: v for k, v in (m.get("methods") or {}).items() if v.get("motion_error_mm")}
     if not methods:

@@ -96,7 +96,7 @@ print(f"codec vs static at the last frame: {s['delta_psnr_last_vs_static']:+.2f}
       + (f"{100 * share:.1f} % of the oracle's gain" if share is not None else "no oracle gain to share"))
 """),
     md("## PSNR and SSIM over the GOP\nThe figure `codgs-warp run` writes as `gop_psnr_ssim.png` (the layout of the paper's figure 3): held-out views, every method, and the gain over the static keyframe. Dotted lines mark I-frames, where every method is reset to the keyframe."),
-    code('viz.plot_gop_metrics(metrics, title="tiny scene, light preset: held-out camera")'),
+    code('viz.plot_gop(metrics, title="tiny scene, light preset: held-out camera")'),
     md("## Motion error\nOn a synthetic scene the true positions are known: the mean distance of the Gaussians from them, over all Gaussians, over those some train camera sees (which correspondences can reach) and over the rest (far faces, which move only with a voxel coarse enough to span their object)."),
     code('viz.plot_motion_error(metrics)'),
     md("## Where the time goes\nPer-stage milliseconds of the codec path in this run (on this device; the CPU device is for correctness, not speed)."),

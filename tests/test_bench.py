@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from codgs_warp import plots
+from codgs_warp import viz
 from codgs_warp.cli.run import summary_table
 from codgs_warp.outputs import write_frames_csv, write_json
 
@@ -33,7 +33,7 @@ def _metrics_dict(T=6):
 
 def test_plot_gop_axes_and_deltas():
     m = _metrics_dict()
-    fig = plots.plot_gop(m)
+    fig = viz.plot_gop(m)
     axes = fig.get_axes()
     assert len(axes) == 4  # PSNR, dPSNR, SSIM, dSSIM
     # the delta-PSNR axis: codec over static is gain * frame index (the None gap excluded)
@@ -41,24 +41,24 @@ def test_plot_gop_axes_and_deltas():
     line = [ln for ln in dpsnr.get_lines() if ln.get_label().startswith("codec")][0]
     y = np.asarray(line.get_ydata(), dtype=float)
     assert y[5] == pytest.approx(1.0) and math.isnan(y[3])
-    fig2 = plots.plot_gop({"methods": {"codec": m["methods"]["codec"]}})
+    fig2 = viz.plot_gop({"methods": {"codec": m["methods"]["codec"]}})
     assert len(fig2.get_axes()) == 2  # no static: raw values only
     with pytest.raises(ValueError, match="no method"):
-        plots.plot_gop({"methods": {}})
+        viz.plot_gop({"methods": {}})
 
 
 def test_pareto_front_and_plot(tmp_path):
     ms = [10.0, 12.0, 11.0, 20.0, float("nan")]
     q = [20.0, 22.0, 19.0, 22.5, 30.0]
     # 11 ms / 19 dB is dominated by 10 ms / 20 dB; NaN never on the front
-    assert plots.pareto_front(ms, q) == [0, 1, 3]
+    assert viz.pareto_front(ms, q) == [0, 1, 3]
     rows = [{"label": f"r{i}", "end_to_end_ms": a, "psnr": b, "group": "preset"} for i, (a, b) in enumerate(zip(ms[:4], q[:4]))]
-    fig = plots.plot_pareto({"rows": rows, "scene": "unit"})
+    fig = viz.plot_pareto({"rows": rows, "scene": "unit"})
     path = tmp_path / "p.png"
-    plots.save_figure(fig, path)
+    viz.save_figure(fig, path)
     assert path.stat().st_size > 1000 and path.read_bytes()[:4] == b"\x89PNG"
     with pytest.raises(ValueError, match="no row"):
-        plots.plot_pareto([{"label": "x"}])
+        viz.plot_pareto([{"label": "x"}])
 
 
 def test_json_and_csv_writers(tmp_path):
@@ -133,7 +133,7 @@ def test_bench_refuses_unknown_names(capsys):
 def test_plot_gop_keeps_a_far_oracle_off_the_axes():
     m = _metrics_dict()
     m["methods"]["oracle"]["psnr"] = [58.9] * 6  # a pixel-exact oracle, 30 dB above the rest
-    fig = plots.plot_gop(m)
+    fig = viz.plot_gop(m)
     psnr_ax, dpsnr_ax = fig.get_axes()[0], fig.get_axes()[1]
     for ax in (psnr_ax, dpsnr_ax):
         assert not [ln for ln in ax.get_lines() if ln.get_label().startswith("oracle")]

@@ -163,7 +163,7 @@ def test_gop_plot_keeps_i_frames_from_squashing_the_p_frames():
     """pins: the PSNR axis spans the P-frames (25.5..30.5 dB) not the I-frames' 40 dB; the I-frames are marked on the
     top edge with their value; the dotted keyframe lines are in the legend once; the oracle, off the axis, is
     annotated with its mean over the P-frames only (61.5 dB, the I-frames' 40 left out)."""
-    from codgs_warp.plots import plot_gop
+    from codgs_warp.viz import plot_gop
 
     fig = plot_gop(_gop_metrics())
     ax = fig.axes[0]

@@ -268,6 +268,8 @@ def demo_cache(tmp_path_factory):
 
 
 def test_player_streams_steps_seeks_loops_and_restarts_with_another_preset(demo_cache):
+    # Longer than 60 lines: one player session, step by step (stream, step, seek, loop, restart); each check needs
+    # the state the previous steps left, which a split into tests would rebuild from the start each time.
     from codgs_warp.io import open_dataset
     from codgs_warp.stream import StreamController
     from codgs_warp.viewer.compose import ViewRenderer

@@ -209,7 +209,7 @@ def test_gop_and_pareto_from_json_files(tmp_path):
         "static": {"psnr": [30.0, 28.0, 27.0, 26.0], "ssim": [0.9, 0.87, 0.85, 0.84]}}}
     p = tmp_path / "metrics.json"
     p.write_text(json.dumps(metrics))
-    fig = viz.plot_gop_metrics(p, path=tmp_path / "gop.png")
+    fig = viz.plot_gop(p, path=tmp_path / "gop.png")
     assert len(fig.axes) == 4 and (tmp_path / "gop.png").exists()
     rows = [{"label": "light", "group": "preset", "end_to_end_ms": 3.0, "psnr": 30.0},
             {"label": "heavy", "group": "preset", "end_to_end_ms": 5.0, "psnr": 31.0}]

@@ -27,7 +27,7 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
 
 def bench_command(args) -> int:
     from ..outputs import write_json
-    from ..plots import plot_pareto, save_figure
+    from ..viz import plot_pareto, save_figure
 
     scenes = [s.strip() for s in (args.scene or ("tiny" if args.quick else "panoptic-like")).split(",") if s.strip()]
     presets = [s.strip() for s in args.presets.split(",") if s.strip() and s.strip().lower() != "none"]

@@ -190,7 +190,7 @@ def _remove_if_empty(folder: str) -> None:
 
 def video_captions(fr, c: int, cam: str, method: str = "codec") -> tuple[str, str]:
     """The (left, right) captions of test camera ``c``'s video frame: the method, the frame and its PSNR; the reference."""
-    from ..plots import METHOD_STYLE
+    from ..viz import METHOD_STYLE
 
     m = fr.methods[method]
     p = m.psnr_per_camera[c] if c < len(m.psnr_per_camera) else m.psnr
@@ -331,7 +331,7 @@ def _stream_to(ctl, total: int, videos: dict, args, ds, out: str) -> None:
 def _write_results(result, args, ds, out: str, name: str, total: int, complete: bool) -> dict:
     """Write ``metrics.json``, ``frames.csv`` and the GOP plot of the frames streamed; returns the metrics dict."""
     from ..outputs import write_frames_csv, write_json
-    from ..plots import plot_gop, save_figure
+    from ..viz import plot_gop, save_figure
 
     metrics = result.to_dict()
     metrics["frames_requested"] = args.frames if args.frames is not None else ds.num_frames

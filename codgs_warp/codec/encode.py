@@ -179,6 +179,28 @@ def _pad_even(a: np.ndarray) -> np.ndarray:
     return np.pad(a, ((0, h % 2), (0, w % 2), (0, 0)), mode="edge")
 
 
+def _encode_settings(out_path: str, *, gop, crf, preset: str, x264_params, threads) -> tuple[dict[str, str], str, str, str]:
+    """:func:`encode_video`'s settings checked before anything is written: (x264 params, container suffix, PyAV
+    format, output folder); EncodeError for a bad setting, VideoFileError for a folder that does not exist."""
+    if isinstance(threads, bool) or not isinstance(threads, (int, np.integer)) or threads < 1:
+        raise EncodeError(f"{out_path}: threads must be a positive integer, got {threads!r}")
+    user = _parse_params(x264_params)
+    user.setdefault("threads", str(int(threads)))
+    params = low_delay_params(gop, user)
+    if preset not in PRESETS:
+        raise EncodeError(f"{out_path}: unknown x264 preset {preset!r} (one of {', '.join(PRESETS)})")
+    if not 0 <= float(crf) <= 51:
+        raise EncodeError(f"{out_path}: crf {crf} outside [0, 51]")
+    suffix = os.path.splitext(out_path)[1].lower()
+    fmt = _CONTAINERS.get(suffix)
+    if fmt is None:
+        raise EncodeError(f"{out_path}: unknown container suffix {suffix!r} (use one of {', '.join(_CONTAINERS)})")
+    folder = os.path.dirname(os.path.abspath(out_path))
+    if not os.path.isdir(folder):
+        raise VideoFileError(f"{out_path}: folder {folder} does not exist")
+    return params, suffix, fmt, folder
+
+
 def encode_video(
     frames: Iterable[np.ndarray],
     path,
@@ -216,24 +238,8 @@ def encode_video(
     frame that is not I or P, or I-frames elsewhere than asked; VideoFileError when it cannot write.
     """
     out_path = os.fspath(path)
-    if isinstance(threads, bool) or not isinstance(threads, (int, np.integer)) or threads < 1:
-        raise EncodeError(f"{out_path}: threads must be a positive integer, got {threads!r}")
-    user = _parse_params(x264_params)
-    user.setdefault("threads", str(int(threads)))
-    params = low_delay_params(gop, user)
-    if preset not in PRESETS:
-        raise EncodeError(f"{out_path}: unknown x264 preset {preset!r} (one of {', '.join(PRESETS)})")
-    if not 0 <= float(crf) <= 51:
-        raise EncodeError(f"{out_path}: crf {crf} outside [0, 51]")
+    params, suffix, fmt, folder = _encode_settings(out_path, gop=gop, crf=crf, preset=preset, x264_params=x264_params, threads=threads)
     rate = fps_fraction(fps)
-    suffix = os.path.splitext(out_path)[1].lower()
-    fmt = _CONTAINERS.get(suffix)
-    if fmt is None:
-        raise EncodeError(f"{out_path}: unknown container suffix {suffix!r} (use one of {', '.join(_CONTAINERS)})")
-    folder = os.path.dirname(os.path.abspath(out_path))
-    if not os.path.isdir(folder):
-        raise VideoFileError(f"{out_path}: folder {folder} does not exist")
-
     remove_stale_temporaries(folder, os.path.basename(out_path))
     try:
         tmp = temporary_file(out_path, ".part" + suffix)

@@ -271,6 +271,9 @@ class MotionVectorReader:
         warnings.warn(msg, stacklevel=3)
 
     def _frames(self) -> Iterator[FrameMotion]:
+        # Longer than 60 lines: one decode loop that keeps the demux position, the packet -> frame index map and the
+        # skip bookkeeping (next_index) together; every branch updates them, and its warnings' stacklevel points at
+        # the caller's iteration. Split, each part would take and return that whole state.
         container, stream = self._container, self._stream
         ordinal: dict[int, int] = {}  # packet pts -> its position in decode order (= the frame index, low delay)
         demuxed = 0

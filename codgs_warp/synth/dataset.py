@@ -197,55 +197,39 @@ def write_dataset(
     Returns:
         ``out`` as a string.
     """
-    from tqdm import tqdm
-
     from .._warp import get_device
-    from ..io.panoptic import write_meta
-    from ..rendering import Rasterizer
 
     out = os.fspath(out)
-    if isinstance(frames, bool) or not isinstance(frames, (int, np.integer)) or frames < 1:
-        raise ValueError(f"write_dataset: 'frames' must be a positive integer, got {frames!r}")
-    if gop is not None and (isinstance(gop, bool) or not isinstance(gop, (int, np.integer)) or gop < 1):
-        raise ValueError(f"write_dataset: 'gop' must be a positive integer or None, got {gop!r}")
-    frames = int(frames)
-    gop = None if gop is None else int(gop)
-    if not (np.isfinite(noise) and noise >= 0):
-        raise ValueError(f"write_dataset: 'noise' must be a finite standard deviation >= 0 (8-bit levels), got {noise!r}")
+    frames, gop = _check_write_args(frames, gop, noise)
     noise_rng = np.random.default_rng([int(seed), 0x5E2501])
     scene: SynthScene = make_scene(preset, seed=seed)
     _check_out(out, overwrite)  # dataset.json is written last: its presence marks a complete dataset
-    p = scene.preset
     dev = get_device(device)
-    rig = scene.rig
-    names = list(rig.names)
-    for sub in ("videos", "keyframes", "gt"):
-        os.makedirs(os.path.join(out, sub), exist_ok=True)
-    test_names = [names[i] for i in scene.test_indices]
-    for n in test_names:
-        os.makedirs(os.path.join(out, "gt_images", n), exist_ok=True)
-    if images:
-        for n in names:
-            os.makedirs(os.path.join(out, "ims", n), exist_ok=True)
+    _write_layout(out, scene, frames, images)
+    i_frames = [t for t in range(frames) if (t == 0 if gop is None else t % gop == 0)]
+    summaries, render_s = _render_and_encode(out, scene, dev, frames, i_frames, gop=gop, crf=crf, x264_preset=x264_preset, x264_params=x264_params,
+                                             noise=noise, noise_rng=noise_rng, images=images, progress=progress)
+    info = _dataset_info(scene, seed=seed, frames=frames, gop=gop, crf=crf, noise=noise, x264_preset=x264_preset, summaries=summaries,
+                         i_frames=i_frames, device=dev, render_s=render_s)
+    tmp = os.path.join(out, ".dataset.json.tmp")
+    with open(tmp, "w") as f:
+        json.dump(info, f, indent=1)
+    os.replace(tmp, os.path.join(out, "dataset.json"))
+    return out
 
-    for fname, idx in (("train_meta.json", scene.train_indices), ("test_meta.json", scene.test_indices)):
-        write_meta(os.path.join(out, fname), rig.subset(idx), frames=frames, cam_ids=[int(names[i]) for i in idx],
-                   fn_pattern="{cam}/{frame:06d}.jpg")
-    kind_code = np.zeros(scene.num_gaussians, np.int8)
-    part_code = np.zeros(scene.num_gaussians, np.int32)
-    for i, part in enumerate(scene.parts):
-        kind_code[part.start:part.stop] = MOTION_KINDS.index(part.kind)
-        part_code[part.start:part.stop] = i
-    np.savez(os.path.join(out, "gt", "labels.npz"), kind=kind_code, part=part_code)
 
-    import cv2
+def _render_and_encode(out: str, scene: SynthScene, dev, frames: int, i_frames: list[int], *, gop, crf, x264_preset, x264_params, noise,
+                       noise_rng, images: bool, progress: bool):
+    """Every frame through :func:`_write_frame`, one encoder thread per camera; returns (the encoders' summaries, the
+    renders' seconds). On any error the encoders are closed and the error raised."""
+    from tqdm import tqdm
 
+    from ..rendering import Rasterizer
+
+    p, names = scene.preset, list(scene.rig.names)
     g = scene.gaussians_at(0, dev)
     raster = Rasterizer(dev)
-    cam_arrays = rig.warp_arrays(dev)
-    train_rig = scene.train_rig
-    train_idx = np.asarray(scene.train_indices)
-    i_frames = [t for t in range(frames) if (t == 0 if gop is None else t % gop == 0)]
+    cam_arrays = scene.rig.warp_arrays(dev)
     encoders = [
         _EncoderThread(os.path.join(out, "videos", f"{n}.mp4"), fps=p.fps, gop=gop, crf=crf, preset=x264_preset,
                        x264_params=x264_params)
@@ -256,36 +240,7 @@ def write_dataset(
     ok = False
     try:
         for t in range(frames):
-            means, quats = scene.state(t)
-            g.means.assign(means)
-            g.quats.assign(quats)
-            t0 = time.perf_counter()
-            buf = raster.render(g, rig, mode="rgb+depth", camera_arrays=cam_arrays)
-            rgb = buf.rgb.numpy().reshape(len(names), rig.height, rig.width, 3)
-            depth = buf.depth.numpy()
-            alpha = buf.alpha.numpy()
-            render_s += time.perf_counter() - t0
-            clean = np.clip(rgb, 0.0, 1.0) * 255.0
-            img = (clean + 0.5).astype(np.uint8)
-            if noise > 0:
-                # float32 draws in place: 0.2 s instead of 0.6 s per frame of 31 cameras at 640x360 (one CPU core)
-                sensor = noise_rng.standard_normal(clean.shape, dtype=np.float32)
-                sensor *= np.float32(noise)
-                sensor += clean
-                cap = (np.clip(sensor, 0, 255, out=sensor) + 0.5).astype(np.uint8)
-            else:
-                cap = img
-            for c, enc in enumerate(encoders):
-                enc.put(cap[c])
-            visible = visible_mask(means, scene.scales, train_rig, depth[train_idx], alpha[train_idx])
-            np.savez(os.path.join(out, "gt", f"{t:06d}.npz"), means=means, quats=quats, visible=visible)
-            for c in scene.test_indices:
-                cv2.imwrite(os.path.join(out, "gt_images", names[c], f"{t:06d}.png"), img[c][:, :, ::-1])
-            if images:
-                for c, n in enumerate(names):
-                    cv2.imwrite(os.path.join(out, "ims", n, f"{t:06d}.jpg"), cap[c][:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, 95])
-            if t in i_frames:
-                g.save_ply(os.path.join(out, "keyframes", f"{t:06d}.ply"))
+            render_s += _write_frame(out, scene, t, g, raster, cam_arrays, encoders, noise, noise_rng, images, t in i_frames)
             bar.update(1)
             bar.set_postfix(render_ms=f"{1000 * render_s / (t + 1):.0f}")
         summaries = []
@@ -300,7 +255,90 @@ def write_dataset(
                     enc.close()
                 except BaseException:
                     pass
-    info = {
+    return summaries, render_s
+
+
+def _check_write_args(frames, gop, noise) -> tuple[int, int | None]:
+    """``frames`` and ``gop`` of :func:`write_dataset` as ints (gop may be None); ValueError for a bad value."""
+    if isinstance(frames, bool) or not isinstance(frames, (int, np.integer)) or frames < 1:
+        raise ValueError(f"write_dataset: 'frames' must be a positive integer, got {frames!r}")
+    if gop is not None and (isinstance(gop, bool) or not isinstance(gop, (int, np.integer)) or gop < 1):
+        raise ValueError(f"write_dataset: 'gop' must be a positive integer or None, got {gop!r}")
+    if not (np.isfinite(noise) and noise >= 0):
+        raise ValueError(f"write_dataset: 'noise' must be a finite standard deviation >= 0 (8-bit levels), got {noise!r}")
+    return int(frames), None if gop is None else int(gop)
+
+
+def _write_layout(out: str, scene: SynthScene, frames: int, images: bool) -> None:
+    """The dataset's folders, its PanopticSports metadata (train / test) and the motion labels ``gt/labels.npz``."""
+    from ..io.panoptic import write_meta
+
+    rig = scene.rig
+    names = list(rig.names)
+    for sub in ("videos", "keyframes", "gt"):
+        os.makedirs(os.path.join(out, sub), exist_ok=True)
+    for i in scene.test_indices:
+        os.makedirs(os.path.join(out, "gt_images", names[i]), exist_ok=True)
+    if images:
+        for n in names:
+            os.makedirs(os.path.join(out, "ims", n), exist_ok=True)
+    for fname, idx in (("train_meta.json", scene.train_indices), ("test_meta.json", scene.test_indices)):
+        write_meta(os.path.join(out, fname), rig.subset(idx), frames=frames, cam_ids=[int(names[i]) for i in idx],
+                   fn_pattern="{cam}/{frame:06d}.jpg")
+    kind_code = np.zeros(scene.num_gaussians, np.int8)
+    part_code = np.zeros(scene.num_gaussians, np.int32)
+    for i, part in enumerate(scene.parts):
+        kind_code[part.start:part.stop] = MOTION_KINDS.index(part.kind)
+        part_code[part.start:part.stop] = i
+    np.savez(os.path.join(out, "gt", "labels.npz"), kind=kind_code, part=part_code)
+
+
+def _write_frame(out: str, scene: SynthScene, t: int, g, raster, cam_arrays, encoders, noise: float, noise_rng, images: bool,
+                 keyframe: bool) -> float:
+    """Frame ``t``: render every camera, hand the captured (noisy) images to the encoders, write the ground truth,
+    the test cameras' clean images (and ``ims/``, and the keyframe PLY at an I-frame). Returns the render's seconds."""
+    import cv2
+
+    rig, names = scene.rig, list(scene.rig.names)
+    means, quats = scene.state(t)
+    g.means.assign(means)
+    g.quats.assign(quats)
+    t0 = time.perf_counter()
+    buf = raster.render(g, rig, mode="rgb+depth", camera_arrays=cam_arrays)
+    rgb = buf.rgb.numpy().reshape(len(names), rig.height, rig.width, 3)
+    depth = buf.depth.numpy()
+    alpha = buf.alpha.numpy()
+    render_s = time.perf_counter() - t0
+    clean = np.clip(rgb, 0.0, 1.0) * 255.0
+    img = (clean + 0.5).astype(np.uint8)
+    if noise > 0:
+        # float32 draws in place: a third of the time of float64 draws
+        sensor = noise_rng.standard_normal(clean.shape, dtype=np.float32)
+        sensor *= np.float32(noise)
+        sensor += clean
+        cap = (np.clip(sensor, 0, 255, out=sensor) + 0.5).astype(np.uint8)
+    else:
+        cap = img
+    for c, enc in enumerate(encoders):
+        enc.put(cap[c])
+    train_idx = np.asarray(scene.train_indices)
+    visible = visible_mask(means, scene.scales, scene.train_rig, depth[train_idx], alpha[train_idx])
+    np.savez(os.path.join(out, "gt", f"{t:06d}.npz"), means=means, quats=quats, visible=visible)
+    for c in scene.test_indices:
+        cv2.imwrite(os.path.join(out, "gt_images", names[c], f"{t:06d}.png"), img[c][:, :, ::-1])
+    if images:
+        for c, n in enumerate(names):
+            cv2.imwrite(os.path.join(out, "ims", n, f"{t:06d}.jpg"), cap[c][:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, 95])
+    if keyframe:
+        g.save_ply(os.path.join(out, "keyframes", f"{t:06d}.ply"))
+    return render_s
+
+
+def _dataset_info(scene: SynthScene, *, seed, frames, gop, crf, noise, x264_preset, summaries, i_frames, device, render_s) -> dict:
+    """The ``dataset.json`` of a written dataset: the settings, the rig's cameras, the parts and their motion kinds,
+    the encoders' bytes per frame."""
+    p, names = scene.preset, list(scene.rig.names)
+    return {
         "layout": "synthetic",
         "format": DATASET_FORMAT,
         "preset": p.name,
@@ -312,22 +350,17 @@ def write_dataset(
         "noise": float(noise),
         "x264_preset": x264_preset,
         "x264_params": summaries[0].x264_params,
-        "width": rig.width,
-        "height": rig.height,
+        "width": scene.rig.width,
+        "height": scene.rig.height,
         "cameras": names,
         "train_cameras": [names[i] for i in scene.train_indices],
-        "test_cameras": test_names,
+        "test_cameras": [names[i] for i in scene.test_indices],
         "i_frames": i_frames,
         "num_gaussians": scene.num_gaussians,
         "background": [0.0, 0.0, 0.0],
         "motion_kinds": list(MOTION_KINDS),
         "parts": [{"name": q.name, "kind": q.kind, "start": q.start, "stop": q.stop} for q in scene.parts],
         "bytes_per_frame": {n: s.bytes_per_frame for n, s in zip(names, summaries)},
-        "device": str(dev),
+        "device": str(device),
         "render_s": render_s,
     }
-    tmp = os.path.join(out, ".dataset.json.tmp")
-    with open(tmp, "w") as f:
-        json.dump(info, f, indent=1)
-    os.replace(tmp, os.path.join(out, "dataset.json"))
-    return out

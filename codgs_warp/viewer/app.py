@@ -24,6 +24,7 @@ import time
 
 import numpy as np
 
+from ..stages import END_TO_END_STAGES
 from .camera import fit_size, viewer_camera, viewer_pose
 from .compose import ViewRenderer, correspondence_segments, fit_cover, motion_vector_image, put_label, side_by_side, voxel_overlay
 from .history import HistoryFrame
@@ -305,6 +306,8 @@ class ViewerServer:
 
     # ------------------------------------------------------------------ GUI
     def _setup_gui(self) -> None:
+        # Longer than 60 lines: the panel's widgets in the order the page shows them, one folder after the other; the
+        # callbacks are methods of their own, so what is left is the layout itself, read best in one place.
         p = self.player
         gui = self.server.gui
         gui.configure_theme(control_width="large", show_share_button=False)
@@ -521,7 +524,7 @@ class ViewerServer:
             return
         p = self.player
         ms = frame.ms
-        rows = [(k, ms[k]) for k in ("decode", "keyframe", "depth", "lift", "voxels", "kabsch", "update", "render", "end_to_end") if k in ms]
+        rows = [(k, ms[k]) for k in END_TO_END_STAGES + ("end_to_end",) if k in ms]  # the stages the sum adds, then the sum
         out = [f"**frame {frame.index}** ({frame.kind}) · preset **{frame.preset}** · {frame.means.shape[0]:,} Gaussians"
                + (" · update rolled back (NaN)" if frame.skipped else ""), "",
                "| stage | ms |", "|---|---:|"]
