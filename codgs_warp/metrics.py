@@ -118,7 +118,7 @@ def ssim(a, b, *, return_map: bool = False, precision: str = "float32"):
     Args:
         a, b: RGB images ``[..., H, W, 3]``, float in [0, 1] or uint8; H and W at least 11.
         return_map: also return the SSIM map ``[..., H-10, W-10, 3]`` (the valid windows).
-        precision: "float32" (default: 3x faster; within 1e-6 of float64 on [0,1] images) or "float64".
+        precision: "float32" (default: the faster one; within 1e-6 of float64 on [0,1] images) or "float64".
     Returns:
         float (one image) or float64 ``[...]`` (a batch): the mean over valid windows of each channel, averaged
         over the channels; with ``return_map`` a tuple (value, map).

@@ -391,6 +391,13 @@ def test_sensor_noise_is_on_the_captured_frames_only(tmp_path):
     assert diffs[4.0] ** 2 - diffs[0.0] ** 2 > 8.0  # the noise adds its variance (16 levels^2, less what JPEG smooths)
     with pytest.raises(ValueError, match="noise"):
         write_dataset(tmp_path / "bad", preset="tiny", frames=1, device="cpu", noise=-1.0, progress=False)
+    # a wrong type is a TypeError, a wrong value a ValueError
+    with pytest.raises(TypeError, match="'frames' must be a positive integer"):
+        write_dataset(tmp_path / "bad", preset="tiny", frames=1.5, device="cpu", progress=False)
+    with pytest.raises(TypeError, match="'gop' must be a positive integer or None"):
+        write_dataset(tmp_path / "bad", preset="tiny", frames=2, gop="3", device="cpu", progress=False)
+    with pytest.raises(ValueError, match="'frames' must be a positive integer"):
+        write_dataset(tmp_path / "bad", preset="tiny", frames=0, device="cpu", progress=False)
 
 
 def cv2_read(path):

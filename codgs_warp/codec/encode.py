@@ -125,7 +125,9 @@ def temporary_file(path, suffix: str = ".tmp") -> str:
     return tmp
 
 
-def _pid_alive(pid: int) -> bool:
+def process_alive(pid: int) -> bool:
+    """Whether a process ``pid`` exists (True where it cannot be told, e.g. another user's): the temporaries and
+    partial folders of a writer are removed only once it is gone."""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
@@ -150,7 +152,7 @@ def remove_stale_temporaries(folder, name: str | None = None) -> list[str]:
         if m is None or (name is not None and m.group("name") != name):
             continue
         pid = int(m.group("pid"))
-        if pid == os.getpid() or _pid_alive(pid):
+        if pid == os.getpid() or process_alive(pid):
             continue
         p = os.path.join(folder, entry)
         try:

@@ -60,25 +60,17 @@ def synthetic_dataset(preset: str, *, frames: int, gop: int | None, seed: int = 
     return path
 
 
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except OSError:
-        return True  # exists (another user's) or cannot tell: keep its folder
-    return True
-
-
 def _remove_stale_partials(root: str, name: str) -> None:
     """Remove ``<root>/<name>.partial<pid>`` folders left by runs that were killed (no process with that pid)."""
     import shutil
+
+    from ..codec.encode import process_alive
 
     prefix = f"{name}.partial"
     for entry in os.listdir(root):
         if entry.startswith(prefix) and entry[len(prefix):].isdigit():
             pid = int(entry[len(prefix):])
-            if pid != os.getpid() and not _pid_alive(pid):
+            if pid != os.getpid() and not process_alive(pid):
                 shutil.rmtree(os.path.join(root, entry), ignore_errors=True)
 
 

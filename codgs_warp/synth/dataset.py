@@ -259,11 +259,15 @@ def _render_and_encode(out: str, scene: SynthScene, dev, frames: int, i_frames: 
 
 
 def _check_write_args(frames, gop, noise) -> tuple[int, int | None]:
-    """``frames`` and ``gop`` of :func:`write_dataset` as ints (gop may be None); ValueError for a bad value."""
-    if isinstance(frames, bool) or not isinstance(frames, (int, np.integer)) or frames < 1:
-        raise ValueError(f"write_dataset: 'frames' must be a positive integer, got {frames!r}")
-    if gop is not None and (isinstance(gop, bool) or not isinstance(gop, (int, np.integer)) or gop < 1):
-        raise ValueError(f"write_dataset: 'gop' must be a positive integer or None, got {gop!r}")
+    """``frames`` and ``gop`` of :func:`write_dataset` as ints (gop may be None); TypeError for a value that is not an
+    integer, ValueError for one out of range."""
+    for name, v in (("frames", frames), ("gop", gop)):
+        if v is None and name == "gop":
+            continue
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
+            raise TypeError(f"write_dataset: '{name}' must be a positive integer{' or None' if name == 'gop' else ''}, got {v!r}")
+        if v < 1:
+            raise ValueError(f"write_dataset: '{name}' must be a positive integer{' or None' if name == 'gop' else ''}, got {v!r}")
     if not (np.isfinite(noise) and noise >= 0):
         raise ValueError(f"write_dataset: 'noise' must be a finite standard deviation >= 0 (8-bit levels), got {noise!r}")
     return int(frames), None if gop is None else int(gop)
