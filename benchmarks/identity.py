@@ -41,23 +41,13 @@ def _strip(obj):
 
 
 def _imports():
-    """The library entry points this script uses (their homes at the time of recording)."""
+    """The library entry points this script uses."""
     from codgs_warp import StreamController
+    from codgs_warp.benchmark import bench_row, method_series
     from codgs_warp.io import open_dataset
+    from codgs_warp.io.synthetic_cache import synthetic_dataset
+    from codgs_warp.results import json_ready
 
-    try:
-        from codgs_warp.io.synthetic_cache import synthetic_dataset
-    except ImportError:
-        from codgs_warp.stream_cli import synthetic_dataset
-    try:
-        from codgs_warp.benchmark import bench_row, method_series
-    except ImportError:
-        from codgs_warp.bench import _method_series as method_series
-        from codgs_warp.bench import _row as bench_row
-    try:
-        from codgs_warp.results import json_ready
-    except ImportError:
-        from codgs_warp.stream_cli import _clean_json as json_ready
     return StreamController, open_dataset, synthetic_dataset, bench_row, method_series, json_ready
 
 

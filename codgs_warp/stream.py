@@ -112,7 +112,6 @@ class StreamController:
         warmup: load the Warp kernels before the first frame (default True), so that compilation is not timed.
     """
 
-
     def __init__(
         self,
         dataset,
