@@ -118,15 +118,17 @@ def _lookup(img, cams, u, scale=(1.0, 1.0)):
 
 def run_ladder(scene: str, configs, *, frames: int = 16, device="cpu", rungs=RUNGS, progress: bool = True) -> dict:
     """The ladder of ``configs`` (label -> UpdateConfig) on ``scene`` (the rungs ``rungs``); returns the JSON dict."""
+    # Longer than 60 lines: one experiment over shared per-frame state (renders of the true surfaces, the feeds of
+    # every rung, the rows); it measures the motion update that is being rewritten and is split together with it.
     import warp as wp
 
     from codgs_warp import metrics
     from codgs_warp.codec import MultiViewReader
     from codgs_warp.io import open_dataset
     from codgs_warp.motion import MotionUpdater
-    from codgs_warp.render import Rasterizer
-    from codgs_warp.stream import run_info
-    from codgs_warp.stream_cli import synthetic_dataset
+    from codgs_warp.rendering import Rasterizer
+    from codgs_warp.results import run_info
+    from codgs_warp.io.synthetic_cache import synthetic_dataset
 
     say = (lambda m: sys.stderr.write(f"[ladder {scene}] {m}\n")) if progress else (lambda m: None)
     t_start = time.perf_counter()

@@ -41,7 +41,7 @@ import warp as wp
 import codgs_warp
 from codgs_warp.cameras import CameraRig
 from codgs_warp.gaussians import Gaussians, rgb_to_sh
-from codgs_warp.render import Rasterizer
+from codgs_warp.rendering import Rasterizer
 from codgs_warp.synth.geometry import look_at_viewmat, quat_from_matrix
 
 GSPLAT_H100_MS = {  # gsplat 1.5.3 on an H100, same kind of scene (from the design brief)
@@ -652,6 +652,8 @@ def write_doc(args, device, results, gsplat_note, *, final: bool) -> dict:
 
 
 def main(argv=None) -> int:
+    # Longer than 60 lines: the script's options, then each configuration measured and written in turn; a flat
+    # sequence, read top to bottom like the README's description of it.
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--device", default=None, help="Warp device (default: cuda:0 if present, else cpu)")
     ap.add_argument("--json", default=None, help="write the results here")

@@ -7,7 +7,8 @@ Public names are imported lazily from the module that defines them (one import p
     out = cw.render(g, rig, mode="rgb+depth")
 
 Sub-packages: ``codgs_warp.codec`` (H.264 encode / motion vectors), ``codgs_warp.io`` (dataset layouts),
-``codgs_warp.synth`` (synthetic scenes), ``codgs_warp.metrics``, ``codgs_warp.viz``, ``codgs_warp.bench``.
+``codgs_warp.synth`` (synthetic scenes), ``codgs_warp.metrics``, ``codgs_warp.viz``, ``codgs_warp.benchmark``; the command
+line is ``codgs_warp.cli`` (on top: the library never imports it).
 """
 
 from __future__ import annotations
@@ -47,9 +48,9 @@ _PUBLIC = {
     "Gaussians": "codgs_warp.gaussians",
     "Camera": "codgs_warp.cameras",
     "CameraRig": "codgs_warp.cameras",
-    "Rasterizer": "codgs_warp.render",
-    "RenderOutput": "codgs_warp.render",
-    "render": "codgs_warp.render",
+    "Rasterizer": "codgs_warp.rendering",
+    "RenderOutput": "codgs_warp.rendering",
+    "render": "codgs_warp.rendering",
     "UpdateConfig": "codgs_warp.config",
     "MotionUpdater": "codgs_warp.motion",
     "UpdateStats": "codgs_warp.motion",

@@ -122,14 +122,8 @@ class UpdateConfig:
     identity transform, so static content does not drift from codec noise. None = off (the paper's behaviour)."""
     fit: Literal["kabsch", "ray"] = "ray"
     """Per-voxel motion model: "ray" (beyond the paper; the default) fits R, t to the correspondences across their
-    view rays only, removing the bias of Eq. 4's constant-depth lift (see kernels/kabsch.py); linearised at R = I,
-    so meant for per-frame motions (rotations of a few degrees). "kabsch" is the paper's Eq. 5-7.
-    Measured on the synthetic panoptic-like stream with real x264 MVs (1 I + 15 P-frames, medium scales;
-    benchmarks/results/sweep_panoptic-like_cpu_quality.json): "ray" gains +2.87 dB over the static keyframe on
-    average and +1.66 dB at the last frame, against +1.28 / +0.38 dB for "kabsch"; motion error 10.5 against
-    12.5 mm. With simulated MVs at the same scale (benchmarks/results/motion_H100_80GB_HBM3.json) it costs what
-    Kabsch costs on the GPU (step 7.3 ms) and cuts the moving-part error from 14.6 to 5.7 mm. (With the former,
-    four times coarser voxels the ray fit lost PSNR by the GOP's end; it wins at the current preset sizes.)"""
+    view rays only, removing the bias of Eq. 4's constant-depth lift (see kernels/kabsch.py); linearised at R = I
+    (``refine_passes`` re-linearise it at the motion found). "kabsch" is the paper's Eq. 5-7."""
     anchor: Literal["previous", "keyframe"] = "previous"
     """Where each frame's motion vectors are lifted (see kernels/anchor.py). "previous": at the depth of the current
     Gaussians G(t-1), frame t's vectors only (the paper's Eq. 3-4). "keyframe" (beyond the paper): every pixel is
@@ -283,22 +277,22 @@ class UpdateConfig:
 
 _PAPER = dict(fit="kabsch", significance=None, tau_obs="fixed", anchor="previous", index_by="pd", static_vote=None, refine_passes=0)
 
+_ANCHORED = dict(anchor="keyframe", scales=(0.05, 0.025, 0.0125), tau_mot=0.01, significance=None, static_vote=0.5, static_vote_by="gaussian",
+                 rule="own", gaussian_prior=4.0)
+
 PRESETS: dict[str, UpdateConfig] = {
-    "light": UpdateConfig(scales=(0.05,)),
-    "medium": UpdateConfig(scales=(0.05, 0.025)),
-    "heavy": UpdateConfig(scales=(0.1, 0.05, 0.025)),
+    "light": UpdateConfig(samples_per_block=4, **_ANCHORED),
+    "medium": UpdateConfig(samples_per_block=16, **_ANCHORED),
+    "heavy": UpdateConfig(samples_per_block=16, refine_passes=2, robust_k=2.0, **_ANCHORED),
     "paper-light": UpdateConfig(scales=(0.2,), **_PAPER),
     "paper-medium": UpdateConfig(scales=(0.2, 0.1), **_PAPER),
     "paper-heavy": UpdateConfig(scales=(0.4, 0.2, 0.1), **_PAPER),
 }
-"""The three presets of the paper (1, 2, 3 scales), relative to the scene length scale L.
+"""Update presets, relative to the scene length scale L.
 
-L spans the whole static set, so the voxels must be small fractions of it to separate moving parts from their
-surroundings. Measured on the synthetic panoptic-like stream (1 I + 15 P-frames, CPU device,
-benchmarks/results/panoptic-like_cpu_scales.json): medium at (0.2, 0.1) L lost 0.59 dB to the static keyframe at
-the last frame; at (0.05, 0.025) L it gains +0.38 dB there (+1.28 dB over the P-frames) and the mean motion error
-falls from 15.5 mm (static) to 12.5 mm. With perfect correspondences on the tiny scene the share of the motion
-recovered rises from 27 % at (0.2, 0.1) to 69 % at (0.05, 0.025). End to end on the H100 with the Kabsch fit
-(benchmarks/results/bench_panoptic-like_H100_80GB_HBM3.json) light / medium / heavy gain -0.18 / +0.35 / +0.15 dB
-over static at the last frame; with the ray fit, the default (benchmarks/results/presets_ray_panoptic-like_cpu_quality.json),
-+0.20 / +1.66 / +1.03 dB."""
+"light" / "medium" / "heavy" are this project's update: the keyframe-anchored lift (``anchor="keyframe"``) at three
+voxel scales (0.05, 0.025, 0.0125) L with per-Gaussian attribution (votes, the "own" rule, ``gaussian_prior``); they
+trade speed for accuracy by the samples per codec block (4 / 16) and, for heavy, two robust refinement passes of
+the ray fit. "paper-light" / "paper-medium" / "paper-heavy" are the paper's own update (Algorithm 1: the lift at
+the depth of G(t-1), Kabsch, the fixed floor of Eq. 8, no significance test) at its 1 / 2 / 3 scales of 0.2 L and
+half / twice that. What each costs and gains is measured in benchmarks/results/ (README, "Quality")."""

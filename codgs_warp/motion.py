@@ -2,7 +2,7 @@
 
 :class:`MotionUpdater` owns preallocated device buffers and runs, per P-frame::
 
-    depth of G(t-1) per camera (codgs_warp.render, depth mode, on cameras.resized(depth_factor))
+    depth of G(t-1) per camera (codgs_warp.rendering, depth mode, on cameras.resized(depth_factor))
     lift          kernels/lift.py        MV samples -> 3D correspondences (p_s, p_d, camera), Eq. 2-4
     voxels        kernels/voxel_hash.py  per scale: hash voxel floor(p_d / s), float64 moments, Eq. 6 inputs
     kabsch        kernels/kabsch.py      per voxel: R, t (Eq. 7; or the ray-projected fit, UpdateConfig.fit),
@@ -213,7 +213,7 @@ class MotionUpdater:
         d = self.device
         t0 = time.perf_counter()
         if self._rasterizer is None:
-            from .render import Rasterizer
+            from .rendering import Rasterizer
 
             self._rasterizer = Rasterizer(self.device)
         buf = self._rasterizer.render(gaussians, self._depth_rig, mode="depth+id", camera_arrays=self._depth_arrays)
@@ -410,7 +410,7 @@ class MotionUpdater:
             return self._step_anchored(gaussians, motions)
         t0 = time.perf_counter()
         if self._rasterizer is None:
-            from .render import Rasterizer
+            from .rendering import Rasterizer
 
             self._rasterizer = Rasterizer(self.device)
         buf = self._rasterizer.render(gaussians, self._depth_rig, mode="depth", camera_arrays=self._depth_arrays)

@@ -39,7 +39,7 @@ print(f"codgs_warp {cw.__version__} on {wp.get_device(DEVICE) if DEVICE else wp.
 # The cached tiny dataset: synthesized once (about half a minute on 2 CPU cores), then reused.
 DATASET = """\
 from codgs_warp.io import open_dataset
-from codgs_warp.stream_cli import demo_dataset
+from codgs_warp.io.synthetic_cache import demo_dataset
 
 path = demo_dataset(device=DEVICE)  # the tiny synthetic scene of `codgs-warp run --demo`, cached
 ds = open_dataset(path)
@@ -96,7 +96,7 @@ print(f"codec vs static at the last frame: {s['delta_psnr_last_vs_static']:+.2f}
       + (f"{100 * share:.1f} % of the oracle's gain" if share is not None else "no oracle gain to share"))
 """),
     md("## PSNR and SSIM over the GOP\nThe figure `codgs-warp run` writes as `gop_psnr_ssim.png` (the layout of the paper's figure 3): held-out views, every method, and the gain over the static keyframe. Dotted lines mark I-frames, where every method is reset to the keyframe."),
-    code('viz.plot_gop_metrics(metrics, title="tiny scene, light preset: held-out camera")'),
+    code('viz.plot_gop(metrics, title="tiny scene, light preset: held-out camera")'),
     md("## Motion error\nOn a synthetic scene the true positions are known: the mean distance of the Gaussians from them, over all Gaussians, over those some train camera sees (which correspondences can reach) and over the rest (far faces, which move only with a voxel coarse enough to span their object)."),
     code('viz.plot_motion_error(metrics)'),
     md("## Where the time goes\nPer-stage milliseconds of the codec path in this run (on this device; the CPU device is for correctness, not speed)."),
@@ -119,48 +119,72 @@ viz.plot_images(imgs, titles, ncols=2)
 # ================================================================================================ 02 voxel field
 NB02 = [
     md("""
-# 02 — One P-frame dissected: motion vectors → 3D correspondences → voxel motion field → selection → moved Gaussians
+# 02 — A P-frame dissected: motion vectors → origins → 3D correspondences → voxel motion field → selection → moved Gaussians
 
-We take the keyframe G(0) of the tiny scene and the motion vectors of frame 1 and follow one update of the
-`medium` preset through its stages (paper, Algorithm 1 and sections 3.3–3.6). Every figure shows an intermediate
-result the `MotionUpdater` kept from that one `step` — nothing is recomputed for the plots.
+We take the keyframe G(0) of the tiny scene, stream frames 1 to 6 through the `medium` preset's update, and follow the
+update of frame 6 through its stages. By frame 6 the moving parts have moved several centimetres, so the voxel field
+moves visibly. Every figure shows an intermediate result the `MotionUpdater` kept from that step; nothing is
+recomputed for the plots.
 """),
     code(SETUP),
     code(DATASET),
-    md("## The motion vectors of frame 1\nThe decoder exports, per camera, one vector per inter block: the block's centre `dst` in frame t and its source `src` in frame t−1 (quarter-pel). Arrows go from where the content was to where it is."),
+    md("## The motion vectors of frame 6\nThe decoder exports, per camera, one vector per inter block: the block's centre `dst` in frame t and its source `src` in frame t−1 (quarter-pel). Arrows go from where the content was to where it is."),
     code("""
 from codgs_warp.codec import MultiViewReader
 
-with MultiViewReader(ds.train_videos, with_images=True) as reader:
-    for frame in reader:
-        if frame.index == 1:
-            break
-motions = frame.motions
-print(f"frame {frame.index} ({frame.kind}): {sum(len(m.dst) for m in motions)} blocks over {len(motions)} cameras, decoded in {frame.decode_ms:.1f} ms")
+FRAME = 6
+with MultiViewReader(ds.train_videos) as reader:
+    frames = [f for f, _ in zip(reader, range(FRAME + 1))]
+motions = frames[FRAME].motions
+print(f"frame {FRAME} ({frames[FRAME].kind}): {sum(len(m.dst) for m in motions)} blocks over {len(motions)} cameras")
 busiest = int(np.argmax([np.count_nonzero(np.linalg.norm(m.dst - m.src, axis=1) > 0.25) for m in motions]))
 viz.plot_motion_vectors(motions[busiest], min_magnitude=0.25, arrow_scale=6,
                         title=f"camera {ds.train.names[busiest]}: blocks moving more than 0.25 px (arrows x6)")
 """),
-    md("## The update, one step\nThe `medium` preset has two voxel scales. One `step` renders the depth of G(0) for every train camera, lifts the MVs, accumulates the voxels of every scale, fits a rigid motion per voxel (the preset's `fit`: Kabsch as in the paper, or the ray-projected fit), selects a scale per Gaussian and moves it."),
+    md("## The update, frame by frame\nThe `medium` preset lifts the vectors at the keyframe (`anchor=\"keyframe\"`, beyond the paper): every pixel is traced back to the keyframe image through the GOP's vectors (its *origin*), lifted at the keyframe's own depth, carried to where the model has it by the Gaussian that owns that keyframe pixel, and fitted against its view ray at frame t; a voxel rigid fit per scale, per-Gaussian votes and selection, and a per-Gaussian correction follow (`codgs_warp.config.PRESETS`)."),
     code("""
 config = cw.UpdateConfig.preset("medium")
 g0 = ds.load_keyframe(0, device=DEVICE)
-g = g0.copy()
-updater = cw.MotionUpdater(config, ds.train, device=DEVICE)
-stats = updater.step(g, motions)
-print(f"fit={config.fit!r}, rule={config.rule!r}, significance={config.significance}")
+
+
+def stream_to(config, last=FRAME):
+    \"\"\"The update of frames 1..last from the keyframe: (updater, Gaussians, stats of the last step).\"\"\"
+    g = g0.copy()
+    up = cw.MotionUpdater(config, ds.train, device=DEVICE)
+    up.set_keyframe(g)
+    for f in frames[1:last + 1]:
+        stats = up.step(g, f.motions)
+    return up, g, stats
+
+
+updater, g, stats = stream_to(config)
+print(f"anchor={config.anchor!r}, fit={config.fit!r}, rule={config.rule!r}, scales={config.scales}")
 print(f"{stats.samples} MV samples -> {stats.correspondences} correspondences")
 for k, s in enumerate(stats.scales_m):
     print(f"scale {k} ({s:.3f} m, floor {stats.floor[k]:.1f}): {stats.occupied_voxels[k]} occupied voxels, "
-          f"{stats.valid_voxels[k]} valid, {stats.moving_voxels[k]} significantly moving, {stats.moved_gaussians[k]} Gaussians moved")
+          f"{stats.valid_voxels[k]} valid, {stats.moving_voxels[k]} moving, {stats.moved_gaussians[k]} Gaussians moved")
 
-# the plots below zoom onto the part of the scene that truly moves between frames 0 and 1 (ground truth)
-gt_means, _ = ds.ground_truth(1)
-truly_moving = np.linalg.norm(gt_means - g0.means_numpy(), axis=1) > 1e-4
+# the plots below zoom onto the part of the scene that truly moves between frames 0 and 6 (ground truth)
+gt_means, _ = ds.ground_truth(FRAME)
+truly_moving = np.linalg.norm(gt_means - g0.means_numpy(), axis=1) > 1e-3
 zoom = viz.bounds_of(g0.means_numpy()[truly_moving], margin=0.15)
-print(f"{truly_moving.sum()} of {g0.count} Gaussians truly move; zoom box {np.round(zoom, 2).tolist()} m")
+print(f"{truly_moving.sum()} of {g0.count} Gaussians truly move by frame {FRAME}; zoom box {np.round(zoom, 2).tolist()} m")
 """),
-    md("## Lifted correspondences\nEach MV sample, back-projected at the depth of G(0) at its source pixel: p_s (frame 0) → p_d (frame 1), coloured by camera. Samples on the background or moving more than τ_mot were dropped."),
+    md("## Origins: how far each pixel's content has travelled since the keyframe\nThe origin map of one camera after frame 6, as the distance of every pixel's origin from the pixel itself (grey: unknown, an intra block or a source outside the image)."),
+    code("""
+origins = updater.origin_maps()[busiest]
+jj, ii = np.meshgrid(np.arange(origins.shape[1]) + 0.5, np.arange(origins.shape[0]) + 0.5)
+travel = np.linalg.norm(origins - np.stack([jj, ii], -1), axis=-1)
+from matplotlib.figure import Figure
+
+fig = Figure(figsize=(6, 3.6))
+ax = fig.add_subplot()
+im = ax.imshow(np.ma.masked_invalid(travel), cmap="magma")
+ax.set_title(f"camera {ds.train.names[busiest]}: distance to the keyframe origin, px (frame {FRAME})")
+fig.colorbar(im, ax=ax)
+fig
+"""),
+    md("## Lifted correspondences\nEach sample's keyframe surface point where the model has it now (p_s) and the nearest point of its view ray at frame 6 (p_d), coloured by camera: the motion of the frame plus whatever lag the model has."),
     code("""
 p_s, p_d, cam = updater.correspondences()
 moving = np.linalg.norm(p_d - p_s, axis=1) > 1e-3
@@ -168,70 +192,56 @@ print(f"{len(p_s)} correspondences, {moving.sum()} moving more than 1 mm")
 viz.plot_correspondences(p_s[moving], p_d[moving], cam[moving], rig=ds.train, view="top", arrow_scale=10, bounds=zoom,
                          title="moving correspondences (> 1 mm) in the zoom box, top view, drawn x10")
 """),
-    md("## The voxel motion field of each scale\nVoxel centres with the displacement their rigid fit gives them, coloured by the RMS fit residual ρ (top view, every scale) and by the number of correspondences (3D, the finest scale); grey voxels failed the observation floor or the multi-view consensus (Eq. 9) and are not used. Valid voxels whose fit does not explain significantly more than \"no motion\" (the significance test, beyond the paper) keep the identity: no arrow."),
+    md("## The voxel motion field of each scale\nVoxel centres with the displacement their rigid fit gives them, coloured by the RMS fit residual ρ (top view, every scale) and by the number of correspondences (3D, the finest scale); grey voxels failed the observation floor or the multi-view consensus (Eq. 9) and are not used. Valid voxels held static by the static vote (most of their samples have a zero vector this frame) keep the identity: no arrow."),
     code("""
 fields = [updater.voxel_field(i) for i in range(len(config.scales))]
 for f in fields:
-    print(f"s = {f.scale:.3f} m: {len(f.valid)} occupied voxels, {int(np.sum(f.valid))} valid")
+    print(f"s = {f.scale:.3f} m: {len(f.valid)} occupied voxels, {int(np.sum(f.valid))} valid, {int(np.sum(f.moving))} moving")
 viz.plot_voxel_field(fields, color_by="rho", view="top", bounds=zoom)
 """),
     code('viz.plot_voxel_field(fields[-1], color_by="count", view="3d", bounds=zoom, title=f"finest scale, s = {fields[-1].scale:.3g} m, in 3D: coloured by correspondence count")'),
-    md("## Which scale each Gaussian chose: FF vs FR vs IR\nThe same frame updated three times, once per selection rule (Eq. 11): finest-first, lowest fit residual, highest inlier ratio. Grey Gaussians had no valid voxel and stay where they are."),
+    md("## Which scale each Gaussian chose: FF, FR, IR and own\nThe same frames updated once per selection rule (Eq. 11): finest-first, lowest fit residual, highest inlier ratio, and (beyond the paper) the scale whose motion best explains the Gaussian's own observations. Grey Gaussians had no valid voxel (or were held still) at frame 6."),
     code("""
-import dataclasses
-
 scales = [f.scale for f in fields]
-selections = {}
-for rule in ("ff", "fr", "ir"):
-    u = cw.MotionUpdater(dataclasses.replace(config, rule=rule), ds.train, device=DEVICE)
-    u.step(g0.copy(), motions)
-    selections[rule] = u.selected_scale()
+selections = {rule: stream_to(config.with_(rule=rule))[0].selected_scale() for rule in ("ff", "fr", "ir", "own")}
 viz.plot_scale_selection(g0.means_numpy(), selections, scales, bounds=zoom)
 """),
-    md("## The moved Gaussians\nLeft: how the update moved the Gaussians (coloured arrows) and how they truly moved (black). Right: for the Gaussians that truly moved, their distance to the true positions at frame 1 without (the static keyframe) and with the update."),
+    md("## The moved Gaussians\nLeft: how the update moved the Gaussians since the keyframe (coloured arrows) and how they truly moved (black). Right: for the Gaussians that truly moved, their distance to the true positions at frame 6 without (the static keyframe) and with the update."),
     code("""
-viz.plot_gaussian_motion(g0.means_numpy(), g.means_numpy(), truth=gt_means, arrow_scale=10, bounds=zoom)
+viz.plot_gaussian_motion(g0.means_numpy(), g.means_numpy(), truth=gt_means, arrow_scale=5, bounds=zoom)
 """),
-    md("## The same frame without the significance test\nThe update above leaves a valid voxel static unless its rigid fit explains its correspondences significantly better than no motion (`UpdateConfig.significance`, beyond the paper), so that static content does not drift from codec noise. With the test off (`significance=None`, the paper's behaviour) every valid voxel applies its fit:"),
-    code("""
-g_paper = g0.copy()
-paper = cw.MotionUpdater(config.with_(significance=None), ds.train, device=DEVICE)
-st = paper.step(g_paper, motions)
-print("moving voxels per scale:", st.moving_voxels, "- Gaussians moved per scale:", st.moved_gaussians)
-viz.plot_gaussian_motion(g0.means_numpy(), g_paper.means_numpy(), truth=gt_means, arrow_scale=10, bounds=zoom,
-                         title="significance test off (the paper's rule)")
-"""),
-    md("## Four variants of the update on this frame\nHow much of the true motion of the moving Gaussians each variant recovers (the projection of the update onto the true displacement, summed over them, over the true displacement's squared length), and how far it drags the Gaussians that do not move (static drift): the paper's update (Kabsch fit, `significance=None`), with the significance test, and the ray-projected fit (`fit=\"ray\"`, beyond the paper: it fits the motion across the view rays only, removing the bias of the constant-depth lift of Eq. 4)."),
+    md("## Variants of the update over these frames\nAfter frames 1–6: how much of the true motion of the moving Gaussians each variant recovers (the projection of the update onto the true displacement, summed over them, over the true displacement's squared length), their mean error, and how far it drags the Gaussians that do not move (static drift). From the paper's update (`paper-medium`: the lift at the depth of G(t−1), Kabsch, no significance test) to ours."),
     code("""
 b0 = g0.means_numpy()
 true_d = gt_means - b0
 static_gt = ~truly_moving
-sig = config.significance or 1e-3  # the preset's false-alarm probability of the significance test
-print(f"{'variant':>42} | {'recovered':>9} | {'error of moving (mm)':>20} | {'static drift (mm)':>17}")
-for fit in ("kabsch", "ray"):
-    for significance in (None, sig):
-        cfg = config.with_(fit=fit, significance=significance)
-        name = f"fit={fit}, significance={significance}" + (" (the paper)" if fit == "kabsch" and significance is None else "")
-        gv = g0.copy()
-        cw.MotionUpdater(cfg, ds.train, device=DEVICE).step(gv, motions)
-        d = gv.means_numpy() - b0
-        share = np.sum(d[truly_moving] * true_d[truly_moving]) / np.sum(true_d[truly_moving] ** 2)
-        err = np.linalg.norm(gv.means_numpy()[truly_moving] - gt_means[truly_moving], axis=1).mean() * 1e3
-        drift = np.linalg.norm(d[static_gt], axis=1).mean() * 1e3
-        print(f"{name:>42} | {100 * share:8.1f}% | {err:20.2f} | {drift:17.3f}")
+variants = {
+    "paper-medium (the paper)": cw.UpdateConfig.preset("paper-medium"),
+    "lift at G(t-1), ray fit": cw.UpdateConfig.preset("paper-medium", fit="ray", significance=1e-3, tau_obs="auto", scales=config.scales),
+    "anchored, voxels only": config.with_(gaussian_prior=None, static_vote_by="voxel", rule="fr"),
+    "medium (ours)": config,
+}
+print(f"{'variant':>28} | {'recovered':>9} | {'error of moving (mm)':>20} | {'static drift (mm)':>17}")
+for name, cfg in variants.items():
+    gv = stream_to(cfg)[1]
+    d = gv.means_numpy() - b0
+    share = np.sum(d[truly_moving] * true_d[truly_moving]) / np.sum(true_d[truly_moving] ** 2)
+    err = np.linalg.norm(gv.means_numpy()[truly_moving] - gt_means[truly_moving], axis=1).mean() * 1e3
+    drift = np.linalg.norm(gv.means_numpy()[static_gt] - gt_means[static_gt], axis=1).mean() * 1e3
+    print(f"{name:>28} | {100 * share:8.1f}% | {err:20.2f} | {drift:17.3f}")
 """),
-    md("## Rendered view before and after\nA held-out test camera at frame 1: the reference, G(0) unchanged, and G(1) after the update."),
+    md("## Rendered view before and after\nA held-out test camera at frame 6: the reference, G(0) unchanged, and G(6) after the updates."),
     code("""
 from codgs_warp.metrics import psnr
-from codgs_warp.render import render
+from codgs_warp.rendering import render
 
-ref = ds.reference_images(1)
+ref = ds.reference_images(FRAME)
 before = render(g0, ds.test, mode="rgb", background=ds.background).rgb
 after = render(g, ds.test, mode="rgb", background=ds.background).rgb
 cam = 0
 viz.plot_images([ref[cam], before[cam], after[cam]],
-                ["reference, frame 1", f"G(0), static: {psnr(before[cam], ref[cam]):.2f} dB",
-                 f"G(1), updated: {psnr(after[cam], ref[cam]):.2f} dB"])
+                [f"reference, frame {FRAME}", f"G(0), static: {psnr(before[cam], ref[cam]):.2f} dB",
+                 f"G({FRAME}), updated: {psnr(after[cam], ref[cam]):.2f} dB"])
 """),
 ]
 
@@ -249,7 +259,7 @@ timings on the CPU device show the shape of the trade, not the real-time speed.
     code(SETUP),
     code("""
 import glob, json
-from codgs_warp.bench import QUICK_FRAMES, SWEEP_KNOBS, run_bench, format_table
+from codgs_warp.benchmark import QUICK_FRAMES, SWEEP_KNOBS, run_bench, format_table
 
 # the bench on the tiny scene at its quick-mode length: all three presets, and every update knob of the sweep
 # varied one at a time around the medium preset (the encoder variants, which re-encode the videos, are left out)

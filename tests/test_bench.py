@@ -9,8 +9,9 @@ import math
 import numpy as np
 import pytest
 
-from codgs_warp import plots
-from codgs_warp.stream_cli import summary_table, write_frames_csv, write_json
+from codgs_warp import viz
+from codgs_warp.cli.run import summary_table
+from codgs_warp.outputs import write_frames_csv, write_json
 
 
 def _metrics_dict(T=6):
@@ -32,7 +33,7 @@ def _metrics_dict(T=6):
 
 def test_plot_gop_axes_and_deltas():
     m = _metrics_dict()
-    fig = plots.plot_gop(m)
+    fig = viz.plot_gop(m)
     axes = fig.get_axes()
     assert len(axes) == 4  # PSNR, dPSNR, SSIM, dSSIM
     # the delta-PSNR axis: codec over static is gain * frame index (the None gap excluded)
@@ -40,24 +41,24 @@ def test_plot_gop_axes_and_deltas():
     line = [ln for ln in dpsnr.get_lines() if ln.get_label().startswith("codec")][0]
     y = np.asarray(line.get_ydata(), dtype=float)
     assert y[5] == pytest.approx(1.0) and math.isnan(y[3])
-    fig2 = plots.plot_gop({"methods": {"codec": m["methods"]["codec"]}})
+    fig2 = viz.plot_gop({"methods": {"codec": m["methods"]["codec"]}})
     assert len(fig2.get_axes()) == 2  # no static: raw values only
     with pytest.raises(ValueError, match="no method"):
-        plots.plot_gop({"methods": {}})
+        viz.plot_gop({"methods": {}})
 
 
 def test_pareto_front_and_plot(tmp_path):
     ms = [10.0, 12.0, 11.0, 20.0, float("nan")]
     q = [20.0, 22.0, 19.0, 22.5, 30.0]
     # 11 ms / 19 dB is dominated by 10 ms / 20 dB; NaN never on the front
-    assert plots.pareto_front(ms, q) == [0, 1, 3]
+    assert viz.pareto_front(ms, q) == [0, 1, 3]
     rows = [{"label": f"r{i}", "end_to_end_ms": a, "psnr": b, "group": "preset"} for i, (a, b) in enumerate(zip(ms[:4], q[:4]))]
-    fig = plots.plot_pareto({"rows": rows, "scene": "unit"})
+    fig = viz.plot_pareto({"rows": rows, "scene": "unit"})
     path = tmp_path / "p.png"
-    plots.save_figure(fig, path)
+    viz.save_figure(fig, path)
     assert path.stat().st_size > 1000 and path.read_bytes()[:4] == b"\x89PNG"
     with pytest.raises(ValueError, match="no row"):
-        plots.plot_pareto([{"label": "x"}])
+        viz.plot_pareto([{"label": "x"}])
 
 
 def test_json_and_csv_writers(tmp_path):
@@ -77,18 +78,27 @@ def test_json_and_csv_writers(tmp_path):
 
 
 def test_sweep_configs_vary_one_knob_each():
-    from codgs_warp.bench import sweep_configs
+    from codgs_warp.benchmark import _ANCHORED_ONLY, SWEEP_KNOBS, sweep_configs
     from codgs_warp.config import UpdateConfig
 
     base = UpdateConfig.preset("medium")
     out = sweep_configs(base)
     knobs = {g.split(":", 1)[1] for g, _, _ in out}
-    assert knobs == {"scales", "samples_per_block", "depth_factor", "consensus", "rule", "tau_obs", "significance", "fit"}
+    assert knobs == set(SWEEP_KNOBS)
     fields = [f for f in base.__dataclass_fields__]
+    leave_anchor = {"anchor", "rule", "refine_passes", *_ANCHORED_ONLY}
     for group, label, cfg in out:
         knob = group.split(":", 1)[1]
-        changed = [f for f in fields if getattr(cfg, f) != getattr(base, f)]
-        assert changed == [knob], (label, changed)  # exactly the swept knob differs, and the base is not repeated
+        changed = {f for f in fields if getattr(cfg, f) != getattr(base, f)}
+        assert knob in changed, label  # the swept knob differs (the base is not repeated)
+        if knob in ("anchor", "fit"):  # leaving the anchored update resets what needs it
+            assert changed <= leave_anchor | {knob} and cfg.anchor == "previous", (label, changed)
+        elif knob == "robust_k":
+            assert changed <= {"robust_k", "refine_passes"}, (label, changed)
+        elif knob == "index_by":
+            assert changed <= {"index_by", "rule"}, (label, changed)
+        else:
+            assert changed == {knob}, (label, changed)
 
 
 def test_quick_bench_smoke(tmp_path, monkeypatch, capsys):
@@ -132,7 +142,7 @@ def test_bench_refuses_unknown_names(capsys):
 def test_plot_gop_keeps_a_far_oracle_off_the_axes():
     m = _metrics_dict()
     m["methods"]["oracle"]["psnr"] = [58.9] * 6  # a pixel-exact oracle, 30 dB above the rest
-    fig = plots.plot_gop(m)
+    fig = viz.plot_gop(m)
     psnr_ax, dpsnr_ax = fig.get_axes()[0], fig.get_axes()[1]
     for ax in (psnr_ax, dpsnr_ax):
         assert not [ln for ln in ax.get_lines() if ln.get_label().startswith("oracle")]

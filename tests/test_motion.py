@@ -184,10 +184,14 @@ def field_by_cell(up, s_i):
 
 # ----------------------------------------------------------------------------------------------- config
 def test_config_presets_and_lengths():
-    # presets carry 1, 2, 3 scales; relative lengths scale with L; absolute overrides win; fields are frozen
-    assert [len(UpdateConfig.preset(p).scales) for p in ("light", "medium", "heavy")] == [1, 2, 3]
-    cfg = UpdateConfig.preset("heavy")
-    assert cfg.scales_metres(10.0) == pytest.approx((1.0, 0.5, 0.25))
+    # the paper's presets carry 1, 2, 3 scales, ours three fine ones that trade samples and refinement passes; relative
+    # lengths scale with L; absolute overrides win; fields are frozen
+    assert [len(UpdateConfig.preset(p).scales) for p in ("paper-light", "paper-medium", "paper-heavy")] == [1, 2, 3]
+    assert [UpdateConfig.preset(p).samples_per_block for p in ("light", "medium", "heavy")] == [4, 16, 16]
+    assert UpdateConfig.preset("heavy").refine_passes > UpdateConfig.preset("medium").refine_passes == 0
+    assert all(UpdateConfig.preset(p).anchor == "keyframe" for p in ("light", "medium", "heavy"))
+    cfg = UpdateConfig.preset("paper-heavy")
+    assert cfg.scales_metres(10.0) == pytest.approx((4.0, 2.0, 1.0))
     assert cfg.with_(scales_m=(0.3, 0.6)).scales_metres(10.0) == (0.6, 0.3)
     assert cfg.tau_mot_metres(4.0) == pytest.approx(0.2) and cfg.with_(tau_mot_m=0.5).tau_mot_metres(4.0) == 0.5
     assert cfg.fixed_floor((2.0, 1.0, 0.5)) == (64.0, 16.0, 8.0)  # Eq. 8 with tau_0 = 64, tau_min = 8
@@ -400,7 +404,7 @@ def test_no_correspondences(device, rng):
     # an I-frame-like input (no blocks) and a frame whose MVs all hit background: nothing moves, all counts 0
     rig = make_rig(3)
     depth, alpha = plane_depth(rig)
-    up = MotionUpdater(UpdateConfig.preset("medium"), rig, device=device)
+    up = MotionUpdater(UpdateConfig.preset("paper-medium"), rig, device=device)
     g = plane_gaussians(8, device=device, rng=rng)
     m0 = g.means_numpy().copy()
     empty = [SimpleNamespace(dst=np.zeros((0, 2), np.float32), src=np.zeros((0, 2), np.float32), size=np.zeros((0, 2), np.int32))] * 3
@@ -593,7 +597,6 @@ def test_oblique_views_lift_bias(device, rng, fit):
 def test_step_renders_depth_with_the_rasterizer(device, rng):
     # step() = Rasterizer depth on cameras.resized(depth_factor) + step_with_depth: a dense plane translating 2 cm
     # in-plane moves by 2 cm +- 6 mm where selected (rendered expected depth is smooth, not analytic)
-    pytest.importorskip("codgs_warp.render")
     rig = make_rig(4)
     cfg = UpdateConfig(fit="kabsch", scales_m=(1.0,), tau_obs="fixed", tau_min=5, tau_0=20, depth_factor=0.5)
     up = MotionUpdater(cfg, rig, device=device, timing=True)

@@ -307,7 +307,7 @@ def test_keyframes_are_the_ground_truth(written, tiny):
 def test_ground_truth_at_t_renders_to_the_encoded_frame_t(written, tiny, t):
     """Decode frame t of a camera's stream and compare with a fresh render of the ground truth of frame t."""
     from codgs_warp.codec import MotionVectorReader
-    from codgs_warp.render import render
+    from codgs_warp.rendering import render
 
     written, dev = written
     cams = [tiny.test_indices[0], tiny.train_indices[2]]
@@ -352,7 +352,7 @@ def test_codec_motion_vectors_follow_the_true_image_motion(written, tiny):
     """The codec's motion search on the synthetic textures finds the true image motion of the moving content
     (the textures behave as real video does), and zero on the static set."""
     from codgs_warp.codec import MotionVectorReader
-    from codgs_warp.render import render
+    from codgs_warp.rendering import render
     from codgs_warp.synth.truth import true_block_motion
 
     written, dev = written
@@ -391,6 +391,13 @@ def test_sensor_noise_is_on_the_captured_frames_only(tmp_path):
     assert diffs[4.0] ** 2 - diffs[0.0] ** 2 > 8.0  # the noise adds its variance (16 levels^2, less what JPEG smooths)
     with pytest.raises(ValueError, match="noise"):
         write_dataset(tmp_path / "bad", preset="tiny", frames=1, device="cpu", noise=-1.0, progress=False)
+    # a wrong type is a TypeError, a wrong value a ValueError
+    with pytest.raises(TypeError, match="'frames' must be a positive integer"):
+        write_dataset(tmp_path / "bad", preset="tiny", frames=1.5, device="cpu", progress=False)
+    with pytest.raises(TypeError, match="'gop' must be a positive integer or None"):
+        write_dataset(tmp_path / "bad", preset="tiny", frames=2, gop="3", device="cpu", progress=False)
+    with pytest.raises(ValueError, match="'frames' must be a positive integer"):
+        write_dataset(tmp_path / "bad", preset="tiny", frames=0, device="cpu", progress=False)
 
 
 def cv2_read(path):

@@ -116,16 +116,18 @@ def temporary_file(path, suffix: str = ".tmp") -> str:
     two writers of one ``path`` never share a temporary). The pid lets :func:`remove_stale_temporaries` tell the
     temporaries of a killed writer from those of a live one. ``suffix`` starts with ``.part.`` or is ``.tmp``. The file
     has the permissions :func:`open` would give it (umask), not mkstemp's 0600."""
-    from ..ply import _umask
+    from ..ply import current_umask
 
     out = os.fspath(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{os.path.basename(out)}.{os.getpid()}.", suffix=suffix, dir=os.path.dirname(os.path.abspath(out)))
     os.close(fd)
-    os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; the renamed file gets the permissions open() would give
+    os.chmod(tmp, 0o666 & ~current_umask())  # mkstemp makes 0600; the renamed file gets the permissions open() would give
     return tmp
 
 
-def _pid_alive(pid: int) -> bool:
+def process_alive(pid: int) -> bool:
+    """Whether a process ``pid`` exists (True where it cannot be told, e.g. another user's): the temporaries and
+    partial folders of a writer are removed only once it is gone."""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
@@ -150,7 +152,7 @@ def remove_stale_temporaries(folder, name: str | None = None) -> list[str]:
         if m is None or (name is not None and m.group("name") != name):
             continue
         pid = int(m.group("pid"))
-        if pid == os.getpid() or _pid_alive(pid):
+        if pid == os.getpid() or process_alive(pid):
             continue
         p = os.path.join(folder, entry)
         try:
@@ -177,6 +179,28 @@ def _pad_even(a: np.ndarray) -> np.ndarray:
     if h % 2 == 0 and w % 2 == 0:
         return a
     return np.pad(a, ((0, h % 2), (0, w % 2), (0, 0)), mode="edge")
+
+
+def _encode_settings(out_path: str, *, gop, crf, preset: str, x264_params, threads) -> tuple[dict[str, str], str, str, str]:
+    """:func:`encode_video`'s settings checked before anything is written: (x264 params, container suffix, PyAV
+    format, output folder); EncodeError for a bad setting, VideoFileError for a folder that does not exist."""
+    if isinstance(threads, bool) or not isinstance(threads, (int, np.integer)) or threads < 1:
+        raise EncodeError(f"{out_path}: threads must be a positive integer, got {threads!r}")
+    user = _parse_params(x264_params)
+    user.setdefault("threads", str(int(threads)))
+    params = low_delay_params(gop, user)
+    if preset not in PRESETS:
+        raise EncodeError(f"{out_path}: unknown x264 preset {preset!r} (one of {', '.join(PRESETS)})")
+    if not 0 <= float(crf) <= 51:
+        raise EncodeError(f"{out_path}: crf {crf} outside [0, 51]")
+    suffix = os.path.splitext(out_path)[1].lower()
+    fmt = _CONTAINERS.get(suffix)
+    if fmt is None:
+        raise EncodeError(f"{out_path}: unknown container suffix {suffix!r} (use one of {', '.join(_CONTAINERS)})")
+    folder = os.path.dirname(os.path.abspath(out_path))
+    if not os.path.isdir(folder):
+        raise VideoFileError(f"{out_path}: folder {folder} does not exist")
+    return params, suffix, fmt, folder
 
 
 def encode_video(
@@ -216,24 +240,8 @@ def encode_video(
     frame that is not I or P, or I-frames elsewhere than asked; VideoFileError when it cannot write.
     """
     out_path = os.fspath(path)
-    if isinstance(threads, bool) or not isinstance(threads, (int, np.integer)) or threads < 1:
-        raise EncodeError(f"{out_path}: threads must be a positive integer, got {threads!r}")
-    user = _parse_params(x264_params)
-    user.setdefault("threads", str(int(threads)))
-    params = low_delay_params(gop, user)
-    if preset not in PRESETS:
-        raise EncodeError(f"{out_path}: unknown x264 preset {preset!r} (one of {', '.join(PRESETS)})")
-    if not 0 <= float(crf) <= 51:
-        raise EncodeError(f"{out_path}: crf {crf} outside [0, 51]")
+    params, suffix, fmt, folder = _encode_settings(out_path, gop=gop, crf=crf, preset=preset, x264_params=x264_params, threads=threads)
     rate = fps_fraction(fps)
-    suffix = os.path.splitext(out_path)[1].lower()
-    fmt = _CONTAINERS.get(suffix)
-    if fmt is None:
-        raise EncodeError(f"{out_path}: unknown container suffix {suffix!r} (use one of {', '.join(_CONTAINERS)})")
-    folder = os.path.dirname(os.path.abspath(out_path))
-    if not os.path.isdir(folder):
-        raise VideoFileError(f"{out_path}: folder {folder} does not exist")
-
     remove_stale_temporaries(folder, os.path.basename(out_path))
     try:
         tmp = temporary_file(out_path, ".part" + suffix)

@@ -17,7 +17,7 @@ from robustness_corpus import decode_images, encode_resolution_change, encode_va
 from codgs_warp.cameras import CameraRig
 from codgs_warp.gaussians import Gaussians
 from codgs_warp.io import open_dataset
-from codgs_warp.render import DEFAULT_NEAR, Rasterizer, scene_near_plane
+from codgs_warp.rendering import DEFAULT_NEAR, Rasterizer, scene_near_plane
 from codgs_warp.stream import StreamController
 
 
@@ -489,7 +489,7 @@ def test_a_sound_configuration_warns_of_nothing(tiny_dataset):
 def test_keyframe_of_another_size_prints_no_oracle_row(tiny_dataset, tmp_path):
     # --keyframes whose PLYs hold half the Gaussians: the run said "no oracle" yet reported an oracle whose numbers
     # were the static keyframe's; the oracle is now left out of the run (metrics.json and the summary table)
-    from codgs_warp.stream_cli import summary_table
+    from codgs_warp.cli.run import summary_table
 
     kd = tmp_path / "keyframes"
     kd.mkdir()

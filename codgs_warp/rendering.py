@@ -1,13 +1,17 @@
 """Tile-binned rendering of colour, expected depth and alpha for every camera of a rig in one pass.
 
-:class:`Rasterizer` owns the buffers (grown when a scene needs more, reused across calls) and launches the
-kernels of ``codgs_warp.kernels.raster``; :func:`render` is the one-call numpy front end.  The conventions
-(EWA projection, 0.3 px^2 low-pass, 3-sigma tile rectangles, front-to-back alpha compositing) are written out
-in the docstring of ``codgs_warp.kernels.raster`` and pinned by ``tests/reference_raster.py``.
+The stages of a render, one launcher function each (below, beside the kernels of ``codgs_warp.kernels.raster``
+they launch), in order: :func:`project_splats` -> :func:`scan_tile_counts` -> :func:`emit_intersections` (emit and
+pad) -> :func:`sort_intersections` -> :func:`find_tile_ranges` -> :func:`composite_tiles` (or
+:func:`sample_points` at given image points). They read and write a :class:`SplatBuffers` for a :class:`TileGrid`.
+:class:`Rasterizer` owns the buffers (grown when a scene needs more, reused across calls), calls the stages and
+handles the capacity; :func:`render` is the one-call numpy front end. The conventions (EWA projection, 0.3 px^2
+low-pass, 3-sigma tile rectangles, front-to-back alpha compositing) are written out in the docstring of
+``codgs_warp.kernels.raster`` and pinned by ``tests/reference_raster.py``.
 
 All cameras are projected, binned, sorted and composited together: the work of a render is a fixed sequence of
-launches (project -> scan -> emit -> pad -> radix sort -> tile ranges -> composite) whose sizes depend only on
-``N``, ``C``, the image size and the intersection capacity, with the intersection count kept on the device.
+launches whose sizes depend only on ``N``, ``C``, the image size and the intersection capacity, with the
+intersection count kept on the device.
 
 Intersection capacity: the sort runs over a fixed capacity (unused entries hold a key that sorts last).
 If a scene produces more camera-tile intersections than the capacity, the emit kernel drops the excess and
@@ -30,9 +34,7 @@ warns (once per rasterizer and near value); :meth:`Rasterizer.near_culled` reads
 
 from __future__ import annotations
 
-import sys
 import time
-import types
 import warnings
 from dataclasses import dataclass
 from typing import Literal
@@ -45,7 +47,9 @@ from .cameras import CameraRig
 from .gaussians import Gaussians
 from .kernels import raster as _k
 
-__all__ = ["Rasterizer", "RenderBuffers", "RenderOutput", "SampleBuffers", "render", "RenderMode", "scene_near_plane", "DEFAULT_NEAR", "NEAR_FRACTION"]
+__all__ = ["Rasterizer", "RenderBuffers", "RenderOutput", "SampleBuffers", "render", "RenderMode", "scene_near_plane", "check_near",
+           "DEFAULT_NEAR", "NEAR_FRACTION", "TileGrid", "SplatBuffers", "project_splats", "scan_tile_counts", "emit_intersections",
+           "sort_intersections", "find_tile_ranges", "composite_tiles", "sample_points"]
 
 RenderMode = Literal["rgb+depth", "depth", "rgb", "depth+id"]
 _MODES = ("rgb+depth", "depth", "rgb", "depth+id")
@@ -112,7 +116,8 @@ NEAR_LOSS_WARN = 0.5
 near plane (culled by the near plane rather than by the view)."""
 
 
-def _as_near(near, where: str = "render") -> float:
+def check_near(near, where: str = "render") -> float:
+    """``near`` as a float, metres; ValueError naming ``where`` unless it is a positive finite distance."""
     try:
         value = float(near)
     except (TypeError, ValueError):
@@ -180,6 +185,166 @@ def _grow(n: int, old: int) -> int:
     return -(-n // 4096) * 4096
 
 
+# ---------------------------------------------------------------------------------------------- the stages
+@dataclass(frozen=True)
+class TileGrid:
+    """The layout of one render: ``cameras`` C of ``width`` x ``height`` pixels cut into ``tiles_x`` x ``tiles_y``
+    tiles of ``TILE_SIZE`` px; ``splats`` M = C x N camera-Gaussian pairs (index ``n * C + cam``)."""
+
+    cameras: int
+    width: int
+    height: int
+    gaussians: int
+
+    @property
+    def tiles_x(self) -> int:
+        return (self.width + _k.TILE_SIZE - 1) // _k.TILE_SIZE
+
+    @property
+    def tiles_y(self) -> int:
+        return (self.height + _k.TILE_SIZE - 1) // _k.TILE_SIZE
+
+    @property
+    def tiles_per_camera(self) -> int:
+        """T, the tiles of one camera."""
+        return self.tiles_x * self.tiles_y
+
+    @property
+    def splats(self) -> int:
+        """M = C x N."""
+        return self.cameras * self.gaussians
+
+    @classmethod
+    def of(cls, gaussians: Gaussians, cameras: CameraRig) -> "TileGrid":
+        """The grid of rendering ``gaussians`` for ``cameras``; ValueError past the 31-bit tile id of the sort key or
+        the int32 splat index."""
+        grid = cls(len(cameras), int(cameras.width), int(cameras.height), gaussians.count)
+        if grid.cameras * grid.tiles_per_camera >= 2**31 - 1:
+            raise ValueError(f"render: {grid.cameras} cameras x {grid.tiles_per_camera} tiles exceed the 31-bit tile id of the sort key")
+        if grid.splats >= 2**31 - 1:
+            raise ValueError(f"render: {grid.cameras} cameras x {grid.gaussians} Gaussians exceed the int32 splat index")
+        return grid
+
+
+@dataclass
+class SplatBuffers:
+    """The device arrays the stages pass along (allocated and grown by a :class:`Rasterizer`; sizes are capacities).
+
+    Attributes:
+        splats: ``vec8`` [>= M] projected splats (u, v, conic A, B, C, opacity, depth z, radius).
+        colors: ``wp.vec3`` [>= M] RGB of each splat (rgb modes).
+        tiles_touched: ``int64`` [>= M] tiles of each splat's rectangle (0: culled).
+        tile_offsets: ``int64`` [>= M] inclusive prefix sum of ``tiles_touched``.
+        tile_start, tile_end: ``int32`` [>= C*T] each camera tile's range of sorted intersections.
+        keys: ``int64`` [2 * capacity] (camera tile id << 32 | depth bits), the first half sorted.
+        values: ``int32`` [2 * capacity] splat index of each key.
+        counts: ``int64`` [3] intersections in total, intersections kept (at most the capacity), camera-Gaussian pairs
+            in front of the camera but before the near plane.
+    """
+
+    splats: wp.array
+    colors: wp.array
+    tiles_touched: wp.array
+    tile_offsets: wp.array
+    tile_start: wp.array
+    tile_end: wp.array
+    keys: wp.array
+    values: wp.array
+    counts: wp.array
+
+
+def project_splats(buf: SplatBuffers, grid: TileGrid, gaussians: Gaussians, Ks: wp.array, viewmats: wp.array, near: float, *,
+                   sh: wp.array, with_rgb: bool) -> None:
+    """Stage 1: one thread per camera x Gaussian: the 2D splat, its tile rectangle (``tiles_touched``) and, with
+    ``with_rgb``, its SH colour (``sh`` the Gaussians' [N,K] coefficients, else a [1,1] stand-in). Zeroes and then
+    counts ``counts[2]`` (pairs before the near plane). ``Ks`` wp.mat33 [C], ``viewmats`` wp.mat44 [C]; ``near`` m."""
+    kernel = _k.project_gaussians_rgb if with_rgb else _k.project_gaussians_depth
+    buf.counts.zero_()
+    wp.launch(
+        kernel,
+        dim=grid.splats,
+        inputs=[gaussians.means, gaussians.quats, gaussians.log_scales, gaussians.opacity_logits, sh, Ks, viewmats, grid.cameras, grid.width,
+                grid.height, grid.tiles_x, grid.tiles_y, near],
+        outputs=[buf.splats, buf.colors, buf.tiles_touched, buf.counts],
+        device=buf.splats.device,
+    )
+
+
+def scan_tile_counts(buf: SplatBuffers, grid: TileGrid) -> None:
+    """Stage 2: ``tile_offsets`` = inclusive prefix sum of ``tiles_touched`` over the M splats."""
+    wp.utils.array_scan(buf.tiles_touched[: grid.splats], buf.tile_offsets[: grid.splats], inclusive=True)
+
+
+def emit_intersections(buf: SplatBuffers, grid: TileGrid, capacity: int) -> None:
+    """Stage 3: one (key, value) per camera tile a splat touches, at most ``capacity`` (the rest are dropped and
+    counted: ``counts[0]`` is the total, ``counts[1]`` the entries kept); the keys past the count are padded with a
+    sentinel that sorts last, so that the sort can cover the whole capacity without a host read."""
+    d = buf.keys.device
+    wp.launch(
+        _k.emit_intersections,
+        dim=grid.splats,
+        inputs=[buf.splats, buf.tiles_touched, buf.tile_offsets, grid.cameras, grid.tiles_x, grid.tiles_y, wp.int64(capacity)],
+        outputs=[buf.keys, buf.values],
+        device=d,
+    )
+    sentinel = ((grid.cameras * grid.tiles_per_camera) << 32) | 0xFFFFFFFF
+    wp.launch(
+        _k.pad_intersections,
+        dim=capacity,
+        inputs=[buf.tile_offsets[: grid.splats], wp.int64(capacity), wp.int64(sentinel)],
+        outputs=[buf.keys, buf.values, buf.counts],
+        device=d,
+    )
+
+
+def sort_intersections(buf: SplatBuffers, grid: TileGrid, capacity: int) -> None:
+    """Stage 4: radix sort of the ``capacity`` keys (with their values) on the key bits in use: 32 depth bits and the
+    bits of the largest camera tile id."""
+    wp.utils.radix_sort_pairs(buf.keys, buf.values, capacity, 0, 32 + int(grid.cameras * grid.tiles_per_camera).bit_length())
+
+
+def find_tile_ranges(buf: SplatBuffers, grid: TileGrid, capacity: int) -> None:
+    """Stage 5: each camera tile's [start, end) in the sorted keys (``tile_start`` / ``tile_end`` zeroed first, so
+    that a tile no splat touches has an empty range)."""
+    buf.tile_start.zero_()
+    buf.tile_end.zero_()
+    wp.launch(_k.find_tile_ranges, dim=capacity, inputs=[buf.keys, buf.counts], outputs=[buf.tile_start, buf.tile_end], device=buf.keys.device)
+
+
+_COMPOSITE = {"rgb+depth": _k.composite_tiles_rgb_depth, "rgb": _k.composite_tiles_rgb, "depth": _k.composite_tiles_depth,
+              "depth+id": _k.composite_tiles_depth_id}
+"""The compositing kernel of each mode (``wp.static`` variants of one kernel)."""
+
+
+def composite_tiles(buf: SplatBuffers, grid: TileGrid, mode: str, background: wp.vec3, out: RenderBuffers, stand_ins: RenderBuffers) -> None:
+    """Stage 6: one block per camera tile composites its sorted splats front to back into ``out``'s arrays
+    ([C,H,W]); the outputs the mode does not compute are written to ``stand_ins`` ([1,1,1] arrays) instead."""
+    wp.launch_tiled(
+        _COMPOSITE[mode],
+        dim=[grid.cameras * grid.tiles_per_camera],
+        inputs=[buf.tile_start, buf.tile_end, buf.values, buf.splats, buf.colors, grid.width, grid.height, grid.tiles_x,
+                grid.tiles_per_camera, grid.cameras, background],
+        outputs=[stand_ins.rgb if out.rgb is None else out.rgb, stand_ins.depth if out.depth is None else out.depth, out.alpha,
+                 stand_ins.gaussian_id if out.gaussian_id is None else out.gaussian_id],
+        block_dim=_k.BLOCK_DIM,
+        device=buf.keys.device,
+    )
+
+
+def sample_points(buf: SplatBuffers, grid: TileGrid, points: wp.array, camera_index: wp.array, out: SampleBuffers) -> None:
+    """Stage 6 at P continuous image points instead of every pixel: expected depth and alpha of ``points``
+    (wp.vec2 [P]) of cameras ``camera_index`` (wp.int32 [P]) into ``out`` (float32 [>= P])."""
+    if points.shape[0] > 0:
+        wp.launch(
+            _k.sample_depth_points,
+            dim=points.shape[0],
+            inputs=[buf.tile_start, buf.tile_end, buf.values, buf.splats, points, camera_index, grid.cameras, grid.width, grid.height,
+                    grid.tiles_x, grid.tiles_per_camera],
+            outputs=[out.depth, out.alpha],
+            device=buf.keys.device,
+        )
+
+
 class Rasterizer:
     """Renders :class:`~codgs_warp.gaussians.Gaussians` for a :class:`~codgs_warp.cameras.CameraRig`.
 
@@ -196,7 +361,7 @@ class Rasterizer:
 
     def __init__(self, device=None, *, check_overflow: bool = True, initial_capacity: int = 1 << 16, timing: bool = False,
                  near: float = DEFAULT_NEAR):
-        self.device = get_device(device)
+        self.device = d = get_device(device)
         self.near = near
         self.check_overflow = bool(check_overflow)
         self.timing = bool(timing)
@@ -209,19 +374,19 @@ class Rasterizer:
         self._splat_cap = 0  # C*N buffers
         self._tile_cap = 0  # C*T buffers
         self._isect_alloc = 0
+        none = {dtype: wp.zeros(0, dtype=dtype, device=d) for dtype in (_k.vec8, wp.vec3, wp.int64, wp.int32)}  # until the first render
+        self._buf = SplatBuffers(splats=none[_k.vec8], colors=none[wp.vec3], tiles_touched=none[wp.int64], tile_offsets=none[wp.int64],
+                                 tile_start=none[wp.int32], tile_end=none[wp.int32], keys=none[wp.int64], values=none[wp.int32],
+                                 counts=wp.zeros(3, dtype=wp.int64, device=d))
         self._out_shape = None
-        self._out_rgb = None
-        self._out_depth = None
-        self._out_alpha = None
-        self._out_id = None
-        self._counts = wp.zeros(3, dtype=wp.int64, device=self.device)  # total, used intersections; pairs before the near plane
+        self._out_rgb = self._out_depth = self._out_alpha = self._out_id = None
         self._near_warned: set[float] = set()
-        self._dummy_sh = wp.zeros((1, 1), dtype=wp.vec3, device=self.device)
-        self._dummy_rgb = wp.zeros((1, 1, 1), dtype=wp.vec3, device=self.device)
-        self._dummy_depth = wp.zeros((1, 1, 1), dtype=wp.float32, device=self.device)
-        self._dummy_id = wp.zeros((1, 1, 1), dtype=wp.int32, device=self.device)
+        self._dummy_sh = wp.zeros((1, 1), dtype=wp.vec3, device=d)
+        # what the compositing kernel writes for the outputs a mode does not compute ([1,1,1]; alpha is always computed)
+        self._stand_ins = RenderBuffers(rgb=wp.zeros((1, 1, 1), dtype=wp.vec3, device=d), depth=wp.zeros((1, 1, 1), dtype=wp.float32, device=d),
+                                        alpha=None, gaussian_id=wp.zeros((1, 1, 1), dtype=wp.int32, device=d))
         self._sample_cap = 0
-        self._last = None  # (C, T, M) of the last render, for overflowed() / intersection_count()
+        self._last: TileGrid | None = None  # the grid of the last render, for overflowed() / intersection_count()
         self.renders = 0
         """Number of renders; ``regrows`` counts those that overflowed and were redone."""
         self.regrows = 0
@@ -234,13 +399,18 @@ class Rasterizer:
 
     @near.setter
     def near(self, value) -> None:
-        self._near = _as_near(value, "Rasterizer")
+        self._near = check_near(value, "Rasterizer")
 
     # ------------------------------------------------------------------ buffers
     @property
     def capacity(self) -> int:
         """Current intersection capacity (entries the sort covers)."""
         return self._capacity
+
+    @property
+    def buffers(self) -> SplatBuffers:
+        """The stages' device arrays as the last render left them (overwritten by the next render)."""
+        return self._buf
 
     def reserve(self, intersections: int) -> None:
         """Make the intersection capacity at least ``intersections`` from now on (it no longer shrinks below)."""
@@ -251,24 +421,24 @@ class Rasterizer:
     def _ensure_splats(self, m: int) -> None:
         if m > self._splat_cap:
             cap = _grow(m, self._splat_cap)
-            d = self.device
-            self._splats = wp.zeros(cap, dtype=_k.vec8, device=d)
-            self._colors = wp.zeros(cap, dtype=wp.vec3, device=d)
-            self._touched = wp.zeros(cap, dtype=wp.int64, device=d)
-            self._offsets = wp.zeros(cap, dtype=wp.int64, device=d)
+            d, b = self.device, self._buf
+            b.splats = wp.zeros(cap, dtype=_k.vec8, device=d)
+            b.colors = wp.zeros(cap, dtype=wp.vec3, device=d)
+            b.tiles_touched = wp.zeros(cap, dtype=wp.int64, device=d)
+            b.tile_offsets = wp.zeros(cap, dtype=wp.int64, device=d)
             self._splat_cap = cap
 
     def _ensure_tiles(self, n: int) -> None:
         if n > self._tile_cap:
             cap = _grow(n, self._tile_cap)
-            self._tile_start = wp.zeros(cap, dtype=wp.int32, device=self.device)
-            self._tile_end = wp.zeros(cap, dtype=wp.int32, device=self.device)
+            self._buf.tile_start = wp.zeros(cap, dtype=wp.int32, device=self.device)
+            self._buf.tile_end = wp.zeros(cap, dtype=wp.int32, device=self.device)
             self._tile_cap = cap
 
     def _ensure_isect(self) -> None:
         if self._capacity > self._isect_alloc:
-            self._keys = wp.zeros(2 * self._capacity, dtype=wp.int64, device=self.device)
-            self._values = wp.zeros(2 * self._capacity, dtype=wp.int32, device=self.device)
+            self._buf.keys = wp.zeros(2 * self._capacity, dtype=wp.int64, device=self.device)
+            self._buf.values = wp.zeros(2 * self._capacity, dtype=wp.int32, device=self.device)
             self._isect_alloc = self._capacity
 
     def _ensure_outputs(self, C: int, H: int, W: int, mode: str) -> None:
@@ -286,13 +456,15 @@ class Rasterizer:
 
     # ------------------------------------------------------------------ checks
     def _check(self, gaussians, cameras, mode, near, background):
+        """(background float64 [3], near m) of a render's arguments: TypeError for a wrong type, ValueError for a
+        wrong value (a mode, near plane or background out of range, another device, no camera)."""
         if not isinstance(gaussians, Gaussians):
-            raise ValueError(f"render: 'gaussians' must be a codgs_warp.Gaussians, got {type(gaussians).__name__}")
+            raise TypeError(f"render: 'gaussians' must be a codgs_warp.Gaussians, got {type(gaussians).__name__}")
         if not isinstance(cameras, CameraRig):
-            raise ValueError(f"render: 'cameras' must be a codgs_warp.CameraRig, got {type(cameras).__name__}")
+            raise TypeError(f"render: 'cameras' must be a codgs_warp.CameraRig, got {type(cameras).__name__}")
         if mode not in _MODES:
             raise ValueError(f"render: 'mode' must be one of {_MODES}, got {mode!r}")
-        near = self._near if near is None else _as_near(near)
+        near = self._near if near is None else check_near(near)
         try:
             bg = np.asarray(background, dtype=np.float64).reshape(-1)
         except (TypeError, ValueError):
@@ -332,38 +504,22 @@ class Rasterizer:
             :class:`RenderBuffers` owned by the rasterizer (overwritten by the next render).
         """
         bg, near = self._check(gaussians, cameras, mode, near, background)
-        C, W, H = len(cameras), int(cameras.width), int(cameras.height)
-        self._ensure_outputs(C, H, W, mode)
-        with_rgb = "rgb" in mode
-        with_depth = "depth" in mode
-        with_id = mode == "depth+id"
-        kernel = {"rgb+depth": _k.composite_tiles_rgb_depth, "rgb": _k.composite_tiles_rgb, "depth": _k.composite_tiles_depth,
-                  "depth+id": _k.composite_tiles_depth_id}[mode]  # fmt: skip
-        bgv = wp.vec3(*(float(x) for x in bg))
-
-        def composite(tiles_x: int, T: int) -> None:
-            wp.launch_tiled(
-                kernel,
-                dim=[C * T],
-                inputs=[self._tile_start, self._tile_end, self._values, self._splats, self._colors, W, H, tiles_x, T, C, bgv],
-                outputs=[
-                    self._out_rgb if with_rgb else self._dummy_rgb,
-                    self._out_depth if with_depth else self._dummy_depth,
-                    self._out_alpha,
-                    self._out_id if with_id else self._dummy_id,
-                ],
-                block_dim=_k.BLOCK_DIM,
-                device=self.device,
-            )
-            self._mark("composite")
-
-        self._run(gaussians, cameras, with_rgb, float(near), camera_arrays, composite)
-        return RenderBuffers(
-            rgb=self._out_rgb if with_rgb else None,
-            depth=self._out_depth if with_depth else None,
+        grid = TileGrid.of(gaussians, cameras)
+        self._ensure_outputs(grid.cameras, grid.height, grid.width, mode)
+        out = RenderBuffers(
+            rgb=self._out_rgb if "rgb" in mode else None,
+            depth=self._out_depth if "depth" in mode else None,
             alpha=self._out_alpha,
-            gaussian_id=self._out_id if with_id else None,
+            gaussian_id=self._out_id if mode == "depth+id" else None,
         )
+        bgv = wp.vec3(*(float(x) for x in bg))
+        self._project_and_bin(grid, gaussians, cameras, camera_arrays, float(near), with_rgb="rgb" in mode)
+        self._composite(grid, mode, bgv, out)
+        if self._after_render(grid, float(near)):  # the capacity overflowed and grew: bin and composite again
+            self._bin(grid)
+            self._composite(grid, mode, bgv, out)
+        self._finish_marks()
+        return out
 
     def sample_depth(
         self,
@@ -394,141 +550,129 @@ class Rasterizer:
             :class:`SampleBuffers` (depth, alpha: float32 [P]) owned by the rasterizer.
         """
         _, near = self._check(gaussians, cameras, "depth", near, (0.0, 0.0, 0.0))
+        points, camera_index = self._sample_inputs(points, camera_index, cameras)
+        P = points.shape[0]
+        if P > self._sample_cap:
+            self._sample_cap = _grow(P, self._sample_cap)
+            self._sample_depth = wp.zeros(self._sample_cap, dtype=wp.float32, device=self.device)
+            self._sample_alpha = wp.zeros(self._sample_cap, dtype=wp.float32, device=self.device)
+        out = SampleBuffers(depth=self._sample_depth, alpha=self._sample_alpha)
+        grid = TileGrid.of(gaussians, cameras)
+        self._project_and_bin(grid, gaussians, cameras, camera_arrays, float(near), with_rgb=False)
+        self._sample(grid, points, camera_index, out)
+        if self._after_render(grid, float(near)):  # the capacity overflowed and grew: bin and sample again
+            self._bin(grid)
+            self._sample(grid, points, camera_index, out)
+        self._finish_marks()
+        return SampleBuffers(depth=self._sample_depth[:P], alpha=self._sample_alpha[:P])
+
+    def _sample_inputs(self, points, camera_index, cameras: CameraRig) -> tuple[wp.array, wp.array]:
+        """``points`` / ``camera_index`` of :meth:`sample_depth` as Warp arrays on this device (uploaded when given as
+        array-likes); TypeError for a wrong dtype, ValueError for a wrong shape, value or device."""
         d = self.device
         if not isinstance(points, wp.array):
             pts = np.asarray(points, dtype=np.float32)
             if pts.ndim != 2 or pts.shape[1] != 2 or not np.all(np.isfinite(pts)):
                 raise ValueError(f"sample_depth: 'points' must be finite [P, 2] (u, v) pixel coordinates, got shape {pts.shape}")
             points = wp.array(pts, dtype=wp.vec2, device=d)
-        elif points.dtype != wp.vec2 or points.ndim != 1 or points.device != d:
+        elif points.dtype != wp.vec2:
+            raise TypeError(f"sample_depth: 'points' must be a wp.vec2 array, got dtype {wp.types.type_repr(points.dtype)}")
+        elif points.ndim != 1 or points.device != d:
             raise ValueError(f"sample_depth: 'points' must be a 1-d wp.vec2 array on {d}")
         if not isinstance(camera_index, wp.array):
             ci = np.asarray(camera_index)
-            if ci.shape != (points.shape[0],) or not np.issubdtype(ci.dtype, np.integer):
-                raise ValueError(f"sample_depth: 'camera_index' must be [P] = [{points.shape[0]}] integers, got {ci.dtype} {ci.shape}")
+            if not np.issubdtype(ci.dtype, np.integer):
+                raise TypeError(f"sample_depth: 'camera_index' must hold integers, got {ci.dtype}")
+            if ci.shape != (points.shape[0],):
+                raise ValueError(f"sample_depth: 'camera_index' must be [P] = [{points.shape[0]}] integers, got shape {ci.shape}")
             if ci.size and (ci.min() < 0 or ci.max() >= len(cameras)):
                 raise ValueError(f"sample_depth: 'camera_index' values must lie in [0, {len(cameras)})")
             camera_index = wp.array(ci.astype(np.int32), dtype=wp.int32, device=d)
-        elif camera_index.dtype != wp.int32 or camera_index.shape != (points.shape[0],) or camera_index.device != d:
+        elif camera_index.dtype != wp.int32:
+            raise TypeError(f"sample_depth: 'camera_index' must be a wp.int32 array, got dtype {wp.types.type_repr(camera_index.dtype)}")
+        elif camera_index.shape != (points.shape[0],) or camera_index.device != d:
             raise ValueError(f"sample_depth: 'camera_index' must be a wp.int32 array of shape [{points.shape[0]}] on {d}")
-        P = points.shape[0]
-        if P > self._sample_cap:
-            self._sample_cap = _grow(P, self._sample_cap)
-            self._sample_depth = wp.zeros(self._sample_cap, dtype=wp.float32, device=d)
-            self._sample_alpha = wp.zeros(self._sample_cap, dtype=wp.float32, device=d)
-        C, W, H = len(cameras), int(cameras.width), int(cameras.height)
+        return points, camera_index
 
-        def sample(tiles_x: int, T: int) -> None:
-            if P > 0:
-                wp.launch(
-                    _k.sample_depth_points,
-                    dim=P,
-                    inputs=[self._tile_start, self._tile_end, self._values, self._splats, points, camera_index, C, W, H, tiles_x, T],
-                    outputs=[self._sample_depth, self._sample_alpha],
-                    device=d,
-                )
-            self._mark("composite")
-
-        self._run(gaussians, cameras, False, float(near), camera_arrays, sample)
-        return SampleBuffers(depth=self._sample_depth[:P], alpha=self._sample_alpha[:P])
-
-    def _run(self, gaussians, cameras, with_rgb, near, camera_arrays, finish) -> None:
-        """Project, bin and sort every camera's splats, then ``finish(tiles_x, tiles_per_cam)``; handle overflow."""
-        d = self.device
-        C, W, H, N = len(cameras), int(cameras.width), int(cameras.height), gaussians.count
-        tiles_x = (W + _k.TILE_SIZE - 1) // _k.TILE_SIZE
-        tiles_y = (H + _k.TILE_SIZE - 1) // _k.TILE_SIZE
-        T = tiles_x * tiles_y
-        if C * T >= 2**31 - 1:
-            raise ValueError(f"render: {C} cameras x {T} tiles exceed the 31-bit tile id of the sort key")
-        M = C * N
-        if M >= 2**31 - 1:
-            raise ValueError(f"render: {C} cameras x {N} Gaussians exceed the int32 splat index")
+    # ------------------------------------------------------------------ the stages, in order
+    def _project_and_bin(self, grid: TileGrid, gaussians: Gaussians, cameras: CameraRig, camera_arrays, near: float, *, with_rgb: bool) -> None:
+        """Stages 1-5: the buffers sized for ``grid``, then project, scan and bin (emit, sort, ranges)."""
         if camera_arrays is None:
-            Ks, viewmats = cameras.warp_arrays(d)
+            Ks, viewmats = cameras.warp_arrays(self.device)
         else:
             Ks, viewmats = camera_arrays
-            if Ks.shape[0] != C or viewmats.shape[0] != C:
-                raise ValueError(f"render: 'camera_arrays' hold {Ks.shape[0]} cameras, the rig {C}")
-        self._ensure_splats(max(M, 1))
-        self._ensure_tiles(C * T)
+            if Ks.shape[0] != grid.cameras or viewmats.shape[0] != grid.cameras:
+                raise ValueError(f"render: 'camera_arrays' hold {Ks.shape[0]} cameras, the rig {grid.cameras}")
+        self._ensure_splats(max(grid.splats, 1))
+        self._ensure_tiles(grid.cameras * grid.tiles_per_camera)
         self._ensure_isect()
         self._marks = []
         self._mark("start")
-        if M > 0:
-            kernel = _k.project_gaussians_rgb if with_rgb else _k.project_gaussians_depth
-            sh = gaussians.sh if with_rgb else self._dummy_sh
-            self._counts.zero_()
-            wp.launch(
-                kernel,
-                dim=M,
-                inputs=[gaussians.means, gaussians.quats, gaussians.log_scales, gaussians.opacity_logits, sh, Ks, viewmats, C, W, H, tiles_x, tiles_y, near],
-                outputs=[self._splats, self._colors, self._touched, self._counts],
-                device=d,
-            )
+        if grid.splats > 0:
+            project_splats(self._buf, grid, gaussians, Ks, viewmats, near, sh=gaussians.sh if with_rgb else self._dummy_sh, with_rgb=with_rgb)
             self._mark("project")
-            wp.utils.array_scan(self._touched[:M], self._offsets[:M], inclusive=True)
+            scan_tile_counts(self._buf, grid)
             self._mark("scan")
-        self._bin(C, T, M, tiles_x, tiles_y)
-        finish(tiles_x, T)
-        self._last = (C, T, M)
-        self.renders += 1
-        if self.check_overflow and M > 0:
-            counts = self._counts.numpy()
-            total, near_lost = int(counts[0]), int(counts[2])
-            self._mark("readback")
-            if near_lost > NEAR_LOSS_WARN * M and near not in self._near_warned:
-                self._near_warned.add(near)
-                warnings.warn(
-                    f"render: {near_lost / M:.0%} of the {M} camera-Gaussian pairs lie in front of the camera but closer than the "
-                    f"near plane ({near:g} m) and are culled: the near plane does not fit the scene (other units, or cameras very "
-                    f"close to it); pass near= (codgs_warp.render.scene_near_plane(means, cameras) follows the scene)",
-                    RuntimeWarning,
-                    stacklevel=3,
-                )
-            if total > self._capacity:
-                self._capacity = int(total * _GROW) + 1024
-                self._ensure_isect()
-                self.regrows += 1
-                self._bin(C, T, M, tiles_x, tiles_y)
-                finish(tiles_x, T)
-            elif total * _GROW + 1024 < 0.75 * self._capacity and self._capacity > self._min_capacity:
-                # far fewer intersections than sorted: sort less from the next render on (memory is kept)
-                self._capacity = max(self._min_capacity, int(total * _GROW) + 1024)
-        self._finish_marks()
+        self._bin(grid)
 
-    def _bin(self, C, T, M, tiles_x, tiles_y) -> None:
-        d = self.device
-        cap = self._capacity
-        self._tile_start.zero_()
-        self._tile_end.zero_()
-        if M == 0:
-            self._counts.zero_()
+    def _bin(self, grid: TileGrid) -> None:
+        """Stages 3-5 over the current capacity (with no splat, only empty tile ranges and zero counts)."""
+        b = self._buf
+        if grid.splats == 0:
+            b.tile_start.zero_()
+            b.tile_end.zero_()
+            b.counts.zero_()
             return
-        wp.launch(
-            _k.emit_intersections,
-            dim=M,
-            inputs=[self._splats, self._touched, self._offsets, C, tiles_x, tiles_y, wp.int64(cap)],
-            outputs=[self._keys, self._values],
-            device=d,
-        )
-        ctiles = C * T
-        sentinel = (ctiles << 32) | 0xFFFFFFFF
-        wp.launch(
-            _k.pad_intersections,
-            dim=cap,
-            inputs=[self._offsets[:M], wp.int64(cap), wp.int64(sentinel)],
-            outputs=[self._keys, self._values, self._counts],
-            device=d,
-        )
+        emit_intersections(b, grid, self._capacity)
         self._mark("emit")
-        wp.utils.radix_sort_pairs(self._keys, self._values, cap, 0, 32 + int(ctiles).bit_length())
+        sort_intersections(b, grid, self._capacity)
         self._mark("sort")
-        wp.launch(_k.find_tile_ranges, dim=cap, inputs=[self._keys, self._counts], outputs=[self._tile_start, self._tile_end], device=d)
+        find_tile_ranges(b, grid, self._capacity)
         self._mark("ranges")
+
+    def _composite(self, grid: TileGrid, mode: str, background: wp.vec3, out: RenderBuffers) -> None:
+        """Stage 6 of a render."""
+        composite_tiles(self._buf, grid, mode, background, out, self._stand_ins)
+        self._mark("composite")
+
+    def _sample(self, grid: TileGrid, points: wp.array, camera_index: wp.array, out: SampleBuffers) -> None:
+        """Stage 6 of :meth:`sample_depth`."""
+        sample_points(self._buf, grid, points, camera_index, out)
+        self._mark("composite")
+
+    def _after_render(self, grid: TileGrid, near: float) -> bool:
+        """After the last stage is queued: with ``check_overflow``, read the counts back (the render's one host read),
+        warn when the near plane culled more than half of the pairs, and size the capacity: True when it overflowed
+        and grew (the caller bins and finishes again), shrunk for the next render when far too large."""
+        self._last = grid
+        self.renders += 1
+        if not (self.check_overflow and grid.splats > 0):
+            return False
+        counts = self._buf.counts.numpy()
+        total, near_lost, M = int(counts[0]), int(counts[2]), grid.splats
+        self._mark("readback")
+        if near_lost > NEAR_LOSS_WARN * M and near not in self._near_warned:
+            self._near_warned.add(near)
+            warnings.warn(
+                f"render: {near_lost / M:.0%} of the {M} camera-Gaussian pairs lie in front of the camera but closer than the "
+                f"near plane ({near:g} m) and are culled: the near plane does not fit the scene (other units, or cameras very "
+                f"close to it); pass near= (codgs_warp.rendering.scene_near_plane(means, cameras) follows the scene)",
+                RuntimeWarning,
+                stacklevel=3,
+            )
+        if total > self._capacity:
+            self._capacity = int(total * _GROW) + 1024
+            self._ensure_isect()
+            self.regrows += 1
+            return True
+        if total * _GROW + 1024 < 0.75 * self._capacity and self._capacity > self._min_capacity:
+            # far fewer intersections than sorted: sort less from the next render on (memory is kept)
+            self._capacity = max(self._min_capacity, int(total * _GROW) + 1024)
+        return False
 
     # ------------------------------------------------------------------ timing
     def _mark(self, name: str) -> None:
+        """Stage boundary ``name`` of :attr:`stage_ms` (timing=True): a CUDA event, or a synchronised wall clock on the CPU."""
         if not self.timing:
             return
         if self.device.is_cuda:
@@ -540,6 +684,7 @@ class Rasterizer:
             self._marks.append((name, time.perf_counter()))
 
     def _finish_marks(self) -> None:
+        """:attr:`stage_ms` of the marks of the last render (a stage marked twice, after an overflow, adds up)."""
         if not self.timing:
             return
         self.stage_ms = {}
@@ -549,17 +694,17 @@ class Rasterizer:
 
     def overflowed(self) -> bool:
         """Whether the last render produced more intersections than the capacity (a host read)."""
-        if self._last is None or self._last[2] == 0:
+        if self._last is None or self._last.splats == 0:
             return False
-        return int(self._counts.numpy()[0]) > self._capacity
+        return int(self._buf.counts.numpy()[0]) > self._capacity
 
     def intersection_count(self) -> int:
         """Camera-tile-Gaussian intersections of the last render (a host read)."""
-        return int(self._counts.numpy()[0]) if self._last is not None else 0
+        return int(self._buf.counts.numpy()[0]) if self._last is not None else 0
 
     def near_culled(self) -> int:
         """Camera-Gaussian pairs of the last render in front of the camera but before the near plane (a host read)."""
-        return int(self._counts.numpy()[2]) if self._last is not None and self._last[2] > 0 else 0
+        return int(self._buf.counts.numpy()[2]) if self._last is not None and self._last.splats > 0 else 0
 
 
 _default_rasterizers: dict[str, Rasterizer] = {}
@@ -589,7 +734,7 @@ def render(
         (None where not computed).
     """
     if not isinstance(gaussians, Gaussians):
-        raise ValueError(f"render: 'gaussians' must be a codgs_warp.Gaussians, got {type(gaussians).__name__}")
+        raise TypeError(f"render: 'gaussians' must be a codgs_warp.Gaussians, got {type(gaussians).__name__}")
     dev = get_device(device if device is not None else gaussians.device)
     if gaussians.device != dev:
         gaussians = gaussians.to(dev)
@@ -612,14 +757,3 @@ def _to_host(a: wp.array) -> np.ndarray:
     host = a.numpy()
     return host.copy() if a.device.is_cpu else host
 
-
-class _RenderModule(types.ModuleType):
-    """``codgs_warp.render`` names both this module and the function :func:`render`: once the module is imported,
-    Python binds the package attribute to the module, so the module itself forwards calls to the function and
-    ``codgs_warp.render(gaussians, cameras, ...)`` works either way."""
-
-    def __call__(self, *args, **kwargs) -> RenderOutput:
-        return render(*args, **kwargs)
-
-
-sys.modules[__name__].__class__ = _RenderModule
