@@ -41,9 +41,9 @@ for spec in "$@"; do
     decode) cmd=(python benchmarks/decode.py --cams 27 --width 640 --height 360 --frames 30 --threads 1,4,8,16 --backend thread,process --skip both --copy false --consumer-ms 10 --json "$OUT/decode.json") ;;
     launches) cmd=(python benchmarks/launches.py --device cuda:0 --json "$OUT/launches.json") ;;
     motion) cmd=(python benchmarks/motion.py --device cuda:0 --no-cpu-check --json "$OUT/motion.json") ;;
-    bench)  cmd=(python -m codgs_warp.bench --scene panoptic-like --presets light,medium,heavy --device cuda:0 --json "$OUT/bench_panoptic.json") ;;
+    bench)  cmd=(python -m codgs_warp.bench --scene panoptic-like --presets light,medium,heavy,paper-medium --device cuda:0 --json "$OUT/bench_panoptic.json") ;;
     bench-proc) cmd=(python -m codgs_warp.bench --scene panoptic-like --presets light,medium --no-flow --decode-backend process --threads 16 --device cuda:0 --json "$OUT/bench_panoptic_process.json") ;;
-    bench-n3dv) cmd=(python -m codgs_warp.bench --scene n3dv-like --presets light,medium,heavy --device cuda:0 --json "$OUT/bench_n3dv.json") ;;
+    bench-n3dv) cmd=(python -m codgs_warp.bench --scene n3dv-like --presets light,medium,heavy,paper-medium --device cuda:0 --json "$OUT/bench_n3dv.json") ;;
     sweep)  cmd=(python -m codgs_warp.bench --scene panoptic-like --presets none --sweep all --no-flow --device cuda:0 --json "$OUT/sweep_panoptic.json") ;;
     longrun) cmd=(python tests/robustness/longrun.py --preset panoptic-like --frames "${LONGRUN_FRAMES:-300}" --device cuda:0 --check --determinism-frames 30 --quiet --json "$OUT/longrun_panoptic.json") ;;
     *) echo "unknown step $step"; continue ;;
