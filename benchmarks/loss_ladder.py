@@ -274,7 +274,7 @@ def main(argv=None) -> int:
     p.add_argument("--scene", default="tiny")
     p.add_argument("--frames", type=int, default=16)
     p.add_argument("--device", default="cpu")
-    p.add_argument("--configs", default="medium|medium:anchor=keyframe", help="'|'-separated list of PRESET[:knob=value[;knob=value]] (values as JSON, "
+    p.add_argument("--configs", default="paper-medium|medium|heavy", help="'|'-separated list of PRESET[:knob=value[;knob=value]] (values as JSON, "
                    "e.g. scales=[0.05,0.025])")
     p.add_argument("--rungs", default=",".join(RUNGS), help=f"comma list of {', '.join(RUNGS)}")
     p.add_argument("--json", default=None)
