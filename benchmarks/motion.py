@@ -14,8 +14,12 @@ Validation before timing (per preset, on the timed device): no failed hash inser
 device gives the same update (means within 1e-5 m for >= 99.9 % of the Gaussians); cylinders move towards
 their true position (median error below the static error) and static Gaussians stay (>= 80 % bit-exact: the
 coarse voxels at the cylinders' feet carry some floor along; >= 95 % of those 1.5 m away from any cylinder);
-float32-refined and float64 Kabsch fields agree to 1e-8. Each preset runs with the paper's Kabsch fit and with the
-ray fit (``--fits``); the moving parts' median error is printed next to their median displacement.
+float32-refined and float64 Kabsch fields agree to 1e-8 (Kabsch presets). Each preset runs with its own fit: the
+paper's presets (paper-*) Kabsch on the depth of G(t-1), this project's (light/medium/heavy) the keyframe-anchored
+ray fit, whose frame here is the first P-frame after its keyframe (the keyframe is set, untimed, before every run,
+so the origin maps start from the identity). The CUDA-vs-CPU check runs for the depth-lifted presets (the anchored
+update's agreement is the CUDA test suite's, tests/test_anchor.py); the moving parts' median error is printed next
+to their median displacement.
 Timing: median, p10 and p90 of >= 20 device-synchronised runs after warm-up of the stages ``depth``, ``lift``,
 ``voxels`` (hash insert + moment accumulation), ``kabsch`` (fits, validity, eta pass) and ``update``
 (select + apply), the whole ``step`` without stage syncs, and the voxel solve alone with the float64 and the
@@ -191,6 +195,7 @@ def _stats(values):
 
 
 def validate(cfg, rig, g0, part, m_true, motions, device, check_cpu: bool) -> dict:
+    anchored = cfg.anchor == "keyframe"
     up = MotionUpdater(cfg, rig, device=device)
     g = g0.copy()
     st = up.step(g, motions)
@@ -219,6 +224,8 @@ def validate(cfg, rig, g0, part, m_true, motions, device, check_cpu: bool) -> di
         raise SystemExit(f"validation: moving parts not moved towards the truth ({out})")
     if cfg.significance is not None and (unchanged_static < 0.8 or unchanged_far < 0.95):  # near the cylinders' feet coarse voxels move some floor
         raise SystemExit(f"validation: static content moved ({out})")
+    if anchored:
+        return out
     # float32-refined vs float64 Kabsch on the same moments
     v = up._v
     nv = [min(int(up._counters.numpy()[1 + 5 * s]), v["count"].shape[1]) for s in range(up._S)]
@@ -243,16 +250,21 @@ def validate(cfg, rig, g0, part, m_true, motions, device, check_cpu: bool) -> di
 
 def time_preset(name, cfg, rig, g0, motions, device, runs, warmup) -> dict:
     dev = wp.get_device(device)
+    anchored = cfg.anchor == "keyframe"
     up = MotionUpdater(cfg, rig, device=device, timing=True)
     g = g0.copy()
     stages = {}
     for i in range(warmup + runs):
         g.assign(g0)
+        if anchored:
+            up.set_keyframe(g)  # untimed: the origin maps back to the identity, the keyframe's depth and owners rendered
         wp.synchronize_device(dev)
         up.step(g, motions)
         if i >= warmup:
             for k, v in up.stage_ms.items():
                 stages.setdefault(k, []).append(v)
+            for k, v in up.lift_parts_ms.items():
+                stages.setdefault("lift." + k, []).append(v)
     up_total = MotionUpdater(cfg, rig, device=device, timing=False)
     total, total_nodepth = [], []
     depth = up_total._depth_rig
@@ -263,11 +275,17 @@ def time_preset(name, cfg, rig, g0, motions, device, runs, warmup) -> dict:
     d_arr, a_arr = wp.clone(buf.depth), wp.clone(buf.alpha)
     for i in range(warmup + runs):
         g.assign(g0)
+        if anchored:
+            up_total.set_keyframe(g)
         wp.synchronize_device(dev)
         t0 = time.perf_counter()
-        up_total.step(g, motions)
+        st = up_total.step(g, motions)
         wp.synchronize_device(dev)
         t1 = time.perf_counter()
+        if i >= warmup:
+            total.append((t1 - t0) * 1e3)
+        if anchored:  # the anchored step renders no depth: step is the update without depth
+            continue
         g.assign(g0)
         wp.synchronize_device(dev)
         t2 = time.perf_counter()
@@ -275,10 +293,9 @@ def time_preset(name, cfg, rig, g0, motions, device, runs, warmup) -> dict:
         wp.synchronize_device(dev)
         t3 = time.perf_counter()
         if i >= warmup:
-            total.append((t1 - t0) * 1e3)
             total_nodepth.append((t3 - t2) * 1e3)
     solve = {}
-    for use_f32, label in ((0, "float64"), (1, "float32_refined")):
+    for use_f32, label in ((0, "float64"), (1, "float32_refined")) if cfg.fit == "kabsch" else ((0, "float64"),):
         ts = []
         for i in range(warmup + runs):
             wp.synchronize_device(dev)
@@ -295,7 +312,7 @@ def time_preset(name, cfg, rig, g0, motions, device, runs, warmup) -> dict:
         "counts": {k: (list(v) if isinstance(v, tuple) else v) for k, v in st.__dict__.items()},
         "stage_ms": {k: _stats(v) for k, v in stages.items()},
         "step_ms": _stats(total),
-        "step_with_depth_ms": _stats(total_nodepth),
+        "step_with_depth_ms": _stats(total_nodepth) if total_nodepth else _stats(total),
         "voxel_solve_ms": solve,
     }
 
@@ -320,9 +337,8 @@ def main(argv=None) -> int:
     p.add_argument("--json", default=None, help="write the results to this JSON file")
     p.add_argument("--quick", action="store_true", help="small sizes on the CPU (checks the script)")
     p.add_argument("--runs", type=int, default=None, help="timed runs per measurement (>= 20 unless --quick)")
-    p.add_argument("--presets", default="light,medium,heavy")
-    p.add_argument("--samples", default="4", help="MV samples per block: 1, 4, 16 or all")
-    p.add_argument("--fits", default="kabsch,ray", help="voxel motion models to run (UpdateConfig.fit)")
+    p.add_argument("--presets", default="light,medium,heavy,paper-light,paper-medium,paper-heavy")
+    p.add_argument("--samples", default=None, help="MV samples per block: 1, 4, 16 or all (default: each preset's own)")
     p.add_argument("--no-cpu-check", action="store_true", help="skip the CUDA-vs-CPU agreement check")
     a = p.parse_args(argv)
     wp.config.log_level = wp.LOG_WARNING
@@ -333,7 +349,7 @@ def main(argv=None) -> int:
     else:
         device = a.device or ("cuda:0" if wp.is_cuda_available() else "cpu")
         C, W, H, N, runs, warmup = 27, 640, 360, 200_000, max(a.runs or 20, 20), 3
-    spb = a.samples if a.samples == "all" else int(a.samples)
+    over = {} if a.samples is None else {"samples_per_block": a.samples if a.samples == "all" else int(a.samples)}
     g0, part = make_scene(N, device=device)
     rig = make_rig(C, W, H)
     pm = part_motions()
@@ -343,20 +359,22 @@ def main(argv=None) -> int:
     dt = Rasterizer(device).render(g1, rig, mode="depth").depth.numpy()
     motions = synth_motion_vectors(rig, dt, pm, np.random.default_rng(2))
     result = {"versions": versions(device), "scene": {"cameras": C, "width": W, "height": H, "gaussians": N,
-              "blocks_per_camera": float(np.mean([len(m.dst) for m in motions])), "samples_per_block": spb}, "presets": []}  # fmt: skip
-    for fit in a.fits.split(","):
-        for name in a.presets.split(","):
-            cfg = UpdateConfig.preset(name, samples_per_block=spb, fit=fit)
-            val = validate(cfg, rig, g0, part, m_true, motions, device, check_cpu=not a.no_cpu_check)
-            res = time_preset(name, cfg, rig, g0, motions, device, runs, warmup)
-            res["fit"] = fit
-            res["validation"] = val
-            result["presets"].append(res)
-            sm = res["stage_ms"]
-            print(f"{fit:6s} {name:6s} err {val['moving_median_error_m'] * 1e3:.1f}/{val['moving_median_displacement_m'] * 1e3:.1f} mm corr {res['counts']['correspondences']:7d} voxels {res['counts']['occupied_voxels']} valid {res['counts']['valid_voxels']} | "
-                  + " ".join(f"{k} {v['median']:.3f}" for k, v in sm.items())
-                  + f" | step {res['step_ms']['median']:.3f} (no depth {res['step_with_depth_ms']['median']:.3f}) ms"
-                  + f" | solve f64 {res['voxel_solve_ms']['float64']['median']:.3f} f32r {res['voxel_solve_ms']['float32_refined']['median']:.3f} ms")  # fmt: skip
+              "blocks_per_camera": float(np.mean([len(m.dst) for m in motions]))}, "presets": []}  # fmt: skip
+    for name in a.presets.split(","):
+        cfg = UpdateConfig.preset(name, **over)
+        fit = cfg.fit
+        val = validate(cfg, rig, g0, part, m_true, motions, device, check_cpu=not a.no_cpu_check and cfg.anchor != "keyframe")
+        res = time_preset(name, cfg, rig, g0, motions, device, runs, warmup)
+        res["fit"] = fit
+        res["anchor"] = cfg.anchor
+        res["samples_per_block"] = cfg.samples_per_block
+        res["validation"] = val
+        result["presets"].append(res)
+        sm = res["stage_ms"]
+        print(f"{fit:6s} {name:12s} err {val['moving_median_error_m'] * 1e3:.1f}/{val['moving_median_displacement_m'] * 1e3:.1f} mm corr {res['counts']['correspondences']:7d} voxels {res['counts']['occupied_voxels']} valid {res['counts']['valid_voxels']} | "
+              + " ".join(f"{k} {v['median']:.3f}" for k, v in sm.items())
+              + f" | step {res['step_ms']['median']:.3f} (no depth {res['step_with_depth_ms']['median']:.3f}) ms"
+              + f" | solve f64 {res['voxel_solve_ms']['float64']['median']:.3f} ms")  # fmt: skip
     if a.json:
         os.makedirs(os.path.dirname(os.path.abspath(a.json)), exist_ok=True)
         with open(a.json, "w") as f:

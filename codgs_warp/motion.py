@@ -135,6 +135,9 @@ class MotionUpdater:
         timing: when True, :attr:`stage_ms` holds device-synchronised stage times of the last step, ms:
             ``depth`` (render), ``lift`` (MV upload + lift), ``voxels`` (hash insert + moments), ``kabsch``
             (fits, validity, eta pass), ``update`` (select + apply). The synchronisations cost a little.
+            With ``anchor="keyframe"`` :attr:`lift_parts_ms` splits ``lift`` into ``upload`` (MVs to the device),
+            ``chain`` (block vectors painted, origin maps chained), ``samples`` (the anchored lift) and ``votes``
+            (per-Gaussian static votes); a diagnosis of the lift's cost, not a stage of its own.
     """
 
     def __init__(self, config: UpdateConfig, cameras: CameraRig, *, device=None, timing: bool = False):
@@ -147,6 +150,7 @@ class MotionUpdater:
         self.device = get_device(device)
         self.timing = bool(timing)
         self.stage_ms: dict[str, float] = {}
+        self.lift_parts_ms: dict[str, float] = {}
         self._k = _kernels()
         d = self.device
         K_inv = np.linalg.inv(cameras.Ks)
@@ -491,9 +495,20 @@ class MotionUpdater:
             return t
 
         t = time.perf_counter()
+        parts, tp = {}, t
+
+        def part(name):
+            nonlocal tp
+            if timing:
+                wp.synchronize_device(d)
+                now = time.perf_counter()
+                parts[name] = (now - tp) * 1e3
+                tp = now
+
         self._upload_motions(motions)
         self._counters.zero_()
         self._table_keys.fill_(-1)
+        part("upload")
         C, H, W = key["origin"].shape
         key["covered"].zero_()
         wp.launch(k_anchor.fill_block_motion, dim=self._block_cap, inputs=[self._mv_dst, self._mv_src, self._mv_size, self._mv_cam, self._num_blocks],
@@ -507,6 +522,7 @@ class MotionUpdater:
             field = key["smooth_mv"]
         wp.launch(k_anchor.chain_origin_map, dim=(C, H, W), inputs=[key["origin"], field, key["covered"]], outputs=[key["origin_next"]], device=d)
         key["origin"], key["origin_next"] = key["origin_next"], key["origin"]
+        part("chain")
         kd = key["depth"]
         depth_scale = wp.vec2d(kd.shape[2] / self.cameras.width, kd.shape[1] / self.cameras.height)
         wp.launch(
@@ -520,8 +536,12 @@ class MotionUpdater:
                      self._corr_pk, self._counters],
             device=d,
         )  # fmt: skip
+        part("samples")
         if cfg.static_vote is not None and cfg.static_vote_by == "gaussian":
             self._vote_gaussians(gaussians)
+        part("votes")
+        if timing:
+            self.lift_parts_ms = parts
         t = mark("lift", t)
         times["depth"] = 0.0
         return self._run_from_correspondences(gaussians, mark, t, times, index_points=self._index_points())

@@ -473,7 +473,7 @@ def test_bad_input_raises(device, rng):
         render(g, rig, background=(1, 2), device=device)
     with pytest.raises(ValueError, match="background"):
         render(g, rig, background="black", device=device)
-    if device != "cpu":  # Gaussians on another device than the rasterizer's
+    if device != "cpu" and "cpu" in [d.alias for d in wp.get_devices()]:  # Gaussians on another device than the rasterizer's
         with pytest.raises(ValueError, match="live on"):
             Rasterizer("cpu").render(g, rig)
     with pytest.raises(TypeError, match="cameras"):
