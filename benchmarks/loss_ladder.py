@@ -13,8 +13,8 @@ rung               correspondences fed to voxels -> fit -> select/apply
 ray_visible        the same p_s, with p_d only known across the sample's view ray (the ray fit's input)
 2d_true_depth      anchor="previous" only: the true 2D motion of those samples lifted by Eq. 2-4 at the true depth of
                    frame t-1 (the paper's lift with perfect vectors: its constant-depth bias)
-codec              the codec vectors through the configured lift (depth of the true state t-1, or the keyframe-anchored
-                   origin maps chained from frame 0), model at the true state t-1
+codec              the codec vectors through the configured lift from the true state t-1 (its rendered depth, or, with
+                   anchor="keyframe", the anchor restarted at t-1's truth: a one-frame chain at its exact depth)
 codec_loose        the same with the validity tests relaxed (floor 3, K = 1, no significance test)
 codec_gop          the stream itself: the codec vectors applied frame after frame from the keyframe (lag compounds)
 =================  ===================================================================================================
@@ -220,6 +220,8 @@ def run_ladder(scene: str, configs, *, frames: int = 16, device="cpu", rungs=RUN
                     with warnings.catch_warnings():
                         warnings.simplefilter("ignore")
                         if rung in ("codec", "codec_loose"):
+                            if cfg.anchor == "keyframe":  # a one-frame chain: the anchor restarts at t-1's truth
+                                up[rung].set_keyframe(g)
                             st = up[rung].step(g, motions[t])
                         else:
                             ps_, pd_, c_ = feeds[rung]

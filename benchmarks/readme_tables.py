@@ -105,6 +105,104 @@ def ladder_table(name: str) -> str:
     return _table(head, rows)
 
 
+def _ms(v) -> str:
+    return _f(v, ".2f")
+
+
+def gpu_bench_table(name: str) -> str:
+    """Stage times and quality of a GPU bench JSON (``python -m codgs_warp.bench --device cuda:0``): medians over the
+    P-frames, ms; ``e2e`` decode + update + render one after the other, ``loop`` the frame period with decode of t+1
+    overlapped."""
+    d = _load(name)
+    head = ["method", "decode", "depth", "lift", "voxels", "fit", "select/apply", "render", "e2e", "loop (fps)", "PSNR mean / last",
+            "ΔPSNR mean / last"]  # fmt: skip
+    rows = []
+    for r in d["rows"]:
+        ms = r.get("ms", {})
+        extra = f" + {_f(ms['flow'], '.0f')} flow" if ms.get("flow") else ""
+        loop = ms.get("loop")
+        rows.append([
+            r["label"], _ms(ms.get("decode")) + extra, _ms(ms.get("depth")), _ms(ms.get("lift")), _ms(ms.get("voxels")), _ms(ms.get("kabsch")),
+            _ms(ms.get("update")), _ms(ms.get("render")), _ms(ms.get("end_to_end")),
+            "—" if loop is None else f"{_ms(loop)} ({_f(1e3 / loop, '.0f')})",
+            f"{_f(r.get('psnr'), '.2f')} / {_f(r.get('psnr_last'), '.2f')}",
+            "—" if r["label"] == "static" else f"{_f(r.get('delta_psnr'), '+.2f')} / {_f(r.get('delta_psnr_last'), '+.2f')}",
+        ])  # fmt: skip
+    return _table(head, rows)
+
+
+def motion_table(name: str) -> str:
+    """The update's stages alone (benchmarks/motion.py): medians of device-synchronised runs, ms."""
+    d = _load(name)
+    stages = ["depth", "lift", "voxels", "kabsch", "update"]
+    head = ["preset", "fit / lift", "samples per block"] + ["depth", "lift", "voxels", "fit", "select/apply"] + ["step without depth", "step",
+            "moving parts: error / displacement"]  # fmt: skip
+    rows = []
+    for r in d["presets"]:
+        sm = r["stage_ms"]
+        v = r.get("validation", {})
+        anch = r.get("anchor", "previous")
+        rows.append([r["preset"], f"{r['fit']} / {'keyframe' if anch == 'keyframe' else 'depth of G(t-1)'}", str(r.get("samples_per_block", d["scene"].get("samples_per_block", "—")))]
+                    + [_ms(sm[s]["median"]) if s in sm else "—" for s in stages]
+                    + [_ms(r["step_with_depth_ms"]["median"]), _ms(r["step_ms"]["median"]),
+                       f"{_f(1e3 * v.get('moving_median_error_m', float('nan')), '.1f')} / {_f(1e3 * v.get('moving_median_displacement_m', float('nan')), '.1f')} mm"])  # fmt: skip
+    return _table(head, rows)
+
+
+def render_table(name: str) -> str:
+    """The rasterizer alone (benchmarks/render.py): median ms of device-synchronised calls, and gsplat's where measured."""
+    d = _load(name)
+    head = ["case", "Gaussians", "cameras", "size", "mode", "one pass for all cameras", "ms", "as a CUDA graph",
+            "gsplat ms (measured in the same process; † the design brief's H100 figure)", "ours ÷ gsplat"]  # fmt: skip
+    rows = []
+    for r in d["results"]:
+        g = r.get("gsplat") if isinstance(r.get("gsplat"), dict) else {}
+        gs, ratio = g.get("best_ms"), g.get("ratio")
+        if gs is None and r.get("gsplat_h100_ms") is not None:
+            gs_cell = _ms(r["gsplat_h100_ms"]) + " †"
+        else:
+            gs_cell = _ms(gs)
+        rows.append([r["name"], f"{r['gaussians']:,}", str(r["cameras"]), f"{r['width']}×{r['height']}", r["mode"],
+                     "yes" if r.get("batched", True) else "no (one call per camera)", _ms(r["ms"]["median"]),
+                     _ms((r.get("graph") or {}).get("ms", {}).get("median")), gs_cell, _f(ratio, ".2f")])  # fmt: skip
+    return _table(head, rows)
+
+
+def decode_table(name: str) -> str:
+    """Decode with motion-vector export (benchmarks/decode.py): ms per multi-view frame by backend and workers."""
+    d = _load(name)
+    head = ["backend", "workers", "decode alone, ms per frame", "decode overlapped with a consumer, ms per frame"]
+    cells = {}
+    for r in d["results"]:
+        key = (r["backend"], r["threads"])
+        c = cells.setdefault(key, ["—", "—"])
+        if "p_frame_ms" in r:
+            c[0] = _ms(r["p_frame_ms"]["median"])
+        if "decode_ms_overlapped" in r:
+            c[1] = _ms(r["decode_ms_overlapped"]["median"])
+    return _table(head, [[b, str(t)] + c for (b, t), c in cells.items()])
+
+
+def targets_table(_name: str) -> str:
+    """The quality targets per scene (CPU quality JSON of each scene), default preset medium at the last P-frame."""
+    head = ["scene", "ΔPSNR last (mean) vs static", "displacement recovered, last", "static drift, last", "codec − flow, mean / last",
+            "paper-medium ΔPSNR last (mean)"]  # fmt: skip
+    rows = []
+    for scene in ("tiny", "panoptic-like", "n3dv-like"):
+        fname = f"bench_{scene}_cpu_quality.json"
+        if not os.path.isfile(os.path.join(RESULTS, fname)):
+            continue
+        by = {r["label"]: r for r in _load(fname)["rows"]}
+        m, f, pm = by.get("medium"), next((r for k, r in by.items() if k.startswith("flow")), None), by.get("paper-medium")
+        if m is None:
+            continue
+        dflow = "—" if f is None else f"{_f(m['delta_psnr'] - f['delta_psnr'], '+.2f')} / {_f(m['delta_psnr_last'] - f['delta_psnr_last'], '+.2f')} dB"
+        rows.append([scene, f"{_f(m.get('delta_psnr_last'), '+.2f')} ({_f(m.get('delta_psnr'), '+.2f')}) dB", _pct(m.get("displacement_recovered_last")),
+                     _f((m.get("motion_error_kinds_mm_last") or {}).get("static"), ".2f") + " mm", dflow,
+                     "—" if pm is None else f"{_f(pm.get('delta_psnr_last'), '+.2f')} ({_f(pm.get('delta_psnr'), '+.2f')}) dB"])  # fmt: skip
+    return _table(head, rows)
+
+
 TABLES = {
     # NAME: (function, JSON file under benchmarks/results)
 }
@@ -116,6 +214,14 @@ def _register():
         for kind, fn, fname in (("quality", quality_table, f"bench_{scene}_cpu_quality.json"), ("sweep", sweep_table, f"sweep_{scene}_cpu_quality.json"),
                                 ("ladder", ladder_table, f"loss_ladder_{scene}.json")):  # fmt: skip
             TABLES[f"{kind}:{scene}"] = (fn, fname)
+        for card in ("H100_80GB_HBM3", "H200"):
+            TABLES[f"gpu:{scene}:{card}"] = (gpu_bench_table, f"bench_{scene}_{card}.json")
+            TABLES[f"gpu-process:{scene}:{card}"] = (gpu_bench_table, f"bench_{scene}_process_{card}.json")
+    for card in ("H100_80GB_HBM3", "H200"):
+        TABLES[f"motion:{card}"] = (motion_table, f"motion_{card}.json")
+        TABLES[f"render:{card}"] = (render_table, f"render_{card}.json")
+    TABLES["decode:H100_host_16cpu"] = (decode_table, "decode_H100_host_16cpu.json")
+    TABLES["targets"] = (targets_table, "bench_tiny_cpu_quality.json")
 
 
 _register()
