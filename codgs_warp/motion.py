@@ -194,7 +194,11 @@ class MotionUpdater:
         self.tau_in_m = cfg.tau_in_metres(L)
         self.floor = self.observation_floor(means) if cfg.tau_obs == "auto" else cfg.fixed_floor(self.scales_m)
         S = len(self.scales_m)
-        origins = np.stack([np.floor(self.reference / s) * s for s in self.scales_m])
+        # every scale's grid is placed by the keyframe's reference point (the coarsest voxel centred on it; finer
+        # dyadic scales nest inside), not at multiples of the voxel size from the world origin: moving the whole scene
+        # moves the cell borders with it, so the update does not depend on where the world's origin is (the same
+        # voxels, the same fits), and positions relative to a voxel stay small numbers far from the origin
+        origins = np.stack([self.reference - 0.5 * max(self.scales_m) for _ in self.scales_m])
         d = self.device
         self._grid_origin = wp.array(origins, dtype=wp.vec3d, device=d)
         self._grid_size = wp.array(np.asarray(self.scales_m, np.float64), dtype=wp.float64, device=d)
@@ -290,7 +294,8 @@ class MotionUpdater:
 
     @property
     def grid_origins(self) -> np.ndarray:
-        """[S,3] float64 origin of each scale's voxel grid (a multiple of that voxel size near the scene), metres."""
+        """[S,3] float64 origin of each scale's voxel grid, metres: the keyframe's reference point (the median of its
+        means) less half the coarsest voxel, for every scale, so the grids move with the scene."""
         if self.length_scale is None:
             raise RuntimeError("MotionUpdater.grid_origins: no keyframe yet (call set_keyframe or step)")
         return self._grid_origin.numpy().reshape(-1, 3).astype(np.float64)

@@ -107,6 +107,33 @@ def test_renderer_offset_limits(tiny_dataset, offset, floor_db):
     assert np.all(psnr(np.clip(out, 0, 1), np.clip(ref, 0, 1)) > floor_db)
 
 
+@pytest.fixture(scope="module")
+def metre_gop(tiny_dataset):
+    """Per-frame gain of the codec update over the static keyframe (dB) on the first GOP (8 frames) of the tiny
+    stream as written, medium preset."""
+    res = StreamController(tiny_dataset, "medium", device="cpu", baselines=("static",)).run(8)
+    return _psnr_series(res, "codec") - _psnr_series(res, "static")
+
+
+@pytest.mark.parametrize("offset, frame_db, mean_db", [(0.137, 0.05, 0.01), (1e4, 0.25, 0.15), (1e5, 2.0, 0.5)])
+def test_update_far_from_the_origin(dataset_copy, metre_gop, offset, frame_db, mean_db):
+    # issue 16 item 7: the scene and cameras moved along (1, -0.5, 0.3) by a fraction of a voxel (0.137 m), 1e4 m and
+    # 1e5 m; tolerances on the codec update's gain over static, per P-frame and over the GOP's mean, against the
+    # origin run. The voxel grids are placed by the keyframe's own reference point, so a shift moves the cell
+    # borders with the scene: at 0.137 m the gain is the origin run's (measured 0.000 dB). Far away the float32
+    # means (1 mm apart at 1e4 m, 8 mm at 1e5 m, against motions of a few mm per frame) are the limit, as for the
+    # renderer: measured within 0.14 dB per frame and 0.10 dB on the mean at 1e4 m; at 1e5 m 1.4 dB at frame 1 and
+    # 0.26 dB on the mean, and the update never falls below the static keyframe. Before, the grids sat on multiples
+    # of the voxel size from the world origin and the update lost 0.6 dB within 4 frames at 1e4 m
+    root = dataset_copy(f"off{offset:g}")
+    transform_dataset(root, offset=offset * np.array([1.0, -0.5, 0.3]))
+    res = StreamController(root, "medium", device="cpu", baselines=("static",)).run(8)
+    gain = _psnr_series(res, "codec") - _psnr_series(res, "static")
+    assert np.all(np.isfinite(gain)) and np.all(gain[1:] > 0.0)
+    assert np.abs(gain[1:] - metre_gop[1:]).max() <= frame_db
+    assert abs(gain[1:].mean() - metre_gop[1:].mean()) <= mean_db
+
+
 def test_near_plane_is_settable_and_reaches_the_update(tiny_dataset):
     # pins "settable": a fixed near plane is used by the test render and by the update's depth render
     ctl = StreamController(tiny_dataset, "light", device="cpu", near=0.25, evaluate=False)
