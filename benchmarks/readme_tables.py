@@ -7,7 +7,8 @@ Every number in the README's result sections comes from here: a block ::
     <!-- END generated: NAME -->
 
 is replaced by the table that :data:`TABLES` names NAME for. ``python benchmarks/readme_tables.py`` rewrites the README;
-``--check`` exits 1 (and names the blocks) when the README differs from what the JSON gives, which the tests run.
+``--check`` exits 1 (and names the blocks) when the README differs from what the JSON gives or a block's JSON is
+missing, which the tests run (tests/test_readme_tables.py).
 """
 
 from __future__ import annotations
@@ -255,6 +256,9 @@ def main(argv=None) -> int:
     for name in missing:
         print(f"readme_tables: {TABLES[name][1]} is missing: block {name} left as it is", file=sys.stderr)
     if args.check:
+        if missing:
+            print("readme_tables: README.md has blocks without their JSON: " + ", ".join(missing), file=sys.stderr)
+            return 1
         if new != text:
             changed = [m.group("name") for m in _BLOCK.finditer(text) if m.group(0) not in new]
             print(f"readme_tables: README.md is out of date in {', '.join(changed) or 'some block'}; run python benchmarks/readme_tables.py", file=sys.stderr)
