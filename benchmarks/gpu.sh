@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Runs the project's GPU measurements on a one-GPU machine and writes JSON/PNG/logs under $OUT.
 # Usage: bash benchmarks/gpu.sh STEP[:SECONDS] [STEP[:SECONDS] ...]
-#   STEP in: smoke tests render render-gsplat decode launches motion bench bench-proc bench-n3dv bench-n3dv-proc sweep longrun
+#   STEP in: smoke tests render render-gsplat decode launches motion bench bench-proc bench-n3dv bench-n3dv-proc sweep ladder ladder-n3dv longrun
 #   render-gsplat: render.py with --gsplat (ours and gsplat side by side); gsplat comes from .gpu/c/gsplat-*.whl
 #     (GSPLAT=1 ../shared/gpu/stage-wheels.sh; carry .gpu/c) unless it imports already, and compiles its CUDA at the
 #     first call (~90 s with MAX_JOBS=16); without it the step still writes our render numbers and says why.
@@ -46,6 +46,8 @@ for spec in "$@"; do
     bench-n3dv) cmd=(python -m codgs_warp.bench --scene n3dv-like --presets light,medium,heavy,paper-medium --device cuda:0 --json "$OUT/bench_n3dv.json") ;;
     bench-n3dv-proc) cmd=(python -m codgs_warp.bench --scene n3dv-like --presets light,medium,heavy,paper-medium --no-flow --decode-backend process --threads 16 --device cuda:0 --json "$OUT/bench_n3dv_process.json") ;;
     sweep)  cmd=(python -m codgs_warp.bench --scene panoptic-like --presets none --sweep all --no-flow --device cuda:0 --json "$OUT/sweep_panoptic.json") ;;
+    ladder) cmd=(python benchmarks/loss_ladder.py --scene panoptic-like --device cuda:0 --json "$OUT/loss_ladder_panoptic-like.json") ;;
+    ladder-n3dv) cmd=(python benchmarks/loss_ladder.py --scene n3dv-like --device cuda:0 --json "$OUT/loss_ladder_n3dv-like.json") ;;
     longrun) cmd=(python tests/robustness/longrun.py --preset panoptic-like --frames "${LONGRUN_FRAMES:-300}" --device cuda:0 --check --determinism-frames 30 --quiet --json "$OUT/longrun_panoptic.json") ;;
     *) echo "unknown step $step"; continue ;;
   esac
