@@ -42,9 +42,9 @@ for spec in "$@"; do
     launches) cmd=(python benchmarks/launches.py --device cuda:0 --json "$OUT/launches.json") ;;
     motion) cmd=(python benchmarks/motion.py --device cuda:0 --no-cpu-check --json "$OUT/motion.json") ;;
     bench)  cmd=(python -m codgs_warp.bench --scene panoptic-like --presets light,medium,heavy,paper-medium --device cuda:0 --json "$OUT/bench_panoptic.json") ;;
-    bench-proc) cmd=(python -m codgs_warp.bench --scene panoptic-like --presets light,medium,heavy,paper-medium --no-flow --decode-backend process --threads 16 --device cuda:0 --json "$OUT/bench_panoptic_process.json") ;;
+    bench-proc) cmd=(python -m codgs_warp.bench --scene panoptic-like --presets light,medium,heavy,paper-medium --decode-backend process --threads 16 --device cuda:0 --json "$OUT/bench_panoptic_process.json") ;;
     bench-n3dv) cmd=(python -m codgs_warp.bench --scene n3dv-like --presets light,medium,heavy,paper-medium --device cuda:0 --json "$OUT/bench_n3dv.json") ;;
-    bench-n3dv-proc) cmd=(python -m codgs_warp.bench --scene n3dv-like --presets light,medium,heavy,paper-medium --no-flow --decode-backend process --threads 16 --device cuda:0 --json "$OUT/bench_n3dv_process.json") ;;
+    bench-n3dv-proc) cmd=(python -m codgs_warp.bench --scene n3dv-like --presets light,medium,heavy,paper-medium --decode-backend process --threads 16 --device cuda:0 --json "$OUT/bench_n3dv_process.json") ;;
     sweep)  cmd=(python -m codgs_warp.bench --scene panoptic-like --presets none --sweep all --no-flow --device cuda:0 --json "$OUT/sweep_panoptic.json") ;;
     ladder) cmd=(python benchmarks/loss_ladder.py --scene panoptic-like --device cuda:0 --json "$OUT/loss_ladder_panoptic-like.json") ;;
     ladder-n3dv) cmd=(python benchmarks/loss_ladder.py --scene n3dv-like --device cuda:0 --json "$OUT/loss_ladder_n3dv-like.json") ;;
