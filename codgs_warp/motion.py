@@ -1,14 +1,15 @@
 """The CoDGS P-frame motion update (paper sections 3.3-3.6, Algorithm 1) on Warp kernels.
 
-:class:`MotionUpdater` owns preallocated device buffers and runs, per P-frame::
+:class:`MotionUpdater` owns preallocated device buffers and runs, per P-frame, one launcher of
+:mod:`codgs_warp.update_stages` per stage (the ``stage_ms`` keys are the registry's ``UPDATE_STAGES``)::
 
-    depth of G(t-1) per camera (codgs_warp.rendering, depth mode, on cameras.resized(depth_factor))
-    lift          kernels/lift.py        MV samples -> 3D correspondences (p_s, p_d, camera), Eq. 2-4
-    voxels        kernels/voxel_hash.py  per scale: hash voxel floor(p_d / s), float64 moments, Eq. 6 inputs
-    kabsch        kernels/kabsch.py      per voxel: R, t (Eq. 7; or the ray-projected fit, UpdateConfig.fit),
-                                         rho (closed form), validity (Eq. 8-9), significance test,
-                                         eta (second pass over the correspondences)
-    update        kernels/update.py      per Gaussian: rule FF / FR / IR (Eq. 11), g' = R g + t, q' = q(R) q (Eq. 12)
+    depth         (codgs_warp.rendering, depth mode, on cameras.resized(depth_factor)): depth of G(t-1) per camera
+    lift          lift (or chain_origins + lift_anchored)  MV samples -> 3D correspondences (p_s, p_d, camera), Eq. 2-4
+    voxels        build_voxels      per scale: hash voxel floor(p_d / s), float64 moments, Eq. 6 inputs
+    kabsch        fit_voxels        per voxel: R, t (Eq. 7; or the ray-projected fit, UpdateConfig.fit),
+                                    rho (closed form), validity (Eq. 8-9), significance test,
+                                    eta (second pass over the correspondences)
+    update        select_and_apply  per Gaussian: rule FF / FR / IR (Eq. 11), g' = R g + t, q' = q(R) q (Eq. 12)
 
 Beyond the paper (config knobs): the significance test (``UpdateConfig.significance``, on by default; None is the
 paper) leaves a valid voxel static unless its fit explains significantly more than "no motion"; the observation
@@ -41,11 +42,17 @@ import warp as wp
 
 from ._warp import get_device
 from .cameras import CameraRig
-from .config import UpdateConfig, chi2_quantile, scene_length_scale
+from .config import UpdateConfig, scene_length_scale
+from .stages import UPDATE_STAGES
+from .update_stages import (Correspondences, MotionVectors, RigArrays, VoxelGrid, VoxelHash, accumulate_moments, build_voxels, chain_origins,
+                            fit_voxels, lift, lift_anchored, select_and_apply, solve_voxels)
 
 __all__ = ["MotionUpdater", "UpdateStats", "VoxelField", "kabsch"]
 
 _MAX_CAMERAS = 64
+
+DEPTH, LIFT, VOXELS, FIT, UPDATE = UPDATE_STAGES
+"""The ``stage_ms`` keys, from the stage registry (:mod:`codgs_warp.stages`), in pipeline order."""
 
 
 def _kernels():
@@ -65,6 +72,24 @@ def _anchor_kernels():
 
 def _next_pow2(n: int) -> int:
     return 1 << max(0, int(n - 1).bit_length())
+
+
+class _StageTimer:
+    """Device-synchronised wall-clock times of consecutive stages, ms (:attr:`MotionUpdater.stage_ms`): each
+    :meth:`mark` closes the stage that began at the previous mark (or at construction). Disabled, it neither
+    synchronises nor records, so an untimed step makes no host wait."""
+
+    def __init__(self, device, enabled: bool):
+        self.device, self.enabled = device, bool(enabled)
+        self.ms: dict[str, float] = {}
+        self._t = time.perf_counter()
+
+    def mark(self, name: str) -> None:
+        if self.enabled:
+            wp.synchronize_device(self.device)
+            now = time.perf_counter()
+            self.ms[name] = (now - self._t) * 1e3
+            self._t = now
 
 
 @dataclass(frozen=True)
@@ -158,7 +183,9 @@ class MotionUpdater:
         self._K_inv = wp.array(K_inv, dtype=wp.mat33d, device=d)
         self._cam_R = wp.array(np.ascontiguousarray(c2w[:, :3, :3]), dtype=wp.mat33d, device=d)
         self._cam_c = wp.array(np.ascontiguousarray(c2w[:, :3, 3]), dtype=wp.vec3d, device=d)
-        self._rasterizer = None
+        self._rig = RigArrays(self._K_inv, self._cam_R, self._cam_c)
+        self._rasterizer = None  # the depth renders' (created on the first)
+        self._near: float | None = None  # set_near's; None: the Rasterizer's default
         self._depth_rig = cameras.resized(config.depth_factor) if config.depth_factor != 1.0 else cameras
         # the rig is fixed: its K and view matrices go to the device once (a per-frame upload from pageable memory
         # would also wait for the device's earlier work)
@@ -202,6 +229,7 @@ class MotionUpdater:
         d = self.device
         self._grid_origin = wp.array(origins, dtype=wp.vec3d, device=d)
         self._grid_size = wp.array(np.asarray(self.scales_m, np.float64), dtype=wp.float64, device=d)
+        self._grid = VoxelGrid(self._grid_origin, self._grid_size)
         self._floor = wp.array(np.asarray(self.floor, np.float64), dtype=wp.float64, device=d)
         if S != self._S:
             self._S = S
@@ -220,11 +248,7 @@ class MotionUpdater:
         k_anchor = _anchor_kernels()
         d = self.device
         t0 = time.perf_counter()
-        if self._rasterizer is None:
-            from .rendering import Rasterizer
-
-            self._rasterizer = Rasterizer(self.device)
-        buf = self._rasterizer.render(gaussians, self._depth_rig, mode="depth+id", camera_arrays=self._depth_arrays)
+        buf = self._depth_rasterizer().render(gaussians, self._depth_rig, mode="depth+id", camera_arrays=self._depth_arrays)
         C, W, H = len(self.cameras), int(self.cameras.width), int(self.cameras.height)
         key = self._key
         if key is None or key["depth"].shape != buf.depth.shape or key["means"].shape[0] != gaussians.count:
@@ -300,6 +324,32 @@ class MotionUpdater:
             raise RuntimeError("MotionUpdater.grid_origins: no keyframe yet (call set_keyframe or step)")
         return self._grid_origin.numpy().reshape(-1, 3).astype(np.float64)
 
+    @property
+    def near(self) -> float:
+        """The near plane of the update's depth renders (:meth:`step`, the keyframe maps), metres; read-only, set by
+        :meth:`set_near` (``StreamController`` does, from its ``near``)."""
+        if self._near is None:
+            from .rendering import DEFAULT_NEAR
+
+            return DEFAULT_NEAR
+        return self._near
+
+    def set_near(self, near: float) -> None:
+        """Set :attr:`near`, metres (positive, finite; ValueError otherwise)."""
+        from .rendering import check_near
+
+        self._near = check_near(near, "MotionUpdater")
+        if self._rasterizer is not None:
+            self._rasterizer.near = self._near
+
+    def _depth_rasterizer(self):
+        """The :class:`~codgs_warp.rendering.Rasterizer` of the depth renders, created on first use at :attr:`near`."""
+        if self._rasterizer is None:
+            from .rendering import Rasterizer
+
+            self._rasterizer = Rasterizer(self.device, near=self.near)
+        return self._rasterizer
+
     # ------------------------------------------------------------------ buffers
     def _ensure_capacity(self, blocks: int, samples: int) -> None:
         d = self.device
@@ -315,7 +365,7 @@ class MotionUpdater:
             # host staging (pinned on CUDA, so the per-frame copies are asynchronous; on the CPU device the
             # device arrays are written directly)
             pinned = d.is_cuda
-            self._mv_dev = (self._mv_dst, self._mv_src, self._mv_size, self._mv_cam, self._mv_offset)
+            self._mv_dev = MotionVectors(self._mv_dst, self._mv_src, self._mv_size, self._mv_cam, self._mv_offset)
             self._mv_host = tuple(wp.empty(B, dtype=a.dtype, device="cpu", pinned=pinned) if d.is_cuda else a for a in self._mv_dev)
         if not hasattr(self, "_frame_ints"):
             pinned = d.is_cuda
@@ -343,24 +393,32 @@ class MotionUpdater:
             self._corr_vid = wp.zeros((S, P), dtype=wp.int32, device=d)
             self._table_keys = wp.full((S, T), -1, dtype=wp.int64, device=d)
             self._table_vid = wp.zeros((S, T), dtype=wp.int32, device=d)
-            self._v = {
-                "center": wp.zeros((S, V), dtype=wp.vec3d, device=d),
-                "count": wp.zeros((S, V), dtype=wp.int32, device=d),
-                "mask": wp.zeros((S, V), dtype=wp.int64, device=d),
-                "sum_a": wp.zeros((S, V), dtype=wp.vec3d, device=d),
-                "sum_b": wp.zeros((S, V), dtype=wp.vec3d, device=d),
-                "sum_ab": wp.zeros((S, V), dtype=wp.mat33d, device=d),
-                "sum_sq": wp.zeros((S, V), dtype=wp.vec2d, device=d),
-                "R": wp.zeros((S, V), dtype=wp.mat33d, device=d),
-                "t": wp.zeros((S, V), dtype=wp.vec3d, device=d),
-                "rho": wp.zeros((S, V), dtype=wp.float64, device=d),
-                "valid": wp.zeros((S, V), dtype=wp.int32, device=d),
-                "ncams": wp.zeros((S, V), dtype=wp.int32, device=d),
-                "inliers": wp.zeros((S, V), dtype=wp.int32, device=d),
-                "votes": wp.zeros((S, V), dtype=wp.int32, device=d),
-                "weight": wp.zeros((S, V if self.config.refine_passes else 1), dtype=wp.float64, device=d),
-                "ray": wp.zeros((S, V if self.config.fit == "ray" else 1, self._k[1].RAY_MOMENTS), dtype=wp.float64, device=d),
-            }
+            self._corr = Correspondences(self._corr_ps, self._corr_pd, self._corr_cam, self._corr_valid, self._corr_static, self._num_corr)
+            self._table = VoxelHash(self._table_keys, self._table_vid, int(self.config.max_probes))
+            self._v = self._voxel_buffers(S, V)
+
+    def _voxel_buffers(self, S: int, V: int) -> dict:
+        """The per-voxel arrays of every scale, [S, V] each (``ray`` [S, V, 43] with the ray fit, ``weight`` with
+        refinement passes; [S, 1] otherwise): moments, fit outputs and counts, as update_stages' ``voxels``."""
+        d = self.device
+        return {
+            "center": wp.zeros((S, V), dtype=wp.vec3d, device=d),
+            "count": wp.zeros((S, V), dtype=wp.int32, device=d),
+            "mask": wp.zeros((S, V), dtype=wp.int64, device=d),
+            "sum_a": wp.zeros((S, V), dtype=wp.vec3d, device=d),
+            "sum_b": wp.zeros((S, V), dtype=wp.vec3d, device=d),
+            "sum_ab": wp.zeros((S, V), dtype=wp.mat33d, device=d),
+            "sum_sq": wp.zeros((S, V), dtype=wp.vec2d, device=d),
+            "R": wp.zeros((S, V), dtype=wp.mat33d, device=d),
+            "t": wp.zeros((S, V), dtype=wp.vec3d, device=d),
+            "rho": wp.zeros((S, V), dtype=wp.float64, device=d),
+            "valid": wp.zeros((S, V), dtype=wp.int32, device=d),
+            "ncams": wp.zeros((S, V), dtype=wp.int32, device=d),
+            "inliers": wp.zeros((S, V), dtype=wp.int32, device=d),
+            "votes": wp.zeros((S, V), dtype=wp.int32, device=d),
+            "weight": wp.zeros((S, V if self.config.refine_passes else 1), dtype=wp.float64, device=d),
+            "ray": wp.zeros((S, V if self.config.fit == "ray" else 1, self._k[1].RAY_MOMENTS), dtype=wp.float64, device=d),
+        }
 
     def _upload_motions(self, motions) -> None:
         C = len(self.cameras)
@@ -417,18 +475,12 @@ class MotionUpdater:
         """
         if self.config.anchor == "keyframe":
             return self._step_anchored(gaussians, motions)
-        t0 = time.perf_counter()
-        if self._rasterizer is None:
-            from .rendering import Rasterizer
-
-            self._rasterizer = Rasterizer(self.device)
-        buf = self._rasterizer.render(gaussians, self._depth_rig, mode="depth", camera_arrays=self._depth_arrays)
-        if self.timing:
-            wp.synchronize_device(self.device)
-        depth_ms = (time.perf_counter() - t0) * 1e3
+        timer = _StageTimer(self.device, self.timing)
+        buf = self._depth_rasterizer().render(gaussians, self._depth_rig, mode="depth", camera_arrays=self._depth_arrays)
+        timer.mark(DEPTH)
         stats = self.step_with_depth(gaussians, motions, buf.depth, buf.alpha)
         if self.timing:
-            self.stage_ms["depth"] = depth_ms
+            self.stage_ms[DEPTH] = timer.ms[DEPTH]
         return stats
 
     def step_with_depth(self, gaussians, motions, depth, alpha) -> UpdateStats:
@@ -442,114 +494,59 @@ class MotionUpdater:
             alpha: float32 [C, Hd, Wd] accumulated opacity, same layout.
         """
         cfg = self.config
-        k_lift = self._k[0]
-        d = self.device
         if self.length_scale is None:
             self.set_keyframe(gaussians)
         depth = self._as_depth(depth, "depth")
         alpha = self._as_depth(alpha, "alpha")
         if depth.shape != alpha.shape or depth.shape[0] != len(self.cameras):
             raise ValueError(f"MotionUpdater: depth {depth.shape} and alpha {alpha.shape} must both be [C={len(self.cameras)}, H, W]")
-        timing = self.timing
-        times = {}
+        timer = _StageTimer(self.device, self.timing)
+        self._begin_frame(motions)
+        lift(self._mv_dev, self._num_blocks, cfg.samples_per_axis, self._rig, depth, alpha, image_size=self._image_size,
+             alpha_threshold=cfg.alpha_threshold, tau_mot=self.tau_mot_m, corr=self._corr, counters=self._counters, device=self.device)  # fmt: skip
+        timer.mark(LIFT)
+        return self._run_from_correspondences(gaussians, timer, index_points=self._index_points())
 
-        def mark(name, t):
-            if timing:
-                wp.synchronize_device(d)
-                now = time.perf_counter()
-                times[name] = (now - t) * 1e3
-                return now
-            return t
-
-        t = time.perf_counter()
+    def _begin_frame(self, motions) -> None:
+        """This frame's MVs to the device (:meth:`_upload_motions`), the counters zeroed and the voxel hash emptied."""
         self._upload_motions(motions)
         self._counters.zero_()
         self._table_keys.fill_(-1)
-        depth_scale = wp.vec2d(depth.shape[2] / self.cameras.width, depth.shape[1] / self.cameras.height)
-        wp.launch(
-            k_lift.lift_motion_vectors,
-            dim=self._block_cap,
-            inputs=[self._mv_dst, self._mv_src, self._mv_size, self._mv_cam, self._mv_offset, self._num_blocks, cfg.samples_per_axis,
-                    self._K_inv, self._cam_R, self._cam_c, depth, alpha, depth_scale, float(cfg.alpha_threshold), float(self.tau_mot_m)],
-            outputs=[self._corr_ps, self._corr_pd, self._corr_cam, self._corr_valid, self._corr_static, self._counters],
-            device=d,
-        )  # fmt: skip
-        t = mark("lift", t)
-        return self._run_from_correspondences(gaussians, mark, t, times, index_points=self._index_points())
+
+    @property
+    def _image_size(self) -> tuple:
+        """(W, H) of the rig's full-resolution images, pixels: what the lifts scale depth-map pixels by."""
+        return self.cameras.width, self.cameras.height
 
     def _step_anchored(self, gaussians, motions) -> UpdateStats:
         """The anchored P-frame (kernels/anchor.py): paint the blocks' vectors, chain the origin maps, lift at the
         keyframe, then voxels -> fit -> select/apply as the paper's update (voxels indexed by p_s, where the model is)."""
         cfg = self.config
-        k_anchor = _anchor_kernels()
         d = self.device
         if self._key is None or self.length_scale is None:
             self.set_keyframe(gaussians)
         key = self._key
         if key["means"].shape[0] != gaussians.count:
             raise ValueError(f"MotionUpdater: the Gaussians have {gaussians.count} entries, the keyframe had {key['means'].shape[0]}; call set_keyframe on a new keyframe")
-        timing = self.timing
-        times = {}
-
-        def mark(name, t):
-            if timing:
-                wp.synchronize_device(d)
-                now = time.perf_counter()
-                times[name] = (now - t) * 1e3
-                return now
-            return t
-
-        t = time.perf_counter()
-        parts, tp = {}, t
-
-        def part(name):
-            nonlocal tp
-            if timing:
-                wp.synchronize_device(d)
-                now = time.perf_counter()
-                parts[name] = (now - tp) * 1e3
-                tp = now
-
-        self._upload_motions(motions)
-        self._counters.zero_()
-        self._table_keys.fill_(-1)
-        part("upload")
-        C, H, W = key["origin"].shape
-        key["covered"].zero_()
-        wp.launch(k_anchor.fill_block_motion, dim=self._block_cap, inputs=[self._mv_dst, self._mv_src, self._mv_size, self._mv_cam, self._num_blocks],
-                  outputs=[key["pixel_mv"], key["covered"]], device=d)  # fmt: skip
-        field = key["pixel_mv"]
-        if cfg.mv_smoothing:
-            if "smooth_mv" not in key:
-                key["smooth_mv"] = wp.zeros_like(key["pixel_mv"])
-            wp.launch(k_anchor.smooth_block_motion, dim=(C, H, W), inputs=[key["pixel_mv"], key["covered"], int(cfg.mv_smoothing), 1.0],
-                      outputs=[key["smooth_mv"]], device=d)  # fmt: skip
-            field = key["smooth_mv"]
-        wp.launch(k_anchor.chain_origin_map, dim=(C, H, W), inputs=[key["origin"], field, key["covered"]], outputs=[key["origin_next"]], device=d)
-        key["origin"], key["origin_next"] = key["origin_next"], key["origin"]
-        part("chain")
-        kd = key["depth"]
-        depth_scale = wp.vec2d(kd.shape[2] / self.cameras.width, kd.shape[1] / self.cameras.height)
-        wp.launch(
-            k_anchor.lift_anchored_samples,
-            dim=self._block_cap,
-            inputs=[self._mv_dst, self._mv_src, self._mv_size, self._mv_cam, self._mv_offset, self._num_blocks, cfg.samples_per_axis, key["origin"], kd,
-                    key["alpha"],
-                    key["id"], depth_scale, float(cfg.alpha_threshold), self._K_inv, self._cam_R, self._cam_c, key["means"], key["quats"], gaussians.means,
-                    gaussians.quats, float(self.tau_mot_m)],
-            outputs=[self._corr_ps, self._corr_pd, self._corr_cam, self._corr_valid, self._corr_static, self._corr_owner, self._corr_gid, self._corr_home,
-                     self._corr_pk, self._counters],
-            device=d,
-        )  # fmt: skip
-        part("samples")
+        timer, parts = _StageTimer(d, self.timing), _StageTimer(d, self.timing)
+        self._begin_frame(motions)
+        parts.mark("upload")
+        if cfg.mv_smoothing and "smooth_mv" not in key:
+            key["smooth_mv"] = wp.zeros_like(key["pixel_mv"])
+        chain_origins(self._mv_dev, self._num_blocks, key, mv_smoothing=cfg.mv_smoothing, device=d)
+        parts.mark("chain")
+        lift_anchored(self._mv_dev, self._num_blocks, cfg.samples_per_axis, key, self._rig, gaussians, image_size=self._image_size,
+                      alpha_threshold=cfg.alpha_threshold, tau_mot=self.tau_mot_m, corr=self._corr, owner=self._corr_owner, gid=self._corr_gid,
+                      home=self._corr_home, pk=self._corr_pk, counters=self._counters, device=d)  # fmt: skip
+        parts.mark("samples")
         if cfg.static_vote is not None and cfg.static_vote_by == "gaussian":
             self._vote_gaussians(gaussians)
-        part("votes")
-        if timing:
-            self.lift_parts_ms = parts
-        t = mark("lift", t)
-        times["depth"] = 0.0
-        return self._run_from_correspondences(gaussians, mark, t, times, index_points=self._index_points())
+        parts.mark("votes")
+        if self.timing:
+            self.lift_parts_ms = parts.ms
+        timer.mark(LIFT)
+        timer.ms[DEPTH] = 0.0
+        return self._run_from_correspondences(gaussians, timer, index_points=self._index_points())
 
     def _vote_gaussians(self, gaussians) -> None:
         """Per-Gaussian static votes (kernels/attribution.py): Gaussians whose own observations mostly show no image
@@ -626,86 +623,58 @@ class MotionUpdater:
         o[o[..., 0] < -0.5e9] = np.nan
         return o
 
-    def _run_from_correspondences(self, gaussians, mark=None, t=None, times=None, index_points=None) -> UpdateStats:
-        """voxels -> Kabsch -> select/apply on the correspondence buffers as the lift left them."""
-        cfg = self.config
-        _, k_hash, k_kabsch, k_update = self._k
-        d = self.device
-        S = self._S
-        P = self._corr_cap
-        v = self._v
-        if mark is None:
-            times = {}
-            t = time.perf_counter()
+    def _run_from_correspondences(self, gaussians, timer=None, index_points=None) -> UpdateStats:
+        """voxels -> fit -> select/apply on the correspondence buffers as the lift left them.
+
+        ``timer``: the step's :class:`_StageTimer` (None: a direct call, which clears the counters and the voxel hash
+        itself and leaves :attr:`stage_ms` as it was); ``index_points``: the [P] points that pick the voxels (None: p_d).
+        """
+        cfg, d, base = self.config, self.device, 1
+        if timer is None:
+            timer = _StageTimer(d, False)
             self._counters.zero_()
             self._table_keys.fill_(-1)
+        build_voxels(self._corr_pd if index_points is None else index_points, self._corr, self._grid, self._table, self._corr_slot, self._corr_vid,
+                     self._v, cam_c=self._cam_c, use_ray=1 if cfg.fit == "ray" else 0, ray_eps=cfg.ray_epsilon, counters=self._counters, base=base,
+                     device=d)  # fmt: skip
+        timer.mark(VOXELS)
+        fit_voxels(cfg, self._corr, self._corr_vid, self._v, floor=self._floor, frame_params=self._frame_params, cam_c=self._cam_c,
+                   tau_in=self.tau_in_m, counters=self._counters, base=base, device=d)  # fmt: skip
+        timer.mark(FIT)
+        self._select_and_apply(gaussians, index_points, base)
+        timer.mark(UPDATE)
+        self._has_run = True
+        stats = self._read_stats()
+        if any(stats.failed_inserts):
+            warnings.warn(f"MotionUpdater: {stats.failed_inserts} correspondences per scale could not be inserted into the voxel hash "
+                          f"(probe limit {cfg.max_probes}, voxel capacity {self._v['count'].shape[1]}, or keys beyond +-2^20 cells); "
+                          "raise UpdateConfig.max_voxels", RuntimeWarning, stacklevel=2)  # fmt: skip
+        if self.timing and timer.ms:
+            self.stage_ms = timer.ms
+        return stats
 
-            def mark(name, t):
-                return t
-
-        base = 1
-        use_ray = 1 if cfg.fit == "ray" else 0
-        wp.launch(
-            k_hash.insert_voxel_keys,
-            dim=(S, P),
-            inputs=[self._corr_pd if index_points is None else index_points, self._corr_valid, self._num_corr, self._grid_origin, self._grid_size, int(cfg.max_probes), base],
-            outputs=[self._table_keys, self._table_vid, self._corr_slot, v["center"], v["count"], v["mask"], v["sum_a"], v["sum_b"],
-                     v["sum_ab"], v["sum_sq"], use_ray, v["ray"], v["votes"], self._counters],
-            device=d,
-        )  # fmt: skip
-        wp.launch(
-            k_hash.accumulate_voxel_moments,
-            dim=(S, P),
-            inputs=[self._corr_ps, self._corr_pd, self._corr_cam, self._num_corr, self._corr_slot, self._table_vid, v["center"], base,
-                    self._cam_c, use_ray, float(cfg.ray_epsilon), self._corr_static],
-            outputs=[self._corr_vid, v["count"], v["mask"], v["sum_a"], v["sum_b"], v["sum_ab"], v["sum_sq"], v["ray"], v["votes"], self._counters],
-            device=d,
-        )  # fmt: skip
-        t = mark("voxels", t)
-        self._launch_kabsch(base, significance=cfg.significance, consensus=cfg.consensus, floor=self._floor)
-        for _ in range(cfg.refine_passes):
-            wp.launch(k_hash.zero_voxel_refinement, dim=(S, v["count"].shape[1]), inputs=[self._counters, base], outputs=[v["ray"], v["weight"]], device=d)
-            wp.launch(
-                k_hash.accumulate_voxel_refinement,
-                dim=(S, P),
-                inputs=[self._corr_ps, self._corr_pd, self._corr_cam, self._num_corr, self._corr_vid, v["center"], v["valid"], v["R"], v["t"], v["rho"],
-                        self._cam_c, float(cfg.ray_epsilon), float(cfg.robust_k or 0.0)],
-                outputs=[v["ray"], v["weight"]],
-                device=d,
-            )  # fmt: skip
-            wp.launch(k_kabsch.refine_voxel_ray, dim=(S, v["count"].shape[1]), inputs=[self._counters, base, v["count"], v["valid"], v["ray"], v["weight"]],
-                      outputs=[v["R"], v["t"], v["rho"]], device=d)  # fmt: skip
-        wp.launch(
-            k_kabsch.count_voxel_inliers,
-            dim=(S, P),
-            inputs=[self._corr_ps, self._corr_pd, self._num_corr, self._corr_vid, v["center"], v["R"], v["t"], float(self.tau_in_m),
-                    self._corr_cam, self._cam_c, use_ray, float(cfg.ray_epsilon)],
-            outputs=[v["inliers"]],
-            device=d,
-        )  # fmt: skip
-        t = mark("kabsch", t)
+    def _select_and_apply(self, gaussians, index_points, base: int) -> None:
+        """Stage ``update``: :func:`~codgs_warp.update_stages.select_and_apply` with this frame's per-Gaussian votes,
+        scores and keyframe pose, then the per-Gaussian attribution (``gaussian_prior``, voxels keyed by the owner)."""
+        cfg, d = self.config, self.device
         N = gaussians.count
         if self._selected is None or self._selected.shape[0] != N or self._selected.device != d:
             self._selected = wp.zeros(N, dtype=wp.int32, device=d)
             self._moved = wp.zeros(N, dtype=wp.int32, device=d)
-        if N:
-            wp.launch(
-                k_update.select_and_apply_voxel_motion,
-                dim=N,
-                inputs=[gaussians.means, gaussians.quats, self._grid_origin, self._grid_size, self._table_keys, self._table_vid, int(cfg.max_probes),
-                        v["center"], v["R"], v["t"], v["rho"], v["valid"], v["count"], v["inliers"], {"ff": 0, "fr": 1, "ir": 2, "own": 3}[cfg.rule], base,
-                        self._counters, *self._hold_args(N), *self._own_scores(gaussians), *self._key_pose_args(N)],
-                outputs=[self._selected, self._moved],
-                device=d,
-            )  # fmt: skip
-            if cfg.gaussian_prior is not None and index_points is not None and index_points is self._corr_owner:
-                self._correct_gaussians(gaussians)
-        t = mark("update", t)
-        self._has_run = True
+        if not N:
+            return
+        select_and_apply(gaussians, self._grid, self._table, self._v, rule=cfg.rule, hold=self._hold_args(N), scores=self._own_scores(gaussians),
+                         key_pose=self._key_pose_args(N), selected=self._selected, moved=self._moved, counters=self._counters, base=base,
+                         device=d)  # fmt: skip
+        if cfg.gaussian_prior is not None and index_points is not None and index_points is self._corr_owner:
+            self._correct_gaussians(gaussians)
+
+    def _read_stats(self) -> UpdateStats:
+        """The :class:`UpdateStats` of the step just run: one read of the counter array (4 (1 + 5 S) bytes)."""
         cnt = self._counters.numpy()
-        V = v["count"].shape[1]
-        per = cnt[1:].reshape(S, 5)
-        stats = UpdateStats(
+        V = self._v["count"].shape[1]
+        per = cnt[1:].reshape(self._S, 5)
+        return UpdateStats(
             samples=self._num_samples,
             correspondences=int(cnt[0]),
             occupied_voxels=tuple(int(min(x, V)) for x in per[:, 0]),
@@ -716,13 +685,6 @@ class MotionUpdater:
             scales_m=tuple(self.scales_m),
             floor=tuple(float(f) for f in self.floor),
         )
-        if any(stats.failed_inserts):
-            warnings.warn(f"MotionUpdater: {stats.failed_inserts} correspondences per scale could not be inserted into the voxel hash "
-                          f"(probe limit {cfg.max_probes}, voxel capacity {V}, or keys beyond +-2^20 cells); raise UpdateConfig.max_voxels",
-                          RuntimeWarning, stacklevel=2)  # fmt: skip
-        if self.timing and times:
-            self.stage_ms = times
-        return stats
 
     def _own_scores(self, gaussians):
         """(gauss_score, gauss_count) of select_and_apply: rule "own" scores each scale by the Gaussian's own
@@ -786,22 +748,12 @@ class MotionUpdater:
                   float(self.tau_mot_m)], outputs=[gaussians.means, self._gauss_n], device=d)  # fmt: skip
 
     def _launch_kabsch(self, base, *, significance, consensus, floor, use_f32=None):
-        k_kabsch = self._k[2]
-        v = self._v
-        S = v["count"].shape[0]
-        V = v["count"].shape[1]
-        use_sig = 1 if significance is not None else 0
-        p = significance if significance is not None else 1e-3
-        wp.launch(
-            k_kabsch.solve_voxel_kabsch,
-            dim=(S, V),
-            inputs=[self._counters, base, v["count"], v["mask"], v["sum_a"], v["sum_b"], v["sum_ab"], v["sum_sq"], floor, int(consensus), use_sig,
-                    float(chi2_quantile(p, 3)), float(chi2_quantile(p, 6)), self._frame_params,
-                    int(use_f32) if use_f32 is not None else (1 if self.config.svd == "float32" else 0),
-                    1 if self.config.fit == "ray" else 0, v["ray"], v["votes"], float(self.config.static_vote or 0.0)],
-            outputs=[v["R"], v["t"], v["rho"], v["valid"], v["ncams"], v["inliers"]],
-            device=self.device,
-        )  # fmt: skip
+        """The per-voxel solve alone (:func:`~codgs_warp.update_stages.solve_voxels`) on this updater's moments;
+        ``use_f32`` None: as ``UpdateConfig.svd`` (benchmarks/motion.py compares the float32 and float64 solves)."""
+        cfg = self.config
+        solve_voxels(self._v, self._counters, base, floor, self._frame_params, consensus=consensus, significance=significance,
+                     use_f32=bool(use_f32) if use_f32 is not None else cfg.svd == "float32", use_ray=cfg.fit == "ray",
+                     static_vote=cfg.static_vote or 0.0, device=self.device)  # fmt: skip
 
     def _as_depth(self, a, name):
         if isinstance(a, wp.array):
@@ -890,80 +842,76 @@ def kabsch(src, dst, *, svd: str = "float64", device=None) -> tuple[np.ndarray, 
         ValueError: a shape other than [N,3], shapes that differ, non-numeric, non-finite or out-of-range values, an
             unknown ``svd``.
     """
-    max_coord, min_extent, offset_warn = 1e30, 1e-30, 1e12
+    src, dst = _kabsch_points(src, dst, svd)
+    if src.shape[0] == 0:
+        return np.eye(3), np.zeros(3)
+    ref = src.mean(axis=0)
+    R, t_rel = _kabsch_one_voxel(src - ref, dst - ref, use_f32=svd == "float32", device=get_device(device))
+    # p_d - ref = R (p_s - ref) + t_rel  =>  t = t_rel + ref - R ref
+    return R, t_rel + ref - R @ ref
+
+
+_KABSCH_MAX_COORD, _KABSCH_MIN_EXTENT, _KABSCH_OFFSET_WARN = 1e30, 1e-30, 1e12
+"""The supported magnitudes of :func:`kabsch` (its docstring says why) and the offset ratio past which it warns."""
+
+
+def _kabsch_points(src, dst, svd) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`kabsch`'s checks: ``svd`` a known name, ``src``, ``dst`` real [N,3] of one N, finite and in the supported
+    range (ValueError otherwise; a RuntimeWarning far from the origin). Returns both as float64 [N,3]."""
     if not isinstance(svd, str) or svd not in ("float64", "float32"):
         raise ValueError(f"kabsch: 'svd' must be 'float64' or 'float32', got {svd!r}")
-
-    def points(a, name: str) -> np.ndarray:
-        try:
-            arr = np.asarray(a)
-        except Exception as e:  # noqa: BLE001 - ragged or otherwise unconvertible input
-            raise ValueError(f"kabsch: '{name}' must be an [N,3] array of points ({e})") from None
-        if not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)):
-            raise ValueError(f"kabsch: '{name}' must be an [N,3] array of real numbers, got dtype {arr.dtype}")
-        if arr.ndim != 2 or arr.shape[1] != 3:
-            hint = " (a [3,N] array? pass its transpose)" if arr.ndim == 2 and arr.shape[0] == 3 else ""
-            raise ValueError(f"kabsch: '{name}' must have shape [N,3], got {list(arr.shape)}{hint}")
-        return arr.astype(np.float64)
-
-    src = points(src, "src")
-    dst = points(dst, "dst")
+    src, dst = _kabsch_array(src, "src"), _kabsch_array(dst, "dst")
     if src.shape != dst.shape:
         raise ValueError(f"kabsch: src {list(src.shape)} and dst {list(dst.shape)} must both be [N,3] with the same N")
-    n = src.shape[0]
-    if n == 0:
-        return np.eye(3), np.zeros(3)
+    if src.shape[0] == 0:
+        return src, dst
     if not (np.all(np.isfinite(src)) and np.all(np.isfinite(dst))):
         raise ValueError("kabsch: src and dst must be finite")
     big = max(float(np.abs(src).max()), float(np.abs(dst).max()))
-    if big > max_coord:
-        raise ValueError(f"kabsch: a coordinate of {big:.3g} is beyond the supported magnitude {max_coord:g} (float64 moments "
+    if big > _KABSCH_MAX_COORD:
+        raise ValueError(f"kabsch: a coordinate of {big:.3g} is beyond the supported magnitude {_KABSCH_MAX_COORD:g} (float64 moments "
                          "and their SVD overflow); express the points in larger units or relative to a nearby origin")
     ref = src.mean(axis=0)
     extent = max(float(np.abs(src - ref).max()), float(np.abs(dst - ref).max()))
-    if 0.0 < extent < min_extent:
-        raise ValueError(f"kabsch: the points span {extent:.3g} about their mean, below the supported {min_extent:g} "
+    if 0.0 < extent < _KABSCH_MIN_EXTENT:
+        raise ValueError(f"kabsch: the points span {extent:.3g} about their mean, below the supported {_KABSCH_MIN_EXTENT:g} "
                          "(float64 products underflow); express them in smaller units")
     ratio = float(np.abs(ref).max()) / extent if extent > 0.0 else 0.0
-    if ratio > offset_warn:
+    if ratio > _KABSCH_OFFSET_WARN:
         warnings.warn(f"kabsch: the points lie {ratio:.2g} times their extent from the origin; float64 keeps about 16 digits, "
-                      f"so the rotation is good to about {1e-16 * ratio:.1g} rad", RuntimeWarning, stacklevel=2)
-    device = get_device(device)
-    k_lift, k_hash, k_kabsch, k_update = _kernels()
-    d = device
-    ps = wp.array(src - ref, dtype=wp.vec3d, device=d)
-    pd = wp.array(dst - ref, dtype=wp.vec3d, device=d)
-    cam = wp.zeros(n, dtype=wp.int32, device=d)
-    num = wp.array([n], dtype=wp.int32, device=d)
-    slot = wp.zeros((1, n), dtype=wp.int32, device=d)
-    table_vid = wp.zeros((1, 1), dtype=wp.int32, device=d)
-    center = wp.zeros((1, 1), dtype=wp.vec3d, device=d)
-    counters = wp.array([0, 1, 0, 0, 0, 0], dtype=wp.int32, device=d)
-    vid = wp.zeros((1, n), dtype=wp.int32, device=d)
-    m = {k: wp.zeros((1, 1), dtype=t, device=d) for k, t in (("count", wp.int32), ("mask", wp.int64), ("sum_a", wp.vec3d), ("sum_b", wp.vec3d),
-                                                            ("sum_ab", wp.mat33d), ("sum_sq", wp.vec2d))}  # fmt: skip
-    ray = wp.zeros((1, 1, k_hash.RAY_MOMENTS), dtype=wp.float64, device=d)
-    votes = wp.zeros((1, 1), dtype=wp.int32, device=d)
-    cam_c = wp.zeros(1, dtype=wp.vec3d, device=d)
-    wp.launch(
-        k_hash.accumulate_voxel_moments,
-        dim=(1, n),
-        inputs=[ps, pd, cam, num, slot, table_vid, center, 1, cam_c, 0, 1.0, wp.zeros(n, dtype=wp.int32, device=d)],
-        outputs=[vid, m["count"], m["mask"], m["sum_a"], m["sum_b"], m["sum_ab"], m["sum_sq"], ray, votes, counters],
-        device=d,
-    )
-    R = wp.zeros((1, 1), dtype=wp.mat33d, device=d)
-    t = wp.zeros((1, 1), dtype=wp.vec3d, device=d)
-    out = [R, t] + [wp.zeros((1, 1), dtype=x, device=d) for x in (wp.float64, wp.int32, wp.int32, wp.int32)]
-    wp.launch(
-        k_kabsch.solve_voxel_kabsch,
-        dim=(1, 1),
-        inputs=[counters, 1, m["count"], m["mask"], m["sum_a"], m["sum_b"], m["sum_ab"], m["sum_sq"], wp.zeros(1, dtype=wp.float64, device=d), 1, 0,
-                1.0, 1.0, wp.ones(1, dtype=wp.float64, device=d), 1 if svd == "float32" else 0, 0, ray, votes, 0.0],
-        outputs=out,
-        device=d,
-    )  # fmt: skip
-    Rn = R.numpy().reshape(3, 3).astype(np.float64)
-    tn = t.numpy().reshape(3).astype(np.float64)
-    # p_d - ref = R (p_s - ref) + t_rel  =>  t = t_rel + ref - R ref
-    return Rn, tn + ref - Rn @ ref
+                      f"so the rotation is good to about {1e-16 * ratio:.1g} rad", RuntimeWarning, stacklevel=3)
+    return src, dst
+
+
+def _kabsch_array(a, name: str) -> np.ndarray:
+    """``a`` as a float64 [N,3] array of real numbers (ValueError naming ``name`` otherwise; a [3,N] one is refused)."""
+    try:
+        arr = np.asarray(a)
+    except Exception as e:  # noqa: BLE001 - ragged or otherwise unconvertible input
+        raise ValueError(f"kabsch: '{name}' must be an [N,3] array of points ({e})") from None
+    if not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)):
+        raise ValueError(f"kabsch: '{name}' must be an [N,3] array of real numbers, got dtype {arr.dtype}")
+    if arr.ndim != 2 or arr.shape[1] != 3:
+        hint = " (a [3,N] array? pass its transpose)" if arr.ndim == 2 and arr.shape[0] == 3 else ""
+        raise ValueError(f"kabsch: '{name}' must have shape [N,3], got {list(arr.shape)}{hint}")
+    return arr.astype(np.float64)
+
+
+def _kabsch_one_voxel(a: np.ndarray, b: np.ndarray, *, use_f32: bool, device) -> tuple[np.ndarray, np.ndarray]:
+    """(R [3,3], t [3]) float64 of b ~ R a + t for N >= 1 centred points (float64 [N,3]) through the update's own
+    stages: every point in one voxel centred on the origin (:func:`~codgs_warp.update_stages.accumulate_moments`),
+    then :func:`~codgs_warp.update_stages.solve_voxels` with no floor, one camera and no significance test."""
+    n, d = a.shape[0], device
+    corr = Correspondences(ps=wp.array(a, dtype=wp.vec3d, device=d), pd=wp.array(b, dtype=wp.vec3d, device=d), cam=wp.zeros(n, dtype=wp.int32, device=d),
+                           valid=None, static=wp.zeros(n, dtype=wp.int32, device=d), num=wp.array([n], dtype=wp.int32, device=d))  # fmt: skip
+    one = {k: wp.zeros((1, 1), dtype=t, device=d) for k, t in (("center", wp.vec3d), ("count", wp.int32), ("mask", wp.int64), ("sum_a", wp.vec3d),
+           ("sum_b", wp.vec3d), ("sum_ab", wp.mat33d), ("sum_sq", wp.vec2d), ("votes", wp.int32), ("R", wp.mat33d), ("t", wp.vec3d),
+           ("rho", wp.float64), ("valid", wp.int32), ("ncams", wp.int32), ("inliers", wp.int32))}  # fmt: skip
+    one["ray"] = wp.zeros((1, 1, _kernels()[1].RAY_MOMENTS), dtype=wp.float64, device=d)
+    counters = wp.array([0, 1, 0, 0, 0, 0], dtype=wp.int32, device=d)  # scale 0: one voxel allocated
+    accumulate_moments(corr, wp.zeros((1, n), dtype=wp.int32, device=d), wp.zeros((1, 1), dtype=wp.int32, device=d), one,
+                       cam_c=wp.zeros(1, dtype=wp.vec3d, device=d), use_ray=0, ray_eps=1.0, vid=wp.zeros((1, n), dtype=wp.int32, device=d),
+                       counters=counters, base=1, device=d)  # fmt: skip
+    solve_voxels(one, counters, 1, wp.zeros(1, dtype=wp.float64, device=d), wp.ones(1, dtype=wp.float64, device=d), consensus=1, significance=None,
+                 use_f32=use_f32, use_ray=False, static_vote=0.0, device=d)  # fmt: skip
+    return one["R"].numpy().reshape(3, 3).astype(np.float64), one["t"].numpy().reshape(3).astype(np.float64)

@@ -257,7 +257,7 @@ class StreamController:
 
     def _set_near(self, g: Gaussians) -> None:
         """The near plane of every render from this keyframe on: fixed, or a fraction of the cameras' distance to it."""
-        from .rendering import Rasterizer, scene_near_plane
+        from .rendering import scene_near_plane
 
         if self.near == "auto":
             means = g.means_numpy()
@@ -271,10 +271,7 @@ class StreamController:
             self._rasterizer.near = near
         for up in (self._updater, self._flow_updater):
             if up is not None:
-                # MotionUpdater.step renders depth with its own Rasterizer at that rasterizer's near plane
-                if up._rasterizer is None:
-                    up._rasterizer = Rasterizer(up.device)
-                up._rasterizer.near = near
+                up.set_near(near)  # MotionUpdater.step renders depth with its own Rasterizer, at MotionUpdater.near
 
     def _warn_configuration(self, g: Gaussians) -> None:
         """Warn once, at the stream's first keyframe, of what makes the update unable to move anything

@@ -1,0 +1,273 @@
+"""One launcher per stage of the motion update: the host side of kernels/ (which holds kernels only and launches
+nothing), called in sequence by :class:`codgs_warp.motion.MotionUpdater`.
+
+Every launcher enqueues the kernels of one stage on device buffers that the updater owns and allocates
+(``MotionUpdater._ensure_capacity``); none allocates, reads back or synchronises, so a step stays capturable (see the
+:mod:`codgs_warp.motion` docstring). The stages and their kernels::
+
+    lift              kernels/lift.py        MV samples -> correspondences (p_s, p_d, camera), Eq. 2-4
+    chain_origins     kernels/anchor.py      anchored: the blocks' vectors painted, the origin maps chained
+    lift_anchored     kernels/anchor.py      anchored: MV samples lifted at the keyframe
+    build_voxels      kernels/voxel_hash.py  per scale: hash insert + float64 moments (Eq. 6 inputs)
+    fit_voxels        kernels/kabsch.py      per voxel: the fit (:func:`solve_voxels`), validity, refinement and eta passes
+    select_and_apply  kernels/update.py      per Gaussian: scale rule (Eq. 11) and the rigid update (Eq. 12)
+
+The argument bundles are host-side groupings of device arrays that always travel together (:class:`MotionVectors`,
+:class:`RigArrays`, :class:`Correspondences`, :class:`VoxelGrid`, :class:`VoxelHash`); ``voxels`` is the updater's
+dict of per-voxel arrays (``center``, ``count``, ``mask``, ``sum_a``, ``sum_b``, ``sum_ab``, ``sum_sq``, ``R``, ``t``,
+``rho``, ``valid``, ``ncams``, ``inliers``, ``votes``, ``weight``, ``ray``; each [S, V], ``ray`` [S, V, 43]).
+Counters are the int32 array read at ``counters[base + 5 s + k]`` (kernels/voxel_hash.py); every launcher here takes
+``base`` explicitly.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import warp as wp
+
+from .config import chi2_quantile
+
+__all__ = ["MotionVectors", "RigArrays", "Correspondences", "VoxelGrid", "VoxelHash", "lift", "chain_origins", "lift_anchored",
+           "build_voxels", "accumulate_moments", "solve_voxels", "fit_voxels", "select_and_apply", "RULES"]
+
+RULES = {"ff": 0, "fr": 1, "ir": 2, "own": 3}
+"""``UpdateConfig.rule`` -> the rule code of kernels/update.py."""
+
+
+class MotionVectors(NamedTuple):
+    """This frame's codec blocks on the device, [B] each (B = the block capacity; ``num_blocks[0]`` in use)."""
+
+    dst: wp.array  # vec2, block centre in frame t, pixels
+    src: wp.array  # vec2, block centre in frame t-1, pixels
+    size: wp.array  # vec2i, block (w, h), pixels
+    cam: wp.array  # int32, camera index (rig order)
+    offset: wp.array  # int32, first correspondence slot of the block
+
+
+class RigArrays(NamedTuple):
+    """The input rig on the device, [C] each: what back-projects a pixel (full resolution)."""
+
+    K_inv: wp.array  # mat33d inverse intrinsics
+    cam_R: wp.array  # mat33d camera->world rotation
+    cam_c: wp.array  # vec3d camera centre, metres, world
+
+
+class Correspondences(NamedTuple):
+    """The lift's output, [P] each (P = the correspondence capacity; ``num[0]`` slots in use)."""
+
+    ps: wp.array  # vec3d p_s, metres, world
+    pd: wp.array  # vec3d p_d, metres, world
+    cam: wp.array  # int32 camera index
+    valid: wp.array  # int32 1 = kept
+    static: wp.array  # int32 1 = the block's vector is exactly zero (static vote)
+    num: wp.array  # int32 [1] slots in use this frame
+
+
+class VoxelGrid(NamedTuple):
+    """Where the voxels of every scale lie, [S] each."""
+
+    origin: wp.array  # vec3d grid origin, metres, world
+    size: wp.array  # float64 voxel size s, metres, descending
+
+
+class VoxelHash(NamedTuple):
+    """The open-addressed voxel hash of every scale (kernels/voxel_hash.py)."""
+
+    keys: wp.array  # int64 [S, T] packed cell key, -1 = free
+    vid: wp.array  # int32 [S, T] compact voxel id of the slot's key
+    max_probes: int  # linear-probing limit of an insert or a look-up
+
+
+def lift(mv: MotionVectors, num_blocks, samples_per_axis: int, rig: RigArrays, depth, alpha, *, image_size: tuple[int, int],
+         alpha_threshold: float, tau_mot: float, corr: Correspondences, counters, device) -> None:
+    """Stage ``lift`` (the paper's): each block's MV samples back-projected at the depth of G(t-1) (kernels/lift.py).
+
+    ``num_blocks``: int32 [1] blocks in use. ``depth``, ``alpha``: float32 [C, Hd, Wd] z-depth (metres) and opacity of
+    G(t-1), any resolution: full-resolution pixel u is read at floor(u * (Wd / W, Hd / H)), (W, H) = ``image_size``.
+    ``tau_mot``: the largest accepted |p_d - p_s|, metres. Writes ``corr`` (p_s, p_d, camera, kept, static) and adds
+    the kept correspondences to ``counters[0]``.
+    """
+    from .kernels import lift as k_lift
+
+    W, H = image_size
+    wp.launch(
+        k_lift.lift_motion_vectors,
+        dim=mv.dst.shape[0],
+        inputs=[*mv, num_blocks, samples_per_axis, *rig, depth, alpha, wp.vec2d(depth.shape[2] / W, depth.shape[1] / H),
+                float(alpha_threshold), float(tau_mot)],
+        outputs=[*corr[:5], counters],
+        device=device,
+    )  # fmt: skip
+
+
+def chain_origins(mv: MotionVectors, num_blocks, key: dict, *, mv_smoothing: int, device) -> None:
+    """Stage ``lift``, anchored update, first half: paint each block's vector onto its pixels, optionally smooth the
+    painted field (``mv_smoothing`` pixels, 0 = off), and chain the origin maps O_t(u) = O_{t-1}(u + mv(u))
+    (kernels/anchor.py).
+
+    ``key``: the updater's keyframe maps, [C, H, W] each at full resolution: ``origin`` and ``origin_next`` (vec2
+    keyframe pixels; swapped here, so ``key["origin"]`` is O_t afterwards), ``pixel_mv`` (vec2), ``covered`` (int32,
+    zeroed here) and, with smoothing, ``smooth_mv`` (vec2, allocated by the caller).
+    """
+    from .kernels import anchor as k_anchor
+
+    C, H, W = key["origin"].shape
+    key["covered"].zero_()
+    wp.launch(k_anchor.fill_block_motion, dim=mv.dst.shape[0], inputs=[mv.dst, mv.src, mv.size, mv.cam, num_blocks],
+              outputs=[key["pixel_mv"], key["covered"]], device=device)  # fmt: skip
+    field = key["pixel_mv"]
+    if mv_smoothing:
+        wp.launch(k_anchor.smooth_block_motion, dim=(C, H, W), inputs=[key["pixel_mv"], key["covered"], int(mv_smoothing), 1.0],
+                  outputs=[key["smooth_mv"]], device=device)  # fmt: skip
+        field = key["smooth_mv"]
+    wp.launch(k_anchor.chain_origin_map, dim=(C, H, W), inputs=[key["origin"], field, key["covered"]], outputs=[key["origin_next"]], device=device)
+    key["origin"], key["origin_next"] = key["origin_next"], key["origin"]
+
+
+def lift_anchored(mv: MotionVectors, num_blocks, samples_per_axis: int, key: dict, rig: RigArrays, gaussians, *,
+                  image_size: tuple[int, int], alpha_threshold: float, tau_mot: float, corr: Correspondences, owner, gid, home,
+                  pk, counters, device) -> None:
+    """Stage ``lift``, anchored update, second half: each MV sample lifted at the keyframe through the origin maps
+    (kernels/anchor.py), p_s where the model has that keyframe point now (``gaussians``, G(t-1)), p_d on the sample's
+    view ray.
+
+    ``key``: the keyframe maps (``origin`` [C, H, W] O_t; ``depth``, ``alpha``, ``id`` [C, Hd, Wd]; ``means``,
+    ``quats`` [N] the keyframe pose). Writes ``corr`` and, [P] each, ``owner`` (vec3d current mean of the owning
+    Gaussian, metres), ``gid`` (int32 owning Gaussian), ``home`` (int32 1 = no image motion since the keyframe) and
+    ``pk`` (vec3d keyframe surface point, metres); adds the kept correspondences to ``counters[0]``.
+    """
+    from .kernels import anchor as k_anchor
+
+    W, H = image_size
+    kd = key["depth"]
+    wp.launch(
+        k_anchor.lift_anchored_samples,
+        dim=mv.dst.shape[0],
+        inputs=[*mv, num_blocks, samples_per_axis, key["origin"], kd, key["alpha"], key["id"], wp.vec2d(kd.shape[2] / W, kd.shape[1] / H),
+                float(alpha_threshold), *rig, key["means"], key["quats"], gaussians.means, gaussians.quats, float(tau_mot)],
+        outputs=[*corr[:5], owner, gid, home, pk, counters],
+        device=device,
+    )  # fmt: skip
+
+
+def build_voxels(index_points, corr: Correspondences, grid: VoxelGrid, table: VoxelHash, slot, vid, voxels: dict, *, cam_c,
+                 use_ray: int, ray_eps: float, counters, base: int, device) -> None:
+    """Stage ``voxels``: every kept correspondence hashed into its voxel of every scale by ``index_points`` ([P] vec3d,
+    metres: p_d as the paper, p_s or the owner's mean in the anchored update), then the voxels' float64 moments
+    accumulated (:func:`accumulate_moments`). ``slot``, ``vid``: int32 [S, P] out, the table slot and the voxel id of
+    each correspondence (-1: none). The hash must be empty (keys -1) and the counters zero before the first scale.
+    """
+    from .kernels import voxel_hash as k_hash
+
+    S, P = slot.shape
+    v = voxels
+    wp.launch(
+        k_hash.insert_voxel_keys,
+        dim=(S, P),
+        inputs=[index_points, corr.valid, corr.num, grid.origin, grid.size, int(table.max_probes), base],
+        outputs=[table.keys, table.vid, slot, v["center"], v["count"], v["mask"], v["sum_a"], v["sum_b"], v["sum_ab"], v["sum_sq"], use_ray, v["ray"],
+                 v["votes"], counters],
+        device=device,
+    )  # fmt: skip
+    accumulate_moments(corr, slot, table.vid, voxels, cam_c=cam_c, use_ray=use_ray, ray_eps=ray_eps, vid=vid, counters=counters, base=base,
+                       device=device)  # fmt: skip
+
+
+def accumulate_moments(corr: Correspondences, slot, table_vid, voxels: dict, *, cam_c, use_ray: int, ray_eps: float, vid, counters,
+                       base: int, device) -> None:
+    """The moments half of :func:`build_voxels` (also the one-voxel fit of :func:`codgs_warp.motion.kabsch`): per
+    correspondence with a table slot, its voxel's count, camera mask, sums of a = p_s - centre, b = p_d - centre, a b^T,
+    |a|^2, |b|^2 (float64, metres), its ray normal equations (``use_ray``) and static vote; ``vid`` [S, P] out."""
+    from .kernels import voxel_hash as k_hash
+
+    S, P = slot.shape
+    v = voxels
+    wp.launch(
+        k_hash.accumulate_voxel_moments,
+        dim=(S, P),
+        inputs=[corr.ps, corr.pd, corr.cam, corr.num, slot, table_vid, v["center"], base, cam_c, use_ray, float(ray_eps), corr.static],
+        outputs=[vid, v["count"], v["mask"], v["sum_a"], v["sum_b"], v["sum_ab"], v["sum_sq"], v["ray"], v["votes"], counters],
+        device=device,
+    )  # fmt: skip
+
+
+def solve_voxels(voxels: dict, counters, base: int, floor, frame_params, *, consensus: int, significance: float | None,
+                 use_f32: bool, use_ray: bool, static_vote: float, device) -> None:
+    """The per-voxel solve of :func:`fit_voxels` (kernels/kabsch.py ``solve_voxel_kabsch``): R, t (Eq. 7, or the
+    ray-projected fit), rho, camera count and validity (Eq. 8-9: ``floor`` [S] float64 correspondences, ``consensus``
+    cameras), the significance test at false-alarm rate ``significance`` (None: off, the paper) scaled by
+    ``frame_params[0]`` (correspondences per independent observation), the static vote (``static_vote``, 0 = off).
+    Writes ``R``, ``t``, ``rho``, ``valid``, ``ncams`` and zeroes ``inliers`` of ``voxels``."""
+    from .kernels import kabsch as k_kabsch
+
+    v = voxels
+    p = significance if significance is not None else 1e-3  # the thresholds are unread without the test
+    wp.launch(
+        k_kabsch.solve_voxel_kabsch,
+        dim=v["count"].shape,
+        inputs=[counters, base, v["count"], v["mask"], v["sum_a"], v["sum_b"], v["sum_ab"], v["sum_sq"], floor, int(consensus),
+                1 if significance is not None else 0, float(chi2_quantile(p, 3)), float(chi2_quantile(p, 6)), frame_params, 1 if use_f32 else 0,
+                1 if use_ray else 0, v["ray"], v["votes"], float(static_vote)],
+        outputs=[v["R"], v["t"], v["rho"], v["valid"], v["ncams"], v["inliers"]],
+        device=device,
+    )  # fmt: skip
+
+
+def fit_voxels(cfg, corr: Correspondences, vid, voxels: dict, *, floor, frame_params, cam_c, tau_in: float, counters, base: int,
+               device) -> None:
+    """Stage ``kabsch``: the fit of every occupied voxel (:func:`solve_voxels`), ``cfg.refine_passes`` reweighted
+    ray-fit passes over the correspondences (Huber ``cfg.robust_k``), then the inlier count of the eta test (Eq. 10,
+    residual below ``tau_in`` metres). ``cfg``: the :class:`~codgs_warp.config.UpdateConfig`; ``vid`` [S, P] the
+    correspondences' voxel ids from :func:`build_voxels`."""
+    from .kernels import kabsch as k_kabsch
+    from .kernels import voxel_hash as k_hash
+
+    v = voxels
+    S, P = vid.shape
+    SV = v["count"].shape
+    use_ray = 1 if cfg.fit == "ray" else 0
+    solve_voxels(v, counters, base, floor, frame_params, consensus=cfg.consensus, significance=cfg.significance, use_f32=cfg.svd == "float32",
+                 use_ray=use_ray, static_vote=cfg.static_vote or 0.0, device=device)  # fmt: skip
+    for _ in range(cfg.refine_passes):
+        wp.launch(k_hash.zero_voxel_refinement, dim=SV, inputs=[counters, base], outputs=[v["ray"], v["weight"]], device=device)
+        wp.launch(
+            k_hash.accumulate_voxel_refinement,
+            dim=(S, P),
+            inputs=[corr.ps, corr.pd, corr.cam, corr.num, vid, v["center"], v["valid"], v["R"], v["t"], v["rho"], cam_c, float(cfg.ray_epsilon),
+                    float(cfg.robust_k or 0.0)],
+            outputs=[v["ray"], v["weight"]],
+            device=device,
+        )  # fmt: skip
+        wp.launch(k_kabsch.refine_voxel_ray, dim=SV, inputs=[counters, base, v["count"], v["valid"], v["ray"], v["weight"]],
+                  outputs=[v["R"], v["t"], v["rho"]], device=device)  # fmt: skip
+    wp.launch(
+        k_kabsch.count_voxel_inliers,
+        dim=(S, P),
+        inputs=[corr.ps, corr.pd, corr.num, vid, v["center"], v["R"], v["t"], float(tau_in), corr.cam, cam_c, use_ray, float(cfg.ray_epsilon)],
+        outputs=[v["inliers"]],
+        device=device,
+    )  # fmt: skip
+
+
+def select_and_apply(gaussians, grid: VoxelGrid, table: VoxelHash, voxels: dict, *, rule: str, hold, scores, key_pose, selected, moved,
+                     counters, base: int, device) -> None:
+    """Stage ``update``: per Gaussian, its voxel at every scale looked up, one valid scale picked by ``rule`` ("ff",
+    "fr", "ir" or "own"; Eq. 11) and g' = R g + t, q' = q(R) q applied in place (Eq. 12; kernels/update.py).
+
+    ``hold``: (int32 [N] per-Gaussian vote state, use it 0/1); ``scores``: (float64 [N, S] own-observation residual,
+    int32 [N, S] count) of rule "own"; ``key_pose``: (vec3 [N] keyframe means, vec4 [N] quats) for the "home" state;
+    each a [1] dummy where unused. ``selected`` int32 [N] out: the scale taken (-1: none); ``moved`` int32 [N] out:
+    1 where a moving voxel moved the Gaussian. Adds the moved Gaussians of scale s to ``counters[base + 5 s + 2]``.
+    """
+    from .kernels import update as k_update
+
+    v = voxels
+    wp.launch(
+        k_update.select_and_apply_voxel_motion,
+        dim=gaussians.count,
+        inputs=[gaussians.means, gaussians.quats, grid.origin, grid.size, table.keys, table.vid, int(table.max_probes), v["center"], v["R"], v["t"],
+                v["rho"], v["valid"], v["count"], v["inliers"], RULES[rule], base, counters, *hold, *scores, *key_pose],
+        outputs=[selected, moved],
+        device=device,
+    )  # fmt: skip
