@@ -45,7 +45,7 @@ from .cameras import CameraRig
 from .config import UpdateConfig, scene_length_scale
 from .stages import UPDATE_STAGES
 from .update_stages import (Correspondences, MotionVectors, RigArrays, VoxelGrid, VoxelHash, accumulate_moments, build_voxels, chain_origins,
-                            fit_voxels, lift, lift_anchored, select_and_apply, solve_voxels)
+                            fit_voxels, lift, lift_anchored, select_and_apply, solve_voxels, voxel_moments)
 
 __all__ = ["MotionUpdater", "UpdateStats", "VoxelField", "kabsch"]
 
@@ -399,9 +399,10 @@ class MotionUpdater:
 
     def _voxel_buffers(self, S: int, V: int) -> dict:
         """The per-voxel arrays of every scale, [S, V] each (``ray`` [S, V, 43] with the ray fit, ``weight`` with
-        refinement passes; [S, 1] otherwise): moments, fit outputs and counts, as update_stages' ``voxels``."""
+        refinement passes; [S, 1] otherwise): moments, fit outputs and counts, as update_stages' ``voxels``, with
+        ``moments`` the ``VoxelMoments`` struct over the moment arrays."""
         d = self.device
-        return {
+        v = {
             "center": wp.zeros((S, V), dtype=wp.vec3d, device=d),
             "count": wp.zeros((S, V), dtype=wp.int32, device=d),
             "mask": wp.zeros((S, V), dtype=wp.int64, device=d),
@@ -419,6 +420,8 @@ class MotionUpdater:
             "weight": wp.zeros((S, V if self.config.refine_passes else 1), dtype=wp.float64, device=d),
             "ray": wp.zeros((S, V if self.config.fit == "ray" else 1, self._k[1].RAY_MOMENTS), dtype=wp.float64, device=d),
         }
+        v["moments"] = voxel_moments(v)
+        return v
 
     def _upload_motions(self, motions) -> None:
         C = len(self.cameras)
@@ -908,6 +911,7 @@ def _kabsch_one_voxel(a: np.ndarray, b: np.ndarray, *, use_f32: bool, device) ->
            ("sum_b", wp.vec3d), ("sum_ab", wp.mat33d), ("sum_sq", wp.vec2d), ("votes", wp.int32), ("R", wp.mat33d), ("t", wp.vec3d),
            ("rho", wp.float64), ("valid", wp.int32), ("ncams", wp.int32), ("inliers", wp.int32))}  # fmt: skip
     one["ray"] = wp.zeros((1, 1, _kernels()[1].RAY_MOMENTS), dtype=wp.float64, device=d)
+    one["moments"] = voxel_moments(one)
     counters = wp.array([0, 1, 0, 0, 0, 0], dtype=wp.int32, device=d)  # scale 0: one voxel allocated
     accumulate_moments(corr, wp.zeros((1, n), dtype=wp.int32, device=d), wp.zeros((1, 1), dtype=wp.int32, device=d), one,
                        cam_c=wp.zeros(1, dtype=wp.vec3d, device=d), use_ray=0, ray_eps=1.0, vid=wp.zeros((1, n), dtype=wp.int32, device=d),

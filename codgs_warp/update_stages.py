@@ -15,7 +15,8 @@ Every launcher enqueues the kernels of one stage on device buffers that the upda
 The argument bundles are host-side groupings of device arrays that always travel together (:class:`MotionVectors`,
 :class:`RigArrays`, :class:`Correspondences`, :class:`VoxelGrid`, :class:`VoxelHash`); ``voxels`` is the updater's
 dict of per-voxel arrays (``center``, ``count``, ``mask``, ``sum_a``, ``sum_b``, ``sum_ab``, ``sum_sq``, ``R``, ``t``,
-``rho``, ``valid``, ``ncams``, ``inliers``, ``votes``, ``weight``, ``ray``; each [S, V], ``ray`` [S, V, 43]).
+``rho``, ``valid``, ``ncams``, ``inliers``, ``votes``, ``weight``, ``ray``; each [S, V], ``ray`` [S, V, 43]) and
+``moments``, the kernels' ``@wp.struct`` :class:`VoxelMoments` over the same arrays (:func:`voxel_moments`).
 Counters are the int32 array read at ``counters[base + 5 s + k]`` (kernels/voxel_hash.py); every launcher here takes
 ``base`` explicitly.
 """
@@ -29,7 +30,7 @@ import warp as wp
 from .config import chi2_quantile
 
 __all__ = ["MotionVectors", "RigArrays", "Correspondences", "VoxelGrid", "VoxelHash", "lift", "chain_origins", "lift_anchored",
-           "build_voxels", "accumulate_moments", "solve_voxels", "fit_voxels", "select_and_apply", "RULES"]
+           "voxel_moments", "build_voxels", "accumulate_moments", "solve_voxels", "fit_voxels", "select_and_apply", "RULES"]
 
 RULES = {"ff": 0, "fr": 1, "ir": 2, "own": 3}
 """``UpdateConfig.rule`` -> the rule code of kernels/update.py."""
@@ -77,6 +78,18 @@ class VoxelHash(NamedTuple):
     keys: wp.array  # int64 [S, T] packed cell key, -1 = free
     vid: wp.array  # int32 [S, T] compact voxel id of the slot's key
     max_probes: int  # linear-probing limit of an insert or a look-up
+
+
+def voxel_moments(voxels: dict):
+    """The ``@wp.struct`` ``VoxelMoments`` (kernels/voxel_hash.py) over the moment arrays of ``voxels`` (count, mask,
+    sum_a, sum_b, sum_ab, sum_sq, ray, votes; the same arrays, not copies): what the hash insert clears, the moment
+    pass accumulates and the fit reads. Build it once per allocation (a struct is a host object each launch copies)."""
+    from .kernels import voxel_hash as k_hash
+
+    m = k_hash.VoxelMoments()
+    for name in ("count", "mask", "sum_a", "sum_b", "sum_ab", "sum_sq", "ray", "votes"):
+        setattr(m, name, voxels[name])
+    return m
 
 
 def lift(mv: MotionVectors, num_blocks, samples_per_axis: int, rig: RigArrays, depth, alpha, *, image_size: tuple[int, int],
@@ -166,8 +179,7 @@ def build_voxels(index_points, corr: Correspondences, grid: VoxelGrid, table: Vo
         k_hash.insert_voxel_keys,
         dim=(S, P),
         inputs=[index_points, corr.valid, corr.num, grid.origin, grid.size, int(table.max_probes), base],
-        outputs=[table.keys, table.vid, slot, v["center"], v["count"], v["mask"], v["sum_a"], v["sum_b"], v["sum_ab"], v["sum_sq"], use_ray, v["ray"],
-                 v["votes"], counters],
+        outputs=[table.keys, table.vid, slot, v["center"], v["moments"], use_ray, counters],
         device=device,
     )  # fmt: skip
     accumulate_moments(corr, slot, table.vid, voxels, cam_c=cam_c, use_ray=use_ray, ray_eps=ray_eps, vid=vid, counters=counters, base=base,
@@ -187,7 +199,7 @@ def accumulate_moments(corr: Correspondences, slot, table_vid, voxels: dict, *, 
         k_hash.accumulate_voxel_moments,
         dim=(S, P),
         inputs=[corr.ps, corr.pd, corr.cam, corr.num, slot, table_vid, v["center"], base, cam_c, use_ray, float(ray_eps), corr.static],
-        outputs=[vid, v["count"], v["mask"], v["sum_a"], v["sum_b"], v["sum_ab"], v["sum_sq"], v["ray"], v["votes"], counters],
+        outputs=[vid, v["moments"], counters],
         device=device,
     )  # fmt: skip
 
@@ -206,9 +218,8 @@ def solve_voxels(voxels: dict, counters, base: int, floor, frame_params, *, cons
     wp.launch(
         k_kabsch.solve_voxel_kabsch,
         dim=v["count"].shape,
-        inputs=[counters, base, v["count"], v["mask"], v["sum_a"], v["sum_b"], v["sum_ab"], v["sum_sq"], floor, int(consensus),
-                1 if significance is not None else 0, float(chi2_quantile(p, 3)), float(chi2_quantile(p, 6)), frame_params, 1 if use_f32 else 0,
-                1 if use_ray else 0, v["ray"], v["votes"], float(static_vote)],
+        inputs=[counters, base, v["moments"], floor, int(consensus), 1 if significance is not None else 0, float(chi2_quantile(p, 3)),
+                float(chi2_quantile(p, 6)), frame_params, 1 if use_f32 else 0, 1 if use_ray else 0, float(static_vote)],
         outputs=[v["R"], v["t"], v["rho"], v["valid"], v["ncams"], v["inliers"]],
         device=device,
     )  # fmt: skip

@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import warp as wp
 
-from .voxel_hash import ray_projector
+from .voxel_hash import VoxelMoments, ray_projector
 
 mat66d = wp.types.matrix(shape=(6, 6), dtype=wp.float64)
 vec6d = wp.types.vector(length=6, dtype=wp.float64)
@@ -223,12 +223,7 @@ def popcount64(m: wp.int64) -> int:
 def solve_voxel_kabsch(
     counters: wp.array(dtype=wp.int32),  # reads voxels allocated [base + 5 s], adds valid [base + 5 s + 1] and moving [base + 5 s + 4] voxels
     counter_base: int,
-    voxel_count: wp.array2d(dtype=wp.int32),  # [S, V]
-    voxel_mask: wp.array2d(dtype=wp.int64),  # [S, V] camera bitmask
-    voxel_sum_a: wp.array2d(dtype=wp.vec3d),  # [S, V] metres (relative to the voxel centre)
-    voxel_sum_b: wp.array2d(dtype=wp.vec3d),  # [S, V] metres
-    voxel_sum_ab: wp.array2d(dtype=wp.mat33d),  # [S, V] m^2
-    voxel_sum_sq: wp.array2d(dtype=wp.vec2d),  # [S, V] m^2
+    moments: VoxelMoments,  # [S, V] per voxel (kernels/voxel_hash.py), relative to the voxel centre
     floor: wp.array(dtype=wp.float64),  # [S] observation floor tau_obs(s), correspondences
     consensus: int,  # K
     use_significance: int,  # 0 = paper (no test)
@@ -236,9 +231,7 @@ def solve_voxel_kabsch(
     chi2_rigid: wp.float64,  # chi-square threshold, 6 dof
     frame_params: wp.array(dtype=wp.float64),  # [1] correspondences per independent observation (samples/block)
     use_f32: int,  # 1 = float32 SVD + refinement
-    use_ray: int,  # 1 = ray-projected fit from voxel_ray instead of Kabsch (beyond the paper)
-    voxel_ray: wp.array3d(dtype=wp.float64),  # [S, V, 43] ray normal equations (voxel_hash docstring)
-    voxel_votes: wp.array2d(dtype=wp.int32),  # [S, V] correspondences without image motion
+    use_ray: int,  # 1 = ray-projected fit from moments.ray (voxel_hash docstring) instead of Kabsch (beyond the paper)
     static_vote: wp.float64,  # a valid voxel with votes >= static_vote * count is held static; 0 = off
     voxel_R: wp.array2d(dtype=wp.mat33d),  # [S, V] out
     voxel_t: wp.array2d(dtype=wp.vec3d),  # [S, V] out: t_rel, metres
@@ -248,23 +241,23 @@ def solve_voxel_kabsch(
     voxel_inliers: wp.array2d(dtype=wp.int32),  # [S, V] out: zeroed for the eta pass
 ):
     s, v = wp.tid()
-    nvox = wp.min(counters[counter_base + 5 * s], voxel_count.shape[1])
+    nvox = wp.min(counters[counter_base + 5 * s], moments.count.shape[1])
     if v >= nvox:
         return
-    n = voxel_count[s, v]
+    n = moments.count[s, v]
     voxel_inliers[s, v] = 0
     fn = wp.float64(n)
-    ncam = popcount64(voxel_mask[s, v])
+    ncam = popcount64(moments.mask[s, v])
     voxel_ncams[s, v] = ncam
     R = wp.identity(n=3, dtype=wp.float64)
     t = wp.vec3d()
     rho = wp.float64(0.0)
     valid = VALID_NONE
     if n > 0:
-        ma = voxel_sum_a[s, v] / fn
-        mb = voxel_sum_b[s, v] / fn
-        sab = voxel_sum_ab[s, v]
-        sq = voxel_sum_sq[s, v]
+        ma = moments.sum_a[s, v] / fn
+        mb = moments.sum_b[s, v] / fn
+        sab = moments.sum_ab[s, v]
+        sq = moments.sum_sq[s, v]
         H = sab - wp.outer(ma, mb) * fn  # Eq. 6, centred cross-covariance
         saa = wp.max(sq[0] - fn * wp.dot(ma, ma), wp.float64(0.0))
         sbb = wp.max(sq[1] - fn * wp.dot(mb, mb), wp.float64(0.0))
@@ -277,9 +270,9 @@ def solve_voxel_kabsch(
             A = mat66d()
             y = vec6d()
             for ii in range(6):
-                y[ii] = voxel_ray[s, v, 36 + ii]
+                y[ii] = moments.ray[s, v, 36 + ii]
                 for jj in range(6):
-                    A[ii, jj] = voxel_ray[s, v, ii * 6 + jj]
+                    A[ii, jj] = moments.ray[s, v, ii * 6 + jj]
             x = vec6d()
             if n >= 3:
                 x = cholesky_solve6(regularized_ray_system(A), y)
@@ -290,7 +283,7 @@ def solve_voxel_kabsch(
                 t = wp.inverse(A22) * wp.vec3d(y[3], y[4], y[5])
                 for ii in range(3):
                     x[3 + ii] = t[ii]
-            c0 = voxel_ray[s, v, 42]
+            c0 = moments.ray[s, v, 42]
             ss0 = c0
             ss1 = wp.max(c0 - wp.float64(2.0) * wp.dot(x, y) + wp.dot(x, A * x), wp.float64(0.0))
             obs_dims = wp.float64(2.0)
@@ -306,7 +299,7 @@ def solve_voxel_kabsch(
         rho = wp.sqrt(ss1 / fn)
         if fn >= floor[s] and ncam >= consensus:
             valid = VALID_MOVING
-            if static_vote > wp.float64(0.0) and wp.float64(voxel_votes[s, v]) >= static_vote * fn:
+            if static_vote > wp.float64(0.0) and wp.float64(moments.votes[s, v]) >= static_vote * fn:
                 valid = VALID_STATIC
                 R = wp.identity(n=3, dtype=wp.float64)
                 t = wp.vec3d()

@@ -99,6 +99,22 @@ def ray_projector(r: wp.vec3d, eps: wp.float64) -> wp.mat33d:
     return wp.identity(n=3, dtype=wp.float64) - wp.outer(r, r) * (wp.float64(1.0) - eps)
 
 
+@wp.struct
+class VoxelMoments:
+    """What the correspondences of each voxel add up to, every scale (one row per scale, [S, V]; V the voxel
+    capacity): the inputs of the fit (kernels/kabsch.py), cleared by :func:`insert_voxel_keys` for each new voxel and
+    accumulated by :func:`accumulate_voxel_moments`, float64 relative to the voxel's centre (a = p_s - c, b = p_d - c)."""
+
+    count: wp.array2d(dtype=wp.int32)  # correspondences
+    mask: wp.array2d(dtype=wp.int64)  # camera bitmask (bit c = camera c)
+    sum_a: wp.array2d(dtype=wp.vec3d)  # sum a, metres
+    sum_b: wp.array2d(dtype=wp.vec3d)  # sum b, metres
+    sum_ab: wp.array2d(dtype=wp.mat33d)  # sum a b^T, m^2
+    sum_sq: wp.array2d(dtype=wp.vec2d)  # (sum |a|^2, sum |b|^2), m^2
+    ray: wp.array3d(dtype=wp.float64)  # [S, V, 43] ray normal equations (the ray fit; [S, 1, 43] without it)
+    votes: wp.array2d(dtype=wp.int32)  # correspondences without image motion (static vote)
+
+
 @wp.kernel
 def insert_voxel_keys(
     corr_pd: wp.array(dtype=wp.vec3d),  # [P] the point each correspondence is indexed by, metres, world: p_d as the paper (p_s in the anchored update)
@@ -112,15 +128,8 @@ def insert_voxel_keys(
     table_vid: wp.array2d(dtype=wp.int32),  # [S, T] out: compact voxel id of the slot's key (-1: over capacity)
     corr_slot: wp.array2d(dtype=wp.int32),  # [S, P] out: table slot of the correspondence's voxel (-1: none)
     voxel_center: wp.array2d(dtype=wp.vec3d),  # [S, V] out: voxel centre, metres, world
-    voxel_count: wp.array2d(dtype=wp.int32),  # [S, V] zeroed for new voxels
-    voxel_mask: wp.array2d(dtype=wp.int64),
-    voxel_sum_a: wp.array2d(dtype=wp.vec3d),
-    voxel_sum_b: wp.array2d(dtype=wp.vec3d),
-    voxel_sum_ab: wp.array2d(dtype=wp.mat33d),
-    voxel_sum_sq: wp.array2d(dtype=wp.vec2d),
+    moments: VoxelMoments,  # zeroed for new voxels (ray only when use_ray)
     use_ray: int,
-    voxel_ray: wp.array3d(dtype=wp.float64),  # [S, V, 43] zeroed for new voxels when use_ray (else [S, 1, 43])
-    voxel_votes: wp.array2d(dtype=wp.int32),  # [S, V] zeroed for new voxels
     counters: wp.array(dtype=wp.int32),
 ):
     s, i = wp.tid()
@@ -137,7 +146,7 @@ def insert_voxel_keys(
         return
     key = pack_cell(cell)
     T = table_keys.shape[1]
-    V = voxel_count.shape[1]
+    V = moments.count.shape[1]
     slot = hash_slot(key, wp.int64(T - 1))
     found = int(-1)
     for _p in range(max_probes):
@@ -148,16 +157,16 @@ def insert_voxel_keys(
             if vid < V:
                 table_vid[s, slot] = vid
                 voxel_center[s, vid] = cell_center(cell, origin, size)
-                voxel_count[s, vid] = 0
-                voxel_mask[s, vid] = wp.int64(0)
-                voxel_sum_a[s, vid] = wp.vec3d()
-                voxel_sum_b[s, vid] = wp.vec3d()
-                voxel_sum_ab[s, vid] = wp.mat33d()
-                voxel_sum_sq[s, vid] = wp.vec2d()
-                voxel_votes[s, vid] = 0
+                moments.count[s, vid] = 0
+                moments.mask[s, vid] = wp.int64(0)
+                moments.sum_a[s, vid] = wp.vec3d()
+                moments.sum_b[s, vid] = wp.vec3d()
+                moments.sum_ab[s, vid] = wp.mat33d()
+                moments.sum_sq[s, vid] = wp.vec2d()
+                moments.votes[s, vid] = 0
                 if use_ray == 1:
                     for k in range(RAY_MOMENTS):
-                        voxel_ray[s, vid, k] = wp.float64(0.0)
+                        moments.ray[s, vid, k] = wp.float64(0.0)
             else:
                 table_vid[s, slot] = -1
             found = slot
@@ -186,14 +195,7 @@ def accumulate_voxel_moments(
     ray_eps: wp.float64,
     corr_static: wp.array(dtype=wp.int32),  # [P] 1 = the correspondence shows no image motion (static vote)
     corr_vid: wp.array2d(dtype=wp.int32),  # [S, P] out: voxel id (-1: none)
-    voxel_count: wp.array2d(dtype=wp.int32),  # [S, V] += 1
-    voxel_mask: wp.array2d(dtype=wp.int64),  # [S, V] |= 1 << cam
-    voxel_sum_a: wp.array2d(dtype=wp.vec3d),  # [S, V] += a, a = p_s - centre
-    voxel_sum_b: wp.array2d(dtype=wp.vec3d),  # [S, V] += b, b = p_d - centre
-    voxel_sum_ab: wp.array2d(dtype=wp.mat33d),  # [S, V] += a b^T
-    voxel_sum_sq: wp.array2d(dtype=wp.vec2d),  # [S, V] += (|a|^2, |b|^2)
-    voxel_ray: wp.array3d(dtype=wp.float64),  # [S, V, 43] += ray normal equations (use_ray)
-    voxel_votes: wp.array2d(dtype=wp.int32),  # [S, V] += static votes
+    moments: VoxelMoments,  # += count, |= 1 << cam, += a, b, a b^T, (|a|^2, |b|^2), ray normal equations (use_ray), static votes
     counters: wp.array(dtype=wp.int32),
 ):
     s, i = wp.tid()
@@ -211,14 +213,14 @@ def accumulate_voxel_moments(
     c = voxel_center[s, vid]
     a = corr_ps[i] - c
     b = corr_pd[i] - c
-    wp.atomic_add(voxel_count, s, vid, 1)
+    wp.atomic_add(moments.count, s, vid, 1)
     if corr_static[i] != 0:
-        wp.atomic_add(voxel_votes, s, vid, 1)
-    wp.atomic_or(voxel_mask, s, vid, wp.int64(1) << wp.int64(corr_cam[i]))
-    wp.atomic_add(voxel_sum_a, s, vid, a)
-    wp.atomic_add(voxel_sum_b, s, vid, b)
-    wp.atomic_add(voxel_sum_ab, s, vid, wp.outer(a, b))
-    wp.atomic_add(voxel_sum_sq, s, vid, wp.vec2d(wp.dot(a, a), wp.dot(b, b)))
+        wp.atomic_add(moments.votes, s, vid, 1)
+    wp.atomic_or(moments.mask, s, vid, wp.int64(1) << wp.int64(corr_cam[i]))
+    wp.atomic_add(moments.sum_a, s, vid, a)
+    wp.atomic_add(moments.sum_b, s, vid, b)
+    wp.atomic_add(moments.sum_ab, s, vid, wp.outer(a, b))
+    wp.atomic_add(moments.sum_sq, s, vid, wp.vec2d(wp.dot(a, a), wp.dot(b, b)))
     if use_ray == 1:
         r = wp.normalize(corr_pd[i] - cam_center[corr_cam[i]])
         P = ray_projector(r, ray_eps)
@@ -230,13 +232,13 @@ def accumulate_voxel_moments(
         KtPd = wp.transpose(K) * Pd
         for ii in range(3):
             for jj in range(3):
-                wp.atomic_add(voxel_ray, s, vid, ii * 6 + jj, KtPK[ii, jj])
-                wp.atomic_add(voxel_ray, s, vid, ii * 6 + 3 + jj, PK[jj, ii])
-                wp.atomic_add(voxel_ray, s, vid, (ii + 3) * 6 + jj, PK[ii, jj])
-                wp.atomic_add(voxel_ray, s, vid, (ii + 3) * 6 + 3 + jj, P[ii, jj])
-            wp.atomic_add(voxel_ray, s, vid, 36 + ii, KtPd[ii])
-            wp.atomic_add(voxel_ray, s, vid, 39 + ii, Pd[ii])
-        wp.atomic_add(voxel_ray, s, vid, 42, wp.dot(delta, Pd))
+                wp.atomic_add(moments.ray, s, vid, ii * 6 + jj, KtPK[ii, jj])
+                wp.atomic_add(moments.ray, s, vid, ii * 6 + 3 + jj, PK[jj, ii])
+                wp.atomic_add(moments.ray, s, vid, (ii + 3) * 6 + jj, PK[ii, jj])
+                wp.atomic_add(moments.ray, s, vid, (ii + 3) * 6 + 3 + jj, P[ii, jj])
+            wp.atomic_add(moments.ray, s, vid, 36 + ii, KtPd[ii])
+            wp.atomic_add(moments.ray, s, vid, 39 + ii, Pd[ii])
+        wp.atomic_add(moments.ray, s, vid, 42, wp.dot(delta, Pd))
 
 
 @wp.kernel
