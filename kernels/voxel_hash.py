@@ -10,6 +10,7 @@ T >= 2 x the correspondence capacity). A new key takes the next compact voxel id
 Moments are accumulated in float64, relative to the voxel's own centre (computed from its key), so a scene far
 from the world origin loses no precision: count, camera bitmask (int64, cameras 0..63), sum a, sum b,
 sum a b^T, sum |a|^2, sum |b|^2 with a = p_s - centre, b = p_d - centre.
+They travel as one ``@wp.struct`` (:class:`VoxelMoments`, with the ray normal equations and the static votes).
 
 With the ray fit (``use_ray = 1``, beyond the paper) each correspondence also adds its ray-projected normal
 equations to ``voxel_ray[s, v, :]`` (float64 [43]: the 6x6 A row-major, then y [6], then c): with a, b as above,

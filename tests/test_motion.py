@@ -616,3 +616,20 @@ def test_step_renders_depth_with_the_rasterizer(device, rng):
     d = g.means_numpy().astype(np.float64) - m0
     err = np.abs(d[sel] - t)
     assert np.median(err) < 2.5e-3 and err.max() < 1.2e-2  # measured 1.5 / 8.8 mm: the voxel holding the plane's border sees the smoothed depth there
+
+
+def test_near_plane_is_a_read_only_property(device):
+    # pins the public near plane of the update's depth renders: the Rasterizer's default until set_near, which
+    # validates like Rasterizer.near and reaches the depth rasterizer (made lazily at that plane); `near` has no setter
+    from codgs_warp.rendering import DEFAULT_NEAR
+    from codgs_warp.stages import UPDATE_STAGES
+
+    up = MotionUpdater(UpdateConfig(), make_rig(2), device=device)
+    assert up.near == DEFAULT_NEAR
+    up.set_near(0.25)
+    assert up.near == 0.25 and up._depth_rasterizer().near == 0.25
+    with pytest.raises(ValueError, match="near"):
+        up.set_near(-1.0)
+    with pytest.raises(AttributeError):
+        up.near = 1.0
+    assert UPDATE_STAGES == ("depth", "lift", "voxels", "kabsch", "update")  # MotionUpdater.stage_ms's keys
