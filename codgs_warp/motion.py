@@ -44,8 +44,8 @@ from ._warp import get_device
 from .cameras import CameraRig
 from .config import UpdateConfig, scene_length_scale
 from .stages import UPDATE_STAGES
-from .update_stages import (Correspondences, MotionVectors, RigArrays, VoxelGrid, VoxelHash, accumulate_moments, build_voxels, chain_origins,
-                            fit_voxels, lift, lift_anchored, select_and_apply, solve_voxels, voxel_moments)
+from .update_stages import (Correspondences, MotionVectors, RigArrays, VoxelGrid, accumulate_moments, build_voxels, chain_origins,
+                            fit_voxels, lift, lift_anchored, select_and_apply, solve_voxels, voxel_hash, voxel_moments)
 
 __all__ = ["MotionUpdater", "UpdateStats", "VoxelField", "kabsch"]
 
@@ -394,7 +394,7 @@ class MotionUpdater:
             self._table_keys = wp.full((S, T), -1, dtype=wp.int64, device=d)
             self._table_vid = wp.zeros((S, T), dtype=wp.int32, device=d)
             self._corr = Correspondences(self._corr_ps, self._corr_pd, self._corr_cam, self._corr_valid, self._corr_static, self._num_corr)
-            self._table = VoxelHash(self._table_keys, self._table_vid, int(self.config.max_probes))
+            self._table = voxel_hash(self._table_keys, self._table_vid, self.config.max_probes)
             self._v = self._voxel_buffers(S, V)
 
     def _voxel_buffers(self, S: int, V: int) -> dict:

@@ -1,5 +1,5 @@
-"""One launcher per stage of the motion update: the host side of kernels/ (which holds kernels only and launches
-nothing), called in sequence by :class:`codgs_warp.motion.MotionUpdater`.
+"""One launcher per stage of the motion update: the host side of kernels/ (which holds kernels, funcs and structs
+and launches nothing), called in sequence by :class:`codgs_warp.motion.MotionUpdater`.
 
 Every launcher enqueues the kernels of one stage on device buffers that the updater owns and allocates
 (``MotionUpdater._ensure_capacity``); none allocates, reads back or synchronises, so a step stays capturable (see the
@@ -12,13 +12,14 @@ Every launcher enqueues the kernels of one stage on device buffers that the upda
     fit_voxels        kernels/kabsch.py      per voxel: the fit (:func:`solve_voxels`), validity, refinement and eta passes
     select_and_apply  kernels/update.py      per Gaussian: scale rule (Eq. 11) and the rigid update (Eq. 12)
 
-The argument bundles are host-side groupings of device arrays that always travel together (:class:`MotionVectors`,
-:class:`RigArrays`, :class:`Correspondences`, :class:`VoxelGrid`, :class:`VoxelHash`); ``voxels`` is the updater's
-dict of per-voxel arrays (``center``, ``count``, ``mask``, ``sum_a``, ``sum_b``, ``sum_ab``, ``sum_sq``, ``R``, ``t``,
-``rho``, ``valid``, ``ncams``, ``inliers``, ``votes``, ``weight``, ``ray``; each [S, V], ``ray`` [S, V, 43]) and
-``moments``, the kernels' ``@wp.struct`` :class:`VoxelMoments` over the same arrays (:func:`voxel_moments`).
-Counters are the int32 array read at ``counters[base + 5 s + k]`` (kernels/voxel_hash.py); every launcher here takes
-``base`` explicitly.
+The arrays that always travel together are bundled. Host-side named tuples: :class:`MotionVectors`,
+:class:`RigArrays`, :class:`Correspondences`, :class:`VoxelGrid`. Device structs (``@wp.struct`` of
+kernels/voxel_hash.py, built once per allocation): ``VoxelHash`` (keys, voxel ids, probe limit; :func:`voxel_hash`)
+and ``VoxelMoments`` (:func:`voxel_moments`). ``voxels`` is the updater's dict of per-voxel arrays (``center``,
+``count``, ``mask``, ``sum_a``, ``sum_b``, ``sum_ab``, ``sum_sq``, ``R``, ``t``, ``rho``, ``valid``, ``ncams``,
+``inliers``, ``votes``, ``weight``, ``ray``; each [S, V], ``ray`` [S, V, 43]) with ``moments``, the ``VoxelMoments``
+over the same arrays. Counters are the int32 array read at ``counters[base + 5 s + k]`` (kernels/voxel_hash.py);
+every launcher here takes ``base`` explicitly.
 """
 
 from __future__ import annotations
@@ -29,8 +30,8 @@ import warp as wp
 
 from .config import chi2_quantile
 
-__all__ = ["MotionVectors", "RigArrays", "Correspondences", "VoxelGrid", "VoxelHash", "lift", "chain_origins", "lift_anchored",
-           "voxel_moments", "build_voxels", "accumulate_moments", "solve_voxels", "fit_voxels", "select_and_apply", "RULES"]
+__all__ = ["MotionVectors", "RigArrays", "Correspondences", "VoxelGrid", "lift", "chain_origins", "lift_anchored",
+           "voxel_hash", "voxel_moments", "build_voxels", "accumulate_moments", "solve_voxels", "fit_voxels", "select_and_apply", "RULES"]
 
 RULES = {"ff": 0, "fr": 1, "ir": 2, "own": 3}
 """``UpdateConfig.rule`` -> the rule code of kernels/update.py."""
@@ -72,12 +73,15 @@ class VoxelGrid(NamedTuple):
     size: wp.array  # float64 voxel size s, metres, descending
 
 
-class VoxelHash(NamedTuple):
-    """The open-addressed voxel hash of every scale (kernels/voxel_hash.py)."""
+def voxel_hash(keys, vid, max_probes: int):
+    """The ``@wp.struct`` ``VoxelHash`` (kernels/voxel_hash.py) over ``keys`` int64 [S, T] (packed cell keys, -1 =
+    free) and ``vid`` int32 [S, T] (compact voxel ids), with the probing limit ``max_probes``: what the insert fills
+    and the update looks voxels up in. Build it once per allocation."""
+    from .kernels import voxel_hash as k_hash
 
-    keys: wp.array  # int64 [S, T] packed cell key, -1 = free
-    vid: wp.array  # int32 [S, T] compact voxel id of the slot's key
-    max_probes: int  # linear-probing limit of an insert or a look-up
+    table = k_hash.VoxelHash()
+    table.keys, table.vid, table.max_probes = keys, vid, int(max_probes)
+    return table
 
 
 def voxel_moments(voxels: dict):
@@ -164,7 +168,7 @@ def lift_anchored(mv: MotionVectors, num_blocks, samples_per_axis: int, key: dic
     )  # fmt: skip
 
 
-def build_voxels(index_points, corr: Correspondences, grid: VoxelGrid, table: VoxelHash, slot, vid, voxels: dict, *, cam_c,
+def build_voxels(index_points, corr: Correspondences, grid: VoxelGrid, table, slot, vid, voxels: dict, *, cam_c,
                  use_ray: int, ray_eps: float, counters, base: int, device) -> None:
     """Stage ``voxels``: every kept correspondence hashed into its voxel of every scale by ``index_points`` ([P] vec3d,
     metres: p_d as the paper, p_s or the owner's mean in the anchored update), then the voxels' float64 moments
@@ -178,8 +182,8 @@ def build_voxels(index_points, corr: Correspondences, grid: VoxelGrid, table: Vo
     wp.launch(
         k_hash.insert_voxel_keys,
         dim=(S, P),
-        inputs=[index_points, corr.valid, corr.num, grid.origin, grid.size, int(table.max_probes), base],
-        outputs=[table.keys, table.vid, slot, v["center"], v["moments"], use_ray, counters],
+        inputs=[index_points, corr.valid, corr.num, grid.origin, grid.size, base],
+        outputs=[table, slot, v["center"], v["moments"], use_ray, counters],
         device=device,
     )  # fmt: skip
     accumulate_moments(corr, slot, table.vid, voxels, cam_c=cam_c, use_ray=use_ray, ray_eps=ray_eps, vid=vid, counters=counters, base=base,
@@ -261,7 +265,7 @@ def fit_voxels(cfg, corr: Correspondences, vid, voxels: dict, *, floor, frame_pa
     )  # fmt: skip
 
 
-def select_and_apply(gaussians, grid: VoxelGrid, table: VoxelHash, voxels: dict, *, rule: str, hold, scores, key_pose, selected, moved,
+def select_and_apply(gaussians, grid: VoxelGrid, table, voxels: dict, *, rule: str, hold, scores, key_pose, selected, moved,
                      counters, base: int, device) -> None:
     """Stage ``update``: per Gaussian, its voxel at every scale looked up, one valid scale picked by ``rule`` ("ff",
     "fr", "ir" or "own"; Eq. 11) and g' = R g + t, q' = q(R) q applied in place (Eq. 12; kernels/update.py).
@@ -277,8 +281,8 @@ def select_and_apply(gaussians, grid: VoxelGrid, table: VoxelHash, voxels: dict,
     wp.launch(
         k_update.select_and_apply_voxel_motion,
         dim=gaussians.count,
-        inputs=[gaussians.means, gaussians.quats, grid.origin, grid.size, table.keys, table.vid, int(table.max_probes), v["center"], v["R"], v["t"],
-                v["rho"], v["valid"], v["count"], v["inliers"], RULES[rule], base, counters, *hold, *scores, *key_pose],
+        inputs=[gaussians.means, gaussians.quats, grid.origin, grid.size, table, v["center"], v["R"], v["t"], v["rho"], v["valid"], v["count"],
+                v["inliers"], RULES[rule], base, counters, *hold, *scores, *key_pose],
         outputs=[selected, moved],
         device=device,
     )  # fmt: skip

@@ -12,7 +12,7 @@ from __future__ import annotations
 import warp as wp
 
 from .kabsch import VALID_MOVING, VALID_NONE
-from .voxel_hash import cell_in_range, find_voxel, pack_cell, point_cell
+from .voxel_hash import VoxelHash, cell_in_range, find_voxel, pack_cell, point_cell
 
 
 @wp.func
@@ -55,9 +55,7 @@ def select_and_apply_voxel_motion(
     quats: wp.array(dtype=wp.vec4),  # [N] in/out, unit wxyz
     grid_origin: wp.array(dtype=wp.vec3d),  # [S] metres
     grid_size: wp.array(dtype=wp.float64),  # [S] voxel size, metres, descending
-    table_keys: wp.array2d(dtype=wp.int64),  # [S, T]
-    table_vid: wp.array2d(dtype=wp.int32),  # [S, T]
-    max_probes: int,
+    table: VoxelHash,  # the voxel hash of every scale (kernels/voxel_hash.py)
     voxel_center: wp.array2d(dtype=wp.vec3d),  # [S, V] metres, world
     voxel_R: wp.array2d(dtype=wp.mat33d),  # [S, V]
     voxel_t: wp.array2d(dtype=wp.vec3d),  # [S, V] t_rel, metres
@@ -87,7 +85,7 @@ def select_and_apply_voxel_motion(
     for s in range(S):
         cell = point_cell(g, grid_origin[s], grid_size[s])
         if cell_in_range(cell):
-            vid = find_voxel(table_keys, table_vid, s, pack_cell(cell), max_probes)
+            vid = find_voxel(table, s, pack_cell(cell))
             if vid >= 0:
                 skip = False
                 if use_state == 1:

@@ -73,17 +73,28 @@ def hash_slot(key: wp.int64, capacity_mask: wp.int64) -> int:
     return int(wp.int64(x >> wp.uint64(1)) & capacity_mask)
 
 
+@wp.struct
+class VoxelHash:
+    """The open-addressed voxel table of every scale (one row per scale): ``keys`` int64 [S, T] packed cell keys
+    (EMPTY_KEY = free), ``vid`` int32 [S, T] the compact voxel id of the slot's key (-1: over the voxel capacity), and
+    ``max_probes``, the linear-probing limit of an insert or a look-up. T is a power of two."""
+
+    keys: wp.array2d(dtype=wp.int64)
+    vid: wp.array2d(dtype=wp.int32)
+    max_probes: int
+
+
 @wp.func
-def find_voxel(table_keys: wp.array2d(dtype=wp.int64), table_vid: wp.array2d(dtype=wp.int32), s: int, key: wp.int64, max_probes: int) -> int:
+def find_voxel(table: VoxelHash, s: int, key: wp.int64) -> int:
     """Compact voxel id of ``key`` at scale row ``s``, or -1 when absent."""
-    T = table_keys.shape[1]
+    T = table.keys.shape[1]
     mask = wp.int64(T - 1)
     slot = hash_slot(key, mask)
     vid = int(-1)
-    for _p in range(max_probes):
-        k = table_keys[s, slot]
+    for _p in range(table.max_probes):
+        k = table.keys[s, slot]
         if k == key:
-            vid = table_vid[s, slot]
+            vid = table.vid[s, slot]
             break
         if k == EMPTY_KEY:
             break
@@ -123,10 +134,8 @@ def insert_voxel_keys(
     num_corr: wp.array(dtype=wp.int32),  # [1] correspondence slots in use this frame
     grid_origin: wp.array(dtype=wp.vec3d),  # [S] origin of each scale's grid (a multiple of s), metres
     grid_size: wp.array(dtype=wp.float64),  # [S] voxel size s, metres
-    max_probes: int,
     counter_base: int,
-    table_keys: wp.array2d(dtype=wp.int64),  # [S, T] in/out, EMPTY_KEY = free
-    table_vid: wp.array2d(dtype=wp.int32),  # [S, T] out: compact voxel id of the slot's key (-1: over capacity)
+    table: VoxelHash,  # in/out: keys claimed, their voxel ids written (-1: over capacity)
     corr_slot: wp.array2d(dtype=wp.int32),  # [S, P] out: table slot of the correspondence's voxel (-1: none)
     voxel_center: wp.array2d(dtype=wp.vec3d),  # [S, V] out: voxel centre, metres, world
     moments: VoxelMoments,  # zeroed for new voxels (ray only when use_ray)
@@ -146,17 +155,17 @@ def insert_voxel_keys(
         wp.atomic_add(counters, counter_base + 5 * s + 3, 1)
         return
     key = pack_cell(cell)
-    T = table_keys.shape[1]
+    T = table.keys.shape[1]
     V = moments.count.shape[1]
     slot = hash_slot(key, wp.int64(T - 1))
     found = int(-1)
-    for _p in range(max_probes):
-        old = wp.atomic_cas(table_keys, s, slot, EMPTY_KEY, key)
+    for _p in range(table.max_probes):
+        old = wp.atomic_cas(table.keys, s, slot, EMPTY_KEY, key)
         if old == EMPTY_KEY:
             # this thread created the voxel: allocate its compact id and clear its moments
             vid = wp.atomic_add(counters, counter_base + 5 * s + 0, 1)
             if vid < V:
-                table_vid[s, slot] = vid
+                table.vid[s, slot] = vid
                 voxel_center[s, vid] = cell_center(cell, origin, size)
                 moments.count[s, vid] = 0
                 moments.mask[s, vid] = wp.int64(0)
@@ -169,7 +178,7 @@ def insert_voxel_keys(
                     for k in range(RAY_MOMENTS):
                         moments.ray[s, vid, k] = wp.float64(0.0)
             else:
-                table_vid[s, slot] = -1
+                table.vid[s, slot] = -1
             found = slot
             break
         if old == key:
