@@ -74,8 +74,14 @@ def sweep_table(name: str) -> str:
     d = _load(name)
     head = ["configuration", "update ms", "ΔPSNR mean / last", "SSIM last", "displacement recovered", "static drift"]
     rows = []
-    for r in d["rows"]:
-        if not (r.get("group", "").startswith("sweep") or r.get("label") == "medium"):
+    records = list(d["rows"])
+    ref = f"bench_{d['scene']}_cpu_quality.json"
+    anchored_era = any(r.get("group") == "sweep:static_vote_by" for r in records)  # swept around today's medium
+    if anchored_era and not any(r.get("label") == "medium" for r in records) and os.path.isfile(os.path.join(RESULTS, ref)):
+        # the sweep's centre: the medium row of the scene's quality bench (the same configuration and dataset)
+        records = [dict(r, label=f"medium (the centre; {ref})") for r in _load(ref)["rows"] if r.get("label") == "medium"] + records
+    for r in records:
+        if not (r.get("group", "").startswith("sweep") or r.get("label", "").startswith("medium")):
             continue
         ms = r.get("ms", {})
         upd = sum(ms.get(s, 0.0) for s in ("depth", "lift", "voxels", "kabsch", "update"))
