@@ -22,6 +22,17 @@ from .anchor import quat_wxyz_to_rotation_f64, vec3_f64
 from .voxel_hash import ray_projector
 
 
+@wp.func
+def observation_owner(i: int, num_corr: wp.array(dtype=wp.int32), corr_valid: wp.array(dtype=wp.int32), corr_gid: wp.array(dtype=wp.int32)) -> int:
+    """The Gaussian that owns correspondence ``i``, or -1 when ``i`` is past this frame's count, dropped, or owned by
+    no Gaussian (the guard every per-observation kernel of this module starts with)."""
+    if i >= num_corr[0]:
+        return -1
+    if corr_valid[i] == 0:
+        return -1
+    return corr_gid[i]
+
+
 @wp.kernel
 def accumulate_gaussian_residuals(
     corr_pk: wp.array(dtype=wp.vec3d),  # [P] keyframe surface point of the observation, metres
@@ -41,11 +52,7 @@ def accumulate_gaussian_residuals(
     gauss_b: wp.array(dtype=wp.vec3d),  # [N] += P_i (p_d - p_s), metres (zeroed before)
 ):
     i = wp.tid()
-    if i >= num_corr[0]:
-        return
-    if corr_valid[i] == 0:
-        return
-    g = corr_gid[i]
+    g = observation_owner(i, num_corr, corr_valid, corr_gid)
     if g < 0:
         return
     if moved[g] == 0:
@@ -99,11 +106,7 @@ def count_gaussian_votes(
 ):
     """Per-Gaussian static votes: how many of a Gaussian's own observations show no image motion this frame."""
     i = wp.tid()
-    if i >= num_corr[0]:
-        return
-    if corr_valid[i] == 0:
-        return
-    g = corr_gid[i]
+    g = observation_owner(i, num_corr, corr_valid, corr_gid)
     if g < 0:
         return
     wp.atomic_add(gauss_obs, g, 1)
