@@ -197,14 +197,18 @@ def targets_table(_name: str) -> str:
     rows = []
     for scene in ("tiny", "panoptic-like", "n3dv-like"):
         fname = f"bench_{scene}_cpu_quality.json"
+        note = ""
         if not os.path.isfile(os.path.join(RESULTS, fname)):
-            continue
+            fname = f"bench_{scene}_H100_80GB_HBM3.json"  # the GPU run where no CPU run of the scene is committed
+            note = " (H100 run)"
+            if not os.path.isfile(os.path.join(RESULTS, fname)):
+                continue
         by = {r["label"]: r for r in _load(fname)["rows"]}
         m, f, pm = by.get("medium"), next((r for k, r in by.items() if k.startswith("flow")), None), by.get("paper-medium")
         if m is None:
             continue
         dflow = "—" if f is None else f"{_f(m['delta_psnr'] - f['delta_psnr'], '+.2f')} / {_f(m['delta_psnr_last'] - f['delta_psnr_last'], '+.2f')} dB"
-        rows.append([scene, f"{_f(m.get('delta_psnr_last'), '+.2f')} ({_f(m.get('delta_psnr'), '+.2f')}) dB", _pct(m.get("displacement_recovered_last")),
+        rows.append([scene + note, f"{_f(m.get('delta_psnr_last'), '+.2f')} ({_f(m.get('delta_psnr'), '+.2f')}) dB", _pct(m.get("displacement_recovered_last")),
                      _f((m.get("motion_error_kinds_mm_last") or {}).get("static"), ".2f") + " mm", dflow,
                      "—" if pm is None else f"{_f(pm.get('delta_psnr_last'), '+.2f')} ({_f(pm.get('delta_psnr'), '+.2f')}) dB"])  # fmt: skip
     return _table(head, rows)
@@ -223,6 +227,7 @@ def _register():
             TABLES[f"{kind}:{scene}"] = (fn, fname)
         for card in ("H100_80GB_HBM3", "H200"):
             TABLES[f"gpu:{scene}:{card}"] = (gpu_bench_table, f"bench_{scene}_{card}.json")
+            TABLES[f"quality-gpu:{scene}:{card}"] = (quality_table, f"bench_{scene}_{card}.json")
             TABLES[f"gpu-process:{scene}:{card}"] = (gpu_bench_table, f"bench_{scene}_process_{card}.json")
     for card in ("H100_80GB_HBM3", "H200"):
         TABLES[f"motion:{card}"] = (motion_table, f"motion_{card}.json")
