@@ -270,9 +270,9 @@ def time_preset(name, cfg, rig, g0, motions, device, runs, warmup) -> dict:
     depth = up_total._depth_rig
     from codgs_warp.rendering import Rasterizer
 
-    ras = Rasterizer(device)
-    buf = ras.render(g0, depth, mode="depth")
-    d_arr, a_arr = wp.clone(buf.depth), wp.clone(buf.alpha)
+    if not anchored:  # the depth that step_with_depth is timed on (the anchored step renders none)
+        buf = Rasterizer(device).render(g0, depth, mode="depth")
+        d_arr, a_arr = wp.clone(buf.depth), wp.clone(buf.alpha)
     for i in range(warmup + runs):
         g.assign(g0)
         if anchored:

@@ -10,7 +10,9 @@ the 5th and 95th percentiles of the Gaussian means (a robust extent that ignores
 
 from __future__ import annotations
 
+import functools
 import math
+import typing
 from dataclasses import dataclass, replace
 from typing import Literal, Union
 
@@ -65,6 +67,14 @@ def _normal_upper_quantile(p: float) -> float:
     r = q - 0.5
     t = r * r
     return (((((a[0] * t + a[1]) * t + a[2]) * t + a[3]) * t + a[4]) * t + a[5]) * r / (((((b[0] * t + b[1]) * t + b[2]) * t + b[3]) * t + b[4]) * t + 1.0)
+
+
+@functools.cache
+def _closed_choices() -> dict[str, tuple]:
+    """{field: its allowed values} for every field of :class:`UpdateConfig` annotated with a ``Literal`` (the closed
+    choices), read from the annotations so that a new choice is declared once, in its type."""
+    hints = typing.get_type_hints(UpdateConfig)
+    return {name: typing.get_args(h) for name, h in hints.items() if typing.get_origin(h) is Literal}
 
 
 @dataclass(frozen=True)
@@ -182,18 +192,15 @@ class UpdateConfig:
         sc = self.scales_m if self.scales_m is not None else self.scales
         if len(sc) == 0 or any(not (float(s) > 0) for s in sc):
             raise ValueError(f"UpdateConfig: scales must be a non-empty tuple of positive sizes, got {sc}")
-        if self.tau_obs not in ("auto", "fixed"):
-            raise ValueError(f"UpdateConfig: tau_obs must be 'auto' or 'fixed', got {self.tau_obs!r}")
-        if self.rule not in ("ff", "fr", "ir", "own"):
-            raise ValueError(f"UpdateConfig: rule must be 'ff', 'fr', 'ir' or 'own', got {self.rule!r}")
+        for name, options in _closed_choices().items():  # every Literal-typed field, checked by one rule
+            value = getattr(self, name)
+            if value not in options:
+                listed = ", ".join(repr(o) for o in options[:-1]) + f" or {options[-1]!r}"
+                raise ValueError(f"UpdateConfig: {name} must be {listed}, got {value!r}")
         if self.rule == "own" and (self.anchor != "keyframe" or self.index_by not in ("auto", "owner")):
             raise ValueError("UpdateConfig: rule='own' needs anchor='keyframe' with voxels keyed by owner (index_by 'auto' or 'owner')")
         if self.samples_per_block not in (1, 4, 16, "all"):
             raise ValueError(f"UpdateConfig: samples_per_block must be 1, 4, 16 or 'all', got {self.samples_per_block!r}")
-        if self.fit not in ("kabsch", "ray"):
-            raise ValueError(f"UpdateConfig: fit must be 'kabsch' or 'ray', got {self.fit!r}")
-        if self.anchor not in ("previous", "keyframe"):
-            raise ValueError(f"UpdateConfig: anchor must be 'previous' or 'keyframe', got {self.anchor!r}")
         if self.anchor == "keyframe" and self.fit != "ray":
             raise ValueError("UpdateConfig: anchor='keyframe' needs fit='ray' (its correspondences are known across their view rays only)")
         if isinstance(self.refine_passes, bool) or not isinstance(self.refine_passes, int) or not 0 <= self.refine_passes <= 8:
@@ -202,14 +209,10 @@ class UpdateConfig:
             raise ValueError("UpdateConfig: refine_passes refines the ray fit; it needs fit='ray'")
         if self.robust_k is not None and not self.robust_k > 0:
             raise ValueError(f"UpdateConfig: robust_k must be None or > 0, got {self.robust_k}")
-        if self.index_by not in ("auto", "pd", "ps", "owner"):
-            raise ValueError(f"UpdateConfig: index_by must be 'auto', 'pd', 'ps' or 'owner', got {self.index_by!r}")
         if self.index_by == "owner" and self.anchor != "keyframe":
             raise ValueError("UpdateConfig: index_by='owner' needs anchor='keyframe' (only the anchored lift knows each observation's Gaussian)")
         if self.gaussian_prior is not None and (self.anchor != "keyframe" or not self.gaussian_prior > 0):
             raise ValueError(f"UpdateConfig: gaussian_prior must be None or > 0 and needs anchor='keyframe', got {self.gaussian_prior!r}")
-        if self.static_vote_by not in ("voxel", "gaussian"):
-            raise ValueError(f"UpdateConfig: static_vote_by must be 'voxel' or 'gaussian', got {self.static_vote_by!r}")
         if self.static_vote_by == "gaussian" and self.anchor != "keyframe":
             raise ValueError("UpdateConfig: static_vote_by='gaussian' needs anchor='keyframe' (only the anchored lift knows each observation's Gaussian)")
         if isinstance(self.mv_smoothing, bool) or not isinstance(self.mv_smoothing, int) or not 0 <= self.mv_smoothing <= 64:
@@ -220,8 +223,6 @@ class UpdateConfig:
             raise ValueError(f"UpdateConfig: static_vote must be None or in (0, 1], got {self.static_vote}")
         if not 0.0 < self.ray_epsilon <= 1.0:
             raise ValueError(f"UpdateConfig: ray_epsilon must lie in (0, 1], got {self.ray_epsilon}")
-        if self.svd not in ("float64", "float32"):
-            raise ValueError(f"UpdateConfig: svd must be 'float64' or 'float32', got {self.svd!r}")
         if not (self.depth_factor > 0):
             raise ValueError(f"UpdateConfig: depth_factor must be > 0, got {self.depth_factor}")
         if self.consensus < 1:
