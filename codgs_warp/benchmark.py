@@ -49,7 +49,7 @@ ROW_STAGES = P_FRAME_STAGES + ("end_to_end", "loop")
 
 
 SWEEP_KNOBS = ("anchor", "scales", "samples_per_block", "depth_factor", "consensus", "rule", "tau_obs", "tau_mot", "significance", "static_vote",
-               "static_vote_by", "gaussian_prior", "refine_passes", "robust_k", "mv_smoothing", "index_by", "fit")
+               "static_vote_by", "moving_frames", "gaussian_prior", "refine_passes", "robust_k", "mv_smoothing", "index_by", "fit", "ray_epsilon")
 """The UpdateConfig knobs ``--sweep`` varies (one at a time around the medium preset)."""
 
 ENCODER_VARIANTS = {
@@ -78,12 +78,14 @@ def sweep_configs(base, knobs=SWEEP_KNOBS) -> list[tuple[str, str, Any]]:
         "significance": [None, 1e-3],
         "static_vote": [None, 0.3, 0.5, 0.7],
         "static_vote_by": ["voxel", "gaussian"],
+        "moving_frames": [1, 2, 3],
         "gaussian_prior": [None, 1.0, 4.0, 16.0],
         "refine_passes": [0, 1, 2],
         "robust_k": [None, 2.0],
         "mv_smoothing": [0, 8],
         "index_by": ["pd", "ps"],
         "fit": ["kabsch", "ray"],
+        "ray_epsilon": [0.02, 0.05, 0.2],
     }
     out = []
     for knob in knobs:
