@@ -180,6 +180,37 @@ class UpdateConfig:
     as its motion does, and the chains drift less."""
     ray_epsilon: float = 0.05
     """"ray" fit: weight kept on the along-ray residual (dimensionless, in (0, 1]; 1 = Kabsch's objective)."""
+    photo_iterations: int = 0
+    """Beyond the paper: Gauss-Newton iterations per P-frame of the photometric refinement (codgs_warp/photo.py,
+    kernels/photo.py), which closes the loop on the decoded train pictures after the codec fit: each voxel's rigid
+    motion is corrected against what the train cameras see now, and kept only where it beats both the keyframe pose
+    and the codec fit by a margin derived from the pictures' noise (0 = off: the open-loop update)."""
+    photo_stride: int = 2
+    """Refinement: pixels between reference samples on each axis of the keyframe pictures (>= 1)."""
+    photo_scale: float = 0.05
+    """Refinement: voxel size of the rigid corrections, fraction of L (dimensionless); the Gaussians are grouped by
+    their keyframe mean, so the groups are fixed for the GOP."""
+    photo_scale_m: float | None = None
+    """Absolute refinement voxel size, metres; overrides ``photo_scale`` when set."""
+    photo_huber: float = 2.0
+    """Refinement: Huber scale of the photometric residual, in units of the measured noise sigma (dimensionless)."""
+    photo_prior: float = 0.05
+    """Refinement: weight of the prior toward the codec fit, a fraction of each block's mean eigenvalue of the normal
+    matrix (translation, rotation) added to its diagonal (dimensionless, >= 0): it decides only the directions the
+    pictures leave weak (the view direction of a forward-facing rig)."""
+    photo_margin: float = 2.0
+    """Refinement: a candidate pose must beat another by z sigma^2 sqrt(n) in Huber cost (n usable samples), this z
+    (dimensionless, >= 0): the guard that keeps the model no worse than static beyond the pictures' noise."""
+    photo_min_samples: int = 16
+    """Refinement: a voxel with fewer usable reference samples keeps the codec fit (>= 1)."""
+    photo_occlusion: bool = True
+    """Refinement: render the codec-updated model's depth for the train cameras and drop samples that project
+    behind its surface (occluded at frame t)."""
+    photo_occlusion_tol: float = 0.05
+    """Refinement: relative depth tolerance of the occlusion test (dimensionless, > 0)."""
+    photo_exposure: bool = False
+    """Refinement: estimate a per-camera gain and bias of the luminance from static-owned samples each frame, so a
+    brightness change is not read as motion."""
     svd: Literal["float64", "float32"] = "float64"
     """Kabsch SVD precision: float64 ``wp.svd3`` + two float64 Newton steps, or float32 ``wp.svd3`` + four float64
     Newton steps (kernels/kabsch.py); both agree with np.linalg.svd to ~1e-12 in the tests. Choose by speed."""
@@ -229,6 +260,16 @@ class UpdateConfig:
             raise ValueError(f"UpdateConfig: consensus must be >= 1, got {self.consensus}")
         if self.significance is not None and not 0.0 < self.significance < 1.0:
             raise ValueError(f"UpdateConfig: significance must be None or in (0, 1), got {self.significance}")
+        for name in ("photo_iterations", "photo_stride", "photo_min_samples"):
+            v = getattr(self, name)
+            lo = 0 if name == "photo_iterations" else 1
+            if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= (32 if name == "photo_iterations" else 1 << 20):
+                raise ValueError(f"UpdateConfig: {name} must be an integer >= {lo}{' and <= 32' if name == 'photo_iterations' else ''}, got {v!r}")
+        if not (self.photo_scale > 0) or (self.photo_scale_m is not None and not self.photo_scale_m > 0):
+            raise ValueError(f"UpdateConfig: photo_scale (and photo_scale_m when set) must be > 0, got {self.photo_scale}, {self.photo_scale_m}")
+        if not (self.photo_huber > 0) or not (self.photo_prior >= 0) or not (self.photo_margin >= 0) or not (self.photo_occlusion_tol > 0):
+            raise ValueError("UpdateConfig: photo_huber and photo_occlusion_tol must be > 0, photo_prior and photo_margin >= 0, got "
+                             f"{self.photo_huber}, {self.photo_occlusion_tol}, {self.photo_prior}, {self.photo_margin}")
         if self.max_voxels < 1 or self.max_probes < 1:
             raise ValueError("UpdateConfig: max_voxels and max_probes must be >= 1")
 
@@ -245,6 +286,10 @@ class UpdateConfig:
     def tau_in_metres(self, length_scale: float) -> float:
         """tau_in in metres for scene length scale L (metres)."""
         return float(self.tau_in_m) if self.tau_in_m is not None else float(self.tau_in) * length_scale
+
+    def photo_scale_metres(self, length_scale: float) -> float:
+        """The refinement's voxel size in metres for scene length scale L (metres)."""
+        return float(self.photo_scale_m) if self.photo_scale_m is not None else float(self.photo_scale) * length_scale
 
     def fixed_floor(self, scales_m: tuple[float, ...]) -> tuple[float, ...]:
         """Eq. 8: max(tau_min, tau_0 (s/s_1)^2) per scale, correspondences."""
@@ -285,6 +330,7 @@ PRESETS: dict[str, UpdateConfig] = {
     "light": UpdateConfig(samples_per_block=4, **_ANCHORED),
     "medium": UpdateConfig(samples_per_block=16, **_ANCHORED),
     "heavy": UpdateConfig(samples_per_block=16, refine_passes=2, robust_k=2.0, **_ANCHORED),
+    "medium-photo": UpdateConfig(samples_per_block=16, photo_iterations=3, **_ANCHORED),
     "paper-light": UpdateConfig(scales=(0.2,), **_PAPER),
     "paper-medium": UpdateConfig(scales=(0.2, 0.1), **_PAPER),
     "paper-heavy": UpdateConfig(scales=(0.4, 0.2, 0.1), **_PAPER),

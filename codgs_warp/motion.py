@@ -35,7 +35,8 @@ from __future__ import annotations
 import math
 import time
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 import warp as wp
@@ -51,7 +52,7 @@ __all__ = ["MotionUpdater", "UpdateStats", "VoxelField", "kabsch"]
 
 _MAX_CAMERAS = 64
 
-DEPTH, LIFT, VOXELS, FIT, UPDATE = UPDATE_STAGES
+DEPTH, LIFT, VOXELS, FIT, UPDATE, PHOTO = UPDATE_STAGES
 """The ``stage_ms`` keys, from the stage registry (:mod:`codgs_warp.stages`), in pipeline order."""
 
 
@@ -106,6 +107,7 @@ class UpdateStats:
         failed_inserts: per scale, correspondences not accumulated (hash probe limit, voxel capacity, key range).
         scales_m: the voxel sizes, metres, descending.
         floor: the observation floor per scale, correspondences.
+        photo: the photometric refinement's :class:`~codgs_warp.photo.PhotoStats` (None where it did not run).
     """
 
     samples: int
@@ -117,6 +119,7 @@ class UpdateStats:
     failed_inserts: tuple[int, ...]
     scales_m: tuple[float, ...]
     floor: tuple[float, ...]
+    photo: Any = None
 
 
 @dataclass(frozen=True)
@@ -199,18 +202,24 @@ class MotionUpdater:
         self._selected = None
         self._has_run = False
         self._key = None  # keyframe maps of the anchored update (set_keyframe)
+        self._photo = None  # the photometric refinement (UpdateConfig.photo_iterations > 0; created by set_keyframe)
+        self._photo_warned = False
         self.keyframe_ms = 0.0
         """Milliseconds of the last keyframe's maps (anchored update; device-synchronised only with ``timing``)."""
 
     # ------------------------------------------------------------------ keyframe-derived parameters
-    def set_keyframe(self, gaussians) -> None:
+    def set_keyframe(self, gaussians, images=None) -> None:
         """Measure the scene length scale L (robust extent of the means, :func:`~codgs_warp.config.scene_length_scale`)
         and a reference point (median of the means) from a keyframe, and derive voxel sizes, thresholds, grid origins
         and the observation floor. Reads the means back to the host once. Called by the first :meth:`step`.
 
         With ``anchor="keyframe"`` ``gaussians`` must be the keyframe :class:`~codgs_warp.gaussians.Gaussians`: its
         depth, alpha and owning Gaussian are rendered once for every input camera (on ``cameras.resized(depth_factor)``),
-        its means and quaternions copied, and the origin maps reset to the identity (kernels/anchor.py)."""
+        its means and quaternions copied, and the origin maps reset to the identity (kernels/anchor.py).
+
+        ``images``: the decoded I-frame pictures of the train cameras (one uint8 [H,W,3] RGB array per camera, rig
+        order), which the photometric refinement (``photo_iterations > 0``) takes its reference samples from; without
+        them the refinement does not run in this GOP (warned once)."""
         means = gaussians.means.numpy().reshape(-1, 3).astype(np.float64) if hasattr(gaussians, "means") else np.asarray(gaussians, np.float64).reshape(-1, 3)
         cfg = self.config
         self.length_scale = scene_length_scale(means)
@@ -237,10 +246,37 @@ class MotionUpdater:
             self._counters = wp.zeros(1 + 5 * S, dtype=wp.int32, device=d)
         if not hasattr(self, "_frame_params"):
             self._frame_params = wp.ones(1, dtype=wp.float64, device=d)  # [1] correspondences per independent observation
-        if cfg.anchor == "keyframe":
+        photo = cfg.photo_iterations > 0
+        if cfg.anchor == "keyframe" or photo:
             if not hasattr(gaussians, "means"):
-                raise ValueError("MotionUpdater.set_keyframe: anchor='keyframe' needs the keyframe Gaussians (their depth is rendered), not only means")
+                raise ValueError("MotionUpdater.set_keyframe: anchor='keyframe' and the photometric refinement need the keyframe Gaussians "
+                                 "(their depth is rendered), not only means")
             self._set_keyframe_maps(gaussians)
+        if photo:
+            self._set_photo_keyframe(gaussians, images)
+
+    def _set_photo_keyframe(self, gaussians, images) -> None:
+        """The photometric refinement's voxels and reference samples of this GOP (codgs_warp/photo.py)."""
+        from .photo import PhotometricRefiner
+
+        if self._photo is None:
+            self._photo = PhotometricRefiner(self.config, self.cameras, self.device)
+        if images is None or any(im is None for im in images):
+            self._photo.ready = False
+            if not self._photo_warned:
+                warnings.warn("MotionUpdater: the photometric refinement has no keyframe pictures for this GOP (set_keyframe(..., images=...)); "
+                              "it does not run until a keyframe comes with them", RuntimeWarning, stacklevel=3)
+                self._photo_warned = True
+            return
+        key = self._key
+        self._photo.set_keyframe(gaussians, images, key["depth"], key["alpha"], key["id"], reference=self.reference,
+                                 scale_m=self.config.photo_scale_metres(self.length_scale), alpha_threshold=self.config.alpha_threshold,
+                                 near=self.near)  # fmt: skip
+
+    @property
+    def photo(self):
+        """The :class:`~codgs_warp.photo.PhotometricRefiner` (None when ``photo_iterations`` is 0 or before a keyframe)."""
+        return self._photo
 
     def _set_keyframe_maps(self, gaussians) -> None:
         """Keyframe depth / alpha / owning Gaussian per input camera, the keyframe pose of every Gaussian, and the
@@ -477,14 +513,37 @@ class MotionUpdater:
         and ``size`` int32 [M,2] block (w, h) (e.g. ``codgs_warp.codec.FrameMotion``). Moves ``gaussians`` in place.
         """
         if self.config.anchor == "keyframe":
-            return self._step_anchored(gaussians, motions)
-        timer = _StageTimer(self.device, self.timing)
-        buf = self._depth_rasterizer().render(gaussians, self._depth_rig, mode="depth", camera_arrays=self._depth_arrays)
-        timer.mark(DEPTH)
-        stats = self.step_with_depth(gaussians, motions, buf.depth, buf.alpha)
-        if self.timing:
-            self.stage_ms[DEPTH] = timer.ms[DEPTH]
+            stats = self._step_anchored(gaussians, motions)
+        else:
+            timer = _StageTimer(self.device, self.timing)
+            buf = self._depth_rasterizer().render(gaussians, self._depth_rig, mode="depth", camera_arrays=self._depth_arrays)
+            timer.mark(DEPTH)
+            stats = self.step_with_depth(gaussians, motions, buf.depth, buf.alpha)
+            if self.timing:
+                self.stage_ms[DEPTH] = timer.ms[DEPTH]
+        if self.config.photo_iterations > 0:
+            stats = self._refine(gaussians, motions, stats)
         return stats
+
+    def _refine(self, gaussians, motions, stats: UpdateStats) -> UpdateStats:
+        """Stage ``photo``: the photometric refinement of the codec-updated ``gaussians`` against frame t's decoded train
+        pictures (``motions[c].image``), with the occlusion test on a depth render of the codec-updated model
+        (``photo_occlusion``) and, anchored, the blocks' coverage (intra blocks are new content)."""
+        cfg = self.config
+        timer = _StageTimer(self.device, self.timing)
+        ph = self._photo
+        if ph is None or not ph.ready:
+            return stats
+        images = [getattr(m, "image", None) for m in motions]
+        depth = None
+        if cfg.photo_occlusion:
+            depth = self._depth_rasterizer().render(gaussians, self._depth_rig, mode="depth", camera_arrays=self._depth_arrays).depth
+        covered = self._key["covered"] if cfg.anchor == "keyframe" and self._key is not None else None
+        ps = ph.refine(gaussians, images, depth=depth, covered=covered)
+        timer.mark(PHOTO)
+        if self.timing:
+            self.stage_ms[PHOTO] = timer.ms[PHOTO]
+        return replace(stats, photo=ps)
 
     def step_with_depth(self, gaussians, motions, depth, alpha) -> UpdateStats:
         """The update after the depth rendering: lift -> voxels -> Kabsch -> select/apply, in place.

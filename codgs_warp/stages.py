@@ -47,6 +47,8 @@ STAGE_REGISTRY: tuple[Stage, ...] = (
           update=True, end_to_end=True, required=True),
     Stage("update", "scale selection and the rigid update of every Gaussian (the oracle: uploading the true state)",
           update=True, end_to_end=True, required=True),
+    Stage("photo", "the photometric refinement against the decoded train pictures (UpdateConfig.photo_iterations), its depth render included",
+          update=True, end_to_end=True),
     Stage("render", "rendering the held-out (test) views, device-synchronised", end_to_end=True, required=True),
     Stage("end_to_end", "the sum of the end_to_end stages", required=True),
     Stage("loop", "the codec path's wall time on the frame, the wait for the prefetched decode included"),

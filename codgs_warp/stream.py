@@ -172,6 +172,7 @@ class StreamController:
         self._motions: list | None = None
         self._flow: FlowEstimator | None = None
         self._prev_images: list | None = None
+        self._key_images: list | None = None  # the decoded train pictures of the current I-frame (photometric refinement)
 
     @staticmethod
     def _resolve(dataset, config, baselines):
@@ -252,7 +253,9 @@ class StreamController:
         self._set_near(g)
         for up in (self._updater, self._flow_updater):
             if up is not None:
-                up.set_keyframe(g)  # scene length scale, voxel grid origins and floor from this keyframe
+                # scene length scale, voxel grid origins and floor from this keyframe; the photometric refinement's
+                # reference samples from the decoded I-frame pictures of the train cameras
+                up.set_keyframe(g, images=self._key_images if up is self._updater else None)
         self._gt_ok, self._visible, self._kinds = ground_truth_labels(self.dataset, g.count, warn_mismatch="oracle" in self.baselines or self.evaluate)
 
     def _set_near(self, g: Gaussians) -> None:
@@ -359,7 +362,8 @@ class StreamController:
 
         self._updater = MotionUpdater(self.config, self.train, device=self.device, timing=True)
         if "flow" in self.baselines:
-            self._flow_updater = MotionUpdater(self.config, self.train, device=self.device, timing=True)
+            # the flow baseline is the paper's open-loop comparison: its update never reads the pictures
+            self._flow_updater = MotionUpdater(self.config.with_(photo_iterations=0), self.train, device=self.device, timing=True)
         self._rasterizer = Rasterizer(device=self.device)
         self._test_arrays = self.test.warp_arrays(self.device)
 
@@ -533,7 +537,7 @@ class StreamController:
         previous frame's images, so it needs frames of their own)."""
         from .codec import MultiViewReader
 
-        with_images = "flow" in self.baselines
+        with_images = "flow" in self.baselines or self.config.photo_iterations > 0
         return MultiViewReader(list(self.dataset.train_videos), names=list(self.train.names), with_images=with_images, threads=self.threads,
                                prefetch=True, backend=self.decode_backend, copy=with_images)
 
@@ -569,6 +573,7 @@ class StreamController:
         decode_ms = float(frame.decode_ms)
         mfs = {m: MethodFrame() for m in self.methods}
         if kind == "I" or not self.states:
+            self._key_images = [m.image for m in frame.motions] if self.config.photo_iterations > 0 else None
             is_key = self._keyframe(t, mfs, decode_ms)
         else:
             is_key = False

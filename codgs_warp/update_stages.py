@@ -11,6 +11,7 @@ Every launcher enqueues the kernels of one stage on device buffers that the upda
     build_voxels      kernels/voxel_hash.py  per scale: hash insert + float64 moments (Eq. 6 inputs)
     fit_voxels        kernels/kabsch.py      per voxel: the fit (:func:`solve_voxels`), validity, refinement and eta passes
     select_and_apply  kernels/update.py      per Gaussian: scale rule (Eq. 11) and the rigid update (Eq. 12)
+    refine_photometric kernels/photo.py     beyond the paper: per voxel, Gauss-Newton on the decoded train pictures
 
 The arrays that always travel together are bundled. Host-side named tuples: :class:`MotionVectors`,
 :class:`RigArrays`, :class:`Correspondences`, :class:`VoxelGrid`. Device structs (``@wp.struct`` of
@@ -31,7 +32,7 @@ import warp as wp
 from .config import chi2_quantile
 
 __all__ = ["MotionVectors", "RigArrays", "Correspondences", "VoxelGrid", "lift", "chain_origins", "lift_anchored",
-           "voxel_hash", "voxel_moments", "build_voxels", "accumulate_moments", "solve_voxels", "fit_voxels", "select_and_apply", "RULES"]
+           "voxel_hash", "voxel_moments", "build_voxels", "accumulate_moments", "solve_voxels", "fit_voxels", "select_and_apply", "refine_photometric", "RULES"]
 
 RULES = {"ff": 0, "fr": 1, "ir": 2, "own": 3}
 """``UpdateConfig.rule`` -> the rule code of kernels/update.py."""
@@ -286,3 +287,51 @@ def select_and_apply(gaussians, grid: VoxelGrid, table, voxels: dict, *, rule: s
         outputs=[selected, moved],
         device=device,
     )  # fmt: skip
+
+
+def refine_photometric(refiner, gaussians, frame, *, iterations: int, huber_k: float, prior: float, margin: float, min_samples: int,
+                       exposure: bool, device) -> None:
+    """Stage ``photo`` (kernels/photo.py): the loop closed on frame t's decoded train pictures, on the Gaussians as the
+    codec fit left them (moved in place). ``refiner`` is the :class:`~codgs_warp.photo.PhotometricRefiner` whose
+    buffers the kernels use (its pictures of frame t uploaded); ``frame`` its ``PhotoFrame``.
+
+    Kernels, in order: blur + gradient of the pictures; the voxel centres and a reset of every correction; exposure
+    (``exposure``); the noise level from the static-owned samples' residual histogram; ``iterations`` x (normal
+    equations, damped solve); the costs of the three candidate poses; the choice per voxel; the move."""
+    from .kernels import photo as k
+
+    d = device
+    r = refiner
+    shape = r._lum.shape
+    wp.launch(k.blur_luminance, dim=shape, inputs=[r._img], outputs=[r._lum], device=d)
+    wp.launch(k.luminance_gradient, dim=shape, inputs=[r._lum], outputs=[r._grad], device=d)
+    N = gaussians.count
+    vox = r.voxels
+    V = vox.center.shape[0]
+    P = r.num_samples
+    pose = r.pose_struct(gaussians)
+    r._centre_sum.zero_()
+    vox.count.zero_()
+    if N:
+        wp.launch(k.accumulate_voxel_centers, dim=N, inputs=[r._gauss_vid, gaussians.means, vox, r._centre_sum, r._anchor], device=d)
+    wp.launch(k.reset_photo_voxels, dim=V, inputs=[r._centre_sum, r._anchor, vox], device=d)
+    if exposure:
+        r._exposure_sums.zero_()
+        wp.launch(k.accumulate_exposure, dim=P, inputs=[r.samples, pose, r.rig, frame, r._exposure_sums], device=d)
+        wp.launch(k.solve_exposure, dim=r._exposure.shape[0], inputs=[r._exposure_sums, max(int(min_samples), 64)], outputs=[r._exposure], device=d)
+    r._hist.zero_()
+    r._hist_all.zero_()
+    wp.launch(k.histogram_residuals, dim=P, inputs=[r.samples, pose, r.rig, frame, r._hist, r._hist_all], device=d)
+    wp.launch(k.noise_from_histogram, dim=1, inputs=[r._hist, r._hist_all, 256], outputs=[r._sigma], device=d)
+    max_shift = 0.5 * float(r.scale_m)  # a step moves a voxel by at most half its size
+    for it in range(int(iterations)):
+        vox.moments.zero_()
+        wp.launch(k.accumulate_photo_normals, dim=P, inputs=[r.samples, pose, r.rig, frame, vox, r._sigma, wp.float64(huber_k)], device=d)
+        wp.launch(k.solve_photo_step, dim=V, inputs=[vox, r._sigma, int(min_samples), wp.float64(prior), wp.float64(1.0e-2), wp.float64(1.5),
+                                                     1 if it == 0 else 0, wp.float64(max_shift), wp.float64(0.2)], device=d)  # fmt: skip
+    r._totals.zero_()
+    r._choices.zero_()
+    wp.launch(k.accumulate_photo_costs, dim=P, inputs=[r.samples, pose, r.rig, frame, vox, r._sigma, wp.float64(huber_k), r._totals], device=d)
+    wp.launch(k.select_photo_motion, dim=V, inputs=[vox, r._sigma, wp.float64(margin), int(min_samples), r._choices, r._totals], device=d)
+    if N:
+        wp.launch(k.apply_photo_motion, dim=N, inputs=[r._gauss_vid, vox, r._key_means, r._key_quats], outputs=[gaussians.means, gaussians.quats], device=d)

@@ -632,4 +632,4 @@ def test_near_plane_is_a_read_only_property(device):
         up.set_near(-1.0)
     with pytest.raises(AttributeError):
         up.near = 1.0
-    assert UPDATE_STAGES == ("depth", "lift", "voxels", "kabsch", "update")  # MotionUpdater.stage_ms's keys
+    assert UPDATE_STAGES == ("depth", "lift", "voxels", "kabsch", "update", "photo")  # MotionUpdater.stage_ms's keys (photo: photo_iterations > 0)

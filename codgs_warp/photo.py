@@ -1,0 +1,257 @@
+"""The photometric refinement stage: the motion update's loop closed on the decoded train pictures.
+
+:class:`PhotometricRefiner` owns the stage's device state and runs it (kernels/photo.py; the kernel sequence is
+:func:`codgs_warp.update_stages.refine_photometric`). Any update strategy can run it after its own fit:
+:class:`~codgs_warp.motion.MotionUpdater` does when ``UpdateConfig.photo_iterations > 0``.
+
+Per GOP (:meth:`PhotometricRefiner.set_keyframe`): the voxel of every Gaussian's keyframe mean at scale
+``photo_scale`` (a sparse list of the occupied cells, one host pass over the keyframe means, which the keyframe has read
+already), and the reference samples on a ``photo_stride`` grid of every train camera's decoded I-frame picture.
+
+Per P-frame (:meth:`PhotometricRefiner.refine`), on the Gaussians as the codec fit left them: the pictures' noise,
+optionally the cameras' exposure, ``photo_iterations`` damped Gauss-Newton steps per voxel, the three-way guard
+(keyframe pose, codec fit, refined) and the move. Test cameras are never read: the refiner sees only the train rig and
+the pictures it is handed.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+from .cameras import CameraRig
+
+__all__ = ["PhotometricRefiner", "PhotoStats", "photo_voxel_ids"]
+
+
+def _k():
+    from .kernels import photo
+
+    return photo
+
+
+@dataclass(frozen=True)
+class PhotoStats:
+    """What one refinement did (train views only).
+
+    Attributes:
+        sigma: the measured noise of the decoded pictures, luminance in [0, 1].
+        samples: reference samples usable at all three candidate poses.
+        voxels_keyframe / voxels_codec / voxels_refined: voxels whose choice was the keyframe pose, the codec fit, the
+            refined correction.
+        psnr_static / psnr_codec / psnr_refined / psnr_chosen: luminance PSNR (dB, peak 1) of the samples at the
+            keyframe pose (the static keyframe), the codec fit, the refined pose, and the pose each voxel kept.
+    """
+
+    sigma: float
+    samples: int
+    voxels_keyframe: int
+    voxels_codec: int
+    voxels_refined: int
+    psnr_static: float
+    psnr_codec: float
+    psnr_refined: float
+    psnr_chosen: float
+
+
+def _psnr(sq: float, n: float) -> float:
+    if n <= 0:
+        return math.nan
+    mse = sq / n
+    return math.inf if mse <= 0 else -10.0 * math.log10(mse)
+
+
+def photo_voxel_ids(means: np.ndarray, origin: np.ndarray, size: float) -> tuple[np.ndarray, int]:
+    """Voxel id of every point of ``means`` [N,3] (metres) on the grid of cell ``size`` (metres) anchored at ``origin``
+    [3]: (int32 [N] ids in 0..V-1 numbered in the lexicographic order of the cells, V occupied cells). Non-finite
+    points get -1."""
+    m = np.asarray(means, np.float64).reshape(-1, 3)
+    ok = np.isfinite(m).all(axis=1)
+    vid = np.full(m.shape[0], -1, np.int32)
+    if not ok.any():
+        return vid, 0
+    cells = np.floor((m[ok] - np.asarray(origin, np.float64)) / float(size)).astype(np.int64)
+    _, inv = np.unique(cells, axis=0, return_inverse=True)
+    vid[ok] = inv.reshape(-1).astype(np.int32)
+    return vid, int(inv.max()) + 1
+
+
+class PhotometricRefiner:
+    """Per-voxel photometric refinement of the Gaussians' motion against the decoded train pictures.
+
+    Args:
+        config: the :class:`~codgs_warp.config.UpdateConfig` (its ``photo_*`` fields).
+        cameras: the train rig (the pictures come in its order).
+        device: Warp device.
+    """
+
+    def __init__(self, config, cameras: CameraRig, device):
+        self.config = config
+        self.cameras = cameras
+        self.device = device
+        k = _k()
+        d = device
+        V = np.asarray(cameras.viewmats, np.float64)
+        self._rig_arrays = (wp.array(np.asarray(cameras.Ks, np.float64), dtype=wp.mat33d, device=d),
+                            wp.array(np.ascontiguousarray(V[:, :3, :3]), dtype=wp.mat33d, device=d),
+                            wp.array(np.ascontiguousarray(V[:, :3, 3]), dtype=wp.vec3d, device=d))
+        self.rig = k.PhotoRig()
+        self.rig.K, self.rig.view_R, self.rig.view_t = self._rig_arrays
+        self.rig.width, self.rig.height = int(cameras.width), int(cameras.height)
+        self.rig.near = wp.float64(0.01)
+        C, H, W = len(cameras), int(cameras.height), int(cameras.width)
+        self._img = wp.zeros((C, H, W, 3), dtype=wp.uint8, device=d)
+        self._img_host = wp.zeros((C, H, W, 3), dtype=wp.uint8, device="cpu", pinned=True) if d.is_cuda else None
+        self._lum = wp.zeros((C, H, W), dtype=wp.float32, device=d)
+        self._key_lum = wp.zeros((C, H, W), dtype=wp.float32, device=d)
+        self._grad = wp.zeros((C, H, W), dtype=wp.vec2, device=d)
+        self._exposure = wp.array(np.tile([1.0, 0.0], (C, 1)), dtype=wp.vec2d, device=d)
+        self._exposure_sums = wp.zeros((C, 5), dtype=wp.float64, device=d)
+        self._sigma = wp.zeros(1, dtype=wp.float64, device=d)
+        self._hist = wp.zeros(k.HIST_BINS, dtype=wp.int32, device=d)
+        self._hist_all = wp.zeros(k.HIST_BINS, dtype=wp.int32, device=d)
+        self._totals = wp.zeros(5, dtype=wp.float64, device=d)
+        self._choices = wp.zeros(3, dtype=wp.int32, device=d)
+        self._no_depth = wp.zeros((1, 1, 1), dtype=wp.float32, device=d)
+        self._no_cover = wp.zeros((1, 1, 1), dtype=wp.int32, device=d)
+        self._gauss_vid = None
+        self.num_voxels = 0
+        self.ready = False
+        """True once a keyframe with its pictures set the reference samples (:meth:`set_keyframe`)."""
+        self.last: PhotoStats | None = None
+
+    # ------------------------------------------------------------------ per GOP
+    def set_keyframe(self, gaussians, images, key_depth, key_alpha, key_id, *, reference: np.ndarray, scale_m: float,
+                     alpha_threshold: float, near: float) -> None:
+        """The GOP's voxels and reference samples from the keyframe ``gaussians``, its decoded train ``images`` (one
+        uint8 [H,W,3] RGB picture per train camera) and its depth / alpha / owner maps ([C,Hd,Wd] device arrays)."""
+        k = _k()
+        d = self.device
+        cfg = self.config
+        means = gaussians.means_numpy().astype(np.float64)
+        origin = np.asarray(reference, np.float64) - 0.5 * float(scale_m)
+        vid, V = photo_voxel_ids(means, origin, scale_m)
+        self.num_voxels = V
+        self.scale_m = float(scale_m)
+        self._gauss_vid = wp.array(vid, dtype=wp.int32, device=d)
+        self._anchor = wp.vec3d(*[float(x) for x in np.asarray(reference, np.float64)])
+        self._alloc_voxels(max(V, 1))
+        self._key_means = wp.clone(gaussians.means)
+        self._key_quats = wp.clone(gaussians.quats)
+        self.rig.near = wp.float64(float(near))
+        self._upload(images)
+        wp.launch(k.blur_luminance, dim=self._key_lum.shape, inputs=[self._img], outputs=[self._key_lum], device=d)
+        C, H, W = self._key_lum.shape
+        s = int(cfg.photo_stride)
+        Hs, Ws = (H + s - 1) // s, (W + s - 1) // s
+        P = C * Hs * Ws
+        self._samples_arrays = (wp.zeros(P, dtype=wp.vec3d, device=d), wp.zeros(P, dtype=wp.float32, device=d),
+                                wp.full(P, -1, dtype=wp.int32, device=d), wp.full(P, -1, dtype=wp.int32, device=d),
+                                wp.zeros(P, dtype=wp.int32, device=d))
+        samples = k.PhotoSamples()
+        samples.point, samples.ref, samples.gid, samples.vid, samples.cam = self._samples_arrays
+        self.samples = samples
+        self.num_samples = P
+        Hd, Wd = key_depth.shape[1], key_depth.shape[2]
+        rig = self.cameras
+        K_inv = np.linalg.inv(np.asarray(rig.Ks, np.float64))
+        c2w = rig.cam_to_world
+        wp.launch(k.build_photo_samples, dim=(C, Hs, Ws),
+                  inputs=[self._key_lum, key_depth, key_alpha, key_id, wp.vec2d(Wd / W, Hd / H), s, float(alpha_threshold),
+                          wp.array(K_inv, dtype=wp.mat33d, device=d), wp.array(np.ascontiguousarray(c2w[:, :3, :3]), dtype=wp.mat33d, device=d),
+                          wp.array(np.ascontiguousarray(c2w[:, :3, 3]), dtype=wp.vec3d, device=d), self._gauss_vid],
+                  outputs=list(self._samples_arrays), device=d)  # fmt: skip
+        self.ready = True
+
+    def _alloc_voxels(self, V: int) -> None:
+        k = _k()
+        d = self.device
+        vox = k.PhotoVoxels()
+        vox.center = wp.zeros(V, dtype=wp.vec3d, device=d)
+        vox.count = wp.zeros(V, dtype=wp.int32, device=d)
+        vox.rot = wp.zeros(V, dtype=wp.mat33d, device=d)
+        vox.shift = wp.zeros(V, dtype=wp.vec3d, device=d)
+        vox.omega = wp.zeros(V, dtype=wp.vec3d, device=d)
+        vox.active = wp.zeros(V, dtype=wp.int32, device=d)
+        vox.moments = wp.zeros((V, k.PHOTO_MOMENTS), dtype=wp.float64, device=d)
+        vox.costs = wp.zeros((V, 7), dtype=wp.float64, device=d)
+        vox.choice = wp.ones(V, dtype=wp.int32, device=d)
+        self.voxels = vox
+        self._centre_sum = wp.zeros(V, dtype=wp.vec3d, device=d)
+
+    def _upload(self, images) -> None:
+        C, H, W = self._lum.shape
+        if len(images) != C:
+            raise ValueError(f"photometric refinement: got {len(images)} pictures, the train rig has {C} cameras")
+        host = self._img_host.numpy() if self._img_host is not None else None
+        dst = host if host is not None else np.empty((C, H, W, 3), np.uint8)
+        for c, im in enumerate(images):
+            if im is None:
+                raise ValueError(f"photometric refinement: camera {self.cameras.names[c] if self.cameras.names else c} has no decoded picture "
+                                 "(open the reader with images: MultiViewReader(with_images=True))")
+            a = np.asarray(im)
+            if a.shape != (H, W, 3):
+                raise ValueError(f"photometric refinement: camera {c}'s picture has shape {a.shape}, the rig's is {(H, W, 3)}")
+            dst[c] = a
+        if host is not None:
+            wp.copy(self._img, self._img_host)
+        else:
+            self._img.assign(dst)
+
+    # ------------------------------------------------------------------ per P-frame
+    def frame_struct(self, depth=None, covered=None):
+        """The ``PhotoFrame`` of this frame's pictures (after :meth:`prepare_frame`)."""
+        k = _k()
+        cfg = self.config
+        f = k.PhotoFrame()
+        f.lum, f.grad, f.exposure = self._lum, self._grad, self._exposure
+        f.depth = depth if depth is not None else self._no_depth
+        f.use_depth = 1 if depth is not None else 0
+        f.occlusion_tol = wp.float64(float(cfg.photo_occlusion_tol))
+        f.covered = covered if covered is not None else self._no_cover
+        f.use_covered = 1 if covered is not None else 0
+        return f
+
+    def pose_struct(self, gaussians):
+        k = _k()
+        p = k.PhotoPose()
+        p.key_means, p.key_quats, p.means, p.quats = self._key_means, self._key_quats, gaussians.means, gaussians.quats
+        return p
+
+    def refine(self, gaussians, images, *, depth=None, covered=None) -> PhotoStats | None:
+        """Refine ``gaussians`` (moved in place) against frame t's decoded train ``images``; ``depth``: [C,Hd,Wd] depth
+        render of the codec-updated model for the occlusion test (None: no test); ``covered``: [C,H,W] codec block
+        coverage (None: no intra-block test). Returns the :class:`PhotoStats` (one small host read), or None before a
+        keyframe with pictures."""
+        from .update_stages import refine_photometric
+
+        if not self.ready:
+            return None
+        if gaussians.count != self._key_means.shape[0]:
+            raise ValueError(f"photometric refinement: the Gaussians have {gaussians.count} entries, the keyframe had {self._key_means.shape[0]}")
+        self._upload(images)
+        cfg = self.config
+        refine_photometric(self, gaussians, self.frame_struct(depth, covered), iterations=int(cfg.photo_iterations), huber_k=float(cfg.photo_huber),
+                           prior=float(cfg.photo_prior), margin=float(cfg.photo_margin), min_samples=int(cfg.photo_min_samples),
+                           exposure=bool(cfg.photo_exposure), device=self.device)  # fmt: skip
+        tot = self._totals.numpy()
+        ch = self._choices.numpy()
+        n = float(tot[3])
+        self.last = PhotoStats(sigma=float(self._sigma.numpy()[0]), samples=int(n), voxels_keyframe=int(ch[0]), voxels_codec=int(ch[1]),
+                               voxels_refined=int(ch[2]), psnr_static=_psnr(tot[0], n), psnr_codec=_psnr(tot[1], n),
+                               psnr_refined=_psnr(tot[2], n), psnr_chosen=_psnr(tot[4], n))  # fmt: skip
+        return self.last
+
+    @property
+    def gauss_voxel(self) -> np.ndarray:
+        """int32 [N]: the refinement voxel of every Gaussian (its keyframe mean's cell; -1: none)."""
+        if self._gauss_vid is None:
+            raise RuntimeError("PhotometricRefiner.gauss_voxel: no keyframe yet")
+        return self._gauss_vid.numpy().copy()
+
+    def voxel_choice(self) -> np.ndarray:
+        """int32 [V]: the last frame's choice per voxel (0 keyframe pose, 1 codec fit, 2 refined)."""
+        return self.voxels.choice.numpy()[: self.num_voxels].copy()

@@ -1,0 +1,792 @@
+"""Photometric refinement (beyond the paper): the update's loop closed on the decoded train pictures.
+
+Why: the codec update is open loop. Whatever a frame's lift misses stays missed, so the gain over the static keyframe
+shrinks through the GOP. Every P-frame the decoder also hands over the decoded picture of every train camera; this
+stage compares the model with it and corrects each voxel's rigid motion by a few Gauss-Newton steps on a robust
+photometric residual.
+
+Reference samples (once per GOP, at the I-frame, :func:`build_photo_samples`): train-camera pixels on a regular grid
+(``stride`` pixels apart) where the keyframe's render is opaque, back-projected at the keyframe's depth to a surface
+point ``X_0`` (float64 metres), with the keyframe picture's blurred luminance there (``ref``) and the Gaussian that
+owns the pixel (largest compositing weight). Each sample belongs to the voxel of its owner's keyframe mean (scale
+``UpdateConfig.photo_scale``); the voxel ids are fixed for the GOP.
+
+Per P-frame, after the codec update:
+
+* a sample is where its owner has it now: ``X_t = mu_g + R_g (X_0 - mu_key)`` with ``R_g = R(q_g) R(q_key)^T``;
+* each voxel v carries a rigid correction about its centre ``c_v`` (the mean of its Gaussians' current means):
+  ``X' = c_v + d_v + R_v (X_t - c_v)``, starting at the identity (the codec fit);
+* the residual of a sample is ``r = I_t(pi_c(X')) - (a_c ref + b_c)``: the frame-t blurred luminance at its
+  projection against its keyframe colour under the camera's exposure gain ``a_c`` and bias ``b_c``;
+* :func:`accumulate_photo_normals` adds ``w J^T J`` (21 upper-triangle terms), ``w J^T r`` (6), the Huber cost and
+  the count to the voxel, ``J = dr / d(eps_d, eps_w)`` of the left perturbation ``X' + eps_d + eps_w x (X' - c_v - d_v)``;
+  Huber weights ``w = min(1, k sigma / |r|)`` with ``sigma`` the measured noise of the decoded pictures;
+* :func:`solve_photo_step` solves the damped 6x6 system with a prior that pulls toward the codec fit in the directions
+  the pictures leave weak (a fraction of the mean eigenvalue of each block, so it matters only where the data is
+  silent, e.g. along the view direction of a forward-facing rig), and composes the step;
+* :func:`accumulate_photo_costs` evaluates three candidate poses of every sample: the keyframe pose ("staying put"),
+  the codec fit, and the refined one, over the same samples; :func:`select_photo_motion` keeps the refined motion
+  only where it beats both others by a margin derived from the noise (``z sigma^2 sqrt(n)``), and puts a voxel back to
+  the keyframe pose where that beats the codec fit by the same margin: the model is never worse than static by more
+  than the noise;
+* :func:`apply_photo_motion` moves the Gaussians of every voxel by its choice.
+
+Noise: ``sigma`` is 1.4826 x the median absolute residual of the samples whose owner the codec update left at its
+keyframe pose (static content), from a 512-bin histogram on the device (:func:`histogram_residuals`,
+:func:`noise_from_histogram`), floored at :data:`SIGMA_FLOOR`.
+
+Occlusion: with a depth render of the codec-updated model, a sample enters only where its projected depth is within
+``occlusion_tol`` (relative) of the rendered depth there. Intra blocks (new content): with the anchored update's
+block coverage map, a sample whose pixel no codec block covers at frame t is left out.
+
+Coordinates: pixels are continuous (pixel (row i, col j) has centre (j + 0.5, i + 0.5)); intensities are luminance
+in [0, 1]; world points float64 metres.
+"""
+
+from __future__ import annotations
+
+import warp as wp
+
+from .anchor import quat_wxyz_to_rotation_f64, vec3_f64
+from .lift import back_project
+from .update import quat_wxyz_from_rotation, quat_wxyz_multiply
+
+PHOTO_MOMENTS = 29
+"""Per-voxel accumulator width: 21 upper-triangle terms of J^T W J (row-major), 6 of J^T W r, the cost, the count."""
+HIST_BINS = 512
+"""Bins of the residual histogram (:func:`histogram_residuals`)."""
+HIST_MAX = wp.constant(0.25)
+"""Largest absolute residual the histogram resolves (luminance); larger ones fall in the last bin."""
+SIGMA_FLOOR = wp.constant(1.0e-3)
+"""Smallest noise level, luminance: below the 8-bit quantisation step's standard deviation (1/255/sqrt(12))."""
+
+vec6d = wp.types.vector(length=6, dtype=wp.float64)
+mat66d = wp.types.matrix(shape=(6, 6), dtype=wp.float64)
+
+
+@wp.func
+def rgb_luminance(img: wp.array4d(dtype=wp.uint8), c: int, y: int, x: int) -> float:
+    """Rec. 601 luminance in [0, 1] of pixel (y, x) of camera c of a uint8 [C, H, W, 3] picture."""
+    r = float(img[c, y, x, 0])
+    g = float(img[c, y, x, 1])
+    b = float(img[c, y, x, 2])
+    return (0.299 * r + 0.587 * g + 0.114 * b) / 255.0
+
+
+@wp.kernel
+def blur_luminance(
+    img: wp.array4d(dtype=wp.uint8),  # [C, H, W, 3] decoded picture, RGB
+    lum: wp.array3d(dtype=wp.float32),  # [C, H, W] out: luminance under the 3 x 3 binomial blur, [0, 1]
+):
+    """Luminance blurred by the 3 x 3 binomial filter ([1 2 1] / 4 on each axis, edges clamped): the light blur
+    widens the basin of the Gauss-Newton steps and averages the codec's block noise."""
+    c, y, x = wp.tid()
+    H = img.shape[1]
+    W = img.shape[2]
+    acc = float(0.0)
+    for j in range(3):
+        yy = wp.clamp(y + j - 1, 0, H - 1)
+        wy = 1.0
+        if j == 1:
+            wy = 2.0
+        for i in range(3):
+            xx = wp.clamp(x + i - 1, 0, W - 1)
+            wx = 1.0
+            if i == 1:
+                wx = 2.0
+            acc += wx * wy * rgb_luminance(img, c, yy, xx)
+    lum[c, y, x] = acc / 16.0
+
+
+@wp.kernel
+def luminance_gradient(
+    lum: wp.array3d(dtype=wp.float32),  # [C, H, W] blurred luminance
+    grad: wp.array3d(dtype=wp.vec2),  # [C, H, W] out: (d/dx, d/dy), luminance per pixel (Sobel / 8, edges clamped)
+):
+    c, y, x = wp.tid()
+    H = lum.shape[1]
+    W = lum.shape[2]
+    x0 = wp.max(x - 1, 0)
+    x1 = wp.min(x + 1, W - 1)
+    y0 = wp.max(y - 1, 0)
+    y1 = wp.min(y + 1, H - 1)
+    gx = (lum[c, y0, x1] - lum[c, y0, x0]) + 2.0 * (lum[c, y, x1] - lum[c, y, x0]) + (lum[c, y1, x1] - lum[c, y1, x0])
+    gy = (lum[c, y1, x0] - lum[c, y0, x0]) + 2.0 * (lum[c, y1, x] - lum[c, y0, x]) + (lum[c, y1, x1] - lum[c, y0, x1])
+    grad[c, y, x] = wp.vec2(gx / 8.0, gy / 8.0)
+
+
+@wp.func
+def inside_bilinear(u: wp.vec2d, W: int, H: int) -> bool:
+    """True when the continuous pixel ``u`` lies between pixel centres, so bilinear reads stay in the image."""
+    return u[0] >= wp.float64(0.5) and u[1] >= wp.float64(0.5) and u[0] <= wp.float64(W) - wp.float64(0.5) and u[1] <= wp.float64(H) - wp.float64(0.5)
+
+
+@wp.func
+def bilinear_lum(lum: wp.array3d(dtype=wp.float32), c: int, u: wp.vec2d) -> wp.float64:
+    """Bilinear luminance of camera c at the continuous pixel ``u`` (:func:`inside_bilinear` must hold)."""
+    H = lum.shape[1]
+    W = lum.shape[2]
+    fx = u[0] - wp.float64(0.5)
+    fy = u[1] - wp.float64(0.5)
+    x0 = wp.min(int(wp.floor(fx)), W - 2)
+    y0 = wp.min(int(wp.floor(fy)), H - 2)
+    x0 = wp.max(x0, 0)
+    y0 = wp.max(y0, 0)
+    ax = fx - wp.float64(x0)
+    ay = fy - wp.float64(y0)
+    x1 = wp.min(x0 + 1, W - 1)
+    y1 = wp.min(y0 + 1, H - 1)
+    one = wp.float64(1.0)
+    v00 = wp.float64(lum[c, y0, x0])
+    v10 = wp.float64(lum[c, y0, x1])
+    v01 = wp.float64(lum[c, y1, x0])
+    v11 = wp.float64(lum[c, y1, x1])
+    return (v00 * (one - ax) + v10 * ax) * (one - ay) + (v01 * (one - ax) + v11 * ax) * ay
+
+
+@wp.func
+def bilinear_grad(grad: wp.array3d(dtype=wp.vec2), c: int, u: wp.vec2d) -> wp.vec2d:
+    """Bilinear luminance gradient (per pixel) of camera c at the continuous pixel ``u``."""
+    H = grad.shape[1]
+    W = grad.shape[2]
+    fx = u[0] - wp.float64(0.5)
+    fy = u[1] - wp.float64(0.5)
+    x0 = wp.max(wp.min(int(wp.floor(fx)), W - 2), 0)
+    y0 = wp.max(wp.min(int(wp.floor(fy)), H - 2), 0)
+    ax = fx - wp.float64(x0)
+    ay = fy - wp.float64(y0)
+    x1 = wp.min(x0 + 1, W - 1)
+    y1 = wp.min(y0 + 1, H - 1)
+    one = wp.float64(1.0)
+    g00 = grad[c, y0, x0]
+    g10 = grad[c, y0, x1]
+    g01 = grad[c, y1, x0]
+    g11 = grad[c, y1, x1]
+    gx = (wp.float64(g00[0]) * (one - ax) + wp.float64(g10[0]) * ax) * (one - ay) + (wp.float64(g01[0]) * (one - ax) + wp.float64(g11[0]) * ax) * ay
+    gy = (wp.float64(g00[1]) * (one - ax) + wp.float64(g10[1]) * ax) * (one - ay) + (wp.float64(g01[1]) * (one - ax) + wp.float64(g11[1]) * ax) * ay
+    return wp.vec2d(gx, gy)
+
+
+@wp.func
+def huber_cost(r: wp.float64, s: wp.float64) -> wp.float64:
+    """Huber cost of residual r at scale s: r^2 / 2 inside, s (|r| - s / 2) outside."""
+    a = wp.abs(r)
+    if a <= s:
+        return wp.float64(0.5) * r * r
+    return s * (a - wp.float64(0.5) * s)
+
+
+@wp.func
+def huber_weight(r: wp.float64, s: wp.float64) -> wp.float64:
+    """IRLS weight of the Huber cost: min(1, s / |r|)."""
+    a = wp.abs(r)
+    if a <= s:
+        return wp.float64(1.0)
+    return s / a
+
+
+@wp.func
+def rotation_from_vector(w: wp.vec3d) -> wp.mat33d:
+    """Rodrigues: the rotation by |w| radians about w (float64; the identity for w = 0)."""
+    th = wp.length(w)
+    if th < wp.float64(1.0e-12):
+        return wp.identity(n=3, dtype=wp.float64)
+    k = w / th
+    K = wp.mat33d(wp.float64(0.0), -k[2], k[1], k[2], wp.float64(0.0), -k[0], -k[1], k[0], wp.float64(0.0))
+    return wp.identity(n=3, dtype=wp.float64) + wp.sin(th) * K + (wp.float64(1.0) - wp.cos(th)) * (K * K)
+
+
+@wp.kernel
+def build_photo_samples(
+    lum: wp.array3d(dtype=wp.float32),  # [C, H, W] blurred keyframe luminance (the decoded I-frame pictures)
+    key_depth: wp.array3d(dtype=wp.float32),  # [C, Hd, Wd] keyframe z-depth, metres (0: nothing hit)
+    key_alpha: wp.array3d(dtype=wp.float32),  # [C, Hd, Wd] keyframe accumulated opacity
+    key_id: wp.array3d(dtype=wp.int32),  # [C, Hd, Wd] keyframe Gaussian of the largest weight (-1: none)
+    depth_scale: wp.vec2d,  # (Wd / W, Hd / H)
+    stride: int,  # pixels between samples on each axis
+    alpha_threshold: float,
+    K_inv: wp.array(dtype=wp.mat33d),  # [C] inverse intrinsics, full resolution
+    cam_R: wp.array(dtype=wp.mat33d),  # [C] camera->world rotation
+    cam_c: wp.array(dtype=wp.vec3d),  # [C] camera centre, metres, world
+    gauss_vid: wp.array(dtype=wp.int32),  # [N] voxel of each Gaussian's keyframe mean (-1: none)
+    sample_point: wp.array(dtype=wp.vec3d),  # [P] out: X_0, the keyframe surface point, metres
+    sample_ref: wp.array(dtype=wp.float32),  # [P] out: keyframe luminance at the sample pixel
+    sample_gid: wp.array(dtype=wp.int32),  # [P] out: owning Gaussian (-1: no sample in this slot)
+    sample_vid: wp.array(dtype=wp.int32),  # [P] out: the owner's voxel (-1: no sample)
+    sample_cam: wp.array(dtype=wp.int32),  # [P] out: camera
+):
+    """One thread per grid pixel (c, j, i) at pixel (i stride, j stride); slot (c Hs + j) Ws + i (fixed, no compaction)."""
+    c, j, i = wp.tid()
+    Hs = (lum.shape[1] + stride - 1) // stride
+    Ws = (lum.shape[2] + stride - 1) // stride
+    slot = (c * Hs + j) * Ws + i
+    px = i * stride
+    py = j * stride
+    sample_gid[slot] = -1
+    sample_vid[slot] = -1
+    sample_cam[slot] = c
+    Hd = key_depth.shape[1]
+    Wd = key_depth.shape[2]
+    u = wp.vec2d(wp.float64(px) + wp.float64(0.5), wp.float64(py) + wp.float64(0.5))
+    kx = int(wp.floor(u[0] * depth_scale[0]))
+    ky = int(wp.floor(u[1] * depth_scale[1]))
+    if kx < 0 or ky < 0 or kx >= Wd or ky >= Hd:
+        return
+    d = key_depth[c, ky, kx]
+    a = key_alpha[c, ky, kx]
+    g = key_id[c, ky, kx]
+    if d <= 0.0 or a < alpha_threshold or g < 0:
+        return
+    v = gauss_vid[g]
+    if v < 0:
+        return
+    sample_point[slot] = back_project(K_inv[c], cam_R[c], cam_c[c], u, wp.float64(d))
+    sample_ref[slot] = lum[c, py, px]
+    sample_gid[slot] = g
+    sample_vid[slot] = v
+
+
+@wp.func
+def carried_point(X0: wp.vec3d, g: int, key_means: wp.array(dtype=wp.vec3), key_quats: wp.array(dtype=wp.vec4),
+                  means: wp.array(dtype=wp.vec3), quats: wp.array(dtype=wp.vec4)) -> wp.vec3d:
+    """The keyframe surface point X_0 carried by its owner's rigid motion since the keyframe (metres)."""
+    Rg = quat_wxyz_to_rotation_f64(quats[g]) * wp.transpose(quat_wxyz_to_rotation_f64(key_quats[g]))
+    return vec3_f64(means[g]) + Rg * (X0 - vec3_f64(key_means[g]))
+
+
+@wp.func
+def project_point(K: wp.mat33d, view_R: wp.mat33d, view_t: wp.vec3d, X: wp.vec3d) -> wp.vec3d:
+    """(u, v, z): continuous pixel and z-depth (metres) of world point X; z <= 0 behind the camera."""
+    Xc = view_R * X + view_t
+    z = Xc[2]
+    if z <= wp.float64(0.0):
+        return wp.vec3d(wp.float64(0.0), wp.float64(0.0), z)
+    p = K * Xc
+    return wp.vec3d(p[0] / z, p[1] / z, z)
+
+
+@wp.func
+def sample_usable(uvz: wp.vec3d, c: int, W: int, H: int, near: wp.float64,
+                  depth: wp.array3d(dtype=wp.float32), use_depth: int, occlusion_tol: wp.float64,
+                  covered: wp.array3d(dtype=wp.int32), use_covered: int) -> bool:
+    """A projected sample is usable when it lies inside the image in front of the near plane, not behind the current
+    model's surface (``use_depth``: projected depth within ``occlusion_tol`` relative of the rendered depth, at the
+    depth map's own resolution) and, with ``use_covered``, on a pixel a codec block covers (not an intra block)."""
+    if uvz[2] <= near:
+        return False
+    u = wp.vec2d(uvz[0], uvz[1])
+    if not inside_bilinear(u, W, H):
+        return False
+    if use_covered != 0:
+        if covered[c, int(wp.floor(u[1])), int(wp.floor(u[0]))] == 0:
+            return False
+    if use_depth != 0:
+        Hd = depth.shape[1]
+        Wd = depth.shape[2]
+        dx = int(wp.floor(u[0] * wp.float64(Wd) / wp.float64(W)))
+        dy = int(wp.floor(u[1] * wp.float64(Hd) / wp.float64(H)))
+        dx = wp.clamp(dx, 0, Wd - 1)
+        dy = wp.clamp(dy, 0, Hd - 1)
+        D = wp.float64(depth[c, dy, dx])
+        if D > wp.float64(0.0) and uvz[2] > D * (wp.float64(1.0) + occlusion_tol):
+            return False
+    return True
+
+
+@wp.struct
+class PhotoRig:
+    """The train cameras as the photometric stage reads them (float64)."""
+
+    K: wp.array(dtype=wp.mat33d)  # [C] intrinsics, full resolution, pixels
+    view_R: wp.array(dtype=wp.mat33d)  # [C] world->camera rotation
+    view_t: wp.array(dtype=wp.vec3d)  # [C] world->camera translation, metres
+    width: int  # W, pixels
+    height: int  # H, pixels
+    near: wp.float64  # near plane, metres
+
+
+@wp.struct
+class PhotoSamples:
+    """The GOP's reference samples (:func:`build_photo_samples`), one fixed slot each."""
+
+    point: wp.array(dtype=wp.vec3d)  # [P] X_0, metres, world
+    ref: wp.array(dtype=wp.float32)  # [P] keyframe luminance
+    gid: wp.array(dtype=wp.int32)  # [P] owner (-1: empty slot)
+    vid: wp.array(dtype=wp.int32)  # [P] owner's voxel (-1: empty slot)
+    cam: wp.array(dtype=wp.int32)  # [P] camera
+
+
+@wp.struct
+class PhotoPose:
+    """The Gaussians' keyframe and current pose (what carries a sample to frame t)."""
+
+    key_means: wp.array(dtype=wp.vec3)  # [N] metres
+    key_quats: wp.array(dtype=wp.vec4)  # [N] wxyz
+    means: wp.array(dtype=wp.vec3)  # [N] metres, after the codec update
+    quats: wp.array(dtype=wp.vec4)  # [N] wxyz, after the codec update
+
+
+@wp.struct
+class PhotoFrame:
+    """Frame t's pictures and visibility aids."""
+
+    lum: wp.array3d(dtype=wp.float32)  # [C, H, W] blurred luminance of frame t
+    grad: wp.array3d(dtype=wp.vec2)  # [C, H, W] its gradient, per pixel
+    exposure: wp.array(dtype=wp.vec2d)  # [C] (gain a_c, bias b_c): keyframe luminance -> frame t
+    depth: wp.array3d(dtype=wp.float32)  # [C, Hd, Wd] depth of the codec-updated model (use_depth), metres
+    use_depth: int
+    occlusion_tol: wp.float64  # relative depth tolerance of the occlusion test
+    covered: wp.array3d(dtype=wp.int32)  # [C, H, W] 1 where a codec block covers the pixel (use_covered)
+    use_covered: int
+
+
+@wp.struct
+class PhotoVoxels:
+    """Per-voxel state of the refinement (V voxels of the GOP)."""
+
+    center: wp.array(dtype=wp.vec3d)  # [V] c_v: mean of the voxel's current means, metres
+    count: wp.array(dtype=wp.int32)  # [V] Gaussians in the voxel
+    rot: wp.array(dtype=wp.mat33d)  # [V] R_v of the correction
+    shift: wp.array(dtype=wp.vec3d)  # [V] d_v of the correction, metres
+    omega: wp.array(dtype=wp.vec3d)  # [V] sum of the rotation steps (the prior's rotation), radians
+    active: wp.array(dtype=wp.int32)  # [V] 1 while the voxel is refined
+    moments: wp.array2d(dtype=wp.float64)  # [V, PHOTO_MOMENTS] normal equations of the current iteration
+    costs: wp.array2d(dtype=wp.float64)  # [V, 7] Huber cost at the (keyframe, codec, refined) pose, samples, squared residual sums at the three
+    choice: wp.array(dtype=wp.int32)  # [V] 0 keyframe pose, 1 codec fit, 2 refined
+
+
+@wp.kernel
+def accumulate_voxel_centers(
+    gauss_vid: wp.array(dtype=wp.int32),  # [N] voxel of each Gaussian (-1: none)
+    means: wp.array(dtype=wp.vec3),  # [N] current means, metres
+    vox: PhotoVoxels,
+    centre_sum: wp.array(dtype=wp.vec3d),  # [V] out (zeroed before): sum of the means, relative to ``anchor``
+    anchor: wp.vec3d,  # the keyframe's reference point, metres (keeps the sums small far from the origin)
+):
+    g = wp.tid()
+    v = gauss_vid[g]
+    if v < 0:
+        return
+    wp.atomic_add(centre_sum, v, vec3_f64(means[g]) - anchor)
+    wp.atomic_add(vox.count, v, 1)
+
+
+@wp.kernel
+def reset_photo_voxels(
+    centre_sum: wp.array(dtype=wp.vec3d),  # [V] sum of the current means, relative to ``anchor``
+    anchor: wp.vec3d,
+    vox: PhotoVoxels,
+):
+    """Per voxel: the centre of this frame, the correction at the identity (the codec fit), the voxel active."""
+    v = wp.tid()
+    n = vox.count[v]
+    c = anchor
+    if n > 0:
+        c = anchor + centre_sum[v] / wp.float64(n)
+    vox.center[v] = c
+    vox.rot[v] = wp.identity(n=3, dtype=wp.float64)
+    vox.shift[v] = wp.vec3d(wp.float64(0.0), wp.float64(0.0), wp.float64(0.0))
+    vox.omega[v] = wp.vec3d(wp.float64(0.0), wp.float64(0.0), wp.float64(0.0))
+    vox.active[v] = 1
+    vox.choice[v] = 1
+    for k in range(7):
+        vox.costs[v, k] = wp.float64(0.0)
+
+
+@wp.func
+def refined_point(Xt: wp.vec3d, v: int, vox: PhotoVoxels) -> wp.vec3d:
+    """X' = c_v + d_v + R_v (X_t - c_v)."""
+    c = vox.center[v]
+    return c + vox.shift[v] + vox.rot[v] * (Xt - c)
+
+
+@wp.kernel
+def histogram_residuals(
+    samples: PhotoSamples,
+    pose: PhotoPose,
+    rig: PhotoRig,
+    frame: PhotoFrame,
+    hist: wp.array(dtype=wp.int32),  # [HIST_BINS] out (zeroed before): |r| at the codec pose of static-owned samples
+    hist_all: wp.array(dtype=wp.int32),  # [HIST_BINS] out (zeroed before): the same over every usable sample
+):
+    """The residual histograms the noise level is read from (:func:`noise_from_histogram`): samples whose owner the
+    codec update left at its keyframe pose are static content; their residual is the pictures' noise."""
+    p = wp.tid()
+    g = samples.gid[p]
+    if g < 0:
+        return
+    c = samples.cam[p]
+    Xt = carried_point(samples.point[p], g, pose.key_means, pose.key_quats, pose.means, pose.quats)
+    uvz = project_point(rig.K[c], rig.view_R[c], rig.view_t[c], Xt)
+    if not sample_usable(uvz, c, rig.width, rig.height, rig.near, frame.depth, frame.use_depth, frame.occlusion_tol, frame.covered, frame.use_covered):
+        return
+    e = frame.exposure[c]
+    r = bilinear_lum(frame.lum, c, wp.vec2d(uvz[0], uvz[1])) - (e[0] * wp.float64(samples.ref[p]) + e[1])
+    b = int(wp.abs(r) / wp.float64(HIST_MAX) * wp.float64(HIST_BINS))
+    b = wp.min(b, HIST_BINS - 1)
+    wp.atomic_add(hist_all, b, 1)
+    km = pose.key_means[g]
+    m = pose.means[g]
+    if km[0] == m[0] and km[1] == m[1] and km[2] == m[2]:
+        wp.atomic_add(hist, b, 1)
+
+
+@wp.kernel
+def noise_from_histogram(
+    hist: wp.array(dtype=wp.int32),  # [HIST_BINS] static-owned samples
+    hist_all: wp.array(dtype=wp.int32),  # [HIST_BINS] every usable sample (used where fewer than min_count are static)
+    min_count: int,
+    sigma: wp.array(dtype=wp.float64),  # [1] out: 1.4826 x the median |r| (bin centre), >= SIGMA_FLOOR
+):
+    """One thread: the robust noise level of this frame's pictures, luminance."""
+    total = int(0)
+    for b in range(HIST_BINS):
+        total += hist[b]
+    use_all = total < min_count
+    if use_all:
+        total = int(0)
+        for b in range(HIST_BINS):
+            total += hist_all[b]
+    s = wp.float64(SIGMA_FLOOR)
+    if total > 0:
+        half = (total + 1) // 2
+        run = int(0)
+        found = int(-1)
+        for b in range(HIST_BINS):
+            if found < 0:
+                if use_all:
+                    run += hist_all[b]
+                else:
+                    run += hist[b]
+                if run >= half:
+                    found = b
+        med = (wp.float64(found) + wp.float64(0.5)) * wp.float64(HIST_MAX) / wp.float64(HIST_BINS)
+        s = wp.max(wp.float64(1.4826) * med, wp.float64(SIGMA_FLOOR))
+    sigma[0] = s
+
+
+@wp.kernel
+def accumulate_exposure(
+    samples: PhotoSamples,
+    pose: PhotoPose,
+    rig: PhotoRig,
+    frame: PhotoFrame,
+    sums: wp.array2d(dtype=wp.float64),  # [C, 5] out (zeroed before): n, sum x, sum y, sum x^2, sum x y
+):
+    """Per camera, the least-squares sums of frame t's luminance y against the keyframe's x over static-owned samples
+    (owner at its keyframe pose): a brightness change of the camera is then a gain and a bias, not motion."""
+    p = wp.tid()
+    g = samples.gid[p]
+    if g < 0:
+        return
+    km = pose.key_means[g]
+    m = pose.means[g]
+    if km[0] != m[0] or km[1] != m[1] or km[2] != m[2]:
+        return
+    c = samples.cam[p]
+    X0 = samples.point[p]
+    uvz = project_point(rig.K[c], rig.view_R[c], rig.view_t[c], X0)
+    if not sample_usable(uvz, c, rig.width, rig.height, rig.near, frame.depth, frame.use_depth, frame.occlusion_tol, frame.covered, frame.use_covered):
+        return
+    x = wp.float64(samples.ref[p])
+    y = bilinear_lum(frame.lum, c, wp.vec2d(uvz[0], uvz[1]))
+    wp.atomic_add(sums, c, 0, wp.float64(1.0))
+    wp.atomic_add(sums, c, 1, x)
+    wp.atomic_add(sums, c, 2, y)
+    wp.atomic_add(sums, c, 3, x * x)
+    wp.atomic_add(sums, c, 4, x * y)
+
+
+@wp.kernel
+def solve_exposure(
+    sums: wp.array2d(dtype=wp.float64),  # [C, 5]
+    min_count: int,
+    exposure: wp.array(dtype=wp.vec2d),  # [C] out: (gain, bias); (1, 0) where the camera has too few samples
+):
+    c = wp.tid()
+    n = sums[c, 0]
+    a = wp.float64(1.0)
+    b = wp.float64(0.0)
+    if n >= wp.float64(min_count):
+        mx = sums[c, 1] / n
+        my = sums[c, 2] / n
+        vxx = sums[c, 3] / n - mx * mx
+        vxy = sums[c, 4] / n - mx * my
+        if vxx > wp.float64(1.0e-4):
+            a = wp.clamp(vxy / vxx, wp.float64(0.5), wp.float64(2.0))
+            b = my - a * mx
+    exposure[c] = wp.vec2d(a, b)
+
+
+@wp.kernel
+def accumulate_photo_normals(
+    samples: PhotoSamples,
+    pose: PhotoPose,
+    rig: PhotoRig,
+    frame: PhotoFrame,
+    vox: PhotoVoxels,
+    sigma: wp.array(dtype=wp.float64),  # [1] noise level, luminance
+    huber_k: wp.float64,  # Huber scale in units of sigma
+):
+    """One thread per sample of an active voxel: its weighted normal-equation terms at the voxel's current
+    correction, added to ``vox.moments`` (zeroed before)."""
+    p = wp.tid()
+    g = samples.gid[p]
+    if g < 0:
+        return
+    v = samples.vid[p]
+    if vox.active[v] == 0:
+        return
+    c = samples.cam[p]
+    Xt = carried_point(samples.point[p], g, pose.key_means, pose.key_quats, pose.means, pose.quats)
+    X = refined_point(Xt, v, vox)
+    Rw = rig.view_R[c]
+    K = rig.K[c]
+    uvz = project_point(K, Rw, rig.view_t[c], X)
+    if not sample_usable(uvz, c, rig.width, rig.height, rig.near, frame.depth, frame.use_depth, frame.occlusion_tol, frame.covered, frame.use_covered):
+        return
+    u = wp.vec2d(uvz[0], uvz[1])
+    e = frame.exposure[c]
+    r = bilinear_lum(frame.lum, c, u) - (e[0] * wp.float64(samples.ref[p]) + e[1])
+    gi = bilinear_grad(frame.grad, c, u)
+    z = uvz[2]
+    Xc = Rw * X + rig.view_t[c]
+    # d pixel / d X_cam (pinhole; K's skew ignored), then d r / d X_world = grad^T dpi R_w
+    du = wp.vec3d(K[0, 0] / z, wp.float64(0.0), -K[0, 0] * Xc[0] / (z * z))
+    dv = wp.vec3d(wp.float64(0.0), K[1, 1] / z, -K[1, 1] * Xc[1] / (z * z))
+    jc = gi[0] * du + gi[1] * dv
+    jd = wp.transpose(Rw) * jc  # d r / d eps_d, luminance per metre
+    lever = X - (vox.center[v] + vox.shift[v])
+    jw = wp.cross(lever, jd)  # d r / d eps_w, luminance per radian
+    s = huber_k * sigma[0]
+    w = huber_weight(r, s)
+    J = vec6d(jd[0], jd[1], jd[2], jw[0], jw[1], jw[2])
+    k = int(0)
+    for a in range(6):
+        for b in range(a, 6):
+            wp.atomic_add(vox.moments, v, k, w * J[a] * J[b])
+            k += 1
+    for a in range(6):
+        wp.atomic_add(vox.moments, v, 21 + a, w * J[a] * r)
+    wp.atomic_add(vox.moments, v, 27, huber_cost(r, s))
+    wp.atomic_add(vox.moments, v, 28, wp.float64(1.0))
+
+
+@wp.func
+def cholesky_solve6(A: mat66d, b: vec6d) -> vec6d:
+    """x with A x = b for a symmetric positive definite 6 x 6 A (Cholesky, float64); zero where A is not SPD."""
+    L = mat66d()
+    ok = int(1)
+    for j in range(6):
+        s = A[j, j]
+        for k in range(j):
+            s -= L[j, k] * L[j, k]
+        if s <= wp.float64(0.0):
+            ok = 0
+            s = wp.float64(1.0)
+        d = wp.sqrt(s)
+        L[j, j] = d
+        for i in range(j + 1, 6):
+            t = A[i, j]
+            for k in range(j):
+                t -= L[i, k] * L[j, k]
+            L[i, j] = t / d
+    y = vec6d()
+    for i in range(6):
+        t = b[i]
+        for k in range(i):
+            t -= L[i, k] * y[k]
+        y[i] = t / L[i, i]
+    x = vec6d()
+    for ii in range(6):
+        i = 5 - ii
+        t = y[i]
+        for k in range(i + 1, 6):
+            t -= L[k, i] * x[k]
+        x[i] = t / L[i, i]
+    if ok == 0:
+        return vec6d()
+    return x
+
+
+@wp.kernel
+def solve_photo_step(
+    vox: PhotoVoxels,
+    sigma: wp.array(dtype=wp.float64),  # [1] noise level, luminance
+    min_samples: int,  # a voxel with fewer usable samples is not refined
+    prior: wp.float64,  # prior weight: fraction of each block's mean eigenvalue (trace / 3) added to its diagonal
+    damping: wp.float64,  # Levenberg-Marquardt: this fraction of the diagonal added
+    quiet: wp.float64,  # a voxel whose mean cost is within this factor of the noise's (sigma^2 / 2) is not refined
+    first: int,  # 1 on the first iteration (the moments are at the codec fit: the quiet test reads them)
+    max_shift: wp.float64,  # largest translation step, metres
+    max_angle: wp.float64,  # largest rotation step, radians
+):
+    """Per active voxel: (H + prior + damping) eps = -(g + prior x) with x the correction so far, then the step
+    composed into (R_v, d_v). The prior pulls toward the codec fit only in directions the pictures leave weak."""
+    v = wp.tid()
+    if vox.active[v] == 0:
+        return
+    n = vox.moments[v, 28]
+    s = sigma[0]
+    if n < wp.float64(min_samples):
+        vox.active[v] = 0
+        return
+    if first != 0 and vox.moments[v, 27] / n <= quiet * wp.float64(0.5) * s * s:
+        vox.active[v] = 0  # already at the noise level: nothing to refine
+        return
+    A = mat66d()
+    k = int(0)
+    for a in range(6):
+        for b in range(a, 6):
+            A[a, b] = vox.moments[v, k]
+            A[b, a] = vox.moments[v, k]
+            k += 1
+    trd = (A[0, 0] + A[1, 1] + A[2, 2]) / wp.float64(3.0)
+    trw = (A[3, 3] + A[4, 4] + A[5, 5]) / wp.float64(3.0)
+    tiny = wp.float64(1.0e-12)
+    sh = vox.shift[v]
+    om = vox.omega[v]
+    g = vec6d()
+    for a in range(6):
+        g[a] = vox.moments[v, 21 + a]
+    for a in range(3):
+        pd = prior * trd + tiny * (wp.float64(1.0) + trd)
+        pw = prior * trw + tiny * (wp.float64(1.0) + trw)
+        A[a, a] = A[a, a] * (wp.float64(1.0) + damping) + pd
+        A[a + 3, a + 3] = A[a + 3, a + 3] * (wp.float64(1.0) + damping) + pw
+        g[a] = g[a] + pd * sh[a]
+        g[a + 3] = g[a + 3] + pw * om[a]
+    x = cholesky_solve6(A, -g)
+    ed = wp.vec3d(x[0], x[1], x[2])
+    ew = wp.vec3d(x[3], x[4], x[5])
+    ld = wp.length(ed)
+    if ld > max_shift:
+        ed = ed * (max_shift / ld)
+    lw = wp.length(ew)
+    if lw > max_angle:
+        ew = ew * (max_angle / lw)
+    vox.shift[v] = sh + ed
+    vox.rot[v] = rotation_from_vector(ew) * vox.rot[v]
+    vox.omega[v] = om + ew
+
+
+@wp.kernel
+def accumulate_photo_costs(
+    samples: PhotoSamples,
+    pose: PhotoPose,
+    rig: PhotoRig,
+    frame: PhotoFrame,
+    vox: PhotoVoxels,
+    sigma: wp.array(dtype=wp.float64),  # [1]
+    huber_k: wp.float64,
+    totals: wp.array(dtype=wp.float64),  # [5] out (zeroed before): squared residual sums at the 3 poses, samples
+):
+    """Per sample: the Huber cost of its three candidate poses (keyframe, codec, refined) into ``vox.costs``, over the
+    samples usable at all three (the same samples for each candidate), and the squared residuals into ``totals``."""
+    p = wp.tid()
+    g = samples.gid[p]
+    if g < 0:
+        return
+    v = samples.vid[p]
+    c = samples.cam[p]
+    X0 = samples.point[p]
+    Xt = carried_point(X0, g, pose.key_means, pose.key_quats, pose.means, pose.quats)
+    X2 = refined_point(Xt, v, vox)
+    K = rig.K[c]
+    Rw = rig.view_R[c]
+    tw = rig.view_t[c]
+    u0 = project_point(K, Rw, tw, X0)
+    u1 = project_point(K, Rw, tw, Xt)
+    u2 = project_point(K, Rw, tw, X2)
+    W = rig.width
+    H = rig.height
+    # the occlusion test reads the codec-updated model's depth: it applies to the codec and refined poses; the
+    # keyframe pose only needs to be inside the image (its own depth test would read the moved model)
+    if not sample_usable(u1, c, W, H, rig.near, frame.depth, frame.use_depth, frame.occlusion_tol, frame.covered, frame.use_covered):
+        return
+    if not sample_usable(u2, c, W, H, rig.near, frame.depth, frame.use_depth, frame.occlusion_tol, frame.covered, 0):
+        return
+    if u0[2] <= rig.near or not inside_bilinear(wp.vec2d(u0[0], u0[1]), W, H):
+        return
+    e = frame.exposure[c]
+    ref = e[0] * wp.float64(samples.ref[p]) + e[1]
+    r0 = bilinear_lum(frame.lum, c, wp.vec2d(u0[0], u0[1])) - ref
+    r1 = bilinear_lum(frame.lum, c, wp.vec2d(u1[0], u1[1])) - ref
+    r2 = bilinear_lum(frame.lum, c, wp.vec2d(u2[0], u2[1])) - ref
+    s = huber_k * sigma[0]
+    wp.atomic_add(vox.costs, v, 0, huber_cost(r0, s))
+    wp.atomic_add(vox.costs, v, 1, huber_cost(r1, s))
+    wp.atomic_add(vox.costs, v, 2, huber_cost(r2, s))
+    wp.atomic_add(vox.costs, v, 3, wp.float64(1.0))
+    wp.atomic_add(vox.costs, v, 4, r0 * r0)
+    wp.atomic_add(vox.costs, v, 5, r1 * r1)
+    wp.atomic_add(vox.costs, v, 6, r2 * r2)
+    wp.atomic_add(totals, 0, r0 * r0)
+    wp.atomic_add(totals, 1, r1 * r1)
+    wp.atomic_add(totals, 2, r2 * r2)
+    wp.atomic_add(totals, 3, wp.float64(1.0))
+
+
+@wp.kernel
+def select_photo_motion(
+    vox: PhotoVoxels,
+    sigma: wp.array(dtype=wp.float64),  # [1]
+    margin: wp.float64,  # z: the margin is z sigma^2 sqrt(n) (Huber cost units)
+    min_samples: int,
+    counts: wp.array(dtype=wp.int32),  # [3] out (zeroed before): voxels choosing keyframe, codec, refined
+    totals: wp.array(dtype=wp.float64),  # [5] totals[4] += the squared residuals of the chosen pose
+):
+    """Per voxel: the refined correction where its cost beats both the keyframe pose and the codec fit by the margin;
+    else the keyframe pose where that beats the codec fit by the margin; else the codec fit (also with fewer than
+    ``min_samples`` usable samples: the pictures say nothing there)."""
+    v = wp.tid()
+    n = vox.costs[v, 3]
+    choice = int(1)
+    if n >= wp.float64(min_samples):
+        s = sigma[0]
+        m = margin * s * s * wp.sqrt(n)
+        c0 = vox.costs[v, 0]
+        c1 = vox.costs[v, 1]
+        c2 = vox.costs[v, 2]
+        if c2 < wp.min(c0, c1) - m:
+            choice = 2
+        elif c0 < c1 - m:
+            choice = 0
+    vox.choice[v] = choice
+    if vox.count[v] > 0:
+        wp.atomic_add(counts, choice, 1)
+    if n > wp.float64(0.0):
+        wp.atomic_add(totals, 4, vox.costs[v, 4 + choice])
+
+
+@wp.kernel
+def apply_photo_motion(
+    gauss_vid: wp.array(dtype=wp.int32),  # [N] voxel of each Gaussian (-1: none)
+    vox: PhotoVoxels,
+    key_means: wp.array(dtype=wp.vec3),  # [N] keyframe means, metres
+    key_quats: wp.array(dtype=wp.vec4),  # [N] keyframe quaternions wxyz
+    means: wp.array(dtype=wp.vec3),  # [N] in/out, metres
+    quats: wp.array(dtype=wp.vec4),  # [N] in/out, wxyz
+):
+    """Per Gaussian, its voxel's choice: back to the keyframe pose (0), unchanged (1), or the refined correction (2):
+    mu' = c_v + d_v + R_v (mu - c_v), q' = q(R_v) q."""
+    g = wp.tid()
+    v = gauss_vid[g]
+    if v < 0:
+        return
+    ch = vox.choice[v]
+    if ch == 0:
+        means[g] = key_means[g]
+        quats[g] = key_quats[g]
+    elif ch == 2:
+        c = vox.center[v]
+        R = vox.rot[v]
+        m = c + vox.shift[v] + R * (vec3_f64(means[g]) - c)
+        means[g] = wp.vec3(float(m[0]), float(m[1]), float(m[2]))
+        q = quats[g]
+        qd = wp.vec4d(wp.float64(q[0]), wp.float64(q[1]), wp.float64(q[2]), wp.float64(q[3]))
+        qn = quat_wxyz_multiply(quat_wxyz_from_rotation(R), qd)
+        ln = wp.sqrt(qn[0] * qn[0] + qn[1] * qn[1] + qn[2] * qn[2] + qn[3] * qn[3])
+        if ln > wp.float64(0.0):
+            qn = qn / ln
+        quats[g] = wp.vec4(float(qn[0]), float(qn[1]), float(qn[2]), float(qn[3]))
