@@ -192,7 +192,7 @@ class UpdateConfig:
     their keyframe mean, so the groups are fixed for the GOP."""
     photo_scale_m: float | None = None
     """Absolute refinement voxel size, metres; overrides ``photo_scale`` when set."""
-    photo_huber: float = 2.0
+    photo_huber: float = 5.0
     """Refinement: Huber scale of the photometric residual, in units of the measured noise sigma (dimensionless)."""
     photo_prior: float = 0.05
     """Refinement: weight of the prior toward the codec fit, a fraction of each block's mean eigenvalue of the normal
@@ -201,6 +201,10 @@ class UpdateConfig:
     photo_margin: float = 2.0
     """Refinement: a candidate pose must beat another by z sigma^2 sqrt(n) in Huber cost (n usable samples), this z
     (dimensionless, >= 0): the guard that keeps the model no worse than static beyond the pictures' noise."""
+    photo_f: float = 10.0
+    """Refinement: the refined motion's six parameters must lower its voxel's cost by more than this many times what
+    six free parameters buy from the residual it leaves (``F 6 C_refined / (n - 6)``, an F test's ratio;
+    dimensionless, >= 0): a voxel does not chase residuals its motion cannot explain (occlusions, new content)."""
     photo_min_samples: int = 16
     """Refinement: a voxel with fewer usable reference samples keeps the codec fit (>= 1)."""
     photo_occlusion: bool = True
@@ -267,7 +271,7 @@ class UpdateConfig:
                 raise ValueError(f"UpdateConfig: {name} must be an integer >= {lo}{' and <= 32' if name == 'photo_iterations' else ''}, got {v!r}")
         if not (self.photo_scale > 0) or (self.photo_scale_m is not None and not self.photo_scale_m > 0):
             raise ValueError(f"UpdateConfig: photo_scale (and photo_scale_m when set) must be > 0, got {self.photo_scale}, {self.photo_scale_m}")
-        if not (self.photo_huber > 0) or not (self.photo_prior >= 0) or not (self.photo_margin >= 0) or not (self.photo_occlusion_tol > 0):
+        if not (self.photo_huber > 0) or not (self.photo_prior >= 0) or not (self.photo_margin >= 0) or not (self.photo_f >= 0) or not (self.photo_occlusion_tol > 0):
             raise ValueError("UpdateConfig: photo_huber and photo_occlusion_tol must be > 0, photo_prior and photo_margin >= 0, got "
                              f"{self.photo_huber}, {self.photo_occlusion_tol}, {self.photo_prior}, {self.photo_margin}")
         if self.max_voxels < 1 or self.max_probes < 1:

@@ -535,11 +535,12 @@ class MotionUpdater:
         if ph is None or not ph.ready:
             return stats
         images = [getattr(m, "image", None) for m in motions]
-        depth = None
+        render = None
         if cfg.photo_occlusion:
-            depth = self._depth_rasterizer().render(gaussians, self._depth_rig, mode="depth", camera_arrays=self._depth_arrays).depth
+            def render(g):
+                return self._depth_rasterizer().render(g, self._depth_rig, mode="depth", camera_arrays=self._depth_arrays).depth
         covered = self._key["covered"] if cfg.anchor == "keyframe" and self._key is not None else None
-        ps = ph.refine(gaussians, images, depth=depth, covered=covered)
+        ps = ph.refine(gaussians, images, render_depth=render, covered=covered)
         timer.mark(PHOTO)
         if self.timing:
             self.stage_ms[PHOTO] = timer.ms[PHOTO]

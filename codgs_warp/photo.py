@@ -118,6 +118,7 @@ class PhotometricRefiner:
         self._no_depth = wp.zeros((1, 1, 1), dtype=wp.float32, device=d)
         self._no_cover = wp.zeros((1, 1, 1), dtype=wp.int32, device=d)
         self._gauss_vid = None
+        self._tentative = None  # the tentatively refined model (occlusion test of the guard)
         self.num_voxels = 0
         self.ready = False
         """True once a keyframe with its pictures set the reference samples (:meth:`set_keyframe`)."""
@@ -203,12 +204,13 @@ class PhotometricRefiner:
 
     # ------------------------------------------------------------------ per P-frame
     def frame_struct(self, depth=None, covered=None):
-        """The ``PhotoFrame`` of this frame's pictures (after :meth:`prepare_frame`)."""
+        """The ``PhotoFrame`` of this frame's pictures (blurred and differentiated by the stage itself)."""
         k = _k()
         cfg = self.config
         f = k.PhotoFrame()
         f.lum, f.grad, f.exposure = self._lum, self._grad, self._exposure
         f.depth = depth if depth is not None else self._no_depth
+        f.depth_refined = f.depth
         f.use_depth = 1 if depth is not None else 0
         f.occlusion_tol = wp.float64(float(cfg.photo_occlusion_tol))
         f.covered = covered if covered is not None else self._no_cover
@@ -216,17 +218,19 @@ class PhotometricRefiner:
         return f
 
     def pose_struct(self, gaussians):
+        """The ``PhotoPose``: the keyframe pose and ``gaussians``' current one."""
         k = _k()
         p = k.PhotoPose()
         p.key_means, p.key_quats, p.means, p.quats = self._key_means, self._key_quats, gaussians.means, gaussians.quats
         return p
 
-    def refine(self, gaussians, images, *, depth=None, covered=None) -> PhotoStats | None:
-        """Refine ``gaussians`` (moved in place) against frame t's decoded train ``images``; ``depth``: [C,Hd,Wd] depth
-        render of the codec-updated model for the occlusion test (None: no test); ``covered``: [C,H,W] codec block
-        coverage (None: no intra-block test). Returns the :class:`PhotoStats` (one small host read), or None before a
-        keyframe with pictures."""
-        from .update_stages import refine_photometric
+    def refine(self, gaussians, images, *, render_depth=None, covered=None) -> PhotoStats | None:
+        """Refine ``gaussians`` (moved in place) against frame t's decoded train ``images``. ``render_depth``: a function
+        ``Gaussians -> [C,Hd,Wd] depth`` (device array, metres) of the train cameras for the occlusion tests (None: no
+        test); it renders the codec-updated model before the iterations and the tentatively refined one before the
+        guard. ``covered``: [C,H,W] codec block coverage (None: no intra-block test). Returns the
+        :class:`PhotoStats` (one small host read), or None before a keyframe with pictures."""
+        from .update_stages import guard_photometric, refine_photometric, tentative_photometric
 
         if not self.ready:
             return None
@@ -234,9 +238,24 @@ class PhotometricRefiner:
             raise ValueError(f"photometric refinement: the Gaussians have {gaussians.count} entries, the keyframe had {self._key_means.shape[0]}")
         self._upload(images)
         cfg = self.config
-        refine_photometric(self, gaussians, self.frame_struct(depth, covered), iterations=int(cfg.photo_iterations), huber_k=float(cfg.photo_huber),
-                           prior=float(cfg.photo_prior), margin=float(cfg.photo_margin), min_samples=int(cfg.photo_min_samples),
-                           exposure=bool(cfg.photo_exposure), device=self.device)  # fmt: skip
+        d = self.device
+        depth = wp.clone(render_depth(gaussians)) if render_depth is not None else None
+        frame = self.frame_struct(depth, covered)
+        refine_photometric(self, gaussians, frame, iterations=int(cfg.photo_iterations), huber_k=float(cfg.photo_huber),
+                           prior=float(cfg.photo_prior), min_samples=int(cfg.photo_min_samples), exposure=bool(cfg.photo_exposure),
+                           device=d)  # fmt: skip
+        if render_depth is not None:
+            if self._tentative is None or self._tentative.count != gaussians.count:
+                from .gaussians import Gaussians
+
+                self._tentative = Gaussians(wp.empty_like(gaussians.means), wp.empty_like(gaussians.quats), gaussians.log_scales,
+                                            gaussians.opacity_logits, gaussians.sh)  # fmt: skip
+            t = self._tentative
+            t.log_scales, t.opacity_logits, t.sh = gaussians.log_scales, gaussians.opacity_logits, gaussians.sh
+            tentative_photometric(self, gaussians, t.means, t.quats, device=d)
+            frame.depth_refined = render_depth(t)
+        guard_photometric(self, gaussians, frame, huber_k=float(cfg.photo_huber), margin=float(cfg.photo_margin), f_ratio=float(cfg.photo_f),
+                          min_samples=int(cfg.photo_min_samples), device=d)  # fmt: skip
         tot = self._totals.numpy()
         ch = self._choices.numpy()
         n = float(tot[3])

@@ -12,6 +12,7 @@ Every launcher enqueues the kernels of one stage on device buffers that the upda
     fit_voxels        kernels/kabsch.py      per voxel: the fit (:func:`solve_voxels`), validity, refinement and eta passes
     select_and_apply  kernels/update.py      per Gaussian: scale rule (Eq. 11) and the rigid update (Eq. 12)
     refine_photometric kernels/photo.py     beyond the paper: per voxel, Gauss-Newton on the decoded train pictures
+    guard_photometric  kernels/photo.py     the refined, codec and keyframe poses compared; the choice applied
 
 The arrays that always travel together are bundled. Host-side named tuples: :class:`MotionVectors`,
 :class:`RigArrays`, :class:`Correspondences`, :class:`VoxelGrid`. Device structs (``@wp.struct`` of
@@ -32,7 +33,7 @@ import warp as wp
 from .config import chi2_quantile
 
 __all__ = ["MotionVectors", "RigArrays", "Correspondences", "VoxelGrid", "lift", "chain_origins", "lift_anchored",
-           "voxel_hash", "voxel_moments", "build_voxels", "accumulate_moments", "solve_voxels", "fit_voxels", "select_and_apply", "refine_photometric", "RULES"]
+           "voxel_hash", "voxel_moments", "build_voxels", "accumulate_moments", "solve_voxels", "fit_voxels", "select_and_apply", "refine_photometric", "tentative_photometric", "guard_photometric", "RULES"]
 
 RULES = {"ff": 0, "fr": 1, "ir": 2, "own": 3}
 """``UpdateConfig.rule`` -> the rule code of kernels/update.py."""
@@ -289,15 +290,16 @@ def select_and_apply(gaussians, grid: VoxelGrid, table, voxels: dict, *, rule: s
     )  # fmt: skip
 
 
-def refine_photometric(refiner, gaussians, frame, *, iterations: int, huber_k: float, prior: float, margin: float, min_samples: int,
-                       exposure: bool, device) -> None:
-    """Stage ``photo`` (kernels/photo.py): the loop closed on frame t's decoded train pictures, on the Gaussians as the
-    codec fit left them (moved in place). ``refiner`` is the :class:`~codgs_warp.photo.PhotometricRefiner` whose
-    buffers the kernels use (its pictures of frame t uploaded); ``frame`` its ``PhotoFrame``.
+def refine_photometric(refiner, gaussians, frame, *, iterations: int, huber_k: float, prior: float, min_samples: int, exposure: bool,
+                       device) -> None:
+    """Stage ``photo``, first half (kernels/photo.py): per voxel, the correction of the Gaussians' motion against frame
+    t's decoded train pictures, on the Gaussians as the codec fit left them (not moved here). ``refiner`` is the
+    :class:`~codgs_warp.photo.PhotometricRefiner` whose buffers the kernels use (frame t's pictures uploaded);
+    ``frame`` its ``PhotoFrame``.
 
     Kernels, in order: blur + gradient of the pictures; the voxel centres and a reset of every correction; exposure
     (``exposure``); the noise level from the static-owned samples' residual histogram; ``iterations`` x (normal
-    equations, damped solve); the costs of the three candidate poses; the choice per voxel; the move."""
+    equations, damped solve). :func:`guard_photometric` then chooses and moves."""
     from .kernels import photo as k
 
     d = device
@@ -329,9 +331,37 @@ def refine_photometric(refiner, gaussians, frame, *, iterations: int, huber_k: f
         wp.launch(k.accumulate_photo_normals, dim=P, inputs=[r.samples, pose, r.rig, frame, vox, r._sigma, wp.float64(huber_k)], device=d)
         wp.launch(k.solve_photo_step, dim=V, inputs=[vox, r._sigma, int(min_samples), wp.float64(prior), wp.float64(1.0e-2), wp.float64(1.5),
                                                      1 if it == 0 else 0, wp.float64(max_shift), wp.float64(0.2)], device=d)  # fmt: skip
+
+
+def tentative_photometric(refiner, gaussians, out_means, out_quats, *, device) -> None:
+    """The refined model with every voxel's correction applied (into ``out_means`` / ``out_quats`` [N], copies of the
+    codec-updated pose made here), for the depth render of the guard's occlusion test."""
+    from .kernels import photo as k
+
+    r = refiner
+    wp.copy(out_means, gaussians.means)
+    wp.copy(out_quats, gaussians.quats)
+    if gaussians.count:
+        wp.launch(k.apply_photo_motion, dim=gaussians.count, inputs=[r._gauss_vid, r.voxels, r._key_means, r._key_quats, 1],
+                  outputs=[out_means, out_quats], device=device)  # fmt: skip
+
+
+def guard_photometric(refiner, gaussians, frame, *, huber_k: float, margin: float, f_ratio: float, min_samples: int, device) -> None:
+    """Stage ``photo``, second half: the costs of the three candidate poses (keyframe, codec fit, refined), the choice
+    per voxel (kernels/photo.py, select_photo_motion) and the move of ``gaussians`` in place."""
+    from .kernels import photo as k
+
+    d = device
+    r = refiner
+    vox = r.voxels
+    V = vox.center.shape[0]
+    pose = r.pose_struct(gaussians)
     r._totals.zero_()
     r._choices.zero_()
-    wp.launch(k.accumulate_photo_costs, dim=P, inputs=[r.samples, pose, r.rig, frame, vox, r._sigma, wp.float64(huber_k), r._totals], device=d)
-    wp.launch(k.select_photo_motion, dim=V, inputs=[vox, r._sigma, wp.float64(margin), int(min_samples), r._choices, r._totals], device=d)
-    if N:
-        wp.launch(k.apply_photo_motion, dim=N, inputs=[r._gauss_vid, vox, r._key_means, r._key_quats], outputs=[gaussians.means, gaussians.quats], device=d)
+    wp.launch(k.accumulate_photo_costs, dim=r.num_samples, inputs=[r.samples, pose, r.rig, frame, vox, r._sigma, wp.float64(huber_k), r._totals],
+              device=d)  # fmt: skip
+    wp.launch(k.select_photo_motion, dim=V, inputs=[vox, r._sigma, wp.float64(margin), wp.float64(f_ratio), int(min_samples), r._choices, r._totals],
+              device=d)  # fmt: skip
+    if gaussians.count:
+        wp.launch(k.apply_photo_motion, dim=gaussians.count, inputs=[r._gauss_vid, vox, r._key_means, r._key_quats, 0],
+                  outputs=[gaussians.means, gaussians.quats], device=d)  # fmt: skip

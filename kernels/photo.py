@@ -26,17 +26,20 @@ Per P-frame, after the codec update:
   silent, e.g. along the view direction of a forward-facing rig), and composes the step;
 * :func:`accumulate_photo_costs` evaluates three candidate poses of every sample: the keyframe pose ("staying put"),
   the codec fit, and the refined one, over the same samples; :func:`select_photo_motion` keeps the refined motion
-  only where it beats both others by a margin derived from the noise (``z sigma^2 sqrt(n)``), and puts a voxel back to
-  the keyframe pose where that beats the codec fit by the same margin: the model is never worse than static by more
-  than the noise;
+  only where it beats both others by a margin derived from the data: the pictures' noise (``z sigma^2 sqrt(n)``) and,
+  since its six parameters were fitted to those samples, an F-test-like share of its own remaining cost
+  (``F 6 C_refined / (n - 6)``); it puts a voxel back to the keyframe pose where that beats the codec fit by the
+  noise margin: the model is never worse than static by more than the noise;
 * :func:`apply_photo_motion` moves the Gaussians of every voxel by its choice.
 
 Noise: ``sigma`` is 1.4826 x the median absolute residual of the samples whose owner the codec update left at its
 keyframe pose (static content), from a 512-bin histogram on the device (:func:`histogram_residuals`,
 :func:`noise_from_histogram`), floored at :data:`SIGMA_FLOOR`.
 
-Occlusion: with a depth render of the codec-updated model, a sample enters only where its projected depth is within
-``occlusion_tol`` (relative) of the rendered depth there. Intra blocks (new content): with the anchored update's
+Occlusion: with a depth render of the codec-updated model, a sample enters the normal equations only where its
+projected depth is within ``occlusion_tol`` (relative) of the rendered depth there; the guard tests the refined pose
+against a depth render of the tentatively refined model, so a neighbour that the refinement moved over a sample hides
+it there. Intra blocks (new content): with the anchored update's
 block coverage map, a sample whose pixel no codec block covers at frame t is left out.
 
 Coordinates: pixels are continuous (pixel (row i, col j) has centre (j + 0.5, i + 0.5)); intensities are luminance
@@ -117,8 +120,10 @@ def luminance_gradient(
 
 @wp.func
 def inside_bilinear(u: wp.vec2d, W: int, H: int) -> bool:
-    """True when the continuous pixel ``u`` lies between pixel centres, so bilinear reads stay in the image."""
-    return u[0] >= wp.float64(0.5) and u[1] >= wp.float64(0.5) and u[0] <= wp.float64(W) - wp.float64(0.5) and u[1] <= wp.float64(H) - wp.float64(0.5)
+    """True when the continuous pixel ``u`` lies at least one pixel inside the image border: bilinear reads stay in
+    the image, the clamped border gradients are never read, and no pixel centre (x.5) lies on the bound."""
+    one = wp.float64(1.0)
+    return u[0] >= one and u[1] >= one and u[0] <= wp.float64(W) - one and u[1] <= wp.float64(H) - one
 
 
 @wp.func
@@ -338,6 +343,7 @@ class PhotoFrame:
     occlusion_tol: wp.float64  # relative depth tolerance of the occlusion test
     covered: wp.array3d(dtype=wp.int32)  # [C, H, W] 1 where a codec block covers the pixel (use_covered)
     use_covered: int
+    depth_refined: wp.array3d(dtype=wp.float32)  # [C, Hd, Wd] depth of the refined model (the guard's occlusion test)
 
 
 @wp.struct
@@ -700,11 +706,12 @@ def accumulate_photo_costs(
     u2 = project_point(K, Rw, tw, X2)
     W = rig.width
     H = rig.height
-    # the occlusion test reads the codec-updated model's depth: it applies to the codec and refined poses; the
-    # keyframe pose only needs to be inside the image (its own depth test would read the moved model)
+    # each candidate's visibility in its own model: the codec pose against the codec-updated model's depth, the refined
+    # pose against the refined model's (a neighbour that the refinement moved over a sample hides it), over the same
+    # samples for all three; the keyframe pose is a keyframe sample, seen there by construction
     if not sample_usable(u1, c, W, H, rig.near, frame.depth, frame.use_depth, frame.occlusion_tol, frame.covered, frame.use_covered):
         return
-    if not sample_usable(u2, c, W, H, rig.near, frame.depth, frame.use_depth, frame.occlusion_tol, frame.covered, 0):
+    if not sample_usable(u2, c, W, H, rig.near, frame.depth_refined, frame.use_depth, frame.occlusion_tol, frame.covered, 0):
         return
     if u0[2] <= rig.near or not inside_bilinear(wp.vec2d(u0[0], u0[1]), W, H):
         return
@@ -731,7 +738,8 @@ def accumulate_photo_costs(
 def select_photo_motion(
     vox: PhotoVoxels,
     sigma: wp.array(dtype=wp.float64),  # [1]
-    margin: wp.float64,  # z: the margin is z sigma^2 sqrt(n) (Huber cost units)
+    margin: wp.float64,  # z: the noise margin is z sigma^2 sqrt(n) (Huber cost units)
+    f_ratio: wp.float64,  # F: the refined fit's six parameters must buy more than F x 6 x its own cost per residual dof
     min_samples: int,
     counts: wp.array(dtype=wp.int32),  # [3] out (zeroed before): voxels choosing keyframe, codec, refined
     totals: wp.array(dtype=wp.float64),  # [5] totals[4] += the squared residuals of the chosen pose
@@ -748,7 +756,12 @@ def select_photo_motion(
         c0 = vox.costs[v, 0]
         c1 = vox.costs[v, 1]
         c2 = vox.costs[v, 2]
-        if c2 < wp.min(c0, c1) - m:
+        # the refined pose has six parameters fitted to these very samples: like an F test, its cost drop must exceed
+        # what six free parameters buy from residuals of the size it leaves (outliers a voxel cannot explain, such as
+        # samples occluded by a neighbour that moved, make its own cost large, so it does not chase them)
+        dof = wp.max(n - wp.float64(6.0), wp.float64(1.0))
+        m2 = wp.max(m, f_ratio * wp.float64(6.0) * c2 / dof)
+        if c2 < wp.min(c0, c1) - m2:
             choice = 2
         elif c0 < c1 - m:
             choice = 0
@@ -765,6 +778,7 @@ def apply_photo_motion(
     vox: PhotoVoxels,
     key_means: wp.array(dtype=wp.vec3),  # [N] keyframe means, metres
     key_quats: wp.array(dtype=wp.vec4),  # [N] keyframe quaternions wxyz
+    force_refined: int,  # 1: apply every voxel's refined correction whatever its choice (the tentative refined model)
     means: wp.array(dtype=wp.vec3),  # [N] in/out, metres
     quats: wp.array(dtype=wp.vec4),  # [N] in/out, wxyz
 ):
@@ -775,6 +789,8 @@ def apply_photo_motion(
     if v < 0:
         return
     ch = vox.choice[v]
+    if force_refined != 0:
+        ch = 2
     if ch == 0:
         means[g] = key_means[g]
         quats[g] = key_quats[g]

@@ -1,0 +1,252 @@
+"""NumPy reference twins of the photometric-refinement kernels (kernels/photo.py).
+
+Plain per-element loops in float64, no attempt at speed; tests/test_photo.py compares the Warp kernels against them
+on fresh random inputs. Quaternions are (w, x, y, z); pixels continuous (pixel (i, j) has centre (j + 0.5, i + 0.5)).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from reference_motion import quat_from_rotation_reference, quat_multiply_reference, rotation_from_quat_reference
+
+HIST_BINS = 512
+HIST_MAX = 0.25
+SIGMA_FLOOR = 1.0e-3
+
+
+def blur_luminance_reference(img):
+    """uint8 [C,H,W,3] -> float [C,H,W] Rec. 601 luminance under the clamped 3x3 binomial blur."""
+    C, H, W, _ = img.shape
+    lum = (0.299 * img[..., 0].astype(np.float64) + 0.587 * img[..., 1] + 0.114 * img[..., 2]) / 255.0
+    out = np.zeros((C, H, W))
+    w = (1.0, 2.0, 1.0)
+    for c in range(C):
+        for y in range(H):
+            for x in range(W):
+                acc = 0.0
+                for j in range(3):
+                    for i in range(3):
+                        acc += w[j] * w[i] * lum[c, min(max(y + j - 1, 0), H - 1), min(max(x + i - 1, 0), W - 1)]
+                out[c, y, x] = acc / 16.0
+    return out
+
+
+def luminance_gradient_reference(lum):
+    """[C,H,W] -> [C,H,W,2] Sobel / 8 with clamped edges."""
+    C, H, W = lum.shape
+    g = np.zeros((C, H, W, 2))
+    for c in range(C):
+        for y in range(H):
+            for x in range(W):
+                x0, x1, y0, y1 = max(x - 1, 0), min(x + 1, W - 1), max(y - 1, 0), min(y + 1, H - 1)
+                gx = (lum[c, y0, x1] - lum[c, y0, x0]) + 2 * (lum[c, y, x1] - lum[c, y, x0]) + (lum[c, y1, x1] - lum[c, y1, x0])
+                gy = (lum[c, y1, x0] - lum[c, y0, x0]) + 2 * (lum[c, y1, x] - lum[c, y0, x]) + (lum[c, y1, x1] - lum[c, y0, x1])
+                g[c, y, x] = (gx / 8.0, gy / 8.0)
+    return g
+
+
+def build_samples_reference(lum, depth, alpha, ids, stride, alpha_threshold, Ks, c2w, gauss_vid):
+    """Per grid slot (c, j, i): (X_0 [3], ref, gid, vid) or gid = vid = -1. Returns arrays over the slots."""
+    C, H, W = lum.shape
+    Hd, Wd = depth.shape[1:]
+    Hs, Ws = (H + stride - 1) // stride, (W + stride - 1) // stride
+    P = C * Hs * Ws
+    pts, ref, gid, vid = np.zeros((P, 3)), np.zeros(P), np.full(P, -1), np.full(P, -1)
+    for c in range(C):
+        Kinv = np.linalg.inv(Ks[c])
+        for j in range(Hs):
+            for i in range(Ws):
+                slot = (c * Hs + j) * Ws + i
+                px, py = i * stride, j * stride
+                u = np.array([px + 0.5, py + 0.5])
+                kx, ky = int(math.floor(u[0] * Wd / W)), int(math.floor(u[1] * Hd / H))
+                if not (0 <= kx < Wd and 0 <= ky < Hd):
+                    continue
+                d, a, g = depth[c, ky, kx], alpha[c, ky, kx], ids[c, ky, kx]
+                if d <= 0 or a < alpha_threshold or g < 0 or gauss_vid[g] < 0:
+                    continue
+                ray = Kinv @ np.array([u[0], u[1], 1.0])
+                pts[slot] = c2w[c][:3, :3] @ (ray * d) + c2w[c][:3, 3]
+                ref[slot] = lum[c, py, px]
+                gid[slot] = g
+                vid[slot] = gauss_vid[g]
+    return pts, ref, gid, vid
+
+
+def _bilinear(img, c, u):
+    H, W = img.shape[1:3]
+    fx, fy = u[0] - 0.5, u[1] - 0.5
+    x0 = max(min(int(math.floor(fx)), W - 2), 0)
+    y0 = max(min(int(math.floor(fy)), H - 2), 0)
+    ax, ay = fx - x0, fy - y0
+    x1, y1 = min(x0 + 1, W - 1), min(y0 + 1, H - 1)
+    return (img[c, y0, x0] * (1 - ax) + img[c, y0, x1] * ax) * (1 - ay) + (img[c, y1, x0] * (1 - ax) + img[c, y1, x1] * ax) * ay
+
+
+def _inside(u, W, H):
+    return 1.0 <= u[0] <= W - 1.0 and 1.0 <= u[1] <= H - 1.0
+
+
+def _project(K, V, X):
+    Xc = V[:3, :3] @ X + V[:3, 3]
+    z = Xc[2]
+    if z <= 0:
+        return None, z, Xc
+    p = K @ Xc
+    return np.array([p[0] / z, p[1] / z]), z, Xc
+
+
+def _huber(r, s):
+    a = abs(r)
+    return 0.5 * r * r if a <= s else s * (a - 0.5 * s)
+
+
+def _rodrigues(w):
+    th = np.linalg.norm(w)
+    if th < 1e-12:
+        return np.eye(3)
+    k = w / th
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + math.sin(th) * K + (1 - math.cos(th)) * K @ K
+
+
+def refine_reference(samples, gauss_vid, V, key_means, key_quats, means, quats, Ks, viewmats, width, height, near, lum, grad, *,
+                     anchor, iterations, huber_k, prior, margin, f_ratio, min_samples, max_shift, damping=1e-2, quiet=1.5, max_angle=0.2):
+    """The whole stage without occlusion, coverage or exposure tests (exposure (1, 0)): returns (means, quats, sigma,
+    choice [V]) after the refinement of ``means`` / ``quats`` (float64 copies)."""
+    pts, ref, gid, vid, cam = samples
+    N = means.shape[0]
+    means = means.astype(np.float64).copy()
+    quats = quats.astype(np.float64).copy()
+
+    def carried(p):
+        g = gid[p]
+        Rg = rotation_from_quat_reference(quats[g]) @ rotation_from_quat_reference(key_quats[g]).T
+        return means[g] + Rg @ (pts[p] - key_means[g])
+
+    def usable(u, z):
+        return u is not None and z > near and _inside(u, width, height)
+
+    # voxel centres
+    csum, cnt = np.zeros((V, 3)), np.zeros(V, int)
+    for g in range(N):
+        if gauss_vid[g] >= 0:
+            csum[gauss_vid[g]] += means[g] - anchor
+            cnt[gauss_vid[g]] += 1
+    center = np.array([anchor + csum[v] / cnt[v] if cnt[v] else anchor for v in range(V)])
+    rot = [np.eye(3) for _ in range(V)]
+    shift = np.zeros((V, 3))
+    omega = np.zeros((V, 3))
+    active = np.ones(V, bool)
+    # noise
+    hist, hist_all = np.zeros(HIST_BINS, int), np.zeros(HIST_BINS, int)
+    for p in range(len(gid)):
+        if gid[p] < 0:
+            continue
+        c = cam[p]
+        u, z, _ = _project(Ks[c], viewmats[c], carried(p))
+        if not usable(u, z):
+            continue
+        r = _bilinear(lum, c, u) - ref[p]
+        b = min(int(abs(r) / HIST_MAX * HIST_BINS), HIST_BINS - 1)
+        hist_all[b] += 1
+        if np.array_equal(key_means[gid[p]].astype(np.float32), means[gid[p]].astype(np.float32)):
+            hist[b] += 1
+    h = hist if hist.sum() >= 256 else hist_all
+    sigma = SIGMA_FLOOR
+    if h.sum():
+        half = (h.sum() + 1) // 2
+        b = int(np.searchsorted(np.cumsum(h), half))
+        sigma = max(1.4826 * (b + 0.5) * HIST_MAX / HIST_BINS, SIGMA_FLOOR)
+    s = huber_k * sigma
+
+    def refined(p, v):
+        return center[v] + shift[v] + rot[v] @ (carried(p) - center[v])
+
+    for it in range(iterations):
+        Hs = np.zeros((V, 6, 6))
+        bs = np.zeros((V, 6))
+        cost = np.zeros(V)
+        n = np.zeros(V)
+        for p in range(len(gid)):
+            if gid[p] < 0 or not active[vid[p]]:
+                continue
+            v, c = vid[p], cam[p]
+            X = refined(p, v)
+            u, z, Xc = _project(Ks[c], viewmats[c], X)
+            if not usable(u, z):
+                continue
+            r = _bilinear(lum, c, u) - ref[p]
+            gi = _bilinear(grad, c, u)
+            K = Ks[c]
+            du = np.array([K[0, 0] / z, 0, -K[0, 0] * Xc[0] / z**2])
+            dv = np.array([0, K[1, 1] / z, -K[1, 1] * Xc[1] / z**2])
+            jd = viewmats[c][:3, :3].T @ (gi[0] * du + gi[1] * dv)
+            jw = np.cross(X - (center[v] + shift[v]), jd)
+            J = np.concatenate([jd, jw])
+            w = 1.0 if abs(r) <= s else s / abs(r)
+            Hs[v] += w * np.outer(J, J)
+            bs[v] += w * J * r
+            cost[v] += _huber(r, s)
+            n[v] += 1
+        for v in range(V):
+            if not active[v]:
+                continue
+            if n[v] < min_samples or (it == 0 and cost[v] / n[v] <= quiet * 0.5 * sigma**2):
+                active[v] = False
+                continue
+            A = Hs[v].copy()
+            trd, trw = np.trace(A[:3, :3]) / 3, np.trace(A[3:, 3:]) / 3
+            g = bs[v].copy()
+            for a in range(3):
+                pd = prior * trd + 1e-12 * (1 + trd)
+                pw = prior * trw + 1e-12 * (1 + trw)
+                A[a, a] = A[a, a] * (1 + damping) + pd
+                A[a + 3, a + 3] = A[a + 3, a + 3] * (1 + damping) + pw
+                g[a] += pd * shift[v][a]
+                g[a + 3] += pw * omega[v][a]
+            x = np.linalg.solve(A, -g)
+            ed, ew = x[:3], x[3:]
+            if np.linalg.norm(ed) > max_shift:
+                ed = ed * max_shift / np.linalg.norm(ed)
+            if np.linalg.norm(ew) > max_angle:
+                ew = ew * max_angle / np.linalg.norm(ew)
+            shift[v] += ed
+            rot[v] = _rodrigues(ew) @ rot[v]
+            omega[v] += ew
+    costs = np.zeros((V, 4))
+    for p in range(len(gid)):
+        if gid[p] < 0:
+            continue
+        v, c = vid[p], cam[p]
+        u0, z0, _ = _project(Ks[c], viewmats[c], pts[p])
+        u1, z1, _ = _project(Ks[c], viewmats[c], carried(p))
+        u2, z2, _ = _project(Ks[c], viewmats[c], refined(p, v))
+        if not (usable(u0, z0) and usable(u1, z1) and usable(u2, z2)):
+            continue
+        for k, u in enumerate((u0, u1, u2)):
+            costs[v, k] += _huber(_bilinear(lum, c, u) - ref[p], s)
+        costs[v, 3] += 1
+    choice = np.ones(V, int)
+    for v in range(V):
+        if costs[v, 3] >= min_samples:
+            m = margin * sigma**2 * math.sqrt(costs[v, 3])
+            m2 = max(m, f_ratio * 6.0 * costs[v, 2] / max(costs[v, 3] - 6.0, 1.0))
+            if costs[v, 2] < min(costs[v, 0], costs[v, 1]) - m2:
+                choice[v] = 2
+            elif costs[v, 0] < costs[v, 1] - m:
+                choice[v] = 0
+    for g in range(N):
+        v = gauss_vid[g]
+        if v < 0:
+            continue
+        if choice[v] == 0:
+            means[g], quats[g] = key_means[g], key_quats[g]
+        elif choice[v] == 2:
+            means[g] = center[v] + shift[v] + rot[v] @ (means[g] - center[v])
+            q = quat_multiply_reference(quat_from_rotation_reference(rot[v]), quats[g])
+            quats[g] = q / np.linalg.norm(q)
+    return means, quats, sigma, choice

@@ -1,0 +1,256 @@
+"""The photometric refinement (kernels/photo.py, codgs_warp/photo.py) against its NumPy twin, and its guarantees:
+recovery of a known motion, no motion where the pictures do not change (also over a 1000-frame GOP), exposure, and
+the isolation of the held-out cameras."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import warp as wp
+
+from reference_photo import blur_luminance_reference, build_samples_reference, luminance_gradient_reference, refine_reference
+
+from codgs_warp.cameras import CameraRig
+from codgs_warp.config import UpdateConfig
+from codgs_warp.gaussians import Gaussians
+from codgs_warp.photo import PhotometricRefiner, photo_voxel_ids
+from codgs_warp.rendering import Rasterizer
+
+W, H = 96, 72
+SPACING = 0.025
+HALF = 0.5
+
+
+def _look_down(eye, up):
+    eye = np.asarray(eye, np.float64)
+    f = np.array([0.0, 0.0, -1.0])
+    r = np.cross(f, up)
+    r /= np.linalg.norm(r)
+    d = np.cross(f, r)
+    R = np.stack([r, d, f])  # rows: camera x, y, z (OpenCV: y down, z forward)
+    V = np.eye(4)
+    V[:3, :3] = R
+    V[:3, 3] = -R @ eye
+    return V
+
+
+def plane_rig(n=3, height=2.0, radius=0.3, f=100.0):
+    V = [_look_down((radius * math.cos(a), radius * math.sin(a), height), np.array([math.cos(a + 1), math.sin(a + 1), 0.0]))
+         for a in np.linspace(0, 2 * np.pi, n, endpoint=False)]  # fmt: skip
+    K = np.array([[f, 0, W / 2], [0, f, H / 2], [0, 0, 1.0]])
+    return CameraRig.from_arrays(Ks=np.repeat(K[None], n, 0), viewmats=np.stack(V), width=W, height=H)
+
+
+def _square(half, z, phase):
+    g = np.arange(-half, half + 1e-9, SPACING)
+    x, y = np.meshgrid(g, g)
+    x, y = x.ravel(), y.ravel()
+    means = np.stack([x, y, np.full(x.size, z)], 1)
+    col = np.stack([0.5 + 0.4 * np.sin(2 * np.pi * x / 0.23 + phase), 0.5 + 0.4 * np.sin(2 * np.pi * y / 0.19 + 2 * phase),
+                    0.5 + 0.3 * np.sin(2 * np.pi * (x + y) / 0.31)], 1)  # fmt: skip
+    return means, col
+
+
+def plane_gaussians(device):
+    """A static textured floor (1 m square at z = 0) under a textured 0.4 m square at z = BOX_Z (the part that moves:
+    the last BOX Gaussians), opaque Gaussians of sinusoidal colours (~0.2 m wavelengths)."""
+    fm, fc = _square(HALF, 0.0, 0.4)
+    bm, bc = _square(0.2, BOX_Z, 2.1)
+    means, col = np.concatenate([fm, bm]), np.concatenate([fc, bc])
+    n = means.shape[0]
+    return Gaussians.from_arrays(means=means, quats=np.tile([1.0, 0, 0, 0], (n, 1)), scales=np.full((n, 3), 0.6 * SPACING) * [1, 1, 0.2],
+                                 opacities=np.full(n, 0.95), colors=col, device=device)  # fmt: skip
+
+
+BOX_Z = 0.12
+BOX = _square(0.2, BOX_Z, 0.0)[0].shape[0]
+
+
+def moved(g: Gaussians, t=(0.0, 0.0, 0.0)) -> Gaussians:
+    """``g`` with its box (the last BOX Gaussians) translated by ``t`` metres."""
+    out = g.copy()
+    m = g.means_numpy().copy()
+    m[-BOX:] += np.asarray(t, np.float32)
+    out.means.assign(wp.array(m, dtype=wp.vec3, device=g.device))
+    return out
+
+
+def pictures(rast, g, rig):
+    buf = rast.render(g, rig, mode="rgb")
+    rgb = buf.rgb.numpy().reshape(len(rig), H, W, 3)
+    return [np.clip(np.round(rgb[c] * 255.0), 0, 255).astype(np.uint8) for c in range(len(rig))]
+
+
+def refiner_for(device, cfg, rig, g, images, rast):
+    buf = rast.render(g, rig, mode="depth+id")
+    means = g.means_numpy().astype(np.float64)
+    ref = np.median(means, axis=0)
+    ph = PhotometricRefiner(cfg, rig, wp.get_device(device))
+    scale = cfg.photo_scale_metres(1.0)
+    ph.set_keyframe(g, images, wp.clone(buf.depth), wp.clone(buf.alpha), wp.clone(buf.gaussian_id), reference=ref, scale_m=scale,
+                    alpha_threshold=cfg.alpha_threshold, near=0.05)  # fmt: skip
+    return ph, buf
+
+
+CFG = UpdateConfig.preset("medium-photo", photo_scale_m=0.2, photo_occlusion=False)
+
+
+def test_blur_and_gradient_match_their_twins(device, rng):
+    from codgs_warp.kernels import photo as k
+
+    img = rng.integers(0, 256, size=(2, 7, 9, 3), dtype=np.uint8)
+    a = wp.array(img, dtype=wp.uint8, device=device)
+    lum = wp.zeros((2, 7, 9), dtype=wp.float32, device=device)
+    grad = wp.zeros((2, 7, 9), dtype=wp.vec2, device=device)
+    wp.launch(k.blur_luminance, dim=lum.shape, inputs=[a], outputs=[lum], device=device)
+    wp.launch(k.luminance_gradient, dim=lum.shape, inputs=[lum], outputs=[grad], device=device)
+    ref = blur_luminance_reference(img)
+    np.testing.assert_allclose(lum.numpy(), ref, atol=1e-6)  # float32 sums of nine taps
+    np.testing.assert_allclose(grad.numpy().reshape(2, 7, 9, 2), luminance_gradient_reference(lum.numpy().astype(np.float64)), atol=1e-6)
+
+
+def test_samples_match_their_twin(device):
+    rig = plane_rig()
+    rast = Rasterizer(device)
+    g = plane_gaussians(device)
+    imgs = pictures(rast, g, rig)
+    ph, buf = refiner_for(device, CFG, rig, g, imgs, rast)
+    lum = blur_luminance_reference(np.stack(imgs))
+    vid = ph.gauss_voxel
+    c2w = np.stack([np.linalg.inv(v) for v in rig.viewmats])
+    pts, ref, gid, v = build_samples_reference(lum, buf.depth.numpy(), buf.alpha.numpy(), buf.gaussian_id.numpy(), CFG.photo_stride,
+                                               CFG.alpha_threshold, rig.Ks, c2w, vid)  # fmt: skip
+    got_gid = ph.samples.gid.numpy()
+    np.testing.assert_array_equal(got_gid, gid)
+    ok = gid >= 0
+    assert ok.sum() > 1000  # the floor fills most of every view
+    np.testing.assert_array_equal(ph.samples.vid.numpy(), v)
+    np.testing.assert_allclose(ph.samples.point.numpy()[ok], pts[ok], atol=1e-9)  # float64 back-projection
+    np.testing.assert_allclose(ph.samples.ref.numpy()[ok], ref[ok], atol=1e-6)
+
+
+def test_voxel_ids_are_a_sparse_list_of_occupied_cells():
+    m = np.array([[0.1, 0.1, 0.1], [0.12, 0.1, 0.1], [5.0, 0.0, 0.0], [np.nan, 0, 0]])
+    vid, V = photo_voxel_ids(m, np.zeros(3), 0.5)
+    assert V == 2 and list(vid) == [0, 0, 1, -1]
+
+
+def test_refinement_matches_its_twin(device):
+    # one full stage (noise, 3 iterations, guard, move) with the box moved by 1.5 cm: the Warp result against the float64
+    # twin; tolerance 2e-5 m on the means (float32 images and means, float64 accumulation)
+    rig = plane_rig()
+    rast = Rasterizer(device)
+    g = plane_gaussians(device)
+    key_imgs = pictures(rast, g, rig)
+    ph, _ = refiner_for(device, CFG, rig, g, key_imgs, rast)
+    frame_imgs = pictures(rast, moved(g, (0.015, -0.01, 0.0)), rig)
+    state = g.copy()
+    samples = (ph.samples.point.numpy(), ph.samples.ref.numpy().astype(np.float64), ph.samples.gid.numpy(), ph.samples.vid.numpy(), ph.samples.cam.numpy())
+    lum = blur_luminance_reference(np.stack(frame_imgs))
+    grad = luminance_gradient_reference(lum.astype(np.float32).astype(np.float64))
+    means0 = g.means_numpy().astype(np.float64)
+    exp_means, exp_quats, exp_sigma, exp_choice = refine_reference(
+        samples, ph.gauss_voxel, ph.num_voxels, means0, g.quats_numpy().astype(np.float64), means0, g.quats_numpy().astype(np.float64),
+        rig.Ks, rig.viewmats, W, H, 0.05, lum.astype(np.float32).astype(np.float64), grad.astype(np.float32).astype(np.float64),
+        anchor=np.median(means0, axis=0), iterations=CFG.photo_iterations, huber_k=CFG.photo_huber, prior=CFG.photo_prior,
+        margin=CFG.photo_margin, f_ratio=CFG.photo_f, min_samples=CFG.photo_min_samples, max_shift=0.5 * 0.2)  # fmt: skip
+    stats = ph.refine(state, frame_imgs)
+    assert stats.sigma == pytest.approx(exp_sigma, rel=1e-9)
+    np.testing.assert_array_equal(ph.voxel_choice(), exp_choice)
+    np.testing.assert_allclose(state.means_numpy(), exp_means, atol=2e-5)
+    np.testing.assert_allclose(np.abs((state.quats_numpy() * exp_quats).sum(1)), 1.0, atol=1e-5)
+
+
+def test_refinement_recovers_a_translation(device):
+    # from the keyframe pose (a codec fit that missed the box's motion entirely), three iterations recover most of a
+    # 1.5 cm slide (about 0.8 px), with the occlusion tests; the refined choice wins, train-view PSNR rises and the
+    # static floor does not move
+    rig = plane_rig()
+    rast = Rasterizer(device)
+    g = plane_gaussians(device)
+    ph, _ = refiner_for(device, CFG, rig, g, pictures(rast, g, rig), rast)
+    truth = np.array([0.015, -0.01, 0.0])
+    state = g.copy()
+    depth_rast = Rasterizer(device)
+    stats = ph.refine(state, pictures(rast, moved(g, truth), rig), render_depth=lambda m: depth_rast.render(m, rig, mode="depth").depth)
+    err0 = np.linalg.norm(truth)
+    err = np.linalg.norm(state.means_numpy()[-BOX:] - (g.means_numpy()[-BOX:] + truth), axis=1).mean()
+    assert err < 0.3 * err0, (err, err0)
+    # the floor beside the box sees it move over some of its samples: the guard's occlusion test against the refined
+    # model hides those, so the floor stays where it is
+    np.testing.assert_array_equal(state.means_numpy()[:-BOX], g.means_numpy()[:-BOX])
+    assert stats.voxels_refined > 0 and stats.psnr_chosen > stats.psnr_static + 1.0, stats
+
+
+def test_unchanged_pictures_move_nothing(device):
+    # the guard: frame t's pictures equal the keyframe's, so every Gaussian stays bit for bit where it is
+    rig = plane_rig()
+    rast = Rasterizer(device)
+    g = plane_gaussians(device)
+    imgs = pictures(rast, g, rig)
+    ph, _ = refiner_for(device, CFG, rig, g, imgs, rast)
+    state = g.copy()
+    stats = ph.refine(state, imgs)
+    np.testing.assert_array_equal(state.means_numpy(), g.means_numpy())
+    np.testing.assert_array_equal(state.quats_numpy(), g.quats_numpy())
+    assert stats.voxels_refined == 0 and stats.voxels_keyframe == 0
+
+
+def test_thousand_frame_static_gop_does_not_drift():
+    # 1000 P-frames of a static scene whose pictures carry +-2 levels of fresh noise each frame (the decoder's noise
+    # on static content): the guard keeps the plane within 0.5 mm of its keyframe pose (0.05 % of its 1 m size)
+    device = "cpu"
+    rig = plane_rig(n=2)
+    rast = Rasterizer(device)
+    g = plane_gaussians(device)
+    imgs = pictures(rast, g, rig)
+    ph, _ = refiner_for(device, CFG, rig, g, imgs, rast)
+    state = g.copy()
+    noise = np.random.default_rng(7)
+    worst = 0.0
+    for _ in range(1000):
+        frame = [np.clip(im.astype(np.int16) + noise.integers(-2, 3, im.shape), 0, 255).astype(np.uint8) for im in imgs]
+        ph.refine(state, frame)
+        worst = max(worst, float(np.abs(state.means_numpy() - g.means_numpy()).max()))
+    assert np.isfinite(state.means_numpy()).all()
+    assert worst <= 5e-4, worst
+
+
+def test_exposure_change_is_not_read_as_motion(device):
+    # a 12 % brighter picture of the unmoved plane: with photo_exposure the gain is estimated from the static-owned
+    # samples (within 2 %) and nothing moves beyond 0.1 mm
+    cfg = CFG.with_(photo_exposure=True)
+    rig = plane_rig()
+    rast = Rasterizer(device)
+    g = plane_gaussians(device)
+    imgs = pictures(rast, g, rig)
+    ph, _ = refiner_for(device, cfg, rig, g, imgs, rast)
+    bright = [np.clip(im.astype(np.float64) * 1.12, 0, 255).round().astype(np.uint8) for im in imgs]
+    state = g.copy()
+    ph.refine(state, bright)
+    gain = ph._exposure.numpy()[:, 0]
+    np.testing.assert_allclose(gain, 1.12, atol=0.02)
+    assert np.abs(state.means_numpy() - g.means_numpy()).max() < 1e-4
+
+
+def test_missing_or_wrong_pictures_raise_clear_errors(device):
+    rig = plane_rig()
+    rast = Rasterizer(device)
+    g = plane_gaussians(device)
+    imgs = pictures(rast, g, rig)
+    ph, _ = refiner_for(device, CFG, rig, g, imgs, rast)
+    with pytest.raises(ValueError, match="no decoded picture"):
+        ph.refine(g.copy(), [imgs[0], None, imgs[2]])
+    with pytest.raises(ValueError, match="shape"):
+        ph.refine(g.copy(), [im[:10] for im in imgs])
+    with pytest.raises(ValueError, match="3 cameras"):
+        ph.refine(g.copy(), imgs[:2])
+
+
+@pytest.mark.parametrize("bad", [dict(photo_iterations=-1), dict(photo_stride=0), dict(photo_scale=0.0), dict(photo_margin=-1.0),
+                                 dict(photo_huber=0.0), dict(photo_iterations=True)])  # fmt: skip
+def test_photo_config_is_validated(bad):
+    with pytest.raises(ValueError, match="photo_"):
+        UpdateConfig(**bad)
