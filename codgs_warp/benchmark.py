@@ -49,7 +49,9 @@ ROW_STAGES = P_FRAME_STAGES + ("end_to_end", "loop")
 
 
 SWEEP_KNOBS = ("anchor", "scales", "samples_per_block", "depth_factor", "consensus", "rule", "tau_obs", "tau_mot", "significance", "static_vote",
-               "static_vote_by", "moving_frames", "gaussian_prior", "refine_passes", "robust_k", "mv_smoothing", "index_by", "fit", "ray_epsilon")
+               "static_vote_by", "moving_frames", "gaussian_prior", "refine_passes", "robust_k", "mv_smoothing", "index_by", "fit", "ray_epsilon",
+               "photo_iterations", "photo_stride", "photo_scale", "photo_huber", "photo_prior", "photo_margin", "photo_f", "photo_min_samples",
+               "photo_occlusion", "photo_exposure")
 """The UpdateConfig knobs ``--sweep`` varies (one at a time around the medium preset)."""
 
 ENCODER_VARIANTS = {
@@ -86,6 +88,16 @@ def sweep_configs(base, knobs=SWEEP_KNOBS) -> list[tuple[str, str, Any]]:
         "index_by": ["pd", "ps"],
         "fit": ["kabsch", "ray"],
         "ray_epsilon": [0.02, 0.05, 0.2],
+        "photo_iterations": [0, 1, 3, 6],
+        "photo_stride": [1, 2, 4],
+        "photo_scale": [0.025, 0.05, 0.1],
+        "photo_huber": [2.0, 5.0, 20.0],
+        "photo_prior": [0.0, 0.05, 0.2],
+        "photo_margin": [0.0, 2.0, 8.0],
+        "photo_f": [0.0, 4.0, 10.0, 20.0],
+        "photo_min_samples": [6, 16, 32],
+        "photo_occlusion": [False, True],
+        "photo_exposure": [False, True],
     }
     out = []
     for knob in knobs:
@@ -124,6 +136,8 @@ def _variant(base, knob, value):
         changes["rule"] = "fr"  # the "own" rule scores voxels keyed by owner
     if knob == "robust_k" and value is not None and base.refine_passes == 0:
         changes["refine_passes"] = 1
+    if knob.startswith("photo_") and knob != "photo_iterations" and base.photo_iterations == 0:
+        changes["photo_iterations"] = 3  # a refinement knob acts only with the refinement on
     try:
         return base.with_(**changes)
     except ValueError:

@@ -97,6 +97,8 @@ def test_sweep_configs_vary_one_knob_each():
             assert changed <= {"robust_k", "refine_passes"}, (label, changed)
         elif knob == "index_by":
             assert changed <= {"index_by", "rule"}, (label, changed)
+        elif knob.startswith("photo_") and base.photo_iterations == 0:  # a refinement knob turns the refinement on
+            assert changed <= {knob, "photo_iterations"} and cfg.photo_iterations > 0, (label, changed)
         else:
             assert changed == {knob}, (label, changed)
 
