@@ -190,6 +190,9 @@ class UpdateConfig:
     photo_scale: float = 0.05
     """Refinement: voxel size of the rigid corrections, fraction of L (dimensionless); the Gaussians are grouped by
     their keyframe mean, so the groups are fixed for the GOP."""
+    photo_levels: int = 1
+    """Refinement: scales refined coarse to fine, each twice the size of the next, the finest ``photo_scale`` (>= 1):
+    a coarse level pools the samples of a whole part, a fine one corrects locally where its samples support it."""
     photo_scale_m: float | None = None
     """Absolute refinement voxel size, metres; overrides ``photo_scale`` when set."""
     photo_huber: float = 5.0
@@ -264,6 +267,8 @@ class UpdateConfig:
             raise ValueError(f"UpdateConfig: consensus must be >= 1, got {self.consensus}")
         if self.significance is not None and not 0.0 < self.significance < 1.0:
             raise ValueError(f"UpdateConfig: significance must be None or in (0, 1), got {self.significance}")
+        if isinstance(self.photo_levels, bool) or not isinstance(self.photo_levels, int) or not 1 <= self.photo_levels <= 4:
+            raise ValueError(f"UpdateConfig: photo_levels must be an integer in 1..4, got {self.photo_levels!r}")
         for name in ("photo_iterations", "photo_stride", "photo_min_samples"):
             v = getattr(self, name)
             lo = 0 if name == "photo_iterations" else 1

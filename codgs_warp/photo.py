@@ -24,7 +24,7 @@ import warp as wp
 
 from .cameras import CameraRig
 
-__all__ = ["PhotometricRefiner", "PhotoStats", "photo_voxel_ids"]
+__all__ = ["PhotometricRefiner", "PhotoLevel", "PhotoStats", "photo_voxel_ids"]
 
 
 def _k():
@@ -79,6 +79,27 @@ def photo_voxel_ids(means: np.ndarray, origin: np.ndarray, size: float) -> tuple
     return vid, int(inv.max()) + 1
 
 
+@dataclass
+class PhotoLevel:
+    """One scale of the refinement: the voxels of the GOP at ``scale_m`` and their device state.
+
+    Attributes:
+        scale_m: voxel size, metres.
+        gauss_vid: int32 [N] voxel of each Gaussian's keyframe mean (-1: none), device.
+        num_voxels: V, occupied voxels.
+        samples: the ``PhotoSamples`` struct with this level's voxel of every sample.
+        voxels: the ``PhotoVoxels`` struct ([V] state, [V, 29] normal equations, [V, 7] costs).
+        centre_sum: [V] scratch of the voxel centres.
+    """
+
+    scale_m: float
+    gauss_vid: wp.array
+    num_voxels: int
+    samples: object = None
+    voxels: object = None
+    centre_sum: wp.array | None = None
+
+
 class PhotometricRefiner:
     """Per-voxel photometric refinement of the Gaussians' motion against the decoded train pictures.
 
@@ -117,9 +138,9 @@ class PhotometricRefiner:
         self._choices = wp.zeros(3, dtype=wp.int32, device=d)
         self._no_depth = wp.zeros((1, 1, 1), dtype=wp.float32, device=d)
         self._no_cover = wp.zeros((1, 1, 1), dtype=wp.int32, device=d)
-        self._gauss_vid = None
+        self.levels: list[PhotoLevel] = []
+        """The refinement's scales, coarse to fine (:meth:`set_keyframe`)."""
         self._tentative = None  # the tentatively refined model (occlusion test of the guard)
-        self.num_voxels = 0
         self.ready = False
         """True once a keyframe with its pictures set the reference samples (:meth:`set_keyframe`)."""
         self.last: PhotoStats | None = None
@@ -128,18 +149,23 @@ class PhotometricRefiner:
     def set_keyframe(self, gaussians, images, key_depth, key_alpha, key_id, *, reference: np.ndarray, scale_m: float,
                      alpha_threshold: float, near: float) -> None:
         """The GOP's voxels and reference samples from the keyframe ``gaussians``, its decoded train ``images`` (one
-        uint8 [H,W,3] RGB picture per train camera) and its depth / alpha / owner maps ([C,Hd,Wd] device arrays)."""
+        uint8 [H,W,3] RGB picture per train camera) and its depth / alpha / owner maps ([C,Hd,Wd] device arrays).
+        ``scale_m``: the finest level's voxel size, metres; ``UpdateConfig.photo_levels`` levels of twice the size
+        each sit above it (refined coarse to fine)."""
         k = _k()
         d = self.device
         cfg = self.config
         means = gaussians.means_numpy().astype(np.float64)
-        origin = np.asarray(reference, np.float64) - 0.5 * float(scale_m)
-        vid, V = photo_voxel_ids(means, origin, scale_m)
-        self.num_voxels = V
-        self.scale_m = float(scale_m)
-        self._gauss_vid = wp.array(vid, dtype=wp.int32, device=d)
+        L = int(cfg.photo_levels)
+        self.levels = []
+        for lev in range(L):
+            size = float(scale_m) * 2.0 ** (L - 1 - lev)
+            # each level's cells are centred on the keyframe's reference point (as the codec's voxel grids)
+            vid, V = photo_voxel_ids(means, np.asarray(reference, np.float64) - 0.5 * size, size)
+            level = PhotoLevel(scale_m=size, gauss_vid=wp.array(vid, dtype=wp.int32, device=d), num_voxels=V)
+            level.voxels, level.centre_sum = self._alloc_voxels(max(V, 1))
+            self.levels.append(level)
         self._anchor = wp.vec3d(*[float(x) for x in np.asarray(reference, np.float64)])
-        self._alloc_voxels(max(V, 1))
         self._key_means = wp.clone(gaussians.means)
         self._key_quats = wp.clone(gaussians.quats)
         self.rig.near = wp.float64(float(near))
@@ -149,12 +175,8 @@ class PhotometricRefiner:
         s = int(cfg.photo_stride)
         Hs, Ws = (H + s - 1) // s, (W + s - 1) // s
         P = C * Hs * Ws
-        self._samples_arrays = (wp.zeros(P, dtype=wp.vec3d, device=d), wp.zeros(P, dtype=wp.float32, device=d),
-                                wp.full(P, -1, dtype=wp.int32, device=d), wp.full(P, -1, dtype=wp.int32, device=d),
-                                wp.zeros(P, dtype=wp.int32, device=d))
-        samples = k.PhotoSamples()
-        samples.point, samples.ref, samples.gid, samples.vid, samples.cam = self._samples_arrays
-        self.samples = samples
+        point, ref = wp.zeros(P, dtype=wp.vec3d, device=d), wp.zeros(P, dtype=wp.float32, device=d)
+        gid, vid0, cam = wp.full(P, -1, dtype=wp.int32, device=d), wp.full(P, -1, dtype=wp.int32, device=d), wp.zeros(P, dtype=wp.int32, device=d)
         self.num_samples = P
         Hd, Wd = key_depth.shape[1], key_depth.shape[2]
         rig = self.cameras
@@ -163,11 +185,32 @@ class PhotometricRefiner:
         wp.launch(k.build_photo_samples, dim=(C, Hs, Ws),
                   inputs=[self._key_lum, key_depth, key_alpha, key_id, wp.vec2d(Wd / W, Hd / H), s, float(alpha_threshold),
                           wp.array(K_inv, dtype=wp.mat33d, device=d), wp.array(np.ascontiguousarray(c2w[:, :3, :3]), dtype=wp.mat33d, device=d),
-                          wp.array(np.ascontiguousarray(c2w[:, :3, 3]), dtype=wp.vec3d, device=d), self._gauss_vid],
-                  outputs=list(self._samples_arrays), device=d)  # fmt: skip
+                          wp.array(np.ascontiguousarray(c2w[:, :3, 3]), dtype=wp.vec3d, device=d), self.levels[0].gauss_vid],
+                  outputs=[point, ref, gid, vid0, cam], device=d)  # fmt: skip
+        gid_host = gid.numpy()
+        for lev, level in enumerate(self.levels):
+            samples = k.PhotoSamples()
+            samples.point, samples.ref, samples.gid, samples.cam = point, ref, gid, cam
+            if lev == 0:
+                samples.vid = vid0
+            else:  # the same samples, each in its owner's voxel of this level (one host pass per GOP)
+                gv = level.gauss_vid.numpy()
+                samples.vid = wp.array(np.where(gid_host >= 0, gv[np.maximum(gid_host, 0)], -1).astype(np.int32), dtype=wp.int32, device=d)
+            level.samples = samples
+        self.samples = self.levels[-1].samples
         self.ready = True
 
-    def _alloc_voxels(self, V: int) -> None:
+    @property
+    def num_voxels(self) -> int:
+        """Occupied voxels of the finest level (0 before a keyframe)."""
+        return self.levels[-1].num_voxels if self.levels else 0
+
+    @property
+    def scale_m(self) -> float:
+        """The finest level's voxel size, metres."""
+        return self.levels[-1].scale_m
+
+    def _alloc_voxels(self, V: int):
         k = _k()
         d = self.device
         vox = k.PhotoVoxels()
@@ -180,8 +223,7 @@ class PhotometricRefiner:
         vox.moments = wp.zeros((V, k.PHOTO_MOMENTS), dtype=wp.float64, device=d)
         vox.costs = wp.zeros((V, 7), dtype=wp.float64, device=d)
         vox.choice = wp.ones(V, dtype=wp.int32, device=d)
-        self.voxels = vox
-        self._centre_sum = wp.zeros(V, dtype=wp.vec3d, device=d)
+        return vox, wp.zeros(V, dtype=wp.vec3d, device=d)
 
     def _upload(self, images) -> None:
         C, H, W = self._lum.shape
@@ -230,7 +272,7 @@ class PhotometricRefiner:
         test); it renders the codec-updated model before the iterations and the tentatively refined one before the
         guard. ``covered``: [C,H,W] codec block coverage (None: no intra-block test). Returns the
         :class:`PhotoStats` (one small host read), or None before a keyframe with pictures."""
-        from .update_stages import guard_photometric, refine_photometric, tentative_photometric
+        from .update_stages import guard_photometric, prepare_photometric, refine_photometric, tentative_photometric
 
         if not self.ready:
             return None
@@ -239,38 +281,50 @@ class PhotometricRefiner:
         self._upload(images)
         cfg = self.config
         d = self.device
-        depth = wp.clone(render_depth(gaussians)) if render_depth is not None else None
-        frame = self.frame_struct(depth, covered)
-        refine_photometric(self, gaussians, frame, iterations=int(cfg.photo_iterations), huber_k=float(cfg.photo_huber),
-                           prior=float(cfg.photo_prior), min_samples=int(cfg.photo_min_samples), exposure=bool(cfg.photo_exposure),
-                           device=d)  # fmt: skip
-        if render_depth is not None:
-            if self._tentative is None or self._tentative.count != gaussians.count:
-                from .gaussians import Gaussians
+        frame = self.frame_struct(None, covered)
+        prepare_photometric(self, gaussians, frame, exposure=bool(cfg.photo_exposure), min_samples=int(cfg.photo_min_samples), device=d)
+        choices = np.zeros(3, np.int64)
+        for level in self.levels:  # coarse to fine: each level refines the pose the one above it chose
+            if render_depth is not None:
+                frame.depth = wp.clone(render_depth(gaussians))
+                frame.use_depth = 1
+            refine_photometric(self, level, gaussians, frame, iterations=int(cfg.photo_iterations), huber_k=float(cfg.photo_huber),
+                               prior=float(cfg.photo_prior), min_samples=int(cfg.photo_min_samples), device=d)  # fmt: skip
+            frame.depth_refined = frame.depth
+            if render_depth is not None:
+                if self._tentative is None or self._tentative.count != gaussians.count:
+                    from .gaussians import Gaussians
 
-                self._tentative = Gaussians(wp.empty_like(gaussians.means), wp.empty_like(gaussians.quats), gaussians.log_scales,
-                                            gaussians.opacity_logits, gaussians.sh)  # fmt: skip
-            t = self._tentative
-            t.log_scales, t.opacity_logits, t.sh = gaussians.log_scales, gaussians.opacity_logits, gaussians.sh
-            tentative_photometric(self, gaussians, t.means, t.quats, device=d)
-            frame.depth_refined = render_depth(t)
-        guard_photometric(self, gaussians, frame, huber_k=float(cfg.photo_huber), margin=float(cfg.photo_margin), f_ratio=float(cfg.photo_f),
-                          min_samples=int(cfg.photo_min_samples), device=d)  # fmt: skip
+                    self._tentative = Gaussians(wp.empty_like(gaussians.means), wp.empty_like(gaussians.quats), gaussians.log_scales,
+                                                gaussians.opacity_logits, gaussians.sh)  # fmt: skip
+                t = self._tentative
+                t.log_scales, t.opacity_logits, t.sh = gaussians.log_scales, gaussians.opacity_logits, gaussians.sh
+                tentative_photometric(self, level, gaussians, t.means, t.quats, device=d)
+                frame.depth_refined = render_depth(t)
+            guard_photometric(self, level, gaussians, frame, huber_k=float(cfg.photo_huber), margin=float(cfg.photo_margin), f_ratio=float(cfg.photo_f),
+                              min_samples=int(cfg.photo_min_samples), device=d)  # fmt: skip
+            choices += self._choices.numpy()
+            if level is self.levels[0]:
+                first = self._totals.numpy().copy()
         tot = self._totals.numpy()
-        ch = self._choices.numpy()
         n = float(tot[3])
-        self.last = PhotoStats(sigma=float(self._sigma.numpy()[0]), samples=int(n), voxels_keyframe=int(ch[0]), voxels_codec=int(ch[1]),
-                               voxels_refined=int(ch[2]), psnr_static=_psnr(tot[0], n), psnr_codec=_psnr(tot[1], n),
+        self.last = PhotoStats(sigma=float(self._sigma.numpy()[0]), samples=int(n), voxels_keyframe=int(choices[0]), voxels_codec=int(choices[1]),
+                               voxels_refined=int(choices[2]), psnr_static=_psnr(first[0], first[3]), psnr_codec=_psnr(first[1], first[3]),
                                psnr_refined=_psnr(tot[2], n), psnr_chosen=_psnr(tot[4], n))  # fmt: skip
         return self.last
 
     @property
     def gauss_voxel(self) -> np.ndarray:
-        """int32 [N]: the refinement voxel of every Gaussian (its keyframe mean's cell; -1: none)."""
-        if self._gauss_vid is None:
+        """int32 [N]: the finest level's voxel of every Gaussian (its keyframe mean's cell; -1: none)."""
+        if not self.levels:
             raise RuntimeError("PhotometricRefiner.gauss_voxel: no keyframe yet")
-        return self._gauss_vid.numpy().copy()
+        return self.levels[-1].gauss_vid.numpy().copy()
+
+    @property
+    def voxels(self):
+        """The finest level's ``PhotoVoxels``."""
+        return self.levels[-1].voxels
 
     def voxel_choice(self) -> np.ndarray:
-        """int32 [V]: the last frame's choice per voxel (0 keyframe pose, 1 codec fit, 2 refined)."""
+        """int32 [V]: the last frame's choice per voxel of the finest level (0 keyframe pose, 1 codec fit, 2 refined)."""
         return self.voxels.choice.numpy()[: self.num_voxels].copy()

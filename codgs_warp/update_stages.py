@@ -33,7 +33,7 @@ import warp as wp
 from .config import chi2_quantile
 
 __all__ = ["MotionVectors", "RigArrays", "Correspondences", "VoxelGrid", "lift", "chain_origins", "lift_anchored",
-           "voxel_hash", "voxel_moments", "build_voxels", "accumulate_moments", "solve_voxels", "fit_voxels", "select_and_apply", "refine_photometric", "tentative_photometric", "guard_photometric", "RULES"]
+           "voxel_hash", "voxel_moments", "build_voxels", "accumulate_moments", "solve_voxels", "fit_voxels", "select_and_apply", "prepare_photometric", "refine_photometric", "tentative_photometric", "guard_photometric", "RULES"]
 
 RULES = {"ff": 0, "fr": 1, "ir": 2, "own": 3}
 """``UpdateConfig.rule`` -> the rule code of kernels/update.py."""
@@ -290,16 +290,11 @@ def select_and_apply(gaussians, grid: VoxelGrid, table, voxels: dict, *, rule: s
     )  # fmt: skip
 
 
-def refine_photometric(refiner, gaussians, frame, *, iterations: int, huber_k: float, prior: float, min_samples: int, exposure: bool,
-                       device) -> None:
-    """Stage ``photo``, first half (kernels/photo.py): per voxel, the correction of the Gaussians' motion against frame
-    t's decoded train pictures, on the Gaussians as the codec fit left them (not moved here). ``refiner`` is the
-    :class:`~codgs_warp.photo.PhotometricRefiner` whose buffers the kernels use (frame t's pictures uploaded);
-    ``frame`` its ``PhotoFrame``.
-
-    Kernels, in order: blur + gradient of the pictures; the voxel centres and a reset of every correction; exposure
-    (``exposure``); the noise level from the static-owned samples' residual histogram; ``iterations`` x (normal
-    equations, damped solve). :func:`guard_photometric` then chooses and moves."""
+def prepare_photometric(refiner, gaussians, frame, *, exposure: bool, min_samples: int, device) -> None:
+    """Stage ``photo``, first: frame t's pictures blurred and differentiated, the cameras' exposure (``exposure``) and
+    the pictures' noise level from the residual histogram of the samples whose owner the codec fit left at its keyframe
+    pose (kernels/photo.py). ``refiner``: the :class:`~codgs_warp.photo.PhotometricRefiner` (its pictures of frame t
+    uploaded); ``frame``: its ``PhotoFrame``."""
     from .kernels import photo as k
 
     d = device
@@ -307,16 +302,8 @@ def refine_photometric(refiner, gaussians, frame, *, iterations: int, huber_k: f
     shape = r._lum.shape
     wp.launch(k.blur_luminance, dim=shape, inputs=[r._img], outputs=[r._lum], device=d)
     wp.launch(k.luminance_gradient, dim=shape, inputs=[r._lum], outputs=[r._grad], device=d)
-    N = gaussians.count
-    vox = r.voxels
-    V = vox.center.shape[0]
-    P = r.num_samples
     pose = r.pose_struct(gaussians)
-    r._centre_sum.zero_()
-    vox.count.zero_()
-    if N:
-        wp.launch(k.accumulate_voxel_centers, dim=N, inputs=[r._gauss_vid, gaussians.means, vox, r._centre_sum, r._anchor], device=d)
-    wp.launch(k.reset_photo_voxels, dim=V, inputs=[r._centre_sum, r._anchor, vox], device=d)
+    P = r.num_samples
     if exposure:
         r._exposure_sums.zero_()
         wp.launch(k.accumulate_exposure, dim=P, inputs=[r.samples, pose, r.rig, frame, r._exposure_sums], device=d)
@@ -325,43 +312,63 @@ def refine_photometric(refiner, gaussians, frame, *, iterations: int, huber_k: f
     r._hist_all.zero_()
     wp.launch(k.histogram_residuals, dim=P, inputs=[r.samples, pose, r.rig, frame, r._hist, r._hist_all], device=d)
     wp.launch(k.noise_from_histogram, dim=1, inputs=[r._hist, r._hist_all, 256], outputs=[r._sigma], device=d)
-    max_shift = 0.5 * float(r.scale_m)  # a step moves a voxel by at most half its size
+
+
+def refine_photometric(refiner, level, gaussians, frame, *, iterations: int, huber_k: float, prior: float, min_samples: int, device) -> None:
+    """Stage ``photo``, per level (a :class:`~codgs_warp.photo.PhotoLevel`, coarse to fine): the voxel centres, every
+    correction reset to the identity (the pose the codec fit, or the level above, left), then ``iterations`` x (normal
+    equations, damped solve). The Gaussians are not moved here: :func:`guard_photometric` chooses and moves."""
+    from .kernels import photo as k
+
+    d = device
+    r = refiner
+    N = gaussians.count
+    vox = level.voxels
+    V = vox.center.shape[0]
+    pose = r.pose_struct(gaussians)
+    level.centre_sum.zero_()
+    vox.count.zero_()
+    if N:
+        wp.launch(k.accumulate_voxel_centers, dim=N, inputs=[level.gauss_vid, gaussians.means, vox, level.centre_sum, r._anchor], device=d)
+    wp.launch(k.reset_photo_voxels, dim=V, inputs=[level.centre_sum, r._anchor, vox], device=d)
+    max_shift = 0.5 * float(level.scale_m)  # a step moves a voxel by at most half its size
     for it in range(int(iterations)):
         vox.moments.zero_()
-        wp.launch(k.accumulate_photo_normals, dim=P, inputs=[r.samples, pose, r.rig, frame, vox, r._sigma, wp.float64(huber_k)], device=d)
+        wp.launch(k.accumulate_photo_normals, dim=r.num_samples, inputs=[level.samples, pose, r.rig, frame, vox, r._sigma, wp.float64(huber_k)],
+                  device=d)  # fmt: skip
         wp.launch(k.solve_photo_step, dim=V, inputs=[vox, r._sigma, int(min_samples), wp.float64(prior), wp.float64(1.0e-2), wp.float64(1.5),
                                                      1 if it == 0 else 0, wp.float64(max_shift), wp.float64(0.2)], device=d)  # fmt: skip
 
 
-def tentative_photometric(refiner, gaussians, out_means, out_quats, *, device) -> None:
-    """The refined model with every voxel's correction applied (into ``out_means`` / ``out_quats`` [N], copies of the
-    codec-updated pose made here), for the depth render of the guard's occlusion test."""
+def tentative_photometric(refiner, level, gaussians, out_means, out_quats, *, device) -> None:
+    """The refined model of ``level`` with every voxel's correction applied (into ``out_means`` / ``out_quats`` [N],
+    copies of the current pose made here), for the depth render of the guard's occlusion test."""
     from .kernels import photo as k
 
     r = refiner
     wp.copy(out_means, gaussians.means)
     wp.copy(out_quats, gaussians.quats)
     if gaussians.count:
-        wp.launch(k.apply_photo_motion, dim=gaussians.count, inputs=[r._gauss_vid, r.voxels, r._key_means, r._key_quats, 1],
+        wp.launch(k.apply_photo_motion, dim=gaussians.count, inputs=[level.gauss_vid, level.voxels, r._key_means, r._key_quats, 1],
                   outputs=[out_means, out_quats], device=device)  # fmt: skip
 
 
-def guard_photometric(refiner, gaussians, frame, *, huber_k: float, margin: float, f_ratio: float, min_samples: int, device) -> None:
-    """Stage ``photo``, second half: the costs of the three candidate poses (keyframe, codec fit, refined), the choice
-    per voxel (kernels/photo.py, select_photo_motion) and the move of ``gaussians`` in place."""
+def guard_photometric(refiner, level, gaussians, frame, *, huber_k: float, margin: float, f_ratio: float, min_samples: int, device) -> None:
+    """Stage ``photo``, per level, last: the costs of the three candidate poses (keyframe, current, refined), the
+    choice per voxel (kernels/photo.py, select_photo_motion) and the move of ``gaussians`` in place."""
     from .kernels import photo as k
 
     d = device
     r = refiner
-    vox = r.voxels
+    vox = level.voxels
     V = vox.center.shape[0]
     pose = r.pose_struct(gaussians)
     r._totals.zero_()
     r._choices.zero_()
-    wp.launch(k.accumulate_photo_costs, dim=r.num_samples, inputs=[r.samples, pose, r.rig, frame, vox, r._sigma, wp.float64(huber_k), r._totals],
+    wp.launch(k.accumulate_photo_costs, dim=r.num_samples, inputs=[level.samples, pose, r.rig, frame, vox, r._sigma, wp.float64(huber_k), r._totals],
               device=d)  # fmt: skip
     wp.launch(k.select_photo_motion, dim=V, inputs=[vox, r._sigma, wp.float64(margin), wp.float64(f_ratio), int(min_samples), r._choices, r._totals],
               device=d)  # fmt: skip
     if gaussians.count:
-        wp.launch(k.apply_photo_motion, dim=gaussians.count, inputs=[r._gauss_vid, vox, r._key_means, r._key_quats, 0],
+        wp.launch(k.apply_photo_motion, dim=gaussians.count, inputs=[level.gauss_vid, vox, r._key_means, r._key_quats, 0],
                   outputs=[gaussians.means, gaussians.quats], device=d)  # fmt: skip
