@@ -215,6 +215,10 @@ class UpdateConfig:
     behind its surface (occluded at frame t)."""
     photo_occlusion_tol: float = 0.05
     """Refinement: relative depth tolerance of the occlusion test (dimensionless, > 0)."""
+    photo_attribution: bool = True
+    """Refinement: a voxel's refined correction is a proposal to each of its Gaussians, which a Gaussian whose own
+    reference samples (those it owns in the keyframe) cost more there than at the codec pose declines: a voxel that
+    straddles a moving part's edge does not drag the static content beside it along."""
     photo_exposure: bool = False
     """Refinement: estimate a per-camera gain and bias of the luminance from static-owned samples each frame, so a
     brightness change is not read as motion."""

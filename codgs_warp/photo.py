@@ -168,6 +168,7 @@ class PhotometricRefiner:
         self._anchor = wp.vec3d(*[float(x) for x in np.asarray(reference, np.float64)])
         self._key_means = wp.clone(gaussians.means)
         self._key_quats = wp.clone(gaussians.quats)
+        self._gauss_costs = wp.zeros((gaussians.count if cfg.photo_attribution else 1, 3), dtype=wp.float64, device=d)
         self.rig.near = wp.float64(float(near))
         self._upload(images)
         wp.launch(k.blur_luminance, dim=self._key_lum.shape, inputs=[self._img], outputs=[self._key_lum], device=d)
@@ -302,7 +303,7 @@ class PhotometricRefiner:
                 tentative_photometric(self, level, gaussians, t.means, t.quats, device=d)
                 frame.depth_refined = render_depth(t)
             guard_photometric(self, level, gaussians, frame, huber_k=float(cfg.photo_huber), margin=float(cfg.photo_margin), f_ratio=float(cfg.photo_f),
-                              min_samples=int(cfg.photo_min_samples), device=d)  # fmt: skip
+                              min_samples=int(cfg.photo_min_samples), attribute=bool(cfg.photo_attribution), device=d)  # fmt: skip
             choices += self._choices.numpy()
             if level is self.levels[0]:
                 first = self._totals.numpy().copy()

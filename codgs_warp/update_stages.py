@@ -349,13 +349,15 @@ def tentative_photometric(refiner, level, gaussians, out_means, out_quats, *, de
     wp.copy(out_means, gaussians.means)
     wp.copy(out_quats, gaussians.quats)
     if gaussians.count:
-        wp.launch(k.apply_photo_motion, dim=gaussians.count, inputs=[level.gauss_vid, level.voxels, r._key_means, r._key_quats, 1],
+        wp.launch(k.apply_photo_motion, dim=gaussians.count, inputs=[level.gauss_vid, level.voxels, r._key_means, r._key_quats, 1, r._gauss_costs, 0],
                   outputs=[out_means, out_quats], device=device)  # fmt: skip
 
 
-def guard_photometric(refiner, level, gaussians, frame, *, huber_k: float, margin: float, f_ratio: float, min_samples: int, device) -> None:
+def guard_photometric(refiner, level, gaussians, frame, *, huber_k: float, margin: float, f_ratio: float, min_samples: int, attribute: bool,
+                      device) -> None:
     """Stage ``photo``, per level, last: the costs of the three candidate poses (keyframe, current, refined), the
-    choice per voxel (kernels/photo.py, select_photo_motion) and the move of ``gaussians`` in place."""
+    choice per voxel (kernels/photo.py, select_photo_motion) and the move of ``gaussians`` in place (``attribute``:
+    each Gaussian's own samples veto its voxel's refined correction)."""
     from .kernels import photo as k
 
     d = device
@@ -365,10 +367,13 @@ def guard_photometric(refiner, level, gaussians, frame, *, huber_k: float, margi
     pose = r.pose_struct(gaussians)
     r._totals.zero_()
     r._choices.zero_()
-    wp.launch(k.accumulate_photo_costs, dim=r.num_samples, inputs=[level.samples, pose, r.rig, frame, vox, r._sigma, wp.float64(huber_k), r._totals],
-              device=d)  # fmt: skip
+    att = 1 if attribute else 0
+    if attribute:
+        r._gauss_costs.zero_()
+    wp.launch(k.accumulate_photo_costs, dim=r.num_samples, inputs=[level.samples, pose, r.rig, frame, vox, r._sigma, wp.float64(huber_k), r._totals,
+                                                                   r._gauss_costs, att], device=d)  # fmt: skip
     wp.launch(k.select_photo_motion, dim=V, inputs=[vox, r._sigma, wp.float64(margin), wp.float64(f_ratio), int(min_samples), r._choices, r._totals],
               device=d)  # fmt: skip
     if gaussians.count:
-        wp.launch(k.apply_photo_motion, dim=gaussians.count, inputs=[level.gauss_vid, vox, r._key_means, r._key_quats, 0],
+        wp.launch(k.apply_photo_motion, dim=gaussians.count, inputs=[level.gauss_vid, vox, r._key_means, r._key_quats, 0, r._gauss_costs, att],
                   outputs=[gaussians.means, gaussians.quats], device=d)  # fmt: skip

@@ -686,9 +686,12 @@ def accumulate_photo_costs(
     sigma: wp.array(dtype=wp.float64),  # [1]
     huber_k: wp.float64,
     totals: wp.array(dtype=wp.float64),  # [5] out (zeroed before): squared residual sums at the 3 poses, samples
+    gauss_costs: wp.array2d(dtype=wp.float64),  # [N, 3] out (zeroed before): each owner's cost at the codec / refined pose, samples
+    attribute: int,  # 1: fill gauss_costs
 ):
     """Per sample: the Huber cost of its three candidate poses (keyframe, codec, refined) into ``vox.costs``, over the
-    samples usable at all three (the same samples for each candidate), and the squared residuals into ``totals``."""
+    samples usable at all three (the same samples for each candidate), and the squared residuals into ``totals``;
+    with ``attribute``, its owner's own costs (per-Gaussian attribution, :func:`apply_photo_motion`)."""
     p = wp.tid()
     g = samples.gid[p]
     if g < 0:
@@ -732,6 +735,10 @@ def accumulate_photo_costs(
     wp.atomic_add(totals, 1, r1 * r1)
     wp.atomic_add(totals, 2, r2 * r2)
     wp.atomic_add(totals, 3, wp.float64(1.0))
+    if attribute != 0:
+        wp.atomic_add(gauss_costs, g, 0, huber_cost(r1, s))
+        wp.atomic_add(gauss_costs, g, 1, huber_cost(r2, s))
+        wp.atomic_add(gauss_costs, g, 2, wp.float64(1.0))
 
 
 @wp.kernel
@@ -779,11 +786,15 @@ def apply_photo_motion(
     key_means: wp.array(dtype=wp.vec3),  # [N] keyframe means, metres
     key_quats: wp.array(dtype=wp.vec4),  # [N] keyframe quaternions wxyz
     force_refined: int,  # 1: apply every voxel's refined correction whatever its choice (the tentative refined model)
+    gauss_costs: wp.array2d(dtype=wp.float64),  # [N, 3] each Gaussian's own cost at the codec / refined pose, samples
+    attribute: int,  # 1: a Gaussian whose own samples are worse at the refined pose keeps the codec pose
     means: wp.array(dtype=wp.vec3),  # [N] in/out, metres
     quats: wp.array(dtype=wp.vec4),  # [N] in/out, wxyz
 ):
     """Per Gaussian, its voxel's choice: back to the keyframe pose (0), unchanged (1), or the refined correction (2):
-    mu' = c_v + d_v + R_v (mu - c_v), q' = q(R_v) q."""
+    mu' = c_v + d_v + R_v (mu - c_v), q' = q(R_v) q. With ``attribute``, the voxel's refined correction is a proposal
+    to each Gaussian: one whose own samples cost more at it than at the codec pose stays (a voxel that straddles a
+    moving part's edge does not drag the static content beside it along); one without samples follows its voxel."""
     g = wp.tid()
     v = gauss_vid[g]
     if v < 0:
@@ -791,6 +802,9 @@ def apply_photo_motion(
     ch = vox.choice[v]
     if force_refined != 0:
         ch = 2
+    elif ch == 2 and attribute != 0:
+        if gauss_costs[g, 2] > wp.float64(0.0) and gauss_costs[g, 1] > gauss_costs[g, 0]:
+            ch = 1
     if ch == 0:
         means[g] = key_means[g]
         quats[g] = key_quats[g]

@@ -114,7 +114,7 @@ def _rodrigues(w):
 
 
 def refine_reference(samples, gauss_vid, V, key_means, key_quats, means, quats, Ks, viewmats, width, height, near, lum, grad, *,
-                     anchor, iterations, huber_k, prior, margin, f_ratio, min_samples, max_shift, damping=1e-2, quiet=1.5, max_angle=0.2):
+                     anchor, iterations, huber_k, prior, margin, f_ratio, min_samples, max_shift, attribute, damping=1e-2, quiet=1.5, max_angle=0.2):
     """The whole stage without occlusion, coverage or exposure tests (exposure (1, 0)): returns (means, quats, sigma,
     choice [V]) after the refinement of ``means`` / ``quats`` (float64 copies)."""
     pts, ref, gid, vid, cam = samples
@@ -218,6 +218,7 @@ def refine_reference(samples, gauss_vid, V, key_means, key_quats, means, quats, 
             rot[v] = _rodrigues(ew) @ rot[v]
             omega[v] += ew
     costs = np.zeros((V, 4))
+    gcost = np.zeros((N, 3))
     for p in range(len(gid)):
         if gid[p] < 0:
             continue
@@ -230,6 +231,7 @@ def refine_reference(samples, gauss_vid, V, key_means, key_quats, means, quats, 
         for k, u in enumerate((u0, u1, u2)):
             costs[v, k] += _huber(_bilinear(lum, c, u) - ref[p], s)
         costs[v, 3] += 1
+        gcost[gid[p]] += (_huber(_bilinear(lum, c, u1) - ref[p], s), _huber(_bilinear(lum, c, u2) - ref[p], s), 1.0)
     choice = np.ones(V, int)
     for v in range(V):
         if costs[v, 3] >= min_samples:
@@ -245,7 +247,7 @@ def refine_reference(samples, gauss_vid, V, key_means, key_quats, means, quats, 
             continue
         if choice[v] == 0:
             means[g], quats[g] = key_means[g], key_quats[g]
-        elif choice[v] == 2:
+        elif choice[v] == 2 and not (attribute and gcost[g, 2] > 0 and gcost[g, 1] > gcost[g, 0]):
             means[g] = center[v] + shift[v] + rot[v] @ (means[g] - center[v])
             q = quat_multiply_reference(quat_from_rotation_reference(rot[v]), quats[g])
             quats[g] = q / np.linalg.norm(q)
