@@ -204,10 +204,13 @@ class UpdateConfig:
     photo_margin: float = 2.0
     """Refinement: a candidate pose must beat another by z sigma^2 sqrt(n) in Huber cost (n usable samples), this z
     (dimensionless, >= 0): the guard that keeps the model no worse than static beyond the pictures' noise."""
-    photo_f: float = 10.0
+    photo_f: float = 4.0
     """Refinement: the refined motion's six parameters must lower its voxel's cost by more than this many times what
     six free parameters buy from the residual it leaves (``F 6 C_refined / (n - 6)``, an F test's ratio;
     dimensionless, >= 0): a voxel does not chase residuals its motion cannot explain (occlusions, new content)."""
+    photo_correlation_px: float = 16.0
+    """Refinement: image area, pixels, over which residuals are correlated (the blur and the codec's 4 x 4 transform
+    blocks); the guard counts ``n stride^2 / this`` independent observations of a voxel's n samples (>= 1)."""
     photo_min_samples: int = 16
     """Refinement: a voxel with fewer usable reference samples keeps the codec fit (>= 1)."""
     photo_occlusion: bool = True
@@ -219,6 +222,10 @@ class UpdateConfig:
     """Refinement: a voxel's refined correction is a proposal to each of its Gaussians, which a Gaussian whose own
     reference samples (those it owns in the keyframe) cost more there than at the codec pose declines: a voxel that
     straddles a moving part's edge does not drag the static content beside it along."""
+    photo_hold: bool = True
+    """Refinement: a Gaussian whose own codec observations show no image motion this frame (the codec update's still
+    and home Gaussians, ``static_vote_by="gaussian"``) keeps the codec pose: where the codec sees no motion, the
+    pictures' residual is the decoder's noise, not motion."""
     photo_exposure: bool = False
     """Refinement: estimate a per-camera gain and bias of the luminance from static-owned samples each frame, so a
     brightness change is not read as motion."""
@@ -280,7 +287,7 @@ class UpdateConfig:
                 raise ValueError(f"UpdateConfig: {name} must be an integer >= {lo}{' and <= 32' if name == 'photo_iterations' else ''}, got {v!r}")
         if not (self.photo_scale > 0) or (self.photo_scale_m is not None and not self.photo_scale_m > 0):
             raise ValueError(f"UpdateConfig: photo_scale (and photo_scale_m when set) must be > 0, got {self.photo_scale}, {self.photo_scale_m}")
-        if not (self.photo_huber > 0) or not (self.photo_prior >= 0) or not (self.photo_margin >= 0) or not (self.photo_f >= 0) or not (self.photo_occlusion_tol > 0):
+        if not (self.photo_huber > 0) or not (self.photo_prior >= 0) or not (self.photo_margin >= 0) or not (self.photo_f >= 0) or not (self.photo_correlation_px >= 1) or not (self.photo_occlusion_tol > 0):
             raise ValueError("UpdateConfig: photo_huber and photo_occlusion_tol must be > 0, photo_prior and photo_margin >= 0, got "
                              f"{self.photo_huber}, {self.photo_occlusion_tol}, {self.photo_prior}, {self.photo_margin}")
         if self.max_voxels < 1 or self.max_probes < 1:

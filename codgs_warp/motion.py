@@ -540,7 +540,8 @@ class MotionUpdater:
             def render(g):
                 return self._depth_rasterizer().render(g, self._depth_rig, mode="depth", camera_arrays=self._depth_arrays).depth
         covered = self._key["covered"] if cfg.anchor == "keyframe" and self._key is not None else None
-        ps = ph.refine(gaussians, images, render_depth=render, covered=covered)
+        state = self._hold if cfg.static_vote is not None and cfg.static_vote_by == "gaussian" and getattr(self, "_hold", None) is not None else None
+        ps = ph.refine(gaussians, images, render_depth=render, covered=covered, gauss_state=state)
         timer.mark(PHOTO)
         if self.timing:
             self.stage_ms[PHOTO] = timer.ms[PHOTO]

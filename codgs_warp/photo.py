@@ -138,6 +138,7 @@ class PhotometricRefiner:
         self._choices = wp.zeros(3, dtype=wp.int32, device=d)
         self._no_depth = wp.zeros((1, 1, 1), dtype=wp.float32, device=d)
         self._no_cover = wp.zeros((1, 1, 1), dtype=wp.int32, device=d)
+        self._no_state = wp.zeros(1, dtype=wp.int32, device=d)
         self.levels: list[PhotoLevel] = []
         """The refinement's scales, coarse to fine (:meth:`set_keyframe`)."""
         self._tentative = None  # the tentatively refined model (occlusion test of the guard)
@@ -267,11 +268,12 @@ class PhotometricRefiner:
         p.key_means, p.key_quats, p.means, p.quats = self._key_means, self._key_quats, gaussians.means, gaussians.quats
         return p
 
-    def refine(self, gaussians, images, *, render_depth=None, covered=None) -> PhotoStats | None:
+    def refine(self, gaussians, images, *, render_depth=None, covered=None, gauss_state=None) -> PhotoStats | None:
         """Refine ``gaussians`` (moved in place) against frame t's decoded train ``images``. ``render_depth``: a function
         ``Gaussians -> [C,Hd,Wd] depth`` (device array, metres) of the train cameras for the occlusion tests (None: no
         test); it renders the codec-updated model before the iterations and the tentatively refined one before the
-        guard. ``covered``: [C,H,W] codec block coverage (None: no intra-block test). Returns the
+        guard. ``covered``: [C,H,W] codec block coverage (None: no intra-block test). ``gauss_state``: the codec
+        update's per-Gaussian state [N] (kernels/attribution.py), whose still Gaussians are held (None: none). Returns the
         :class:`PhotoStats` (one small host read), or None before a keyframe with pictures."""
         from .update_stages import guard_photometric, prepare_photometric, refine_photometric, tentative_photometric
 
@@ -303,7 +305,8 @@ class PhotometricRefiner:
                 tentative_photometric(self, level, gaussians, t.means, t.quats, device=d)
                 frame.depth_refined = render_depth(t)
             guard_photometric(self, level, gaussians, frame, huber_k=float(cfg.photo_huber), margin=float(cfg.photo_margin), f_ratio=float(cfg.photo_f),
-                              min_samples=int(cfg.photo_min_samples), attribute=bool(cfg.photo_attribution), device=d)  # fmt: skip
+                              min_samples=int(cfg.photo_min_samples), attribute=bool(cfg.photo_attribution),
+                              gauss_state=gauss_state if cfg.photo_hold else None, device=d)  # fmt: skip
             choices += self._choices.numpy()
             if level is self.levels[0]:
                 first = self._totals.numpy().copy()

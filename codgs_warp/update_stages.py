@@ -349,15 +349,16 @@ def tentative_photometric(refiner, level, gaussians, out_means, out_quats, *, de
     wp.copy(out_means, gaussians.means)
     wp.copy(out_quats, gaussians.quats)
     if gaussians.count:
-        wp.launch(k.apply_photo_motion, dim=gaussians.count, inputs=[level.gauss_vid, level.voxels, r._key_means, r._key_quats, 1, r._gauss_costs, 0],
+        wp.launch(k.apply_photo_motion, dim=gaussians.count, inputs=[level.gauss_vid, level.voxels, r._key_means, r._key_quats, 1, r._gauss_costs, 0, r._no_state, 0],
                   outputs=[out_means, out_quats], device=device)  # fmt: skip
 
 
 def guard_photometric(refiner, level, gaussians, frame, *, huber_k: float, margin: float, f_ratio: float, min_samples: int, attribute: bool,
-                      device) -> None:
+                      gauss_state=None, device) -> None:
     """Stage ``photo``, per level, last: the costs of the three candidate poses (keyframe, current, refined), the
     choice per voxel (kernels/photo.py, select_photo_motion) and the move of ``gaussians`` in place (``attribute``:
-    each Gaussian's own samples veto its voxel's refined correction)."""
+    each Gaussian's own samples veto its voxel's refined correction; ``gauss_state``: the codec update's per-Gaussian
+    state [N], whose still and home Gaussians keep the codec pose)."""
     from .kernels import photo as k
 
     d = device
@@ -372,8 +373,10 @@ def guard_photometric(refiner, level, gaussians, frame, *, huber_k: float, margi
         r._gauss_costs.zero_()
     wp.launch(k.accumulate_photo_costs, dim=r.num_samples, inputs=[level.samples, pose, r.rig, frame, vox, r._sigma, wp.float64(huber_k), r._totals,
                                                                    r._gauss_costs, att], device=d)  # fmt: skip
-    wp.launch(k.select_photo_motion, dim=V, inputs=[vox, r._sigma, wp.float64(margin), wp.float64(f_ratio), int(min_samples), r._choices, r._totals],
-              device=d)  # fmt: skip
+    per_obs = max(1.0, float(r.config.photo_correlation_px) / float(r.config.photo_stride) ** 2)
+    wp.launch(k.select_photo_motion, dim=V, inputs=[vox, r._sigma, wp.float64(margin), wp.float64(f_ratio), wp.float64(per_obs), int(min_samples),
+                                                    r._choices, r._totals], device=d)  # fmt: skip
     if gaussians.count:
-        wp.launch(k.apply_photo_motion, dim=gaussians.count, inputs=[level.gauss_vid, vox, r._key_means, r._key_quats, 0, r._gauss_costs, att],
+        wp.launch(k.apply_photo_motion, dim=gaussians.count, inputs=[level.gauss_vid, vox, r._key_means, r._key_quats, 0, r._gauss_costs, att,
+                                                                       r._no_state if gauss_state is None else gauss_state, 0 if gauss_state is None else 1],
                   outputs=[gaussians.means, gaussians.quats], device=d)  # fmt: skip

@@ -51,6 +51,7 @@ from __future__ import annotations
 import warp as wp
 
 from .anchor import quat_wxyz_to_rotation_f64, vec3_f64
+from .attribution import GAUSS_HOME, GAUSS_STILL
 from .lift import back_project
 from .update import quat_wxyz_from_rotation, quat_wxyz_multiply
 
@@ -747,6 +748,7 @@ def select_photo_motion(
     sigma: wp.array(dtype=wp.float64),  # [1]
     margin: wp.float64,  # z: the noise margin is z sigma^2 sqrt(n) (Huber cost units)
     f_ratio: wp.float64,  # F: the refined fit's six parameters must buy more than F x 6 x its own cost per residual dof
+    samples_per_obs: wp.float64,  # samples that count as one independent observation (neighbours share blur and codec blocks)
     min_samples: int,
     counts: wp.array(dtype=wp.int32),  # [3] out (zeroed before): voxels choosing keyframe, codec, refined
     totals: wp.array(dtype=wp.float64),  # [5] totals[4] += the squared residuals of the chosen pose
@@ -765,9 +767,14 @@ def select_photo_motion(
         c2 = vox.costs[v, 2]
         # the refined pose has six parameters fitted to these very samples: like an F test, its cost drop must exceed
         # what six free parameters buy from residuals of the size it leaves (outliers a voxel cannot explain, such as
-        # samples occluded by a neighbour that moved, make its own cost large, so it does not chase them)
-        dof = wp.max(n - wp.float64(6.0), wp.float64(1.0))
-        m2 = wp.max(m, f_ratio * wp.float64(6.0) * c2 / dof)
+        # samples occluded by a neighbour that moved, make its own cost large, so it does not chase them). Neighbouring
+        # samples share the blur and the codec's transform blocks: the test counts independent observations, and a
+        # voxel with fewer than seven keeps the codec fit (its pictures cannot tell six parameters apart)
+        n_obs = n / samples_per_obs
+        dof = n_obs - wp.float64(6.0)
+        m2 = wp.max(m, f_ratio * wp.float64(6.0) * c2 / wp.max(dof, wp.float64(1.0e-9)))
+        if dof < wp.float64(1.0):
+            m2 = wp.float64(1.0e300)
         if c2 < wp.min(c0, c1) - m2:
             choice = 2
         elif c0 < c1 - m:
@@ -788,13 +795,17 @@ def apply_photo_motion(
     force_refined: int,  # 1: apply every voxel's refined correction whatever its choice (the tentative refined model)
     gauss_costs: wp.array2d(dtype=wp.float64),  # [N, 3] each Gaussian's own cost at the codec / refined pose, samples
     attribute: int,  # 1: a Gaussian whose own samples are worse at the refined pose keeps the codec pose
+    gauss_state: wp.array(dtype=wp.int32),  # [N] the codec update's per-Gaussian state (kernels/attribution.py)
+    use_state: int,  # 1: a Gaussian the codec update observed still (or home) keeps the codec pose
     means: wp.array(dtype=wp.vec3),  # [N] in/out, metres
     quats: wp.array(dtype=wp.vec4),  # [N] in/out, wxyz
 ):
     """Per Gaussian, its voxel's choice: back to the keyframe pose (0), unchanged (1), or the refined correction (2):
     mu' = c_v + d_v + R_v (mu - c_v), q' = q(R_v) q. With ``attribute``, the voxel's refined correction is a proposal
     to each Gaussian: one whose own samples cost more at it than at the codec pose stays (a voxel that straddles a
-    moving part's edge does not drag the static content beside it along); one without samples follows its voxel."""
+    moving part's edge does not drag the static content beside it along); one without samples follows its voxel.
+    With ``use_state``, a Gaussian whose own codec observations showed no image motion this frame (still, or home)
+    keeps the codec pose too: where the codec sees no motion, the pictures' residual is the decoder's noise."""
     g = wp.tid()
     v = gauss_vid[g]
     if v < 0:
@@ -802,9 +813,14 @@ def apply_photo_motion(
     ch = vox.choice[v]
     if force_refined != 0:
         ch = 2
-    elif ch == 2 and attribute != 0:
-        if gauss_costs[g, 2] > wp.float64(0.0) and gauss_costs[g, 1] > gauss_costs[g, 0]:
-            ch = 1
+    elif ch == 2:
+        if attribute != 0:
+            if gauss_costs[g, 2] > wp.float64(0.0) and gauss_costs[g, 1] > gauss_costs[g, 0]:
+                ch = 1
+        if use_state != 0:
+            st = gauss_state[g]
+            if st == GAUSS_STILL or st == GAUSS_HOME:
+                ch = 1
     if ch == 0:
         means[g] = key_means[g]
         quats[g] = key_quats[g]

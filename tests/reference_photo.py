@@ -114,7 +114,7 @@ def _rodrigues(w):
 
 
 def refine_reference(samples, gauss_vid, V, key_means, key_quats, means, quats, Ks, viewmats, width, height, near, lum, grad, *,
-                     anchor, iterations, huber_k, prior, margin, f_ratio, min_samples, max_shift, attribute, damping=1e-2, quiet=1.5, max_angle=0.2):
+                     anchor, iterations, huber_k, prior, margin, f_ratio, min_samples, max_shift, attribute, samples_per_obs, damping=1e-2, quiet=1.5, max_angle=0.2):
     """The whole stage without occlusion, coverage or exposure tests (exposure (1, 0)): returns (means, quats, sigma,
     choice [V]) after the refinement of ``means`` / ``quats`` (float64 copies)."""
     pts, ref, gid, vid, cam = samples
@@ -236,7 +236,8 @@ def refine_reference(samples, gauss_vid, V, key_means, key_quats, means, quats, 
     for v in range(V):
         if costs[v, 3] >= min_samples:
             m = margin * sigma**2 * math.sqrt(costs[v, 3])
-            m2 = max(m, f_ratio * 6.0 * costs[v, 2] / max(costs[v, 3] - 6.0, 1.0))
+            dof = costs[v, 3] / samples_per_obs - 6.0
+            m2 = max(m, f_ratio * 6.0 * costs[v, 2] / max(dof, 1e-9)) if dof >= 1.0 else math.inf
             if costs[v, 2] < min(costs[v, 0], costs[v, 1]) - m2:
                 choice[v] = 2
             elif costs[v, 0] < costs[v, 1] - m:

@@ -155,7 +155,8 @@ def test_refinement_matches_its_twin(device):
         samples, ph.gauss_voxel, ph.num_voxels, means0, g.quats_numpy().astype(np.float64), means0, g.quats_numpy().astype(np.float64),
         rig.Ks, rig.viewmats, W, H, 0.05, lum.astype(np.float32).astype(np.float64), grad.astype(np.float32).astype(np.float64),
         anchor=np.median(means0, axis=0), iterations=CFG.photo_iterations, huber_k=CFG.photo_huber, prior=CFG.photo_prior,
-        margin=CFG.photo_margin, f_ratio=CFG.photo_f, min_samples=CFG.photo_min_samples, max_shift=0.5 * 0.2, attribute=CFG.photo_attribution)  # fmt: skip
+        margin=CFG.photo_margin, f_ratio=CFG.photo_f, min_samples=CFG.photo_min_samples, max_shift=0.5 * 0.2, attribute=CFG.photo_attribution,
+        samples_per_obs=CFG.photo_correlation_px / CFG.photo_stride**2)  # fmt: skip
     stats = ph.refine(state, frame_imgs)
     assert stats.sigma == pytest.approx(exp_sigma, rel=1e-9)
     np.testing.assert_array_equal(ph.voxel_choice(), exp_choice)
