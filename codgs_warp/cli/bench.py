@@ -22,13 +22,19 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
     add_decoder_arguments(p)
     p.add_argument("--no-flow", action="store_true", help="skip the optical-flow baseline")
     p.add_argument("--json", default=None, help="JSON output (default bench-<scene>.json); the Pareto PNG is written beside it")
-    p.add_argument("--quick", action="store_true", help="the tiny scene on the CPU, light and medium presets: the smoke test")
+    p.add_argument("--quick", action="store_true", help="the tiny scene on the CPU, light and medium presets: the smoke test "
+                   "(with --zoo: a few frames of each zoo scene)")
+    p.add_argument("--zoo", action="store_true", help="run the scene zoo (codgs_warp.zoo) on the CPU with --presets (default medium), "
+                   "writing --json (default benchmarks/results/zoo_cpu_quality.json)")
+    p.add_argument("--zoo-scenes", default=None, metavar="A,B", help="with --zoo: a comma list of zoo scenes (default all)")
 
 
 def bench_command(args) -> int:
     from ..outputs import write_json
     from ..viz import plot_pareto, save_figure
 
+    if args.zoo:
+        return _zoo_command(args)
     scenes = [s.strip() for s in (args.scene or ("tiny" if args.quick else "panoptic-like")).split(",") if s.strip()]
     presets = [s.strip() for s in args.presets.split(",") if s.strip() and s.strip().lower() != "none"]
     if args.quick and args.presets == "light,medium,heavy":
@@ -64,6 +70,23 @@ def bench_command(args) -> int:
         print(f"\n{scene} on {out['card']} ({out['train_cameras']} train / {out['test_cameras']} test cameras, {out['resolution'][0]}x{out['resolution'][1]}, {out['gaussians']} Gaussians, {out['p_frames']} P-frames)")
         print(format_table(out["rows"]))
         print(f"wrote {json_path} and {png}")
+    return 0
+
+
+def _zoo_command(args) -> int:
+    """``--zoo``: :func:`codgs_warp.zoo.run_zoo`, its JSON written after every scene, the table printed."""
+    from ..outputs import write_json
+    from ..zoo import DEFAULT_ZOO_JSON, format_zoo_table, run_zoo
+
+    presets = ["medium"] if args.presets == "light,medium,heavy" else [s.strip() for s in args.presets.split(",") if s.strip()]
+    path = args.json or DEFAULT_ZOO_JSON
+    if os.path.dirname(path):
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+    out = run_zoo(args.zoo_scenes, presets=presets, device=args.device or "cpu", quick=args.quick, threads=args.threads,
+                  decode_backend=args.decode_backend, on_scene=lambda partial: write_json(partial, path))
+    write_json(out, path)
+    print(format_zoo_table(out))
+    print(f"wrote {path} ({out['wall_s']:.0f} s)")
     return 0
 
 

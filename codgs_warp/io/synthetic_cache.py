@@ -23,10 +23,11 @@ DEMO_NAME = "demo-tiny"
 """Folder of the demo scene in the cache."""
 
 
-def synthetic_dataset(preset: str, *, frames: int, gop: int | None, seed: int = 0, device=None, root: str | None = None, name: str | None = None, progress: bool = True, **encoder) -> str:
+def synthetic_dataset(preset, *, frames: int, gop: int | None, seed: int = 0, device=None, root: str | None = None, name: str | None = None, progress: bool = True, **encoder) -> str:
     """Path of the cached synthetic dataset ``<root>/<name>``, generated once (``root`` default
     :func:`codgs_warp.io.user_cache_dir`, ``name`` default ``<preset>-f<frames>-g<gop>-s<seed>``). ``encoder``:
-    ``x264_preset`` / ``x264_params`` / ``crf`` passed to the synthetic writer.
+    ``x264_preset`` / ``x264_params`` / ``crf`` passed to the synthetic writer. ``preset``: a preset name, or a
+    :class:`~codgs_warp.synth.SynthPreset` (a scene of the zoo), whose every field the cached dataset must then match.
 
     Generation writes to a temporary sibling folder ``<name>.partial<pid>`` renamed into place, so an interrupted
     run leaves no half dataset behind; the folders of killed runs (their process gone) are removed here.
@@ -35,11 +36,17 @@ def synthetic_dataset(preset: str, *, frames: int, gop: int | None, seed: int = 
 
     from ..synth import write_dataset
 
+    spec = None
+    if not isinstance(preset, str):  # a SynthPreset: cached under its name, checked field by field
+        from ..synth.dataset import preset_spec
+
+        spec = preset_spec(preset)
+    label = preset if spec is None else spec["name"]
     root = root or user_cache_dir()
-    name = name or f"{preset}-f{frames}-g{gop or 0}-s{seed}"
+    name = name or f"{label}-f{frames}-g{gop or 0}-s{seed}"
     path = os.path.join(root, name)
     x264_preset = encoder.get("x264_preset")
-    if cached_dataset_ok(path, preset=preset, frames=frames, gop=gop, seed=seed, x264_preset=x264_preset):
+    if cached_dataset_ok(path, preset=label, frames=frames, gop=gop, seed=seed, x264_preset=x264_preset, spec=spec):
         return path
     os.makedirs(root, exist_ok=True)
     _remove_stale_partials(root, name)
@@ -48,7 +55,7 @@ def synthetic_dataset(preset: str, *, frames: int, gop: int | None, seed: int = 
         shutil.rmtree(tmp)
     try:
         write_dataset(tmp, preset=preset, frames=frames, gop=gop, seed=seed, device=device, progress=progress, **encoder)
-        if cached_dataset_ok(path, preset=preset, frames=frames, gop=gop, seed=seed, warn=False, x264_preset=x264_preset):  # another process finished first
+        if cached_dataset_ok(path, preset=label, frames=frames, gop=gop, seed=seed, warn=False, x264_preset=x264_preset, spec=spec):  # another process finished first
             shutil.rmtree(tmp, ignore_errors=True)
         else:
             if os.path.exists(path):
@@ -74,9 +81,11 @@ def _remove_stale_partials(root: str, name: str) -> None:
                 shutil.rmtree(os.path.join(root, entry), ignore_errors=True)
 
 
-def cached_dataset_ok(path: str, *, preset: str, frames: int, gop, seed: int, warn: bool = True, x264_preset: str | None = None) -> bool:
+def cached_dataset_ok(path: str, *, preset: str, frames: int, gop, seed: int, warn: bool = True, x264_preset: str | None = None,
+                      spec: dict | None = None) -> bool:
     """Whether ``path`` holds a complete dataset written with these settings and readable by ``open_dataset``
-    (a stale or damaged cache entry is regenerated, with a warning)."""
+    (a stale or damaged cache entry is regenerated, with a warning). ``spec``: the ``synth_preset`` dict the dataset
+    must have been written with (:func:`codgs_warp.synth.dataset.preset_spec`), or None to check the name only."""
     djson = os.path.join(path, "dataset.json")
     if not os.path.isfile(djson):
         return False
@@ -90,6 +99,8 @@ def cached_dataset_ok(path: str, *, preset: str, frames: int, gop, seed: int, wa
         want = {"preset": preset, "frames": frames, "gop": gop, "seed": seed, "format": DATASET_FORMAT}
         if x264_preset is not None:
             want["x264_preset"] = x264_preset
+        if spec is not None:
+            want["synth_preset"] = spec
         got = {k: info.get(k) for k in want}
         if got != want:
             raise ValueError(f"written with {got}, wanted {want}")

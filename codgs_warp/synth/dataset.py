@@ -28,7 +28,7 @@ import numpy as np
 
 from .scene import MOTION_KINDS, SynthScene, make_scene
 
-__all__ = ["write_dataset", "visible_mask", "DATASET_FORMAT"]
+__all__ = ["write_dataset", "visible_mask", "exposure_cameras", "preset_spec", "DATASET_FORMAT"]
 
 DATASET_FORMAT = 2
 """Version of what :func:`write_dataset` writes, recorded as ``format`` in dataset.json; caches of another version are
@@ -101,27 +101,29 @@ class _EncoderThread:
         return self.summary
 
 
-def visible_mask(means: np.ndarray, scales: np.ndarray, rig, depth: np.ndarray, alpha: np.ndarray) -> np.ndarray:
+def visible_mask(means: np.ndarray, scales: np.ndarray, rig, depth: np.ndarray, alpha: np.ndarray, *, unit: float = 1.0) -> np.ndarray:
     """bool [N]: Gaussians whose centre some camera of ``rig`` sees (in the image, in front, not occluded).
 
     Args:
         means: [N,3] world, metres; scales: [N,3] metres.
         rig: the C cameras of ``depth``.
         depth: [C,H,W] expected depth of a render of these Gaussians, metres; alpha: [C,H,W].
+        unit: the scene's length scale (``SynthPreset.length_scale``): the absolute lengths below (1 cm) are times it,
+            so that a scene in millimetres is judged as the same scene in metres.
 
     A centre counts as seen by camera c where it projects inside the image, the render is opaque there
     (alpha > 0.5) and its camera depth is within ``1 cm + its largest scale + 1% of the depth`` of the rendered
     depth (the surface it lies on is the visible one).
     """
     means = np.asarray(means, dtype=np.float64)
-    tol_g = 0.01 + np.asarray(scales, dtype=np.float64).max(1)
+    tol_g = 0.01 * unit + np.asarray(scales, dtype=np.float64).max(1)
     vis = np.zeros(means.shape[0], bool)
     H, W = rig.height, rig.width
     for c in range(rig.count):
         V, K = rig.viewmats[c], rig.Ks[c]
         pc = means @ V[:3, :3].T + V[:3, 3]
         z = pc[:, 2]
-        ok = z > 0.01
+        ok = z > 0.01 * unit
         zs = np.where(ok, z, 1.0)
         u = K[0, 0] * pc[:, 0] / zs + K[0, 1] * pc[:, 1] / zs + K[0, 2]
         v = K[1, 0] * pc[:, 0] / zs + K[1, 1] * pc[:, 1] / zs + K[1, 2]
@@ -134,6 +136,18 @@ def visible_mask(means: np.ndarray, scales: np.ndarray, rig, depth: np.ndarray, 
         seen = (a > 0.5) & (z[idx] <= d + tol_g[idx] + 0.01 * d)
         vis[idx[seen]] = True
     return vis
+
+
+def exposure_cameras(scene: SynthScene) -> list[int]:
+    """Indices (into the rig) of the cameras whose pictures ``scene.preset.exposure`` changes: its ``cameras``, or every
+    train camera; [] without an exposure change."""
+    exp = scene.preset.exposure
+    if exp is None:
+        return []
+    cams = list(scene.train_indices) if exp.cameras is None else [int(c) for c in exp.cameras]
+    if any(not 0 <= c < scene.rig.count for c in cams):
+        raise ValueError(f"preset '{scene.preset.name}': exposure cameras {cams} outside 0..{scene.rig.count - 1}")
+    return cams
 
 
 def _check_out(out: str, overwrite: bool) -> None:
@@ -224,11 +238,11 @@ def _render_and_encode(out: str, scene: SynthScene, dev, frames: int, i_frames: 
     renders' seconds). On any error the encoders are closed and the error raised."""
     from tqdm import tqdm
 
-    from ..rendering import Rasterizer
+    from ..rendering import DEFAULT_NEAR, Rasterizer
 
     p, names = scene.preset, list(scene.rig.names)
     g = scene.gaussians_at(0, dev)
-    raster = Rasterizer(dev)
+    raster = Rasterizer(dev, near=DEFAULT_NEAR * p.length_scale)  # 1 cm at scale 1, the same in any unit
     cam_arrays = scene.rig.warp_arrays(dev)
     encoders = [
         _EncoderThread(os.path.join(out, "videos", f"{n}.mp4"), fps=p.fps, gop=gop, crf=crf, preset=x264_preset,
@@ -314,6 +328,10 @@ def _write_frame(out: str, scene: SynthScene, t: int, g, raster, cam_arrays, enc
     alpha = buf.alpha.numpy()
     render_s = time.perf_counter() - t0
     clean = np.clip(rgb, 0.0, 1.0) * 255.0
+    if scene.preset.exposure is not None:  # the light of frame t: the captured pictures (and listed test cameras' references)
+        gain, bias = scene.preset.exposure.at(t)
+        cams = exposure_cameras(scene)
+        clean[cams] = np.clip(clean[cams] * np.float32(gain) + np.float32(255.0 * bias), 0.0, 255.0)
     img = (clean + 0.5).astype(np.uint8)
     if noise > 0:
         # float32 draws in place: a third of the time of float64 draws
@@ -326,7 +344,7 @@ def _write_frame(out: str, scene: SynthScene, t: int, g, raster, cam_arrays, enc
     for c, enc in enumerate(encoders):
         enc.put(cap[c])
     train_idx = np.asarray(scene.train_indices)
-    visible = visible_mask(means, scene.scales, scene.train_rig, depth[train_idx], alpha[train_idx])
+    visible = visible_mask(means, scene.scales, scene.train_rig, depth[train_idx], alpha[train_idx], unit=scene.preset.length_scale)
     np.savez(os.path.join(out, "gt", f"{t:06d}.npz"), means=means, quats=quats, visible=visible)
     for c in scene.test_indices:
         cv2.imwrite(os.path.join(out, "gt_images", names[c], f"{t:06d}.png"), img[c][:, :, ::-1])
@@ -367,4 +385,13 @@ def _dataset_info(scene: SynthScene, *, seed, frames, gop, crf, noise, x264_pres
         "bytes_per_frame": {n: s.bytes_per_frame for n, s in zip(names, summaries)},
         "device": str(device),
         "render_s": render_s,
+        "synth_preset": preset_spec(p),
     }
+
+
+def preset_spec(p) -> dict:
+    """The :class:`~codgs_warp.synth.SynthPreset` ``p`` as a JSON-ready dict (``dataset.json`` key ``synth_preset``: what
+    the cache compares, so that a dataset of a changed preset is written again)."""
+    import dataclasses
+
+    return json.loads(json.dumps(dataclasses.asdict(p)))

@@ -15,7 +15,7 @@ import numpy as np
 
 from .geometry import axis_angle_matrix, rot_x, rot_y, rot_z
 
-__all__ = ["StaticPose", "OrbitMotion", "RollMotion", "SpinMotion", "SlideMotion", "FlyInMotion", "Figure", "Bone", "ClothWave"]
+__all__ = ["StaticPose", "OrbitMotion", "RollMotion", "SpinMotion", "SlideMotion", "FlyInMotion", "Figure", "Bone", "ClothWave", "ArmMotion"]
 
 
 @dataclass(frozen=True)
@@ -251,6 +251,44 @@ class Figure:
                 PR, Px = out[b.parent]
                 out[b.name] = (PR @ rots[b.name], Px + PR @ np.asarray(b.offset))
         return out
+
+
+@dataclass(frozen=True)
+class ArmMotion:
+    """A two-segment robot arm: a base turning about the vertical, an upper link pitching at the shoulder (on top of
+    the base) and a forearm pitching at the elbow (at the end of the upper link), each joint oscillating.
+
+    Segment frames (z along the link, from its joint): "base" at ``placement_x`` turned by the yaw, "upper" at the
+    shoulder, ``base_height`` above it, "fore" at the elbow, ``upper_length`` along the upper link. At the defaults
+    the hand moves about 3 cm per frame at 30 fps.
+
+    Attributes:
+        placement_x: [3] foot of the base, metres; placement_yaw: the base's heading at rest, radians.
+        base_height, upper_length: metres.
+        yaw, shoulder, elbow: joint amplitudes, radians (the shoulder and elbow oscillate about 0.5 and 0.9 rad).
+        freq: joint frequency, Hz; fps: frames per second.
+    """
+
+    placement_x: tuple
+    placement_yaw: float = 0.0
+    base_height: float = 0.35
+    upper_length: float = 0.55
+    yaw: float = 0.6
+    shoulder: float = 0.35
+    elbow: float = 0.5
+    freq: float = 0.45
+    fps: float = 30.0
+
+    def poses(self, t: float) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """Each segment's frame in the world at frame ``t`` -> {"base" | "upper" | "fore": (R [3,3], x [3])}."""
+        w = 2 * np.pi * self.freq * t / self.fps
+        R0 = rot_z(self.placement_yaw + self.yaw * np.sin(w))
+        x0 = np.asarray(self.placement_x, dtype=np.float64)
+        R1 = R0 @ rot_x(0.5 + self.shoulder * np.sin(1.3 * w + 0.5))
+        x1 = x0 + R0 @ np.array([0.0, 0.0, self.base_height])
+        R2 = R1 @ rot_x(0.9 + self.elbow * np.sin(1.7 * w + 1.0))
+        x2 = x1 + R1 @ np.array([0.0, 0.0, self.upper_length])
+        return {"base": (R0, x0), "upper": (R1, x1), "fore": (R2, x2)}
 
 
 @dataclass(frozen=True)

@@ -21,21 +21,21 @@ Scales, opacities and colours never change. The number of Gaussians N is constan
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable
 
 import numpy as np
 
 from ..cameras import CameraRig
 from .geometry import quat_from_matrix, quat_mul, rot_z
-from .motion import ClothWave, FlyInMotion, Figure, OrbitMotion, RollMotion, SlideMotion, SpinMotion
+from .motion import ArmMotion, ClothWave, FlyInMotion, Figure, OrbitMotion, RollMotion, SlideMotion, SpinMotion
 from .presets import SynthPreset, get_preset
 from .rigs import make_rig
 from .surfaces import (
     SurfaceSamples, concat_samples, sample_box, sample_capsule, sample_cylinder, sample_disk, sample_dome,
     sample_rect, sample_sphere, splats_from_samples,
 )
-from .textures import make_texture
+from .textures import SMOOTH_KIND, make_texture
 
 __all__ = ["SynthScene", "Part", "make_scene", "MOTION_KINDS"]
 
@@ -296,11 +296,83 @@ def _entering_time(rig: CameraRig, land: np.ndarray, incoming: np.ndarray, radiu
     return enter_frame + (d_in - 0.5 * speed_m_per_frame) / speed_m_per_frame
 
 
+def _texture_factory(p: SynthPreset, rng: np.random.Generator):
+    """``tex(kind, scale)``: a texture drawn from ``rng``; with ``p.textures == "smooth"`` its kind becomes
+    :data:`~codgs_warp.synth.textures.SMOOTH_KIND` (the same draws, so the rest of the scene is unchanged)."""
+    if p.textures == "photographic":
+        return lambda kind, scale: make_texture(kind, rng, scale=scale)
+    if p.textures != "smooth":
+        raise ValueError(f"preset '{p.name}': textures must be 'photographic' or 'smooth', got {p.textures!r}")
+    return lambda kind, scale: replace(make_texture(kind, rng, scale=scale), kind=SMOOTH_KIND)
+
+
+def _add_arm(b: _Builder, arm: ArmMotion, spacing: float, tex) -> None:
+    """The segments of ``arm`` as articulated parts "arm.base" (a cylinder), "arm.upper" (a square link) and "arm.fore"
+    (a thinner link ending in a gripper block), FK evaluated once per frame."""
+    cache: dict = {}
+
+    def poses(t):
+        if cache.get("t") != t:
+            cache["t"] = t
+            cache["p"] = arm.poses(t)
+        return cache["p"]
+
+    rng = b.rng
+    fore_len = 0.8 * arm.upper_length
+    shapes = {
+        "base": sample_cylinder(0.12, arm.base_height, spacing, rng),
+        "upper": sample_box((0.09, 0.09, arm.upper_length), spacing, rng).transformed(np.eye(3), [0.0, 0.0, arm.upper_length / 2]),
+        "fore": concat_samples([sample_box((0.07, 0.07, fore_len), spacing, rng).transformed(np.eye(3), [0.0, 0.0, fore_len / 2]),
+                                sample_box((0.14, 0.1, 0.06), spacing, rng).transformed(np.eye(3), [0.0, 0.0, fore_len + 0.03])]),
+    }
+    for (name, samples), kind in zip(shapes.items(), ("stripes", "tiles", "blobs")):
+        def pose(t, name=name):
+            return poses(t)[name]
+
+        b.add(f"arm.{name}", "articulated", samples, tex(kind, 0.08), pose=pose)
+
+
+def _rescaled(parts: list[Part], p: SynthPreset) -> list[Part]:
+    """``parts`` with ``p.part_speed`` (time scaled per part) and ``p.length_scale`` (positions scaled) applied to their
+    motion; the parts themselves are left as they are (no change at all for a preset without either)."""
+    speed = dict(p.part_speed)
+    s = float(p.length_scale)
+    for name in speed:
+        if not any(q.name == name or q.name.startswith(name + ".") for q in parts):
+            raise ValueError(f"preset '{p.name}': part_speed names no part '{name}' (parts: {sorted({q.name.split('.')[0] for q in parts})})")
+    out = []
+    for q in parts:
+        f = next((float(v) for k, v in speed.items() if q.name == k or q.name.startswith(k + ".")), 1.0)
+        if f == 1.0 and s == 1.0:
+            out.append(q)
+        elif q.deform is not None:
+            def deform(t, uv, fn=q.deform, f=f):
+                pts, R = fn(f * t, uv)
+                return pts * s, R
+
+            out.append(replace(q, deform=deform))
+        else:
+            def pose(t, fn=q.pose, f=f):
+                R, x = fn(f * t)
+                return R, np.asarray(x, dtype=np.float64) * s
+
+            out.append(replace(q, pose=pose))
+    return out
+
+
+def _scaled_rig(rig: CameraRig, s: float) -> CameraRig:
+    """``rig`` for the world scaled by ``s``: the same intrinsics and orientations, camera translations times ``s``."""
+    V = np.array(rig.viewmats, dtype=np.float64, copy=True)
+    V[:, :3, 3] *= s
+    return CameraRig.from_arrays(Ks=rig.Ks, viewmats=V, width=rig.width, height=rig.height, names=list(rig.names),
+                                 where="synthetic rig (scaled)")
+
+
 def _build_dome(p: SynthPreset, rig: CameraRig, rng: np.random.Generator, correction: float = 1.0) -> _Builder:
     s0 = correction * float(np.sqrt(sum(a / m**2 for a, m in _area_estimate("dome")) / p.num_gaussians))
     b = _Builder(rng, s0)
     fps = p.fps
-    tex = lambda kind, scale: make_texture(kind, rng, scale=scale)  # noqa: E731
+    tex = _texture_factory(p, rng)
     # ---- static set
     b.add("dome", "static", sample_dome(6.0, 4.0 * s0, rng), tex("panels", 0.9), pose=_static_pose())
     floor_tex = tex("tiles", 0.5)
@@ -358,6 +430,8 @@ def _build_dome(p: SynthPreset, rig: CameraRig, rng: np.random.Generator, correc
     b.add("thrown_ball", "entering", s, tex("blobs", 0.07),
           pose=FlyInMotion(land=tuple(land), incoming=tuple(incoming), speed=v, t_land=t_land, spin_axis=(1.0, 0.3, 0.2),
                            spin=4.0, roll_direction=(-0.8, -0.6, 0.0), roll_speed=0.8, radius=r, fps=fps).pose)
+    if p.arm:  # on the floor beside the barrel, clear of the slider's circle and the ball's path
+        _add_arm(b, ArmMotion(placement_x=(-0.6, 2.2, 0.0), placement_yaw=-0.4, fps=fps), sd, tex)
     return b
 
 
@@ -375,7 +449,7 @@ def _build_room(p: SynthPreset, rig: CameraRig, rng: np.random.Generator, correc
     s0 = correction * float(np.sqrt(sum(a / m**2 for a, m in _area_estimate("room")) / p.num_gaussians))
     b = _Builder(rng, s0)
     fps = p.fps
-    tex = lambda kind, scale: make_texture(kind, rng, scale=scale)  # noqa: E731
+    tex = _texture_factory(p, rng)
     wall_y = 2.6
     # ---- static set: back wall (normal -y), floor, table with things, shelves
     s = sample_rect(9.0, 3.6, 1.6 * s0, rng)
@@ -439,6 +513,8 @@ def _build_room(p: SynthPreset, rig: CameraRig, rng: np.random.Generator, correc
     b.add("thrown_ball", "entering", s, tex("blobs", 0.06),
           pose=FlyInMotion(land=tuple(land), incoming=tuple(incoming), speed=v, t_land=t_land, spin_axis=(0.2, 1.0, 0.3),
                            spin=5.0, roll_direction=(1.0, -0.1, 0.0), roll_speed=0.25, radius=r, fps=fps).pose)
+    if p.arm:  # on the floor right of the table, in front of the curtain
+        _add_arm(b, ArmMotion(placement_x=(1.35, 0.3, 0.0), placement_yaw=0.3, base_height=0.5, upper_length=0.6, fps=fps), sd, tex)
     return b
 
 
@@ -458,6 +534,14 @@ def make_scene(preset="tiny", *, seed: int = 0) -> SynthScene:
         b = build(p, rig, rng, correction)
     local_means = np.concatenate(b.means)
     local_quats = np.concatenate(b.quats)
+    scales = np.concatenate(b.scales)
+    parts = _rescaled(b.parts, p)
+    if p.length_scale != 1.0:  # the same scene in another unit: every position and size times the factor
+        if not (np.isfinite(p.length_scale) and p.length_scale > 0):
+            raise ValueError(f"preset '{p.name}': length_scale must be a positive finite factor, got {p.length_scale!r}")
+        local_means = local_means * p.length_scale
+        scales = scales * p.length_scale
+        rig = _scaled_rig(rig, p.length_scale)
     test = tuple(int(i) for i in p.test_cameras)
     if any(not 0 <= i < p.num_cameras for i in test):
         raise ValueError(f"preset '{p.name}': test camera indices {test} outside 0..{p.num_cameras - 1}")
@@ -465,6 +549,6 @@ def make_scene(preset="tiny", *, seed: int = 0) -> SynthScene:
     return SynthScene(
         preset=p, seed=int(seed), rig=rig, train_indices=train, test_indices=test,
         local_means=local_means, local_quats=local_quats,
-        scales=np.concatenate(b.scales).astype(np.float32), opacities=np.concatenate(b.opac).astype(np.float32),
-        colors=np.concatenate(b.cols).astype(np.float32), parts=b.parts,
+        scales=scales.astype(np.float32), opacities=np.concatenate(b.opac).astype(np.float32),
+        colors=np.concatenate(b.cols).astype(np.float32), parts=parts,
     )

@@ -13,9 +13,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Texture", "fbm", "value_noise", "make_texture", "TEXTURE_KINDS"]
+__all__ = ["Texture", "fbm", "value_noise", "make_texture", "TEXTURE_KINDS", "SMOOTH_KIND"]
 
 TEXTURE_KINDS = ("tiles", "panels", "wood", "stripes", "plaid", "blobs", "marble", "skin", "fabric")
+SMOOTH_KIND = "smooth"
+"""The kind of the smooth textures (``SynthPreset.textures = "smooth"``): the scene replaces every texture's kind by it,
+keeping its palette and scale. Not one of :data:`TEXTURE_KINDS`, whose kinds all have natural-image statistics."""
 
 
 def _hash3(ix: np.ndarray, iy: np.ndarray, iz: np.ndarray, seed: int) -> np.ndarray:
@@ -82,7 +85,7 @@ class Texture:
     """A solid texture: ``kind`` in :data:`TEXTURE_KINDS`, a palette of colours and feature sizes.
 
     Attributes:
-        kind: the pattern.
+        kind: the pattern (one of :data:`TEXTURE_KINDS`, or :data:`SMOOTH_KIND`).
         palette: [P,3] RGB in [0,1], P >= 3.
         scale: the size of the pattern's main feature (tile, stripe period, blob), metres.
         seed: noise seed.
@@ -99,6 +102,9 @@ class Texture:
         pal = np.asarray(self.palette, dtype=np.float64)
         s, sd = self.scale, self.seed
         mw = max(min_wavelength, 1e-4)
+        if self.kind == SMOOTH_KIND:  # low-frequency shading between two tones: no edge, no detail finer than 2 scales
+            shade = fbm(p, base_wavelength=8.0 * s, min_wavelength=max(mw, 2.0 * s), seed=sd)
+            return np.clip(pal[0][None] + (pal[1] - pal[0])[None] * np.clip(0.5 + 0.3 * shade, 0.0, 1.0)[:, None], 0.02, 0.98)
         detail = fbm(p, base_wavelength=s * 2.0, min_wavelength=mw, seed=sd)
         fine = fbm(p, base_wavelength=max(s * 0.25, 2 * mw), min_wavelength=mw, seed=sd + 7)
 

@@ -1,0 +1,378 @@
+"""The scene zoo: the synthetic scenes the update's presets and defaults are chosen on (``python -m codgs_warp.bench --zoo``).
+
+Three scenes cannot say whether a change carries over to scenes outside them. The zoo is a set of small scenes built
+by :mod:`codgs_warp.synth` that together span what the update meets: a capture dome and a forward-facing rig, 6 to 31
+cameras, photographic and smooth textures, rigid slides and turns, an articulated figure and a robot arm, a waving
+cloth, a part moving more than 10 px per frame, an object entering the views, a light dimming on the train cameras,
+the same scene in millimetres, metres and kilometres, and GOPs of 16 and 300 frames. Every scene is a frozen
+:class:`ZooScene` in :data:`ZOO`, small enough that the whole zoo runs on a 2-core CPU.
+
+:func:`run_zoo` streams each scene (one I-frame, then P-frames; the datasets are generated once and cached like the
+bench's, :mod:`codgs_warp.io.synthetic_cache`) through the static, oracle and DIS-flow baselines and each preset, with
+the bench's own machinery (:class:`codgs_warp.stream.StreamController`, :func:`codgs_warp.benchmark.bench_row`), and
+writes per scene and preset the gain over the static keyframe on the held-out cameras (last frame, mean, worst frame,
+share of the peak kept), ΔSSIM, the moving parts' error against static's, the static content's drift, ms per stage,
+and codec − flow; then the median and the worst scene per preset (:func:`zoo_summary`). On the CPU device every result
+is deterministic and independent of the number of cores (the encoder runs one thread; kernels and decoders give the
+same numbers on any thread count).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import sys
+import time
+import warnings
+from dataclasses import dataclass, replace
+from typing import Any, Sequence
+
+import numpy as np
+
+from .results import json_number
+from .synth.presets import Exposure, SynthPreset, get_preset
+
+__all__ = ["ZooScene", "ZOO", "ZOO_METRICS", "run_zoo", "zoo_summary", "format_zoo_table", "part_image_motion_px", "DEFAULT_ZOO_JSON"]
+
+DEFAULT_ZOO_JSON = os.path.join("benchmarks", "results", "zoo_cpu_quality.json")
+"""Where ``--zoo`` writes its JSON unless told otherwise (relative to the working directory: the repository root)."""
+
+
+@dataclass(frozen=True)
+class ZooScene:
+    """One scene of the zoo: a synthetic preset and how much of it is streamed."""
+
+    name: str
+    """The scene's key in :data:`ZOO` (``--zoo-scenes``)."""
+    synth: SynthPreset
+    """The synthetic scene and its capture (rig, size, textures, unit, exposure, ...); its ``name`` names the cached
+    dataset."""
+    note: str
+    """One line: what the scene is in the zoo for."""
+    covers: tuple[str, ...]
+    """The zoo's axes this scene covers (rig, camera count, textures, motions, units, GOP), for the coverage test."""
+    frames: int = 16
+    """Frames streamed: one I-frame and ``frames - 1`` P-frames (one GOP unless :attr:`gop` is set)."""
+    gop: int | None = None
+    """I-frame period of the encoded streams, frames; None: one I-frame at frame 0 (the whole stream is one GOP)."""
+    quick_frames: int = 6
+    """Frames of ``--quick`` (its own, shorter dataset: for tests)."""
+    seed: int = 0
+    """Scene seed."""
+    fast_part: str | None = None
+    """A part that must move more than 10 px per frame in some train view (checked by the tests, reported in the JSON)."""
+    scaled_from: str | None = None
+    """The zoo scene this one is a rescaled copy of (the same scene in another unit), or None."""
+
+
+def _dome(name: str, cameras: int, *, width: int = 256, height: int = 160, test=(0,), gaussians: int = 8_000, **kw) -> SynthPreset:
+    """A dome preset of the zoo: the tiny preset's field of view (focal 0.7375 x width) at another size."""
+    return SynthPreset(name=f"zoo-{name}", scene="dome", num_cameras=cameras, width=width, height=height, focal=round(0.7375 * width, 1),
+                       test_cameras=tuple(test), num_gaussians=gaussians, **kw)
+
+
+def _room(name: str, cameras: int, *, width: int = 256, height: int = 192, test=(0,), gaussians: int = 8_000, **kw) -> SynthPreset:
+    """A forward-facing room preset of the zoo: the n3dv-like field of view (focal 0.8136 x width), 2.8 m away."""
+    return SynthPreset(name=f"zoo-{name}", scene="room", num_cameras=cameras, width=width, height=height, focal=round(0.8136 * width, 1),
+                       test_cameras=tuple(test), num_gaussians=gaussians, camera_distance=2.8, **kw)
+
+
+def _zoo() -> dict[str, ZooScene]:
+    entries = [
+        ZooScene("dome6-smooth", _dome("dome6-smooth", 6, textures="smooth", enter_frame=6),
+                 "6-camera ring, smooth textures: little image gradient for the codec's search or a photometric fit",
+                 ("dome", "cameras:6", "smooth", "rigid", "articulated", "cloth", "entering", "gop:16")),
+        ZooScene("dome8", _dome("dome8", 8, enter_frame=6),
+                 "8-camera ring, photographic textures: the base of the mm / km copies",
+                 ("dome", "cameras:8", "photographic", "rigid", "articulated", "cloth", "entering", "units:m", "gop:16")),
+        ZooScene("dome8-mm", _dome("dome8-mm", 8, enter_frame=6, length_scale=1e-3),
+                 "dome8 scaled by 1e-3: the same scene in millimetres", ("dome", "units:mm", "gop:16"), scaled_from="dome8"),
+        ZooScene("dome8-km", _dome("dome8-km", 8, enter_frame=6, length_scale=1e3),
+                 "dome8 scaled by 1e3: the same scene in kilometres", ("dome", "units:km", "gop:16"), scaled_from="dome8"),
+        ZooScene("dome8-fast", _dome("dome8-fast", 8, enter_frame=6, part_speed=(("slider", 15.0),)),
+                 "dome8 with the sliding crate 15x faster: more than 10 px per frame in the train views",
+                 ("dome", "fast", "rigid", "gop:16"), fast_part="slider"),
+        ZooScene("dome8-dim", _dome("dome8-dim", 8, enter_frame=6, exposure=Exposure(gain=0.85, bias=0.0, ramp_frames=15)),
+                 "dome8 with the light of the train cameras dimming by 15 % over the GOP (held-out views unchanged)",
+                 ("dome", "exposure", "gop:16")),
+        ZooScene("dome12-arm", _dome("dome12-arm", 12, test=(0, 6), enter_frame=6, arm=True),
+                 "12 cameras on a spiral (perturbed intrinsics), a two-segment robot arm beside the figure",
+                 ("dome", "cameras:12", "photographic", "articulated", "arm", "gop:16")),
+        ZooScene("dome31", _dome("dome31", 31, width=224, height=128, test=(0, 10, 15, 30), enter_frame=6),
+                 "the panoptic-like rig (31 cameras, 4 held out) at 224x128",
+                 ("dome", "cameras:31", "photographic", "rigid", "articulated", "cloth", "entering", "gop:16")),
+        ZooScene("room10-arm", _room("room10-arm", 10, enter_frame=6, arm=True),
+                 "forward-facing 2x5 rig, photographic: turntable, sliding bowl, person, robot arm, curtain",
+                 ("forward", "cameras:10", "photographic", "rigid", "articulated", "arm", "cloth", "entering", "gop:16")),
+        ZooScene("room16-smooth", _room("room16-smooth", 16, textures="smooth", enter_frame=6),
+                 "forward-facing 2x8 rig, smooth textures: depth along the view barely constrained",
+                 ("forward", "cameras:16", "smooth", "rigid", "articulated", "cloth", "entering", "gop:16")),
+        ZooScene("tiny-300", replace(get_preset("tiny"), name="zoo-tiny-300"),
+                 "the tiny preset (160x96, 6 cameras) over a 300-frame GOP", ("dome", "cameras:6", "gop:300"), frames=300),
+    ]
+    return {e.name: e for e in entries}
+
+
+ZOO: dict[str, ZooScene] = _zoo()
+"""The zoo's scenes by name (see the module docstring; ``python -m codgs_warp.bench --zoo`` runs them all)."""
+
+ZOO_METRICS = {
+    # key in a row's "zoo" dict: (what it is, the worse direction)
+    "delta_psnr_last": ("ΔPSNR over static at the last frame, dB", "min"),
+    "delta_psnr": ("ΔPSNR over static, mean over the P-frames, dB", "min"),
+    "delta_ssim": ("ΔSSIM over static, mean over the P-frames", "min"),
+    "delta_ssim_last": ("ΔSSIM over static at the last frame", "min"),
+    "peak_gain": ("largest per-frame ΔPSNR, dB", "min"),
+    "peak_kept": ("last-frame gain / largest per-frame gain", "min"),
+    "worst_gain": ("smallest per-frame ΔPSNR (below 0: worse than static at that frame), dB", "min"),
+    "frames_below_static": ("P-frames with ΔPSNR < -0.05 dB", "max"),
+    "moving_error_ratio_last": ("moving Gaussians' error / static keyframe's, last frame", "max"),
+    "moving_error_ratio": ("moving Gaussians' error / static keyframe's, mean over the P-frames", "max"),
+    "static_drift_mm": ("static Gaussians' error at the last frame, mm at the scene's 1:1 scale", "max"),
+    "codec_minus_flow_last": ("ΔPSNR last of the preset − that of the flow baseline, dB", "min"),
+    "codec_minus_flow": ("mean ΔPSNR of the preset − that of the flow baseline, dB", "min"),
+}
+"""The per-scene figures of each preset (and of the flow baseline) that :func:`zoo_summary` takes the median and the
+worst of: {key: (description, "min" or "max": the direction that is worse)}."""
+
+
+# ---------------------------------------------------------------------------------------------------- ground truth
+def part_image_motion_px(scene, part: str, *, frames: int, cameras: Sequence[int] | None = None) -> np.ndarray:
+    """[frames-1, C] median image motion (pixels) of the Gaussians of ``part`` from frame t to t+1 in each camera
+    (default: the train cameras) of ``scene`` (a :class:`~codgs_warp.synth.SynthScene`), over those in front of the
+    camera and inside its image at both frames; NaN where fewer than 10 % of them are."""
+    cams = list(scene.train_indices if cameras is None else cameras)
+    mask = scene.part_mask(part)
+    rig = scene.rig
+    out = np.full((frames - 1, len(cams)), np.nan)
+    prev = None
+    for t in range(frames):
+        m = scene.state(t)[0][mask].astype(np.float64)
+        uvz = []
+        for c in cams:
+            pc = m @ rig.viewmats[c][:3, :3].T + rig.viewmats[c][:3, 3]
+            z = pc[:, 2]
+            uv = pc[:, :2] / np.where(z > 0, z, 1.0)[:, None] @ rig.Ks[c][:2, :2].T + rig.Ks[c][:2, 2]
+            ok = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < rig.width) & (uv[:, 1] >= 0) & (uv[:, 1] < rig.height)
+            uvz.append((uv, ok))
+        if prev is not None:
+            for j, ((uv0, ok0), (uv1, ok1)) in enumerate(zip(prev, uvz)):
+                ok = ok0 & ok1
+                if ok.sum() >= max(1, 0.1 * ok.size):
+                    out[t - 1, j] = float(np.median(np.linalg.norm(uv1[ok] - uv0[ok], axis=1)))
+        prev = uvz
+    return out
+
+
+# ---------------------------------------------------------------------------------------------------- metrics
+def _zoo_metrics(series: dict[str, Any], static: dict[str, Any], unit: float, row: dict[str, Any]) -> dict[str, Any]:
+    """The zoo's figures of one method from its :func:`~codgs_warp.benchmark.method_series` against static's, and its
+    bench row (for the static content's error); ``unit``: the scene's length scale."""
+    gains = [a - b for a, b in zip(series["psnr_p"], static["psnr_p"])]
+    ssims = [a - b for a, b in zip(series["ssim_p"], static["ssim_p"])]
+    fin = [g for g in gains if math.isfinite(g)]
+    out: dict[str, Any] = {"delta_psnr_per_frame": [json_number(g) for g in gains]}
+    out["delta_psnr_last"] = json_number(gains[-1]) if gains else None
+    out["delta_psnr"] = json_number(np.mean(fin)) if fin else None
+    fs = [s for s in ssims if math.isfinite(s)]
+    out["delta_ssim"] = json_number(np.mean(fs)) if fs else None
+    out["delta_ssim_last"] = json_number(ssims[-1]) if ssims else None
+    peak = max(fin) if fin else None
+    out["peak_gain"] = json_number(peak)
+    out["peak_frame"] = 1 + int(np.nanargmax(gains)) if fin else None
+    out["peak_kept"] = json_number(out["delta_psnr_last"] / peak) if fin and peak > 0.05 and out["delta_psnr_last"] is not None else None
+    out["worst_gain"] = json_number(min(fin)) if fin else None
+    out["worst_frame"] = 1 + int(np.nanargmin(gains)) if fin else None
+    out["frames_below_static"] = int(sum(g < -0.05 for g in fin))
+    pairs = [(a, b) for a, b in zip(series["moving_err_p"], static["moving_err_p"]) if a is not None and b is not None and b > 1e-12]
+    out["moving_error_ratio"] = json_number(np.mean([a / b for a, b in pairs])) if pairs else None
+    last_a, last_b = series["moving_err_p"][-1] if series["moving_err_p"] else None, static["moving_err_p"][-1] if static["moving_err_p"] else None
+    out["moving_error_ratio_last"] = json_number(last_a / last_b) if last_a is not None and last_b and last_b > 1e-12 else None
+    drift = (row.get("motion_error_kinds_mm_last") or {}).get("static")
+    out["static_drift_mm"] = json_number(None if drift is None else drift / unit)
+    out["static_drift_mm_raw"] = json_number(drift)
+    return out
+
+
+def zoo_summary(scenes: list[dict[str, Any]], methods: Sequence[str]) -> dict[str, Any]:
+    """{method: {metric: {"median", "worst", "worst_scene", "scenes"}}} over the scenes, for each key of
+    :data:`ZOO_METRICS` (a method: a preset's label, or "flow")."""
+    out: dict[str, Any] = {}
+    for m in methods:
+        per: dict[str, Any] = {}
+        for key, (_, worse) in ZOO_METRICS.items():
+            vals = []
+            for sc in scenes:
+                row = next((r for r in sc["rows"] if r["label"] == m or (m == "flow" and r.get("method") == "flow")), None)
+                v = None if row is None else row.get("zoo", {}).get(key)
+                if v is not None and math.isfinite(v):
+                    vals.append((v, sc["scene"]))
+            if not vals:
+                per[key] = {"median": None, "worst": None, "worst_scene": None, "scenes": 0}
+                continue
+            w = (min if worse == "min" else max)(vals, key=lambda p: p[0])
+            per[key] = {"median": float(np.median([v for v, _ in vals])), "worst": float(w[0]), "worst_scene": w[1], "scenes": len(vals)}
+        out[m] = per
+    return out
+
+
+# ---------------------------------------------------------------------------------------------------- the runner
+def _selected(scenes) -> list[ZooScene]:
+    if scenes is None:
+        return list(ZOO.values())
+    names = [s.strip() for s in (scenes.split(",") if isinstance(scenes, str) else scenes) if s.strip()]
+    bad = [n for n in names if n not in ZOO]
+    if bad:
+        raise ValueError(f"zoo: unknown scene(s) {', '.join(bad)}; choose from {', '.join(ZOO)}")
+    return [ZOO[n] for n in names]
+
+
+def run_zoo(scenes=None, *, presets: Sequence[str] = ("medium",), device="cpu", quick: bool = False, threads: int | None = None,
+            decode_backend: str = "thread", progress: bool = True, on_scene=None) -> dict[str, Any]:
+    """Stream every scene of the zoo (or those named in ``scenes``: names or a comma list) with the baselines and
+    each preset; returns the JSON dict (``scenes``: one entry per scene with its rows; ``summary``: :func:`zoo_summary`).
+
+    Args:
+        presets: names of :data:`codgs_warp.config.PRESETS`.
+        device: Warp device (default the CPU: quality does not need a GPU, and the CPU's results are deterministic).
+        quick: stream :attr:`ZooScene.quick_frames` frames of each scene (a dataset of its own): for tests.
+        threads, decode_backend: the decoders' (and the flow's) threads and backend (the results do not depend on them).
+        on_scene: called with the partial result after every scene (e.g. to write the JSON as it grows).
+    """
+    from .config import PRESETS
+    from .results import run_info
+
+    entries = _selected(scenes)
+    bad = [p for p in presets if p not in PRESETS]
+    if bad:
+        raise ValueError(f"zoo: unknown preset(s) {', '.join(bad)}; choose from {', '.join(PRESETS)}")
+    say = (lambda msg: sys.stderr.write(f"[zoo] {msg}\n")) if progress else (lambda msg: None)
+    info = run_info(device)
+    t_start = time.perf_counter()
+    out: dict[str, Any] = {
+        "kind": "zoo",
+        "presets": list(presets),
+        "quick": bool(quick),
+        **{k: info[k] for k in ("device", "card", "versions", "commit")},
+        "cpu_count": os.cpu_count(),
+        "threads": threads,
+        "decode_backend": decode_backend,
+        "complete": False,
+        "wall_s": None,
+        "scenes": [],
+        "summary": {},
+        "metrics": {k: d for k, (d, _) in ZOO_METRICS.items()},
+        "notes": "Per scene: one I-frame then P-frames; the baselines (static, oracle, DIS flow lifted through the light preset) in one "
+        "run, each preset in a run of its own, on the CPU device. ΔPSNR / ΔSSIM: on the held-out cameras against the static keyframe; "
+        "peak_kept = last-frame gain / largest per-frame gain (null where the peak is under 0.05 dB); moving_error_ratio = mean error of "
+        "the moving Gaussians / that of the static keyframe; static_drift_mm: static Gaussians' error at the last frame, divided by the "
+        "scene's length_scale (mm of the scene at 1:1); ms: medians over the P-frames. summary: median and worst over the scenes per "
+        "preset (and for the flow baseline).",
+    }
+    for i, entry in enumerate(entries):
+        say(f"[{i + 1}/{len(entries)}] {entry.name}: {entry.note}")
+        out["scenes"].append(_run_scene(entry, presets, device=device, quick=quick, decode={"threads": threads, "decode_backend": decode_backend},
+                                        progress=progress, say=say))
+        out["summary"] = zoo_summary(out["scenes"], list(presets) + ["flow"])
+        out["wall_s"] = time.perf_counter() - t_start
+        if on_scene is not None:
+            on_scene(out)
+    out["complete"] = True
+    out["wall_s"] = time.perf_counter() - t_start
+    return out
+
+
+def _run_scene(entry: ZooScene, presets: Sequence[str], *, device, quick: bool, decode: dict[str, Any], progress: bool, say) -> dict[str, Any]:
+    """One scene: its dataset (cached), the baselines' run, one run per preset; the scene's entry of the zoo JSON."""
+    from .benchmark import _Runner, bench_row, method_series
+    from .config import UpdateConfig
+    from .io import open_dataset
+    from .io.synthetic_cache import synthetic_dataset
+    from .synth import make_scene
+
+    t0 = time.perf_counter()
+    frames = entry.quick_frames if quick else entry.frames
+    path = synthetic_dataset(entry.synth, frames=frames, gop=entry.gop, seed=entry.seed, device=device, progress=progress)
+    dataset_s = time.perf_counter() - t0
+    ds = open_dataset(path)
+    unit = float(entry.synth.length_scale)
+    caught: list[str] = []
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        run = _Runner(ds, device, frames, decode, say)
+        light = UpdateConfig.preset("light")
+        say(f"{entry.name}: baselines static, oracle, flow (DIS through the light preset)")
+        base = run.stream(light, baselines=("static", "oracle", "flow"))
+        static, oracle = method_series(base, "static"), method_series(base, "oracle")
+        rows = []
+        for method, label, cfg in (("static", "static", None), ("oracle", "oracle", None), ("flow", "flow (DIS, light)", light)):
+            r = bench_row(base, method, label=label, group="baseline", config=cfg, static=static, oracle=oracle)
+            r["zoo"] = _zoo_metrics(method_series(base, method), static, unit, r)
+            rows.append(r)
+        flow = rows[-1]["zoo"]
+        for name in presets:
+            say(f"{entry.name}: preset {name}")
+            cfg = UpdateConfig.preset(name)
+            res = run.stream(cfg)
+            r = bench_row(res, "codec", label=name, group="preset", config=cfg, static=static, oracle=oracle)
+            r["zoo"] = _zoo_metrics(method_series(res, "codec"), static, unit, r)
+            rows.append(r)
+        for r in rows[2:]:
+            z = r["zoo"]
+            for key, src in (("codec_minus_flow_last", "delta_psnr_last"), ("codec_minus_flow", "delta_psnr")):
+                z[key] = None if z.get(src) is None or flow.get(src) is None else z[src] - flow[src]
+        caught = sorted({str(x.message).splitlines()[0] for x in w})
+    scene = make_scene(entry.synth, seed=entry.seed)
+    sc: dict[str, Any] = {
+        "scene": entry.name,
+        "note": entry.note,
+        "covers": list(entry.covers),
+        "synth_preset": entry.synth.name,
+        "rig": "dome" if entry.synth.scene == "dome" else "forward",
+        "frames": frames,
+        "p_frames": sum(1 for f in base.frames if f.kind == "P"),
+        "gop": entry.gop,
+        "train_cameras": int(ds.train.count),
+        "test_cameras": int(ds.test.count),
+        "resolution": [int(ds.train.width), int(ds.train.height)],
+        "gaussians": int(scene.num_gaussians),
+        "length_scale": unit,
+        "dataset_s": dataset_s,
+        "wall_s": time.perf_counter() - t0,
+        "warnings": caught,
+        "rows": rows,
+    }
+    if entry.fast_part:
+        px = part_image_motion_px(scene, entry.fast_part, frames=frames)
+        sc["fast_part"] = {"part": entry.fast_part, "px_per_frame_max_view_median": json_number(np.nanmedian(np.nanmax(px, axis=1)))}
+    return sc
+
+
+# ---------------------------------------------------------------------------------------------------- the table
+def _f(v, spec: str) -> str:
+    return "-" if v is None or (isinstance(v, float) and not math.isfinite(v)) else format(v, spec)
+
+
+def format_zoo_table(out: dict[str, Any]) -> str:
+    """The zoo as text: one line per scene and method (flow and the presets), then the median and the worst per preset."""
+    head = ["scene", "method", "dPSNR last", "mean", "worst", "peak kept", "dSSIM", "moving/static", "drift mm", "codec-flow", "update ms"]
+    lines = []
+    for sc in out["scenes"]:
+        for r in sc["rows"]:
+            if r["group"] != "preset" and r["method"] != "flow":
+                continue
+            z = r["zoo"]
+            ms = r.get("ms", {})
+            upd = sum(v for k, v in ms.items() if k in ("depth", "lift", "voxels", "kabsch", "update"))
+            lines.append([sc["scene"], "flow" if r["method"] == "flow" else r["label"], _f(z["delta_psnr_last"], "+.2f"), _f(z["delta_psnr"], "+.2f"),
+                          _f(z["worst_gain"], "+.2f"), _f(None if z["peak_kept"] is None else 100 * z["peak_kept"], ".0f"), _f(z["delta_ssim"], "+.4f"),
+                          _f(z["moving_error_ratio_last"], ".2f"), _f(z["static_drift_mm"], ".2f"), _f(z.get("codec_minus_flow_last"), "+.2f"), _f(upd, ".1f")])
+    for m, per in out.get("summary", {}).items():
+        for stat in ("median", "worst"):
+            g = lambda k: per[k][stat]  # noqa: E731
+            lines.append([f"[{stat}]", m, _f(g("delta_psnr_last"), "+.2f"), _f(g("delta_psnr"), "+.2f"), _f(g("worst_gain"), "+.2f"),
+                          _f(None if g("peak_kept") is None else 100 * g("peak_kept"), ".0f"), _f(g("delta_ssim"), "+.4f"),
+                          _f(g("moving_error_ratio_last"), ".2f"), _f(g("static_drift_mm"), ".2f"), _f(g("codec_minus_flow_last"), "+.2f"), ""])
+    widths = [max(len(h), *(len(ln[i]) for ln in lines)) if lines else len(h) for i, h in enumerate(head)]
+    rows = ["  ".join(c.rjust(w) if i > 1 else c.ljust(w) for i, (c, w) in enumerate(zip(ln, widths))) for ln in [head] + lines]
+    return "\n".join(rows)
