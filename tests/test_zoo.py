@@ -1,0 +1,178 @@
+"""The scene zoo (codgs_warp.zoo): every entry builds, its ground truth is what the entry claims, and ``bench --zoo`` writes
+its JSON."""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from codgs_warp.synth import make_scene
+from codgs_warp.zoo import ZOO, ZOO_METRICS, part_image_motion_px
+
+AXES = {"dome", "forward", "cameras:6", "cameras:31", "photographic", "smooth", "rigid", "articulated", "arm", "cloth", "fast", "entering",
+        "exposure", "units:mm", "units:m", "units:km", "gop:16", "gop:300"}
+"""What the zoo spans together (issue 20, item 7)."""
+
+
+@pytest.fixture(scope="module")
+def scenes():
+    return {name: make_scene(e.synth, seed=e.seed) for name, e in ZOO.items()}
+
+
+def test_the_zoo_spans_every_axis_and_stays_small(scenes):
+    assert len(ZOO) >= 8
+    covered = {c for e in ZOO.values() for c in e.covers}
+    assert AXES <= covered, f"not covered: {sorted(AXES - covered)}"
+    counts = sorted(s.rig.count for s in scenes.values())
+    assert counts[0] == 6 and counts[-1] == 31
+    assert {e.synth.scene for e in ZOO.values()} == {"dome", "room"}
+    assert {e.synth.textures for e in ZOO.values()} == {"photographic", "smooth"}
+    assert {e.frames for e in ZOO.values()} >= {16, 300}
+    for name, s in scenes.items():
+        e = ZOO[name]
+        assert e.name == name and e.synth.name.startswith("zoo-")  # the zoo's datasets never replace the bench's in the cache
+        assert s.num_gaussians <= 8_200, name
+        assert s.rig.width * s.rig.height <= 256 * 192, name
+        if e.frames > 100:
+            assert (s.rig.width, s.rig.height, s.rig.count) == (160, 96, 6)
+        assert s.test_indices and s.train_indices
+        for kind in ("static", "rigid", "articulated"):
+            assert s.kind_mask(kind).any(), (name, kind)
+
+
+def test_entering_object_is_outside_every_view_until_it_enters(scenes):
+    for name in ("dome8", "room10-arm"):
+        s, e = scenes[name], ZOO[name]
+        ball = s.part_mask("thrown_ball")
+        reach = np.linalg.norm(s.local_means[ball], axis=1).max() + 3.0 * s.scales[ball].max()  # the ball's splats, to 3 sigma
+        centre = [s.state(t)[0][ball].mean(0, keepdims=True) for t in range(e.frames)]
+        seen = [bool(s.in_frustum(c, radius=reach).any()) for c in centre]
+        first = seen.index(True)
+        assert 0 < first == e.synth.enter_frame < e.frames - 4, (name, first)
+
+
+def test_fast_part_moves_more_than_10_px_per_frame(scenes):
+    e = ZOO["dome8-fast"]
+    px = part_image_motion_px(scenes["dome8-fast"], e.fast_part, frames=e.frames)
+    per_frame = np.nanmax(px, axis=1)  # the fastest train view of each frame step
+    assert np.all(per_frame > 10.0), per_frame
+    slow = part_image_motion_px(scenes["dome8"], e.fast_part, frames=e.frames)
+    assert np.nanmax(slow) < 3.0  # the same part in the base scene is an ordinary one
+    # the speed-up is in time only: frame 0 is the base scene's, frame t the base scene's frame 15 t for that part
+    m = scenes["dome8"].part_mask("slider")
+    assert np.array_equal(scenes["dome8-fast"].state(0)[0], scenes["dome8"].state(0)[0])
+    np.testing.assert_allclose(scenes["dome8-fast"].state(2)[0][m], scenes["dome8"].state(30)[0][m], atol=1e-5)
+
+
+def test_mm_and_km_entries_are_the_same_scene_scaled(scenes):
+    base = scenes["dome8"]
+    for name, s in (("dome8-mm", 1e-3), ("dome8-km", 1e3)):
+        sc = scenes[name]
+        assert ZOO[name].scaled_from == "dome8" and sc.preset.length_scale == s
+        assert sc.num_gaussians == base.num_gaussians
+        np.testing.assert_array_equal(sc.colors, base.colors)
+        np.testing.assert_array_equal(sc.opacities, base.opacities)
+        np.testing.assert_allclose(sc.scales, base.scales * s, rtol=1e-6)
+        np.testing.assert_array_equal(sc.rig.Ks, base.rig.Ks)
+        np.testing.assert_array_equal(sc.rig.viewmats[:, :3, :3], base.rig.viewmats[:, :3, :3])
+        np.testing.assert_allclose(sc.rig.viewmats[:, :3, 3], base.rig.viewmats[:, :3, 3] * s, rtol=1e-12)
+        for t in (0, 7, 15):
+            (m0, q0), (m1, q1) = base.state(t), sc.state(t)
+            np.testing.assert_allclose(m1, m0 * np.float32(s), rtol=1e-5, atol=1e-6 * s)
+            np.testing.assert_array_equal(q1, q0)
+
+
+def test_mm_and_km_entries_render_the_same_pictures(scenes):
+    from codgs_warp.rendering import DEFAULT_NEAR, Rasterizer
+
+    cams = [0, 3]
+    out = {}
+    for name in ("dome8", "dome8-mm", "dome8-km"):
+        s = scenes[name]
+        raster = Rasterizer("cpu", near=DEFAULT_NEAR * s.preset.length_scale)
+        buf = raster.render(s.gaussians_at(9, "cpu"), s.rig.subset(cams), mode="rgb")
+        out[name] = buf.rgb.numpy()
+    for name in ("dome8-mm", "dome8-km"):
+        assert np.abs(out[name] - out["dome8"]).mean() < 2e-4, name
+
+
+def test_smooth_textures_keep_the_geometry():
+    from codgs_warp.zoo import _dome
+
+    photo = make_scene(_dome("t", 6, gaussians=2_000))
+    smooth = make_scene(_dome("t", 6, gaussians=2_000, textures="smooth"))
+    np.testing.assert_array_equal(smooth.local_means, photo.local_means)
+    np.testing.assert_array_equal(smooth.rig.viewmats, photo.rig.viewmats)
+
+    def grad(s):  # colour difference between nearest neighbours on the floor: edges and detail
+        m = s.part_mask("floor")
+        p, c = s.local_means[m][:400], s.colors[m][:400]
+        d = np.linalg.norm(p[:, None] - p[None], axis=2) + np.eye(len(p)) * 1e9
+        return float(np.abs(c - c[d.argmin(1)]).mean())
+
+    assert grad(smooth) < 0.3 * grad(photo)
+
+
+def test_exposure_dims_the_train_pictures_only(tmp_path):
+    import cv2
+
+    from codgs_warp.synth import write_dataset
+    from codgs_warp.synth.presets import Exposure
+
+    p = replace(ZOO["dome8-dim"].synth, name="zoo-test-dim", width=64, height=40, focal=47.2, num_gaussians=1_500,
+                exposure=Exposure(gain=0.8, bias=0.0, ramp_frames=2))
+    out = write_dataset(tmp_path / "dim", preset=p, frames=3, gop=None, device="cpu", images=True, noise=0.0, progress=False)
+    s = make_scene(p)
+
+    def mean(cam, t):
+        return cv2.imread(os.path.join(out, "ims", str(cam), f"{t:06d}.jpg")).astype(np.float64).mean()
+
+    for c in s.train_indices[:3]:
+        assert abs(mean(c, 2) / mean(c, 0) - 0.8) < 0.03  # mostly static content: the picture is 20 % darker
+        assert abs(mean(c, 1) / mean(c, 0) - 0.9) < 0.03  # half way along the ramp
+    for c in s.test_indices:  # the held-out views keep the light of frame 0
+        ref = [cv2.imread(os.path.join(out, "gt_images", str(c), f"{t:06d}.png")).astype(np.float64).mean() for t in (0, 2)]
+        assert abs(ref[1] / ref[0] - 1.0) < 0.03
+    with open(os.path.join(out, "dataset.json")) as f:
+        assert json.load(f)["synth_preset"]["exposure"]["gain"] == 0.8
+
+
+def test_bench_zoo_quick_writes_the_json(tmp_path):
+    from codgs_warp.cli import main
+
+    path = str(tmp_path / "zoo.json")
+    assert main(["bench", "--zoo", "--quick", "--zoo-scenes", "tiny-300", "--presets", "medium", "--json", path]) == 0
+    with open(path) as f:
+        d = json.load(f)
+    assert d["complete"] and d["quick"] and d["presets"] == ["medium"] and d["device"] == "cpu"
+    (sc,) = d["scenes"]
+    assert sc["scene"] == "tiny-300" and sc["frames"] == ZOO["tiny-300"].quick_frames and sc["p_frames"] == sc["frames"] - 1
+    by = {r["label"]: r for r in sc["rows"]}
+    assert {"static", "oracle", "flow (DIS, light)", "medium"} <= set(by)
+    for label in ("medium", "flow (DIS, light)"):
+        z = by[label]["zoo"]
+        for key in ZOO_METRICS:
+            assert key in z, (label, key)
+        assert len(z["delta_psnr_per_frame"]) == sc["p_frames"]
+        assert z["delta_psnr_last"] == pytest.approx(by[label]["delta_psnr_last"])
+        assert z["worst_gain"] <= z["delta_psnr"] <= z["peak_gain"]
+        assert z["static_drift_mm"] is not None and z["moving_error_ratio_last"] is not None
+    m = by["medium"]["zoo"]
+    assert m["codec_minus_flow_last"] == pytest.approx(m["delta_psnr_last"] - by["flow (DIS, light)"]["zoo"]["delta_psnr_last"])
+    assert by["medium"]["ms"].get("lift") is not None  # ms per stage
+    s = d["summary"]["medium"]["delta_psnr_last"]
+    assert s["median"] == s["worst"] == pytest.approx(m["delta_psnr_last"]) and s["worst_scene"] == "tiny-300"
+    assert "flow" in d["summary"]
+
+
+def test_unknown_zoo_scene_is_refused():
+    from codgs_warp.zoo import run_zoo
+
+    with pytest.raises(ValueError, match="nosuch"):
+        run_zoo("nosuch", progress=False)
+    with pytest.raises(ValueError, match="preset"):
+        run_zoo("dome8", presets=("nosuch",), progress=False)
