@@ -214,6 +214,67 @@ def targets_table(_name: str) -> str:
     return _table(head, rows)
 
 
+def _zoo_rows(d: dict):
+    """(scene entry, row) of every flow and preset row of a zoo JSON, scene by scene."""
+    for sc in d["scenes"]:
+        for r in sc["rows"]:
+            if r.get("group") == "preset" or r.get("method") == "flow":
+                yield sc, r
+
+
+def zoo_scenes_table(name: str) -> str:
+    """The scenes of a zoo JSON (``python -m codgs_warp.bench --zoo``): rig, cameras, size, Gaussians, frames, what for."""
+    d = _load(name)
+    head = ["scene", "rig", "train / test cameras", "size", "Gaussians", "frames", "unit", "what it is for"]
+    rows = []
+    for sc in d["scenes"]:
+        unit = {1e-3: "mm", 1.0: "m", 1e3: "km"}.get(sc.get("length_scale", 1.0), f"×{sc.get('length_scale')}")
+        note = sc["note"]
+        if sc.get("fast_part"):
+            note += f" (measured: {_f(sc['fast_part']['px_per_frame_max_view_median'], '.1f')} px per frame)"
+        rows.append([sc["scene"], sc["rig"], f"{sc['train_cameras']} / {sc['test_cameras']}", f"{sc['resolution'][0]}×{sc['resolution'][1]}",
+                     f"{sc['gaussians']:,}", str(sc["frames"]), unit, note])  # fmt: skip
+    return _table(head, rows)
+
+
+def zoo_table(name: str) -> str:
+    """Per zoo scene, the flow baseline and each preset against the static keyframe on the held-out cameras."""
+    d = _load(name)
+    head = ["scene", "method", "ΔPSNR last (mean)", "worst frame", "peak kept", "ΔSSIM mean", "moving error ÷ static", "static drift",
+            "codec − flow, last (mean)"]  # fmt: skip
+    rows = []
+    for sc, r in _zoo_rows(d):
+        z = r["zoo"]
+        is_flow = r.get("method") == "flow"
+        rows.append([sc["scene"], "flow (DIS, light)" if is_flow else r["label"], f"{_f(z['delta_psnr_last'], '+.2f')} ({_f(z['delta_psnr'], '+.2f')}) dB",
+                     _f(z["worst_gain"], "+.2f"), _pct(z["peak_kept"]), _f(z["delta_ssim"], "+.4f"), _f(z["moving_error_ratio_last"], ".2f"),
+                     _f(z["static_drift_mm"], ".2f") + " mm",
+                     "—" if is_flow else f"{_f(z.get('codec_minus_flow_last'), '+.2f')} ({_f(z.get('codec_minus_flow'), '+.2f')}) dB"])  # fmt: skip
+    return _table(head, rows)
+
+
+def zoo_summary_table(name: str) -> str:
+    """Median and worst scene of a zoo JSON per preset (and for the flow baseline)."""
+    d = _load(name)
+    keys = [("delta_psnr_last", "ΔPSNR last", "+.2f"), ("delta_psnr", "ΔPSNR mean", "+.2f"), ("worst_gain", "worst frame", "+.2f"),
+            ("peak_kept", "peak kept", "%"), ("moving_error_ratio_last", "moving error ÷ static", ".2f"), ("static_drift_mm", "static drift, mm", ".2f"),
+            ("codec_minus_flow_last", "codec − flow, last", "+.2f")]  # fmt: skip
+    head = ["method", "scenes"] + [f"{label}: median / worst" for _, label, _ in keys]
+    rows = []
+    for m, per in d["summary"].items():
+        cells = []
+        for key, _, spec in keys:
+            s = per.get(key) or {}
+            if s.get("median") is None:
+                cells.append("—")
+                continue
+            fmt = _pct if spec == "%" else (lambda v, spec=spec: _f(v, spec))
+            cells.append(f"{fmt(s['median'])} / {fmt(s['worst'])} ({s['worst_scene']})")
+        label = "flow (DIS, light)" if m == "flow" else m
+        rows.append([label, str((per.get("delta_psnr_last") or {}).get("scenes", 0))] + cells)
+    return _table(head, rows)
+
+
 TABLES = {
     # NAME: (function, JSON file under benchmarks/results)
 }
@@ -234,6 +295,8 @@ def _register():
         TABLES[f"render:{card}"] = (render_table, f"render_{card}.json")
     TABLES["decode:H100_host_16cpu"] = (decode_table, "decode_H100_host_16cpu.json")
     TABLES["targets"] = (targets_table, "bench_tiny_cpu_quality.json")
+    for kind, fn in (("zoo", zoo_table), ("zoo-summary", zoo_summary_table), ("zoo-scenes", zoo_scenes_table)):
+        TABLES[kind] = (fn, "zoo_cpu_quality.json")
 
 
 _register()
