@@ -284,10 +284,11 @@ def run_zoo(scenes=None, *, presets: Sequence[str] = ("medium",), device="cpu", 
 
 def _run_scene(entry: ZooScene, presets: Sequence[str], *, device, quick: bool, decode: dict[str, Any], progress: bool, say) -> dict[str, Any]:
     """One scene: its dataset (cached), the baselines' run, one run per preset; the scene's entry of the zoo JSON."""
-    from .benchmark import _Runner, bench_row, method_series
+    from .benchmark import bench_row, method_series
     from .config import UpdateConfig
     from .io import open_dataset
     from .io.synthetic_cache import synthetic_dataset
+    from .stream import StreamController
     from .synth import make_scene
 
     t0 = time.perf_counter()
@@ -299,10 +300,12 @@ def _run_scene(entry: ZooScene, presets: Sequence[str], *, device, quick: bool, 
     caught: list[str] = []
     with warnings.catch_warnings(record=True) as w:
         warnings.simplefilter("always")
-        run = _Runner(ds, device, frames, decode, say)
+        def stream(cfg, **options):
+            return StreamController(ds, cfg, device=device, **decode, **options).run(frames)
+
         light = UpdateConfig.preset("light")
         say(f"{entry.name}: baselines static, oracle, flow (DIS through the light preset)")
-        base = run.stream(light, baselines=("static", "oracle", "flow"))
+        base = stream(light, baselines=("static", "oracle", "flow"))
         static, oracle = method_series(base, "static"), method_series(base, "oracle")
         rows = []
         for method, label, cfg in (("static", "static", None), ("oracle", "oracle", None), ("flow", "flow (DIS, light)", light)):
@@ -313,14 +316,14 @@ def _run_scene(entry: ZooScene, presets: Sequence[str], *, device, quick: bool, 
         for name in presets:
             say(f"{entry.name}: preset {name}")
             cfg = UpdateConfig.preset(name)
-            res = run.stream(cfg)
+            res = stream(cfg)
             r = bench_row(res, "codec", label=name, group="preset", config=cfg, static=static, oracle=oracle)
             r["zoo"] = _zoo_metrics(method_series(res, "codec"), static, unit, r)
             rows.append(r)
-        for r in rows[2:]:
+        for r in rows[2:]:  # the presets against the flow baseline (null for the flow row itself)
             z = r["zoo"]
             for key, src in (("codec_minus_flow_last", "delta_psnr_last"), ("codec_minus_flow", "delta_psnr")):
-                z[key] = None if z.get(src) is None or flow.get(src) is None else z[src] - flow[src]
+                z[key] = None if r["method"] == "flow" or z.get(src) is None or flow.get(src) is None else z[src] - flow[src]
         caught = sorted({str(x.message).splitlines()[0] for x in w})
     scene = make_scene(entry.synth, seed=entry.seed)
     sc: dict[str, Any] = {
