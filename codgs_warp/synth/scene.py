@@ -9,7 +9,8 @@ kind       content
 ========== ======================================================================================
 static     floor, dome / back wall, crates, barrel, bench, table, shelves, a flag pole (never moves)
 rigid      a crate sliding on a circle while spinning, a rolling ball, a spinning propeller
-articulated a dancing humanoid (15 limbs turning about their joints, Gaussians attached to limb frames)
+articulated a dancing humanoid (15 limbs turning about their joints, Gaussians attached to limb frames); with
+           ``preset.arm`` also a two-segment robot arm
 deforming  a waving flag (dome) or curtain (room): non-rigid, each Gaussian follows the surface frame
 entering   a ball thrown in from outside every camera's frustum, visible from ``preset.enter_frame``
 ========== ======================================================================================
@@ -17,6 +18,10 @@ entering   a ball thrown in from outside every camera's frustum, visible from ``
 Gaussian means and quaternions at frame ``t`` are exact: a rigid part moves its Gaussians as
 ``g' = R g_local + x`` and ``q' = q(R) ⊗ q_local``; the flag's Gaussians follow its analytic surface frame.
 Scales, opacities and colours never change. The number of Gaussians N is constant over the sequence.
+
+A preset can also make the textures smooth, scale the whole scene and rig to another unit (``length_scale``) and speed
+up chosen parts (``part_speed``); see :class:`~codgs_warp.synth.presets.SynthPreset`. The scene zoo
+(:mod:`codgs_warp.zoo`) is built from these options.
 """
 
 from __future__ import annotations
