@@ -241,15 +241,18 @@ def zoo_table(name: str) -> str:
     """Per zoo scene, the flow baseline and each preset against the static keyframe on the held-out cameras."""
     d = _load(name)
     head = ["scene", "method", "ΔPSNR last (mean)", "worst frame", "peak kept", "ΔSSIM mean", "moving error ÷ static", "static drift",
-            "codec − flow, last (mean)"]  # fmt: skip
+            "codec − flow, last (mean)", f"update ms ({d.get('card', 'CPU')})"]  # fmt: skip
     rows = []
     for sc, r in _zoo_rows(d):
         z = r["zoo"]
         is_flow = r.get("method") == "flow"
+        ms = r.get("ms", {})
+        upd = sum(ms.get(s, 0.0) for s in ("depth", "lift", "voxels", "kabsch", "update"))
         rows.append([sc["scene"], "flow (DIS, light)" if is_flow else r["label"], f"{_f(z['delta_psnr_last'], '+.2f')} ({_f(z['delta_psnr'], '+.2f')}) dB",
                      _f(z["worst_gain"], "+.2f"), _pct(z["peak_kept"]), _f(z["delta_ssim"], "+.4f"), _f(z["moving_error_ratio_last"], ".2f"),
                      _f(z["static_drift_mm"], ".2f") + " mm",
-                     "—" if is_flow else f"{_f(z.get('codec_minus_flow_last'), '+.2f')} ({_f(z.get('codec_minus_flow'), '+.2f')}) dB"])  # fmt: skip
+                     "—" if is_flow else f"{_f(z.get('codec_minus_flow_last'), '+.2f')} ({_f(z.get('codec_minus_flow'), '+.2f')}) dB",
+                     _f(upd, ".0f") + (f" + {_f(ms['flow'], '.0f')} flow" if ms.get("flow") else "")])  # fmt: skip
     return _table(head, rows)
 
 
