@@ -228,7 +228,7 @@ def _selected(scenes) -> list[ZooScene]:
 
 
 def run_zoo(scenes=None, *, presets: Sequence[str] = ("medium",), device="cpu", quick: bool = False, threads: int | None = None,
-            decode_backend: str = "thread", progress: bool = True, on_scene=None) -> dict[str, Any]:
+            decode_backend: str = "thread", jobs: int = 1, progress: bool = True, on_scene=None) -> dict[str, Any]:
     """Stream every scene of the zoo (or those named in ``scenes``: names or a comma list) with the baselines and
     each preset; returns the JSON dict (``scenes``: one entry per scene with its rows; ``summary``: :func:`zoo_summary`).
 
@@ -237,6 +237,9 @@ def run_zoo(scenes=None, *, presets: Sequence[str] = ("medium",), device="cpu", 
         device: Warp device (default the CPU: quality does not need a GPU, and the CPU's results are deterministic).
         quick: stream :attr:`ZooScene.quick_frames` frames of each scene (a dataset of its own): for tests.
         threads, decode_backend: the decoders' (and the flow's) threads and backend (the results do not depend on them).
+        jobs: scenes streamed at once, each in a process of its own (the CPU device runs a kernel on one core, so on an
+            idle machine 2 jobs take about half the time). The quality does not depend on it; the ms per stage do
+            (compare them between runs with the same ``jobs`` only).
         on_scene: called with the partial result after every scene (e.g. to write the JSON as it grows).
     """
     from .config import PRESETS
@@ -246,6 +249,9 @@ def run_zoo(scenes=None, *, presets: Sequence[str] = ("medium",), device="cpu", 
     bad = [p for p in presets if p not in PRESETS]
     if bad:
         raise ValueError(f"zoo: unknown preset(s) {', '.join(bad)}; choose from {', '.join(PRESETS)}")
+    if isinstance(jobs, bool) or int(jobs) < 1:
+        raise ValueError(f"zoo: jobs must be a positive integer, got {jobs!r}")
+    jobs = min(int(jobs), len(entries))
     say = (lambda msg: sys.stderr.write(f"[zoo] {msg}\n")) if progress else (lambda msg: None)
     info = run_info(device)
     t_start = time.perf_counter()
@@ -257,6 +263,7 @@ def run_zoo(scenes=None, *, presets: Sequence[str] = ("medium",), device="cpu", 
         "cpu_count": os.cpu_count(),
         "threads": threads,
         "decode_backend": decode_backend,
+        "jobs": jobs,
         "complete": False,
         "wall_s": None,
         "scenes": [],
@@ -269,17 +276,52 @@ def run_zoo(scenes=None, *, presets: Sequence[str] = ("medium",), device="cpu", 
         "scene's length_scale (mm of the scene at 1:1); ms: medians over the P-frames. summary: median and worst over the scenes per "
         "preset (and for the flow baseline).",
     }
-    for i, entry in enumerate(entries):
-        say(f"[{i + 1}/{len(entries)}] {entry.name}: {entry.note}")
-        out["scenes"].append(_run_scene(entry, presets, device=device, quick=quick, decode={"threads": threads, "decode_backend": decode_backend},
-                                        progress=progress, say=say))
+    decode = {"threads": threads, "decode_backend": decode_backend}
+    done: dict[int, dict[str, Any]] = {}
+
+    def finished(i: int, sc: dict[str, Any]) -> None:
+        done[i] = sc
+        out["scenes"] = [done[k] for k in sorted(done)]  # in the zoo's order, whatever order they finish in
         out["summary"] = zoo_summary(out["scenes"], list(presets) + ["flow"])
         out["wall_s"] = time.perf_counter() - t_start
         if on_scene is not None:
             on_scene(out)
+
+    if jobs == 1:
+        for i, entry in enumerate(entries):
+            say(f"[{i + 1}/{len(entries)}] {entry.name}: {entry.note}")
+            finished(i, _run_scene(entry, presets, device=device, quick=quick, decode=decode, progress=progress, say=say))
+    else:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        # the longest scenes first, so that no process is left with a long one at the end
+        order = sorted(range(len(entries)), key=lambda i: -_cost(entries[i], quick))
+        with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+            futures = {pool.submit(_scene_job, entries[i].name, tuple(presets), device, quick, decode, progress): i for i in order}
+            for fut in as_completed(futures):
+                i = futures[fut]
+                finished(i, fut.result())
+                say(f"[{len(done)}/{len(entries)}] {entries[i].name} done")
     out["complete"] = True
     out["wall_s"] = time.perf_counter() - t_start
     return out
+
+
+def _cost(entry: ZooScene, quick: bool) -> float:
+    """A scene's relative run time: frames times camera pixels (what the renders and decodes scale with)."""
+    p = entry.synth
+    return (entry.quick_frames if quick else entry.frames) * p.num_cameras * p.width * p.height
+
+
+def _scene_job(name: str, presets: tuple[str, ...], device, quick: bool, decode: dict[str, Any], progress: bool) -> dict[str, Any]:
+    """:func:`_run_scene` of the zoo scene ``name`` in a worker process of ``run_zoo(jobs > 1)`` (no progress bars: they
+    would interleave; one line per step on stderr)."""
+    def say(msg):
+        if progress:
+            sys.stderr.write(f"[zoo {name}] {msg}\n")
+
+    return _run_scene(ZOO[name], presets, device=device, quick=quick, decode=decode, progress=False, say=say)
 
 
 def _run_scene(entry: ZooScene, presets: Sequence[str], *, device, quick: bool, decode: dict[str, Any], progress: bool, say) -> dict[str, Any]:

@@ -176,3 +176,5 @@ def test_unknown_zoo_scene_is_refused():
         run_zoo("nosuch", progress=False)
     with pytest.raises(ValueError, match="preset"):
         run_zoo("dome8", presets=("nosuch",), progress=False)
+    with pytest.raises(ValueError, match="jobs"):
+        run_zoo("dome8", jobs=0, progress=False)

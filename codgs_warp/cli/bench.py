@@ -27,6 +27,8 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--zoo", action="store_true", help="run the scene zoo (codgs_warp.zoo) on the CPU with --presets (default medium), "
                    "writing --json (default benchmarks/results/zoo_cpu_quality.json)")
     p.add_argument("--zoo-scenes", default=None, metavar="A,B", help="with --zoo: a comma list of zoo scenes (default all)")
+    p.add_argument("--jobs", type=int, default=1, metavar="N", help="with --zoo: scenes run at once, one process each (default 1; "
+                   "the quality does not depend on it, the ms do)")
 
 
 def bench_command(args) -> int:
@@ -83,7 +85,7 @@ def _zoo_command(args) -> int:
     if os.path.dirname(path):
         os.makedirs(os.path.dirname(path), exist_ok=True)
     out = run_zoo(args.zoo_scenes, presets=presets, device=args.device or "cpu", quick=args.quick, threads=args.threads,
-                  decode_backend=args.decode_backend, on_scene=lambda partial: write_json(partial, path))
+                  decode_backend=args.decode_backend, jobs=args.jobs, on_scene=lambda partial: write_json(partial, path))
     write_json(out, path)
     print(format_zoo_table(out))
     print(f"wrote {path} ({out['wall_s']:.0f} s)")
