@@ -225,7 +225,8 @@ def _zoo_rows(d: dict):
 def zoo_scenes_table(name: str) -> str:
     """The scenes of a zoo JSON (``python -m codgs_warp.bench --zoo``): rig, cameras, size, Gaussians, frames, what for."""
     d = _load(name)
-    head = ["scene", "rig", "train / test cameras", "size", "Gaussians", "frames", "unit", "what it is for"]
+    head = ["scene", "rig", "train / test cameras", "size", "Gaussians", "frames", "unit", f"run, s ({d.get('card', 'CPU')}, {d.get('cpu_count')} cores)",
+            "what it is for"]  # fmt: skip
     rows = []
     for sc in d["scenes"]:
         unit = {1e-3: "mm", 1.0: "m", 1e3: "km"}.get(sc.get("length_scale", 1.0), f"×{sc.get('length_scale')}")
@@ -233,7 +234,10 @@ def zoo_scenes_table(name: str) -> str:
         if sc.get("fast_part"):
             note += f" (measured: {_f(sc['fast_part']['px_per_frame_max_view_median'], '.1f')} px per frame)"
         rows.append([sc["scene"], sc["rig"], f"{sc['train_cameras']} / {sc['test_cameras']}", f"{sc['resolution'][0]}×{sc['resolution'][1]}",
-                     f"{sc['gaussians']:,}", str(sc["frames"]), unit, note])  # fmt: skip
+                     f"{sc['gaussians']:,}", str(sc["frames"]), unit, _f(sc.get("wall_s"), ".0f"), note])  # fmt: skip
+    jobs = d.get("jobs", 1)
+    rows.append([f"all {len(d['scenes'])}", "", "", "", "", "", "", _f(d.get("wall_s"), ".0f"),
+                 f"the whole run: {', '.join(d['presets'])} and the baselines, {jobs} scene{'s' if jobs > 1 else ''} at a time, datasets cached"])  # fmt: skip
     return _table(head, rows)
 
 
