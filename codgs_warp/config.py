@@ -208,9 +208,13 @@ class UpdateConfig:
     """Refinement: the refined motion's six parameters must lower its voxel's cost by more than this many times what
     six free parameters buy from the residual it leaves (``F 6 C_refined / (n - 6)``, an F test's ratio;
     dimensionless, >= 0): a voxel does not chase residuals its motion cannot explain (occlusions, new content)."""
-    photo_correlation_px: float = 16.0
-    """Refinement: image area, pixels, over which residuals are correlated (the blur and the codec's 4 x 4 transform
-    blocks); the guard counts ``n stride^2 / this`` independent observations of a voxel's n samples (>= 1)."""
+    photo_correlation_px: float = 9.0
+    """Refinement: image area, pixels, over which residuals are correlated (the 3 x 3 blur's footprint; the codec's
+    transform blocks are 4 x 4); the guard counts ``n stride^2 / this`` independent observations of a voxel's n samples
+    (>= 1)."""
+    photo_edge_tol: float | None = 0.02
+    """Refinement: keyframe pixels whose 3 x 3 neighbourhood spans a relative depth step above this (silhouettes,
+    whose colour blends surfaces that move apart) give no reference sample (dimensionless; None = keep them)."""
     photo_min_samples: int = 16
     """Refinement: a voxel with fewer usable reference samples keeps the codec fit (>= 1)."""
     photo_occlusion: bool = True
@@ -287,7 +291,7 @@ class UpdateConfig:
                 raise ValueError(f"UpdateConfig: {name} must be an integer >= {lo}{' and <= 32' if name == 'photo_iterations' else ''}, got {v!r}")
         if not (self.photo_scale > 0) or (self.photo_scale_m is not None and not self.photo_scale_m > 0):
             raise ValueError(f"UpdateConfig: photo_scale (and photo_scale_m when set) must be > 0, got {self.photo_scale}, {self.photo_scale_m}")
-        if not (self.photo_huber > 0) or not (self.photo_prior >= 0) or not (self.photo_margin >= 0) or not (self.photo_f >= 0) or not (self.photo_correlation_px >= 1) or not (self.photo_occlusion_tol > 0):
+        if not (self.photo_huber > 0) or not (self.photo_prior >= 0) or not (self.photo_margin >= 0) or not (self.photo_f >= 0) or not (self.photo_correlation_px >= 1) or (self.photo_edge_tol is not None and not self.photo_edge_tol > 0) or not (self.photo_occlusion_tol > 0):
             raise ValueError("UpdateConfig: photo_huber and photo_occlusion_tol must be > 0, photo_prior and photo_margin >= 0, got "
                              f"{self.photo_huber}, {self.photo_occlusion_tol}, {self.photo_prior}, {self.photo_margin}")
         if self.max_voxels < 1 or self.max_probes < 1:

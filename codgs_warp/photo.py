@@ -90,14 +90,21 @@ class PhotoLevel:
         samples: the ``PhotoSamples`` struct with this level's voxel of every sample.
         voxels: the ``PhotoVoxels`` struct ([V] state, [V, 29] normal equations, [V, 7] costs).
         centre_sum: [V] scratch of the voxel centres.
+        blur_px: radius of the tent blur this level adds to the pictures (0 at the finest level; coarser levels blur in
+            proportion to their voxels, which widens the basin of their steps).
+        lum, grad: [C,H,W] this level's blurred luminance of frame t and its gradient (the finest level uses the
+            refiner's own).
     """
 
     scale_m: float
     gauss_vid: wp.array
     num_voxels: int
+    blur_px: int = 0
     samples: object = None
     voxels: object = None
     centre_sum: wp.array | None = None
+    lum: wp.array | None = None
+    grad: wp.array | None = None
 
 
 class PhotometricRefiner:
@@ -159,12 +166,19 @@ class PhotometricRefiner:
         means = gaussians.means_numpy().astype(np.float64)
         L = int(cfg.photo_levels)
         self.levels = []
+        C, H, W = self._lum.shape
         for lev in range(L):
             size = float(scale_m) * 2.0 ** (L - 1 - lev)
             # each level's cells are centred on the keyframe's reference point (as the codec's voxel grids)
             vid, V = photo_voxel_ids(means, np.asarray(reference, np.float64) - 0.5 * size, size)
-            level = PhotoLevel(scale_m=size, gauss_vid=wp.array(vid, dtype=wp.int32, device=d), num_voxels=V)
+            blur = 0 if lev == L - 1 else 2 ** (L - 1 - lev)
+            level = PhotoLevel(scale_m=size, gauss_vid=wp.array(vid, dtype=wp.int32, device=d), num_voxels=V, blur_px=blur)
             level.voxels, level.centre_sum = self._alloc_voxels(max(V, 1))
+            if blur:
+                level.lum = wp.zeros((C, H, W), dtype=wp.float32, device=d)
+                level.grad = wp.zeros((C, H, W), dtype=wp.vec2, device=d)
+            else:
+                level.lum, level.grad = self._lum, self._grad
             self.levels.append(level)
         self._anchor = wp.vec3d(*[float(x) for x in np.asarray(reference, np.float64)])
         self._key_means = wp.clone(gaussians.means)
@@ -187,12 +201,17 @@ class PhotometricRefiner:
         wp.launch(k.build_photo_samples, dim=(C, Hs, Ws),
                   inputs=[self._key_lum, key_depth, key_alpha, key_id, wp.vec2d(Wd / W, Hd / H), s, float(alpha_threshold),
                           wp.array(K_inv, dtype=wp.mat33d, device=d), wp.array(np.ascontiguousarray(c2w[:, :3, :3]), dtype=wp.mat33d, device=d),
-                          wp.array(np.ascontiguousarray(c2w[:, :3, 3]), dtype=wp.vec3d, device=d), self.levels[0].gauss_vid],
+                          wp.array(np.ascontiguousarray(c2w[:, :3, 3]), dtype=wp.vec3d, device=d), self.levels[0].gauss_vid,
+                          float(cfg.photo_edge_tol or 0.0)],
                   outputs=[point, ref, gid, vid0, cam], device=d)  # fmt: skip
         gid_host = gid.numpy()
         for lev, level in enumerate(self.levels):
             samples = k.PhotoSamples()
             samples.point, samples.ref, samples.gid, samples.cam = point, ref, gid, cam
+            if level.blur_px:  # the reference at this level's blur
+                blurred = self._blurred(self._key_lum, level.blur_px)
+                samples.ref = wp.zeros(P, dtype=wp.float32, device=d)
+                wp.launch(k.sample_reference_luminance, dim=(C, Hs, Ws), inputs=[blurred, s, gid], outputs=[samples.ref], device=d)
             if lev == 0:
                 samples.vid = vid0
             else:  # the same samples, each in its owner's voxel of this level (one host pass per GOP)
@@ -201,6 +220,25 @@ class PhotometricRefiner:
             level.samples = samples
         self.samples = self.levels[-1].samples
         self.ready = True
+
+    def _blurred(self, lum, radius: int, out=None):
+        """``lum`` [C,H,W] under a separable tent blur of ``radius`` pixels (into ``out``, or a new array)."""
+        k = _k()
+        d = self.device
+        if getattr(self, "_blur_tmp", None) is None or self._blur_tmp.shape != lum.shape:
+            self._blur_tmp = wp.zeros(lum.shape, dtype=wp.float32, device=d)
+        out = wp.zeros(lum.shape, dtype=wp.float32, device=d) if out is None else out
+        wp.launch(k.blur_tent, dim=lum.shape, inputs=[lum, int(radius), 0], outputs=[self._blur_tmp], device=d)
+        wp.launch(k.blur_tent, dim=lum.shape, inputs=[self._blur_tmp, int(radius), 1], outputs=[out], device=d)
+        return out
+
+    def prepare_level(self, level, frame) -> None:
+        """Point ``frame`` (a ``PhotoFrame``) at ``level``'s pictures, blurring frame t's luminance for it first."""
+        k = _k()
+        if level.blur_px:
+            self._blurred(self._lum, level.blur_px, out=level.lum)
+            wp.launch(k.luminance_gradient, dim=level.lum.shape, inputs=[level.lum], outputs=[level.grad], device=self.device)
+        frame.lum, frame.grad = level.lum, level.grad
 
     @property
     def num_voxels(self) -> int:
@@ -288,6 +326,7 @@ class PhotometricRefiner:
         prepare_photometric(self, gaussians, frame, exposure=bool(cfg.photo_exposure), min_samples=int(cfg.photo_min_samples), device=d)
         choices = np.zeros(3, np.int64)
         for level in self.levels:  # coarse to fine: each level refines the pose the one above it chose
+            self.prepare_level(level, frame)
             if render_depth is not None:
                 frame.depth = wp.clone(render_depth(gaussians))
                 frame.use_depth = 1

@@ -103,6 +103,47 @@ def blur_luminance(
 
 
 @wp.kernel
+def blur_tent(
+    src: wp.array3d(dtype=wp.float32),  # [C, H, W]
+    radius: int,  # tent radius, pixels (weights radius + 1 - |i|; variance about radius^2 / 6)
+    axis: int,  # 0: along x, 1: along y
+    dst: wp.array3d(dtype=wp.float32),  # [C, H, W] out
+):
+    """One separable pass of a tent blur (edges clamped): the coarse levels of the refinement see the pictures
+    blurred in proportion to their voxels, so a voxel that lags by several pixels is still inside the basin of its
+    Gauss-Newton steps."""
+    c, y, x = wp.tid()
+    H = src.shape[1]
+    W = src.shape[2]
+    acc = float(0.0)
+    wsum = float(0.0)
+    for i in range(-radius, radius + 1):
+        w = float(radius + 1 - wp.abs(i))
+        if axis == 0:
+            acc += w * src[c, y, wp.clamp(x + i, 0, W - 1)]
+        else:
+            acc += w * src[c, wp.clamp(y + i, 0, H - 1), x]
+        wsum += w
+    dst[c, y, x] = acc / wsum
+
+
+@wp.kernel
+def sample_reference_luminance(
+    lum: wp.array3d(dtype=wp.float32),  # [C, H, W] the keyframe's luminance at one level's blur
+    stride: int,
+    gid: wp.array(dtype=wp.int32),  # [P] samples' owners (-1: empty slot)
+    ref: wp.array(dtype=wp.float32),  # [P] out: the luminance at each sample's pixel
+):
+    """The reference luminance of every sample slot (:func:`build_photo_samples`' layout) at a level's blur."""
+    c, j, i = wp.tid()
+    Hs = (lum.shape[1] + stride - 1) // stride
+    Ws = (lum.shape[2] + stride - 1) // stride
+    slot = (c * Hs + j) * Ws + i
+    if gid[slot] >= 0:
+        ref[slot] = lum[c, j * stride, i * stride]
+
+
+@wp.kernel
 def luminance_gradient(
     lum: wp.array3d(dtype=wp.float32),  # [C, H, W] blurred luminance
     grad: wp.array3d(dtype=wp.vec2),  # [C, H, W] out: (d/dx, d/dy), luminance per pixel (Sobel / 8, edges clamped)
@@ -215,13 +256,15 @@ def build_photo_samples(
     cam_R: wp.array(dtype=wp.mat33d),  # [C] camera->world rotation
     cam_c: wp.array(dtype=wp.vec3d),  # [C] camera centre, metres, world
     gauss_vid: wp.array(dtype=wp.int32),  # [N] voxel of each Gaussian's keyframe mean (-1: none)
+    edge_tol: float,  # a pixel whose 3 x 3 neighbours' depth differs by more than this (relative) is a silhouette (<= 0: off)
     sample_point: wp.array(dtype=wp.vec3d),  # [P] out: X_0, the keyframe surface point, metres
     sample_ref: wp.array(dtype=wp.float32),  # [P] out: keyframe luminance at the sample pixel
     sample_gid: wp.array(dtype=wp.int32),  # [P] out: owning Gaussian (-1: no sample in this slot)
     sample_vid: wp.array(dtype=wp.int32),  # [P] out: the owner's voxel (-1: no sample)
     sample_cam: wp.array(dtype=wp.int32),  # [P] out: camera
 ):
-    """One thread per grid pixel (c, j, i) at pixel (i stride, j stride); slot (c Hs + j) Ws + i (fixed, no compaction)."""
+    """One thread per grid pixel (c, j, i) at pixel (i stride, j stride); slot (c Hs + j) Ws + i (fixed, no compaction).
+    With ``edge_tol``, pixels at depth discontinuities of the keyframe (silhouettes) give no sample."""
     c, j, i = wp.tid()
     Hs = (lum.shape[1] + stride - 1) // stride
     Ws = (lum.shape[2] + stride - 1) // stride
@@ -246,6 +289,16 @@ def build_photo_samples(
     v = gauss_vid[g]
     if v < 0:
         return
+    if edge_tol > 0.0:
+        # silhouettes: the pixel's colour blends surfaces that move apart, and its expected depth lies between them;
+        # such a pixel is no sample of one rigid surface
+        for jj in range(3):
+            for ii in range(3):
+                yy = wp.clamp(ky + jj - 1, 0, Hd - 1)
+                xx = wp.clamp(kx + ii - 1, 0, Wd - 1)
+                dn = key_depth[c, yy, xx]
+                if key_alpha[c, yy, xx] < alpha_threshold or wp.abs(dn - d) > edge_tol * d:
+                    return
     sample_point[slot] = back_project(K_inv[c], cam_R[c], cam_c[c], u, wp.float64(d))
     sample_ref[slot] = lum[c, py, px]
     sample_gid[slot] = g

@@ -48,7 +48,7 @@ def luminance_gradient_reference(lum):
     return g
 
 
-def build_samples_reference(lum, depth, alpha, ids, stride, alpha_threshold, Ks, c2w, gauss_vid):
+def build_samples_reference(lum, depth, alpha, ids, stride, alpha_threshold, Ks, c2w, gauss_vid, edge_tol=None):
     """Per grid slot (c, j, i): (X_0 [3], ref, gid, vid) or gid = vid = -1. Returns arrays over the slots."""
     C, H, W = lum.shape
     Hd, Wd = depth.shape[1:]
@@ -68,6 +68,10 @@ def build_samples_reference(lum, depth, alpha, ids, stride, alpha_threshold, Ks,
                 d, a, g = depth[c, ky, kx], alpha[c, ky, kx], ids[c, ky, kx]
                 if d <= 0 or a < alpha_threshold or g < 0 or gauss_vid[g] < 0:
                     continue
+                if edge_tol:
+                    nb = [(min(max(ky + jj, 0), Hd - 1), min(max(kx + ii, 0), Wd - 1)) for jj in (-1, 0, 1) for ii in (-1, 0, 1)]
+                    if any(alpha[c, y, x] < alpha_threshold or abs(depth[c, y, x] - d) > edge_tol * d for y, x in nb):
+                        continue  # a silhouette pixel
                 ray = Kinv @ np.array([u[0], u[1], 1.0])
                 pts[slot] = c2w[c][:3, :3] @ (ray * d) + c2w[c][:3, 3]
                 ref[slot] = lum[c, py, px]

@@ -121,11 +121,12 @@ def test_samples_match_their_twin(device):
     vid = ph.gauss_voxel
     c2w = np.stack([np.linalg.inv(v) for v in rig.viewmats])
     pts, ref, gid, v = build_samples_reference(lum, buf.depth.numpy(), buf.alpha.numpy(), buf.gaussian_id.numpy(), CFG.photo_stride,
-                                               CFG.alpha_threshold, rig.Ks, c2w, vid)  # fmt: skip
+                                               CFG.alpha_threshold, rig.Ks, c2w, vid, CFG.photo_edge_tol)  # fmt: skip
     got_gid = ph.samples.gid.numpy()
     np.testing.assert_array_equal(got_gid, gid)
     ok = gid >= 0
     assert ok.sum() > 1000  # the floor fills most of every view
+    assert (gid < 0).sum() > (got_gid < -1).sum()  # some pixels are silhouettes (the box's border)
     np.testing.assert_array_equal(ph.samples.vid.numpy(), v)
     np.testing.assert_allclose(ph.samples.point.numpy()[ok], pts[ok], atol=1e-9)  # float64 back-projection
     np.testing.assert_allclose(ph.samples.ref.numpy()[ok], ref[ok], atol=1e-6)
