@@ -38,6 +38,8 @@ Results and their JSON (``metrics.json``) are :mod:`codgs_warp.results`.
 
 from __future__ import annotations
 
+import dataclasses
+
 import math
 import os
 import time
@@ -104,6 +106,9 @@ class StreamController:
         threads: decoder threads (or processes) of the MultiViewReader (None: its default).
         decode_backend: "thread" or "process" (spawned decoder processes; see ``codgs_warp.codec.multiview``).
         flow_preset: DIS preset of the flow baseline.
+        flow_photo: the flow baseline's update runs the photometric refinement of ``config`` too ("flow+photo": the
+            flow vectors through the same closed loop as the codec's, so the codec's advantage is measured at equal
+            design); False (default): the open-loop flow update of the paper's comparison.
         near: near plane of every render (the updates' depth and the test views), metres, or "auto": at every
             keyframe, :func:`codgs_warp.rendering.scene_near_plane` of that keyframe for the train and test cameras
             (a fraction of their distance to the scene, so that a scene in millimetres renders as one in metres).
@@ -126,6 +131,7 @@ class StreamController:
         threads: int | None = None,
         decode_backend: Literal["thread", "process"] = "thread",
         flow_preset: str = "medium",
+        flow_photo: bool = False,
         near: float | Literal["auto"] = "auto",
         alignment_check: bool = True,
         min_alignment_psnr: float | None = None,
@@ -151,6 +157,7 @@ class StreamController:
         self.methods = ("codec",) + baselines
         self.evaluate, self.keep_renders = evaluate, keep_renders
         self.threads, self.decode_backend, self.flow_preset = threads, decode_backend, flow_preset
+        self.flow_photo = bool(flow_photo)
         if near != "auto":
             from .rendering import check_near
 
@@ -255,7 +262,7 @@ class StreamController:
             if up is not None:
                 # scene length scale, voxel grid origins and floor from this keyframe; the photometric refinement's
                 # reference samples from the decoded I-frame pictures of the train cameras
-                up.set_keyframe(g, images=self._key_images if up is self._updater else None)
+                up.set_keyframe(g, images=self._key_images if (up is self._updater or self.flow_photo) else None)
         self._gt_ok, self._visible, self._kinds = ground_truth_labels(self.dataset, g.count, warn_mismatch="oracle" in self.baselines or self.evaluate)
 
     def _set_near(self, g: Gaussians) -> None:
@@ -362,8 +369,10 @@ class StreamController:
 
         self._updater = MotionUpdater(self.config, self.train, device=self.device, timing=True)
         if "flow" in self.baselines:
-            # the flow baseline is the paper's open-loop comparison: its update never reads the pictures
-            self._flow_updater = MotionUpdater(self.config.with_(photo_iterations=0), self.train, device=self.device, timing=True)
+            # the flow baseline is the paper's open-loop comparison (its update never reads the pictures), unless
+            # flow_photo puts it through the same closed loop as the codec's
+            flow_cfg = self.config if self.flow_photo else self.config.with_(photo_iterations=0)
+            self._flow_updater = MotionUpdater(flow_cfg, self.train, device=self.device, timing=True)
         self._rasterizer = Rasterizer(device=self.device)
         self._test_arrays = self.test.warp_arrays(self.device)
 
@@ -574,6 +583,8 @@ class StreamController:
         mfs = {m: MethodFrame() for m in self.methods}
         if kind == "I" or not self.states:
             self._key_images = [m.image for m in frame.motions] if self.config.photo_iterations > 0 else None
+            if self._key_images is not None and any(im is None for im in self._key_images):
+                self._key_images = None  # a reader without pictures (the refinement then warns once and stays off)
             is_key = self._keyframe(t, mfs, decode_ms)
         else:
             is_key = False
@@ -655,6 +666,8 @@ class StreamController:
         if self._flow is None:
             self._flow = FlowEstimator(self.train.count, preset=self.flow_preset, threads=self.threads)
         fm = self._flow(images, self._prev_images, t)
+        if self.flow_photo:  # the closed loop reads frame t's pictures
+            fm = [dataclasses.replace(m, image=im) for m, im in zip(fm, images)]
         mf.ms["flow"] = (time.perf_counter() - t0) * 1000.0
         ms, mf.skipped, mf.stats = self._step(self._flow_updater, "flow", fm, t)
         mf.ms.update(ms)

@@ -256,3 +256,63 @@ def test_missing_or_wrong_pictures_raise_clear_errors(device):
 def test_photo_config_is_validated(bad):
     with pytest.raises(ValueError, match="photo_"):
         UpdateConfig(**bad)
+
+
+@pytest.fixture(scope="module")
+def tiny4(tmp_path_factory):
+    from codgs_warp.synth import write_dataset
+
+    root = tmp_path_factory.mktemp("tiny4") / "scene"
+    write_dataset(str(root), preset="tiny", frames=4, gop=None, seed=0, device="cpu")
+    return str(root)
+
+
+def _stream_state(path, cfg, *, scramble_test=False):
+    from codgs_warp.io import open_dataset
+    from codgs_warp.stream import StreamController
+
+    ds = open_dataset(path)
+    if scramble_test:  # the held-out cameras' pictures replaced by noise: the update must not see them
+        noise = np.random.default_rng(3)
+        real = ds.reference_images
+        ds.reference_images = lambda t: noise.integers(0, 256, size=np.asarray(real(t)).shape, dtype=np.uint8)
+    ctl = StreamController(ds, cfg, device="cpu", baselines=("static",))
+    res = ctl.run()
+    return ctl.gaussians.means_numpy(), ctl.gaussians.quats_numpy(), res
+
+
+def test_held_out_pictures_never_move_a_gaussian(tiny4):
+    # test-camera isolation: the refinement reads the train cameras' decoded pictures only; replacing the held-out
+    # pictures changes the metrics but leaves every Gaussian bit for bit where it was
+    cfg = UpdateConfig.preset("medium-photo")
+    m0, q0, r0 = _stream_state(tiny4, cfg)
+    m1, q1, r1 = _stream_state(tiny4, cfg, scramble_test=True)
+    np.testing.assert_array_equal(m0, m1)
+    np.testing.assert_array_equal(q0, q1)
+    assert r0.frames[-1].methods["codec"].psnr != r1.frames[-1].methods["codec"].psnr
+    photo = [f.methods["codec"].stats["photo"] for f in r0.frames[1:]]
+    assert all(p is not None and p["samples"] > 0 for p in photo)  # the refinement ran on every P-frame
+
+
+def test_refinement_off_is_the_open_loop_update(tiny4):
+    # photo_iterations = 0 is the open-loop update bit for bit (the refinement is an addition), and no pictures are
+    # decoded for it
+    m0, q0, _ = _stream_state(tiny4, UpdateConfig.preset("medium"))
+    m1, q1, r1 = _stream_state(tiny4, UpdateConfig.preset("medium-photo", photo_iterations=0))
+    np.testing.assert_array_equal(m0, m1)
+    np.testing.assert_array_equal(q0, q1)
+    assert all(f.methods["codec"].stats is None or f.methods["codec"].stats.get("photo") is None for f in r1.frames)
+
+
+def test_flow_photo_puts_the_flow_baseline_through_the_closed_loop(tiny4):
+    # flow_photo: the flow baseline's vectors go through the same refinement (its stats carry the refinement's);
+    # without it the flow baseline stays open loop
+    from codgs_warp.io import open_dataset
+    from codgs_warp.stream import StreamController
+
+    for flow_photo in (False, True):
+        ctl = StreamController(open_dataset(tiny4), UpdateConfig.preset("medium-photo"), device="cpu", baselines=("static", "flow"),
+                               flow_photo=flow_photo)  # fmt: skip
+        res = ctl.run()
+        photo = [f.methods["flow"].stats.get("photo") for f in res.frames[1:]]
+        assert all((p is not None) == flow_photo for p in photo), flow_photo
