@@ -17,6 +17,11 @@ codec              the codec vectors through the configured lift from the true s
                    anchor="keyframe", the anchor restarted at t-1's truth: a one-frame chain at its exact depth)
 codec_loose        the same with the validity tests relaxed (floor 3, K = 1, no significance test)
 codec_gop          the stream itself: the codec vectors applied frame after frame from the keyframe (lag compounds)
+photo              codec, then the photometric refinement against frame t's decoded train pictures, its reference
+                   samples from frame t-1's pictures at t-1's truth (the configuration's refinement, or 3 iterations
+                   of it where the configuration has none): one frame of the closed loop
+photo_gop          the closed-loop stream: codec + refinement frame after frame from the keyframe (reference samples
+                   from the keyframe's pictures)
 =================  ===================================================================================================
 
 Per rung and frame: ``share`` = 1 - mean |g' - g_t| / mean |g_{t-1} - g_t| over the moving Gaussians (for codec_gop
@@ -41,7 +46,8 @@ import warnings
 import numpy as np
 
 DATASET_FRAMES = 16
-RUNGS = ("3d_all", "3d_visible", "ray_visible", "2d_true_depth", "codec", "codec_loose", "codec_gop")
+RUNGS = ("3d_all", "3d_visible", "ray_visible", "2d_true_depth", "codec", "codec_loose", "codec_gop", "photo", "photo_gop")
+PHOTO_RUNGS = ("photo", "photo_gop")
 
 
 def _quat_to_rot(q: np.ndarray) -> np.ndarray:
@@ -141,7 +147,7 @@ def run_ladder(scene: str, configs, *, frames: int = 16, device="cpu", rungs=RUN
     static = kinds["static"]
     moving = ~static
     gts = [ds.ground_truth(t) for t in range(frames)]
-    with MultiViewReader(list(ds.train_videos), names=list(train.names)) as reader:
+    with MultiViewReader(list(ds.train_videos), names=list(train.names), with_images=any(r in PHOTO_RUNGS for r in rungs)) as reader:
         motions = [f.motions for f in reader]
     motions = motions[:frames]
     raster = Rasterizer(device)
@@ -168,11 +174,15 @@ def run_ladder(scene: str, configs, *, frames: int = 16, device="cpu", rungs=RUN
     for label, cfg in configs.items():
         say(f"{label}: per-frame rungs")
         rows = {r: [] for r in RUNGS}
-        up = {r: MotionUpdater(cfg, train, device=device) for r in RUNGS}
+        up = {r: MotionUpdater(cfg, train, device=device) for r in RUNGS if r not in PHOTO_RUNGS}
         loose = cfg.with_(tau_obs="fixed", tau_min=3.0, tau_0=3.0, consensus=1, significance=None)
         up["codec_loose"] = MotionUpdater(loose, train, device=device)
-        for u in up.values():
-            u.set_keyframe(key)
+        photo_cfg = cfg if cfg.photo_iterations > 0 else cfg.with_(photo_iterations=3)
+        for r in PHOTO_RUNGS:
+            up[r] = MotionUpdater(photo_cfg, train, device=device)
+        for r, u in up.items():
+            u.set_keyframe(key, images=[m.image for m in motions[0]] if r in PHOTO_RUNGS else None)
+        g_photo_gop = key.copy()
         g_gop = key.copy()
         for t in range(1, frames):
             m0, q0 = gts[t - 1]
@@ -207,19 +217,23 @@ def run_ladder(scene: str, configs, *, frames: int = 16, device="cpu", rungs=RUN
                 keep = okd & (ds_ > 0)
                 feeds["2d_true_depth"] = (_back_project(train, c_v[keep], us[keep], ds_[keep]), _back_project(train, c_v[keep], u_v[keep], ds_[keep]), c_v[keep])
             for rung in rungs:
-                if rung == "codec_gop":
-                    g, start_err, start_psnr = g_gop, err(key.means_numpy(), t, moving), static_psnr[t]
+                if rung in ("codec_gop", "photo_gop"):
+                    g = g_gop if rung == "codec_gop" else g_photo_gop
+                    start_err, start_psnr = err(key.means_numpy(), t, moving), static_psnr[t]
                     with warnings.catch_warnings():
                         warnings.simplefilter("ignore")
                         st = up[rung].step(g, motions[t])
                 else:
-                    if rung not in feeds and rung not in ("codec", "codec_loose"):
+                    if rung not in feeds and rung not in ("codec", "codec_loose", "photo"):
                         continue
                     g = state(m0, q0)
                     start_err, start_psnr = err(m0, t, moving), prev_psnr[t]
                     with warnings.catch_warnings():
                         warnings.simplefilter("ignore")
-                        if rung in ("codec", "codec_loose"):
+                        if rung == "photo":  # one frame of the closed loop from t-1's truth and pictures
+                            up[rung].set_keyframe(g, images=[m.image for m in motions[t - 1]])
+                            st = up[rung].step(g, motions[t])
+                        elif rung in ("codec", "codec_loose"):
                             if cfg.anchor == "keyframe":  # a one-frame chain: the anchor restarts at t-1's truth
                                 up[rung].set_keyframe(g)
                             st = up[rung].step(g, motions[t])
