@@ -42,8 +42,9 @@ class PhotoStats:
         samples: reference samples usable at all three candidate poses.
         voxels_keyframe / voxels_codec / voxels_refined: voxels whose choice was the keyframe pose, the codec fit, the
             refined correction.
-        psnr_static / psnr_codec / psnr_refined / psnr_chosen: luminance PSNR (dB, peak 1) of the samples at the
-            keyframe pose (the static keyframe), the codec fit, the refined pose, and the pose each voxel kept.
+        psnr_static / psnr_codec / psnr_refined / psnr_chosen: luminance PSNR (dB, peak 1) of the finest level's
+            samples at the keyframe pose (the static keyframe), the pose that level started from (the codec fit, or
+            with several levels the coarser levels' choice), its refined pose, and the pose each voxel kept.
     """
 
     sigma: float
@@ -347,12 +348,10 @@ class PhotometricRefiner:
                               min_samples=int(cfg.photo_min_samples), attribute=bool(cfg.photo_attribution),
                               gauss_state=gauss_state if cfg.photo_hold else None, device=d)  # fmt: skip
             choices += self._choices.numpy()
-            if level is self.levels[0]:
-                first = self._totals.numpy().copy()
-        tot = self._totals.numpy()
+        tot = self._totals.numpy()  # the finest level's: its samples at the pictures' own blur
         n = float(tot[3])
         self.last = PhotoStats(sigma=float(self._sigma.numpy()[0]), samples=int(n), voxels_keyframe=int(choices[0]), voxels_codec=int(choices[1]),
-                               voxels_refined=int(choices[2]), psnr_static=_psnr(first[0], first[3]), psnr_codec=_psnr(first[1], first[3]),
+                               voxels_refined=int(choices[2]), psnr_static=_psnr(tot[0], n), psnr_codec=_psnr(tot[1], n),
                                psnr_refined=_psnr(tot[2], n), psnr_chosen=_psnr(tot[4], n))  # fmt: skip
         return self.last
 

@@ -1,0 +1,132 @@
+"""The photometric refinement's cost per P-frame (codgs_warp/photo.py, kernels/photo.py), stage by stage.
+
+A synthetic scene (panoptic-like by default: 31 cameras, 27 train at 640x360, 200k Gaussians) gives the keyframe, its
+rendered train pictures (the decoded I-frame's stand-in) and the pictures of frame 1 (the ground truth moved one frame);
+the refiner then refines the keyframe pose against frame 1 (the worst case: the codec fit missed everything). Timed with
+device synchronisation around each part: ``upload`` (pictures to the device), ``prepare`` (blur, gradient, noise),
+``depth`` (the occlusion tests' depth renders: the codec-updated and the tentatively refined model, per level),
+``refine`` (normal equations and solves), ``guard`` (costs, choice, move); ``total`` is one call of
+``PhotometricRefiner.refine``. Medians over ``--runs`` after ``--warmup`` calls; the result is checked first (the
+refinement raises the train views' luminance PSNR over the keyframe pose's).
+
+Floors (the stage moves, per iteration, the samples' 48 bytes and 2 bilinear reads of 16 bytes, and atomically adds 29
+float64 terms per sample into its voxel): printed beside the times as bytes at ``--bandwidth-gbs``.
+
+    python benchmarks/photo.py --device cuda:0 --json benchmarks/results/photo_<card>.json
+    python benchmarks/photo.py --device cpu --quick           # the tiny scene, a smoke run
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+
+def _timed(fn, device):
+    import warp as wp
+
+    wp.synchronize_device(device)
+    t0 = time.perf_counter()
+    out = fn()
+    wp.synchronize_device(device)
+    return out, (time.perf_counter() - t0) * 1e3
+
+
+def run(scene_name: str, device: str, runs: int, warmup: int, presets) -> dict:
+    import warp as wp
+
+    from codgs_warp.config import UpdateConfig, scene_length_scale
+    from codgs_warp.photo import PhotometricRefiner
+    from codgs_warp.rendering import Rasterizer
+    from codgs_warp.results import run_info
+    from codgs_warp.synth import make_scene
+
+    sc = make_scene(scene_name, seed=0)
+    rig = sc.train_rig
+    g0 = sc.keyframe(device)
+    g1 = sc.gaussians_at(1, device)
+    rast = Rasterizer(device)
+    C, H, W = len(rig), rig.height, rig.width
+
+    def pictures(g):
+        buf = rast.render(g, rig, mode="rgb")
+        rgb = buf.rgb.numpy().reshape(C, H, W, 3)
+        return [np.clip(np.round(rgb[c] * 255.0), 0, 255).astype(np.uint8) for c in range(C)]
+
+    key_pics, pics = pictures(g0), pictures(g1)
+    buf = rast.render(g0, rig, mode="depth+id")
+    maps = (wp.clone(buf.depth), wp.clone(buf.alpha), wp.clone(buf.gaussian_id))
+    means = g0.means_numpy().astype(np.float64)
+    L = scene_length_scale(means)
+    depth_rast = Rasterizer(device)
+    rows = []
+    for name in presets:
+        cfg = UpdateConfig.preset(name) if ":" not in name else UpdateConfig.preset(name.split(":")[0], **json.loads(name.split(":", 1)[1]))
+        if cfg.photo_iterations == 0:
+            cfg = cfg.with_(photo_iterations=3)
+        ph = PhotometricRefiner(cfg, rig, wp.get_device(device))
+        ph.set_keyframe(g0, key_pics, *maps, reference=np.median(means, axis=0), scale_m=cfg.photo_scale_metres(L), alpha_threshold=cfg.alpha_threshold,
+                        near=0.05 * L)  # fmt: skip
+        render = (lambda g: depth_rast.render(g, rig, mode="depth").depth) if cfg.photo_occlusion else None
+        state = g0.copy()
+        stats = ph.refine(state, pics, render_depth=render)
+        if not stats.psnr_chosen >= stats.psnr_static:
+            raise SystemExit(f"photo bench: the refinement lowered the train views' PSNR ({stats.psnr_static:.2f} -> {stats.psnr_chosen:.2f} dB)")
+        totals, depth_ms = [], []
+        for i in range(warmup + runs):
+            state = g0.copy()
+            _, ms = _timed(lambda: ph.refine(state, pics, render_depth=render), device)
+            if i >= warmup:
+                totals.append(ms)
+        if render is not None:
+            for _ in range(max(runs, 1)):
+                _, ms = _timed(lambda: render(g0), device)
+                depth_ms.append(ms)
+        levels = int(cfg.photo_levels)
+        P = ph.num_samples
+        per_iter_bytes = P * (48 + 2 * 16) + ph.num_voxels * 29 * 8
+        bytes_frame = per_iter_bytes * cfg.photo_iterations * levels + C * H * W * (3 + 4 + 8) * (1 + levels)
+        rows.append({
+            "preset": name, "samples": int(P), "voxels": int(ph.num_voxels), "levels": levels, "iterations": int(cfg.photo_iterations),
+            "occlusion": bool(cfg.photo_occlusion), "total_ms": float(np.median(totals)), "total_ms_p10_p90": [float(np.percentile(totals, 10)), float(np.percentile(totals, 90))],
+            "depth_render_ms": float(np.median(depth_ms)) if depth_ms else 0.0, "depth_renders": (2 * levels) if render is not None else 0,
+            "bytes_per_frame": int(bytes_frame), "psnr_static": stats.psnr_static, "psnr_chosen": stats.psnr_chosen, "voxels_refined": stats.voxels_refined,
+        })  # fmt: skip
+        print(f"{name}: {rows[-1]['total_ms']:.2f} ms per P-frame ({P} samples, {ph.num_voxels} voxels, {levels} level(s), "
+              f"{rows[-1]['depth_renders']} depth renders of {rows[-1]['depth_render_ms']:.2f} ms); train luminance PSNR "
+              f"{stats.psnr_static:.2f} -> {stats.psnr_chosen:.2f} dB; {bytes_frame / 1e6:.1f} MB moved")
+    info = run_info(device)
+    return {"scene": scene_name, "train_cameras": C, "resolution": [W, H], "gaussians": int(g0.count), **{k: info[k] for k in ("device", "card", "versions", "commit")},
+            "runs": runs, "warmup": warmup, "rows": rows, "notes": __doc__.split("\n\n")[1]}  # fmt: skip
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--scene", default="panoptic-like")
+    p.add_argument("--device", default="cuda:0")
+    p.add_argument("--runs", type=int, default=20)
+    p.add_argument("--warmup", type=int, default=3)
+    p.add_argument("--presets", default="medium-photo", help="comma list of presets (PRESET:{json overrides} allowed)")
+    p.add_argument("--quick", action="store_true", help="the tiny scene, 2 runs (a smoke test)")
+    p.add_argument("--json", default=None)
+    a = p.parse_args(argv)
+    if a.quick:
+        a.scene, a.runs, a.warmup = "tiny", 2, 1
+    out = run(a.scene, a.device, a.runs, a.warmup, [s for s in a.presets.split(",") if s])
+    if a.json:
+        os.makedirs(os.path.dirname(os.path.abspath(a.json)), exist_ok=True)
+        with open(a.json, "w") as f:
+            json.dump(out, f, indent=1)
+        print(f"wrote {a.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
