@@ -147,6 +147,7 @@ class PhotometricRefiner:
         self._no_depth = wp.zeros((1, 1, 1), dtype=wp.float32, device=d)
         self._no_cover = wp.zeros((1, 1, 1), dtype=wp.int32, device=d)
         self._no_state = wp.zeros(1, dtype=wp.int32, device=d)
+        self._camera_ok = wp.ones(C, dtype=wp.int32, device=d)
         self.levels: list[PhotoLevel] = []
         """The refinement's scales, coarse to fine (:meth:`set_keyframe`)."""
         self._tentative = None  # the tentatively refined model (occlusion test of the guard)
@@ -272,10 +273,14 @@ class PhotometricRefiner:
             raise ValueError(f"photometric refinement: got {len(images)} pictures, the train rig has {C} cameras")
         host = self._img_host.numpy() if self._img_host is not None else None
         dst = host if host is not None else np.empty((C, H, W, 3), np.uint8)
+        if all(im is None for im in images):
+            raise ValueError("photometric refinement: no camera has a decoded picture (open the reader with images: MultiViewReader(with_images=True))")
+        ok = np.ones(C, np.int32)
         for c, im in enumerate(images):
-            if im is None:
-                raise ValueError(f"photometric refinement: camera {self.cameras.names[c] if self.cameras.names else c} has no decoded picture "
-                                 "(open the reader with images: MultiViewReader(with_images=True))")
+            if im is None:  # a camera whose stream ended or broke: its samples sit out this frame
+                ok[c] = 0
+                dst[c] = 0
+                continue
             a = np.asarray(im)
             if a.shape != (H, W, 3):
                 raise ValueError(f"photometric refinement: camera {c}'s picture has shape {a.shape}, the rig's is {(H, W, 3)}")
@@ -284,6 +289,7 @@ class PhotometricRefiner:
             wp.copy(self._img, self._img_host)
         else:
             self._img.assign(dst)
+        self._camera_ok.assign(ok)
 
     # ------------------------------------------------------------------ per P-frame
     def frame_struct(self, depth=None, covered=None):
@@ -298,6 +304,7 @@ class PhotometricRefiner:
         f.occlusion_tol = wp.float64(float(cfg.photo_occlusion_tol))
         f.covered = covered if covered is not None else self._no_cover
         f.use_covered = 1 if covered is not None else 0
+        f.camera_ok = self._camera_ok
         return f
 
     def pose_struct(self, gaussians):

@@ -398,6 +398,7 @@ class PhotoFrame:
     covered: wp.array3d(dtype=wp.int32)  # [C, H, W] 1 where a codec block covers the pixel (use_covered)
     use_covered: int
     depth_refined: wp.array3d(dtype=wp.float32)  # [C, Hd, Wd] depth of the refined model (the guard's occlusion test)
+    camera_ok: wp.array(dtype=wp.int32)  # [C] 1 where the camera's picture of frame t decoded (0: its samples sit out)
 
 
 @wp.struct
@@ -476,6 +477,8 @@ def histogram_residuals(
     if g < 0:
         return
     c = samples.cam[p]
+    if frame.camera_ok[c] == 0:
+        return
     Xt = carried_point(samples.point[p], g, pose.key_means, pose.key_quats, pose.means, pose.quats)
     uvz = project_point(rig.K[c], rig.view_R[c], rig.view_t[c], Xt)
     if not sample_usable(uvz, c, rig.width, rig.height, rig.near, frame.depth, frame.use_depth, frame.occlusion_tol, frame.covered, frame.use_covered):
@@ -544,6 +547,8 @@ def accumulate_exposure(
     if km[0] != m[0] or km[1] != m[1] or km[2] != m[2]:
         return
     c = samples.cam[p]
+    if frame.camera_ok[c] == 0:
+        return
     X0 = samples.point[p]
     uvz = project_point(rig.K[c], rig.view_R[c], rig.view_t[c], X0)
     if not sample_usable(uvz, c, rig.width, rig.height, rig.near, frame.depth, frame.use_depth, frame.occlusion_tol, frame.covered, frame.use_covered):
@@ -598,6 +603,8 @@ def accumulate_photo_normals(
     if vox.active[v] == 0:
         return
     c = samples.cam[p]
+    if frame.camera_ok[c] == 0:
+        return
     Xt = carried_point(samples.point[p], g, pose.key_means, pose.key_quats, pose.means, pose.quats)
     X = refined_point(Xt, v, vox)
     Rw = rig.view_R[c]
@@ -752,6 +759,8 @@ def accumulate_photo_costs(
         return
     v = samples.vid[p]
     c = samples.cam[p]
+    if frame.camera_ok[c] == 0:
+        return
     X0 = samples.point[p]
     Xt = carried_point(X0, g, pose.key_means, pose.key_quats, pose.means, pose.quats)
     X2 = refined_point(Xt, v, vox)

@@ -243,8 +243,10 @@ def test_missing_or_wrong_pictures_raise_clear_errors(device):
     g = plane_gaussians(device)
     imgs = pictures(rast, g, rig)
     ph, _ = refiner_for(device, CFG, rig, g, imgs, rast)
-    with pytest.raises(ValueError, match="no decoded picture"):
-        ph.refine(g.copy(), [imgs[0], None, imgs[2]])
+    with pytest.raises(ValueError, match="no camera has a decoded picture"):
+        ph.refine(g.copy(), [None, None, None])
+    stats = ph.refine(g.copy(), [imgs[0], None, imgs[2]])  # a camera whose stream ended sits out
+    assert 0 < stats.samples
     with pytest.raises(ValueError, match="shape"):
         ph.refine(g.copy(), [im[:10] for im in imgs])
     with pytest.raises(ValueError, match="3 cameras"):
