@@ -70,20 +70,33 @@ def _num(v):
     return round(v, 4) if math.isfinite(v) else None
 
 
-def first_frames(videos: Sequence[str]) -> np.ndarray:
-    """uint8 [C,H,W,3] RGB: the first decoded frame of each video (all of one size)."""
-    from .codec.encode import iter_video_frames
+def first_frames(videos: Sequence[str], *, missing: str = "raise"):
+    """uint8 [C,H,W,3] RGB: the first decoded frame of each video (all of one size).
 
-    out = []
-    for p in videos:
+    ``missing="skip"``: a video whose first frame does not decode is left out instead of raising ValueError; returns
+    (uint8 [C',H,W,3], the indices of the C' videos that gave a frame)."""
+    from .codec.encode import iter_video_frames
+    from .codec.errors import CodecError
+
+    out, have = [], []
+    for i, p in enumerate(videos):
         it = iter_video_frames(p)
         try:
             frame = next(it, None)
+        except CodecError:
+            if missing != "skip":
+                raise
+            frame = None
         finally:
             it.close()
         if frame is None:
+            if missing == "skip":
+                continue
             raise ValueError(f"{p}: no frame decodes")
         out.append(frame)
+        have.append(i)
+    if missing == "skip":
+        return (np.stack(out) if out else np.zeros((0, 1, 1, 3), np.uint8)), have
     return np.stack(out)
 
 

@@ -6,7 +6,10 @@ frame goes through named steps, one method each:
 * **next frame** (:meth:`StreamController._next_frames`) — the decoded frames in order: decode of frame t+1 runs on
   the CPU threads (or spawned processes, whose vectors come back through shared memory) of
   :class:`codgs_warp.codec.MultiViewReader` while the device works on frame t; the train cameras' decoders skip
-  deblocking unless the flow baseline needs their pictures. A frame that did not decode is skipped with a warning.
+  deblocking unless the flow baseline needs their pictures. A frame that did not decode is skipped with a warning; a
+  train camera whose stream ends early (a cut or damaged file) drops out of the update from the first frame it lacks
+  (warned; ``metrics.json``'s ``dropped_cameras``), and a held-out camera whose reference ends there ends its
+  metrics there (``ended_test_cameras``).
 * **keyframe** (:meth:`~StreamController._keyframe`) — at an I-frame the Gaussians of every method are replaced by
   that frame's keyframe (from ``keyframes`` when given: any form :func:`codgs_warp.io.keyframes.open_keyframes`
   takes; else the dataset's own). With no keyframe for an I-frame the stream stops with an error, or
@@ -342,9 +345,12 @@ class StreamController:
         if self._rasterizer is None:
             self._build()
         self._set_near(g)  # the check renders the keyframe: at the near plane the stream will use
-        images = first_frames(list(self.dataset.train_videos))
+        images, have = first_frames(list(self.dataset.train_videos), missing="skip")
+        if not have:
+            raise ValueError(f"{getattr(self.dataset, 'root', 'dataset')}: frame 0 decodes in none of the {self.train.count} train cameras' videos")
+        rig = self.train if len(have) == self.train.count else self.train.subset(have)  # a camera without frame 0 drops out
         cams = getattr(self.keyframe_source, "cameras", None)
-        report = check_alignment(g, self.train, images, background=self.background, min_psnr=self.min_alignment_psnr,
+        report = check_alignment(g, rig, images, background=self.background, min_psnr=self.min_alignment_psnr,
                                  rasterizer=self._rasterizer, training_cameras=cams)
         if not report.ok:
             warnings.warn(f"{getattr(self.dataset, 'root', 'dataset')}: {report.message()}")
@@ -407,17 +413,23 @@ class StreamController:
             return True
         return bool(np.isfinite(np.asarray(wp.utils.array_sum(g.means))).all() and np.isfinite(np.asarray(wp.utils.array_sum(g.quats))).all())
 
-    def _evaluate(self, mf: MethodFrame, g: Gaussians, rgb: np.ndarray, ref: np.ndarray | None, gt_means: np.ndarray | None) -> None:
+    def _evaluate(self, mf: MethodFrame, g: Gaussians, rgb: np.ndarray, ref: np.ndarray | None, gt_means: np.ndarray | None,
+                  missing: Sequence[int] = ()) -> None:
         if ref is not None:
             if ref.shape != rgb.shape:
                 raise ValueError(f"{getattr(self.dataset, 'root', 'dataset')}: reference images have shape {ref.shape}, renders {rgb.shape}")
-            p = np.atleast_1d(_metrics.psnr(rgb, ref))
-            s = np.atleast_1d(_metrics.ssim(rgb, ref))
-            mf.psnr_per_camera = [float(v) for v in p]
-            mf.ssim_per_camera = [float(v) for v in s]
-            finite = p[np.isfinite(p)]
-            mf.psnr = float(finite.mean()) if finite.size else (math.inf if p.size else math.nan)
-            mf.ssim = float(s.mean())
+            have = [c for c in range(ref.shape[0]) if c not in set(missing)]  # cameras whose reference ended have no value
+            p = np.full(ref.shape[0], np.nan)
+            s = np.full(ref.shape[0], np.nan)
+            if have:
+                p[have] = np.atleast_1d(_metrics.psnr(rgb[have], ref[have]))
+                s[have] = np.atleast_1d(_metrics.ssim(rgb[have], ref[have]))
+            mf.psnr_per_camera = [float(v) if c in have else None for c, v in enumerate(p)]
+            mf.ssim_per_camera = [float(v) if c in have else None for c, v in enumerate(s)]
+            ph = p[have]
+            finite = ph[np.isfinite(ph)]
+            mf.psnr = float(finite.mean()) if finite.size else (math.inf if ph.size else math.nan)
+            mf.ssim = float(s[have].mean()) if have else math.nan
         if gt_means is not None:
             means = g.means_numpy()
             mf.motion_error_mm, mf.motion_error_p95_mm = _metrics.motion_error_mm(means, gt_means)
@@ -467,6 +479,8 @@ class StreamController:
             for frame, loop_t0 in self._next_frames(reader, total, start):
                 fr = self._frame(frame, loop_t0)
                 self.result.frames.append(fr)
+                if getattr(reader, "dropped", None):
+                    self.result.info.setdefault("dropped_cameras", {}).update(reader.dropped)
                 self._motions = frame.motions
                 yield fr
         finally:
@@ -518,6 +532,9 @@ class StreamController:
             frames_requested=int(ds.num_frames) if frames is None else int(frames),
             frames_available=int(ds.num_frames),
         )
+        dead = {n: 0 for n, k in (getattr(ds, "damaged", None) or {}).items() if k == 0}
+        if dead:
+            info["dropped_cameras"] = dead  # train cameras whose video has no frame that decodes (left out from frame 0)
         prep = self.prepare()
         info["warmup_ms"] = prep["warmup_ms"]
         if prep["alignment"] is not None:
@@ -535,7 +552,7 @@ class StreamController:
 
         with_images = "flow" in self.baselines
         return MultiViewReader(list(self.dataset.train_videos), names=list(self.train.names), with_images=with_images, threads=self.threads,
-                               prefetch=True, backend=self.decode_backend, copy=with_images)
+                               prefetch=True, backend=self.decode_backend, copy=with_images, on_camera_end="drop")
 
     def _next_frames(self, reader, total: int, start: int):
         """Step "next frame": yields (MultiViewFrame, loop start time) for frames ``start`` .. ``total``-1 in order; a gap
@@ -623,7 +640,10 @@ class StreamController:
         """Step "baselines": the oracle moved to the ground truth, the flow update from the decoded images, and every
         baseline's render (``renders``, ``ms``). Returns the ground-truth means of the frame (None where there are none)."""
         t, p_frame = int(frame.index), frame.kind == "P" and not is_key
-        images = [m.image for m in frame.motions] if "flow" in self.baselines else None
+        images = None
+        if "flow" in self.baselines:  # a camera that dropped out keeps its last picture (no flow from it)
+            prev = self._prev_images or [None] * len(frame.motions)
+            images = [m.image if m.image is not None else p for m, p in zip(frame.motions, prev)]
         gt_means = None
         if self._gt_ok and (self.evaluate or "oracle" in self.baselines):
             gt_means, oracle_ms = self._set_oracle(t)
@@ -649,7 +669,16 @@ class StreamController:
         t0 = time.perf_counter()
         if self._flow is None:
             self._flow = FlowEstimator(self.train.count, preset=self.flow_preset, threads=self.threads)
-        fm = self._flow(images, self._prev_images, t)
+        live = [c for c, im in enumerate(images) if im is not None and self._prev_images[c] is not None]
+        if len(live) == len(images):
+            fm = self._flow(images, self._prev_images, t)
+        else:  # cameras without pictures (dropped out of the stream) give no vectors
+            from .codec import FrameMotion
+
+            z = np.zeros((0, 2), np.float32)
+            blank = np.zeros((self.train.height, self.train.width, 3), np.uint8)
+            fm = self._flow([im if im is not None else blank for im in images], [im if im is not None else blank for im in self._prev_images], t)
+            fm = [f if c in live else FrameMotion(t, "P", z, z.copy(), np.zeros((0, 2), np.int32)) for c, f in enumerate(fm)]
         mf.ms["flow"] = (time.perf_counter() - t0) * 1000.0
         ms, mf.skipped, mf.stats = self._step(self._flow_updater, "flow", fm, t)
         mf.ms.update(ms)
@@ -661,7 +690,16 @@ class StreamController:
             return None
         ref = self.dataset.reference_images(t)
         ref = None if ref is None else np.asarray(ref)
+        missing = list(getattr(self.dataset, "missing_references", lambda t: ())(t))
+        if missing:
+            ended = self.result.info.setdefault("ended_test_cameras", {})
+            for c in missing:
+                name = self.test.names[c]
+                if name not in ended:
+                    ended[name] = t
+                    warnings.warn(f"{getattr(self.dataset, 'root', 'dataset')}: held-out camera {name}'s video does not decode from frame {t} "
+                                  "on (cut or damaged); its metrics end at frame " + str(t - 1))
         for m in self.methods:
             if m in renders:
-                self._evaluate(mfs[m], self.states[m], renders[m], ref, gt_means)
+                self._evaluate(mfs[m], self.states[m], renders[m], ref, gt_means, missing)
         return ref

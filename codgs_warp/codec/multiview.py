@@ -439,6 +439,11 @@ class MultiViewReader:
     on_error:    per-camera handling of frames that do not decode ("warn" | "raise", see MotionVectorReader).
     skip_loop_filter: skip the decoders' deblocking filter (same motion vectors, altered pictures); None
                  (default): exactly when ``with_images`` is False (see MotionVectorReader).
+    on_camera_end: "error" (default): a camera whose stream ends before the others' raises CameraMismatchError;
+                 "drop": that camera drops out from the first frame it does not have (a cut or damaged file), with
+                 one warning naming its file and the frame; it then gets an empty ``FrameMotion`` (no vectors, no
+                 image) at every later frame, so the update goes on with the other cameras. :attr:`dropped` maps
+                 each such camera's name to that frame. The stream ends when every camera has ended.
     copy:        "process" backend only. True (default): every frame's arrays are its own (one copy per worker
                  and frame out of the shared block). False: they are read-only views of the worker's shared
                  block, valid until the next frame is returned (``next()``/``read()``); use this when each
@@ -454,8 +459,14 @@ class MultiViewReader:
     def __init__(self, paths: Sequence, *, names: Sequence[str] | None = None, with_images: bool = False,
                  threads: int | None = None, prefetch: bool = True,
                  backend: Literal["thread", "process"] = "thread", on_error: Literal["warn", "raise"] = "warn",
-                 skip_loop_filter: bool | None = None, copy: bool = True):
+                 skip_loop_filter: bool | None = None, copy: bool = True,
+                 on_camera_end: Literal["error", "drop"] = "error"):
         self.paths = [os.fspath(p) for p in paths]
+        if on_camera_end not in ("error", "drop"):
+            raise ValueError(f"on_camera_end must be 'error' or 'drop', got {on_camera_end!r}")
+        self.on_camera_end = on_camera_end
+        self.dropped: dict[str, int] = {}
+        """Camera name -> the first frame it did not have (``on_camera_end="drop"``)."""
         if not self.paths:
             raise ValueError("MultiViewReader needs at least one video path")
         if names is None:
@@ -483,7 +494,7 @@ class MultiViewReader:
         self._backend = cls(self.paths, with_images, on_error, self.threads, self.skip_loop_filter, self.copy)
         try:
             counts = [i[0] for i in self._backend.infos]
-            if None not in counts and len(set(counts)) > 1:
+            if None not in counts and len(set(counts)) > 1 and on_camera_end == "error":
                 raise CameraMismatchError(
                     f"{self._odd_paths(counts)}: cameras disagree on frame count: {_group(self.names, [f'{c} frames' for c in counts])}"
                 )
@@ -550,9 +561,16 @@ class MultiViewReader:
                 self._read_batch()
                 continue
             heads = [q[0] if q else None for q in self._queues]
-            if all(h is None for h in heads):
+            live = [c for c, n in enumerate(self.names) if n not in self.dropped]
+            if all(heads[c] is None for c in live):
                 return None
             ended = [h is None for h in heads]
+            if self.on_camera_end == "drop":
+                self._drop_ended(heads, live)
+                frame = self._aligned_live(heads, [c for c in live if self.names[c] not in self.dropped])
+                if frame is None:
+                    continue
+                return frame
             if any(ended):
                 raise CameraMismatchError(
                     f"{self._odd_paths(ended)}: cameras disagree on frame count: "
@@ -578,6 +596,50 @@ class MultiViewReader:
             fms = [q.pop(0) for q in self._queues]
             t0, t1 = self._span
             return MultiViewFrame(t, kinds[0], fms, (t1 - t0) * 1e3, self._wait_ms)
+
+    def _drop_ended(self, heads, live) -> None:
+        """``on_camera_end="drop"``: the live cameras that ended while others go on drop out at the others' next frame."""
+        going = [heads[c].index for c in live if heads[c] is not None]
+        t = min(going)
+        gone = [c for c in live if heads[c] is None]
+        for c in gone:
+            self.dropped[self.names[c]] = t
+        if gone:
+            left = len(live) - len(gone)
+            warnings.warn(f"camera{'s' if len(gone) > 1 else ''} {', '.join(self.names[c] for c in gone)} drop{'' if len(gone) > 1 else 's'} "
+                          f"out of the update from frame {t}: no frame of {', '.join(self.paths[c] for c in gone)} decodes from there "
+                          f"(cut or damaged; {left} of {len(self.names)} cameras go on)", stacklevel=4)
+
+    def _aligned_live(self, heads, live) -> MultiViewFrame | None:
+        """The next frame of the live cameras (a frame some of them lack is dropped from all, warned), the dropped
+        cameras filled in with empty motions; None when a frame was dropped and the queues must be read again."""
+        indices = [heads[c].index for c in live]
+        t = min(indices)
+        if max(indices) != t:
+            lacking = [self.paths[c] for c, i in zip(live, indices) if i != t]
+            having = [self.names[c] for c, i in zip(live, indices) if i == t]
+            warnings.warn(f"{', '.join(lacking)}: frame {t} did not decode; dropped from cameras {', '.join(having)} "
+                          "as well (the cameras must stay in step)", stacklevel=4)
+            for c, i in zip(live, indices):
+                if i == t:
+                    self._queues[c].pop(0)
+            return None
+        kinds = [heads[c].kind for c in live]
+        if len(set(kinds)) > 1:
+            raise CameraMismatchError(
+                f"{', '.join(self.paths[c] for c in live)}: cameras disagree on the I/P pattern at frame {t}: "
+                + _group([self.names[c] for c in live], [f"{k}-frame" for k in kinds])
+            )
+        fms = []
+        for c in range(len(self.paths)):
+            if c in live:
+                fms.append(self._queues[c].pop(0))
+            else:
+                self._queues[c].clear()
+                z = np.zeros((0, 2), np.float32)
+                fms.append(FrameMotion(t, kinds[0], z, z.copy(), np.zeros((0, 2), np.int32), None))
+        t0, t1 = self._span
+        return MultiViewFrame(t, kinds[0], fms, (t1 - t0) * 1e3, self._wait_ms)
 
     def read(self) -> MultiViewFrame | None:
         """The next frame of all cameras, or None at the end."""

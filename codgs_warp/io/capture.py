@@ -42,9 +42,10 @@ from typing import Callable, Sequence
 import numpy as np
 
 from ..cameras import CameraRig
+from ..codec.errors import CodecError, CorruptVideoError
 from .base import Dataset, cache_root, cache_tag, encode_cached
 from .colmap import ColmapModel, find_model, read_model
-from .videos import VIDEO_SUFFIXES, FrameTransform, SequentialFrames, stream_problem
+from .videos import VIDEO_SUFFIXES, FrameTransform, SequentialFrames, decodable_frames, iter_decodable_frames, stream_problem
 
 __all__ = ["ColmapDataset", "select_cameras", "natural_key", "is_colmap_capture"]
 
@@ -117,8 +118,6 @@ class ColmapDataset(Dataset):
     def __init__(self, root, *, test_cameras: Sequence[str | int] | None = None, gop: int | None = None, crf: float = 20,
                  preset: str = "veryfast", x264_params=None, downsample: float = 1.0, cache_dir=None, progress: bool = True,
                  notify: Callable[[str], None] | None = None):
-        from ..codec import probe
-
         root = os.fspath(root)
         if not downsample > 0:
             raise ValueError(f"{root}: downsample must be positive, got {downsample!r}")
@@ -163,6 +162,7 @@ class ColmapDataset(Dataset):
         if extra:
             warnings.warn(f"{vdir}: {len(extra)} video(s) are not in the COLMAP model and are left out: {', '.join(extra[:6])}")
         cams.sort(key=lambda c: natural_key(c[0]))
+        cams, probes = self._readable(cams, test_cameras, root)
         names = [c[0] for c in cams]
         sizes = {(self.model.cameras[im.camera_id].width, self.model.cameras[im.camera_id].height) for _, im, _ in cams}
         if len(sizes) > 1:
@@ -177,7 +177,7 @@ class ColmapDataset(Dataset):
                 dist = cam.opencv_distortion()
             except ValueError as e:
                 raise ValueError(f"{mpath}: {e} (image {im.name})") from None
-            info = probe(video)
+            info = probes[name]
             infos.append(info)
             aspect_v, aspect_c = info.width / info.height, Wc / Hc
             if abs(aspect_v / aspect_c - 1) > 0.01:
@@ -231,9 +231,39 @@ class ColmapDataset(Dataset):
         self._notify = notify
         self._videos: dict[str, str] | None = None
         self._refs: SequentialFrames | None = None
+        self.damaged: dict[str, int] = {}
+        """Train camera name -> how many of its frames decode, for the videos that are cut or damaged (they drop out
+        of the update from that frame)."""
         if self.distortion:
             self._note(f"{mpath}: {len(self.distortion)} camera(s) with lens distortion ({next(iter(self.distortion.values()))} ...) are "
                        "undistorted once to the pinhole camera of the same fx, fy, cx, cy")
+
+    @staticmethod
+    def _readable(cams, test_cameras, root: str):
+        """The cameras whose video opens (headers probed), and the probes by name. A video that cannot be opened (cut
+        before its index, or damaged) leaves its camera out with a warning naming the file and the problem; a
+        held-out camera named by ``test_cameras`` that is unreadable, or no readable camera at all, is an error."""
+        from ..codec import probe
+
+        out, probes, bad = [], {}, []
+        for c in cams:
+            try:
+                probes[c[0]] = probe(c[2])
+            except CodecError as e:
+                bad.append((c, str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__))
+                continue
+            out.append(c)
+        if bad:
+            names = [c[0] for c in cams]
+            asked = select_cameras(test_cameras, names, root, default=names[:1]) if test_cameras is not None else []
+            for c, msg in bad:
+                if names.index(c[0]) in asked:
+                    raise ValueError(f"{msg} (the video of held-out camera {c[0]}: choose another with --test-cameras)")
+            if not out:
+                raise ValueError(f"{bad[0][1]}; none of the {len(cams)} videos can be read")
+            for c, msg in bad:
+                warnings.warn(f"{msg}; camera {c[0]} is left out")
+        return out, probes
 
     @staticmethod
     def _list_videos(vdir: str) -> dict[str, str]:
@@ -268,22 +298,39 @@ class ColmapDataset(Dataset):
         for name in self.train.names:
             src, tf = self._sources[name], self._transforms[name]
             reason = tf.describe() if not tf.identity else None
-            if reason is None:
-                reason = stream_problem(src, frames=self.num_frames, gop=self._encode["gop"], check_cache=checks)
+            found: dict = {}
+            n = None
+            try:
+                problem = stream_problem(src, frames=self.num_frames, gop=self._encode["gop"], check_cache=checks, found=found)
+                reason = reason or problem
+                if found.get("frames", self.num_frames) < self.num_frames:
+                    n = found["frames"]  # the container lists more frames than the file holds: cut
+            except CorruptVideoError:  # damaged or cut: the frames that decode stream, the camera drops out after them
+                n = decodable_frames(src)
+            if n is not None:
+                self.damaged[name] = n
+                warnings.warn(f"{src}: frame {n} does not decode (the file is cut or damaged; its index lists {self.num_frames} frames); "
+                              + (f"camera {name} streams frames 0..{n - 1}" if n else f"no frame decodes, camera {name} is left out"))
+                if n == 0:
+                    continue  # left out of the train rig below
+                reason = f"damaged after frame {n - 1}"
             if reason is None:
                 out[name] = src
                 continue
             why.append(f"{name}: {reason}")
 
             def frames(src=src, tf=tf, T=self.num_frames):
-                from ..codec.encode import iter_video_frames
-
-                for t, img in enumerate(iter_video_frames(src)):
+                for t, img in enumerate(iter_decodable_frames(src)):
                     if t >= T:
                         break
                     yield tf(img)
 
             jobs.append((name, [src], frames))
+        dead = [n for n in self.train.names if self.damaged.get(n) == 0]
+        if dead:
+            if len(dead) == self.train.count:
+                raise ValueError(f"{self.root}: frame 0 decodes in none of the train cameras' videos ({', '.join(self._sources[n] for n in dead[:3])} ...)")
+            self.train = self.train.subset([i for i, n in enumerate(self.train.names) if n not in dead])
         if jobs:
             tag = cache_tag(f"colmap-x{self.downsample:g}", self._encode)
             folder = os.path.join(self._cache_folder(), tag)
@@ -321,6 +368,10 @@ class ColmapDataset(Dataset):
         if self._refs is None:
             self._refs = SequentialFrames([self._sources[n] for n in self.test.names], [self._transforms[n] for n in self.test.names], self.num_frames)
         return self._refs.get(t)
+
+    def missing_references(self, t: int) -> list[int]:
+        """Indices of the test cameras whose video has ended by frame ``t`` (cut or damaged: no reference there)."""
+        return [] if self._refs is None else self._refs.missing(t)
 
 
 def _param_names(model: str) -> tuple[str, ...]:

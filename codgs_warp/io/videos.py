@@ -17,7 +17,7 @@ from typing import Sequence
 
 import numpy as np
 
-__all__ = ["FrameTransform", "stream_problem", "SequentialFrames", "VIDEO_SUFFIXES"]
+__all__ = ["FrameTransform", "stream_problem", "SequentialFrames", "VIDEO_SUFFIXES", "decodable_frames", "iter_decodable_frames"]
 
 VIDEO_SUFFIXES = (".mp4", ".mov", ".mkv", ".m4v", ".avi")
 
@@ -104,7 +104,8 @@ def _atomic_json(path: str, obj) -> None:
         raise
 
 
-def stream_problem(path: str, *, frames: int | None, gop: int | None, check_cache: str | None = None) -> str | None:
+def stream_problem(path: str, *, frames: int | None, gop: int | None, check_cache: str | None = None,
+                   found: dict | None = None) -> str | None:
     """Why the video ``path`` cannot be streamed as it is (None when it can): not low delay (B-frames, several
     references, no leading I-frame), a codec without motion-vector export, I-frames elsewhere than at the
     multiples of ``gop`` (``gop=None``: frame 0 only; scene-cut I-frames count) or another frame count than
@@ -112,7 +113,8 @@ def stream_problem(path: str, *, frames: int | None, gop: int | None, check_cach
 
     The header checks (codec, B-frames flag, reference count) are cheap; the frame types need a decode of every
     frame, whose result is kept in ``check_cache`` (a folder) keyed by the file's size and time, so a capture is
-    decoded once for it.
+    decoded once for it. ``found`` (a dict), when given, receives ``"frames"``: how many frames decode (where the
+    frame types were read).
     """
     from ..codec import check_low_delay, h264_max_ref_frames, probe
     from ..codec.probe import MV_CODECS, open_input
@@ -155,6 +157,8 @@ def stream_problem(path: str, *, frames: int | None, gop: int | None, check_cach
         if problem is not None:
             return problem
     n = len(kinds)
+    if found is not None:
+        found["frames"] = n
     if frames is not None and n != frames:  # every camera's stream must end at the same frame (the reader checks)
         return f"has {n} frames, the capture streams {frames}"
     used = kinds
@@ -168,12 +172,44 @@ def stream_problem(path: str, *, frames: int | None, gop: int | None, check_cach
     return None
 
 
+def iter_decodable_frames(path):
+    """uint8 [H,W,3] RGB frames of ``path`` up to the first that does not decode (a cut or damaged file ends there,
+    without raising)."""
+    from ..codec.encode import iter_video_frames
+    from ..codec.errors import CodecError
+
+    it = iter_video_frames(path)
+    try:
+        while True:
+            try:
+                img = next(it)
+            except (StopIteration, CodecError):
+                return
+            yield img
+    finally:
+        it.close()
+
+
+def decodable_frames(path) -> int:
+    """How many frames of ``path`` decode before the first that does not (all of them for an intact file)."""
+    from ..codec import check_low_delay
+    from ..codec.errors import CodecError
+
+    try:
+        return check_low_delay(path).frames
+    except CodecError:
+        return sum(1 for _ in iter_decodable_frames(path))
+
+
 class SequentialFrames:
     """Frame ``t`` of several videos, transformed, decoded in order (a request for an earlier frame restarts).
 
     Args:
         paths: one video per camera; transforms: one :class:`FrameTransform` per camera (or None: as decoded).
         num_frames: frames that may be requested (0..num_frames-1).
+
+    A video that ends early (cut or damaged: it stops decoding) gives black frames from there on, and :attr:`ended`
+    maps its camera index to the first frame it lacks (:meth:`missing` lists those cameras for a frame).
     """
 
     def __init__(self, paths: Sequence[str], transforms: Sequence[FrameTransform | None], num_frames: int):
@@ -181,12 +217,11 @@ class SequentialFrames:
         self.transforms = list(transforms)
         self.num_frames = int(num_frames)
         self._state = None  # [next frame, iterators, last frames]
+        self.ended: dict[int, int] = {}
 
     def _frames(self, c: int):
-        from ..codec.encode import iter_video_frames
-
         tf = self.transforms[c]
-        for t, img in enumerate(iter_video_frames(self.paths[c])):
+        for t, img in enumerate(iter_decodable_frames(self.paths[c])):
             if t >= self.num_frames:
                 break
             yield img if tf is None else tf(img)
@@ -203,11 +238,29 @@ class SequentialFrames:
             for c, it in enumerate(st[1]):
                 f = next(it, None)
                 if f is None:
-                    raise ValueError(f"{self.paths[c]}: ends before frame {st[0]}")
+                    self.ended.setdefault(c, st[0])
+                    f = self._blank(c, frames, st[2])
                 frames.append(f)
             st[2] = frames
             st[0] += 1
         return np.stack(st[2])
+
+    def _blank(self, c: int, frames, last) -> np.ndarray:
+        """A black frame of camera ``c``'s size (its video has ended)."""
+        tf = self.transforms[c]
+        if tf is not None:
+            w, h = tf.dst_size
+            return np.zeros((h, w, 3), np.uint8)
+        like = next((f for f in frames if f is not None), None)
+        if like is None and last is not None:
+            like = last[c]
+        if like is None:
+            raise ValueError(f"{self.paths[c]}: ends before frame 0")
+        return np.zeros_like(like)
+
+    def missing(self, t: int) -> list[int]:
+        """The cameras whose video ended at or before frame ``t`` (their frame ``t`` is black)."""
+        return sorted(c for c, e in self.ended.items() if e <= int(t))
 
     def close(self) -> None:
         if self._state is not None:

@@ -1,0 +1,121 @@
+"""What a new user with their own capture trips on (issue 24): damaged videos in a COLMAP capture, mistyped paths,
+the alignment check's verdict on wrong keyframes, the worked example's keyframes per GOP, the console's columns and
+``run --help``. Fixtures are ``codgs-warp synth --layout colmap`` exports of the tiny preset (CPU)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import pytest
+
+from codgs_warp.cli import main
+
+FRAMES = 12
+
+
+@pytest.fixture(scope="module")
+def capture(tmp_path_factory):
+    """``synth --layout colmap``: 12 frames, one I-frame; cameras cam00 (held out) .. cam05."""
+    out = tmp_path_factory.mktemp("own") / "capture"
+    assert main(["synth", str(out), "--layout", "colmap", "--frames", str(FRAMES), "--device", "cpu", "--quiet"]) == 0
+    return out
+
+
+@pytest.fixture
+def capture_copy(capture, tmp_path):
+    def make(name="cap"):
+        dst = tmp_path / name
+        shutil.copytree(capture, dst)
+        return dst
+    return make
+
+
+def _cut_before_packet(path, k: int) -> None:
+    """Cut ``path`` (an mp4 with its index in front) at the byte where packet ``k`` starts: frames 0..k-1 remain."""
+    import av
+
+    with av.open(str(path)) as c:
+        pos = [p.pos for p in c.demux(c.streams.video[0]) if p.size]
+    data = path.read_bytes()
+    path.write_bytes(data[: pos[k]])
+
+
+def _run(cap, out, *extra):
+    return main(["run", str(cap), "--keyframes", str(cap / "model"), "--test-cameras", "cam00", "--device", "cpu",
+                 "--out", str(out), "--no-video", "--baselines", "static", *extra])
+
+
+# ---------------------------------------------------------------------------------------------- 1. damaged videos
+def test_cut_train_video_drops_the_camera_and_the_run_goes_on(capture_copy, tmp_path, capsys):
+    """A train camera's video cut after frame 5 (point 1): the run exits 0, warns naming the camera and the frame,
+    streams all 12 frames, and the summary says the camera dropped out there (it exited 2 in the COLMAP layout)."""
+    cap = capture_copy()
+    _cut_before_packet(cap / "videos" / "cam02.mp4", 6)
+    out = tmp_path / "out"
+    assert _run(cap, out) == 0
+    io = capsys.readouterr()
+    assert "cam02.mp4: frame 6 does not decode" in io.err and "camera cam02" in io.err, io.err[-3000:]
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["frames"] == FRAMES and m["complete"] is True
+    assert m["dropped_cameras"] == {"cam02": 6}
+    assert "train camera cam02: its video does not decode from frame 6 on" in io.out
+    assert all(v is not None for v in m["methods"]["codec"]["psnr"])
+
+
+def test_unreadable_train_video_leaves_the_camera_out(capture_copy, tmp_path, capsys):
+    """A train camera's video cut before its first frame ends (nothing decodes): the camera is left out with a
+    warning, the other cameras stream."""
+    cap = capture_copy()
+    p = cap / "videos" / "cam03.mp4"
+    p.write_bytes(p.read_bytes()[:1000])
+    out = tmp_path / "out"
+    assert _run(cap, out) == 0
+    io = capsys.readouterr()
+    assert "cam03" in io.err and "warning" in io.err
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["frames"] == FRAMES and m["train_cameras"] == 4
+
+
+def test_unopenable_train_video_leaves_the_camera_out(capture_copy, tmp_path, capsys):
+    """A camera file with its index at the end (as cameras write them), cut in half: it cannot be opened at all; the
+    camera is left out with a warning naming the file (it stopped the run with exit 2)."""
+    import av
+    import numpy as np
+
+    cap = capture_copy()
+    p = cap / "videos" / "cam04.mp4"
+    from codgs_warp.codec.encode import iter_video_frames
+
+    frames = list(iter_video_frames(p))
+    with av.open(str(p), "w") as c:  # the mp4 muxer's default: index (moov) after the data
+        s = c.add_stream("libx264", rate=30)
+        s.width, s.height, s.pix_fmt = frames[0].shape[1], frames[0].shape[0], "yuv420p"
+        for f in frames:
+            for pk in s.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(f), format="rgb24")):
+                c.mux(pk)
+        for pk in s.encode():
+            c.mux(pk)
+    data = p.read_bytes()
+    p.write_bytes(data[: len(data) // 2])
+    out = tmp_path / "out"
+    assert _run(cap, out) == 0
+    io = capsys.readouterr()
+    assert "cam04.mp4" in io.err and "camera cam04 is left out" in io.err, io.err[-2000:]
+    assert json.loads((out / "metrics.json").read_text())["train_cameras"] == 4
+
+
+def test_cut_test_video_ends_its_metrics_there(capture_copy, tmp_path, capsys):
+    """The held-out camera's video cut after frame 7: the run goes on to the end, that camera's metrics stop at
+    frame 7 (null after, never NaN), and the summary says so."""
+    cap = capture_copy()
+    _cut_before_packet(cap / "videos" / "cam00.mp4", 8)
+    out = tmp_path / "out"
+    assert _run(cap, out) == 0
+    io = capsys.readouterr()
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["frames"] == FRAMES
+    assert m["ended_test_cameras"] == {"cam00": 8}
+    psnr = m["methods"]["codec"]["psnr"]
+    assert all(v is not None for v in psnr[:8]) and all(v is None for v in psnr[8:])
+    assert "held-out camera cam00" in io.out and "metrics end at frame 7" in io.out
