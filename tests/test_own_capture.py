@@ -119,3 +119,37 @@ def test_cut_test_video_ends_its_metrics_there(capture_copy, tmp_path, capsys):
     psnr = m["methods"]["codec"]["psnr"]
     assert all(v is not None for v in psnr[:8]) and all(v is None for v in psnr[8:])
     assert "held-out camera cam00" in io.out and "metrics end at frame 7" in io.out
+
+
+# ---------------------------------------------------------------------------------------------- 2. mistyped paths
+def _error_line(capsys) -> str:
+    err = capsys.readouterr().err.strip().splitlines()
+    lines = [x for x in err if x.startswith("codgs-warp: error:")]
+    assert len(lines) == 1, err
+    return lines[0]
+
+
+def test_mistyped_dataset_names_the_path_typed(capture, monkeypatch, capsys):
+    """``run captur/`` blamed the folder it was started from ("no dataset found" for the cwd) (point 2)."""
+    monkeypatch.chdir(capture.parent)
+    assert main(["run", "captur/", "--device", "cpu"]) == 2
+    assert _error_line(capsys) == "codgs-warp: error: captur/: no such file or directory; did you mean capture/?"
+
+
+def test_mistyped_keyframes_and_out_parent(capture, monkeypatch, capsys, tmp_path):
+    monkeypatch.chdir(capture.parent)
+    assert main(["run", "capture", "--keyframes", "capture/modle", "--device", "cpu"]) == 2
+    line = _error_line(capsys)
+    assert line.startswith("codgs-warp: error: capture/modle: no such file or directory (--keyframes)") and "capture/model/" in line
+    (capture.parent / "runs").mkdir(exist_ok=True)
+    assert main(["run", "capture", "--keyframes", "capture/model", "--out", "rnus/mine", "--device", "cpu"]) == 2
+    line = _error_line(capsys)
+    assert line.startswith("codgs-warp: error: rnus: no such file or directory") and "did you mean runs/?" in line
+    assert not (capture.parent / "rnus").exists()
+
+
+def test_mistyped_view_dataset(capture, monkeypatch, capsys):
+    pytest.importorskip("viser")
+    monkeypatch.chdir(capture.parent)
+    assert main(["view", "captur", "--device", "cpu", "--port", "0"]) == 2
+    assert _error_line(capsys) == "codgs-warp: error: captur: no such file or directory; did you mean capture/?"

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
-__all__ = ["add_decoder_arguments", "short_list"]
+import difflib
+import os
+
+__all__ = ["add_decoder_arguments", "short_list", "check_exists", "check_out_parent", "nearest_sibling"]
 
 
 def add_decoder_arguments(p) -> None:
@@ -16,3 +19,60 @@ def short_list(xs, n: int = 8) -> str:
     """``xs`` as a list, cut after ``n`` items with the total count (for frame lists in one line)."""
     xs = list(xs)
     return str(xs) if len(xs) <= n else "[" + ", ".join(map(str, xs[:n])) + f", ... ({len(xs)} total)]"
+
+
+def nearest_sibling(path: str) -> str | None:
+    """The existing entry beside ``path`` (in its parent folder) whose name is closest to ``path``'s, written as the
+    user wrote the path (their parent, the sibling's name, a trailing slash when it is a folder); None when the
+    parent does not exist or nothing there is close."""
+    p = os.fspath(path)
+    parent, name = os.path.split(p.rstrip("/" + os.sep) or p)
+    try:
+        entries = [e for e in os.listdir(parent or ".") if not e.startswith(".")]
+    except OSError:
+        return None
+    close = difflib.get_close_matches(name, entries, n=1, cutoff=0.6)
+    if not close:
+        return None
+    out = os.path.join(parent, close[0]) if parent else close[0]
+    if os.path.isdir(out):
+        out += "/"
+    return out
+
+
+def _missing(path: str, what: str | None) -> str:
+    """``PATH: no such file or directory`` (with the option it came from, and the nearest sibling as a hint)."""
+    p = os.fspath(path)
+    hint = nearest_sibling(p)
+    msg = f"{p}: no such file or directory"
+    if what:
+        msg += f" ({what})"
+    if hint is not None:
+        msg += f"; did you mean {hint}?"
+    else:
+        parent = os.path.dirname(os.path.abspath(p))
+        while parent and not os.path.isdir(parent):
+            parent = os.path.dirname(parent)
+        if parent and os.path.abspath(p) != parent and not os.path.isdir(os.path.dirname(os.path.abspath(p))):
+            msg += f"; the nearest existing folder is {parent}"
+    return msg
+
+
+def check_exists(path, what: str | None = None) -> str:
+    """``path`` unchanged when it exists, else ``FileNotFoundError`` with one line naming the path as typed:
+    ``PATH: no such file or directory (WHAT); did you mean SIBLING?``."""
+    if path is None:
+        return path
+    if not os.path.exists(os.fspath(path)):
+        raise FileNotFoundError(_missing(path, what))
+    return path
+
+
+def check_out_parent(out) -> None:
+    """``--out``: the folder may be new, but its parent must exist (a mistyped parent is not silently created)."""
+    if out is None:
+        return
+    o = os.fspath(out).rstrip("/" + os.sep) or os.fspath(out)
+    parent = os.path.dirname(o)
+    if parent and not os.path.isdir(parent):
+        raise FileNotFoundError(_missing(parent, f"the parent folder of --out {os.fspath(out)}; the run creates only the last folder"))

@@ -22,7 +22,7 @@ import os
 import sys
 import warnings
 
-from .options import add_decoder_arguments
+from .options import add_decoder_arguments, check_exists, check_out_parent
 
 __all__ = ["register", "run_command", "summary_table", "run_notes", "video_captions", "DEFAULT_BASELINES"]
 
@@ -157,6 +157,7 @@ def _check_out(out) -> None:
         raise ValueError("--out: the output folder is an empty string; name a folder, or leave --out away for runs/<dataset>-<preset>")
     if os.path.exists(out) and not os.path.isdir(out):
         raise ValueError(f"{out}: --out names a file, not a folder; the run writes metrics.json, frames.csv and more into a folder")
+    check_out_parent(out)
 
 
 def _dataset_options(args, layout: str) -> dict:
@@ -215,6 +216,7 @@ def run_command(args) -> int:
     if args.frames is not None and args.frames <= 0:
         raise ValueError(f"--frames must be positive, got {args.frames}")
     _check_out(args.out)
+    check_exists(args.keyframes, "--keyframes")
     ds, ctl, name, out = _controller(args, path, device)
     total = ds.num_frames if args.frames is None else min(args.frames, ds.num_frames)
     if args.frames is not None and args.frames > ds.num_frames:
@@ -260,7 +262,7 @@ def _dataset_path(args, device) -> str:
         sys.stderr.write(f"codgs-warp: demo scene in {os.path.join(user_cache_dir(), DEMO_NAME)}\n")
         return demo_dataset(device=device)
     if args.dataset:
-        return args.dataset
+        return check_exists(args.dataset)
     raise ValueError("run: give a DATASET folder or --demo")
 
 

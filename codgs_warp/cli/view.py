@@ -33,9 +33,9 @@ def register(subparsers) -> None:
         "overlays of the P-frame's motion vectors, correspondences and voxel motion field, and a panel of timings and "
         "PSNR/SSIM. Ctrl-C (or SIGTERM) stops it; closing the browser does not.",
     )
-    p.add_argument("dataset", nargs="?", help="dataset folder (synthetic, PanopticSports or N3DV layout)")
+    p.add_argument("dataset", nargs="?", help="dataset folder (synthetic, PanopticSports, N3DV or COLMAP capture layout)")
     p.add_argument("--demo", action="store_true", help="the built-in tiny synthetic scene (synthesised into the cache once)")
-    p.add_argument("--layout", default=None, choices=["synthetic", "panoptic", "n3dv"], help="force the dataset layout (default: detected)")
+    p.add_argument("--layout", default=None, choices=["synthetic", "panoptic", "n3dv", "colmap"], help="force the dataset layout (default: detected)")
     p.add_argument("--preset", default="medium", choices=list(PRESETS), help="update preset (default medium; the page can change it)")
     p.add_argument("--device", default=None, help="Warp device, e.g. cuda:0 or cpu (default: CUDA when present)")
     p.add_argument("--host", default="127.0.0.1", help="interface to serve on (default 127.0.0.1: this machine only; 0.0.0.0 for every interface)")
@@ -62,6 +62,7 @@ def view_command(args) -> int:
 
     from ..io import open_dataset
     from ..viewer.app import ViewerServer, check_port_free
+    from .options import check_exists
     from ..viewer.player import StreamPlayer
 
     check_port_free(args.host, args.port)  # before any work: a second server on a taken port stops here
@@ -77,13 +78,14 @@ def view_command(args) -> int:
         sys.stderr.write(f"codgs-warp: demo scene in {os.path.join(user_cache_dir(), DEMO_NAME)}\n")
         path = demo_dataset(device=args.device)
     elif args.dataset:
-        path = args.dataset
+        path = check_exists(args.dataset)
     else:
         raise ValueError("view: give a DATASET folder or --demo")
     if args.frames is not None and args.frames <= 0:
         raise ValueError(f"--frames must be positive, got {args.frames}")
     if not args.speed > 0:
         raise ValueError(f"--speed must be positive, got {args.speed}")
+    check_exists(args.keyframes, "--keyframes")
     ds = open_dataset(path, layout=args.layout)
     player = server = None
     try:
