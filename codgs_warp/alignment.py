@@ -1,15 +1,21 @@
 """The alignment check: does the keyframe match the calibration and the videos before anything is streamed?
 
 The keyframe of frame 0 is rendered at every train camera and compared with the decoded frame 0 of that camera's
-stream. A keyframe trained in another coordinate frame, videos assigned to the wrong cameras or intrinsics of
-another image scale all show as a low PSNR; streaming on would then produce numbers that mean nothing, so the
-stream controller warns with the figure and the likely causes (:meth:`AlignmentReport.message`) and records the
-report in ``metrics.json`` (``alignment``).
+stream, on two counts, each judged against what the data itself allows (nothing is a fixed number of dB):
 
-The threshold :data:`DEFAULT_MIN_PSNR` separates a keyframe trained on these views (a trained 3DGS scores 25 dB and
-more on its own training views, after H.264 too) from one in another coordinate frame, of the wrong camera or of
-another image scale, which score near an image of the wrong content; a camera far below the others fails it too
-(one misassigned video). What it catches on the synthetic scenes is measured in the tests and the README.
+* **structure**: the correlation of the render's luminance gradients with those of the camera's own frame, against
+  the best *wrong* assignment (the same render against every other camera's frame). It must beat the wrong one by
+  half the way to the correlation that the pictures' noise floor allows (a perfect render of a noisy frame). A
+  keyframe shifted or turned, of another coordinate frame, or videos assigned to the wrong cameras fail here.
+* **colour**: the render's PSNR against the frame must be a quarter of the way (in dB) from the frame's own mean
+  colour (the PSNR of a flat picture of that colour: what a keyframe of the right brightness but no content scores)
+  to the noise floor (the PSNR of the frame's own noise, estimated from its finest detail, at most
+  :data:`CODEC_FLOOR_DB`). A keyframe with the
+  right structure and the wrong colours fails here. ``min_psnr`` replaces this threshold when given.
+
+The noise floor (sigma, 8-bit levels) is estimated per picture from the residual of a 3x3 Laplacian-difference
+filter (Immerkaer's estimator). A failed check names the failing cameras, the figures and thresholds, and the
+likely causes (:meth:`AlignmentReport.message`); the stream controller stops with it unless told to go on.
 """
 
 from __future__ import annotations
@@ -20,10 +26,23 @@ from typing import Sequence
 
 import numpy as np
 
-__all__ = ["AlignmentReport", "check_alignment", "first_frames", "DEFAULT_MIN_PSNR"]
+__all__ = ["AlignmentReport", "check_alignment", "first_frames", "noise_sigma", "DEFAULT_MIN_PSNR", "COLOUR_SHARE", "STRUCTURE_SHARE"]
 
-DEFAULT_MIN_PSNR = 20.0
-"""dB: a mean PSNR of the keyframe against frame 0 of the train cameras below this fails the check."""
+DEFAULT_MIN_PSNR = None
+"""No fixed threshold: by default the PSNR threshold of each camera is derived from its frame (module doc)."""
+
+CODEC_FLOOR_DB = 40.0
+"""dB: the noise floor's PSNR is taken as at most this. A lossy stream decodes to about 40 dB of its source at the
+qualities cameras and our re-encodes use, and it smooths the sensor noise that the estimator sees, so a clean
+picture's floor is the codec's, not its noise's."""
+
+COLOUR_SHARE = 0.25
+"""The colour test: the share, in dB, of the way from the frame's mean-colour PSNR to its noise-floor PSNR that the
+render must reach."""
+
+STRUCTURE_SHARE = 0.5
+"""The structure test: the share of the way from the best wrong assignment's gradient correlation to the noise
+floor's that the camera's own must reach (the margin)."""
 
 
 @dataclass
@@ -35,9 +54,16 @@ class AlignmentReport:
         names: the C train cameras compared.
         psnr_per_camera: [C] dB of the keyframe's render against the decoded frame.
         coverage_per_camera: [C] fraction of the pixels the keyframe covers (alpha > 0.5).
-        psnr: mean of ``psnr_per_camera`` (dB); threshold: the minimum it must reach.
-        ok: ``psnr >= threshold`` and no camera more than 10 dB below the others' median.
+        psnr: mean of ``psnr_per_camera`` (dB); threshold: mean of ``threshold_per_camera``.
+        ok: every camera passes both tests (module doc).
         causes: the likely causes when not ok, most likely first (each a sentence naming what to check).
+        threshold_per_camera: [C] dB the render must reach (derived, or ``min_psnr``).
+        noise_sigma_per_camera: [C] noise floor of the decoded frame, std in 8-bit levels.
+        noise_psnr_per_camera / flat_psnr_per_camera: [C] dB of the noise floor / of the frame's mean colour.
+        structure_per_camera: [C] gradient correlation of the render with the camera's own frame.
+        structure_wrong_per_camera: [C] the best of it with any other camera's frame (0 for a single camera).
+        structure_needed_per_camera: [C] what the own correlation must reach (the wrong one plus the margin).
+        failed: names of the cameras that fail, each with "structure" and / or "colour".
     """
 
     frame: int
@@ -48,21 +74,58 @@ class AlignmentReport:
     threshold: float
     ok: bool
     causes: list[str] = field(default_factory=list)
+    threshold_per_camera: list[float] = field(default_factory=list)
+    noise_sigma_per_camera: list[float] = field(default_factory=list)
+    noise_psnr_per_camera: list[float] = field(default_factory=list)
+    flat_psnr_per_camera: list[float] = field(default_factory=list)
+    structure_per_camera: list[float] = field(default_factory=list)
+    structure_wrong_per_camera: list[float] = field(default_factory=list)
+    structure_needed_per_camera: list[float] = field(default_factory=list)
+    failed: dict = field(default_factory=dict)
+
+    def rule(self) -> str:
+        """How the thresholds were derived, with this frame's figures (one sentence)."""
+        if not self.names:
+            return ""
+        sig = float(np.mean(self.noise_sigma_per_camera)) if self.noise_sigma_per_camera else float("nan")
+        flat = float(np.mean(self.flat_psnr_per_camera)) if self.flat_psnr_per_camera else float("nan")
+        noise = float(np.mean(self.noise_psnr_per_camera)) if self.noise_psnr_per_camera else float("nan")
+        return (f"colour: PSNR >= {self.threshold:.1f} dB, a quarter of the way from the frames' mean colour ({flat:.1f} dB) to their "
+                f"noise floor ({noise:.1f} dB: noise sigma {sig:.2f} levels, at most the codec's {CODEC_FLOOR_DB:g} dB); structure: gradient correlation with the camera's own frame "
+                f"at least halfway from the best wrong camera's to the noise floor's")
 
     def message(self) -> str:
-        """One paragraph for a warning: the figure, the worst cameras and the likely causes."""
-        order = np.argsort(self.psnr_per_camera)
-        worst = ", ".join(f"{self.names[i]} {self.psnr_per_camera[i]:.1f} dB" for i in order[:3])
-        head = (f"alignment check failed: the keyframe rendered at the train cameras matches their decoded frame {self.frame} at "
-                f"{self.psnr:.1f} dB PSNR (mean over {len(self.names)} cameras; worst {worst}; at least {self.threshold:g} dB expected)")
+        """One paragraph: the failing cameras with their figures and thresholds, and the likely causes."""
+        parts = []
+        for n, why in list(self.failed.items())[:4]:
+            c = self.names.index(n)
+            bits = []
+            if "structure" in why:
+                bits.append(f"structure {self.structure_per_camera[c]:.2f} (best wrong camera {self.structure_wrong_per_camera[c]:.2f}, "
+                            f"needs {self.structure_needed_per_camera[c]:.2f})")
+            if "colour" in why:
+                bits.append(f"PSNR {self.psnr_per_camera[c]:.1f} dB (needs {self.threshold_per_camera[c]:.1f})")
+            parts.append(f"{n}: " + ", ".join(bits))
+        more = f" and {len(self.failed) - 4} more" if len(self.failed) > 4 else ""
+        head = (f"alignment check failed: the keyframe rendered at the train cameras does not match their decoded frame {self.frame} "
+                f"({self.psnr:.1f} dB PSNR, mean over {len(self.names)} cameras; {len(self.failed)} fail: {'; '.join(parts)}{more}). "
+                f"Thresholds from the data: {self.rule()}")
         if not self.causes:
             return head
         return head + ". Likely causes: " + " ".join(f"({k}) {c}" for k, c in enumerate(self.causes, 1))
 
     def to_dict(self) -> dict:
-        return {"frame": self.frame, "ok": self.ok, "psnr": _num(self.psnr), "threshold": self.threshold,
+        return {"frame": self.frame, "ok": self.ok, "psnr": _num(self.psnr), "threshold": _num(self.threshold),
                 "cameras": list(self.names), "psnr_per_camera": [_num(v) for v in self.psnr_per_camera],
-                "coverage_per_camera": [_num(v) for v in self.coverage_per_camera], "causes": list(self.causes)}
+                "coverage_per_camera": [_num(v) for v in self.coverage_per_camera], "causes": list(self.causes),
+                "threshold_per_camera": [_num(v) for v in self.threshold_per_camera],
+                "noise_sigma_per_camera": [_num(v) for v in self.noise_sigma_per_camera],
+                "noise_psnr_per_camera": [_num(v) for v in self.noise_psnr_per_camera],
+                "flat_psnr_per_camera": [_num(v) for v in self.flat_psnr_per_camera],
+                "structure_per_camera": [_num(v) for v in self.structure_per_camera],
+                "structure_wrong_per_camera": [_num(v) for v in self.structure_wrong_per_camera],
+                "structure_needed_per_camera": [_num(v) for v in self.structure_needed_per_camera],
+                "failed": {k: list(v) for k, v in self.failed.items()}}
 
 
 def _num(v):
@@ -105,24 +168,53 @@ def _psnr(a: np.ndarray, b: np.ndarray) -> float:
     return math.inf if m == 0 else -10.0 * math.log10(m)
 
 
-def check_alignment(gaussians, rig, images: np.ndarray, *, background=(0.0, 0.0, 0.0), min_psnr: float = DEFAULT_MIN_PSNR,
+def noise_sigma(image: np.ndarray) -> float:
+    """Noise floor of a picture, std in 8-bit levels per channel (Immerkaer's estimator: the mean absolute response of
+    the 3x3 Laplacian-difference mask, which cancels planes and ramps, on each channel; the median over channels).
+
+    ``image``: [H,W,3] float in [0,1] or uint8."""
+    a = np.asarray(image)
+    x = a.astype(np.float64) * (1.0 if a.dtype == np.uint8 else 255.0)
+    H, W = x.shape[:2]
+    if H < 3 or W < 3:
+        return 0.0
+    # mask [[1,-2,1],[-2,4,-2],[1,-2,1]], valid part only
+    r = (x[:-2, :-2] - 2 * x[:-2, 1:-1] + x[:-2, 2:] - 2 * x[1:-1, :-2] + 4 * x[1:-1, 1:-1] - 2 * x[1:-1, 2:]
+         + x[2:, :-2] - 2 * x[2:, 1:-1] + x[2:, 2:])
+    sig = math.sqrt(math.pi / 2.0) * np.abs(r).reshape(-1, x.shape[2]).mean(0) / 6.0
+    return float(np.median(sig))
+
+
+def _gradients(x: np.ndarray) -> np.ndarray:
+    """Luminance gradients (forward differences), mean removed: [H-1, W-1, 2]."""
+    y = x.mean(-1)
+    g = np.stack([np.diff(y, axis=1)[:-1], np.diff(y, axis=0)[:, :-1]], -1)
+    return g - g.mean((0, 1))
+
+
+def _correlation(a: np.ndarray, b: np.ndarray) -> float:
+    den = math.sqrt(float((a * a).sum()) * float((b * b).sum()))
+    return float((a * b).sum() / den) if den > 0 else 0.0
+
+
+def check_alignment(gaussians, rig, images: np.ndarray, *, background=(0.0, 0.0, 0.0), min_psnr: float | None = DEFAULT_MIN_PSNR,
                     rasterizer=None, training_cameras: dict | None = None, frame: int = 0) -> AlignmentReport:
-    """Render ``gaussians`` at every camera of ``rig`` and compare with ``images``.
+    """Render ``gaussians`` at every camera of ``rig`` and compare with ``images`` (the module doc says how).
 
     Args:
         gaussians: the keyframe, on the rasterizer's device.
         rig: the C train cameras (the calibration).
         images: uint8 [C,H,W,3] their decoded frame ``frame``, rig order.
         background: RGB in [0,1] of the dataset.
-        min_psnr: the threshold, dB.
+        min_psnr: a fixed PSNR threshold, dB, instead of the one derived from each frame (None).
         rasterizer: a :class:`~codgs_warp.rendering.Rasterizer` to reuse (None: a new one on the keyframe's device).
         training_cameras: the cameras the keyframe was trained with, as :func:`codgs_warp.io.keyframes.read_inria_cameras`
             returns them (an INRIA ``cameras.json``), to tell a keyframe of another coordinate frame apart.
     Returns:
         an :class:`AlignmentReport`; ``causes`` lists, when the check fails: cameras whose render matches another
         camera's video (swapped or misnamed videos), a training ``cameras.json`` that places the cameras elsewhere,
-        a keyframe that covers little of the views, and the general causes (another coordinate frame, another
-        image scale).
+        a keyframe that covers little of the views, and the general causes (another coordinate frame, wrong colours,
+        another image scale).
     """
     from .rendering import Rasterizer
 
@@ -138,30 +230,57 @@ def check_alignment(gaussians, rig, images: np.ndarray, *, background=(0.0, 0.0,
     ref = images.astype(np.float32) / 255.0
     psnr = [_psnr(rgb[c], ref[c]) for c in range(C)]
     coverage = [float((alpha[c] > 0.5).mean()) for c in range(C)]
+    sigma = [noise_sigma(images[c]) for c in range(C)]
+    noise_db = [min(20.0 * math.log10(255.0 / max(s, 1e-3)), CODEC_FLOOR_DB) for s in sigma]
+    flat_db = [_psnr(np.broadcast_to(ref[c].mean((0, 1)), ref[c].shape), ref[c]) for c in range(C)]
+    if min_psnr is None:
+        thresholds = [f + COLOUR_SHARE * max(n - f, 0.0) for f, n in zip(flat_db, noise_db)]
+    else:
+        thresholds = [float(min_psnr)] * C
+    g_ref = [_gradients(ref[c]) for c in range(C)]
+    g_rnd = [_gradients(rgb[c]) for c in range(C)]
+    own = [_correlation(g_rnd[c], g_ref[c]) for c in range(C)]
+    wrong = [max([_correlation(g_rnd[c], g_ref[d]) for d in range(C) if d != c] or [0.0]) for c in range(C)]
+    needed = []
+    for c in range(C):
+        var = float((g_ref[c] ** 2).mean())  # gradient power of the frame; its noise's is 2 sigma^2 (two pixels) per component
+        noise_var = 2.0 * (sigma[c] / 255.0) ** 2 / 3.0  # luminance: the mean of three channels' independent noise
+        ceiling = math.sqrt(max(0.0, 1.0 - noise_var / var)) if var > 0 else 0.0
+        needed.append(wrong[c] + STRUCTURE_SHARE * max(ceiling - wrong[c], 0.0))
+    failed: dict[str, list[str]] = {}
+    for c in range(C):
+        why = []
+        if own[c] < needed[c]:
+            why.append("structure")
+        if psnr[c] < thresholds[c]:
+            why.append("colour")
+        if why:
+            failed[rig.names[c]] = why
     finite = [p for p in psnr if math.isfinite(p)]
     mean = float(np.mean(finite)) if finite else math.inf
-    med = float(np.median(finite)) if finite else math.inf
-    outliers = [c for c in range(C) if psnr[c] < min(min_psnr, med - 10.0)]
-    ok = mean >= min_psnr and not outliers
-    causes = [] if ok else _likely_causes(rig, rgb, ref, psnr, coverage, outliers, min_psnr, training_cameras)
+    ok = not failed
+    outliers = [c for c in range(C) if rig.names[c] in failed]
+    causes = [] if ok else _likely_causes(rig, rgb, ref, psnr, coverage, outliers, thresholds, training_cameras, failed)
     return AlignmentReport(frame=int(frame), names=list(rig.names), psnr_per_camera=psnr, coverage_per_camera=coverage,
-                           psnr=mean, threshold=float(min_psnr), ok=bool(ok), causes=causes)
+                           psnr=mean, threshold=float(np.mean(thresholds)) if thresholds else 0.0, ok=bool(ok), causes=causes,
+                           threshold_per_camera=thresholds, noise_sigma_per_camera=sigma, noise_psnr_per_camera=noise_db,
+                           flat_psnr_per_camera=flat_db, structure_per_camera=own, structure_wrong_per_camera=wrong,
+                           structure_needed_per_camera=needed, failed=failed)
 
 
-def _likely_causes(rig, rgb: np.ndarray, ref: np.ndarray, psnr: list[float], coverage: list[float], outliers: list[int],
-                   min_psnr: float, training_cameras: dict | None) -> list[str]:
+def _likely_causes(rig, rgb: np.ndarray, ref: np.ndarray, psnr: list[float], coverage: list[float], bad: list[int],
+                   thresholds: list[float], training_cameras: dict | None, failed: dict) -> list[str]:
     """Why a failed check failed, most specific first: renders that match another camera's video (swapped videos), a
-    training ``cameras.json`` that places the cameras elsewhere, and the general causes (another coordinate frame,
-    little coverage, another image scale)."""
+    training ``cameras.json`` that places the cameras elsewhere, wrong colours on the right structure, and the
+    general causes (another coordinate frame, little coverage, another image scale)."""
     C = rig.count
     causes: list[str] = []
-    bad = [c for c in range(C) if psnr[c] < min_psnr] or outliers
     swaps = []
     for c in bad:
         scores = [(_psnr(rgb[c], ref[d]), d) for d in range(C) if d != c]
         if scores:
             best, d = max(scores)
-            if best >= min_psnr and best > psnr[c] + 3.0:
+            if best >= thresholds[d] and best > psnr[c] + 3.0:
                 swaps.append(f"{rig.names[c]}'s render matches the video of {rig.names[d]} ({best:.1f} dB)")
     if swaps:
         causes.append("wrong camera order: " + "; ".join(swaps[:4]) + " — the videos are assigned to the wrong cameras "
@@ -176,7 +295,13 @@ def _likely_causes(rig, rgb: np.ndarray, ref: np.ndarray, psnr: list[float], cov
                 causes.append(f"the keyframe's cameras.json places the cameras up to {max(d):.3g} units from the calibration's "
                               f"({len(common)} cameras compared, rig extent {extent:.3g}): the keyframe was trained with another "
                               "calibration or in another coordinate frame.")
-    if len(bad) > C // 2 or not swaps:
+    colour_only = [n for n, why in failed.items() if why == ["colour"]]
+    if colour_only and len(colour_only) >= len(failed) / 2:
+        causes.append("wrong colours on the right structure: the keyframe is in place but its colours do not match the videos "
+                      "(another frame or capture's keyframe, colour channels swapped (BGR / RGB), another exposure or white balance, "
+                      "or SH coefficients written in another convention).")
+    structural = [n for n, why in failed.items() if "structure" in why]
+    if structural and (len(structural) > C // 2 or not swaps):
         cov = float(np.mean(coverage))
         where = f" (it covers {cov:.0%} of the views on average)" if cov < 0.05 else ""
         causes.append(f"keyframe trained in another coordinate frame{where}: train it on frame 0 in this calibration's frame "

@@ -26,7 +26,8 @@ frame goes through named steps, one method each:
 
 Before frame 0 the Warp kernels are loaded (compiled on a first run) before the clock starts, timed apart as
 ``warmup_ms``, and the alignment check (:mod:`codgs_warp.alignment`) renders frame 0's keyframe at the train cameras
-and compares it with their decoded frame 0, warning with the PSNR and the likely causes when it fails.
+and compares it with their decoded frame 0; a failed check stops with its figures and the likely causes (or, with
+``on_misalignment="warn"``, warns and streams on).
 
 Per frame and method the stream records the timers of :mod:`codgs_warp.stages` (milliseconds): the update's stages
 (device-synchronised, from the updater), ``render`` (the test views), ``decode``, ``flow``, ``keyframe``, their sum
@@ -111,7 +112,10 @@ class StreamController:
             keyframe, :func:`codgs_warp.rendering.scene_near_plane` of that keyframe for the train and test cameras
             (a fraction of their distance to the scene, so that a scene in millimetres renders as one in metres).
             :attr:`near_m` holds the value in use.
-        alignment_check: run the alignment check before streaming (default True); min_alignment_psnr: its threshold (dB).
+        alignment_check: run the alignment check before streaming (default True); min_alignment_psnr: a fixed PSNR
+            threshold (dB) instead of the one derived from the frames (:mod:`codgs_warp.alignment`).
+        on_misalignment: "error" (default: a failed alignment check raises ValueError with its figures and the likely
+            causes, before anything is streamed) or "warn" (warn and stream on; the report says it failed).
         warmup: load the Warp kernels before the first frame (default True), so that compilation is not timed.
     """
 
@@ -132,6 +136,7 @@ class StreamController:
         near: float | Literal["auto"] = "auto",
         alignment_check: bool = True,
         min_alignment_psnr: float | None = None,
+        on_misalignment: Literal["error", "warn"] = "error",
         warmup: bool = True,
     ):
         from .alignment import DEFAULT_MIN_PSNR
@@ -146,6 +151,9 @@ class StreamController:
         self.keyframes_dir = None if self.keyframe_source is None else self.keyframe_source.path  # the path read
         self.alignment_check = bool(alignment_check)
         self.min_alignment_psnr = DEFAULT_MIN_PSNR if min_alignment_psnr is None else float(min_alignment_psnr)
+        if on_misalignment not in ("error", "warn"):
+            raise ValueError(f"on_misalignment must be 'error' or 'warn', got {on_misalignment!r}")
+        self.on_misalignment = on_misalignment
         self.warmup = bool(warmup)
         self.alignment = None  # the AlignmentReport of prepare(), when the check ran
         self._prepared: dict | None = None
@@ -353,7 +361,11 @@ class StreamController:
         report = check_alignment(g, rig, images, background=self.background, min_psnr=self.min_alignment_psnr,
                                  rasterizer=self._rasterizer, training_cameras=cams)
         if not report.ok:
-            warnings.warn(f"{getattr(self.dataset, 'root', 'dataset')}: {report.message()}")
+            root = getattr(self.dataset, "root", "dataset")
+            if self.on_misalignment == "error":
+                raise ValueError(f"{root}: {report.message()} — nothing was streamed; to stream anyway pass --force "
+                                 "(on_misalignment='warn')")
+            warnings.warn(f"{root}: {report.message()}")
         return report
 
 

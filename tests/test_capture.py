@@ -122,7 +122,7 @@ def test_colmap_capture_with_bframes_streams_and_reports_the_held_out_camera(bfr
     psnr = m["methods"]["codec"]["psnr"]
     assert all(p is not None and p > 25 for p in psnr)  # against cam00's decoded original frames
     assert all(s is not None and 0.5 < s <= 1 for s in m["methods"]["codec"]["ssim"])
-    assert "alignment check: keyframe vs decoded frame 0" in stdout and "(ok, >= 20 dB)" in stdout
+    assert "alignment check: keyframe vs decoded frame 0" in stdout and "(ok: threshold " in stdout and "best wrong camera" in stdout
     # the streams that ran are low delay and live in the cache; a second open reuses them (no re-encode)
     from codgs_warp.io import open_dataset
 
@@ -436,8 +436,9 @@ def _moved(g, R=None, t=(0.0, 0.0, 0.0)):
 @pytest.mark.parametrize("how", ["translated", "rotated"])
 def test_a_keyframe_in_the_wrong_frame_is_caught(export_colmap, tmp_path, capsys, how):
     """pins: a keyframe translated by 0.5 m (4% of the 12 m scene) or rotated by 15 degrees about its centre (a
-    keyframe of another coordinate frame) fails the alignment check: a warning with the PSNR and the likely causes,
-    ``alignment.ok`` false in metrics.json, and a FAILED line under the console summary."""
+    keyframe of another coordinate frame) fails the alignment check: an error with the figures and the likely causes
+    (exit 2, nothing written); with --force a warning, ``alignment.ok`` false in metrics.json, and a FAILED line under
+    the console summary."""
     from codgs_warp.gaussians import Gaussians
     from codgs_warp.io.keyframes import write_inria_output
     from codgs_warp.synth.geometry import axis_angle_matrix
@@ -451,15 +452,20 @@ def test_a_keyframe_in_the_wrong_frame_is_caught(export_colmap, tmp_path, capsys
     kdir = write_inria_output(tmp_path / "model", bad, ds.train)
     from codgs_warp.stream import StreamController
 
-    ctl = StreamController(ds, "light", device="cpu", keyframes=kdir, evaluate=False)
-    with pytest.warns(UserWarning, match=r"alignment check failed: .* at (\d+\.\d) dB PSNR \(mean over 5 cameras; worst .*at least 20 dB expected\)"
-                                         r"\. Likely causes: \(1\) keyframe trained in another coordinate frame.*\(2\) wrong image scale"):
+    with pytest.raises(ValueError, match=r"alignment check failed: .* \((\d+\.\d) dB PSNR, mean over 5 cameras; 5 fail: .*structure"
+                                         r".* Likely causes: \(1\) keyframe trained in another coordinate frame.*\(2\) wrong image scale"):
+        StreamController(ds, "light", device="cpu", keyframes=kdir, evaluate=False).run(2)
+    ctl = StreamController(ds, "light", device="cpu", keyframes=kdir, evaluate=False, on_misalignment="warn")
+    with pytest.warns(UserWarning, match=r"alignment check failed: .* Likely causes: \(1\) keyframe trained in another coordinate frame"):
         res = ctl.run(2)
     a = res.to_dict()["alignment"]
     assert a["ok"] is False and a["psnr"] < 20 and len(a["psnr_per_camera"]) == 5
     out = tmp_path / "run"
     rc, stdout, err = _cli(["run", export_colmap, "--keyframes", kdir, "--device", "cpu", "--frames", 2, "--baselines", "none",
                             "--no-video", "--out", out], capsys)
+    assert rc == 2 and "codgs-warp: error:" in err and "alignment check failed" in err and "--force" in err and not out.exists()
+    rc, stdout, err = _cli(["run", export_colmap, "--keyframes", kdir, "--device", "cpu", "--frames", 2, "--baselines", "none",
+                            "--no-video", "--out", out, "--force"], capsys)
     assert rc == 0 and "codgs-warp: warning:" in err and "alignment check failed" in err
     assert "alignment check FAILED" in stdout and "do not mean what they say" in stdout
     assert json.loads((out / "metrics.json").read_text())["alignment"]["ok"] is False

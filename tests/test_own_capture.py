@@ -153,3 +153,59 @@ def test_mistyped_view_dataset(capture, monkeypatch, capsys):
     monkeypatch.chdir(capture.parent)
     assert main(["view", "captur", "--device", "cpu", "--port", "0"]) == 2
     assert _error_line(capsys) == "codgs-warp: error: captur: no such file or directory; did you mean capture/?"
+
+
+# ---------------------------------------------------------------------------------------------- 3. the alignment check
+def _wrong_keyframe(cap, tmp_path, how: str):
+    """The capture's keyframe with its colour channels swapped (in place, other colours) or shifted by 2 m along x."""
+    import numpy as np
+
+    from codgs_warp.gaussians import Gaussians
+    from codgs_warp.io import open_dataset
+    from codgs_warp.io.keyframes import write_inria_output
+
+    g = Gaussians.load_ply(str(cap / "model" / "point_cloud" / "iteration_30000" / "point_cloud.ply"), device="cpu")
+    means, sh = g.means_numpy().copy(), g.sh_numpy().copy()
+    if how == "recoloured":
+        sh[:, 0, :] = sh[:, 0, ::-1].copy()
+    else:
+        means += np.array([2.0, 0.0, 0.0], np.float32)
+    bad = Gaussians.from_native(means=means, quats=g.quats_numpy(), log_scales=g.log_scales.numpy(),
+                                opacity_logits=g.opacity_logits.numpy(), sh=sh, device="cpu")
+    return write_inria_output(tmp_path / f"model-{how}", bad, open_dataset(cap, test_cameras=["cam00"], progress=False).train)
+
+
+@pytest.mark.parametrize("how", ["recoloured", "shifted"])
+def test_a_wrong_keyframe_stops_the_run_unless_forced(capture, tmp_path, capsys, how):
+    """A keyframe in place with other colours (it passed at 21.5 dB) and one shifted by 2 m (it failed at 18 dB but
+    the run exited 0): exit 2 with the figures, the thresholds derived from the frames and the likely causes; with
+    --force the run streams and the summary says it failed (point 3)."""
+    kf = _wrong_keyframe(capture, tmp_path, how)
+    out = tmp_path / "out"
+    argv = ["run", str(capture), "--keyframes", str(kf), "--test-cameras", "cam00", "--device", "cpu", "--frames", "2",
+            "--baselines", "none", "--no-video", "--out", str(out)]
+    assert main(argv) == 2
+    line = _error_line(capsys)
+    assert "alignment check failed" in line and "Thresholds from the data" in line and "noise floor" in line and "--force" in line
+    assert ("wrong colours on the right structure" in line) == (how == "recoloured")
+    assert ("structure" in line.split("Thresholds")[0]) == (how == "shifted")
+    assert not out.exists()
+    assert main(argv + ["--force"]) == 0
+    io = capsys.readouterr()
+    assert "alignment check FAILED (streamed anyway, --force)" in io.out
+    a = json.loads((out / "metrics.json").read_text())["alignment"]
+    assert a["ok"] is False and len(a["noise_sigma_per_camera"]) == 5 and a["threshold"] > a["flat_psnr_per_camera"][0]
+
+
+def test_the_right_keyframe_passes_with_a_margin(capture):
+    """The capture's own keyframe passes both tests, with the own-frame structure well above the best wrong camera's."""
+    from codgs_warp.alignment import check_alignment, first_frames
+    from codgs_warp.io import open_dataset
+    from codgs_warp.io.keyframes import open_keyframes
+
+    ds = open_dataset(capture, test_cameras=["cam00"], progress=False)
+    rep = check_alignment(open_keyframes(capture / "model").load(0, "cpu"), ds.train, first_frames(ds.train_videos))
+    assert rep.ok, rep.message()
+    assert min(rep.structure_per_camera) > max(rep.structure_needed_per_camera)
+    assert all(p > t + 3 for p, t in zip(rep.psnr_per_camera, rep.threshold_per_camera))
+    assert all(0.3 < s < 3 for s in rep.noise_sigma_per_camera)  # the synthetic frames' sensor noise is 1 level

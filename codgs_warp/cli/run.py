@@ -85,11 +85,19 @@ def run_notes(metrics: dict) -> str:
     if a:
         psnr = a.get("psnr")
         fig = "-" if psnr is None else f"{psnr:.1f} dB"
+        thr = a.get("threshold")
+        thr = "-" if thr is None else f"{thr:.1f} dB"
+        st, wr = a.get("structure_per_camera") or [], a.get("structure_wrong_per_camera") or []
+        struct = ""
+        if st and wr:
+            struct = f", gradient correlation {sum(st) / len(st):.2f} with the own frames against {sum(wr) / len(wr):.2f} with the best wrong camera's"
         if a.get("ok"):
-            lines.append(f"alignment check: keyframe vs decoded frame {a.get('frame', 0)} of the train cameras {fig} PSNR (ok, >= {a.get('threshold'):g} dB)")
+            lines.append(f"alignment check: keyframe vs decoded frame {a.get('frame', 0)} of the train cameras {fig} PSNR "
+                         f"(ok: threshold {thr} from the frames' mean colour and noise floor{struct})")
         else:
-            lines.append(f"alignment check FAILED: {fig} PSNR (< {a.get('threshold'):g} dB, or a camera far below the others): the keyframe "
-                         "does not match this calibration and videos, so the numbers above do not mean what they say. "
+            failed = ", ".join(f"{n} ({' and '.join(w)})" for n, w in list((a.get("failed") or {}).items())[:6])
+            lines.append(f"alignment check FAILED (streamed anyway, --force): {fig} PSNR (threshold {thr}{struct}; failing: {failed}): "
+                         "the keyframe does not match this calibration and videos, so the numbers above do not mean what they say. "
                          + " ".join(a.get("causes") or []))
     return "\n".join(lines)
 
@@ -123,7 +131,11 @@ def register(subparsers) -> None:
     p.add_argument("--downsample", type=float, default=None, metavar="F",
                    help="working resolution as a factor of the calibrated image size (COLMAP default 1, N3DV default 0.5)")
     p.add_argument("--min-alignment-psnr", type=float, default=None, metavar="DB",
-                   help="threshold of the alignment check of frame 0's keyframe against the decoded frame 0 (default 20 dB)")
+                   help="a fixed PSNR threshold for the alignment check of frame 0's keyframe against the decoded frame 0 (default: "
+                        "derived per camera, a quarter of the way from the frame's mean colour to its noise floor)")
+    p.add_argument("--force", action="store_true",
+                   help="stream even when the alignment check fails (a warning, and the summary says the numbers mean nothing); "
+                        "without it a failed check stops the run with exit 2")
     p.add_argument("--no-alignment-check", action="store_true", help="skip the alignment check before streaming")
     p.add_argument("--baselines", default=DEFAULT_BASELINES, help=f"comma list of static, oracle, flow, or 'none' (default {DEFAULT_BASELINES}; oracle only where there is ground truth)")
     p.add_argument("--save-gaussians", action="store_true", help="write the codec Gaussians of every frame as gaussians/%%06d.ply")
@@ -286,6 +298,7 @@ def _controller(args, path: str, device):
         keyframes=args.keyframes,
         alignment_check=not getattr(args, "no_alignment_check", False),
         min_alignment_psnr=getattr(args, "min_alignment_psnr", None),
+        on_misalignment="warn" if getattr(args, "force", False) else "error",
         on_missing_keyframe="propagate" if args.propagate else "error",
         baselines=baselines,
         keep_renders=not args.no_video,
