@@ -61,7 +61,8 @@ class AlignmentReport:
         noise_sigma_per_camera: [C] noise floor of the decoded frame, std in 8-bit levels.
         noise_psnr_per_camera / flat_psnr_per_camera: [C] dB of the noise floor / of the frame's mean colour.
         structure_per_camera: [C] gradient correlation of the render with the camera's own frame.
-        structure_wrong_per_camera: [C] the best of it with any other camera's frame (0 for a single camera).
+        structure_wrong_per_camera: [C] the best of it with any other camera's frame (0 for a single camera; a camera
+            whose frame is this one's up to noise, a duplicate, is not counted).
         structure_needed_per_camera: [C] what the own correlation must reach (the wrong one plus the margin).
         failed: names of the cameras that fail, each with "structure" and / or "colour".
     """
@@ -240,13 +241,17 @@ def check_alignment(gaussians, rig, images: np.ndarray, *, background=(0.0, 0.0,
     g_ref = [_gradients(ref[c]) for c in range(C)]
     g_rnd = [_gradients(rgb[c]) for c in range(C)]
     own = [_correlation(g_rnd[c], g_ref[c]) for c in range(C)]
-    wrong = [max([_correlation(g_rnd[c], g_ref[d]) for d in range(C) if d != c] or [0.0]) for c in range(C)]
-    needed = []
+    ceilings = []
     for c in range(C):
         var = float((g_ref[c] ** 2).mean())  # gradient power of the frame; its noise's is 2 sigma^2 (two pixels) per component
         noise_var = 2.0 * (sigma[c] / 255.0) ** 2 / 3.0  # luminance: the mean of three channels' independent noise
-        ceiling = math.sqrt(max(0.0, 1.0 - noise_var / var)) if var > 0 else 0.0
-        needed.append(wrong[c] + STRUCTURE_SHARE * max(ceiling - wrong[c], 0.0))
+        ceilings.append(math.sqrt(max(0.0, 1.0 - noise_var / var)) if var > 0 else 0.0)
+    wrong, needed = [], []
+    for c in range(C):
+        # another camera whose frame is this one's up to noise (a duplicated camera) is no wrong assignment
+        others = [d for d in range(C) if d != c and _correlation(g_ref[c], g_ref[d]) < 0.95 * ceilings[c]]
+        wrong.append(max([_correlation(g_rnd[c], g_ref[d]) for d in others] or [0.0]))
+        needed.append(wrong[c] + STRUCTURE_SHARE * max(ceilings[c] - wrong[c], 0.0))
     failed: dict[str, list[str]] = {}
     for c in range(C):
         why = []

@@ -170,8 +170,46 @@ class StreamResult:
             s["motion_error_unseen_mm_last"] = json_number(last.motion_error_unseen_mm)
             if last.motion_error_kinds_mm:
                 s["motion_error_kinds_mm_last"] = {k: json_number(v) for k, v in last.motion_error_kinds_mm.items()}
+        s.update(self._per_gop(method))
         if "static" in self.methods and self.frames:
             s.update(self._gains_over_static(method, p, last))
+        return s
+
+    def gops(self) -> list[list[FrameResult]]:
+        """The frames streamed, cut into GOPs: a GOP starts at each I-frame (or keyframe) and runs to the frame before
+        the next; only GOPs with a P-frame count (the last one may end where the stream stopped)."""
+        out: list[list[FrameResult]] = []
+        for f in self.frames:
+            if f.kind == "I" or f.keyframe or not out:
+                out.append([])
+            out[-1].append(f)
+        return [g for g in out if any(f.kind == "P" for f in g)]
+
+    def _per_gop(self, method: str) -> dict[str, Any]:
+        """The summary's per-GOP figures, each averaged over the GOPs (every GOP weighs the same): at the GOP's last
+        frame (``*_end_gop``, where drift is largest) and, against static, the mean gain over the GOP's P-frames
+        (``delta_psnr_mean_gop_vs_static``) and at its end (``delta_psnr_end_gop_vs_static``); the oracle's share
+        of the end-of-GOP gain; on synthetic data the motion error at the GOP's end."""
+        gops = self.gops()
+        s: dict[str, Any] = {"gops": len(gops), "gop_starts": [g[0].index for g in gops]}
+        ends = [g[-1].methods[method] for g in gops]
+        s["psnr_end_gop"] = nanmean([m.psnr for m in ends])
+        s["ssim_end_gop"] = nanmean([m.ssim for m in ends])
+        if self.info.get("has_ground_truth"):
+            for key in ("motion_error_mm", "motion_error_seen_mm", "motion_error_unseen_mm"):
+                s[f"{key}_end_gop"] = nanmean([getattr(m, key) for m in ends])
+        if "static" in self.methods and gops:
+            st_ends = [g[-1].methods["static"] for g in gops]
+            s["delta_psnr_end_gop_vs_static"] = nanmean([m.psnr - t.psnr for m, t in zip(ends, st_ends)])
+            s["delta_ssim_end_gop_vs_static"] = nanmean([m.ssim - t.ssim for m, t in zip(ends, st_ends)])
+            s["delta_psnr_mean_gop_vs_static"] = nanmean([nanmean([f.methods[method].psnr - f.methods["static"].psnr for f in g if f.kind == "P"])
+                                                          for g in gops])
+            if "oracle" in self.methods:
+                num = [m.psnr - t.psnr for m, t in zip(ends, st_ends)]
+                den = [g[-1].methods["oracle"].psnr - t.psnr for g, t in zip(gops, st_ends)]
+                pairs = [(a, b) for a, b in zip(num, den) if math.isfinite(a) and math.isfinite(b)]
+                d = sum(b for _, b in pairs)
+                s["oracle_gain_share_end_gop"] = (sum(a for a, _ in pairs) / d) if abs(d) > 1e-6 else None
         return s
 
     def _gains_over_static(self, method: str, p: list[FrameResult], last: MethodFrame) -> dict[str, Any]:

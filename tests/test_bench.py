@@ -25,7 +25,8 @@ def _metrics_dict(T=6):
             "motion_error_mm": [0.0] + [1.0] * (T - 1),
             "ms": {"decode": [1.0] * T, "render": [2.0] * T, "end_to_end": [3.0] * T},
             "skipped_frames": [2] if name == "codec" else [],
-            "summary": {"psnr_mean_p": 29.0, "psnr_last": float(base[-1]), "delta_psnr_last_vs_static": gain * (T - 1), "oracle_gain_share_last": gain / 0.4},
+            "summary": {"psnr_mean_p": 29.0, "psnr_last": float(base[-1]), "delta_psnr_last_vs_static": gain * (T - 1), "oracle_gain_share_last": gain / 0.4,
+                        "psnr_end_gop": float(base[-1]), "delta_psnr_end_gop_vs_static": gain * (T - 1), "oracle_gain_share_end_gop": gain / 0.4},
         }
     methods["codec"]["psnr"][3] = None  # a frame without reference shows as a gap, not a crash
     return {"frames": T, "kinds": kinds, "frame_indices": list(range(T)), "methods": methods, "dataset": "unit"}

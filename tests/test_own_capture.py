@@ -209,3 +209,86 @@ def test_the_right_keyframe_passes_with_a_margin(capture):
     assert min(rep.structure_per_camera) > max(rep.structure_needed_per_camera)
     assert all(p > t + 3 for p, t in zip(rep.psnr_per_camera, rep.threshold_per_camera))
     assert all(0.3 < s < 3 for s in rep.noise_sigma_per_camera)  # the synthetic frames' sensor noise is 1 level
+
+
+# ---------------------------------------------------------------------------------------------- 5. per-GOP columns
+@pytest.fixture(scope="module")
+def three_gops(tmp_path_factory):
+    """A synthetic dataset of 12 frames with an I-frame (and its keyframe) every 4: three GOPs."""
+    out = tmp_path_factory.mktemp("gops") / "ds"
+    assert main(["synth", str(out), "--frames", "12", "--gop", "4", "--device", "cpu", "--quiet"]) == 0
+    return out
+
+
+def test_the_summary_reports_per_gop(three_gops, tmp_path, capsys):
+    """With several GOPs the 'last' columns were one GOP's end among many (point 5): the summary now has the PSNR at
+    each GOP's end and the gains over static (mean and end of GOP), each averaged over the GOPs."""
+    import numpy as np
+
+    from codgs_warp.cli.run import SUMMARY_COLUMNS
+
+    out = tmp_path / "out"
+    assert main(["run", str(three_gops), "--device", "cpu", "--baselines", "static", "--no-video", "--out", str(out)]) == 0
+    stdout = capsys.readouterr().out
+    m = json.loads((out / "metrics.json").read_text())
+    s = m["methods"]["codec"]["summary"]
+    assert s["gops"] == 3 and s["gop_starts"] == [0, 4, 8]
+    psnr, st = np.array(m["methods"]["codec"]["psnr"]), np.array(m["methods"]["static"]["psnr"])
+    assert s["psnr_end_gop"] == pytest.approx(psnr[[3, 7, 11]].mean())
+    assert s["delta_psnr_end_gop_vs_static"] == pytest.approx((psnr - st)[[3, 7, 11]].mean())
+    gains = [(psnr - st)[a + 1:a + 4].mean() for a in (0, 4, 8)]
+    assert s["delta_psnr_mean_gop_vs_static"] == pytest.approx(np.mean(gains))
+    head = stdout.splitlines()[0]
+    assert [c for c in SUMMARY_COLUMNS if c in head] == list(SUMMARY_COLUMNS) and "last" not in head
+    assert "GOPs: 3 (starting at frames 0, 4, 8)" in stdout and "averaged over the GOPs" in stdout
+
+
+def test_every_console_column_is_defined_in_help_and_readme(capsys):
+    """Every column of the run summary and of the bench table is defined in its --help and in the README."""
+    from pathlib import Path
+
+    from codgs_warp.benchmark import format_table
+    from codgs_warp.cli.bench import BENCH_COLUMNS
+    from codgs_warp.cli.run import SUMMARY_COLUMNS
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    with pytest.raises(SystemExit):
+        main(["run", "--help"])
+    run_help = capsys.readouterr().out
+    for col, text in SUMMARY_COLUMNS.items():
+        assert f"  {col}  " in run_help and text.split()[0] in run_help
+        assert f"`{col}`" in readme, col
+    with pytest.raises(SystemExit):
+        main(["bench", "--help"])
+    bench_help = capsys.readouterr().out
+    defined = {c for k in BENCH_COLUMNS for c in k.split(", ")}
+    import re
+
+    for col in re.split(r"\s{2,}", format_table([]).strip()):
+        assert col in defined, col
+        assert f"`{col}`" in readme, col
+    for k in BENCH_COLUMNS:
+        assert f"  {k}\n" in bench_help
+
+
+# ---------------------------------------------------------------------------------------------- 6. grouped --help
+def test_run_help_is_grouped_with_an_example_each(capsys):
+    """``run --help`` was a flat list of 20 options (point 6): argument groups in order, each with one example, and
+    no option left outside them."""
+    import re
+
+    from codgs_warp.cli.run import HELP_GROUPS
+
+    with pytest.raises(SystemExit):
+        main(["run", "--help"])
+    text = capsys.readouterr().out
+    heads = [ln[:-1] for ln in text.splitlines() if ln.endswith(":") and not ln.startswith(" ") and ln[:-1] in (*HELP_GROUPS, "options")]
+    assert heads == ["options", *HELP_GROUPS]
+    blocks = re.split(r"\n(?=\S[^\n]*:\n)", text)
+    for b in blocks:
+        name = b.split(":\n", 1)[0]
+        if name in HELP_GROUPS:
+            assert "\n  example: " in b, name
+            assert re.search(r"\n  (--[a-z]|dataset)", b), name
+        if name == "options":
+            assert re.findall(r"\n  (-\S+)", b) == ["-h,"]

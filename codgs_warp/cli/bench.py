@@ -9,7 +9,36 @@ import os
 from ..benchmark import DEFAULT_FRAMES, QUICK_FRAMES, SCENES, SWEEP_KNOBS, format_table, run_bench, sweep_configs
 from .options import add_decoder_arguments
 
-__all__ = ["register", "bench_command"]
+__all__ = ["register", "bench_command", "BENCH_COLUMNS", "bench_columns_help"]
+
+BENCH_COLUMNS = {
+    "label": "the row: a baseline (static, oracle, flow), a preset, or a sweep variant knob=value around medium",
+    "decode, flow, depth, lift, voxels, kabsch, update, render": "ms per stage, median over the P-frames (codgs_warp.stages: "
+        "decode of every train camera, the flow baseline's optical flow, depth render, lift of the motion vectors, voxel "
+        "hashing and moments, the per-voxel fit, selection and rigid update, render of the held-out views)",
+    "e2e": "ms, median end-to-end time of a P-frame (the stages above one after the other)",
+    "fps": "frames per second of the loop in a separate timing pass (no metrics, no baselines; presets only)",
+    "PSNR": "held-out cameras' PSNR, mean over the P-frames, dB",
+    "SSIM": "held-out cameras' SSIM, mean over the P-frames",
+    "dPSNR": "PSNR gain over the static keyframe, mean over the P-frames, dB",
+    "oracle%": "share of the oracle's PSNR gain over static that the row achieves, summed over the P-frames, %",
+    "disp%": "share of the moving parts' true displacement recovered (1 - their error / static's), mean over the P-frames, %",
+    "err mm": "motion error: mean distance of the Gaussians to their true positions, mean over the P-frames, mm",
+    "seen": "the same for the Gaussians some train camera sees at the keyframe, mm",
+    "unseen": "the same for the others, mm",
+    "drift": "static drift: mean error of the Gaussians that do not move, at the last frame, mm",
+}
+"""The columns of the benchmark table (``bench --help`` and the README list them)."""
+
+
+def bench_columns_help() -> str:
+    import textwrap
+
+    lines = ["The table, one row per baseline, preset or sweep variant (one I-frame, then P-frames):"]
+    for k, v in BENCH_COLUMNS.items():
+        lines.append(f"  {k}")
+        lines += [f"      {b}" for b in textwrap.wrap(v, 96)]
+    return "\n".join(lines)
 
 
 def _add_arguments(p: argparse.ArgumentParser) -> None:
@@ -70,7 +99,8 @@ def bench_command(args) -> int:
 def register(subparsers) -> None:
     p = subparsers.add_parser("bench", help="speed-accuracy benchmark of the update on synthetic scenes",
                               description="The speed-accuracy trade of the CoDGS update on synthetic scenes: baselines, presets and "
-                              "(--sweep) knobs varied one at a time; a table, a JSON and a Pareto plot.")
+                              "(--sweep) knobs varied one at a time; a table, a JSON and a Pareto plot.",
+                              epilog=bench_columns_help(), formatter_class=argparse.RawDescriptionHelpFormatter)
     _add_arguments(p)
     p.set_defaults(func=bench_command)
 

@@ -22,17 +22,51 @@ import os
 import sys
 import warnings
 
-from .options import add_decoder_arguments, check_exists, check_out_parent
+from .options import add_decoder_arguments, check_exists, check_out_parent, short_list
 
-__all__ = ["register", "run_command", "summary_table", "run_notes", "video_captions", "DEFAULT_BASELINES"]
+__all__ = ["register", "run_command", "summary_table", "run_notes", "video_captions", "DEFAULT_BASELINES", "SUMMARY_COLUMNS", "columns_help",
+           "HELP_GROUPS"]
 
 DEFAULT_BASELINES = "static,oracle,flow"
 """The ``--baselines`` default (the oracle is dropped where there is no ground truth)."""
 
 
+SUMMARY_COLUMNS = {
+    "method": "codec (the CoDGS update from the train cameras' motion vectors) or a baseline: static (the keyframe "
+              "frozen for the GOP), oracle (true motion; synthetic only), flow (DIS optical flow through the same update)",
+    "PSNR P": "mean over the P-frames of the held-out cameras' PSNR, dB",
+    "SSIM P": "mean over the P-frames of the held-out cameras' SSIM",
+    "PSNR end": "PSNR at the last frame of each GOP (where drift is largest), averaged over the GOPs",
+    "dPSNR P": "gain over the static keyframe, mean over each GOP's P-frames, averaged over the GOPs (dB)",
+    "dPSNR end": "gain over the static keyframe at the last frame of each GOP, averaged over the GOPs (dB)",
+    "oracle end": "share of the oracle's end-of-GOP gain over static that the method achieves (synthetic only)",
+    "err mm end": "motion error at the last frame of each GOP, averaged over the GOPs (synthetic only): mean distance of "
+                  "the Gaussians to their true positions, mm",
+    "seen": "the same for the Gaussians some train camera sees at the keyframe",
+    "unseen": "the same for the others",
+    "e2e ms": "mean end-to-end time of a P-frame: decode + update + render one after the other",
+    "fps": "1000 / e2e ms",
+}
+"""The console summary's columns and what each means (``run --help`` and the README list them)."""
+
+
+def columns_help() -> str:
+    """The definitions of :data:`SUMMARY_COLUMNS` as an indented block (the epilog of ``run --help``)."""
+    import textwrap
+
+    w = max(len(k) for k in SUMMARY_COLUMNS)
+    lines = ["The console summary, one row per method (a GOP runs from an I-frame to the frame before the next):"]
+    for k, v in SUMMARY_COLUMNS.items():
+        body = textwrap.wrap(v, 100 - w - 4)
+        lines.append(f"  {k.ljust(w)}  {body[0]}")
+        lines += [f"  {' ' * w}  {b}" for b in body[1:]]
+    return "\n".join(lines)
+
+
 def summary_table(metrics: dict) -> str:
-    """A plain-text table: per method PSNR/SSIM (P-frame mean and last frame), gain over static, motion error, ms."""
-    head = ["method", "PSNR P", "SSIM P", "PSNR last", "dPSNR last", "oracle share", "err mm last", "seen", "unseen", "e2e ms", "fps"]
+    """A plain-text table, one row per method: PSNR / SSIM over the P-frames, PSNR at each GOP's end and the gains
+    over static (mean and end of GOP, averaged over the GOPs), the oracle's share, motion error, ms (:data:`SUMMARY_COLUMNS`)."""
+    head = list(SUMMARY_COLUMNS)
     rows = []
 
     def f(v, fmt):
@@ -45,12 +79,13 @@ def summary_table(metrics: dict) -> str:
                 name,
                 f(s.get("psnr_mean_p"), ".2f"),
                 f(s.get("ssim_mean_p"), ".4f"),
-                f(s.get("psnr_last"), ".2f"),
-                f(s.get("delta_psnr_last_vs_static"), "+.2f") if name != "static" else "",
-                f(s.get("oracle_gain_share_last"), ".0%") if name not in ("static", "oracle") else "",
-                f(s.get("motion_error_mm_last"), ".1f"),
-                f(s.get("motion_error_seen_mm_last"), ".1f"),
-                f(s.get("motion_error_unseen_mm_last"), ".1f"),
+                f(s.get("psnr_end_gop"), ".2f"),
+                f(s.get("delta_psnr_mean_gop_vs_static"), "+.2f") if name != "static" else "",
+                f(s.get("delta_psnr_end_gop_vs_static"), "+.2f") if name != "static" else "",
+                f(s.get("oracle_gain_share_end_gop"), ".0%") if name not in ("static", "oracle") else "",
+                f(s.get("motion_error_mm_end_gop"), ".1f"),
+                f(s.get("motion_error_seen_mm_end_gop"), ".1f"),
+                f(s.get("motion_error_unseen_mm_end_gop"), ".1f"),
                 f(s.get("end_to_end_ms_mean_p"), ".1f"),
                 f(m.get("fps_serial"), ".1f"),
             ]
@@ -72,6 +107,11 @@ def run_notes(metrics: dict) -> str:
     if req is not None and req != n:
         line += f" of {req} requested" + (f" (the stream has {avail})" if avail is not None and avail < req else " (stopped early)")
     lines.append(line + "; PSNR/SSIM on the held-out cameras, ms per P-frame (mean)")
+    codec = (metrics.get("methods") or {}).get("codec", {}).get("summary", {})
+    if codec.get("gops"):
+        starts = codec.get("gop_starts") or []
+        lines.append(f"GOPs: {codec['gops']} (starting at frame{'s' if len(starts) > 1 else ''} {short_list(starts)[1:-1]}); "
+                     "'P' columns: mean over the P-frames; 'end' columns: at the last frame of each GOP, averaged over the GOPs")
     for name, t in (metrics.get("dropped_cameras") or {}).items():
         lines.append(f"train camera {name}: its video does not decode from frame {t} on (cut or damaged); it dropped out of the update there"
                      if t else f"train camera {name}: no frame of its video decodes (cut or damaged); it was left out of the update")
@@ -102,47 +142,67 @@ def run_notes(metrics: dict) -> str:
     return "\n".join(lines)
 
 
+HELP_GROUPS = ("input", "keyframes", "update", "baselines and evaluation", "output", "device and performance")
+"""The argument groups of ``run --help``, in order."""
+
+
 def register(subparsers) -> None:
+    import argparse
+
     p = subparsers.add_parser(
         "run",
         help="stream a dataset: decode, update from codec MVs, render the test views; metrics, baselines, videos",
         description="Stream a multi-view H.264 dataset through the CoDGS update; writes metrics.json, frames.csv, "
-        "videos/<cam>.mp4, gop_psnr_ssim.png (and gaussians/%%06d.ply) into --out.",
+        "videos/<cam>.mp4, gop_psnr_ssim.png (and gaussians/%06d.ply) into --out.",
+        epilog=columns_help(),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("dataset", nargs="?", help="dataset folder (synthetic, PanopticSports, N3DV or COLMAP capture layout)")
-    p.add_argument("--layout", default=None, choices=["synthetic", "panoptic", "n3dv", "colmap"], help="force the dataset layout (default: detected)")
     from ..config import PRESETS
 
-    p.add_argument("--preset", default="medium", choices=list(PRESETS),
-                   help="update preset: light | medium | heavy (ours, default medium), or the paper's own update paper-light | "
-                   "paper-medium | paper-heavy (codgs_warp.config.PRESETS)")
-    p.add_argument("--device", default=None, help="Warp device, e.g. cuda:0 or cpu (default: CUDA when present)")
-    p.add_argument("--frames", type=int, default=None, help="stream only the first N frames")
-    p.add_argument("--out", default=None, help="output folder (default: runs/<dataset>-<preset>)")
-    p.add_argument("--keyframes", default=None, metavar="PATH",
-                   help="keyframe source (overrides the dataset's): a folder of %%06d.ply named by frame, one .ply (frame 0), an INRIA "
-                        "3DGS output folder (point_cloud/iteration_<N>/point_cloud.ply, the highest N) or a Dynamic 3D Gaussians params.npz")
-    p.add_argument("--test-cameras", default=None, metavar="NAMES",
-                   help="held-out cameras, comma-separated names or indices into the cameras sorted by name (COLMAP and N3DV "
-                        "layouts; default: the first camera, cam00 for N3DV); the others stream")
-    p.add_argument("--gop", type=int, default=None, metavar="N",
+    g = p.add_argument_group("input", "what to stream\nexample: codgs-warp run capture/ --test-cameras cam00 --gop 30 --frames 90")
+    g.add_argument("dataset", nargs="?", help="dataset folder (synthetic, PanopticSports, N3DV or COLMAP capture layout)")
+    g.add_argument("--demo", action="store_true", help="synthesize the tiny scene into the cache (once) and stream it")
+    g.add_argument("--layout", default=None, choices=["synthetic", "panoptic", "n3dv", "colmap"], help="force the dataset layout (default: detected)")
+    g.add_argument("--frames", type=int, default=None, help="stream only the first N frames")
+    g.add_argument("--gop", type=int, default=None, metavar="N",
                    help="I-frame period of the low-delay re-encode of the input videos (COLMAP, N3DV, PanopticSports; default: "
                         "frame 0 only); every I-frame needs a keyframe")
-    p.add_argument("--downsample", type=float, default=None, metavar="F",
+    g.add_argument("--downsample", type=float, default=None, metavar="F",
                    help="working resolution as a factor of the calibrated image size (COLMAP default 1, N3DV default 0.5)")
-    p.add_argument("--min-alignment-psnr", type=float, default=None, metavar="DB",
+
+    g = p.add_argument_group("keyframes", "the 3DGS installed at every I-frame, and the check that it matches the videos\nexample: --keyframes gaussian-splatting/output/capture (the trainer's output folder)")
+    g.add_argument("--keyframes", default=None, metavar="PATH",
+                   help="keyframe source (overrides the dataset's): a folder of %%06d.ply named by frame, one .ply (frame 0), an INRIA "
+                        "3DGS output folder (point_cloud/iteration_<N>/point_cloud.ply, the highest N) or a Dynamic 3D Gaussians params.npz")
+    g.add_argument("--propagate", action="store_true", help="at an I-frame without keyframe keep propagating instead of stopping")
+    g.add_argument("--min-alignment-psnr", type=float, default=None, metavar="DB",
                    help="a fixed PSNR threshold for the alignment check of frame 0's keyframe against the decoded frame 0 (default: "
                         "derived per camera, a quarter of the way from the frame's mean colour to its noise floor)")
-    p.add_argument("--force", action="store_true",
+    g.add_argument("--force", action="store_true",
                    help="stream even when the alignment check fails (a warning, and the summary says the numbers mean nothing); "
                         "without it a failed check stops the run with exit 2")
-    p.add_argument("--no-alignment-check", action="store_true", help="skip the alignment check before streaming")
-    p.add_argument("--baselines", default=DEFAULT_BASELINES, help=f"comma list of static, oracle, flow, or 'none' (default {DEFAULT_BASELINES}; oracle only where there is ground truth)")
-    p.add_argument("--save-gaussians", action="store_true", help="write the codec Gaussians of every frame as gaussians/%%06d.ply")
-    p.add_argument("--propagate", action="store_true", help="at an I-frame without keyframe keep propagating instead of stopping")
-    add_decoder_arguments(p)
-    p.add_argument("--no-video", action="store_true", help="do not write the side-by-side mp4s")
-    p.add_argument("--demo", action="store_true", help="synthesize the tiny scene into the cache (once) and stream it")
+    g.add_argument("--no-alignment-check", action="store_true", help="skip the alignment check before streaming")
+
+    g = p.add_argument_group("update", "how the Gaussians are moved between keyframes\nexample: --preset heavy")
+    g.add_argument("--preset", default="medium", choices=list(PRESETS),
+                   help="update preset: light | medium | heavy (ours, default medium), or the paper's own update paper-light | "
+                   "paper-medium | paper-heavy (codgs_warp.config.PRESETS)")
+
+    g = p.add_argument_group("baselines and evaluation", "what the update is compared with, and on which cameras\nexample: --baselines static --test-cameras cam00,cam05")
+    g.add_argument("--baselines", default=DEFAULT_BASELINES,
+                   help=f"comma list of static, oracle, flow, or 'none' (default {DEFAULT_BASELINES}; oracle only where there is ground truth)")
+    g.add_argument("--test-cameras", default=None, metavar="NAMES",
+                   help="held-out cameras, comma-separated names or indices into the cameras sorted by name (COLMAP and N3DV "
+                        "layouts; default: the first camera, cam00 for N3DV); the others stream")
+
+    g = p.add_argument_group("output", "what is written\nexample: --out runs/mine --no-video")
+    g.add_argument("--out", default=None, help="output folder (default: runs/<dataset>-<preset>; its parent must exist)")
+    g.add_argument("--no-video", action="store_true", help="do not write the side-by-side mp4s")
+    g.add_argument("--save-gaussians", action="store_true", help="write the codec Gaussians of every frame as gaussians/%%06d.ply")
+
+    g = p.add_argument_group("device and performance", "where it runs and how decoding is spread\nexample: --device cuda:0 --decode-backend process --threads 8")
+    g.add_argument("--device", default=None, help="Warp device, e.g. cuda:0 or cpu (default: CUDA when present)")
+    add_decoder_arguments(g)
     p.set_defaults(func=run_command)
 
 

@@ -203,4 +203,4 @@ def test_damaged_keyframe_mid_stream_cli(dataset_copy, keyframe_columns, tmp_pat
     assert_clean_error(run_stream(ds, out, "--keyframes", kf), "000008.ply", "'x'")
     m = json.loads((out / "metrics.json").read_text())
     assert m["complete"] is False and m["frame_indices"] == list(range(8))
-    assert_clean_error(run_stream(ds, tmp_path / "out2", "--keyframes", tmp_path / "absent"), "absent", "not found")
+    assert_clean_error(run_stream(ds, tmp_path / "out2", "--keyframes", tmp_path / "absent"), "absent", "no such file or directory")

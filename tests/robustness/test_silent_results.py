@@ -448,7 +448,8 @@ def test_cli_names_the_encode_cache_it_cannot_write(tmp_path, monkeypatch):
 def _stream_warnings(root, frames=3, baselines=("static",)):
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        res = StreamController(root, "medium", device="cpu", baselines=baselines).run(frames)
+        # on_misalignment="warn": these keyframes fail the alignment check on purpose; what is tested comes after it
+        res = StreamController(root, "medium", device="cpu", baselines=baselines, on_misalignment="warn").run(frames)
     return res, [str(w.message) for w in caught]
 
 
@@ -526,7 +527,8 @@ def test_keyframe_of_another_size_prints_no_oracle_row(tiny_dataset, tmp_path):
         Gaussians.from_native(means=g.means_numpy()[:n], quats=g.quats_numpy()[:n], log_scales=g.log_scales.numpy()[:n],
                               opacity_logits=g.opacity_logits.numpy()[:n], sh=g.sh_numpy()[:n], device="cpu").save_ply(kd / f"{t:06d}.ply")
     with pytest.warns(UserWarning, match="no oracle"):
-        res = StreamController(tiny_dataset, "light", device="cpu", keyframes=kd, baselines=("static", "oracle")).run(3)
+        res = StreamController(tiny_dataset, "light", device="cpu", keyframes=kd, baselines=("static", "oracle"),
+                               on_misalignment="warn").run(3)  # half the Gaussians fail the alignment check; the oracle is tested
     d = res.to_dict()
     assert list(d["methods"]) == ["codec", "static"] and d["baselines"] == ["static"]
     assert not any(row.startswith("oracle") for row in summary_table(d).splitlines())
