@@ -292,3 +292,27 @@ def test_run_help_is_grouped_with_an_example_each(capsys):
             assert re.search(r"\n  (--[a-z]|dataset)", b), name
         if name == "options":
             assert re.findall(r"\n  (-\S+)", b) == ["-h,"]
+
+
+# ---------------------------------------------------------------------------------------------- 4. the worked example
+def test_the_worked_example_has_a_keyframe_per_gop(tmp_path, capsys):
+    """``synth --layout colmap --frames 20`` wrote one keyframe and a command streaming every frame from it (point 4):
+    it now writes the keyframe of every I-frame (a GOP of 15 by default) and prints the command that uses them, which
+    streams with both keyframes installed."""
+    import shlex
+
+    from codgs_warp.cli.synth import EXPORT_GOP
+
+    out = tmp_path / "example"
+    assert main(["synth", str(out), "--layout", "colmap", "--frames", "20", "--device", "cpu", "--quiet"]) == 0
+    printed = capsys.readouterr().out
+    assert EXPORT_GOP == 15
+    assert sorted(p.name for p in (out / "gop_keyframes").iterdir()) == ["000000.ply", "000015.ply"]
+    cmd = json.loads((out / "export.json").read_text())["command"]
+    assert cmd in printed and f"--keyframes {out / 'gop_keyframes'}" in cmd and "--gop 15" in cmd
+    argv = shlex.split(cmd)[1:]
+    run = tmp_path / "run"
+    assert main(argv + ["--device", "cpu", "--baselines", "static", "--no-video", "--out", str(run)]) == 0
+    m = json.loads((run / "metrics.json").read_text())
+    assert m["keyframes_used"] == [0, 15] and m["frames"] == 20 and m["methods"]["codec"]["summary"]["gops"] == 2
+    assert "re-encoded" not in capsys.readouterr().err  # the export's streams already have their I-frames every 15

@@ -7,7 +7,11 @@ import time
 
 from ..synth.presets import PRESETS
 
-__all__ = ["register"]
+__all__ = ["register", "EXPORT_GOP"]
+
+EXPORT_GOP = 15
+"""The I-frame period of the capture-layout exports by default: half a second at 30 fps. The update's drift grows
+over a GOP (the README's tables: 1 I-frame + 15 P-frames), and every I-frame needs a keyframe trained on it."""
 
 
 def register(subparsers) -> None:
@@ -24,7 +28,9 @@ def register(subparsers) -> None:
                    help="scene and rig: " + "; ".join(f"{k}: {v.num_cameras} cameras {v.width}x{v.height}, ~{v.num_gaussians} Gaussians"
                                                      for k, v in PRESETS.items()))
     p.add_argument("--frames", type=int, required=True, help="number of frames")
-    p.add_argument("--gop", type=int, default=None, help="I-frame interval (default: only frame 0 is an I-frame)")
+    p.add_argument("--gop", type=int, default=None,
+                   help=f"I-frame interval; a keyframe is written for every I-frame (default: {EXPORT_GOP} for --layout colmap, "
+                        "panoptic and n3dv, a realistic GOP for streaming a capture; only frame 0 for the synthetic layout)")
     p.add_argument("--seed", type=int, default=0, help="scene seed (default 0)")
     p.add_argument("--device", default=None, help="Warp device for rendering (default: cuda:0 if present, else cpu)")
     p.add_argument("--crf", type=float, default=20, help="x264 constant rate factor (default 20)")
@@ -54,12 +60,16 @@ def _run(args) -> int:
     if args.layout != "synthetic":
         from ..synth.export import export_layout
 
-        summary = export_layout(args.out, layout=args.layout, preset=args.preset, frames=args.frames, gop=args.gop, seed=args.seed,
+        gop = EXPORT_GOP if args.gop is None else args.gop
+        summary = export_layout(args.out, layout=args.layout, preset=args.preset, frames=args.frames, gop=gop, seed=args.seed,
                                 device=args.device, crf=args.crf, x264_preset=args.x264_preset, noise=args.noise,
                                 colmap_format=args.colmap_format, camera_model=args.camera_model, overwrite=args.overwrite,
                                 progress=not args.quiet)
+        n = len(summary.get("i_frames") or [0])
+        what = (f"keyframes of its {n} I-frames (one every {gop} frames) in {summary['keyframes']}" if n > 1
+                else f"keyframe of frame 0 in {summary['keyframes']}")
         print(f"{args.out}: {args.frames} frames of '{args.preset}' as a {args.layout} capture in {time.perf_counter() - t0:.1f} s; "
-              f"keyframe of frame 0 in {summary['keyframes']}; stream it with:\n  {summary['command']}")
+              f"{what}; stream it with:\n  {summary['command']}")
         return 0
     out = write_dataset(args.out, preset=args.preset, frames=args.frames, gop=args.gop, seed=args.seed, device=args.device,
                         crf=args.crf, x264_preset=args.x264_preset, images=args.images, noise=args.noise, overwrite=args.overwrite,

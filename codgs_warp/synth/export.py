@@ -11,7 +11,10 @@ the way a trainer leaves it, in ``OUT/model`` (not where the layout would find i
   Gaussians' parameters of frame 0);
 * ``n3dv``: ``OUT/poses_bounds.npy``, ``OUT/camXX.mp4`` and ``OUT/model/`` (INRIA).
 
-``OUT/export.json`` records the settings and the command that streams the export. The keyframe is the scene's
+With ``gop`` (an I-frame every ``gop`` frames) and more than one GOP, the keyframe of every I-frame is written too,
+as ``OUT/gop_keyframes/%06d.ply`` named by frame (what a trainer run on each I-frame leaves), and the command streams
+with them (``--keyframes OUT/gop_keyframes --gop G``). ``OUT/export.json`` records the settings and the command that
+streams the export. The keyframe is the scene's
 ground truth at frame 0 (a perfectly trained keyframe); the videos are the synthetic writer's low-delay streams.
 The export is built in a temporary sibling folder and renamed into place.
 """
@@ -179,15 +182,23 @@ def export_layout(out, *, layout: str, preset="tiny", frames: int, gop: int | No
             _write_params(os.path.join(dst, "model", "params.npz"), g)
             test_names = test
             kf = os.path.join(out, "model", "params.npz")
+        i_frames = sorted(int(os.path.splitext(f)[0]) for f in os.listdir(os.path.join(src, "keyframes")) if f.endswith(".ply"))
+        if len(i_frames) > 1:  # a keyframe per GOP, as a trainer run on each I-frame leaves them: %06d.ply by frame
+            os.makedirs(os.path.join(dst, "gop_keyframes"))
+            for t in i_frames:
+                shutil.copy2(os.path.join(src, "keyframes", f"{t:06d}.ply"), os.path.join(dst, "gop_keyframes", f"{t:06d}.ply"))
+            kf = os.path.join(out, "gop_keyframes")
         train_names = [n for n in (test_names and ([_cam_name(x) for x in names] if layout != "panoptic" else names)) if n not in test_names]
         cmd = f"codgs-warp run {out} --keyframes {kf}"
+        if len(i_frames) > 1:
+            cmd += f" --gop {int(gop)}"
         if layout == "colmap":
             cmd += f" --test-cameras {','.join(test_names)}"
         elif layout == "n3dv":
             cmd += f" --test-cameras {','.join(test_names)} --downsample 1"
         summary = {"layout": layout, "preset": info["preset"], "frames": int(frames), "gop": gop, "seed": int(seed),
                    "colmap_format": colmap_format if layout == "colmap" else None, "camera_model": camera_model if layout == "colmap" else None,
-                   "keyframes": kf, "test_cameras": test_names, "train_cameras": train_names, "command": cmd}
+                   "keyframes": kf, "i_frames": i_frames, "test_cameras": test_names, "train_cameras": train_names, "command": cmd}
         with open(os.path.join(dst, "export.json"), "w") as f:
             json.dump(summary, f, indent=1)
         if os.path.isdir(out):
