@@ -105,11 +105,21 @@ def caption_strip(texts, widths, *, line_height: int | None = None, num_lines: i
     return strip
 
 
+VIDEO_MIN_HEIGHT = 360
+"""px: the side-by-side videos' panels are upscaled (nearest neighbour, no smoothing) by the smallest integer factor
+that makes them at least this tall, so that a 160x96 render is watchable (640x384 per panel)."""
+
+
 class SideBySideVideo:
     """An H.264 mp4 of [rendering | reference] frames under a caption strip, written to a temporary file and
-    renamed on :meth:`close`."""
+    renamed on :meth:`close`. Panels shorter than ``min_height`` px are upscaled by an integer factor without
+    smoothing (each pixel a block: what the method rendered, not an interpolation of it); :attr:`scale` is it."""
 
-    def __init__(self, path, fps: float = 30.0):
+    def __init__(self, path, fps: float = 30.0, *, min_height: int = VIDEO_MIN_HEIGHT):
+        self.min_height = int(min_height)
+        self.scale: int | None = None
+        self.size: tuple[int, int] | None = None
+        """(width, height) of the video, once the first frame is written."""
         self.path = os.fspath(path)
         self.tmp = self.path + ".partial.mp4"
         self.fps = fps
@@ -125,6 +135,12 @@ class SideBySideVideo:
 
         a = render if render.dtype == np.uint8 else (np.clip(render, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
         b = np.zeros_like(a) if reference is None else np.asarray(reference, dtype=np.uint8)
+        if self.scale is None:  # the first frame fixes it (the video's size)
+            self.scale = max(1, -(-self.min_height // max(1, a.shape[0])))
+        if self.scale > 1:
+            k = self.scale
+            a = np.repeat(np.repeat(a, k, axis=0), k, axis=1)
+            b = np.repeat(np.repeat(b, k, axis=0), k, axis=1)
         img = np.concatenate([a, b], axis=1)
         if captions is not None:
             strip = caption_strip(captions, (a.shape[1], b.shape[1]), num_lines=self._caption_lines)
@@ -138,6 +154,7 @@ class SideBySideVideo:
             rate = max(1, int(round(self.fps or 30)))
             self._stream = self._container.add_stream("libx264", rate=rate)
             self._stream.width, self._stream.height = img.shape[1], img.shape[0]
+            self.size = (img.shape[1], img.shape[0])
             self._stream.pix_fmt = "yuv420p"
             self._stream.options = {"crf": "18", "preset": "veryfast"}
         frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(img), format="rgb24")

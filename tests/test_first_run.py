@@ -93,7 +93,7 @@ def test_side_by_side_videos_are_captioned(full_run):
     with av.open(str(out / "videos" / "0.mp4")) as c:
         frames = [f.to_ndarray(format="rgb24") for f in c.decode(video=0)]
     assert len(frames) == FRAMES
-    H, W = 96, 160
+    H, W = 4 * 96, 4 * 160  # the 160x96 renders upscaled 4x (to at least 360 px tall), issue 24
     strip_h = frames[0].shape[0] - H
     assert 12 <= strip_h <= 3 * 28 and frames[0].shape[1] == 2 * W
     for f in frames:

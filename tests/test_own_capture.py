@@ -316,3 +316,26 @@ def test_the_worked_example_has_a_keyframe_per_gop(tmp_path, capsys):
     m = json.loads((run / "metrics.json").read_text())
     assert m["keyframes_used"] == [0, 15] and m["frames"] == 20 and m["methods"]["codec"]["summary"]["gops"] == 2
     assert "re-encoded" not in capsys.readouterr().err  # the export's streams already have their I-frames every 15
+
+
+# ---------------------------------------------------------------------------------------------- 8. the demo's video
+def test_side_by_side_video_is_watchable_and_named_last(three_gops, tmp_path, capsys):
+    """The demo's video was 320x122 (two 160x96 renders and a caption) (point 8): the panels are upscaled 4x by
+    pixel replication (no smoothing: every 4x4 block is one colour, up to the codec), captioned, and the last line
+    of the run names the file."""
+    import av
+    import numpy as np
+
+    out = tmp_path / "out"
+    assert main(["run", str(three_gops), "--device", "cpu", "--baselines", "static", "--frames", "3", "--out", str(out)]) == 0
+    last = capsys.readouterr().out.strip().splitlines()[-1]
+    path = out / "videos" / "0.mp4"
+    assert last.startswith(f"video: {path} (1280x") and "upscaled 4x without smoothing" in last
+    with av.open(str(path)) as c:
+        f = next(c.decode(video=0)).to_ndarray(format="rgb24").astype(int)
+    assert f.shape[1] == 1280 and f.shape[0] >= 384 + 12
+    body = f[-384:, :640]
+    blocks = body.reshape(96, 4, 160, 4, 3)
+    spread = (blocks.max((1, 3)) - blocks.min((1, 3))).mean()
+    assert spread < 6, spread  # nearest-neighbour blocks (a smooth upscale would spread across every block edge)
+    assert (f[: f.shape[0] - 384].max(-1) > 128).sum() > 100  # the caption strip has text

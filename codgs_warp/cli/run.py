@@ -319,7 +319,13 @@ def run_command(args) -> int:
         raise ValueError(f"{ds.root}: no frame could be streamed")
     print(summary_table(metrics))
     print(run_notes(metrics))
-    print(f"wrote {out}: metrics.json, frames.csv, gop_psnr_ssim.png" + (", videos/" if videos else "") + (", gaussians/" if args.save_gaussians else ""))
+    print(f"wrote {out}: metrics.json, frames.csv, gop_psnr_ssim.png" + (", gaussians/" if args.save_gaussians else ""))
+    for v in videos.values():  # the last lines name the videos: what to open first
+        how = ""
+        if v.size is not None:
+            up = f", each upscaled {v.scale}x without smoothing" if (v.scale or 1) > 1 else ""
+            how = f" ({v.size[0]}x{v.size[1]}: the codec's render beside the reference{up})"
+        print(f"video: {v.path}{how}")
     return 0
 
 
