@@ -339,3 +339,50 @@ def test_side_by_side_video_is_watchable_and_named_last(three_gops, tmp_path, ca
     spread = (blocks.max((1, 3)) - blocks.min((1, 3))).mean()
     assert spread < 6, spread  # nearest-neighbour blocks (a smooth upscale would spread across every block edge)
     assert (f[: f.shape[0] - 384].max(-1) > 128).sum() > 100  # the caption strip has text
+
+
+# ---------------------------------------------------------------------------------------------- 10. notebook dependencies
+def test_the_notebooks_extra_brings_what_they_import():
+    """``pip install -e .[notebooks]`` (point 10): an extra that holds a Jupyter front end, its kernel and what
+    regenerates the notebooks; every module the notebooks' cells and their generator import is in the standard
+    library, the package, its dependencies or that extra; both READMEs give the command where they mention them."""
+    import ast
+    import importlib.util
+    import re
+    import sys
+    import tomllib
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    project = tomllib.loads((root / "pyproject.toml").read_text())["project"]
+    extra = project["optional-dependencies"]["notebooks"]
+
+    def dists(reqs):
+        return {re.split(r"[<>=!~\[ ;]", r, maxsplit=1)[0].lower() for r in reqs}
+
+    have = dists(project["dependencies"]) | dists(extra)
+    assert {"jupyterlab", "ipykernel", "nbformat", "nbclient"} <= dists(extra)
+    dist_of = {"numpy": "numpy", "matplotlib": "matplotlib", "warp": "warp-lang", "cv2": "opencv-contrib-python-headless",
+               "av": "av", "tqdm": "tqdm", "nbformat": "nbformat", "nbclient": "nbclient", "IPython": "ipykernel",
+               "ipykernel": "ipykernel", "skimage": "scikit-image", "viser": "viser", "PIL": "pillow"}
+    gen_path = root / "notebooks" / "make_notebooks.py"
+    spec = importlib.util.spec_from_file_location("make_notebooks_deps", gen_path)
+    gen = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(gen)
+    sources = [gen_path.read_text()]
+    for name in gen.NOTEBOOKS:
+        sources += ["\n".join(ln for ln in c.source.splitlines() if not ln.lstrip().startswith(("%", "!")))
+                    for c in gen.build(name).cells if c.cell_type == "code"]
+    mods = set()
+    for src in sources:
+        for n in ast.walk(ast.parse(src)):
+            if isinstance(n, ast.Import):
+                mods |= {a.name.split(".")[0] for a in n.names}
+            elif isinstance(n, ast.ImportFrom) and n.module and not n.level:
+                mods.add(n.module.split(".")[0])
+    third = sorted(m for m in mods - set(sys.stdlib_module_names) if m != "codgs_warp")
+    assert third, mods
+    for m in third:
+        assert dist_of.get(m, m).lower() in have, f"the notebooks import {m}, which neither the dependencies nor the notebooks extra bring"
+    for readme in (root / "README.md", root / "notebooks" / "README.md"):
+        assert 'pip install -e ".[notebooks]"' in readme.read_text(), readme
