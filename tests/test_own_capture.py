@@ -386,3 +386,42 @@ def test_the_notebooks_extra_brings_what_they_import():
         assert dist_of.get(m, m).lower() in have, f"the notebooks import {m}, which neither the dependencies nor the notebooks extra bring"
     for readme in (root / "README.md", root / "notebooks" / "README.md"):
         assert 'pip install -e ".[notebooks]"' in readme.read_text(), readme
+
+
+# ---------------------------------------------------------------------------------------------- 7. the viewer
+def test_viewer_renders_full_resolution_once_the_camera_rests_while_playing():
+    """On the CPU the view stayed at the low-resolution preview for as long as the stream played (point 7): the
+    preview is now for a moving camera only; a camera at rest gets the full-resolution frame, playing or not."""
+    import time
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    pytest.importorskip("viser")
+    from codgs_warp.viewer import app as viewer_app
+    from codgs_warp.viewer.camera import fit_size
+
+    shown = []
+    player = SimpleNamespace(current=object(), playing=True, background=(0.0, 0.0, 0.0))
+    server = SimpleNamespace(player=player, max_size=512, moving_ms=80.0, show_mode="stream", depth_composite=False,
+                             reference_index=0, version=0)
+    camera = SimpleNamespace(wxyz=(1.0, 0.0, 0.0, 0.0), position=(0.0, 0.0, -3.0), fov=0.9, image_width=800, image_height=600)
+    scene = SimpleNamespace(set_background_image=lambda img, **kw: shown.append(img.shape[:2]))
+    client = SimpleNamespace(camera=camera, scene=scene, flush=lambda: None, client_id=0)
+
+    class Renderer:
+        last_ms = 200.0  # a slow device: the preview would be small
+
+        def render(self, frame, cam, depth=False, static=False):
+            return np.zeros((cam.height, cam.width, 3), np.uint8), None
+
+    view = object.__new__(viewer_app._ClientView)
+    view.app, view.client, view.renderer = server, client, Renderer()
+    view.ms_per_px, view.last_key, view.renders = 200.0 / (512 * 384), None, 0
+    full_w, full_h = fit_size(800, 600, 512)
+    view.moved_at = time.monotonic()  # the camera moves: the preview
+    view.render_once()
+    assert shown[-1][0] < full_h
+    view.moved_at = time.monotonic() - 10 * viewer_app._REST_S  # at rest, the stream playing: full resolution
+    view.render_once()
+    assert shown[-1] == (full_h, full_w)

@@ -3,8 +3,9 @@
 Each browser tab (viser client) gets a render thread that reads the tab's camera (pose, vertical field of view,
 canvas size), renders the frame on display with :class:`~codgs_warp.viewer.compose.ViewRenderer` and sends it
 as the page's background image (JPEG), with its depth so that the 3D overlays are hidden behind the splats.
-While the camera moves or the stream plays, it renders at the resolution that fits ``moving_ms`` per frame (from
-the measured cost per pixel); once both rest, at the canvas size (at most ``max_size`` on the long side).
+While the camera moves, it renders at the resolution that fits ``moving_ms`` per frame (from the measured cost per
+pixel); once the camera rests (``_REST_S``), at the canvas size (at most ``max_size`` on the long side), whether the
+stream plays or not: a playing stream at rest is shown at full resolution, at the rate the device renders it.
 Bandwidth thus follows the canvas, not the number of Gaussians (the nerfview pattern).
 
 Everything else is shared by all tabs: the playhead (:class:`~codgs_warp.viewer.player.StreamPlayer`), the GUI
@@ -148,7 +149,7 @@ class _ClientView(threading.Thread):
         if Wc <= 0 or Hc <= 0:
             return
         now = time.monotonic()
-        active = (now - self.moved_at) < _REST_S or app.player.playing
+        active = (now - self.moved_at) < _REST_S  # the camera moves: the preview; at rest full resolution, playing or not
         full_w, full_h = fit_size(Wc, Hc, app.max_size)
         w, h = full_w, full_h
         if active:
@@ -196,7 +197,7 @@ class ViewerServer:
         host: interface to listen on (127.0.0.1: this machine only).
         port: TCP port; 0 picks a free one (see :attr:`port`). A taken port raises :class:`PortInUseError`.
         max_size: longest side (pixels) of a full-resolution render; larger canvases are upscaled by the browser.
-        moving_ms: time budget of one render while the camera moves or the stream plays (sets its resolution).
+        moving_ms: time budget of one render while the camera moves (sets its resolution).
         depth_composite: send the render's depth so that overlays and frustums hide behind the splats.
     """
 
