@@ -663,3 +663,23 @@ def test_ctrl_c_stops_the_viewer_cleanly(demo_cache):
     with socket.socket() as sock:
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         sock.bind(("127.0.0.1", s.port))
+
+
+@pytest.mark.slow
+def test_ctrl_c_with_a_browser_connected_stops_cleanly_20_times(demo_cache):
+    """Issue 24 point 7: Ctrl-C printed ``terminate called without an active exception`` (SIGABRT) about one time in
+    four: the shutdown waited 2 s for a render thread and the process exited while a full-resolution render (seconds
+    on the CPU) was still running. Here a tab at 1600x1200 with --max-size 2048 keeps such renders in flight; every
+    one of 20 starts and stops must exit 0, say it stopped, and never abort (5 of 6 aborted before the fix)."""
+    from browser import Browser
+
+    with Browser(_chromium(), width=1600, height=1200) as b:
+        for i in range(20):
+            s = ViewServer(demo_cache[0], "--max-size", "2048", *(("--paused",) if i % 2 else ()))
+            b.goto(s.url)
+            b.wait_for("document.querySelector('canvas') !== null", 60)
+            time.sleep(1.0 + (i % 4))
+            rc, err = s.stop(signal.SIGINT)
+            assert rc == 0 and "interrupted, server stopped" in err, (i, rc, err[-2000:])
+            assert "terminate called" not in err and "Traceback" not in err and "did not stop" not in err, (i, err[-2000:])
+            b.goto("about:blank")

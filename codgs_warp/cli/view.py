@@ -113,15 +113,34 @@ def view_command(args) -> int:
             time.sleep(0.25)
     except KeyboardInterrupt as e:  # Ctrl-C, or SIGTERM (raised as a KeyboardInterrupt subclass by the CLI)
         how = "terminated" if type(e).__name__ == "Terminated" else "interrupted"
-        _shutdown(server, player)
+        sys.stderr.write(f"codgs-warp: view: {how}, stopping (a render in flight finishes first)\n")
+        left = _shutdown(server, player)
+        if left:
+            sys.stderr.write(f"codgs-warp: warning: view: {', '.join(left)} did not stop in time\n")
         sys.stderr.write(f"codgs-warp: view: {how}, server stopped\n")
         return 0
     finally:
         _shutdown(server, player)
 
 
-def _shutdown(server, player) -> None:
-    if server is not None:
-        server.stop()
-    if player is not None:
-        player.stop(timeout=10.0)
+def _shutdown(server, player) -> list[str]:
+    """Stop in order, each waited for: the render threads and the panel, the server, then the stream (its decoders);
+    a second Ctrl-C or SIGTERM meanwhile is ignored, so the shutdown is not cut short (that left a render thread
+    running into the interpreter's exit, which aborted the process). Returns the threads still alive."""
+    import signal
+    import threading
+
+    left: list[str] = []
+    saved = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            saved[sig] = signal.signal(sig, signal.SIG_IGN)
+    try:
+        if server is not None:
+            left += server.stop()
+        if player is not None:
+            left += player.stop()
+    finally:
+        for sig, handler in saved.items():
+            signal.signal(sig, handler)
+    return left

@@ -612,10 +612,13 @@ class ViewerServer:
         self.mv_image.image = img
 
     # ------------------------------------------------------------------ shutdown
-    def stop(self) -> None:
-        """Stop the render threads, the panel thread and the server (idempotent)."""
+    def stop(self, timeout: float = 60.0) -> list[str]:
+        """Stop the render threads, then the panel thread, then the server (idempotent), each waited for: a render in
+        flight finishes first (on the CPU a full-resolution one may take seconds), so that no thread is left running
+        native code when the process exits (that aborted it with "terminate called without an active exception").
+        Returns the names of the threads still alive after ``timeout`` seconds (none in the normal case)."""
         if self._stopping:
-            return
+            return []
         self._stopping = True
         self._dirty.set()
         with self._views_lock:
@@ -624,8 +627,11 @@ class ViewerServer:
         for v in views:
             v.running = False
             v.wake.set()
+        end = time.monotonic() + timeout
         for v in views:
-            v.join(2.0)
-        self._ui.join(2.0)
+            v.join(max(0.0, end - time.monotonic()))
+        self._ui.join(max(0.0, end - time.monotonic()))
+        left = [t.name for t in (*views, self._ui) if t.is_alive()]
         with contextlib.redirect_stdout(io.StringIO()):  # and "(viser) Server stopped"
             self.server.stop()
+        return left

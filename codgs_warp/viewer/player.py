@@ -310,14 +310,16 @@ class StreamPlayer:
             t.start()
             self._threads.append(t)
 
-    def stop(self, timeout: float = 10.0) -> None:
-        """Stop both threads (the stream stops after its current frame) and wait up to ``timeout`` seconds."""
+    def stop(self, timeout: float = 60.0) -> list[str]:
+        """Stop both threads (the stream stops after its current frame, closing its decoders) and wait for them, up to
+        ``timeout`` seconds; returns the names of those still alive then (none in the normal case)."""
         with self._cond:
             self._stopping = True
             self._cond.notify_all()
         end = time.monotonic() + timeout
         for t in self._threads:
             t.join(max(0.0, end - time.monotonic()))
+        return [t.name for t in self._threads if t.is_alive()]
 
     def wait_for(self, predicate: Callable[[], bool], timeout: float) -> bool:
         """Block until ``predicate()`` holds (checked on every change) or ``timeout`` seconds pass; for tests and
