@@ -35,6 +35,8 @@ __all__ = [
     "plot_motion_vectors",
     "plot_correspondences",
     "plot_voxel_field",
+    "true_voxel_field",
+    "visible_arrow_scale",
     "plot_scale_selection",
     "plot_gaussian_motion",
     "plot_images",
@@ -496,6 +498,8 @@ def plot_voxel_field(
     show_invalid: bool = True,
     bounds=None,
     title: str | None = None,
+    panel_titles: Sequence[str] | None = None,
+    value_range: tuple[float, float] | None = None,
     fig: Figure | None = None,
 ) -> Figure:
     """The voxel motion field of one or several scales: voxel centres with their displacement arrows.
@@ -516,6 +520,9 @@ def plot_voxel_field(
         show_invalid: draw the invalid voxels (grey dots) too.
         bounds: optional ``[2,3]`` box (metres, see :func:`bounds_of`): only voxels whose centre lies inside are
             drawn (the counts in the titles are of all of them).
+        panel_titles: one title per panel, each followed by the arrow factor (e.g. "true motion", "recovered").
+        value_range: (low, high) of the colour scale, in the colour bar's units, shared by every panel (default: each
+            panel spans its valid voxels' values); values beyond it saturate.
     """
     fields = list(field) if isinstance(field, (list, tuple)) else [field]
     if color_by not in _COLOR_BY:
@@ -526,7 +533,7 @@ def plot_voxel_field(
     fig = fig or new_figure(4.6 * n + 0.6, 4.4)
     label, _, cmap = _COLOR_BY[color_by]
     for k, f in enumerate(fields):
-        v = _voxel_panel_data(f, color_by, cmap, arrow_scale, bounds)
+        v = _voxel_panel_data(f, color_by, cmap, arrow_scale, bounds, value_range)
         if view == "3d":
             ax, sc = _voxel_panel_3d(fig.add_subplot(1, n, k + 1, projection="3d"), v, show_invalid)
         else:
@@ -542,14 +549,81 @@ def plot_voxel_field(
                       fontsize=6, loc="upper left")
         mv = getattr(f, "moving", None)
         moving = f", {int(np.sum(mv))} moving" if mv is not None else ""
-        ax.set_title(title if (title and n == 1) else
-                     f"s = {v.s:.3g} m: {int(v.valid_all.sum())}/{len(v.valid_all)} valid{moving}, arrows x{v.k_arrow:.3g}", fontsize=9)
+        if panel_titles is not None:
+            ax.set_title(f"{panel_titles[k]} (s = {v.s:.3g} m, arrows x{v.k_arrow:.3g})", fontsize=9)
+        else:
+            ax.set_title(title if (title and n == 1) else
+                         f"s = {v.s:.3g} m: {int(v.valid_all.sum())}/{len(v.valid_all)} valid{moving}, arrows x{v.k_arrow:.3g}", fontsize=9)
     if title and n > 1:
         fig.suptitle(title)
     return fig
 
 
-def _voxel_panel_data(f, color_by: str, cmap: str, arrow_scale, bounds):
+def true_voxel_field(field, means_from, means_to, *, min_motion: float = 1e-3):
+    """The true motion field on the voxels of ``field`` (synthetic scenes): for each voxel, the mean true displacement
+    ``means_to - means_from`` of the Gaussians whose ``means_from`` lie in its cell (the cube of edge ``field.scale``
+    about its centre), as a field :func:`plot_voxel_field` draws beside the recovered one.
+
+    Args:
+        field: a VoxelField (``centers`` [V,3] m, ``scale`` m).
+        means_from, means_to: [N,3] m, the Gaussians at the field's reference (the keyframe for the anchored update)
+            and at frame t (the ground truth).
+        min_motion: m; a voxel is ``moving`` when its mean displacement is longer.
+    Returns:
+        a field with ``centers``, ``R`` (identity), ``t`` (the mean displacement), ``count`` (Gaussians in the cell),
+        ``valid`` (the cell holds some), ``moving``, ``rho`` = 0, ``eta`` = 1, ``n_cams`` = 0 and ``scale``.
+    """
+    from types import SimpleNamespace
+
+    c = _centers(field)
+    s = float(field.scale)
+    a = np.asarray(means_from, np.float64).reshape(-1, 3)
+    d = np.asarray(means_to, np.float64).reshape(-1, 3) - a
+    V = len(c)
+    t = np.zeros((V, 3))
+    count = np.zeros(V, np.int64)
+    if V and len(a):
+        # the centres lie on a grid of pitch s: a Gaussian is in the voxel whose grid index it rounds to
+        origin = c[0]
+        index = {tuple(k): i for i, k in enumerate(np.round((c - origin) / s).astype(np.int64).tolist())}
+        for j, k in enumerate(np.floor((a - origin) / s + 0.5).astype(np.int64).tolist()):
+            i = index.get(tuple(k))
+            if i is not None:
+                t[i] += d[j]
+                count[i] += 1
+        t[count > 0] /= count[count > 0, None]
+    valid = count > 0
+    return SimpleNamespace(centers=c, R=np.broadcast_to(np.eye(3), (V, 3, 3)).copy(), t=t, count=count, valid=valid,
+                           moving=valid & (np.linalg.norm(t, axis=1) > min_motion), rho=np.zeros(V), eta=np.ones(V),
+                           n_cams=np.zeros(V), scale=s)
+
+
+def visible_arrow_scale(fields, *, share: float = 0.9, edges: float = 1.0, view_share: float = 0.06, bounds=None) -> float:
+    """An arrow factor for :func:`plot_voxel_field` that makes the arrows visible: the ``share`` quantile of the
+    moving voxels' displacement (over every field, inside ``bounds``) is drawn as long as the larger of ``edges``
+    voxel edges and ``view_share`` of the drawn extent (the larger side of ``bounds``, else of the voxel centres),
+    so that neither one large outlier nor a wide view shrinks every arrow to a dot (what "auto", the longest arrow
+    one voxel edge, does on a scene metres wide)."""
+    fields = list(fields) if isinstance(fields, (list, tuple)) else [fields]
+    lengths, edge = [], min(float(f.scale) for f in fields)
+    for f in fields:
+        keep = _inside(_centers(f), bounds)
+        mv = getattr(f, "moving", None)
+        sel = keep & (_np(mv, bool).reshape(-1) if mv is not None else _np(f.valid, bool).reshape(-1))
+        lengths.append(np.linalg.norm(voxel_displacements(f)[sel], axis=1))
+    L = np.concatenate(lengths) if lengths else np.zeros(0)
+    L = L[L > 0]
+    if bounds is not None:
+        b = np.asarray(bounds, np.float64).reshape(2, 3)
+        extent = float(np.max(b[1] - b[0]))
+    else:
+        c = np.concatenate([_centers(f) for f in fields])
+        extent = float(np.ptp(c, axis=0).max()) if len(c) else 0.0
+    target = max(edges * edge, view_share * extent)
+    return float(target / np.quantile(L, share)) if L.size else 1.0
+
+
+def _voxel_panel_data(f, color_by: str, cmap: str, arrow_scale, bounds, value_range=None):
     """What one panel of :func:`plot_voxel_field` draws: the voxels inside ``bounds`` (centres ``c``, displacements
     ``d``, ``valid``; of the valid ones ``moving_v`` and the values ``vv`` with their ``norm``, colour map ``cm`` and
     colours ``cols``), the arrow factor ``k_arrow`` and tips ``tip``, the edge ``s`` and ``valid_all`` (all voxels)."""
@@ -573,7 +647,7 @@ def _voxel_panel_data(f, color_by: str, cmap: str, arrow_scale, bounds):
     else:
         k_arrow = float(arrow_scale)
     vv = val[valid]
-    norm = _value_norm(vv)
+    norm = _value_norm(vv) if value_range is None else Normalize(float(value_range[0]), float(value_range[1]))
     cm = colormaps[cmap]
     return SimpleNamespace(c=c, d=d, valid=valid, valid_all=valid_all, moving_v=moving_v, vv=vv, s=s, k_arrow=k_arrow,
                            tip=c + k_arrow * d, norm=norm, cm=cm, cols=cm(norm(vv)))

@@ -141,6 +141,7 @@ busiest = int(np.argmax([np.count_nonzero(np.linalg.norm(m.dst - m.src, axis=1) 
 viz.plot_motion_vectors(motions[busiest], min_magnitude=0.25, arrow_scale=6,
                         title=f"camera {ds.train.names[busiest]}: blocks moving more than 0.25 px (arrows x6)")
 """),
+    md("*Reading it:* each arrow is one H.264 block of this camera, from where its content was in frame 5 to where it is in frame 6, drawn six times longer; clusters of parallel arrows are a moving object, scattered short ones codec noise."),
     md("## The update, frame by frame\nThe `medium` preset lifts the vectors at the keyframe (`anchor=\"keyframe\"`, beyond the paper): every pixel is traced back to the keyframe image through the GOP's vectors (its *origin*), lifted at the keyframe's own depth, carried to where the model has it by the Gaussian that owns that keyframe pixel, and fitted against its view ray at frame t; a voxel rigid fit per scale, per-Gaussian votes and selection, and a per-Gaussian correction follow (`codgs_warp.config.PRESETS`)."),
     code("""
 config = cw.UpdateConfig.preset("medium")
@@ -184,6 +185,7 @@ ax.set_title(f"camera {ds.train.names[busiest]}: distance to the keyframe origin
 fig.colorbar(im, ax=ax)
 fig
 """),
+    md("*Reading it:* bright pixels have content that travelled far since the keyframe (the moving parts), dark ones stayed put, grey ones lost their chain (an intra block, or content from outside the image) and give no sample."),
     md("## Lifted correspondences\nEach sample's keyframe surface point where the model has it now (p_s) and the nearest point of its view ray at frame 6 (p_d), coloured by camera: the motion of the frame plus whatever lag the model has."),
     code("""
 p_s, p_d, cam = updater.correspondences()
@@ -192,24 +194,40 @@ print(f"{len(p_s)} correspondences, {moving.sum()} moving more than 1 mm")
 viz.plot_correspondences(p_s[moving], p_d[moving], cam[moving], rig=ds.train, view="top", arrow_scale=10, bounds=zoom,
                          title="moving correspondences (> 1 mm) in the zoom box, top view, drawn x10")
 """),
-    md("## The voxel motion field of each scale\nVoxel centres with the displacement their rigid fit gives them, coloured by the RMS fit residual ρ (top view, every scale) and by the number of correspondences (3D, the finest scale); grey voxels failed the observation floor or the multi-view consensus (Eq. 9) and are not used. Valid voxels held static by the static vote (most of their samples have a zero vector this frame) keep the identity: no arrow."),
+    md("*Reading it:* seen from above, each segment runs from a keyframe surface point to its view ray at frame 6, in its camera's colour; where segments of several colours agree in direction the voxels below will fit a confident motion."),
+    md("## The voxel motion field of each scale\nVoxel centres with the displacement their rigid fit gives them since the keyframe (the anchored update fits keyframe → frame 6), coloured by the length of that displacement; grey voxels failed the observation floor or the multi-view consensus (Eq. 9) and are not used, squares are valid voxels held static (their fit is within its noise, or the static vote kept them). All panels share one arrow factor and one colour scale; the arrow factor makes 90 % of the moving voxels' arrows at most 6 % of the view wide (`viz.visible_arrow_scale`), so that centimetre motions show in a view metres wide."),
     code("""
 fields = [updater.voxel_field(i) for i in range(len(config.scales))]
 for f in fields:
     print(f"s = {f.scale:.3f} m: {len(f.valid)} occupied voxels, {int(np.sum(f.valid))} valid, {int(np.sum(f.moving))} moving")
-viz.plot_voxel_field(fields, color_by="rho", view="top", bounds=zoom)
+k_arrow = viz.visible_arrow_scale(fields, bounds=zoom)
+top = max(float(np.percentile(viz.voxel_values(f, "motion")[np.asarray(f.moving, bool)], 98)) for f in fields if np.any(f.moving))
+viz.plot_voxel_field(fields, color_by="motion", view="top", arrow_scale=k_arrow, bounds=zoom, value_range=(0.0, top))
 """),
-    code('viz.plot_voxel_field(fields[-1], color_by="count", view="3d", bounds=zoom, title=f"finest scale, s = {fields[-1].scale:.3g} m, in 3D: coloured by correspondence count")'),
+    md("*Reading it:* bright, long arrows are the voxels the update moves most (the moving parts); dark circles and squares are voxels that stay put; a coarse scale moves whole objects, the fine ones their parts."),
+    md("## True motion beside the recovered one\nOn a synthetic scene the true positions are known: for every voxel of the finest scale, the mean true displacement of the keyframe Gaussians in its cell from frame 0 to frame 6 (left; grey: cells whose Gaussians do not move), beside what the update's fit gives that voxel (right), with the same colours and the same arrow factor (the median arrow of both panels 6 % of the view wide). The colour scale ends at the 90th percentile of the true motion: the ball thrown into the scene moves far more than the rest, and saturates."),
+    code("""
+fine = fields[-1]
+truth = viz.true_voxel_field(fine, g0.means_numpy(), gt_means)
+truth.valid = truth.moving  # draw the cells that truly move; the still ones as grey dots
+k_arrow = viz.visible_arrow_scale([truth, fine], share=0.5, bounds=zoom)  # the median arrow of both panels 6 % of the view
+top = float(np.percentile(viz.voxel_values(truth, "motion")[truth.moving], 90))
+viz.plot_voxel_field([truth, fine], color_by="motion", view="top", arrow_scale=k_arrow, bounds=zoom, value_range=(0.0, top),
+                     panel_titles=["true motion (ground truth)", "recovered (the voxel fit)"])
+"""),
+    md("*Reading it:* where the right panel's arrows match the left's in length and direction the codec vectors carried the motion; a voxel short of its true arrow lags behind (the part of the motion the update misses), one with an arrow where the left has none drifts."),
     md("## Which scale each Gaussian chose: FF, FR, IR and own\nThe same frames updated once per selection rule (Eq. 11): finest-first, lowest fit residual, highest inlier ratio, and (beyond the paper) the scale whose motion best explains the Gaussian's own observations. Grey Gaussians had no valid voxel (or were held still) at frame 6."),
     code("""
 scales = [f.scale for f in fields]
 selections = {rule: stream_to(config.with_(rule=rule))[0].selected_scale() for rule in ("ff", "fr", "ir", "own")}
 viz.plot_scale_selection(g0.means_numpy(), selections, scales, bounds=zoom)
 """),
+    md("*Reading it:* each dot is a Gaussian seen from above, coloured by the scale it took its motion from (grey: none); the bars count them, so a rule that picks coarse scales moves whole objects and one that picks fine scales follows their parts."),
     md("## The moved Gaussians\nLeft: how the update moved the Gaussians since the keyframe (coloured arrows) and how they truly moved (black). Right: for the Gaussians that truly moved, their distance to the true positions at frame 6 without (the static keyframe) and with the update."),
     code("""
 viz.plot_gaussian_motion(g0.means_numpy(), g.means_numpy(), truth=gt_means, arrow_scale=5, bounds=zoom)
 """),
+    md("*Reading it:* on the left a coloured arrow that covers its black one is a Gaussian moved to the right place; on the right the distance to the truth with the update should sit left of (below) the static keyframe's."),
     md("## Variants of the update over these frames\nAfter frames 1–6: how much of the true motion of the moving Gaussians each variant recovers (the projection of the update onto the true displacement, summed over them, over the true displacement's squared length), their mean error, and how far it drags the Gaussians that do not move (static drift). From the paper's update (`paper-medium`: the lift at the depth of G(t−1), Kabsch, no significance test) to ours."),
     code("""
 b0 = g0.means_numpy()
@@ -243,6 +261,7 @@ viz.plot_images([ref[cam], before[cam], after[cam]],
                 [f"reference, frame {FRAME}", f"G(0), static: {psnr(before[cam], ref[cam]):.2f} dB",
                  f"G({FRAME}), updated: {psnr(after[cam], ref[cam]):.2f} dB"])
 """),
+    md("*Reading it:* compare the moving parts: in the middle they sit where they were at the keyframe, on the right they should have followed the reference on the left; the titles give each view's PSNR against it."),
 ]
 
 # ================================================================================================ 03 speed/accuracy

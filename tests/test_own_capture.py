@@ -425,3 +425,61 @@ def test_viewer_renders_full_resolution_once_the_camera_rests_while_playing():
     view.moved_at = time.monotonic() - 10 * viewer_app._REST_S  # at rest, the stream playing: full resolution
     view.render_once()
     assert shown[-1] == (full_h, full_w)
+
+
+# ---------------------------------------------------------------------------------------------- 9. notebook 02's voxel field
+def _notebook_generator():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "notebooks" / "make_notebooks.py"
+    spec = importlib.util.spec_from_file_location("make_notebooks_02", path)
+    gen = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(gen)
+    return gen
+
+
+def test_notebook_02_voxel_field_by_motion_beside_the_truth_with_reading_guides():
+    """Notebook 02's voxel field was coloured by fit residual with arrows too small to see (point 9): it is coloured
+    by motion, with arrows scaled to be visible, the true field beside the recovered one, and every figure has a
+    one-line reading guide under it."""
+    cells = _notebook_generator().build("02_voxel_motion_field").cells
+    voxel = [c.source for c in cells if c.cell_type == "code" and "plot_voxel_field" in c.source]
+    assert voxel and all('color_by="motion"' in s and "visible_arrow_scale" in s for s in voxel)
+    assert any("true_voxel_field" in s for s in voxel)
+    for i, c in enumerate(cells):
+        draws = c.cell_type == "code" and ("viz.plot_" in c.source or c.source.rstrip().endswith("\nfig"))
+        if draws:
+            nxt = cells[i + 1] if i + 1 < len(cells) else None
+            assert nxt is not None and nxt.cell_type == "markdown" and nxt.source.startswith("*Reading it:*"), c.source[:80]
+            assert len(nxt.source.splitlines()) == 1
+
+
+def test_true_voxel_field_and_visible_arrows():
+    """``viz.true_voxel_field``: the mean true displacement of the Gaussians in each voxel's cell; ``visible_arrow_scale``:
+    one outlier does not shrink the other arrows (the 90 % quantile is drawn 6 % of the view wide)."""
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from codgs_warp import viz
+
+    c = np.array([[0.05, 0.05, 0.05], [0.15, 0.05, 0.05], [0.25, 0.05, 0.05]])
+    field = SimpleNamespace(centers=c, scale=0.1, R=np.broadcast_to(np.eye(3), (3, 3, 3)), t=np.zeros((3, 3)), valid=np.ones(3, bool))
+    a = np.array([[0.05, 0.05, 0.05], [0.06, 0.04, 0.05], [0.15, 0.05, 0.05], [0.9, 0.9, 0.9]])
+    b = a + np.array([[0.01, 0, 0], [0.03, 0, 0], [0, 0.02, 0], [1, 1, 1]])
+    truth = viz.true_voxel_field(field, a, b)
+    np.testing.assert_allclose(truth.t, [[0.02, 0, 0], [0, 0.02, 0], [0, 0, 0]], atol=1e-12)
+    assert truth.count.tolist() == [2, 1, 0] and truth.moving.tolist() == [True, True, False]
+    rng = np.random.default_rng(0)
+    n = 50
+    cs = rng.uniform(0, 5, (n, 3))
+    t = np.tile([0.02, 0.0, 0.0], (n, 1))
+    t[0] = [2.0, 0.0, 0.0]  # one outlier, 100x the others
+    f = SimpleNamespace(centers=cs, scale=0.1, R=np.broadcast_to(np.eye(3), (n, 3, 3)), t=t, valid=np.ones(n, bool), moving=np.ones(n, bool))
+    k = viz.visible_arrow_scale(f, bounds=[[0, 0, 0], [5, 5, 5]])
+    assert k * 0.02 == pytest.approx(0.06 * 5)  # a typical arrow is 6 % of the view, not 1 % of an edge
+    fig = viz.plot_voxel_field([f, f], color_by="motion", view="top", arrow_scale=k, value_range=(0, 30),
+                               panel_titles=["true motion", "recovered"])
+    titles = [ax.get_title() for ax in fig.axes if ax.get_title()]
+    assert titles[0].startswith("true motion (") and titles[1].startswith("recovered (")
