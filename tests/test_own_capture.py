@@ -483,3 +483,28 @@ def test_true_voxel_field_and_visible_arrows():
                                panel_titles=["true motion", "recovered"])
     titles = [ax.get_title() for ax in fig.axes if ax.get_title()]
     assert titles[0].startswith("true motion (") and titles[1].startswith("recovered (")
+
+
+@pytest.fixture(scope="module")
+def n3dv_capture(tmp_path_factory):
+    out = tmp_path_factory.mktemp("own") / "n3dv"
+    assert main(["synth", str(out), "--layout", "n3dv", "--frames", str(FRAMES), "--device", "cpu", "--quiet"]) == 0
+    return out
+
+
+def test_cut_videos_in_the_n3dv_layout(n3dv_capture, tmp_path, capsys):
+    """Point 1 in the N3DV layout too: a train camera's video cut after frame 4 drops out there, the held-out
+    camera's cut after frame 6 ends its metrics there; the run streams every frame and exits 0."""
+    cap = tmp_path / "n3dv"
+    shutil.copytree(n3dv_capture, cap)
+    _cut_before_packet(cap / "cam03.mp4", 5)
+    _cut_before_packet(cap / "cam00.mp4", 7)
+    out = tmp_path / "out"
+    assert main(["run", str(cap), "--keyframes", str(cap / "model"), "--test-cameras", "cam00", "--downsample", "1", "--device", "cpu",
+                 "--out", str(out), "--no-video", "--baselines", "static"]) == 0
+    io = capsys.readouterr()
+    assert "cam03.mp4: frame 5 does not decode" in io.err
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["frames"] == FRAMES and m["dropped_cameras"] == {"cam03": 5} and m["ended_test_cameras"] == {"cam00": 7}
+    psnr = m["methods"]["codec"]["psnr"]
+    assert all(v is not None for v in psnr[:7]) and all(v is None for v in psnr[7:])

@@ -134,8 +134,6 @@ class N3DVDataset(Dataset):
 
     def __init__(self, root, *, downsample: float = 0.5, test_cameras=("cam00",), gop: int | None = None, crf: float = 20,
                  preset: str = "veryfast", x264_params=None, cache_dir=None, progress: bool = True):
-        from ..codec import probe
-
         root = os.fspath(root)
         pb = os.path.join(root, "poses_bounds.npy")
         if not os.path.isfile(pb):
@@ -150,7 +148,10 @@ class N3DVDataset(Dataset):
             raise ValueError(f"{pb}: {V.shape[0]} pose rows but {len(videos)} camXX.mp4 videos in {root}; every camera needs one row")
         names = [os.path.splitext(v)[0].lower() for v in videos]
         paths = [os.path.join(root, v) for v in videos]
-        infos = [probe(p) for p in paths]
+        keep, infos = self._readable(names, paths, test_cameras, root)
+        if len(keep) < len(names):  # a video that cannot be opened leaves its camera (and its pose row) out
+            names, paths = [names[i] for i in keep], [paths[i] for i in keep]
+            V, hwf, bounds = V[keep], hwf[keep], bounds[keep]
         H0, W0 = int(round(hwf[0, 0])), int(round(hwf[0, 1]))
         for c, (p, info) in enumerate(zip(paths, infos)):
             h, w = int(round(hwf[c, 0])), int(round(hwf[c, 1]))
@@ -201,17 +202,47 @@ class N3DVDataset(Dataset):
         self._progress = progress
         self._videos: dict[str, str] | None = None
         self._ref_reader = None
+        self._ref_ended: dict[int, int] = {}
+        self.damaged: dict[str, int] = {}
+        """Camera name -> how many of its frames decode, for the videos that are cut or damaged."""
         self.notes: list[str] = []  # one-line notices (a re-encode: why and where), also written to stderr with progress
+
+    @staticmethod
+    def _readable(names, paths, test_cameras, root: str):
+        """(indices of the cameras whose video opens, their probes). One that cannot be opened (cut before its index,
+        damaged) is left out with a warning naming the file; an unreadable held-out camera is an error."""
+        from ..codec import probe
+        from ..codec.errors import CodecError
+        from .capture import select_cameras
+
+        keep, infos, bad = [], [], []
+        for i, p in enumerate(paths):
+            try:
+                infos.append(probe(p))
+                keep.append(i)
+            except CodecError as e:
+                bad.append((i, str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__))
+        if bad:
+            asked = select_cameras(test_cameras, names, root)
+            for i, msg in bad:
+                if i in asked:
+                    raise ValueError(f"{msg} (the video of held-out camera {names[i]}: choose another with --test-cameras)")
+            if not keep:
+                raise ValueError(f"{bad[0][1]}; none of the {len(paths)} videos can be read")
+            for i, msg in bad:
+                warnings.warn(f"{msg}; camera {names[i]} is left out")
+        return keep, infos
 
     # ------------------------------------------------------------------ streams
     def _frames(self, name: str):
-        """Frames of camera ``name`` at the working size (first ``num_frames``), uint8 [H,W,3]."""
+        """Frames of camera ``name`` at the working size (first ``num_frames``; fewer where the file is cut or
+        damaged), uint8 [H,W,3]."""
         import cv2
 
-        from ..codec.encode import iter_video_frames
+        from .videos import iter_decodable_frames
 
         W, H = self.train.width, self.train.height
-        for t, img in enumerate(iter_video_frames(self._sources[name])):
+        for t, img in enumerate(iter_decodable_frames(self._sources[name])):
             if t >= self.num_frames:
                 break
             if img.shape[:2] != (H, W):
@@ -219,24 +250,50 @@ class N3DVDataset(Dataset):
             yield img
 
     def _problem(self, name: str) -> str | None:
-        """Why camera ``name``'s file cannot stream as it is (None: it can); see :func:`codgs_warp.io.videos.stream_problem`."""
-        from .videos import stream_problem
+        """Why camera ``name``'s file cannot stream as it is (None: it can); see :func:`codgs_warp.io.videos.stream_problem`.
+        A cut or damaged file is recorded in :attr:`damaged` (warned): the frames that decode stream."""
+        from ..codec.errors import CorruptVideoError
+        from .videos import decodable_frames, stream_problem
 
+        src = self._sources[name]
+        found: dict = {}
+        n = None
+        try:
+            problem = stream_problem(src, frames=self.num_frames, gop=self._encode["gop"],
+                                     check_cache=os.path.join(cache_root(self.root, self._cache_dir), "checks"), found=found)
+            if found.get("frames", self.num_frames) < self.num_frames:
+                n = found["frames"]
+        except CorruptVideoError:
+            n = decodable_frames(src)
+        if n is not None:
+            self.damaged[name] = n
+            warnings.warn(f"{src}: frame {n} does not decode (the file is cut or damaged; its index lists {self.num_frames} frames); "
+                          + (f"camera {name} streams frames 0..{n - 1}" if n else
+                             f"no frame decodes, {'held-out camera ' + name + ' has no reference' if name in self.test.names else 'camera ' + name + ' is left out'}"))
+            return f"damaged after frame {n - 1}" if n else None
         if (self.train.width, self.train.height) != self.source_size:
             return f"resized {self.source_size[0]}x{self.source_size[1]} -> {self.train.width}x{self.train.height}"
-        return stream_problem(self._sources[name], frames=self.num_frames, gop=self._encode["gop"],
-                              check_cache=os.path.join(cache_root(self.root, self._cache_dir), "checks"))
+        return problem
 
     def _streams(self) -> dict[str, str]:
         if self._videos is None:
             out, jobs, why = {}, [], []
             for name in list(self.train.names) + list(self.test.names):
                 problem = self._problem(name)
+                if self.damaged.get(name) == 0:  # nothing decodes: a train camera leaves the rig below, a test camera has
+                    if name in self.test.names:   # no reference (missing_references)
+                        out[name] = self._sources[name]
+                    continue
                 if problem is None:
                     out[name] = self._sources[name]
                 else:
                     why.append(f"{name}: {problem}")
                     jobs.append((name, [self._sources[name]], lambda name=name: self._frames(name)))
+            dead = [n for n in self.train.names if self.damaged.get(n) == 0]
+            if dead:
+                if len(dead) == self.train.count:
+                    raise ValueError(f"{self.root}: frame 0 decodes in none of the train cameras' videos")
+                self.train = self.train.subset([i for i, n in enumerate(self.train.names) if n not in dead])
             if jobs:
                 tag = cache_tag(f"n3dv-x{self.downsample:g}", self._encode)
                 folder = os.path.join(cache_root(self.root, self._cache_dir), tag)
@@ -275,7 +332,19 @@ class N3DVDataset(Dataset):
         if self._ref_reader is None or self._ref_reader[0] > t + 1:  # [next frame, decoders, last frames]
             self._ref_reader = [0, [self._frames(n) for n in self.test.names], None]
         state = self._ref_reader
+        blank = np.zeros((self.test.height, self.test.width, 3), np.uint8)
         while state[0] <= t:
-            state[2] = [next(it) for it in state[1]]
+            frames = []
+            for c, it in enumerate(state[1]):
+                f = next(it, None)
+                if f is None:  # the video is cut or damaged here: black from now on, no metrics (missing_references)
+                    self._ref_ended.setdefault(c, state[0])
+                    f = blank
+                frames.append(f)
+            state[2] = frames
             state[0] += 1
         return np.stack(state[2])
+
+    def missing_references(self, t: int) -> list[int]:
+        """Indices of the test cameras whose video has ended by frame ``t`` (cut or damaged: no reference there)."""
+        return sorted(c for c, e in self._ref_ended.items() if e <= int(t))
