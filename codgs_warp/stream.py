@@ -710,7 +710,7 @@ class StreamController:
                 if name not in ended:
                     ended[name] = t
                     warnings.warn(f"{getattr(self.dataset, 'root', 'dataset')}: held-out camera {name}'s video does not decode from frame {t} "
-                                  "on (cut or damaged); its metrics end at frame " + str(t - 1))
+                                  "on (cut or damaged); " + (f"its metrics end at frame {t - 1}" if t else "it has no reference, so no metrics"))
         for m in self.methods:
             if m in renders:
                 self._evaluate(mfs[m], self.states[m], renders[m], ref, gt_means, missing)

@@ -116,8 +116,8 @@ def run_notes(metrics: dict) -> str:
         lines.append(f"train camera {name}: its video does not decode from frame {t} on (cut or damaged); it dropped out of the update there"
                      if t else f"train camera {name}: no frame of its video decodes (cut or damaged); it was left out of the update")
     for name, t in (metrics.get("ended_test_cameras") or {}).items():
-        lines.append(f"held-out camera {name}: its video does not decode from frame {t} on (cut or damaged); its metrics end at frame {t - 1}"
-                     + (" (none)" if t == 0 else ""))
+        lines.append(f"held-out camera {name}: its video does not decode from frame {t} on (cut or damaged); "
+                     + (f"its metrics end at frame {t - 1}" if t else "it has no metrics"))
     w = metrics.get("warmup_ms")
     if w is not None:
         lines.append(f"Warp kernels loaded (compiled on a first run) in {w / 1000:.1f} s before the first frame; not in the timings")
