@@ -52,6 +52,7 @@ def register(subparsers) -> None:
     p.add_argument("--paused", action="store_true", help="start paused on the first frame")
     p.add_argument("--no-loop", action="store_true", help="stop at the last frame instead of starting again")
     p.add_argument("--propagate", action="store_true", help="at an I-frame without keyframe keep propagating instead of stopping")
+    p.add_argument("--force", action="store_true", help="stream even when the keyframe fails the alignment check (as run --force)")
     add_decoder_arguments(p)
     p.set_defaults(func=view_command)
 
@@ -102,6 +103,7 @@ def view_command(args) -> int:
             threads=args.threads,
             decode_backend=args.decode_backend,
             on_missing_keyframe="propagate" if args.propagate else "error",
+            on_misalignment="warn" if args.force else "error",
         )
         max_size = args.max_size if args.max_size is not None else (1280 if player.device.is_cuda else 512)
         server = ViewerServer(player, host=args.host, port=args.port, max_size=max_size)

@@ -58,7 +58,8 @@ class StreamPlayer:
         loop: start again at the first frame after the last.
         playing: start playing (False: paused on the first frame).
         lookahead: frames the producer may run ahead of the playhead while playing.
-        threads, decode_backend, on_missing_keyframe: passed to ``StreamController``.
+        threads, decode_backend, on_missing_keyframe, on_misalignment: passed to ``StreamController`` (a failed
+            alignment check stops the stream with its error by default; "warn" streams on).
     """
 
     def __init__(
@@ -77,6 +78,7 @@ class StreamPlayer:
         threads: int | None = None,
         decode_backend: str = "thread",
         on_missing_keyframe: str = "error",
+        on_misalignment: str = "error",
     ):
         from ..stream import StreamController
 
@@ -100,6 +102,7 @@ class StreamPlayer:
         self.threads = threads
         self.decode_backend = decode_backend
         self.on_missing_keyframe = on_missing_keyframe
+        self.on_misalignment = on_misalignment
         self.lookahead = max(0, int(lookahead))
         self.history = FrameHistory(history_mb * 1024 * 1024)
         self.train = dataset.train
@@ -107,7 +110,8 @@ class StreamPlayer:
         self.background = tuple(float(x) for x in getattr(dataset, "background", (0.0, 0.0, 0.0)))
         # the first controller is built here so that a bad dataset fails at start-up, not in the thread
         self._ctl = StreamController(dataset, preset, device=self.device, keyframes=keyframes, threads=threads,
-                                     decode_backend=decode_backend, on_missing_keyframe=on_missing_keyframe)
+                                     decode_backend=decode_backend, on_missing_keyframe=on_missing_keyframe,
+                                     on_misalignment=on_misalignment)
         self._cond = threading.Condition(threading.RLock())
         self._preset = preset
         self._playing = bool(playing)
@@ -356,7 +360,8 @@ class StreamPlayer:
             try:
                 if ctl is None or ctl.config != _preset_config(preset):
                     ctl = StreamController(self.dataset, preset, device=self.device, keyframes=self.keyframes, threads=self.threads,
-                                           decode_backend=self.decode_backend, on_missing_keyframe=self.on_missing_keyframe)
+                                           decode_backend=self.decode_backend, on_missing_keyframe=self.on_missing_keyframe,
+                                           on_misalignment=self.on_misalignment)
                 self._play_run(ctl, run, preset, start)
             except Exception as e:  # noqa: BLE001 - reported in the panel and on stderr; the server goes on
                 if os.environ.get("CODGS_WARP_DEBUG") == "1":
