@@ -33,9 +33,9 @@ def register(subparsers) -> None:
         "overlays of the P-frame's motion vectors, correspondences and voxel motion field, and a panel of timings and "
         "PSNR/SSIM. Ctrl-C (or SIGTERM) stops it; closing the browser does not.",
     )
-    p.add_argument("dataset", nargs="?", help="dataset folder (synthetic, PanopticSports or N3DV layout)")
+    p.add_argument("dataset", nargs="?", help="dataset folder (synthetic, PanopticSports, N3DV or COLMAP capture layout)")
     p.add_argument("--demo", action="store_true", help="the built-in tiny synthetic scene (synthesised into the cache once)")
-    p.add_argument("--layout", default=None, choices=["synthetic", "panoptic", "n3dv"], help="force the dataset layout (default: detected)")
+    p.add_argument("--layout", default=None, choices=["synthetic", "panoptic", "n3dv", "colmap"], help="force the dataset layout (default: detected)")
     p.add_argument("--preset", default="medium", choices=list(PRESETS), help="update preset (default medium; the page can change it)")
     p.add_argument("--device", default=None, help="Warp device, e.g. cuda:0 or cpu (default: CUDA when present)")
     p.add_argument("--host", default="127.0.0.1", help="interface to serve on (default 127.0.0.1: this machine only; 0.0.0.0 for every interface)")
@@ -52,6 +52,7 @@ def register(subparsers) -> None:
     p.add_argument("--paused", action="store_true", help="start paused on the first frame")
     p.add_argument("--no-loop", action="store_true", help="stop at the last frame instead of starting again")
     p.add_argument("--propagate", action="store_true", help="at an I-frame without keyframe keep propagating instead of stopping")
+    p.add_argument("--force", action="store_true", help="stream even when the keyframe fails the alignment check (as run --force)")
     add_decoder_arguments(p)
     p.set_defaults(func=view_command)
 
@@ -62,6 +63,7 @@ def view_command(args) -> int:
 
     from ..io import open_dataset
     from ..viewer.app import ViewerServer, check_port_free
+    from .options import check_exists
     from ..viewer.player import StreamPlayer
 
     check_port_free(args.host, args.port)  # before any work: a second server on a taken port stops here
@@ -77,13 +79,14 @@ def view_command(args) -> int:
         sys.stderr.write(f"codgs-warp: demo scene in {os.path.join(user_cache_dir(), DEMO_NAME)}\n")
         path = demo_dataset(device=args.device)
     elif args.dataset:
-        path = args.dataset
+        path = check_exists(args.dataset)
     else:
         raise ValueError("view: give a DATASET folder or --demo")
     if args.frames is not None and args.frames <= 0:
         raise ValueError(f"--frames must be positive, got {args.frames}")
     if not args.speed > 0:
         raise ValueError(f"--speed must be positive, got {args.speed}")
+    check_exists(args.keyframes, "--keyframes")
     ds = open_dataset(path, layout=args.layout)
     player = server = None
     try:
@@ -100,6 +103,7 @@ def view_command(args) -> int:
             threads=args.threads,
             decode_backend=args.decode_backend,
             on_missing_keyframe="propagate" if args.propagate else "error",
+            on_misalignment="warn" if args.force else "error",
         )
         max_size = args.max_size if args.max_size is not None else (1280 if player.device.is_cuda else 512)
         server = ViewerServer(player, host=args.host, port=args.port, max_size=max_size)
@@ -111,15 +115,34 @@ def view_command(args) -> int:
             time.sleep(0.25)
     except KeyboardInterrupt as e:  # Ctrl-C, or SIGTERM (raised as a KeyboardInterrupt subclass by the CLI)
         how = "terminated" if type(e).__name__ == "Terminated" else "interrupted"
-        _shutdown(server, player)
+        sys.stderr.write(f"codgs-warp: view: {how}, stopping (a render in flight finishes first)\n")
+        left = _shutdown(server, player)
+        if left:
+            sys.stderr.write(f"codgs-warp: warning: view: {', '.join(left)} did not stop in time\n")
         sys.stderr.write(f"codgs-warp: view: {how}, server stopped\n")
         return 0
     finally:
         _shutdown(server, player)
 
 
-def _shutdown(server, player) -> None:
-    if server is not None:
-        server.stop()
-    if player is not None:
-        player.stop(timeout=10.0)
+def _shutdown(server, player) -> list[str]:
+    """Stop in order, each waited for: the render threads and the panel, the server, then the stream (its decoders);
+    a second Ctrl-C or SIGTERM meanwhile is ignored, so the shutdown is not cut short (that left a render thread
+    running into the interpreter's exit, which aborted the process). Returns the threads still alive."""
+    import signal
+    import threading
+
+    left: list[str] = []
+    saved = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            saved[sig] = signal.signal(sig, signal.SIG_IGN)
+    try:
+        if server is not None:
+            left += server.stop()
+        if player is not None:
+            left += player.stop()
+    finally:
+        for sig, handler in saved.items():
+            signal.signal(sig, handler)
+    return left
