@@ -52,6 +52,7 @@ import warp as wp
 
 from .anchor import quat_wxyz_to_rotation_f64, vec3_f64
 from .attribution import GAUSS_HOME, GAUSS_STILL
+from .kabsch import cholesky_solve6, mat66d, vec6d
 from .lift import back_project
 from .update import quat_wxyz_from_rotation, quat_wxyz_multiply
 
@@ -64,8 +65,6 @@ HIST_MAX = wp.constant(0.25)
 SIGMA_FLOOR = wp.constant(1.0e-3)
 """Smallest noise level, luminance: below the 8-bit quantisation step's standard deviation (1/255/sqrt(12))."""
 
-vec6d = wp.types.vector(length=6, dtype=wp.float64)
-mat66d = wp.types.matrix(shape=(6, 6), dtype=wp.float64)
 
 
 @wp.func
@@ -169,26 +168,32 @@ def inside_bilinear(u: wp.vec2d, W: int, H: int) -> bool:
 
 
 @wp.func
+def bilinear_cell(u: wp.vec2d, W: int, H: int) -> wp.vec4d:
+    """(x0, y0, ax, ay): the top-left pixel of the 2 x 2 cell around the continuous pixel ``u`` (clamped into the
+    image) and the bilinear weights of its right / lower neighbours."""
+    fx = u[0] - wp.float64(0.5)
+    fy = u[1] - wp.float64(0.5)
+    x0 = wp.max(wp.min(int(wp.floor(fx)), W - 2), 0)
+    y0 = wp.max(wp.min(int(wp.floor(fy)), H - 2), 0)
+    return wp.vec4d(wp.float64(x0), wp.float64(y0), fx - wp.float64(x0), fy - wp.float64(y0))
+
+
+@wp.func
 def bilinear_lum(lum: wp.array3d(dtype=wp.float32), c: int, u: wp.vec2d) -> wp.float64:
     """Bilinear luminance of camera c at the continuous pixel ``u`` (:func:`inside_bilinear` must hold)."""
     H = lum.shape[1]
     W = lum.shape[2]
-    fx = u[0] - wp.float64(0.5)
-    fy = u[1] - wp.float64(0.5)
-    x0 = wp.min(int(wp.floor(fx)), W - 2)
-    y0 = wp.min(int(wp.floor(fy)), H - 2)
-    x0 = wp.max(x0, 0)
-    y0 = wp.max(y0, 0)
-    ax = fx - wp.float64(x0)
-    ay = fy - wp.float64(y0)
+    q = bilinear_cell(u, W, H)
+    x0 = int(q[0])
+    y0 = int(q[1])
+    ax = q[2]
+    ay = q[3]
     x1 = wp.min(x0 + 1, W - 1)
     y1 = wp.min(y0 + 1, H - 1)
     one = wp.float64(1.0)
-    v00 = wp.float64(lum[c, y0, x0])
-    v10 = wp.float64(lum[c, y0, x1])
-    v01 = wp.float64(lum[c, y1, x0])
-    v11 = wp.float64(lum[c, y1, x1])
-    return (v00 * (one - ax) + v10 * ax) * (one - ay) + (v01 * (one - ax) + v11 * ax) * ay
+    top = wp.float64(lum[c, y0, x0]) * (one - ax) + wp.float64(lum[c, y0, x1]) * ax
+    bottom = wp.float64(lum[c, y1, x0]) * (one - ax) + wp.float64(lum[c, y1, x1]) * ax
+    return top * (one - ay) + bottom * ay
 
 
 @wp.func
@@ -196,22 +201,15 @@ def bilinear_grad(grad: wp.array3d(dtype=wp.vec2), c: int, u: wp.vec2d) -> wp.ve
     """Bilinear luminance gradient (per pixel) of camera c at the continuous pixel ``u``."""
     H = grad.shape[1]
     W = grad.shape[2]
-    fx = u[0] - wp.float64(0.5)
-    fy = u[1] - wp.float64(0.5)
-    x0 = wp.max(wp.min(int(wp.floor(fx)), W - 2), 0)
-    y0 = wp.max(wp.min(int(wp.floor(fy)), H - 2), 0)
-    ax = fx - wp.float64(x0)
-    ay = fy - wp.float64(y0)
+    q = bilinear_cell(u, W, H)
+    x0 = int(q[0])
+    y0 = int(q[1])
+    ax = wp.float32(q[2])
+    ay = wp.float32(q[3])
     x1 = wp.min(x0 + 1, W - 1)
     y1 = wp.min(y0 + 1, H - 1)
-    one = wp.float64(1.0)
-    g00 = grad[c, y0, x0]
-    g10 = grad[c, y0, x1]
-    g01 = grad[c, y1, x0]
-    g11 = grad[c, y1, x1]
-    gx = (wp.float64(g00[0]) * (one - ax) + wp.float64(g10[0]) * ax) * (one - ay) + (wp.float64(g01[0]) * (one - ax) + wp.float64(g11[0]) * ax) * ay
-    gy = (wp.float64(g00[1]) * (one - ax) + wp.float64(g10[1]) * ax) * (one - ay) + (wp.float64(g01[1]) * (one - ax) + wp.float64(g11[1]) * ax) * ay
-    return wp.vec2d(gx, gy)
+    g = (grad[c, y0, x0] * (1.0 - ax) + grad[c, y0, x1] * ax) * (1.0 - ay) + (grad[c, y1, x0] * (1.0 - ax) + grad[c, y1, x1] * ax) * ay
+    return wp.vec2d(wp.float64(g[0]), wp.float64(g[1]))
 
 
 @wp.func
@@ -637,43 +635,6 @@ def accumulate_photo_normals(
         wp.atomic_add(vox.moments, v, 21 + a, w * J[a] * r)
     wp.atomic_add(vox.moments, v, 27, huber_cost(r, s))
     wp.atomic_add(vox.moments, v, 28, wp.float64(1.0))
-
-
-@wp.func
-def cholesky_solve6(A: mat66d, b: vec6d) -> vec6d:
-    """x with A x = b for a symmetric positive definite 6 x 6 A (Cholesky, float64); zero where A is not SPD."""
-    L = mat66d()
-    ok = int(1)
-    for j in range(6):
-        s = A[j, j]
-        for k in range(j):
-            s -= L[j, k] * L[j, k]
-        if s <= wp.float64(0.0):
-            ok = 0
-            s = wp.float64(1.0)
-        d = wp.sqrt(s)
-        L[j, j] = d
-        for i in range(j + 1, 6):
-            t = A[i, j]
-            for k in range(j):
-                t -= L[i, k] * L[j, k]
-            L[i, j] = t / d
-    y = vec6d()
-    for i in range(6):
-        t = b[i]
-        for k in range(i):
-            t -= L[i, k] * y[k]
-        y[i] = t / L[i, i]
-    x = vec6d()
-    for ii in range(6):
-        i = 5 - ii
-        t = y[i]
-        for k in range(i + 1, 6):
-            t -= L[k, i] * x[k]
-        x[i] = t / L[i, i]
-    if ok == 0:
-        return vec6d()
-    return x
 
 
 @wp.kernel
