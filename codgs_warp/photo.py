@@ -45,6 +45,8 @@ class PhotoStats:
         psnr_static / psnr_codec / psnr_refined / psnr_chosen: luminance PSNR (dB, peak 1) of the finest level's
             samples at the keyframe pose (the static keyframe), the pose that level started from (the codec fit, or
             with several levels the coarser levels' choice), its refined pose, and the pose each voxel kept.
+        fell_back: the chosen state was worse than the static keyframe on those samples, so every Gaussian went back
+            to its keyframe pose this frame (the per-frame guard; the per-voxel guard makes it rare).
     """
 
     sigma: float
@@ -56,6 +58,7 @@ class PhotoStats:
     psnr_codec: float
     psnr_refined: float
     psnr_chosen: float
+    fell_back: bool = False
 
 
 def _psnr(sq: float, n: float) -> float:
@@ -357,9 +360,13 @@ class PhotometricRefiner:
             choices += self._choices.numpy()
         tot = self._totals.numpy()  # the finest level's: its samples at the pictures' own blur
         n = float(tot[3])
+        fell_back = bool(n > 0 and tot[4] > tot[0])
+        if fell_back:  # the frame as a whole is worse than the static keyframe on the train views: fall back to it
+            wp.copy(gaussians.means, self._key_means)
+            wp.copy(gaussians.quats, self._key_quats)
         self.last = PhotoStats(sigma=float(self._sigma.numpy()[0]), samples=int(n), voxels_keyframe=int(choices[0]), voxels_codec=int(choices[1]),
                                voxels_refined=int(choices[2]), psnr_static=_psnr(tot[0], n), psnr_codec=_psnr(tot[1], n),
-                               psnr_refined=_psnr(tot[2], n), psnr_chosen=_psnr(tot[4], n))  # fmt: skip
+                               psnr_refined=_psnr(tot[2], n), psnr_chosen=_psnr(tot[4], n), fell_back=fell_back)  # fmt: skip
         return self.last
 
     @property
