@@ -14,8 +14,10 @@ stream, on two counts, each judged against what the data itself allows (nothing 
   right structure and the wrong colours fails here. ``min_psnr`` replaces this threshold when given.
 
 The noise floor (sigma, 8-bit levels) is estimated per picture from the residual of a 3x3 Laplacian-difference
-filter (Immerkaer's estimator). A failed check names the failing cameras, the figures and thresholds, and the
-likely causes (:meth:`AlignmentReport.message`); the stream controller stops with it unless told to go on.
+filter (Immerkaer's estimator). The check fails when half the cameras or more fail a test, or when renders match
+other cameras' videos (swapped videos); fewer cameras failing alone are named (a damaged frame 0, or a foreign
+video) without failing it. A failed check names the failing cameras, the figures and thresholds, and the likely
+causes (:meth:`AlignmentReport.message`); the stream controller stops with it unless told to go on.
 """
 
 from __future__ import annotations
@@ -55,7 +57,9 @@ class AlignmentReport:
         psnr_per_camera: [C] dB of the keyframe's render against the decoded frame.
         coverage_per_camera: [C] fraction of the pixels the keyframe covers (alpha > 0.5).
         psnr: mean of ``psnr_per_camera`` (dB); threshold: mean of ``threshold_per_camera``.
-        ok: every camera passes both tests (module doc).
+        ok: every camera passes both tests (module doc), or fewer than half fail and no videos are swapped (those
+            cameras are then named in ``failed`` and ``causes``: a damaged frame or a foreign video, not a wrong
+            keyframe).
         causes: the likely causes when not ok, most likely first (each a sentence naming what to check).
         threshold_per_camera: [C] dB the render must reach (derived, or ``min_psnr``).
         noise_sigma_per_camera: [C] noise floor of the decoded frame, std in 8-bit levels.
@@ -95,10 +99,10 @@ class AlignmentReport:
                 f"noise floor ({noise:.1f} dB: noise sigma {sig:.2f} levels, at most the codec's {CODEC_FLOOR_DB:g} dB); structure: gradient correlation with the camera's own frame "
                 f"at least halfway from the best wrong camera's to the noise floor's")
 
-    def message(self) -> str:
-        """One paragraph: the failing cameras with their figures and thresholds, and the likely causes."""
+    def failures(self, limit: int = 4) -> str:
+        """The failing cameras (up to ``limit``) with their figures and what they needed, "; "-separated."""
         parts = []
-        for n, why in list(self.failed.items())[:4]:
+        for n, why in list(self.failed.items())[:limit]:
             c = self.names.index(n)
             bits = []
             if "structure" in why:
@@ -107,9 +111,13 @@ class AlignmentReport:
             if "colour" in why:
                 bits.append(f"PSNR {self.psnr_per_camera[c]:.1f} dB (needs {self.threshold_per_camera[c]:.1f})")
             parts.append(f"{n}: " + ", ".join(bits))
-        more = f" and {len(self.failed) - 4} more" if len(self.failed) > 4 else ""
+        more = f" and {len(self.failed) - limit} more" if len(self.failed) > limit else ""
+        return "; ".join(parts) + more
+
+    def message(self) -> str:
+        """One paragraph: the failing cameras with their figures and thresholds, and the likely causes."""
         head = (f"alignment check failed: the keyframe rendered at the train cameras does not match their decoded frame {self.frame} "
-                f"({self.psnr:.1f} dB PSNR, mean over {len(self.names)} cameras; {len(self.failed)} fail: {'; '.join(parts)}{more}). "
+                f"({self.psnr:.1f} dB PSNR, mean over {len(self.names)} cameras; {len(self.failed)} fail: {self.failures()}). "
                 f"Thresholds from the data: {self.rule()}")
         if not self.causes:
             return head
@@ -263,9 +271,15 @@ def check_alignment(gaussians, rig, images: np.ndarray, *, background=(0.0, 0.0,
             failed[rig.names[c]] = why
     finite = [p for p in psnr if math.isfinite(p)]
     mean = float(np.mean(finite)) if finite else math.inf
-    ok = not failed
     outliers = [c for c in range(C) if rig.names[c] in failed]
-    causes = [] if ok else _likely_causes(rig, rgb, ref, psnr, coverage, outliers, thresholds, training_cameras, failed)
+    causes = _likely_causes(rig, rgb, ref, psnr, coverage, outliers, thresholds, training_cameras, failed) if failed else []
+    swapped = any(c.startswith("wrong camera order") for c in causes)
+    # the keyframe is wrong when half the cameras or more fail, or videos are swapped; a few cameras failing alone
+    # are those cameras' problem (a damaged frame 0, another camera's video): named, not a verdict on the keyframe
+    ok = not failed or (2 * len(failed) < C and not swapped)
+    if ok and failed:
+        causes = [f"{', '.join(failed)} alone do{'es' if len(failed) == 1 else ''} not match the keyframe while the other "
+                  f"{C - len(failed)} cameras do: a damaged frame 0, or the video of another camera"]
     return AlignmentReport(frame=int(frame), names=list(rig.names), psnr_per_camera=psnr, coverage_per_camera=coverage,
                            psnr=mean, threshold=float(np.mean(thresholds)) if thresholds else 0.0, ok=bool(ok), causes=causes,
                            threshold_per_camera=thresholds, noise_sigma_per_camera=sigma, noise_psnr_per_camera=noise_db,

@@ -366,6 +366,8 @@ class StreamController:
                 raise ValueError(f"{root}: {report.message()} — nothing was streamed; to stream anyway pass --force "
                                  "(on_misalignment='warn')")
             warnings.warn(f"{root}: {report.message()}")
+        elif report.failed:
+            warnings.warn(f"{getattr(self.dataset, 'root', 'dataset')}: alignment check: {report.causes[0]} ({report.failures()})")
         return report
 
 

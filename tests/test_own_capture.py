@@ -508,3 +508,23 @@ def test_cut_videos_in_the_n3dv_layout(n3dv_capture, tmp_path, capsys):
     assert m["frames"] == FRAMES and m["dropped_cameras"] == {"cam03": 5} and m["ended_test_cameras"] == {"cam00": 7}
     psnr = m["methods"]["codec"]["psnr"]
     assert all(v is not None for v in psnr[:7]) and all(v is None for v in psnr[7:])
+
+
+def test_one_camera_alone_failing_is_named_not_a_wrong_keyframe(capture):
+    """A damaged frame 0 of one camera (or a foreign video) is that camera's problem: the check passes, names it and
+    says why; swapping two cameras' videos still fails the check (a systematic error)."""
+    from codgs_warp.alignment import check_alignment, first_frames
+    from codgs_warp.io import open_dataset
+    from codgs_warp.io.keyframes import open_keyframes
+
+    ds = open_dataset(capture, test_cameras=["cam00"], progress=False)
+    g = open_keyframes(capture / "model").load(0, "cpu")
+    imgs = first_frames(ds.train_videos)
+    damaged = imgs.copy()
+    damaged[2, 20:70] = 255 - damaged[2, 20:70]  # half of cam03's frame 0 garbled
+    rep = check_alignment(g, ds.train, damaged)
+    assert rep.ok and list(rep.failed) == ["cam03"] and "cam03 alone does not match" in rep.causes[0]
+    swapped = imgs.copy()
+    swapped[[0, 3]] = swapped[[3, 0]]
+    rep = check_alignment(g, ds.train, swapped)
+    assert not rep.ok and rep.causes[0].startswith("wrong camera order")

@@ -132,8 +132,11 @@ def run_notes(metrics: dict) -> str:
         if st and wr:
             struct = f", gradient correlation {sum(st) / len(st):.2f} with the own frames against {sum(wr) / len(wr):.2f} with the best wrong camera's"
         if a.get("ok"):
+            odd = list(a.get("failed") or {})
+            odd = (f"; {', '.join(odd)} alone do{'es' if len(odd) == 1 else ''} not match (a damaged frame 0 or another camera's "
+                   "video)") if odd else ""
             lines.append(f"alignment check: keyframe vs decoded frame {a.get('frame', 0)} of the train cameras {fig} PSNR "
-                         f"(ok: threshold {thr} from the frames' mean colour and noise floor{struct})")
+                         f"(ok: threshold {thr} from the frames' mean colour and noise floor{struct}{odd})")
         else:
             failed = ", ".join(f"{n} ({' and '.join(w)})" for n, w in list((a.get("failed") or {}).items())[:6])
             lines.append(f"alignment check FAILED (streamed anyway, --force): {fig} PSNR (threshold {thr}{struct}; failing: {failed}): "
