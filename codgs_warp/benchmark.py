@@ -50,7 +50,7 @@ ROW_STAGES = P_FRAME_STAGES + ("end_to_end", "loop")
 
 SWEEP_KNOBS = ("anchor", "scales", "samples_per_block", "depth_factor", "consensus", "rule", "tau_obs", "tau_mot", "significance", "static_vote",
                "static_vote_by", "moving_frames", "gaussian_prior", "refine_passes", "robust_k", "mv_smoothing", "index_by", "fit", "ray_epsilon",
-               "photo_iterations", "photo_stride", "photo_scale", "photo_levels", "photo_huber", "photo_prior", "photo_margin", "photo_f", "photo_correlation_px", "photo_edge_tol", "photo_min_samples",
+               "photo_iterations", "photo_stride", "photo_scale", "photo_levels", "photo_huber", "photo_prior", "photo_ray_prior", "photo_margin", "photo_f", "photo_correlation_px", "photo_edge_tol", "photo_min_samples",
                "photo_occlusion", "photo_exposure", "photo_attribution", "photo_hold")
 """The UpdateConfig knobs ``--sweep`` varies (one at a time around the medium preset)."""
 
@@ -93,7 +93,8 @@ def sweep_configs(base, knobs=SWEEP_KNOBS) -> list[tuple[str, str, Any]]:
         "photo_scale": [0.025, 0.05, 0.1],
         "photo_levels": [1, 2, 3],
         "photo_huber": [2.0, 5.0, 20.0],
-        "photo_prior": [0.0, 0.05, 0.2],
+        "photo_prior": [0.0, 0.05, 0.2, 1.0, 3.0],
+        "photo_ray_prior": [0.0, 1.0, 3.0, 10.0],
         "photo_margin": [0.0, 2.0, 8.0],
         "photo_f": [0.0, 4.0, 10.0, 20.0],
         "photo_min_samples": [6, 16, 32],

@@ -201,6 +201,11 @@ class UpdateConfig:
     """Refinement: weight of the prior toward the codec fit, a fraction of each block's mean eigenvalue of the normal
     matrix (translation, rotation) added to its diagonal (dimensionless, >= 0): it decides only the directions the
     pictures leave weak (the view direction of a forward-facing rig)."""
+    photo_ray_prior: float = 3.0
+    """Refinement: translation prior along each voxel's mean view direction m (the mean of its samples' unit rays),
+    ``photo_ray_prior (trace / 3) m m^T`` (dimensionless, >= 0): |m| is near 1 where every camera looks the same way, so
+    a forward-facing rig's depth direction, which its pictures barely see, keeps the codec fit; inside a dome |m| is
+    near 0 and the prior vanishes."""
     photo_margin: float = 2.0
     """Refinement: a candidate pose must beat another by z sigma^2 sqrt(n) in Huber cost (n usable samples), this z
     (dimensionless, >= 0): the guard that keeps the model no worse than static beyond the pictures' noise."""
@@ -230,7 +235,7 @@ class UpdateConfig:
     """Refinement: a Gaussian whose own codec observations show no image motion this frame (the codec update's still
     and home Gaussians, ``static_vote_by="gaussian"``) keeps the codec pose: where the codec sees no motion, the
     pictures' residual is the decoder's noise, not motion."""
-    photo_exposure: bool = False
+    photo_exposure: bool = True
     """Refinement: estimate a per-camera gain and bias of the luminance from static-owned samples each frame, so a
     brightness change is not read as motion."""
     svd: Literal["float64", "float32"] = "float64"
@@ -291,7 +296,7 @@ class UpdateConfig:
                 raise ValueError(f"UpdateConfig: {name} must be an integer >= {lo}{' and <= 32' if name == 'photo_iterations' else ''}, got {v!r}")
         if not (self.photo_scale > 0) or (self.photo_scale_m is not None and not self.photo_scale_m > 0):
             raise ValueError(f"UpdateConfig: photo_scale (and photo_scale_m when set) must be > 0, got {self.photo_scale}, {self.photo_scale_m}")
-        if not (self.photo_huber > 0) or not (self.photo_prior >= 0) or not (self.photo_margin >= 0) or not (self.photo_f >= 0) or not (self.photo_correlation_px >= 1) or (self.photo_edge_tol is not None and not self.photo_edge_tol > 0) or not (self.photo_occlusion_tol > 0):
+        if not (self.photo_huber > 0) or not (self.photo_prior >= 0) or not (self.photo_margin >= 0) or not (self.photo_f >= 0) or not (self.photo_ray_prior >= 0) or not (self.photo_correlation_px >= 1) or (self.photo_edge_tol is not None and not self.photo_edge_tol > 0) or not (self.photo_occlusion_tol > 0):
             raise ValueError("UpdateConfig: photo_huber and photo_occlusion_tol must be > 0, photo_prior and photo_margin >= 0, got "
                              f"{self.photo_huber}, {self.photo_occlusion_tol}, {self.photo_prior}, {self.photo_margin}")
         if self.max_voxels < 1 or self.max_probes < 1:

@@ -342,7 +342,8 @@ class PhotometricRefiner:
                 frame.depth = wp.clone(render_depth(gaussians))
                 frame.use_depth = 1
             refine_photometric(self, level, gaussians, frame, iterations=int(cfg.photo_iterations), huber_k=float(cfg.photo_huber),
-                               prior=float(cfg.photo_prior), min_samples=int(cfg.photo_min_samples), device=d)  # fmt: skip
+                               prior=float(cfg.photo_prior), ray_prior=float(cfg.photo_ray_prior), min_samples=int(cfg.photo_min_samples),
+                               device=d)  # fmt: skip
             frame.depth_refined = frame.depth
             if render_depth is not None:
                 if self._tentative is None or self._tentative.count != gaussians.count:

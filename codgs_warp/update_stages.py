@@ -314,7 +314,8 @@ def prepare_photometric(refiner, gaussians, frame, *, exposure: bool, min_sample
     wp.launch(k.noise_from_histogram, dim=1, inputs=[r._hist, r._hist_all, 256], outputs=[r._sigma], device=d)
 
 
-def refine_photometric(refiner, level, gaussians, frame, *, iterations: int, huber_k: float, prior: float, min_samples: int, device) -> None:
+def refine_photometric(refiner, level, gaussians, frame, *, iterations: int, huber_k: float, prior: float, ray_prior: float, min_samples: int,
+                       device) -> None:
     """Stage ``photo``, per level (a :class:`~codgs_warp.photo.PhotoLevel`, coarse to fine): the voxel centres, every
     correction reset to the identity (the pose the codec fit, or the level above, left), then ``iterations`` x (normal
     equations, damped solve). The Gaussians are not moved here: :func:`guard_photometric` chooses and moves."""
@@ -336,7 +337,7 @@ def refine_photometric(refiner, level, gaussians, frame, *, iterations: int, hub
         vox.moments.zero_()
         wp.launch(k.accumulate_photo_normals, dim=r.num_samples, inputs=[level.samples, pose, r.rig, frame, vox, r._sigma, wp.float64(huber_k)],
                   device=d)  # fmt: skip
-        wp.launch(k.solve_photo_step, dim=V, inputs=[vox, r._sigma, int(min_samples), wp.float64(prior), wp.float64(1.0e-2), wp.float64(1.5),
+        wp.launch(k.solve_photo_step, dim=V, inputs=[vox, r._sigma, int(min_samples), wp.float64(prior), wp.float64(ray_prior), wp.float64(1.0e-2), wp.float64(1.5),
                                                      1 if it == 0 else 0, wp.float64(max_shift), wp.float64(0.2)], device=d)  # fmt: skip
 
 

@@ -23,7 +23,8 @@ Per P-frame, after the codec update:
   Huber weights ``w = min(1, k sigma / |r|)`` with ``sigma`` the measured noise of the decoded pictures;
 * :func:`solve_photo_step` solves the damped 6x6 system with a prior that pulls toward the codec fit in the directions
   the pictures leave weak (a fraction of the mean eigenvalue of each block, so it matters only where the data is
-  silent, e.g. along the view direction of a forward-facing rig), and composes the step;
+  silent) and a ray prior along the voxel's mean view direction, weighted by how aligned its cameras are (a
+  forward-facing rig sees motion along its view direction barely), and composes the step;
 * :func:`accumulate_photo_costs` evaluates three candidate poses of every sample: the keyframe pose ("staying put"),
   the codec fit, and the refined one, over the same samples; :func:`select_photo_motion` keeps the refined motion
   only where it beats both others by a margin derived from the data: the pictures' noise (``z sigma^2 sqrt(n)``) and,
@@ -56,8 +57,9 @@ from .kabsch import cholesky_solve6, mat66d, vec6d
 from .lift import back_project
 from .update import quat_wxyz_from_rotation, quat_wxyz_multiply
 
-PHOTO_MOMENTS = 29
-"""Per-voxel accumulator width: 21 upper-triangle terms of J^T W J (row-major), 6 of J^T W r, the cost, the count."""
+PHOTO_MOMENTS = 32
+"""Per-voxel accumulator width: 21 upper-triangle terms of J^T W J (row-major), 6 of J^T W r, the cost, the count, and
+the sum of the samples' unit view directions (3; the ray prior's direction)."""
 HIST_BINS = 512
 """Bins of the residual histogram (:func:`histogram_residuals`)."""
 HIST_MAX = wp.constant(0.25)
@@ -635,6 +637,10 @@ def accumulate_photo_normals(
         wp.atomic_add(vox.moments, v, 21 + a, w * J[a] * r)
     wp.atomic_add(vox.moments, v, 27, huber_cost(r, s))
     wp.atomic_add(vox.moments, v, 28, wp.float64(1.0))
+    # the view direction (camera centre -Rw^T t -> X): the pictures barely see motion along it
+    ray = wp.normalize(X + wp.transpose(Rw) * rig.view_t[c])
+    for a in range(3):
+        wp.atomic_add(vox.moments, v, 29 + a, ray[a])
 
 
 @wp.kernel
@@ -643,6 +649,7 @@ def solve_photo_step(
     sigma: wp.array(dtype=wp.float64),  # [1] noise level, luminance
     min_samples: int,  # a voxel with fewer usable samples is not refined
     prior: wp.float64,  # prior weight: fraction of each block's mean eigenvalue (trace / 3) added to its diagonal
+    ray_prior: wp.float64,  # translation prior along the voxel's mean view direction m: ray_prior (trace / 3) m m^T
     damping: wp.float64,  # Levenberg-Marquardt: this fraction of the diagonal added
     quiet: wp.float64,  # a voxel whose mean cost is within this factor of the noise's (sigma^2 / 2) is not refined
     first: int,  # 1 on the first iteration (the moments are at the codec fit: the quiet test reads them)
@@ -684,6 +691,15 @@ def solve_photo_step(
         A[a + 3, a + 3] = A[a + 3, a + 3] * (wp.float64(1.0) + damping) + pw
         g[a] = g[a] + pd * sh[a]
         g[a + 3] = g[a + 3] + pw * om[a]
+    # the ray prior: m = the mean of the samples' unit view directions; |m| ~ 1 where every camera looks the same way
+    # (a forward-facing rig: motion along the view is nearly invisible to the pictures), ~ 0 inside a dome, so it
+    # holds the codec fit along the rays only where the rig leaves that direction unseen
+    m = wp.vec3d(vox.moments[v, 29], vox.moments[v, 30], vox.moments[v, 31]) / n
+    for a in range(3):
+        for b in range(3):
+            pr = ray_prior * trd * m[a] * m[b]
+            A[a, b] = A[a, b] + pr
+            g[a] = g[a] + pr * sh[b]
     x = cholesky_solve6(A, -g)
     ed = wp.vec3d(x[0], x[1], x[2])
     ew = wp.vec3d(x[3], x[4], x[5])

@@ -118,7 +118,7 @@ def _rodrigues(w):
 
 
 def refine_reference(samples, gauss_vid, V, key_means, key_quats, means, quats, Ks, viewmats, width, height, near, lum, grad, *,
-                     anchor, iterations, huber_k, prior, margin, f_ratio, min_samples, max_shift, attribute, samples_per_obs, damping=1e-2, quiet=1.5, max_angle=0.2):
+                     anchor, iterations, huber_k, prior, ray_prior, margin, f_ratio, min_samples, max_shift, attribute, samples_per_obs, damping=1e-2, quiet=1.5, max_angle=0.2):
     """The whole stage without occlusion, coverage or exposure tests (exposure (1, 0)): returns (means, quats, sigma,
     choice [V]) after the refinement of ``means`` / ``quats`` (float64 copies)."""
     pts, ref, gid, vid, cam = samples
@@ -173,6 +173,7 @@ def refine_reference(samples, gauss_vid, V, key_means, key_quats, means, quats, 
     for it in range(iterations):
         Hs = np.zeros((V, 6, 6))
         bs = np.zeros((V, 6))
+        rays = np.zeros((V, 3))
         cost = np.zeros(V)
         n = np.zeros(V)
         for p in range(len(gid)):
@@ -196,6 +197,8 @@ def refine_reference(samples, gauss_vid, V, key_means, key_quats, means, quats, 
             bs[v] += w * J * r
             cost[v] += _huber(r, s)
             n[v] += 1
+            centre = -viewmats[c][:3, :3].T @ viewmats[c][:3, 3]
+            rays[v] += (X - centre) / np.linalg.norm(X - centre)
         for v in range(V):
             if not active[v]:
                 continue
@@ -212,6 +215,9 @@ def refine_reference(samples, gauss_vid, V, key_means, key_quats, means, quats, 
                 A[a + 3, a + 3] = A[a + 3, a + 3] * (1 + damping) + pw
                 g[a] += pd * shift[v][a]
                 g[a + 3] += pw * omega[v][a]
+            m = rays[v] / n[v]
+            A[:3, :3] += ray_prior * trd * np.outer(m, m)
+            g[:3] += ray_prior * trd * np.outer(m, m) @ shift[v]
             x = np.linalg.solve(A, -g)
             ed, ew = x[:3], x[3:]
             if np.linalg.norm(ed) > max_shift:

@@ -94,7 +94,7 @@ def refiner_for(device, cfg, rig, g, images, rast):
     return ph, buf
 
 
-CFG = UpdateConfig.preset("medium-photo", photo_scale_m=0.2, photo_occlusion=False)
+CFG = UpdateConfig.preset("medium-photo", photo_scale_m=0.2, photo_occlusion=False, photo_exposure=False)  # the twin has no exposure
 
 
 def test_blur_and_gradient_match_their_twins(device, rng):
@@ -155,7 +155,7 @@ def test_refinement_matches_its_twin(device):
     exp_means, exp_quats, exp_sigma, exp_choice = refine_reference(
         samples, ph.gauss_voxel, ph.num_voxels, means0, g.quats_numpy().astype(np.float64), means0, g.quats_numpy().astype(np.float64),
         rig.Ks, rig.viewmats, W, H, 0.05, lum.astype(np.float32).astype(np.float64), grad.astype(np.float32).astype(np.float64),
-        anchor=np.median(means0, axis=0), iterations=CFG.photo_iterations, huber_k=CFG.photo_huber, prior=CFG.photo_prior,
+        anchor=np.median(means0, axis=0), iterations=CFG.photo_iterations, huber_k=CFG.photo_huber, prior=CFG.photo_prior, ray_prior=CFG.photo_ray_prior,
         margin=CFG.photo_margin, f_ratio=CFG.photo_f, min_samples=CFG.photo_min_samples, max_shift=0.5 * 0.2, attribute=CFG.photo_attribution,
         samples_per_obs=CFG.photo_correlation_px / CFG.photo_stride**2)  # fmt: skip
     stats = ph.refine(state, frame_imgs)
