@@ -218,7 +218,7 @@ def _zoo_rows(d: dict):
     """(scene entry, row) of every flow and preset row of a zoo JSON, scene by scene."""
     for sc in d["scenes"]:
         for r in sc["rows"]:
-            if r.get("group") == "preset" or r.get("method") == "flow":
+            if r.get("group") == "preset" or r.get("method") in ("flow", "flow+photo"):
                 yield sc, r
 
 
@@ -249,10 +249,10 @@ def zoo_table(name: str) -> str:
     rows = []
     for sc, r in _zoo_rows(d):
         z = r["zoo"]
-        is_flow = r.get("method") == "flow"
+        is_flow = r.get("method") in ("flow", "flow+photo")
         ms = r.get("ms", {})
-        upd = sum(ms.get(s, 0.0) for s in ("depth", "lift", "voxels", "kabsch", "update"))
-        rows.append([sc["scene"], "flow (DIS, light)" if is_flow else r["label"], f"{_f(z['delta_psnr_last'], '+.2f')} ({_f(z['delta_psnr'], '+.2f')}) dB",
+        upd = sum(ms.get(s, 0.0) for s in ("depth", "lift", "voxels", "kabsch", "update", "photo"))
+        rows.append([sc["scene"], r["label"] if r.get("method") == "flow+photo" else ("flow (DIS, light)" if is_flow else r["label"]), f"{_f(z['delta_psnr_last'], '+.2f')} ({_f(z['delta_psnr'], '+.2f')}) dB",
                      _f(z["worst_gain"], "+.2f"), _pct(z["peak_kept"]), _f(z["delta_ssim"], "+.4f"), _f(z["moving_error_ratio_last"], ".2f"),
                      _f(z["static_drift_mm"], ".2f") + " mm",
                      "—" if is_flow else f"{_f(z.get('codec_minus_flow_last'), '+.2f')} ({_f(z.get('codec_minus_flow'), '+.2f')}) dB",
@@ -265,7 +265,7 @@ def zoo_summary_table(name: str) -> str:
     d = _load(name)
     keys = [("delta_psnr_last", "ΔPSNR last", "+.2f"), ("delta_psnr", "ΔPSNR mean", "+.2f"), ("worst_gain", "worst frame", "+.2f"),
             ("peak_kept", "peak kept", "%"), ("moving_error_ratio_last", "moving error ÷ static", ".2f"), ("static_drift_mm", "static drift, mm", ".2f"),
-            ("codec_minus_flow_last", "codec − flow, last", "+.2f")]  # fmt: skip
+            ("codec_minus_flow_last", "codec − flow, last", "+.2f"), ("codec_minus_flow_photo_last", "codec − flow+photo, last", "+.2f")]  # fmt: skip
     head = ["method", "scenes"] + [f"{label}: median / worst" for _, label, _ in keys]
     rows = []
     for m, per in d["summary"].items():
@@ -277,7 +277,7 @@ def zoo_summary_table(name: str) -> str:
                 continue
             fmt = _pct if spec == "%" else (lambda v, spec=spec: _f(v, spec))
             cells.append(f"{fmt(s['median'])} / {fmt(s['worst'])} ({s['worst_scene']})")
-        label = "flow (DIS, light)" if m == "flow" else m
+        label = {"flow": "flow (DIS, light)", "flow+photo": "flow+photo (DIS, light + refinement)"}.get(m, m)
         rows.append([label, str((per.get("delta_psnr_last") or {}).get("scenes", 0))] + cells)
     return _table(head, rows)
 

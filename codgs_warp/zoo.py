@@ -131,6 +131,8 @@ ZOO_METRICS = {
     "static_drift_mm": ("static Gaussians' error at the last frame, mm at the scene's 1:1 scale", "max"),
     "codec_minus_flow_last": ("ΔPSNR last of the preset − that of the flow baseline, dB", "min"),
     "codec_minus_flow": ("mean ΔPSNR of the preset − that of the flow baseline, dB", "min"),
+    "codec_minus_flow_photo_last": ("ΔPSNR last of the preset − that of flow+photo (the flow vectors through the refinement), dB", "min"),
+    "codec_minus_flow_photo": ("mean ΔPSNR of the preset − that of flow+photo, dB", "min"),
 }
 """The per-scene figures of each preset (and of the flow baseline) that :func:`zoo_summary` takes the median and the
 worst of: {key: (description, "min" or "max": the direction that is worse)}."""
@@ -203,7 +205,7 @@ def zoo_summary(scenes: list[dict[str, Any]], methods: Sequence[str]) -> dict[st
         for key, (_, worse) in ZOO_METRICS.items():
             vals = []
             for sc in scenes:
-                row = next((r for r in sc["rows"] if r["label"] == m or (m == "flow" and r.get("method") == "flow")), None)
+                row = next((r for r in sc["rows"] if r["label"] == m or (m in ("flow", "flow+photo") and r.get("method") == m)), None)
                 v = None if row is None else row.get("zoo", {}).get(key)
                 if v is not None and math.isfinite(v):
                     vals.append((v, sc["scene"]))
@@ -282,7 +284,8 @@ def run_zoo(scenes=None, *, presets: Sequence[str] = ("medium",), device="cpu", 
     def finished(i: int, sc: dict[str, Any]) -> None:
         done[i] = sc
         out["scenes"] = [done[k] for k in sorted(done)]  # in the zoo's order, whatever order they finish in
-        out["summary"] = zoo_summary(out["scenes"], list(presets) + ["flow"])
+        photo = any(PRESETS[n].photo_iterations > 0 for n in presets)
+        out["summary"] = zoo_summary(out["scenes"], list(presets) + ["flow"] + (["flow+photo"] if photo else []))
         out["wall_s"] = time.perf_counter() - t_start
         if on_scene is not None:
             on_scene(out)
@@ -355,6 +358,17 @@ def _run_scene(entry: ZooScene, presets: Sequence[str], *, device, quick: bool, 
             r["zoo"] = _zoo_metrics(method_series(base, method), static, unit, r)
             rows.append(r)
         flow = rows[-1]["zoo"]
+        photo = next((UpdateConfig.preset(n) for n in presets if UpdateConfig.preset(n).photo_iterations > 0), None)
+        if photo is not None:
+            # flow+photo: the flow vectors through the same closed loop as the photo preset's (the light preset with its
+            # refinement), so the codec's advantage is also measured at equal design
+            fp_cfg = light.with_(**{f: getattr(photo, f) for f in photo.__dataclass_fields__ if f.startswith("photo_")})
+            say(f"{entry.name}: flow+photo (DIS through the light preset and the refinement)")
+            fp = stream(fp_cfg, baselines=("flow",), flow_photo=True)
+            r = bench_row(fp, "flow", label="flow+photo (DIS, light + refinement)", group="baseline", config=fp_cfg, static=static, oracle=oracle)
+            r["method"] = "flow+photo"
+            r["zoo"] = _zoo_metrics(method_series(fp, "flow"), static, unit, r)
+            rows.append(r)
         for name in presets:
             say(f"{entry.name}: preset {name}")
             cfg = UpdateConfig.preset(name)
@@ -362,10 +376,13 @@ def _run_scene(entry: ZooScene, presets: Sequence[str], *, device, quick: bool, 
             r = bench_row(res, "codec", label=name, group="preset", config=cfg, static=static, oracle=oracle)
             r["zoo"] = _zoo_metrics(method_series(res, "codec"), static, unit, r)
             rows.append(r)
-        for r in rows[2:]:  # the presets against the flow baseline (null for the flow row itself)
+        flow_photo = next((r["zoo"] for r in rows if r["method"] == "flow+photo"), None)
+        for r in rows:  # the presets against the flow baselines (null for the baselines themselves)
             z = r["zoo"]
             for key, src in (("codec_minus_flow_last", "delta_psnr_last"), ("codec_minus_flow", "delta_psnr")):
-                z[key] = None if r["method"] == "flow" or z.get(src) is None or flow.get(src) is None else z[src] - flow[src]
+                z[key] = None if r["method"] != "codec" or z.get(src) is None or flow.get(src) is None else z[src] - flow[src]
+            for key, src in (("codec_minus_flow_photo_last", "delta_psnr_last"), ("codec_minus_flow_photo", "delta_psnr")):
+                z[key] = None if flow_photo is None or r["method"] != "codec" or z.get(src) is None or flow_photo.get(src) is None else z[src] - flow_photo[src]
         caught = sorted({str(x.message).splitlines()[0] for x in w})
     scene = make_scene(entry.synth, seed=entry.seed)
     sc: dict[str, Any] = {
@@ -404,12 +421,12 @@ def format_zoo_table(out: dict[str, Any]) -> str:
     lines = []
     for sc in out["scenes"]:
         for r in sc["rows"]:
-            if r["group"] != "preset" and r["method"] != "flow":
+            if r["group"] != "preset" and r["method"] not in ("flow", "flow+photo"):
                 continue
             z = r["zoo"]
             ms = r.get("ms", {})
-            upd = sum(v for k, v in ms.items() if k in ("depth", "lift", "voxels", "kabsch", "update"))
-            lines.append([sc["scene"], "flow" if r["method"] == "flow" else r["label"], _f(z["delta_psnr_last"], "+.2f"), _f(z["delta_psnr"], "+.2f"),
+            upd = sum(v for k, v in ms.items() if k in ("depth", "lift", "voxels", "kabsch", "update", "photo"))
+            lines.append([sc["scene"], r["method"] if r["method"] in ("flow", "flow+photo") else r["label"], _f(z["delta_psnr_last"], "+.2f"), _f(z["delta_psnr"], "+.2f"),
                           _f(z["worst_gain"], "+.2f"), _f(None if z["peak_kept"] is None else 100 * z["peak_kept"], ".0f"), _f(z["delta_ssim"], "+.4f"),
                           _f(z["moving_error_ratio_last"], ".2f"), _f(z["static_drift_mm"], ".2f"), _f(z.get("codec_minus_flow_last"), "+.2f"), _f(upd, ".1f")])
     for m, per in out.get("summary", {}).items():
