@@ -112,6 +112,21 @@ class Dataset:
 # the encoded-video cache
 
 
+def leave_out_unreadable(bad: Sequence[tuple[int, str]], names: Sequence[str], held_out: Sequence[int], readable: int) -> None:
+    """The verdict on the videos that cannot be opened: ``bad`` (camera index, problem) pairs of the cameras ``names``.
+    An unreadable held-out camera (an index in ``held_out``) or no ``readable`` video at all is an error; every other
+    unreadable camera is left out with a warning naming it."""
+    import warnings
+
+    for i, msg in bad:
+        if i in held_out:
+            raise ValueError(f"{msg} (the video of held-out camera {names[i]}: choose another with --test-cameras)")
+    if not readable:
+        raise ValueError(f"{bad[0][1]}; none of the {len(names)} videos can be read")
+    for i, msg in bad:
+        warnings.warn(f"{msg}; camera {names[i]} is left out", stacklevel=3)
+
+
 def user_cache_dir() -> str:
     """``$CODGS_WARP_CACHE``, else ``$XDG_CACHE_HOME/codgs_warp``, else ``~/.cache/codgs_warp``."""
     if os.environ.get("CODGS_WARP_CACHE"):

@@ -43,7 +43,7 @@ import numpy as np
 
 from ..cameras import CameraRig
 from ..codec.errors import CodecError, CorruptVideoError
-from .base import Dataset, cache_root, cache_tag, encode_cached
+from .base import Dataset, cache_root, cache_tag, encode_cached, leave_out_unreadable
 from .colmap import ColmapModel, find_model, read_model
 from .videos import VIDEO_SUFFIXES, FrameTransform, SequentialFrames, decodable_frames, iter_decodable_frames, stream_problem
 
@@ -256,13 +256,7 @@ class ColmapDataset(Dataset):
         if bad:
             names = [c[0] for c in cams]
             asked = select_cameras(test_cameras, names, root, default=names[:1]) if test_cameras is not None else []
-            for c, msg in bad:
-                if names.index(c[0]) in asked:
-                    raise ValueError(f"{msg} (the video of held-out camera {c[0]}: choose another with --test-cameras)")
-            if not out:
-                raise ValueError(f"{bad[0][1]}; none of the {len(cams)} videos can be read")
-            for c, msg in bad:
-                warnings.warn(f"{msg}; camera {c[0]} is left out")
+            leave_out_unreadable([(names.index(c[0]), msg) for c, msg in bad], names, asked, len(out))
         return out, probes
 
     @staticmethod

@@ -34,7 +34,7 @@ import warnings
 import numpy as np
 
 from ..cameras import CameraRig
-from .base import Dataset, cache_root, cache_tag, encode_cached
+from .base import Dataset, cache_root, cache_tag, encode_cached, leave_out_unreadable
 from .panoptic import load_ply_keyframe, ply_keyframes
 
 __all__ = ["N3DVDataset", "read_poses_bounds", "write_poses_bounds", "llff_to_opencv", "opencv_to_llff"]
@@ -223,14 +223,7 @@ class N3DVDataset(Dataset):
             except CodecError as e:
                 bad.append((i, str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__))
         if bad:
-            asked = select_cameras(test_cameras, names, root)
-            for i, msg in bad:
-                if i in asked:
-                    raise ValueError(f"{msg} (the video of held-out camera {names[i]}: choose another with --test-cameras)")
-            if not keep:
-                raise ValueError(f"{bad[0][1]}; none of the {len(paths)} videos can be read")
-            for i, msg in bad:
-                warnings.warn(f"{msg}; camera {names[i]} is left out")
+            leave_out_unreadable(bad, names, select_cameras(test_cameras, names, root), len(keep))
         return keep, infos
 
     # ------------------------------------------------------------------ streams
