@@ -188,8 +188,8 @@ def register(subparsers) -> None:
 
     g = p.add_argument_group("update", "how the Gaussians are moved between keyframes\nexample: --preset heavy")
     g.add_argument("--preset", default="medium", choices=list(PRESETS),
-                   help="update preset: light | medium | heavy (ours, default medium), or the paper's own update paper-light | "
-                   "paper-medium | paper-heavy (codgs_warp.config.PRESETS)")
+                   help="update preset: light | medium | heavy (ours, default medium), medium-photo (medium with the loop closed on the "
+                   "decoded train pictures), or the paper's own update paper-light | paper-medium | paper-heavy (codgs_warp.config.PRESETS)")
 
     g = p.add_argument_group("baselines and evaluation", "what the update is compared with, and on which cameras\nexample: --baselines static --test-cameras cam00,cam05")
     g.add_argument("--baselines", default=DEFAULT_BASELINES,
