@@ -242,7 +242,7 @@ def run_ladder(scene: str, configs, *, frames: int = 16, device="cpu", rungs=RUN
                             st = up[rung].step_from_correspondences(g, ps_, pd_, c_)
                 mg = g.means_numpy()
                 e_mov = err(mg, t, moving)
-                seen_start = err(m0 if rung != "codec_gop" else key.means_numpy(), t, mseen)
+                seen_start = err(key.means_numpy() if rung in ("codec_gop", "photo_gop") else m0, t, mseen)
                 rows[rung].append({
                     "frame": t,
                     "share": 1.0 - e_mov / start_err if start_err > 1e-12 else None,
