@@ -51,7 +51,7 @@ ROW_STAGES = P_FRAME_STAGES + ("end_to_end", "loop")
 SWEEP_KNOBS = ("anchor", "scales", "samples_per_block", "depth_factor", "consensus", "rule", "tau_obs", "tau_mot", "significance", "static_vote",
                "static_vote_by", "moving_frames", "gaussian_prior", "refine_passes", "robust_k", "mv_smoothing", "index_by", "fit", "ray_epsilon",
                "photo_iterations", "photo_stride", "photo_scale", "photo_levels", "photo_huber", "photo_prior", "photo_ray_prior", "photo_margin", "photo_f", "photo_correlation_px", "photo_edge_tol", "photo_min_samples",
-               "photo_occlusion", "photo_exposure", "photo_attribution", "photo_hold")
+               "photo_occlusion", "photo_occlusion_tol", "photo_exposure", "photo_attribution", "photo_hold")
 """The UpdateConfig knobs ``--sweep`` varies (one at a time around the medium preset)."""
 
 ENCODER_VARIANTS = {
@@ -101,6 +101,7 @@ def sweep_configs(base, knobs=SWEEP_KNOBS) -> list[tuple[str, str, Any]]:
         "photo_edge_tol": [None, 0.005, 0.02, 0.1],
         "photo_correlation_px": [1.0, 4.0, 16.0, 64.0],
         "photo_occlusion": [False, True],
+        "photo_occlusion_tol": [0.02, 0.05, 0.2],
         "photo_exposure": [False, True],
         "photo_attribution": [False, True],
         "photo_hold": [False, True],

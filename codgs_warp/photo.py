@@ -134,6 +134,10 @@ class PhotometricRefiner:
         self.rig.K, self.rig.view_R, self.rig.view_t = self._rig_arrays
         self.rig.width, self.rig.height = int(cameras.width), int(cameras.height)
         self.rig.near = wp.float64(0.01)
+        c2w = cameras.cam_to_world  # the back-projection of the reference samples (set_keyframe)
+        self._backproject = (wp.array(np.linalg.inv(np.asarray(cameras.Ks, np.float64)), dtype=wp.mat33d, device=d),
+                             wp.array(np.ascontiguousarray(c2w[:, :3, :3]), dtype=wp.mat33d, device=d),
+                             wp.array(np.ascontiguousarray(c2w[:, :3, 3]), dtype=wp.vec3d, device=d))
         C, H, W = len(cameras), int(cameras.height), int(cameras.width)
         self._img = wp.zeros((C, H, W, 3), dtype=wp.uint8, device=d)
         self._img_host = wp.zeros((C, H, W, 3), dtype=wp.uint8, device="cpu", pinned=True) if d.is_cuda else None
@@ -154,6 +158,7 @@ class PhotometricRefiner:
         self.levels: list[PhotoLevel] = []
         """The refinement's scales, coarse to fine (:meth:`set_keyframe`)."""
         self._tentative = None  # the tentatively refined model (occlusion test of the guard)
+        self._depth = None  # the current model's depth of the occlusion test (a copy: the renderer reuses its buffer)
         self.ready = False
         """True once a keyframe with its pictures set the reference samples (:meth:`set_keyframe`)."""
         self.last: PhotoStats | None = None
@@ -192,7 +197,6 @@ class PhotometricRefiner:
         self.rig.near = wp.float64(float(near))
         self._upload(images)
         wp.launch(k.blur_luminance, dim=self._key_lum.shape, inputs=[self._img], outputs=[self._key_lum], device=d)
-        C, H, W = self._key_lum.shape
         s = int(cfg.photo_stride)
         Hs, Ws = (H + s - 1) // s, (W + s - 1) // s
         P = C * Hs * Ws
@@ -200,14 +204,9 @@ class PhotometricRefiner:
         gid, vid0, cam = wp.full(P, -1, dtype=wp.int32, device=d), wp.full(P, -1, dtype=wp.int32, device=d), wp.zeros(P, dtype=wp.int32, device=d)
         self.num_samples = P
         Hd, Wd = key_depth.shape[1], key_depth.shape[2]
-        rig = self.cameras
-        K_inv = np.linalg.inv(np.asarray(rig.Ks, np.float64))
-        c2w = rig.cam_to_world
         wp.launch(k.build_photo_samples, dim=(C, Hs, Ws),
-                  inputs=[self._key_lum, key_depth, key_alpha, key_id, wp.vec2d(Wd / W, Hd / H), s, float(alpha_threshold),
-                          wp.array(K_inv, dtype=wp.mat33d, device=d), wp.array(np.ascontiguousarray(c2w[:, :3, :3]), dtype=wp.mat33d, device=d),
-                          wp.array(np.ascontiguousarray(c2w[:, :3, 3]), dtype=wp.vec3d, device=d), self.levels[0].gauss_vid,
-                          float(cfg.photo_edge_tol or 0.0)],
+                  inputs=[self._key_lum, key_depth, key_alpha, key_id, wp.vec2d(Wd / W, Hd / H), s, float(alpha_threshold), *self._backproject,
+                          self.levels[0].gauss_vid, float(cfg.photo_edge_tol or 0.0)],
                   outputs=[point, ref, gid, vid0, cam], device=d)  # fmt: skip
         gid_host = gid.numpy()
         for lev, level in enumerate(self.levels):
@@ -244,6 +243,12 @@ class PhotometricRefiner:
             self._blurred(self._lum, level.blur_px, out=level.lum)
             wp.launch(k.luminance_gradient, dim=level.lum.shape, inputs=[level.lum], outputs=[level.grad], device=self.device)
         frame.lum, frame.grad = level.lum, level.grad
+
+    @property
+    def samples_per_observation(self) -> float:
+        """Reference samples that count as one independent observation: ``photo_correlation_px / photo_stride^2``, at
+        least 1 (neighbouring samples share the blur)."""
+        return max(1.0, float(self.config.photo_correlation_px) / float(self.config.photo_stride) ** 2)
 
     @property
     def num_voxels(self) -> int:
@@ -295,15 +300,15 @@ class PhotometricRefiner:
         self._camera_ok.assign(ok)
 
     # ------------------------------------------------------------------ per P-frame
-    def frame_struct(self, depth=None, covered=None):
-        """The ``PhotoFrame`` of this frame's pictures (blurred and differentiated by the stage itself)."""
+    def frame_struct(self, covered=None):
+        """The ``PhotoFrame`` of this frame's pictures (blurred and differentiated by the stage itself), without depth
+        (:meth:`refine` points it at the occlusion renders)."""
         k = _k()
         cfg = self.config
         f = k.PhotoFrame()
         f.lum, f.grad, f.exposure = self._lum, self._grad, self._exposure
-        f.depth = depth if depth is not None else self._no_depth
-        f.depth_refined = f.depth
-        f.use_depth = 1 if depth is not None else 0
+        f.depth = f.depth_refined = self._no_depth
+        f.use_depth = 0
         f.occlusion_tol = wp.float64(float(cfg.photo_occlusion_tol))
         f.covered = covered if covered is not None else self._no_cover
         f.use_covered = 1 if covered is not None else 0
@@ -333,14 +338,17 @@ class PhotometricRefiner:
         self._upload(images)
         cfg = self.config
         d = self.device
-        frame = self.frame_struct(None, covered)
+        frame = self.frame_struct(covered)
         prepare_photometric(self, gaussians, frame, exposure=bool(cfg.photo_exposure), min_samples=int(cfg.photo_min_samples), device=d)
         choices = np.zeros(3, np.int64)
         for level in self.levels:  # coarse to fine: each level refines the pose the one above it chose
             self.prepare_level(level, frame)
-            if render_depth is not None:
-                frame.depth = wp.clone(render_depth(gaussians))
-                frame.use_depth = 1
+            if render_depth is not None:  # the current model's depth, kept apart from the renderer's buffer it reuses
+                depth = render_depth(gaussians)
+                if self._depth is None or self._depth.shape != depth.shape:
+                    self._depth = wp.empty_like(depth)
+                wp.copy(self._depth, depth)
+                frame.depth, frame.use_depth = self._depth, 1
             refine_photometric(self, level, gaussians, frame, iterations=int(cfg.photo_iterations), huber_k=float(cfg.photo_huber),
                                prior=float(cfg.photo_prior), ray_prior=float(cfg.photo_ray_prior), min_samples=int(cfg.photo_min_samples),
                                device=d)  # fmt: skip
@@ -356,7 +364,7 @@ class PhotometricRefiner:
                 tentative_photometric(self, level, gaussians, t.means, t.quats, device=d)
                 frame.depth_refined = render_depth(t)
             guard_photometric(self, level, gaussians, frame, huber_k=float(cfg.photo_huber), margin=float(cfg.photo_margin), f_ratio=float(cfg.photo_f),
-                              min_samples=int(cfg.photo_min_samples), attribute=bool(cfg.photo_attribution),
+                              samples_per_obs=self.samples_per_observation, min_samples=int(cfg.photo_min_samples), attribute=bool(cfg.photo_attribution),
                               gauss_state=gauss_state if cfg.photo_hold else None, device=d)  # fmt: skip
             choices += self._choices.numpy()
         tot = self._totals.numpy()  # the finest level's: its samples at the pictures' own blur

@@ -43,7 +43,6 @@ Results and their JSON (``metrics.json``) are :mod:`codgs_warp.results`.
 from __future__ import annotations
 
 import dataclasses
-
 import math
 import os
 import time

@@ -337,8 +337,9 @@ def refine_photometric(refiner, level, gaussians, frame, *, iterations: int, hub
         vox.moments.zero_()
         wp.launch(k.accumulate_photo_normals, dim=r.num_samples, inputs=[level.samples, pose, r.rig, frame, vox, r._sigma, wp.float64(huber_k)],
                   device=d)  # fmt: skip
-        wp.launch(k.solve_photo_step, dim=V, inputs=[vox, r._sigma, int(min_samples), wp.float64(prior), wp.float64(ray_prior), wp.float64(1.0e-2), wp.float64(1.5),
-                                                     1 if it == 0 else 0, wp.float64(max_shift), wp.float64(0.2)], device=d)  # fmt: skip
+        wp.launch(k.solve_photo_step, dim=V, inputs=[vox, r._sigma, int(min_samples), wp.float64(prior), wp.float64(ray_prior), wp.float64(k.LM_DAMPING),
+                                                     wp.float64(k.QUIET_FACTOR), 1 if it == 0 else 0, wp.float64(max_shift),
+                                                     wp.float64(k.MAX_STEP_ANGLE)], device=d)  # fmt: skip
 
 
 def tentative_photometric(refiner, level, gaussians, out_means, out_quats, *, device) -> None:
@@ -354,12 +355,13 @@ def tentative_photometric(refiner, level, gaussians, out_means, out_quats, *, de
                   outputs=[out_means, out_quats], device=device)  # fmt: skip
 
 
-def guard_photometric(refiner, level, gaussians, frame, *, huber_k: float, margin: float, f_ratio: float, min_samples: int, attribute: bool,
-                      gauss_state=None, device) -> None:
+def guard_photometric(refiner, level, gaussians, frame, *, huber_k: float, margin: float, f_ratio: float, samples_per_obs: float, min_samples: int,
+                      attribute: bool, gauss_state=None, device) -> None:
     """Stage ``photo``, per level, last: the costs of the three candidate poses (keyframe, current, refined), the
     choice per voxel (kernels/photo.py, select_photo_motion) and the move of ``gaussians`` in place (``attribute``:
     each Gaussian's own samples veto its voxel's refined correction; ``gauss_state``: the codec update's per-Gaussian
-    state [N], whose still and home Gaussians keep the codec pose)."""
+    state [N], whose still and home Gaussians keep the codec pose; ``samples_per_obs``: samples that count as one
+    independent observation in the F test)."""
     from .kernels import photo as k
 
     d = device
@@ -374,8 +376,7 @@ def guard_photometric(refiner, level, gaussians, frame, *, huber_k: float, margi
         r._gauss_costs.zero_()
     wp.launch(k.accumulate_photo_costs, dim=r.num_samples, inputs=[level.samples, pose, r.rig, frame, vox, r._sigma, wp.float64(huber_k), r._totals,
                                                                    r._gauss_costs, att], device=d)  # fmt: skip
-    per_obs = max(1.0, float(r.config.photo_correlation_px) / float(r.config.photo_stride) ** 2)
-    wp.launch(k.select_photo_motion, dim=V, inputs=[vox, r._sigma, wp.float64(margin), wp.float64(f_ratio), wp.float64(per_obs), int(min_samples),
+    wp.launch(k.select_photo_motion, dim=V, inputs=[vox, r._sigma, wp.float64(margin), wp.float64(f_ratio), wp.float64(samples_per_obs), int(min_samples),
                                                     r._choices, r._totals], device=d)  # fmt: skip
     if gaussians.count:
         wp.launch(k.apply_photo_motion, dim=gaussians.count, inputs=[level.gauss_vid, vox, r._key_means, r._key_quats, 0, r._gauss_costs, att,

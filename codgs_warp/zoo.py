@@ -358,7 +358,7 @@ def _run_scene(entry: ZooScene, presets: Sequence[str], *, device, quick: bool, 
             r["zoo"] = _zoo_metrics(method_series(base, method), static, unit, r)
             rows.append(r)
         flow = rows[-1]["zoo"]
-        photo = next((UpdateConfig.preset(n) for n in presets if UpdateConfig.preset(n).photo_iterations > 0), None)
+        photo = next((c for c in map(UpdateConfig.preset, presets) if c.photo_iterations > 0), None)
         if photo is not None:
             # flow+photo: the flow vectors through the same closed loop as the photo preset's (the light preset with its
             # refinement), so the codec's advantage is also measured at equal design

@@ -66,6 +66,12 @@ HIST_MAX = wp.constant(0.25)
 """Largest absolute residual the histogram resolves (luminance); larger ones fall in the last bin."""
 SIGMA_FLOOR = wp.constant(1.0e-3)
 """Smallest noise level, luminance: below the 8-bit quantisation step's standard deviation (1/255/sqrt(12))."""
+LM_DAMPING = 1.0e-2
+"""Levenberg-Marquardt damping of the solve: this fraction of the normal matrix's diagonal is added."""
+QUIET_FACTOR = 1.5
+"""A voxel whose mean cost at the codec fit is within this factor of the noise's (sigma^2 / 2) is not refined."""
+MAX_STEP_ANGLE = 0.2
+"""Largest rotation of one Gauss-Newton step, radians (the translation's is half a voxel)."""
 
 
 

@@ -263,3 +263,35 @@ def refine_reference(samples, gauss_vid, V, key_means, key_quats, means, quats, 
             q = quat_multiply_reference(quat_from_rotation_reference(rot[v]), quats[g])
             quats[g] = q / np.linalg.norm(q)
     return means, quats, sigma, choice
+
+
+def blur_tent_reference(src, radius, axis):
+    """[C,H,W] -> one separable tent pass (weights radius + 1 - |i|, edges clamped) along x (axis 0) or y (axis 1)."""
+    C, H, W = src.shape
+    out = np.zeros_like(src, dtype=np.float64)
+    for c in range(C):
+        for y in range(H):
+            for x in range(W):
+                acc = wsum = 0.0
+                for i in range(-radius, radius + 1):
+                    w = radius + 1 - abs(i)
+                    acc += w * (src[c, y, min(max(x + i, 0), W - 1)] if axis == 0 else src[c, min(max(y + i, 0), H - 1), x])
+                    wsum += w
+                out[c, y, x] = acc / wsum
+    return out
+
+
+def exposure_reference(x, y, cam, C, min_count):
+    """Per camera the least-squares (gain, bias) of y ~ gain x + bias over its samples (cam [P]); (1, 0) with fewer than
+    ``min_count`` samples or a flat x; the gain clamped to [0.5, 2]."""
+    out = np.tile([1.0, 0.0], (C, 1))
+    for c in range(C):
+        m = cam == c
+        if m.sum() < min_count:
+            continue
+        xs, ys = x[m], y[m]
+        vxx = np.mean(xs * xs) - xs.mean() ** 2
+        if vxx > 1e-4:
+            a = np.clip((np.mean(xs * ys) - xs.mean() * ys.mean()) / vxx, 0.5, 2.0)
+            out[c] = (a, ys.mean() - a * xs.mean())
+    return out

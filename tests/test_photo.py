@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 import warp as wp
 
-from reference_photo import blur_luminance_reference, build_samples_reference, luminance_gradient_reference, refine_reference
+from reference_photo import (blur_luminance_reference, blur_tent_reference, build_samples_reference, exposure_reference, luminance_gradient_reference,
+                             refine_reference)
 
 from codgs_warp.cameras import CameraRig
 from codgs_warp.config import UpdateConfig
@@ -97,6 +98,17 @@ def refiner_for(device, cfg, rig, g, images, rast):
 CFG = UpdateConfig.preset("medium-photo", photo_scale_m=0.2, photo_occlusion=False, photo_exposure=False)  # the twin has no exposure
 
 
+def plane_setup(device, cfg=None):
+    """(rig, rasterizer, keyframe Gaussians, keyframe pictures, refiner at that keyframe) of the plane scene."""
+    cfg = CFG if cfg is None else cfg
+    rig = plane_rig()
+    rast = Rasterizer(device)
+    g = plane_gaussians(device)
+    imgs = pictures(rast, g, rig)
+    ph, _ = refiner_for(device, cfg, rig, g, imgs, rast)
+    return rig, rast, g, imgs, ph
+
+
 def test_blur_and_gradient_match_their_twins(device, rng):
     from codgs_warp.kernels import photo as k
 
@@ -109,6 +121,46 @@ def test_blur_and_gradient_match_their_twins(device, rng):
     ref = blur_luminance_reference(img)
     np.testing.assert_allclose(lum.numpy(), ref, atol=1e-6)  # float32 sums of nine taps
     np.testing.assert_allclose(grad.numpy().reshape(2, 7, 9, 2), luminance_gradient_reference(lum.numpy().astype(np.float64)), atol=1e-6)
+
+
+def test_tent_blur_and_level_references_match_their_twins(device, rng):
+    # the coarse levels' blur (one separable pass per axis) and their reference luminance at every sample slot
+    from codgs_warp.kernels import photo as k
+
+    src = rng.random((2, 9, 11)).astype(np.float32)
+    a = wp.array(src, dtype=wp.float32, device=device)
+    for radius, axis in ((1, 0), (3, 1), (4, 0)):
+        out = wp.zeros_like(a)
+        wp.launch(k.blur_tent, dim=a.shape, inputs=[a, radius, axis], outputs=[out], device=device)
+        np.testing.assert_allclose(out.numpy(), blur_tent_reference(src.astype(np.float64), radius, axis), atol=1e-6)
+    stride = 2
+    Hs, Ws = 5, 6
+    gid = np.where(rng.random(2 * Hs * Ws) < 0.6, rng.integers(0, 50, 2 * Hs * Ws), -1).astype(np.int32)
+    ref = wp.zeros(gid.size, dtype=wp.float32, device=device)
+    wp.launch(k.sample_reference_luminance, dim=(2, Hs, Ws), inputs=[a, stride, wp.array(gid, dtype=wp.int32, device=device)], outputs=[ref],
+              device=device)  # fmt: skip
+    expect = np.array([src[p // (Hs * Ws), (p // Ws) % Hs * stride, p % Ws * stride] if gid[p] >= 0 else 0.0 for p in range(gid.size)])
+    np.testing.assert_array_equal(ref.numpy(), expect.astype(np.float32))
+
+
+def test_exposure_matches_its_twin(device):
+    # per camera, the gain and bias fitted over the static-owned samples: the Warp sums and solve against the NumPy
+    # least squares on the same samples (a 12 % brighter frame of the unmoved scene), tolerance 1e-6
+    rig, rast, g, imgs, ph = plane_setup(device, CFG.with_(photo_exposure=True))
+    bright = [np.clip(im.astype(np.float64) * 1.12, 0, 255).round().astype(np.uint8) for im in imgs]
+    ph.refine(g.copy(), bright)
+    lum = blur_luminance_reference(np.stack(bright))
+    gid, cam, pts, ref = ph.samples.gid.numpy(), ph.samples.cam.numpy(), ph.samples.point.numpy(), ph.samples.ref.numpy().astype(np.float64)
+    from reference_photo import _bilinear, _inside, _project
+
+    xs, ys, cs = [], [], []
+    for p in np.where(gid >= 0)[0]:
+        c = cam[p]
+        u, z, _ = _project(rig.Ks[c], rig.viewmats[c], pts[p])
+        if u is not None and z > 0.05 and _inside(u, W, H):
+            xs.append(ref[p]), ys.append(_bilinear(lum.astype(np.float32).astype(np.float64), c, u)), cs.append(c)
+    expect = exposure_reference(np.array(xs), np.array(ys), np.array(cs), len(rig), 64)
+    np.testing.assert_allclose(ph._exposure.numpy(), expect, atol=1e-6)
 
 
 def test_samples_match_their_twin(device):
@@ -141,11 +193,7 @@ def test_voxel_ids_are_a_sparse_list_of_occupied_cells():
 def test_refinement_matches_its_twin(device):
     # one full stage (noise, 3 iterations, guard, move) with the box moved by 1.5 cm: the Warp result against the float64
     # twin; tolerance 2e-5 m on the means (float32 images and means, float64 accumulation)
-    rig = plane_rig()
-    rast = Rasterizer(device)
-    g = plane_gaussians(device)
-    key_imgs = pictures(rast, g, rig)
-    ph, _ = refiner_for(device, CFG, rig, g, key_imgs, rast)
+    rig, rast, g, key_imgs, ph = plane_setup(device)
     frame_imgs = pictures(rast, moved(g, (0.015, -0.01, 0.0)), rig)
     state = g.copy()
     samples = (ph.samples.point.numpy(), ph.samples.ref.numpy().astype(np.float64), ph.samples.gid.numpy(), ph.samples.vid.numpy(), ph.samples.cam.numpy())
@@ -188,11 +236,7 @@ def test_refinement_recovers_a_translation(device):
 
 def test_unchanged_pictures_move_nothing(device):
     # the guard: frame t's pictures equal the keyframe's, so every Gaussian stays bit for bit where it is
-    rig = plane_rig()
-    rast = Rasterizer(device)
-    g = plane_gaussians(device)
-    imgs = pictures(rast, g, rig)
-    ph, _ = refiner_for(device, CFG, rig, g, imgs, rast)
+    rig, rast, g, imgs, ph = plane_setup(device)
     state = g.copy()
     stats = ph.refine(state, imgs)
     np.testing.assert_array_equal(state.means_numpy(), g.means_numpy())
@@ -224,11 +268,7 @@ def test_exposure_change_is_not_read_as_motion(device):
     # a 12 % brighter picture of the unmoved plane: with photo_exposure the gain is estimated from the static-owned
     # samples (within 2 %) and nothing moves beyond 0.1 mm
     cfg = CFG.with_(photo_exposure=True)
-    rig = plane_rig()
-    rast = Rasterizer(device)
-    g = plane_gaussians(device)
-    imgs = pictures(rast, g, rig)
-    ph, _ = refiner_for(device, cfg, rig, g, imgs, rast)
+    rig, rast, g, imgs, ph = plane_setup(device, cfg)
     bright = [np.clip(im.astype(np.float64) * 1.12, 0, 255).round().astype(np.uint8) for im in imgs]
     state = g.copy()
     ph.refine(state, bright)
@@ -238,11 +278,7 @@ def test_exposure_change_is_not_read_as_motion(device):
 
 
 def test_missing_or_wrong_pictures_raise_clear_errors(device):
-    rig = plane_rig()
-    rast = Rasterizer(device)
-    g = plane_gaussians(device)
-    imgs = pictures(rast, g, rig)
-    ph, _ = refiner_for(device, CFG, rig, g, imgs, rast)
+    rig, rast, g, imgs, ph = plane_setup(device)
     with pytest.raises(ValueError, match="no camera has a decoded picture"):
         ph.refine(g.copy(), [None, None, None])
     stats = ph.refine(g.copy(), [imgs[0], None, imgs[2]])  # a camera whose stream ended sits out
