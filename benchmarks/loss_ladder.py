@@ -22,6 +22,11 @@ photo              codec, then the photometric refinement against frame t's deco
                    of it where the configuration has none): one frame of the closed loop
 photo_gop          the closed-loop stream: codec + refinement frame after frame from the keyframe (reference samples
                    from the keyframe's pictures)
+photo_alone        the refinement without the codec fit, from t-1's truth and pictures: how far the photometric fit
+                   reaches by itself (its basin)
+photo_truth        the refinement started at frame t's truth (reference samples from t-1's pictures at t-1's truth):
+                   how far from the truth the photometric objective's minimum, as the guard lets it through, lies
+                   (share 1: it stays at the truth; its loss is the objective's own bias)
 =================  ===================================================================================================
 
 Per rung and frame: ``share`` = 1 - mean |g' - g_t| / mean |g_{t-1} - g_t| over the moving Gaussians (for codec_gop
@@ -46,8 +51,9 @@ import warnings
 import numpy as np
 
 DATASET_FRAMES = 16
-RUNGS = ("3d_all", "3d_visible", "ray_visible", "2d_true_depth", "codec", "codec_loose", "codec_gop", "photo", "photo_gop")
-PHOTO_RUNGS = ("photo", "photo_gop")
+RUNGS = ("3d_all", "3d_visible", "ray_visible", "2d_true_depth", "codec", "codec_loose", "codec_gop", "photo", "photo_gop", "photo_alone",
+         "photo_truth")
+PHOTO_RUNGS = ("photo", "photo_gop", "photo_alone", "photo_truth")
 
 
 def _quat_to_rot(q: np.ndarray) -> np.ndarray:
@@ -139,7 +145,15 @@ def run_ladder(scene: str, configs, *, frames: int = 16, device="cpu", rungs=RUN
     say = (lambda m: sys.stderr.write(f"[ladder {scene}] {m}\n")) if progress else (lambda m: None)
     t_start = time.perf_counter()
     # the benchmark's dataset (1 I + 15 P-frames, as the bench streams it); ``frames`` only limits how many are used
-    ds = open_dataset(synthetic_dataset(scene, frames=DATASET_FRAMES, gop=None, seed=0, device=device, progress=progress))
+    if scene.startswith("zoo:"):  # a scene of the zoo (codgs_warp.zoo), with its own frames, GOP and seed
+        from codgs_warp.zoo import ZOO
+
+        if scene[4:] not in ZOO:
+            raise SystemExit(f"loss_ladder: no zoo scene {scene[4:]!r}; choose from {', '.join(ZOO)}")
+        entry = ZOO[scene[4:]]
+        ds = open_dataset(synthetic_dataset(entry.synth, frames=entry.frames, gop=entry.gop, seed=entry.seed, device=device, progress=progress))
+    else:
+        ds = open_dataset(synthetic_dataset(scene, frames=DATASET_FRAMES, gop=None, seed=0, device=device, progress=progress))
     frames = min(frames, ds.num_frames)
     key = ds.load_keyframe(0, device=device)
     train, test = ds.train, ds.test
@@ -224,7 +238,7 @@ def run_ladder(scene: str, configs, *, frames: int = 16, device="cpu", rungs=RUN
                         warnings.simplefilter("ignore")
                         st = up[rung].step(g, motions[t])
                 else:
-                    if rung not in feeds and rung not in ("codec", "codec_loose", "photo"):
+                    if rung not in feeds and rung not in ("codec", "codec_loose") + PHOTO_RUNGS:
                         continue
                     g = state(m0, q0)
                     start_err, start_psnr = err(m0, t, moving), prev_psnr[t]
@@ -233,6 +247,12 @@ def run_ladder(scene: str, configs, *, frames: int = 16, device="cpu", rungs=RUN
                         if rung == "photo":  # one frame of the closed loop from t-1's truth and pictures
                             up[rung].set_keyframe(g, images=[m.image for m in motions[t - 1]])
                             st = up[rung].step(g, motions[t])
+                        elif rung in ("photo_alone", "photo_truth"):  # the refinement alone, from t-1's or t's truth
+                            up[rung].set_keyframe(g, images=[m.image for m in motions[t - 1]])
+                            if rung == "photo_truth":
+                                g = state(m1, q1)
+                            up[rung].refine_photometric(g, motions[t])
+                            st = None
                         elif rung in ("codec", "codec_loose"):
                             if cfg.anchor == "keyframe":  # a one-frame chain: the anchor restarts at t-1's truth
                                 up[rung].set_keyframe(g)
@@ -250,8 +270,8 @@ def run_ladder(scene: str, configs, *, frames: int = 16, device="cpu", rungs=RUN
                     "moving_err_mm": 1e3 * e_mov,
                     "drift_mm": 1e3 * err(mg, t, static),
                     "dpsnr": psnr(g, t) - start_psnr,
-                    "correspondences": int(st.correspondences),
-                    "moving_voxels": list(st.moving_voxels),
+                    "correspondences": int(st.correspondences) if st is not None else 0,
+                    "moving_voxels": list(st.moving_voxels) if st is not None else [],
                 })
             say(f"  frame {t}: " + " ".join(f"{r} {rows[r][-1]['share']:.2f}" for r in rungs if rows[r]))
         summary = {}
@@ -287,7 +307,7 @@ def main(argv=None) -> int:
     from codgs_warp.config import UpdateConfig
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--scene", default="tiny")
+    p.add_argument("--scene", default="tiny", help="a bench scene (tiny, panoptic-like, n3dv-like) or zoo:NAME, a scene of the zoo")
     p.add_argument("--frames", type=int, default=16)
     p.add_argument("--device", default="cpu")
     p.add_argument("--configs", default="paper-medium|medium|heavy", help="'|'-separated list of PRESET[:knob=value[;knob=value]] (values as JSON, "
@@ -311,7 +331,7 @@ def main(argv=None) -> int:
                 ov[k] = v  # a bare word: a string option (fixed, keyframe, all)
         configs[spec] = UpdateConfig.preset(name, **ov)
     out = run_ladder(args.scene, configs, frames=args.frames, device=args.device, rungs=rungs)
-    path = args.json or f"loss_ladder_{args.scene}.json"
+    path = args.json or f"loss_ladder_{args.scene.replace(':', '_')}.json"
     with open(path, "w") as f:
         json.dump(out, f, indent=1, default=lambda o: None)
     for label, c in out["configs"].items():

@@ -525,10 +525,22 @@ class MotionUpdater:
             stats = self._refine(gaussians, motions, stats)
         return stats
 
-    def _refine(self, gaussians, motions, stats: UpdateStats) -> UpdateStats:
+    def refine_photometric(self, gaussians, motions):
+        """The photometric refinement alone (stage ``photo``, ``photo_iterations`` > 0), from whatever pose ``gaussians``
+        are in, moved in place: what :meth:`step` runs after the codec fit. The loss ladder starts it at frame t's truth
+        (how far the photometric objective's minimum lies from the truth) and at t-1's (its reach without the codec).
+        ``motions`` as in :meth:`step`, with frame t's decoded train pictures (``image``). None before a keyframe with
+        pictures; else its :class:`~codgs_warp.photo.PhotoStats`."""
+        if self.config.photo_iterations <= 0:
+            raise ValueError("MotionUpdater.refine_photometric: the configuration has no refinement (photo_iterations = 0)")
+        empty = UpdateStats(0, 0, (), (), (), (), (), (), ())
+        return self._refine(gaussians, motions, empty, coverage=False).photo
+
+    def _refine(self, gaussians, motions, stats: UpdateStats, *, coverage: bool = True) -> UpdateStats:
         """Stage ``photo``: the photometric refinement of the codec-updated ``gaussians`` against frame t's decoded train
         pictures (``motions[c].image``), with the occlusion test on a depth render of the codec-updated model
-        (``photo_occlusion``) and, anchored, the blocks' coverage (intra blocks are new content)."""
+        (``photo_occlusion``) and, anchored, the blocks' coverage (intra blocks are new content; ``coverage=False`` where no
+        codec fit ran this frame, so there is no coverage of it)."""
         cfg = self.config
         timer = _StageTimer(self.device, self.timing)
         ph = self._photo
@@ -539,7 +551,7 @@ class MotionUpdater:
         if cfg.photo_occlusion:
             def render(g):
                 return self._depth_rasterizer().render(g, self._depth_rig, mode="depth", camera_arrays=self._depth_arrays).depth
-        covered = self._key["covered"] if cfg.anchor == "keyframe" and self._key is not None else None
+        covered = self._key["covered"] if coverage and cfg.anchor == "keyframe" and self._key is not None else None
         state = self._hold if cfg.static_vote is not None and cfg.static_vote_by == "gaussian" and getattr(self, "_hold", None) is not None else None
         ps = ph.refine(gaussians, images, render_depth=render, covered=covered, gauss_state=state)
         timer.mark(PHOTO)

@@ -354,3 +354,26 @@ def test_flow_photo_puts_the_flow_baseline_through_the_closed_loop(tiny4):
         res = ctl.run()
         photo = [f.methods["flow"].stats.get("photo") for f in res.frames[1:]]
         assert all((p is not None) == flow_photo for p in photo), flow_photo
+
+
+def test_refinement_alone_keeps_the_truth(device):
+    # MotionUpdater.refine_photometric, the loss ladder's photo_truth rung: started at frame t's true pose, the guard
+    # keeps it (the current pose is the codec candidate, and no candidate beats the truth by the noise margin), bit for bit
+    from types import SimpleNamespace
+
+    from codgs_warp.motion import MotionUpdater
+
+    rig = plane_rig()
+    rast = Rasterizer(device)
+    g = plane_gaussians(device)
+    cfg = CFG.with_(photo_occlusion=True)
+    up = MotionUpdater(cfg, rig, device=device)
+    up.set_keyframe(g, images=pictures(rast, g, rig))
+    truth = moved(g, (0.015, -0.01, 0.0))
+    state = truth.copy()
+    stats = up.refine_photometric(state, [SimpleNamespace(image=im) for im in pictures(rast, truth, rig)])
+    np.testing.assert_array_equal(state.means_numpy(), truth.means_numpy())
+    np.testing.assert_array_equal(state.quats_numpy(), truth.quats_numpy())
+    assert stats is not None and stats.voxels_refined == 0 and stats.psnr_codec > stats.psnr_static + 1.0, stats
+    with pytest.raises(ValueError, match="photo_iterations = 0"):
+        MotionUpdater(cfg.with_(photo_iterations=0), rig, device=device).refine_photometric(state, [])
