@@ -232,14 +232,14 @@ def init_gaussians(points: np.ndarray, colors: np.ndarray | None, *, config: Fit
                                  opacity_logits=np.full(n, math.log(p / (1 - p)), np.float32), sh=sh, device=device)
 
 
-def images_to_float(images, where: str = "images") -> np.ndarray:
-    """uint8 (0..255) or float (0..1) pictures [C,H,W,3] as float32 in [0, 1]; ValueError for another shape."""
+def images_to_float(images, where: str = "images", dtype=np.float32) -> np.ndarray:
+    """uint8 (0..255) or float (0..1) pictures [C,H,W,3] as ``dtype`` in [0, 1]; ValueError for another shape."""
     a = np.asarray(images)
     if a.ndim != 4 or a.shape[-1] != 3:
         raise ValueError(f"{where}: expected pictures [C,H,W,3], got shape {a.shape}")
     if a.dtype == np.uint8:
-        return a.astype(np.float32) / 255.0
-    return np.clip(a.astype(np.float32), 0.0, 1.0)
+        return a.astype(dtype) / dtype(255.0)
+    return np.clip(a.astype(dtype), 0.0, 1.0)
 
 
 # ---------------------------------------------------------------------------------------------- the loss
@@ -263,7 +263,7 @@ class PhotometricLoss:
         if isinstance(targets, wp.array):
             self.target = targets
         else:
-            t = images_to_float(targets, "PhotometricLoss")
+            t = images_to_float(targets, "PhotometricLoss", self.np_dtype)
             if t.shape[1:3] != (self.height, self.width):
                 raise ValueError(f"PhotometricLoss: targets are {t.shape[2]}x{t.shape[1]}, the renders {self.width}x{self.height}")
             self.target = wp.array(t.reshape(-1, 3).astype(self.np_dtype), dtype=self.k.vec3, device=self.device)
