@@ -105,12 +105,13 @@ class FitConfig:
 
     def for_iterations(self, iterations: int) -> "FitConfig":
         """A copy for a fit of ``iterations`` steps, with the densification window and the opacity resets scaled by
-        ``iterations / self.iterations`` (the interval between densifications kept, at most a tenth of the fit)."""
+        ``iterations / self.iterations``; the interval between densifications is kept up to a tenth of the fit, and
+        never below 25 iterations (the gradient statistics need a few steps: a fit under 25 steps does not densify)."""
         iterations = int(iterations)
         if iterations == self.iterations or self.iterations == 0:
             return replace(self, iterations=iterations)
         f = iterations / self.iterations
-        every = max(1, min(self.densify_every, iterations // 10 or 1))
+        every = min(self.densify_every, max(25, iterations // 10))
         return replace(self, iterations=iterations, densify_from=int(self.densify_from * f), densify_until=int(self.densify_until * f),
                        densify_every=every, opacity_reset_every=max(1, int(self.opacity_reset_every * f)))
 

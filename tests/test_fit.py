@@ -136,7 +136,8 @@ def test_config_checks_and_schedule():
     with pytest.raises(ValueError, match="sh_degree"):
         FitConfig(sh_degree=4)
     c = FIT_PRESETS["fast"].for_iterations(200)
-    assert c.iterations == 200 and c.densify_from == 10 and c.densify_until == 150 and c.opacity_reset_every == 100
+    assert c.iterations == 200 and c.densify_from == 10 and c.densify_until == 150 and c.opacity_reset_every == 100 and c.densify_every == 25
+    assert FIT_PRESETS["fast"].for_iterations(20000).densify_every == 100
     with pytest.raises(ValueError, match="unknown preset"):
         KeyframeFitter(_ring(2), np.zeros((2, H, W, 3), np.uint8), config="nope")
     with pytest.raises(ValueError, match="pictures"):
