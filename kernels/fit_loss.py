@@ -54,7 +54,7 @@ def _build(S):
     taps = wp.types.vector(len(win), S)
     window = taps(*[S(v) for v in win])  # a constant of the kernels
 
-    @wp.kernel(enable_backward=False, module="unique")
+    @wp.kernel(enable_backward=False)
     def blur_axis(
         src: wp.array2d(dtype=vec3),  # [Q, C*H*W] Q maps
         width: int,
@@ -82,7 +82,7 @@ def _build(S):
                     acc = acc + window[k] * src[q, idx + o * width]
         dst[q, idx] = acc
 
-    @wp.kernel(enable_backward=False, module="unique")
+    @wp.kernel(enable_backward=False)
     def moments(
         x: wp.array(dtype=vec3),  # [P] render
         y: wp.array(dtype=vec3),  # [P] target
@@ -97,7 +97,7 @@ def _build(S):
         out[3, i] = wp.cw_mul(b, b)
         out[4, i] = wp.cw_mul(a, b)
 
-    @wp.kernel(enable_backward=False, module="unique")
+    @wp.kernel(enable_backward=False)
     def ssim_terms(
         blurred: wp.array2d(dtype=vec3),  # [5, P] G * (x, y, x^2, y^2, xy)
         x: wp.array(dtype=vec3),  # [P]
@@ -136,7 +136,7 @@ def _build(S):
         wp.atomic_add(sums, 0, ssum)
         wp.atomic_add(sums, 1, wp.abs(d[0]) + wp.abs(d[1]) + wp.abs(d[2]))
 
-    @wp.kernel(enable_backward=False, module="unique")
+    @wp.kernel(enable_backward=False)
     def loss_gradient(
         blurred_terms: wp.array2d(dtype=vec3),  # [3, P] G * terms
         x: wp.array(dtype=vec3),  # [P]
@@ -152,3 +152,7 @@ def _build(S):
         grad[i] = g_l1 * s + blurred_terms[0, i] + S(2.0) * wp.cw_mul(a, blurred_terms[1, i]) + wp.cw_mul(b, blurred_terms[2, i])
 
     return SimpleNamespace(scalar=S, vec3=vec3, blur_axis=blur_axis, moments=moments, ssim_terms=ssim_terms, loss_gradient=loss_gradient)
+
+
+F32 = make_loss_kernels(wp.float32)
+"""The float32 kernels (built at import, so that ``codgs_warp._warp.load_kernels`` loads them with the module)."""

@@ -6,7 +6,8 @@ Gaussian when ``T (1 - alpha) < 1e-4``); the per-tile sorted lists come from tha
 ``tile_start`` / ``tile_end`` / ``values`` a render uses), so that the backward pass differentiates exactly the
 compositing order of the forward one. The NumPy twin is ``tests/reference_raster_grad.py``.
 
-Each kernel is built by :func:`make_raster_grad_kernels` for one scalar type: float32 to fit, float64 for the
+Each kernel is built by :func:`make_raster_grad_kernels` for one scalar type (closures of one Warp module; a new
+precision adds its variants to it): float32 to fit (:data:`F32`), float64 for the
 finite-difference checks of the tests (every literal is cast to the scalar type, as Warp does not mix the two).
 
 Stages (one launcher each in ``codgs_warp.differentiable``):
@@ -169,7 +170,7 @@ def _build(S):  # noqa: C901 (one factory: every kernel of one precision)
         return mat33(V[0, 0], V[0, 1], V[0, 2], V[1, 0], V[1, 1], V[1, 2], V[2, 0], V[2, 1], V[2, 2])
 
     # Longer than 60 lines, like kernels/raster.py's projection: one thread's projection, written as the formula.
-    @wp.kernel(enable_backward=False, module="unique")
+    @wp.kernel(enable_backward=False)
     def project_values(
         means: wp.array(dtype=vec3),  # [N] metres, world
         quats: wp.array(dtype=vec4),  # [N] wxyz (any norm)
@@ -238,7 +239,7 @@ def _build(S):  # noqa: C901 (one factory: every kernel of one precision)
         out_depth[i] = z
         out_color[i] = color
 
-    @wp.kernel(enable_backward=False, module="unique")
+    @wp.kernel(enable_backward=False)
     def composite_forward(
         tile_start: wp.array(dtype=wp.int32),  # [C*T]
         tile_end: wp.array(dtype=wp.int32),  # [C*T]
@@ -295,7 +296,7 @@ def _build(S):  # noqa: C901 (one factory: every kernel of one precision)
         out_last[idx] = last
 
     # Longer than 60 lines: the back-to-front walk of one pixel, with the running sums every term needs.
-    @wp.kernel(enable_backward=False, module="unique")
+    @wp.kernel(enable_backward=False)
     def composite_backward(
         tile_start: wp.array(dtype=wp.int32),  # [C*T]
         values: wp.array(dtype=wp.int32),  # [>= capacity]
@@ -386,7 +387,7 @@ def _build(S):  # noqa: C901 (one factory: every kernel of one precision)
                     wp.atomic_add(g_conic, s, vec3(S(0.5) * dsigma * dx * dx, dsigma * dx * dy, S(0.5) * dsigma * dy * dy))
 
     # Longer than 60 lines: the chain rule through one splat's projection, step by step as in project_values.
-    @wp.kernel(enable_backward=False, module="unique")
+    @wp.kernel(enable_backward=False)
     def project_backward(
         means: wp.array(dtype=vec3),  # [N]
         quats: wp.array(dtype=vec4),  # [N]
@@ -529,7 +530,7 @@ def _build(S):  # noqa: C901 (one factory: every kernel of one precision)
             qh = vec4(w, x, y, zq)
             wp.atomic_add(grad_quats, n, (gqh - qh * wp.dot(qh, gqh)) / qn)
 
-    @wp.kernel(enable_backward=False, module="unique")
+    @wp.kernel(enable_backward=False)
     def accumulate_screen_grads(
         g_xy: wp.array(dtype=vec2),  # [N*C] dL/d(u, v) of each splat, px^-1
         tiles_touched: wp.array(dtype=wp.int64),  # [N*C] 0: the splat was culled
@@ -554,3 +555,7 @@ def _build(S):  # noqa: C901 (one factory: every kernel of one precision)
         project_values=project_values, composite_forward=composite_forward, composite_backward=composite_backward,
         project_backward=project_backward, accumulate_screen_grads=accumulate_screen_grads,
     )
+
+
+F32 = make_raster_grad_kernels(wp.float32)
+"""The float32 kernels (built at import, so that ``codgs_warp._warp.load_kernels`` loads them with the module)."""

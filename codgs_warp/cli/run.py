@@ -178,6 +178,9 @@ def register(subparsers) -> None:
                    help="keyframe source (overrides the dataset's): a folder of %%06d.ply named by frame, one .ply (frame 0), an INRIA "
                         "3DGS output folder (point_cloud/iteration_<N>/point_cloud.ply, the highest N) or a Dynamic 3D Gaussians params.npz")
     g.add_argument("--propagate", action="store_true", help="at an I-frame without keyframe keep propagating instead of stopping")
+    g.add_argument("--refit-keyframes", type=int, default=None, metavar="N",
+                   help="at every I-frame after the first, warm-start from the streamed model and refit it for N iterations to the "
+                        "decoded I-frame pictures of the train cameras instead of reading a trained keyframe (codgs_warp.refit)")
     g.add_argument("--min-alignment-psnr", type=float, default=None, metavar="DB",
                    help="a fixed PSNR threshold for the alignment check of frame 0's keyframe against the decoded frame 0 (default: "
                         "derived per camera, a quarter of the way from the frame's mean colour to its noise floor)")
@@ -360,11 +363,16 @@ def _controller(args, path: str, device):
     config = UpdateConfig.preset(args.preset)
     name = os.path.basename(os.path.normpath(os.fspath(ds.root)))
     out = args.out if args.out is not None else os.path.join("runs", f"{name}-{args.preset}")
+    keyframes = args.keyframes
+    if getattr(args, "refit_keyframes", None) is not None:
+        from ..refit import RefitKeyframes
+
+        keyframes = RefitKeyframes(ds, args.refit_keyframes, base=args.keyframes)
     ctl = StreamController(
         ds,
         config,
         device=device,
-        keyframes=args.keyframes,
+        keyframes=keyframes,
         alignment_check=not getattr(args, "no_alignment_check", False),
         min_alignment_psnr=getattr(args, "min_alignment_psnr", None),
         on_misalignment="warn" if getattr(args, "force", False) else "error",
@@ -374,6 +382,8 @@ def _controller(args, path: str, device):
         threads=args.threads,
         decode_backend=args.decode_backend,
     )
+    if hasattr(keyframes, "attach"):
+        keyframes.attach(ctl)
     return ds, ctl, name, out
 
 
