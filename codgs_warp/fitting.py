@@ -353,7 +353,7 @@ class KeyframeFitter:
             if config not in FIT_PRESETS:
                 raise ValueError(f"KeyframeFitter: unknown preset {config!r}, expected one of {sorted(FIT_PRESETS)}")
             config = FIT_PRESETS[config]
-        self.config = config
+        self.config = self.base_config = config
         self.device = get_device(device)
         self.cameras = cameras
         imgs = images_to_float(images, "KeyframeFitter")
@@ -489,8 +489,7 @@ class KeyframeFitter:
         """Run the fit from ``init`` (copied; float32 Gaussians on any device) for ``iterations`` steps (None: the
         config's; the schedule is that of :meth:`FitConfig.for_iterations`). A progress bar (tqdm, on stderr) shows
         the loss, the train PSNR and the count with ``progress``."""
-        if iterations is not None and int(iterations) != self.config.iterations:
-            self.config = self.config.for_iterations(int(iterations))
+        self.config = self.base_config if iterations is None else self.base_config.for_iterations(int(iterations))
         c = self.config
         K = (c.sh_degree + 1) ** 2
         src = init.to("cpu") if init.device != wp.get_device("cpu") else init

@@ -107,7 +107,7 @@ class RefitKeyframes(KeyframeSource):
             return start
         ds = self.dataset
         images = self._pictures(int(t))
-        cfg = replace(self.config, max_gaussians=int(self.max_growth * start.count), sh_degree=max(self.config.sh_degree, start.sh_degree))
+        cfg = replace(self.config, max_gaussians=int(self.max_growth * start.count), sh_degree=start.sh_degree)  # the model's own degree
         fitter = KeyframeFitter(ds.train, images, config=cfg, device=device if device is not None else start.device,
                                 background=ds.background, seed=self.seed + int(t))
         res = fitter.fit(start, iterations=self.iterations)
