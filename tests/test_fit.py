@@ -51,10 +51,10 @@ def _ring(n, w=W, h=H, f=45.0, r=3.0):
 
 
 # ---------------------------------------------------------------------------------------------- loss and Adam
-def test_loss_matches_twin_and_finite_differences(rng):
+def test_loss_matches_twin_and_finite_differences(rng, device):
     """Fresh random render and target ([2,32,48,3]): value and gradient against the twin (float64, 1e-10 relative), the
-    float32 kernels against the twin (1e-5 value, 1e-4 relative gradient), and the float64 gradient against central
-    differences of the float64 loss at 40 random pixels (1e-6 relative to the largest component: the L1 kink at x = y is
+    float32 kernels against the twin (1e-5 value, 1e-4 relative gradient), on every device; and the float64 gradient
+    against central differences of the float64 loss (CPU device) at 40 random pixels (1e-6 relative to the largest component: the L1 kink at x = y is
     never within the step of a random float)."""
     x = rng.uniform(0, 1, (2, H, W, 3))
     y = rng.uniform(0, 1, (2, H, W, 3))
@@ -62,8 +62,8 @@ def test_loss_matches_twin_and_finite_differences(rng):
     ref_grad = loss_gradient_reference(x, y)
     for precision, vtol, gtol in (("float64", 1e-10, 1e-10), ("float32", 1e-5, 1e-4)):
         dt = np.float64 if precision == "float64" else np.float32
-        loss = PhotometricLoss(y, W, H, device="cpu", precision=precision)
-        xa = wp.array(x.reshape(-1, 3).astype(dt), dtype=loss.k.vec3)
+        loss = PhotometricLoss(y, W, H, device=device, precision=precision)
+        xa = wp.array(x.reshape(-1, 3).astype(dt), dtype=loss.k.vec3, device=device)
         g = loss.backward(xa).numpy().reshape(x.shape)
         val, l1, ssim = loss.value()
         assert abs(val - ref_val) <= vtol and abs(l1 - ref_l1) <= vtol and abs(ssim - ref_ssim) <= vtol, precision

@@ -219,9 +219,9 @@ def test_gradient_saturated_transmittance(rng):
 
 # ---------------------------------------------------------------------------------------------- the NumPy twin
 @pytest.mark.parametrize("precision", ["float64", "float32"])
-def test_backward_matches_numpy_twin(rng, precision):
-    """Fresh random scene (10 Gaussians, degree-2 SH, 2 cameras): the kernels' gradients against the twin's.
-    Tolerance: float64 1e-7 relative (norm, per kind); float32 2e-3 (float32 rounding over ~1500 pixels)."""
+def test_backward_matches_numpy_twin(rng, precision, device):
+    """Fresh random scene (10 Gaussians, degree-2 SH, 2 cameras): the kernels' gradients against the twin's, on every
+    device. Tolerance: float64 1e-7 relative (norm, per kind); float32 2e-3 (float32 rounding over ~1500 pixels)."""
     rig = _rig(2, rng)
     p = _random_params(rng, 10, 2)
     C = len(rig)
@@ -230,11 +230,11 @@ def test_backward_matches_numpy_twin(rng, precision):
     ref = render_backward_reference(p["means"], p["quats"], p["log_scales"], p["opacity_logits"], p["sh"], rig.Ks, rig.viewmats, W, H, wr, wa, wd,
                                     near=0.01, background=bg)
     dt = np.float64 if precision == "float64" else np.float32
-    dr = DifferentiableRasterizer("cpu", precision=precision)
+    dr = DifferentiableRasterizer(device, precision=precision)
     v3, sc = (wp.vec3d, wp.float64) if dt == np.float64 else (wp.vec3, wp.float32)
-    dr.forward(_gaussians(p, dtype=dt), rig, background=bg)
-    g = dr.backward(wp.array(wr.reshape(-1, 3).astype(dt), dtype=v3), wp.array(wa.reshape(-1).astype(dt), dtype=sc),
-                    wp.array(wd.reshape(-1).astype(dt), dtype=sc)).numpy()
+    dr.forward(_gaussians(p, device=device, dtype=dt), rig, background=bg)
+    g = dr.backward(wp.array(wr.reshape(-1, 3).astype(dt), dtype=v3, device=device), wp.array(wa.reshape(-1).astype(dt), dtype=sc, device=device),
+                    wp.array(wd.reshape(-1).astype(dt), dtype=sc, device=device)).numpy()
     tol = 1e-7 if precision == "float64" else 2e-3
     for kind in KINDS:
         rel = np.linalg.norm(g[kind] - ref[kind]) / np.linalg.norm(ref[kind])
