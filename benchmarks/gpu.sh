@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Runs the project's GPU measurements on a one-GPU machine and writes JSON/PNG/logs under $OUT.
 # Usage: bash benchmarks/gpu.sh STEP[:SECONDS] [STEP[:SECONDS] ...]
-#   STEP in: smoke photo tests render render-gsplat decode launches motion bench bench-proc bench-n3dv bench-n3dv-proc sweep ladder ladder-n3dv longrun
+#   STEP in: smoke photo fit refit tests render render-gsplat decode launches motion bench bench-proc bench-n3dv bench-n3dv-proc sweep ladder ladder-n3dv longrun
 #   render-gsplat: render.py with --gsplat (ours and gsplat side by side); gsplat comes from .gpu/c/gsplat-*.whl
 #     (GSPLAT=1 ../shared/gpu/stage-wheels.sh; carry .gpu/c) unless it imports already, and compiles its CUDA at the
 #     first call (~90 s with MAX_JOBS=16); without it the step still writes our render numbers and says why.
@@ -41,6 +41,8 @@ for spec in "$@"; do
     decode) cmd=(python benchmarks/decode.py --cams 27 --width 640 --height 360 --frames 30 --threads 1,4,8,16 --backend thread,process --skip both --copy false --consumer-ms 10 --json "$OUT/decode.json") ;;
     launches) cmd=(python benchmarks/launches.py --device cuda:0 --json "$OUT/launches.json") ;;
     motion) cmd=(python benchmarks/motion.py --device cuda:0 --no-cpu-check --json "$OUT/motion.json") ;;
+    fit)    cmd=(python benchmarks/fit.py --device cuda:0 --json "$OUT/fit.json") ;;
+    refit)  cmd=(python benchmarks/refit.py --device cuda:0 --json "$OUT/refit.json") ;;
     photo)  cmd=(python benchmarks/photo.py --device cuda:0 --presets 'medium-photo,medium-photo:{"photo_levels":2},medium-photo:{"photo_occlusion":false}' --json "$OUT/photo.json") ;;
     bench)  cmd=(python -m codgs_warp.bench --scene panoptic-like --presets light,medium,heavy,paper-medium --device cuda:0 --json "$OUT/bench_panoptic.json") ;;
     bench-proc) cmd=(python -m codgs_warp.bench --scene panoptic-like --presets light,medium,heavy,paper-medium --decode-backend process --threads 16 --device cuda:0 --json "$OUT/bench_panoptic_process.json") ;;

@@ -112,6 +112,26 @@ def ladder_table(name: str) -> str:
     return _table(head, rows)
 
 
+def zoo_ladder_table(_name: str) -> str:
+    """The loss ladder of each zoo scene measured (``loss_ladder_zoo_<scene>.json``, one configuration each): per scene
+    and rung, the share of each frame's true motion applied (mean over the P-frames) and the ΔPSNR of that frame."""
+    files = sorted(f for f in os.listdir(RESULTS) if f.startswith("loss_ladder_zoo_") and f.endswith(".json"))
+    ladders = [_load(f) for f in files]
+    rungs = [r for r in ladders[0]["rungs"] if any(r in c["summary"] for d in ladders for c in d["configs"].values())]
+    head = ["scene (configuration)"] + rungs
+    rows = []
+    for d in ladders:
+        for lab, c in d["configs"].items():
+            cells = []
+            for r in rungs:
+                s = c["summary"].get(r)
+                cells.append("—" if s is None else f"{_pct(s['share_mean'])} / {_f(s['dpsnr_mean'], '+.2f')}")
+            cfg = c.get("config", {})
+            knobs = f", photo_prior {cfg['photo_prior']:g}, photo_ray_prior {cfg['photo_ray_prior']:g}" if "photo_prior" in cfg else ""
+            rows.append([f"{d['scene'].removeprefix('zoo:')} ({lab}{knobs})"] + cells)
+    return _table(head, rows)
+
+
 def _ms(v) -> str:
     return _f(v, ".2f")
 
@@ -302,6 +322,7 @@ def _register():
         TABLES[f"render:{card}"] = (render_table, f"render_{card}.json")
     TABLES["decode:H100_host_16cpu"] = (decode_table, "decode_H100_host_16cpu.json")
     TABLES["targets"] = (targets_table, "bench_tiny_cpu_quality.json")
+    TABLES["ladder-zoo"] = (zoo_ladder_table, "loss_ladder_zoo_dome8.json")
     for kind, fn in (("zoo", zoo_table), ("zoo-summary", zoo_summary_table), ("zoo-scenes", zoo_scenes_table)):
         TABLES[kind] = (fn, "zoo_cpu_quality.json")
 
