@@ -82,8 +82,9 @@ def make_streams(folder, cams, width, height, frames, gop, crf, preset, x264_par
     paths, sizes = [], []
     for c in range(cams):
         p = os.path.join(folder, f"cam{c:02d}.mp4")
-        s = encode_video(scene_frames(c, width, height, frames), p, gop=gop, crf=crf, preset=preset,
-                         x264_params=x264_params)
+        s = encode_video(
+            scene_frames(c, width, height, frames), p, gop=gop, crf=crf, preset=preset, x264_params=x264_params
+        )
         paths.append(p)
         sizes.append(s.bytes)
     return paths, sizes
@@ -104,8 +105,9 @@ def check_skip(paths):
         if len(a) != len(b):
             raise SystemExit(f"check failed: {p}: {len(a)} frames without skip_loop_filter, {len(b)} with it")
         for x, y in zip(a, b):
-            if x.kind != y.kind or not (np.array_equal(x.src, y.src) and np.array_equal(x.dst, y.dst)
-                                        and np.array_equal(x.size, y.size)):
+            if x.kind != y.kind or not (
+                np.array_equal(x.src, y.src) and np.array_equal(x.dst, y.dst) and np.array_equal(x.size, y.size)
+            ):
                 raise SystemExit(f"check failed: {p}: frame {x.index}: skip_loop_filter changes the motion vectors")
             blocks += x.num_blocks
     return {"cameras": len(paths), "blocks_compared": int(blocks), "identical": True}
@@ -123,7 +125,11 @@ def time_single(paths, rounds):
     out = {}
     for skip, xs in per.items():
         a = np.asarray(xs)
-        out["skip_on" if skip else "skip_off"] = {"median": float(np.median(a)), "min": float(a.min()), "rounds": int(a.size)}
+        out["skip_on" if skip else "skip_off"] = {
+            "median": float(np.median(a)),
+            "min": float(a.min()),
+            "rounds": int(a.size),
+        }
     out["saving_median"] = 1.0 - out["skip_on"]["median"] / out["skip_off"]["median"]
     out["saving_min"] = 1.0 - out["skip_on"]["min"] / out["skip_off"]["min"]
     return out
@@ -149,21 +155,31 @@ def check_streams(paths, frames, gop, backends=("thread",)):
                 n += 1
                 for c in range(len(paths)):
                     m, ref = f.motions[c], singles[c][f.index]
-                    if not (np.array_equal(m.src, ref.src) and np.array_equal(m.dst, ref.dst) and np.array_equal(m.size, ref.size)):
-                        raise SystemExit(f"check failed: {b} multi-view frame {f.index} camera {c} differs from its single reader")
+                    if not (
+                        np.array_equal(m.src, ref.src)
+                        and np.array_equal(m.dst, ref.dst)
+                        and np.array_equal(m.size, ref.size)
+                    ):
+                        raise SystemExit(
+                            f"check failed: {b} multi-view frame {f.index} camera {c} differs from its single reader"
+                        )
             if n != frames:
                 raise SystemExit(f"check failed: {b} multi-view reader gave {n} frames, expected {frames}")
     p_counts = [m.num_blocks for ms in singles for m in ms if m.kind == "P"]
     all_counts = [m.num_blocks for ms in singles for m in ms]
     moving = [float(np.mean(np.any(m.motion != 0, axis=1))) for ms in singles for m in ms if m.kind == "P"]
-    return {"mvs_per_camera_per_frame_mean": float(np.mean(all_counts)),
-            "mvs_per_camera_per_p_frame_mean": float(np.mean(p_counts)),
-            "mvs_per_camera_per_p_frame_min": int(np.min(p_counts)),
-            "mvs_per_camera_per_p_frame_max": int(np.max(p_counts)),
-            "moving_block_fraction_mean": float(np.mean(moving))}
+    return {
+        "mvs_per_camera_per_frame_mean": float(np.mean(all_counts)),
+        "mvs_per_camera_per_p_frame_mean": float(np.mean(p_counts)),
+        "mvs_per_camera_per_p_frame_min": int(np.min(p_counts)),
+        "mvs_per_camera_per_p_frame_max": int(np.max(p_counts)),
+        "moving_block_fraction_mean": float(np.mean(moving)),
+    }
 
 
-def time_reader(paths, backend, threads, repeats, with_images, consumer_ms, skip_loop_filter=None, copy=False, acc=None):
+def time_reader(
+    paths, backend, threads, repeats, with_images, consumer_ms, skip_loop_filter=None, copy=False, acc=None
+):
     """Time ``repeats`` passes over all frames of one setting; returns its JSON row. ``acc`` (a dict from an earlier
     call of the same setting) collects the samples across calls, so that settings can take turns pass by pass (on a
     shared, noisy machine every setting then sees the same conditions)."""
@@ -174,8 +190,15 @@ def time_reader(paths, backend, threads, repeats, with_images, consumer_ms, skip
         acc.setdefault(k, [])
     for _ in range(repeats):
         t0 = time.perf_counter()
-        mv = MultiViewReader(paths, backend=backend, threads=threads, prefetch=consumer_ms > 0,
-                             with_images=with_images, skip_loop_filter=skip_loop_filter, copy=copy)
+        mv = MultiViewReader(
+            paths,
+            backend=backend,
+            threads=threads,
+            prefetch=consumer_ms > 0,
+            with_images=with_images,
+            skip_loop_filter=skip_loop_filter,
+            copy=copy,
+        )
         acc["open_ms"].append((time.perf_counter() - t0) * 1e3)
         acc["skip"] = mv.skip_loop_filter
         with mv:
@@ -202,17 +225,36 @@ def time_reader(paths, backend, threads, repeats, with_images, consumer_ms, skip
         if not xs:
             return None
         a = np.asarray(xs)
-        return {"median": float(np.median(a)), "p10": float(np.percentile(a, 10)), "p90": float(np.percentile(a, 90)),
-                "mean": float(a.mean()), "min": float(a.min()), "n": int(a.size)}
+        return {
+            "median": float(np.median(a)),
+            "p10": float(np.percentile(a, 10)),
+            "p90": float(np.percentile(a, 90)),
+            "mean": float(a.mean()),
+            "min": float(a.min()),
+            "n": int(a.size),
+        }
 
-    out = {"backend": backend, "threads": threads, "skip_loop_filter": acc["skip"],
-           "copy": bool(copy) if backend == "process" else None, "open_ms": stats(acc["open_ms"])}
+    out = {
+        "backend": backend,
+        "threads": threads,
+        "skip_loop_filter": acc["skip"],
+        "copy": bool(copy) if backend == "process" else None,
+        "open_ms": stats(acc["open_ms"]),
+    }
     if consumer_ms > 0:
-        out.update({"consumer_ms": consumer_ms, "wait_ms": stats(acc["waits"]), "decode_ms_overlapped": stats(acc["decode_ms"])})
+        out.update(
+            {
+                "consumer_ms": consumer_ms,
+                "wait_ms": stats(acc["waits"]),
+                "decode_ms_overlapped": stats(acc["decode_ms"]),
+            }
+        )
     else:
         # CPU time of this (the caller's) process per frame: all of the decode with threads, only the transport
         # with processes -- the interpreter time that decode takes from a caller launching GPU work
-        out.update({"frame_ms": stats(acc["per_frame"]), "p_frame_ms": stats(acc["per_p"]), "caller_cpu_ms": stats(acc["cpu"])})
+        out.update(
+            {"frame_ms": stats(acc["per_frame"]), "p_frame_ms": stats(acc["per_p"]), "caller_cpu_ms": stats(acc["cpu"])}
+        )
     return out
 
 
@@ -222,8 +264,15 @@ def summarize(results):
     rows = {}
     for r in results:
         key = (r["backend"], r["threads"], r["skip_loop_filter"], r["copy"])
-        row = rows.setdefault(key, {"backend": r["backend"], "workers": r["threads"], "skip_loop_filter": r["skip_loop_filter"],
-                                    "copy": r["copy"]})
+        row = rows.setdefault(
+            key,
+            {
+                "backend": r["backend"],
+                "workers": r["threads"],
+                "skip_loop_filter": r["skip_loop_filter"],
+                "copy": r["copy"],
+            },
+        )
         if "frame_ms" in r:
             row["frame_ms"] = r["frame_ms"]["median"]
             row["p_frame_ms"] = r["p_frame_ms"]["median"] if r["p_frame_ms"] else None
@@ -241,9 +290,16 @@ def summarize(results):
 
 
 def print_table(summary, args):
-    print(f"\ndecode of {args.cams} cameras {args.width}x{args.height}, ms per multi-view frame (median), on {os.cpu_count()} CPUs "
-          f"(saving: of the skip; wait: behind a {args.consumer_ms:g} ms caller with prefetch; caller CPU: ms of this process's CPU per frame):")
-    print(f"{'backend':8s} {'workers':>7s} {'skip':>5s} {'copy':>5s} {'frame':>8s} {'P-frame':>8s} {'saving':>7s} {'wait':>7s} {'caller CPU':>10s}")
+    print(
+        f"\ndecode of {args.cams} cameras {args.width}x{args.height}, ms per multi-view frame (median), on "
+        f"{os.cpu_count()} CPUs "
+        f"(saving: of the skip; wait: behind a {args.consumer_ms:g} ms caller with prefetch; caller CPU: ms of this "
+        "process's CPU per frame):"
+    )
+    print(
+        f"{'backend':8s} {'workers':>7s} {'skip':>5s} {'copy':>5s} {'frame':>8s} {'P-frame':>8s} {'saving':>7s} "
+        f"{'wait':>7s} {'caller CPU':>10s}"
+    )
     for r in summary:
         sv = f"{100 * r['skip_saving']:6.1f}%" if "skip_saving" in r else ""
         wt = f"{r['prefetch_wait_ms']:7.2f}" if "prefetch_wait_ms" in r else ""
@@ -251,7 +307,10 @@ def print_table(summary, args):
         fm = f"{r['frame_ms']:8.2f}" if r.get("frame_ms") is not None else ""
         pm = f"{r['p_frame_ms']:8.2f}" if r.get("p_frame_ms") is not None else ""
         cc = f"{r['caller_cpu_ms']:10.2f}" if r.get("caller_cpu_ms") is not None else ""
-        print(f"{r['backend']:8s} {r['workers']:7d} {'on' if r['skip_loop_filter'] else 'off':>5s} {cp:>5s} {fm} {pm} {sv:>7s} {wt:>7s} {cc}")
+        print(
+            f"{r['backend']:8s} {r['workers']:7d} {'on' if r['skip_loop_filter'] else 'off':>5s} {cp:>5s} {fm} {pm} "
+            f"{sv:>7s} {wt:>7s} {cc}"
+        )
 
 
 def versions():
@@ -259,8 +318,14 @@ def versions():
 
     import codgs_warp
 
-    v = {"python": sys.version.split()[0], "numpy": np.__version__, "av": av.__version__,
-         "codgs_warp": codgs_warp.__version__, "platform": platform.platform(), "machine": platform.machine()}
+    v = {
+        "python": sys.version.split()[0],
+        "numpy": np.__version__,
+        "av": av.__version__,
+        "codgs_warp": codgs_warp.__version__,
+        "platform": platform.platform(),
+        "machine": platform.machine(),
+    }
     try:
         v["ffmpeg_libs"] = {k: ".".join(map(str, x)) for k, x in av.library_versions.items()}
     except Exception:
@@ -286,14 +351,28 @@ def main(argv=None) -> int:
     ap.add_argument("--x264-params", default=None, help="extra x264 options, e.g. me=umh:subme=7:merange=24")
     ap.add_argument("--threads", default="1,4,8,16", help="comma-separated thread / process counts")
     ap.add_argument("--backend", default="thread,process", help="comma-separated: thread, process")
-    ap.add_argument("--skip", default="both", choices=["both", "on", "off"],
-                    help="decoder deblocking skip (skip_loop_filter): time with it, without it, or both (default)")
-    ap.add_argument("--copy", default="false", choices=["false", "true", "both"],
-                    help="process backend: zero-copy views of the shared memory (false, as the stream), copies, or both")
-    ap.add_argument("--repeats", type=int, default=3, help="timed passes over all frames per setting (settings take turns)")
+    ap.add_argument(
+        "--skip",
+        default="both",
+        choices=["both", "on", "off"],
+        help="decoder deblocking skip (skip_loop_filter): time with it, without it, or both (default)",
+    )
+    ap.add_argument(
+        "--copy",
+        default="false",
+        choices=["false", "true", "both"],
+        help="process backend: zero-copy views of the shared memory (false, as the stream), copies, or both",
+    )
+    ap.add_argument(
+        "--repeats", type=int, default=3, help="timed passes over all frames per setting (settings take turns)"
+    )
     ap.add_argument("--with-images", action="store_true", help="also convert every frame to RGB")
-    ap.add_argument("--consumer-ms", type=float, default=0.0,
-                    help="also time prefetch against a caller that works this long per frame (0: skip)")
+    ap.add_argument(
+        "--consumer-ms",
+        type=float,
+        default=0.0,
+        help="also time prefetch against a caller that works this long per frame (0: skip)",
+    )
     ap.add_argument("--workdir", default=None, help="where to write the streams (default: a temp folder)")
     ap.add_argument("--keep", action="store_true", help="keep the generated streams")
     ap.add_argument("--json", default=None, help="write results here")
@@ -311,30 +390,40 @@ def main(argv=None) -> int:
     os.makedirs(folder, exist_ok=True)
     try:
         t = time.perf_counter()
-        paths, sizes = make_streams(folder, args.cams, args.width, args.height, args.frames, args.gop, args.crf,
-                                    args.preset, args.x264_params)
+        paths, sizes = make_streams(
+            folder, args.cams, args.width, args.height, args.frames, args.gop, args.crf, args.preset, args.x264_params
+        )
         gen_s = time.perf_counter() - t
         check = check_streams(paths, args.frames, args.gop, backends)
         check["skip_check"] = check_skip(paths)
-        print(f"{args.cams} streams {args.width}x{args.height} x {args.frames} frames in {gen_s:.1f} s, "
-              f"{np.mean(sizes) / args.frames:.0f} bytes/frame/camera, "
-              f"{check['mvs_per_camera_per_p_frame_mean']:.0f} MVs per camera per P-frame "
-              f"({100 * check['moving_block_fraction_mean']:.0f}% moving)")
+        print(
+            f"{args.cams} streams {args.width}x{args.height} x {args.frames} frames in {gen_s:.1f} s, "
+            f"{np.mean(sizes) / args.frames:.0f} bytes/frame/camera, "
+            f"{check['mvs_per_camera_per_p_frame_mean']:.0f} MVs per camera per P-frame "
+            f"({100 * check['moving_block_fraction_mean']:.0f}% moving)"
+        )
         single = time_single(paths, max(3, 2 * args.repeats))
-        print(f"  one decoder, ms per camera-frame (median over {single['skip_on']['rounds']} rounds): "
-              f"skip off {single['skip_off']['median']:.3f}, on {single['skip_on']['median']:.3f} "
-              f"(saves {100 * single['saving_median']:.1f}%; by the fastest rounds {100 * single['saving_min']:.1f}%)")
+        print(
+            f"  one decoder, ms per camera-frame (median over {single['skip_on']['rounds']} rounds): "
+            f"skip off {single['skip_off']['median']:.3f}, on {single['skip_on']['median']:.3f} "
+            f"(saves {100 * single['saving_median']:.1f}%; by the fastest rounds {100 * single['saving_min']:.1f}%)"
+        )
         # warm up: page cache, imports, one spawn of each backend
         for b in backends:
             time_reader(paths, b, min(2, args.cams), 1, args.with_images, 0.0)
         skips = {"both": [False, True], "on": [True], "off": [False]}[args.skip]
         copies = {"both": [False, True], "true": [True], "false": [False]}[args.copy]
-        settings = [(b, n, skip, copy, cm) for b in backends for n in threads for skip in skips
-                    for copy in (copies if b == "process" else [False])
-                    for cm in ([0.0, args.consumer_ms] if args.consumer_ms > 0 else [0.0])]
+        settings = [
+            (b, n, skip, copy, cm)
+            for b in backends
+            for n in threads
+            for skip in skips
+            for copy in (copies if b == "process" else [False])
+            for cm in ([0.0, args.consumer_ms] if args.consumer_ms > 0 else [0.0])
+        ]
         accs = {st: {} for st in settings}
         rows = {}
-        for rep in range(args.repeats):  # settings take turns, one pass each per round
+        for _rep in range(args.repeats):  # settings take turns, one pass each per round
             for st in settings:
                 b, n, skip, copy, cm = st
                 rows[st] = time_reader(paths, b, n, 1, args.with_images, cm, skip, copy, acc=accs[st])
@@ -342,14 +431,20 @@ def main(argv=None) -> int:
         for st in settings:
             b, n, skip, copy, cm = st
             r = rows[st]
-            tag = f"{b:7s} {n:3d} skip={'on ' if skip else 'off'}" + (f" copy={copy!s:5s}" if b == "process" else " " * 11)
+            tag = f"{b:7s} {n:3d} skip={'on ' if skip else 'off'}" + (
+                f" copy={copy!s:5s}" if b == "process" else " " * 11
+            )
             if cm == 0:
-                print(f"  {tag}: {r['frame_ms']['median']:7.2f} ms per multi-view frame "
-                      f"(p10 {r['frame_ms']['p10']:.2f}, p90 {r['frame_ms']['p90']:.2f}; P-frames "
-                      f"{r['p_frame_ms']['median']:.2f}), open {r['open_ms']['median']:.0f} ms")
+                print(
+                    f"  {tag}: {r['frame_ms']['median']:7.2f} ms per multi-view frame "
+                    f"(p10 {r['frame_ms']['p10']:.2f}, p90 {r['frame_ms']['p90']:.2f}; P-frames "
+                    f"{r['p_frame_ms']['median']:.2f}), open {r['open_ms']['median']:.0f} ms"
+                )
             else:
-                print(f"  {'':{len(tag)}s}  prefetch behind a {cm:g} ms caller: waits "
-                      f"{r['wait_ms']['median']:.2f} ms (decode {r['decode_ms_overlapped']['median']:.2f} ms)")
+                print(
+                    f"  {'':{len(tag)}s}  prefetch behind a {cm:g} ms caller: waits "
+                    f"{r['wait_ms']['median']:.2f} ms (decode {r['decode_ms_overlapped']['median']:.2f} ms)"
+                )
         summary = summarize(results)
         report = {
             "benchmark": "decode",
@@ -359,8 +454,11 @@ def main(argv=None) -> int:
             "cpu_affinity": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
             "threads": threads,
             "backends": backends,
-            "streams": {"generate_s": gen_s, "bytes_per_frame_per_camera": float(np.mean(sizes) / args.frames),
-                        **check},
+            "streams": {
+                "generate_s": gen_s,
+                "bytes_per_frame_per_camera": float(np.mean(sizes) / args.frames),
+                **check,
+            },
             "results": results,
             "summary": summary,
             "single_decoder": single,

@@ -23,8 +23,19 @@ import warnings
 
 import numpy as np
 
-TIMING_KEYS = ("ms", "ms_mean_p_frames", "fps_serial", "fps_loop", "end_to_end_ms_mean_p", "warmup_ms", "commit", "versions",
-               "ms_p10_p90", "end_to_end_ms", "wall_s")
+TIMING_KEYS = (
+    "ms",
+    "ms_mean_p_frames",
+    "fps_serial",
+    "fps_loop",
+    "end_to_end_ms_mean_p",
+    "warmup_ms",
+    "commit",
+    "versions",
+    "ms_p10_p90",
+    "end_to_end_ms",
+    "wall_s",
+)
 """Keys whose values are wall-clock times or describe the checkout (left out of the comparison)."""
 
 
@@ -63,7 +74,7 @@ def record(out: str, scenes, presets, *, frames: int, device: str) -> None:
                 warnings.simplefilter("ignore")
                 ctl = StreamController(ds, preset, device=device, baselines=baselines)
                 arrays = {}
-                for fr in ctl.stream(frames):
+                for _fr in ctl.stream(frames):
                     pass
                 for name, g in ctl.states.items():
                     arrays[f"{name}_means"] = g.means_numpy().copy()
@@ -71,8 +82,22 @@ def record(out: str, scenes, presets, *, frames: int, device: str) -> None:
                 res = ctl.result
             metrics = _strip(json_ready(res.to_dict()))
             static, oracle = method_series(res, "static"), method_series(res, "oracle")
-            rows = [_strip(json_ready(bench_row(res, m, label=m, group="identity", config=ctl.config if m != "static" else None,
-                                                static=static, oracle=oracle))) for m in res.methods]
+            rows = [
+                _strip(
+                    json_ready(
+                        bench_row(
+                            res,
+                            m,
+                            label=m,
+                            group="identity",
+                            config=ctl.config if m != "static" else None,
+                            static=static,
+                            oracle=oracle,
+                        )
+                    )
+                )
+                for m in res.methods
+            ]
             tag = f"{scene}_{preset}"
             np.savez(os.path.join(out, f"{tag}.npz"), **arrays)
             with open(os.path.join(out, f"{tag}.json"), "w", encoding="utf-8") as f:
@@ -111,7 +136,11 @@ def compare(before: str, after: str) -> int:
             if k not in A.files or k not in B.files:
                 problems.append(f"{tag}: array {k} only in {'after' if k not in A.files else 'before'}")
             elif A[k].shape != B[k].shape or A[k].tobytes() != B[k].tobytes():
-                d = np.abs(A[k].astype(np.float64) - B[k].astype(np.float64)).max() if A[k].shape == B[k].shape else None
+                d = (
+                    np.abs(A[k].astype(np.float64) - B[k].astype(np.float64)).max()
+                    if A[k].shape == B[k].shape
+                    else None
+                )
                 problems.append(f"{tag}: array {k} differs (max |diff| {d})")
         with open(pa + ".json", encoding="utf-8") as f:
             ja = json.load(f)
@@ -140,7 +169,13 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.cmd == "compare":
         return compare(args.before, args.after)
-    record(args.out, [s for s in args.scenes.split(",") if s], [p for p in args.presets.split(",") if p], frames=args.frames, device=args.device)
+    record(
+        args.out,
+        [s for s in args.scenes.split(",") if s],
+        [p for p in args.presets.split(",") if p],
+        frames=args.frames,
+        device=args.device,
+    )
     return 0
 
 

@@ -44,8 +44,15 @@ import warp as wp
 LAUNCH_US = 15.0
 """Host cost of one call from Python on the GPU machine, microseconds (DESIGN.md's measurement for wp.launch)."""
 
-_STAGE_OF_MODULE = {"raster": "render", "sh": "render", "lift": "lift", "voxel_hash": "voxels", "kabsch": "fit",
-                    "update": "select/apply", "anchor": "anchor"}
+_STAGE_OF_MODULE = {
+    "raster": "render",
+    "sh": "render",
+    "lift": "lift",
+    "voxel_hash": "voxels",
+    "kabsch": "fit",
+    "update": "select/apply",
+    "anchor": "anchor",
+}
 
 
 class Counter:
@@ -137,7 +144,9 @@ class Counter:
         def init(self_arr, data=None, *a, **k):
             d = getattr(counter._depth, "n", 0)
             if counter.enabled and d == 0 and data is not None:
-                counter.events.append((" > ".join(counter.phase) or "stream", "alloc", _caller_stage(), "wp.array(data)"))
+                counter.events.append(
+                    (" > ".join(counter.phase) or "stream", "alloc", _caller_stage(), "wp.array(data)")
+                )
             counter._depth.n = d + 1
             try:
                 return orig_init(self_arr, data, *a, **k)
@@ -186,9 +195,14 @@ def summarize(events) -> dict:
         if cat == "launch":
             kernels[f"{stage}:{name}"] += 1
     calls = sum(by_cat[c] for c in ("launch", "library", "copy", "memset", "alloc", "sync", "host_read"))
-    return {"total_calls": calls, "by_category": dict(by_cat), "by_phase": {k: dict(v) for k, v in by_phase.items()},
-            "by_stage": {k: dict(v) for k, v in sorted(by_stage.items())}, "kernels": dict(kernels),
-            "host_cost_ms_at_15us": calls * LAUNCH_US / 1e3}
+    return {
+        "total_calls": calls,
+        "by_category": dict(by_cat),
+        "by_phase": {k: dict(v) for k, v in by_phase.items()},
+        "by_stage": {k: dict(v) for k, v in sorted(by_stage.items())},
+        "kernels": dict(kernels),
+        "host_cost_ms_at_15us": calls * LAUNCH_US / 1e3,
+    }
 
 
 def make_dataset(root: str, frames: int, device: str) -> str:
@@ -199,7 +213,9 @@ def make_dataset(root: str, frames: int, device: str) -> str:
     return root
 
 
-def count_stream(dataset, preset: str, device: str, frames: int, counter: Counter, decode_backend: str = "thread") -> dict:
+def count_stream(
+    dataset, preset: str, device: str, frames: int, counter: Counter, decode_backend: str = "thread"
+) -> dict:
     from codgs_warp.stream import StreamController
 
     sc = StreamController(dataset, preset, device=device, evaluate=False, baselines=(), decode_backend=decode_backend)
@@ -216,8 +232,14 @@ def count_stream(dataset, preset: str, device: str, frames: int, counter: Counte
         raise SystemExit("no P-frame was streamed")
     totals = [s["total_calls"] for s in p]
     # the first P-frame allocates the update's buffers; the last one is the steady state of the stream
-    out = {"preset": preset, "p_frames": len(p), "total_calls_per_p_frame": {"min": min(totals), "max": max(totals)},
-           "steady_p_frame": p[-1], "first_p_frame": p[0], "i_frame": summarize(per_frame[0][2])}
+    out = {
+        "preset": preset,
+        "p_frames": len(p),
+        "total_calls_per_p_frame": {"min": min(totals), "max": max(totals)},
+        "steady_p_frame": p[-1],
+        "first_p_frame": p[0],
+        "i_frame": summarize(per_frame[0][2]),
+    }
     cfg = sc.config
     out["config"] = {k: getattr(cfg, k) for k in ("voxel_sizes", "fit", "samples_per_axis") if hasattr(cfg, k)}
     for k, v in list(out["config"].items()):
@@ -256,17 +278,29 @@ def main(argv=None) -> int:
 
             shutil.rmtree(tmp, ignore_errors=True)
     dev = wp.get_device(args.device)
-    doc = {"benchmark": "launches", "command": " ".join(sys.argv), "device": str(dev), "card": dev.name,
-           "versions": {"python": platform.python_version(), "warp": wp.config.version, "numpy": np.__version__},
-           "launch_us": LAUNCH_US, "results": results}
+    doc = {
+        "benchmark": "launches",
+        "command": " ".join(sys.argv),
+        "device": str(dev),
+        "card": dev.name,
+        "versions": {"python": platform.python_version(), "warp": wp.config.version, "numpy": np.__version__},
+        "launch_us": LAUNCH_US,
+        "results": results,
+    }
     for r in results:
         s = r["steady_p_frame"]
-        print(f"\n{r['preset']} ({r['config']}): {s['total_calls']} calls per P-frame, steady state "
-              f"(min/max over {r['p_frames']} P-frames: {r['total_calls_per_p_frame']['min']}/{r['total_calls_per_p_frame']['max']}), "
-              f"{s['host_cost_ms_at_15us']:.2f} ms at {LAUNCH_US:g} us each; by category {s['by_category']}")
+        print(
+            f"\n{r['preset']} ({r['config']}): {s['total_calls']} calls per P-frame, steady state "
+            f"(min/max over {r['p_frames']} P-frames: "
+            f"{r['total_calls_per_p_frame']['min']}/{r['total_calls_per_p_frame']['max']}), "
+            f"{s['host_cost_ms_at_15us']:.2f} ms at {LAUNCH_US:g} us each; by category {s['by_category']}"
+        )
         for phase, cats in s["by_phase"].items():
             print(f"  {phase:45s} {sum(cats.values()):4d}  {cats}")
-        print(f"  first P-frame: {r['first_p_frame']['total_calls']} calls {r['first_p_frame']['by_category']} (buffers allocated)")
+        print(
+            f"  first P-frame: {r['first_p_frame']['total_calls']} calls {r['first_p_frame']['by_category']} (buffers "
+            "allocated)"
+        )
     print("\nby stage (steady P-frame of the last preset):")
     for k, cats in results[-1]["steady_p_frame"]["by_stage"].items():
         print(f"  {k:70s} {cats}")

@@ -38,7 +38,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import sys
 import time
 import warnings
@@ -46,7 +45,17 @@ import warnings
 import numpy as np
 
 DATASET_FRAMES = 16
-RUNGS = ("3d_all", "3d_visible", "ray_visible", "2d_true_depth", "codec", "codec_loose", "codec_gop", "photo", "photo_gop")
+RUNGS = (
+    "3d_all",
+    "3d_visible",
+    "ray_visible",
+    "2d_true_depth",
+    "codec",
+    "codec_loose",
+    "codec_gop",
+    "photo",
+    "photo_gop",
+)
 PHOTO_RUNGS = ("photo", "photo_gop")
 
 
@@ -55,11 +64,20 @@ def _quat_to_rot(q: np.ndarray) -> np.ndarray:
     q = np.asarray(q, np.float64)
     q = q / np.linalg.norm(q, axis=1, keepdims=True)
     w, x, y, z = q.T
-    return np.stack([
-        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-    ], axis=1).reshape(-1, 3, 3)  # fmt: skip
+    return np.stack(
+        [
+            1 - 2 * (y * y + z * z),
+            2 * (x * y - w * z),
+            2 * (x * z + w * y),
+            2 * (x * y + w * z),
+            1 - 2 * (x * x + z * z),
+            2 * (y * z - w * x),
+            2 * (x * z - w * y),
+            2 * (y * z + w * x),
+            1 - 2 * (x * x + y * y),
+        ],
+        axis=1,
+    ).reshape(-1, 3, 3)
 
 
 def _samples(motions, spa: int):
@@ -106,7 +124,11 @@ def _ray_foot(rig, cams, u, p):
     """Point of the view ray of pixel u nearest to p."""
     c2w = rig.cam_to_world[cams]
     C = c2w[:, :3, 3]
-    r = np.einsum("pij,pj->pi", c2w[:, :3, :3], np.einsum("pij,pj->pi", np.linalg.inv(rig.Ks)[cams], np.concatenate([u, np.ones((u.shape[0], 1))], 1)))
+    r = np.einsum(
+        "pij,pj->pi",
+        c2w[:, :3, :3],
+        np.einsum("pij,pj->pi", np.linalg.inv(rig.Ks)[cams], np.concatenate([u, np.ones((u.shape[0], 1))], 1)),
+    )
     r /= np.linalg.norm(r, axis=1, keepdims=True)
     return C + r * np.sum((p - C) * r, axis=1, keepdims=True)
 
@@ -131,15 +153,17 @@ def run_ladder(scene: str, configs, *, frames: int = 16, device="cpu", rungs=RUN
     from codgs_warp import metrics
     from codgs_warp.codec import MultiViewReader
     from codgs_warp.io import open_dataset
+    from codgs_warp.io.synthetic_cache import synthetic_dataset
     from codgs_warp.motion import MotionUpdater
     from codgs_warp.rendering import Rasterizer
     from codgs_warp.results import run_info
-    from codgs_warp.io.synthetic_cache import synthetic_dataset
 
     say = (lambda m: sys.stderr.write(f"[ladder {scene}] {m}\n")) if progress else (lambda m: None)
     t_start = time.perf_counter()
     # the benchmark's dataset (1 I + 15 P-frames, as the bench streams it); ``frames`` only limits how many are used
-    ds = open_dataset(synthetic_dataset(scene, frames=DATASET_FRAMES, gop=None, seed=0, device=device, progress=progress))
+    ds = open_dataset(
+        synthetic_dataset(scene, frames=DATASET_FRAMES, gop=None, seed=0, device=device, progress=progress)
+    )
     frames = min(frames, ds.num_frames)
     key = ds.load_keyframe(0, device=device)
     train, test = ds.train, ds.test
@@ -147,7 +171,9 @@ def run_ladder(scene: str, configs, *, frames: int = 16, device="cpu", rungs=RUN
     static = kinds["static"]
     moving = ~static
     gts = [ds.ground_truth(t) for t in range(frames)]
-    with MultiViewReader(list(ds.train_videos), names=list(train.names), with_images=any(r in PHOTO_RUNGS for r in rungs)) as reader:
+    with MultiViewReader(
+        list(ds.train_videos), names=list(train.names), with_images=any(r in PHOTO_RUNGS for r in rungs)
+    ) as reader:
         motions = [f.motions for f in reader]
     motions = motions[:frames]
     raster = Rasterizer(device)
@@ -193,7 +219,7 @@ def run_ladder(scene: str, configs, *, frames: int = 16, device="cpu", rungs=RUN
             buf = raster.render(truth_t, train, mode="depth+id")
             D1, A1, I1 = buf.depth.numpy(), buf.alpha.numpy(), buf.gaussian_id.numpy()
             buf0 = raster.render(state(m0, q0), train, mode="depth+id")
-            D0, A0, I0 = buf0.depth.numpy(), buf0.alpha.numpy(), buf0.gaussian_id.numpy()
+            D0, _, I0 = buf0.depth.numpy(), buf0.alpha.numpy(), buf0.gaussian_id.numpy()
             ids0 = I0[I0 >= 0]
             seen[np.unique(ids0)] = True
             mseen = moving & seen
@@ -215,7 +241,11 @@ def run_ladder(scene: str, configs, *, frames: int = 16, device="cpu", rungs=RUN
                 us, _z = _project(train, c_v, ps)
                 ds_, okd = _lookup(D0, c_v, us)
                 keep = okd & (ds_ > 0)
-                feeds["2d_true_depth"] = (_back_project(train, c_v[keep], us[keep], ds_[keep]), _back_project(train, c_v[keep], u_v[keep], ds_[keep]), c_v[keep])
+                feeds["2d_true_depth"] = (
+                    _back_project(train, c_v[keep], us[keep], ds_[keep]),
+                    _back_project(train, c_v[keep], u_v[keep], ds_[keep]),
+                    c_v[keep],
+                )
             for rung in rungs:
                 if rung in ("codec_gop", "photo_gop"):
                     g = g_gop if rung == "codec_gop" else g_photo_gop
@@ -243,16 +273,18 @@ def run_ladder(scene: str, configs, *, frames: int = 16, device="cpu", rungs=RUN
                 mg = g.means_numpy()
                 e_mov = err(mg, t, moving)
                 seen_start = err(key.means_numpy() if rung in ("codec_gop", "photo_gop") else m0, t, mseen)
-                rows[rung].append({
-                    "frame": t,
-                    "share": 1.0 - e_mov / start_err if start_err > 1e-12 else None,
-                    "share_seen": 1.0 - err(mg, t, mseen) / seen_start if seen_start > 1e-12 else None,
-                    "moving_err_mm": 1e3 * e_mov,
-                    "drift_mm": 1e3 * err(mg, t, static),
-                    "dpsnr": psnr(g, t) - start_psnr,
-                    "correspondences": int(st.correspondences),
-                    "moving_voxels": list(st.moving_voxels),
-                })
+                rows[rung].append(
+                    {
+                        "frame": t,
+                        "share": 1.0 - e_mov / start_err if start_err > 1e-12 else None,
+                        "share_seen": 1.0 - err(mg, t, mseen) / seen_start if seen_start > 1e-12 else None,
+                        "moving_err_mm": 1e3 * e_mov,
+                        "drift_mm": 1e3 * err(mg, t, static),
+                        "dpsnr": psnr(g, t) - start_psnr,
+                        "correspondences": int(st.correspondences),
+                        "moving_voxels": list(st.moving_voxels),
+                    }
+                )
             say(f"  frame {t}: " + " ".join(f"{r} {rows[r][-1]['share']:.2f}" for r in rungs if rows[r]))
         summary = {}
         for r in RUNGS:
@@ -268,7 +300,11 @@ def run_ladder(scene: str, configs, *, frames: int = 16, device="cpu", rungs=RUN
                 "dpsnr_last": rows[r][-1]["dpsnr"],
                 "drift_mm_last": rows[r][-1]["drift_mm"],
             }
-        out_cfgs[label] = {"config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in cfg.__dict__.items()}, "rows": rows, "summary": summary}
+        out_cfgs[label] = {
+            "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in cfg.__dict__.items()},
+            "rows": rows,
+            "summary": summary,
+        }
     info = run_info(device)
     return {
         "scene": scene,
@@ -290,8 +326,11 @@ def main(argv=None) -> int:
     p.add_argument("--scene", default="tiny")
     p.add_argument("--frames", type=int, default=16)
     p.add_argument("--device", default="cpu")
-    p.add_argument("--configs", default="paper-medium|medium|heavy", help="'|'-separated list of PRESET[:knob=value[;knob=value]] (values as JSON, "
-                   "e.g. scales=[0.05,0.025])")
+    p.add_argument(
+        "--configs",
+        default="paper-medium|medium|heavy",
+        help="'|'-separated list of PRESET[:knob=value[;knob=value]] (values as JSON, e.g. scales=[0.05,0.025])",
+    )
     p.add_argument("--rungs", default=",".join(RUNGS), help=f"comma list of {', '.join(RUNGS)}")
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
@@ -319,8 +358,11 @@ def main(argv=None) -> int:
         print(f"{'rung':16s} {'share':>6s} {'seen':>6s} {'last':>6s} {'dPSNR':>7s} {'last':>7s} {'drift mm':>8s}")
         for r, s in c["summary"].items():
             f = lambda v, spec: "-" if v is None else format(v, spec)  # noqa: E731
-            print(f"{r:16s} {f(s['share_mean'], '6.2f')} {f(s['share_seen_mean'], '6.2f')} {f(s['share_last'], '6.2f')} {f(s['dpsnr_mean'], '+7.2f')} "
-                  f"{f(s['dpsnr_last'], '+7.2f')} {f(s['drift_mm_last'], '8.2f')}")
+            print(
+                f"{r:16s} {f(s['share_mean'], '6.2f')} {f(s['share_seen_mean'], '6.2f')} {f(s['share_last'], '6.2f')} "
+                f"{f(s['dpsnr_mean'], '+7.2f')} "
+                f"{f(s['dpsnr_last'], '+7.2f')} {f(s['drift_mm_last'], '8.2f')}"
+            )
     print(f"wrote {path}")
     return 0
 

@@ -93,7 +93,9 @@ def make_scene(n: int, seed: int = 0, device=None):
     quats = _quats_from_matrices(Rm)
     scales = np.c_[rng.uniform(0.01, 0.03, n), rng.uniform(0.01, 0.03, n), np.full(n, 0.002)]
     colors = 0.5 + 0.35 * np.sin(means @ np.array([[3.1, 1.3, 0.2], [0.7, 2.9, 1.1], [1.9, 0.3, 3.7]]))
-    g = Gaussians.from_arrays(means=means, quats=quats, scales=scales, opacities=rng.uniform(0.6, 1.0, n), colors=colors, device=device)
+    g = Gaussians.from_arrays(
+        means=means, quats=quats, scales=scales, opacities=rng.uniform(0.6, 1.0, n), colors=colors, device=device
+    )
     return g, part
 
 
@@ -175,7 +177,12 @@ def synth_motion_vectors(rig, depth_t, part_motions_, rng, block=16, noise=0.25)
         for k, (R, t) in enumerate(part_motions_):
             cx, cz = CYLINDERS[k]
             moved_axis = R @ np.array([cx, 0, cz]) + t
-            on = (d > 0) & (np.hypot(X[:, 0] - moved_axis[0], X[:, 2] - moved_axis[2]) < 0.26) & (X[:, 1] > -0.05) & (X[:, 1] < 1.8)
+            on = (
+                (d > 0)
+                & (np.hypot(X[:, 0] - moved_axis[0], X[:, 2] - moved_axis[2]) < 0.26)
+                & (X[:, 1] > -0.05)
+                & (X[:, 1] < 1.8)
+            )
             X0[on] = (X[on] - t) @ R
         V = rig.viewmats[c]
         Xc = X0 @ V[:3, :3].T + V[:3, 3]
@@ -183,15 +190,27 @@ def synth_motion_vectors(rig, depth_t, part_motions_, rng, block=16, noise=0.25)
         src = np.where(d[:, None] > 0, uv[:, :2] / np.maximum(uv[:, 2:3], 1e-9), dst)
         src = src + rng.normal(0, noise, src.shape) * (d[:, None] > 0)
         src = dst + np.round((src - dst) * 4) / 4  # quarter-pel
-        out.append(type("FrameMotion", (), dict(dst=dst.astype(np.float32), src=src.astype(np.float32),
-                                                size=np.full((len(dst), 2), block, np.int32)))())  # fmt: skip
+        out.append(
+            type(
+                "FrameMotion",
+                (),
+                dict(
+                    dst=dst.astype(np.float32), src=src.astype(np.float32), size=np.full((len(dst), 2), block, np.int32)
+                ),
+            )()
+        )
     return out
 
 
 # ----------------------------------------------------------------------------------------------- measurement
 def _stats(values):
     a = np.asarray(values, np.float64)
-    return {"median": float(np.median(a)), "p10": float(np.percentile(a, 10)), "p90": float(np.percentile(a, 90)), "n": int(a.size)}
+    return {
+        "median": float(np.median(a)),
+        "p10": float(np.percentile(a, 10)),
+        "p90": float(np.percentile(a, 90)),
+        "n": int(a.size),
+    }
 
 
 def validate(cfg, rig, g0, part, m_true, motions, device, check_cpu: bool) -> dict:
@@ -222,7 +241,9 @@ def validate(cfg, rig, g0, part, m_true, motions, device, check_cpu: bool) -> di
     }
     if not (np.median(err_after) < np.median(err_static)):
         raise SystemExit(f"validation: moving parts not moved towards the truth ({out})")
-    if cfg.significance is not None and (unchanged_static < 0.8 or unchanged_far < 0.95):  # near the cylinders' feet coarse voxels move some floor
+    if cfg.significance is not None and (
+        unchanged_static < 0.8 or unchanged_far < 0.95
+    ):  # near the cylinders' feet coarse voxels move some floor
         raise SystemExit(f"validation: static content moved ({out})")
     if anchored:
         return out
@@ -257,7 +278,9 @@ def time_preset(name, cfg, rig, g0, motions, device, runs, warmup) -> dict:
     for i in range(warmup + runs):
         g.assign(g0)
         if anchored:
-            up.set_keyframe(g)  # untimed: the origin maps back to the identity, the keyframe's depth and owners rendered
+            up.set_keyframe(
+                g
+            )  # untimed: the origin maps back to the identity, the keyframe's depth and owners rendered
         wp.synchronize_device(dev)
         up.step(g, motions)
         if i >= warmup:
@@ -300,7 +323,9 @@ def time_preset(name, cfg, rig, g0, motions, device, runs, warmup) -> dict:
         for i in range(warmup + runs):
             wp.synchronize_device(dev)
             t0 = time.perf_counter()
-            up_total._launch_kabsch(1, significance=cfg.significance, consensus=cfg.consensus, floor=up_total._floor, use_f32=use_f32)
+            up_total._launch_kabsch(
+                1, significance=cfg.significance, consensus=cfg.consensus, floor=up_total._floor, use_f32=use_f32
+            )
             wp.synchronize_device(dev)
             if i >= warmup:
                 ts.append((time.perf_counter() - t0) * 1e3)
@@ -345,7 +370,14 @@ def main(argv=None) -> int:
     wp.init()
     if a.quick:
         device = a.device or "cpu"
-        C, W, H, N, runs, warmup = 8, 640, 360, 20_000, a.runs or 3, 1  # full resolution: the finer presets need blocks smaller than a cylinder
+        C, W, H, N, runs, warmup = (
+            8,
+            640,
+            360,
+            20_000,
+            a.runs or 3,
+            1,
+        )  # full resolution: the finer presets need blocks smaller than a cylinder
     else:
         device = a.device or ("cuda:0" if wp.is_cuda_available() else "cpu")
         C, W, H, N, runs, warmup = 27, 640, 360, 200_000, max(a.runs or 20, 20), 3
@@ -358,12 +390,23 @@ def main(argv=None) -> int:
 
     dt = Rasterizer(device).render(g1, rig, mode="depth").depth.numpy()
     motions = synth_motion_vectors(rig, dt, pm, np.random.default_rng(2))
-    result = {"versions": versions(device), "scene": {"cameras": C, "width": W, "height": H, "gaussians": N,
-              "blocks_per_camera": float(np.mean([len(m.dst) for m in motions]))}, "presets": []}  # fmt: skip
+    result = {
+        "versions": versions(device),
+        "scene": {
+            "cameras": C,
+            "width": W,
+            "height": H,
+            "gaussians": N,
+            "blocks_per_camera": float(np.mean([len(m.dst) for m in motions])),
+        },
+        "presets": [],
+    }
     for name in a.presets.split(","):
         cfg = UpdateConfig.preset(name, **over)
         fit = cfg.fit
-        val = validate(cfg, rig, g0, part, m_true, motions, device, check_cpu=not a.no_cpu_check and cfg.anchor != "keyframe")
+        val = validate(
+            cfg, rig, g0, part, m_true, motions, device, check_cpu=not a.no_cpu_check and cfg.anchor != "keyframe"
+        )
         res = time_preset(name, cfg, rig, g0, motions, device, runs, warmup)
         res["fit"] = fit
         res["anchor"] = cfg.anchor
@@ -371,10 +414,15 @@ def main(argv=None) -> int:
         res["validation"] = val
         result["presets"].append(res)
         sm = res["stage_ms"]
-        print(f"{fit:6s} {name:12s} err {val['moving_median_error_m'] * 1e3:.1f}/{val['moving_median_displacement_m'] * 1e3:.1f} mm corr {res['counts']['correspondences']:7d} voxels {res['counts']['occupied_voxels']} valid {res['counts']['valid_voxels']} | "
-              + " ".join(f"{k} {v['median']:.3f}" for k, v in sm.items())
-              + f" | step {res['step_ms']['median']:.3f} (no depth {res['step_with_depth_ms']['median']:.3f}) ms"
-              + f" | solve f64 {res['voxel_solve_ms']['float64']['median']:.3f} ms")  # fmt: skip
+        print(
+            f"{fit:6s} {name:12s} err "
+            f"{val['moving_median_error_m'] * 1e3:.1f}/{val['moving_median_displacement_m'] * 1e3:.1f} mm corr "
+            f"{res['counts']['correspondences']:7d} voxels {res['counts']['occupied_voxels']} valid "
+            f"{res['counts']['valid_voxels']} | "
+            + " ".join(f"{k} {v['median']:.3f}" for k, v in sm.items())
+            + f" | step {res['step_ms']['median']:.3f} (no depth {res['step_with_depth_ms']['median']:.3f}) ms"
+            + f" | solve f64 {res['voxel_solve_ms']['float64']['median']:.3f} ms"
+        )
     if a.json:
         os.makedirs(os.path.dirname(os.path.abspath(a.json)), exist_ok=True)
         with open(a.json, "w") as f:

@@ -50,22 +50,33 @@ def _table(head: list[str], rows: list[list[str]]) -> str:
 def quality_table(name: str) -> str:
     """Quality rows of a bench JSON (``python -m codgs_warp.bench``): one row per method / configuration."""
     d = _load(name)
-    head = ["method", "PSNR mean / last", "ΔPSNR mean / last vs static", "SSIM last", "displacement recovered (visible at the keyframe)",
-            "static drift", "motion error"]
+    head = [
+        "method",
+        "PSNR mean / last",
+        "ΔPSNR mean / last vs static",
+        "SSIM last",
+        "displacement recovered (visible at the keyframe)",
+        "static drift",
+        "motion error",
+    ]
     rows = []
     for r in d["rows"]:
         if r.get("group") not in ("baseline", "preset", "paper"):
             continue
         kinds = r.get("motion_error_kinds_mm_last") or {}
-        rows.append([
-            r["label"],
-            f"{_f(r.get('psnr'), '.2f')} / {_f(r.get('psnr_last'), '.2f')}",
-            "—" if r["label"] == "static" else f"{_f(r.get('delta_psnr'), '+.2f')} / {_f(r.get('delta_psnr_last'), '+.2f')}",
-            _f(r.get("ssim_last"), ".4f"),
-            f"{_pct(r.get('displacement_recovered_last'))} ({_pct(r.get('displacement_recovered_visible_last'))})",
-            _f(kinds.get("static"), ".2f") + " mm",
-            _f(r.get("motion_error_mm_last"), ".1f") + " mm",
-        ])  # fmt: skip
+        rows.append(
+            [
+                r["label"],
+                f"{_f(r.get('psnr'), '.2f')} / {_f(r.get('psnr_last'), '.2f')}",
+                "—"
+                if r["label"] == "static"
+                else f"{_f(r.get('delta_psnr'), '+.2f')} / {_f(r.get('delta_psnr_last'), '+.2f')}",
+                _f(r.get("ssim_last"), ".4f"),
+                f"{_pct(r.get('displacement_recovered_last'))} ({_pct(r.get('displacement_recovered_visible_last'))})",
+                _f(kinds.get("static"), ".2f") + " mm",
+                _f(r.get("motion_error_mm_last"), ".1f") + " mm",
+            ]
+        )
     return _table(head, rows)
 
 
@@ -77,22 +88,30 @@ def sweep_table(name: str) -> str:
     records = list(d["rows"])
     ref = f"bench_{d['scene']}_cpu_quality.json"
     anchored_era = any(r.get("group") == "sweep:static_vote_by" for r in records)  # swept around today's medium
-    if anchored_era and not any(r.get("label") == "medium" for r in records) and os.path.isfile(os.path.join(RESULTS, ref)):
+    if (
+        anchored_era
+        and not any(r.get("label") == "medium" for r in records)
+        and os.path.isfile(os.path.join(RESULTS, ref))
+    ):
         # the sweep's centre: the medium row of the scene's quality bench (the same configuration and dataset)
-        records = [dict(r, label=f"medium (the centre; {ref})") for r in _load(ref)["rows"] if r.get("label") == "medium"] + records
+        records = [
+            dict(r, label=f"medium (the centre; {ref})") for r in _load(ref)["rows"] if r.get("label") == "medium"
+        ] + records
     for r in records:
         if not (r.get("group", "").startswith("sweep") or r.get("label", "").startswith("medium")):
             continue
         ms = r.get("ms", {})
         upd = sum(ms.get(s, 0.0) for s in ("depth", "lift", "voxels", "kabsch", "update"))
-        rows.append([
-            r["label"],
-            _f(upd, ".2f") if d.get("device", "cpu") != "cpu" else "(CPU)",
-            f"{_f(r.get('delta_psnr'), '+.2f')} / {_f(r.get('delta_psnr_last'), '+.2f')}",
-            _f(r.get("ssim_last"), ".4f"),
-            _pct(r.get("displacement_recovered_last")),
-            _f((r.get("motion_error_kinds_mm_last") or {}).get("static"), ".2f") + " mm",
-        ])  # fmt: skip
+        rows.append(
+            [
+                r["label"],
+                _f(upd, ".2f") if d.get("device", "cpu") != "cpu" else "(CPU)",
+                f"{_f(r.get('delta_psnr'), '+.2f')} / {_f(r.get('delta_psnr_last'), '+.2f')}",
+                _f(r.get("ssim_last"), ".4f"),
+                _pct(r.get("displacement_recovered_last")),
+                _f((r.get("motion_error_kinds_mm_last") or {}).get("static"), ".2f") + " mm",
+            ]
+        )
     return _table(head, rows)
 
 
@@ -107,7 +126,11 @@ def ladder_table(name: str) -> str:
         cells = []
         for lab in labels:
             s = d["configs"][lab]["summary"].get(rung)
-            cells.append("—" if s is None else f"{_pct(s['share_mean'])} ({_pct(s['share_seen_mean'])}) / {_f(s['dpsnr_mean'], '+.2f')} dB")
+            cells.append(
+                "—"
+                if s is None
+                else f"{_pct(s['share_mean'])} ({_pct(s['share_seen_mean'])}) / {_f(s['dpsnr_mean'], '+.2f')} dB"
+            )
         rows.append([rung] + cells)
     return _table(head, rows)
 
@@ -121,20 +144,43 @@ def gpu_bench_table(name: str) -> str:
     P-frames, ms; ``e2e`` decode + update + render one after the other, ``loop`` the frame period with decode of t+1
     overlapped."""
     d = _load(name)
-    head = ["method", "decode", "depth", "lift", "voxels", "fit", "select/apply", "render", "e2e", "loop (fps)", "PSNR mean / last",
-            "ΔPSNR mean / last"]  # fmt: skip
+    head = [
+        "method",
+        "decode",
+        "depth",
+        "lift",
+        "voxels",
+        "fit",
+        "select/apply",
+        "render",
+        "e2e",
+        "loop (fps)",
+        "PSNR mean / last",
+        "ΔPSNR mean / last",
+    ]
     rows = []
     for r in d["rows"]:
         ms = r.get("ms", {})
         extra = f" + {_f(ms['flow'], '.0f')} flow" if ms.get("flow") else ""
         loop = ms.get("loop")
-        rows.append([
-            r["label"], _ms(ms.get("decode")) + extra, _ms(ms.get("depth")), _ms(ms.get("lift")), _ms(ms.get("voxels")), _ms(ms.get("kabsch")),
-            _ms(ms.get("update")), _ms(ms.get("render")), _ms(ms.get("end_to_end")),
-            "—" if loop is None else f"{_ms(loop)} ({_f(1e3 / loop, '.0f')})",
-            f"{_f(r.get('psnr'), '.2f')} / {_f(r.get('psnr_last'), '.2f')}",
-            "—" if r["label"] == "static" else f"{_f(r.get('delta_psnr'), '+.2f')} / {_f(r.get('delta_psnr_last'), '+.2f')}",
-        ])  # fmt: skip
+        rows.append(
+            [
+                r["label"],
+                _ms(ms.get("decode")) + extra,
+                _ms(ms.get("depth")),
+                _ms(ms.get("lift")),
+                _ms(ms.get("voxels")),
+                _ms(ms.get("kabsch")),
+                _ms(ms.get("update")),
+                _ms(ms.get("render")),
+                _ms(ms.get("end_to_end")),
+                "—" if loop is None else f"{_ms(loop)} ({_f(1e3 / loop, '.0f')})",
+                f"{_f(r.get('psnr'), '.2f')} / {_f(r.get('psnr_last'), '.2f')}",
+                "—"
+                if r["label"] == "static"
+                else f"{_f(r.get('delta_psnr'), '+.2f')} / {_f(r.get('delta_psnr_last'), '+.2f')}",
+            ]
+        )
     return _table(head, rows)
 
 
@@ -142,25 +188,49 @@ def motion_table(name: str) -> str:
     """The update's stages alone (benchmarks/motion.py): medians of device-synchronised runs, ms."""
     d = _load(name)
     stages = ["depth", "lift", "voxels", "kabsch", "update"]
-    head = ["preset", "fit / lift", "samples per block"] + ["depth", "lift", "voxels", "fit", "select/apply"] + ["step without depth", "step",
-            "moving parts: error / displacement"]  # fmt: skip
+    head = (
+        ["preset", "fit / lift", "samples per block"]
+        + ["depth", "lift", "voxels", "fit", "select/apply"]
+        + ["step without depth", "step", "moving parts: error / displacement"]
+    )
     rows = []
     for r in d["presets"]:
         sm = r["stage_ms"]
         v = r.get("validation", {})
         anch = r.get("anchor", "previous")
-        rows.append([r["preset"], f"{r['fit']} / {'keyframe' if anch == 'keyframe' else 'depth of G(t-1)'}", str(r.get("samples_per_block", d["scene"].get("samples_per_block", "—")))]
-                    + [_ms(sm[s]["median"]) if s in sm else "—" for s in stages]
-                    + [_ms(r["step_with_depth_ms"]["median"]), _ms(r["step_ms"]["median"]),
-                       f"{_f(1e3 * v.get('moving_median_error_m', float('nan')), '.1f')} / {_f(1e3 * v.get('moving_median_displacement_m', float('nan')), '.1f')} mm"])  # fmt: skip
+        rows.append(
+            [
+                r["preset"],
+                f"{r['fit']} / {'keyframe' if anch == 'keyframe' else 'depth of G(t-1)'}",
+                str(r.get("samples_per_block", d["scene"].get("samples_per_block", "—"))),
+            ]
+            + [_ms(sm[s]["median"]) if s in sm else "—" for s in stages]
+            + [
+                _ms(r["step_with_depth_ms"]["median"]),
+                _ms(r["step_ms"]["median"]),
+                f"{_f(1e3 * v.get('moving_median_error_m', float('nan')), '.1f')} / "
+                f"{_f(1e3 * v.get('moving_median_displacement_m', float('nan')), '.1f')} mm",
+            ]
+        )
     return _table(head, rows)
 
 
 def render_table(name: str) -> str:
-    """The rasterizer alone (benchmarks/render.py): median ms of device-synchronised calls, and gsplat's where measured."""
+    """The rasterizer alone (benchmarks/render.py): median ms of device-synchronised calls, and gsplat's where
+    measured."""
     d = _load(name)
-    head = ["case", "Gaussians", "cameras", "size", "mode", "one pass for all cameras", "ms", "as a CUDA graph",
-            "gsplat ms (measured in the same process; † the design brief's H100 figure)", "ours ÷ gsplat"]  # fmt: skip
+    head = [
+        "case",
+        "Gaussians",
+        "cameras",
+        "size",
+        "mode",
+        "one pass for all cameras",
+        "ms",
+        "as a CUDA graph",
+        "gsplat ms (measured in the same process; † the design brief's H100 figure)",
+        "ours ÷ gsplat",
+    ]
     rows = []
     for r in d["results"]:
         g = r.get("gsplat") if isinstance(r.get("gsplat"), dict) else {}
@@ -169,9 +239,20 @@ def render_table(name: str) -> str:
             gs_cell = _ms(r["gsplat_h100_ms"]) + " †"
         else:
             gs_cell = _ms(gs)
-        rows.append([r["name"], f"{r['gaussians']:,}", str(r["cameras"]), f"{r['width']}×{r['height']}", r["mode"],
-                     "yes" if r.get("batched", True) else "no (one call per camera)", _ms(r["ms"]["median"]),
-                     _ms((r.get("graph") or {}).get("ms", {}).get("median")), gs_cell, _f(ratio, ".2f")])  # fmt: skip
+        rows.append(
+            [
+                r["name"],
+                f"{r['gaussians']:,}",
+                str(r["cameras"]),
+                f"{r['width']}×{r['height']}",
+                r["mode"],
+                "yes" if r.get("batched", True) else "no (one call per camera)",
+                _ms(r["ms"]["median"]),
+                _ms((r.get("graph") or {}).get("ms", {}).get("median")),
+                gs_cell,
+                _f(ratio, ".2f"),
+            ]
+        )
     return _table(head, rows)
 
 
@@ -192,8 +273,14 @@ def decode_table(name: str) -> str:
 
 def targets_table(_name: str) -> str:
     """The quality targets per scene (CPU quality JSON of each scene), default preset medium at the last P-frame."""
-    head = ["scene", "ΔPSNR last (mean) vs static", "displacement recovered, last", "static drift, last", "codec − flow, mean / last",
-            "paper-medium ΔPSNR last (mean)"]  # fmt: skip
+    head = [
+        "scene",
+        "ΔPSNR last (mean) vs static",
+        "displacement recovered, last",
+        "static drift, last",
+        "codec − flow, mean / last",
+        "paper-medium ΔPSNR last (mean)",
+    ]
     rows = []
     for scene in ("tiny", "panoptic-like", "n3dv-like"):
         fname = f"bench_{scene}_cpu_quality.json"
@@ -204,13 +291,31 @@ def targets_table(_name: str) -> str:
             if not os.path.isfile(os.path.join(RESULTS, fname)):
                 continue
         by = {r["label"]: r for r in _load(fname)["rows"]}
-        m, f, pm = by.get("medium"), next((r for k, r in by.items() if k.startswith("flow")), None), by.get("paper-medium")
+        m, f, pm = (
+            by.get("medium"),
+            next((r for k, r in by.items() if k.startswith("flow")), None),
+            by.get("paper-medium"),
+        )
         if m is None:
             continue
-        dflow = "—" if f is None else f"{_f(m['delta_psnr'] - f['delta_psnr'], '+.2f')} / {_f(m['delta_psnr_last'] - f['delta_psnr_last'], '+.2f')} dB"
-        rows.append([scene + note, f"{_f(m.get('delta_psnr_last'), '+.2f')} ({_f(m.get('delta_psnr'), '+.2f')}) dB", _pct(m.get("displacement_recovered_last")),
-                     _f((m.get("motion_error_kinds_mm_last") or {}).get("static"), ".2f") + " mm", dflow,
-                     "—" if pm is None else f"{_f(pm.get('delta_psnr_last'), '+.2f')} ({_f(pm.get('delta_psnr'), '+.2f')}) dB"])  # fmt: skip
+        dflow = (
+            "—"
+            if f is None
+            else f"{_f(m['delta_psnr'] - f['delta_psnr'], '+.2f')} / "
+            f"{_f(m['delta_psnr_last'] - f['delta_psnr_last'], '+.2f')} dB"
+        )
+        rows.append(
+            [
+                scene + note,
+                f"{_f(m.get('delta_psnr_last'), '+.2f')} ({_f(m.get('delta_psnr'), '+.2f')}) dB",
+                _pct(m.get("displacement_recovered_last")),
+                _f((m.get("motion_error_kinds_mm_last") or {}).get("static"), ".2f") + " mm",
+                dflow,
+                "—"
+                if pm is None
+                else f"{_f(pm.get('delta_psnr_last'), '+.2f')} ({_f(pm.get('delta_psnr'), '+.2f')}) dB",
+            ]
+        )
     return _table(head, rows)
 
 
@@ -223,49 +328,110 @@ def _zoo_rows(d: dict):
 
 
 def zoo_scenes_table(name: str) -> str:
-    """The scenes of a zoo JSON (``python -m codgs_warp.bench --zoo``): rig, cameras, size, Gaussians, frames, what for."""
+    """The scenes of a zoo JSON (``python -m codgs_warp.bench --zoo``): rig, cameras, size, Gaussians, frames, what
+    for."""
     d = _load(name)
-    head = ["scene", "rig", "train / test cameras", "size", "Gaussians", "frames", "unit", f"run, s ({d.get('card', 'CPU')}, {d.get('cpu_count')} cores)",
-            "what it is for"]  # fmt: skip
+    head = [
+        "scene",
+        "rig",
+        "train / test cameras",
+        "size",
+        "Gaussians",
+        "frames",
+        "unit",
+        f"run, s ({d.get('card', 'CPU')}, {d.get('cpu_count')} cores)",
+        "what it is for",
+    ]
     rows = []
     for sc in d["scenes"]:
         unit = {1e-3: "mm", 1.0: "m", 1e3: "km"}.get(sc.get("length_scale", 1.0), f"×{sc.get('length_scale')}")
         note = sc["note"]
         if sc.get("fast_part"):
             note += f" (measured: {_f(sc['fast_part']['px_per_frame_max_view_median'], '.1f')} px per frame)"
-        rows.append([sc["scene"], sc["rig"], f"{sc['train_cameras']} / {sc['test_cameras']}", f"{sc['resolution'][0]}×{sc['resolution'][1]}",
-                     f"{sc['gaussians']:,}", str(sc["frames"]), unit, _f(sc.get("wall_s"), ".0f"), note])  # fmt: skip
+        rows.append(
+            [
+                sc["scene"],
+                sc["rig"],
+                f"{sc['train_cameras']} / {sc['test_cameras']}",
+                f"{sc['resolution'][0]}×{sc['resolution'][1]}",
+                f"{sc['gaussians']:,}",
+                str(sc["frames"]),
+                unit,
+                _f(sc.get("wall_s"), ".0f"),
+                note,
+            ]
+        )
     jobs = d.get("jobs", 1)
-    rows.append([f"all {len(d['scenes'])}", "", "", "", "", "", "", _f(d.get("wall_s"), ".0f"),
-                 f"the whole run: {', '.join(d['presets'])} and the baselines, {jobs} scene{'s' if jobs > 1 else ''} at a time, datasets cached"])  # fmt: skip
+    rows.append(
+        [
+            f"all {len(d['scenes'])}",
+            "",
+            "",
+            "",
+            "",
+            "",
+            "",
+            _f(d.get("wall_s"), ".0f"),
+            f"the whole run: {', '.join(d['presets'])} and the baselines, {jobs} scene{'s' if jobs > 1 else ''} at a "
+            "time, datasets cached",
+        ]
+    )
     return _table(head, rows)
 
 
 def zoo_table(name: str) -> str:
     """Per zoo scene, the flow baseline and each preset against the static keyframe on the held-out cameras."""
     d = _load(name)
-    head = ["scene", "method", "ΔPSNR last (mean)", "worst frame", "peak kept", "ΔSSIM mean", "moving error ÷ static", "static drift",
-            "codec − flow, last (mean)", f"update ms ({d.get('card', 'CPU')})"]  # fmt: skip
+    head = [
+        "scene",
+        "method",
+        "ΔPSNR last (mean)",
+        "worst frame",
+        "peak kept",
+        "ΔSSIM mean",
+        "moving error ÷ static",
+        "static drift",
+        "codec − flow, last (mean)",
+        f"update ms ({d.get('card', 'CPU')})",
+    ]
     rows = []
     for sc, r in _zoo_rows(d):
         z = r["zoo"]
         is_flow = r.get("method") in ("flow", "flow+photo")
         ms = r.get("ms", {})
         upd = sum(ms.get(s, 0.0) for s in ("depth", "lift", "voxels", "kabsch", "update", "photo"))
-        rows.append([sc["scene"], r["label"] if r.get("method") == "flow+photo" else ("flow (DIS, light)" if is_flow else r["label"]), f"{_f(z['delta_psnr_last'], '+.2f')} ({_f(z['delta_psnr'], '+.2f')}) dB",
-                     _f(z["worst_gain"], "+.2f"), _pct(z["peak_kept"]), _f(z["delta_ssim"], "+.4f"), _f(z["moving_error_ratio_last"], ".2f"),
-                     _f(z["static_drift_mm"], ".2f") + " mm",
-                     "—" if is_flow else f"{_f(z.get('codec_minus_flow_last'), '+.2f')} ({_f(z.get('codec_minus_flow'), '+.2f')}) dB",
-                     _f(upd, ".0f") + (f" + {_f(ms['flow'], '.0f')} flow" if ms.get("flow") else "")])  # fmt: skip
+        rows.append(
+            [
+                sc["scene"],
+                r["label"] if r.get("method") == "flow+photo" else ("flow (DIS, light)" if is_flow else r["label"]),
+                f"{_f(z['delta_psnr_last'], '+.2f')} ({_f(z['delta_psnr'], '+.2f')}) dB",
+                _f(z["worst_gain"], "+.2f"),
+                _pct(z["peak_kept"]),
+                _f(z["delta_ssim"], "+.4f"),
+                _f(z["moving_error_ratio_last"], ".2f"),
+                _f(z["static_drift_mm"], ".2f") + " mm",
+                "—"
+                if is_flow
+                else f"{_f(z.get('codec_minus_flow_last'), '+.2f')} ({_f(z.get('codec_minus_flow'), '+.2f')}) dB",
+                _f(upd, ".0f") + (f" + {_f(ms['flow'], '.0f')} flow" if ms.get("flow") else ""),
+            ]
+        )
     return _table(head, rows)
 
 
 def zoo_summary_table(name: str) -> str:
     """Median and worst scene of a zoo JSON per preset (and for the flow baseline)."""
     d = _load(name)
-    keys = [("delta_psnr_last", "ΔPSNR last", "+.2f"), ("delta_psnr", "ΔPSNR mean", "+.2f"), ("worst_gain", "worst frame", "+.2f"),
-            ("peak_kept", "peak kept", "%"), ("moving_error_ratio_last", "moving error ÷ static", ".2f"), ("static_drift_mm", "static drift, mm", ".2f"),
-            ("codec_minus_flow_last", "codec − flow, last", "+.2f"), ("codec_minus_flow_photo_last", "codec − flow+photo, last", "+.2f")]  # fmt: skip
+    keys = [
+        ("delta_psnr_last", "ΔPSNR last", "+.2f"),
+        ("delta_psnr", "ΔPSNR mean", "+.2f"),
+        ("worst_gain", "worst frame", "+.2f"),
+        ("peak_kept", "peak kept", "%"),
+        ("moving_error_ratio_last", "moving error ÷ static", ".2f"),
+        ("static_drift_mm", "static drift, mm", ".2f"),
+        ("codec_minus_flow_last", "codec − flow, last", "+.2f"),
+        ("codec_minus_flow_photo_last", "codec − flow+photo, last", "+.2f"),
+    ]
     head = ["method", "scenes"] + [f"{label}: median / worst" for _, label, _ in keys]
     rows = []
     for m, per in d["summary"].items():
@@ -290,8 +456,11 @@ TABLES = {
 
 def _register():
     for scene in ("panoptic-like", "n3dv-like", "tiny"):
-        for kind, fn, fname in (("quality", quality_table, f"bench_{scene}_cpu_quality.json"), ("sweep", sweep_table, f"sweep_{scene}_cpu_quality.json"),
-                                ("ladder", ladder_table, f"loss_ladder_{scene}.json")):  # fmt: skip
+        for kind, fn, fname in (
+            ("quality", quality_table, f"bench_{scene}_cpu_quality.json"),
+            ("sweep", sweep_table, f"sweep_{scene}_cpu_quality.json"),
+            ("ladder", ladder_table, f"loss_ladder_{scene}.json"),
+        ):
             TABLES[f"{kind}:{scene}"] = (fn, fname)
         for card in ("H100_80GB_HBM3", "H200"):
             TABLES[f"gpu:{scene}:{card}"] = (gpu_bench_table, f"bench_{scene}_{card}.json")
@@ -307,7 +476,9 @@ def _register():
 
 
 _register()
-_BLOCK = re.compile(r"(<!-- BEGIN generated: (?P<name>[^ ]+) -->\n)(?P<body>.*?)(<!-- END generated: (?P=name) -->)", re.S)
+_BLOCK = re.compile(
+    r"(<!-- BEGIN generated: (?P<name>[^ ]+) -->\n)(?P<body>.*?)(<!-- END generated: (?P=name) -->)", re.S
+)
 
 
 def render(text: str) -> tuple[str, list[str]]:
@@ -329,7 +500,9 @@ def render(text: str) -> tuple[str, list[str]]:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--check", action="store_true", help="exit 1 when the README's tables differ from the JSON (nothing written)")
+    p.add_argument(
+        "--check", action="store_true", help="exit 1 when the README's tables differ from the JSON (nothing written)"
+    )
     args = p.parse_args(argv)
     with open(README) as f:
         text = f.read()
@@ -342,7 +515,11 @@ def main(argv=None) -> int:
             return 1
         if new != text:
             changed = [m.group("name") for m in _BLOCK.finditer(text) if m.group(0) not in new]
-            print(f"readme_tables: README.md is out of date in {', '.join(changed) or 'some block'}; run python benchmarks/readme_tables.py", file=sys.stderr)
+            print(
+                f"readme_tables: README.md is out of date in {', '.join(changed) or 'some block'}; run python "
+                "benchmarks/readme_tables.py",
+                file=sys.stderr,
+            )
             return 1
         return 0
     if new != text:

@@ -108,7 +108,9 @@ def gsplat_arrays(g: Gaussians, rig: CameraRig, mode: str) -> dict:
     return {k: np.ascontiguousarray(v, dtype=np.float32) for k, v in out.items()}
 
 
-def gsplat_kwargs(tensors: dict, rig: CameraRig, mode: str, *, near: float, packed: bool, sh_degree: int | None) -> dict:
+def gsplat_kwargs(
+    tensors: dict, rig: CameraRig, mode: str, *, near: float, packed: bool, sh_degree: int | None
+) -> dict:
     """Keyword arguments of ``gsplat.rasterization`` (gsplat 1.5) for ``tensors`` (the arrays of
     :func:`gsplat_arrays`, as tensors): our conventions spelled in gsplat's options."""
     return dict(
@@ -158,7 +160,9 @@ def compare_to_gsplat(ours: dict, theirs: dict, limits: dict = AGREEMENT) -> dic
     da = np.abs(ours["alpha"].astype(np.float64) - theirs["alpha"])
     rep["alpha_mean_abs"] = float(da.mean())
     rep["alpha_p999_abs"] = float(np.percentile(da, 99.9))
-    ok &= rep["alpha_mean_abs"] <= limits["alpha_mean_abs_max"] and rep["alpha_p999_abs"] <= limits["alpha_p999_abs_max"]
+    ok &= (
+        rep["alpha_mean_abs"] <= limits["alpha_mean_abs_max"] and rep["alpha_p999_abs"] <= limits["alpha_p999_abs_max"]
+    )
     if ours.get("rgb") is not None and theirs.get("rgb") is not None:
         per_cam = [psnr_db(a, b) for a, b in zip(ours["rgb"], theirs["rgb"])]
         rep["rgb_psnr_db"] = psnr_db(ours["rgb"], theirs["rgb"])
@@ -171,7 +175,10 @@ def compare_to_gsplat(ours: dict, theirs: dict, limits: dict = AGREEMENT) -> dic
             dd = np.abs(ours["depth"][both].astype(np.float64) - theirs["depth"][both])
             rep["depth_median_abs_m"] = float(np.median(dd))
             rep["depth_within_1cm"] = float(np.mean(dd < 0.01))
-            ok &= rep["depth_median_abs_m"] <= limits["depth_median_abs_max_m"] and rep["depth_within_1cm"] >= limits["depth_within_1cm_min"]
+            ok &= (
+                rep["depth_median_abs_m"] <= limits["depth_median_abs_max_m"]
+                and rep["depth_within_1cm"] >= limits["depth_within_1cm_min"]
+            )
         else:
             ok = False
     for k, v in list(rep.items()):
@@ -224,8 +231,20 @@ class GsplatSide:
             tensors = dict(tensors, viewmats=tensors["viewmats"][cams], Ks=tensors["Ks"][cams])
         return self.rasterization(**gsplat_kwargs(tensors, rig, mode, near=near, packed=packed, sh_degree=sh_degree))
 
-    def run(self, g: Gaussians, rig: CameraRig, mode: str, *, near: float, ours: dict, ours_ms: float, runs: int,
-            warmup: int, loop: bool = False, graph_ms: float | None = None) -> dict:
+    def run(
+        self,
+        g: Gaussians,
+        rig: CameraRig,
+        mode: str,
+        *,
+        near: float,
+        ours: dict,
+        ours_ms: float,
+        runs: int,
+        warmup: int,
+        loop: bool = False,
+        graph_ms: float | None = None,
+    ) -> dict:
         """Check gsplat's render against ``ours`` (rgb / depth / alpha NumPy), then time it packed and unpacked.
 
         Returns the JSON entry: agreement, ``ms`` per packing, the faster one, ``ratio`` = ours / gsplat (and
@@ -233,20 +252,29 @@ class GsplatSide:
         t = self.prepare(g, rig, mode)
         sh_degree = g.sh_degree if mode != "depth" else None
         C = len(rig)
-        res: dict = {"version": self.version, "render_mode": GSPLAT_MODES[mode], "call": "loop over cameras" if loop else "batched"}
+        res: dict = {
+            "version": self.version,
+            "render_mode": GSPLAT_MODES[mode],
+            "call": "loop over cameras" if loop else "batched",
+        }
         timings = {}
         for packed in (True, False):
             if loop:
+
                 def fn(packed=packed):
                     for c in range(C):
                         self.call(t, rig, mode, near=near, packed=packed, sh_degree=sh_degree, cams=slice(c, c + 1))
             else:
+
                 def fn(packed=packed):
                     self.call(t, rig, mode, near=near, packed=packed, sh_degree=sh_degree)
+
             if not loop:
                 colors, alphas, _ = self.call(t, rig, mode, near=near, packed=packed, sh_degree=sh_degree)
                 self.synchronize()
-                res[f"agreement_packed_{str(packed).lower()}"] = compare_to_gsplat(ours, gsplat_images(self.to_numpy(colors), self.to_numpy(alphas), mode))
+                res[f"agreement_packed_{str(packed).lower()}"] = compare_to_gsplat(
+                    ours, gsplat_images(self.to_numpy(colors), self.to_numpy(alphas), mode)
+                )
                 del colors, alphas
             timings["packed" if packed else "unpacked"] = _time_host(fn, self.synchronize, runs, warmup)
         res["ms"] = timings
@@ -267,8 +295,13 @@ def torch_side() -> GsplatSide:
     import torch
 
     dev = torch.device("cuda:0")
-    return GsplatSide(gsplat.rasterization, lambda a: torch.from_numpy(a).to(dev), lambda x: x.detach().float().cpu().numpy(),
-                      torch.cuda.synchronize, version=getattr(gsplat, "__version__", None))
+    return GsplatSide(
+        gsplat.rasterization,
+        lambda a: torch.from_numpy(a).to(dev),
+        lambda x: x.detach().float().cpu().numpy(),
+        torch.cuda.synchronize,
+        version=getattr(gsplat, "__version__", None),
+    )
 
 
 def _time_host(fn, synchronize, runs, warmup):
@@ -283,16 +316,24 @@ def _time_host(fn, synchronize, runs, warmup):
         synchronize()
         ts.append((time.perf_counter() - t0) * 1e3)
     ts = np.array(ts)
-    return {"median": float(np.median(ts)), "p10": float(np.percentile(ts, 10)), "p90": float(np.percentile(ts, 90)), "min": float(ts.min()), "runs": int(runs)}
+    return {
+        "median": float(np.median(ts)),
+        "p10": float(np.percentile(ts, 10)),
+        "p90": float(np.percentile(ts, 90)),
+        "min": float(ts.min()),
+        "runs": int(runs),
+    }
 
 
 def our_images(ras: Rasterizer, g: Gaussians, rig: CameraRig, mode: str) -> dict:
     """Our render as NumPy (rgb [C,H,W,3] | None, depth [C,H,W] | None, alpha [C,H,W])."""
     out = ras.render(g, rig, mode=mode)
     C, H, W = len(rig), rig.height, rig.width
-    return {"rgb": None if out.rgb is None else out.rgb.numpy().reshape(C, H, W, 3),
-            "depth": None if out.depth is None else out.depth.numpy().reshape(C, H, W),
-            "alpha": out.alpha.numpy().reshape(C, H, W)}
+    return {
+        "rgb": None if out.rgb is None else out.rgb.numpy().reshape(C, H, W, 3),
+        "depth": None if out.depth is None else out.depth.numpy().reshape(C, H, W),
+        "alpha": out.alpha.numpy().reshape(C, H, W),
+    }
 
 
 # ---------------------------------------------------------------------------------------------- scenes
@@ -305,7 +346,8 @@ def _frame(normals):
 
 
 def capture_scene(n: int, *, wall: bool, seed: int = 0, device=None) -> Gaussians:
-    """``n`` surface Gaussians: floor disc (r 2.5 m), 4 cylinders (r 0.2 m, 1.7 m tall), 3 boxes, optional 9 x 4 m wall."""
+    """``n`` surface Gaussians: floor disc (r 2.5 m), 4 cylinders (r 0.2 m, 1.7 m tall), 3 boxes, optional 9 x 4 m
+    wall."""
     rng = np.random.default_rng(seed)
     surfaces = []  # (area, sampler(k) -> (points, normals))
 
@@ -316,13 +358,16 @@ def capture_scene(n: int, *, wall: bool, seed: int = 0, device=None) -> Gaussian
 
     surfaces.append((np.pi * 2.5**2, floor))
     for cx, cz in [(-1.0, -0.5), (0.6, -0.8), (0.2, 0.9), (-0.9, 1.0)]:
+
         def cyl(k, cx=cx, cz=cz):
             a = rng.uniform(0, 2 * np.pi, k)
             y = rng.uniform(0, 1.7, k)
             nrm = np.stack([np.cos(a), np.zeros(k), np.sin(a)], 1)
             return np.stack([cx + 0.2 * nrm[:, 0], y, cz + 0.2 * nrm[:, 2]], 1), nrm
+
         surfaces.append((2 * np.pi * 0.2 * 1.7, cyl))
     for cx, cz, h in [(1.3, 0.3, 0.5), (-0.3, 0.1, 0.8), (1.0, 1.4, 0.4)]:
+
         def box(k, cx=cx, cz=cz, h=h):
             face = rng.integers(0, 5, k)  # 4 sides + top
             u, v = rng.uniform(-0.25, 0.25, k), rng.uniform(0, h, k)
@@ -338,10 +383,15 @@ def capture_scene(n: int, *, wall: bool, seed: int = 0, device=None) -> Gaussian
             nrm[m, 1] = 1
             p[m] = np.stack([u[m], np.full(m.sum(), h), rng.uniform(-0.25, 0.25, m.sum())], 1)
             return p + [cx, 0.0, cz], nrm
+
         surfaces.append((4 * 0.5 * h + 0.25, box))
     if wall:
+
         def back(k):
-            return np.stack([rng.uniform(-4.5, 4.5, k), rng.uniform(0, 4.0, k), np.full(k, 2.5)], 1), np.tile([0.0, 0.0, -1.0], (k, 1))
+            return np.stack([rng.uniform(-4.5, 4.5, k), rng.uniform(0, 4.0, k), np.full(k, 2.5)], 1), np.tile(
+                [0.0, 0.0, -1.0], (k, 1)
+            )
+
         surfaces.append((36.0, back))
     areas = np.array([s[0] for s in surfaces])
     counts = np.floor(n * areas / areas.sum()).astype(int)
@@ -357,7 +407,9 @@ def capture_scene(n: int, *, wall: bool, seed: int = 0, device=None) -> Gaussian
     sh = np.zeros((n, 16, 3), np.float32)
     sh[:, 0] = rgb_to_sh(base)
     sh[:, 1:] = rng.normal(0, 0.05, (n, 15, 3))
-    return Gaussians.from_arrays(means=means, quats=quats, scales=scales, opacities=rng.uniform(0.5, 1.0, n), sh=sh, device=device)
+    return Gaussians.from_arrays(
+        means=means, quats=quats, scales=scales, opacities=rng.uniform(0.5, 1.0, n), sh=sh, device=device
+    )
 
 
 def dome_rig(C, W, H, *, radius=5.0, focal=0.8) -> CameraRig:
@@ -367,7 +419,9 @@ def dome_rig(C, W, H, *, radius=5.0, focal=0.8) -> CameraRig:
     for c in range(C):
         a = 2 * np.pi * c / C
         el = np.radians(10 + 25 * ((c * 7) % 5) / 4)
-        eye = np.array([0.0, 0.9, 0.0]) + radius * np.array([np.cos(el) * np.cos(a), np.sin(el), np.cos(el) * np.sin(a)])
+        eye = np.array([0.0, 0.9, 0.0]) + radius * np.array(
+            [np.cos(el) * np.cos(a), np.sin(el), np.cos(el) * np.sin(a)]
+        )
         Vs.append(look_at_viewmat(eye, (0.0, 0.9, 0.0), up=(0.0, 1.0, 0.0)))
     return CameraRig.from_arrays(Ks=np.stack([K] * C), viewmats=np.stack(Vs), width=W, height=H)
 
@@ -379,7 +433,9 @@ def forward_rig(C, W, H, *, radius=5.0, focal=0.6) -> CameraRig:
     for c in range(C):
         a = np.radians(-25 + 50 * c / max(C - 1, 1))
         el = np.radians(5 + 6 * ((c * 3) % 4) / 3)
-        eye = np.array([0.0, 0.9, 0.0]) + radius * np.array([np.sin(a) * np.cos(el), np.sin(el), -np.cos(a) * np.cos(el)])
+        eye = np.array([0.0, 0.9, 0.0]) + radius * np.array(
+            [np.sin(a) * np.cos(el), np.sin(el), -np.cos(a) * np.cos(el)]
+        )
         Vs.append(look_at_viewmat(eye, (0.0, 0.9, 0.0), up=(0.0, 1.0, 0.0)))
     return CameraRig.from_arrays(Ks=np.stack([K] * C), viewmats=np.stack(Vs), width=W, height=H)
 
@@ -390,11 +446,14 @@ def _numpy_project(g: Gaussians, K, V, W, H, near=0.01):
     means, q = g.means_numpy().astype(np.float64), g.quats_numpy().astype(np.float64)
     q = q / np.linalg.norm(q, axis=1, keepdims=True)
     w, x, y, z = q.T
-    Rq = np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
-    ], 1)
+    Rq = np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+            np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+            np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        1,
+    )
     M = Rq * np.exp(g.log_scales.numpy().astype(np.float64))[:, None, :]
     R, t = V[:3, :3], V[:3, 3]
     p = means @ R.T + t
@@ -486,8 +545,12 @@ def validate(ras: Rasterizer, g: Gaussians, rig: CameraRig, mode: str, rng) -> d
     for c in sorted({0, len(rig) - 1}):
         P = _numpy_project(g, rig.Ks[c], rig.viewmats[c], rig.width, rig.height)
         hits = np.argwhere(alpha[c] > 0.05)
-        pix = np.concatenate([hits[rng.choice(len(hits), min(24, len(hits)), replace=False)] if len(hits) else np.zeros((0, 2), int),
-                              np.stack([rng.integers(0, rig.height, 8), rng.integers(0, rig.width, 8)], 1)])
+        pix = np.concatenate(
+            [
+                hits[rng.choice(len(hits), min(24, len(hits)), replace=False)] if len(hits) else np.zeros((0, 2), int),
+                np.stack([rng.integers(0, rig.height, 8), rng.integers(0, rig.width, 8)], 1),
+            ]
+        )
         for i, j in pix:
             dz, a = _numpy_pixel(P, int(i), int(j))
             da.append(abs(a - alpha[c, i, j]))
@@ -498,7 +561,11 @@ def validate(ras: Rasterizer, g: Gaussians, rig: CameraRig, mode: str, rng) -> d
     report["numpy_alpha_abs_p50_max"] = [float(np.median(da)), float(da.max())]
     if dd.size:
         report["numpy_depth_abs_p50_max_m"] = [float(np.median(dd)), float(dd.max())]
-    if np.median(da) > 1e-4 or np.mean(da < 0.02) < 0.95 or (dd.size and (np.median(dd) > 1e-3 or np.mean(dd < 0.05) < 0.95)):
+    if (
+        np.median(da) > 1e-4
+        or np.mean(da < 0.02) < 0.95
+        or (dd.size and (np.median(dd) > 1e-3 or np.mean(dd < 0.05) < 0.95))
+    ):
         raise RuntimeError(f"validation: disagreement with the numpy reference: {report}")
     return report
 
@@ -515,10 +582,18 @@ def _time(fn, device, runs, warmup):
         wp.synchronize_device(device)
         ts.append((time.perf_counter() - t0) * 1e3)
     ts = np.array(ts)
-    return {"median": float(np.median(ts)), "p10": float(np.percentile(ts, 10)), "p90": float(np.percentile(ts, 90)), "min": float(ts.min()), "runs": int(runs)}
+    return {
+        "median": float(np.median(ts)),
+        "p10": float(np.percentile(ts, 10)),
+        "p90": float(np.percentile(ts, 90)),
+        "min": float(ts.min()),
+        "runs": int(runs),
+    }
 
 
-def run_config(name, g, rig, mode, device, runs, warmup, rng, *, loop=False, graph=True, gsplat: GsplatSide | None = None):
+def run_config(
+    name, g, rig, mode, device, runs, warmup, rng, *, loop=False, graph=True, gsplat: GsplatSide | None = None
+):
     C, W, H, N = len(rig), rig.width, rig.height, g.count
     ras = Rasterizer(device)
     res = {"name": name, "gaussians": N, "cameras": C, "width": W, "height": H, "mode": mode, "batched": not loop}
@@ -534,8 +609,10 @@ def run_config(name, g, rig, mode, device, runs, warmup, rng, *, loop=False, gra
             for s, a in zip(singles, arrays):
                 ras.render(g, s, mode=mode, camera_arrays=a)
     else:
+
         def fn():
             ras.render(g, rig, mode=mode, camera_arrays=cam_arrays)
+
     res["ms"] = _time(fn, device, runs, warmup)
     res["gaussian_pixels_per_s"] = N * C * W * H / (res["ms"]["median"] * 1e-3)
     res["gsplat_h100_ms"] = GSPLAT_H100_MS.get(name)
@@ -554,8 +631,18 @@ def run_config(name, g, rig, mode, device, runs, warmup, rng, *, loop=False, gra
     if gsplat is not None:
         try:
             gms = res.get("graph", {}).get("ms", {}).get("median")
-            res["gsplat"] = gsplat.run(g, rig, mode, near=ras.near, ours=our_images(ras, g, rig, mode), ours_ms=res["ms"]["median"],
-                                       runs=runs, warmup=warmup, loop=loop, graph_ms=gms)
+            res["gsplat"] = gsplat.run(
+                g,
+                rig,
+                mode,
+                near=ras.near,
+                ours=our_images(ras, g, rig, mode),
+                ours_ms=res["ms"]["median"],
+                runs=runs,
+                warmup=warmup,
+                loop=loop,
+                graph_ms=gms,
+            )
         except Exception as e:  # noqa: BLE001 - the comparison must not cost the run its own numbers
             res["gsplat"] = {"error": f"{type(e).__name__}: {e}"}
     return res
@@ -577,11 +664,24 @@ def run_samples(name, g, rig, device, runs, warmup):
     wcam = wp.array(cams, dtype=wp.int32, device=device)
     out = ras.sample_depth(g, rig, wpts, wcam)
     ii, jj = (pts_all[:, 1] - 0.5).astype(int), (pts_all[:, 0] - 0.5).astype(int)
-    err = max(float(np.abs(out.depth.numpy() - ref_d[cams, ii, jj]).max()), float(np.abs(out.alpha.numpy() - ref_a[cams, ii, jj]).max()))
+    err = max(
+        float(np.abs(out.depth.numpy() - ref_d[cams, ii, jj]).max()),
+        float(np.abs(out.alpha.numpy() - ref_a[cams, ii, jj]).max()),
+    )
     if err > 1e-5:
         raise RuntimeError(f"validation: sample_depth differs from the depth render at pixel centres by {err}")
-    res = {"name": name, "gaussians": N, "cameras": C, "width": W, "height": H, "mode": "sample_depth", "points": int(len(cams)),
-           "validation": {"sample_vs_render_max_abs": err}, "intersections": ras.intersection_count(), "capacity": ras.capacity}
+    res = {
+        "name": name,
+        "gaussians": N,
+        "cameras": C,
+        "width": W,
+        "height": H,
+        "mode": "sample_depth",
+        "points": int(len(cams)),
+        "validation": {"sample_vs_render_max_abs": err},
+        "intersections": ras.intersection_count(),
+        "capacity": ras.capacity,
+    }
     cam_arrays = rig.warp_arrays(device)
     res["ms"] = _time(lambda: ras.sample_depth(g, rig, wpts, wcam, camera_arrays=cam_arrays), device, runs, warmup)
     res["gaussian_pixels_per_s"] = N * len(cams) / (res["ms"]["median"] * 1e-3)
@@ -619,10 +719,18 @@ def _graph(g, rig, mode, device, cam_arrays, eager: Rasterizer, runs, warmup):
 
 def versions(device) -> dict:
     d = wp.get_device(device)
-    info = {"python": platform.python_version(), "warp": wp.__version__, "numpy": np.__version__, "codgs_warp": codgs_warp.__version__, "platform": platform.platform()}
+    info = {
+        "python": platform.python_version(),
+        "warp": wp.__version__,
+        "numpy": np.__version__,
+        "codgs_warp": codgs_warp.__version__,
+        "platform": platform.platform(),
+    }
     dev = {"name": d.name, "alias": d.alias, "is_cuda": d.is_cuda}
     if d.is_cuda:
-        dev.update(arch=d.arch, sm_count=getattr(d, "sm_count", None), total_memory_gib=round(d.total_memory / 2**30, 1))
+        dev.update(
+            arch=d.arch, sm_count=getattr(d, "sm_count", None), total_memory_gib=round(d.total_memory / 2**30, 1)
+        )
         dev["mempool"] = d.is_mempool_enabled
         for key, fn in (("cuda_driver", wp.get_cuda_driver_version), ("cuda_toolkit", wp.get_cuda_toolkit_version)):
             v = fn()
@@ -635,13 +743,25 @@ def versions(device) -> dict:
 
 def write_doc(args, device, results, gsplat_note, *, final: bool) -> dict:
     """The JSON document of the configurations done so far (``complete``: all of them), written to ``--json``."""
-    doc = {"benchmark": "render", "command": " ".join(sys.argv), "quick": bool(args.quick), "complete": bool(final),
-           "timestamp": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"), **versions(device), "results": results}
+    doc = {
+        "benchmark": "render",
+        "command": " ".join(sys.argv),
+        "quick": bool(args.quick),
+        "complete": bool(final),
+        "timestamp": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        **versions(device),
+        "results": results,
+    }
     if args.gsplat:
         ran = [r for r in results if "gsplat" in r and "error" not in r["gsplat"]]
-        doc["gsplat"] = {"ran": bool(ran), "version": next((r["gsplat"]["version"] for r in ran), None), "skipped": gsplat_note,
-                         "agreement_limits": AGREEMENT, "ratios": {r["name"]: r["gsplat"]["ratio"] for r in ran},
-                         "agree": {r["name"]: r["gsplat"]["agree"] for r in ran if "agree" in r["gsplat"]}}
+        doc["gsplat"] = {
+            "ran": bool(ran),
+            "version": next((r["gsplat"]["version"] for r in ran), None),
+            "skipped": gsplat_note,
+            "agreement_limits": AGREEMENT,
+            "ratios": {r["name"]: r["gsplat"]["ratio"] for r in ran},
+            "agree": {r["name"]: r["gsplat"]["agree"] for r in ran if "agree" in r["gsplat"]},
+        }
     if args.json:
         os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
         tmp = args.json + ".part"
@@ -662,8 +782,12 @@ def main(argv=None) -> int:
     ap.add_argument("--warmup", type=int, default=3)
     ap.add_argument("--only", default=None, help="comma-separated configuration names")
     ap.add_argument("--no-graph", action="store_true", help="skip the CUDA-graph replay measurement")
-    ap.add_argument("--gsplat", action="store_true", help="also render and time gsplat (torch + CUDA + gsplat) on the same "
-                    "scenes and cameras, check the images agree and report ours / gsplat; skipped with a message where absent")
+    ap.add_argument(
+        "--gsplat",
+        action="store_true",
+        help="also render and time gsplat (torch + CUDA + gsplat) on the same "
+        "scenes and cameras, check the images agree and report ours / gsplat; skipped with a message where absent",
+    )
     args = ap.parse_args(argv)
     wp.config.log_level = wp.LOG_WARNING
     wp.init()
@@ -686,7 +810,13 @@ def main(argv=None) -> int:
         ("panoptic_depth27", g_pan, rig_pan, "depth", False),
         ("panoptic_depth27_loop", g_pan, rig_pan, "depth", True),
         ("panoptic_rgbdepth27", g_pan, rig_pan, "rgb+depth", False),
-        ("panoptic_rgb4", g_pan, rig_pan.subset(range(0, pan["C"], max(1, pan["C"] // pan["C4"]))[: pan["C4"]]), "rgb", False),
+        (
+            "panoptic_rgb4",
+            g_pan,
+            rig_pan.subset(range(0, pan["C"], max(1, pan["C"] // pan["C4"]))[: pan["C4"]]),
+            "rgb",
+            False,
+        ),
         ("n3dv_depth19", g_n3, rig_n3, "depth", False),
         ("panoptic_samples27", g_pan, rig_pan, "samples", False),
     ]
@@ -706,25 +836,39 @@ def main(argv=None) -> int:
         if mode == "samples":
             r = run_samples(name, g, rig, device, runs, args.warmup)
         else:
-            r = run_config(name, g, rig, mode, device, runs, args.warmup, rng, loop=loop, graph=not args.no_graph, gsplat=gs)
+            r = run_config(
+                name, g, rig, mode, device, runs, args.warmup, rng, loop=loop, graph=not args.no_graph, gsplat=gs
+            )
         results.append(r)
         gr = r.get("graph", {})
         gtxt = f", graph {gr['ms']['median']:.3f} ms" if "ms" in gr else (f", graph: {gr['error']}" if gr else "")
         st = " ".join(f"{k} {v:.3f}" for k, v in r.get("stage_ms_median", {}).items())
-        print(f"{name:22s} N={r['gaussians']} C={r['cameras']} {r['width']}x{r['height']} {mode:9s} "
-              f"{r['ms']['median']:.3f} ms (p10 {r['ms']['p10']:.3f}, p90 {r['ms']['p90']:.3f}) "
-              f"{r['gaussian_pixels_per_s']:.3g} G*px/s, {r['intersections']} isects{gtxt}")
+        print(
+            f"{name:22s} N={r['gaussians']} C={r['cameras']} {r['width']}x{r['height']} {mode:9s} "
+            f"{r['ms']['median']:.3f} ms (p10 {r['ms']['p10']:.3f}, p90 {r['ms']['p90']:.3f}) "
+            f"{r['gaussian_pixels_per_s']:.3g} G*px/s, {r['intersections']} isects{gtxt}"
+        )
         if st:
             print(f"{'':22s} stages ms: {st}")
         gsr = r.get("gsplat")
         if gsr:
             if "error" in gsr:
                 print(f"{'':22s} gsplat: error: {gsr['error']}; no gsplat for the remaining configurations")
-                gs, gsplat_note = None, f"failed at {name}: {gsr['error']}"  # e.g. its CUDA did not compile: do not retry
+                gs, gsplat_note = (
+                    None,
+                    f"failed at {name}: {gsr['error']}",
+                )  # e.g. its CUDA did not compile: do not retry
             else:
-                agree = "" if "agree" not in gsr else ("images agree" if gsr["agree"] else "IMAGES DISAGREE (see agreement_* in the JSON)")
-                print(f"{'':22s} gsplat {gsr['best_ms']:.3f} ms ({gsr['best']}); ours / gsplat = {gsr['ratio']:.2f}"
-                      + (f", graph / gsplat = {gsr['ratio_graph']:.2f}" if "ratio_graph" in gsr else "") + (f"; {agree}" if agree else ""))
+                agree = (
+                    ""
+                    if "agree" not in gsr
+                    else ("images agree" if gsr["agree"] else "IMAGES DISAGREE (see agreement_* in the JSON)")
+                )
+                print(
+                    f"{'':22s} gsplat {gsr['best_ms']:.3f} ms ({gsr['best']}); ours / gsplat = {gsr['ratio']:.2f}"
+                    + (f", graph / gsplat = {gsr['ratio_graph']:.2f}" if "ratio_graph" in gsr else "")
+                    + (f"; {agree}" if agree else "")
+                )
         write_doc(args, device, results, gsplat_note, final=False)  # a run stopped by a time limit keeps the rows done
     write_doc(args, device, results, gsplat_note, final=True)
     if args.json:

@@ -7,7 +7,8 @@ Public names are imported lazily from the module that defines them (one import p
     out = cw.render(g, rig, mode="rgb+depth")
 
 Sub-packages: ``codgs_warp.codec`` (H.264 encode / motion vectors), ``codgs_warp.io`` (dataset layouts),
-``codgs_warp.synth`` (synthetic scenes), ``codgs_warp.metrics``, ``codgs_warp.viz``, ``codgs_warp.benchmark``; the command
+``codgs_warp.synth`` (synthetic scenes), ``codgs_warp.metrics``, ``codgs_warp.viz``, ``codgs_warp.benchmark``; the
+command
 line is ``codgs_warp.cli`` (on top: the library never imports it).
 """
 
@@ -36,7 +37,9 @@ def _source_tree_kernels() -> None:
     init = os.path.join(os.path.dirname(here), "kernels", "__init__.py")
     if not os.path.isfile(init):
         return
-    spec = importlib.util.spec_from_file_location("codgs_warp.kernels", init, submodule_search_locations=[os.path.dirname(init)])
+    spec = importlib.util.spec_from_file_location(
+        "codgs_warp.kernels", init, submodule_search_locations=[os.path.dirname(init)]
+    )
     module = importlib.util.module_from_spec(spec)
     sys.modules["codgs_warp.kernels"] = module
     spec.loader.exec_module(module)

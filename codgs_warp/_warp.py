@@ -31,11 +31,17 @@ def get_device(device=None):
         have = [d.alias for d in wp.get_devices()]
         if device not in have and device != "cuda":
             if device.startswith("cuda") and not wp.is_cuda_available():
-                raise ValueError(f"device {device!r}: no CUDA device was found (no NVIDIA driver or GPU visible to Warp); devices here: "
-                                 f"{', '.join(have)} (use --device cpu)")
+                raise ValueError(
+                    f"device {device!r}: no CUDA device was found (no NVIDIA driver or GPU visible to Warp); devices "
+                    "here: "
+                    f"{', '.join(have)} (use --device cpu)"
+                )
             raise ValueError(f"device {device!r}: no such device; devices here: {', '.join(have)}")
         if device == "cuda" and not wp.is_cuda_available():
-            raise ValueError(f"device 'cuda': no CUDA device was found (no NVIDIA driver or GPU visible to Warp); devices here: {', '.join(have)}")
+            raise ValueError(
+                "device 'cuda': no CUDA device was found (no NVIDIA driver or GPU visible to Warp); devices here: "
+                f"{', '.join(have)}"
+            )
     return wp.get_device(device)
 
 

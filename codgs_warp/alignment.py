@@ -28,7 +28,15 @@ from typing import Sequence
 
 import numpy as np
 
-__all__ = ["AlignmentReport", "check_alignment", "first_frames", "noise_sigma", "DEFAULT_MIN_PSNR", "COLOUR_SHARE", "STRUCTURE_SHARE"]
+__all__ = [
+    "AlignmentReport",
+    "check_alignment",
+    "first_frames",
+    "noise_sigma",
+    "DEFAULT_MIN_PSNR",
+    "COLOUR_SHARE",
+    "STRUCTURE_SHARE",
+]
 
 DEFAULT_MIN_PSNR = None
 """No fixed threshold: by default the PSNR threshold of each camera is derived from its frame (module doc)."""
@@ -95,9 +103,13 @@ class AlignmentReport:
         sig = float(np.mean(self.noise_sigma_per_camera)) if self.noise_sigma_per_camera else float("nan")
         flat = float(np.mean(self.flat_psnr_per_camera)) if self.flat_psnr_per_camera else float("nan")
         noise = float(np.mean(self.noise_psnr_per_camera)) if self.noise_psnr_per_camera else float("nan")
-        return (f"colour: PSNR >= {self.threshold:.1f} dB, a quarter of the way from the frames' mean colour ({flat:.1f} dB) to their "
-                f"noise floor ({noise:.1f} dB: noise sigma {sig:.2f} levels, at most the codec's {CODEC_FLOOR_DB:g} dB); structure: gradient correlation with the camera's own frame "
-                f"at least halfway from the best wrong camera's to the noise floor's")
+        return (
+            f"colour: PSNR >= {self.threshold:.1f} dB, a quarter of the way from the frames' mean colour ({flat:.1f} "
+            "dB) to their "
+            f"noise floor ({noise:.1f} dB: noise sigma {sig:.2f} levels, at most the codec's {CODEC_FLOOR_DB:g} dB); "
+            "structure: gradient correlation with the camera's own frame "
+            f"at least halfway from the best wrong camera's to the noise floor's"
+        )
 
     def failures(self, limit: int = 4) -> str:
         """The failing cameras (up to ``limit``) with their figures and what they needed, "; "-separated."""
@@ -106,8 +118,11 @@ class AlignmentReport:
             c = self.names.index(n)
             bits = []
             if "structure" in why:
-                bits.append(f"structure {self.structure_per_camera[c]:.2f} (best wrong camera {self.structure_wrong_per_camera[c]:.2f}, "
-                            f"needs {self.structure_needed_per_camera[c]:.2f})")
+                bits.append(
+                    f"structure {self.structure_per_camera[c]:.2f} (best wrong camera "
+                    f"{self.structure_wrong_per_camera[c]:.2f}, "
+                    f"needs {self.structure_needed_per_camera[c]:.2f})"
+                )
             if "colour" in why:
                 bits.append(f"PSNR {self.psnr_per_camera[c]:.1f} dB (needs {self.threshold_per_camera[c]:.1f})")
             parts.append(f"{n}: " + ", ".join(bits))
@@ -116,25 +131,36 @@ class AlignmentReport:
 
     def message(self) -> str:
         """One paragraph: the failing cameras with their figures and thresholds, and the likely causes."""
-        head = (f"alignment check failed: the keyframe rendered at the train cameras does not match their decoded frame {self.frame} "
-                f"({self.psnr:.1f} dB PSNR, mean over {len(self.names)} cameras; {len(self.failed)} fail: {self.failures()}). "
-                f"Thresholds from the data: {self.rule()}")
+        head = (
+            "alignment check failed: the keyframe rendered at the train cameras does not match their decoded frame "
+            f"{self.frame} "
+            f"({self.psnr:.1f} dB PSNR, mean over {len(self.names)} cameras; {len(self.failed)} fail: "
+            f"{self.failures()}). "
+            f"Thresholds from the data: {self.rule()}"
+        )
         if not self.causes:
             return head
         return head + ". Likely causes: " + " ".join(f"({k}) {c}" for k, c in enumerate(self.causes, 1))
 
     def to_dict(self) -> dict:
-        return {"frame": self.frame, "ok": self.ok, "psnr": _num(self.psnr), "threshold": _num(self.threshold),
-                "cameras": list(self.names), "psnr_per_camera": [_num(v) for v in self.psnr_per_camera],
-                "coverage_per_camera": [_num(v) for v in self.coverage_per_camera], "causes": list(self.causes),
-                "threshold_per_camera": [_num(v) for v in self.threshold_per_camera],
-                "noise_sigma_per_camera": [_num(v) for v in self.noise_sigma_per_camera],
-                "noise_psnr_per_camera": [_num(v) for v in self.noise_psnr_per_camera],
-                "flat_psnr_per_camera": [_num(v) for v in self.flat_psnr_per_camera],
-                "structure_per_camera": [_num(v) for v in self.structure_per_camera],
-                "structure_wrong_per_camera": [_num(v) for v in self.structure_wrong_per_camera],
-                "structure_needed_per_camera": [_num(v) for v in self.structure_needed_per_camera],
-                "failed": {k: list(v) for k, v in self.failed.items()}}
+        return {
+            "frame": self.frame,
+            "ok": self.ok,
+            "psnr": _num(self.psnr),
+            "threshold": _num(self.threshold),
+            "cameras": list(self.names),
+            "psnr_per_camera": [_num(v) for v in self.psnr_per_camera],
+            "coverage_per_camera": [_num(v) for v in self.coverage_per_camera],
+            "causes": list(self.causes),
+            "threshold_per_camera": [_num(v) for v in self.threshold_per_camera],
+            "noise_sigma_per_camera": [_num(v) for v in self.noise_sigma_per_camera],
+            "noise_psnr_per_camera": [_num(v) for v in self.noise_psnr_per_camera],
+            "flat_psnr_per_camera": [_num(v) for v in self.flat_psnr_per_camera],
+            "structure_per_camera": [_num(v) for v in self.structure_per_camera],
+            "structure_wrong_per_camera": [_num(v) for v in self.structure_wrong_per_camera],
+            "structure_needed_per_camera": [_num(v) for v in self.structure_needed_per_camera],
+            "failed": {k: list(v) for k, v in self.failed.items()},
+        }
 
 
 def _num(v):
@@ -188,8 +214,17 @@ def noise_sigma(image: np.ndarray) -> float:
     if H < 3 or W < 3:
         return 0.0
     # mask [[1,-2,1],[-2,4,-2],[1,-2,1]], valid part only
-    r = (x[:-2, :-2] - 2 * x[:-2, 1:-1] + x[:-2, 2:] - 2 * x[1:-1, :-2] + 4 * x[1:-1, 1:-1] - 2 * x[1:-1, 2:]
-         + x[2:, :-2] - 2 * x[2:, 1:-1] + x[2:, 2:])
+    r = (
+        x[:-2, :-2]
+        - 2 * x[:-2, 1:-1]
+        + x[:-2, 2:]
+        - 2 * x[1:-1, :-2]
+        + 4 * x[1:-1, 1:-1]
+        - 2 * x[1:-1, 2:]
+        + x[2:, :-2]
+        - 2 * x[2:, 1:-1]
+        + x[2:, 2:]
+    )
     sig = math.sqrt(math.pi / 2.0) * np.abs(r).reshape(-1, x.shape[2]).mean(0) / 6.0
     return float(np.median(sig))
 
@@ -206,8 +241,17 @@ def _correlation(a: np.ndarray, b: np.ndarray) -> float:
     return float((a * b).sum() / den) if den > 0 else 0.0
 
 
-def check_alignment(gaussians, rig, images: np.ndarray, *, background=(0.0, 0.0, 0.0), min_psnr: float | None = DEFAULT_MIN_PSNR,
-                    rasterizer=None, training_cameras: dict | None = None, frame: int = 0) -> AlignmentReport:
+def check_alignment(
+    gaussians,
+    rig,
+    images: np.ndarray,
+    *,
+    background=(0.0, 0.0, 0.0),
+    min_psnr: float | None = DEFAULT_MIN_PSNR,
+    rasterizer=None,
+    training_cameras: dict | None = None,
+    frame: int = 0,
+) -> AlignmentReport:
     """Render ``gaussians`` at every camera of ``rig`` and compare with ``images`` (the module doc says how).
 
     Args:
@@ -217,7 +261,8 @@ def check_alignment(gaussians, rig, images: np.ndarray, *, background=(0.0, 0.0,
         background: RGB in [0,1] of the dataset.
         min_psnr: a fixed PSNR threshold, dB, instead of the one derived from each frame (None).
         rasterizer: a :class:`~codgs_warp.rendering.Rasterizer` to reuse (None: a new one on the keyframe's device).
-        training_cameras: the cameras the keyframe was trained with, as :func:`codgs_warp.io.keyframes.read_inria_cameras`
+        training_cameras: the cameras the keyframe was trained with, as
+        :func:`codgs_warp.io.keyframes.read_inria_cameras`
             returns them (an INRIA ``cameras.json``), to tell a keyframe of another coordinate frame apart.
     Returns:
         an :class:`AlignmentReport`; ``causes`` lists, when the check fails: cameras whose render matches another
@@ -230,8 +275,10 @@ def check_alignment(gaussians, rig, images: np.ndarray, *, background=(0.0, 0.0,
     images = np.asarray(images)
     C, H, W = rig.count, rig.height, rig.width
     if images.shape != (C, H, W, 3):
-        raise ValueError(f"alignment check: {images.shape[0] if images.ndim == 4 else '?'} frames of shape {images.shape[1:]} "
-                         f"for {C} cameras of {W}x{H}")
+        raise ValueError(
+            f"alignment check: {images.shape[0] if images.ndim == 4 else '?'} frames of shape {images.shape[1:]} "
+            f"for {C} cameras of {W}x{H}"
+        )
     raster = rasterizer or Rasterizer(device=gaussians.device)
     buf = raster.render(gaussians, rig, mode="rgb", background=background)
     rgb = np.clip(buf.rgb.numpy().reshape(C, H, W, 3), 0.0, 1.0)
@@ -251,7 +298,9 @@ def check_alignment(gaussians, rig, images: np.ndarray, *, background=(0.0, 0.0,
     own = [_correlation(g_rnd[c], g_ref[c]) for c in range(C)]
     ceilings = []
     for c in range(C):
-        var = float((g_ref[c] ** 2).mean())  # gradient power of the frame; its noise's is 2 sigma^2 (two pixels) per component
+        var = float(
+            (g_ref[c] ** 2).mean()
+        )  # gradient power of the frame; its noise's is 2 sigma^2 (two pixels) per component
         noise_var = 2.0 * (sigma[c] / 255.0) ** 2 / 3.0  # luminance: the mean of three channels' independent noise
         ceilings.append(math.sqrt(max(0.0, 1.0 - noise_var / var)) if var > 0 else 0.0)
     wrong, needed = [], []
@@ -272,23 +321,49 @@ def check_alignment(gaussians, rig, images: np.ndarray, *, background=(0.0, 0.0,
     finite = [p for p in psnr if math.isfinite(p)]
     mean = float(np.mean(finite)) if finite else math.inf
     outliers = [c for c in range(C) if rig.names[c] in failed]
-    causes = _likely_causes(rig, rgb, ref, psnr, coverage, outliers, thresholds, training_cameras, failed) if failed else []
+    causes = (
+        _likely_causes(rig, rgb, ref, psnr, coverage, outliers, thresholds, training_cameras, failed) if failed else []
+    )
     swapped = any(c.startswith("wrong camera order") for c in causes)
     # the keyframe is wrong when half the cameras or more fail, or videos are swapped; a few cameras failing alone
     # are those cameras' problem (a damaged frame 0, another camera's video): named, not a verdict on the keyframe
     ok = not failed or (2 * len(failed) < C and not swapped)
     if ok and failed:
-        causes = [f"{', '.join(failed)} alone do{'es' if len(failed) == 1 else ''} not match the keyframe while the other "
-                  f"{C - len(failed)} cameras do: a damaged frame 0, or the video of another camera"]
-    return AlignmentReport(frame=int(frame), names=list(rig.names), psnr_per_camera=psnr, coverage_per_camera=coverage,
-                           psnr=mean, threshold=float(np.mean(thresholds)) if thresholds else 0.0, ok=bool(ok), causes=causes,
-                           threshold_per_camera=thresholds, noise_sigma_per_camera=sigma, noise_psnr_per_camera=noise_db,
-                           flat_psnr_per_camera=flat_db, structure_per_camera=own, structure_wrong_per_camera=wrong,
-                           structure_needed_per_camera=needed, failed=failed)
+        causes = [
+            f"{', '.join(failed)} alone do{'es' if len(failed) == 1 else ''} not match the keyframe while the other "
+            f"{C - len(failed)} cameras do: a damaged frame 0, or the video of another camera"
+        ]
+    return AlignmentReport(
+        frame=int(frame),
+        names=list(rig.names),
+        psnr_per_camera=psnr,
+        coverage_per_camera=coverage,
+        psnr=mean,
+        threshold=float(np.mean(thresholds)) if thresholds else 0.0,
+        ok=bool(ok),
+        causes=causes,
+        threshold_per_camera=thresholds,
+        noise_sigma_per_camera=sigma,
+        noise_psnr_per_camera=noise_db,
+        flat_psnr_per_camera=flat_db,
+        structure_per_camera=own,
+        structure_wrong_per_camera=wrong,
+        structure_needed_per_camera=needed,
+        failed=failed,
+    )
 
 
-def _likely_causes(rig, rgb: np.ndarray, ref: np.ndarray, psnr: list[float], coverage: list[float], bad: list[int],
-                   thresholds: list[float], training_cameras: dict | None, failed: dict) -> list[str]:
+def _likely_causes(
+    rig,
+    rgb: np.ndarray,
+    ref: np.ndarray,
+    psnr: list[float],
+    coverage: list[float],
+    bad: list[int],
+    thresholds: list[float],
+    training_cameras: dict | None,
+    failed: dict,
+) -> list[str]:
     """Why a failed check failed, most specific first: renders that match another camera's video (swapped videos), a
     training ``cameras.json`` that places the cameras elsewhere, wrong colours on the right structure, and the
     general causes (another coordinate frame, little coverage, another image scale)."""
@@ -302,8 +377,10 @@ def _likely_causes(rig, rgb: np.ndarray, ref: np.ndarray, psnr: list[float], cov
             if best >= thresholds[d] and best > psnr[c] + 3.0:
                 swaps.append(f"{rig.names[c]}'s render matches the video of {rig.names[d]} ({best:.1f} dB)")
     if swaps:
-        causes.append("wrong camera order: " + "; ".join(swaps[:4]) + " — the videos are assigned to the wrong cameras "
-                      "(check the video names against the calibration's camera / image names).")
+        causes.append(
+            "wrong camera order: " + "; ".join(swaps[:4]) + " — the videos are assigned to the wrong cameras "
+            "(check the video names against the calibration's camera / image names)."
+        )
     if training_cameras:
         common = [n for n in rig.names if n in training_cameras]
         if common:
@@ -311,20 +388,29 @@ def _likely_causes(rig, rgb: np.ndarray, ref: np.ndarray, psnr: list[float], cov
             extent = max(float(np.ptp(centers, axis=0).max()), 1e-6)
             d = [float(np.linalg.norm(training_cameras[n]["center"] - centers[rig.names.index(n)])) for n in common]
             if max(d) > 0.01 * extent:
-                causes.append(f"the keyframe's cameras.json places the cameras up to {max(d):.3g} units from the calibration's "
-                              f"({len(common)} cameras compared, rig extent {extent:.3g}): the keyframe was trained with another "
-                              "calibration or in another coordinate frame.")
+                causes.append(
+                    f"the keyframe's cameras.json places the cameras up to {max(d):.3g} units from the calibration's "
+                    f"({len(common)} cameras compared, rig extent {extent:.3g}): the keyframe was trained with another "
+                    "calibration or in another coordinate frame."
+                )
     colour_only = [n for n, why in failed.items() if why == ["colour"]]
     if colour_only and len(colour_only) >= len(failed) / 2:
-        causes.append("wrong colours on the right structure: the keyframe is in place but its colours do not match the videos "
-                      "(another frame or capture's keyframe, colour channels swapped (BGR / RGB), another exposure or white balance, "
-                      "or SH coefficients written in another convention).")
+        causes.append(
+            "wrong colours on the right structure: the keyframe is in place but its colours do not match the videos "
+            "(another frame or capture's keyframe, colour channels swapped (BGR / RGB), another exposure or white "
+            "balance, "
+            "or SH coefficients written in another convention)."
+        )
     structural = [n for n, why in failed.items() if "structure" in why]
     if structural and (len(structural) > C // 2 or not swaps):
         cov = float(np.mean(coverage))
         where = f" (it covers {cov:.0%} of the views on average)" if cov < 0.05 else ""
-        causes.append(f"keyframe trained in another coordinate frame{where}: train it on frame 0 in this calibration's frame "
-                      "(the same COLMAP model; no re-centring, re-orientation or re-scaling by the trainer).")
-        causes.append("wrong image scale: the calibration's intrinsics describe another resolution than the keyframe was "
-                      "trained at or the videos show (e.g. a model of downsampled images).")
+        causes.append(
+            f"keyframe trained in another coordinate frame{where}: train it on frame 0 in this calibration's frame "
+            "(the same COLMAP model; no re-centring, re-orientation or re-scaling by the trainer)."
+        )
+        causes.append(
+            "wrong image scale: the calibration's intrinsics describe another resolution than the keyframe was "
+            "trained at or the videos show (e.g. a model of downsampled images)."
+        )
     return causes

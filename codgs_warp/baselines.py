@@ -16,7 +16,17 @@ from typing import Sequence
 
 import numpy as np
 
-__all__ = ["METHODS", "BASELINES", "FLOW_BLOCK", "DIS_PRESETS", "FlowEstimator", "flow_motions", "check_baselines", "ground_truth_state", "ground_truth_labels"]
+__all__ = [
+    "METHODS",
+    "BASELINES",
+    "FLOW_BLOCK",
+    "DIS_PRESETS",
+    "FlowEstimator",
+    "flow_motions",
+    "check_baselines",
+    "ground_truth_state",
+    "ground_truth_labels",
+]
 
 METHODS = ("codec", "static", "oracle", "flow")
 """Every method a run can report: ``codec`` always, the others as baselines."""
@@ -49,8 +59,14 @@ class FlowEstimator:
         import cv2
 
         if preset not in DIS_PRESETS:
-            raise ValueError(f"optical flow baseline: unknown DIS preset {preset!r}; choose from {', '.join(DIS_PRESETS)}")
-        code = {"ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST, "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST, "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM}[preset]
+            raise ValueError(
+                f"optical flow baseline: unknown DIS preset {preset!r}; choose from {', '.join(DIS_PRESETS)}"
+            )
+        code = {
+            "ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST,
+            "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
+            "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM,
+        }[preset]
         self._dis = [cv2.DISOpticalFlow_create(code) for _ in range(cameras)]
         self.block = int(block)
         self.threads = max(1, min(cameras, threads or os.cpu_count() or 1))
@@ -64,7 +80,9 @@ class FlowEstimator:
         size = (block, block). ``images_t`` / ``images_prev``: per camera uint8 [H,W,3] RGB.
         """
         if len(images_t) != len(self._dis) or len(images_prev) != len(self._dis):
-            raise ValueError(f"optical flow baseline: {len(images_t)} / {len(images_prev)} images for {len(self._dis)} cameras")
+            raise ValueError(
+                f"optical flow baseline: {len(images_t)} / {len(images_prev)} images for {len(self._dis)} cameras"
+            )
         jobs = list(range(len(self._dis)))
         if self.threads > 1:
             if self._pool is None:
@@ -100,7 +118,14 @@ class FlowEstimator:
             self._pool = None
 
 
-def flow_motions(images_t: Sequence[np.ndarray], images_prev: Sequence[np.ndarray], index: int, *, block: int = FLOW_BLOCK, preset: str = "medium"):
+def flow_motions(
+    images_t: Sequence[np.ndarray],
+    images_prev: Sequence[np.ndarray],
+    index: int,
+    *,
+    block: int = FLOW_BLOCK,
+    preset: str = "medium",
+):
     """One-shot :class:`FlowEstimator` (single thread): per camera FrameMotion samples of the flow t -> t-1."""
     return FlowEstimator(len(images_t), preset=preset, block=block, threads=1)(images_t, images_prev, index)
 
@@ -124,17 +149,26 @@ def ground_truth_state(dataset, t: int) -> tuple[np.ndarray, np.ndarray] | None:
     bad = ~(np.isfinite(means).all(axis=1) & np.isfinite(quats).all(axis=1))
     if bad.any():
         root = getattr(dataset, "root", "dataset")
-        src = os.path.join(root, "gt", f"{t:06d}.npz") if getattr(dataset, "layout", None) == "synthetic" else f"{root}: ground truth"
-        warnings.warn(f"{src}: the ground truth of frame {t} has NaN/Inf in {int(bad.sum())} of {bad.size} Gaussians; "
-                      f"frame {t} is left out of the motion error and the oracle")
+        src = (
+            os.path.join(root, "gt", f"{t:06d}.npz")
+            if getattr(dataset, "layout", None) == "synthetic"
+            else f"{root}: ground truth"
+        )
+        warnings.warn(
+            f"{src}: the ground truth of frame {t} has NaN/Inf in {int(bad.sum())} of {bad.size} Gaussians; "
+            f"frame {t} is left out of the motion error and the oracle"
+        )
         return None
     return means, quats
 
 
-def ground_truth_labels(dataset, count: int, *, warn_mismatch: bool = True) -> tuple[bool, np.ndarray | None, dict[str, np.ndarray] | None]:
+def ground_truth_labels(
+    dataset, count: int, *, warn_mismatch: bool = True
+) -> tuple[bool, np.ndarray | None, dict[str, np.ndarray] | None]:
     """What the ground truth of a synthetic dataset offers a keyframe of ``count`` Gaussians: (usable, visible bool [N]
     or None: seen by some train camera at frame 0, kinds {motion kind: bool [N]} or None, with "moving" = not
-    "static" and "moving_seen" = moving, seen at frame 0 and not entering the view later). Not usable without ground truth, or (warned when ``warn_mismatch``) when its Gaussians are not the
+    "static" and "moving_seen" = moving, seen at frame 0 and not entering the view later). Not usable without ground
+    truth, or (warned when ``warn_mismatch``) when its Gaussians are not the
     keyframe's: no motion error and no oracle then."""
     if not getattr(dataset, "has_ground_truth", False):
         return False, None, None
@@ -142,7 +176,10 @@ def ground_truth_labels(dataset, count: int, *, warn_mismatch: bool = True) -> t
     gt_means, _ = dataset.ground_truth(0)
     if gt_means.shape[0] != count:
         if warn_mismatch:
-            warnings.warn(f"{root}: the keyframe has {count} Gaussians but the ground truth {gt_means.shape[0]}: no motion error, no oracle")
+            warnings.warn(
+                f"{root}: the keyframe has {count} Gaussians but the ground truth {gt_means.shape[0]}: no motion "
+                "error, no oracle"
+            )
         return False, None, None
     vis = dataset.ground_truth_visible()
     visible = None if vis is None else np.asarray(vis, dtype=bool).reshape(-1)

@@ -32,8 +32,19 @@ import numpy as np
 from .results import config_dict, json_number, nanmean
 from .stages import P_FRAME_STAGES
 
-__all__ = ["run_bench", "sweep_configs", "bench_row", "method_series", "format_table", "SCENES", "SWEEP_KNOBS", "ENCODER_VARIANTS",
-           "DEFAULT_FRAMES", "QUICK_FRAMES", "ROW_STAGES"]
+__all__ = [
+    "run_bench",
+    "sweep_configs",
+    "bench_row",
+    "method_series",
+    "format_table",
+    "SCENES",
+    "SWEEP_KNOBS",
+    "ENCODER_VARIANTS",
+    "DEFAULT_FRAMES",
+    "QUICK_FRAMES",
+    "ROW_STAGES",
+]
 
 SCENES = ("panoptic-like", "n3dv-like", "tiny")
 """The synthetic scenes the bench runs (presets of :mod:`codgs_warp.synth`)."""
@@ -44,14 +55,48 @@ QUICK_FRAMES = 6
 WARMUP_FRAMES = 3
 """Frames of the warm-up stream that compiles the kernels before anything is timed."""
 ROW_STAGES = P_FRAME_STAGES + ("end_to_end", "loop")
-"""The stages a row reports (medians over the P-frames): the summed P-frame stages, their sum and the loop's wall time."""
+"""The stages a row reports (medians over the P-frames): the summed P-frame stages, their sum and the loop's wall
+time."""
 
 
-
-SWEEP_KNOBS = ("anchor", "scales", "samples_per_block", "depth_factor", "consensus", "rule", "tau_obs", "tau_mot", "significance", "static_vote",
-               "static_vote_by", "moving_frames", "gaussian_prior", "refine_passes", "robust_k", "mv_smoothing", "index_by", "fit", "ray_epsilon",
-               "photo_iterations", "photo_stride", "photo_scale", "photo_levels", "photo_huber", "photo_prior", "photo_ray_prior", "photo_margin", "photo_f", "photo_correlation_px", "photo_edge_tol", "photo_min_samples",
-               "photo_occlusion", "photo_occlusion_tol", "photo_exposure", "photo_attribution", "photo_hold")
+SWEEP_KNOBS = (
+    "anchor",
+    "scales",
+    "samples_per_block",
+    "depth_factor",
+    "consensus",
+    "rule",
+    "tau_obs",
+    "tau_mot",
+    "significance",
+    "static_vote",
+    "static_vote_by",
+    "moving_frames",
+    "gaussian_prior",
+    "refine_passes",
+    "robust_k",
+    "mv_smoothing",
+    "index_by",
+    "fit",
+    "ray_epsilon",
+    "photo_iterations",
+    "photo_stride",
+    "photo_scale",
+    "photo_levels",
+    "photo_huber",
+    "photo_prior",
+    "photo_ray_prior",
+    "photo_margin",
+    "photo_f",
+    "photo_correlation_px",
+    "photo_edge_tol",
+    "photo_min_samples",
+    "photo_occlusion",
+    "photo_occlusion_tol",
+    "photo_exposure",
+    "photo_attribution",
+    "photo_hold",
+)
 """The UpdateConfig knobs ``--sweep`` varies (one at a time around the medium preset)."""
 
 ENCODER_VARIANTS = {
@@ -70,7 +115,14 @@ def sweep_configs(base, knobs=SWEEP_KNOBS) -> list[tuple[str, str, Any]]:
     """
     variants = {
         "anchor": ["previous", "keyframe"],
-        "scales": [(0.05,), (0.05, 0.025), (0.1, 0.05, 0.025, 0.0125), (0.025, 0.0125, 0.00625), (0.2, 0.1), (0.1, 0.05)],
+        "scales": [
+            (0.05,),
+            (0.05, 0.025),
+            (0.1, 0.05, 0.025, 0.0125),
+            (0.025, 0.0125, 0.00625),
+            (0.2, 0.1),
+            (0.1, 0.05),
+        ],
         "samples_per_block": [1, 4, 16, "all"],
         "depth_factor": [1.0, 0.5, 0.25],
         "consensus": [1, 2, 3],
@@ -207,20 +259,29 @@ def bench_row(result, method: str, *, label: str, group: str, config, static=Non
 
 def _gains(mf, last, static: dict[str, Any], oracle: dict[str, Any] | None) -> dict[str, Any]:
     """A row's comparisons with the static keyframe's (and the oracle's) :func:`method_series`: ΔPSNR / ΔSSIM over the
-    P-frames and at the last frame, the share of the moving parts' displacement recovered, the share of the oracle's gain."""
+    P-frames and at the last frame, the share of the moving parts' displacement recovered, the share of the oracle's
+    gain."""
     row: dict[str, Any] = {}
     sp = static["psnr_p"]
     row["delta_psnr"] = nanmean([m.psnr - s for m, s in zip(mf, sp)])
     row["delta_ssim"] = nanmean([m.ssim - s for m, s in zip(mf, static["ssim_p"])])
     row["delta_psnr_last"] = json_number(last.psnr - static["psnr_last"])
     for kind, key in (("moving", "displacement_recovered"), ("moving_seen", "displacement_recovered_visible")):
-        _recovered(row, key, [(m.motion_error_kinds_mm.get(kind), e) for m, e in zip(mf, static.get(f"{kind}_err_p", []))])
+        _recovered(
+            row, key, [(m.motion_error_kinds_mm.get(kind), e) for m, e in zip(mf, static.get(f"{kind}_err_p", []))]
+        )
     if oracle is not None:
-        gains = [(m.psnr - s, o - s) for m, s, o in zip(mf, sp, oracle["psnr_p"]) if math.isfinite(m.psnr - s) and math.isfinite(o - s)]
+        gains = [
+            (m.psnr - s, o - s)
+            for m, s, o in zip(mf, sp, oracle["psnr_p"])
+            if math.isfinite(m.psnr - s) and math.isfinite(o - s)
+        ]
         den = sum(g[1] for g in gains)
         row["oracle_share"] = (sum(g[0] for g in gains) / den) if abs(den) > 1e-6 else None
         dl = oracle["psnr_last"] - static["psnr_last"]
-        row["oracle_share_last"] = (row["delta_psnr_last"] / dl) if row["delta_psnr_last"] is not None and abs(dl) > 1e-6 else None
+        row["oracle_share_last"] = (
+            (row["delta_psnr_last"] / dl) if row["delta_psnr_last"] is not None and abs(dl) > 1e-6 else None
+        )
     return row
 
 
@@ -264,7 +325,21 @@ def _fmt(v, spec):
 def format_table(rows: list[dict[str, Any]]) -> str:
     """The benchmark table: one line per row, ms per stage (medians over the P-frames), end-to-end ms, the
     throughput of the timing pass (presets only), and quality (means over the P-frames)."""
-    head = ["label", *P_FRAME_STAGES, "e2e", "fps", "PSNR", "SSIM", "dPSNR", "oracle%", "disp%", "err mm", "seen", "unseen", "drift"]
+    head = [
+        "label",
+        *P_FRAME_STAGES,
+        "e2e",
+        "fps",
+        "PSNR",
+        "SSIM",
+        "dPSNR",
+        "oracle%",
+        "disp%",
+        "err mm",
+        "seen",
+        "unseen",
+        "drift",
+    ]
     lines = []
     for r in rows:
         ms = r.get("ms", {})
@@ -370,7 +445,8 @@ def _configs(presets, sweep) -> tuple[list[tuple[str, str, Any]], list[str]]:
 
 
 class _Runner:
-    """The streams of one bench scene: the warm-up, the baselines' run, one run per configuration, the encoder variants."""
+    """The streams of one bench scene: the warm-up, the baselines' run, one run per configuration, the encoder
+    variants."""
 
     def __init__(self, ds, device, frames: int, decode: dict[str, Any], say):
         self.ds, self.device, self.frames, self.decode, self.say = ds, device, frames, decode, say
@@ -389,11 +465,14 @@ class _Runner:
         self.say("warm-up (kernel compilation)")
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            StreamController(self.ds, UpdateConfig.preset("medium"), device=self.device, evaluate=False, **self.decode).run(min(WARMUP_FRAMES, self.frames))
+            StreamController(
+                self.ds, UpdateConfig.preset("medium"), device=self.device, evaluate=False, **self.decode
+            ).run(min(WARMUP_FRAMES, self.frames))
 
     def config_row(self, group: str, label: str, cfg, static, oracle, *, timing: bool) -> dict[str, Any]:
         """The row of one configuration: a run of its own (not the codec method of the baselines' run, whose decode
-        also converts images for the flow), and with ``timing`` the throughput of a pass with nothing else in the loop."""
+        also converts images for the flow), and with ``timing`` the throughput of a pass with nothing else in the
+        loop."""
         row = bench_row(self.stream(cfg), "codec", label=label, group=group, config=cfg, static=static, oracle=oracle)
         if timing:
             row.update(_timing_pass(self.ds, cfg, self.device, self.frames, self.decode))
@@ -414,11 +493,16 @@ class _Runner:
             bench_row(res, "oracle", label="oracle", group="baseline", config=None, static=static, oracle=oracle),
         ]
         if flow:
-            rows.append(bench_row(res, "flow", label="flow (DIS, light)", group="baseline", config=light, static=static, oracle=oracle))
+            rows.append(
+                bench_row(
+                    res, "flow", label="flow (DIS, light)", group="baseline", config=light, static=static, oracle=oracle
+                )
+            )
         return rows, static, oracle
 
     def encoder_rows(self, scene: str, progress: bool, static, oracle):
-        """One row per :data:`ENCODER_VARIANTS` entry: the medium preset on the scene re-encoded with that motion search."""
+        """One row per :data:`ENCODER_VARIANTS` entry: the medium preset on the scene re-encoded with that motion
+        search."""
         from .config import UpdateConfig
         from .io import open_dataset
         from .io.synthetic_cache import synthetic_dataset
@@ -426,10 +510,26 @@ class _Runner:
         medium = UpdateConfig.preset("medium")
         for name, enc in ENCODER_VARIANTS.items():
             self.say(f"encoder {name}: re-encoded dataset (cached)")
-            path = synthetic_dataset(scene, frames=self.frames, gop=None, seed=0, device=self.device, progress=progress,
-                                     name=f"{scene}-f{self.frames}-g0-s0-x264{name}", **enc)
+            path = synthetic_dataset(
+                scene,
+                frames=self.frames,
+                gop=None,
+                seed=0,
+                device=self.device,
+                progress=progress,
+                name=f"{scene}-f{self.frames}-g0-s0-x264{name}",
+                **enc,
+            )
             res = self.stream(medium, ds=open_dataset(path))
-            row = bench_row(res, "codec", label=f"encoder={name}", group="sweep:encoder", config=medium, static=static, oracle=oracle)
+            row = bench_row(
+                res,
+                "codec",
+                label=f"encoder={name}",
+                group="sweep:encoder",
+                config=medium,
+                static=static,
+                oracle=oracle,
+            )
             row["encoder"] = {k: v for k, v in enc.items()}
             yield row
 
@@ -456,7 +556,8 @@ def _header(scene: str, ds, frames: int, device, decode: dict[str, Any], rows: l
         "notes": "ms: medians over the P-frames (p10/p90 in ms_p10_p90), device-synchronised per stage, decode as wall "
         "time; end_to_end = decode + update stages + render, run one after the other; loop_ms/throughput_fps from a "
         "pass with nothing else in the loop (decode of t+1 overlapped). psnr/ssim/delta_psnr: means over the P-frames "
-        "on the test cameras; oracle_share = sum of the PSNR gain over static / sum of the oracle's; displacement_recovered = "
+        "on the test cameras; oracle_share = sum of the PSNR gain over static / sum of the oracle's; "
+        "displacement_recovered = "
         "1 - motion error of the moving parts / that of the static keyframe (mean over the P-frames); the table's "
         "'drift' column is the error of the static content at the last frame, mm.",
     }

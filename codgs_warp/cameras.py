@@ -94,7 +94,10 @@ class CameraRig:
             raise ValueError(f"{where}: width/height must be one value or one per camera ({C})")
         if len(set(ws.tolist())) > 1 or len(set(hs.tolist())) > 1:
             sizes = sorted({(int(w), int(h)) for w, h in zip(np.broadcast_to(ws, C), np.broadcast_to(hs, C))})
-            raise ValueError(f"{where}: all cameras of a rig must share one image size, got {sizes}; resize the images or split the rig")
+            raise ValueError(
+                f"{where}: all cameras of a rig must share one image size, got {sizes}; resize the images or split the "
+                "rig"
+            )
         W, H = int(ws[0]), int(hs[0])
         if W <= 0 or H <= 0:
             raise ValueError(f"{where}: image size {W}x{H} is not positive")
@@ -133,7 +136,13 @@ class CameraRig:
     def subset(self, indices) -> "CameraRig":
         """A rig of the cameras at ``indices`` (order kept)."""
         idx = [int(i) for i in indices]
-        return CameraRig(Ks=self.Ks[idx], viewmats=self.viewmats[idx], width=self.width, height=self.height, names=tuple(self.names[i] for i in idx))
+        return CameraRig(
+            Ks=self.Ks[idx],
+            viewmats=self.viewmats[idx],
+            width=self.width,
+            height=self.height,
+            names=tuple(self.names[i] for i in idx),
+        )
 
     @property
     def cam_to_world(self) -> np.ndarray:

@@ -62,7 +62,9 @@ def _in_view(means: np.ndarray, rig: CameraRig, near: float) -> np.ndarray:
     return seen
 
 
-def configuration_warnings(train: CameraRig, test: CameraRig | None, config, keyframe, *, near: float = 0.01) -> list[str]:
+def configuration_warnings(
+    train: CameraRig, test: CameraRig | None, config, keyframe, *, near: float = 0.01
+) -> list[str]:
     """Reasons why the stream of ``keyframe`` seen by ``train`` (and rendered for ``test``) cannot move anything, or
     cannot be seen: one sentence each, empty when none applies.
 
@@ -83,20 +85,26 @@ def configuration_warnings(train: CameraRig, test: CameraRig | None, config, key
     K = int(getattr(config, "consensus", 1))
     C = len(train)
     if C < K:
-        out.append(f"the rig has {C} train camera{'s' if C != 1 else ''} but a voxel moves only when {K} cameras agree "
-                   f"(UpdateConfig.consensus = {K}): the update can never move anything and every P-frame stays the keyframe")
+        out.append(
+            f"the rig has {C} train camera{'s' if C != 1 else ''} but a voxel moves only when {K} cameras agree "
+            f"(UpdateConfig.consensus = {K}): the update can never move anything and every P-frame stays the keyframe"
+        )
     else:
         groups = [g for g in distinct_views(train) if len(g) > 1]
         if groups:
             names = "; ".join(", ".join(train.names[i] for i in g) for g in groups)
             n_views = len(distinct_views(train))
             if n_views < K:
-                out.append(f"train cameras {names} are one view (same pose and intrinsics): {n_views} distinct view"
-                           f"{'s' if n_views != 1 else ''} for a consensus of {K} cameras; their motion vectors agree by "
-                           "construction, so that consensus means nothing (and without the copies nothing could move)")
+                out.append(
+                    f"train cameras {names} are one view (same pose and intrinsics): {n_views} distinct view"
+                    f"{'s' if n_views != 1 else ''} for a consensus of {K} cameras; their motion vectors agree by "
+                    "construction, so that consensus means nothing (and without the copies nothing could move)"
+                )
             else:
-                out.append(f"train cameras {names} are one view (same pose and intrinsics): their motion vectors agree by "
-                           f"construction, so one physical view can pass the consensus of {K} cameras")
+                out.append(
+                    f"train cameras {names} are one view (same pose and intrinsics): their motion vectors agree by "
+                    f"construction, so one physical view can pass the consensus of {K} cameras"
+                )
     means = np.asarray(keyframe.means_numpy(), np.float64).reshape(-1, 3)
     opac = np.asarray(keyframe.opacities_numpy(), np.float64).reshape(-1)
     N = means.shape[0]
@@ -105,17 +113,24 @@ def configuration_warnings(train: CameraRig, test: CameraRig | None, config, key
         return out
     visible = opac >= ALPHA_MIN
     if not visible.any():
-        out.append(f"all {N} Gaussians of the keyframe are transparent (opacity below 1/255, the largest "
-                   f"{opac.max():.2g}): nothing renders, no depth, nothing moves")
+        out.append(
+            f"all {N} Gaussians of the keyframe are transparent (opacity below 1/255, the largest "
+            f"{opac.max():.2g}): nothing renders, no depth, nothing moves"
+        )
         return out
     finite = np.isfinite(means).all(axis=1)
     m = np.where(finite[:, None], means, 0.0)
-    for rig, what, consequence in ((train, "train", "no depth to lift the motion vectors with: nothing moves"),
-                                   (test, "test", "the test views show only the background")):
+    for rig, what, consequence in (
+        (train, "train", "no depth to lift the motion vectors with: nothing moves"),
+        (test, "test", "the test views show only the background"),
+    ):
         if rig is None or len(rig) == 0:
             continue
         seen = _in_view(m, rig, near) & finite & visible
         if not seen.any():
-            out.append(f"no visible Gaussian of the keyframe ({int(visible.sum())} of {N}) has its centre in front of and inside "
-                       f"the image of any {what} camera (near plane {near:g} m): {consequence}")
+            out.append(
+                f"no visible Gaussian of the keyframe ({int(visible.sum())} of {N}) has its centre in front of and "
+                "inside "
+                f"the image of any {what} camera (near plane {near:g} m): {consequence}"
+            )
     return out

@@ -53,20 +53,48 @@ def chi2_quantile(p_false: float, dof: int) -> float:
 
 def _normal_upper_quantile(p: float) -> float:
     # Acklam's approximation of the inverse normal CDF at 1 - p (|error| < 1.2e-9).
-    a = [-3.969683028665376e01, 2.209460984245205e02, -2.759285104469687e02, 1.383577518672690e02, -3.066479806614716e01, 2.506628277459239e00]
-    b = [-5.447609879822406e01, 1.615858368580409e02, -1.556989798598866e02, 6.680131188771972e01, -1.328068155288572e01]
-    c = [-7.784894002430293e-03, -3.223964580411365e-01, -2.400758277161838e00, -2.549732539343734e00, 4.374664141464968e00, 2.938163982698783e00]
+    a = [
+        -3.969683028665376e01,
+        2.209460984245205e02,
+        -2.759285104469687e02,
+        1.383577518672690e02,
+        -3.066479806614716e01,
+        2.506628277459239e00,
+    ]
+    b = [
+        -5.447609879822406e01,
+        1.615858368580409e02,
+        -1.556989798598866e02,
+        6.680131188771972e01,
+        -1.328068155288572e01,
+    ]
+    c = [
+        -7.784894002430293e-03,
+        -3.223964580411365e-01,
+        -2.400758277161838e00,
+        -2.549732539343734e00,
+        4.374664141464968e00,
+        2.938163982698783e00,
+    ]
     d = [7.784695709041462e-03, 3.224671290700398e-01, 2.445134137142996e00, 3.754408661907416e00]
     q = 1.0 - p
     if q < 0.02425:
         r = math.sqrt(-2.0 * math.log(q))
-        return (((((c[0] * r + c[1]) * r + c[2]) * r + c[3]) * r + c[4]) * r + c[5]) / ((((d[0] * r + d[1]) * r + d[2]) * r + d[3]) * r + 1.0)
+        return (((((c[0] * r + c[1]) * r + c[2]) * r + c[3]) * r + c[4]) * r + c[5]) / (
+            (((d[0] * r + d[1]) * r + d[2]) * r + d[3]) * r + 1.0
+        )
     if q > 1.0 - 0.02425:
         r = math.sqrt(-2.0 * math.log(1.0 - q))
-        return -(((((c[0] * r + c[1]) * r + c[2]) * r + c[3]) * r + c[4]) * r + c[5]) / ((((d[0] * r + d[1]) * r + d[2]) * r + d[3]) * r + 1.0)
+        return -(((((c[0] * r + c[1]) * r + c[2]) * r + c[3]) * r + c[4]) * r + c[5]) / (
+            (((d[0] * r + d[1]) * r + d[2]) * r + d[3]) * r + 1.0
+        )
     r = q - 0.5
     t = r * r
-    return (((((a[0] * t + a[1]) * t + a[2]) * t + a[3]) * t + a[4]) * t + a[5]) * r / (((((b[0] * t + b[1]) * t + b[2]) * t + b[3]) * t + b[4]) * t + 1.0)
+    return (
+        (((((a[0] * t + a[1]) * t + a[2]) * t + a[3]) * t + a[4]) * t + a[5])
+        * r
+        / (((((b[0] * t + b[1]) * t + b[2]) * t + b[3]) * t + b[4]) * t + 1.0)
+    )
 
 
 @functools.cache
@@ -121,7 +149,8 @@ class UpdateConfig:
     samples_per_block: SamplesPerBlock = 4
     """MV samples per codec block: 1 (centre), 4 (2x2 grid), 16 (4x4 grid) or "all" (every pixel)."""
     depth_factor: float = 1.0
-    """Depth is rendered on ``cameras.resized(depth_factor)`` and sampled at scaled pixel coordinates (dimensionless)."""
+    """Depth is rendered on ``cameras.resized(depth_factor)`` and sampled at scaled pixel coordinates
+    (dimensionless)."""
     alpha_threshold: float = 0.5
     """A depth sample whose accumulated alpha is below this counts as background and is dropped (dimensionless)."""
 
@@ -139,7 +168,8 @@ class UpdateConfig:
     Gaussians G(t-1), frame t's vectors only (the paper's Eq. 3-4). "keyframe" (beyond the paper): every pixel is
     traced back to the keyframe image through the GOP's vectors, lifted at the keyframe's own depth, carried to where
     the model has it now by its owning Gaussian's motion, and fitted against its view ray at frame t (needs
-    ``fit="ray"``): a lag of the model is observed, and corrected, the next frame, and no depth is rendered per P-frame."""
+    ``fit="ray"``): a lag of the model is observed, and corrected, the next frame, and no depth is rendered per
+    P-frame."""
     index_by: Literal["auto", "pd", "ps", "owner"] = "auto"
     """The point that picks a correspondence's voxel: "pd" its destination (the paper, Sec. 3.4), "ps" its source
     (the surface of G(t-1) that the lift read: the Gaussians are looked up at their t-1 positions, so the voxel then
@@ -256,25 +286,52 @@ class UpdateConfig:
                 listed = ", ".join(repr(o) for o in options[:-1]) + f" or {options[-1]!r}"
                 raise ValueError(f"UpdateConfig: {name} must be {listed}, got {value!r}")
         if self.rule == "own" and (self.anchor != "keyframe" or self.index_by not in ("auto", "owner")):
-            raise ValueError("UpdateConfig: rule='own' needs anchor='keyframe' with voxels keyed by owner (index_by 'auto' or 'owner')")
+            raise ValueError(
+                "UpdateConfig: rule='own' needs anchor='keyframe' with voxels keyed by owner (index_by 'auto' or "
+                "'owner')"
+            )
         if self.samples_per_block not in (1, 4, 16, "all"):
-            raise ValueError(f"UpdateConfig: samples_per_block must be 1, 4, 16 or 'all', got {self.samples_per_block!r}")
+            raise ValueError(
+                f"UpdateConfig: samples_per_block must be 1, 4, 16 or 'all', got {self.samples_per_block!r}"
+            )
         if self.anchor == "keyframe" and self.fit != "ray":
-            raise ValueError("UpdateConfig: anchor='keyframe' needs fit='ray' (its correspondences are known across their view rays only)")
-        if isinstance(self.refine_passes, bool) or not isinstance(self.refine_passes, int) or not 0 <= self.refine_passes <= 8:
+            raise ValueError(
+                "UpdateConfig: anchor='keyframe' needs fit='ray' (its correspondences are known across their view rays "
+                "only)"
+            )
+        if (
+            isinstance(self.refine_passes, bool)
+            or not isinstance(self.refine_passes, int)
+            or not 0 <= self.refine_passes <= 8
+        ):
             raise ValueError(f"UpdateConfig: refine_passes must be an integer in 0..8, got {self.refine_passes!r}")
         if self.refine_passes and self.fit != "ray":
             raise ValueError("UpdateConfig: refine_passes refines the ray fit; it needs fit='ray'")
         if self.robust_k is not None and not self.robust_k > 0:
             raise ValueError(f"UpdateConfig: robust_k must be None or > 0, got {self.robust_k}")
         if self.index_by == "owner" and self.anchor != "keyframe":
-            raise ValueError("UpdateConfig: index_by='owner' needs anchor='keyframe' (only the anchored lift knows each observation's Gaussian)")
+            raise ValueError(
+                "UpdateConfig: index_by='owner' needs anchor='keyframe' (only the anchored lift knows each "
+                "observation's Gaussian)"
+            )
         if self.gaussian_prior is not None and (self.anchor != "keyframe" or not self.gaussian_prior > 0):
-            raise ValueError(f"UpdateConfig: gaussian_prior must be None or > 0 and needs anchor='keyframe', got {self.gaussian_prior!r}")
+            raise ValueError(
+                "UpdateConfig: gaussian_prior must be None or > 0 and needs anchor='keyframe', got "
+                f"{self.gaussian_prior!r}"
+            )
         if self.static_vote_by == "gaussian" and self.anchor != "keyframe":
-            raise ValueError("UpdateConfig: static_vote_by='gaussian' needs anchor='keyframe' (only the anchored lift knows each observation's Gaussian)")
-        if isinstance(self.mv_smoothing, bool) or not isinstance(self.mv_smoothing, int) or not 0 <= self.mv_smoothing <= 64:
-            raise ValueError(f"UpdateConfig: mv_smoothing must be an integer number of pixels in 0..64, got {self.mv_smoothing!r}")
+            raise ValueError(
+                "UpdateConfig: static_vote_by='gaussian' needs anchor='keyframe' (only the anchored lift knows each "
+                "observation's Gaussian)"
+            )
+        if (
+            isinstance(self.mv_smoothing, bool)
+            or not isinstance(self.mv_smoothing, int)
+            or not 0 <= self.mv_smoothing <= 64
+        ):
+            raise ValueError(
+                f"UpdateConfig: mv_smoothing must be an integer number of pixels in 0..64, got {self.mv_smoothing!r}"
+            )
         if isinstance(self.moving_frames, bool) or not isinstance(self.moving_frames, int) or self.moving_frames < 1:
             raise ValueError(f"UpdateConfig: moving_frames must be an integer >= 1, got {self.moving_frames!r}")
         if self.static_vote is not None and not 0.0 < self.static_vote <= 1.0:
@@ -287,18 +344,43 @@ class UpdateConfig:
             raise ValueError(f"UpdateConfig: consensus must be >= 1, got {self.consensus}")
         if self.significance is not None and not 0.0 < self.significance < 1.0:
             raise ValueError(f"UpdateConfig: significance must be None or in (0, 1), got {self.significance}")
-        if isinstance(self.photo_levels, bool) or not isinstance(self.photo_levels, int) or not 1 <= self.photo_levels <= 4:
+        if (
+            isinstance(self.photo_levels, bool)
+            or not isinstance(self.photo_levels, int)
+            or not 1 <= self.photo_levels <= 4
+        ):
             raise ValueError(f"UpdateConfig: photo_levels must be an integer in 1..4, got {self.photo_levels!r}")
         for name in ("photo_iterations", "photo_stride", "photo_min_samples"):
             v = getattr(self, name)
             lo = 0 if name == "photo_iterations" else 1
-            if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= (32 if name == "photo_iterations" else 1 << 20):
-                raise ValueError(f"UpdateConfig: {name} must be an integer >= {lo}{' and <= 32' if name == 'photo_iterations' else ''}, got {v!r}")
+            if (
+                isinstance(v, bool)
+                or not isinstance(v, int)
+                or not lo <= v <= (32 if name == "photo_iterations" else 1 << 20)
+            ):
+                raise ValueError(
+                    f"UpdateConfig: {name} must be an integer >= "
+                    f"{lo}{' and <= 32' if name == 'photo_iterations' else ''}, got {v!r}"
+                )
         if not (self.photo_scale > 0) or (self.photo_scale_m is not None and not self.photo_scale_m > 0):
-            raise ValueError(f"UpdateConfig: photo_scale (and photo_scale_m when set) must be > 0, got {self.photo_scale}, {self.photo_scale_m}")
-        if not (self.photo_huber > 0) or not (self.photo_prior >= 0) or not (self.photo_margin >= 0) or not (self.photo_f >= 0) or not (self.photo_ray_prior >= 0) or not (self.photo_correlation_px >= 1) or (self.photo_edge_tol is not None and not self.photo_edge_tol > 0) or not (self.photo_occlusion_tol > 0):
-            raise ValueError("UpdateConfig: photo_huber and photo_occlusion_tol must be > 0, photo_prior and photo_margin >= 0, got "
-                             f"{self.photo_huber}, {self.photo_occlusion_tol}, {self.photo_prior}, {self.photo_margin}")
+            raise ValueError(
+                f"UpdateConfig: photo_scale (and photo_scale_m when set) must be > 0, got {self.photo_scale}, "
+                f"{self.photo_scale_m}"
+            )
+        if (
+            not (self.photo_huber > 0)
+            or not (self.photo_prior >= 0)
+            or not (self.photo_margin >= 0)
+            or not (self.photo_f >= 0)
+            or not (self.photo_ray_prior >= 0)
+            or not (self.photo_correlation_px >= 1)
+            or (self.photo_edge_tol is not None and not self.photo_edge_tol > 0)
+            or not (self.photo_occlusion_tol > 0)
+        ):
+            raise ValueError(
+                "UpdateConfig: photo_huber and photo_occlusion_tol must be > 0, photo_prior and photo_margin >= 0, got "
+                f"{self.photo_huber}, {self.photo_occlusion_tol}, {self.photo_prior}, {self.photo_margin}"
+            )
         if self.max_voxels < 1 or self.max_probes < 1:
             raise ValueError("UpdateConfig: max_voxels and max_probes must be >= 1")
 
@@ -350,10 +432,26 @@ class UpdateConfig:
         return replace(PRESETS[name], **overrides)
 
 
-_PAPER = dict(fit="kabsch", significance=None, tau_obs="fixed", anchor="previous", index_by="pd", static_vote=None, refine_passes=0)
+_PAPER = dict(
+    fit="kabsch",
+    significance=None,
+    tau_obs="fixed",
+    anchor="previous",
+    index_by="pd",
+    static_vote=None,
+    refine_passes=0,
+)
 
-_ANCHORED = dict(anchor="keyframe", scales=(0.05, 0.025, 0.0125), tau_mot=0.01, significance=None, static_vote=0.5, static_vote_by="gaussian",
-                 rule="own", gaussian_prior=4.0)
+_ANCHORED = dict(
+    anchor="keyframe",
+    scales=(0.05, 0.025, 0.0125),
+    tau_mot=0.01,
+    significance=None,
+    static_vote=0.5,
+    static_vote_by="gaussian",
+    rule="own",
+    gaussian_prior=4.0,
+)
 
 PRESETS: dict[str, UpdateConfig] = {
     "light": UpdateConfig(samples_per_block=4, **_ANCHORED),
@@ -370,6 +468,7 @@ PRESETS: dict[str, UpdateConfig] = {
 voxel scales (0.05, 0.025, 0.0125) L with per-Gaussian attribution (votes, the "own" rule, ``gaussian_prior``); they
 trade speed for accuracy by the samples per codec block (4 / 16) and, for heavy, two robust refinement passes of
 the ray fit; "medium-photo" is medium with the photometric refinement (the loop closed on the decoded train pictures,
-codgs_warp/photo.py). "paper-light" / "paper-medium" / "paper-heavy" are the paper's own update (Algorithm 1: the lift at
+codgs_warp/photo.py). "paper-light" / "paper-medium" / "paper-heavy" are the paper's own update (Algorithm 1: the lift
+at
 the depth of G(t-1), Kabsch, the fixed floor of Eq. 8, no significance test) at its 1 / 2 / 3 scales of 0.2 L and
 half / twice that. What each costs and gains is measured in benchmarks/results/ (README, "Quality")."""

@@ -71,7 +71,9 @@ def normalize_quats(quats: np.ndarray, *, what: str = "quats") -> np.ndarray:
 def _check_finite(name: str, arr: np.ndarray, where: str) -> None:
     if not np.all(np.isfinite(arr)):
         idx = np.argwhere(~np.isfinite(arr))[0]
-        raise ValueError(f"{where}: property '{name}' has a non-finite value (NaN or Inf) at index {tuple(int(i) for i in idx)}")
+        raise ValueError(
+            f"{where}: property '{name}' has a non-finite value (NaN or Inf) at index {tuple(int(i) for i in idx)}"
+        )
 
 
 @dataclass(eq=False)
@@ -112,10 +114,19 @@ class Gaussians:
         n = means.shape[0]
         scales = np.asarray(scales, dtype=np.float64).reshape(-1, 3)
         opac = np.asarray(opacities, dtype=np.float64).reshape(-1)
-        for name, arr, shape in (("quats", np.asarray(quats), (n, 4)), ("scales", scales, (n, 3)), ("opacities", opac, (n,))):
+        for name, arr, shape in (
+            ("quats", np.asarray(quats), (n, 4)),
+            ("scales", scales, (n, 3)),
+            ("opacities", opac, (n,)),
+        ):
             if arr.reshape(-1).size != int(np.prod(shape)):
                 raise ValueError(f"Gaussians.from_arrays: '{name}' has {arr.size} values, expected shape {shape}")
-        for name, arr in (("means", means), ("quats", np.asarray(quats, dtype=np.float64)), ("scales", scales), ("opacities", opac)):
+        for name, arr in (
+            ("means", means),
+            ("quats", np.asarray(quats, dtype=np.float64)),
+            ("scales", scales),
+            ("opacities", opac),
+        ):
             _check_finite(name, arr, "Gaussians.from_arrays")
         if (scales < 0).any():
             raise ValueError("Gaussians.from_arrays: 'scales' must be >= 0")
@@ -132,7 +143,9 @@ class Gaussians:
         else:
             sh_arr = np.asarray(sh, dtype=np.float32)
             if sh_arr.ndim != 3 or sh_arr.shape[0] != n or sh_arr.shape[2] != 3 or sh_arr.shape[1] not in (1, 4, 9, 16):
-                raise ValueError(f"Gaussians.from_arrays: 'sh' has shape {sh_arr.shape}, expected [N,K,3] with K in 1,4,9,16")
+                raise ValueError(
+                    f"Gaussians.from_arrays: 'sh' has shape {sh_arr.shape}, expected [N,K,3] with K in 1,4,9,16"
+                )
             _check_finite("sh", sh_arr, "Gaussians.from_arrays")
         with np.errstate(divide="ignore"):
             log_scales = np.log(scales).astype(np.float32)
@@ -158,8 +171,12 @@ class Gaussians:
         return cls(
             means=wp.array(means, dtype=wp.vec3, device=device),
             quats=wp.array(np.ascontiguousarray(quats, dtype=np.float32).reshape(n, 4), dtype=wp.vec4, device=device),
-            log_scales=wp.array(np.ascontiguousarray(log_scales, dtype=np.float32).reshape(n, 3), dtype=wp.vec3, device=device),
-            opacity_logits=wp.array(np.ascontiguousarray(opacity_logits, dtype=np.float32).reshape(n), dtype=wp.float32, device=device),
+            log_scales=wp.array(
+                np.ascontiguousarray(log_scales, dtype=np.float32).reshape(n, 3), dtype=wp.vec3, device=device
+            ),
+            opacity_logits=wp.array(
+                np.ascontiguousarray(opacity_logits, dtype=np.float32).reshape(n), dtype=wp.float32, device=device
+            ),
             sh=wp.array(sh, dtype=wp.vec3, device=device),
         )
 
@@ -213,12 +230,19 @@ class Gaussians:
     # ------------------------------------------------------------------ copies
     def copy(self) -> "Gaussians":
         """A deep copy on the same device."""
-        return Gaussians(*(wp.clone(a) for a in (self.means, self.quats, self.log_scales, self.opacity_logits, self.sh)))
+        return Gaussians(
+            *(wp.clone(a) for a in (self.means, self.quats, self.log_scales, self.opacity_logits, self.sh))
+        )
 
     def to(self, device) -> "Gaussians":
         """A copy on ``device``."""
         device = wp.get_device(device)
-        return Gaussians(*(a.to(device) if a.device != device else wp.clone(a) for a in (self.means, self.quats, self.log_scales, self.opacity_logits, self.sh)))
+        return Gaussians(
+            *(
+                a.to(device) if a.device != device else wp.clone(a)
+                for a in (self.means, self.quats, self.log_scales, self.opacity_logits, self.sh)
+            )
+        )
 
     def assign(self, other: "Gaussians") -> None:
         """Copy ``other``'s means and quats into this set (same N and device); used to reset within a GOP."""
@@ -247,16 +271,35 @@ class Gaussians:
         n = next(iter(props.values())).shape[0] if props else 0
         if n == 0:
             raise ValueError(f"{path}: the PLY has zero vertices")
-        required = ["x", "y", "z", "f_dc_0", "f_dc_1", "f_dc_2", "opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"]
+        required = [
+            "x",
+            "y",
+            "z",
+            "f_dc_0",
+            "f_dc_1",
+            "f_dc_2",
+            "opacity",
+            "scale_0",
+            "scale_1",
+            "scale_2",
+            "rot_0",
+            "rot_1",
+            "rot_2",
+            "rot_3",
+        ]
         for name in required:
             if name not in props:
                 raise ValueError(f"{path}: missing vertex property '{name}' (INRIA 3DGS format)")
-        rest = sorted((k for k in props if k.startswith("f_rest_")), key=lambda k: int(k[7:]) if k[7:].isdigit() else -1)
+        rest = sorted(
+            (k for k in props if k.startswith("f_rest_")), key=lambda k: int(k[7:]) if k[7:].isdigit() else -1
+        )
         for i, k in enumerate(rest):
             if k != f"f_rest_{i}":
                 raise ValueError(f"{path}: property '{k}' breaks the f_rest_0..f_rest_M sequence")
         if len(rest) not in (0, 9, 24, 45):
-            raise ValueError(f"{path}: property 'f_rest_*' count {len(rest)} is not 3*((d+1)^2-1) for d<=3 (0, 9, 24 or 45)")
+            raise ValueError(
+                f"{path}: property 'f_rest_*' count {len(rest)} is not 3*((d+1)^2-1) for d<=3 (0, 9, 24 or 45)"
+            )
         for name in required + rest:
             _check_finite(name, props[name], path)
         means = np.stack([props["x"], props["y"], props["z"]], 1)
@@ -269,7 +312,9 @@ class Gaussians:
         quats = np.stack([props[f"rot_{i}"] for i in range(4)], 1)
         quats = normalize_quats(quats, what=f"{path}: property 'rot_0..3'")
         log_scales = np.stack([props[f"scale_{i}"] for i in range(3)], 1)
-        return cls.from_native(means=means, quats=quats, log_scales=log_scales, opacity_logits=props["opacity"], sh=sh, device=device)
+        return cls.from_native(
+            means=means, quats=quats, log_scales=log_scales, opacity_logits=props["opacity"], sh=sh, device=device
+        )
 
     def save_ply(self, path) -> None:
         """Write an INRIA 3DGS binary PLY (atomically: a temporary file renamed into place)."""

@@ -17,7 +17,8 @@ floor ``tau_obs="auto"`` follows the rig (:meth:`MotionUpdater.expected_correspo
 (``fit="ray"``, the default; "kabsch" is the paper) removes the bias of Eq. 4's constant-depth lift.
 
 Precision: correspondences are float64 world points (the lift back-projects in float64), moments are float64
-sums (float64 atomics) relative to each voxel's own centre, and the update is applied relative to the voxel centre, so a scene
+sums (float64 atomics) relative to each voxel's own centre, and the update is applied relative to the voxel centre, so a
+scene
 1e4 m from the origin loses nothing beyond the float32 storage of the Gaussian means themselves.
 
 Host synchronisation: between the upload of the motion vectors (a host->device copy of this frame's blocks) and
@@ -45,8 +46,22 @@ from ._warp import get_device
 from .cameras import CameraRig
 from .config import UpdateConfig, scene_length_scale
 from .stages import UPDATE_STAGES
-from .update_stages import (Correspondences, MotionVectors, RigArrays, VoxelGrid, accumulate_moments, build_voxels, chain_origins,
-                            fit_voxels, lift, lift_anchored, select_and_apply, solve_voxels, voxel_hash, voxel_moments)
+from .update_stages import (
+    Correspondences,
+    MotionVectors,
+    RigArrays,
+    VoxelGrid,
+    accumulate_moments,
+    build_voxels,
+    chain_origins,
+    fit_voxels,
+    lift,
+    lift_anchored,
+    select_and_apply,
+    solve_voxels,
+    voxel_hash,
+    voxel_moments,
+)
 
 __all__ = ["MotionUpdater", "UpdateStats", "VoxelField", "kabsch"]
 
@@ -170,7 +185,10 @@ class MotionUpdater:
 
     def __init__(self, config: UpdateConfig, cameras: CameraRig, *, device=None, timing: bool = False):
         if len(cameras) > _MAX_CAMERAS:
-            raise ValueError(f"MotionUpdater: the rig has {len(cameras)} cameras; the camera set of a voxel is a 64-bit mask, so at most {_MAX_CAMERAS} are supported")
+            raise ValueError(
+                f"MotionUpdater: the rig has {len(cameras)} cameras; the camera set of a voxel is a 64-bit mask, so at "
+                f"most {_MAX_CAMERAS} are supported"
+            )
         if len(cameras) == 0:
             raise ValueError("MotionUpdater: the rig has no cameras")
         self.config = config
@@ -214,13 +232,18 @@ class MotionUpdater:
         and the observation floor. Reads the means back to the host once. Called by the first :meth:`step`.
 
         With ``anchor="keyframe"`` ``gaussians`` must be the keyframe :class:`~codgs_warp.gaussians.Gaussians`: its
-        depth, alpha and owning Gaussian are rendered once for every input camera (on ``cameras.resized(depth_factor)``),
+        depth, alpha and owning Gaussian are rendered once for every input camera (on
+        ``cameras.resized(depth_factor)``),
         its means and quaternions copied, and the origin maps reset to the identity (kernels/anchor.py).
 
         ``images``: the decoded I-frame pictures of the train cameras (one uint8 [H,W,3] RGB array per camera, rig
         order), which the photometric refinement (``photo_iterations > 0``) takes its reference samples from; without
         them the refinement does not run in this GOP (warned once)."""
-        means = gaussians.means.numpy().reshape(-1, 3).astype(np.float64) if hasattr(gaussians, "means") else np.asarray(gaussians, np.float64).reshape(-1, 3)
+        means = (
+            gaussians.means.numpy().reshape(-1, 3).astype(np.float64)
+            if hasattr(gaussians, "means")
+            else np.asarray(gaussians, np.float64).reshape(-1, 3)
+        )
         cfg = self.config
         self.length_scale = scene_length_scale(means)
         self.reference = np.median(means, axis=0) if means.shape[0] else np.zeros(3)
@@ -245,12 +268,17 @@ class MotionUpdater:
             self._corr_cap = 0  # reallocate the per-scale buffers
             self._counters = wp.zeros(1 + 5 * S, dtype=wp.int32, device=d)
         if not hasattr(self, "_frame_params"):
-            self._frame_params = wp.ones(1, dtype=wp.float64, device=d)  # [1] correspondences per independent observation
+            self._frame_params = wp.ones(
+                1, dtype=wp.float64, device=d
+            )  # [1] correspondences per independent observation
         photo = cfg.photo_iterations > 0
         if cfg.anchor == "keyframe" or photo:
             if not hasattr(gaussians, "means"):
-                raise ValueError("MotionUpdater.set_keyframe: anchor='keyframe' and the photometric refinement need the keyframe Gaussians "
-                                 "(their depth is rendered), not only means")
+                raise ValueError(
+                    "MotionUpdater.set_keyframe: anchor='keyframe' and the photometric refinement need the keyframe "
+                    "Gaussians "
+                    "(their depth is rendered), not only means"
+                )
             self._set_keyframe_maps(gaussians)
         if photo:
             self._set_photo_keyframe(gaussians, images)
@@ -264,18 +292,32 @@ class MotionUpdater:
         if images is None or any(im is None for im in images):
             self._photo.ready = False
             if not self._photo_warned:
-                warnings.warn("MotionUpdater: the photometric refinement has no keyframe pictures for this GOP (set_keyframe(..., images=...)); "
-                              "it does not run until a keyframe comes with them", RuntimeWarning, stacklevel=3)
+                warnings.warn(
+                    "MotionUpdater: the photometric refinement has no keyframe pictures for this GOP "
+                    "(set_keyframe(..., images=...)); "
+                    "it does not run until a keyframe comes with them",
+                    RuntimeWarning,
+                    stacklevel=3,
+                )
                 self._photo_warned = True
             return
         key = self._key
-        self._photo.set_keyframe(gaussians, images, key["depth"], key["alpha"], key["id"], reference=self.reference,
-                                 scale_m=self.config.photo_scale_metres(self.length_scale), alpha_threshold=self.config.alpha_threshold,
-                                 near=self.near)  # fmt: skip
+        self._photo.set_keyframe(
+            gaussians,
+            images,
+            key["depth"],
+            key["alpha"],
+            key["id"],
+            reference=self.reference,
+            scale_m=self.config.photo_scale_metres(self.length_scale),
+            alpha_threshold=self.config.alpha_threshold,
+            near=self.near,
+        )
 
     @property
     def photo(self):
-        """The :class:`~codgs_warp.photo.PhotometricRefiner` (None when ``photo_iterations`` is 0 or before a keyframe)."""
+        """The :class:`~codgs_warp.photo.PhotometricRefiner` (None when ``photo_iterations`` is 0 or before a
+        keyframe)."""
         return self._photo
 
     def _set_keyframe_maps(self, gaussians) -> None:
@@ -284,7 +326,9 @@ class MotionUpdater:
         k_anchor = _anchor_kernels()
         d = self.device
         t0 = time.perf_counter()
-        buf = self._depth_rasterizer().render(gaussians, self._depth_rig, mode="depth+id", camera_arrays=self._depth_arrays)
+        buf = self._depth_rasterizer().render(
+            gaussians, self._depth_rig, mode="depth+id", camera_arrays=self._depth_arrays
+        )
         C, W, H = len(self.cameras), int(self.cameras.width), int(self.cameras.height)
         key = self._key
         if key is None or key["depth"].shape != buf.depth.shape or key["means"].shape[0] != gaussians.count:
@@ -350,7 +394,10 @@ class MotionUpdater:
         :meth:`expected_correspondences` (correspondences). Like Eq. 8 it grows as s^2, but its constant follows
         the rig's intrinsics, camera distances and samples per block instead of being calibrated per dataset."""
         cfg = self.config
-        return tuple(max(float(cfg.tau_min), float(cfg.auto_fraction) * self.expected_correspondences(means, s)) for s in self.scales_m)
+        return tuple(
+            max(float(cfg.tau_min), float(cfg.auto_fraction) * self.expected_correspondences(means, s))
+            for s in self.scales_m
+        )
 
     @property
     def grid_origins(self) -> np.ndarray:
@@ -402,14 +449,20 @@ class MotionUpdater:
             # device arrays are written directly)
             pinned = d.is_cuda
             self._mv_dev = MotionVectors(self._mv_dst, self._mv_src, self._mv_size, self._mv_cam, self._mv_offset)
-            self._mv_host = tuple(wp.empty(B, dtype=a.dtype, device="cpu", pinned=pinned) if d.is_cuda else a for a in self._mv_dev)
+            self._mv_host = tuple(
+                wp.empty(B, dtype=a.dtype, device="cpu", pinned=pinned) if d.is_cuda else a for a in self._mv_dev
+            )
         if not hasattr(self, "_frame_ints"):
             pinned = d.is_cuda
             self._frame_ints = wp.zeros(2, dtype=wp.int32, device=d)  # (blocks, MV samples) of this frame
             self._num_blocks = self._frame_ints[0:1]
             self._num_corr = self._frame_ints[1:2]
-            self._frame_ints_host = wp.zeros(2, dtype=wp.int32, device="cpu", pinned=pinned) if d.is_cuda else self._frame_ints
-            self._frame_params_host = wp.zeros(1, dtype=wp.float64, device="cpu", pinned=pinned) if d.is_cuda else self._frame_params
+            self._frame_ints_host = (
+                wp.zeros(2, dtype=wp.int32, device="cpu", pinned=pinned) if d.is_cuda else self._frame_ints
+            )
+            self._frame_params_host = (
+                wp.zeros(1, dtype=wp.float64, device="cpu", pinned=pinned) if d.is_cuda else self._frame_params
+            )
         if samples > self._corr_cap or not hasattr(self, "_corr_ps"):
             P = _next_pow2(max(samples, 1024))
             self._corr_cap = P
@@ -429,7 +482,9 @@ class MotionUpdater:
             self._corr_vid = wp.zeros((S, P), dtype=wp.int32, device=d)
             self._table_keys = wp.full((S, T), -1, dtype=wp.int64, device=d)
             self._table_vid = wp.zeros((S, T), dtype=wp.int32, device=d)
-            self._corr = Correspondences(self._corr_ps, self._corr_pd, self._corr_cam, self._corr_valid, self._corr_static, self._num_corr)
+            self._corr = Correspondences(
+                self._corr_ps, self._corr_pd, self._corr_cam, self._corr_valid, self._corr_static, self._num_corr
+            )
             self._table = voxel_hash(self._table_keys, self._table_vid, self.config.max_probes)
             self._v = self._voxel_buffers(S, V)
 
@@ -454,7 +509,9 @@ class MotionUpdater:
             "inliers": wp.zeros((S, V), dtype=wp.int32, device=d),
             "votes": wp.zeros((S, V), dtype=wp.int32, device=d),
             "weight": wp.zeros((S, V if self.config.refine_passes else 1), dtype=wp.float64, device=d),
-            "ray": wp.zeros((S, V if self.config.fit == "ray" else 1, self._k[1].RAY_MOMENTS), dtype=wp.float64, device=d),
+            "ray": wp.zeros(
+                (S, V if self.config.fit == "ray" else 1, self._k[1].RAY_MOMENTS), dtype=wp.float64, device=d
+            ),
         }
         v["moments"] = voxel_moments(v)
         return v
@@ -469,7 +526,9 @@ class MotionUpdater:
             ms = np.asarray(m.src, np.float32).reshape(-1, 2)
             mz = np.asarray(m.size, np.int32).reshape(-1, 2)
             if not (md.shape == ms.shape == mz.shape):
-                raise ValueError(f"MotionUpdater: camera {c}: dst {md.shape}, src {ms.shape} and size {mz.shape} must all be [M,2]")
+                raise ValueError(
+                    f"MotionUpdater: camera {c}: dst {md.shape}, src {ms.shape} and size {mz.shape} must all be [M,2]"
+                )
             if mz.size and mz.min() <= 0:
                 raise ValueError(f"MotionUpdater: camera {c}: block sizes must be positive")
             dst.append(md)
@@ -481,7 +540,9 @@ class MotionUpdater:
         size = np.concatenate(size)
         cam = np.concatenate(cam)
         spa = self.config.samples_per_axis
-        per_block = (size[:, 0].astype(np.int64) * size[:, 1]) if spa == 0 else np.full(size.shape[0], spa * spa, np.int64)
+        per_block = (
+            (size[:, 0].astype(np.int64) * size[:, 1]) if spa == 0 else np.full(size.shape[0], spa * spa, np.int64)
+        )
         offsets = np.zeros(size.shape[0], np.int64)
         if size.shape[0]:
             offsets[1:] = np.cumsum(per_block)[:-1]
@@ -516,7 +577,9 @@ class MotionUpdater:
             stats = self._step_anchored(gaussians, motions)
         else:
             timer = _StageTimer(self.device, self.timing)
-            buf = self._depth_rasterizer().render(gaussians, self._depth_rig, mode="depth", camera_arrays=self._depth_arrays)
+            buf = self._depth_rasterizer().render(
+                gaussians, self._depth_rig, mode="depth", camera_arrays=self._depth_arrays
+            )
             timer.mark(DEPTH)
             stats = self.step_with_depth(gaussians, motions, buf.depth, buf.alpha)
             if self.timing:
@@ -526,7 +589,8 @@ class MotionUpdater:
         return stats
 
     def _refine(self, gaussians, motions, stats: UpdateStats) -> UpdateStats:
-        """Stage ``photo``: the photometric refinement of the codec-updated ``gaussians`` against frame t's decoded train
+        """Stage ``photo``: the photometric refinement of the codec-updated ``gaussians`` against frame t's decoded
+        train
         pictures (``motions[c].image``), with the occlusion test on a depth render of the codec-updated model
         (``photo_occlusion``) and, anchored, the blocks' coverage (intra blocks are new content)."""
         cfg = self.config
@@ -537,10 +601,22 @@ class MotionUpdater:
         images = [getattr(m, "image", None) for m in motions]
         render = None
         if cfg.photo_occlusion:
+
             def render(g):
-                return self._depth_rasterizer().render(g, self._depth_rig, mode="depth", camera_arrays=self._depth_arrays).depth
+                return (
+                    self._depth_rasterizer()
+                    .render(g, self._depth_rig, mode="depth", camera_arrays=self._depth_arrays)
+                    .depth
+                )
+
         covered = self._key["covered"] if cfg.anchor == "keyframe" and self._key is not None else None
-        state = self._hold if cfg.static_vote is not None and cfg.static_vote_by == "gaussian" and getattr(self, "_hold", None) is not None else None
+        state = (
+            self._hold
+            if cfg.static_vote is not None
+            and cfg.static_vote_by == "gaussian"
+            and getattr(self, "_hold", None) is not None
+            else None
+        )
         ps = ph.refine(gaussians, images, render_depth=render, covered=covered, gauss_state=state)
         timer.mark(PHOTO)
         if self.timing:
@@ -563,11 +639,25 @@ class MotionUpdater:
         depth = self._as_depth(depth, "depth")
         alpha = self._as_depth(alpha, "alpha")
         if depth.shape != alpha.shape or depth.shape[0] != len(self.cameras):
-            raise ValueError(f"MotionUpdater: depth {depth.shape} and alpha {alpha.shape} must both be [C={len(self.cameras)}, H, W]")
+            raise ValueError(
+                f"MotionUpdater: depth {depth.shape} and alpha {alpha.shape} must both be [C={len(self.cameras)}, H, W]"
+            )
         timer = _StageTimer(self.device, self.timing)
         self._begin_frame(motions)
-        lift(self._mv_dev, self._num_blocks, cfg.samples_per_axis, self._rig, depth, alpha, image_size=self._image_size,
-             alpha_threshold=cfg.alpha_threshold, tau_mot=self.tau_mot_m, corr=self._corr, counters=self._counters, device=self.device)  # fmt: skip
+        lift(
+            self._mv_dev,
+            self._num_blocks,
+            cfg.samples_per_axis,
+            self._rig,
+            depth,
+            alpha,
+            image_size=self._image_size,
+            alpha_threshold=cfg.alpha_threshold,
+            tau_mot=self.tau_mot_m,
+            corr=self._corr,
+            counters=self._counters,
+            device=self.device,
+        )
         timer.mark(LIFT)
         return self._run_from_correspondences(gaussians, timer, index_points=self._index_points())
 
@@ -584,14 +674,18 @@ class MotionUpdater:
 
     def _step_anchored(self, gaussians, motions) -> UpdateStats:
         """The anchored P-frame (kernels/anchor.py): paint the blocks' vectors, chain the origin maps, lift at the
-        keyframe, then voxels -> fit -> select/apply as the paper's update (voxels indexed by p_s, where the model is)."""
+        keyframe, then voxels -> fit -> select/apply as the paper's update (voxels indexed by p_s, where the model
+        is)."""
         cfg = self.config
         d = self.device
         if self._key is None or self.length_scale is None:
             self.set_keyframe(gaussians)
         key = self._key
         if key["means"].shape[0] != gaussians.count:
-            raise ValueError(f"MotionUpdater: the Gaussians have {gaussians.count} entries, the keyframe had {key['means'].shape[0]}; call set_keyframe on a new keyframe")
+            raise ValueError(
+                f"MotionUpdater: the Gaussians have {gaussians.count} entries, the keyframe had "
+                f"{key['means'].shape[0]}; call set_keyframe on a new keyframe"
+            )
         timer, parts = _StageTimer(d, self.timing), _StageTimer(d, self.timing)
         self._begin_frame(motions)
         parts.mark("upload")
@@ -599,9 +693,24 @@ class MotionUpdater:
             key["smooth_mv"] = wp.zeros_like(key["pixel_mv"])
         chain_origins(self._mv_dev, self._num_blocks, key, mv_smoothing=cfg.mv_smoothing, device=d)
         parts.mark("chain")
-        lift_anchored(self._mv_dev, self._num_blocks, cfg.samples_per_axis, key, self._rig, gaussians, image_size=self._image_size,
-                      alpha_threshold=cfg.alpha_threshold, tau_mot=self.tau_mot_m, corr=self._corr, owner=self._corr_owner, gid=self._corr_gid,
-                      home=self._corr_home, pk=self._corr_pk, counters=self._counters, device=d)  # fmt: skip
+        lift_anchored(
+            self._mv_dev,
+            self._num_blocks,
+            cfg.samples_per_axis,
+            key,
+            self._rig,
+            gaussians,
+            image_size=self._image_size,
+            alpha_threshold=cfg.alpha_threshold,
+            tau_mot=self.tau_mot_m,
+            corr=self._corr,
+            owner=self._corr_owner,
+            gid=self._corr_gid,
+            home=self._corr_home,
+            pk=self._corr_pk,
+            counters=self._counters,
+            device=d,
+        )
         parts.mark("samples")
         if cfg.static_vote is not None and cfg.static_vote_by == "gaussian":
             self._vote_gaussians(gaussians)
@@ -628,10 +737,26 @@ class MotionUpdater:
         self._gauss_obs.zero_()
         self._gauss_still.zero_()
         self._gauss_home.zero_()
-        wp.launch(k_attr.count_gaussian_votes, dim=self._corr_cap, inputs=[self._corr_gid, self._corr_valid, self._corr_static, self._corr_home, self._num_corr],
-                  outputs=[self._gauss_obs, self._gauss_still, self._gauss_home], device=d)  # fmt: skip
-        wp.launch(k_attr.classify_gaussians, dim=N, inputs=[self._gauss_obs, self._gauss_still, self._gauss_home, float(self.config.static_vote),
-                  int(self.config.moving_frames)], outputs=[self._moving_run, self._hold], device=d)  # fmt: skip
+        wp.launch(
+            k_attr.count_gaussian_votes,
+            dim=self._corr_cap,
+            inputs=[self._corr_gid, self._corr_valid, self._corr_static, self._corr_home, self._num_corr],
+            outputs=[self._gauss_obs, self._gauss_still, self._gauss_home],
+            device=d,
+        )
+        wp.launch(
+            k_attr.classify_gaussians,
+            dim=N,
+            inputs=[
+                self._gauss_obs,
+                self._gauss_still,
+                self._gauss_home,
+                float(self.config.static_vote),
+                int(self.config.moving_frames),
+            ],
+            outputs=[self._moving_run, self._hold],
+            device=d,
+        )
 
     def step_from_correspondences(self, gaussians, ps, pd, cameras, *, index_by: str | None = None) -> UpdateStats:
         """The update after the lift, on given correspondences: voxels -> fit -> select/apply, in place.
@@ -651,15 +776,22 @@ class MotionUpdater:
         pd = np.asarray(pd, np.float64).reshape(-1, 3)
         cam = np.asarray(cameras).reshape(-1)
         if ps.shape != pd.shape or cam.shape[0] != ps.shape[0]:
-            raise ValueError(f"MotionUpdater.step_from_correspondences: ps {ps.shape}, pd {pd.shape} and cameras {cam.shape} must be [P,3], [P,3], [P]")
+            raise ValueError(
+                f"MotionUpdater.step_from_correspondences: ps {ps.shape}, pd {pd.shape} and cameras {cam.shape} must "
+                "be [P,3], [P,3], [P]"
+            )
         if cam.size and (cam.min() < 0 or cam.max() >= len(self.cameras)):
-            raise ValueError(f"MotionUpdater.step_from_correspondences: camera indices must lie in [0, {len(self.cameras)})")
+            raise ValueError(
+                f"MotionUpdater.step_from_correspondences: camera indices must lie in [0, {len(self.cameras)})"
+            )
         if not (np.isfinite(ps).all() and np.isfinite(pd).all()):
             raise ValueError("MotionUpdater.step_from_correspondences: ps and pd must be finite")
         if index_by is None:
             index_by = "ps" if self.config.voxel_key == "owner" else self.config.voxel_key
         if index_by not in ("ps", "pd"):
-            raise ValueError(f"MotionUpdater.step_from_correspondences: index_by must be 'ps' or 'pd', got {index_by!r}")
+            raise ValueError(
+                f"MotionUpdater.step_from_correspondences: index_by must be 'ps' or 'pd', got {index_by!r}"
+            )
         if self.length_scale is None:
             self.set_keyframe(gaussians)
         n = ps.shape[0]
@@ -682,7 +814,9 @@ class MotionUpdater:
         """float32 [C,H,W,2]: the keyframe pixel of every pixel's content after the last step (NaN where unknown);
         anchored update only (a host read)."""
         if self._key is None:
-            raise RuntimeError("MotionUpdater.origin_maps: no keyframe maps (anchor='keyframe' and a keyframe are needed)")
+            raise RuntimeError(
+                "MotionUpdater.origin_maps: no keyframe maps (anchor='keyframe' and a keyframe are needed)"
+            )
         o = self._key["origin"].numpy().reshape(*self._key["origin"].shape, 2).copy()
         o[o[..., 0] < -0.5e9] = np.nan
         return o
@@ -691,28 +825,58 @@ class MotionUpdater:
         """voxels -> fit -> select/apply on the correspondence buffers as the lift left them.
 
         ``timer``: the step's :class:`_StageTimer` (None: a direct call, which clears the counters and the voxel hash
-        itself and leaves :attr:`stage_ms` as it was); ``index_points``: the [P] points that pick the voxels (None: p_d).
+        itself and leaves :attr:`stage_ms` as it was); ``index_points``: the [P] points that pick the voxels (None:
+        p_d).
         """
         cfg, d, base = self.config, self.device, 1
         if timer is None:
             timer = _StageTimer(d, False)
             self._counters.zero_()
             self._table_keys.fill_(-1)
-        build_voxels(self._corr_pd if index_points is None else index_points, self._corr, self._grid, self._table, self._corr_slot, self._corr_vid,
-                     self._v, cam_c=self._cam_c, use_ray=1 if cfg.fit == "ray" else 0, ray_eps=cfg.ray_epsilon, counters=self._counters, base=base,
-                     device=d)  # fmt: skip
+        build_voxels(
+            self._corr_pd if index_points is None else index_points,
+            self._corr,
+            self._grid,
+            self._table,
+            self._corr_slot,
+            self._corr_vid,
+            self._v,
+            cam_c=self._cam_c,
+            use_ray=1 if cfg.fit == "ray" else 0,
+            ray_eps=cfg.ray_epsilon,
+            counters=self._counters,
+            base=base,
+            device=d,
+        )
         timer.mark(VOXELS)
-        fit_voxels(cfg, self._corr, self._corr_vid, self._v, floor=self._floor, frame_params=self._frame_params, cam_c=self._cam_c,
-                   tau_in=self.tau_in_m, counters=self._counters, base=base, device=d)  # fmt: skip
+        fit_voxels(
+            cfg,
+            self._corr,
+            self._corr_vid,
+            self._v,
+            floor=self._floor,
+            frame_params=self._frame_params,
+            cam_c=self._cam_c,
+            tau_in=self.tau_in_m,
+            counters=self._counters,
+            base=base,
+            device=d,
+        )
         timer.mark(FIT)
         self._select_and_apply(gaussians, index_points, base)
         timer.mark(UPDATE)
         self._has_run = True
         stats = self._read_stats()
         if any(stats.failed_inserts):
-            warnings.warn(f"MotionUpdater: {stats.failed_inserts} correspondences per scale could not be inserted into the voxel hash "
-                          f"(probe limit {cfg.max_probes}, voxel capacity {self._v['count'].shape[1]}, or keys beyond +-2^20 cells); "
-                          "raise UpdateConfig.max_voxels", RuntimeWarning, stacklevel=2)  # fmt: skip
+            warnings.warn(
+                f"MotionUpdater: {stats.failed_inserts} correspondences per scale could not be inserted into the voxel "
+                "hash "
+                f"(probe limit {cfg.max_probes}, voxel capacity {self._v['count'].shape[1]}, or keys beyond +-2^20 "
+                "cells); "
+                "raise UpdateConfig.max_voxels",
+                RuntimeWarning,
+                stacklevel=2,
+            )
         if self.timing and timer.ms:
             self.stage_ms = timer.ms
         return stats
@@ -727,9 +891,21 @@ class MotionUpdater:
             self._moved = wp.zeros(N, dtype=wp.int32, device=d)
         if not N:
             return
-        select_and_apply(gaussians, self._grid, self._table, self._v, rule=cfg.rule, hold=self._hold_args(N), scores=self._own_scores(gaussians),
-                         key_pose=self._key_pose_args(N), selected=self._selected, moved=self._moved, counters=self._counters, base=base,
-                         device=d)  # fmt: skip
+        select_and_apply(
+            gaussians,
+            self._grid,
+            self._table,
+            self._v,
+            rule=cfg.rule,
+            hold=self._hold_args(N),
+            scores=self._own_scores(gaussians),
+            key_pose=self._key_pose_args(N),
+            selected=self._selected,
+            moved=self._moved,
+            counters=self._counters,
+            base=base,
+            device=d,
+        )
         if cfg.gaussian_prior is not None and index_points is not None and index_points is self._corr_owner:
             self._correct_gaussians(gaussians)
 
@@ -756,7 +932,10 @@ class MotionUpdater:
         d = self.device
         if self.config.rule != "own":
             if getattr(self, "_no_score", None) is None:
-                self._no_score = (wp.zeros((1, 1), dtype=wp.float64, device=d), wp.zeros((1, 1), dtype=wp.int32, device=d))
+                self._no_score = (
+                    wp.zeros((1, 1), dtype=wp.float64, device=d),
+                    wp.zeros((1, 1), dtype=wp.int32, device=d),
+                )
             return self._no_score
         from .kernels import attribution as k_attr
 
@@ -766,16 +945,37 @@ class MotionUpdater:
             self._gauss_count = wp.zeros((N, S), dtype=wp.int32, device=d)
         self._gauss_score.zero_()
         self._gauss_count.zero_()
-        wp.launch(k_attr.score_gaussian_scales, dim=(S, self._corr_cap),
-                  inputs=[self._corr_ps, self._corr_pd, self._corr_cam, self._corr_gid, self._num_corr, self._corr_vid, v["center"], v["R"], v["t"], v["valid"],
-                          self._cam_c, float(self.config.ray_epsilon)],
-                  outputs=[self._gauss_score, self._gauss_count], device=d)  # fmt: skip
+        wp.launch(
+            k_attr.score_gaussian_scales,
+            dim=(S, self._corr_cap),
+            inputs=[
+                self._corr_ps,
+                self._corr_pd,
+                self._corr_cam,
+                self._corr_gid,
+                self._num_corr,
+                self._corr_vid,
+                v["center"],
+                v["R"],
+                v["t"],
+                v["valid"],
+                self._cam_c,
+                float(self.config.ray_epsilon),
+            ],
+            outputs=[self._gauss_score, self._gauss_count],
+            device=d,
+        )
         return self._gauss_score, self._gauss_count
 
     def _hold_args(self, N):
         """(state, use_state) of select_and_apply: the per-Gaussian votes of this frame, or a dummy."""
         cfg = self.config
-        if cfg.static_vote is not None and cfg.static_vote_by == "gaussian" and getattr(self, "_hold", None) is not None and self._hold.shape[0] == N:
+        if (
+            cfg.static_vote is not None
+            and cfg.static_vote_by == "gaussian"
+            and getattr(self, "_hold", None) is not None
+            and self._hold.shape[0] == N
+        ):
             return self._hold, 1
         if getattr(self, "_no_hold", None) is None:
             self._no_hold = wp.zeros(1, dtype=wp.int32, device=self.device)
@@ -786,11 +986,15 @@ class MotionUpdater:
         if self._key is not None and self._key["means"].shape[0] == N:
             return self._key["means"], self._key["quats"]
         if getattr(self, "_no_pose", None) is None:
-            self._no_pose = (wp.zeros(1, dtype=wp.vec3, device=self.device), wp.zeros(1, dtype=wp.vec4, device=self.device))
+            self._no_pose = (
+                wp.zeros(1, dtype=wp.vec3, device=self.device),
+                wp.zeros(1, dtype=wp.vec4, device=self.device),
+            )
         return self._no_pose
 
     def _correct_gaussians(self, gaussians) -> None:
-        """Per-Gaussian attribution after the voxel motion (kernels/attribution.py): each moved Gaussian follows what its
+        """Per-Gaussian attribution after the voxel motion (kernels/attribution.py): each moved Gaussian follows what
+        its
         own anchored observations still show, shrunk to its voxel's motion by ``UpdateConfig.gaussian_prior``."""
         from .kernels import attribution as k_attr
 
@@ -804,25 +1008,65 @@ class MotionUpdater:
         self._gauss_b.zero_()
         self._gauss_n.zero_()
         key = self._key
-        wp.launch(k_attr.accumulate_gaussian_residuals, dim=self._corr_cap,
-                  inputs=[self._corr_pk, self._corr_pd, self._corr_cam, self._corr_gid, self._corr_valid, self._num_corr, key["means"], key["quats"],
-                          gaussians.means, gaussians.quats, self._moved, self._cam_c, float(self.config.ray_epsilon)],
-                  outputs=[self._gauss_A, self._gauss_b], device=d)  # fmt: skip
-        wp.launch(k_attr.apply_gaussian_corrections, dim=N, inputs=[self._gauss_A, self._gauss_b, self._moved, float(self.config.gaussian_prior),
-                  float(self.tau_mot_m)], outputs=[gaussians.means, self._gauss_n], device=d)  # fmt: skip
+        wp.launch(
+            k_attr.accumulate_gaussian_residuals,
+            dim=self._corr_cap,
+            inputs=[
+                self._corr_pk,
+                self._corr_pd,
+                self._corr_cam,
+                self._corr_gid,
+                self._corr_valid,
+                self._num_corr,
+                key["means"],
+                key["quats"],
+                gaussians.means,
+                gaussians.quats,
+                self._moved,
+                self._cam_c,
+                float(self.config.ray_epsilon),
+            ],
+            outputs=[self._gauss_A, self._gauss_b],
+            device=d,
+        )
+        wp.launch(
+            k_attr.apply_gaussian_corrections,
+            dim=N,
+            inputs=[
+                self._gauss_A,
+                self._gauss_b,
+                self._moved,
+                float(self.config.gaussian_prior),
+                float(self.tau_mot_m),
+            ],
+            outputs=[gaussians.means, self._gauss_n],
+            device=d,
+        )
 
     def _launch_kabsch(self, base, *, significance, consensus, floor, use_f32=None):
         """The per-voxel solve alone (:func:`~codgs_warp.update_stages.solve_voxels`) on this updater's moments;
         ``use_f32`` None: as ``UpdateConfig.svd`` (benchmarks/motion.py compares the float32 and float64 solves)."""
         cfg = self.config
-        solve_voxels(self._v, self._counters, base, floor, self._frame_params, consensus=consensus, significance=significance,
-                     use_f32=bool(use_f32) if use_f32 is not None else cfg.svd == "float32", use_ray=cfg.fit == "ray",
-                     static_vote=cfg.static_vote or 0.0, device=self.device)  # fmt: skip
+        solve_voxels(
+            self._v,
+            self._counters,
+            base,
+            floor,
+            self._frame_params,
+            consensus=consensus,
+            significance=significance,
+            use_f32=bool(use_f32) if use_f32 is not None else cfg.svd == "float32",
+            use_ray=cfg.fit == "ray",
+            static_vote=cfg.static_vote or 0.0,
+            device=self.device,
+        )
 
     def _as_depth(self, a, name):
         if isinstance(a, wp.array):
             if a.ndim != 3 or a.dtype != wp.float32:
-                raise ValueError(f"MotionUpdater: {name} must be a float32 [C,H,W] array, got {a.dtype} with {a.ndim} dims")
+                raise ValueError(
+                    f"MotionUpdater: {name} must be a float32 [C,H,W] array, got {a.dtype} with {a.ndim} dims"
+                )
             return a if a.device == self.device else a.to(self.device)
         arr = np.ascontiguousarray(a, dtype=np.float32)
         if arr.ndim != 3:
@@ -933,17 +1177,26 @@ def _kabsch_points(src, dst, svd) -> tuple[np.ndarray, np.ndarray]:
         raise ValueError("kabsch: src and dst must be finite")
     big = max(float(np.abs(src).max()), float(np.abs(dst).max()))
     if big > _KABSCH_MAX_COORD:
-        raise ValueError(f"kabsch: a coordinate of {big:.3g} is beyond the supported magnitude {_KABSCH_MAX_COORD:g} (float64 moments "
-                         "and their SVD overflow); express the points in larger units or relative to a nearby origin")
+        raise ValueError(
+            f"kabsch: a coordinate of {big:.3g} is beyond the supported magnitude {_KABSCH_MAX_COORD:g} (float64 "
+            "moments "
+            "and their SVD overflow); express the points in larger units or relative to a nearby origin"
+        )
     ref = src.mean(axis=0)
     extent = max(float(np.abs(src - ref).max()), float(np.abs(dst - ref).max()))
     if 0.0 < extent < _KABSCH_MIN_EXTENT:
-        raise ValueError(f"kabsch: the points span {extent:.3g} about their mean, below the supported {_KABSCH_MIN_EXTENT:g} "
-                         "(float64 products underflow); express them in smaller units")
+        raise ValueError(
+            f"kabsch: the points span {extent:.3g} about their mean, below the supported {_KABSCH_MIN_EXTENT:g} "
+            "(float64 products underflow); express them in smaller units"
+        )
     ratio = float(np.abs(ref).max()) / extent if extent > 0.0 else 0.0
     if ratio > _KABSCH_OFFSET_WARN:
-        warnings.warn(f"kabsch: the points lie {ratio:.2g} times their extent from the origin; float64 keeps about 16 digits, "
-                      f"so the rotation is good to about {1e-16 * ratio:.1g} rad", RuntimeWarning, stacklevel=3)
+        warnings.warn(
+            f"kabsch: the points lie {ratio:.2g} times their extent from the origin; float64 keeps about 16 digits, "
+            f"so the rotation is good to about {1e-16 * ratio:.1g} rad",
+            RuntimeWarning,
+            stacklevel=3,
+        )
     return src, dst
 
 
@@ -966,17 +1219,60 @@ def _kabsch_one_voxel(a: np.ndarray, b: np.ndarray, *, use_f32: bool, device) ->
     stages: every point in one voxel centred on the origin (:func:`~codgs_warp.update_stages.accumulate_moments`),
     then :func:`~codgs_warp.update_stages.solve_voxels` with no floor, one camera and no significance test."""
     n, d = a.shape[0], device
-    corr = Correspondences(ps=wp.array(a, dtype=wp.vec3d, device=d), pd=wp.array(b, dtype=wp.vec3d, device=d), cam=wp.zeros(n, dtype=wp.int32, device=d),
-                           valid=None, static=wp.zeros(n, dtype=wp.int32, device=d), num=wp.array([n], dtype=wp.int32, device=d))  # fmt: skip
-    one = {k: wp.zeros((1, 1), dtype=t, device=d) for k, t in (("center", wp.vec3d), ("count", wp.int32), ("mask", wp.int64), ("sum_a", wp.vec3d),
-           ("sum_b", wp.vec3d), ("sum_ab", wp.mat33d), ("sum_sq", wp.vec2d), ("votes", wp.int32), ("R", wp.mat33d), ("t", wp.vec3d),
-           ("rho", wp.float64), ("valid", wp.int32), ("ncams", wp.int32), ("inliers", wp.int32))}  # fmt: skip
+    corr = Correspondences(
+        ps=wp.array(a, dtype=wp.vec3d, device=d),
+        pd=wp.array(b, dtype=wp.vec3d, device=d),
+        cam=wp.zeros(n, dtype=wp.int32, device=d),
+        valid=None,
+        static=wp.zeros(n, dtype=wp.int32, device=d),
+        num=wp.array([n], dtype=wp.int32, device=d),
+    )
+    one = {
+        k: wp.zeros((1, 1), dtype=t, device=d)
+        for k, t in (
+            ("center", wp.vec3d),
+            ("count", wp.int32),
+            ("mask", wp.int64),
+            ("sum_a", wp.vec3d),
+            ("sum_b", wp.vec3d),
+            ("sum_ab", wp.mat33d),
+            ("sum_sq", wp.vec2d),
+            ("votes", wp.int32),
+            ("R", wp.mat33d),
+            ("t", wp.vec3d),
+            ("rho", wp.float64),
+            ("valid", wp.int32),
+            ("ncams", wp.int32),
+            ("inliers", wp.int32),
+        )
+    }
     one["ray"] = wp.zeros((1, 1, _kernels()[1].RAY_MOMENTS), dtype=wp.float64, device=d)
     one["moments"] = voxel_moments(one)
     counters = wp.array([0, 1, 0, 0, 0, 0], dtype=wp.int32, device=d)  # scale 0: one voxel allocated
-    accumulate_moments(corr, wp.zeros((1, n), dtype=wp.int32, device=d), wp.zeros((1, 1), dtype=wp.int32, device=d), one,
-                       cam_c=wp.zeros(1, dtype=wp.vec3d, device=d), use_ray=0, ray_eps=1.0, vid=wp.zeros((1, n), dtype=wp.int32, device=d),
-                       counters=counters, base=1, device=d)  # fmt: skip
-    solve_voxels(one, counters, 1, wp.zeros(1, dtype=wp.float64, device=d), wp.ones(1, dtype=wp.float64, device=d), consensus=1, significance=None,
-                 use_f32=use_f32, use_ray=False, static_vote=0.0, device=d)  # fmt: skip
+    accumulate_moments(
+        corr,
+        wp.zeros((1, n), dtype=wp.int32, device=d),
+        wp.zeros((1, 1), dtype=wp.int32, device=d),
+        one,
+        cam_c=wp.zeros(1, dtype=wp.vec3d, device=d),
+        use_ray=0,
+        ray_eps=1.0,
+        vid=wp.zeros((1, n), dtype=wp.int32, device=d),
+        counters=counters,
+        base=1,
+        device=d,
+    )
+    solve_voxels(
+        one,
+        counters,
+        1,
+        wp.zeros(1, dtype=wp.float64, device=d),
+        wp.ones(1, dtype=wp.float64, device=d),
+        consensus=1,
+        significance=None,
+        use_f32=use_f32,
+        use_ray=False,
+        static_vote=0.0,
+        device=d,
+    )
     return one["R"].numpy().reshape(3, 3).astype(np.float64), one["t"].numpy().reshape(3).astype(np.float64)

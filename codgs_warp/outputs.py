@@ -91,7 +91,7 @@ def caption_strip(texts, widths, *, line_height: int | None = None, num_lines: i
                 lines.append(part)
         if num_lines is not None and len(lines) > max(1, num_lines):
             k = max(1, num_lines)
-            lines = lines[: k - 1] + [" | ".join(lines[k - 1:])]
+            lines = lines[: k - 1] + [" | ".join(lines[k - 1 :])]
         panels.append(lines)
     n = max(len(p) for p in panels) if num_lines is None else max(1, num_lines)
     strip = np.zeros((n * lh, int(sum(widths)), 3), np.uint8)
@@ -100,7 +100,16 @@ def caption_strip(texts, widths, *, line_height: int | None = None, num_lines: i
         for k, line in enumerate(lines):
             sc = scale if fits(line, w) else scale * 0.94 * w / max(cv2.getTextSize(line, font, scale, 1)[0][0], 1)
             (_, th), _ = cv2.getTextSize(line, font, sc, 1)
-            cv2.putText(strip, line, (x0 + max(2, int(0.03 * w)), k * lh + (lh + th) // 2), font, sc, (255, 255, 255), 1, cv2.LINE_AA)
+            cv2.putText(
+                strip,
+                line,
+                (x0 + max(2, int(0.03 * w)), k * lh + (lh + th) // 2),
+                font,
+                sc,
+                (255, 255, 255),
+                1,
+                cv2.LINE_AA,
+            )
         x0 += int(w)
     return strip
 
@@ -169,4 +178,3 @@ class SideBySideVideo:
         self._container.close()
         self._container = None
         os.replace(self.tmp, self.path)
-

@@ -12,10 +12,22 @@ import tempfile
 import numpy as np
 
 _TYPES = {
-    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
-    "short": "i2", "int16": "i2", "ushort": "u2", "uint16": "u2",
-    "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
-    "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
+    "char": "i1",
+    "int8": "i1",
+    "uchar": "u1",
+    "uint8": "u1",
+    "short": "i2",
+    "int16": "i2",
+    "ushort": "u2",
+    "uint16": "u2",
+    "int": "i4",
+    "int32": "i4",
+    "uint": "u4",
+    "uint32": "u4",
+    "float": "f4",
+    "float32": "f4",
+    "double": "f8",
+    "float64": "f8",
 }
 
 
@@ -96,11 +108,13 @@ def _ascii_vertices(body: bytes, elements, vi: int, path: str) -> dict[str, np.n
     _, n, props = elements[vi]
     lines = body.decode("ascii", errors="replace").splitlines()
     start = sum(e[1] for e in elements[:vi])
-    rows = lines[start:start + n]
+    rows = lines[start : start + n]
     if len(rows) < n:
         raise ValueError(f"{path}: PLY is truncated: {len(rows)} of {n} vertex rows present")
     try:
-        data = np.array([[float(v) for v in r.split()[: len(props)]] for r in rows], dtype=np.float64).reshape(n, len(props))
+        data = np.array([[float(v) for v in r.split()[: len(props)]] for r in rows], dtype=np.float64).reshape(
+            n, len(props)
+        )
     except ValueError:
         raise ValueError(f"{path}: a vertex row of the ASCII PLY is malformed") from None
     return {name: data[:, i].astype(np.float32) for i, (name, _) in enumerate(props)}

@@ -47,9 +47,27 @@ from .cameras import CameraRig
 from .gaussians import Gaussians
 from .kernels import raster as _k
 
-__all__ = ["Rasterizer", "RenderBuffers", "RenderOutput", "SampleBuffers", "render", "RenderMode", "scene_near_plane", "check_near",
-           "DEFAULT_NEAR", "NEAR_FRACTION", "TileGrid", "SplatBuffers", "project_splats", "scan_tile_counts", "emit_intersections",
-           "sort_intersections", "find_tile_ranges", "composite_tiles", "sample_points"]
+__all__ = [
+    "Rasterizer",
+    "RenderBuffers",
+    "RenderOutput",
+    "SampleBuffers",
+    "render",
+    "RenderMode",
+    "scene_near_plane",
+    "check_near",
+    "DEFAULT_NEAR",
+    "NEAR_FRACTION",
+    "TileGrid",
+    "SplatBuffers",
+    "project_splats",
+    "scan_tile_counts",
+    "emit_intersections",
+    "sort_intersections",
+    "find_tile_ranges",
+    "composite_tiles",
+    "sample_points",
+]
 
 RenderMode = Literal["rgb+depth", "depth", "rgb", "depth+id"]
 _MODES = ("rgb+depth", "depth", "rgb", "depth+id")
@@ -220,9 +238,14 @@ class TileGrid:
         the int32 splat index."""
         grid = cls(len(cameras), int(cameras.width), int(cameras.height), gaussians.count)
         if grid.cameras * grid.tiles_per_camera >= 2**31 - 1:
-            raise ValueError(f"render: {grid.cameras} cameras x {grid.tiles_per_camera} tiles exceed the 31-bit tile id of the sort key")
+            raise ValueError(
+                f"render: {grid.cameras} cameras x {grid.tiles_per_camera} tiles exceed the 31-bit tile id of the sort "
+                "key"
+            )
         if grid.splats >= 2**31 - 1:
-            raise ValueError(f"render: {grid.cameras} cameras x {grid.gaussians} Gaussians exceed the int32 splat index")
+            raise ValueError(
+                f"render: {grid.cameras} cameras x {grid.gaussians} Gaussians exceed the int32 splat index"
+            )
         return grid
 
 
@@ -253,8 +276,17 @@ class SplatBuffers:
     counts: wp.array
 
 
-def project_splats(buf: SplatBuffers, grid: TileGrid, gaussians: Gaussians, Ks: wp.array, viewmats: wp.array, near: float, *,
-                   sh: wp.array, with_rgb: bool) -> None:
+def project_splats(
+    buf: SplatBuffers,
+    grid: TileGrid,
+    gaussians: Gaussians,
+    Ks: wp.array,
+    viewmats: wp.array,
+    near: float,
+    *,
+    sh: wp.array,
+    with_rgb: bool,
+) -> None:
     """Stage 1: one thread per camera x Gaussian: the 2D splat, its tile rectangle (``tiles_touched``) and, with
     ``with_rgb``, its SH colour (``sh`` the Gaussians' [N,K] coefficients, else a [1,1] stand-in). Zeroes and then
     counts ``counts[2]`` (pairs before the near plane). ``Ks`` wp.mat33 [C], ``viewmats`` wp.mat44 [C]; ``near`` m."""
@@ -263,8 +295,21 @@ def project_splats(buf: SplatBuffers, grid: TileGrid, gaussians: Gaussians, Ks: 
     wp.launch(
         kernel,
         dim=grid.splats,
-        inputs=[gaussians.means, gaussians.quats, gaussians.log_scales, gaussians.opacity_logits, sh, Ks, viewmats, grid.cameras, grid.width,
-                grid.height, grid.tiles_x, grid.tiles_y, near],
+        inputs=[
+            gaussians.means,
+            gaussians.quats,
+            gaussians.log_scales,
+            gaussians.opacity_logits,
+            sh,
+            Ks,
+            viewmats,
+            grid.cameras,
+            grid.width,
+            grid.height,
+            grid.tiles_x,
+            grid.tiles_y,
+            near,
+        ],
         outputs=[buf.splats, buf.colors, buf.tiles_touched, buf.counts],
         device=buf.splats.device,
     )
@@ -283,7 +328,15 @@ def emit_intersections(buf: SplatBuffers, grid: TileGrid, capacity: int) -> None
     wp.launch(
         _k.emit_intersections,
         dim=grid.splats,
-        inputs=[buf.splats, buf.tiles_touched, buf.tile_offsets, grid.cameras, grid.tiles_x, grid.tiles_y, wp.int64(capacity)],
+        inputs=[
+            buf.splats,
+            buf.tiles_touched,
+            buf.tile_offsets,
+            grid.cameras,
+            grid.tiles_x,
+            grid.tiles_y,
+            wp.int64(capacity),
+        ],
         outputs=[buf.keys, buf.values],
         device=d,
     )
@@ -300,7 +353,9 @@ def emit_intersections(buf: SplatBuffers, grid: TileGrid, capacity: int) -> None
 def sort_intersections(buf: SplatBuffers, grid: TileGrid, capacity: int) -> None:
     """Stage 4: radix sort of the ``capacity`` keys (with their values) on the key bits in use: 32 depth bits and the
     bits of the largest camera tile id."""
-    wp.utils.radix_sort_pairs(buf.keys, buf.values, capacity, 0, 32 + int(grid.cameras * grid.tiles_per_camera).bit_length())
+    wp.utils.radix_sort_pairs(
+        buf.keys, buf.values, capacity, 0, 32 + int(grid.cameras * grid.tiles_per_camera).bit_length()
+    )
 
 
 def find_tile_ranges(buf: SplatBuffers, grid: TileGrid, capacity: int) -> None:
@@ -308,38 +363,78 @@ def find_tile_ranges(buf: SplatBuffers, grid: TileGrid, capacity: int) -> None:
     that a tile no splat touches has an empty range)."""
     buf.tile_start.zero_()
     buf.tile_end.zero_()
-    wp.launch(_k.find_tile_ranges, dim=capacity, inputs=[buf.keys, buf.counts], outputs=[buf.tile_start, buf.tile_end], device=buf.keys.device)
+    wp.launch(
+        _k.find_tile_ranges,
+        dim=capacity,
+        inputs=[buf.keys, buf.counts],
+        outputs=[buf.tile_start, buf.tile_end],
+        device=buf.keys.device,
+    )
 
 
-_COMPOSITE = {"rgb+depth": _k.composite_tiles_rgb_depth, "rgb": _k.composite_tiles_rgb, "depth": _k.composite_tiles_depth,
-              "depth+id": _k.composite_tiles_depth_id}
+_COMPOSITE = {
+    "rgb+depth": _k.composite_tiles_rgb_depth,
+    "rgb": _k.composite_tiles_rgb,
+    "depth": _k.composite_tiles_depth,
+    "depth+id": _k.composite_tiles_depth_id,
+}
 """The compositing kernel of each mode (``wp.static`` variants of one kernel)."""
 
 
-def composite_tiles(buf: SplatBuffers, grid: TileGrid, mode: str, background: wp.vec3, out: RenderBuffers, stand_ins: RenderBuffers) -> None:
+def composite_tiles(
+    buf: SplatBuffers, grid: TileGrid, mode: str, background: wp.vec3, out: RenderBuffers, stand_ins: RenderBuffers
+) -> None:
     """Stage 6: one block per camera tile composites its sorted splats front to back into ``out``'s arrays
     ([C,H,W]); the outputs the mode does not compute are written to ``stand_ins`` ([1,1,1] arrays) instead."""
     wp.launch_tiled(
         _COMPOSITE[mode],
         dim=[grid.cameras * grid.tiles_per_camera],
-        inputs=[buf.tile_start, buf.tile_end, buf.values, buf.splats, buf.colors, grid.width, grid.height, grid.tiles_x,
-                grid.tiles_per_camera, grid.cameras, background],
-        outputs=[stand_ins.rgb if out.rgb is None else out.rgb, stand_ins.depth if out.depth is None else out.depth, out.alpha,
-                 stand_ins.gaussian_id if out.gaussian_id is None else out.gaussian_id],
+        inputs=[
+            buf.tile_start,
+            buf.tile_end,
+            buf.values,
+            buf.splats,
+            buf.colors,
+            grid.width,
+            grid.height,
+            grid.tiles_x,
+            grid.tiles_per_camera,
+            grid.cameras,
+            background,
+        ],
+        outputs=[
+            stand_ins.rgb if out.rgb is None else out.rgb,
+            stand_ins.depth if out.depth is None else out.depth,
+            out.alpha,
+            stand_ins.gaussian_id if out.gaussian_id is None else out.gaussian_id,
+        ],
         block_dim=_k.BLOCK_DIM,
         device=buf.keys.device,
     )
 
 
-def sample_points(buf: SplatBuffers, grid: TileGrid, points: wp.array, camera_index: wp.array, out: SampleBuffers) -> None:
+def sample_points(
+    buf: SplatBuffers, grid: TileGrid, points: wp.array, camera_index: wp.array, out: SampleBuffers
+) -> None:
     """Stage 6 at P continuous image points instead of every pixel: expected depth and alpha of ``points``
     (wp.vec2 [P]) of cameras ``camera_index`` (wp.int32 [P]) into ``out`` (float32 [>= P])."""
     if points.shape[0] > 0:
         wp.launch(
             _k.sample_depth_points,
             dim=points.shape[0],
-            inputs=[buf.tile_start, buf.tile_end, buf.values, buf.splats, points, camera_index, grid.cameras, grid.width, grid.height,
-                    grid.tiles_x, grid.tiles_per_camera],
+            inputs=[
+                buf.tile_start,
+                buf.tile_end,
+                buf.values,
+                buf.splats,
+                points,
+                camera_index,
+                grid.cameras,
+                grid.width,
+                grid.height,
+                grid.tiles_x,
+                grid.tiles_per_camera,
+            ],
             outputs=[out.depth, out.alpha],
             device=buf.keys.device,
         )
@@ -359,8 +454,15 @@ class Rasterizer:
             docstring and :func:`scene_near_plane`).
     """
 
-    def __init__(self, device=None, *, check_overflow: bool = True, initial_capacity: int = 1 << 16, timing: bool = False,
-                 near: float = DEFAULT_NEAR):
+    def __init__(
+        self,
+        device=None,
+        *,
+        check_overflow: bool = True,
+        initial_capacity: int = 1 << 16,
+        timing: bool = False,
+        near: float = DEFAULT_NEAR,
+    ):
         self.device = d = get_device(device)
         self.near = near
         self.check_overflow = bool(check_overflow)
@@ -374,17 +476,31 @@ class Rasterizer:
         self._splat_cap = 0  # C*N buffers
         self._tile_cap = 0  # C*T buffers
         self._isect_alloc = 0
-        none = {dtype: wp.zeros(0, dtype=dtype, device=d) for dtype in (_k.vec8, wp.vec3, wp.int64, wp.int32)}  # until the first render
-        self._buf = SplatBuffers(splats=none[_k.vec8], colors=none[wp.vec3], tiles_touched=none[wp.int64], tile_offsets=none[wp.int64],
-                                 tile_start=none[wp.int32], tile_end=none[wp.int32], keys=none[wp.int64], values=none[wp.int32],
-                                 counts=wp.zeros(3, dtype=wp.int64, device=d))
+        none = {
+            dtype: wp.zeros(0, dtype=dtype, device=d) for dtype in (_k.vec8, wp.vec3, wp.int64, wp.int32)
+        }  # until the first render
+        self._buf = SplatBuffers(
+            splats=none[_k.vec8],
+            colors=none[wp.vec3],
+            tiles_touched=none[wp.int64],
+            tile_offsets=none[wp.int64],
+            tile_start=none[wp.int32],
+            tile_end=none[wp.int32],
+            keys=none[wp.int64],
+            values=none[wp.int32],
+            counts=wp.zeros(3, dtype=wp.int64, device=d),
+        )
         self._out_shape = None
         self._out_rgb = self._out_depth = self._out_alpha = self._out_id = None
         self._near_warned: set[float] = set()
         self._dummy_sh = wp.zeros((1, 1), dtype=wp.vec3, device=d)
         # what the compositing kernel writes for the outputs a mode does not compute ([1,1,1]; alpha is always computed)
-        self._stand_ins = RenderBuffers(rgb=wp.zeros((1, 1, 1), dtype=wp.vec3, device=d), depth=wp.zeros((1, 1, 1), dtype=wp.float32, device=d),
-                                        alpha=None, gaussian_id=wp.zeros((1, 1, 1), dtype=wp.int32, device=d))
+        self._stand_ins = RenderBuffers(
+            rgb=wp.zeros((1, 1, 1), dtype=wp.vec3, device=d),
+            depth=wp.zeros((1, 1, 1), dtype=wp.float32, device=d),
+            alpha=None,
+            gaussian_id=wp.zeros((1, 1, 1), dtype=wp.int32, device=d),
+        )
         self._sample_cap = 0
         self._last: TileGrid | None = None  # the grid of the last render, for overflowed() / intersection_count()
         self.renders = 0
@@ -472,7 +588,10 @@ class Rasterizer:
         if bg.size != 3 or not np.all(np.isfinite(bg)):
             raise ValueError(f"render: 'background' must be 3 finite values (RGB), got {background!r}")
         if gaussians.device != self.device:
-            raise ValueError(f"render: the Gaussians live on {gaussians.device}, the rasterizer on {self.device}; use gaussians.to(device)")
+            raise ValueError(
+                f"render: the Gaussians live on {gaussians.device}, the rasterizer on {self.device}; use "
+                "gaussians.to(device)"
+            )
         if len(cameras) == 0:
             raise ValueError("render: 'cameras' holds no camera")
         return bg, near
@@ -573,10 +692,14 @@ class Rasterizer:
         if not isinstance(points, wp.array):
             pts = np.asarray(points, dtype=np.float32)
             if pts.ndim != 2 or pts.shape[1] != 2 or not np.all(np.isfinite(pts)):
-                raise ValueError(f"sample_depth: 'points' must be finite [P, 2] (u, v) pixel coordinates, got shape {pts.shape}")
+                raise ValueError(
+                    f"sample_depth: 'points' must be finite [P, 2] (u, v) pixel coordinates, got shape {pts.shape}"
+                )
             points = wp.array(pts, dtype=wp.vec2, device=d)
         elif points.dtype != wp.vec2:
-            raise TypeError(f"sample_depth: 'points' must be a wp.vec2 array, got dtype {wp.types.type_repr(points.dtype)}")
+            raise TypeError(
+                f"sample_depth: 'points' must be a wp.vec2 array, got dtype {wp.types.type_repr(points.dtype)}"
+            )
         elif points.ndim != 1 or points.device != d:
             raise ValueError(f"sample_depth: 'points' must be a 1-d wp.vec2 array on {d}")
         if not isinstance(camera_index, wp.array):
@@ -584,18 +707,27 @@ class Rasterizer:
             if not np.issubdtype(ci.dtype, np.integer):
                 raise TypeError(f"sample_depth: 'camera_index' must hold integers, got {ci.dtype}")
             if ci.shape != (points.shape[0],):
-                raise ValueError(f"sample_depth: 'camera_index' must be [P] = [{points.shape[0]}] integers, got shape {ci.shape}")
+                raise ValueError(
+                    f"sample_depth: 'camera_index' must be [P] = [{points.shape[0]}] integers, got shape {ci.shape}"
+                )
             if ci.size and (ci.min() < 0 or ci.max() >= len(cameras)):
                 raise ValueError(f"sample_depth: 'camera_index' values must lie in [0, {len(cameras)})")
             camera_index = wp.array(ci.astype(np.int32), dtype=wp.int32, device=d)
         elif camera_index.dtype != wp.int32:
-            raise TypeError(f"sample_depth: 'camera_index' must be a wp.int32 array, got dtype {wp.types.type_repr(camera_index.dtype)}")
+            raise TypeError(
+                "sample_depth: 'camera_index' must be a wp.int32 array, got dtype "
+                f"{wp.types.type_repr(camera_index.dtype)}"
+            )
         elif camera_index.shape != (points.shape[0],) or camera_index.device != d:
-            raise ValueError(f"sample_depth: 'camera_index' must be a wp.int32 array of shape [{points.shape[0]}] on {d}")
+            raise ValueError(
+                f"sample_depth: 'camera_index' must be a wp.int32 array of shape [{points.shape[0]}] on {d}"
+            )
         return points, camera_index
 
     # ------------------------------------------------------------------ the stages, in order
-    def _project_and_bin(self, grid: TileGrid, gaussians: Gaussians, cameras: CameraRig, camera_arrays, near: float, *, with_rgb: bool) -> None:
+    def _project_and_bin(
+        self, grid: TileGrid, gaussians: Gaussians, cameras: CameraRig, camera_arrays, near: float, *, with_rgb: bool
+    ) -> None:
         """Stages 1-5: the buffers sized for ``grid``, then project, scan and bin (emit, sort, ranges)."""
         if camera_arrays is None:
             Ks, viewmats = cameras.warp_arrays(self.device)
@@ -609,7 +741,16 @@ class Rasterizer:
         self._marks = []
         self._mark("start")
         if grid.splats > 0:
-            project_splats(self._buf, grid, gaussians, Ks, viewmats, near, sh=gaussians.sh if with_rgb else self._dummy_sh, with_rgb=with_rgb)
+            project_splats(
+                self._buf,
+                grid,
+                gaussians,
+                Ks,
+                viewmats,
+                near,
+                sh=gaussians.sh if with_rgb else self._dummy_sh,
+                with_rgb=with_rgb,
+            )
             self._mark("project")
             scan_tile_counts(self._buf, grid)
             self._mark("scan")
@@ -654,8 +795,10 @@ class Rasterizer:
         if near_lost > NEAR_LOSS_WARN * M and near not in self._near_warned:
             self._near_warned.add(near)
             warnings.warn(
-                f"render: {near_lost / M:.0%} of the {M} camera-Gaussian pairs lie in front of the camera but closer than the "
-                f"near plane ({near:g} m) and are culled: the near plane does not fit the scene (other units, or cameras very "
+                f"render: {near_lost / M:.0%} of the {M} camera-Gaussian pairs lie in front of the camera but closer "
+                "than the "
+                f"near plane ({near:g} m) and are culled: the near plane does not fit the scene (other units, or "
+                "cameras very "
                 f"close to it); pass near= (codgs_warp.rendering.scene_near_plane(means, cameras) follows the scene)",
                 RuntimeWarning,
                 stacklevel=3,
@@ -672,7 +815,8 @@ class Rasterizer:
 
     # ------------------------------------------------------------------ timing
     def _mark(self, name: str) -> None:
-        """Stage boundary ``name`` of :attr:`stage_ms` (timing=True): a CUDA event, or a synchronised wall clock on the CPU."""
+        """Stage boundary ``name`` of :attr:`stage_ms` (timing=True): a CUDA event, or a synchronised wall clock on the
+        CPU."""
         if not self.timing:
             return
         if self.device.is_cuda:
@@ -756,4 +900,3 @@ def _to_host(a: wp.array) -> np.ndarray:
     a fresh host copy; of a CPU array it is a view of the rasterizer's buffer, so that one is copied."""
     host = a.numpy()
     return host.copy() if a.device.is_cpu else host
-

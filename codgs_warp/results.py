@@ -17,7 +17,18 @@ import numpy as np
 
 from .stages import REQUIRED_STAGES, STAGES
 
-__all__ = ["MethodFrame", "FrameResult", "StreamResult", "METRIC_SERIES", "json_number", "nanmean", "config_dict", "stats_dict", "json_ready", "run_info"]
+__all__ = [
+    "MethodFrame",
+    "FrameResult",
+    "StreamResult",
+    "METRIC_SERIES",
+    "json_number",
+    "nanmean",
+    "config_dict",
+    "stats_dict",
+    "json_ready",
+    "run_info",
+]
 
 
 @dataclass
@@ -134,7 +145,9 @@ class StreamResult:
             m[key] = [json_number(v) for v in self.series(name, key)]
         if has_gt and any(f.motion_error_kinds_mm for f in frames):
             kinds = sorted({k for f in frames for k in f.motion_error_kinds_mm})
-            m["motion_error_kinds_mm"] = {k: [json_number(f.motion_error_kinds_mm.get(k)) for f in frames] for k in kinds}
+            m["motion_error_kinds_mm"] = {
+                k: [json_number(f.motion_error_kinds_mm.get(k)) for f in frames] for k in kinds
+            }
         m["psnr_per_camera"] = [[json_number(v) for v in f.psnr_per_camera] for f in frames]
         m["ssim_per_camera"] = [[json_number(v) for v in f.ssim_per_camera] for f in frames]
         stages = [s for s in STAGES if s in REQUIRED_STAGES or any(s in f.ms for f in frames)]
@@ -202,8 +215,9 @@ class StreamResult:
             st_ends = [g[-1].methods["static"] for g in gops]
             s["delta_psnr_end_gop_vs_static"] = nanmean([m.psnr - t.psnr for m, t in zip(ends, st_ends)])
             s["delta_ssim_end_gop_vs_static"] = nanmean([m.ssim - t.ssim for m, t in zip(ends, st_ends)])
-            s["delta_psnr_mean_gop_vs_static"] = nanmean([nanmean([f.methods[method].psnr - f.methods["static"].psnr for f in g if f.kind == "P"])
-                                                          for g in gops])
+            s["delta_psnr_mean_gop_vs_static"] = nanmean(
+                [nanmean([f.methods[method].psnr - f.methods["static"].psnr for f in g if f.kind == "P"]) for g in gops]
+            )
             if "oracle" in self.methods:
                 num = [m.psnr - t.psnr for m, t in zip(ends, st_ends)]
                 den = [g[-1].methods["oracle"].psnr - t.psnr for g, t in zip(gops, st_ends)]
@@ -220,7 +234,10 @@ class StreamResult:
         s["delta_psnr_last_vs_static"] = json_number(last.psnr - st.psnr)
         s["delta_ssim_last_vs_static"] = json_number(last.ssim - st.ssim)
         s["delta_psnr_mean_p_vs_static"] = nanmean([f.methods[method].psnr - f.methods["static"].psnr for f in p])
-        for kind, key in (("moving", "displacement_recovered_last"), ("moving_seen", "displacement_recovered_seen_last")):
+        for kind, key in (
+            ("moving", "displacement_recovered_last"),
+            ("moving_seen", "displacement_recovered_seen_last"),
+        ):
             # of the moving parts' true displacement; of the parts seen at the keyframe (the entering one excluded)
             mv, ms_ = last.motion_error_kinds_mm.get(kind), st.motion_error_kinds_mm.get(kind)
             if mv is not None and ms_ is not None and ms_ > 1e-9:
@@ -229,7 +246,10 @@ class StreamResult:
             orc = self.frames[-1].methods["oracle"]
             gain = orc.psnr - st.psnr
             s["oracle_gain_share_last"] = json_number((last.psnr - st.psnr) / gain) if abs(gain) > 1e-6 else None
-            gains = [(f.methods[method].psnr - f.methods["static"].psnr, f.methods["oracle"].psnr - f.methods["static"].psnr) for f in p]
+            gains = [
+                (f.methods[method].psnr - f.methods["static"].psnr, f.methods["oracle"].psnr - f.methods["static"].psnr)
+                for f in p
+            ]
             num = sum(g for g, o in gains if math.isfinite(g) and math.isfinite(o))
             den = sum(o for g, o in gains if math.isfinite(g) and math.isfinite(o))
             s["oracle_gain_share_mean_p"] = (num / den) if abs(den) > 1e-6 else None
@@ -246,7 +266,12 @@ def run_info(device=None) -> dict[str, Any]:
     from . import __version__
     from ._warp import get_device
 
-    versions = {"python": platform.python_version(), "codgs_warp": __version__, "warp": wp.config.version, "numpy": np.__version__}
+    versions = {
+        "python": platform.python_version(),
+        "codgs_warp": __version__,
+        "warp": wp.config.version,
+        "numpy": np.__version__,
+    }
     for mod, key in (("av", "av"), ("cv2", "opencv")):
         try:
             versions[key] = __import__(mod).__version__
@@ -258,7 +283,12 @@ def run_info(device=None) -> dict[str, Any]:
         r = subprocess.run(["git", "-C", here, "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5)
         if r.returncode == 0:
             commit = r.stdout.strip()
-            dirty = subprocess.run(["git", "-C", here, "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True, timeout=5)
+            dirty = subprocess.run(
+                ["git", "-C", here, "status", "--porcelain", "--untracked-files=no"],
+                capture_output=True,
+                text=True,
+                timeout=5,
+            )
             if dirty.returncode == 0 and dirty.stdout.strip():
                 commit += "+dirty"
     except (OSError, subprocess.SubprocessError):

@@ -18,12 +18,21 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-__all__ = ["Stage", "STAGE_REGISTRY", "STAGES", "UPDATE_STAGES", "END_TO_END_STAGES", "REQUIRED_STAGES", "P_FRAME_STAGES"]
+__all__ = [
+    "Stage",
+    "STAGE_REGISTRY",
+    "STAGES",
+    "UPDATE_STAGES",
+    "END_TO_END_STAGES",
+    "REQUIRED_STAGES",
+    "P_FRAME_STAGES",
+]
 
 
 @dataclass(frozen=True)
 class Stage:
-    """One per-frame timer: its ``name`` (the ``ms`` key), what it measures (``doc``) and its roles (module docstring)."""
+    """One per-frame timer: its ``name`` (the ``ms`` key), what it measures (``doc``) and its roles (module
+    docstring)."""
 
     name: str
     doc: str
@@ -34,21 +43,52 @@ class Stage:
 
 
 STAGE_REGISTRY: tuple[Stage, ...] = (
-    Stage("decode", "wall time of the multi-camera decode of the frame (with the flow baseline, the conversion to RGB too)",
-          end_to_end=True, required=True),
-    Stage("decode_wait", "how long the codec path blocked for the prefetched decode (hidden behind the previous frame otherwise)"),
-    Stage("flow", "the optical-flow baseline's dense flow between frames t and t-1 of every train camera", end_to_end=True),
+    Stage(
+        "decode",
+        "wall time of the multi-camera decode of the frame (with the flow baseline, the conversion to RGB too)",
+        end_to_end=True,
+        required=True,
+    ),
+    Stage(
+        "decode_wait",
+        "how long the codec path blocked for the prefetched decode (hidden behind the previous frame otherwise)",
+    ),
+    Stage(
+        "flow", "the optical-flow baseline's dense flow between frames t and t-1 of every train camera", end_to_end=True
+    ),
     Stage("keyframe", "loading an I-frame's keyframe and resetting every method to it", end_to_end=True, p_frame=False),
-    Stage("depth", "expected-depth render of G(t-1) for the train cameras", update=True, end_to_end=True, required=True),
+    Stage(
+        "depth", "expected-depth render of G(t-1) for the train cameras", update=True, end_to_end=True, required=True
+    ),
     Stage("lift", "motion-vector samples lifted to 3D correspondences", update=True, end_to_end=True, required=True),
-    Stage("voxels", "correspondences hashed into sparse voxels and their moments accumulated, every scale",
-          update=True, end_to_end=True, required=True),
-    Stage("kabsch", "the rigid fit of every occupied voxel (Kabsch or ray-projected), its residual and inlier ratio",
-          update=True, end_to_end=True, required=True),
-    Stage("update", "scale selection and the rigid update of every Gaussian (the oracle: uploading the true state)",
-          update=True, end_to_end=True, required=True),
-    Stage("photo", "the photometric refinement against the decoded train pictures (UpdateConfig.photo_iterations), its depth render included",
-          update=True, end_to_end=True),
+    Stage(
+        "voxels",
+        "correspondences hashed into sparse voxels and their moments accumulated, every scale",
+        update=True,
+        end_to_end=True,
+        required=True,
+    ),
+    Stage(
+        "kabsch",
+        "the rigid fit of every occupied voxel (Kabsch or ray-projected), its residual and inlier ratio",
+        update=True,
+        end_to_end=True,
+        required=True,
+    ),
+    Stage(
+        "update",
+        "scale selection and the rigid update of every Gaussian (the oracle: uploading the true state)",
+        update=True,
+        end_to_end=True,
+        required=True,
+    ),
+    Stage(
+        "photo",
+        "the photometric refinement against the decoded train pictures (UpdateConfig.photo_iterations), its depth "
+        "render included",
+        update=True,
+        end_to_end=True,
+    ),
     Stage("render", "rendering the held-out (test) views, device-synchronised", end_to_end=True, required=True),
     Stage("end_to_end", "the sum of the end_to_end stages", required=True),
     Stage("loop", "the codec path's wall time on the frame, the wait for the prefetched decode included"),
@@ -69,4 +109,3 @@ REQUIRED_STAGES: tuple[str, ...] = tuple(s.name for s in STAGE_REGISTRY if s.req
 
 P_FRAME_STAGES: tuple[str, ...] = tuple(s.name for s in STAGE_REGISTRY if s.end_to_end and s.p_frame)
 """The summed stages that can take time on a P-frame: the bench table's stage columns."""
-

@@ -78,7 +78,13 @@ class DoubleBufferedGaussians:
 
     def __init__(self, gaussians: Gaussians):
         self.current = gaussians
-        self._scratch = Gaussians(wp.clone(gaussians.means), wp.clone(gaussians.quats), gaussians.log_scales, gaussians.opacity_logits, gaussians.sh)
+        self._scratch = Gaussians(
+            wp.clone(gaussians.means),
+            wp.clone(gaussians.quats),
+            gaussians.log_scales,
+            gaussians.opacity_logits,
+            gaussians.sh,
+        )
 
     def prepare(self) -> Gaussians:
         """The scratch state holding a copy of the current means and quaternions, for the update to move in place."""
@@ -189,7 +195,9 @@ class StreamController:
         self._motions: list | None = None
         self._flow: FlowEstimator | None = None
         self._prev_images: list | None = None
-        self._key_images: list | None = None  # the decoded train pictures of the current I-frame (photometric refinement)
+        self._key_images: list | None = (
+            None  # the decoded train pictures of the current I-frame (photometric refinement)
+        )
 
     @staticmethod
     def _resolve(dataset, config, baselines):
@@ -204,7 +212,9 @@ class StreamController:
             config = UpdateConfig.preset(config)
         baselines = check_baselines(baselines, where="StreamController")
         if "oracle" in baselines and not getattr(dataset, "has_ground_truth", False):
-            raise ValueError(f"{getattr(dataset, 'root', 'dataset')}: the oracle baseline needs ground truth (a synthetic dataset)")
+            raise ValueError(
+                f"{getattr(dataset, 'root', 'dataset')}: the oracle baseline needs ground truth (a synthetic dataset)"
+            )
         return dataset, config, baselines
 
     @staticmethod
@@ -224,7 +234,10 @@ class StreamController:
         videos = list(ds.train_videos)
         C = ds.train.count
         if len(videos) != C:
-            raise ValueError(f"{root}: {len(videos)} train-camera streams but the calibration has {C} train cameras; every calibrated camera needs exactly one stream")
+            raise ValueError(
+                f"{root}: {len(videos)} train-camera streams but the calibration has {C} train cameras; every "
+                "calibrated camera needs exactly one stream"
+            )
         from .codec import probe
 
         for name, path in zip(ds.train.names, videos):
@@ -232,7 +245,10 @@ class StreamController:
                 raise OSError(f"{path}: stream of train camera {name} not found")
             info = probe(path)
             if (info.width, info.height) != (ds.train.width, ds.train.height):
-                raise ValueError(f"{path}: stream of camera {name} is {info.width}x{info.height} but its calibration is {ds.train.width}x{ds.train.height}")
+                raise ValueError(
+                    f"{path}: stream of camera {name} is {info.width}x{info.height} but its calibration is "
+                    f"{ds.train.width}x{ds.train.height}"
+                )
 
     # ------------------------------------------------------------------ state
     @property
@@ -262,7 +278,8 @@ class StreamController:
 
     def _reset(self, g: Gaussians) -> None:
         """Install keyframe ``g``: every method starts from it (the codec method from ``g`` itself, the others from
-        copies), the near plane and the updaters' scene scale follow it, the ground-truth labels are checked against it."""
+        copies), the near plane and the updaters' scene scale follow it, the ground-truth labels are checked against
+        it."""
         self.states = {"codec": g}
         for b in self.baselines:
             self.states[b] = g.copy()
@@ -273,7 +290,9 @@ class StreamController:
                 # scene length scale, voxel grid origins and floor from this keyframe; the photometric refinement's
                 # reference samples from the decoded I-frame pictures of the train cameras
                 up.set_keyframe(g, images=self._key_images if (up is self._updater or self.flow_photo) else None)
-        self._gt_ok, self._visible, self._kinds = ground_truth_labels(self.dataset, g.count, warn_mismatch="oracle" in self.baselines or self.evaluate)
+        self._gt_ok, self._visible, self._kinds = ground_truth_labels(
+            self.dataset, g.count, warn_mismatch="oracle" in self.baselines or self.evaluate
+        )
 
     def _set_near(self, g: Gaussians) -> None:
         """The near plane of every render from this keyframe on: fixed, or a fraction of the cameras' distance to it."""
@@ -322,12 +341,21 @@ class StreamController:
         if self.keyframe_source is not None:
             src = self.keyframe_source.describe()
         else:
-            src = f"{root} (the dataset's keyframes: {'frames ' + str(list(ds.keyframe_indices)[:8]) if ds.keyframe_indices else 'none'})"
-        how = f"give --keyframes PATH (keyframes=...): {KEYFRAME_FORMS}; the keyframe is a 3DGS trained on frame 0 in the calibration's coordinate frame"
+            listed = "frames " + str(list(ds.keyframe_indices)[:8]) if ds.keyframe_indices else "none"
+            src = f"{root} (the dataset's keyframes: {listed})"
+        how = (
+            f"give --keyframes PATH (keyframes=...): {KEYFRAME_FORMS}; "
+            "the keyframe is a 3DGS trained on frame 0 in the calibration's coordinate frame"
+        )
         if not i_frame:
-            return f"{src}: no keyframe for frame {t}, the first frame of the stream; the stream needs one to start from: {how}"
-        return (f"{src}: frame {t} is an I-frame but has no keyframe; {how}; or let the stream propagate through it "
-                "(--propagate, on_missing_keyframe='propagate'), or re-encode with a longer I-frame period (--gop)")
+            return (
+                f"{src}: no keyframe for frame {t}, the first frame of the stream; "
+                f"the stream needs one to start from: {how}"
+            )
+        return (
+            f"{src}: frame {t} is an I-frame but has no keyframe; {how}; or let the stream propagate through it "
+            "(--propagate, on_missing_keyframe='propagate'), or re-encode with a longer I-frame period (--gop)"
+        )
 
     def prepare(self) -> dict:
         """What :meth:`stream` does once before its first frame: load the kernels (``warmup=True``) and run the
@@ -364,21 +392,36 @@ class StreamController:
         self._set_near(g)  # the check renders the keyframe: at the near plane the stream will use
         images, have = first_frames(list(self.dataset.train_videos), missing="skip")
         if not have:
-            raise ValueError(f"{getattr(self.dataset, 'root', 'dataset')}: frame 0 decodes in none of the {self.train.count} train cameras' videos")
-        rig = self.train if len(have) == self.train.count else self.train.subset(have)  # a camera without frame 0 drops out
+            raise ValueError(
+                f"{getattr(self.dataset, 'root', 'dataset')}: frame 0 decodes in none of the {self.train.count} train "
+                "cameras' videos"
+            )
+        rig = (
+            self.train if len(have) == self.train.count else self.train.subset(have)
+        )  # a camera without frame 0 drops out
         cams = getattr(self.keyframe_source, "cameras", None)
-        report = check_alignment(g, rig, images, background=self.background, min_psnr=self.min_alignment_psnr,
-                                 rasterizer=self._rasterizer, training_cameras=cams)
+        report = check_alignment(
+            g,
+            rig,
+            images,
+            background=self.background,
+            min_psnr=self.min_alignment_psnr,
+            rasterizer=self._rasterizer,
+            training_cameras=cams,
+        )
         if not report.ok:
             root = getattr(self.dataset, "root", "dataset")
             if self.on_misalignment == "error":
-                raise ValueError(f"{root}: {report.message()} — nothing was streamed; to stream anyway pass --force "
-                                 "(on_misalignment='warn')")
+                raise ValueError(
+                    f"{root}: {report.message()} — nothing was streamed; to stream anyway pass --force "
+                    "(on_misalignment='warn')"
+                )
             warnings.warn(f"{root}: {report.message()}")
         elif report.failed:
-            warnings.warn(f"{getattr(self.dataset, 'root', 'dataset')}: alignment check: {report.causes[0]} ({report.failures()})")
+            warnings.warn(
+                f"{getattr(self.dataset, 'root', 'dataset')}: alignment check: {report.causes[0]} ({report.failures()})"
+            )
         return report
-
 
     # ------------------------------------------------------------------ building blocks
     def _build(self) -> None:
@@ -402,13 +445,17 @@ class StreamController:
         """Render the test views: (float32 [C_test,H,W,3] in [0,1], or None when nothing needs them on the host; ms)."""
         self._sync()
         t0 = time.perf_counter()
-        buf = self._rasterizer.render(g, self.test, mode="rgb", background=self.background, camera_arrays=self._test_arrays)
+        buf = self._rasterizer.render(
+            g, self.test, mode="rgb", background=self.background, camera_arrays=self._test_arrays
+        )
         self._sync()
         ms = (time.perf_counter() - t0) * 1000.0
         if not (self.evaluate or self.keep_renders):
             return None, ms  # a timing run: the views stay on the device, as a viewer would display them
         rgb = buf.rgb.numpy().reshape(self.test.count, self.test.height, self.test.width, 3)  # float32
-        return np.clip(rgb, 0.0, 1.0).astype(np.float32, copy=False), ms  # clip makes the only copy (off the rasterizer's buffer)
+        return np.clip(rgb, 0.0, 1.0).astype(
+            np.float32, copy=False
+        ), ms  # clip makes the only copy (off the rasterizer's buffer)
 
     def _step(self, updater, method: str, motions, t: int) -> tuple[dict[str, float], bool, Any]:
         """Update ``method``'s Gaussians from ``motions`` on the scratch state; commit it when finite, else keep the
@@ -426,7 +473,10 @@ class StreamController:
         if not self._all_finite(g):
             means, quats = g.means_numpy(), g.quats_numpy()
             bad = int((~np.isfinite(means).all(1) | ~np.isfinite(quats).all(1)).sum())
-            warnings.warn(f"frame {t}: the {method} update produced NaN/Inf in {bad} Gaussians; update skipped, previous state kept")
+            warnings.warn(
+                f"frame {t}: the {method} update produced NaN/Inf in {bad} Gaussians; update skipped, previous state "
+                "kept"
+            )
             return ms, True, stats_dict(stats)
         self.states[method] = buf.commit()
         return ms, False, stats_dict(stats)
@@ -437,14 +487,29 @@ class StreamController:
         so only two small vectors come back to the host."""
         if g.count == 0:
             return True
-        return bool(np.isfinite(np.asarray(wp.utils.array_sum(g.means))).all() and np.isfinite(np.asarray(wp.utils.array_sum(g.quats))).all())
+        return bool(
+            np.isfinite(np.asarray(wp.utils.array_sum(g.means))).all()
+            and np.isfinite(np.asarray(wp.utils.array_sum(g.quats))).all()
+        )
 
-    def _evaluate(self, mf: MethodFrame, g: Gaussians, rgb: np.ndarray, ref: np.ndarray | None, gt_means: np.ndarray | None,
-                  missing: Sequence[int] = ()) -> None:
+    def _evaluate(
+        self,
+        mf: MethodFrame,
+        g: Gaussians,
+        rgb: np.ndarray,
+        ref: np.ndarray | None,
+        gt_means: np.ndarray | None,
+        missing: Sequence[int] = (),
+    ) -> None:
         if ref is not None:
             if ref.shape != rgb.shape:
-                raise ValueError(f"{getattr(self.dataset, 'root', 'dataset')}: reference images have shape {ref.shape}, renders {rgb.shape}")
-            have = [c for c in range(ref.shape[0]) if c not in set(missing)]  # cameras whose reference ended have no value
+                raise ValueError(
+                    f"{getattr(self.dataset, 'root', 'dataset')}: reference images have shape {ref.shape}, renders "
+                    f"{rgb.shape}"
+                )
+            have = [
+                c for c in range(ref.shape[0]) if c not in set(missing)
+            ]  # cameras whose reference ended have no value
             p = np.full(ref.shape[0], np.nan)
             s = np.full(ref.shape[0], np.nan)
             if have:
@@ -460,8 +525,12 @@ class StreamController:
             means = g.means_numpy()
             mf.motion_error_mm, mf.motion_error_p95_mm = _metrics.motion_error_mm(means, gt_means)
             if self._visible is not None and self._visible.shape[0] == means.shape[0]:
-                mf.motion_error_seen_mm, mf.motion_error_seen_p95_mm = _metrics.motion_error_mm(means, gt_means, self._visible)
-                mf.motion_error_unseen_mm, mf.motion_error_unseen_p95_mm = _metrics.motion_error_mm(means, gt_means, ~self._visible)
+                mf.motion_error_seen_mm, mf.motion_error_seen_p95_mm = _metrics.motion_error_mm(
+                    means, gt_means, self._visible
+                )
+                mf.motion_error_unseen_mm, mf.motion_error_unseen_p95_mm = _metrics.motion_error_mm(
+                    means, gt_means, ~self._visible
+                )
             for kind, mask in (self._kinds or {}).items():
                 if mask.shape[0] == means.shape[0] and mask.any():
                     mf.motion_error_kinds_mm[kind] = _metrics.motion_error_mm(means, gt_means, mask)[0]
@@ -483,7 +552,6 @@ class StreamController:
             self._sync()
             return means, (time.perf_counter() - t0) * 1000.0
         return means, 0.0
-
 
     # ------------------------------------------------------------------ the loop
     def stream(self, frames: int | None = None, *, start: int = 0) -> Iterator[FrameResult]:
@@ -523,14 +591,15 @@ class StreamController:
             pass
         return self.result
 
-
     def _frame_count(self, frames: int | None, start: int) -> int:
         """How many frames this stream plays (``frames``, at most the dataset's; warned when more were asked for)."""
         ds = self.dataset
         root = getattr(ds, "root", "dataset")
         total = int(ds.num_frames) if frames is None else min(int(frames), int(ds.num_frames))
         if frames is not None and int(frames) > int(ds.num_frames):
-            warnings.warn(f"{root}: {int(frames)} frames requested but the stream has {ds.num_frames}; streaming {ds.num_frames}")
+            warnings.warn(
+                f"{root}: {int(frames)} frames requested but the stream has {ds.num_frames}; streaming {ds.num_frames}"
+            )
         if total <= 0:
             raise ValueError(f"{root}: nothing to stream ({total} frames)")
         if not 0 <= int(start) < total:
@@ -560,7 +629,9 @@ class StreamController:
         )
         dead = {n: 0 for n, k in (getattr(ds, "damaged", None) or {}).items() if k == 0}
         if dead:
-            info["dropped_cameras"] = dead  # train cameras whose video has no frame that decodes (left out from frame 0)
+            info["dropped_cameras"] = (
+                dead  # train cameras whose video has no frame that decodes (left out from frame 0)
+            )
         prep = self.prepare()
         info["warmup_ms"] = prep["warmup_ms"]
         if prep["alignment"] is not None:
@@ -577,11 +648,20 @@ class StreamController:
         from .codec import MultiViewReader
 
         with_images = "flow" in self.baselines or self.config.photo_iterations > 0
-        return MultiViewReader(list(self.dataset.train_videos), names=list(self.train.names), with_images=with_images, threads=self.threads,
-                               prefetch=True, backend=self.decode_backend, copy=with_images, on_camera_end="drop")
+        return MultiViewReader(
+            list(self.dataset.train_videos),
+            names=list(self.train.names),
+            with_images=with_images,
+            threads=self.threads,
+            prefetch=True,
+            backend=self.decode_backend,
+            copy=with_images,
+            on_camera_end="drop",
+        )
 
     def _next_frames(self, reader, total: int, start: int):
-        """Step "next frame": yields (MultiViewFrame, loop start time) for frames ``start`` .. ``total``-1 in order; a gap
+        """Step "next frame": yields (MultiViewFrame, loop start time) for frames ``start`` .. ``total``-1 in order; a
+        gap
         (frames that did not decode) is warned about and the next frame applied to the last state; an early end of the
         streams is warned about and ends the stream."""
         root = getattr(self.dataset, "root", "dataset")
@@ -591,7 +671,10 @@ class StreamController:
             loop_t0 = time.perf_counter()
             frame = next(it, None)
             if frame is None:
-                warnings.warn(f"{root}: the train streams end after frame {expected - 1}; {total} frames were expected, stopping there")
+                warnings.warn(
+                    f"{root}: the train streams end after frame {expected - 1}; {total} frames were expected, stopping "
+                    "there"
+                )
                 return
             t = int(frame.index)
             if t >= total:
@@ -600,7 +683,10 @@ class StreamController:
                 raise ValueError(f"{root}: the reader went back from frame {expected - 1} to frame {t}")
             if t > expected:
                 gap = f"frame {expected}" if t == expected + 1 else f"frames {expected}..{t - 1}"
-                warnings.warn(f"{root}: {gap} did not decode and {'is' if t == expected + 1 else 'are'} skipped; frame {t} is applied to the last state")
+                warnings.warn(
+                    f"{root}: {gap} did not decode and {'is' if t == expected + 1 else 'are'} skipped; frame {t} is "
+                    "applied to the last state"
+                )
             expected = t + 1
             if t >= start:  # the frames before `start` are decoded only: the stream begins at the keyframe `start`
                 yield frame, loop_t0
@@ -631,7 +717,9 @@ class StreamController:
         if self.keep_renders:
             for m in self.methods:
                 mfs[m].render = renders.get(m)
-        return FrameResult(index=t, kind=kind, methods=mfs, reference=ref if self.keep_renders else None, keyframe=is_key)
+        return FrameResult(
+            index=t, kind=kind, methods=mfs, reference=ref if self.keep_renders else None, keyframe=is_key
+        )
 
     def _keyframe(self, t: int, mfs: dict[str, MethodFrame], decode_ms: float) -> bool:
         """Step "keyframe" (an I-frame, or the first frame): install frame ``t``'s keyframe for every method; True when
@@ -644,7 +732,10 @@ class StreamController:
                 raise ValueError(self._missing_keyframe_message(t))
             if self.on_missing_keyframe == "error":
                 raise ValueError(self._missing_keyframe_message(t, i_frame=True))
-            warnings.warn(f"{getattr(self.dataset, 'root', 'dataset')}: no keyframe for I-frame {t}; propagating the current Gaussians")
+            warnings.warn(
+                f"{getattr(self.dataset, 'root', 'dataset')}: no keyframe for I-frame {t}; propagating the current "
+                "Gaussians"
+            )
             for m in self.methods:
                 mfs[m].ms.update(decode=decode_ms)
             return False
@@ -665,9 +756,12 @@ class StreamController:
         ms, mf.skipped, mf.stats = self._step(self._updater, "codec", frame.motions, t)
         mf.ms.update(ms)
 
-    def _baselines(self, frame, is_key: bool, mfs: dict[str, MethodFrame], renders: dict, decode_ms: float) -> np.ndarray | None:
+    def _baselines(
+        self, frame, is_key: bool, mfs: dict[str, MethodFrame], renders: dict, decode_ms: float
+    ) -> np.ndarray | None:
         """Step "baselines": the oracle moved to the ground truth, the flow update from the decoded images, and every
-        baseline's render (``renders``, ``ms``). Returns the ground-truth means of the frame (None where there are none)."""
+        baseline's render (``renders``, ``ms``). Returns the ground-truth means of the frame (None where there are
+        none)."""
         t, p_frame = int(frame.index), frame.kind == "P" and not is_key
         images = None
         if "flow" in self.baselines:  # a camera that dropped out keeps its last picture (no flow from it)
@@ -694,7 +788,9 @@ class StreamController:
         """The flow baseline's P-frame: DIS flow between this frame's and the previous frame's images, lifted through
         its own updater (``flow`` ms, then the update's stages)."""
         if self._prev_images is None:
-            raise ValueError(f"{getattr(self.dataset, 'root', 'dataset')}: the flow baseline has no previous frame at frame {t}")
+            raise ValueError(
+                f"{getattr(self.dataset, 'root', 'dataset')}: the flow baseline has no previous frame at frame {t}"
+            )
         t0 = time.perf_counter()
         if self._flow is None:
             self._flow = FlowEstimator(self.train.count, preset=self.flow_preset, threads=self.threads)
@@ -706,15 +802,24 @@ class StreamController:
 
             z = np.zeros((0, 2), np.float32)
             blank = np.zeros((self.train.height, self.train.width, 3), np.uint8)
-            fm = self._flow([im if im is not None else blank for im in images], [im if im is not None else blank for im in self._prev_images], t)
-            fm = [f if c in live else FrameMotion(t, "P", z, z.copy(), np.zeros((0, 2), np.int32)) for c, f in enumerate(fm)]
+            fm = self._flow(
+                [im if im is not None else blank for im in images],
+                [im if im is not None else blank for im in self._prev_images],
+                t,
+            )
+            fm = [
+                f if c in live else FrameMotion(t, "P", z, z.copy(), np.zeros((0, 2), np.int32))
+                for c, f in enumerate(fm)
+            ]
         if self.flow_photo:  # the closed loop reads frame t's pictures (None for a dropped camera: it sits out)
             fm = [dataclasses.replace(m, image=images[c] if c in live else None) for c, m in enumerate(fm)]
         mf.ms["flow"] = (time.perf_counter() - t0) * 1000.0
         ms, mf.skipped, mf.stats = self._step(self._flow_updater, "flow", fm, t)
         mf.ms.update(ms)
 
-    def _evaluate_frame(self, t: int, mfs: dict[str, MethodFrame], renders: dict, gt_means: np.ndarray | None) -> np.ndarray | None:
+    def _evaluate_frame(
+        self, t: int, mfs: dict[str, MethodFrame], renders: dict, gt_means: np.ndarray | None
+    ) -> np.ndarray | None:
         """Step "evaluate": every rendered method's metrics against the reference images of frame ``t`` (and the
         ground truth); returns the references (uint8 [C_test,H,W,3], or None)."""
         if not self.evaluate:
@@ -728,8 +833,12 @@ class StreamController:
                 name = self.test.names[c]
                 if name not in ended:
                     ended[name] = t
-                    warnings.warn(f"{getattr(self.dataset, 'root', 'dataset')}: held-out camera {name}'s video does not decode from frame {t} "
-                                  "on (cut or damaged); " + (f"its metrics end at frame {t - 1}" if t else "it has no reference, so no metrics"))
+                    warnings.warn(
+                        f"{getattr(self.dataset, 'root', 'dataset')}: held-out camera {name}'s video does not decode "
+                        f"from frame {t} "
+                        "on (cut or damaged); "
+                        + (f"its metrics end at frame {t - 1}" if t else "it has no reference, so no metrics")
+                    )
         for m in self.methods:
             if m in renders:
                 self._evaluate(mfs[m], self.states[m], renders[m], ref, gt_means, missing)

@@ -9,7 +9,8 @@ Every launcher enqueues the kernels of one stage on device buffers that the upda
     chain_origins     kernels/anchor.py      anchored: the blocks' vectors painted, the origin maps chained
     lift_anchored     kernels/anchor.py      anchored: MV samples lifted at the keyframe
     build_voxels      kernels/voxel_hash.py  per scale: hash insert + float64 moments (Eq. 6 inputs)
-    fit_voxels        kernels/kabsch.py      per voxel: the fit (:func:`solve_voxels`), validity, refinement and eta passes
+    fit_voxels        kernels/kabsch.py      per voxel: the fit (:func:`solve_voxels`), validity, refinement and eta
+    passes
     select_and_apply  kernels/update.py      per Gaussian: scale rule (Eq. 11) and the rigid update (Eq. 12)
     refine_photometric kernels/photo.py     beyond the paper: per voxel, Gauss-Newton on the decoded train pictures
     guard_photometric  kernels/photo.py     the refined, codec and keyframe poses compared; the choice applied
@@ -32,8 +33,27 @@ import warp as wp
 
 from .config import chi2_quantile
 
-__all__ = ["MotionVectors", "RigArrays", "Correspondences", "VoxelGrid", "lift", "chain_origins", "lift_anchored",
-           "voxel_hash", "voxel_moments", "build_voxels", "accumulate_moments", "solve_voxels", "fit_voxels", "select_and_apply", "prepare_photometric", "refine_photometric", "tentative_photometric", "guard_photometric", "RULES"]
+__all__ = [
+    "MotionVectors",
+    "RigArrays",
+    "Correspondences",
+    "VoxelGrid",
+    "lift",
+    "chain_origins",
+    "lift_anchored",
+    "voxel_hash",
+    "voxel_moments",
+    "build_voxels",
+    "accumulate_moments",
+    "solve_voxels",
+    "fit_voxels",
+    "select_and_apply",
+    "prepare_photometric",
+    "refine_photometric",
+    "tentative_photometric",
+    "guard_photometric",
+    "RULES",
+]
 
 RULES = {"ff": 0, "fr": 1, "ir": 2, "own": 3}
 """``UpdateConfig.rule`` -> the rule code of kernels/update.py."""
@@ -98,8 +118,21 @@ def voxel_moments(voxels: dict):
     return m
 
 
-def lift(mv: MotionVectors, num_blocks, samples_per_axis: int, rig: RigArrays, depth, alpha, *, image_size: tuple[int, int],
-         alpha_threshold: float, tau_mot: float, corr: Correspondences, counters, device) -> None:
+def lift(
+    mv: MotionVectors,
+    num_blocks,
+    samples_per_axis: int,
+    rig: RigArrays,
+    depth,
+    alpha,
+    *,
+    image_size: tuple[int, int],
+    alpha_threshold: float,
+    tau_mot: float,
+    corr: Correspondences,
+    counters,
+    device,
+) -> None:
     """Stage ``lift`` (the paper's): each block's MV samples back-projected at the depth of G(t-1) (kernels/lift.py).
 
     ``num_blocks``: int32 [1] blocks in use. ``depth``, ``alpha``: float32 [C, Hd, Wd] z-depth (metres) and opacity of
@@ -113,11 +146,20 @@ def lift(mv: MotionVectors, num_blocks, samples_per_axis: int, rig: RigArrays, d
     wp.launch(
         k_lift.lift_motion_vectors,
         dim=mv.dst.shape[0],
-        inputs=[*mv, num_blocks, samples_per_axis, *rig, depth, alpha, wp.vec2d(depth.shape[2] / W, depth.shape[1] / H),
-                float(alpha_threshold), float(tau_mot)],
+        inputs=[
+            *mv,
+            num_blocks,
+            samples_per_axis,
+            *rig,
+            depth,
+            alpha,
+            wp.vec2d(depth.shape[2] / W, depth.shape[1] / H),
+            float(alpha_threshold),
+            float(tau_mot),
+        ],
         outputs=[*corr[:5], counters],
         device=device,
-    )  # fmt: skip
+    )
 
 
 def chain_origins(mv: MotionVectors, num_blocks, key: dict, *, mv_smoothing: int, device) -> None:
@@ -133,20 +175,52 @@ def chain_origins(mv: MotionVectors, num_blocks, key: dict, *, mv_smoothing: int
 
     C, H, W = key["origin"].shape
     key["covered"].zero_()
-    wp.launch(k_anchor.fill_block_motion, dim=mv.dst.shape[0], inputs=[mv.dst, mv.src, mv.size, mv.cam, num_blocks],
-              outputs=[key["pixel_mv"], key["covered"]], device=device)  # fmt: skip
+    wp.launch(
+        k_anchor.fill_block_motion,
+        dim=mv.dst.shape[0],
+        inputs=[mv.dst, mv.src, mv.size, mv.cam, num_blocks],
+        outputs=[key["pixel_mv"], key["covered"]],
+        device=device,
+    )
     field = key["pixel_mv"]
     if mv_smoothing:
-        wp.launch(k_anchor.smooth_block_motion, dim=(C, H, W), inputs=[key["pixel_mv"], key["covered"], int(mv_smoothing), 1.0],
-                  outputs=[key["smooth_mv"]], device=device)  # fmt: skip
+        wp.launch(
+            k_anchor.smooth_block_motion,
+            dim=(C, H, W),
+            inputs=[key["pixel_mv"], key["covered"], int(mv_smoothing), 1.0],
+            outputs=[key["smooth_mv"]],
+            device=device,
+        )
         field = key["smooth_mv"]
-    wp.launch(k_anchor.chain_origin_map, dim=(C, H, W), inputs=[key["origin"], field, key["covered"]], outputs=[key["origin_next"]], device=device)
+    wp.launch(
+        k_anchor.chain_origin_map,
+        dim=(C, H, W),
+        inputs=[key["origin"], field, key["covered"]],
+        outputs=[key["origin_next"]],
+        device=device,
+    )
     key["origin"], key["origin_next"] = key["origin_next"], key["origin"]
 
 
-def lift_anchored(mv: MotionVectors, num_blocks, samples_per_axis: int, key: dict, rig: RigArrays, gaussians, *,
-                  image_size: tuple[int, int], alpha_threshold: float, tau_mot: float, corr: Correspondences, owner, gid, home,
-                  pk, counters, device) -> None:
+def lift_anchored(
+    mv: MotionVectors,
+    num_blocks,
+    samples_per_axis: int,
+    key: dict,
+    rig: RigArrays,
+    gaussians,
+    *,
+    image_size: tuple[int, int],
+    alpha_threshold: float,
+    tau_mot: float,
+    corr: Correspondences,
+    owner,
+    gid,
+    home,
+    pk,
+    counters,
+    device,
+) -> None:
     """Stage ``lift``, anchored update, second half: each MV sample lifted at the keyframe through the origin maps
     (kernels/anchor.py), p_s where the model has that keyframe point now (``gaussians``, G(t-1)), p_d on the sample's
     view ray.
@@ -163,15 +237,44 @@ def lift_anchored(mv: MotionVectors, num_blocks, samples_per_axis: int, key: dic
     wp.launch(
         k_anchor.lift_anchored_samples,
         dim=mv.dst.shape[0],
-        inputs=[*mv, num_blocks, samples_per_axis, key["origin"], kd, key["alpha"], key["id"], wp.vec2d(kd.shape[2] / W, kd.shape[1] / H),
-                float(alpha_threshold), *rig, key["means"], key["quats"], gaussians.means, gaussians.quats, float(tau_mot)],
+        inputs=[
+            *mv,
+            num_blocks,
+            samples_per_axis,
+            key["origin"],
+            kd,
+            key["alpha"],
+            key["id"],
+            wp.vec2d(kd.shape[2] / W, kd.shape[1] / H),
+            float(alpha_threshold),
+            *rig,
+            key["means"],
+            key["quats"],
+            gaussians.means,
+            gaussians.quats,
+            float(tau_mot),
+        ],
         outputs=[*corr[:5], owner, gid, home, pk, counters],
         device=device,
-    )  # fmt: skip
+    )
 
 
-def build_voxels(index_points, corr: Correspondences, grid: VoxelGrid, table, slot, vid, voxels: dict, *, cam_c,
-                 use_ray: int, ray_eps: float, counters, base: int, device) -> None:
+def build_voxels(
+    index_points,
+    corr: Correspondences,
+    grid: VoxelGrid,
+    table,
+    slot,
+    vid,
+    voxels: dict,
+    *,
+    cam_c,
+    use_ray: int,
+    ray_eps: float,
+    counters,
+    base: int,
+    device,
+) -> None:
     """Stage ``voxels``: every kept correspondence hashed into its voxel of every scale by ``index_points`` ([P] vec3d,
     metres: p_d as the paper, p_s or the owner's mean in the anchored update), then the voxels' float64 moments
     accumulated (:func:`accumulate_moments`). ``slot``, ``vid``: int32 [S, P] out, the table slot and the voxel id of
@@ -187,13 +290,36 @@ def build_voxels(index_points, corr: Correspondences, grid: VoxelGrid, table, sl
         inputs=[index_points, corr.valid, corr.num, grid.origin, grid.size, base],
         outputs=[table, slot, v["center"], v["moments"], use_ray, counters],
         device=device,
-    )  # fmt: skip
-    accumulate_moments(corr, slot, table.vid, voxels, cam_c=cam_c, use_ray=use_ray, ray_eps=ray_eps, vid=vid, counters=counters, base=base,
-                       device=device)  # fmt: skip
+    )
+    accumulate_moments(
+        corr,
+        slot,
+        table.vid,
+        voxels,
+        cam_c=cam_c,
+        use_ray=use_ray,
+        ray_eps=ray_eps,
+        vid=vid,
+        counters=counters,
+        base=base,
+        device=device,
+    )
 
 
-def accumulate_moments(corr: Correspondences, slot, table_vid, voxels: dict, *, cam_c, use_ray: int, ray_eps: float, vid, counters,
-                       base: int, device) -> None:
+def accumulate_moments(
+    corr: Correspondences,
+    slot,
+    table_vid,
+    voxels: dict,
+    *,
+    cam_c,
+    use_ray: int,
+    ray_eps: float,
+    vid,
+    counters,
+    base: int,
+    device,
+) -> None:
     """The moments half of :func:`build_voxels` (also the one-voxel fit of :func:`codgs_warp.motion.kabsch`): per
     correspondence with a table slot, its voxel's count, camera mask, sums of a = p_s - centre, b = p_d - centre, a b^T,
     |a|^2, |b|^2 (float64, metres), its ray normal equations (``use_ray``) and static vote; ``vid`` [S, P] out."""
@@ -204,14 +330,39 @@ def accumulate_moments(corr: Correspondences, slot, table_vid, voxels: dict, *, 
     wp.launch(
         k_hash.accumulate_voxel_moments,
         dim=(S, P),
-        inputs=[corr.ps, corr.pd, corr.cam, corr.num, slot, table_vid, v["center"], base, cam_c, use_ray, float(ray_eps), corr.static],
+        inputs=[
+            corr.ps,
+            corr.pd,
+            corr.cam,
+            corr.num,
+            slot,
+            table_vid,
+            v["center"],
+            base,
+            cam_c,
+            use_ray,
+            float(ray_eps),
+            corr.static,
+        ],
         outputs=[vid, v["moments"], counters],
         device=device,
-    )  # fmt: skip
+    )
 
 
-def solve_voxels(voxels: dict, counters, base: int, floor, frame_params, *, consensus: int, significance: float | None,
-                 use_f32: bool, use_ray: bool, static_vote: float, device) -> None:
+def solve_voxels(
+    voxels: dict,
+    counters,
+    base: int,
+    floor,
+    frame_params,
+    *,
+    consensus: int,
+    significance: float | None,
+    use_f32: bool,
+    use_ray: bool,
+    static_vote: float,
+    device,
+) -> None:
     """The per-voxel solve of :func:`fit_voxels` (kernels/kabsch.py ``solve_voxel_kabsch``): R, t (Eq. 7, or the
     ray-projected fit), rho, camera count and validity (Eq. 8-9: ``floor`` [S] float64 correspondences, ``consensus``
     cameras), the significance test at false-alarm rate ``significance`` (None: off, the paper) scaled by
@@ -224,15 +375,39 @@ def solve_voxels(voxels: dict, counters, base: int, floor, frame_params, *, cons
     wp.launch(
         k_kabsch.solve_voxel_kabsch,
         dim=v["count"].shape,
-        inputs=[counters, base, v["moments"], floor, int(consensus), 1 if significance is not None else 0, float(chi2_quantile(p, 3)),
-                float(chi2_quantile(p, 6)), frame_params, 1 if use_f32 else 0, 1 if use_ray else 0, float(static_vote)],
+        inputs=[
+            counters,
+            base,
+            v["moments"],
+            floor,
+            int(consensus),
+            1 if significance is not None else 0,
+            float(chi2_quantile(p, 3)),
+            float(chi2_quantile(p, 6)),
+            frame_params,
+            1 if use_f32 else 0,
+            1 if use_ray else 0,
+            float(static_vote),
+        ],
         outputs=[v["R"], v["t"], v["rho"], v["valid"], v["ncams"], v["inliers"]],
         device=device,
-    )  # fmt: skip
+    )
 
 
-def fit_voxels(cfg, corr: Correspondences, vid, voxels: dict, *, floor, frame_params, cam_c, tau_in: float, counters, base: int,
-               device) -> None:
+def fit_voxels(
+    cfg,
+    corr: Correspondences,
+    vid,
+    voxels: dict,
+    *,
+    floor,
+    frame_params,
+    cam_c,
+    tau_in: float,
+    counters,
+    base: int,
+    device,
+) -> None:
     """Stage ``kabsch``: the fit of every occupied voxel (:func:`solve_voxels`), ``cfg.refine_passes`` reweighted
     ray-fit passes over the correspondences (Huber ``cfg.robust_k``), then the inlier count of the eta test (Eq. 10,
     residual below ``tau_in`` metres). ``cfg``: the :class:`~codgs_warp.config.UpdateConfig`; ``vid`` [S, P] the
@@ -244,31 +419,93 @@ def fit_voxels(cfg, corr: Correspondences, vid, voxels: dict, *, floor, frame_pa
     S, P = vid.shape
     SV = v["count"].shape
     use_ray = 1 if cfg.fit == "ray" else 0
-    solve_voxels(v, counters, base, floor, frame_params, consensus=cfg.consensus, significance=cfg.significance, use_f32=cfg.svd == "float32",
-                 use_ray=use_ray, static_vote=cfg.static_vote or 0.0, device=device)  # fmt: skip
+    solve_voxels(
+        v,
+        counters,
+        base,
+        floor,
+        frame_params,
+        consensus=cfg.consensus,
+        significance=cfg.significance,
+        use_f32=cfg.svd == "float32",
+        use_ray=use_ray,
+        static_vote=cfg.static_vote or 0.0,
+        device=device,
+    )
     for _ in range(cfg.refine_passes):
-        wp.launch(k_hash.zero_voxel_refinement, dim=SV, inputs=[counters, base], outputs=[v["ray"], v["weight"]], device=device)
+        wp.launch(
+            k_hash.zero_voxel_refinement,
+            dim=SV,
+            inputs=[counters, base],
+            outputs=[v["ray"], v["weight"]],
+            device=device,
+        )
         wp.launch(
             k_hash.accumulate_voxel_refinement,
             dim=(S, P),
-            inputs=[corr.ps, corr.pd, corr.cam, corr.num, vid, v["center"], v["valid"], v["R"], v["t"], v["rho"], cam_c, float(cfg.ray_epsilon),
-                    float(cfg.robust_k or 0.0)],
+            inputs=[
+                corr.ps,
+                corr.pd,
+                corr.cam,
+                corr.num,
+                vid,
+                v["center"],
+                v["valid"],
+                v["R"],
+                v["t"],
+                v["rho"],
+                cam_c,
+                float(cfg.ray_epsilon),
+                float(cfg.robust_k or 0.0),
+            ],
             outputs=[v["ray"], v["weight"]],
             device=device,
-        )  # fmt: skip
-        wp.launch(k_kabsch.refine_voxel_ray, dim=SV, inputs=[counters, base, v["count"], v["valid"], v["ray"], v["weight"]],
-                  outputs=[v["R"], v["t"], v["rho"]], device=device)  # fmt: skip
+        )
+        wp.launch(
+            k_kabsch.refine_voxel_ray,
+            dim=SV,
+            inputs=[counters, base, v["count"], v["valid"], v["ray"], v["weight"]],
+            outputs=[v["R"], v["t"], v["rho"]],
+            device=device,
+        )
     wp.launch(
         k_kabsch.count_voxel_inliers,
         dim=(S, P),
-        inputs=[corr.ps, corr.pd, corr.num, vid, v["center"], v["R"], v["t"], float(tau_in), corr.cam, cam_c, use_ray, float(cfg.ray_epsilon)],
+        inputs=[
+            corr.ps,
+            corr.pd,
+            corr.num,
+            vid,
+            v["center"],
+            v["R"],
+            v["t"],
+            float(tau_in),
+            corr.cam,
+            cam_c,
+            use_ray,
+            float(cfg.ray_epsilon),
+        ],
         outputs=[v["inliers"]],
         device=device,
-    )  # fmt: skip
+    )
 
 
-def select_and_apply(gaussians, grid: VoxelGrid, table, voxels: dict, *, rule: str, hold, scores, key_pose, selected, moved,
-                     counters, base: int, device) -> None:
+def select_and_apply(
+    gaussians,
+    grid: VoxelGrid,
+    table,
+    voxels: dict,
+    *,
+    rule: str,
+    hold,
+    scores,
+    key_pose,
+    selected,
+    moved,
+    counters,
+    base: int,
+    device,
+) -> None:
     """Stage ``update``: per Gaussian, its voxel at every scale looked up, one valid scale picked by ``rule`` ("ff",
     "fr", "ir" or "own"; Eq. 11) and g' = R g + t, q' = q(R) q applied in place (Eq. 12; kernels/update.py).
 
@@ -283,11 +520,29 @@ def select_and_apply(gaussians, grid: VoxelGrid, table, voxels: dict, *, rule: s
     wp.launch(
         k_update.select_and_apply_voxel_motion,
         dim=gaussians.count,
-        inputs=[gaussians.means, gaussians.quats, grid.origin, grid.size, table, v["center"], v["R"], v["t"], v["rho"], v["valid"], v["count"],
-                v["inliers"], RULES[rule], base, counters, *hold, *scores, *key_pose],
+        inputs=[
+            gaussians.means,
+            gaussians.quats,
+            grid.origin,
+            grid.size,
+            table,
+            v["center"],
+            v["R"],
+            v["t"],
+            v["rho"],
+            v["valid"],
+            v["count"],
+            v["inliers"],
+            RULES[rule],
+            base,
+            counters,
+            *hold,
+            *scores,
+            *key_pose,
+        ],
         outputs=[selected, moved],
         device=device,
-    )  # fmt: skip
+    )
 
 
 def prepare_photometric(refiner, gaussians, frame, *, exposure: bool, min_samples: int, device) -> None:
@@ -307,15 +562,32 @@ def prepare_photometric(refiner, gaussians, frame, *, exposure: bool, min_sample
     if exposure:
         r._exposure_sums.zero_()
         wp.launch(k.accumulate_exposure, dim=P, inputs=[r.samples, pose, r.rig, frame, r._exposure_sums], device=d)
-        wp.launch(k.solve_exposure, dim=r._exposure.shape[0], inputs=[r._exposure_sums, max(int(min_samples), 64)], outputs=[r._exposure], device=d)
+        wp.launch(
+            k.solve_exposure,
+            dim=r._exposure.shape[0],
+            inputs=[r._exposure_sums, max(int(min_samples), 64)],
+            outputs=[r._exposure],
+            device=d,
+        )
     r._hist.zero_()
     r._hist_all.zero_()
     wp.launch(k.histogram_residuals, dim=P, inputs=[r.samples, pose, r.rig, frame, r._hist, r._hist_all], device=d)
     wp.launch(k.noise_from_histogram, dim=1, inputs=[r._hist, r._hist_all, 256], outputs=[r._sigma], device=d)
 
 
-def refine_photometric(refiner, level, gaussians, frame, *, iterations: int, huber_k: float, prior: float, ray_prior: float, min_samples: int,
-                       device) -> None:
+def refine_photometric(
+    refiner,
+    level,
+    gaussians,
+    frame,
+    *,
+    iterations: int,
+    huber_k: float,
+    prior: float,
+    ray_prior: float,
+    min_samples: int,
+    device,
+) -> None:
     """Stage ``photo``, per level (a :class:`~codgs_warp.photo.PhotoLevel`, coarse to fine): the voxel centres, every
     correction reset to the identity (the pose the codec fit, or the level above, left), then ``iterations`` x (normal
     equations, damped solve). The Gaussians are not moved here: :func:`guard_photometric` chooses and moves."""
@@ -330,16 +602,39 @@ def refine_photometric(refiner, level, gaussians, frame, *, iterations: int, hub
     level.centre_sum.zero_()
     vox.count.zero_()
     if N:
-        wp.launch(k.accumulate_voxel_centers, dim=N, inputs=[level.gauss_vid, gaussians.means, vox, level.centre_sum, r._anchor], device=d)
+        wp.launch(
+            k.accumulate_voxel_centers,
+            dim=N,
+            inputs=[level.gauss_vid, gaussians.means, vox, level.centre_sum, r._anchor],
+            device=d,
+        )
     wp.launch(k.reset_photo_voxels, dim=V, inputs=[level.centre_sum, r._anchor, vox], device=d)
     max_shift = 0.5 * float(level.scale_m)  # a step moves a voxel by at most half its size
     for it in range(int(iterations)):
         vox.moments.zero_()
-        wp.launch(k.accumulate_photo_normals, dim=r.num_samples, inputs=[level.samples, pose, r.rig, frame, vox, r._sigma, wp.float64(huber_k)],
-                  device=d)  # fmt: skip
-        wp.launch(k.solve_photo_step, dim=V, inputs=[vox, r._sigma, int(min_samples), wp.float64(prior), wp.float64(ray_prior), wp.float64(k.LM_DAMPING),
-                                                     wp.float64(k.QUIET_FACTOR), 1 if it == 0 else 0, wp.float64(max_shift),
-                                                     wp.float64(k.MAX_STEP_ANGLE)], device=d)  # fmt: skip
+        wp.launch(
+            k.accumulate_photo_normals,
+            dim=r.num_samples,
+            inputs=[level.samples, pose, r.rig, frame, vox, r._sigma, wp.float64(huber_k)],
+            device=d,
+        )
+        wp.launch(
+            k.solve_photo_step,
+            dim=V,
+            inputs=[
+                vox,
+                r._sigma,
+                int(min_samples),
+                wp.float64(prior),
+                wp.float64(ray_prior),
+                wp.float64(k.LM_DAMPING),
+                wp.float64(k.QUIET_FACTOR),
+                1 if it == 0 else 0,
+                wp.float64(max_shift),
+                wp.float64(k.MAX_STEP_ANGLE),
+            ],
+            device=d,
+        )
 
 
 def tentative_photometric(refiner, level, gaussians, out_means, out_quats, *, device) -> None:
@@ -351,12 +646,30 @@ def tentative_photometric(refiner, level, gaussians, out_means, out_quats, *, de
     wp.copy(out_means, gaussians.means)
     wp.copy(out_quats, gaussians.quats)
     if gaussians.count:
-        wp.launch(k.apply_photo_motion, dim=gaussians.count, inputs=[level.gauss_vid, level.voxels, r._key_means, r._key_quats, 1, r._gauss_costs, 0, r._no_state, 0],
-                  outputs=[out_means, out_quats], device=device)  # fmt: skip
+        wp.launch(
+            k.apply_photo_motion,
+            dim=gaussians.count,
+            inputs=[level.gauss_vid, level.voxels, r._key_means, r._key_quats, 1, r._gauss_costs, 0, r._no_state, 0],
+            outputs=[out_means, out_quats],
+            device=device,
+        )
 
 
-def guard_photometric(refiner, level, gaussians, frame, *, huber_k: float, margin: float, f_ratio: float, samples_per_obs: float, min_samples: int,
-                      attribute: bool, gauss_state=None, device) -> None:
+def guard_photometric(
+    refiner,
+    level,
+    gaussians,
+    frame,
+    *,
+    huber_k: float,
+    margin: float,
+    f_ratio: float,
+    samples_per_obs: float,
+    min_samples: int,
+    attribute: bool,
+    gauss_state=None,
+    device,
+) -> None:
     """Stage ``photo``, per level, last: the costs of the three candidate poses (keyframe, current, refined), the
     choice per voxel (kernels/photo.py, select_photo_motion) and the move of ``gaussians`` in place (``attribute``:
     each Gaussian's own samples veto its voxel's refined correction; ``gauss_state``: the codec update's per-Gaussian
@@ -374,11 +687,42 @@ def guard_photometric(refiner, level, gaussians, frame, *, huber_k: float, margi
     att = 1 if attribute else 0
     if attribute:
         r._gauss_costs.zero_()
-    wp.launch(k.accumulate_photo_costs, dim=r.num_samples, inputs=[level.samples, pose, r.rig, frame, vox, r._sigma, wp.float64(huber_k), r._totals,
-                                                                   r._gauss_costs, att], device=d)  # fmt: skip
-    wp.launch(k.select_photo_motion, dim=V, inputs=[vox, r._sigma, wp.float64(margin), wp.float64(f_ratio), wp.float64(samples_per_obs), int(min_samples),
-                                                    r._choices, r._totals], device=d)  # fmt: skip
+    wp.launch(
+        k.accumulate_photo_costs,
+        dim=r.num_samples,
+        inputs=[level.samples, pose, r.rig, frame, vox, r._sigma, wp.float64(huber_k), r._totals, r._gauss_costs, att],
+        device=d,
+    )
+    wp.launch(
+        k.select_photo_motion,
+        dim=V,
+        inputs=[
+            vox,
+            r._sigma,
+            wp.float64(margin),
+            wp.float64(f_ratio),
+            wp.float64(samples_per_obs),
+            int(min_samples),
+            r._choices,
+            r._totals,
+        ],
+        device=d,
+    )
     if gaussians.count:
-        wp.launch(k.apply_photo_motion, dim=gaussians.count, inputs=[level.gauss_vid, vox, r._key_means, r._key_quats, 0, r._gauss_costs, att,
-                                                                       r._no_state if gauss_state is None else gauss_state, 0 if gauss_state is None else 1],
-                  outputs=[gaussians.means, gaussians.quats], device=d)  # fmt: skip
+        wp.launch(
+            k.apply_photo_motion,
+            dim=gaussians.count,
+            inputs=[
+                level.gauss_vid,
+                vox,
+                r._key_means,
+                r._key_quats,
+                0,
+                r._gauss_costs,
+                att,
+                r._no_state if gauss_state is None else gauss_state,
+                0 if gauss_state is None else 1,
+            ],
+            outputs=[gaussians.means, gaussians.quats],
+            device=d,
+        )

@@ -235,7 +235,9 @@ def plot_rig(
             if labels and len(r.names) == len(Ks):
                 ax.text(*centres[i], f" {r.names[i]}", fontsize=6, color=cols[i])
         if len(Ks):
-            ax.scatter(*centres.T, s=12, c=cols, depthshade=False, label=("train" if k == 0 else "test") + f" ({len(Ks)})")
+            ax.scatter(
+                *centres.T, s=12, c=cols, depthshade=False, label=("train" if k == 0 else "test") + f" ({len(Ks)})"
+            )
     if P is not None and len(P):
         ax.scatter(*P.T, s=1, c="0.3", alpha=0.4, depthshade=False)
     _set_equal_3d(ax, span)
@@ -284,7 +286,9 @@ def plot_motion_vectors(
         ext = np.concatenate([dst, src]) if len(dst) else np.ones((1, 2))
         W, H = float(np.ceil(ext[:, 0].max())), float(np.ceil(ext[:, 1].max()))
         ax.set_facecolor("0.92")
-    mag, moving = _draw_block_motion(fig, ax, dst, src, min_magnitude=min_magnitude, max_arrows=max_arrows, arrow_scale=arrow_scale)
+    mag, moving = _draw_block_motion(
+        fig, ax, dst, src, min_magnitude=min_magnitude, max_arrows=max_arrows, arrow_scale=arrow_scale
+    )
     ax.set_xlim(0, W)
     ax.set_ylim(H, 0)
     ax.set_aspect("equal")
@@ -293,13 +297,17 @@ def plot_motion_vectors(
     kind = getattr(frame_motion, "kind", "?")
     idx = getattr(frame_motion, "index", "?")
     med = float(np.median(mag[moving])) if moving.any() else 0.0
-    ax.set_title(title or f"frame {idx} ({kind}): {len(dst)} blocks, {int(moving.sum())} moving, "
-                 f"median {med:.2f} px" + (f", arrows x{arrow_scale:g}" if arrow_scale != 1 else ""))
+    ax.set_title(
+        title
+        or f"frame {idx} ({kind}): {len(dst)} blocks, {int(moving.sum())} moving, median {med:.2f} px"
+        + (f", arrows x{arrow_scale:g}" if arrow_scale != 1 else "")
+    )
     return fig
 
 
-def _draw_block_motion(fig, ax, dst: np.ndarray, src: np.ndarray, *, min_magnitude: float, max_arrows: int | None,
-                       arrow_scale: float) -> tuple[np.ndarray, np.ndarray]:
+def _draw_block_motion(
+    fig, ax, dst: np.ndarray, src: np.ndarray, *, min_magnitude: float, max_arrows: int | None, arrow_scale: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Arrows src -> dst coloured by |motion| (px) for the blocks moving more than ``min_magnitude``, dots for the
     others; returns (|motion| [M], moving bool [M])."""
     mv = dst - src
@@ -308,9 +316,21 @@ def _draw_block_motion(fig, ax, dst: np.ndarray, src: np.ndarray, *, min_magnitu
     sel = np.flatnonzero(moving)[_subsample(int(moving.sum()), max_arrows)]
     if len(sel):
         norm = Normalize(0.0, max(float(mag[sel].max()), 1e-6))
-        q = ax.quiver(src[sel, 0], src[sel, 1], arrow_scale * mv[sel, 0], arrow_scale * mv[sel, 1], mag[sel],
-                      cmap="plasma", norm=norm, angles="xy", scale_units="xy", scale=1.0, width=0.005,
-                      edgecolor="k", linewidth=0.3)
+        q = ax.quiver(
+            src[sel, 0],
+            src[sel, 1],
+            arrow_scale * mv[sel, 0],
+            arrow_scale * mv[sel, 1],
+            mag[sel],
+            cmap="plasma",
+            norm=norm,
+            angles="xy",
+            scale_units="xy",
+            scale=1.0,
+            width=0.005,
+            edgecolor="k",
+            linewidth=0.3,
+        )
         fig.colorbar(q, ax=ax, label="|motion| (px)", shrink=0.8)
     still = np.flatnonzero(~moving)
     if len(still):
@@ -367,15 +387,27 @@ def plot_correspondences(
     ax = _draw_segments(fig, view, up, a, tip, cols, rig.centers if rig is not None and bounds is None else None)
     from matplotlib.lines import Line2D
 
-    handles = [Line2D([], [], color=colour_of[int(k)], lw=2,
-                      label=(names[int(k)] if names is not None and int(k) < len(names) else f"cam {int(k)}")
-                      + f" ({int((cam == k).sum())})") for k in cams[:12]]
+    handles = [
+        Line2D(
+            [],
+            [],
+            color=colour_of[int(k)],
+            lw=2,
+            label=(names[int(k)] if names is not None and int(k) < len(names) else f"cam {int(k)}")
+            + f" ({int((cam == k).sum())})",
+        )
+        for k in cams[:12]
+    ]
     if handles:
         ax.legend(handles=handles, fontsize=6, loc="upper left", title="camera (count)", title_fontsize=6)
     disp = np.linalg.norm(p_d - p_s, axis=1)
     med = float(np.median(disp)) * 1e3 if len(disp) else 0.0
-    ax.set_title(title or f"{len(p_s)} correspondences from {len(cams)} cameras, median |p_d - p_s| {med:.2f} mm"
-                 + (f", drawn x{arrow_scale:g}" if arrow_scale != 1 else ""), fontsize=9)
+    ax.set_title(
+        title
+        or f"{len(p_s)} correspondences from {len(cams)} cameras, median |p_d - p_s| {med:.2f} mm"
+        + (f", drawn x{arrow_scale:g}" if arrow_scale != 1 else ""),
+        fontsize=9,
+    )
     return fig
 
 
@@ -446,7 +478,8 @@ _COLOR_BY = {
 
 def voxel_values(field, color_by: Literal["rho", "eta", "count", "n_cams", "motion"] = "rho") -> np.ndarray:
     """``[V]`` float64: what :func:`plot_voxel_field` colours each voxel of one field by, in the colour bar's units
-    (``rho`` and ``motion`` in mm, the others as stored; ``motion`` is ``|R c + t - c|``, :func:`voxel_displacements`)."""
+    (``rho`` and ``motion`` in mm, the others as stored; ``motion`` is ``|R c + t - c|``,
+    :func:`voxel_displacements`)."""
     if color_by not in _COLOR_BY:
         raise ValueError(f"voxel_values: color_by must be one of {sorted(_COLOR_BY)}, got {color_by!r}")
     unit = _COLOR_BY[color_by][1]
@@ -464,7 +497,9 @@ def _value_norm(values: np.ndarray) -> Normalize:
     return Normalize(lo, hi if hi > lo else lo + 1)
 
 
-def voxel_colours(field, color_by: Literal["rho", "eta", "count", "n_cams", "motion"] = "rho") -> tuple[np.ndarray, tuple[float, float], str]:
+def voxel_colours(
+    field, color_by: Literal["rho", "eta", "count", "n_cams", "motion"] = "rho"
+) -> tuple[np.ndarray, tuple[float, float], str]:
     """The colours :func:`plot_voxel_field` gives the voxels of one field, for other renderers (the browser viewer).
 
     Returns ``(rgb [V,3] float in [0,1], (vmin, vmax), label)``: valid voxels on the figure's colour map over the
@@ -543,17 +578,27 @@ def plot_voxel_field(
         if k == 0:
             from matplotlib.lines import Line2D
 
-            ax.legend(handles=[Line2D([], [], ls="", marker="o", mfc="w", mec="k", label="valid, moving"),
-                               Line2D([], [], ls="", marker="s", mfc="w", mec="k", label="valid, static (identity)"),
-                               Line2D([], [], ls="", marker="o", mfc=_INVALID_GREY, mec=_INVALID_GREY, ms=4, label="invalid")],
-                      fontsize=6, loc="upper left")
+            ax.legend(
+                handles=[
+                    Line2D([], [], ls="", marker="o", mfc="w", mec="k", label="valid, moving"),
+                    Line2D([], [], ls="", marker="s", mfc="w", mec="k", label="valid, static (identity)"),
+                    Line2D([], [], ls="", marker="o", mfc=_INVALID_GREY, mec=_INVALID_GREY, ms=4, label="invalid"),
+                ],
+                fontsize=6,
+                loc="upper left",
+            )
         mv = getattr(f, "moving", None)
         moving = f", {int(np.sum(mv))} moving" if mv is not None else ""
         if panel_titles is not None:
             ax.set_title(f"{panel_titles[k]} (s = {v.s:.3g} m, arrows x{v.k_arrow:.3g})", fontsize=9)
         else:
-            ax.set_title(title if (title and n == 1) else
-                         f"s = {v.s:.3g} m: {int(v.valid_all.sum())}/{len(v.valid_all)} valid{moving}, arrows x{v.k_arrow:.3g}", fontsize=9)
+            ax.set_title(
+                title
+                if (title and n == 1)
+                else f"s = {v.s:.3g} m: {int(v.valid_all.sum())}/{len(v.valid_all)} valid{moving}, arrows "
+                f"x{v.k_arrow:.3g}",
+                fontsize=9,
+            )
     if title and n > 1:
         fig.suptitle(title)
     return fig
@@ -593,12 +638,23 @@ def true_voxel_field(field, means_from, means_to, *, min_motion: float = 1e-3):
                 count[i] += 1
         t[count > 0] /= count[count > 0, None]
     valid = count > 0
-    return SimpleNamespace(centers=c, R=np.broadcast_to(np.eye(3), (V, 3, 3)).copy(), t=t, count=count, valid=valid,
-                           moving=valid & (np.linalg.norm(t, axis=1) > min_motion), rho=np.zeros(V), eta=np.ones(V),
-                           n_cams=np.zeros(V), scale=s)
+    return SimpleNamespace(
+        centers=c,
+        R=np.broadcast_to(np.eye(3), (V, 3, 3)).copy(),
+        t=t,
+        count=count,
+        valid=valid,
+        moving=valid & (np.linalg.norm(t, axis=1) > min_motion),
+        rho=np.zeros(V),
+        eta=np.ones(V),
+        n_cams=np.zeros(V),
+        scale=s,
+    )
 
 
-def visible_arrow_scale(fields, *, share: float = 0.9, edges: float = 1.0, view_share: float = 0.06, bounds=None) -> float:
+def visible_arrow_scale(
+    fields, *, share: float = 0.9, edges: float = 1.0, view_share: float = 0.06, bounds=None
+) -> float:
     """An arrow factor for :func:`plot_voxel_field` that makes the arrows visible: the ``share`` quantile of the
     moving voxels' displacement (over every field, inside ``bounds``) is drawn as long as the larger of ``edges``
     voxel edges and ``view_share`` of the drawn extent (the larger side of ``bounds``, else of the voxel centres),
@@ -649,8 +705,20 @@ def _voxel_panel_data(f, color_by: str, cmap: str, arrow_scale, bounds, value_ra
     vv = val[valid]
     norm = _value_norm(vv) if value_range is None else Normalize(float(value_range[0]), float(value_range[1]))
     cm = colormaps[cmap]
-    return SimpleNamespace(c=c, d=d, valid=valid, valid_all=valid_all, moving_v=moving_v, vv=vv, s=s, k_arrow=k_arrow,
-                           tip=c + k_arrow * d, norm=norm, cm=cm, cols=cm(norm(vv)))
+    return SimpleNamespace(
+        c=c,
+        d=d,
+        valid=valid,
+        valid_all=valid_all,
+        moving_v=moving_v,
+        vv=vv,
+        s=s,
+        k_arrow=k_arrow,
+        tip=c + k_arrow * d,
+        norm=norm,
+        cm=cm,
+        cols=cm(norm(vv)),
+    )
 
 
 def _voxel_panel_3d(ax, v, show_invalid: bool):
@@ -665,8 +733,17 @@ def _voxel_panel_3d(ax, v, show_invalid: bool):
         cv = c[valid]
         for sel_m, marker in ((v.moving_v, "o"), (~v.moving_v, "s")):
             if sel_m.any():
-                sc = ax.scatter(*cv[sel_m].T, s=14, c=v.vv[sel_m], cmap=v.cm, norm=v.norm, marker=marker,
-                                depthshade=False, edgecolors="k", linewidths=0.3)
+                sc = ax.scatter(
+                    *cv[sel_m].T,
+                    s=14,
+                    c=v.vv[sel_m],
+                    cmap=v.cm,
+                    norm=v.norm,
+                    marker=marker,
+                    depthshade=False,
+                    edgecolors="k",
+                    linewidths=0.3,
+                )
     pts = np.concatenate([c, v.tip[valid]]) if len(c) else np.zeros((1, 3))
     _set_equal_3d(ax, pts)
     return ax, sc
@@ -683,12 +760,30 @@ def _voxel_panel_top(ax, v, show_invalid: bool, up: Axis):
     if valid.any():
         order = np.argsort(c[valid][:, 3 - i - j])  # draw low voxels first
         cv, dv, mo = c[valid][order], v.d[valid][order], v.moving_v[order]
-        ax.quiver(cv[:, i], cv[:, j], v.k_arrow * dv[:, i], v.k_arrow * dv[:, j], color=v.cols[order],
-                  angles="xy", scale_units="xy", scale=1.0, width=0.004)
+        ax.quiver(
+            cv[:, i],
+            cv[:, j],
+            v.k_arrow * dv[:, i],
+            v.k_arrow * dv[:, j],
+            color=v.cols[order],
+            angles="xy",
+            scale_units="xy",
+            scale=1.0,
+            width=0.004,
+        )
         for sel_m, marker in ((mo, "o"), (~mo, "s")):
             if sel_m.any():
-                sc = ax.scatter(cv[sel_m, i], cv[sel_m, j], s=16, c=v.vv[order][sel_m], cmap=v.cm, norm=v.norm,
-                                marker=marker, edgecolors="k", linewidths=0.3)
+                sc = ax.scatter(
+                    cv[sel_m, i],
+                    cv[sel_m, j],
+                    s=16,
+                    c=v.vv[order][sel_m],
+                    cmap=v.cm,
+                    norm=v.norm,
+                    marker=marker,
+                    edgecolors="k",
+                    linewidths=0.3,
+                )
     if len(c):
         ax.set_xlim(c[:, i].min() - s, c[:, i].max() + s)
         ax.set_ylim(c[:, j].min() - s, c[:, j].max() + s)
@@ -737,7 +832,9 @@ def plot_scale_selection(
     for k, rule in enumerate(rules):
         s = _np(selections[rule], np.int64).reshape(-1)
         if len(s) != len(means):
-            raise ValueError(f"plot_scale_selection: selection '{rule}' has {len(s)} entries for {len(means)} Gaussians")
+            raise ValueError(
+                f"plot_scale_selection: selection '{rule}' has {len(s)} entries for {len(means)} Gaussians"
+            )
         if s.max(initial=-1) >= L or s.min(initial=0) < -1:
             raise ValueError(f"plot_scale_selection: selection '{rule}' has indices outside -1..{L - 1}")
         ax = fig.add_subplot(gs[0, k])
@@ -754,14 +851,17 @@ def plot_scale_selection(
 
 
 def _selection_bars(bar_ax, counts_all: Mapping[str, np.ndarray], scales: list[float]) -> None:
-    """The bar chart under :func:`plot_scale_selection`'s panels: per rule, the Gaussians that took each scale (or none)."""
+    """The bar chart under :func:`plot_scale_selection`'s panels: per rule, the Gaussians that took each scale (or
+    none)."""
     rules, L = list(counts_all), len(scales)
     n = len(rules)
     width = 0.8 / max(n, 1)
     x = np.arange(L + 1)
     for k, rule in enumerate(rules):
         xs = x + (k - (n - 1) / 2) * width
-        bar_ax.bar(xs, counts_all[rule], width, color=[_INVALID_GREY] + _SCALE_COLOURS[:L], edgecolor="k", linewidth=0.5)
+        bar_ax.bar(
+            xs, counts_all[rule], width, color=[_INVALID_GREY] + _SCALE_COLOURS[:L], edgecolor="k", linewidth=0.5
+        )
         for xi, h in zip(xs, counts_all[rule]):
             bar_ax.text(xi, h, rule.upper(), ha="center", va="bottom", fontsize=7)
     bar_ax.set_xticks(x, ["none valid"] + [f"s{q + 1} = {s:.3g} m" for q, s in enumerate(scales)])
@@ -814,18 +914,41 @@ def plot_gaussian_motion(
         true_moving = np.flatnonzero((np.linalg.norm(td, axis=1) > min_motion) & inside)
         true_moving = true_moving[_subsample(len(true_moving), max_arrows)]
         if len(true_moving):
-            ax.quiver(b[true_moving, i], b[true_moving, j], arrow_scale * td[true_moving, i], arrow_scale * td[true_moving, j],
-                      color="k", alpha=0.35, angles="xy", scale_units="xy", scale=1.0, width=0.002)
+            ax.quiver(
+                b[true_moving, i],
+                b[true_moving, j],
+                arrow_scale * td[true_moving, i],
+                arrow_scale * td[true_moving, j],
+                color="k",
+                alpha=0.35,
+                angles="xy",
+                scale_units="xy",
+                scale=1.0,
+                width=0.002,
+            )
     sel = np.flatnonzero(moved & inside)
     sel = sel[_subsample(len(sel), max_arrows)]
     if len(sel):
-        q = ax.quiver(b[sel, i], b[sel, j], arrow_scale * d[sel, i], arrow_scale * d[sel, j], dist[sel] * 1e3, cmap="viridis",
-                      angles="xy", scale_units="xy", scale=1.0, width=0.003)
+        q = ax.quiver(
+            b[sel, i],
+            b[sel, j],
+            arrow_scale * d[sel, i],
+            arrow_scale * d[sel, j],
+            dist[sel] * 1e3,
+            cmap="viridis",
+            angles="xy",
+            scale_units="xy",
+            scale=1.0,
+            width=0.003,
+        )
         fig.colorbar(q, ax=ax, label="moved by the update (mm)", shrink=0.8)
     _label_plane(ax, up)
-    ax.set_title(f"{int(moved.sum())}/{len(b)} Gaussians moved, max {dist.max(initial=0) * 1e3:.1f} mm"
-                 + (f", arrows x{arrow_scale:g}" if arrow_scale != 1 else "") + ("; true motion in black" if t is not None else ""),
-                 fontsize=8)
+    ax.set_title(
+        f"{int(moved.sum())}/{len(b)} Gaussians moved, max {dist.max(initial=0) * 1e3:.1f} mm"
+        + (f", arrows x{arrow_scale:g}" if arrow_scale != 1 else "")
+        + ("; true motion in black" if t is not None else ""),
+        fontsize=8,
+    )
     if t is not None:
         _motion_error_histogram(fig.add_subplot(1, ncol, 2), b, a, t, min_motion)
     if title:
@@ -847,8 +970,10 @@ def _motion_error_histogram(ax2, b: np.ndarray, a: np.ndarray, t: np.ndarray, mi
         ax2.hist(e0, bins=bins, alpha=0.6, label=f"static (no update): mean {e0.mean():.2f} mm")
         ax2.hist(e1, bins=bins, alpha=0.6, label=f"after the update: mean {e1.mean():.2f} mm")
         ax2.legend(fontsize=7)
-        ax2.set_title(f"{int(mv.sum())} Gaussians truly moved; the update recovered {100 * share:.0f} % of their motion",
-                      fontsize=8)
+        ax2.set_title(
+            f"{int(mv.sum())} Gaussians truly moved; the update recovered {100 * share:.0f} % of their motion",
+            fontsize=8,
+        )
     else:
         ax2.set_title("no Gaussian truly moved", fontsize=8)
     ax2.set_xlabel("distance to the true centre (mm)")
@@ -931,7 +1056,8 @@ def plot_kabsch_precision(
 
 
 # ----------------------------------------------------------------------------------------------- GOP and Pareto
-# The figures `codgs-warp run` and the bench write (gop_psnr_ssim.png, the Pareto PNG), shown as they are in the notebooks.
+# The figures `codgs-warp run` and the bench write (gop_psnr_ssim.png, the Pareto PNG), shown as they are in the
+# notebooks.
 METHOD_STYLE = {
     "codec": {"color": "#d62728", "label": "codec MVs (CoDGS)", "marker": "o"},
     "static": {"color": "#7f7f7f", "label": "static keyframe", "marker": "s"},
@@ -1013,15 +1139,22 @@ def _mark_i_frames(axes, x_i: np.ndarray) -> None:
     axes[0, 0].legend(fontsize=8)
 
 
-def _draw_gop_axis(ax, x: np.ndarray, is_i: np.ndarray, series: Mapping[str, np.ndarray], *, sign: str, around_zero: bool = False) -> None:
-    """One panel of :func:`plot_gop`: P-frame curves per GOP, I-frames as hollow markers, the range from the P-frames."""
+def _draw_gop_axis(
+    ax, x: np.ndarray, is_i: np.ndarray, series: Mapping[str, np.ndarray], *, sign: str, around_zero: bool = False
+) -> None:
+    """One panel of :func:`plot_gop`: P-frame curves per GOP, I-frames as hollow markers, the range from the
+    P-frames."""
     p_mask = ~is_i
     has_p = bool(p_mask[: max((len(y) for y in series.values()), default=0)].any())
     on_p = {k: (v[p_mask[: len(v)]] if has_p else v) for k, v in series.items()}
     off = _off_axis(on_p, around_zero=around_zero)
     shown = {k: v for k, v in series.items() if k not in off}
     vals = np.concatenate([v for v in on_p.values() if v.size] + [np.zeros(1)] * around_zero) if on_p else np.zeros(0)
-    vals = np.concatenate([on_p[k] for k in shown if on_p[k].size] + ([np.zeros(1)] if around_zero else [])) if shown else vals
+    vals = (
+        np.concatenate([on_p[k] for k in shown if on_p[k].size] + ([np.zeros(1)] if around_zero else []))
+        if shown
+        else vals
+    )
     vals = vals[np.isfinite(vals)]
     for name, y in shown.items():
         style = METHOD_STYLE.get(name, {"label": name})
@@ -1032,7 +1165,9 @@ def _draw_gop_axis(ax, x: np.ndarray, is_i: np.ndarray, series: Mapping[str, np.
         ax.plot(x[:n], line, marker=style.get("marker", "."), ms=3, color=style.get("color"), label=style["label"])
         ii = np.flatnonzero(is_i[:n] & np.isfinite(y))
         if has_p and ii.size:
-            ax.plot(x[ii], y[ii], ls="none", marker=style.get("marker", "o"), ms=5, mfc="none", color=style.get("color"))
+            ax.plot(
+                x[ii], y[ii], ls="none", marker=style.get("marker", "o"), ms=5, mfc="none", color=style.get("color")
+            )
     if vals.size:
         lo, hi = float(vals.min()), float(vals.max())
         pad = max(0.08 * (hi - lo), 1e-3 * max(abs(hi), 1.0), 1e-6)
@@ -1040,14 +1175,20 @@ def _draw_gop_axis(ax, x: np.ndarray, is_i: np.ndarray, series: Mapping[str, np.
         ax.set_ylim(lo, hi)
         if has_p:  # I-frame points outside the P-frames' range: on the edge, value written beside
             notes = {}
-            for name, y in shown.items():
+            for _name, y in shown.items():
                 for i in np.flatnonzero(is_i[: len(y)] & np.isfinite(y)):
                     if y[i] > hi or y[i] < lo:
                         notes.setdefault(int(i), []).append(y[i])
             for i, v in notes.items():
                 edge = hi if v[0] > hi else lo
                 ax.plot([x[i]], [edge], ls="none", marker="^" if edge == hi else "v", ms=6, color="k", clip_on=False)
-                ax.annotate(f"I {np.mean(v):{sign}.3g}", (x[i], edge), xytext=(3, -9 if edge == hi else 3), textcoords="offset points", fontsize=7)
+                ax.annotate(
+                    f"I {np.mean(v):{sign}.3g}",
+                    (x[i], edge),
+                    xytext=(3, -9 if edge == hi else 3),
+                    textcoords="offset points",
+                    fontsize=7,
+                )
     _note_off_axis(ax, {n: on_p[n] for n in off}, sign)
 
 
@@ -1077,7 +1218,16 @@ def _note_off_axis(ax, series: Mapping[str, np.ndarray], sign: str) -> None:
             label = METHOD_STYLE.get(name, {"label": name})["label"]
             lines.append(f"{label}: {y.mean():{sign}.3g} on the P-frames (mean; off the axis)")
     if lines:
-        ax.text(0.99, 0.02, "\n".join(lines), transform=ax.transAxes, ha="right", va="bottom", fontsize=7, color=METHOD_STYLE["oracle"]["color"])
+        ax.text(
+            0.99,
+            0.02,
+            "\n".join(lines),
+            transform=ax.transAxes,
+            ha="right",
+            va="bottom",
+            fontsize=7,
+            color=METHOD_STYLE["oracle"]["color"],
+        )
 
 
 def pareto_front(ms: Sequence[float], quality: Sequence[float]) -> list[int]:
@@ -1104,8 +1254,9 @@ def pareto_front(ms: Sequence[float], quality: Sequence[float]) -> list[int]:
 _REFERENCE_METHODS = ("static", "oracle")
 
 
-def plot_pareto(bench, *, x: str = "end_to_end_ms", y: str = "psnr", title: str | None = None,
-                path: str | os.PathLike | None = None) -> Figure:
+def plot_pareto(
+    bench, *, x: str = "end_to_end_ms", y: str = "psnr", title: str | None = None, path: str | os.PathLike | None = None
+) -> Figure:
     """The speed-accuracy trade of a benchmark: ms per frame against PSNR, one colour per row group (the presets,
     each swept knob), the Pareto front joined: the figure the bench writes beside its JSON.
 
@@ -1168,18 +1319,41 @@ def _operating_points(ax, points, x: str, y: str) -> None:
     """One scatter per row group (flow in its own style), each point labelled, and the Pareto front as a step line."""
     groups: dict[str, list[Mapping[str, Any]]] = {}
     for r in points:
-        groups.setdefault(str(r.get("group", r.get("method", ""))) if r.get("method") != "flow" else "flow", []).append(r)
+        groups.setdefault(str(r.get("group", r.get("method", ""))) if r.get("method") != "flow" else "flow", []).append(
+            r
+        )
     for gname, grows in groups.items():
         style = METHOD_STYLE["flow"] if gname == "flow" else {}
-        ax.scatter([float(r[x]) for r in grows], [float(r[y]) for r in grows], s=28, marker=style.get("marker", "o"), color=style.get("color"),
-                   label=(style.get("label") if gname == "flow" else gname) or None, zorder=3)
+        ax.scatter(
+            [float(r[x]) for r in grows],
+            [float(r[y]) for r in grows],
+            s=28,
+            marker=style.get("marker", "o"),
+            color=style.get("color"),
+            label=(style.get("label") if gname == "flow" else gname) or None,
+            zorder=3,
+        )
         for r in grows:
-            ax.annotate(str(r.get("label", "")), (float(r[x]), float(r[y])), fontsize=7, xytext=(3, 3), textcoords="offset points")
+            ax.annotate(
+                str(r.get("label", "")),
+                (float(r[x]), float(r[y])),
+                fontsize=7,
+                xytext=(3, 3),
+                textcoords="offset points",
+            )
     xs = [float(r[x]) for r in points]
     ys = [float(r[y]) for r in points]
     front = pareto_front(xs, ys)
     if len(front) > 1:
-        ax.step([xs[i] for i in front], [ys[i] for i in front], where="post", color="k", lw=1.0, alpha=0.6, label="Pareto front")
+        ax.step(
+            [xs[i] for i in front],
+            [ys[i] for i in front],
+            where="post",
+            color="k",
+            lw=1.0,
+            alpha=0.6,
+            label="Pareto front",
+        )
 
 
 def save_figure(fig: Figure, path, *, dpi: int = 120) -> None:
@@ -1196,7 +1370,8 @@ def plot_stage_times(metrics, *, method: str = "codec", title: str | None = None
     Args:
         metrics: the ``metrics.json`` dict of ``codgs-warp run`` (or its path); reads
             ``methods[method]["ms"][stage]`` ([F] ms per frame, stages ``decode``, ``depth``, ``lift``, ``voxels``,
-            ``kabsch``, ``update``, ``render``, ...; the bars stack the stages ``end_to_end`` sums, those that never took
+            ``kabsch``, ``update``, ``render``, ...; the bars stack the stages ``end_to_end`` sums, those that never
+            took
             time left out) and ``kinds`` ([F] "I" | "P", written under the bars).
         method: which method's timings ("codec", "static", "oracle", "flow").
     """
@@ -1230,7 +1405,9 @@ def plot_stage_times(metrics, *, method: str = "codec", title: str | None = None
     ax.grid(alpha=0.3, axis="y")
     p = [i for i, k in enumerate(kinds) if k == "P"]
     mean_p = float(np.mean(bottom[p])) if p else float(np.mean(bottom))
-    ax.set_title(title or f"{method}: {mean_p:.1f} ms per P-frame (sum of stages) on {m.get('device', '?')}", fontsize=9)
+    ax.set_title(
+        title or f"{method}: {mean_p:.1f} ms per P-frame (sum of stages) on {m.get('device', '?')}", fontsize=9
+    )
     return fig
 
 
@@ -1248,8 +1425,11 @@ def plot_motion_error(metrics, *, title: str | None = None, fig: Figure | None =
     methods = {k: v for k, v in (m.get("methods") or {}).items() if v.get("motion_error_mm")}
     if not methods:
         raise ValueError("plot_motion_error: no method has a motion error (a dataset without ground truth?)")
-    panels = [("motion_error_mm", "all Gaussians"), ("motion_error_seen_mm", "seen by a train camera"),
-              ("motion_error_unseen_mm", "seen by none")]
+    panels = [
+        ("motion_error_mm", "all Gaussians"),
+        ("motion_error_seen_mm", "seen by a train camera"),
+        ("motion_error_unseen_mm", "seen by none"),
+    ]
     panels = [p for p in panels if any(v.get(p[0]) for v in methods.values())]
     fig = fig or new_figure(3.6 * len(panels) + 0.4, 3.4)
     kinds = list(m.get("kinds") or [])

@@ -1,4 +1,5 @@
-"""The scene zoo: the synthetic scenes the update's presets and defaults are chosen on (``python -m codgs_warp.bench --zoo``).
+"""The scene zoo: the synthetic scenes the update's presets and defaults are chosen on (``python -m codgs_warp.bench
+--zoo``).
 
 Three scenes cannot say whether a change carries over to scenes outside them. The zoo is a set of small scenes built
 by :mod:`codgs_warp.synth` that together span what the update meets: a capture dome and a forward-facing rig, 6 to 31
@@ -32,7 +33,16 @@ import numpy as np
 from .results import json_number
 from .synth.presets import Exposure, SynthPreset, get_preset
 
-__all__ = ["ZooScene", "ZOO", "ZOO_METRICS", "run_zoo", "zoo_summary", "format_zoo_table", "part_image_motion_px", "DEFAULT_ZOO_JSON"]
+__all__ = [
+    "ZooScene",
+    "ZOO",
+    "ZOO_METRICS",
+    "run_zoo",
+    "zoo_summary",
+    "format_zoo_table",
+    "part_image_motion_px",
+    "DEFAULT_ZOO_JSON",
+]
 
 DEFAULT_ZOO_JSON = os.path.join("benchmarks", "results", "zoo_cpu_quality.json")
 """Where ``--zoo`` writes its JSON unless told otherwise (relative to the working directory: the repository root)."""
@@ -60,55 +70,119 @@ class ZooScene:
     seed: int = 0
     """Scene seed."""
     fast_part: str | None = None
-    """A part that must move more than 10 px per frame in some train view (checked by the tests, reported in the JSON)."""
+    """A part that must move more than 10 px per frame in some train view (checked by the tests, reported in the
+    JSON)."""
     scaled_from: str | None = None
     """The zoo scene this one is a rescaled copy of (the same scene in another unit), or None."""
 
 
-def _dome(name: str, cameras: int, *, width: int = 256, height: int = 160, test=(0,), gaussians: int = 8_000, **kw) -> SynthPreset:
+def _dome(
+    name: str, cameras: int, *, width: int = 256, height: int = 160, test=(0,), gaussians: int = 8_000, **kw
+) -> SynthPreset:
     """A dome preset of the zoo: the tiny preset's field of view (focal 0.7375 x width) at another size."""
-    return SynthPreset(name=f"zoo-{name}", scene="dome", num_cameras=cameras, width=width, height=height, focal=round(0.7375 * width, 1),
-                       test_cameras=tuple(test), num_gaussians=gaussians, **kw)
+    return SynthPreset(
+        name=f"zoo-{name}",
+        scene="dome",
+        num_cameras=cameras,
+        width=width,
+        height=height,
+        focal=round(0.7375 * width, 1),
+        test_cameras=tuple(test),
+        num_gaussians=gaussians,
+        **kw,
+    )
 
 
-def _room(name: str, cameras: int, *, width: int = 256, height: int = 192, test=(0,), gaussians: int = 8_000, **kw) -> SynthPreset:
+def _room(
+    name: str, cameras: int, *, width: int = 256, height: int = 192, test=(0,), gaussians: int = 8_000, **kw
+) -> SynthPreset:
     """A forward-facing room preset of the zoo: the n3dv-like field of view (focal 0.8136 x width), 2.8 m away."""
-    return SynthPreset(name=f"zoo-{name}", scene="room", num_cameras=cameras, width=width, height=height, focal=round(0.8136 * width, 1),
-                       test_cameras=tuple(test), num_gaussians=gaussians, camera_distance=2.8, **kw)
+    return SynthPreset(
+        name=f"zoo-{name}",
+        scene="room",
+        num_cameras=cameras,
+        width=width,
+        height=height,
+        focal=round(0.8136 * width, 1),
+        test_cameras=tuple(test),
+        num_gaussians=gaussians,
+        camera_distance=2.8,
+        **kw,
+    )
 
 
 def _zoo() -> dict[str, ZooScene]:
     entries = [
-        ZooScene("dome6-smooth", _dome("dome6-smooth", 6, textures="smooth", enter_frame=6),
-                 "6-camera ring, smooth textures: little image gradient for the codec's search or a photometric fit",
-                 ("dome", "cameras:6", "smooth", "rigid", "articulated", "cloth", "entering", "gop:16")),
-        ZooScene("dome8", _dome("dome8", 8, enter_frame=6),
-                 "8-camera ring, photographic textures: the base of the mm / km copies",
-                 ("dome", "cameras:8", "photographic", "rigid", "articulated", "cloth", "entering", "units:m", "gop:16")),
-        ZooScene("dome8-mm", _dome("dome8-mm", 8, enter_frame=6, length_scale=1e-3),
-                 "dome8 scaled by 1e-3: the same scene in millimetres", ("dome", "units:mm", "gop:16"), scaled_from="dome8"),
-        ZooScene("dome8-km", _dome("dome8-km", 8, enter_frame=6, length_scale=1e3),
-                 "dome8 scaled by 1e3: the same scene in kilometres", ("dome", "units:km", "gop:16"), scaled_from="dome8"),
-        ZooScene("dome8-fast", _dome("dome8-fast", 8, enter_frame=6, part_speed=(("slider", 15.0),)),
-                 "dome8 with the sliding crate 15x faster: more than 10 px per frame in the train views",
-                 ("dome", "fast", "rigid", "gop:16"), fast_part="slider"),
-        ZooScene("dome8-dim", _dome("dome8-dim", 8, enter_frame=6, exposure=Exposure(gain=0.85, bias=0.0, ramp_frames=15)),
-                 "dome8 with the light of the train cameras dimming by 15 % over the GOP (held-out views unchanged)",
-                 ("dome", "exposure", "gop:16")),
-        ZooScene("dome12-arm", _dome("dome12-arm", 12, test=(0, 6), enter_frame=6, arm=True),
-                 "12 cameras on a spiral (perturbed intrinsics), a two-segment robot arm beside the figure",
-                 ("dome", "cameras:12", "photographic", "articulated", "arm", "gop:16")),
-        ZooScene("dome31", _dome("dome31", 31, width=224, height=128, test=(0, 10, 15, 30), enter_frame=6),
-                 "the panoptic-like rig (31 cameras, 4 held out) at 224x128",
-                 ("dome", "cameras:31", "photographic", "rigid", "articulated", "cloth", "entering", "gop:16")),
-        ZooScene("room10-arm", _room("room10-arm", 10, enter_frame=6, arm=True),
-                 "forward-facing 2x5 rig, photographic: turntable, sliding bowl, person, robot arm, curtain",
-                 ("forward", "cameras:10", "photographic", "rigid", "articulated", "arm", "cloth", "entering", "gop:16")),
-        ZooScene("room16-smooth", _room("room16-smooth", 16, textures="smooth", enter_frame=6),
-                 "forward-facing 2x8 rig, smooth textures: depth along the view barely constrained",
-                 ("forward", "cameras:16", "smooth", "rigid", "articulated", "cloth", "entering", "gop:16")),
-        ZooScene("tiny-300", replace(get_preset("tiny"), name="zoo-tiny-300"),
-                 "the tiny preset (160x96, 6 cameras) over a 300-frame GOP", ("dome", "cameras:6", "gop:300"), frames=300),
+        ZooScene(
+            "dome6-smooth",
+            _dome("dome6-smooth", 6, textures="smooth", enter_frame=6),
+            "6-camera ring, smooth textures: little image gradient for the codec's search or a photometric fit",
+            ("dome", "cameras:6", "smooth", "rigid", "articulated", "cloth", "entering", "gop:16"),
+        ),
+        ZooScene(
+            "dome8",
+            _dome("dome8", 8, enter_frame=6),
+            "8-camera ring, photographic textures: the base of the mm / km copies",
+            ("dome", "cameras:8", "photographic", "rigid", "articulated", "cloth", "entering", "units:m", "gop:16"),
+        ),
+        ZooScene(
+            "dome8-mm",
+            _dome("dome8-mm", 8, enter_frame=6, length_scale=1e-3),
+            "dome8 scaled by 1e-3: the same scene in millimetres",
+            ("dome", "units:mm", "gop:16"),
+            scaled_from="dome8",
+        ),
+        ZooScene(
+            "dome8-km",
+            _dome("dome8-km", 8, enter_frame=6, length_scale=1e3),
+            "dome8 scaled by 1e3: the same scene in kilometres",
+            ("dome", "units:km", "gop:16"),
+            scaled_from="dome8",
+        ),
+        ZooScene(
+            "dome8-fast",
+            _dome("dome8-fast", 8, enter_frame=6, part_speed=(("slider", 15.0),)),
+            "dome8 with the sliding crate 15x faster: more than 10 px per frame in the train views",
+            ("dome", "fast", "rigid", "gop:16"),
+            fast_part="slider",
+        ),
+        ZooScene(
+            "dome8-dim",
+            _dome("dome8-dim", 8, enter_frame=6, exposure=Exposure(gain=0.85, bias=0.0, ramp_frames=15)),
+            "dome8 with the light of the train cameras dimming by 15 % over the GOP (held-out views unchanged)",
+            ("dome", "exposure", "gop:16"),
+        ),
+        ZooScene(
+            "dome12-arm",
+            _dome("dome12-arm", 12, test=(0, 6), enter_frame=6, arm=True),
+            "12 cameras on a spiral (perturbed intrinsics), a two-segment robot arm beside the figure",
+            ("dome", "cameras:12", "photographic", "articulated", "arm", "gop:16"),
+        ),
+        ZooScene(
+            "dome31",
+            _dome("dome31", 31, width=224, height=128, test=(0, 10, 15, 30), enter_frame=6),
+            "the panoptic-like rig (31 cameras, 4 held out) at 224x128",
+            ("dome", "cameras:31", "photographic", "rigid", "articulated", "cloth", "entering", "gop:16"),
+        ),
+        ZooScene(
+            "room10-arm",
+            _room("room10-arm", 10, enter_frame=6, arm=True),
+            "forward-facing 2x5 rig, photographic: turntable, sliding bowl, person, robot arm, curtain",
+            ("forward", "cameras:10", "photographic", "rigid", "articulated", "arm", "cloth", "entering", "gop:16"),
+        ),
+        ZooScene(
+            "room16-smooth",
+            _room("room16-smooth", 16, textures="smooth", enter_frame=6),
+            "forward-facing 2x8 rig, smooth textures: depth along the view barely constrained",
+            ("forward", "cameras:16", "smooth", "rigid", "articulated", "cloth", "entering", "gop:16"),
+        ),
+        ZooScene(
+            "tiny-300",
+            replace(get_preset("tiny"), name="zoo-tiny-300"),
+            "the tiny preset (160x96, 6 cameras) over a 300-frame GOP",
+            ("dome", "cameras:6", "gop:300"),
+            frames=300,
+        ),
     ]
     return {e.name: e for e in entries}
 
@@ -131,7 +205,10 @@ ZOO_METRICS = {
     "static_drift_mm": ("static Gaussians' error at the last frame, mm at the scene's 1:1 scale", "max"),
     "codec_minus_flow_last": ("ΔPSNR last of the preset − that of the flow baseline, dB", "min"),
     "codec_minus_flow": ("mean ΔPSNR of the preset − that of the flow baseline, dB", "min"),
-    "codec_minus_flow_photo_last": ("ΔPSNR last of the preset − that of flow+photo (the flow vectors through the refinement), dB", "min"),
+    "codec_minus_flow_photo_last": (
+        "ΔPSNR last of the preset − that of flow+photo (the flow vectors through the refinement), dB",
+        "min",
+    ),
     "codec_minus_flow_photo": ("mean ΔPSNR of the preset − that of flow+photo, dB", "min"),
 }
 """The per-scene figures of each preset (and of the flow baseline) that :func:`zoo_summary` takes the median and the
@@ -182,14 +259,27 @@ def _zoo_metrics(series: dict[str, Any], static: dict[str, Any], unit: float, ro
     peak = max(fin) if fin else None
     out["peak_gain"] = json_number(peak)
     out["peak_frame"] = 1 + int(np.nanargmax(gains)) if fin else None
-    out["peak_kept"] = json_number(out["delta_psnr_last"] / peak) if fin and peak > 0.05 and out["delta_psnr_last"] is not None else None
+    out["peak_kept"] = (
+        json_number(out["delta_psnr_last"] / peak)
+        if fin and peak > 0.05 and out["delta_psnr_last"] is not None
+        else None
+    )
     out["worst_gain"] = json_number(min(fin)) if fin else None
     out["worst_frame"] = 1 + int(np.nanargmin(gains)) if fin else None
     out["frames_below_static"] = int(sum(g < -0.05 for g in fin))
-    pairs = [(a, b) for a, b in zip(series["moving_err_p"], static["moving_err_p"]) if a is not None and b is not None and b > 1e-12]
+    pairs = [
+        (a, b)
+        for a, b in zip(series["moving_err_p"], static["moving_err_p"])
+        if a is not None and b is not None and b > 1e-12
+    ]
     out["moving_error_ratio"] = json_number(np.mean([a / b for a, b in pairs])) if pairs else None
-    last_a, last_b = series["moving_err_p"][-1] if series["moving_err_p"] else None, static["moving_err_p"][-1] if static["moving_err_p"] else None
-    out["moving_error_ratio_last"] = json_number(last_a / last_b) if last_a is not None and last_b and last_b > 1e-12 else None
+    last_a, last_b = (
+        series["moving_err_p"][-1] if series["moving_err_p"] else None,
+        static["moving_err_p"][-1] if static["moving_err_p"] else None,
+    )
+    out["moving_error_ratio_last"] = (
+        json_number(last_a / last_b) if last_a is not None and last_b and last_b > 1e-12 else None
+    )
     drift = (row.get("motion_error_kinds_mm_last") or {}).get("static")
     out["static_drift_mm"] = json_number(None if drift is None else drift / unit)
     out["static_drift_mm_raw"] = json_number(drift)
@@ -205,7 +295,14 @@ def zoo_summary(scenes: list[dict[str, Any]], methods: Sequence[str]) -> dict[st
         for key, (_, worse) in ZOO_METRICS.items():
             vals = []
             for sc in scenes:
-                row = next((r for r in sc["rows"] if r["label"] == m or (m in ("flow", "flow+photo") and r.get("method") == m)), None)
+                row = next(
+                    (
+                        r
+                        for r in sc["rows"]
+                        if r["label"] == m or (m in ("flow", "flow+photo") and r.get("method") == m)
+                    ),
+                    None,
+                )
                 v = None if row is None else row.get("zoo", {}).get(key)
                 if v is not None and math.isfinite(v):
                     vals.append((v, sc["scene"]))
@@ -213,7 +310,12 @@ def zoo_summary(scenes: list[dict[str, Any]], methods: Sequence[str]) -> dict[st
                 per[key] = {"median": None, "worst": None, "worst_scene": None, "scenes": 0}
                 continue
             w = (min if worse == "min" else max)(vals, key=lambda p: p[0])
-            per[key] = {"median": float(np.median([v for v, _ in vals])), "worst": float(w[0]), "worst_scene": w[1], "scenes": len(vals)}
+            per[key] = {
+                "median": float(np.median([v for v, _ in vals])),
+                "worst": float(w[0]),
+                "worst_scene": w[1],
+                "scenes": len(vals),
+            }
         out[m] = per
     return out
 
@@ -229,10 +331,21 @@ def _selected(scenes) -> list[ZooScene]:
     return [ZOO[n] for n in names]
 
 
-def run_zoo(scenes=None, *, presets: Sequence[str] = ("medium",), device="cpu", quick: bool = False, threads: int | None = None,
-            decode_backend: str = "thread", jobs: int = 1, progress: bool = True, on_scene=None) -> dict[str, Any]:
+def run_zoo(
+    scenes=None,
+    *,
+    presets: Sequence[str] = ("medium",),
+    device="cpu",
+    quick: bool = False,
+    threads: int | None = None,
+    decode_backend: str = "thread",
+    jobs: int = 1,
+    progress: bool = True,
+    on_scene=None,
+) -> dict[str, Any]:
     """Stream every scene of the zoo (or those named in ``scenes``: names or a comma list) with the baselines and
-    each preset; returns the JSON dict (``scenes``: one entry per scene with its rows; ``summary``: :func:`zoo_summary`).
+    each preset; returns the JSON dict (``scenes``: one entry per scene with its rows; ``summary``:
+    :func:`zoo_summary`).
 
     Args:
         presets: names of :data:`codgs_warp.config.PRESETS`.
@@ -271,11 +384,16 @@ def run_zoo(scenes=None, *, presets: Sequence[str] = ("medium",), device="cpu", 
         "scenes": [],
         "summary": {},
         "metrics": {k: d for k, (d, _) in ZOO_METRICS.items()},
-        "notes": "Per scene: one I-frame then P-frames; the baselines (static, oracle, DIS flow lifted through the light preset) in one "
-        "run, each preset in a run of its own, on the CPU device. ΔPSNR / ΔSSIM: on the held-out cameras against the static keyframe; "
-        "peak_kept = last-frame gain / largest per-frame gain (null where the peak is under 0.05 dB); moving_error_ratio = mean error of "
-        "the moving Gaussians / that of the static keyframe; static_drift_mm: static Gaussians' error at the last frame, divided by the "
-        "scene's length_scale (mm of the scene at 1:1); ms: medians over the P-frames. summary: median and worst over the scenes per "
+        "notes": "Per scene: one I-frame then P-frames; the baselines (static, oracle, DIS flow lifted through the "
+        "light preset) in one "
+        "run, each preset in a run of its own, on the CPU device. ΔPSNR / ΔSSIM: on the held-out cameras against the "
+        "static keyframe; "
+        "peak_kept = last-frame gain / largest per-frame gain (null where the peak is under 0.05 dB); "
+        "moving_error_ratio = mean error of "
+        "the moving Gaussians / that of the static keyframe; static_drift_mm: static Gaussians' error at the last "
+        "frame, divided by the "
+        "scene's length_scale (mm of the scene at 1:1); ms: medians over the P-frames. summary: median and worst over "
+        "the scenes per "
         "preset (and for the flow baseline).",
     }
     decode = {"threads": threads, "decode_backend": decode_backend}
@@ -293,7 +411,9 @@ def run_zoo(scenes=None, *, presets: Sequence[str] = ("medium",), device="cpu", 
     if jobs == 1:
         for i, entry in enumerate(entries):
             say(f"[{i + 1}/{len(entries)}] {entry.name}: {entry.note}")
-            finished(i, _run_scene(entry, presets, device=device, quick=quick, decode=decode, progress=progress, say=say))
+            finished(
+                i, _run_scene(entry, presets, device=device, quick=quick, decode=decode, progress=progress, say=say)
+            )
     else:
         import multiprocessing
         from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -301,7 +421,10 @@ def run_zoo(scenes=None, *, presets: Sequence[str] = ("medium",), device="cpu", 
         # the longest scenes first, so that no process is left with a long one at the end
         order = sorted(range(len(entries)), key=lambda i: -_cost(entries[i], quick))
         with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
-            futures = {pool.submit(_scene_job, entries[i].name, tuple(presets), device, quick, decode, progress): i for i in order}
+            futures = {
+                pool.submit(_scene_job, entries[i].name, tuple(presets), device, quick, decode, progress): i
+                for i in order
+            }
             for fut in as_completed(futures):
                 i = futures[fut]
                 finished(i, fut.result())
@@ -317,9 +440,12 @@ def _cost(entry: ZooScene, quick: bool) -> float:
     return (entry.quick_frames if quick else entry.frames) * p.num_cameras * p.width * p.height
 
 
-def _scene_job(name: str, presets: tuple[str, ...], device, quick: bool, decode: dict[str, Any], progress: bool) -> dict[str, Any]:
+def _scene_job(
+    name: str, presets: tuple[str, ...], device, quick: bool, decode: dict[str, Any], progress: bool
+) -> dict[str, Any]:
     """:func:`_run_scene` of the zoo scene ``name`` in a worker process of ``run_zoo(jobs > 1)`` (no progress bars: they
     would interleave; one line per step on stderr)."""
+
     def say(msg):
         if progress:
             sys.stderr.write(f"[zoo {name}] {msg}\n")
@@ -327,7 +453,9 @@ def _scene_job(name: str, presets: tuple[str, ...], device, quick: bool, decode:
     return _run_scene(ZOO[name], presets, device=device, quick=quick, decode=decode, progress=False, say=say)
 
 
-def _run_scene(entry: ZooScene, presets: Sequence[str], *, device, quick: bool, decode: dict[str, Any], progress: bool, say) -> dict[str, Any]:
+def _run_scene(
+    entry: ZooScene, presets: Sequence[str], *, device, quick: bool, decode: dict[str, Any], progress: bool, say
+) -> dict[str, Any]:
     """One scene: its dataset (cached), the baselines' run, one run per preset; the scene's entry of the zoo JSON."""
     from .benchmark import bench_row, method_series
     from .config import UpdateConfig
@@ -338,13 +466,16 @@ def _run_scene(entry: ZooScene, presets: Sequence[str], *, device, quick: bool, 
 
     t0 = time.perf_counter()
     frames = entry.quick_frames if quick else entry.frames
-    path = synthetic_dataset(entry.synth, frames=frames, gop=entry.gop, seed=entry.seed, device=device, progress=progress)
+    path = synthetic_dataset(
+        entry.synth, frames=frames, gop=entry.gop, seed=entry.seed, device=device, progress=progress
+    )
     dataset_s = time.perf_counter() - t0
     ds = open_dataset(path)
     unit = float(entry.synth.length_scale)
     caught: list[str] = []
     with warnings.catch_warnings(record=True) as w:
         warnings.simplefilter("always")
+
         def stream(cfg, **options):
             return StreamController(ds, cfg, device=device, **decode, **options).run(frames)
 
@@ -353,7 +484,11 @@ def _run_scene(entry: ZooScene, presets: Sequence[str], *, device, quick: bool, 
         base = stream(light, baselines=("static", "oracle", "flow"))
         static, oracle = method_series(base, "static"), method_series(base, "oracle")
         rows = []
-        for method, label, cfg in (("static", "static", None), ("oracle", "oracle", None), ("flow", "flow (DIS, light)", light)):
+        for method, label, cfg in (
+            ("static", "static", None),
+            ("oracle", "oracle", None),
+            ("flow", "flow (DIS, light)", light),
+        ):
             r = bench_row(base, method, label=label, group="baseline", config=cfg, static=static, oracle=oracle)
             r["zoo"] = _zoo_metrics(method_series(base, method), static, unit, r)
             rows.append(r)
@@ -365,7 +500,15 @@ def _run_scene(entry: ZooScene, presets: Sequence[str], *, device, quick: bool, 
             fp_cfg = light.with_(**{f: getattr(photo, f) for f in photo.__dataclass_fields__ if f.startswith("photo_")})
             say(f"{entry.name}: flow+photo (DIS through the light preset and the refinement)")
             fp = stream(fp_cfg, baselines=("flow",), flow_photo=True)
-            r = bench_row(fp, "flow", label="flow+photo (DIS, light + refinement)", group="baseline", config=fp_cfg, static=static, oracle=oracle)
+            r = bench_row(
+                fp,
+                "flow",
+                label="flow+photo (DIS, light + refinement)",
+                group="baseline",
+                config=fp_cfg,
+                static=static,
+                oracle=oracle,
+            )
             r["method"] = "flow+photo"
             r["zoo"] = _zoo_metrics(method_series(fp, "flow"), static, unit, r)
             rows.append(r)
@@ -380,9 +523,20 @@ def _run_scene(entry: ZooScene, presets: Sequence[str], *, device, quick: bool, 
         for r in rows:  # the presets against the flow baselines (null for the baselines themselves)
             z = r["zoo"]
             for key, src in (("codec_minus_flow_last", "delta_psnr_last"), ("codec_minus_flow", "delta_psnr")):
-                z[key] = None if r["method"] != "codec" or z.get(src) is None or flow.get(src) is None else z[src] - flow[src]
-            for key, src in (("codec_minus_flow_photo_last", "delta_psnr_last"), ("codec_minus_flow_photo", "delta_psnr")):
-                z[key] = None if flow_photo is None or r["method"] != "codec" or z.get(src) is None or flow_photo.get(src) is None else z[src] - flow_photo[src]
+                z[key] = (
+                    None
+                    if r["method"] != "codec" or z.get(src) is None or flow.get(src) is None
+                    else z[src] - flow[src]
+                )
+            for key, src in (
+                ("codec_minus_flow_photo_last", "delta_psnr_last"),
+                ("codec_minus_flow_photo", "delta_psnr"),
+            ):
+                z[key] = (
+                    None
+                    if flow_photo is None or r["method"] != "codec" or z.get(src) is None or flow_photo.get(src) is None
+                    else z[src] - flow_photo[src]
+                )
         caught = sorted({str(x.message).splitlines()[0] for x in w})
     scene = make_scene(entry.synth, seed=entry.seed)
     sc: dict[str, Any] = {
@@ -406,7 +560,10 @@ def _run_scene(entry: ZooScene, presets: Sequence[str], *, device, quick: bool, 
     }
     if entry.fast_part:
         px = part_image_motion_px(scene, entry.fast_part, frames=frames)
-        sc["fast_part"] = {"part": entry.fast_part, "px_per_frame_max_view_median": json_number(np.nanmedian(np.nanmax(px, axis=1)))}
+        sc["fast_part"] = {
+            "part": entry.fast_part,
+            "px_per_frame_max_view_median": json_number(np.nanmedian(np.nanmax(px, axis=1))),
+        }
     return sc
 
 
@@ -416,8 +573,21 @@ def _f(v, spec: str) -> str:
 
 
 def format_zoo_table(out: dict[str, Any]) -> str:
-    """The zoo as text: one line per scene and method (flow and the presets), then the median and the worst per preset."""
-    head = ["scene", "method", "dPSNR last", "mean", "worst", "peak kept", "dSSIM", "moving/static", "drift mm", "codec-flow", "update ms"]
+    """The zoo as text: one line per scene and method (flow and the presets), then the median and the worst per
+    preset."""
+    head = [
+        "scene",
+        "method",
+        "dPSNR last",
+        "mean",
+        "worst",
+        "peak kept",
+        "dSSIM",
+        "moving/static",
+        "drift mm",
+        "codec-flow",
+        "update ms",
+    ]
     lines = []
     for sc in out["scenes"]:
         for r in sc["rows"]:
@@ -426,15 +596,42 @@ def format_zoo_table(out: dict[str, Any]) -> str:
             z = r["zoo"]
             ms = r.get("ms", {})
             upd = sum(v for k, v in ms.items() if k in ("depth", "lift", "voxels", "kabsch", "update", "photo"))
-            lines.append([sc["scene"], r["method"] if r["method"] in ("flow", "flow+photo") else r["label"], _f(z["delta_psnr_last"], "+.2f"), _f(z["delta_psnr"], "+.2f"),
-                          _f(z["worst_gain"], "+.2f"), _f(None if z["peak_kept"] is None else 100 * z["peak_kept"], ".0f"), _f(z["delta_ssim"], "+.4f"),
-                          _f(z["moving_error_ratio_last"], ".2f"), _f(z["static_drift_mm"], ".2f"), _f(z.get("codec_minus_flow_last"), "+.2f"), _f(upd, ".1f")])
+            lines.append(
+                [
+                    sc["scene"],
+                    r["method"] if r["method"] in ("flow", "flow+photo") else r["label"],
+                    _f(z["delta_psnr_last"], "+.2f"),
+                    _f(z["delta_psnr"], "+.2f"),
+                    _f(z["worst_gain"], "+.2f"),
+                    _f(None if z["peak_kept"] is None else 100 * z["peak_kept"], ".0f"),
+                    _f(z["delta_ssim"], "+.4f"),
+                    _f(z["moving_error_ratio_last"], ".2f"),
+                    _f(z["static_drift_mm"], ".2f"),
+                    _f(z.get("codec_minus_flow_last"), "+.2f"),
+                    _f(upd, ".1f"),
+                ]
+            )
     for m, per in out.get("summary", {}).items():
         for stat in ("median", "worst"):
-            g = lambda k: per[k][stat]  # noqa: E731
-            lines.append([f"[{stat}]", m, _f(g("delta_psnr_last"), "+.2f"), _f(g("delta_psnr"), "+.2f"), _f(g("worst_gain"), "+.2f"),
-                          _f(None if g("peak_kept") is None else 100 * g("peak_kept"), ".0f"), _f(g("delta_ssim"), "+.4f"),
-                          _f(g("moving_error_ratio_last"), ".2f"), _f(g("static_drift_mm"), ".2f"), _f(g("codec_minus_flow_last"), "+.2f"), ""])
+            g = lambda k: per[k][stat]  # noqa: E731, B023 - called within this iteration
+            lines.append(
+                [
+                    f"[{stat}]",
+                    m,
+                    _f(g("delta_psnr_last"), "+.2f"),
+                    _f(g("delta_psnr"), "+.2f"),
+                    _f(g("worst_gain"), "+.2f"),
+                    _f(None if g("peak_kept") is None else 100 * g("peak_kept"), ".0f"),
+                    _f(g("delta_ssim"), "+.4f"),
+                    _f(g("moving_error_ratio_last"), ".2f"),
+                    _f(g("static_drift_mm"), ".2f"),
+                    _f(g("codec_minus_flow_last"), "+.2f"),
+                    "",
+                ]
+            )
     widths = [max(len(h), *(len(ln[i]) for ln in lines)) if lines else len(h) for i, h in enumerate(head)]
-    rows = ["  ".join(c.rjust(w) if i > 1 else c.ljust(w) for i, (c, w) in enumerate(zip(ln, widths))) for ln in [head] + lines]
+    rows = [
+        "  ".join(c.rjust(w) if i > 1 else c.ljust(w) for i, (c, w) in enumerate(zip(ln, widths)))
+        for ln in [head] + lines
+    ]
     return "\n".join(rows)

@@ -24,13 +24,16 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default=os.path.join(ROOT, "docs", "viewer.png"))
     args = ap.parse_args()
-    from PIL import Image
-
     from browser import Browser
+    from PIL import Image
     from test_viewer import _control, _settled
 
-    proc = subprocess.Popen([sys.executable, "-m", "codgs_warp", "view", "--demo", "--paused", "--port", "0", "--max-size", "1280"],
-                            stdout=subprocess.PIPE, text=True, cwd=ROOT)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "codgs_warp", "view", "--demo", "--paused", "--port", "0", "--max-size", "1280"],
+        stdout=subprocess.PIPE,
+        text=True,
+        cwd=ROOT,
+    )
     try:
         url = None
         for line in proc.stdout:
@@ -44,7 +47,9 @@ def main() -> int:
         with Browser(width=1280, height=720, timeout=120) as b:
             b.goto(url)
             b.wait_for("document.body.innerText.includes('frame 0 of 0')", 120)
-            close = b.element_centre("[...document.querySelectorAll('button')].find(b => b.closest('.mantine-Notification-root'))")
+            close = b.element_centre(
+                "[...document.querySelectorAll('button')].find(b => b.closest('.mantine-Notification-root'))"
+            )
             if close:  # the "software WebGL" notice of a GPU-less browser
                 b.click(*close)
             for k in range(1, 7):  # one click per frame: the page coalesces clicks that come too fast
@@ -56,7 +61,11 @@ def main() -> int:
             for lab in ("Lifted MVs", "Voxel motion field", "Motion vectors"):
                 b.click(*b.element_centre(_control(lab)))
             b.element_centre(_control("MV camera"))
-            b.wait_for("document.body.innerText.includes('valid of') && [...document.querySelectorAll('img')].some(i => i.naturalWidth > 100)", 180)
+            b.wait_for(
+                "document.body.innerText.includes('valid of') && [...document.querySelectorAll('img')].some(i => "
+                "i.naturalWidth > 100)",
+                180,
+            )
             shots.append(_settled(b, timeout=180, pause=2.0))
             for lab in ("Lifted MVs", "Voxel motion field", "Motion vectors"):
                 b.click(*b.element_centre(_control(lab)))

@@ -58,7 +58,8 @@ def fill_block_motion(
     pixel_mv: wp.array3d(dtype=wp.vec2),  # [C, H, W] out: src - dst of the block covering the pixel, pixels
     pixel_covered: wp.array3d(dtype=wp.int32),  # [C, H, W] out: 1 where a block covers the pixel (zeroed before)
 ):
-    """Paint each block's vector onto its pixels: the block spans [dst - size/2, dst + size/2) (pixel centres inside)."""
+    """Paint each block's vector onto its pixels: the block spans [dst - size/2, dst + size/2) (pixel centres
+    inside)."""
     b = wp.tid()
     if b >= num_blocks[0]:
         return
@@ -111,7 +112,9 @@ def smooth_block_motion(
                     if pixel_covered[c, yy, xx] != 0:
                         m = pixel_mv[c, yy, xx]
                         if wp.length(m - m0) <= agree_px:
-                            w = (1.0 - wp.abs(float(dx)) / (2.0 * float(radius))) * (1.0 - wp.abs(float(dy)) / (2.0 * float(radius)))
+                            w = (1.0 - wp.abs(float(dx)) / (2.0 * float(radius))) * (
+                                1.0 - wp.abs(float(dy)) / (2.0 * float(radius))
+                            )
                             acc = acc + m * w
                             wsum = wsum + w
         if wsum > 0.0:
@@ -188,10 +191,16 @@ def quat_wxyz_to_rotation_f64(q: wp.vec4) -> wp.mat33d:
     y = y / n
     z = z / n
     return wp.mat33d(
-        one - two * (y * y + z * z), two * (x * y - w * z), two * (x * z + w * y),
-        two * (x * y + w * z), one - two * (x * x + z * z), two * (y * z - w * x),
-        two * (x * z - w * y), two * (y * z + w * x), one - two * (x * x + y * y),
-    )  # fmt: skip
+        one - two * (y * y + z * z),
+        two * (x * y - w * z),
+        two * (x * z + w * y),
+        two * (x * y + w * z),
+        one - two * (x * x + z * z),
+        two * (y * z - w * x),
+        two * (x * z - w * y),
+        two * (y * z + w * x),
+        one - two * (x * x + y * y),
+    )
 
 
 @wp.func
@@ -227,10 +236,14 @@ def lift_anchored_samples(
     corr_pd: wp.array(dtype=wp.vec3d),  # [P] out: the point of the sample's view ray nearest to p_s, metres
     corr_cam: wp.array(dtype=wp.int32),  # [P] out: camera index
     corr_valid: wp.array(dtype=wp.int32),  # [P] out: 1 = kept
-    corr_static: wp.array(dtype=wp.int32),  # [P] out: 1 where the block's vector of frame t is exactly zero (static vote)
+    corr_static: wp.array(
+        dtype=wp.int32
+    ),  # [P] out: 1 where the block's vector of frame t is exactly zero (static vote)
     corr_owner: wp.array(dtype=wp.vec3d),  # [P] out: the current mean of the owning Gaussian, metres (its voxel key)
     corr_gid: wp.array(dtype=wp.int32),  # [P] out: the owning Gaussian (per-Gaussian attribution)
-    corr_home: wp.array(dtype=wp.int32),  # [P] out: 1 where the origin is the sample itself (no image motion since the keyframe)
+    corr_home: wp.array(
+        dtype=wp.int32
+    ),  # [P] out: 1 where the origin is the sample itself (no image motion since the keyframe)
     corr_pk: wp.array(dtype=wp.vec3d),  # [P] out: the keyframe surface point, metres (per-Gaussian attribution)
     counters: wp.array(dtype=wp.int32),  # [>= 1] counters[0] += kept correspondences
 ):

@@ -7,7 +7,8 @@ knows its owner, the Gaussian of the largest weight at its keyframe pixel. After
 observation's keyframe point is carried again by its owner (now moved), and what is left across the view ray is that
 Gaussian's own residual. Per Gaussian g, with its observations i (P_i the ray projector of kernels/voxel_hash.py):
 
-    delta_g = argmin sum_i |P_i (p_s,i + delta - p_d,i)|^2 + lambda |delta|^2 = (sum_i P_i + lambda I)^-1 sum_i P_i (p_d,i - p_s,i)
+    delta_g = argmin sum_i |P_i (p_s,i + delta - p_d,i)|^2 + lambda |delta|^2 = (sum_i P_i + lambda I)^-1 sum_i P_i
+    (p_d,i - p_s,i)
 
 ``lambda`` (in observations) shrinks a Gaussian seen by few pixels to its voxel's motion; one seen by many, from
 several directions, follows its own observations. Only Gaussians that their voxel moved this frame are corrected
@@ -23,7 +24,9 @@ from .voxel_hash import ray_projector
 
 
 @wp.func
-def observation_owner(i: int, num_corr: wp.array(dtype=wp.int32), corr_valid: wp.array(dtype=wp.int32), corr_gid: wp.array(dtype=wp.int32)) -> int:
+def observation_owner(
+    i: int, num_corr: wp.array(dtype=wp.int32), corr_valid: wp.array(dtype=wp.int32), corr_gid: wp.array(dtype=wp.int32)
+) -> int:
     """The Gaussian that owns correspondence ``i``, or -1 when ``i`` is past this frame's count, dropped, or owned by
     no Gaussian (the guard every per-observation kernel of this module starts with)."""
     if i >= num_corr[0]:
@@ -170,7 +173,9 @@ def score_gaussian_scales(
     voxel_valid: wp.array2d(dtype=wp.int32),  # [S, V]
     cam_center: wp.array(dtype=wp.vec3d),  # [C] metres
     ray_eps: wp.float64,
-    gauss_score: wp.array2d(dtype=wp.float64),  # [N, S] += squared ray residual of the scale's motion on the Gaussian's own observations, m^2
+    gauss_score: wp.array2d(
+        dtype=wp.float64
+    ),  # [N, S] += squared ray residual of the scale's motion on the Gaussian's own observations, m^2
     gauss_count: wp.array2d(dtype=wp.int32),  # [N, S] += observations scored
 ):
     """Per Gaussian and scale, how well the motion of its own voxel at that scale explains its own observations (the

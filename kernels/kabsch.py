@@ -50,7 +50,17 @@ def rotation_from_svd(U: wp.mat33d, sigma: wp.vec3d, V: wp.mat33d) -> wp.mat33d:
             kmin = k
     if q[0] * q[1] * q[2] < wp.float64(0.0):
         q[kmin] = -q[kmin]
-    D = wp.mat33d(q[0], wp.float64(0.0), wp.float64(0.0), wp.float64(0.0), q[1], wp.float64(0.0), wp.float64(0.0), wp.float64(0.0), q[2])
+    D = wp.mat33d(
+        q[0],
+        wp.float64(0.0),
+        wp.float64(0.0),
+        wp.float64(0.0),
+        q[1],
+        wp.float64(0.0),
+        wp.float64(0.0),
+        wp.float64(0.0),
+        q[2],
+    )
     return V * D * wp.transpose(U)
 
 
@@ -108,20 +118,32 @@ def refine_rotation(R0: wp.mat33d, H: wp.mat33d, iters: int) -> wp.mat33d:
 def mat33_to_f64(m: wp.mat33) -> wp.mat33d:
     """float32 -> float64 3x3 matrix."""
     return wp.mat33d(
-        wp.float64(m[0, 0]), wp.float64(m[0, 1]), wp.float64(m[0, 2]),
-        wp.float64(m[1, 0]), wp.float64(m[1, 1]), wp.float64(m[1, 2]),
-        wp.float64(m[2, 0]), wp.float64(m[2, 1]), wp.float64(m[2, 2]),
-    )  # fmt: skip
+        wp.float64(m[0, 0]),
+        wp.float64(m[0, 1]),
+        wp.float64(m[0, 2]),
+        wp.float64(m[1, 0]),
+        wp.float64(m[1, 1]),
+        wp.float64(m[1, 2]),
+        wp.float64(m[2, 0]),
+        wp.float64(m[2, 1]),
+        wp.float64(m[2, 2]),
+    )
 
 
 @wp.func
 def mat33_to_f32(m: wp.mat33d) -> wp.mat33:
     """float64 -> float32 3x3 matrix."""
     return wp.mat33(
-        wp.float32(m[0, 0]), wp.float32(m[0, 1]), wp.float32(m[0, 2]),
-        wp.float32(m[1, 0]), wp.float32(m[1, 1]), wp.float32(m[1, 2]),
-        wp.float32(m[2, 0]), wp.float32(m[2, 1]), wp.float32(m[2, 2]),
-    )  # fmt: skip
+        wp.float32(m[0, 0]),
+        wp.float32(m[0, 1]),
+        wp.float32(m[0, 2]),
+        wp.float32(m[1, 0]),
+        wp.float32(m[1, 1]),
+        wp.float32(m[1, 2]),
+        wp.float32(m[2, 0]),
+        wp.float32(m[2, 1]),
+        wp.float32(m[2, 2]),
+    )
 
 
 @wp.func
@@ -221,7 +243,9 @@ def popcount64(m: wp.int64) -> int:
 
 @wp.kernel
 def solve_voxel_kabsch(
-    counters: wp.array(dtype=wp.int32),  # reads voxels allocated [base + 5 s], adds valid [base + 5 s + 1] and moving [base + 5 s + 4] voxels
+    counters: wp.array(
+        dtype=wp.int32
+    ),  # reads voxels allocated [base + 5 s], adds valid [base + 5 s + 1] and moving [base + 5 s + 4] voxels
     counter_base: int,
     moments: VoxelMoments,  # [S, V] per voxel (kernels/voxel_hash.py), relative to the voxel centre
     floor: wp.array(dtype=wp.float64),  # [S] observation floor tau_obs(s), correspondences

@@ -25,7 +25,8 @@ Conventions (docs/INTERFACES.md, "Rendering"; the NumPy twin is ``tests/referenc
   ``depth = sum w z / sum w`` (0 where ``sum w = 0``) with ``w = alpha T``, and (depth+id mode) the index of the
   Gaussian of the largest ``w`` (the first in depth order among equal weights; -1 where none contributes).
 
-Pipeline (one launcher per stage in ``codgs_warp.rendering``, sequenced by its ``Rasterizer``): ``project_gaussians_*`` (one thread per camera x
+Pipeline (one launcher per stage in ``codgs_warp.rendering``, sequenced by its ``Rasterizer``): ``project_gaussians_*``
+(one thread per camera x
 Gaussian) -> inclusive ``wp.utils.array_scan`` of the tile counts -> ``emit_intersections`` (int64 keys: camera
 tile id ``cam * tiles_per_cam + ty * tiles_x + tx`` in the high 32 bits, depth float bits low; values: the
 Gaussian-major splat index ``n * C + cam``) -> ``pad_intersections`` (device-side count, sentinel keys past it) ->
@@ -108,7 +109,12 @@ def splat_tile_rect(s: vec8, tiles_x: int, tiles_y: int) -> wp.vec4i:
     fx1 = wp.clamp(wp.floor((s[0] + ex) / ts) + 1.0, -1.0, float(tiles_x) + 1.0)
     fy0 = wp.clamp(wp.floor((s[1] - ey) / ts), -1.0, float(tiles_y) + 1.0)
     fy1 = wp.clamp(wp.floor((s[1] + ey) / ts) + 1.0, -1.0, float(tiles_y) + 1.0)
-    return wp.vec4i(wp.clamp(int(fx0), 0, tiles_x), wp.clamp(int(fx1), 0, tiles_x), wp.clamp(int(fy0), 0, tiles_y), wp.clamp(int(fy1), 0, tiles_y))
+    return wp.vec4i(
+        wp.clamp(int(fx0), 0, tiles_x),
+        wp.clamp(int(fx1), 0, tiles_x),
+        wp.clamp(int(fy0), 0, tiles_y),
+        wp.clamp(int(fy1), 0, tiles_y),
+    )
 
 
 def _make_project_kernel(with_color: bool):

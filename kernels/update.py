@@ -66,7 +66,9 @@ def select_and_apply_voxel_motion(
     rule: int,  # 0 ff, 1 fr, 2 ir, 3 own (anchored: each Gaussian's own observations; FR for those without)
     counter_base: int,
     counters: wp.array(dtype=wp.int32),  # [base + 5 s + 2] += Gaussians moved at scale s
-    gauss_state: wp.array(dtype=wp.int32),  # [N] per-Gaussian vote: 0 unseen, 1 still (kept where it is), 2 moving (no static voxel), 3 home (back to the keyframe pose); [1] unused
+    # [N] per-Gaussian vote: 0 unseen, 1 still (kept where it is), 2 moving (no static voxel), 3 home (back to the
+    # keyframe pose); [1] unused
+    gauss_state: wp.array(dtype=wp.int32),
     use_state: int,
     gauss_score: wp.array2d(dtype=wp.float64),  # [N, S] own-observation residual per scale (rule 3); [1, 1] unused
     gauss_count: wp.array2d(dtype=wp.int32),  # [N, S] observations scored
@@ -95,7 +97,8 @@ def select_and_apply_voxel_motion(
                     if rule == 1:
                         score = -voxel_rho[s, vid]
                     elif rule == 3:
-                        # own: the mean residual of this scale's motion on the Gaussian's own observations (FR without them)
+                        # own: the mean residual of this scale's motion on the Gaussian's own observations (FR without
+                        # them)
                         score = -voxel_rho[s, vid]
                         if gauss_count[i, s] > 0:
                             score = -wp.sqrt(gauss_score[i, s] / wp.float64(gauss_count[i, s]))

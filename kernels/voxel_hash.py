@@ -115,7 +115,8 @@ def ray_projector(r: wp.vec3d, eps: wp.float64) -> wp.mat33d:
 class VoxelMoments:
     """What the correspondences of each voxel add up to, every scale (one row per scale, [S, V]; V the voxel
     capacity): the inputs of the fit (kernels/kabsch.py), cleared by :func:`insert_voxel_keys` for each new voxel and
-    accumulated by :func:`accumulate_voxel_moments`, float64 relative to the voxel's centre (a = p_s - c, b = p_d - c)."""
+    accumulated by :func:`accumulate_voxel_moments`, float64 relative to the voxel's centre (a = p_s - c, b = p_d -
+    c)."""
 
     count: wp.array2d(dtype=wp.int32)  # correspondences
     mask: wp.array2d(dtype=wp.int64)  # camera bitmask (bit c = camera c)
@@ -129,7 +130,9 @@ class VoxelMoments:
 
 @wp.kernel
 def insert_voxel_keys(
-    corr_pd: wp.array(dtype=wp.vec3d),  # [P] the point each correspondence is indexed by, metres, world: p_d as the paper (p_s in the anchored update)
+    corr_pd: wp.array(
+        dtype=wp.vec3d
+    ),  # [P] the point each correspondence is indexed by, metres, world: p_d as the paper (p_s in the anchored update)
     corr_valid: wp.array(dtype=wp.int32),  # [P] 1 = kept correspondence
     num_corr: wp.array(dtype=wp.int32),  # [1] correspondence slots in use this frame
     grid_origin: wp.array(dtype=wp.vec3d),  # [S] origin of each scale's grid (a multiple of s), metres
@@ -205,7 +208,8 @@ def accumulate_voxel_moments(
     ray_eps: wp.float64,
     corr_static: wp.array(dtype=wp.int32),  # [P] 1 = the correspondence shows no image motion (static vote)
     corr_vid: wp.array2d(dtype=wp.int32),  # [S, P] out: voxel id (-1: none)
-    moments: VoxelMoments,  # += count, |= 1 << cam, += a, b, a b^T, (|a|^2, |b|^2), ray normal equations (use_ray), static votes
+    # += count, |= 1 << cam, += a, b, a b^T, (|a|^2, |b|^2), ray normal equations (use_ray), static votes
+    moments: VoxelMoments,
     counters: wp.array(dtype=wp.int32),
 ):
     s, i = wp.tid()
@@ -266,7 +270,9 @@ def accumulate_voxel_refinement(
     cam_center: wp.array(dtype=wp.vec3d),  # [C] metres, world
     ray_eps: wp.float64,
     robust_k: wp.float64,  # Huber threshold in units of the voxel's rho (0: plain least squares)
-    voxel_ray: wp.array3d(dtype=wp.float64),  # [S, V, 43] += weighted normal equations around the previous pass (zeroed before)
+    voxel_ray: wp.array3d(
+        dtype=wp.float64
+    ),  # [S, V, 43] += weighted normal equations around the previous pass (zeroed before)
     voxel_weight: wp.array2d(dtype=wp.float64),  # [S, V] += sum of the weights (zeroed before)
 ):
     """One Gauss-Newton / IRLS pass of the ray fit: the normal equations of sum w_i |P_i (dR a'_i + dt - b_i)|^2 at

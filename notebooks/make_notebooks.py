@@ -71,7 +71,9 @@ This notebook synthesizes the tiny scene (textured moving objects seen by a ring
 streams it with the `light` preset next to the static-keyframe and oracle baselines, and plots what came out.
 """),
     code(SETUP),
-    md("## The dataset\nA cached synthetic scene: one low-delay H.264 stream per train camera, keyframe PLYs, ground-truth trajectories and renders of the held-out test cameras."),
+    md(
+        "## The dataset\nA cached synthetic scene: one low-delay H.264 stream per train camera, keyframe PLYs, ground-truth trajectories and renders of the held-out test cameras."
+    ),
     code(DATASET),
     code("""
 keyframe = ds.load_keyframe(0, device=DEVICE)
@@ -79,7 +81,9 @@ print(f"keyframe 0: {keyframe.count} Gaussians")
 viz.plot_rig(ds.train, test=ds.test, points=keyframe.means_numpy(), max_points=2000,
              title=f"{ds.train.count} train and {ds.test.count} held-out cameras around {keyframe.count} Gaussians")
 """),
-    md("## Stream it\n`StreamController` decodes the train streams, updates the Gaussians at each P-frame and renders the test cameras; the baselines run on the same frames: `static` freezes the keyframe for the whole GOP, `oracle` moves the Gaussians to their true positions (the upper bound of any motion update), `flow` replaces the codec MVs by dense optical flow (OpenCV DIS) on the decoded frames, lifted through the same voxel pipeline."),
+    md(
+        "## Stream it\n`StreamController` decodes the train streams, updates the Gaussians at each P-frame and renders the test cameras; the baselines run on the same frames: `static` freezes the keyframe for the whole GOP, `oracle` moves the Gaussians to their true positions (the upper bound of any motion update), `flow` replaces the codec MVs by dense optical flow (OpenCV DIS) on the decoded frames, lifted through the same voxel pipeline."
+    ),
     code("""
 from codgs_warp.stream import StreamController
 
@@ -95,13 +99,21 @@ share = s["oracle_gain_share_last"]
 print(f"codec vs static at the last frame: {s['delta_psnr_last_vs_static']:+.2f} dB, "
       + (f"{100 * share:.1f} % of the oracle's gain" if share is not None else "no oracle gain to share"))
 """),
-    md("## PSNR and SSIM over the GOP\nThe figure `codgs-warp run` writes as `gop_psnr_ssim.png` (the layout of the paper's figure 3): held-out views, every method, and the gain over the static keyframe. Dotted lines mark I-frames, where every method is reset to the keyframe."),
+    md(
+        "## PSNR and SSIM over the GOP\nThe figure `codgs-warp run` writes as `gop_psnr_ssim.png` (the layout of the paper's figure 3): held-out views, every method, and the gain over the static keyframe. Dotted lines mark I-frames, where every method is reset to the keyframe."
+    ),
     code('viz.plot_gop(metrics, title="tiny scene, light preset: held-out camera")'),
-    md("## Motion error\nOn a synthetic scene the true positions are known: the mean distance of the Gaussians from them, over all Gaussians, over those some train camera sees (which correspondences can reach) and over the rest (far faces, which move only with a voxel coarse enough to span their object)."),
-    code('viz.plot_motion_error(metrics)'),
-    md("## Where the time goes\nPer-stage milliseconds of the codec path in this run (on this device; the CPU device is for correctness, not speed)."),
+    md(
+        "## Motion error\nOn a synthetic scene the true positions are known: the mean distance of the Gaussians from them, over all Gaussians, over those some train camera sees (which correspondences can reach) and over the rest (far faces, which move only with a voxel coarse enough to span their object)."
+    ),
+    code("viz.plot_motion_error(metrics)"),
+    md(
+        "## Where the time goes\nPer-stage milliseconds of the codec path in this run (on this device; the CPU device is for correctness, not speed)."
+    ),
     code("viz.plot_stage_times(metrics)"),
-    md("## The last frame\nA test camera's view at the end of the stream: reference (ground-truth render), the codec-MV update, the optical-flow baseline and the static keyframe."),
+    md(
+        "## The last frame\nA test camera's view at the end of the stream: reference (ground-truth render), the codec-MV update, the optical-flow baseline and the static keyframe."
+    ),
     code("""
 from codgs_warp.metrics import psnr
 
@@ -128,7 +140,9 @@ recomputed for the plots.
 """),
     code(SETUP),
     code(DATASET),
-    md("## The motion vectors of frame 6\nThe decoder exports, per camera, one vector per inter block: the block's centre `dst` in frame t and its source `src` in frame t−1 (quarter-pel). Arrows go from where the content was to where it is."),
+    md(
+        "## The motion vectors of frame 6\nThe decoder exports, per camera, one vector per inter block: the block's centre `dst` in frame t and its source `src` in frame t−1 (quarter-pel). Arrows go from where the content was to where it is."
+    ),
     code("""
 from codgs_warp.codec import MultiViewReader
 
@@ -141,8 +155,12 @@ busiest = int(np.argmax([np.count_nonzero(np.linalg.norm(m.dst - m.src, axis=1) 
 viz.plot_motion_vectors(motions[busiest], min_magnitude=0.25, arrow_scale=6,
                         title=f"camera {ds.train.names[busiest]}: blocks moving more than 0.25 px (arrows x6)")
 """),
-    md("*Reading it:* each arrow is one H.264 block of this camera, from where its content was in frame 5 to where it is in frame 6, drawn six times longer; clusters of parallel arrows are a moving object, scattered short ones codec noise."),
-    md("## The update, frame by frame\nThe `medium` preset lifts the vectors at the keyframe (`anchor=\"keyframe\"`, beyond the paper): every pixel is traced back to the keyframe image through the GOP's vectors (its *origin*), lifted at the keyframe's own depth, carried to where the model has it by the Gaussian that owns that keyframe pixel, and fitted against its view ray at frame t; a voxel rigid fit per scale, per-Gaussian votes and selection, and a per-Gaussian correction follow (`codgs_warp.config.PRESETS`)."),
+    md(
+        "*Reading it:* each arrow is one H.264 block of this camera, from where its content was in frame 5 to where it is in frame 6, drawn six times longer; clusters of parallel arrows are a moving object, scattered short ones codec noise."
+    ),
+    md(
+        "## The update, frame by frame\nThe `medium` preset lifts the vectors at the keyframe (`anchor=\"keyframe\"`, beyond the paper): every pixel is traced back to the keyframe image through the GOP's vectors (its *origin*), lifted at the keyframe's own depth, carried to where the model has it by the Gaussian that owns that keyframe pixel, and fitted against its view ray at frame t; a voxel rigid fit per scale, per-Gaussian votes and selection, and a per-Gaussian correction follow (`codgs_warp.config.PRESETS`)."
+    ),
     code("""
 config = cw.UpdateConfig.preset("medium")
 g0 = ds.load_keyframe(0, device=DEVICE)
@@ -171,7 +189,9 @@ truly_moving = np.linalg.norm(gt_means - g0.means_numpy(), axis=1) > 1e-3
 zoom = viz.bounds_of(g0.means_numpy()[truly_moving], margin=0.15)
 print(f"{truly_moving.sum()} of {g0.count} Gaussians truly move by frame {FRAME}; zoom box {np.round(zoom, 2).tolist()} m")
 """),
-    md("## Origins: how far each pixel's content has travelled since the keyframe\nThe origin map of one camera after frame 6, as the distance of every pixel's origin from the pixel itself (grey: unknown, an intra block or a source outside the image)."),
+    md(
+        "## Origins: how far each pixel's content has travelled since the keyframe\nThe origin map of one camera after frame 6, as the distance of every pixel's origin from the pixel itself (grey: unknown, an intra block or a source outside the image)."
+    ),
     code("""
 origins = updater.origin_maps()[busiest]
 jj, ii = np.meshgrid(np.arange(origins.shape[1]) + 0.5, np.arange(origins.shape[0]) + 0.5)
@@ -185,8 +205,12 @@ ax.set_title(f"camera {ds.train.names[busiest]}: distance to the keyframe origin
 fig.colorbar(im, ax=ax)
 fig
 """),
-    md("*Reading it:* bright pixels have content that travelled far since the keyframe (the moving parts), dark ones stayed put, grey ones lost their chain (an intra block, or content from outside the image) and give no sample."),
-    md("## Lifted correspondences\nEach sample's keyframe surface point where the model has it now (p_s) and the nearest point of its view ray at frame 6 (p_d), coloured by camera: the motion of the frame plus whatever lag the model has."),
+    md(
+        "*Reading it:* bright pixels have content that travelled far since the keyframe (the moving parts), dark ones stayed put, grey ones lost their chain (an intra block, or content from outside the image) and give no sample."
+    ),
+    md(
+        "## Lifted correspondences\nEach sample's keyframe surface point where the model has it now (p_s) and the nearest point of its view ray at frame 6 (p_d), coloured by camera: the motion of the frame plus whatever lag the model has."
+    ),
     code("""
 p_s, p_d, cam = updater.correspondences()
 moving = np.linalg.norm(p_d - p_s, axis=1) > 1e-3
@@ -194,8 +218,12 @@ print(f"{len(p_s)} correspondences, {moving.sum()} moving more than 1 mm")
 viz.plot_correspondences(p_s[moving], p_d[moving], cam[moving], rig=ds.train, view="top", arrow_scale=10, bounds=zoom,
                          title="moving correspondences (> 1 mm) in the zoom box, top view, drawn x10")
 """),
-    md("*Reading it:* seen from above, each segment runs from a keyframe surface point to its view ray at frame 6, in its camera's colour; where segments of several colours agree in direction the voxels below will fit a confident motion."),
-    md("## The voxel motion field of each scale\nVoxel centres with the displacement their rigid fit gives them since the keyframe (the anchored update fits keyframe → frame 6), coloured by the length of that displacement; grey voxels failed the observation floor or the multi-view consensus (Eq. 9) and are not used, squares are valid voxels held static (their fit is within its noise, or the static vote kept them). All panels share one arrow factor and one colour scale; the arrow factor makes 90 % of the moving voxels' arrows at most 6 % of the view wide (`viz.visible_arrow_scale`), so that centimetre motions show in a view metres wide."),
+    md(
+        "*Reading it:* seen from above, each segment runs from a keyframe surface point to its view ray at frame 6, in its camera's colour; where segments of several colours agree in direction the voxels below will fit a confident motion."
+    ),
+    md(
+        "## The voxel motion field of each scale\nVoxel centres with the displacement their rigid fit gives them since the keyframe (the anchored update fits keyframe → frame 6), coloured by the length of that displacement; grey voxels failed the observation floor or the multi-view consensus (Eq. 9) and are not used, squares are valid voxels held static (their fit is within its noise, or the static vote kept them). All panels share one arrow factor and one colour scale; the arrow factor makes 90 % of the moving voxels' arrows at most 6 % of the view wide (`viz.visible_arrow_scale`), so that centimetre motions show in a view metres wide."
+    ),
     code("""
 fields = [updater.voxel_field(i) for i in range(len(config.scales))]
 for f in fields:
@@ -204,8 +232,12 @@ k_arrow = viz.visible_arrow_scale(fields, bounds=zoom)
 top = max(float(np.percentile(viz.voxel_values(f, "motion")[np.asarray(f.moving, bool)], 98)) for f in fields if np.any(f.moving))
 viz.plot_voxel_field(fields, color_by="motion", view="top", arrow_scale=k_arrow, bounds=zoom, value_range=(0.0, top))
 """),
-    md("*Reading it:* bright, long arrows are the voxels the update moves most (the moving parts); dark circles and squares are voxels that stay put; a coarse scale moves whole objects, the fine ones their parts."),
-    md("## True motion beside the recovered one\nOn a synthetic scene the true positions are known: for every voxel of the finest scale, the mean true displacement of the keyframe Gaussians in its cell from frame 0 to frame 6 (left; grey: cells whose Gaussians do not move), beside what the update's fit gives that voxel (right), with the same colours and the same arrow factor (the median arrow of both panels 6 % of the view wide). The colour scale ends at the 90th percentile of the true motion: the ball thrown into the scene moves far more than the rest, and saturates."),
+    md(
+        "*Reading it:* bright, long arrows are the voxels the update moves most (the moving parts); dark circles and squares are voxels that stay put; a coarse scale moves whole objects, the fine ones their parts."
+    ),
+    md(
+        "## True motion beside the recovered one\nOn a synthetic scene the true positions are known: for every voxel of the finest scale, the mean true displacement of the keyframe Gaussians in its cell from frame 0 to frame 6 (left; grey: cells whose Gaussians do not move), beside what the update's fit gives that voxel (right), with the same colours and the same arrow factor (the median arrow of both panels 6 % of the view wide). The colour scale ends at the 90th percentile of the true motion: the ball thrown into the scene moves far more than the rest, and saturates."
+    ),
     code("""
 fine = fields[-1]
 truth = viz.true_voxel_field(fine, g0.means_numpy(), gt_means)
@@ -215,20 +247,32 @@ top = float(np.percentile(viz.voxel_values(truth, "motion")[truth.moving], 90))
 viz.plot_voxel_field([truth, fine], color_by="motion", view="top", arrow_scale=k_arrow, bounds=zoom, value_range=(0.0, top),
                      panel_titles=["true motion (ground truth)", "recovered (the voxel fit)"])
 """),
-    md("*Reading it:* where the right panel's arrows match the left's in length and direction the codec vectors carried the motion; a voxel short of its true arrow lags behind (the part of the motion the update misses), one with an arrow where the left has none drifts."),
-    md("## Which scale each Gaussian chose: FF, FR, IR and own\nThe same frames updated once per selection rule (Eq. 11): finest-first, lowest fit residual, highest inlier ratio, and (beyond the paper) the scale whose motion best explains the Gaussian's own observations. Grey Gaussians had no valid voxel (or were held still) at frame 6."),
+    md(
+        "*Reading it:* where the right panel's arrows match the left's in length and direction the codec vectors carried the motion; a voxel short of its true arrow lags behind (the part of the motion the update misses), one with an arrow where the left has none drifts."
+    ),
+    md(
+        "## Which scale each Gaussian chose: FF, FR, IR and own\nThe same frames updated once per selection rule (Eq. 11): finest-first, lowest fit residual, highest inlier ratio, and (beyond the paper) the scale whose motion best explains the Gaussian's own observations. Grey Gaussians had no valid voxel (or were held still) at frame 6."
+    ),
     code("""
 scales = [f.scale for f in fields]
 selections = {rule: stream_to(config.with_(rule=rule))[0].selected_scale() for rule in ("ff", "fr", "ir", "own")}
 viz.plot_scale_selection(g0.means_numpy(), selections, scales, bounds=zoom)
 """),
-    md("*Reading it:* each dot is a Gaussian seen from above, coloured by the scale it took its motion from (grey: none); the bars count them, so a rule that picks coarse scales moves whole objects and one that picks fine scales follows their parts."),
-    md("## The moved Gaussians\nLeft: how the update moved the Gaussians since the keyframe (coloured arrows) and how they truly moved (black). Right: for the Gaussians that truly moved, their distance to the true positions at frame 6 without (the static keyframe) and with the update."),
+    md(
+        "*Reading it:* each dot is a Gaussian seen from above, coloured by the scale it took its motion from (grey: none); the bars count them, so a rule that picks coarse scales moves whole objects and one that picks fine scales follows their parts."
+    ),
+    md(
+        "## The moved Gaussians\nLeft: how the update moved the Gaussians since the keyframe (coloured arrows) and how they truly moved (black). Right: for the Gaussians that truly moved, their distance to the true positions at frame 6 without (the static keyframe) and with the update."
+    ),
     code("""
 viz.plot_gaussian_motion(g0.means_numpy(), g.means_numpy(), truth=gt_means, arrow_scale=5, bounds=zoom)
 """),
-    md("*Reading it:* on the left a coloured arrow that covers its black one is a Gaussian moved to the right place; on the right the distance to the truth with the update should sit left of (below) the static keyframe's."),
-    md("## Variants of the update over these frames\nAfter frames 1–6: how much of the true motion of the moving Gaussians each variant recovers (the projection of the update onto the true displacement, summed over them, over the true displacement's squared length), their mean error, and how far it drags the Gaussians that do not move (static drift). From the paper's update (`paper-medium`: the lift at the depth of G(t−1), Kabsch, no significance test) to ours."),
+    md(
+        "*Reading it:* on the left a coloured arrow that covers its black one is a Gaussian moved to the right place; on the right the distance to the truth with the update should sit left of (below) the static keyframe's."
+    ),
+    md(
+        "## Variants of the update over these frames\nAfter frames 1–6: how much of the true motion of the moving Gaussians each variant recovers (the projection of the update onto the true displacement, summed over them, over the true displacement's squared length), their mean error, and how far it drags the Gaussians that do not move (static drift). From the paper's update (`paper-medium`: the lift at the depth of G(t−1), Kabsch, no significance test) to ours."
+    ),
     code("""
 b0 = g0.means_numpy()
 true_d = gt_means - b0
@@ -248,7 +292,9 @@ for name, cfg in variants.items():
     drift = np.linalg.norm(gv.means_numpy()[static_gt] - gt_means[static_gt], axis=1).mean() * 1e3
     print(f"{name:>28} | {100 * share:8.1f}% | {err:20.2f} | {drift:17.3f}")
 """),
-    md("## Rendered view before and after\nA held-out test camera at frame 6: the reference, G(0) unchanged, and G(6) after the updates."),
+    md(
+        "## Rendered view before and after\nA held-out test camera at frame 6: the reference, G(0) unchanged, and G(6) after the updates."
+    ),
     code("""
 from codgs_warp.metrics import psnr
 from codgs_warp.rendering import render
@@ -261,7 +307,9 @@ viz.plot_images([ref[cam], before[cam], after[cam]],
                 [f"reference, frame {FRAME}", f"G(0), static: {psnr(before[cam], ref[cam]):.2f} dB",
                  f"G({FRAME}), updated: {psnr(after[cam], ref[cam]):.2f} dB"])
 """),
-    md("*Reading it:* compare the moving parts: in the middle they sit where they were at the keyframe, on the right they should have followed the reference on the left; the titles give each view's PSNR against it."),
+    md(
+        "*Reading it:* compare the moving parts: in the middle they sit where they were at the keyframe, on the right they should have followed the reference on the left; the titles give each view's PSNR against it."
+    ),
 ]
 
 # ================================================================================================ 03 speed/accuracy
@@ -288,9 +336,13 @@ print(f"{bench['frames']} frames of the tiny scene ({bench['train_cameras']} tra
       f"{bench['gaussians']} Gaussians) on {bench['card']}")
 print(format_table(bench["rows"]))
 """),
-    md("## The Pareto plot of the tiny-scene sweep\nEnd-to-end milliseconds per P-frame against PSNR on the held-out cameras (means over the P-frames), one colour per group of rows (the presets, each swept knob); the black line joins the rows no other row beats on both; the static keyframe is the dashed reference level. On the CPU device the milliseconds are those of a machine shared with other work: read the order of magnitude, not the last digit."),
+    md(
+        "## The Pareto plot of the tiny-scene sweep\nEnd-to-end milliseconds per P-frame against PSNR on the held-out cameras (means over the P-frames), one colour per group of rows (the presets, each swept knob); the black line joins the rows no other row beats on both; the static keyframe is the dashed reference level. On the CPU device the milliseconds are those of a machine shared with other work: read the order of magnitude, not the last digit."
+    ),
     code("viz.plot_pareto(bench)"),
-    md("## Committed GPU measurements\nThe results of `python -m codgs_warp.bench` committed under `benchmarks/results/` (the GPU machine's runs at PanopticSports- and N3DV-like scale), where a source checkout has them."),
+    md(
+        "## Committed GPU measurements\nThe results of `python -m codgs_warp.bench` committed under `benchmarks/results/` (the GPU machine's runs at PanopticSports- and N3DV-like scale), where a source checkout has them."
+    ),
     code("""
 repo = os.path.dirname(os.path.dirname(os.path.abspath(cw.__file__)))  # a source checkout (editable install)
 found = 0

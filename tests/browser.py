@@ -75,9 +75,18 @@ class Browser:
     def start(self) -> None:
         from websockets.sync.client import connect
 
-        args = [self.executable, *CHROMIUM_FLAGS, f"--user-data-dir={self.profile}", "--remote-debugging-port=0",
-                "--remote-debugging-address=127.0.0.1", f"--window-size={self.width},{self.height}", "about:blank"]
-        self.proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL)
+        args = [
+            self.executable,
+            *CHROMIUM_FLAGS,
+            f"--user-data-dir={self.profile}",
+            "--remote-debugging-port=0",
+            "--remote-debugging-address=127.0.0.1",
+            f"--window-size={self.width},{self.height}",
+            "about:blank",
+        ]
+        self.proc = subprocess.Popen(
+            args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL
+        )
         port_file = os.path.join(self.profile, "DevToolsActivePort")
         end = time.monotonic() + self.timeout
         while not (os.path.isfile(port_file) and open(port_file).read().strip().count("\n") >= 1):
@@ -133,7 +142,13 @@ class Browser:
 
     def set_viewport(self, width: int, height: int) -> None:
         self.width, self.height = int(width), int(height)
-        self.call("Emulation.setDeviceMetricsOverride", width=self.width, height=self.height, deviceScaleFactor=1, mobile=False)
+        self.call(
+            "Emulation.setDeviceMetricsOverride",
+            width=self.width,
+            height=self.height,
+            deviceScaleFactor=1,
+            mobile=False,
+        )
 
     def goto(self, url: str) -> None:
         self.call("Page.navigate", url=url)
@@ -142,7 +157,10 @@ class Browser:
         """The value of a JavaScript expression (awaited when it is a promise; JSON-serialisable values only)."""
         r = self.call("Runtime.evaluate", expression=expression, returnByValue=True, awaitPromise=True)
         if "exceptionDetails" in r:
-            raise CDPError(f"javascript: {r['exceptionDetails'].get('text')} {r['exceptionDetails'].get('exception', {}).get('description', '')}")
+            raise CDPError(
+                f"javascript: {r['exceptionDetails'].get('text')} "
+                f"{r['exceptionDetails'].get('exception', {}).get('description', '')}"
+            )
         return r.get("result", {}).get("value")
 
     def wait_for(self, expression: str, timeout: float = 30.0, interval: float = 0.2):
@@ -158,12 +176,23 @@ class Browser:
             if v:
                 return v
             if time.monotonic() > end:
-                raise CDPError(f"timed out after {timeout:.0f} s waiting for: {expression}" + (f" (last error: {last})" if last else ""))
+                raise CDPError(
+                    f"timed out after {timeout:.0f} s waiting for: {expression}"
+                    + (f" (last error: {last})" if last else "")
+                )
             time.sleep(interval)
 
     # ------------------------------------------------------------------ input
     def mouse(self, kind: str, x: float, y: float, *, buttons: int = 0, button: str = "none", clicks: int = 0) -> None:
-        self.call("Input.dispatchMouseEvent", type=kind, x=float(x), y=float(y), button=button, buttons=buttons, clickCount=clicks)
+        self.call(
+            "Input.dispatchMouseEvent",
+            type=kind,
+            x=float(x),
+            y=float(y),
+            button=button,
+            buttons=buttons,
+            clickCount=clicks,
+        )
 
     def click(self, x: float, y: float) -> None:
         self.mouse("mouseMoved", x, y)
@@ -183,9 +212,11 @@ class Browser:
     def element_centre(self, selector_js: str):
         """(x, y) centre of the element a JavaScript expression returns, scrolled into view first; None when there is
         no such element or it is not displayed."""
-        return self.evaluate(f"(() => {{ const e = ({selector_js}); if (!e) return null; e.scrollIntoView({{block: 'center'}});"
-                             f" const r = e.getBoundingClientRect();"
-                             f" return (r.width > 0 && r.height > 0) ? [r.x + r.width / 2, r.y + r.height / 2] : null; }})()")
+        return self.evaluate(
+            f"(() => {{ const e = ({selector_js}); if (!e) return null; e.scrollIntoView({{block: 'center'}});"
+            f" const r = e.getBoundingClientRect();"
+            f" return (r.width > 0 && r.height > 0) ? [r.x + r.width / 2, r.y + r.height / 2] : null; }})()"
+        )
 
     def choose(self, label_js: str, option: str, timeout: float = 15.0) -> None:
         """Open the dropdown that ``label_js`` returns and click its displayed option ``option`` (real mouse events)."""
@@ -193,14 +224,21 @@ class Browser:
         if not c:
             raise CDPError(f"no dropdown {label_js}")
         self.click(*c)
-        opt = self.wait_for("(() => { const o = [...document.querySelectorAll('[role=option]')].find(o => o.textContent.trim() === "
-                            f"{json.dumps(option)} && o.getBoundingClientRect().width > 0); if (!o) return null; o.scrollIntoView({{block: 'nearest'}});"
-                            " const r = o.getBoundingClientRect(); return [r.x + r.width / 2, r.y + r.height / 2]; })()", timeout)
+        opt = self.wait_for(
+            "(() => { const o = [...document.querySelectorAll('[role=option]')].find(o => o.textContent.trim() === "
+            f"{json.dumps(option)} && o.getBoundingClientRect().width > 0); if (!o) return null; "
+            f"o.scrollIntoView({{block: 'nearest'}});"
+            " const r = o.getBoundingClientRect(); return [r.x + r.width / 2, r.y + r.height / 2]; })()",
+            timeout,
+        )
         self.click(*opt)
 
     def click_button(self, label: str, timeout: float = 15.0) -> None:
         """Click the visible button whose text is ``label`` with a real mouse event."""
-        js = (f"[...document.querySelectorAll('button')].find(b => b.textContent.trim() === {json.dumps(label)} && b.offsetParent !== null)")
+        js = (
+            "[...document.querySelectorAll('button')]"
+            f".find(b => b.textContent.trim() === {json.dumps(label)} && b.offsetParent !== null)"
+        )
         end = time.monotonic() + timeout
         while True:
             c = self.element_centre(js)

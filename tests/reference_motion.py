@@ -24,7 +24,9 @@ def block_sample_offsets(w: int, h: int, samples_per_axis: int) -> list[tuple[fl
     return out
 
 
-def lift_reference(dst, src, size, cam, samples_per_axis, Ks, c2w, depth, alpha, alpha_threshold, tau_mot, width, height):
+def lift_reference(
+    dst, src, size, cam, samples_per_axis, Ks, c2w, depth, alpha, alpha_threshold, tau_mot, width, height
+):
     """Per block, per sample: (p_s, p_d, camera, kept) in slot order (block, sample).
 
     dst/src float [B,2] pixels, size int [B,2], cam int [B], Ks [C,3,3], c2w [C,4,4], depth/alpha [C,Hd,Wd],
@@ -55,8 +57,12 @@ def lift_reference(dst, src, size, cam, samples_per_axis, Ks, c2w, depth, alpha,
             cam_all.append(c)
             kept_all.append(ok)
     n = len(ps_all)
-    return (np.asarray(ps_all, np.float64).reshape(n, 3), np.asarray(pd_all, np.float64).reshape(n, 3),
-            np.asarray(cam_all, np.int32), np.asarray(kept_all, bool))  # fmt: skip
+    return (
+        np.asarray(ps_all, np.float64).reshape(n, 3),
+        np.asarray(pd_all, np.float64).reshape(n, 3),
+        np.asarray(cam_all, np.int32),
+        np.asarray(kept_all, bool),
+    )
 
 
 # ----------------------------------------------------------------------------------------------- voxels (Eq. 6 inputs)
@@ -76,8 +82,17 @@ def accumulate_reference(ps, pd, cam, kept, origin, s):
         cell = voxel_cell_reference(pd[i], origin, s)
         if cell not in vox:
             center = np.asarray(origin, np.float64) + (np.asarray(cell, np.float64) + 0.5) * s
-            vox[cell] = dict(count=0, cams=set(), center=center, sum_a=np.zeros(3), sum_b=np.zeros(3), sum_ab=np.zeros((3, 3)),
-                             sum_aa=0.0, sum_bb=0.0, members=[])  # fmt: skip
+            vox[cell] = dict(
+                count=0,
+                cams=set(),
+                center=center,
+                sum_a=np.zeros(3),
+                sum_b=np.zeros(3),
+                sum_ab=np.zeros((3, 3)),
+                sum_aa=0.0,
+                sum_bb=0.0,
+                members=[],
+            )
         v = vox[cell]
         a = ps[i] - v["center"]
         b = pd[i] - v["center"]
@@ -161,7 +176,9 @@ def _rodrigues(w):
     return np.eye(3) + K * (np.sin(th) / th) + K @ K * ((1 - np.cos(th)) / th**2)
 
 
-def solve_voxel_ray_reference(v, ps, pd, cam, cam_centers, eps, floor, consensus, significance, samples_per_obs, tau_in):
+def solve_voxel_ray_reference(
+    v, ps, pd, cam, cam_centers, eps, floor, consensus, significance, samples_per_obs, tau_in
+):
     """The ray fit of one voxel (kernels/kabsch.py): minimise sum |P_i (R a_i + t - b_i)|^2, P_i = I - (1-eps) r r^T,
     linearised at R = I (x = (omega, t), J_i = [-[a_i]x, I]), solved with np.linalg.solve; R = exp([omega]x).
     rho, eta and the significance test on the ray-projected residuals (2 dof per correspondence)."""
@@ -213,12 +230,17 @@ def solve_voxel_ray_reference(v, ps, pd, cam, cam_centers, eps, floor, consensus
 def quat_from_rotation_reference(R):
     """(w, x, y, z), w >= 0, of a rotation matrix: the eigenvector of Horn's symmetric 4x4 matrix."""
     R = np.asarray(R, np.float64)
-    K = np.array([
-        [R[0, 0] + R[1, 1] + R[2, 2], R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]],
-        [R[2, 1] - R[1, 2], R[0, 0] - R[1, 1] - R[2, 2], R[0, 1] + R[1, 0], R[0, 2] + R[2, 0]],
-        [R[0, 2] - R[2, 0], R[0, 1] + R[1, 0], R[1, 1] - R[0, 0] - R[2, 2], R[1, 2] + R[2, 1]],
-        [R[1, 0] - R[0, 1], R[0, 2] + R[2, 0], R[1, 2] + R[2, 1], R[2, 2] - R[0, 0] - R[1, 1]],
-    ]) / 3.0  # fmt: skip
+    K = (
+        np.array(
+            [
+                [R[0, 0] + R[1, 1] + R[2, 2], R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]],
+                [R[2, 1] - R[1, 2], R[0, 0] - R[1, 1] - R[2, 2], R[0, 1] + R[1, 0], R[0, 2] + R[2, 0]],
+                [R[0, 2] - R[2, 0], R[0, 1] + R[1, 0], R[1, 1] - R[0, 0] - R[2, 2], R[1, 2] + R[2, 1]],
+                [R[1, 0] - R[0, 1], R[0, 2] + R[2, 0], R[1, 2] + R[2, 1], R[2, 2] - R[0, 0] - R[1, 1]],
+            ]
+        )
+        / 3.0
+    )
     w, vecs = np.linalg.eigh(K)
     q = vecs[:, np.argmax(w)]
     return q * (1.0 if q[0] >= 0 else -1.0)
@@ -228,22 +250,26 @@ def quat_multiply_reference(a, b):
     """Hamilton product a (x) b, (w, x, y, z)."""
     w1, x1, y1, z1 = a
     w2, x2, y2, z2 = b
-    return np.array([
-        w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
-        w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-        w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
-        w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
-    ])  # fmt: skip
+    return np.array(
+        [
+            w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+        ]
+    )
 
 
 def rotation_from_quat_reference(q):
     """Rotation matrix of a (w, x, y, z) quaternion."""
     w, x, y, z = np.asarray(q, np.float64) / np.linalg.norm(q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])  # fmt: skip
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 def select_and_apply_reference(means, quats, scales, origins, fields, rule):
@@ -275,7 +301,8 @@ def select_and_apply_reference(means, quats, scales, origins, fields, rule):
     return out_m, out_q, sel
 
 
-# ----------------------------------------------------------------------------------------------- anchored lift (kernels/anchor.py)
+# ----------------------------------------------------------------------------------------------- anchored lift
+# (kernels/anchor.py)
 UNKNOWN = -1.0e9
 CONSISTENT_PX = 0.5
 
@@ -309,7 +336,11 @@ def sample_origin_reference(origin, c, s):
     if x0 >= 0 and y0 >= 0 and x0 + 1 < W and y0 + 1 < H:
         o = [origin[c, y0, x0], origin[c, y0, x0 + 1], origin[c, y0 + 1, x0], origin[c, y0 + 1, x0 + 1]]
         if all(v[0] > UNKNOWN * 0.5 for v in o):
-            e = max(np.linalg.norm(o[1] - o[0] - [1, 0]), np.linalg.norm(o[2] - o[0] - [0, 1]), np.linalg.norm(o[3] - o[0] - [1, 1]))
+            e = max(
+                np.linalg.norm(o[1] - o[0] - [1, 0]),
+                np.linalg.norm(o[2] - o[0] - [0, 1]),
+                np.linalg.norm(o[3] - o[0] - [1, 1]),
+            )
             if e <= CONSISTENT_PX:
                 return (o[0] * (1 - ax) + o[1] * ax) * (1 - ay) + (o[2] * (1 - ax) + o[3] * ax) * ay
     nx, ny = math.floor(s[0]), math.floor(s[1])
@@ -333,9 +364,29 @@ def chain_origin_reference(origin_prev, pixel_mv, covered):
     return out
 
 
-def lift_anchored_reference(dst, src, size, cam, samples_per_axis, origin, key_depth, key_alpha, key_id, alpha_threshold, Ks, c2w, key_means,
-                            key_quats, means, quats, tau_mot, width, height):
-    """Per block, per sample (slot order): (p_s, p_d, camera, kept, still, owner mean, home) of the anchored lift (kernels/anchor.py)."""
+def lift_anchored_reference(
+    dst,
+    src,
+    size,
+    cam,
+    samples_per_axis,
+    origin,
+    key_depth,
+    key_alpha,
+    key_id,
+    alpha_threshold,
+    Ks,
+    c2w,
+    key_means,
+    key_quats,
+    means,
+    quats,
+    tau_mot,
+    width,
+    height,
+):
+    """Per block, per sample (slot order): (p_s, p_d, camera, kept, still, owner mean, home) of the anchored lift
+    (kernels/anchor.py)."""
     Hd, Wd = key_depth.shape[1], key_depth.shape[2]
     sx, sy = Wd / width, Hd / height
     H, W = origin.shape[1], origin.shape[2]
@@ -399,7 +450,8 @@ def refine_ray_reference(fit, v, ps, pd, cam, cam_centers, eps, robust_k):
     return dR @ fit["R"], dR @ fit["t"] + x[3:], math.sqrt(ss / wsum)
 
 
-# ----------------------------------------------------------------------------------------------- per-Gaussian attribution (kernels/attribution.py)
+# ----------------------------------------------------------------------------------------------- per-Gaussian
+# attribution (kernels/attribution.py)
 def smooth_block_motion_reference(mv, covered, radius, agree_px):
     """Tent-weighted mean of the 3x3 taps at +-radius whose vector is within agree_px of the pixel's own: [C,H,W,2]."""
     C, H, W = covered.shape
@@ -414,7 +466,12 @@ def smooth_block_motion_reference(mv, covered, radius, agree_px):
                 for dy in (-radius, 0, radius):
                     for dx in (-radius, 0, radius):
                         xx, yy = x + dx, y + dy
-                        if 0 <= xx < W and 0 <= yy < H and covered[c, yy, xx] and np.linalg.norm(mv[c, yy, xx] - m0) <= agree_px:
+                        if (
+                            0 <= xx < W
+                            and 0 <= yy < H
+                            and covered[c, yy, xx]
+                            and np.linalg.norm(mv[c, yy, xx] - m0) <= agree_px
+                        ):
                             w = (1 - abs(dx) / (2 * radius)) * (1 - abs(dy) / (2 * radius))
                             acc += w * mv[c, yy, xx]
                             ws += w
@@ -438,8 +495,11 @@ def gaussian_votes_reference(gid, kept, still, home, N, fraction):
     return obs, st, hm, state
 
 
-def gaussian_corrections_reference(pk, pd, cam, gid, kept, key_means, key_quats, means, quats, moved, cam_centers, eps, prior, max_step):
-    """delta_g = (sum P_i + prior I)^-1 sum P_i (p_d - p_s'), p_s' the keyframe point carried by the moved owner; clamped."""
+def gaussian_corrections_reference(
+    pk, pd, cam, gid, kept, key_means, key_quats, means, quats, moved, cam_centers, eps, prior, max_step
+):
+    """delta_g = (sum P_i + prior I)^-1 sum P_i (p_d - p_s'), p_s' the keyframe point carried by the moved owner;
+    clamped."""
     N = len(means)
     A = np.zeros((N, 3, 3))
     b = np.zeros((N, 3))

@@ -16,7 +16,15 @@ TILE = 16
 SH_C0 = 0.28209479177387814
 SH_C1 = 0.4886025119029199
 SH_C2 = [1.0925484305920792, -1.0925484305920792, 0.31539156525252005, -1.0925484305920792, 0.5462742152960396]
-SH_C3 = [-0.5900435899266435, 2.890611442640554, -0.4570457994644658, 0.3731763325901154, -0.4570457994644658, 1.445305721320277, -0.5900435899266435]
+SH_C3 = [
+    -0.5900435899266435,
+    2.890611442640554,
+    -0.4570457994644658,
+    0.3731763325901154,
+    -0.4570457994644658,
+    1.445305721320277,
+    -0.5900435899266435,
+]
 
 
 def sh_color_reference(sh: np.ndarray, d: np.ndarray) -> np.ndarray:
@@ -28,7 +36,14 @@ def sh_color_reference(sh: np.ndarray, d: np.ndarray) -> np.ndarray:
         c = c - SH_C1 * y * sh[1] + SH_C1 * z * sh[2] - SH_C1 * x * sh[3]
     if K >= 9:
         xx, yy, zz, xy, yz, xz = x * x, y * y, z * z, x * y, y * z, x * z
-        c = c + SH_C2[0] * xy * sh[4] + SH_C2[1] * yz * sh[5] + SH_C2[2] * (2 * zz - xx - yy) * sh[6] + SH_C2[3] * xz * sh[7] + SH_C2[4] * (xx - yy) * sh[8]
+        c = (
+            c
+            + SH_C2[0] * xy * sh[4]
+            + SH_C2[1] * yz * sh[5]
+            + SH_C2[2] * (2 * zz - xx - yy) * sh[6]
+            + SH_C2[3] * xz * sh[7]
+            + SH_C2[4] * (xx - yy) * sh[8]
+        )
     if K >= 16:
         c = (
             c
@@ -106,7 +121,13 @@ def project_reference(means, quats, log_scales, opacity_logits, sh, K, viewmat, 
             continue
         opacity = 1.0 / (1.0 + math.exp(-float(opacity_logits[n])))
         rec = dict(
-            u=u, v=v, conic=(c / det, -b / det, a / det), opacity=opacity, z=z, radius=r, rect=(x0, x1, y0, y1),
+            u=u,
+            v=v,
+            conic=(c / det, -b / det, a / det),
+            opacity=opacity,
+            z=z,
+            radius=r,
+            rect=(x0, x1, y0, y1),
             rect_tight=tight_rect_reference(u, v, r, a, c, opacity, tiles_x, tiles_y),
         )
         if with_color:
@@ -174,8 +195,21 @@ def composite_point_reference(splats, px, py, background=(0.0, 0.0, 0.0)):
     return rgb + T * np.asarray(background, np.float64), (wz / wsum if wsum > 0 else 0.0), 1.0 - T
 
 
-def render_reference(means, quats, log_scales, opacity_logits, sh, Ks, viewmats, width, height, *, near=0.01, background=(0.0, 0.0, 0.0),
-                     return_id=False):
+def render_reference(
+    means,
+    quats,
+    log_scales,
+    opacity_logits,
+    sh,
+    Ks,
+    viewmats,
+    width,
+    height,
+    *,
+    near=0.01,
+    background=(0.0, 0.0, 0.0),
+    return_id=False,
+):
     """All cameras, all pixels: rgb [C,H,W,3], depth [C,H,W], alpha [C,H,W] (float64); with ``return_id`` also
     ids [C,H,W] int (the Gaussian of the largest compositing weight w, the first in depth order among equal ones;
     -1 where none contributes) and that weight [C,H,W].
@@ -192,7 +226,9 @@ def render_reference(means, quats, log_scales, opacity_logits, sh, Ks, viewmats,
     px, py = jj + 0.5, ii + 0.5
     tx, ty = jj // TILE, ii // TILE
     for c in range(C):
-        splats = project_reference(means, quats, log_scales, opacity_logits, sh, Ks[c], viewmats[c], width, height, near)
+        splats = project_reference(
+            means, quats, log_scales, opacity_logits, sh, Ks[c], viewmats[c], width, height, near
+        )
         order = sorted((k for k, s in enumerate(splats) if s is not None), key=lambda k: (splats[k]["z"], k))
         T = np.ones((height, width))
         acc = np.zeros((height, width, 3))

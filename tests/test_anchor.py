@@ -60,9 +60,19 @@ def test_fill_block_motion_matches_twin(device, rng):
     B = len(dst)
     mv = wp.zeros((C, H, W), dtype=wp.vec2, device=device)
     cov = wp.zeros((C, H, W), dtype=wp.int32, device=device)
-    wp.launch(ka.fill_block_motion, dim=B + 5, inputs=[wp.array(dst, dtype=wp.vec2, device=device), wp.array(src, dtype=wp.vec2, device=device),
-              wp.array(size, dtype=wp.vec2i, device=device), wp.array(cam, dtype=wp.int32, device=device), wp.array([B], dtype=wp.int32, device=device)],
-              outputs=[mv, cov], device=device)  # fmt: skip
+    wp.launch(
+        ka.fill_block_motion,
+        dim=B + 5,
+        inputs=[
+            wp.array(dst, dtype=wp.vec2, device=device),
+            wp.array(src, dtype=wp.vec2, device=device),
+            wp.array(size, dtype=wp.vec2i, device=device),
+            wp.array(cam, dtype=wp.int32, device=device),
+            wp.array([B], dtype=wp.int32, device=device),
+        ],
+        outputs=[mv, cov],
+        device=device,
+    )
     mv_r, cov_r = ref.fill_block_motion_reference(dst, src, size, cam, C, H, W)
     np.testing.assert_array_equal(cov.numpy() != 0, cov_r)
     np.testing.assert_allclose(mv.numpy().reshape(C, H, W, 2)[cov_r], mv_r[cov_r], atol=1e-6)
@@ -76,9 +86,9 @@ def _random_origin(rng, C):
     for c in range(C):
         o[c, ..., 0] += 2.0 * np.sin(ii / 9.0 + c)
         o[c, ..., 1] += 1.5 * np.cos(jj / 11.0 - c)
-        o[c, :, W // 2:, 0] += 6.0  # a seam: the neighbours across it are inconsistent
+        o[c, :, W // 2 :, 0] += 6.0  # a seam: the neighbours across it are inconsistent
         y, x = rng.integers(0, H - 6), rng.integers(0, W - 6)
-        o[c, y:y + 6, x:x + 6] = ref.UNKNOWN
+        o[c, y : y + 6, x : x + 6] = ref.UNKNOWN
     return o
 
 
@@ -92,8 +102,17 @@ def test_chain_origin_map_matches_twin(device, rng):
     mv_r, cov_r = ref.fill_block_motion_reference(dst, src, size, cam, C, H, W)
     o_prev = wp.array(origin.astype(np.float32), dtype=wp.vec2, device=device)
     o_next = wp.zeros((C, H, W), dtype=wp.vec2, device=device)
-    wp.launch(ka.chain_origin_map, dim=(C, H, W), inputs=[o_prev, wp.array(mv_r.astype(np.float32), dtype=wp.vec2, device=device),
-              wp.array(cov_r.astype(np.int32), dtype=wp.int32, device=device)], outputs=[o_next], device=device)  # fmt: skip
+    wp.launch(
+        ka.chain_origin_map,
+        dim=(C, H, W),
+        inputs=[
+            o_prev,
+            wp.array(mv_r.astype(np.float32), dtype=wp.vec2, device=device),
+            wp.array(cov_r.astype(np.int32), dtype=wp.int32, device=device),
+        ],
+        outputs=[o_next],
+        device=device,
+    )
     got = o_next.numpy().reshape(C, H, W, 2)
     want = ref.chain_origin_reference(origin.astype(np.float32).astype(np.float64), mv_r, cov_r)
     known = want[..., 0] > ref.UNKNOWN * 0.5
@@ -129,7 +148,6 @@ def test_anchored_lift_matches_twin(device, rng):
     # the kept flags and the static votes of the kernel equal the twin's (1e-6 m; kept/vote flags exact)
     rig = make_rig(3)
     C = len(rig)
-    cfg = UpdateConfig(anchor="keyframe", scales_m=(0.5,), samples_per_block=4)
     motions = _tiled_blocks(rng, C, drop=0.05)
     dst, src, size, cam = _concat(motions)
     src[::5] = dst[::5]  # some blocks without motion: their samples vote static
@@ -142,28 +160,81 @@ def test_anchored_lift_matches_twin(device, rng):
     key_quats = rng.normal(size=(N, 4))
     key_quats /= np.linalg.norm(key_quats, axis=1, keepdims=True)
     means = key_means + rng.normal(0, 0.02, (N, 3))
-    quats = np.array([ref.quat_multiply_reference(ref.quat_from_rotation_reference(rigid(rng.uniform(-0.1, 0.1), axis=rng.normal(size=3))[0]), q)
-                      for q in key_quats])  # fmt: skip
+    quats = np.array(
+        [
+            ref.quat_multiply_reference(
+                ref.quat_from_rotation_reference(rigid(rng.uniform(-0.1, 0.1), axis=rng.normal(size=3))[0]), q
+            )
+            for q in key_quats
+        ]
+    )
     tau = 0.3
     per_block = np.full(len(dst), 4)
     offset = np.r_[0, np.cumsum(per_block)[:-1]].astype(np.int32)
     P = int(per_block.sum())
-    outs = [wp.zeros(P, dtype=wp.vec3d, device=device), wp.zeros(P, dtype=wp.vec3d, device=device), wp.zeros(P, dtype=wp.int32, device=device),
-            wp.zeros(P, dtype=wp.int32, device=device), wp.zeros(P, dtype=wp.int32, device=device), wp.zeros(P, dtype=wp.vec3d, device=device), wp.zeros(P, dtype=wp.int32, device=device), wp.zeros(P, dtype=wp.int32, device=device), wp.zeros(P, dtype=wp.vec3d, device=device), wp.zeros(1, dtype=wp.int32, device=device)]
+    outs = [
+        wp.zeros(P, dtype=wp.vec3d, device=device),
+        wp.zeros(P, dtype=wp.vec3d, device=device),
+        wp.zeros(P, dtype=wp.int32, device=device),
+        wp.zeros(P, dtype=wp.int32, device=device),
+        wp.zeros(P, dtype=wp.int32, device=device),
+        wp.zeros(P, dtype=wp.vec3d, device=device),
+        wp.zeros(P, dtype=wp.int32, device=device),
+        wp.zeros(P, dtype=wp.int32, device=device),
+        wp.zeros(P, dtype=wp.vec3d, device=device),
+        wp.zeros(1, dtype=wp.int32, device=device),
+    ]
     d = device
-    wp.launch(ka.lift_anchored_samples, dim=len(dst) + 3, inputs=[
-        wp.array(dst, dtype=wp.vec2, device=d), wp.array(src, dtype=wp.vec2, device=d), wp.array(size, dtype=wp.vec2i, device=d),
-        wp.array(cam, dtype=wp.int32, device=d),
-        wp.array(offset, dtype=wp.int32, device=d), wp.array([len(dst)], dtype=wp.int32, device=d), 2,
-        wp.array(origin.astype(np.float32), dtype=wp.vec2, device=d), wp.array(key_depth, dtype=wp.float32, device=d),
-        wp.array(key_alpha, dtype=wp.float32, device=d), wp.array(key_id, dtype=wp.int32, device=d), wp.vec2d(1.0, 1.0), 0.5,
-        wp.array(np.linalg.inv(rig.Ks), dtype=wp.mat33d, device=d), wp.array(rig.cam_to_world[:, :3, :3].copy(), dtype=wp.mat33d, device=d),
-        wp.array(rig.cam_to_world[:, :3, 3].copy(), dtype=wp.vec3d, device=d), wp.array(key_means.astype(np.float32), dtype=wp.vec3, device=d),
-        wp.array(key_quats.astype(np.float32), dtype=wp.vec4, device=d), wp.array(means.astype(np.float32), dtype=wp.vec3, device=d),
-        wp.array(quats.astype(np.float32), dtype=wp.vec4, device=d), tau], outputs=outs, device=d)  # fmt: skip
-    want = ref.lift_anchored_reference(dst, src, size, cam, 2, origin.astype(np.float32).astype(np.float64), key_depth, key_alpha, key_id, 0.5, rig.Ks,
-                                       rig.cam_to_world, key_means.astype(np.float32), key_quats.astype(np.float32), means.astype(np.float32),
-                                       quats.astype(np.float32), tau, W, H)  # fmt: skip
+    wp.launch(
+        ka.lift_anchored_samples,
+        dim=len(dst) + 3,
+        inputs=[
+            wp.array(dst, dtype=wp.vec2, device=d),
+            wp.array(src, dtype=wp.vec2, device=d),
+            wp.array(size, dtype=wp.vec2i, device=d),
+            wp.array(cam, dtype=wp.int32, device=d),
+            wp.array(offset, dtype=wp.int32, device=d),
+            wp.array([len(dst)], dtype=wp.int32, device=d),
+            2,
+            wp.array(origin.astype(np.float32), dtype=wp.vec2, device=d),
+            wp.array(key_depth, dtype=wp.float32, device=d),
+            wp.array(key_alpha, dtype=wp.float32, device=d),
+            wp.array(key_id, dtype=wp.int32, device=d),
+            wp.vec2d(1.0, 1.0),
+            0.5,
+            wp.array(np.linalg.inv(rig.Ks), dtype=wp.mat33d, device=d),
+            wp.array(rig.cam_to_world[:, :3, :3].copy(), dtype=wp.mat33d, device=d),
+            wp.array(rig.cam_to_world[:, :3, 3].copy(), dtype=wp.vec3d, device=d),
+            wp.array(key_means.astype(np.float32), dtype=wp.vec3, device=d),
+            wp.array(key_quats.astype(np.float32), dtype=wp.vec4, device=d),
+            wp.array(means.astype(np.float32), dtype=wp.vec3, device=d),
+            wp.array(quats.astype(np.float32), dtype=wp.vec4, device=d),
+            tau,
+        ],
+        outputs=outs,
+        device=d,
+    )
+    want = ref.lift_anchored_reference(
+        dst,
+        src,
+        size,
+        cam,
+        2,
+        origin.astype(np.float32).astype(np.float64),
+        key_depth,
+        key_alpha,
+        key_id,
+        0.5,
+        rig.Ks,
+        rig.cam_to_world,
+        key_means.astype(np.float32),
+        key_quats.astype(np.float32),
+        means.astype(np.float32),
+        quats.astype(np.float32),
+        tau,
+        W,
+        H,
+    )
     kept = np.array([w[3] for w in want])
     still = np.array([w[4] for w in want])
     np.testing.assert_array_equal(outs[3].numpy() != 0, kept)
@@ -202,10 +273,34 @@ def test_refinement_pass_matches_twin(device, rng, robust_k):
     ray = wp.zeros((S, 1, kh.RAY_MOMENTS), dtype=wp.float64, device=d)
     wsum = wp.zeros((S, 1), dtype=wp.float64, device=d)
     counters = wp.array([0, 1, 0, 0, 0, 0], dtype=wp.int32, device=d)
-    wp.launch(kh.accumulate_voxel_refinement, dim=(S, n), inputs=[ps, pd, wp.array(cam, dtype=wp.int32, device=d), wp.array([n], dtype=wp.int32, device=d),
-              wp.zeros((S, n), dtype=wp.int32, device=d), wp.array(center[None, None], dtype=wp.vec3d, device=d), valid, Rw, tw, rho,
-              wp.array(cams, dtype=wp.vec3d, device=d), 0.05, robust_k], outputs=[ray, wsum], device=d)  # fmt: skip
-    wp.launch(kk.refine_voxel_ray, dim=(S, 1), inputs=[counters, 1, wp.array([[n]], dtype=wp.int32, device=d), valid, ray, wsum], outputs=[Rw, tw, rho], device=d)
+    wp.launch(
+        kh.accumulate_voxel_refinement,
+        dim=(S, n),
+        inputs=[
+            ps,
+            pd,
+            wp.array(cam, dtype=wp.int32, device=d),
+            wp.array([n], dtype=wp.int32, device=d),
+            wp.zeros((S, n), dtype=wp.int32, device=d),
+            wp.array(center[None, None], dtype=wp.vec3d, device=d),
+            valid,
+            Rw,
+            tw,
+            rho,
+            wp.array(cams, dtype=wp.vec3d, device=d),
+            0.05,
+            robust_k,
+        ],
+        outputs=[ray, wsum],
+        device=d,
+    )
+    wp.launch(
+        kk.refine_voxel_ray,
+        dim=(S, 1),
+        inputs=[counters, 1, wp.array([[n]], dtype=wp.int32, device=d), valid, ray, wsum],
+        outputs=[Rw, tw, rho],
+        device=d,
+    )
     R1, t1, rho1 = ref.refine_ray_reference(fit, v, a, b, cam, cams, 0.05, robust_k)
     np.testing.assert_allclose(Rw.numpy().reshape(3, 3), R1, atol=1e-9)
     np.testing.assert_allclose(tw.numpy().reshape(3), t1, atol=1e-9)
@@ -250,7 +345,13 @@ def _vectors_between(rig, pose0, pose1, block=8):
         hit = dep > 0
         rest = (X[hit] - t1) @ R1  # the rest-plane point seen at dst in frame t
         src = project(rig, c, rest @ R0.T + t0)
-        out.append(SimpleNamespace(dst=dst[hit].astype(np.float32), src=src.astype(np.float32), size=np.full((int(hit.sum()), 2), block, np.int32)))
+        out.append(
+            SimpleNamespace(
+                dst=dst[hit].astype(np.float32),
+                src=src.astype(np.float32),
+                size=np.full((int(hit.sum()), 2), block, np.int32),
+            )
+        )
     return out
 
 
@@ -258,8 +359,16 @@ def test_anchored_update_tracks_a_moving_plane(device, rng):
     # 6 frames of a plane turning 1 deg and sliding 1.5 cm a frame, exact vectors: the anchored update (ray fit, two
     # refinement passes) follows it; the median error of the selected Gaussians stays under 8 % of the total
     # displacement (9 cm) at the end, where an open-loop update of the same per-frame quality would compound
-    cfg = UpdateConfig(anchor="keyframe", scales_m=(1.0, 0.5), tau_obs="fixed", tau_min=8, tau_0=8, samples_per_block=4, refine_passes=2,
-                       significance=None)  # fmt: skip
+    cfg = UpdateConfig(
+        anchor="keyframe",
+        scales_m=(1.0, 0.5),
+        tau_obs="fixed",
+        tau_min=8,
+        tau_0=8,
+        samples_per_block=4,
+        refine_passes=2,
+        significance=None,
+    )
     R_step, t_step = rigid(math.radians(1.0), (0.015, 0.0, 0.0))
     g, truth = _anchored_plane(device, rng, cfg, 6, R_step, t_step)
     m0 = plane_gaussians(28, device="cpu", rng=np.random.default_rng(0)).means_numpy()  # positions only (same grid)
@@ -271,8 +380,16 @@ def test_anchored_update_tracks_a_moving_plane(device, rng):
 def test_anchored_update_removes_a_lag(device, rng):
     # pins the closed loop: the model starts 4 cm off the keyframe (a lag) while the images show a static plane (zero
     # vectors): the anchored correspondences see the offset and the first step removes most of it (median error < 5 mm)
-    cfg = UpdateConfig(anchor="keyframe", scales_m=(1.0, 0.5), tau_obs="fixed", tau_min=8, tau_0=8, samples_per_block=4, refine_passes=1,
-                       significance=None)  # fmt: skip
+    cfg = UpdateConfig(
+        anchor="keyframe",
+        scales_m=(1.0, 0.5),
+        tau_obs="fixed",
+        tau_min=8,
+        tau_0=8,
+        samples_per_block=4,
+        refine_passes=1,
+        significance=None,
+    )
     g, truth = _anchored_plane(device, rng, cfg, 1, np.eye(3), np.zeros(3), lag=np.array([0.04, -0.02, 0.0]))
     err = np.linalg.norm(g.means_numpy() - truth, axis=1)
     assert np.median(err) < 5e-3, np.median(err)
@@ -283,9 +400,14 @@ def test_static_vote_holds_still_content_bit_for_bit(device, rng):
     rig = make_down_rig(4)
     g = plane_gaussians(20, device=device, rng=rng)
     m0 = g.means_numpy().copy()
-    cfg = UpdateConfig(anchor="keyframe", scales_m=(1.0, 0.5), tau_obs="fixed", tau_min=5, tau_0=5, static_vote=0.5, significance=None)
+    cfg = UpdateConfig(
+        anchor="keyframe", scales_m=(1.0, 0.5), tau_obs="fixed", tau_min=5, tau_0=5, static_vote=0.5, significance=None
+    )
     up = MotionUpdater(cfg, rig, device=device)
-    zero = [SimpleNamespace(dst=m.dst, src=m.dst.copy(), size=m.size) for m in plane_motion_vectors(rig, np.eye(3), np.zeros(3))]
+    zero = [
+        SimpleNamespace(dst=m.dst, src=m.dst.copy(), size=m.size)
+        for m in plane_motion_vectors(rig, np.eye(3), np.zeros(3))
+    ]
     for _ in range(3):
         st = up.step(g, zero)
     assert sum(st.valid_voxels) > 0 and sum(st.moving_voxels) == 0
@@ -314,8 +436,18 @@ def test_smooth_block_motion_matches_twin(device, rng):
     dst, src, size, cam = _concat(motions)
     mv, cov = ref.fill_block_motion_reference(dst, src, size, cam, C, H, W)
     out = wp.zeros((C, H, W), dtype=wp.vec2, device=device)
-    wp.launch(ka_.smooth_block_motion, dim=(C, H, W), inputs=[wp.array(mv.astype(np.float32), dtype=wp.vec2, device=device),
-              wp.array(cov.astype(np.int32), dtype=wp.int32, device=device), 8, 1.0], outputs=[out], device=device)  # fmt: skip
+    wp.launch(
+        ka_.smooth_block_motion,
+        dim=(C, H, W),
+        inputs=[
+            wp.array(mv.astype(np.float32), dtype=wp.vec2, device=device),
+            wp.array(cov.astype(np.int32), dtype=wp.int32, device=device),
+            8,
+            1.0,
+        ],
+        outputs=[out],
+        device=device,
+    )
     want = ref.smooth_block_motion_reference(mv, cov, 8, 1.0)
     np.testing.assert_allclose(out.numpy().reshape(C, H, W, 2), want, atol=1e-5)
 
@@ -337,9 +469,26 @@ def test_gaussian_votes_and_corrections_match_twin(device, rng):
     num = wp.array([P], dtype=wp.int32, device=d)
     gid_w = wp.array(gid, dtype=wp.int32, device=d)
     kept_w = wp.array(kept, dtype=wp.int32, device=d)
-    wp.launch(kat.count_gaussian_votes, dim=P + 3, inputs=[gid_w, kept_w, wp.array(still, dtype=wp.int32, device=d), wp.array(home, dtype=wp.int32, device=d),
-              num], outputs=[obs, st, hm], device=d)  # fmt: skip
-    wp.launch(kat.classify_gaussians, dim=N, inputs=[obs, st, hm, 0.3, 1], outputs=[wp.zeros(N, dtype=wp.int32, device=d), state], device=d)
+    wp.launch(
+        kat.count_gaussian_votes,
+        dim=P + 3,
+        inputs=[
+            gid_w,
+            kept_w,
+            wp.array(still, dtype=wp.int32, device=d),
+            wp.array(home, dtype=wp.int32, device=d),
+            num,
+        ],
+        outputs=[obs, st, hm],
+        device=d,
+    )
+    wp.launch(
+        kat.classify_gaussians,
+        dim=N,
+        inputs=[obs, st, hm, 0.3, 1],
+        outputs=[wp.zeros(N, dtype=wp.int32, device=d), state],
+        device=d,
+    )
     o_r, s_r, h_r, state_r = ref.gaussian_votes_reference(gid, kept, still, home, N, 0.3)
     np.testing.assert_array_equal(hm.numpy(), h_r)
     assert {1, 2, 3} <= set(state_r.tolist())
@@ -353,8 +502,15 @@ def test_gaussian_votes_and_corrections_match_twin(device, rng):
     key_quats = rng.normal(size=(N, 4)).astype(np.float32)
     key_quats /= np.linalg.norm(key_quats, axis=1, keepdims=True)
     means = (key_means + rng.normal(0, 0.05, (N, 3))).astype(np.float32)
-    quats = np.array([ref.quat_multiply_reference(ref.quat_from_rotation_reference(rigid(rng.uniform(-0.2, 0.2), axis=rng.normal(size=3))[0]), q)
-                      for q in key_quats], np.float32)  # fmt: skip
+    quats = np.array(
+        [
+            ref.quat_multiply_reference(
+                ref.quat_from_rotation_reference(rigid(rng.uniform(-0.2, 0.2), axis=rng.normal(size=3))[0]), q
+            )
+            for q in key_quats
+        ],
+        np.float32,
+    )
     pk = key_means[np.maximum(gid, 0)] + rng.normal(0, 0.02, (P, 3))
     pd = rng.normal(0, 0.5, (P, 3))
     moved = (rng.random(N) < 0.7).astype(np.int32)
@@ -363,18 +519,39 @@ def test_gaussian_votes_and_corrections_match_twin(device, rng):
     means_w = wp.array(means, dtype=wp.vec3, device=d)
     quats_w = wp.array(quats, dtype=wp.vec4, device=d)
     moved_w = wp.array(moved, dtype=wp.int32, device=d)
-    wp.launch(kat.accumulate_gaussian_residuals, dim=P, inputs=[wp.array(pk, dtype=wp.vec3d, device=d), wp.array(pd, dtype=wp.vec3d, device=d),
-              wp.array(cams, dtype=wp.int32, device=d), gid_w, kept_w, num, wp.array(key_means, dtype=wp.vec3, device=d),
-              wp.array(key_quats, dtype=wp.vec4, device=d), means_w, quats_w, moved_w, wp.array(rig.centers, dtype=wp.vec3d, device=d), 0.05],
-              outputs=[A, b], device=d)  # fmt: skip
+    wp.launch(
+        kat.accumulate_gaussian_residuals,
+        dim=P,
+        inputs=[
+            wp.array(pk, dtype=wp.vec3d, device=d),
+            wp.array(pd, dtype=wp.vec3d, device=d),
+            wp.array(cams, dtype=wp.int32, device=d),
+            gid_w,
+            kept_w,
+            num,
+            wp.array(key_means, dtype=wp.vec3, device=d),
+            wp.array(key_quats, dtype=wp.vec4, device=d),
+            means_w,
+            quats_w,
+            moved_w,
+            wp.array(rig.centers, dtype=wp.vec3d, device=d),
+            0.05,
+        ],
+        outputs=[A, b],
+        device=d,
+    )
     n_corr = wp.zeros(1, dtype=wp.int32, device=d)
-    wp.launch(kat.apply_gaussian_corrections, dim=N, inputs=[A, b, moved_w, 3.0, 0.1], outputs=[means_w, n_corr], device=d)
-    want = ref.gaussian_corrections_reference(pk, pd, cams, gid, kept, key_means, key_quats, means, quats, moved, rig.centers, 0.05, 3.0, 0.1)
+    wp.launch(
+        kat.apply_gaussian_corrections, dim=N, inputs=[A, b, moved_w, 3.0, 0.1], outputs=[means_w, n_corr], device=d
+    )
+    want = ref.gaussian_corrections_reference(
+        pk, pd, cams, gid, kept, key_means, key_quats, means, quats, moved, rig.centers, 0.05, 3.0, 0.1
+    )
     np.testing.assert_allclose(means_w.numpy(), want, atol=1e-6)
     assert 0 < int(n_corr.numpy()[0]) <= moved.sum()
 
 
-def _half_moving_plane_step(device, rng, cfg, t=np.array([0.03, 0.0, 0.0]), edge=0.5, noise_px=0.3):
+def _half_moving_plane_step(device, rng, cfg, t=np.array([0.03, 0.0, 0.0]), edge=0.5, noise_px=0.3):  # noqa: B008 - read-only
     """One anchored step of the plane whose part x > ``edge`` slides by ``t`` while the rest stays, block vectors with
     ``noise_px`` of noise. Returns (state per Gaussian or None, means before, after, mask of the moving part)."""
     from tests.test_motion import plane_hits, project
@@ -397,13 +574,27 @@ def _half_moving_plane_step(device, rng, cfg, t=np.array([0.03, 0.0, 0.0]), edge
 
 
 def test_per_gaussian_votes_hold_static_content_and_track_the_moving_part(device, rng):
-    # a plane whose quarter x > 0.5 slides 3 cm, vectors with 0.1 px noise, two scales (the coarse voxel spans the plane):
+    # a plane whose quarter x > 0.5 slides 3 cm, vectors with 0.1 px noise, two scales (the coarse voxel spans the
+    # plane):
     # with per-Gaussian votes and the "own" rule the Gaussians observed still are held bit for bit, fewer static
     # Gaussians move than with the voxel vote alone, and the moving quarter's median error is under 45 % of its motion
-    base = dict(anchor="keyframe", scales_m=(2.0, 0.25), tau_obs="fixed", tau_min=6, tau_0=6, samples_per_block=4, significance=None, static_vote=0.5)
+    base = dict(
+        anchor="keyframe",
+        scales_m=(2.0, 0.25),
+        tau_obs="fixed",
+        tau_min=6,
+        tau_0=6,
+        samples_per_block=4,
+        significance=None,
+        static_vote=0.5,
+    )
     t = np.array([0.03, 0.0, 0.0])
-    state, m0, own, right = _half_moving_plane_step(device, rng, UpdateConfig(**base, static_vote_by="gaussian", rule="own"), t, noise_px=0.1)
-    _, _, vox, _ = _half_moving_plane_step(device, rng, UpdateConfig(**base, static_vote_by="voxel", rule="fr"), t, noise_px=0.1)
+    state, m0, own, right = _half_moving_plane_step(
+        device, rng, UpdateConfig(**base, static_vote_by="gaussian", rule="own"), t, noise_px=0.1
+    )
+    _, _, vox, _ = _half_moving_plane_step(
+        device, rng, UpdateConfig(**base, static_vote_by="voxel", rule="fr"), t, noise_px=0.1
+    )
     held = (state == 1) | (state == 3)
     assert np.all(own[held] == m0[held]) and held.sum() > 100
     moved_static = lambda m: np.mean(np.any(m[~right] != m0[~right], axis=1))  # noqa: E731

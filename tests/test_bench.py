@@ -25,8 +25,15 @@ def _metrics_dict(T=6):
             "motion_error_mm": [0.0] + [1.0] * (T - 1),
             "ms": {"decode": [1.0] * T, "render": [2.0] * T, "end_to_end": [3.0] * T},
             "skipped_frames": [2] if name == "codec" else [],
-            "summary": {"psnr_mean_p": 29.0, "psnr_last": float(base[-1]), "delta_psnr_last_vs_static": gain * (T - 1), "oracle_gain_share_last": gain / 0.4,
-                        "psnr_end_gop": float(base[-1]), "delta_psnr_end_gop_vs_static": gain * (T - 1), "oracle_gain_share_end_gop": gain / 0.4},
+            "summary": {
+                "psnr_mean_p": 29.0,
+                "psnr_last": float(base[-1]),
+                "delta_psnr_last_vs_static": gain * (T - 1),
+                "oracle_gain_share_last": gain / 0.4,
+                "psnr_end_gop": float(base[-1]),
+                "delta_psnr_end_gop_vs_static": gain * (T - 1),
+                "oracle_gain_share_end_gop": gain / 0.4,
+            },
         }
     methods["codec"]["psnr"][3] = None  # a frame without reference shows as a gap, not a crash
     return {"frames": T, "kinds": kinds, "frame_indices": list(range(T)), "methods": methods, "dataset": "unit"}
@@ -53,7 +60,10 @@ def test_pareto_front_and_plot(tmp_path):
     q = [20.0, 22.0, 19.0, 22.5, 30.0]
     # 11 ms / 19 dB is dominated by 10 ms / 20 dB; NaN never on the front
     assert viz.pareto_front(ms, q) == [0, 1, 3]
-    rows = [{"label": f"r{i}", "end_to_end_ms": a, "psnr": b, "group": "preset"} for i, (a, b) in enumerate(zip(ms[:4], q[:4]))]
+    rows = [
+        {"label": f"r{i}", "end_to_end_ms": a, "psnr": b, "group": "preset"}
+        for i, (a, b) in enumerate(zip(ms[:4], q[:4]))
+    ]
     fig = viz.plot_pareto({"rows": rows, "scene": "unit"})
     path = tmp_path / "p.png"
     viz.save_figure(fig, path)
@@ -120,8 +130,12 @@ def test_quick_bench_smoke(tmp_path, monkeypatch, capsys):
     assert {"static", "oracle", "light", "medium"} <= set(rows) and any(k.startswith("flow") for k in rows)
     assert rows["static"]["delta_psnr"] == pytest.approx(0.0) and rows["oracle"]["oracle_share"] == pytest.approx(1.0)
     assert rows["oracle"]["motion_error_mm"] == pytest.approx(0.0, abs=1e-3)
-    assert rows["oracle"]["displacement_recovered"] == pytest.approx(1.0) and rows["static"]["displacement_recovered"] == pytest.approx(0.0)
-    assert rows["static"]["motion_error_kinds_mm"]["static"] == pytest.approx(0.0, abs=1e-6)  # the frozen keyframe: no drift
+    assert rows["oracle"]["displacement_recovered"] == pytest.approx(1.0) and rows["static"][
+        "displacement_recovered"
+    ] == pytest.approx(0.0)
+    assert rows["static"]["motion_error_kinds_mm"]["static"] == pytest.approx(
+        0.0, abs=1e-6
+    )  # the frozen keyframe: no drift
     for name in ("light", "medium"):
         r = rows[name]
         assert set(r["ms"]) >= {"decode", "depth", "lift", "voxels", "kabsch", "update", "render", "end_to_end"}
@@ -137,7 +151,11 @@ def test_quick_bench_smoke(tmp_path, monkeypatch, capsys):
 def test_bench_refuses_unknown_names(capsys):
     from codgs_warp.bench import main
 
-    for argv, what in ((["--quick", "--sweep", "colour"], "unknown sweep knob"), (["--quick", "--presets", "ultra"], "unknown preset"), (["--scene", "moon"], "unknown scene")):
+    for argv, what in (
+        (["--quick", "--sweep", "colour"], "unknown sweep knob"),
+        (["--quick", "--presets", "ultra"], "unknown preset"),
+        (["--scene", "moon"], "unknown scene"),
+    ):
         assert main(argv) == 2
         assert what in capsys.readouterr().err
 

@@ -38,10 +38,40 @@ rb = _load_render_bench()
 
 # gsplat 1.5.3's rasterization(): every parameter name (from its signature)
 GSPLAT_PARAMS = {
-    "means", "quats", "scales", "opacities", "colors", "viewmats", "Ks", "width", "height", "near_plane", "far_plane",
-    "radius_clip", "eps2d", "sh_degree", "packed", "tile_size", "backgrounds", "render_mode", "sparse_grad", "absgrad",
-    "rasterize_mode", "channel_chunk", "distributed", "camera_model", "segmented", "covars", "with_ut", "with_eval3d",
-    "radial_coeffs", "tangential_coeffs", "thin_prism_coeffs", "ftheta_coeffs", "rolling_shutter", "viewmats_rs",
+    "means",
+    "quats",
+    "scales",
+    "opacities",
+    "colors",
+    "viewmats",
+    "Ks",
+    "width",
+    "height",
+    "near_plane",
+    "far_plane",
+    "radius_clip",
+    "eps2d",
+    "sh_degree",
+    "packed",
+    "tile_size",
+    "backgrounds",
+    "render_mode",
+    "sparse_grad",
+    "absgrad",
+    "rasterize_mode",
+    "channel_chunk",
+    "distributed",
+    "camera_model",
+    "segmented",
+    "covars",
+    "with_ut",
+    "with_eval3d",
+    "radial_coeffs",
+    "tangential_coeffs",
+    "thin_prism_coeffs",
+    "ftheta_coeffs",
+    "rolling_shutter",
+    "viewmats_rs",
 }
 
 
@@ -74,7 +104,12 @@ class FakeGsplat:
             sh = np.zeros((N, 1, 3), np.float32)
             assert kw["render_mode"] in ("D", "ED"), "post-activation colours are not what this benchmark passes"
         else:
-            assert colors.ndim == 3 and colors.shape[0] == N and colors.shape[2] == 3 and (sh_degree + 1) ** 2 <= colors.shape[1]
+            assert (
+                colors.ndim == 3
+                and colors.shape[0] == N
+                and colors.shape[2] == 3
+                and (sh_degree + 1) ** 2 <= colors.shape[1]
+            )
             sh = colors
         g = Gaussians.from_arrays(means=means, quats=quats, scales=scales, opacities=opac, sh=sh, device="cpu")
         rig = CameraRig.from_arrays(Ks=Ks, viewmats=viewmats, width=kw["width"], height=kw["height"])
@@ -111,7 +146,9 @@ def test_gsplat_arrays_are_gsplats_conventions(scene):
         np.testing.assert_allclose(a["viewmats"], rig.viewmats.astype(np.float32))
         assert a["colors"].shape == ((g.count, 1) if mode == "depth" else (g.count, 16, 3))
     kw = rb.gsplat_kwargs(a, rig, "rgb+depth", near=0.02, packed=False, sh_degree=3)
-    assert set(kw) <= GSPLAT_PARAMS and kw["render_mode"] == "RGB+ED" and kw["near_plane"] == 0.02 and kw["sh_degree"] == 3
+    assert (
+        set(kw) <= GSPLAT_PARAMS and kw["render_mode"] == "RGB+ED" and kw["near_plane"] == 0.02 and kw["sh_degree"] == 3
+    )
     assert rb.gsplat_kwargs(a, rig, "depth", near=0.01, packed=True, sh_degree=3)["sh_degree"] is None
     with pytest.raises(ValueError, match="depth\\+id"):
         rb.gsplat_arrays(g, rig, "depth+id")
@@ -209,7 +246,10 @@ def test_main_with_gsplat_writes_ratios_and_stops_after_an_error(tmp_path, monke
     monkeypatch.setattr(rb, "gsplat_unavailable", lambda device: None)
     monkeypatch.setattr(rb, "torch_side", lambda: _side(FakeGsplat()))
     out = tmp_path / "render.json"
-    assert rb.main(["--device", "cpu", "--quick", "--gsplat", "--only", "panoptic_rgb4", "--no-graph", "--json", str(out)]) == 0
+    assert (
+        rb.main(["--device", "cpu", "--quick", "--gsplat", "--only", "panoptic_rgb4", "--no-graph", "--json", str(out)])
+        == 0
+    )
     doc = json.loads(out.read_text())
     assert doc["complete"] and doc["gsplat"]["ran"] and doc["gsplat"]["agree"] == {"panoptic_rgb4": True}
     r = doc["results"][0]["gsplat"]
@@ -221,8 +261,22 @@ def test_main_with_gsplat_writes_ratios_and_stops_after_an_error(tmp_path, monke
             raise RuntimeError("Error building extension 'gsplat_cuda'")
 
     monkeypatch.setattr(rb, "torch_side", lambda: _side(Broken()))
-    assert rb.main(["--device", "cpu", "--quick", "--gsplat", "--only", "panoptic_rgb4,panoptic_rgbdepth27", "--no-graph",
-                    "--json", str(out)]) == 0
+    assert (
+        rb.main(
+            [
+                "--device",
+                "cpu",
+                "--quick",
+                "--gsplat",
+                "--only",
+                "panoptic_rgb4,panoptic_rgbdepth27",
+                "--no-graph",
+                "--json",
+                str(out),
+            ]
+        )
+        == 0
+    )
     doc = json.loads(out.read_text())
     first, second = doc["results"]
     assert "gsplat_cuda" in first["gsplat"]["error"] and "gsplat" not in second

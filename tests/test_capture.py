@@ -54,8 +54,15 @@ def _frames(path):
 
 
 def _listing(root):
-    return sorted((os.path.relpath(os.path.join(d, f), root), os.path.getsize(os.path.join(d, f)), os.stat(os.path.join(d, f)).st_mtime_ns)
-                  for d, _, fs in os.walk(root) for f in fs)
+    return sorted(
+        (
+            os.path.relpath(os.path.join(d, f), root),
+            os.path.getsize(os.path.join(d, f)),
+            os.stat(os.path.join(d, f)).st_mtime_ns,
+        )
+        for d, _, fs in os.walk(root)
+        for f in fs
+    )
 
 
 @pytest.fixture(scope="module")
@@ -104,11 +111,28 @@ def test_colmap_capture_with_bframes_streams_and_reports_the_held_out_camera(bfr
     from codgs_warp.io import user_cache_dir
 
     bframe_capture = bframe_capture_form
-    assert os.path.isfile(bframe_capture / "sparse" / "0" / ("cameras.txt" if "txt" in bframe_capture.name else "cameras.bin"))
+    assert os.path.isfile(
+        bframe_capture / "sparse" / "0" / ("cameras.txt" if "txt" in bframe_capture.name else "cameras.bin")
+    )
     before = _listing(bframe_capture)
     out = tmp_path / "run"
-    rc, stdout, err = _cli(["run", bframe_capture, "--keyframes", bframe_capture / "model", "--test-cameras", "cam00", "--device", "cpu",
-                            "--baselines", "static", "--out", out], capsys)
+    rc, stdout, err = _cli(
+        [
+            "run",
+            bframe_capture,
+            "--keyframes",
+            bframe_capture / "model",
+            "--test-cameras",
+            "cam00",
+            "--device",
+            "cpu",
+            "--baselines",
+            "static",
+            "--out",
+            out,
+        ],
+        capsys,
+    )
     assert rc == 0, err
     # the one-line notice: what was done, why, where it is kept (the user cache, not the capture folder)
     notice = [line for line in err.splitlines() if "re-encoded once to low-delay H.264" in line]
@@ -117,12 +141,20 @@ def test_colmap_capture_with_bframes_streams_and_reports_the_held_out_camera(bfr
     assert _listing(bframe_capture) == before  # nothing written into the capture: a read-only folder works
     m = json.loads((out / "metrics.json").read_text())
     assert m["layout"] == "colmap" and m["frames"] == FRAMES and m["test_cameras"] == 1 and m["train_cameras"] == 5
-    assert m["alignment"]["ok"] and m["alignment"]["psnr"] > 28 and m["alignment"]["cameras"] == ["cam01", "cam02", "cam03", "cam04", "cam05"]
+    assert (
+        m["alignment"]["ok"]
+        and m["alignment"]["psnr"] > 28
+        and m["alignment"]["cameras"] == ["cam01", "cam02", "cam03", "cam04", "cam05"]
+    )
     assert "INRIA output" in m["keyframe_source"] and "iteration_30000" in m["keyframe_source"]
     psnr = m["methods"]["codec"]["psnr"]
     assert all(p is not None and p > 25 for p in psnr)  # against cam00's decoded original frames
     assert all(s is not None and 0.5 < s <= 1 for s in m["methods"]["codec"]["ssim"])
-    assert "alignment check: keyframe vs decoded frame 0" in stdout and "(ok: threshold " in stdout and "best wrong camera" in stdout
+    assert (
+        "alignment check: keyframe vs decoded frame 0" in stdout
+        and "(ok: threshold " in stdout
+        and "best wrong camera" in stdout
+    )
     # the streams that ran are low delay and live in the cache; a second open reuses them (no re-encode)
     from codgs_warp.io import open_dataset
 
@@ -142,8 +174,24 @@ def test_binary_and_text_models_give_the_same_rig(export_colmap, tmp_path, capsy
     from codgs_warp.io import detect_layout, open_dataset
 
     txt = tmp_path / "txt"
-    rc, _, err = _cli(["synth", txt, "--layout", "colmap", "--colmap-format", "txt", "--camera-model", "SIMPLE_PINHOLE",
-                       "--frames", 2, "--device", "cpu", "--quiet"], capsys)
+    rc, _, err = _cli(
+        [
+            "synth",
+            txt,
+            "--layout",
+            "colmap",
+            "--colmap-format",
+            "txt",
+            "--camera-model",
+            "SIMPLE_PINHOLE",
+            "--frames",
+            2,
+            "--device",
+            "cpu",
+            "--quiet",
+        ],
+        capsys,
+    )
     assert rc == 0, err
     assert sorted(os.listdir(txt / "sparse" / "0")) == ["cameras.txt", "images.txt", "points3D.txt"]
     assert "SIMPLE_PINHOLE" in (txt / "sparse" / "0" / "cameras.txt").read_text()
@@ -171,7 +219,10 @@ def test_test_cameras_by_name_or_index(export_colmap):
 
     ds = open_dataset(export_colmap, test_cameras=["2", "cam04"], progress=False)
     assert ds.test.names == ("cam02", "cam04") and ds.train.names == ("cam00", "cam01", "cam03", "cam05")
-    with pytest.raises(ValueError, match=r"test camera\(s\) \['cam9'\] are neither a camera name nor an index 0..5 \(cameras: cam00, cam01"):
+    with pytest.raises(
+        ValueError,
+        match=r"test camera\(s\) \['cam9'\] are neither a camera name nor an index 0..5 \(cameras: cam00, cam01",
+    ):
         open_dataset(export_colmap, test_cameras=["cam9"])
     with pytest.raises(ValueError, match="every camera .6. is a test camera"):
         open_dataset(export_colmap, test_cameras=[str(i) for i in range(6)])
@@ -203,8 +254,15 @@ def test_videos_and_images_that_do_not_pair_up(export_colmap, tmp_path):
     with pytest.warns(UserWarning) as rec:
         ds2 = open_dataset(cap, progress=False)
     msgs = [str(w.message) for w in rec]
-    assert any(re.search(r"5 video\(s\) match several COLMAP images \(cam00/000000.png and cam00/000001.png -> cam00.mp4; .*\); each camera is "
-                         r"calibrated by its first image by name", m) for m in msgs), msgs
+    assert any(
+        re.search(
+            r"5 video\(s\) match several COLMAP images \(cam00/000000.png and cam00/000001.png -> cam00.mp4; .*\); "
+            r"each camera is "
+            r"calibrated by its first image by name",
+            m,
+        )
+        for m in msgs
+    ), msgs
     np.testing.assert_allclose(ds2.train.viewmats, ds.train.viewmats)
     shutil.rmtree(cap / "videos")
     os.makedirs(cap / "videos")
@@ -245,7 +303,9 @@ def test_distorted_cameras_are_undistorted_once(export_colmap, tmp_path, model, 
     originals = {}
     for cid, c in list(m.cameras.items()):
         fx, fy, cx, cy = c.params
-        params = (fx, cx, cy, *extra) if model == "SIMPLE_RADIAL" else (fx, fy, cx, cy, *extra)  # the tiny rig has fx = fy
+        params = (
+            (fx, cx, cy, *extra) if model == "SIMPLE_RADIAL" else (fx, fy, cx, cy, *extra)
+        )  # the tiny rig has fx = fy
         m.cameras[cid] = ColmapCamera(cid, model, c.width, c.height, params)
     write_model(cap / "sparse" / "0", m)
     for im in m.images.values():
@@ -258,7 +318,9 @@ def test_distorted_cameras_are_undistorted_once(export_colmap, tmp_path, model, 
         _bframes(v, [_distort_frame(f, cam.K, dist) for f in frames], size=(320, 192) if name == "cam02" else None)
     notes = []
     ds = open_dataset(cap, progress=False, notify=notes.append)
-    assert any("are undistorted once to the pinhole camera of the same fx, fy, cx, cy" in n and model in n for n in notes)
+    assert any(
+        "are undistorted once to the pinhole camera of the same fx, fy, cx, cy" in n and model in n for n in notes
+    )
     vids = ds.train_videos
     assert any("re-encoded once" in n and "undistorted" in n and "resized 320x192 -> 160x96" in n for n in notes)
     g = Gaussians.load_ply(str(cap / "model" / "point_cloud" / "iteration_30000" / "point_cloud.ply"), device="cpu")
@@ -281,7 +343,10 @@ def test_models_that_cannot_be_undistorted_are_refused(export_colmap, tmp_path):
     c = m.cameras[3]
     m.cameras[3] = ColmapCamera(3, "OPENCV_FISHEYE", c.width, c.height, (*c.params, 0.1, 0.0, 0.0, 0.0))
     write_model(cap / "sparse" / "0", m)
-    with pytest.raises(ValueError, match=r"camera 3: COLMAP model OPENCV_FISHEYE is not supported: .*image_undistorter.* \(image cam02.png\)"):
+    with pytest.raises(
+        ValueError,
+        match=r"camera 3: COLMAP model OPENCV_FISHEYE is not supported: .*image_undistorter.* \(image cam02.png\)",
+    ):
         open_dataset(cap)
     m.cameras[3] = ColmapCamera(3, "PINHOLE", 200, 100, c.params)
     write_model(cap / "sparse" / "0", m)
@@ -289,7 +354,11 @@ def test_models_that_cannot_be_undistorted_are_refused(export_colmap, tmp_path):
         open_dataset(cap)
     m.cameras = {k: ColmapCamera(k, "PINHOLE", 200, 96, v.params) for k, v in m.cameras.items()}
     write_model(cap / "sparse" / "0", m)
-    with pytest.raises(ValueError, match=r"cam00.mp4: video is 160x96 but COLMAP camera 1 \(image cam00.png\) is 200x96: not the same aspect ratio"):
+    with pytest.raises(
+        ValueError,
+        match=r"cam00.mp4: video is 160x96 but COLMAP camera 1 \(image cam00.png\) is 200x96: "
+        r"not the same aspect ratio",
+    ):
         open_dataset(cap)
 
 
@@ -302,12 +371,45 @@ def test_gop_option_sets_the_i_frames_of_the_re_encode(bframe_capture, tmp_path,
     ds = open_dataset(bframe_capture, gop=3, progress=False)
     assert check_low_delay(ds.train_videos[0]).i_frames == [0, 3]
     out = tmp_path / "run"
-    rc, _, err = _cli(["run", bframe_capture, "--keyframes", bframe_capture / "model", "--gop", 3, "--device", "cpu", "--baselines", "none",
-                       "--no-video", "--out", out], capsys)
+    rc, _, err = _cli(
+        [
+            "run",
+            bframe_capture,
+            "--keyframes",
+            bframe_capture / "model",
+            "--gop",
+            3,
+            "--device",
+            "cpu",
+            "--baselines",
+            "none",
+            "--no-video",
+            "--out",
+            out,
+        ],
+        capsys,
+    )
     assert rc == 2 and "frame 3 is an I-frame but has no keyframe" in err and "--propagate" in err and "--gop" in err
     assert json.loads((out / "metrics.json").read_text())["frames"] == 3  # frames 0-2 kept
-    rc, _, err = _cli(["run", bframe_capture, "--keyframes", bframe_capture / "model", "--gop", 3, "--propagate", "--device", "cpu",
-                       "--baselines", "none", "--no-video", "--out", out], capsys)
+    rc, _, err = _cli(
+        [
+            "run",
+            bframe_capture,
+            "--keyframes",
+            bframe_capture / "model",
+            "--gop",
+            3,
+            "--propagate",
+            "--device",
+            "cpu",
+            "--baselines",
+            "none",
+            "--no-video",
+            "--out",
+            out,
+        ],
+        capsys,
+    )
     assert rc == 0, err
     m = json.loads((out / "metrics.json").read_text())
     assert m["kinds"] == ["I", "P", "P", "I", "P"] and m["keyframes_used"] == [0]
@@ -333,7 +435,11 @@ def test_keyframe_sources(export_colmap, tmp_path):
     half.save_ply(str(inria / "point_cloud" / "iteration_7000" / "point_cloud.ply"))
     (inria / "point_cloud" / "iteration_100000").mkdir()  # an iteration folder without a PLY does not count
     src = open_keyframes(inria)
-    assert src.kind == "inria" and src.path.endswith(os.path.join("iteration_30000", "point_cloud.ply")) and src.indices == [0]
+    assert (
+        src.kind == "inria"
+        and src.path.endswith(os.path.join("iteration_30000", "point_cloud.ply"))
+        and src.indices == [0]
+    )
     assert sorted(src.cameras) == ["cam01", "cam02", "cam03", "cam04", "cam05"]
     np.testing.assert_array_equal(src.load(0, "cpu").means_numpy(), g.means_numpy())
     assert src.load(1, "cpu") is None
@@ -363,7 +469,10 @@ def test_keyframe_sources(export_colmap, tmp_path):
     stray = tmp_path / "stray"
     stray.mkdir()
     shutil.copy(ply, stray / "scene.ply")
-    with pytest.raises(ValueError, match=r"holds no keyframe \(it has scene.ply: name the file itself .*\); give .*INRIA 3DGS output folder"):
+    with pytest.raises(
+        ValueError,
+        match=r"holds no keyframe \(it has scene.ply: name the file itself .*\); give .*INRIA 3DGS output folder",
+    ):
         open_keyframes(stray)
     (tmp_path / "notes.txt").write_text("x")
     with pytest.raises(ValueError, match="not a keyframe file"):
@@ -380,16 +489,27 @@ def test_panoptic_export_streams_with_params_beside_the_data(tmp_path, capsys):
     assert sorted(os.listdir(out)) == ["export.json", "ims", "model", "test_meta.json", "train_meta.json"]
     run = tmp_path / "run"
     rc, _, err = _cli(["run", out, "--device", "cpu", "--no-video", "--out", run], capsys)
-    assert rc == 2 and "no keyframe for frame 0" in err and "params.npz" in err and "INRIA 3DGS output folder" in err and "--keyframes PATH" in err
+    assert (
+        rc == 2
+        and "no keyframe for frame 0" in err
+        and "params.npz" in err
+        and "INRIA 3DGS output folder" in err
+        and "--keyframes PATH" in err
+    )
     assert not run.exists()  # no empty output folder left behind
-    rc, stdout, err = _cli(["run", out, "--keyframes", out / "model" / "params.npz", "--device", "cpu", "--no-video", "--out", run], capsys)
+    rc, stdout, err = _cli(
+        ["run", out, "--keyframes", out / "model" / "params.npz", "--device", "cpu", "--no-video", "--out", run], capsys
+    )
     assert rc == 0, err
     m = json.loads((run / "metrics.json").read_text())
     assert m["layout"] == "panoptic" and m["alignment"]["ok"] and "Dynamic 3D Gaussians" in m["keyframe_source"]
     assert all(p > 25 for p in m["methods"]["codec"]["psnr"])
     with pytest.raises(SystemExit):
         _cli(["run", out, "--test-cameras"], capsys)  # argparse: the option needs a value
-    rc, _, err = _cli(["run", out, "--test-cameras", "0", "--keyframes", out / "model", "--device", "cpu", "--out", tmp_path / "r2"], capsys)
+    rc, _, err = _cli(
+        ["run", out, "--test-cameras", "0", "--keyframes", out / "model", "--device", "cpu", "--out", tmp_path / "r2"],
+        capsys,
+    )
     assert rc == 2 and "--test-cameras: the panoptic layout fixes its held-out cameras" in err
 
 
@@ -400,8 +520,26 @@ def test_n3dv_export_streams_with_an_inria_keyframe(tmp_path, capsys):
     cmd = json.loads((out / "export.json").read_text())["command"]
     assert cmd.endswith("--test-cameras cam00 --downsample 1")
     run = tmp_path / "run"
-    rc, stdout, err = _cli(["run", out, "--keyframes", out / "model", "--test-cameras", "0", "--downsample", 1, "--device", "cpu",
-                            "--baselines", "static", "--no-video", "--out", run], capsys)
+    rc, stdout, err = _cli(
+        [
+            "run",
+            out,
+            "--keyframes",
+            out / "model",
+            "--test-cameras",
+            "0",
+            "--downsample",
+            1,
+            "--device",
+            "cpu",
+            "--baselines",
+            "static",
+            "--no-video",
+            "--out",
+            run,
+        ],
+        capsys,
+    )
     assert rc == 0, err
     m = json.loads((run / "metrics.json").read_text())
     assert m["layout"] == "n3dv" and m["resolution"] == [160, 96] and m["alignment"]["ok"]
@@ -427,8 +565,15 @@ def _moved(g, R=None, t=(0.0, 0.0, 0.0)):
     q = g.quats_numpy().astype(np.float64)
     w1, x1, y1, z1 = qr
     w2, x2, y2, z2 = q.T
-    qn = np.stack([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-                   w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2], -1)
+    qn = np.stack(
+        [
+            w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+        ],
+        -1,
+    )
     out.quats.assign(wp.array(qn.astype(np.float32), dtype=wp.vec4, device=g.device))
     return out
 
@@ -445,27 +590,76 @@ def test_a_keyframe_in_the_wrong_frame_is_caught(export_colmap, tmp_path, capsys
 
     ply = export_colmap / "model" / "point_cloud" / "iteration_30000" / "point_cloud.ply"
     g = Gaussians.load_ply(str(ply), device="cpu")
-    bad = _moved(g, t=(0.5, 0.0, 0.0)) if how == "translated" else _moved(g, R=axis_angle_matrix([0.0, 0.0, 1.0], np.deg2rad(15.0)))
+    bad = (
+        _moved(g, t=(0.5, 0.0, 0.0))
+        if how == "translated"
+        else _moved(g, R=axis_angle_matrix([0.0, 0.0, 1.0], np.deg2rad(15.0)))
+    )
     from codgs_warp.io import open_dataset
 
     ds = open_dataset(export_colmap, progress=False)
     kdir = write_inria_output(tmp_path / "model", bad, ds.train)
     from codgs_warp.stream import StreamController
 
-    with pytest.raises(ValueError, match=r"alignment check failed: .* \((\d+\.\d) dB PSNR, mean over 5 cameras; 5 fail: .*structure"
-                                         r".* Likely causes: \(1\) keyframe trained in another coordinate frame.*\(2\) wrong image scale"):
+    with pytest.raises(
+        ValueError,
+        match=r"alignment check failed: .* \((\d+\.\d) dB PSNR, mean over 5 cameras; 5 fail: .*structure"
+        r".* Likely causes: \(1\) keyframe trained in another coordinate frame.*\(2\) wrong image scale",
+    ):
         StreamController(ds, "light", device="cpu", keyframes=kdir, evaluate=False).run(2)
     ctl = StreamController(ds, "light", device="cpu", keyframes=kdir, evaluate=False, on_misalignment="warn")
-    with pytest.warns(UserWarning, match=r"alignment check failed: .* Likely causes: \(1\) keyframe trained in another coordinate frame"):
+    with pytest.warns(
+        UserWarning,
+        match=r"alignment check failed: .* Likely causes: \(1\) keyframe trained in another coordinate frame",
+    ):
         res = ctl.run(2)
     a = res.to_dict()["alignment"]
     assert a["ok"] is False and a["psnr"] < 20 and len(a["psnr_per_camera"]) == 5
     out = tmp_path / "run"
-    rc, stdout, err = _cli(["run", export_colmap, "--keyframes", kdir, "--device", "cpu", "--frames", 2, "--baselines", "none",
-                            "--no-video", "--out", out], capsys)
-    assert rc == 2 and "codgs-warp: error:" in err and "alignment check failed" in err and "--force" in err and not out.exists()
-    rc, stdout, err = _cli(["run", export_colmap, "--keyframes", kdir, "--device", "cpu", "--frames", 2, "--baselines", "none",
-                            "--no-video", "--out", out, "--force"], capsys)
+    rc, stdout, err = _cli(
+        [
+            "run",
+            export_colmap,
+            "--keyframes",
+            kdir,
+            "--device",
+            "cpu",
+            "--frames",
+            2,
+            "--baselines",
+            "none",
+            "--no-video",
+            "--out",
+            out,
+        ],
+        capsys,
+    )
+    assert (
+        rc == 2
+        and "codgs-warp: error:" in err
+        and "alignment check failed" in err
+        and "--force" in err
+        and not out.exists()
+    )
+    rc, stdout, err = _cli(
+        [
+            "run",
+            export_colmap,
+            "--keyframes",
+            kdir,
+            "--device",
+            "cpu",
+            "--frames",
+            2,
+            "--baselines",
+            "none",
+            "--no-video",
+            "--out",
+            out,
+            "--force",
+        ],
+        capsys,
+    )
     assert rc == 0 and "codgs-warp: warning:" in err and "alignment check failed" in err
     assert "alignment check FAILED" in stdout and "do not mean what they say" in stdout
     assert json.loads((out / "metrics.json").read_text())["alignment"]["ok"] is False
@@ -489,10 +683,15 @@ def test_alignment_diagnoses_swapped_videos_and_a_foreign_calibration(export_col
     swapped[[1, 3]] = swapped[[3, 1]]
     rep = check_alignment(g, ds.train, swapped, training_cameras=src.cameras)
     assert not rep.ok
-    assert rep.causes[0].startswith("wrong camera order: cam02's render matches the video of cam04") and "cam04's render matches the video of cam02" in rep.causes[0]
+    assert (
+        rep.causes[0].startswith("wrong camera order: cam02's render matches the video of cam04")
+        and "cam04's render matches the video of cam02" in rep.causes[0]
+    )
     far = {n: dict(c, center=c["center"] + [3.0, 0.0, 0.0]) for n, c in src.cameras.items()}
     rep = check_alignment(_moved(g, t=(3.0, 0.0, 0.0)), ds.train, imgs, training_cameras=far)
-    assert not rep.ok and any("cameras.json places the cameras up to 3 units from the calibration's" in c for c in rep.causes)
+    assert not rep.ok and any(
+        "cameras.json places the cameras up to 3 units from the calibration's" in c for c in rep.causes
+    )
     with pytest.raises(ValueError, match="alignment check: 4 frames"):
         check_alignment(g, ds.train, imgs[:4])
     assert isinstance(g, Gaussians)
@@ -534,7 +733,10 @@ def test_stream_problem_names_why_a_video_is_re_encoded(tmp_path):
     assert stream_problem(str(tmp_path / "ok.mp4"), frames=6, gop=None, check_cache=str(checks)) is None
     assert stream_problem(str(tmp_path / "ok.mp4"), frames=5, gop=None) == "has 6 frames, the capture streams 5"
     assert stream_problem(str(tmp_path / "gop2.mp4"), frames=6, gop=2) is None
-    assert stream_problem(str(tmp_path / "gop2.mp4"), frames=6, gop=None) == "has I-frames at [2, 4] (scene cuts or another GOP), expected only frame 0"
+    assert (
+        stream_problem(str(tmp_path / "gop2.mp4"), frames=6, gop=None)
+        == "has I-frames at [2, 4] (scene cuts or another GOP), expected only frame 0"
+    )
     assert stream_problem(str(tmp_path / "ok.mp4"), frames=6, gop=3) == "has I-frames at [0], expected every 3"
     _bframes(tmp_path / "b.mp4", fr)
     assert stream_problem(str(tmp_path / "b.mp4"), frames=6, gop=None) == "has B-frames"
@@ -544,4 +746,6 @@ def test_stream_problem_names_why_a_video_is_re_encoded(tmp_path):
 
     if "libx265" in av.codecs_available:
         _encode(tmp_path / "hevc.mp4", fr, codec="libx265", options={"x265-params": "log-level=none"})
-        assert stream_problem(str(tmp_path / "hevc.mp4"), frames=6, gop=None) == "codec hevc has no motion-vector export"
+        assert (
+            stream_problem(str(tmp_path / "hevc.mp4"), frames=6, gop=None) == "codec hevc has no motion-vector export"
+        )

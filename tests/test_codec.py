@@ -100,8 +100,14 @@ def test_encoder_writes_p_only_with_i_frames_where_asked(tmp_path, gop):
 
 def test_encoder_motion_search_knobs_and_refusals(tmp_path):
     frames = _frames(6)
-    s = encode_video(frames, tmp_path / "a.mp4", x264_params={"me": "umh", "subme": 9, "merange": 24}, crf=18,
-                     preset="faster", fps=25)
+    s = encode_video(
+        frames,
+        tmp_path / "a.mp4",
+        x264_params={"me": "umh", "subme": 9, "merange": 24},
+        crf=18,
+        preset="faster",
+        fps=25,
+    )
     assert "me=umh" in s.x264_params and "subme=9" in s.x264_params and "merange=24" in s.x264_params
     assert "bframes=0" in s.x264_params and "ref=1" in s.x264_params and "scenecut=0" in s.x264_params
     assert probe(tmp_path / "a.mp4").fps == 25.0
@@ -150,7 +156,10 @@ print(hashlib.sha1(open(sys.argv[1], "rb").read()).hexdigest())
 """
 
 
-@pytest.mark.skipif(not hasattr(os, "sched_setaffinity") or len(os.sched_getaffinity(0)) < 2, reason="needs 2+ CPU cores and sched_setaffinity")
+@pytest.mark.skipif(
+    not hasattr(os, "sched_setaffinity") or len(os.sched_getaffinity(0)) < 2,
+    reason="needs 2+ CPU cores and sched_setaffinity",
+)
 def test_encoder_bitstream_does_not_depend_on_the_core_count(tmp_path):
     # pins the default threads=1: x264's automatic thread count follows the cores it may use, and its motion search
     # (so every MV) changes with the thread count; at 640x360 one core and two cores gave different files before.
@@ -165,7 +174,13 @@ def test_encoder_bitstream_does_not_depend_on_the_core_count(tmp_path):
         def pin():
             os.sched_setaffinity(0, cpus)
 
-        r = subprocess.run([sys.executable, str(script), str(tmp_path / name)], capture_output=True, text=True, preexec_fn=pin, timeout=120)
+        r = subprocess.run(
+            [sys.executable, str(script), str(tmp_path / name)],
+            capture_output=True,
+            text=True,
+            preexec_fn=pin,
+            timeout=120,
+        )
         assert r.returncode == 0, r.stderr
         return r.stdout.strip()
 
@@ -265,8 +280,13 @@ def test_src_points_to_where_the_content_was_in_the_previous_decoded_frame(tmp_p
             block = b[y0 : y0 + h, x0 : x0 + w]
             for sign, acc in ((1.0, err_mc), (-1.0, err_flipped)):
                 M = np.float32([[1, 0, x0 + sign * mot[0]], [0, 1, y0 + sign * mot[1]]])
-                pred = cv2.warpAffine(a, M, (int(w), int(h)), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                                      borderMode=cv2.BORDER_REPLICATE)
+                pred = cv2.warpAffine(
+                    a,
+                    M,
+                    (int(w), int(h)),
+                    flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                    borderMode=cv2.BORDER_REPLICATE,
+                )
                 acc.append(np.abs(pred - block).mean())
         assert np.median(err_mc) < 0.5 * np.median(err_flipped)
         assert np.median(err_mc) < 4.0
@@ -274,10 +294,27 @@ def test_src_points_to_where_the_content_was_in_the_previous_decoded_frame(tmp_p
 
 def _ffmpeg_mv_records(rng, n):
     """Random AVMotionVector records in FFmpeg's memory layout (the dtype PyAV's to_ndarray gives)."""
-    dtype = np.dtype({"names": ["source", "w", "h", "src_x", "src_y", "dst_x", "dst_y", "flags", "motion_x",
-                                "motion_y", "motion_scale"],
-                      "formats": ["<i4", "u1", "u1", "<i2", "<i2", "<i2", "<i2", "<u8", "<i4", "<i4", "<u2"],
-                      "offsets": [0, 4, 5, 6, 8, 10, 12, 16, 24, 28, 32], "itemsize": 40, "aligned": True})
+    dtype = np.dtype(
+        {
+            "names": [
+                "source",
+                "w",
+                "h",
+                "src_x",
+                "src_y",
+                "dst_x",
+                "dst_y",
+                "flags",
+                "motion_x",
+                "motion_y",
+                "motion_scale",
+            ],
+            "formats": ["<i4", "u1", "u1", "<i2", "<i2", "<i2", "<i2", "<u8", "<i4", "<i4", "<u2"],
+            "offsets": [0, 4, 5, 6, 8, 10, 12, 16, 24, 28, 32],
+            "itemsize": 40,
+            "aligned": True,
+        }
+    )
     a = np.zeros(n, dtype)
     a["source"] = rng.choice([-1, -1, -1, 1], n)  # +1: a future reference (B-frames), to be dropped
     a["w"], a["h"] = rng.choice([8, 16], n), rng.choice([8, 16], n)
@@ -298,8 +335,13 @@ def test_motion_from_side_data_matches_a_per_record_loop(rng):
     slow = motion_from_side_data(reordered, 7)  # any other layout: the field-by-field path
     rows = [r for r in a if r["source"] < 0]
     ref_dst = np.array([[r["dst_x"], r["dst_y"]] for r in rows], np.float32)
-    ref_src = np.array([[r["dst_x"] + r["motion_x"] / r["motion_scale"], r["dst_y"] + r["motion_y"] / r["motion_scale"]]
-                        for r in rows], np.float32)
+    ref_src = np.array(
+        [
+            [r["dst_x"] + r["motion_x"] / r["motion_scale"], r["dst_y"] + r["motion_y"] / r["motion_scale"]]
+            for r in rows
+        ],
+        np.float32,
+    )
     ref_size = np.array([[r["w"], r["h"]] for r in rows], np.int32)
     for m in (fast, slow):
         assert m.index == 7 and m.kind == "P" and m.num_blocks == len(rows)
@@ -638,8 +680,10 @@ def test_cli_encode_and_mvs(tmp_path, capsys):
     assert main(["encode", str(imgs), str(out), "--gop", "4", "--me", "umh", "--subme", "8"]) == 0
     assert "I-frames at [0, 4]" in capsys.readouterr().out
     assert check_low_delay(out).kinds == "IPPPIPPP"
-    assert main(["mvs", str(out), "--npz", str(tmp_path / "mv.npz"), "--json", str(tmp_path / "mv.json"),
-                 "--per-frame"]) == 0
+    assert (
+        main(["mvs", str(out), "--npz", str(tmp_path / "mv.npz"), "--json", str(tmp_path / "mv.json"), "--per-frame"])
+        == 0
+    )
     text = capsys.readouterr().out
     assert "8 frames" in text and "MVs per P-frame" in text
     assert len(load_motion_npz(tmp_path / "mv.npz")) == 8

@@ -29,7 +29,9 @@ DATA = os.path.join(os.path.dirname(__file__), "data")
 
 
 def _reference_script():
-    spec = importlib.util.spec_from_file_location("make_colmap_reference", os.path.join(DATA, "make_colmap_reference.py"))
+    spec = importlib.util.spec_from_file_location(
+        "make_colmap_reference", os.path.join(DATA, "make_colmap_reference.py")
+    )
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
@@ -60,18 +62,32 @@ def test_reads_a_model_written_by_colmap(form):
     assert sorted(map(tuple, m.points.tracks[0].tolist())) == [(1, 0), (2, 0)]
 
 
-def _random_model(rng, models=("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "OPENCV", "RADIAL", "FULL_OPENCV", "OPENCV_FISHEYE")):
+def _random_model(
+    rng, models=("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "OPENCV", "RADIAL", "FULL_OPENCV", "OPENCV_FISHEYE")
+):
     cams, ims = {}, {}
     for k, model in enumerate(models, start=1):
         n = len(CAMERA_MODELS[model][1])
         cams[k] = ColmapCamera(k, model, 320 + k, 200 + 2 * k, tuple(rng.normal(size=n).tolist()))
         q = rng.normal(size=4)
         m = int(rng.integers(0, 6))
-        ims[10 + k] = ColmapImage(10 + k, q / np.linalg.norm(q), rng.normal(size=3), k, f"folder/cam {k}.jpg" if k == 2 else f"cam{k:02d}.png",
-                                  rng.uniform(0, 300, (m, 2)), rng.integers(-1, 5, m))
+        ims[10 + k] = ColmapImage(
+            10 + k,
+            q / np.linalg.norm(q),
+            rng.normal(size=3),
+            k,
+            f"folder/cam {k}.jpg" if k == 2 else f"cam{k:02d}.png",
+            rng.uniform(0, 300, (m, 2)),
+            rng.integers(-1, 5, m),
+        )
     P = 4
-    pts = ColmapPoints(np.arange(1, P + 1), rng.normal(size=(P, 3)), rng.integers(0, 256, (P, 3)).astype(np.uint8), rng.uniform(0, 2, P),
-                       [rng.integers(0, 20, (int(rng.integers(0, 4)), 2)).astype(np.int32) for _ in range(P)])
+    pts = ColmapPoints(
+        np.arange(1, P + 1),
+        rng.normal(size=(P, 3)),
+        rng.integers(0, 256, (P, 3)).astype(np.uint8),
+        rng.uniform(0, 2, P),
+        [rng.integers(0, 20, (int(rng.integers(0, 4)), 2)).astype(np.int32) for _ in range(P)],
+    )
     return ColmapModel(cams, ims, pts)
 
 
@@ -117,7 +133,9 @@ def test_pose_convention(rng):
     assert q[0] >= 0 and abs(np.linalg.norm(q) - 1) < 1e-12
     np.testing.assert_allclose(qvec_to_rotmat(q), R, atol=1e-12)
     # a 90 degree turn about z: (w, x, y, z) = (cos 45, 0, 0, sin 45) maps the x axis to the y axis
-    np.testing.assert_allclose(qvec_to_rotmat([np.cos(np.pi / 4), 0, 0, np.sin(np.pi / 4)]) @ [1, 0, 0], [0, 1, 0], atol=1e-12)
+    np.testing.assert_allclose(
+        qvec_to_rotmat([np.cos(np.pi / 4), 0, 0, np.sin(np.pi / 4)]) @ [1, 0, 0], [0, 1, 0], atol=1e-12
+    )
     # the four branches of Shepperd's method (trace, then each diagonal entry largest)
     for axis in range(3):
         v = np.zeros(3)
@@ -129,13 +147,21 @@ def test_pose_convention(rng):
     np.testing.assert_allclose((im.viewmat @ np.r_[X, 1])[:3], R @ X + [0.1, -0.2, 0.3], atol=1e-12)
 
 
-@pytest.mark.parametrize("model, params, K, dist", [
-    ("SIMPLE_PINHOLE", (100.0, 80.0, 48.0), [[100, 0, 80], [0, 100, 48]], None),
-    ("PINHOLE", (100.0, 102.0, 81.0, 47.0), [[100, 0, 81], [0, 102, 47]], None),
-    ("SIMPLE_RADIAL", (100.0, 80.0, 48.0, -0.1), [[100, 0, 80], [0, 100, 48]], [-0.1, 0, 0, 0]),
-    ("SIMPLE_RADIAL", (100.0, 80.0, 48.0, 0.0), [[100, 0, 80], [0, 100, 48]], None),  # no distortion: pinhole as is
-    ("OPENCV", (100.0, 101.0, 80.0, 48.0, -0.1, 0.02, 0.001, -0.002), [[100, 0, 80], [0, 101, 48]], [-0.1, 0.02, 0.001, -0.002]),
-])
+@pytest.mark.parametrize(
+    "model, params, K, dist",
+    [
+        ("SIMPLE_PINHOLE", (100.0, 80.0, 48.0), [[100, 0, 80], [0, 100, 48]], None),
+        ("PINHOLE", (100.0, 102.0, 81.0, 47.0), [[100, 0, 81], [0, 102, 47]], None),
+        ("SIMPLE_RADIAL", (100.0, 80.0, 48.0, -0.1), [[100, 0, 80], [0, 100, 48]], [-0.1, 0, 0, 0]),
+        ("SIMPLE_RADIAL", (100.0, 80.0, 48.0, 0.0), [[100, 0, 80], [0, 100, 48]], None),  # no distortion: pinhole as is
+        (
+            "OPENCV",
+            (100.0, 101.0, 80.0, 48.0, -0.1, 0.02, 0.001, -0.002),
+            [[100, 0, 80], [0, 101, 48]],
+            [-0.1, 0.02, 0.001, -0.002],
+        ),
+    ],
+)
 def test_intrinsics_and_distortion(model, params, K, dist):
     c = ColmapCamera(1, model, 160, 96, params)
     np.testing.assert_array_equal(c.K[:2], K)
@@ -144,10 +170,14 @@ def test_intrinsics_and_distortion(model, params, K, dist):
     assert (d is None) if dist is None else np.array_equal(d, dist)
 
 
-@pytest.mark.parametrize("model", ["OPENCV_FISHEYE", "SIMPLE_RADIAL_FISHEYE", "FOV", "THIN_PRISM_FISHEYE", "EQUIRECTANGULAR"])
+@pytest.mark.parametrize(
+    "model", ["OPENCV_FISHEYE", "SIMPLE_RADIAL_FISHEYE", "FOV", "THIN_PRISM_FISHEYE", "EQUIRECTANGULAR"]
+)
 def test_models_without_pinhole_distortion_are_refused_with_the_reason(model):
     c = ColmapCamera(3, model, 160, 96, tuple([100.0] * len(CAMERA_MODELS[model][1])))
-    with pytest.raises(ValueError, match=f"camera 3: COLMAP model {model} is not supported: .*not a pinhole.*image_undistorter"):
+    with pytest.raises(
+        ValueError, match=f"camera 3: COLMAP model {model} is not supported: .*not a pinhole.*image_undistorter"
+    ):
         c.opencv_distortion()
 
 
@@ -160,10 +190,13 @@ def _colmap_opencv_distort(x, y, k1, k2, p1, p2):
     return x + dx, y + dy
 
 
-@pytest.mark.parametrize("model, params", [
-    ("SIMPLE_RADIAL", (110.0, 80.0, 48.0, -0.12)),
-    ("OPENCV", (110.0, 113.0, 79.3, 48.6, -0.1, 0.03, 0.002, -0.003)),
-])
+@pytest.mark.parametrize(
+    "model, params",
+    [
+        ("SIMPLE_RADIAL", (110.0, 80.0, 48.0, -0.12)),
+        ("OPENCV", (110.0, 113.0, 79.3, 48.6, -0.1, 0.03, 0.002, -0.003)),
+    ],
+)
 def test_undistort_maps_follow_colmaps_projection(model, params):
     """pins: output pixel (i, j) of the pinhole camera (centre at (j+0.5, i+0.5)) reads the distorted image where
     COLMAP's model puts that ray, in OpenCV's integer-centred pixel indices (tolerance 1e-3 px)."""
@@ -194,7 +227,9 @@ def test_malformed_models_name_the_file_and_record(tmp_path, rng):
     write_model(d, good)
     cams = (d / "cameras.bin").read_bytes()
     (d / "cameras.bin").write_bytes(cams[:-5])
-    with pytest.raises(ValueError, match=r"cameras.bin: truncated at byte \d+ while reading the parameters of camera 2"):
+    with pytest.raises(
+        ValueError, match=r"cameras.bin: truncated at byte \d+ while reading the parameters of camera 2"
+    ):
         read_model(d)
     (d / "cameras.bin").write_bytes(cams + b"\x00")
     with pytest.raises(ValueError, match="1 bytes after the last record"):
@@ -203,7 +238,10 @@ def test_malformed_models_name_the_file_and_record(tmp_path, rng):
     with pytest.raises(ValueError, match="camera 1: unknown camera model id 99"):
         read_model(d)
     (d / "cameras.bin").write_bytes(_cameras_bin([(1, 1, 160, 96, [100, 100, 80, 48])]))
-    with pytest.raises(ValueError, match=r"images.bin: image 12 \(folder/cam 2.jpg\) refers to camera 2, which .*cameras.bin does not define"):
+    with pytest.raises(
+        ValueError,
+        match=r"images.bin: image 12 \(folder/cam 2.jpg\) refers to camera 2, which .*cameras.bin does not define",
+    ):
         read_model(d)
     os.remove(d / "images.bin")
     with pytest.raises(OSError, match="images.bin: not found"):
@@ -212,7 +250,9 @@ def test_malformed_models_name_the_file_and_record(tmp_path, rng):
     t = tmp_path / "t"
     write_model(t, good, text=True)
     text = (t / "cameras.txt").read_text()
-    (t / "cameras.txt").write_text(text.replace("OPENCV 322 204", "OPENCV 322 204 1.0 2.0 3.0 4.0", 1).replace("PINHOLE", "PINHOL", 1))
+    (t / "cameras.txt").write_text(
+        text.replace("OPENCV 322 204", "OPENCV 322 204 1.0 2.0 3.0 4.0", 1).replace("PINHOLE", "PINHOL", 1)
+    )
     with pytest.raises(ValueError, match=r"cameras.txt: line 4: unknown camera model 'PINHOL'"):
         read_model(t)
     (t / "cameras.txt").write_text(text.replace("OPENCV 322 204", "OPENCV 322 204 1.0", 1))

@@ -53,7 +53,12 @@ def test_frames_beyond_the_stream_warn_and_both_counts_are_kept(full_run):
     assert rc == 0, err
     assert "codgs-warp: warning: --frames 50: the stream has only 4 frames; streaming all 4" in err
     m = json.loads((out / "metrics.json").read_text())
-    assert m["frames"] == FRAMES and m["frames_requested"] == 50 and m["frames_available"] == FRAMES and m["complete"] is True
+    assert (
+        m["frames"] == FRAMES
+        and m["frames_requested"] == 50
+        and m["frames_available"] == FRAMES
+        and m["complete"] is True
+    )
     assert f"frames: {FRAMES} streamed of 50 requested (the stream has {FRAMES})" in stdout
 
 
@@ -103,18 +108,23 @@ def test_side_by_side_videos_are_captioned(full_run):
 
 
 def test_captions_name_method_frame_and_psnr():
-    from codgs_warp.results import FrameResult, MethodFrame
     from codgs_warp.cli.run import video_captions
     from codgs_warp.outputs import caption_strip
+    from codgs_warp.results import FrameResult, MethodFrame
 
     fr = FrameResult(index=7, kind="P", methods={"codec": MethodFrame(psnr=27.0, psnr_per_camera=[27.25, 26.75])})
-    assert video_captions(fr, 1, "cam03") == ("codec MVs | frame 7 P | PSNR 26.75 dB", "reference | camera cam03 (held out)")
+    assert video_captions(fr, 1, "cam03") == (
+        "codec MVs | frame 7 P | PSNR 26.75 dB",
+        "reference | camera cam03 (held out)",
+    )
     s = caption_strip(["codec MVs | frame 7 P | PSNR 26.75 dB", "reference"], (640, 640))
-    assert s.shape == (28, 1280, 3) and s.dtype == np.uint8 and s[:, :640].max() > 200 and s[:, 640:].max() > 200  # one line
+    assert (
+        s.shape == (28, 1280, 3) and s.dtype == np.uint8 and s[:, :640].max() > 200 and s[:, 640:].max() > 200
+    )  # one line
     s = caption_strip(["codec MVs | frame 7 P | PSNR 26.75 dB", "reference"], (160, 160))
     assert s.shape[0] in (26, 39) and s.shape[1] == 320  # wrapped at the separators on a 160 px panel, legible
     for k in range(s.shape[0] // 13):
-        assert s[13 * k:13 * (k + 1), :160].max() > 200
+        assert s[13 * k : 13 * (k + 1), :160].max() > 200
     fixed = caption_strip(["codec MVs | frame 12345 P | PSNR 126.75 dB", "reference"], (160, 160), num_lines=2)
     assert fixed.shape == (26, 320, 3) and fixed[13:, :160].max() > 100  # a longer caption keeps the video's strip
 
@@ -128,7 +138,9 @@ def test_device_without_a_gpu_names_the_devices_and_leaves_no_folder(tiny, tmp_p
     assert not out.exists()
     rc, _, err = _cli(["run", tiny, "--device", "tpu", "--out", out], capsys)
     assert rc == 2 and "device 'tpu': no such device; devices here: cpu" in err and not out.exists()
-    rc, _, err = _cli(["run", "--demo", "--device", "cuda:0", "--out", out], capsys)  # refused before the demo is synthesised
+    rc, _, err = _cli(
+        ["run", "--demo", "--device", "cuda:0", "--out", out], capsys
+    )  # refused before the demo is synthesised
     assert rc == 2 and "no CUDA device was found" in err and "demo scene" not in err and not out.exists()
 
 
@@ -141,9 +153,11 @@ def test_version(capsys):
 
 
 def test_options_a_layout_does_not_have_are_refused(tiny, tmp_path, capsys):
-    for argv, msg in ((["--test-cameras", "0"], "--test-cameras: the synthetic layout fixes its held-out cameras"),
-                      (["--gop", "3"], "--gop: a synthetic dataset's streams are already low delay"),
-                      (["--downsample", "0.5"], "--downsample: the synthetic layout streams at its calibrated size")):
+    for argv, msg in (
+        (["--test-cameras", "0"], "--test-cameras: the synthetic layout fixes its held-out cameras"),
+        (["--gop", "3"], "--gop: a synthetic dataset's streams are already low delay"),
+        (["--downsample", "0.5"], "--downsample: the synthetic layout streams at its calibrated size"),
+    ):
         rc, _, err = _cli(["run", tiny, "--device", "cpu", "--out", tmp_path / "o", *argv], capsys)
         assert rc == 2 and msg in err, err
         assert not (tmp_path / "o").exists()
@@ -155,8 +169,15 @@ def _gop_metrics():
     static = [40.0, 29.0, 27.5, 26.0, 40.0, 29.0, 27.0, 25.5]
     oracle = [40.0, 60.0, 62.0, 64.0, 40.0, 60.0, 61.0, 62.0]
     ss = [0.99, 0.9, 0.89, 0.88, 0.99, 0.9, 0.89, 0.88]
-    return {"kinds": kinds, "frame_indices": list(range(8)),
-            "methods": {"codec": {"psnr": codec, "ssim": ss}, "static": {"psnr": static, "ssim": ss}, "oracle": {"psnr": oracle, "ssim": ss}}}
+    return {
+        "kinds": kinds,
+        "frame_indices": list(range(8)),
+        "methods": {
+            "codec": {"psnr": codec, "ssim": ss},
+            "static": {"psnr": static, "ssim": ss},
+            "oracle": {"psnr": oracle, "ssim": ss},
+        },
+    }
 
 
 def test_gop_plot_keeps_i_frames_from_squashing_the_p_frames():
@@ -170,7 +191,11 @@ def test_gop_plot_keeps_i_frames_from_squashing_the_p_frames():
     lo, hi = ax.get_ylim()
     assert 24.5 < lo < 25.5 and 30.5 < hi < 31.5
     labels = ax.get_legend_handles_labels()[1]
-    assert labels.count("I-frame (keyframe)") == 1 and "codec MVs (CoDGS)" in labels and not any("oracle" in lab for lab in labels)
+    assert (
+        labels.count("I-frame (keyframe)") == 1
+        and "codec MVs (CoDGS)" in labels
+        and not any("oracle" in lab for lab in labels)
+    )
     texts = [t.get_text() for t in ax.texts]
     assert any(t == "I 40" for t in texts)
     assert any("oracle (true motion): 61.5 on the P-frames" in t for t in texts), texts
@@ -203,8 +228,14 @@ def test_readme_explains_every_console_column_and_metrics_field(full_run):
     columns = re.split(r"\s{2,}", head.strip())
     missing = [c for c in columns if c not in documented]
     assert not missing, f"console columns without a README row: {missing}"
-    keys = set(m) | {k for mm in m["methods"].values() for k in mm} | {k for mm in m["methods"].values() for k in mm.get("summary", {})}
-    keys |= {k for mm in m["methods"].values() for k in mm["ms"]} | set(m.get("alignment", {})) | set(m.get("versions", {}))
+    keys = (
+        set(m)
+        | {k for mm in m["methods"].values() for k in mm}
+        | {k for mm in m["methods"].values() for k in mm.get("summary", {})}
+    )
+    keys |= (
+        {k for mm in m["methods"].values() for k in mm["ms"]} | set(m.get("alignment", {})) | set(m.get("versions", {}))
+    )
     keys |= {k for mm in m["methods"].values() for k in mm.get("motion_error_kinds_mm", {})}
     keys -= set(m.get("config", {}))  # the update's configuration fields are documented with UpdateConfig
     missing = sorted(k for k in keys if k not in documented)

@@ -12,7 +12,13 @@ from codgs_warp.ply import read_ply_vertices, write_ply_vertices
 
 def _random(rng, n=50, sh=None, device="cpu"):
     q = rng.normal(size=(n, 4))
-    kw = dict(means=rng.normal(size=(n, 3)), quats=q, scales=rng.uniform(0.01, 0.1, (n, 3)), opacities=rng.uniform(0.05, 0.95, n), device=device)
+    kw = dict(
+        means=rng.normal(size=(n, 3)),
+        quats=q,
+        scales=rng.uniform(0.01, 0.1, (n, 3)),
+        opacities=rng.uniform(0.05, 0.95, n),
+        device=device,
+    )
     if sh is None:
         return Gaussians.from_arrays(colors=rng.uniform(0, 1, (n, 3)), **kw)
     return Gaussians.from_arrays(sh=rng.normal(size=(n, sh, 3)) * 0.3, **kw)
@@ -22,7 +28,14 @@ def test_from_arrays_conventions(device, rng):
     n = 20
     q = rng.normal(size=(n, 4)) * 5.0  # unnormalised on purpose: stored unit
     rgb = rng.uniform(0, 1, (n, 3))
-    g = Gaussians.from_arrays(means=rng.normal(size=(n, 3)), quats=q, scales=np.full((n, 3), 0.02), opacities=np.full(n, 0.5), colors=rgb, device=device)
+    g = Gaussians.from_arrays(
+        means=rng.normal(size=(n, 3)),
+        quats=q,
+        scales=np.full((n, 3), 0.02),
+        opacities=np.full(n, 0.5),
+        colors=rgb,
+        device=device,
+    )
     assert g.count == n and g.sh_degree == 0
     np.testing.assert_allclose(np.linalg.norm(g.quats_numpy(), axis=1), 1.0, atol=1e-6)
     np.testing.assert_allclose(g.quats_numpy(), q / np.linalg.norm(q, axis=1, keepdims=True), atol=1e-6)
@@ -59,7 +72,28 @@ def test_ply_f_rest_is_channel_major(tmp_path, rng):
 
 def test_ply_inria_activations(tmp_path):
     # hand-written file in the INRIA convention: sigmoid opacity, exp scale, colour = f_dc * C0 + 0.5
-    cols = {k: np.zeros(2, np.float32) for k in ["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2", "opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"]}
+    cols = {
+        k: np.zeros(2, np.float32)
+        for k in [
+            "x",
+            "y",
+            "z",
+            "nx",
+            "ny",
+            "nz",
+            "f_dc_0",
+            "f_dc_1",
+            "f_dc_2",
+            "opacity",
+            "scale_0",
+            "scale_1",
+            "scale_2",
+            "rot_0",
+            "rot_1",
+            "rot_2",
+            "rot_3",
+        ]
+    }
     cols["opacity"][:] = [0.0, 2.0]
     cols["scale_0"][:] = [np.log(0.5), 0.0]
     cols["rot_0"][:] = [2.0, 1.0]  # unnormalised w
@@ -73,7 +107,25 @@ def test_ply_inria_activations(tmp_path):
 
 
 def _good_cols(n=4):
-    names = ["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2", "opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"]
+    names = [
+        "x",
+        "y",
+        "z",
+        "nx",
+        "ny",
+        "nz",
+        "f_dc_0",
+        "f_dc_1",
+        "f_dc_2",
+        "opacity",
+        "scale_0",
+        "scale_1",
+        "scale_2",
+        "rot_0",
+        "rot_1",
+        "rot_2",
+        "rot_3",
+    ]
     cols = {k: np.zeros(n, np.float32) for k in names}
     cols["rot_0"][:] = 1.0
     return cols
@@ -120,7 +172,11 @@ def test_ply_ascii_and_big_endian(tmp_path):
     cols = _good_cols(3)
     cols["x"][:] = [1.5, -2.0, 3.25]
     names = list(cols)
-    hdr = "ply\nformat ascii 1.0\ncomment hand written\nelement vertex 3\n" + "".join(f"property float {k}\n" for k in names) + "end_header\n"
+    hdr = (
+        "ply\nformat ascii 1.0\ncomment hand written\nelement vertex 3\n"
+        + "".join(f"property float {k}\n" for k in names)
+        + "end_header\n"
+    )
     rows = "".join(" ".join(str(float(cols[k][i])) for k in names) + "\n" for i in range(3))
     (tmp_path / "a.ply").write_text(hdr + rows)
     np.testing.assert_array_equal(Gaussians.load_ply(tmp_path / "a.ply").means_numpy()[:, 0], cols["x"])
@@ -132,7 +188,13 @@ def test_ply_ascii_and_big_endian(tmp_path):
 
 
 def test_from_arrays_refuses_bad_values():
-    base = dict(means=np.zeros((2, 3)), quats=[[1, 0, 0, 0]] * 2, scales=np.ones((2, 3)), opacities=[0.5, 0.5], colors=np.zeros((2, 3)))
+    base = dict(
+        means=np.zeros((2, 3)),
+        quats=[[1, 0, 0, 0]] * 2,
+        scales=np.ones((2, 3)),
+        opacities=[0.5, 0.5],
+        colors=np.zeros((2, 3)),
+    )
     for key, val, match in [
         ("quats", [[0, 0, 0, 0], [1, 0, 0, 0]], "zero"),
         ("scales", -np.ones((2, 3)), ">= 0"),
@@ -147,9 +209,17 @@ def test_from_arrays_refuses_bad_values():
 
 
 def test_zero_scale_and_empty_scene():
-    g = Gaussians.from_arrays(means=np.zeros((1, 3)), quats=[[1, 0, 0, 0]], scales=[[0.1, 0.1, 0.0]], opacities=[0.5], colors=[[1, 0, 0]])
+    g = Gaussians.from_arrays(
+        means=np.zeros((1, 3)), quats=[[1, 0, 0, 0]], scales=[[0.1, 0.1, 0.0]], opacities=[0.5], colors=[[1, 0, 0]]
+    )
     assert np.isfinite(g.log_scales.numpy()).all()  # zero scale stored as a finite, numerically flat log-scale
-    e = Gaussians.from_arrays(means=np.zeros((0, 3)), quats=np.zeros((0, 4)), scales=np.zeros((0, 3)), opacities=np.zeros(0), colors=np.zeros((0, 3)))
+    e = Gaussians.from_arrays(
+        means=np.zeros((0, 3)),
+        quats=np.zeros((0, 4)),
+        scales=np.zeros((0, 3)),
+        opacities=np.zeros(0),
+        colors=np.zeros((0, 3)),
+    )
     assert len(e) == 0
 
 
@@ -213,7 +283,14 @@ def test_codgs_warp_render_is_callable_after_the_submodules_are_imported():
     import codgs_warp.motion  # noqa: F401
     import codgs_warp.rendering  # noqa: F401
 
-    g = Gaussians.from_arrays(means=[[0.0, 0.0, 2.0]], quats=[[1, 0, 0, 0]], scales=[[0.1, 0.1, 0.1]], opacities=[0.9], colors=[[1, 0, 0]], device="cpu")
+    g = Gaussians.from_arrays(
+        means=[[0.0, 0.0, 2.0]],
+        quats=[[1, 0, 0, 0]],
+        scales=[[0.1, 0.1, 0.1]],
+        opacities=[0.9],
+        colors=[[1, 0, 0]],
+        device="cpu",
+    )
     Ks, Vs = _rig_arrays(1)
     out = cw.render(g, CameraRig.from_arrays(Ks=Ks, viewmats=Vs, width=64, height=48), mode="rgb+depth", device="cpu")
     assert out.rgb.shape == (1, 48, 64, 3) and out.alpha.max() > 0.5

@@ -128,7 +128,9 @@ def _write_panoptic(root, scene, frames, *, params=True):
     for c, n in enumerate(names):
         os.makedirs(os.path.join(root, "ims", n), exist_ok=True)
         for t in range(T):
-            cv2.imwrite(os.path.join(root, "ims", n, f"{t:06d}.jpg"), frames[t, c][:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, 95])
+            cv2.imwrite(
+                os.path.join(root, "ims", n, f"{t:06d}.jpg"), frames[t, c][:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, 95]
+            )
     if params:
         rng = np.random.default_rng(5)
         states = [scene.state(t) for t in range(T)]
@@ -180,7 +182,7 @@ def test_panoptic_layout_reads_back(panoptic, scene, frames):
     again = open_dataset(panoptic, progress=False).train_videos
     assert again == vids and [os.path.getmtime(v) for v in again] == stamp  # the cache is reused
     os.utime(os.path.join(panoptic, "ims", ds.train.names[0], "000001.jpg"), (1e9, 1e9))
-    open_dataset(panoptic, progress=False).train_videos
+    _ = open_dataset(panoptic, progress=False).train_videos  # the property re-encodes what changed
     assert os.path.getmtime(vids[0]) != stamp[0] and os.path.getmtime(vids[1]) == stamp[1]  # a changed input re-encodes
 
 
@@ -213,12 +215,25 @@ def _edit_meta(root, meta_name, **changes):
     [
         (dict(k=None), r"train_meta\.json: missing key 'k'"),
         (dict(fn=None), r"train_meta\.json: missing key 'fn'"),
-        (dict(k=lambda k: [[[r[:2] for r in K] for K in f] for f in k]), r"train_meta\.json: key 'k' has shape \[3, 5, 3, 2\]"),
+        (
+            dict(k=lambda k: [[[r[:2] for r in K] for K in f] for f in k]),
+            r"train_meta\.json: key 'k' has shape \[3, 5, 3, 2\]",
+        ),
         (dict(w2c=lambda v: [f[:-1] for f in v]), r"train_meta\.json: key 'w2c' has 4 cameras but 'k' has 5"),
         (dict(cam_id=lambda v: v[:-1]), r"train_meta\.json: key 'cam_id' has 2 frames but 'k' has 3"),
-        (dict(k=lambda k: [[[[0, 0, 0], [0, 0, 0], [0, 0, 1]]] + f[1:] for f in k]), r"train_meta\.json: key 'k' camera 0 .*not an invertible"),
-        (dict(w2c=lambda v: v[:2] + [[(np.array(V) + np.diag([0.0, 0.0, 0.0, 0.0]) + np.eye(4, k=3) * 0.5).tolist() for V in v[2]]]),
-         r"train_meta\.json: key 'w2c' changes between frame 0 and frame 2"),
+        (
+            dict(k=lambda k: [[[[0, 0, 0], [0, 0, 0], [0, 0, 1]]] + f[1:] for f in k]),
+            r"train_meta\.json: key 'k' camera 0 .*not an invertible",
+        ),
+        (
+            dict(
+                w2c=lambda v: (
+                    v[:2]
+                    + [[(np.array(V) + np.diag([0.0, 0.0, 0.0, 0.0]) + np.eye(4, k=3) * 0.5).tolist() for V in v[2]]]
+                )
+            ),
+            r"train_meta\.json: key 'w2c' changes between frame 0 and frame 2",
+        ),
         (dict(w=lambda w: 0), r"train_meta\.json: key 'w' must be a positive integer"),
     ],
 )
@@ -250,7 +265,9 @@ def test_panoptic_malformed_params_and_images(tmp_path, scene, frames):
     with pytest.raises(ValueError, match=r"000001\.jpg: image is 80x48 but .*test_meta\.json says w=160, h=96"):
         ds.reference_images(1)
     # test and train meta disagreeing on frames
-    _edit_meta(root, "test_meta.json", fn=lambda f: f[:2], k=lambda k: k[:2], w2c=lambda v: v[:2], cam_id=lambda c: c[:2])
+    _edit_meta(
+        root, "test_meta.json", fn=lambda f: f[:2], k=lambda k: k[:2], w2c=lambda v: v[:2], cam_id=lambda c: c[:2]
+    )
     with pytest.raises(ValueError, match=r"test_meta\.json: key 'fn' has 2 frames but train_meta\.json has 3"):
         open_dataset(root, progress=False)
 
@@ -326,9 +343,19 @@ def test_n3dv_layout_reads_back(n3dv, scene):
     assert ds.layout == "n3dv" and not ds.has_ground_truth
     want_train = scene.rig.subset(range(1, 6))
     want_test = scene.rig.subset([0])
-    _same_rig(ds.test, type(want_test)(Ks=want_test.Ks, viewmats=want_test.viewmats, width=160, height=96, names=("cam00",)))
-    _same_rig(ds.train, type(want_train)(Ks=want_train.Ks, viewmats=want_train.viewmats, width=160, height=96,
-                                         names=tuple(f"cam{i:02d}" for i in range(1, 6))))
+    _same_rig(
+        ds.test, type(want_test)(Ks=want_test.Ks, viewmats=want_test.viewmats, width=160, height=96, names=("cam00",))
+    )
+    _same_rig(
+        ds.train,
+        type(want_train)(
+            Ks=want_train.Ks,
+            viewmats=want_train.viewmats,
+            width=160,
+            height=96,
+            names=tuple(f"cam{i:02d}" for i in range(1, 6)),
+        ),
+    )
     assert ds.num_frames == N3DV_FRAMES and ds.fps == 30.0
     vids = ds.train_videos
     # low-delay inputs at full size are used as they are; the B-frame camera is re-encoded into the cache
@@ -372,7 +399,9 @@ def test_n3dv_malformed(n3dv, tmp_path):
     bad = rows.copy()
     bad[:, 4] = 200.0  # hwf H (the pose matrix's [0, 4]) of every camera
     np.save(d / "poses_bounds.npy", bad)
-    with pytest.raises(ValueError, match=r"cam00\.mp4: video is 160x96 but .*poses_bounds\.npy row 0 field 'hwf' says 160x200"):
+    with pytest.raises(
+        ValueError, match=r"cam00\.mp4: video is 160x96 but .*poses_bounds\.npy row 0 field 'hwf' says 160x200"
+    ):
         open_dataset(d)
     bad = rows.copy()
     bad[3, :3] *= 2.0  # not a rotation

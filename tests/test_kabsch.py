@@ -20,9 +20,13 @@ def random_rotation(rng, angle=None):
         q = rng.standard_normal(4)
         q /= np.linalg.norm(q)
         w, x, y, z = q
-        return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                         [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                         [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])  # fmt: skip
+        return np.array(
+            [
+                [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+            ]
+        )
     axis = rng.standard_normal(3)
     axis /= np.linalg.norm(axis)
     K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
@@ -100,7 +104,8 @@ def test_reflection_best_fit_gives_proper_rotation(device, rng, svd):
 
 @pytest.mark.parametrize("svd", SVDS)
 def test_coplanar_points(device, rng, svd):
-    # all points in one plane (sigma_3 = 0 exactly): the rotation is still determined; < 1e-4 rad (float32 SVD tail case)
+    # all points in one plane (sigma_3 = 0 exactly): the rotation is still determined; < 1e-4 rad (float32 SVD tail
+    # case)
     for _ in range(5):
         xy = rng.uniform(-1, 1, (30, 2))
         P = random_rotation(rng)
@@ -113,7 +118,8 @@ def test_coplanar_points(device, rng, svd):
 
 @pytest.mark.parametrize("svd", SVDS)
 def test_collinear_points(device, rng, svd):
-    # collinear points: rotation about the line is free; whatever R comes back must be proper and map src onto dst (1e-6)
+    # collinear points: rotation about the line is free; whatever R comes back must be proper and map src onto dst
+    # (1e-6)
     d = rng.standard_normal(3)
     src = np.outer(np.linspace(-1, 1, 20), d / np.linalg.norm(d))
     R0 = random_rotation(rng, 0.5)
@@ -263,8 +269,14 @@ def test_helper_funcs_match_numpy_twins(device, rng):
     y = rng.standard_normal((n, 6))
     d = device
     outs = [wp.zeros(n, dtype=t, device=d) for t in (wp.mat33d, wp.vec4d, wp.vec4d, wp.int32, kk.vec6d)]
-    ins = [wp.array(w, dtype=wp.vec3d, device=d), wp.array(qa, dtype=wp.vec4d, device=d), wp.array(qb, dtype=wp.vec4d, device=d),
-           wp.array(mask, dtype=wp.int64, device=d), wp.array(A, dtype=kk.mat66d, device=d), wp.array(y, dtype=kk.vec6d, device=d)]  # fmt: skip
+    ins = [
+        wp.array(w, dtype=wp.vec3d, device=d),
+        wp.array(qa, dtype=wp.vec4d, device=d),
+        wp.array(qb, dtype=wp.vec4d, device=d),
+        wp.array(mask, dtype=wp.int64, device=d),
+        wp.array(A, dtype=kk.mat66d, device=d),
+        wp.array(y, dtype=kk.vec6d, device=d),
+    ]
     wp.launch(eval_funcs, dim=n, inputs=ins, outputs=outs, device=d)
     R, q, qq, pop, x = (o.numpy() for o in outs)
     for i in range(n):

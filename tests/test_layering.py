@@ -66,7 +66,14 @@ MODULES = _modules()
 
 
 def test_the_walk_sees_the_whole_package():
-    for name in ("codgs_warp", "codgs_warp.stream", "codgs_warp.cli", "codgs_warp.cli.run", "codgs_warp.viewer.app", "codgs_warp.io.synthetic_cache"):
+    for name in (
+        "codgs_warp",
+        "codgs_warp.stream",
+        "codgs_warp.cli",
+        "codgs_warp.cli.run",
+        "codgs_warp.viewer.app",
+        "codgs_warp.io.synthetic_cache",
+    ):
         assert name in MODULES
     # a lazy import inside a function is seen too
     assert any(t == "codgs_warp.stream" for _, t, _ in _imports("codgs_warp.cli.run", MODULES["codgs_warp.cli.run"]))
@@ -74,7 +81,8 @@ def test_the_walk_sees_the_whole_package():
 
 @pytest.mark.parametrize("layer", ["codgs_warp.cli", "codgs_warp.viewer"])
 def test_the_library_never_imports_the_layers_on_top(layer):
-    """Nothing below the command line imports it; nothing but the command line (and the viewer itself) imports the viewer."""
+    """Nothing below the command line imports it; nothing but the command line (and the viewer itself) imports the
+    viewer."""
     above = {"codgs_warp.cli": ("codgs_warp.cli",), "codgs_warp.viewer": ("codgs_warp.cli", "codgs_warp.viewer")}[layer]
     bad = []
     for module, path in MODULES.items():
@@ -93,7 +101,11 @@ def test_no_private_name_crosses_modules():
         for line, target, names in _imports(module, path):
             if not _in(target, "codgs_warp") or target == module:
                 continue
-            bad += [f"{os.path.relpath(path, ROOT)}:{line} imports {target}.{n}" for n in names if n.startswith("_") and not n.startswith("__")]
+            bad += [
+                f"{os.path.relpath(path, ROOT)}:{line} imports {target}.{n}"
+                for n in names
+                if n.startswith("_") and not n.startswith("__")
+            ]
     assert not bad, "\n".join(bad)
 
 
@@ -107,12 +119,15 @@ def test_entry_shims_only_forward():
 def test_building_the_command_line_loads_no_viewer_module():
     """The library's modules load none of the command line or the viewer; building the parser loads no viewer
     module and not viser (the view subcommand imports them when it runs)."""
-    code = ("import sys, codgs_warp, codgs_warp.stream, codgs_warp.viz, codgs_warp.rendering, codgs_warp.motion, codgs_warp.benchmark,"
-            " codgs_warp.io, codgs_warp.io.synthetic_cache, codgs_warp.codec, codgs_warp.outputs;"
-            "lib = [m for m in sys.modules if m.startswith(('codgs_warp.viewer', 'codgs_warp.cli'))];"
-            "import codgs_warp.cli; codgs_warp.cli.build_parser();"
-            "ui = [m for m in sys.modules if m.startswith('codgs_warp.viewer') or m == 'viser'];"
-            "print(lib, ui); sys.exit(1 if lib or ui else 0)")
+    code = (
+        "import sys, codgs_warp, codgs_warp.stream, codgs_warp.viz, codgs_warp.rendering, codgs_warp.motion, "
+        "codgs_warp.benchmark,"
+        " codgs_warp.io, codgs_warp.io.synthetic_cache, codgs_warp.codec, codgs_warp.outputs;"
+        "lib = [m for m in sys.modules if m.startswith(('codgs_warp.viewer', 'codgs_warp.cli'))];"
+        "import codgs_warp.cli; codgs_warp.cli.build_parser();"
+        "ui = [m for m in sys.modules if m.startswith('codgs_warp.viewer') or m == 'viser'];"
+        "print(lib, ui); sys.exit(1 if lib or ui else 0)"
+    )
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert r.returncode == 0, r.stdout + r.stderr
 

@@ -60,7 +60,9 @@ def test_ssim_matches_per_window_loop(rng):
 def test_ssim_matches_skimage(rng):
     skm = pytest.importorskip("skimage.metrics")
     a, b = _pair(rng, H=40, W=57, noise=0.1)
-    ref = skm.structural_similarity(a, b, gaussian_weights=True, sigma=1.5, use_sample_covariance=False, data_range=1.0, channel_axis=-1)
+    ref = skm.structural_similarity(
+        a, b, gaussian_weights=True, sigma=1.5, use_sample_covariance=False, data_range=1.0, channel_axis=-1
+    )
     assert metrics.ssim(a, b, precision="float64") == pytest.approx(ref, abs=1e-12)
     assert metrics.ssim(a, b) == pytest.approx(ref, abs=1e-6)
 

@@ -7,6 +7,7 @@ seen by a few cameras at 64 x 48 px, with analytic depth maps and motion vectors
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from types import SimpleNamespace
 
@@ -44,8 +45,12 @@ def look_at(eye, target=(0.0, 0.0, 0.0), up=(0.0, 0.0, 1.0)):
 def make_rig(n=4, dist=3.0, elev=1.0, offset=(0.0, 0.0, 0.0), f=60.0):
     """n cameras on a ring above the plane, looking at its centre (+ ``offset``)."""
     off = np.asarray(offset, np.float64)
-    V = [look_at(off + dist * np.array([math.cos(a) * math.cos(elev), math.sin(a) * math.cos(elev), math.sin(elev)]), off)
-         for a in np.linspace(0, 2 * np.pi, n, endpoint=False) + 0.3]  # fmt: skip
+    V = [
+        look_at(
+            off + dist * np.array([math.cos(a) * math.cos(elev), math.sin(a) * math.cos(elev), math.sin(elev)]), off
+        )
+        for a in np.linspace(0, 2 * np.pi, n, endpoint=False) + 0.3
+    ]
     K = np.array([[f, 0, W / 2], [0, f, H / 2], [0, 0, 1.0]])
     return CameraRig.from_arrays(Ks=np.repeat(K[None], n, 0), viewmats=np.stack(V), width=W, height=H)
 
@@ -68,7 +73,7 @@ def rigid(angle_z=0.0, t=(0.0, 0.0, 0.0), axis=(0.0, 0.0, 1.0)):
     return R, np.asarray(t, np.float64)
 
 
-def plane_hits(rig, c, uv, R=np.eye(3), t=np.zeros(3), offset=np.zeros(3)):
+def plane_hits(rig, c, uv, R=np.eye(3), t=np.zeros(3), offset=np.zeros(3)):  # noqa: B008 - read-only defaults
     """z-depth and world point where pixels ``uv`` [M,2] of camera c hit the plane moved by (R, t) about ``offset``.
 
     The plane is {offset + (x, y, 0)}, |x|, |y| < HALF, moved as X -> R (X - offset) + offset + t.
@@ -85,11 +90,13 @@ def plane_hits(rig, c, uv, R=np.eye(3), t=np.zeros(3), offset=np.zeros(3)):
     return np.where(hit, lam, 0.0), X
 
 
-def plane_depth(rig, offset=np.zeros(3)):
+def plane_depth(rig, offset=np.zeros(3)):  # noqa: B008 - read-only defaults
     """Analytic depth and alpha [C,H,W] of the static plane."""
     jj, ii = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
     uv = np.c_[jj.ravel(), ii.ravel()]
-    depth = np.stack([plane_hits(rig, c, uv, offset=offset)[0].reshape(H, W) for c in range(len(rig))]).astype(np.float32)
+    depth = np.stack([plane_hits(rig, c, uv, offset=offset)[0].reshape(H, W) for c in range(len(rig))]).astype(
+        np.float32
+    )
     return depth, (depth > 0).astype(np.float32)
 
 
@@ -100,7 +107,7 @@ def project(rig, c, X):
     return uv[:, :2] / uv[:, 2:3]
 
 
-def plane_motion_vectors(rig, R, t, offset=np.zeros(3), block=8, noise_px=0.0, rng=None):
+def plane_motion_vectors(rig, R, t, offset=np.zeros(3), block=8, noise_px=0.0, rng=None):  # noqa: B008 - read-only defaults
     """Exact backward MVs of the plane moving by (R, t): per block, dst = its centre, src = where the surface point
     seen at dst in frame t was in frame t-1. Blocks that miss the moved plane are absent (as intra blocks)."""
     out = []
@@ -116,11 +123,15 @@ def plane_motion_vectors(rig, R, t, offset=np.zeros(3), block=8, noise_px=0.0, r
         if noise_px:
             src = src + rng.normal(0, noise_px, src.shape)
         m = int(hit.sum())
-        out.append(SimpleNamespace(dst=dst[hit].astype(np.float32), src=src.astype(np.float32), size=np.full((m, 2), block, np.int32)))
+        out.append(
+            SimpleNamespace(
+                dst=dst[hit].astype(np.float32), src=src.astype(np.float32), size=np.full((m, 2), block, np.int32)
+            )
+        )
     return out
 
 
-def plane_gaussians(n_side=24, offset=np.zeros(3), device="cpu", rng=None):
+def plane_gaussians(n_side=24, offset=np.zeros(3), device="cpu", rng=None):  # noqa: B008 - read-only defaults
     """A grid of flat Gaussians on the plane with random orientations about z."""
     g = np.linspace(-HALF * 0.95, HALF * 0.95, n_side)
     x, y = np.meshgrid(g, g)
@@ -129,7 +140,9 @@ def plane_gaussians(n_side=24, offset=np.zeros(3), device="cpu", rng=None):
     ang = rng.uniform(0, 2 * np.pi, N) if rng is not None else np.zeros(N)
     quats = np.c_[np.cos(ang / 2), np.zeros(N), np.zeros(N), np.sin(ang / 2)]
     scales = np.tile([0.06, 0.06, 0.005], (N, 1))
-    return Gaussians.from_arrays(means=means, quats=quats, scales=scales, opacities=np.full(N, 0.99), colors=np.full((N, 3), 0.5), device=device)
+    return Gaussians.from_arrays(
+        means=means, quats=quats, scales=scales, opacities=np.full(N, 0.99), colors=np.full((N, 3), 0.5), device=device
+    )
 
 
 def random_motions(rig, rng, blocks_per_cam=30, max_mv=3.0):
@@ -155,8 +168,21 @@ def concat_motions(motions):
 def reference_pipeline(up, cfg, rig, motions, depth, alpha, means, quats):
     """The whole update through the NumPy twins, with the updater's keyframe-derived parameters."""
     dst, src, size, cam = concat_motions(motions)
-    ps, pd, pc, kept = ref.lift_reference(dst, src, size, cam, cfg.samples_per_axis, rig.Ks, rig.cam_to_world, depth, alpha,
-                                          cfg.alpha_threshold, up.tau_mot_m, W, H)  # fmt: skip
+    ps, pd, pc, kept = ref.lift_reference(
+        dst,
+        src,
+        size,
+        cam,
+        cfg.samples_per_axis,
+        rig.Ks,
+        rig.cam_to_world,
+        depth,
+        alpha,
+        cfg.alpha_threshold,
+        up.tau_mot_m,
+        W,
+        H,
+    )
     spo = float(max(cfg.samples_per_axis**2, 1)) if cfg.samples_per_axis else (len(ps) / max(len(dst), 1))
     fields = []
     for s_i, s in enumerate(up.scales_m):
@@ -164,10 +190,23 @@ def reference_pipeline(up, cfg, rig, motions, depth, alpha, means, quats):
         solved = {}
         for cell, v in vox.items():
             if cfg.fit == "ray":
-                r = ref.solve_voxel_ray_reference(v, ps, pd, pc, rig.centers, cfg.ray_epsilon, up.floor[s_i], cfg.consensus, cfg.significance, spo,
-                                                  up.tau_in_m)  # fmt: skip
+                r = ref.solve_voxel_ray_reference(
+                    v,
+                    ps,
+                    pd,
+                    pc,
+                    rig.centers,
+                    cfg.ray_epsilon,
+                    up.floor[s_i],
+                    cfg.consensus,
+                    cfg.significance,
+                    spo,
+                    up.tau_in_m,
+                )
             else:
-                r = ref.solve_voxel_reference(v, ps, pd, up.floor[s_i], cfg.consensus, cfg.significance, spo, up.tau_in_m)
+                r = ref.solve_voxel_reference(
+                    v, ps, pd, up.floor[s_i], cfg.consensus, cfg.significance, spo, up.tau_in_m
+                )
             r["center"] = v["center"]
             r["mask"] = sum(1 << c for c in v["cams"])
             solved[cell] = r
@@ -195,7 +234,7 @@ def test_config_presets_and_lengths():
     assert cfg.with_(scales_m=(0.3, 0.6)).scales_metres(10.0) == (0.6, 0.3)
     assert cfg.tau_mot_metres(4.0) == pytest.approx(0.2) and cfg.with_(tau_mot_m=0.5).tau_mot_metres(4.0) == 0.5
     assert cfg.fixed_floor((2.0, 1.0, 0.5)) == (64.0, 16.0, 8.0)  # Eq. 8 with tau_0 = 64, tau_min = 8
-    with pytest.raises(Exception):
+    with pytest.raises(dataclasses.FrozenInstanceError):
         cfg.rule = "ff"
     for bad in (dict(rule="xx"), dict(samples_per_block=3), dict(scales=()), dict(significance=2.0), dict(svd="half")):
         with pytest.raises(ValueError):
@@ -236,7 +275,9 @@ def test_lift_matches_reference(device, rng, spb, factor):
     up.step_with_depth(g, motions, depth, alpha)
     ps, pd, cam = up.correspondences()
     dst, src, size, bc = concat_motions(motions)
-    rps, rpd, rcam, kept = ref.lift_reference(dst, src, size, bc, cfg.samples_per_axis, rig.Ks, rig.cam_to_world, depth, alpha, 0.5, 0.08, W, H)
+    rps, rpd, rcam, kept = ref.lift_reference(
+        dst, src, size, bc, cfg.samples_per_axis, rig.Ks, rig.cam_to_world, depth, alpha, 0.5, 0.08, W, H
+    )
     assert 0 < kept.sum() < len(kept)  # the case exercises both kept and dropped samples
     assert len(ps) == kept.sum()
     np.testing.assert_array_equal(cam, rcam[kept])
@@ -253,8 +294,11 @@ def test_lift_sample_positions_and_tau_mot(device):
     alpha = np.ones_like(depth)
     up = MotionUpdater(UpdateConfig(fit="kabsch", samples_per_block=4, tau_mot_m=0.06, consensus=1), rig, device=device)
     g = plane_gaussians(4, device=device)
-    mv = SimpleNamespace(dst=np.array([[20.0, 20.0], [40.0, 30.0]], np.float32), src=np.array([[21.0, 20.0], [40.0, 32.0]], np.float32),
-                         size=np.array([[16, 8], [16, 8]], np.int32))  # fmt: skip
+    mv = SimpleNamespace(
+        dst=np.array([[20.0, 20.0], [40.0, 30.0]], np.float32),
+        src=np.array([[21.0, 20.0], [40.0, 32.0]], np.float32),
+        size=np.array([[16, 8], [16, 8]], np.int32),
+    )
     st = up.step_with_depth(g, [mv], depth, alpha)
     ps, pd, cam = up.correspondences()
     assert st.samples == 8 and st.correspondences == 4
@@ -267,13 +311,22 @@ def test_lift_sample_positions_and_tau_mot(device):
 # ----------------------------------------------------------------------------------------------- voxels + Kabsch
 @pytest.mark.parametrize("fit,significance", [("kabsch", None), ("kabsch", 1e-3), ("ray", None), ("ray", 1e-3)])
 def test_voxel_moments_and_fits_match_reference(device, rng, fit, significance):
-    # a plane turning 2 deg + 3 cm with 0.3 px MV noise, three scales, Kabsch or ray fit: per voxel the exact count, camera set,
+    # a plane turning 2 deg + 3 cm with 0.3 px MV noise, three scales, Kabsch or ray fit: per voxel the exact count,
+    # camera set,
     # validity and the R, t (1e-9), rho and eta (exact) of the twin; rho to 1e-7 m: its closed form from the moments
     # (Eq. 10 via S_aa + S_bb - 2 tr(R H)) cancels, leaving sqrt(eps * spread^2) ~ 1e-9 m on perfectly fit voxels
     rig = make_rig(4)
     depth, alpha = plane_depth(rig)
-    cfg = UpdateConfig(scales_m=(1.0, 0.5, 0.25), tau_obs="fixed", tau_min=3, tau_0=20, samples_per_block=4, significance=significance,
-                       tau_in_m=0.01, fit=fit)  # fmt: skip
+    cfg = UpdateConfig(
+        scales_m=(1.0, 0.5, 0.25),
+        tau_obs="fixed",
+        tau_min=3,
+        tau_0=20,
+        samples_per_block=4,
+        significance=significance,
+        tau_in_m=0.01,
+        fit=fit,
+    )
     up = MotionUpdater(cfg, rig, device=device)
     g = plane_gaussians(16, device=device, rng=rng)
     R, t = rigid(0.035, (0.03, 0.0, 0.0))
@@ -310,7 +363,16 @@ def test_select_and_apply_matches_reference(device, rng, rule):
     # at float ties of rho / eta (then the two candidates must agree to 1e-9), means to 1e-5 m, quats to 1e-5
     rig = make_rig(4)
     depth, alpha = plane_depth(rig)
-    cfg = UpdateConfig(fit="kabsch", scales_m=(1.0, 0.5, 0.25), tau_obs="fixed", tau_min=3, tau_0=30, rule=rule, samples_per_block=4, tau_in_m=0.01)
+    cfg = UpdateConfig(
+        fit="kabsch",
+        scales_m=(1.0, 0.5, 0.25),
+        tau_obs="fixed",
+        tau_min=3,
+        tau_0=30,
+        rule=rule,
+        samples_per_block=4,
+        tau_in_m=0.01,
+    )
     up = MotionUpdater(cfg, rig, device=device)
     g = plane_gaussians(20, device=device, rng=rng)
     R, t = rigid(0.05, (0.02, -0.01, 0.0))
@@ -353,17 +415,25 @@ def _drive_correspondences(up, g, ps, pd):
 
 def _two_camera_rig():
     K = np.array([[60.0, 0, 32], [0, 60.0, 24], [0, 0, 1]])
-    return CameraRig.from_arrays(Ks=np.repeat(K[None], 2, 0), viewmats=np.stack([np.eye(4), np.eye(4)]), width=W, height=H)
+    return CameraRig.from_arrays(
+        Ks=np.repeat(K[None], 2, 0), viewmats=np.stack([np.eye(4), np.eye(4)]), width=W, height=H
+    )
 
 
 def _one_gaussian(mean, quat, device):
-    return Gaussians.from_arrays(means=[mean], quats=[quat], scales=[[0.1] * 3], opacities=[0.9], colors=[[0.5] * 3], device=device)
+    return Gaussians.from_arrays(
+        means=[mean], quats=[quat], scales=[[0.1] * 3], opacities=[0.9], colors=[[0.5] * 3], device=device
+    )
 
 
 def test_quaternion_update_of_a_half_turn(device):
     # Eq. 12 for 180 deg about x through the voxel centre c (trace -1: Shepperd's x branch): g' = c + R (g - c) to
     # 1e-5 m and q' = (0,1,0,0) (x) q to 1e-6; pins the quaternion path at the half turn
-    up = MotionUpdater(UpdateConfig(fit="kabsch", scales_m=(4.0,), tau_obs="fixed", tau_min=3, tau_0=3, significance=None), _two_camera_rig(), device=device)
+    up = MotionUpdater(
+        UpdateConfig(fit="kabsch", scales_m=(4.0,), tau_obs="fixed", tau_min=3, tau_0=3, significance=None),
+        _two_camera_rig(),
+        device=device,
+    )
     q0 = [math.cos(0.3), 0.0, 0.0, math.sin(0.3)]
     g = _one_gaussian([1.2, 0.7, 0.4], q0, device)
     up.set_keyframe(g)
@@ -376,7 +446,9 @@ def test_quaternion_update_of_a_half_turn(device):
     np.testing.assert_allclose(g.means_numpy()[0], c + Rx @ (np.array([1.2, 0.7, 0.4]) - c), atol=1e-5)
     q_ref = np.asarray(ref.quat_multiply_reference([0.0, 1.0, 0.0, 0.0], q0), np.float64)
     q = g.quats_numpy()[0].astype(np.float64)
-    q = q if np.dot(q, q_ref) >= 0 else -q  # q and -q are the same rotation; at an exact half turn the sign is rounding's
+    q = (
+        q if np.dot(q, q_ref) >= 0 else -q
+    )  # q and -q are the same rotation; at an exact half turn the sign is rounding's
     np.testing.assert_allclose(q, q_ref, atol=1e-6)
 
 
@@ -386,7 +458,11 @@ def test_tiny_and_large_motions(device, rng, shift):
     # the Kabsch twin to 1e-9, and a Gaussian near the origin moves by the same transform to 1e-3 of the motion
     from tests.test_kabsch import random_rotation
 
-    up = MotionUpdater(UpdateConfig(fit="kabsch", scales_m=(4.0,), tau_obs="fixed", tau_min=3, tau_0=3, significance=None), _two_camera_rig(), device=device)
+    up = MotionUpdater(
+        UpdateConfig(fit="kabsch", scales_m=(4.0,), tau_obs="fixed", tau_min=3, tau_0=3, significance=None),
+        _two_camera_rig(),
+        device=device,
+    )
     g = _one_gaussian([0.01, 0.02, 0.01], [1.0, 0, 0, 0], device)
     R0 = random_rotation(rng, 1e-6 if shift < 1e-3 else 0.5)
     t0 = np.array([shift, -shift, shift]) / math.sqrt(3)
@@ -410,7 +486,11 @@ def test_no_correspondences(device, rng):
     up = MotionUpdater(UpdateConfig.preset("paper-medium"), rig, device=device)
     g = plane_gaussians(8, device=device, rng=rng)
     m0 = g.means_numpy().copy()
-    empty = [SimpleNamespace(dst=np.zeros((0, 2), np.float32), src=np.zeros((0, 2), np.float32), size=np.zeros((0, 2), np.int32))] * 3
+    empty = [
+        SimpleNamespace(
+            dst=np.zeros((0, 2), np.float32), src=np.zeros((0, 2), np.float32), size=np.zeros((0, 2), np.int32)
+        )
+    ] * 3
     st = up.step_with_depth(g, empty, depth, alpha)
     assert st.samples == 0 and st.correspondences == 0 and st.occupied_voxels == (0, 0) and st.moved_gaussians == (0, 0)
     st = up.step_with_depth(g, random_motions(rig, rng), np.zeros_like(depth), alpha)
@@ -426,7 +506,9 @@ def test_all_correspondences_in_one_voxel(device, rng):
     off = np.array([8.0, 8.0, 8.0])
     rig = make_down_rig(4, offset=off)
     depth, alpha = plane_depth(rig, offset=off)
-    cfg = UpdateConfig(fit="kabsch", scales_m=(16.0,), tau_obs="fixed", tau_min=3, tau_0=3, significance=None, samples_per_block=1)
+    cfg = UpdateConfig(
+        fit="kabsch", scales_m=(16.0,), tau_obs="fixed", tau_min=3, tau_0=3, significance=None, samples_per_block=1
+    )
     up = MotionUpdater(cfg, rig, device=device)
     g = plane_gaussians(10, offset=off, device=device, rng=rng)
     R, t = rigid(math.radians(1.0), (0.02, 0.0, 0.0))
@@ -441,13 +523,36 @@ def test_one_and_two_point_voxels_translate_only(device):
     # two cameras, one centre sample each, on the same voxel: a 2-point voxel -> R = I, t = mean(p_d - p_s) exactly
     # (1e-12); with one camera's sample alone, a 1-point voxel fails consensus K = 2 and nothing moves
     K = np.array([[60.0, 0, 32], [0, 60.0, 24], [0, 0, 1]])
-    rig = CameraRig.from_arrays(Ks=np.repeat(K[None], 2, 0), viewmats=np.stack([np.eye(4), np.eye(4)]), width=W, height=H)
+    rig = CameraRig.from_arrays(
+        Ks=np.repeat(K[None], 2, 0), viewmats=np.stack([np.eye(4), np.eye(4)]), width=W, height=H
+    )
     depth = np.full((2, H, W), 3.0, np.float32)
     alpha = np.ones_like(depth)
-    cfg = UpdateConfig(fit="kabsch", scales_m=(4.0,), tau_obs="fixed", tau_min=1, tau_0=1, samples_per_block=1, tau_mot_m=1.0, significance=None)
-    g = Gaussians.from_arrays(means=[[0.01, 0.0, 3.0]], quats=[[1, 0, 0, 0]], scales=[[0.1] * 3], opacities=[0.9], colors=[[0.5] * 3], device=device)
+    cfg = UpdateConfig(
+        fit="kabsch",
+        scales_m=(4.0,),
+        tau_obs="fixed",
+        tau_min=1,
+        tau_0=1,
+        samples_per_block=1,
+        tau_mot_m=1.0,
+        significance=None,
+    )
+    g = Gaussians.from_arrays(
+        means=[[0.01, 0.0, 3.0]],
+        quats=[[1, 0, 0, 0]],
+        scales=[[0.1] * 3],
+        opacities=[0.9],
+        colors=[[0.5] * 3],
+        device=device,
+    )
     up = MotionUpdater(cfg, rig, device=device)
-    mk = lambda d, s: SimpleNamespace(dst=np.array([d], np.float32), src=np.array([s], np.float32), size=np.array([[8, 8]], np.int32))  # noqa: E731
+
+    def mk(d, s):
+        return SimpleNamespace(
+            dst=np.array([d], np.float32), src=np.array([s], np.float32), size=np.array([[8, 8]], np.int32)
+        )
+
     st = up.step_with_depth(g, [mk([32.5, 24.0], [32.0, 24.0]), mk([33.5, 24.0], [32.5, 24.0])], depth, alpha)
     f = up.voxel_field(0)
     assert st.occupied_voxels == (1,) and f.count[0] == 2 and f.n_cams[0] == 2 and f.valid[0]
@@ -455,7 +560,9 @@ def test_one_and_two_point_voxels_translate_only(device):
     ps, pd, _ = up.correspondences()
     np.testing.assert_allclose(f.t[0], (pd - ps).mean(0), atol=1e-12)
     np.testing.assert_allclose(g.means_numpy()[0], np.array([0.01, 0.0, 3.0]) + (pd - ps).mean(0), atol=1e-6)
-    empty = SimpleNamespace(dst=np.zeros((0, 2), np.float32), src=np.zeros((0, 2), np.float32), size=np.zeros((0, 2), np.int32))
+    empty = SimpleNamespace(
+        dst=np.zeros((0, 2), np.float32), src=np.zeros((0, 2), np.float32), size=np.zeros((0, 2), np.int32)
+    )
     m1 = g.means_numpy().copy()
     st = up.step_with_depth(g, [mk([32.5, 24.0], [32.0, 24.0]), empty], depth, alpha)
     assert st.occupied_voxels == (1,) and st.valid_voxels == (0,)
@@ -479,8 +586,13 @@ def test_failed_inserts_are_counted(device, rng):
 def test_keys_beyond_the_packed_range_fail_cleanly(device):
     # pins the 21-bit key range: with 1 mm voxels, points 500 m from the grid origin (5e5 cells) are stored and fitted,
     # points 2 km away (2e6 cells > 2^20) are counted as failed inserts, never aliased into another voxel
-    up = MotionUpdater(UpdateConfig(fit="kabsch", scales_m=(1e-3,), tau_obs="fixed", tau_min=1, tau_0=1, consensus=1, significance=None), _two_camera_rig(),
-                       device=device)  # fmt: skip
+    up = MotionUpdater(
+        UpdateConfig(
+            fit="kabsch", scales_m=(1e-3,), tau_obs="fixed", tau_min=1, tau_0=1, consensus=1, significance=None
+        ),
+        _two_camera_rig(),
+        device=device,
+    )
     g = _one_gaussian([0.0, 0.0, 0.0], [1.0, 0, 0, 0], device)
     near = np.array([[500.0002, 0.0002, 0.0002]] * 3)
     far = np.array([[2000.0002, 0.0002, 0.0002]] * 4)
@@ -502,7 +614,11 @@ def test_far_from_origin_scene_loses_no_precision(device, rng):
     for off in (np.full(3, 8.0), np.array([1e4, -1e4, 1e4]) + 8.0):  # the plane inside one 16 m cell
         rig = make_rig(4, offset=off)
         depth, alpha = plane_depth(rig, offset=off)
-        up = MotionUpdater(UpdateConfig(fit="kabsch", scales_m=(16.0,), tau_obs="fixed", tau_min=3, tau_0=3, significance=None), rig, device=device)
+        up = MotionUpdater(
+            UpdateConfig(fit="kabsch", scales_m=(16.0,), tau_obs="fixed", tau_min=3, tau_0=3, significance=None),
+            rig,
+            device=device,
+        )
         g = plane_gaussians(10, offset=off, device=device)
         m0 = g.means_numpy().astype(np.float64)
         up.step_with_depth(g, plane_motion_vectors(rig, R, t, offset=off), depth, alpha)
@@ -521,12 +637,18 @@ def test_static_content_does_not_drift_under_noisy_mvs(device, rng):
     depth, alpha = plane_depth(rig)
     drift = {}
     for sig in (1e-3, None):
-        up = MotionUpdater(UpdateConfig(fit="kabsch", scales_m=(0.5, 0.25), tau_obs="fixed", tau_min=3, tau_0=10, significance=sig), rig, device=device)
+        up = MotionUpdater(
+            UpdateConfig(fit="kabsch", scales_m=(0.5, 0.25), tau_obs="fixed", tau_min=3, tau_0=10, significance=sig),
+            rig,
+            device=device,
+        )
         g = plane_gaussians(12, device=device, rng=np.random.default_rng(5))
         m0 = g.means_numpy().copy()
         noise_rng = np.random.default_rng(11)
         for _ in range(4):
-            st = up.step_with_depth(g, plane_motion_vectors(rig, np.eye(3), np.zeros(3), noise_px=0.4, rng=noise_rng), depth, alpha)
+            st = up.step_with_depth(
+                g, plane_motion_vectors(rig, np.eye(3), np.zeros(3), noise_px=0.4, rng=noise_rng), depth, alpha
+            )
             assert sum(st.valid_voxels) > 0
         drift[sig] = np.linalg.norm(g.means_numpy() - m0, axis=1)
     assert drift[None].mean() > 1e-3  # the paper's update drifts (mm per frame here)
@@ -539,8 +661,14 @@ def test_auto_floor_formula(device):
     # max(tau_min, auto_fraction E(s)) per scale (exact)
     K = np.array([[500.0, 0, 32], [0, 400.0, 24], [0, 0, 1]])
     rig = CameraRig.from_arrays(Ks=K[None], viewmats=np.eye(4)[None], width=W, height=H)
-    g = Gaussians.from_arrays(means=np.c_[np.random.default_rng(0).uniform(-0.2, 0.2, (200, 2)), np.full(200, 5.0)], quats=np.tile([1.0, 0, 0, 0], (200, 1)),
-                              scales=np.full((200, 3), 0.01), opacities=np.full(200, 0.9), colors=np.full((200, 3), 0.5), device=device)  # fmt: skip
+    g = Gaussians.from_arrays(
+        means=np.c_[np.random.default_rng(0).uniform(-0.2, 0.2, (200, 2)), np.full(200, 5.0)],
+        quats=np.tile([1.0, 0, 0, 0], (200, 1)),
+        scales=np.full((200, 3), 0.01),
+        opacities=np.full(200, 0.9),
+        colors=np.full((200, 3), 0.5),
+        device=device,
+    )
     cfg = UpdateConfig(fit="kabsch", scales_m=(0.4, 0.1, 0.01), samples_per_block=16, tau_min=2.0, auto_fraction=0.5)
     up = MotionUpdater(cfg, rig, device=device)
     up.set_keyframe(g)
@@ -583,7 +711,9 @@ def test_oblique_views_lift_bias(device, rng, fit):
     # the ray fit (fit="ray") trusts each correspondence across its ray only: median < 20 %, p90 < 30 %
     rig = make_rig(5)
     depth, alpha = plane_depth(rig)
-    up = MotionUpdater(UpdateConfig(scales_m=(1.0, 0.5), tau_obs="fixed", tau_min=5, tau_0=40, fit=fit), rig, device=device)
+    up = MotionUpdater(
+        UpdateConfig(scales_m=(1.0, 0.5), tau_obs="fixed", tau_min=5, tau_0=40, fit=fit), rig, device=device
+    )
     g = plane_gaussians(20, device=device, rng=rng)
     R, t = rigid(math.radians(2.0), (0.03, -0.01, 0.0))
     m0 = g.means_numpy().astype(np.float64)
@@ -615,7 +745,9 @@ def test_step_renders_depth_with_the_rasterizer(device, rng):
     assert sel.mean() > 0.5
     d = g.means_numpy().astype(np.float64) - m0
     err = np.abs(d[sel] - t)
-    assert np.median(err) < 2.5e-3 and err.max() < 1.2e-2  # measured 1.5 / 8.8 mm: the voxel holding the plane's border sees the smoothed depth there
+    assert (
+        np.median(err) < 2.5e-3 and err.max() < 1.2e-2
+    )  # measured 1.5 / 8.8 mm: the voxel holding the plane's border sees the smoothed depth there
 
 
 def test_near_plane_is_a_read_only_property(device):
@@ -632,4 +764,11 @@ def test_near_plane_is_a_read_only_property(device):
         up.set_near(-1.0)
     with pytest.raises(AttributeError):
         up.near = 1.0
-    assert UPDATE_STAGES == ("depth", "lift", "voxels", "kabsch", "update", "photo")  # MotionUpdater.stage_ms's keys (photo: photo_iterations > 0)
+    assert UPDATE_STAGES == (
+        "depth",
+        "lift",
+        "voxels",
+        "kabsch",
+        "update",
+        "photo",
+    )  # MotionUpdater.stage_ms's keys (photo: photo_iterations > 0)

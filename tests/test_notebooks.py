@@ -46,7 +46,8 @@ def test_notebook_is_committed_generated_and_small(name):
     nb = nbformat.read(path, as_version=4)
     want = GEN.build(name)
     assert [(c.cell_type, c.source) for c in nb.cells] == [(c.cell_type, c.source) for c in want.cells], (
-        f"{name}.ipynb differs from make_notebooks.py: regenerate it instead of editing it")
+        f"{name}.ipynb differs from make_notebooks.py: regenerate it instead of editing it"
+    )
     for c in nb.cells:
         if c.cell_type == "code":
             assert c.execution_count is not None, f"{name}.ipynb is committed without its outputs"

@@ -28,6 +28,7 @@ def capture_copy(capture, tmp_path):
         dst = tmp_path / name
         shutil.copytree(capture, dst)
         return dst
+
     return make
 
 
@@ -42,8 +43,24 @@ def _cut_before_packet(path, k: int) -> None:
 
 
 def _run(cap, out, *extra):
-    return main(["run", str(cap), "--keyframes", str(cap / "model"), "--test-cameras", "cam00", "--device", "cpu",
-                 "--out", str(out), "--no-video", "--baselines", "static", *extra])
+    return main(
+        [
+            "run",
+            str(cap),
+            "--keyframes",
+            str(cap / "model"),
+            "--test-cameras",
+            "cam00",
+            "--device",
+            "cpu",
+            "--out",
+            str(out),
+            "--no-video",
+            "--baselines",
+            "static",
+            *extra,
+        ]
+    )
 
 
 # ---------------------------------------------------------------------------------------------- 1. damaged videos
@@ -140,7 +157,10 @@ def test_mistyped_keyframes_and_out_parent(capture, monkeypatch, capsys, tmp_pat
     monkeypatch.chdir(capture.parent)
     assert main(["run", "capture", "--keyframes", "capture/modle", "--device", "cpu"]) == 2
     line = _error_line(capsys)
-    assert line.startswith("codgs-warp: error: capture/modle: no such file or directory (--keyframes)") and "capture/model/" in line
+    assert (
+        line.startswith("codgs-warp: error: capture/modle: no such file or directory (--keyframes)")
+        and "capture/model/" in line
+    )
     (capture.parent / "runs").mkdir(exist_ok=True)
     assert main(["run", "capture", "--keyframes", "capture/model", "--out", "rnus/mine", "--device", "cpu"]) == 2
     line = _error_line(capsys)
@@ -170,9 +190,17 @@ def _wrong_keyframe(cap, tmp_path, how: str):
         sh[:, 0, :] = sh[:, 0, ::-1].copy()
     else:
         means += np.array([2.0, 0.0, 0.0], np.float32)
-    bad = Gaussians.from_native(means=means, quats=g.quats_numpy(), log_scales=g.log_scales.numpy(),
-                                opacity_logits=g.opacity_logits.numpy(), sh=sh, device="cpu")
-    return write_inria_output(tmp_path / f"model-{how}", bad, open_dataset(cap, test_cameras=["cam00"], progress=False).train)
+    bad = Gaussians.from_native(
+        means=means,
+        quats=g.quats_numpy(),
+        log_scales=g.log_scales.numpy(),
+        opacity_logits=g.opacity_logits.numpy(),
+        sh=sh,
+        device="cpu",
+    )
+    return write_inria_output(
+        tmp_path / f"model-{how}", bad, open_dataset(cap, test_cameras=["cam00"], progress=False).train
+    )
 
 
 @pytest.mark.parametrize("how", ["recoloured", "shifted"])
@@ -182,11 +210,31 @@ def test_a_wrong_keyframe_stops_the_run_unless_forced(capture, tmp_path, capsys,
     --force the run streams and the summary says it failed (point 3)."""
     kf = _wrong_keyframe(capture, tmp_path, how)
     out = tmp_path / "out"
-    argv = ["run", str(capture), "--keyframes", str(kf), "--test-cameras", "cam00", "--device", "cpu", "--frames", "2",
-            "--baselines", "none", "--no-video", "--out", str(out)]
+    argv = [
+        "run",
+        str(capture),
+        "--keyframes",
+        str(kf),
+        "--test-cameras",
+        "cam00",
+        "--device",
+        "cpu",
+        "--frames",
+        "2",
+        "--baselines",
+        "none",
+        "--no-video",
+        "--out",
+        str(out),
+    ]
     assert main(argv) == 2
     line = _error_line(capsys)
-    assert "alignment check failed" in line and "Thresholds from the data" in line and "noise floor" in line and "--force" in line
+    assert (
+        "alignment check failed" in line
+        and "Thresholds from the data" in line
+        and "noise floor" in line
+        and "--force" in line
+    )
     assert ("wrong colours on the right structure" in line) == (how == "recoloured")
     assert ("structure" in line.split("Thresholds")[0]) == (how == "shifted")
     assert not out.exists()
@@ -228,7 +276,9 @@ def test_the_summary_reports_per_gop(three_gops, tmp_path, capsys):
     from codgs_warp.cli.run import SUMMARY_COLUMNS
 
     out = tmp_path / "out"
-    assert main(["run", str(three_gops), "--device", "cpu", "--baselines", "static", "--no-video", "--out", str(out)]) == 0
+    assert (
+        main(["run", str(three_gops), "--device", "cpu", "--baselines", "static", "--no-video", "--out", str(out)]) == 0
+    )
     stdout = capsys.readouterr().out
     m = json.loads((out / "metrics.json").read_text())
     s = m["methods"]["codec"]["summary"]
@@ -236,7 +286,7 @@ def test_the_summary_reports_per_gop(three_gops, tmp_path, capsys):
     psnr, st = np.array(m["methods"]["codec"]["psnr"]), np.array(m["methods"]["static"]["psnr"])
     assert s["psnr_end_gop"] == pytest.approx(psnr[[3, 7, 11]].mean())
     assert s["delta_psnr_end_gop_vs_static"] == pytest.approx((psnr - st)[[3, 7, 11]].mean())
-    gains = [(psnr - st)[a + 1:a + 4].mean() for a in (0, 4, 8)]
+    gains = [(psnr - st)[a + 1 : a + 4].mean() for a in (0, 4, 8)]
     assert s["delta_psnr_mean_gop_vs_static"] == pytest.approx(np.mean(gains))
     head = stdout.splitlines()[0]
     assert [c for c in SUMMARY_COLUMNS if c in head] == list(SUMMARY_COLUMNS) and "last" not in head
@@ -282,7 +332,11 @@ def test_run_help_is_grouped_with_an_example_each(capsys):
     with pytest.raises(SystemExit):
         main(["run", "--help"])
     text = capsys.readouterr().out
-    heads = [ln[:-1] for ln in text.splitlines() if ln.endswith(":") and not ln.startswith(" ") and ln[:-1] in (*HELP_GROUPS, "options")]
+    heads = [
+        ln[:-1]
+        for ln in text.splitlines()
+        if ln.endswith(":") and not ln.startswith(" ") and ln[:-1] in (*HELP_GROUPS, "options")
+    ]
     assert heads == ["options", *HELP_GROUPS]
     blocks = re.split(r"\n(?=\S[^\n]*:\n)", text)
     for b in blocks:
@@ -324,10 +378,12 @@ def test_side_by_side_video_is_watchable_and_named_last(three_gops, tmp_path, ca
     pixel replication (no smoothing: every 4x4 block is one colour, up to the codec), captioned, and the last line
     of the run names the file."""
     import av
-    import numpy as np
 
     out = tmp_path / "out"
-    assert main(["run", str(three_gops), "--device", "cpu", "--baselines", "static", "--frames", "3", "--out", str(out)]) == 0
+    assert (
+        main(["run", str(three_gops), "--device", "cpu", "--baselines", "static", "--frames", "3", "--out", str(out)])
+        == 0
+    )
     last = capsys.readouterr().out.strip().splitlines()[-1]
     path = out / "videos" / "0.mp4"
     assert last.startswith(f"video: {path} (1280x") and "upscaled 4x without smoothing" in last
@@ -341,7 +397,8 @@ def test_side_by_side_video_is_watchable_and_named_last(three_gops, tmp_path, ca
     assert (f[: f.shape[0] - 384].max(-1) > 128).sum() > 100  # the caption strip has text
 
 
-# ---------------------------------------------------------------------------------------------- 10. notebook dependencies
+# ---------------------------------------------------------------------------------------------- 10. notebook
+# dependencies
 def test_the_notebooks_extra_brings_what_they_import():
     """``pip install -e .[notebooks]`` (point 10): an extra that holds a Jupyter front end, its kernel and what
     regenerates the notebooks; every module the notebooks' cells and their generator import is in the standard
@@ -362,17 +419,32 @@ def test_the_notebooks_extra_brings_what_they_import():
 
     have = dists(project["dependencies"]) | dists(extra)
     assert {"jupyterlab", "ipykernel", "nbformat", "nbclient"} <= dists(extra)
-    dist_of = {"numpy": "numpy", "matplotlib": "matplotlib", "warp": "warp-lang", "cv2": "opencv-contrib-python-headless",
-               "av": "av", "tqdm": "tqdm", "nbformat": "nbformat", "nbclient": "nbclient", "IPython": "ipykernel",
-               "ipykernel": "ipykernel", "skimage": "scikit-image", "viser": "viser", "PIL": "pillow"}
+    dist_of = {
+        "numpy": "numpy",
+        "matplotlib": "matplotlib",
+        "warp": "warp-lang",
+        "cv2": "opencv-contrib-python-headless",
+        "av": "av",
+        "tqdm": "tqdm",
+        "nbformat": "nbformat",
+        "nbclient": "nbclient",
+        "IPython": "ipykernel",
+        "ipykernel": "ipykernel",
+        "skimage": "scikit-image",
+        "viser": "viser",
+        "PIL": "pillow",
+    }
     gen_path = root / "notebooks" / "make_notebooks.py"
     spec = importlib.util.spec_from_file_location("make_notebooks_deps", gen_path)
     gen = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(gen)
     sources = [gen_path.read_text()]
     for name in gen.NOTEBOOKS:
-        sources += ["\n".join(ln for ln in c.source.splitlines() if not ln.lstrip().startswith(("%", "!")))
-                    for c in gen.build(name).cells if c.cell_type == "code"]
+        sources += [
+            "\n".join(ln for ln in c.source.splitlines() if not ln.lstrip().startswith(("%", "!")))
+            for c in gen.build(name).cells
+            if c.cell_type == "code"
+        ]
     mods = set()
     for src in sources:
         for n in ast.walk(ast.parse(src)):
@@ -383,7 +455,9 @@ def test_the_notebooks_extra_brings_what_they_import():
     third = sorted(m for m in mods - set(sys.stdlib_module_names) if m != "codgs_warp")
     assert third, mods
     for m in third:
-        assert dist_of.get(m, m).lower() in have, f"the notebooks import {m}, which neither the dependencies nor the notebooks extra bring"
+        assert dist_of.get(m, m).lower() in have, (
+            f"the notebooks import {m}, which neither the dependencies nor the notebooks extra bring"
+        )
     for readme in (root / "README.md", root / "notebooks" / "README.md"):
         assert 'pip install -e ".[notebooks]"' in readme.read_text(), readme
 
@@ -403,9 +477,18 @@ def test_viewer_renders_full_resolution_once_the_camera_rests_while_playing():
 
     shown = []
     player = SimpleNamespace(current=object(), playing=True, background=(0.0, 0.0, 0.0))
-    server = SimpleNamespace(player=player, max_size=512, moving_ms=80.0, show_mode="stream", depth_composite=False,
-                             reference_index=0, version=0)
-    camera = SimpleNamespace(wxyz=(1.0, 0.0, 0.0, 0.0), position=(0.0, 0.0, -3.0), fov=0.9, image_width=800, image_height=600)
+    server = SimpleNamespace(
+        player=player,
+        max_size=512,
+        moving_ms=80.0,
+        show_mode="stream",
+        depth_composite=False,
+        reference_index=0,
+        version=0,
+    )
+    camera = SimpleNamespace(
+        wxyz=(1.0, 0.0, 0.0, 0.0), position=(0.0, 0.0, -3.0), fov=0.9, image_width=800, image_height=600
+    )
     scene = SimpleNamespace(set_background_image=lambda img, **kw: shown.append(img.shape[:2]))
     client = SimpleNamespace(camera=camera, scene=scene, flush=lambda: None, client_id=0)
 
@@ -427,7 +510,8 @@ def test_viewer_renders_full_resolution_once_the_camera_rests_while_playing():
     assert shown[-1] == (full_h, full_w)
 
 
-# ---------------------------------------------------------------------------------------------- 9. notebook 02's voxel field
+# ---------------------------------------------------------------------------------------------- 9. notebook 02's voxel
+# field
 def _notebook_generator():
     import importlib.util
     from pathlib import Path
@@ -451,12 +535,15 @@ def test_notebook_02_voxel_field_by_motion_beside_the_truth_with_reading_guides(
         draws = c.cell_type == "code" and ("viz.plot_" in c.source or c.source.rstrip().endswith("\nfig"))
         if draws:
             nxt = cells[i + 1] if i + 1 < len(cells) else None
-            assert nxt is not None and nxt.cell_type == "markdown" and nxt.source.startswith("*Reading it:*"), c.source[:80]
+            assert nxt is not None and nxt.cell_type == "markdown" and nxt.source.startswith("*Reading it:*"), c.source[
+                :80
+            ]
             assert len(nxt.source.splitlines()) == 1
 
 
 def test_true_voxel_field_and_visible_arrows():
-    """``viz.true_voxel_field``: the mean true displacement of the Gaussians in each voxel's cell; ``visible_arrow_scale``:
+    """``viz.true_voxel_field``: the mean true displacement of the Gaussians in each voxel's cell;
+    ``visible_arrow_scale``:
     one outlier does not shrink the other arrows (the 90 % quantile is drawn 6 % of the view wide)."""
     from types import SimpleNamespace
 
@@ -465,7 +552,9 @@ def test_true_voxel_field_and_visible_arrows():
     from codgs_warp import viz
 
     c = np.array([[0.05, 0.05, 0.05], [0.15, 0.05, 0.05], [0.25, 0.05, 0.05]])
-    field = SimpleNamespace(centers=c, scale=0.1, R=np.broadcast_to(np.eye(3), (3, 3, 3)), t=np.zeros((3, 3)), valid=np.ones(3, bool))
+    field = SimpleNamespace(
+        centers=c, scale=0.1, R=np.broadcast_to(np.eye(3), (3, 3, 3)), t=np.zeros((3, 3)), valid=np.ones(3, bool)
+    )
     a = np.array([[0.05, 0.05, 0.05], [0.06, 0.04, 0.05], [0.15, 0.05, 0.05], [0.9, 0.9, 0.9]])
     b = a + np.array([[0.01, 0, 0], [0.03, 0, 0], [0, 0.02, 0], [1, 1, 1]])
     truth = viz.true_voxel_field(field, a, b)
@@ -476,11 +565,24 @@ def test_true_voxel_field_and_visible_arrows():
     cs = rng.uniform(0, 5, (n, 3))
     t = np.tile([0.02, 0.0, 0.0], (n, 1))
     t[0] = [2.0, 0.0, 0.0]  # one outlier, 100x the others
-    f = SimpleNamespace(centers=cs, scale=0.1, R=np.broadcast_to(np.eye(3), (n, 3, 3)), t=t, valid=np.ones(n, bool), moving=np.ones(n, bool))
+    f = SimpleNamespace(
+        centers=cs,
+        scale=0.1,
+        R=np.broadcast_to(np.eye(3), (n, 3, 3)),
+        t=t,
+        valid=np.ones(n, bool),
+        moving=np.ones(n, bool),
+    )
     k = viz.visible_arrow_scale(f, bounds=[[0, 0, 0], [5, 5, 5]])
     assert k * 0.02 == pytest.approx(0.06 * 5)  # a typical arrow is 6 % of the view, not 1 % of an edge
-    fig = viz.plot_voxel_field([f, f], color_by="motion", view="top", arrow_scale=k, value_range=(0, 30),
-                               panel_titles=["true motion", "recovered"])
+    fig = viz.plot_voxel_field(
+        [f, f],
+        color_by="motion",
+        view="top",
+        arrow_scale=k,
+        value_range=(0, 30),
+        panel_titles=["true motion", "recovered"],
+    )
     titles = [ax.get_title() for ax in fig.axes if ax.get_title()]
     assert titles[0].startswith("true motion (") and titles[1].startswith("recovered (")
 
@@ -500,8 +602,28 @@ def test_cut_videos_in_the_n3dv_layout(n3dv_capture, tmp_path, capsys):
     _cut_before_packet(cap / "cam03.mp4", 5)
     _cut_before_packet(cap / "cam00.mp4", 7)
     out = tmp_path / "out"
-    assert main(["run", str(cap), "--keyframes", str(cap / "model"), "--test-cameras", "cam00", "--downsample", "1", "--device", "cpu",
-                 "--out", str(out), "--no-video", "--baselines", "static"]) == 0
+    assert (
+        main(
+            [
+                "run",
+                str(cap),
+                "--keyframes",
+                str(cap / "model"),
+                "--test-cameras",
+                "cam00",
+                "--downsample",
+                "1",
+                "--device",
+                "cpu",
+                "--out",
+                str(out),
+                "--no-video",
+                "--baselines",
+                "static",
+            ]
+        )
+        == 0
+    )
     io = capsys.readouterr()
     assert "cam03.mp4: frame 5 does not decode" in io.err
     m = json.loads((out / "metrics.json").read_text())

@@ -14,13 +14,6 @@ import warnings
 import numpy as np
 import pytest
 import warp as wp
-
-from codgs_warp.cameras import CameraRig
-from codgs_warp.gaussians import Gaussians
-from codgs_warp.kernels import raster as kr
-from codgs_warp.kernels import sh as ksh
-from codgs_warp.rendering import Rasterizer, render
-
 from reference_raster import (
     TILE,
     composite_pixel_reference,
@@ -31,6 +24,12 @@ from reference_raster import (
     sh_color_reference,
     tight_rect_reference,
 )
+
+from codgs_warp.cameras import CameraRig
+from codgs_warp.gaussians import Gaussians
+from codgs_warp.kernels import raster as kr
+from codgs_warp.kernels import sh as ksh
+from codgs_warp.rendering import Rasterizer, render
 
 W, H = 48, 32
 F = 40.0
@@ -80,7 +79,16 @@ def _random_scene(rng, n, device, sh_degree=3):
 
 def _ref(g, rig, **kw):
     return render_reference(
-        g.means_numpy(), g.quats_numpy(), g.log_scales.numpy(), g.opacity_logits.numpy(), g.sh_numpy(), rig.Ks, rig.viewmats, rig.width, rig.height, **kw
+        g.means_numpy(),
+        g.quats_numpy(),
+        g.log_scales.numpy(),
+        g.opacity_logits.numpy(),
+        g.sh_numpy(),
+        rig.Ks,
+        rig.viewmats,
+        rig.width,
+        rig.height,
+        **kw,
     )
 
 
@@ -124,7 +132,13 @@ def test_sh_kernel_matches_twin(device, rng, K):
     sh = rng.normal(0.0, 0.5, (n, K, 3)).astype(np.float32)
     dirs = rng.normal(size=(n, 3)).astype(np.float32)
     out = wp.zeros(n, dtype=wp.vec3, device=device)
-    wp.launch(ksh.evaluate_sh_colors, dim=n, inputs=[wp.array(sh, dtype=wp.vec3, device=device), wp.array(dirs, dtype=wp.vec3, device=device)], outputs=[out], device=device)
+    wp.launch(
+        ksh.evaluate_sh_colors,
+        dim=n,
+        inputs=[wp.array(sh, dtype=wp.vec3, device=device), wp.array(dirs, dtype=wp.vec3, device=device)],
+        outputs=[out],
+        device=device,
+    )
     ref = np.stack([sh_color_reference(sh[i], dirs[i] / np.linalg.norm(dirs[i])) for i in range(n)])
     np.testing.assert_allclose(out.numpy(), ref, atol=2e-5)
 
@@ -138,7 +152,13 @@ def test_sh_sign_conventions(device):
     sh[3, 0] = -10.0  # very negative DC clamps to 0
     dirs = np.array([[0, 0, 1], [0, -1, 0], [1, 0, 0], [0, 0, 1]], np.float32)
     out = wp.zeros(4, dtype=wp.vec3, device=device)
-    wp.launch(ksh.evaluate_sh_colors, dim=4, inputs=[wp.array(sh, dtype=wp.vec3, device=device), wp.array(dirs, dtype=wp.vec3, device=device)], outputs=[out], device=device)
+    wp.launch(
+        ksh.evaluate_sh_colors,
+        dim=4,
+        inputs=[wp.array(sh, dtype=wp.vec3, device=device), wp.array(dirs, dtype=wp.vec3, device=device)],
+        outputs=[out],
+        device=device,
+    )
     c1 = ksh.SH_C1
     np.testing.assert_allclose(out.numpy(), [[0.5 + c1] * 3, [0.5 + c1] * 3, [0.5 - c1] * 3, [0.0] * 3], atol=1e-6)
 
@@ -162,9 +182,11 @@ def test_projection_kernel_matches_twin(device, rng, skew):
     touched = wp.zeros(C * N, dtype=wp.int64, device=device)
     counts = wp.zeros(3, dtype=wp.int64, device=device)
     wp.launch(
-        kr.project_gaussians_rgb, dim=C * N,
+        kr.project_gaussians_rgb,
+        dim=C * N,
         inputs=[g.means, g.quats, g.log_scales, g.opacity_logits, g.sh, Ks, Vs, C, W, H, tiles_x, tiles_y, 0.01],
-        outputs=[splats, colors, touched, counts], device=device,
+        outputs=[splats, colors, touched, counts],
+        device=device,
     )
     # Gaussian-major layout: index n * C + cam
     s = splats.numpy().reshape(N, C, 8).transpose(1, 0, 2)
@@ -172,7 +194,18 @@ def test_projection_kernel_matches_twin(device, rng, skew):
     cnt = touched.numpy().reshape(N, C).T
     visible = 0
     for c in range(C):
-        ref = project_reference(g.means_numpy(), g.quats_numpy(), g.log_scales.numpy(), g.opacity_logits.numpy(), g.sh_numpy(), rig.Ks[c], rig.viewmats[c], W, H, 0.01)
+        ref = project_reference(
+            g.means_numpy(),
+            g.quats_numpy(),
+            g.log_scales.numpy(),
+            g.opacity_logits.numpy(),
+            g.sh_numpy(),
+            rig.Ks[c],
+            rig.viewmats[c],
+            W,
+            H,
+            0.01,
+        )
         for n, r in enumerate(ref):
             if r is None:
                 assert cnt[c, n] == 0
@@ -248,7 +281,18 @@ def test_scalar_pixel_twin_agrees_with_vectorised_twin(rng):
     g = _random_scene(rng, 80, "cpu")
     rig = _rig(1, rng)
     rgb, depth, alpha = _ref(g, rig, background=(0.1, 0.2, 0.3))
-    splats = project_reference(g.means_numpy(), g.quats_numpy(), g.log_scales.numpy(), g.opacity_logits.numpy(), g.sh_numpy(), rig.Ks[0], rig.viewmats[0], W, H, 0.01)
+    splats = project_reference(
+        g.means_numpy(),
+        g.quats_numpy(),
+        g.log_scales.numpy(),
+        g.opacity_logits.numpy(),
+        g.sh_numpy(),
+        rig.Ks[0],
+        rig.viewmats[0],
+        W,
+        H,
+        0.01,
+    )
     for i, j in [(0, 0), (16, 24), (31, 47), (10, 15), (10, 16), (20, 33)]:
         c, d, a = composite_pixel_reference(splats, i, j, background=(0.1, 0.2, 0.3))
         np.testing.assert_allclose(c, rgb[0, i, j], atol=1e-12)
@@ -294,8 +338,14 @@ def test_depth_id_mode_matches_twin(device, rng, cpu_blocks):
 
 def test_depth_id_of_two_overlapping_gaussians(device):
     # hand-built: a small opaque Gaussian in front of a large one; its pixels are its own, the rest the large one's
-    g = Gaussians.from_arrays(means=[[0.0, 0.0, 0.0], [0.0, 0.0, -0.5]], quats=[[1, 0, 0, 0]] * 2, scales=[[1.0, 1.0, 0.01], [0.05, 0.05, 0.01]],
-                              opacities=[0.9, 0.95], sh=np.full((2, 1, 3), 0.5), device=device)
+    g = Gaussians.from_arrays(
+        means=[[0.0, 0.0, 0.0], [0.0, 0.0, -0.5]],
+        quats=[[1, 0, 0, 0]] * 2,
+        scales=[[1.0, 1.0, 0.01], [0.05, 0.05, 0.01]],
+        opacities=[0.9, 0.95],
+        sh=np.full((2, 1, 3), 0.5),
+        device=device,
+    )
     rig = _rig(1)
     out = render(g, rig, mode="depth+id", device=device)
     ids = out.gaussian_id[0]
@@ -340,7 +390,12 @@ def test_one_gaussian_closed_form(device, cpu_blocks):
     a = np.minimum(0.99, o * np.exp(-0.5 * ((jj + 0.5 - u) ** 2 + (ii + 0.5 - v) ** 2) / var))
     a[a < 1 / 255] = 0.0
     tx, ty = jj // TILE, ii // TILE
-    in_rect = (tx >= math.floor((u - r) / TILE)) & (tx <= math.floor((u + r) / TILE)) & (ty >= math.floor((v - r) / TILE)) & (ty <= math.floor((v + r) / TILE))
+    in_rect = (
+        (tx >= math.floor((u - r) / TILE))
+        & (tx <= math.floor((u + r) / TILE))
+        & (ty >= math.floor((v - r) / TILE))
+        & (ty <= math.floor((v + r) / TILE))
+    )
     a[~in_rect] = 0.0
     np.testing.assert_allclose(out.alpha[0], a, atol=1e-5)
     np.testing.assert_allclose(out.rgb[0], a[..., None] * col, atol=1e-5)
@@ -377,9 +432,12 @@ def test_behind_camera_and_near_plane(device):
         assert ras.near_culled() == int(near_lost)
         assert len([w for w in caught if "near plane" in str(w.message)]) == int(near_lost), mean
     g = Gaussians.from_arrays(
-        means=[(0.05, 0.0, 0.02), (0.0, 0.01, 0.011), (0.0, 0.0, 2.0)], quats=[(1, 0, 0, 0)] * 3,
-        scales=[(0.1, 0.1, 0.1), (0.02, 0.05, 0.01), (0.3, 0.3, 0.3)], opacities=[0.7, 0.6, 0.9],
-        colors=[(1, 0, 0), (0, 1, 0), (0, 0, 1)], device=device,
+        means=[(0.05, 0.0, 0.02), (0.0, 0.01, 0.011), (0.0, 0.0, 2.0)],
+        quats=[(1, 0, 0, 0)] * 3,
+        scales=[(0.1, 0.1, 0.1), (0.02, 0.05, 0.01), (0.3, 0.3, 0.3)],
+        opacities=[0.7, 0.6, 0.9],
+        colors=[(1, 0, 0), (0, 1, 0), (0, 0, 1)],
+        device=device,
     )
     out = render(g, rig, device=device)
     assert np.all(np.isfinite(out.rgb)) and np.all(np.isfinite(out.depth)) and out.alpha.max() > 0.5
@@ -388,7 +446,14 @@ def test_behind_camera_and_near_plane(device):
 
 def test_zero_gaussians(device):
     # pins the empty scene: background everywhere, alpha 0, depth 0, no launch on empty arrays
-    g = Gaussians.from_arrays(means=np.zeros((0, 3)), quats=np.zeros((0, 4)), scales=np.zeros((0, 3)), opacities=np.zeros(0), colors=np.zeros((0, 3)), device=device)
+    g = Gaussians.from_arrays(
+        means=np.zeros((0, 3)),
+        quats=np.zeros((0, 4)),
+        scales=np.zeros((0, 3)),
+        opacities=np.zeros(0),
+        colors=np.zeros((0, 3)),
+        device=device,
+    )
     out = render(g, _rig(2, np.random.default_rng(0)), device=device, background=(0.25, 0.5, 1.0))
     assert np.all(out.alpha == 0) and np.all(out.depth == 0)
     np.testing.assert_array_equal(out.rgb, np.broadcast_to(np.float32([0.25, 0.5, 1.0]), out.rgb.shape))
@@ -399,8 +464,12 @@ def test_zero_scale_axis(device, rng):
     # and edge-on: finite, positive-definite after the low-pass, equal to the twin (random-scene tolerances)
     quats = [(1, 0, 0, 0), (np.cos(0.5), np.sin(0.5), 0, 0), (np.cos(np.pi / 4), 0, np.sin(np.pi / 4), 0)]
     g = Gaussians.from_arrays(
-        means=[(-0.5, 0.0, 3.0), (0.0, 0.1, 3.0), (0.5, -0.1, 3.0)], quats=quats,
-        scales=[(0.2, 0.1, 0.0)] * 3, opacities=[0.9] * 3, colors=[(1, 0, 0), (0, 1, 0), (0, 0, 1)], device=device,
+        means=[(-0.5, 0.0, 3.0), (0.0, 0.1, 3.0), (0.5, -0.1, 3.0)],
+        quats=quats,
+        scales=[(0.2, 0.1, 0.0)] * 3,
+        opacities=[0.9] * 3,
+        colors=[(1, 0, 0), (0, 1, 0), (0, 0, 1)],
+        device=device,
     )
     rig = _identity_rig()
     out = render(g, rig, device=device)
@@ -416,7 +485,14 @@ def test_unnormalised_quaternions(device, rng):
     g = _random_scene(rng, 100, device, sh_degree=0)
     q = g.quats_numpy()
     f = rng.uniform(0.2, 5.0, (g.count, 1)).astype(np.float32)
-    g2 = Gaussians.from_native(means=g.means_numpy(), quats=q * f, log_scales=g.log_scales.numpy(), opacity_logits=g.opacity_logits.numpy(), sh=g.sh_numpy(), device=device)
+    g2 = Gaussians.from_native(
+        means=g.means_numpy(),
+        quats=q * f,
+        log_scales=g.log_scales.numpy(),
+        opacity_logits=g.opacity_logits.numpy(),
+        sh=g.sh_numpy(),
+        device=device,
+    )
     rig = _rig(2, rng)
     a, b = render(g, rig, device=device), render(g2, rig, device=device)
     np.testing.assert_allclose(b.rgb, a.rgb, atol=1e-5)
@@ -443,7 +519,14 @@ def test_overflow_grows_and_rerenders(device, rng):
     np.testing.assert_array_equal(out2.rgb.numpy().reshape(ref.rgb.shape), ref.rgb)
     # a much smaller scene afterwards: the sorted capacity shrinks (not below the reserve) and stays correct
     big = ras.capacity
-    small = Gaussians.from_arrays(means=g.means_numpy()[:20], quats=g.quats_numpy()[:20], scales=g.scales_numpy()[:20], opacities=g.opacities_numpy()[:20], sh=g.sh_numpy()[:20], device=device)
+    small = Gaussians.from_arrays(
+        means=g.means_numpy()[:20],
+        quats=g.quats_numpy()[:20],
+        scales=g.scales_numpy()[:20],
+        opacities=g.opacities_numpy()[:20],
+        sh=g.sh_numpy()[:20],
+        device=device,
+    )
     ras.render(small, rig)
     assert ras.capacity < big
     _assert_close_to_twin(render(small, rig, device=device), _ref(small, rig))
@@ -473,7 +556,9 @@ def test_bad_input_raises(device, rng):
         render(g, rig, background=(1, 2), device=device)
     with pytest.raises(ValueError, match="background"):
         render(g, rig, background="black", device=device)
-    if device != "cpu" and "cpu" in [d.alias for d in wp.get_devices()]:  # Gaussians on another device than the rasterizer's
+    if device != "cpu" and "cpu" in [
+        d.alias for d in wp.get_devices()
+    ]:  # Gaussians on another device than the rasterizer's
         with pytest.raises(ValueError, match="live on"):
             Rasterizer("cpu").render(g, rig)
     with pytest.raises(TypeError, match="cameras"):
@@ -521,7 +606,23 @@ def test_render_cli_writes_pngs(tmp_path):
 
     from codgs_warp.cli import main
 
-    rc = main(["render", "--out", str(tmp_path), "--device", "cpu", "--cameras", "2", "--width", "64", "--height", "40", "--gaussians", "1500"])
+    rc = main(
+        [
+            "render",
+            "--out",
+            str(tmp_path),
+            "--device",
+            "cpu",
+            "--cameras",
+            "2",
+            "--width",
+            "64",
+            "--height",
+            "40",
+            "--gaussians",
+            "1500",
+        ]
+    )
     assert rc == 0
     files = sorted(p.name for p in tmp_path.iterdir())
     assert files == ["cam00_depth.png", "cam00_rgb.png", "cam01_depth.png", "cam01_rgb.png"]
@@ -541,8 +642,11 @@ def test_tight_binning_keeps_every_pixel(device, rng):
         ang = rng.uniform(0, np.pi)
         g = Gaussians.from_arrays(
             means=[(rng.uniform(-0.6, 0.6), rng.uniform(-0.4, 0.4), rng.uniform(2.0, 4.0))],
-            quats=[(np.cos(ang / 2), 0.0, 0.0, np.sin(ang / 2))], scales=[(rng.uniform(0.1, 0.5), rng.uniform(0.005, 0.03), 0.01)],
-            opacities=[o], colors=[(1.0, 1.0, 1.0)], device=device,
+            quats=[(np.cos(ang / 2), 0.0, 0.0, np.sin(ang / 2))],
+            scales=[(rng.uniform(0.1, 0.5), rng.uniform(0.005, 0.03), 0.01)],
+            opacities=[o],
+            colors=[(1.0, 1.0, 1.0)],
+            device=device,
         )
         out = ras.render(g, rig, mode="depth")
         _, _, alpha_r = _ref(g, rig)
@@ -578,10 +682,24 @@ def test_sample_depth_subpixel_matches_twin(device, rng):
     depth, alpha = out.depth.numpy(), out.alpha.numpy()
     assert np.all(depth[:5] == 0) and np.all(alpha[:5] == 0)
     projected = [
-        project_reference(g.means_numpy(), g.quats_numpy(), g.log_scales.numpy(), g.opacity_logits.numpy(), g.sh_numpy(), rig.Ks[c], rig.viewmats[c], W, H, 0.01, with_color=False)
+        project_reference(
+            g.means_numpy(),
+            g.quats_numpy(),
+            g.log_scales.numpy(),
+            g.opacity_logits.numpy(),
+            g.sh_numpy(),
+            rig.Ks[c],
+            rig.viewmats[c],
+            W,
+            H,
+            0.01,
+            with_color=False,
+        )
         for c in range(2)
     ]
-    ref = np.array([composite_point_reference(projected[cam[k]], float(pts[k, 0]), float(pts[k, 1]))[1:] for k in range(5, P)])
+    ref = np.array(
+        [composite_point_reference(projected[cam[k]], float(pts[k, 0]), float(pts[k, 1]))[1:] for k in range(5, P)]
+    )
     da, dd = np.abs(alpha[5:] - ref[:, 1]), np.abs(depth[5:] - ref[:, 0])[ref[:, 1] > 0.01]
     assert np.mean(da <= 1e-4) >= 0.99 and da.max() <= 0.05
     assert np.mean(dd <= 1e-4) >= 0.99 and dd.max() <= 0.5
@@ -621,7 +739,13 @@ def test_quat_to_rotation_matches_twin(device, rng):
     q = rng.normal(size=(64, 4)) * rng.uniform(0.1, 10.0, (64, 1))
     q[0] = 0.0
     out = wp.zeros(64, dtype=wp.mat33, device=device)
-    wp.launch(_quat_to_rotation_kernel, dim=64, inputs=[wp.array(q.astype(np.float32), dtype=wp.vec4, device=device)], outputs=[out], device=device)
+    wp.launch(
+        _quat_to_rotation_kernel,
+        dim=64,
+        inputs=[wp.array(q.astype(np.float32), dtype=wp.vec4, device=device)],
+        outputs=[out],
+        device=device,
+    )
     ref = np.stack([quat_to_rotation_reference(qi) for qi in q.astype(np.float32)])
     np.testing.assert_allclose(out.numpy(), ref, atol=1e-6)
     np.testing.assert_array_equal(out.numpy()[0], np.eye(3))

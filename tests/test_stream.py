@@ -8,7 +8,6 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import warnings
 
 import numpy as np
 import pytest
@@ -38,7 +37,7 @@ def two_gop_run(tiny):
     ds = open_dataset(tiny)
     ctl = StreamController(ds, "light", device="cpu", baselines=("static", "oracle"), keep_renders=True)
     states = []
-    for fr in ctl.stream():
+    for _fr in ctl.stream():
         states.append(ctl.gaussians.means_numpy().copy())
     return ds, ctl, ctl.result, states
 
@@ -65,7 +64,7 @@ def test_metrics_recomputed_from_renders(two_gop_run):
     for f in res.frames:
         ref = ds.reference_images(f.index)
         np.testing.assert_array_equal(f.reference, ref)
-        for name, mf in f.methods.items():
+        for _name, mf in f.methods.items():
             assert mf.render.shape == ref.shape
             assert mf.psnr == pytest.approx(float(np.mean(metrics.psnr(mf.render, ref))))
             assert mf.ssim == pytest.approx(float(np.mean(metrics.ssim(mf.render, ref))))
@@ -83,7 +82,9 @@ def test_timings_recorded(two_gop_run):
     _, _, res, _ = two_gop_run
     for f in res.frames:
         ms = f.methods["codec"].ms
-        need = ["decode", "render", "end_to_end"] + (["depth", "lift", "voxels", "kabsch", "update"] if f.kind == "P" else ["keyframe"])
+        need = ["decode", "render", "end_to_end"] + (
+            ["depth", "lift", "voxels", "kabsch", "update"] if f.kind == "P" else ["keyframe"]
+        )
         for s in need:
             assert s in ms and ms[s] >= 0.0, (f.index, s)
         parts = sum(v for k, v in ms.items() if k not in ("end_to_end", "loop", "decode_wait"))
@@ -168,7 +169,9 @@ def test_double_buffer_commits_only_what_is_committed(tiny):
     s.means.assign(wp.array(before + 1.0, dtype=wp.vec3, device="cpu"))
     assert buf.commit() is s and buf.current is s
     np.testing.assert_array_equal(buf.current.means_numpy(), before + 1.0)
-    np.testing.assert_array_equal(buf.prepare().means_numpy(), before + 1.0)  # the old state is now the scratch, refreshed
+    np.testing.assert_array_equal(
+        buf.prepare().means_numpy(), before + 1.0
+    )  # the old state is now the scratch, refreshed
 
 
 def _run_cli(argv, capsys):
@@ -183,16 +186,40 @@ def test_cli_writes_every_file(tiny, tmp_path, capsys):
     import av
 
     out = tmp_path / "run"
-    rc, stdout, err = _run_cli(["run", tiny, "--device", "cpu", "--frames", "4", "--out", str(out), "--baselines", "static,oracle,flow", "--save-gaussians"], capsys)
+    rc, stdout, err = _run_cli(
+        [
+            "run",
+            tiny,
+            "--device",
+            "cpu",
+            "--frames",
+            "4",
+            "--out",
+            str(out),
+            "--baselines",
+            "static,oracle,flow",
+            "--save-gaussians",
+        ],
+        capsys,
+    )
     assert rc == 0, err
     m = json.loads((out / "metrics.json").read_text())
     assert m["frames"] == 4 and m["complete"] is True and isinstance(m["device"], str)
     assert {"versions", "config", "methods"} <= set(m)
     assert set(m["methods"]) == {"codec", "static", "oracle", "flow"}
-    for name, mm in m["methods"].items():
+    for _name, mm in m["methods"].items():
         assert len(mm["psnr"]) == 4 and len(mm["ssim"]) == 4 and len(mm["motion_error_mm"]) == 4
         assert set(mm["ms"]) >= {"decode", "render", "end_to_end"}
-    assert set(m["methods"]["codec"]["ms"]) >= {"decode", "depth", "lift", "voxels", "kabsch", "update", "render", "end_to_end"}
+    assert set(m["methods"]["codec"]["ms"]) >= {
+        "decode",
+        "depth",
+        "lift",
+        "voxels",
+        "kabsch",
+        "update",
+        "render",
+        "end_to_end",
+    }
     assert m["methods"]["flow"]["ms"]["flow"][1] > 0.0  # the flow time is counted
     rows = (out / "frames.csv").read_text().strip().splitlines()
     assert len(rows) == 1 + 4 * 4
@@ -242,7 +269,9 @@ def test_controller_refuses_fewer_streams_than_cameras(tiny):
             return full[:-1]
 
     ds.__class__ = OneStreamShort
-    with pytest.raises(ValueError, match=f"{len(full) - 1} train-camera streams but the calibration has {len(full)} train cameras"):
+    with pytest.raises(
+        ValueError, match=f"{len(full) - 1} train-camera streams but the calibration has {len(full)} train cameras"
+    ):
         StreamController(ds, "light", device="cpu")
 
 
@@ -251,13 +280,19 @@ def test_demo_synthesises_once_and_streams(tmp_path, monkeypatch, capsys):
     cache = tmp_path / "cache"
     monkeypatch.setenv("CODGS_WARP_CACHE", str(cache))
     out = tmp_path / "demo"
-    rc, stdout, err = _run_cli(["run", "--demo", "--device", "cpu", "--frames", "3", "--baselines", "static", "--no-video", "--out", str(out)], capsys)
+    rc, stdout, err = _run_cli(
+        ["run", "--demo", "--device", "cpu", "--frames", "3", "--baselines", "static", "--no-video", "--out", str(out)],
+        capsys,
+    )
     assert rc == 0, err
     assert (cache / "demo-tiny" / "dataset.json").is_file()
     m = json.loads((out / "metrics.json").read_text())
     assert m["frames"] == 3 and set(m["methods"]) == {"codec", "static"}
     stamp = (cache / "demo-tiny" / "dataset.json").stat().st_mtime_ns
-    rc, _, err = _run_cli(["run", "--demo", "--device", "cpu", "--frames", "2", "--baselines", "none", "--no-video", "--out", str(out)], capsys)
+    rc, _, err = _run_cli(
+        ["run", "--demo", "--device", "cpu", "--frames", "2", "--baselines", "none", "--no-video", "--out", str(out)],
+        capsys,
+    )
     assert rc == 0, err
     assert (cache / "demo-tiny" / "dataset.json").stat().st_mtime_ns == stamp  # reused, not regenerated
     assert not [p for p in cache.iterdir() if "partial" in p.name]
@@ -269,8 +304,26 @@ def test_cli_process_decode_matches_threads(tiny, tmp_path, capsys):
     runs = {}
     for backend in ("thread", "process"):
         out = tmp_path / backend
-        rc, _, err = _run_cli(["run", tiny, "--device", "cpu", "--frames", "3", "--baselines", "none", "--no-video",
-                               "--decode-backend", backend, "--threads", "2", "--out", str(out)], capsys)
+        rc, _, err = _run_cli(
+            [
+                "run",
+                tiny,
+                "--device",
+                "cpu",
+                "--frames",
+                "3",
+                "--baselines",
+                "none",
+                "--no-video",
+                "--decode-backend",
+                backend,
+                "--threads",
+                "2",
+                "--out",
+                str(out),
+            ],
+            capsys,
+        )
         assert rc == 0, err
         runs[backend] = json.loads((out / "metrics.json").read_text())
     assert runs["thread"]["methods"]["codec"]["psnr"] == runs["process"]["methods"]["codec"]["psnr"]
@@ -329,7 +382,8 @@ def test_flow_estimator_recovers_a_known_shift(rng):
 
 
 def test_cli_keeps_what_was_computed_when_the_stream_stops(tiny, tmp_path, capsys):
-    """An error mid-stream (no keyframe for the I-frame at 3) still leaves metrics, CSV, plot and videos of frames 0-2."""
+    """An error mid-stream (no keyframe for the I-frame at 3) still leaves metrics, CSV, plot and videos of frames
+    0-2."""
     import av
 
     from codgs_warp.io import open_dataset
@@ -339,7 +393,9 @@ def test_cli_keeps_what_was_computed_when_the_stream_stops(tiny, tmp_path, capsy
     kdir.mkdir()
     ds.load_keyframe(0, device="cpu").save_ply(str(kdir / "000000.ply"))
     out = tmp_path / "run"
-    rc, _, err = _run_cli(["run", tiny, "--device", "cpu", "--keyframes", str(kdir), "--baselines", "static", "--out", str(out)], capsys)
+    rc, _, err = _run_cli(
+        ["run", tiny, "--device", "cpu", "--keyframes", str(kdir), "--baselines", "static", "--out", str(out)], capsys
+    )
     assert rc == 2 and "frame 3 is an I-frame but has no keyframe" in err
     m = json.loads((out / "metrics.json").read_text())
     assert m["frames"] == 3 and m["complete"] is False and m["frames_requested"] == FRAMES
@@ -357,14 +413,45 @@ def test_cli_on_a_panoptic_layout_without_ground_truth(tmp_path, capsys):
     root = tmp_path / "pano"
     write_dataset(str(root), preset="tiny", frames=3, gop=None, seed=1, device="cpu", images=True, progress=False)
     out = tmp_path / "run"
-    rc, stdout, err = _run_cli(["run", str(root), "--layout", "panoptic", "--keyframes", str(root / "keyframes"), "--device", "cpu", "--no-video", "--out", str(out)], capsys)
+    rc, stdout, err = _run_cli(
+        [
+            "run",
+            str(root),
+            "--layout",
+            "panoptic",
+            "--keyframes",
+            str(root / "keyframes"),
+            "--device",
+            "cpu",
+            "--no-video",
+            "--out",
+            str(out),
+        ],
+        capsys,
+    )
     assert rc == 0, err
     m = json.loads((out / "metrics.json").read_text())
     assert m["layout"] == "panoptic" and m["has_ground_truth"] is False
     assert set(m["methods"]) == {"codec", "static", "flow"}  # the default oracle needs ground truth: left out
     assert "motion_error_mm" not in m["methods"]["codec"]
     assert all(v is not None and v > 20 for v in m["methods"]["codec"]["psnr"])  # against the test cameras' JPEGs
-    rc, _, err = _run_cli(["run", str(root), "--layout", "panoptic", "--keyframes", str(root / "keyframes"), "--baselines", "oracle", "--device", "cpu", "--out", str(out)], capsys)
+    rc, _, err = _run_cli(
+        [
+            "run",
+            str(root),
+            "--layout",
+            "panoptic",
+            "--keyframes",
+            str(root / "keyframes"),
+            "--baselines",
+            "oracle",
+            "--device",
+            "cpu",
+            "--out",
+            str(out),
+        ],
+        capsys,
+    )
     assert rc == 2 and "ground truth" in err
 
 
@@ -375,18 +462,25 @@ def test_stream_needs_a_first_keyframe(tiny, tmp_path):
     ds = open_dataset(tiny)
     empty = tmp_path / "nokf"
     empty.mkdir()
-    with pytest.raises(ValueError, match="nokf: holds no keyframe; give a folder of %06d.ply .*INRIA 3DGS output folder .*params.npz"):
+    with pytest.raises(
+        ValueError, match="nokf: holds no keyframe; give a folder of %06d.ply .*INRIA 3DGS output folder .*params.npz"
+    ):
         StreamController(ds, "light", device="cpu", keyframes=empty)
     later = tmp_path / "later"
     later.mkdir()
     ds.load_keyframe(3, device="cpu").save_ply(str(later / "000003.ply"))  # a keyframe, but not for frame 0
     ctl = StreamController(ds, "light", device="cpu", keyframes=later, on_missing_keyframe="propagate", evaluate=False)
-    with pytest.raises(ValueError, match=r"PLY folder .*later \(frames 3\): no keyframe for frame 0, the first frame of the stream; .*"
-                                         r"--keyframes PATH .*single \.ply \(frame 0\).*INRIA 3DGS output folder.*params\.npz"):
+    with pytest.raises(
+        ValueError,
+        match=r"PLY folder .*later \(frames 3\): no keyframe for frame 0, the first frame of the stream; .*"
+        r"--keyframes PATH .*single \.ply \(frame 0\).*INRIA 3DGS output folder.*params\.npz",
+    ):
         ctl.run(2)
 
 
-@pytest.mark.parametrize("text", ["{not json", "[1, 2]", json.dumps({"preset": "tiny", "frames": 3, "gop": None, "seed": 1})])
+@pytest.mark.parametrize(
+    "text", ["{not json", "[1, 2]", json.dumps({"preset": "tiny", "frames": 3, "gop": None, "seed": 1})]
+)
 def test_damaged_or_stale_cache_entry_is_not_reused(tmp_path, text):
     # pins: invalid JSON, a non-object top level and other settings each make the cache entry unusable (regenerated)
     from codgs_warp.io.synthetic_cache import cached_dataset_ok
@@ -410,7 +504,7 @@ def test_stream_can_start_at_a_later_keyframe(two_gop_run):
         assert len(ctl.motions) == ds.train.count and ctl.motions[0].index == fr.index
         assert ctl.updater is not None
     assert [g[:3] for g in got] == [(3, "I", True), (4, "P", False), (5, "P", False)]
-    for (t, _, _, means) in got:
+    for t, _, _, means in got:
         np.testing.assert_array_equal(means, states[t])  # bit-identical to the run from frame 0
     with pytest.raises(ValueError, match="no keyframe for frame 1"):
         next(StreamController(ds, "light", device="cpu").stream(start=1))

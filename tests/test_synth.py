@@ -2,10 +2,9 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import os
-
-import functools
 
 import numpy as np
 import pytest
@@ -15,7 +14,6 @@ from codgs_warp.synth import MOTION_KINDS, PRESETS
 from codgs_warp.synth import make_scene as _make_scene
 from codgs_warp.synth.geometry import look_at_viewmat, matrix_from_quat, quat_from_matrix, quat_mul
 from codgs_warp.synth.textures import TEXTURE_KINDS, make_texture
-
 
 _DEVICES = ["cpu"] + (["cuda:0"] if wp.is_cuda_available() else [])
 make_scene = functools.lru_cache(maxsize=8)(_make_scene)  # scenes are deterministic: build each once per session
@@ -114,7 +112,10 @@ def test_state_is_deterministic_and_unit(tiny):
         _, q = tiny.state(t)
         assert np.abs(np.linalg.norm(q.astype(np.float64), axis=1) - 1).max() < 1e-6
     other = make_scene("tiny", seed=1)
-    assert not np.array_equal(other.colors[: min(other.num_gaussians, tiny.num_gaussians)], tiny.colors[: min(other.num_gaussians, tiny.num_gaussians)])
+    assert not np.array_equal(
+        other.colors[: min(other.num_gaussians, tiny.num_gaussians)],
+        tiny.colors[: min(other.num_gaussians, tiny.num_gaussians)],
+    )
 
 
 def test_gaussians_at_holds_the_state(tiny, device):
@@ -173,8 +174,8 @@ def test_articulated_limbs_turn_about_their_joints(tiny):
     elbow0 = fig.pose(0)[1]  # the forearm frame's origin is the elbow joint
     for t in (4, 9):
         m = tiny.state(t)[0].astype(np.float64)
-        Ru, tu, _ = _kabsch(m0[upper.start:upper.stop], m[upper.start:upper.stop])
-        Rf, tf, _ = _kabsch(m0[fig.start:fig.stop], m[fig.start:fig.stop])
+        Ru, tu, _ = _kabsch(m0[upper.start : upper.stop], m[upper.start : upper.stop])
+        Rf, tf, _ = _kabsch(m0[fig.start : fig.stop], m[fig.start : fig.stop])
         assert np.linalg.norm((Ru @ elbow0 + tu) - (Rf @ elbow0 + tf)) < 1e-4  # both limbs carry the joint
         rel = np.degrees(np.arccos(np.clip((np.trace(Ru.T @ Rf) - 1) / 2, -1, 1)))
         assert rel > 1.0  # and the elbow bends: the limbs turn differently
@@ -332,7 +333,25 @@ def test_synth_cli(tmp_path):
     info = json.load(open(os.path.join(out, "dataset.json")))
     assert info["frames"] == 2 and info["gop"] is None and info["i_frames"] == [0]
     assert main(["synth", out, "--preset", "tiny", "--frames", "2", "--quiet", "--device", "cpu"]) == 2  # exists
-    assert main(["synth", out, "--preset", "tiny", "--frames", "1", "--gop", "1", "--quiet", "--device", "cpu", "--overwrite"]) == 0
+    assert (
+        main(
+            [
+                "synth",
+                out,
+                "--preset",
+                "tiny",
+                "--frames",
+                "1",
+                "--gop",
+                "1",
+                "--quiet",
+                "--device",
+                "cpu",
+                "--overwrite",
+            ]
+        )
+        == 0
+    )
     assert sorted(os.listdir(os.path.join(out, "gt"))) == ["000000.npz", "labels.npz"]  # nothing stale survives
     assert json.load(open(os.path.join(out, "dataset.json")))["frames"] == 1
     assert main(["synth", str(tmp_path / "x"), "--preset", "tiny", "--frames", "0"]) == 2
@@ -383,7 +402,9 @@ def test_sensor_noise_is_on_the_captured_frames_only(tmp_path):
 
     diffs = {}
     for noise in (0.0, 4.0):
-        out = write_dataset(tmp_path / f"n{noise:g}", preset="tiny", frames=1, device="cpu", images=True, noise=noise, progress=False)
+        out = write_dataset(
+            tmp_path / f"n{noise:g}", preset="tiny", frames=1, device="cpu", images=True, noise=noise, progress=False
+        )
         cap = cv2_read(os.path.join(out, "ims", "0", "000000.jpg"))
         ref = cv2_read(os.path.join(out, "gt_images", "0", "000000.png"))
         diffs[noise] = np.std(cap.astype(float) - ref.astype(float))

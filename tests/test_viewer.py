@@ -98,7 +98,10 @@ def test_viewer_camera_hand_built_cases():
 def test_matrix_to_quat_inverts_quat_to_matrix_including_half_turns(rng):
     qs = [rng.normal(size=4) for _ in range(200)]
     # half turns (trace -1: the w = 0 branch) and the identity pin the branch choice of Shepperd's method
-    qs += [np.array(v, float) for v in ([0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1], [0, 1, 1, 0], [1, 0, 0, 0], [1e-9, 1, 0, 0])]
+    qs += [
+        np.array(v, float)
+        for v in ([0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1], [0, 1, 1, 0], [1, 0, 0, 0], [1e-9, 1, 0, 0])
+    ]
     for q in qs:
         R = quat_to_matrix(q)
         q2 = matrix_to_quat(R)
@@ -113,7 +116,9 @@ def test_viser_agrees_on_its_own_camera_convention(rng):
         q = rng.normal(size=4)
         q /= np.linalg.norm(q)
         np.testing.assert_allclose(tf.SO3(q).as_matrix(), quat_to_matrix(q), atol=1e-12)
-        np.testing.assert_allclose(np.abs(tf.SO3.from_matrix(quat_to_matrix(q)).wxyz), np.abs(matrix_to_quat(quat_to_matrix(q))), atol=1e-9)
+        np.testing.assert_allclose(
+            np.abs(tf.SO3.from_matrix(quat_to_matrix(q)).wxyz), np.abs(matrix_to_quat(quat_to_matrix(q))), atol=1e-9
+        )
 
 
 def test_fit_size():
@@ -148,15 +153,25 @@ def test_viewer_at_a_rig_camera_reproduces_that_cameras_render(tiny_scene, devic
         np.testing.assert_allclose(vc.K, cam.K, atol=1e-9)
         np.testing.assert_allclose(vc.viewmat, cam.viewmat, atol=1e-9)
         want = r.render(g, rig.subset([i]), mode="rgb").rgb.numpy().copy()
-        got = r.render(g, CameraRig.from_arrays(Ks=vc.K, viewmats=vc.viewmat, width=vc.width, height=vc.height), mode="rgb").rgb.numpy()
+        got = r.render(
+            g, CameraRig.from_arrays(Ks=vc.K, viewmats=vc.viewmat, width=vc.width, height=vc.height), mode="rgb"
+        ).rgb.numpy()
         assert want.std() > 0.05  # the scene is in view
         np.testing.assert_allclose(got, want, atol=1e-6)
 
 
 # ------------------------------------------------------------------------------------------- history
 def _frame(i: int, n: int = 100, key=(1, 0), base_nbytes: int = 0) -> HistoryFrame:
-    return HistoryFrame(index=i, kind="P", keyframe=key, preset="medium", means=np.zeros((n, 3), np.float32),
-                        quats=np.zeros((n, 4), np.float32), base=object(), base_nbytes=base_nbytes)
+    return HistoryFrame(
+        index=i,
+        kind="P",
+        keyframe=key,
+        preset="medium",
+        means=np.zeros((n, 3), np.float32),
+        quats=np.zeros((n, 4), np.float32),
+        base=object(),
+        base_nbytes=base_nbytes,
+    )
 
 
 def test_history_keeps_frames_within_the_limit_oldest_out():
@@ -196,9 +211,19 @@ def test_history_keeps_the_newest_frame_whatever_the_limit():
 def _field(rng, V: int = 30, scale: float = 0.1) -> VoxelField:
     R = np.tile(np.eye(3), (V, 1, 1))
     valid = rng.uniform(size=V) > 0.3
-    return VoxelField(scale=scale, centers=rng.normal(size=(V, 3)), R=R, t=rng.normal(size=(V, 3)) * 1e-3, rho=rng.uniform(0, 1e-3, V),
-                      eta=rng.uniform(size=V), count=rng.integers(1, 50, V).astype(np.int32), n_cams=np.full(V, 2, np.int32),
-                      camera_mask=np.full(V, 3, np.int64), valid=valid, moving=valid)
+    return VoxelField(
+        scale=scale,
+        centers=rng.normal(size=(V, 3)),
+        R=R,
+        t=rng.normal(size=(V, 3)) * 1e-3,
+        rho=rng.uniform(0, 1e-3, V),
+        eta=rng.uniform(size=V),
+        count=rng.integers(1, 50, V).astype(np.int32),
+        n_cams=np.full(V, 2, np.int32),
+        camera_mask=np.full(V, 3, np.int64),
+        valid=valid,
+        moving=valid,
+    )
 
 
 def test_voxel_overlay_uses_the_figures_colours_and_displacements(rng):
@@ -263,7 +288,9 @@ def demo_cache(tmp_path_factory):
     from codgs_warp.io.synthetic_cache import DEMO_FRAMES, DEMO_GOP, synthetic_dataset
 
     root = tmp_path_factory.mktemp("viewer-cache")
-    path = synthetic_dataset("tiny", frames=DEMO_FRAMES, gop=DEMO_GOP, seed=0, device="cpu", root=str(root), name="demo-tiny", progress=False)
+    path = synthetic_dataset(
+        "tiny", frames=DEMO_FRAMES, gop=DEMO_GOP, seed=0, device="cpu", root=str(root), name="demo-tiny", progress=False
+    )
     return str(root), path
 
 
@@ -294,7 +321,7 @@ def test_player_streams_steps_seeks_loops_and_restarts_with_another_preset(demo_
         assert math.isfinite(f1.metrics["psnr"]) and math.isfinite(f1.metrics["motion_error_mm"])
         # the frames match a plain StreamController run (the viewer shows the library's stream, nothing else)
         ctl = StreamController(ds, "medium", device="cpu")
-        for fr in ctl.stream(2):
+        for _fr in ctl.stream(2):
             pass
         np.testing.assert_array_equal(f1.means, ctl.gaussians.means_numpy())
         np.testing.assert_array_equal(f1.quats, ctl.gaussians.quats_numpy())
@@ -310,7 +337,9 @@ def test_player_streams_steps_seeks_loops_and_restarts_with_another_preset(demo_
         p.step(+1)  # paused, steps add up even before the first one has streamed its frame
         assert p.wait_for(lambda: p.current.index == 3, 60)
         static, _ = r.render(f1, ds.train[0], static=True)  # the keyframe as loaded
-        key = render_fn(ds.load_keyframe(0, device="cpu"), ds.train.subset([0]), mode="rgb", background=ds.background).rgb[0]
+        key = render_fn(
+            ds.load_keyframe(0, device="cpu"), ds.train.subset([0]), mode="rgb", background=ds.background
+        ).rgb[0]
         assert np.abs(static.astype(float) - np.clip(key, 0, 1) * 255).max() <= 0.5 + 1e-3
         # play to the end: every frame streamed once and held
         p.play()
@@ -429,10 +458,28 @@ class ViewServer:
         pytest.importorskip("viser")
         self.port = _free_port()
         env = dict(os.environ, CODGS_WARP_CACHE=cache_root, PYTHONUNBUFFERED="1", CUDA_VISIBLE_DEVICES="")
-        self.cmd = [sys.executable, "-m", "codgs_warp", "view", "--demo", "--device", "cpu", "--port", str(self.port), *extra]
+        self.cmd = [
+            sys.executable,
+            "-m",
+            "codgs_warp",
+            "view",
+            "--demo",
+            "--device",
+            "cpu",
+            "--port",
+            str(self.port),
+            *extra,
+        ]
         # Ctrl-C must reach it even when this run's shell ignores SIGINT for background jobs
-        self.proc = subprocess.Popen(self.cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=ROOT,
-                                     preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+        self.proc = subprocess.Popen(
+            self.cmd,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=env,
+            cwd=ROOT,
+            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+        )
         self.env = env
         line = ""
         end = time.monotonic() + 120
@@ -460,8 +507,11 @@ class ViewServer:
 
 def _control(label: str) -> str:
     """JavaScript for the input element of the viser control labelled ``label``."""
-    return (f"document.getElementById(([...document.querySelectorAll('label')].find(l => l.textContent.trim() === {json.dumps(label)})"
-            " || {}).htmlFor)")
+    return (
+        "document.getElementById(([...document.querySelectorAll('label')].find(l => l.textContent.trim() === "
+        f"{json.dumps(label)})"
+        " || {}).htmlFor)"
+    )
 
 
 def _panel_text(b) -> str:
@@ -476,7 +526,7 @@ def _frame_shown(b) -> int | None:
 def _scene(shot: np.ndarray) -> np.ndarray:
     """The canvas left of the panel and below the notification corner: where the render shows unobstructed."""
     H, W = shot.shape[:2]
-    return shot[H // 4: H - 40, 60: int(W * 0.55)].astype(np.float64)
+    return shot[H // 4 : H - 40, 60 : int(W * 0.55)].astype(np.float64)
 
 
 def _colourful(region: np.ndarray) -> float:
@@ -543,8 +593,12 @@ def test_browser_look_through_a_train_camera_shows_that_cameras_render(page, dem
         cam = ds.train[i]
         wxyz, pos, fov, _ = viewer_pose(cam)
         vc = viewer_camera(wxyz, pos, fov, W // 2, H // 2)
-        rgb = render_fn(g, CameraRig.from_arrays(Ks=vc.K, viewmats=vc.viewmat, width=vc.width, height=vc.height), mode="rgb",
-                        background=ds.background).rgb[0]
+        rgb = render_fn(
+            g,
+            CameraRig.from_arrays(Ks=vc.K, viewmats=vc.viewmat, width=vc.width, height=vc.height),
+            mode="rgb",
+            background=ds.background,
+        ).rgb[0]
         import cv2
 
         return cv2.resize((np.clip(rgb, 0, 1) * 255).astype(np.uint8), (W, H), interpolation=cv2.INTER_LINEAR)
@@ -598,7 +652,9 @@ def test_browser_overlays_draw_on_a_p_frame(page):
     with_voxels = _settled(page)
     assert (np.abs(_scene(with_voxels) - _scene(before)).max(2) > 40).mean() > 0.0005
     page.click(*page.element_centre(_control("Motion vectors")))
-    page.wait_for("[...document.querySelectorAll('img')].some(i => i.naturalWidth > 100 && i.offsetParent !== null)", 60)
+    page.wait_for(
+        "[...document.querySelectorAll('img')].some(i => i.naturalWidth > 100 && i.offsetParent !== null)", 60
+    )
     for lab in ("Voxel motion field", "Motion vectors"):
         page.click(*page.element_centre(_control(lab)))
 
@@ -608,12 +664,15 @@ def test_browser_side_by_side_with_the_static_keyframe(page):
     shot = _settled(page)
     H, W = shot.shape[:2]
     rows = slice(H // 4, H - 40)
-    divider = shot[rows, W // 2 - 1: W // 2 + 1].min(axis=(1, 2))  # the white line between the halves
+    divider = shot[rows, W // 2 - 1 : W // 2 + 1].min(axis=(1, 2))  # the white line between the halves
     assert (divider > 200).mean() > 0.9
-    assert _colourful(shot[rows, 60: W // 2 - 10].astype(float)) > 0.2 and _colourful(shot[rows, W // 2 + 10: W // 2 + 120].astype(float)) > 0.2
+    assert (
+        _colourful(shot[rows, 60 : W // 2 - 10].astype(float)) > 0.2
+        and _colourful(shot[rows, W // 2 + 10 : W // 2 + 120].astype(float)) > 0.2
+    )
     page.choose(_control("Show"), "stream")
     back = _settled(page)
-    assert (back[rows, W // 2 - 1: W // 2 + 1].min(axis=(1, 2)) > 200).mean() < 0.5
+    assert (back[rows, W // 2 - 1 : W // 2 + 1].min(axis=(1, 2)) > 200).mean() < 0.5
 
 
 def test_browser_second_tab_sees_the_same_stream_and_closing_it_stops_nothing(page, server):
@@ -642,8 +701,14 @@ def test_browser_preset_change_restarts_from_the_last_i_frame(page):
 def test_second_server_on_the_same_port_refuses_and_sigterm_stops_cleanly(server, demo_cache):
     env = dict(os.environ, CODGS_WARP_CACHE=demo_cache[0], CUDA_VISIBLE_DEVICES="")
     t0 = time.monotonic()
-    r = subprocess.run([sys.executable, "-m", "codgs_warp", "view", "--demo", "--device", "cpu", "--port", str(server.port)],
-                       capture_output=True, text=True, env=env, cwd=ROOT, timeout=120)
+    r = subprocess.run(
+        [sys.executable, "-m", "codgs_warp", "view", "--demo", "--device", "cpu", "--port", str(server.port)],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=ROOT,
+        timeout=120,
+    )
     assert r.returncode == 2
     lines = [ln for ln in r.stderr.splitlines() if ln.startswith("codgs-warp: error")]
     assert len(lines) == 1 and "already in use" in lines[0] and str(server.port) in lines[0], r.stderr
@@ -681,5 +746,8 @@ def test_ctrl_c_with_a_browser_connected_stops_cleanly_20_times(demo_cache):
             time.sleep(1.0 + (i % 4))
             rc, err = s.stop(signal.SIGINT)
             assert rc == 0 and "interrupted, server stopped" in err, (i, rc, err[-2000:])
-            assert "terminate called" not in err and "Traceback" not in err and "did not stop" not in err, (i, err[-2000:])
+            assert "terminate called" not in err and "Traceback" not in err and "did not stop" not in err, (
+                i,
+                err[-2000:],
+            )
             b.goto("about:blank")

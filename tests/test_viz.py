@@ -46,10 +46,17 @@ def _field(rng, V: int = 40, scale: float = 0.25) -> VoxelField:
     valid = rng.uniform(size=V) > 0.3
     n_cams = rng.integers(1, 5, V).astype(np.int32)
     return VoxelField(
-        scale=scale, centers=centres, R=R, t=t,
-        rho=rng.uniform(0, 2e-3, V), eta=rng.uniform(0, 1, V),
-        count=rng.integers(1, 200, V).astype(np.int32), n_cams=n_cams,
-        camera_mask=((1 << n_cams.astype(np.int64)) - 1), valid=valid, moving=valid & (rng.uniform(size=V) > 0.5),
+        scale=scale,
+        centers=centres,
+        R=R,
+        t=t,
+        rho=rng.uniform(0, 2e-3, V),
+        eta=rng.uniform(0, 1, V),
+        count=rng.integers(1, 200, V).astype(np.int32),
+        n_cams=n_cams,
+        camera_mask=((1 << n_cams.astype(np.int64)) - 1),
+        valid=valid,
+        moving=valid & (rng.uniform(size=V) > 0.5),
     )
 
 
@@ -86,8 +93,14 @@ def test_plot_motion_vectors_arrows_go_from_src_to_dst(rng):
     dst = rng.uniform(0, [W, H], (M, 2)).astype(np.float32)
     src = (dst + rng.normal(size=(M, 2))).astype(np.float32)
     src[:10] = dst[:10]  # ten still blocks: dots, no arrows
-    fm = FrameMotion(index=3, kind="P", dst=dst, src=src, size=np.full((M, 2), 16, np.int32),
-                     image=rng.integers(0, 255, (H, W, 3), dtype=np.uint8))
+    fm = FrameMotion(
+        index=3,
+        kind="P",
+        dst=dst,
+        src=src,
+        size=np.full((M, 2), 16, np.int32),
+        image=rng.integers(0, 255, (H, W, 3), dtype=np.uint8),
+    )
     fig = viz.plot_motion_vectors(fm, min_magnitude=1e-6, max_arrows=None)
     (q,) = _quivers(fig)
     assert q.N == M - 10
@@ -103,8 +116,14 @@ def test_plot_motion_vectors_arrows_go_from_src_to_dst(rng):
 
 
 def test_plot_motion_vectors_of_an_i_frame_is_empty_but_valid():
-    fm = FrameMotion(index=0, kind="I", dst=np.zeros((0, 2), np.float32), src=np.zeros((0, 2), np.float32),
-                     size=np.zeros((0, 2), np.int32), image=np.zeros((16, 16, 3), np.uint8))
+    fm = FrameMotion(
+        index=0,
+        kind="I",
+        dst=np.zeros((0, 2), np.float32),
+        src=np.zeros((0, 2), np.float32),
+        size=np.zeros((0, 2), np.int32),
+        image=np.zeros((16, 16, 3), np.uint8),
+    )
     fig = viz.plot_motion_vectors(fm)
     assert not _quivers(fig)
 
@@ -130,7 +149,9 @@ def test_plot_voxel_field_top_view_draws_valid_arrows_and_grey_invalid(rng):
     assert q.N == valid.sum()
     d = viz.voxel_displacements(f)[valid]
     np.testing.assert_allclose(np.sort(q.U), np.sort(10.0 * d[:, 0]), rtol=1e-6, atol=1e-9)
-    grey = [c for c in fig.axes[0].collections if isinstance(c, PathCollection) and len(c.get_offsets()) == (~valid).sum()]
+    grey = [
+        c for c in fig.axes[0].collections if isinstance(c, PathCollection) and len(c.get_offsets()) == (~valid).sum()
+    ]
     assert grey and np.allclose(grey[0].get_facecolor()[0][:3], viz._INVALID_GREY)
     assert "x10" in fig.axes[0].get_title()
     # moving voxels are circles, valid static ones squares
@@ -189,14 +210,20 @@ def test_plot_gaussian_motion_and_images(rng):
     assert q.N == 100 and q_true.N == 400
     assert "100/400" in fig.axes[0].get_title()
     assert "recovered 25 %" in fig.axes[2].get_title()  # 100 of 400 moved by the full 2 cm
-    imgs = [rng.integers(0, 255, (24, 32, 3), dtype=np.uint8), rng.uniform(size=(24, 32, 3)), rng.uniform(size=(24, 32))]
+    imgs = [
+        rng.integers(0, 255, (24, 32, 3), dtype=np.uint8),
+        rng.uniform(size=(24, 32, 3)),
+        rng.uniform(size=(24, 32)),
+    ]
     fig = viz.plot_images(imgs, ["u8", "f", "depth"])
     assert len([a for a in fig.axes if a.images]) == 3
 
 
 def test_plot_kabsch_precision(rng):
-    errs = {"planar": {"float32": rng.uniform(size=8) * 1e-3, "float64": np.zeros(8)},
-            "far": {"float32": rng.uniform(size=8), "float64": rng.uniform(size=8) * 1e-12}}
+    errs = {
+        "planar": {"float32": rng.uniform(size=8) * 1e-3, "float64": np.zeros(8)},
+        "far": {"float32": rng.uniform(size=8), "float64": rng.uniform(size=8) * 1e-12},
+    }
     fig = viz.plot_kabsch_precision(errs)
     ax = fig.axes[0]
     assert ax.get_yscale() == "log"
@@ -204,23 +231,42 @@ def test_plot_kabsch_precision(rng):
 
 
 def test_gop_and_pareto_from_json_files(tmp_path):
-    metrics = {"frames": 4, "device": "cpu", "methods": {
-        "codec": {"psnr": [30.0, 29.0, 28.5, 28.0], "ssim": [0.9, 0.89, 0.88, 0.87]},
-        "static": {"psnr": [30.0, 28.0, 27.0, 26.0], "ssim": [0.9, 0.87, 0.85, 0.84]}}}
+    metrics = {
+        "frames": 4,
+        "device": "cpu",
+        "methods": {
+            "codec": {"psnr": [30.0, 29.0, 28.5, 28.0], "ssim": [0.9, 0.89, 0.88, 0.87]},
+            "static": {"psnr": [30.0, 28.0, 27.0, 26.0], "ssim": [0.9, 0.87, 0.85, 0.84]},
+        },
+    }
     p = tmp_path / "metrics.json"
     p.write_text(json.dumps(metrics))
     fig = viz.plot_gop(p, path=tmp_path / "gop.png")
     assert len(fig.axes) == 4 and (tmp_path / "gop.png").exists()
-    rows = [{"label": "light", "group": "preset", "end_to_end_ms": 3.0, "psnr": 30.0},
-            {"label": "heavy", "group": "preset", "end_to_end_ms": 5.0, "psnr": 31.0}]
+    rows = [
+        {"label": "light", "group": "preset", "end_to_end_ms": 3.0, "psnr": 30.0},
+        {"label": "heavy", "group": "preset", "end_to_end_ms": 5.0, "psnr": 31.0},
+    ]
     fig = viz.plot_pareto({"rows": rows}, path=tmp_path / "pareto.png")
     assert (tmp_path / "pareto.png").exists() and fig.axes[0].get_xlabel().startswith("end-to-end")
 
 
 def test_plot_stage_times_stacks_every_stage():
-    metrics = {"device": "cpu", "kinds": ["I", "P", "P"], "methods": {"codec": {"ms": {
-        "decode": [1.0, 1.0, 1.5], "depth": [0.0, 2.0, 2.5], "lift": [0.0, 0.5, 0.5], "render": [1.0, 1.0, 1.0],
-        "end_to_end": [2.0, 4.5, 5.5]}}}}
+    metrics = {
+        "device": "cpu",
+        "kinds": ["I", "P", "P"],
+        "methods": {
+            "codec": {
+                "ms": {
+                    "decode": [1.0, 1.0, 1.5],
+                    "depth": [0.0, 2.0, 2.5],
+                    "lift": [0.0, 0.5, 0.5],
+                    "render": [1.0, 1.0, 1.0],
+                    "end_to_end": [2.0, 4.5, 5.5],
+                }
+            }
+        },
+    }
     fig = viz.plot_stage_times(metrics)
     ax = fig.axes[0]
     assert [t.get_text() for t in ax.get_legend().get_texts()] == ["decode", "depth", "lift", "render"]
@@ -246,8 +292,14 @@ def plane_step():
     x, y = np.meshgrid(g, g)
     means = np.c_[x.ravel(), y.ravel(), np.zeros(x.size)]
     N = len(means)
-    gauss = Gaussians.from_arrays(means=means, quats=np.tile([1.0, 0, 0, 0], (N, 1)), scales=np.tile([0.05, 0.05, 0.005], (N, 1)),
-                                  opacities=np.full(N, 0.99), colors=np.full((N, 3), 0.5), device="cpu")
+    gauss = Gaussians.from_arrays(
+        means=means,
+        quats=np.tile([1.0, 0, 0, 0], (N, 1)),
+        scales=np.tile([0.05, 0.05, 0.005], (N, 1)),
+        opacities=np.full(N, 0.99),
+        colors=np.full((N, 3), 0.5),
+        device="cpu",
+    )
     motions = []
     gx, gy = np.meshgrid(np.arange(4, rig.width, 8) + 0.0, np.arange(4, rig.height, 8) + 0.0)
     dst = np.c_[gx.ravel(), gy.ravel()]
@@ -262,13 +314,22 @@ def plane_step():
         uv = Xc @ rig.Ks[c].T
         src = uv[:, :2] / uv[:, 2:3]
         m = int(hit.sum())
-        motions.append(FrameMotion(index=1, kind="P", dst=dst[hit].astype(np.float32), src=src.astype(np.float32),
-                                   size=np.full((m, 2), 8, np.int32)))
+        motions.append(
+            FrameMotion(
+                index=1,
+                kind="P",
+                dst=dst[hit].astype(np.float32),
+                src=src.astype(np.float32),
+                size=np.full((m, 2), 8, np.int32),
+            )
+        )
     cfg = UpdateConfig(scales_m=(0.5, 0.25), tau_obs="fixed", tau_min=3, tau_0=6, significance=None)
     before = gauss.means_numpy().copy()
     up = MotionUpdater(cfg, rig, device="cpu")
     stats = up.step(gauss, motions)
-    return SimpleNamespace(rig=rig, up=up, stats=stats, motions=motions, before=before, after=gauss.means_numpy(), shift=shift, cfg=cfg)
+    return SimpleNamespace(
+        rig=rig, up=up, stats=stats, motions=motions, before=before, after=gauss.means_numpy(), shift=shift, cfg=cfg
+    )
 
 
 def test_real_voxel_field_and_correspondences(plane_step):
@@ -282,7 +343,9 @@ def test_real_voxel_field_and_correspondences(plane_step):
     # length is below the true 2 cm: Eq. 4 lifts both endpoints at the source depth, so only the part of the motion
     # across each camera's viewing rays is recovered (here about two thirds)
     q = quivers[0]
-    np.testing.assert_allclose(np.sort(q.U), np.sort(viz.voxel_displacements(fields[0])[fields[0].valid][:, 0]), atol=1e-9)
+    np.testing.assert_allclose(
+        np.sort(q.U), np.sort(viz.voxel_displacements(fields[0])[fields[0].valid][:, 0]), atol=1e-9
+    )
     assert 0.3 * s.shift[0] < np.median(q.U) < 1.2 * s.shift[0]
     assert abs(np.median(q.V)) < 0.2 * s.shift[0]
     assert isinstance(viz.plot_voxel_field(fields[0], color_by="rho", view="3d"), Figure)
@@ -320,10 +383,13 @@ def test_bounds_zoom_onto_a_region(rng):
 
 
 def test_figure_png_palette_is_smaller_and_valid(rng):
-    from PIL import Image
     import io
 
-    fig = viz.plot_correspondences(rng.normal(size=(500, 3)), rng.normal(size=(500, 3)), rng.integers(0, 3, 500), view="top")
+    from PIL import Image
+
+    fig = viz.plot_correspondences(
+        rng.normal(size=(500, 3)), rng.normal(size=(500, 3)), rng.integers(0, 3, 500), view="top"
+    )
     full = viz.figure_png(fig, colors=None)
     small = viz.figure_png(fig)
     assert small[:8] == b"\x89PNG\r\n\x1a\n" and len(small) < len(full)
@@ -333,10 +399,23 @@ def test_figure_png_palette_is_smaller_and_valid(rng):
 
 
 def test_plot_motion_error_panels_and_lines():
-    metrics = {"frame_indices": [0, 1, 2], "kinds": ["I", "P", "P"], "methods": {
-        "codec": {"motion_error_mm": [0.0, 1.0, 2.0], "motion_error_seen_mm": [0.0, 0.5, 1.0], "motion_error_unseen_mm": [0.0, 2.0, 4.0]},
-        "static": {"motion_error_mm": [0.0, 2.0, 4.0], "motion_error_seen_mm": [0.0, 2.0, 4.0], "motion_error_unseen_mm": [0.0, 2.0, None]},
-        "flow": {"psnr": [30.0, 29.0, 28.0]}}}  # no motion error: left out
+    metrics = {
+        "frame_indices": [0, 1, 2],
+        "kinds": ["I", "P", "P"],
+        "methods": {
+            "codec": {
+                "motion_error_mm": [0.0, 1.0, 2.0],
+                "motion_error_seen_mm": [0.0, 0.5, 1.0],
+                "motion_error_unseen_mm": [0.0, 2.0, 4.0],
+            },
+            "static": {
+                "motion_error_mm": [0.0, 2.0, 4.0],
+                "motion_error_seen_mm": [0.0, 2.0, 4.0],
+                "motion_error_unseen_mm": [0.0, 2.0, None],
+            },
+            "flow": {"psnr": [30.0, 29.0, 28.0]},
+        },
+    }  # no motion error: left out
     fig = viz.plot_motion_error(metrics)
     assert [a.get_title() for a in fig.axes] == ["all Gaussians", "seen by a train camera", "seen by none"]
     lines = [l for l in fig.axes[2].get_lines() if l.get_linestyle() == "-"]

@@ -1,4 +1,5 @@
-"""The scene zoo (codgs_warp.zoo): every entry builds, its ground truth is what the entry claims, and ``bench --zoo`` writes
+"""The scene zoo (codgs_warp.zoo): every entry builds, its ground truth is what the entry claims, and ``bench --zoo``
+writes
 its JSON."""
 
 from __future__ import annotations
@@ -13,8 +14,26 @@ import pytest
 from codgs_warp.synth import make_scene
 from codgs_warp.zoo import ZOO, ZOO_METRICS, part_image_motion_px
 
-AXES = {"dome", "forward", "cameras:6", "cameras:31", "photographic", "smooth", "rigid", "articulated", "arm", "cloth", "fast", "entering",
-        "exposure", "units:mm", "units:m", "units:km", "gop:16", "gop:300"}
+AXES = {
+    "dome",
+    "forward",
+    "cameras:6",
+    "cameras:31",
+    "photographic",
+    "smooth",
+    "rigid",
+    "articulated",
+    "arm",
+    "cloth",
+    "fast",
+    "entering",
+    "exposure",
+    "units:mm",
+    "units:m",
+    "units:km",
+    "gop:16",
+    "gop:300",
+}
 """What the zoo spans together (issue 20, item 7)."""
 
 
@@ -34,7 +53,9 @@ def test_the_zoo_spans_every_axis_and_stays_small(scenes):
     assert {e.frames for e in ZOO.values()} >= {16, 300}
     for name, s in scenes.items():
         e = ZOO[name]
-        assert e.name == name and e.synth.name.startswith("zoo-")  # the zoo's datasets never replace the bench's in the cache
+        assert e.name == name and e.synth.name.startswith(
+            "zoo-"
+        )  # the zoo's datasets never replace the bench's in the cache
         assert s.num_gaussians <= 8_200, name
         assert s.rig.width * s.rig.height <= 256 * 192, name
         if e.frames > 100:
@@ -48,7 +69,9 @@ def test_entering_object_is_outside_every_view_until_it_enters(scenes):
     for name in ("dome8", "room10-arm"):
         s, e = scenes[name], ZOO[name]
         ball = s.part_mask("thrown_ball")
-        reach = np.linalg.norm(s.local_means[ball], axis=1).max() + 3.0 * s.scales[ball].max()  # the ball's splats, to 3 sigma
+        reach = (
+            np.linalg.norm(s.local_means[ball], axis=1).max() + 3.0 * s.scales[ball].max()
+        )  # the ball's splats, to 3 sigma
         centre = [s.state(t)[0][ball].mean(0, keepdims=True) for t in range(e.frames)]
         seen = [bool(s.in_frustum(c, radius=reach).any()) for c in centre]
         first = seen.index(True)
@@ -123,9 +146,18 @@ def test_exposure_dims_the_train_pictures_only(tmp_path):
     from codgs_warp.synth import write_dataset
     from codgs_warp.synth.presets import Exposure
 
-    p = replace(ZOO["dome8-dim"].synth, name="zoo-test-dim", width=64, height=40, focal=47.2, num_gaussians=1_500,
-                exposure=Exposure(gain=0.8, bias=0.0, ramp_frames=2))
-    out = write_dataset(tmp_path / "dim", preset=p, frames=3, gop=None, device="cpu", images=True, noise=0.0, progress=False)
+    p = replace(
+        ZOO["dome8-dim"].synth,
+        name="zoo-test-dim",
+        width=64,
+        height=40,
+        focal=47.2,
+        num_gaussians=1_500,
+        exposure=Exposure(gain=0.8, bias=0.0, ramp_frames=2),
+    )
+    out = write_dataset(
+        tmp_path / "dim", preset=p, frames=3, gop=None, device="cpu", images=True, noise=0.0, progress=False
+    )
     s = make_scene(p)
 
     def mean(cam, t):
@@ -135,7 +167,9 @@ def test_exposure_dims_the_train_pictures_only(tmp_path):
         assert abs(mean(c, 2) / mean(c, 0) - 0.8) < 0.03  # mostly static content: the picture is 20 % darker
         assert abs(mean(c, 1) / mean(c, 0) - 0.9) < 0.03  # half way along the ramp
     for c in s.test_indices:  # the held-out views keep the light of frame 0
-        ref = [cv2.imread(os.path.join(out, "gt_images", str(c), f"{t:06d}.png")).astype(np.float64).mean() for t in (0, 2)]
+        ref = [
+            cv2.imread(os.path.join(out, "gt_images", str(c), f"{t:06d}.png")).astype(np.float64).mean() for t in (0, 2)
+        ]
         assert abs(ref[1] / ref[0] - 1.0) < 0.03
     with open(os.path.join(out, "dataset.json")) as f:
         assert json.load(f)["synth_preset"]["exposure"]["gain"] == 0.8
@@ -150,7 +184,11 @@ def test_bench_zoo_quick_writes_the_json(tmp_path):
         d = json.load(f)
     assert d["complete"] and d["quick"] and d["presets"] == ["medium"] and d["device"] == "cpu"
     (sc,) = d["scenes"]
-    assert sc["scene"] == "tiny-300" and sc["frames"] == ZOO["tiny-300"].quick_frames and sc["p_frames"] == sc["frames"] - 1
+    assert (
+        sc["scene"] == "tiny-300"
+        and sc["frames"] == ZOO["tiny-300"].quick_frames
+        and sc["p_frames"] == sc["frames"] - 1
+    )
     by = {r["label"]: r for r in sc["rows"]}
     assert {"static", "oracle", "flow (DIS, light)", "medium"} <= set(by)
     for label in ("medium", "flow (DIS, light)"):
@@ -162,7 +200,9 @@ def test_bench_zoo_quick_writes_the_json(tmp_path):
         assert z["worst_gain"] <= z["delta_psnr"] <= z["peak_gain"]
         assert z["static_drift_mm"] is not None and z["moving_error_ratio_last"] is not None
     m = by["medium"]["zoo"]
-    assert m["codec_minus_flow_last"] == pytest.approx(m["delta_psnr_last"] - by["flow (DIS, light)"]["zoo"]["delta_psnr_last"])
+    assert m["codec_minus_flow_last"] == pytest.approx(
+        m["delta_psnr_last"] - by["flow (DIS, light)"]["zoo"]["delta_psnr_last"]
+    )
     assert by["medium"]["ms"].get("lift") is not None  # ms per stage
     s = d["summary"]["medium"]["delta_psnr_last"]
     assert s["median"] == s["worst"] == pytest.approx(m["delta_psnr_last"]) and s["worst_scene"] == "tiny-300"

@@ -25,7 +25,9 @@ SUBCOMMANDS = ("synth", "run", "bench", "encode", "mvs", "render", "view")
 def build_parser() -> argparse.ArgumentParser:
     from .. import __version__
 
-    parser = argparse.ArgumentParser(prog="codgs-warp", description="Codec-driven 3D Gaussian Splatting streaming (CoDGS) on Warp.")
+    parser = argparse.ArgumentParser(
+        prog="codgs-warp", description="Codec-driven 3D Gaussian Splatting streaming (CoDGS) on Warp."
+    )
     parser.add_argument("--version", action="version", version=f"codgs-warp {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in SUBCOMMANDS:
@@ -74,4 +76,3 @@ def main(argv=None) -> int:
         msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         sys.stderr.write(f"codgs-warp: error: {msg}\n")
         return 2
-

@@ -28,8 +28,7 @@ def register(subparsers) -> None:
     p.add_argument("--x264-params", default=None, help="further libx264 options, 'a=b:c=d'")
     p.add_argument("--pad-odd", action="store_true", help="pad odd frame sizes by one pixel at the right/bottom")
     p.add_argument("--max-frames", type=int, default=None, help="encode at most this many frames")
-    p.add_argument("--scale", type=float, default=None,
-                   help="resize by this factor (e.g. 0.5; rounded to even sizes)")
+    p.add_argument("--scale", type=float, default=None, help="resize by this factor (e.g. 0.5; rounded to even sizes)")
     p.set_defaults(func=_encode)
 
 
@@ -66,8 +65,18 @@ def _encode(args) -> int:
         frames = tqdm(frames, desc=f"encode {os.path.basename(args.out)}", unit="frame", disable=None, leave=False)
     except ImportError:
         pass
-    s = encode_video(frames, args.out, fps=fps, gop=args.gop, crf=args.crf, preset=args.preset,
-                     x264_params=params or None, pad_odd=args.pad_odd)
-    print(f"{s.path}: {s.frames} frames {s.width}x{s.height} @ {s.fps:g} fps, I-frames at "
-          f"{short_list(s.i_frames)}, {s.bytes} bytes ({s.bytes_per_frame:.0f} per frame)")
+    s = encode_video(
+        frames,
+        args.out,
+        fps=fps,
+        gop=args.gop,
+        crf=args.crf,
+        preset=args.preset,
+        x264_params=params or None,
+        pad_odd=args.pad_odd,
+    )
+    print(
+        f"{s.path}: {s.frames} frames {s.width}x{s.height} @ {s.fps:g} fps, I-frames at "
+        f"{short_list(s.i_frames)}, {s.bytes} bytes ({s.bytes_per_frame:.0f} per frame)"
+    )
     return 0

@@ -26,7 +26,8 @@ def register(subparsers) -> None:
 
 
 def _mvs(args) -> int:
-    """Print per-frame lines (``--per-frame``) and the statistics; save the vectors (``--npz``) and the statistics (``--json``)."""
+    """Print per-frame lines (``--per-frame``) and the statistics; save the vectors (``--npz``) and the statistics
+    (``--json``)."""
     from ..codec import MotionVectorReader, motion_stats, save_motion_npz
 
     motions = []
@@ -38,8 +39,10 @@ def _mvs(args) -> int:
             if args.per_frame:
                 if m.num_blocks:
                     mag = np.linalg.norm(m.motion, axis=1)
-                    print(f"  frame {m.index:5d} {m.kind}  {m.num_blocks:6d} MVs  |m| median {np.median(mag):6.2f} "
-                          f"max {mag.max():6.2f} px  mean ({m.motion[:, 0].mean():+.2f}, {m.motion[:, 1].mean():+.2f})")
+                    print(
+                        f"  frame {m.index:5d} {m.kind}  {m.num_blocks:6d} MVs  |m| median {np.median(mag):6.2f} "
+                        f"max {mag.max():6.2f} px  mean ({m.motion[:, 0].mean():+.2f}, {m.motion[:, 1].mean():+.2f})"
+                    )
                 else:
                     print(f"  frame {m.index:5d} {m.kind}  {0:6d} MVs")
         skipped = list(r.skipped)
@@ -47,11 +50,15 @@ def _mvs(args) -> int:
     st["video"] = args.video
     st["skipped"] = skipped
     print(f"  {st['frames']} frames, I-frames at {short_list(st['i_frames'])}, {st['p_frames']} P-frames")
-    print(f"  MVs per P-frame: mean {st['mvs_per_p_frame_mean']:.1f} (min {st['mvs_per_p_frame_min']}, "
-          f"max {st['mvs_per_p_frame_max']})")
-    print(f"  |motion| px: median {st['motion_px_median']:.2f}, p90 {st['motion_px_p90']:.2f}, max "
-          f"{st['motion_px_max']:.2f}; zero {100 * st['zero_motion_fraction']:.0f}%, "
-          f"sub-pel {100 * st['subpel_fraction']:.0f}%")
+    print(
+        f"  MVs per P-frame: mean {st['mvs_per_p_frame_mean']:.1f} (min {st['mvs_per_p_frame_min']}, "
+        f"max {st['mvs_per_p_frame_max']})"
+    )
+    print(
+        f"  |motion| px: median {st['motion_px_median']:.2f}, p90 {st['motion_px_p90']:.2f}, max "
+        f"{st['motion_px_max']:.2f}; zero {100 * st['zero_motion_fraction']:.0f}%, "
+        f"sub-pel {100 * st['subpel_fraction']:.0f}%"
+    )
     print("  block sizes: " + ", ".join(f"{k} {v}" for k, v in st["block_sizes"].items()))
     if skipped:
         print(f"  skipped frames: {short_list(skipped)}", file=sys.stderr)

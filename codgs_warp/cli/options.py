@@ -11,8 +11,12 @@ __all__ = ["add_decoder_arguments", "short_list", "check_exists", "check_out_par
 def add_decoder_arguments(p) -> None:
     """``--threads`` and ``--decode-backend``: the MultiViewReader options of ``run``, ``bench`` and ``view``."""
     p.add_argument("--threads", type=int, default=None, help="decoder threads (or processes)")
-    p.add_argument("--decode-backend", default="thread", choices=["thread", "process"],
-                   help="decoder backend: threads, or spawned processes (faster on many-core hosts)")
+    p.add_argument(
+        "--decode-backend",
+        default="thread",
+        choices=["thread", "process"],
+        help="decoder backend: threads, or spawned processes (faster on many-core hosts)",
+    )
 
 
 def short_list(xs, n: int = 8) -> str:
@@ -75,4 +79,6 @@ def check_out_parent(out) -> None:
     o = os.fspath(out).rstrip("/" + os.sep) or os.fspath(out)
     parent = os.path.dirname(o)
     if parent and not os.path.isdir(parent):
-        raise FileNotFoundError(_missing(parent, f"the parent folder of --out {os.fspath(out)}; the run creates only the last folder"))
+        raise FileNotFoundError(
+            _missing(parent, f"the parent folder of --out {os.fspath(out)}; the run creates only the last folder")
+        )

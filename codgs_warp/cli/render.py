@@ -58,8 +58,22 @@ def demo_scene(num_gaussians: int = 6000, *, seed: int = 0, device=None) -> Gaus
         t = 0.5 + 0.5 * np.sin(a * 2 * np.pi * 6)[:, None]
         return t * np.array([0.9, 0.4, 0.1]) + (1 - t) * np.array([0.2, 0.5, 0.8]) * (0.6 + 0.4 * b[:, None])
 
-    plane(n_floor, np.array([-2.0, 0.0, -2.0]), np.array([4.0, 0.0, 0.0]), np.array([0.0, 0.0, 4.0]), np.array([0.0, 1.0, 0.0]), checker)
-    plane(n_wall, np.array([-2.0, 0.0, 2.0]), np.array([4.0, 0.0, 0.0]), np.array([0.0, 2.0, 0.0]), np.array([0.0, 0.0, -1.0]), stripes)
+    plane(
+        n_floor,
+        np.array([-2.0, 0.0, -2.0]),
+        np.array([4.0, 0.0, 0.0]),
+        np.array([0.0, 0.0, 4.0]),
+        np.array([0.0, 1.0, 0.0]),
+        checker,
+    )
+    plane(
+        n_wall,
+        np.array([-2.0, 0.0, 2.0]),
+        np.array([4.0, 0.0, 0.0]),
+        np.array([0.0, 2.0, 0.0]),
+        np.array([0.0, 0.0, -1.0]),
+        stripes,
+    )
 
     # sphere: Fibonacci points, colour by latitude, degree-1 SH sheen that follows the view direction
     k = np.arange(n_sphere) + 0.5
@@ -174,6 +188,8 @@ def _run(args) -> int:
             path = os.path.join(args.out, f"{name}_depth.png")
             _write_png(path, _depth_to_color(depth[c]))
             written.append(path)
-    print(f"rendered {g.count} Gaussians for {len(rig)} cameras at {rig.width}x{rig.height} on {device} "
-          f"in {ms:.1f} ms (first call includes kernel compilation); wrote {len(written)} PNGs to {args.out}")
+    print(
+        f"rendered {g.count} Gaussians for {len(rig)} cameras at {rig.width}x{rig.height} on {device} "
+        f"in {ms:.1f} ms (first call includes kernel compilation); wrote {len(written)} PNGs to {args.out}"
+    )
     return 0

@@ -24,8 +24,17 @@ import warnings
 
 from .options import add_decoder_arguments, check_exists, check_out_parent, short_list
 
-__all__ = ["register", "run_command", "summary_table", "run_notes", "video_captions", "DEFAULT_BASELINES", "SUMMARY_COLUMNS", "columns_help",
-           "HELP_GROUPS"]
+__all__ = [
+    "register",
+    "run_command",
+    "summary_table",
+    "run_notes",
+    "video_captions",
+    "DEFAULT_BASELINES",
+    "SUMMARY_COLUMNS",
+    "columns_help",
+    "HELP_GROUPS",
+]
 
 DEFAULT_BASELINES = "static,oracle,flow"
 """The ``--baselines`` default (the oracle is dropped where there is no ground truth)."""
@@ -33,15 +42,16 @@ DEFAULT_BASELINES = "static,oracle,flow"
 
 SUMMARY_COLUMNS = {
     "method": "codec (the CoDGS update from the train cameras' motion vectors) or a baseline: static (the keyframe "
-              "frozen for the GOP), oracle (true motion; synthetic only), flow (DIS optical flow through the same update)",
+    "frozen for the GOP), oracle (true motion; synthetic only), flow (DIS optical flow through the same update)",
     "PSNR P": "mean over the P-frames of the held-out cameras' PSNR, dB",
     "SSIM P": "mean over the P-frames of the held-out cameras' SSIM",
     "PSNR end": "PSNR at the last frame of each GOP (where drift is largest), averaged over the GOPs",
     "dPSNR P": "gain over the static keyframe, mean over each GOP's P-frames, averaged over the GOPs (dB)",
     "dPSNR end": "gain over the static keyframe at the last frame of each GOP, averaged over the GOPs (dB)",
     "oracle end": "share of the oracle's end-of-GOP gain over static that the method achieves (synthetic only)",
-    "err mm end": "motion error at the last frame of each GOP, averaged over the GOPs (synthetic only): mean distance of "
-                  "the Gaussians to their true positions, mm",
+    "err mm end": "motion error at the last frame of each GOP, averaged over the GOPs (synthetic only): mean distance "
+    "of "
+    "the Gaussians to their true positions, mm",
     "seen": "the same for the Gaussians some train camera sees at the keyframe",
     "unseen": "the same for the others",
     "e2e ms": "mean end-to-end time of a P-frame: decode + update + render one after the other",
@@ -65,7 +75,8 @@ def columns_help() -> str:
 
 def summary_table(metrics: dict) -> str:
     """A plain-text table, one row per method: PSNR / SSIM over the P-frames, PSNR at each GOP's end and the gains
-    over static (mean and end of GOP, averaged over the GOPs), the oracle's share, motion error, ms (:data:`SUMMARY_COLUMNS`)."""
+    over static (mean and end of GOP, averaged over the GOPs), the oracle's share, motion error, ms
+    (:data:`SUMMARY_COLUMNS`)."""
     head = list(SUMMARY_COLUMNS)
     rows = []
 
@@ -91,6 +102,7 @@ def summary_table(metrics: dict) -> str:
             ]
         )
     widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(head)]
+
     def line(cells):
         return "  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(cells, widths)))
 
@@ -105,22 +117,35 @@ def run_notes(metrics: dict) -> str:
     avail = metrics.get("frames_available")
     line = f"frames: {n} streamed"
     if req is not None and req != n:
-        line += f" of {req} requested" + (f" (the stream has {avail})" if avail is not None and avail < req else " (stopped early)")
+        line += f" of {req} requested" + (
+            f" (the stream has {avail})" if avail is not None and avail < req else " (stopped early)"
+        )
     lines.append(line + "; PSNR/SSIM on the held-out cameras, ms per P-frame (mean)")
     codec = (metrics.get("methods") or {}).get("codec", {}).get("summary", {})
     if codec.get("gops"):
         starts = codec.get("gop_starts") or []
-        lines.append(f"GOPs: {codec['gops']} (starting at frame{'s' if len(starts) > 1 else ''} {short_list(starts)[1:-1]}); "
-                     "'P' columns: mean over the P-frames; 'end' columns: at the last frame of each GOP, averaged over the GOPs")
+        lines.append(
+            f"GOPs: {codec['gops']} (starting at frame{'s' if len(starts) > 1 else ''} {short_list(starts)[1:-1]}); "
+            "'P' columns: mean over the P-frames; 'end' columns: at the last frame of each GOP, averaged over the GOPs"
+        )
     for name, t in (metrics.get("dropped_cameras") or {}).items():
-        lines.append(f"train camera {name}: its video does not decode from frame {t} on (cut or damaged); it dropped out of the update there"
-                     if t else f"train camera {name}: no frame of its video decodes (cut or damaged); it was left out of the update")
+        lines.append(
+            f"train camera {name}: its video does not decode from frame {t} on (cut or damaged); it dropped out of the "
+            "update there"
+            if t
+            else f"train camera {name}: no frame of its video decodes (cut or damaged); it was left out of the update"
+        )
     for name, t in (metrics.get("ended_test_cameras") or {}).items():
-        lines.append(f"held-out camera {name}: its video does not decode from frame {t} on (cut or damaged); "
-                     + (f"its metrics end at frame {t - 1}" if t else "it has no metrics"))
+        lines.append(
+            f"held-out camera {name}: its video does not decode from frame {t} on (cut or damaged); "
+            + (f"its metrics end at frame {t - 1}" if t else "it has no metrics")
+        )
     w = metrics.get("warmup_ms")
     if w is not None:
-        lines.append(f"Warp kernels loaded (compiled on a first run) in {w / 1000:.1f} s before the first frame; not in the timings")
+        lines.append(
+            f"Warp kernels loaded (compiled on a first run) in {w / 1000:.1f} s before the first frame; not in the "
+            "timings"
+        )
     a = metrics.get("alignment")
     if a:
         psnr = a.get("psnr")
@@ -130,18 +155,33 @@ def run_notes(metrics: dict) -> str:
         st, wr = a.get("structure_per_camera") or [], a.get("structure_wrong_per_camera") or []
         struct = ""
         if st and wr:
-            struct = f", gradient correlation {sum(st) / len(st):.2f} with the own frames against {sum(wr) / len(wr):.2f} with the best wrong camera's"
+            struct = (
+                f", gradient correlation {sum(st) / len(st):.2f} with the own frames against {sum(wr) / len(wr):.2f} "
+                "with the best wrong camera's"
+            )
         if a.get("ok"):
             odd = list(a.get("failed") or {})
-            odd = (f"; {', '.join(odd)} alone do{'es' if len(odd) == 1 else ''} not match (a damaged frame 0 or another camera's "
-                   "video)") if odd else ""
-            lines.append(f"alignment check: keyframe vs decoded frame {a.get('frame', 0)} of the train cameras {fig} PSNR "
-                         f"(ok: threshold {thr} from the frames' mean colour and noise floor{struct}{odd})")
+            odd = (
+                (
+                    f"; {', '.join(odd)} alone do{'es' if len(odd) == 1 else ''} not match (a damaged frame 0 or "
+                    "another camera's "
+                    "video)"
+                )
+                if odd
+                else ""
+            )
+            lines.append(
+                f"alignment check: keyframe vs decoded frame {a.get('frame', 0)} of the train cameras {fig} PSNR "
+                f"(ok: threshold {thr} from the frames' mean colour and noise floor{struct}{odd})"
+            )
         else:
             failed = ", ".join(f"{n} ({' and '.join(w)})" for n, w in list((a.get("failed") or {}).items())[:6])
-            lines.append(f"alignment check FAILED (streamed anyway, --force): {fig} PSNR (threshold {thr}{struct}; failing: {failed}): "
-                         "the keyframe does not match this calibration and videos, so the numbers above do not mean what they say. "
-                         + " ".join(a.get("causes") or []))
+            lines.append(
+                f"alignment check FAILED (streamed anyway, --force): {fig} PSNR (threshold {thr}{struct}; failing: "
+                f"{failed}): "
+                "the keyframe does not match this calibration and videos, so the numbers above do not mean what they "
+                "say. " + " ".join(a.get("causes") or [])
+            )
     return "\n".join(lines)
 
 
@@ -162,48 +202,113 @@ def register(subparsers) -> None:
     )
     from ..config import PRESETS
 
-    g = p.add_argument_group("input", "what to stream\nexample: codgs-warp run capture/ --test-cameras cam00 --gop 30 --frames 90")
-    g.add_argument("dataset", nargs="?", help="dataset folder (synthetic, PanopticSports, N3DV or COLMAP capture layout)")
+    g = p.add_argument_group(
+        "input", "what to stream\nexample: codgs-warp run capture/ --test-cameras cam00 --gop 30 --frames 90"
+    )
+    g.add_argument(
+        "dataset", nargs="?", help="dataset folder (synthetic, PanopticSports, N3DV or COLMAP capture layout)"
+    )
     g.add_argument("--demo", action="store_true", help="synthesize the tiny scene into the cache (once) and stream it")
-    g.add_argument("--layout", default=None, choices=["synthetic", "panoptic", "n3dv", "colmap"], help="force the dataset layout (default: detected)")
+    g.add_argument(
+        "--layout",
+        default=None,
+        choices=["synthetic", "panoptic", "n3dv", "colmap"],
+        help="force the dataset layout (default: detected)",
+    )
     g.add_argument("--frames", type=int, default=None, help="stream only the first N frames")
-    g.add_argument("--gop", type=int, default=None, metavar="N",
-                   help="I-frame period of the low-delay re-encode of the input videos (COLMAP, N3DV, PanopticSports; default: "
-                        "frame 0 only); every I-frame needs a keyframe")
-    g.add_argument("--downsample", type=float, default=None, metavar="F",
-                   help="working resolution as a factor of the calibrated image size (COLMAP default 1, N3DV default 0.5)")
+    g.add_argument(
+        "--gop",
+        type=int,
+        default=None,
+        metavar="N",
+        help="I-frame period of the low-delay re-encode of the input videos (COLMAP, N3DV, PanopticSports; default: "
+        "frame 0 only); every I-frame needs a keyframe",
+    )
+    g.add_argument(
+        "--downsample",
+        type=float,
+        default=None,
+        metavar="F",
+        help="working resolution as a factor of the calibrated image size (COLMAP default 1, N3DV default 0.5)",
+    )
 
-    g = p.add_argument_group("keyframes", "the 3DGS installed at every I-frame, and the check that it matches the videos\nexample: --keyframes gaussian-splatting/output/capture (the trainer's output folder)")
-    g.add_argument("--keyframes", default=None, metavar="PATH",
-                   help="keyframe source (overrides the dataset's): a folder of %%06d.ply named by frame, one .ply (frame 0), an INRIA "
-                        "3DGS output folder (point_cloud/iteration_<N>/point_cloud.ply, the highest N) or a Dynamic 3D Gaussians params.npz")
-    g.add_argument("--propagate", action="store_true", help="at an I-frame without keyframe keep propagating instead of stopping")
-    g.add_argument("--min-alignment-psnr", type=float, default=None, metavar="DB",
-                   help="a fixed PSNR threshold for the alignment check of frame 0's keyframe against the decoded frame 0 (default: "
-                        "derived per camera, a quarter of the way from the frame's mean colour to its noise floor)")
-    g.add_argument("--force", action="store_true",
-                   help="stream even when the alignment check fails (a warning, and the summary says the numbers mean nothing); "
-                        "without it a failed check stops the run with exit 2")
+    g = p.add_argument_group(
+        "keyframes",
+        "the 3DGS installed at every I-frame, and the check that it matches the videos\nexample: --keyframes "
+        "gaussian-splatting/output/capture (the trainer's output folder)",
+    )
+    g.add_argument(
+        "--keyframes",
+        default=None,
+        metavar="PATH",
+        help="keyframe source (overrides the dataset's): a folder of %%06d.ply named by frame, one .ply (frame 0), an "
+        "INRIA "
+        "3DGS output folder (point_cloud/iteration_<N>/point_cloud.ply, the highest N) or a Dynamic 3D Gaussians "
+        "params.npz",
+    )
+    g.add_argument(
+        "--propagate", action="store_true", help="at an I-frame without keyframe keep propagating instead of stopping"
+    )
+    g.add_argument(
+        "--min-alignment-psnr",
+        type=float,
+        default=None,
+        metavar="DB",
+        help="a fixed PSNR threshold for the alignment check of frame 0's keyframe against the decoded frame 0 "
+        "(default: "
+        "derived per camera, a quarter of the way from the frame's mean colour to its noise floor)",
+    )
+    g.add_argument(
+        "--force",
+        action="store_true",
+        help="stream even when the alignment check fails (a warning, and the summary says the numbers mean nothing); "
+        "without it a failed check stops the run with exit 2",
+    )
     g.add_argument("--no-alignment-check", action="store_true", help="skip the alignment check before streaming")
 
     g = p.add_argument_group("update", "how the Gaussians are moved between keyframes\nexample: --preset heavy")
-    g.add_argument("--preset", default="medium", choices=list(PRESETS),
-                   help="update preset: light | medium | heavy (ours, default medium), medium-photo (medium with the loop closed on the "
-                   "decoded train pictures), or the paper's own update paper-light | paper-medium | paper-heavy (codgs_warp.config.PRESETS)")
+    g.add_argument(
+        "--preset",
+        default="medium",
+        choices=list(PRESETS),
+        help="update preset: light | medium | heavy (ours, default medium), medium-photo (medium with the loop closed "
+        "on the "
+        "decoded train pictures), or the paper's own update paper-light | paper-medium | paper-heavy "
+        "(codgs_warp.config.PRESETS)",
+    )
 
-    g = p.add_argument_group("baselines and evaluation", "what the update is compared with, and on which cameras\nexample: --baselines static --test-cameras cam00,cam05")
-    g.add_argument("--baselines", default=DEFAULT_BASELINES,
-                   help=f"comma list of static, oracle, flow, or 'none' (default {DEFAULT_BASELINES}; oracle only where there is ground truth)")
-    g.add_argument("--test-cameras", default=None, metavar="NAMES",
-                   help="held-out cameras, comma-separated names or indices into the cameras sorted by name (COLMAP and N3DV "
-                        "layouts; default: the first camera, cam00 for N3DV); the others stream")
+    g = p.add_argument_group(
+        "baselines and evaluation",
+        "what the update is compared with, and on which cameras\n"
+        "example: --baselines static --test-cameras cam00,cam05",
+    )
+    g.add_argument(
+        "--baselines",
+        default=DEFAULT_BASELINES,
+        help=f"comma list of static, oracle, flow, or 'none' (default {DEFAULT_BASELINES}; oracle only where there is "
+        "ground truth)",
+    )
+    g.add_argument(
+        "--test-cameras",
+        default=None,
+        metavar="NAMES",
+        help="held-out cameras, comma-separated names or indices into the cameras sorted by name (COLMAP and N3DV "
+        "layouts; default: the first camera, cam00 for N3DV); the others stream",
+    )
 
     g = p.add_argument_group("output", "what is written\nexample: --out runs/mine --no-video")
-    g.add_argument("--out", default=None, help="output folder (default: runs/<dataset>-<preset>; its parent must exist)")
+    g.add_argument(
+        "--out", default=None, help="output folder (default: runs/<dataset>-<preset>; its parent must exist)"
+    )
     g.add_argument("--no-video", action="store_true", help="do not write the side-by-side mp4s")
-    g.add_argument("--save-gaussians", action="store_true", help="write the codec Gaussians of every frame as gaussians/%%06d.ply")
+    g.add_argument(
+        "--save-gaussians", action="store_true", help="write the codec Gaussians of every frame as gaussians/%%06d.ply"
+    )
 
-    g = p.add_argument_group("device and performance", "where it runs and how decoding is spread\nexample: --device cuda:0 --decode-backend process --threads 8")
+    g = p.add_argument_group(
+        "device and performance",
+        "where it runs and how decoding is spread\nexample: --device cuda:0 --decode-backend process --threads 8",
+    )
     g.add_argument("--device", default=None, help="Warp device, e.g. cuda:0 or cpu (default: CUDA when present)")
     add_decoder_arguments(g)
     p.set_defaults(func=run_command)
@@ -229,9 +334,14 @@ def _check_out(out) -> None:
     if out is None:
         return
     if not str(out).strip():
-        raise ValueError("--out: the output folder is an empty string; name a folder, or leave --out away for runs/<dataset>-<preset>")
+        raise ValueError(
+            "--out: the output folder is an empty string; name a folder, or leave --out away for "
+            "runs/<dataset>-<preset>"
+        )
     if os.path.exists(out) and not os.path.isdir(out):
-        raise ValueError(f"{out}: --out names a file, not a folder; the run writes metrics.json, frames.csv and more into a folder")
+        raise ValueError(
+            f"{out}: --out names a file, not a folder; the run writes metrics.json, frames.csv and more into a folder"
+        )
     check_out_parent(out)
 
 
@@ -240,8 +350,11 @@ def _dataset_options(args, layout: str) -> dict:
     opts = {}
     if getattr(args, "test_cameras", None) is not None:
         if layout not in ("colmap", "n3dv"):
-            raise ValueError(f"--test-cameras: the {layout} layout fixes its held-out cameras (test_meta.json); the option applies to "
-                             "COLMAP and N3DV captures")
+            raise ValueError(
+                f"--test-cameras: the {layout} layout fixes its held-out cameras (test_meta.json); the option applies "
+                "to "
+                "COLMAP and N3DV captures"
+            )
         tokens = [t.strip() for t in args.test_cameras.split(",") if t.strip()]
         if not tokens:
             raise ValueError("--test-cameras: give at least one camera name or index")
@@ -250,12 +363,18 @@ def _dataset_options(args, layout: str) -> dict:
         if args.gop < 1:
             raise ValueError(f"--gop must be a positive integer, got {args.gop}")
         if layout == "synthetic":
-            raise ValueError("--gop: a synthetic dataset's streams are already low delay (their GOP is in dataset.json); --gop sets the "
-                             "re-encode of COLMAP, N3DV and PanopticSports inputs")
+            raise ValueError(
+                "--gop: a synthetic dataset's streams are already low delay (their GOP is in dataset.json); --gop sets "
+                "the "
+                "re-encode of COLMAP, N3DV and PanopticSports inputs"
+            )
         opts["gop"] = args.gop
     if getattr(args, "downsample", None) is not None:
         if layout not in ("colmap", "n3dv"):
-            raise ValueError(f"--downsample: the {layout} layout streams at its calibrated size; the option applies to COLMAP and N3DV captures")
+            raise ValueError(
+                f"--downsample: the {layout} layout streams at its calibrated size; the option applies to COLMAP and "
+                "N3DV captures"
+            )
         if not args.downsample > 0:
             raise ValueError(f"--downsample must be positive, got {args.downsample}")
         opts["downsample"] = args.downsample
@@ -271,7 +390,8 @@ def _remove_if_empty(folder: str) -> None:
 
 
 def video_captions(fr, c: int, cam: str, method: str = "codec") -> tuple[str, str]:
-    """The (left, right) captions of test camera ``c``'s video frame: the method, the frame and its PSNR; the reference."""
+    """The (left, right) captions of test camera ``c``'s video frame: the method, the frame and its PSNR; the
+    reference."""
     from ..viz import METHOD_STYLE
 
     m = fr.methods[method]
@@ -279,7 +399,6 @@ def video_captions(fr, c: int, cam: str, method: str = "codec") -> tuple[str, st
     ps = f"{p:.2f} dB" if p is not None and math.isfinite(p) else "- dB"
     label = METHOD_STYLE.get(method, {"label": method})["label"].split(" (")[0]
     return (f"{label} | frame {fr.index} {fr.kind} | PSNR {ps}", f"reference | camera {cam} (held out)")
-
 
 
 def run_command(args) -> int:
@@ -295,12 +414,16 @@ def run_command(args) -> int:
     ds, ctl, name, out = _controller(args, path, device)
     total = ds.num_frames if args.frames is None else min(args.frames, ds.num_frames)
     if args.frames is not None and args.frames > ds.num_frames:
-        warnings.warn(f"--frames {args.frames}: the stream has only {ds.num_frames} frames; streaming all {ds.num_frames} "
-                      "(metrics.json records both: frames_requested and frames)")
+        warnings.warn(
+            f"--frames {args.frames}: the stream has only {ds.num_frames} frames; streaming all {ds.num_frames} "
+            "(metrics.json records both: frames_requested and frames)"
+        )
     created = not os.path.exists(out)
     if ctl.warmup or ctl.alignment_check:
-        sys.stderr.write("codgs-warp: loading the Warp kernels (compiled on a first run, then cached) and checking the keyframe "
-                         "against frame 0 of the train cameras\n")
+        sys.stderr.write(
+            "codgs-warp: loading the Warp kernels (compiled on a first run, then cached) and checking the keyframe "
+            "against frame 0 of the train cameras\n"
+        )
     ctl.prepare()  # warnings (a failed alignment check) come before the progress bar, not inside it
     try:
         os.makedirs(out, exist_ok=True)
@@ -384,7 +507,10 @@ def _open_videos(args, ds, out: str) -> dict:
     videos = {}
     if not args.no_video:
         os.makedirs(os.path.join(out, "videos"), exist_ok=True)
-        videos = {c: SideBySideVideo(os.path.join(out, "videos", f"{cam}.mp4"), fps=ds.fps or 30) for c, cam in enumerate(ds.test.names)}
+        videos = {
+            c: SideBySideVideo(os.path.join(out, "videos", f"{cam}.mp4"), fps=ds.fps or 30)
+            for c, cam in enumerate(ds.test.names)
+        }
     if args.save_gaussians:
         os.makedirs(os.path.join(out, "gaussians"), exist_ok=True)
     return videos
@@ -411,7 +537,9 @@ def _stream_to(ctl, total: int, videos: dict, args, ds, out: str) -> None:
                 v.write(codec.render[c], ref, captions=video_captions(fr, c, ds.test.names[c]))
             if args.save_gaussians:
                 ctl.gaussians.save_ply(os.path.join(out, "gaussians", f"{fr.index:06d}.ply"))
-            bar.set_postfix_str(f"{fr.kind} psnr {codec.psnr:.2f} e2e {codec.ms.get('end_to_end', 0):.0f}ms", refresh=False)
+            bar.set_postfix_str(
+                f"{fr.kind} psnr {codec.psnr:.2f} e2e {codec.ms.get('end_to_end', 0):.0f}ms", refresh=False
+            )
             bar.update(1)
             for m in fr.methods.values():
                 m.render = None  # written; free the memory

@@ -19,31 +19,60 @@ def register(subparsers) -> None:
         "synth",
         help="write a synthetic dynamic multi-view dataset with ground truth",
         description="Render and encode a procedural dynamic scene (static set, rigid objects, an articulated figure, "
-                    "a waving flag, an object entering mid-sequence) for every camera of a preset rig: PanopticSports "
-                    "calibration, one low-delay H.264 mp4 per camera, keyframe PLYs at the I-frames, ground-truth "
-                    "states per frame and ground-truth images of the test cameras.",
+        "a waving flag, an object entering mid-sequence) for every camera of a preset rig: PanopticSports "
+        "calibration, one low-delay H.264 mp4 per camera, keyframe PLYs at the I-frames, ground-truth "
+        "states per frame and ground-truth images of the test cameras.",
     )
     p.add_argument("out", help="output folder")
-    p.add_argument("--preset", default="tiny", choices=sorted(PRESETS),
-                   help="scene and rig: " + "; ".join(f"{k}: {v.num_cameras} cameras {v.width}x{v.height}, ~{v.num_gaussians} Gaussians"
-                                                     for k, v in PRESETS.items()))
+    p.add_argument(
+        "--preset",
+        default="tiny",
+        choices=sorted(PRESETS),
+        help="scene and rig: "
+        + "; ".join(
+            f"{k}: {v.num_cameras} cameras {v.width}x{v.height}, ~{v.num_gaussians} Gaussians"
+            for k, v in PRESETS.items()
+        ),
+    )
     p.add_argument("--frames", type=int, required=True, help="number of frames")
-    p.add_argument("--gop", type=int, default=None,
-                   help=f"I-frame interval; a keyframe is written for every I-frame (default: {EXPORT_GOP} for --layout colmap, "
-                        "panoptic and n3dv, a realistic GOP for streaming a capture; only frame 0 for the synthetic layout)")
+    p.add_argument(
+        "--gop",
+        type=int,
+        default=None,
+        help=f"I-frame interval; a keyframe is written for every I-frame (default: {EXPORT_GOP} for --layout colmap, "
+        "panoptic and n3dv, a realistic GOP for streaming a capture; only frame 0 for the synthetic layout)",
+    )
     p.add_argument("--seed", type=int, default=0, help="scene seed (default 0)")
     p.add_argument("--device", default=None, help="Warp device for rendering (default: cuda:0 if present, else cpu)")
     p.add_argument("--crf", type=float, default=20, help="x264 constant rate factor (default 20)")
     p.add_argument("--x264-preset", default="veryfast", help="x264 preset (default veryfast)")
     p.add_argument("--images", action="store_true", help="also write every camera's frames as ims/<cam>/%%06d.jpg")
-    p.add_argument("--noise", type=float, default=1.0,
-                   help="sensor noise of the captured frames, std in 8-bit levels (default 1; 0: noise-free)")
-    p.add_argument("--layout", default="synthetic", choices=["synthetic", "colmap", "panoptic", "n3dv"],
-                   help="synthetic (default: the dataset with ground truth) or an export as users have their data: a COLMAP "
-                        "capture, a PanopticSports folder or an N3DV folder, each with the keyframe of frame 0 as a trainer "
-                        "leaves it in OUT/model (INRIA output folder, or params.npz for panoptic)")
-    p.add_argument("--colmap-format", default="bin", choices=["bin", "txt"], help="--layout colmap: binary or text model (default bin)")
-    p.add_argument("--camera-model", default="PINHOLE", choices=["PINHOLE", "SIMPLE_PINHOLE"], help="--layout colmap: COLMAP camera model (default PINHOLE)")
+    p.add_argument(
+        "--noise",
+        type=float,
+        default=1.0,
+        help="sensor noise of the captured frames, std in 8-bit levels (default 1; 0: noise-free)",
+    )
+    p.add_argument(
+        "--layout",
+        default="synthetic",
+        choices=["synthetic", "colmap", "panoptic", "n3dv"],
+        help="synthetic (default: the dataset with ground truth) or an export as users have their data: a COLMAP "
+        "capture, a PanopticSports folder or an N3DV folder, each with the keyframe of frame 0 as a trainer "
+        "leaves it in OUT/model (INRIA output folder, or params.npz for panoptic)",
+    )
+    p.add_argument(
+        "--colmap-format",
+        default="bin",
+        choices=["bin", "txt"],
+        help="--layout colmap: binary or text model (default bin)",
+    )
+    p.add_argument(
+        "--camera-model",
+        default="PINHOLE",
+        choices=["PINHOLE", "SIMPLE_PINHOLE"],
+        help="--layout colmap: COLMAP camera model (default PINHOLE)",
+    )
     p.add_argument("--overwrite", action="store_true", help="replace an existing dataset in OUT")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_run)
@@ -61,18 +90,47 @@ def _run(args) -> int:
         from ..synth.export import export_layout
 
         gop = EXPORT_GOP if args.gop is None else args.gop
-        summary = export_layout(args.out, layout=args.layout, preset=args.preset, frames=args.frames, gop=gop, seed=args.seed,
-                                device=args.device, crf=args.crf, x264_preset=args.x264_preset, noise=args.noise,
-                                colmap_format=args.colmap_format, camera_model=args.camera_model, overwrite=args.overwrite,
-                                progress=not args.quiet)
+        summary = export_layout(
+            args.out,
+            layout=args.layout,
+            preset=args.preset,
+            frames=args.frames,
+            gop=gop,
+            seed=args.seed,
+            device=args.device,
+            crf=args.crf,
+            x264_preset=args.x264_preset,
+            noise=args.noise,
+            colmap_format=args.colmap_format,
+            camera_model=args.camera_model,
+            overwrite=args.overwrite,
+            progress=not args.quiet,
+        )
         n = len(summary.get("i_frames") or [0])
-        what = (f"keyframes of its {n} I-frames (one every {gop} frames) in {summary['keyframes']}" if n > 1
-                else f"keyframe of frame 0 in {summary['keyframes']}")
-        print(f"{args.out}: {args.frames} frames of '{args.preset}' as a {args.layout} capture in {time.perf_counter() - t0:.1f} s; "
-              f"{what}; stream it with:\n  {summary['command']}")
+        what = (
+            f"keyframes of its {n} I-frames (one every {gop} frames) in {summary['keyframes']}"
+            if n > 1
+            else f"keyframe of frame 0 in {summary['keyframes']}"
+        )
+        print(
+            f"{args.out}: {args.frames} frames of '{args.preset}' as a {args.layout} capture in "
+            f"{time.perf_counter() - t0:.1f} s; "
+            f"{what}; stream it with:\n  {summary['command']}"
+        )
         return 0
-    out = write_dataset(args.out, preset=args.preset, frames=args.frames, gop=args.gop, seed=args.seed, device=args.device,
-                        crf=args.crf, x264_preset=args.x264_preset, images=args.images, noise=args.noise, overwrite=args.overwrite,
-                        progress=not args.quiet)
+    out = write_dataset(
+        args.out,
+        preset=args.preset,
+        frames=args.frames,
+        gop=args.gop,
+        seed=args.seed,
+        device=args.device,
+        crf=args.crf,
+        x264_preset=args.x264_preset,
+        images=args.images,
+        noise=args.noise,
+        overwrite=args.overwrite,
+        progress=not args.quiet,
+    )
     print(f"{out}: {args.frames} frames of '{args.preset}' in {time.perf_counter() - t0:.1f} s")
     return 0

@@ -16,7 +16,10 @@ def require_viser():
     try:
         import viser
     except ImportError:
-        raise RuntimeError('view: the browser viewer needs viser; install it with  pip install -e ".[view]"  (or pip install "codgs-warp[view]")') from None
+        raise RuntimeError(
+            'view: the browser viewer needs viser; install it with  pip install -e ".[view]"  (or pip install '
+            '"codgs-warp[view]")'
+        ) from None
     return viser
 
 
@@ -33,26 +36,58 @@ def register(subparsers) -> None:
         "overlays of the P-frame's motion vectors, correspondences and voxel motion field, and a panel of timings and "
         "PSNR/SSIM. Ctrl-C (or SIGTERM) stops it; closing the browser does not.",
     )
-    p.add_argument("dataset", nargs="?", help="dataset folder (synthetic, PanopticSports, N3DV or COLMAP capture layout)")
-    p.add_argument("--demo", action="store_true", help="the built-in tiny synthetic scene (synthesised into the cache once)")
-    p.add_argument("--layout", default=None, choices=["synthetic", "panoptic", "n3dv", "colmap"], help="force the dataset layout (default: detected)")
-    p.add_argument("--preset", default="medium", choices=list(PRESETS), help="update preset (default medium; the page can change it)")
+    p.add_argument(
+        "dataset", nargs="?", help="dataset folder (synthetic, PanopticSports, N3DV or COLMAP capture layout)"
+    )
+    p.add_argument(
+        "--demo", action="store_true", help="the built-in tiny synthetic scene (synthesised into the cache once)"
+    )
+    p.add_argument(
+        "--layout",
+        default=None,
+        choices=["synthetic", "panoptic", "n3dv", "colmap"],
+        help="force the dataset layout (default: detected)",
+    )
+    p.add_argument(
+        "--preset",
+        default="medium",
+        choices=list(PRESETS),
+        help="update preset (default medium; the page can change it)",
+    )
     p.add_argument("--device", default=None, help="Warp device, e.g. cuda:0 or cpu (default: CUDA when present)")
-    p.add_argument("--host", default="127.0.0.1", help="interface to serve on (default 127.0.0.1: this machine only; 0.0.0.0 for every interface)")
-    p.add_argument("--port", type=int, default=8080, help="TCP port (default 8080; 0 picks a free one); a taken port is an error")
+    p.add_argument(
+        "--host",
+        default="127.0.0.1",
+        help="interface to serve on (default 127.0.0.1: this machine only; 0.0.0.0 for every interface)",
+    )
+    p.add_argument(
+        "--port", type=int, default=8080, help="TCP port (default 8080; 0 picks a free one); a taken port is an error"
+    )
     p.add_argument("--keyframes", default=None, help="folder of keyframe PLYs %%06d.ply (overrides the dataset's)")
     p.add_argument("--frames", type=int, default=None, help="stream only the first N frames")
-    p.add_argument("--history-mb", type=float, default=DEFAULT_HISTORY_MB,
-                   help=f"memory for the frames kept for the frame slider, MiB (default {DEFAULT_HISTORY_MB}): 28 bytes per "
-                   "Gaussian and frame (means, quaternions) plus one full copy of each keyframe held and the frame's "
-                   "overlays; the oldest frames are dropped first (they are streamed again when revisited)")
-    p.add_argument("--max-size", type=int, default=None,
-                   help="longest side of a full-resolution render, px (default 1280 on CUDA, 512 on the CPU device)")
+    p.add_argument(
+        "--history-mb",
+        type=float,
+        default=DEFAULT_HISTORY_MB,
+        help=f"memory for the frames kept for the frame slider, MiB (default {DEFAULT_HISTORY_MB}): 28 bytes per "
+        "Gaussian and frame (means, quaternions) plus one full copy of each keyframe held and the frame's "
+        "overlays; the oldest frames are dropped first (they are streamed again when revisited)",
+    )
+    p.add_argument(
+        "--max-size",
+        type=int,
+        default=None,
+        help="longest side of a full-resolution render, px (default 1280 on CUDA, 512 on the CPU device)",
+    )
     p.add_argument("--speed", type=float, default=1.0, help="playback speed, x the dataset's frame rate (default 1)")
     p.add_argument("--paused", action="store_true", help="start paused on the first frame")
     p.add_argument("--no-loop", action="store_true", help="stop at the last frame instead of starting again")
-    p.add_argument("--propagate", action="store_true", help="at an I-frame without keyframe keep propagating instead of stopping")
-    p.add_argument("--force", action="store_true", help="stream even when the keyframe fails the alignment check (as run --force)")
+    p.add_argument(
+        "--propagate", action="store_true", help="at an I-frame without keyframe keep propagating instead of stopping"
+    )
+    p.add_argument(
+        "--force", action="store_true", help="stream even when the keyframe fails the alignment check (as run --force)"
+    )
     add_decoder_arguments(p)
     p.set_defaults(func=view_command)
 
@@ -63,8 +98,8 @@ def view_command(args) -> int:
 
     from ..io import open_dataset
     from ..viewer.app import ViewerServer, check_port_free
-    from .options import check_exists
     from ..viewer.player import StreamPlayer
+    from .options import check_exists
 
     check_port_free(args.host, args.port)  # before any work: a second server on a taken port stops here
     # a tab that closes while its frame is in flight: viser warns that the frame went nowhere, which is expected
@@ -109,8 +144,11 @@ def view_command(args) -> int:
         server = ViewerServer(player, host=args.host, port=args.port, max_size=max_size)
         player.start()
         where = "this machine only" if args.host in ("127.0.0.1", "localhost", "::1") else f"listening on {args.host}"
-        print(f"codgs-warp view: {server.url}  ({where}; {ds.num_frames} frames, preset {args.preset}, "
-              f"device {player.device}; Ctrl-C stops)", flush=True)
+        print(
+            f"codgs-warp view: {server.url}  ({where}; {ds.num_frames} frames, preset {args.preset}, "
+            f"device {player.device}; Ctrl-C stops)",
+            flush=True,
+        )
         while True:
             time.sleep(0.25)
     except KeyboardInterrupt as e:  # Ctrl-C, or SIGTERM (raised as a KeyboardInterrupt subclass by the CLI)

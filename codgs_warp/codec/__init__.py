@@ -1,11 +1,11 @@
 """H.264 for CoDGS: low-delay encoding and motion-vector extraction (paper, Sec. 3.1-3.2).
 
-    from codgs_warp.codec import encode_video, MotionVectorReader, MultiViewReader
-    encode_video(frames, "cam00.mp4", gop=30)           # I P P ... P I P ...: no B-frames, one reference
-    for fm in MotionVectorReader("cam00.mp4"):          # FrameMotion(index, kind, dst, src, size, image)
-        ...
-    with MultiViewReader(paths, prefetch=True) as mv:   # MultiViewFrame(index, kind, motions, decode_ms)
-        for frame in mv: ...
+from codgs_warp.codec import encode_video, MotionVectorReader, MultiViewReader
+encode_video(frames, "cam00.mp4", gop=30)           # I P P ... P I P ...: no B-frames, one reference
+for fm in MotionVectorReader("cam00.mp4"):          # FrameMotion(index, kind, dst, src, size, image)
+    ...
+with MultiViewReader(paths, prefetch=True) as mv:   # MultiViewFrame(index, kind, motions, decode_ms)
+    for frame in mv: ...
 """
 
 from .encode import (

@@ -79,8 +79,16 @@ def low_delay_params(gop: int | None, x264_params=None) -> str:
         gop = int(gop)
     user = _parse_params(x264_params)
     keyint = "infinite" if gop is None else str(gop)
-    fixed = {"bframes": "0", "ref": "1", "scenecut": "0", "keyint": keyint, "min-keyint": keyint if gop else "1",
-             "open-gop": "0", "b-pyramid": "none", "intra-refresh": "0"}
+    fixed = {
+        "bframes": "0",
+        "ref": "1",
+        "scenecut": "0",
+        "keyint": keyint,
+        "min-keyint": keyint if gop else "1",
+        "open-gop": "0",
+        "b-pyramid": "none",
+        "intra-refresh": "0",
+    }
     for key in _RESERVED:
         if key in user and user[key] != fixed[key]:
             raise EncodeError(
@@ -119,9 +127,13 @@ def temporary_file(path, suffix: str = ".tmp") -> str:
     from ..ply import current_umask
 
     out = os.fspath(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{os.path.basename(out)}.{os.getpid()}.", suffix=suffix, dir=os.path.dirname(os.path.abspath(out)))
+    fd, tmp = tempfile.mkstemp(
+        prefix=f".{os.path.basename(out)}.{os.getpid()}.", suffix=suffix, dir=os.path.dirname(os.path.abspath(out))
+    )
     os.close(fd)
-    os.chmod(tmp, 0o666 & ~current_umask())  # mkstemp makes 0600; the renamed file gets the permissions open() would give
+    os.chmod(
+        tmp, 0o666 & ~current_umask()
+    )  # mkstemp makes 0600; the renamed file gets the permissions open() would give
     return tmp
 
 
@@ -181,7 +193,9 @@ def _pad_even(a: np.ndarray) -> np.ndarray:
     return np.pad(a, ((0, h % 2), (0, w % 2), (0, 0)), mode="edge")
 
 
-def _encode_settings(out_path: str, *, gop, crf, preset: str, x264_params, threads) -> tuple[dict[str, str], str, str, str]:
+def _encode_settings(
+    out_path: str, *, gop, crf, preset: str, x264_params, threads
+) -> tuple[dict[str, str], str, str, str]:
     """:func:`encode_video`'s settings checked before anything is written: (x264 params, container suffix, PyAV
     format, output folder); EncodeError for a bad setting, VideoFileError for a folder that does not exist."""
     if isinstance(threads, bool) or not isinstance(threads, (int, np.integer)) or threads < 1:
@@ -240,7 +254,9 @@ def encode_video(
     frame that is not I or P, or I-frames elsewhere than asked; VideoFileError when it cannot write.
     """
     out_path = os.fspath(path)
-    params, suffix, fmt, folder = _encode_settings(out_path, gop=gop, crf=crf, preset=preset, x264_params=x264_params, threads=threads)
+    params, suffix, fmt, folder = _encode_settings(
+        out_path, gop=gop, crf=crf, preset=preset, x264_params=x264_params, threads=threads
+    )
     rate = fps_fraction(fps)
     remove_stale_temporaries(folder, os.path.basename(out_path))
     try:
@@ -263,7 +279,9 @@ def encode_video(
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
-    return EncodeSummary(out_path, n, width, height, check.i_frames, os.path.getsize(out_path), float(rate), gop, params)
+    return EncodeSummary(
+        out_path, n, width, height, check.i_frames, os.path.getsize(out_path), float(rate), gop, params
+    )
 
 
 def _write(frames, tmp, out_path, fmt, rate, crf, preset, params, pad_odd):
@@ -386,8 +404,18 @@ def scaled_size(width: int, height: int, scale: float) -> tuple[int, int]:
     return (max(16, 2 * int(round(width * scale / 2))), max(16, 2 * int(round(height * scale / 2))))
 
 
-def reencode_low_delay(src, dst, *, size=None, fps=None, gop: int | None = None, crf: float = 23,
-                       preset: str = "veryfast", x264_params=None, max_frames: int | None = None) -> EncodeSummary:
+def reencode_low_delay(
+    src,
+    dst,
+    *,
+    size=None,
+    fps=None,
+    gop: int | None = None,
+    crf: float = 23,
+    preset: str = "veryfast",
+    x264_params=None,
+    max_frames: int | None = None,
+) -> EncodeSummary:
     """Decode the video ``src`` and encode it as low-delay H.264 at ``dst`` (see :func:`encode_video`).
 
     size: (width, height) to resize to (None: keep; odd sizes are padded by one pixel). fps: None keeps the
@@ -402,5 +430,6 @@ def reencode_low_delay(src, dst, *, size=None, fps=None, gop: int | None = None,
         frames = itertools.islice(frames, max_frames)
     if size is not None:
         frames = resize_frames(frames, size)
-    return encode_video(frames, dst, fps=fps or info.fps or 30, gop=gop, crf=crf, preset=preset,
-                        x264_params=x264_params, pad_odd=True)
+    return encode_video(
+        frames, dst, fps=fps or info.fps or 30, gop=gop, crf=crf, preset=preset, x264_params=x264_params, pad_odd=True
+    )

@@ -36,6 +36,4 @@ class CameraMismatchError(CodecError, ValueError):
     """The cameras of a multi-view set disagree on frame count or on the I/P pattern."""
 
 
-RE_ENCODE_HINT = (
-    "re-encode it as low delay with `codgs-warp encode SRC OUT` (x264-params bframes=0:ref=1:scenecut=0)"
-)
+RE_ENCODE_HINT = "re-encode it as low delay with `codgs-warp encode SRC OUT` (x264-params bframes=0:ref=1:scenecut=0)"

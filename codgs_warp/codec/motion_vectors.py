@@ -32,7 +32,6 @@ from .probe import (
     stream_max_ref_frames,
 )
 
-
 _EMPTY_F = np.zeros((0, 2), np.float32)
 _EMPTY_I = np.zeros((0, 2), np.int32)
 
@@ -162,7 +161,8 @@ class MotionVectorReader:
     on_error:       what to do with a frame that does not decode (truncated or corrupt data): "warn" (a
                     warning per skipped frame, then go on) or "raise" (CorruptVideoError after the frames
                     that decoded). A frame that decodes with concealed errors (FFmpeg's corrupt flag) is
-                    yielded with a warning, or raises. Frames that the container index lists but the file no longer holds (a cut
+                    yielded with a warning, or raises. Frames that the container index lists but the file no longer
+                    holds (a cut
                     file) are reported the same way once, at the end.
     decoder_threads: FFmpeg decoder threads for this file (1: none; the multi-view reader parallelises
                     over cameras instead).
@@ -182,14 +182,22 @@ class MotionVectorReader:
     frame k is the k-th packet's picture, whatever its timestamp says, so a variable-frame-rate file keeps
     consecutive indices and a frame is reported missing only when its packet gave no picture.
 
-    Attributes: ``path``, ``width``, ``height``, ``fps``, ``skip_loop_filter``, ``num_frames`` (from the container, None if
+    Attributes: ``path``, ``width``, ``height``, ``fps``, ``skip_loop_filter``, ``num_frames`` (from the container, None
+    if
     unknown), ``codec``, ``refs`` (H.264 max_num_ref_frames or None), ``skipped`` (indices of frames that did
     not decode), ``frames_read``. ``width`` and ``height`` are those of the first decoded frame (the header's until
     then; the header of a raw H.264 stream may describe a later part). Use as a context manager or call ``close()``.
     """
 
-    def __init__(self, path, *, with_images: bool = False, on_error: Literal["warn", "raise"] = "warn",
-                 decoder_threads: int = 1, skip_loop_filter: bool | None = None):
+    def __init__(
+        self,
+        path,
+        *,
+        with_images: bool = False,
+        on_error: Literal["warn", "raise"] = "warn",
+        decoder_threads: int = 1,
+        skip_loop_filter: bool | None = None,
+    ):
         if on_error not in ("warn", "raise"):
             raise ValueError(f"on_error must be 'warn' or 'raise', got {on_error!r}")
         self.path = os.fspath(path)
@@ -341,8 +349,10 @@ class MotionVectorReader:
                         )
                     if getattr(frame, "is_corrupt", False):
                         self.corrupt.append(idx)
-                        msg = (f"{self.path}: frame {idx} decoded with errors (damaged data concealed by FFmpeg); "
-                               "its motion vectors may be wrong")
+                        msg = (
+                            f"{self.path}: frame {idx} decoded with errors (damaged data concealed by FFmpeg); "
+                            "its motion vectors may be wrong"
+                        )
                         if self.on_error == "raise":
                             raise CorruptVideoError(msg)
                         warnings.warn(msg, stacklevel=2)

@@ -77,8 +77,9 @@ class _ThreadBackend:
         self.readers = []
         try:
             for p in paths:
-                self.readers.append(MotionVectorReader(p, with_images=with_images, on_error=on_error,
-                                                       skip_loop_filter=skip_loop_filter))
+                self.readers.append(
+                    MotionVectorReader(p, with_images=with_images, on_error=on_error, skip_loop_filter=skip_loop_filter)
+                )
         except BaseException:
             self.close()
             raise
@@ -200,7 +201,11 @@ class _WorkerBlock:
 
         Returns (one header per frame: (index, kind, offset, M, image shape | None) or None, the (name, slot
         bytes) of a block created for this batch or None)."""
-        need = sum(_camera_bytes(fm.num_blocks, None if fm.image is None else fm.image.shape) for fm in frames if fm is not None)
+        need = sum(
+            _camera_bytes(fm.num_blocks, None if fm.image is None else fm.image.shape)
+            for fm in frames
+            if fm is not None
+        )
         grown = None
         if need > self.slot_bytes:
             self._grow(max(need, int(self.slot_bytes * 1.5)) + need // 2)
@@ -217,7 +222,9 @@ class _WorkerBlock:
                 start = off
                 for a, dt in ((fm.dst, np.float32), (fm.src, np.float32), (fm.size, np.int32)):
                     if m:
-                        buf[base + off : base + off + 8 * m] = np.ascontiguousarray(a, dtype=dt).reshape(-1).view(np.uint8)
+                        buf[base + off : base + off + 8 * m] = (
+                            np.ascontiguousarray(a, dtype=dt).reshape(-1).view(np.uint8)
+                        )
                     off += _aligned(8 * m)
                 shape = None
                 if fm.image is not None:
@@ -246,8 +253,9 @@ def _process_worker(conn, items, with_images, on_error, skip_loop_filter, slot_b
             warnings.simplefilter("always")
             try:
                 for c, p in items:
-                    readers[c] = MotionVectorReader(p, with_images=with_images, on_error=on_error,
-                                                    skip_loop_filter=skip_loop_filter)
+                    readers[c] = MotionVectorReader(
+                        p, with_images=with_images, on_error=on_error, skip_loop_filter=skip_loop_filter
+                    )
                 infos = {c: _info(r) for c, r in readers.items()}
                 block = _WorkerBlock(slot_bytes or _initial_slot_bytes(infos.values(), with_images))
                 conn.send(("ok", infos, [str(w.message) for w in caught], (block.shm.name, block.slot_bytes)))
@@ -308,9 +316,12 @@ class _ProcessBackend:
             for w in range(workers):
                 items = [(c, os.fspath(paths[c])) for c in range(w, len(paths), workers)]
                 parent, child = ctx.Pipe()
-                proc = ctx.Process(target=_process_worker,
-                                   args=(child, items, with_images, on_error, skip_loop_filter, slot_bytes),
-                                   name=f"codgs-decode-{w}", daemon=True)
+                proc = ctx.Process(
+                    target=_process_worker,
+                    args=(child, items, with_images, on_error, skip_loop_filter, slot_bytes),
+                    name=f"codgs-decode-{w}",
+                    daemon=True,
+                )
                 proc.start()
                 child.close()
                 self.procs.append(proc)
@@ -361,13 +372,26 @@ class _ProcessBackend:
         if self.copy:
             return
         s = self.next_slot()
-        slots = [np.ndarray((sb,), np.uint8, buffer=b.buf, offset=s * sb) for b, sb in zip(self.blocks, self.slot_bytes) if b is not None]
+        slots = [
+            np.ndarray((sb,), np.uint8, buffer=b.buf, offset=s * sb)
+            for b, sb in zip(self.blocks, self.slot_bytes)
+            if b is not None
+        ]
         for q in queues:
             for i, fm in enumerate(q):
-                if fm.num_blocks and any(np.may_share_memory(fm.dst, v) for v in slots) or (
-                        fm.image is not None and any(np.may_share_memory(fm.image, v) for v in slots)):
-                    q[i] = FrameMotion(fm.index, fm.kind, fm.dst.copy(), fm.src.copy(), fm.size.copy(),
-                                       None if fm.image is None else fm.image.copy())
+                if (
+                    fm.num_blocks
+                    and any(np.may_share_memory(fm.dst, v) for v in slots)
+                    or (fm.image is not None and any(np.may_share_memory(fm.image, v) for v in slots))
+                ):
+                    q[i] = FrameMotion(
+                        fm.index,
+                        fm.kind,
+                        fm.dst.copy(),
+                        fm.src.copy(),
+                        fm.size.copy(),
+                        None if fm.image is None else fm.image.copy(),
+                    )
 
     def submit(self):
         for conn in self.conns:
@@ -452,15 +476,25 @@ class MultiViewReader:
     Raises CameraMismatchError, naming the cameras, when their containers list different frame counts (at
     construction) or when, at some frame, cameras end early or disagree on I/P. A frame that some camera's
     reader skipped (it did not decode) is dropped from every camera with a warning naming the files that lack
-    it: the frame indices then jump, and the cameras stay in step. Errors of one camera's decoder (they name its file) are raised in the caller's thread.
+    it: the frame indices then jump, and the cameras stay in step. Errors of one camera's decoder (they name its file)
+    are raised in the caller's thread.
     Use as a context manager or call ``close()``.
     """
 
-    def __init__(self, paths: Sequence, *, names: Sequence[str] | None = None, with_images: bool = False,
-                 threads: int | None = None, prefetch: bool = True,
-                 backend: Literal["thread", "process"] = "thread", on_error: Literal["warn", "raise"] = "warn",
-                 skip_loop_filter: bool | None = None, copy: bool = True,
-                 on_camera_end: Literal["error", "drop"] = "error"):
+    def __init__(
+        self,
+        paths: Sequence,
+        *,
+        names: Sequence[str] | None = None,
+        with_images: bool = False,
+        threads: int | None = None,
+        prefetch: bool = True,
+        backend: Literal["thread", "process"] = "thread",
+        on_error: Literal["warn", "raise"] = "warn",
+        skip_loop_filter: bool | None = None,
+        copy: bool = True,
+        on_camera_end: Literal["error", "drop"] = "error",
+    ):
         self.paths = [os.fspath(p) for p in paths]
         if on_camera_end not in ("error", "drop"):
             raise ValueError(f"on_camera_end must be 'error' or 'drop', got {on_camera_end!r}")
@@ -496,7 +530,8 @@ class MultiViewReader:
             counts = [i[0] for i in self._backend.infos]
             if None not in counts and len(set(counts)) > 1 and on_camera_end == "error":
                 raise CameraMismatchError(
-                    f"{self._odd_paths(counts)}: cameras disagree on frame count: {_group(self.names, [f'{c} frames' for c in counts])}"
+                    f"{self._odd_paths(counts)}: cameras disagree on frame count: "
+                    f"{_group(self.names, [f'{c} frames' for c in counts])}"
                 )
         except BaseException:
             self.close()
@@ -581,8 +616,11 @@ class MultiViewReader:
             if max(indices) != t:
                 lacking = [p for p, i in zip(self.paths, indices) if i != t]
                 having = [n for n, i in zip(self.names, indices) if i == t]
-                warnings.warn(f"{', '.join(lacking)}: frame {t} did not decode; dropped from cameras {', '.join(having)} "
-                              "as well (the cameras must stay in step)", stacklevel=3)
+                warnings.warn(
+                    f"{', '.join(lacking)}: frame {t} did not decode; dropped from cameras {', '.join(having)} "
+                    "as well (the cameras must stay in step)",
+                    stacklevel=3,
+                )
                 for q, i in zip(self._queues, indices):
                     if i == t:
                         q.pop(0)
@@ -598,7 +636,8 @@ class MultiViewReader:
             return MultiViewFrame(t, kinds[0], fms, (t1 - t0) * 1e3, self._wait_ms)
 
     def _drop_ended(self, heads, live) -> None:
-        """``on_camera_end="drop"``: the live cameras that ended while others go on drop out at the others' next frame."""
+        """``on_camera_end="drop"``: the live cameras that ended while others go on drop out at the others' next
+        frame."""
         going = [heads[c].index for c in live if heads[c] is not None]
         t = min(going)
         gone = [c for c in live if heads[c] is None]
@@ -606,9 +645,14 @@ class MultiViewReader:
             self.dropped[self.names[c]] = t
         if gone:
             left = len(live) - len(gone)
-            warnings.warn(f"camera{'s' if len(gone) > 1 else ''} {', '.join(self.names[c] for c in gone)} drop{'' if len(gone) > 1 else 's'} "
-                          f"out of the update from frame {t}: no frame of {', '.join(self.paths[c] for c in gone)} decodes from there "
-                          f"(cut or damaged; {left} of {len(self.names)} cameras go on)", stacklevel=4)
+            warnings.warn(
+                f"camera{'s' if len(gone) > 1 else ''} {', '.join(self.names[c] for c in gone)} "
+                f"drop{'' if len(gone) > 1 else 's'} "
+                f"out of the update from frame {t}: no frame of {', '.join(self.paths[c] for c in gone)} decodes from "
+                "there "
+                f"(cut or damaged; {left} of {len(self.names)} cameras go on)",
+                stacklevel=4,
+            )
 
     def _aligned_live(self, heads, live) -> MultiViewFrame | None:
         """The next frame of the live cameras (a frame some of them lack is dropped from all, warned), the dropped
@@ -618,8 +662,11 @@ class MultiViewReader:
         if max(indices) != t:
             lacking = [self.paths[c] for c, i in zip(live, indices) if i != t]
             having = [self.names[c] for c, i in zip(live, indices) if i == t]
-            warnings.warn(f"{', '.join(lacking)}: frame {t} did not decode; dropped from cameras {', '.join(having)} "
-                          "as well (the cameras must stay in step)", stacklevel=4)
+            warnings.warn(
+                f"{', '.join(lacking)}: frame {t} did not decode; dropped from cameras {', '.join(having)} "
+                "as well (the cameras must stay in step)",
+                stacklevel=4,
+            )
             for c, i in zip(live, indices):
                 if i == t:
                     self._queues[c].pop(0)
@@ -680,5 +727,7 @@ class MultiViewReader:
             pass
 
     def __repr__(self):
-        return (f"MultiViewReader({len(self.paths)} cameras, frames={self.num_frames}, "
-                f"backend={self.backend_name!r}, threads={self.threads})")
+        return (
+            f"MultiViewReader({len(self.paths)} cameras, frames={self.num_frames}, "
+            f"backend={self.backend_name!r}, threads={self.threads})"
+        )

@@ -65,7 +65,9 @@ def open_input(path):
     try:
         container = _av_open(p)
     except UnicodeDecodeError as e:  # a PyAV that decodes some other string strictly
-        raise CorruptVideoError(f"{p}: cannot open as a video (undecodable metadata text: {e.reason}); the file is corrupt") from e
+        raise CorruptVideoError(
+            f"{p}: cannot open as a video (undecodable metadata text: {e.reason}); the file is corrupt"
+        ) from e
     except av.error.FFmpegError as e:
         if isinstance(e, OSError) and not isinstance(e, (av.error.EOFError, av.error.InvalidDataError)):
             raise VideoFileError(f"{p}: cannot open ({av_message(e)})") from e
@@ -128,8 +130,9 @@ def probe(path) -> VideoInfo:
     container, stream = open_input(path)
     try:
         cc = stream.codec_context
-        return VideoInfo(int(cc.width), int(cc.height), stream_frame_count(stream), stream_fps(stream),
-                         bool(cc.has_b_frames))
+        return VideoInfo(
+            int(cc.width), int(cc.height), stream_frame_count(stream), stream_fps(stream), bool(cc.has_b_frames)
+        )
     finally:
         container.close()
 

@@ -59,8 +59,13 @@ def shifted_view(texture: np.ndarray, shift_xy, out_hw) -> np.ndarray:
     mx, my = (W - w) / 2.0, (H - h) / 2.0
     sx, sy = float(shift_xy[0]), float(shift_xy[1])
     M = np.float32([[1, 0, mx - sx], [0, 1, my - sy]])
-    img = cv2.warpAffine(texture.astype(np.float32), M, (w, h), flags=cv2.INTER_CUBIC | cv2.WARP_INVERSE_MAP,
-                         borderMode=cv2.BORDER_REFLECT)
+    img = cv2.warpAffine(
+        texture.astype(np.float32),
+        M,
+        (w, h),
+        flags=cv2.INTER_CUBIC | cv2.WARP_INVERSE_MAP,
+        borderMode=cv2.BORDER_REFLECT,
+    )
     if img.ndim == 2:
         img = np.repeat(img[..., None], 3, axis=2)
     return (np.clip(img, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)

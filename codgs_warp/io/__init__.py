@@ -1,4 +1,5 @@
-"""Dataset layouts: synthetic (``codgs_warp.synth``), PanopticSports (Dynamic 3D Gaussians), N3DV and a COLMAP-calibrated
+"""Dataset layouts: synthetic (``codgs_warp.synth``), PanopticSports (Dynamic 3D Gaussians), N3DV and a
+COLMAP-calibrated
 capture (``codgs_warp.io.capture``); keyframe sources in ``codgs_warp.io.keyframes``.
 
     from codgs_warp.io import open_dataset
@@ -39,8 +40,10 @@ def detect_layout(path) -> str:
 
     if is_colmap_capture(p):
         return "colmap"
-    raise ValueError(f"{p}: no dataset found (expected dataset.json for the synthetic layout, train_meta.json for "
-                     "PanopticSports, poses_bounds.npy for N3DV, or sparse/0/cameras.bin|txt and videos/ for a COLMAP capture)")
+    raise ValueError(
+        f"{p}: no dataset found (expected dataset.json for the synthetic layout, train_meta.json for "
+        "PanopticSports, poses_bounds.npy for N3DV, or sparse/0/cameras.bin|txt and videos/ for a COLMAP capture)"
+    )
 
 
 def open_dataset(path, *, layout: str | None = None, **options) -> Dataset:

@@ -55,8 +55,18 @@ class Dataset:
 
     layout: str = ""
 
-    def __init__(self, root: str, *, train: CameraRig, test: CameraRig, num_frames: int, fps: float,
-                 keyframe_indices: Sequence[int] = (), has_ground_truth: bool = False, background=(0.0, 0.0, 0.0)):
+    def __init__(
+        self,
+        root: str,
+        *,
+        train: CameraRig,
+        test: CameraRig,
+        num_frames: int,
+        fps: float,
+        keyframe_indices: Sequence[int] = (),
+        has_ground_truth: bool = False,
+        background=(0.0, 0.0, 0.0),
+    ):
         self.root = root
         self.train = train
         self.test = test
@@ -103,16 +113,20 @@ class Dataset:
         return t
 
     def __repr__(self) -> str:
-        return (f"{type(self).__name__}(root={self.root!r}, layout={self.layout!r}, train={self.train.count} cameras, "
-                f"test={self.test.count} cameras, {self.train.width}x{self.train.height}, frames={self.num_frames}, "
-                f"fps={self.fps:g}, keyframes={self.keyframe_indices[:8]}{'...' if len(self.keyframe_indices) > 8 else ''})")
+        return (
+            f"{type(self).__name__}(root={self.root!r}, layout={self.layout!r}, train={self.train.count} cameras, "
+            f"test={self.test.count} cameras, {self.train.width}x{self.train.height}, frames={self.num_frames}, "
+            f"fps={self.fps:g}, keyframes={self.keyframe_indices[:8]}{'...' if len(self.keyframe_indices) > 8 else ''})"
+        )
 
 
 # ---------------------------------------------------------------------------------------------------------
 # the encoded-video cache
 
 
-def leave_out_unreadable(bad: Sequence[tuple[int, str]], names: Sequence[str], held_out: Sequence[int], readable: int) -> None:
+def leave_out_unreadable(
+    bad: Sequence[tuple[int, str]], names: Sequence[str], held_out: Sequence[int], readable: int
+) -> None:
     """The verdict on the videos that cannot be opened: ``bad`` (camera index, problem) pairs of the cameras ``names``.
     An unreadable held-out camera (an index in ``held_out``) or no ``readable`` video at all is an error; every other
     unreadable camera is left out with a warning naming it."""
@@ -174,8 +188,15 @@ def _fingerprint(sources: Sequence[str]) -> list:
     return out
 
 
-def encode_cached(jobs: Sequence[tuple[str, Sequence[str], Callable[[], object]]], folder: str, settings: dict, *,
-                  progress: bool = True, desc: str = "encode", workers: int | None = None) -> list[str]:
+def encode_cached(
+    jobs: Sequence[tuple[str, Sequence[str], Callable[[], object]]],
+    folder: str,
+    settings: dict,
+    *,
+    progress: bool = True,
+    desc: str = "encode",
+    workers: int | None = None,
+) -> list[str]:
     """Encode each camera's stream into ``folder`` once.
 
     Args:
@@ -199,8 +220,11 @@ def encode_cached(jobs: Sequence[tuple[str, Sequence[str], Callable[[], object]]
 
     problem = _write_problem(folder)
     if problem is not None:
-        raise OSError(f"{folder}: cannot write the encode cache (the low-delay H.264 re-encodes of the dataset's camera streams): "
-                      f"{problem}; pass cache_dir= to open_dataset or set CODGS_WARP_CACHE to a writable folder")
+        raise OSError(
+            f"{folder}: cannot write the encode cache (the low-delay H.264 re-encodes of the dataset's camera "
+            "streams): "
+            f"{problem}; pass cache_dir= to open_dataset or set CODGS_WARP_CACHE to a writable folder"
+        )
     remove_stale_temporaries(folder)
     enc_kw = {k: settings[k] for k in ("fps", "gop", "crf", "preset", "x264_params") if k in settings}
     paths, todo = [], []

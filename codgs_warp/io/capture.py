@@ -45,7 +45,14 @@ from ..cameras import CameraRig
 from ..codec.errors import CodecError, CorruptVideoError
 from .base import Dataset, cache_root, cache_tag, encode_cached, leave_out_unreadable
 from .colmap import ColmapModel, find_model, read_model
-from .videos import VIDEO_SUFFIXES, FrameTransform, SequentialFrames, decodable_frames, iter_decodable_frames, stream_problem
+from .videos import (
+    VIDEO_SUFFIXES,
+    FrameTransform,
+    SequentialFrames,
+    decodable_frames,
+    iter_decodable_frames,
+    stream_problem,
+)
 
 __all__ = ["ColmapDataset", "select_cameras", "natural_key", "is_colmap_capture"]
 
@@ -64,7 +71,9 @@ def is_colmap_capture(path: str) -> bool:
     return d != os.fspath(path) and os.path.isdir(os.path.join(path, "videos"))
 
 
-def select_cameras(tokens: Sequence[str | int] | None, names: Sequence[str], where: str, *, default: Sequence[str] = ()) -> list[int]:
+def select_cameras(
+    tokens: Sequence[str | int] | None, names: Sequence[str], where: str, *, default: Sequence[str] = ()
+) -> list[int]:
     """Indices into ``names`` of the cameras ``tokens`` name: each a camera name, or an index into ``names``
     (an int, or a string of digits that is not itself a name). ``default`` (names) when ``tokens`` is None.
     ``ValueError`` naming the unknown entries and the cameras there are."""
@@ -89,7 +98,10 @@ def select_cameras(tokens: Sequence[str | int] | None, names: Sequence[str], whe
             out.append(i)
     if bad:
         shown = ", ".join(names[:12]) + (" ..." if len(names) > 12 else "")
-        raise ValueError(f"{where}: test camera(s) {bad} are neither a camera name nor an index 0..{len(names) - 1} (cameras: {shown})")
+        raise ValueError(
+            f"{where}: test camera(s) {bad} are neither a camera name nor an index 0..{len(names) - 1} (cameras: "
+            f"{shown})"
+        )
     return out
 
 
@@ -115,9 +127,20 @@ class ColmapDataset(Dataset):
 
     layout = "colmap"
 
-    def __init__(self, root, *, test_cameras: Sequence[str | int] | None = None, gop: int | None = None, crf: float = 20,
-                 preset: str = "veryfast", x264_params=None, downsample: float = 1.0, cache_dir=None, progress: bool = True,
-                 notify: Callable[[str], None] | None = None):
+    def __init__(
+        self,
+        root,
+        *,
+        test_cameras: Sequence[str | int] | None = None,
+        gop: int | None = None,
+        crf: float = 20,
+        preset: str = "veryfast",
+        x264_params=None,
+        downsample: float = 1.0,
+        cache_dir=None,
+        progress: bool = True,
+        notify: Callable[[str], None] | None = None,
+    ):
         root = os.fspath(root)
         if not downsample > 0:
             raise ValueError(f"{root}: downsample must be positive, got {downsample!r}")
@@ -127,7 +150,10 @@ class ColmapDataset(Dataset):
         mpath = self.model.path
         vdir = os.path.join(root, "videos")
         if not os.path.isdir(vdir):
-            raise OSError(f"{vdir}: not found; the COLMAP layout needs one video per camera in {vdir} (named as the COLMAP images)")
+            raise OSError(
+                f"{vdir}: not found; the COLMAP layout needs one video per camera in {vdir} (named as the COLMAP "
+                "images)"
+            )
         videos = self._list_videos(vdir)
         if not videos:
             raise OSError(f"{vdir}: holds no video ({', '.join(VIDEO_SUFFIXES)})")
@@ -142,31 +168,49 @@ class ColmapDataset(Dataset):
             if key is None:
                 missing.append(im.name)
                 continue
-            if key in used:  # several images of one camera (a model over several frames): the first by name calibrates it
+            if (
+                key in used
+            ):  # several images of one camera (a model over several frames): the first by name calibrates it
                 dupes.setdefault(key, []).append(im.name)
                 continue
             used[key] = im.name
             cams.append((key, im, videos[key]))
         if not cams:
-            raise ValueError(f"{mpath}: none of its {len(self.model.images)} images ({', '.join(sorted(im.name for im in self.model.images.values())[:4])} ...) "
-                             f"has a video in {vdir} ({', '.join(sorted(videos)[:4])} ...); name each video as its COLMAP image without the extension")
+            raise ValueError(
+                f"{mpath}: none of its {len(self.model.images)} images "
+                f"({', '.join(sorted(im.name for im in self.model.images.values())[:4])} ...) "
+                f"has a video in {vdir} ({', '.join(sorted(videos)[:4])} ...); name each video as its COLMAP image "
+                "without the extension"
+            )
         if dupes:
-            shown = "; ".join(f"{used[k]} and {', '.join(v[:2])}{' ...' if len(v) > 2 else ''} -> {os.path.basename(videos[k])}"
-                              for k, v in list(dupes.items())[:3])
-            warnings.warn(f"{mpath}: {len(dupes)} video(s) match several COLMAP images ({shown}{' ...' if len(dupes) > 3 else ''}); each "
-                          "camera is calibrated by its first image by name")
+            shown = "; ".join(
+                f"{used[k]} and {', '.join(v[:2])}{' ...' if len(v) > 2 else ''} -> {os.path.basename(videos[k])}"
+                for k, v in list(dupes.items())[:3]
+            )
+            warnings.warn(
+                f"{mpath}: {len(dupes)} video(s) match several COLMAP images "
+                f"({shown}{' ...' if len(dupes) > 3 else ''}); each "
+                "camera is calibrated by its first image by name"
+            )
         if missing:
-            warnings.warn(f"{mpath}: {len(missing)} COLMAP image(s) have no video in {vdir} and are left out: {', '.join(missing[:6])}"
-                          + (" ..." if len(missing) > 6 else ""))
+            warnings.warn(
+                f"{mpath}: {len(missing)} COLMAP image(s) have no video in {vdir} and are left out: "
+                f"{', '.join(missing[:6])}" + (" ..." if len(missing) > 6 else "")
+            )
         extra = sorted(set(videos) - set(used), key=natural_key)
         if extra:
-            warnings.warn(f"{vdir}: {len(extra)} video(s) are not in the COLMAP model and are left out: {', '.join(extra[:6])}")
+            warnings.warn(
+                f"{vdir}: {len(extra)} video(s) are not in the COLMAP model and are left out: {', '.join(extra[:6])}"
+            )
         cams.sort(key=lambda c: natural_key(c[0]))
         cams, probes = self._readable(cams, test_cameras, root)
         names = [c[0] for c in cams]
         sizes = {(self.model.cameras[im.camera_id].width, self.model.cameras[im.camera_id].height) for _, im, _ in cams}
         if len(sizes) > 1:
-            raise ValueError(f"{mpath}: the cameras have different image sizes {sorted(sizes)}; all cameras of a capture must share one size")
+            raise ValueError(
+                f"{mpath}: the cameras have different image sizes {sorted(sizes)}; all cameras of a capture must share "
+                "one size"
+            )
         Wc, Hc = sizes.pop()
         W, H = _even(Wc * downsample), _even(Hc * downsample)  # yuv420p H.264 needs even sizes (K follows the resize)
         Ks, Vs, transforms, infos = [], [], [], []
@@ -181,8 +225,12 @@ class ColmapDataset(Dataset):
             infos.append(info)
             aspect_v, aspect_c = info.width / info.height, Wc / Hc
             if abs(aspect_v / aspect_c - 1) > 0.01:
-                raise ValueError(f"{video}: video is {info.width}x{info.height} but COLMAP camera {cam.camera_id} (image {im.name}) is {Wc}x{Hc}: "
-                                 "not the same aspect ratio, so the calibration does not describe this video (cropped or another camera?)")
+                raise ValueError(
+                    f"{video}: video is {info.width}x{info.height} but COLMAP camera {cam.camera_id} (image {im.name}) "
+                    f"is {Wc}x{Hc}: "
+                    "not the same aspect ratio, so the calibration does not describe this video (cropped or another "
+                    "camera?)"
+                )
             K = cam.K
             Kw = K.copy()
             Kw[0] *= W / Wc
@@ -194,8 +242,11 @@ class ColmapDataset(Dataset):
                 Ksrc[1] *= info.height / Hc
                 Ksrc[2] = [0.0, 0.0, 1.0]
                 tf = FrameTransform((info.width, info.height), (W, H), K_src=Ksrc, distortion=dist, K_dst=Kw)
-                self.distortion[name] = f"{cam.model} " + ", ".join(f"{p}={v:.4g}" for p, v in zip(_param_names(cam.model), cam.params)
-                                                                     if p not in ("f", "fx", "fy", "cx", "cy"))
+                self.distortion[name] = f"{cam.model} " + ", ".join(
+                    f"{p}={v:.4g}"
+                    for p, v in zip(_param_names(cam.model), cam.params)
+                    if p not in ("f", "fx", "fy", "cx", "cy")
+                )
             else:
                 tf = FrameTransform((info.width, info.height), (W, H))
             transforms.append(tf)
@@ -213,19 +264,33 @@ class ColmapDataset(Dataset):
             counts = [c if c is not None else check_low_delay(v).frames for c, (_, _, v) in zip(counts, cams)]
         T = min(counts)
         if len(set(counts)) > 1:
-            warnings.warn(f"{vdir}: the videos disagree on frame count ({min(counts)}..{max(counts)}); using the first {T} frames")
+            warnings.warn(
+                f"{vdir}: the videos disagree on frame count ({min(counts)}..{max(counts)}); using the first {T} frames"
+            )
         fps = next((i.fps for i in infos if i.fps), 30.0)
         from .panoptic import ply_keyframes
 
         self._plys = ply_keyframes(os.path.join(root, "keyframes"))
-        super().__init__(root, train=rig.subset(train_idx), test=rig.subset(test_idx), num_frames=T, fps=fps,
-                         keyframe_indices=[t for t in self._plys if t < T])
+        super().__init__(
+            root,
+            train=rig.subset(train_idx),
+            test=rig.subset(test_idx),
+            num_frames=T,
+            fps=fps,
+            keyframe_indices=[t for t in self._plys if t < T],
+        )
         self.colmap_size = (Wc, Hc)
         self.downsample = float(downsample)
         self.notes: list[str] = []
         self._sources = {n: c[2] for n, c in zip(names, cams)}
         self._transforms = dict(zip(names, transforms))
-        self._encode = dict(fps=float(fps), gop=None if gop is None else int(gop), crf=float(crf), preset=preset, x264_params=x264_params)
+        self._encode = dict(
+            fps=float(fps),
+            gop=None if gop is None else int(gop),
+            crf=float(crf),
+            preset=preset,
+            x264_params=x264_params,
+        )
         self._cache_dir = cache_dir
         self._progress = progress
         self._notify = notify
@@ -235,8 +300,11 @@ class ColmapDataset(Dataset):
         """Train camera name -> how many of its frames decode, for the videos that are cut or damaged (they drop out
         of the update from that frame)."""
         if self.distortion:
-            self._note(f"{mpath}: {len(self.distortion)} camera(s) with lens distortion ({next(iter(self.distortion.values()))} ...) are "
-                       "undistorted once to the pinhole camera of the same fx, fy, cx, cy")
+            self._note(
+                f"{mpath}: {len(self.distortion)} camera(s) with lens distortion "
+                f"({next(iter(self.distortion.values()))} ...) are "
+                "undistorted once to the pinhole camera of the same fx, fy, cx, cy"
+            )
 
     @staticmethod
     def _readable(cams, test_cameras, root: str):
@@ -295,7 +363,9 @@ class ColmapDataset(Dataset):
             found: dict = {}
             n = None
             try:
-                problem = stream_problem(src, frames=self.num_frames, gop=self._encode["gop"], check_cache=checks, found=found)
+                problem = stream_problem(
+                    src, frames=self.num_frames, gop=self._encode["gop"], check_cache=checks, found=found
+                )
                 reason = reason or problem
                 if found.get("frames", self.num_frames) < self.num_frames:
                     n = found["frames"]  # the container lists more frames than the file holds: cut
@@ -303,8 +373,15 @@ class ColmapDataset(Dataset):
                 n = decodable_frames(src)
             if n is not None:
                 self.damaged[name] = n
-                warnings.warn(f"{src}: frame {n} does not decode (the file is cut or damaged; its index lists {self.num_frames} frames); "
-                              + (f"camera {name} streams frames 0..{n - 1}" if n else f"no frame decodes, camera {name} is left out"))
+                warnings.warn(
+                    f"{src}: frame {n} does not decode (the file is cut or damaged; its index lists {self.num_frames} "
+                    "frames); "
+                    + (
+                        f"camera {name} streams frames 0..{n - 1}"
+                        if n
+                        else f"no frame decodes, camera {name} is left out"
+                    )
+                )
                 if n == 0:
                     continue  # left out of the train rig below
                 reason = f"damaged after frame {n - 1}"
@@ -323,19 +400,34 @@ class ColmapDataset(Dataset):
         dead = [n for n in self.train.names if self.damaged.get(n) == 0]
         if dead:
             if len(dead) == self.train.count:
-                raise ValueError(f"{self.root}: frame 0 decodes in none of the train cameras' videos ({', '.join(self._sources[n] for n in dead[:3])} ...)")
+                raise ValueError(
+                    f"{self.root}: frame 0 decodes in none of the train cameras' videos "
+                    f"({', '.join(self._sources[n] for n in dead[:3])} ...)"
+                )
             self.train = self.train.subset([i for i, n in enumerate(self.train.names) if n not in dead])
         if jobs:
             tag = cache_tag(f"colmap-x{self.downsample:g}", self._encode)
             folder = os.path.join(self._cache_folder(), tag)
-            settings = dict(self._encode, layout="colmap", frames=self.num_frames, size=[self.train.width, self.train.height],
-                            transforms={n: self._transforms[n].key() for n, _, _ in jobs})
+            settings = dict(
+                self._encode,
+                layout="colmap",
+                frames=self.num_frames,
+                size=[self.train.width, self.train.height],
+                transforms={n: self._transforms[n].key() for n, _, _ in jobs},
+            )
             gop = self._encode["gop"]
-            self._note(f"{self.root}: {len(jobs)} of {self.train.count} train videos are re-encoded once to low-delay H.264 "
-                       f"(I/P frames, one reference, I-frames {'every ' + str(gop) if gop else 'at frame 0 only'}; "
-                       f"{'; '.join(why[:3])}{' ...' if len(why) > 3 else ''}); kept in {folder}")
-            paths = encode_cached(jobs, folder, settings, progress=self._progress,
-                                  desc=f"re-encode {os.path.basename(os.path.abspath(self.root))} low delay (once, cached)")
+            self._note(
+                f"{self.root}: {len(jobs)} of {self.train.count} train videos are re-encoded once to low-delay H.264 "
+                f"(I/P frames, one reference, I-frames {'every ' + str(gop) if gop else 'at frame 0 only'}; "
+                f"{'; '.join(why[:3])}{' ...' if len(why) > 3 else ''}); kept in {folder}"
+            )
+            paths = encode_cached(
+                jobs,
+                folder,
+                settings,
+                progress=self._progress,
+                desc=f"re-encode {os.path.basename(os.path.abspath(self.root))} low delay (once, cached)",
+            )
             out.update({name: p for (name, _, _), p in zip(jobs, paths)})
         self._videos = out
         return out
@@ -360,7 +452,11 @@ class ColmapDataset(Dataset):
         """uint8 [C_test,H,W,3]: the test cameras' original frames ``t``, undistorted / resized as the streams."""
         t = self.check_frame(t)
         if self._refs is None:
-            self._refs = SequentialFrames([self._sources[n] for n in self.test.names], [self._transforms[n] for n in self.test.names], self.num_frames)
+            self._refs = SequentialFrames(
+                [self._sources[n] for n in self.test.names],
+                [self._transforms[n] for n in self.test.names],
+                self.num_frames,
+            )
         return self._refs.get(t)
 
     def missing_references(self, t: int) -> list[int]:

@@ -66,7 +66,10 @@ CAMERA_MODELS: dict[str, tuple[int, tuple[str, ...]]] = {
     "SIMPLE_RADIAL_FISHEYE": (8, ("f", "cx", "cy", "k")),
     "RADIAL_FISHEYE": (9, ("f", "cx", "cy", "k1", "k2")),
     "THIN_PRISM_FISHEYE": (10, ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3", "k4", "sx1", "sy1")),
-    "RAD_TAN_THIN_PRISM_FISHEYE": (11, ("fx", "fy", "cx", "cy", "k0", "k1", "k2", "k3", "k4", "k5", "p0", "p1", "s0", "s1", "s2", "s3")),
+    "RAD_TAN_THIN_PRISM_FISHEYE": (
+        11,
+        ("fx", "fy", "cx", "cy", "k0", "k1", "k2", "k3", "k4", "k5", "p0", "p1", "s0", "s1", "s2", "s3"),
+    ),
     "SIMPLE_DIVISION": (12, ("f", "cx", "cy", "k")),
     "DIVISION": (13, ("fx", "fy", "cx", "cy", "k")),
     "SIMPLE_FISHEYE": (14, ("f", "cx", "cy")),
@@ -90,11 +93,13 @@ UNDISTORTABLE_MODELS = ("SIMPLE_RADIAL", "RADIAL", "OPENCV", "FULL_OPENCV")
 def qvec_to_rotmat(q) -> np.ndarray:
     """Unit quaternion (w, x, y, z) [4] -> rotation matrix [3,3] (normalised first)."""
     w, x, y, z = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 def rotmat_to_qvec(R) -> np.ndarray:
@@ -169,9 +174,12 @@ class ColmapCamera:
             d = [p["k1"], p["k2"], p["p1"], p["p2"], p["k3"], p["k4"], p["k5"], p["k6"]]
         else:
             raise ValueError(
-                f"camera {self.camera_id}: COLMAP model {m} is not supported: its projection is not a pinhole with OpenCV's "
+                f"camera {self.camera_id}: COLMAP model {m} is not supported: its projection is not a pinhole with "
+                "OpenCV's "
                 f"radial-tangential distortion ({', '.join(PINHOLE_MODELS + UNDISTORTABLE_MODELS)} are); undistort the "
-                "images with COLMAP (image_undistorter) and give its PINHOLE model, with videos of the undistorted frames")
+                "images with COLMAP (image_undistorter) and give its PINHOLE model, with videos of the undistorted "
+                "frames"
+            )
         d = np.asarray(d, dtype=np.float64)
         return None if not np.any(d) else d
 
@@ -256,7 +264,7 @@ class _Reader:
         end = self.data.find(b"\x00", self.pos)
         if end < 0:
             raise ValueError(f"{self.path}: truncated at byte {self.pos} while reading {what} (no NUL ending the name)")
-        raw = self.data[self.pos:end]
+        raw = self.data[self.pos : end]
         self.pos = end + 1
         try:
             return raw.decode("utf-8")
@@ -265,7 +273,10 @@ class _Reader:
 
     def done(self) -> None:
         if self.pos != len(self.data):
-            raise ValueError(f"{self.path}: {len(self.data) - self.pos} bytes after the last record (not a COLMAP file, or a different version)")
+            raise ValueError(
+                f"{self.path}: {len(self.data) - self.pos} bytes after the last record (not a COLMAP file, or a "
+                "different version)"
+            )
 
 
 def _read_bytes(path: str) -> bytes:
@@ -279,7 +290,10 @@ def _read_bytes(path: str) -> bytes:
 def _make_camera(cid: int, model: str, width: int, height: int, params, path: str, where: str) -> ColmapCamera:
     n = len(CAMERA_MODELS[model][1])
     if len(params) != n:
-        raise ValueError(f"{path}: {where}: model {model} takes {n} parameters ({', '.join(CAMERA_MODELS[model][1])}), got {len(params)}")
+        raise ValueError(
+            f"{path}: {where}: model {model} takes {n} parameters ({', '.join(CAMERA_MODELS[model][1])}), got "
+            f"{len(params)}"
+        )
     if width <= 0 or height <= 0:
         raise ValueError(f"{path}: {where}: image size {width}x{height} is not positive")
     params = tuple(float(p) for p in params)
@@ -352,8 +366,17 @@ def _read_images_bin(path: str) -> dict[int, ColmapImage]:
         name = r.cstring(f"the name of image {iid}")
         (m,) = r.take("Q", f"the 2D point count of image {iid}")
         pts = r.array(pt, m, f"the 2D points of image {iid} ({name})")
-        out[iid] = _make_image(iid, q, t, cid, name, np.stack([pts["x"], pts["y"]], -1) if m else np.zeros((0, 2)),
-                               pts["id"].astype(np.int64), path, f"image {iid} ({name})")
+        out[iid] = _make_image(
+            iid,
+            q,
+            t,
+            cid,
+            name,
+            np.stack([pts["x"], pts["y"]], -1) if m else np.zeros((0, 2)),
+            pts["id"].astype(np.int64),
+            path,
+            f"image {iid} ({name})",
+        )
     r.done()
     return out
 
@@ -368,7 +391,15 @@ def _make_image(iid, q, t, cid, name, xys, ids, path, where) -> ColmapImage:
         raise ValueError(f"{path}: {where}: quaternion (QW, QX, QY, QZ) = {q.tolist()} is not unit (norm {nq:.6g})")
     if not name:
         raise ValueError(f"{path}: {where}: empty image name")
-    return ColmapImage(int(iid), q if abs(nq - 1.0) < 1e-12 else q / nq, t, int(cid), name, np.asarray(xys, dtype=np.float64).reshape(-1, 2), np.asarray(ids, dtype=np.int64))
+    return ColmapImage(
+        int(iid),
+        q if abs(nq - 1.0) < 1e-12 else q / nq,
+        t,
+        int(cid),
+        name,
+        np.asarray(xys, dtype=np.float64).reshape(-1, 2),
+        np.asarray(ids, dtype=np.int64),
+    )
 
 
 def _looks_like_pose(tokens) -> bool:
@@ -401,7 +432,9 @@ def _read_images_txt(path: str) -> dict[int, ColmapImage]:
             continue
         tok = s.split()
         if len(tok) < 10:
-            raise ValueError(f"{path}: line {no}: expected IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME, got {s[:80]!r}")
+            raise ValueError(
+                f"{path}: line {no}: expected IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME, got {s[:80]!r}"
+            )
         iid, cid = _numbers([tok[0], tok[8]], int, path, no, "IMAGE_ID / CAMERA_ID")
         qt = _numbers(tok[1:8], float, path, no, "the pose")
         name = " ".join(tok[9:])
@@ -416,7 +449,9 @@ def _read_images_txt(path: str) -> dict[int, ColmapImage]:
         a = np.asarray(_numbers(ptok, float, path, pno, "the 2D points"), dtype=np.float64).reshape(-1, 3)
         if iid in out:
             raise ValueError(f"{path}: line {no}: image id {iid} repeated")
-        out[iid] = _make_image(iid, qt[:4], qt[4:], cid, name, a[:, :2], a[:, 2].astype(np.int64), path, f"line {no} (image {name})")
+        out[iid] = _make_image(
+            iid, qt[:4], qt[4:], cid, name, a[:, :2], a[:, 2].astype(np.int64), path, f"line {no} (image {name})"
+        )
     return out
 
 
@@ -441,7 +476,9 @@ def _read_points_txt(path: str) -> ColmapPoints:
     for no, s in _text_lines(path):
         tok = s.split()
         if len(tok) < 8 or (len(tok) - 8) % 2:
-            raise ValueError(f"{path}: line {no}: expected POINT3D_ID X Y Z R G B ERROR (IMAGE_ID POINT2D_IDX)..., got {s[:80]!r}")
+            raise ValueError(
+                f"{path}: line {no}: expected POINT3D_ID X Y Z R G B ERROR (IMAGE_ID POINT2D_IDX)..., got {s[:80]!r}"
+            )
         ids.append(_numbers(tok[:1], int, path, no, "POINT3D_ID")[0])
         xyz.append(_numbers(tok[1:4], float, path, no, "X Y Z"))
         c = _numbers(tok[4:7], int, path, no, "R G B")
@@ -450,8 +487,13 @@ def _read_points_txt(path: str) -> ColmapPoints:
         rgb.append(c)
         err.append(_numbers(tok[7:8], float, path, no, "ERROR")[0])
         tracks.append(np.asarray(_numbers(tok[8:], int, path, no, "the track"), np.int32).reshape(-1, 2))
-    return ColmapPoints(np.asarray(ids, np.int64), np.asarray(xyz, np.float64).reshape(-1, 3),
-                        np.asarray(rgb, np.uint8).reshape(-1, 3), np.asarray(err, np.float64), tracks)
+    return ColmapPoints(
+        np.asarray(ids, np.int64),
+        np.asarray(xyz, np.float64).reshape(-1, 3),
+        np.asarray(rgb, np.uint8).reshape(-1, 3),
+        np.asarray(err, np.float64),
+        tracks,
+    )
 
 
 _FILES = ("cameras", "images", "points3D")
@@ -464,7 +506,10 @@ def find_model(folder) -> str:
     for cand in (p, os.path.join(p, "sparse", "0"), os.path.join(p, "sparse")):
         if any(os.path.isfile(os.path.join(cand, f"cameras{ext}")) for ext in (".bin", ".txt")):
             return cand
-    raise OSError(f"{p}: no COLMAP model (cameras.bin or cameras.txt in {p}, {os.path.join(p, 'sparse', '0')} or {os.path.join(p, 'sparse')})")
+    raise OSError(
+        f"{p}: no COLMAP model (cameras.bin or cameras.txt in {p}, {os.path.join(p, 'sparse', '0')} or "
+        f"{os.path.join(p, 'sparse')})"
+    )
 
 
 def read_model(folder, *, points: bool = True) -> ColmapModel:
@@ -479,13 +524,19 @@ def read_model(folder, *, points: bool = True) -> ColmapModel:
     ext = ".bin" if os.path.isfile(os.path.join(d, "cameras.bin")) else ".txt"
     paths = {f: os.path.join(d, f + ext) for f in _FILES}
     if not os.path.isfile(paths["images"]):
-        raise OSError(f"{paths['images']}: not found (the model in {d} has {os.path.basename(paths['cameras'])} but no images{ext})")
+        raise OSError(
+            f"{paths['images']}: not found (the model in {d} has {os.path.basename(paths['cameras'])} but no "
+            f"images{ext})"
+        )
     binary = ext == ".bin"
     cameras = (_read_cameras_bin if binary else _read_cameras_txt)(paths["cameras"])
     images = (_read_images_bin if binary else _read_images_txt)(paths["images"])
     for im in images.values():
         if im.camera_id not in cameras:
-            raise ValueError(f"{paths['images']}: image {im.image_id} ({im.name}) refers to camera {im.camera_id}, which {paths['cameras']} does not define")
+            raise ValueError(
+                f"{paths['images']}: image {im.image_id} ({im.name}) refers to camera {im.camera_id}, which "
+                f"{paths['cameras']} does not define"
+            )
     pts = ColmapPoints()
     if points and os.path.isfile(paths["points3D"]):
         pts = (_read_points_bin if binary else _read_points_txt)(paths["points3D"])
@@ -499,7 +550,9 @@ def read_model(folder, *, points: bool = True) -> ColmapModel:
 def _atomic_write(path: str, data: bytes) -> None:
     import tempfile
 
-    fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".part", dir=os.path.dirname(os.path.abspath(path)))
+    fd, tmp = tempfile.mkstemp(
+        prefix="." + os.path.basename(path) + ".", suffix=".part", dir=os.path.dirname(os.path.abspath(path))
+    )
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
@@ -520,24 +573,48 @@ def write_model(folder, model: ColmapModel, *, text: bool = False) -> str:
     P = model.points
     for c in cams:
         if c.model not in CAMERA_MODELS or len(c.params) != len(CAMERA_MODELS[c.model][1]):
-            raise ValueError(f"{d}: camera {c.camera_id}: model {c.model} with {len(c.params)} parameters is not a COLMAP camera")
+            raise ValueError(
+                f"{d}: camera {c.camera_id}: model {c.model} with {len(c.params)} parameters is not a COLMAP camera"
+            )
     if text:
-        lines = ["# Camera list with one line of data per camera:", "#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]",
-                 f"# Number of cameras: {len(cams)}"]
-        lines += [f"{c.camera_id} {c.model} {c.width} {c.height} " + " ".join(repr(float(p)) for p in c.params) for c in cams]
+        lines = [
+            "# Camera list with one line of data per camera:",
+            "#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]",
+            f"# Number of cameras: {len(cams)}",
+        ]
+        lines += [
+            f"{c.camera_id} {c.model} {c.width} {c.height} " + " ".join(repr(float(p)) for p in c.params) for c in cams
+        ]
         _atomic_write(os.path.join(d, "cameras.txt"), ("\n".join(lines) + "\n").encode())
-        lines = ["# Image list with two lines of data per image:", "#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME",
-                 "#   POINTS2D[] as (X, Y, POINT3D_ID)", f"# Number of images: {len(ims)}"]
+        lines = [
+            "# Image list with two lines of data per image:",
+            "#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME",
+            "#   POINTS2D[] as (X, Y, POINT3D_ID)",
+            f"# Number of images: {len(ims)}",
+        ]
         for im in ims:
-            lines.append(f"{im.image_id} " + " ".join(repr(float(v)) for v in (*im.qvec, *im.tvec)) + f" {im.camera_id} {im.name}")
+            lines.append(
+                f"{im.image_id} "
+                + " ".join(repr(float(v)) for v in (*im.qvec, *im.tvec))
+                + f" {im.camera_id} {im.name}"
+            )
             lines.append(" ".join(f"{x!r} {y!r} {int(i)}" for (x, y), i in zip(im.xys.tolist(), im.point3d_ids)))
         _atomic_write(os.path.join(d, "images.txt"), ("\n".join(lines) + "\n").encode())
-        lines = ["# 3D point list with one line of data per point:", "#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)",
-                 f"# Number of points: {len(P)}"]
+        lines = [
+            "# 3D point list with one line of data per point:",
+            "#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)",
+            f"# Number of points: {len(P)}",
+        ]
         for i in range(len(P)):
             tr = " ".join(str(int(v)) for v in np.asarray(P.tracks[i]).reshape(-1))
-            lines.append(f"{int(P.ids[i])} " + " ".join(repr(float(v)) for v in P.xyz[i]) + " " + " ".join(str(int(v)) for v in P.rgb[i])
-                         + f" {float(P.error[i])!r}" + (f" {tr}" if tr else ""))
+            lines.append(
+                f"{int(P.ids[i])} "
+                + " ".join(repr(float(v)) for v in P.xyz[i])
+                + " "
+                + " ".join(str(int(v)) for v in P.rgb[i])
+                + f" {float(P.error[i])!r}"
+                + (f" {tr}" if tr else "")
+            )
         _atomic_write(os.path.join(d, "points3D.txt"), ("\n".join(lines) + "\n").encode())
         return d
     buf = [struct.pack("<Q", len(cams))]
@@ -557,7 +634,11 @@ def write_model(folder, model: ColmapModel, *, text: bool = False) -> str:
     buf = [struct.pack("<Q", len(P))]
     for i in range(len(P)):
         tr = np.asarray(P.tracks[i], "<i4").reshape(-1, 2)
-        buf.append(struct.pack("<Q3d3BdQ", int(P.ids[i]), *P.xyz[i], *(int(v) for v in P.rgb[i]), float(P.error[i]), tr.shape[0]))
+        buf.append(
+            struct.pack(
+                "<Q3d3BdQ", int(P.ids[i]), *P.xyz[i], *(int(v) for v in P.rgb[i]), float(P.error[i]), tr.shape[0]
+            )
+        )
         buf.append(tr.tobytes())
     _atomic_write(os.path.join(d, "points3D.bin"), b"".join(buf))
     return d
@@ -567,7 +648,9 @@ def write_model(folder, model: ColmapModel, *, text: bool = False) -> str:
 # undistortion
 
 
-def undistort_maps(K: np.ndarray, distortion: np.ndarray, width: int, height: int, *, K_new: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def undistort_maps(
+    K: np.ndarray, distortion: np.ndarray, width: int, height: int, *, K_new: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """``cv2.remap`` maps (float32 [height, width] x and y) that undistort an image of the camera (``K``, OpenCV
     ``distortion``) to the pinhole camera ``K_new`` (default ``K``) of ``width`` x ``height``.
 
@@ -582,4 +665,6 @@ def undistort_maps(K: np.ndarray, distortion: np.ndarray, width: int, height: in
     for M in (Ks, Kd):
         M[0, 2] -= 0.5
         M[1, 2] -= 0.5
-    return cv2.initUndistortRectifyMap(Ks, np.asarray(distortion, np.float64), None, Kd, (int(width), int(height)), cv2.CV_32FC1)
+    return cv2.initUndistortRectifyMap(
+        Ks, np.asarray(distortion, np.float64), None, Kd, (int(width), int(height)), cv2.CV_32FC1
+    )

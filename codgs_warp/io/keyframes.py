@@ -22,10 +22,19 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["KeyframeSource", "open_keyframes", "KEYFRAME_FORMS", "inria_point_cloud", "read_inria_cameras", "write_inria_output"]
+__all__ = [
+    "KeyframeSource",
+    "open_keyframes",
+    "KEYFRAME_FORMS",
+    "inria_point_cloud",
+    "read_inria_cameras",
+    "write_inria_output",
+]
 
-KEYFRAME_FORMS = ("a folder of %06d.ply named by frame, a single .ply (frame 0), an INRIA 3DGS output folder "
-                  "(point_cloud/iteration_<N>/point_cloud.ply, the highest N) or a Dynamic 3D Gaussians params.npz")
+KEYFRAME_FORMS = (
+    "a folder of %06d.ply named by frame, a single .ply (frame 0), an INRIA 3DGS output folder "
+    "(point_cloud/iteration_<N>/point_cloud.ply, the highest N) or a Dynamic 3D Gaussians params.npz"
+)
 """How the forms :func:`open_keyframes` takes are listed in error messages."""
 
 _ITER = re.compile(r"^iteration_(\d+)$")
@@ -68,11 +77,19 @@ def read_inria_cameras(path) -> dict[str, dict]:
     for i, c in enumerate(data):
         try:
             name = os.path.splitext(str(c["img_name"]))[0]
-            out[name] = {"center": np.asarray(c["position"], np.float64).reshape(3),
-                         "c2w_rotation": np.asarray(c["rotation"], np.float64).reshape(3, 3),
-                         "fx": float(c["fx"]), "fy": float(c["fy"]), "width": int(c["width"]), "height": int(c["height"])}
+            out[name] = {
+                "center": np.asarray(c["position"], np.float64).reshape(3),
+                "c2w_rotation": np.asarray(c["rotation"], np.float64).reshape(3, 3),
+                "fx": float(c["fx"]),
+                "fy": float(c["fy"]),
+                "width": int(c["width"]),
+                "height": int(c["height"]),
+            }
         except (KeyError, TypeError, ValueError) as e:
-            raise ValueError(f"{p}: camera {i} lacks or mangles a field ({e}); expected img_name, position, rotation, fx, fy, width, height") from None
+            raise ValueError(
+                f"{p}: camera {i} lacks or mangles a field ({e}); expected img_name, position, rotation, fx, fy, "
+                "width, height"
+            ) from None
     return out
 
 
@@ -88,9 +105,18 @@ def write_inria_output(folder, gaussians, rig, *, iteration: int = 30000, image_
     cams = []
     for i in range(rig.count):
         c2w = np.linalg.inv(rig.viewmats[i])
-        cams.append({"id": i, "img_name": f"{rig.names[i]}{image_ext}", "width": int(rig.width), "height": int(rig.height),
-                     "position": c2w[:3, 3].tolist(), "rotation": c2w[:3, :3].tolist(),
-                     "fx": float(rig.Ks[i, 0, 0]), "fy": float(rig.Ks[i, 1, 1])})
+        cams.append(
+            {
+                "id": i,
+                "img_name": f"{rig.names[i]}{image_ext}",
+                "width": int(rig.width),
+                "height": int(rig.height),
+                "position": c2w[:3, 3].tolist(),
+                "rotation": c2w[:3, :3].tolist(),
+                "fx": float(rig.Ks[i, 0, 0]),
+                "fy": float(rig.Ks[i, 1, 1]),
+            }
+        )
     tmp = os.path.join(f, f".cameras.json.{os.getpid()}.part")
     with open(tmp, "w") as fh:
         json.dump(cams, fh)
@@ -118,7 +144,8 @@ class KeyframeSource:
         if self.kind == "inria":
             return f"INRIA output {self.path} (frame 0)"
         if self.kind == "params":
-            return f"Dynamic 3D Gaussians {self.path} ({'frames 0..' + str(self.indices[-1]) if len(self.indices) > 1 else 'frame 0'})"
+            frames = "frames 0.." + str(self.indices[-1]) if len(self.indices) > 1 else "frame 0"
+            return f"Dynamic 3D Gaussians {self.path} ({frames})"
         return f"PLY {self.path} (frame 0)"
 
     def load(self, t: int, device=None):

@@ -65,8 +65,16 @@ def write_poses_bounds(path, rig: CameraRig, bounds) -> None:
     rows = np.zeros((C, 17))
     for c in range(C):
         K = rig.Ks[c]
-        if abs(K[0, 0] - K[1, 1]) > 1e-9 * K[0, 0] or abs(K[0, 2] - rig.width / 2) > 1e-9 or abs(K[1, 2] - rig.height / 2) > 1e-9 or abs(K[0, 1]) > 1e-12:
-            raise ValueError(f"{path}: camera {rig.names[c]} has K {K.tolist()}; LLFF needs fx = fy and the principal point at the centre")
+        if (
+            abs(K[0, 0] - K[1, 1]) > 1e-9 * K[0, 0]
+            or abs(K[0, 2] - rig.width / 2) > 1e-9
+            or abs(K[1, 2] - rig.height / 2) > 1e-9
+            or abs(K[0, 1]) > 1e-12
+        ):
+            raise ValueError(
+                f"{path}: camera {rig.names[c]} has K {K.tolist()}; LLFF needs fx = fy and the principal point at the "
+                "centre"
+            )
         c2w = np.linalg.inv(rig.viewmats[c])
         P = np.zeros((3, 5))
         P[:, :3] = opencv_to_llff(c2w[:3, :3])
@@ -132,8 +140,19 @@ class N3DVDataset(Dataset):
 
     layout = "n3dv"
 
-    def __init__(self, root, *, downsample: float = 0.5, test_cameras=("cam00",), gop: int | None = None, crf: float = 20,
-                 preset: str = "veryfast", x264_params=None, cache_dir=None, progress: bool = True):
+    def __init__(
+        self,
+        root,
+        *,
+        downsample: float = 0.5,
+        test_cameras=("cam00",),
+        gop: int | None = None,
+        crf: float = 20,
+        preset: str = "veryfast",
+        x264_params=None,
+        cache_dir=None,
+        progress: bool = True,
+    ):
         root = os.fspath(root)
         pb = os.path.join(root, "poses_bounds.npy")
         if not os.path.isfile(pb):
@@ -145,7 +164,9 @@ class N3DVDataset(Dataset):
             raise OSError(f"{root}: holds no camXX.mp4 videos")
         V, hwf, bounds, _ = read_poses_bounds(pb)
         if V.shape[0] != len(videos):
-            raise ValueError(f"{pb}: {V.shape[0]} pose rows but {len(videos)} camXX.mp4 videos in {root}; every camera needs one row")
+            raise ValueError(
+                f"{pb}: {V.shape[0]} pose rows but {len(videos)} camXX.mp4 videos in {root}; every camera needs one row"
+            )
         names = [os.path.splitext(v)[0].lower() for v in videos]
         paths = [os.path.join(root, v) for v in videos]
         keep, infos = self._readable(names, paths, test_cameras, root)
@@ -156,7 +177,9 @@ class N3DVDataset(Dataset):
         for c, (p, info) in enumerate(zip(paths, infos)):
             h, w = int(round(hwf[c, 0])), int(round(hwf[c, 1]))
             if (h, w) != (H0, W0):
-                raise ValueError(f"{pb}: row {c} field 'hwf' says {w}x{h} but row 0 says {W0}x{H0}; all cameras must share one size")
+                raise ValueError(
+                    f"{pb}: row {c} field 'hwf' says {w}x{h} but row 0 says {W0}x{H0}; all cameras must share one size"
+                )
             if (info.width, info.height) != (w, h):
                 raise ValueError(f"{p}: video is {info.width}x{info.height} but {pb} row {c} field 'hwf' says {w}x{h}")
         f = hwf[:, 2]
@@ -184,11 +207,19 @@ class N3DVDataset(Dataset):
         known = [c for c in counts if c is not None]
         T = min(known) if known else None
         if known and len(set(known)) > 1:
-            warnings.warn(f"{root}: the videos disagree on frame count ({min(known)}..{max(known)}); using the first {T} frames")
+            warnings.warn(
+                f"{root}: the videos disagree on frame count ({min(known)}..{max(known)}); using the first {T} frames"
+            )
         fps = next((i.fps for i in infos if i.fps), 30.0)
         self._plys = ply_keyframes(os.path.join(root, "keyframes"))
-        super().__init__(root, train=full.subset(train_idx), test=full.subset(test_idx), num_frames=T if T is not None else 0,
-                         fps=fps, keyframe_indices=[t for t in self._plys if T is None or t < T])
+        super().__init__(
+            root,
+            train=full.subset(train_idx),
+            test=full.subset(test_idx),
+            num_frames=T if T is not None else 0,
+            fps=fps,
+            keyframe_indices=[t for t in self._plys if T is None or t < T],
+        )
         if T is None:
             from ..codec import check_low_delay
 
@@ -205,7 +236,9 @@ class N3DVDataset(Dataset):
         self._ref_ended: dict[int, int] = {}
         self.damaged: dict[str, int] = {}
         """Camera name -> how many of its frames decode, for the videos that are cut or damaged."""
-        self.notes: list[str] = []  # one-line notices (a re-encode: why and where), also written to stderr with progress
+        self.notes: list[
+            str
+        ] = []  # one-line notices (a re-encode: why and where), also written to stderr with progress
 
     @staticmethod
     def _readable(names, paths, test_cameras, root: str):
@@ -243,7 +276,8 @@ class N3DVDataset(Dataset):
             yield img
 
     def _problem(self, name: str) -> str | None:
-        """Why camera ``name``'s file cannot stream as it is (None: it can); see :func:`codgs_warp.io.videos.stream_problem`.
+        """Why camera ``name``'s file cannot stream as it is (None: it can); see
+        :func:`codgs_warp.io.videos.stream_problem`.
         A cut or damaged file is recorded in :attr:`damaged` (warned): the frames that decode stream."""
         from ..codec.errors import CorruptVideoError
         from .videos import decodable_frames, stream_problem
@@ -252,17 +286,29 @@ class N3DVDataset(Dataset):
         found: dict = {}
         n = None
         try:
-            problem = stream_problem(src, frames=self.num_frames, gop=self._encode["gop"],
-                                     check_cache=os.path.join(cache_root(self.root, self._cache_dir), "checks"), found=found)
+            problem = stream_problem(
+                src,
+                frames=self.num_frames,
+                gop=self._encode["gop"],
+                check_cache=os.path.join(cache_root(self.root, self._cache_dir), "checks"),
+                found=found,
+            )
             if found.get("frames", self.num_frames) < self.num_frames:
                 n = found["frames"]
         except CorruptVideoError:
             n = decodable_frames(src)
         if n is not None:
             self.damaged[name] = n
-            warnings.warn(f"{src}: frame {n} does not decode (the file is cut or damaged; its index lists {self.num_frames} frames); "
-                          + (f"camera {name} streams frames 0..{n - 1}" if n else
-                             f"no frame decodes, {'held-out camera ' + name + ' has no reference' if name in self.test.names else 'camera ' + name + ' is left out'}"))
+            if n:
+                consequence = f"camera {name} streams frames 0..{n - 1}"
+            elif name in self.test.names:
+                consequence = f"no frame decodes, held-out camera {name} has no reference"
+            else:
+                consequence = f"no frame decodes, camera {name} is left out"
+            warnings.warn(
+                f"{src}: frame {n} does not decode (the file is cut or damaged; its index lists {self.num_frames} "
+                f"frames); {consequence}"
+            )
             return f"damaged after frame {n - 1}" if n else None
         if (self.train.width, self.train.height) != self.source_size:
             return f"resized {self.source_size[0]}x{self.source_size[1]} -> {self.train.width}x{self.train.height}"
@@ -273,8 +319,10 @@ class N3DVDataset(Dataset):
             out, jobs, why = {}, [], []
             for name in list(self.train.names) + list(self.test.names):
                 problem = self._problem(name)
-                if self.damaged.get(name) == 0:  # nothing decodes: a train camera leaves the rig below, a test camera has
-                    if name in self.test.names:   # no reference (missing_references)
+                if (
+                    self.damaged.get(name) == 0
+                ):  # nothing decodes: a train camera leaves the rig below, a test camera has
+                    if name in self.test.names:  # no reference (missing_references)
                         out[name] = self._sources[name]
                     continue
                 if problem is None:
@@ -290,16 +338,28 @@ class N3DVDataset(Dataset):
             if jobs:
                 tag = cache_tag(f"n3dv-x{self.downsample:g}", self._encode)
                 folder = os.path.join(cache_root(self.root, self._cache_dir), tag)
-                settings = dict(self._encode, layout="n3dv", downsample=self.downsample, frames=self.num_frames,
-                                size=[self.train.width, self.train.height])
+                settings = dict(
+                    self._encode,
+                    layout="n3dv",
+                    downsample=self.downsample,
+                    frames=self.num_frames,
+                    size=[self.train.width, self.train.height],
+                )
                 gop = self._encode["gop"]
-                self.notes.append(f"{self.root}: {len(jobs)} of {len(self._sources)} videos are re-encoded once to low-delay H.264 "
-                                  f"(I/P frames, one reference, I-frames {'every ' + str(gop) if gop else 'at frame 0 only'}; "
-                                  f"{'; '.join(why[:3])}{' ...' if len(why) > 3 else ''}); kept in {folder}")
+                self.notes.append(
+                    f"{self.root}: {len(jobs)} of {len(self._sources)} videos are re-encoded once to low-delay H.264 "
+                    f"(I/P frames, one reference, I-frames {'every ' + str(gop) if gop else 'at frame 0 only'}; "
+                    f"{'; '.join(why[:3])}{' ...' if len(why) > 3 else ''}); kept in {folder}"
+                )
                 if self._progress:
                     sys.stderr.write(self.notes[-1] + "\n")
-                paths = encode_cached(jobs, folder, settings, progress=self._progress,
-                                      desc=f"re-encode {os.path.basename(os.path.abspath(self.root))} low delay (once, cached)")
+                paths = encode_cached(
+                    jobs,
+                    folder,
+                    settings,
+                    progress=self._progress,
+                    desc=f"re-encode {os.path.basename(os.path.abspath(self.root))} low delay (once, cached)",
+                )
                 out.update({name: p for (name, _, _), p in zip(jobs, paths)})
             self._videos = out
         return self._videos

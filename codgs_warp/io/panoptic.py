@@ -71,9 +71,13 @@ def _array(md: dict, key: str, path: str, tail: tuple, dtype=np.float64) -> np.n
     try:
         a = np.asarray(v, dtype=dtype)
     except (ValueError, TypeError):
-        raise ValueError(f"{path}: key '{key}' is not a [T][C]{''.join(f'[{n}]' for n in tail)} array (ragged or not numeric)") from None
+        raise ValueError(
+            f"{path}: key '{key}' is not a [T][C]{''.join(f'[{n}]' for n in tail)} array (ragged or not numeric)"
+        ) from None
     if a.ndim != 2 + len(tail) or a.shape[2:] != tail:
-        raise ValueError(f"{path}: key '{key}' has shape {list(a.shape)}, expected [T, C{''.join(f', {n}' for n in tail)}]")
+        raise ValueError(
+            f"{path}: key '{key}' has shape {list(a.shape)}, expected [T, C{''.join(f', {n}' for n in tail)}]"
+        )
     return a
 
 
@@ -117,20 +121,31 @@ def read_meta(path) -> tuple[CameraRig, list[list[str]], int]:
     for c in range(C):
         K = k[0, c]
         if not np.all(np.isfinite(K)) or abs(np.linalg.det(K)) < 1e-12 or abs(K[0, 0]) < 1e-9 or abs(K[1, 1]) < 1e-9:
-            raise ValueError(f"{path}: key 'k' camera {c} (cam_id {int(ids[0, c])}) is not an invertible intrinsic matrix: {K.tolist()}")
+            raise ValueError(
+                f"{path}: key 'k' camera {c} (cam_id {int(ids[0, c])}) is not an invertible intrinsic matrix: "
+                f"{K.tolist()}"
+            )
     if T > 1:
         dk = np.abs(k - k[:1]).max(axis=(1, 2, 3))
         dv = np.abs(w2c - w2c[:1]).max(axis=(1, 2, 3))
         for key, d, scale in (("k", dk, max(1.0, np.abs(k[0]).max())), ("w2c", dv, max(1.0, np.abs(w2c[0]).max()))):
             bad = np.flatnonzero(d > 1e-6 * scale)
             if bad.size:
-                raise ValueError(f"{path}: key '{key}' changes between frame 0 and frame {int(bad[0])}; CoDGS needs static cameras")
+                raise ValueError(
+                    f"{path}: key '{key}' changes between frame 0 and frame {int(bad[0])}; CoDGS needs static cameras"
+                )
         if np.any(ids != ids[:1]):
             t = int(np.flatnonzero(np.any(ids != ids[:1], axis=1))[0])
             raise ValueError(f"{path}: key 'cam_id' changes order between frame 0 and frame {t}")
     try:
-        rig = CameraRig.from_arrays(Ks=k[0], viewmats=w2c[0], width=W, height=H, names=[str(int(i)) for i in ids[0]],
-                                    where=f"{path} (keys 'k', 'w2c')")
+        rig = CameraRig.from_arrays(
+            Ks=k[0],
+            viewmats=w2c[0],
+            width=W,
+            height=H,
+            names=[str(int(i)) for i in ids[0]],
+            where=f"{path} (keys 'k', 'w2c')",
+        )
     except ValueError as e:
         raise ValueError(str(e)) from None
     return rig, [list(r) for r in fn], T
@@ -160,7 +175,9 @@ def _load_params(path: str) -> dict:
     for key, last in (("unnorm_rotations", (4,)), ("rgb_colors", (3,))):
         a = out[key]
         if a.ndim not in (2, 3) or a.shape[-1:] != last or a.shape[-2] != N:
-            raise ValueError(f"{path}: key '{key}' has shape {list(a.shape)}, expected [N,{last[0]}] or [T,N,{last[0]}] with N={N}")
+            raise ValueError(
+                f"{path}: key '{key}' has shape {list(a.shape)}, expected [N,{last[0]}] or [T,N,{last[0]}] with N={N}"
+            )
     ls = out["log_scales"]
     if ls.ndim != 2 or ls.shape[0] != N or ls.shape[1] not in (1, 3):
         raise ValueError(f"{path}: key 'log_scales' has shape {list(ls.shape)}, expected [N,3] or [N,1] with N={N}")
@@ -201,8 +218,14 @@ def load_params_keyframe(path, t: int = 0, device=None):
     if ls.shape[1] == 1:
         ls = np.repeat(ls, 3, axis=1)
     sh = rgb_to_sh(at("rgb_colors")).reshape(N, 1, 3)
-    return Gaussians.from_native(means=means, quats=quats, log_scales=ls,
-                                 opacity_logits=p["logit_opacities"].reshape(N).astype(np.float32), sh=sh, device=device)
+    return Gaussians.from_native(
+        means=means,
+        quats=quats,
+        log_scales=ls,
+        opacity_logits=p["logit_opacities"].reshape(N).astype(np.float32),
+        sh=sh,
+        device=device,
+    )
 
 
 def ply_keyframes(folder: str) -> dict[int, str]:
@@ -251,16 +274,30 @@ class PanopticDataset(Dataset):
 
     layout = "panoptic"
 
-    def __init__(self, root, *, fps: float = 30.0, gop: int | None = None, crf: float = 20, preset: str = "veryfast",
-                 x264_params=None, cache_dir=None, progress: bool = True):
+    def __init__(
+        self,
+        root,
+        *,
+        fps: float = 30.0,
+        gop: int | None = None,
+        crf: float = 20,
+        preset: str = "veryfast",
+        x264_params=None,
+        cache_dir=None,
+        progress: bool = True,
+    ):
         root = os.fspath(root)
         train, self.train_fn, T = read_meta(os.path.join(root, "train_meta.json"))
         test, self.test_fn, T_test = read_meta(os.path.join(root, "test_meta.json"))
         if T_test != T:
-            raise ValueError(f"{os.path.join(root, 'test_meta.json')}: key 'fn' has {T_test} frames but train_meta.json has {T}")
+            raise ValueError(
+                f"{os.path.join(root, 'test_meta.json')}: key 'fn' has {T_test} frames but train_meta.json has {T}"
+            )
         overlap = set(train.names) & set(test.names)
         if overlap:
-            raise ValueError(f"{os.path.join(root, 'test_meta.json')}: key 'cam_id' repeats train cameras {sorted(overlap)[:4]}")
+            raise ValueError(
+                f"{os.path.join(root, 'test_meta.json')}: key 'cam_id' repeats train cameras {sorted(overlap)[:4]}"
+            )
         self._plys = ply_keyframes(os.path.join(root, "keyframes"))
         self._params = os.path.join(root, "params.npz")
         if self._plys:
@@ -295,8 +332,13 @@ class PanopticDataset(Dataset):
 
                 jobs.append((name, files, frames))
             folder = os.path.join(cache_root(self.root, self._cache_dir), cache_tag("panoptic", self._encode))
-            self._videos = encode_cached(jobs, folder, dict(self._encode, layout="panoptic"), progress=self._progress,
-                                         desc=f"encode {os.path.basename(self.root)} (once, cached)")
+            self._videos = encode_cached(
+                jobs,
+                folder,
+                dict(self._encode, layout="panoptic"),
+                progress=self._progress,
+                desc=f"encode {os.path.basename(self.root)} (once, cached)",
+            )
         return list(self._videos)
 
     def load_keyframe(self, t: int, device=None):
@@ -312,5 +354,9 @@ class PanopticDataset(Dataset):
     def reference_images(self, t: int) -> np.ndarray:
         t = self.check_frame(t)
         meta = os.path.join(self.root, "test_meta.json")
-        return np.stack([read_image(os.path.join(self.root, "ims", self.test_fn[t][c]), self.test.width, self.test.height, meta)
-                         for c in range(self.test.count)])
+        return np.stack(
+            [
+                read_image(os.path.join(self.root, "ims", self.test_fn[t][c]), self.test.width, self.test.height, meta)
+                for c in range(self.test.count)
+            ]
+        )

@@ -47,14 +47,25 @@ class SyntheticDataset(Dataset):
         test, _, T_test = read_meta(os.path.join(root, "test_meta.json"))
         for name, n in (("train_meta.json", T), ("test_meta.json", T_test)):
             if n != frames:
-                raise ValueError(f"{os.path.join(root, name)}: key 'fn' has {n} frames but {djson} key 'frames' says {frames}")
+                raise ValueError(
+                    f"{os.path.join(root, name)}: key 'fn' has {n} frames but {djson} key 'frames' says {frames}"
+                )
         for key, rig in (("train_cameras", train), ("test_cameras", test)):
             if key in info and [str(c) for c in info[key]] != list(rig.names):
-                raise ValueError(f"{djson}: key '{key}' lists {info[key]} but the meta file has cameras {list(rig.names)}")
+                raise ValueError(
+                    f"{djson}: key '{key}' lists {info[key]} but the meta file has cameras {list(rig.names)}"
+                )
         self._plys = ply_keyframes(os.path.join(root, "keyframes"))
-        super().__init__(root, train=train, test=test, num_frames=frames, fps=float(fps),
-                         keyframe_indices=[t for t in self._plys if t < frames], has_ground_truth=True,
-                         background=info.get("background", (0.0, 0.0, 0.0)))
+        super().__init__(
+            root,
+            train=train,
+            test=test,
+            num_frames=frames,
+            fps=float(fps),
+            keyframe_indices=[t for t in self._plys if t < frames],
+            has_ground_truth=True,
+            background=info.get("background", (0.0, 0.0, 0.0)),
+        )
         self.preset = info["preset"]
         self.seed = info["seed"]
         self.gop = info["gop"]
@@ -66,16 +77,25 @@ class SyntheticDataset(Dataset):
     def _check_videos(self) -> None:
         from ..codec import probe
 
-        for rig, paths, meta in ((self.train, self._train_videos, "train_meta.json"), (self.test, self._test_videos, "test_meta.json")):
+        for rig, paths, meta in (
+            (self.train, self._train_videos, "train_meta.json"),
+            (self.test, self._test_videos, "test_meta.json"),
+        ):
             for name, p in zip(rig.names, paths):
                 if not os.path.isfile(p):
                     raise OSError(f"{p}: stream of camera {name} not found")
                 info = probe(p)
                 if (info.width, info.height) != (rig.width, rig.height):
-                    raise ValueError(f"{p}: video is {info.width}x{info.height} but {os.path.join(self.root, meta)} keys 'w', 'h' say "
-                                     f"{rig.width}x{rig.height}")
+                    raise ValueError(
+                        f"{p}: video is {info.width}x{info.height} but {os.path.join(self.root, meta)} keys 'w', 'h' "
+                        "say "
+                        f"{rig.width}x{rig.height}"
+                    )
                 if info.frames is not None and info.frames != self.num_frames:
-                    raise ValueError(f"{p}: video has {info.frames} frames but {os.path.join(self.root, 'dataset.json')} key 'frames' says {self.num_frames}")
+                    raise ValueError(
+                        f"{p}: video has {info.frames} frames but {os.path.join(self.root, 'dataset.json')} key "
+                        f"'frames' says {self.num_frames}"
+                    )
 
     @property
     def train_videos(self) -> list[str]:
@@ -91,8 +111,14 @@ class SyntheticDataset(Dataset):
     def reference_images(self, t: int) -> np.ndarray:
         t = self.check_frame(t)
         meta = os.path.join(self.root, "test_meta.json")
-        return np.stack([read_image(os.path.join(self.root, "gt_images", n, f"{t:06d}.png"), self.test.width, self.test.height, meta)
-                         for n in self.test.names])
+        return np.stack(
+            [
+                read_image(
+                    os.path.join(self.root, "gt_images", n, f"{t:06d}.png"), self.test.width, self.test.height, meta
+                )
+                for n in self.test.names
+            ]
+        )
 
     def _gt(self, t: int) -> dict:
         p = os.path.join(self.root, "gt", f"{t:06d}.npz")
@@ -108,7 +134,9 @@ class SyntheticDataset(Dataset):
             if out[key].ndim != 2 or out[key].shape[1] != tail:
                 raise ValueError(f"{p}: key '{key}' has shape {list(out[key].shape)}, expected [N,{tail}]")
         if out["means"].shape[0] != out["quats"].shape[0]:
-            raise ValueError(f"{p}: key 'quats' has {out['quats'].shape[0]} rows but 'means' has {out['means'].shape[0]}")
+            raise ValueError(
+                f"{p}: key 'quats' has {out['quats'].shape[0]} rows but 'means' has {out['means'].shape[0]}"
+            )
         return out
 
     def ground_truth(self, t: int) -> tuple[np.ndarray, np.ndarray]:

@@ -23,7 +23,18 @@ DEMO_NAME = "demo-tiny"
 """Folder of the demo scene in the cache."""
 
 
-def synthetic_dataset(preset, *, frames: int, gop: int | None, seed: int = 0, device=None, root: str | None = None, name: str | None = None, progress: bool = True, **encoder) -> str:
+def synthetic_dataset(
+    preset,
+    *,
+    frames: int,
+    gop: int | None,
+    seed: int = 0,
+    device=None,
+    root: str | None = None,
+    name: str | None = None,
+    progress: bool = True,
+    **encoder,
+) -> str:
     """Path of the cached synthetic dataset ``<root>/<name>``, generated once (``root`` default
     :func:`codgs_warp.io.user_cache_dir`, ``name`` default ``<preset>-f<frames>-g<gop>-s<seed>``). ``encoder``:
     ``x264_preset`` / ``x264_params`` / ``crf`` passed to the synthetic writer. ``preset``: a preset name, or a
@@ -54,8 +65,12 @@ def synthetic_dataset(preset, *, frames: int, gop: int | None, seed: int = 0, de
     if os.path.exists(tmp):
         shutil.rmtree(tmp)
     try:
-        write_dataset(tmp, preset=preset, frames=frames, gop=gop, seed=seed, device=device, progress=progress, **encoder)
-        if cached_dataset_ok(path, preset=label, frames=frames, gop=gop, seed=seed, warn=False, x264_preset=x264_preset, spec=spec):  # another process finished first
+        write_dataset(
+            tmp, preset=preset, frames=frames, gop=gop, seed=seed, device=device, progress=progress, **encoder
+        )
+        if cached_dataset_ok(
+            path, preset=label, frames=frames, gop=gop, seed=seed, warn=False, x264_preset=x264_preset, spec=spec
+        ):  # another process finished first
             shutil.rmtree(tmp, ignore_errors=True)
         else:
             if os.path.exists(path):
@@ -75,14 +90,23 @@ def _remove_stale_partials(root: str, name: str) -> None:
 
     prefix = f"{name}.partial"
     for entry in os.listdir(root):
-        if entry.startswith(prefix) and entry[len(prefix):].isdigit():
-            pid = int(entry[len(prefix):])
+        if entry.startswith(prefix) and entry[len(prefix) :].isdigit():
+            pid = int(entry[len(prefix) :])
             if pid != os.getpid() and not process_alive(pid):
                 shutil.rmtree(os.path.join(root, entry), ignore_errors=True)
 
 
-def cached_dataset_ok(path: str, *, preset: str, frames: int, gop, seed: int, warn: bool = True, x264_preset: str | None = None,
-                      spec: dict | None = None) -> bool:
+def cached_dataset_ok(
+    path: str,
+    *,
+    preset: str,
+    frames: int,
+    gop,
+    seed: int,
+    warn: bool = True,
+    x264_preset: str | None = None,
+    spec: dict | None = None,
+) -> bool:
     """Whether ``path`` holds a complete dataset written with these settings and readable by ``open_dataset``
     (a stale or damaged cache entry is regenerated, with a warning). ``spec``: the ``synth_preset`` dict the dataset
     must have been written with (:func:`codgs_warp.synth.dataset.preset_spec`), or None to check the name only."""
@@ -108,12 +132,16 @@ def cached_dataset_ok(path: str, *, preset: str, frames: int, gop, seed: int, wa
         return True
     except (OSError, ValueError) as e:
         if warn:
-            warnings.warn(f"{path}: cached dataset not usable ({str(e).splitlines()[0] if str(e) else type(e).__name__}); regenerating it")
+            warnings.warn(
+                f"{path}: cached dataset not usable ({str(e).splitlines()[0] if str(e) else type(e).__name__}); "
+                "regenerating it"
+            )
         return False
 
 
 def demo_dataset(device=None, *, root: str | None = None, progress: bool = True) -> str:
     """The demo: the tiny synthetic scene, :data:`DEMO_FRAMES` frames with an I-frame every :data:`DEMO_GOP`, cached as
     :data:`DEMO_NAME` under ``root`` (default the user cache)."""
-    return synthetic_dataset("tiny", frames=DEMO_FRAMES, gop=DEMO_GOP, seed=0, device=device, root=root, name=DEMO_NAME, progress=progress)
-
+    return synthetic_dataset(
+        "tiny", frames=DEMO_FRAMES, gop=DEMO_GOP, seed=0, device=device, root=root, name=DEMO_NAME, progress=progress
+    )

@@ -17,7 +17,14 @@ from typing import Sequence
 
 import numpy as np
 
-__all__ = ["FrameTransform", "stream_problem", "SequentialFrames", "VIDEO_SUFFIXES", "decodable_frames", "iter_decodable_frames"]
+__all__ = [
+    "FrameTransform",
+    "stream_problem",
+    "SequentialFrames",
+    "VIDEO_SUFFIXES",
+    "decodable_frames",
+    "iter_decodable_frames",
+]
 
 VIDEO_SUFFIXES = (".mp4", ".mov", ".mkv", ".m4v", ".avi")
 
@@ -55,10 +62,13 @@ class FrameTransform:
 
     def key(self) -> dict:
         """What identifies the transform in a cache entry."""
-        return {"src": list(self.src_size), "dst": list(self.dst_size),
-                "K_src": None if self.K_src is None else np.round(self.K_src, 9).tolist(),
-                "dist": None if self.distortion is None else np.round(self.distortion, 12).tolist(),
-                "K_dst": None if self.K_dst is None else np.round(self.K_dst, 9).tolist()}
+        return {
+            "src": list(self.src_size),
+            "dst": list(self.dst_size),
+            "K_src": None if self.K_src is None else np.round(self.K_src, 9).tolist(),
+            "dist": None if self.distortion is None else np.round(self.distortion, 12).tolist(),
+            "K_dst": None if self.K_dst is None else np.round(self.K_dst, 9).tolist(),
+        }
 
     def maps(self):
         """cv2.remap maps (x, y float32 [H_dst, W_dst]): :func:`codgs_warp.io.colmap.undistort_maps` from ``K_src`` to
@@ -72,7 +82,9 @@ class FrameTransform:
         import cv2
 
         if frame.shape[1] != self.src_size[0] or frame.shape[0] != self.src_size[1]:
-            raise ValueError(f"frame of {frame.shape[1]}x{frame.shape[0]}, expected {self.src_size[0]}x{self.src_size[1]}")
+            raise ValueError(
+                f"frame of {frame.shape[1]}x{frame.shape[0]}, expected {self.src_size[0]}x{self.src_size[1]}"
+            )
         if self.distortion is None:
             if tuple(self.src_size) == tuple(self.dst_size):
                 return frame
@@ -84,7 +96,9 @@ class FrameTransform:
             m = _MAPS[k] = self.maps()
             if len(_MAPS) > 64:
                 _MAPS.pop(next(iter(_MAPS)))
-        return cv2.remap(frame, m[0], m[1], interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        return cv2.remap(
+            frame, m[0], m[1], interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0
+        )
 
 
 def _fingerprint(path: str) -> list:
@@ -104,8 +118,9 @@ def _atomic_json(path: str, obj) -> None:
         raise
 
 
-def stream_problem(path: str, *, frames: int | None, gop: int | None, check_cache: str | None = None,
-                   found: dict | None = None) -> str | None:
+def stream_problem(
+    path: str, *, frames: int | None, gop: int | None, check_cache: str | None = None, found: dict | None = None
+) -> str | None:
     """Why the video ``path`` cannot be streamed as it is (None when it can): not low delay (B-frames, several
     references, no leading I-frame), a codec without motion-vector export, I-frames elsewhere than at the
     multiples of ``gop`` (``gop=None``: frame 0 only; scene-cut I-frames count) or another frame count than
@@ -167,7 +182,8 @@ def stream_problem(path: str, *, frames: int | None, gop: int | None, check_cach
     if i_frames != expected:
         extra = [i for i in i_frames if i not in expected]
         if extra:
-            return f"has I-frames at {extra[:6]} (scene cuts or another GOP), expected {'every ' + str(gop) if gop else 'only frame 0'}"
+            expected = "every " + str(gop) if gop else "only frame 0"
+            return f"has I-frames at {extra[:6]} (scene cuts or another GOP), expected {expected}"
         return f"has I-frames at {i_frames[:6]}, expected every {gop}"
     return None
 

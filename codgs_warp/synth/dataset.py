@@ -8,7 +8,8 @@
       videos/<cam>.mp4             one low-delay H.264 stream per camera (train and test), frame t = render of state t
       keyframes/%06d.ply           INRIA 3DGS PLY of the ground truth at every I-frame (0, gop, 2 gop, ...)
       gt/%06d.npz                  means [N,3], quats [N,4] (float32, keyframe order), visible [N] bool
-      gt/labels.npz                kind [N] int8 (index into MOTION_KINDS), part [N] int32 (index into dataset.json parts)
+      gt/labels.npz                kind [N] int8 (index into MOTION_KINDS), part [N] int32 (index into dataset.json
+      parts)
       gt_images/<cam>/%06d.png     the test cameras' renders (lossless), the reference of the held-out views
       ims/<cam>/%06d.jpg           every camera's frames as JPEG, only with ``images=True`` (a full PanopticSports set)
 
@@ -101,7 +102,9 @@ class _EncoderThread:
         return self.summary
 
 
-def visible_mask(means: np.ndarray, scales: np.ndarray, rig, depth: np.ndarray, alpha: np.ndarray, *, unit: float = 1.0) -> np.ndarray:
+def visible_mask(
+    means: np.ndarray, scales: np.ndarray, rig, depth: np.ndarray, alpha: np.ndarray, *, unit: float = 1.0
+) -> np.ndarray:
     """bool [N]: Gaussians whose centre some camera of ``rig`` sees (in the image, in front, not occluded).
 
     Args:
@@ -156,9 +159,13 @@ def _check_out(out: str, overwrite: bool) -> None:
     if os.path.isdir(out):
         entries = [e for e in os.listdir(out) if not e.startswith(".")]
         if entries and not os.path.isfile(os.path.join(out, "dataset.json")):
-            raise ValueError(f"{out}: the folder is not empty and holds no dataset.json; refusing to write a dataset into it")
+            raise ValueError(
+                f"{out}: the folder is not empty and holds no dataset.json; refusing to write a dataset into it"
+            )
         if entries and not overwrite:
-            raise ValueError(f"{out}: a dataset is already there (dataset.json); pass overwrite=True / --overwrite to replace it")
+            raise ValueError(
+                f"{out}: a dataset is already there (dataset.json); pass overwrite=True / --overwrite to replace it"
+            )
         if entries:  # replace: remove what a previous run wrote, so that no stale frame survives
             import shutil
 
@@ -221,10 +228,34 @@ def write_dataset(
     dev = get_device(device)
     _write_layout(out, scene, frames, images)
     i_frames = [t for t in range(frames) if (t == 0 if gop is None else t % gop == 0)]
-    summaries, render_s = _render_and_encode(out, scene, dev, frames, i_frames, gop=gop, crf=crf, x264_preset=x264_preset, x264_params=x264_params,
-                                             noise=noise, noise_rng=noise_rng, images=images, progress=progress)
-    info = _dataset_info(scene, seed=seed, frames=frames, gop=gop, crf=crf, noise=noise, x264_preset=x264_preset, summaries=summaries,
-                         i_frames=i_frames, device=dev, render_s=render_s)
+    summaries, render_s = _render_and_encode(
+        out,
+        scene,
+        dev,
+        frames,
+        i_frames,
+        gop=gop,
+        crf=crf,
+        x264_preset=x264_preset,
+        x264_params=x264_params,
+        noise=noise,
+        noise_rng=noise_rng,
+        images=images,
+        progress=progress,
+    )
+    info = _dataset_info(
+        scene,
+        seed=seed,
+        frames=frames,
+        gop=gop,
+        crf=crf,
+        noise=noise,
+        x264_preset=x264_preset,
+        summaries=summaries,
+        i_frames=i_frames,
+        device=dev,
+        render_s=render_s,
+    )
     tmp = os.path.join(out, ".dataset.json.tmp")
     with open(tmp, "w") as f:
         json.dump(info, f, indent=1)
@@ -232,8 +263,22 @@ def write_dataset(
     return out
 
 
-def _render_and_encode(out: str, scene: SynthScene, dev, frames: int, i_frames: list[int], *, gop, crf, x264_preset, x264_params, noise,
-                       noise_rng, images: bool, progress: bool):
+def _render_and_encode(
+    out: str,
+    scene: SynthScene,
+    dev,
+    frames: int,
+    i_frames: list[int],
+    *,
+    gop,
+    crf,
+    x264_preset,
+    x264_params,
+    noise,
+    noise_rng,
+    images: bool,
+    progress: bool,
+):
     """Every frame through :func:`_write_frame`, one encoder thread per camera; returns (the encoders' summaries, the
     renders' seconds). On any error the encoders are closed and the error raised."""
     from tqdm import tqdm
@@ -245,16 +290,26 @@ def _render_and_encode(out: str, scene: SynthScene, dev, frames: int, i_frames: 
     raster = Rasterizer(dev, near=DEFAULT_NEAR * p.length_scale)  # 1 cm at scale 1, the same in any unit
     cam_arrays = scene.rig.warp_arrays(dev)
     encoders = [
-        _EncoderThread(os.path.join(out, "videos", f"{n}.mp4"), fps=p.fps, gop=gop, crf=crf, preset=x264_preset,
-                       x264_params=x264_params)
+        _EncoderThread(
+            os.path.join(out, "videos", f"{n}.mp4"),
+            fps=p.fps,
+            gop=gop,
+            crf=crf,
+            preset=x264_preset,
+            x264_params=x264_params,
+        )
         for n in names
     ]
     render_s = 0.0
-    bar = tqdm(total=frames, desc=f"synth {p.name}: render + encode {len(names)} cameras", unit="frame", disable=not progress)
+    bar = tqdm(
+        total=frames, desc=f"synth {p.name}: render + encode {len(names)} cameras", unit="frame", disable=not progress
+    )
     ok = False
     try:
         for t in range(frames):
-            render_s += _write_frame(out, scene, t, g, raster, cam_arrays, encoders, noise, noise_rng, images, t in i_frames)
+            render_s += _write_frame(
+                out, scene, t, g, raster, cam_arrays, encoders, noise, noise_rng, images, t in i_frames
+            )
             bar.update(1)
             bar.set_postfix(render_ms=f"{1000 * render_s / (t + 1):.0f}")
         summaries = []
@@ -279,11 +334,17 @@ def _check_write_args(frames, gop, noise) -> tuple[int, int | None]:
         if v is None and name == "gop":
             continue
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
-            raise TypeError(f"write_dataset: '{name}' must be a positive integer{' or None' if name == 'gop' else ''}, got {v!r}")
+            raise TypeError(
+                f"write_dataset: '{name}' must be a positive integer{' or None' if name == 'gop' else ''}, got {v!r}"
+            )
         if v < 1:
-            raise ValueError(f"write_dataset: '{name}' must be a positive integer{' or None' if name == 'gop' else ''}, got {v!r}")
+            raise ValueError(
+                f"write_dataset: '{name}' must be a positive integer{' or None' if name == 'gop' else ''}, got {v!r}"
+            )
     if not (np.isfinite(noise) and noise >= 0):
-        raise ValueError(f"write_dataset: 'noise' must be a finite standard deviation >= 0 (8-bit levels), got {noise!r}")
+        raise ValueError(
+            f"write_dataset: 'noise' must be a finite standard deviation >= 0 (8-bit levels), got {noise!r}"
+        )
     return int(frames), None if gop is None else int(gop)
 
 
@@ -301,18 +362,34 @@ def _write_layout(out: str, scene: SynthScene, frames: int, images: bool) -> Non
         for n in names:
             os.makedirs(os.path.join(out, "ims", n), exist_ok=True)
     for fname, idx in (("train_meta.json", scene.train_indices), ("test_meta.json", scene.test_indices)):
-        write_meta(os.path.join(out, fname), rig.subset(idx), frames=frames, cam_ids=[int(names[i]) for i in idx],
-                   fn_pattern="{cam}/{frame:06d}.jpg")
+        write_meta(
+            os.path.join(out, fname),
+            rig.subset(idx),
+            frames=frames,
+            cam_ids=[int(names[i]) for i in idx],
+            fn_pattern="{cam}/{frame:06d}.jpg",
+        )
     kind_code = np.zeros(scene.num_gaussians, np.int8)
     part_code = np.zeros(scene.num_gaussians, np.int32)
     for i, part in enumerate(scene.parts):
-        kind_code[part.start:part.stop] = MOTION_KINDS.index(part.kind)
-        part_code[part.start:part.stop] = i
+        kind_code[part.start : part.stop] = MOTION_KINDS.index(part.kind)
+        part_code[part.start : part.stop] = i
     np.savez(os.path.join(out, "gt", "labels.npz"), kind=kind_code, part=part_code)
 
 
-def _write_frame(out: str, scene: SynthScene, t: int, g, raster, cam_arrays, encoders, noise: float, noise_rng, images: bool,
-                 keyframe: bool) -> float:
+def _write_frame(
+    out: str,
+    scene: SynthScene,
+    t: int,
+    g,
+    raster,
+    cam_arrays,
+    encoders,
+    noise: float,
+    noise_rng,
+    images: bool,
+    keyframe: bool,
+) -> float:
     """Frame ``t``: render every camera, hand the captured (noisy) images to the encoders, write the ground truth,
     the test cameras' clean images (and ``ims/``, and the keyframe PLY at an I-frame). Returns the render's seconds."""
     import cv2
@@ -328,7 +405,9 @@ def _write_frame(out: str, scene: SynthScene, t: int, g, raster, cam_arrays, enc
     alpha = buf.alpha.numpy()
     render_s = time.perf_counter() - t0
     clean = np.clip(rgb, 0.0, 1.0) * 255.0
-    if scene.preset.exposure is not None:  # the light of frame t: the captured pictures (and listed test cameras' references)
+    if (
+        scene.preset.exposure is not None
+    ):  # the light of frame t: the captured pictures (and listed test cameras' references)
         gain, bias = scene.preset.exposure.at(t)
         cams = exposure_cameras(scene)
         clean[cams] = np.clip(clean[cams] * np.float32(gain) + np.float32(255.0 * bias), 0.0, 255.0)
@@ -344,7 +423,9 @@ def _write_frame(out: str, scene: SynthScene, t: int, g, raster, cam_arrays, enc
     for c, enc in enumerate(encoders):
         enc.put(cap[c])
     train_idx = np.asarray(scene.train_indices)
-    visible = visible_mask(means, scene.scales, scene.train_rig, depth[train_idx], alpha[train_idx], unit=scene.preset.length_scale)
+    visible = visible_mask(
+        means, scene.scales, scene.train_rig, depth[train_idx], alpha[train_idx], unit=scene.preset.length_scale
+    )
     np.savez(os.path.join(out, "gt", f"{t:06d}.npz"), means=means, quats=quats, visible=visible)
     for c in scene.test_indices:
         cv2.imwrite(os.path.join(out, "gt_images", names[c], f"{t:06d}.png"), img[c][:, :, ::-1])
@@ -356,7 +437,9 @@ def _write_frame(out: str, scene: SynthScene, t: int, g, raster, cam_arrays, enc
     return render_s
 
 
-def _dataset_info(scene: SynthScene, *, seed, frames, gop, crf, noise, x264_preset, summaries, i_frames, device, render_s) -> dict:
+def _dataset_info(
+    scene: SynthScene, *, seed, frames, gop, crf, noise, x264_preset, summaries, i_frames, device, render_s
+) -> dict:
     """The ``dataset.json`` of a written dataset: the settings, the rig's cameras, the parts and their motion kinds,
     the encoders' bytes per frame."""
     p, names = scene.preset, list(scene.rig.names)
@@ -390,7 +473,8 @@ def _dataset_info(scene: SynthScene, *, seed, frames, gop, crf, noise, x264_pres
 
 
 def preset_spec(p) -> dict:
-    """The :class:`~codgs_warp.synth.SynthPreset` ``p`` as a JSON-ready dict (``dataset.json`` key ``synth_preset``: what
+    """The :class:`~codgs_warp.synth.SynthPreset` ``p`` as a JSON-ready dict (``dataset.json`` key ``synth_preset``:
+    what
     the cache compares, so that a dataset of a changed preset is written again)."""
     import dataclasses
 

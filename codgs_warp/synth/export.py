@@ -51,7 +51,10 @@ def _colmap_model(rig, gaussians, *, camera_model: str, rng) -> "ColmapModel":  
         K, V = rig.Ks[c], rig.viewmats[c]
         if camera_model == "SIMPLE_PINHOLE":
             if abs(K[0, 0] - K[1, 1]) > 1e-9 * K[0, 0]:
-                raise ValueError(f"camera {rig.names[c]}: fx {K[0, 0]} != fy {K[1, 1]}; SIMPLE_PINHOLE needs one focal length (use PINHOLE)")
+                raise ValueError(
+                    f"camera {rig.names[c]}: fx {K[0, 0]} != fy {K[1, 1]}; SIMPLE_PINHOLE needs one focal length (use "
+                    "PINHOLE)"
+                )
             params = (K[0, 0], K[0, 2], K[1, 2])
         elif camera_model == "PINHOLE":
             params = (K[0, 0], K[1, 1], K[0, 2], K[1, 2])
@@ -67,11 +70,23 @@ def _colmap_model(rig, gaussians, *, camera_model: str, rng) -> "ColmapModel":  
             xys[c].append((uv[p, 0], uv[p, 1], p + 1))
     for c in range(rig.count):
         a = np.asarray(xys[c], np.float64).reshape(-1, 3)
-        ims[c + 1] = ColmapImage(c + 1, rotmat_to_qvec(rig.viewmats[c][:3, :3]), rig.viewmats[c][:3, 3].copy(), c + 1,
-                                 f"{rig.names[c]}.png", a[:, :2], a[:, 2].astype(np.int64))
+        ims[c + 1] = ColmapImage(
+            c + 1,
+            rotmat_to_qvec(rig.viewmats[c][:3, :3]),
+            rig.viewmats[c][:3, 3].copy(),
+            c + 1,
+            f"{rig.names[c]}.png",
+            a[:, :2],
+            a[:, 2].astype(np.int64),
+        )
     keep = [p for p in range(P.shape[0]) if tracks[p]]
-    pts = ColmapPoints(np.asarray([p + 1 for p in keep], np.int64), P[keep], (colors[sel][keep] * 255 + 0.5).astype(np.uint8),
-                       np.full(len(keep), 0.5), [np.asarray(tracks[p], np.int32) for p in keep])
+    pts = ColmapPoints(
+        np.asarray([p + 1 for p in keep], np.int64),
+        P[keep],
+        (colors[sel][keep] * 255 + 0.5).astype(np.uint8),
+        np.full(len(keep), 0.5),
+        [np.asarray(tracks[p], np.int32) for p in keep],
+    )
     # renumber: only points with a track are written, keep the 2D points' references valid (unseen ones -> -1)
     valid = set(pts.ids.tolist())
     for c, im in ims.items():
@@ -83,18 +98,44 @@ def _colmap_model(rig, gaussians, *, camera_model: str, rng) -> "ColmapModel":  
 def _renamed(rig):
     from ..cameras import CameraRig
 
-    return CameraRig(Ks=rig.Ks, viewmats=rig.viewmats, width=rig.width, height=rig.height, names=tuple(_cam_name(n) for n in rig.names))
+    return CameraRig(
+        Ks=rig.Ks,
+        viewmats=rig.viewmats,
+        width=rig.width,
+        height=rig.height,
+        names=tuple(_cam_name(n) for n in rig.names),
+    )
 
 
 def _write_params(path: str, g) -> None:
     """Dynamic 3D Gaussians ``params.npz`` of one frame (time-independent [N, ...] arrays)."""
-    np.savez(path, means3D=g.means_numpy(), unnorm_rotations=g.quats_numpy(), log_scales=g.log_scales.numpy().reshape(-1, 3),
-             logit_opacities=g.opacity_logits.numpy().reshape(-1, 1), rgb_colors=g.colors_numpy())
+    np.savez(
+        path,
+        means3D=g.means_numpy(),
+        unnorm_rotations=g.quats_numpy(),
+        log_scales=g.log_scales.numpy().reshape(-1, 3),
+        logit_opacities=g.opacity_logits.numpy().reshape(-1, 1),
+        rgb_colors=g.colors_numpy(),
+    )
 
 
-def export_layout(out, *, layout: str, preset="tiny", frames: int, gop: int | None = None, seed: int = 0, device=None,
-                  crf: float = 20, x264_preset: str = "veryfast", noise: float = 1.0, colmap_format: str = "bin",
-                  camera_model: str = "PINHOLE", overwrite: bool = False, progress: bool = True) -> dict:
+def export_layout(
+    out,
+    *,
+    layout: str,
+    preset="tiny",
+    frames: int,
+    gop: int | None = None,
+    seed: int = 0,
+    device=None,
+    crf: float = 20,
+    x264_preset: str = "veryfast",
+    noise: float = 1.0,
+    colmap_format: str = "bin",
+    camera_model: str = "PINHOLE",
+    overwrite: bool = False,
+    progress: bool = True,
+) -> dict:
     """Write the synthetic scene ``preset`` into ``out`` in ``layout`` (see the module docstring).
 
     Args:
@@ -120,7 +161,9 @@ def export_layout(out, *, layout: str, preset="tiny", frames: int, gop: int | No
         raise ValueError(f"{out}: exists and is not a folder")
     if os.path.isdir(out) and os.listdir(out):
         if not os.path.isfile(os.path.join(out, "export.json")):
-            raise ValueError(f"{out}: the folder is not empty and holds no export.json; refusing to write an export into it")
+            raise ValueError(
+                f"{out}: the folder is not empty and holds no export.json; refusing to write an export into it"
+            )
         if not overwrite:
             raise ValueError(f"{out}: an export is already there (export.json); pass --overwrite to replace it")
     parent = os.path.dirname(out)
@@ -128,8 +171,19 @@ def export_layout(out, *, layout: str, preset="tiny", frames: int, gop: int | No
     work = tempfile.mkdtemp(prefix=f".{os.path.basename(out)}.export-", dir=parent)
     try:
         src = os.path.join(work, "synthetic")
-        write_dataset(src, preset=preset, frames=frames, gop=gop, seed=seed, device=device, crf=crf, x264_preset=x264_preset,
-                      images=layout == "panoptic", noise=noise, progress=progress)
+        write_dataset(
+            src,
+            preset=preset,
+            frames=frames,
+            gop=gop,
+            seed=seed,
+            device=device,
+            crf=crf,
+            x264_preset=x264_preset,
+            images=layout == "panoptic",
+            noise=noise,
+            progress=progress,
+        )
         from ..io import open_dataset
 
         ds = open_dataset(src)
@@ -151,7 +205,9 @@ def export_layout(out, *, layout: str, preset="tiny", frames: int, gop: int | No
             write_model(os.path.join(dst, "sparse", "0"), model, text=colmap_format == "txt")
             os.makedirs(os.path.join(dst, "videos"))
             for n in names:
-                shutil.copy2(os.path.join(src, "videos", f"{n}.mp4"), os.path.join(dst, "videos", f"{_cam_name(n)}.mp4"))
+                shutil.copy2(
+                    os.path.join(src, "videos", f"{n}.mp4"), os.path.join(dst, "videos", f"{_cam_name(n)}.mp4")
+                )
             write_inria_output(os.path.join(dst, "model"), g, _renamed(scene.train_rig))
             test_names = [_cam_name(n) for n in test]
             kf = os.path.join(out, "model")
@@ -168,7 +224,10 @@ def export_layout(out, *, layout: str, preset="tiny", frames: int, gop: int | No
             try:
                 write_poses_bounds(os.path.join(dst, "poses_bounds.npy"), crig, np.asarray(bounds))
             except ValueError as e:
-                raise ValueError(f"synth --layout n3dv: preset '{info['preset']}' cannot be written as LLFF poses ({e}); use the tiny or n3dv-like preset") from None
+                raise ValueError(
+                    f"synth --layout n3dv: preset '{info['preset']}' cannot be written as LLFF poses ({e}); use the "
+                    "tiny or n3dv-like preset"
+                ) from None
             for n in names:
                 shutil.copy2(os.path.join(src, "videos", f"{n}.mp4"), os.path.join(dst, f"{_cam_name(n)}.mp4"))
             write_inria_output(os.path.join(dst, "model"), g, _renamed(scene.train_rig))
@@ -182,13 +241,21 @@ def export_layout(out, *, layout: str, preset="tiny", frames: int, gop: int | No
             _write_params(os.path.join(dst, "model", "params.npz"), g)
             test_names = test
             kf = os.path.join(out, "model", "params.npz")
-        i_frames = sorted(int(os.path.splitext(f)[0]) for f in os.listdir(os.path.join(src, "keyframes")) if f.endswith(".ply"))
+        i_frames = sorted(
+            int(os.path.splitext(f)[0]) for f in os.listdir(os.path.join(src, "keyframes")) if f.endswith(".ply")
+        )
         if len(i_frames) > 1:  # a keyframe per GOP, as a trainer run on each I-frame leaves them: %06d.ply by frame
             os.makedirs(os.path.join(dst, "gop_keyframes"))
             for t in i_frames:
-                shutil.copy2(os.path.join(src, "keyframes", f"{t:06d}.ply"), os.path.join(dst, "gop_keyframes", f"{t:06d}.ply"))
+                shutil.copy2(
+                    os.path.join(src, "keyframes", f"{t:06d}.ply"), os.path.join(dst, "gop_keyframes", f"{t:06d}.ply")
+                )
             kf = os.path.join(out, "gop_keyframes")
-        train_names = [n for n in (test_names and ([_cam_name(x) for x in names] if layout != "panoptic" else names)) if n not in test_names]
+        train_names = [
+            n
+            for n in (test_names and ([_cam_name(x) for x in names] if layout != "panoptic" else names))
+            if n not in test_names
+        ]
         cmd = f"codgs-warp run {out} --keyframes {kf}"
         if len(i_frames) > 1:
             cmd += f" --gop {int(gop)}"
@@ -196,9 +263,20 @@ def export_layout(out, *, layout: str, preset="tiny", frames: int, gop: int | No
             cmd += f" --test-cameras {','.join(test_names)}"
         elif layout == "n3dv":
             cmd += f" --test-cameras {','.join(test_names)} --downsample 1"
-        summary = {"layout": layout, "preset": info["preset"], "frames": int(frames), "gop": gop, "seed": int(seed),
-                   "colmap_format": colmap_format if layout == "colmap" else None, "camera_model": camera_model if layout == "colmap" else None,
-                   "keyframes": kf, "i_frames": i_frames, "test_cameras": test_names, "train_cameras": train_names, "command": cmd}
+        summary = {
+            "layout": layout,
+            "preset": info["preset"],
+            "frames": int(frames),
+            "gop": gop,
+            "seed": int(seed),
+            "colmap_format": colmap_format if layout == "colmap" else None,
+            "camera_model": camera_model if layout == "colmap" else None,
+            "keyframes": kf,
+            "i_frames": i_frames,
+            "test_cameras": test_names,
+            "train_cameras": train_names,
+            "command": cmd,
+        }
         with open(os.path.join(dst, "export.json"), "w") as f:
             json.dump(summary, f, indent=1)
         if os.path.isdir(out):

@@ -15,7 +15,18 @@ import numpy as np
 
 from .geometry import axis_angle_matrix, rot_x, rot_y, rot_z
 
-__all__ = ["StaticPose", "OrbitMotion", "RollMotion", "SpinMotion", "SlideMotion", "FlyInMotion", "Figure", "Bone", "ClothWave", "ArmMotion"]
+__all__ = [
+    "StaticPose",
+    "OrbitMotion",
+    "RollMotion",
+    "SpinMotion",
+    "SlideMotion",
+    "FlyInMotion",
+    "Figure",
+    "Bone",
+    "ClothWave",
+    "ArmMotion",
+]
 
 
 @dataclass(frozen=True)
@@ -239,8 +250,13 @@ class Figure:
         """Forward kinematics: each bone frame in the world at frame ``t`` -> {name: (R [3,3], x [3])}."""
         s = t / self.fps
         rots = self.joint_rotations(t)
-        sway = np.array([0.04 * np.sin(2 * np.pi * self.tempo * 0.5 * s), 0.03 * np.sin(2 * np.pi * self.tempo * 0.25 * s + 1.0),
-                         0.015 * np.sin(2 * np.pi * self.tempo * 2 * s)])
+        sway = np.array(
+            [
+                0.04 * np.sin(2 * np.pi * self.tempo * 0.5 * s),
+                0.03 * np.sin(2 * np.pi * self.tempo * 0.25 * s + 1.0),
+                0.015 * np.sin(2 * np.pi * self.tempo * 2 * s),
+            ]
+        )
         root_R = np.asarray(self.placement_R, dtype=np.float64)
         root_x = np.asarray(self.placement_x, dtype=np.float64) + root_R @ sway
         out: dict[str, tuple[np.ndarray, np.ndarray]] = {}

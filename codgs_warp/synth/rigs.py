@@ -50,19 +50,31 @@ def dome_rig(p: SynthPreset, rng: np.random.Generator, *, target=(0.0, 0.0, 0.9)
         if C > 8:
             V = _rolled(V, np.deg2rad(rng.uniform(-2, 2)))
             f = p.focal * (1.0 + 0.03 * rng.uniform(-1, 1))
-            K = _K(f, f * (1.0 + 0.002 * rng.uniform(-1, 1)), p.width / 2 + rng.uniform(-4, 4), p.height / 2 + rng.uniform(-3, 3))
+            K = _K(
+                f,
+                f * (1.0 + 0.002 * rng.uniform(-1, 1)),
+                p.width / 2 + rng.uniform(-4, 4),
+                p.height / 2 + rng.uniform(-3, 3),
+            )
         else:
             K = _K(p.focal, p.focal, p.width / 2, p.height / 2)
         Ks.append(K)
         Vs.append(V)
-    return CameraRig.from_arrays(Ks=np.stack(Ks), viewmats=np.stack(Vs), width=p.width, height=p.height,
-                                 names=[str(i) for i in range(C)], where=f"synthetic rig '{p.name}'")
+    return CameraRig.from_arrays(
+        Ks=np.stack(Ks),
+        viewmats=np.stack(Vs),
+        width=p.width,
+        height=p.height,
+        names=[str(i) for i in range(C)],
+        where=f"synthetic rig '{p.name}'",
+    )
 
 
 def forward_rig(p: SynthPreset, rng: np.random.Generator, *, target=(0.0, 0.6, 1.1)) -> CameraRig:
     """C forward-facing cameras (N3DV-like): two rows on a shallow arc 1.4 m wide at heights 1.3 and 1.7 m,
     ``p.camera_distance`` in front of ``target`` (along -y), each looking at the target up to +-0.1 m.
-    Camera 0 is the one nearest the rig's centre (N3DV's cam00, the held-out view); names are "0".."C-1"; fx = fy and the principal
+    Camera 0 is the one nearest the rig's centre (N3DV's cam00, the held-out view); names are "0".."C-1"; fx = fy and
+    the principal
     point at the image centre, as LLFF poses describe them."""
     C = p.num_cameras
     tgt = np.asarray(target, dtype=np.float64)
@@ -72,15 +84,27 @@ def forward_rig(p: SynthPreset, rng: np.random.Generator, *, target=(0.0, 0.6, 1
         row, col = divmod(i, per_row)
         u = (col + 0.5) / per_row * 2 - 1  # -1..1 across the row
         x = 0.7 * u
-        eyes.append([x + rng.uniform(-0.02, 0.02), tgt[1] - p.camera_distance + 0.15 * u * u, 1.3 + 0.4 * row + rng.uniform(-0.02, 0.02)])
+        eyes.append(
+            [
+                x + rng.uniform(-0.02, 0.02),
+                tgt[1] - p.camera_distance + 0.15 * u * u,
+                1.3 + 0.4 * row + rng.uniform(-0.02, 0.02),
+            ]
+        )
     eyes = np.asarray(eyes)
     centre = eyes.mean(0)
     order = np.argsort(np.linalg.norm(eyes - centre, axis=1), kind="stable")
     eyes = np.concatenate([eyes[order[:1]], np.delete(eyes, order[0], axis=0)])
     Vs = [look_at_viewmat(e, tgt + rng.uniform(-0.1, 0.1, 3)) for e in eyes]
     K = _K(p.focal, p.focal, p.width / 2, p.height / 2)
-    return CameraRig.from_arrays(Ks=np.stack([K] * C), viewmats=np.stack(Vs), width=p.width, height=p.height,
-                                 names=[str(i) for i in range(C)], where=f"synthetic rig '{p.name}'")
+    return CameraRig.from_arrays(
+        Ks=np.stack([K] * C),
+        viewmats=np.stack(Vs),
+        width=p.width,
+        height=p.height,
+        names=[str(i) for i in range(C)],
+        where=f"synthetic rig '{p.name}'",
+    )
 
 
 def make_rig(p: SynthPreset, rng: np.random.Generator) -> CameraRig:

@@ -33,12 +33,20 @@ import numpy as np
 
 from ..cameras import CameraRig
 from .geometry import quat_from_matrix, quat_mul, rot_z
-from .motion import ArmMotion, ClothWave, FlyInMotion, Figure, OrbitMotion, RollMotion, SlideMotion, SpinMotion
+from .motion import ArmMotion, ClothWave, Figure, FlyInMotion, OrbitMotion, RollMotion, SlideMotion, SpinMotion
 from .presets import SynthPreset, get_preset
 from .rigs import make_rig
 from .surfaces import (
-    SurfaceSamples, concat_samples, sample_box, sample_capsule, sample_cylinder, sample_disk, sample_dome,
-    sample_rect, sample_sphere, splats_from_samples,
+    SurfaceSamples,
+    concat_samples,
+    sample_box,
+    sample_capsule,
+    sample_cylinder,
+    sample_disk,
+    sample_dome,
+    sample_rect,
+    sample_sphere,
+    splats_from_samples,
 )
 from .textures import SMOOTH_KIND, make_texture
 
@@ -121,7 +129,7 @@ class SynthScene:
         m = np.zeros(self.num_gaussians, bool)
         for p in self.parts:
             if p.kind == kind:
-                m[p.start:p.stop] = True
+                m[p.start : p.stop] = True
         return m
 
     def part_mask(self, name: str) -> np.ndarray:
@@ -129,14 +137,15 @@ class SynthScene:
         m = np.zeros(self.num_gaussians, bool)
         for p in self.parts:
             if p.name == name or p.name.startswith(name + "."):
-                m[p.start:p.stop] = True
+                m[p.start : p.stop] = True
         if not m.any():
             raise ValueError(f"no part named '{name}' (parts: {sorted({p.name.split('.')[0] for p in self.parts})})")
         return m
 
     # ------------------------------------------------------------------ ground truth
     def state(self, t: float) -> tuple[np.ndarray, np.ndarray]:
-        """Ground truth at frame ``t`` -> (means [N,3] float32 metres, quats [N,4] float32 unit wxyz), keyframe order."""
+        """Ground truth at frame ``t`` -> (means [N,3] float32 metres, quats [N,4] float32 unit wxyz), keyframe
+        order."""
         means = np.empty((self.num_gaussians, 3))
         quats = np.empty((self.num_gaussians, 4))
         for p in self.parts:
@@ -159,8 +168,14 @@ class SynthScene:
         from ..gaussians import Gaussians
 
         means, quats = self.state(t)
-        return Gaussians.from_arrays(means=means, quats=quats, scales=self.scales, opacities=self.opacities,
-                                     colors=self.colors, device=get_device(device))
+        return Gaussians.from_arrays(
+            means=means,
+            quats=quats,
+            scales=self.scales,
+            opacities=self.opacities,
+            colors=self.colors,
+            device=get_device(device),
+        )
 
     def keyframe(self, device=None):
         """The keyframe Gaussians of frame 0 (the ground truth of frame 0) on ``device``."""
@@ -202,8 +217,18 @@ class _Builder:
         self.parts: list[Part] = []
         self.n = 0
 
-    def add(self, name: str, kind: str, samples: SurfaceSamples, texture, *, pose=None, deform=None, uv=None,
-            tex_points: np.ndarray | None = None) -> None:
+    def add(
+        self,
+        name: str,
+        kind: str,
+        samples: SurfaceSamples,
+        texture,
+        *,
+        pose=None,
+        deform=None,
+        uv=None,
+        tex_points: np.ndarray | None = None,
+    ) -> None:
         q, s, o = splats_from_samples(samples, self.rng)
         tp = samples.points if tex_points is None else tex_points
         col = texture(tp, min_wavelength=2.0 * samples.spacing)
@@ -241,7 +266,9 @@ def _figure_parts(b: _Builder, fig: Figure, spacing: float, prefix: str, texture
             s = sample_capsule(bone.radius, bone.length, spacing, rng)
             S = np.diag([1.0, 0.7, 1.0]) @ np.diag([1.0, -1.0, -1.0])
             nrm = s.frames[:, :, 2] @ np.linalg.inv(S)  # normals transform with the inverse transpose
-            s = _fix_frames(SurfaceSamples(s.points @ S.T, np.concatenate([s.frames[:, :, :2], nrm[:, :, None]], 2), spacing))
+            s = _fix_frames(
+                SurfaceSamples(s.points @ S.T, np.concatenate([s.frames[:, :, :2], nrm[:, :, None]], 2), spacing)
+            )
         elif bone.shape == "sphere":
             s = sample_sphere(bone.radius, spacing, rng)
             s = SurfaceSamples(s.points + np.array([0.0, 0.0, bone.length]), s.frames, spacing)
@@ -257,6 +284,7 @@ def _figure_parts(b: _Builder, fig: Figure, spacing: float, prefix: str, texture
 
         b.add(f"{prefix}.{name}", "articulated", s, textures[bone.texture], pose=pose)
     for name, parent, samples, tex in extra or ():
+
         def pose(t, parent=parent):
             return poses(t)[parent]
 
@@ -279,7 +307,13 @@ def _area_estimate(kind: str) -> list[tuple[float, float]]:
     """(area m^2, spacing multiplier) of the surface classes of a scene, to size the base spacing for N."""
     figure = 2.3
     if kind == "dome":
-        return [(2 * np.pi * 6.0**2 * 1.05, 4.0), (np.pi * 3.0**2, 1.3), (np.pi * (6.0**2 - 3.0**2), 3.0), (9.0, 1.0), (figure + 2.4, 0.8)]
+        return [
+            (2 * np.pi * 6.0**2 * 1.05, 4.0),
+            (np.pi * 3.0**2, 1.3),
+            (np.pi * (6.0**2 - 3.0**2), 3.0),
+            (9.0, 1.0),
+            (figure + 2.4, 0.8),
+        ]
     return [(9.0 * 3.6, 1.6), (9.0 * 4.2, 1.6), (9.0, 1.0), (figure + 2.8, 0.8)]
 
 
@@ -288,8 +322,9 @@ _SPLAT_REACH = 3.0 * 0.7 * 1.25
 (:func:`splats_from_samples`: 0.7 spacing x up to 1.25)."""
 
 
-def _entering_time(rig: CameraRig, land: np.ndarray, incoming: np.ndarray, radius: float, speed_m_per_frame: float,
-                   enter_frame: int) -> float:
+def _entering_time(
+    rig: CameraRig, land: np.ndarray, incoming: np.ndarray, radius: float, speed_m_per_frame: float, enter_frame: int
+) -> float:
     """The landing frame such that the object flying along ``incoming`` is outside every frustum before
     ``enter_frame`` and inside one at ``enter_frame``."""
     d = incoming / np.linalg.norm(incoming)
@@ -326,11 +361,18 @@ def _add_arm(b: _Builder, arm: ArmMotion, spacing: float, tex) -> None:
     fore_len = 0.8 * arm.upper_length
     shapes = {
         "base": sample_cylinder(0.12, arm.base_height, spacing, rng),
-        "upper": sample_box((0.09, 0.09, arm.upper_length), spacing, rng).transformed(np.eye(3), [0.0, 0.0, arm.upper_length / 2]),
-        "fore": concat_samples([sample_box((0.07, 0.07, fore_len), spacing, rng).transformed(np.eye(3), [0.0, 0.0, fore_len / 2]),
-                                sample_box((0.14, 0.1, 0.06), spacing, rng).transformed(np.eye(3), [0.0, 0.0, fore_len + 0.03])]),
+        "upper": sample_box((0.09, 0.09, arm.upper_length), spacing, rng).transformed(
+            np.eye(3), [0.0, 0.0, arm.upper_length / 2]
+        ),
+        "fore": concat_samples(
+            [
+                sample_box((0.07, 0.07, fore_len), spacing, rng).transformed(np.eye(3), [0.0, 0.0, fore_len / 2]),
+                sample_box((0.14, 0.1, 0.06), spacing, rng).transformed(np.eye(3), [0.0, 0.0, fore_len + 0.03]),
+            ]
+        ),
     }
     for (name, samples), kind in zip(shapes.items(), ("stripes", "tiles", "blobs")):
+
         def pose(t, name=name):
             return poses(t)[name]
 
@@ -344,19 +386,24 @@ def _rescaled(parts: list[Part], p: SynthPreset) -> list[Part]:
     s = float(p.length_scale)
     for name in speed:
         if not any(q.name == name or q.name.startswith(name + ".") for q in parts):
-            raise ValueError(f"preset '{p.name}': part_speed names no part '{name}' (parts: {sorted({q.name.split('.')[0] for q in parts})})")
+            raise ValueError(
+                f"preset '{p.name}': part_speed names no part '{name}' (parts: "
+                f"{sorted({q.name.split('.')[0] for q in parts})})"
+            )
     out = []
     for q in parts:
         f = next((float(v) for k, v in speed.items() if q.name == k or q.name.startswith(k + ".")), 1.0)
         if f == 1.0 and s == 1.0:
             out.append(q)
         elif q.deform is not None:
+
             def deform(t, uv, fn=q.deform, f=f):
                 pts, R = fn(f * t, uv)
                 return pts * s, R
 
             out.append(replace(q, deform=deform))
         else:
+
             def pose(t, fn=q.pose, f=f):
                 R, x = fn(f * t)
                 return R, np.asarray(x, dtype=np.float64) * s
@@ -369,8 +416,9 @@ def _scaled_rig(rig: CameraRig, s: float) -> CameraRig:
     """``rig`` for the world scaled by ``s``: the same intrinsics and orientations, camera translations times ``s``."""
     V = np.array(rig.viewmats, dtype=np.float64, copy=True)
     V[:, :3, 3] *= s
-    return CameraRig.from_arrays(Ks=rig.Ks, viewmats=V, width=rig.width, height=rig.height, names=list(rig.names),
-                                 where="synthetic rig (scaled)")
+    return CameraRig.from_arrays(
+        Ks=rig.Ks, viewmats=V, width=rig.width, height=rig.height, names=list(rig.names), where="synthetic rig (scaled)"
+    )
 
 
 def _build_dome(p: SynthPreset, rig: CameraRig, rng: np.random.Generator, correction: float = 1.0) -> _Builder:
@@ -384,46 +432,102 @@ def _build_dome(p: SynthPreset, rig: CameraRig, rng: np.random.Generator, correc
     b.add("floor", "static", sample_disk(3.0, 1.3 * s0, rng), floor_tex, pose=_static_pose())
     outer = sample_disk(6.0, 3.0 * s0, rng)
     keep = np.linalg.norm(outer.points[:, :2], axis=1) > 3.0
-    b.add("floor_outer", "static", SurfaceSamples(outer.points[keep], outer.frames[keep], outer.spacing), floor_tex,
-          pose=_static_pose())
-    for name, size, xy, yaw, kind in (("crate_a", (0.5, 0.5, 0.5), (2.2, -1.1), 0.3, "wood"),
-                                       ("crate_b", (0.4, 0.6, 0.8), (-1.3, -2.0), -0.5, "stripes"),
-                                       ("bench", (1.2, 0.35, 0.45), (-2.0, 0.6), 1.2, "wood")):
+    b.add(
+        "floor_outer",
+        "static",
+        SurfaceSamples(outer.points[keep], outer.frames[keep], outer.spacing),
+        floor_tex,
+        pose=_static_pose(),
+    )
+    for name, size, xy, yaw, kind in (
+        ("crate_a", (0.5, 0.5, 0.5), (2.2, -1.1), 0.3, "wood"),
+        ("crate_b", (0.4, 0.6, 0.8), (-1.3, -2.0), -0.5, "stripes"),
+        ("bench", (1.2, 0.35, 0.45), (-2.0, 0.6), 1.2, "wood"),
+    ):
         s = sample_box(size, s0, rng, bottom=False)
         R = rot_z(yaw)
         x = np.array([xy[0], xy[1], size[2] / 2])
         b.add(name, "static", s.transformed(R, x), tex(kind, 0.3), tex_points=s.points, pose=_static_pose())
     s = sample_cylinder(0.25, 0.7, s0, rng)
-    b.add("barrel", "static", s.transformed(np.eye(3), [1.1, 2.1, 0.0]), tex("marble", 0.3), tex_points=s.points,
-          pose=_static_pose())
+    b.add(
+        "barrel",
+        "static",
+        s.transformed(np.eye(3), [1.1, 2.1, 0.0]),
+        tex("marble", 0.3),
+        tex_points=s.points,
+        pose=_static_pose(),
+    )
     pole_xy = np.array([-2.0, 1.7])
     s = sample_cylinder(0.03, 2.0, s0, rng)
-    b.add("pole", "static", s.transformed(np.eye(3), [pole_xy[0], pole_xy[1], 0.0]), tex("stripes", 0.2),
-          tex_points=s.points, pose=_static_pose())
+    b.add(
+        "pole",
+        "static",
+        s.transformed(np.eye(3), [pole_xy[0], pole_xy[1], 0.0]),
+        tex("stripes", 0.2),
+        tex_points=s.points,
+        pose=_static_pose(),
+    )
     s = sample_cylinder(0.04, 1.2, s0, rng)
-    b.add("mast", "static", s.transformed(np.eye(3), [2.2, 0.9, 0.0]), tex("stripes", 0.2), tex_points=s.points,
-          pose=_static_pose())
+    b.add(
+        "mast",
+        "static",
+        s.transformed(np.eye(3), [2.2, 0.9, 0.0]),
+        tex("stripes", 0.2),
+        tex_points=s.points,
+        pose=_static_pose(),
+    )
     # ---- rigid: a crate on a circle, a rolling ball, a propeller
     sd = 0.8 * s0
     s = sample_box((0.35, 0.35, 0.35), sd, rng)
-    b.add("slider", "rigid", s, tex("stripes", 0.12),
-          pose=OrbitMotion(center=(0.0, 0.0, 0.175), radius=1.5, speed=0.6, spin=1.2, wobble=0.05, phase=0.4, fps=fps).pose)
+    b.add(
+        "slider",
+        "rigid",
+        s,
+        tex("stripes", 0.12),
+        pose=OrbitMotion(
+            center=(0.0, 0.0, 0.175), radius=1.5, speed=0.6, spin=1.2, wobble=0.05, phase=0.4, fps=fps
+        ).pose,
+    )
     s = sample_sphere(0.15, sd, rng)
-    b.add("ball", "rigid", s, tex("blobs", 0.09),
-          pose=RollMotion(center=(0.0, 0.8, 0.15), direction=(1.0, 0.15, 0.0), amplitude=0.7, period=3.5, radius=0.15,
-                          fps=fps).pose)
+    b.add(
+        "ball",
+        "rigid",
+        s,
+        tex("blobs", 0.09),
+        pose=RollMotion(
+            center=(0.0, 0.8, 0.15), direction=(1.0, 0.15, 0.0), amplitude=0.7, period=3.5, radius=0.15, fps=fps
+        ).pose,
+    )
     blade = concat_samples([sample_box((0.8, 0.08, 0.02), sd, rng), sample_box((0.08, 0.8, 0.02), sd, rng)])
-    b.add("propeller", "rigid", blade, tex("plaid", 0.1),
-          pose=SpinMotion(center=(2.2, 0.9, 1.22), axis=(0.0, 0.0, 1.0), rate=1.6, fps=fps).pose)
+    b.add(
+        "propeller",
+        "rigid",
+        blade,
+        tex("plaid", 0.1),
+        pose=SpinMotion(center=(2.2, 0.9, 1.22), axis=(0.0, 0.0, 1.0), rate=1.6, fps=fps).pose,
+    )
     # ---- articulated figure at the centre
     fig = Figure(placement_R=rot_z(0.3), placement_x=np.array([0.0, 0.0, 0.0]), tempo=0.75, fps=fps)
-    ftex = {"shirt": tex("stripes", 0.08), "skin": tex("skin", 0.1), "pants": tex("fabric", 0.15), "shoe": tex("blobs", 0.05)}
+    ftex = {
+        "shirt": tex("stripes", 0.08),
+        "skin": tex("skin", 0.1),
+        "pants": tex("fabric", 0.15),
+        "shoe": tex("blobs", 0.05),
+    }
     _figure_parts(b, fig, sd, "figure", ftex)
     # ---- deforming flag on the pole
     L, H = 1.0, 0.65
     flag_R = rot_z(-0.5)
-    cloth = ClothWave(placement_R=flag_R, placement_x=np.array([pole_xy[0] + 0.03, pole_xy[1], 1.3]), length=L, height=H,
-                      amplitude=0.12, wavelength=0.9, freq=1.2, fps=fps)
+    cloth = ClothWave(
+        placement_R=flag_R,
+        placement_x=np.array([pole_xy[0] + 0.03, pole_xy[1], 1.3]),
+        length=L,
+        height=H,
+        amplitude=0.12,
+        wavelength=0.9,
+        freq=1.2,
+        fps=fps,
+    )
     _add_cloth(b, cloth, sd, tex("plaid", 0.12))
     # ---- entering: a ball thrown in from above, landing near the figure and rolling on
     r = 0.13
@@ -432,9 +536,24 @@ def _build_dome(p: SynthPreset, rig: CameraRig, rng: np.random.Generator, correc
     v = 2.0  # m/s, 6.7 cm per frame (about 10 px at 640x360)
     t_land = _entering_time(rig, land, incoming, r + _SPLAT_REACH * sd, v / fps, p.enter_frame)
     s = sample_sphere(r, sd, rng)
-    b.add("thrown_ball", "entering", s, tex("blobs", 0.07),
-          pose=FlyInMotion(land=tuple(land), incoming=tuple(incoming), speed=v, t_land=t_land, spin_axis=(1.0, 0.3, 0.2),
-                           spin=4.0, roll_direction=(-0.8, -0.6, 0.0), roll_speed=0.8, radius=r, fps=fps).pose)
+    b.add(
+        "thrown_ball",
+        "entering",
+        s,
+        tex("blobs", 0.07),
+        pose=FlyInMotion(
+            land=tuple(land),
+            incoming=tuple(incoming),
+            speed=v,
+            t_land=t_land,
+            spin_axis=(1.0, 0.3, 0.2),
+            spin=4.0,
+            roll_direction=(-0.8, -0.6, 0.0),
+            roll_speed=0.8,
+            radius=r,
+            fps=fps,
+        ).pose,
+    )
     if p.arm:  # on the floor beside the barrel, clear of the slider's circle and the ball's path
         _add_arm(b, ArmMotion(placement_x=(-0.6, 2.2, 0.0), placement_yaw=-0.4, fps=fps), sd, tex)
     return b
@@ -459,54 +578,140 @@ def _build_room(p: SynthPreset, rig: CameraRig, rng: np.random.Generator, correc
     # ---- static set: back wall (normal -y), floor, table with things, shelves
     s = sample_rect(9.0, 3.6, 1.6 * s0, rng)
     Rw = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])  # rect (x,y,z) -> (x, z, -y)
-    b.add("wall", "static", s.transformed(Rw, [0.0, wall_y, 1.8]), tex("tiles", 0.3), tex_points=s.points, pose=_static_pose())
+    b.add(
+        "wall",
+        "static",
+        s.transformed(Rw, [0.0, wall_y, 1.8]),
+        tex("tiles", 0.3),
+        tex_points=s.points,
+        pose=_static_pose(),
+    )
     s = sample_rect(9.0, 4.2, 1.6 * s0, rng)
-    b.add("floor", "static", s.transformed(np.eye(3), [0.0, wall_y - 2.1, 0.0]), tex("wood", 0.6), tex_points=s.points,
-          pose=_static_pose())
+    b.add(
+        "floor",
+        "static",
+        s.transformed(np.eye(3), [0.0, wall_y - 2.1, 0.0]),
+        tex("wood", 0.6),
+        tex_points=s.points,
+        pose=_static_pose(),
+    )
     table_c = np.array([0.0, 0.35, 0.0])
     s = sample_box((1.8, 0.8, 0.05), s0, rng)
-    b.add("table_top", "static", s.transformed(np.eye(3), table_c + [0, 0, 0.8]), tex("marble", 0.4), tex_points=s.points,
-          pose=_static_pose())
+    b.add(
+        "table_top",
+        "static",
+        s.transformed(np.eye(3), table_c + [0, 0, 0.8]),
+        tex("marble", 0.4),
+        tex_points=s.points,
+        pose=_static_pose(),
+    )
     for i, (dx, dy) in enumerate(((-0.85, -0.35), (0.85, -0.35), (-0.85, 0.35), (0.85, 0.35))):
         s = sample_box((0.05, 0.05, 0.78), s0, rng, bottom=False)
-        b.add(f"table_leg_{i}", "static", s.transformed(np.eye(3), table_c + [dx, dy, 0.39]), tex("wood", 0.2),
-              tex_points=s.points, pose=_static_pose())
-    for i, (x, y, rad, h, kind) in enumerate(((-0.7, 0.55, 0.06, 0.22, "stripes"), (-0.5, 0.6, 0.08, 0.15, "blobs"),
-                                               (0.65, 0.55, 0.05, 0.3, "marble"))):
+        b.add(
+            f"table_leg_{i}",
+            "static",
+            s.transformed(np.eye(3), table_c + [dx, dy, 0.39]),
+            tex("wood", 0.2),
+            tex_points=s.points,
+            pose=_static_pose(),
+        )
+    for i, (x, y, rad, h, kind) in enumerate(
+        ((-0.7, 0.55, 0.06, 0.22, "stripes"), (-0.5, 0.6, 0.08, 0.15, "blobs"), (0.65, 0.55, 0.05, 0.3, "marble"))
+    ):
         s = sample_cylinder(rad, h, s0, rng)
-        b.add(f"jar_{i}", "static", s.transformed(np.eye(3), [x, y, 0.825]), tex(kind, 0.05), tex_points=s.points,
-              pose=_static_pose())
+        b.add(
+            f"jar_{i}",
+            "static",
+            s.transformed(np.eye(3), [x, y, 0.825]),
+            tex(kind, 0.05),
+            tex_points=s.points,
+            pose=_static_pose(),
+        )
     s = sample_box((0.4, 0.25, 0.02), s0, rng, bottom=False)
-    b.add("board", "static", s.transformed(rot_z(0.2), [0.3, 0.15, 0.835]), tex("wood", 0.1), tex_points=s.points,
-          pose=_static_pose())
+    b.add(
+        "board",
+        "static",
+        s.transformed(rot_z(0.2), [0.3, 0.15, 0.835]),
+        tex("wood", 0.1),
+        tex_points=s.points,
+        pose=_static_pose(),
+    )
     for i, (x, z, w, h) in enumerate(((-2.4, 1.6, 1.4, 0.04), (-2.4, 2.1, 1.4, 0.04), (-0.9, 2.4, 1.0, 0.04))):
         s = sample_box((w, 0.3, h), s0, rng)
-        b.add(f"shelf_{i}", "static", s.transformed(np.eye(3), [x, wall_y - 0.15, z]), tex("wood", 0.2), tex_points=s.points,
-              pose=_static_pose())
+        b.add(
+            f"shelf_{i}",
+            "static",
+            s.transformed(np.eye(3), [x, wall_y - 0.15, z]),
+            tex("wood", 0.2),
+            tex_points=s.points,
+            pose=_static_pose(),
+        )
         s = sample_box((0.25, 0.2, 0.3), s0, rng, bottom=False)
-        b.add(f"shelf_box_{i}", "static", s.transformed(rot_z(0.1 * i), [x - 0.3, wall_y - 0.15, z + 0.17]),
-              tex("stripes", 0.06), tex_points=s.points, pose=_static_pose())
+        b.add(
+            f"shelf_box_{i}",
+            "static",
+            s.transformed(rot_z(0.1 * i), [x - 0.3, wall_y - 0.15, z + 0.17]),
+            tex("stripes", 0.06),
+            tex_points=s.points,
+            pose=_static_pose(),
+        )
     rod_R = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])  # local z -> world x, local x -> world -z
     s = sample_cylinder(0.025, 1.7, s0, rng)
-    b.add("curtain_rod", "static", s.transformed(rod_R, [1.0, wall_y - 0.35, 2.6]), tex("stripes", 0.2), tex_points=s.points,
-          pose=_static_pose())
+    b.add(
+        "curtain_rod",
+        "static",
+        s.transformed(rod_R, [1.0, wall_y - 0.35, 2.6]),
+        tex("stripes", 0.2),
+        tex_points=s.points,
+        pose=_static_pose(),
+    )
     # ---- articulated person behind the table, facing the cameras, holding a pan
     sd = 0.8 * s0
     fig = Figure(placement_R=rot_z(np.pi), placement_x=np.array([0.1, 1.15, 0.0]), tempo=0.6, fps=fps)
-    ftex = {"shirt": tex("plaid", 0.08), "skin": tex("skin", 0.1), "pants": tex("fabric", 0.15), "shoe": tex("blobs", 0.05)}
-    pan = concat_samples([sample_cylinder(0.12, 0.04, sd, rng), sample_box((0.03, 0.25, 0.02), sd, rng).transformed(np.eye(3), [0, -0.22, 0.03])])
+    ftex = {
+        "shirt": tex("plaid", 0.08),
+        "skin": tex("skin", 0.1),
+        "pants": tex("fabric", 0.15),
+        "shoe": tex("blobs", 0.05),
+    }
+    pan = concat_samples(
+        [
+            sample_cylinder(0.12, 0.04, sd, rng),
+            sample_box((0.03, 0.25, 0.02), sd, rng).transformed(np.eye(3), [0, -0.22, 0.03]),
+        ]
+    )
     pan = pan.transformed(np.eye(3), [0.0, 0.25, -0.26])  # held in front of the right hand, frame of forearm_r
     _figure_parts(b, fig, sd, "person", ftex, extra=[("pan", "forearm_r", pan, tex("blobs", 0.05))])
     # ---- rigid: a bowl-like box pushed on the table, a small turntable
     s = sample_box((0.22, 0.22, 0.12), sd, rng, bottom=False)
-    b.add("bowl", "rigid", s, tex("stripes", 0.05),
-          pose=SlideMotion(center=(-0.15, 0.25, 0.885), direction=(1.0, 0.2, 0.0), amplitude=0.25, period=2.5, yaw=0.5, fps=fps).pose)
+    b.add(
+        "bowl",
+        "rigid",
+        s,
+        tex("stripes", 0.05),
+        pose=SlideMotion(
+            center=(-0.15, 0.25, 0.885), direction=(1.0, 0.2, 0.0), amplitude=0.25, period=2.5, yaw=0.5, fps=fps
+        ).pose,
+    )
     s = sample_cylinder(0.15, 0.03, sd, rng)
-    b.add("turntable", "rigid", s, tex("blobs", 0.05),
-          pose=SpinMotion(center=(0.6, 0.2, 0.825), axis=(0.0, 0.0, 1.0), rate=1.5, fps=fps).pose)
+    b.add(
+        "turntable",
+        "rigid",
+        s,
+        tex("blobs", 0.05),
+        pose=SpinMotion(center=(0.6, 0.2, 0.825), axis=(0.0, 0.0, 1.0), rate=1.5, fps=fps).pose,
+    )
     # ---- deforming curtain hanging from the rod (pinned along its top edge: the flag turned on its side)
-    cloth = ClothWave(placement_R=rod_R, placement_x=np.array([1.1, wall_y - 0.35, 2.6]), length=1.6, height=1.4,
-                      amplitude=0.12, wavelength=1.2, freq=0.8, fps=fps)
+    cloth = ClothWave(
+        placement_R=rod_R,
+        placement_x=np.array([1.1, wall_y - 0.35, 2.6]),
+        length=1.6,
+        height=1.4,
+        amplitude=0.12,
+        wavelength=1.2,
+        freq=0.8,
+        fps=fps,
+    )
     _add_cloth(b, cloth, sd, tex("plaid", 0.15))
     # ---- entering: a ball thrown in from the left, landing on the floor in front of the table
     r = 0.09
@@ -515,11 +720,31 @@ def _build_room(p: SynthPreset, rig: CameraRig, rng: np.random.Generator, correc
     v = 1.0  # m/s, 3.3 cm per frame (about 15 px at 1352x1014, 2.5 m away)
     t_land = _entering_time(rig, land, incoming, r + _SPLAT_REACH * sd, v / fps, p.enter_frame)
     s = sample_sphere(r, sd, rng)
-    b.add("thrown_ball", "entering", s, tex("blobs", 0.06),
-          pose=FlyInMotion(land=tuple(land), incoming=tuple(incoming), speed=v, t_land=t_land, spin_axis=(0.2, 1.0, 0.3),
-                           spin=5.0, roll_direction=(1.0, -0.1, 0.0), roll_speed=0.25, radius=r, fps=fps).pose)
+    b.add(
+        "thrown_ball",
+        "entering",
+        s,
+        tex("blobs", 0.06),
+        pose=FlyInMotion(
+            land=tuple(land),
+            incoming=tuple(incoming),
+            speed=v,
+            t_land=t_land,
+            spin_axis=(0.2, 1.0, 0.3),
+            spin=5.0,
+            roll_direction=(1.0, -0.1, 0.0),
+            roll_speed=0.25,
+            radius=r,
+            fps=fps,
+        ).pose,
+    )
     if p.arm:  # on the floor right of the table, in front of the curtain
-        _add_arm(b, ArmMotion(placement_x=(1.35, 0.3, 0.0), placement_yaw=0.3, base_height=0.5, upper_length=0.6, fps=fps), sd, tex)
+        _add_arm(
+            b,
+            ArmMotion(placement_x=(1.35, 0.3, 0.0), placement_yaw=0.3, base_height=0.5, upper_length=0.6, fps=fps),
+            sd,
+            tex,
+        )
     return b
 
 
@@ -543,7 +768,9 @@ def make_scene(preset="tiny", *, seed: int = 0) -> SynthScene:
     parts = _rescaled(b.parts, p)
     if p.length_scale != 1.0:  # the same scene in another unit: every position and size times the factor
         if not (np.isfinite(p.length_scale) and p.length_scale > 0):
-            raise ValueError(f"preset '{p.name}': length_scale must be a positive finite factor, got {p.length_scale!r}")
+            raise ValueError(
+                f"preset '{p.name}': length_scale must be a positive finite factor, got {p.length_scale!r}"
+            )
         local_means = local_means * p.length_scale
         scales = scales * p.length_scale
         rig = _scaled_rig(rig, p.length_scale)
@@ -552,8 +779,15 @@ def make_scene(preset="tiny", *, seed: int = 0) -> SynthScene:
         raise ValueError(f"preset '{p.name}': test camera indices {test} outside 0..{p.num_cameras - 1}")
     train = tuple(i for i in range(p.num_cameras) if i not in test)
     return SynthScene(
-        preset=p, seed=int(seed), rig=rig, train_indices=train, test_indices=test,
-        local_means=local_means, local_quats=local_quats,
-        scales=scales.astype(np.float32), opacities=np.concatenate(b.opac).astype(np.float32),
-        colors=np.concatenate(b.cols).astype(np.float32), parts=parts,
+        preset=p,
+        seed=int(seed),
+        rig=rig,
+        train_indices=train,
+        test_indices=test,
+        local_means=local_means,
+        local_quats=local_quats,
+        scales=scales.astype(np.float32),
+        opacities=np.concatenate(b.opac).astype(np.float32),
+        colors=np.concatenate(b.cols).astype(np.float32),
+        parts=parts,
     )

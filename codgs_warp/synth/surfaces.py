@@ -15,8 +15,18 @@ import numpy as np
 
 from .geometry import quat_from_matrix
 
-__all__ = ["SurfaceSamples", "sample_box", "sample_capsule", "sample_cylinder", "sample_disk", "sample_rect", "sample_sphere",
-           "sample_dome", "concat_samples", "splats_from_samples"]
+__all__ = [
+    "SurfaceSamples",
+    "sample_box",
+    "sample_capsule",
+    "sample_cylinder",
+    "sample_disk",
+    "sample_rect",
+    "sample_sphere",
+    "sample_dome",
+    "concat_samples",
+    "splats_from_samples",
+]
 
 
 @dataclass
@@ -41,7 +51,12 @@ class SurfaceSamples:
     def transformed(self, R: np.ndarray, t: np.ndarray) -> "SurfaceSamples":
         """The samples moved by the rigid transform x -> R x + t."""
         R = np.asarray(R, dtype=np.float64)
-        return SurfaceSamples(self.points @ R.T + np.asarray(t, dtype=np.float64), np.einsum("ij,njk->nik", R, self.frames), self.spacing, self.uv)
+        return SurfaceSamples(
+            self.points @ R.T + np.asarray(t, dtype=np.float64),
+            np.einsum("ij,njk->nik", R, self.frames),
+            self.spacing,
+            self.uv,
+        )
 
 
 def _frames_from_normals(normals: np.ndarray) -> np.ndarray:
@@ -100,7 +115,9 @@ def sample_dome(radius: float, spacing: float, rng: np.random.Generator, *, min_
     return SurfaceSamples(pts, _frames_from_normals(-pts), spacing)
 
 
-def sample_cylinder(radius: float, height: float, spacing: float, rng: np.random.Generator, *, caps: bool = True) -> SurfaceSamples:
+def sample_cylinder(
+    radius: float, height: float, spacing: float, rng: np.random.Generator, *, caps: bool = True
+) -> SurfaceSamples:
     """A cylinder about local +z from z=0 to z=height (with flat caps when ``caps``), normals outward."""
     circ = 2 * np.pi * radius
     uv = _jittered_grid(circ, height, spacing, rng)
@@ -127,7 +144,9 @@ def sample_capsule(radius: float, length: float, spacing: float, rng: np.random.
     bottom = ~top
     p_top = sph.points[top]
     p_bot = sph.points[bottom] - np.array([0.0, 0.0, length])
-    return concat_samples([cyl, SurfaceSamples(p_top, sph.frames[top], spacing), SurfaceSamples(p_bot, sph.frames[bottom], spacing)])
+    return concat_samples(
+        [cyl, SurfaceSamples(p_top, sph.frames[top], spacing), SurfaceSamples(p_bot, sph.frames[bottom], spacing)]
+    )
 
 
 def sample_box(size, spacing: float, rng: np.random.Generator, *, bottom: bool = True) -> SurfaceSamples:
@@ -136,7 +155,12 @@ def sample_box(size, spacing: float, rng: np.random.Generator, *, bottom: bool =
     sx, sy, sz = (float(v) for v in size)
     parts = []
     faces = [  # (normal axis, sign, extent along face u, along face v)
-        (0, 1, sy, sz), (0, -1, sy, sz), (1, 1, sx, sz), (1, -1, sx, sz), (2, 1, sx, sy), (2, -1, sx, sy),
+        (0, 1, sy, sz),
+        (0, -1, sy, sz),
+        (1, 1, sx, sz),
+        (1, -1, sx, sz),
+        (2, 1, sx, sy),
+        (2, -1, sx, sy),
     ]
     half = np.array([sx, sy, sz]) / 2
     for axis, sign, a, b in faces:
@@ -157,11 +181,19 @@ def sample_box(size, spacing: float, rng: np.random.Generator, *, bottom: bool =
 def concat_samples(parts: list[SurfaceSamples]) -> SurfaceSamples:
     """The union of several samples (spacing of the first; uv dropped unless all have it)."""
     uv = np.concatenate([p.uv for p in parts]) if all(p.uv is not None for p in parts) else None
-    return SurfaceSamples(np.concatenate([p.points for p in parts]), np.concatenate([p.frames for p in parts]), parts[0].spacing, uv)
+    return SurfaceSamples(
+        np.concatenate([p.points for p in parts]), np.concatenate([p.frames for p in parts]), parts[0].spacing, uv
+    )
 
 
-def splats_from_samples(s: SurfaceSamples, rng: np.random.Generator, *, tangent_factor: float = 0.7, thickness: float = 0.08,
-                        opacity: tuple[float, float] = (0.9, 0.99)) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def splats_from_samples(
+    s: SurfaceSamples,
+    rng: np.random.Generator,
+    *,
+    tangent_factor: float = 0.7,
+    thickness: float = 0.08,
+    opacity: tuple[float, float] = (0.9, 0.99),
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Flat Gaussians on the samples.
 
     Returns:

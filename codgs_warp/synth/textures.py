@@ -23,7 +23,12 @@ keeping its palette and scale. Not one of :data:`TEXTURE_KINDS`, whose kinds all
 
 def _hash3(ix: np.ndarray, iy: np.ndarray, iz: np.ndarray, seed: int) -> np.ndarray:
     """Integer lattice point -> pseudo-random value in [-1, 1] (a 32-bit integer hash, vectorised)."""
-    h = (ix.astype(np.int64) * 73856093) ^ (iy.astype(np.int64) * 19349663) ^ (iz.astype(np.int64) * 83492791) ^ (seed * 2654435761)
+    h = (
+        (ix.astype(np.int64) * 73856093)
+        ^ (iy.astype(np.int64) * 19349663)
+        ^ (iz.astype(np.int64) * 83492791)
+        ^ (seed * 2654435761)
+    )
     h = h & 0xFFFFFFFF
     h = ((h >> 16) ^ h) * 0x45D9F3B & 0xFFFFFFFF
     h = ((h >> 16) ^ h) * 0x45D9F3B & 0xFFFFFFFF
@@ -49,7 +54,9 @@ def value_noise(p: np.ndarray, seed: int = 0) -> np.ndarray:
     return out
 
 
-def fbm(p: np.ndarray, *, base_wavelength: float, min_wavelength: float, seed: int = 0, gain: float = 0.5) -> np.ndarray:
+def fbm(
+    p: np.ndarray, *, base_wavelength: float, min_wavelength: float, seed: int = 0, gain: float = 0.5
+) -> np.ndarray:
     """Fractional Brownian motion: octaves of value noise from ``base_wavelength`` down to ``min_wavelength``
     (metres), amplitude ``gain`` per octave (0.5 gives the 1/f amplitude spectrum of natural images).
 
@@ -104,7 +111,9 @@ class Texture:
         mw = max(min_wavelength, 1e-4)
         if self.kind == SMOOTH_KIND:  # low-frequency shading between two tones: no edge, no detail finer than 2 scales
             shade = fbm(p, base_wavelength=8.0 * s, min_wavelength=max(mw, 2.0 * s), seed=sd)
-            return np.clip(pal[0][None] + (pal[1] - pal[0])[None] * np.clip(0.5 + 0.3 * shade, 0.0, 1.0)[:, None], 0.02, 0.98)
+            return np.clip(
+                pal[0][None] + (pal[1] - pal[0])[None] * np.clip(0.5 + 0.3 * shade, 0.0, 1.0)[:, None], 0.02, 0.98
+            )
         detail = fbm(p, base_wavelength=s * 2.0, min_wavelength=mw, seed=sd)
         fine = fbm(p, base_wavelength=max(s * 0.25, 2 * mw), min_wavelength=mw, seed=sd + 7)
 
@@ -155,7 +164,9 @@ class Texture:
             d = np.linalg.norm(frac - cx, axis=1)
             rad = 0.22 + 0.1 * _hash3(cell[:, 0], cell[:, 1], cell[:, 2], sd + 9)
             spot = 1.0 - _smoothstep(rad - 0.02, rad + 0.02 + mw / s, d)
-            which = 1 + (np.abs(_hash3(cell[:, 0], cell[:, 1], cell[:, 2], sd + 5)) * (len(pal) - 1)).astype(np.int64).clip(0, len(pal) - 2)
+            which = 1 + (np.abs(_hash3(cell[:, 0], cell[:, 1], cell[:, 2], sd + 5)) * (len(pal) - 1)).astype(
+                np.int64
+            ).clip(0, len(pal) - 2)
             col = pal[0][None] * (1.0 + 0.2 * detail)[:, None]
             col = col * (1.0 - spot)[:, None] + pal[which] * spot[:, None]
         elif k == "marble":  # veins: |sin| of a noise-warped coordinate

@@ -21,13 +21,29 @@ def project(rig, c: int, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     p = np.asarray(points, dtype=np.float64) @ V[:3, :3].T + V[:3, 3]
     z = p[:, 2]
     zs = np.where(np.abs(z) > 1e-9, z, 1e-9)
-    uv = np.stack([K[0, 0] * p[:, 0] / zs + K[0, 1] * p[:, 1] / zs + K[0, 2], K[1, 0] * p[:, 0] / zs + K[1, 1] * p[:, 1] / zs + K[1, 2]], 1)
+    uv = np.stack(
+        [
+            K[0, 0] * p[:, 0] / zs + K[0, 1] * p[:, 1] / zs + K[0, 2],
+            K[1, 0] * p[:, 0] / zs + K[1, 1] * p[:, 1] / zs + K[1, 2],
+        ],
+        1,
+    )
     return uv, z
 
 
-def true_block_motion(scene: SynthScene, t: int, camera: int, dst: np.ndarray, size: np.ndarray, *, depth: np.ndarray,
-                      alpha: np.ndarray, min_gaussians: int = 3) -> tuple[np.ndarray, np.ndarray]:
-    """True backward image motion of the blocks of frame ``t`` (t >= 1) in camera ``camera`` (an index into ``scene.rig``).
+def true_block_motion(
+    scene: SynthScene,
+    t: int,
+    camera: int,
+    dst: np.ndarray,
+    size: np.ndarray,
+    *,
+    depth: np.ndarray,
+    alpha: np.ndarray,
+    min_gaussians: int = 3,
+) -> tuple[np.ndarray, np.ndarray]:
+    """True backward image motion of the blocks of frame ``t`` (t >= 1) in camera ``camera`` (an index into
+    ``scene.rig``).
 
     Args:
         dst: [M,2] block centres, continuous pixels; size: [M,2] block (width, height), pixels.
@@ -65,9 +81,18 @@ def true_block_motion(scene: SynthScene, t: int, camera: int, dst: np.ndarray, s
     for b in range(dst.shape[0]):
         x0, y0 = dst[b] - size[b] / 2
         x1, y1 = dst[b] + size[b] / 2
-        cells = [j * cx + i for j in range(max(0, int(y0 // cell)), min(cy, int(np.ceil(y1 / cell))))
-                 for i in range(max(0, int(x0 // cell)), min(cx, int(np.ceil(x1 / cell))))]
-        idx = np.concatenate([order[np.searchsorted(key_sorted, k):np.searchsorted(key_sorted, k, side="right")] for k in cells]) if cells else np.zeros(0, np.int64)
+        cells = [
+            j * cx + i
+            for j in range(max(0, int(y0 // cell)), min(cy, int(np.ceil(y1 / cell))))
+            for i in range(max(0, int(x0 // cell)), min(cx, int(np.ceil(x1 / cell))))
+        ]
+        idx = (
+            np.concatenate(
+                [order[np.searchsorted(key_sorted, k) : np.searchsorted(key_sorted, k, side="right")] for k in cells]
+            )
+            if cells
+            else np.zeros(0, np.int64)
+        )
         if idx.size:
             q = p1[idx]
             idx = idx[(q[:, 0] >= x0) & (q[:, 0] < x1) & (q[:, 1] >= y0) & (q[:, 1] < y1)]

@@ -27,7 +27,15 @@ import numpy as np
 
 from ..stages import END_TO_END_STAGES
 from .camera import fit_size, viewer_camera, viewer_pose
-from .compose import ViewRenderer, correspondence_segments, fit_cover, motion_vector_image, put_label, side_by_side, voxel_overlay
+from .compose import (
+    ViewRenderer,
+    correspondence_segments,
+    fit_cover,
+    motion_vector_image,
+    put_label,
+    side_by_side,
+    voxel_overlay,
+)
 from .history import HistoryFrame
 from .player import PRESET_NAMES, StreamPlayer
 
@@ -63,12 +71,16 @@ def check_port_free(host: str, port: int) -> None:
         raise PortInUseError(f"--host {host}: not an address of this machine ({e.strerror})") from None
     fam, _, _, _, addr = infos[0]
     with socket.socket(fam, socket.SOCK_STREAM) as s:
-        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as the server will: a closed port in TIME_WAIT is free
+        s.setsockopt(
+            socket.SOL_SOCKET, socket.SO_REUSEADDR, 1
+        )  # as the server will: a closed port in TIME_WAIT is free
         try:
             s.bind(addr)
         except OSError as e:
             if e.errno in (98, 48, 10048):  # EADDRINUSE (Linux, macOS, Windows)
-                raise PortInUseError(f"{host}:{port} is already in use (another codgs-warp view?); stop it or choose another --port") from None
+                raise PortInUseError(
+                    f"{host}:{port} is already in use (another codgs-warp view?); stop it or choose another --port"
+                ) from None
             raise PortInUseError(f"{host}:{port}: cannot listen there ({e.strerror})") from None
 
 
@@ -128,14 +140,22 @@ class _ClientView(threading.Thread):
             except Exception as e:  # noqa: BLE001 - one tab's failure is reported once, the others go on
                 msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
                 if msg != self._failed:
-                    sys.stderr.write(f"codgs-warp: warning: view: render for tab {self.client.client_id} failed: {msg}\n")
+                    sys.stderr.write(
+                        f"codgs-warp: warning: view: render for tab {self.client.client_id} failed: {msg}\n"
+                    )
                     self._failed = msg
                 time.sleep(0.2)
 
     def _camera_state(self):
         cam = self.client.camera
         try:
-            return np.array(cam.wxyz, dtype=np.float64), np.array(cam.position, dtype=np.float64), float(cam.fov), int(cam.image_width), int(cam.image_height)
+            return (
+                np.array(cam.wxyz, dtype=np.float64),
+                np.array(cam.position, dtype=np.float64),
+                float(cam.fov),
+                int(cam.image_width),
+                int(cam.image_height),
+            )
         except AssertionError:  # no camera message from this tab yet
             return None
 
@@ -149,7 +169,9 @@ class _ClientView(threading.Thread):
         if Wc <= 0 or Hc <= 0:
             return
         now = time.monotonic()
-        active = (now - self.moved_at) < _REST_S  # the camera moves: the preview; at rest full resolution, playing or not
+        active = (
+            now - self.moved_at
+        ) < _REST_S  # the camera moves: the preview; at rest full resolution, playing or not
         full_w, full_h = fit_size(Wc, Hc, app.max_size)
         w, h = full_w, full_h
         if active:
@@ -158,7 +180,17 @@ class _ClientView(threading.Thread):
             s = max(s, min(1.0, 96.0 / max(full_w, full_h)))  # never below ~96 px on the long side
             w, h = max(2, int(full_w * s)), max(2, int(full_h * s))
         mode = app.show_mode
-        key = (frame, mode, tuple(np.round(wxyz, 7)), tuple(np.round(pos, 7)), round(fov, 7), w, h, app.reference_index, app.version)
+        key = (
+            frame,
+            mode,
+            tuple(np.round(wxyz, 7)),
+            tuple(np.round(pos, 7)),
+            round(fov, 7),
+            w,
+            h,
+            app.reference_index,
+            app.version,
+        )
         if key == self.last_key:
             return
         depth = None
@@ -201,8 +233,16 @@ class ViewerServer:
         depth_composite: send the render's depth so that overlays and frustums hide behind the splats.
     """
 
-    def __init__(self, player: StreamPlayer, *, host: str = "127.0.0.1", port: int = 8080, max_size: int = 1280,
-                 moving_ms: float = 80.0, depth_composite: bool = True):
+    def __init__(
+        self,
+        player: StreamPlayer,
+        *,
+        host: str = "127.0.0.1",
+        port: int = 8080,
+        max_size: int = 1280,
+        moving_ms: float = 80.0,
+        depth_composite: bool = True,
+    ):
         import viser
 
         if int(max_size) < 16:
@@ -234,7 +274,9 @@ class ViewerServer:
         if int(port) != 0 and self.port != int(port):  # taken between the check and the bind: viser moved on
             with contextlib.redirect_stdout(io.StringIO()):
                 self.server.stop()
-            raise PortInUseError(f"{host}:{port} is already in use (another codgs-warp view?); stop it or choose another --port")
+            raise PortInUseError(
+                f"{host}:{port} is already in use (another codgs-warp view?); stop it or choose another --port"
+            )
         shown = f"[{host}]" if ":" in host else host
         self.url = f"http://{shown}:{self.port}"
 
@@ -263,12 +305,27 @@ class ViewerServer:
         for kind, rig, colour in (("train", p.train, _TRAIN_COLOUR), ("held-out", p.test, _TEST_COLOUR)):
             for i in range(rig.count):
                 wxyz, pos, fov, aspect = viewer_pose(rig[i])
-                h = sc.add_camera_frustum(f"/cameras/{kind}/{rig.names[i]}", fov=fov, aspect=aspect, scale=scale, color=colour,
-                                          wxyz=wxyz, position=pos, thickness=2.0, thickness_units="screen")
+                h = sc.add_camera_frustum(
+                    f"/cameras/{kind}/{rig.names[i]}",
+                    fov=fov,
+                    aspect=aspect,
+                    scale=scale,
+                    color=colour,
+                    wxyz=wxyz,
+                    position=pos,
+                    thickness=2.0,
+                    thickness_units="screen",
+                )
                 h.on_click(lambda ev, kind=kind, i=i: self.look_through(ev.client, kind, i))
                 self.frustums.append(h)
                 if kind == "held-out":
-                    self.frustums.append(sc.add_label(f"/cameras/{kind}/{rig.names[i]}/label", f"held-out {rig.names[i]}", position=(0.0, 0.0, 0.0)))
+                    self.frustums.append(
+                        sc.add_label(
+                            f"/cameras/{kind}/{rig.names[i]}/label",
+                            f"held-out {rig.names[i]}",
+                            position=(0.0, 0.0, 0.0),
+                        )
+                    )
         # the browser's first view (and its "Reset View"): the first held-out camera, else the first train camera
         kind, i = ("held-out", 0) if p.test.count else ("train", 0)
         wxyz, pos, fov, _ = viewer_pose(self.rigs[kind][i])
@@ -318,10 +375,22 @@ class ViewerServer:
             self.pause_button = gui.add_button("Pause", visible=p.playing, hint="pause (the stream waits too)")
             self.step_back = gui.add_button("Step back", hint="previous frame held")
             self.step_fwd = gui.add_button("Step forward", hint="next frame (streamed if needed)")
-            self.frame_slider = gui.add_slider("Frame", min=0, max=max(1, p.num_frames - 1), step=1, initial_value=0,
-                                               hint="frames already streamed (kept up to --history-mb)")
-            self.speed_slider = gui.add_slider("Speed", min=0.1, max=4.0, step=0.1, initial_value=float(min(max(p.speed, 0.1), 4.0)),
-                                               hint="x the dataset's frame rate")
+            self.frame_slider = gui.add_slider(
+                "Frame",
+                min=0,
+                max=max(1, p.num_frames - 1),
+                step=1,
+                initial_value=0,
+                hint="frames already streamed (kept up to --history-mb)",
+            )
+            self.speed_slider = gui.add_slider(
+                "Speed",
+                min=0.1,
+                max=4.0,
+                step=0.1,
+                initial_value=float(min(max(p.speed, 0.1), 4.0)),
+                hint="x the dataset's frame rate",
+            )
             self.loop_box = gui.add_checkbox("Loop", initial_value=p.loop)
             self.status_md = gui.add_markdown("starting…")
         with gui.add_folder("View"):
@@ -329,26 +398,49 @@ class ViewerServer:
             names = ["free"] + [f"train {n}" for n in p.train.names] + [f"held-out {n}" for n in p.test.names]
             self.through_dd = gui.add_dropdown("Look through", names, initial_value="free", hint="or click a frustum")
             if p.test.count:
-                self.ref_dd = gui.add_dropdown("Reference", [f"held-out {n}" for n in p.test.names], initial_value=f"held-out {p.test.names[0]}",
-                                               hint="held-out camera of 'stream | reference'")
+                self.ref_dd = gui.add_dropdown(
+                    "Reference",
+                    [f"held-out {n}" for n in p.test.names],
+                    initial_value=f"held-out {p.test.names[0]}",
+                    hint="held-out camera of 'stream | reference'",
+                )
             else:
                 self.ref_dd = None
-            self.size_slider = gui.add_slider("Max size", min=64, max=2048, step=32, initial_value=int(min(max(self.max_size, 64), 2048)),
-                                              hint="longest side of a full-resolution render, px")
+            self.size_slider = gui.add_slider(
+                "Max size",
+                min=64,
+                max=2048,
+                step=32,
+                initial_value=int(min(max(self.max_size, 64), 2048)),
+                hint="longest side of a full-resolution render, px",
+            )
             self.frustum_box = gui.add_checkbox("Frustums", initial_value=True)
         with gui.add_folder("Overlays"):
-            self.corr_box = gui.add_checkbox("Lifted MVs", initial_value=False,
-                                             hint="the 3D correspondences p_s -> p_d lifted from the motion vectors, coloured by camera")
-            self.voxel_box = gui.add_checkbox("Voxel motion field", initial_value=False, hint="valid voxels coloured by motion")
+            self.corr_box = gui.add_checkbox(
+                "Lifted MVs",
+                initial_value=False,
+                hint="the 3D correspondences p_s -> p_d lifted from the motion vectors, coloured by camera",
+            )
+            self.voxel_box = gui.add_checkbox(
+                "Voxel motion field", initial_value=False, hint="valid voxels coloured by motion"
+            )
             self.scale_dd = gui.add_dropdown("Voxel scale", ["all"], initial_value="all")
             self.invalid_box = gui.add_checkbox("Invalid voxels", initial_value=False)
-            self.exaggerate = gui.add_slider("Exaggerate", min=1, max=200, step=1, initial_value=20, hint="motion drawn this many times its length")
-            self.mv_box = gui.add_checkbox("Motion vectors", initial_value=False, hint="the codec's vectors of one train camera")
-            self.mv_dd = gui.add_dropdown("MV camera", [f"train {n}" for n in p.train.names], initial_value=f"train {p.train.names[0]}")
+            self.exaggerate = gui.add_slider(
+                "Exaggerate", min=1, max=200, step=1, initial_value=20, hint="motion drawn this many times its length"
+            )
+            self.mv_box = gui.add_checkbox(
+                "Motion vectors", initial_value=False, hint="the codec's vectors of one train camera"
+            )
+            self.mv_dd = gui.add_dropdown(
+                "MV camera", [f"train {n}" for n in p.train.names], initial_value=f"train {p.train.names[0]}"
+            )
             self.mv_image = gui.add_image(np.full((8, 8, 3), 40, np.uint8), label="motion vectors", visible=False)
             self.overlay_md = gui.add_markdown("")
         with gui.add_folder("Stream"):
-            self.preset_dd = gui.add_dropdown("Preset", PRESET_NAMES, initial_value=p.preset, hint="restarts from the last I-frame")
+            self.preset_dd = gui.add_dropdown(
+                "Preset", PRESET_NAMES, initial_value=p.preset, hint="restarts from the last I-frame"
+            )
             self.stats_md = gui.add_markdown("waiting for the first frame…")
 
         @self.play_button.on_click
@@ -401,6 +493,7 @@ class ViewerServer:
             self.through_dd.value = "free"  # an action, not a state: the same camera can be chosen again
 
         if self.ref_dd is not None:
+
             @self.ref_dd.on_update
             def _(ev) -> None:
                 self.reference_index = list(p.test.names).index(self.ref_dd.value.partition(" ")[2])
@@ -419,7 +512,15 @@ class ViewerServer:
             for h in self.frustums:
                 h.visible = bool(self.frustum_box.value)
 
-        for box in (self.corr_box, self.voxel_box, self.scale_dd, self.invalid_box, self.exaggerate, self.mv_box, self.mv_dd):
+        for box in (
+            self.corr_box,
+            self.voxel_box,
+            self.scale_dd,
+            self.invalid_box,
+            self.exaggerate,
+            self.mv_box,
+            self.mv_dd,
+        ):
             box.on_update(lambda ev: self._dirty.set())
 
         @self.preset_dd.on_update
@@ -486,7 +587,10 @@ class ViewerServer:
                     self._update_stats(frame)
                 self._update_overlays(frame)
             except Exception as e:  # noqa: BLE001 - the panel must not take the server down
-                sys.stderr.write(f"codgs-warp: warning: view: panel update failed: {str(e).splitlines()[0] if str(e) else type(e).__name__}\n")
+                sys.stderr.write(
+                    "codgs-warp: warning: view: panel update failed: "
+                    f"{str(e).splitlines()[0] if str(e) else type(e).__name__}\n"
+                )
                 time.sleep(0.2)
 
     def _set_content(self, md, text: str) -> None:
@@ -510,8 +614,10 @@ class ViewerServer:
         lines.append(f"**frame {fr}** of 0–{st['num_frames'] - 1} · {what}")
         if st["kept"]:
             lo, hi, n = st["kept"]
-            lines.append(f"kept: {n} frames ({lo}–{hi}), {st['history_bytes'] / 2**20:.1f} of {st['history_limit'] / 2**20:.0f} MiB"
-                         + (f", {st['evicted']} dropped" if st["evicted"] else ""))
+            lines.append(
+                f"kept: {n} frames ({lo}–{hi}), {st['history_bytes'] / 2**20:.1f} of {st['history_limit'] / 2**20:.0f} "
+                "MiB" + (f", {st['evicted']} dropped" if st["evicted"] else "")
+            )
         if st["restarting_from"] is not None:
             lines.append(f"restarting from I-frame {st['restarting_from']} with **{st['preset']}**…")
         elif st["target"] != st["frame"] and st["frame"] is not None:
@@ -525,16 +631,25 @@ class ViewerServer:
             return
         p = self.player
         ms = frame.ms
-        rows = [(k, ms[k]) for k in END_TO_END_STAGES + ("end_to_end",) if k in ms]  # the stages the sum adds, then the sum
-        out = [f"**frame {frame.index}** ({frame.kind}) · preset **{frame.preset}** · {frame.means.shape[0]:,} Gaussians"
-               + (" · update rolled back (NaN)" if frame.skipped else ""), "",
-               "| stage | ms |", "|---|---:|"]
+        rows = [
+            (k, ms[k]) for k in END_TO_END_STAGES + ("end_to_end",) if k in ms
+        ]  # the stages the sum adds, then the sum
+        out = [
+            f"**frame {frame.index}** ({frame.kind}) · preset **{frame.preset}** · {frame.means.shape[0]:,} Gaussians"
+            + (" · update rolled back (NaN)" if frame.skipped else ""),
+            "",
+            "| stage | ms |",
+            "|---|---:|",
+        ]
         out += [f"| {k.replace('_', ' ')} | {v:.1f} |" for k, v in rows]
         m = frame.metrics
         out.append("")
         if math.isfinite(m.get("psnr", math.nan)):
             per = ", ".join(f"{n}: {_fmt(v, '.2f', ' dB')}" for n, v in zip(p.test.names, m.get("psnr_per_camera", [])))
-            out.append(f"PSNR **{_fmt(m['psnr'], '.2f', ' dB')}** · SSIM **{_fmt(m.get('ssim'), '.4f')}** on the held-out cameras (PSNR of {per})")
+            out.append(
+                f"PSNR **{_fmt(m['psnr'], '.2f', ' dB')}** · SSIM **{_fmt(m.get('ssim'), '.4f')}** on the held-out "
+                f"cameras (PSNR of {per})"
+            )
         else:
             out.append("PSNR / SSIM: no reference image for this frame")
         if math.isfinite(m.get("motion_error_mm", math.nan)):
@@ -552,7 +667,14 @@ class ViewerServer:
                 keep = self.scale_dd.value if self.scale_dd.value in opts else "all"
                 self.scale_dd.options = opts
                 self.scale_dd.value = keep
-        key = (frame, self.corr_box.value, self.voxel_box.value, self.scale_dd.value, self.invalid_box.value, float(self.exaggerate.value))
+        key = (
+            frame,
+            self.corr_box.value,
+            self.voxel_box.value,
+            self.scale_dd.value,
+            self.invalid_box.value,
+            float(self.exaggerate.value),
+        )
         if key != self._overlay_key:
             self._overlay_key = key
             k = float(self.exaggerate.value)
@@ -578,16 +700,21 @@ class ViewerServer:
                         want[f"/overlays/voxels/s{s + 1}_motion"] = ("lines", ov["segments"], ov["segment_colors"])
                     lo, hi = ov["range_mm"]
                     colour = f"motion {lo:.2f}–{hi:.2f} mm (viridis)" if hi > lo else f"all move {hi:.2f} mm"
-                    notes.append(f"s{s + 1} = {ov['scale']:.3g} m: {ov['valid']} valid of {ov['occupied']} voxels, "
-                                 f"{ov['moving']} moving; {colour}")
+                    notes.append(
+                        f"s{s + 1} = {ov['scale']:.3g} m: {ov['valid']} valid of {ov['occupied']} voxels, "
+                        f"{ov['moving']} moving; {colour}"
+                    )
             for name in [n for n in self._overlay_handles if n not in want]:
                 self._overlay_handles.pop(name).remove()
             for name, spec in want.items():
                 if spec[0] == "lines":
-                    self._overlay_handles[name] = sc.add_line_segments(name, spec[1], spec[2], thickness=2.0, thickness_units="screen")
+                    self._overlay_handles[name] = sc.add_line_segments(
+                        name, spec[1], spec[2], thickness=2.0, thickness_units="screen"
+                    )
                 else:
-                    self._overlay_handles[name] = sc.add_point_cloud(name, spec[1], spec[2], point_size=spec[3], point_shape="rounded",
-                                                                     point_shading="flat")
+                    self._overlay_handles[name] = sc.add_point_cloud(
+                        name, spec[1], spec[2], point_size=spec[3], point_shape="rounded", point_shading="flat"
+                    )
             self._set_content(self.overlay_md, "  \n".join(notes))
         self._update_motion_vectors(frame)
 
@@ -607,8 +734,11 @@ class ViewerServer:
             put_label(img, "I-frame: no vectors")
         else:
             under, _ = self._mv_renderer.render(frame, p.train[c])
-            img = motion_vector_image(frame.motions[c], under, title=f"train {p.train.names[c]}, frame {frame.index}: "
-                                      f"{frame.motions[c].num_blocks} blocks")
+            img = motion_vector_image(
+                frame.motions[c],
+                under,
+                title=f"train {p.train.names[c]}, frame {frame.index}: {frame.motions[c].num_blocks} blocks",
+            )
         self.mv_image.image = img
 
     # ------------------------------------------------------------------ shutdown

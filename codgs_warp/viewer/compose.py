@@ -77,21 +77,31 @@ class ViewRenderer:
             self._work_frame = None
         if self._work_frame is not frame:
             if frame.means.shape[0] != self._work.count:
-                raise ValueError(f"frame {frame.index}: {frame.means.shape[0]} Gaussians but its keyframe has {self._work.count}")
+                raise ValueError(
+                    f"frame {frame.index}: {frame.means.shape[0]} Gaussians but its keyframe has {self._work.count}"
+                )
             wp.copy(self._work.means, wp.array(frame.means, dtype=wp.vec3, device=self.device))
             wp.copy(self._work.quats, wp.array(frame.quats, dtype=wp.vec4, device=self.device))
             self._work_frame = frame
         return self._work
 
-    def render(self, frame: HistoryFrame, camera: Camera, *, static: bool = False, depth: bool = False) -> tuple[np.ndarray, np.ndarray | None]:
+    def render(
+        self, frame: HistoryFrame, camera: Camera, *, static: bool = False, depth: bool = False
+    ) -> tuple[np.ndarray, np.ndarray | None]:
         """Render ``frame`` (or its keyframe, ``static``) at ``camera``.
 
         Returns:
             (uint8 [H,W,3] RGB, float32 [H,W] z-depth in metres with :data:`FAR_DEPTH` where nothing is hit, or None
             without ``depth``).
         """
-        rig = CameraRig.from_arrays(Ks=camera.K, viewmats=camera.viewmat, width=camera.width, height=camera.height,
-                                    names=[camera.name or "view"], where="viewer camera")
+        rig = CameraRig.from_arrays(
+            Ks=camera.K,
+            viewmats=camera.viewmat,
+            width=camera.width,
+            height=camera.height,
+            names=[camera.name or "view"],
+            where="viewer camera",
+        )
         H, W = camera.height, camera.width
         d = alpha = None
         with self._lock:
@@ -124,10 +134,10 @@ def fit_cover(image: np.ndarray, width: int, height: int, background=(0, 0, 0)) 
     out[:] = np.asarray(background, np.uint8)
     if new_w >= W:
         x0 = (new_w - W) // 2
-        out[:] = scaled[:, x0:x0 + W]
+        out[:] = scaled[:, x0 : x0 + W]
     else:
         x0 = (W - new_w) // 2
-        out[:, x0:x0 + new_w] = scaled
+        out[:, x0 : x0 + new_w] = scaled
     return out
 
 
@@ -138,7 +148,7 @@ def side_by_side(left: np.ndarray, right: np.ndarray, *, divider: int = 2) -> np
     out = np.concatenate([left, right], axis=1)
     if divider > 0:
         x = left.shape[1]
-        out[:, max(0, x - divider // 2):x + (divider - divider // 2)] = 255
+        out[:, max(0, x - divider // 2) : x + (divider - divider // 2)] = 255
     return out
 
 
@@ -163,7 +173,9 @@ def _subset(n: int, max_n: int | None) -> np.ndarray:
     return np.sort(np.random.default_rng(0).choice(n, size=max_n, replace=False))
 
 
-def correspondence_segments(p_s, p_d, cam, num_cameras: int, *, exaggerate: float = 1.0, max_segments: int | None = 20000) -> tuple[np.ndarray, np.ndarray]:
+def correspondence_segments(
+    p_s, p_d, cam, num_cameras: int, *, exaggerate: float = 1.0, max_segments: int | None = 20000
+) -> tuple[np.ndarray, np.ndarray]:
     """Line segments of the lifted correspondences p_s -> p_s + exaggerate (p_d - p_s), coloured by camera.
 
     Args:
@@ -221,7 +233,9 @@ def voxel_overlay(field, *, exaggerate: float = 1.0, show_invalid: bool = False)
     }
 
 
-def motion_vector_image(frame_motion, image: np.ndarray | None = None, *, dpi: int = 72, title: str | None = None) -> np.ndarray:
+def motion_vector_image(
+    frame_motion, image: np.ndarray | None = None, *, dpi: int = 72, title: str | None = None
+) -> np.ndarray:
     """``viz.plot_motion_vectors`` of one camera's P-frame (over ``image``, e.g. a render of that camera) as a uint8
     RGB image, for a panel."""
     import cv2

@@ -23,7 +23,12 @@ __all__ = ["HistoryFrame", "FrameHistory", "gaussians_nbytes"]
 
 def gaussians_nbytes(g) -> int:
     """Bytes of a :class:`~codgs_warp.gaussians.Gaussians` (all five arrays)."""
-    return int(sum(a.capacity if hasattr(a, "capacity") else a.size * a.dtype.itemsize for a in (g.means, g.quats, g.log_scales, g.opacity_logits, g.sh)))
+    return int(
+        sum(
+            a.capacity if hasattr(a, "capacity") else a.size * a.dtype.itemsize
+            for a in (g.means, g.quats, g.log_scales, g.opacity_logits, g.sh)
+        )
+    )
 
 
 def _nbytes(obj) -> int:
@@ -85,7 +90,13 @@ class HistoryFrame:
     @property
     def nbytes(self) -> int:
         """Host bytes this frame holds (Gaussian means/quats and overlays)."""
-        return _nbytes(self.means) + _nbytes(self.quats) + _nbytes(self.motions) + _nbytes(self.correspondences) + _nbytes(self.voxel_fields)
+        return (
+            _nbytes(self.means)
+            + _nbytes(self.quats)
+            + _nbytes(self.motions)
+            + _nbytes(self.correspondences)
+            + _nbytes(self.voxel_fields)
+        )
 
 
 class FrameHistory:

@@ -109,9 +109,16 @@ class StreamPlayer:
         self.test = dataset.test
         self.background = tuple(float(x) for x in getattr(dataset, "background", (0.0, 0.0, 0.0)))
         # the first controller is built here so that a bad dataset fails at start-up, not in the thread
-        self._ctl = StreamController(dataset, preset, device=self.device, keyframes=keyframes, threads=threads,
-                                     decode_backend=decode_backend, on_missing_keyframe=on_missing_keyframe,
-                                     on_misalignment=on_misalignment)
+        self._ctl = StreamController(
+            dataset,
+            preset,
+            device=self.device,
+            keyframes=keyframes,
+            threads=threads,
+            decode_backend=decode_backend,
+            on_missing_keyframe=on_missing_keyframe,
+            on_misalignment=on_misalignment,
+        )
         self._cond = threading.Condition(threading.RLock())
         self._preset = preset
         self._playing = bool(playing)
@@ -359,9 +366,16 @@ class StreamPlayer:
                 self._run_done = False
             try:
                 if ctl is None or ctl.config != _preset_config(preset):
-                    ctl = StreamController(self.dataset, preset, device=self.device, keyframes=self.keyframes, threads=self.threads,
-                                           decode_backend=self.decode_backend, on_missing_keyframe=self.on_missing_keyframe,
-                                           on_misalignment=self.on_misalignment)
+                    ctl = StreamController(
+                        self.dataset,
+                        preset,
+                        device=self.device,
+                        keyframes=self.keyframes,
+                        threads=self.threads,
+                        decode_backend=self.decode_backend,
+                        on_missing_keyframe=self.on_missing_keyframe,
+                        on_misalignment=self.on_misalignment,
+                    )
                 self._play_run(ctl, run, preset, start)
             except Exception as e:  # noqa: BLE001 - reported in the panel and on stderr; the server goes on
                 if os.environ.get("CODGS_WARP_DEBUG") == "1":

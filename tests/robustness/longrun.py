@@ -105,7 +105,16 @@ def run(args) -> dict:
         path = os.path.join(base, f"{args.preset}-f{args.frames}-s{args.seed}")
         if not os.path.isfile(os.path.join(path, "dataset.json")):
             t0 = time.perf_counter()
-            write_dataset(path, preset=args.preset, frames=args.frames, gop=None, seed=args.seed, device=device, progress=not args.quiet, overwrite=True)
+            write_dataset(
+                path,
+                preset=args.preset,
+                frames=args.frames,
+                gop=None,
+                seed=args.seed,
+                device=device,
+                progress=not args.quiet,
+                overwrite=True,
+            )
             t_synth = time.perf_counter() - t0
     try:
         ds = open_dataset(path)
@@ -113,7 +122,19 @@ def run(args) -> dict:
         kinds = ds.ground_truth_kinds() if ds.has_ground_truth else {}
         static = kinds.get("static")
         ctl = StreamController(ds, args.config, device=device, baselines=(), evaluate=False, keep_renders=False)
-        series = {k: [] for k in ("frame", "quat_norm_dev", "nonfinite", "static_mm", "motion_error_mm", "rss_mb", "warp_mb", "device_used_mb")}
+        series = {
+            k: []
+            for k in (
+                "frame",
+                "quat_norm_dev",
+                "nonfinite",
+                "static_mm",
+                "motion_error_mm",
+                "rss_mb",
+                "warp_mb",
+                "device_used_mb",
+            )
+        }
         skipped, kinds_seen, step_ms = [], [], []
         caught = []
         t0 = time.perf_counter()
@@ -141,7 +162,9 @@ def run(args) -> dict:
                     d = np.linalg.norm(means - gt, axis=1) * 1e3
                     d = np.where(bad, np.nan, d)
                     series["motion_error_mm"].append(float(np.nanmean(d)))
-                    series["static_mm"].append(float(np.nanmean(d[static])) if static is not None and static.any() else None)
+                    series["static_mm"].append(
+                        float(np.nanmean(d[static])) if static is not None and static.any() else None
+                    )
                 else:
                     series["motion_error_mm"].append(None)
                     series["static_mm"].append(None)
@@ -161,7 +184,9 @@ def run(args) -> dict:
                     warnings.simplefilter("ignore")
                     for _fr in c2.stream(n_det):
                         pass
-                finals.append((c2.gaussians.means_numpy().astype(np.float64), c2.gaussians.quats_numpy().astype(np.float64)))
+                finals.append(
+                    (c2.gaussians.means_numpy().astype(np.float64), c2.gaussians.quats_numpy().astype(np.float64))
+                )
             determinism = {
                 "frames": n_det,
                 "max_abs_means_m": float(np.abs(finals[0][0] - finals[1][0]).max()),
@@ -210,8 +235,12 @@ def run(args) -> dict:
         "seed": args.seed,
         "device": str(device),
         "device_name": getattr(device, "name", str(device)),
-        "versions": {"python": platform.python_version(), "warp": wp.config.version, "numpy": np.__version__,
-                     "codgs_warp": getattr(codgs_warp, "__version__", None)},
+        "versions": {
+            "python": platform.python_version(),
+            "warp": wp.config.version,
+            "numpy": np.__version__,
+            "codgs_warp": getattr(codgs_warp, "__version__", None),
+        },
         "summary": summary,
         "series": series,
     }
@@ -234,7 +263,9 @@ def check(result: dict) -> list[str]:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--preset", default="tiny", help="synthetic scene preset (tiny, panoptic-like, n3dv-like)")
     p.add_argument("--frames", type=int, default=1000, help="frames of the single GOP")
     p.add_argument("--device", default=None, help="Warp device (cpu, cuda:0; default: CUDA when present)")
@@ -244,8 +275,12 @@ def main(argv=None) -> int:
     p.add_argument("--dataset", default=None, help="stream this dataset instead of synthesizing one")
     p.add_argument("--workdir", default=None, help="write (and keep) the synthetic dataset here")
     p.add_argument("--keep", action="store_true", help="keep the temporary dataset")
-    p.add_argument("--determinism-frames", type=int, default=0,
-                   help="also stream the first N frames twice more and report the max difference of the Gaussians")
+    p.add_argument(
+        "--determinism-frames",
+        type=int,
+        default=0,
+        help="also stream the first N frames twice more and report the max difference of the Gaussians",
+    )
     p.add_argument("--json", default=None, help="write the result here")
     p.add_argument("--check", action="store_true", help="exit 1 when a stability limit is broken")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -259,10 +294,13 @@ def main(argv=None) -> int:
             json.dump(result, f, indent=1)
         os.replace(tmp, args.json)
     s = result["summary"]
-    print(f"{result['preset']} {result['frames']} frames on {result['device']}: max |q|-1 {s['max_quat_norm_dev']:.2e}, "
-          f"NaN/Inf {s['nonfinite_max']}, static drift {s['static_mm_final']} mm at the end "
-          f"({s['static_drift_mm_per_100']} mm/100 frames), RSS {s['rss_mb_first']:.0f} -> {s['rss_mb_last']:.0f} MiB, "
-          f"Warp {s['warp_mb_first']:.1f} -> {s['warp_mb_last']:.1f} MiB, step {s['step_ms_median']} ms, wall {s['wall_s']:.0f} s")
+    print(
+        f"{result['preset']} {result['frames']} frames on {result['device']}: max |q|-1 {s['max_quat_norm_dev']:.2e}, "
+        f"NaN/Inf {s['nonfinite_max']}, static drift {s['static_mm_final']} mm at the end "
+        f"({s['static_drift_mm_per_100']} mm/100 frames), RSS {s['rss_mb_first']:.0f} -> {s['rss_mb_last']:.0f} MiB, "
+        f"Warp {s['warp_mb_first']:.1f} -> {s['warp_mb_last']:.1f} MiB, step {s['step_ms_median']} ms, wall "
+        f"{s['wall_s']:.0f} s"
+    )
     problems = check(result)
     for m in problems:
         print(f"longrun: {m}", file=sys.stderr)

@@ -51,7 +51,9 @@ def assert_clean_error(proc, *needles: str) -> str:
     """The rule for an input that cannot be used: exit code 2, exactly one ``codgs-warp: error:`` line that
     names each of ``needles`` (file names, keys), no traceback, no crash signal. Returns the error line."""
     assert proc.returncode > 0, f"expected an error, got exit {proc.returncode}\nstderr:\n{proc.stderr[-3000:]}"
-    assert proc.returncode == 2, f"exit {proc.returncode} (a crash or an unhandled error?)\nstderr:\n{proc.stderr[-3000:]}"
+    assert proc.returncode == 2, (
+        f"exit {proc.returncode} (a crash or an unhandled error?)\nstderr:\n{proc.stderr[-3000:]}"
+    )
     assert "Traceback" not in proc.stderr, proc.stderr[-3000:]
     assert "Fatal Python error" not in proc.stderr, proc.stderr[-3000:]
     lines = error_lines(proc)

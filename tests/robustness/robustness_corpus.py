@@ -63,7 +63,14 @@ def find_lost_frame_seed(data: bytes, frames: int, seeds=range(2000)) -> tuple[i
                         skipped = list(r.skipped)
                 except CodecError:
                     continue
-            if skipped and got and got[0] == 0 and got[-1] == frames - 1 and 0 < min(skipped) and len(got) + len(skipped) == frames:
+            if (
+                skipped
+                and got
+                and got[0] == 0
+                and got[-1] == frames - 1
+                and 0 < min(skipped)
+                and len(got) + len(skipped) == frames
+            ):
                 return seed, skipped
     return None
 
@@ -126,7 +133,11 @@ def encode_resolution_change(first, second, path, *, fps: int = 30, gop: int = 8
             f.write(open(a, "rb").read() + open(b, "rb").read())
         with av.open(raw) as src, av.open(os.fspath(path), "w", format="mp4") as dst:
             s = src.streams.video[0]
-            o = dst.add_stream_from_template(s) if hasattr(dst, "add_stream_from_template") else dst.add_stream(template=s)
+            o = (
+                dst.add_stream_from_template(s)
+                if hasattr(dst, "add_stream_from_template")
+                else dst.add_stream(template=s)
+            )
             for i, pkt in enumerate(p for p in src.demux(s) if p.size > 0):
                 pkt.pts = pkt.dts = i
                 pkt.time_base = Fraction(1, fps)
@@ -210,7 +221,9 @@ def duplicate_train_camera(root, src: int, dst: int) -> None:
             row[dst] = row[src]
     _dump(p, md)
     names = [str(n) for n in _load(os.path.join(root, "dataset.json"))["train_cameras"]]
-    shutil.copyfile(os.path.join(root, "videos", f"{names[src]}.mp4"), os.path.join(root, "videos", f"{names[dst]}.mp4"))
+    shutil.copyfile(
+        os.path.join(root, "videos", f"{names[src]}.mp4"), os.path.join(root, "videos", f"{names[dst]}.mp4")
+    )
 
 
 def edit_keyframes(root, fn) -> None:
@@ -255,8 +268,17 @@ PLY_CASES = {
     "inf_scale": (lambda c: _set(c, "scale_1", 4, np.inf), "error", "'scale_1'"),
     "tiny_scale": (lambda c: _set(c, "scale_2", 9, -100.0), "loads", None),  # exp(-100): a flat, vanishing splat
     "huge_scale": (lambda c: _set(c, "scale_0", 9, 60.0), "loads", None),  # exp(60) m: overflows float32 squares
-    "zero_quat": (lambda c: {**c, **{f"rot_{i}": np.where(np.arange(len(c["x"])) == 2, 0.0, c[f"rot_{i}"]).astype(np.float32) for i in range(4)}},
-                  "error", "quaternion 2"),
+    "zero_quat": (
+        lambda c: {
+            **c,
+            **{
+                f"rot_{i}": np.where(np.arange(len(c["x"])) == 2, 0.0, c[f"rot_{i}"]).astype(np.float32)
+                for i in range(4)
+            },
+        },
+        "error",
+        "quaternion 2",
+    ),
     "missing_opacity": (lambda c: {k: v for k, v in c.items() if k != "opacity"}, "error", "'opacity'"),
     "missing_rot_3": (lambda c: {k: v for k, v in c.items() if k != "rot_3"}, "error", "'rot_3'"),
     "extra_property": (lambda c: {**c, "foo": np.arange(len(c["x"]), dtype=np.float32)}, "loads", None),
@@ -329,11 +351,23 @@ META_CASES = {
     "train_singular_k": ("train_meta.json", meta_singular_k, ["train_meta.json", "'k'", "invertible"]),
     "train_ragged_k": ("train_meta.json", meta_ragged_k, ["train_meta.json", "'k'"]),
     "train_camera_dropped": ("train_meta.json", meta_drop_camera, ["train"]),
-    "train_nan_w2c": ("train_meta.json", lambda m: _per_camera(m, "w2c", 0, lambda M: [[float("nan")] + r[1:] if i == 0 else r for i, r in enumerate(M)]),
-                      ["train_meta.json", "non-finite"]),
-    "train_scaled_w2c": ("train_meta.json", lambda m: _per_camera(m, "w2c", 2, lambda M: [[2 * v for v in r[:3]] + r[3:] for r in M[:3]] + M[3:]),
-                         ["train_meta.json", "camera 2", "rotation"]),
-    "train_nan_k": ("train_meta.json", lambda m: _per_camera(m, "k", 1, lambda M: [M[0][:2] + [float("nan")]] + M[1:]), ["train_meta.json", "'k'"]),
+    "train_nan_w2c": (
+        "train_meta.json",
+        lambda m: _per_camera(
+            m, "w2c", 0, lambda M: [[float("nan")] + r[1:] if i == 0 else r for i, r in enumerate(M)]
+        ),
+        ["train_meta.json", "non-finite"],
+    ),
+    "train_scaled_w2c": (
+        "train_meta.json",
+        lambda m: _per_camera(m, "w2c", 2, lambda M: [[2 * v for v in r[:3]] + r[3:] for r in M[:3]] + M[3:]),
+        ["train_meta.json", "camera 2", "rotation"],
+    ),
+    "train_nan_k": (
+        "train_meta.json",
+        lambda m: _per_camera(m, "k", 1, lambda M: [M[0][:2] + [float("nan")]] + M[1:]),
+        ["train_meta.json", "'k'"],
+    ),
     "train_w_string": ("train_meta.json", lambda m: {**m, "w": str(m["w"])}, ["train_meta.json", "'w'"]),
     "train_h_differs_from_videos": ("train_meta.json", lambda m: {**m, "h": m["h"] + 4}, ["mp4", "160x96", "160x100"]),
     "dataset_missing_frames": ("dataset.json", lambda m: meta_missing_key(m, "frames"), ["dataset.json", "'frames'"]),

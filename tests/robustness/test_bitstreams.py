@@ -17,9 +17,9 @@ from robustness_corpus import (
     TRUNCATE_SEEDS,
     camera_for_seed,
     decode_images,
-    find_lost_frame_seed,
     encode_resized,
     encode_with_bframes,
+    find_lost_frame_seed,
     flip_bytes,
     truncate_bytes,
 )

@@ -10,7 +10,15 @@ import os
 import numpy as np
 import pytest
 from robustness_cli import assert_clean_error, assert_finite_gaussians, run_stream
-from robustness_corpus import META_CASES, PLY_CASES, damage_meta, read_ply_columns, shifted_motions, truncated_ply, write_ply_columns
+from robustness_corpus import (
+    META_CASES,
+    PLY_CASES,
+    damage_meta,
+    read_ply_columns,
+    shifted_motions,
+    truncated_ply,
+    write_ply_columns,
+)
 
 from codgs_warp.gaussians import Gaussians
 from codgs_warp.io import open_dataset
@@ -82,7 +90,13 @@ def test_ply_with_a_face_element_after_the_vertices(tiny_dataset, tmp_path):
     data = (tiny_dataset / "keyframes" / "000000.ply").read_bytes()
     i = data.index(b"end_header\n")
     p = tmp_path / "mesh.ply"
-    p.write_bytes(data[:i] + b"element face 1\nproperty list uchar int vertex_indices\n" + data[i:] + bytes([3]) + (1).to_bytes(4, "little") * 3)
+    p.write_bytes(
+        data[:i]
+        + b"element face 1\nproperty list uchar int vertex_indices\n"
+        + data[i:]
+        + bytes([3])
+        + (1).to_bytes(4, "little") * 3
+    )
     assert Gaussians.load_ply(p).count == Gaussians.load_ply(tiny_dataset / "keyframes" / "000000.ply").count
 
 
@@ -98,13 +112,25 @@ def test_ply_not_a_ply_and_missing(tmp_path):
 def test_from_arrays_negative_scale():
     """A negative linear scale cannot be stored (log form); from_arrays refuses it by name."""
     with pytest.raises(ValueError, match="scales"):
-        Gaussians.from_arrays(means=np.zeros((2, 3)), quats=[[1, 0, 0, 0]] * 2, scales=[[0.1, -0.1, 0.1]] * 2, opacities=[0.5, 0.5], colors=np.zeros((2, 3)))
+        Gaussians.from_arrays(
+            means=np.zeros((2, 3)),
+            quats=[[1, 0, 0, 0]] * 2,
+            scales=[[0.1, -0.1, 0.1]] * 2,
+            opacities=[0.5, 0.5],
+            colors=np.zeros((2, 3)),
+        )
 
 
 def test_saved_ply_is_world_readable(tmp_path):
     """save_ply writes through mkstemp: the file must get the usual umask permissions, not 0600
     (fixed in ply.write_ply_vertices), or a keyframe written by one user is unreadable to the next."""
-    g = Gaussians.from_arrays(means=np.zeros((2, 3)), quats=[[1, 0, 0, 0]] * 2, scales=np.full((2, 3), 0.1), opacities=[0.5, 0.5], colors=np.zeros((2, 3)))
+    g = Gaussians.from_arrays(
+        means=np.zeros((2, 3)),
+        quats=[[1, 0, 0, 0]] * 2,
+        scales=np.full((2, 3), 0.1),
+        opacities=[0.5, 0.5],
+        colors=np.zeros((2, 3)),
+    )
     p = tmp_path / "g.ply"
     old = os.umask(0o022)
     try:
@@ -203,4 +229,6 @@ def test_damaged_keyframe_mid_stream_cli(dataset_copy, keyframe_columns, tmp_pat
     assert_clean_error(run_stream(ds, out, "--keyframes", kf), "000008.ply", "'x'")
     m = json.loads((out / "metrics.json").read_text())
     assert m["complete"] is False and m["frame_indices"] == list(range(8))
-    assert_clean_error(run_stream(ds, tmp_path / "out2", "--keyframes", tmp_path / "absent"), "absent", "no such file or directory")
+    assert_clean_error(
+        run_stream(ds, tmp_path / "out2", "--keyframes", tmp_path / "absent"), "absent", "no such file or directory"
+    )

@@ -135,8 +135,13 @@ def test_nonfinite_or_negative_depth(scene, case):
     g = key.copy()
     before = g.means_numpy().copy()
     C, H, W = ds.train.count, ds.train.height, ds.train.width
-    value, a = {"nan_depth": (np.nan, 1.0), "inf_depth": (np.inf, 1.0), "negative_depth": (-3.0, 1.0), "huge_depth": (1e30, 1.0),
-                "nan_alpha": (4.0, np.nan)}[case]
+    value, a = {
+        "nan_depth": (np.nan, 1.0),
+        "inf_depth": (np.inf, 1.0),
+        "negative_depth": (-3.0, 1.0),
+        "huge_depth": (1e30, 1.0),
+        "nan_alpha": (4.0, np.nan),
+    }[case]
     depth, alpha = np.full((C, H, W), value, np.float32), np.full((C, H, W), a, np.float32)
     stats = _updater(ds, "medium").step_with_depth(g, shifted_motions(C, W, H, (3.0, 0.0)), depth, alpha)
     assert stats.correspondences == 0
@@ -155,6 +160,13 @@ def test_degenerate_keyframe(scene, case):
         g = key.copy()
         g.means.assign(wp.array(np.zeros((g.count, 3), np.float32), dtype=wp.vec3, device="cpu"))
     else:
-        g = Gaussians.from_arrays(means=[[0.0, 0.0, 1.0]], quats=[[1, 0, 0, 0]], scales=[[0.05] * 3], opacities=[0.9], colors=[[1, 0, 0]], device="cpu")
+        g = Gaussians.from_arrays(
+            means=[[0.0, 0.0, 1.0]],
+            quats=[[1, 0, 0, 0]],
+            scales=[[0.05] * 3],
+            opacities=[0.9],
+            colors=[[1, 0, 0]],
+            device="cpu",
+        )
     _updater(ds, "heavy").step(g, shifted_motions(ds.train.count, ds.train.width, ds.train.height, (3.0, 0.0)))
     assert_finite_gaussians(g, case)

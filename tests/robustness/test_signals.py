@@ -20,8 +20,21 @@ pytestmark = pytest.mark.skipif(sys.platform == "win32", reason="POSIX signals")
 
 def _run_and_signal(dataset, out, sig):
     """Start a run with --save-gaussians, send ``sig`` once the third PLY exists; (returncode, stderr)."""
-    cmd = [sys.executable, "-m", "codgs_warp", "run", str(dataset), "--device", "cpu", "--out", str(out), "--no-video",
-           "--baselines", "none", "--save-gaussians"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "codgs_warp",
+        "run",
+        str(dataset),
+        "--device",
+        "cpu",
+        "--out",
+        str(out),
+        "--no-video",
+        "--baselines",
+        "none",
+        "--save-gaussians",
+    ]
     p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=cli_env())
     try:
         t0 = time.monotonic()

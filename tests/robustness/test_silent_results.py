@@ -66,8 +66,14 @@ def _moved(g, rig, scale=1.0, offset=(0.0, 0.0, 0.0)):
     """The keyframe ``g`` and the rig in world coordinates ``scale x + offset``: the same pictures."""
     off = np.asarray(offset, np.float64)
     m = (g.means_numpy().astype(np.float64) * scale + off).astype(np.float32)
-    g2 = Gaussians.from_native(means=m, quats=g.quats_numpy(), log_scales=g.log_scales.numpy() + np.float32(math.log(scale)),
-                               opacity_logits=g.opacity_logits.numpy(), sh=g.sh_numpy(), device=g.device)
+    g2 = Gaussians.from_native(
+        means=m,
+        quats=g.quats_numpy(),
+        log_scales=g.log_scales.numpy() + np.float32(math.log(scale)),
+        opacity_logits=g.opacity_logits.numpy(),
+        sh=g.sh_numpy(),
+        device=g.device,
+    )
     V = rig.viewmats.copy()
     V[:, :3, 3] = scale * V[:, :3, 3] - np.einsum("cij,j->ci", V[:, :3, :3], off)
     return g2, CameraRig.from_arrays(Ks=rig.Ks, viewmats=V, width=rig.width, height=rig.height)
@@ -145,13 +151,20 @@ def test_near_plane_is_settable_and_reaches_the_update(tiny_dataset):
 
 def test_render_that_loses_the_scene_to_the_near_plane_warns(tiny_dataset):
     # the keyframe and test cameras in millimetres: with the default 1 cm plane all pairs are culled, and the render
-    # says so (once per rasterizer and near value); scene_near_plane gives the metre render's alpha back (1e-4: float32 rounding of the scaled inputs)
+    # says so (once per rasterizer and near value); scene_near_plane gives the metre render's alpha back (1e-4: float32
+    # rounding of the scaled inputs)
     ds = open_dataset(tiny_dataset)
     g = ds.load_keyframe(0, device="cpu")
     rig = ds.test
     s = 1e-3
-    g_mm = Gaussians.from_native(means=g.means_numpy() * np.float32(s), quats=g.quats_numpy(), log_scales=g.log_scales.numpy() + np.float32(math.log(s)),
-                                 opacity_logits=g.opacity_logits.numpy(), sh=g.sh_numpy(), device="cpu")
+    g_mm = Gaussians.from_native(
+        means=g.means_numpy() * np.float32(s),
+        quats=g.quats_numpy(),
+        log_scales=g.log_scales.numpy() + np.float32(math.log(s)),
+        opacity_logits=g.opacity_logits.numpy(),
+        sh=g.sh_numpy(),
+        device="cpu",
+    )
     V = rig.viewmats.copy()
     V[:, :3, 3] *= s
     rig_mm = CameraRig.from_arrays(Ks=rig.Ks, viewmats=V, width=rig.width, height=rig.height)
@@ -180,7 +193,9 @@ def test_skewed_K_projects_with_the_full_K(device):
     K = np.array([[100.0, 30.0, 64.0], [0.0, 100.0, 32.0], [0.0, 0.0, 1.0]])
     rig = CameraRig.from_arrays(Ks=K, viewmats=np.eye(4), width=W, height=H)
     p = np.array([0.3, -0.2, 3.0])
-    g = Gaussians.from_arrays(means=[p], quats=[(1, 0, 0, 0)], scales=[(1e-3,) * 3], opacities=[0.9], colors=[(1, 1, 1)], device=device)
+    g = Gaussians.from_arrays(
+        means=[p], quats=[(1, 0, 0, 0)], scales=[(1e-3,) * 3], opacities=[0.9], colors=[(1, 1, 1)], device=device
+    )
     a = Rasterizer(device).render(g, rig, mode="depth").alpha.numpy()[0].astype(np.float64)
     ii, jj = np.mgrid[0:H, 0:W]
     centroid = np.array([(a * (jj + 0.5)).sum(), (a * (ii + 0.5)).sum()]) / a.sum()
@@ -483,7 +498,6 @@ def test_keyframe_nobody_can_see_warns(dataset_copy, case):
     # every Gaussian 1 km above the dome (behind every camera), or all with opacity ~2e-9: 10 dB, exit 0, no word;
     # now one warning per reason at the start (train cameras: nothing to lift; test cameras: background only)
     import warp as wp
-
     from robustness_corpus import edit_keyframes
 
     def move(g):
@@ -510,7 +524,10 @@ def test_a_sound_configuration_warns_of_nothing(tiny_dataset):
     from codgs_warp.config import UpdateConfig
 
     ds = open_dataset(tiny_dataset)
-    assert configuration_warnings(ds.train, ds.test, UpdateConfig.preset("medium"), ds.load_keyframe(0, device="cpu")) == []
+    assert (
+        configuration_warnings(ds.train, ds.test, UpdateConfig.preset("medium"), ds.load_keyframe(0, device="cpu"))
+        == []
+    )
 
 
 # ------------------------------------------------------------------------------------------- 8. smaller ones
@@ -524,11 +541,18 @@ def test_keyframe_of_another_size_prints_no_oracle_row(tiny_dataset, tmp_path):
     for t in (0, 8):
         g = Gaussians.load_ply(tiny_dataset / "keyframes" / f"{t:06d}.ply", device="cpu")
         n = g.count // 2
-        Gaussians.from_native(means=g.means_numpy()[:n], quats=g.quats_numpy()[:n], log_scales=g.log_scales.numpy()[:n],
-                              opacity_logits=g.opacity_logits.numpy()[:n], sh=g.sh_numpy()[:n], device="cpu").save_ply(kd / f"{t:06d}.ply")
+        Gaussians.from_native(
+            means=g.means_numpy()[:n],
+            quats=g.quats_numpy()[:n],
+            log_scales=g.log_scales.numpy()[:n],
+            opacity_logits=g.opacity_logits.numpy()[:n],
+            sh=g.sh_numpy()[:n],
+            device="cpu",
+        ).save_ply(kd / f"{t:06d}.ply")
     with pytest.warns(UserWarning, match="no oracle"):
-        res = StreamController(tiny_dataset, "light", device="cpu", keyframes=kd, baselines=("static", "oracle"),
-                               on_misalignment="warn").run(3)  # half the Gaussians fail the alignment check; the oracle is tested
+        res = StreamController(
+            tiny_dataset, "light", device="cpu", keyframes=kd, baselines=("static", "oracle"), on_misalignment="warn"
+        ).run(3)  # half the Gaussians fail the alignment check; the oracle is tested
     d = res.to_dict()
     assert list(d["methods"]) == ["codec", "static"] and d["baselines"] == ["static"]
     assert not any(row.startswith("oracle") for row in summary_table(d).splitlines())
@@ -558,7 +582,20 @@ def test_out_must_name_a_folder(tiny_dataset, tmp_path, case):
 
     (tmp_path / "a_file").write_text("not a folder")
     out = {"file": tmp_path / "a_file", "empty": "", "under_a_file": tmp_path / "a_file" / "run"}[case]
-    proc = run_cli("run", tiny_dataset, "--device", "cpu", "--out", out, "--no-video", "--baselines", "none", "--frames", "2", cwd=tmp_path)
+    proc = run_cli(
+        "run",
+        tiny_dataset,
+        "--device",
+        "cpu",
+        "--out",
+        out,
+        "--no-video",
+        "--baselines",
+        "none",
+        "--frames",
+        "2",
+        cwd=tmp_path,
+    )
     line = assert_clean_error(proc, "--out")
     assert "Errno" not in line
     if case == "empty":

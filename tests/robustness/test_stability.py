@@ -45,8 +45,26 @@ def test_longrun_script_tiny(tmp_path):
     one 24-frame GOP, checks every 4 frames; --check fails it on a non-unit quaternion, NaN/Inf or growing
     Warp allocations."""
     out = tmp_path / "longrun.json"
-    cmd = [sys.executable, str(HERE / "longrun.py"), "--preset", "tiny", "--frames", "24", "--every", "4", "--device", "cpu",
-           "--json", str(out), "--check", "--quiet", "--determinism-frames", "6", "--workdir", str(tmp_path / "work")]
+    cmd = [
+        sys.executable,
+        str(HERE / "longrun.py"),
+        "--preset",
+        "tiny",
+        "--frames",
+        "24",
+        "--every",
+        "4",
+        "--device",
+        "cpu",
+        "--json",
+        str(out),
+        "--check",
+        "--quiet",
+        "--determinism-frames",
+        "6",
+        "--workdir",
+        str(tmp_path / "work"),
+    ]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=cli_env())
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-3000:]
     r = json.loads(out.read_text())
@@ -54,7 +72,9 @@ def test_longrun_script_tiny(tmp_path):
     assert r["frames"] == 24 and s["frames_streamed"] == 24 and s["i_frames"] == 1 and s["p_frames"] == 23
     assert s["max_quat_norm_dev"] < 1e-5
     assert s["nonfinite_max"] == 0
-    assert s["static_mm_final"] is not None and s["static_mm_final"] < 20.0  # mm; the 1000-frame figure is in docs/robustness.md
+    assert (
+        s["static_mm_final"] is not None and s["static_mm_final"] < 20.0
+    )  # mm; the 1000-frame figure is in docs/robustness.md
     assert s["warp_growth_mb_per_100"] is not None and s["warp_growth_mb_per_100"] < 1.0
     assert len(r["series"]["frame"]) == 7 and r["series"]["frame"][-1] == 23
     assert s["determinism"]["frames"] == 6 and s["determinism"]["max_abs_means_m"] <= DETERMINISM_TOL_M
