@@ -56,8 +56,8 @@ def _imports():
     from codgs_warp import StreamController
     from codgs_warp.benchmark import bench_row, method_series
     from codgs_warp.io import open_dataset
-    from codgs_warp.io.synthetic_cache import synthetic_dataset
     from codgs_warp.results import json_ready
+    from codgs_warp.synth.cache import synthetic_dataset
 
     return StreamController, open_dataset, synthetic_dataset, bench_row, method_series, json_ready
 

@@ -153,10 +153,10 @@ def run_ladder(scene: str, configs, *, frames: int = 16, device="cpu", rungs=RUN
     from codgs_warp import metrics
     from codgs_warp.codec import MultiViewReader
     from codgs_warp.io import open_dataset
-    from codgs_warp.io.synthetic_cache import synthetic_dataset
     from codgs_warp.motion import MotionUpdater
     from codgs_warp.rendering import Rasterizer
     from codgs_warp.results import run_info
+    from codgs_warp.synth.cache import synthetic_dataset
 
     say = (lambda m: sys.stderr.write(f"[ladder {scene}] {m}\n")) if progress else (lambda m: None)
     t_start = time.perf_counter()

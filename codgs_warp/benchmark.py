@@ -1,7 +1,7 @@
 """The benchmark runner: the speed-accuracy trade of the CoDGS update on synthetic scenes (``codgs-warp bench``,
 ``python -m codgs_warp.bench``).
 
-For each scene (generated once by :mod:`codgs_warp.synth` and cached: :mod:`codgs_warp.io.synthetic_cache`),
+For each scene (generated once by :mod:`codgs_warp.synth` and cached: :mod:`codgs_warp.synth.cache`),
 one I-frame followed by P-frames:
 
 1. the baselines once — static keyframe, oracle (true motion) and optical flow (OpenCV DIS, lifted through the
@@ -398,7 +398,7 @@ def run_bench(
             an interrupted run keeps its rows).
     """
     from .io import open_dataset
-    from .io.synthetic_cache import synthetic_dataset
+    from .synth.cache import synthetic_dataset
 
     if scene not in SCENES:
         raise ValueError(f"bench: unknown scene {scene!r}; choose from {', '.join(SCENES)}")
@@ -505,7 +505,7 @@ class _Runner:
         search."""
         from .config import UpdateConfig
         from .io import open_dataset
-        from .io.synthetic_cache import synthetic_dataset
+        from .synth.cache import synthetic_dataset
 
         medium = UpdateConfig.preset("medium")
         for name, enc in ENCODER_VARIANTS.items():

@@ -9,7 +9,7 @@ the same scene in millimetres, metres and kilometres, and GOPs of 16 and 300 fra
 :class:`ZooScene` in :data:`ZOO`, small enough that the whole zoo runs on a 2-core CPU.
 
 :func:`run_zoo` streams each scene (one I-frame, then P-frames; the datasets are generated once and cached like the
-bench's, :mod:`codgs_warp.io.synthetic_cache`) through the static, oracle and DIS-flow baselines and each preset, with
+bench's, :mod:`codgs_warp.synth.cache`) through the static, oracle and DIS-flow baselines and each preset, with
 the bench's own machinery (:class:`codgs_warp.stream.StreamController`, :func:`codgs_warp.benchmark.bench_row`), and
 writes per scene and preset the gain over the static keyframe on the held-out cameras (last frame, mean, worst frame,
 share of the peak kept), ΔSSIM, the moving parts' error against static's, the static content's drift, ms per stage,
@@ -460,9 +460,9 @@ def _run_scene(
     from .benchmark import bench_row, method_series
     from .config import UpdateConfig
     from .io import open_dataset
-    from .io.synthetic_cache import synthetic_dataset
     from .stream import StreamController
     from .synth import make_scene
+    from .synth.cache import synthetic_dataset
 
     t0 = time.perf_counter()
     frames = entry.quick_frames if quick else entry.frames

@@ -39,7 +39,7 @@ print(f"codgs_warp {cw.__version__} on {wp.get_device(DEVICE) if DEVICE else wp.
 # The cached tiny dataset: synthesized once (about half a minute on 2 CPU cores), then reused.
 DATASET = """\
 from codgs_warp.io import open_dataset
-from codgs_warp.io.synthetic_cache import demo_dataset
+from codgs_warp.synth.cache import demo_dataset
 
 path = demo_dataset(device=DEVICE)  # the tiny synthetic scene of `codgs-warp run --demo`, cached
 ds = open_dataset(path)

@@ -72,7 +72,7 @@ def test_the_walk_sees_the_whole_package():
         "codgs_warp.cli",
         "codgs_warp.cli.run",
         "codgs_warp.viewer.app",
-        "codgs_warp.io.synthetic_cache",
+        "codgs_warp.synth.cache",
     ):
         assert name in MODULES
     # a lazy import inside a function is seen too
@@ -92,6 +92,38 @@ def test_the_library_never_imports_the_layers_on_top(layer):
             hits = [target] if _in(target, layer) else [f"{target}.{n}" for n in names if _in(f"{target}.{n}", layer)]
             bad += [f"{os.path.relpath(path, ROOT)}:{line} imports {h}" for h in hits]
     assert not bad, "\n".join(bad)
+
+
+BELOW = {"codgs_warp.io": ("codgs_warp.synth",)}
+"""Packages that must not import the named ones above them: the dataset readers (io) sit below the synthetic scenes
+(synth), which write datasets through io's layout writers (synth.export, synth.dataset) and cache them
+(synth.cache)."""
+
+
+@pytest.mark.parametrize("lower", sorted(BELOW))
+def test_lower_packages_never_import_upwards(lower):
+    """io never imports synth, not even inside a function: the arrow runs from synth to io only."""
+    bad = []
+    for module, path in MODULES.items():
+        if not _in(module, lower):
+            continue
+        for line, target, names in _imports(module, path):
+            for upper in BELOW[lower]:
+                hits = (
+                    [target] if _in(target, upper) else [f"{target}.{n}" for n in names if _in(f"{target}.{n}", upper)]
+                )
+                bad += [f"{os.path.relpath(path, ROOT)}:{line} imports {h}" for h in hits]
+    assert not bad, "\n".join(bad)
+
+
+def test_the_upward_check_would_see_an_io_to_synth_import(tmp_path):
+    """The walk resolves a relative ``from ..synth import x`` inside a function of an io module to codgs_warp.synth
+    (what the check above looks for)."""
+    f = tmp_path / "mod.py"
+    f.write_text("def f():\n    from ..synth.dataset import write_dataset\n    from .. import synth\n")
+    targets = [(t, n) for _, t, n in _imports("codgs_warp.io.mod", str(f))]
+    assert ("codgs_warp.synth.dataset", ["write_dataset"]) in targets and ("codgs_warp", ["synth"]) in targets
+    assert any(_in(f"{t}.{n}", "codgs_warp.synth") for t, ns in targets for n in ns)
 
 
 def test_no_private_name_crosses_modules():
@@ -122,7 +154,7 @@ def test_building_the_command_line_loads_no_viewer_module():
     code = (
         "import sys, codgs_warp, codgs_warp.stream, codgs_warp.viz, codgs_warp.rendering, codgs_warp.motion, "
         "codgs_warp.benchmark,"
-        " codgs_warp.io, codgs_warp.io.synthetic_cache, codgs_warp.codec, codgs_warp.outputs;"
+        " codgs_warp.io, codgs_warp.synth.cache, codgs_warp.codec, codgs_warp.outputs;"
         "lib = [m for m in sys.modules if m.startswith(('codgs_warp.viewer', 'codgs_warp.cli'))];"
         "import codgs_warp.cli; codgs_warp.cli.build_parser();"
         "ui = [m for m in sys.modules if m.startswith('codgs_warp.viewer') or m == 'viser'];"

@@ -335,7 +335,7 @@ def test_synthetic_cache_removes_partials_of_killed_runs(tmp_path, monkeypatch):
     import subprocess
     import sys
 
-    from codgs_warp.io.synthetic_cache import synthetic_dataset
+    from codgs_warp.synth.cache import synthetic_dataset
 
     proc = subprocess.Popen([sys.executable, "-c", "pass"])
     proc.wait()  # a pid that is no longer running
@@ -483,7 +483,7 @@ def test_stream_needs_a_first_keyframe(tiny, tmp_path):
 )
 def test_damaged_or_stale_cache_entry_is_not_reused(tmp_path, text):
     # pins: invalid JSON, a non-object top level and other settings each make the cache entry unusable (regenerated)
-    from codgs_warp.io.synthetic_cache import cached_dataset_ok
+    from codgs_warp.synth.cache import cached_dataset_ok
 
     (tmp_path / "dataset.json").write_text(text)
     with pytest.warns(UserWarning, match="cached dataset not usable"):

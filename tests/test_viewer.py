@@ -285,7 +285,7 @@ def test_fit_cover_and_side_by_side():
 @pytest.fixture(scope="module")
 def demo_cache(tmp_path_factory):
     """The demo dataset (tiny scene, 12 frames, GOP 8) in a private cache folder, as `view --demo` makes it."""
-    from codgs_warp.io.synthetic_cache import DEMO_FRAMES, DEMO_GOP, synthetic_dataset
+    from codgs_warp.synth.cache import DEMO_FRAMES, DEMO_GOP, synthetic_dataset
 
     root = tmp_path_factory.mktemp("viewer-cache")
     path = synthetic_dataset(

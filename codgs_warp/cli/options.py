@@ -19,6 +19,23 @@ def add_decoder_arguments(p) -> None:
     )
 
 
+def add_dataset_argument(p) -> None:
+    """The positional DATASET folder (optional: ``--demo`` may stand for it), its help naming the layouts of
+    ``io.LAYOUTS``."""
+    from ..io import LAYOUTS
+
+    titles = [layout.title for layout in LAYOUTS.values()]
+    names = ", ".join(titles[:-1]) + " or " + titles[-1]
+    p.add_argument("dataset", nargs="?", help=f"dataset folder ({names} capture layout)")
+
+
+def add_layout_argument(p) -> None:
+    """``--layout``: one of ``io.LAYOUTS`` (default: detected, ``io.detect_layout``)."""
+    from ..io import LAYOUTS
+
+    p.add_argument("--layout", default=None, choices=list(LAYOUTS), help="force the dataset layout (default: detected)")
+
+
 def short_list(xs, n: int = 8) -> str:
     """``xs`` as a list, cut after ``n`` items with the total count (for frame lists in one line)."""
     xs = list(xs)

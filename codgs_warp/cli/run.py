@@ -201,20 +201,14 @@ def register(subparsers) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     from ..config import PRESETS
+    from .options import add_dataset_argument, add_layout_argument
 
     g = p.add_argument_group(
         "input", "what to stream\nexample: codgs-warp run capture/ --test-cameras cam00 --gop 30 --frames 90"
     )
-    g.add_argument(
-        "dataset", nargs="?", help="dataset folder (synthetic, PanopticSports, N3DV or COLMAP capture layout)"
-    )
+    add_dataset_argument(g)
     g.add_argument("--demo", action="store_true", help="synthesize the tiny scene into the cache (once) and stream it")
-    g.add_argument(
-        "--layout",
-        default=None,
-        choices=["synthetic", "panoptic", "n3dv", "colmap"],
-        help="force the dataset layout (default: detected)",
-    )
+    add_layout_argument(g)
     g.add_argument("--frames", type=int, default=None, help="stream only the first N frames")
     g.add_argument(
         "--gop",
@@ -346,14 +340,22 @@ def _check_out(out) -> None:
 
 
 def _dataset_options(args, layout: str) -> dict:
-    """open_dataset options from --test-cameras, --gop, --downsample, refused where the layout has no such choice."""
+    """open_dataset options from --test-cameras, --gop, --downsample, refused where the layout has no such choice
+    (what each layout takes is in its :class:`~codgs_warp.io.Layout` entry of ``io.LAYOUTS``)."""
+    from ..io import LAYOUTS
+
+    spec = LAYOUTS[layout]
+
+    def takers(field: str) -> str:
+        titles = [lay.title for lay in LAYOUTS.values() if getattr(lay, field)]
+        return ", ".join(titles[:-1]) + " and " + titles[-1] if len(titles) > 1 else "".join(titles)
+
     opts = {}
     if getattr(args, "test_cameras", None) is not None:
-        if layout not in ("colmap", "n3dv"):
+        if not spec.test_cameras:
             raise ValueError(
                 f"--test-cameras: the {layout} layout fixes its held-out cameras (test_meta.json); the option applies "
-                "to "
-                "COLMAP and N3DV captures"
+                f"to {takers('test_cameras')} captures"
             )
         tokens = [t.strip() for t in args.test_cameras.split(",") if t.strip()]
         if not tokens:
@@ -362,18 +364,17 @@ def _dataset_options(args, layout: str) -> dict:
     if getattr(args, "gop", None) is not None:
         if args.gop < 1:
             raise ValueError(f"--gop must be a positive integer, got {args.gop}")
-        if layout == "synthetic":
+        if not spec.reencodes:
             raise ValueError(
-                "--gop: a synthetic dataset's streams are already low delay (their GOP is in dataset.json); --gop sets "
-                "the "
-                "re-encode of COLMAP, N3DV and PanopticSports inputs"
+                f"--gop: a {spec.title} dataset's streams are already low delay (they stream as they are); --gop sets "
+                f"the re-encode of {takers('reencodes')} inputs"
             )
         opts["gop"] = args.gop
     if getattr(args, "downsample", None) is not None:
-        if layout not in ("colmap", "n3dv"):
+        if not spec.resamples:
             raise ValueError(
-                f"--downsample: the {layout} layout streams at its calibrated size; the option applies to COLMAP and "
-                "N3DV captures"
+                f"--downsample: the {layout} layout streams at its calibrated size; the option applies to "
+                f"{takers('resamples')} captures"
             )
         if not args.downsample > 0:
             raise ValueError(f"--downsample must be positive, got {args.downsample}")
@@ -459,7 +460,7 @@ def _dataset_path(args, device) -> str:
     """The DATASET argument, or the demo scene (generated into the cache once) with ``--demo``."""
     if args.demo:
         from ..io import user_cache_dir
-        from ..io.synthetic_cache import DEMO_NAME, demo_dataset
+        from ..synth.cache import DEMO_NAME, demo_dataset
 
         if args.dataset:
             raise ValueError("run: give a DATASET or --demo, not both")

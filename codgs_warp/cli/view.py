@@ -25,7 +25,7 @@ def require_viser():
 
 def register(subparsers) -> None:
     from ..config import PRESETS
-    from .options import add_decoder_arguments
+    from .options import add_dataset_argument, add_decoder_arguments, add_layout_argument
 
     p = subparsers.add_parser(
         "view",
@@ -36,18 +36,11 @@ def register(subparsers) -> None:
         "overlays of the P-frame's motion vectors, correspondences and voxel motion field, and a panel of timings and "
         "PSNR/SSIM. Ctrl-C (or SIGTERM) stops it; closing the browser does not.",
     )
-    p.add_argument(
-        "dataset", nargs="?", help="dataset folder (synthetic, PanopticSports, N3DV or COLMAP capture layout)"
-    )
+    add_dataset_argument(p)
     p.add_argument(
         "--demo", action="store_true", help="the built-in tiny synthetic scene (synthesised into the cache once)"
     )
-    p.add_argument(
-        "--layout",
-        default=None,
-        choices=["synthetic", "panoptic", "n3dv", "colmap"],
-        help="force the dataset layout (default: detected)",
-    )
+    add_layout_argument(p)
     p.add_argument(
         "--preset",
         default="medium",
@@ -109,7 +102,7 @@ def view_command(args) -> int:
         if args.dataset:
             raise ValueError("view: give a DATASET or --demo, not both")
         from ..io import user_cache_dir
-        from ..io.synthetic_cache import DEMO_NAME, demo_dataset
+        from ..synth.cache import DEMO_NAME, demo_dataset
 
         sys.stderr.write(f"codgs-warp: demo scene in {os.path.join(user_cache_dir(), DEMO_NAME)}\n")
         path = demo_dataset(device=args.device)

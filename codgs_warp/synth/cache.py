@@ -4,6 +4,9 @@
 A cached dataset is reused when its ``dataset.json`` records the settings asked for and it opens; otherwise it is
 regenerated (with a warning when a damaged or stale one is replaced). Generation writes to a temporary sibling folder
 renamed into place, so that an interrupted run leaves no half dataset under the final name.
+
+It lives in :mod:`codgs_warp.synth` (it writes synthetic scenes), above :mod:`codgs_warp.io` (whose synthetic layout
+reader opens what it writes): io never imports synth.
 """
 
 from __future__ import annotations
@@ -11,7 +14,7 @@ from __future__ import annotations
 import os
 import warnings
 
-from .base import user_cache_dir
+from ..io.base import user_cache_dir
 
 __all__ = ["synthetic_dataset", "cached_dataset_ok", "demo_dataset", "DEMO_FRAMES", "DEMO_GOP", "DEMO_NAME"]
 
@@ -45,11 +48,11 @@ def synthetic_dataset(
     """
     import shutil
 
-    from ..synth import write_dataset
+    from .dataset import write_dataset
 
     spec = None
     if not isinstance(preset, str):  # a SynthPreset: cached under its name, checked field by field
-        from ..synth.dataset import preset_spec
+        from .dataset import preset_spec
 
         spec = preset_spec(preset)
     label = preset if spec is None else spec["name"]
@@ -113,12 +116,12 @@ def cached_dataset_ok(
     djson = os.path.join(path, "dataset.json")
     if not os.path.isfile(djson):
         return False
-    from . import open_dataset
-    from .base import load_json
+    from ..io import open_dataset
+    from ..io.base import load_json
 
     try:
         info = load_json(djson)
-        from ..synth.dataset import DATASET_FORMAT
+        from .dataset import DATASET_FORMAT
 
         want = {"preset": preset, "frames": frames, "gop": gop, "seed": seed, "format": DATASET_FORMAT}
         if x264_preset is not None:
