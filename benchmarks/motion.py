@@ -248,19 +248,18 @@ def validate(cfg, rig, g0, part, m_true, motions, device, check_cpu: bool) -> di
     if anchored:
         return out
     # float32-refined vs float64 Kabsch on the same moments
-    v = up._v
-    nv = [min(int(up._counters.numpy()[1 + 5 * s]), v["count"].shape[1]) for s in range(up._S)]
-    R64 = v["R"].numpy().copy()
-    up._launch_kabsch(1, significance=cfg.significance, consensus=cfg.consensus, floor=up._floor, use_f32=1)
-    R32 = v["R"].numpy()
-    diff = max(float(np.abs(R64[s, : nv[s]] - R32[s, : nv[s]]).max()) if nv[s] else 0.0 for s in range(up._S))
+    S = len(up.scales_m)
+    R64 = [up.voxel_field(s).R for s in range(S)]
+    up.solve_voxels_again(svd="float32")
+    R32 = [up.voxel_field(s).R for s in range(S)]
+    diff = max(float(np.abs(R64[s] - R32[s]).max()) if len(R64[s]) else 0.0 for s in range(S))
     out["kabsch_f32_vs_f64_max_abs_R"] = diff
     if diff > 1e-8:
         raise SystemExit(f"validation: float32-refined Kabsch differs from float64 by {diff}")
     if check_cpu and wp.get_device(device).is_cuda:
         upc = MotionUpdater(cfg, rig, device="cpu")
         gc = g0.to("cpu")
-        depth = up._rasterizer.render(g0, up._depth_rig, mode="depth")
+        depth = up.render_depth(g0)
         upc.step_with_depth(gc, motions, depth.depth.numpy(), depth.alpha.numpy())
         close = np.all(np.abs(gc.means_numpy() - m1) < 1e-5, axis=1).mean()
         out["cpu_agreement_fraction"] = float(close)
@@ -290,7 +289,7 @@ def time_preset(name, cfg, rig, g0, motions, device, runs, warmup) -> dict:
                 stages.setdefault("lift." + k, []).append(v)
     up_total = MotionUpdater(cfg, rig, device=device, timing=False)
     total, total_nodepth = [], []
-    depth = up_total._depth_rig
+    depth = up_total.depth_rig
     from codgs_warp.rendering import Rasterizer
 
     if not anchored:  # the depth that step_with_depth is timed on (the anchored step renders none)
@@ -323,9 +322,7 @@ def time_preset(name, cfg, rig, g0, motions, device, runs, warmup) -> dict:
         for i in range(warmup + runs):
             wp.synchronize_device(dev)
             t0 = time.perf_counter()
-            up_total._launch_kabsch(
-                1, significance=cfg.significance, consensus=cfg.consensus, floor=up_total._floor, use_f32=use_f32
-            )
+            up_total.solve_voxels_again(svd="float32" if use_f32 else "float64")
             wp.synchronize_device(dev)
             if i >= warmup:
                 ts.append((time.perf_counter() - t0) * 1e3)

@@ -16,6 +16,7 @@ The tuples below are derived from the registry; use them rather than spelling st
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 __all__ = [
@@ -26,6 +27,7 @@ __all__ = [
     "END_TO_END_STAGES",
     "REQUIRED_STAGES",
     "P_FRAME_STAGES",
+    "StageTimer",
 ]
 
 
@@ -109,3 +111,24 @@ REQUIRED_STAGES: tuple[str, ...] = tuple(s.name for s in STAGE_REGISTRY if s.req
 
 P_FRAME_STAGES: tuple[str, ...] = tuple(s.name for s in STAGE_REGISTRY if s.end_to_end and s.p_frame)
 """The summed stages that can take time on a P-frame: the bench table's stage columns."""
+
+
+class StageTimer:
+    """Device-synchronised wall-clock times of consecutive stages, ms (``MotionUpdater.stage_ms``): each :meth:`mark`
+    closes the stage that began at the previous mark (or at construction). Disabled, it neither synchronises nor
+    records, so an untimed step makes no host wait."""
+
+    def __init__(self, device, enabled: bool):
+        self.device, self.enabled = device, bool(enabled)
+        self.ms: dict[str, float] = {}
+        self._t = time.perf_counter()
+
+    def mark(self, name: str) -> None:
+        """Close stage ``name``: its time since the previous mark, after the device finished its work."""
+        if self.enabled:
+            import warp as wp
+
+            wp.synchronize_device(self.device)
+            now = time.perf_counter()
+            self.ms[name] = (now - self._t) * 1e3
+            self._t = now

@@ -263,6 +263,12 @@ class StreamController:
         return self._motions
 
     @property
+    def rasterizer(self):
+        """The :class:`~codgs_warp.rendering.Rasterizer` of the test views (None before the first :meth:`stream` or
+        :meth:`prepare`); its ``near`` is the stream's near plane."""
+        return self._rasterizer
+
+    @property
     def updater(self):
         """The codec method's :class:`~codgs_warp.motion.MotionUpdater` (None before the first :meth:`stream`): its
         ``voxel_field()``, ``correspondences()`` and ``selected_scale()`` describe the last P-frame's update."""

@@ -1,28 +1,30 @@
 """One launcher per stage of the motion update: the host side of kernels/ (which holds kernels, funcs and structs
-and launches nothing), called in sequence by :class:`codgs_warp.motion.MotionUpdater`.
+and launches nothing), called in sequence by the update strategies (:mod:`codgs_warp.update_strategies`).
 
-Every launcher enqueues the kernels of one stage on device buffers that the updater owns and allocates
-(``MotionUpdater._ensure_capacity``); none allocates, reads back or synchronises, so a step stays capturable (see the
-:mod:`codgs_warp.motion` docstring). The stages and their kernels::
+Every launcher enqueues the kernels of one stage on device buffers that the strategy owns and allocates (the
+declared state of :mod:`codgs_warp.update_state`); none allocates, reads back or synchronises, so a step stays
+capturable (see the :mod:`codgs_warp.motion` docstring). The stages and their kernels::
 
-    lift              kernels/lift.py        MV samples -> correspondences (p_s, p_d, camera), Eq. 2-4
-    chain_origins     kernels/anchor.py      anchored: the blocks' vectors painted, the origin maps chained
-    lift_anchored     kernels/anchor.py      anchored: MV samples lifted at the keyframe
-    build_voxels      kernels/voxel_hash.py  per scale: hash insert + float64 moments (Eq. 6 inputs)
-    fit_voxels        kernels/kabsch.py      per voxel: the fit (:func:`solve_voxels`), validity, refinement and eta
-    passes
-    select_and_apply  kernels/update.py      per Gaussian: scale rule (Eq. 11) and the rigid update (Eq. 12)
-    refine_photometric kernels/photo.py     beyond the paper: per voxel, Gauss-Newton on the decoded train pictures
-    guard_photometric  kernels/photo.py     the refined, codec and keyframe poses compared; the choice applied
+    lift               kernels/lift.py        MV samples -> correspondences (p_s, p_d, camera), Eq. 2-4
+    chain_origins      kernels/anchor.py      anchored: the blocks' vectors painted, the origin maps chained
+    lift_anchored      kernels/anchor.py      anchored: MV samples lifted at the keyframe
+    build_voxels       kernels/voxel_hash.py  per scale: hash insert + float64 moments (Eq. 6 inputs)
+    fit_voxels         kernels/kabsch.py      per voxel: the fit (:func:`solve_voxels`), validity, refinement, eta
+    select_and_apply   kernels/update.py      per Gaussian: scale rule (Eq. 11) and the rigid update (Eq. 12)
+    vote_gaussians     kernels/attribution.py anchored: per-Gaussian static votes and states
+    score_gaussians    kernels/attribution.py anchored, rule "own": each scale scored by the Gaussian's own samples
+    correct_gaussians  kernels/attribution.py anchored: per-Gaussian corrections towards their own observations
+    refine_photometric kernels/photo.py       beyond the paper: per voxel, Gauss-Newton on the decoded train pictures
+    guard_photometric  kernels/photo.py       the refined, codec and keyframe poses compared; the choice applied
 
 The arrays that always travel together are bundled. Host-side named tuples: :class:`MotionVectors`,
 :class:`RigArrays`, :class:`Correspondences`, :class:`VoxelGrid`. Device structs (``@wp.struct`` of
 kernels/voxel_hash.py, built once per allocation): ``VoxelHash`` (keys, voxel ids, probe limit; :func:`voxel_hash`)
-and ``VoxelMoments`` (:func:`voxel_moments`). ``voxels`` is the updater's dict of per-voxel arrays (``center``,
-``count``, ``mask``, ``sum_a``, ``sum_b``, ``sum_ab``, ``sum_sq``, ``R``, ``t``, ``rho``, ``valid``, ``ncams``,
-``inliers``, ``votes``, ``weight``, ``ray``; each [S, V], ``ray`` [S, V, 43]) with ``moments``, the ``VoxelMoments``
-over the same arrays. Counters are the int32 array read at ``counters[base + 5 s + k]`` (kernels/voxel_hash.py);
-every launcher here takes ``base`` explicitly.
+and ``VoxelMoments`` (:func:`voxel_moments`). ``voxels`` is a :class:`~codgs_warp.update_state.VoxelBuffers` (its
+fields [S, V] each, ``ray`` [S, V, 43], and ``moments``, the ``VoxelMoments`` over the same arrays); ``key`` a
+:class:`~codgs_warp.update_state.KeyframeMaps`; ``gauss`` a :class:`~codgs_warp.update_state.GaussianBuffers`.
+Counters are the int32 array read at ``counters[base + 5 s + k]`` (kernels/voxel_hash.py); every launcher here takes
+``base`` explicitly.
 """
 
 from __future__ import annotations
@@ -48,6 +50,9 @@ __all__ = [
     "solve_voxels",
     "fit_voxels",
     "select_and_apply",
+    "vote_gaussians",
+    "score_gaussians",
+    "correct_gaussians",
     "prepare_photometric",
     "refine_photometric",
     "tentative_photometric",
@@ -106,15 +111,15 @@ def voxel_hash(keys, vid, max_probes: int):
     return table
 
 
-def voxel_moments(voxels: dict):
+def voxel_moments(voxels):
     """The ``@wp.struct`` ``VoxelMoments`` (kernels/voxel_hash.py) over the moment arrays of ``voxels`` (count, mask,
     sum_a, sum_b, sum_ab, sum_sq, ray, votes; the same arrays, not copies): what the hash insert clears, the moment
     pass accumulates and the fit reads. Build it once per allocation (a struct is a host object each launch copies)."""
     from .kernels import voxel_hash as k_hash
 
     m = k_hash.VoxelMoments()
-    for name in ("count", "mask", "sum_a", "sum_b", "sum_ab", "sum_sq", "ray", "votes"):
-        setattr(m, name, voxels[name])
+    for name in type(voxels).MOMENT_FIELDS:
+        setattr(m, name, getattr(voxels, name))
     return m
 
 
@@ -162,51 +167,51 @@ def lift(
     )
 
 
-def chain_origins(mv: MotionVectors, num_blocks, key: dict, *, mv_smoothing: int, device) -> None:
+def chain_origins(mv: MotionVectors, num_blocks, key, *, mv_smoothing: int, device) -> None:
     """Stage ``lift``, anchored update, first half: paint each block's vector onto its pixels, optionally smooth the
     painted field (``mv_smoothing`` pixels, 0 = off), and chain the origin maps O_t(u) = O_{t-1}(u + mv(u))
     (kernels/anchor.py).
 
     ``key``: the updater's keyframe maps, [C, H, W] each at full resolution: ``origin`` and ``origin_next`` (vec2
-    keyframe pixels; swapped here, so ``key["origin"]`` is O_t afterwards), ``pixel_mv`` (vec2), ``covered`` (int32,
+    keyframe pixels; swapped here, so ``key.origin`` is O_t afterwards), ``pixel_mv`` (vec2), ``covered`` (int32,
     zeroed here) and, with smoothing, ``smooth_mv`` (vec2, allocated by the caller).
     """
     from .kernels import anchor as k_anchor
 
-    C, H, W = key["origin"].shape
-    key["covered"].zero_()
+    C, H, W = key.origin.shape
+    key.covered.zero_()
     wp.launch(
         k_anchor.fill_block_motion,
         dim=mv.dst.shape[0],
         inputs=[mv.dst, mv.src, mv.size, mv.cam, num_blocks],
-        outputs=[key["pixel_mv"], key["covered"]],
+        outputs=[key.pixel_mv, key.covered],
         device=device,
     )
-    field = key["pixel_mv"]
+    field = key.pixel_mv
     if mv_smoothing:
         wp.launch(
             k_anchor.smooth_block_motion,
             dim=(C, H, W),
-            inputs=[key["pixel_mv"], key["covered"], int(mv_smoothing), 1.0],
-            outputs=[key["smooth_mv"]],
+            inputs=[key.pixel_mv, key.covered, int(mv_smoothing), 1.0],
+            outputs=[key.smooth_mv],
             device=device,
         )
-        field = key["smooth_mv"]
+        field = key.smooth_mv
     wp.launch(
         k_anchor.chain_origin_map,
         dim=(C, H, W),
-        inputs=[key["origin"], field, key["covered"]],
-        outputs=[key["origin_next"]],
+        inputs=[key.origin, field, key.covered],
+        outputs=[key.origin_next],
         device=device,
     )
-    key["origin"], key["origin_next"] = key["origin_next"], key["origin"]
+    key.swap_origins()
 
 
 def lift_anchored(
     mv: MotionVectors,
     num_blocks,
     samples_per_axis: int,
-    key: dict,
+    key,
     rig: RigArrays,
     gaussians,
     *,
@@ -233,7 +238,7 @@ def lift_anchored(
     from .kernels import anchor as k_anchor
 
     W, H = image_size
-    kd = key["depth"]
+    kd = key.depth
     wp.launch(
         k_anchor.lift_anchored_samples,
         dim=mv.dst.shape[0],
@@ -241,15 +246,15 @@ def lift_anchored(
             *mv,
             num_blocks,
             samples_per_axis,
-            key["origin"],
+            key.origin,
             kd,
-            key["alpha"],
-            key["id"],
+            key.alpha,
+            key.id,
             wp.vec2d(kd.shape[2] / W, kd.shape[1] / H),
             float(alpha_threshold),
             *rig,
-            key["means"],
-            key["quats"],
+            key.means,
+            key.quats,
             gaussians.means,
             gaussians.quats,
             float(tau_mot),
@@ -266,7 +271,7 @@ def build_voxels(
     table,
     slot,
     vid,
-    voxels: dict,
+    voxels,
     *,
     cam_c,
     use_ray: int,
@@ -288,7 +293,7 @@ def build_voxels(
         k_hash.insert_voxel_keys,
         dim=(S, P),
         inputs=[index_points, corr.valid, corr.num, grid.origin, grid.size, base],
-        outputs=[table, slot, v["center"], v["moments"], use_ray, counters],
+        outputs=[table, slot, v.center, v.moments, use_ray, counters],
         device=device,
     )
     accumulate_moments(
@@ -310,7 +315,7 @@ def accumulate_moments(
     corr: Correspondences,
     slot,
     table_vid,
-    voxels: dict,
+    voxels,
     *,
     cam_c,
     use_ray: int,
@@ -337,20 +342,20 @@ def accumulate_moments(
             corr.num,
             slot,
             table_vid,
-            v["center"],
+            v.center,
             base,
             cam_c,
             use_ray,
             float(ray_eps),
             corr.static,
         ],
-        outputs=[vid, v["moments"], counters],
+        outputs=[vid, v.moments, counters],
         device=device,
     )
 
 
 def solve_voxels(
-    voxels: dict,
+    voxels,
     counters,
     base: int,
     floor,
@@ -374,11 +379,11 @@ def solve_voxels(
     p = significance if significance is not None else 1e-3  # the thresholds are unread without the test
     wp.launch(
         k_kabsch.solve_voxel_kabsch,
-        dim=v["count"].shape,
+        dim=v.count.shape,
         inputs=[
             counters,
             base,
-            v["moments"],
+            v.moments,
             floor,
             int(consensus),
             1 if significance is not None else 0,
@@ -389,7 +394,7 @@ def solve_voxels(
             1 if use_ray else 0,
             float(static_vote),
         ],
-        outputs=[v["R"], v["t"], v["rho"], v["valid"], v["ncams"], v["inliers"]],
+        outputs=[v.R, v.t, v.rho, v.valid, v.ncams, v.inliers],
         device=device,
     )
 
@@ -398,7 +403,7 @@ def fit_voxels(
     cfg,
     corr: Correspondences,
     vid,
-    voxels: dict,
+    voxels,
     *,
     floor,
     frame_params,
@@ -417,7 +422,7 @@ def fit_voxels(
 
     v = voxels
     S, P = vid.shape
-    SV = v["count"].shape
+    SV = v.count.shape
     use_ray = 1 if cfg.fit == "ray" else 0
     solve_voxels(
         v,
@@ -437,7 +442,7 @@ def fit_voxels(
             k_hash.zero_voxel_refinement,
             dim=SV,
             inputs=[counters, base],
-            outputs=[v["ray"], v["weight"]],
+            outputs=[v.ray, v.weight],
             device=device,
         )
         wp.launch(
@@ -449,23 +454,23 @@ def fit_voxels(
                 corr.cam,
                 corr.num,
                 vid,
-                v["center"],
-                v["valid"],
-                v["R"],
-                v["t"],
-                v["rho"],
+                v.center,
+                v.valid,
+                v.R,
+                v.t,
+                v.rho,
                 cam_c,
                 float(cfg.ray_epsilon),
                 float(cfg.robust_k or 0.0),
             ],
-            outputs=[v["ray"], v["weight"]],
+            outputs=[v.ray, v.weight],
             device=device,
         )
         wp.launch(
             k_kabsch.refine_voxel_ray,
             dim=SV,
-            inputs=[counters, base, v["count"], v["valid"], v["ray"], v["weight"]],
-            outputs=[v["R"], v["t"], v["rho"]],
+            inputs=[counters, base, v.count, v.valid, v.ray, v.weight],
+            outputs=[v.R, v.t, v.rho],
             device=device,
         )
     wp.launch(
@@ -476,16 +481,16 @@ def fit_voxels(
             corr.pd,
             corr.num,
             vid,
-            v["center"],
-            v["R"],
-            v["t"],
+            v.center,
+            v.R,
+            v.t,
             float(tau_in),
             corr.cam,
             cam_c,
             use_ray,
             float(cfg.ray_epsilon),
         ],
-        outputs=[v["inliers"]],
+        outputs=[v.inliers],
         device=device,
     )
 
@@ -494,7 +499,7 @@ def select_and_apply(
     gaussians,
     grid: VoxelGrid,
     table,
-    voxels: dict,
+    voxels,
     *,
     rule: str,
     hold,
@@ -526,13 +531,13 @@ def select_and_apply(
             grid.origin,
             grid.size,
             table,
-            v["center"],
-            v["R"],
-            v["t"],
-            v["rho"],
-            v["valid"],
-            v["count"],
-            v["inliers"],
+            v.center,
+            v.R,
+            v.t,
+            v.rho,
+            v.valid,
+            v.count,
+            v.inliers,
             RULES[rule],
             base,
             counters,
@@ -541,6 +546,107 @@ def select_and_apply(
             *key_pose,
         ],
         outputs=[selected, moved],
+        device=device,
+    )
+
+
+def vote_gaussians(
+    corr: Correspondences, gid, home, gauss, *, static_vote: float, moving_frames: int, count: int, device
+) -> None:
+    """Stage ``lift``, anchored update, last: per-Gaussian static votes (kernels/attribution.py). Each kept
+    correspondence counts for its owning Gaussian (``gid`` [P]), as still when its block showed no motion and as home
+    when its origin is its own pixel (``home`` [P]); Gaussians whose observations are mostly still are held this frame,
+    those observed moving for ``moving_frames`` frames take no static voxel. Writes ``gauss.obs``, ``still``, ``home``
+    (zeroed here), ``moving_run`` and ``hold`` ([N], N = ``count``)."""
+    from .kernels import attribution as k_attr
+
+    gauss.obs.zero_()
+    gauss.still.zero_()
+    gauss.home.zero_()
+    wp.launch(
+        k_attr.count_gaussian_votes,
+        dim=corr.ps.shape[0],
+        inputs=[gid, corr.valid, corr.static, home, corr.num],
+        outputs=[gauss.obs, gauss.still, gauss.home],
+        device=device,
+    )
+    wp.launch(
+        k_attr.classify_gaussians,
+        dim=count,
+        inputs=[gauss.obs, gauss.still, gauss.home, float(static_vote), int(moving_frames)],
+        outputs=[gauss.moving_run, gauss.hold],
+        device=device,
+    )
+
+
+def score_gaussians(corr: Correspondences, gid, vid, voxels, gauss, *, cam_c, ray_eps: float, device) -> tuple:
+    """Stage ``update``, first (rule "own"): each scale scored by the residual of the Gaussian's own observations
+    under that scale's fit (kernels/attribution.py). ``gid`` [P] owning Gaussians, ``vid`` [S, P] voxel ids. Writes and
+    returns (``gauss.score`` float64 [N, S], ``gauss.score_count`` int32 [N, S]), zeroed here."""
+    from .kernels import attribution as k_attr
+
+    v = voxels
+    gauss.score.zero_()
+    gauss.score_count.zero_()
+    wp.launch(
+        k_attr.score_gaussian_scales,
+        dim=vid.shape,
+        inputs=[corr.ps, corr.pd, corr.cam, gid, corr.num, vid, v.center, v.R, v.t, v.valid, cam_c, float(ray_eps)],
+        outputs=[gauss.score, gauss.score_count],
+        device=device,
+    )
+    return gauss.score, gauss.score_count
+
+
+def correct_gaussians(
+    corr: Correspondences,
+    gid,
+    pk,
+    key,
+    gaussians,
+    gauss,
+    *,
+    cam_c,
+    ray_eps: float,
+    prior: float,
+    tau_mot: float,
+    device,
+) -> None:
+    """Stage ``update``, last (anchored, ``gaussian_prior``): each moved Gaussian follows what its own anchored
+    observations still show (``pk`` [P] keyframe surface points, ``gid`` [P] owners, ``key`` the keyframe pose), shrunk
+    to its voxel's motion by ``prior`` observations' worth and clipped to ``tau_mot`` metres (kernels/attribution.py).
+    Moves ``gaussians.means`` in place; ``gauss.corr_A``, ``corr_b``, ``corr_n`` zeroed and written here."""
+    from .kernels import attribution as k_attr
+
+    gauss.corr_A.zero_()
+    gauss.corr_b.zero_()
+    gauss.corr_n.zero_()
+    wp.launch(
+        k_attr.accumulate_gaussian_residuals,
+        dim=corr.ps.shape[0],
+        inputs=[
+            pk,
+            corr.pd,
+            corr.cam,
+            gid,
+            corr.valid,
+            corr.num,
+            key.means,
+            key.quats,
+            gaussians.means,
+            gaussians.quats,
+            gauss.moved,
+            cam_c,
+            float(ray_eps),
+        ],
+        outputs=[gauss.corr_A, gauss.corr_b],
+        device=device,
+    )
+    wp.launch(
+        k_attr.apply_gaussian_corrections,
+        dim=gaussians.count,
+        inputs=[gauss.corr_A, gauss.corr_b, gauss.moved, float(prior), float(tau_mot)],
+        outputs=[gaussians.means, gauss.corr_n],
         device=device,
     )
 

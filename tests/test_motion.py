@@ -398,19 +398,9 @@ def test_select_and_apply_matches_reference(device, rng, rule):
 
 def _drive_correspondences(up, g, ps, pd):
     """Run the voxel -> Kabsch -> update stages of ``up`` on hand-made correspondences (cameras 0 and 1 alternate),
-    written into the buffers the lift fills; for motions that no constant-depth lift produces."""
-    n = len(ps)
-    if up.length_scale is None:
-        up.set_keyframe(g)
-    up._ensure_capacity(1, n)
-    up._num_samples = n
-    P = up._corr_cap
-    up._num_corr.assign(np.array([n], np.int32))
-    up._corr_ps.assign(np.pad(np.asarray(ps, np.float64), ((0, P - n), (0, 0))))
-    up._corr_pd.assign(np.pad(np.asarray(pd, np.float64), ((0, P - n), (0, 0))))
-    up._corr_cam.assign(np.pad(np.arange(n, dtype=np.int32) % 2, (0, P - n)))
-    up._corr_valid.assign(np.pad(np.ones(n, np.int32), (0, P - n)))
-    return up._run_from_correspondences(g)
+    written into the buffers the lift fills (``step_from_correspondences``, voxels keyed by p_d); for motions that no
+    constant-depth lift produces."""
+    return up.step_from_correspondences(g, ps, pd, np.arange(len(ps)) % 2, index_by="pd")
 
 
 def _two_camera_rig():
@@ -759,7 +749,7 @@ def test_near_plane_is_a_read_only_property(device):
     up = MotionUpdater(UpdateConfig(), make_rig(2), device=device)
     assert up.near == DEFAULT_NEAR
     up.set_near(0.25)
-    assert up.near == 0.25 and up._depth_rasterizer().near == 0.25
+    assert up.near == 0.25 and up.depth_rasterizer().near == 0.25
     with pytest.raises(ValueError, match="near"):
         up.set_near(-1.0)
     with pytest.raises(AttributeError):

@@ -144,7 +144,7 @@ def test_near_plane_is_settable_and_reaches_the_update(tiny_dataset):
     # pins "settable": a fixed near plane is used by the test render and by the update's depth render
     ctl = StreamController(tiny_dataset, "light", device="cpu", near=0.25, evaluate=False)
     next(ctl.stream(1))
-    assert ctl.near_m == 0.25 and ctl._rasterizer.near == 0.25 and ctl._updater.near == 0.25
+    assert ctl.near_m == 0.25 and ctl.rasterizer.near == 0.25 and ctl.updater.near == 0.25
     with pytest.raises(ValueError, match="near"):
         StreamController(tiny_dataset, "light", device="cpu", near=-1.0)
 

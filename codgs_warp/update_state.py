@@ -1,0 +1,410 @@
+"""The declared device state of the motion update: one class per group of buffers, each field with its dtype, shape
+and unit, allocated by one ``allocate`` and resized by one ``grow`` (as warp's ``Model`` / ``State``).
+
+The groups, by what indexes them::
+
+    KeyframeScales   per scale S    what a keyframe fixes: length scale L, voxel sizes, floor, grid origins
+    StepCounters     per scale S    the int32 counters every stage adds to, and this frame's block / sample counts
+    BlockBuffers     per block B    this frame's codec blocks on the device (and their host staging)
+    SampleBuffers    per sample P   the lift's correspondences, their voxel slots and the voxel hash table
+    VoxelBuffers     per voxel      [S, V] moments and fit of every occupied voxel of every scale
+    GaussianBuffers  per Gaussian N the scale each Gaussian took, the per-Gaussian votes, scores and corrections
+    KeyframeMaps     per pixel      the anchored update's keyframe depth / owner maps and origin maps, and the
+                                    keyframe pose of every Gaussian
+
+The update strategies (:mod:`codgs_warp.update_strategies`) own one of each and hand their arrays to the stage
+launchers (:mod:`codgs_warp.update_stages`); nothing here launches a kernel but the clearing of a buffer, and no
+buffer is created on first use: a group that a configuration does not use holds [1] placeholders, which the kernels
+are told not to read.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import warp as wp
+
+from .update_stages import Correspondences, MotionVectors, VoxelGrid, voxel_hash, voxel_moments
+
+__all__ = [
+    "KeyframeScales",
+    "StepCounters",
+    "BlockBuffers",
+    "SampleBuffers",
+    "VoxelBuffers",
+    "GaussianBuffers",
+    "KeyframeMaps",
+    "next_pow2",
+]
+
+
+def next_pow2(n: int) -> int:
+    """The smallest power of two >= ``n`` (1 for n <= 1): buffer capacities grow by doubling."""
+    return 1 << max(0, int(n - 1).bit_length())
+
+
+class KeyframeScales:
+    """What one keyframe fixes for the GOP (host values and their device copies).
+
+    Attributes:
+        length_scale: L, metres (:func:`~codgs_warp.config.scene_length_scale` of the keyframe means).
+        reference: float64 [3] the keyframe's median mean, metres, world (the grids are placed by it).
+        scales_m: voxel sizes, metres, descending ([S]).
+        tau_mot_m, tau_in_m: the motion gate and the inlier radius, metres.
+        floor: the observation floor per scale, correspondences ([S]).
+        grid: :class:`~codgs_warp.update_stages.VoxelGrid` (origin vec3d [S] metres, size float64 [S] metres).
+        floor_array: float64 [S] ``floor`` on the device.
+    """
+
+    def __init__(self, *, length_scale, reference, scales_m, tau_mot_m, tau_in_m, floor, device):
+        self.length_scale = float(length_scale)
+        self.reference = reference
+        self.scales_m = scales_m
+        self.tau_mot_m = tau_mot_m
+        self.tau_in_m = tau_in_m
+        self.floor = floor
+        # every scale's grid is placed by the keyframe's reference point (the coarsest voxel centred on it; finer
+        # dyadic scales nest inside), not at multiples of the voxel size from the world origin: moving the whole
+        # scene moves the cell borders with it, so the update does not depend on where the world's origin is (the
+        # same voxels, the same fits), and positions relative to a voxel stay small numbers far from the origin
+        origins = np.stack([reference - 0.5 * max(scales_m) for _ in scales_m])
+        self.grid = VoxelGrid(
+            wp.array(origins, dtype=wp.vec3d, device=device),
+            wp.array(np.asarray(scales_m, np.float64), dtype=wp.float64, device=device),
+        )
+        self.floor_array = wp.array(np.asarray(floor, np.float64), dtype=wp.float64, device=device)
+
+    @property
+    def num_scales(self) -> int:
+        """S, the number of voxel scales."""
+        return len(self.scales_m)
+
+
+class StepCounters:
+    """The counters of one step and this frame's sizes.
+
+    Attributes:
+        counters: int32 [1 + 5 S]: [0] correspondences kept, then per scale s at 1 + 5 s + k: occupied voxels (k = 0),
+            valid (1), Gaussians moved (2), failed inserts (3), moving voxels (4) (kernels/voxel_hash.py).
+        frame: int32 [2] (blocks, MV samples) of this frame; ``num_blocks`` and ``num_samples`` are its [1] views.
+        params: float64 [1] MV samples per independent observation (the significance test's scale; 1 until a frame
+            of codec blocks sets it).
+        frame_host, params_host: their host staging (pinned on CUDA; the device arrays themselves on the CPU).
+    """
+
+    def __init__(self, device):
+        self.device = device
+        self.counters = None
+        self.frame = wp.zeros(2, dtype=wp.int32, device=device)
+        self.num_blocks = self.frame[0:1]
+        self.num_samples = self.frame[1:2]
+        self.params = wp.ones(1, dtype=wp.float64, device=device)
+        cuda = device.is_cuda
+        self.frame_host = wp.zeros(2, dtype=wp.int32, device="cpu", pinned=True) if cuda else self.frame
+        self.params_host = wp.zeros(1, dtype=wp.float64, device="cpu", pinned=True) if cuda else self.params
+
+    def allocate(self, num_scales: int) -> None:
+        """The counters of ``num_scales`` scales (zeros)."""
+        self.counters = wp.zeros(1 + 5 * num_scales, dtype=wp.int32, device=self.device)
+
+    def upload(self, blocks: int, samples: int, samples_per_obs: float) -> None:
+        """This frame's sizes to the device (asynchronously on CUDA)."""
+        self.frame_host.numpy()[:] = (blocks, samples)
+        self.params_host.numpy()[0] = samples_per_obs
+        if self.device.is_cuda:
+            wp.copy(self.frame, self.frame_host)
+            wp.copy(self.params, self.params_host)
+
+
+class BlockBuffers:
+    """This frame's codec blocks on the device, [B] each (B = :attr:`capacity`, a power of two >= 256; the frame's
+    count in ``StepCounters.num_blocks``).
+
+    Attributes:
+        dst: vec2 [B] block centre in frame t, pixels.
+        src: vec2 [B] block centre in frame t-1, pixels.
+        size: vec2i [B] block (w, h), pixels.
+        cam: int32 [B] camera index (rig order).
+        offset: int32 [B] the block's first correspondence slot.
+        motions: the five as a :class:`~codgs_warp.update_stages.MotionVectors`.
+        host: their host staging, same order (pinned on CUDA, so the per-frame copies are asynchronous; on the CPU
+            device the device arrays themselves, written directly).
+    """
+
+    def __init__(self, device):
+        self.device = device
+        self.capacity = 0
+        self.motions: MotionVectors | None = None
+        self.host: tuple | None = None
+
+    def allocate(self, capacity: int) -> None:
+        """Buffers for ``capacity`` blocks (zeros)."""
+        d, B = self.device, int(capacity)
+        self.capacity = B
+        self.dst = wp.zeros(B, dtype=wp.vec2, device=d)
+        self.src = wp.zeros(B, dtype=wp.vec2, device=d)
+        self.size = wp.zeros(B, dtype=wp.vec2i, device=d)
+        self.cam = wp.zeros(B, dtype=wp.int32, device=d)
+        self.offset = wp.zeros(B, dtype=wp.int32, device=d)
+        self.motions = MotionVectors(self.dst, self.src, self.size, self.cam, self.offset)
+        cuda = d.is_cuda
+        self.host = tuple(wp.empty(B, dtype=a.dtype, device="cpu", pinned=True) if cuda else a for a in self.motions)
+
+    def grow(self, blocks: int) -> None:
+        """Reallocate (to the next power of two, at least 256) when a frame brings more than :attr:`capacity`."""
+        if blocks > self.capacity or self.motions is None:
+            self.allocate(next_pow2(max(blocks, 256)))
+
+    def upload(self, columns) -> None:
+        """Write this frame's ``columns`` (dst, src, size, cam, offset numpy arrays of B rows) and copy them to the
+        device on CUDA."""
+        B = columns[0].shape[0]
+        if not B:
+            return
+        cuda = self.device.is_cuda
+        for host, dev, val in zip(self.host, self.motions, columns):
+            host.numpy().reshape(host.shape[0], -1)[:B] = val.reshape(B, -1)
+            if cuda:
+                wp.copy(dev, host, count=B)
+
+
+class VoxelBuffers:
+    """The per-voxel arrays of every scale, [S, V] each (V the voxel capacity): the moments the correspondences add
+    up to and the fit of every occupied voxel.
+
+    Attributes:
+        center: vec3d voxel centre, metres, world.
+        count: int32 correspondences.
+        mask: int64 camera bitmask (bit c = camera c of the rig).
+        sum_a, sum_b: vec3d sums of a = p_s - centre and b = p_d - centre, metres.
+        sum_ab: mat33d sum of a b^T, m^2.
+        sum_sq: vec2d (sum |a|^2, sum |b|^2), m^2.
+        votes: int32 static votes (correspondences without image motion).
+        ray: float64 [S, V, 43] ray-fit normal equations (``fit="ray"``; [S, 1, 43] otherwise).
+        weight: float64 Huber weights of the refinement passes (``refine_passes`` > 0; [S, 1] otherwise).
+        R: mat33d rotation (identity for invalid, static or fewer-than-3 voxels).
+        t: vec3d translation relative to the centre, metres (p_d - c = R (p_s - c) + t).
+        rho: float64 RMS fit residual, metres.
+        valid: int32 0 invalid, 1 valid and static, 2 valid and moving.
+        ncams: int32 distinct cameras.
+        inliers: int32 correspondences within tau_in of the fit (eta = inliers / count).
+        moments: the ``VoxelMoments`` ``@wp.struct`` over the moment arrays (built once per allocation).
+    """
+
+    MOMENT_FIELDS = ("count", "mask", "sum_a", "sum_b", "sum_ab", "sum_sq", "ray", "votes")
+    """The arrays the ``VoxelMoments`` struct holds (kernels/voxel_hash.py)."""
+
+    def __init__(self, device, *, ray: bool, refine: bool):
+        self.device, self.ray_fit, self.refine = device, bool(ray), bool(refine)
+        self.shape = (0, 0)
+
+    def allocate(self, num_scales: int, capacity: int) -> None:
+        """Zeroed arrays for ``num_scales`` x ``capacity`` voxels."""
+        from .kernels import voxel_hash as k_hash
+
+        d, S, V = self.device, int(num_scales), int(capacity)
+        self.shape = (S, V)
+        self.center = wp.zeros((S, V), dtype=wp.vec3d, device=d)
+        self.count = wp.zeros((S, V), dtype=wp.int32, device=d)
+        self.mask = wp.zeros((S, V), dtype=wp.int64, device=d)
+        self.sum_a = wp.zeros((S, V), dtype=wp.vec3d, device=d)
+        self.sum_b = wp.zeros((S, V), dtype=wp.vec3d, device=d)
+        self.sum_ab = wp.zeros((S, V), dtype=wp.mat33d, device=d)
+        self.sum_sq = wp.zeros((S, V), dtype=wp.vec2d, device=d)
+        self.R = wp.zeros((S, V), dtype=wp.mat33d, device=d)
+        self.t = wp.zeros((S, V), dtype=wp.vec3d, device=d)
+        self.rho = wp.zeros((S, V), dtype=wp.float64, device=d)
+        self.valid = wp.zeros((S, V), dtype=wp.int32, device=d)
+        self.ncams = wp.zeros((S, V), dtype=wp.int32, device=d)
+        self.inliers = wp.zeros((S, V), dtype=wp.int32, device=d)
+        self.votes = wp.zeros((S, V), dtype=wp.int32, device=d)
+        self.weight = wp.zeros((S, V if self.refine else 1), dtype=wp.float64, device=d)
+        self.ray = wp.zeros((S, V if self.ray_fit else 1, k_hash.RAY_MOMENTS), dtype=wp.float64, device=d)
+        self.moments = voxel_moments(self)
+
+    @property
+    def capacity(self) -> int:
+        """V, the voxels each scale can hold."""
+        return self.shape[1]
+
+
+class SampleBuffers:
+    """The correspondences of one frame, [P] each (P = :attr:`capacity`, a power of two >= 1024; the frame's count in
+    ``StepCounters.num_samples``), the voxel each falls in per scale, and the voxel hash table.
+
+    Attributes:
+        ps, pd: vec3d p_s (where the surface point was) and p_d (where it is), metres, world.
+        cam: int32 camera index.
+        valid: int32 1 = kept (the background and tau_mot tests).
+        static: int32 1 = the block's vector is exactly zero (static vote).
+        owner: vec3d current mean of the owning Gaussian, metres (anchored; [1] otherwise).
+        gid: int32 owning Gaussian, -1 none (anchored; [1] otherwise).
+        home: int32 1 = no image motion since the keyframe (anchored; [1] otherwise).
+        pk: vec3d keyframe surface point, metres (anchored; [1] otherwise).
+        slot, vid: int32 [S, P] the hash slot and the voxel id of each correspondence per scale (-1: none).
+        table_keys: int64 [S, T] packed cell keys (-1 free), T = next power of two >= 2 P (load <= 0.5).
+        table_vid: int32 [S, T] compact voxel id of each slot.
+        corr: the first five and the sample count as a :class:`~codgs_warp.update_stages.Correspondences`.
+        table: the ``VoxelHash`` ``@wp.struct`` over the table (kernels/voxel_hash.py).
+        voxels: the :class:`VoxelBuffers` of this capacity, V = min(P, ``max_voxels``).
+    """
+
+    def __init__(self, device, *, anchored: bool, max_voxels: int, max_probes: int, ray: bool, refine: bool):
+        self.device, self.anchored = device, bool(anchored)
+        self.max_voxels, self.max_probes = int(max_voxels), int(max_probes)
+        self.ray, self.refine = bool(ray), bool(refine)
+        self.capacity = 0
+        self.corr: Correspondences | None = None
+        self.voxels: VoxelBuffers | None = None
+
+    def allocate(self, capacity: int, num_scales: int, num_samples) -> None:
+        """Zeroed buffers for ``capacity`` correspondences and ``num_scales`` scales; ``num_samples`` is the int32 [1]
+        count the lift fills them to (``StepCounters.num_samples``)."""
+        d, P, S = self.device, int(capacity), int(num_scales)
+        self.capacity = P
+        T = next_pow2(2 * P)  # load <= 0.5 even if every correspondence had its own voxel
+        A = P if self.anchored else 1
+        self.ps = wp.zeros(P, dtype=wp.vec3d, device=d)
+        self.pd = wp.zeros(P, dtype=wp.vec3d, device=d)
+        self.cam = wp.zeros(P, dtype=wp.int32, device=d)
+        self.valid = wp.zeros(P, dtype=wp.int32, device=d)
+        self.static = wp.zeros(P, dtype=wp.int32, device=d)
+        self.owner = wp.zeros(A, dtype=wp.vec3d, device=d)
+        self.gid = wp.full(A, -1, dtype=wp.int32, device=d)
+        self.home = wp.zeros(A, dtype=wp.int32, device=d)
+        self.pk = wp.zeros(A, dtype=wp.vec3d, device=d)
+        self.slot = wp.zeros((S, P), dtype=wp.int32, device=d)
+        self.vid = wp.zeros((S, P), dtype=wp.int32, device=d)
+        self.table_keys = wp.full((S, T), -1, dtype=wp.int64, device=d)
+        self.table_vid = wp.zeros((S, T), dtype=wp.int32, device=d)
+        self.corr = Correspondences(self.ps, self.pd, self.cam, self.valid, self.static, num_samples)
+        self.table = voxel_hash(self.table_keys, self.table_vid, self.max_probes)
+        self.voxels = VoxelBuffers(d, ray=self.ray, refine=self.refine)
+        self.voxels.allocate(S, min(P, self.max_voxels))
+
+    def grow(self, samples: int, num_scales: int, num_samples) -> None:
+        """Reallocate (to the next power of two, at least 1024) when a frame brings more than :attr:`capacity`
+        correspondences (a capacity of 0, after a change of scales, reallocates at the next frame with samples)."""
+        if samples > self.capacity or self.corr is None:
+            self.allocate(next_pow2(max(samples, 1024)), num_scales, num_samples)
+
+    def invalidate(self) -> None:
+        """Force a reallocation by the next :meth:`grow` that brings samples (the number of scales changed)."""
+        self.capacity = 0
+
+    def points(self, key: str):
+        """The [P] vec3d points that pick the voxels: ``"pd"`` (the paper), ``"ps"`` or ``"owner"`` (anchored)."""
+        return {"pd": self.pd, "ps": self.ps, "owner": self.owner}[key]
+
+
+class GaussianBuffers:
+    """Per-Gaussian state of the update, [N] each (N = :attr:`count`): which scale moved each Gaussian and, for the
+    anchored update, the per-Gaussian votes, scale scores and corrections (kernels/attribution.py).
+
+    Attributes:
+        selected: int32 scale index taken in the last step, -1 none.
+        moved: int32 1 where a moving voxel moved the Gaussian.
+        obs, still, home: int32 this frame's observations, those showing no motion, those at their keyframe pixel
+            (votes; zeroed per frame).
+        hold: int32 the vote state: 0 unseen, 1 still, 2 moving, 3 home (kernels/update.py).
+        moving_run: int32 consecutive frames observed moving (hysteresis of ``moving_frames``; zeroed per keyframe).
+        score: float64 [N, S] own-observation residual per scale (rule "own"), m^2.
+        score_count: int32 [N, S] observations scored.
+        corr_A: mat33d, corr_b: vec3d the normal equations of each Gaussian's correction (``gaussian_prior``).
+        corr_n: int32 [1] Gaussians corrected.
+        no_hold, no_score, no_pose: the [1] placeholders a kernel gets for a group it is told not to read.
+        vote_count: the N of the last votes computed (None: none yet): the votes are used only for that many.
+
+    ``votes``, ``scores`` and ``corrections`` say which groups the configuration uses; the others hold nothing.
+    """
+
+    def __init__(self, device, *, votes: bool, scores: bool, corrections: bool):
+        d = self.device = device
+        self.votes, self.scores, self.corrections = bool(votes), bool(scores), bool(corrections)
+        self.count, self.num_scales = -1, -1
+        self.selected = None
+        self.vote_count: int | None = None
+        self.no_hold = wp.zeros(1, dtype=wp.int32, device=d)
+        self.no_score = (wp.zeros((1, 1), dtype=wp.float64, device=d), wp.zeros((1, 1), dtype=wp.int32, device=d))
+        self.no_pose = (wp.zeros(1, dtype=wp.vec3, device=d), wp.zeros(1, dtype=wp.vec4, device=d))
+
+    def allocate(self, count: int, num_scales: int) -> None:
+        """Zeroed arrays of the groups in use for ``count`` Gaussians and ``num_scales`` scales."""
+        d, N, S = self.device, int(count), int(num_scales)
+        self.count, self.num_scales = N, S
+        self.selected = wp.zeros(N, dtype=wp.int32, device=d)
+        self.moved = wp.zeros(N, dtype=wp.int32, device=d)
+        if self.votes:
+            self.obs = wp.zeros(N, dtype=wp.int32, device=d)
+            self.still = wp.zeros(N, dtype=wp.int32, device=d)
+            self.hold = wp.zeros(N, dtype=wp.int32, device=d)
+            self.moving_run = wp.zeros(N, dtype=wp.int32, device=d)
+            self.home = wp.zeros(N, dtype=wp.int32, device=d)
+            self.vote_count = None
+        if self.scores:
+            self.score = wp.zeros((N, S), dtype=wp.float64, device=d)
+            self.score_count = wp.zeros((N, S), dtype=wp.int32, device=d)
+        if self.corrections:
+            self.corr_A = wp.zeros(N, dtype=wp.mat33d, device=d)
+            self.corr_b = wp.zeros(N, dtype=wp.vec3d, device=d)
+            self.corr_n = wp.zeros(1, dtype=wp.int32, device=d)
+
+    def grow(self, count: int, num_scales: int) -> None:
+        """Reallocate when the number of Gaussians or of scales changed (a new keyframe)."""
+        if count != self.count or num_scales != self.num_scales:
+            self.allocate(count, num_scales)
+
+    def hold_state(self, count: int):
+        """(state int32 [N], use it 0 / 1) for the update kernel: the votes of this frame, or the placeholder."""
+        if self.votes and self.vote_count == count:
+            return self.hold, 1
+        return self.no_hold, 0
+
+    def reset_keyframe(self) -> None:
+        """A new keyframe: the moving-frame runs start again."""
+        if self.votes and self.count >= 0:
+            self.moving_run.zero_()
+
+
+class KeyframeMaps:
+    """The anchored update's maps of one keyframe (kernels/anchor.py): per input camera its depth, opacity and owning
+    Gaussian at the depth render's resolution [C, Hd, Wd], the origin maps and the painted block vectors at full
+    resolution [C, H, W], and the keyframe pose of every Gaussian [N].
+
+    Attributes:
+        depth: float32 z-depth, metres (0: nothing hit).
+        alpha: float32 accumulated opacity.
+        id: int32 Gaussian of the largest weight (-1: none).
+        means: vec3 [N] keyframe means, metres; quats: vec4 [N] keyframe quaternions (wxyz).
+        origin: vec2 O_t, the keyframe pixel of each pixel's content (UNKNOWN where lost).
+        origin_next: vec2 the chain's output, swapped with ``origin`` every frame.
+        pixel_mv: vec2 this frame's block vectors painted over their pixels, pixels.
+        covered: int32 1 where a block of this frame covers the pixel (0: intra / new content).
+        smooth_mv: vec2 the smoothed field (``mv_smoothing`` > 0; None otherwise).
+    """
+
+    def __init__(self, device, *, smoothing: bool):
+        self.device, self.smoothing = device, bool(smoothing)
+        self.depth = None
+
+    def matches(self, depth_shape, count: int) -> bool:
+        """Whether the maps were allocated for renders of ``depth_shape`` and ``count`` Gaussians."""
+        return self.depth is not None and self.depth.shape == depth_shape and self.means.shape[0] == count
+
+    def allocate(self, cameras: int, height: int, width: int, render, count: int) -> None:
+        """Maps for ``cameras`` x ``height`` x ``width`` pixels, renders shaped as ``render`` (a ``RenderBuffers`` of
+        mode "depth+id") and ``count`` Gaussians."""
+        d, C, H, W = self.device, int(cameras), int(height), int(width)
+        self.depth = wp.empty_like(render.depth)
+        self.alpha = wp.empty_like(render.alpha)
+        self.id = wp.empty_like(render.gaussian_id)
+        self.means = wp.empty(count, dtype=wp.vec3, device=d)
+        self.quats = wp.empty(count, dtype=wp.vec4, device=d)
+        self.origin = wp.empty((C, H, W), dtype=wp.vec2, device=d)
+        self.origin_next = wp.empty((C, H, W), dtype=wp.vec2, device=d)
+        self.pixel_mv = wp.zeros((C, H, W), dtype=wp.vec2, device=d)
+        self.covered = wp.zeros((C, H, W), dtype=wp.int32, device=d)
+        self.smooth_mv = wp.zeros_like(self.pixel_mv) if self.smoothing else None
+
+    def swap_origins(self) -> None:
+        """O_t becomes the input of the next frame's chain."""
+        self.origin, self.origin_next = self.origin_next, self.origin

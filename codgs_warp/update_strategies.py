@@ -1,0 +1,714 @@
+"""The update strategies: one class per algorithm of the P-frame update, each with its declared device state
+(:mod:`codgs_warp.update_state`) and a ``step(gaussians, motions) -> UpdateStats`` that runs the stage launchers of
+:mod:`codgs_warp.update_stages` in order.
+
+    PaperUpdate      the paper's update (Algorithm 1, ``anchor="previous"``): depth of G(t-1) rendered, the MV
+                     samples lifted at it, voxels -> fit -> select / apply
+    AnchoredUpdate   the keyframe-anchored update (``anchor="keyframe"``): the origin maps chained from the keyframe,
+                     the samples lifted at the keyframe's depth, per-Gaussian votes, voxels -> fit -> select / apply
+                     (with the "own" rule's scores and the per-Gaussian corrections)
+    PhotometricStage the refinement against the decoded train pictures, a stage any strategy runs after its fit
+
+Both strategies share :class:`VoxelUpdate`: what a keyframe fixes (scales, floor, grids), the motion-vector upload,
+the voxel stages and the statistics. Each reads only its own fields of the configuration, listed in
+:data:`PaperUpdate.FIELDS` / :data:`AnchoredUpdate.FIELDS` (besides the shared :data:`VoxelUpdate.FIELDS`);
+:class:`~codgs_warp.motion.MotionUpdater` is the front that picks one.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+import warnings
+from collections.abc import Callable
+from typing import TYPE_CHECKING
+
+import numpy as np
+import warp as wp
+
+from .cameras import CameraRig
+from .config import UpdateConfig, scene_length_scale
+from .stages import UPDATE_STAGES, StageTimer
+from .update_stages import (
+    RigArrays,
+    build_voxels,
+    chain_origins,
+    correct_gaussians,
+    fit_voxels,
+    lift,
+    lift_anchored,
+    score_gaussians,
+    select_and_apply,
+    solve_voxels,
+    vote_gaussians,
+)
+from .update_state import (
+    BlockBuffers,
+    GaussianBuffers,
+    KeyframeMaps,
+    KeyframeScales,
+    SampleBuffers,
+    StepCounters,
+)
+
+if TYPE_CHECKING:
+    from .motion import UpdateStats
+
+__all__ = [
+    "DepthRenders",
+    "keyframe_means",
+    "VoxelUpdate",
+    "PaperUpdate",
+    "AnchoredUpdate",
+    "PhotometricStage",
+    "strategy_for",
+]
+
+DEPTH, LIFT, VOXELS, FIT, UPDATE, PHOTO = UPDATE_STAGES
+"""The ``stage_ms`` keys, from the stage registry (:mod:`codgs_warp.stages`), in pipeline order."""
+
+COUNTER_BASE = 1
+"""Where the per-scale counters start in ``StepCounters.counters`` ([0] counts the kept correspondences)."""
+
+
+class DepthRenders:
+    """The update's own depth renders: the rig resized by ``depth_factor``, its camera arrays uploaded once (the rig
+    is fixed: a per-frame upload from pageable memory would also wait for the device's earlier work) and a
+    :class:`~codgs_warp.rendering.Rasterizer` created on first use at :attr:`near` (metres)."""
+
+    def __init__(self, cameras: CameraRig, depth_factor: float, device):
+        self.device = device
+        self.rig = cameras.resized(depth_factor) if depth_factor != 1.0 else cameras
+        self.arrays = self.rig.warp_arrays(device)
+        self.rasterizer = None
+        self.near_m: float | None = None  # set_near's; None: the Rasterizer's default
+
+    @property
+    def near(self) -> float:
+        """The near plane of the renders, metres (``rendering.DEFAULT_NEAR`` until :meth:`set_near`)."""
+        if self.near_m is None:
+            from .rendering import DEFAULT_NEAR
+
+            return DEFAULT_NEAR
+        return self.near_m
+
+    def set_near(self, near: float) -> None:
+        """Set :attr:`near`, metres (positive, finite; ValueError otherwise)."""
+        from .rendering import check_near
+
+        self.near_m = check_near(near, "MotionUpdater")
+        if self.rasterizer is not None:
+            self.rasterizer.near = self.near_m
+
+    def get_rasterizer(self):
+        """The rasterizer of the renders (created on first use)."""
+        if self.rasterizer is None:
+            from .rendering import Rasterizer
+
+            self.rasterizer = Rasterizer(self.device, near=self.near)
+        return self.rasterizer
+
+    def render(self, gaussians, mode: str = "depth"):
+        """``RenderBuffers`` of ``gaussians`` on the depth rig (``mode`` "depth" or "depth+id")."""
+        return self.get_rasterizer().render(gaussians, self.rig, mode=mode, camera_arrays=self.arrays)
+
+
+def expected_correspondences(config: UpdateConfig, cameras: CameraRig, means: np.ndarray, scale_m: float) -> float:
+    """Expected correspondences that a surface patch of side ``scale_m`` (metres) receives in one frame.
+
+    E(s) = 1/4 * sum_c (fx_c fy_c s^2 / z_c^2) * rho_samples, where z_c is the median z-depth (metres) of the keyframe
+    means that camera c sees (in front of it and inside its image), fx fy s^2 / z^2 the patch's image area in pixels
+    when it faces the camera, rho_samples = samples_per_block / nominal_block_px the MV samples per pixel (1 for
+    "all"), and 1/4 the mean over patch orientations of the facing fraction (1/2) times the mean foreshortening
+    cos(theta) of a facing patch (1/2). Cameras that see no means contribute 0.
+    """
+    cfg = config
+    dens = 1.0 if cfg.samples_per_block == "all" else float(cfg.samples_per_block) / float(cfg.nominal_block_px)
+    m = np.asarray(means, np.float64).reshape(-1, 3)
+    if m.shape[0] > 100_000:
+        m = m[:: int(math.ceil(m.shape[0] / 100_000))]
+    total = 0.0
+    for c in range(len(cameras)):
+        V = cameras.viewmats[c]
+        X = m @ V[:3, :3].T + V[:3, 3]
+        z = X[:, 2]
+        front = z > 1e-6
+        if not front.any():
+            continue
+        K = cameras.Ks[c]
+        uv = (X[front] @ K.T)[:, :2] / z[front, None]
+        inside = (uv[:, 0] >= 0) & (uv[:, 0] < cameras.width) & (uv[:, 1] >= 0) & (uv[:, 1] < cameras.height)
+        if not inside.any():
+            continue
+        zc = float(np.median(z[front][inside]))
+        total += K[0, 0] * K[1, 1] * scale_m * scale_m / (zc * zc) * dens
+    return 0.25 * total
+
+
+def motion_columns(motions, cameras: int, samples_per_axis: int) -> tuple[tuple[np.ndarray, ...], int]:
+    """The blocks of one frame as device columns: ((dst float32 [B,2], src float32 [B,2], size int32 [B,2], cam int32
+    [B], first slot int32 [B]), total MV samples); ValueError for a wrong camera count, shapes or block sizes."""
+    if len(motions) != cameras:
+        raise ValueError(f"MotionUpdater: got motion vectors for {len(motions)} cameras, the rig has {cameras}")
+    dst, src, size, cam = [], [], [], []
+    for c, m in enumerate(motions):
+        md = np.asarray(m.dst, np.float32).reshape(-1, 2)
+        ms = np.asarray(m.src, np.float32).reshape(-1, 2)
+        mz = np.asarray(m.size, np.int32).reshape(-1, 2)
+        if not (md.shape == ms.shape == mz.shape):
+            raise ValueError(
+                f"MotionUpdater: camera {c}: dst {md.shape}, src {ms.shape} and size {mz.shape} must all be [M,2]"
+            )
+        if mz.size and mz.min() <= 0:
+            raise ValueError(f"MotionUpdater: camera {c}: block sizes must be positive")
+        dst.append(md)
+        src.append(ms)
+        size.append(mz)
+        cam.append(np.full(md.shape[0], c, np.int32))
+    dst = np.concatenate(dst) if dst else np.zeros((0, 2), np.float32)
+    src, size, cam = np.concatenate(src), np.concatenate(size), np.concatenate(cam)
+    spa = samples_per_axis
+    per_block = (size[:, 0].astype(np.int64) * size[:, 1]) if spa == 0 else np.full(size.shape[0], spa * spa, np.int64)
+    offsets = np.zeros(size.shape[0], np.int64)
+    if size.shape[0]:
+        offsets[1:] = np.cumsum(per_block)[:-1]
+    total = int(per_block.sum())
+    if total >= 2**31:
+        raise ValueError(f"MotionUpdater: {total} MV samples exceed the int32 slot range")
+    return (dst, src, size, cam, offsets.astype(np.int32)), total
+
+
+def keyframe_means(gaussians) -> np.ndarray:
+    """float64 [N,3] means of a :class:`~codgs_warp.gaussians.Gaussians` or of an array of points (a host read)."""
+    if hasattr(gaussians, "means"):
+        return gaussians.means.numpy().reshape(-1, 3).astype(np.float64)
+    return np.asarray(gaussians, np.float64).reshape(-1, 3)
+
+
+class VoxelUpdate:
+    """What both strategies share: the rig on the device, what a keyframe fixes (:class:`KeyframeScales`), the
+    buffers of blocks, samples, voxels and Gaussians, the voxel stages (voxels -> fit -> select / apply) and the
+    statistics. A strategy adds its lift (:meth:`step`).
+
+    State (declared in :mod:`codgs_warp.update_state`): ``scales`` (None before a keyframe), ``counters``,
+    ``blocks``, ``samples`` (with ``samples.voxels``), ``gauss``, ``key`` (the keyframe maps, None where neither the
+    anchored lift nor the photometric stage needs them). ``stage_ms`` holds the last timed step's stage times.
+    """
+
+    FIELDS = (
+        "scales",
+        "scales_m",
+        "tau_obs",
+        "tau_0",
+        "tau_min",
+        "auto_fraction",
+        "nominal_block_px",
+        "consensus",
+        "tau_in",
+        "tau_in_m",
+        "rule",
+        "significance",
+        "fit",
+        "refine_passes",
+        "robust_k",
+        "ray_epsilon",
+        "static_vote",
+        "svd",
+        "max_voxels",
+        "max_probes",
+        "samples_per_block",
+        "alpha_threshold",
+        "tau_mot",
+        "tau_mot_m",
+        "depth_factor",
+    )
+    """The :class:`~codgs_warp.config.UpdateConfig` fields both strategies read (one table of names)."""
+
+    anchored = False
+    """Whether the lift is anchored at the keyframe (``anchor="keyframe"``)."""
+
+    def __init__(self, config: UpdateConfig, cameras: CameraRig, device, *, timing: bool, keyframe_maps: bool):
+        self.config, self.cameras, self.device, self.timing = config, cameras, device, bool(timing)
+        d = device
+        c2w = cameras.cam_to_world
+        self.rig = RigArrays(
+            wp.array(np.linalg.inv(cameras.Ks), dtype=wp.mat33d, device=d),
+            wp.array(np.ascontiguousarray(c2w[:, :3, :3]), dtype=wp.mat33d, device=d),
+            wp.array(np.ascontiguousarray(c2w[:, :3, 3]), dtype=wp.vec3d, device=d),
+        )
+        self.depth = DepthRenders(cameras, config.depth_factor, d)
+        self.scales: KeyframeScales | None = None
+        self.counters = StepCounters(d)
+        self.blocks = BlockBuffers(d)
+        self.samples = SampleBuffers(
+            d,
+            anchored=config.anchor == "keyframe",
+            max_voxels=config.max_voxels,
+            max_probes=config.max_probes,
+            ray=config.fit == "ray",
+            refine=bool(config.refine_passes),
+        )
+        gaussian_votes = config.static_vote is not None and config.static_vote_by == "gaussian"
+        self.gauss = GaussianBuffers(
+            d, votes=gaussian_votes, scores=config.rule == "own", corrections=config.gaussian_prior is not None
+        )
+        self.key = KeyframeMaps(d, smoothing=bool(config.mv_smoothing)) if keyframe_maps else None
+        self.request_keyframe: Callable[[object], None] = lambda g: self.set_keyframe(g, keyframe_means(g))
+        """Called with the Gaussians of a first step that comes before any keyframe: the front sets it to its own
+        ``set_keyframe`` (which also starts the photometric stage)."""
+        self.num_samples = 0
+        self.has_run = False
+        self.stage_ms: dict[str, float] = {}
+        self.keyframe_ms = 0.0
+
+    # ------------------------------------------------------------------ keyframe
+    def set_keyframe(self, gaussians, means: np.ndarray) -> None:
+        """What keyframe ``gaussians`` (its means ``means`` float64 [N,3] read back once) fixes: L, the reference
+        point, voxel sizes, thresholds, grid origins and floor; the keyframe maps where this update keeps them."""
+        cfg = self.config
+        L = scene_length_scale(means)
+        reference = np.median(means, axis=0) if means.shape[0] else np.zeros(3)
+        scales_m = cfg.scales_metres(L)
+        floor = (
+            tuple(
+                max(
+                    float(cfg.tau_min), float(cfg.auto_fraction) * expected_correspondences(cfg, self.cameras, means, s)
+                )
+                for s in scales_m
+            )
+            if cfg.tau_obs == "auto"
+            else cfg.fixed_floor(scales_m)
+        )
+        S_before = None if self.scales is None else self.scales.num_scales
+        self.scales = KeyframeScales(
+            length_scale=L,
+            reference=reference,
+            scales_m=scales_m,
+            tau_mot_m=cfg.tau_mot_metres(L),
+            tau_in_m=cfg.tau_in_metres(L),
+            floor=floor,
+            device=self.device,
+        )
+        if self.scales.num_scales != S_before:
+            self.samples.invalidate()  # the per-scale buffers are reallocated by the next frame
+            self.counters.allocate(self.scales.num_scales)
+        if self.key is not None:
+            if not hasattr(gaussians, "means"):
+                raise ValueError(
+                    "MotionUpdater.set_keyframe: anchor='keyframe' and the photometric refinement need the keyframe "
+                    "Gaussians (their depth is rendered), not only means"
+                )
+            self.set_keyframe_maps(gaussians)
+
+    def set_keyframe_maps(self, gaussians) -> None:
+        """Keyframe depth / alpha / owning Gaussian per input camera (kernels/anchor.py), the keyframe pose of every
+        Gaussian, and the origin maps O_0(u) = u; the per-Gaussian moving-frame runs start again."""
+        from .kernels import anchor as k_anchor
+
+        d, key = self.device, self.key
+        t0 = time.perf_counter()
+        buf = self.depth.render(gaussians, mode="depth+id")
+        C, W, H = len(self.cameras), int(self.cameras.width), int(self.cameras.height)
+        if not key.matches(buf.depth.shape, gaussians.count):
+            key.allocate(C, H, W, buf, gaussians.count)
+        wp.copy(key.depth, buf.depth)
+        wp.copy(key.alpha, buf.alpha)
+        wp.copy(key.id, buf.gaussian_id)
+        if gaussians.count:
+            wp.copy(key.means, gaussians.means)
+            wp.copy(key.quats, gaussians.quats)
+        wp.launch(k_anchor.reset_origin_map, dim=(C, H, W), inputs=[], outputs=[key.origin], device=d)
+        self.gauss.reset_keyframe()
+        if self.timing:
+            wp.synchronize_device(d)
+        self.keyframe_ms = (time.perf_counter() - t0) * 1e3
+
+    # ------------------------------------------------------------------ frame input
+    def begin_frame(self, motions) -> None:
+        """This frame's MVs to the device, the counters zeroed and the voxel hash emptied."""
+        cfg = self.config
+        columns, total = motion_columns(motions, len(self.cameras), cfg.samples_per_axis)
+        B = columns[0].shape[0]
+        self.ensure_capacity(B, total)
+        self.num_samples = total
+        self.blocks.upload(columns)
+        spa = cfg.samples_per_axis
+        spb = float(total) / B if (spa == 0 and B) else float(max(spa * spa, 1))
+        self.counters.upload(B, total, max(spb, 1.0))
+        self.clear()
+
+    def clear(self) -> None:
+        """Counters zeroed, voxel hash emptied: the state before the voxel stages of a step."""
+        self.counters.counters.zero_()
+        self.samples.table_keys.fill_(-1)
+
+    def ensure_capacity(self, blocks: int, samples: int) -> None:
+        """Grow the block and sample buffers (and the voxels with them) to this frame's sizes."""
+        self.blocks.grow(blocks)
+        self.samples.grow(samples, self.scales.num_scales, self.counters.num_samples)
+
+    def load_correspondences(self, ps: np.ndarray, pd: np.ndarray, cam: np.ndarray) -> None:
+        """Given correspondences (float64 [P,3] metres, int [P] cameras) written where the lift writes its own, all
+        kept, none static."""
+        n = ps.shape[0]
+        self.ensure_capacity(1, n)
+        self.num_samples = n
+        sb = self.samples
+        P = sb.capacity
+        self.counters.num_samples.assign(np.array([n], np.int32))
+        sb.ps.assign(np.pad(ps, ((0, P - n), (0, 0))))
+        sb.pd.assign(np.pad(pd, ((0, P - n), (0, 0))))
+        sb.cam.assign(np.pad(cam.astype(np.int32), (0, P - n)))
+        sb.valid.assign(np.pad(np.ones(n, np.int32), (0, P - n)))
+        sb.static.zero_()
+
+    # ------------------------------------------------------------------ the paper's lift (both strategies can run it)
+    def step_with_depth(self, gaussians, motions, depth, alpha) -> UpdateStats:
+        """The paper's lift on a given depth of G(t-1) (float32 [C, Hd, Wd] Warp arrays on the device), then voxels ->
+        fit -> select / apply, in place."""
+        cfg = self.config
+        if self.scales is None:
+            self.request_keyframe(gaussians)
+        timer = StageTimer(self.device, self.timing)
+        self.begin_frame(motions)
+        lift(
+            self.blocks.motions,
+            self.counters.num_blocks,
+            cfg.samples_per_axis,
+            self.rig,
+            depth,
+            alpha,
+            image_size=self.image_size,
+            alpha_threshold=cfg.alpha_threshold,
+            tau_mot=self.scales.tau_mot_m,
+            corr=self.samples.corr,
+            counters=self.counters.counters,
+            device=self.device,
+        )
+        timer.mark(LIFT)
+        return self.run_voxels(gaussians, timer, index_points=self.samples.points(cfg.voxel_key))
+
+    @property
+    def image_size(self) -> tuple:
+        """(W, H) of the rig's full-resolution images, pixels: what the lifts scale depth-map pixels by."""
+        return self.cameras.width, self.cameras.height
+
+    # ------------------------------------------------------------------ voxels -> fit -> select / apply
+    def run_voxels(self, gaussians, timer: StageTimer | None = None, index_points=None) -> UpdateStats:
+        """voxels -> fit -> select / apply on the correspondence buffers as the lift left them.
+
+        ``timer``: the step's :class:`~codgs_warp.stages.StageTimer` (None: a direct call, which clears the counters
+        and the voxel hash itself and leaves :attr:`stage_ms` as it was); ``index_points``: the [P] points that pick
+        the voxels (None: p_d).
+        """
+        cfg, d, sb = self.config, self.device, self.samples
+        counters = self.counters.counters
+        if timer is None:
+            timer = StageTimer(d, False)
+            self.clear()
+        build_voxels(
+            sb.pd if index_points is None else index_points,
+            sb.corr,
+            self.scales.grid,
+            sb.table,
+            sb.slot,
+            sb.vid,
+            sb.voxels,
+            cam_c=self.rig.cam_c,
+            use_ray=1 if cfg.fit == "ray" else 0,
+            ray_eps=cfg.ray_epsilon,
+            counters=counters,
+            base=COUNTER_BASE,
+            device=d,
+        )
+        timer.mark(VOXELS)
+        fit_voxels(
+            cfg,
+            sb.corr,
+            sb.vid,
+            sb.voxels,
+            floor=self.scales.floor_array,
+            frame_params=self.counters.params,
+            cam_c=self.rig.cam_c,
+            tau_in=self.scales.tau_in_m,
+            counters=counters,
+            base=COUNTER_BASE,
+            device=d,
+        )
+        timer.mark(FIT)
+        self.select_and_apply(gaussians, index_points)
+        timer.mark(UPDATE)
+        self.has_run = True
+        stats = self.read_stats()
+        if any(stats.failed_inserts):
+            warnings.warn(
+                f"MotionUpdater: {stats.failed_inserts} correspondences per scale could not be inserted into the voxel "
+                f"hash (probe limit {cfg.max_probes}, voxel capacity {sb.voxels.capacity}, or keys beyond +-2^20 "
+                "cells); raise UpdateConfig.max_voxels",
+                RuntimeWarning,
+                stacklevel=2,
+            )
+        if self.timing and timer.ms:
+            self.stage_ms = timer.ms
+        return stats
+
+    def select_and_apply(self, gaussians, index_points) -> None:
+        """Stage ``update``: :func:`~codgs_warp.update_stages.select_and_apply` with this frame's per-Gaussian votes,
+        scores and keyframe pose, then the per-Gaussian corrections (``gaussian_prior``, voxels keyed by the owner)."""
+        cfg, d, sb, gb = self.config, self.device, self.samples, self.gauss
+        N = gaussians.count
+        gb.grow(N, self.scales.num_scales)
+        if not N:
+            return
+        hold = gb.hold_state(N)
+        if cfg.rule == "own":
+            scores = score_gaussians(
+                sb.corr, sb.gid, sb.vid, sb.voxels, gb, cam_c=self.rig.cam_c, ray_eps=cfg.ray_epsilon, device=d
+            )
+        else:
+            scores = gb.no_score
+        key_pose = (self.key.means, self.key.quats) if self.key_matches(N) else gb.no_pose
+        select_and_apply(
+            gaussians,
+            self.scales.grid,
+            sb.table,
+            sb.voxels,
+            rule=cfg.rule,
+            hold=hold,
+            scores=scores,
+            key_pose=key_pose,
+            selected=gb.selected,
+            moved=gb.moved,
+            counters=self.counters.counters,
+            base=COUNTER_BASE,
+            device=d,
+        )
+        if cfg.gaussian_prior is not None and index_points is not None and index_points is sb.owner:
+            correct_gaussians(
+                sb.corr,
+                sb.gid,
+                sb.pk,
+                self.key,
+                gaussians,
+                gb,
+                cam_c=self.rig.cam_c,
+                ray_eps=cfg.ray_epsilon,
+                prior=cfg.gaussian_prior,
+                tau_mot=self.scales.tau_mot_m,
+                device=d,
+            )
+
+    def key_matches(self, count: int) -> bool:
+        """Whether keyframe maps are held for ``count`` Gaussians (their keyframe pose is then the "home" pose)."""
+        return self.key is not None and self.key.depth is not None and self.key.means.shape[0] == count
+
+    def solve_again(self, *, svd: str) -> None:
+        """The per-voxel solve alone (:func:`~codgs_warp.update_stages.solve_voxels`) once more on the last step's
+        moments, with ``svd`` "float32" or "float64" (a diagnosis: the two solves compared on the same voxels)."""
+        cfg = self.config
+        solve_voxels(
+            self.samples.voxels,
+            self.counters.counters,
+            COUNTER_BASE,
+            self.scales.floor_array,
+            self.counters.params,
+            consensus=cfg.consensus,
+            significance=cfg.significance,
+            use_f32=svd == "float32",
+            use_ray=cfg.fit == "ray",
+            static_vote=cfg.static_vote or 0.0,
+            device=self.device,
+        )
+
+    def read_stats(self) -> UpdateStats:
+        """The :class:`~codgs_warp.motion.UpdateStats` of the step just run: one read of the counters (4 (1 + 5 S)
+        bytes)."""
+        from .motion import UpdateStats
+
+        cnt = self.counters.counters.numpy()
+        V = self.samples.voxels.capacity
+        per = cnt[1:].reshape(self.scales.num_scales, 5)
+        return UpdateStats(
+            samples=self.num_samples,
+            correspondences=int(cnt[0]),
+            occupied_voxels=tuple(int(min(x, V)) for x in per[:, 0]),
+            valid_voxels=tuple(int(x) for x in per[:, 1]),
+            moving_voxels=tuple(int(x) for x in per[:, 4]),
+            moved_gaussians=tuple(int(x) for x in per[:, 2]),
+            failed_inserts=tuple(int(x) for x in per[:, 3]),
+            scales_m=tuple(self.scales.scales_m),
+            floor=tuple(float(f) for f in self.scales.floor),
+        )
+
+    def occupied(self, scale_index: int) -> int:
+        """Voxels of scale ``scale_index`` that the last step filled (a host read of one counter)."""
+        return min(int(self.counters.counters.numpy()[COUNTER_BASE + 5 * scale_index]), self.samples.voxels.capacity)
+
+
+class PaperUpdate(VoxelUpdate):
+    """The paper's update (Algorithm 1, ``anchor="previous"``): per P-frame the depth of G(t-1) rendered for every
+    input camera, the MV samples lifted at it (Eq. 2-4), then the shared voxel stages (voxels keyed by p_d)."""
+
+    FIELDS = ("index_by",)
+    """The configuration fields only this strategy reads (besides :data:`VoxelUpdate.FIELDS`)."""
+
+    def __init__(self, config: UpdateConfig, cameras: CameraRig, device, *, timing: bool, keyframe_maps: bool = False):
+        super().__init__(config, cameras, device, timing=timing, keyframe_maps=keyframe_maps)
+
+    def step(self, gaussians, motions) -> UpdateStats:
+        """One P-frame: the depth of ``gaussians`` (G(t-1)) rendered, then :meth:`step_with_depth`; moves
+        ``gaussians`` in place."""
+        timer = StageTimer(self.device, self.timing)
+        buf = self.depth.render(gaussians)
+        timer.mark(DEPTH)
+        stats = self.step_with_depth(gaussians, motions, buf.depth, buf.alpha)
+        if self.timing:
+            self.stage_ms[DEPTH] = timer.ms[DEPTH]
+        return stats
+
+
+class AnchoredUpdate(VoxelUpdate):
+    """The keyframe-anchored update (``anchor="keyframe"``, kernels/anchor.py): the blocks' vectors painted and the
+    origin maps chained from the keyframe, each sample lifted at the keyframe's depth and carried by its owning
+    Gaussian to the current state, per-Gaussian votes, then the shared voxel stages (voxels keyed by the owner or
+    p_s, where the model is) with the "own" rule's scores and the per-Gaussian corrections. No depth is rendered per
+    P-frame. ``lift_parts_ms`` splits the lift's time into upload, chain, samples and votes (with ``timing``)."""
+
+    FIELDS = ("index_by", "static_vote_by", "moving_frames", "gaussian_prior", "mv_smoothing")
+    """The configuration fields only this strategy reads (besides :data:`VoxelUpdate.FIELDS`)."""
+
+    anchored = True
+
+    def __init__(self, config: UpdateConfig, cameras: CameraRig, device, *, timing: bool, keyframe_maps: bool = True):
+        super().__init__(config, cameras, device, timing=timing, keyframe_maps=True)  # the lift reads the maps
+        self.lift_parts_ms: dict[str, float] = {}
+
+    def step(self, gaussians, motions) -> UpdateStats:
+        """One P-frame of the anchored update, in place (the keyframe must have been set for these Gaussians)."""
+        if self.key.depth is None or self.scales is None:
+            self.request_keyframe(gaussians)
+        cfg, d, key, sb = self.config, self.device, self.key, self.samples
+        if key.means.shape[0] != gaussians.count:
+            raise ValueError(
+                f"MotionUpdater: the Gaussians have {gaussians.count} entries, the keyframe had {key.means.shape[0]}; "
+                "call set_keyframe on a new keyframe"
+            )
+        timer, parts = StageTimer(d, self.timing), StageTimer(d, self.timing)
+        self.begin_frame(motions)
+        parts.mark("upload")
+        chain_origins(self.blocks.motions, self.counters.num_blocks, key, mv_smoothing=cfg.mv_smoothing, device=d)
+        parts.mark("chain")
+        lift_anchored(
+            self.blocks.motions,
+            self.counters.num_blocks,
+            cfg.samples_per_axis,
+            key,
+            self.rig,
+            gaussians,
+            image_size=self.image_size,
+            alpha_threshold=cfg.alpha_threshold,
+            tau_mot=self.scales.tau_mot_m,
+            corr=sb.corr,
+            owner=sb.owner,
+            gid=sb.gid,
+            home=sb.home,
+            pk=sb.pk,
+            counters=self.counters.counters,
+            device=d,
+        )
+        parts.mark("samples")
+        if self.gauss.votes:
+            self.gauss.grow(gaussians.count, self.scales.num_scales)
+            vote_gaussians(
+                sb.corr,
+                sb.gid,
+                sb.home,
+                self.gauss,
+                static_vote=cfg.static_vote,
+                moving_frames=cfg.moving_frames,
+                count=gaussians.count,
+                device=d,
+            )
+            self.gauss.vote_count = gaussians.count
+        parts.mark("votes")
+        if self.timing:
+            self.lift_parts_ms = parts.ms
+        timer.mark(LIFT)
+        timer.ms[DEPTH] = 0.0
+        return self.run_voxels(gaussians, timer, index_points=sb.points(cfg.voxel_key))
+
+
+def strategy_for(config: UpdateConfig) -> type[VoxelUpdate]:
+    """The strategy class of ``config``: :class:`AnchoredUpdate` for ``anchor="keyframe"``, else
+    :class:`PaperUpdate`."""
+    return AnchoredUpdate if config.anchor == "keyframe" else PaperUpdate
+
+
+class PhotometricStage:
+    """The photometric refinement (:class:`~codgs_warp.photo.PhotometricRefiner`, kernels/photo.py) as a stage any
+    strategy runs after its fit: its reference samples from each keyframe's decoded train pictures, then per P-frame
+    the codec-updated Gaussians refined against frame t's pictures (``UpdateConfig.photo_*``)."""
+
+    def __init__(self, config: UpdateConfig, cameras: CameraRig, device):
+        self.config, self.cameras, self.device = config, cameras, device
+        self.refiner = None  # created by the first keyframe
+        self.warned = False
+
+    def set_keyframe(self, gaussians, images, strategy: VoxelUpdate) -> None:
+        """The refinement's voxels and reference samples of this GOP from ``images`` (uint8 [H,W,3] per train camera,
+        rig order) at the strategy's keyframe maps; without pictures it stays off for the GOP (warned once)."""
+        from .photo import PhotometricRefiner
+
+        if self.refiner is None:
+            self.refiner = PhotometricRefiner(self.config, self.cameras, self.device)
+        if images is None or any(im is None for im in images):
+            self.refiner.ready = False
+            if not self.warned:
+                warnings.warn(
+                    "MotionUpdater: the photometric refinement has no keyframe pictures for this GOP "
+                    "(set_keyframe(..., images=...)); it does not run until a keyframe comes with them",
+                    RuntimeWarning,
+                    stacklevel=3,
+                )
+                self.warned = True
+            return
+        key, sc = strategy.key, strategy.scales
+        self.refiner.set_keyframe(
+            gaussians,
+            images,
+            key.depth,
+            key.alpha,
+            key.id,
+            reference=sc.reference,
+            scale_m=self.config.photo_scale_metres(sc.length_scale),
+            alpha_threshold=self.config.alpha_threshold,
+            near=strategy.depth.near,
+        )
+
+    def run(self, gaussians, motions, stats, strategy: VoxelUpdate):
+        """Stage ``photo``: the refinement of the codec-updated ``gaussians`` against frame t's decoded train pictures
+        (``motions[c].image``), with the occlusion test on a depth render of the codec-updated model
+        (``photo_occlusion``) and, anchored, the blocks' coverage (intra blocks are new content). Returns ``stats``
+        with its ``photo`` field set (unchanged where the refinement is not ready)."""
+        from dataclasses import replace
+
+        cfg = self.config
+        timer = StageTimer(self.device, strategy.timing)
+        ph = self.refiner
+        if ph is None or not ph.ready:
+            return stats
+        images = [getattr(m, "image", None) for m in motions]
+        render = None
+        if cfg.photo_occlusion:
+
+            def render(g):
+                return strategy.depth.render(g).depth
+
+        covered = strategy.key.covered if strategy.anchored and strategy.key.depth is not None else None
+        gb = strategy.gauss
+        state = gb.hold if gb.votes and gb.vote_count is not None else None
+        ps = ph.refine(gaussians, images, render_depth=render, covered=covered, gauss_state=state)
+        timer.mark(PHOTO)
+        if strategy.timing:
+            strategy.stage_ms[PHOTO] = timer.ms[PHOTO]
+        return replace(stats, photo=ps)
