@@ -44,6 +44,13 @@ __all__ = [
     "chain_origins",
     "lift_anchored",
     "voxel_hash",
+    "motion_vectors_arg",
+    "rig_arg",
+    "correspondences_arg",
+    "anchor_links_arg",
+    "keyframe_arg",
+    "voxel_grid_arg",
+    "voxel_fit_arg",
     "voxel_moments",
     "build_voxels",
     "accumulate_moments",
@@ -123,27 +130,101 @@ def voxel_moments(voxels):
     return m
 
 
+def motion_vectors_arg(mv: MotionVectors, num_blocks):
+    """The ``@wp.struct`` ``MotionVectorsArg`` (kernels/lift.py) over the block arrays ``mv`` and the int32 [1] count
+    ``num_blocks`` (the same arrays, not copies). Build it once per allocation."""
+    from .kernels import lift as k_lift
+
+    a = k_lift.MotionVectorsArg()
+    a.dst, a.src, a.size, a.cam, a.offset = mv
+    a.num_blocks = num_blocks
+    return a
+
+
+def rig_arg(rig: RigArrays):
+    """The ``@wp.struct`` ``RigArg`` (kernels/lift.py) over the rig arrays (built once: the rig is fixed)."""
+    from .kernels import lift as k_lift
+
+    a = k_lift.RigArg()
+    a.K_inv, a.cam_R, a.cam_c = rig
+    return a
+
+
+def correspondences_arg(corr: Correspondences):
+    """The ``@wp.struct`` ``CorrespondencesArg`` (kernels/lift.py) over what a lift writes (p_s, p_d, camera, kept,
+    static of ``corr``). Build it once per allocation."""
+    from .kernels import lift as k_lift
+
+    a = k_lift.CorrespondencesArg()
+    a.ps, a.pd, a.cam, a.valid, a.is_static = corr[:5]
+    return a
+
+
+def anchor_links_arg(owner, gid, home, pk):
+    """The ``@wp.struct`` ``AnchorLinksArg`` (kernels/anchor.py) over the anchored lift's per-sample outputs ([P]
+    each). Build it once per allocation."""
+    from .kernels import anchor as k_anchor
+
+    a = k_anchor.AnchorLinksArg()
+    a.owner, a.gid, a.home, a.pk = owner, gid, home, pk
+    return a
+
+
+def keyframe_arg(key, image_size: tuple[int, int]):
+    """The ``@wp.struct`` ``KeyframeArg`` (kernels/anchor.py) over the keyframe maps ``key`` (origin, depth, alpha,
+    owner id, keyframe pose) with the scale from full-resolution pixels ``image_size`` (W, H) to the depth maps'.
+    Build it once per allocation; the origin field follows the maps' swap (``KeyframeMaps.swap_origins``)."""
+    from .kernels import anchor as k_anchor
+
+    W, H = image_size
+    a = k_anchor.KeyframeArg()
+    a.origin, a.depth, a.alpha, a.gid = key.origin, key.depth, key.alpha, key.id
+    a.depth_scale = wp.vec2d(key.depth.shape[2] / W, key.depth.shape[1] / H)
+    a.means, a.quats = key.means, key.quats
+    return a
+
+
+def voxel_grid_arg(grid: VoxelGrid):
+    """The ``@wp.struct`` ``VoxelGridArg`` (kernels/update.py) over ``grid`` (built once per keyframe)."""
+    from .kernels import update as k_update
+
+    a = k_update.VoxelGridArg()
+    a.origin, a.size = grid
+    return a
+
+
+def voxel_fit_arg(voxels):
+    """The ``@wp.struct`` ``VoxelFitArg`` (kernels/update.py) over the fit arrays of ``voxels`` (centre, R, t, rho,
+    valid, count, inliers). Build it once per allocation."""
+    from .kernels import update as k_update
+
+    a = k_update.VoxelFitArg()
+    for name in ("center", "R", "t", "rho", "valid", "count", "inliers"):
+        setattr(a, name, getattr(voxels, name))
+    return a
+
+
 def lift(
-    mv: MotionVectors,
-    num_blocks,
+    mv,
     samples_per_axis: int,
-    rig: RigArrays,
+    rig,
     depth,
     alpha,
     *,
     image_size: tuple[int, int],
     alpha_threshold: float,
     tau_mot: float,
-    corr: Correspondences,
+    corr,
     counters,
     device,
 ) -> None:
     """Stage ``lift`` (the paper's): each block's MV samples back-projected at the depth of G(t-1) (kernels/lift.py).
 
-    ``num_blocks``: int32 [1] blocks in use. ``depth``, ``alpha``: float32 [C, Hd, Wd] z-depth (metres) and opacity of
-    G(t-1), any resolution: full-resolution pixel u is read at floor(u * (Wd / W, Hd / H)), (W, H) = ``image_size``.
-    ``tau_mot``: the largest accepted |p_d - p_s|, metres. Writes ``corr`` (p_s, p_d, camera, kept, static) and adds
-    the kept correspondences to ``counters[0]``.
+    ``mv``: the ``MotionVectorsArg`` of this frame's blocks (:func:`motion_vectors_arg`); ``rig``: the ``RigArg``
+    (:func:`rig_arg`). ``depth``, ``alpha``: float32 [C, Hd, Wd] z-depth (metres) and opacity of G(t-1), any
+    resolution: full-resolution pixel u is read at floor(u * (Wd / W, Hd / H)), (W, H) = ``image_size``. ``tau_mot``:
+    the largest accepted |p_d - p_s|, metres. Writes ``corr`` (a ``CorrespondencesArg``: p_s, p_d, camera, kept,
+    static) and adds the kept correspondences to ``counters[0]``.
     """
     from .kernels import lift as k_lift
 
@@ -152,17 +233,16 @@ def lift(
         k_lift.lift_motion_vectors,
         dim=mv.dst.shape[0],
         inputs=[
-            *mv,
-            num_blocks,
+            mv,
             samples_per_axis,
-            *rig,
+            rig,
             depth,
             alpha,
             wp.vec2d(depth.shape[2] / W, depth.shape[1] / H),
             float(alpha_threshold),
             float(tau_mot),
         ],
-        outputs=[*corr[:5], counters],
+        outputs=[corr, counters],
         device=device,
     )
 
@@ -208,21 +288,16 @@ def chain_origins(mv: MotionVectors, num_blocks, key, *, mv_smoothing: int, devi
 
 
 def lift_anchored(
-    mv: MotionVectors,
-    num_blocks,
+    mv,
     samples_per_axis: int,
     key,
-    rig: RigArrays,
+    rig,
     gaussians,
     *,
-    image_size: tuple[int, int],
     alpha_threshold: float,
     tau_mot: float,
-    corr: Correspondences,
-    owner,
-    gid,
-    home,
-    pk,
+    corr,
+    links,
     counters,
     device,
 ) -> None:
@@ -230,36 +305,28 @@ def lift_anchored(
     (kernels/anchor.py), p_s where the model has that keyframe point now (``gaussians``, G(t-1)), p_d on the sample's
     view ray.
 
-    ``key``: the keyframe maps (``origin`` [C, H, W] O_t; ``depth``, ``alpha``, ``id`` [C, Hd, Wd]; ``means``,
-    ``quats`` [N] the keyframe pose). Writes ``corr`` and, [P] each, ``owner`` (vec3d current mean of the owning
-    Gaussian, metres), ``gid`` (int32 owning Gaussian), ``home`` (int32 1 = no image motion since the keyframe) and
-    ``pk`` (vec3d keyframe surface point, metres); adds the kept correspondences to ``counters[0]``.
+    ``mv``, ``rig``: as :func:`lift`. ``key``: the ``KeyframeArg`` of the keyframe maps (``origin`` [C, H, W] O_t;
+    ``depth``, ``alpha``, ``gid`` [C, Hd, Wd]; ``means``, ``quats`` [N] the keyframe pose; :func:`keyframe_arg`).
+    Writes ``corr`` and ``links`` (an ``AnchorLinksArg``, [P] each: ``owner`` vec3d current mean of the owning
+    Gaussian, metres; ``gid`` int32 owning Gaussian; ``home`` int32 1 = no image motion since the keyframe; ``pk``
+    vec3d keyframe surface point, metres); adds the kept correspondences to ``counters[0]``.
     """
     from .kernels import anchor as k_anchor
 
-    W, H = image_size
-    kd = key.depth
     wp.launch(
         k_anchor.lift_anchored_samples,
         dim=mv.dst.shape[0],
         inputs=[
-            *mv,
-            num_blocks,
+            mv,
             samples_per_axis,
-            key.origin,
-            kd,
-            key.alpha,
-            key.id,
-            wp.vec2d(kd.shape[2] / W, kd.shape[1] / H),
+            key,
             float(alpha_threshold),
-            *rig,
-            key.means,
-            key.quats,
+            rig,
             gaussians.means,
             gaussians.quats,
             float(tau_mot),
         ],
-        outputs=[*corr[:5], owner, gid, home, pk, counters],
+        outputs=[corr, links, counters],
         device=device,
     )
 
@@ -497,9 +564,9 @@ def fit_voxels(
 
 def select_and_apply(
     gaussians,
-    grid: VoxelGrid,
+    grid,
     table,
-    voxels,
+    fit,
     *,
     rule: str,
     hold,
@@ -514,37 +581,24 @@ def select_and_apply(
     """Stage ``update``: per Gaussian, its voxel at every scale looked up, one valid scale picked by ``rule`` ("ff",
     "fr", "ir" or "own"; Eq. 11) and g' = R g + t, q' = q(R) q applied in place (Eq. 12; kernels/update.py).
 
-    ``hold``: (int32 [N] per-Gaussian vote state, use it 0/1); ``scores``: (float64 [N, S] own-observation residual,
-    int32 [N, S] count) of rule "own"; ``key_pose``: (vec3 [N] keyframe means, vec4 [N] quats) for the "home" state;
-    each a [1] dummy where unused. ``selected`` int32 [N] out: the scale taken (-1: none); ``moved`` int32 [N] out:
-    1 where a moving voxel moved the Gaussian. Adds the moved Gaussians of scale s to ``counters[base + 5 s + 2]``.
+    ``grid``: the ``VoxelGridArg`` (:func:`voxel_grid_arg`); ``fit``: the ``VoxelFitArg`` of the voxels
+    (:func:`voxel_fit_arg`). ``hold``: (int32 [N] per-Gaussian vote state, use it 0/1); ``scores``: (float64 [N, S]
+    own-observation residual, int32 [N, S] count) of rule "own"; ``key_pose``: (vec3 [N] keyframe means, vec4 [N]
+    quats) for the "home" state; each a [1] placeholder where unused (they travel as one ``GaussianVotesArg``, built
+    here: ``hold`` changes from frame to frame). ``selected`` int32 [N] out: the scale taken (-1: none); ``moved``
+    int32 [N] out: 1 where a moving voxel moved the Gaussian. Adds the moved Gaussians of scale s to
+    ``counters[base + 5 s + 2]``.
     """
     from .kernels import update as k_update
 
-    v = voxels
+    votes = k_update.GaussianVotesArg()
+    votes.state, votes.use_state = hold[0], int(hold[1])
+    votes.score, votes.score_count = scores
+    votes.key_means, votes.key_quats = key_pose
     wp.launch(
         k_update.select_and_apply_voxel_motion,
         dim=gaussians.count,
-        inputs=[
-            gaussians.means,
-            gaussians.quats,
-            grid.origin,
-            grid.size,
-            table,
-            v.center,
-            v.R,
-            v.t,
-            v.rho,
-            v.valid,
-            v.count,
-            v.inliers,
-            RULES[rule],
-            base,
-            counters,
-            *hold,
-            *scores,
-            *key_pose,
-        ],
+        inputs=[gaussians.means, gaussians.quats, grid, table, fit, RULES[rule], base, counters, votes],
         outputs=[selected, moved],
         device=device,
     )

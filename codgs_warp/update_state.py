@@ -23,7 +23,19 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from .update_stages import Correspondences, MotionVectors, VoxelGrid, voxel_hash, voxel_moments
+from .update_stages import (
+    Correspondences,
+    MotionVectors,
+    VoxelGrid,
+    anchor_links_arg,
+    correspondences_arg,
+    keyframe_arg,
+    motion_vectors_arg,
+    voxel_fit_arg,
+    voxel_grid_arg,
+    voxel_hash,
+    voxel_moments,
+)
 
 __all__ = [
     "KeyframeScales",
@@ -52,6 +64,7 @@ class KeyframeScales:
         tau_mot_m, tau_in_m: the motion gate and the inlier radius, metres.
         floor: the observation floor per scale, correspondences ([S]).
         grid: :class:`~codgs_warp.update_stages.VoxelGrid` (origin vec3d [S] metres, size float64 [S] metres).
+        grid_arg: the same as the ``VoxelGridArg`` ``@wp.struct`` (kernels/update.py).
         floor_array: float64 [S] ``floor`` on the device.
     """
 
@@ -71,6 +84,7 @@ class KeyframeScales:
             wp.array(origins, dtype=wp.vec3d, device=device),
             wp.array(np.asarray(scales_m, np.float64), dtype=wp.float64, device=device),
         )
+        self.grid_arg = voxel_grid_arg(self.grid)
         self.floor_array = wp.array(np.asarray(floor, np.float64), dtype=wp.float64, device=device)
 
     @property
@@ -126,12 +140,13 @@ class BlockBuffers:
         cam: int32 [B] camera index (rig order).
         offset: int32 [B] the block's first correspondence slot.
         motions: the five as a :class:`~codgs_warp.update_stages.MotionVectors`.
+        arg: the five and the frame's block count as the ``MotionVectorsArg`` ``@wp.struct`` (kernels/lift.py).
         host: their host staging, same order (pinned on CUDA, so the per-frame copies are asynchronous; on the CPU
             device the device arrays themselves, written directly).
     """
 
-    def __init__(self, device):
-        self.device = device
+    def __init__(self, device, num_blocks):
+        self.device, self.num_blocks = device, num_blocks
         self.capacity = 0
         self.motions: MotionVectors | None = None
         self.host: tuple | None = None
@@ -146,6 +161,7 @@ class BlockBuffers:
         self.cam = wp.zeros(B, dtype=wp.int32, device=d)
         self.offset = wp.zeros(B, dtype=wp.int32, device=d)
         self.motions = MotionVectors(self.dst, self.src, self.size, self.cam, self.offset)
+        self.arg = motion_vectors_arg(self.motions, self.num_blocks)
         cuda = d.is_cuda
         self.host = tuple(wp.empty(B, dtype=a.dtype, device="cpu", pinned=True) if cuda else a for a in self.motions)
 
@@ -188,6 +204,7 @@ class VoxelBuffers:
         ncams: int32 distinct cameras.
         inliers: int32 correspondences within tau_in of the fit (eta = inliers / count).
         moments: the ``VoxelMoments`` ``@wp.struct`` over the moment arrays (built once per allocation).
+        fit: the ``VoxelFitArg`` ``@wp.struct`` over the fit arrays (kernels/update.py reads it).
     """
 
     MOMENT_FIELDS = ("count", "mask", "sum_a", "sum_b", "sum_ab", "sum_sq", "ray", "votes")
@@ -220,6 +237,7 @@ class VoxelBuffers:
         self.weight = wp.zeros((S, V if self.refine else 1), dtype=wp.float64, device=d)
         self.ray = wp.zeros((S, V if self.ray_fit else 1, k_hash.RAY_MOMENTS), dtype=wp.float64, device=d)
         self.moments = voxel_moments(self)
+        self.fit = voxel_fit_arg(self)
 
     @property
     def capacity(self) -> int:
@@ -244,6 +262,8 @@ class SampleBuffers:
         table_keys: int64 [S, T] packed cell keys (-1 free), T = next power of two >= 2 P (load <= 0.5).
         table_vid: int32 [S, T] compact voxel id of each slot.
         corr: the first five and the sample count as a :class:`~codgs_warp.update_stages.Correspondences`.
+        corr_arg: the first five as the ``CorrespondencesArg`` ``@wp.struct``, what a lift writes (kernels/lift.py).
+        links_arg: owner, gid, home, pk as the ``AnchorLinksArg`` ``@wp.struct`` (kernels/anchor.py).
         table: the ``VoxelHash`` ``@wp.struct`` over the table (kernels/voxel_hash.py).
         voxels: the :class:`VoxelBuffers` of this capacity, V = min(P, ``max_voxels``).
     """
@@ -277,6 +297,8 @@ class SampleBuffers:
         self.table_keys = wp.full((S, T), -1, dtype=wp.int64, device=d)
         self.table_vid = wp.zeros((S, T), dtype=wp.int32, device=d)
         self.corr = Correspondences(self.ps, self.pd, self.cam, self.valid, self.static, num_samples)
+        self.corr_arg = correspondences_arg(self.corr)
+        self.links_arg = anchor_links_arg(self.owner, self.gid, self.home, self.pk)
         self.table = voxel_hash(self.table_keys, self.table_vid, self.max_probes)
         self.voxels = VoxelBuffers(d, ray=self.ray, refine=self.refine)
         self.voxels.allocate(S, min(P, self.max_voxels))
@@ -380,6 +402,8 @@ class KeyframeMaps:
         pixel_mv: vec2 this frame's block vectors painted over their pixels, pixels.
         covered: int32 1 where a block of this frame covers the pixel (0: intra / new content).
         smooth_mv: vec2 the smoothed field (``mv_smoothing`` > 0; None otherwise).
+        arg: the ``KeyframeArg`` ``@wp.struct`` the anchored lift reads (kernels/anchor.py; its origin follows
+            :meth:`swap_origins`).
     """
 
     def __init__(self, device, *, smoothing: bool):
@@ -404,7 +428,9 @@ class KeyframeMaps:
         self.pixel_mv = wp.zeros((C, H, W), dtype=wp.vec2, device=d)
         self.covered = wp.zeros((C, H, W), dtype=wp.int32, device=d)
         self.smooth_mv = wp.zeros_like(self.pixel_mv) if self.smoothing else None
+        self.arg = keyframe_arg(self, (W, H))
 
     def swap_origins(self) -> None:
         """O_t becomes the input of the next frame's chain."""
         self.origin, self.origin_next = self.origin_next, self.origin
+        self.arg.origin = self.origin

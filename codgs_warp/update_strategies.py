@@ -37,6 +37,7 @@ from .update_stages import (
     fit_voxels,
     lift,
     lift_anchored,
+    rig_arg,
     score_gaussians,
     select_and_apply,
     solve_voxels,
@@ -236,10 +237,11 @@ class VoxelUpdate:
             wp.array(np.ascontiguousarray(c2w[:, :3, :3]), dtype=wp.mat33d, device=d),
             wp.array(np.ascontiguousarray(c2w[:, :3, 3]), dtype=wp.vec3d, device=d),
         )
+        self.rig_arg = rig_arg(self.rig)
         self.depth = DepthRenders(cameras, config.depth_factor, d)
         self.scales: KeyframeScales | None = None
         self.counters = StepCounters(d)
-        self.blocks = BlockBuffers(d)
+        self.blocks = BlockBuffers(d, self.counters.num_blocks)
         self.samples = SampleBuffers(
             d,
             anchored=config.anchor == "keyframe",
@@ -372,16 +374,15 @@ class VoxelUpdate:
         timer = StageTimer(self.device, self.timing)
         self.begin_frame(motions)
         lift(
-            self.blocks.motions,
-            self.counters.num_blocks,
+            self.blocks.arg,
             cfg.samples_per_axis,
-            self.rig,
+            self.rig_arg,
             depth,
             alpha,
             image_size=self.image_size,
             alpha_threshold=cfg.alpha_threshold,
             tau_mot=self.scales.tau_mot_m,
-            corr=self.samples.corr,
+            corr=self.samples.corr_arg,
             counters=self.counters.counters,
             device=self.device,
         )
@@ -470,9 +471,9 @@ class VoxelUpdate:
         key_pose = (self.key.means, self.key.quats) if self.key_matches(N) else gb.no_pose
         select_and_apply(
             gaussians,
-            self.scales.grid,
+            self.scales.grid_arg,
             sb.table,
-            sb.voxels,
+            sb.voxels.fit,
             rule=cfg.rule,
             hold=hold,
             scores=scores,
@@ -599,20 +600,15 @@ class AnchoredUpdate(VoxelUpdate):
         chain_origins(self.blocks.motions, self.counters.num_blocks, key, mv_smoothing=cfg.mv_smoothing, device=d)
         parts.mark("chain")
         lift_anchored(
-            self.blocks.motions,
-            self.counters.num_blocks,
+            self.blocks.arg,
             cfg.samples_per_axis,
-            key,
-            self.rig,
+            key.arg,
+            self.rig_arg,
             gaussians,
-            image_size=self.image_size,
             alpha_threshold=cfg.alpha_threshold,
             tau_mot=self.scales.tau_mot_m,
-            corr=sb.corr,
-            owner=sb.owner,
-            gid=sb.gid,
-            home=sb.home,
-            pk=sb.pk,
+            corr=sb.corr_arg,
+            links=sb.links_arg,
             counters=self.counters.counters,
             device=d,
         )

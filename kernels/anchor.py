@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import warp as wp
 
-from .lift import back_project, block_sample_count, block_sample_offset
+from .lift import CorrespondencesArg, MotionVectorsArg, RigArg, back_project, block_sample_count, block_sample_offset
 
 UNKNOWN = wp.constant(-1.0e9)
 """Origin-map value (both coordinates) of a pixel whose keyframe origin is unknown."""
@@ -209,46 +209,72 @@ def vec3_f64(v: wp.vec3) -> wp.vec3d:
     return wp.vec3d(wp.float64(v[0]), wp.float64(v[1]), wp.float64(v[2]))
 
 
+@wp.struct
+class KeyframeArg:
+    """The keyframe maps the anchored lift reads: the origin maps at full resolution, the keyframe's depth, opacity
+    and owner at the depth render's, and the keyframe pose of every Gaussian."""
+
+    origin: wp.array3d(dtype=wp.vec2)  # [C, H, W] O_t, keyframe pixels (full resolution)
+    depth: wp.array3d(dtype=wp.float32)  # [C, Hd, Wd] keyframe z-depth, metres (0: nothing hit)
+    alpha: wp.array3d(dtype=wp.float32)  # [C, Hd, Wd] keyframe accumulated opacity
+    gid: wp.array3d(dtype=wp.int32)  # [C, Hd, Wd] keyframe Gaussian of the largest weight (-1: none)
+    depth_scale: wp.vec2d  # (Wd / W, Hd / H): full-res pixel -> depth-map pixel
+    means: wp.array(dtype=wp.vec3)  # [N] keyframe means, metres
+    quats: wp.array(dtype=wp.vec4)  # [N] keyframe quaternions wxyz
+
+
+@wp.struct
+class AnchorLinksArg:
+    """What the anchored lift writes beyond the correspondences, one slot per MV sample, [P] each."""
+
+    owner: wp.array(dtype=wp.vec3d)  # [P] the current mean of the owning Gaussian, metres (its voxel key)
+    gid: wp.array(dtype=wp.int32)  # [P] the owning Gaussian (per-Gaussian attribution)
+    home: wp.array(dtype=wp.int32)  # [P] 1 where the origin is the sample itself (no image motion since the keyframe)
+    pk: wp.array(dtype=wp.vec3d)  # [P] the keyframe surface point, metres (per-Gaussian attribution)
+
+
 @wp.kernel
 def lift_anchored_samples(
-    mv_dst: wp.array(dtype=wp.vec2),  # [B] block centre in frame t, pixels
-    mv_src: wp.array(dtype=wp.vec2),  # [B] block centre in frame t-1, pixels (for the static vote)
-    mv_size: wp.array(dtype=wp.vec2i),  # [B] block (w, h), pixels
-    mv_cam: wp.array(dtype=wp.int32),  # [B] camera index
-    block_offset: wp.array(dtype=wp.int32),  # [B] first correspondence slot of the block
-    num_blocks: wp.array(dtype=wp.int32),  # [1]
+    blocks: MotionVectorsArg,  # this frame's blocks (src: for the static vote)
     samples_per_axis: int,  # 1, 2, 4, or 0 = every pixel
-    origin: wp.array3d(dtype=wp.vec2),  # [C, H, W] O_t, keyframe pixels (full resolution)
-    key_depth: wp.array3d(dtype=wp.float32),  # [C, Hd, Wd] keyframe z-depth, metres (0: nothing hit)
-    key_alpha: wp.array3d(dtype=wp.float32),  # [C, Hd, Wd] keyframe accumulated opacity
-    key_id: wp.array3d(dtype=wp.int32),  # [C, Hd, Wd] keyframe Gaussian of the largest weight (-1: none)
-    depth_scale: wp.vec2d,  # (Wd / W, Hd / H)
+    key: KeyframeArg,  # the keyframe maps and pose
     alpha_threshold: float,
-    K_inv: wp.array(dtype=wp.mat33d),  # [C] inverse intrinsics, full resolution
-    cam_R: wp.array(dtype=wp.mat33d),  # [C] camera->world rotation
-    cam_c: wp.array(dtype=wp.vec3d),  # [C] camera centre, metres, world
-    key_means: wp.array(dtype=wp.vec3),  # [N] keyframe means, metres
-    key_quats: wp.array(dtype=wp.vec4),  # [N] keyframe quaternions wxyz
+    rig: RigArg,  # the input rig (full resolution)
     means: wp.array(dtype=wp.vec3),  # [N] current means G(t-1), metres
     quats: wp.array(dtype=wp.vec4),  # [N] current quaternions
     tau_mot: wp.float64,  # largest accepted |p_d - p_s|, metres
-    corr_ps: wp.array(dtype=wp.vec3d),  # [P] out: the keyframe surface point where the model has it now, metres
-    corr_pd: wp.array(dtype=wp.vec3d),  # [P] out: the point of the sample's view ray nearest to p_s, metres
-    corr_cam: wp.array(dtype=wp.int32),  # [P] out: camera index
-    corr_valid: wp.array(dtype=wp.int32),  # [P] out: 1 = kept
-    corr_static: wp.array(
-        dtype=wp.int32
-    ),  # [P] out: 1 where the block's vector of frame t is exactly zero (static vote)
-    corr_owner: wp.array(dtype=wp.vec3d),  # [P] out: the current mean of the owning Gaussian, metres (its voxel key)
-    corr_gid: wp.array(dtype=wp.int32),  # [P] out: the owning Gaussian (per-Gaussian attribution)
-    corr_home: wp.array(
-        dtype=wp.int32
-    ),  # [P] out: 1 where the origin is the sample itself (no image motion since the keyframe)
-    corr_pk: wp.array(dtype=wp.vec3d),  # [P] out: the keyframe surface point, metres (per-Gaussian attribution)
+    corr: CorrespondencesArg,  # out: p_s (the keyframe surface point where the model has it now), p_d (the point of
+    # the sample's view ray nearest to p_s), camera, kept, static (the block's vector of frame t is exactly zero)
+    links: AnchorLinksArg,  # out: owner, owning Gaussian, home, keyframe point of every sample slot
     counters: wp.array(dtype=wp.int32),  # [>= 1] counters[0] += kept correspondences
 ):
     """One thread per codec block of frame t: for each of its samples u, the keyframe surface point at O_t(u) carried
     by its owning Gaussian's motion so far (p_s) and the nearest point of u's ray (p_d) (module docstring)."""
+    mv_dst = blocks.dst
+    mv_src = blocks.src
+    mv_size = blocks.size
+    mv_cam = blocks.cam
+    block_offset = blocks.offset
+    num_blocks = blocks.num_blocks
+    origin = key.origin
+    key_depth = key.depth
+    key_alpha = key.alpha
+    key_id = key.gid
+    depth_scale = key.depth_scale
+    key_means = key.means
+    key_quats = key.quats
+    K_inv = rig.K_inv
+    cam_R = rig.cam_R
+    cam_c = rig.cam_c
+    corr_ps = corr.ps
+    corr_pd = corr.pd
+    corr_cam = corr.cam
+    corr_valid = corr.valid
+    corr_static = corr.is_static
+    corr_owner = links.owner
+    corr_gid = links.gid
+    corr_home = links.home
+    corr_pk = links.pk
     b = wp.tid()
     if b >= num_blocks[0]:
         return

@@ -13,6 +13,38 @@ from __future__ import annotations
 import warp as wp
 
 
+@wp.struct
+class MotionVectorsArg:
+    """This frame's codec blocks, [B] each (B the block capacity, ``num_blocks[0]`` of them in use)."""
+
+    dst: wp.array(dtype=wp.vec2)  # [B] block centre in frame t, pixels
+    src: wp.array(dtype=wp.vec2)  # [B] block centre in frame t-1, pixels
+    size: wp.array(dtype=wp.vec2i)  # [B] block (w, h), pixels
+    cam: wp.array(dtype=wp.int32)  # [B] camera index (rig order)
+    offset: wp.array(dtype=wp.int32)  # [B] first correspondence slot of the block
+    num_blocks: wp.array(dtype=wp.int32)  # [1] blocks this frame
+
+
+@wp.struct
+class RigArg:
+    """The input rig, [C] each: what back-projects a full-resolution pixel."""
+
+    K_inv: wp.array(dtype=wp.mat33d)  # [C] inverse intrinsics of the full-resolution camera
+    cam_R: wp.array(dtype=wp.mat33d)  # [C] camera->world rotation
+    cam_c: wp.array(dtype=wp.vec3d)  # [C] camera centre, metres, world
+
+
+@wp.struct
+class CorrespondencesArg:
+    """What a lift writes, one slot per MV sample, [P] each (P the correspondence capacity)."""
+
+    ps: wp.array(dtype=wp.vec3d)  # [P] p_s, metres, world
+    pd: wp.array(dtype=wp.vec3d)  # [P] p_d, metres, world
+    cam: wp.array(dtype=wp.int32)  # [P] camera index
+    valid: wp.array(dtype=wp.int32)  # [P] 1 = kept
+    is_static: wp.array(dtype=wp.int32)  # [P] 1 where the block's vector is exactly zero (static vote)
+
+
 @wp.func
 def block_sample_count(size: wp.vec2i, samples_per_axis: int) -> int:
     """Samples of a block of ``size`` (w, h) pixels: samples_per_axis^2, or w*h when samples_per_axis == 0."""
@@ -49,28 +81,33 @@ def back_project(K_inv: wp.mat33d, cam_R: wp.mat33d, cam_c: wp.vec3d, u: wp.vec2
 
 @wp.kernel
 def lift_motion_vectors(
-    mv_dst: wp.array(dtype=wp.vec2),  # [B] block centre in frame t, pixels
-    mv_src: wp.array(dtype=wp.vec2),  # [B] block centre in frame t-1, pixels
-    mv_size: wp.array(dtype=wp.vec2i),  # [B] block (w, h), pixels
-    mv_cam: wp.array(dtype=wp.int32),  # [B] camera index (rig order)
-    block_offset: wp.array(dtype=wp.int32),  # [B] first correspondence slot of the block
-    num_blocks: wp.array(dtype=wp.int32),  # [1] blocks this frame
+    blocks: MotionVectorsArg,  # this frame's blocks
     samples_per_axis: int,  # 1, 2, 4, or 0 = every pixel
-    K_inv: wp.array(dtype=wp.mat33d),  # [C] inverse intrinsics of the full-resolution camera
-    cam_R: wp.array(dtype=wp.mat33d),  # [C] camera->world rotation
-    cam_c: wp.array(dtype=wp.vec3d),  # [C] camera centre, metres, world
+    rig: RigArg,  # the input rig
     depth: wp.array3d(dtype=wp.float32),  # [C, Hd, Wd] z-depth of G(t-1), metres, 0 = nothing hit
     alpha: wp.array3d(dtype=wp.float32),  # [C, Hd, Wd] accumulated opacity
     depth_scale: wp.vec2d,  # (Wd / W, Hd / H): full-res pixel -> depth-map pixel
     alpha_threshold: float,
     tau_mot: wp.float64,  # metres
-    corr_ps: wp.array(dtype=wp.vec3d),  # [P] out: p_s, metres, world
-    corr_pd: wp.array(dtype=wp.vec3d),  # [P] out: p_d, metres, world
-    corr_cam: wp.array(dtype=wp.int32),  # [P] out: camera index
-    corr_valid: wp.array(dtype=wp.int32),  # [P] out: 1 = kept
-    corr_static: wp.array(dtype=wp.int32),  # [P] out: 1 where the block's vector is exactly zero (static vote)
+    corr: CorrespondencesArg,  # out: p_s, p_d, camera, kept, static of every sample slot
     counters: wp.array(dtype=wp.int32),  # [>=1] counters[0] += kept correspondences
 ):
+    """One thread per codec block: each of its samples back-projected at the depth of G(t-1) at its source (p_s) and
+    at its destination with the same depth (p_d), kept where the depth is opaque and |p_d - p_s| <= tau_mot."""
+    mv_dst = blocks.dst
+    mv_src = blocks.src
+    mv_size = blocks.size
+    mv_cam = blocks.cam
+    block_offset = blocks.offset
+    num_blocks = blocks.num_blocks
+    K_inv = rig.K_inv
+    cam_R = rig.cam_R
+    cam_c = rig.cam_c
+    corr_ps = corr.ps
+    corr_pd = corr.pd
+    corr_cam = corr.cam
+    corr_valid = corr.valid
+    corr_static = corr.is_static
     b = wp.tid()
     if b >= num_blocks[0]:
         return

@@ -49,34 +49,72 @@ def quat_wxyz_multiply(a: wp.vec4d, b: wp.vec4d) -> wp.vec4d:
     return wp.vec4d(w, v[0], v[1], v[2])
 
 
+@wp.struct
+class VoxelGridArg:
+    """Where the voxels of every scale lie, [S] each."""
+
+    origin: wp.array(dtype=wp.vec3d)  # [S] grid origin, metres, world
+    size: wp.array(dtype=wp.float64)  # [S] voxel size, metres, descending
+
+
+@wp.struct
+class VoxelFitArg:
+    """The fit of every occupied voxel of every scale, [S, V] each (kernels/kabsch.py writes it)."""
+
+    center: wp.array2d(dtype=wp.vec3d)  # [S, V] metres, world
+    R: wp.array2d(dtype=wp.mat33d)  # [S, V]
+    t: wp.array2d(dtype=wp.vec3d)  # [S, V] t_rel, metres
+    rho: wp.array2d(dtype=wp.float64)  # [S, V] metres
+    valid: wp.array2d(dtype=wp.int32)  # [S, V] 0 / 1 static / 2 moving
+    count: wp.array2d(dtype=wp.int32)  # [S, V]
+    inliers: wp.array2d(dtype=wp.int32)  # [S, V]
+
+
+@wp.struct
+class GaussianVotesArg:
+    """What the anchored update knows of each Gaussian before it picks a scale; [1] placeholders where unused."""
+
+    # [N] per-Gaussian vote: 0 unseen, 1 still (kept where it is), 2 moving (no static voxel), 3 home (back to the
+    # keyframe pose); [1] unused
+    state: wp.array(dtype=wp.int32)
+    use_state: int  # 1: read ``state``
+    score: wp.array2d(dtype=wp.float64)  # [N, S] own-observation residual per scale (rule 3); [1, 1] unused
+    score_count: wp.array2d(dtype=wp.int32)  # [N, S] observations scored
+    key_means: wp.array(dtype=wp.vec3)  # [N] keyframe means (state 3, home: put back); [1] unused
+    key_quats: wp.array(dtype=wp.vec4)  # [N] keyframe quaternions
+
+
 @wp.kernel
 def select_and_apply_voxel_motion(
     means: wp.array(dtype=wp.vec3),  # [N] in/out, metres, world
     quats: wp.array(dtype=wp.vec4),  # [N] in/out, unit wxyz
-    grid_origin: wp.array(dtype=wp.vec3d),  # [S] metres
-    grid_size: wp.array(dtype=wp.float64),  # [S] voxel size, metres, descending
+    grid: VoxelGridArg,  # the grids of every scale
     table: VoxelHash,  # the voxel hash of every scale (kernels/voxel_hash.py)
-    voxel_center: wp.array2d(dtype=wp.vec3d),  # [S, V] metres, world
-    voxel_R: wp.array2d(dtype=wp.mat33d),  # [S, V]
-    voxel_t: wp.array2d(dtype=wp.vec3d),  # [S, V] t_rel, metres
-    voxel_rho: wp.array2d(dtype=wp.float64),  # [S, V] metres
-    voxel_valid: wp.array2d(dtype=wp.int32),  # [S, V] 0 / 1 static / 2 moving
-    voxel_count: wp.array2d(dtype=wp.int32),  # [S, V]
-    voxel_inliers: wp.array2d(dtype=wp.int32),  # [S, V]
+    fit: VoxelFitArg,  # the voxels' fits
     rule: int,  # 0 ff, 1 fr, 2 ir, 3 own (anchored: each Gaussian's own observations; FR for those without)
     counter_base: int,
     counters: wp.array(dtype=wp.int32),  # [base + 5 s + 2] += Gaussians moved at scale s
-    # [N] per-Gaussian vote: 0 unseen, 1 still (kept where it is), 2 moving (no static voxel), 3 home (back to the
-    # keyframe pose); [1] unused
-    gauss_state: wp.array(dtype=wp.int32),
-    use_state: int,
-    gauss_score: wp.array2d(dtype=wp.float64),  # [N, S] own-observation residual per scale (rule 3); [1, 1] unused
-    gauss_count: wp.array2d(dtype=wp.int32),  # [N, S] observations scored
-    key_means: wp.array(dtype=wp.vec3),  # [N] keyframe means (state 3, home: put back); [1] unused
-    key_quats: wp.array(dtype=wp.vec4),  # [N] keyframe quaternions
+    votes: GaussianVotesArg,  # the per-Gaussian states, scores and keyframe pose (anchored)
     selected: wp.array(dtype=wp.int32),  # [N] out: selected scale index, -1 = none
     moved: wp.array(dtype=wp.int32),  # [N] out: 1 where a moving voxel moved the Gaussian
 ):
+    """One thread per Gaussian: its voxel at every scale looked up, one valid scale picked by ``rule`` (module
+    docstring), the rigid motion applied in place."""
+    grid_origin = grid.origin
+    grid_size = grid.size
+    voxel_center = fit.center
+    voxel_R = fit.R
+    voxel_t = fit.t
+    voxel_rho = fit.rho
+    voxel_valid = fit.valid
+    voxel_count = fit.count
+    voxel_inliers = fit.inliers
+    gauss_state = votes.state
+    use_state = votes.use_state
+    gauss_score = votes.score
+    gauss_count = votes.score_count
+    key_means = votes.key_means
+    key_quats = votes.key_quats
     i = wp.tid()
     gf = means[i]
     g = wp.vec3d(wp.float64(gf[0]), wp.float64(gf[1]), wp.float64(gf[2]))

@@ -16,6 +16,7 @@ import warp as wp
 from codgs_warp.config import UpdateConfig
 from codgs_warp.kernels import anchor as ka
 from codgs_warp.kernels import kabsch as kk
+from codgs_warp.kernels import lift as kl
 from codgs_warp.kernels import voxel_hash as kh
 from codgs_warp.motion import MotionUpdater
 from tests import reference_motion as ref
@@ -185,33 +186,43 @@ def test_anchored_lift_matches_twin(device, rng):
         wp.zeros(1, dtype=wp.int32, device=device),
     ]
     d = device
+    mv = kl.MotionVectorsArg()
+    mv.dst = wp.array(dst, dtype=wp.vec2, device=d)
+    mv.src = wp.array(src, dtype=wp.vec2, device=d)
+    mv.size = wp.array(size, dtype=wp.vec2i, device=d)
+    mv.cam = wp.array(cam, dtype=wp.int32, device=d)
+    mv.offset = wp.array(offset, dtype=wp.int32, device=d)
+    mv.num_blocks = wp.array([len(dst)], dtype=wp.int32, device=d)
+    key = ka.KeyframeArg()
+    key.origin = wp.array(origin.astype(np.float32), dtype=wp.vec2, device=d)
+    key.depth = wp.array(key_depth, dtype=wp.float32, device=d)
+    key.alpha = wp.array(key_alpha, dtype=wp.float32, device=d)
+    key.gid = wp.array(key_id, dtype=wp.int32, device=d)
+    key.depth_scale = wp.vec2d(1.0, 1.0)
+    key.means = wp.array(key_means.astype(np.float32), dtype=wp.vec3, device=d)
+    key.quats = wp.array(key_quats.astype(np.float32), dtype=wp.vec4, device=d)
+    rig_arg = kl.RigArg()
+    rig_arg.K_inv = wp.array(np.linalg.inv(rig.Ks), dtype=wp.mat33d, device=d)
+    rig_arg.cam_R = wp.array(rig.cam_to_world[:, :3, :3].copy(), dtype=wp.mat33d, device=d)
+    rig_arg.cam_c = wp.array(rig.cam_to_world[:, :3, 3].copy(), dtype=wp.vec3d, device=d)
+    corr = kl.CorrespondencesArg()
+    corr.ps, corr.pd, corr.cam, corr.valid, corr.is_static = outs[:5]
+    links = ka.AnchorLinksArg()
+    links.owner, links.gid, links.home, links.pk = outs[5:9]
     wp.launch(
         ka.lift_anchored_samples,
         dim=len(dst) + 3,
         inputs=[
-            wp.array(dst, dtype=wp.vec2, device=d),
-            wp.array(src, dtype=wp.vec2, device=d),
-            wp.array(size, dtype=wp.vec2i, device=d),
-            wp.array(cam, dtype=wp.int32, device=d),
-            wp.array(offset, dtype=wp.int32, device=d),
-            wp.array([len(dst)], dtype=wp.int32, device=d),
+            mv,
             2,
-            wp.array(origin.astype(np.float32), dtype=wp.vec2, device=d),
-            wp.array(key_depth, dtype=wp.float32, device=d),
-            wp.array(key_alpha, dtype=wp.float32, device=d),
-            wp.array(key_id, dtype=wp.int32, device=d),
-            wp.vec2d(1.0, 1.0),
+            key,
             0.5,
-            wp.array(np.linalg.inv(rig.Ks), dtype=wp.mat33d, device=d),
-            wp.array(rig.cam_to_world[:, :3, :3].copy(), dtype=wp.mat33d, device=d),
-            wp.array(rig.cam_to_world[:, :3, 3].copy(), dtype=wp.vec3d, device=d),
-            wp.array(key_means.astype(np.float32), dtype=wp.vec3, device=d),
-            wp.array(key_quats.astype(np.float32), dtype=wp.vec4, device=d),
+            rig_arg,
             wp.array(means.astype(np.float32), dtype=wp.vec3, device=d),
             wp.array(quats.astype(np.float32), dtype=wp.vec4, device=d),
             tau,
         ],
-        outputs=outs,
+        outputs=[corr, links, outs[9]],
         device=d,
     )
     want = ref.lift_anchored_reference(
