@@ -1,22 +1,35 @@
 """The baselines a run measures the codec update against, in the same pass on the same frames:
 
-* ``"static"`` — the keyframe frozen for the whole GOP (nothing to compute);
+* ``"static"`` — the keyframe frozen for the whole GOP (nothing to compute; :class:`StaticBaseline`);
 * ``"oracle"`` — the true motion: the ground-truth state of every frame (synthetic datasets only),
-  :func:`ground_truth_state`;
+  :func:`ground_truth_state` (:class:`OracleBaseline`);
 * ``"flow"`` — dense optical flow (OpenCV DIS) between the decoded train-camera frames t and t-1, one
   ``FrameMotion`` per camera with one sample per :data:`FLOW_BLOCK` x :data:`FLOW_BLOCK` block
-  (:class:`FlowEstimator`), lifted through the same ``MotionUpdater`` configuration as the codec's vectors.
+  (:class:`FlowEstimator`), lifted through the same ``MotionUpdater`` configuration as the codec's vectors
+  (:class:`FlowBaseline`).
+
+Each is a :class:`Baseline` in :data:`BASELINE_REGISTRY`: what it needs (ground truth, decoded pictures, an updater
+of its own) are its class attributes, what it does per keyframe and frame its methods, which the stream calls for
+every baseline of a run without knowing their names. A new baseline is a subclass registered with
+:func:`register_baseline` (docs/EXTENDING.md).
 """
 
 from __future__ import annotations
 
 import os
+import time
 import warnings
-from typing import Sequence
+from typing import ClassVar, Sequence
 
 import numpy as np
 
 __all__ = [
+    "Baseline",
+    "StaticBaseline",
+    "OracleBaseline",
+    "FlowBaseline",
+    "BASELINE_REGISTRY",
+    "register_baseline",
     "METHODS",
     "BASELINES",
     "FLOW_BLOCK",
@@ -27,12 +40,6 @@ __all__ = [
     "ground_truth_state",
     "ground_truth_labels",
 ]
-
-METHODS = ("codec", "static", "oracle", "flow")
-"""Every method a run can report: ``codec`` always, the others as baselines."""
-
-BASELINES = METHODS[1:]
-"""The baselines a run can add: static, oracle, flow."""
 
 FLOW_BLOCK = 4
 """Side of the blocks (pixels) at which the optical-flow baseline samples its dense flow."""
@@ -128,6 +135,204 @@ def flow_motions(
 ):
     """One-shot :class:`FlowEstimator` (single thread): per camera FrameMotion samples of the flow t -> t-1."""
     return FlowEstimator(len(images_t), preset=preset, block=block, threads=1)(images_t, images_prev, index)
+
+
+class Baseline:
+    """One baseline of a run: a method whose Gaussians start from every keyframe as the codec's do and are moved (or
+    not) by its own rule, rendered and evaluated as the codec's.
+
+    The stream (:class:`~codgs_warp.stream.StreamController`) makes one instance per baseline of the run and calls,
+    in order: :meth:`build` (once, before the first frame), :meth:`start` (at every ``stream()``), :meth:`keyframe`
+    (at every keyframe installed), per frame :meth:`gather` (the decoded frame), :meth:`truth` (where the stream
+    read the frame's ground truth), :meth:`available`, :meth:`p_frame` (P-frames), then its render, and
+    :meth:`close` at the end of a stream. The class attributes say what it needs.
+    """
+
+    name: ClassVar[str] = ""
+    """The method name (``baselines=``, ``metrics.json`` ``methods``, the bench rows)."""
+    needs_ground_truth: ClassVar[bool] = False
+    """Only on datasets with ground truth; dropped from a run whose keyframe is not the ground truth's."""
+    reads_pictures: ClassVar[bool] = False
+    """The decoded pictures of the train cameras are needed (the reader decodes them to RGB)."""
+    updated: ClassVar[bool] = False
+    """A ``MotionUpdater`` moves its Gaussians (double-buffered by the stream, rolled back when not finite)."""
+
+    def __init__(self, stream):
+        self.stream = stream
+
+    def build(self) -> None:
+        """Allocate what the baseline needs (after the stream's own building blocks)."""
+
+    def start(self) -> None:
+        """A new ``stream()`` begins: forget the previous one's frames."""
+
+    def updaters(self) -> list:
+        """The ``MotionUpdater`` objects of the baseline (their near plane follows the stream's)."""
+        return []
+
+    def keyframe(self, gaussians, images) -> None:
+        """Keyframe ``gaussians`` is installed (``images``: its decoded train pictures, or None)."""
+
+    def gather(self, frame) -> None:
+        """Frame ``frame`` (a ``MultiViewFrame``) was decoded: keep what :meth:`p_frame` will read."""
+
+    def truth(self, state, mf, decode_ms: float) -> None:
+        """The frame's ground truth ((means [N,3], quats [N,4]) or None where unusable), read by the stream."""
+
+    def available(self, gt_means) -> bool:
+        """Whether the baseline has a value at this frame (``gt_means``: the frame's true means, or None)."""
+        return True
+
+    def p_frame(self, mf, t: int) -> None:
+        """P-frame ``t``: move the baseline's Gaussians, recording its times in ``mf.ms``."""
+
+    def finish_frame(self) -> None:
+        """The frame is done (rendered): what :meth:`gather` kept becomes the previous frame's."""
+
+    def close(self) -> None:
+        """The stream ended: release threads or pools."""
+
+
+BASELINE_REGISTRY: dict[str, type[Baseline]] = {}
+"""The baselines by name, in the order runs list them."""
+
+
+def register_baseline(cls: type[Baseline]) -> type[Baseline]:
+    """Class decorator: add ``cls`` to :data:`BASELINE_REGISTRY` under ``cls.name`` (ValueError for a taken name)."""
+    if not cls.name or cls.name in BASELINE_REGISTRY or cls.name == "codec":
+        raise ValueError(f"register_baseline: the name {cls.name!r} is empty or taken")
+    BASELINE_REGISTRY[cls.name] = cls
+    return cls
+
+
+@register_baseline
+class StaticBaseline(Baseline):
+    """The keyframe frozen for the whole GOP: nothing to compute, the floor every update is measured from."""
+
+    name = "static"
+
+
+@register_baseline
+class OracleBaseline(Baseline):
+    """The true motion: the ground-truth state of every frame (synthetic datasets; :func:`ground_truth_state`), the
+    ceiling of what any update of the keyframe's Gaussians can reach."""
+
+    name = "oracle"
+    needs_ground_truth = True
+
+    def truth(self, state, mf, decode_ms: float) -> None:
+        """Move the oracle's Gaussians to the frame's ground truth (``update`` ms: the upload)."""
+        import warp as wp
+
+        st = self.stream
+        ms = 0.0
+        if state is not None:
+            means, quats = state
+            g = st.states[self.name]
+            t0 = time.perf_counter()
+            g.means.assign(wp.array(means, dtype=wp.vec3, device=st.device))
+            g.quats.assign(wp.array(quats, dtype=wp.vec4, device=st.device))
+            wp.synchronize_device(st.device)
+            ms = (time.perf_counter() - t0) * 1000.0
+        mf.ms.setdefault("decode", decode_ms)
+        mf.ms["update"] = ms
+
+    def available(self, gt_means) -> bool:
+        """No usable ground truth at this frame (warned): no oracle value, not the keyframe's."""
+        return gt_means is not None
+
+
+@register_baseline
+class FlowBaseline(Baseline):
+    """Dense optical flow (:class:`FlowEstimator`, OpenCV DIS) between the decoded train pictures of frames t and t-1,
+    lifted through a ``MotionUpdater`` of its own with the codec's configuration: the paper's open-loop comparison
+    (its update never reads the pictures), unless the stream's ``flow_photo`` puts it through the same closed loop."""
+
+    name = "flow"
+    reads_pictures = True
+    updated = True
+
+    def __init__(self, stream):
+        super().__init__(stream)
+        self.updater = None
+        self.estimator: FlowEstimator | None = None
+        self.images: list | None = None
+        self.previous: list | None = None
+
+    def build(self) -> None:
+        from .motion import MotionUpdater
+
+        st = self.stream
+        cfg = st.config if st.flow_photo else st.config.with_(photo_iterations=0)
+        self.updater = MotionUpdater(cfg, st.train, device=st.device, timing=True)
+
+    def start(self) -> None:
+        self.previous = None
+
+    def updaters(self) -> list:
+        return [self.updater] if self.updater is not None else []
+
+    def keyframe(self, gaussians, images) -> None:
+        # scene length scale, voxel grid origins and floor from this keyframe; the photometric refinement's reference
+        # samples only where the flow runs the closed loop
+        self.updater.set_keyframe(gaussians, images=images if self.stream.flow_photo else None)
+
+    def gather(self, frame) -> None:
+        # a camera that dropped out keeps its last picture (no flow from it)
+        prev = self.previous or [None] * len(frame.motions)
+        self.images = [m.image if m.image is not None else p for m, p in zip(frame.motions, prev)]
+
+    def p_frame(self, mf, t: int) -> None:
+        """DIS flow between this frame's and the previous frame's images, lifted through the baseline's updater
+        (``flow`` ms, then the update's stages)."""
+        import dataclasses
+
+        st, images = self.stream, self.images
+        if self.previous is None:
+            raise ValueError(
+                f"{getattr(st.dataset, 'root', 'dataset')}: the flow baseline has no previous frame at frame {t}"
+            )
+        t0 = time.perf_counter()
+        if self.estimator is None:
+            self.estimator = FlowEstimator(st.train.count, preset=st.flow_preset, threads=st.threads)
+        live = [c for c, im in enumerate(images) if im is not None and self.previous[c] is not None]
+        if len(live) == len(images):
+            fm = self.estimator(images, self.previous, t)
+        else:  # cameras without pictures (dropped out of the stream) give no vectors
+            from .codec import FrameMotion
+
+            z = np.zeros((0, 2), np.float32)
+            blank = np.zeros((st.train.height, st.train.width, 3), np.uint8)
+            fm = self.estimator(
+                [im if im is not None else blank for im in images],
+                [im if im is not None else blank for im in self.previous],
+                t,
+            )
+            fm = [
+                f if c in live else FrameMotion(t, "P", z, z.copy(), np.zeros((0, 2), np.int32))
+                for c, f in enumerate(fm)
+            ]
+        if st.flow_photo:  # the closed loop reads frame t's pictures (None for a dropped camera: it sits out)
+            fm = [dataclasses.replace(m, image=images[c] if c in live else None) for c, m in enumerate(fm)]
+        mf.ms["flow"] = (time.perf_counter() - t0) * 1000.0
+        ms, mf.skipped, mf.stats = st.update_method(self.updater, self.name, fm, t)
+        mf.ms.update(ms)
+
+    def finish_frame(self) -> None:
+        """The frame's pictures become the previous ones."""
+        self.previous = self.images
+
+    def close(self) -> None:
+        if self.estimator is not None:
+            self.estimator.close()
+            self.estimator = None
+
+
+BASELINES: tuple[str, ...] = tuple(BASELINE_REGISTRY)
+"""The baselines a run can add (:data:`BASELINE_REGISTRY`'s names): static, oracle, flow."""
+
+METHODS: tuple[str, ...] = ("codec",) + BASELINES
+"""Every method a run can report: ``codec`` always, the others as baselines."""
 
 
 def check_baselines(baselines: Sequence[str], *, where: str = "baselines") -> tuple[str, ...]:

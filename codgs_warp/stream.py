@@ -42,7 +42,6 @@ Results and their JSON (``metrics.json``) are :mod:`codgs_warp.results`.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import os
 import time
@@ -54,15 +53,19 @@ import warp as wp
 
 from . import metrics as _metrics
 from ._warp import get_device
-from .baselines import DIS_PRESETS, FlowEstimator, check_baselines, ground_truth_labels, ground_truth_state
+from .baselines import (
+    BASELINE_REGISTRY,
+    DIS_PRESETS,
+    Baseline,
+    check_baselines,
+    ground_truth_labels,
+    ground_truth_state,
+)
 from .gaussians import Gaussians
 from .results import FrameResult, MethodFrame, StreamResult, config_dict, run_info, stats_dict
 from .stages import END_TO_END_STAGES, UPDATE_STAGES
 
 __all__ = ["StreamController", "DoubleBufferedGaussians"]
-
-UPDATED_METHODS = ("codec", "flow")
-"""The methods whose Gaussians a MotionUpdater moves (double-buffered for the rollback)."""
 
 
 class DoubleBufferedGaussians:
@@ -190,11 +193,11 @@ class StreamController:
         self._visible: np.ndarray | None = None
         self._kinds: dict[str, np.ndarray] | None = None
         self._gt_ok = False
-        self._updater = self._flow_updater = self._rasterizer = None
+        self._updater = self._rasterizer = None
         self.result: StreamResult | None = None
         self._motions: list | None = None
-        self._flow: FlowEstimator | None = None
-        self._prev_images: list | None = None
+        self._impls: dict[str, Baseline] = {b: BASELINE_REGISTRY[b](self) for b in baselines}
+        """Baseline name -> its :class:`~codgs_warp.baselines.Baseline` (those of :attr:`baselines` take part)."""
         self._key_images: list | None = (
             None  # the decoded train pictures of the current I-frame (photometric refinement)
         )
@@ -211,10 +214,11 @@ class StreamController:
         if isinstance(config, str):
             config = UpdateConfig.preset(config)
         baselines = check_baselines(baselines, where="StreamController")
-        if "oracle" in baselines and not getattr(dataset, "has_ground_truth", False):
-            raise ValueError(
-                f"{getattr(dataset, 'root', 'dataset')}: the oracle baseline needs ground truth (a synthetic dataset)"
-            )
+        for b in baselines:
+            if BASELINE_REGISTRY[b].needs_ground_truth and not getattr(dataset, "has_ground_truth", False):
+                raise ValueError(
+                    f"{getattr(dataset, 'root', 'dataset')}: the {b} baseline needs ground truth (a synthetic dataset)"
+                )
         return dataset, config, baselines
 
     @staticmethod
@@ -289,16 +293,26 @@ class StreamController:
         self.states = {"codec": g}
         for b in self.baselines:
             self.states[b] = g.copy()
-        self._buffers = {m: DoubleBufferedGaussians(self.states[m]) for m in UPDATED_METHODS if m in self.states}
+        updated = ["codec"] + [b for b in self.baselines if self._impls[b].updated]
+        self._buffers = {m: DoubleBufferedGaussians(self.states[m]) for m in updated}
         self._set_near(g)
-        for up in (self._updater, self._flow_updater):
-            if up is not None:
-                # scene length scale, voxel grid origins and floor from this keyframe; the photometric refinement's
-                # reference samples from the decoded I-frame pictures of the train cameras
-                up.set_keyframe(g, images=self._key_images if (up is self._updater or self.flow_photo) else None)
+        if self._updater is not None:
+            # scene length scale, voxel grid origins and floor from this keyframe; the photometric refinement's
+            # reference samples from the decoded I-frame pictures of the train cameras
+            self._updater.set_keyframe(g, images=self._key_images)
+        for impl in self._active():
+            impl.keyframe(g, self._key_images)
         self._gt_ok, self._visible, self._kinds = ground_truth_labels(
-            self.dataset, g.count, warn_mismatch="oracle" in self.baselines or self.evaluate
+            self.dataset, g.count, warn_mismatch=self._needs_truth() or self.evaluate
         )
+
+    def _active(self) -> list[Baseline]:
+        """The :class:`~codgs_warp.baselines.Baseline` of every baseline of this run, in order."""
+        return [self._impls[b] for b in self.baselines]
+
+    def _needs_truth(self) -> bool:
+        """Whether a baseline of this run needs the ground truth (the oracle)."""
+        return any(impl.needs_ground_truth for impl in self._active())
 
     def _set_near(self, g: Gaussians) -> None:
         """The near plane of every render from this keyframe on: fixed, or a fraction of the cameras' distance to it."""
@@ -314,7 +328,8 @@ class StreamController:
             self.result.info["near_m"] = near  # the last keyframe's
         if self._rasterizer is not None:
             self._rasterizer.near = near
-        for up in (self._updater, self._flow_updater):
+        baseline_updaters = [up for impl in self._active() for up in impl.updaters()]
+        for up in [self._updater] + baseline_updaters:
             if up is not None:
                 up.set_near(near)  # MotionUpdater.step renders depth with its own Rasterizer, at MotionUpdater.near
 
@@ -327,13 +342,15 @@ class StreamController:
         for msg in configuration_warnings(self.train, self.test, self.config, g, near=self.near_m or 0.01):
             warnings.warn(f"{root}: {msg}", stacklevel=3)
 
-    def _drop_oracle(self, mfs: dict) -> None:
-        """Remove the oracle baseline from this run (the keyframe is not the ground truth's): no oracle row, rather
-        than one that shows the keyframe under the oracle's name."""
-        self.baselines = tuple(b for b in self.baselines if b != "oracle")
+    def _drop_truth_baselines(self, mfs: dict) -> None:
+        """Remove the baselines that need ground truth (the oracle) from this run (the keyframe is not the ground
+        truth's): no oracle row, rather than one that shows the keyframe under the oracle's name."""
+        gone = [b for b in self.baselines if self._impls[b].needs_ground_truth]
+        self.baselines = tuple(b for b in self.baselines if b not in gone)
         self.methods = ("codec",) + self.baselines
-        self.states.pop("oracle", None)
-        mfs.pop("oracle", None)
+        for b in gone:
+            self.states.pop(b, None)
+            mfs.pop(b, None)
         if self.result is not None:
             self.result.methods = self.methods
             self.result.info["baselines"] = list(self.baselines)
@@ -436,11 +453,8 @@ class StreamController:
         from .rendering import Rasterizer
 
         self._updater = MotionUpdater(self.config, self.train, device=self.device, timing=True)
-        if "flow" in self.baselines:
-            # the flow baseline is the paper's open-loop comparison (its update never reads the pictures), unless
-            # flow_photo puts it through the same closed loop as the codec's
-            flow_cfg = self.config if self.flow_photo else self.config.with_(photo_iterations=0)
-            self._flow_updater = MotionUpdater(flow_cfg, self.train, device=self.device, timing=True)
+        for impl in self._active():
+            impl.build()
         self._rasterizer = Rasterizer(device=self.device)
         self._test_arrays = self.test.warp_arrays(self.device)
 
@@ -463,9 +477,10 @@ class StreamController:
             np.float32, copy=False
         ), ms  # clip makes the only copy (off the rasterizer's buffer)
 
-    def _step(self, updater, method: str, motions, t: int) -> tuple[dict[str, float], bool, Any]:
-        """Update ``method``'s Gaussians from ``motions`` on the scratch state; commit it when finite, else keep the
-        current state (warned). Returns (stage ms, skipped, stats)."""
+    def update_method(self, updater, method: str, motions, t: int) -> tuple[dict[str, float], bool, Any]:
+        """Update ``method``'s Gaussians (the codec's, or an updated baseline's) from ``motions`` with ``updater`` on
+        the scratch state; commit it when finite, else keep the current state (warned). Returns (stage ms, skipped,
+        stats)."""
         buf = self._buffers[method]
         g = buf.prepare()
         self._sync()
@@ -541,24 +556,6 @@ class StreamController:
                 if mask.shape[0] == means.shape[0] and mask.any():
                     mf.motion_error_kinds_mm[kind] = _metrics.motion_error_mm(means, gt_means, mask)[0]
 
-    def _set_oracle(self, t: int) -> tuple[np.ndarray | None, float]:
-        """Move the oracle to the ground truth of frame t; returns (gt means [N,3], upload ms), or (None, 0) where
-        the ground truth of frame t holds NaN/Inf (warned: that frame has no motion error and no oracle value)."""
-        if not self._gt_ok:
-            return None, 0.0
-        state = ground_truth_state(self.dataset, t)
-        if state is None:
-            return None, 0.0
-        means, quats = state
-        if "oracle" in self.states:
-            g = self.states["oracle"]
-            t0 = time.perf_counter()
-            g.means.assign(wp.array(means, dtype=wp.vec3, device=self.device))
-            g.quats.assign(wp.array(quats, dtype=wp.vec4, device=self.device))
-            self._sync()
-            return means, (time.perf_counter() - t0) * 1000.0
-        return means, 0.0
-
     # ------------------------------------------------------------------ the loop
     def stream(self, frames: int | None = None, *, start: int = 0) -> Iterator[FrameResult]:
         """Play the stream, yielding one :class:`~codgs_warp.results.FrameResult` per decoded frame (frames start ..
@@ -587,9 +584,8 @@ class StreamController:
             close = getattr(reader, "close", None)
             if close is not None:
                 close()
-            if self._flow is not None:
-                self._flow.close()
-                self._flow = None
+            for impl in self._impls.values():
+                impl.close()
 
     def run(self, frames: int | None = None) -> StreamResult:
         """Play the whole stream (or its first ``frames`` frames) and return the :class:`StreamResult`."""
@@ -644,7 +640,8 @@ class StreamController:
             info["alignment"] = prep["alignment"].to_dict()
         self.states = {}
         self._buffers = {}
-        self._prev_images = None
+        for impl in self._active():
+            impl.start()
         self.result = StreamResult(frames=[], info=info, methods=self.methods)
 
     def _open_reader(self):
@@ -653,7 +650,7 @@ class StreamController:
         previous frame's images, so it needs frames of their own)."""
         from .codec import MultiViewReader
 
-        with_images = "flow" in self.baselines or self.config.photo_iterations > 0
+        with_images = any(impl.reads_pictures for impl in self._active()) or self.config.photo_iterations > 0
         return MultiViewReader(
             list(self.dataset.train_videos),
             names=list(self.train.names),
@@ -750,8 +747,8 @@ class StreamController:
         key_ms = (time.perf_counter() - t0) * 1000.0
         if first:
             self._warn_configuration(g)
-            if "oracle" in self.baselines and not self._gt_ok:
-                self._drop_oracle(mfs)  # warned in _reset: the keyframe is not the ground truth's
+            if self._needs_truth() and not self._gt_ok:
+                self._drop_truth_baselines(mfs)  # warned in _reset: the keyframe is not the ground truth's
         for m in self.methods:
             mfs[m].ms.update(decode=decode_ms, keyframe=key_ms)
         return True
@@ -759,69 +756,37 @@ class StreamController:
     def _p_frame(self, frame, mf: MethodFrame, decode_ms: float, t: int) -> None:
         """Step "P-frame": the codec update from the frame's motion vectors (rolled back when not finite)."""
         mf.ms["decode"] = decode_ms
-        ms, mf.skipped, mf.stats = self._step(self._updater, "codec", frame.motions, t)
+        ms, mf.skipped, mf.stats = self.update_method(self._updater, "codec", frame.motions, t)
         mf.ms.update(ms)
 
     def _baselines(
         self, frame, is_key: bool, mfs: dict[str, MethodFrame], renders: dict, decode_ms: float
     ) -> np.ndarray | None:
-        """Step "baselines": the oracle moved to the ground truth, the flow update from the decoded images, and every
-        baseline's render (``renders``, ``ms``). Returns the ground-truth means of the frame (None where there are
-        none)."""
+        """Step "baselines": every baseline of the run (:mod:`codgs_warp.baselines`) sees the decoded frame and the
+        ground truth, moves its Gaussians on a P-frame (the oracle to the truth, the flow update from the decoded
+        images) and is rendered (``renders``, ``ms``). Returns the ground-truth means of the frame (None where there
+        are none)."""
         t, p_frame = int(frame.index), frame.kind == "P" and not is_key
-        images = None
-        if "flow" in self.baselines:  # a camera that dropped out keeps its last picture (no flow from it)
-            prev = self._prev_images or [None] * len(frame.motions)
-            images = [m.image if m.image is not None else p for m, p in zip(frame.motions, prev)]
+        active = self._active()
+        for impl in active:
+            impl.gather(frame)
         gt_means = None
-        if self._gt_ok and (self.evaluate or "oracle" in self.baselines):
-            gt_means, oracle_ms = self._set_oracle(t)
-            if "oracle" in self.states:
-                mfs["oracle"].ms.setdefault("decode", decode_ms)
-                mfs["oracle"].ms["update"] = oracle_ms
-        for b in self.baselines:
-            if b == "oracle" and gt_means is None:
-                continue  # no usable ground truth at this frame (warned): no oracle value, not the keyframe's
+        if self._gt_ok and (self.evaluate or self._needs_truth()):
+            state = ground_truth_state(self.dataset, t)
+            gt_means = None if state is None else state[0]
+            for impl in active:
+                impl.truth(state, mfs[impl.name], decode_ms)
+        for impl in active:
+            b = impl.name
+            if not impl.available(gt_means):
+                continue
             if p_frame:
                 mfs[b].ms["decode"] = decode_ms
-                if b == "flow":
-                    self._flow_frame(mfs[b], images, t)
+                impl.p_frame(mfs[b], t)
             renders[b], mfs[b].ms["render"] = self._render(self.states[b])
-        self._prev_images = images
+        for impl in active:
+            impl.finish_frame()
         return gt_means
-
-    def _flow_frame(self, mf: MethodFrame, images: list, t: int) -> None:
-        """The flow baseline's P-frame: DIS flow between this frame's and the previous frame's images, lifted through
-        its own updater (``flow`` ms, then the update's stages)."""
-        if self._prev_images is None:
-            raise ValueError(
-                f"{getattr(self.dataset, 'root', 'dataset')}: the flow baseline has no previous frame at frame {t}"
-            )
-        t0 = time.perf_counter()
-        if self._flow is None:
-            self._flow = FlowEstimator(self.train.count, preset=self.flow_preset, threads=self.threads)
-        live = [c for c, im in enumerate(images) if im is not None and self._prev_images[c] is not None]
-        if len(live) == len(images):
-            fm = self._flow(images, self._prev_images, t)
-        else:  # cameras without pictures (dropped out of the stream) give no vectors
-            from .codec import FrameMotion
-
-            z = np.zeros((0, 2), np.float32)
-            blank = np.zeros((self.train.height, self.train.width, 3), np.uint8)
-            fm = self._flow(
-                [im if im is not None else blank for im in images],
-                [im if im is not None else blank for im in self._prev_images],
-                t,
-            )
-            fm = [
-                f if c in live else FrameMotion(t, "P", z, z.copy(), np.zeros((0, 2), np.int32))
-                for c, f in enumerate(fm)
-            ]
-        if self.flow_photo:  # the closed loop reads frame t's pictures (None for a dropped camera: it sits out)
-            fm = [dataclasses.replace(m, image=images[c] if c in live else None) for c, m in enumerate(fm)]
-        mf.ms["flow"] = (time.perf_counter() - t0) * 1000.0
-        ms, mf.skipped, mf.stats = self._step(self._flow_updater, "flow", fm, t)
-        mf.ms.update(ms)
 
     def _evaluate_frame(
         self, t: int, mfs: dict[str, MethodFrame], renders: dict, gt_means: np.ndarray | None

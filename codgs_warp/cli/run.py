@@ -276,11 +276,14 @@ def register(subparsers) -> None:
         "what the update is compared with, and on which cameras\n"
         "example: --baselines static --test-cameras cam00,cam05",
     )
+    from ..baselines import BASELINE_REGISTRY
+
+    truth = [b for b, cls in BASELINE_REGISTRY.items() if cls.needs_ground_truth]
     g.add_argument(
         "--baselines",
         default=DEFAULT_BASELINES,
-        help=f"comma list of static, oracle, flow, or 'none' (default {DEFAULT_BASELINES}; oracle only where there is "
-        "ground truth)",
+        help=f"comma list of {', '.join(BASELINE_REGISTRY)}, or 'none' (default {DEFAULT_BASELINES}; "
+        f"{', '.join(truth)} only where there is ground truth)",
     )
     g.add_argument(
         "--test-cameras",
@@ -311,15 +314,15 @@ def register(subparsers) -> None:
 def _parse_baselines(text: str, has_gt: bool, explicit: bool) -> list[str]:
     """``--baselines`` as a list ('none' or empty: none); the oracle is refused without ground truth when asked for
     explicitly, and dropped from the default."""
-    from ..baselines import check_baselines
+    from ..baselines import BASELINE_REGISTRY, check_baselines
 
     if text is None or text.strip().lower() in ("", "none"):
         return []
     out = list(check_baselines(text.split(","), where="--baselines"))
-    if "oracle" in out and not has_gt:
+    for b in [b for b in out if BASELINE_REGISTRY[b].needs_ground_truth and not has_gt]:
         if explicit:
-            raise ValueError("--baselines: the oracle baseline needs ground truth (a synthetic dataset)")
-        out.remove("oracle")
+            raise ValueError(f"--baselines: the {b} baseline needs ground truth (a synthetic dataset)")
+        out.remove(b)
     return out
 
 
