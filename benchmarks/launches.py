@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import inspect
 import json
 import os
 import platform
@@ -61,7 +62,7 @@ class Counter:
     def __init__(self):
         self.events: list[tuple] = []  # (phase, category, stage, name)
         self.phase: list[str] = []
-        self._depth = threading.local()
+        self.nesting = threading.local()  # per thread: calls inside a counted call
         self._undo: list = []
         self.enabled = False
 
@@ -75,16 +76,16 @@ class Counter:
         counter = self
 
         def wrapper(*args, **kwargs):
-            d = getattr(counter._depth, "n", 0)
+            d = getattr(counter.nesting, "n", 0)
             if counter.enabled and d == 0:
                 ev = describe(*args, **kwargs) if describe else (category, _caller_stage(), name)
                 if ev is not None:
                     counter.events.append((" > ".join(counter.phase) or "stream", *ev))
-            counter._depth.n = d + 1
+            counter.nesting.n = d + 1
             try:
                 return orig(*args, **kwargs)
             finally:
-                counter._depth.n = d
+                counter.nesting.n = d
 
         wrapper.__wrapped__ = orig
         for o, n in targets:
@@ -142,16 +143,16 @@ class Counter:
         counter = self
 
         def init(self_arr, data=None, *a, **k):
-            d = getattr(counter._depth, "n", 0)
+            d = getattr(counter.nesting, "n", 0)
             if counter.enabled and d == 0 and data is not None:
                 counter.events.append(
                     (" > ".join(counter.phase) or "stream", "alloc", _caller_stage(), "wp.array(data)")
                 )
-            counter._depth.n = d + 1
+            counter.nesting.n = d + 1
             try:
                 return orig_init(self_arr, data, *a, **k)
             finally:
-                counter._depth.n = d
+                counter.nesting.n = d
 
         self._undo.append((arr, "__init__", orig_init))
         arr.__init__ = init
@@ -174,7 +175,7 @@ class Counter:
 
 def _caller_stage() -> str:
     """The innermost function of codgs_warp (not of Warp, not this script) on the stack: 'module.function'."""
-    f = sys._getframe(2)
+    f = inspect.currentframe().f_back.f_back
     while f is not None:
         mod = f.f_globals.get("__name__", "")
         if mod.startswith("codgs_warp"):

@@ -476,7 +476,7 @@ def _register():
 
 
 _register()
-_BLOCK = re.compile(
+BLOCK = re.compile(
     r"(<!-- BEGIN generated: (?P<name>[^ ]+) -->\n)(?P<body>.*?)(<!-- END generated: (?P=name) -->)", re.S
 )
 
@@ -495,7 +495,7 @@ def render(text: str) -> tuple[str, list[str]]:
             return m.group(0)
         return m.group(1) + fn(fname) + "\n" + m.group(4)
 
-    return _BLOCK.sub(sub, text), missing
+    return BLOCK.sub(sub, text), missing
 
 
 def main(argv=None) -> int:
@@ -514,7 +514,7 @@ def main(argv=None) -> int:
             print("readme_tables: README.md has blocks without their JSON: " + ", ".join(missing), file=sys.stderr)
             return 1
         if new != text:
-            changed = [m.group("name") for m in _BLOCK.finditer(text) if m.group(0) not in new]
+            changed = [m.group("name") for m in BLOCK.finditer(text) if m.group(0) not in new]
             print(
                 f"readme_tables: README.md is out of date in {', '.join(changed) or 'some block'}; run python "
                 "benchmarks/readme_tables.py",

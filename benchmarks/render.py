@@ -702,13 +702,13 @@ def _graph(g, rig, mode, device, cam_arrays, eager: Rasterizer, runs, warmup):
         gr.reserve(int(eager.intersection_count() * 1.1) + 1024)
         gr.render(g, rig, mode=mode, camera_arrays=cam_arrays)  # allocate buffers and load modules
         with wp.ScopedCapture(device=device) as cap:
-            gr.render(g, rig, mode=mode, camera_arrays=cam_arrays)
+            captured = gr.render(g, rig, mode=mode, camera_arrays=cam_arrays)
         wp.capture_launch(cap.graph)
         wp.synchronize_device(device)
         if gr.overflowed():
             return {"error": "capacity overflow in the captured render"}
         ref = eager.render(g, rig, mode=mode, camera_arrays=cam_arrays).alpha.numpy()
-        got = gr._out_alpha.numpy()
+        got = captured.alpha.numpy()
         if not np.array_equal(ref, got):
             return {"error": f"graph replay differs from the eager render by {float(np.abs(ref - got).max())}"}
         out = _time(lambda: wp.capture_launch(cap.graph), device, runs, warmup)

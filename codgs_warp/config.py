@@ -277,6 +277,14 @@ class UpdateConfig:
     """Longest linear-probe sequence of the voxel hash table before an insert counts as failed."""
 
     def __post_init__(self):
+        """Every field checked (ValueError naming it), in three groups read in this order: the lift and the fit, the
+        anchored update's knobs and the tests, the photometric refinement."""
+        self._check_lift_and_fit()
+        self._check_anchored_and_tests()
+        self._check_photo()
+
+    def _check_lift_and_fit(self) -> None:
+        """Scales, the closed choices, the rule, samples per block, the fit and its refinement passes."""
         sc = self.scales_m if self.scales_m is not None else self.scales
         if len(sc) == 0 or any(not (float(s) > 0) for s in sc):
             raise ValueError(f"UpdateConfig: scales must be a non-empty tuple of positive sizes, got {sc}")
@@ -309,6 +317,9 @@ class UpdateConfig:
             raise ValueError("UpdateConfig: refine_passes refines the ray fit; it needs fit='ray'")
         if self.robust_k is not None and not self.robust_k > 0:
             raise ValueError(f"UpdateConfig: robust_k must be None or > 0, got {self.robust_k}")
+
+    def _check_anchored_and_tests(self) -> None:
+        """The anchored update's knobs (they need anchor='keyframe'), the static vote, the ray and consensus tests."""
         if self.index_by == "owner" and self.anchor != "keyframe":
             raise ValueError(
                 "UpdateConfig: index_by='owner' needs anchor='keyframe' (only the anchored lift knows each "
@@ -344,6 +355,9 @@ class UpdateConfig:
             raise ValueError(f"UpdateConfig: consensus must be >= 1, got {self.consensus}")
         if self.significance is not None and not 0.0 < self.significance < 1.0:
             raise ValueError(f"UpdateConfig: significance must be None or in (0, 1), got {self.significance}")
+
+    def _check_photo(self) -> None:
+        """The photometric refinement's knobs, and the voxel capacities."""
         if (
             isinstance(self.photo_levels, bool)
             or not isinstance(self.photo_levels, int)

@@ -16,7 +16,17 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["psnr", "ssim", "mse", "motion_error_mm", "gaussian_window", "SSIM_WINDOW", "SSIM_SIGMA"]
+__all__ = [
+    "psnr",
+    "ssim",
+    "mse",
+    "motion_error_mm",
+    "gaussian_window",
+    "filter_valid",
+    "filter_valid_numpy",
+    "SSIM_WINDOW",
+    "SSIM_SIGMA",
+]
 
 SSIM_WINDOW = 11
 """Side of the SSIM window, pixels."""
@@ -80,7 +90,7 @@ def psnr(a, b):
     return _result(out)
 
 
-def _filter_valid_numpy(x: np.ndarray, g: np.ndarray) -> np.ndarray:
+def filter_valid_numpy(x: np.ndarray, g: np.ndarray) -> np.ndarray:
     """Separable 'valid' correlation of [H, W, C] with the kernel g along H and W -> [H-k+1, W-k+1, C] (plain loop)."""
     k = g.shape[0]
     H, W = x.shape[0], x.shape[1]
@@ -94,16 +104,16 @@ def _filter_valid_numpy(x: np.ndarray, g: np.ndarray) -> np.ndarray:
     return out
 
 
-def _filter_valid(x: np.ndarray, g: np.ndarray) -> np.ndarray:
+def filter_valid(x: np.ndarray, g: np.ndarray) -> np.ndarray:
     """The same 'valid' correlation through OpenCV's ``sepFilter2D`` (SIMD, threads), border cropped.
 
     The kept outputs read only image pixels (the padding enters only the cropped border), so they equal
-    :func:`_filter_valid_numpy` up to rounding.
+    :func:`filter_valid_numpy` up to rounding.
     """
     try:
         import cv2
     except ImportError:  # pragma: no cover - opencv is a dependency; the NumPy loop is the fallback
-        return _filter_valid_numpy(x, g)
+        return filter_valid_numpy(x, g)
     r = (g.shape[0] - 1) // 2
     H, W = x.shape[0], x.shape[1]
     depth = cv2.CV_64F if x.dtype == np.float64 else cv2.CV_32F
@@ -140,11 +150,11 @@ def ssim(a, b, *, return_map: bool = False, precision: str = "float32"):
     maps = []
     for i in range(a.shape[0]):  # one image at a time keeps the temporaries small
         x, y = a[i], b[i]
-        mu_x = _filter_valid(x, g)
-        mu_y = _filter_valid(y, g)
-        var_x = _filter_valid(x * x, g) - mu_x * mu_x
-        var_y = _filter_valid(y * y, g) - mu_y * mu_y
-        cov = _filter_valid(x * y, g) - mu_x * mu_y
+        mu_x = filter_valid(x, g)
+        mu_y = filter_valid(y, g)
+        var_x = filter_valid(x * x, g) - mu_x * mu_x
+        var_y = filter_valid(y * y, g) - mu_y * mu_y
+        cov = filter_valid(x * y, g) - mu_x * mu_y
         smap = ((2 * mu_x * mu_y + c1) * (2 * cov + c2)) / ((mu_x * mu_x + mu_y * mu_y + c1) * (var_x + var_y + c2))
         values[i] = smap.astype(np.float64).mean(axis=(0, 1)).mean()
         if return_map:

@@ -379,6 +379,11 @@ class PhotometricRefiner:
         return self.last
 
     @property
+    def exposure(self) -> np.ndarray:
+        """float64 [C, 2]: the last frame's (gain, offset) per train camera of the exposure fit (1, 0 without it)."""
+        return self._exposure.numpy().copy()
+
+    @property
     def gauss_voxel(self) -> np.ndarray:
         """int32 [N]: the finest level's voxel of every Gaussian (its keyframe mean's cell; -1: none)."""
         if not self.levels:

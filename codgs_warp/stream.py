@@ -385,12 +385,12 @@ class StreamController:
         alignment check (``alignment_check=True``). Call it first to do that outside a progress bar; a later
         ``stream()`` reuses the result. Returns {"warmup_ms": float | None, "alignment": AlignmentReport | None}."""
         if self._prepared is None:
-            warm = self._warm_up() if self.warmup else None
+            warm = self.warm_up() if self.warmup else None
             self.alignment = self._check_alignment() if self.alignment_check else None
             self._prepared = {"warmup_ms": warm, "alignment": self.alignment}
         return self._prepared
 
-    def _warm_up(self) -> float:
+    def warm_up(self) -> float:
         """Load (on a first run compile) every kernel module on the device (:func:`codgs_warp._warp.load_kernels`)
         before the first frame, so that no stage's time includes it; returns ms."""
         from ._warp import load_kernels

@@ -56,6 +56,8 @@ __all__ = [
     "accumulate_moments",
     "solve_voxels",
     "fit_voxels",
+    "refine_voxels",
+    "count_inliers",
     "select_and_apply",
     "vote_gaussians",
     "score_gaussians",
@@ -481,18 +483,13 @@ def fit_voxels(
     device,
 ) -> None:
     """Stage ``kabsch``: the fit of every occupied voxel (:func:`solve_voxels`), ``cfg.refine_passes`` reweighted
-    ray-fit passes over the correspondences (Huber ``cfg.robust_k``), then the inlier count of the eta test (Eq. 10,
-    residual below ``tau_in`` metres). ``cfg``: the :class:`~codgs_warp.config.UpdateConfig`; ``vid`` [S, P] the
-    correspondences' voxel ids from :func:`build_voxels`."""
-    from .kernels import kabsch as k_kabsch
-    from .kernels import voxel_hash as k_hash
-
-    v = voxels
-    S, P = vid.shape
-    SV = v.count.shape
+    ray-fit passes over the correspondences (:func:`refine_voxels`, Huber ``cfg.robust_k``), then the inlier count of
+    the eta test (:func:`count_inliers`, Eq. 10, residual below ``tau_in`` metres). ``cfg``: the
+    :class:`~codgs_warp.config.UpdateConfig`; ``vid`` [S, P] the correspondences' voxel ids from
+    :func:`build_voxels`."""
     use_ray = 1 if cfg.fit == "ray" else 0
     solve_voxels(
-        v,
+        voxels,
         counters,
         base,
         floor,
@@ -505,44 +502,75 @@ def fit_voxels(
         device=device,
     )
     for _ in range(cfg.refine_passes):
-        wp.launch(
-            k_hash.zero_voxel_refinement,
-            dim=SV,
-            inputs=[counters, base],
-            outputs=[v.ray, v.weight],
+        refine_voxels(
+            corr,
+            vid,
+            voxels,
+            cam_c=cam_c,
+            ray_eps=cfg.ray_epsilon,
+            robust_k=cfg.robust_k,
+            counters=counters,
+            base=base,
             device=device,
         )
-        wp.launch(
-            k_hash.accumulate_voxel_refinement,
-            dim=(S, P),
-            inputs=[
-                corr.ps,
-                corr.pd,
-                corr.cam,
-                corr.num,
-                vid,
-                v.center,
-                v.valid,
-                v.R,
-                v.t,
-                v.rho,
-                cam_c,
-                float(cfg.ray_epsilon),
-                float(cfg.robust_k or 0.0),
-            ],
-            outputs=[v.ray, v.weight],
-            device=device,
-        )
-        wp.launch(
-            k_kabsch.refine_voxel_ray,
-            dim=SV,
-            inputs=[counters, base, v.count, v.valid, v.ray, v.weight],
-            outputs=[v.R, v.t, v.rho],
-            device=device,
-        )
+    count_inliers(
+        corr, vid, voxels, cam_c=cam_c, tau_in=tau_in, use_ray=use_ray, ray_eps=cfg.ray_epsilon, device=device
+    )
+
+
+def refine_voxels(
+    corr: Correspondences, vid, voxels, *, cam_c, ray_eps: float, robust_k: float | None, counters, base: int, device
+) -> None:
+    """One reweighted pass of the ray fit (kernels/kabsch.py ``refine_voxel_ray``): the ray normal equations and the
+    Huber weights (``robust_k``; None: least squares) of every valid voxel accumulated again from its correspondences
+    under the current fit, then R, t, rho solved from them."""
+    from .kernels import kabsch as k_kabsch
+    from .kernels import voxel_hash as k_hash
+
+    v = voxels
+    SV = v.count.shape
+    wp.launch(k_hash.zero_voxel_refinement, dim=SV, inputs=[counters, base], outputs=[v.ray, v.weight], device=device)
+    wp.launch(
+        k_hash.accumulate_voxel_refinement,
+        dim=vid.shape,
+        inputs=[
+            corr.ps,
+            corr.pd,
+            corr.cam,
+            corr.num,
+            vid,
+            v.center,
+            v.valid,
+            v.R,
+            v.t,
+            v.rho,
+            cam_c,
+            float(ray_eps),
+            float(robust_k or 0.0),
+        ],
+        outputs=[v.ray, v.weight],
+        device=device,
+    )
+    wp.launch(
+        k_kabsch.refine_voxel_ray,
+        dim=SV,
+        inputs=[counters, base, v.count, v.valid, v.ray, v.weight],
+        outputs=[v.R, v.t, v.rho],
+        device=device,
+    )
+
+
+def count_inliers(
+    corr: Correspondences, vid, voxels, *, cam_c, tau_in: float, use_ray: int, ray_eps: float, device
+) -> None:
+    """The inlier count of the eta test (Eq. 10; kernels/kabsch.py ``count_voxel_inliers``): per voxel, its
+    correspondences whose residual under the fit is below ``tau_in`` metres (across the view ray with ``use_ray``)."""
+    from .kernels import kabsch as k_kabsch
+
+    v = voxels
     wp.launch(
         k_kabsch.count_voxel_inliers,
-        dim=(S, P),
+        dim=vid.shape,
         inputs=[
             corr.ps,
             corr.pd,
@@ -555,7 +583,7 @@ def fit_voxels(
             corr.cam,
             cam_c,
             use_ray,
-            float(cfg.ray_epsilon),
+            float(ray_eps),
         ],
         outputs=[v.inliers],
         device=device,

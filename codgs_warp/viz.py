@@ -53,11 +53,13 @@ __all__ = [
     "voxel_colours",
     "camera_colours",
     "bounds_of",
+    "INVALID_GREY",
 ]
 
 Axis = Literal["x", "y", "z"]
 _AXIS = {"x": 0, "y": 1, "z": 2}
-_INVALID_GREY = (0.62, 0.62, 0.62)
+INVALID_GREY = (0.62, 0.62, 0.62)
+"""RGB in [0, 1] of what is drawn as invalid (voxels that fail the tests, Gaussians without a valid scale)."""
 _SCALE_COLOURS = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2"]
 
 
@@ -511,7 +513,7 @@ def voxel_colours(
     label, _, cmap = _COLOR_BY[color_by]
     valid = _np(field.valid, bool).reshape(-1)
     norm = _value_norm(val[valid])
-    rgb = np.tile(np.asarray(_INVALID_GREY, np.float64), (len(val), 1))
+    rgb = np.tile(np.asarray(INVALID_GREY, np.float64), (len(val), 1))
     if valid.any():
         rgb[valid] = colormaps[cmap](norm(val[valid]))[:, :3]
     return rgb, (float(norm.vmin), float(norm.vmax)), label
@@ -582,7 +584,7 @@ def plot_voxel_field(
                 handles=[
                     Line2D([], [], ls="", marker="o", mfc="w", mec="k", label="valid, moving"),
                     Line2D([], [], ls="", marker="s", mfc="w", mec="k", label="valid, static (identity)"),
-                    Line2D([], [], ls="", marker="o", mfc=_INVALID_GREY, mec=_INVALID_GREY, ms=4, label="invalid"),
+                    Line2D([], [], ls="", marker="o", mfc=INVALID_GREY, mec=INVALID_GREY, ms=4, label="invalid"),
                 ],
                 fontsize=6,
                 loc="upper left",
@@ -727,7 +729,7 @@ def _voxel_panel_3d(ax, v, show_invalid: bool):
     c, valid, sc = v.c, v.valid, None
     inv = ~valid
     if show_invalid and inv.any():
-        ax.scatter(*c[inv].T, s=3, c=[_INVALID_GREY], alpha=0.35, depthshade=False)
+        ax.scatter(*c[inv].T, s=3, c=[INVALID_GREY], alpha=0.35, depthshade=False)
     if valid.any():
         _segments3d(ax, c[valid], v.tip[valid], v.cols, lw=1.2)
         cv = c[valid]
@@ -756,7 +758,7 @@ def _voxel_panel_top(ax, v, show_invalid: bool, up: Axis):
     inv = ~valid
     i, j = _plane(up)
     if show_invalid and inv.any():
-        ax.scatter(c[inv, i], c[inv, j], s=4, c=[_INVALID_GREY], alpha=0.4, linewidths=0)
+        ax.scatter(c[inv, i], c[inv, j], s=4, c=[INVALID_GREY], alpha=0.4, linewidths=0)
     if valid.any():
         order = np.argsort(c[valid][:, 3 - i - j])  # draw low voxels first
         cv, dv, mo = c[valid][order], v.d[valid][order], v.moving_v[order]
@@ -823,7 +825,7 @@ def plot_scale_selection(
     n = len(rules)
     fig = fig or new_figure(3.0 * n + 0.6, 4.8)
     gs = fig.add_gridspec(2, n, height_ratios=[3, 1.2])
-    cmap = ListedColormap([_INVALID_GREY] + _SCALE_COLOURS[:L])
+    cmap = ListedColormap([INVALID_GREY] + _SCALE_COLOURS[:L])
     norm = BoundaryNorm(np.arange(-1.5, L + 0.5), cmap.N)
     inside = np.flatnonzero(_inside(means, bounds))
     sel_pts = inside[_subsample(len(inside), max_points)]
@@ -859,9 +861,7 @@ def _selection_bars(bar_ax, counts_all: Mapping[str, np.ndarray], scales: list[f
     x = np.arange(L + 1)
     for k, rule in enumerate(rules):
         xs = x + (k - (n - 1) / 2) * width
-        bar_ax.bar(
-            xs, counts_all[rule], width, color=[_INVALID_GREY] + _SCALE_COLOURS[:L], edgecolor="k", linewidth=0.5
-        )
+        bar_ax.bar(xs, counts_all[rule], width, color=[INVALID_GREY] + _SCALE_COLOURS[:L], edgecolor="k", linewidth=0.5)
         for xi, h in zip(xs, counts_all[rule]):
             bar_ax.text(xi, h, rule.upper(), ha="center", va="bottom", fontsize=7)
     bar_ax.set_xticks(x, ["none valid"] + [f"s{q + 1} = {s:.3g} m" for q, s in enumerate(scales)])
@@ -908,7 +908,7 @@ def plot_gaussian_motion(
     inside = _inside(b, bounds)
     moved = dist > min_motion
     still = ~moved & inside
-    ax.scatter(b[still, i], b[still, j], s=1, c=[_INVALID_GREY], linewidths=0)
+    ax.scatter(b[still, i], b[still, j], s=1, c=[INVALID_GREY], linewidths=0)
     if t is not None:
         td = t - b
         true_moving = np.flatnonzero((np.linalg.norm(td, axis=1) > min_motion) & inside)

@@ -168,7 +168,7 @@ def _skew(w):
     return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
 
 
-def _rodrigues(w):
+def rodrigues(w):
     th = np.linalg.norm(w)
     K = _skew(w)
     if th < 1e-12:
@@ -204,7 +204,7 @@ def solve_voxel_ray_reference(
     if n >= 3:
         reg = np.diag(np.r_[np.full(3, 1e-12 * np.trace(A[:3, :3])), np.full(3, 1e-12 * np.trace(A[3:, 3:]))])
         x = np.linalg.solve(A + reg, y)
-        R, t = _rodrigues(x[:3]), x[3:]
+        R, t = rodrigues(x[:3]), x[3:]
     else:
         x = np.r_[np.zeros(3), np.linalg.solve(A[3:, 3:], y[3:])]
         R, t = np.eye(3), x[3:]
@@ -445,7 +445,7 @@ def refine_ray_reference(fit, v, ps, pd, cam, cam_centers, eps, robust_k):
         wsum += w
     reg = np.diag(np.r_[np.full(3, 1e-12 * np.trace(A[:3, :3])), np.full(3, 1e-12 * np.trace(A[3:, 3:]))])
     x = np.linalg.solve(A + reg, y)
-    dR = _rodrigues(x[:3])
+    dR = rodrigues(x[:3])
     ss = max(c0 - 2 * x @ y + x @ A @ x, 0.0)
     return dR @ fit["R"], dR @ fit["t"] + x[3:], math.sqrt(ss / wsum)
 

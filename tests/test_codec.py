@@ -598,18 +598,16 @@ def test_multiview_prefetch_reads_one_frame_ahead(tmp_path):
             for t in range(4):
                 f = next(mv)
                 assert f.index == t
-                if mv._pending is not None:  # let the read-ahead in flight finish, then count
-                    for fut in mv._pending:
-                        fut.result()
-                read = [r.frames_read for r in mv._backend.readers]
+                mv.wait_read_ahead()  # let the read-ahead in flight finish, then count
+                read = [r.frames_read for r in mv.backend.readers]
                 assert read == [min(t + 1 + ahead, 4)] * 2
             assert mv.read() is None
     # leaving early with a read-ahead in flight: close() waits for it and releases every decoder
     mv = MultiViewReader(paths, threads=2, prefetch=True)
-    readers = list(mv._backend.readers)
+    readers = list(mv.backend.readers)
     assert next(mv).index == 0
     _run_with_timeout(mv.close, timeout=20)
-    assert all(r._container is None for r in readers)
+    assert all(r.closed for r in readers)
     assert mv.read() is None
 
 
@@ -630,7 +628,7 @@ def test_multiview_process_backend_matches(tmp_path):
                 list(mv)
     # leaving early with a read-ahead in flight stops the worker processes
     mv = MultiViewReader(paths, threads=2, backend="process", prefetch=True)
-    procs = list(mv._backend.procs)
+    procs = list(mv.backend.procs)
     assert next(mv).index == 0
     _run_with_timeout(mv.close, timeout=30)
     assert not any(p.is_alive() for p in procs)
@@ -744,10 +742,10 @@ def test_multiview_process_shared_memory_grows_and_leaves_no_name(tmp_path, monk
     singles = [read_motion(p, with_images=True) for p in paths]
     monkeypatch.setattr(mvmod, "_SLOT_BYTES", 4096)  # far less than one 128x96 RGB frame plus its vectors
     with MultiViewReader(paths, threads=2, backend="process", with_images=True) as mv:
-        names = [b.name for b in mv._backend.blocks]
-        first = list(mv._backend.slot_bytes)
+        names = [b.name for b in mv.backend.blocks]
+        first = list(mv.backend.slot_bytes)
         frames = list(mv)  # copy=True: kept frames stay valid
-        grown = list(mv._backend.slot_bytes)
+        grown = list(mv.backend.slot_bytes)
     assert first == [4096, 4096] and all(g > 4096 for g in grown)
     for t, f in enumerate(frames):
         _assert_same_frame(f, singles, t)
@@ -768,12 +766,12 @@ def test_multiview_process_protect_copies_queued_views(tmp_path):
         m1 = f1.motions[0]
         assert f1.kind == "P" and m1.num_blocks > 0
         q = [[m1]]
-        mv._backend.protect(q)  # the next batch (2) writes slot 0: nothing to copy
+        mv.backend.protect(q)  # the next batch (2) writes slot 0: nothing to copy
         assert q[0][0] is m1
         f2 = next(mv)  # batch 2 -> slot 0; the next batch writes slot 1
         m2 = f2.motions[1]
         q = [[m1], [m2]]
-        mv._backend.protect(q)
+        mv.backend.protect(q)
         assert q[0][0] is not m1 and q[1][0] is m2
         np.testing.assert_array_equal(q[0][0].src, m1.src)
         assert not np.may_share_memory(q[0][0].src, m1.src)

@@ -84,7 +84,7 @@ def test_kernels_are_loaded_before_the_clock(full_run, tiny):
             mods.append((info.name, mod))
     assert mods and not any(any(k[0] == dev.context for k in mod.execs) for _, mod in mods)
     ctl = StreamController(str(tiny), "light", device="cpu", evaluate=False)
-    assert ctl._warm_up() >= 0
+    assert ctl.warm_up() >= 0
     for name, mod in mods:
         assert any(k[0] == dev.context for k in mod.execs), f"{name} not loaded on {dev} by the warm-up"
 

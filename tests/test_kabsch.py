@@ -280,7 +280,7 @@ def test_helper_funcs_match_numpy_twins(device, rng):
     wp.launch(eval_funcs, dim=n, inputs=ins, outputs=outs, device=d)
     R, q, qq, pop, x = (o.numpy() for o in outs)
     for i in range(n):
-        np.testing.assert_allclose(R[i], ref._rodrigues(w[i]), atol=1e-12)
+        np.testing.assert_allclose(R[i], ref.rodrigues(w[i]), atol=1e-12)
         q_ref = ref.quat_from_rotation_reference(R[i])
         # near a half turn w ~ 0 and the sign of q is free: compare up to sign
         s = 1.0 if np.dot(q[i], q_ref) >= 0 else -1.0

@@ -85,7 +85,7 @@ def test_filter_paths_agree(rng):
     # the OpenCV separable filter with its border cropped equals the plain NumPy loop over the taps
     x = rng.random((17, 29, 3))
     g = metrics.gaussian_window()
-    np.testing.assert_allclose(metrics._filter_valid(x, g), metrics._filter_valid_numpy(x, g), rtol=0, atol=1e-14)
+    np.testing.assert_allclose(metrics.filter_valid(x, g), metrics.filter_valid_numpy(x, g), rtol=0, atol=1e-14)
 
 
 def test_ssim_window_is_the_standard_one():

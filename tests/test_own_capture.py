@@ -498,14 +498,14 @@ def test_viewer_renders_full_resolution_once_the_camera_rests_while_playing():
         def render(self, frame, cam, depth=False, static=False):
             return np.zeros((cam.height, cam.width, 3), np.uint8), None
 
-    view = object.__new__(viewer_app._ClientView)
+    view = object.__new__(viewer_app.ClientView)
     view.app, view.client, view.renderer = server, client, Renderer()
     view.ms_per_px, view.last_key, view.renders = 200.0 / (512 * 384), None, 0
     full_w, full_h = fit_size(800, 600, 512)
     view.moved_at = time.monotonic()  # the camera moves: the preview
     view.render_once()
     assert shown[-1][0] < full_h
-    view.moved_at = time.monotonic() - 10 * viewer_app._REST_S  # at rest, the stream playing: full resolution
+    view.moved_at = time.monotonic() - 10 * viewer_app.REST_S  # at rest, the stream playing: full resolution
     view.render_once()
     assert shown[-1] == (full_h, full_w)
 

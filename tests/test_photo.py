@@ -160,7 +160,7 @@ def test_exposure_matches_its_twin(device):
         if u is not None and z > 0.05 and _inside(u, W, H):
             xs.append(ref[p]), ys.append(_bilinear(lum.astype(np.float32).astype(np.float64), c, u)), cs.append(c)
     expect = exposure_reference(np.array(xs), np.array(ys), np.array(cs), len(rig), 64)
-    np.testing.assert_allclose(ph._exposure.numpy(), expect, atol=1e-6)
+    np.testing.assert_allclose(ph.exposure, expect, atol=1e-6)
 
 
 def test_samples_match_their_twin(device):
@@ -272,7 +272,7 @@ def test_exposure_change_is_not_read_as_motion(device):
     bright = [np.clip(im.astype(np.float64) * 1.12, 0, 255).round().astype(np.uint8) for im in imgs]
     state = g.copy()
     ph.refine(state, bright)
-    gain = ph._exposure.numpy()[:, 0]
+    gain = ph.exposure[:, 0]
     np.testing.assert_allclose(gain, 1.12, atol=0.02)
     assert np.abs(state.means_numpy() - g.means_numpy()).max() < 1e-4
 

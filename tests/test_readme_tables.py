@@ -21,11 +21,11 @@ def test_readme_tables_match_the_results_json():
     mod = _module()
     with open(mod.README) as f:
         text = f.read()
-    blocks = [m.group("name") for m in mod._BLOCK.finditer(text)]
+    blocks = [m.group("name") for m in mod.BLOCK.finditer(text)]
     assert blocks, "README.md has no generated blocks"
     new, missing = mod.render(text)
     assert not missing, f"README blocks without their JSON under benchmarks/results: {missing}"
-    stale = [m.group("name") for m in mod._BLOCK.finditer(text) if m.group(0) not in new]
+    stale = [m.group("name") for m in mod.BLOCK.finditer(text) if m.group(0) not in new]
     assert new == text, f"README.md is out of date in {stale}; run python benchmarks/readme_tables.py"
     assert mod.main(["--check"]) == 0
 
@@ -35,7 +35,7 @@ def test_every_block_is_a_table_of_numbers():
     mod = _module()
     with open(mod.README) as f:
         text = f.read()
-    for m in mod._BLOCK.finditer(text):
+    for m in mod.BLOCK.finditer(text):
         lines = [ln for ln in m.group("body").splitlines() if ln.startswith("|")]
         assert len(lines) >= 3, f"block {m.group('name')} has no rows"
         assert any(re.search(r"\d", ln) for ln in lines[2:]), f"block {m.group('name')} has no figures"

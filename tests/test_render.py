@@ -581,8 +581,8 @@ def test_graph_capture_replays_the_render(device, rng):
     ras = Rasterizer(device, check_overflow=False)
     ras.reserve(100_000)
     cams = rig.warp_arrays(device)
-    ras.render(g, rig, camera_arrays=cams)  # allocate, load the kernels
-    ras._out_alpha.zero_()
+    first = ras.render(g, rig, camera_arrays=cams)  # allocate, load the kernels
+    first.alpha.zero_()  # the rasterizer's own output buffer, which the captured render writes again
     with wp.ScopedCapture(device=device) as cap:
         bufs = ras.render(g, rig, camera_arrays=cams)
     bufs.alpha.zero_()

@@ -366,8 +366,8 @@ def test_player_streams_steps_seeks_loops_and_restarts_with_another_preset(demo_
         assert len(p.current.voxel_fields) == 3  # heavy has three scales
         assert seen and seen[0] == 0
     finally:
-        p.stop()
-    assert not any(t.is_alive() for t in p._threads)
+        alive = p.stop()
+    assert not alive  # stop() names the threads still alive after it waited: none
 
 
 def test_player_memory_limit_drops_old_frames_and_streams_them_again(demo_cache):

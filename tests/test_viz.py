@@ -152,7 +152,7 @@ def test_plot_voxel_field_top_view_draws_valid_arrows_and_grey_invalid(rng):
     grey = [
         c for c in fig.axes[0].collections if isinstance(c, PathCollection) and len(c.get_offsets()) == (~valid).sum()
     ]
-    assert grey and np.allclose(grey[0].get_facecolor()[0][:3], viz._INVALID_GREY)
+    assert grey and np.allclose(grey[0].get_facecolor()[0][:3], viz.INVALID_GREY)
     assert "x10" in fig.axes[0].get_title()
     # moving voxels are circles, valid static ones squares
     sizes = sorted(len(c.get_offsets()) for c in fig.axes[0].collections if isinstance(c, PathCollection))

@@ -240,6 +240,11 @@ class MotionVectorReader:
         """The next frame, or None at the end of the file."""
         return next(self._gen, None)
 
+    @property
+    def closed(self) -> bool:
+        """Whether the file is released (after :meth:`close` or the end of the stream)."""
+        return getattr(self, "_container", None) is None
+
     def close(self) -> None:
         gen = getattr(self, "_gen", None)
         if gen is not None:

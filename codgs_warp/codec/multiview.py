@@ -701,6 +701,19 @@ class MultiViewReader:
         common = max(counts, key=lambda v: counts[v])
         return ", ".join(p for p, v in zip(self.paths, values) if v != common)
 
+    @property
+    def backend(self):
+        """The decoding backend in use (threads or spawned processes; None once closed): its ``readers`` (thread
+        backend) or ``blocks``, ``slot_bytes`` and ``protect`` (process backend) are what the tests inspect."""
+        return self._backend
+
+    def wait_read_ahead(self) -> None:
+        """Block until the read-ahead in flight (the next frame's decode, with ``prefetch``; thread backend, whose
+        batch is one future per camera) has finished, without taking its frame."""
+        if self._pending is not None:
+            for fut in self._pending:
+                fut.result()
+
     def close(self) -> None:
         """Stop the decoders (waits for a read-ahead in flight) and release the files."""
         self._done = True

@@ -4,7 +4,7 @@ Each browser tab (viser client) gets a render thread that reads the tab's camera
 canvas size), renders the frame on display with :class:`~codgs_warp.viewer.compose.ViewRenderer` and sends it
 as the page's background image (JPEG), with its depth so that the 3D overlays are hidden behind the splats.
 While the camera moves, it renders at the resolution that fits ``moving_ms`` per frame (from the measured cost per
-pixel); once the camera rests (``_REST_S``), at the canvas size (at most ``max_size`` on the long side), whether the
+pixel); once the camera rests (``REST_S``), at the canvas size (at most ``max_size`` on the long side), whether the
 stream plays or not: a playing stream at rest is shown at full resolution, at the rate the device renders it.
 Bandwidth thus follows the canvas, not the number of Gaussians (the nerfview pattern).
 
@@ -39,7 +39,7 @@ from .compose import (
 from .history import HistoryFrame
 from .player import PRESET_NAMES, StreamPlayer
 
-__all__ = ["ViewerServer", "PortInUseError", "check_port_free", "SHOW_MODES", "VISER_VERSION"]
+__all__ = ["ViewerServer", "ClientView", "PortInUseError", "check_port_free", "SHOW_MODES", "VISER_VERSION", "REST_S"]
 
 VISER_VERSION = "1.1.1"
 """The viser release the viewer is built and tested against (pinned by the ``view`` extra)."""
@@ -52,7 +52,7 @@ side-by-side modes, where it would not line up with the halves."""
 
 _TRAIN_COLOUR = (40, 110, 220)
 _TEST_COLOUR = (220, 40, 40)
-_REST_S = 0.25  # seconds without camera motion before the full-resolution render
+REST_S = 0.25  # seconds without camera motion before the full-resolution render
 
 
 class PortInUseError(OSError):
@@ -107,7 +107,7 @@ def _fmt(v, spec: str, unit: str = "") -> str:
     return format(v, spec) + unit if math.isfinite(v) else "–"
 
 
-class _ClientView(threading.Thread):
+class ClientView(threading.Thread):
     """The render loop of one browser tab."""
 
     def __init__(self, app: "ViewerServer", client):
@@ -171,7 +171,7 @@ class _ClientView(threading.Thread):
         now = time.monotonic()
         active = (
             now - self.moved_at
-        ) < _REST_S  # the camera moves: the preview; at rest full resolution, playing or not
+        ) < REST_S  # the camera moves: the preview; at rest full resolution, playing or not
         full_w, full_h = fit_size(Wc, Hc, app.max_size)
         w, h = full_w, full_h
         if active:
@@ -256,7 +256,7 @@ class ViewerServer:
         self.show_mode = SHOW_MODES[0]
         self.reference_index = 0
         self.version = 0  # bumped when a setting changes what a tab renders
-        self._views: dict[int, _ClientView] = {}
+        self._views: dict[int, ClientView] = {}
         self._views_lock = threading.Lock()
         self._ref_cache: tuple | None = None
         self._ref_lock = threading.Lock()
@@ -530,7 +530,7 @@ class ViewerServer:
 
     # ------------------------------------------------------------------ clients
     def _on_connect(self, client) -> None:
-        v = _ClientView(self, client)
+        v = ClientView(self, client)
         with self._views_lock:
             if self._stopping:
                 return
