@@ -13,12 +13,12 @@ from __future__ import annotations
 import functools
 import math
 import typing
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields, replace
 from typing import Literal, Union
 
 import numpy as np
 
-__all__ = ["UpdateConfig", "PRESETS", "scene_length_scale", "chi2_quantile"]
+__all__ = ["UpdateConfig", "AnchoredConfig", "PRESETS", "scene_length_scale", "chi2_quantile"]
 
 SamplesPerBlock = Union[Literal[1, 4, 16], Literal["all"]]
 
@@ -433,6 +433,13 @@ class UpdateConfig:
         """Samples per block along each axis: 1, 2, 4, or 0 for "all" (every pixel)."""
         return {1: 1, 4: 2, 16: 4, "all": 0}[self.samples_per_block]
 
+    @classmethod
+    def compose(cls, *groups, **values) -> "UpdateConfig":
+        """A configuration from groups of fields (frozen dataclasses whose fields are fields of this one, such as
+        :class:`AnchoredConfig`) and single ``values``: the presets are composed so."""
+        merged = {f.name: getattr(g, f.name) for g in groups for f in fields(g)}
+        return cls(**merged, **values)
+
     def with_(self, **changes) -> "UpdateConfig":
         """A copy with ``changes`` applied (``dataclasses.replace``)."""
         return replace(self, **changes)
@@ -446,6 +453,27 @@ class UpdateConfig:
         return replace(PRESETS[name], **overrides)
 
 
+@dataclass(frozen=True)
+class AnchoredConfig:
+    """The knobs only the keyframe-anchored update reads (:class:`~codgs_warp.update_strategies.AnchoredUpdate`),
+    each documented on the :class:`UpdateConfig` field of the same name; the defaults leave them off. Presets compose
+    it into an :class:`UpdateConfig` (:meth:`UpdateConfig.compose`); :meth:`of` reads it back from one."""
+
+    static_vote_by: Literal["voxel", "gaussian"] = "voxel"
+    """"gaussian": per-Gaussian static votes (kernels/attribution.py); "voxel": per voxel."""
+    moving_frames: int = 1
+    """Frames a Gaussian must be observed moving before it takes no static voxel (hysteresis)."""
+    gaussian_prior: float | None = None
+    """Per-Gaussian corrections towards their own observations, damped by this many observations' worth (None: off)."""
+    mv_smoothing: int = 0
+    """Smoothing radius of the painted block vectors before the origin maps are chained, pixels (0: off)."""
+
+    @classmethod
+    def of(cls, config: UpdateConfig) -> "AnchoredConfig":
+        """The anchored knobs of ``config``."""
+        return cls(**{f.name: getattr(config, f.name) for f in fields(cls)})
+
+
 _PAPER = dict(
     fit="kabsch",
     significance=None,
@@ -456,22 +484,23 @@ _PAPER = dict(
     refine_passes=0,
 )
 
+_ANCHORED_KNOBS = AnchoredConfig(static_vote_by="gaussian", gaussian_prior=4.0)
+"""The anchored update's own knobs in this project's presets: per-Gaussian votes and corrections."""
+
 _ANCHORED = dict(
     anchor="keyframe",
     scales=(0.05, 0.025, 0.0125),
     tau_mot=0.01,
     significance=None,
     static_vote=0.5,
-    static_vote_by="gaussian",
     rule="own",
-    gaussian_prior=4.0,
 )
 
 PRESETS: dict[str, UpdateConfig] = {
-    "light": UpdateConfig(samples_per_block=4, **_ANCHORED),
-    "medium": UpdateConfig(samples_per_block=16, **_ANCHORED),
-    "heavy": UpdateConfig(samples_per_block=16, refine_passes=2, robust_k=2.0, **_ANCHORED),
-    "medium-photo": UpdateConfig(samples_per_block=16, photo_iterations=3, **_ANCHORED),
+    "light": UpdateConfig.compose(_ANCHORED_KNOBS, samples_per_block=4, **_ANCHORED),
+    "medium": UpdateConfig.compose(_ANCHORED_KNOBS, samples_per_block=16, **_ANCHORED),
+    "heavy": UpdateConfig.compose(_ANCHORED_KNOBS, samples_per_block=16, refine_passes=2, robust_k=2.0, **_ANCHORED),
+    "medium-photo": UpdateConfig.compose(_ANCHORED_KNOBS, samples_per_block=16, photo_iterations=3, **_ANCHORED),
     "paper-light": UpdateConfig(scales=(0.2,), **_PAPER),
     "paper-medium": UpdateConfig(scales=(0.2, 0.1), **_PAPER),
     "paper-heavy": UpdateConfig(scales=(0.4, 0.2, 0.1), **_PAPER),

@@ -21,13 +21,14 @@ import math
 import time
 import warnings
 from collections.abc import Callable
+from dataclasses import fields as dataclass_fields
 from typing import TYPE_CHECKING
 
 import numpy as np
 import warp as wp
 
 from .cameras import CameraRig
-from .config import UpdateConfig, scene_length_scale
+from .config import AnchoredConfig, UpdateConfig, scene_length_scale
 from .stages import UPDATE_STAGES, StageTimer
 from .update_stages import (
     RigArrays,
@@ -197,6 +198,7 @@ class VoxelUpdate:
     """
 
     FIELDS = (
+        "index_by",
         "scales",
         "scales_m",
         "tau_obs",
@@ -223,7 +225,8 @@ class VoxelUpdate:
         "tau_mot_m",
         "depth_factor",
     )
-    """The :class:`~codgs_warp.config.UpdateConfig` fields both strategies read (one table of names)."""
+    """The :class:`~codgs_warp.config.UpdateConfig` fields both strategies read (one table of names; ``anchor`` is
+    the front's choice of strategy, the ``photo_*`` fields :class:`PhotometricStage`'s)."""
 
     anchored = False
     """Whether the lift is anchored at the keyframe (``anchor="keyframe"``)."""
@@ -455,7 +458,8 @@ class VoxelUpdate:
 
     def select_and_apply(self, gaussians, index_points) -> None:
         """Stage ``update``: :func:`~codgs_warp.update_stages.select_and_apply` with this frame's per-Gaussian votes,
-        scores and keyframe pose, then the per-Gaussian corrections (``gaussian_prior``, voxels keyed by the owner)."""
+        scores and keyframe pose (``index_points``: the points that picked the voxels, which a strategy's own
+        corrections may look at)."""
         cfg, d, sb, gb = self.config, self.device, self.samples, self.gauss
         N = gaussians.count
         gb.grow(N, self.scales.num_scales)
@@ -484,20 +488,6 @@ class VoxelUpdate:
             base=COUNTER_BASE,
             device=d,
         )
-        if cfg.gaussian_prior is not None and index_points is not None and index_points is sb.owner:
-            correct_gaussians(
-                sb.corr,
-                sb.gid,
-                sb.pk,
-                self.key,
-                gaussians,
-                gb,
-                cam_c=self.rig.cam_c,
-                ray_eps=cfg.ray_epsilon,
-                prior=cfg.gaussian_prior,
-                tau_mot=self.scales.tau_mot_m,
-                device=d,
-            )
 
     def key_matches(self, count: int) -> bool:
         """Whether keyframe maps are held for ``count`` Gaussians (their keyframe pose is then the "home" pose)."""
@@ -550,8 +540,9 @@ class PaperUpdate(VoxelUpdate):
     """The paper's update (Algorithm 1, ``anchor="previous"``): per P-frame the depth of G(t-1) rendered for every
     input camera, the MV samples lifted at it (Eq. 2-4), then the shared voxel stages (voxels keyed by p_d)."""
 
-    FIELDS = ("index_by",)
-    """The configuration fields only this strategy reads (besides :data:`VoxelUpdate.FIELDS`)."""
+    FIELDS = ()
+    """The configuration fields only this strategy reads (besides :data:`VoxelUpdate.FIELDS`): none, the paper's
+    presets choose among the shared ones (Kabsch, the fixed floor, voxels keyed by p_d, no significance test)."""
 
     def __init__(self, config: UpdateConfig, cameras: CameraRig, device, *, timing: bool, keyframe_maps: bool = False):
         super().__init__(config, cameras, device, timing=timing, keyframe_maps=keyframe_maps)
@@ -575,13 +566,15 @@ class AnchoredUpdate(VoxelUpdate):
     p_s, where the model is) with the "own" rule's scores and the per-Gaussian corrections. No depth is rendered per
     P-frame. ``lift_parts_ms`` splits the lift's time into upload, chain, samples and votes (with ``timing``)."""
 
-    FIELDS = ("index_by", "static_vote_by", "moving_frames", "gaussian_prior", "mv_smoothing")
-    """The configuration fields only this strategy reads (besides :data:`VoxelUpdate.FIELDS`)."""
+    FIELDS = tuple(f.name for f in dataclass_fields(AnchoredConfig))
+    """The configuration fields only this strategy reads (besides :data:`VoxelUpdate.FIELDS`): those of its own
+    frozen :class:`~codgs_warp.config.AnchoredConfig`, :attr:`own`."""
 
     anchored = True
 
     def __init__(self, config: UpdateConfig, cameras: CameraRig, device, *, timing: bool, keyframe_maps: bool = True):
         super().__init__(config, cameras, device, timing=timing, keyframe_maps=True)  # the lift reads the maps
+        self.own = AnchoredConfig.of(config)
         self.lift_parts_ms: dict[str, float] = {}
 
     def step(self, gaussians, motions) -> UpdateStats:
@@ -597,7 +590,7 @@ class AnchoredUpdate(VoxelUpdate):
         timer, parts = StageTimer(d, self.timing), StageTimer(d, self.timing)
         self.begin_frame(motions)
         parts.mark("upload")
-        chain_origins(self.blocks.motions, self.counters.num_blocks, key, mv_smoothing=cfg.mv_smoothing, device=d)
+        chain_origins(self.blocks.motions, self.counters.num_blocks, key, mv_smoothing=self.own.mv_smoothing, device=d)
         parts.mark("chain")
         lift_anchored(
             self.blocks.arg,
@@ -621,7 +614,7 @@ class AnchoredUpdate(VoxelUpdate):
                 sb.home,
                 self.gauss,
                 static_vote=cfg.static_vote,
-                moving_frames=cfg.moving_frames,
+                moving_frames=self.own.moving_frames,
                 count=gaussians.count,
                 device=d,
             )
@@ -632,6 +625,28 @@ class AnchoredUpdate(VoxelUpdate):
         timer.mark(LIFT)
         timer.ms[DEPTH] = 0.0
         return self.run_voxels(gaussians, timer, index_points=sb.points(cfg.voxel_key))
+
+    def select_and_apply(self, gaussians, index_points) -> None:
+        """Stage ``update``: the shared selection and rigid update, then each moved Gaussian corrected towards its own
+        observations (``gaussian_prior``; voxels keyed by the owner, kernels/attribution.py)."""
+        super().select_and_apply(gaussians, index_points)
+        if not gaussians.count:
+            return
+        cfg, d, sb, gb = self.config, self.device, self.samples, self.gauss
+        if self.own.gaussian_prior is not None and index_points is not None and index_points is sb.owner:
+            correct_gaussians(
+                sb.corr,
+                sb.gid,
+                sb.pk,
+                self.key,
+                gaussians,
+                gb,
+                cam_c=self.rig.cam_c,
+                ray_eps=cfg.ray_epsilon,
+                prior=self.own.gaussian_prior,
+                tau_mot=self.scales.tau_mot_m,
+                device=d,
+            )
 
 
 def strategy_for(config: UpdateConfig) -> type[VoxelUpdate]:
@@ -644,6 +659,9 @@ class PhotometricStage:
     """The photometric refinement (:class:`~codgs_warp.photo.PhotometricRefiner`, kernels/photo.py) as a stage any
     strategy runs after its fit: its reference samples from each keyframe's decoded train pictures, then per P-frame
     the codec-updated Gaussians refined against frame t's pictures (``UpdateConfig.photo_*``)."""
+
+    FIELDS = tuple(f.name for f in dataclass_fields(UpdateConfig) if f.name.startswith("photo_"))
+    """The configuration fields the stage reads (the ``photo_*`` knobs; any strategy's fields besides)."""
 
     def __init__(self, config: UpdateConfig, cameras: CameraRig, device):
         self.config, self.cameras, self.device = config, cameras, device
