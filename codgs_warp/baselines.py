@@ -32,6 +32,8 @@ __all__ = [
     "register_baseline",
     "METHODS",
     "BASELINES",
+    "FLOOR",
+    "CEILING",
     "FLOW_BLOCK",
     "DIS_PRESETS",
     "FlowEstimator",
@@ -156,6 +158,8 @@ class Baseline:
     """The decoded pictures of the train cameras are needed (the reader decodes them to RGB)."""
     updated: ClassVar[bool] = False
     """A ``MotionUpdater`` moves its Gaussians (double-buffered by the stream, rolled back when not finite)."""
+    style: ClassVar[dict] = {}
+    """How the plots draw it: ``color``, ``label``, ``marker`` (``viz.METHOD_STYLE``)."""
 
     def __init__(self, stream):
         self.stream = stream
@@ -210,6 +214,7 @@ class StaticBaseline(Baseline):
     """The keyframe frozen for the whole GOP: nothing to compute, the floor every update is measured from."""
 
     name = "static"
+    style = {"color": "#7f7f7f", "label": "static keyframe", "marker": "s"}
 
 
 @register_baseline
@@ -219,6 +224,7 @@ class OracleBaseline(Baseline):
 
     name = "oracle"
     needs_ground_truth = True
+    style = {"color": "#2ca02c", "label": "oracle (true motion)", "marker": "^"}
 
     def truth(self, state, mf, decode_ms: float) -> None:
         """Move the oracle's Gaussians to the frame's ground truth (``update`` ms: the upload)."""
@@ -251,6 +257,7 @@ class FlowBaseline(Baseline):
     name = "flow"
     reads_pictures = True
     updated = True
+    style = {"color": "#1f77b4", "label": "optical flow (DIS)", "marker": "D"}
 
     def __init__(self, stream):
         super().__init__(stream)
@@ -327,6 +334,12 @@ class FlowBaseline(Baseline):
             self.estimator.close()
             self.estimator = None
 
+
+FLOOR: str = StaticBaseline.name
+"""The baseline every gain is measured from (``delta_*_vs_static`` in ``metrics.json``): the keyframe held still."""
+
+CEILING: str = OracleBaseline.name
+"""The baseline that bounds every update from above (``oracle_gain_share_*``): the true motion."""
 
 BASELINES: tuple[str, ...] = tuple(BASELINE_REGISTRY)
 """The baselines a run can add (:data:`BASELINE_REGISTRY`'s names): static, oracle, flow."""

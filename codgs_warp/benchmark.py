@@ -481,21 +481,29 @@ class _Runner:
     def baseline_rows(self, flow: bool):
         """The baselines' run (through the light preset): rows of static, oracle (and flow), and the static and
         oracle :func:`method_series` every other row is compared with."""
+        from .baselines import CEILING, FLOOR, FlowBaseline
         from .config import UpdateConfig
 
-        baselines = ("static", "oracle") + (("flow",) if flow else ())
+        baselines = (FLOOR, CEILING) + ((FlowBaseline.name,) if flow else ())
         self.say(f"baselines: {', '.join(baselines)} (through the light preset)")
         light = UpdateConfig.preset("light")
         res = self.stream(light, baselines=baselines)
-        static, oracle = method_series(res, "static"), method_series(res, "oracle")
+        static, oracle = method_series(res, FLOOR), method_series(res, CEILING)
         rows = [
-            bench_row(res, "static", label="static", group="baseline", config=None, static=static, oracle=oracle),
-            bench_row(res, "oracle", label="oracle", group="baseline", config=None, static=static, oracle=oracle),
+            bench_row(res, FLOOR, label=FLOOR, group="baseline", config=None, static=static, oracle=oracle),
+            bench_row(res, CEILING, label=CEILING, group="baseline", config=None, static=static, oracle=oracle),
         ]
         if flow:
+            name = FlowBaseline.name
             rows.append(
                 bench_row(
-                    res, "flow", label="flow (DIS, light)", group="baseline", config=light, static=static, oracle=oracle
+                    res,
+                    name,
+                    label=f"{name} (DIS, light)",
+                    group="baseline",
+                    config=light,
+                    static=static,
+                    oracle=oracle,
                 )
             )
         return rows, static, oracle

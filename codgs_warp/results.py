@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from .baselines import CEILING, FLOOR
 from .stages import REQUIRED_STAGES, STAGES
 
 __all__ = [
@@ -184,7 +185,7 @@ class StreamResult:
             if last.motion_error_kinds_mm:
                 s["motion_error_kinds_mm_last"] = {k: json_number(v) for k, v in last.motion_error_kinds_mm.items()}
         s.update(self._per_gop(method))
-        if "static" in self.methods and self.frames:
+        if FLOOR in self.methods and self.frames:
             s.update(self._gains_over_static(method, p, last))
         return s
 
@@ -211,16 +212,16 @@ class StreamResult:
         if self.info.get("has_ground_truth"):
             for key in ("motion_error_mm", "motion_error_seen_mm", "motion_error_unseen_mm"):
                 s[f"{key}_end_gop"] = nanmean([getattr(m, key) for m in ends])
-        if "static" in self.methods and gops:
-            st_ends = [g[-1].methods["static"] for g in gops]
+        if FLOOR in self.methods and gops:
+            st_ends = [g[-1].methods[FLOOR] for g in gops]
             s["delta_psnr_end_gop_vs_static"] = nanmean([m.psnr - t.psnr for m, t in zip(ends, st_ends)])
             s["delta_ssim_end_gop_vs_static"] = nanmean([m.ssim - t.ssim for m, t in zip(ends, st_ends)])
             s["delta_psnr_mean_gop_vs_static"] = nanmean(
-                [nanmean([f.methods[method].psnr - f.methods["static"].psnr for f in g if f.kind == "P"]) for g in gops]
+                [nanmean([f.methods[method].psnr - f.methods[FLOOR].psnr for f in g if f.kind == "P"]) for g in gops]
             )
-            if "oracle" in self.methods:
+            if CEILING in self.methods:
                 num = [m.psnr - t.psnr for m, t in zip(ends, st_ends)]
-                den = [g[-1].methods["oracle"].psnr - t.psnr for g, t in zip(gops, st_ends)]
+                den = [g[-1].methods[CEILING].psnr - t.psnr for g, t in zip(gops, st_ends)]
                 pairs = [(a, b) for a, b in zip(num, den) if math.isfinite(a) and math.isfinite(b)]
                 d = sum(b for _, b in pairs)
                 s["oracle_gain_share_end_gop"] = (sum(a for a, _ in pairs) / d) if abs(d) > 1e-6 else None
@@ -230,10 +231,10 @@ class StreamResult:
         """The summary's comparisons with the static keyframe (and the oracle, when it ran): gains at the last frame
         and over the P-frames, the share of the moving parts' displacement recovered, the share of the oracle's gain."""
         s: dict[str, Any] = {}
-        st = self.frames[-1].methods["static"]
+        st = self.frames[-1].methods[FLOOR]
         s["delta_psnr_last_vs_static"] = json_number(last.psnr - st.psnr)
         s["delta_ssim_last_vs_static"] = json_number(last.ssim - st.ssim)
-        s["delta_psnr_mean_p_vs_static"] = nanmean([f.methods[method].psnr - f.methods["static"].psnr for f in p])
+        s["delta_psnr_mean_p_vs_static"] = nanmean([f.methods[method].psnr - f.methods[FLOOR].psnr for f in p])
         for kind, key in (
             ("moving", "displacement_recovered_last"),
             ("moving_seen", "displacement_recovered_seen_last"),
@@ -242,12 +243,12 @@ class StreamResult:
             mv, ms_ = last.motion_error_kinds_mm.get(kind), st.motion_error_kinds_mm.get(kind)
             if mv is not None and ms_ is not None and ms_ > 1e-9:
                 s[key] = json_number(1.0 - mv / ms_)
-        if "oracle" in self.methods:
-            orc = self.frames[-1].methods["oracle"]
+        if CEILING in self.methods:
+            orc = self.frames[-1].methods[CEILING]
             gain = orc.psnr - st.psnr
             s["oracle_gain_share_last"] = json_number((last.psnr - st.psnr) / gain) if abs(gain) > 1e-6 else None
             gains = [
-                (f.methods[method].psnr - f.methods["static"].psnr, f.methods["oracle"].psnr - f.methods["static"].psnr)
+                (f.methods[method].psnr - f.methods[FLOOR].psnr, f.methods[CEILING].psnr - f.methods[FLOOR].psnr)
                 for f in p
             ]
             num = sum(g for g, o in gains if math.isfinite(g) and math.isfinite(o))

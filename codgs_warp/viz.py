@@ -27,6 +27,8 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.colors import BoundaryNorm, ListedColormap, Normalize
 from matplotlib.figure import Figure
 
+from .baselines import BASELINE_REGISTRY, CEILING, FLOOR
+
 __all__ = [
     "new_figure",
     "figure_png",
@@ -1060,10 +1062,12 @@ def plot_kabsch_precision(
 # notebooks.
 METHOD_STYLE = {
     "codec": {"color": "#d62728", "label": "codec MVs (CoDGS)", "marker": "o"},
-    "static": {"color": "#7f7f7f", "label": "static keyframe", "marker": "s"},
-    "oracle": {"color": "#2ca02c", "label": "oracle (true motion)", "marker": "^"},
-    "flow": {"color": "#1f77b4", "label": "optical flow (DIS)", "marker": "D"},
+    **{name: dict(cls.style) for name, cls in BASELINE_REGISTRY.items()},
 }
+"""Colour, label and marker per method: the codec's, and each baseline's ``Baseline.style``."""
+
+_OWN_GROUP = tuple(b for b in BASELINE_REGISTRY if b not in (FLOOR, CEILING))
+"""Baselines drawn as operating points of their own group in the Pareto plot (not as reference levels)."""
 
 
 def _series(values) -> np.ndarray:
@@ -1096,7 +1100,7 @@ def plot_gop(metrics, *, title: str | None = None, path: str | os.PathLike | Non
     x = np.asarray(metrics.get("frame_indices") or list(range(T)), dtype=np.float64)[:T]
     kinds = list(metrics.get("kinds") or [])[:T]
     is_i = np.array([k == "I" for k in kinds] + [False] * (T - len(kinds)), dtype=bool)
-    has_static = "static" in methods
+    has_static = FLOOR in methods
     ncols = 2 if has_static and len(methods) > 1 else 1
     fig = new_figure(5.0 * ncols, 6.5)
     axes = fig.subplots(2, ncols, squeeze=False)
@@ -1105,10 +1109,10 @@ def plot_gop(metrics, *, title: str | None = None, path: str | os.PathLike | Non
         _draw_gop_axis(axes[row, 0], x, is_i, series, sign="")
         axes[row, 0].set_ylabel(unit)
         if ncols == 2:
-            base = series["static"]
+            base = series[FLOOR]
             deltas = {}
             for name, y in series.items():
-                if name == "static":
+                if name == FLOOR:
                     continue
                 n = min(len(y), len(base))
                 deltas[name] = y[:n] - base[:n]
@@ -1196,17 +1200,17 @@ def _off_axis(series: Mapping[str, np.ndarray], *, around_zero: bool = False) ->
     """The reference curves ("oracle") so far from the others that drawing them would flatten the others: their
     range lies more than one span of the others beyond them (the others would get less than half of the axis).
     Only "oracle" is ever left out (it is an upper bound)."""
-    if "oracle" not in series or len(series) < 2:
+    if CEILING not in series or len(series) < 2:
         return []
-    rest = np.concatenate([v for k, v in series.items() if k != "oracle"] + ([np.zeros(1)] if around_zero else []))
+    rest = np.concatenate([v for k, v in series.items() if k != CEILING] + ([np.zeros(1)] if around_zero else []))
     rest = rest[np.isfinite(rest)]
-    o = series["oracle"]
+    o = series[CEILING]
     o = o[np.isfinite(o)]
     if rest.size == 0 or o.size == 0:
         return []
     lo, hi = rest.min(), rest.max()
     span = max(hi - lo, 1e-9)
-    return ["oracle"] if (o.max() > hi + span or o.min() < lo - span) else []
+    return [CEILING] if (o.max() > hi + span or o.min() < lo - span) else []
 
 
 def _note_off_axis(ax, series: Mapping[str, np.ndarray], sign: str) -> None:
@@ -1226,7 +1230,7 @@ def _note_off_axis(ax, series: Mapping[str, np.ndarray], sign: str) -> None:
             ha="right",
             va="bottom",
             fontsize=7,
-            color=METHOD_STYLE["oracle"]["color"],
+            color=METHOD_STYLE[CEILING]["color"],
         )
 
 
@@ -1251,7 +1255,7 @@ def pareto_front(ms: Sequence[float], quality: Sequence[float]) -> list[int]:
     return sorted(front, key=lambda i: (ms[i], -q[i]))
 
 
-_REFERENCE_METHODS = ("static", "oracle")
+_REFERENCE_METHODS = (FLOOR, CEILING)
 
 
 def plot_pareto(
@@ -1297,7 +1301,7 @@ def plot_pareto(
 def _reference_levels(ax, refs, point_values: list[float], y: str) -> None:
     """Static and oracle as horizontal levels (not operating points); the y range spans the points and static, and
     a level far above it is written in the corner instead."""
-    vals = point_values + [float(r[y]) for r in refs if r["method"] == "static"]
+    vals = point_values + [float(r[y]) for r in refs if r["method"] == FLOOR]
     lo, hi = min(vals), max(vals)
     pad = max(0.1 * (hi - lo), 0.05 * max(abs(hi), 1e-3) if hi == lo else 0.0, 1e-3)
     ylim = (lo - pad, hi + pad)
@@ -1316,21 +1320,21 @@ def _reference_levels(ax, refs, point_values: list[float], y: str) -> None:
 
 
 def _operating_points(ax, points, x: str, y: str) -> None:
-    """One scatter per row group (flow in its own style), each point labelled, and the Pareto front as a step line."""
+    """One scatter per row group (a baseline that is an operating point, the flow, in its own style), each point
+    labelled, and the Pareto front as a step line."""
     groups: dict[str, list[Mapping[str, Any]]] = {}
     for r in points:
-        groups.setdefault(str(r.get("group", r.get("method", ""))) if r.get("method") != "flow" else "flow", []).append(
-            r
-        )
+        own = r.get("method") in _OWN_GROUP
+        groups.setdefault(r["method"] if own else str(r.get("group", r.get("method", ""))), []).append(r)
     for gname, grows in groups.items():
-        style = METHOD_STYLE["flow"] if gname == "flow" else {}
+        style = METHOD_STYLE[gname] if gname in _OWN_GROUP else {}
         ax.scatter(
             [float(r[x]) for r in grows],
             [float(r[y]) for r in grows],
             s=28,
             marker=style.get("marker", "o"),
             color=style.get("color"),
-            label=(style.get("label") if gname == "flow" else gname) or None,
+            label=(style.get("label") if gname in _OWN_GROUP else gname) or None,
             zorder=3,
         )
         for r in grows:

@@ -83,6 +83,8 @@ def summary_table(metrics: dict) -> str:
     def f(v, fmt):
         return "-" if v is None or (isinstance(v, float) and not math.isfinite(v)) else format(v, fmt)
 
+    from ..baselines import CEILING, FLOOR
+
     for name, m in metrics["methods"].items():
         s = m.get("summary", {})
         rows.append(
@@ -91,9 +93,9 @@ def summary_table(metrics: dict) -> str:
                 f(s.get("psnr_mean_p"), ".2f"),
                 f(s.get("ssim_mean_p"), ".4f"),
                 f(s.get("psnr_end_gop"), ".2f"),
-                f(s.get("delta_psnr_mean_gop_vs_static"), "+.2f") if name != "static" else "",
-                f(s.get("delta_psnr_end_gop_vs_static"), "+.2f") if name != "static" else "",
-                f(s.get("oracle_gain_share_end_gop"), ".0%") if name not in ("static", "oracle") else "",
+                f(s.get("delta_psnr_mean_gop_vs_static"), "+.2f") if name != FLOOR else "",
+                f(s.get("delta_psnr_end_gop_vs_static"), "+.2f") if name != FLOOR else "",
+                f(s.get("oracle_gain_share_end_gop"), ".0%") if name not in (FLOOR, CEILING) else "",
                 f(s.get("motion_error_mm_end_gop"), ".1f"),
                 f(s.get("motion_error_seen_mm_end_gop"), ".1f"),
                 f(s.get("motion_error_unseen_mm_end_gop"), ".1f"),
