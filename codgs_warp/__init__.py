@@ -8,8 +8,7 @@ Public names are imported lazily from the module that defines them (one import p
 
 Sub-packages: ``codgs_warp.codec`` (H.264 encode / motion vectors), ``codgs_warp.io`` (dataset layouts),
 ``codgs_warp.synth`` (synthetic scenes), ``codgs_warp.metrics``, ``codgs_warp.viz``, ``codgs_warp.benchmark``; the
-command
-line is ``codgs_warp.cli`` (on top: the library never imports it).
+command line is ``codgs_warp.cli`` (on top: the library never imports it).
 """
 
 from __future__ import annotations

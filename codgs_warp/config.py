@@ -512,6 +512,5 @@ voxel scales (0.05, 0.025, 0.0125) L with per-Gaussian attribution (votes, the "
 trade speed for accuracy by the samples per codec block (4 / 16) and, for heavy, two robust refinement passes of
 the ray fit; "medium-photo" is medium with the photometric refinement (the loop closed on the decoded train pictures,
 codgs_warp/photo.py). "paper-light" / "paper-medium" / "paper-heavy" are the paper's own update (Algorithm 1: the lift
-at
-the depth of G(t-1), Kabsch, the fixed floor of Eq. 8, no significance test) at its 1 / 2 / 3 scales of 0.2 L and
+at the depth of G(t-1), Kabsch, the fixed floor of Eq. 8, no significance test) at its 1 / 2 / 3 scales of 0.2 L and
 half / twice that. What each costs and gains is measured in benchmarks/results/ (README, "Quality")."""

@@ -664,9 +664,8 @@ class StreamController:
 
     def _next_frames(self, reader, total: int, start: int):
         """Step "next frame": yields (MultiViewFrame, loop start time) for frames ``start`` .. ``total``-1 in order; a
-        gap
-        (frames that did not decode) is warned about and the next frame applied to the last state; an early end of the
-        streams is warned about and ends the stream."""
+        gap (frames that did not decode) is warned about and the next frame applied to the last state; an early end of
+        the streams is warned about and ends the stream."""
         root = getattr(self.dataset, "root", "dataset")
         it = iter(reader)
         expected = 0

@@ -1375,8 +1375,7 @@ def plot_stage_times(metrics, *, method: str = "codec", title: str | None = None
         metrics: the ``metrics.json`` dict of ``codgs-warp run`` (or its path); reads
             ``methods[method]["ms"][stage]`` ([F] ms per frame, stages ``decode``, ``depth``, ``lift``, ``voxels``,
             ``kabsch``, ``update``, ``render``, ...; the bars stack the stages ``end_to_end`` sums, those that never
-            took
-            time left out) and ``kinds`` ([F] "I" | "P", written under the bars).
+            took time left out) and ``kinds`` ([F] "I" | "P", written under the bars).
         method: which method's timings ("codec", "static", "oracle", "flow").
     """
     from codgs_warp.stages import END_TO_END_STAGES  # the stages end_to_end sums, in pipeline order

@@ -26,12 +26,11 @@ Conventions (docs/INTERFACES.md, "Rendering"; the NumPy twin is ``tests/referenc
   Gaussian of the largest ``w`` (the first in depth order among equal weights; -1 where none contributes).
 
 Pipeline (one launcher per stage in ``codgs_warp.rendering``, sequenced by its ``Rasterizer``): ``project_gaussians_*``
-(one thread per camera x
-Gaussian) -> inclusive ``wp.utils.array_scan`` of the tile counts -> ``emit_intersections`` (int64 keys: camera
-tile id ``cam * tiles_per_cam + ty * tiles_x + tx`` in the high 32 bits, depth float bits low; values: the
-Gaussian-major splat index ``n * C + cam``) -> ``pad_intersections`` (device-side count, sentinel keys past it) ->
-``wp.utils.radix_sort_pairs`` -> ``find_tile_ranges`` -> ``composite_tiles_*`` (``wp.launch_tiled``, one block per
-camera tile, shared-memory batches of :data:`BATCH` splats).
+(one thread per camera x Gaussian) -> inclusive ``wp.utils.array_scan`` of the tile counts -> ``emit_intersections``
+(int64 keys: camera tile id ``cam * tiles_per_cam + ty * tiles_x + tx`` in the high 32 bits, depth float bits low;
+values: the Gaussian-major splat index ``n * C + cam``) -> ``pad_intersections`` (device-side count, sentinel keys past
+it) -> ``wp.utils.radix_sort_pairs`` -> ``find_tile_ranges`` -> ``composite_tiles_*`` (``wp.launch_tiled``, one block
+per camera tile, shared-memory batches of :data:`BATCH` splats).
 """
 
 from __future__ import annotations

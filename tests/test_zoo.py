@@ -1,6 +1,5 @@
 """The scene zoo (codgs_warp.zoo): every entry builds, its ground truth is what the entry claims, and ``bench --zoo``
-writes
-its JSON."""
+writes its JSON."""
 
 from __future__ import annotations
 

@@ -162,8 +162,7 @@ class MotionVectorReader:
                     warning per skipped frame, then go on) or "raise" (CorruptVideoError after the frames
                     that decoded). A frame that decodes with concealed errors (FFmpeg's corrupt flag) is
                     yielded with a warning, or raises. Frames that the container index lists but the file no longer
-                    holds (a cut
-                    file) are reported the same way once, at the end.
+                    holds (a cut file) are reported the same way once, at the end.
     decoder_threads: FFmpeg decoder threads for this file (1: none; the multi-view reader parallelises
                     over cameras instead).
     skip_loop_filter: have FFmpeg skip the H.264 deblocking filter (its ``skip_loop_filter=all`` option).
@@ -183,8 +182,7 @@ class MotionVectorReader:
     consecutive indices and a frame is reported missing only when its packet gave no picture.
 
     Attributes: ``path``, ``width``, ``height``, ``fps``, ``skip_loop_filter``, ``num_frames`` (from the container, None
-    if
-    unknown), ``codec``, ``refs`` (H.264 max_num_ref_frames or None), ``skipped`` (indices of frames that did
+    if unknown), ``codec``, ``refs`` (H.264 max_num_ref_frames or None), ``skipped`` (indices of frames that did
     not decode), ``frames_read``. ``width`` and ``height`` are those of the first decoded frame (the header's until
     then; the header of a raw H.264 stream may describe a later part). Use as a context manager or call ``close()``.
     """

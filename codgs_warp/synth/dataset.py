@@ -8,8 +8,7 @@
       videos/<cam>.mp4             one low-delay H.264 stream per camera (train and test), frame t = render of state t
       keyframes/%06d.ply           INRIA 3DGS PLY of the ground truth at every I-frame (0, gop, 2 gop, ...)
       gt/%06d.npz                  means [N,3], quats [N,4] (float32, keyframe order), visible [N] bool
-      gt/labels.npz                kind [N] int8 (index into MOTION_KINDS), part [N] int32 (index into dataset.json
-      parts)
+      gt/labels.npz                kind [N] int8 (index into MOTION_KINDS), part [N] int32 (into dataset.json parts)
       gt_images/<cam>/%06d.png     the test cameras' renders (lossless), the reference of the held-out views
       ims/<cam>/%06d.jpg           every camera's frames as JPEG, only with ``images=True`` (a full PanopticSports set)
 
@@ -474,8 +473,7 @@ def _dataset_info(
 
 def preset_spec(p) -> dict:
     """The :class:`~codgs_warp.synth.SynthPreset` ``p`` as a JSON-ready dict (``dataset.json`` key ``synth_preset``:
-    what
-    the cache compares, so that a dataset of a changed preset is written again)."""
+    what the cache compares, so that a dataset of a changed preset is written again)."""
     import dataclasses
 
     return json.loads(json.dumps(dataclasses.asdict(p)))

@@ -74,8 +74,7 @@ def forward_rig(p: SynthPreset, rng: np.random.Generator, *, target=(0.0, 0.6, 1
     """C forward-facing cameras (N3DV-like): two rows on a shallow arc 1.4 m wide at heights 1.3 and 1.7 m,
     ``p.camera_distance`` in front of ``target`` (along -y), each looking at the target up to +-0.1 m.
     Camera 0 is the one nearest the rig's centre (N3DV's cam00, the held-out view); names are "0".."C-1"; fx = fy and
-    the principal
-    point at the image centre, as LLFF poses describe them."""
+    the principal point at the image centre, as LLFF poses describe them."""
     C = p.num_cameras
     tgt = np.asarray(target, dtype=np.float64)
     per_row = (C + 1) // 2
