@@ -292,9 +292,8 @@ def summarize(results):
 def print_table(summary, args):
     print(
         f"\ndecode of {args.cams} cameras {args.width}x{args.height}, ms per multi-view frame (median), on "
-        f"{os.cpu_count()} CPUs "
-        f"(saving: of the skip; wait: behind a {args.consumer_ms:g} ms caller with prefetch; caller CPU: ms of this "
-        "process's CPU per frame):"
+        f"{os.cpu_count()} CPUs (saving: of the skip; wait: behind a {args.consumer_ms:g} ms caller with prefetch; "
+        "caller CPU: ms of this process's CPU per frame):"
     )
     print(
         f"{'backend':8s} {'workers':>7s} {'skip':>5s} {'copy':>5s} {'frame':>8s} {'P-frame':>8s} {'saving':>7s} "
@@ -398,9 +397,8 @@ def main(argv=None) -> int:
         check["skip_check"] = check_skip(paths)
         print(
             f"{args.cams} streams {args.width}x{args.height} x {args.frames} frames in {gen_s:.1f} s, "
-            f"{np.mean(sizes) / args.frames:.0f} bytes/frame/camera, "
-            f"{check['mvs_per_camera_per_p_frame_mean']:.0f} MVs per camera per P-frame "
-            f"({100 * check['moving_block_fraction_mean']:.0f}% moving)"
+            f"{np.mean(sizes) / args.frames:.0f} bytes/frame/camera, {check['mvs_per_camera_per_p_frame_mean']:.0f} "
+            f"MVs per camera per P-frame ({100 * check['moving_block_fraction_mean']:.0f}% moving)"
         )
         single = time_single(paths, max(3, 2 * args.repeats))
         print(

@@ -291,9 +291,8 @@ def main(argv=None) -> int:
     for r in results:
         s = r["steady_p_frame"]
         print(
-            f"\n{r['preset']} ({r['config']}): {s['total_calls']} calls per P-frame, steady state "
-            f"(min/max over {r['p_frames']} P-frames: "
-            f"{r['total_calls_per_p_frame']['min']}/{r['total_calls_per_p_frame']['max']}), "
+            f"\n{r['preset']} ({r['config']}): {s['total_calls']} calls per P-frame, steady state (min/max over "
+            f"{r['p_frames']} P-frames: {r['total_calls_per_p_frame']['min']}/{r['total_calls_per_p_frame']['max']}), "
             f"{s['host_cost_ms_at_15us']:.2f} ms at {LAUNCH_US:g} us each; by category {s['by_category']}"
         )
         for phase, cats in s["by_phase"].items():

@@ -360,8 +360,7 @@ def main(argv=None) -> int:
             f = lambda v, spec: "-" if v is None else format(v, spec)  # noqa: E731
             print(
                 f"{r:16s} {f(s['share_mean'], '6.2f')} {f(s['share_seen_mean'], '6.2f')} {f(s['share_last'], '6.2f')} "
-                f"{f(s['dpsnr_mean'], '+7.2f')} "
-                f"{f(s['dpsnr_last'], '+7.2f')} {f(s['drift_mm_last'], '8.2f')}"
+                f"{f(s['dpsnr_mean'], '+7.2f')} {f(s['dpsnr_last'], '+7.2f')} {f(s['drift_mm_last'], '8.2f')}"
             )
     print(f"wrote {path}")
     return 0

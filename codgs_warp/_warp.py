@@ -33,8 +33,7 @@ def get_device(device=None):
             if device.startswith("cuda") and not wp.is_cuda_available():
                 raise ValueError(
                     f"device {device!r}: no CUDA device was found (no NVIDIA driver or GPU visible to Warp); devices "
-                    "here: "
-                    f"{', '.join(have)} (use --device cpu)"
+                    f"here: {', '.join(have)} (use --device cpu)"
                 )
             raise ValueError(f"device {device!r}: no such device; devices here: {', '.join(have)}")
         if device == "cuda" and not wp.is_cuda_available():

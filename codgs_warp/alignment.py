@@ -105,10 +105,9 @@ class AlignmentReport:
         noise = float(np.mean(self.noise_psnr_per_camera)) if self.noise_psnr_per_camera else float("nan")
         return (
             f"colour: PSNR >= {self.threshold:.1f} dB, a quarter of the way from the frames' mean colour ({flat:.1f} "
-            "dB) to their "
-            f"noise floor ({noise:.1f} dB: noise sigma {sig:.2f} levels, at most the codec's {CODEC_FLOOR_DB:g} dB); "
-            "structure: gradient correlation with the camera's own frame "
-            f"at least halfway from the best wrong camera's to the noise floor's"
+            f"dB) to their noise floor ({noise:.1f} dB: noise sigma {sig:.2f} levels, at most the codec's "
+            f"{CODEC_FLOOR_DB:g} dB); structure: gradient correlation with the camera's own frame at least halfway "
+            "from the best wrong camera's to the noise floor's"
         )
 
     def failures(self, limit: int = 4) -> str:
@@ -120,8 +119,7 @@ class AlignmentReport:
             if "structure" in why:
                 bits.append(
                     f"structure {self.structure_per_camera[c]:.2f} (best wrong camera "
-                    f"{self.structure_wrong_per_camera[c]:.2f}, "
-                    f"needs {self.structure_needed_per_camera[c]:.2f})"
+                    f"{self.structure_wrong_per_camera[c]:.2f}, needs {self.structure_needed_per_camera[c]:.2f})"
                 )
             if "colour" in why:
                 bits.append(f"PSNR {self.psnr_per_camera[c]:.1f} dB (needs {self.threshold_per_camera[c]:.1f})")
@@ -133,10 +131,8 @@ class AlignmentReport:
         """One paragraph: the failing cameras with their figures and thresholds, and the likely causes."""
         head = (
             "alignment check failed: the keyframe rendered at the train cameras does not match their decoded frame "
-            f"{self.frame} "
-            f"({self.psnr:.1f} dB PSNR, mean over {len(self.names)} cameras; {len(self.failed)} fail: "
-            f"{self.failures()}). "
-            f"Thresholds from the data: {self.rule()}"
+            f"{self.frame} ({self.psnr:.1f} dB PSNR, mean over {len(self.names)} cameras; {len(self.failed)} fail: "
+            f"{self.failures()}). Thresholds from the data: {self.rule()}"
         )
         if not self.causes:
             return head
@@ -398,8 +394,7 @@ def _likely_causes(
         causes.append(
             "wrong colours on the right structure: the keyframe is in place but its colours do not match the videos "
             "(another frame or capture's keyframe, colour channels swapped (BGR / RGB), another exposure or white "
-            "balance, "
-            "or SH coefficients written in another convention)."
+            "balance, or SH coefficients written in another convention)."
         )
     structural = [n for n, why in failed.items() if "structure" in why]
     if structural and (len(structural) > C // 2 or not swaps):

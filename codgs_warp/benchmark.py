@@ -565,7 +565,6 @@ def _header(scene: str, ds, frames: int, device, decode: dict[str, Any], rows: l
         "time; end_to_end = decode + update stages + render, run one after the other; loop_ms/throughput_fps from a "
         "pass with nothing else in the loop (decode of t+1 overlapped). psnr/ssim/delta_psnr: means over the P-frames "
         "on the test cameras; oracle_share = sum of the PSNR gain over static / sum of the oracle's; "
-        "displacement_recovered = "
-        "1 - motion error of the moving parts / that of the static keyframe (mean over the P-frames); the table's "
-        "'drift' column is the error of the static content at the last frame, mm.",
+        "displacement_recovered = 1 - motion error of the moving parts / that of the static keyframe (mean over the "
+        "P-frames); the table's 'drift' column is the error of the static content at the last frame, mm.",
     }

@@ -130,7 +130,6 @@ def configuration_warnings(
         if not seen.any():
             out.append(
                 f"no visible Gaussian of the keyframe ({int(visible.sum())} of {N}) has its centre in front of and "
-                "inside "
-                f"the image of any {what} camera (near plane {near:g} m): {consequence}"
+                f"inside the image of any {what} camera (near plane {near:g} m): {consequence}"
             )
     return out

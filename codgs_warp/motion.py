@@ -489,8 +489,7 @@ def _kabsch_points(src, dst, svd) -> tuple[np.ndarray, np.ndarray]:
     if big > _KABSCH_MAX_COORD:
         raise ValueError(
             f"kabsch: a coordinate of {big:.3g} is beyond the supported magnitude {_KABSCH_MAX_COORD:g} (float64 "
-            "moments "
-            "and their SVD overflow); express the points in larger units or relative to a nearby origin"
+            "moments and their SVD overflow); express the points in larger units or relative to a nearby origin"
         )
     ref = src.mean(axis=0)
     extent = max(float(np.abs(src - ref).max()), float(np.abs(dst - ref).max()))

@@ -796,10 +796,9 @@ class Rasterizer:
             self._near_warned.add(near)
             warnings.warn(
                 f"render: {near_lost / M:.0%} of the {M} camera-Gaussian pairs lie in front of the camera but closer "
-                "than the "
-                f"near plane ({near:g} m) and are culled: the near plane does not fit the scene (other units, or "
-                "cameras very "
-                f"close to it); pass near= (codgs_warp.rendering.scene_near_plane(means, cameras) follows the scene)",
+                f"than the near plane ({near:g} m) and are culled: the near plane does not fit the scene (other "
+                "units, or cameras very close to it); pass near= (codgs_warp.rendering.scene_near_plane(means, "
+                "cameras) follows the scene)",
                 RuntimeWarning,
                 stacklevel=3,
             )

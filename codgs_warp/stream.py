@@ -805,8 +805,7 @@ class StreamController:
                     ended[name] = t
                     warnings.warn(
                         f"{getattr(self.dataset, 'root', 'dataset')}: held-out camera {name}'s video does not decode "
-                        f"from frame {t} "
-                        "on (cut or damaged); "
+                        f"from frame {t} on (cut or damaged); "
                         + (f"its metrics end at frame {t - 1}" if t else "it has no reference, so no metrics")
                     )
         for m in self.methods:

@@ -385,15 +385,11 @@ def run_zoo(
         "summary": {},
         "metrics": {k: d for k, (d, _) in ZOO_METRICS.items()},
         "notes": "Per scene: one I-frame then P-frames; the baselines (static, oracle, DIS flow lifted through the "
-        "light preset) in one "
-        "run, each preset in a run of its own, on the CPU device. ΔPSNR / ΔSSIM: on the held-out cameras against the "
-        "static keyframe; "
-        "peak_kept = last-frame gain / largest per-frame gain (null where the peak is under 0.05 dB); "
-        "moving_error_ratio = mean error of "
-        "the moving Gaussians / that of the static keyframe; static_drift_mm: static Gaussians' error at the last "
-        "frame, divided by the "
-        "scene's length_scale (mm of the scene at 1:1); ms: medians over the P-frames. summary: median and worst over "
-        "the scenes per "
+        "light preset) in one run, each preset in a run of its own, on the CPU device. ΔPSNR / ΔSSIM: on the held-out "
+        "cameras against the static keyframe; peak_kept = last-frame gain / largest per-frame gain (null where the "
+        "peak is under 0.05 dB); moving_error_ratio = mean error of the moving Gaussians / that of the static "
+        "keyframe; static_drift_mm: static Gaussians' error at the last frame, divided by the scene's length_scale "
+        "(mm of the scene at 1:1); ms: medians over the P-frames. summary: median and worst over the scenes per "
         "preset (and for the flow baseline).",
     }
     decode = {"threads": threads, "decode_backend": decode_backend}

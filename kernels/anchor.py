@@ -253,9 +253,6 @@ def lift_anchored_samples(
     mv_dst = blocks.dst
     mv_src = blocks.src
     mv_size = blocks.size
-    mv_cam = blocks.cam
-    block_offset = blocks.offset
-    num_blocks = blocks.num_blocks
     origin = key.origin
     key_depth = key.depth
     key_alpha = key.alpha
@@ -276,11 +273,11 @@ def lift_anchored_samples(
     corr_home = links.home
     corr_pk = links.pk
     b = wp.tid()
-    if b >= num_blocks[0]:
+    if b >= blocks.num_blocks[0]:
         return
     size = mv_size[b]
     n = block_sample_count(size, samples_per_axis)
-    c = mv_cam[b]
+    c = blocks.cam[b]
     dst_c = wp.vec2d(wp.float64(mv_dst[b][0]), wp.float64(mv_dst[b][1]))
     still = int(0)
     if mv_src[b][0] == mv_dst[b][0] and mv_src[b][1] == mv_dst[b][1]:
@@ -292,7 +289,7 @@ def lift_anchored_samples(
     Ki = K_inv[c]
     Rc = cam_R[c]
     C = cam_c[c]
-    base = block_offset[b]
+    base = blocks.offset[b]
     kept = int(0)
     for j in range(n):
         slot = base + j

@@ -97,9 +97,6 @@ def lift_motion_vectors(
     mv_dst = blocks.dst
     mv_src = blocks.src
     mv_size = blocks.size
-    mv_cam = blocks.cam
-    block_offset = blocks.offset
-    num_blocks = blocks.num_blocks
     K_inv = rig.K_inv
     cam_R = rig.cam_R
     cam_c = rig.cam_c
@@ -109,11 +106,11 @@ def lift_motion_vectors(
     corr_valid = corr.valid
     corr_static = corr.is_static
     b = wp.tid()
-    if b >= num_blocks[0]:
+    if b >= blocks.num_blocks[0]:
         return
     size = mv_size[b]
     n = block_sample_count(size, samples_per_axis)
-    c = mv_cam[b]
+    c = blocks.cam[b]
     dst_c = wp.vec2d(wp.float64(mv_dst[b][0]), wp.float64(mv_dst[b][1]))
     mv = wp.vec2d(wp.float64(mv_src[b][0]), wp.float64(mv_src[b][1])) - dst_c
     zero = int(0)
@@ -121,7 +118,7 @@ def lift_motion_vectors(
         zero = 1
     Hd = depth.shape[1]
     Wd = depth.shape[2]
-    base = block_offset[b]
+    base = blocks.offset[b]
     kept = int(0)
     for j in range(n):
         slot = base + j

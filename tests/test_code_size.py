@@ -31,7 +31,7 @@ UPDATE_MODULES = (
 CLASS_LINES, FUNCTION_LINES, LONG_FUNCTION_LINES, LONG_FUNCTIONS = 400, 100, 60, 5
 """No class over 400 lines, no function over 100, at most five functions over 60 (in :data:`UPDATE_MODULES`)."""
 
-LIBRARY_CEILINGS = {"functions_over_100": 11, "functions_over_60": 52, "classes_over_400": 4}
+LIBRARY_CEILINGS = {"functions_over_100": 9, "functions_over_60": 51, "classes_over_400": 4}
 """The whole library's counts (codgs_warp/ and kernels/) when the update met its limits: they may only go down."""
 
 

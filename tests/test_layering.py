@@ -153,12 +153,10 @@ def test_building_the_command_line_loads_no_viewer_module():
     module and not viser (the view subcommand imports them when it runs)."""
     code = (
         "import sys, codgs_warp, codgs_warp.stream, codgs_warp.viz, codgs_warp.rendering, codgs_warp.motion, "
-        "codgs_warp.benchmark,"
-        " codgs_warp.io, codgs_warp.synth.cache, codgs_warp.codec, codgs_warp.outputs;"
-        "lib = [m for m in sys.modules if m.startswith(('codgs_warp.viewer', 'codgs_warp.cli'))];"
-        "import codgs_warp.cli; codgs_warp.cli.build_parser();"
-        "ui = [m for m in sys.modules if m.startswith('codgs_warp.viewer') or m == 'viser'];"
-        "print(lib, ui); sys.exit(1 if lib or ui else 0)"
+        "codgs_warp.benchmark, codgs_warp.io, codgs_warp.synth.cache, codgs_warp.codec, codgs_warp.outputs;lib = [m "
+        "for m in sys.modules if m.startswith(('codgs_warp.viewer', 'codgs_warp.cli'))];import codgs_warp.cli; "
+        "codgs_warp.cli.build_parser();ui = [m for m in sys.modules if m.startswith('codgs_warp.viewer') or m == "
+        "'viser'];print(lib, ui); sys.exit(1 if lib or ui else 0)"
     )
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert r.returncode == 0, r.stdout + r.stderr

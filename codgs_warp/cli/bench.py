@@ -14,11 +14,9 @@ __all__ = ["register", "bench_command", "BENCH_COLUMNS", "bench_columns_help"]
 BENCH_COLUMNS = {
     "label": "the row: a baseline (static, oracle, flow), a preset, or a sweep variant knob=value around medium",
     "decode, flow, depth, lift, voxels, kabsch, update, photo, render": "ms per stage, median over the P-frames "
-    "(codgs_warp.stages: "
-    "decode of every train camera, the flow baseline's optical flow, depth render, lift of the motion vectors, voxel "
-    "hashing and moments, the per-voxel fit, selection and rigid update, the photometric refinement against the "
-    "decoded "
-    "train pictures, render of the held-out views)",
+    "(codgs_warp.stages: decode of every train camera, the flow baseline's optical flow, depth render, lift of the "
+    "motion vectors, voxel hashing and moments, the per-voxel fit, selection and rigid update, the photometric "
+    "refinement against the decoded train pictures, render of the held-out views)",
     "e2e": "ms, median end-to-end time of a P-frame (the stages above one after the other)",
     "fps": "frames per second of the loop in a separate timing pass (no metrics, no baselines; presets only)",
     "PSNR": "held-out cameras' PSNR, mean over the P-frames, dB",

@@ -50,8 +50,7 @@ SUMMARY_COLUMNS = {
     "dPSNR end": "gain over the static keyframe at the last frame of each GOP, averaged over the GOPs (dB)",
     "oracle end": "share of the oracle's end-of-GOP gain over static that the method achieves (synthetic only)",
     "err mm end": "motion error at the last frame of each GOP, averaged over the GOPs (synthetic only): mean distance "
-    "of "
-    "the Gaussians to their true positions, mm",
+    "of the Gaussians to their true positions, mm",
     "seen": "the same for the Gaussians some train camera sees at the keyframe",
     "unseen": "the same for the others",
     "e2e ms": "mean end-to-end time of a P-frame: decode + update + render one after the other",
@@ -166,8 +165,7 @@ def run_notes(metrics: dict) -> str:
             odd = (
                 (
                     f"; {', '.join(odd)} alone do{'es' if len(odd) == 1 else ''} not match (a damaged frame 0 or "
-                    "another camera's "
-                    "video)"
+                    "another camera's video)"
                 )
                 if odd
                 else ""
@@ -238,9 +236,8 @@ def register(subparsers) -> None:
         default=None,
         metavar="PATH",
         help="keyframe source (overrides the dataset's): a folder of %%06d.ply named by frame, one .ply (frame 0), an "
-        "INRIA "
-        "3DGS output folder (point_cloud/iteration_<N>/point_cloud.ply, the highest N) or a Dynamic 3D Gaussians "
-        "params.npz",
+        "INRIA 3DGS output folder (point_cloud/iteration_<N>/point_cloud.ply, the highest N) or a Dynamic 3D "
+        "Gaussians params.npz",
     )
     g.add_argument(
         "--propagate", action="store_true", help="at an I-frame without keyframe keep propagating instead of stopping"
@@ -251,8 +248,7 @@ def register(subparsers) -> None:
         default=None,
         metavar="DB",
         help="a fixed PSNR threshold for the alignment check of frame 0's keyframe against the decoded frame 0 "
-        "(default: "
-        "derived per camera, a quarter of the way from the frame's mean colour to its noise floor)",
+        "(default: derived per camera, a quarter of the way from the frame's mean colour to its noise floor)",
     )
     g.add_argument(
         "--force",
@@ -268,8 +264,7 @@ def register(subparsers) -> None:
         default="medium",
         choices=list(PRESETS),
         help="update preset: light | medium | heavy (ours, default medium), medium-photo (medium with the loop closed "
-        "on the "
-        "decoded train pictures), or the paper's own update paper-light | paper-medium | paper-heavy "
+        "on the decoded train pictures), or the paper's own update paper-light | paper-medium | paper-heavy "
         "(codgs_warp.config.PRESETS)",
     )
 

@@ -114,8 +114,7 @@ def _run(args) -> int:
         )
         print(
             f"{args.out}: {args.frames} frames of '{args.preset}' as a {args.layout} capture in "
-            f"{time.perf_counter() - t0:.1f} s; "
-            f"{what}; stream it with:\n  {summary['command']}"
+            f"{time.perf_counter() - t0:.1f} s; {what}; stream it with:\n  {summary['command']}"
         )
         return 0
     out = write_dataset(

@@ -647,10 +647,9 @@ class MultiViewReader:
             left = len(live) - len(gone)
             warnings.warn(
                 f"camera{'s' if len(gone) > 1 else ''} {', '.join(self.names[c] for c in gone)} "
-                f"drop{'' if len(gone) > 1 else 's'} "
-                f"out of the update from frame {t}: no frame of {', '.join(self.paths[c] for c in gone)} decodes from "
-                "there "
-                f"(cut or damaged; {left} of {len(self.names)} cameras go on)",
+                f"drop{'' if len(gone) > 1 else 's'} out of the update from frame {t}: no frame of "
+                f"{', '.join(self.paths[c] for c in gone)} decodes from there (cut or damaged; {left} of "
+                f"{len(self.names)} cameras go on)",
                 stacklevel=4,
             )
 

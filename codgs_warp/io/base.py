@@ -222,8 +222,7 @@ def encode_cached(
     if problem is not None:
         raise OSError(
             f"{folder}: cannot write the encode cache (the low-delay H.264 re-encodes of the dataset's camera "
-            "streams): "
-            f"{problem}; pass cache_dir= to open_dataset or set CODGS_WARP_CACHE to a writable folder"
+            f"streams): {problem}; pass cache_dir= to open_dataset or set CODGS_WARP_CACHE to a writable folder"
         )
     remove_stale_temporaries(folder)
     enc_kw = {k: settings[k] for k in ("fps", "gop", "crf", "preset", "x264_params") if k in settings}

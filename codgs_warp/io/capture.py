@@ -178,9 +178,8 @@ class ColmapDataset(Dataset):
         if not cams:
             raise ValueError(
                 f"{mpath}: none of its {len(self.model.images)} images "
-                f"({', '.join(sorted(im.name for im in self.model.images.values())[:4])} ...) "
-                f"has a video in {vdir} ({', '.join(sorted(videos)[:4])} ...); name each video as its COLMAP image "
-                "without the extension"
+                f"({', '.join(sorted(im.name for im in self.model.images.values())[:4])} ...) has a video in {vdir} "
+                f"({', '.join(sorted(videos)[:4])} ...); name each video as its COLMAP image without the extension"
             )
         if dupes:
             shown = "; ".join(
@@ -189,8 +188,7 @@ class ColmapDataset(Dataset):
             )
             warnings.warn(
                 f"{mpath}: {len(dupes)} video(s) match several COLMAP images "
-                f"({shown}{' ...' if len(dupes) > 3 else ''}); each "
-                "camera is calibrated by its first image by name"
+                f"({shown}{' ...' if len(dupes) > 3 else ''}); each camera is calibrated by its first image by name"
             )
         if missing:
             warnings.warn(
@@ -227,9 +225,8 @@ class ColmapDataset(Dataset):
             if abs(aspect_v / aspect_c - 1) > 0.01:
                 raise ValueError(
                     f"{video}: video is {info.width}x{info.height} but COLMAP camera {cam.camera_id} (image {im.name}) "
-                    f"is {Wc}x{Hc}: "
-                    "not the same aspect ratio, so the calibration does not describe this video (cropped or another "
-                    "camera?)"
+                    f"is {Wc}x{Hc}: not the same aspect ratio, so the calibration does not describe this video "
+                    "(cropped or another camera?)"
                 )
             K = cam.K
             Kw = K.copy()

@@ -175,10 +175,9 @@ class ColmapCamera:
         else:
             raise ValueError(
                 f"camera {self.camera_id}: COLMAP model {m} is not supported: its projection is not a pinhole with "
-                "OpenCV's "
-                f"radial-tangential distortion ({', '.join(PINHOLE_MODELS + UNDISTORTABLE_MODELS)} are); undistort the "
-                "images with COLMAP (image_undistorter) and give its PINHOLE model, with videos of the undistorted "
-                "frames"
+                f"OpenCV's radial-tangential distortion ({', '.join(PINHOLE_MODELS + UNDISTORTABLE_MODELS)} are); "
+                "undistort the images with COLMAP (image_undistorter) and give its PINHOLE model, with videos of the "
+                "undistorted frames"
             )
         d = np.asarray(d, dtype=np.float64)
         return None if not np.any(d) else d

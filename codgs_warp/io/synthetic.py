@@ -88,8 +88,7 @@ class SyntheticDataset(Dataset):
                 if (info.width, info.height) != (rig.width, rig.height):
                     raise ValueError(
                         f"{p}: video is {info.width}x{info.height} but {os.path.join(self.root, meta)} keys 'w', 'h' "
-                        "say "
-                        f"{rig.width}x{rig.height}"
+                        f"say {rig.width}x{rig.height}"
                     )
                 if info.frames is not None and info.frames != self.num_frames:
                     raise ValueError(

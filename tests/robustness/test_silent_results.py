@@ -389,13 +389,9 @@ def test_kill_during_an_encode_leaves_no_part_file_for_good(tmp_path):
 
     cache = tmp_path / "cache"
     script = (
-        "import time, numpy as np\n"
-        "from codgs_warp.io.base import encode_cached\n"
-        "def frames():\n"
-        "    for i in range(100000):\n"
-        "        time.sleep(0.01)\n"
-        "        yield np.full((32, 32, 3), i % 250, np.uint8)\n"
-        f"encode_cached([('cam0', [], frames)], {str(cache)!r}, {_SETTINGS!r}, progress=False)\n"
+        "import time, numpy as np\nfrom codgs_warp.io.base import encode_cached\ndef frames():\n    for i in "
+        "range(100000):\n        time.sleep(0.01)\n        yield np.full((32, 32, 3), i % 250, "
+        f"np.uint8)\nencode_cached([('cam0', [], frames)], {str(cache)!r}, {_SETTINGS!r}, progress=False)\n"
     )
     proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
