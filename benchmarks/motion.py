@@ -241,9 +241,8 @@ def validate(cfg, rig, g0, part, m_true, motions, device, check_cpu: bool) -> di
     }
     if not (np.median(err_after) < np.median(err_static)):
         raise SystemExit(f"validation: moving parts not moved towards the truth ({out})")
-    if cfg.significance is not None and (
-        unchanged_static < 0.8 or unchanged_far < 0.95
-    ):  # near the cylinders' feet coarse voxels move some floor
+    # near the cylinders' feet coarse voxels move some floor
+    if cfg.significance is not None and (unchanged_static < 0.8 or unchanged_far < 0.95):
         raise SystemExit(f"validation: static content moved ({out})")
     if anchored:
         return out
@@ -277,9 +276,8 @@ def time_preset(name, cfg, rig, g0, motions, device, runs, warmup) -> dict:
     for i in range(warmup + runs):
         g.assign(g0)
         if anchored:
-            up.set_keyframe(
-                g
-            )  # untimed: the origin maps back to the identity, the keyframe's depth and owners rendered
+            # untimed: the origin maps back to the identity, the keyframe's depth and owners rendered
+            up.set_keyframe(g)
         wp.synchronize_device(dev)
         up.step(g, motions)
         if i >= warmup:

@@ -294,9 +294,8 @@ def check_alignment(
     own = [_correlation(g_rnd[c], g_ref[c]) for c in range(C)]
     ceilings = []
     for c in range(C):
-        var = float(
-            (g_ref[c] ** 2).mean()
-        )  # gradient power of the frame; its noise's is 2 sigma^2 (two pixels) per component
+        # gradient power of the frame; its noise's is 2 sigma^2 (two pixels) per component
+        var = float((g_ref[c] ** 2).mean())
         noise_var = 2.0 * (sigma[c] / 255.0) ** 2 / 3.0  # luminance: the mean of three channels' independent noise
         ceilings.append(math.sqrt(max(0.0, 1.0 - noise_var / var)) if var > 0 else 0.0)
     wrong, needed = [], []

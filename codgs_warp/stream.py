@@ -198,9 +198,8 @@ class StreamController:
         self._motions: list | None = None
         self._impls: dict[str, Baseline] = {b: BASELINE_REGISTRY[b](self) for b in baselines}
         """Baseline name -> its :class:`~codgs_warp.baselines.Baseline` (those of :attr:`baselines` take part)."""
-        self._key_images: list | None = (
-            None  # the decoded train pictures of the current I-frame (photometric refinement)
-        )
+        # the decoded train pictures of the current I-frame (photometric refinement)
+        self._key_images: list | None = None
 
     @staticmethod
     def _resolve(dataset, config, baselines):
@@ -419,9 +418,8 @@ class StreamController:
                 f"{getattr(self.dataset, 'root', 'dataset')}: frame 0 decodes in none of the {self.train.count} train "
                 "cameras' videos"
             )
-        rig = (
-            self.train if len(have) == self.train.count else self.train.subset(have)
-        )  # a camera without frame 0 drops out
+        # a camera without frame 0 drops out
+        rig = self.train if len(have) == self.train.count else self.train.subset(have)
         cams = getattr(self.keyframe_source, "cameras", None)
         report = check_alignment(
             g,
@@ -473,9 +471,8 @@ class StreamController:
         if not (self.evaluate or self.keep_renders):
             return None, ms  # a timing run: the views stay on the device, as a viewer would display them
         rgb = buf.rgb.numpy().reshape(self.test.count, self.test.height, self.test.width, 3)  # float32
-        return np.clip(rgb, 0.0, 1.0).astype(
-            np.float32, copy=False
-        ), ms  # clip makes the only copy (off the rasterizer's buffer)
+        # clip makes the only copy (off the rasterizer's buffer)
+        return np.clip(rgb, 0.0, 1.0).astype(np.float32, copy=False), ms
 
     def update_method(self, updater, method: str, motions, t: int) -> tuple[dict[str, float], bool, Any]:
         """Update ``method``'s Gaussians (the codec's, or an updated baseline's) from ``motions`` with ``updater`` on
@@ -631,9 +628,8 @@ class StreamController:
         )
         dead = {n: 0 for n, k in (getattr(ds, "damaged", None) or {}).items() if k == 0}
         if dead:
-            info["dropped_cameras"] = (
-                dead  # train cameras whose video has no frame that decodes (left out from frame 0)
-            )
+            # train cameras whose video has no frame that decodes (left out from frame 0)
+            info["dropped_cameras"] = dead
         prep = self.prepare()
         info["warmup_ms"] = prep["warmup_ms"]
         if prep["alignment"] is not None:

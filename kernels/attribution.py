@@ -173,9 +173,8 @@ def score_gaussian_scales(
     voxel_valid: wp.array2d(dtype=wp.int32),  # [S, V]
     cam_center: wp.array(dtype=wp.vec3d),  # [C] metres
     ray_eps: wp.float64,
-    gauss_score: wp.array2d(
-        dtype=wp.float64
-    ),  # [N, S] += squared ray residual of the scale's motion on the Gaussian's own observations, m^2
+    # [N, S] += squared ray residual of the scale's motion on the Gaussian's own observations, m^2
+    gauss_score: wp.array2d(dtype=wp.float64),
     gauss_count: wp.array2d(dtype=wp.int32),  # [N, S] += observations scored
 ):
     """Per Gaussian and scale, how well the motion of its own voxel at that scale explains its own observations (the

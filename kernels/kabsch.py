@@ -243,9 +243,8 @@ def popcount64(m: wp.int64) -> int:
 
 @wp.kernel
 def solve_voxel_kabsch(
-    counters: wp.array(
-        dtype=wp.int32
-    ),  # reads voxels allocated [base + 5 s], adds valid [base + 5 s + 1] and moving [base + 5 s + 4] voxels
+    # reads voxels allocated [base + 5 s], adds valid [base + 5 s + 1] and moving [base + 5 s + 4] voxels
+    counters: wp.array(dtype=wp.int32),
     counter_base: int,
     moments: VoxelMoments,  # [S, V] per voxel (kernels/voxel_hash.py), relative to the voxel centre
     floor: wp.array(dtype=wp.float64),  # [S] observation floor tau_obs(s), correspondences

@@ -130,9 +130,8 @@ class VoxelMoments:
 
 @wp.kernel
 def insert_voxel_keys(
-    corr_pd: wp.array(
-        dtype=wp.vec3d
-    ),  # [P] the point each correspondence is indexed by, metres, world: p_d as the paper (p_s in the anchored update)
+    # [P] the point each correspondence is indexed by, metres, world: p_d as the paper (p_s in the anchored update)
+    corr_pd: wp.array(dtype=wp.vec3d),
     corr_valid: wp.array(dtype=wp.int32),  # [P] 1 = kept correspondence
     num_corr: wp.array(dtype=wp.int32),  # [1] correspondence slots in use this frame
     grid_origin: wp.array(dtype=wp.vec3d),  # [S] origin of each scale's grid (a multiple of s), metres
@@ -270,9 +269,8 @@ def accumulate_voxel_refinement(
     cam_center: wp.array(dtype=wp.vec3d),  # [C] metres, world
     ray_eps: wp.float64,
     robust_k: wp.float64,  # Huber threshold in units of the voxel's rho (0: plain least squares)
-    voxel_ray: wp.array3d(
-        dtype=wp.float64
-    ),  # [S, V, 43] += weighted normal equations around the previous pass (zeroed before)
+    # [S, V, 43] += weighted normal equations around the previous pass (zeroed before)
+    voxel_ray: wp.array3d(dtype=wp.float64),
     voxel_weight: wp.array2d(dtype=wp.float64),  # [S, V] += sum of the weights (zeroed before)
 ):
     """One Gauss-Newton / IRLS pass of the ray fit: the normal equations of sum w_i |P_i (dR a'_i + dt - b_i)|^2 at

@@ -133,9 +133,8 @@ def test_quick_bench_smoke(tmp_path, monkeypatch, capsys):
     assert rows["oracle"]["displacement_recovered"] == pytest.approx(1.0) and rows["static"][
         "displacement_recovered"
     ] == pytest.approx(0.0)
-    assert rows["static"]["motion_error_kinds_mm"]["static"] == pytest.approx(
-        0.0, abs=1e-6
-    )  # the frozen keyframe: no drift
+    # the frozen keyframe: no drift
+    assert rows["static"]["motion_error_kinds_mm"]["static"] == pytest.approx(0.0, abs=1e-6)
     for name in ("light", "medium"):
         r = rows[name]
         assert set(r["ms"]) >= {"decode", "depth", "lift", "voxels", "kabsch", "update", "render", "end_to_end"}

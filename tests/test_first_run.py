@@ -118,9 +118,8 @@ def test_captions_name_method_frame_and_psnr():
         "reference | camera cam03 (held out)",
     )
     s = caption_strip(["codec MVs | frame 7 P | PSNR 26.75 dB", "reference"], (640, 640))
-    assert (
-        s.shape == (28, 1280, 3) and s.dtype == np.uint8 and s[:, :640].max() > 200 and s[:, 640:].max() > 200
-    )  # one line
+    # one line
+    assert s.shape == (28, 1280, 3) and s.dtype == np.uint8 and s[:, :640].max() > 200 and s[:, 640:].max() > 200
     s = caption_strip(["codec MVs | frame 7 P | PSNR 26.75 dB", "reference"], (160, 160))
     assert s.shape[0] in (26, 39) and s.shape[1] == 320  # wrapped at the separators on a 160 px panel, legible
     for k in range(s.shape[0] // 13):

@@ -436,9 +436,8 @@ def test_quaternion_update_of_a_half_turn(device):
     np.testing.assert_allclose(g.means_numpy()[0], c + Rx @ (np.array([1.2, 0.7, 0.4]) - c), atol=1e-5)
     q_ref = np.asarray(ref.quat_multiply_reference([0.0, 1.0, 0.0, 0.0], q0), np.float64)
     q = g.quats_numpy()[0].astype(np.float64)
-    q = (
-        q if np.dot(q, q_ref) >= 0 else -q
-    )  # q and -q are the same rotation; at an exact half turn the sign is rounding's
+    # q and -q are the same rotation; at an exact half turn the sign is rounding's
+    q = q if np.dot(q, q_ref) >= 0 else -q
     np.testing.assert_allclose(q, q_ref, atol=1e-6)
 
 
@@ -735,9 +734,8 @@ def test_step_renders_depth_with_the_rasterizer(device, rng):
     assert sel.mean() > 0.5
     d = g.means_numpy().astype(np.float64) - m0
     err = np.abs(d[sel] - t)
-    assert (
-        np.median(err) < 2.5e-3 and err.max() < 1.2e-2
-    )  # measured 1.5 / 8.8 mm: the voxel holding the plane's border sees the smoothed depth there
+    # measured 1.5 / 8.8 mm: the voxel holding the plane's border sees the smoothed depth there
+    assert np.median(err) < 2.5e-3 and err.max() < 1.2e-2
 
 
 def test_near_plane_is_a_read_only_property(device):

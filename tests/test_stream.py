@@ -169,9 +169,8 @@ def test_double_buffer_commits_only_what_is_committed(tiny):
     s.means.assign(wp.array(before + 1.0, dtype=wp.vec3, device="cpu"))
     assert buf.commit() is s and buf.current is s
     np.testing.assert_array_equal(buf.current.means_numpy(), before + 1.0)
-    np.testing.assert_array_equal(
-        buf.prepare().means_numpy(), before + 1.0
-    )  # the old state is now the scratch, refreshed
+    # the old state is now the scratch, refreshed
+    np.testing.assert_array_equal(buf.prepare().means_numpy(), before + 1.0)
 
 
 def _run_cli(argv, capsys):

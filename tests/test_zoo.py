@@ -68,9 +68,8 @@ def test_entering_object_is_outside_every_view_until_it_enters(scenes):
     for name in ("dome8", "room10-arm"):
         s, e = scenes[name], ZOO[name]
         ball = s.part_mask("thrown_ball")
-        reach = (
-            np.linalg.norm(s.local_means[ball], axis=1).max() + 3.0 * s.scales[ball].max()
-        )  # the ball's splats, to 3 sigma
+        # the ball's splats, to 3 sigma
+        reach = np.linalg.norm(s.local_means[ball], axis=1).max() + 3.0 * s.scales[ball].max()
         centre = [s.state(t)[0][ball].mean(0, keepdims=True) for t in range(e.frames)]
         seen = [bool(s.in_frustum(c, radius=reach).any()) for c in centre]
         first = seen.index(True)

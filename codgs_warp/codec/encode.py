@@ -131,9 +131,8 @@ def temporary_file(path, suffix: str = ".tmp") -> str:
         prefix=f".{os.path.basename(out)}.{os.getpid()}.", suffix=suffix, dir=os.path.dirname(os.path.abspath(out))
     )
     os.close(fd)
-    os.chmod(
-        tmp, 0o666 & ~current_umask()
-    )  # mkstemp makes 0600; the renamed file gets the permissions open() would give
+    # mkstemp makes 0600; the renamed file gets the permissions open() would give
+    os.chmod(tmp, 0o666 & ~current_umask())
     return tmp
 
 

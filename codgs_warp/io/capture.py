@@ -168,9 +168,8 @@ class ColmapDataset(Dataset):
             if key is None:
                 missing.append(im.name)
                 continue
-            if (
-                key in used
-            ):  # several images of one camera (a model over several frames): the first by name calibrates it
+            # several images of one camera (a model over several frames): the first by name calibrates it
+            if key in used:
                 dupes.setdefault(key, []).append(im.name)
                 continue
             used[key] = im.name

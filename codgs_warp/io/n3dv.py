@@ -319,9 +319,8 @@ class N3DVDataset(Dataset):
             out, jobs, why = {}, [], []
             for name in list(self.train.names) + list(self.test.names):
                 problem = self._problem(name)
-                if (
-                    self.damaged.get(name) == 0
-                ):  # nothing decodes: a train camera leaves the rig below, a test camera has
+                # nothing decodes: a train camera leaves the rig below, a test camera has
+                if self.damaged.get(name) == 0:
                     if name in self.test.names:  # no reference (missing_references)
                         out[name] = self._sources[name]
                     continue

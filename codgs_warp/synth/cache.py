@@ -71,9 +71,10 @@ def synthetic_dataset(
         write_dataset(
             tmp, preset=preset, frames=frames, gop=gop, seed=seed, device=device, progress=progress, **encoder
         )
+        # another process finished first
         if cached_dataset_ok(
             path, preset=label, frames=frames, gop=gop, seed=seed, warn=False, x264_preset=x264_preset, spec=spec
-        ):  # another process finished first
+        ):
             shutil.rmtree(tmp, ignore_errors=True)
         else:
             if os.path.exists(path):

@@ -404,9 +404,8 @@ def _write_frame(
     alpha = buf.alpha.numpy()
     render_s = time.perf_counter() - t0
     clean = np.clip(rgb, 0.0, 1.0) * 255.0
-    if (
-        scene.preset.exposure is not None
-    ):  # the light of frame t: the captured pictures (and listed test cameras' references)
+    # the light of frame t: the captured pictures (and listed test cameras' references)
+    if scene.preset.exposure is not None:
         gain, bias = scene.preset.exposure.at(t)
         cams = exposure_cameras(scene)
         clean[cams] = np.clip(clean[cams] * np.float32(gain) + np.float32(255.0 * bias), 0.0, 255.0)

@@ -71,9 +71,8 @@ def check_port_free(host: str, port: int) -> None:
         raise PortInUseError(f"--host {host}: not an address of this machine ({e.strerror})") from None
     fam, _, _, _, addr = infos[0]
     with socket.socket(fam, socket.SOCK_STREAM) as s:
-        s.setsockopt(
-            socket.SOL_SOCKET, socket.SO_REUSEADDR, 1
-        )  # as the server will: a closed port in TIME_WAIT is free
+        # as the server will: a closed port in TIME_WAIT is free
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
             s.bind(addr)
         except OSError as e:
@@ -169,9 +168,8 @@ class ClientView(threading.Thread):
         if Wc <= 0 or Hc <= 0:
             return
         now = time.monotonic()
-        active = (
-            now - self.moved_at
-        ) < REST_S  # the camera moves: the preview; at rest full resolution, playing or not
+        # the camera moves: the preview; at rest full resolution, playing or not
+        active = (now - self.moved_at) < REST_S
         full_w, full_h = fit_size(Wc, Hc, app.max_size)
         w, h = full_w, full_h
         if active:
