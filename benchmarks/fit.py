@@ -5,7 +5,8 @@
 
 Sections (--quick shrinks every size):
 
-* ``iteration``: one fitting step (from the perturbed copy of ``refit`` below) on the panoptic-like scene of benchmarks/render.py (200k surface Gaussians, 27 dome
+* ``iteration``: one fitting step (from the perturbed copy of ``refit`` below) on the panoptic-like scene of
+benchmarks/render.py (200k surface Gaussians, 27 dome
   cameras at 640x360, degree-3 SH): forward (binning + values + compositing), loss (L1 + 0.2 D-SSIM and its gradient),
   backward (compositing + projection), Adam; median (p10, p90) of synchronised runs after warm-up, per stage and whole.
 * ``refit``: a warm refit (``refit`` preset) of that scene from a perturbed copy (means jittered by 5 mm, colours
@@ -51,8 +52,14 @@ def _perturbed(g: Gaussians, rng, device) -> Gaussians:
     n = g.count
     sh = g.sh_numpy().copy()
     sh[:, 0] += 0.05 / 0.28209479177387814 * rng.choice([-1.0, 1.0], (n, 3))
-    return Gaussians.from_native(means=g.means_numpy() + rng.normal(0, 0.005, (n, 3)).astype(np.float32), quats=g.quats_numpy(),
-                                 log_scales=g.log_scales.numpy(), opacity_logits=g.opacity_logits.numpy(), sh=sh, device=device)
+    return Gaussians.from_native(
+        means=g.means_numpy() + rng.normal(0, 0.005, (n, 3)).astype(np.float32),
+        quats=g.quats_numpy(),
+        log_scales=g.log_scales.numpy(),
+        opacity_logits=g.opacity_logits.numpy(),
+        sh=sh,
+        device=device,
+    )
 
 
 def bench_iteration(g, rig, targets, device, runs, warmup) -> dict:
@@ -69,15 +76,23 @@ def bench_iteration(g, rig, targets, device, runs, warmup) -> dict:
     fwd = img.rgb.numpy().reshape(ref.shape)
     agree = _psnr(fwd, np.clip(ref, 0, 1))
     if agree < 40.0:
-        raise SystemExit(f"check failed: the differentiable forward differs from Rasterizer.render (PSNR {agree:.1f} dB < 40)")
+        raise SystemExit(
+            f"check failed: the differentiable forward differs from Rasterizer.render (PSNR {agree:.1f} dB < 40)"
+        )
     gl = loss.backward(img.rgb)
     l0 = loss.value()[0]
     grads = dr.backward(gl).numpy()
     if not all(np.all(np.isfinite(v)) for v in grads.values()):
         raise SystemExit("check failed: non-finite gradients")
     step = 1e-3 / max(float(np.abs(grads["sh"]).max()), 1e-12)
-    g2 = Gaussians.from_native(means=g.means_numpy(), quats=g.quats_numpy(), log_scales=g.log_scales.numpy(), opacity_logits=g.opacity_logits.numpy(),
-                               sh=g.sh_numpy() - step * grads["sh"], device=device)
+    g2 = Gaussians.from_native(
+        means=g.means_numpy(),
+        quats=g.quats_numpy(),
+        log_scales=g.log_scales.numpy(),
+        opacity_logits=g.opacity_logits.numpy(),
+        sh=g.sh_numpy() - step * grads["sh"],
+        device=device,
+    )
     loss.backward(dr.forward(g2, rig, camera_arrays=cams).rgb)
     l1 = loss.value()[0]
     if not l1 < l0:
@@ -91,10 +106,17 @@ def bench_iteration(g, rig, targets, device, runs, warmup) -> dict:
     gl = loss.backward(img.rgb)
     out["backward_ms"] = _time(lambda: dr.backward(gl), device, runs, warmup)
     fit = KeyframeFitter(rig, targets, config="refit", device=device)
-    fit._set_state({"means": g.means_numpy(), "quats": g.quats_numpy(), "log_scales": g.log_scales.numpy().reshape(-1, 3),
-                    "opacity_logits": g.opacity_logits.numpy(), "sh": g.sh_numpy()})
+    fit.set_state(
+        {
+            "means": g.means_numpy(),
+            "quats": g.quats_numpy(),
+            "log_scales": g.log_scales.numpy().reshape(-1, 3),
+            "opacity_logits": g.opacity_logits.numpy(),
+            "sh": g.sh_numpy(),
+        }
+    )
     gr = dr.backward(gl)
-    out["adam_ms"] = _time(lambda: fit._adam(10, gr), device, runs, warmup)
+    out["adam_ms"] = _time(lambda: fit.adam_step(10, gr), device, runs, warmup)
 
     def whole():
         im = dr.forward(g, rig, camera_arrays=cams)
@@ -118,9 +140,21 @@ def bench_refit(g, rig, targets, device, iterations) -> list[dict]:
         res = fitter.fit(start, iterations=n)
         wp.synchronize_device(device)
         s = time.perf_counter() - t0
-        rows.append({"iterations": n, "seconds": s, "ms_per_iteration": 1e3 * s / n, "train_psnr_before": res.history[0]["psnr"],
-                     "train_psnr_after": res.train_psnr, "gaussians_after": res.gaussians.count})
-        print(f"refit N={n}: {s:.2f} s ({1e3 * s / n:.1f} ms/it), train PSNR {res.history[0]['psnr']:.2f} -> {res.train_psnr:.2f} dB", flush=True)
+        rows.append(
+            {
+                "iterations": n,
+                "seconds": s,
+                "ms_per_iteration": 1e3 * s / n,
+                "train_psnr_before": res.history[0]["psnr"],
+                "train_psnr_after": res.train_psnr,
+                "gaussians_after": res.gaussians.count,
+            }
+        )
+        print(
+            f"refit N={n}: {s:.2f} s ({1e3 * s / n:.1f} ms/it), train PSNR {res.history[0]['psnr']:.2f} -> "
+            f"{res.train_psnr:.2f} dB",
+            flush=True,
+        )
     return rows
 
 
@@ -133,16 +167,27 @@ def bench_cold_fit(preset: str, iterations: int, device, random_points: int | No
         root = write_dataset(os.path.join(tmp, "ds"), preset=preset, frames=1, device=device, progress=False)
         ds = open_dataset(root)
         t0 = time.perf_counter()
-        rep = fit_capture_keyframe(ds, 0, iterations=iterations, config="fast", device=device, random_points=random_points)
+        rep = fit_capture_keyframe(
+            ds, 0, iterations=iterations, config="fast", device=device, random_points=random_points
+        )
         secs = time.perf_counter() - t0
         imgs = decode_train_frame(ds.train_videos, ds.train.names, 0, ds.train.width, ds.train.height)
         true = ds.load_keyframe(0, device=device)
         true_train = float(np.mean(held_out_psnr(true, ds.train, imgs, background=ds.background)))
         fit_train = float(np.mean(held_out_psnr(rep.gaussians, ds.train, imgs, background=ds.background)))
-    return {"preset": preset, "iterations": iterations, "seconds": secs, "gaussians": rep.gaussians.count, "train_psnr": fit_train,
-            "true_keyframe_train_psnr": true_train, "test_psnr": float(np.mean(rep.test_psnr)),
-            "true_keyframe_test_psnr": float(np.mean(rep.true_test_psnr)), "train_gap_db": true_train - fit_train,
-            "test_gap_db": float(np.mean(rep.true_test_psnr)) - float(np.mean(rep.test_psnr)), "init": rep.init}
+    return {
+        "preset": preset,
+        "iterations": iterations,
+        "seconds": secs,
+        "gaussians": rep.gaussians.count,
+        "train_psnr": fit_train,
+        "true_keyframe_train_psnr": true_train,
+        "test_psnr": float(np.mean(rep.test_psnr)),
+        "true_keyframe_test_psnr": float(np.mean(rep.true_test_psnr)),
+        "train_gap_db": true_train - fit_train,
+        "test_gap_db": float(np.mean(rep.true_test_psnr)) - float(np.mean(rep.test_psnr)),
+        "init": rep.init,
+    }
 
 
 def main() -> int:
@@ -153,7 +198,9 @@ def main() -> int:
     ap.add_argument("--runs", type=int, default=20)
     ap.add_argument("--warmup", type=int, default=3)
     ap.add_argument("--cold-preset", default="tiny", help="synthetic preset of the cold fit (default tiny)")
-    ap.add_argument("--cold-iterations", type=int, default=None, help="iterations of the cold fit (default 2000; --quick 60)")
+    ap.add_argument(
+        "--cold-iterations", type=int, default=None, help="iterations of the cold fit (default 2000; --quick 60)"
+    )
     ap.add_argument("--skip", default="", help="comma list of sections to skip: iteration, refit, cold_fit")
     args = ap.parse_args()
     wp.config.log_level = wp.LOG_WARNING
@@ -171,19 +218,36 @@ def main() -> int:
     print(f"device: {info.get('device')}", flush=True)
     g = capture_scene(n, wall=False, seed=1, device=device)
     rig = dome_rig(C, W, H)
-    targets = np.clip(Rasterizer(device, near=scene_near_plane(g, rig)).render(g, rig, mode="rgb").rgb.numpy().reshape(C, H, W, 3), 0, 1)
+    targets = np.clip(
+        Rasterizer(device, near=scene_near_plane(g, rig)).render(g, rig, mode="rgb").rgb.numpy().reshape(C, H, W, 3),
+        0,
+        1,
+    )
     if "iteration" not in skip:  # a step of a fit from a perturbed copy to the true renders
-        out["iteration"] = bench_iteration(_perturbed(g, np.random.default_rng(2), device), rig, targets, device, runs, min(args.warmup, runs))
+        out["iteration"] = bench_iteration(
+            _perturbed(g, np.random.default_rng(2), device), rig, targets, device, runs, min(args.warmup, runs)
+        )
         it = out["iteration"]
-        print("iteration: " + ", ".join(f"{k} {it[k]['median']:.1f} ms" for k in ("forward_ms", "loss_ms", "backward_ms", "adam_ms",
-                                                                               "forward_loss_backward_ms")), flush=True)
+        print(
+            "iteration: "
+            + ", ".join(
+                f"{k} {it[k]['median']:.1f} ms"
+                for k in ("forward_ms", "loss_ms", "backward_ms", "adam_ms", "forward_loss_backward_ms")
+            ),
+            flush=True,
+        )
     if "refit" not in skip:
         out["refit"] = bench_refit(g, rig, targets, device, refit_its)
     if "cold_fit" not in skip:
         out["cold_fit"] = bench_cold_fit(args.cold_preset, cold_its, device, cold_pts)
         cf = out["cold_fit"]
-        print(f"cold fit ({cf['preset']}, {cf['iterations']} it, {cf['seconds']:.0f} s): train {cf['train_psnr']:.2f} dB vs the true "
-              f"keyframe's {cf['true_keyframe_train_psnr']:.2f}; held-out {cf['test_psnr']:.2f} vs {cf['true_keyframe_test_psnr']:.2f}", flush=True)
+        print(
+            f"cold fit ({cf['preset']}, {cf['iterations']} it, {cf['seconds']:.0f} s): train "
+            f"{cf['train_psnr']:.2f} dB vs the true "
+            f"keyframe's {cf['true_keyframe_train_psnr']:.2f}; held-out {cf['test_psnr']:.2f} vs "
+            f"{cf['true_keyframe_test_psnr']:.2f}",
+            flush=True,
+        )
     if args.json:
         os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
         with open(args.json, "w") as f:

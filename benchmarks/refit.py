@@ -1,13 +1,16 @@
 """The bench rows of ``run --refit-keyframes N`` (issue 23): GOP-mean quality and ms per refit for N = 0, 50, 200, 1000,
 against the same stream with the dataset's true keyframe at every I-frame.
 
-    python benchmarks/refit.py --device cuda:0 --preset tiny --frames 30 --gop 10 --json benchmarks/results/refit_<card>.json
+    python benchmarks/refit.py --device cuda:0 --preset tiny --frames 30 --gop 10 --json
+    benchmarks/results/refit_<card>.json
     python benchmarks/refit.py --device cpu --quick          # 8 frames, GOP 4, N = 0, 10: checks that the script works
 
-A synthetic dataset (``--preset``, written into a temporary folder) streams through the ``medium`` update with the static
+A synthetic dataset (``--preset``, written into a temporary folder) streams through the ``medium`` update with the
+static
 baseline; the rows are: ``true`` (the dataset's keyframe at every I-frame) and one per N (the first keyframe true, every
 later I-frame a warm refit of N iterations of the streamed model to the decoded train pictures, :mod:`codgs_warp.refit`;
-N = 0 propagates the streamed model through the I-frame). Per row: held-out PSNR / SSIM averaged over all frames and over
+N = 0 propagates the streamed model through the I-frame). Per row: held-out PSNR / SSIM averaged over all frames and
+over
 the GOPs after the first (where the refits act), and the mean ms of a refit.
 """
 
@@ -35,13 +38,21 @@ def _row(name: str, ctl: StreamController, gop: int, src: RefitKeyframes | None)
     ss = np.array([f.methods["codec"].ssim for f in res.frames], np.float64)
     later = np.array([f.index >= gop for f in res.frames])
     refits = src.refits if src is not None else []
-    row = {"keyframes": name, "psnr_mean": float(np.nanmean(ps)), "ssim_mean": float(np.nanmean(ss)),
-           "psnr_mean_after_first_gop": float(np.nanmean(ps[later])) if later.any() else None,
-           "ssim_mean_after_first_gop": float(np.nanmean(ss[later])) if later.any() else None,
-           "psnr_per_frame": [float(v) for v in ps], "refits": refits,
-           "refit_ms_mean": float(np.mean([r["ms"] for r in refits])) if refits else None}
-    print(f"{name:>6}: PSNR {row['psnr_mean']:.2f} dB (after the first GOP {row['psnr_mean_after_first_gop']:.2f}), "
-          f"SSIM {row['ssim_mean']:.4f}" + (f", {row['refit_ms_mean']:.0f} ms per refit" if refits else ""), flush=True)
+    row = {
+        "keyframes": name,
+        "psnr_mean": float(np.nanmean(ps)),
+        "ssim_mean": float(np.nanmean(ss)),
+        "psnr_mean_after_first_gop": float(np.nanmean(ps[later])) if later.any() else None,
+        "ssim_mean_after_first_gop": float(np.nanmean(ss[later])) if later.any() else None,
+        "psnr_per_frame": [float(v) for v in ps],
+        "refits": refits,
+        "refit_ms_mean": float(np.mean([r["ms"] for r in refits])) if refits else None,
+    }
+    print(
+        f"{name:>6}: PSNR {row['psnr_mean']:.2f} dB (after the first GOP {row['psnr_mean_after_first_gop']:.2f}), "
+        f"SSIM {row['ssim_mean']:.4f}" + (f", {row['refit_ms_mean']:.0f} ms per refit" if refits else ""),
+        flush=True,
+    )
     return row
 
 
@@ -58,14 +69,27 @@ def main() -> int:
     wp.config.log_level = wp.LOG_WARNING
     wp.init()
     device = args.device or ("cuda:0" if wp.is_cuda_available() else "cpu")
-    frames, gop, ns = (8, 4, [0, 10]) if args.quick else (args.frames, args.gop, [int(v) for v in args.iterations.split(",")])
-    out = {"benchmark": "refit", "info": run_info(device), "preset": args.preset, "frames": frames, "gop": gop, "rows": []}
+    frames, gop, ns = (
+        (8, 4, [0, 10]) if args.quick else (args.frames, args.gop, [int(v) for v in args.iterations.split(",")])
+    )
+    out = {
+        "benchmark": "refit",
+        "info": run_info(device),
+        "preset": args.preset,
+        "frames": frames,
+        "gop": gop,
+        "rows": [],
+    }
     with tempfile.TemporaryDirectory() as tmp:
-        root = write_dataset(os.path.join(tmp, "ds"), preset=args.preset, frames=frames, gop=gop, device=device, progress=False)
+        root = write_dataset(
+            os.path.join(tmp, "ds"), preset=args.preset, frames=frames, gop=gop, device=device, progress=False
+        )
         ds = open_dataset(root)
         for n in [None] + ns:
             src = None if n is None else RefitKeyframes(ds, n)
-            ctl = StreamController(ds, "medium", device=device, keyframes=src, baselines=("static",), alignment_check=False)
+            ctl = StreamController(
+                ds, "medium", device=device, keyframes=src, baselines=("static",), alignment_check=False
+            )
             if src is not None:
                 src.attach(ctl)
             ctl.run()

@@ -4,7 +4,8 @@ Gaussians' parameters (means, log-scales, quaternions, opacity logits, SH coeffi
 The stages, one launcher each (kernels in ``codgs_warp.kernels.raster_grad``), in order:
 
 1. binning: the :class:`~codgs_warp.rendering.Rasterizer`'s own projection, scan, emit, sort and tile ranges (a
-   :meth:`~codgs_warp.rendering.Rasterizer.sample_depth` at one point outside the images), so that the gradients follow the sorted
+   :meth:`~codgs_warp.rendering.Rasterizer.sample_depth` at one point outside the images), so that the gradients follow
+   the sorted
    per-tile lists of a render, its capacity handling included;
 2. :func:`project_values`: splat means, conics, opacities, depths and SH colours in the working precision;
 3. :func:`composite_forward`: images, plus each pixel's final transmittance and list end;
@@ -30,8 +31,19 @@ from .gaussians import Gaussians
 from .kernels.raster_grad import make_raster_grad_kernels
 from .rendering import DEFAULT_NEAR, Rasterizer, TileGrid, check_near
 
-__all__ = ["DifferentiableRasterizer", "ForwardImages", "GaussianGrads", "SplatValues", "SplatGrads", "Precision", "project_values",
-           "composite_forward", "composite_backward", "project_backward", "gaussians_as"]
+__all__ = [
+    "DifferentiableRasterizer",
+    "ForwardImages",
+    "GaussianGrads",
+    "SplatValues",
+    "SplatGrads",
+    "Precision",
+    "project_values",
+    "composite_forward",
+    "composite_backward",
+    "project_backward",
+    "gaussians_as",
+]
 
 Precision = Literal["float32", "float64"]
 
@@ -104,54 +116,153 @@ class GaussianGrads:
     def numpy(self) -> dict[str, np.ndarray]:
         """Host copies: means [N,3], quats [N,4], log_scales [N,3], opacity_logits [N], sh [N,K,3]."""
         n = self.means.shape[0]
-        return {"means": self.means.numpy().reshape(n, 3).copy(), "quats": self.quats.numpy().reshape(n, 4).copy(),
-                "log_scales": self.log_scales.numpy().reshape(n, 3).copy(), "opacity_logits": self.opacity_logits.numpy().reshape(n).copy(),
-                "sh": self.sh.numpy().reshape(n, self.sh.shape[1], 3).copy()}
+        return {
+            "means": self.means.numpy().reshape(n, 3).copy(),
+            "quats": self.quats.numpy().reshape(n, 4).copy(),
+            "log_scales": self.log_scales.numpy().reshape(n, 3).copy(),
+            "opacity_logits": self.opacity_logits.numpy().reshape(n).copy(),
+            "sh": self.sh.numpy().reshape(n, self.sh.shape[1], 3).copy(),
+        }
 
 
 # ---------------------------------------------------------------------------------------------- the stages
-def project_values(k, gaussians: Gaussians, Ks: wp.array, viewmats: wp.array, grid: TileGrid, near: float, out: SplatValues) -> None:
+def project_values(
+    k, gaussians: Gaussians, Ks: wp.array, viewmats: wp.array, grid: TileGrid, near: float, out: SplatValues
+) -> None:
     """Stage 2: one thread per splat (``k`` the kernels of the precision; ``gaussians`` in that precision; ``Ks``
     [C] mat33, ``viewmats`` [C] mat44 of it; ``near`` m)."""
-    wp.launch(k.project_values, dim=grid.splats,
-              inputs=[gaussians.means, gaussians.quats, gaussians.log_scales, gaussians.opacity_logits, gaussians.sh, Ks, viewmats, grid.cameras,
-                      grid.width, grid.height, k.scalar(near)],
-              outputs=[out.xy, out.conic, out.opacity, out.depth, out.color], device=out.xy.device)
+    wp.launch(
+        k.project_values,
+        dim=grid.splats,
+        inputs=[
+            gaussians.means,
+            gaussians.quats,
+            gaussians.log_scales,
+            gaussians.opacity_logits,
+            gaussians.sh,
+            Ks,
+            viewmats,
+            grid.cameras,
+            grid.width,
+            grid.height,
+            k.scalar(near),
+        ],
+        outputs=[out.xy, out.conic, out.opacity, out.depth, out.color],
+        device=out.xy.device,
+    )
 
 
-def composite_forward(k, raster: Rasterizer, grid: TileGrid, values: SplatValues, background, out: ForwardImages) -> None:
+def composite_forward(
+    k, raster: Rasterizer, grid: TileGrid, values: SplatValues, background, out: ForwardImages
+) -> None:
     """Stage 3: one thread per pixel walks its tile's sorted list (``raster.buffers``) front to back."""
     b = raster.buffers
-    wp.launch(k.composite_forward, dim=grid.cameras * grid.height * grid.width,
-              inputs=[b.tile_start, b.tile_end, b.values, values.xy, values.conic, values.opacity, values.depth, values.color, grid.width,
-                      grid.height, grid.tiles_x, grid.tiles_per_camera, k.vec3(*background)],
-              outputs=[out.rgb, out.alpha, out.depth, out.transmittance, out.last], device=out.rgb.device)
+    wp.launch(
+        k.composite_forward,
+        dim=grid.cameras * grid.height * grid.width,
+        inputs=[
+            b.tile_start,
+            b.tile_end,
+            b.values,
+            values.xy,
+            values.conic,
+            values.opacity,
+            values.depth,
+            values.color,
+            grid.width,
+            grid.height,
+            grid.tiles_x,
+            grid.tiles_per_camera,
+            k.vec3(*background),
+        ],
+        outputs=[out.rgb, out.alpha, out.depth, out.transmittance, out.last],
+        device=out.rgb.device,
+    )
 
 
-def composite_backward(k, raster: Rasterizer, grid: TileGrid, values: SplatValues, background, images: ForwardImages, grad_rgb: wp.array,
-                       grad_alpha: wp.array, grad_depth: wp.array, out: SplatGrads) -> None:
+def composite_backward(
+    k,
+    raster: Rasterizer,
+    grid: TileGrid,
+    values: SplatValues,
+    background,
+    images: ForwardImages,
+    grad_rgb: wp.array,
+    grad_alpha: wp.array,
+    grad_depth: wp.array,
+    out: SplatGrads,
+) -> None:
     """Stage 4: one thread per pixel walks its list back to front, adding into ``out`` (zeroed by the caller)."""
     b = raster.buffers
-    wp.launch(k.composite_backward, dim=grid.cameras * grid.height * grid.width,
-              inputs=[b.tile_start, b.values, values.xy, values.conic, values.opacity, values.depth, values.color, grid.width, grid.height,
-                      grid.tiles_x, grid.tiles_per_camera, k.vec3(*background), images.transmittance, images.last, images.depth, grad_rgb,
-                      grad_alpha, grad_depth],
-              outputs=[out.xy, out.conic, out.opacity, out.depth, out.color], device=out.xy.device)
+    wp.launch(
+        k.composite_backward,
+        dim=grid.cameras * grid.height * grid.width,
+        inputs=[
+            b.tile_start,
+            b.values,
+            values.xy,
+            values.conic,
+            values.opacity,
+            values.depth,
+            values.color,
+            grid.width,
+            grid.height,
+            grid.tiles_x,
+            grid.tiles_per_camera,
+            k.vec3(*background),
+            images.transmittance,
+            images.last,
+            images.depth,
+            grad_rgb,
+            grad_alpha,
+            grad_depth,
+        ],
+        outputs=[out.xy, out.conic, out.opacity, out.depth, out.color],
+        device=out.xy.device,
+    )
 
 
-def project_backward(k, gaussians: Gaussians, Ks: wp.array, viewmats: wp.array, grid: TileGrid, near: float, splat_grads: SplatGrads,
-                     out: GaussianGrads) -> None:
+def project_backward(
+    k,
+    gaussians: Gaussians,
+    Ks: wp.array,
+    viewmats: wp.array,
+    grid: TileGrid,
+    near: float,
+    splat_grads: SplatGrads,
+    out: GaussianGrads,
+) -> None:
     """Stage 5: one thread per splat, adding into ``out`` (zeroed by the caller)."""
-    wp.launch(k.project_backward, dim=grid.splats,
-              inputs=[gaussians.means, gaussians.quats, gaussians.log_scales, gaussians.opacity_logits, gaussians.sh, Ks, viewmats, grid.cameras,
-                      grid.width, grid.height, k.scalar(near), splat_grads.xy, splat_grads.conic, splat_grads.opacity, splat_grads.depth,
-                      splat_grads.color],
-              outputs=[out.means, out.quats, out.log_scales, out.opacity_logits, out.sh], device=out.means.device)
+    wp.launch(
+        k.project_backward,
+        dim=grid.splats,
+        inputs=[
+            gaussians.means,
+            gaussians.quats,
+            gaussians.log_scales,
+            gaussians.opacity_logits,
+            gaussians.sh,
+            Ks,
+            viewmats,
+            grid.cameras,
+            grid.width,
+            grid.height,
+            k.scalar(near),
+            splat_grads.xy,
+            splat_grads.conic,
+            splat_grads.opacity,
+            splat_grads.depth,
+            splat_grads.color,
+        ],
+        outputs=[out.means, out.quats, out.log_scales, out.opacity_logits, out.sh],
+        device=out.means.device,
+    )
 
 
 # ---------------------------------------------------------------------------------------------- the class
 class DifferentiableRasterizer:
-    """Forward and backward rendering of :class:`~codgs_warp.gaussians.Gaussians` for a :class:`~codgs_warp.cameras.CameraRig`.
+    """Forward and backward rendering of :class:`~codgs_warp.gaussians.Gaussians` for a
+    :class:`~codgs_warp.cameras.CameraRig`.
 
     Args:
         device: Warp device (None: CUDA if present, else CPU).
@@ -189,19 +300,33 @@ class DifferentiableRasterizer:
         m = max(grid.splats, 1)
         if m > self._m_cap:
             cap = -(-int(m * 1.25) // 4096) * 4096
-            self.values = SplatValues(*(wp.zeros(cap, dtype=t, device=d) for t in (k.vec2, k.vec3, k.scalar, k.scalar, k.vec3)))
-            self.splat_grads = SplatGrads(*(wp.zeros(cap, dtype=t, device=d) for t in (k.vec2, k.vec3, k.scalar, k.scalar, k.vec3)))
+            self.values = SplatValues(
+                *(wp.zeros(cap, dtype=t, device=d) for t in (k.vec2, k.vec3, k.scalar, k.scalar, k.vec3))
+            )
+            self.splat_grads = SplatGrads(
+                *(wp.zeros(cap, dtype=t, device=d) for t in (k.vec2, k.vec3, k.scalar, k.scalar, k.vec3))
+            )
             self._m_cap = cap
         p = grid.cameras * grid.height * grid.width
         if p != self._p_cap:
-            self.images = ForwardImages(wp.zeros(p, dtype=k.vec3, device=d), wp.zeros(p, dtype=k.scalar, device=d), wp.zeros(p, dtype=k.scalar, device=d),
-                                        wp.zeros(p, dtype=k.scalar, device=d), wp.zeros(p, dtype=wp.int32, device=d))
+            self.images = ForwardImages(
+                wp.zeros(p, dtype=k.vec3, device=d),
+                wp.zeros(p, dtype=k.scalar, device=d),
+                wp.zeros(p, dtype=k.scalar, device=d),
+                wp.zeros(p, dtype=k.scalar, device=d),
+                wp.zeros(p, dtype=wp.int32, device=d),
+            )
             self._zero_alpha = wp.zeros(p, dtype=k.scalar, device=d)
             self._p_cap = p
         if self._g_shape != (grid.gaussians, K):
             n = grid.gaussians
-            self.grads = GaussianGrads(wp.zeros(n, dtype=k.vec3, device=d), wp.zeros(n, dtype=k.vec4, device=d), wp.zeros(n, dtype=k.vec3, device=d),
-                                       wp.zeros(n, dtype=k.scalar, device=d), wp.zeros((n, K), dtype=k.vec3, device=d))
+            self.grads = GaussianGrads(
+                wp.zeros(n, dtype=k.vec3, device=d),
+                wp.zeros(n, dtype=k.vec4, device=d),
+                wp.zeros(n, dtype=k.vec3, device=d),
+                wp.zeros(n, dtype=k.scalar, device=d),
+                wp.zeros((n, K), dtype=k.vec3, device=d),
+            )
             self._g_shape = (grid.gaussians, K)
 
     def _camera_arrays(self, cameras: CameraRig) -> tuple[wp.array, wp.array]:
@@ -213,12 +338,25 @@ class DifferentiableRasterizer:
     def _binning_gaussians(self, gaussians: Gaussians) -> Gaussians:
         if self.precision == "float32":
             return gaussians
-        return Gaussians.from_native(means=gaussians.means.numpy(), quats=gaussians.quats.numpy(), log_scales=gaussians.log_scales.numpy(),
-                                     opacity_logits=gaussians.opacity_logits.numpy(), sh=gaussians.sh.numpy()[:, :1], device=self.device)
+        return Gaussians.from_native(
+            means=gaussians.means.numpy(),
+            quats=gaussians.quats.numpy(),
+            log_scales=gaussians.log_scales.numpy(),
+            opacity_logits=gaussians.opacity_logits.numpy(),
+            sh=gaussians.sh.numpy()[:, :1],
+            device=self.device,
+        )
 
     # ------------------------------------------------------------------ passes
-    def forward(self, gaussians: Gaussians, cameras: CameraRig, *, background=(0.0, 0.0, 0.0), near: float | None = None,
-                camera_arrays: tuple[wp.array, wp.array] | None = None) -> ForwardImages:
+    def forward(
+        self,
+        gaussians: Gaussians,
+        cameras: CameraRig,
+        *,
+        background=(0.0, 0.0, 0.0),
+        near: float | None = None,
+        camera_arrays: tuple[wp.array, wp.array] | None = None,
+    ) -> ForwardImages:
         """Render every camera (stages 1-3) and keep what :meth:`backward` needs.
 
         Args:
@@ -232,9 +370,14 @@ class DifferentiableRasterizer:
             :class:`ForwardImages` (flat [C*H*W], owned by the rasterizer).
         """
         if gaussians.device != self.device:
-            raise ValueError(f"DifferentiableRasterizer: the Gaussians live on {gaussians.device}, the rasterizer on {self.device}")
+            raise ValueError(
+                f"DifferentiableRasterizer: the Gaussians live on {gaussians.device}, the rasterizer on {self.device}"
+            )
         if not wp.types.types_equal(gaussians.means.dtype, self.kernels.vec3):
-            raise TypeError(f"DifferentiableRasterizer({self.precision}): the Gaussians' means are {wp.types.type_repr(gaussians.means.dtype)}")
+            raise TypeError(
+                f"DifferentiableRasterizer({self.precision}): the Gaussians' means are "
+                f"{wp.types.type_repr(gaussians.means.dtype)}"
+            )
         near = self.near if near is None else check_near(near, "DifferentiableRasterizer.forward")
         grid = TileGrid.of(gaussians, cameras)
         self._ensure(grid, gaussians.sh.shape[1])
@@ -248,10 +391,13 @@ class DifferentiableRasterizer:
         return self.images
 
     def camera_arrays(self, cameras: CameraRig) -> tuple[wp.array, wp.array]:
-        """``(Ks, viewmats)`` of ``cameras`` in the working precision on this device (upload once, pass to :meth:`forward`)."""
+        """``(Ks, viewmats)`` of ``cameras`` in the working precision on this device (upload once, pass to
+        :meth:`forward`)."""
         return self._camera_arrays(cameras)
 
-    def backward(self, grad_rgb: wp.array, grad_alpha: wp.array | None = None, grad_depth: wp.array | None = None) -> GaussianGrads:
+    def backward(
+        self, grad_rgb: wp.array, grad_alpha: wp.array | None = None, grad_depth: wp.array | None = None
+    ) -> GaussianGrads:
         """Gradients of a loss with respect to the parameters of the last :meth:`forward`'s Gaussians (stages 4-5).
 
         Args:
@@ -268,14 +414,25 @@ class DifferentiableRasterizer:
         p = grid.cameras * grid.height * grid.width
         for name, a in (("grad_rgb", grad_rgb), ("grad_alpha", grad_alpha), ("grad_depth", grad_depth)):
             if a is not None and a.shape[0] != p:
-                raise ValueError(f"DifferentiableRasterizer.backward: '{name}' has {a.shape[0]} pixels, the forward {p}")
+                raise ValueError(
+                    f"DifferentiableRasterizer.backward: '{name}' has {a.shape[0]} pixels, the forward {p}"
+                )
         self.splat_grads.zero_()
         self.grads.zero_()
         if grid.splats == 0:
             return self.grads
-        composite_backward(self.kernels, self.raster, grid, self.values, bg, self.images, grad_rgb,
-                           self._zero_alpha if grad_alpha is None else grad_alpha, self._zero_alpha if grad_depth is None else grad_depth,
-                           self.splat_grads)
+        composite_backward(
+            self.kernels,
+            self.raster,
+            grid,
+            self.values,
+            bg,
+            self.images,
+            grad_rgb,
+            self._zero_alpha if grad_alpha is None else grad_alpha,
+            self._zero_alpha if grad_depth is None else grad_depth,
+            self.splat_grads,
+        )
         project_backward(self.kernels, gaussians, cams[0], cams[1], grid, near, self.splat_grads, self.grads)
         return self.grads
 
@@ -299,4 +456,3 @@ def gaussians_as(gaussians: Gaussians, precision: Precision, device=None) -> Gau
         opacity_logits=wp.array(gaussians.opacity_logits.numpy().reshape(n).astype(dt), dtype=sc, device=d),
         sh=wp.array(gaussians.sh.numpy().reshape(n, gaussians.sh.shape[1], 3).astype(dt), dtype=v3, device=d),
     )
-

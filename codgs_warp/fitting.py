@@ -9,7 +9,8 @@ The method is that of 3DGS (Kerbl et al. 2023), on the differentiable rasterizer
   length scale (:func:`scene_extent`: 1.1 times the largest distance of a camera centre from their mean);
 * densification every ``densify_every`` iterations from ``densify_from`` to ``densify_until``: Gaussians whose mean
   screen-space gradient (NDC units, averaged over the views that see them) exceeds ``densify_grad`` are cloned when
-  small (largest scale <= ``percent_dense`` x extent) and split in two when large (samples of the Gaussian, scales /1.6);
+  small (largest scale <= ``percent_dense`` x extent) and split in two when large (samples of the Gaussian, scales
+  /1.6);
   pruning of those with opacity below ``min_opacity`` or, after the first opacity reset, a scale above
   ``prune_scale`` x extent; the count is bounded by ``max_gaussians``;
 * opacity reset to at most ``reset_opacity`` every ``opacity_reset_every`` iterations;
@@ -38,8 +39,19 @@ from .kernels.fit_loss import make_loss_kernels
 from .kernels.raster_grad import make_raster_grad_kernels
 from .rendering import scene_near_plane
 
-__all__ = ["FitConfig", "FIT_PRESETS", "FitResult", "KeyframeFitter", "PhotometricLoss", "init_gaussians", "random_cloud_in_frustum",
-           "scene_extent", "nearest_neighbour_distance", "fit_keyframe", "images_to_float"]
+__all__ = [
+    "FitConfig",
+    "FIT_PRESETS",
+    "FitResult",
+    "KeyframeFitter",
+    "PhotometricLoss",
+    "init_gaussians",
+    "random_cloud_in_frustum",
+    "scene_extent",
+    "nearest_neighbour_distance",
+    "fit_keyframe",
+    "images_to_float",
+]
 
 
 @dataclass(frozen=True)
@@ -112,16 +124,44 @@ class FitConfig:
             return replace(self, iterations=iterations)
         f = iterations / self.iterations
         every = min(self.densify_every, max(25, iterations // 10))
-        return replace(self, iterations=iterations, densify_from=int(self.densify_from * f), densify_until=int(self.densify_until * f),
-                       densify_every=every, opacity_reset_every=max(1, int(self.opacity_reset_every * f)))
+        return replace(
+            self,
+            iterations=iterations,
+            densify_from=int(self.densify_from * f),
+            densify_until=int(self.densify_until * f),
+            densify_every=every,
+            opacity_reset_every=max(1, int(self.opacity_reset_every * f)),
+        )
 
 
 FIT_PRESETS: dict[str, FitConfig] = {
     "3dgs": FitConfig(),
-    "fast": FitConfig(iterations=2000, lr_means=1.6e-3, lr_means_final=1.6e-5, lr_log_scales=1e-2, lr_quats=2e-3, lr_sh=5e-3, sh_degree=1,
-                      densify_from=100, densify_until=1500, densify_every=100, opacity_reset_every=1000),
-    "refit": FitConfig(iterations=200, lr_means=1.6e-4, lr_means_final=1.6e-5, lr_log_scales=2.5e-3, lr_quats=1e-3, lr_opacity=2.5e-2,
-                       lr_sh=2.5e-3, densify_from=50, densify_until=150, densify_every=50, opacity_reset_every=10**9),
+    "fast": FitConfig(
+        iterations=2000,
+        lr_means=1.6e-3,
+        lr_means_final=1.6e-5,
+        lr_log_scales=1e-2,
+        lr_quats=2e-3,
+        lr_sh=5e-3,
+        sh_degree=1,
+        densify_from=100,
+        densify_until=1500,
+        densify_every=100,
+        opacity_reset_every=1000,
+    ),
+    "refit": FitConfig(
+        iterations=200,
+        lr_means=1.6e-4,
+        lr_means_final=1.6e-5,
+        lr_log_scales=2.5e-3,
+        lr_quats=1e-3,
+        lr_opacity=2.5e-2,
+        lr_sh=2.5e-3,
+        densify_from=50,
+        densify_until=150,
+        densify_every=50,
+        opacity_reset_every=10**9,
+    ),
 }
 """``3dgs``: the paper's 30k iterations; ``fast``: 2000 iterations with larger rates and degree-1 SH (keyframes on the
 CPU, quick checks); ``refit``: the warm refit of a streamed model (lower rates, no opacity reset)."""
@@ -201,11 +241,15 @@ def random_cloud_in_frustum(cameras: CameraRig, count: int, rng: np.random.Gener
             break
     pts = np.concatenate(out)[:need] if out else np.zeros((0, 3))
     if len(pts) == 0:
-        raise ValueError("random_cloud_in_frustum: the cameras share no view of any point around the centre of their optical axes")
+        raise ValueError(
+            "random_cloud_in_frustum: the cameras share no view of any point around the centre of their optical axes"
+        )
     return pts
 
 
-def init_gaussians(points: np.ndarray, colors: np.ndarray | None, *, config: FitConfig, rng: np.random.Generator, device=None) -> Gaussians:
+def init_gaussians(
+    points: np.ndarray, colors: np.ndarray | None, *, config: FitConfig, rng: np.random.Generator, device=None
+) -> Gaussians:
     """Initial Gaussians at ``points`` [P,3] (metres): isotropic scale = the RMS distance to the 3 nearest points,
     identity rotation, opacity ``config.init_opacity``, degree-0 SH of ``colors`` ([P,3] RGB in [0,1] or uint8; None:
     random in [0.25, 0.75]) and zero higher coefficients up to ``config.sh_degree``."""
@@ -216,7 +260,9 @@ def init_gaussians(points: np.ndarray, colors: np.ndarray | None, *, config: Fit
     pts = pts[keep]
     if colors is not None:
         cols = np.asarray(colors)
-        cols = (cols.astype(np.float64) / 255.0 if cols.dtype == np.uint8 else cols.astype(np.float64)).reshape(-1, 3)[keep]
+        cols = (cols.astype(np.float64) / 255.0 if cols.dtype == np.uint8 else cols.astype(np.float64)).reshape(-1, 3)[
+            keep
+        ]
     else:
         cols = rng.uniform(0.25, 0.75, (pts.shape[0], 3))
     if pts.shape[0] > config.max_init_points:
@@ -228,9 +274,14 @@ def init_gaussians(points: np.ndarray, colors: np.ndarray | None, *, config: Fit
     sh = np.zeros((n, K, 3), np.float32)
     sh[:, 0] = (cols - 0.5) / SH_C0
     p = float(config.init_opacity)
-    return Gaussians.from_native(means=pts.astype(np.float32), quats=np.tile(np.array([1.0, 0, 0, 0], np.float32), (n, 1)),
-                                 log_scales=np.repeat(np.log(d)[:, None], 3, 1).astype(np.float32),
-                                 opacity_logits=np.full(n, math.log(p / (1 - p)), np.float32), sh=sh, device=device)
+    return Gaussians.from_native(
+        means=pts.astype(np.float32),
+        quats=np.tile(np.array([1.0, 0, 0, 0], np.float32), (n, 1)),
+        log_scales=np.repeat(np.log(d)[:, None], 3, 1).astype(np.float32),
+        opacity_logits=np.full(n, math.log(p / (1 - p)), np.float32),
+        sh=sh,
+        device=device,
+    )
 
 
 def images_to_float(images, where: str = "images", dtype=np.float32) -> np.ndarray:
@@ -255,7 +306,9 @@ class PhotometricLoss:
         precision: "float32" or "float64".
     """
 
-    def __init__(self, targets, width: int, height: int, *, lambda_dssim: float = 0.2, device=None, precision: str = "float32"):
+    def __init__(
+        self, targets, width: int, height: int, *, lambda_dssim: float = 0.2, device=None, precision: str = "float32"
+    ):
         self.device = get_device(device)
         self.k = make_loss_kernels(wp.float32 if precision == "float32" else wp.float64)
         self.np_dtype = np.float32 if precision == "float32" else np.float64
@@ -266,7 +319,9 @@ class PhotometricLoss:
         else:
             t = images_to_float(targets, "PhotometricLoss", self.np_dtype)
             if t.shape[1:3] != (self.height, self.width):
-                raise ValueError(f"PhotometricLoss: targets are {t.shape[2]}x{t.shape[1]}, the renders {self.width}x{self.height}")
+                raise ValueError(
+                    f"PhotometricLoss: targets are {t.shape[2]}x{t.shape[1]}, the renders {self.width}x{self.height}"
+                )
             self.target = wp.array(t.reshape(-1, 3).astype(self.np_dtype), dtype=self.k.vec3, device=self.device)
         P = self.target.shape[0]
         d, v3 = self.device, self.k.vec3
@@ -285,8 +340,12 @@ class PhotometricLoss:
 
     def _blur2(self, src, tmp, dst) -> None:
         q, P = src.shape
-        wp.launch(self.k.blur_axis, dim=(q, P), inputs=[src, self.width, self.height, 0], outputs=[tmp], device=self.device)
-        wp.launch(self.k.blur_axis, dim=(q, P), inputs=[tmp, self.width, self.height, 1], outputs=[dst], device=self.device)
+        wp.launch(
+            self.k.blur_axis, dim=(q, P), inputs=[src, self.width, self.height, 0], outputs=[tmp], device=self.device
+        )
+        wp.launch(
+            self.k.blur_axis, dim=(q, P), inputs=[tmp, self.width, self.height, 1], outputs=[dst], device=self.device
+        )
 
     def backward(self, rgb: wp.array) -> wp.array:
         """dL/d rgb (vec3 [P], owned by the loss) of the render ``rgb`` (vec3 [P]); the loss's sums stay on the device
@@ -298,11 +357,21 @@ class PhotometricLoss:
         self.sums.zero_()
         wp.launch(self.k.moments, dim=P, inputs=[rgb, self.target], outputs=[self._mom], device=self.device)
         self._blur2(self._mom, self._tmp, self._blur)
-        wp.launch(self.k.ssim_terms, dim=P, inputs=[self._blur, rgb, self.target, S(-self.lambda_dssim / (3.0 * P))],
-                  outputs=[self._terms, self.sums], device=self.device)
+        wp.launch(
+            self.k.ssim_terms,
+            dim=P,
+            inputs=[self._blur, rgb, self.target, S(-self.lambda_dssim / (3.0 * P))],
+            outputs=[self._terms, self.sums],
+            device=self.device,
+        )
         self._blur2(self._terms, self._tmp3, self._bterms)
-        wp.launch(self.k.loss_gradient, dim=P, inputs=[self._bterms, rgb, self.target, S((1.0 - self.lambda_dssim) / (3.0 * P))],
-                  outputs=[self.grad], device=self.device)
+        wp.launch(
+            self.k.loss_gradient,
+            dim=P,
+            inputs=[self._bterms, rgb, self.target, S((1.0 - self.lambda_dssim) / (3.0 * P))],
+            outputs=[self.grad],
+            device=self.device,
+        )
         return self.grad
 
     def value(self) -> tuple[float, float, float]:
@@ -348,7 +417,16 @@ class KeyframeFitter:
         seed: seeds the split samples (and nothing else here: the initial cloud is the caller's).
     """
 
-    def __init__(self, cameras: CameraRig, images, *, config: FitConfig | str = "fast", device=None, background=(0.0, 0.0, 0.0), seed: int = 0):
+    def __init__(
+        self,
+        cameras: CameraRig,
+        images,
+        *,
+        config: FitConfig | str = "fast",
+        device=None,
+        background=(0.0, 0.0, 0.0),
+        seed: int = 0,
+    ):
         if isinstance(config, str):
             if config not in FIT_PRESETS:
                 raise ValueError(f"KeyframeFitter: unknown preset {config!r}, expected one of {sorted(FIT_PRESETS)}")
@@ -358,25 +436,42 @@ class KeyframeFitter:
         self.cameras = cameras
         imgs = images_to_float(images, "KeyframeFitter")
         if imgs.shape[0] != len(cameras) or imgs.shape[1:3] != (cameras.height, cameras.width):
-            raise ValueError(f"KeyframeFitter: {imgs.shape[0]} pictures of {imgs.shape[2]}x{imgs.shape[1]} for {len(cameras)} cameras of "
-                             f"{cameras.width}x{cameras.height}")
+            raise ValueError(
+                f"KeyframeFitter: {imgs.shape[0]} pictures of {imgs.shape[2]}x{imgs.shape[1]} for "
+                f"{len(cameras)} cameras of "
+                f"{cameras.width}x{cameras.height}"
+            )
         self.images = imgs
         self.background = tuple(float(x) for x in background)
         self.rng = np.random.default_rng(seed)
         self.extent = scene_extent(cameras)
         self.dr = DifferentiableRasterizer(self.device)
-        self.loss = PhotometricLoss(imgs, cameras.width, cameras.height, lambda_dssim=config.lambda_dssim, device=self.device)
+        self.loss = PhotometricLoss(
+            imgs, cameras.width, cameras.height, lambda_dssim=config.lambda_dssim, device=self.device
+        )
         self.cams = self.dr.camera_arrays(cameras)
         self._grad_k = make_raster_grad_kernels(wp.float32)
 
     # ------------------------------------------------------------------ state
-    def _set_state(self, arrays: dict[str, np.ndarray], moments: dict[str, tuple[np.ndarray, np.ndarray]] | None = None) -> None:
-        """Upload parameters (and Adam moments; zero when None) as device arrays."""
+    def set_state(
+        self, arrays: dict[str, np.ndarray], moments: dict[str, tuple[np.ndarray, np.ndarray]] | None = None
+    ) -> None:
+        """Upload parameters (and Adam moments; zero when None) as device arrays: ``arrays`` holds means [N,3] (metres),
+        quats [N,4] (wxyz), log_scales [N,3], opacity_logits [N] and sh [N,K,3]. Public so that a benchmark can time
+        one :meth:`adam_step` on a model of its own."""
         d = self.device
         n = arrays["means"].shape[0]
         K = arrays["sh"].shape[1]
-        dtypes = {"means": wp.vec3, "quats": wp.vec4, "log_scales": wp.vec3, "opacity_logits": wp.float32, "sh": wp.vec3}
-        self.params = {k: wp.array(np.ascontiguousarray(arrays[k], np.float32), dtype=dtypes[k], device=d) for k in _KINDS}
+        dtypes = {
+            "means": wp.vec3,
+            "quats": wp.vec4,
+            "log_scales": wp.vec3,
+            "opacity_logits": wp.float32,
+            "sh": wp.vec3,
+        }
+        self.params = {
+            k: wp.array(np.ascontiguousarray(arrays[k], np.float32), dtype=dtypes[k], device=d) for k in _KINDS
+        }
         self.m, self.v = {}, {}
         for k in _KINDS:
             if moments is not None:
@@ -388,15 +483,24 @@ class KeyframeFitter:
         self.gaussians = Gaussians(*(self.params[k] for k in _KINDS))
         self.grad_sum = wp.zeros(n, dtype=wp.float32, device=d)
         self.grad_count = wp.zeros(n, dtype=wp.int32, device=d)
-        self._flat = {k: (self.params[k].view(wp.float32).flatten(), self.m[k].view(wp.float32).flatten(), self.v[k].view(wp.float32).flatten())
-                      for k in _KINDS}
+        self._flat = {
+            k: (
+                self.params[k].view(wp.float32).flatten(),
+                self.m[k].view(wp.float32).flatten(),
+                self.v[k].view(wp.float32).flatten(),
+            )
+            for k in _KINDS
+        }
         self._K = K
 
     def _host_state(self) -> tuple[dict[str, np.ndarray], dict[str, tuple[np.ndarray, np.ndarray]]]:
         n = self.params["means"].shape[0]
         shapes = {"means": (n, 3), "quats": (n, 4), "log_scales": (n, 3), "opacity_logits": (n,), "sh": (n, self._K, 3)}
         arrays = {k: self.params[k].numpy().reshape(shapes[k]).copy() for k in _KINDS}
-        moments = {k: (self.m[k].numpy().reshape(shapes[k]).copy(), self.v[k].numpy().reshape(shapes[k]).copy()) for k in _KINDS}
+        moments = {
+            k: (self.m[k].numpy().reshape(shapes[k]).copy(), self.v[k].numpy().reshape(shapes[k]).copy())
+            for k in _KINDS
+        }
         return arrays, moments
 
     # ------------------------------------------------------------------ steps
@@ -405,13 +509,26 @@ class KeyframeFitter:
         a = min(1.0, it / T)
         return self.extent * math.exp((1 - a) * math.log(c.lr_means) + a * math.log(c.lr_means_final))
 
-    def _adam(self, it: int, grads) -> None:
+    def adam_step(self, it: int, grads) -> None:
+        """One Adam update of every parameter kind from ``grads`` (the differentiable rasterizer's gradients) at
+        iteration ``it`` (its bias corrections and the means' decaying rate)."""
         c = self.config
         b1, b2, eps = 0.9, 0.999, 1e-15
         t = it + 1
         c1, c2 = 1.0 - b1**t, 1.0 - b2**t
-        lrs = {"means": self._lr_means(it), "quats": c.lr_quats, "log_scales": c.lr_log_scales, "opacity_logits": c.lr_opacity}
-        gflat = {"means": grads.means, "quats": grads.quats, "log_scales": grads.log_scales, "opacity_logits": grads.opacity_logits, "sh": grads.sh}
+        lrs = {
+            "means": self._lr_means(it),
+            "quats": c.lr_quats,
+            "log_scales": c.lr_log_scales,
+            "opacity_logits": c.lr_opacity,
+        }
+        gflat = {
+            "means": grads.means,
+            "quats": grads.quats,
+            "log_scales": grads.log_scales,
+            "opacity_logits": grads.opacity_logits,
+            "sh": grads.sh,
+        }
         for k in _KINDS:
             p, m, v = self._flat[k]
             g = gflat[k].view(wp.float32).flatten()
@@ -419,7 +536,9 @@ class KeyframeFitter:
                 rates = (c.lr_sh, c.lr_sh * c.sh_rest_factor, 3 * self._K, 3)
             else:
                 rates = (lrs[k], lrs[k], 1, 1)
-            wp.launch(_adam.adam_step, dim=p.shape[0], inputs=[p, g, m, v, *rates, b1, b2, eps, c1, c2], device=self.device)
+            wp.launch(
+                _adam.adam_step, dim=p.shape[0], inputs=[p, g, m, v, *rates, b1, b2, eps, c1, c2], device=self.device
+            )
 
     def _densify(self, it: int, reset_seen: bool) -> None:
         """Clone / split / prune on the host (every ``densify_every`` iterations of the window)."""
@@ -469,7 +588,7 @@ class KeyframeFitter:
                 mom[k][1].append(z)
         arrays = {k: np.concatenate(out[k]) for k in _KINDS}
         moments = {k: (np.concatenate(mom[k][0]), np.concatenate(mom[k][1])) for k in _KINDS}
-        self._set_state(arrays, moments)
+        self.set_state(arrays, moments)
 
     def _reset_opacity(self) -> None:
         c = self.config
@@ -485,7 +604,9 @@ class KeyframeFitter:
         return 99.0 if mse <= 0 else -10.0 * math.log10(mse)
 
     # ------------------------------------------------------------------ the fit
-    def fit(self, init: Gaussians, *, iterations: int | None = None, progress: bool = False, desc: str = "fit") -> FitResult:
+    def fit(
+        self, init: Gaussians, *, iterations: int | None = None, progress: bool = False, desc: str = "fit"
+    ) -> FitResult:
         """Run the fit from ``init`` (copied; float32 Gaussians on any device) for ``iterations`` steps (None: the
         config's; the schedule is that of :meth:`FitConfig.for_iterations`). A progress bar (tqdm, on stderr) shows
         the loss, the train PSNR and the count with ``progress``."""
@@ -496,8 +617,15 @@ class KeyframeFitter:
         n = src.count
         sh = np.zeros((n, max(K, src.sh_coeffs), 3), np.float32)
         sh[:, : src.sh_coeffs] = src.sh_numpy()
-        self._set_state({"means": src.means_numpy(), "quats": src.quats_numpy(), "log_scales": src.log_scales.numpy().reshape(n, 3),
-                         "opacity_logits": src.opacity_logits.numpy().reshape(n), "sh": sh})
+        self.set_state(
+            {
+                "means": src.means_numpy(),
+                "quats": src.quats_numpy(),
+                "log_scales": src.log_scales.numpy().reshape(n, 3),
+                "opacity_logits": src.opacity_logits.numpy().reshape(n),
+                "sh": sh,
+            }
+        )
         self.dr.near = scene_near_plane(src.means_numpy(), self.cameras)
         t0 = time.perf_counter()
         history: list[dict] = []
@@ -517,13 +645,30 @@ class KeyframeFitter:
                 grads = self.dr.backward(grad_rgb)
                 if it < c.densify_until:
                     grid = self.dr.grid
-                    wp.launch(self._grad_k.accumulate_screen_grads, dim=grid.splats,
-                              inputs=[self.dr.splat_grads.xy, self.dr.raster.buffers.tiles_touched, C, 0.5 * W * C, 0.5 * H * C],
-                              outputs=[self.grad_sum, self.grad_count], device=self.device)
-                self._adam(it, grads)
+                    wp.launch(
+                        self._grad_k.accumulate_screen_grads,
+                        dim=grid.splats,
+                        inputs=[
+                            self.dr.splat_grads.xy,
+                            self.dr.raster.buffers.tiles_touched,
+                            C,
+                            0.5 * W * C,
+                            0.5 * H * C,
+                        ],
+                        outputs=[self.grad_sum, self.grad_count],
+                        device=self.device,
+                    )
+                self.adam_step(it, grads)
                 if it % c.log_every == 0 or it == c.iterations - 1:
                     loss, l1, ssim = self.loss.value()
-                    rec = {"iteration": it, "loss": loss, "l1": l1, "ssim": ssim, "psnr": self._train_psnr(rgb), "gaussians": self.params["means"].shape[0]}
+                    rec = {
+                        "iteration": it,
+                        "loss": loss,
+                        "l1": l1,
+                        "ssim": ssim,
+                        "psnr": self._train_psnr(rgb),
+                        "gaussians": self.params["means"].shape[0],
+                    }
                     history.append(rec)
                     if bar is not None:
                         bar.set_postfix(loss=f"{loss:.4f}", psnr=f"{rec['psnr']:.2f}", n=rec["gaussians"])
@@ -543,18 +688,35 @@ class KeyframeFitter:
         out = Gaussians.from_native(**arrays, device=self.device)
         img = self.dr.forward(out, self.cameras, background=self.background, camera_arrays=self.cams)
         psnr = self._train_psnr(img.rgb)
-        return FitResult(gaussians=out, history=history, train_psnr=psnr, seconds=time.perf_counter() - t0, iterations=c.iterations)
+        return FitResult(
+            gaussians=out, history=history, train_psnr=psnr, seconds=time.perf_counter() - t0, iterations=c.iterations
+        )
 
 
 def _quat_rotation(q: np.ndarray) -> np.ndarray:
     w, x, y, z = q
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
-def fit_keyframe(cameras: CameraRig, images, *, points: np.ndarray | None = None, colors: np.ndarray | None = None, config: FitConfig | str = "fast",
-                 iterations: int | None = None, device=None, background=(0.0, 0.0, 0.0), seed: int = 0, progress: bool = False) -> FitResult:
+def fit_keyframe(
+    cameras: CameraRig,
+    images,
+    *,
+    points: np.ndarray | None = None,
+    colors: np.ndarray | None = None,
+    config: FitConfig | str = "fast",
+    iterations: int | None = None,
+    device=None,
+    background=(0.0, 0.0, 0.0),
+    seed: int = 0,
+    progress: bool = False,
+) -> FitResult:
     """A cold fit: initial Gaussians from ``points`` [P,3] (and ``colors``) or, without points, from
     :func:`random_cloud_in_frustum`, then :meth:`KeyframeFitter.fit`."""
     fitter = KeyframeFitter(cameras, images, config=config, device=device, background=background, seed=seed)

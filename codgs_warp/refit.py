@@ -44,7 +44,16 @@ class RefitKeyframes(KeyframeSource):
         refits: one dict per refit: frame, iterations, ms, gaussians before and after, train PSNR before and after.
     """
 
-    def __init__(self, dataset, iterations: int, *, base=None, config: FitConfig | str = "refit", max_growth: float = 1.2, seed: int = 0):
+    def __init__(
+        self,
+        dataset,
+        iterations: int,
+        *,
+        base=None,
+        config: FitConfig | str = "refit",
+        max_growth: float = 1.2,
+        seed: int = 0,
+    ):
         if isinstance(base, (str, bytes)) or hasattr(base, "__fspath__"):
             base = open_keyframes(base)
         self.base = base
@@ -89,8 +98,11 @@ class RefitKeyframes(KeyframeSource):
         imgs = self._frames.get(t)
         missing = self._frames.missing(t)
         if missing:
-            raise ValueError(f"{ds.root}: frame {t} of train camera(s) {[ds.train.names[c] for c in missing]} does not decode; the refit needs "
-                             "every train camera's picture")
+            raise ValueError(
+                f"{ds.root}: frame {t} of train camera(s) {[ds.train.names[c] for c in missing]} does not "
+                f"decode; the refit needs "
+                "every train camera's picture"
+            )
         return imgs
 
     def load(self, t: int, device=None):
@@ -102,19 +114,44 @@ class RefitKeyframes(KeyframeSource):
         t0 = time.perf_counter()
         start = current.copy()
         if self.iterations == 0:
-            self._record(ctl, {"frame": int(t), "iterations": 0, "ms": (time.perf_counter() - t0) * 1e3, "gaussians_before": start.count,
-                               "gaussians_after": start.count})
+            self._record(
+                ctl,
+                {
+                    "frame": int(t),
+                    "iterations": 0,
+                    "ms": (time.perf_counter() - t0) * 1e3,
+                    "gaussians_before": start.count,
+                    "gaussians_after": start.count,
+                },
+            )
             return start
         ds = self.dataset
         images = self._pictures(int(t))
-        cfg = replace(self.config, max_gaussians=int(self.max_growth * start.count), sh_degree=start.sh_degree)  # the model's own degree
-        fitter = KeyframeFitter(ds.train, images, config=cfg, device=device if device is not None else start.device,
-                                background=ds.background, seed=self.seed + int(t))
+        cfg = replace(
+            self.config, max_gaussians=int(self.max_growth * start.count), sh_degree=start.sh_degree
+        )  # the model's own degree
+        fitter = KeyframeFitter(
+            ds.train,
+            images,
+            config=cfg,
+            device=device if device is not None else start.device,
+            background=ds.background,
+            seed=self.seed + int(t),
+        )
         res = fitter.fit(start, iterations=self.iterations)
         h = res.history
-        self._record(ctl, {"frame": int(t), "iterations": self.iterations, "ms": (time.perf_counter() - t0) * 1e3,
-                           "gaussians_before": start.count, "gaussians_after": res.gaussians.count,
-                           "train_psnr_before": h[0]["psnr"] if h else None, "train_psnr_after": res.train_psnr})
+        self._record(
+            ctl,
+            {
+                "frame": int(t),
+                "iterations": self.iterations,
+                "ms": (time.perf_counter() - t0) * 1e3,
+                "gaussians_before": start.count,
+                "gaussians_after": res.gaussians.count,
+                "train_psnr_before": h[0]["psnr"] if h else None,
+                "train_psnr_after": res.train_psnr,
+            },
+        )
         return res.gaussians
 
     def _record(self, ctl, rec: dict) -> None:

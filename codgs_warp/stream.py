@@ -42,7 +42,6 @@ Results and their JSON (``metrics.json``) are :mod:`codgs_warp.results`.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import os
 import time
@@ -54,15 +53,19 @@ import warp as wp
 
 from . import metrics as _metrics
 from ._warp import get_device
-from .baselines import DIS_PRESETS, FlowEstimator, check_baselines, ground_truth_labels, ground_truth_state
+from .baselines import (
+    BASELINE_REGISTRY,
+    DIS_PRESETS,
+    Baseline,
+    check_baselines,
+    ground_truth_labels,
+    ground_truth_state,
+)
 from .gaussians import Gaussians
 from .results import FrameResult, MethodFrame, StreamResult, config_dict, run_info, stats_dict
 from .stages import END_TO_END_STAGES, UPDATE_STAGES
 
 __all__ = ["StreamController", "DoubleBufferedGaussians"]
-
-UPDATED_METHODS = ("codec", "flow")
-"""The methods whose Gaussians a MotionUpdater moves (double-buffered for the rollback)."""
 
 
 class DoubleBufferedGaussians:
@@ -78,7 +81,13 @@ class DoubleBufferedGaussians:
 
     def __init__(self, gaussians: Gaussians):
         self.current = gaussians
-        self._scratch = Gaussians(wp.clone(gaussians.means), wp.clone(gaussians.quats), gaussians.log_scales, gaussians.opacity_logits, gaussians.sh)
+        self._scratch = Gaussians(
+            wp.clone(gaussians.means),
+            wp.clone(gaussians.quats),
+            gaussians.log_scales,
+            gaussians.opacity_logits,
+            gaussians.sh,
+        )
 
     def prepare(self) -> Gaussians:
         """The scratch state holding a copy of the current means and quaternions, for the update to move in place."""
@@ -184,12 +193,13 @@ class StreamController:
         self._visible: np.ndarray | None = None
         self._kinds: dict[str, np.ndarray] | None = None
         self._gt_ok = False
-        self._updater = self._flow_updater = self._rasterizer = None
+        self._updater = self._rasterizer = None
         self.result: StreamResult | None = None
         self._motions: list | None = None
-        self._flow: FlowEstimator | None = None
-        self._prev_images: list | None = None
-        self._key_images: list | None = None  # the decoded train pictures of the current I-frame (photometric refinement)
+        self._impls: dict[str, Baseline] = {b: BASELINE_REGISTRY[b](self) for b in baselines}
+        """Baseline name -> its :class:`~codgs_warp.baselines.Baseline` (those of :attr:`baselines` take part)."""
+        # the decoded train pictures of the current I-frame (photometric refinement)
+        self._key_images: list | None = None
 
     @staticmethod
     def _resolve(dataset, config, baselines):
@@ -203,8 +213,11 @@ class StreamController:
         if isinstance(config, str):
             config = UpdateConfig.preset(config)
         baselines = check_baselines(baselines, where="StreamController")
-        if "oracle" in baselines and not getattr(dataset, "has_ground_truth", False):
-            raise ValueError(f"{getattr(dataset, 'root', 'dataset')}: the oracle baseline needs ground truth (a synthetic dataset)")
+        for b in baselines:
+            if BASELINE_REGISTRY[b].needs_ground_truth and not getattr(dataset, "has_ground_truth", False):
+                raise ValueError(
+                    f"{getattr(dataset, 'root', 'dataset')}: the {b} baseline needs ground truth (a synthetic dataset)"
+                )
         return dataset, config, baselines
 
     @staticmethod
@@ -224,7 +237,10 @@ class StreamController:
         videos = list(ds.train_videos)
         C = ds.train.count
         if len(videos) != C:
-            raise ValueError(f"{root}: {len(videos)} train-camera streams but the calibration has {C} train cameras; every calibrated camera needs exactly one stream")
+            raise ValueError(
+                f"{root}: {len(videos)} train-camera streams but the calibration has {C} train cameras; every "
+                "calibrated camera needs exactly one stream"
+            )
         from .codec import probe
 
         for name, path in zip(ds.train.names, videos):
@@ -232,7 +248,10 @@ class StreamController:
                 raise OSError(f"{path}: stream of train camera {name} not found")
             info = probe(path)
             if (info.width, info.height) != (ds.train.width, ds.train.height):
-                raise ValueError(f"{path}: stream of camera {name} is {info.width}x{info.height} but its calibration is {ds.train.width}x{ds.train.height}")
+                raise ValueError(
+                    f"{path}: stream of camera {name} is {info.width}x{info.height} but its calibration is "
+                    f"{ds.train.width}x{ds.train.height}"
+                )
 
     # ------------------------------------------------------------------ state
     @property
@@ -245,6 +264,12 @@ class StreamController:
         """The decoded ``FrameMotion`` of every train camera (rig order) of the frame last yielded by :meth:`stream`
         (not kept for earlier frames)."""
         return self._motions
+
+    @property
+    def rasterizer(self):
+        """The :class:`~codgs_warp.rendering.Rasterizer` of the test views (None before the first :meth:`stream` or
+        :meth:`prepare`); its ``near`` is the stream's near plane."""
+        return self._rasterizer
 
     @property
     def updater(self):
@@ -262,18 +287,31 @@ class StreamController:
 
     def _reset(self, g: Gaussians) -> None:
         """Install keyframe ``g``: every method starts from it (the codec method from ``g`` itself, the others from
-        copies), the near plane and the updaters' scene scale follow it, the ground-truth labels are checked against it."""
+        copies), the near plane and the updaters' scene scale follow it, the ground-truth labels are checked against
+        it."""
         self.states = {"codec": g}
         for b in self.baselines:
             self.states[b] = g.copy()
-        self._buffers = {m: DoubleBufferedGaussians(self.states[m]) for m in UPDATED_METHODS if m in self.states}
+        updated = ["codec"] + [b for b in self.baselines if self._impls[b].updated]
+        self._buffers = {m: DoubleBufferedGaussians(self.states[m]) for m in updated}
         self._set_near(g)
-        for up in (self._updater, self._flow_updater):
-            if up is not None:
-                # scene length scale, voxel grid origins and floor from this keyframe; the photometric refinement's
-                # reference samples from the decoded I-frame pictures of the train cameras
-                up.set_keyframe(g, images=self._key_images if (up is self._updater or self.flow_photo) else None)
-        self._gt_ok, self._visible, self._kinds = ground_truth_labels(self.dataset, g.count, warn_mismatch="oracle" in self.baselines or self.evaluate)
+        if self._updater is not None:
+            # scene length scale, voxel grid origins and floor from this keyframe; the photometric refinement's
+            # reference samples from the decoded I-frame pictures of the train cameras
+            self._updater.set_keyframe(g, images=self._key_images)
+        for impl in self._active():
+            impl.keyframe(g, self._key_images)
+        self._gt_ok, self._visible, self._kinds = ground_truth_labels(
+            self.dataset, g.count, warn_mismatch=self._needs_truth() or self.evaluate
+        )
+
+    def _active(self) -> list[Baseline]:
+        """The :class:`~codgs_warp.baselines.Baseline` of every baseline of this run, in order."""
+        return [self._impls[b] for b in self.baselines]
+
+    def _needs_truth(self) -> bool:
+        """Whether a baseline of this run needs the ground truth (the oracle)."""
+        return any(impl.needs_ground_truth for impl in self._active())
 
     def _set_near(self, g: Gaussians) -> None:
         """The near plane of every render from this keyframe on: fixed, or a fraction of the cameras' distance to it."""
@@ -289,7 +327,8 @@ class StreamController:
             self.result.info["near_m"] = near  # the last keyframe's
         if self._rasterizer is not None:
             self._rasterizer.near = near
-        for up in (self._updater, self._flow_updater):
+        baseline_updaters = [up for impl in self._active() for up in impl.updaters()]
+        for up in [self._updater] + baseline_updaters:
             if up is not None:
                 up.set_near(near)  # MotionUpdater.step renders depth with its own Rasterizer, at MotionUpdater.near
 
@@ -302,13 +341,15 @@ class StreamController:
         for msg in configuration_warnings(self.train, self.test, self.config, g, near=self.near_m or 0.01):
             warnings.warn(f"{root}: {msg}", stacklevel=3)
 
-    def _drop_oracle(self, mfs: dict) -> None:
-        """Remove the oracle baseline from this run (the keyframe is not the ground truth's): no oracle row, rather
-        than one that shows the keyframe under the oracle's name."""
-        self.baselines = tuple(b for b in self.baselines if b != "oracle")
+    def _drop_truth_baselines(self, mfs: dict) -> None:
+        """Remove the baselines that need ground truth (the oracle) from this run (the keyframe is not the ground
+        truth's): no oracle row, rather than one that shows the keyframe under the oracle's name."""
+        gone = [b for b in self.baselines if self._impls[b].needs_ground_truth]
+        self.baselines = tuple(b for b in self.baselines if b not in gone)
         self.methods = ("codec",) + self.baselines
-        self.states.pop("oracle", None)
-        mfs.pop("oracle", None)
+        for b in gone:
+            self.states.pop(b, None)
+            mfs.pop(b, None)
         if self.result is not None:
             self.result.methods = self.methods
             self.result.info["baselines"] = list(self.baselines)
@@ -322,24 +363,33 @@ class StreamController:
         if self.keyframe_source is not None:
             src = self.keyframe_source.describe()
         else:
-            src = f"{root} (the dataset's keyframes: {'frames ' + str(list(ds.keyframe_indices)[:8]) if ds.keyframe_indices else 'none'})"
-        how = f"give --keyframes PATH (keyframes=...): {KEYFRAME_FORMS}; the keyframe is a 3DGS trained on frame 0 in the calibration's coordinate frame"
+            listed = "frames " + str(list(ds.keyframe_indices)[:8]) if ds.keyframe_indices else "none"
+            src = f"{root} (the dataset's keyframes: {listed})"
+        how = (
+            f"give --keyframes PATH (keyframes=...): {KEYFRAME_FORMS}; "
+            "the keyframe is a 3DGS trained on frame 0 in the calibration's coordinate frame"
+        )
         if not i_frame:
-            return f"{src}: no keyframe for frame {t}, the first frame of the stream; the stream needs one to start from: {how}"
-        return (f"{src}: frame {t} is an I-frame but has no keyframe; {how}; or let the stream propagate through it "
-                "(--propagate, on_missing_keyframe='propagate'), or re-encode with a longer I-frame period (--gop)")
+            return (
+                f"{src}: no keyframe for frame {t}, the first frame of the stream; "
+                f"the stream needs one to start from: {how}"
+            )
+        return (
+            f"{src}: frame {t} is an I-frame but has no keyframe; {how}; or let the stream propagate through it "
+            "(--propagate, on_missing_keyframe='propagate'), or re-encode with a longer I-frame period (--gop)"
+        )
 
     def prepare(self) -> dict:
         """What :meth:`stream` does once before its first frame: load the kernels (``warmup=True``) and run the
         alignment check (``alignment_check=True``). Call it first to do that outside a progress bar; a later
         ``stream()`` reuses the result. Returns {"warmup_ms": float | None, "alignment": AlignmentReport | None}."""
         if self._prepared is None:
-            warm = self._warm_up() if self.warmup else None
+            warm = self.warm_up() if self.warmup else None
             self.alignment = self._check_alignment() if self.alignment_check else None
             self._prepared = {"warmup_ms": warm, "alignment": self.alignment}
         return self._prepared
 
-    def _warm_up(self) -> float:
+    def warm_up(self) -> float:
         """Load (on a first run compile) every kernel module on the device (:func:`codgs_warp._warp.load_kernels`)
         before the first frame, so that no stage's time includes it; returns ms."""
         from ._warp import load_kernels
@@ -364,21 +414,35 @@ class StreamController:
         self._set_near(g)  # the check renders the keyframe: at the near plane the stream will use
         images, have = first_frames(list(self.dataset.train_videos), missing="skip")
         if not have:
-            raise ValueError(f"{getattr(self.dataset, 'root', 'dataset')}: frame 0 decodes in none of the {self.train.count} train cameras' videos")
-        rig = self.train if len(have) == self.train.count else self.train.subset(have)  # a camera without frame 0 drops out
+            raise ValueError(
+                f"{getattr(self.dataset, 'root', 'dataset')}: frame 0 decodes in none of the {self.train.count} train "
+                "cameras' videos"
+            )
+        # a camera without frame 0 drops out
+        rig = self.train if len(have) == self.train.count else self.train.subset(have)
         cams = getattr(self.keyframe_source, "cameras", None)
-        report = check_alignment(g, rig, images, background=self.background, min_psnr=self.min_alignment_psnr,
-                                 rasterizer=self._rasterizer, training_cameras=cams)
+        report = check_alignment(
+            g,
+            rig,
+            images,
+            background=self.background,
+            min_psnr=self.min_alignment_psnr,
+            rasterizer=self._rasterizer,
+            training_cameras=cams,
+        )
         if not report.ok:
             root = getattr(self.dataset, "root", "dataset")
             if self.on_misalignment == "error":
-                raise ValueError(f"{root}: {report.message()} — nothing was streamed; to stream anyway pass --force "
-                                 "(on_misalignment='warn')")
+                raise ValueError(
+                    f"{root}: {report.message()} — nothing was streamed; to stream anyway pass --force "
+                    "(on_misalignment='warn')"
+                )
             warnings.warn(f"{root}: {report.message()}")
         elif report.failed:
-            warnings.warn(f"{getattr(self.dataset, 'root', 'dataset')}: alignment check: {report.causes[0]} ({report.failures()})")
+            warnings.warn(
+                f"{getattr(self.dataset, 'root', 'dataset')}: alignment check: {report.causes[0]} ({report.failures()})"
+            )
         return report
-
 
     # ------------------------------------------------------------------ building blocks
     def _build(self) -> None:
@@ -387,11 +451,8 @@ class StreamController:
         from .rendering import Rasterizer
 
         self._updater = MotionUpdater(self.config, self.train, device=self.device, timing=True)
-        if "flow" in self.baselines:
-            # the flow baseline is the paper's open-loop comparison (its update never reads the pictures), unless
-            # flow_photo puts it through the same closed loop as the codec's
-            flow_cfg = self.config if self.flow_photo else self.config.with_(photo_iterations=0)
-            self._flow_updater = MotionUpdater(flow_cfg, self.train, device=self.device, timing=True)
+        for impl in self._active():
+            impl.build()
         self._rasterizer = Rasterizer(device=self.device)
         self._test_arrays = self.test.warp_arrays(self.device)
 
@@ -402,17 +463,21 @@ class StreamController:
         """Render the test views: (float32 [C_test,H,W,3] in [0,1], or None when nothing needs them on the host; ms)."""
         self._sync()
         t0 = time.perf_counter()
-        buf = self._rasterizer.render(g, self.test, mode="rgb", background=self.background, camera_arrays=self._test_arrays)
+        buf = self._rasterizer.render(
+            g, self.test, mode="rgb", background=self.background, camera_arrays=self._test_arrays
+        )
         self._sync()
         ms = (time.perf_counter() - t0) * 1000.0
         if not (self.evaluate or self.keep_renders):
             return None, ms  # a timing run: the views stay on the device, as a viewer would display them
         rgb = buf.rgb.numpy().reshape(self.test.count, self.test.height, self.test.width, 3)  # float32
-        return np.clip(rgb, 0.0, 1.0).astype(np.float32, copy=False), ms  # clip makes the only copy (off the rasterizer's buffer)
+        # clip makes the only copy (off the rasterizer's buffer)
+        return np.clip(rgb, 0.0, 1.0).astype(np.float32, copy=False), ms
 
-    def _step(self, updater, method: str, motions, t: int) -> tuple[dict[str, float], bool, Any]:
-        """Update ``method``'s Gaussians from ``motions`` on the scratch state; commit it when finite, else keep the
-        current state (warned). Returns (stage ms, skipped, stats)."""
+    def update_method(self, updater, method: str, motions, t: int) -> tuple[dict[str, float], bool, Any]:
+        """Update ``method``'s Gaussians (the codec's, or an updated baseline's) from ``motions`` with ``updater`` on
+        the scratch state; commit it when finite, else keep the current state (warned). Returns (stage ms, skipped,
+        stats)."""
         buf = self._buffers[method]
         g = buf.prepare()
         self._sync()
@@ -426,7 +491,10 @@ class StreamController:
         if not self._all_finite(g):
             means, quats = g.means_numpy(), g.quats_numpy()
             bad = int((~np.isfinite(means).all(1) | ~np.isfinite(quats).all(1)).sum())
-            warnings.warn(f"frame {t}: the {method} update produced NaN/Inf in {bad} Gaussians; update skipped, previous state kept")
+            warnings.warn(
+                f"frame {t}: the {method} update produced NaN/Inf in {bad} Gaussians; update skipped, previous state "
+                "kept"
+            )
             return ms, True, stats_dict(stats)
         self.states[method] = buf.commit()
         return ms, False, stats_dict(stats)
@@ -437,14 +505,29 @@ class StreamController:
         so only two small vectors come back to the host."""
         if g.count == 0:
             return True
-        return bool(np.isfinite(np.asarray(wp.utils.array_sum(g.means))).all() and np.isfinite(np.asarray(wp.utils.array_sum(g.quats))).all())
+        return bool(
+            np.isfinite(np.asarray(wp.utils.array_sum(g.means))).all()
+            and np.isfinite(np.asarray(wp.utils.array_sum(g.quats))).all()
+        )
 
-    def _evaluate(self, mf: MethodFrame, g: Gaussians, rgb: np.ndarray, ref: np.ndarray | None, gt_means: np.ndarray | None,
-                  missing: Sequence[int] = ()) -> None:
+    def _evaluate(
+        self,
+        mf: MethodFrame,
+        g: Gaussians,
+        rgb: np.ndarray,
+        ref: np.ndarray | None,
+        gt_means: np.ndarray | None,
+        missing: Sequence[int] = (),
+    ) -> None:
         if ref is not None:
             if ref.shape != rgb.shape:
-                raise ValueError(f"{getattr(self.dataset, 'root', 'dataset')}: reference images have shape {ref.shape}, renders {rgb.shape}")
-            have = [c for c in range(ref.shape[0]) if c not in set(missing)]  # cameras whose reference ended have no value
+                raise ValueError(
+                    f"{getattr(self.dataset, 'root', 'dataset')}: reference images have shape {ref.shape}, renders "
+                    f"{rgb.shape}"
+                )
+            have = [
+                c for c in range(ref.shape[0]) if c not in set(missing)
+            ]  # cameras whose reference ended have no value
             p = np.full(ref.shape[0], np.nan)
             s = np.full(ref.shape[0], np.nan)
             if have:
@@ -460,30 +543,15 @@ class StreamController:
             means = g.means_numpy()
             mf.motion_error_mm, mf.motion_error_p95_mm = _metrics.motion_error_mm(means, gt_means)
             if self._visible is not None and self._visible.shape[0] == means.shape[0]:
-                mf.motion_error_seen_mm, mf.motion_error_seen_p95_mm = _metrics.motion_error_mm(means, gt_means, self._visible)
-                mf.motion_error_unseen_mm, mf.motion_error_unseen_p95_mm = _metrics.motion_error_mm(means, gt_means, ~self._visible)
+                mf.motion_error_seen_mm, mf.motion_error_seen_p95_mm = _metrics.motion_error_mm(
+                    means, gt_means, self._visible
+                )
+                mf.motion_error_unseen_mm, mf.motion_error_unseen_p95_mm = _metrics.motion_error_mm(
+                    means, gt_means, ~self._visible
+                )
             for kind, mask in (self._kinds or {}).items():
                 if mask.shape[0] == means.shape[0] and mask.any():
                     mf.motion_error_kinds_mm[kind] = _metrics.motion_error_mm(means, gt_means, mask)[0]
-
-    def _set_oracle(self, t: int) -> tuple[np.ndarray | None, float]:
-        """Move the oracle to the ground truth of frame t; returns (gt means [N,3], upload ms), or (None, 0) where
-        the ground truth of frame t holds NaN/Inf (warned: that frame has no motion error and no oracle value)."""
-        if not self._gt_ok:
-            return None, 0.0
-        state = ground_truth_state(self.dataset, t)
-        if state is None:
-            return None, 0.0
-        means, quats = state
-        if "oracle" in self.states:
-            g = self.states["oracle"]
-            t0 = time.perf_counter()
-            g.means.assign(wp.array(means, dtype=wp.vec3, device=self.device))
-            g.quats.assign(wp.array(quats, dtype=wp.vec4, device=self.device))
-            self._sync()
-            return means, (time.perf_counter() - t0) * 1000.0
-        return means, 0.0
-
 
     # ------------------------------------------------------------------ the loop
     def stream(self, frames: int | None = None, *, start: int = 0) -> Iterator[FrameResult]:
@@ -513,9 +581,8 @@ class StreamController:
             close = getattr(reader, "close", None)
             if close is not None:
                 close()
-            if self._flow is not None:
-                self._flow.close()
-                self._flow = None
+            for impl in self._impls.values():
+                impl.close()
 
     def run(self, frames: int | None = None) -> StreamResult:
         """Play the whole stream (or its first ``frames`` frames) and return the :class:`StreamResult`."""
@@ -523,14 +590,15 @@ class StreamController:
             pass
         return self.result
 
-
     def _frame_count(self, frames: int | None, start: int) -> int:
         """How many frames this stream plays (``frames``, at most the dataset's; warned when more were asked for)."""
         ds = self.dataset
         root = getattr(ds, "root", "dataset")
         total = int(ds.num_frames) if frames is None else min(int(frames), int(ds.num_frames))
         if frames is not None and int(frames) > int(ds.num_frames):
-            warnings.warn(f"{root}: {int(frames)} frames requested but the stream has {ds.num_frames}; streaming {ds.num_frames}")
+            warnings.warn(
+                f"{root}: {int(frames)} frames requested but the stream has {ds.num_frames}; streaming {ds.num_frames}"
+            )
         if total <= 0:
             raise ValueError(f"{root}: nothing to stream ({total} frames)")
         if not 0 <= int(start) < total:
@@ -560,14 +628,16 @@ class StreamController:
         )
         dead = {n: 0 for n, k in (getattr(ds, "damaged", None) or {}).items() if k == 0}
         if dead:
-            info["dropped_cameras"] = dead  # train cameras whose video has no frame that decodes (left out from frame 0)
+            # train cameras whose video has no frame that decodes (left out from frame 0)
+            info["dropped_cameras"] = dead
         prep = self.prepare()
         info["warmup_ms"] = prep["warmup_ms"]
         if prep["alignment"] is not None:
             info["alignment"] = prep["alignment"].to_dict()
         self.states = {}
         self._buffers = {}
-        self._prev_images = None
+        for impl in self._active():
+            impl.start()
         self.result = StreamResult(frames=[], info=info, methods=self.methods)
 
     def _open_reader(self):
@@ -576,14 +646,22 @@ class StreamController:
         previous frame's images, so it needs frames of their own)."""
         from .codec import MultiViewReader
 
-        with_images = "flow" in self.baselines or self.config.photo_iterations > 0
-        return MultiViewReader(list(self.dataset.train_videos), names=list(self.train.names), with_images=with_images, threads=self.threads,
-                               prefetch=True, backend=self.decode_backend, copy=with_images, on_camera_end="drop")
+        with_images = any(impl.reads_pictures for impl in self._active()) or self.config.photo_iterations > 0
+        return MultiViewReader(
+            list(self.dataset.train_videos),
+            names=list(self.train.names),
+            with_images=with_images,
+            threads=self.threads,
+            prefetch=True,
+            backend=self.decode_backend,
+            copy=with_images,
+            on_camera_end="drop",
+        )
 
     def _next_frames(self, reader, total: int, start: int):
-        """Step "next frame": yields (MultiViewFrame, loop start time) for frames ``start`` .. ``total``-1 in order; a gap
-        (frames that did not decode) is warned about and the next frame applied to the last state; an early end of the
-        streams is warned about and ends the stream."""
+        """Step "next frame": yields (MultiViewFrame, loop start time) for frames ``start`` .. ``total``-1 in order; a
+        gap (frames that did not decode) is warned about and the next frame applied to the last state; an early end of
+        the streams is warned about and ends the stream."""
         root = getattr(self.dataset, "root", "dataset")
         it = iter(reader)
         expected = 0
@@ -591,7 +669,10 @@ class StreamController:
             loop_t0 = time.perf_counter()
             frame = next(it, None)
             if frame is None:
-                warnings.warn(f"{root}: the train streams end after frame {expected - 1}; {total} frames were expected, stopping there")
+                warnings.warn(
+                    f"{root}: the train streams end after frame {expected - 1}; {total} frames were expected, stopping "
+                    "there"
+                )
                 return
             t = int(frame.index)
             if t >= total:
@@ -600,7 +681,10 @@ class StreamController:
                 raise ValueError(f"{root}: the reader went back from frame {expected - 1} to frame {t}")
             if t > expected:
                 gap = f"frame {expected}" if t == expected + 1 else f"frames {expected}..{t - 1}"
-                warnings.warn(f"{root}: {gap} did not decode and {'is' if t == expected + 1 else 'are'} skipped; frame {t} is applied to the last state")
+                warnings.warn(
+                    f"{root}: {gap} did not decode and {'is' if t == expected + 1 else 'are'} skipped; frame {t} is "
+                    "applied to the last state"
+                )
             expected = t + 1
             if t >= start:  # the frames before `start` are decoded only: the stream begins at the keyframe `start`
                 yield frame, loop_t0
@@ -631,7 +715,9 @@ class StreamController:
         if self.keep_renders:
             for m in self.methods:
                 mfs[m].render = renders.get(m)
-        return FrameResult(index=t, kind=kind, methods=mfs, reference=ref if self.keep_renders else None, keyframe=is_key)
+        return FrameResult(
+            index=t, kind=kind, methods=mfs, reference=ref if self.keep_renders else None, keyframe=is_key
+        )
 
     def _keyframe(self, t: int, mfs: dict[str, MethodFrame], decode_ms: float) -> bool:
         """Step "keyframe" (an I-frame, or the first frame): install frame ``t``'s keyframe for every method; True when
@@ -644,7 +730,10 @@ class StreamController:
                 raise ValueError(self._missing_keyframe_message(t))
             if self.on_missing_keyframe == "error":
                 raise ValueError(self._missing_keyframe_message(t, i_frame=True))
-            warnings.warn(f"{getattr(self.dataset, 'root', 'dataset')}: no keyframe for I-frame {t}; propagating the current Gaussians")
+            warnings.warn(
+                f"{getattr(self.dataset, 'root', 'dataset')}: no keyframe for I-frame {t}; propagating the current "
+                "Gaussians"
+            )
             for m in self.methods:
                 mfs[m].ms.update(decode=decode_ms)
             return False
@@ -653,8 +742,8 @@ class StreamController:
         key_ms = (time.perf_counter() - t0) * 1000.0
         if first:
             self._warn_configuration(g)
-            if "oracle" in self.baselines and not self._gt_ok:
-                self._drop_oracle(mfs)  # warned in _reset: the keyframe is not the ground truth's
+            if self._needs_truth() and not self._gt_ok:
+                self._drop_truth_baselines(mfs)  # warned in _reset: the keyframe is not the ground truth's
         for m in self.methods:
             mfs[m].ms.update(decode=decode_ms, keyframe=key_ms)
         return True
@@ -662,59 +751,41 @@ class StreamController:
     def _p_frame(self, frame, mf: MethodFrame, decode_ms: float, t: int) -> None:
         """Step "P-frame": the codec update from the frame's motion vectors (rolled back when not finite)."""
         mf.ms["decode"] = decode_ms
-        ms, mf.skipped, mf.stats = self._step(self._updater, "codec", frame.motions, t)
+        ms, mf.skipped, mf.stats = self.update_method(self._updater, "codec", frame.motions, t)
         mf.ms.update(ms)
 
-    def _baselines(self, frame, is_key: bool, mfs: dict[str, MethodFrame], renders: dict, decode_ms: float) -> np.ndarray | None:
-        """Step "baselines": the oracle moved to the ground truth, the flow update from the decoded images, and every
-        baseline's render (``renders``, ``ms``). Returns the ground-truth means of the frame (None where there are none)."""
+    def _baselines(
+        self, frame, is_key: bool, mfs: dict[str, MethodFrame], renders: dict, decode_ms: float
+    ) -> np.ndarray | None:
+        """Step "baselines": every baseline of the run (:mod:`codgs_warp.baselines`) sees the decoded frame and the
+        ground truth, moves its Gaussians on a P-frame (the oracle to the truth, the flow update from the decoded
+        images) and is rendered (``renders``, ``ms``). Returns the ground-truth means of the frame (None where there
+        are none)."""
         t, p_frame = int(frame.index), frame.kind == "P" and not is_key
-        images = None
-        if "flow" in self.baselines:  # a camera that dropped out keeps its last picture (no flow from it)
-            prev = self._prev_images or [None] * len(frame.motions)
-            images = [m.image if m.image is not None else p for m, p in zip(frame.motions, prev)]
+        active = self._active()
+        for impl in active:
+            impl.gather(frame)
         gt_means = None
-        if self._gt_ok and (self.evaluate or "oracle" in self.baselines):
-            gt_means, oracle_ms = self._set_oracle(t)
-            if "oracle" in self.states:
-                mfs["oracle"].ms.setdefault("decode", decode_ms)
-                mfs["oracle"].ms["update"] = oracle_ms
-        for b in self.baselines:
-            if b == "oracle" and gt_means is None:
-                continue  # no usable ground truth at this frame (warned): no oracle value, not the keyframe's
+        if self._gt_ok and (self.evaluate or self._needs_truth()):
+            state = ground_truth_state(self.dataset, t)
+            gt_means = None if state is None else state[0]
+            for impl in active:
+                impl.truth(state, mfs[impl.name], decode_ms)
+        for impl in active:
+            b = impl.name
+            if not impl.available(gt_means):
+                continue
             if p_frame:
                 mfs[b].ms["decode"] = decode_ms
-                if b == "flow":
-                    self._flow_frame(mfs[b], images, t)
+                impl.p_frame(mfs[b], t)
             renders[b], mfs[b].ms["render"] = self._render(self.states[b])
-        self._prev_images = images
+        for impl in active:
+            impl.finish_frame()
         return gt_means
 
-    def _flow_frame(self, mf: MethodFrame, images: list, t: int) -> None:
-        """The flow baseline's P-frame: DIS flow between this frame's and the previous frame's images, lifted through
-        its own updater (``flow`` ms, then the update's stages)."""
-        if self._prev_images is None:
-            raise ValueError(f"{getattr(self.dataset, 'root', 'dataset')}: the flow baseline has no previous frame at frame {t}")
-        t0 = time.perf_counter()
-        if self._flow is None:
-            self._flow = FlowEstimator(self.train.count, preset=self.flow_preset, threads=self.threads)
-        live = [c for c, im in enumerate(images) if im is not None and self._prev_images[c] is not None]
-        if len(live) == len(images):
-            fm = self._flow(images, self._prev_images, t)
-        else:  # cameras without pictures (dropped out of the stream) give no vectors
-            from .codec import FrameMotion
-
-            z = np.zeros((0, 2), np.float32)
-            blank = np.zeros((self.train.height, self.train.width, 3), np.uint8)
-            fm = self._flow([im if im is not None else blank for im in images], [im if im is not None else blank for im in self._prev_images], t)
-            fm = [f if c in live else FrameMotion(t, "P", z, z.copy(), np.zeros((0, 2), np.int32)) for c, f in enumerate(fm)]
-        if self.flow_photo:  # the closed loop reads frame t's pictures (None for a dropped camera: it sits out)
-            fm = [dataclasses.replace(m, image=images[c] if c in live else None) for c, m in enumerate(fm)]
-        mf.ms["flow"] = (time.perf_counter() - t0) * 1000.0
-        ms, mf.skipped, mf.stats = self._step(self._flow_updater, "flow", fm, t)
-        mf.ms.update(ms)
-
-    def _evaluate_frame(self, t: int, mfs: dict[str, MethodFrame], renders: dict, gt_means: np.ndarray | None) -> np.ndarray | None:
+    def _evaluate_frame(
+        self, t: int, mfs: dict[str, MethodFrame], renders: dict, gt_means: np.ndarray | None
+    ) -> np.ndarray | None:
         """Step "evaluate": every rendered method's metrics against the reference images of frame ``t`` (and the
         ground truth); returns the references (uint8 [C_test,H,W,3], or None)."""
         if not self.evaluate:
@@ -728,8 +799,11 @@ class StreamController:
                 name = self.test.names[c]
                 if name not in ended:
                     ended[name] = t
-                    warnings.warn(f"{getattr(self.dataset, 'root', 'dataset')}: held-out camera {name}'s video does not decode from frame {t} "
-                                  "on (cut or damaged); " + (f"its metrics end at frame {t - 1}" if t else "it has no reference, so no metrics"))
+                    warnings.warn(
+                        f"{getattr(self.dataset, 'root', 'dataset')}: held-out camera {name}'s video does not decode "
+                        f"from frame {t} on (cut or damaged); "
+                        + (f"its metrics end at frame {t - 1}" if t else "it has no reference, so no metrics")
+                    )
         for m in self.methods:
             if m in renders:
                 self._evaluate(mfs[m], self.states[m], renders[m], ref, gt_means, missing)

@@ -1,27 +1,30 @@
 """One launcher per stage of the motion update: the host side of kernels/ (which holds kernels, funcs and structs
-and launches nothing), called in sequence by :class:`codgs_warp.motion.MotionUpdater`.
+and launches nothing), called in sequence by the update strategies (:mod:`codgs_warp.update_strategies`).
 
-Every launcher enqueues the kernels of one stage on device buffers that the updater owns and allocates
-(``MotionUpdater._ensure_capacity``); none allocates, reads back or synchronises, so a step stays capturable (see the
-:mod:`codgs_warp.motion` docstring). The stages and their kernels::
+Every launcher enqueues the kernels of one stage on device buffers that the strategy owns and allocates (the
+declared state of :mod:`codgs_warp.update_state`); none allocates, reads back or synchronises, so a step stays
+capturable (see the :mod:`codgs_warp.motion` docstring). The stages and their kernels::
 
-    lift              kernels/lift.py        MV samples -> correspondences (p_s, p_d, camera), Eq. 2-4
-    chain_origins     kernels/anchor.py      anchored: the blocks' vectors painted, the origin maps chained
-    lift_anchored     kernels/anchor.py      anchored: MV samples lifted at the keyframe
-    build_voxels      kernels/voxel_hash.py  per scale: hash insert + float64 moments (Eq. 6 inputs)
-    fit_voxels        kernels/kabsch.py      per voxel: the fit (:func:`solve_voxels`), validity, refinement and eta passes
-    select_and_apply  kernels/update.py      per Gaussian: scale rule (Eq. 11) and the rigid update (Eq. 12)
-    refine_photometric kernels/photo.py     beyond the paper: per voxel, Gauss-Newton on the decoded train pictures
-    guard_photometric  kernels/photo.py     the refined, codec and keyframe poses compared; the choice applied
+    lift               kernels/lift.py        MV samples -> correspondences (p_s, p_d, camera), Eq. 2-4
+    chain_origins      kernels/anchor.py      anchored: the blocks' vectors painted, the origin maps chained
+    lift_anchored      kernels/anchor.py      anchored: MV samples lifted at the keyframe
+    build_voxels       kernels/voxel_hash.py  per scale: hash insert + float64 moments (Eq. 6 inputs)
+    fit_voxels         kernels/kabsch.py      per voxel: the fit (:func:`solve_voxels`), validity, refinement, eta
+    select_and_apply   kernels/update.py      per Gaussian: scale rule (Eq. 11) and the rigid update (Eq. 12)
+    vote_gaussians     kernels/attribution.py anchored: per-Gaussian static votes and states
+    score_gaussians    kernels/attribution.py anchored, rule "own": each scale scored by the Gaussian's own samples
+    correct_gaussians  kernels/attribution.py anchored: per-Gaussian corrections towards their own observations
+    refine_photometric kernels/photo.py       beyond the paper: per voxel, Gauss-Newton on the decoded train pictures
+    guard_photometric  kernels/photo.py       the refined, codec and keyframe poses compared; the choice applied
 
 The arrays that always travel together are bundled. Host-side named tuples: :class:`MotionVectors`,
 :class:`RigArrays`, :class:`Correspondences`, :class:`VoxelGrid`. Device structs (``@wp.struct`` of
 kernels/voxel_hash.py, built once per allocation): ``VoxelHash`` (keys, voxel ids, probe limit; :func:`voxel_hash`)
-and ``VoxelMoments`` (:func:`voxel_moments`). ``voxels`` is the updater's dict of per-voxel arrays (``center``,
-``count``, ``mask``, ``sum_a``, ``sum_b``, ``sum_ab``, ``sum_sq``, ``R``, ``t``, ``rho``, ``valid``, ``ncams``,
-``inliers``, ``votes``, ``weight``, ``ray``; each [S, V], ``ray`` [S, V, 43]) with ``moments``, the ``VoxelMoments``
-over the same arrays. Counters are the int32 array read at ``counters[base + 5 s + k]`` (kernels/voxel_hash.py);
-every launcher here takes ``base`` explicitly.
+and ``VoxelMoments`` (:func:`voxel_moments`). ``voxels`` is a :class:`~codgs_warp.update_state.VoxelBuffers` (its
+fields [S, V] each, ``ray`` [S, V, 43], and ``moments``, the ``VoxelMoments`` over the same arrays); ``key`` a
+:class:`~codgs_warp.update_state.KeyframeMaps`; ``gauss`` a :class:`~codgs_warp.update_state.GaussianBuffers`.
+Counters are the int32 array read at ``counters[base + 5 s + k]`` (kernels/voxel_hash.py); every launcher here takes
+``base`` explicitly.
 """
 
 from __future__ import annotations
@@ -32,8 +35,39 @@ import warp as wp
 
 from .config import chi2_quantile
 
-__all__ = ["MotionVectors", "RigArrays", "Correspondences", "VoxelGrid", "lift", "chain_origins", "lift_anchored",
-           "voxel_hash", "voxel_moments", "build_voxels", "accumulate_moments", "solve_voxels", "fit_voxels", "select_and_apply", "prepare_photometric", "refine_photometric", "tentative_photometric", "guard_photometric", "RULES"]
+__all__ = [
+    "MotionVectors",
+    "RigArrays",
+    "Correspondences",
+    "VoxelGrid",
+    "lift",
+    "chain_origins",
+    "lift_anchored",
+    "voxel_hash",
+    "motion_vectors_arg",
+    "rig_arg",
+    "correspondences_arg",
+    "anchor_links_arg",
+    "keyframe_arg",
+    "voxel_grid_arg",
+    "voxel_fit_arg",
+    "voxel_moments",
+    "build_voxels",
+    "accumulate_moments",
+    "solve_voxels",
+    "fit_voxels",
+    "refine_voxels",
+    "count_inliers",
+    "select_and_apply",
+    "vote_gaussians",
+    "score_gaussians",
+    "correct_gaussians",
+    "prepare_photometric",
+    "refine_photometric",
+    "tentative_photometric",
+    "guard_photometric",
+    "RULES",
+]
 
 RULES = {"ff": 0, "fr": 1, "ir": 2, "own": 3}
 """``UpdateConfig.rule`` -> the rule code of kernels/update.py."""
@@ -86,26 +120,113 @@ def voxel_hash(keys, vid, max_probes: int):
     return table
 
 
-def voxel_moments(voxels: dict):
+def voxel_moments(voxels):
     """The ``@wp.struct`` ``VoxelMoments`` (kernels/voxel_hash.py) over the moment arrays of ``voxels`` (count, mask,
     sum_a, sum_b, sum_ab, sum_sq, ray, votes; the same arrays, not copies): what the hash insert clears, the moment
     pass accumulates and the fit reads. Build it once per allocation (a struct is a host object each launch copies)."""
     from .kernels import voxel_hash as k_hash
 
     m = k_hash.VoxelMoments()
-    for name in ("count", "mask", "sum_a", "sum_b", "sum_ab", "sum_sq", "ray", "votes"):
-        setattr(m, name, voxels[name])
+    for name in type(voxels).MOMENT_FIELDS:
+        setattr(m, name, getattr(voxels, name))
     return m
 
 
-def lift(mv: MotionVectors, num_blocks, samples_per_axis: int, rig: RigArrays, depth, alpha, *, image_size: tuple[int, int],
-         alpha_threshold: float, tau_mot: float, corr: Correspondences, counters, device) -> None:
+def motion_vectors_arg(mv: MotionVectors, num_blocks):
+    """The ``@wp.struct`` ``MotionVectorsArg`` (kernels/lift.py) over the block arrays ``mv`` and the int32 [1] count
+    ``num_blocks`` (the same arrays, not copies). Build it once per allocation."""
+    from .kernels import lift as k_lift
+
+    a = k_lift.MotionVectorsArg()
+    a.dst, a.src, a.size, a.cam, a.offset = mv
+    a.num_blocks = num_blocks
+    return a
+
+
+def rig_arg(rig: RigArrays):
+    """The ``@wp.struct`` ``RigArg`` (kernels/lift.py) over the rig arrays (built once: the rig is fixed)."""
+    from .kernels import lift as k_lift
+
+    a = k_lift.RigArg()
+    a.K_inv, a.cam_R, a.cam_c = rig
+    return a
+
+
+def correspondences_arg(corr: Correspondences):
+    """The ``@wp.struct`` ``CorrespondencesArg`` (kernels/lift.py) over what a lift writes (p_s, p_d, camera, kept,
+    static of ``corr``). Build it once per allocation."""
+    from .kernels import lift as k_lift
+
+    a = k_lift.CorrespondencesArg()
+    a.ps, a.pd, a.cam, a.valid, a.is_static = corr[:5]
+    return a
+
+
+def anchor_links_arg(owner, gid, home, pk):
+    """The ``@wp.struct`` ``AnchorLinksArg`` (kernels/anchor.py) over the anchored lift's per-sample outputs ([P]
+    each). Build it once per allocation."""
+    from .kernels import anchor as k_anchor
+
+    a = k_anchor.AnchorLinksArg()
+    a.owner, a.gid, a.home, a.pk = owner, gid, home, pk
+    return a
+
+
+def keyframe_arg(key, image_size: tuple[int, int]):
+    """The ``@wp.struct`` ``KeyframeArg`` (kernels/anchor.py) over the keyframe maps ``key`` (origin, depth, alpha,
+    owner id, keyframe pose) with the scale from full-resolution pixels ``image_size`` (W, H) to the depth maps'.
+    Build it once per allocation; the origin field follows the maps' swap (``KeyframeMaps.swap_origins``)."""
+    from .kernels import anchor as k_anchor
+
+    W, H = image_size
+    a = k_anchor.KeyframeArg()
+    a.origin, a.depth, a.alpha, a.gid = key.origin, key.depth, key.alpha, key.id
+    a.depth_scale = wp.vec2d(key.depth.shape[2] / W, key.depth.shape[1] / H)
+    a.means, a.quats = key.means, key.quats
+    return a
+
+
+def voxel_grid_arg(grid: VoxelGrid):
+    """The ``@wp.struct`` ``VoxelGridArg`` (kernels/update.py) over ``grid`` (built once per keyframe)."""
+    from .kernels import update as k_update
+
+    a = k_update.VoxelGridArg()
+    a.origin, a.size = grid
+    return a
+
+
+def voxel_fit_arg(voxels):
+    """The ``@wp.struct`` ``VoxelFitArg`` (kernels/update.py) over the fit arrays of ``voxels`` (centre, R, t, rho,
+    valid, count, inliers). Build it once per allocation."""
+    from .kernels import update as k_update
+
+    a = k_update.VoxelFitArg()
+    for name in ("center", "R", "t", "rho", "valid", "count", "inliers"):
+        setattr(a, name, getattr(voxels, name))
+    return a
+
+
+def lift(
+    mv,
+    samples_per_axis: int,
+    rig,
+    depth,
+    alpha,
+    *,
+    image_size: tuple[int, int],
+    alpha_threshold: float,
+    tau_mot: float,
+    corr,
+    counters,
+    device,
+) -> None:
     """Stage ``lift`` (the paper's): each block's MV samples back-projected at the depth of G(t-1) (kernels/lift.py).
 
-    ``num_blocks``: int32 [1] blocks in use. ``depth``, ``alpha``: float32 [C, Hd, Wd] z-depth (metres) and opacity of
-    G(t-1), any resolution: full-resolution pixel u is read at floor(u * (Wd / W, Hd / H)), (W, H) = ``image_size``.
-    ``tau_mot``: the largest accepted |p_d - p_s|, metres. Writes ``corr`` (p_s, p_d, camera, kept, static) and adds
-    the kept correspondences to ``counters[0]``.
+    ``mv``: the ``MotionVectorsArg`` of this frame's blocks (:func:`motion_vectors_arg`); ``rig``: the ``RigArg``
+    (:func:`rig_arg`). ``depth``, ``alpha``: float32 [C, Hd, Wd] z-depth (metres) and opacity of G(t-1), any
+    resolution: full-resolution pixel u is read at floor(u * (Wd / W, Hd / H)), (W, H) = ``image_size``. ``tau_mot``:
+    the largest accepted |p_d - p_s|, metres. Writes ``corr`` (a ``CorrespondencesArg``: p_s, p_d, camera, kept,
+    static) and adds the kept correspondences to ``counters[0]``.
     """
     from .kernels import lift as k_lift
 
@@ -113,65 +234,121 @@ def lift(mv: MotionVectors, num_blocks, samples_per_axis: int, rig: RigArrays, d
     wp.launch(
         k_lift.lift_motion_vectors,
         dim=mv.dst.shape[0],
-        inputs=[*mv, num_blocks, samples_per_axis, *rig, depth, alpha, wp.vec2d(depth.shape[2] / W, depth.shape[1] / H),
-                float(alpha_threshold), float(tau_mot)],
-        outputs=[*corr[:5], counters],
+        inputs=[
+            mv,
+            samples_per_axis,
+            rig,
+            depth,
+            alpha,
+            wp.vec2d(depth.shape[2] / W, depth.shape[1] / H),
+            float(alpha_threshold),
+            float(tau_mot),
+        ],
+        outputs=[corr, counters],
         device=device,
-    )  # fmt: skip
+    )
 
 
-def chain_origins(mv: MotionVectors, num_blocks, key: dict, *, mv_smoothing: int, device) -> None:
+def chain_origins(mv: MotionVectors, num_blocks, key, *, mv_smoothing: int, device) -> None:
     """Stage ``lift``, anchored update, first half: paint each block's vector onto its pixels, optionally smooth the
     painted field (``mv_smoothing`` pixels, 0 = off), and chain the origin maps O_t(u) = O_{t-1}(u + mv(u))
     (kernels/anchor.py).
 
     ``key``: the updater's keyframe maps, [C, H, W] each at full resolution: ``origin`` and ``origin_next`` (vec2
-    keyframe pixels; swapped here, so ``key["origin"]`` is O_t afterwards), ``pixel_mv`` (vec2), ``covered`` (int32,
+    keyframe pixels; swapped here, so ``key.origin`` is O_t afterwards), ``pixel_mv`` (vec2), ``covered`` (int32,
     zeroed here) and, with smoothing, ``smooth_mv`` (vec2, allocated by the caller).
     """
     from .kernels import anchor as k_anchor
 
-    C, H, W = key["origin"].shape
-    key["covered"].zero_()
-    wp.launch(k_anchor.fill_block_motion, dim=mv.dst.shape[0], inputs=[mv.dst, mv.src, mv.size, mv.cam, num_blocks],
-              outputs=[key["pixel_mv"], key["covered"]], device=device)  # fmt: skip
-    field = key["pixel_mv"]
+    C, H, W = key.origin.shape
+    key.covered.zero_()
+    wp.launch(
+        k_anchor.fill_block_motion,
+        dim=mv.dst.shape[0],
+        inputs=[mv.dst, mv.src, mv.size, mv.cam, num_blocks],
+        outputs=[key.pixel_mv, key.covered],
+        device=device,
+    )
+    field = key.pixel_mv
     if mv_smoothing:
-        wp.launch(k_anchor.smooth_block_motion, dim=(C, H, W), inputs=[key["pixel_mv"], key["covered"], int(mv_smoothing), 1.0],
-                  outputs=[key["smooth_mv"]], device=device)  # fmt: skip
-        field = key["smooth_mv"]
-    wp.launch(k_anchor.chain_origin_map, dim=(C, H, W), inputs=[key["origin"], field, key["covered"]], outputs=[key["origin_next"]], device=device)
-    key["origin"], key["origin_next"] = key["origin_next"], key["origin"]
+        wp.launch(
+            k_anchor.smooth_block_motion,
+            dim=(C, H, W),
+            inputs=[key.pixel_mv, key.covered, int(mv_smoothing), 1.0],
+            outputs=[key.smooth_mv],
+            device=device,
+        )
+        field = key.smooth_mv
+    wp.launch(
+        k_anchor.chain_origin_map,
+        dim=(C, H, W),
+        inputs=[key.origin, field, key.covered],
+        outputs=[key.origin_next],
+        device=device,
+    )
+    key.swap_origins()
 
 
-def lift_anchored(mv: MotionVectors, num_blocks, samples_per_axis: int, key: dict, rig: RigArrays, gaussians, *,
-                  image_size: tuple[int, int], alpha_threshold: float, tau_mot: float, corr: Correspondences, owner, gid, home,
-                  pk, counters, device) -> None:
+def lift_anchored(
+    mv,
+    samples_per_axis: int,
+    key,
+    rig,
+    gaussians,
+    *,
+    alpha_threshold: float,
+    tau_mot: float,
+    corr,
+    links,
+    counters,
+    device,
+) -> None:
     """Stage ``lift``, anchored update, second half: each MV sample lifted at the keyframe through the origin maps
     (kernels/anchor.py), p_s where the model has that keyframe point now (``gaussians``, G(t-1)), p_d on the sample's
     view ray.
 
-    ``key``: the keyframe maps (``origin`` [C, H, W] O_t; ``depth``, ``alpha``, ``id`` [C, Hd, Wd]; ``means``,
-    ``quats`` [N] the keyframe pose). Writes ``corr`` and, [P] each, ``owner`` (vec3d current mean of the owning
-    Gaussian, metres), ``gid`` (int32 owning Gaussian), ``home`` (int32 1 = no image motion since the keyframe) and
-    ``pk`` (vec3d keyframe surface point, metres); adds the kept correspondences to ``counters[0]``.
+    ``mv``, ``rig``: as :func:`lift`. ``key``: the ``KeyframeArg`` of the keyframe maps (``origin`` [C, H, W] O_t;
+    ``depth``, ``alpha``, ``gid`` [C, Hd, Wd]; ``means``, ``quats`` [N] the keyframe pose; :func:`keyframe_arg`).
+    Writes ``corr`` and ``links`` (an ``AnchorLinksArg``, [P] each: ``owner`` vec3d current mean of the owning
+    Gaussian, metres; ``gid`` int32 owning Gaussian; ``home`` int32 1 = no image motion since the keyframe; ``pk``
+    vec3d keyframe surface point, metres); adds the kept correspondences to ``counters[0]``.
     """
     from .kernels import anchor as k_anchor
 
-    W, H = image_size
-    kd = key["depth"]
     wp.launch(
         k_anchor.lift_anchored_samples,
         dim=mv.dst.shape[0],
-        inputs=[*mv, num_blocks, samples_per_axis, key["origin"], kd, key["alpha"], key["id"], wp.vec2d(kd.shape[2] / W, kd.shape[1] / H),
-                float(alpha_threshold), *rig, key["means"], key["quats"], gaussians.means, gaussians.quats, float(tau_mot)],
-        outputs=[*corr[:5], owner, gid, home, pk, counters],
+        inputs=[
+            mv,
+            samples_per_axis,
+            key,
+            float(alpha_threshold),
+            rig,
+            gaussians.means,
+            gaussians.quats,
+            float(tau_mot),
+        ],
+        outputs=[corr, links, counters],
         device=device,
-    )  # fmt: skip
+    )
 
 
-def build_voxels(index_points, corr: Correspondences, grid: VoxelGrid, table, slot, vid, voxels: dict, *, cam_c,
-                 use_ray: int, ray_eps: float, counters, base: int, device) -> None:
+def build_voxels(
+    index_points,
+    corr: Correspondences,
+    grid: VoxelGrid,
+    table,
+    slot,
+    vid,
+    voxels,
+    *,
+    cam_c,
+    use_ray: int,
+    ray_eps: float,
+    counters,
+    base: int,
+    device,
+) -> None:
     """Stage ``voxels``: every kept correspondence hashed into its voxel of every scale by ``index_points`` ([P] vec3d,
     metres: p_d as the paper, p_s or the owner's mean in the anchored update), then the voxels' float64 moments
     accumulated (:func:`accumulate_moments`). ``slot``, ``vid``: int32 [S, P] out, the table slot and the voxel id of
@@ -185,15 +362,38 @@ def build_voxels(index_points, corr: Correspondences, grid: VoxelGrid, table, sl
         k_hash.insert_voxel_keys,
         dim=(S, P),
         inputs=[index_points, corr.valid, corr.num, grid.origin, grid.size, base],
-        outputs=[table, slot, v["center"], v["moments"], use_ray, counters],
+        outputs=[table, slot, v.center, v.moments, use_ray, counters],
         device=device,
-    )  # fmt: skip
-    accumulate_moments(corr, slot, table.vid, voxels, cam_c=cam_c, use_ray=use_ray, ray_eps=ray_eps, vid=vid, counters=counters, base=base,
-                       device=device)  # fmt: skip
+    )
+    accumulate_moments(
+        corr,
+        slot,
+        table.vid,
+        voxels,
+        cam_c=cam_c,
+        use_ray=use_ray,
+        ray_eps=ray_eps,
+        vid=vid,
+        counters=counters,
+        base=base,
+        device=device,
+    )
 
 
-def accumulate_moments(corr: Correspondences, slot, table_vid, voxels: dict, *, cam_c, use_ray: int, ray_eps: float, vid, counters,
-                       base: int, device) -> None:
+def accumulate_moments(
+    corr: Correspondences,
+    slot,
+    table_vid,
+    voxels,
+    *,
+    cam_c,
+    use_ray: int,
+    ray_eps: float,
+    vid,
+    counters,
+    base: int,
+    device,
+) -> None:
     """The moments half of :func:`build_voxels` (also the one-voxel fit of :func:`codgs_warp.motion.kabsch`): per
     correspondence with a table slot, its voxel's count, camera mask, sums of a = p_s - centre, b = p_d - centre, a b^T,
     |a|^2, |b|^2 (float64, metres), its ray normal equations (``use_ray``) and static vote; ``vid`` [S, P] out."""
@@ -204,14 +404,39 @@ def accumulate_moments(corr: Correspondences, slot, table_vid, voxels: dict, *, 
     wp.launch(
         k_hash.accumulate_voxel_moments,
         dim=(S, P),
-        inputs=[corr.ps, corr.pd, corr.cam, corr.num, slot, table_vid, v["center"], base, cam_c, use_ray, float(ray_eps), corr.static],
-        outputs=[vid, v["moments"], counters],
+        inputs=[
+            corr.ps,
+            corr.pd,
+            corr.cam,
+            corr.num,
+            slot,
+            table_vid,
+            v.center,
+            base,
+            cam_c,
+            use_ray,
+            float(ray_eps),
+            corr.static,
+        ],
+        outputs=[vid, v.moments, counters],
         device=device,
-    )  # fmt: skip
+    )
 
 
-def solve_voxels(voxels: dict, counters, base: int, floor, frame_params, *, consensus: int, significance: float | None,
-                 use_f32: bool, use_ray: bool, static_vote: float, device) -> None:
+def solve_voxels(
+    voxels,
+    counters,
+    base: int,
+    floor,
+    frame_params,
+    *,
+    consensus: int,
+    significance: float | None,
+    use_f32: bool,
+    use_ray: bool,
+    static_vote: float,
+    device,
+) -> None:
     """The per-voxel solve of :func:`fit_voxels` (kernels/kabsch.py ``solve_voxel_kabsch``): R, t (Eq. 7, or the
     ray-projected fit), rho, camera count and validity (Eq. 8-9: ``floor`` [S] float64 correspondences, ``consensus``
     cameras), the significance test at false-alarm rate ``significance`` (None: off, the paper) scaled by
@@ -223,71 +448,289 @@ def solve_voxels(voxels: dict, counters, base: int, floor, frame_params, *, cons
     p = significance if significance is not None else 1e-3  # the thresholds are unread without the test
     wp.launch(
         k_kabsch.solve_voxel_kabsch,
-        dim=v["count"].shape,
-        inputs=[counters, base, v["moments"], floor, int(consensus), 1 if significance is not None else 0, float(chi2_quantile(p, 3)),
-                float(chi2_quantile(p, 6)), frame_params, 1 if use_f32 else 0, 1 if use_ray else 0, float(static_vote)],
-        outputs=[v["R"], v["t"], v["rho"], v["valid"], v["ncams"], v["inliers"]],
+        dim=v.count.shape,
+        inputs=[
+            counters,
+            base,
+            v.moments,
+            floor,
+            int(consensus),
+            1 if significance is not None else 0,
+            float(chi2_quantile(p, 3)),
+            float(chi2_quantile(p, 6)),
+            frame_params,
+            1 if use_f32 else 0,
+            1 if use_ray else 0,
+            float(static_vote),
+        ],
+        outputs=[v.R, v.t, v.rho, v.valid, v.ncams, v.inliers],
         device=device,
-    )  # fmt: skip
+    )
 
 
-def fit_voxels(cfg, corr: Correspondences, vid, voxels: dict, *, floor, frame_params, cam_c, tau_in: float, counters, base: int,
-               device) -> None:
+def fit_voxels(
+    cfg,
+    corr: Correspondences,
+    vid,
+    voxels,
+    *,
+    floor,
+    frame_params,
+    cam_c,
+    tau_in: float,
+    counters,
+    base: int,
+    device,
+) -> None:
     """Stage ``kabsch``: the fit of every occupied voxel (:func:`solve_voxels`), ``cfg.refine_passes`` reweighted
-    ray-fit passes over the correspondences (Huber ``cfg.robust_k``), then the inlier count of the eta test (Eq. 10,
-    residual below ``tau_in`` metres). ``cfg``: the :class:`~codgs_warp.config.UpdateConfig`; ``vid`` [S, P] the
-    correspondences' voxel ids from :func:`build_voxels`."""
+    ray-fit passes over the correspondences (:func:`refine_voxels`, Huber ``cfg.robust_k``), then the inlier count of
+    the eta test (:func:`count_inliers`, Eq. 10, residual below ``tau_in`` metres). ``cfg``: the
+    :class:`~codgs_warp.config.UpdateConfig`; ``vid`` [S, P] the correspondences' voxel ids from
+    :func:`build_voxels`."""
+    use_ray = 1 if cfg.fit == "ray" else 0
+    solve_voxels(
+        voxels,
+        counters,
+        base,
+        floor,
+        frame_params,
+        consensus=cfg.consensus,
+        significance=cfg.significance,
+        use_f32=cfg.svd == "float32",
+        use_ray=use_ray,
+        static_vote=cfg.static_vote or 0.0,
+        device=device,
+    )
+    for _ in range(cfg.refine_passes):
+        refine_voxels(
+            corr,
+            vid,
+            voxels,
+            cam_c=cam_c,
+            ray_eps=cfg.ray_epsilon,
+            robust_k=cfg.robust_k,
+            counters=counters,
+            base=base,
+            device=device,
+        )
+    count_inliers(
+        corr, vid, voxels, cam_c=cam_c, tau_in=tau_in, use_ray=use_ray, ray_eps=cfg.ray_epsilon, device=device
+    )
+
+
+def refine_voxels(
+    corr: Correspondences, vid, voxels, *, cam_c, ray_eps: float, robust_k: float | None, counters, base: int, device
+) -> None:
+    """One reweighted pass of the ray fit (kernels/kabsch.py ``refine_voxel_ray``): the ray normal equations and the
+    Huber weights (``robust_k``; None: least squares) of every valid voxel accumulated again from its correspondences
+    under the current fit, then R, t, rho solved from them."""
     from .kernels import kabsch as k_kabsch
     from .kernels import voxel_hash as k_hash
 
     v = voxels
-    S, P = vid.shape
-    SV = v["count"].shape
-    use_ray = 1 if cfg.fit == "ray" else 0
-    solve_voxels(v, counters, base, floor, frame_params, consensus=cfg.consensus, significance=cfg.significance, use_f32=cfg.svd == "float32",
-                 use_ray=use_ray, static_vote=cfg.static_vote or 0.0, device=device)  # fmt: skip
-    for _ in range(cfg.refine_passes):
-        wp.launch(k_hash.zero_voxel_refinement, dim=SV, inputs=[counters, base], outputs=[v["ray"], v["weight"]], device=device)
-        wp.launch(
-            k_hash.accumulate_voxel_refinement,
-            dim=(S, P),
-            inputs=[corr.ps, corr.pd, corr.cam, corr.num, vid, v["center"], v["valid"], v["R"], v["t"], v["rho"], cam_c, float(cfg.ray_epsilon),
-                    float(cfg.robust_k or 0.0)],
-            outputs=[v["ray"], v["weight"]],
-            device=device,
-        )  # fmt: skip
-        wp.launch(k_kabsch.refine_voxel_ray, dim=SV, inputs=[counters, base, v["count"], v["valid"], v["ray"], v["weight"]],
-                  outputs=[v["R"], v["t"], v["rho"]], device=device)  # fmt: skip
+    SV = v.count.shape
+    wp.launch(k_hash.zero_voxel_refinement, dim=SV, inputs=[counters, base], outputs=[v.ray, v.weight], device=device)
     wp.launch(
-        k_kabsch.count_voxel_inliers,
-        dim=(S, P),
-        inputs=[corr.ps, corr.pd, corr.num, vid, v["center"], v["R"], v["t"], float(tau_in), corr.cam, cam_c, use_ray, float(cfg.ray_epsilon)],
-        outputs=[v["inliers"]],
+        k_hash.accumulate_voxel_refinement,
+        dim=vid.shape,
+        inputs=[
+            corr.ps,
+            corr.pd,
+            corr.cam,
+            corr.num,
+            vid,
+            v.center,
+            v.valid,
+            v.R,
+            v.t,
+            v.rho,
+            cam_c,
+            float(ray_eps),
+            float(robust_k or 0.0),
+        ],
+        outputs=[v.ray, v.weight],
         device=device,
-    )  # fmt: skip
+    )
+    wp.launch(
+        k_kabsch.refine_voxel_ray,
+        dim=SV,
+        inputs=[counters, base, v.count, v.valid, v.ray, v.weight],
+        outputs=[v.R, v.t, v.rho],
+        device=device,
+    )
 
 
-def select_and_apply(gaussians, grid: VoxelGrid, table, voxels: dict, *, rule: str, hold, scores, key_pose, selected, moved,
-                     counters, base: int, device) -> None:
-    """Stage ``update``: per Gaussian, its voxel at every scale looked up, one valid scale picked by ``rule`` ("ff",
-    "fr", "ir" or "own"; Eq. 11) and g' = R g + t, q' = q(R) q applied in place (Eq. 12; kernels/update.py).
-
-    ``hold``: (int32 [N] per-Gaussian vote state, use it 0/1); ``scores``: (float64 [N, S] own-observation residual,
-    int32 [N, S] count) of rule "own"; ``key_pose``: (vec3 [N] keyframe means, vec4 [N] quats) for the "home" state;
-    each a [1] dummy where unused. ``selected`` int32 [N] out: the scale taken (-1: none); ``moved`` int32 [N] out:
-    1 where a moving voxel moved the Gaussian. Adds the moved Gaussians of scale s to ``counters[base + 5 s + 2]``.
-    """
-    from .kernels import update as k_update
+def count_inliers(
+    corr: Correspondences, vid, voxels, *, cam_c, tau_in: float, use_ray: int, ray_eps: float, device
+) -> None:
+    """The inlier count of the eta test (Eq. 10; kernels/kabsch.py ``count_voxel_inliers``): per voxel, its
+    correspondences whose residual under the fit is below ``tau_in`` metres (across the view ray with ``use_ray``)."""
+    from .kernels import kabsch as k_kabsch
 
     v = voxels
     wp.launch(
+        k_kabsch.count_voxel_inliers,
+        dim=vid.shape,
+        inputs=[
+            corr.ps,
+            corr.pd,
+            corr.num,
+            vid,
+            v.center,
+            v.R,
+            v.t,
+            float(tau_in),
+            corr.cam,
+            cam_c,
+            use_ray,
+            float(ray_eps),
+        ],
+        outputs=[v.inliers],
+        device=device,
+    )
+
+
+def select_and_apply(
+    gaussians,
+    grid,
+    table,
+    fit,
+    *,
+    rule: str,
+    hold,
+    scores,
+    key_pose,
+    selected,
+    moved,
+    counters,
+    base: int,
+    device,
+) -> None:
+    """Stage ``update``: per Gaussian, its voxel at every scale looked up, one valid scale picked by ``rule`` ("ff",
+    "fr", "ir" or "own"; Eq. 11) and g' = R g + t, q' = q(R) q applied in place (Eq. 12; kernels/update.py).
+
+    ``grid``: the ``VoxelGridArg`` (:func:`voxel_grid_arg`); ``fit``: the ``VoxelFitArg`` of the voxels
+    (:func:`voxel_fit_arg`). ``hold``: (int32 [N] per-Gaussian vote state, use it 0/1); ``scores``: (float64 [N, S]
+    own-observation residual, int32 [N, S] count) of rule "own"; ``key_pose``: (vec3 [N] keyframe means, vec4 [N]
+    quats) for the "home" state; each a [1] placeholder where unused (they travel as one ``GaussianVotesArg``, built
+    here: ``hold`` changes from frame to frame). ``selected`` int32 [N] out: the scale taken (-1: none); ``moved``
+    int32 [N] out: 1 where a moving voxel moved the Gaussian. Adds the moved Gaussians of scale s to
+    ``counters[base + 5 s + 2]``.
+    """
+    from .kernels import update as k_update
+
+    votes = k_update.GaussianVotesArg()
+    votes.state, votes.use_state = hold[0], int(hold[1])
+    votes.score, votes.score_count = scores
+    votes.key_means, votes.key_quats = key_pose
+    wp.launch(
         k_update.select_and_apply_voxel_motion,
         dim=gaussians.count,
-        inputs=[gaussians.means, gaussians.quats, grid.origin, grid.size, table, v["center"], v["R"], v["t"], v["rho"], v["valid"], v["count"],
-                v["inliers"], RULES[rule], base, counters, *hold, *scores, *key_pose],
+        inputs=[gaussians.means, gaussians.quats, grid, table, fit, RULES[rule], base, counters, votes],
         outputs=[selected, moved],
         device=device,
-    )  # fmt: skip
+    )
+
+
+def vote_gaussians(
+    corr: Correspondences, gid, home, gauss, *, static_vote: float, moving_frames: int, count: int, device
+) -> None:
+    """Stage ``lift``, anchored update, last: per-Gaussian static votes (kernels/attribution.py). Each kept
+    correspondence counts for its owning Gaussian (``gid`` [P]), as still when its block showed no motion and as home
+    when its origin is its own pixel (``home`` [P]); Gaussians whose observations are mostly still are held this frame,
+    those observed moving for ``moving_frames`` frames take no static voxel. Writes ``gauss.obs``, ``still``, ``home``
+    (zeroed here), ``moving_run`` and ``hold`` ([N], N = ``count``)."""
+    from .kernels import attribution as k_attr
+
+    gauss.obs.zero_()
+    gauss.still.zero_()
+    gauss.home.zero_()
+    wp.launch(
+        k_attr.count_gaussian_votes,
+        dim=corr.ps.shape[0],
+        inputs=[gid, corr.valid, corr.static, home, corr.num],
+        outputs=[gauss.obs, gauss.still, gauss.home],
+        device=device,
+    )
+    wp.launch(
+        k_attr.classify_gaussians,
+        dim=count,
+        inputs=[gauss.obs, gauss.still, gauss.home, float(static_vote), int(moving_frames)],
+        outputs=[gauss.moving_run, gauss.hold],
+        device=device,
+    )
+
+
+def score_gaussians(corr: Correspondences, gid, vid, voxels, gauss, *, cam_c, ray_eps: float, device) -> tuple:
+    """Stage ``update``, first (rule "own"): each scale scored by the residual of the Gaussian's own observations
+    under that scale's fit (kernels/attribution.py). ``gid`` [P] owning Gaussians, ``vid`` [S, P] voxel ids. Writes and
+    returns (``gauss.score`` float64 [N, S], ``gauss.score_count`` int32 [N, S]), zeroed here."""
+    from .kernels import attribution as k_attr
+
+    v = voxels
+    gauss.score.zero_()
+    gauss.score_count.zero_()
+    wp.launch(
+        k_attr.score_gaussian_scales,
+        dim=vid.shape,
+        inputs=[corr.ps, corr.pd, corr.cam, gid, corr.num, vid, v.center, v.R, v.t, v.valid, cam_c, float(ray_eps)],
+        outputs=[gauss.score, gauss.score_count],
+        device=device,
+    )
+    return gauss.score, gauss.score_count
+
+
+def correct_gaussians(
+    corr: Correspondences,
+    gid,
+    pk,
+    key,
+    gaussians,
+    gauss,
+    *,
+    cam_c,
+    ray_eps: float,
+    prior: float,
+    tau_mot: float,
+    device,
+) -> None:
+    """Stage ``update``, last (anchored, ``gaussian_prior``): each moved Gaussian follows what its own anchored
+    observations still show (``pk`` [P] keyframe surface points, ``gid`` [P] owners, ``key`` the keyframe pose), shrunk
+    to its voxel's motion by ``prior`` observations' worth and clipped to ``tau_mot`` metres (kernels/attribution.py).
+    Moves ``gaussians.means`` in place; ``gauss.corr_A``, ``corr_b``, ``corr_n`` zeroed and written here."""
+    from .kernels import attribution as k_attr
+
+    gauss.corr_A.zero_()
+    gauss.corr_b.zero_()
+    gauss.corr_n.zero_()
+    wp.launch(
+        k_attr.accumulate_gaussian_residuals,
+        dim=corr.ps.shape[0],
+        inputs=[
+            pk,
+            corr.pd,
+            corr.cam,
+            gid,
+            corr.valid,
+            corr.num,
+            key.means,
+            key.quats,
+            gaussians.means,
+            gaussians.quats,
+            gauss.moved,
+            cam_c,
+            float(ray_eps),
+        ],
+        outputs=[gauss.corr_A, gauss.corr_b],
+        device=device,
+    )
+    wp.launch(
+        k_attr.apply_gaussian_corrections,
+        dim=gaussians.count,
+        inputs=[gauss.corr_A, gauss.corr_b, gauss.moved, float(prior), float(tau_mot)],
+        outputs=[gaussians.means, gauss.corr_n],
+        device=device,
+    )
 
 
 def prepare_photometric(refiner, gaussians, frame, *, exposure: bool, min_samples: int, device) -> None:
@@ -307,15 +750,32 @@ def prepare_photometric(refiner, gaussians, frame, *, exposure: bool, min_sample
     if exposure:
         r._exposure_sums.zero_()
         wp.launch(k.accumulate_exposure, dim=P, inputs=[r.samples, pose, r.rig, frame, r._exposure_sums], device=d)
-        wp.launch(k.solve_exposure, dim=r._exposure.shape[0], inputs=[r._exposure_sums, max(int(min_samples), 64)], outputs=[r._exposure], device=d)
+        wp.launch(
+            k.solve_exposure,
+            dim=r._exposure.shape[0],
+            inputs=[r._exposure_sums, max(int(min_samples), 64)],
+            outputs=[r._exposure],
+            device=d,
+        )
     r._hist.zero_()
     r._hist_all.zero_()
     wp.launch(k.histogram_residuals, dim=P, inputs=[r.samples, pose, r.rig, frame, r._hist, r._hist_all], device=d)
     wp.launch(k.noise_from_histogram, dim=1, inputs=[r._hist, r._hist_all, 256], outputs=[r._sigma], device=d)
 
 
-def refine_photometric(refiner, level, gaussians, frame, *, iterations: int, huber_k: float, prior: float, ray_prior: float, min_samples: int,
-                       device) -> None:
+def refine_photometric(
+    refiner,
+    level,
+    gaussians,
+    frame,
+    *,
+    iterations: int,
+    huber_k: float,
+    prior: float,
+    ray_prior: float,
+    min_samples: int,
+    device,
+) -> None:
     """Stage ``photo``, per level (a :class:`~codgs_warp.photo.PhotoLevel`, coarse to fine): the voxel centres, every
     correction reset to the identity (the pose the codec fit, or the level above, left), then ``iterations`` x (normal
     equations, damped solve). The Gaussians are not moved here: :func:`guard_photometric` chooses and moves."""
@@ -330,16 +790,39 @@ def refine_photometric(refiner, level, gaussians, frame, *, iterations: int, hub
     level.centre_sum.zero_()
     vox.count.zero_()
     if N:
-        wp.launch(k.accumulate_voxel_centers, dim=N, inputs=[level.gauss_vid, gaussians.means, vox, level.centre_sum, r._anchor], device=d)
+        wp.launch(
+            k.accumulate_voxel_centers,
+            dim=N,
+            inputs=[level.gauss_vid, gaussians.means, vox, level.centre_sum, r._anchor],
+            device=d,
+        )
     wp.launch(k.reset_photo_voxels, dim=V, inputs=[level.centre_sum, r._anchor, vox], device=d)
     max_shift = 0.5 * float(level.scale_m)  # a step moves a voxel by at most half its size
     for it in range(int(iterations)):
         vox.moments.zero_()
-        wp.launch(k.accumulate_photo_normals, dim=r.num_samples, inputs=[level.samples, pose, r.rig, frame, vox, r._sigma, wp.float64(huber_k)],
-                  device=d)  # fmt: skip
-        wp.launch(k.solve_photo_step, dim=V, inputs=[vox, r._sigma, int(min_samples), wp.float64(prior), wp.float64(ray_prior), wp.float64(k.LM_DAMPING),
-                                                     wp.float64(k.QUIET_FACTOR), 1 if it == 0 else 0, wp.float64(max_shift),
-                                                     wp.float64(k.MAX_STEP_ANGLE)], device=d)  # fmt: skip
+        wp.launch(
+            k.accumulate_photo_normals,
+            dim=r.num_samples,
+            inputs=[level.samples, pose, r.rig, frame, vox, r._sigma, wp.float64(huber_k)],
+            device=d,
+        )
+        wp.launch(
+            k.solve_photo_step,
+            dim=V,
+            inputs=[
+                vox,
+                r._sigma,
+                int(min_samples),
+                wp.float64(prior),
+                wp.float64(ray_prior),
+                wp.float64(k.LM_DAMPING),
+                wp.float64(k.QUIET_FACTOR),
+                1 if it == 0 else 0,
+                wp.float64(max_shift),
+                wp.float64(k.MAX_STEP_ANGLE),
+            ],
+            device=d,
+        )
 
 
 def tentative_photometric(refiner, level, gaussians, out_means, out_quats, *, device) -> None:
@@ -351,12 +834,30 @@ def tentative_photometric(refiner, level, gaussians, out_means, out_quats, *, de
     wp.copy(out_means, gaussians.means)
     wp.copy(out_quats, gaussians.quats)
     if gaussians.count:
-        wp.launch(k.apply_photo_motion, dim=gaussians.count, inputs=[level.gauss_vid, level.voxels, r._key_means, r._key_quats, 1, r._gauss_costs, 0, r._no_state, 0],
-                  outputs=[out_means, out_quats], device=device)  # fmt: skip
+        wp.launch(
+            k.apply_photo_motion,
+            dim=gaussians.count,
+            inputs=[level.gauss_vid, level.voxels, r._key_means, r._key_quats, 1, r._gauss_costs, 0, r._no_state, 0],
+            outputs=[out_means, out_quats],
+            device=device,
+        )
 
 
-def guard_photometric(refiner, level, gaussians, frame, *, huber_k: float, margin: float, f_ratio: float, samples_per_obs: float, min_samples: int,
-                      attribute: bool, gauss_state=None, device) -> None:
+def guard_photometric(
+    refiner,
+    level,
+    gaussians,
+    frame,
+    *,
+    huber_k: float,
+    margin: float,
+    f_ratio: float,
+    samples_per_obs: float,
+    min_samples: int,
+    attribute: bool,
+    gauss_state=None,
+    device,
+) -> None:
     """Stage ``photo``, per level, last: the costs of the three candidate poses (keyframe, current, refined), the
     choice per voxel (kernels/photo.py, select_photo_motion) and the move of ``gaussians`` in place (``attribute``:
     each Gaussian's own samples veto its voxel's refined correction; ``gauss_state``: the codec update's per-Gaussian
@@ -374,11 +875,42 @@ def guard_photometric(refiner, level, gaussians, frame, *, huber_k: float, margi
     att = 1 if attribute else 0
     if attribute:
         r._gauss_costs.zero_()
-    wp.launch(k.accumulate_photo_costs, dim=r.num_samples, inputs=[level.samples, pose, r.rig, frame, vox, r._sigma, wp.float64(huber_k), r._totals,
-                                                                   r._gauss_costs, att], device=d)  # fmt: skip
-    wp.launch(k.select_photo_motion, dim=V, inputs=[vox, r._sigma, wp.float64(margin), wp.float64(f_ratio), wp.float64(samples_per_obs), int(min_samples),
-                                                    r._choices, r._totals], device=d)  # fmt: skip
+    wp.launch(
+        k.accumulate_photo_costs,
+        dim=r.num_samples,
+        inputs=[level.samples, pose, r.rig, frame, vox, r._sigma, wp.float64(huber_k), r._totals, r._gauss_costs, att],
+        device=d,
+    )
+    wp.launch(
+        k.select_photo_motion,
+        dim=V,
+        inputs=[
+            vox,
+            r._sigma,
+            wp.float64(margin),
+            wp.float64(f_ratio),
+            wp.float64(samples_per_obs),
+            int(min_samples),
+            r._choices,
+            r._totals,
+        ],
+        device=d,
+    )
     if gaussians.count:
-        wp.launch(k.apply_photo_motion, dim=gaussians.count, inputs=[level.gauss_vid, vox, r._key_means, r._key_quats, 0, r._gauss_costs, att,
-                                                                       r._no_state if gauss_state is None else gauss_state, 0 if gauss_state is None else 1],
-                  outputs=[gaussians.means, gaussians.quats], device=d)  # fmt: skip
+        wp.launch(
+            k.apply_photo_motion,
+            dim=gaussians.count,
+            inputs=[
+                level.gauss_vid,
+                vox,
+                r._key_means,
+                r._key_quats,
+                0,
+                r._gauss_costs,
+                att,
+                r._no_state if gauss_state is None else gauss_state,
+                0 if gauss_state is None else 1,
+            ],
+            outputs=[gaussians.means, gaussians.quats],
+            device=d,
+        )

@@ -6,7 +6,8 @@ the SSIM map of 3DGS: an 11-tap Gaussian window of sigma 1.5 px applied per chan
 ("same" size: the window is cut at the image edge, and the statistics there are those of the zero-padded image),
 ``C1 = 0.01^2``, ``C2 = 0.03^2``::
 
-    S = (2 mx my + C1)(2 sxy + C2) / ((mx^2 + my^2 + C1)(sxx + syy + C2)),  mx = G*x, sxx = G*(x^2) - mx^2, sxy = G*(xy) - mx my
+    S = (2 mx my + C1)(2 sxy + C2) / ((mx^2 + my^2 + C1)(sxx + syy + C2)),  mx = G*x, sxx = G*(x^2) - mx^2, sxy =
+    G*(xy) - mx my
 
 (``codgs_warp.metrics.ssim``, the evaluation metric, uses the valid part of the window instead). The gradient:
 with ``g = -lambda / (3 C H W)`` per element, ``dL/dx = G*(g dS/dmx') + 2 x G*(g dS/dExx) + y G*(g dS/dExy)``, where
@@ -16,9 +17,8 @@ symmetric, so its transpose is itself. The NumPy twin is ``tests/reference_fit.p
 Built per scalar type by :func:`make_loss_kernels` (float32 to fit, float64 for the finite-difference test).
 """
 
-from types import SimpleNamespace
-
 import math
+from types import SimpleNamespace
 
 import warp as wp
 
@@ -41,7 +41,8 @@ _CACHE: dict = {}
 
 
 def make_loss_kernels(scalar) -> SimpleNamespace:
-    """Kernels ``blur_axis``, ``ssim_terms``, ``loss_gradient`` for ``scalar`` (wp.float32 or wp.float64), built once."""
+    """Kernels ``blur_axis``, ``ssim_terms``, ``loss_gradient`` for ``scalar`` (wp.float32 or wp.float64), built
+    once."""
     key = wp.types.type_repr(scalar)
     if key not in _CACHE:
         _CACHE[key] = _build(scalar)
@@ -149,9 +150,16 @@ def _build(S):
         b = y[i]
         d = a - b
         s = vec3(wp.sign(d[0]), wp.sign(d[1]), wp.sign(d[2]))
-        grad[i] = g_l1 * s + blurred_terms[0, i] + S(2.0) * wp.cw_mul(a, blurred_terms[1, i]) + wp.cw_mul(b, blurred_terms[2, i])
+        grad[i] = (
+            g_l1 * s
+            + blurred_terms[0, i]
+            + S(2.0) * wp.cw_mul(a, blurred_terms[1, i])
+            + wp.cw_mul(b, blurred_terms[2, i])
+        )
 
-    return SimpleNamespace(scalar=S, vec3=vec3, blur_axis=blur_axis, moments=moments, ssim_terms=ssim_terms, loss_gradient=loss_gradient)
+    return SimpleNamespace(
+        scalar=S, vec3=vec3, blur_axis=blur_axis, moments=moments, ssim_terms=ssim_terms, loss_gradient=loss_gradient
+    )
 
 
 F32 = make_loss_kernels(wp.float32)

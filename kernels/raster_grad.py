@@ -34,7 +34,22 @@ from types import SimpleNamespace
 import warp as wp
 
 from .raster import ALPHA_MAX, ALPHA_MIN, FOV_CLAMP, LOWPASS, SIGMA_MAX, T_MIN, TILE_SIZE
-from .sh import SH_C0, SH_C1, SH_C2_0, SH_C2_1, SH_C2_2, SH_C2_3, SH_C2_4, SH_C3_0, SH_C3_1, SH_C3_2, SH_C3_3, SH_C3_4, SH_C3_5, SH_C3_6
+from .sh import (
+    SH_C0,
+    SH_C1,
+    SH_C2_0,
+    SH_C2_1,
+    SH_C2_2,
+    SH_C2_3,
+    SH_C2_4,
+    SH_C3_0,
+    SH_C3_1,
+    SH_C3_2,
+    SH_C3_3,
+    SH_C3_4,
+    SH_C3_5,
+    SH_C3_6,
+)
 
 _CACHE: dict = {}
 
@@ -77,9 +92,15 @@ def _build(S):  # noqa: C901 (one factory: every kernel of one precision)
         one = S(1.0)
         two = S(2.0)
         return mat33(
-            one - two * (y * y + z * z), two * (x * y - w * z), two * (x * z + w * y),
-            two * (x * y + w * z), one - two * (x * x + z * z), two * (y * z - w * x),
-            two * (x * z - w * y), two * (y * z + w * x), one - two * (x * x + y * y),
+            one - two * (y * y + z * z),
+            two * (x * y - w * z),
+            two * (x * z + w * y),
+            two * (x * y + w * z),
+            one - two * (x * x + z * z),
+            two * (y * z - w * x),
+            two * (x * z - w * y),
+            two * (y * z + w * x),
+            one - two * (x * x + y * y),
         )
 
     @wp.func
@@ -383,8 +404,14 @@ def _build(S):  # noqa: C901 (one factory: every kernel of one precision)
                 if clamped == 0:
                     wp.atomic_add(g_opacity, s, dalpha * G)
                     dsigma = -dalpha * alpha
-                    wp.atomic_add(g_xy, s, vec2(dsigma * (conic[0] * dx + conic[1] * dy), dsigma * (conic[2] * dy + conic[1] * dx)))
-                    wp.atomic_add(g_conic, s, vec3(S(0.5) * dsigma * dx * dx, dsigma * dx * dy, S(0.5) * dsigma * dy * dy))
+                    wp.atomic_add(
+                        g_xy,
+                        s,
+                        vec2(dsigma * (conic[0] * dx + conic[1] * dy), dsigma * (conic[2] * dy + conic[1] * dx)),
+                    )
+                    wp.atomic_add(
+                        g_conic, s, vec3(S(0.5) * dsigma * dx * dx, dsigma * dx * dy, S(0.5) * dsigma * dy * dy)
+                    )
 
     # Longer than 60 lines: the chain rule through one splat's projection, step by step as in project_values.
     @wp.kernel(enable_backward=False)
@@ -519,13 +546,18 @@ def _build(S):  # noqa: C901 (one factory: every kernel of one precision)
             zq = q[3] / qn
             two = S(2.0)
             four = S(4.0)
-            gwq = two * (-zq * dRq[0, 1] + y * dRq[0, 2] + zq * dRq[1, 0] - x * dRq[1, 2] - y * dRq[2, 0] + x * dRq[2, 1])
-            gxq = (two * (y * dRq[0, 1] + zq * dRq[0, 2] + y * dRq[1, 0] - w * dRq[1, 2] + zq * dRq[2, 0] + w * dRq[2, 1])
-                   - four * x * (dRq[1, 1] + dRq[2, 2]))
-            gyq = (two * (x * dRq[0, 1] + w * dRq[0, 2] + x * dRq[1, 0] + zq * dRq[1, 2] - w * dRq[2, 0] + zq * dRq[2, 1])
-                   - four * y * (dRq[0, 0] + dRq[2, 2]))
-            gzq = (two * (-w * dRq[0, 1] + x * dRq[0, 2] + w * dRq[1, 0] + y * dRq[1, 2] + x * dRq[2, 0] + y * dRq[2, 1])
-                   - four * zq * (dRq[0, 0] + dRq[1, 1]))
+            gwq = two * (
+                -zq * dRq[0, 1] + y * dRq[0, 2] + zq * dRq[1, 0] - x * dRq[1, 2] - y * dRq[2, 0] + x * dRq[2, 1]
+            )
+            gxq = two * (
+                y * dRq[0, 1] + zq * dRq[0, 2] + y * dRq[1, 0] - w * dRq[1, 2] + zq * dRq[2, 0] + w * dRq[2, 1]
+            ) - four * x * (dRq[1, 1] + dRq[2, 2])
+            gyq = two * (
+                x * dRq[0, 1] + w * dRq[0, 2] + x * dRq[1, 0] + zq * dRq[1, 2] - w * dRq[2, 0] + zq * dRq[2, 1]
+            ) - four * y * (dRq[0, 0] + dRq[2, 2])
+            gzq = two * (
+                -w * dRq[0, 1] + x * dRq[0, 2] + w * dRq[1, 0] + y * dRq[1, 2] + x * dRq[2, 0] + y * dRq[2, 1]
+            ) - four * zq * (dRq[0, 0] + dRq[1, 1])
             gqh = vec4(gwq, gxq, gyq, gzq)
             qh = vec4(w, x, y, zq)
             wp.atomic_add(grad_quats, n, (gqh - qh * wp.dot(qh, gqh)) / qn)
@@ -546,14 +578,27 @@ def _build(S):  # noqa: C901 (one factory: every kernel of one precision)
         if tiles_touched[i] > wp.int64(0):
             n = i // num_cameras
             gv = g_xy[i]
-            wp.atomic_add(grad_sum, n, wp.sqrt((scale_x * gv[0]) * (scale_x * gv[0]) + (scale_y * gv[1]) * (scale_y * gv[1])))
+            wp.atomic_add(
+                grad_sum, n, wp.sqrt((scale_x * gv[0]) * (scale_x * gv[0]) + (scale_y * gv[1]) * (scale_y * gv[1]))
+            )
             wp.atomic_add(visible_count, n, 1)
 
     return SimpleNamespace(
-        scalar=S, vec2=vec2, vec3=vec3, vec4=vec4, mat33=mat33, mat44=mat44,
-        quat_rotation=quat_rotation, sh_basis=sh_basis, sh_basis_grad=sh_basis_grad, splat_alpha=splat_alpha,
-        project_values=project_values, composite_forward=composite_forward, composite_backward=composite_backward,
-        project_backward=project_backward, accumulate_screen_grads=accumulate_screen_grads,
+        scalar=S,
+        vec2=vec2,
+        vec3=vec3,
+        vec4=vec4,
+        mat33=mat33,
+        mat44=mat44,
+        quat_rotation=quat_rotation,
+        sh_basis=sh_basis,
+        sh_basis_grad=sh_basis_grad,
+        splat_alpha=splat_alpha,
+        project_values=project_values,
+        composite_forward=composite_forward,
+        composite_backward=composite_backward,
+        project_backward=project_backward,
+        accumulate_screen_grads=accumulate_screen_grads,
     )
 
 

@@ -1,4 +1,5 @@
-"""NumPy twins of ``kernels/fit_loss.py`` (the L1 + D-SSIM loss and its gradient) and ``kernels/adam.py``, in float64."""
+"""NumPy twins of ``kernels/fit_loss.py`` (the L1 + D-SSIM loss and its gradient) and ``kernels/adam.py``, in
+float64."""
 
 from __future__ import annotations
 
@@ -21,12 +22,12 @@ def blur_reference(img: np.ndarray) -> np.ndarray:
     for k, wk in enumerate(w):
         o = k - r
         lo, hi = max(0, -o), min(W, W - o)
-        tmp[:, :, lo:hi] += wk * img[:, :, lo + o:hi + o]
+        tmp[:, :, lo:hi] += wk * img[:, :, lo + o : hi + o]
     out = np.zeros_like(tmp)
     for k, wk in enumerate(w):
         o = k - r
         lo, hi = max(0, -o), min(H, H - o)
-        out[:, lo:hi] += wk * tmp[:, lo + o:hi + o]
+        out[:, lo:hi] += wk * tmp[:, lo + o : hi + o]
     return out
 
 
@@ -58,7 +59,11 @@ def loss_gradient_reference(x: np.ndarray, y: np.ndarray, lam=0.2) -> np.ndarray
     d_mx = 2 * my * a2 / (b1 * b2) - S * 2 * mx / b1
     d_sxx = -S / b2
     d_sxy = 2 * a1 / (b1 * b2)
-    grad = blur_reference(g * (d_mx - 2 * mx * d_sxx - my * d_sxy)) + 2 * x * blur_reference(g * d_sxx) + y * blur_reference(g * d_sxy)
+    grad = (
+        blur_reference(g * (d_mx - 2 * mx * d_sxx - my * d_sxy))
+        + 2 * x * blur_reference(g * d_sxx)
+        + y * blur_reference(g * d_sxy)
+    )
     return grad + (1 - lam) / n * np.where(x - y < 0, -1.0, 1.0)
 
 

@@ -11,7 +11,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-
 from reference_raster import SH_C0, SH_C1, SH_C2, SH_C3, TILE, project_reference, quat_to_rotation_reference
 
 
@@ -19,12 +18,26 @@ def sh_basis_reference(d) -> np.ndarray:
     """[16] real SH basis values at the unit direction ``d`` (signs of kernels/sh.py)."""
     x, y, z = (float(v) for v in d)
     xx, yy, zz = x * x, y * y, z * z
-    return np.array([
-        SH_C0, -SH_C1 * y, SH_C1 * z, -SH_C1 * x,
-        SH_C2[0] * x * y, SH_C2[1] * y * z, SH_C2[2] * (2 * zz - xx - yy), SH_C2[3] * x * z, SH_C2[4] * (xx - yy),
-        SH_C3[0] * y * (3 * xx - yy), SH_C3[1] * x * y * z, SH_C3[2] * y * (4 * zz - xx - yy), SH_C3[3] * z * (2 * zz - 3 * xx - 3 * yy),
-        SH_C3[4] * x * (4 * zz - xx - yy), SH_C3[5] * z * (xx - yy), SH_C3[6] * x * (xx - 3 * yy),
-    ])
+    return np.array(
+        [
+            SH_C0,
+            -SH_C1 * y,
+            SH_C1 * z,
+            -SH_C1 * x,
+            SH_C2[0] * x * y,
+            SH_C2[1] * y * z,
+            SH_C2[2] * (2 * zz - xx - yy),
+            SH_C2[3] * x * z,
+            SH_C2[4] * (xx - yy),
+            SH_C3[0] * y * (3 * xx - yy),
+            SH_C3[1] * x * y * z,
+            SH_C3[2] * y * (4 * zz - xx - yy),
+            SH_C3[3] * z * (2 * zz - 3 * xx - 3 * yy),
+            SH_C3[4] * x * (4 * zz - xx - yy),
+            SH_C3[5] * z * (xx - yy),
+            SH_C3[6] * x * (xx - 3 * yy),
+        ]
+    )
 
 
 def sh_basis_jacobian_reference(d) -> np.ndarray:
@@ -59,7 +72,13 @@ def composite_backward_reference(splats, width, height, grad_rgb, grad_alpha, gr
     """One camera: per-splat gradients dL/d(u, v), d(A, B, C), d opacity, d depth, d colour (dicts of [N] arrays)
     from the per-pixel ``grad_rgb`` [H,W,3], ``grad_alpha`` [H,W], ``grad_depth`` [H,W]."""
     N = len(splats)
-    out = {"xy": np.zeros((N, 2)), "conic": np.zeros((N, 3)), "opacity": np.zeros(N), "depth": np.zeros(N), "color": np.zeros((N, 3))}
+    out = {
+        "xy": np.zeros((N, 2)),
+        "conic": np.zeros((N, 3)),
+        "opacity": np.zeros(N),
+        "depth": np.zeros(N),
+        "color": np.zeros((N, 3)),
+    }
     order = sorted((k for k, s in enumerate(splats) if s is not None), key=lambda k: (splats[k]["z"], k))
     bg = np.asarray(background, np.float64)
     for i in range(height):
@@ -108,13 +127,20 @@ def composite_backward_reference(splats, width, height, grad_rgb, grad_alpha, gr
     return out
 
 
-def project_backward_reference(means, quats, log_scales, opacity_logits, sh, K, viewmat, width, height, near, splat_grads):
+def project_backward_reference(
+    means, quats, log_scales, opacity_logits, sh, K, viewmat, width, height, near, splat_grads
+):
     """One camera: per-Gaussian gradients (means [N,3], quats [N,4], log_scales [N,3], opacity_logits [N], sh [N,K,3])
     from the per-splat ones of :func:`composite_backward_reference`."""
     N = len(means)
     Kc = sh.shape[1]
-    out = {"means": np.zeros((N, 3)), "quats": np.zeros((N, 4)), "log_scales": np.zeros((N, 3)), "opacity_logits": np.zeros(N),
-           "sh": np.zeros((N, Kc, 3))}
+    out = {
+        "means": np.zeros((N, 3)),
+        "quats": np.zeros((N, 4)),
+        "log_scales": np.zeros((N, 3)),
+        "opacity_logits": np.zeros(N),
+        "sh": np.zeros((N, Kc, 3)),
+    }
     R = np.asarray(viewmat, np.float64)[:3, :3]
     t = np.asarray(viewmat, np.float64)[:3, 3]
     K = np.asarray(K, np.float64)
@@ -179,7 +205,8 @@ def project_backward_reference(means, quats, log_scales, opacity_logits, sh, K, 
         dM = (dW + dW.T) @ M
         out["log_scales"][n] += np.sum(dM * Rq, axis=0) * s
         dRq = dM @ np.diag(s)
-        # rotation of the normalised quaternion, differentiated numerically per component (a quadratic: exact to rounding)
+        # rotation of the normalised quaternion, differentiated numerically per component (a quadratic: exact to
+        # rounding)
         qn = np.linalg.norm(q)
         qh = q / qn
         gqh = np.zeros(4)
@@ -194,21 +221,42 @@ def project_backward_reference(means, quats, log_scales, opacity_logits, sh, K, 
 def _rot_unnormalised(q) -> np.ndarray:
     """The rotation formula of a wxyz quaternion without normalising (its polynomial)."""
     w, x, y, z = q
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
-def render_backward_reference(means, quats, log_scales, opacity_logits, sh, Ks, viewmats, width, height, grad_rgb, grad_alpha, grad_depth, *,
-                              near=0.01, background=(0.0, 0.0, 0.0)):
+def render_backward_reference(
+    means,
+    quats,
+    log_scales,
+    opacity_logits,
+    sh,
+    Ks,
+    viewmats,
+    width,
+    height,
+    grad_rgb,
+    grad_alpha,
+    grad_depth,
+    *,
+    near=0.01,
+    background=(0.0, 0.0, 0.0),
+):
     """All cameras: per-Gaussian gradients (dict as :func:`project_backward_reference`, summed over cameras) of
     ``L = sum grad_rgb * rgb + sum grad_alpha * alpha + sum grad_depth * depth`` ([C,H,W(,3)] each)."""
     total = None
     for c in range(len(Ks)):
-        splats = project_reference(means, quats, log_scales, opacity_logits, sh, Ks[c], viewmats[c], width, height, near)
+        splats = project_reference(
+            means, quats, log_scales, opacity_logits, sh, Ks[c], viewmats[c], width, height, near
+        )
         sg = composite_backward_reference(splats, width, height, grad_rgb[c], grad_alpha[c], grad_depth[c], background)
-        g = project_backward_reference(means, quats, log_scales, opacity_logits, sh, Ks[c], viewmats[c], width, height, near, sg)
+        g = project_backward_reference(
+            means, quats, log_scales, opacity_logits, sh, Ks[c], viewmats[c], width, height, near, sg
+        )
         total = g if total is None else {k: total[k] + g[k] for k in total}
     return total

@@ -1,5 +1,6 @@
 """The fitter (codgs_warp.fitting): its loss and Adam kernels against their NumPy twins (tests/reference_fit.py), the
-loss gradient against finite differences, the initialisation, and one fit of a tiny synthetic scene on the CPU device."""
+loss gradient against finite differences, the initialisation, and one fit of a tiny synthetic scene on the CPU
+device."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import warp as wp
+from reference_fit import adam_reference, loss_gradient_reference, loss_reference
 
 from codgs_warp.cameras import CameraRig
 from codgs_warp.fitting import (
@@ -25,8 +27,6 @@ from codgs_warp.gaussians import Gaussians
 from codgs_warp.kernels import adam as kadam
 from codgs_warp.metrics import psnr
 from codgs_warp.rendering import render
-
-from reference_fit import adam_reference, loss_gradient_reference, loss_reference
 
 W, H = 48, 32
 
@@ -47,14 +47,17 @@ def _ring(n, w=W, h=H, f=45.0, r=3.0):
     elev = 0.3 * np.sin(np.arange(n) * 2.1)
     eyes = [r * np.array([np.sin(a) * np.cos(e), np.sin(e), -np.cos(a) * np.cos(e)]) for a, e in zip(angles, elev)]
     K = np.array([[f, 0.0, w / 2], [0.0, f, h / 2], [0.0, 0.0, 1.0]])
-    return CameraRig.from_arrays(Ks=np.stack([K] * n), viewmats=np.stack([_look_at(e, (0, 0, 0)) for e in eyes]), width=w, height=h)
+    return CameraRig.from_arrays(
+        Ks=np.stack([K] * n), viewmats=np.stack([_look_at(e, (0, 0, 0)) for e in eyes]), width=w, height=h
+    )
 
 
 # ---------------------------------------------------------------------------------------------- loss and Adam
 def test_loss_matches_twin_and_finite_differences(rng, device):
     """Fresh random render and target ([2,32,48,3]): value and gradient against the twin (float64, 1e-10 relative), the
     float32 kernels against the twin (1e-5 value, 1e-4 relative gradient), on every device; and the float64 gradient
-    against central differences of the float64 loss (CPU device) at 40 random pixels (1e-6 relative to the largest component: the L1 kink at x = y is
+    against central differences of the float64 loss (CPU device) at 40 random pixels (1e-6 relative to the largest
+    component: the L1 kink at x = y is
     never within the step of a random float)."""
     x = rng.uniform(0, 1, (2, H, W, 3))
     y = rng.uniform(0, 1, (2, H, W, 3))
@@ -93,7 +96,8 @@ def test_identical_images_have_zero_loss():
 
 
 def test_adam_matches_twin(rng):
-    """Three steps on fresh random parameters with two rates (row 12, head 3: the SH layout of degree 1): 1e-6 relative."""
+    """Three steps on fresh random parameters with two rates (row 12, head 3: the SH layout of degree 1): 1e-6
+    relative."""
     E = 120
     p, m, v = rng.normal(size=E), np.zeros(E), np.zeros(E)
     wp_p, wp_m, wp_v = (wp.array(a.astype(np.float32), dtype=wp.float32) for a in (p, m, v))
@@ -101,8 +105,25 @@ def test_adam_matches_twin(rng):
     for t in range(1, 4):
         g = rng.normal(size=E)
         p, m, v = adam_reference(p, g, m, v, t, lr)
-        wp.launch(kadam.adam_step, dim=E, inputs=[wp_p, wp.array(g.astype(np.float32), dtype=wp.float32), wp_m, wp_v, 0.01, 0.0005, 12, 3, 0.9,
-                                                  0.999, 1e-15, 1 - 0.9**t, 1 - 0.999**t])
+        wp.launch(
+            kadam.adam_step,
+            dim=E,
+            inputs=[
+                wp_p,
+                wp.array(g.astype(np.float32), dtype=wp.float32),
+                wp_m,
+                wp_v,
+                0.01,
+                0.0005,
+                12,
+                3,
+                0.9,
+                0.999,
+                1e-15,
+                1 - 0.9**t,
+                1 - 0.999**t,
+            ],
+        )
     assert np.allclose(wp_p.numpy(), p, rtol=1e-6, atol=1e-6)
     assert np.allclose(wp_m.numpy(), m, rtol=1e-5, atol=1e-7)
 
@@ -127,7 +148,9 @@ def test_init_scales_from_neighbours():
     cols = np.full((len(g), 3), 200, np.uint8)
     init = init_gaussians(g, cols, config=FitConfig(sh_degree=1), rng=np.random.default_rng(0), device="cpu")
     assert init.sh_coeffs == 4 and np.allclose(init.scales_numpy(), 1.0, rtol=1e-6)
-    assert np.allclose(init.colors_numpy(), 200 / 255, atol=1e-6) and np.allclose(init.opacities_numpy(), 0.1, atol=1e-6)
+    assert np.allclose(init.colors_numpy(), 200 / 255, atol=1e-6) and np.allclose(
+        init.opacities_numpy(), 0.1, atol=1e-6
+    )
     with pytest.raises(ValueError, match="no point"):
         init_gaussians(np.zeros((0, 3)), None, config=FitConfig(), rng=np.random.default_rng(0))
 
@@ -136,7 +159,13 @@ def test_config_checks_and_schedule():
     with pytest.raises(ValueError, match="sh_degree"):
         FitConfig(sh_degree=4)
     c = FIT_PRESETS["fast"].for_iterations(200)
-    assert c.iterations == 200 and c.densify_from == 10 and c.densify_until == 150 and c.opacity_reset_every == 100 and c.densify_every == 25
+    assert (
+        c.iterations == 200
+        and c.densify_from == 10
+        and c.densify_until == 150
+        and c.opacity_reset_every == 100
+        and c.densify_every == 25
+    )
     assert FIT_PRESETS["fast"].for_iterations(20000).densify_every == 100
     with pytest.raises(ValueError, match="unknown preset"):
         KeyframeFitter(_ring(2), np.zeros((2, H, W, 3), np.uint8), config="nope")
@@ -146,9 +175,14 @@ def test_config_checks_and_schedule():
 
 # ---------------------------------------------------------------------------------------------- one fit
 def _tiny_scene(rng, n=60):
-    return Gaussians.from_arrays(means=rng.uniform(-0.6, 0.6, (n, 3)), quats=rng.normal(size=(n, 4)),
-                                 scales=np.exp(rng.uniform(np.log(0.05), np.log(0.2), (n, 3))), opacities=rng.uniform(0.5, 1.0, n),
-                                 colors=rng.uniform(0.0, 1.0, (n, 3)), device="cpu")
+    return Gaussians.from_arrays(
+        means=rng.uniform(-0.6, 0.6, (n, 3)),
+        quats=rng.normal(size=(n, 4)),
+        scales=np.exp(rng.uniform(np.log(0.05), np.log(0.2), (n, 3))),
+        opacities=rng.uniform(0.5, 1.0, n),
+        colors=rng.uniform(0.0, 1.0, (n, 3)),
+        device="cpu",
+    )
 
 
 def test_fit_tiny_scene_cpu():

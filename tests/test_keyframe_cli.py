@@ -1,4 +1,5 @@
-"""``codgs-warp keyframe``: a keyframe fitted from a capture's own videos (COLMAP export and synthetic layout of the tiny
+"""``codgs-warp keyframe``: a keyframe fitted from a capture's own videos (COLMAP export and synthetic layout of the
+tiny
 preset, CPU), the PLY it writes read back as ``run --keyframes`` reads it, and bad input with clear errors. The fits
 are a few iterations: these tests pin the command, not the quality (tests/test_fit.py fits a scene to convergence)."""
 
@@ -40,7 +41,12 @@ def test_keyframe_from_colmap_points_writes_a_ply_run_reads(capture, tmp_path, c
     assert "points3D.bin, 1774 points" in io.err
     assert "train PSNR" in io.out and "held-out PSNR" in io.out and "(cam00 " in io.out
     info = json.loads((out / "fit_000001.json").read_text())
-    assert info["frame"] == 1 and info["iterations"] == 4 and info["test_cameras"] == ["cam00"] and len(info["train_cameras"]) == 5
+    assert (
+        info["frame"] == 1
+        and info["iterations"] == 4
+        and info["test_cameras"] == ["cam00"]
+        and len(info["train_cameras"]) == 5
+    )
     assert np.isfinite(info["train_psnr"]) and np.isfinite(info["test_psnr_mean"])
     src = open_keyframes(out)
     assert src.kind == "ply-folder" and src.indices == [1]
@@ -52,7 +58,8 @@ def test_keyframe_from_colmap_points_writes_a_ply_run_reads(capture, tmp_path, c
 
 
 def test_keyframe_from_synthetic_layout_compares_with_the_true_keyframe(tmp_path, capsys):
-    """The synthetic layout has no SfM points (a random cloud) and a keyframe of its own: the console prints its held-out
+    """The synthetic layout has no SfM points (a random cloud) and a keyframe of its own: the console prints its
+    held-out
     PSNR beside the fit's."""
     ds = tmp_path / "syn"
     assert main(["synth", str(ds), "--frames", "2", "--device", "cpu", "--quiet"]) == 0
@@ -63,7 +70,9 @@ def test_keyframe_from_synthetic_layout_compares_with_the_true_keyframe(tmp_path
     assert "random cloud" in io.err and "(300 points)" in io.err
     assert "the capture's own keyframe:" in io.out
     info = json.loads((out / "fit_000000.json").read_text())
-    assert info["true_keyframe_test_psnr_mean"] > info["test_psnr_mean"]  # 4 iterations are far from the trained keyframe
+    assert (
+        info["true_keyframe_test_psnr_mean"] > info["test_psnr_mean"]
+    )  # 4 iterations are far from the trained keyframe
 
 
 def test_frame_past_the_end(capture, tmp_path, capsys):
@@ -84,7 +93,9 @@ def test_video_that_ends_before_the_frame_and_one_that_never_decodes(capture, tm
     shutil.copy(capture / "videos" / "cam02.mp4", cut)
     _cut_before_packet(cut, 1)
     ok = str(capture / "videos" / "cam01.mp4")
-    with pytest.raises(ValueError, match=r"cut\.mp4: camera cam02's video has 1 decodable frame \(0\.\.0\), so frame 1 does not exist"):
+    with pytest.raises(
+        ValueError, match=r"cut\.mp4: camera cam02's video has 1 decodable frame \(0\.\.0\), so frame 1 does not exist"
+    ):
         decode_train_frame([ok, str(cut)], ["cam01", "cam02"], 1, 160, 96)
     dead = tmp_path / "dead.mp4"
     dead.write_bytes((capture / "videos" / "cam02.mp4").read_bytes()[:1000])
@@ -95,7 +106,8 @@ def test_video_that_ends_before_the_frame_and_one_that_never_decodes(capture, tm
 
 
 def test_capture_without_points(capture, tmp_path, capsys):
-    """points3D removed: --init points refuses naming the capture; --init auto starts from the random cloud and says so."""
+    """points3D removed: --init points refuses naming the capture; --init auto starts from the random cloud and says
+    so."""
     cap = tmp_path / "cap"
     shutil.copytree(capture, cap)
     (cap / "sparse" / "0" / "points3D.bin").unlink()
@@ -116,12 +128,21 @@ def test_bad_options(capture, tmp_path, capsys):
 
 
 def test_keyframe_ply_loads_into_gaussians(capture, tmp_path):
-    """The written PLY is the INRIA layout other tools read: x y z, normals, f_dc, f_rest (degree 1: 9), opacity, scale, rot."""
+    """The written PLY is the INRIA layout other tools read: x y z, normals, f_dc, f_rest (degree 1: 9), opacity,
+    scale, rot."""
     out = tmp_path / "kf"
     assert _keyframe(capture, out, "--iterations", "1") == 0
     head = (out / "000000.ply").read_bytes().split(b"end_header")[0].decode()
     props = [ln.split()[-1] for ln in head.splitlines() if ln.startswith("property")]
     assert props[:6] == ["x", "y", "z", "nx", "ny", "nz"] and props[6:9] == ["f_dc_0", "f_dc_1", "f_dc_2"]
-    assert props[9:18] == [f"f_rest_{i}" for i in range(9)] and props[18:] == ["opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1",
-                                                                                 "rot_2", "rot_3"]
+    assert props[9:18] == [f"f_rest_{i}" for i in range(9)] and props[18:] == [
+        "opacity",
+        "scale_0",
+        "scale_1",
+        "scale_2",
+        "rot_0",
+        "rot_1",
+        "rot_2",
+        "rot_3",
+    ]
     assert Gaussians.load_ply(out / "000000.ply", device="cpu").count > 0

@@ -1,10 +1,12 @@
 """The rasterizer's backward pass (kernels/raster_grad.py via codgs_warp.differentiable) against central finite
-differences of its own forward in float64 on the CPU device, and against its NumPy twin (tests/reference_raster_grad.py).
+differences of its own forward in float64 on the CPU device, and against its NumPy twin
+(tests/reference_raster_grad.py).
 
 The loss is ``L = sum wr * rgb + sum wa * alpha + sum wd * depth`` with fixed random per-pixel weights, so that every
 output and every pixel counts.  Finite differences: central, step ``h`` (1e-6 of the parameter's unit) and, to tell a
 smooth function from a threshold crossed inside the step (alpha = 1/255, the 1e-4 transmittance stop, a colour clamp),
-also at ``h / 4``: a component whose two differences disagree (by more than 1e-6 of the kind's largest gradient) straddles
+also at ``h / 4``: a component whose two differences disagree (by more than 1e-6 of the kind's largest gradient)
+straddles
 a discontinuity, where no derivative exists; it is left out, and at most 5 % of a kind's components may be.
 
 Tolerance (the issue's target): per parameter kind, ``|g - fd| / |fd| <= 1e-4`` in the Euclidean norm over the kind's
@@ -16,12 +18,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import warp as wp
+from reference_raster_grad import render_backward_reference
 
 from codgs_warp.cameras import CameraRig
 from codgs_warp.differentiable import DifferentiableRasterizer
 from codgs_warp.gaussians import Gaussians
-
-from reference_raster_grad import render_backward_reference
 
 W, H = 48, 32
 KINDS = ("means", "quats", "log_scales", "opacity_logits", "sh")
@@ -40,9 +41,13 @@ def _look_at(eye, target, up=(0.0, -1.0, 0.0)):
 
 
 def _rig(C, rng, f=40.0, skew=0.0):
-    eyes = [np.array([0.0, 0.0, -3.5])] + [3.5 * np.array([np.sin(a), 0.15, -np.cos(a)]) for a in rng.uniform(-0.5, 0.5, C - 1)]
+    eyes = [np.array([0.0, 0.0, -3.5])] + [
+        3.5 * np.array([np.sin(a), 0.15, -np.cos(a)]) for a in rng.uniform(-0.5, 0.5, C - 1)
+    ]
     K = np.array([[f, skew, W / 2], [0.0, f * 1.1, H / 2], [0.0, 0.0, 1.0]])
-    return CameraRig.from_arrays(Ks=np.stack([K] * C), viewmats=np.stack([_look_at(e, (0, 0, 0)) for e in eyes]), width=W, height=H)
+    return CameraRig.from_arrays(
+        Ks=np.stack([K] * C), viewmats=np.stack([_look_at(e, (0, 0, 0)) for e in eyes]), width=W, height=H
+    )
 
 
 def _random_params(rng, n, sh_degree=3, spread=1.0):
@@ -79,11 +84,17 @@ class _Loss:
 
     def value(self, p) -> float:
         img = self.dr.forward(_gaussians(p), self.rig, background=self.bg)
-        return float(np.sum(self.wr * img.rgb.numpy()) + np.sum(self.wa * img.alpha.numpy()) + np.sum(self.wd * img.depth.numpy()))
+        return float(
+            np.sum(self.wr * img.rgb.numpy())
+            + np.sum(self.wa * img.alpha.numpy())
+            + np.sum(self.wd * img.depth.numpy())
+        )
 
     def grads(self, p) -> dict[str, np.ndarray]:
         self.dr.forward(_gaussians(p), self.rig, background=self.bg)
-        gr = self.dr.backward(wp.array(self.wr, dtype=wp.vec3d), wp.array(self.wa, dtype=wp.float64), wp.array(self.wd, dtype=wp.float64))
+        gr = self.dr.backward(
+            wp.array(self.wr, dtype=wp.vec3d), wp.array(self.wa, dtype=wp.float64), wp.array(self.wd, dtype=wp.float64)
+        )
         return gr.numpy()
 
 
@@ -115,7 +126,9 @@ def _check_kind(g, fd, kink, kind, tol=FD_TOL):
     assert nb > 0, f"{kind}: the loss does not depend on it (the scene tests nothing)"
     rel = np.linalg.norm(a - b) / nb
     worst = np.abs(a - b).max() / np.abs(b).max()
-    assert rel <= tol and worst <= tol, f"{kind}: relative error {rel:.2e} (norm), {worst:.2e} (worst component), tolerance {tol:g}"
+    assert rel <= tol and worst <= tol, (
+        f"{kind}: relative error {rel:.2e} (norm), {worst:.2e} (worst component), tolerance {tol:g}"
+    )
 
 
 def _check_all(loss, p, kinds=KINDS):
@@ -140,7 +153,9 @@ def test_gradients_match_finite_differences_off_axis_clamp(rng):
     component carries no gradient, the other does; both as finite differences say."""
     rig = _rig(1, rng)
     p = _random_params(rng, 4, 1)
-    p["means"] = np.array([[2.9, 0.0, 0.1], [-2.8, 0.3, 0.2], [0.3, 2.0, -0.3], [0.0, 0.0, 0.4]])  # x/z beyond 0.78, y/z beyond 0.57
+    p["means"] = np.array(
+        [[2.9, 0.0, 0.1], [-2.8, 0.3, 0.2], [0.3, 2.0, -0.3], [0.0, 0.0, 0.4]]
+    )  # x/z beyond 0.78, y/z beyond 0.57
     p["log_scales"][:3] = np.log(0.9)  # large enough to reach into the image
     _check_all(_Loss(rig, rng), p)
 
@@ -152,7 +167,9 @@ def test_gradient_near_plane(rng):
     rig = _rig(1, rng)
     near = 2.5  # camera 0 sits at z = -3.5 looking down +z: world z = -1.0 is at depth 2.5
     p = _random_params(rng, 3, 1)
-    p["means"] = np.array([[0.05, 0.02, -0.95], [0.1, 0.0, -1.2], [0.0, 0.1, 0.3]])  # depths 2.55 (crossing), 2.3 (culled), 3.8
+    p["means"] = np.array(
+        [[0.05, 0.02, -0.95], [0.1, 0.0, -1.2], [0.0, 0.1, 0.3]]
+    )  # depths 2.55 (crossing), 2.3 (culled), 3.8
     p["log_scales"][0] = np.log([0.15, 0.12, 0.3])
     loss = _Loss(rig, rng, near=near)
     g = _check_all(loss, p)
@@ -180,7 +197,9 @@ def test_gradient_below_alpha_threshold_and_clamped(rng):
     rig = _rig(1, rng)
     p = _random_params(rng, 3, 1)
     p["means"] = np.array([[0.0, 0.0, 0.0], [0.5, 0.2, 0.0], [-0.4, -0.2, 0.1]])
-    p["opacity_logits"] = np.array([np.log(0.003 / 0.997), 9.0, 0.5])  # 0.3 % (< 1/255), 0.9999 (clamped at the centre), 62 %
+    p["opacity_logits"] = np.array(
+        [np.log(0.003 / 0.997), 9.0, 0.5]
+    )  # 0.3 % (< 1/255), 0.9999 (clamped at the centre), 62 %
     loss = _Loss(rig, rng)
     g = _check_all(loss, p)
     for kind in KINDS:
@@ -194,7 +213,9 @@ def test_gradient_saturated_transmittance(rng):
     n = 5
     p = _random_params(rng, n, 0)
     p["means"] = np.stack([np.zeros(n), np.zeros(n), np.linspace(-0.8, 0.8, n)], 1)
-    p["log_scales"] = np.tile(np.log([1.5, 1.2, 0.3]), (n, 1))  # anisotropic (the rotation matters), over the whole image
+    p["log_scales"] = np.tile(
+        np.log([1.5, 1.2, 0.3]), (n, 1)
+    )  # anisotropic (the rotation matters), over the whole image
     p["quats"] = np.array([1.0, 0.0, 0.0, 0.0]) + 0.1 * rng.normal(size=(n, 4))  # the thin axis along the view
     p["opacity_logits"] = np.full(n, 4.0)  # o = 0.982 each: T < 1e-4 after three
     loss = _Loss(rig, rng)
@@ -205,7 +226,9 @@ def test_gradient_saturated_transmittance(rng):
     # pixels read only the two front Gaussians: a loss on those pixels alone gives the others exactly zero gradient
     start = loss.dr.raster.buffers.tile_start.numpy()
     ii, jj = np.meshgrid(np.arange(H), np.arange(W), indexing="ij")
-    read = img.last.numpy() - start[(ii // 16) * ((W + 15) // 16) + jj // 16].reshape(-1)  # list entries each pixel read
+    read = img.last.numpy() - start[(ii // 16) * ((W + 15) // 16) + jj // 16].reshape(
+        -1
+    )  # list entries each pixel read
     saturated = (img.transmittance.numpy() < 1e-3) & (read == 2)
     assert saturated.sum() >= 20
     loss.wr[~saturated] = 0.0
@@ -227,14 +250,31 @@ def test_backward_matches_numpy_twin(rng, precision, device):
     C = len(rig)
     wr, wa, wd = rng.normal(size=(C, H, W, 3)), rng.normal(size=(C, H, W)), 0.05 * rng.normal(size=(C, H, W))
     bg = (0.2, 0.1, 0.0)
-    ref = render_backward_reference(p["means"], p["quats"], p["log_scales"], p["opacity_logits"], p["sh"], rig.Ks, rig.viewmats, W, H, wr, wa, wd,
-                                    near=0.01, background=bg)
+    ref = render_backward_reference(
+        p["means"],
+        p["quats"],
+        p["log_scales"],
+        p["opacity_logits"],
+        p["sh"],
+        rig.Ks,
+        rig.viewmats,
+        W,
+        H,
+        wr,
+        wa,
+        wd,
+        near=0.01,
+        background=bg,
+    )
     dt = np.float64 if precision == "float64" else np.float32
     dr = DifferentiableRasterizer(device, precision=precision)
     v3, sc = (wp.vec3d, wp.float64) if dt == np.float64 else (wp.vec3, wp.float32)
     dr.forward(_gaussians(p, device=device, dtype=dt), rig, background=bg)
-    g = dr.backward(wp.array(wr.reshape(-1, 3).astype(dt), dtype=v3, device=device), wp.array(wa.reshape(-1).astype(dt), dtype=sc, device=device),
-                    wp.array(wd.reshape(-1).astype(dt), dtype=sc, device=device)).numpy()
+    g = dr.backward(
+        wp.array(wr.reshape(-1, 3).astype(dt), dtype=v3, device=device),
+        wp.array(wa.reshape(-1).astype(dt), dtype=sc, device=device),
+        wp.array(wd.reshape(-1).astype(dt), dtype=sc, device=device),
+    ).numpy()
     tol = 1e-7 if precision == "float64" else 2e-3
     for kind in KINDS:
         rel = np.linalg.norm(g[kind] - ref[kind]) / np.linalg.norm(ref[kind])
@@ -247,8 +287,21 @@ def test_twin_matches_finite_differences(rng):
     rig = _rig(1, rng)
     p = _random_params(rng, 5, 1)
     loss = _Loss(rig, rng, background=(0.0, 0.0, 0.0))
-    ref = render_backward_reference(p["means"], p["quats"], p["log_scales"], p["opacity_logits"], p["sh"], rig.Ks, rig.viewmats, W, H,
-                                    loss.wr.reshape(1, H, W, 3), loss.wa.reshape(1, H, W), loss.wd.reshape(1, H, W), near=0.01)
+    ref = render_backward_reference(
+        p["means"],
+        p["quats"],
+        p["log_scales"],
+        p["opacity_logits"],
+        p["sh"],
+        rig.Ks,
+        rig.viewmats,
+        W,
+        H,
+        loss.wr.reshape(1, H, W, 3),
+        loss.wa.reshape(1, H, W),
+        loss.wd.reshape(1, H, W),
+        near=0.01,
+    )
     for kind in ("means", "sh", "quats"):
         fd, kink = _finite_differences(loss, p, kind)
         _check_kind(ref[kind], fd, kink, kind)

@@ -1,4 +1,5 @@
-"""``run --refit-keyframes N`` (codgs_warp.refit.RefitKeyframes): warm refits of the streamed model at the I-frames after
+"""``run --refit-keyframes N`` (codgs_warp.refit.RefitKeyframes): warm refits of the streamed model at the I-frames
+after
 the first, on a 4-frame synthetic tiny dataset with I-frames at 0 and 2 (CPU)."""
 
 from __future__ import annotations
@@ -21,12 +22,27 @@ def dataset(tmp_path_factory):
 
 
 def _run(ds, out, n):
-    return main(["run", str(ds), "--refit-keyframes", str(n), "--device", "cpu", "--no-video", "--baselines", "static", "--out", str(out),
-                 "--no-alignment-check"])
+    return main(
+        [
+            "run",
+            str(ds),
+            "--refit-keyframes",
+            str(n),
+            "--device",
+            "cpu",
+            "--no-video",
+            "--baselines",
+            "static",
+            "--out",
+            str(out),
+            "--no-alignment-check",
+        ]
+    )
 
 
 def test_refit_at_the_second_i_frame(dataset, tmp_path, capsys):
-    """N = 6: frame 0 from the dataset's keyframe, frame 2 refitted from the streamed model (its own keyframe is not read):
+    """N = 6: frame 0 from the dataset's keyframe, frame 2 refitted from the streamed model (its own keyframe is not
+    read):
     metrics.json records the refit (ms, counts bounded by 1.2x, train PSNR rising) and the source; the run completes."""
     out = tmp_path / "r"
     assert _run(dataset, out, 6) == 0
@@ -48,11 +64,21 @@ def test_refit_zero_installs_the_streamed_model(dataset):
     class _Controller:  # the one attribute the source reads: the codec method's current Gaussians
         gaussians = ds.load_keyframe(0, device="cpu")
 
-    assert src.load(0, device="cpu").count == ds.load_keyframe(0, device="cpu").count  # no controller yet: the dataset's keyframe
+    assert (
+        src.load(0, device="cpu").count == ds.load_keyframe(0, device="cpu").count
+    )  # no controller yet: the dataset's keyframe
     src.attach(_Controller())
     g = src.load(2, device="cpu")
     assert g is not _Controller.gaussians
     assert np.array_equal(g.means_numpy(), _Controller.gaussians.means_numpy())
-    assert src.refits == [{"frame": 2, "iterations": 0, "ms": src.refits[0]["ms"], "gaussians_before": g.count, "gaussians_after": g.count}]
+    assert src.refits == [
+        {
+            "frame": 2,
+            "iterations": 0,
+            "ms": src.refits[0]["ms"],
+            "gaussians_before": g.count,
+            "gaussians_after": g.count,
+        }
+    ]
     with pytest.raises(ValueError, match="must be >= 0"):
         RefitKeyframes(ds, -1)

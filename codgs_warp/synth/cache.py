@@ -4,6 +4,9 @@
 A cached dataset is reused when its ``dataset.json`` records the settings asked for and it opens; otherwise it is
 regenerated (with a warning when a damaged or stale one is replaced). Generation writes to a temporary sibling folder
 renamed into place, so that an interrupted run leaves no half dataset under the final name.
+
+It lives in :mod:`codgs_warp.synth` (it writes synthetic scenes), above :mod:`codgs_warp.io` (whose synthetic layout
+reader opens what it writes): io never imports synth.
 """
 
 from __future__ import annotations
@@ -11,7 +14,7 @@ from __future__ import annotations
 import os
 import warnings
 
-from .base import user_cache_dir
+from ..io.base import user_cache_dir
 
 __all__ = ["synthetic_dataset", "cached_dataset_ok", "demo_dataset", "DEMO_FRAMES", "DEMO_GOP", "DEMO_NAME"]
 
@@ -23,7 +26,18 @@ DEMO_NAME = "demo-tiny"
 """Folder of the demo scene in the cache."""
 
 
-def synthetic_dataset(preset, *, frames: int, gop: int | None, seed: int = 0, device=None, root: str | None = None, name: str | None = None, progress: bool = True, **encoder) -> str:
+def synthetic_dataset(
+    preset,
+    *,
+    frames: int,
+    gop: int | None,
+    seed: int = 0,
+    device=None,
+    root: str | None = None,
+    name: str | None = None,
+    progress: bool = True,
+    **encoder,
+) -> str:
     """Path of the cached synthetic dataset ``<root>/<name>``, generated once (``root`` default
     :func:`codgs_warp.io.user_cache_dir`, ``name`` default ``<preset>-f<frames>-g<gop>-s<seed>``). ``encoder``:
     ``x264_preset`` / ``x264_params`` / ``crf`` passed to the synthetic writer. ``preset``: a preset name, or a
@@ -34,11 +48,11 @@ def synthetic_dataset(preset, *, frames: int, gop: int | None, seed: int = 0, de
     """
     import shutil
 
-    from ..synth import write_dataset
+    from .dataset import write_dataset
 
     spec = None
     if not isinstance(preset, str):  # a SynthPreset: cached under its name, checked field by field
-        from ..synth.dataset import preset_spec
+        from .dataset import preset_spec
 
         spec = preset_spec(preset)
     label = preset if spec is None else spec["name"]
@@ -54,8 +68,13 @@ def synthetic_dataset(preset, *, frames: int, gop: int | None, seed: int = 0, de
     if os.path.exists(tmp):
         shutil.rmtree(tmp)
     try:
-        write_dataset(tmp, preset=preset, frames=frames, gop=gop, seed=seed, device=device, progress=progress, **encoder)
-        if cached_dataset_ok(path, preset=label, frames=frames, gop=gop, seed=seed, warn=False, x264_preset=x264_preset, spec=spec):  # another process finished first
+        write_dataset(
+            tmp, preset=preset, frames=frames, gop=gop, seed=seed, device=device, progress=progress, **encoder
+        )
+        # another process finished first
+        if cached_dataset_ok(
+            path, preset=label, frames=frames, gop=gop, seed=seed, warn=False, x264_preset=x264_preset, spec=spec
+        ):
             shutil.rmtree(tmp, ignore_errors=True)
         else:
             if os.path.exists(path):
@@ -75,26 +94,35 @@ def _remove_stale_partials(root: str, name: str) -> None:
 
     prefix = f"{name}.partial"
     for entry in os.listdir(root):
-        if entry.startswith(prefix) and entry[len(prefix):].isdigit():
-            pid = int(entry[len(prefix):])
+        if entry.startswith(prefix) and entry[len(prefix) :].isdigit():
+            pid = int(entry[len(prefix) :])
             if pid != os.getpid() and not process_alive(pid):
                 shutil.rmtree(os.path.join(root, entry), ignore_errors=True)
 
 
-def cached_dataset_ok(path: str, *, preset: str, frames: int, gop, seed: int, warn: bool = True, x264_preset: str | None = None,
-                      spec: dict | None = None) -> bool:
+def cached_dataset_ok(
+    path: str,
+    *,
+    preset: str,
+    frames: int,
+    gop,
+    seed: int,
+    warn: bool = True,
+    x264_preset: str | None = None,
+    spec: dict | None = None,
+) -> bool:
     """Whether ``path`` holds a complete dataset written with these settings and readable by ``open_dataset``
     (a stale or damaged cache entry is regenerated, with a warning). ``spec``: the ``synth_preset`` dict the dataset
     must have been written with (:func:`codgs_warp.synth.dataset.preset_spec`), or None to check the name only."""
     djson = os.path.join(path, "dataset.json")
     if not os.path.isfile(djson):
         return False
-    from . import open_dataset
-    from .base import load_json
+    from ..io import open_dataset
+    from ..io.base import load_json
 
     try:
         info = load_json(djson)
-        from ..synth.dataset import DATASET_FORMAT
+        from .dataset import DATASET_FORMAT
 
         want = {"preset": preset, "frames": frames, "gop": gop, "seed": seed, "format": DATASET_FORMAT}
         if x264_preset is not None:
@@ -108,12 +136,16 @@ def cached_dataset_ok(path: str, *, preset: str, frames: int, gop, seed: int, wa
         return True
     except (OSError, ValueError) as e:
         if warn:
-            warnings.warn(f"{path}: cached dataset not usable ({str(e).splitlines()[0] if str(e) else type(e).__name__}); regenerating it")
+            warnings.warn(
+                f"{path}: cached dataset not usable ({str(e).splitlines()[0] if str(e) else type(e).__name__}); "
+                "regenerating it"
+            )
         return False
 
 
 def demo_dataset(device=None, *, root: str | None = None, progress: bool = True) -> str:
     """The demo: the tiny synthetic scene, :data:`DEMO_FRAMES` frames with an I-frame every :data:`DEMO_GOP`, cached as
     :data:`DEMO_NAME` under ``root`` (default the user cache)."""
-    return synthetic_dataset("tiny", frames=DEMO_FRAMES, gop=DEMO_GOP, seed=0, device=device, root=root, name=DEMO_NAME, progress=progress)
-
+    return synthetic_dataset(
+        "tiny", frames=DEMO_FRAMES, gop=DEMO_GOP, seed=0, device=device, root=root, name=DEMO_NAME, progress=progress
+    )
