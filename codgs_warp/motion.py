@@ -49,7 +49,14 @@ from .cameras import CameraRig
 from .config import UpdateConfig
 from .update_stages import Correspondences, accumulate_moments, solve_voxels
 from .update_state import VoxelBuffers
-from .update_strategies import PhotometricStage, VoxelUpdate, expected_correspondences, keyframe_means, strategy_for
+from .update_strategies import (
+    PhotometricStage,
+    VoxelUpdate,
+    expected_correspondences,
+    keyframe_means,
+    refinement_stages,
+    strategy_for,
+)
 
 __all__ = ["MotionUpdater", "UpdateStats", "VoxelField", "kabsch"]
 
@@ -121,7 +128,8 @@ class MotionUpdater:
 
     The front of the update: :attr:`strategy` is the :class:`~codgs_warp.update_strategies.PaperUpdate` or
     :class:`~codgs_warp.update_strategies.AnchoredUpdate` of ``config.anchor`` (which owns the device state), and
-    :attr:`photo_stage` the photometric refinement when ``config.photo_iterations > 0``.
+    :attr:`stages` the refinement stages the configuration turns on (``update_strategies.REFINEMENT_STAGES``: the
+    photometric refinement when ``config.photo_iterations > 0``), run after the strategy's step.
 
     Args:
         config: the :class:`~codgs_warp.config.UpdateConfig`.
@@ -147,12 +155,12 @@ class MotionUpdater:
         self.cameras = cameras
         self.device = get_device(device)
         self.timing = bool(timing)
-        photo = config.photo_iterations > 0
+        self.stages = refinement_stages(config, cameras, self.device)
+        maps = any(stage.needs_keyframe_maps for stage in self.stages)
         self.strategy: VoxelUpdate = strategy_for(config)(
-            config, cameras, self.device, timing=self.timing, keyframe_maps=photo
+            config, cameras, self.device, timing=self.timing, keyframe_maps=maps
         )
         self.strategy.request_keyframe = self.set_keyframe
-        self.photo_stage = PhotometricStage(config, cameras, self.device) if photo else None
 
     # ------------------------------------------------------------------ keyframe
     def set_keyframe(self, gaussians, images=None) -> None:
@@ -169,8 +177,8 @@ class MotionUpdater:
         order), which the photometric refinement (``photo_iterations > 0``) takes its reference samples from; without
         them the refinement does not run in this GOP (warned once)."""
         self.strategy.set_keyframe(gaussians, keyframe_means(gaussians))
-        if self.photo_stage is not None:
-            self.photo_stage.set_keyframe(gaussians, images, self.strategy)
+        for stage in self.stages:
+            stage.set_keyframe(gaussians, images, self.strategy)
 
     # ------------------------------------------------------------------ the update
     def step(self, gaussians, motions) -> UpdateStats:
@@ -182,8 +190,8 @@ class MotionUpdater:
         and ``size`` int32 [M,2] block (w, h) (e.g. ``codgs_warp.codec.FrameMotion``).
         """
         stats = self.strategy.step(gaussians, motions)
-        if self.photo_stage is not None:
-            stats = self.photo_stage.run(gaussians, motions, stats, self.strategy)
+        for stage in self.stages:
+            stats = stage.run(gaussians, motions, stats, self.strategy)
         return stats
 
     def step_with_depth(self, gaussians, motions, depth, alpha) -> UpdateStats:
@@ -355,6 +363,11 @@ class MotionUpdater:
         """The :class:`~codgs_warp.photo.PhotometricRefiner` (None when ``photo_iterations`` is 0 or before a
         keyframe)."""
         return None if self.photo_stage is None else self.photo_stage.refiner
+
+    @property
+    def photo_stage(self) -> PhotometricStage | None:
+        """The :class:`~codgs_warp.update_strategies.PhotometricStage` among :attr:`stages` (None when it is off)."""
+        return next((s for s in self.stages if isinstance(s, PhotometricStage)), None)
 
     # ------------------------------------------------------------------ inspection (host reads)
     def _require_run(self, what):

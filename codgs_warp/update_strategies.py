@@ -63,6 +63,8 @@ __all__ = [
     "PaperUpdate",
     "AnchoredUpdate",
     "PhotometricStage",
+    "REFINEMENT_STAGES",
+    "refinement_stages",
     "strategy_for",
 ]
 
@@ -662,6 +664,13 @@ class PhotometricStage:
 
     FIELDS = tuple(f.name for f in dataclass_fields(UpdateConfig) if f.name.startswith("photo_"))
     """The configuration fields the stage reads (the ``photo_*`` knobs; any strategy's fields besides)."""
+    needs_keyframe_maps = True
+    """It reads the keyframe's depth, opacity and owner maps (the strategy keeps them, anchored or not)."""
+
+    @staticmethod
+    def enabled(config: UpdateConfig) -> bool:
+        """Whether ``config`` turns the stage on (``photo_iterations > 0``)."""
+        return config.photo_iterations > 0
 
     def __init__(self, config: UpdateConfig, cameras: CameraRig, device):
         self.config, self.cameras, self.device = config, cameras, device
@@ -726,3 +735,14 @@ class PhotometricStage:
         if strategy.timing:
             strategy.stage_ms[PHOTO] = timer.ms[PHOTO]
         return replace(stats, photo=ps)
+
+
+REFINEMENT_STAGES: tuple[type, ...] = (PhotometricStage,)
+"""The stages any strategy runs after its fit, in this order. Each class has ``FIELDS``, ``needs_keyframe_maps``,
+``enabled(config)``, and per instance ``set_keyframe(gaussians, images, strategy)`` and
+``run(gaussians, motions, stats, strategy) -> stats``; a new refinement is a class here (docs/EXTENDING.md)."""
+
+
+def refinement_stages(config: UpdateConfig, cameras: CameraRig, device) -> list:
+    """The refinement stages ``config`` turns on (:data:`REFINEMENT_STAGES`), constructed in order."""
+    return [cls(config, cameras, device) for cls in REFINEMENT_STAGES if cls.enabled(config)]

@@ -16,7 +16,7 @@ NAMES = [
     ("codgs_warp.update_state", ["SampleBuffers", "VoxelBuffers", "GaussianBuffers", "KeyframeMaps"]),
     ("codgs_warp.update_stages", ["vote_gaussians", "score_gaussians", "correct_gaussians", "keyframe_arg"]),
     ("codgs_warp.update_strategies", ["VoxelUpdate", "PaperUpdate", "AnchoredUpdate", "PhotometricStage"]),
-    ("codgs_warp.update_strategies", ["strategy_for"]),
+    ("codgs_warp.update_strategies", ["strategy_for", "REFINEMENT_STAGES", "refinement_stages"]),
     ("codgs_warp.stages", ["STAGE_REGISTRY", "Stage", "StageTimer"]),
     ("codgs_warp.config", ["UpdateConfig", "AnchoredConfig", "PRESETS"]),
     ("codgs_warp.baselines", ["Baseline", "register_baseline", "BASELINE_REGISTRY", "FlowBaseline"]),
