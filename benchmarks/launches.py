@@ -156,7 +156,7 @@ class Counter:
 
         self._undo.append((arr, "__init__", orig_init))
         arr.__init__ = init
-        self._phase(StreamController, "_step", "update step")
+        self._phase(StreamController, "update_method", "update step")
         self._phase(StreamController, "_render", "test views")
         self._phase(MotionUpdater, "step", "updater")
         self._phase(Rasterizer, "render", "render")
