@@ -196,6 +196,10 @@ class StreamController:
         self._updater = self._rasterizer = None
         self.result: StreamResult | None = None
         self._motions: list | None = None
+        from .update_strategies import stages_read_pictures
+
+        self._stages_read_pictures = stages_read_pictures(self.config)
+        """Whether a refinement stage of the update reads the decoded pictures (keyframes' go to set_keyframe)."""
         self._impls: dict[str, Baseline] = {b: BASELINE_REGISTRY[b](self) for b in baselines}
         """Baseline name -> its :class:`~codgs_warp.baselines.Baseline` (those of :attr:`baselines` take part)."""
         # the decoded train pictures of the current I-frame (photometric refinement)
@@ -646,7 +650,7 @@ class StreamController:
         previous frame's images, so it needs frames of their own)."""
         from .codec import MultiViewReader
 
-        with_images = any(impl.reads_pictures for impl in self._active()) or self.config.photo_iterations > 0
+        with_images = any(impl.reads_pictures for impl in self._active()) or self._stages_read_pictures
         return MultiViewReader(
             list(self.dataset.train_videos),
             names=list(self.train.names),
@@ -696,7 +700,7 @@ class StreamController:
         decode_ms = float(frame.decode_ms)
         mfs = {m: MethodFrame() for m in self.methods}
         if kind == "I" or not self.states:
-            self._key_images = [m.image for m in frame.motions] if self.config.photo_iterations > 0 else None
+            self._key_images = [m.image for m in frame.motions] if self._stages_read_pictures else None
             if self._key_images is not None and any(im is None for im in self._key_images):
                 self._key_images = None  # a reader without pictures (the refinement then warns once and stays off)
             is_key = self._keyframe(t, mfs, decode_ms)

@@ -65,6 +65,7 @@ __all__ = [
     "PhotometricStage",
     "REFINEMENT_STAGES",
     "refinement_stages",
+    "stages_read_pictures",
     "strategy_for",
 ]
 
@@ -666,6 +667,8 @@ class PhotometricStage:
     """The configuration fields the stage reads (the ``photo_*`` knobs; any strategy's fields besides)."""
     needs_keyframe_maps = True
     """It reads the keyframe's depth, opacity and owner maps (the strategy keeps them, anchored or not)."""
+    reads_pictures = True
+    """It reads the decoded train pictures of every frame, keyframes included (the stream decodes them to RGB)."""
 
     @staticmethod
     def enabled(config: UpdateConfig) -> bool:
@@ -739,10 +742,16 @@ class PhotometricStage:
 
 REFINEMENT_STAGES: tuple[type, ...] = (PhotometricStage,)
 """The stages any strategy runs after its fit, in this order. Each class has ``FIELDS``, ``needs_keyframe_maps``,
-``enabled(config)``, and per instance ``set_keyframe(gaussians, images, strategy)`` and
+``reads_pictures``, ``enabled(config)``, and per instance ``set_keyframe(gaussians, images, strategy)`` and
 ``run(gaussians, motions, stats, strategy) -> stats``; a new refinement is a class here (docs/EXTENDING.md)."""
 
 
 def refinement_stages(config: UpdateConfig, cameras: CameraRig, device) -> list:
     """The refinement stages ``config`` turns on (:data:`REFINEMENT_STAGES`), constructed in order."""
     return [cls(config, cameras, device) for cls in REFINEMENT_STAGES if cls.enabled(config)]
+
+
+def stages_read_pictures(config: UpdateConfig) -> bool:
+    """Whether a refinement stage that ``config`` turns on reads the decoded train pictures (the stream then decodes
+    them, and hands a keyframe's to ``MotionUpdater.set_keyframe``)."""
+    return any(cls.reads_pictures and cls.enabled(config) for cls in REFINEMENT_STAGES)
