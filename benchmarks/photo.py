@@ -68,43 +68,83 @@ def run(scene_name: str, device: str, runs: int, warmup: int, presets) -> dict:
     depth_rast = Rasterizer(device)
     rows = []
     for name in presets:
-        cfg = UpdateConfig.preset(name) if ":" not in name else UpdateConfig.preset(name.split(":")[0], **json.loads(name.split(":", 1)[1]))
+        cfg = (
+            UpdateConfig.preset(name)
+            if ":" not in name
+            else UpdateConfig.preset(name.split(":")[0], **json.loads(name.split(":", 1)[1]))
+        )
         if cfg.photo_iterations == 0:
             cfg = cfg.with_(photo_iterations=3)
         ph = PhotometricRefiner(cfg, rig, wp.get_device(device))
-        ph.set_keyframe(g0, key_pics, *maps, reference=np.median(means, axis=0), scale_m=cfg.photo_scale_metres(L), alpha_threshold=cfg.alpha_threshold,
-                        near=0.05 * L)  # fmt: skip
+        ph.set_keyframe(
+            g0,
+            key_pics,
+            *maps,
+            reference=np.median(means, axis=0),
+            scale_m=cfg.photo_scale_metres(L),
+            alpha_threshold=cfg.alpha_threshold,
+            near=0.05 * L,
+        )
         render = (lambda g: depth_rast.render(g, rig, mode="depth").depth) if cfg.photo_occlusion else None
         state = g0.copy()
         stats = ph.refine(state, pics, render_depth=render)
         if not stats.psnr_chosen >= stats.psnr_static:
-            raise SystemExit(f"photo bench: the refinement lowered the train views' PSNR ({stats.psnr_static:.2f} -> {stats.psnr_chosen:.2f} dB)")
+            raise SystemExit(
+                f"photo bench: the refinement lowered the train views' PSNR ({stats.psnr_static:.2f} -> "
+                f"{stats.psnr_chosen:.2f} dB)"
+            )
         totals, depth_ms = [], []
         for i in range(warmup + runs):
             state = g0.copy()
-            _, ms = _timed(lambda: ph.refine(state, pics, render_depth=render), device)
+            _, ms = _timed(
+                lambda ph=ph, state=state, render=render: ph.refine(state, pics, render_depth=render), device
+            )
             if i >= warmup:
                 totals.append(ms)
         if render is not None:
             for _ in range(max(runs, 1)):
-                _, ms = _timed(lambda: render(g0), device)
+                _, ms = _timed(lambda render=render: render(g0), device)
                 depth_ms.append(ms)
         levels = int(cfg.photo_levels)
         P = ph.num_samples
         per_iter_bytes = P * (48 + 2 * 16) + ph.num_voxels * 29 * 8
         bytes_frame = per_iter_bytes * cfg.photo_iterations * levels + C * H * W * (3 + 4 + 8) * (1 + levels)
-        rows.append({
-            "preset": name, "samples": int(P), "voxels": int(ph.num_voxels), "levels": levels, "iterations": int(cfg.photo_iterations),
-            "occlusion": bool(cfg.photo_occlusion), "total_ms": float(np.median(totals)), "total_ms_p10_p90": [float(np.percentile(totals, 10)), float(np.percentile(totals, 90))],
-            "depth_render_ms": float(np.median(depth_ms)) if depth_ms else 0.0, "depth_renders": (2 * levels) if render is not None else 0,
-            "bytes_per_frame": int(bytes_frame), "psnr_static": stats.psnr_static, "psnr_chosen": stats.psnr_chosen, "voxels_refined": stats.voxels_refined,
-        })  # fmt: skip
-        print(f"{name}: {rows[-1]['total_ms']:.2f} ms per P-frame ({P} samples, {ph.num_voxels} voxels, {levels} level(s), "
-              f"{rows[-1]['depth_renders']} depth renders of {rows[-1]['depth_render_ms']:.2f} ms); train luminance PSNR "
-              f"{stats.psnr_static:.2f} -> {stats.psnr_chosen:.2f} dB; {bytes_frame / 1e6:.1f} MB moved")
+        rows.append(
+            {
+                "preset": name,
+                "samples": int(P),
+                "voxels": int(ph.num_voxels),
+                "levels": levels,
+                "iterations": int(cfg.photo_iterations),
+                "occlusion": bool(cfg.photo_occlusion),
+                "total_ms": float(np.median(totals)),
+                "total_ms_p10_p90": [float(np.percentile(totals, 10)), float(np.percentile(totals, 90))],
+                "depth_render_ms": float(np.median(depth_ms)) if depth_ms else 0.0,
+                "depth_renders": (2 * levels) if render is not None else 0,
+                "bytes_per_frame": int(bytes_frame),
+                "psnr_static": stats.psnr_static,
+                "psnr_chosen": stats.psnr_chosen,
+                "voxels_refined": stats.voxels_refined,
+            }
+        )
+        print(
+            f"{name}: {rows[-1]['total_ms']:.2f} ms per P-frame ({P} samples, {ph.num_voxels} voxels, {levels} "
+            f"level(s), "
+            f"{rows[-1]['depth_renders']} depth renders of {rows[-1]['depth_render_ms']:.2f} ms); train luminance PSNR "
+            f"{stats.psnr_static:.2f} -> {stats.psnr_chosen:.2f} dB; {bytes_frame / 1e6:.1f} MB moved"
+        )
     info = run_info(device)
-    return {"scene": scene_name, "train_cameras": C, "resolution": [W, H], "gaussians": int(g0.count), **{k: info[k] for k in ("device", "card", "versions", "commit")},
-            "runs": runs, "warmup": warmup, "rows": rows, "notes": __doc__.split("\n\n")[1]}  # fmt: skip
+    return {
+        "scene": scene_name,
+        "train_cameras": C,
+        "resolution": [W, H],
+        "gaussians": int(g0.count),
+        **{k: info[k] for k in ("device", "card", "versions", "commit")},
+        "runs": runs,
+        "warmup": warmup,
+        "rows": rows,
+        "notes": __doc__.split("\n\n")[1],
+    }
 
 
 def main(argv=None) -> int:

@@ -6,12 +6,10 @@ against the same stream with the dataset's true keyframe at every I-frame.
     python benchmarks/refit.py --device cpu --quick          # 8 frames, GOP 4, N = 0, 10: checks that the script works
 
 A synthetic dataset (``--preset``, written into a temporary folder) streams through the ``medium`` update with the
-static
-baseline; the rows are: ``true`` (the dataset's keyframe at every I-frame) and one per N (the first keyframe true, every
-later I-frame a warm refit of N iterations of the streamed model to the decoded train pictures, :mod:`codgs_warp.refit`;
-N = 0 propagates the streamed model through the I-frame). Per row: held-out PSNR / SSIM averaged over all frames and
-over
-the GOPs after the first (where the refits act), and the mean ms of a refit.
+static baseline; the rows are: ``true`` (the dataset's keyframe at every I-frame) and one per N (the first keyframe
+true, every later I-frame a warm refit of N iterations of the streamed model to the decoded train pictures,
+:mod:`codgs_warp.refit`; N = 0 propagates the streamed model through the I-frame). Per row: held-out PSNR / SSIM
+averaged over all frames and over the GOPs after the first (where the refits act), and the mean ms of a refit.
 """
 
 from __future__ import annotations

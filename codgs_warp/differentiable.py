@@ -5,8 +5,7 @@ The stages, one launcher each (kernels in ``codgs_warp.kernels.raster_grad``), i
 
 1. binning: the :class:`~codgs_warp.rendering.Rasterizer`'s own projection, scan, emit, sort and tile ranges (a
    :meth:`~codgs_warp.rendering.Rasterizer.sample_depth` at one point outside the images), so that the gradients follow
-   the sorted
-   per-tile lists of a render, its capacity handling included;
+   the sorted per-tile lists of a render, its capacity handling included;
 2. :func:`project_values`: splat means, conics, opacities, depths and SH colours in the working precision;
 3. :func:`composite_forward`: images, plus each pixel's final transmittance and list end;
 4. :func:`composite_backward`: per-splat gradients from the per-pixel ones (back to front);

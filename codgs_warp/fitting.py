@@ -10,8 +10,7 @@ The method is that of 3DGS (Kerbl et al. 2023), on the differentiable rasterizer
 * densification every ``densify_every`` iterations from ``densify_from`` to ``densify_until``: Gaussians whose mean
   screen-space gradient (NDC units, averaged over the views that see them) exceeds ``densify_grad`` are cloned when
   small (largest scale <= ``percent_dense`` x extent) and split in two when large (samples of the Gaussian, scales
-  /1.6);
-  pruning of those with opacity below ``min_opacity`` or, after the first opacity reset, a scale above
+  /1.6); pruning of those with opacity below ``min_opacity`` or, after the first opacity reset, a scale above
   ``prune_scale`` x extent; the count is bounded by ``max_gaussians``;
 * opacity reset to at most ``reset_opacity`` every ``opacity_reset_every`` iterations;
 * initialisation (:func:`init_gaussians`) from points with colours (COLMAP's ``points3D``) or from a random cloud inside

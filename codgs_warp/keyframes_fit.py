@@ -9,8 +9,7 @@
     report.gaussians.save_ply("keyframes/000000.ply")      # what `run --keyframes keyframes/` reads
 
 Initialisation: the COLMAP capture's ``points3D`` (with their colours) when the model has points; otherwise a random
-cloud
-inside the train cameras' common frustum (``init="random"`` forces it, ``init="points"`` refuses a capture without
+cloud inside the train cameras' common frustum (``init="random"`` forces it, ``init="points"`` refuses a capture without
 points).
 """
 

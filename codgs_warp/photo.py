@@ -68,6 +68,24 @@ def _psnr(sq: float, n: float) -> float:
     return math.inf if mse <= 0 else -10.0 * math.log10(mse)
 
 
+def _photo_stats(tot: np.ndarray, sigma: float, choices: np.ndarray, fell_back: bool) -> PhotoStats:
+    """The :class:`PhotoStats` of a frame from the finest level's totals ``tot`` [5] (squared residual sums at the
+    keyframe / codec / refined poses, samples, at the chosen pose), the noise ``sigma`` and the voxels per choice."""
+    n = float(tot[3])
+    return PhotoStats(
+        sigma=sigma,
+        samples=int(n),
+        voxels_keyframe=int(choices[0]),
+        voxels_codec=int(choices[1]),
+        voxels_refined=int(choices[2]),
+        psnr_static=_psnr(tot[0], n),
+        psnr_codec=_psnr(tot[1], n),
+        psnr_refined=_psnr(tot[2], n),
+        psnr_chosen=_psnr(tot[4], n),
+        fell_back=fell_back,
+    )
+
+
 def photo_voxel_ids(means: np.ndarray, origin: np.ndarray, size: float) -> tuple[np.ndarray, int]:
     """Voxel id of every point of ``means`` [N,3] (metres) on the grid of cell ``size`` (metres) anchored at ``origin``
     [3]: (int32 [N] ids in 0..V-1 numbered in the lexicographic order of the cells, V occupied cells). Non-finite
@@ -127,17 +145,21 @@ class PhotometricRefiner:
         k = _k()
         d = device
         V = np.asarray(cameras.viewmats, np.float64)
-        self._rig_arrays = (wp.array(np.asarray(cameras.Ks, np.float64), dtype=wp.mat33d, device=d),
-                            wp.array(np.ascontiguousarray(V[:, :3, :3]), dtype=wp.mat33d, device=d),
-                            wp.array(np.ascontiguousarray(V[:, :3, 3]), dtype=wp.vec3d, device=d))
+        self._rig_arrays = (
+            wp.array(np.asarray(cameras.Ks, np.float64), dtype=wp.mat33d, device=d),
+            wp.array(np.ascontiguousarray(V[:, :3, :3]), dtype=wp.mat33d, device=d),
+            wp.array(np.ascontiguousarray(V[:, :3, 3]), dtype=wp.vec3d, device=d),
+        )
         self.rig = k.PhotoRig()
         self.rig.K, self.rig.view_R, self.rig.view_t = self._rig_arrays
         self.rig.width, self.rig.height = int(cameras.width), int(cameras.height)
         self.rig.near = wp.float64(0.01)
         c2w = cameras.cam_to_world  # the back-projection of the reference samples (set_keyframe)
-        self._backproject = (wp.array(np.linalg.inv(np.asarray(cameras.Ks, np.float64)), dtype=wp.mat33d, device=d),
-                             wp.array(np.ascontiguousarray(c2w[:, :3, :3]), dtype=wp.mat33d, device=d),
-                             wp.array(np.ascontiguousarray(c2w[:, :3, 3]), dtype=wp.vec3d, device=d))
+        self._backproject = (
+            wp.array(np.linalg.inv(np.asarray(cameras.Ks, np.float64)), dtype=wp.mat33d, device=d),
+            wp.array(np.ascontiguousarray(c2w[:, :3, :3]), dtype=wp.mat33d, device=d),
+            wp.array(np.ascontiguousarray(c2w[:, :3, 3]), dtype=wp.vec3d, device=d),
+        )
         C, H, W = len(cameras), int(cameras.height), int(cameras.width)
         self._img = wp.zeros((C, H, W, 3), dtype=wp.uint8, device=d)
         self._img_host = wp.zeros((C, H, W, 3), dtype=wp.uint8, device="cpu", pinned=True) if d.is_cuda else None
@@ -164,8 +186,19 @@ class PhotometricRefiner:
         self.last: PhotoStats | None = None
 
     # ------------------------------------------------------------------ per GOP
-    def set_keyframe(self, gaussians, images, key_depth, key_alpha, key_id, *, reference: np.ndarray, scale_m: float,
-                     alpha_threshold: float, near: float) -> None:
+    def set_keyframe(
+        self,
+        gaussians,
+        images,
+        key_depth,
+        key_alpha,
+        key_id,
+        *,
+        reference: np.ndarray,
+        scale_m: float,
+        alpha_threshold: float,
+        near: float,
+    ) -> None:
         """The GOP's voxels and reference samples from the keyframe ``gaussians``, its decoded train ``images`` (one
         uint8 [H,W,3] RGB picture per train camera) and its depth / alpha / owner maps ([C,Hd,Wd] device arrays).
         ``scale_m``: the finest level's voxel size, metres; ``UpdateConfig.photo_levels`` levels of twice the size
@@ -173,23 +206,8 @@ class PhotometricRefiner:
         k = _k()
         d = self.device
         cfg = self.config
-        means = gaussians.means_numpy().astype(np.float64)
-        L = int(cfg.photo_levels)
-        self.levels = []
         C, H, W = self._lum.shape
-        for lev in range(L):
-            size = float(scale_m) * 2.0 ** (L - 1 - lev)
-            # each level's cells are centred on the keyframe's reference point (as the codec's voxel grids)
-            vid, V = photo_voxel_ids(means, np.asarray(reference, np.float64) - 0.5 * size, size)
-            blur = 0 if lev == L - 1 else 2 ** (L - 1 - lev)
-            level = PhotoLevel(scale_m=size, gauss_vid=wp.array(vid, dtype=wp.int32, device=d), num_voxels=V, blur_px=blur)
-            level.voxels, level.centre_sum = self._alloc_voxels(max(V, 1))
-            if blur:
-                level.lum = wp.zeros((C, H, W), dtype=wp.float32, device=d)
-                level.grad = wp.zeros((C, H, W), dtype=wp.vec2, device=d)
-            else:
-                level.lum, level.grad = self._lum, self._grad
-            self.levels.append(level)
+        self._build_levels(gaussians, reference, scale_m)
         self._anchor = wp.vec3d(*[float(x) for x in np.asarray(reference, np.float64)])
         self._key_means = wp.clone(gaussians.means)
         self._key_quats = wp.clone(gaussians.quats)
@@ -201,13 +219,65 @@ class PhotometricRefiner:
         Hs, Ws = (H + s - 1) // s, (W + s - 1) // s
         P = C * Hs * Ws
         point, ref = wp.zeros(P, dtype=wp.vec3d, device=d), wp.zeros(P, dtype=wp.float32, device=d)
-        gid, vid0, cam = wp.full(P, -1, dtype=wp.int32, device=d), wp.full(P, -1, dtype=wp.int32, device=d), wp.zeros(P, dtype=wp.int32, device=d)
+        gid, vid0 = wp.full(P, -1, dtype=wp.int32, device=d), wp.full(P, -1, dtype=wp.int32, device=d)
+        cam = wp.zeros(P, dtype=wp.int32, device=d)
         self.num_samples = P
         Hd, Wd = key_depth.shape[1], key_depth.shape[2]
-        wp.launch(k.build_photo_samples, dim=(C, Hs, Ws),
-                  inputs=[self._key_lum, key_depth, key_alpha, key_id, wp.vec2d(Wd / W, Hd / H), s, float(alpha_threshold), *self._backproject,
-                          self.levels[0].gauss_vid, float(cfg.photo_edge_tol or 0.0)],
-                  outputs=[point, ref, gid, vid0, cam], device=d)  # fmt: skip
+        wp.launch(
+            k.build_photo_samples,
+            dim=(C, Hs, Ws),
+            inputs=[
+                self._key_lum,
+                key_depth,
+                key_alpha,
+                key_id,
+                wp.vec2d(Wd / W, Hd / H),
+                s,
+                float(alpha_threshold),
+                *self._backproject,
+                self.levels[0].gauss_vid,
+                float(cfg.photo_edge_tol or 0.0),
+            ],
+            outputs=[point, ref, gid, vid0, cam],
+            device=d,
+        )
+        self._level_samples(point, ref, gid, vid0, cam, (C, Hs, Ws))
+        self.samples = self.levels[-1].samples
+        self.ready = True
+
+    def _build_levels(self, gaussians, reference: np.ndarray, scale_m: float) -> None:
+        """:attr:`levels`, coarse to fine: each level's voxels of the keyframe means (cells of twice the size per level
+        above the finest ``scale_m``, centred on ``reference``), their device state and, blurred levels, their
+        pictures."""
+        d = self.device
+        means = gaussians.means_numpy().astype(np.float64)
+        L = int(self.config.photo_levels)
+        self.levels = []
+        C, H, W = self._lum.shape
+        for lev in range(L):
+            size = float(scale_m) * 2.0 ** (L - 1 - lev)
+            # each level's cells are centred on the keyframe's reference point (as the codec's voxel grids)
+            vid, V = photo_voxel_ids(means, np.asarray(reference, np.float64) - 0.5 * size, size)
+            blur = 0 if lev == L - 1 else 2 ** (L - 1 - lev)
+            level = PhotoLevel(
+                scale_m=size, gauss_vid=wp.array(vid, dtype=wp.int32, device=d), num_voxels=V, blur_px=blur
+            )
+            level.voxels, level.centre_sum = self._alloc_voxels(max(V, 1))
+            if blur:
+                level.lum = wp.zeros((C, H, W), dtype=wp.float32, device=d)
+                level.grad = wp.zeros((C, H, W), dtype=wp.vec2, device=d)
+            else:
+                level.lum, level.grad = self._lum, self._grad
+            self.levels.append(level)
+
+    def _level_samples(self, point, ref, gid, vid0, cam, grid: tuple[int, int, int]) -> None:
+        """Each level's ``PhotoSamples``: the finest-grid samples (``point``, ``ref``, ``gid``, ``vid0``, ``cam`` [P])
+        with the reference at the level's blur and each sample in its owner's voxel of that level; ``grid`` = (C, Hs,
+        Ws)."""
+        k = _k()
+        d = self.device
+        s = int(self.config.photo_stride)
+        P = int(point.shape[0])
         gid_host = gid.numpy()
         for lev, level in enumerate(self.levels):
             samples = k.PhotoSamples()
@@ -215,15 +285,21 @@ class PhotometricRefiner:
             if level.blur_px:  # the reference at this level's blur
                 blurred = self._blurred(self._key_lum, level.blur_px)
                 samples.ref = wp.zeros(P, dtype=wp.float32, device=d)
-                wp.launch(k.sample_reference_luminance, dim=(C, Hs, Ws), inputs=[blurred, s, gid], outputs=[samples.ref], device=d)
+                wp.launch(
+                    k.sample_reference_luminance,
+                    dim=grid,
+                    inputs=[blurred, s, gid],
+                    outputs=[samples.ref],
+                    device=d,
+                )
             if lev == 0:
                 samples.vid = vid0
             else:  # the same samples, each in its owner's voxel of this level (one host pass per GOP)
                 gv = level.gauss_vid.numpy()
-                samples.vid = wp.array(np.where(gid_host >= 0, gv[np.maximum(gid_host, 0)], -1).astype(np.int32), dtype=wp.int32, device=d)
+                samples.vid = wp.array(
+                    np.where(gid_host >= 0, gv[np.maximum(gid_host, 0)], -1).astype(np.int32), dtype=wp.int32, device=d
+                )
             level.samples = samples
-        self.samples = self.levels[-1].samples
-        self.ready = True
 
     def _blurred(self, lum, radius: int, out=None):
         """``lum`` [C,H,W] under a separable tent blur of ``radius`` pixels (into ``out``, or a new array)."""
@@ -241,7 +317,9 @@ class PhotometricRefiner:
         k = _k()
         if level.blur_px:
             self._blurred(self._lum, level.blur_px, out=level.lum)
-            wp.launch(k.luminance_gradient, dim=level.lum.shape, inputs=[level.lum], outputs=[level.grad], device=self.device)
+            wp.launch(
+                k.luminance_gradient, dim=level.lum.shape, inputs=[level.lum], outputs=[level.grad], device=self.device
+            )
         frame.lum, frame.grad = level.lum, level.grad
 
     @property
@@ -282,7 +360,10 @@ class PhotometricRefiner:
         host = self._img_host.numpy() if self._img_host is not None else None
         dst = host if host is not None else np.empty((C, H, W, 3), np.uint8)
         if all(im is None for im in images):
-            raise ValueError("photometric refinement: no camera has a decoded picture (open the reader with images: MultiViewReader(with_images=True))")
+            raise ValueError(
+                "photometric refinement: no camera has a decoded picture (open the reader with images: "
+                "MultiViewReader(with_images=True))"
+            )
         ok = np.ones(C, np.int32)
         for c, im in enumerate(images):
             if im is None:  # a camera whose stream ended or broke: its samples sit out this frame
@@ -291,7 +372,9 @@ class PhotometricRefiner:
                 continue
             a = np.asarray(im)
             if a.shape != (H, W, 3):
-                raise ValueError(f"photometric refinement: camera {c}'s picture has shape {a.shape}, the rig's is {(H, W, 3)}")
+                raise ValueError(
+                    f"photometric refinement: camera {c}'s picture has shape {a.shape}, the rig's is {(H, W, 3)}"
+                )
             dst[c] = a
         if host is not None:
             wp.copy(self._img, self._img_host)
@@ -323,60 +406,105 @@ class PhotometricRefiner:
         return p
 
     def refine(self, gaussians, images, *, render_depth=None, covered=None, gauss_state=None) -> PhotoStats | None:
-        """Refine ``gaussians`` (moved in place) against frame t's decoded train ``images``. ``render_depth``: a function
-        ``Gaussians -> [C,Hd,Wd] depth`` (device array, metres) of the train cameras for the occlusion tests (None: no
-        test); it renders the codec-updated model before the iterations and the tentatively refined one before the
-        guard. ``covered``: [C,H,W] codec block coverage (None: no intra-block test). ``gauss_state``: the codec
-        update's per-Gaussian state [N] (kernels/attribution.py), whose still Gaussians are held (None: none). Returns the
-        :class:`PhotoStats` (one small host read), or None before a keyframe with pictures."""
-        from .update_stages import guard_photometric, prepare_photometric, refine_photometric, tentative_photometric
+        """Refine ``gaussians`` (moved in place) against frame t's decoded train ``images``. ``render_depth``: a
+        function ``Gaussians -> [C,Hd,Wd] depth`` (device array, metres) of the train cameras for the occlusion tests
+        (None: no test); it renders the codec-updated model before the iterations and the tentatively refined one
+        before the guard. ``covered``: [C,H,W] codec block coverage (None: no intra-block test). ``gauss_state``: the
+        codec update's per-Gaussian state [N] (kernels/attribution.py), whose still Gaussians are held (None: none).
+        Returns the :class:`PhotoStats` (one small host read), or None before a keyframe with pictures."""
+        from .update_stages import guard_photometric, prepare_photometric, refine_photometric
 
         if not self.ready:
             return None
         if gaussians.count != self._key_means.shape[0]:
-            raise ValueError(f"photometric refinement: the Gaussians have {gaussians.count} entries, the keyframe had {self._key_means.shape[0]}")
+            raise ValueError(
+                f"photometric refinement: the Gaussians have {gaussians.count} entries, the keyframe had "
+                f"{self._key_means.shape[0]}"
+            )
         self._upload(images)
         cfg = self.config
         d = self.device
         frame = self.frame_struct(covered)
-        prepare_photometric(self, gaussians, frame, exposure=bool(cfg.photo_exposure), min_samples=int(cfg.photo_min_samples), device=d)
+        prepare_photometric(
+            self, gaussians, frame, exposure=bool(cfg.photo_exposure), min_samples=int(cfg.photo_min_samples), device=d
+        )
         choices = np.zeros(3, np.int64)
         for level in self.levels:  # coarse to fine: each level refines the pose the one above it chose
             self.prepare_level(level, frame)
-            if render_depth is not None:  # the current model's depth, kept apart from the renderer's buffer it reuses
-                depth = render_depth(gaussians)
-                if self._depth is None or self._depth.shape != depth.shape:
-                    self._depth = wp.empty_like(depth)
-                wp.copy(self._depth, depth)
-                frame.depth, frame.use_depth = self._depth, 1
-            refine_photometric(self, level, gaussians, frame, iterations=int(cfg.photo_iterations), huber_k=float(cfg.photo_huber),
-                               prior=float(cfg.photo_prior), ray_prior=float(cfg.photo_ray_prior), min_samples=int(cfg.photo_min_samples),
-                               device=d)  # fmt: skip
+            if render_depth is not None:
+                frame.depth, frame.use_depth = self._current_depth(gaussians, render_depth), 1
+            refine_photometric(
+                self,
+                level,
+                gaussians,
+                frame,
+                iterations=int(cfg.photo_iterations),
+                huber_k=float(cfg.photo_huber),
+                prior=float(cfg.photo_prior),
+                ray_prior=float(cfg.photo_ray_prior),
+                min_samples=int(cfg.photo_min_samples),
+                device=d,
+            )
             frame.depth_refined = frame.depth
             if render_depth is not None:
-                if self._tentative is None or self._tentative.count != gaussians.count:
-                    from .gaussians import Gaussians
-
-                    self._tentative = Gaussians(wp.empty_like(gaussians.means), wp.empty_like(gaussians.quats), gaussians.log_scales,
-                                                gaussians.opacity_logits, gaussians.sh)  # fmt: skip
-                t = self._tentative
-                t.log_scales, t.opacity_logits, t.sh = gaussians.log_scales, gaussians.opacity_logits, gaussians.sh
-                tentative_photometric(self, level, gaussians, t.means, t.quats, device=d)
-                frame.depth_refined = render_depth(t)
-            guard_photometric(self, level, gaussians, frame, huber_k=float(cfg.photo_huber), margin=float(cfg.photo_margin), f_ratio=float(cfg.photo_f),
-                              samples_per_obs=self.samples_per_observation, min_samples=int(cfg.photo_min_samples), attribute=bool(cfg.photo_attribution),
-                              gauss_state=gauss_state if cfg.photo_hold else None, device=d)  # fmt: skip
+                frame.depth_refined = self._tentative_depth(level, gaussians, render_depth)
+            guard_photometric(
+                self,
+                level,
+                gaussians,
+                frame,
+                huber_k=float(cfg.photo_huber),
+                margin=float(cfg.photo_margin),
+                f_ratio=float(cfg.photo_f),
+                samples_per_obs=self.samples_per_observation,
+                min_samples=int(cfg.photo_min_samples),
+                attribute=bool(cfg.photo_attribution),
+                gauss_state=gauss_state if cfg.photo_hold else None,
+                device=d,
+            )
             choices += self._choices.numpy()
-        tot = self._totals.numpy()  # the finest level's: its samples at the pictures' own blur
-        n = float(tot[3])
-        fell_back = bool(n > 0 and tot[4] > tot[0])
-        if fell_back:  # the frame as a whole is worse than the static keyframe on the train views: fall back to it
+        self.last = self._frame_guard(gaussians, choices)
+        return self.last
+
+    def _current_depth(self, gaussians, render_depth):
+        """The current model's depth [C,Hd,Wd] for the occlusion test, kept apart from the renderer's buffer it
+        reuses."""
+        depth = render_depth(gaussians)
+        if self._depth is None or self._depth.shape != depth.shape:
+            self._depth = wp.empty_like(depth)
+        wp.copy(self._depth, depth)
+        return self._depth
+
+    def _tentative_depth(self, level, gaussians, render_depth):
+        """The depth [C,Hd,Wd] of the model with every voxel's refined correction of ``level`` applied (a scratch copy
+        of the means and quaternions; scales, opacities and colours shared): the guard's occlusion test of that pose."""
+        from .update_stages import tentative_photometric
+
+        if self._tentative is None or self._tentative.count != gaussians.count:
+            from .gaussians import Gaussians
+
+            self._tentative = Gaussians(
+                wp.empty_like(gaussians.means),
+                wp.empty_like(gaussians.quats),
+                gaussians.log_scales,
+                gaussians.opacity_logits,
+                gaussians.sh,
+            )
+        t = self._tentative
+        t.log_scales, t.opacity_logits, t.sh = gaussians.log_scales, gaussians.opacity_logits, gaussians.sh
+        tentative_photometric(self, level, gaussians, t.means, t.quats, device=self.device)
+        return render_depth(t)
+
+    def _frame_guard(self, gaussians, choices: np.ndarray) -> PhotoStats:
+        """The per-frame guard on the finest level's totals (its samples at the pictures' own blur): where the chosen
+        state is worse than the static keyframe on the train views, every Gaussian goes back to its keyframe pose.
+        Returns the frame's :class:`PhotoStats` (``choices``: voxels per choice, summed over the levels)."""
+        tot = self._totals.numpy()
+        fell_back = bool(tot[3] > 0 and tot[4] > tot[0])
+        if fell_back:
             wp.copy(gaussians.means, self._key_means)
             wp.copy(gaussians.quats, self._key_quats)
-        self.last = PhotoStats(sigma=float(self._sigma.numpy()[0]), samples=int(n), voxels_keyframe=int(choices[0]), voxels_codec=int(choices[1]),
-                               voxels_refined=int(choices[2]), psnr_static=_psnr(tot[0], n), psnr_codec=_psnr(tot[1], n),
-                               psnr_refined=_psnr(tot[2], n), psnr_chosen=_psnr(tot[4], n), fell_back=fell_back)  # fmt: skip
-        return self.last
+        return _photo_stats(tot, float(self._sigma.numpy()[0]), choices, fell_back)
 
     @property
     def exposure(self) -> np.ndarray:
@@ -396,5 +524,6 @@ class PhotometricRefiner:
         return self.levels[-1].voxels
 
     def voxel_choice(self) -> np.ndarray:
-        """int32 [V]: the last frame's choice per voxel of the finest level (0 keyframe pose, 1 codec fit, 2 refined)."""
+        """int32 [V]: the last frame's choice per voxel of the finest level (0 keyframe pose, 1 codec fit, 2
+        refined)."""
         return self.voxels.choice.numpy()[: self.num_voxels].copy()

@@ -19,7 +19,8 @@ Per P-frame, after the codec update:
 * the residual of a sample is ``r = I_t(pi_c(X')) - (a_c ref + b_c)``: the frame-t blurred luminance at its
   projection against its keyframe colour under the camera's exposure gain ``a_c`` and bias ``b_c``;
 * :func:`accumulate_photo_normals` adds ``w J^T J`` (21 upper-triangle terms), ``w J^T r`` (6), the Huber cost and
-  the count to the voxel, ``J = dr / d(eps_d, eps_w)`` of the left perturbation ``X' + eps_d + eps_w x (X' - c_v - d_v)``;
+  the count to the voxel, ``J = dr / d(eps_d, eps_w)`` of the left perturbation ``X' + eps_d + eps_w x (X' - c_v -
+  d_v)``;
   Huber weights ``w = min(1, k sigma / |r|)`` with ``sigma`` the measured noise of the decoded pictures;
 * :func:`solve_photo_step` solves the damped 6x6 system with a prior that pulls toward the codec fit in the directions
   the pictures leave weak (a fraction of the mean eigenvalue of each block, so it matters only where the data is
@@ -72,7 +73,6 @@ QUIET_FACTOR = 1.5
 """A voxel whose mean cost at the codec fit is within this factor of the noise's (sigma^2 / 2) is not refined."""
 MAX_STEP_ANGLE = 0.2
 """Largest rotation of one Gauss-Newton step, radians (the translation's is half a voxel)."""
-
 
 
 @wp.func
@@ -216,7 +216,9 @@ def bilinear_grad(grad: wp.array3d(dtype=wp.vec2), c: int, u: wp.vec2d) -> wp.ve
     ay = wp.float32(q[3])
     x1 = wp.min(x0 + 1, W - 1)
     y1 = wp.min(y0 + 1, H - 1)
-    g = (grad[c, y0, x0] * (1.0 - ax) + grad[c, y0, x1] * ax) * (1.0 - ay) + (grad[c, y1, x0] * (1.0 - ax) + grad[c, y1, x1] * ax) * ay
+    g = (grad[c, y0, x0] * (1.0 - ax) + grad[c, y0, x1] * ax) * (1.0 - ay) + (
+        grad[c, y1, x0] * (1.0 - ax) + grad[c, y1, x1] * ax
+    ) * ay
     return wp.vec2d(wp.float64(g[0]), wp.float64(g[1]))
 
 
@@ -262,7 +264,8 @@ def build_photo_samples(
     cam_R: wp.array(dtype=wp.mat33d),  # [C] camera->world rotation
     cam_c: wp.array(dtype=wp.vec3d),  # [C] camera centre, metres, world
     gauss_vid: wp.array(dtype=wp.int32),  # [N] voxel of each Gaussian's keyframe mean (-1: none)
-    edge_tol: float,  # a pixel whose 3 x 3 neighbours' depth differs by more than this (relative) is a silhouette (<= 0: off)
+    # a pixel whose 3 x 3 neighbours' depth differs by more than this (relative) is a silhouette (<= 0: off)
+    edge_tol: float,
     sample_point: wp.array(dtype=wp.vec3d),  # [P] out: X_0, the keyframe surface point, metres
     sample_ref: wp.array(dtype=wp.float32),  # [P] out: keyframe luminance at the sample pixel
     sample_gid: wp.array(dtype=wp.int32),  # [P] out: owning Gaussian (-1: no sample in this slot)
@@ -312,8 +315,14 @@ def build_photo_samples(
 
 
 @wp.func
-def carried_point(X0: wp.vec3d, g: int, key_means: wp.array(dtype=wp.vec3), key_quats: wp.array(dtype=wp.vec4),
-                  means: wp.array(dtype=wp.vec3), quats: wp.array(dtype=wp.vec4)) -> wp.vec3d:
+def carried_point(
+    X0: wp.vec3d,
+    g: int,
+    key_means: wp.array(dtype=wp.vec3),
+    key_quats: wp.array(dtype=wp.vec4),
+    means: wp.array(dtype=wp.vec3),
+    quats: wp.array(dtype=wp.vec4),
+) -> wp.vec3d:
     """The keyframe surface point X_0 carried by its owner's rigid motion since the keyframe (metres)."""
     Rg = quat_wxyz_to_rotation_f64(quats[g]) * wp.transpose(quat_wxyz_to_rotation_f64(key_quats[g]))
     return vec3_f64(means[g]) + Rg * (X0 - vec3_f64(key_means[g]))
@@ -331,9 +340,18 @@ def project_point(K: wp.mat33d, view_R: wp.mat33d, view_t: wp.vec3d, X: wp.vec3d
 
 
 @wp.func
-def sample_usable(uvz: wp.vec3d, c: int, W: int, H: int, near: wp.float64,
-                  depth: wp.array3d(dtype=wp.float32), use_depth: int, occlusion_tol: wp.float64,
-                  covered: wp.array3d(dtype=wp.int32), use_covered: int) -> bool:
+def sample_usable(
+    uvz: wp.vec3d,
+    c: int,
+    W: int,
+    H: int,
+    near: wp.float64,
+    depth: wp.array3d(dtype=wp.float32),
+    use_depth: int,
+    occlusion_tol: wp.float64,
+    covered: wp.array3d(dtype=wp.int32),
+    use_covered: int,
+) -> bool:
     """A projected sample is usable when it lies inside the image in front of the near plane, not behind the current
     model's surface (``use_depth``: projected depth within ``occlusion_tol`` relative of the rendered depth, at the
     depth map's own resolution) and, with ``use_covered``, on a pixel a codec block covers (not an intra block)."""
@@ -418,7 +436,9 @@ class PhotoVoxels:
     omega: wp.array(dtype=wp.vec3d)  # [V] sum of the rotation steps (the prior's rotation), radians
     active: wp.array(dtype=wp.int32)  # [V] 1 while the voxel is refined
     moments: wp.array2d(dtype=wp.float64)  # [V, PHOTO_MOMENTS] normal equations of the current iteration
-    costs: wp.array2d(dtype=wp.float64)  # [V, 7] Huber cost at the (keyframe, codec, refined) pose, samples, squared residual sums at the three
+    costs: wp.array2d(
+        dtype=wp.float64
+    )  # [V, 7] Huber cost at the (keyframe, codec, refined) pose, samples, squared residual sums at the three
     choice: wp.array(dtype=wp.int32)  # [V] 0 keyframe pose, 1 codec fit, 2 refined
 
 
@@ -487,7 +507,18 @@ def histogram_residuals(
         return
     Xt = carried_point(samples.point[p], g, pose.key_means, pose.key_quats, pose.means, pose.quats)
     uvz = project_point(rig.K[c], rig.view_R[c], rig.view_t[c], Xt)
-    if not sample_usable(uvz, c, rig.width, rig.height, rig.near, frame.depth, frame.use_depth, frame.occlusion_tol, frame.covered, frame.use_covered):
+    if not sample_usable(
+        uvz,
+        c,
+        rig.width,
+        rig.height,
+        rig.near,
+        frame.depth,
+        frame.use_depth,
+        frame.occlusion_tol,
+        frame.covered,
+        frame.use_covered,
+    ):
         return
     e = frame.exposure[c]
     r = bilinear_lum(frame.lum, c, wp.vec2d(uvz[0], uvz[1])) - (e[0] * wp.float64(samples.ref[p]) + e[1])
@@ -557,7 +588,18 @@ def accumulate_exposure(
         return
     X0 = samples.point[p]
     uvz = project_point(rig.K[c], rig.view_R[c], rig.view_t[c], X0)
-    if not sample_usable(uvz, c, rig.width, rig.height, rig.near, frame.depth, frame.use_depth, frame.occlusion_tol, frame.covered, frame.use_covered):
+    if not sample_usable(
+        uvz,
+        c,
+        rig.width,
+        rig.height,
+        rig.near,
+        frame.depth,
+        frame.use_depth,
+        frame.occlusion_tol,
+        frame.covered,
+        frame.use_covered,
+    ):
         return
     x = wp.float64(samples.ref[p])
     y = bilinear_lum(frame.lum, c, wp.vec2d(uvz[0], uvz[1]))
@@ -616,7 +658,18 @@ def accumulate_photo_normals(
     Rw = rig.view_R[c]
     K = rig.K[c]
     uvz = project_point(K, Rw, rig.view_t[c], X)
-    if not sample_usable(uvz, c, rig.width, rig.height, rig.near, frame.depth, frame.use_depth, frame.occlusion_tol, frame.covered, frame.use_covered):
+    if not sample_usable(
+        uvz,
+        c,
+        rig.width,
+        rig.height,
+        rig.near,
+        frame.depth,
+        frame.use_depth,
+        frame.occlusion_tol,
+        frame.covered,
+        frame.use_covered,
+    ):
         return
     u = wp.vec2d(uvz[0], uvz[1])
     e = frame.exposure[c]
@@ -730,7 +783,9 @@ def accumulate_photo_costs(
     sigma: wp.array(dtype=wp.float64),  # [1]
     huber_k: wp.float64,
     totals: wp.array(dtype=wp.float64),  # [5] out (zeroed before): squared residual sums at the 3 poses, samples
-    gauss_costs: wp.array2d(dtype=wp.float64),  # [N, 3] out (zeroed before): each owner's cost at the codec / refined pose, samples
+    gauss_costs: wp.array2d(
+        dtype=wp.float64
+    ),  # [N, 3] out (zeroed before): each owner's cost at the codec / refined pose, samples
     attribute: int,  # 1: fill gauss_costs
 ):
     """Per sample: the Huber cost of its three candidate poses (keyframe, codec, refined) into ``vox.costs``, over the
@@ -758,9 +813,13 @@ def accumulate_photo_costs(
     # each candidate's visibility in its own model: the codec pose against the codec-updated model's depth, the refined
     # pose against the refined model's (a neighbour that the refinement moved over a sample hides it), over the same
     # samples for all three; the keyframe pose is a keyframe sample, seen there by construction
-    if not sample_usable(u1, c, W, H, rig.near, frame.depth, frame.use_depth, frame.occlusion_tol, frame.covered, frame.use_covered):
+    if not sample_usable(
+        u1, c, W, H, rig.near, frame.depth, frame.use_depth, frame.occlusion_tol, frame.covered, frame.use_covered
+    ):
         return
-    if not sample_usable(u2, c, W, H, rig.near, frame.depth_refined, frame.use_depth, frame.occlusion_tol, frame.covered, 0):
+    if not sample_usable(
+        u2, c, W, H, rig.near, frame.depth_refined, frame.use_depth, frame.occlusion_tol, frame.covered, 0
+    ):
         return
     if u0[2] <= rig.near or not inside_bilinear(wp.vec2d(u0[0], u0[1]), W, H):
         return
@@ -793,7 +852,8 @@ def select_photo_motion(
     sigma: wp.array(dtype=wp.float64),  # [1]
     margin: wp.float64,  # z: the noise margin is z sigma^2 sqrt(n) (Huber cost units)
     f_ratio: wp.float64,  # F: the refined fit's six parameters must buy more than F x 6 x its own cost per residual dof
-    samples_per_obs: wp.float64,  # samples that count as one independent observation (neighbours share blur and codec blocks)
+    # samples that count as one independent observation (neighbours share blur and codec blocks)
+    samples_per_obs: wp.float64,
     min_samples: int,
     counts: wp.array(dtype=wp.int32),  # [3] out (zeroed before): voxels choosing keyframe, codec, refined
     totals: wp.array(dtype=wp.float64),  # [5] totals[4] += the squared residuals of the chosen pose

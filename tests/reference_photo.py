@@ -9,7 +9,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-
 from reference_motion import quat_from_rotation_reference, quat_multiply_reference, rotation_from_quat_reference
 
 HIST_BINS = 512
@@ -42,8 +41,16 @@ def luminance_gradient_reference(lum):
         for y in range(H):
             for x in range(W):
                 x0, x1, y0, y1 = max(x - 1, 0), min(x + 1, W - 1), max(y - 1, 0), min(y + 1, H - 1)
-                gx = (lum[c, y0, x1] - lum[c, y0, x0]) + 2 * (lum[c, y, x1] - lum[c, y, x0]) + (lum[c, y1, x1] - lum[c, y1, x0])
-                gy = (lum[c, y1, x0] - lum[c, y0, x0]) + 2 * (lum[c, y1, x] - lum[c, y0, x]) + (lum[c, y1, x1] - lum[c, y0, x1])
+                gx = (
+                    (lum[c, y0, x1] - lum[c, y0, x0])
+                    + 2 * (lum[c, y, x1] - lum[c, y, x0])
+                    + (lum[c, y1, x1] - lum[c, y1, x0])
+                )
+                gy = (
+                    (lum[c, y1, x0] - lum[c, y0, x0])
+                    + 2 * (lum[c, y1, x] - lum[c, y0, x])
+                    + (lum[c, y1, x1] - lum[c, y0, x1])
+                )
                 g[c, y, x] = (gx / 8.0, gy / 8.0)
     return g
 
@@ -69,7 +76,11 @@ def build_samples_reference(lum, depth, alpha, ids, stride, alpha_threshold, Ks,
                 if d <= 0 or a < alpha_threshold or g < 0 or gauss_vid[g] < 0:
                     continue
                 if edge_tol:
-                    nb = [(min(max(ky + jj, 0), Hd - 1), min(max(kx + ii, 0), Wd - 1)) for jj in (-1, 0, 1) for ii in (-1, 0, 1)]
+                    nb = [
+                        (min(max(ky + jj, 0), Hd - 1), min(max(kx + ii, 0), Wd - 1))
+                        for jj in (-1, 0, 1)
+                        for ii in (-1, 0, 1)
+                    ]
                     if any(alpha[c, y, x] < alpha_threshold or abs(depth[c, y, x] - d) > edge_tol * d for y, x in nb):
                         continue  # a silhouette pixel
                 ray = Kinv @ np.array([u[0], u[1], 1.0])
@@ -87,7 +98,9 @@ def _bilinear(img, c, u):
     y0 = max(min(int(math.floor(fy)), H - 2), 0)
     ax, ay = fx - x0, fy - y0
     x1, y1 = min(x0 + 1, W - 1), min(y0 + 1, H - 1)
-    return (img[c, y0, x0] * (1 - ax) + img[c, y0, x1] * ax) * (1 - ay) + (img[c, y1, x0] * (1 - ax) + img[c, y1, x1] * ax) * ay
+    return (img[c, y0, x0] * (1 - ax) + img[c, y0, x1] * ax) * (1 - ay) + (
+        img[c, y1, x0] * (1 - ax) + img[c, y1, x1] * ax
+    ) * ay
 
 
 def _inside(u, W, H):
@@ -117,8 +130,37 @@ def _rodrigues(w):
     return np.eye(3) + math.sin(th) * K + (1 - math.cos(th)) * K @ K
 
 
-def refine_reference(samples, gauss_vid, V, key_means, key_quats, means, quats, Ks, viewmats, width, height, near, lum, grad, *,
-                     anchor, iterations, huber_k, prior, ray_prior, margin, f_ratio, min_samples, max_shift, attribute, samples_per_obs, damping=1e-2, quiet=1.5, max_angle=0.2):
+def refine_reference(
+    samples,
+    gauss_vid,
+    V,
+    key_means,
+    key_quats,
+    means,
+    quats,
+    Ks,
+    viewmats,
+    width,
+    height,
+    near,
+    lum,
+    grad,
+    *,
+    anchor,
+    iterations,
+    huber_k,
+    prior,
+    ray_prior,
+    margin,
+    f_ratio,
+    min_samples,
+    max_shift,
+    attribute,
+    samples_per_obs,
+    damping=1e-2,
+    quiet=1.5,
+    max_angle=0.2,
+):
     """The whole stage without occlusion, coverage or exposure tests (exposure (1, 0)): returns (means, quats, sigma,
     choice [V]) after the refinement of ``means`` / ``quats`` (float64 copies)."""
     pts, ref, gid, vid, cam = samples
@@ -275,7 +317,9 @@ def blur_tent_reference(src, radius, axis):
                 acc = wsum = 0.0
                 for i in range(-radius, radius + 1):
                     w = radius + 1 - abs(i)
-                    acc += w * (src[c, y, min(max(x + i, 0), W - 1)] if axis == 0 else src[c, min(max(y + i, 0), H - 1), x])
+                    acc += w * (
+                        src[c, y, min(max(x + i, 0), W - 1)] if axis == 0 else src[c, min(max(y + i, 0), H - 1), x]
+                    )
                     wsum += w
                 out[c, y, x] = acc / wsum
     return out

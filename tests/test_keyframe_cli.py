@@ -1,7 +1,7 @@
 """``codgs-warp keyframe``: a keyframe fitted from a capture's own videos (COLMAP export and synthetic layout of the
-tiny
-preset, CPU), the PLY it writes read back as ``run --keyframes`` reads it, and bad input with clear errors. The fits
-are a few iterations: these tests pin the command, not the quality (tests/test_fit.py fits a scene to convergence)."""
+tiny preset, CPU), the PLY it writes read back as ``run --keyframes`` reads it, and bad input with clear errors. The
+fits are a few iterations: these tests pin the command, not the quality (tests/test_fit.py fits a scene to
+convergence)."""
 
 from __future__ import annotations
 
@@ -59,8 +59,7 @@ def test_keyframe_from_colmap_points_writes_a_ply_run_reads(capture, tmp_path, c
 
 def test_keyframe_from_synthetic_layout_compares_with_the_true_keyframe(tmp_path, capsys):
     """The synthetic layout has no SfM points (a random cloud) and a keyframe of its own: the console prints its
-    held-out
-    PSNR beside the fit's."""
+    held-out PSNR beside the fit's."""
     ds = tmp_path / "syn"
     assert main(["synth", str(ds), "--frames", "2", "--device", "cpu", "--quiet"]) == 0
     capsys.readouterr()

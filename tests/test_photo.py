@@ -9,9 +9,14 @@ import math
 import numpy as np
 import pytest
 import warp as wp
-
-from reference_photo import (blur_luminance_reference, blur_tent_reference, build_samples_reference, exposure_reference, luminance_gradient_reference,
-                             refine_reference)
+from reference_photo import (
+    blur_luminance_reference,
+    blur_tent_reference,
+    build_samples_reference,
+    exposure_reference,
+    luminance_gradient_reference,
+    refine_reference,
+)
 
 from codgs_warp.cameras import CameraRig
 from codgs_warp.config import UpdateConfig
@@ -38,8 +43,12 @@ def _look_down(eye, up):
 
 
 def plane_rig(n=3, height=2.0, radius=0.3, f=100.0):
-    V = [_look_down((radius * math.cos(a), radius * math.sin(a), height), np.array([math.cos(a + 1), math.sin(a + 1), 0.0]))
-         for a in np.linspace(0, 2 * np.pi, n, endpoint=False)]  # fmt: skip
+    V = [
+        _look_down(
+            (radius * math.cos(a), radius * math.sin(a), height), np.array([math.cos(a + 1), math.sin(a + 1), 0.0])
+        )
+        for a in np.linspace(0, 2 * np.pi, n, endpoint=False)
+    ]
     K = np.array([[f, 0, W / 2], [0, f, H / 2], [0, 0, 1.0]])
     return CameraRig.from_arrays(Ks=np.repeat(K[None], n, 0), viewmats=np.stack(V), width=W, height=H)
 
@@ -49,8 +58,14 @@ def _square(half, z, phase):
     x, y = np.meshgrid(g, g)
     x, y = x.ravel(), y.ravel()
     means = np.stack([x, y, np.full(x.size, z)], 1)
-    col = np.stack([0.5 + 0.4 * np.sin(2 * np.pi * x / 0.23 + phase), 0.5 + 0.4 * np.sin(2 * np.pi * y / 0.19 + 2 * phase),
-                    0.5 + 0.3 * np.sin(2 * np.pi * (x + y) / 0.31)], 1)  # fmt: skip
+    col = np.stack(
+        [
+            0.5 + 0.4 * np.sin(2 * np.pi * x / 0.23 + phase),
+            0.5 + 0.4 * np.sin(2 * np.pi * y / 0.19 + 2 * phase),
+            0.5 + 0.3 * np.sin(2 * np.pi * (x + y) / 0.31),
+        ],
+        1,
+    )
     return means, col
 
 
@@ -61,8 +76,14 @@ def plane_gaussians(device):
     bm, bc = _square(0.2, BOX_Z, 2.1)
     means, col = np.concatenate([fm, bm]), np.concatenate([fc, bc])
     n = means.shape[0]
-    return Gaussians.from_arrays(means=means, quats=np.tile([1.0, 0, 0, 0], (n, 1)), scales=np.full((n, 3), 0.6 * SPACING) * [1, 1, 0.2],
-                                 opacities=np.full(n, 0.95), colors=col, device=device)  # fmt: skip
+    return Gaussians.from_arrays(
+        means=means,
+        quats=np.tile([1.0, 0, 0, 0], (n, 1)),
+        scales=np.full((n, 3), 0.6 * SPACING) * [1, 1, 0.2],
+        opacities=np.full(n, 0.95),
+        colors=col,
+        device=device,
+    )
 
 
 BOX_Z = 0.12
@@ -90,12 +111,23 @@ def refiner_for(device, cfg, rig, g, images, rast):
     ref = np.median(means, axis=0)
     ph = PhotometricRefiner(cfg, rig, wp.get_device(device))
     scale = cfg.photo_scale_metres(1.0)
-    ph.set_keyframe(g, images, wp.clone(buf.depth), wp.clone(buf.alpha), wp.clone(buf.gaussian_id), reference=ref, scale_m=scale,
-                    alpha_threshold=cfg.alpha_threshold, near=0.05)  # fmt: skip
+    ph.set_keyframe(
+        g,
+        images,
+        wp.clone(buf.depth),
+        wp.clone(buf.alpha),
+        wp.clone(buf.gaussian_id),
+        reference=ref,
+        scale_m=scale,
+        alpha_threshold=cfg.alpha_threshold,
+        near=0.05,
+    )
     return ph, buf
 
 
-CFG = UpdateConfig.preset("medium-photo", photo_scale_m=0.2, photo_occlusion=False, photo_exposure=False)  # the twin has no exposure
+CFG = UpdateConfig.preset(
+    "medium-photo", photo_scale_m=0.2, photo_occlusion=False, photo_exposure=False
+)  # the twin has no exposure
 
 
 def plane_setup(device, cfg=None):
@@ -120,7 +152,9 @@ def test_blur_and_gradient_match_their_twins(device, rng):
     wp.launch(k.luminance_gradient, dim=lum.shape, inputs=[lum], outputs=[grad], device=device)
     ref = blur_luminance_reference(img)
     np.testing.assert_allclose(lum.numpy(), ref, atol=1e-6)  # float32 sums of nine taps
-    np.testing.assert_allclose(grad.numpy().reshape(2, 7, 9, 2), luminance_gradient_reference(lum.numpy().astype(np.float64)), atol=1e-6)
+    np.testing.assert_allclose(
+        grad.numpy().reshape(2, 7, 9, 2), luminance_gradient_reference(lum.numpy().astype(np.float64)), atol=1e-6
+    )
 
 
 def test_tent_blur_and_level_references_match_their_twins(device, rng):
@@ -137,9 +171,16 @@ def test_tent_blur_and_level_references_match_their_twins(device, rng):
     Hs, Ws = 5, 6
     gid = np.where(rng.random(2 * Hs * Ws) < 0.6, rng.integers(0, 50, 2 * Hs * Ws), -1).astype(np.int32)
     ref = wp.zeros(gid.size, dtype=wp.float32, device=device)
-    wp.launch(k.sample_reference_luminance, dim=(2, Hs, Ws), inputs=[a, stride, wp.array(gid, dtype=wp.int32, device=device)], outputs=[ref],
-              device=device)  # fmt: skip
-    expect = np.array([src[p // (Hs * Ws), (p // Ws) % Hs * stride, p % Ws * stride] if gid[p] >= 0 else 0.0 for p in range(gid.size)])
+    wp.launch(
+        k.sample_reference_luminance,
+        dim=(2, Hs, Ws),
+        inputs=[a, stride, wp.array(gid, dtype=wp.int32, device=device)],
+        outputs=[ref],
+        device=device,
+    )
+    expect = np.array(
+        [src[p // (Hs * Ws), (p // Ws) % Hs * stride, p % Ws * stride] if gid[p] >= 0 else 0.0 for p in range(gid.size)]
+    )
     np.testing.assert_array_equal(ref.numpy(), expect.astype(np.float32))
 
 
@@ -150,7 +191,12 @@ def test_exposure_matches_its_twin(device):
     bright = [np.clip(im.astype(np.float64) * 1.12, 0, 255).round().astype(np.uint8) for im in imgs]
     ph.refine(g.copy(), bright)
     lum = blur_luminance_reference(np.stack(bright))
-    gid, cam, pts, ref = ph.samples.gid.numpy(), ph.samples.cam.numpy(), ph.samples.point.numpy(), ph.samples.ref.numpy().astype(np.float64)
+    gid, cam, pts, ref = (
+        ph.samples.gid.numpy(),
+        ph.samples.cam.numpy(),
+        ph.samples.point.numpy(),
+        ph.samples.ref.numpy().astype(np.float64),
+    )
     from reference_photo import _bilinear, _inside, _project
 
     xs, ys, cs = [], [], []
@@ -172,8 +218,18 @@ def test_samples_match_their_twin(device):
     lum = blur_luminance_reference(np.stack(imgs))
     vid = ph.gauss_voxel
     c2w = np.stack([np.linalg.inv(v) for v in rig.viewmats])
-    pts, ref, gid, v = build_samples_reference(lum, buf.depth.numpy(), buf.alpha.numpy(), buf.gaussian_id.numpy(), CFG.photo_stride,
-                                               CFG.alpha_threshold, rig.Ks, c2w, vid, CFG.photo_edge_tol)  # fmt: skip
+    pts, ref, gid, v = build_samples_reference(
+        lum,
+        buf.depth.numpy(),
+        buf.alpha.numpy(),
+        buf.gaussian_id.numpy(),
+        CFG.photo_stride,
+        CFG.alpha_threshold,
+        rig.Ks,
+        c2w,
+        vid,
+        CFG.photo_edge_tol,
+    )
     got_gid = ph.samples.gid.numpy()
     np.testing.assert_array_equal(got_gid, gid)
     ok = gid >= 0
@@ -191,21 +247,49 @@ def test_voxel_ids_are_a_sparse_list_of_occupied_cells():
 
 
 def test_refinement_matches_its_twin(device):
-    # one full stage (noise, 3 iterations, guard, move) with the box moved by 1.5 cm: the Warp result against the float64
+    # one full stage (noise, 3 iterations, guard, move) with the box moved by 1.5 cm: the Warp result against the
+    # float64
     # twin; tolerance 2e-5 m on the means (float32 images and means, float64 accumulation)
     rig, rast, g, key_imgs, ph = plane_setup(device)
     frame_imgs = pictures(rast, moved(g, (0.015, -0.01, 0.0)), rig)
     state = g.copy()
-    samples = (ph.samples.point.numpy(), ph.samples.ref.numpy().astype(np.float64), ph.samples.gid.numpy(), ph.samples.vid.numpy(), ph.samples.cam.numpy())
+    samples = (
+        ph.samples.point.numpy(),
+        ph.samples.ref.numpy().astype(np.float64),
+        ph.samples.gid.numpy(),
+        ph.samples.vid.numpy(),
+        ph.samples.cam.numpy(),
+    )
     lum = blur_luminance_reference(np.stack(frame_imgs))
     grad = luminance_gradient_reference(lum.astype(np.float32).astype(np.float64))
     means0 = g.means_numpy().astype(np.float64)
     exp_means, exp_quats, exp_sigma, exp_choice = refine_reference(
-        samples, ph.gauss_voxel, ph.num_voxels, means0, g.quats_numpy().astype(np.float64), means0, g.quats_numpy().astype(np.float64),
-        rig.Ks, rig.viewmats, W, H, 0.05, lum.astype(np.float32).astype(np.float64), grad.astype(np.float32).astype(np.float64),
-        anchor=np.median(means0, axis=0), iterations=CFG.photo_iterations, huber_k=CFG.photo_huber, prior=CFG.photo_prior, ray_prior=CFG.photo_ray_prior,
-        margin=CFG.photo_margin, f_ratio=CFG.photo_f, min_samples=CFG.photo_min_samples, max_shift=0.5 * 0.2, attribute=CFG.photo_attribution,
-        samples_per_obs=CFG.photo_correlation_px / CFG.photo_stride**2)  # fmt: skip
+        samples,
+        ph.gauss_voxel,
+        ph.num_voxels,
+        means0,
+        g.quats_numpy().astype(np.float64),
+        means0,
+        g.quats_numpy().astype(np.float64),
+        rig.Ks,
+        rig.viewmats,
+        W,
+        H,
+        0.05,
+        lum.astype(np.float32).astype(np.float64),
+        grad.astype(np.float32).astype(np.float64),
+        anchor=np.median(means0, axis=0),
+        iterations=CFG.photo_iterations,
+        huber_k=CFG.photo_huber,
+        prior=CFG.photo_prior,
+        ray_prior=CFG.photo_ray_prior,
+        margin=CFG.photo_margin,
+        f_ratio=CFG.photo_f,
+        min_samples=CFG.photo_min_samples,
+        max_shift=0.5 * 0.2,
+        attribute=CFG.photo_attribution,
+        samples_per_obs=CFG.photo_correlation_px / CFG.photo_stride**2,
+    )
     stats = ph.refine(state, frame_imgs)
     assert stats.sigma == pytest.approx(exp_sigma, rel=1e-9)
     np.testing.assert_array_equal(ph.voxel_choice(), exp_choice)
@@ -224,7 +308,11 @@ def test_refinement_recovers_a_translation(device):
     truth = np.array([0.015, -0.01, 0.0])
     state = g.copy()
     depth_rast = Rasterizer(device)
-    stats = ph.refine(state, pictures(rast, moved(g, truth), rig), render_depth=lambda m: depth_rast.render(m, rig, mode="depth").depth)
+    stats = ph.refine(
+        state,
+        pictures(rast, moved(g, truth), rig),
+        render_depth=lambda m: depth_rast.render(m, rig, mode="depth").depth,
+    )
     err0 = np.linalg.norm(truth)
     err = np.linalg.norm(state.means_numpy()[-BOX:] - (g.means_numpy()[-BOX:] + truth), axis=1).mean()
     assert err < 0.3 * err0, (err, err0)
@@ -289,8 +377,17 @@ def test_missing_or_wrong_pictures_raise_clear_errors(device):
         ph.refine(g.copy(), imgs[:2])
 
 
-@pytest.mark.parametrize("bad", [dict(photo_iterations=-1), dict(photo_stride=0), dict(photo_scale=0.0), dict(photo_margin=-1.0),
-                                 dict(photo_huber=0.0), dict(photo_iterations=True)])  # fmt: skip
+@pytest.mark.parametrize(
+    "bad",
+    [
+        dict(photo_iterations=-1),
+        dict(photo_stride=0),
+        dict(photo_scale=0.0),
+        dict(photo_margin=-1.0),
+        dict(photo_huber=0.0),
+        dict(photo_iterations=True),
+    ],
+)
 def test_photo_config_is_validated(bad):
     with pytest.raises(ValueError, match="photo_"):
         UpdateConfig(**bad)
@@ -349,8 +446,13 @@ def test_flow_photo_puts_the_flow_baseline_through_the_closed_loop(tiny4):
     from codgs_warp.stream import StreamController
 
     for flow_photo in (False, True):
-        ctl = StreamController(open_dataset(tiny4), UpdateConfig.preset("medium-photo"), device="cpu", baselines=("static", "flow"),
-                               flow_photo=flow_photo)  # fmt: skip
+        ctl = StreamController(
+            open_dataset(tiny4),
+            UpdateConfig.preset("medium-photo"),
+            device="cpu",
+            baselines=("static", "flow"),
+            flow_photo=flow_photo,
+        )
         res = ctl.run()
         photo = [f.methods["flow"].stats.get("photo") for f in res.frames[1:]]
         assert all((p is not None) == flow_photo for p in photo), flow_photo
@@ -358,7 +460,8 @@ def test_flow_photo_puts_the_flow_baseline_through_the_closed_loop(tiny4):
 
 def test_refinement_alone_keeps_the_truth(device):
     # MotionUpdater.refine_photometric, the loss ladder's photo_truth rung: started at frame t's true pose, the guard
-    # keeps it (the current pose is the codec candidate, and no candidate beats the truth by the noise margin), bit for bit
+    # keeps it (the current pose is the codec candidate, and no candidate beats the truth by the noise margin), bit for
+    # bit
     from types import SimpleNamespace
 
     from codgs_warp.motion import MotionUpdater

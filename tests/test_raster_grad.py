@@ -6,8 +6,7 @@ The loss is ``L = sum wr * rgb + sum wa * alpha + sum wd * depth`` with fixed ra
 output and every pixel counts.  Finite differences: central, step ``h`` (1e-6 of the parameter's unit) and, to tell a
 smooth function from a threshold crossed inside the step (alpha = 1/255, the 1e-4 transmittance stop, a colour clamp),
 also at ``h / 4``: a component whose two differences disagree (by more than 1e-6 of the kind's largest gradient)
-straddles
-a discontinuity, where no derivative exists; it is left out, and at most 5 % of a kind's components may be.
+straddles a discontinuity, where no derivative exists; it is left out, and at most 5 % of a kind's components may be.
 
 Tolerance (the issue's target): per parameter kind, ``|g - fd| / |fd| <= 1e-4`` in the Euclidean norm over the kind's
 components, and every component within 1e-4 of the kind's largest |fd|.

@@ -1,6 +1,5 @@
 """``run --refit-keyframes N`` (codgs_warp.refit.RefitKeyframes): warm refits of the streamed model at the I-frames
-after
-the first, on a 4-frame synthetic tiny dataset with I-frames at 0 and 2 (CPU)."""
+after the first, on a 4-frame synthetic tiny dataset with I-frames at 0 and 2 (CPU)."""
 
 from __future__ import annotations
 
