@@ -342,6 +342,7 @@ def run_zoo(
     jobs: int = 1,
     progress: bool = True,
     on_scene=None,
+    crf: float | None = None,
 ) -> dict[str, Any]:
     """Stream every scene of the zoo (or those named in ``scenes``: names or a comma list) with the baselines and
     each preset; returns the JSON dict (``scenes``: one entry per scene with its rows; ``summary``:
@@ -356,6 +357,9 @@ def run_zoo(
             idle machine 2 jobs take about half the time). The quality does not depend on it; the ms per stage do
             (compare them between runs with the same ``jobs`` only).
         on_scene: called with the partial result after every scene (e.g. to write the JSON as it grows).
+        crf: the x264 constant rate factor of every scene's videos (None: the writer's default, 20); another value
+            gives datasets of their own (cached as ``<scene>-crf<value>``): how the decoded pictures' fidelity bounds a
+            refinement against them.
     """
     from .config import PRESETS
     from .results import run_info
@@ -379,6 +383,7 @@ def run_zoo(
         "threads": threads,
         "decode_backend": decode_backend,
         "jobs": jobs,
+        "crf": crf,
         "complete": False,
         "wall_s": None,
         "scenes": [],
@@ -393,6 +398,9 @@ def run_zoo(
         "preset (and for the flow baseline).",
     }
     decode = {"threads": threads, "decode_backend": decode_backend}
+    if crf is not None and not 0 <= float(crf) <= 51:
+        raise ValueError(f"zoo: crf must be within 0..51 (x264), got {crf!r}")
+    encoder = {} if crf is None else {"crf": float(crf)}
     done: dict[int, dict[str, Any]] = {}
 
     def finished(i: int, sc: dict[str, Any]) -> None:
@@ -408,7 +416,17 @@ def run_zoo(
         for i, entry in enumerate(entries):
             say(f"[{i + 1}/{len(entries)}] {entry.name}: {entry.note}")
             finished(
-                i, _run_scene(entry, presets, device=device, quick=quick, decode=decode, progress=progress, say=say)
+                i,
+                _run_scene(
+                    entry,
+                    presets,
+                    device=device,
+                    quick=quick,
+                    decode=decode,
+                    progress=progress,
+                    say=say,
+                    encoder=encoder,
+                ),
             )
     else:
         import multiprocessing
@@ -418,7 +436,7 @@ def run_zoo(
         order = sorted(range(len(entries)), key=lambda i: -_cost(entries[i], quick))
         with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
             futures = {
-                pool.submit(_scene_job, entries[i].name, tuple(presets), device, quick, decode, progress): i
+                pool.submit(_scene_job, entries[i].name, tuple(presets), device, quick, decode, progress, encoder): i
                 for i in order
             }
             for fut in as_completed(futures):
@@ -437,7 +455,13 @@ def _cost(entry: ZooScene, quick: bool) -> float:
 
 
 def _scene_job(
-    name: str, presets: tuple[str, ...], device, quick: bool, decode: dict[str, Any], progress: bool
+    name: str,
+    presets: tuple[str, ...],
+    device,
+    quick: bool,
+    decode: dict[str, Any],
+    progress: bool,
+    encoder: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """:func:`_run_scene` of the zoo scene ``name`` in a worker process of ``run_zoo(jobs > 1)`` (no progress bars: they
     would interleave; one line per step on stderr)."""
@@ -446,13 +470,24 @@ def _scene_job(
         if progress:
             sys.stderr.write(f"[zoo {name}] {msg}\n")
 
-    return _run_scene(ZOO[name], presets, device=device, quick=quick, decode=decode, progress=False, say=say)
+    return _run_scene(
+        ZOO[name], presets, device=device, quick=quick, decode=decode, progress=False, say=say, encoder=encoder
+    )
 
 
 def _run_scene(
-    entry: ZooScene, presets: Sequence[str], *, device, quick: bool, decode: dict[str, Any], progress: bool, say
+    entry: ZooScene,
+    presets: Sequence[str],
+    *,
+    device,
+    quick: bool,
+    decode: dict[str, Any],
+    progress: bool,
+    say,
+    encoder: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """One scene: its dataset (cached), the baselines' run, one run per preset; the scene's entry of the zoo JSON."""
+    """One scene: its dataset (cached; ``encoder``: the writer's x264 options, e.g. ``crf``, in a dataset of their
+    own), the baselines' run, one run per preset; the scene's entry of the zoo JSON."""
     from .benchmark import bench_row, method_series
     from .config import UpdateConfig
     from .io import open_dataset
@@ -462,8 +497,11 @@ def _run_scene(
 
     t0 = time.perf_counter()
     frames = entry.quick_frames if quick else entry.frames
+    enc = dict(encoder or {})
+    if "crf" in enc:  # a dataset of its own beside the scene's default one
+        enc["name"] = f"{entry.synth.name}-f{frames}-g{entry.gop}-s{entry.seed}-crf{enc['crf']:g}"
     path = synthetic_dataset(
-        entry.synth, frames=frames, gop=entry.gop, seed=entry.seed, device=device, progress=progress
+        entry.synth, frames=frames, gop=entry.gop, seed=entry.seed, device=device, progress=progress, **enc
     )
     dataset_s = time.perf_counter() - t0
     ds = open_dataset(path)

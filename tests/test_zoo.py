@@ -216,3 +216,20 @@ def test_unknown_zoo_scene_is_refused():
         run_zoo("dome8", presets=("nosuch",), progress=False)
     with pytest.raises(ValueError, match="jobs"):
         run_zoo("dome8", jobs=0, progress=False)
+    with pytest.raises(ValueError, match="crf"):
+        run_zoo("dome8", crf=60, progress=False)
+
+
+def test_zoo_crf_streams_datasets_of_their_own():
+    # --zoo-crf: every scene's videos at another x264 CRF, in a cached dataset of its own (the default one untouched)
+    # that records the CRF it was written with (at CRF 40 the keyframe fails the stream's alignment check: the
+    # decoded frame 0 is too coarse to vouch for it)
+    from codgs_warp.io import user_cache_dir
+    from codgs_warp.zoo import run_zoo
+
+    d = run_zoo("tiny-300", presets=("medium",), quick=True, crf=30, progress=False)
+    assert d["crf"] == 30 and d["complete"]
+    e = ZOO["tiny-300"]
+    name = f"{e.synth.name}-f{e.quick_frames}-g{e.gop}-s{e.seed}-crf30"
+    with open(os.path.join(user_cache_dir(), name, "dataset.json")) as f:
+        assert json.load(f)["crf"] == 30

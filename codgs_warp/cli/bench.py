@@ -84,6 +84,14 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
         "--zoo-scenes", default=None, metavar="A,B", help="with --zoo: a comma list of zoo scenes (default all)"
     )
     p.add_argument(
+        "--zoo-crf",
+        type=float,
+        default=None,
+        metavar="CRF",
+        help="with --zoo: the x264 CRF of every scene's videos (default the writer's 20; another value makes "
+        "datasets of their own): how much the decoded pictures' fidelity limits the closed loop",
+    )
+    p.add_argument(
         "--jobs",
         type=int,
         default=1,
@@ -179,6 +187,7 @@ def _zoo_command(args) -> int:
         decode_backend=args.decode_backend,
         jobs=args.jobs,
         on_scene=lambda partial: write_json(partial, path),
+        crf=args.zoo_crf,
     )
     write_json(out, path)
     print(format_zoo_table(out))
