@@ -498,6 +498,7 @@ def _register():
     TABLES["ladder-zoo"] = (zoo_ladder_table, "loss_ladder_zoo_dome8.json")
     for kind, fn in (("zoo", zoo_table), ("zoo-summary", zoo_summary_table), ("zoo-scenes", zoo_scenes_table)):
         TABLES[kind] = (fn, "zoo_cpu_quality.json")
+    TABLES["zoo-summary-crf14"] = (zoo_summary_table, "zoo_cpu_quality_crf14.json")
 
 
 _register()
