@@ -362,7 +362,6 @@ def run_zoo(
             refinement against them.
     """
     from .config import PRESETS
-    from .results import run_info
 
     entries = _selected(scenes)
     bad = [p for p in presets if p not in PRESETS]
@@ -372,31 +371,10 @@ def run_zoo(
         raise ValueError(f"zoo: jobs must be a positive integer, got {jobs!r}")
     jobs = min(int(jobs), len(entries))
     say = (lambda msg: sys.stderr.write(f"[zoo] {msg}\n")) if progress else (lambda msg: None)
-    info = run_info(device)
     t_start = time.perf_counter()
-    out: dict[str, Any] = {
-        "kind": "zoo",
-        "presets": list(presets),
-        "quick": bool(quick),
-        **{k: info[k] for k in ("device", "card", "versions", "commit")},
-        "cpu_count": os.cpu_count(),
-        "threads": threads,
-        "decode_backend": decode_backend,
-        "jobs": jobs,
-        "crf": crf,
-        "complete": False,
-        "wall_s": None,
-        "scenes": [],
-        "summary": {},
-        "metrics": {k: d for k, (d, _) in ZOO_METRICS.items()},
-        "notes": "Per scene: one I-frame then P-frames; the baselines (static, oracle, DIS flow lifted through the "
-        "light preset) in one run, each preset in a run of its own, on the CPU device. ΔPSNR / ΔSSIM: on the held-out "
-        "cameras against the static keyframe; peak_kept = last-frame gain / largest per-frame gain (null where the "
-        "peak is under 0.05 dB); moving_error_ratio = mean error of the moving Gaussians / that of the static "
-        "keyframe; static_drift_mm: static Gaussians' error at the last frame, divided by the scene's length_scale "
-        "(mm of the scene at 1:1); ms: medians over the P-frames. summary: median and worst over the scenes per "
-        "preset (and for the flow baseline).",
-    }
+    out = _zoo_header(
+        presets, device=device, quick=quick, threads=threads, decode_backend=decode_backend, jobs=jobs, crf=crf
+    )
     decode = {"threads": threads, "decode_backend": decode_backend}
     if crf is not None and not 0 <= float(crf) <= 51:
         raise ValueError(f"zoo: crf must be within 0..51 (x264), got {crf!r}")
@@ -445,6 +423,37 @@ def run_zoo(
                 say(f"[{len(done)}/{len(entries)}] {entries[i].name} done")
     out["complete"] = True
     out["wall_s"] = time.perf_counter() - t_start
+    return out
+
+
+def _zoo_header(presets, *, device, quick: bool, threads, decode_backend: str, jobs: int, crf) -> dict[str, Any]:
+    """The zoo JSON before its scenes: the run's description, its presets and the metrics' definitions."""
+    from .results import run_info
+
+    info = run_info(device)
+    out: dict[str, Any] = {
+        "kind": "zoo",
+        "presets": list(presets),
+        "quick": bool(quick),
+        **{k: info[k] for k in ("device", "card", "versions", "commit")},
+        "cpu_count": os.cpu_count(),
+        "threads": threads,
+        "decode_backend": decode_backend,
+        "jobs": jobs,
+        "crf": crf,
+        "complete": False,
+        "wall_s": None,
+        "scenes": [],
+        "summary": {},
+        "metrics": {k: d for k, (d, _) in ZOO_METRICS.items()},
+        "notes": "Per scene: one I-frame then P-frames; the baselines (static, oracle, DIS flow lifted through the "
+        "light preset) in one run, each preset in a run of its own, on the CPU device. ΔPSNR / ΔSSIM: on the held-out "
+        "cameras against the static keyframe; peak_kept = last-frame gain / largest per-frame gain (null where the "
+        "peak is under 0.05 dB); moving_error_ratio = mean error of the moving Gaussians / that of the static "
+        "keyframe; static_drift_mm: static Gaussians' error at the last frame, divided by the scene's length_scale "
+        "(mm of the scene at 1:1); ms: medians over the P-frames. summary: median and worst over the scenes per "
+        "preset (and for the flow baseline).",
+    }
     return out
 
 
