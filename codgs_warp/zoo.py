@@ -358,7 +358,7 @@ def run_zoo(
             (compare them between runs with the same ``jobs`` only).
         on_scene: called with the partial result after every scene (e.g. to write the JSON as it grows).
         crf: the x264 constant rate factor of every scene's videos (None: the writer's default, 20); another value
-            gives datasets of their own (cached as ``<scene>-crf<value>``): how the decoded pictures' fidelity bounds a
+            gives datasets of their own (the cache keys them by it): how the decoded pictures' fidelity bounds a
             refinement against them.
     """
     from .config import PRESETS
@@ -495,8 +495,8 @@ def _run_scene(
     say,
     encoder: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """One scene: its dataset (cached; ``encoder``: the writer's x264 options, e.g. ``crf``, in a dataset of their
-    own), the baselines' run, one run per preset; the scene's entry of the zoo JSON."""
+    """One scene: its dataset (cached; ``encoder``: the writer's x264 options, e.g. ``crf``), the baselines' run, one
+    run per preset; the scene's entry of the zoo JSON."""
     from .benchmark import bench_row, method_series
     from .config import UpdateConfig
     from .io import open_dataset
@@ -506,11 +506,8 @@ def _run_scene(
 
     t0 = time.perf_counter()
     frames = entry.quick_frames if quick else entry.frames
-    enc = dict(encoder or {})
-    if "crf" in enc:  # a dataset of its own beside the scene's default one
-        enc["name"] = f"{entry.synth.name}-f{frames}-g{entry.gop}-s{entry.seed}-crf{enc['crf']:g}"
     path = synthetic_dataset(
-        entry.synth, frames=frames, gop=entry.gop, seed=entry.seed, device=device, progress=progress, **enc
+        entry.synth, frames=frames, gop=entry.gop, seed=entry.seed, device=device, progress=progress, **(encoder or {})
     )
     dataset_s = time.perf_counter() - t0
     ds = open_dataset(path)

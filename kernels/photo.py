@@ -425,6 +425,24 @@ class PhotoFrame:
     camera_ok: wp.array(dtype=wp.int32)  # [C] 1 where the camera's picture of frame t decoded (0: its samples sit out)
 
 
+@wp.func
+def usable_in_frame(uvz: wp.vec3d, c: int, rig: PhotoRig, frame: PhotoFrame) -> bool:
+    """:func:`sample_usable` against frame t's own aids: the rig's image and near plane, the current model's depth
+    (``frame.use_depth``) and the codec's coverage (``frame.use_covered``)."""
+    return sample_usable(
+        uvz,
+        c,
+        rig.width,
+        rig.height,
+        rig.near,
+        frame.depth,
+        frame.use_depth,
+        frame.occlusion_tol,
+        frame.covered,
+        frame.use_covered,
+    )
+
+
 @wp.struct
 class PhotoVoxels:
     """Per-voxel state of the refinement (V voxels of the GOP)."""
@@ -436,9 +454,8 @@ class PhotoVoxels:
     omega: wp.array(dtype=wp.vec3d)  # [V] sum of the rotation steps (the prior's rotation), radians
     active: wp.array(dtype=wp.int32)  # [V] 1 while the voxel is refined
     moments: wp.array2d(dtype=wp.float64)  # [V, PHOTO_MOMENTS] normal equations of the current iteration
-    costs: wp.array2d(
-        dtype=wp.float64
-    )  # [V, 7] Huber cost at the (keyframe, codec, refined) pose, samples, squared residual sums at the three
+    # [V, 7] Huber cost at the (keyframe, codec, refined) pose, samples, squared residual sums at the three
+    costs: wp.array2d(dtype=wp.float64)
     choice: wp.array(dtype=wp.int32)  # [V] 0 keyframe pose, 1 codec fit, 2 refined
 
 
@@ -507,18 +524,7 @@ def histogram_residuals(
         return
     Xt = carried_point(samples.point[p], g, pose.key_means, pose.key_quats, pose.means, pose.quats)
     uvz = project_point(rig.K[c], rig.view_R[c], rig.view_t[c], Xt)
-    if not sample_usable(
-        uvz,
-        c,
-        rig.width,
-        rig.height,
-        rig.near,
-        frame.depth,
-        frame.use_depth,
-        frame.occlusion_tol,
-        frame.covered,
-        frame.use_covered,
-    ):
+    if not usable_in_frame(uvz, c, rig, frame):
         return
     e = frame.exposure[c]
     r = bilinear_lum(frame.lum, c, wp.vec2d(uvz[0], uvz[1])) - (e[0] * wp.float64(samples.ref[p]) + e[1])
@@ -588,18 +594,7 @@ def accumulate_exposure(
         return
     X0 = samples.point[p]
     uvz = project_point(rig.K[c], rig.view_R[c], rig.view_t[c], X0)
-    if not sample_usable(
-        uvz,
-        c,
-        rig.width,
-        rig.height,
-        rig.near,
-        frame.depth,
-        frame.use_depth,
-        frame.occlusion_tol,
-        frame.covered,
-        frame.use_covered,
-    ):
+    if not usable_in_frame(uvz, c, rig, frame):
         return
     x = wp.float64(samples.ref[p])
     y = bilinear_lum(frame.lum, c, wp.vec2d(uvz[0], uvz[1]))
@@ -658,18 +653,7 @@ def accumulate_photo_normals(
     Rw = rig.view_R[c]
     K = rig.K[c]
     uvz = project_point(K, Rw, rig.view_t[c], X)
-    if not sample_usable(
-        uvz,
-        c,
-        rig.width,
-        rig.height,
-        rig.near,
-        frame.depth,
-        frame.use_depth,
-        frame.occlusion_tol,
-        frame.covered,
-        frame.use_covered,
-    ):
+    if not usable_in_frame(uvz, c, rig, frame):
         return
     u = wp.vec2d(uvz[0], uvz[1])
     e = frame.exposure[c]
@@ -813,9 +797,7 @@ def accumulate_photo_costs(
     # each candidate's visibility in its own model: the codec pose against the codec-updated model's depth, the refined
     # pose against the refined model's (a neighbour that the refinement moved over a sample hides it), over the same
     # samples for all three; the keyframe pose is a keyframe sample, seen there by construction
-    if not sample_usable(
-        u1, c, W, H, rig.near, frame.depth, frame.use_depth, frame.occlusion_tol, frame.covered, frame.use_covered
-    ):
+    if not usable_in_frame(u1, c, rig, frame):
         return
     if not sample_usable(
         u2, c, W, H, rig.near, frame.depth_refined, frame.use_depth, frame.occlusion_tol, frame.covered, 0

@@ -230,6 +230,6 @@ def test_zoo_crf_streams_datasets_of_their_own():
     d = run_zoo("tiny-300", presets=("medium",), quick=True, crf=30, progress=False)
     assert d["crf"] == 30 and d["complete"]
     e = ZOO["tiny-300"]
-    name = f"{e.synth.name}-f{e.quick_frames}-g{e.gop}-s{e.seed}-crf30"
+    name = f"{e.synth.name}-f{e.quick_frames}-g{e.gop or 0}-s{e.seed}-crf30"
     with open(os.path.join(user_cache_dir(), name, "dataset.json")) as f:
         assert json.load(f)["crf"] == 30

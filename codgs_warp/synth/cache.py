@@ -57,10 +57,14 @@ def synthetic_dataset(
         spec = preset_spec(preset)
     label = preset if spec is None else spec["name"]
     root = root or user_cache_dir()
-    name = name or f"{label}-f{frames}-g{gop or 0}-s{seed}"
+    crf = encoder.get("crf")
+    # a CRF other than the writer's default gives other videos: a cache entry of its own
+    name = name or f"{label}-f{frames}-g{gop or 0}-s{seed}" + ("" if crf is None else f"-crf{float(crf):g}")
     path = os.path.join(root, name)
     x264_preset = encoder.get("x264_preset")
-    if cached_dataset_ok(path, preset=label, frames=frames, gop=gop, seed=seed, x264_preset=x264_preset, spec=spec):
+    if cached_dataset_ok(
+        path, preset=label, frames=frames, gop=gop, seed=seed, x264_preset=x264_preset, spec=spec, crf=crf
+    ):
         return path
     os.makedirs(root, exist_ok=True)
     _remove_stale_partials(root, name)
@@ -110,10 +114,12 @@ def cached_dataset_ok(
     warn: bool = True,
     x264_preset: str | None = None,
     spec: dict | None = None,
+    crf: float | None = None,
 ) -> bool:
     """Whether ``path`` holds a complete dataset written with these settings and readable by ``open_dataset``
     (a stale or damaged cache entry is regenerated, with a warning). ``spec``: the ``synth_preset`` dict the dataset
-    must have been written with (:func:`codgs_warp.synth.dataset.preset_spec`), or None to check the name only."""
+    must have been written with (:func:`codgs_warp.synth.dataset.preset_spec`), or None to check the name only;
+    ``x264_preset`` / ``crf``: the encoder settings it must have been written with (None: not checked)."""
     djson = os.path.join(path, "dataset.json")
     if not os.path.isfile(djson):
         return False
@@ -127,6 +133,8 @@ def cached_dataset_ok(
         want = {"preset": preset, "frames": frames, "gop": gop, "seed": seed, "format": DATASET_FORMAT}
         if x264_preset is not None:
             want["x264_preset"] = x264_preset
+        if crf is not None:
+            want["crf"] = float(crf)
         if spec is not None:
             want["synth_preset"] = spec
         got = {k: info.get(k) for k in want}
