@@ -13,6 +13,11 @@ rung               correspondences fed to voxels -> fit -> select/apply
 ray_visible        the same p_s, with p_d only known across the sample's view ray (the ray fit's input)
 2d_true_depth      anchor="previous" only: the true 2D motion of those samples lifted by Eq. 2-4 at the true depth of
                    frame t-1 (the paper's lift with perfect vectors: its constant-depth bias)
+2d_true_blocks     the codec's own blocks (same partition, intra blocks still absent), each block's vector replaced by
+                   the true 2D motion of its centre pixel (the owner of the true frame-t render moved back to t-1 and
+                   projected; zero on background), through the configured lift: the loss of the codec's vector values
+2d_true_fine       the same with every codec block split into 4x4 sub-blocks, each with the true motion of its centre:
+                   the loss of the codec's block size (a 16x16 block carries one vector over an edge)
 codec              the codec vectors through the configured lift from the true state t-1 (its rendered depth, or, with
                    anchor="keyframe", the anchor restarted at t-1's truth: a one-frame chain at its exact depth)
 codec_loose        the same with the validity tests relaxed (floor 3, K = 1, no significance test)
@@ -55,8 +60,12 @@ RUNGS = (
     "3d_visible",
     "ray_visible",
     "2d_true_depth",
+    "2d_true_blocks",
+    "2d_true_fine",
     "codec",
     "codec_loose",
+    "codec_sub4",
+    "codec_split",
     "codec_gop",
     "photo",
     "photo_gop",
@@ -64,6 +73,8 @@ RUNGS = (
     "photo_truth",
 )
 PHOTO_RUNGS = ("photo", "photo_gop", "photo_alone", "photo_truth")
+TRUE_2D_RUNGS = ("2d_true_blocks", "2d_true_fine")
+SPLIT_RUNGS = ("codec_sub4", "codec_split")
 
 
 def _quat_to_rot(q: np.ndarray) -> np.ndarray:
@@ -111,6 +122,144 @@ def _samples(motions, spa: int):
         us.append(u.reshape(-1, 2))
         cams.append(np.full(u.shape[0] * u.shape[1], c))
     return (np.concatenate(us), np.concatenate(cams)) if us else (np.zeros((0, 2)), np.zeros(0, int))
+
+
+def _true_motions(motions, rig, maps, poses, *, fine: bool):
+    """The frame's FrameMotion list with each block's vector replaced by the true 2D motion of its centre.
+
+    maps: (gaussian_id [C,H,W], alpha [C,H,W], depth [C,H,W]) of the true frame-t render; poses: (m0, q0, m1, q1),
+    the true means/quaternions at t-1 and t. fine: split every block into 4x4 sub-blocks first (H.264 partitions are
+    multiples of 4). A centre without an owner (background, alpha < 0.5, outside the image) gets a zero vector.
+    """
+    from codgs_warp.codec.motion_vectors import FrameMotion
+
+    I1, A1, D1 = maps
+    m0, q0, m1, q1 = poses
+    out = []
+    for c, m in enumerate(motions):
+        dst = np.asarray(m.dst, np.float64).reshape(-1, 2)
+        size = np.asarray(m.size, np.int64).reshape(-1, 2)
+        if fine and dst.shape[0]:
+            parts_d, parts_s = [], []
+            for w, h in {(int(a), int(b)) for a, b in size}:
+                sel = size[:, 0] == w
+                sel &= size[:, 1] == h
+                ox, oy = np.meshgrid(np.arange(0, w, 4) + 2.0 - w / 2, np.arange(0, h, 4) + 2.0 - h / 2)
+                d = dst[sel][:, None, :] + np.stack([ox.ravel(), oy.ravel()], 1)[None]
+                parts_d.append(d.reshape(-1, 2))
+                parts_s.append(np.full((parts_d[-1].shape[0], 2), 4, np.int64))
+            dst, size = np.concatenate(parts_d), np.concatenate(parts_s)
+        cams = np.full(dst.shape[0], c)
+        gid, ok = _lookup(I1, cams, dst)
+        a, _ = _lookup(A1, cams, dst)
+        z, _ = _lookup(D1, cams, dst)
+        ok &= (gid >= 0) & (a >= 0.5) & (z > 0)
+        src = dst.copy()
+        if ok.any():
+            g = gid[ok]
+            pd = _back_project(rig, cams[ok], dst[ok], z[ok].astype(np.float64))
+            R01 = _quat_to_rot(q1[g]) @ np.transpose(_quat_to_rot(q0[g]), (0, 2, 1))
+            ps = np.einsum("pji,pj->pi", R01, pd - m1[g]) + m0[g]
+            src[ok], _ = _project(rig, cams[ok], ps)
+        out.append(
+            FrameMotion(m.index, m.kind, dst.astype(np.float32), src.astype(np.float32), size.astype(np.int32), m.image)
+        )
+    return out
+
+
+def _split4(m):
+    """A camera's blocks split into 4x4 sub-blocks: (centres [K,2] float64, parent block [K])."""
+    dst = np.asarray(m.dst, np.float64).reshape(-1, 2)
+    size = np.asarray(m.size, np.int64).reshape(-1, 2)
+    cs, ps = [], []
+    for w, h in {(int(a), int(b)) for a, b in size}:
+        sel = np.flatnonzero((size[:, 0] == w) & (size[:, 1] == h))
+        ox, oy = np.meshgrid(np.arange(0, w, 4) + 2.0 - w / 2, np.arange(0, h, 4) + 2.0 - h / 2)
+        d = dst[sel][:, None, :] + np.stack([ox.ravel(), oy.ravel()], 1)[None]
+        cs.append(d.reshape(-1, 2))
+        ps.append(np.repeat(sel, ox.size))
+    return (np.concatenate(cs), np.concatenate(ps)) if cs else (np.zeros((0, 2)), np.zeros(0, np.int64))
+
+
+def _bilinear(img, x, y):
+    H, W = img.shape
+    x = np.clip(x - 0.5, 0, W - 1.001)
+    y = np.clip(y - 0.5, 0, H - 1.001)
+    x0, y0 = np.floor(x).astype(np.int64), np.floor(y).astype(np.int64)
+    fx, fy = x - x0, y - y0
+    return (
+        img[y0, x0] * (1 - fx) * (1 - fy)
+        + img[y0, x0 + 1] * fx * (1 - fy)
+        + img[y0 + 1, x0] * (1 - fx) * fy
+        + img[y0 + 1, x0 + 1] * fx * fy
+    )
+
+
+def _split_motions(motions, prev, *, reselect: bool, window: int = 8, margin: float = 0.05, offsets=(0, 4, 8)):
+    """Each camera's blocks split into 4x4 sub-blocks; with ``reselect``, each sub-block takes, among the vectors of
+    the blocks around it (centre offsets in ``offsets`` along each axis), the one whose SAD over a ``window``-pixel
+    square of the decoded pictures (frame t against frame t-1 at src) is lowest, its own block's vector unless another
+    beats it by ``margin`` (relative) plus 1/255."""
+    from codgs_warp.codec.motion_vectors import FrameMotion
+
+    out = []
+    for c, m in enumerate(motions):
+        cen, par = _split4(m)
+        mv = (np.asarray(m.src, np.float64) - np.asarray(m.dst, np.float64)).reshape(-1, 2)
+        vec = mv[par] if par.size else np.zeros((0, 2))
+        if reselect and cen.shape[0] and m.image is not None and prev[c].image is not None:
+            It = m.image.astype(np.float32).mean(axis=2) / 255.0
+            Ip = prev[c].image.astype(np.float32).mean(axis=2) / 255.0
+            H, W = It.shape
+            # per-pixel vector map of the blocks (nan where none)
+            vmap = np.full((H, W, 2), np.nan)
+            size = np.asarray(m.size, np.int64).reshape(-1, 2)
+            dst = np.asarray(m.dst, np.float64).reshape(-1, 2)
+            for b in range(dst.shape[0]):
+                x0, y0 = int(round(dst[b, 0] - size[b, 0] / 2)), int(round(dst[b, 1] - size[b, 1] / 2))
+                vmap[max(y0, 0) : max(y0 + size[b, 1], 0), max(x0, 0) : max(x0 + size[b, 0], 0)] = mv[b]
+            k = (np.arange(window) + 0.5) - window / 2
+            wx, wy = np.meshgrid(k, k)
+            px = cen[:, 0:1] + wx.ravel()[None]
+            py = cen[:, 1:2] + wy.ravel()[None]
+            inside = (px > 0) & (py > 0) & (px < W) & (py < H)
+            cur = _bilinear(It, px, py)
+
+            def cost(v, cur=cur, Ip=Ip, px=px, py=py, inside=inside):
+                r = np.abs(cur - _bilinear(Ip, px + v[:, 0:1], py + v[:, 1:2]))
+                return np.where(inside, r, 0).sum(1) / np.maximum(inside.sum(1), 1)
+
+            best = vec.copy()
+            c_own = cost(vec)
+            c_best = c_own * (1 - margin) - 1 / 255.0
+            offs = sorted({(a, b) for a in offsets for b in offsets} | {(-a, b) for a in offsets for b in offsets})
+            offs = sorted(set(offs) | {(a, -b) for a, b in offs})
+            for ox, oy in offs:
+                if ox == 0 and oy == 0:
+                    continue
+                ix = np.floor(cen[:, 0] + ox).astype(np.int64)
+                iy = np.floor(cen[:, 1] + oy).astype(np.int64)
+                okc = (ix >= 0) & (iy >= 0) & (ix < W) & (iy < H)
+                cand = np.full_like(vec, np.nan)
+                cand[okc] = vmap[iy[okc], ix[okc]]
+                okc &= ~np.isnan(cand[:, 0])
+                cc = np.full(vec.shape[0], np.inf)
+                if okc.any():
+                    cc[okc] = cost(np.nan_to_num(cand))[okc]
+                win = cc < c_best
+                best[win], c_best[win] = cand[win], cc[win]
+            vec = best
+        out.append(
+            FrameMotion(
+                m.index,
+                m.kind,
+                cen.astype(np.float32),
+                (cen + vec).astype(np.float32),
+                np.full((cen.shape[0], 2), 4, np.int32),
+                m.image,
+            )
+        )
+    return out
 
 
 def _back_project(rig, cams, u, depth):
@@ -191,7 +340,7 @@ def run_ladder(scene: str, configs, *, frames: int = 16, device="cpu", rungs=RUN
     moving = ~static
     gts = [ds.ground_truth(t) for t in range(frames)]
     with MultiViewReader(
-        list(ds.train_videos), names=list(train.names), with_images=any(r in PHOTO_RUNGS for r in rungs)
+        list(ds.train_videos), names=list(train.names), with_images=any(r in PHOTO_RUNGS + SPLIT_RUNGS for r in rungs)
     ) as reader:
         motions = [f.motions for f in reader]
     motions = motions[:frames]
@@ -222,6 +371,8 @@ def run_ladder(scene: str, configs, *, frames: int = 16, device="cpu", rungs=RUN
         up = {r: MotionUpdater(cfg, train, device=device) for r in RUNGS if r not in PHOTO_RUNGS}
         loose = cfg.with_(tau_obs="fixed", tau_min=3.0, tau_0=3.0, consensus=1, significance=None)
         up["codec_loose"] = MotionUpdater(loose, train, device=device)
+        for r in SPLIT_RUNGS + ("2d_true_fine",):  # 4x4 sub-blocks, one sample each: the sample pixels of 16x16 blocks
+            up[r] = MotionUpdater(cfg.with_(samples_per_block=1, nominal_block_px=16), train, device=device)
         photo_cfg = cfg if cfg.photo_iterations > 0 else cfg.with_(photo_iterations=3)
         for r in PHOTO_RUNGS:
             up[r] = MotionUpdater(photo_cfg, train, device=device)
@@ -273,7 +424,10 @@ def run_ladder(scene: str, configs, *, frames: int = 16, device="cpu", rungs=RUN
                         warnings.simplefilter("ignore")
                         st = up[rung].step(g, motions[t])
                 else:
-                    if rung not in feeds and rung not in ("codec", "codec_loose") + PHOTO_RUNGS:
+                    if (
+                        rung not in feeds
+                        and rung not in ("codec", "codec_loose") + PHOTO_RUNGS + TRUE_2D_RUNGS + SPLIT_RUNGS
+                    ):
                         continue
                     g = state(m0, q0)
                     start_err, start_psnr = err(m0, t, moving), prev_psnr[t]
@@ -288,10 +442,16 @@ def run_ladder(scene: str, configs, *, frames: int = 16, device="cpu", rungs=RUN
                                 g = state(m1, q1)
                             up[rung].refine_photometric(g, motions[t])
                             st = None
-                        elif rung in ("codec", "codec_loose"):
+                        elif rung in ("codec", "codec_loose") + TRUE_2D_RUNGS + SPLIT_RUNGS:
                             if cfg.anchor == "keyframe":  # a one-frame chain: the anchor restarts at t-1's truth
                                 up[rung].set_keyframe(g)
-                            st = up[rung].step(g, motions[t])
+                            mv = motions[t]
+                            if rung in TRUE_2D_RUNGS:
+                                maps, poses = (I1, A1, D1), (m0, q0, m1, q1)
+                                mv = _true_motions(mv, train, maps, poses, fine=rung == "2d_true_fine")
+                            elif rung in SPLIT_RUNGS:
+                                mv = _split_motions(mv, motions[t - 1], reselect=rung == "codec_split")
+                            st = up[rung].step(g, mv)
                         else:
                             ps_, pd_, c_ = feeds[rung]
                             st = up[rung].step_from_correspondences(g, ps_, pd_, c_)
