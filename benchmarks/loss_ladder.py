@@ -16,11 +16,19 @@ ray_visible        the same p_s, with p_d only known across the sample's view ra
 2d_true_blocks     the codec's own blocks (same partition, intra blocks still absent), each block's vector replaced by
                    the true 2D motion of its centre pixel (the owner of the true frame-t render moved back to t-1 and
                    projected; zero on background), through the configured lift: the loss of the codec's vector values
-2d_true_fine       the same with every codec block split into 4x4 sub-blocks, each with the true motion of its centre:
-                   the loss of the codec's block size (a 16x16 block carries one vector over an edge)
+2d_true_fine       the same with every codec block split into 4x4 cells (of w/4 x h/4 pixels; one sample each, at the
+                   codec rung's sample pixels), each with the true motion of its centre: the loss of the codec's block
+                   size (a 16x16 block carries one vector over an edge and across a turning part)
 codec              the codec vectors through the configured lift from the true state t-1 (its rendered depth, or, with
                    anchor="keyframe", the anchor restarted at t-1's truth: a one-frame chain at its exact depth)
 codec_loose        the same with the validity tests relaxed (floor 3, K = 1, no significance test)
+codec_sub4         the codec vectors as they are, each block split into 4x4 cells as for 2d_true_fine: the baseline of
+                   the split rungs (equal to codec but for the lift's per-block tests)
+codec_split        codec_sub4 with each sub-block's vector re-chosen among the vectors of the blocks around it by the
+                   SAD of an 8x8 window of the decoded pictures (frame t against frame t-1 at src)
+codec_lk           codec_split, then a few Lucas-Kanade steps per sub-block (translation, 12x12 window, decoded luma),
+                   kept where they lower the window's SAD and move the vector by at most 2 px: how much of the
+                   sub-block motion the decoded pictures themselves recover
 codec_gop          the stream itself: the codec vectors applied frame after frame from the keyframe (lag compounds)
 photo              codec, then the photometric refinement against frame t's decoded train pictures, its reference
                    samples from frame t-1's pictures at t-1's truth (the configuration's refinement, or 3 iterations
@@ -66,6 +74,7 @@ RUNGS = (
     "codec_loose",
     "codec_sub4",
     "codec_split",
+    "codec_lk",
     "codec_gop",
     "photo",
     "photo_gop",
@@ -74,7 +83,7 @@ RUNGS = (
 )
 PHOTO_RUNGS = ("photo", "photo_gop", "photo_alone", "photo_truth")
 TRUE_2D_RUNGS = ("2d_true_blocks", "2d_true_fine")
-SPLIT_RUNGS = ("codec_sub4", "codec_split")
+SPLIT_RUNGS = ("codec_sub4", "codec_split", "codec_lk")
 
 
 def _quat_to_rot(q: np.ndarray) -> np.ndarray:
@@ -128,8 +137,7 @@ def _true_motions(motions, rig, maps, poses, *, fine: bool):
     """The frame's FrameMotion list with each block's vector replaced by the true 2D motion of its centre.
 
     maps: (gaussian_id [C,H,W], alpha [C,H,W], depth [C,H,W]) of the true frame-t render; poses: (m0, q0, m1, q1),
-    the true means/quaternions at t-1 and t. fine: split every block into 4x4 sub-blocks first (H.264 partitions are
-    multiples of 4). A centre without an owner (background, alpha < 0.5, outside the image) gets a zero vector.
+    the true means/quaternions at t-1 and t. fine: split every block into 4x4 cells first (:func:`_split_grid`). A centre without an owner (background, alpha < 0.5, outside the image) gets a zero vector.
     """
     from codgs_warp.codec.motion_vectors import FrameMotion
 
@@ -140,15 +148,7 @@ def _true_motions(motions, rig, maps, poses, *, fine: bool):
         dst = np.asarray(m.dst, np.float64).reshape(-1, 2)
         size = np.asarray(m.size, np.int64).reshape(-1, 2)
         if fine and dst.shape[0]:
-            parts_d, parts_s = [], []
-            for w, h in {(int(a), int(b)) for a, b in size}:
-                sel = size[:, 0] == w
-                sel &= size[:, 1] == h
-                ox, oy = np.meshgrid(np.arange(0, w, 4) + 2.0 - w / 2, np.arange(0, h, 4) + 2.0 - h / 2)
-                d = dst[sel][:, None, :] + np.stack([ox.ravel(), oy.ravel()], 1)[None]
-                parts_d.append(d.reshape(-1, 2))
-                parts_s.append(np.full((parts_d[-1].shape[0], 2), 4, np.int64))
-            dst, size = np.concatenate(parts_d), np.concatenate(parts_s)
+            dst, size, _ = _split_grid(m)
         cams = np.full(dst.shape[0], c)
         gid, ok = _lookup(I1, cams, dst)
         a, _ = _lookup(A1, cams, dst)
@@ -167,18 +167,24 @@ def _true_motions(motions, rig, maps, poses, *, fine: bool):
     return out
 
 
-def _split4(m):
-    """A camera's blocks split into 4x4 sub-blocks: (centres [K,2] float64, parent block [K])."""
+def _split_grid(m, n: int = 4):
+    """A camera's blocks split into n x n cells of (w/n, h/n) pixels (H.264 partitions are multiples of 4): the cell
+    centres are the sample pixels that ``samples_per_axis = n`` gives the block, so one sample per cell keeps the lift's
+    samples. Returns (centres [K,2] float64, sizes [K,2] int64, parent block [K])."""
     dst = np.asarray(m.dst, np.float64).reshape(-1, 2)
     size = np.asarray(m.size, np.int64).reshape(-1, 2)
-    cs, ps = [], []
+    cs, ss, ps = [], [], []
     for w, h in {(int(a), int(b)) for a, b in size}:
         sel = np.flatnonzero((size[:, 0] == w) & (size[:, 1] == h))
-        ox, oy = np.meshgrid(np.arange(0, w, 4) + 2.0 - w / 2, np.arange(0, h, 4) + 2.0 - h / 2)
+        k = (np.arange(n) + 0.5) / n - 0.5
+        ox, oy = np.meshgrid(k * w, k * h)
         d = dst[sel][:, None, :] + np.stack([ox.ravel(), oy.ravel()], 1)[None]
         cs.append(d.reshape(-1, 2))
+        ss.append(np.tile([[w // n, h // n]], (cs[-1].shape[0], 1)))
         ps.append(np.repeat(sel, ox.size))
-    return (np.concatenate(cs), np.concatenate(ps)) if cs else (np.zeros((0, 2)), np.zeros(0, np.int64))
+    if not cs:
+        return np.zeros((0, 2)), np.zeros((0, 2), np.int64), np.zeros(0, np.int64)
+    return np.concatenate(cs), np.concatenate(ss), np.concatenate(ps)
 
 
 def _bilinear(img, x, y):
@@ -196,7 +202,7 @@ def _bilinear(img, x, y):
 
 
 def _split_motions(motions, prev, *, reselect: bool, window: int = 8, margin: float = 0.05, offsets=(0, 4, 8)):
-    """Each camera's blocks split into 4x4 sub-blocks; with ``reselect``, each sub-block takes, among the vectors of
+    """Each camera's blocks split into 4x4 cells (:func:`_split_grid`); with ``reselect``, each sub-block takes, among the vectors of
     the blocks around it (centre offsets in ``offsets`` along each axis), the one whose SAD over a ``window``-pixel
     square of the decoded pictures (frame t against frame t-1 at src) is lowest, its own block's vector unless another
     beats it by ``margin`` (relative) plus 1/255."""
@@ -204,7 +210,7 @@ def _split_motions(motions, prev, *, reselect: bool, window: int = 8, margin: fl
 
     out = []
     for c, m in enumerate(motions):
-        cen, par = _split4(m)
+        cen, sub, par = _split_grid(m)
         mv = (np.asarray(m.src, np.float64) - np.asarray(m.dst, np.float64)).reshape(-1, 2)
         vec = mv[par] if par.size else np.zeros((0, 2))
         if reselect and cen.shape[0] and m.image is not None and prev[c].image is not None:
@@ -255,10 +261,55 @@ def _split_motions(motions, prev, *, reselect: bool, window: int = 8, margin: fl
                 m.kind,
                 cen.astype(np.float32),
                 (cen + vec).astype(np.float32),
-                np.full((cen.shape[0], 2), 4, np.int32),
+                sub.astype(np.int32),
                 m.image,
             )
         )
+    return out
+
+
+def _lk_motions(motions, prev, *, window: int = 12, iters: int = 4, max_step: float = 2.0):
+    """``_split_motions(reselect=True)`` refined per sub-block by ``iters`` Gauss-Newton steps of a translation on the
+    decoded luma (``window``-pixel square, frame t against frame t-1 at src; steps skipped where the window's 2x2
+    gradient matrix is ill-conditioned), kept where the SAD falls and the vector moves by at most ``max_step`` px."""
+    from codgs_warp.codec.motion_vectors import FrameMotion
+
+    base = _split_motions(motions, prev, reselect=True)
+    out = []
+    for b, m, p in zip(base, motions, prev):
+        if b.dst.shape[0] == 0 or m.image is None or p.image is None:
+            out.append(b)
+            continue
+        It = m.image.astype(np.float32).mean(axis=2) / 255.0
+        Ip = p.image.astype(np.float32).mean(axis=2) / 255.0
+        gy, gx = np.gradient(Ip)
+        H, W = It.shape
+        cen = b.dst.astype(np.float64)
+        v0 = (b.src - b.dst).astype(np.float64)
+        v = v0.copy()
+        k = (np.arange(window) + 0.5) - window / 2
+        wx, wy = np.meshgrid(k, k)
+        px, py = cen[:, 0:1] + wx.ravel()[None], cen[:, 1:2] + wy.ravel()[None]
+        inside = ((px > 0) & (py > 0) & (px < W) & (py < H)).astype(np.float64)
+        cur = _bilinear(It, px, py)
+        for _ in range(iters):
+            sx, sy = px + v[:, 0:1], py + v[:, 1:2]
+            r = (_bilinear(Ip, sx, sy) - cur) * inside
+            Gx, Gy = _bilinear(gx, sx, sy) * inside, _bilinear(gy, sx, sy) * inside
+            a, bb, c = (Gx * Gx).sum(1) + 1e-4, (Gx * Gy).sum(1), (Gy * Gy).sum(1) + 1e-4
+            ex, ey = (Gx * r).sum(1), (Gy * r).sum(1)
+            det = a * c - bb * bb
+            lam_min = 0.5 * (a + c) - np.sqrt(0.25 * (a - c) ** 2 + bb * bb)
+            good = lam_min > 1e-3 * window * window / 64
+            v[:, 0] -= np.where(good, (c * ex - bb * ey) / det, 0.0)
+            v[:, 1] -= np.where(good, (a * ey - bb * ex) / det, 0.0)
+
+        def sad(vv, cur=cur, Ip=Ip, px=px, py=py, inside=inside):
+            return (np.abs(cur - _bilinear(Ip, px + vv[:, 0:1], py + vv[:, 1:2])) * inside).sum(1)
+
+        back = (np.linalg.norm(v - v0, axis=1) > max_step) | (sad(v) > sad(v0))
+        v[back] = v0[back]
+        out.append(FrameMotion(b.index, b.kind, b.dst, (cen + v).astype(np.float32), b.size, b.image))
     return out
 
 
@@ -371,7 +422,9 @@ def run_ladder(scene: str, configs, *, frames: int = 16, device="cpu", rungs=RUN
         up = {r: MotionUpdater(cfg, train, device=device) for r in RUNGS if r not in PHOTO_RUNGS}
         loose = cfg.with_(tau_obs="fixed", tau_min=3.0, tau_0=3.0, consensus=1, significance=None)
         up["codec_loose"] = MotionUpdater(loose, train, device=device)
-        for r in SPLIT_RUNGS + ("2d_true_fine",):  # 4x4 sub-blocks, one sample each: the sample pixels of 16x16 blocks
+        for r in SPLIT_RUNGS + (
+            "2d_true_fine",
+        ):  # 4x4 cells per block, one sample each: the codec rung's sample pixels
             up[r] = MotionUpdater(cfg.with_(samples_per_block=1, nominal_block_px=16), train, device=device)
         photo_cfg = cfg if cfg.photo_iterations > 0 else cfg.with_(photo_iterations=3)
         for r in PHOTO_RUNGS:
@@ -450,7 +503,10 @@ def run_ladder(scene: str, configs, *, frames: int = 16, device="cpu", rungs=RUN
                                 maps, poses = (I1, A1, D1), (m0, q0, m1, q1)
                                 mv = _true_motions(mv, train, maps, poses, fine=rung == "2d_true_fine")
                             elif rung in SPLIT_RUNGS:
-                                mv = _split_motions(mv, motions[t - 1], reselect=rung == "codec_split")
+                                if rung == "codec_lk":
+                                    mv = _lk_motions(mv, motions[t - 1])
+                                else:
+                                    mv = _split_motions(mv, motions[t - 1], reselect=rung == "codec_split")
                             st = up[rung].step(g, mv)
                         else:
                             ps_, pd_, c_ = feeds[rung]
