@@ -137,7 +137,8 @@ def _true_motions(motions, rig, maps, poses, *, fine: bool):
     """The frame's FrameMotion list with each block's vector replaced by the true 2D motion of its centre.
 
     maps: (gaussian_id [C,H,W], alpha [C,H,W], depth [C,H,W]) of the true frame-t render; poses: (m0, q0, m1, q1),
-    the true means/quaternions at t-1 and t. fine: split every block into 4x4 cells first (:func:`_split_grid`). A centre without an owner (background, alpha < 0.5, outside the image) gets a zero vector.
+    the true means/quaternions at t-1 and t. fine: split every block into 4x4 cells first (:func:`_split_grid`).
+    A centre without an owner (background, alpha < 0.5, outside the image) gets a zero vector.
     """
     from codgs_warp.codec.motion_vectors import FrameMotion
 
@@ -202,9 +203,10 @@ def _bilinear(img, x, y):
 
 
 def _split_motions(motions, prev, *, reselect: bool, window: int = 8, margin: float = 0.05, offsets=(0, 4, 8)):
-    """Each camera's blocks split into 4x4 cells (:func:`_split_grid`); with ``reselect``, each sub-block takes, among the vectors of
-    the blocks around it (centre offsets in ``offsets`` along each axis), the one whose SAD over a ``window``-pixel
-    square of the decoded pictures (frame t against frame t-1 at src) is lowest, its own block's vector unless another
+    """Each camera's blocks split into 4x4 cells (:func:`_split_grid`); with ``reselect``, each cell takes, among the
+    vectors of the blocks around it (centre offsets in ``offsets`` along each axis), the one whose SAD over a
+    ``window``-pixel square of the decoded pictures (frame t against frame t-1 at src) is lowest, its own block's
+    vector unless another
     beats it by ``margin`` (relative) plus 1/255."""
     from codgs_warp.codec.motion_vectors import FrameMotion
 
