@@ -366,6 +366,7 @@ def run_ladder(scene: str, configs, *, frames: int = 16, device="cpu", rungs=RUN
     from codgs_warp.rendering import Rasterizer
     from codgs_warp.results import run_info
     from codgs_warp.synth.cache import synthetic_dataset
+    from codgs_warp.update_strategies import stages_read_pictures
 
     say = (lambda m: sys.stderr.write(f"[ladder {scene}] {m}\n")) if progress else (lambda m: None)
     t_start = time.perf_counter()
@@ -393,7 +394,10 @@ def run_ladder(scene: str, configs, *, frames: int = 16, device="cpu", rungs=RUN
     moving = ~static
     gts = [ds.ground_truth(t) for t in range(frames)]
     with MultiViewReader(
-        list(ds.train_videos), names=list(train.names), with_images=any(r in PHOTO_RUNGS + SPLIT_RUNGS for r in rungs)
+        list(ds.train_videos),
+        names=list(train.names),
+        with_images=any(r in PHOTO_RUNGS + SPLIT_RUNGS for r in rungs)
+        or any(stages_read_pictures(c) for c in configs.values()),
     ) as reader:
         motions = [f.motions for f in reader]
     motions = motions[:frames]
@@ -431,8 +435,9 @@ def run_ladder(scene: str, configs, *, frames: int = 16, device="cpu", rungs=RUN
         photo_cfg = cfg if cfg.photo_iterations > 0 else cfg.with_(photo_iterations=3)
         for r in PHOTO_RUNGS:
             up[r] = MotionUpdater(photo_cfg, train, device=device)
+        pictures = stages_read_pictures(cfg)  # the configuration reads the decoded pictures (mv_refine)
         for r, u in up.items():
-            u.set_keyframe(key, images=[m.image for m in motions[0]] if r in PHOTO_RUNGS else None)
+            u.set_keyframe(key, images=[m.image for m in motions[0]] if r in PHOTO_RUNGS or pictures else None)
         g_photo_gop = key.copy()
         g_gop = key.copy()
         for t in range(1, frames):
@@ -499,7 +504,7 @@ def run_ladder(scene: str, configs, *, frames: int = 16, device="cpu", rungs=RUN
                             st = None
                         elif rung in ("codec", "codec_loose") + TRUE_2D_RUNGS + SPLIT_RUNGS:
                             if cfg.anchor == "keyframe":  # a one-frame chain: the anchor restarts at t-1's truth
-                                up[rung].set_keyframe(g)
+                                up[rung].set_keyframe(g, images=[m.image for m in motions[t - 1]] if pictures else None)
                             mv = motions[t]
                             if rung in TRUE_2D_RUNGS:
                                 maps, poses = (I1, A1, D1), (m0, q0, m1, q1)

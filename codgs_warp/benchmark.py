@@ -76,6 +76,8 @@ SWEEP_KNOBS = (
     "refine_passes",
     "robust_k",
     "mv_smoothing",
+    "mv_refine",
+    "mv_refine_window",
     "index_by",
     "fit",
     "ray_epsilon",
@@ -137,6 +139,8 @@ def sweep_configs(base, knobs=SWEEP_KNOBS) -> list[tuple[str, str, Any]]:
         "refine_passes": [0, 1, 2],
         "robust_k": [None, 2.0],
         "mv_smoothing": [0, 8],
+        "mv_refine": [0, -1, 2, 4],
+        "mv_refine_window": [8, 12, 16],
         "index_by": ["pd", "ps"],
         "fit": ["kabsch", "ray"],
         "ray_epsilon": [0.02, 0.05, 0.2],
@@ -174,7 +178,13 @@ def sweep_configs(base, knobs=SWEEP_KNOBS) -> list[tuple[str, str, Any]]:
     return out
 
 
-_ANCHORED_ONLY = {"gaussian_prior": None, "static_vote_by": "voxel", "index_by": "auto", "mv_smoothing": 0}
+_ANCHORED_ONLY = {
+    "gaussian_prior": None,
+    "static_vote_by": "voxel",
+    "index_by": "auto",
+    "mv_smoothing": 0,
+    "mv_refine": 0,
+}
 """What a variant that leaves the anchored update (``anchor="previous"``, ``fit="kabsch"``) resets: the knobs that
 need ``anchor="keyframe"`` (rule "own" becomes "fr")."""
 
@@ -197,6 +207,8 @@ def _variant(base, knob, value):
         changes["refine_passes"] = 1
     if knob.startswith("photo_") and knob != "photo_iterations" and base.photo_iterations == 0:
         changes["photo_iterations"] = 3  # a refinement knob acts only with the refinement on
+    if knob == "mv_refine_window" and base.mv_refine == 0:
+        changes["mv_refine"] = 4  # the window acts only with the vector refinement on
     try:
         return base.with_(**changes)
     except ValueError:

@@ -208,6 +208,14 @@ class UpdateConfig:
     each block from the 3 x 3 taps this many pixels apart that agree with the pixel's own vector (kernels/anchor.py,
     smooth_block_motion; pixels, 0 = off, 8 = half a macroblock): a turning part's vectors then vary inside a block
     as its motion does, and the chains drift less."""
+    mv_refine: int = 0
+    """Beyond the paper, ``anchor="keyframe"``: the painted block vectors re-estimated per 4x4 tile on the decoded
+    pictures of frames t and t-1 before the origin maps are chained (kernels/mv_refine.py): each tile takes the vector
+    of the blocks around it that matches its pixels best, then this many Lucas-Kanade steps of a translation (0 = off;
+    -1 = the selection alone). A 16x16 block carries one vector over an object's edge and across a turning part; the
+    loss ladder's rung 2d_true_fine measures what that costs. The stream then decodes the train pictures."""
+    mv_refine_window: int = 12
+    """``mv_refine``: side of the Lucas-Kanade window, pixels (the selection compares an 8-pixel window)."""
     ray_epsilon: float = 0.05
     """"ray" fit: weight kept on the along-ray residual (dimensionless, in (0, 1]; 1 = Kabsch's objective)."""
     photo_iterations: int = 0
@@ -343,6 +351,20 @@ class UpdateConfig:
             raise ValueError(
                 f"UpdateConfig: mv_smoothing must be an integer number of pixels in 0..64, got {self.mv_smoothing!r}"
             )
+        if isinstance(self.mv_refine, bool) or not isinstance(self.mv_refine, int) or not -1 <= self.mv_refine <= 16:
+            raise ValueError(
+                f"UpdateConfig: mv_refine must be an integer in -1..16 (Lucas-Kanade steps; 0 off, -1 selection only), "
+                f"got {self.mv_refine!r}"
+            )
+        if (
+            isinstance(self.mv_refine_window, bool)
+            or not isinstance(self.mv_refine_window, int)
+            or not 4 <= self.mv_refine_window <= 32
+        ):
+            raise ValueError(
+                f"UpdateConfig: mv_refine_window must be an integer number of pixels in 4..32, got "
+                f"{self.mv_refine_window!r}"
+            )
         if isinstance(self.moving_frames, bool) or not isinstance(self.moving_frames, int) or self.moving_frames < 1:
             raise ValueError(f"UpdateConfig: moving_frames must be an integer >= 1, got {self.moving_frames!r}")
         if self.static_vote is not None and not 0.0 < self.static_vote <= 1.0:
@@ -452,6 +474,30 @@ class UpdateConfig:
             raise ValueError(f"UpdateConfig.preset: unknown preset {name!r}; choose one of {sorted(PRESETS)}")
         return replace(PRESETS[name], **overrides)
 
+    @classmethod
+    def from_spec(cls, spec: str) -> "UpdateConfig":
+        """A preset with knobs changed, written ``PRESET`` or ``PRESET:knob=value;knob=value`` (values as JSON, a bare
+        word as a string: ``medium:mv_refine=4;mv_refine_window=16``): the benchmarks' way to name a variant of a
+        preset beside the presets themselves. Raises ValueError naming an unknown preset, knob or a bad value."""
+        import json
+
+        name, _, rest = str(spec).partition(":")
+        overrides = {}
+        for kv in filter(None, (x.strip() for x in rest.split(";"))):
+            key, eq, value = kv.partition("=")
+            key = key.strip()
+            if not eq or key not in {f.name for f in fields(cls)}:
+                raise ValueError(
+                    f"UpdateConfig.from_spec({spec!r}): {kv!r} is not knob=value with a knob of UpdateConfig"
+                )
+            try:
+                overrides[key] = json.loads(value)
+            except json.JSONDecodeError:
+                overrides[key] = value.strip()  # a bare word: a string option (fixed, keyframe, all)
+            if isinstance(overrides[key], list):
+                overrides[key] = tuple(overrides[key])
+        return cls.preset(name.strip(), **overrides)
+
 
 @dataclass(frozen=True)
 class AnchoredConfig:
@@ -467,6 +513,10 @@ class AnchoredConfig:
     """Per-Gaussian corrections towards their own observations, damped by this many observations' worth (None: off)."""
     mv_smoothing: int = 0
     """Smoothing radius of the painted block vectors before the origin maps are chained, pixels (0: off)."""
+    mv_refine: int = 0
+    """Lucas-Kanade steps of the per-tile vector refinement on the decoded pictures (0: off, -1: selection only)."""
+    mv_refine_window: int = 12
+    """Side of the refinement's Lucas-Kanade window, pixels."""
 
     @classmethod
     def of(cls, config: UpdateConfig) -> "AnchoredConfig":

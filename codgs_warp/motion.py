@@ -175,8 +175,10 @@ class MotionUpdater:
 
         ``images``: the decoded I-frame pictures of the train cameras (one uint8 [H,W,3] RGB array per camera, rig
         order), which the photometric refinement (``photo_iterations > 0``) takes its reference samples from; without
-        them the refinement does not run in this GOP (warned once)."""
+        them the refinement does not run in this GOP (warned once). The motion-vector refinement (``mv_refine``)
+        compares the first P-frame's pictures with them."""
         self.strategy.set_keyframe(gaussians, keyframe_means(gaussians))
+        self.strategy.set_keyframe_pictures(images)
         for stage in self.stages:
             stage.set_keyframe(gaussians, images, self.strategy)
 

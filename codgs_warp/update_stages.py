@@ -249,14 +249,17 @@ def lift(
     )
 
 
-def chain_origins(mv: MotionVectors, num_blocks, key, *, mv_smoothing: int, device) -> None:
-    """Stage ``lift``, anchored update, first half: paint each block's vector onto its pixels, optionally smooth the
-    painted field (``mv_smoothing`` pixels, 0 = off), and chain the origin maps O_t(u) = O_{t-1}(u + mv(u))
-    (kernels/anchor.py).
+def chain_origins(
+    mv: MotionVectors, num_blocks, key, *, mv_smoothing: int, device, pictures=None, refine: tuple[int, int] = (0, 12)
+) -> None:
+    """Stage ``lift``, anchored update, first half: paint each block's vector onto its pixels, optionally refine the
+    painted field on the decoded pictures (``pictures``, a ``DecodedLuminance`` of frames t and t-1, with ``refine``
+    = (``mv_refine``, ``mv_refine_window``); kernels/mv_refine.py) and smooth it (``mv_smoothing`` pixels, 0 = off),
+    and chain the origin maps O_t(u) = O_{t-1}(u + mv(u)) (kernels/anchor.py).
 
     ``key``: the updater's keyframe maps, [C, H, W] each at full resolution: ``origin`` and ``origin_next`` (vec2
     keyframe pixels; swapped here, so ``key.origin`` is O_t afterwards), ``pixel_mv`` (vec2), ``covered`` (int32,
-    zeroed here) and, with smoothing, ``smooth_mv`` (vec2, allocated by the caller).
+    zeroed here) and, with smoothing / refinement, ``smooth_mv`` / ``refined_mv`` (vec2, allocated by the caller).
     """
     from .kernels import anchor as k_anchor
 
@@ -270,11 +273,14 @@ def chain_origins(mv: MotionVectors, num_blocks, key, *, mv_smoothing: int, devi
         device=device,
     )
     field = key.pixel_mv
+    if pictures is not None and refine[0] != 0:
+        refine_vectors(key, pictures, iterations=refine[0], window=refine[1], device=device)
+        field = key.refined_mv
     if mv_smoothing:
         wp.launch(
             k_anchor.smooth_block_motion,
             dim=(C, H, W),
-            inputs=[key.pixel_mv, key.covered, int(mv_smoothing), 1.0],
+            inputs=[field, key.covered, int(mv_smoothing), 1.0],
             outputs=[key.smooth_mv],
             device=device,
         )
@@ -287,6 +293,32 @@ def chain_origins(mv: MotionVectors, num_blocks, key, *, mv_smoothing: int, devi
         device=device,
     )
     key.swap_origins()
+
+
+def refine_vectors(key, pictures, *, iterations: int, window: int, device) -> None:
+    """The motion-vector refinement (kernels/mv_refine.py): ``key.pixel_mv`` (vec2 [C, H, W], painted block vectors)
+    re-estimated per 4x4 tile against ``pictures.cur`` / ``pictures.prev`` (float32 [C, H, W] luminance of frames t
+    and t-1) into ``key.refined_mv``: the neighbours' best vector, then ``iterations`` Lucas-Kanade steps over a
+    ``window``-pixel square (-1: the selection alone)."""
+    from .kernels import mv_refine as k_mv
+
+    C, H, W = key.pixel_mv.shape
+    wp.launch(
+        k_mv.refine_tile_motion,
+        dim=(C, (H + k_mv.TILE - 1) // k_mv.TILE, (W + k_mv.TILE - 1) // k_mv.TILE),
+        inputs=[
+            key.pixel_mv,
+            key.covered,
+            pictures.cur,
+            pictures.prev,
+            pictures.camera_ok,
+            max(int(iterations), 0),
+            k_mv.SELECT_WINDOW,
+            int(window),
+        ],
+        outputs=[key.refined_mv],
+        device=device,
+    )
 
 
 def lift_anchored(

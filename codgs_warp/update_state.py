@@ -402,12 +402,13 @@ class KeyframeMaps:
         pixel_mv: vec2 this frame's block vectors painted over their pixels, pixels.
         covered: int32 1 where a block of this frame covers the pixel (0: intra / new content).
         smooth_mv: vec2 the smoothed field (``mv_smoothing`` > 0; None otherwise).
+        refined_mv: vec2 the field refined on the decoded pictures (``mv_refine`` != 0; None otherwise).
         arg: the ``KeyframeArg`` ``@wp.struct`` the anchored lift reads (kernels/anchor.py; its origin follows
             :meth:`swap_origins`).
     """
 
-    def __init__(self, device, *, smoothing: bool):
-        self.device, self.smoothing = device, bool(smoothing)
+    def __init__(self, device, *, smoothing: bool, refine: bool = False):
+        self.device, self.smoothing, self.refine = device, bool(smoothing), bool(refine)
         self.depth = None
 
     def matches(self, depth_shape, count: int) -> bool:
@@ -428,9 +429,71 @@ class KeyframeMaps:
         self.pixel_mv = wp.zeros((C, H, W), dtype=wp.vec2, device=d)
         self.covered = wp.zeros((C, H, W), dtype=wp.int32, device=d)
         self.smooth_mv = wp.zeros_like(self.pixel_mv) if self.smoothing else None
+        self.refined_mv = wp.zeros_like(self.pixel_mv) if self.refine else None
         self.arg = keyframe_arg(self, (W, H))
 
     def swap_origins(self) -> None:
         """O_t becomes the input of the next frame's chain."""
         self.origin, self.origin_next = self.origin_next, self.origin
         self.arg.origin = self.origin
+
+
+class DecodedLuminance:
+    """The luminance of the decoded train pictures of frames t (``cur``) and t-1 (``prev``), float32 [C, H, W] in
+    [0, 1] each, for the motion-vector refinement (kernels/mv_refine.py), and per camera whether both pictures are
+    there (``camera_ok``, int32 [C]: a camera whose stream ended or broke sits the frame out).
+
+    :meth:`load` writes frame t's pictures into ``cur``; :meth:`advance` makes them frame t+1's ``prev``;
+    :meth:`restart` forgets ``prev`` (a keyframe without pictures)."""
+
+    def __init__(self, device):
+        self.device = device
+        self.cur = self.prev = self.camera_ok = self._img = None
+        self._ok_cur = self._ok_prev = None
+
+    @property
+    def ready(self) -> bool:
+        """Whether frame t and frame t-1 both have a picture for some camera."""
+        return self._ok_cur is not None and self._ok_prev is not None and bool((self._ok_cur & self._ok_prev).any())
+
+    def restart(self) -> None:
+        """No frame t-1 pictures (the next :meth:`load` cannot be refined against anything)."""
+        self._ok_prev = None
+
+    def load(self, images, height: int, width: int) -> None:
+        """Frame t's pictures (uint8 [H, W, 3] RGB per camera, rig order; None for a camera without one) into ``cur``,
+        and ``camera_ok`` for the pair; raises ValueError naming the camera whose picture has another shape."""
+        from .kernels.mv_refine import picture_luminance
+
+        C, H, W, d = len(images), int(height), int(width), self.device
+        if self.cur is None or self.cur.shape != (C, H, W):
+            self.cur = wp.zeros((C, H, W), dtype=wp.float32, device=d)
+            self.prev = wp.zeros((C, H, W), dtype=wp.float32, device=d)
+            self._img = wp.zeros((C, H, W, 3), dtype=wp.uint8, device=d)
+            self.camera_ok = wp.zeros(C, dtype=wp.int32, device=d)
+            self._ok_prev = None
+        host = np.zeros((C, H, W, 3), np.uint8)
+        ok = np.zeros(C, bool)
+        for c, im in enumerate(images):
+            if im is None:
+                continue
+            a = np.asarray(im)
+            if a.shape != (H, W, 3) or a.dtype != np.uint8:
+                raise ValueError(
+                    f"motion-vector refinement: camera {c}'s picture is {a.dtype} {a.shape}, the rig's is uint8 "
+                    f"{(H, W, 3)}"
+                )
+            host[c], ok[c] = a, True
+        self._ok_cur = ok
+        if ok.any():
+            self._img.assign(host)
+            wp.launch(picture_luminance, dim=(C, H, W), inputs=[self._img], outputs=[self.cur], device=d)
+        both = ok & self._ok_prev if self._ok_prev is not None else np.zeros(C, bool)
+        self.camera_ok.assign(both.astype(np.int32))
+
+    def advance(self) -> None:
+        """Frame t's pictures become the next frame's t-1."""
+        if self.cur is None:
+            return
+        self.cur, self.prev = self.prev, self.cur
+        self._ok_prev, self._ok_cur = self._ok_cur, None

@@ -46,6 +46,7 @@ from .update_stages import (
 )
 from .update_state import (
     BlockBuffers,
+    DecodedLuminance,
     GaussianBuffers,
     KeyframeMaps,
     KeyframeScales,
@@ -260,7 +261,11 @@ class VoxelUpdate:
         self.gauss = GaussianBuffers(
             d, votes=gaussian_votes, scores=config.rule == "own", corrections=config.gaussian_prior is not None
         )
-        self.key = KeyframeMaps(d, smoothing=bool(config.mv_smoothing)) if keyframe_maps else None
+        self.key = (
+            KeyframeMaps(d, smoothing=bool(config.mv_smoothing), refine=bool(config.mv_refine))
+            if keyframe_maps
+            else None
+        )
         self.request_keyframe: Callable[[object], None] = lambda g: self.set_keyframe(g, keyframe_means(g))
         """Called with the Gaussians of a first step that comes before any keyframe: the front sets it to its own
         ``set_keyframe`` (which also starts the photometric stage)."""
@@ -270,6 +275,14 @@ class VoxelUpdate:
         self.keyframe_ms = 0.0
 
     # ------------------------------------------------------------------ keyframe
+    @staticmethod
+    def reads_pictures(config: UpdateConfig) -> bool:
+        """Whether this strategy reads the decoded train pictures under ``config`` (the paper's update does not)."""
+        return False
+
+    def set_keyframe_pictures(self, images) -> None:
+        """The keyframe's decoded train pictures, for a strategy that reads pictures (this one does not)."""
+
     def set_keyframe(self, gaussians, means: np.ndarray) -> None:
         """What keyframe ``gaussians`` (its means ``means`` float64 [N,3] read back once) fixes: L, the reference
         point, voxel sizes, thresholds, grid origins and floor; the keyframe maps where this update keeps them."""
@@ -579,6 +592,41 @@ class AnchoredUpdate(VoxelUpdate):
         super().__init__(config, cameras, device, timing=timing, keyframe_maps=True)  # the lift reads the maps
         self.own = AnchoredConfig.of(config)
         self.lift_parts_ms: dict[str, float] = {}
+        self.pictures = DecodedLuminance(device) if self.own.mv_refine else None
+        self._warned_pictures = False
+
+    @staticmethod
+    def reads_pictures(config: UpdateConfig) -> bool:
+        """Whether the motion-vector refinement is on (``mv_refine`` != 0): it reads frames t and t-1's pictures."""
+        return config.mv_refine != 0
+
+    def set_keyframe_pictures(self, images) -> None:
+        """The keyframe's decoded train pictures (uint8 [H, W, 3] per camera, or None) become frame t-1 of the first
+        P-frame's vector refinement; without them that frame is not refined."""
+        if self.pictures is None:
+            return
+        if images is None or all(im is None for im in images):
+            self.pictures.restart()
+            return
+        self.pictures.load(images, self.cameras.height, self.cameras.width)
+        self.pictures.advance()
+
+    def _frame_pictures(self, motions):
+        """Frame t's pictures loaded for the vector refinement: the ``DecodedLuminance`` when frames t and t-1 both
+        have some (None otherwise; warned once when a frame comes without any)."""
+        if self.pictures is None:
+            return None
+        images = [getattr(m, "image", None) for m in motions]
+        if all(im is None for im in images) and not self._warned_pictures:
+            warnings.warn(
+                "MotionUpdater: mv_refine is on but a P-frame came without decoded pictures (open the reader with "
+                "images: MultiViewReader(with_images=True)); its vectors are not refined",
+                RuntimeWarning,
+                stacklevel=4,
+            )
+            self._warned_pictures = True
+        self.pictures.load(images, self.cameras.height, self.cameras.width)
+        return self.pictures if self.pictures.ready else None
 
     def step(self, gaussians, motions) -> UpdateStats:
         """One P-frame of the anchored update, in place (the keyframe must have been set for these Gaussians)."""
@@ -593,7 +641,17 @@ class AnchoredUpdate(VoxelUpdate):
         timer, parts = StageTimer(d, self.timing), StageTimer(d, self.timing)
         self.begin_frame(motions)
         parts.mark("upload")
-        chain_origins(self.blocks.motions, self.counters.num_blocks, key, mv_smoothing=self.own.mv_smoothing, device=d)
+        chain_origins(
+            self.blocks.motions,
+            self.counters.num_blocks,
+            key,
+            mv_smoothing=self.own.mv_smoothing,
+            device=d,
+            pictures=self._frame_pictures(motions),
+            refine=(self.own.mv_refine, self.own.mv_refine_window),
+        )
+        if self.pictures is not None:
+            self.pictures.advance()
         parts.mark("chain")
         lift_anchored(
             self.blocks.arg,
@@ -753,6 +811,8 @@ def refinement_stages(config: UpdateConfig, cameras: CameraRig, device) -> list:
 
 
 def stages_read_pictures(config: UpdateConfig) -> bool:
-    """Whether a refinement stage that ``config`` turns on reads the decoded train pictures (the stream then decodes
-    them, and hands a keyframe's to ``MotionUpdater.set_keyframe``)."""
-    return any(cls.reads_pictures and cls.enabled(config) for cls in REFINEMENT_STAGES)
+    """Whether a refinement stage that ``config`` turns on, or its strategy (the anchored update's vector refinement),
+    reads the decoded train pictures (the stream then decodes them, and hands a keyframe's to
+    ``MotionUpdater.set_keyframe``)."""
+    stages = any(cls.reads_pictures and cls.enabled(config) for cls in REFINEMENT_STAGES)
+    return stages or strategy_for(config).reads_pictures(config)

@@ -349,7 +349,8 @@ def run_zoo(
     :func:`zoo_summary`).
 
     Args:
-        presets: names of :data:`codgs_warp.config.PRESETS`.
+        presets: names of :data:`codgs_warp.config.PRESETS`, or variants of them (``PRESET:knob=value;...``,
+            :meth:`~codgs_warp.config.UpdateConfig.from_spec`).
         device: Warp device (default the CPU: quality does not need a GPU, and the CPU's results are deterministic).
         quick: stream :attr:`ZooScene.quick_frames` frames of each scene (a dataset of its own): for tests.
         threads, decode_backend: the decoders' (and the flow's) threads and backend (the results do not depend on them).
@@ -361,12 +362,13 @@ def run_zoo(
             gives datasets of their own (the cache keys them by it): how the decoded pictures' fidelity bounds a
             refinement against them.
     """
-    from .config import PRESETS
+    from .config import UpdateConfig
 
     entries = _selected(scenes)
-    bad = [p for p in presets if p not in PRESETS]
-    if bad:
-        raise ValueError(f"zoo: unknown preset(s) {', '.join(bad)}; choose from {', '.join(PRESETS)}")
+    try:
+        configs = {p: UpdateConfig.from_spec(p) for p in presets}
+    except ValueError as e:
+        raise ValueError(f"zoo: {e}") from None
     if isinstance(jobs, bool) or int(jobs) < 1:
         raise ValueError(f"zoo: jobs must be a positive integer, got {jobs!r}")
     jobs = min(int(jobs), len(entries))
@@ -384,7 +386,7 @@ def run_zoo(
     def finished(i: int, sc: dict[str, Any]) -> None:
         done[i] = sc
         out["scenes"] = [done[k] for k in sorted(done)]  # in the zoo's order, whatever order they finish in
-        photo = any(PRESETS[n].photo_iterations > 0 for n in presets)
+        photo = any(c.photo_iterations > 0 for c in configs.values())
         out["summary"] = zoo_summary(out["scenes"], list(presets) + ["flow"] + (["flow+photo"] if photo else []))
         out["wall_s"] = time.perf_counter() - t_start
         if on_scene is not None:
@@ -533,7 +535,7 @@ def _run_scene(
             r["zoo"] = _zoo_metrics(method_series(base, method), static, unit, r)
             rows.append(r)
         flow = rows[-1]["zoo"]
-        photo = next((c for c in map(UpdateConfig.preset, presets) if c.photo_iterations > 0), None)
+        photo = next((c for c in map(UpdateConfig.from_spec, presets) if c.photo_iterations > 0), None)
         if photo is not None:
             # flow+photo: the flow vectors through the same closed loop as the photo preset's (the light preset with its
             # refinement), so the codec's advantage is also measured at equal design
@@ -554,7 +556,7 @@ def _run_scene(
             rows.append(r)
         for name in presets:
             say(f"{entry.name}: preset {name}")
-            cfg = UpdateConfig.preset(name)
+            cfg = UpdateConfig.from_spec(name)  # a preset, or a variant of one (PRESET:knob=value;...)
             res = stream(cfg)
             r = bench_row(res, "codec", label=name, group="preset", config=cfg, static=static, oracle=oracle)
             r["zoo"] = _zoo_metrics(method_series(res, "codec"), static, unit, r)
