@@ -588,17 +588,10 @@ def main(argv=None) -> int:
     for r in rungs:
         if r not in RUNGS:
             p.error(f"--rungs: unknown rung {r!r}; choose from {', '.join(RUNGS)}")
-    configs = {}
-    for spec in args.configs.split("|"):
-        name, _, rest = spec.partition(":")
-        ov = {}
-        for kv in filter(None, rest.split(";")):
-            k, _, v = kv.partition("=")
-            try:
-                ov[k] = json.loads(v)
-            except json.JSONDecodeError:
-                ov[k] = v  # a bare word: a string option (fixed, keyframe, all)
-        configs[spec] = UpdateConfig.preset(name, **ov)
+    try:
+        configs = {spec: UpdateConfig.from_spec(spec) for spec in args.configs.split("|")}
+    except ValueError as e:
+        p.error(f"--configs: {e}")
     out = run_ladder(args.scene, configs, frames=args.frames, device=args.device, rungs=rungs)
     path = args.json or f"loss_ladder_{args.scene.replace(':', '_')}.json"
     with open(path, "w") as f:

@@ -170,8 +170,9 @@ def refine_tile_motion(
     if covered[c, y0, x0] != 0 and camera_ok[c] != 0:
         cx = float(x0) + 0.5 * float(TILE)
         cy = float(y0) + 0.5 * float(TILE)
-        own = window_sad(cur, prev, c, cx, cy, select_window, v)
-        bar = own * (1.0 - SELECT_MARGIN) - SELECT_FLOOR
+        own_v = v
+        bar = float(0.0)
+        have_own = int(0)  # the own vector's SAD is computed only once a candidate differs from it
         for j in range(5):
             for i in range(5):
                 px = x0 + (i - 2) * TILE
@@ -179,10 +180,16 @@ def refine_tile_motion(
                 if px >= 0 and py >= 0 and px < W and py < H and (i != 2 or j != 2):
                     if covered[c, py, px] != 0:
                         cand = pixel_mv[c, py, px]
-                        cost = window_sad(cur, prev, c, cx, cy, select_window, cand)
-                        if cost < bar:
-                            bar = cost
-                            v = cand
+                        # a repeat of the own or the best vector cannot win (its cost is not below the bar): skipped
+                        if (cand[0] != own_v[0] or cand[1] != own_v[1]) and (cand[0] != v[0] or cand[1] != v[1]):
+                            if have_own == 0:
+                                own = window_sad(cur, prev, c, cx, cy, select_window, own_v)
+                                bar = own * (1.0 - SELECT_MARGIN) - SELECT_FLOOR
+                                have_own = 1
+                            cost = window_sad(cur, prev, c, cx, cy, select_window, cand)
+                            if cost < bar:
+                                bar = cost
+                                v = cand
         if iterations > 0 and (v[0] != 0.0 or v[1] != 0.0):
             w = v
             for _k in range(iterations):
