@@ -451,7 +451,7 @@ def _configs(presets, sweep) -> tuple[list[tuple[str, str, Any]], list[str]]:
     from .config import UpdateConfig
 
     knobs = list(SWEEP_KNOBS) + ["encoder"] if sweep is True else list(sweep or [])
-    configs = [("preset", name, UpdateConfig.preset(name)) for name in presets]
+    configs = [("preset", name, UpdateConfig.from_spec(name)) for name in presets]  # or PRESET:knob=value;...
     configs += sweep_configs(UpdateConfig.preset("medium"), [k for k in knobs if k != "encoder"])
     return configs, knobs
 

@@ -48,7 +48,9 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
         "--scene", default=None, help=f"comma list of {', '.join(SCENES)} (default panoptic-like; --quick: tiny)"
     )
     p.add_argument(
-        "--presets", default="light,medium,heavy", help="comma list of presets, or none (default light,medium,heavy)"
+        "--presets",
+        default="light,medium,heavy",
+        help="comma list of presets (or variants: PRESET:knob=value;knob=value), or none (default light,medium,heavy)",
     )
     p.add_argument(
         "--sweep",
@@ -118,11 +120,13 @@ def bench_command(args) -> int:
     for s in scenes:
         if s not in SCENES:
             raise ValueError(f"--scene: unknown scene {s!r}; choose from {', '.join(SCENES)}")
-    for pr in presets:
-        from ..config import PRESETS
+    for pr in presets:  # a preset, or a variant of one (PRESET:knob=value;...): a bad one fails now
+        from ..config import UpdateConfig
 
-        if pr not in PRESETS:
-            raise ValueError(f"--presets: unknown preset {pr!r}; choose from {', '.join(PRESETS)}")
+        try:
+            UpdateConfig.from_spec(pr)
+        except ValueError as e:
+            raise ValueError(f"--presets: {e}") from None
     sweep = (
         True
         if args.sweep == "all"
