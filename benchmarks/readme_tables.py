@@ -135,12 +135,16 @@ def ladder_table(name: str) -> str:
     return _table(head, rows)
 
 
-def zoo_ladder_table(_name: str) -> str:
-    """The loss ladder of each zoo scene measured (``loss_ladder_zoo_<scene>.json``, one configuration each): per scene
-    and rung, the share of each frame's true motion applied (mean over the P-frames) and the ΔPSNR of that frame."""
-    files = sorted(f for f in os.listdir(RESULTS) if f.startswith("loss_ladder_zoo_") and f.endswith(".json"))
+def zoo_ladder_table(name: str) -> str:
+    """The loss ladder of each zoo scene measured (every JSON of ``name``'s prefix, up to ``zoo_``:
+    ``loss_ladder_zoo_<scene>.json``, or ``loss_ladder_vectors_zoo_<scene>.json`` for the vector rungs; one
+    configuration each): per scene and rung, the share of each frame's true motion applied (mean over the P-frames)
+    and the ΔPSNR of that frame."""
+    prefix = name[: name.index("zoo_") + 4]
+    files = sorted(f for f in os.listdir(RESULTS) if f.startswith(prefix) and f.endswith(".json"))
     ladders = [_load(f) for f in files]
-    rungs = [r for r in ladders[0]["rungs"] if any(r in c["summary"] for d in ladders for c in d["configs"].values())]
+    order = max((d["rungs"] for d in ladders), key=len)  # the ladder's rungs in its own order (the newest has all)
+    rungs = [r for r in order if any(r in c["summary"] for d in ladders for c in d["configs"].values())]
     head = ["scene (configuration)"] + rungs
     rows = []
     for d in ladders:
@@ -152,7 +156,7 @@ def zoo_ladder_table(_name: str) -> str:
             cfg = c.get("config", {})
             knobs = (
                 f", photo_prior {cfg['photo_prior']:g}, photo_ray_prior {cfg['photo_ray_prior']:g}"
-                if "photo_prior" in cfg
+                if "photo_prior" in cfg and cfg.get("photo_iterations", 1) > 0
                 else ""
             )
             rows.append([f"{d['scene'].removeprefix('zoo:')} ({lab}{knobs})"] + cells)
@@ -496,6 +500,8 @@ def _register():
     TABLES["decode:H100_host_16cpu"] = (decode_table, "decode_H100_host_16cpu.json")
     TABLES["targets"] = (targets_table, "bench_tiny_cpu_quality.json")
     TABLES["ladder-zoo"] = (zoo_ladder_table, "loss_ladder_zoo_dome8.json")
+    TABLES["ladder-vectors"] = (zoo_ladder_table, "loss_ladder_vectors_zoo_dome8.json")
+    TABLES["sweep:tiny-mv-refine"] = (sweep_table, "sweep_tiny_cpu_quality_mv_refine.json")
     for kind, fn in (("zoo", zoo_table), ("zoo-summary", zoo_summary_table), ("zoo-scenes", zoo_scenes_table)):
         TABLES[kind] = (fn, "zoo_cpu_quality.json")
     TABLES["zoo-summary-crf14"] = (zoo_summary_table, "zoo_cpu_quality_crf14.json")
