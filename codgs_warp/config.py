@@ -548,7 +548,7 @@ _ANCHORED = dict(
 
 PRESETS: dict[str, UpdateConfig] = {
     "light": UpdateConfig.compose(_ANCHORED_KNOBS, samples_per_block=4, **_ANCHORED),
-    "medium": UpdateConfig.compose(_ANCHORED_KNOBS, samples_per_block=16, **_ANCHORED),
+    "medium": UpdateConfig.compose(replace(_ANCHORED_KNOBS, mv_refine=-1), samples_per_block=16, **_ANCHORED),
     "heavy": UpdateConfig.compose(_ANCHORED_KNOBS, samples_per_block=16, refine_passes=2, robust_k=2.0, **_ANCHORED),
     "medium-photo": UpdateConfig.compose(_ANCHORED_KNOBS, samples_per_block=16, photo_iterations=3, **_ANCHORED),
     "paper-light": UpdateConfig(scales=(0.2,), **_PAPER),
@@ -560,7 +560,11 @@ PRESETS: dict[str, UpdateConfig] = {
 "light" / "medium" / "heavy" are this project's update: the keyframe-anchored lift (``anchor="keyframe"``) at three
 voxel scales (0.05, 0.025, 0.0125) L with per-Gaussian attribution (votes, the "own" rule, ``gaussian_prior``); they
 trade speed for accuracy by the samples per codec block (4 / 16) and, for heavy, two robust refinement passes of
-the ray fit; "medium-photo" is medium with the photometric refinement (the loop closed on the decoded train pictures,
-codgs_warp/photo.py). "paper-light" / "paper-medium" / "paper-heavy" are the paper's own update (Algorithm 1: the lift
+the ray fit; medium also re-chooses each 4x4 tile's vector among its neighbours' on the decoded pictures
+(``mv_refine=-1``, kernels/mv_refine.py), which the zoo favoured (benchmarks/results/
+zoo_cpu_quality_variant_mv_refine.json). "medium-photo" is the photometric refinement (the loop closed on the decoded
+train pictures, codgs_warp/photo.py) on medium without that re-choice, which the zoo did not favour together with the
+refinement (zoo_cpu_quality_variant_mv_refine_photo.json).
+"paper-light" / "paper-medium" / "paper-heavy" are the paper's own update (Algorithm 1: the lift
 at the depth of G(t-1), Kabsch, the fixed floor of Eq. 8, no significance test) at its 1 / 2 / 3 scales of 0.2 L and
 half / twice that. What each costs and gains is measured in benchmarks/results/ (README, "Quality")."""
