@@ -247,8 +247,9 @@ def test_lucas_kanade_finds_a_sub_pixel_shift(device, rng):
 
 def test_mv_refine_config_and_pictures():
     # the knob's range, and that turning it on makes the stream decode the train pictures (the paper's update never)
-    assert UpdateConfig.preset("medium").mv_refine == 0
-    assert not stages_read_pictures(UpdateConfig.preset("medium"))
+    assert UpdateConfig.preset("medium").mv_refine == -1 and UpdateConfig.preset("light").mv_refine == 0
+    assert stages_read_pictures(UpdateConfig.preset("medium"))
+    assert not stages_read_pictures(UpdateConfig.preset("light"))
     assert stages_read_pictures(UpdateConfig.preset("medium", mv_refine=4))
     assert stages_read_pictures(UpdateConfig.preset("medium", mv_refine=-1))
     assert not stages_read_pictures(UpdateConfig.preset("paper-medium", mv_refine=4))
@@ -288,8 +289,8 @@ def _plane_frames(rng, rig, n):
 
 
 def test_update_with_mv_refine_reads_the_pictures(device, rng):
-    # through MotionUpdater: off, the update is the medium preset's (no picture read); on, the refinement runs from the
-    # keyframe's pictures on, the state stays finite, and a frame without pictures is warned about once, not refined
+    # through MotionUpdater: off (medium without it), no picture is read; on, the refinement runs from the keyframe's
+    # pictures on, the state stays finite, and a frame without pictures is warned about once, not refined
     from tests.test_motion import make_down_rig, plane_gaussians
 
     rig = make_down_rig(3)
@@ -297,7 +298,7 @@ def test_update_with_mv_refine_reads_the_pictures(device, rng):
     base = dict(scales_m=(1.0, 0.5), tau_obs="fixed", tau_min=5, tau_0=5, significance=None)
     g_off = plane_gaussians(20, device=device, rng=np.random.default_rng(1))
     g_on = plane_gaussians(20, device=device, rng=np.random.default_rng(1))
-    off = MotionUpdater(UpdateConfig.preset("medium", **base), rig, device=device)
+    off = MotionUpdater(UpdateConfig.preset("medium", mv_refine=0, **base), rig, device=device)
     on = MotionUpdater(UpdateConfig.preset("medium", mv_refine=3, **base), rig, device=device)
     off.set_keyframe(g_off, images=images[0])
     on.set_keyframe(g_on, images=images[0])
