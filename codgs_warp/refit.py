@@ -18,9 +18,8 @@ through the I-frame).
 from __future__ import annotations
 
 import time
+import warnings
 from dataclasses import replace
-
-import numpy as np
 
 from .fitting import FIT_PRESETS, FitConfig, KeyframeFitter
 from .io.keyframes import KeyframeSource, open_keyframes
@@ -89,21 +88,32 @@ class RefitKeyframes(KeyframeSource):
             return g.to(device) if g is not None and device is not None and g.device != device else g
         return None
 
-    def _pictures(self, t: int) -> np.ndarray:
+    def _pictures(self, t: int):
+        """The train cameras that have a decoded picture at frame ``t``, their pictures and the names of the others:
+        (rig, uint8 [C',H,W,3], names). A camera whose video ended before ``t`` (cut or damaged) is skipped with a
+        warning naming it and the frame (the refit fits the others); ``ValueError`` naming the frame when none is left.
+        """
         from .io.videos import SequentialFrames
 
         ds = self.dataset
         if self._frames is None:
             self._frames = SequentialFrames(list(ds.train_videos), [None] * ds.train.count, ds.num_frames)
         imgs = self._frames.get(t)
-        missing = self._frames.missing(t)
-        if missing:
+        missing = set(self._frames.missing(t))
+        if not missing:
+            return ds.train, imgs, []
+        names = [ds.train.names[c] for c in sorted(missing)]
+        if len(missing) == ds.train.count:
             raise ValueError(
-                f"{ds.root}: frame {t} of train camera(s) {[ds.train.names[c] for c in missing]} does not "
-                f"decode; the refit needs "
-                "every train camera's picture"
+                f"{ds.root}: frame {t} decodes in none of the train cameras' videos ({', '.join(names)}: cut or "
+                "damaged before it); the warm refit at this I-frame has no picture to fit"
             )
-        return imgs
+        warnings.warn(
+            f"{ds.root}: the warm refit at I-frame {t} skips train camera(s) {', '.join(names)}: frame {t} does not "
+            "decode (the video is cut or damaged before it); it fits the other cameras' pictures"
+        )
+        keep = [c for c in range(ds.train.count) if c not in missing]
+        return ds.train.subset(keep), imgs[keep], names
 
     def load(self, t: int, device=None):
         """The keyframe of frame ``t``: the first from the base source; later ones refitted from the streamed model."""
@@ -126,12 +136,12 @@ class RefitKeyframes(KeyframeSource):
             )
             return start
         ds = self.dataset
-        images = self._pictures(int(t))
+        rig, images, skipped = self._pictures(int(t))
         cfg = replace(
             self.config, max_gaussians=int(self.max_growth * start.count), sh_degree=start.sh_degree
         )  # the model's own degree
         fitter = KeyframeFitter(
-            ds.train,
+            rig,
             images,
             config=cfg,
             device=device if device is not None else start.device,
@@ -150,6 +160,7 @@ class RefitKeyframes(KeyframeSource):
                 "gaussians_after": res.gaussians.count,
                 "train_psnr_before": h[0]["psnr"] if h else None,
                 "train_psnr_after": res.train_psnr,
+                **({"skipped_cameras": skipped} if skipped else {}),
             },
         )
         return res.gaussians

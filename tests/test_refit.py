@@ -4,6 +4,8 @@ after the first, on a 4-frame synthetic tiny dataset with I-frames at 0 and 2 (C
 from __future__ import annotations
 
 import json
+import shutil
+import warnings
 
 import numpy as np
 import pytest
@@ -81,3 +83,52 @@ def test_refit_zero_installs_the_streamed_model(dataset):
     ]
     with pytest.raises(ValueError, match="must be >= 0"):
         RefitKeyframes(ds, -1)
+
+
+def _cut_before_packet(path, k: int) -> None:
+    """Cut the mp4 ``path`` at the byte where packet ``k`` starts: frames 0..k-1 remain (a cut file)."""
+    import av
+
+    with av.open(str(path)) as c:
+        pos = [p.pos for p in c.demux(c.streams.video[0]) if p.size]
+    path.write_bytes(path.read_bytes()[: pos[k]])
+
+
+def test_refit_skips_a_train_camera_without_a_picture(dataset, tmp_path, capsys):
+    """A train camera's video cut after frame 1 (no picture at the I-frame 2): the refit fits the other cameras, warns
+    naming the camera and the frame, and records it (``skipped_cameras``); the run completes (it used to fail)."""
+    ds_path = tmp_path / "cut"
+    shutil.copytree(dataset, ds_path)
+    ds = open_dataset(ds_path)
+    name = ds.train.names[2]
+    _cut_before_packet(ds_path / "videos" / f"{name}.mp4", 2)
+    out = tmp_path / "r"
+    assert _run(ds_path, out, 3) == 0
+    err = capsys.readouterr().err
+    assert f"the warm refit at I-frame 2 skips train camera(s) {name}: frame 2 does not decode" in err, err[-2000:]
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["complete"] and m["frames"] == 4
+    (r,) = m["refits"]
+    assert r["frame"] == 2 and r["skipped_cameras"] == [name]
+    assert np.isfinite(r["train_psnr_after"]) and r["train_psnr_after"] > r["train_psnr_before"]
+
+
+def test_refit_without_any_picture_names_the_frame(dataset, tmp_path):
+    """Every train camera's video cut after frame 1: the refit at I-frame 2 has nothing to fit and says so, naming the
+    frame (a clear ValueError, not a fit to black pictures). The stream itself ends there; the source is asked here."""
+    ds_path = tmp_path / "cut_all"
+    shutil.copytree(dataset, ds_path)
+    ds = open_dataset(ds_path)
+    for name in ds.train.names:
+        _cut_before_packet(ds_path / "videos" / f"{name}.mp4", 2)
+    src = RefitKeyframes(ds, 3)
+
+    class _Controller:  # the one attribute the source reads: the codec method's current Gaussians
+        gaussians = ds.load_keyframe(0, device="cpu")
+
+    src.attach(_Controller())
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the dataset's own notices of the cut files
+        with pytest.raises(ValueError, match="frame 2 decodes in none of the train cameras' videos"):
+            src.load(2, device="cpu")
+    src.close()
