@@ -159,6 +159,8 @@ def zoo_ladder_table(name: str) -> str:
                 if "photo_prior" in cfg and cfg.get("photo_iterations", 1) > 0
                 else ""
             )
+            if "mv_refine" in cfg:  # the vector re-choice (medium's since it was measured on the zoo)
+                knobs += f", mv_refine {cfg['mv_refine']}"
             rows.append([f"{d['scene'].removeprefix('zoo:')} ({lab}{knobs})"] + cells)
     return _table(head, rows)
 
