@@ -354,33 +354,14 @@ class PhotometricRefiner:
         return vox, wp.zeros(V, dtype=wp.vec3d, device=d)
 
     def _upload(self, images) -> None:
-        C, H, W = self._lum.shape
-        if len(images) != C:
-            raise ValueError(f"photometric refinement: got {len(images)} pictures, the train rig has {C} cameras")
-        host = self._img_host.numpy() if self._img_host is not None else None
-        dst = host if host is not None else np.empty((C, H, W, 3), np.uint8)
-        if all(im is None for im in images):
+        from .update_state import upload_pictures
+
+        if len(images) == self._lum.shape[0] and all(im is None for im in images):
             raise ValueError(
                 "photometric refinement: no camera has a decoded picture (open the reader with images: "
                 "MultiViewReader(with_images=True))"
             )
-        ok = np.ones(C, np.int32)
-        for c, im in enumerate(images):
-            if im is None:  # a camera whose stream ended or broke: its samples sit out this frame
-                ok[c] = 0
-                dst[c] = 0
-                continue
-            a = np.asarray(im)
-            if a.shape != (H, W, 3):
-                raise ValueError(
-                    f"photometric refinement: camera {c}'s picture has shape {a.shape}, the rig's is {(H, W, 3)}"
-                )
-            dst[c] = a
-        if host is not None:
-            wp.copy(self._img, self._img_host)
-        else:
-            self._img.assign(dst)
-        self._camera_ok.assign(ok)
+        self._camera_ok.assign(upload_pictures(images, self._img, self._img_host, "photometric refinement"))
 
     # ------------------------------------------------------------------ per P-frame
     def frame_struct(self, covered=None):

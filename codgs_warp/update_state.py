@@ -438,6 +438,34 @@ class KeyframeMaps:
         self.arg.origin = self.origin
 
 
+def upload_pictures(images, device_img, host_img, where: str) -> np.ndarray:
+    """Frame t's decoded pictures (uint8 [H, W, 3] RGB per camera, rig order; None for a camera whose stream ended or
+    broke) into ``device_img`` (a uint8 [C, H, W, 3] Warp array), through ``host_img`` (a pinned uint8 Warp array of
+    the same shape on a CUDA device, None on the CPU). Missing cameras are zero. Returns the int32 [C] mask of the
+    cameras with a picture; raises ValueError (``where`` names the caller) for a count or a shape other than the
+    rig's. Shared by the photometric refinement and the motion-vector refinement."""
+    C, H, W = device_img.shape[:3]
+    if len(images) != C:
+        raise ValueError(f"{where}: got {len(images)} pictures, the train rig has {C} cameras")
+    dst = host_img.numpy() if host_img is not None else np.empty((C, H, W, 3), np.uint8)
+    ok = np.ones(C, np.int32)
+    for c, im in enumerate(images):
+        if im is None:  # its samples sit out this frame
+            ok[c] = 0
+            dst[c] = 0
+            continue
+        a = np.asarray(im)
+        if a.shape != (H, W, 3):
+            raise ValueError(f"{where}: camera {c}'s picture has shape {a.shape}, the rig's is {(H, W, 3)}")
+        dst[c] = a
+    if ok.any():
+        if host_img is not None:
+            wp.copy(device_img, host_img)
+        else:
+            device_img.assign(dst)
+    return ok
+
+
 class DecodedLuminance:
     """The luminance of the decoded train pictures of frames t (``cur``) and t-1 (``prev``), float32 [C, H, W] in
     [0, 1] each, for the motion-vector refinement (kernels/mv_refine.py), and per camera whether both pictures are
@@ -448,7 +476,7 @@ class DecodedLuminance:
 
     def __init__(self, device):
         self.device = device
-        self.cur = self.prev = self.camera_ok = self._img = None
+        self.cur = self.prev = self.camera_ok = self._img = self._img_host = None
         self._ok_cur = self._ok_prev = None
 
     @property
@@ -465,28 +493,17 @@ class DecodedLuminance:
         and ``camera_ok`` for the pair; raises ValueError naming the camera whose picture has another shape."""
         from .kernels.mv_refine import picture_luminance
 
-        C, H, W, d = len(images), int(height), int(width), self.device
+        C, H, W, d = len(images), int(height), int(width), wp.get_device(self.device)
         if self.cur is None or self.cur.shape != (C, H, W):
             self.cur = wp.zeros((C, H, W), dtype=wp.float32, device=d)
             self.prev = wp.zeros((C, H, W), dtype=wp.float32, device=d)
             self._img = wp.zeros((C, H, W, 3), dtype=wp.uint8, device=d)
+            self._img_host = wp.zeros((C, H, W, 3), dtype=wp.uint8, device="cpu", pinned=True) if d.is_cuda else None
             self.camera_ok = wp.zeros(C, dtype=wp.int32, device=d)
             self._ok_prev = None
-        host = np.zeros((C, H, W, 3), np.uint8)
-        ok = np.zeros(C, bool)
-        for c, im in enumerate(images):
-            if im is None:
-                continue
-            a = np.asarray(im)
-            if a.shape != (H, W, 3) or a.dtype != np.uint8:
-                raise ValueError(
-                    f"motion-vector refinement: camera {c}'s picture is {a.dtype} {a.shape}, the rig's is uint8 "
-                    f"{(H, W, 3)}"
-                )
-            host[c], ok[c] = a, True
+        ok = upload_pictures(images, self._img, self._img_host, "motion-vector refinement").astype(bool)
         self._ok_cur = ok
         if ok.any():
-            self._img.assign(host)
             wp.launch(picture_luminance, dim=(C, H, W), inputs=[self._img], outputs=[self.cur], device=d)
         both = ok & self._ok_prev if self._ok_prev is not None else np.zeros(C, bool)
         self.camera_ok.assign(both.astype(np.int32))

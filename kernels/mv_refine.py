@@ -73,6 +73,19 @@ def lum_at(lum: wp.array3d(dtype=wp.float32), c: int, x: float, y: float) -> flo
 
 
 @wp.func
+def window_point(cx: float, cy: float, window: int, k: int) -> wp.vec2:
+    """Pixel centre ``k`` (row by row) of the ``window`` square centred at the continuous pixel (cx, cy)."""
+    half = 0.5 * float(window)
+    return wp.vec2(cx - half + float(k % window) + 0.5, cy - half + float(k // window) + 0.5)
+
+
+@wp.func
+def inside_image(p: wp.vec2, W: int, H: int) -> bool:
+    """Whether the continuous pixel ``p`` lies strictly inside a W x H image."""
+    return p[0] > 0.0 and p[1] > 0.0 and p[0] < float(W) and p[1] < float(H)
+
+
+@wp.func
 def window_sad(
     cur: wp.array3d(dtype=wp.float32),
     prev: wp.array3d(dtype=wp.float32),
@@ -88,14 +101,11 @@ def window_sad(
     W = cur.shape[2]
     acc = float(0.0)
     n = int(0)
-    half = 0.5 * float(window)
-    for j in range(window):
-        for i in range(window):
-            x = cx - half + float(i) + 0.5
-            y = cy - half + float(j) + 0.5
-            if x > 0.0 and y > 0.0 and x < float(W) and y < float(H):
-                acc += wp.abs(lum_at(cur, c, x, y) - lum_at(prev, c, x + v[0], y + v[1]))
-                n += 1
+    for k in range(window * window):
+        p = window_point(cx, cy, window, k)
+        if inside_image(p, W, H):
+            acc += wp.abs(lum_at(cur, c, p[0], p[1]) - lum_at(prev, c, p[0] + v[0], p[1] + v[1]))
+            n += 1
     if n == 0:
         return 1.0e9
     return acc / float(n)
@@ -120,22 +130,19 @@ def lucas_kanade_step(
     d = wp.float64(0.0)
     ex = wp.float64(0.0)
     ey = wp.float64(0.0)
-    half = 0.5 * float(window)
-    for j in range(window):
-        for i in range(window):
-            x = cx - half + float(i) + 0.5
-            y = cy - half + float(j) + 0.5
-            if x > 0.0 and y > 0.0 and x < float(W) and y < float(H):
-                sx = x + v[0]
-                sy = y + v[1]
-                r = wp.float64(lum_at(prev, c, sx, sy) - lum_at(cur, c, x, y))
-                gx = wp.float64(0.5 * (lum_at(prev, c, sx + 1.0, sy) - lum_at(prev, c, sx - 1.0, sy)))
-                gy = wp.float64(0.5 * (lum_at(prev, c, sx, sy + 1.0) - lum_at(prev, c, sx, sy - 1.0)))
-                a += gx * gx
-                b += gx * gy
-                d += gy * gy
-                ex += gx * r
-                ey += gy * r
+    for k in range(window * window):
+        p = window_point(cx, cy, window, k)
+        if inside_image(p, W, H):
+            sx = p[0] + v[0]
+            sy = p[1] + v[1]
+            r = wp.float64(lum_at(prev, c, sx, sy) - lum_at(cur, c, p[0], p[1]))
+            gx = wp.float64(0.5 * (lum_at(prev, c, sx + 1.0, sy) - lum_at(prev, c, sx - 1.0, sy)))
+            gy = wp.float64(0.5 * (lum_at(prev, c, sx, sy + 1.0) - lum_at(prev, c, sx, sy - 1.0)))
+            a += gx * gx
+            b += gx * gy
+            d += gy * gy
+            ex += gx * r
+            ey += gy * r
     a += wp.float64(DAMPING)
     d += wp.float64(DAMPING)
     tr = wp.float64(0.5) * (a + d)

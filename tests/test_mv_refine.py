@@ -197,6 +197,16 @@ def test_refine_tile_motion_matches_twin(device, rng, iterations):
     assert np.isfinite(got).all()
 
 
+def test_picture_luminance_matches_twin(device, rng):
+    # Rec. 601 luminance of random uint8 pictures against NumPy in float64: within 1e-6 (float32 rounding)
+    img = rng.integers(0, 256, (2, 7, 9, 3), dtype=np.uint8)
+    out = wp.zeros((2, 7, 9), dtype=wp.float32, device=device)
+    src = wp.array(img, dtype=wp.uint8, device=device)
+    wp.launch(km.picture_luminance, dim=out.shape, inputs=[src], outputs=[out], device=device)
+    want = (img.astype(np.float64) @ np.array([0.299, 0.587, 0.114])) / 255.0
+    np.testing.assert_allclose(out.numpy(), want, atol=1e-6)
+
+
 def test_static_field_stays_bit_for_bit(device, rng):
     # zero vectors over a static picture (the codec's skip blocks): no tile moves; the output is the input, bit for bit
     H, W = 32, 48
