@@ -40,6 +40,9 @@ photo_alone        the refinement without the codec fit, from t-1's truth and pi
 photo_truth        the refinement started at frame t's truth (reference samples from t-1's pictures at t-1's truth):
                    how far from the truth the photometric objective's minimum, as the guard lets it through, lies
                    (share 1: it stays at the truth; its loss is the objective's own bias)
+photo_clean        photo_alone on clean pictures: the train views of t-1's and t's true states rendered by our
+                   rasterizer (no sensor noise, no compression) instead of the decoded ones: what the decoded
+                   pictures' noise and coding cost the refinement, against what the refinement itself leaves
 =================  ===================================================================================================
 
 Per rung and frame: ``share`` = 1 - mean |g' - g_t| / mean |g_{t-1} - g_t| over the moving Gaussians (for codec_gop
@@ -54,6 +57,7 @@ state the rung started from (t-1's truth; the keyframe for codec_gop).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
@@ -80,8 +84,9 @@ RUNGS = (
     "photo_gop",
     "photo_alone",
     "photo_truth",
+    "photo_clean",
 )
-PHOTO_RUNGS = ("photo", "photo_gop", "photo_alone", "photo_truth")
+PHOTO_RUNGS = ("photo", "photo_gop", "photo_alone", "photo_truth", "photo_clean")
 TRUE_2D_RUNGS = ("2d_true_blocks", "2d_true_fine")
 SPLIT_RUNGS = ("codec_sub4", "codec_split", "codec_lk")
 
@@ -415,6 +420,12 @@ def run_ladder(scene: str, configs, *, frames: int = 16, device="cpu", rungs=RUN
         rgb = np.clip(out.rgb.numpy().reshape(test.count, test.height, test.width, 3), 0, 1)
         return float(np.mean(metrics.psnr(rgb, refs[t])))
 
+    def clean(g):
+        """The train views of ``g`` rendered by our rasterizer, as uint8 [H,W,3] RGB pictures (no noise, no coding)."""
+        out = raster.render(g, train, mode="rgb", background=ds.background)
+        rgb = np.clip(out.rgb.numpy().reshape(train.count, train.height, train.width, 3), 0, 1)
+        return list(np.round(rgb * 255.0).astype(np.uint8))
+
     def err(means, t, mask):
         d = np.linalg.norm(np.asarray(means, np.float64)[mask] - gts[t][0][mask].astype(np.float64), axis=1)
         return float(d.mean()) if d.size else math.nan
@@ -501,6 +512,13 @@ def run_ladder(scene: str, configs, *, frames: int = 16, device="cpu", rungs=RUN
                             if rung == "photo_truth":
                                 g = state(m1, q1)
                             up[rung].refine_photometric(g, motions[t])
+                            st = None
+                        elif rung == "photo_clean":  # photo_alone on the true states' clean renders
+                            up[rung].set_keyframe(g, images=clean(state(m0, q0)))
+                            clean_t = clean(truth_t)
+                            up[rung].refine_photometric(
+                                g, [dataclasses.replace(m, image=im) for m, im in zip(motions[t], clean_t)]
+                            )
                             st = None
                         elif rung in ("codec", "codec_loose") + TRUE_2D_RUNGS + SPLIT_RUNGS:
                             if cfg.anchor == "keyframe":  # a one-frame chain: the anchor restarts at t-1's truth

@@ -137,7 +137,8 @@ def ladder_table(name: str) -> str:
 
 def zoo_ladder_table(name: str) -> str:
     """The loss ladder of each zoo scene measured (every JSON of ``name``'s prefix, up to ``zoo_``:
-    ``loss_ladder_zoo_<scene>.json``, or ``loss_ladder_vectors_zoo_<scene>.json`` for the vector rungs; one
+    ``loss_ladder_zoo_<scene>.json``, or ``loss_ladder_vectors_zoo_<scene>.json`` for the vector rungs,
+    ``loss_ladder_clean_zoo_<scene>.json`` for the refinement on clean pictures; one
     configuration each): per scene and rung, the share of each frame's true motion applied (mean over the P-frames)
     and the ΔPSNR of that frame."""
     prefix = name[: name.index("zoo_") + 4]
@@ -503,6 +504,7 @@ def _register():
     TABLES["targets"] = (targets_table, "bench_tiny_cpu_quality.json")
     TABLES["ladder-zoo"] = (zoo_ladder_table, "loss_ladder_zoo_dome8.json")
     TABLES["ladder-vectors"] = (zoo_ladder_table, "loss_ladder_vectors_zoo_dome8.json")
+    TABLES["ladder-clean"] = (zoo_ladder_table, "loss_ladder_clean_zoo_dome8.json")
     TABLES["sweep:tiny-mv-refine"] = (sweep_table, "sweep_tiny_cpu_quality_mv_refine.json")
     for kind, fn in (("zoo", zoo_table), ("zoo-summary", zoo_summary_table), ("zoo-scenes", zoo_scenes_table)):
         TABLES[kind] = (fn, "zoo_cpu_quality.json")
