@@ -108,7 +108,7 @@ def run(scene_name: str, device: str, runs: int, warmup: int, presets) -> dict:
         levels = int(cfg.photo_levels)
         P = ph.num_samples
         per_iter_bytes = P * (48 + 2 * 16) + ph.num_voxels * 29 * 8
-        bytes_frame = per_iter_bytes * cfg.photo_iterations * levels + C * H * W * (3 + 4 + 8) * (1 + levels)
+        bytes_frame = per_iter_bytes * max(0, cfg.photo_iterations) * levels + C * H * W * (3 + 4 + 8) * (1 + levels)
         rows.append(
             {
                 "preset": name,

@@ -144,7 +144,7 @@ def sweep_configs(base, knobs=SWEEP_KNOBS) -> list[tuple[str, str, Any]]:
         "index_by": ["pd", "ps"],
         "fit": ["kabsch", "ray"],
         "ray_epsilon": [0.02, 0.05, 0.2],
-        "photo_iterations": [0, 1, 3, 6],
+        "photo_iterations": [-1, 0, 1, 3, 6],
         "photo_stride": [1, 2, 4],
         "photo_scale": [0.025, 0.05, 0.1],
         "photo_levels": [1, 2, 3],

@@ -222,7 +222,10 @@ class UpdateConfig:
     """Beyond the paper: Gauss-Newton iterations per P-frame of the photometric refinement (codgs_warp/photo.py,
     kernels/photo.py), which closes the loop on the decoded train pictures after the codec fit: each voxel's rigid
     motion is corrected against what the train cameras see now, and kept only where it beats both the keyframe pose
-    and the codec fit by a margin derived from the pictures' noise (0 = off: the open-loop update)."""
+    and the codec fit by a margin derived from the pictures' noise (0 = off: the open-loop update; -1 = the guard
+    alone, no Gauss-Newton step: each voxel, and within it each Gaussian by its own samples, keeps the codec fit or
+    goes back to its keyframe pose, whichever the pictures prefer, and the frame falls back to the keyframe where the
+    chosen state is worse than static on the train views: drift the codec adds to static content is undone)."""
     photo_stride: int = 2
     """Refinement: pixels between reference samples on each axis of the keyframe pictures (>= 1)."""
     photo_scale: float = 0.05
@@ -266,9 +269,10 @@ class UpdateConfig:
     photo_occlusion_tol: float = 0.05
     """Refinement: relative depth tolerance of the occlusion test (dimensionless, > 0)."""
     photo_attribution: bool = True
-    """Refinement: a voxel's refined correction is a proposal to each of its Gaussians, which a Gaussian whose own
-    reference samples (those it owns in the keyframe) cost more there than at the codec pose declines: a voxel that
-    straddles a moving part's edge does not drag the static content beside it along."""
+    """Refinement: a voxel's choice (its refined correction, or back to the keyframe pose) is a proposal to each of its
+    Gaussians, which a Gaussian whose own reference samples (those it owns in the keyframe) cost more there than at the
+    codec pose declines: a voxel that straddles a moving part's edge neither drags the static content beside it along
+    nor sends the moving part back to the keyframe with the static content."""
     photo_hold: bool = True
     """Refinement: a Gaussian whose own codec observations show no image motion this frame (the codec update's still
     and home Gaussians, ``static_vote_by="gaussian"``) keeps the codec pose: where the codec sees no motion, the
@@ -388,7 +392,7 @@ class UpdateConfig:
             raise ValueError(f"UpdateConfig: photo_levels must be an integer in 1..4, got {self.photo_levels!r}")
         for name in ("photo_iterations", "photo_stride", "photo_min_samples"):
             v = getattr(self, name)
-            lo = 0 if name == "photo_iterations" else 1
+            lo = -1 if name == "photo_iterations" else 1
             if (
                 isinstance(v, bool)
                 or not isinstance(v, int)

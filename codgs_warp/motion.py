@@ -3,9 +3,9 @@
 :class:`MotionUpdater` is the front: it picks the update strategy of its configuration
 (:mod:`codgs_warp.update_strategies`: :class:`~codgs_warp.update_strategies.PaperUpdate` for ``anchor="previous"``,
 :class:`~codgs_warp.update_strategies.AnchoredUpdate` for ``anchor="keyframe"``), adds the photometric stage when
-``photo_iterations > 0``, and reads back what tests, plots and the viewer inspect. A strategy owns preallocated device
-buffers (:mod:`codgs_warp.update_state`) and runs, per P-frame, one launcher of :mod:`codgs_warp.update_stages` per
-stage (the ``stage_ms`` keys are the registry's ``UPDATE_STAGES``)::
+``photo_iterations`` is not 0, and reads back what tests, plots and the viewer inspect. A strategy owns preallocated
+device buffers (:mod:`codgs_warp.update_state`) and runs, per P-frame, one launcher of :mod:`codgs_warp.update_stages`
+per stage (the ``stage_ms`` keys are the registry's ``UPDATE_STAGES``)::
 
     depth         (codgs_warp.rendering, depth mode, on cameras.resized(depth_factor)): depth of G(t-1) per camera
     lift          lift (or chain_origins + lift_anchored + vote_gaussians)  MV samples -> correspondences, Eq. 2-4
@@ -129,7 +129,7 @@ class MotionUpdater:
     The front of the update: :attr:`strategy` is the :class:`~codgs_warp.update_strategies.PaperUpdate` or
     :class:`~codgs_warp.update_strategies.AnchoredUpdate` of ``config.anchor`` (which owns the device state), and
     :attr:`stages` the refinement stages the configuration turns on (``update_strategies.REFINEMENT_STAGES``: the
-    photometric refinement when ``config.photo_iterations > 0``), run after the strategy's step.
+    photometric refinement when ``config.photo_iterations`` is not 0), run after the strategy's step.
 
     Args:
         config: the :class:`~codgs_warp.config.UpdateConfig`.
@@ -174,7 +174,7 @@ class MotionUpdater:
         identity (kernels/anchor.py).
 
         ``images``: the decoded I-frame pictures of the train cameras (one uint8 [H,W,3] RGB array per camera, rig
-        order), which the photometric refinement (``photo_iterations > 0``) takes its reference samples from; without
+        order), which the photometric refinement (``photo_iterations`` not 0) takes its reference samples from; without
         them the refinement does not run in this GOP (warned once). The motion-vector refinement (``mv_refine``)
         compares the first P-frame's pictures with them."""
         self.strategy.set_keyframe(gaussians, keyframe_means(gaussians))
@@ -197,7 +197,7 @@ class MotionUpdater:
         return stats
 
     def refine_photometric(self, gaussians, motions):
-        """The photometric refinement alone (stage ``photo``, ``photo_iterations`` > 0), from whatever pose
+        """The photometric refinement alone (stage ``photo``, ``photo_iterations`` not 0), from whatever pose
         ``gaussians``
         are in, moved in place: what :meth:`step` runs after the codec fit. The loss ladder starts it at frame t's truth
         (how far the photometric objective's minimum lies from the truth) and at t-1's (its reach without the codec).

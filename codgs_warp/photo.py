@@ -2,7 +2,7 @@
 
 :class:`PhotometricRefiner` owns the stage's device state and runs it (kernels/photo.py; the kernel sequence is
 :func:`codgs_warp.update_stages.refine_photometric`). Any update strategy can run it after its own fit:
-:class:`~codgs_warp.motion.MotionUpdater` does when ``UpdateConfig.photo_iterations > 0``.
+:class:`~codgs_warp.motion.MotionUpdater` does when ``UpdateConfig.photo_iterations`` is not 0 (-1: the guard alone).
 
 Per GOP (:meth:`PhotometricRefiner.set_keyframe`): the voxel of every Gaussian's keyframe mean at scale
 ``photo_scale`` (a sparse list of the occupied cells, one host pass over the keyframe means, which the keyframe has read
@@ -211,7 +211,7 @@ class PhotometricRefiner:
         self._anchor = wp.vec3d(*[float(x) for x in np.asarray(reference, np.float64)])
         self._key_means = wp.clone(gaussians.means)
         self._key_quats = wp.clone(gaussians.quats)
-        self._gauss_costs = wp.zeros((gaussians.count if cfg.photo_attribution else 1, 3), dtype=wp.float64, device=d)
+        self._gauss_costs = wp.zeros((gaussians.count if cfg.photo_attribution else 1, 4), dtype=wp.float64, device=d)
         self.rig.near = wp.float64(float(near))
         self._upload(images)
         wp.launch(k.blur_luminance, dim=self._key_lum.shape, inputs=[self._img], outputs=[self._key_lum], device=d)
@@ -410,7 +410,10 @@ class PhotometricRefiner:
             self, gaussians, frame, exposure=bool(cfg.photo_exposure), min_samples=int(cfg.photo_min_samples), device=d
         )
         choices = np.zeros(3, np.int64)
-        for level in self.levels:  # coarse to fine: each level refines the pose the one above it chose
+        iterations = max(0, int(cfg.photo_iterations))
+        # coarse to fine: each level refines the pose the one above it chose; the guard alone (-1) has nothing to
+        # refine coarse, so it runs on the finest level only, whose refined candidate is the codec fit itself
+        for level in self.levels if iterations else self.levels[-1:]:
             self.prepare_level(level, frame)
             if render_depth is not None:
                 frame.depth, frame.use_depth = self._current_depth(gaussians, render_depth), 1
@@ -419,7 +422,7 @@ class PhotometricRefiner:
                 level,
                 gaussians,
                 frame,
-                iterations=int(cfg.photo_iterations),
+                iterations=iterations,
                 huber_k=float(cfg.photo_huber),
                 prior=float(cfg.photo_prior),
                 ray_prior=float(cfg.photo_ray_prior),
@@ -427,7 +430,7 @@ class PhotometricRefiner:
                 device=d,
             )
             frame.depth_refined = frame.depth
-            if render_depth is not None:
+            if render_depth is not None and iterations:
                 frame.depth_refined = self._tentative_depth(level, gaussians, render_depth)
             guard_photometric(
                 self,

@@ -730,8 +730,8 @@ class PhotometricStage:
 
     @staticmethod
     def enabled(config: UpdateConfig) -> bool:
-        """Whether ``config`` turns the stage on (``photo_iterations > 0``)."""
-        return config.photo_iterations > 0
+        """Whether ``config`` turns the stage on (``photo_iterations`` not 0; -1: the guard alone)."""
+        return config.photo_iterations != 0
 
     def __init__(self, config: UpdateConfig, cameras: CameraRig, device):
         self.config, self.cameras, self.device = config, cameras, device

@@ -380,7 +380,7 @@ def test_missing_or_wrong_pictures_raise_clear_errors(device):
 @pytest.mark.parametrize(
     "bad",
     [
-        dict(photo_iterations=-1),
+        dict(photo_iterations=-2),
         dict(photo_stride=0),
         dict(photo_scale=0.0),
         dict(photo_margin=-1.0),
@@ -437,6 +437,34 @@ def test_refinement_off_is_the_open_loop_update(tiny4):
     np.testing.assert_array_equal(m0, m1)
     np.testing.assert_array_equal(q0, q1)
     assert all(f.methods["codec"].stats is None or f.methods["codec"].stats.get("photo") is None for f in r1.frames)
+
+
+def test_guard_alone_keeps_the_codec_fit_or_the_keyframe_pose(tiny4):
+    # photo_iterations = -1, the guard alone: no Gauss-Newton step, so every Gaussian ends the P-frame exactly (bit for
+    # bit) at the codec fit's pose or back at its keyframe pose, never anywhere else, and no voxel counts as refined
+    from codgs_warp.codec import MultiViewReader
+    from codgs_warp.io import open_dataset
+    from codgs_warp.motion import MotionUpdater
+
+    ds = open_dataset(tiny4)
+    with MultiViewReader(list(ds.train_videos), names=list(ds.train.names), with_images=True) as reader:
+        frames = [f.motions for f, _ in zip(reader, range(3))]
+    key = ds.load_keyframe(0, device="cpu")
+    poses = {}
+    for it in (0, -1):
+        up = MotionUpdater(UpdateConfig.preset("medium", photo_iterations=it), ds.train, device="cpu")
+        g = key.copy()
+        up.set_keyframe(g, images=[m.image for m in frames[0]])
+        st = up.step(g, frames[1])
+        poses[it] = (g.means_numpy(), g.quats_numpy(), st.photo)
+    (mc, qc, none), (mg, qg, photo) = poses[0], poses[-1]
+    mk, qk = key.means_numpy(), key.quats_numpy()
+    assert none is None and photo is not None and photo.samples > 0
+    assert photo.voxels_refined == 0
+    at_codec = np.all(mg == mc, axis=1) & np.all(qg == qc, axis=1)
+    at_key = np.all(mg == mk, axis=1) & np.all(qg == qk, axis=1)
+    assert np.all(at_codec | at_key)
+    assert not np.array_equal(mc, mk)  # the codec fit moved something, so the test tells the two poses apart
 
 
 def test_flow_photo_puts_the_flow_baseline_through_the_closed_loop(tiny4):

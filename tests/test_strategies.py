@@ -62,9 +62,9 @@ def test_the_front_picks_the_strategy_of_the_anchor(preset, strategy):
     assert strategy_for(cfg) is strategy
     up = MotionUpdater(cfg, _rig(), device="cpu")
     assert type(up.strategy) is strategy and up.strategy.config is cfg
-    assert (up.photo_stage is not None) == (cfg.photo_iterations > 0)
-    assert [type(s) for s in up.stages] == ([PhotometricStage] if cfg.photo_iterations > 0 else [])
+    assert (up.photo_stage is not None) == (cfg.photo_iterations != 0)
+    assert [type(s) for s in up.stages] == ([PhotometricStage] if cfg.photo_iterations != 0 else [])
     # the keyframe maps exist where the anchored lift or the photometric stage reads them, not otherwise
-    assert (up.strategy.key is not None) == (strategy is AnchoredUpdate or cfg.photo_iterations > 0)
+    assert (up.strategy.key is not None) == (strategy is AnchoredUpdate or cfg.photo_iterations != 0)
     if strategy is AnchoredUpdate:
         assert up.strategy.own == AnchoredConfig.of(cfg)
