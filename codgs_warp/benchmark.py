@@ -97,6 +97,7 @@ SWEEP_KNOBS = (
     "photo_occlusion_tol",
     "photo_exposure",
     "photo_attribution",
+    "photo_keyframe_attribution",
     "photo_hold",
 )
 """The UpdateConfig knobs ``--sweep`` varies (one at a time around the medium preset)."""
@@ -160,6 +161,7 @@ def sweep_configs(base, knobs=SWEEP_KNOBS) -> list[tuple[str, str, Any]]:
         "photo_occlusion_tol": [0.02, 0.05, 0.2],
         "photo_exposure": [False, True],
         "photo_attribution": [False, True],
+        "photo_keyframe_attribution": [False, True],
         "photo_hold": [False, True],
     }
     out = []

@@ -269,10 +269,14 @@ class UpdateConfig:
     photo_occlusion_tol: float = 0.05
     """Refinement: relative depth tolerance of the occlusion test (dimensionless, > 0)."""
     photo_attribution: bool = True
-    """Refinement: a voxel's choice (its refined correction, or back to the keyframe pose) is a proposal to each of its
-    Gaussians, which a Gaussian whose own reference samples (those it owns in the keyframe) cost more there than at the
-    codec pose declines: a voxel that straddles a moving part's edge neither drags the static content beside it along
-    nor sends the moving part back to the keyframe with the static content."""
+    """Refinement: a voxel's refined correction is a proposal to each of its Gaussians, which a Gaussian whose own
+    reference samples (those it owns in the keyframe) cost more there than at the codec pose declines: a voxel that
+    straddles a moving part's edge does not drag the static content beside it along."""
+    photo_keyframe_attribution: bool = True
+    """Refinement: a voxel's return to its keyframe pose (the guard's choice where that pose beats the codec fit) is a
+    proposal to each of its Gaussians too, which a Gaussian whose own samples cost more there than at the codec fit
+    declines: a moving part in a voxel of mostly static content is not sent back with it (False: the whole voxel goes
+    back)."""
     photo_hold: bool = True
     """Refinement: a Gaussian whose own codec observations show no image motion this frame (the codec update's still
     and home Gaussians, ``static_vote_by="gaussian"``) keeps the codec pose: where the codec sees no motion, the
@@ -552,9 +556,13 @@ _ANCHORED = dict(
 
 PRESETS: dict[str, UpdateConfig] = {
     "light": UpdateConfig.compose(_ANCHORED_KNOBS, samples_per_block=4, **_ANCHORED),
-    "medium": UpdateConfig.compose(replace(_ANCHORED_KNOBS, mv_refine=-1), samples_per_block=16, **_ANCHORED),
+    "medium": UpdateConfig.compose(
+        replace(_ANCHORED_KNOBS, mv_refine=-1), samples_per_block=16, photo_iterations=-1, **_ANCHORED
+    ),
     "heavy": UpdateConfig.compose(_ANCHORED_KNOBS, samples_per_block=16, refine_passes=2, robust_k=2.0, **_ANCHORED),
-    "medium-photo": UpdateConfig.compose(_ANCHORED_KNOBS, samples_per_block=16, photo_iterations=3, **_ANCHORED),
+    "medium-photo": UpdateConfig.compose(
+        _ANCHORED_KNOBS, samples_per_block=16, photo_iterations=3, photo_keyframe_attribution=False, **_ANCHORED
+    ),
     "paper-light": UpdateConfig(scales=(0.2,), **_PAPER),
     "paper-medium": UpdateConfig(scales=(0.2, 0.1), **_PAPER),
     "paper-heavy": UpdateConfig(scales=(0.4, 0.2, 0.1), **_PAPER),
@@ -565,10 +573,15 @@ PRESETS: dict[str, UpdateConfig] = {
 voxel scales (0.05, 0.025, 0.0125) L with per-Gaussian attribution (votes, the "own" rule, ``gaussian_prior``); they
 trade speed for accuracy by the samples per codec block (4 / 16) and, for heavy, two robust refinement passes of
 the ray fit; medium also re-chooses each 4x4 tile's vector among its neighbours' on the decoded pictures
-(``mv_refine=-1``, kernels/mv_refine.py), which the zoo favoured (benchmarks/results/
-zoo_cpu_quality_variant_mv_refine.json). "medium-photo" is the photometric refinement (the loop closed on the decoded
-train pictures, codgs_warp/photo.py) on medium without that re-choice, which the zoo did not favour together with the
-refinement (zoo_cpu_quality_variant_mv_refine_photo.json).
+(``mv_refine=-1``, kernels/mv_refine.py) and runs the photometric guard alone on them (``photo_iterations=-1``: each
+voxel, and within it each Gaussian by its own samples, keeps the codec fit or goes back to its keyframe pose, and the
+frame falls back to the keyframe where it is worse than static on the train views), both of which the zoo favoured
+(benchmarks/results/zoo_cpu_quality_variant_mv_refine.json, zoo_cpu_quality_variant_photo_guard.json).
+"medium-photo" is the photometric refinement (the loop closed on the decoded train pictures, codgs_warp/photo.py) on
+medium without the re-choice, which the zoo did not favour together with the refinement
+(zoo_cpu_quality_variant_mv_refine_photo.json), and with the keyframe pose chosen per voxel
+(``photo_keyframe_attribution=False``: per Gaussian it cost tiny-300's 300-frame GOP,
+zoo_cpu_quality_variant_photo_guard.json).
 "paper-light" / "paper-medium" / "paper-heavy" are the paper's own update (Algorithm 1: the lift
 at the depth of G(t-1), Kabsch, the fixed floor of Eq. 8, no significance test) at its 1 / 2 / 3 scales of 0.2 L and
 half / twice that. What each costs and gains is measured in benchmarks/results/ (README, "Quality")."""

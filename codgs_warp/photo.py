@@ -211,7 +211,8 @@ class PhotometricRefiner:
         self._anchor = wp.vec3d(*[float(x) for x in np.asarray(reference, np.float64)])
         self._key_means = wp.clone(gaussians.means)
         self._key_quats = wp.clone(gaussians.quats)
-        self._gauss_costs = wp.zeros((gaussians.count if cfg.photo_attribution else 1, 4), dtype=wp.float64, device=d)
+        per_gaussian = cfg.photo_attribution or cfg.photo_keyframe_attribution
+        self._gauss_costs = wp.zeros((gaussians.count if per_gaussian else 1, 4), dtype=wp.float64, device=d)
         self.rig.near = wp.float64(float(near))
         self._upload(images)
         wp.launch(k.blur_luminance, dim=self._key_lum.shape, inputs=[self._img], outputs=[self._key_lum], device=d)
@@ -443,6 +444,7 @@ class PhotometricRefiner:
                 samples_per_obs=self.samples_per_observation,
                 min_samples=int(cfg.photo_min_samples),
                 attribute=bool(cfg.photo_attribution),
+                attribute_keyframe=bool(cfg.photo_keyframe_attribution),
                 gauss_state=gauss_state if cfg.photo_hold else None,
                 device=d,
             )

@@ -869,7 +869,7 @@ def tentative_photometric(refiner, level, gaussians, out_means, out_quats, *, de
         wp.launch(
             k.apply_photo_motion,
             dim=gaussians.count,
-            inputs=[level.gauss_vid, level.voxels, r._key_means, r._key_quats, 1, r._gauss_costs, 0, r._no_state, 0],
+            inputs=[level.gauss_vid, level.voxels, r._key_means, r._key_quats, 1, r._gauss_costs, 0, 0, r._no_state, 0],
             outputs=[out_means, out_quats],
             device=device,
         )
@@ -887,62 +887,44 @@ def guard_photometric(
     samples_per_obs: float,
     min_samples: int,
     attribute: bool,
+    attribute_keyframe: bool = False,
     gauss_state=None,
     device,
 ) -> None:
     """Stage ``photo``, per level, last: the costs of the three candidate poses (keyframe, current, refined), the
     choice per voxel (kernels/photo.py, select_photo_motion) and the move of ``gaussians`` in place (``attribute``:
-    each Gaussian's own samples veto its voxel's refined correction; ``gauss_state``: the codec update's per-Gaussian
-    state [N], whose still and home Gaussians keep the codec pose; ``samples_per_obs``: samples that count as one
-    independent observation in the F test)."""
+    each Gaussian's own samples veto its voxel's refined correction, ``attribute_keyframe``: its voxel's return to the
+    keyframe pose; ``gauss_state``: the codec update's per-Gaussian state [N], whose still and home Gaussians keep the
+    codec pose; ``samples_per_obs``: samples that count as one independent observation in the F test)."""
     from .kernels import photo as k
 
     d = device
     r = refiner
     vox = level.voxels
-    V = vox.center.shape[0]
     pose = r.pose_struct(gaussians)
     r._totals.zero_()
     r._choices.zero_()
-    att = 1 if attribute else 0
-    if attribute:
+    per_gaussian = 1 if attribute or attribute_keyframe else 0
+    if per_gaussian:
         r._gauss_costs.zero_()
+    costs_in = [level.samples, pose, r.rig, frame, vox, r._sigma, wp.float64(huber_k)]
     wp.launch(
         k.accumulate_photo_costs,
         dim=r.num_samples,
-        inputs=[level.samples, pose, r.rig, frame, vox, r._sigma, wp.float64(huber_k), r._totals, r._gauss_costs, att],
+        inputs=[*costs_in, r._totals, r._gauss_costs, per_gaussian],
         device=d,
     )
+    tests = [wp.float64(margin), wp.float64(f_ratio), wp.float64(samples_per_obs), int(min_samples)]
     wp.launch(
-        k.select_photo_motion,
-        dim=V,
-        inputs=[
-            vox,
-            r._sigma,
-            wp.float64(margin),
-            wp.float64(f_ratio),
-            wp.float64(samples_per_obs),
-            int(min_samples),
-            r._choices,
-            r._totals,
-        ],
-        device=d,
+        k.select_photo_motion, dim=vox.center.shape[0], inputs=[vox, r._sigma, *tests, r._choices, r._totals], device=d
     )
     if gaussians.count:
+        vetoes = [r._gauss_costs, 1 if attribute else 0, 1 if attribute_keyframe else 0]
+        state = [r._no_state, 0] if gauss_state is None else [gauss_state, 1]
         wp.launch(
             k.apply_photo_motion,
             dim=gaussians.count,
-            inputs=[
-                level.gauss_vid,
-                vox,
-                r._key_means,
-                r._key_quats,
-                0,
-                r._gauss_costs,
-                att,
-                r._no_state if gauss_state is None else gauss_state,
-                0 if gauss_state is None else 1,
-            ],
+            inputs=[level.gauss_vid, vox, r._key_means, r._key_quats, 0, *vetoes, *state],
             outputs=[gaussians.means, gaussians.quats],
             device=d,
         )

@@ -770,7 +770,7 @@ def accumulate_photo_costs(
     # [N, 4] out (zeroed before): each owner's cost at the codec / refined pose, its samples, its cost at the keyframe
     # pose
     gauss_costs: wp.array2d(dtype=wp.float64),
-    attribute: int,  # 1: fill gauss_costs
+    attribute: int,  # 1: fill gauss_costs (per-Gaussian attribution of the refined or the keyframe pose)
 ):
     """Per sample: the Huber cost of its three candidate poses (keyframe, codec, refined) into ``vox.costs``, over the
     samples usable at all three (the same samples for each candidate), and the squared residuals into ``totals``;
@@ -883,17 +883,19 @@ def apply_photo_motion(
     force_refined: int,  # 1: apply every voxel's refined correction whatever its choice (the tentative refined model)
     # [N, 4] each Gaussian's own cost at the codec / refined pose, its samples, its cost at the keyframe pose
     gauss_costs: wp.array2d(dtype=wp.float64),
-    attribute: int,  # 1: a Gaussian whose own samples are worse at its voxel's chosen pose keeps the codec pose
+    attribute: int,  # 1: a Gaussian whose own samples are worse at the refined pose keeps the codec pose
+    attribute_keyframe: int,  # 1: a Gaussian whose own samples are worse at the keyframe pose keeps the codec pose
     gauss_state: wp.array(dtype=wp.int32),  # [N] the codec update's per-Gaussian state (kernels/attribution.py)
     use_state: int,  # 1: a Gaussian the codec update observed still (or home) keeps the codec pose
     means: wp.array(dtype=wp.vec3),  # [N] in/out, metres
     quats: wp.array(dtype=wp.vec4),  # [N] in/out, wxyz
 ):
     """Per Gaussian, its voxel's choice: back to the keyframe pose (0), unchanged (1), or the refined correction (2):
-    mu' = c_v + d_v + R_v (mu - c_v), q' = q(R_v) q. With ``attribute``, the voxel's choice, the refined correction or
-    the keyframe pose, is a proposal to each Gaussian: one whose own samples cost more at it than at the codec pose
-    stays (a voxel that straddles a moving part's edge neither drags the static content beside it along nor sends the
-    part back to the keyframe with the static content); one without samples follows its voxel.
+    mu' = c_v + d_v + R_v (mu - c_v), q' = q(R_v) q. With ``attribute`` (the refined correction) and
+    ``attribute_keyframe`` (the keyframe pose), the voxel's choice is a proposal to each Gaussian: one whose own
+    samples cost more at it than at the codec pose stays (a voxel that straddles a moving part's edge neither drags the
+    static content beside it along nor sends the part back to the keyframe with the static content); one without
+    samples follows its voxel.
     With ``use_state``, a Gaussian whose own codec observations showed no image motion this frame (still, or home)
     keeps the codec pose too: where the codec sees no motion, the pictures' residual is the decoder's noise."""
     g = wp.tid()
@@ -905,7 +907,7 @@ def apply_photo_motion(
         ch = 2
     elif ch == 0:
         # the keyframe pose is a proposal too: a Gaussian whose own samples cost less at the codec pose keeps it
-        if attribute != 0:
+        if attribute_keyframe != 0:
             if gauss_costs[g, 2] > wp.float64(0.0) and gauss_costs[g, 3] >= gauss_costs[g, 0]:
                 ch = 1
     elif ch == 2:
