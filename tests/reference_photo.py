@@ -157,6 +157,7 @@ def refine_reference(
     max_shift,
     attribute,
     samples_per_obs,
+    attribute_keyframe=False,
     damping=1e-2,
     quiet=1.5,
     max_angle=0.2,
@@ -270,7 +271,7 @@ def refine_reference(
             rot[v] = _rodrigues(ew) @ rot[v]
             omega[v] += ew
     costs = np.zeros((V, 4))
-    gcost = np.zeros((N, 3))
+    gcost = np.zeros((N, 4))
     for p in range(len(gid)):
         if gid[p] < 0:
             continue
@@ -283,7 +284,8 @@ def refine_reference(
         for k, u in enumerate((u0, u1, u2)):
             costs[v, k] += _huber(_bilinear(lum, c, u) - ref[p], s)
         costs[v, 3] += 1
-        gcost[gid[p]] += (_huber(_bilinear(lum, c, u1) - ref[p], s), _huber(_bilinear(lum, c, u2) - ref[p], s), 1.0)
+        r0, r1, r2 = (_bilinear(lum, c, u) - ref[p] for u in (u0, u1, u2))
+        gcost[gid[p]] += (_huber(r1, s), _huber(r2, s), 1.0, _huber(r0, s))
     choice = np.ones(V, int)
     for v in range(V):
         if costs[v, 3] >= min_samples:
@@ -299,7 +301,8 @@ def refine_reference(
         if v < 0:
             continue
         if choice[v] == 0:
-            means[g], quats[g] = key_means[g], key_quats[g]
+            if not (attribute_keyframe and gcost[g, 2] > 0 and gcost[g, 3] >= gcost[g, 0]):
+                means[g], quats[g] = key_means[g], key_quats[g]
         elif choice[v] == 2 and not (attribute and gcost[g, 2] > 0 and gcost[g, 1] > gcost[g, 0]):
             means[g] = center[v] + shift[v] + rot[v] @ (means[g] - center[v])
             q = quat_multiply_reference(quat_from_rotation_reference(rot[v]), quats[g])

@@ -297,6 +297,69 @@ def test_refinement_matches_its_twin(device):
     np.testing.assert_allclose(np.abs((state.quats_numpy() * exp_quats).sum(1)), 1.0, atol=1e-5)
 
 
+def test_guard_alone_matches_its_twin(device):
+    # photo_iterations = -1 with the per-Gaussian veto of the keyframe pose: the codec fit moved the box correctly
+    # (1.5 cm, as frame t's pictures show it) but also dragged the floor Gaussians near it by 2 cm; voxels of 0.3 m
+    # hold floor and box together, and where such a voxel goes back to the keyframe, box Gaussians whose own samples
+    # prefer the codec fit decline; the Warp stage against the float64 twin, choices exactly, means to 2e-5 m
+    cfg = CFG.with_(photo_iterations=-1, photo_keyframe_attribution=True, photo_scale_m=0.3)
+    rig, rast, g, _, ph = plane_setup(device, cfg)
+    t = (0.015, -0.01, 0.0)
+    frame_imgs = pictures(rast, moved(g, t), rig)
+    key = g.means_numpy().astype(np.float64)
+    codec = key.copy()
+    codec[-BOX:] += t
+    near_box = (np.abs(key[:, 0]) < 0.35) & (np.abs(key[:, 1]) < 0.35) & (np.arange(len(key)) < len(key) - BOX)
+    codec[near_box] += (0.02, 0.0, 0.0)
+    state = g.copy()
+    state.means.assign(wp.array(codec.astype(np.float32), dtype=wp.vec3, device=g.device))
+    samples = tuple(
+        getattr(ph.samples, k).numpy() if k != "ref" else ph.samples.ref.numpy().astype(np.float64)
+        for k in ("point", "ref", "gid", "vid", "cam")
+    )
+    lum = blur_luminance_reference(np.stack(frame_imgs))
+    grad = luminance_gradient_reference(lum.astype(np.float32).astype(np.float64))
+    quats = g.quats_numpy().astype(np.float64)
+    exp_means, _, _, exp_choice = refine_reference(
+        samples,
+        ph.gauss_voxel,
+        ph.num_voxels,
+        key,
+        quats,
+        codec.astype(np.float32).astype(np.float64),
+        quats,
+        rig.Ks,
+        rig.viewmats,
+        W,
+        H,
+        0.05,
+        lum.astype(np.float32).astype(np.float64),
+        grad.astype(np.float32).astype(np.float64),
+        anchor=np.median(key, axis=0),
+        iterations=0,
+        huber_k=cfg.photo_huber,
+        prior=cfg.photo_prior,
+        ray_prior=cfg.photo_ray_prior,
+        margin=cfg.photo_margin,
+        f_ratio=cfg.photo_f,
+        min_samples=cfg.photo_min_samples,
+        max_shift=0.5 * 0.3,
+        attribute=cfg.photo_attribution,
+        samples_per_obs=cfg.photo_correlation_px / cfg.photo_stride**2,
+        attribute_keyframe=True,
+    )
+    stats = ph.refine(state, frame_imgs)
+    np.testing.assert_array_equal(ph.voxel_choice(), exp_choice)
+    np.testing.assert_allclose(state.means_numpy(), exp_means, atol=2e-5)
+    got = state.means_numpy().astype(np.float64)
+    back = np.all(np.abs(got - key) < 1e-6, axis=1)
+    assert stats.voxels_keyframe > 0 and stats.voxels_refined == 0
+    assert back[near_box].mean() > 0.5  # most dragged floor Gaussians went back
+    box_in_returning = ph.voxel_choice()[ph.gauss_voxel[-BOX:]] == 0
+    assert box_in_returning.sum() > 0  # a voxel of floor and box went back ...
+    assert back[-BOX:].sum() < box_in_returning.sum()  # ... and box Gaussians in it declined
+
+
 def test_refinement_recovers_a_translation(device):
     # from the keyframe pose (a codec fit that missed the box's motion entirely), three iterations recover most of a
     # 1.5 cm slide (about 0.8 px), with the occlusion tests; the refined choice wins, train-view PSNR rises and the
