@@ -246,31 +246,23 @@ def test_voxel_ids_are_a_sparse_list_of_occupied_cells():
     assert V == 2 and list(vid) == [0, 0, 1, -1]
 
 
-def test_refinement_matches_its_twin(device):
-    # one full stage (noise, 3 iterations, guard, move) with the box moved by 1.5 cm: the Warp result against the
-    # float64
-    # twin; tolerance 2e-5 m on the means (float32 images and means, float64 accumulation)
-    rig, rast, g, key_imgs, ph = plane_setup(device)
-    frame_imgs = pictures(rast, moved(g, (0.015, -0.01, 0.0)), rig)
-    state = g.copy()
-    samples = (
-        ph.samples.point.numpy(),
-        ph.samples.ref.numpy().astype(np.float64),
-        ph.samples.gid.numpy(),
-        ph.samples.vid.numpy(),
-        ph.samples.cam.numpy(),
+def _twin(ph, rig, cfg, frame_imgs, key, quats, means, *, iterations, attribute_keyframe=False):
+    """``refine_reference`` (the float64 twin) of refiner ``ph``'s stage on ``frame_imgs`` from pose ``means`` (keyframe
+    ``key``, quaternions ``quats`` for both): (means, quats, sigma, choice)."""
+    samples = tuple(
+        ph.samples.ref.numpy().astype(np.float64) if k == "ref" else getattr(ph.samples, k).numpy()
+        for k in ("point", "ref", "gid", "vid", "cam")
     )
     lum = blur_luminance_reference(np.stack(frame_imgs))
     grad = luminance_gradient_reference(lum.astype(np.float32).astype(np.float64))
-    means0 = g.means_numpy().astype(np.float64)
-    exp_means, exp_quats, exp_sigma, exp_choice = refine_reference(
+    return refine_reference(
         samples,
         ph.gauss_voxel,
         ph.num_voxels,
-        means0,
-        g.quats_numpy().astype(np.float64),
-        means0,
-        g.quats_numpy().astype(np.float64),
+        key,
+        quats,
+        means,
+        quats,
         rig.Ks,
         rig.viewmats,
         W,
@@ -278,17 +270,32 @@ def test_refinement_matches_its_twin(device):
         0.05,
         lum.astype(np.float32).astype(np.float64),
         grad.astype(np.float32).astype(np.float64),
-        anchor=np.median(means0, axis=0),
-        iterations=CFG.photo_iterations,
-        huber_k=CFG.photo_huber,
-        prior=CFG.photo_prior,
-        ray_prior=CFG.photo_ray_prior,
-        margin=CFG.photo_margin,
-        f_ratio=CFG.photo_f,
-        min_samples=CFG.photo_min_samples,
-        max_shift=0.5 * 0.2,
-        attribute=CFG.photo_attribution,
-        samples_per_obs=CFG.photo_correlation_px / CFG.photo_stride**2,
+        anchor=np.median(key, axis=0),
+        iterations=iterations,
+        huber_k=cfg.photo_huber,
+        prior=cfg.photo_prior,
+        ray_prior=cfg.photo_ray_prior,
+        margin=cfg.photo_margin,
+        f_ratio=cfg.photo_f,
+        min_samples=cfg.photo_min_samples,
+        max_shift=0.5 * cfg.photo_scale_metres(1.0),
+        attribute=cfg.photo_attribution,
+        samples_per_obs=cfg.photo_correlation_px / cfg.photo_stride**2,
+        attribute_keyframe=attribute_keyframe,
+    )
+
+
+def test_refinement_matches_its_twin(device):
+    # one full stage (noise, 3 iterations, guard, move) with the box moved by 1.5 cm: the Warp result against the
+    # float64
+    # twin; tolerance 2e-5 m on the means (float32 images and means, float64 accumulation)
+    rig, rast, g, key_imgs, ph = plane_setup(device)
+    frame_imgs = pictures(rast, moved(g, (0.015, -0.01, 0.0)), rig)
+    state = g.copy()
+    means0 = g.means_numpy().astype(np.float64)
+    quats0 = g.quats_numpy().astype(np.float64)
+    exp_means, exp_quats, exp_sigma, exp_choice = _twin(
+        ph, rig, CFG, frame_imgs, means0, quats0, means0, iterations=CFG.photo_iterations
     )
     stats = ph.refine(state, frame_imgs)
     assert stats.sigma == pytest.approx(exp_sigma, rel=1e-9)
@@ -313,39 +320,15 @@ def test_guard_alone_matches_its_twin(device):
     codec[near_box] += (0.02, 0.0, 0.0)
     state = g.copy()
     state.means.assign(wp.array(codec.astype(np.float32), dtype=wp.vec3, device=g.device))
-    samples = tuple(
-        getattr(ph.samples, k).numpy() if k != "ref" else ph.samples.ref.numpy().astype(np.float64)
-        for k in ("point", "ref", "gid", "vid", "cam")
-    )
-    lum = blur_luminance_reference(np.stack(frame_imgs))
-    grad = luminance_gradient_reference(lum.astype(np.float32).astype(np.float64))
-    quats = g.quats_numpy().astype(np.float64)
-    exp_means, _, _, exp_choice = refine_reference(
-        samples,
-        ph.gauss_voxel,
-        ph.num_voxels,
+    exp_means, _, _, exp_choice = _twin(
+        ph,
+        rig,
+        cfg,
+        frame_imgs,
         key,
-        quats,
+        g.quats_numpy().astype(np.float64),
         codec.astype(np.float32).astype(np.float64),
-        quats,
-        rig.Ks,
-        rig.viewmats,
-        W,
-        H,
-        0.05,
-        lum.astype(np.float32).astype(np.float64),
-        grad.astype(np.float32).astype(np.float64),
-        anchor=np.median(key, axis=0),
         iterations=0,
-        huber_k=cfg.photo_huber,
-        prior=cfg.photo_prior,
-        ray_prior=cfg.photo_ray_prior,
-        margin=cfg.photo_margin,
-        f_ratio=cfg.photo_f,
-        min_samples=cfg.photo_min_samples,
-        max_shift=0.5 * 0.3,
-        attribute=cfg.photo_attribution,
-        samples_per_obs=cfg.photo_correlation_px / cfg.photo_stride**2,
         attribute_keyframe=True,
     )
     stats = ph.refine(state, frame_imgs)
