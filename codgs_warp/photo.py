@@ -354,7 +354,8 @@ class PhotometricRefiner:
         vox.choice = wp.ones(V, dtype=wp.int32, device=d)
         return vox, wp.zeros(V, dtype=wp.vec3d, device=d)
 
-    def _upload(self, images) -> None:
+    def _upload(self, images, pictures=None) -> None:
+        """Frame t's ``images`` to the device, copied from ``pictures`` (a ``DecodedLuminance``) where it has them."""
         from .update_state import upload_pictures
 
         if len(images) == self._lum.shape[0] and all(im is None for im in images):
@@ -362,6 +363,10 @@ class PhotometricRefiner:
                 "photometric refinement: no camera has a decoded picture (open the reader with images: "
                 "MultiViewReader(with_images=True))"
             )
+        shared = pictures.uploaded(images) if pictures is not None else None
+        if shared is not None and shared[0].shape == self._img.shape:
+            wp.copy(self._img, shared[0])
+            return self._camera_ok.assign(np.asarray(shared[1], dtype=np.int32))
         self._camera_ok.assign(upload_pictures(images, self._img, self._img_host, "photometric refinement"))
 
     # ------------------------------------------------------------------ per P-frame
@@ -387,12 +392,15 @@ class PhotometricRefiner:
         p.key_means, p.key_quats, p.means, p.quats = self._key_means, self._key_quats, gaussians.means, gaussians.quats
         return p
 
-    def refine(self, gaussians, images, *, render_depth=None, covered=None, gauss_state=None) -> PhotoStats | None:
+    def refine(
+        self, gaussians, images, *, render_depth=None, covered=None, gauss_state=None, pictures=None
+    ) -> PhotoStats | None:
         """Refine ``gaussians`` (moved in place) against frame t's decoded train ``images``. ``render_depth``: a
         function ``Gaussians -> [C,Hd,Wd] depth`` (device array, metres) of the train cameras for the occlusion tests
         (None: no test); it renders the codec-updated model before the iterations and the tentatively refined one
         before the guard. ``covered``: [C,H,W] codec block coverage (None: no intra-block test). ``gauss_state``: the
         codec update's per-Gaussian state [N] (kernels/attribution.py), whose still Gaussians are held (None: none).
+        ``pictures``: a ``DecodedLuminance`` that may hold ``images`` on the device already (not uploaded again).
         Returns the :class:`PhotoStats` (one small host read), or None before a keyframe with pictures."""
         from .update_stages import guard_photometric, prepare_photometric, refine_photometric
 
@@ -403,15 +411,21 @@ class PhotometricRefiner:
                 f"photometric refinement: the Gaussians have {gaussians.count} entries, the keyframe had "
                 f"{self._key_means.shape[0]}"
             )
-        self._upload(images)
+        self._upload(images, pictures)
         cfg = self.config
         d = self.device
         frame = self.frame_struct(covered)
+        iterations = max(0, int(cfg.photo_iterations))
         prepare_photometric(
-            self, gaussians, frame, exposure=bool(cfg.photo_exposure), min_samples=int(cfg.photo_min_samples), device=d
+            self,
+            gaussians,
+            frame,
+            exposure=bool(cfg.photo_exposure),
+            min_samples=int(cfg.photo_min_samples),
+            gradient=iterations > 0,
+            device=d,
         )
         choices = np.zeros(3, np.int64)
-        iterations = max(0, int(cfg.photo_iterations))
         # coarse to fine: each level refines the pose the one above it chose; the guard alone (-1) has nothing to
         # refine coarse, so it runs on the finest level only, whose refined candidate is the codec fit itself
         for level in self.levels if iterations else self.levels[-1:]:
@@ -446,6 +460,7 @@ class PhotometricRefiner:
                 attribute=bool(cfg.photo_attribution),
                 attribute_keyframe=bool(cfg.photo_keyframe_attribution),
                 gauss_state=gauss_state if cfg.photo_hold else None,
+                refined=iterations > 0,
                 device=d,
             )
             choices += self._choices.numpy()

@@ -765,8 +765,11 @@ def correct_gaussians(
     )
 
 
-def prepare_photometric(refiner, gaussians, frame, *, exposure: bool, min_samples: int, device) -> None:
-    """Stage ``photo``, first: frame t's pictures blurred and differentiated, the cameras' exposure (``exposure``) and
+def prepare_photometric(
+    refiner, gaussians, frame, *, exposure: bool, min_samples: int, gradient: bool = True, device
+) -> None:
+    """Stage ``photo``, first: frame t's pictures blurred and differentiated (``gradient``: only the Gauss-Newton steps
+    read the gradient, so the guard alone skips it), the cameras' exposure (``exposure``) and
     the pictures' noise level from the residual histogram of the samples whose owner the codec fit left at its keyframe
     pose (kernels/photo.py). ``refiner``: the :class:`~codgs_warp.photo.PhotometricRefiner` (its pictures of frame t
     uploaded); ``frame``: its ``PhotoFrame``."""
@@ -776,7 +779,8 @@ def prepare_photometric(refiner, gaussians, frame, *, exposure: bool, min_sample
     r = refiner
     shape = r._lum.shape
     wp.launch(k.blur_luminance, dim=shape, inputs=[r._img], outputs=[r._lum], device=d)
-    wp.launch(k.luminance_gradient, dim=shape, inputs=[r._lum], outputs=[r._grad], device=d)
+    if gradient:
+        wp.launch(k.luminance_gradient, dim=shape, inputs=[r._lum], outputs=[r._grad], device=d)
     pose = r.pose_struct(gaussians)
     P = r.num_samples
     if exposure:
@@ -889,9 +893,11 @@ def guard_photometric(
     attribute: bool,
     attribute_keyframe: bool = False,
     gauss_state=None,
+    refined: bool = True,
     device,
 ) -> None:
-    """Stage ``photo``, per level, last: the costs of the three candidate poses (keyframe, current, refined), the
+    """Stage ``photo``, per level, last: the costs of the three candidate poses (keyframe, current, refined; without
+    ``refined`` no Gauss-Newton step ran, so the refined candidate is the current pose and is not evaluated again), the
     choice per voxel (kernels/photo.py, select_photo_motion) and the move of ``gaussians`` in place (``attribute``:
     each Gaussian's own samples veto its voxel's refined correction, ``attribute_keyframe``: its voxel's return to the
     keyframe pose; ``gauss_state``: the codec update's per-Gaussian state [N], whose still and home Gaussians keep the
@@ -911,7 +917,7 @@ def guard_photometric(
     wp.launch(
         k.accumulate_photo_costs,
         dim=r.num_samples,
-        inputs=[*costs_in, r._totals, r._gauss_costs, per_gaussian],
+        inputs=[*costs_in, r._totals, r._gauss_costs, per_gaussian, 1 if refined else 0],
         device=d,
     )
     tests = [wp.float64(margin), wp.float64(f_ratio), wp.float64(samples_per_obs), int(min_samples)]

@@ -478,6 +478,8 @@ class DecodedLuminance:
         self.device = device
         self.cur = self.prev = self.camera_ok = self._img = self._img_host = None
         self._ok_cur = self._ok_prev = None
+        self._loaded: tuple = ()  # the pictures of the last load and which cameras had one (:meth:`uploaded`)
+        self._loaded_ok = None
 
     @property
     def ready(self) -> bool:
@@ -503,10 +505,21 @@ class DecodedLuminance:
             self._ok_prev = None
         ok = upload_pictures(images, self._img, self._img_host, "motion-vector refinement").astype(bool)
         self._ok_cur = ok
+        self._loaded, self._loaded_ok = tuple(images), ok
         if ok.any():
             wp.launch(picture_luminance, dim=(C, H, W), inputs=[self._img], outputs=[self.cur], device=d)
         both = ok & self._ok_prev if self._ok_prev is not None else np.zeros(C, bool)
         self.camera_ok.assign(both.astype(np.int32))
+
+    def uploaded(self, images):
+        """The device copy of ``images`` when they are the very pictures (the same arrays, rig order) that the last
+        :meth:`load` uploaded: (uint8 [C, H, W, 3] device array, bool [C] whether each camera had one); None otherwise.
+        Another stage that reads frame t's pictures takes them from here rather than upload them again."""
+        if self._img is None or self._loaded_ok is None or len(images) != len(self._loaded):
+            return None
+        if not all(a is b for a, b in zip(images, self._loaded, strict=True)):
+            return None
+        return self._img, self._loaded_ok
 
     def advance(self) -> None:
         """Frame t's pictures become the next frame's t-1."""

@@ -273,6 +273,9 @@ class VoxelUpdate:
         self.has_run = False
         self.stage_ms: dict[str, float] = {}
         self.keyframe_ms = 0.0
+        self.pictures: DecodedLuminance | None = None
+        """The decoded train pictures this strategy uploaded for its own use (a strategy that reads them), which the
+        refinement stages reuse rather than upload the same frame again; None: none."""
 
     # ------------------------------------------------------------------ keyframe
     @staticmethod
@@ -792,7 +795,9 @@ class PhotometricStage:
         covered = strategy.key.covered if coverage and strategy.anchored and strategy.key.depth is not None else None
         gb = strategy.gauss
         state = gb.hold if gb.votes and gb.vote_count is not None else None
-        ps = ph.refine(gaussians, images, render_depth=render, covered=covered, gauss_state=state)
+        ps = ph.refine(
+            gaussians, images, render_depth=render, covered=covered, gauss_state=state, pictures=strategy.pictures
+        )
         timer.mark(PHOTO)
         if strategy.timing:
             strategy.stage_ms[PHOTO] = timer.ms[PHOTO]

@@ -771,6 +771,9 @@ def accumulate_photo_costs(
     # pose
     gauss_costs: wp.array2d(dtype=wp.float64),
     attribute: int,  # 1: fill gauss_costs (per-Gaussian attribution of the refined or the keyframe pose)
+    # 0: no Gauss-Newton step ran (the guard alone), so the refined candidate is the codec pose itself and takes its
+    # cost without a second projection, look-up and depth test
+    refined: int,
 ):
     """Per sample: the Huber cost of its three candidate poses (keyframe, codec, refined) into ``vox.costs``, over the
     samples usable at all three (the same samples for each candidate), and the squared residuals into ``totals``;
@@ -785,13 +788,11 @@ def accumulate_photo_costs(
         return
     X0 = samples.point[p]
     Xt = carried_point(X0, g, pose.key_means, pose.key_quats, pose.means, pose.quats)
-    X2 = refined_point(Xt, v, vox)
     K = rig.K[c]
     Rw = rig.view_R[c]
     tw = rig.view_t[c]
     u0 = project_point(K, Rw, tw, X0)
     u1 = project_point(K, Rw, tw, Xt)
-    u2 = project_point(K, Rw, tw, X2)
     W = rig.width
     H = rig.height
     # each candidate's visibility in its own model: the codec pose against the codec-updated model's depth, the refined
@@ -799,17 +800,22 @@ def accumulate_photo_costs(
     # samples for all three; the keyframe pose is a keyframe sample, seen there by construction
     if not usable_in_frame(u1, c, rig, frame):
         return
-    if not sample_usable(
-        u2, c, W, H, rig.near, frame.depth_refined, frame.use_depth, frame.occlusion_tol, frame.covered, 0
-    ):
-        return
+    u2 = u1
+    if refined != 0:
+        u2 = project_point(K, Rw, tw, refined_point(Xt, v, vox))
+        if not sample_usable(
+            u2, c, W, H, rig.near, frame.depth_refined, frame.use_depth, frame.occlusion_tol, frame.covered, 0
+        ):
+            return
     if u0[2] <= rig.near or not inside_bilinear(wp.vec2d(u0[0], u0[1]), W, H):
         return
     e = frame.exposure[c]
     ref = e[0] * wp.float64(samples.ref[p]) + e[1]
     r0 = bilinear_lum(frame.lum, c, wp.vec2d(u0[0], u0[1])) - ref
     r1 = bilinear_lum(frame.lum, c, wp.vec2d(u1[0], u1[1])) - ref
-    r2 = bilinear_lum(frame.lum, c, wp.vec2d(u2[0], u2[1])) - ref
+    r2 = r1
+    if refined != 0:
+        r2 = bilinear_lum(frame.lum, c, wp.vec2d(u2[0], u2[1])) - ref
     s = huber_k * sigma[0]
     wp.atomic_add(vox.costs, v, 0, huber_cost(r0, s))
     wp.atomic_add(vox.costs, v, 1, huber_cost(r1, s))

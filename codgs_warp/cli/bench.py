@@ -103,6 +103,18 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
     )
 
 
+def split_presets(text: str) -> list[str]:
+    """``--presets``'s comma list of preset specs (``UpdateConfig.from_spec``), where a comma inside brackets belongs to
+    a knob's list value: ``medium,medium:scales=[0.05,0.025]`` is two specs."""
+    out, depth, start = [], 0, 0
+    for i, ch in enumerate(text + ","):
+        depth += (ch == "[") - (ch == "]")
+        if ch == "," and depth <= 0:
+            out.append(text[start:i].strip())
+            start = i + 1
+    return [s for s in out if s]
+
+
 def bench_command(args) -> int:
     from ..outputs import write_json
     from ..viz import plot_pareto, save_figure
@@ -110,7 +122,7 @@ def bench_command(args) -> int:
     if args.zoo:
         return _zoo_command(args)
     scenes = [s.strip() for s in (args.scene or ("tiny" if args.quick else "panoptic-like")).split(",") if s.strip()]
-    presets = [s.strip() for s in args.presets.split(",") if s.strip() and s.strip().lower() != "none"]
+    presets = [s for s in split_presets(args.presets) if s.lower() != "none"]
     if args.quick and args.presets == "light,medium,heavy":
         presets = ["light", "medium"]
     device = args.device or ("cpu" if args.quick else None)
@@ -174,11 +186,7 @@ def _zoo_command(args) -> int:
     from ..outputs import write_json
     from ..zoo import DEFAULT_ZOO_JSON, format_zoo_table, run_zoo
 
-    presets = (
-        ["medium"]
-        if args.presets == "light,medium,heavy"
-        else [s.strip() for s in args.presets.split(",") if s.strip()]
-    )
+    presets = ["medium"] if args.presets == "light,medium,heavy" else split_presets(args.presets)
     path = args.json or DEFAULT_ZOO_JSON
     if os.path.dirname(path):
         os.makedirs(os.path.dirname(path), exist_ok=True)
