@@ -88,6 +88,18 @@ def test_json_and_csv_writers(tmp_path):
     assert "codec" in table and "+0.60" in table and "50%" in table
 
 
+def test_presets_list_keeps_list_values_whole():
+    # --presets is a comma list of specs, and a knob's list value has commas of its own: only commas outside brackets
+    # separate specs; blanks are dropped
+    from codgs_warp.cli.bench import split_presets
+    from codgs_warp.config import UpdateConfig
+
+    specs = split_presets("medium, medium:scales=[0.05,0.025];photo_stride=1 ,,light")
+    assert specs == ["medium", "medium:scales=[0.05,0.025];photo_stride=1", "light"]
+    assert UpdateConfig.from_spec(specs[1]).scales == (0.05, 0.025)
+    assert split_presets("none") == ["none"] and split_presets("") == []
+
+
 def test_sweep_configs_vary_one_knob_each():
     from codgs_warp.benchmark import _ANCHORED_ONLY, SWEEP_KNOBS, sweep_configs
     from codgs_warp.config import UpdateConfig
