@@ -1,10 +1,11 @@
 #!/usr/bin/env bash
 # Runs the project's GPU measurements on a one-GPU machine and writes JSON/PNG/logs under $OUT.
 # Usage: bash benchmarks/gpu.sh STEP[:SECONDS] [STEP[:SECONDS] ...]
-#   STEP in: smoke photo bench-mv fit refit tests render render-gsplat decode launches motion bench bench-proc bench-n3dv bench-n3dv-proc sweep ladder ladder-n3dv longrun
+#   STEP in: smoke photo bench-mv fit fit-gsplat refit tests render render-gsplat decode launches motion bench bench-proc bench-n3dv bench-n3dv-proc sweep ladder ladder-n3dv longrun
 #   render-gsplat: render.py with --gsplat (ours and gsplat side by side); gsplat comes from .gpu/c/gsplat-*.whl
 #     (GSPLAT=1 ../shared/gpu/stage-wheels.sh; carry .gpu/c) unless it imports already, and compiles its CUDA at the
 #     first call (~90 s with MAX_JOBS=16); without it the step still writes our render numbers and says why.
+#   fit-gsplat: fit_gsplat.py, our cold fit beside gsplat's trainer (same pictures, init, schedule); gsplat as above
 #   LONGRUN_FRAMES: frames of the long run (default 300)
 #   SECONDS: a time limit for that step (default 900); a step past it is stopped, its JSON keeps the rows done so far.
 # Each step writes $OUT/<name>.json and a log (all logs bundled in $OUT/logs.tgz after every step); a failing step
@@ -38,6 +39,10 @@ for spec in "$@"; do
             cmd=(env MAX_JOBS="${MAX_JOBS:-16}" TORCH_CUDA_ARCH_LIST="${TORCH_CUDA_ARCH_LIST:-9.0}" \
                  TORCH_EXTENSIONS_DIR="${TORCH_EXTENSIONS_DIR:-${TMPDIR:-/tmp}/torch_extensions}" \
                  python benchmarks/render.py --device cuda:0 --gsplat --json "$OUT/render_gsplat.json") ;;
+    fit-gsplat) gsplat_site
+            cmd=(env MAX_JOBS="${MAX_JOBS:-16}" TORCH_CUDA_ARCH_LIST="${TORCH_CUDA_ARCH_LIST:-9.0}" \
+                 TORCH_EXTENSIONS_DIR="${TORCH_EXTENSIONS_DIR:-${TMPDIR:-/tmp}/torch_extensions}" \
+                 python benchmarks/fit_gsplat.py --device cuda:0 --json "$OUT/fit_gsplat.json") ;;
     decode) cmd=(python benchmarks/decode.py --cams 27 --width 640 --height 360 --frames 30 --threads 1,4,8,16 --backend thread,process --skip both --copy false --consumer-ms 10 --json "$OUT/decode.json") ;;
     launches) cmd=(python benchmarks/launches.py --device cuda:0 --json "$OUT/launches.json") ;;
     motion) cmd=(python benchmarks/motion.py --device cuda:0 --no-cpu-check --json "$OUT/motion.json") ;;
