@@ -368,7 +368,7 @@ def run_ladder(scene: str, configs, *, frames: int = 16, device="cpu", rungs=RUN
     from codgs_warp.codec import MultiViewReader
     from codgs_warp.io import open_dataset
     from codgs_warp.motion import MotionUpdater
-    from codgs_warp.rendering import Rasterizer
+    from codgs_warp.rendering import Rasterizer, scene_near_plane
     from codgs_warp.results import run_info
     from codgs_warp.synth.cache import synthetic_dataset
     from codgs_warp.update_strategies import stages_read_pictures
@@ -406,7 +406,10 @@ def run_ladder(scene: str, configs, *, frames: int = 16, device="cpu", rungs=RUN
     ) as reader:
         motions = [f.motions for f in reader]
     motions = motions[:frames]
-    raster = Rasterizer(device)
+    # the near plane of every render follows the keyframe, as the stream sets it (a millimetre scene lies closer than
+    # the default near plane)
+    near = min(scene_near_plane(key.means_numpy(), train), scene_near_plane(key.means_numpy(), test))
+    raster = Rasterizer(device, near=near)
     refs = [np.asarray(ds.reference_images(t)) for t in range(frames)]
 
     def state(means, quats):
@@ -448,6 +451,7 @@ def run_ladder(scene: str, configs, *, frames: int = 16, device="cpu", rungs=RUN
             up[r] = MotionUpdater(photo_cfg, train, device=device)
         pictures = stages_read_pictures(cfg)  # the configuration reads the decoded pictures (mv_refine)
         for r, u in up.items():
+            u.set_near(near)
             u.set_keyframe(key, images=[m.image for m in motions[0]] if r in PHOTO_RUNGS or pictures else None)
         g_photo_gop = key.copy()
         g_gop = key.copy()
