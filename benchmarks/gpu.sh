@@ -49,7 +49,7 @@ for spec in "$@"; do
     fit)    cmd=(python benchmarks/fit.py --device cuda:0 --json "$OUT/fit.json") ;;
     refit)  cmd=(python benchmarks/refit.py --device cuda:0 --json "$OUT/refit.json") ;;
     bench-mv) cmd=(python -m codgs_warp.bench --scene panoptic-like --presets 'medium,medium:mv_refine=0,medium:mv_refine=4,medium:photo_iterations=-1' --no-flow --decode-backend process --threads 16 --device cuda:0 --json "$OUT/bench_panoptic_mv.json") ;;
-    photo)  cmd=(python benchmarks/photo.py --device cuda:0 --presets 'medium-photo,medium-photo:{"photo_levels":2},medium-photo:{"photo_occlusion":false}' --json "$OUT/photo.json") ;;
+    photo)  cmd=(python benchmarks/photo.py --device cuda:0 --presets 'medium,medium-photo,medium-photo:{"photo_levels":2},medium-photo:{"photo_occlusion":false}' --json "$OUT/photo.json") ;;
     bench)  cmd=(python -m codgs_warp.bench --scene panoptic-like --presets light,medium,heavy,paper-medium --device cuda:0 --json "$OUT/bench_panoptic.json") ;;
     bench-proc) cmd=(python -m codgs_warp.bench --scene panoptic-like --presets light,medium,heavy,paper-medium --decode-backend process --threads 16 --device cuda:0 --json "$OUT/bench_panoptic_process.json") ;;
     bench-n3dv) cmd=(python -m codgs_warp.bench --scene n3dv-like --presets light,medium,heavy,paper-medium --device cuda:0 --json "$OUT/bench_n3dv.json") ;;

@@ -105,10 +105,14 @@ def run(scene_name: str, device: str, runs: int, warmup: int, presets) -> dict:
             for _ in range(max(runs, 1)):
                 _, ms = _timed(lambda render=render: render(g0), device)
                 depth_ms.append(ms)
-        levels = int(cfg.photo_levels)
+        # the guard alone (photo_iterations -1) runs the finest level only, with one depth render (the codec-updated
+        # model's) and a cost pass of two candidates per sample; each Gauss-Newton level adds the tentative render
+        its = max(0, int(cfg.photo_iterations))
+        levels = int(cfg.photo_levels) if its else 1
         P = ph.num_samples
         per_iter_bytes = P * (48 + 2 * 16) + ph.num_voxels * 29 * 8
-        bytes_frame = per_iter_bytes * max(0, cfg.photo_iterations) * levels + C * H * W * (3 + 4 + 8) * (1 + levels)
+        guard_bytes = P * (48 + (3 if its else 2) * 16) * levels
+        bytes_frame = per_iter_bytes * its * levels + guard_bytes + C * H * W * (3 + 4 + 8) * (1 + levels)
         rows.append(
             {
                 "preset": name,
@@ -120,7 +124,7 @@ def run(scene_name: str, device: str, runs: int, warmup: int, presets) -> dict:
                 "total_ms": float(np.median(totals)),
                 "total_ms_p10_p90": [float(np.percentile(totals, 10)), float(np.percentile(totals, 90))],
                 "depth_render_ms": float(np.median(depth_ms)) if depth_ms else 0.0,
-                "depth_renders": (2 * levels) if render is not None else 0,
+                "depth_renders": ((2 if its else 1) * levels) if render is not None else 0,
                 "bytes_per_frame": int(bytes_frame),
                 "psnr_static": stats.psnr_static,
                 "psnr_chosen": stats.psnr_chosen,
