@@ -439,17 +439,21 @@ def run_ladder(scene: str, configs, *, frames: int = 16, device="cpu", rungs=RUN
     for label, cfg in configs.items():
         say(f"{label}: per-frame rungs")
         rows = {r: [] for r in RUNGS}
-        up = {r: MotionUpdater(cfg, train, device=device) for r in RUNGS if r not in PHOTO_RUNGS}
-        loose = cfg.with_(tau_obs="fixed", tau_min=3.0, tau_0=3.0, consensus=1, significance=None)
+        # every rung but the photo ones is the open-loop update (no photometric stage, whatever the configuration's
+        # photo_iterations), so that photo - codec and photo_gop - codec_gop are what the refinement adds; the photo
+        # rungs run the configuration's refinement (the guard alone, -1, included), 3 iterations where it has none
+        open_cfg = cfg.with_(photo_iterations=0)
+        up = {r: MotionUpdater(open_cfg, train, device=device) for r in RUNGS if r not in PHOTO_RUNGS}
+        loose = open_cfg.with_(tau_obs="fixed", tau_min=3.0, tau_0=3.0, consensus=1, significance=None)
         up["codec_loose"] = MotionUpdater(loose, train, device=device)
         for r in SPLIT_RUNGS + (
             "2d_true_fine",
         ):  # 4x4 cells per block, one sample each: the codec rung's sample pixels
-            up[r] = MotionUpdater(cfg.with_(samples_per_block=1, nominal_block_px=16), train, device=device)
-        photo_cfg = cfg if cfg.photo_iterations > 0 else cfg.with_(photo_iterations=3)
+            up[r] = MotionUpdater(open_cfg.with_(samples_per_block=1, nominal_block_px=16), train, device=device)
+        photo_cfg = cfg if cfg.photo_iterations != 0 else cfg.with_(photo_iterations=3)
         for r in PHOTO_RUNGS:
             up[r] = MotionUpdater(photo_cfg, train, device=device)
-        pictures = stages_read_pictures(cfg)  # the configuration reads the decoded pictures (mv_refine)
+        pictures = stages_read_pictures(open_cfg)  # the open-loop update reads the decoded pictures (mv_refine)
         for r, u in up.items():
             u.set_near(near)
             u.set_keyframe(key, images=[m.image for m in motions[0]] if r in PHOTO_RUNGS or pictures else None)
