@@ -559,7 +559,9 @@ PRESETS: dict[str, UpdateConfig] = {
     "medium": UpdateConfig.compose(
         replace(_ANCHORED_KNOBS, mv_refine=-1), samples_per_block=16, photo_iterations=-1, **_ANCHORED
     ),
-    "heavy": UpdateConfig.compose(_ANCHORED_KNOBS, samples_per_block=16, refine_passes=2, robust_k=2.0, **_ANCHORED),
+    "heavy": UpdateConfig.compose(
+        replace(_ANCHORED_KNOBS, mv_refine=-1), samples_per_block=16, photo_iterations=-1, photo_stride=1, **_ANCHORED
+    ),
     "medium-photo": UpdateConfig.compose(
         _ANCHORED_KNOBS, samples_per_block=16, photo_iterations=3, photo_keyframe_attribution=False, **_ANCHORED
     ),
@@ -571,12 +573,16 @@ PRESETS: dict[str, UpdateConfig] = {
 
 "light" / "medium" / "heavy" are this project's update: the keyframe-anchored lift (``anchor="keyframe"``) at three
 voxel scales (0.05, 0.025, 0.0125) L with per-Gaussian attribution (votes, the "own" rule, ``gaussian_prior``); they
-trade speed for accuracy by the samples per codec block (4 / 16) and, for heavy, two robust refinement passes of
-the ray fit; medium also re-chooses each 4x4 tile's vector among its neighbours' on the decoded pictures
-(``mv_refine=-1``, kernels/mv_refine.py) and runs the photometric guard alone on them (``photo_iterations=-1``: each
-voxel, and within it each Gaussian by its own samples, keeps the codec fit or goes back to its keyframe pose, and the
-frame falls back to the keyframe where it is worse than static on the train views), both of which the zoo favoured
-(benchmarks/results/zoo_cpu_quality_variant_mv_refine.json, zoo_cpu_quality_variant_photo_guard.json).
+trade speed for accuracy by the samples per codec block (4 / 16) and the closed loop's guard. Medium also re-chooses
+each 4x4 tile's vector among its neighbours' on the decoded pictures (``mv_refine=-1``, kernels/mv_refine.py) and
+runs the photometric guard alone on them (``photo_iterations=-1``: each voxel, and within it each Gaussian by its own
+samples, keeps the codec fit or goes back to its keyframe pose, and the frame falls back to the keyframe where it is
+worse than static on the train views), both of which the zoo favoured (benchmarks/results/
+zoo_cpu_quality_variant_mv_refine.json, zoo_cpu_quality_variant_photo_guard.json). "heavy" is medium with the guard
+reading every pixel of the keyframe pictures (``photo_stride=1``, four times medium's samples): on the zoo its
+GOP-mean gain is medium's within the metric's noise on every scene but the 300-frame GOP, where it is 0.5 dB higher
+(benchmarks/results/zoo_cpu_quality_variant_heavy.json; the previous heavy, two robust refinement passes of the ray
+fit, was below medium on every zoo scene, zoo_cpu_quality_variant_light_heavy_guard.json).
 "medium-photo" is the photometric refinement (the loop closed on the decoded train pictures, codgs_warp/photo.py) on
 medium without the re-choice, which the zoo did not favour together with the refinement
 (zoo_cpu_quality_variant_mv_refine_photo.json), and with the keyframe pose chosen per voxel

@@ -223,11 +223,13 @@ def field_by_cell(up, s_i):
 
 # ----------------------------------------------------------------------------------------------- config
 def test_config_presets_and_lengths():
-    # the paper's presets carry 1, 2, 3 scales, ours three fine ones that trade samples and refinement passes; relative
+    # the paper's presets carry 1, 2, 3 scales, ours three fine ones that trade samples (codec and guard); relative
     # lengths scale with L; absolute overrides win; fields are frozen
     assert [len(UpdateConfig.preset(p).scales) for p in ("paper-light", "paper-medium", "paper-heavy")] == [1, 2, 3]
     assert [UpdateConfig.preset(p).samples_per_block for p in ("light", "medium", "heavy")] == [4, 16, 16]
-    assert UpdateConfig.preset("heavy").refine_passes > UpdateConfig.preset("medium").refine_passes == 0
+    # heavy is medium with the guard reading every keyframe pixel (four times the samples)
+    assert UpdateConfig.preset("heavy") == UpdateConfig.preset("medium", photo_stride=1)
+    assert UpdateConfig.preset("medium").photo_stride == 2
     assert all(UpdateConfig.preset(p).anchor == "keyframe" for p in ("light", "medium", "heavy"))
     cfg = UpdateConfig.preset("paper-heavy")
     assert cfg.scales_metres(10.0) == pytest.approx((4.0, 2.0, 1.0))

@@ -36,11 +36,12 @@ def test_presets_compose_the_anchored_group():
     # the anchored presets are the shared knobs plus one AnchoredConfig (medium's with the vector re-choice); the
     # paper's carry the group's defaults (off)
     group = AnchoredConfig(static_vote_by="gaussian", gaussian_prior=4.0)
-    for name in ("light", "heavy", "medium-photo"):
+    for name in ("light", "medium-photo"):
         assert AnchoredConfig.of(PRESETS[name]) == group
-    assert AnchoredConfig.of(PRESETS["medium"]) == AnchoredConfig(
-        static_vote_by="gaussian", gaussian_prior=4.0, mv_refine=-1
-    )
+    for name in ("medium", "heavy"):
+        assert AnchoredConfig.of(PRESETS[name]) == AnchoredConfig(
+            static_vote_by="gaussian", gaussian_prior=4.0, mv_refine=-1
+        )
     for name in ("paper-light", "paper-medium", "paper-heavy"):
         assert AnchoredConfig.of(PRESETS[name]) == AnchoredConfig()
     cfg = UpdateConfig.compose(AnchoredConfig(mv_smoothing=3), anchor="keyframe", samples_per_block=16)

@@ -21,10 +21,14 @@ def scene(tiny_dataset):
 
 
 def _updater(ds, preset="light"):
-    return MotionUpdater(UpdateConfig.preset(preset), ds.train, device="cpu")
+    return MotionUpdater(UpdateConfig.from_spec(preset), ds.train, device="cpu")
 
 
-@pytest.mark.parametrize("preset", ["light", "heavy"])
+ROBUST = "medium:refine_passes=2;robust_k=2.0"
+"""The robust refinement passes of the ray fit (heavy's until it took the guard on every pixel)."""
+
+
+@pytest.mark.parametrize("preset", ["light", "heavy", ROBUST])
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_far_outside_vectors(scene, preset, seed):
     ds, key = scene
@@ -168,5 +172,5 @@ def test_degenerate_keyframe(scene, case):
             colors=[[1, 0, 0]],
             device="cpu",
         )
-    _updater(ds, "heavy").step(g, shifted_motions(ds.train.count, ds.train.width, ds.train.height, (3.0, 0.0)))
+    _updater(ds, ROBUST).step(g, shifted_motions(ds.train.count, ds.train.width, ds.train.height, (3.0, 0.0)))
     assert_finite_gaussians(g, case)
