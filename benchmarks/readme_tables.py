@@ -479,6 +479,28 @@ def zoo_summary_table(name: str) -> str:
     return _table(head, rows)
 
 
+def zoo_noise_table(name: str) -> str:
+    """The zoo's own noise, per method of a zoo JSON: the spread (largest - smallest) of the ΔPSNR over the copies of
+    one scene in other units (``dome8``, ``dome8-mm``, ``dome8-km``: the same pictures, so every difference between
+    them is floating-point rounding that the update's discrete choices amplify), at the last frame and over the GOP."""
+    d = _load(name)
+    groups: dict = {}
+    for sc in d["scenes"]:
+        groups.setdefault(sc["scene"].removesuffix("-mm").removesuffix("-km"), []).append(sc)
+    copies = [g for g in groups.values() if len(g) > 1]
+    head = ["method"] + [f"{g[0]['scene']} ×{len(g)}: spread last / mean" for g in copies]
+    rows = []
+    for label in [r["label"] for r in copies[0][0]["rows"] if r.get("delta_psnr_last") is not None] if copies else []:
+        cells = []
+        for g in copies:
+            vals = [(r["delta_psnr_last"], r["delta_psnr"]) for sc in g for r in sc["rows"] if r["label"] == label]
+            last, mean = [v[0] for v in vals], [v[1] for v in vals]
+            spread = f"{max(last) - min(last):.2f} / {max(mean) - min(mean):.2f} dB"
+            cells.append(spread if len(vals) == len(g) else "—")
+        rows.append([label] + cells)
+    return _table(head, rows)
+
+
 TABLES = {
     # NAME: (function, JSON file under benchmarks/results)
 }
@@ -509,6 +531,9 @@ def _register():
     for kind, fn in (("zoo", zoo_table), ("zoo-summary", zoo_summary_table), ("zoo-scenes", zoo_scenes_table)):
         TABLES[kind] = (fn, "zoo_cpu_quality.json")
     TABLES["zoo-summary-crf14"] = (zoo_summary_table, "zoo_cpu_quality_crf14.json")
+    TABLES["zoo-summary-heavy"] = (zoo_summary_table, "zoo_cpu_quality_variant_heavy.json")
+    TABLES["zoo-noise"] = (zoo_noise_table, "zoo_cpu_quality.json")
+    TABLES["zoo-noise-heavy"] = (zoo_noise_table, "zoo_cpu_quality_variant_heavy.json")
 
 
 _register()
