@@ -1,11 +1,13 @@
 #!/usr/bin/env bash
 # Runs the project's GPU measurements on a one-GPU machine and writes JSON/PNG/logs under $OUT.
 # Usage: bash benchmarks/gpu.sh STEP[:SECONDS] [STEP[:SECONDS] ...]
-#   STEP in: smoke photo bench-mv fit fit-gsplat refit tests render render-gsplat decode launches motion bench bench-proc bench-n3dv bench-n3dv-proc sweep ladder ladder-n3dv longrun
+#   STEP in: smoke photo bench-mv fit fit-gsplat refit refit-dense tests render render-gsplat decode launches motion bench bench-proc bench-n3dv bench-n3dv-proc sweep ladder ladder-n3dv longrun
 #   render-gsplat: render.py with --gsplat (ours and gsplat side by side); gsplat comes from .gpu/c/gsplat-*.whl
 #     (GSPLAT=1 ../shared/gpu/stage-wheels.sh; carry .gpu/c) unless it imports already, and compiles its CUDA at the
 #     first call (~90 s with MAX_JOBS=16); without it the step still writes our render numbers and says why.
 #   fit-gsplat: fit_gsplat.py, our cold fit beside gsplat's trainer (same pictures, init, schedule); gsplat as above
+#   refit-dense: refit.py on the zoo's 31-camera dome (27 train), where a cold fit is not limited by a sparse rig
+#     (on tiny's 5 train cameras a cold fit is below the streamed model), with 2000-iteration cold fits at the I-frames
 #   LONGRUN_FRAMES: frames of the long run (default 300)
 #   SECONDS: a time limit for that step (default 900); a step past it is stopped, its JSON keeps the rows done so far.
 # Each step writes $OUT/<name>.json and a log (all logs bundled in $OUT/logs.tgz after every step); a failing step
@@ -48,6 +50,7 @@ for spec in "$@"; do
     motion) cmd=(python benchmarks/motion.py --device cuda:0 --no-cpu-check --json "$OUT/motion.json") ;;
     fit)    cmd=(python benchmarks/fit.py --device cuda:0 --json "$OUT/fit.json") ;;
     refit)  cmd=(python benchmarks/refit.py --device cuda:0 --json "$OUT/refit.json") ;;
+    refit-dense) cmd=(python benchmarks/refit.py --device cuda:0 --preset zoo:dome31 --frames 30 --gop 10 --iterations 0,200,1000 --cold-iterations 2000 --json "$OUT/refit_dome31.json") ;;
     bench-mv) cmd=(python -m codgs_warp.bench --scene panoptic-like --presets 'medium,medium:mv_refine=0,medium:mv_refine=4,medium:photo_iterations=-1' --no-flow --decode-backend process --threads 16 --device cuda:0 --json "$OUT/bench_panoptic_mv.json") ;;
     photo)  cmd=(python benchmarks/photo.py --device cuda:0 --presets 'medium,medium-photo,medium-photo:{"photo_levels":2},medium-photo:{"photo_occlusion":false}' --json "$OUT/photo.json") ;;
     bench)  cmd=(python -m codgs_warp.bench --scene panoptic-like --presets light,medium,heavy,paper-medium --device cuda:0 --json "$OUT/bench_panoptic.json") ;;

@@ -61,6 +61,17 @@ def _row(name: str, ctl: StreamController, gop: int, src: RefitKeyframes | None)
     return row
 
 
+def _synth_preset(name: str):
+    """``--preset``: a synthetic preset's name, or ``zoo:NAME`` for the scene of a zoo entry (its SynthPreset)."""
+    if not name.startswith("zoo:"):
+        return name
+    from codgs_warp.zoo import ZOO
+
+    if name[4:] not in ZOO:
+        raise SystemExit(f"refit: no zoo scene {name[4:]!r}; choose from {', '.join(ZOO)}")
+    return ZOO[name[4:]].synth
+
+
 def _closure(psnr_n: float, psnr_0: float, psnr_ref: float) -> float | None:
     """The share of the gap ``psnr_ref - psnr_0`` (dB) that ``psnr_n`` closes; None where the gap is under 0.1 dB."""
     gap = psnr_ref - psnr_0
@@ -113,7 +124,11 @@ def _gap_closure(rows: list[dict], frames: list[int], cold: dict[int, dict]) -> 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--device", default=None)
-    ap.add_argument("--preset", default="tiny", help="synthetic preset (default tiny)")
+    ap.add_argument(
+        "--preset",
+        default="tiny",
+        help="synthetic preset (default tiny), or zoo:NAME for a zoo scene's (zoo:dome31: 27 train cameras, small)",
+    )
     ap.add_argument("--frames", type=int, default=30)
     ap.add_argument("--gop", type=int, default=10)
     ap.add_argument("--iterations", default="0,50,200,1000", help="comma list of N")
@@ -138,8 +153,9 @@ def main() -> int:
     }
     with tempfile.TemporaryDirectory() as tmp:
         root = write_dataset(
-            os.path.join(tmp, "ds"), preset=args.preset, frames=frames, gop=gop, device=device, progress=False
-        )
+            os.path.join(tmp, "ds"), preset=_synth_preset(args.preset), frames=frames, gop=gop, device=device,
+            progress=False,
+        )  # fmt: skip
         ds = open_dataset(root)
         for n in [None] + ns:
             src = None if n is None else RefitKeyframes(ds, n)
