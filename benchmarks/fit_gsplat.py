@@ -36,6 +36,8 @@ import warp as wp
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
+from render import gsplat_unavailable as render_gsplat_unavailable  # noqa: E402  (the render benchmark's check)
+
 from codgs_warp.fitting import (  # noqa: E402
     FIT_PRESETS,
     FitConfig,
@@ -202,20 +204,16 @@ def gsplat_fit(
     return {"gaussians": fitted, "seconds": secs, "history": history, "strategy": settings}
 
 
-def gsplat_unavailable() -> str | None:
-    """Why gsplat's trainer cannot run here (a sentence), or None when torch with CUDA and gsplat's rasterization
-    and DefaultStrategy import."""
+def gsplat_unavailable(device) -> str | None:
+    """Why gsplat's trainer cannot run beside our fit on ``device`` (a sentence), or None: what the render benchmark
+    needs (our side on CUDA, torch with CUDA, gsplat's rasterization) and gsplat's DefaultStrategy."""
+    why = render_gsplat_unavailable(device)
+    if why is not None:
+        return why
     try:
-        import torch
-    except Exception as e:  # noqa: BLE001 - any import failure means: no gsplat side
-        return f"PyTorch does not import ({type(e).__name__}: {e})"
-    if not torch.cuda.is_available():
-        return "PyTorch sees no CUDA device (gsplat's rasterizer is CUDA only)"
-    try:
-        from gsplat import rasterization  # noqa: F401
         from gsplat.strategy import DefaultStrategy  # noqa: F401
-    except Exception as e:  # noqa: BLE001
-        return f"gsplat does not import ({type(e).__name__}: {e})"
+    except Exception as e:  # noqa: BLE001 - any import failure means: no gsplat side
+        return f"gsplat's DefaultStrategy does not import ({type(e).__name__}: {e})"
     return None
 
 
@@ -267,7 +265,7 @@ def run(args, device) -> dict:
         wp.synchronize_device(device)
         out["ours"] = _scores(res.gaussians, ds, images, refs, device) | {"seconds": time.perf_counter() - t0}
         print(f"ours: held-out {out['ours']['test_psnr']:.2f} dB, {out['ours']['seconds']:.1f} s", flush=True)
-        why = "--skip-gsplat" if args.skip_gsplat else gsplat_unavailable()
+        why = "--skip-gsplat" if args.skip_gsplat else gsplat_unavailable(device)
         if why is not None:
             out["gsplat"] = {"skipped": why}
             print(f"gsplat: not run ({why})", flush=True)
