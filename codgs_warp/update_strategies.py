@@ -795,9 +795,10 @@ class PhotometricStage:
         covered = strategy.key.covered if coverage and strategy.anchored and strategy.key.depth is not None else None
         gb = strategy.gauss
         state = gb.hold if gb.votes and gb.vote_count is not None else None
-        ps = ph.refine(
-            gaussians, images, render_depth=render, covered=covered, gauss_state=state, pictures=strategy.pictures
-        )
+        # the strategy's device copy of frame t's pictures only right after its own step loaded them (coverage: a
+        # codec fit ran this frame), never from an earlier frame whose arrays a decoder might have reused
+        shared = strategy.pictures if coverage else None
+        ps = ph.refine(gaussians, images, render_depth=render, covered=covered, gauss_state=state, pictures=shared)
         timer.mark(PHOTO)
         if strategy.timing:
             strategy.stage_ms[PHOTO] = timer.ms[PHOTO]
