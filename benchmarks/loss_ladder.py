@@ -377,11 +377,12 @@ def run_ladder(scene: str, configs, *, frames: int = 16, device="cpu", rungs=RUN
     t_start = time.perf_counter()
     # the benchmark's dataset (1 I + 15 P-frames, as the bench streams it); ``frames`` only limits how many are used
     if scene.startswith("zoo:"):  # a scene of the zoo (codgs_warp.zoo), with its own frames, GOP and seed
-        from codgs_warp.zoo import ZOO
+        from codgs_warp.zoo import zoo_scene
 
-        if scene[4:] not in ZOO:
-            raise SystemExit(f"loss_ladder: no zoo scene {scene[4:]!r}; choose from {', '.join(ZOO)}")
-        entry = ZOO[scene[4:]]
+        try:
+            entry = zoo_scene(scene[4:])
+        except ValueError as e:
+            raise SystemExit(f"loss_ladder: {e}") from None
         ds = open_dataset(
             synthetic_dataset(
                 entry.synth, frames=entry.frames, gop=entry.gop, seed=entry.seed, device=device, progress=progress

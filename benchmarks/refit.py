@@ -65,11 +65,12 @@ def _synth_preset(name: str):
     """``--preset``: a synthetic preset's name, or ``zoo:NAME`` for the scene of a zoo entry (its SynthPreset)."""
     if not name.startswith("zoo:"):
         return name
-    from codgs_warp.zoo import ZOO
+    from codgs_warp.zoo import zoo_scene
 
-    if name[4:] not in ZOO:
-        raise SystemExit(f"refit: no zoo scene {name[4:]!r}; choose from {', '.join(ZOO)}")
-    return ZOO[name[4:]].synth
+    try:
+        return zoo_scene(name[4:]).synth
+    except ValueError as e:
+        raise SystemExit(f"refit: {e}") from None
 
 
 def _closure(psnr_n: float, psnr_0: float, psnr_ref: float) -> float | None:

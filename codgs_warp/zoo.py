@@ -321,6 +321,14 @@ def zoo_summary(scenes: list[dict[str, Any]], methods: Sequence[str]) -> dict[st
 
 
 # ---------------------------------------------------------------------------------------------------- the runner
+def zoo_scene(name: str) -> ZooScene:
+    """The zoo's scene ``name`` (its synthetic preset, frames, GOP and seed); ValueError naming the choices for
+    another. The benchmarks that take ``zoo:NAME`` (the loss ladder, the refit bench) read their scene here."""
+    if name not in ZOO:
+        raise ValueError(f"zoo: unknown scene {name!r}; choose from {', '.join(ZOO)}")
+    return ZOO[name]
+
+
 def _selected(scenes) -> list[ZooScene]:
     if scenes is None:
         return list(ZOO.values())

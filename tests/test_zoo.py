@@ -208,7 +208,11 @@ def test_bench_zoo_quick_writes_the_json(tmp_path):
 
 
 def test_unknown_zoo_scene_is_refused():
-    from codgs_warp.zoo import run_zoo
+    from codgs_warp.zoo import ZOO, run_zoo, zoo_scene
+
+    assert zoo_scene("dome31") is ZOO["dome31"]  # the benchmarks' zoo:NAME
+    with pytest.raises(ValueError, match="nosuch.*dome8"):
+        zoo_scene("nosuch")
 
     with pytest.raises(ValueError, match="nosuch"):
         run_zoo("nosuch", progress=False)
