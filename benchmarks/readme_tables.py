@@ -490,7 +490,8 @@ def zoo_noise_table(name: str) -> str:
     copies = [g for g in groups.values() if len(g) > 1]
     head = ["method"] + [f"{g[0]['scene']} ×{len(g)}: spread last / mean" for g in copies]
     rows = []
-    for label in [r["label"] for r in copies[0][0]["rows"] if r.get("delta_psnr_last") is not None] if copies else []:
+    labels = [r["label"] for r in copies[0][0]["rows"] if r.get("delta_psnr_last") is not None] if copies else []
+    for label in labels:
         cells = []
         for g in copies:
             vals = [(r["delta_psnr_last"], r["delta_psnr"]) for sc in g for r in sc["rows"] if r["label"] == label]
