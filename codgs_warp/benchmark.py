@@ -34,6 +34,9 @@ from .stages import P_FRAME_STAGES
 
 __all__ = [
     "run_bench",
+    "bench_plan",
+    "bench_baselines_unit",
+    "bench_config_unit",
     "sweep_configs",
     "bench_row",
     "method_series",
@@ -525,35 +528,40 @@ class _Runner:
     def encoder_rows(self, scene: str, progress: bool, static, oracle):
         """One row per :data:`ENCODER_VARIANTS` entry: the medium preset on the scene re-encoded with that motion
         search."""
+        for name in ENCODER_VARIANTS:
+            yield self.encoder_row(scene, name, progress, static, oracle)
+
+    def encoder_row(self, scene: str, name: str, progress: bool, static, oracle) -> dict[str, Any]:
+        """The row of the encoder variant ``name`` of :data:`ENCODER_VARIANTS`."""
         from .config import UpdateConfig
         from .io import open_dataset
         from .synth.cache import synthetic_dataset
 
         medium = UpdateConfig.preset("medium")
-        for name, enc in ENCODER_VARIANTS.items():
-            self.say(f"encoder {name}: re-encoded dataset (cached)")
-            path = synthetic_dataset(
-                scene,
-                frames=self.frames,
-                gop=None,
-                seed=0,
-                device=self.device,
-                progress=progress,
-                name=f"{scene}-f{self.frames}-g0-s0-x264{name}",
-                **enc,
-            )
-            res = self.stream(medium, ds=open_dataset(path))
-            row = bench_row(
-                res,
-                "codec",
-                label=f"encoder={name}",
-                group="sweep:encoder",
-                config=medium,
-                static=static,
-                oracle=oracle,
-            )
-            row["encoder"] = {k: v for k, v in enc.items()}
-            yield row
+        enc = ENCODER_VARIANTS[name]
+        self.say(f"encoder {name}: re-encoded dataset (cached)")
+        path = synthetic_dataset(
+            scene,
+            frames=self.frames,
+            gop=None,
+            seed=0,
+            device=self.device,
+            progress=progress,
+            name=f"{scene}-f{self.frames}-g0-s0-x264{name}",
+            **enc,
+        )
+        res = self.stream(medium, ds=open_dataset(path))
+        row = bench_row(
+            res,
+            "codec",
+            label=f"encoder={name}",
+            group="sweep:encoder",
+            config=medium,
+            static=static,
+            oracle=oracle,
+        )
+        row["encoder"] = {k: v for k, v in enc.items()}
+        return row
 
 
 def _header(scene: str, ds, frames: int, device, decode: dict[str, Any], rows: list) -> dict[str, Any]:
@@ -582,3 +590,78 @@ def _header(scene: str, ds, frames: int, device, decode: dict[str, Any], rows: l
         "displacement_recovered = 1 - motion error of the moving parts / that of the static keyframe (mean over the "
         "P-frames); the table's 'drift' column is the error of the static content at the last frame, mm.",
     }
+
+
+# ---------------------------------------------------------------------------------------------------- units
+# The bench cut into units that run apart (codgs_warp.distributed): the baselines' run first, then one unit per row,
+# each compared with the baselines' static and oracle series. Rows are those of run_bench (the same streams).
+
+
+def bench_plan(presets, sweep) -> list[tuple[str, str, Any, str | None]]:
+    """(group, label, UpdateConfig, encoder variant or None) of every row after the baselines, in run_bench's order
+    (an unknown preset or knob fails now)."""
+    configs, knobs = _configs(presets, sweep)
+    plan = [(group, label, cfg, None) for group, label, cfg in configs]
+    if "encoder" in knobs:
+        from .config import UpdateConfig
+
+        plan += [("sweep:encoder", f"encoder={n}", UpdateConfig.preset("medium"), n) for n in ENCODER_VARIANTS]
+    return plan
+
+
+_WARM: set = set()
+"""(scene, frames, device) whose kernels this process has warmed up (once per worker process)."""
+
+
+def _unit_runner(scene: str, device, frames: int, decode: dict[str, Any], progress: bool) -> _Runner:
+    from .io import open_dataset
+    from .synth.cache import synthetic_dataset
+
+    if scene not in SCENES:
+        raise ValueError(f"bench: unknown scene {scene!r}; choose from {', '.join(SCENES)}")
+    say = (lambda msg: sys.stderr.write(f"[bench {scene}] {msg}\n")) if progress else (lambda msg: None)
+    ds = open_dataset(synthetic_dataset(scene, frames=frames, gop=None, seed=0, device=device, progress=progress))
+    run = _Runner(ds, device, min(frames, ds.num_frames), decode, say)
+    if (scene, frames, str(device)) not in _WARM:
+        run.warm_up()
+        _WARM.add((scene, frames, str(device)))
+    return run
+
+
+def bench_baselines_unit(
+    scene: str, *, device=None, frames: int = DEFAULT_FRAMES, decode=None, flow: bool = True, progress: bool = False
+) -> dict[str, Any]:
+    """The bench's first unit: the dataset (generated once, cached), the warm-up and the baselines' run. Returns
+    ``{"bench": the JSON without the other rows, "share": {"static", "oracle"}}``: the series every other row is
+    compared with (:func:`bench_config_unit`). ``decode``: {threads, decode_backend}."""
+    decode = dict(decode or {"threads": None, "decode_backend": "thread"})
+    run = _unit_runner(scene, device, frames, decode, progress)
+    rows, static, oracle = run.baseline_rows(flow)
+    return {
+        "bench": _header(scene, run.ds, run.frames, device, decode, rows),
+        "share": {"static": static, "oracle": oracle},
+    }
+
+
+def bench_config_unit(
+    scene: str,
+    share: dict[str, Any],
+    *,
+    group: str,
+    label: str,
+    config,
+    encoder: str | None = None,
+    device=None,
+    frames: int = DEFAULT_FRAMES,
+    decode=None,
+    timing: bool = True,
+    progress: bool = False,
+) -> dict[str, Any]:
+    """One row of the bench after the baselines (a preset, a swept knob or an encoder variant), against
+    :func:`bench_baselines_unit`'s ``share``; presets with ``timing`` also get the timing pass, as in run_bench."""
+    decode = dict(decode or {"threads": None, "decode_backend": "thread"})
+    run = _unit_runner(scene, device, frames, decode, progress)
+    static, oracle = share["static"], share["oracle"]
+    if encoder is not None:
+        return run.encoder_row(scene, encoder, progress, static, oracle)
+    return run.config_row(group, label, config, static, oracle, timing=group == "preset" and timing)

@@ -685,3 +685,11 @@ def format_zoo_table(out: dict[str, Any]) -> str:
         for ln in [head] + lines
     ]
     return "\n".join(rows)
+
+
+# ---------------------------------------------------------------------------------------------------- for the runner
+# codgs_warp.distributed runs the zoo's per-scene job as units (a scene x a preset) on a local pool or on Ray; these
+# public names are the job, its cost and the JSON's header as run_zoo uses them.
+scene_job = _scene_job
+scene_cost = _cost
+zoo_header = _zoo_header

@@ -18,7 +18,7 @@ import warnings
 
 __all__ = ["main", "build_parser", "SUBCOMMANDS", "Terminated"]
 
-SUBCOMMANDS = ("synth", "run", "keyframe", "bench", "encode", "mvs", "render", "view")
+SUBCOMMANDS = ("synth", "run", "keyframe", "bench", "batch", "encode", "mvs", "render", "view")
 """The subcommands, in the order of the help; each is the module ``codgs_warp.cli.<name>``."""
 
 

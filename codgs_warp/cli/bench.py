@@ -7,7 +7,7 @@ import argparse
 import os
 
 from ..benchmark import DEFAULT_FRAMES, QUICK_FRAMES, SCENES, SWEEP_KNOBS, format_table, run_bench, sweep_configs
-from .options import add_decoder_arguments
+from .options import add_decoder_arguments, add_ray_argument
 
 __all__ = ["register", "bench_command", "BENCH_COLUMNS", "bench_columns_help"]
 
@@ -98,9 +98,10 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
         type=int,
         default=1,
         metavar="N",
-        help="with --zoo: scenes run at once, one process each (default 1; "
+        help="with --zoo (or --sweep): units run at once, one process each (default 1; "
         "the quality does not depend on it, the ms do)",
     )
+    add_ray_argument(p, "with --zoo or --sweep")
 
 
 def split_presets(text: str) -> list[str]:
@@ -117,7 +118,6 @@ def split_presets(text: str) -> list[str]:
 
 def bench_command(args) -> int:
     from ..outputs import write_json
-    from ..viz import plot_pareto, save_figure
 
     if args.zoo:
         return _zoo_command(args)
@@ -148,15 +148,20 @@ def bench_command(args) -> int:
         from ..config import UpdateConfig
 
         sweep_configs(UpdateConfig.preset("medium"), [k for k in sweep if k != "encoder"])  # unknown knobs fail now
+    paths = {}
     for scene in scenes:
-        json_path = (
+        paths[scene] = (
             args.json
             if args.json and len(scenes) == 1
             else (args.json.replace(".json", f"-{scene}.json") if args.json else f"bench-{scene}.json")
         )
-        d = os.path.dirname(json_path)
+        d = os.path.dirname(paths[scene])
         if d:
             os.makedirs(d, exist_ok=True)
+    if args.ray is not None or (sweep and args.jobs > 1):
+        return _units_command(args, scenes, presets, sweep, device, frames, paths)
+    for scene in scenes:
+        json_path = paths[scene]
         out = run_bench(
             scene,
             presets=presets,
@@ -168,16 +173,58 @@ def bench_command(args) -> int:
             flow=not args.no_flow,
             on_row=lambda partial, path=json_path: write_json(partial, path),
         )
-        write_json(out, json_path)
-        png = os.path.splitext(json_path)[0] + ".png"
-        fig = plot_pareto(out, title=f"{scene}: {out['card']}, {out['frames']} frames")
-        save_figure(fig, png)
-        print(
-            f"\n{scene} on {out['card']} ({out['train_cameras']} train / {out['test_cameras']} test cameras, "
-            f"{out['resolution'][0]}x{out['resolution'][1]}, {out['gaussians']} Gaussians, {out['p_frames']} P-frames)"
-        )
-        print(format_table(out["rows"]))
-        print(f"wrote {json_path} and {png}")
+        _write_bench(out, scene, json_path)
+    return 0
+
+
+def _write_bench(out, scene: str, json_path: str) -> None:
+    """The bench JSON of one scene, its Pareto PNG beside it, the table printed."""
+    from ..outputs import write_json
+    from ..viz import plot_pareto, save_figure
+
+    write_json(out, json_path)
+    png = os.path.splitext(json_path)[0] + ".png"
+    fig = plot_pareto(out, title=f"{scene}: {out['card']}, {out['frames']} frames")
+    save_figure(fig, png)
+    print(
+        f"\n{scene} on {out['card']} ({out['train_cameras']} train / {out['test_cameras']} test cameras, "
+        f"{out['resolution'][0]}x{out['resolution'][1]}, {out['gaussians']} Gaussians, {out['p_frames']} P-frames)"
+    )
+    print(format_table(out["rows"]))
+    print(f"wrote {json_path} and {png}")
+
+
+def _units_command(args, scenes, presets, sweep, device, frames, paths) -> int:
+    """The bench as units (codgs_warp.distributed) on Ray (--ray) or a local pool (--jobs N): every scene's rows at
+    once; a rerun with the same --json skips the rows already written at this commit. Exit 1 when a row is missing."""
+    from ..distributed import run_sweep_units
+    from ..outputs import write_json
+
+    outs, totals = run_sweep_units(
+        scenes,
+        presets=presets,
+        sweep=sweep,
+        device=device,
+        frames=frames,
+        threads=args.threads,
+        decode_backend=args.decode_backend,
+        flow=not args.no_flow,
+        ray=args.ray,
+        jobs=args.jobs if args.ray is None or args.jobs > 1 else None,
+        json_paths=paths,
+        on_update=lambda scene, partial: write_json(partial, paths[scene]),
+    )
+    missing = []
+    for scene in scenes:
+        out = outs[scene]
+        if out is None:
+            missing.append(f"{scene}: baselines")
+            continue
+        _write_bench(out, scene, paths[scene])
+        missing += [m["unit"] for m in out["missing"]]
+    if missing:
+        print(f"missing {len(missing)} unit(s): {', '.join(missing)} (a rerun with the same --json runs only these)")
+        return 1
     return 0
 
 
@@ -190,6 +237,8 @@ def _zoo_command(args) -> int:
     path = args.json or DEFAULT_ZOO_JSON
     if os.path.dirname(path):
         os.makedirs(os.path.dirname(path), exist_ok=True)
+    if args.ray is not None or args.jobs > 1:
+        return _zoo_units_command(args, presets, path)
     out = run_zoo(
         args.zoo_scenes,
         presets=presets,
@@ -204,6 +253,37 @@ def _zoo_command(args) -> int:
     write_json(out, path)
     print(format_zoo_table(out))
     print(f"wrote {path} ({out['wall_s']:.0f} s)")
+    return 0
+
+
+def _zoo_units_command(args, presets, path: str) -> int:
+    """``--zoo --ray [ADDRESS]`` or ``--zoo --jobs N``: the zoo as units (a scene x a preset,
+    codgs_warp.distributed); a rerun with the same --json skips the units written at this commit. Exit 1 when a unit
+    is missing."""
+    from ..distributed import run_zoo_units
+    from ..outputs import write_json
+    from ..zoo import format_zoo_table
+
+    out = run_zoo_units(
+        args.zoo_scenes,
+        presets=presets,
+        device=args.device or "cpu",
+        quick=args.quick,
+        threads=args.threads,
+        decode_backend=args.decode_backend,
+        crf=args.zoo_crf,
+        ray=args.ray,
+        jobs=args.jobs if args.ray is None or args.jobs > 1 else None,
+        json_path=path,
+        on_update=lambda partial: write_json(partial, path),
+    )
+    write_json(out, path)
+    print(format_zoo_table(out))
+    print(f"wrote {path} ({out['wall_s']:.0f} s)")
+    if out["missing"]:
+        names = ", ".join(m["unit"] for m in out["missing"])
+        print(f"missing {len(out['missing'])} unit(s): {names} (a rerun with the same --json runs only these)")
+        return 1
     return 0
 
 

@@ -5,7 +5,14 @@ from __future__ import annotations
 import difflib
 import os
 
-__all__ = ["add_decoder_arguments", "short_list", "check_exists", "check_out_parent", "nearest_sibling"]
+__all__ = [
+    "add_decoder_arguments",
+    "add_ray_argument",
+    "short_list",
+    "check_exists",
+    "check_out_parent",
+    "nearest_sibling",
+]
 
 
 def add_decoder_arguments(p) -> None:
@@ -16,6 +23,21 @@ def add_decoder_arguments(p) -> None:
         default="thread",
         choices=["thread", "process"],
         help="decoder backend: threads, or spawned processes (faster on many-core hosts)",
+    )
+
+
+def add_ray_argument(p, where: str) -> None:
+    """``--ray [ADDRESS]``: run the units as Ray tasks (codgs_warp.distributed), on a local Ray or the cluster at
+    ADDRESS."""
+    p.add_argument(
+        "--ray",
+        nargs="?",
+        const="",
+        default=None,
+        metavar="ADDRESS",
+        help=f'{where}: run the units as Ray tasks (pip install "codgs-warp[ray]"): with no ADDRESS a local Ray '
+        "(--jobs CPUs, default all), with HOST:PORT the cluster of `ray start --head` there; one CPU per task, one GPU "
+        "with --device cuda",
     )
 
 
