@@ -53,6 +53,7 @@ __all__ = [
     "quality_rows",
     "TIMING_KEYS",
     "PID_FOLDER_ENV",
+    "unit_file_name",
 ]
 
 RAY_PIN = "ray==2.61.0"
@@ -189,14 +190,15 @@ def execute(kind: str, name: str, kwargs: dict[str, Any], share=None) -> dict[st
     Ray)."""
     folder = os.environ.get(PID_FOLDER_ENV)
     if folder:
-        with open(os.path.join(folder, _file_name(name) + ".pid"), "w") as f:
+        with open(os.path.join(folder, unit_file_name(name) + ".pid"), "w") as f:
             f.write(str(os.getpid()))
     t0 = time.perf_counter()
     result = UNIT_FUNCTIONS[kind](share=share, **kwargs)
     return {"result": result, "task_s": time.perf_counter() - t0, "worker": f"{socket.gethostname()}:{os.getpid()}"}
 
 
-def _file_name(name: str) -> str:
+def unit_file_name(name: str) -> str:
+    """``name`` with every character but letters, digits and ``-_.`` replaced by ``_`` (a file or folder name)."""
     return "".join(c if c.isalnum() or c in "-_." else "_" for c in name)
 
 
@@ -979,7 +981,7 @@ def capture_units(
         kw = {
             "path": os.path.abspath(path),
             "preset": preset,
-            "out": os.path.abspath(os.path.join(out_root, _file_name(folder))),
+            "out": os.path.abspath(os.path.join(out_root, unit_file_name(folder))),
             "device": device,
             "frames": frames,
             "baselines": tuple(baselines),
