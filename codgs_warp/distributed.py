@@ -374,61 +374,73 @@ def run_units(
         raise ValueError(f"jobs must be a positive integer, got {jobs!r}")
     outcomes: dict[str, Outcome] = dict(done or {})
     pending = [u for u in sorted(units, key=lambda u: -u.cost) if u.name not in outcomes]
-    total = len(units)
-    finished = sum(1 for n in names if n in outcomes)
-    if not pending:
-        return {n: outcomes[n] for n in names}
+    if pending:
+        backend = _backend(ray, jobs, gpu, len(pending))
+        if info is not None:
+            info.update(backend=backend.label, workers=backend.slots)
+        try:
+            _Schedule(backend, outcomes, len(units), on_done).run(pending)
+        finally:
+            backend.close()
+    return {n: outcomes[n] for n in names}
+
+
+def _backend(ray: str | None, jobs: int | None, gpu: bool, n: int):
     if ray is not None:
-        backend: Any = _Ray(ray, jobs=jobs, gpu=gpu)
-    elif (jobs or 1) > 1:
-        backend = _Pool(min(int(jobs), len(pending)))
-    else:
-        backend = _Inline()
-    if info is not None:
-        info.update(backend=backend.label, workers=backend.slots)
-    shares: dict[str, Any] = {}
-    flight: dict[str, tuple[Unit, float]] = {}
+        return _Ray(ray, jobs=jobs, gpu=gpu)
+    if (jobs or 1) > 1:
+        return _Pool(min(int(jobs), n))
+    return _Inline()
 
-    def ready(u: Unit) -> bool:
-        return u.after is None or u.after in outcomes
 
-    def finish(o: Outcome) -> None:
-        nonlocal finished
-        outcomes[o.unit.name] = o
-        finished += 1
-        if o.error is None and isinstance(o.result, dict) and "share" in o.result and o.unit.name not in shares:
-            shares[o.unit.name] = backend.put(o.result["share"])
-        if on_done is not None:
-            on_done(o, finished, total)
+class _Schedule:
+    """At most one unit per slot of ``backend`` in flight; a unit starts once the unit it waits for has finished."""
 
-    try:
+    def __init__(self, backend, outcomes: dict[str, Outcome], total: int, on_done):
+        self.backend, self.outcomes, self.total, self.on_done = backend, outcomes, total, on_done
+        self.finished = len(outcomes)
+        self.shares: dict[str, Any] = {}
         for name, o in outcomes.items():  # skipped units' shares, for their dependants
-            if o.error is None and isinstance(o.result, dict) and "share" in o.result:
-                shares[name] = backend.put(o.result["share"])
+            self._share(name, o)
+
+    def _share(self, name: str, o: Outcome) -> None:
+        if o.error is None and isinstance(o.result, dict) and "share" in o.result and name not in self.shares:
+            self.shares[name] = self.backend.put(o.result["share"])
+
+    def finish(self, o: Outcome) -> None:
+        self.outcomes[o.unit.name] = o
+        self.finished += 1
+        self._share(o.unit.name, o)
+        if self.on_done is not None:
+            self.on_done(o, self.finished, self.total)
+
+    def run(self, pending: list[Unit]) -> None:
+        flight: dict[str, tuple[Unit, float]] = {}
         while pending or flight:
-            while pending and len(flight) < backend.slots:
-                u = next((u for u in pending if ready(u)), None)
+            while pending and len(flight) < self.backend.slots:
+                u = next((u for u in pending if u.after is None or u.after in self.outcomes), None)
                 if u is None:
                     break
                 pending.remove(u)
-                dep = outcomes.get(u.after) if u.after else None
+                dep = self.outcomes.get(u.after) if u.after else None
                 if dep is not None and dep.error is not None and u.requires:
-                    finish(Outcome(u, error=f"not run: {u.after} failed"))
+                    self.finish(Outcome(u, error=f"not run: {u.after} failed"))
                     continue
                 flight[u.name] = (u, time.perf_counter())
-                backend.submit(u, shares.get(u.after) if u.after else None)
-            if not flight:
-                continue
-            for name, value, error in backend.wait(list(flight)):
+                self.backend.submit(u, self.shares.get(u.after) if u.after else None)
+            if not flight:  # what is left waits for units that are not in this run
+                for u in pending:
+                    self.finish(Outcome(u, error=f"not run: {u.after} is not among the units"))
+                return
+            for name, value, error in self.backend.wait(list(flight)):
                 u, t0 = flight.pop(name)
                 seen = time.perf_counter() - t0
                 if error is not None:
-                    finish(Outcome(u, error=error, seen_s=seen))
+                    self.finish(Outcome(u, error=error, seen_s=seen))
                 else:
-                    finish(Outcome(u, value["result"], task_s=value["task_s"], seen_s=seen, worker=value["worker"]))
-    finally:
-        backend.close()
-    return {n: outcomes[n] for n in names}
+                    self.finish(
+                        Outcome(u, value["result"], task_s=value["task_s"], seen_s=seen, worker=value["worker"])
+                    )
 
 
 def progress_printer(figures: Callable[[Any], str], stream=None) -> Callable[[Outcome, int, int], None]:
@@ -528,7 +540,6 @@ def zoo_units(
     crf: float | None = None,
 ) -> list[Unit]:
     """One unit per zoo scene x preset (and, with several presets, one per scene that generates its dataset first)."""
-    from .config import UpdateConfig
     from .zoo import ZOO, scene_cost, zoo_scene
 
     names = (
@@ -537,14 +548,7 @@ def zoo_units(
         else [s.strip() for s in (scenes.split(",") if isinstance(scenes, str) else scenes) if s.strip()]
     )
     entries = [zoo_scene(n) for n in names]
-    for p in presets:
-        try:
-            UpdateConfig.from_spec(p)
-        except ValueError as e:
-            raise ValueError(f"zoo: {e}") from None
-    if crf is not None and not 0 <= float(crf) <= 51:
-        raise ValueError(f"zoo: crf must be within 0..51 (x264), got {crf!r}")
-    encoder = {} if crf is None else {"crf": float(crf)}
+    encoder = _zoo_encoder(presets, crf)
     decode = {"threads": threads, "decode_backend": decode_backend}
     units = []
     for e in entries:
@@ -578,6 +582,20 @@ def zoo_units(
                 )
             )
     return units
+
+
+def _zoo_encoder(presets: Sequence[str], crf) -> dict[str, Any]:
+    """The writer's x264 options of ``crf``; ValueError for an unknown preset or a CRF outside 0..51."""
+    from .config import UpdateConfig
+
+    for p in presets:
+        try:
+            UpdateConfig.from_spec(p)
+        except ValueError as e:
+            raise ValueError(f"zoo: {e}") from None
+    if crf is not None and not 0 <= float(crf) <= 51:
+        raise ValueError(f"zoo: crf must be within 0..51 (x264), got {crf!r}")
+    return {} if crf is None else {"crf": float(crf)}
 
 
 def _zoo_figures(sc: dict[str, Any]) -> str:
@@ -831,26 +849,15 @@ def run_sweep_units(
     ({scene: its JSON, or None when its baselines failed}, :func:`run_totals`). ``json_paths``: {scene: JSON} of
     earlier runs to resume (the rows written at this commit are not run again). ``on_update(scene, json)`` after
     every unit of that scene."""
-    per = {
-        s: sweep_units(
-            s,
-            presets=presets,
-            sweep=sweep,
-            device=device,
-            frames=frames,
-            threads=threads,
-            decode_backend=decode_backend,
-            flow=flow,
-        )
-        for s in scenes
-    }
+    opts = {"presets": presets, "sweep": sweep, "device": device, "frames": frames, "flow": flow}
+    per = {s: sweep_units(s, threads=threads, decode_backend=decode_backend, **opts) for s in scenes}
     commit = _commit(device)
     olds, done = {}, {}
     for s in scenes:
         path = (json_paths or {}).get(s)
         olds[s] = _read_json(path, "bench")
         if olds[s] is not None:
-            _same_settings(path, olds[s], {"frames": frames, "device": olds[s].get("device")}, ("frames",))
+            _same_settings(path, olds[s], {"frames": frames}, ("frames",))
         done.update(_sweep_done(per[s], olds[s], commit))
     units = [u for s in scenes for u in per[s]]
     show = progress_printer(_sweep_figures) if progress else None
@@ -1048,16 +1055,8 @@ def run_batch(
     written to ``<out_root>/batch.json`` after every capture): ``rows``, ``missing``, ``units``, ``run``."""
     from .outputs import write_json
 
-    units = capture_units(
-        captures,
-        preset=preset,
-        out_root=out_root,
-        device=device,
-        frames=frames,
-        baselines=baselines,
-        threads=threads,
-        decode_backend=decode_backend,
-    )
+    opts = {"device": device, "frames": frames, "baselines": baselines, "threads": threads}
+    units = capture_units(captures, preset=preset, out_root=out_root, decode_backend=decode_backend, **opts)
     commit = _commit(device)
     done = _capture_done(units, commit)
     os.makedirs(out_root, exist_ok=True)
@@ -1067,12 +1066,7 @@ def run_batch(
     header = {"kind": "batch", "preset": preset, "commit": commit, "device": str(device) if device else None}
 
     def gather(outcomes: dict[str, Outcome]) -> dict[str, Any]:
-        out = dict(header)
-        out["rows"] = [outcomes[u.name].result for u in units if u.name in outcomes and outcomes[u.name].error is None]
-        out["missing"] = _missing(outcomes)
-        out["complete"] = len(out["rows"]) == len(units)
-        out["units"] = [o.record() for o in outcomes.values()]
-        return out
+        return _gather_batch(header, units, outcomes)
 
     def on_done(o: Outcome, k: int, n: int) -> None:
         state[o.unit.name] = o
@@ -1089,6 +1083,15 @@ def run_batch(
     write_json(out, path)
     if progress:
         sys.stderr.write(totals_line(out["run"]) + "\n")
+    return out
+
+
+def _gather_batch(header: dict[str, Any], units: Sequence[Unit], outcomes: dict[str, Outcome]) -> dict[str, Any]:
+    out = dict(header)
+    out["rows"] = [outcomes[u.name].result for u in units if u.name in outcomes and outcomes[u.name].error is None]
+    out["missing"] = _missing(outcomes)
+    out["complete"] = len(out["rows"]) == len(units)
+    out["units"] = [o.record() for o in outcomes.values()]
     return out
 
 
