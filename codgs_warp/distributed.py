@@ -304,7 +304,8 @@ class _Ray:
             if address:
                 ray.init(address=address, **opts)
             else:
-                ray.init(num_cpus=jobs or os.cpu_count(), num_gpus=None if gpu else 0, **opts)
+                # "local": a Ray of its own, never one that `ray start` left running on this host
+                ray.init(address="local", num_cpus=jobs or os.cpu_count(), num_gpus=None if gpu else 0, **opts)
         res = ray.cluster_resources()
         self.slots = max(1, int(res.get("GPU" if gpu else "CPU", 1)))
         self.resources = {"num_cpus": 1, "num_gpus": 1 if gpu else 0}
@@ -365,7 +366,8 @@ def run_units(
         gpu: one GPU per Ray task (``--device cuda``) instead of one CPU.
         done: outcomes of units already written (skipped, passed on to the result and to their dependants).
         on_done: called after every unit with (outcome, units finished, units in all).
-        info: filled with the backend's ``backend`` ("local" | "ray") and ``workers`` (its slots).
+        info: filled with the backend's ``backend`` ("local" | "ray"), ``workers`` (its slots) and ``start_s`` (the
+            seconds it took to start or join: a local Ray's start-up, paid once per run).
     """
     names = [u.name for u in units]
     if len(set(names)) != len(names):
@@ -375,9 +377,10 @@ def run_units(
     outcomes: dict[str, Outcome] = dict(done or {})
     pending = [u for u in sorted(units, key=lambda u: -u.cost) if u.name not in outcomes]
     if pending:
+        t0 = time.perf_counter()
         backend = _backend(ray, jobs, gpu, len(pending))
         if info is not None:
-            info.update(backend=backend.label, workers=backend.slots)
+            info.update(backend=backend.label, workers=backend.slots, start_s=time.perf_counter() - t0)
         try:
             _Schedule(backend, outcomes, len(units), on_done).run(pending)
         finally:
@@ -459,7 +462,9 @@ def progress_printer(figures: Callable[[Any], str], stream=None) -> Callable[[Ou
     return show
 
 
-def run_totals(outcomes: dict[str, Outcome], wall_s: float, backend: str, slots: int | None) -> dict[str, Any]:
+def run_totals(
+    outcomes: dict[str, Outcome], wall_s: float, backend: str, slots: int | None, start_s: float | None = None
+) -> dict[str, Any]:
     """The run's totals: units done, skipped and failed, wall time and overhead per unit (median, max)."""
     ran = [o for o in outcomes.values() if not o.skipped]
     over = sorted(o.overhead_s for o in ran if o.overhead_s is not None)
@@ -471,6 +476,7 @@ def run_totals(outcomes: dict[str, Outcome], wall_s: float, backend: str, slots:
         "skipped": sum(1 for o in outcomes.values() if o.skipped),
         "failed": sum(1 for o in ran if o.error is not None),
         "wall_s": wall_s,
+        "start_s": start_s,
         "task_s": sum(o.task_s for o in ran if o.task_s is not None),
         "overhead_s_median": over[len(over) // 2] if over else None,
         "overhead_s_max": over[-1] if over else None,
@@ -482,6 +488,8 @@ def totals_line(t: dict[str, Any]) -> str:
     over = "" if t["overhead_s_median"] is None else f"; overhead per unit median {t['overhead_s_median']:.2f} s"
     if t["overhead_s_max"] is not None:
         over += f", max {t['overhead_s_max']:.2f} s"
+    if t.get("start_s") is not None and t["backend"] == "ray":
+        over += f"; Ray started (or joined) in {t['start_s']:.1f} s"
     return (
         f"{t['units']} units: {t['done']} done, {t['skipped']} skipped (already written), {t['failed']} failed; "
         f"{t['wall_s']:.0f} s wall on {t['workers']} {t['backend']} worker(s), {t['task_s']:.0f} s in the units{over}"
@@ -670,7 +678,8 @@ def gather_zoo(
     photo = any(UpdateConfig.from_spec(p).photo_iterations > 0 for p in presets)
     out["summary"] = zoo_summary(scenes, list(presets) + ["flow"] + (["flow+photo"] if photo else []))
     out["missing"] = _missing(outcomes)
-    out["complete"] = not out["missing"] and all(o.error is None for o in outcomes.values())
+    out["pending"] = [u.name for u in units if u.name not in outcomes]
+    out["complete"] = all(u.name in outcomes and outcomes[u.name].error is None for u in units)
     out["units"] = [o.record() for o in outcomes.values()]
     return out
 
@@ -738,7 +747,7 @@ def run_zoo_units(
     outcomes = run_units(units, ray=ray, jobs=jobs, gpu=_gpu(device), done=done, on_done=on_done, info=info)
     header["jobs"] = info["workers"]
     out = gather_zoo(header, units, outcomes, old)
-    out["run"] = run_totals(outcomes, time.perf_counter() - t0, info["backend"], info["workers"])
+    out["run"] = run_totals(outcomes, time.perf_counter() - t0, info["backend"], info["workers"], info.get("start_s"))
     out["wall_s"] = out["run"]["wall_s"]
     if progress:
         sys.stderr.write(totals_line(out["run"]) + "\n")
@@ -812,7 +821,8 @@ def gather_sweep(
     out["rows"] = rows
     out["baseline_series"] = share
     out["missing"] = _missing({u.name: outcomes[u.name] for u in units if u.name in outcomes})
-    out["complete"] = not out["missing"]
+    out["pending"] = [u.name for u in units if u.name not in outcomes]
+    out["complete"] = all(u.name in outcomes and outcomes[u.name].error is None for u in units)
     out["units"] = [outcomes[u.name].record() for u in units if u.name in outcomes]
     return out
 
@@ -877,7 +887,7 @@ def run_sweep_units(
     t0 = time.perf_counter()
     info: dict[str, Any] = {"backend": "ray" if ray is not None else "local", "workers": None}
     outcomes = run_units(units, ray=ray, jobs=jobs, gpu=_gpu(device), done=done, on_done=on_done, info=info)
-    totals = run_totals(outcomes, time.perf_counter() - t0, info["backend"], info["workers"])
+    totals = run_totals(outcomes, time.perf_counter() - t0, info["backend"], info["workers"], info.get("start_s"))
     outs = {s: gather_sweep(per[s], outcomes, olds[s]) for s in scenes}
     for out in outs.values():
         if out is not None:
@@ -1078,7 +1088,7 @@ def run_batch(
     info: dict[str, Any] = {"backend": "ray" if ray is not None else "local", "workers": None}
     outcomes = run_units(units, ray=ray, jobs=jobs, gpu=_gpu(device), done=done, on_done=on_done, info=info)
     out = gather(outcomes)
-    out["run"] = run_totals(outcomes, time.perf_counter() - t0, info["backend"], info["workers"])
+    out["run"] = run_totals(outcomes, time.perf_counter() - t0, info["backend"], info["workers"], info.get("start_s"))
     out["json"] = path
     write_json(out, path)
     if progress:
@@ -1090,6 +1100,7 @@ def _gather_batch(header: dict[str, Any], units: Sequence[Unit], outcomes: dict[
     out = dict(header)
     out["rows"] = [outcomes[u.name].result for u in units if u.name in outcomes and outcomes[u.name].error is None]
     out["missing"] = _missing(outcomes)
+    out["pending"] = [u.name for u in units if u.name not in outcomes]
     out["complete"] = len(out["rows"]) == len(units)
     out["units"] = [o.record() for o in outcomes.values()]
     return out

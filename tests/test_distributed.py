@@ -40,6 +40,17 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+def _wait_port(port: int, timeout: float = 90.0) -> None:
+    """Until the head's GCS accepts connections on 127.0.0.1:``port``."""
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        time.sleep(0.2)
+    raise RuntimeError(f"the test cluster's head did not open port {port}")
+
+
 def _wait_nodes(address: str, n: int, env: dict, timeout: float = 90.0) -> None:
     """Until ``n`` nodes are alive in the cluster at ``address`` (asked in a child process, so that this process
     keeps no Ray connection)."""
@@ -85,7 +96,7 @@ def cluster(_user_cache):
                 head_cmd + ["--include-dashboard", "false"] + common, env=env, stdout=log, stderr=subprocess.STDOUT
             )
         )
-        _wait_nodes(address, 1, env)
+        _wait_port(port)
         procs.append(
             subprocess.Popen(
                 [RAY, "start", "--address", address, "--node-ip-address", "127.0.0.1"] + common,
@@ -134,6 +145,7 @@ ZOO_ARGS = {"presets": ("light", "medium"), "quick": True, "device": "cpu", "pro
 
 
 @needs_ray
+@pytest.mark.slow
 def test_a_killed_worker_loses_its_unit_only_and_a_rerun_runs_just_that(cluster, tmp_path):
     """Two zoo units on the two-node cluster; the worker of one is killed mid-run: the run completes, that unit is
     reported missing with its error, the other's row is there; a rerun with the JSON runs the missing unit only."""
@@ -167,6 +179,7 @@ def test_a_killed_worker_loses_its_unit_only_and_a_rerun_runs_just_that(cluster,
 
 
 @needs_ray
+@pytest.mark.slow
 def test_sweep_rows_through_ray_are_run_bench_rows(cluster, tmp_path):
     """bench --sweep KNOB --ray ADDRESS on the cluster: the baselines' unit, then the rows against its series; the
     same rows (times aside) as run_bench in this process."""
@@ -244,3 +257,23 @@ def test_ray_missing_is_a_clear_error(monkeypatch):
     monkeypatch.setattr(builtins, "__import__", no_ray)
     with pytest.raises(RuntimeError, match=r"codgs-warp\[ray\]"):
         run_units([Unit("u", "capture", {})], ray="")
+
+
+def test_the_ray_flags_parse():
+    """--ray alone: a local Ray (""); --ray ADDRESS: that cluster; absent: None (the local pool or run_zoo)."""
+    from codgs_warp.cli import build_parser
+
+    p = build_parser()
+    assert p.parse_args(["bench", "--zoo"]).ray is None
+    assert p.parse_args(["bench", "--zoo", "--ray"]).ray == ""
+    assert p.parse_args(["bench", "--sweep", "anchor", "--ray", "10.0.0.1:6379"]).ray == "10.0.0.1:6379"
+    a = p.parse_args(["batch", "a", "b", "--preset", "light", "--ray"])
+    assert a.captures == ["a", "b"] and a.ray == "" and a.preset == "light"
+
+
+def test_a_missing_capture_is_refused_before_anything_runs(tmp_path):
+    from codgs_warp.cli import main
+
+    out = tmp_path / "out"
+    assert main(["batch", str(tmp_path / "nosuch"), "--out", str(out)]) == 2
+    assert not out.exists()
