@@ -86,7 +86,8 @@ def cluster(_user_cache):
         RAY_USAGE_STATS_ENABLED="0",
         MPLBACKEND="Agg",
     )
-    common = ["--num-cpus", "1", "--num-gpus", "0", "--block", "--disable-usage-stats"]
+    common = ["--num-cpus", "1", "--num-gpus", "0", "--object-store-memory", str(200 << 20), "--block"]
+    common += ["--disable-usage-stats"]
     head_cmd = [RAY, "start", "--head", "--node-ip-address", "127.0.0.1", "--port", str(port), "--temp-dir", temp]
     procs = []
     log = open(os.path.join(pids, "cluster.log"), "w")
