@@ -462,6 +462,13 @@ def progress_printer(figures: Callable[[Any], str], stream=None) -> Callable[[Ou
     return show
 
 
+def say_skipped(done: dict[str, Outcome], commit: str | None) -> None:
+    """One line on stderr naming the units an earlier run wrote (not run again)."""
+    names = [n for n, o in done.items() if o.skipped]
+    if names:
+        sys.stderr.write(f"already written at commit {commit}, not run again: {', '.join(names)}\n")
+
+
 def run_totals(
     outcomes: dict[str, Outcome], wall_s: float, backend: str, slots: int | None, start_s: float | None = None
 ) -> dict[str, Any]:
@@ -733,6 +740,8 @@ def run_zoo_units(
         _same_settings(json_path, old, header, ("quick", "device", "crf"))
     done = _zoo_done(units, old, header["commit"])
     show = progress_printer(_zoo_figures) if progress else None
+    if progress:
+        say_skipped(done, header["commit"])
     t0 = time.perf_counter()
     state: dict[str, Outcome] = dict(done)
 
@@ -871,6 +880,8 @@ def run_sweep_units(
         done.update(_sweep_done(per[s], olds[s], commit))
     units = [u for s in scenes for u in per[s]]
     show = progress_printer(_sweep_figures) if progress else None
+    if progress:
+        say_skipped(done, commit)
     state: dict[str, Outcome] = dict(done)
     scene_of = {u.name: s for s in scenes for u in per[s]}
 
@@ -1072,6 +1083,8 @@ def run_batch(
     os.makedirs(out_root, exist_ok=True)
     path = os.path.join(out_root, "batch.json")
     show = progress_printer(_capture_figures) if progress else None
+    if progress:
+        say_skipped(done, commit)
     state: dict[str, Outcome] = dict(done)
     header = {"kind": "batch", "preset": preset, "commit": commit, "device": str(device) if device else None}
 

@@ -198,6 +198,11 @@ def test_sweep_rows_through_ray_are_run_bench_rows(cluster, tmp_path):
     ref = run_bench("tiny", presets=(), sweep=["anchor"], device="cpu", frames=6, flow=False, progress=False)
     assert [r["label"] for r in d["rows"]] == [r["label"] for r in ref["rows"]]
     assert quality_rows(d["rows"]) == quality_rows(ref["rows"])
+    # a rerun with the same --json finds every row written at this commit and runs none
+    assert main(argv + ["--sweep", "anchor", "--json", path, "--ray", address]) == 0
+    with open(path) as f:
+        again = json.load(f)
+    assert all(u["skipped"] for u in again["units"]) and again["rows"] == d["rows"]
 
 
 def test_a_bad_capture_is_reported_while_the_others_stream(tmp_path, capsys):
