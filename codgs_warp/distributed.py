@@ -307,6 +307,12 @@ class _Ray:
                 # "local": a Ray of its own, never one that `ray start` left running on this host
                 ray.init(address="local", num_cpus=jobs or os.cpu_count(), num_gpus=None if gpu else 0, **opts)
         res = ray.cluster_resources()
+        if gpu and res.get("GPU", 0) < 1:
+            self.close()
+            raise RuntimeError(
+                f"--ray: the Ray cluster {address or '(local)'} has no GPU for --device cuda; start its nodes on hosts "
+                "with CUDA cards (ray start ... --num-gpus N), or run on the CPU device"
+            )
         self.slots = max(1, int(res.get("GPU" if gpu else "CPU", 1)))
         self.resources = {"num_cpus": 1, "num_gpus": 1 if gpu else 0}
         self.remote = ray.remote(execute)

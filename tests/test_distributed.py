@@ -283,3 +283,22 @@ def test_a_missing_capture_is_refused_before_anything_runs(tmp_path):
     out = tmp_path / "out"
     assert main(["batch", str(tmp_path / "nosuch"), "--out", str(out)]) == 2
     assert not out.exists()
+
+
+def test_the_ray_extra_pins_the_release_the_runner_names():
+    import tomllib
+
+    from codgs_warp.distributed import RAY_PIN
+
+    with open(os.path.join(ROOT, "pyproject.toml"), "rb") as f:
+        extras = tomllib.load(f)["project"]["optional-dependencies"]
+    assert extras["ray"] == [RAY_PIN] and RAY_PIN in extras["test"]
+
+
+@needs_ray
+def test_cuda_units_on_a_ray_without_gpus_are_refused(cluster):
+    """--device cuda asks one GPU per task: a cluster without any is refused at once rather than waiting forever."""
+    from codgs_warp.distributed import Unit, run_units
+
+    with pytest.raises(RuntimeError, match="has no GPU"):
+        run_units([Unit("u", "capture", {})], ray=cluster[0], gpu=True)
