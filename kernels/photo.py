@@ -529,7 +529,9 @@ def histogram_residuals(
     e = frame.exposure[c]
     r = bilinear_lum(frame.lum, c, wp.vec2d(uvz[0], uvz[1])) - (e[0] * wp.float64(samples.ref[p]) + e[1])
     b = int(wp.abs(r) / wp.float64(HIST_MAX) * wp.float64(HIST_BINS))
-    b = wp.min(b, HIST_BINS - 1)
+    # wp.int32(HIST_BINS): in warp-lang 1.19.0 the wp.float64(HIST_BINS) above leaves this function's later uses of
+    # the module-level int HIST_BINS typed float64, and wp.min would then mix types
+    b = wp.min(b, wp.int32(HIST_BINS) - 1)
     wp.atomic_add(hist_all, b, 1)
     km = pose.key_means[g]
     m = pose.means[g]
