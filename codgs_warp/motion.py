@@ -552,6 +552,12 @@ def _kabsch_array(a, name: str) -> np.ndarray:
     return arr.astype(np.float64)
 
 
+def _fixed_unit(a: np.ndarray, b: np.ndarray) -> float:
+    """The unit of the one voxel's fixed-point sums: the points' extent (a power of two, so it scales them exactly)."""
+    m = max(float(np.abs(a).max(initial=0.0)), float(np.abs(b).max(initial=0.0)))
+    return float(2.0 ** np.ceil(np.log2(m))) if m > 0 and np.isfinite(m) else 1.0
+
+
 def _kabsch_one_voxel(a: np.ndarray, b: np.ndarray, *, use_f32: bool, device) -> tuple[np.ndarray, np.ndarray]:
     """(R [3,3], t [3]) float64 of b ~ R a + t for N >= 1 centred points (float64 [N,3]) through the update's own
     stages: every point in one voxel centred on the origin (:func:`~codgs_warp.update_stages.accumulate_moments`),
@@ -579,6 +585,7 @@ def _kabsch_one_voxel(a: np.ndarray, b: np.ndarray, *, use_f32: bool, device) ->
         vid=wp.zeros((1, n), dtype=wp.int32, device=d),
         counters=counters,
         base=1,
+        unit=wp.array([_fixed_unit(a, b)], dtype=wp.float64, device=d),
         device=d,
     )
     solve_voxels(

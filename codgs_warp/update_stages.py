@@ -408,6 +408,7 @@ def build_voxels(
         vid=vid,
         counters=counters,
         base=base,
+        unit=grid.size,
         device=device,
     )
 
@@ -424,11 +425,14 @@ def accumulate_moments(
     vid,
     counters,
     base: int,
+    unit,
     device,
 ) -> None:
     """The moments half of :func:`build_voxels` (also the one-voxel fit of :func:`codgs_warp.motion.kabsch`): per
     correspondence with a table slot, its voxel's count, camera mask, sums of a = p_s - centre, b = p_d - centre, a b^T,
-    |a|^2, |b|^2 (float64, metres), its ray normal equations (``use_ray``) and static vote; ``vid`` [S, P] out."""
+    |a|^2, |b|^2 (float64, metres), its ray normal equations (``use_ray``) and static vote; ``vid`` [S, P] out. The
+    sums accumulate as fixed point in ``unit`` ([S] float64, metres: the voxel size), so no order of the
+    correspondences changes them (kernels/fixed_point.py), and are then resolved into the float64 moments."""
     from .kernels import voxel_hash as k_hash
 
     S, P = slot.shape
@@ -449,8 +453,16 @@ def accumulate_moments(
             use_ray,
             float(ray_eps),
             corr.static,
+            unit,
         ],
         outputs=[vid, v.moments, counters],
+        device=device,
+    )
+    wp.launch(
+        k_hash.resolve_voxel_moments,
+        dim=(S, v.capacity),
+        inputs=[counters, base, unit, use_ray],
+        outputs=[v.moments],
         device=device,
     )
 
@@ -693,20 +705,31 @@ def vote_gaussians(
     )
 
 
-def score_gaussians(corr: Correspondences, gid, vid, voxels, gauss, *, cam_c, ray_eps: float, device) -> tuple:
+def score_gaussians(
+    corr: Correspondences, gid, vid, voxels, gauss, *, cam_c, ray_eps: float, unit: float, device
+) -> tuple:
     """Stage ``update``, first (rule "own"): each scale scored by the residual of the Gaussian's own observations
-    under that scale's fit (kernels/attribution.py). ``gid`` [P] owning Gaussians, ``vid`` [S, P] voxel ids. Writes and
-    returns (``gauss.score`` float64 [N, S], ``gauss.score_count`` int32 [N, S]), zeroed here."""
+    under that scale's fit (kernels/attribution.py), summed in fixed point of ``unit`` metres squared (no order changes
+    the sums). ``gid`` [P] owning Gaussians, ``vid`` [S, P] voxel ids. Writes and returns (``gauss.score`` float64
+    [N, S], ``gauss.score_count`` int32 [N, S]), zeroed here."""
     from .kernels import attribution as k_attr
 
     v = voxels
-    gauss.score.zero_()
+    gauss.score_fixed.zero_()
     gauss.score_count.zero_()
+    u2 = float(unit) ** 2
     wp.launch(
         k_attr.score_gaussian_scales,
         dim=vid.shape,
-        inputs=[corr.ps, corr.pd, corr.cam, gid, corr.num, vid, v.center, v.R, v.t, v.valid, cam_c, float(ray_eps)],
-        outputs=[gauss.score, gauss.score_count],
+        inputs=[corr.ps, corr.pd, corr.cam, gid, corr.num, vid, v.center, v.R, v.t, v.valid, cam_c, float(ray_eps), u2],
+        outputs=[gauss.score_fixed, gauss.score_count],
+        device=device,
+    )
+    wp.launch(
+        k_attr.resolve_gaussian_scores,
+        dim=gauss.score.shape,
+        inputs=[gauss.score_fixed, u2],
+        outputs=[gauss.score],
         device=device,
     )
     return gauss.score, gauss.score_count
@@ -728,12 +751,12 @@ def correct_gaussians(
 ) -> None:
     """Stage ``update``, last (anchored, ``gaussian_prior``): each moved Gaussian follows what its own anchored
     observations still show (``pk`` [P] keyframe surface points, ``gid`` [P] owners, ``key`` the keyframe pose), shrunk
-    to its voxel's motion by ``prior`` observations' worth and clipped to ``tau_mot`` metres (kernels/attribution.py).
-    Moves ``gaussians.means`` in place; ``gauss.corr_A``, ``corr_b``, ``corr_n`` zeroed and written here."""
+    to its voxel's motion by ``prior`` observations' worth and clipped to ``tau_mot`` metres (kernels/attribution.py;
+    the sums in fixed point of ``tau_mot``, so no order changes them). Moves ``gaussians.means`` in place;
+    ``gauss.corr_fixed``, ``corr_n`` zeroed and written here."""
     from .kernels import attribution as k_attr
 
-    gauss.corr_A.zero_()
-    gauss.corr_b.zero_()
+    gauss.corr_fixed.zero_()
     gauss.corr_n.zero_()
     wp.launch(
         k_attr.accumulate_gaussian_residuals,
@@ -752,14 +775,15 @@ def correct_gaussians(
             gauss.moved,
             cam_c,
             float(ray_eps),
+            float(tau_mot),
         ],
-        outputs=[gauss.corr_A, gauss.corr_b],
+        outputs=[gauss.corr_fixed],
         device=device,
     )
     wp.launch(
         k_attr.apply_gaussian_corrections,
         dim=gaussians.count,
-        inputs=[gauss.corr_A, gauss.corr_b, gauss.moved, float(prior), float(tau_mot)],
+        inputs=[gauss.corr_fixed, float(tau_mot), gauss.moved, float(prior), float(tau_mot)],
         outputs=[gaussians.means, gauss.corr_n],
         device=device,
     )

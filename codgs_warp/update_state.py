@@ -196,6 +196,8 @@ class VoxelBuffers:
         sum_sq: vec2d (sum |a|^2, sum |b|^2), m^2.
         votes: int32 static votes (correspondences without image motion).
         ray: float64 [S, V, 43] ray-fit normal equations (``fit="ray"``; [S, 1, 43] otherwise).
+        fixed: int64 [S * V, 2 (17 + 43 with the ray fit)] the float sums as they accumulate, two-word fixed point
+            (kernels/fixed_point.py: order-independent, so the same on every run and device).
         weight: float64 Huber weights of the refinement passes (``refine_passes`` > 0; [S, 1] otherwise).
         R: mat33d rotation (identity for invalid, static or fewer-than-3 voxels).
         t: vec3d translation relative to the centre, metres (p_d - c = R (p_s - c) + t).
@@ -207,7 +209,7 @@ class VoxelBuffers:
         fit: the ``VoxelFitArg`` ``@wp.struct`` over the fit arrays (kernels/update.py reads it).
     """
 
-    MOMENT_FIELDS = ("count", "mask", "sum_a", "sum_b", "sum_ab", "sum_sq", "ray", "votes")
+    MOMENT_FIELDS = ("count", "mask", "sum_a", "sum_b", "sum_ab", "sum_sq", "ray", "votes", "fixed")
     """The arrays the ``VoxelMoments`` struct holds (kernels/voxel_hash.py)."""
 
     def __init__(self, device, *, ray: bool, refine: bool):
@@ -236,6 +238,8 @@ class VoxelBuffers:
         self.votes = wp.zeros((S, V), dtype=wp.int32, device=d)
         self.weight = wp.zeros((S, V if self.refine else 1), dtype=wp.float64, device=d)
         self.ray = wp.zeros((S, V if self.ray_fit else 1, k_hash.RAY_MOMENTS), dtype=wp.float64, device=d)
+        sums = k_hash.PLAIN_MOMENTS + (k_hash.RAY_MOMENTS if self.ray_fit else 0)
+        self.fixed = wp.zeros((S * V, 2 * sums), dtype=wp.int64, device=d)
         self.moments = voxel_moments(self)
         self.fit = voxel_fit_arg(self)
 
@@ -330,8 +334,9 @@ class GaussianBuffers:
         hold: int32 the vote state: 0 unseen, 1 still, 2 moving, 3 home (kernels/update.py).
         moving_run: int32 consecutive frames observed moving (hysteresis of ``moving_frames``; zeroed per keyframe).
         score: float64 [N, S] own-observation residual per scale (rule "own"), m^2.
+        score_fixed: int64 [N, 2 S] the same as it accumulates, fixed point (kernels/fixed_point.py).
         score_count: int32 [N, S] observations scored.
-        corr_A: mat33d, corr_b: vec3d the normal equations of each Gaussian's correction (``gaussian_prior``).
+        corr_fixed: int64 [N, 24] the normal equations of each Gaussian's correction (``gaussian_prior``), fixed point.
         corr_n: int32 [1] Gaussians corrected.
         no_hold, no_score, no_pose: the [1] placeholders a kernel gets for a group it is told not to read.
         vote_count: the N of the last votes computed (None: none yet): the votes are used only for that many.
@@ -365,9 +370,9 @@ class GaussianBuffers:
         if self.scores:
             self.score = wp.zeros((N, S), dtype=wp.float64, device=d)
             self.score_count = wp.zeros((N, S), dtype=wp.int32, device=d)
+            self.score_fixed = wp.zeros((N, 2 * S), dtype=wp.int64, device=d)
         if self.corrections:
-            self.corr_A = wp.zeros(N, dtype=wp.mat33d, device=d)
-            self.corr_b = wp.zeros(N, dtype=wp.vec3d, device=d)
+            self.corr_fixed = wp.zeros((N, 24), dtype=wp.int64, device=d)
             self.corr_n = wp.zeros(1, dtype=wp.int32, device=d)
 
     def grow(self, count: int, num_scales: int) -> None:

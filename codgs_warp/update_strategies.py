@@ -487,7 +487,15 @@ class VoxelUpdate:
         hold = gb.hold_state(N)
         if cfg.rule == "own":
             scores = score_gaussians(
-                sb.corr, sb.gid, sb.vid, sb.voxels, gb, cam_c=self.rig.cam_c, ray_eps=cfg.ray_epsilon, device=d
+                sb.corr,
+                sb.gid,
+                sb.vid,
+                sb.voxels,
+                gb,
+                cam_c=self.rig.cam_c,
+                ray_eps=cfg.ray_epsilon,
+                unit=self.scales.tau_mot_m,
+                device=d,
             )
         else:
             scores = gb.no_score

@@ -20,7 +20,12 @@ from __future__ import annotations
 import warp as wp
 
 from .anchor import quat_wxyz_to_rotation_f64, vec3_f64
+from .fixed_point import fixed_add, fixed_value
 from .voxel_hash import ray_projector
+
+CORRECTION_SUMS = wp.constant(12)
+"""Fixed-point sums per Gaussian of its correction (kernels/fixed_point.py): sum P_i [0:9] (row-major, unit 1), then
+sum P_i (p_d - p_s) [9:12] (unit: the ``unit`` argument, metres); [N, 2 x 12] int64, so no order changes them."""
 
 
 @wp.func
@@ -51,8 +56,9 @@ def accumulate_gaussian_residuals(
     moved: wp.array(dtype=wp.int32),  # [N] 1 where a moving voxel moved the Gaussian this frame
     cam_center: wp.array(dtype=wp.vec3d),  # [C] metres, world
     ray_eps: wp.float64,
-    gauss_A: wp.array(dtype=wp.mat33d),  # [N] += P_i (zeroed before)
-    gauss_b: wp.array(dtype=wp.vec3d),  # [N] += P_i (p_d - p_s), metres (zeroed before)
+    unit: wp.float64,  # the fixed-point unit of the residual sums, metres (tau_mot)
+    # [N, 2 x CORRECTION_SUMS] += sum P_i, sum P_i (p_d - p_s) as fixed point (zeroed before)
+    gauss_fixed: wp.array2d(dtype=wp.int64),
 ):
     i = wp.tid()
     g = observation_owner(i, num_corr, corr_valid, corr_gid)
@@ -64,14 +70,18 @@ def accumulate_gaussian_residuals(
     ps = vec3_f64(means[g]) + Rg * (corr_pk[i] - vec3_f64(key_means[g]))
     r = wp.normalize(corr_pd[i] - cam_center[corr_cam[i]])
     P = ray_projector(r, ray_eps)
-    wp.atomic_add(gauss_A, g, P)
-    wp.atomic_add(gauss_b, g, P * (corr_pd[i] - ps))
+    Pr = P * (corr_pd[i] - ps)
+    one = wp.float64(1.0)
+    for ii in range(3):
+        for jj in range(3):
+            fixed_add(gauss_fixed, g, 3 * ii + jj, P[ii, jj], one)
+        fixed_add(gauss_fixed, g, 9 + ii, Pr[ii], unit)
 
 
 @wp.kernel
 def apply_gaussian_corrections(
-    gauss_A: wp.array(dtype=wp.mat33d),  # [N] sum of P_i
-    gauss_b: wp.array(dtype=wp.vec3d),  # [N] sum of P_i (p_d - p_s), metres
+    gauss_fixed: wp.array2d(dtype=wp.int64),  # [N, 2 x CORRECTION_SUMS] sum P_i, sum P_i (p_d - p_s) (fixed point)
+    unit: wp.float64,  # their unit, metres (what accumulate_gaussian_residuals used)
     moved: wp.array(dtype=wp.int32),  # [N] 1 where a moving voxel moved the Gaussian this frame
     prior: wp.float64,  # lambda, observations
     max_step: wp.float64,  # largest correction, metres (tau_mot)
@@ -82,12 +92,21 @@ def apply_gaussian_corrections(
     g = wp.tid()
     if moved[g] == 0:
         return
-    A = gauss_A[g]
+    A = wp.mat33d()
+    one = wp.float64(1.0)
+    for ii in range(3):
+        for jj in range(3):
+            A[ii, jj] = fixed_value(gauss_fixed, g, 3 * ii + jj, one)
+    rhs = wp.vec3d(
+        fixed_value(gauss_fixed, g, 9, unit),
+        fixed_value(gauss_fixed, g, 10, unit),
+        fixed_value(gauss_fixed, g, 11, unit),
+    )
     tr = A[0, 0] + A[1, 1] + A[2, 2]
     if tr == wp.float64(0.0):
         return
     M = A + wp.identity(n=3, dtype=wp.float64) * prior
-    d = wp.inverse(M) * gauss_b[g]
+    d = wp.inverse(M) * rhs
     n = wp.length(d)
     if n > max_step:
         d = d * (max_step / n)
@@ -173,8 +192,10 @@ def score_gaussian_scales(
     voxel_valid: wp.array2d(dtype=wp.int32),  # [S, V]
     cam_center: wp.array(dtype=wp.vec3d),  # [C] metres
     ray_eps: wp.float64,
-    # [N, S] += squared ray residual of the scale's motion on the Gaussian's own observations, m^2
-    gauss_score: wp.array2d(dtype=wp.float64),
+    unit: wp.float64,  # the fixed-point unit of the scores, m^2
+    # [N, 2 S] += squared ray residual of the scale's motion on the Gaussian's own observations, fixed point (sum s of
+    # row g; kernels/fixed_point.py: no order changes it), read by resolve_gaussian_scores
+    gauss_score_fixed: wp.array2d(dtype=wp.int64),
     gauss_count: wp.array2d(dtype=wp.int32),  # [N, S] += observations scored
 ):
     """Per Gaussian and scale, how well the motion of its own voxel at that scale explains its own observations (the
@@ -195,5 +216,15 @@ def score_gaussian_scales(
     r = voxel_R[s, vid] * (corr_ps[i] - c) + voxel_t[s, vid] - (corr_pd[i] - c)
     P = ray_projector(wp.normalize(corr_pd[i] - cam_center[corr_cam[i]]), ray_eps)
     rr = P * r
-    wp.atomic_add(gauss_score, g, s, wp.dot(rr, rr))
+    fixed_add(gauss_score_fixed, g, s, wp.dot(rr, rr), unit)
     wp.atomic_add(gauss_count, g, s, 1)
+
+
+@wp.kernel
+def resolve_gaussian_scores(
+    gauss_score_fixed: wp.array2d(dtype=wp.int64),  # [N, 2 S] the fixed-point scores of score_gaussian_scales
+    unit: wp.float64,  # their unit, m^2
+    gauss_score: wp.array2d(dtype=wp.float64),  # [N, S] out: the scores, m^2
+):
+    g, s = wp.tid()
+    gauss_score[g, s] = fixed_value(gauss_score_fixed, g, s, unit)

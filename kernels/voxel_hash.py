@@ -27,6 +27,8 @@ from __future__ import annotations
 
 import warp as wp
 
+from .fixed_point import fixed_add, fixed_clear, fixed_value
+
 EMPTY_KEY = wp.constant(wp.int64(-1))
 KEY_BIAS = wp.constant(wp.int64(1 << 20))
 KEY_RANGE = wp.constant(wp.int64(1 << 21))
@@ -103,6 +105,23 @@ def find_voxel(table: VoxelHash, s: int, key: wp.int64) -> int:
 
 
 RAY_MOMENTS = wp.constant(43)
+PLAIN_MOMENTS = wp.constant(17)
+"""The fixed-point sums of every voxel before the ray moments: sum a [0:3], sum b [3:6], sum a b^T [6:15] (row-major),
+(sum |a|^2, sum |b|^2) [15:17]; the ray fit's 43 follow (``VoxelMoments.fixed``)."""
+
+
+@wp.func
+def ray_moment_unit(k: int, s: wp.float64) -> wp.float64:
+    """The unit of ray moment ``k`` (metres^p: s^p) at voxel size ``s``: the 6x6 A has m^2 (J^T P J's rotation block),
+    m (its off-diagonal blocks) and 1 (P); y has m^2 then m; c m^2."""
+    p = 2
+    if k < 36:
+        i = k // 6
+        j = k - 6 * i
+        p = wp.where(i < 3, 1, 0) + wp.where(j < 3, 1, 0)
+    elif k >= 39 and k < 42:
+        p = 1
+    return wp.where(p == 2, s * s, wp.where(p == 1, s, wp.float64(1.0)))
 
 
 @wp.func
@@ -126,6 +145,9 @@ class VoxelMoments:
     sum_sq: wp.array2d(dtype=wp.vec2d)  # (sum |a|^2, sum |b|^2), m^2
     ray: wp.array3d(dtype=wp.float64)  # [S, V, 43] ray normal equations (the ray fit; [S, 1, 43] without it)
     votes: wp.array2d(dtype=wp.int32)  # correspondences without image motion (static vote)
+    # [S * V, 2 (17 + 43 with the ray fit)] the float sums above as they accumulate: two-word fixed point
+    # (kernels/fixed_point.py) in units of the voxel size, so their order does not change them; row s V + v
+    fixed: wp.array2d(dtype=wp.int64)
 
 
 @wp.kernel
@@ -176,6 +198,7 @@ def insert_voxel_keys(
                 moments.sum_ab[s, vid] = wp.mat33d()
                 moments.sum_sq[s, vid] = wp.vec2d()
                 moments.votes[s, vid] = 0
+                fixed_clear(moments.fixed, s * V + vid)
                 if use_ray == 1:
                     for k in range(RAY_MOMENTS):
                         moments.ray[s, vid, k] = wp.float64(0.0)
@@ -206,8 +229,10 @@ def accumulate_voxel_moments(
     use_ray: int,
     ray_eps: wp.float64,
     corr_static: wp.array(dtype=wp.int32),  # [P] 1 = the correspondence shows no image motion (static vote)
+    unit: wp.array(dtype=wp.float64),  # [S] the fixed-point sums' unit, metres: the voxel size
     corr_vid: wp.array2d(dtype=wp.int32),  # [S, P] out: voxel id (-1: none)
-    # += count, |= 1 << cam, += a, b, a b^T, (|a|^2, |b|^2), ray normal equations (use_ray), static votes
+    # += count, |= 1 << cam, votes; fixed += a, b, a b^T, (|a|^2, |b|^2), ray normal equations (use_ray); the float
+    # sums are written from the fixed ones by resolve_voxel_moments
     moments: VoxelMoments,
     counters: wp.array(dtype=wp.int32),
 ):
@@ -230,28 +255,85 @@ def accumulate_voxel_moments(
     if corr_static[i] != 0:
         wp.atomic_add(moments.votes, s, vid, 1)
     wp.atomic_or(moments.mask, s, vid, wp.int64(1) << wp.int64(corr_cam[i]))
-    wp.atomic_add(moments.sum_a, s, vid, a)
-    wp.atomic_add(moments.sum_b, s, vid, b)
-    wp.atomic_add(moments.sum_ab, s, vid, wp.outer(a, b))
-    wp.atomic_add(moments.sum_sq, s, vid, wp.vec2d(wp.dot(a, a), wp.dot(b, b)))
+    u = unit[s]
+    u2 = u * u
+    row = s * moments.count.shape[1] + vid
+    acc = moments.fixed
+    for ii in range(3):
+        fixed_add(acc, row, ii, a[ii], u)
+        fixed_add(acc, row, 3 + ii, b[ii], u)
+        for jj in range(3):
+            fixed_add(acc, row, 6 + 3 * ii + jj, a[ii] * b[jj], u2)
+    fixed_add(acc, row, 15, wp.dot(a, a), u2)
+    fixed_add(acc, row, 16, wp.dot(b, b), u2)
     if use_ray == 1:
         r = wp.normalize(corr_pd[i] - cam_center[corr_cam[i]])
-        P = ray_projector(r, ray_eps)
-        K = -wp.skew(a)
-        PK = P * K
-        KtPK = wp.transpose(K) * PK
-        delta = b - a
-        Pd = P * delta
-        KtPd = wp.transpose(K) * Pd
-        for ii in range(3):
-            for jj in range(3):
-                wp.atomic_add(moments.ray, s, vid, ii * 6 + jj, KtPK[ii, jj])
-                wp.atomic_add(moments.ray, s, vid, ii * 6 + 3 + jj, PK[jj, ii])
-                wp.atomic_add(moments.ray, s, vid, (ii + 3) * 6 + jj, PK[ii, jj])
-                wp.atomic_add(moments.ray, s, vid, (ii + 3) * 6 + 3 + jj, P[ii, jj])
-            wp.atomic_add(moments.ray, s, vid, 36 + ii, KtPd[ii])
-            wp.atomic_add(moments.ray, s, vid, 39 + ii, Pd[ii])
-        wp.atomic_add(moments.ray, s, vid, 42, wp.dot(delta, Pd))
+        add_ray_moments(acc, row, PLAIN_MOMENTS, a, b - a, ray_projector(r, ray_eps), wp.float64(1.0), u)
+
+
+@wp.func
+def add_ray_moments(
+    acc: wp.array2d(dtype=wp.int64),
+    row: int,
+    base: int,
+    a: wp.vec3d,
+    delta: wp.vec3d,
+    P: wp.mat33d,
+    w: wp.float64,
+    u: wp.float64,
+):
+    """Add w J^T P J, w J^T P delta, w delta^T P delta (J = [-[a]x, I]; the module docstring's layout) to the
+    fixed-point sums ``base + k`` of ``row`` (unit ``u``, the voxel size)."""
+    K = -wp.skew(a)
+    PK = P * K
+    KtPK = wp.transpose(K) * PK
+    Pd = P * delta
+    KtPd = wp.transpose(K) * Pd
+    u2 = u * u
+    one = wp.float64(1.0)
+    for ii in range(3):
+        for jj in range(3):
+            fixed_add(acc, row, base + ii * 6 + jj, w * KtPK[ii, jj], u2)
+            fixed_add(acc, row, base + ii * 6 + 3 + jj, w * PK[jj, ii], u)
+            fixed_add(acc, row, base + (ii + 3) * 6 + jj, w * PK[ii, jj], u)
+            fixed_add(acc, row, base + (ii + 3) * 6 + 3 + jj, w * P[ii, jj], one)
+        fixed_add(acc, row, base + 36 + ii, w * KtPd[ii], u2)
+        fixed_add(acc, row, base + 39 + ii, w * Pd[ii], u)
+    fixed_add(acc, row, base + 42, w * wp.dot(delta, Pd), u2)
+
+
+@wp.kernel
+def resolve_voxel_moments(
+    counters: wp.array(dtype=wp.int32),  # reads voxels allocated [base + 5 s]
+    counter_base: int,
+    unit: wp.array(dtype=wp.float64),  # [S] the fixed-point sums' unit, metres (what accumulate_voxel_moments used)
+    use_ray: int,
+    moments: VoxelMoments,  # fixed in; sum_a, sum_b, sum_ab, sum_sq (and ray with use_ray) out, float64
+):
+    """The float64 moments of every allocated voxel from its order-independent fixed-point sums."""
+    s, v = wp.tid()
+    V = moments.count.shape[1]
+    if v >= wp.min(counters[counter_base + 5 * s], V):
+        return
+    u = unit[s]
+    u2 = u * u
+    row = s * V + v
+    acc = moments.fixed
+    moments.sum_a[s, v] = wp.vec3d(
+        fixed_value(acc, row, 0, u), fixed_value(acc, row, 1, u), fixed_value(acc, row, 2, u)
+    )
+    moments.sum_b[s, v] = wp.vec3d(
+        fixed_value(acc, row, 3, u), fixed_value(acc, row, 4, u), fixed_value(acc, row, 5, u)
+    )
+    m = wp.mat33d()
+    for ii in range(3):
+        for jj in range(3):
+            m[ii, jj] = fixed_value(acc, row, 6 + 3 * ii + jj, u2)
+    moments.sum_ab[s, v] = m
+    moments.sum_sq[s, v] = wp.vec2d(fixed_value(acc, row, 15, u2), fixed_value(acc, row, 16, u2))
+    if use_ray == 1:
+        for k in range(RAY_MOMENTS):
+            moments.ray[s, v, k] = fixed_value(acc, row, PLAIN_MOMENTS + k, ray_moment_unit(k, u))
 
 
 @wp.kernel

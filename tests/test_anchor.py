@@ -525,8 +525,7 @@ def test_gaussian_votes_and_corrections_match_twin(device, rng):
     pk = key_means[np.maximum(gid, 0)] + rng.normal(0, 0.02, (P, 3))
     pd = rng.normal(0, 0.5, (P, 3))
     moved = (rng.random(N) < 0.7).astype(np.int32)
-    A = wp.zeros(N, dtype=wp.mat33d, device=d)
-    b = wp.zeros(N, dtype=wp.vec3d, device=d)
+    fixed = wp.zeros((N, 2 * kat.CORRECTION_SUMS), dtype=wp.int64, device=d)
     means_w = wp.array(means, dtype=wp.vec3, device=d)
     quats_w = wp.array(quats, dtype=wp.vec4, device=d)
     moved_w = wp.array(moved, dtype=wp.int32, device=d)
@@ -547,13 +546,18 @@ def test_gaussian_votes_and_corrections_match_twin(device, rng):
             moved_w,
             wp.array(rig.centers, dtype=wp.vec3d, device=d),
             0.05,
+            0.1,
         ],
-        outputs=[A, b],
+        outputs=[fixed],
         device=d,
     )
     n_corr = wp.zeros(1, dtype=wp.int32, device=d)
     wp.launch(
-        kat.apply_gaussian_corrections, dim=N, inputs=[A, b, moved_w, 3.0, 0.1], outputs=[means_w, n_corr], device=d
+        kat.apply_gaussian_corrections,
+        dim=N,
+        inputs=[fixed, 0.1, moved_w, 3.0, 0.1],
+        outputs=[means_w, n_corr],
+        device=d,
     )
     want = ref.gaussian_corrections_reference(
         pk, pd, cams, gid, kept, key_means, key_quats, means, quats, moved, rig.centers, 0.05, 3.0, 0.1

@@ -187,7 +187,8 @@ def test_near_collinear_points(device, rng, svd):
     # the rotation about the line is determined: within 1e-8 of np.linalg.svd (measured 4e-10); pins the float32
     # path's fallback to float64 below sigma_2 / sigma_1 = 1e-5 (without it the float32 start is arbitrary about the
     # line and the result can be another rotation entirely). At 1e-4 the rotation about the line is undetermined at
-    # float64 rounding: the objective tr(R H) must equal the reference's to 1e-15 relative
+    # float64 rounding: the objective tr(R H) must equal the reference's to 1e-14 relative (a few ulps: the moments are
+    # fixed-point sums, kernels/fixed_point.py, each term rounded to 2^-57 of the unit, not float64 sums in one order)
     for spread in (1e-3, 1e-4):
         worst = 0.0
         for _ in range(100):
@@ -202,7 +203,7 @@ def test_near_collinear_points(device, rng, svd):
                 worst = max(worst, np.abs(R - Rr).max())
             else:
                 H = (src - src.mean(0)).T @ (dst - dst.mean(0))
-                assert np.trace(R @ H) >= np.trace(Rr @ H) - 1e-15 * np.linalg.norm(H)
+                assert np.trace(R @ H) >= np.trace(Rr @ H) - 1e-14 * np.linalg.norm(H)
         if spread == 1e-3:
             assert worst < 1e-8
 
