@@ -1,7 +1,12 @@
 #!/usr/bin/env bash
 # Runs the project's GPU measurements on a one-GPU machine and writes JSON/PNG/logs under $OUT.
 # Usage: bash benchmarks/gpu.sh STEP[:SECONDS] [STEP[:SECONDS] ...]
-#   STEP in: smoke photo bench-mv fit fit-gsplat refit refit-dense tests render render-gsplat decode launches motion bench bench-proc bench-n3dv bench-n3dv-proc sweep ladder ladder-n3dv longrun
+#   STEP in: smoke floor determinism photo bench-mv fit fit-gsplat refit refit-dense tests render render-gsplat decode launches motion bench bench-proc bench-n3dv bench-n3dv-proc sweep ladder ladder-n3dv longrun
+#   floor: the floor tests (.ci/floors.py --tests: every kernel module compiles, the kernels match their twins) on
+#     CUDA with whatever warp-lang is importable; it prints that version first. For the declared floor, put warp-lang
+#     1.19.0 first on PYTHONPATH (WARP_VERSION=1.19.0 bash ../shared/gpu/stage-wheels.sh stages it).
+#   determinism: longrun.py --check on panoptic-like, light then medium, 30 frames each streamed twice: fails (rc 1,
+#     a "longrun: not deterministic" line) when the two streams end in Gaussians that differ in any bit.
 #   render-gsplat: render.py with --gsplat (ours and gsplat side by side); gsplat comes from .gpu/c/gsplat-*.whl
 #     (GSPLAT=1 ../shared/gpu/stage-wheels.sh; carry .gpu/c) unless it imports already, and compiles its CUDA at the
 #     first call (~90 s with MAX_JOBS=16); without it the step still writes our render numbers and says why.
@@ -35,6 +40,8 @@ for spec in "$@"; do
   t0=$(date +%s)
   case "$step" in
     smoke)  cmd=(python -m pytest -q tests/test_render.py tests/test_kabsch.py tests/test_motion.py tests/test_synth.py -k cuda -p no:cacheprovider) ;;
+    floor)  cmd=(bash -c 'python -c "import warp, numpy; print(\"warp-lang\", warp.config.version, \"numpy\", numpy.__version__)" && python -m pytest -q $(python .ci/floors.py --tests) -k cuda -p no:cacheprovider -o faulthandler_timeout=120') ;;
+    determinism) cmd=(bash -c 'rc=0; for c in light medium; do python tests/robustness/longrun.py --preset panoptic-like --frames 30 --config "$c" --device cuda:0 --check --determinism-frames 30 --every 10 --quiet --json "$0/determinism_$c.json" || rc=1; done; exit $rc' "$OUT") ;;
     tests)  cmd=(python -m pytest -q tests --ignore=tests/test_notebooks.py -k cuda -p no:cacheprovider -o faulthandler_timeout=120) ;;
     render) cmd=(python benchmarks/render.py --device cuda:0 --json "$OUT/render.json") ;;
     render-gsplat) gsplat_site

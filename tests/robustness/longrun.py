@@ -12,15 +12,18 @@ is. Every ``--every`` frames (and at the last) the codec Gaussians are read back
 * ``static_mm``: mean distance (mm) of the static Gaussians (ground-truth label "static") from where they are in
   the ground truth, i.e. their accumulated drift; ``static_drift_mm_per_100`` is the least-squares slope of it
   per 100 frames; ``motion_error_mm``: mean distance over all Gaussians from the ground truth;
-* with ``--determinism-frames N``: the first N frames streamed twice more from the keyframe, and the largest
-  difference between the two results (``summary.determinism``: ``max_abs_means_m``, ``max_abs_quats``);
+* with ``--determinism-frames N`` (``--check``: 30 unless given, at most ``--frames``): the first N frames streamed
+  once more from the keyframe by a second controller, and the Gaussians it ends with compared bit for bit with the
+  main run's at frame N - 1 (``summary.determinism``: ``bit_identical``, ``differing_gaussians``,
+  ``max_abs_means_m``, ``max_abs_quats``);
 * ``rss_mb``: resident set size of the process; ``warp_mb``: bytes held by live owning Warp arrays (all devices;
   a leak of device buffers shows here), and on CUDA ``device_used_mb`` (total - free memory of the device).
   ``rss_growth_mb_per_100`` / ``warp_growth_mb_per_100`` are slopes over the second half of the run (after the
   buffers have settled).
 
-With ``--check``, exits 1 when a limit is broken (quaternions, NaN/Inf, a Warp allocation that grows). The JSON
-holds the series, the summary, the versions and the device.
+With ``--check``, exits 1 when a limit is broken (quaternions, NaN/Inf, a Warp allocation that grows, two streams of
+the same frames that end in Gaussians differing in any bit), one ``longrun: ...`` line each on stderr. The JSON holds
+the series, the summary, the versions and the device.
 """
 
 from __future__ import annotations
@@ -137,6 +140,8 @@ def run(args) -> dict:
         }
         skipped, kinds_seen, step_ms = [], [], []
         caught = []
+        n_det = min(args.determinism_frames, frames)
+        first = None  # (means, quats) of the main run at frame n_det - 1, float32 as streamed
         t0 = time.perf_counter()
         with warnings.catch_warnings(record=True) as w:
             warnings.simplefilter("always")
@@ -147,6 +152,8 @@ def run(args) -> dict:
                     skipped.append(fr.index)
                 if fr.kind == "P":
                     step_ms.append(sum(mf.ms.get(s, 0.0) for s in ("depth", "lift", "voxels", "kabsch", "update")))
+                if n_det and fr.index == n_det - 1:
+                    first = (ctl.gaussians.means_numpy().copy(), ctl.gaussians.quats_numpy().copy())
                 last = fr.index == frames - 1
                 if fr.index % args.every and not last:
                     continue
@@ -175,23 +182,14 @@ def run(args) -> dict:
             caught = [str(x.message).splitlines()[0] for x in w]
         wall = time.perf_counter() - t0
         determinism = None
-        if args.determinism_frames:
-            n_det = min(args.determinism_frames, frames)
-            finals = []
-            for _ in range(2):
-                c2 = StreamController(ds, args.config, device=device, baselines=(), evaluate=False, keep_renders=False)
-                with warnings.catch_warnings():
-                    warnings.simplefilter("ignore")
-                    for _fr in c2.stream(n_det):
-                        pass
-                finals.append(
-                    (c2.gaussians.means_numpy().astype(np.float64), c2.gaussians.quats_numpy().astype(np.float64))
-                )
-            determinism = {
-                "frames": n_det,
-                "max_abs_means_m": float(np.abs(finals[0][0] - finals[1][0]).max()),
-                "max_abs_quats": float(np.abs(finals[0][1] - finals[1][1]).max()),
-            }
+        if n_det and first is not None:
+            c2 = StreamController(ds, args.config, device=device, baselines=(), evaluate=False, keep_renders=False)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                for _fr in c2.stream(n_det):
+                    pass
+            determinism = compare_gaussians(first, (c2.gaussians.means_numpy(), c2.gaussians.quats_numpy()))
+            determinism["frames"] = n_det
     finally:
         if tmp is not None and not args.keep:
             shutil.rmtree(tmp, ignore_errors=True)
@@ -246,10 +244,36 @@ def run(args) -> dict:
     }
 
 
+def compare_gaussians(a: tuple, b: tuple) -> dict:
+    """Bit-for-bit comparison of two (means [N,3], quats [N,4]) float32 states: ``bit_identical``, the Gaussians that
+    differ in any bit of either (``differing_gaussians``; a NaN equals a NaN of the same bits), the largest
+    differences."""
+    (ma, qa), (mb, qb) = a, b
+    if ma.shape != mb.shape or qa.shape != qb.shape:
+        return {"bit_identical": False, "differing_gaussians": None, "max_abs_means_m": None, "max_abs_quats": None}
+    bits = lambda x: np.ascontiguousarray(x).view(np.uint8).reshape(x.shape[0], -1)  # noqa: E731
+    differ = np.any(bits(ma) != bits(mb), axis=1) | np.any(bits(qa) != bits(qb), axis=1)
+    dm = np.abs(ma.astype(np.float64) - mb)
+    dq = np.abs(qa.astype(np.float64) - qb)
+    return {
+        "bit_identical": not bool(differ.any()),
+        "differing_gaussians": int(differ.sum()),
+        "max_abs_means_m": float(np.nanmax(dm, initial=0.0)),
+        "max_abs_quats": float(np.nanmax(dq, initial=0.0)),
+    }
+
+
 def check(result: dict) -> list[str]:
     """The broken limits of a run (empty when it is stable)."""
     s = result["summary"]
     out = []
+    det = s.get("determinism")
+    if det is not None and not det["bit_identical"]:
+        out.append(
+            f"not deterministic: the first {det['frames']} frames streamed twice end in different Gaussians "
+            f"({det['differing_gaussians']} differ; max |mean a - b| {det['max_abs_means_m']} m, max |quat a - b| "
+            f"{det['max_abs_quats']})"
+        )
     if s["max_quat_norm_dev"] is None or s["max_quat_norm_dev"] > QUAT_TOL:
         out.append(f"quaternion norm off by {s['max_quat_norm_dev']} (limit {QUAT_TOL})")
     if s["nonfinite_max"]:
@@ -278,8 +302,9 @@ def main(argv=None) -> int:
     p.add_argument(
         "--determinism-frames",
         type=int,
-        default=0,
-        help="also stream the first N frames twice more and report the max difference of the Gaussians",
+        default=None,
+        help="stream the first N frames once more and compare the Gaussians bit for bit (default: 30 with --check, "
+        "else 0)",
     )
     p.add_argument("--json", default=None, help="write the result here")
     p.add_argument("--check", action="store_true", help="exit 1 when a stability limit is broken")
@@ -287,6 +312,10 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     if args.frames < 2 or args.every < 1:
         p.error("--frames must be >= 2 and --every >= 1")
+    if args.determinism_frames is None:
+        args.determinism_frames = 30 if args.check else 0
+    if args.determinism_frames < 0:
+        p.error("--determinism-frames must be >= 0")
     result = run(args)
     if args.json:
         tmp = args.json + ".tmp"
@@ -301,6 +330,12 @@ def main(argv=None) -> int:
         f"Warp {s['warp_mb_first']:.1f} -> {s['warp_mb_last']:.1f} MiB, step {s['step_ms_median']} ms, wall "
         f"{s['wall_s']:.0f} s"
     )
+    det = s["determinism"]
+    if det is not None:
+        print(
+            f"determinism: the first {det['frames']} frames streamed twice: "
+            + ("bit-identical" if det["bit_identical"] else f"{det['differing_gaussians']} Gaussians differ")
+        )
     problems = check(result)
     for m in problems:
         print(f"longrun: {m}", file=sys.stderr)

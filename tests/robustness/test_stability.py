@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 from robustness_cli import HERE, cli_env
 
-DETERMINISM_TOL_M = 1e-6
-"""Two runs of the same stream on the CPU device must agree to 1 micrometre (measured: bit-identical; the CPU
-device runs each kernel on one thread, so the float atomics add in the same order). On CUDA the atomics reorder
-the float64 voxel sums; longrun.py / the lead's GPU run report that difference."""
+"""Two runs of the same stream must give the same Gaussians bit for bit: the sums whose order an atomic would change
+are fixed point (kernels/fixed_point.py; tests/test_determinism.py permutes the inputs on the CPU device, where a
+launch runs its threads in one order). On CUDA, ``longrun.py --check`` (benchmarks/gpu.sh ``determinism``) fails when
+two streams differ."""
 
 
 def _stream_states(dataset, preset):
@@ -35,15 +35,15 @@ def test_two_runs_give_the_same_gaussians(tiny_dataset, preset):
     dm = max(float(np.abs(x[1].astype(np.float64) - y[1]).max()) for x, y in zip(a, b))
     dq = max(float(np.abs(x[2].astype(np.float64) - y[2]).max()) for x, y in zip(a, b))
     print(f"determinism {preset}: max |means a - b| = {dm:.3g} m, max |quats a - b| = {dq:.3g}")
-    assert dm <= DETERMINISM_TOL_M and dq <= DETERMINISM_TOL_M
+    assert all(x[1].tobytes() == y[1].tobytes() and x[2].tobytes() == y[2].tobytes() for x, y in zip(a, b)), (dm, dq)
     moved = float(np.abs(a[7][1].astype(np.float64) - a[0][1]).max())
     assert moved > 1e-3, "the stream moved nothing: the comparison would be vacuous"
 
 
 def test_longrun_script_tiny(tmp_path):
     """longrun.py (the lead runs it as --preset panoptic-like --frames 300 --device cuda:0) at a tiny size:
-    one 24-frame GOP, checks every 4 frames; --check fails it on a non-unit quaternion, NaN/Inf or growing
-    Warp allocations."""
+    one 24-frame GOP, checks every 4 frames; --check fails it on a non-unit quaternion, NaN/Inf, growing Warp
+    allocations or two streams of the first 6 frames that differ in any bit."""
     out = tmp_path / "longrun.json"
     cmd = [
         sys.executable,
@@ -77,4 +77,27 @@ def test_longrun_script_tiny(tmp_path):
     )  # mm; the 1000-frame figure is in docs/robustness.md
     assert s["warp_growth_mb_per_100"] is not None and s["warp_growth_mb_per_100"] < 1.0
     assert len(r["series"]["frame"]) == 7 and r["series"]["frame"][-1] == 23
-    assert s["determinism"]["frames"] == 6 and s["determinism"]["max_abs_means_m"] <= DETERMINISM_TOL_M
+    assert s["determinism"]["frames"] == 6 and s["determinism"]["bit_identical"]
+    assert s["determinism"]["differing_gaussians"] == 0 and s["determinism"]["max_abs_means_m"] == 0.0
+    assert "determinism: the first 6 frames streamed twice: bit-identical" in proc.stdout
+
+
+def test_longrun_check_fails_on_gaussians_that_differ_in_one_bit():
+    """The determinism check of longrun.py --check (the comparison and the line it prints), on hand-built states: one
+    bit of one Gaussian's quaternion flipped fails it, the same arrays (NaN included, same bits) pass."""
+    import longrun
+
+    rng = np.random.default_rng(0)
+    means = rng.normal(size=(50, 3)).astype(np.float32)
+    quats = rng.normal(size=(50, 4)).astype(np.float32)
+    means[3, 1] = np.nan
+    same = longrun.compare_gaussians((means, quats), (means.copy(), quats.copy()))
+    assert same["bit_identical"] and same["differing_gaussians"] == 0
+    flipped = quats.copy()
+    flipped.view(np.uint32)[7, 2] ^= 1  # the last bit of one component
+    det = longrun.compare_gaussians((means, quats), (means, flipped))
+    assert not det["bit_identical"] and det["differing_gaussians"] == 1 and 0 < det["max_abs_quats"] < 1e-6
+    ok = {"max_quat_norm_dev": 0.0, "nonfinite_max": 0, "frames_streamed": 2, "warp_growth_mb_per_100": 0.0}
+    assert longrun.check({"frames": 2, "summary": {**ok, "determinism": {**same, "frames": 2}}}) == []
+    (msg,) = longrun.check({"frames": 2, "summary": {**ok, "determinism": {**det, "frames": 2}}})
+    assert msg.startswith("not deterministic: the first 2 frames streamed twice") and "1 differ" in msg
