@@ -524,13 +524,14 @@ def fit_voxels(
     tau_in: float,
     counters,
     base: int,
+    unit=None,
     device,
 ) -> None:
     """Stage ``kabsch``: the fit of every occupied voxel (:func:`solve_voxels`), ``cfg.refine_passes`` reweighted
-    ray-fit passes over the correspondences (:func:`refine_voxels`, Huber ``cfg.robust_k``), then the inlier count of
-    the eta test (:func:`count_inliers`, Eq. 10, residual below ``tau_in`` metres). ``cfg``: the
-    :class:`~codgs_warp.config.UpdateConfig`; ``vid`` [S, P] the correspondences' voxel ids from
-    :func:`build_voxels`."""
+    ray-fit passes over the correspondences (:func:`refine_voxels`, Huber ``cfg.robust_k``; ``unit`` the [S] voxel
+    sizes, metres, their fixed-point unit), then the inlier count of the eta test (:func:`count_inliers`, Eq. 10,
+    residual below ``tau_in`` metres). ``cfg``: the :class:`~codgs_warp.config.UpdateConfig`; ``vid`` [S, P] the
+    correspondences' voxel ids from :func:`build_voxels`."""
     use_ray = 1 if cfg.fit == "ray" else 0
     solve_voxels(
         voxels,
@@ -555,6 +556,7 @@ def fit_voxels(
             robust_k=cfg.robust_k,
             counters=counters,
             base=base,
+            unit=unit,
             device=device,
         )
     count_inliers(
@@ -563,17 +565,30 @@ def fit_voxels(
 
 
 def refine_voxels(
-    corr: Correspondences, vid, voxels, *, cam_c, ray_eps: float, robust_k: float | None, counters, base: int, device
+    corr: Correspondences,
+    vid,
+    voxels,
+    *,
+    cam_c,
+    ray_eps: float,
+    robust_k: float | None,
+    counters,
+    base: int,
+    unit,
+    device,
 ) -> None:
     """One reweighted pass of the ray fit (kernels/kabsch.py ``refine_voxel_ray``): the ray normal equations and the
     Huber weights (``robust_k``; None: least squares) of every valid voxel accumulated again from its correspondences
-    under the current fit, then R, t, rho solved from them."""
+    under the current fit, as fixed point in ``unit`` ([S] float64, metres: the voxel sizes; no order changes the
+    sums), then R, t, rho solved from them."""
     from .kernels import kabsch as k_kabsch
     from .kernels import voxel_hash as k_hash
 
     v = voxels
     SV = v.count.shape
-    wp.launch(k_hash.zero_voxel_refinement, dim=SV, inputs=[counters, base], outputs=[v.ray, v.weight], device=device)
+    wp.launch(
+        k_hash.zero_voxel_refinement, dim=SV, inputs=[counters, base, SV[1]], outputs=[v.refine_fixed], device=device
+    )
     wp.launch(
         k_hash.accumulate_voxel_refinement,
         dim=vid.shape,
@@ -591,7 +606,15 @@ def refine_voxels(
             cam_c,
             float(ray_eps),
             float(robust_k or 0.0),
+            unit,
         ],
+        outputs=[v.refine_fixed],
+        device=device,
+    )
+    wp.launch(
+        k_hash.resolve_voxel_refinement,
+        dim=SV,
+        inputs=[counters, base, unit, v.refine_fixed],
         outputs=[v.ray, v.weight],
         device=device,
     )

@@ -199,6 +199,8 @@ class VoxelBuffers:
         fixed: int64 [S * V, 2 (17 + 43 with the ray fit)] the float sums as they accumulate, two-word fixed point
             (kernels/fixed_point.py: order-independent, so the same on every run and device).
         weight: float64 Huber weights of the refinement passes (``refine_passes`` > 0; [S, 1] otherwise).
+        refine_fixed: int64 [S * V, 88] a refinement pass's ray sums and weight as they accumulate, fixed point
+            (``refine_passes`` > 0; [1, 88] otherwise).
         R: mat33d rotation (identity for invalid, static or fewer-than-3 voxels).
         t: vec3d translation relative to the centre, metres (p_d - c = R (p_s - c) + t).
         rho: float64 RMS fit residual, metres.
@@ -237,6 +239,9 @@ class VoxelBuffers:
         self.inliers = wp.zeros((S, V), dtype=wp.int32, device=d)
         self.votes = wp.zeros((S, V), dtype=wp.int32, device=d)
         self.weight = wp.zeros((S, V if self.refine else 1), dtype=wp.float64, device=d)
+        self.refine_fixed = wp.zeros(
+            (S * V if self.refine else 1, 2 * (k_hash.RAY_MOMENTS + 1)), dtype=wp.int64, device=d
+        )
         self.ray = wp.zeros((S, V if self.ray_fit else 1, k_hash.RAY_MOMENTS), dtype=wp.float64, device=d)
         sums = k_hash.PLAIN_MOMENTS + (k_hash.RAY_MOMENTS if self.ray_fit else 0)
         self.fixed = wp.zeros((S * V, 2 * sums), dtype=wp.int64, device=d)

@@ -456,6 +456,7 @@ class VoxelUpdate:
             tau_in=self.scales.tau_in_m,
             counters=counters,
             base=COUNTER_BASE,
+            unit=self.scales.grid.size,
             device=d,
         )
         timer.mark(FIT)

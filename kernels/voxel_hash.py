@@ -351,9 +351,10 @@ def accumulate_voxel_refinement(
     cam_center: wp.array(dtype=wp.vec3d),  # [C] metres, world
     ray_eps: wp.float64,
     robust_k: wp.float64,  # Huber threshold in units of the voxel's rho (0: plain least squares)
-    # [S, V, 43] += weighted normal equations around the previous pass (zeroed before)
-    voxel_ray: wp.array3d(dtype=wp.float64),
-    voxel_weight: wp.array2d(dtype=wp.float64),  # [S, V] += sum of the weights (zeroed before)
+    unit: wp.array(dtype=wp.float64),  # [S] the fixed-point sums' unit, metres: the voxel size
+    # [S V, 2 x 44] += the weighted normal equations around the previous pass [0:43] and the sum of the weights [43],
+    # fixed point (kernels/fixed_point.py; zeroed before, read by resolve_voxel_refinement); row s V + v
+    refine_fixed: wp.array2d(dtype=wp.int64),
 ):
     """One Gauss-Newton / IRLS pass of the ray fit: the normal equations of sum w_i |P_i (dR a'_i + dt - b_i)|^2 at
     a'_i = R a_i + t (the previous pass's motion), with Huber weights w_i = min(1, k rho / |P_i (a'_i - b_i)|)."""
@@ -378,33 +379,41 @@ def accumulate_voxel_refinement(
         lim = robust_k * voxel_rho[s, vid]
         if res > lim:
             w = lim / res
-    K = -wp.skew(a)
-    PK = P * K
-    KtPK = wp.transpose(K) * PK
-    KtPd = wp.transpose(K) * Pd
-    for ii in range(3):
-        for jj in range(3):
-            wp.atomic_add(voxel_ray, s, vid, ii * 6 + jj, w * KtPK[ii, jj])
-            wp.atomic_add(voxel_ray, s, vid, ii * 6 + 3 + jj, w * PK[jj, ii])
-            wp.atomic_add(voxel_ray, s, vid, (ii + 3) * 6 + jj, w * PK[ii, jj])
-            wp.atomic_add(voxel_ray, s, vid, (ii + 3) * 6 + 3 + jj, w * P[ii, jj])
-        wp.atomic_add(voxel_ray, s, vid, 36 + ii, w * KtPd[ii])
-        wp.atomic_add(voxel_ray, s, vid, 39 + ii, w * Pd[ii])
-    wp.atomic_add(voxel_ray, s, vid, 42, w * wp.dot(delta, Pd))
-    wp.atomic_add(voxel_weight, s, vid, w)
+    row = s * voxel_valid.shape[1] + vid
+    add_ray_moments(refine_fixed, row, 0, a, delta, P, w, unit[s])
+    fixed_add(refine_fixed, row, RAY_MOMENTS, w, wp.float64(1.0))
 
 
 @wp.kernel
 def zero_voxel_refinement(
     counters: wp.array(dtype=wp.int32),  # reads voxels allocated [base + 5 s]
     counter_base: int,
-    voxel_ray: wp.array3d(dtype=wp.float64),  # [S, V, 43] out: zeroed rows of the allocated voxels
-    voxel_weight: wp.array2d(dtype=wp.float64),  # [S, V] out: zeroed
+    num_voxels: int,  # V, the voxel capacity per scale
+    refine_fixed: wp.array2d(dtype=wp.int64),  # [S V, 2 x 44] out: zeroed rows of the allocated voxels
 ):
-    """Clear the refinement moments of the voxels in use (not the whole capacity)."""
+    """Clear the refinement sums of the voxels in use (not the whole capacity)."""
     s, v = wp.tid()
-    if v >= wp.min(counters[counter_base + 5 * s], voxel_weight.shape[1]):
+    if v >= wp.min(counters[counter_base + 5 * s], num_voxels):
         return
-    voxel_weight[s, v] = wp.float64(0.0)
+    fixed_clear(refine_fixed, s * num_voxels + v)
+
+
+@wp.kernel
+def resolve_voxel_refinement(
+    counters: wp.array(dtype=wp.int32),  # reads voxels allocated [base + 5 s]
+    counter_base: int,
+    unit: wp.array(dtype=wp.float64),  # [S] the unit accumulate_voxel_refinement used, metres
+    refine_fixed: wp.array2d(dtype=wp.int64),  # [S V, 2 x 44] the pass's fixed-point sums
+    voxel_ray: wp.array3d(dtype=wp.float64),  # [S, V, 43] out: the weighted normal equations
+    voxel_weight: wp.array2d(dtype=wp.float64),  # [S, V] out: the sum of the weights
+):
+    """The float64 normal equations and weight sums of one refinement pass from its order-independent sums."""
+    s, v = wp.tid()
+    V = voxel_weight.shape[1]
+    if v >= wp.min(counters[counter_base + 5 * s], V):
+        return
+    row = s * V + v
+    u = unit[s]
     for k in range(RAY_MOMENTS):
-        voxel_ray[s, v, k] = wp.float64(0.0)
+        voxel_ray[s, v, k] = fixed_value(refine_fixed, row, k, ray_moment_unit(k, u))
+    voxel_weight[s, v] = fixed_value(refine_fixed, row, RAY_MOMENTS, wp.float64(1.0))

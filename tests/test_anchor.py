@@ -283,6 +283,8 @@ def test_refinement_pass_matches_twin(device, rng, robust_k):
     valid = wp.array([[2]], dtype=wp.int32, device=d)
     ray = wp.zeros((S, 1, kh.RAY_MOMENTS), dtype=wp.float64, device=d)
     wsum = wp.zeros((S, 1), dtype=wp.float64, device=d)
+    fixed = wp.zeros((S, 2 * (kh.RAY_MOMENTS + 1)), dtype=wp.int64, device=d)
+    unit = wp.array([0.5], dtype=wp.float64, device=d)  # the points' extent (a 0.2 m cloud), the fixed point's unit
     counters = wp.array([0, 1, 0, 0, 0, 0], dtype=wp.int32, device=d)
     wp.launch(
         kh.accumulate_voxel_refinement,
@@ -301,10 +303,12 @@ def test_refinement_pass_matches_twin(device, rng, robust_k):
             wp.array(cams, dtype=wp.vec3d, device=d),
             0.05,
             robust_k,
+            unit,
         ],
-        outputs=[ray, wsum],
+        outputs=[fixed],
         device=d,
     )
+    wp.launch(kh.resolve_voxel_refinement, dim=(S, 1), inputs=[counters, 1, unit, fixed], outputs=[ray, wsum], device=d)
     wp.launch(
         kk.refine_voxel_ray,
         dim=(S, 1),

@@ -108,13 +108,14 @@ def _anchored_steps(cfg, rig, frames):
     return g.means_numpy(), g.quats_numpy()
 
 
-@pytest.mark.parametrize("preset", ["light", "paper"])
+@pytest.mark.parametrize("preset", ["light", "refine", "paper"])
 def test_voxel_update_does_not_depend_on_the_order_of_its_inputs(rng, preset):
     # two frames of a plane whose quarter slides, every camera's blocks streamed in their order and in a random
     # permutation (so every correspondence, voxel insert and atomic sum comes in another order): the Gaussians are
     # the same bit for bit. "light": the anchored update with per-Gaussian votes, scores and corrections (the light
-    # preset's knobs at the plane's scale); "paper": the paper's update (lift at the depth of G(t-1), Kabsch)
-    if preset == "light":
+    # preset's knobs at the plane's scale); "refine": light with two robust refinement passes of the ray fit; "paper":
+    # the paper's update (lift at the depth of G(t-1), Kabsch)
+    if preset in ("light", "refine"):
         cfg = UpdateConfig(
             anchor="keyframe",
             scales_m=(2.0, 0.25, 0.125),
@@ -127,6 +128,8 @@ def test_voxel_update_does_not_depend_on_the_order_of_its_inputs(rng, preset):
             static_vote_by="gaussian",
             rule="own",
             gaussian_prior=4.0,
+            refine_passes=2 if preset == "refine" else 0,
+            robust_k=2.0 if preset == "refine" else None,
         )
     else:
         cfg = UpdateConfig(scales_m=(0.5, 0.25), tau_obs="fixed", tau_min=6, tau_0=6, fit="kabsch", significance=None)
