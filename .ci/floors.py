@@ -18,10 +18,12 @@ import tomllib
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # the extras' packages the floor tests import (the rest of the test extra is not installed there)
 FLOOR_TEST_TOOLS = ("pytest",)
-# the floor tests: the floors are the ones installed and every kernel module compiles (test_floor), the kernels match
-# their NumPy twins on the CPU device (the rest), and the decoder's motion-vector export works with av's floor
+# the floor tests: the floors are the ones installed and every kernel module compiles (test_floor), the int64 atomics of
+# the fixed-point sums (test_determinism), the kernels match their NumPy twins on the CPU device (the rest), and the
+# decoder's motion-vector export works with av's floor
 FLOOR_TESTS = (
     "tests/test_floor.py",
+    "tests/test_determinism.py",
     "tests/test_kabsch.py",
     "tests/test_motion.py",
     "tests/test_anchor.py",
