@@ -7,9 +7,11 @@ indexed relative to a cell near the data). The cell index is packed into a non-n
 The table is open-addressed with linear probing over a power-of-two capacity T (load <= 0.5 by construction:
 T >= 2 x the correspondence capacity). A new key takes the next compact voxel id from a device counter.
 
-Moments are accumulated in float64, relative to the voxel's own centre (computed from its key), so a scene far
-from the world origin loses no precision: count, camera bitmask (int64, cameras 0..63), sum a, sum b,
-sum a b^T, sum |a|^2, sum |b|^2 with a = p_s - centre, b = p_d - centre.
+Moments are accumulated relative to the voxel's own centre (computed from its key), so a scene far from the world
+origin loses no precision: count, camera bitmask (int64, cameras 0..63), sum a, sum b, sum a b^T, sum |a|^2,
+sum |b|^2 with a = p_s - centre, b = p_d - centre. The float sums add as two-word fixed point in int64 atomics, in
+units of the voxel size (kernels/fixed_point.py: each term to s 2^-56, and no order of the correspondences changes a
+sum, so CUDA runs are reproducible bit for bit); :func:`resolve_voxel_moments` turns them into the float64 moments.
 They travel as one ``@wp.struct`` (:class:`VoxelMoments`, with the ray normal equations and the static votes).
 
 With the ray fit (``use_ray = 1``, beyond the paper) each correspondence also adds its ray-projected normal
