@@ -578,14 +578,12 @@ def refine_voxels(
     device,
 ) -> None:
     """One reweighted pass of the ray fit (kernels/kabsch.py ``refine_voxel_ray``): the ray normal equations and the
-    Huber weights (``robust_k``; None: least squares) of every valid voxel accumulated again from its correspondences
-    under the current fit, as fixed point in ``unit`` ([S] float64, metres: the voxel sizes; no order changes the
-    sums), then R, t, rho solved from them."""
+    Huber weights (``robust_k``; None: least squares) of every valid voxel summed again under the current fit, in fixed
+    point of ``unit`` ([S] voxel sizes, metres: no order changes the sums), then R, t, rho solved from them."""
     from .kernels import kabsch as k_kabsch
     from .kernels import voxel_hash as k_hash
 
-    v = voxels
-    SV = v.count.shape
+    v, SV = voxels, voxels.count.shape
     wp.launch(
         k_hash.zero_voxel_refinement, dim=SV, inputs=[counters, base, SV[1]], outputs=[v.refine_fixed], device=device
     )
