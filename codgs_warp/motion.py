@@ -572,6 +572,7 @@ def _kabsch_one_voxel(a: np.ndarray, b: np.ndarray, *, use_f32: bool, device) ->
         num=wp.array([n], dtype=wp.int32, device=d),
     )
     one = VoxelBuffers(d, ray=True, refine=False)
+    unit = wp.array([_fixed_unit(a, b)], dtype=wp.float64, device=d)
     one.allocate(1, 1)
     counters = wp.array([0, 1, 0, 0, 0, 0], dtype=wp.int32, device=d)  # scale 0: one voxel allocated
     accumulate_moments(
@@ -585,7 +586,7 @@ def _kabsch_one_voxel(a: np.ndarray, b: np.ndarray, *, use_f32: bool, device) ->
         vid=wp.zeros((1, n), dtype=wp.int32, device=d),
         counters=counters,
         base=1,
-        unit=wp.array([_fixed_unit(a, b)], dtype=wp.float64, device=d),
+        unit=unit,
         device=d,
     )
     solve_voxels(
@@ -599,6 +600,7 @@ def _kabsch_one_voxel(a: np.ndarray, b: np.ndarray, *, use_f32: bool, device) ->
         use_f32=use_f32,
         use_ray=False,
         static_vote=0.0,
+        unit=unit,
         device=d,
     )
     return one.R.numpy().reshape(3, 3).astype(np.float64), one.t.numpy().reshape(3).astype(np.float64)

@@ -122,7 +122,7 @@ def voxel_hash(keys, vid, max_probes: int):
 
 def voxel_moments(voxels):
     """The ``@wp.struct`` ``VoxelMoments`` (kernels/voxel_hash.py) over the moment arrays of ``voxels`` (count, mask,
-    sum_a, sum_b, sum_ab, sum_sq, ray, votes; the same arrays, not copies): what the hash insert clears, the moment
+    votes and the fixed-point sums; the same arrays, not copies): what the hash insert clears, the moment
     pass accumulates and the fit reads. Build it once per allocation (a struct is a host object each launch copies)."""
     from .kernels import voxel_hash as k_hash
 
@@ -432,7 +432,7 @@ def accumulate_moments(
     correspondence with a table slot, its voxel's count, camera mask, sums of a = p_s - centre, b = p_d - centre, a b^T,
     |a|^2, |b|^2 (float64, metres), its ray normal equations (``use_ray``) and static vote; ``vid`` [S, P] out. The
     sums accumulate as fixed point in ``unit`` ([S] float64, metres: the voxel size), so no order of the
-    correspondences changes them (kernels/fixed_point.py), and are then resolved into the float64 moments."""
+    correspondences changes them (kernels/fixed_point.py); the solve (:func:`solve_voxels`) reads them in that unit."""
     from .kernels import voxel_hash as k_hash
 
     S, P = slot.shape
@@ -458,13 +458,6 @@ def accumulate_moments(
         outputs=[vid, v.moments, counters],
         device=device,
     )
-    wp.launch(
-        k_hash.resolve_voxel_moments,
-        dim=(S, v.capacity),
-        inputs=[counters, base, unit, use_ray],
-        outputs=[v.moments],
-        device=device,
-    )
 
 
 def solve_voxels(
@@ -479,12 +472,14 @@ def solve_voxels(
     use_f32: bool,
     use_ray: bool,
     static_vote: float,
+    unit,
     device,
 ) -> None:
     """The per-voxel solve of :func:`fit_voxels` (kernels/kabsch.py ``solve_voxel_kabsch``): R, t (Eq. 7, or the
     ray-projected fit), rho, camera count and validity (Eq. 8-9: ``floor`` [S] float64 correspondences, ``consensus``
     cameras), the significance test at false-alarm rate ``significance`` (None: off, the paper) scaled by
-    ``frame_params[0]`` (correspondences per independent observation), the static vote (``static_vote``, 0 = off).
+    ``frame_params[0]`` (correspondences per independent observation), the static vote (``static_vote``, 0 = off);
+    ``unit`` [S] float64 the unit the moments were summed in (:func:`accumulate_moments`).
     Writes ``R``, ``t``, ``rho``, ``valid``, ``ncams`` and zeroes ``inliers`` of ``voxels``."""
     from .kernels import kabsch as k_kabsch
 
@@ -497,6 +492,7 @@ def solve_voxels(
             counters,
             base,
             v.moments,
+            unit,
             floor,
             int(consensus),
             1 if significance is not None else 0,
@@ -524,14 +520,14 @@ def fit_voxels(
     tau_in: float,
     counters,
     base: int,
-    unit=None,
+    unit,
     device,
 ) -> None:
     """Stage ``kabsch``: the fit of every occupied voxel (:func:`solve_voxels`), ``cfg.refine_passes`` reweighted
-    ray-fit passes over the correspondences (:func:`refine_voxels`, Huber ``cfg.robust_k``; ``unit`` the [S] voxel
-    sizes, metres, their fixed-point unit), then the inlier count of the eta test (:func:`count_inliers`, Eq. 10,
-    residual below ``tau_in`` metres). ``cfg``: the :class:`~codgs_warp.config.UpdateConfig`; ``vid`` [S, P] the
-    correspondences' voxel ids from :func:`build_voxels`."""
+    ray-fit passes over the correspondences (:func:`refine_voxels`, Huber ``cfg.robust_k``), then the inlier count of
+    the eta test (:func:`count_inliers`, Eq. 10, residual below ``tau_in`` metres). ``cfg``: the
+    :class:`~codgs_warp.config.UpdateConfig`; ``vid`` [S, P] the correspondences' voxel ids from
+    :func:`build_voxels`; ``unit`` the [S] voxel sizes, metres (the fixed-point unit of the moments and passes)."""
     use_ray = 1 if cfg.fit == "ray" else 0
     solve_voxels(
         voxels,
@@ -544,6 +540,7 @@ def fit_voxels(
         use_f32=cfg.svd == "float32",
         use_ray=use_ray,
         static_vote=cfg.static_vote or 0.0,
+        unit=unit,
         device=device,
     )
     for _ in range(cfg.refine_passes):

@@ -191,13 +191,11 @@ class VoxelBuffers:
         center: vec3d voxel centre, metres, world.
         count: int32 correspondences.
         mask: int64 camera bitmask (bit c = camera c of the rig).
-        sum_a, sum_b: vec3d sums of a = p_s - centre and b = p_d - centre, metres.
-        sum_ab: mat33d sum of a b^T, m^2.
-        sum_sq: vec2d (sum |a|^2, sum |b|^2), m^2.
         votes: int32 static votes (correspondences without image motion).
-        ray: float64 [S, V, 43] ray-fit normal equations (``fit="ray"``; [S, 1, 43] otherwise).
-        fixed: int64 [S * V, 2 (17 + 43 with the ray fit)] the float sums as they accumulate, two-word fixed point
-            (kernels/fixed_point.py: order-independent, so the same on every run and device).
+        fixed: int64 [S * V, 2 (17 + 43 with the ray fit)] the sums of a = p_s - centre and b = p_d - centre (metres),
+            of a b^T, |a|^2, |b|^2 (m^2) and the ray-fit normal equations, two-word fixed point in units of the voxel
+            size (kernels/fixed_point.py: order-independent, so the same on every run and device).
+        ray: float64 [S, V, 43] the normal equations of a refinement pass (``refine_passes`` > 0; [S, 1, 43] otherwise).
         weight: float64 Huber weights of the refinement passes (``refine_passes`` > 0; [S, 1] otherwise).
         refine_fixed: int64 [S * V, 88] a refinement pass's ray sums and weight as they accumulate, fixed point
             (``refine_passes`` > 0; [1, 88] otherwise).
@@ -211,7 +209,7 @@ class VoxelBuffers:
         fit: the ``VoxelFitArg`` ``@wp.struct`` over the fit arrays (kernels/update.py reads it).
     """
 
-    MOMENT_FIELDS = ("count", "mask", "sum_a", "sum_b", "sum_ab", "sum_sq", "ray", "votes", "fixed")
+    MOMENT_FIELDS = ("count", "mask", "votes", "fixed")
     """The arrays the ``VoxelMoments`` struct holds (kernels/voxel_hash.py)."""
 
     def __init__(self, device, *, ray: bool, refine: bool):
@@ -227,10 +225,6 @@ class VoxelBuffers:
         self.center = wp.zeros((S, V), dtype=wp.vec3d, device=d)
         self.count = wp.zeros((S, V), dtype=wp.int32, device=d)
         self.mask = wp.zeros((S, V), dtype=wp.int64, device=d)
-        self.sum_a = wp.zeros((S, V), dtype=wp.vec3d, device=d)
-        self.sum_b = wp.zeros((S, V), dtype=wp.vec3d, device=d)
-        self.sum_ab = wp.zeros((S, V), dtype=wp.mat33d, device=d)
-        self.sum_sq = wp.zeros((S, V), dtype=wp.vec2d, device=d)
         self.R = wp.zeros((S, V), dtype=wp.mat33d, device=d)
         self.t = wp.zeros((S, V), dtype=wp.vec3d, device=d)
         self.rho = wp.zeros((S, V), dtype=wp.float64, device=d)
@@ -242,7 +236,7 @@ class VoxelBuffers:
         self.refine_fixed = wp.zeros(
             (S * V if self.refine else 1, 2 * (k_hash.RAY_MOMENTS + 1)), dtype=wp.int64, device=d
         )
-        self.ray = wp.zeros((S, V if self.ray_fit else 1, k_hash.RAY_MOMENTS), dtype=wp.float64, device=d)
+        self.ray = wp.zeros((S, V if self.refine else 1, k_hash.RAY_MOMENTS), dtype=wp.float64, device=d)
         sums = k_hash.PLAIN_MOMENTS + (k_hash.RAY_MOMENTS if self.ray_fit else 0)
         self.fixed = wp.zeros((S * V, 2 * sums), dtype=wp.int64, device=d)
         self.moments = voxel_moments(self)

@@ -536,6 +536,7 @@ class VoxelUpdate:
             use_f32=svd == "float32",
             use_ray=cfg.fit == "ray",
             static_vote=cfg.static_vote or 0.0,
+            unit=self.scales.grid.size,
             device=self.device,
         )
 

@@ -26,7 +26,15 @@ from __future__ import annotations
 
 import warp as wp
 
-from .voxel_hash import VoxelMoments, ray_projector
+from .voxel_hash import (
+    VoxelMoments,
+    moment_ray,
+    moment_sum_a,
+    moment_sum_ab,
+    moment_sum_b,
+    moment_sum_sq,
+    ray_projector,
+)
 
 mat66d = wp.types.matrix(shape=(6, 6), dtype=wp.float64)
 vec6d = wp.types.vector(length=6, dtype=wp.float64)
@@ -247,6 +255,7 @@ def solve_voxel_kabsch(
     counters: wp.array(dtype=wp.int32),
     counter_base: int,
     moments: VoxelMoments,  # [S, V] per voxel (kernels/voxel_hash.py), relative to the voxel centre
+    unit: wp.array(dtype=wp.float64),  # [S] the moments' fixed-point unit, metres (the voxel size)
     floor: wp.array(dtype=wp.float64),  # [S] observation floor tau_obs(s), correspondences
     consensus: int,  # K
     use_significance: int,  # 0 = paper (no test)
@@ -254,7 +263,7 @@ def solve_voxel_kabsch(
     chi2_rigid: wp.float64,  # chi-square threshold, 6 dof
     frame_params: wp.array(dtype=wp.float64),  # [1] correspondences per independent observation (samples/block)
     use_f32: int,  # 1 = float32 SVD + refinement
-    use_ray: int,  # 1 = ray-projected fit from moments.ray (voxel_hash docstring) instead of Kabsch (beyond the paper)
+    use_ray: int,  # 1 = ray-projected fit from the ray moments (voxel_hash docstring), not Kabsch (beyond the paper)
     static_vote: wp.float64,  # a valid voxel with votes >= static_vote * count is held static; 0 = off
     voxel_R: wp.array2d(dtype=wp.mat33d),  # [S, V] out
     voxel_t: wp.array2d(dtype=wp.vec3d),  # [S, V] out: t_rel, metres
@@ -277,10 +286,11 @@ def solve_voxel_kabsch(
     rho = wp.float64(0.0)
     valid = VALID_NONE
     if n > 0:
-        ma = moments.sum_a[s, v] / fn
-        mb = moments.sum_b[s, v] / fn
-        sab = moments.sum_ab[s, v]
-        sq = moments.sum_sq[s, v]
+        u = unit[s]
+        ma = moment_sum_a(moments, s, v, u) / fn
+        mb = moment_sum_b(moments, s, v, u) / fn
+        sab = moment_sum_ab(moments, s, v, u)
+        sq = moment_sum_sq(moments, s, v, u)
         H = sab - wp.outer(ma, mb) * fn  # Eq. 6, centred cross-covariance
         saa = wp.max(sq[0] - fn * wp.dot(ma, ma), wp.float64(0.0))
         sbb = wp.max(sq[1] - fn * wp.dot(mb, mb), wp.float64(0.0))
@@ -293,9 +303,9 @@ def solve_voxel_kabsch(
             A = mat66d()
             y = vec6d()
             for ii in range(6):
-                y[ii] = moments.ray[s, v, 36 + ii]
+                y[ii] = moment_ray(moments, s, v, 36 + ii, u)
                 for jj in range(6):
-                    A[ii, jj] = moments.ray[s, v, ii * 6 + jj]
+                    A[ii, jj] = moment_ray(moments, s, v, ii * 6 + jj, u)
             x = vec6d()
             if n >= 3:
                 x = cholesky_solve6(regularized_ray_system(A), y)
@@ -306,7 +316,7 @@ def solve_voxel_kabsch(
                 t = wp.inverse(A22) * wp.vec3d(y[3], y[4], y[5])
                 for ii in range(3):
                     x[3 + ii] = t[ii]
-            c0 = moments.ray[s, v, 42]
+            c0 = moment_ray(moments, s, v, 42, u)
             ss0 = c0
             ss1 = wp.max(c0 - wp.float64(2.0) * wp.dot(x, y) + wp.dot(x, A * x), wp.float64(0.0))
             obs_dims = wp.float64(2.0)

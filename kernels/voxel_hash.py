@@ -11,7 +11,7 @@ Moments are accumulated relative to the voxel's own centre (computed from its ke
 origin loses no precision: count, camera bitmask (int64, cameras 0..63), sum a, sum b, sum a b^T, sum |a|^2,
 sum |b|^2 with a = p_s - centre, b = p_d - centre. The float sums add as two-word fixed point in int64 atomics, in
 units of the voxel size (kernels/fixed_point.py: each term to s 2^-56, and no order of the correspondences changes a
-sum, so CUDA runs are reproducible bit for bit); :func:`resolve_voxel_moments` turns them into the float64 moments.
+sum, so CUDA runs are reproducible bit for bit); the fit reads them back as float64 (:func:`moment_sum_a` ...).
 They travel as one ``@wp.struct`` (:class:`VoxelMoments`, with the ray normal equations and the static votes).
 
 With the ray fit (``use_ray = 1``, beyond the paper) each correspondence also adds its ray-projected normal
@@ -136,19 +136,14 @@ def ray_projector(r: wp.vec3d, eps: wp.float64) -> wp.mat33d:
 class VoxelMoments:
     """What the correspondences of each voxel add up to, every scale (one row per scale, [S, V]; V the voxel
     capacity): the inputs of the fit (kernels/kabsch.py), cleared by :func:`insert_voxel_keys` for each new voxel and
-    accumulated by :func:`accumulate_voxel_moments`, float64 relative to the voxel's centre (a = p_s - c, b = p_d -
-    c)."""
+    accumulated by :func:`accumulate_voxel_moments`, relative to the voxel's centre (a = p_s - c, b = p_d - c)."""
 
     count: wp.array2d(dtype=wp.int32)  # correspondences
     mask: wp.array2d(dtype=wp.int64)  # camera bitmask (bit c = camera c)
-    sum_a: wp.array2d(dtype=wp.vec3d)  # sum a, metres
-    sum_b: wp.array2d(dtype=wp.vec3d)  # sum b, metres
-    sum_ab: wp.array2d(dtype=wp.mat33d)  # sum a b^T, m^2
-    sum_sq: wp.array2d(dtype=wp.vec2d)  # (sum |a|^2, sum |b|^2), m^2
-    ray: wp.array3d(dtype=wp.float64)  # [S, V, 43] ray normal equations (the ray fit; [S, 1, 43] without it)
     votes: wp.array2d(dtype=wp.int32)  # correspondences without image motion (static vote)
-    # [S * V, 2 (17 + 43 with the ray fit)] the float sums above as they accumulate: two-word fixed point
-    # (kernels/fixed_point.py) in units of the voxel size, so their order does not change them; row s V + v
+    # [S * V, 2 (17 + 43 with the ray fit)] row s V + v: sum a, sum b (metres), sum a b^T, (sum |a|^2, sum |b|^2) (m^2),
+    # then the ray normal equations (PLAIN_MOMENTS), as two-word fixed point in units of the voxel size
+    # (kernels/fixed_point.py), so no order of the correspondences changes them; read with moment_sum_a ... moment_ray
     fixed: wp.array2d(dtype=wp.int64)
 
 
@@ -164,8 +159,8 @@ def insert_voxel_keys(
     table: VoxelHash,  # in/out: keys claimed, their voxel ids written (-1: over capacity)
     corr_slot: wp.array2d(dtype=wp.int32),  # [S, P] out: table slot of the correspondence's voxel (-1: none)
     voxel_center: wp.array2d(dtype=wp.vec3d),  # [S, V] out: voxel centre, metres, world
-    moments: VoxelMoments,  # zeroed for new voxels (ray only when use_ray)
-    use_ray: int,
+    moments: VoxelMoments,  # zeroed for new voxels
+    use_ray: int,  # unused (the fixed-point row holds the ray moments when the buffers have them)
     counters: wp.array(dtype=wp.int32),
 ):
     s, i = wp.tid()
@@ -195,15 +190,8 @@ def insert_voxel_keys(
                 voxel_center[s, vid] = cell_center(cell, origin, size)
                 moments.count[s, vid] = 0
                 moments.mask[s, vid] = wp.int64(0)
-                moments.sum_a[s, vid] = wp.vec3d()
-                moments.sum_b[s, vid] = wp.vec3d()
-                moments.sum_ab[s, vid] = wp.mat33d()
-                moments.sum_sq[s, vid] = wp.vec2d()
                 moments.votes[s, vid] = 0
                 fixed_clear(moments.fixed, s * V + vid)
-                if use_ray == 1:
-                    for k in range(RAY_MOMENTS):
-                        moments.ray[s, vid, k] = wp.float64(0.0)
             else:
                 table.vid[s, slot] = -1
             found = slot
@@ -233,8 +221,7 @@ def accumulate_voxel_moments(
     corr_static: wp.array(dtype=wp.int32),  # [P] 1 = the correspondence shows no image motion (static vote)
     unit: wp.array(dtype=wp.float64),  # [S] the fixed-point sums' unit, metres: the voxel size
     corr_vid: wp.array2d(dtype=wp.int32),  # [S, P] out: voxel id (-1: none)
-    # += count, |= 1 << cam, votes; fixed += a, b, a b^T, (|a|^2, |b|^2), ray normal equations (use_ray); the float
-    # sums are written from the fixed ones by resolve_voxel_moments
+    # += count, |= 1 << cam, votes; fixed += a, b, a b^T, (|a|^2, |b|^2), ray normal equations (use_ray)
     moments: VoxelMoments,
     counters: wp.array(dtype=wp.int32),
 ):
@@ -304,38 +291,45 @@ def add_ray_moments(
     fixed_add(acc, row, base + 42, w * wp.dot(delta, Pd), u2)
 
 
-@wp.kernel
-def resolve_voxel_moments(
-    counters: wp.array(dtype=wp.int32),  # reads voxels allocated [base + 5 s]
-    counter_base: int,
-    unit: wp.array(dtype=wp.float64),  # [S] the fixed-point sums' unit, metres (what accumulate_voxel_moments used)
-    use_ray: int,
-    moments: VoxelMoments,  # fixed in; sum_a, sum_b, sum_ab, sum_sq (and ray with use_ray) out, float64
-):
-    """The float64 moments of every allocated voxel from its order-independent fixed-point sums."""
-    s, v = wp.tid()
-    V = moments.count.shape[1]
-    if v >= wp.min(counters[counter_base + 5 * s], V):
-        return
-    u = unit[s]
-    u2 = u * u
-    row = s * V + v
+@wp.func
+def moment_sum_a(moments: VoxelMoments, s: int, v: int, u: wp.float64) -> wp.vec3d:
+    """sum a of voxel ``v`` at scale row ``s``, metres (``u``: the voxel size, the sums' unit)."""
+    row = s * moments.count.shape[1] + v
     acc = moments.fixed
-    moments.sum_a[s, v] = wp.vec3d(
-        fixed_value(acc, row, 0, u), fixed_value(acc, row, 1, u), fixed_value(acc, row, 2, u)
-    )
-    moments.sum_b[s, v] = wp.vec3d(
-        fixed_value(acc, row, 3, u), fixed_value(acc, row, 4, u), fixed_value(acc, row, 5, u)
-    )
+    return wp.vec3d(fixed_value(acc, row, 0, u), fixed_value(acc, row, 1, u), fixed_value(acc, row, 2, u))
+
+
+@wp.func
+def moment_sum_b(moments: VoxelMoments, s: int, v: int, u: wp.float64) -> wp.vec3d:
+    """sum b of voxel ``v`` at scale row ``s``, metres."""
+    row = s * moments.count.shape[1] + v
+    acc = moments.fixed
+    return wp.vec3d(fixed_value(acc, row, 3, u), fixed_value(acc, row, 4, u), fixed_value(acc, row, 5, u))
+
+
+@wp.func
+def moment_sum_ab(moments: VoxelMoments, s: int, v: int, u: wp.float64) -> wp.mat33d:
+    """sum a b^T of voxel ``v`` at scale row ``s``, m^2."""
+    row = s * moments.count.shape[1] + v
     m = wp.mat33d()
     for ii in range(3):
         for jj in range(3):
-            m[ii, jj] = fixed_value(acc, row, 6 + 3 * ii + jj, u2)
-    moments.sum_ab[s, v] = m
-    moments.sum_sq[s, v] = wp.vec2d(fixed_value(acc, row, 15, u2), fixed_value(acc, row, 16, u2))
-    if use_ray == 1:
-        for k in range(RAY_MOMENTS):
-            moments.ray[s, v, k] = fixed_value(acc, row, PLAIN_MOMENTS + k, ray_moment_unit(k, u))
+            m[ii, jj] = fixed_value(moments.fixed, row, 6 + 3 * ii + jj, u * u)
+    return m
+
+
+@wp.func
+def moment_sum_sq(moments: VoxelMoments, s: int, v: int, u: wp.float64) -> wp.vec2d:
+    """(sum |a|^2, sum |b|^2) of voxel ``v`` at scale row ``s``, m^2."""
+    row = s * moments.count.shape[1] + v
+    return wp.vec2d(fixed_value(moments.fixed, row, 15, u * u), fixed_value(moments.fixed, row, 16, u * u))
+
+
+@wp.func
+def moment_ray(moments: VoxelMoments, s: int, v: int, k: int, u: wp.float64) -> wp.float64:
+    """Ray moment ``k`` (0..42, the module docstring's layout) of voxel ``v`` at scale row ``s``, metres^p."""
+    row = s * moments.count.shape[1] + v
+    return fixed_value(moments.fixed, row, PLAIN_MOMENTS + k, ray_moment_unit(k, u))
 
 
 @wp.kernel
