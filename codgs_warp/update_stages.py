@@ -122,7 +122,7 @@ def voxel_hash(keys, vid, max_probes: int):
 
 def voxel_moments(voxels):
     """The ``@wp.struct`` ``VoxelMoments`` (kernels/voxel_hash.py) over the moment arrays of ``voxels`` (count, mask,
-    sum_a, sum_b, sum_ab, sum_sq, ray, votes; the same arrays, not copies): what the hash insert clears, the moment
+    votes and the fixed-point sums; the same arrays, not copies): what the hash insert clears, the moment
     pass accumulates and the fit reads. Build it once per allocation (a struct is a host object each launch copies)."""
     from .kernels import voxel_hash as k_hash
 
@@ -408,6 +408,7 @@ def build_voxels(
         vid=vid,
         counters=counters,
         base=base,
+        unit=grid.size,
         device=device,
     )
 
@@ -424,11 +425,14 @@ def accumulate_moments(
     vid,
     counters,
     base: int,
+    unit,
     device,
 ) -> None:
     """The moments half of :func:`build_voxels` (also the one-voxel fit of :func:`codgs_warp.motion.kabsch`): per
     correspondence with a table slot, its voxel's count, camera mask, sums of a = p_s - centre, b = p_d - centre, a b^T,
-    |a|^2, |b|^2 (float64, metres), its ray normal equations (``use_ray``) and static vote; ``vid`` [S, P] out."""
+    |a|^2, |b|^2 (float64, metres), its ray normal equations (``use_ray``) and static vote; ``vid`` [S, P] out. The
+    sums accumulate as fixed point in ``unit`` ([S] float64, metres: the voxel size), so no order of the
+    correspondences changes them (kernels/fixed_point.py); the solve (:func:`solve_voxels`) reads them in that unit."""
     from .kernels import voxel_hash as k_hash
 
     S, P = slot.shape
@@ -449,6 +453,7 @@ def accumulate_moments(
             use_ray,
             float(ray_eps),
             corr.static,
+            unit,
         ],
         outputs=[vid, v.moments, counters],
         device=device,
@@ -467,12 +472,14 @@ def solve_voxels(
     use_f32: bool,
     use_ray: bool,
     static_vote: float,
+    unit,
     device,
 ) -> None:
     """The per-voxel solve of :func:`fit_voxels` (kernels/kabsch.py ``solve_voxel_kabsch``): R, t (Eq. 7, or the
     ray-projected fit), rho, camera count and validity (Eq. 8-9: ``floor`` [S] float64 correspondences, ``consensus``
     cameras), the significance test at false-alarm rate ``significance`` (None: off, the paper) scaled by
-    ``frame_params[0]`` (correspondences per independent observation), the static vote (``static_vote``, 0 = off).
+    ``frame_params[0]`` (correspondences per independent observation), the static vote (``static_vote``, 0 = off);
+    ``unit`` [S] float64 the unit the moments were summed in (:func:`accumulate_moments`).
     Writes ``R``, ``t``, ``rho``, ``valid``, ``ncams`` and zeroes ``inliers`` of ``voxels``."""
     from .kernels import kabsch as k_kabsch
 
@@ -485,6 +492,7 @@ def solve_voxels(
             counters,
             base,
             v.moments,
+            unit,
             floor,
             int(consensus),
             1 if significance is not None else 0,
@@ -512,13 +520,14 @@ def fit_voxels(
     tau_in: float,
     counters,
     base: int,
+    unit,
     device,
 ) -> None:
     """Stage ``kabsch``: the fit of every occupied voxel (:func:`solve_voxels`), ``cfg.refine_passes`` reweighted
     ray-fit passes over the correspondences (:func:`refine_voxels`, Huber ``cfg.robust_k``), then the inlier count of
     the eta test (:func:`count_inliers`, Eq. 10, residual below ``tau_in`` metres). ``cfg``: the
     :class:`~codgs_warp.config.UpdateConfig`; ``vid`` [S, P] the correspondences' voxel ids from
-    :func:`build_voxels`."""
+    :func:`build_voxels`; ``unit`` the [S] voxel sizes, metres (the fixed-point unit of the moments and passes)."""
     use_ray = 1 if cfg.fit == "ray" else 0
     solve_voxels(
         voxels,
@@ -531,6 +540,7 @@ def fit_voxels(
         use_f32=cfg.svd == "float32",
         use_ray=use_ray,
         static_vote=cfg.static_vote or 0.0,
+        unit=unit,
         device=device,
     )
     for _ in range(cfg.refine_passes):
@@ -543,6 +553,7 @@ def fit_voxels(
             robust_k=cfg.robust_k,
             counters=counters,
             base=base,
+            unit=unit,
             device=device,
         )
     count_inliers(
@@ -551,17 +562,28 @@ def fit_voxels(
 
 
 def refine_voxels(
-    corr: Correspondences, vid, voxels, *, cam_c, ray_eps: float, robust_k: float | None, counters, base: int, device
+    corr: Correspondences,
+    vid,
+    voxels,
+    *,
+    cam_c,
+    ray_eps: float,
+    robust_k: float | None,
+    counters,
+    base: int,
+    unit,
+    device,
 ) -> None:
     """One reweighted pass of the ray fit (kernels/kabsch.py ``refine_voxel_ray``): the ray normal equations and the
-    Huber weights (``robust_k``; None: least squares) of every valid voxel accumulated again from its correspondences
-    under the current fit, then R, t, rho solved from them."""
+    Huber weights (``robust_k``; None: least squares) of every valid voxel summed again under the current fit, in fixed
+    point of ``unit`` ([S] voxel sizes, metres: no order changes the sums), then R, t, rho solved from them."""
     from .kernels import kabsch as k_kabsch
     from .kernels import voxel_hash as k_hash
 
-    v = voxels
-    SV = v.count.shape
-    wp.launch(k_hash.zero_voxel_refinement, dim=SV, inputs=[counters, base], outputs=[v.ray, v.weight], device=device)
+    v, SV = voxels, voxels.count.shape
+    wp.launch(
+        k_hash.zero_voxel_refinement, dim=SV, inputs=[counters, base, SV[1]], outputs=[v.refine_fixed], device=device
+    )
     wp.launch(
         k_hash.accumulate_voxel_refinement,
         dim=vid.shape,
@@ -579,7 +601,15 @@ def refine_voxels(
             cam_c,
             float(ray_eps),
             float(robust_k or 0.0),
+            unit,
         ],
+        outputs=[v.refine_fixed],
+        device=device,
+    )
+    wp.launch(
+        k_hash.resolve_voxel_refinement,
+        dim=SV,
+        inputs=[counters, base, unit, v.refine_fixed],
         outputs=[v.ray, v.weight],
         device=device,
     )
@@ -693,20 +723,31 @@ def vote_gaussians(
     )
 
 
-def score_gaussians(corr: Correspondences, gid, vid, voxels, gauss, *, cam_c, ray_eps: float, device) -> tuple:
+def score_gaussians(
+    corr: Correspondences, gid, vid, voxels, gauss, *, cam_c, ray_eps: float, unit: float, device
+) -> tuple:
     """Stage ``update``, first (rule "own"): each scale scored by the residual of the Gaussian's own observations
-    under that scale's fit (kernels/attribution.py). ``gid`` [P] owning Gaussians, ``vid`` [S, P] voxel ids. Writes and
-    returns (``gauss.score`` float64 [N, S], ``gauss.score_count`` int32 [N, S]), zeroed here."""
+    under that scale's fit (kernels/attribution.py), summed in fixed point of ``unit`` metres squared (no order changes
+    the sums). ``gid`` [P] owning Gaussians, ``vid`` [S, P] voxel ids. Writes and returns (``gauss.score`` float64
+    [N, S], ``gauss.score_count`` int32 [N, S]), zeroed here."""
     from .kernels import attribution as k_attr
 
     v = voxels
-    gauss.score.zero_()
+    gauss.score_fixed.zero_()
     gauss.score_count.zero_()
+    u2 = float(unit) ** 2
     wp.launch(
         k_attr.score_gaussian_scales,
         dim=vid.shape,
-        inputs=[corr.ps, corr.pd, corr.cam, gid, corr.num, vid, v.center, v.R, v.t, v.valid, cam_c, float(ray_eps)],
-        outputs=[gauss.score, gauss.score_count],
+        inputs=[corr.ps, corr.pd, corr.cam, gid, corr.num, vid, v.center, v.R, v.t, v.valid, cam_c, float(ray_eps), u2],
+        outputs=[gauss.score_fixed, gauss.score_count],
+        device=device,
+    )
+    wp.launch(
+        k_attr.resolve_gaussian_scores,
+        dim=gauss.score.shape,
+        inputs=[gauss.score_fixed, u2],
+        outputs=[gauss.score],
         device=device,
     )
     return gauss.score, gauss.score_count
@@ -728,12 +769,12 @@ def correct_gaussians(
 ) -> None:
     """Stage ``update``, last (anchored, ``gaussian_prior``): each moved Gaussian follows what its own anchored
     observations still show (``pk`` [P] keyframe surface points, ``gid`` [P] owners, ``key`` the keyframe pose), shrunk
-    to its voxel's motion by ``prior`` observations' worth and clipped to ``tau_mot`` metres (kernels/attribution.py).
-    Moves ``gaussians.means`` in place; ``gauss.corr_A``, ``corr_b``, ``corr_n`` zeroed and written here."""
+    to its voxel's motion by ``prior`` observations' worth and clipped to ``tau_mot`` metres (kernels/attribution.py;
+    the sums in fixed point of ``tau_mot``, so no order changes them). Moves ``gaussians.means`` in place;
+    ``gauss.corr_fixed``, ``corr_n`` zeroed and written here."""
     from .kernels import attribution as k_attr
 
-    gauss.corr_A.zero_()
-    gauss.corr_b.zero_()
+    gauss.corr_fixed.zero_()
     gauss.corr_n.zero_()
     wp.launch(
         k_attr.accumulate_gaussian_residuals,
@@ -752,14 +793,15 @@ def correct_gaussians(
             gauss.moved,
             cam_c,
             float(ray_eps),
+            float(tau_mot),
         ],
-        outputs=[gauss.corr_A, gauss.corr_b],
+        outputs=[gauss.corr_fixed],
         device=device,
     )
     wp.launch(
         k_attr.apply_gaussian_corrections,
         dim=gaussians.count,
-        inputs=[gauss.corr_A, gauss.corr_b, gauss.moved, float(prior), float(tau_mot)],
+        inputs=[gauss.corr_fixed, float(tau_mot), gauss.moved, float(prior), float(tau_mot)],
         outputs=[gaussians.means, gauss.corr_n],
         device=device,
     )

@@ -456,6 +456,7 @@ class VoxelUpdate:
             tau_in=self.scales.tau_in_m,
             counters=counters,
             base=COUNTER_BASE,
+            unit=self.scales.grid.size,
             device=d,
         )
         timer.mark(FIT)
@@ -487,7 +488,15 @@ class VoxelUpdate:
         hold = gb.hold_state(N)
         if cfg.rule == "own":
             scores = score_gaussians(
-                sb.corr, sb.gid, sb.vid, sb.voxels, gb, cam_c=self.rig.cam_c, ray_eps=cfg.ray_epsilon, device=d
+                sb.corr,
+                sb.gid,
+                sb.vid,
+                sb.voxels,
+                gb,
+                cam_c=self.rig.cam_c,
+                ray_eps=cfg.ray_epsilon,
+                unit=self.scales.tau_mot_m,
+                device=d,
             )
         else:
             scores = gb.no_score
@@ -527,6 +536,7 @@ class VoxelUpdate:
             use_f32=svd == "float32",
             use_ray=cfg.fit == "ray",
             static_vote=cfg.static_vote or 0.0,
+            unit=self.scales.grid.size,
             device=self.device,
         )
 

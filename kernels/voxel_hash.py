@@ -7,9 +7,11 @@ indexed relative to a cell near the data). The cell index is packed into a non-n
 The table is open-addressed with linear probing over a power-of-two capacity T (load <= 0.5 by construction:
 T >= 2 x the correspondence capacity). A new key takes the next compact voxel id from a device counter.
 
-Moments are accumulated in float64, relative to the voxel's own centre (computed from its key), so a scene far
-from the world origin loses no precision: count, camera bitmask (int64, cameras 0..63), sum a, sum b,
-sum a b^T, sum |a|^2, sum |b|^2 with a = p_s - centre, b = p_d - centre.
+Moments are accumulated relative to the voxel's own centre (computed from its key), so a scene far from the world
+origin loses no precision: count, camera bitmask (int64, cameras 0..63), sum a, sum b, sum a b^T, sum |a|^2,
+sum |b|^2 with a = p_s - centre, b = p_d - centre. The float sums add as two-word fixed point in int64 atomics, in
+units of the voxel size (kernels/fixed_point.py: each term to s 2^-56, and no order of the correspondences changes a
+sum, so CUDA runs are reproducible bit for bit); the fit reads them back as float64 (:func:`moment_sum_a` ...).
 They travel as one ``@wp.struct`` (:class:`VoxelMoments`, with the ray normal equations and the static votes).
 
 With the ray fit (``use_ray = 1``, beyond the paper) each correspondence also adds its ray-projected normal
@@ -26,6 +28,8 @@ k = 4 valid voxels that move (significance test passed).
 from __future__ import annotations
 
 import warp as wp
+
+from .fixed_point import fixed_add, fixed_clear, fixed_value
 
 EMPTY_KEY = wp.constant(wp.int64(-1))
 KEY_BIAS = wp.constant(wp.int64(1 << 20))
@@ -103,6 +107,23 @@ def find_voxel(table: VoxelHash, s: int, key: wp.int64) -> int:
 
 
 RAY_MOMENTS = wp.constant(43)
+PLAIN_MOMENTS = wp.constant(17)
+"""The fixed-point sums of every voxel before the ray moments: sum a [0:3], sum b [3:6], sum a b^T [6:15] (row-major),
+(sum |a|^2, sum |b|^2) [15:17]; the ray fit's 43 follow (``VoxelMoments.fixed``)."""
+
+
+@wp.func
+def ray_moment_unit(k: int, s: wp.float64) -> wp.float64:
+    """The unit of ray moment ``k`` (metres^p: s^p) at voxel size ``s``: the 6x6 A has m^2 (J^T P J's rotation block),
+    m (its off-diagonal blocks) and 1 (P); y has m^2 then m; c m^2."""
+    p = 2
+    if k < 36:
+        i = k // 6
+        j = k - 6 * i
+        p = wp.where(i < 3, 1, 0) + wp.where(j < 3, 1, 0)
+    elif k >= 39 and k < 42:
+        p = 1
+    return wp.where(p == 2, s * s, wp.where(p == 1, s, wp.float64(1.0)))
 
 
 @wp.func
@@ -115,17 +136,15 @@ def ray_projector(r: wp.vec3d, eps: wp.float64) -> wp.mat33d:
 class VoxelMoments:
     """What the correspondences of each voxel add up to, every scale (one row per scale, [S, V]; V the voxel
     capacity): the inputs of the fit (kernels/kabsch.py), cleared by :func:`insert_voxel_keys` for each new voxel and
-    accumulated by :func:`accumulate_voxel_moments`, float64 relative to the voxel's centre (a = p_s - c, b = p_d -
-    c)."""
+    accumulated by :func:`accumulate_voxel_moments`, relative to the voxel's centre (a = p_s - c, b = p_d - c)."""
 
     count: wp.array2d(dtype=wp.int32)  # correspondences
     mask: wp.array2d(dtype=wp.int64)  # camera bitmask (bit c = camera c)
-    sum_a: wp.array2d(dtype=wp.vec3d)  # sum a, metres
-    sum_b: wp.array2d(dtype=wp.vec3d)  # sum b, metres
-    sum_ab: wp.array2d(dtype=wp.mat33d)  # sum a b^T, m^2
-    sum_sq: wp.array2d(dtype=wp.vec2d)  # (sum |a|^2, sum |b|^2), m^2
-    ray: wp.array3d(dtype=wp.float64)  # [S, V, 43] ray normal equations (the ray fit; [S, 1, 43] without it)
     votes: wp.array2d(dtype=wp.int32)  # correspondences without image motion (static vote)
+    # [S * V, 2 (17 + 43 with the ray fit)] row s V + v: sum a, sum b (metres), sum a b^T, (sum |a|^2, sum |b|^2) (m^2),
+    # then the ray normal equations (PLAIN_MOMENTS), as two-word fixed point in units of the voxel size
+    # (kernels/fixed_point.py), so no order of the correspondences changes them; read with moment_sum_a ... moment_ray
+    fixed: wp.array2d(dtype=wp.int64)
 
 
 @wp.kernel
@@ -140,8 +159,8 @@ def insert_voxel_keys(
     table: VoxelHash,  # in/out: keys claimed, their voxel ids written (-1: over capacity)
     corr_slot: wp.array2d(dtype=wp.int32),  # [S, P] out: table slot of the correspondence's voxel (-1: none)
     voxel_center: wp.array2d(dtype=wp.vec3d),  # [S, V] out: voxel centre, metres, world
-    moments: VoxelMoments,  # zeroed for new voxels (ray only when use_ray)
-    use_ray: int,
+    moments: VoxelMoments,  # zeroed for new voxels
+    use_ray: int,  # unused (the fixed-point row holds the ray moments when the buffers have them)
     counters: wp.array(dtype=wp.int32),
 ):
     s, i = wp.tid()
@@ -171,14 +190,8 @@ def insert_voxel_keys(
                 voxel_center[s, vid] = cell_center(cell, origin, size)
                 moments.count[s, vid] = 0
                 moments.mask[s, vid] = wp.int64(0)
-                moments.sum_a[s, vid] = wp.vec3d()
-                moments.sum_b[s, vid] = wp.vec3d()
-                moments.sum_ab[s, vid] = wp.mat33d()
-                moments.sum_sq[s, vid] = wp.vec2d()
                 moments.votes[s, vid] = 0
-                if use_ray == 1:
-                    for k in range(RAY_MOMENTS):
-                        moments.ray[s, vid, k] = wp.float64(0.0)
+                fixed_clear(moments.fixed, s * V + vid)
             else:
                 table.vid[s, slot] = -1
             found = slot
@@ -206,8 +219,9 @@ def accumulate_voxel_moments(
     use_ray: int,
     ray_eps: wp.float64,
     corr_static: wp.array(dtype=wp.int32),  # [P] 1 = the correspondence shows no image motion (static vote)
+    unit: wp.array(dtype=wp.float64),  # [S] the fixed-point sums' unit, metres: the voxel size
     corr_vid: wp.array2d(dtype=wp.int32),  # [S, P] out: voxel id (-1: none)
-    # += count, |= 1 << cam, += a, b, a b^T, (|a|^2, |b|^2), ray normal equations (use_ray), static votes
+    # += count, |= 1 << cam, votes; fixed += a, b, a b^T, (|a|^2, |b|^2), ray normal equations (use_ray)
     moments: VoxelMoments,
     counters: wp.array(dtype=wp.int32),
 ):
@@ -230,28 +244,92 @@ def accumulate_voxel_moments(
     if corr_static[i] != 0:
         wp.atomic_add(moments.votes, s, vid, 1)
     wp.atomic_or(moments.mask, s, vid, wp.int64(1) << wp.int64(corr_cam[i]))
-    wp.atomic_add(moments.sum_a, s, vid, a)
-    wp.atomic_add(moments.sum_b, s, vid, b)
-    wp.atomic_add(moments.sum_ab, s, vid, wp.outer(a, b))
-    wp.atomic_add(moments.sum_sq, s, vid, wp.vec2d(wp.dot(a, a), wp.dot(b, b)))
+    u = unit[s]
+    u2 = u * u
+    row = s * moments.count.shape[1] + vid
+    acc = moments.fixed
+    for ii in range(3):
+        fixed_add(acc, row, ii, a[ii], u)
+        fixed_add(acc, row, 3 + ii, b[ii], u)
+        for jj in range(3):
+            fixed_add(acc, row, 6 + 3 * ii + jj, a[ii] * b[jj], u2)
+    fixed_add(acc, row, 15, wp.dot(a, a), u2)
+    fixed_add(acc, row, 16, wp.dot(b, b), u2)
     if use_ray == 1:
         r = wp.normalize(corr_pd[i] - cam_center[corr_cam[i]])
-        P = ray_projector(r, ray_eps)
-        K = -wp.skew(a)
-        PK = P * K
-        KtPK = wp.transpose(K) * PK
-        delta = b - a
-        Pd = P * delta
-        KtPd = wp.transpose(K) * Pd
-        for ii in range(3):
-            for jj in range(3):
-                wp.atomic_add(moments.ray, s, vid, ii * 6 + jj, KtPK[ii, jj])
-                wp.atomic_add(moments.ray, s, vid, ii * 6 + 3 + jj, PK[jj, ii])
-                wp.atomic_add(moments.ray, s, vid, (ii + 3) * 6 + jj, PK[ii, jj])
-                wp.atomic_add(moments.ray, s, vid, (ii + 3) * 6 + 3 + jj, P[ii, jj])
-            wp.atomic_add(moments.ray, s, vid, 36 + ii, KtPd[ii])
-            wp.atomic_add(moments.ray, s, vid, 39 + ii, Pd[ii])
-        wp.atomic_add(moments.ray, s, vid, 42, wp.dot(delta, Pd))
+        add_ray_moments(acc, row, PLAIN_MOMENTS, a, b - a, ray_projector(r, ray_eps), wp.float64(1.0), u)
+
+
+@wp.func
+def add_ray_moments(
+    acc: wp.array2d(dtype=wp.int64),
+    row: int,
+    base: int,
+    a: wp.vec3d,
+    delta: wp.vec3d,
+    P: wp.mat33d,
+    w: wp.float64,
+    u: wp.float64,
+):
+    """Add w J^T P J, w J^T P delta, w delta^T P delta (J = [-[a]x, I]; the module docstring's layout) to the
+    fixed-point sums ``base + k`` of ``row`` (unit ``u``, the voxel size)."""
+    K = -wp.skew(a)
+    PK = P * K
+    KtPK = wp.transpose(K) * PK
+    Pd = P * delta
+    KtPd = wp.transpose(K) * Pd
+    u2 = u * u
+    one = wp.float64(1.0)
+    for ii in range(3):
+        for jj in range(3):
+            fixed_add(acc, row, base + ii * 6 + jj, w * KtPK[ii, jj], u2)
+            fixed_add(acc, row, base + ii * 6 + 3 + jj, w * PK[jj, ii], u)
+            fixed_add(acc, row, base + (ii + 3) * 6 + jj, w * PK[ii, jj], u)
+            fixed_add(acc, row, base + (ii + 3) * 6 + 3 + jj, w * P[ii, jj], one)
+        fixed_add(acc, row, base + 36 + ii, w * KtPd[ii], u2)
+        fixed_add(acc, row, base + 39 + ii, w * Pd[ii], u)
+    fixed_add(acc, row, base + 42, w * wp.dot(delta, Pd), u2)
+
+
+@wp.func
+def moment_sum_a(moments: VoxelMoments, s: int, v: int, u: wp.float64) -> wp.vec3d:
+    """sum a of voxel ``v`` at scale row ``s``, metres (``u``: the voxel size, the sums' unit)."""
+    row = s * moments.count.shape[1] + v
+    acc = moments.fixed
+    return wp.vec3d(fixed_value(acc, row, 0, u), fixed_value(acc, row, 1, u), fixed_value(acc, row, 2, u))
+
+
+@wp.func
+def moment_sum_b(moments: VoxelMoments, s: int, v: int, u: wp.float64) -> wp.vec3d:
+    """sum b of voxel ``v`` at scale row ``s``, metres."""
+    row = s * moments.count.shape[1] + v
+    acc = moments.fixed
+    return wp.vec3d(fixed_value(acc, row, 3, u), fixed_value(acc, row, 4, u), fixed_value(acc, row, 5, u))
+
+
+@wp.func
+def moment_sum_ab(moments: VoxelMoments, s: int, v: int, u: wp.float64) -> wp.mat33d:
+    """sum a b^T of voxel ``v`` at scale row ``s``, m^2."""
+    row = s * moments.count.shape[1] + v
+    m = wp.mat33d()
+    for ii in range(3):
+        for jj in range(3):
+            m[ii, jj] = fixed_value(moments.fixed, row, 6 + 3 * ii + jj, u * u)
+    return m
+
+
+@wp.func
+def moment_sum_sq(moments: VoxelMoments, s: int, v: int, u: wp.float64) -> wp.vec2d:
+    """(sum |a|^2, sum |b|^2) of voxel ``v`` at scale row ``s``, m^2."""
+    row = s * moments.count.shape[1] + v
+    return wp.vec2d(fixed_value(moments.fixed, row, 15, u * u), fixed_value(moments.fixed, row, 16, u * u))
+
+
+@wp.func
+def moment_ray(moments: VoxelMoments, s: int, v: int, k: int, u: wp.float64) -> wp.float64:
+    """Ray moment ``k`` (0..42, the module docstring's layout) of voxel ``v`` at scale row ``s``, metres^p."""
+    row = s * moments.count.shape[1] + v
+    return fixed_value(moments.fixed, row, PLAIN_MOMENTS + k, ray_moment_unit(k, u))
 
 
 @wp.kernel
@@ -269,9 +347,10 @@ def accumulate_voxel_refinement(
     cam_center: wp.array(dtype=wp.vec3d),  # [C] metres, world
     ray_eps: wp.float64,
     robust_k: wp.float64,  # Huber threshold in units of the voxel's rho (0: plain least squares)
-    # [S, V, 43] += weighted normal equations around the previous pass (zeroed before)
-    voxel_ray: wp.array3d(dtype=wp.float64),
-    voxel_weight: wp.array2d(dtype=wp.float64),  # [S, V] += sum of the weights (zeroed before)
+    unit: wp.array(dtype=wp.float64),  # [S] the fixed-point sums' unit, metres: the voxel size
+    # [S V, 2 x 44] += the weighted normal equations around the previous pass [0:43] and the sum of the weights [43],
+    # fixed point (kernels/fixed_point.py; zeroed before, read by resolve_voxel_refinement); row s V + v
+    refine_fixed: wp.array2d(dtype=wp.int64),
 ):
     """One Gauss-Newton / IRLS pass of the ray fit: the normal equations of sum w_i |P_i (dR a'_i + dt - b_i)|^2 at
     a'_i = R a_i + t (the previous pass's motion), with Huber weights w_i = min(1, k rho / |P_i (a'_i - b_i)|)."""
@@ -296,33 +375,41 @@ def accumulate_voxel_refinement(
         lim = robust_k * voxel_rho[s, vid]
         if res > lim:
             w = lim / res
-    K = -wp.skew(a)
-    PK = P * K
-    KtPK = wp.transpose(K) * PK
-    KtPd = wp.transpose(K) * Pd
-    for ii in range(3):
-        for jj in range(3):
-            wp.atomic_add(voxel_ray, s, vid, ii * 6 + jj, w * KtPK[ii, jj])
-            wp.atomic_add(voxel_ray, s, vid, ii * 6 + 3 + jj, w * PK[jj, ii])
-            wp.atomic_add(voxel_ray, s, vid, (ii + 3) * 6 + jj, w * PK[ii, jj])
-            wp.atomic_add(voxel_ray, s, vid, (ii + 3) * 6 + 3 + jj, w * P[ii, jj])
-        wp.atomic_add(voxel_ray, s, vid, 36 + ii, w * KtPd[ii])
-        wp.atomic_add(voxel_ray, s, vid, 39 + ii, w * Pd[ii])
-    wp.atomic_add(voxel_ray, s, vid, 42, w * wp.dot(delta, Pd))
-    wp.atomic_add(voxel_weight, s, vid, w)
+    row = s * voxel_valid.shape[1] + vid
+    add_ray_moments(refine_fixed, row, 0, a, delta, P, w, unit[s])
+    fixed_add(refine_fixed, row, RAY_MOMENTS, w, wp.float64(1.0))
 
 
 @wp.kernel
 def zero_voxel_refinement(
     counters: wp.array(dtype=wp.int32),  # reads voxels allocated [base + 5 s]
     counter_base: int,
-    voxel_ray: wp.array3d(dtype=wp.float64),  # [S, V, 43] out: zeroed rows of the allocated voxels
-    voxel_weight: wp.array2d(dtype=wp.float64),  # [S, V] out: zeroed
+    num_voxels: int,  # V, the voxel capacity per scale
+    refine_fixed: wp.array2d(dtype=wp.int64),  # [S V, 2 x 44] out: zeroed rows of the allocated voxels
 ):
-    """Clear the refinement moments of the voxels in use (not the whole capacity)."""
+    """Clear the refinement sums of the voxels in use (not the whole capacity)."""
     s, v = wp.tid()
-    if v >= wp.min(counters[counter_base + 5 * s], voxel_weight.shape[1]):
+    if v >= wp.min(counters[counter_base + 5 * s], num_voxels):
         return
-    voxel_weight[s, v] = wp.float64(0.0)
+    fixed_clear(refine_fixed, s * num_voxels + v)
+
+
+@wp.kernel
+def resolve_voxel_refinement(
+    counters: wp.array(dtype=wp.int32),  # reads voxels allocated [base + 5 s]
+    counter_base: int,
+    unit: wp.array(dtype=wp.float64),  # [S] the unit accumulate_voxel_refinement used, metres
+    refine_fixed: wp.array2d(dtype=wp.int64),  # [S V, 2 x 44] the pass's fixed-point sums
+    voxel_ray: wp.array3d(dtype=wp.float64),  # [S, V, 43] out: the weighted normal equations
+    voxel_weight: wp.array2d(dtype=wp.float64),  # [S, V] out: the sum of the weights
+):
+    """The float64 normal equations and weight sums of one refinement pass from its order-independent sums."""
+    s, v = wp.tid()
+    V = voxel_weight.shape[1]
+    if v >= wp.min(counters[counter_base + 5 * s], V):
+        return
+    row = s * V + v
+    u = unit[s]
     for k in range(RAY_MOMENTS):
-        voxel_ray[s, v, k] = wp.float64(0.0)
+        voxel_ray[s, v, k] = fixed_value(refine_fixed, row, k, ray_moment_unit(k, u))
+    voxel_weight[s, v] = fixed_value(refine_fixed, row, RAY_MOMENTS, wp.float64(1.0))
