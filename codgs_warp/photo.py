@@ -86,6 +86,15 @@ def _photo_stats(tot: np.ndarray, sigma: float, choices: np.ndarray, fell_back: 
     )
 
 
+def fixed_sums(acc: np.ndarray) -> np.ndarray:
+    """The float64 values [..., K] of fixed-point sums ``acc`` int64 [..., 2 K] of unit 1 (kernels/fixed_point.py: the
+    host's read-back of what ``fixed_value`` reads on the device, the same float64 operations)."""
+    from .kernels.fixed_point import HI_BITS, LO_BITS
+
+    a = np.asarray(acc, np.int64)
+    return (a[..., 0::2].astype(np.float64) + a[..., 1::2].astype(np.float64) / 2.0**LO_BITS) / 2.0**HI_BITS
+
+
 def photo_voxel_ids(means: np.ndarray, origin: np.ndarray, size: float) -> tuple[np.ndarray, int]:
     """Voxel id of every point of ``means`` [N,3] (metres) on the grid of cell ``size`` (metres) anchored at ``origin``
     [3]: (int32 [N] ids in 0..V-1 numbered in the lexicographic order of the cells, V occupied cells). Non-finite
@@ -110,8 +119,9 @@ class PhotoLevel:
         gauss_vid: int32 [N] voxel of each Gaussian's keyframe mean (-1: none), device.
         num_voxels: V, occupied voxels.
         samples: the ``PhotoSamples`` struct with this level's voxel of every sample.
-        voxels: the ``PhotoVoxels`` struct ([V] state, [V, 29] normal equations, [V, 7] costs).
-        centre_sum: [V] scratch of the voxel centres.
+        voxels: the ``PhotoVoxels`` struct ([V] state; the normal equations [V, 2 x 32] and the costs [V, 2 x 7] as
+            fixed-point sums).
+        centre_sum: int64 [V, 6] scratch of the voxel centres (fixed-point sums of the means, kernels/fixed_point.py).
         blur_px: radius of the tent blur this level adds to the pictures (0 at the finest level; coarser levels blur in
             proportion to their voxels, which widens the basin of their steps).
         lum, grad: [C,H,W] this level's blurred luminance of frame t and its gradient (the finest level uses the
@@ -167,11 +177,11 @@ class PhotometricRefiner:
         self._key_lum = wp.zeros((C, H, W), dtype=wp.float32, device=d)
         self._grad = wp.zeros((C, H, W), dtype=wp.vec2, device=d)
         self._exposure = wp.array(np.tile([1.0, 0.0], (C, 1)), dtype=wp.vec2d, device=d)
-        self._exposure_sums = wp.zeros((C, 5), dtype=wp.float64, device=d)
+        self._exposure_sums = wp.zeros((C, 10), dtype=wp.int64, device=d)
         self._sigma = wp.zeros(1, dtype=wp.float64, device=d)
         self._hist = wp.zeros(k.HIST_BINS, dtype=wp.int32, device=d)
         self._hist_all = wp.zeros(k.HIST_BINS, dtype=wp.int32, device=d)
-        self._totals = wp.zeros(5, dtype=wp.float64, device=d)
+        self._totals = wp.zeros((1, 10), dtype=wp.int64, device=d)
         self._choices = wp.zeros(3, dtype=wp.int32, device=d)
         self._no_depth = wp.zeros((1, 1, 1), dtype=wp.float32, device=d)
         self._no_cover = wp.zeros((1, 1, 1), dtype=wp.int32, device=d)
@@ -212,7 +222,7 @@ class PhotometricRefiner:
         self._key_means = wp.clone(gaussians.means)
         self._key_quats = wp.clone(gaussians.quats)
         per_gaussian = cfg.photo_attribution or cfg.photo_keyframe_attribution
-        self._gauss_costs = wp.zeros((gaussians.count if per_gaussian else 1, 4), dtype=wp.float64, device=d)
+        self._gauss_costs = wp.zeros((gaussians.count if per_gaussian else 1, 8), dtype=wp.int64, device=d)
         self.rig.near = wp.float64(float(near))
         self._upload(images)
         wp.launch(k.blur_luminance, dim=self._key_lum.shape, inputs=[self._img], outputs=[self._key_lum], device=d)
@@ -263,7 +273,7 @@ class PhotometricRefiner:
             level = PhotoLevel(
                 scale_m=size, gauss_vid=wp.array(vid, dtype=wp.int32, device=d), num_voxels=V, blur_px=blur
             )
-            level.voxels, level.centre_sum = self._alloc_voxels(max(V, 1))
+            level.voxels, level.centre_sum = self._alloc_voxels(max(V, 1), size)
             if blur:
                 level.lum = wp.zeros((C, H, W), dtype=wp.float32, device=d)
                 level.grad = wp.zeros((C, H, W), dtype=wp.vec2, device=d)
@@ -339,7 +349,7 @@ class PhotometricRefiner:
         """The finest level's voxel size, metres."""
         return self.levels[-1].scale_m
 
-    def _alloc_voxels(self, V: int):
+    def _alloc_voxels(self, V: int, size: float):
         k = _k()
         d = self.device
         vox = k.PhotoVoxels()
@@ -349,10 +359,11 @@ class PhotometricRefiner:
         vox.shift = wp.zeros(V, dtype=wp.vec3d, device=d)
         vox.omega = wp.zeros(V, dtype=wp.vec3d, device=d)
         vox.active = wp.zeros(V, dtype=wp.int32, device=d)
-        vox.moments = wp.zeros((V, k.PHOTO_MOMENTS), dtype=wp.float64, device=d)
-        vox.costs = wp.zeros((V, 7), dtype=wp.float64, device=d)
+        vox.moments = wp.zeros((V, 2 * k.PHOTO_MOMENTS), dtype=wp.int64, device=d)
+        vox.costs = wp.zeros((V, 2 * 7), dtype=wp.int64, device=d)
         vox.choice = wp.ones(V, dtype=wp.int32, device=d)
-        return vox, wp.zeros(V, dtype=wp.vec3d, device=d)
+        vox.size = wp.float64(size)
+        return vox, wp.zeros((V, 6), dtype=wp.int64, device=d)
 
     def _upload(self, images, pictures=None) -> None:
         """Frame t's ``images`` to the device, copied from ``pictures`` (a ``DecodedLuminance``) where it has them."""
@@ -500,7 +511,7 @@ class PhotometricRefiner:
         """The per-frame guard on the finest level's totals (its samples at the pictures' own blur): where the chosen
         state is worse than the static keyframe on the train views, every Gaussian goes back to its keyframe pose.
         Returns the frame's :class:`PhotoStats` (``choices``: voxels per choice, summed over the levels)."""
-        tot = self._totals.numpy()
+        tot = fixed_sums(self._totals.numpy())[0]
         fell_back = bool(tot[3] > 0 and tot[4] > tot[0])
         if fell_back:
             wp.copy(gaussians.means, self._key_means)

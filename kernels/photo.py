@@ -54,6 +54,7 @@ import warp as wp
 
 from .anchor import quat_wxyz_to_rotation_f64, vec3_f64
 from .attribution import GAUSS_HOME, GAUSS_STILL
+from .fixed_point import fixed_add, fixed_clear, fixed_value
 from .kabsch import cholesky_solve6, mat66d, vec6d
 from .lift import back_project
 from .update import quat_wxyz_from_rotation, quat_wxyz_multiply
@@ -453,9 +454,13 @@ class PhotoVoxels:
     shift: wp.array(dtype=wp.vec3d)  # [V] d_v of the correction, metres
     omega: wp.array(dtype=wp.vec3d)  # [V] sum of the rotation steps (the prior's rotation), radians
     active: wp.array(dtype=wp.int32)  # [V] 1 while the voxel is refined
-    moments: wp.array2d(dtype=wp.float64)  # [V, PHOTO_MOMENTS] normal equations of the current iteration
-    # [V, 7] Huber cost at the (keyframe, codec, refined) pose, samples, squared residual sums at the three
-    costs: wp.array2d(dtype=wp.float64)
+    # [V, 2 PHOTO_MOMENTS] normal equations of the current iteration, fixed point (kernels/fixed_point.py; the unit of
+    # each term in :func:`moment_unit`), so that no order of the samples changes them
+    moments: wp.array2d(dtype=wp.int64)
+    # [V, 2 x 7] Huber cost at the (keyframe, codec, refined) pose, samples, squared residual sums at the three; fixed
+    # point of unit 1 (luminance^2)
+    costs: wp.array2d(dtype=wp.int64)
+    size: wp.float64  # the voxel size, metres: the unit of the translation terms of ``moments``
     choice: wp.array(dtype=wp.int32)  # [V] 0 keyframe pose, 1 codec fit, 2 refined
 
 
@@ -464,20 +469,23 @@ def accumulate_voxel_centers(
     gauss_vid: wp.array(dtype=wp.int32),  # [N] voxel of each Gaussian (-1: none)
     means: wp.array(dtype=wp.vec3),  # [N] current means, metres
     vox: PhotoVoxels,
-    centre_sum: wp.array(dtype=wp.vec3d),  # [V] out (zeroed before): sum of the means, relative to ``anchor``
+    # [V, 2 x 3] out (zeroed before): sum of the means relative to ``anchor``, fixed point in units of the voxel size
+    centre_sum: wp.array2d(dtype=wp.int64),
     anchor: wp.vec3d,  # the keyframe's reference point, metres (keeps the sums small far from the origin)
 ):
     g = wp.tid()
     v = gauss_vid[g]
     if v < 0:
         return
-    wp.atomic_add(centre_sum, v, vec3_f64(means[g]) - anchor)
+    d = vec3_f64(means[g]) - anchor
+    for a in range(3):
+        fixed_add(centre_sum, v, a, d[a], vox.size)
     wp.atomic_add(vox.count, v, 1)
 
 
 @wp.kernel
 def reset_photo_voxels(
-    centre_sum: wp.array(dtype=wp.vec3d),  # [V] sum of the current means, relative to ``anchor``
+    centre_sum: wp.array2d(dtype=wp.int64),  # [V, 2 x 3] sum of the current means relative to ``anchor``, fixed point
     anchor: wp.vec3d,
     vox: PhotoVoxels,
 ):
@@ -486,15 +494,17 @@ def reset_photo_voxels(
     n = vox.count[v]
     c = anchor
     if n > 0:
-        c = anchor + centre_sum[v] / wp.float64(n)
+        sv = vox.size
+        c = anchor + wp.vec3d(
+            fixed_value(centre_sum, v, 0, sv), fixed_value(centre_sum, v, 1, sv), fixed_value(centre_sum, v, 2, sv)
+        ) / wp.float64(n)
     vox.center[v] = c
     vox.rot[v] = wp.identity(n=3, dtype=wp.float64)
     vox.shift[v] = wp.vec3d(wp.float64(0.0), wp.float64(0.0), wp.float64(0.0))
     vox.omega[v] = wp.vec3d(wp.float64(0.0), wp.float64(0.0), wp.float64(0.0))
     vox.active[v] = 1
     vox.choice[v] = 1
-    for k in range(7):
-        vox.costs[v, k] = wp.float64(0.0)
+    fixed_clear(vox.costs, v)
 
 
 @wp.func
@@ -579,7 +589,8 @@ def accumulate_exposure(
     pose: PhotoPose,
     rig: PhotoRig,
     frame: PhotoFrame,
-    sums: wp.array2d(dtype=wp.float64),  # [C, 5] out (zeroed before): n, sum x, sum y, sum x^2, sum x y
+    # [C, 2 x 5] out (zeroed before): n, sum x, sum y, sum x^2, sum x y; fixed point of unit 1
+    sums: wp.array2d(dtype=wp.int64),
 ):
     """Per camera, the least-squares sums of frame t's luminance y against the keyframe's x over static-owned samples
     (owner at its keyframe pose): a brightness change of the camera is then a gain and a bias, not motion."""
@@ -600,28 +611,30 @@ def accumulate_exposure(
         return
     x = wp.float64(samples.ref[p])
     y = bilinear_lum(frame.lum, c, wp.vec2d(uvz[0], uvz[1]))
-    wp.atomic_add(sums, c, 0, wp.float64(1.0))
-    wp.atomic_add(sums, c, 1, x)
-    wp.atomic_add(sums, c, 2, y)
-    wp.atomic_add(sums, c, 3, x * x)
-    wp.atomic_add(sums, c, 4, x * y)
+    one = wp.float64(1.0)
+    fixed_add(sums, c, 0, one, one)
+    fixed_add(sums, c, 1, x, one)
+    fixed_add(sums, c, 2, y, one)
+    fixed_add(sums, c, 3, x * x, one)
+    fixed_add(sums, c, 4, x * y, one)
 
 
 @wp.kernel
 def solve_exposure(
-    sums: wp.array2d(dtype=wp.float64),  # [C, 5]
+    sums: wp.array2d(dtype=wp.int64),  # [C, 2 x 5] fixed point (:func:`accumulate_exposure`)
     min_count: int,
     exposure: wp.array(dtype=wp.vec2d),  # [C] out: (gain, bias); (1, 0) where the camera has too few samples
 ):
     c = wp.tid()
-    n = sums[c, 0]
+    one = wp.float64(1.0)
+    n = fixed_value(sums, c, 0, one)
     a = wp.float64(1.0)
     b = wp.float64(0.0)
     if n >= wp.float64(min_count):
-        mx = sums[c, 1] / n
-        my = sums[c, 2] / n
-        vxx = sums[c, 3] / n - mx * mx
-        vxy = sums[c, 4] / n - mx * my
+        mx = fixed_value(sums, c, 1, one) / n
+        my = fixed_value(sums, c, 2, one) / n
+        vxx = fixed_value(sums, c, 3, one) / n - mx * mx
+        vxy = fixed_value(sums, c, 4, one) / n - mx * my
         if vxx > wp.float64(1.0e-4):
             a = wp.clamp(vxy / vxx, wp.float64(0.5), wp.float64(2.0))
             b = my - a * mx
@@ -676,16 +689,36 @@ def accumulate_photo_normals(
     k = int(0)
     for a in range(6):
         for b in range(a, 6):
-            wp.atomic_add(vox.moments, v, k, w * J[a] * J[b])
+            fixed_add(vox.moments, v, k, w * J[a] * J[b], moment_unit(a, b, vox.size))
             k += 1
+    one = wp.float64(1.0)
     for a in range(6):
-        wp.atomic_add(vox.moments, v, 21 + a, w * J[a] * r)
-    wp.atomic_add(vox.moments, v, 27, huber_cost(r, s))
-    wp.atomic_add(vox.moments, v, 28, wp.float64(1.0))
+        fixed_add(vox.moments, v, 21 + a, w * J[a] * r, moment_unit(a, 6, vox.size))
+    fixed_add(vox.moments, v, 27, huber_cost(r, s), one)
+    fixed_add(vox.moments, v, 28, one, one)
     # the view direction (camera centre -Rw^T t -> X): the pictures barely see motion along it
     ray = wp.normalize(X + wp.transpose(Rw) * rig.view_t[c])
     for a in range(3):
-        wp.atomic_add(vox.moments, v, 29 + a, ray[a])
+        fixed_add(vox.moments, v, 29 + a, ray[a], one)
+
+
+@wp.func
+def moment_unit(a: int, b: int, size: wp.float64) -> wp.float64:
+    """The fixed-point unit of the normal-equation term of parameters ``a``, ``b`` (0-2 translation, 3-5 rotation, 6
+    the residual): 1 / size per translation index, so the terms are dimensionless and mm- and km-scale scenes keep
+    the same relative precision."""
+    u = wp.float64(1.0)
+    if a < 3:
+        u = u / size
+    if b < 3:
+        u = u / size
+    return u
+
+
+@wp.func
+def moment(vox: PhotoVoxels, v: int, k: int) -> wp.float64:
+    """Normal-equation sum ``k`` (27 cost, 28 samples, 29-31 the view direction: unit 1) of voxel ``v``."""
+    return fixed_value(vox.moments, v, k, wp.float64(1.0))
 
 
 @wp.kernel
@@ -706,20 +739,20 @@ def solve_photo_step(
     v = wp.tid()
     if vox.active[v] == 0:
         return
-    n = vox.moments[v, 28]
+    n = moment(vox, v, 28)
     s = sigma[0]
     if n < wp.float64(min_samples):
         vox.active[v] = 0
         return
-    if first != 0 and vox.moments[v, 27] / n <= quiet * wp.float64(0.5) * s * s:
+    if first != 0 and moment(vox, v, 27) / n <= quiet * wp.float64(0.5) * s * s:
         vox.active[v] = 0  # already at the noise level: nothing to refine
         return
     A = mat66d()
     k = int(0)
     for a in range(6):
         for b in range(a, 6):
-            A[a, b] = vox.moments[v, k]
-            A[b, a] = vox.moments[v, k]
+            A[a, b] = fixed_value(vox.moments, v, k, moment_unit(a, b, vox.size))
+            A[b, a] = A[a, b]
             k += 1
     trd = (A[0, 0] + A[1, 1] + A[2, 2]) / wp.float64(3.0)
     trw = (A[3, 3] + A[4, 4] + A[5, 5]) / wp.float64(3.0)
@@ -728,7 +761,7 @@ def solve_photo_step(
     om = vox.omega[v]
     g = vec6d()
     for a in range(6):
-        g[a] = vox.moments[v, 21 + a]
+        g[a] = fixed_value(vox.moments, v, 21 + a, moment_unit(a, 6, vox.size))
     for a in range(3):
         pd = prior * trd + tiny * (wp.float64(1.0) + trd)
         pw = prior * trw + tiny * (wp.float64(1.0) + trw)
@@ -739,7 +772,7 @@ def solve_photo_step(
     # the ray prior: m = the mean of the samples' unit view directions; |m| ~ 1 where every camera looks the same way
     # (a forward-facing rig: motion along the view is nearly invisible to the pictures), ~ 0 inside a dome, so it
     # holds the codec fit along the rays only where the rig leaves that direction unseen
-    m = wp.vec3d(vox.moments[v, 29], vox.moments[v, 30], vox.moments[v, 31]) / n
+    m = wp.vec3d(moment(vox, v, 29), moment(vox, v, 30), moment(vox, v, 31)) / n
     for a in range(3):
         for b in range(3):
             pr = ray_prior * trd * m[a] * m[b]
@@ -768,10 +801,11 @@ def accumulate_photo_costs(
     vox: PhotoVoxels,
     sigma: wp.array(dtype=wp.float64),  # [1]
     huber_k: wp.float64,
-    totals: wp.array(dtype=wp.float64),  # [5] out (zeroed before): squared residual sums at the 3 poses, samples
-    # [N, 4] out (zeroed before): each owner's cost at the codec / refined pose, its samples, its cost at the keyframe
-    # pose
-    gauss_costs: wp.array2d(dtype=wp.float64),
+    # [1, 2 x 5] out (zeroed before): squared residual sums at the 3 poses, samples; fixed point of unit 1
+    totals: wp.array2d(dtype=wp.int64),
+    # [N, 2 x 4] out (zeroed before): each owner's cost at the codec / refined pose, its samples, its cost at the
+    # keyframe pose; fixed point of unit 1
+    gauss_costs: wp.array2d(dtype=wp.int64),
     attribute: int,  # 1: fill gauss_costs (per-Gaussian attribution of the refined or the keyframe pose)
     # 0: no Gauss-Newton step ran (the guard alone), so the refined candidate is the codec pose itself and takes its
     # cost without a second projection, look-up and depth test
@@ -819,22 +853,26 @@ def accumulate_photo_costs(
     if refined != 0:
         r2 = bilinear_lum(frame.lum, c, wp.vec2d(u2[0], u2[1])) - ref
     s = huber_k * sigma[0]
-    wp.atomic_add(vox.costs, v, 0, huber_cost(r0, s))
-    wp.atomic_add(vox.costs, v, 1, huber_cost(r1, s))
-    wp.atomic_add(vox.costs, v, 2, huber_cost(r2, s))
-    wp.atomic_add(vox.costs, v, 3, wp.float64(1.0))
-    wp.atomic_add(vox.costs, v, 4, r0 * r0)
-    wp.atomic_add(vox.costs, v, 5, r1 * r1)
-    wp.atomic_add(vox.costs, v, 6, r2 * r2)
-    wp.atomic_add(totals, 0, r0 * r0)
-    wp.atomic_add(totals, 1, r1 * r1)
-    wp.atomic_add(totals, 2, r2 * r2)
-    wp.atomic_add(totals, 3, wp.float64(1.0))
+    one = wp.float64(1.0)
+    h0 = huber_cost(r0, s)
+    h1 = huber_cost(r1, s)
+    h2 = huber_cost(r2, s)
+    fixed_add(vox.costs, v, 0, h0, one)
+    fixed_add(vox.costs, v, 1, h1, one)
+    fixed_add(vox.costs, v, 2, h2, one)
+    fixed_add(vox.costs, v, 3, one, one)
+    fixed_add(vox.costs, v, 4, r0 * r0, one)
+    fixed_add(vox.costs, v, 5, r1 * r1, one)
+    fixed_add(vox.costs, v, 6, r2 * r2, one)
+    fixed_add(totals, 0, 0, r0 * r0, one)
+    fixed_add(totals, 0, 1, r1 * r1, one)
+    fixed_add(totals, 0, 2, r2 * r2, one)
+    fixed_add(totals, 0, 3, one, one)
     if attribute != 0:
-        wp.atomic_add(gauss_costs, g, 0, huber_cost(r1, s))
-        wp.atomic_add(gauss_costs, g, 1, huber_cost(r2, s))
-        wp.atomic_add(gauss_costs, g, 2, wp.float64(1.0))
-        wp.atomic_add(gauss_costs, g, 3, huber_cost(r0, s))
+        fixed_add(gauss_costs, g, 0, h1, one)
+        fixed_add(gauss_costs, g, 1, h2, one)
+        fixed_add(gauss_costs, g, 2, one, one)
+        fixed_add(gauss_costs, g, 3, h0, one)
 
 
 @wp.kernel
@@ -847,20 +885,21 @@ def select_photo_motion(
     samples_per_obs: wp.float64,
     min_samples: int,
     counts: wp.array(dtype=wp.int32),  # [3] out (zeroed before): voxels choosing keyframe, codec, refined
-    totals: wp.array(dtype=wp.float64),  # [5] totals[4] += the squared residuals of the chosen pose
+    totals: wp.array2d(dtype=wp.int64),  # [1, 2 x 5] fixed point: sum 4 += the squared residuals of the chosen pose
 ):
     """Per voxel: the refined correction where its cost beats both the keyframe pose and the codec fit by the margin;
     else the keyframe pose where that beats the codec fit by the margin; else the codec fit (also with fewer than
     ``min_samples`` usable samples: the pictures say nothing there)."""
     v = wp.tid()
-    n = vox.costs[v, 3]
+    one = wp.float64(1.0)
+    n = fixed_value(vox.costs, v, 3, one)
     choice = int(1)
     if n >= wp.float64(min_samples):
         s = sigma[0]
         m = margin * s * s * wp.sqrt(n)
-        c0 = vox.costs[v, 0]
-        c1 = vox.costs[v, 1]
-        c2 = vox.costs[v, 2]
+        c0 = fixed_value(vox.costs, v, 0, one)
+        c1 = fixed_value(vox.costs, v, 1, one)
+        c2 = fixed_value(vox.costs, v, 2, one)
         # the refined pose has six parameters fitted to these very samples: like an F test, its cost drop must exceed
         # what six free parameters buy from residuals of the size it leaves (outliers a voxel cannot explain, such as
         # samples occluded by a neighbour that moved, make its own cost large, so it does not chase them). Neighbouring
@@ -879,7 +918,13 @@ def select_photo_motion(
     if vox.count[v] > 0:
         wp.atomic_add(counts, choice, 1)
     if n > wp.float64(0.0):
-        wp.atomic_add(totals, 4, vox.costs[v, 4 + choice])
+        fixed_add(totals, 0, 4, fixed_value(vox.costs, v, 4 + choice, one), one)
+
+
+@wp.func
+def gauss_cost(gauss_costs: wp.array2d(dtype=wp.int64), g: int, k: int) -> wp.float64:
+    """Sum ``k`` of Gaussian ``g``'s own costs (:func:`accumulate_photo_costs`)."""
+    return fixed_value(gauss_costs, g, k, wp.float64(1.0))
 
 
 @wp.kernel
@@ -889,8 +934,9 @@ def apply_photo_motion(
     key_means: wp.array(dtype=wp.vec3),  # [N] keyframe means, metres
     key_quats: wp.array(dtype=wp.vec4),  # [N] keyframe quaternions wxyz
     force_refined: int,  # 1: apply every voxel's refined correction whatever its choice (the tentative refined model)
-    # [N, 4] each Gaussian's own cost at the codec / refined pose, its samples, its cost at the keyframe pose
-    gauss_costs: wp.array2d(dtype=wp.float64),
+    # [N, 2 x 4] each Gaussian's own cost at the codec / refined pose, its samples, its cost at the keyframe pose
+    # (fixed point of unit 1, :func:`accumulate_photo_costs`)
+    gauss_costs: wp.array2d(dtype=wp.int64),
     attribute: int,  # 1: a Gaussian whose own samples are worse at the refined pose keeps the codec pose
     attribute_keyframe: int,  # 1: a Gaussian whose own samples are worse at the keyframe pose keeps the codec pose
     gauss_state: wp.array(dtype=wp.int32),  # [N] the codec update's per-Gaussian state (kernels/attribution.py)
@@ -911,16 +957,19 @@ def apply_photo_motion(
     if v < 0:
         return
     ch = vox.choice[v]
+    own = wp.float64(0.0)  # the Gaussian's own samples
+    if attribute != 0 or attribute_keyframe != 0:
+        own = gauss_cost(gauss_costs, g, 2)
     if force_refined != 0:
         ch = 2
     elif ch == 0:
         # the keyframe pose is a proposal too: a Gaussian whose own samples cost less at the codec pose keeps it
         if attribute_keyframe != 0:
-            if gauss_costs[g, 2] > wp.float64(0.0) and gauss_costs[g, 3] >= gauss_costs[g, 0]:
+            if own > wp.float64(0.0) and gauss_cost(gauss_costs, g, 3) >= gauss_cost(gauss_costs, g, 0):
                 ch = 1
     elif ch == 2:
         if attribute != 0:
-            if gauss_costs[g, 2] > wp.float64(0.0) and gauss_costs[g, 1] > gauss_costs[g, 0]:
+            if own > wp.float64(0.0) and gauss_cost(gauss_costs, g, 1) > gauss_cost(gauss_costs, g, 0):
                 ch = 1
         if use_state != 0:
             st = gauss_state[g]

@@ -596,3 +596,41 @@ def test_refinement_alone_keeps_the_truth(device):
     assert stats is not None and stats.voxels_refined == 0 and stats.psnr_codec > stats.psnr_static + 1.0, stats
     with pytest.raises(ValueError, match="photo_iterations = 0"):
         MotionUpdater(cfg.with_(photo_iterations=0), rig, device=device).refine_photometric(state, [])
+
+
+def _permute_samples(ph, perm):
+    """Every level's reference samples of refiner ``ph`` put in the order ``perm`` (each array once: levels share
+    the sample points, references, owners and cameras)."""
+    seen = set()
+    for level in ph.levels:
+        for name in ("point", "ref", "gid", "vid", "cam"):
+            a = getattr(level.samples, name)
+            if id(a) not in seen:
+                seen.add(id(a))
+                a.assign(a.numpy()[perm])
+
+
+@pytest.mark.parametrize("iterations", [3, -1])
+def test_stage_does_not_depend_on_the_order_of_its_samples(device, rng, iterations):
+    # the box moved by 1.5 cm and the codec fit left at the keyframe pose; the stage (3 Gauss-Newton steps, or the
+    # guard alone) with its samples in their order and in a random permutation, so that every sum of the exposure, the
+    # normal equations, the costs and the per-Gaussian costs comes in another order (on CUDA the schedule does that
+    # from run to run): the same choices and the same Gaussians bit for bit (the sums are fixed point,
+    # kernels/fixed_point.py); the voxel centres' sums get the Gaussians in another order too
+    cfg = CFG.with_(photo_iterations=iterations, photo_exposure=True, photo_levels=2)
+    results = []
+    for permute in (False, True):
+        rig, rast, g, _, ph = plane_setup(device, cfg)
+        frame_imgs = pictures(rast, moved(g, (0.015, -0.01, 0.0)), rig)
+        if permute:
+            _permute_samples(ph, rng.permutation(ph.levels[-1].samples.gid.shape[0]))
+        state = g.copy()
+        stats = ph.refine(state, frame_imgs)
+        results.append((state.means_numpy(), state.quats_numpy(), ph.voxel_choice(), stats))
+    (m0, q0, c0, s0), (m1, q1, c1, s1) = results
+    if iterations > 0:
+        assert s0.voxels_refined > 0  # the steps ran and moved the box
+    np.testing.assert_array_equal(c1, c0)
+    np.testing.assert_array_equal(m1, m0)
+    np.testing.assert_array_equal(q1, q0)
+    assert (s1.psnr_static, s1.psnr_codec, s1.psnr_chosen) == (s0.psnr_static, s0.psnr_codec, s0.psnr_chosen)
