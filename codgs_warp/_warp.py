@@ -59,3 +59,19 @@ def load_kernels(device) -> list[str]:
         wp.load_module(mod, device=device)
         names.append(mod.__name__)
     return names
+
+
+def kernel_cache_dir() -> str | None:
+    """The folder where Warp keeps the compiled kernels (``warp.config.kernel_cache_dir``: ``$WARP_CACHE_PATH``, else
+    the user cache, ``~/.cache/warp/<version>`` on Linux), or None before it is known."""
+    init()
+    return wp.config.kernel_cache_dir
+
+
+def kernel_cache_entries() -> set[str]:
+    """The names in :func:`kernel_cache_dir` (one ``wp_<module>_<hash>`` entry per compiled module and device)."""
+    d = kernel_cache_dir()
+    try:
+        return set(os.listdir(d)) if d else set()
+    except OSError:
+        return set()

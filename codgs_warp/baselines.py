@@ -270,7 +270,9 @@ class FlowBaseline(Baseline):
         from .motion import MotionUpdater
 
         st = self.stream
-        cfg = st.config if st.flow_photo else st.config.with_(photo_iterations=0)
+        # open loop: no photometric stage, and no re-choice of block vectors by the pictures (mv_refine refines the
+        # codec's 16x16 block vectors; the flow's are per pixel, and this updater is given no pictures to read)
+        cfg = st.config if st.flow_photo else st.config.with_(photo_iterations=0, mv_refine=0)
         self.updater = MotionUpdater(cfg, st.train, device=st.device, timing=True)
 
     def start(self) -> None:

@@ -27,6 +27,7 @@ from .fitting import FIT_PRESETS, FitConfig, FitResult, fit_keyframe
 
 __all__ = [
     "decode_train_frame",
+    "train_pictures",
     "capture_points",
     "fit_capture_keyframe",
     "KeyframeReport",
@@ -37,8 +38,10 @@ __all__ = [
 InitMode = Literal["auto", "points", "random"]
 
 
-def decode_train_frame(paths, names, frame: int, width: int, height: int) -> np.ndarray:
-    """uint8 [C,H,W,3] frame ``frame`` of each video in ``paths`` (one per camera ``names``), decoded in order.
+def decode_train_frame(paths, names, frame: int, width: int, height: int, transforms=None) -> np.ndarray:
+    """uint8 [C,H,W,3] frame ``frame`` of each video in ``paths`` (one per camera ``names``), decoded in order up to
+    that frame and no further; ``transforms`` (one callable per video, or None) maps each decoded picture to the
+    calibrated frame (undistorted, resized) before its size is checked.
 
     Raises ``ValueError`` naming the file: a video of which no frame decodes, one that ends (or stops decoding) before
     ``frame``, one whose pictures are not ``width`` x ``height``.
@@ -46,13 +49,14 @@ def decode_train_frame(paths, names, frame: int, width: int, height: int) -> np.
     from .io.videos import iter_decodable_frames
 
     out = []
-    for path, name in zip(paths, names):
+    tfs = list(transforms) if transforms is not None else [None] * len(paths)
+    for path, name, tf in zip(paths, names, tfs):
         got = None
         n = 0
         for t, img in enumerate(iter_decodable_frames(path)):
             n = t + 1
             if t == frame:
-                got = img
+                got = img if tf is None else tf(img)
                 break
         if got is None:
             if n == 0:
@@ -73,6 +77,18 @@ def decode_train_frame(paths, names, frame: int, width: int, height: int) -> np.
             )
         out.append(got)
     return np.stack(out)
+
+
+def train_pictures(ds, frame: int) -> np.ndarray:
+    """uint8 [C,H,W,3]: frame ``frame`` of every train camera of ``ds``, from the capture's own videos where the
+    dataset offers them (``ds.train_sources()``: the original files and the transform to the calibrated frame; a
+    COLMAP capture), so that one frame costs decoding up to it and nothing is re-encoded; else from its low-delay
+    streams (``ds.train_videos``)."""
+    sources = getattr(ds, "train_sources", None)
+    if sources is not None:
+        paths, transforms = sources()
+        return decode_train_frame(paths, ds.train.names, frame, ds.train.width, ds.train.height, transforms)
+    return decode_train_frame(ds.train_videos, ds.train.names, frame, ds.train.width, ds.train.height)
 
 
 def capture_points(ds) -> tuple[np.ndarray, np.ndarray, str] | None:
@@ -195,7 +211,7 @@ def fit_capture_keyframe(
             f"from a random "
             "cloud instead (--init random or auto)"
         )
-    images = decode_train_frame(ds.train_videos, ds.train.names, frame, ds.train.width, ds.train.height)
+    images = train_pictures(ds, frame)
     if pts is not None:
         desc = f"points ({pts[2]}, {len(pts[0])} points)"
         points, colors = pts[0], pts[1]

@@ -169,6 +169,8 @@ class StreamController:
             raise ValueError(f"on_misalignment must be 'error' or 'warn', got {on_misalignment!r}")
         self.on_misalignment = on_misalignment
         self.warmup = bool(warmup)
+        self.kernels_compiled = 0
+        """Kernel modules that :meth:`warm_up` compiled (0: every one came from Warp's kernel cache)."""
         self.alignment = None  # the AlignmentReport of prepare(), when the check ran
         self._prepared: dict | None = None
         self.on_missing_keyframe = on_missing_keyframe
@@ -396,13 +398,15 @@ class StreamController:
     def warm_up(self) -> float:
         """Load (on a first run compile) every kernel module on the device (:func:`codgs_warp._warp.load_kernels`)
         before the first frame, so that no stage's time includes it; returns ms."""
-        from ._warp import load_kernels
+        from ._warp import kernel_cache_entries, load_kernels
 
         if self._rasterizer is None:
             self._build()
+        before = kernel_cache_entries()
         t0 = time.perf_counter()
         load_kernels(self.device)
         self._sync()
+        self.kernels_compiled = len(kernel_cache_entries() - before)
         return (time.perf_counter() - t0) * 1000.0
 
     def _check_alignment(self):
@@ -630,12 +634,22 @@ class StreamController:
             frames_requested=int(ds.num_frames) if frames is None else int(frames),
             frames_available=int(ds.num_frames),
         )
+        info["cameras"] = {
+            "held_out": list(self.test.names),
+            "train": list(self.train.names),
+            "left_out": dict(getattr(ds, "left_out", None) or {}),
+        }
         dead = {n: 0 for n, k in (getattr(ds, "damaged", None) or {}).items() if k == 0}
         if dead:
             # train cameras whose video has no frame that decodes (left out from frame 0)
             info["dropped_cameras"] = dead
         prep = self.prepare()
         info["warmup_ms"] = prep["warmup_ms"]
+        if prep["warmup_ms"] is not None:
+            from ._warp import kernel_cache_dir
+
+            info["warmup_compiled_modules"] = int(self.kernels_compiled)
+            info["kernel_cache"] = kernel_cache_dir()
         if prep["alignment"] is not None:
             info["alignment"] = prep["alignment"].to_dict()
         self.states = {}

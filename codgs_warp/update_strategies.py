@@ -622,8 +622,9 @@ class AnchoredUpdate(VoxelUpdate):
         images = [getattr(m, "image", None) for m in motions]
         if all(im is None for im in images) and not self._warned_pictures:
             warnings.warn(
-                "MotionUpdater: mv_refine is on but a P-frame came without decoded pictures (open the reader with "
-                "images: MultiViewReader(with_images=True)); its vectors are not refined",
+                "MotionUpdater: mv_refine is on but a P-frame came without decoded pictures, so its vectors are not "
+                "refined (on the command line: a preset without the re-choice, --preset light; from Python: open the "
+                "reader with images, MultiViewReader(with_images=True), or UpdateConfig.with_(mv_refine=0))",
                 RuntimeWarning,
                 stacklevel=4,
             )

@@ -1127,8 +1127,8 @@ def plot_gop(metrics, *, title: str | None = None, path: str | os.PathLike | Non
 
 
 def _mark_i_frames(axes, x_i: np.ndarray) -> None:
-    """The GOP figure's common decoration: a dotted line at every I-frame (in the first panel's legend), a grid,
-    integer frame ticks, "frame" under the bottom row."""
+    """The GOP figure's common decoration: a dotted line at every I-frame, a grid, integer frame ticks, "frame" under
+    the bottom row, and in the first panel the legend of every curve drawn on any panel."""
     from matplotlib.ticker import MaxNLocator
 
     for ax in axes.ravel():
@@ -1140,7 +1140,15 @@ def _mark_i_frames(axes, x_i: np.ndarray) -> None:
         ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     for ax in axes[-1]:
         ax.set_xlabel("frame")
-    axes[0, 0].legend(fontsize=8)
+    # one legend for every panel: a curve drawn on some panel only (the oracle, off the PSNR axis but on the SSIM
+    # one) still gets its entry
+    handles, labels = [], []
+    for ax in axes.ravel():
+        for h, lab in zip(*ax.get_legend_handles_labels()):
+            if lab not in labels:
+                handles.append(h)
+                labels.append(lab)
+    axes[0, 0].legend(handles, labels, fontsize=8)
 
 
 def _draw_gop_axis(

@@ -44,7 +44,9 @@ __all__ = [
     "DEFAULT_ZOO_JSON",
 ]
 
-DEFAULT_ZOO_JSON = os.path.join("benchmarks", "results", "zoo_cpu_quality.json")
+DEFAULT_ZOO_JSON = os.path.join("runs", "zoo_cpu_quality.json")
+"""Where ``bench --zoo`` writes without ``--json``: under ``runs/``, never over the committed results in
+``benchmarks/results/`` (a run meant to replace them names that file with ``--json``)."""
 """Where ``--zoo`` writes its JSON unless told otherwise (relative to the working directory: the repository root)."""
 
 

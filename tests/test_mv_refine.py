@@ -324,4 +324,6 @@ def test_update_with_mv_refine_reads_the_pictures(device, rng):
         on.step(g_on, blind)
         on.step(g_on, blind)
     assert sum("mv_refine is on" in str(x.message) for x in w) == 1
+    # what a command-line user can do about it, not only the API call
+    assert all("--preset" in str(x.message) for x in w if "mv_refine is on" in str(x.message))
     assert np.isfinite(g_on.means_numpy()).all()

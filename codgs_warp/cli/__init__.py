@@ -16,18 +16,40 @@ import signal
 import sys
 import warnings
 
-__all__ = ["main", "build_parser", "SUBCOMMANDS", "Terminated"]
+__all__ = ["main", "build_parser", "SUBCOMMANDS", "Terminated", "Parser"]
 
 SUBCOMMANDS = ("synth", "run", "keyframe", "bench", "encode", "mvs", "render", "view")
 """The subcommands, in the order of the help; each is the module ``codgs_warp.cli.<name>``."""
 
 
+class Parser(argparse.ArgumentParser):
+    """An ``ArgumentParser`` whose answer to a value outside an option's choices is two lines, without the usage:
+    ``codgs-warp run: error: argument --preset: invalid choice: 'meduim'; did you mean medium?`` and where the
+    choices are listed (``--help``); every other error keeps argparse's usage and message."""
+
+    def error(self, message: str):
+        import difflib
+        import re
+
+        m = re.match(
+            r"argument (?P<opt>\S+): invalid choice: '(?P<got>[^']*)' \(choose from (?P<choices>.*)\)$", message
+        )
+        if m is None:
+            super().error(message)
+        choices = [c.strip().strip("'") for c in m.group("choices").split(",")]
+        close = difflib.get_close_matches(m.group("got"), choices, n=1, cutoff=0.5)
+        hint = f"; did you mean {close[0]}?" if close else f"; choose from {', '.join(choices)}"
+        self.exit(
+            2,
+            f"{self.prog}: error: argument {m.group('opt')}: invalid choice: {m.group('got')!r}{hint}\n"
+            f"({self.prog} --help lists the choices)\n",
+        )
+
+
 def build_parser() -> argparse.ArgumentParser:
     from .. import __version__
 
-    parser = argparse.ArgumentParser(
-        prog="codgs-warp", description="Codec-driven 3D Gaussian Splatting streaming (CoDGS) on Warp."
-    )
+    parser = Parser(prog="codgs-warp", description="Codec-driven 3D Gaussian Splatting streaming (CoDGS) on Warp.")
     parser.add_argument("--version", action="version", version=f"codgs-warp {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in SUBCOMMANDS:

@@ -9,7 +9,7 @@ import os
 from ..benchmark import DEFAULT_FRAMES, QUICK_FRAMES, SCENES, SWEEP_KNOBS, format_table, run_bench, sweep_configs
 from .options import add_decoder_arguments
 
-__all__ = ["register", "bench_command", "BENCH_COLUMNS", "bench_columns_help"]
+__all__ = ["register", "bench_command", "BENCH_COLUMNS", "bench_columns_help", "sweep_knobs_help", "HELP_GROUPS"]
 
 BENCH_COLUMNS = {
     "label": "the row: a baseline (static, oracle, flow), a preset, or a sweep variant knob=value around medium",
@@ -43,49 +43,64 @@ def bench_columns_help() -> str:
     return "\n".join(lines)
 
 
+HELP_GROUPS = ("what to run", "the scene zoo", "device and decoding", "output")
+"""The argument groups of ``bench --help``, in order."""
+
+
+def sweep_knobs_help() -> str:
+    """The knobs ``--sweep`` takes, wrapped (the epilog of ``bench --help``: one per line would be 40 lines)."""
+    import textwrap
+
+    body = textwrap.wrap(", ".join([*SWEEP_KNOBS, "encoder"]), 96)
+    return "\n".join(
+        ["The knobs of --sweep (each varied alone around medium; all: every one):"] + [f"  {b}" for b in body]
+    )
+
+
 def _add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
+    g = p.add_argument_group(
+        "what to run", "scenes, presets and knobs\nexample: --scene tiny --presets light,medium --sweep scales"
+    )
+    g.add_argument(
         "--scene", default=None, help=f"comma list of {', '.join(SCENES)} (default panoptic-like; --quick: tiny)"
     )
-    p.add_argument(
+    g.add_argument(
         "--presets",
         default="light,medium,heavy",
         help="comma list of presets (or variants: PRESET:knob=value;knob=value), or none (default light,medium,heavy)",
     )
-    p.add_argument(
+    g.add_argument(
         "--sweep",
         nargs="?",
         const="all",
         default=None,
         metavar="KNOBS",
-        help="vary knobs one at a time around the medium preset: all (default) or a comma list of "
-        f"{', '.join(SWEEP_KNOBS)}, encoder",
+        help="vary knobs one at a time around the medium preset: all (default) or a comma list of the knobs listed "
+        "below",
     )
-    p.add_argument("--device", default=None, help="Warp device (default CUDA when present; --quick: cpu)")
-    p.add_argument(
+    g.add_argument(
         "--frames", type=int, default=None, help=f"frames per stream (default {DEFAULT_FRAMES}; --quick {QUICK_FRAMES})"
     )
-    add_decoder_arguments(p)
-    p.add_argument("--no-flow", action="store_true", help="skip the optical-flow baseline")
-    p.add_argument(
-        "--json", default=None, help="JSON output (default bench-<scene>.json); the Pareto PNG is written beside it"
-    )
-    p.add_argument(
+    g.add_argument("--no-flow", action="store_true", help="skip the optical-flow baseline")
+    g.add_argument(
         "--quick",
         action="store_true",
         help="the tiny scene on the CPU, light and medium presets: the smoke test "
         "(with --zoo: a few frames of each zoo scene)",
     )
-    p.add_argument(
+    g = p.add_argument_group(
+        "the scene zoo", "the small scenes presets are chosen on (codgs_warp.zoo)\nexample: --zoo --zoo-scenes dome8"
+    )
+    g.add_argument(
         "--zoo",
         action="store_true",
-        help="run the scene zoo (codgs_warp.zoo) on the CPU with --presets (default medium), "
-        "writing --json (default benchmarks/results/zoo_cpu_quality.json)",
+        help="run the scene zoo on the CPU with --presets (default medium), writing --json (default "
+        "runs/zoo_cpu_quality.json; the committed results are replaced only when --json names them)",
     )
-    p.add_argument(
+    g.add_argument(
         "--zoo-scenes", default=None, metavar="A,B", help="with --zoo: a comma list of zoo scenes (default all)"
     )
-    p.add_argument(
+    g.add_argument(
         "--zoo-crf",
         type=float,
         default=None,
@@ -93,13 +108,23 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
         help="with --zoo: the x264 CRF of every scene's videos (default the writer's 20; another value makes "
         "datasets of their own): how much the decoded pictures' fidelity limits the closed loop",
     )
-    p.add_argument(
+    g.add_argument(
         "--jobs",
         type=int,
         default=1,
         metavar="N",
         help="with --zoo: scenes run at once, one process each (default 1; "
         "the quality does not depend on it, the ms do)",
+    )
+    g = p.add_argument_group("device and decoding", "where it runs\nexample: --device cuda:0 --decode-backend process")
+    g.add_argument("--device", default=None, help="Warp device (default CUDA when present; --quick: cpu)")
+    add_decoder_arguments(g)
+    g = p.add_argument_group("output", "what is written\nexample: --json runs/bench-tiny.json")
+    g.add_argument(
+        "--json",
+        default=None,
+        help="JSON output (default bench-<scene>.json; with --zoo runs/zoo_cpu_quality.json); the Pareto PNG is "
+        "written beside it",
     )
 
 
@@ -213,7 +238,7 @@ def register(subparsers) -> None:
         help="speed-accuracy benchmark of the update on synthetic scenes",
         description="The speed-accuracy trade of the CoDGS update on synthetic scenes: baselines, presets and "
         "(--sweep) knobs varied one at a time; a table, a JSON and a Pareto plot.",
-        epilog=bench_columns_help(),
+        epilog=sweep_knobs_help() + "\n\n" + bench_columns_help(),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     _add_arguments(p)

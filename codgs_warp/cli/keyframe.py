@@ -31,8 +31,9 @@ def register(subparsers) -> None:
         help="fit the 3DGS keyframe of a frame from the capture's own videos (no external trainer)",
         description="Decode frame F of every train camera of CAPTURE (any layout: COLMAP capture, "
         "PanopticSports, N3DV, "
-        "synthetic), fit 3D Gaussians to the pictures, write DIR/%%06d.ply (an INRIA PLY that run --keyframes DIR "
-        "reads) and DIR/fit_%%06d.json, and print the train and held-out PSNR.",
+        "synthetic), fit 3D Gaussians to the pictures, write DIR/%06d.ply (an INRIA PLY that run --keyframes DIR "
+        "reads; frame 0 as DIR/000000.ply) and DIR/fit_%06d.json, print the train and held-out PSNR and the run "
+        "command that streams with the folder.",
     )
     p.add_argument("capture", help="dataset folder")
     p.add_argument("--frame", type=int, default=0, help="the frame to fit (default 0, the first I-frame)")
@@ -150,5 +151,57 @@ def _keyframe(args) -> int:
         print(line)
     else:
         print("held-out PSNR: - (the capture has no held-out camera with reference pictures)")
-    print(f"stream with it: codgs-warp run {args.capture} --keyframes {out}")
+    for line in follow_up(args.capture, out, ds, layout):
+        print(line)
     return 0
+
+
+def keyframe_frames(folder: str) -> list[int]:
+    """The frames of the ``%06d.ply`` keyframes in ``folder``, sorted."""
+    import re
+
+    try:
+        names = os.listdir(folder)
+    except OSError:
+        return []
+    return sorted(int(n[:6]) for n in names if re.fullmatch(r"\d{6}\.ply", n))
+
+
+def follow_up(capture: str, out: str, ds, layout: str) -> list[str]:
+    """The lines that say how to stream with the keyframes in ``out``: the whole ``run`` command (with ``--gop`` from
+    the frames fitted so far and the held-out cameras), or what to fit first."""
+    import math
+    import shlex
+
+    frames = keyframe_frames(out)
+    cmd = f"codgs-warp run {shlex.quote(os.fspath(capture))} --keyframes {shlex.quote(out)}"
+    if layout in ("colmap", "n3dv") and ds.test.count:
+        cmd += f" --test-cameras {','.join(ds.test.names)}"
+    later = [t for t in frames if t > 0]
+    if 0 not in frames:
+        return [
+            f"{out} has no keyframe of frame 0, where every stream starts: fit it too (codgs-warp keyframe "
+            f"{shlex.quote(os.fspath(capture))} --frame 0 --out {shlex.quote(out)}), then stream with the folder"
+        ]
+    if not later:
+        return [
+            f"stream with it (one I-frame, frame 0): {cmd}",
+            f"with an I-frame every G frames: fit frames G, 2G, ... into {out} as well and add --gop G, or stream "
+            f"now with --gop G --refit-keyframes 200 (each later I-frame refits the streamed model)",
+        ]
+    gop = 0
+    for t in later:
+        gop = math.gcd(gop, t)
+    need = [t for t in range(gop, max(later) + 1, gop) if t not in frames]
+    lines = [f"stream with them (an I-frame every {gop} frames): {cmd} --gop {gop}"]
+    if need:
+        lines.append(
+            f"frames {', '.join(map(str, need[:6]))}{' ...' if len(need) > 6 else ''} have no keyframe in {out} yet: "
+            "fit them, or add --refit-keyframes 200 to refit the streamed model there"
+        )
+    elif ds.num_frames > max(later) + gop:
+        lines.append(
+            f"the stream has {ds.num_frames} frames: I-frames from {max(later) + gop} on need keyframes too (fit them, "
+            "or add --refit-keyframes 200)"
+        )
+    return lines

@@ -34,6 +34,9 @@ __all__ = [
     "SUMMARY_COLUMNS",
     "columns_help",
     "HELP_GROUPS",
+    "camera_notes",
+    "refit_notes",
+    "free_out",
 ]
 
 DEFAULT_BASELINES = "static,oracle,flow"
@@ -141,12 +144,17 @@ def run_notes(metrics: dict) -> str:
             f"held-out camera {name}: its video does not decode from frame {t} on (cut or damaged); "
             + (f"its metrics end at frame {t - 1}" if t else "it has no metrics")
         )
+    lines += camera_notes(metrics)
+    lines += refit_notes(metrics)
     w = metrics.get("warmup_ms")
     if w is not None:
-        lines.append(
-            f"Warp kernels loaded (compiled on a first run) in {w / 1000:.1f} s before the first frame; not in the "
-            "timings"
-        )
+        n, where = metrics.get("warmup_compiled_modules"), metrics.get("kernel_cache")
+        at = f" (Warp's kernel cache: {where})" if where else ""
+        if n:
+            how = f"compiled ({n} module{'s' if n != 1 else ''} not yet in the cache) and loaded"
+        else:
+            how = "loaded from the cache"
+        lines.append(f"Warp kernels {how} in {w / 1000:.1f} s before the first frame{at}; not in the timings")
     a = metrics.get("alignment")
     if a:
         psnr = a.get("psnr")
@@ -183,6 +191,63 @@ def run_notes(metrics: dict) -> str:
                 "say. " + " ".join(a.get("causes") or [])
             )
     return "\n".join(lines)
+
+
+def _names(xs, n: int = 8) -> str:
+    xs = list(xs)
+    return ", ".join(xs) if len(xs) <= n else ", ".join(xs[:n]) + f", ... ({len(xs)} in all)"
+
+
+def camera_notes(metrics: dict) -> list[str]:
+    """The lines naming the cameras: held out (and who chose them), train, left out (and why)."""
+    cams = metrics.get("cameras")
+    if not cams:
+        return []
+    by = cams.get("held_out_by")
+    first = "cam00" if metrics.get("layout") == "n3dv" else "the first camera with a video, by name"
+    why = {
+        "--test-cameras": "--test-cameras",
+        "default": f"by default {first}; --test-cameras chooses others",
+        "dataset": "fixed by the dataset",
+    }.get(by)
+    held = cams.get("held_out") or []
+    line = f"cameras: held out {_names(held) or '-'}" + (f" ({why})" if why else "")
+    line += f"; train {_names(cams.get('train') or [])} ({len(cams.get('train') or [])})"
+    out = [line]
+    for name, reason in (cams.get("left_out") or {}).items():
+        out.append(f"left out: camera {name}, {reason}")
+    return out
+
+
+def refit_notes(metrics: dict) -> list[str]:
+    """One line per warm refit of ``--refit-keyframes``: the frame, iterations, time and the train PSNR it gained."""
+    out = []
+    for r in metrics.get("refits") or []:
+        a, b = r.get("train_psnr_before"), r.get("train_psnr_after")
+        gain = f"train PSNR {a:.2f} -> {b:.2f} dB ({b - a:+.2f})" if a is not None and b is not None else "train PSNR -"
+        ms = r.get("ms")
+        took = f", {ms / 1000:.1f} s" if ms is not None else ""
+        skipped = r.get("skipped_cameras") or []
+        sk = f"; without {', '.join(map(str, skipped))} (no picture)" if skipped else ""
+        out.append(
+            f"refit at I-frame {r.get('frame')}: {r.get('iterations')} iterations{took}, {gain}, "
+            f"{r.get('gaussians_before')} -> {r.get('gaussians_after')} Gaussians{sk}"
+        )
+    return out
+
+
+def free_out(out: str, overwrite: bool) -> tuple[str, str | None]:
+    """(the folder this run writes, the note saying so): ``out`` itself when it holds no run (no ``metrics.json``) or
+    with ``overwrite``; else the first numbered sibling ``out-2``, ``out-3``, ... that does not exist yet, so that an
+    earlier run is never replaced without a word."""
+    if overwrite or not os.path.isfile(os.path.join(out, "metrics.json")):
+        return out, None
+    base = os.fspath(out).rstrip("/" + os.sep) or os.fspath(out)
+    k = 2
+    while os.path.exists(f"{base}-{k}"):
+        k += 1
+    new = f"{base}-{k}"
+    return new, f"{out} holds an earlier run (metrics.json), kept; this run writes to {new} (--overwrite replaces it)"
 
 
 HELP_GROUPS = ("input", "keyframes", "update", "baselines and evaluation", "output", "device and performance")
@@ -302,6 +367,12 @@ def register(subparsers) -> None:
     g = p.add_argument_group("output", "what is written\nexample: --out runs/mine --no-video")
     g.add_argument(
         "--out", default=None, help="output folder (default: runs/<dataset>-<preset>; its parent must exist)"
+    )
+    g.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="write into --out even when it holds an earlier run (default: that run is kept and this one goes to a "
+        "numbered sibling, OUT-2, OUT-3, ...)",
     )
     g.add_argument("--no-video", action="store_true", help="do not write the side-by-side mp4s")
     g.add_argument(
@@ -428,11 +499,17 @@ def run_command(args) -> int:
             f"--frames {args.frames}: the stream has only {ds.num_frames} frames; streaming all {ds.num_frames} "
             "(metrics.json records both: frames_requested and frames)"
         )
+    out, moved = free_out(out, getattr(args, "overwrite", False))
+    if moved:
+        sys.stderr.write(f"codgs-warp: {moved}\n")
     created = not os.path.exists(out)
     if ctl.warmup or ctl.alignment_check:
+        from .._warp import kernel_cache_dir
+
         sys.stderr.write(
-            "codgs-warp: loading the Warp kernels (compiled on a first run, then cached) and checking the keyframe "
-            "against frame 0 of the train cameras\n"
+            f"codgs-warp: loading the Warp kernels (those not yet in Warp's kernel cache, {kernel_cache_dir()}, are "
+            "compiled first: a minute or more on a first run) and checking the keyframe against frame 0 of the train "
+            "cameras\n"
         )
     ctl.prepare()  # warnings (a failed alignment check) come before the progress bar, not inside it
     try:
@@ -573,6 +650,14 @@ def _write_results(result, args, ds, out: str, name: str, total: int, complete: 
     metrics["frames_available"] = ds.num_frames
     metrics["complete"] = bool(complete and len(result.frames) == total)
     metrics["preset"] = args.preset
+    if "cameras" in metrics:
+        from ..io import LAYOUTS
+
+        spec = LAYOUTS.get(getattr(ds, "layout", None))
+        chooses = spec is not None and spec.test_cameras
+        metrics["cameras"]["held_out_by"] = (
+            "--test-cameras" if args.test_cameras is not None else ("default" if chooses else "dataset")
+        )
     write_json(metrics, os.path.join(out, "metrics.json"))
     write_frames_csv(metrics, os.path.join(out, "frames.csv"))
     stopped = "" if metrics["complete"] else f" (stopped after {len(result.frames)} of {total} frames)"

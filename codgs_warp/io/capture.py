@@ -72,12 +72,19 @@ def is_colmap_capture(path: str) -> bool:
 
 
 def select_cameras(
-    tokens: Sequence[str | int] | None, names: Sequence[str], where: str, *, default: Sequence[str] = ()
+    tokens: Sequence[str | int] | None,
+    names: Sequence[str],
+    where: str,
+    *,
+    default: Sequence[str] = (),
+    left_out: dict[str, str] | None = None,
 ) -> list[int]:
     """Indices into ``names`` of the cameras ``tokens`` name: each a camera name, or an index into ``names``
     (an int, or a string of digits that is not itself a name). ``default`` (names) when ``tokens`` is None.
-    ``ValueError`` naming the unknown entries and the cameras there are."""
+    ``ValueError`` naming the unknown entries and the cameras there are; a name in ``left_out`` (camera name -> why it
+    was left out, e.g. its video is missing) is refused with that reason rather than as unknown."""
     names = [str(n) for n in names]
+    gone = {str(k).lower(): (k, v) for k, v in (left_out or {}).items()}
     if tokens is None:
         tokens = list(default)
     if isinstance(tokens, (str, int)):
@@ -91,6 +98,12 @@ def select_cameras(
             i = [n.lower() for n in names].index(s.lower())
         elif s.lstrip("-").isdigit() and -len(names) <= int(s) < len(names):
             i = int(s) % len(names)
+        elif s.lower() in gone:
+            name, why = gone[s.lower()]
+            raise ValueError(
+                f"{where}: held-out camera {name} is a camera of the capture but {why}; add its video, or hold out "
+                f"another camera with --test-cameras (cameras with a video: {', '.join(names[:12])})"
+            )
         else:
             bad.append(s)
             continue
@@ -174,6 +187,12 @@ class ColmapDataset(Dataset):
                 continue
             used[key] = im.name
             cams.append((key, im, videos[key]))
+        self.left_out: dict[str, str] = {
+            os.path.basename(os.path.splitext(m)[0]): f"its video is missing (no videos/"
+            f"{os.path.basename(os.path.splitext(m)[0])}.mp4, .mov or .mkv for COLMAP image {m})"
+            for m in missing
+        }
+        """Camera name -> why it was left out (an image without a video, a video that cannot be opened)."""
         if not cams:
             raise ValueError(
                 f"{mpath}: none of its {len(self.model.images)} images "
@@ -200,7 +219,7 @@ class ColmapDataset(Dataset):
                 f"{vdir}: {len(extra)} video(s) are not in the COLMAP model and are left out: {', '.join(extra[:6])}"
             )
         cams.sort(key=lambda c: natural_key(c[0]))
-        cams, probes = self._readable(cams, test_cameras, root)
+        cams, probes = self._readable(cams, test_cameras, root, self.left_out)
         names = [c[0] for c in cams]
         sizes = {(self.model.cameras[im.camera_id].width, self.model.cameras[im.camera_id].height) for _, im, _ in cams}
         if len(sizes) > 1:
@@ -249,7 +268,7 @@ class ColmapDataset(Dataset):
             Ks.append(Kw)
             Vs.append(im.viewmat)
         rig = CameraRig.from_arrays(Ks=np.stack(Ks), viewmats=np.stack(Vs), width=W, height=H, names=names, where=mpath)
-        test_idx = select_cameras(test_cameras, names, root, default=names[:1])
+        test_idx = select_cameras(test_cameras, names, root, default=names[:1], left_out=self.left_out)
         if len(test_idx) >= len(names):
             raise ValueError(f"{root}: every camera ({len(names)}) is a test camera; at least one must stream")
         train_idx = [i for i in range(len(names)) if i not in test_idx]
@@ -303,10 +322,11 @@ class ColmapDataset(Dataset):
             )
 
     @staticmethod
-    def _readable(cams, test_cameras, root: str):
+    def _readable(cams, test_cameras, root: str, left_out: dict[str, str]):
         """The cameras whose video opens (headers probed), and the probes by name. A video that cannot be opened (cut
         before its index, or damaged) leaves its camera out with a warning naming the file and the problem; a
-        held-out camera named by ``test_cameras`` that is unreadable, or no readable camera at all, is an error."""
+        held-out camera named by ``test_cameras`` that is unreadable, or no readable camera at all, is an error. The
+        cameras left out are added to ``left_out`` (name -> why)."""
         from ..codec import probe
 
         out, probes, bad = [], {}, []
@@ -319,8 +339,13 @@ class ColmapDataset(Dataset):
             out.append(c)
         if bad:
             names = [c[0] for c in cams]
-            asked = select_cameras(test_cameras, names, root, default=names[:1]) if test_cameras is not None else []
+            asked = (
+                select_cameras(test_cameras, names, root, default=names[:1], left_out=left_out)
+                if test_cameras is not None
+                else []
+            )
             leave_out_unreadable([(names.index(c[0]), msg) for c, msg in bad], names, asked, len(out))
+            left_out.update({c[0]: f"its video cannot be opened ({msg})" for c, msg in bad})
         return out, probes
 
     @staticmethod
@@ -432,6 +457,11 @@ class ColmapDataset(Dataset):
     def train_videos(self) -> list[str]:
         s = self._streams()
         return [s[n] for n in self.train.names]
+
+    def train_sources(self) -> tuple[list[str], list[FrameTransform]]:
+        """(the train cameras' original videos, each one's transform to the calibrated frame), in rig order: what a
+        reader of single frames decodes instead of the low-delay re-encode (:attr:`train_videos`)."""
+        return [self._sources[n] for n in self.train.names], [self._transforms[n] for n in self.train.names]
 
     @property
     def test_videos(self) -> list[str]:

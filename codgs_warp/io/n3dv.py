@@ -275,6 +275,18 @@ class N3DVDataset(Dataset):
                 img = cv2.resize(img, (W, H), interpolation=cv2.INTER_AREA)
             yield img
 
+    def train_sources(self) -> tuple[list[str], list]:
+        """(the train cameras' own files, each one's resize to the working size), in rig order: what a reader of
+        single frames decodes instead of the low-delay re-encode (:attr:`train_videos`)."""
+        import cv2
+
+        W, H = self.train.width, self.train.height
+
+        def fit(img):
+            return img if img.shape[:2] == (H, W) else cv2.resize(img, (W, H), interpolation=cv2.INTER_AREA)
+
+        return [self._sources[n] for n in self.train.names], [fit] * self.train.count
+
     def _problem(self, name: str) -> str | None:
         """Why camera ``name``'s file cannot stream as it is (None: it can); see
         :func:`codgs_warp.io.videos.stream_problem`.
