@@ -1,14 +1,16 @@
-"""The README's tables of measured numbers, generated from the committed JSON in benchmarks/results/.
+"""The tables of measured numbers in the README and docs/RESULTS.md, generated from the committed JSON in
+benchmarks/results/.
 
-Every number in the README's result sections comes from here: a block ::
+Every measured number in those files comes from here: a block ::
 
     <!-- BEGIN generated: NAME -->
     ...
     <!-- END generated: NAME -->
 
-is replaced by the table that :data:`TABLES` names NAME for. ``python benchmarks/readme_tables.py`` rewrites the README;
-``--check`` exits 1 (and names the blocks) when the README differs from what the JSON gives or a block's JSON is
-missing, which the tests run (tests/test_readme_tables.py).
+is replaced by the table that :data:`TABLES` names NAME for. ``python benchmarks/readme_tables.py`` rewrites every file
+of :data:`FILES` (the README's one table of the default preset, docs/RESULTS.md's all the others); ``--check`` exits 1
+(and names the file and the blocks) when a file differs from what the JSON gives or a block's JSON is missing, which
+the tests run (tests/test_readme_tables.py).
 """
 
 from __future__ import annotations
@@ -23,6 +25,9 @@ import sys
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 RESULTS = os.path.join(ROOT, "benchmarks", "results")
 README = os.path.join(ROOT, "README.md")
+RESULTS_DOC = os.path.join(ROOT, "docs", "RESULTS.md")
+FILES = (README, RESULTS_DOC)
+"""The files whose generated blocks this script keeps: the README (the default preset's table) and docs/RESULTS.md."""
 
 
 def _load(name: str) -> dict:
@@ -350,6 +355,89 @@ def targets_table(_name: str) -> str:
     return _table(head, rows)
 
 
+def _config():
+    """``codgs_warp.config`` of this checkout."""
+    sys.path.insert(0, ROOT)
+    try:
+        from codgs_warp import config
+    finally:
+        sys.path.pop(0)
+    return config
+
+
+def _config_difference(run: dict, today: dict) -> str:
+    """The knobs where the configuration a JSON row ran (``run``; a knob it lacks had the field's default) differs from
+    ``today``'s, as ``knob=value`` of the run, comma-separated ("" when none)."""
+    import dataclasses
+
+    defaults = {f.name: f.default for f in dataclasses.fields(_config().UpdateConfig)}
+    out = []
+    for k in sorted(today):
+        mine = run.get(k, defaults.get(k))
+        if isinstance(mine, list) and isinstance(today[k], list):
+            same = mine == today[k]
+        else:
+            same = mine == today[k] or (isinstance(mine, (list, tuple)) and list(mine) == list(today[k] or []))
+        if not same:
+            out.append(f"{k}={mine}")
+    return ", ".join(out[:4]) + (f" and {len(out) - 4} more knobs" if len(out) > 4 else "")
+
+
+def default_table(_name: str) -> str:
+    """The README's table: the default preset on each synthetic scene, quality at the last P-frame (and the GOP mean)
+    against the static keyframe, from the CPU quality JSON (the GPU one where no CPU run is committed), and its GPU
+    times per P-frame from the H100 bench JSON."""
+    cfg = _config()
+    preset = cfg.DEFAULT_PRESET
+    sys.path.insert(0, ROOT)
+    try:
+        from codgs_warp.results import config_dict
+    finally:
+        sys.path.pop(0)
+    today = config_dict(cfg.PRESETS[preset])
+    head = [
+        "scene",
+        "cameras (train / test), size",
+        f"{preset}: ΔPSNR last (mean) vs static",
+        "SSIM last",
+        "displacement recovered, last",
+        "GPU ms per P-frame: update / end to end (H100)",
+    ]
+    rows = []
+    for scene in ("tiny", "panoptic-like", "n3dv-like"):
+        gpu_name = f"bench_{scene}_H100_80GB_HBM3.json"
+        gpu = _load(gpu_name) if os.path.isfile(os.path.join(RESULTS, gpu_name)) else None
+        cpu_name = f"bench_{scene}_cpu_quality.json"
+        q = _load(cpu_name) if os.path.isfile(os.path.join(RESULTS, cpu_name)) else gpu
+        if q is None:
+            continue
+        m = next((r for r in q["rows"] if r["label"] == preset), None)
+        if m is None:
+            continue
+        ms = "—"
+        g = next((r for r in gpu["rows"] if r["label"] == preset), None) if gpu is not None else None
+        if g is not None:
+            st = g.get("ms", {})
+            upd = sum(st.get(k) or 0.0 for k in ("depth", "lift", "voxels", "kabsch", "update", "photo"))
+            ms = f"{_ms(upd)} / {_ms(st.get('end_to_end'))}"
+            diff = _config_difference(g.get("config") or {}, today)
+            if diff:  # the GPU run's configuration, where it is not today's preset
+                ms += f" (run with {diff})"
+        res = q.get("resolution") or [None, None]
+        diff = _config_difference(m.get("config") or {}, today)
+        rows.append(
+            [
+                scene + ("" if q is not gpu else " (H100 run)") + (f" (run with {diff})" if diff else ""),
+                f"{q.get('train_cameras')} / {q.get('test_cameras')}, {res[0]}×{res[1]}",
+                f"{_f(m.get('delta_psnr_last'), '+.2f')} ({_f(m.get('delta_psnr'), '+.2f')}) dB",
+                _f(m.get("ssim_last"), ".4f"),
+                _pct(m.get("displacement_recovered_last")),
+                ms,
+            ]
+        )
+    return _table(head, rows)
+
+
 def _zoo_rows(d: dict):
     """(scene entry, row) of every flow and preset row of a zoo JSON, scene by scene."""
     for sc in d["scenes"]:
@@ -525,6 +613,7 @@ def _register():
         TABLES[f"render:{card}"] = (render_table, f"render_{card}.json")
     TABLES["decode:H100_host_16cpu"] = (decode_table, "decode_H100_host_16cpu.json")
     TABLES["targets"] = (targets_table, "bench_tiny_cpu_quality.json")
+    TABLES["default"] = (default_table, "bench_tiny_cpu_quality.json")
     TABLES["ladder-zoo"] = (zoo_ladder_table, "loss_ladder_zoo_dome8.json")
     TABLES["ladder-vectors"] = (zoo_ladder_table, "loss_ladder_vectors_zoo_dome8.json")
     TABLES["ladder-clean"] = (zoo_ladder_table, "loss_ladder_clean_zoo_dome8.json")
@@ -543,14 +632,15 @@ BLOCK = re.compile(
 )
 
 
-def render(text: str) -> tuple[str, list[str]]:
-    """The README text with every generated block rebuilt; and the names of blocks whose JSON is missing."""
+def render(text: str, where: str = "README.md") -> tuple[str, list[str]]:
+    """``text`` (of the file ``where``) with every generated block rebuilt; and the names of blocks whose JSON is
+    missing."""
     missing = []
 
     def sub(m):
         name = m.group("name")
         if name not in TABLES:
-            raise ValueError(f"README.md: unknown generated block {name!r}; known: {', '.join(sorted(TABLES))}")
+            raise ValueError(f"{where}: unknown generated block {name!r}; known: {', '.join(sorted(TABLES))}")
         fn, fname = TABLES[name]
         if not os.path.isfile(os.path.join(RESULTS, fname)):
             missing.append(name)
@@ -563,32 +653,35 @@ def render(text: str) -> tuple[str, list[str]]:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument(
-        "--check", action="store_true", help="exit 1 when the README's tables differ from the JSON (nothing written)"
+        "--check", action="store_true", help="exit 1 when a file's tables differ from the JSON (nothing written)"
     )
     args = p.parse_args(argv)
-    with open(README) as f:
-        text = f.read()
-    new, missing = render(text)
-    for name in missing:
-        print(f"readme_tables: {TABLES[name][1]} is missing: block {name} left as it is", file=sys.stderr)
-    if args.check:
-        if missing:
-            print("readme_tables: README.md has blocks without their JSON: " + ", ".join(missing), file=sys.stderr)
-            return 1
+    status = 0
+    for path in FILES:
+        rel = os.path.relpath(path, ROOT)
+        with open(path, encoding="utf-8") as f:
+            text = f.read()
+        new, missing = render(text, rel)
+        for name in missing:
+            print(f"readme_tables: {TABLES[name][1]} is missing: block {name} of {rel} left as it is", file=sys.stderr)
+        if args.check:
+            if missing:
+                print(f"readme_tables: {rel} has blocks without their JSON: " + ", ".join(missing), file=sys.stderr)
+                status = 1
+            elif new != text:
+                changed = [m.group("name") for m in BLOCK.finditer(text) if m.group(0) not in new]
+                print(
+                    f"readme_tables: {rel} is out of date in {', '.join(changed) or 'some block'}; run python "
+                    "benchmarks/readme_tables.py",
+                    file=sys.stderr,
+                )
+                status = 1
+            continue
         if new != text:
-            changed = [m.group("name") for m in BLOCK.finditer(text) if m.group(0) not in new]
-            print(
-                f"readme_tables: README.md is out of date in {', '.join(changed) or 'some block'}; run python "
-                "benchmarks/readme_tables.py",
-                file=sys.stderr,
-            )
-            return 1
-        return 0
-    if new != text:
-        with open(README, "w") as f:
-            f.write(new)
-        print("readme_tables: README.md updated")
-    return 0
+            with open(path, "w", encoding="utf-8") as f:
+                f.write(new)
+            print(f"readme_tables: {rel} updated")
+    return status
 
 
 if __name__ == "__main__":

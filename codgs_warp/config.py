@@ -18,7 +18,7 @@ from typing import Literal, Union
 
 import numpy as np
 
-__all__ = ["UpdateConfig", "AnchoredConfig", "PRESETS", "scene_length_scale", "chi2_quantile"]
+__all__ = ["UpdateConfig", "AnchoredConfig", "PRESETS", "DEFAULT_PRESET", "scene_length_scale", "chi2_quantile"]
 
 SamplesPerBlock = Union[Literal[1, 4, 16], Literal["all"]]
 
@@ -590,4 +590,7 @@ medium without the re-choice, which the zoo did not favour together with the ref
 zoo_cpu_quality_variant_photo_guard.json).
 "paper-light" / "paper-medium" / "paper-heavy" are the paper's own update (Algorithm 1: the lift
 at the depth of G(t-1), Kabsch, the fixed floor of Eq. 8, no significance test) at its 1 / 2 / 3 scales of 0.2 L and
-half / twice that. What each costs and gains is measured in benchmarks/results/ (README, "Quality")."""
+half / twice that. What each costs and gains is measured in benchmarks/results/ (docs/RESULTS.md)."""
+
+DEFAULT_PRESET: str = "medium"
+"""The preset a run uses unless told otherwise (``codgs-warp run --preset``; the README's results table shows it)."""

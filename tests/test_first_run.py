@@ -16,6 +16,8 @@ from codgs_warp.cli import main
 FRAMES = 4
 GOP = 2
 README = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "README.md")
+OUTPUTS = os.path.join(os.path.dirname(README), "docs", "OUTPUTS.md")
+"""What a run prints and writes: the table of every console column and metrics.json field (the README links it)."""
 
 
 def _cli(argv, capsys):
@@ -74,7 +76,9 @@ def test_kernels_are_loaded_before_the_clock(full_run, tiny):
     rc, out, stdout, err = full_run
     m = json.loads((out / "metrics.json").read_text())
     assert isinstance(m["warmup_ms"], float) and m["warmup_ms"] >= 0
-    assert "Warp kernels loaded (compiled on a first run) in" in stdout and "not in the timings" in stdout
+    warm = r"Warp kernels (compiled \(\d+ modules? not yet in the cache\) and loaded|loaded from the cache) in"
+    assert re.search(warm, stdout)
+    assert "not in the timings" in stdout and "(compiled on a first run)" not in stdout
     dev = wp.get_device("cpu")
     mods = []
     for info in pkgutil.iter_modules(kernels.__path__):
@@ -208,9 +212,9 @@ def test_gop_plot_keeps_i_frames_from_squashing_the_p_frames():
 
 
 def _readme_fields_table():
-    text = open(README, encoding="utf-8").read()
-    m = re.search(r"### What the run prints and writes\n(.*?)\n### ", text, re.S)
-    assert m, "README: section 'What the run prints and writes' not found"
+    text = open(OUTPUTS, encoding="utf-8").read()
+    m = re.search(r"\n\| where \| field \| meaning \|\n(.*?)\n\n", text, re.S)
+    assert m, "docs/OUTPUTS.md: the table of console columns and metrics.json fields not found"
     return m.group(1)
 
 

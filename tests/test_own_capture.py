@@ -294,14 +294,15 @@ def test_the_summary_reports_per_gop(three_gops, tmp_path, capsys):
 
 
 def test_every_console_column_is_defined_in_help_and_readme(capsys):
-    """Every column of the run summary and of the bench table is defined in its --help and in the README."""
+    """Every column of the run summary and of the bench table is defined in its --help and in docs/OUTPUTS.md (what a
+    run prints and writes, which the README links)."""
     from pathlib import Path
 
     from codgs_warp.benchmark import format_table
     from codgs_warp.cli.bench import BENCH_COLUMNS
     from codgs_warp.cli.run import SUMMARY_COLUMNS
 
-    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    readme = (Path(__file__).resolve().parents[1] / "docs" / "OUTPUTS.md").read_text()
     with pytest.raises(SystemExit):
         main(["run", "--help"])
     run_help = capsys.readouterr().out

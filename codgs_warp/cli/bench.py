@@ -88,6 +88,20 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
         help="the tiny scene on the CPU, light and medium presets: the smoke test "
         "(with --zoo: a few frames of each zoo scene)",
     )
+    _add_zoo_arguments(p)
+    g = p.add_argument_group("device and decoding", "where it runs\nexample: --device cuda:0 --decode-backend process")
+    g.add_argument("--device", default=None, help="Warp device (default CUDA when present; --quick: cpu)")
+    add_decoder_arguments(g)
+    g = p.add_argument_group("output", "what is written\nexample: --json runs/bench-tiny.json")
+    g.add_argument(
+        "--json",
+        default=None,
+        help="JSON output (default bench-<scene>.json; with --zoo runs/zoo_cpu_quality.json); the Pareto PNG is "
+        "written beside it",
+    )
+
+
+def _add_zoo_arguments(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group(
         "the scene zoo", "the small scenes presets are chosen on (codgs_warp.zoo)\nexample: --zoo --zoo-scenes dome8"
     )
@@ -115,16 +129,6 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="N",
         help="with --zoo: scenes run at once, one process each (default 1; "
         "the quality does not depend on it, the ms do)",
-    )
-    g = p.add_argument_group("device and decoding", "where it runs\nexample: --device cuda:0 --decode-backend process")
-    g.add_argument("--device", default=None, help="Warp device (default CUDA when present; --quick: cpu)")
-    add_decoder_arguments(g)
-    g = p.add_argument_group("output", "what is written\nexample: --json runs/bench-tiny.json")
-    g.add_argument(
-        "--json",
-        default=None,
-        help="JSON output (default bench-<scene>.json; with --zoo runs/zoo_cpu_quality.json); the Pareto PNG is "
-        "written beside it",
     )
 
 

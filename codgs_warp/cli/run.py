@@ -265,7 +265,7 @@ def register(subparsers) -> None:
         epilog=columns_help(),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    from ..config import PRESETS
+    from ..config import DEFAULT_PRESET, PRESETS
     from .options import add_dataset_argument, add_layout_argument
 
     g = p.add_argument_group(
@@ -335,7 +335,7 @@ def register(subparsers) -> None:
     g = p.add_argument_group("update", "how the Gaussians are moved between keyframes\nexample: --preset heavy")
     g.add_argument(
         "--preset",
-        default="medium",
+        default=DEFAULT_PRESET,
         choices=list(PRESETS),
         help="update preset: light | medium | heavy (ours, default medium), medium-photo (medium with the loop closed "
         "on the decoded train pictures), or the paper's own update paper-light | paper-medium | paper-heavy "
