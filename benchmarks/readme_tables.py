@@ -438,6 +438,34 @@ def default_table(_name: str) -> str:
     return _table(head, rows)
 
 
+def keyframe_example_table(name: str) -> str:
+    """What makes a usable keyframe (benchmarks/keyframe_example.py): per keyframe of the worked example's frame 0,
+    fitted for some iterations or the true one, its held-out PSNR and what streaming with it gains over static."""
+    d = _load(name)
+    head = [
+        "keyframe of frame 0",
+        "train cameras",
+        "fit: s (CPU), Gaussians",
+        "held-out PSNR of the keyframe",
+        "stream: held-out PSNR, mean over the P-frames",
+        "gain over static: mean / last frame",
+    ]
+    rows = []
+    for r in d["rows"]:
+        fit = "—" if r.get("fit_s") is None else f"{_f(r['fit_s'], '.0f')}, {r.get('gaussians'):,}"
+        rows.append(
+            [
+                r["keyframe"],
+                _f(r.get("train_cameras"), "d"),
+                fit,
+                _f(r.get("held_out_psnr"), ".1f") + " dB",
+                _f(r.get("stream_psnr_mean_p"), ".1f") + " dB",
+                f"{_f(r.get('delta_psnr_mean_p_vs_static'), '+.2f')} / {_f(r.get('delta_psnr_last_vs_static'), '+.2f')} dB",
+            ]
+        )
+    return _table(head, rows)
+
+
 def _zoo_rows(d: dict):
     """(scene entry, row) of every flow and preset row of a zoo JSON, scene by scene."""
     for sc in d["scenes"]:
@@ -614,6 +642,7 @@ def _register():
     TABLES["decode:H100_host_16cpu"] = (decode_table, "decode_H100_host_16cpu.json")
     TABLES["targets"] = (targets_table, "bench_tiny_cpu_quality.json")
     TABLES["default"] = (default_table, "bench_tiny_cpu_quality.json")
+    TABLES["keyframe-example"] = (keyframe_example_table, "keyframe_example_cpu.json")
     TABLES["ladder-zoo"] = (zoo_ladder_table, "loss_ladder_zoo_dome8.json")
     TABLES["ladder-vectors"] = (zoo_ladder_table, "loss_ladder_vectors_zoo_dome8.json")
     TABLES["ladder-clean"] = (zoo_ladder_table, "loss_ladder_clean_zoo_dome8.json")

@@ -44,11 +44,12 @@ def test_the_check_passes():
 
 
 def test_the_readme_has_one_table_and_the_results_all_others():
-    # the README shows the default preset's table only; every other generated table lives in docs/RESULTS.md
+    # the README shows the default preset's table (and what makes a usable keyframe); every other generated table lives
+    # in docs/RESULTS.md
     mod = _module()
     readme = [m.group("name") for m in mod.BLOCK.finditer(_text(mod.README))]
     results = [m.group("name") for m in mod.BLOCK.finditer(_text(mod.RESULTS_DOC))]
-    assert readme == ["default"]
+    assert readme == ["keyframe-example", "default"]
     assert len(results) >= 20 and "default" not in results
 
 

@@ -30,7 +30,7 @@ BENCH_COLUMNS = {
     "unseen": "the same for the others, mm",
     "drift": "static drift: mean error of the Gaussians that do not move, at the last frame, mm",
 }
-"""The columns of the benchmark table (``bench --help`` and the README list them)."""
+"""The columns of the benchmark table (``bench --help`` and docs/OUTPUTS.md list them)."""
 
 
 def bench_columns_help() -> str:

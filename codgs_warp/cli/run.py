@@ -59,7 +59,7 @@ SUMMARY_COLUMNS = {
     "e2e ms": "mean end-to-end time of a P-frame: decode + update + render one after the other",
     "fps": "1000 / e2e ms",
 }
-"""The console summary's columns and what each means (``run --help`` and the README list them)."""
+"""The console summary's columns and what each means (``run --help`` and docs/OUTPUTS.md list them)."""
 
 
 def columns_help() -> str:
