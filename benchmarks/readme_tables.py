@@ -460,7 +460,8 @@ def keyframe_example_table(name: str) -> str:
                 fit,
                 _f(r.get("held_out_psnr"), ".1f") + " dB",
                 _f(r.get("stream_psnr_mean_p"), ".1f") + " dB",
-                f"{_f(r.get('delta_psnr_mean_p_vs_static'), '+.2f')} / {_f(r.get('delta_psnr_last_vs_static'), '+.2f')} dB",
+                f"{_f(r.get('delta_psnr_mean_p_vs_static'), '+.2f')} / "
+                f"{_f(r.get('delta_psnr_last_vs_static'), '+.2f')} dB",
             ]
         )
     return _table(head, rows)

@@ -11,7 +11,8 @@ __all__ = ["register", "EXPORT_GOP"]
 
 EXPORT_GOP = 15
 """The I-frame period of the capture-layout exports by default: half a second at 30 fps. The update's drift grows
-over a GOP (the tables of docs/RESULTS.md: 1 I-frame + 15 P-frames), and every I-frame needs a keyframe trained on it."""
+over a GOP (the tables of docs/RESULTS.md: 1 I-frame + 15 P-frames), and every I-frame needs a keyframe trained on
+it."""
 
 
 def register(subparsers) -> None:
