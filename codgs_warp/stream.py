@@ -821,6 +821,7 @@ class StreamController:
                         f"{getattr(self.dataset, 'root', 'dataset')}: held-out camera {name}'s video does not decode "
                         f"from frame {t} on (cut or damaged); "
                         + (f"its metrics end at frame {t - 1}" if t else "it has no reference, so no metrics")
+                        + " (on COLMAP and N3DV captures --test-cameras holds out another camera)"
                     )
         for m in self.methods:
             if m in renders:

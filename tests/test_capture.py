@@ -407,6 +407,7 @@ def test_gop_option_sets_the_i_frames_of_the_re_encode(bframe_capture, tmp_path,
             "--no-video",
             "--out",
             out,
+            "--overwrite",  # the folder holds the run stopped above
         ],
         capsys,
     )

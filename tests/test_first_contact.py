@@ -84,8 +84,10 @@ def test_a_held_out_camera_without_its_video_is_said_to_miss_its_video(without_c
 def test_a_camera_left_out_is_named_with_the_reason(without_cam00):
     from codgs_warp.io import open_dataset
 
-    with pytest.warns(UserWarning, match="no video"):
+    with pytest.warns(UserWarning, match="no video.*add their videos named as the images") as rec:
         ds = open_dataset(str(without_cam00), progress=False)
+    # a warning names what the user can do about it
+    assert all("add their videos" in str(w.message) for w in rec if "no video" in str(w.message))
     assert list(ds.test.names) == ["cam01"]  # the default: the first camera with a video
     assert list(ds.left_out) == ["cam00"] and "video is missing" in ds.left_out["cam00"]
 

@@ -138,7 +138,7 @@ def leave_out_unreadable(
     if not readable:
         raise ValueError(f"{bad[0][1]}; none of the {len(names)} videos can be read")
     for i, msg in bad:
-        warnings.warn(f"{msg}; camera {names[i]} is left out", stacklevel=3)
+        warnings.warn(f"{msg}; camera {names[i]} is left out (replace its video to stream it)", stacklevel=3)
 
 
 def user_cache_dir() -> str:

@@ -206,17 +206,21 @@ class ColmapDataset(Dataset):
             )
             warnings.warn(
                 f"{mpath}: {len(dupes)} video(s) match several COLMAP images "
-                f"({shown}{' ...' if len(dupes) > 3 else ''}); each camera is calibrated by its first image by name"
+                f"({shown}{' ...' if len(dupes) > 3 else ''}); each camera is calibrated by its first image by name "
+                "(a model of one frame of the rig, one image per camera, calibrates each as you mean it)"
             )
         if missing:
             warnings.warn(
                 f"{mpath}: {len(missing)} COLMAP image(s) have no video in {vdir} and are left out: "
-                f"{', '.join(missing[:6])}" + (" ..." if len(missing) > 6 else "")
+                f"{', '.join(missing[:6])}"
+                + (" ..." if len(missing) > 6 else "")
+                + "; to stream them, add their videos named as the images (cam03.png -> videos/cam03.mp4)"
             )
         extra = sorted(set(videos) - set(used), key=natural_key)
         if extra:
             warnings.warn(
-                f"{vdir}: {len(extra)} video(s) are not in the COLMAP model and are left out: {', '.join(extra[:6])}"
+                f"{vdir}: {len(extra)} video(s) are not in the COLMAP model and are left out: {', '.join(extra[:6])}; "
+                "to stream them, name each as its COLMAP image without the extension"
             )
         cams.sort(key=lambda c: natural_key(c[0]))
         cams, probes = self._readable(cams, test_cameras, root, self.left_out)
@@ -280,7 +284,8 @@ class ColmapDataset(Dataset):
         T = min(counts)
         if len(set(counts)) > 1:
             warnings.warn(
-                f"{vdir}: the videos disagree on frame count ({min(counts)}..{max(counts)}); using the first {T} frames"
+                f"{vdir}: the videos disagree on frame count ({min(counts)}..{max(counts)}); using the first {T} "
+                "frames (--frames N streams fewer)"
             )
         fps = next((i.fps for i in infos if i.fps), 30.0)
         from .panoptic import ply_keyframes
