@@ -42,6 +42,7 @@ def _stream(example: str, keyframes: str, out: str, device: str) -> dict:
         m = json.load(f)
     s = m["methods"]["codec"]["summary"]
     return {
+        "keyframe_held_out_psnr": m["methods"]["codec"]["psnr"][0],  # frame 0: the keyframe itself, held out
         "static_psnr_mean_p": m["methods"]["static"]["summary"].get("psnr_mean_p"),
         "alignment_psnr": (m.get("alignment") or {}).get("psnr"),
         "stream_psnr_mean_p": s.get("psnr_mean_p"),
@@ -62,10 +63,25 @@ def main(argv=None) -> int:
     tmp = None if args.work else tempfile.TemporaryDirectory()
     work = args.work or tmp.name
     os.makedirs(work, exist_ok=True)
+    os.makedirs(os.path.join(work, "runs"), exist_ok=True)
     example = os.path.join(work, "example")
     if not os.path.isfile(os.path.join(example, "export.json")):
         _cli(["synth", example, "--layout", "colmap", "--frames", "30", "--device", args.device, "--quiet"])
-    rows = []
+    from codgs_warp.results import run_info
+
+    out = {"example": "codgs-warp synth example --layout colmap --frames 30", "device": args.device, "rows": []}
+    out.update(run_info(args.device))
+    d = os.path.dirname(args.json)
+    if d:
+        os.makedirs(d, exist_ok=True)
+
+    def write() -> None:  # after every row: a long run keeps what it measured
+        with open(args.json, "w") as f:
+            json.dump(out, f, indent=1)
+
+    true = {"keyframe": "true (synth's)", "iterations": None, "fit_s": None}
+    true.update(_stream(example, os.path.join(example, "model"), os.path.join(work, "runs", "true"), args.device))
+    out["rows"].append(true)
     for n in iterations:
         kf = os.path.join(work, f"kf{n}")
         fit_json = os.path.join(kf, "fit_000000.json")
@@ -83,27 +99,12 @@ def main(argv=None) -> int:
             "gaussians": fit["gaussians"],
             "train_psnr": fit["train_psnr"],
             "held_out_psnr": fit["test_psnr_mean"],
-            "true_held_out_psnr": fit.get("true_keyframe_test_psnr_mean"),
         }
         row.update(_stream(example, kf, os.path.join(work, "runs", f"kf{n}"), args.device))
-        rows.append(row)
-    true = {
-        "keyframe": "true (synth's)",
-        "iterations": None,
-        "train_cameras": rows[0]["train_cameras"] if rows else None,
-    }
-    true["held_out_psnr"] = rows[0]["true_held_out_psnr"] if rows else None
-    true.update(_stream(example, os.path.join(example, "model"), os.path.join(work, "runs", "true"), args.device))
-    rows.append(true)
-    from codgs_warp.results import run_info
-
-    out = {"example": "codgs-warp synth example --layout colmap --frames 30", "device": args.device, "rows": rows}
-    out.update(run_info(args.device))
-    d = os.path.dirname(args.json)
-    if d:
-        os.makedirs(d, exist_ok=True)
-    with open(args.json, "w") as f:
-        json.dump(out, f, indent=1)
+        out["rows"].append(row)
+        true.update(train_cameras=row["train_cameras"], train_psnr=None)
+        write()
+    write()
     print(f"keyframe_example: wrote {args.json}")
     if tmp is not None:
         tmp.cleanup()

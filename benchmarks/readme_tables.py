@@ -446,19 +446,21 @@ def keyframe_example_table(name: str) -> str:
         "keyframe of frame 0",
         "train cameras",
         "fit: s (CPU), Gaussians",
+        "train PSNR",
         "held-out PSNR of the keyframe",
         "stream: held-out PSNR, mean over the P-frames",
         "gain over static: mean / last frame",
     ]
     rows = []
-    for r in d["rows"]:
+    for r in sorted(d["rows"], key=lambda r: (r.get("iterations") is None, r.get("iterations") or 0)):
         fit = "—" if r.get("fit_s") is None else f"{_f(r['fit_s'], '.0f')}, {r.get('gaussians'):,}"
         rows.append(
             [
                 r["keyframe"],
                 _f(r.get("train_cameras"), "d"),
                 fit,
-                _f(r.get("held_out_psnr"), ".1f") + " dB",
+                _f(r.get("train_psnr"), ".1f", "—") + ("" if r.get("train_psnr") is None else " dB"),
+                _f(r.get("keyframe_held_out_psnr"), ".1f") + " dB",
                 _f(r.get("stream_psnr_mean_p"), ".1f") + " dB",
                 f"{_f(r.get('delta_psnr_mean_p_vs_static'), '+.2f')} / "
                 f"{_f(r.get('delta_psnr_last_vs_static'), '+.2f')} dB",
