@@ -83,7 +83,7 @@ def test_the_readme_opens_with_exactly_the_two_commands():
     prose = text[first.end() : text.index("\n## ")]
     assert "The first command" in prose and "The second command" in prose and "third" not in prose.lower()
     assert "compil" in prose and "~/.cache/warp" in prose and "WARP_CACHE_PATH" in prose
-    assert re.search(r"\d+ min \d+ s", prose) and re.search(r"took \d+ s", prose)  # first run and a later one
+    assert re.search(r"\d+ min \d+ s", prose) and re.search(r"took\s+\d+(–\d+)? s", prose)  # a first run, a later one
 
 
 def test_ci_runs_the_readme_test_command():
