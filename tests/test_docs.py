@@ -90,7 +90,8 @@ def test_ci_runs_the_readme_test_command():
     with open(os.path.join(ROOT, ".ci", "run"), encoding="utf-8") as f:
         ci = f.read()
     install, tests = QUICK_START[1].split(" && ")
-    assert ci.rstrip().splitlines()[-1] == tests
+    # the README's test command is one of CI's lines as it is (the floor environment's tests follow it)
+    assert tests in [ln.strip() for ln in ci.splitlines()]
     assert install.replace("pip install", "python -m pip install -q") in ci
 
 
