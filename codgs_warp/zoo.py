@@ -39,6 +39,10 @@ __all__ = [
     "ZOO_METRICS",
     "run_zoo",
     "zoo_summary",
+    "zoo_rule",
+    "zoo_seed_values",
+    "zoo_jobs",
+    "ZOO_RULE",
     "format_zoo_table",
     "part_image_motion_px",
     "DEFAULT_ZOO_JSON",
@@ -74,6 +78,13 @@ class ZooScene:
     JSON)."""
     scaled_from: str | None = None
     """The zoo scene this one is a rescaled copy of (the same scene in another unit), or None."""
+    tier: str = "small"
+    """"small": a scene of at most 256x192 pixels and 8k Gaussians (the whole small zoo runs in minutes on 2 cores);
+    "large": one at the size users stream (at least 480x270 and 30k Gaussians). ``--zoo-scenes small`` / ``large``
+    selects a tier."""
+    cpu_s: float | None = None
+    """Measured wall seconds of one (scene, seed) job on a 2-core CPU with the light, medium and heavy presets and the
+    baselines, the dataset cached (what :func:`_cost` orders the jobs by); None: estimated from its pixels."""
 
 
 def _dome(
@@ -109,6 +120,41 @@ def _room(
         camera_distance=2.8,
         **kw,
     )
+
+
+def _large_dome(name: str, **kw) -> SynthPreset:
+    """A dome of the large tier: 10 cameras (2 held out) at 480x270, 30k Gaussians."""
+    return _dome(name, 10, width=480, height=270, test=(0, 5), gaussians=30_000, enter_frame=6, **kw)
+
+
+def _large_zoo() -> list[ZooScene]:
+    """The large tier: scenes at the size users stream (480x270, 30k Gaussians and more, 10 cameras), over 1 I + 11 P
+    so that each streams in minutes on a 2-core CPU."""
+    large = {"frames": 12, "quick_frames": 4, "tier": "large"}
+    return [
+        ZooScene(
+            "dome10-large",
+            _large_dome("dome10-large"),
+            "a 10-camera dome at 480x270, 30k Gaussians, 2 held out: the size a user streams",
+            ("dome", "cameras:10", "photographic", "rigid", "articulated", "cloth", "entering", "gop:12", "large"),
+            **large,
+        ),
+        ZooScene(
+            "room10-large",
+            _room("room10-large", 10, width=480, height=270, gaussians=34_000, enter_frame=6, arm=True),
+            "a forward-facing 2x5 rig at 480x270, 34k Gaussians: turntable, bowl, person, robot arm, curtain",
+            ("forward", "cameras:10", "photographic", "rigid", "articulated", "arm", "cloth", "entering", "large"),
+            **large,
+        ),
+        ZooScene(
+            "dome10-fast-large",
+            _large_dome("dome10-fast-large", part_speed=(("slider", 10.0),)),
+            "dome10-large with the sliding crate 10x faster: about 12 px per frame in the train views",
+            ("dome", "cameras:10", "fast", "rigid", "gop:12", "large"),
+            fast_part="slider",
+            **large,
+        ),
+    ]
 
 
 def _zoo() -> dict[str, ZooScene]:
@@ -184,7 +230,7 @@ def _zoo() -> dict[str, ZooScene]:
             frames=300,
         ),
     ]
-    return {e.name: e for e in entries}
+    return {e.name: e for e in entries + _large_zoo()}
 
 
 ZOO: dict[str, ZooScene] = _zoo()
@@ -286,38 +332,97 @@ def _zoo_metrics(series: dict[str, Any], static: dict[str, Any], unit: float, ro
     return out
 
 
+def _method_row(sc: dict[str, Any], method: str) -> dict[str, Any] | None:
+    """The row of ``method`` (a preset's label, or "flow" / "flow+photo") in one scene entry of the zoo JSON."""
+    flow = method in ("flow", "flow+photo")
+    return next((r for r in sc["rows"] if r["label"] == method or (flow and r.get("method") == method)), None)
+
+
+def zoo_seed_values(scenes: list[dict[str, Any]], method: str, key: str = "delta_psnr") -> dict[str, dict[int, float]]:
+    """{scene: {seed: value}}: the figure ``key`` (of :data:`ZOO_METRICS`) of ``method`` in every (scene, seed) entry
+    of a zoo JSON's ``scenes`` where it is finite; an entry without a ``seed`` (a JSON written before the zoo took
+    seeds) is seed 0."""
+    out: dict[str, dict[int, float]] = {}
+    for sc in scenes:
+        row = _method_row(sc, method)
+        v = None if row is None else row.get("zoo", {}).get(key)
+        if v is not None and math.isfinite(v):
+            out.setdefault(sc["scene"], {})[int(sc.get("seed", 0))] = float(v)
+    return out
+
+
+def _spread(values) -> float:
+    """Largest - smallest (0 for one value): the seed spread."""
+    return float(max(values) - min(values))
+
+
 def zoo_summary(scenes: list[dict[str, Any]], methods: Sequence[str]) -> dict[str, Any]:
-    """{method: {metric: {"median", "worst", "worst_scene", "scenes"}}} over the scenes, for each key of
-    :data:`ZOO_METRICS` (a method: a preset's label, or "flow")."""
+    """{method: {metric: {"median", "worst", "worst_scene", "scenes", "seeds", "seed_spread"}}} for each key of
+    :data:`ZOO_METRICS` (a method: a preset's label, or "flow"): per scene the mean over its seeds, then the median and
+    the worst scene of those means; ``seeds``: the most seeds a scene has; ``seed_spread``: the median and the largest
+    over the scenes of the spread (largest - smallest) over a scene's seeds, and that scene (None with one seed)."""
     out: dict[str, Any] = {}
     for m in methods:
         per: dict[str, Any] = {}
         for key, (_, worse) in ZOO_METRICS.items():
-            vals = []
-            for sc in scenes:
-                row = next(
-                    (
-                        r
-                        for r in sc["rows"]
-                        if r["label"] == m or (m in ("flow", "flow+photo") and r.get("method") == m)
-                    ),
-                    None,
-                )
-                v = None if row is None else row.get("zoo", {}).get(key)
-                if v is not None and math.isfinite(v):
-                    vals.append((v, sc["scene"]))
+            by = zoo_seed_values(scenes, m, key)
+            vals = [(float(np.mean(list(v.values()))), name) for name, v in by.items()]
             if not vals:
-                per[key] = {"median": None, "worst": None, "worst_scene": None, "scenes": 0}
+                per[key] = {"median": None, "worst": None, "worst_scene": None, "scenes": 0, "seeds": 0}
                 continue
             w = (min if worse == "min" else max)(vals, key=lambda p: p[0])
+            spreads = [(_spread(v.values()), name) for name, v in by.items() if len(v) > 1]
+            top = max(spreads) if spreads else None
             per[key] = {
                 "median": float(np.median([v for v, _ in vals])),
                 "worst": float(w[0]),
                 "worst_scene": w[1],
                 "scenes": len(vals),
+                "seeds": max(len(v) for v in by.values()),
+                "seed_spread": None
+                if top is None
+                else {"median": float(np.median([v for v, _ in spreads])), "worst": top[0], "worst_scene": top[1]},
             }
         out[m] = per
     return out
+
+
+ZOO_RULE = """The zoo rule, on the GOP-mean gain (ΔPSNR over static, mean over the P-frames): per scene, the mean over
+its seeds; the seed noise of a scene is the larger of the two presets' spreads (largest - smallest over its seeds). A
+candidate passes against a reference where (1) its median over the scenes is not lower than the reference's by more
+than the median seed noise, and (2) its worst scene is not lower than the reference's worst by more than the larger
+noise of those two scenes. Only the scenes and seeds both presets ran count."""
+
+
+def zoo_rule(
+    scenes: list[dict[str, Any]], candidate: str, reference: str, *, key: str = "delta_psnr"
+) -> dict[str, Any]:
+    """:data:`ZOO_RULE`: whether ``candidate`` passes against ``reference`` on the zoo JSON's ``scenes`` (figure
+    ``key``, default the GOP mean). Returns {"passes" (None where no scene has both), "median", "worst" (each with the
+    candidate's and reference's figure, the tolerance and whether it passes), "scenes", "seeds", "noise_measured"
+    (False where no scene has two seeds of both: the tolerance is then 0), "per_scene"}."""
+    c, r = zoo_seed_values(scenes, candidate, key), zoo_seed_values(scenes, reference, key)
+    per: dict[str, Any] = {}
+    for name in c:
+        common = sorted(set(c[name]) & set(r.get(name, {})))
+        if common:
+            cv, rv = [c[name][k] for k in common], [r[name][k] for k in common]
+            noise = max(_spread(cv), _spread(rv))
+            per[name] = {"candidate": float(np.mean(cv)), "reference": float(np.mean(rv)), "noise": noise}
+            per[name].update(seeds=common, delta=per[name]["candidate"] - per[name]["reference"])
+    out: dict[str, Any] = {"candidate": candidate, "reference": reference, "key": key, "per_scene": per}
+    out.update(scenes=len(per), seeds=max((len(v["seeds"]) for v in per.values()), default=0))
+    out["noise_measured"] = out["seeds"] > 1
+    if not per:
+        return {**out, "passes": None, "median": None, "worst": None}
+    med = {w: float(np.median([v[w] for v in per.values()])) for w in ("candidate", "reference", "noise")}
+    med["passes"] = med["candidate"] >= med["reference"] - med["noise"]
+    wc = min(per, key=lambda n: per[n]["candidate"])
+    wr = min(per, key=lambda n: per[n]["reference"])
+    worst = {"candidate": per[wc]["candidate"], "reference": per[wr]["reference"]}
+    worst.update(candidate_scene=wc, reference_scene=wr, noise=max(per[wc]["noise"], per[wr]["noise"]))
+    worst["passes"] = worst["candidate"] >= worst["reference"] - worst["noise"]
+    return {**out, "passes": bool(med["passes"] and worst["passes"]), "median": med, "worst": worst}
 
 
 # ---------------------------------------------------------------------------------------------------- the runner
@@ -330,13 +435,37 @@ def zoo_scene(name: str) -> ZooScene:
 
 
 def _selected(scenes) -> list[ZooScene]:
+    """The zoo's entries named by ``scenes`` (None: all; names or a comma list, where ``small`` / ``large`` name every
+    scene of that :attr:`ZooScene.tier`), in the zoo's order, each once."""
     if scenes is None:
         return list(ZOO.values())
     names = [s.strip() for s in (scenes.split(",") if isinstance(scenes, str) else scenes) if s.strip()]
-    bad = [n for n in names if n not in ZOO]
+    tiers = {e.tier for e in ZOO.values()}
+    bad = [n for n in names if n not in ZOO and n not in tiers]
     if bad:
-        raise ValueError(f"zoo: unknown scene(s) {', '.join(bad)}; choose from {', '.join(ZOO)}")
-    return [ZOO[n] for n in names]
+        choices = ", ".join([*ZOO, *sorted(tiers)])
+        raise ValueError(f"zoo: unknown scene(s) {', '.join(bad)}; choose from {choices}")
+    return [e for e in ZOO.values() if e.name in names or e.tier in names]
+
+
+def _seeds(seeds) -> tuple[int, ...] | None:
+    """``run_zoo``'s ``seeds`` (None, an int, a comma list or a sequence of ints) as distinct non-negative ints."""
+    if seeds is None:
+        return None
+    items = seeds.split(",") if isinstance(seeds, str) else ([seeds] if isinstance(seeds, int) else list(seeds))
+    try:
+        out = tuple(dict.fromkeys(int(str(v).strip()) for v in items if str(v).strip()))
+    except ValueError:
+        raise ValueError(f"zoo: seeds must be non-negative integers, got {seeds!r}") from None
+    if not out or min(out) < 0:
+        raise ValueError(f"zoo: seeds must be non-negative integers, got {seeds!r}")
+    return out
+
+
+def zoo_jobs(scenes=None, seeds=None) -> list[tuple[ZooScene, int]]:
+    """The (scene, seed) jobs of :func:`run_zoo`'s ``scenes`` and ``seeds``, scene by scene in the zoo's order."""
+    seed_list = _seeds(seeds)
+    return [(e, s) for e in _selected(scenes) for s in (seed_list or (e.seed,))]
 
 
 def run_zoo(
@@ -351,10 +480,13 @@ def run_zoo(
     progress: bool = True,
     on_scene=None,
     crf: float | None = None,
+    seeds=None,
+    reference: str | None = None,
 ) -> dict[str, Any]:
-    """Stream every scene of the zoo (or those named in ``scenes``: names or a comma list) with the baselines and
-    each preset; returns the JSON dict (``scenes``: one entry per scene with its rows; ``summary``:
-    :func:`zoo_summary`).
+    """Stream every scene of the zoo (or those named in ``scenes``: names, ``small`` / ``large``, or a comma list) with
+    the baselines and each preset, once per seed; returns the JSON dict (``scenes``: one entry per scene and seed with
+    its rows; ``summary``: :func:`zoo_summary`; ``zoo_rule``: :func:`zoo_rule` of every other preset against
+    ``reference``).
 
     Args:
         presets: names of :data:`codgs_warp.config.PRESETS`, or variants of them (``PRESET:knob=value;...``,
@@ -369,22 +501,33 @@ def run_zoo(
         crf: the x264 constant rate factor of every scene's videos (None: the writer's default, 20); another value
             gives datasets of their own (the cache keys them by it): how the decoded pictures' fidelity bounds a
             refinement against them.
+        seeds: the scene seeds (ints or a comma list; each gives other textures, placements, camera perturbations
+            and sensor noise, a dataset of its own); None: each scene's own :attr:`ZooScene.seed`. The unit of work
+            is one (scene, seed) job.
+        reference: the preset the others are judged against by :func:`zoo_rule` (default ``medium`` when run, else
+            the first preset).
     """
     from .config import UpdateConfig
 
-    entries = _selected(scenes)
+    seed_list = _seeds(seeds)
+    work = zoo_jobs(scenes, seed_list)
     try:
         configs = {p: UpdateConfig.from_spec(p) for p in presets}
     except ValueError as e:
         raise ValueError(f"zoo: {e}") from None
     if isinstance(jobs, bool) or int(jobs) < 1:
         raise ValueError(f"zoo: jobs must be a positive integer, got {jobs!r}")
-    jobs = min(int(jobs), len(entries))
+    jobs = min(int(jobs), len(work))
+    if reference is not None and reference not in presets:
+        raise ValueError(f"zoo: the reference {reference!r} is not among the presets {', '.join(presets)}")
+    reference = reference or ("medium" if "medium" in presets else presets[0])
     say = (lambda msg: sys.stderr.write(f"[zoo] {msg}\n")) if progress else (lambda msg: None)
     t_start = time.perf_counter()
     out = _zoo_header(
         presets, device=device, quick=quick, threads=threads, decode_backend=decode_backend, jobs=jobs, crf=crf
     )
+    out.update(seeds=list(seed_list) if seed_list else None, reference=reference)
+    say(f"{len(work)} jobs (scene, seed), about {sum(_cost(e, quick) for e, _ in work) / 60 / jobs:.0f} min")
     decode = {"threads": threads, "decode_backend": decode_backend}
     if crf is not None and not 0 <= float(crf) <= 51:
         raise ValueError(f"zoo: crf must be within 0..51 (x264), got {crf!r}")
@@ -396,41 +539,51 @@ def run_zoo(
         out["scenes"] = [done[k] for k in sorted(done)]  # in the zoo's order, whatever order they finish in
         photo = any(c.photo_iterations > 0 for c in configs.values())
         out["summary"] = zoo_summary(out["scenes"], list(presets) + ["flow"] + (["flow+photo"] if photo else []))
+        out["zoo_rule"] = {p: zoo_rule(out["scenes"], p, reference) for p in presets if p != reference}
         out["wall_s"] = time.perf_counter() - t_start
         if on_scene is not None:
             on_scene(out)
 
     if jobs == 1:
-        for i, entry in enumerate(entries):
-            say(f"[{i + 1}/{len(entries)}] {entry.name}: {entry.note}")
-            finished(
-                i,
-                _run_scene(
-                    entry,
-                    presets,
-                    device=device,
-                    quick=quick,
-                    decode=decode,
-                    progress=progress,
-                    say=say,
-                    encoder=encoder,
-                ),
+        for i, (entry, seed) in enumerate(work):
+            say(f"[{i + 1}/{len(work)}] {entry.name} (seed {seed}): {entry.note}")
+            sc = _run_scene(
+                entry,
+                presets,
+                device=device,
+                quick=quick,
+                decode=decode,
+                progress=progress,
+                say=say,
+                encoder=encoder,
+                seed=seed,
             )
+            finished(i, sc)
     else:
         import multiprocessing
         from concurrent.futures import ProcessPoolExecutor, as_completed
 
         # the longest scenes first, so that no process is left with a long one at the end
-        order = sorted(range(len(entries)), key=lambda i: -_cost(entries[i], quick))
+        order = sorted(range(len(work)), key=lambda i: -_cost(work[i][0], quick))
         with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
             futures = {
-                pool.submit(_scene_job, entries[i].name, tuple(presets), device, quick, decode, progress, encoder): i
+                pool.submit(
+                    _scene_job,
+                    work[i][0].name,
+                    tuple(presets),
+                    device,
+                    quick,
+                    decode,
+                    progress,
+                    encoder,
+                    seed=work[i][1],
+                ): i
                 for i in order
             }
             for fut in as_completed(futures):
                 i = futures[fut]
                 finished(i, fut.result())
-                say(f"[{len(done)}/{len(entries)}] {entries[i].name} done")
+                say(f"[{len(done)}/{len(work)}] {work[i][0].name} (seed {work[i][1]}) done")
     out["complete"] = True
     out["wall_s"] = time.perf_counter() - t_start
     return out
@@ -467,10 +620,19 @@ def _zoo_header(presets, *, device, quick: bool, threads, decode_backend: str, j
     return out
 
 
+_SECONDS_PER_PIXEL_FRAME = 2.2e-5
+"""The small zoo's wall seconds of one job (four presets and the baselines, 2 cores, 2 jobs at once) per camera pixel
+and frame: dome8's 118 s over 16 frames of 8 cameras at 256x160."""
+
+
 def _cost(entry: ZooScene, quick: bool) -> float:
-    """A scene's relative run time: frames times camera pixels (what the renders and decodes scale with)."""
+    """A (scene, seed) job's estimated wall seconds: the measured :attr:`ZooScene.cpu_s` of a full run, else frames
+    times camera pixels (what the renders and decodes scale with) at :data:`_SECONDS_PER_PIXEL_FRAME`."""
     p = entry.synth
-    return (entry.quick_frames if quick else entry.frames) * p.num_cameras * p.width * p.height
+    frames = entry.quick_frames if quick else entry.frames
+    if entry.cpu_s is not None:
+        return entry.cpu_s * frames / entry.frames
+    return _SECONDS_PER_PIXEL_FRAME * frames * p.num_cameras * p.width * p.height
 
 
 def _scene_job(
@@ -481,16 +643,26 @@ def _scene_job(
     decode: dict[str, Any],
     progress: bool,
     encoder: dict[str, Any] | None = None,
+    *,
+    seed: int | None = None,
 ) -> dict[str, Any]:
-    """:func:`_run_scene` of the zoo scene ``name`` in a worker process of ``run_zoo(jobs > 1)`` (no progress bars: they
-    would interleave; one line per step on stderr)."""
+    """:func:`_run_scene` of the zoo scene ``name`` (``seed``: its scene seed, None: the entry's) in a worker process of
+    ``run_zoo(jobs > 1)`` (no progress bars: they would interleave; one line per step on stderr)."""
 
     def say(msg):
         if progress:
             sys.stderr.write(f"[zoo {name}] {msg}\n")
 
     return _run_scene(
-        ZOO[name], presets, device=device, quick=quick, decode=decode, progress=False, say=say, encoder=encoder
+        ZOO[name],
+        presets,
+        device=device,
+        quick=quick,
+        decode=decode,
+        progress=False,
+        say=say,
+        encoder=encoder,
+        seed=seed,
     )
 
 
@@ -504,9 +676,10 @@ def _run_scene(
     progress: bool,
     say,
     encoder: dict[str, Any] | None = None,
+    seed: int | None = None,
 ) -> dict[str, Any]:
-    """One scene: its dataset (cached; ``encoder``: the writer's x264 options, e.g. ``crf``), the baselines' run, one
-    run per preset; the scene's entry of the zoo JSON."""
+    """One scene and seed (None: the entry's :attr:`ZooScene.seed`): its dataset (cached; ``encoder``: the writer's x264
+    options, e.g. ``crf``), the baselines' run, one run per preset; the scene's entry of the zoo JSON."""
     from .benchmark import bench_row, method_series
     from .config import UpdateConfig
     from .io import open_dataset
@@ -516,8 +689,9 @@ def _run_scene(
 
     t0 = time.perf_counter()
     frames = entry.quick_frames if quick else entry.frames
+    seed = entry.seed if seed is None else int(seed)
     path = synthetic_dataset(
-        entry.synth, frames=frames, gop=entry.gop, seed=entry.seed, device=device, progress=progress, **(encoder or {})
+        entry.synth, frames=frames, gop=entry.gop, seed=seed, device=device, progress=progress, **(encoder or {})
     )
     dataset_s = time.perf_counter() - t0
     ds = open_dataset(path)
@@ -588,9 +762,11 @@ def _run_scene(
                     else z[src] - flow_photo[src]
                 )
         caught = sorted({str(x.message).splitlines()[0] for x in w})
-    scene = make_scene(entry.synth, seed=entry.seed)
+    scene = make_scene(entry.synth, seed=seed)
     sc: dict[str, Any] = {
         "scene": entry.name,
+        "seed": seed,
+        "tier": entry.tier,
         "note": entry.note,
         "covers": list(entry.covers),
         "synth_preset": entry.synth.name,
@@ -622,66 +798,80 @@ def _f(v, spec: str) -> str:
     return "-" if v is None or (isinstance(v, float) and not math.isfinite(v)) else format(v, spec)
 
 
-def format_zoo_table(out: dict[str, Any]) -> str:
-    """The zoo as text: one line per scene and method (flow and the presets), then the median and the worst per
-    preset."""
-    head = [
-        "scene",
-        "method",
-        "dPSNR last",
-        "mean",
-        "worst",
-        "peak kept",
-        "dSSIM",
-        "moving/static",
-        "drift mm",
-        "codec-flow",
-        "update ms",
-    ]
+_TABLE = (
+    # column head, key of a row's "zoo" dict (None: the update's ms), format, factor
+    ("dPSNR last", "delta_psnr_last", "+.2f", 1.0),
+    ("mean", "delta_psnr", "+.2f", 1.0),
+    ("worst", "worst_gain", "+.2f", 1.0),
+    ("peak kept", "peak_kept", ".0f", 100.0),
+    ("dSSIM", "delta_ssim", "+.4f", 1.0),
+    ("moving/static", "moving_error_ratio_last", ".2f", 1.0),
+    ("drift mm", "static_drift_mm", ".2f", 1.0),
+    ("codec-flow", "codec_minus_flow_last", "+.2f", 1.0),
+)
+_UPDATE_STAGES = ("depth", "lift", "voxels", "kabsch", "update", "photo")
+
+
+def _mean_of(rows, get) -> float | None:
+    """The mean of ``get(row)`` over ``rows`` where it is finite (None where it never is)."""
+    v = [x for x in map(get, rows) if x is not None and math.isfinite(x)]
+    return float(np.mean(v)) if v else None
+
+
+def _scene_lines(scenes: list[dict[str, Any]]) -> list[list[str]]:
+    """One line per scene and method (flow and the presets): each figure's mean over the scene's seeds, the seeds, the
+    spread of the GOP mean over them, the update's ms."""
+    groups: dict[str, list[dict[str, Any]]] = {}
+    for sc in scenes:
+        groups.setdefault(sc["scene"], []).append(sc)
     lines = []
-    for sc in out["scenes"]:
-        for r in sc["rows"]:
-            if r["group"] != "preset" and r["method"] not in ("flow", "flow+photo"):
+    for name, group in groups.items():
+        for r0 in group[0]["rows"]:
+            if r0["group"] != "preset" and r0["method"] not in ("flow", "flow+photo"):
                 continue
-            z = r["zoo"]
-            ms = r.get("ms", {})
-            upd = sum(v for k, v in ms.items() if k in ("depth", "lift", "voxels", "kabsch", "update", "photo"))
-            lines.append(
-                [
-                    sc["scene"],
-                    r["method"] if r["method"] in ("flow", "flow+photo") else r["label"],
-                    _f(z["delta_psnr_last"], "+.2f"),
-                    _f(z["delta_psnr"], "+.2f"),
-                    _f(z["worst_gain"], "+.2f"),
-                    _f(None if z["peak_kept"] is None else 100 * z["peak_kept"], ".0f"),
-                    _f(z["delta_ssim"], "+.4f"),
-                    _f(z["moving_error_ratio_last"], ".2f"),
-                    _f(z["static_drift_mm"], ".2f"),
-                    _f(z.get("codec_minus_flow_last"), "+.2f"),
-                    _f(upd, ".1f"),
-                ]
-            )
+            m = r0["method"] if r0["method"] in ("flow", "flow+photo") else r0["label"]
+            rows = [r for r in (_method_row(sc, m) for sc in group) if r is not None]
+
+            cells = [
+                _f(None if (v := _mean_of(rows, lambda r, k=k: r["zoo"].get(k))) is None else f * v, spec)
+                for _, k, spec, f in _TABLE
+            ]
+            gop = [r["zoo"]["delta_psnr"] for r in rows if r["zoo"].get("delta_psnr") is not None]
+            upd = _mean_of(rows, lambda r: sum(v for k, v in r.get("ms", {}).items() if k in _UPDATE_STAGES))
+            spread = _f(_spread(gop), ".2f") if len(gop) > 1 else "-"
+            lines.append([name, m, *cells, str(len(rows)), spread, _f(upd, ".1f")])
+    return lines
+
+
+def format_zoo_table(out: dict[str, Any]) -> str:
+    """The zoo as text: one line per scene and method (flow and the presets; the means over the seeds, and the seed
+    spread of the GOP mean), then the median and the worst per preset, then the zoo rule's verdicts."""
+    head = ["scene", "method", *(h for h, _, _, _ in _TABLE), "seeds", "spread", "update ms"]
+    lines = _scene_lines(out["scenes"])
     for m, per in out.get("summary", {}).items():
         for stat in ("median", "worst"):
-            g = lambda k: per[k][stat]  # noqa: E731, B023 - called within this iteration
-            lines.append(
-                [
-                    f"[{stat}]",
-                    m,
-                    _f(g("delta_psnr_last"), "+.2f"),
-                    _f(g("delta_psnr"), "+.2f"),
-                    _f(g("worst_gain"), "+.2f"),
-                    _f(None if g("peak_kept") is None else 100 * g("peak_kept"), ".0f"),
-                    _f(g("delta_ssim"), "+.4f"),
-                    _f(g("moving_error_ratio_last"), ".2f"),
-                    _f(g("static_drift_mm"), ".2f"),
-                    _f(g("codec_minus_flow_last"), "+.2f"),
-                    "",
-                ]
-            )
+            cells = [_f(None if per[k][stat] is None else f * per[k][stat], spec) for _, k, spec, f in _TABLE]
+            sp = (per["delta_psnr"].get("seed_spread") or {}).get(stat)
+            lines.append([f"[{stat}]", m, *cells, str(per["delta_psnr"].get("seeds", 1)), _f(sp, ".2f"), ""])
     widths = [max(len(h), *(len(ln[i]) for ln in lines)) if lines else len(h) for i, h in enumerate(head)]
     rows = [
         "  ".join(c.rjust(w) if i > 1 else c.ljust(w) for i, (c, w) in enumerate(zip(ln, widths)))
         for ln in [head] + lines
     ]
+    rows += [_rule_line(rule) for rule in out.get("zoo_rule", {}).values()]
     return "\n".join(rows)
+
+
+def _rule_line(rule: dict[str, Any]) -> str:
+    """One line of :func:`zoo_rule`'s verdict."""
+    head = f"zoo rule (GOP mean), {rule['candidate']} against {rule['reference']}: "
+    if rule["passes"] is None:
+        return head + "no scene ran both"
+    med, worst = rule["median"], rule["worst"]
+    noise = "" if rule["noise_measured"] else " (one seed: noise not measured, tolerance 0)"
+    return head + (
+        f"{'passes' if rule['passes'] else 'fails'} over {rule['scenes']} scenes x {rule['seeds']} seeds{noise}; "
+        f"median {med['candidate']:+.2f} vs {med['reference']:+.2f} (noise {med['noise']:.2f}), "
+        f"worst {worst['candidate']:+.2f} ({worst['candidate_scene']}) vs {worst['reference']:+.2f} "
+        f"({worst['reference_scene']}, noise {worst['noise']:.2f})"
+    )

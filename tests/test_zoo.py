@@ -32,6 +32,7 @@ AXES = {
     "units:km",
     "gop:16",
     "gop:300",
+    "large",
 }
 """What the zoo spans together (issue 20, item 7)."""
 
@@ -47,6 +48,7 @@ def test_the_zoo_spans_every_axis_and_stays_small(scenes):
     assert AXES <= covered, f"not covered: {sorted(AXES - covered)}"
     counts = sorted(s.rig.count for s in scenes.values())
     assert counts[0] == 6 and counts[-1] == 31
+    assert {e.tier for e in ZOO.values()} == {"small", "large"}
     assert {e.synth.scene for e in ZOO.values()} == {"dome", "room"}
     assert {e.synth.textures for e in ZOO.values()} == {"photographic", "smooth"}
     assert {e.frames for e in ZOO.values()} >= {16, 300}
@@ -55,17 +57,43 @@ def test_the_zoo_spans_every_axis_and_stays_small(scenes):
         assert e.name == name and e.synth.name.startswith(
             "zoo-"
         )  # the zoo's datasets never replace the bench's in the cache
+        assert s.test_indices and s.train_indices
+        if e.tier == "large":  # test_large_scenes_look_like_real_use
+            continue
         assert s.num_gaussians <= 8_200, name
         assert s.rig.width * s.rig.height <= 256 * 192, name
         if e.frames > 100:
             assert (s.rig.width, s.rig.height, s.rig.count) == (160, 96, 6)
-        assert s.test_indices and s.train_indices
         for kind in ("static", "rigid", "articulated"):
             assert s.kind_mask(kind).any(), (name, kind)
 
 
+def test_large_scenes_look_like_real_use(scenes):
+    # issue 31, item 7: at least a dome, a forward-facing rig and a rig with one fast part at the size users stream
+    # (>= 480x270, >= 30k Gaussians, about 10 cameras), each of them short enough to stream on a 2-core CPU
+    large = {n: e for n, e in ZOO.items() if e.tier == "large"}
+    assert len(large) >= 3
+    assert {e.synth.scene for e in large.values()} == {"dome", "room"}
+    assert any(e.fast_part for e in large.values())
+    for name, e in large.items():
+        s = scenes[name]
+        assert (s.rig.width, s.rig.height) >= (480, 270) and s.rig.width * s.rig.height >= 480 * 270, name
+        assert abs(s.num_gaussians - e.synth.num_gaussians) <= 0.03 * e.synth.num_gaussians, name
+        assert s.num_gaussians >= 0.97 * 30_000, name  # the build lands within 3 % of the target count
+        assert 8 <= s.rig.count <= 12 and len(s.train_indices) >= 8, name
+        assert 12 <= e.frames <= 16 and e.quick_frames < e.frames, name
+        assert e.cpu_s is not None and e.cpu_s > 0, name  # measured: what the jobs are ordered by
+        for kind in ("static", "rigid", "articulated"):
+            assert s.kind_mask(kind).any(), (name, kind)
+        if e.fast_part:
+            px = np.nanmax(part_image_motion_px(s, e.fast_part, frames=e.frames), axis=1)
+            assert np.all(px > 10.0), (name, px)  # every frame step, in the fastest train view
+    slow = part_image_motion_px(scenes["dome10-large"], "slider", frames=12)
+    assert np.nanmax(slow) < 3.0  # the base scene's crate is an ordinary one
+
+
 def test_entering_object_is_outside_every_view_until_it_enters(scenes):
-    for name in ("dome8", "room10-arm"):
+    for name in ("dome8", "room10-arm", "dome10-large", "room10-large"):
         s, e = scenes[name], ZOO[name]
         ball = s.part_mask("thrown_ball")
         # the ball's splats, to 3 sigma
@@ -237,3 +265,89 @@ def test_zoo_crf_streams_datasets_of_their_own():
     name = f"{e.synth.name}-f{e.quick_frames}-g{e.gop or 0}-s{e.seed}-crf30"
     with open(os.path.join(user_cache_dir(), name, "dataset.json")) as f:
         assert json.load(f)["crf"] == 30
+
+
+def _entry(scene, seed, gains, *, with_seed=True):
+    """A (scene, seed) entry of a zoo JSON with one row per preset: {label: GOP-mean ΔPSNR}."""
+    rows = [
+        {"label": label, "method": "codec", "group": "preset", "zoo": {"delta_psnr": g, "delta_psnr_last": g - 1.0}}
+        for label, g in gains.items()
+    ]
+    return {"scene": scene, "rows": rows, **({"seed": seed} if with_seed else {})}
+
+
+def test_zoo_rule_tolerates_the_seed_noise_and_no_more():
+    from codgs_warp.zoo import zoo_rule, zoo_summary
+
+    # three scenes x two seeds; the reference's seed spread is 0.2 dB on every scene
+    ref = {"a": (3.0, 3.2), "b": (2.0, 2.2), "c": (1.0, 1.2)}
+
+    def zoo(cand):
+        return [_entry(s, k, {"ref": ref[s][k], "cand": cand[s][k]}) for s in ref for k in (0, 1)]
+
+    same = zoo({s: (v[1], v[0]) for s, v in ref.items()})  # the same figures, seeds swapped
+    rule = zoo_rule(same, "cand", "ref")
+    assert rule["passes"] and rule["noise_measured"] and rule["scenes"] == 3 and rule["seeds"] == 2
+    assert rule["median"]["candidate"] == pytest.approx(2.1) and rule["median"]["noise"] == pytest.approx(0.2)
+    assert rule["worst"]["candidate_scene"] == rule["worst"]["reference_scene"] == "c"
+    # 0.15 dB lower everywhere: within the noise (0.2); 0.3 dB lower: beyond it
+    assert zoo_rule(zoo({s: (v[0] - 0.15, v[1] - 0.15) for s, v in ref.items()}), "cand", "ref")["passes"]
+    low = zoo_rule(zoo({s: (v[0] - 0.3, v[1] - 0.3) for s, v in ref.items()}), "cand", "ref")
+    assert low["passes"] is False and not low["median"]["passes"] and not low["worst"]["passes"]
+    # a better median cannot buy a worse worst scene
+    trade = zoo({"a": (5.0, 5.2), "b": (4.0, 4.2), "c": (0.5, 0.7)})
+    t = zoo_rule(trade, "cand", "ref")
+    assert t["median"]["passes"] and not t["worst"]["passes"] and t["passes"] is False
+    # the summary takes the mean over the seeds per scene and reports their spread
+    s = zoo_summary(same, ["ref"])["ref"]["delta_psnr"]
+    assert s["median"] == pytest.approx(2.1) and s["worst"] == pytest.approx(1.1) and s["worst_scene"] == "c"
+    assert s["scenes"] == 3 and s["seeds"] == 2 and s["seed_spread"]["median"] == pytest.approx(0.2)
+    # a noisy scene widens its own tolerance only
+    noisy = zoo({"a": (2.0, 3.4), "b": (2.0, 2.2), "c": (1.0, 1.2)})
+    n = zoo_rule(noisy, "cand", "ref")
+    assert n["per_scene"]["a"]["noise"] == pytest.approx(1.4) and n["median"]["noise"] == pytest.approx(0.2)
+
+
+def test_zoo_rule_reads_a_json_written_before_the_seeds():
+    from codgs_warp.zoo import format_zoo_table, zoo_rule, zoo_seed_values, zoo_summary
+
+    old = [_entry("a", None, {"ref": 2.0, "cand": 1.9}, with_seed=False), _entry("b", None, {"ref": 1.0, "cand": 1.2})]
+    old[1].pop("seed")
+    assert zoo_seed_values(old, "ref") == {"a": {0: 2.0}, "b": {0: 1.0}}  # no seed: seed 0
+    rule = zoo_rule(old, "cand", "ref")
+    assert rule["seeds"] == 1 and not rule["noise_measured"]  # one seed: no tolerance at all
+    assert rule["median"]["noise"] == 0 and rule["median"]["candidate"] == pytest.approx(1.55)
+    assert rule["passes"]  # median 1.55 >= 1.5, worst 1.2 (b) >= 1.0 (b)
+    lower = [_entry("a", 0, {"ref": 2.0, "cand": 1.9}), _entry("b", 0, {"ref": 1.0, "cand": 0.99})]
+    assert zoo_rule(lower, "cand", "ref")["passes"] is False  # 0.01 dB lower at the worst scene, and no noise measured
+    summary = zoo_summary(old, ["ref", "cand"])
+    assert summary["ref"]["delta_psnr"]["seed_spread"] is None and summary["ref"]["delta_psnr"]["seeds"] == 1
+    text = format_zoo_table({"scenes": old, "summary": summary, "zoo_rule": {"cand": rule}})
+    assert "cand against ref" in text and "noise not measured" in text
+    # only the scenes (and seeds) that both ran count
+    part = old + [_entry("c", 0, {"ref": 5.0})]
+    assert zoo_rule(part, "cand", "ref")["scenes"] == 2
+    assert zoo_rule(part, "nosuch", "ref")["passes"] is None
+
+
+def test_seeds_and_tiers_select_the_jobs():
+    from codgs_warp.zoo import run_zoo, zoo_jobs
+
+    assert [(e.name, s) for e, s in zoo_jobs("dome8,tiny-300", "1,0")] == [
+        ("dome8", 1),
+        ("dome8", 0),
+        ("tiny-300", 1),
+        ("tiny-300", 0),
+    ]
+    assert [e.name for e, _ in zoo_jobs("large", None)] == [n for n, e in ZOO.items() if e.tier == "large"]
+    assert len(zoo_jobs(None, (0, 1))) == 2 * len(ZOO)
+    for bad in ("-1", "x", ""):
+        with pytest.raises(ValueError, match="seeds"):
+            zoo_jobs("dome8", bad)
+    with pytest.raises(ValueError, match="reference"):
+        run_zoo("dome8", presets=("light",), reference="medium", progress=False)
+    # a seed is another scene: other textures and placements, the same capture geometry's design
+    e = ZOO["dome8"]
+    s0, s1 = make_scene(e.synth, seed=0), make_scene(e.synth, seed=1)
+    assert s0.rig.count == s1.rig.count and abs(s0.num_gaussians - s1.num_gaussians) < 0.05 * s0.num_gaussians
+    assert not np.array_equal(s0.colors[:100], s1.colors[:100])

@@ -83,7 +83,23 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
         "writing --json (default benchmarks/results/zoo_cpu_quality.json)",
     )
     p.add_argument(
-        "--zoo-scenes", default=None, metavar="A,B", help="with --zoo: a comma list of zoo scenes (default all)"
+        "--zoo-scenes",
+        default=None,
+        metavar="A,B",
+        help="with --zoo: a comma list of zoo scenes, or small / large for a tier (default all)",
+    )
+    p.add_argument(
+        "--seeds",
+        default=None,
+        metavar="0,1",
+        help="with --zoo: the scene seeds, each scene streamed once per seed (default each scene's own, 0); the "
+        "summary takes per scene the mean over the seeds and reports their spread",
+    )
+    p.add_argument(
+        "--zoo-reference",
+        default=None,
+        metavar="PRESET",
+        help="with --zoo: the preset the zoo rule judges the others against (default medium when run, else the first)",
     )
     p.add_argument(
         "--zoo-crf",
@@ -200,6 +216,8 @@ def _zoo_command(args) -> int:
         jobs=args.jobs,
         on_scene=lambda partial: write_json(partial, path),
         crf=args.zoo_crf,
+        seeds=args.seeds,
+        reference=args.zoo_reference,
     )
     write_json(out, path)
     print(format_zoo_table(out))
