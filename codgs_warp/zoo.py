@@ -6,14 +6,22 @@ by :mod:`codgs_warp.synth` that together span what the update meets: a capture d
 cameras, photographic and smooth textures, rigid slides and turns, an articulated figure and a robot arm, a waving
 cloth, a part moving more than 10 px per frame, an object entering the views, a light dimming on the train cameras,
 the same scene in millimetres, metres and kilometres, and GOPs of 16 and 300 frames. Every scene is a frozen
-:class:`ZooScene` in :data:`ZOO`, small enough that the whole zoo runs on a 2-core CPU.
+:class:`ZooScene` in :data:`ZOO`. The small tier (256x192 and 8k Gaussians at most) runs whole on a 2-core CPU in
+minutes; the large tier (``--zoo-scenes large``: a dome, a forward-facing rig and a dome with one fast part, at 480x270
+with 30-34k Gaussians and 10 cameras, over 1 I + 11 P) is the size users stream, a few minutes per scene.
+
+Every scene runs once per seed (``--seeds 0,1``; a seed draws other textures, placements, camera perturbations and
+sensor noise): one (scene, seed) job per process (:func:`_scene_job`). A last-frame figure moves by tenths of a dB
+with rounding alone, so presets are compared on the GOP mean, per scene the mean over the seeds, with the seeds'
+spread as the measured noise: :data:`ZOO_RULE`, :func:`zoo_rule`.
 
 :func:`run_zoo` streams each scene (one I-frame, then P-frames; the datasets are generated once and cached like the
 bench's, :mod:`codgs_warp.synth.cache`) through the static, oracle and DIS-flow baselines and each preset, with
 the bench's own machinery (:class:`codgs_warp.stream.StreamController`, :func:`codgs_warp.benchmark.bench_row`), and
 writes per scene and preset the gain over the static keyframe on the held-out cameras (last frame, mean, worst frame,
 share of the peak kept), ΔSSIM, the moving parts' error against static's, the static content's drift, ms per stage,
-and codec − flow; then the median and the worst scene per preset (:func:`zoo_summary`). On the CPU device every result
+and codec − flow; then the median and the worst scene per preset (:func:`zoo_summary`) and the zoo rule's verdict of
+each preset against the reference (``--zoo-reference``, default medium). On the CPU device every result
 is deterministic and independent of the number of cores (the encoder runs one thread; kernels and decoders give the
 same numbers on any thread count).
 """
@@ -507,20 +515,9 @@ def run_zoo(
         reference: the preset the others are judged against by :func:`zoo_rule` (default ``medium`` when run, else
             the first preset).
     """
-    from .config import UpdateConfig
-
     seed_list = _seeds(seeds)
     work = zoo_jobs(scenes, seed_list)
-    try:
-        configs = {p: UpdateConfig.from_spec(p) for p in presets}
-    except ValueError as e:
-        raise ValueError(f"zoo: {e}") from None
-    if isinstance(jobs, bool) or int(jobs) < 1:
-        raise ValueError(f"zoo: jobs must be a positive integer, got {jobs!r}")
-    jobs = min(int(jobs), len(work))
-    if reference is not None and reference not in presets:
-        raise ValueError(f"zoo: the reference {reference!r} is not among the presets {', '.join(presets)}")
-    reference = reference or ("medium" if "medium" in presets else presets[0])
+    configs, jobs, reference = _checked(presets, jobs=jobs, reference=reference, crf=crf, count=len(work))
     say = (lambda msg: sys.stderr.write(f"[zoo] {msg}\n")) if progress else (lambda msg: None)
     t_start = time.perf_counter()
     out = _zoo_header(
@@ -528,10 +525,6 @@ def run_zoo(
     )
     out.update(seeds=list(seed_list) if seed_list else None, reference=reference)
     say(f"{len(work)} jobs (scene, seed), about {sum(_cost(e, quick) for e, _ in work) / 60 / jobs:.0f} min")
-    decode = {"threads": threads, "decode_backend": decode_backend}
-    if crf is not None and not 0 <= float(crf) <= 51:
-        raise ValueError(f"zoo: crf must be within 0..51 (x264), got {crf!r}")
-    encoder = {} if crf is None else {"crf": float(crf)}
     done: dict[int, dict[str, Any]] = {}
 
     def finished(i: int, sc: dict[str, Any]) -> None:
@@ -544,49 +537,65 @@ def run_zoo(
         if on_scene is not None:
             on_scene(out)
 
-    if jobs == 1:
-        for i, (entry, seed) in enumerate(work):
-            say(f"[{i + 1}/{len(work)}] {entry.name} (seed {seed}): {entry.note}")
-            sc = _run_scene(
-                entry,
-                presets,
-                device=device,
-                quick=quick,
-                decode=decode,
-                progress=progress,
-                say=say,
-                encoder=encoder,
-                seed=seed,
-            )
-            finished(i, sc)
-    else:
-        import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor, as_completed
-
-        # the longest scenes first, so that no process is left with a long one at the end
-        order = sorted(range(len(work)), key=lambda i: -_cost(work[i][0], quick))
-        with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
-            futures = {
-                pool.submit(
-                    _scene_job,
-                    work[i][0].name,
-                    tuple(presets),
-                    device,
-                    quick,
-                    decode,
-                    progress,
-                    encoder,
-                    seed=work[i][1],
-                ): i
-                for i in order
-            }
-            for fut in as_completed(futures):
-                i = futures[fut]
-                finished(i, fut.result())
-                say(f"[{len(done)}/{len(work)}] {work[i][0].name} (seed {work[i][1]}) done")
+    args = {
+        "presets": tuple(presets),
+        "device": device,
+        "quick": quick,
+        "decode": {"threads": threads, "decode_backend": decode_backend},
+        "progress": progress,
+        "encoder": {} if crf is None else {"crf": float(crf)},
+    }
+    _run_jobs(work, args, jobs=jobs, say=say, finished=finished)
     out["complete"] = True
     out["wall_s"] = time.perf_counter() - t_start
     return out
+
+
+def _checked(presets, *, jobs, reference, crf, count: int):
+    """``run_zoo``'s arguments checked (ValueError naming the bad one): the presets' configs, the processes to run
+    (at most ``count``, the jobs), the zoo rule's reference preset."""
+    from .config import UpdateConfig
+
+    try:
+        configs = {p: UpdateConfig.from_spec(p) for p in presets}
+    except ValueError as e:
+        raise ValueError(f"zoo: {e}") from None
+    if isinstance(jobs, bool) or int(jobs) < 1:
+        raise ValueError(f"zoo: jobs must be a positive integer, got {jobs!r}")
+    if reference is not None and reference not in presets:
+        raise ValueError(f"zoo: the reference {reference!r} is not among the presets {', '.join(presets)}")
+    if crf is not None and not 0 <= float(crf) <= 51:
+        raise ValueError(f"zoo: crf must be within 0..51 (x264), got {crf!r}")
+    return configs, min(int(jobs), count), reference or ("medium" if "medium" in presets else presets[0])
+
+
+def _run_jobs(work: list[tuple[ZooScene, int]], args: dict[str, Any], *, jobs: int, say, finished) -> None:
+    """Run every (scene, seed) job of ``work`` (``args``: :func:`_run_scene`'s), in this process or in ``jobs`` worker
+    processes (:func:`_scene_job`, the longest first), calling ``finished(index, scene entry)`` as each ends."""
+    if jobs == 1:
+        for i, (entry, seed) in enumerate(work):
+            say(f"[{i + 1}/{len(work)}] {entry.name} (seed {seed}): {entry.note}")
+            finished(i, _run_scene(entry, **{**args, "presets": list(args["presets"])}, say=say, seed=seed))
+        return
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    # the longest scenes first, so that no process is left with a long one at the end
+    order = sorted(range(len(work)), key=lambda i: -_cost(work[i][0], args["quick"]))
+    a = args
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+        futures = {
+            pool.submit(
+                _scene_job,
+                *(work[i][0].name, a["presets"], a["device"], a["quick"], a["decode"], a["progress"], a["encoder"]),
+                seed=work[i][1],
+            ): i
+            for i in order
+        }
+        for n, fut in enumerate(as_completed(futures)):
+            i = futures[fut]
+            finished(i, fut.result())
+            say(f"[{n + 1}/{len(work)}] {work[i][0].name} (seed {work[i][1]}) done")
 
 
 def _zoo_header(presets, *, device, quick: bool, threads, decode_backend: str, jobs: int, crf) -> dict[str, Any]:

@@ -203,20 +203,21 @@ def test_exposure_dims_the_train_pictures_only(tmp_path):
 
 def test_bench_zoo_quick_writes_the_json(tmp_path):
     from codgs_warp.cli import main
+    from codgs_warp.zoo import zoo_rule
 
     path = str(tmp_path / "zoo.json")
-    assert main(["bench", "--zoo", "--quick", "--zoo-scenes", "tiny-300", "--presets", "medium", "--json", path]) == 0
+    argv = ["bench", "--zoo", "--quick", "--zoo-scenes", "tiny-300", "--presets", "light,medium", "--seeds", "0,1"]
+    assert main([*argv, "--json", path]) == 0
     with open(path) as f:
         d = json.load(f)
-    assert d["complete"] and d["quick"] and d["presets"] == ["medium"] and d["device"] == "cpu"
-    (sc,) = d["scenes"]
-    assert (
-        sc["scene"] == "tiny-300"
-        and sc["frames"] == ZOO["tiny-300"].quick_frames
-        and sc["p_frames"] == sc["frames"] - 1
-    )
+    assert d["complete"] and d["quick"] and d["presets"] == ["light", "medium"] and d["device"] == "cpu"
+    assert d["seeds"] == [0, 1] and d["reference"] == "medium"
+    assert [(sc["scene"], sc["seed"]) for sc in d["scenes"]] == [("tiny-300", 0), ("tiny-300", 1)]
+    for sc in d["scenes"]:
+        assert sc["frames"] == ZOO["tiny-300"].quick_frames and sc["p_frames"] == sc["frames"] - 1
+    sc = d["scenes"][0]
     by = {r["label"]: r for r in sc["rows"]}
-    assert {"static", "oracle", "flow (DIS, light)", "medium"} <= set(by)
+    assert {"static", "oracle", "flow (DIS, light)", "light", "medium"} <= set(by)
     for label in ("medium", "flow (DIS, light)"):
         z = by[label]["zoo"]
         for key in ZOO_METRICS:
@@ -230,9 +231,15 @@ def test_bench_zoo_quick_writes_the_json(tmp_path):
         m["delta_psnr_last"] - by["flow (DIS, light)"]["zoo"]["delta_psnr_last"]
     )
     assert by["medium"]["ms"].get("lift") is not None  # ms per stage
-    s = d["summary"]["medium"]["delta_psnr_last"]
-    assert s["median"] == s["worst"] == pytest.approx(m["delta_psnr_last"]) and s["worst_scene"] == "tiny-300"
+    # the seeds are other scenes (other pictures: other figures), the summary their mean and spread
+    gains = [next(r for r in s["rows"] if r["label"] == "medium")["zoo"]["delta_psnr"] for s in d["scenes"]]
+    assert gains[0] != gains[1]
+    s = d["summary"]["medium"]["delta_psnr"]
+    assert s["median"] == s["worst"] == pytest.approx(np.mean(gains)) and s["worst_scene"] == "tiny-300"
+    assert s["seeds"] == 2 and s["seed_spread"]["worst"] == pytest.approx(abs(gains[0] - gains[1]))
     assert "flow" in d["summary"]
+    assert d["zoo_rule"]["light"] == json.loads(json.dumps(zoo_rule(d["scenes"], "light", "medium")))
+    assert d["zoo_rule"]["light"]["noise_measured"] and d["zoo_rule"]["light"]["passes"] in (True, False)
 
 
 def test_unknown_zoo_scene_is_refused():
