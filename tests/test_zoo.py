@@ -77,7 +77,7 @@ def test_large_scenes_look_like_real_use(scenes):
     assert any(e.fast_part for e in large.values())
     for name, e in large.items():
         s = scenes[name]
-        assert (s.rig.width, s.rig.height) >= (480, 270) and s.rig.width * s.rig.height >= 480 * 270, name
+        assert s.rig.width >= 480 and s.rig.height >= 270, name
         assert abs(s.num_gaussians - e.synth.num_gaussians) <= 0.03 * e.synth.num_gaussians, name
         assert s.num_gaussians >= 0.97 * 30_000, name  # the build lands within 3 % of the target count
         assert 8 <= s.rig.count <= 12 and len(s.train_indices) >= 8, name

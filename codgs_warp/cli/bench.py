@@ -49,8 +49,9 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--presets",
-        default="light,medium,heavy",
-        help="comma list of presets (or variants: PRESET:knob=value;knob=value), or none (default light,medium,heavy)",
+        default=None,
+        help="comma list of presets (or variants: PRESET:knob=value;knob=value), or none (default light,medium,heavy; "
+        "--quick: light,medium; --zoo: medium)",
     )
     p.add_argument(
         "--sweep",
@@ -138,9 +139,9 @@ def bench_command(args) -> int:
     if args.zoo:
         return _zoo_command(args)
     scenes = [s.strip() for s in (args.scene or ("tiny" if args.quick else "panoptic-like")).split(",") if s.strip()]
-    presets = [s for s in split_presets(args.presets) if s.lower() != "none"]
-    if args.quick and args.presets == "light,medium,heavy":
-        presets = ["light", "medium"]
+    # the defaults apply only where --presets is not given (light,medium,heavy asked for is run as asked)
+    spec = args.presets if args.presets is not None else ("light,medium" if args.quick else "light,medium,heavy")
+    presets = [s for s in split_presets(spec) if s.lower() != "none"]
     device = args.device or ("cpu" if args.quick else None)
     frames = args.frames or (QUICK_FRAMES if args.quick else DEFAULT_FRAMES)
     if frames < 2:
@@ -202,7 +203,7 @@ def _zoo_command(args) -> int:
     from ..outputs import write_json
     from ..zoo import DEFAULT_ZOO_JSON, format_zoo_table, run_zoo
 
-    presets = ["medium"] if args.presets == "light,medium,heavy" else split_presets(args.presets)
+    presets = ["medium"] if args.presets is None else split_presets(args.presets)
     path = args.json or DEFAULT_ZOO_JSON
     if os.path.dirname(path):
         os.makedirs(os.path.dirname(path), exist_ok=True)
