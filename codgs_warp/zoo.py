@@ -408,7 +408,8 @@ def zoo_rule(
     """:data:`ZOO_RULE`: whether ``candidate`` passes against ``reference`` on the zoo JSON's ``scenes`` (figure
     ``key``, default the GOP mean). Returns {"passes" (None where no scene has both), "median", "worst" (each with the
     candidate's and reference's figure, the tolerance and whether it passes), "scenes", "seeds", "noise_measured"
-    (False where no scene has two seeds of both: the tolerance is then 0), "per_scene"}."""
+    (False where no scene has two seeds of both: the tolerance is then 0), "per_scene" (each scene's means, noise,
+    seeds, the difference of the means and the spread over the seeds of the paired difference)}."""
     c, r = zoo_seed_values(scenes, candidate, key), zoo_seed_values(scenes, reference, key)
     per: dict[str, Any] = {}
     for name in c:
@@ -418,6 +419,7 @@ def zoo_rule(
             noise = max(_spread(cv), _spread(rv))
             per[name] = {"candidate": float(np.mean(cv)), "reference": float(np.mean(rv)), "noise": noise}
             per[name].update(seeds=common, delta=per[name]["candidate"] - per[name]["reference"])
+            per[name]["delta_spread"] = _spread([a - b for a, b in zip(cv, rv)])  # the paired difference's
     out: dict[str, Any] = {"candidate": candidate, "reference": reference, "key": key, "per_scene": per}
     out.update(scenes=len(per), seeds=max((len(v["seeds"]) for v in per.values()), default=0))
     out["noise_measured"] = out["seeds"] > 1

@@ -297,6 +297,9 @@ def test_zoo_rule_tolerates_the_seed_noise_and_no_more():
     assert rule["passes"] and rule["noise_measured"] and rule["scenes"] == 3 and rule["seeds"] == 2
     assert rule["median"]["candidate"] == pytest.approx(2.1) and rule["median"]["noise"] == pytest.approx(0.2)
     assert rule["worst"]["candidate_scene"] == rule["worst"]["reference_scene"] == "c"
+    assert rule["per_scene"]["a"]["delta"] == pytest.approx(0.0) and rule["per_scene"]["a"]["delta_spread"] == (
+        pytest.approx(0.4)
+    )  # the paired differences: +0.2 and -0.2
     # 0.15 dB lower everywhere: within the noise (0.2); 0.3 dB lower: beyond it
     assert zoo_rule(zoo({s: (v[0] - 0.15, v[1] - 0.15) for s, v in ref.items()}), "cand", "ref")["passes"]
     low = zoo_rule(zoo({s: (v[0] - 0.3, v[1] - 0.3) for s, v in ref.items()}), "cand", "ref")
