@@ -92,7 +92,8 @@ class ZooScene:
     selects a tier."""
     cpu_s: float | None = None
     """Measured wall seconds of one (scene, seed) job on a 2-core CPU with the light, medium and heavy presets and the
-    baselines, the dataset cached (what :func:`_cost` orders the jobs by); None: estimated from its pixels."""
+    baselines, the dataset cached (what :func:`_cost` orders the jobs by and estimates the run's time from); None:
+    estimated from its pixels."""
 
 
 def _dome(
@@ -137,7 +138,10 @@ def _large_dome(name: str, **kw) -> SynthPreset:
 
 def _large_zoo() -> list[ZooScene]:
     """The large tier: scenes at the size users stream (480x270, 30k Gaussians and more, 10 cameras), over 1 I + 11 P
-    so that each streams in minutes on a 2-core CPU."""
+    so that each streams in minutes on a 2-core CPU. ``cpu_s``: one (scene, seed) job with light, medium, heavy and
+    the baselines, its dataset cached, two jobs at once on a 2-core CPU shared with other work (load about 9), the
+    mean of seeds 0 and 1 (``benchmarks/results/zoo_cpu_quality_large.json``); writing a dataset takes about 190 s
+    more."""
     large = {"frames": 12, "quick_frames": 4, "tier": "large"}
     return [
         ZooScene(
@@ -145,6 +149,7 @@ def _large_zoo() -> list[ZooScene]:
             _large_dome("dome10-large"),
             "a 10-camera dome at 480x270, 30k Gaussians, 2 held out: the size a user streams",
             ("dome", "cameras:10", "photographic", "rigid", "articulated", "cloth", "entering", "gop:12", "large"),
+            cpu_s=790.0,
             **large,
         ),
         ZooScene(
@@ -152,6 +157,7 @@ def _large_zoo() -> list[ZooScene]:
             _room("room10-large", 10, width=480, height=270, gaussians=34_000, enter_frame=6, arm=True),
             "a forward-facing 2x5 rig at 480x270, 34k Gaussians: turntable, bowl, person, robot arm, curtain",
             ("forward", "cameras:10", "photographic", "rigid", "articulated", "arm", "cloth", "entering", "large"),
+            cpu_s=570.0,
             **large,
         ),
         ZooScene(
@@ -160,6 +166,7 @@ def _large_zoo() -> list[ZooScene]:
             "dome10-large with the sliding crate 10x faster: about 12 px per frame in the train views",
             ("dome", "cameras:10", "fast", "rigid", "gop:12", "large"),
             fast_part="slider",
+            cpu_s=640.0,
             **large,
         ),
     ]
