@@ -249,7 +249,8 @@ def _zoo() -> dict[str, ZooScene]:
 
 
 ZOO: dict[str, ZooScene] = _zoo()
-"""The zoo's scenes by name (see the module docstring; ``python -m codgs_warp.bench --zoo`` runs them all)."""
+"""The zoo's scenes by name (see the module docstring; ``python -m codgs_warp.bench --zoo`` runs them all, with seeds
+0 and 1)."""
 
 ZOO_METRICS = {
     # key in a row's "zoo" dict: (what it is, the worse direction)

@@ -206,7 +206,15 @@ def test_bench_zoo_quick_writes_the_json(tmp_path):
     from codgs_warp.zoo import zoo_rule
 
     path = str(tmp_path / "zoo.json")
-    argv = ["bench", "--zoo", "--quick", "--zoo-scenes", "tiny-300", "--presets", "light,medium", "--seeds", "0,1"]
+    argv = [
+        "bench",
+        "--zoo",
+        "--quick",
+        "--zoo-scenes",
+        "tiny-300",
+        "--presets",
+        "light,medium",
+    ]  # the default seeds: 0, 1
     assert main([*argv, "--json", path]) == 0
     with open(path) as f:
         d = json.load(f)

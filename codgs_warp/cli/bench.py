@@ -91,10 +91,10 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--seeds",
-        default=None,
+        default="0,1",
         metavar="0,1",
-        help="with --zoo: the scene seeds, each scene streamed once per seed (default each scene's own, 0); the "
-        "summary takes per scene the mean over the seeds and reports their spread",
+        help="with --zoo: the scene seeds, each scene streamed once per seed (default 0,1: the zoo rule needs two to "
+        "measure its noise); the summary takes per scene the mean over the seeds and reports their spread",
     )
     p.add_argument(
         "--zoo-reference",
