@@ -8,7 +8,8 @@ cloth, a part moving more than 10 px per frame, an object entering the views, a 
 the same scene in millimetres, metres and kilometres, and GOPs of 16 and 300 frames. Every scene is a frozen
 :class:`ZooScene` in :data:`ZOO`. The small tier (256x192 and 8k Gaussians at most) runs whole on a 2-core CPU in
 minutes; the large tier (``--zoo-scenes large``: a dome, a forward-facing rig and a dome with one fast part, at 480x270
-with 30-34k Gaussians and 10 cameras, over 1 I + 11 P) is the size users stream, a few minutes per scene.
+with 30-34k Gaussians and 10 cameras, over 1 I + 11 P) is the size users stream, about 10 minutes a (scene, seed)
+job on a shared 2-core CPU (:attr:`ZooScene.cpu_s`).
 
 Every scene runs once per seed (``--seeds 0,1``; a seed draws other textures, placements, camera perturbations and
 sensor noise): one (scene, seed) job per process (:func:`_scene_job`). A last-frame figure moves by tenths of a dB
@@ -163,7 +164,7 @@ def _large_zoo() -> list[ZooScene]:
         ZooScene(
             "dome10-fast-large",
             _large_dome("dome10-fast-large", part_speed=(("slider", 10.0),)),
-            "dome10-large with the sliding crate 10x faster: about 12 px per frame in the train views",
+            "dome10-large with the sliding crate 10x faster: about 15 px per frame in the train views",
             ("dome", "cameras:10", "fast", "rigid", "gop:12", "large"),
             fast_part="slider",
             cpu_s=640.0,
