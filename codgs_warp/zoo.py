@@ -405,32 +405,35 @@ def zoo_summary(scenes: list[dict[str, Any]], methods: Sequence[str]) -> dict[st
 
 
 ZOO_RULE = """The zoo rule, on the GOP-mean gain (ΔPSNR over static, mean over the P-frames): per scene, the mean over
-its seeds; the seed noise of a scene is the larger of the two presets' spreads (largest - smallest over its seeds). A
-candidate passes against a reference where (1) its median over the scenes is not lower than the reference's by more
-than the median seed noise, and (2) its worst scene is not lower than the reference's worst by more than the larger
-noise of those two scenes. Only the scenes and seeds both presets ran count."""
+its seeds. The noise of a scene is measured over its seeds: by default the spread (largest - smallest) of the paired
+difference candidate - reference on the same seed (the seeds' own differences, common to both presets, cancel in it);
+with ``noise="seeds"`` the larger of the two presets' own spreads (which they do not: a looser tolerance). A candidate
+passes against a reference where (1) its median over the scenes is not lower than the reference's by more than the
+median noise, and (2) its worst scene is not lower than the reference's worst by more than the larger noise of those
+two scenes. Only the scenes and seeds both presets ran count; with one seed the noise is not measured (0)."""
 
 
 def zoo_rule(
-    scenes: list[dict[str, Any]], candidate: str, reference: str, *, key: str = "delta_psnr"
+    scenes: list[dict[str, Any]], candidate: str, reference: str, *, key: str = "delta_psnr", noise: str = "paired"
 ) -> dict[str, Any]:
     """:data:`ZOO_RULE`: whether ``candidate`` passes against ``reference`` on the zoo JSON's ``scenes`` (figure
-    ``key``, default the GOP mean). Returns {"passes" (None where no scene has both), "median", "worst" (each with the
-    candidate's and reference's figure, the tolerance and whether it passes), "scenes", "seeds", "noise_measured"
-    (False where no scene has two seeds of both: the tolerance is then 0), "per_scene" (each scene's means, noise,
-    seeds, the difference of the means and the spread over the seeds of the paired difference)}."""
+    ``key``, default the GOP mean; ``noise``: "paired" or "seeds"). Returns {"passes" (None where no scene has both),
+    "median", "worst" (each with the candidate's and reference's figure, the tolerance and whether it passes),
+    "scenes", "seeds", "noise", "noise_measured" (False where no scene has two seeds of both: the tolerance is then 0),
+    "per_scene" (each scene's means, their difference, the seeds, both noises and the one used)}."""
+    if noise not in ("paired", "seeds"):
+        raise ValueError(f"zoo_rule: noise must be 'paired' or 'seeds', got {noise!r}")
     c, r = zoo_seed_values(scenes, candidate, key), zoo_seed_values(scenes, reference, key)
     per: dict[str, Any] = {}
     for name in c:
         common = sorted(set(c[name]) & set(r.get(name, {})))
         if common:
             cv, rv = [c[name][k] for k in common], [r[name][k] for k in common]
-            noise = max(_spread(cv), _spread(rv))
-            per[name] = {"candidate": float(np.mean(cv)), "reference": float(np.mean(rv)), "noise": noise}
-            per[name].update(seeds=common, delta=per[name]["candidate"] - per[name]["reference"])
-            per[name]["delta_spread"] = _spread([a - b for a, b in zip(cv, rv)])  # the paired difference's
-    out: dict[str, Any] = {"candidate": candidate, "reference": reference, "key": key, "per_scene": per}
-    out.update(scenes=len(per), seeds=max((len(v["seeds"]) for v in per.values()), default=0))
+            e = {"candidate": float(np.mean(cv)), "reference": float(np.mean(rv)), "seeds": common}
+            e.update(noise_paired=_spread([a - b for a, b in zip(cv, rv)]), noise_seeds=max(_spread(cv), _spread(rv)))
+            per[name] = {**e, "delta": e["candidate"] - e["reference"], "noise": e[f"noise_{noise}"]}
+    out: dict[str, Any] = {"candidate": candidate, "reference": reference, "key": key, "noise": noise}
+    out.update(per_scene=per, scenes=len(per), seeds=max((len(v["seeds"]) for v in per.values()), default=0))
     out["noise_measured"] = out["seeds"] > 1
     if not per:
         return {**out, "passes": None, "median": None, "worst": None}
@@ -888,7 +891,11 @@ def _rule_line(rule: dict[str, Any]) -> str:
     if rule["passes"] is None:
         return head + "no scene ran both"
     med, worst = rule["median"], rule["worst"]
-    noise = "" if rule["noise_measured"] else " (one seed: noise not measured, tolerance 0)"
+    noise = (
+        f" ({rule.get('noise', 'seeds')} noise)"
+        if rule["noise_measured"]
+        else " (one seed: noise not measured, tolerance 0)"
+    )
     return head + (
         f"{'passes' if rule['passes'] else 'fails'} over {rule['scenes']} scenes x {rule['seeds']} seeds{noise}; "
         f"median {med['candidate']:+.2f} vs {med['reference']:+.2f} (noise {med['noise']:.2f}), "

@@ -300,30 +300,37 @@ def test_zoo_rule_tolerates_the_seed_noise_and_no_more():
     def zoo(cand):
         return [_entry(s, k, {"ref": ref[s][k], "cand": cand[s][k]}) for s in ref for k in (0, 1)]
 
+    def shifted(d0, d1):  # the candidate d0 dB off the reference on seed 0, d1 on seed 1, on every scene
+        return zoo({s: (v[0] + d0, v[1] + d1) for s, v in ref.items()})
+
     same = zoo({s: (v[1], v[0]) for s, v in ref.items()})  # the same figures, seeds swapped
-    rule = zoo_rule(same, "cand", "ref")
-    assert rule["passes"] and rule["noise_measured"] and rule["scenes"] == 3 and rule["seeds"] == 2
-    assert rule["median"]["candidate"] == pytest.approx(2.1) and rule["median"]["noise"] == pytest.approx(0.2)
-    assert rule["worst"]["candidate_scene"] == rule["worst"]["reference_scene"] == "c"
-    assert rule["per_scene"]["a"]["delta"] == pytest.approx(0.0) and rule["per_scene"]["a"]["delta_spread"] == (
-        pytest.approx(0.4)
-    )  # the paired differences: +0.2 and -0.2
-    # 0.15 dB lower everywhere: within the noise (0.2); 0.3 dB lower: beyond it
-    assert zoo_rule(zoo({s: (v[0] - 0.15, v[1] - 0.15) for s, v in ref.items()}), "cand", "ref")["passes"]
-    low = zoo_rule(zoo({s: (v[0] - 0.3, v[1] - 0.3) for s, v in ref.items()}), "cand", "ref")
-    assert low["passes"] is False and not low["median"]["passes"] and not low["worst"]["passes"]
+    for noise in ("paired", "seeds"):
+        rule = zoo_rule(same, "cand", "ref", noise=noise)
+        assert rule["passes"] and rule["noise_measured"] and rule["scenes"] == 3 and rule["seeds"] == 2
+        assert rule["median"]["candidate"] == pytest.approx(2.1) and rule["worst"]["candidate_scene"] == "c"
+    a = zoo_rule(same, "cand", "ref")["per_scene"]["a"]
+    assert a["delta"] == pytest.approx(0.0) and a["noise_seeds"] == pytest.approx(0.2)
+    assert a["noise_paired"] == a["noise"] == pytest.approx(0.4)  # the paired differences: +0.2 and -0.2
+    # 0.15 dB lower on every seed: within the presets' own spreads (0.2), beyond the paired noise (0)
+    assert zoo_rule(shifted(-0.15, -0.15), "cand", "ref", noise="seeds")["passes"]
+    assert zoo_rule(shifted(-0.15, -0.15), "cand", "ref")["passes"] is False
+    # 0.1 dB lower on average, seeds 0.3 dB apart: within the paired noise; 0.3 dB lower: beyond both
+    assert zoo_rule(shifted(0.05, -0.25), "cand", "ref")["passes"]
+    for noise in ("paired", "seeds"):
+        low = zoo_rule(shifted(-0.3, -0.3), "cand", "ref", noise=noise)
+        assert low["passes"] is False and not low["median"]["passes"] and not low["worst"]["passes"]
     # a better median cannot buy a worse worst scene
-    trade = zoo({"a": (5.0, 5.2), "b": (4.0, 4.2), "c": (0.5, 0.7)})
-    t = zoo_rule(trade, "cand", "ref")
+    t = zoo_rule(zoo({"a": (5.0, 5.2), "b": (4.0, 4.2), "c": (0.5, 0.7)}), "cand", "ref", noise="seeds")
     assert t["median"]["passes"] and not t["worst"]["passes"] and t["passes"] is False
     # the summary takes the mean over the seeds per scene and reports their spread
     s = zoo_summary(same, ["ref"])["ref"]["delta_psnr"]
     assert s["median"] == pytest.approx(2.1) and s["worst"] == pytest.approx(1.1) and s["worst_scene"] == "c"
     assert s["scenes"] == 3 and s["seeds"] == 2 and s["seed_spread"]["median"] == pytest.approx(0.2)
     # a noisy scene widens its own tolerance only
-    noisy = zoo({"a": (2.0, 3.4), "b": (2.0, 2.2), "c": (1.0, 1.2)})
-    n = zoo_rule(noisy, "cand", "ref")
+    n = zoo_rule(zoo({"a": (2.0, 3.4), "b": (2.0, 2.2), "c": (1.0, 1.2)}), "cand", "ref", noise="seeds")
     assert n["per_scene"]["a"]["noise"] == pytest.approx(1.4) and n["median"]["noise"] == pytest.approx(0.2)
+    with pytest.raises(ValueError, match="noise"):
+        zoo_rule(same, "cand", "ref", noise="none")
 
 
 def test_zoo_rule_reads_a_json_written_before_the_seeds():
