@@ -376,3 +376,21 @@ def test_seeds_and_tiers_select_the_jobs():
     s0, s1 = make_scene(e.synth, seed=0), make_scene(e.synth, seed=1)
     assert s0.rig.count == s1.rig.count and abs(s0.num_gaussians - s1.num_gaussians) < 0.05 * s0.num_gaussians
     assert not np.array_equal(s0.colors[:100], s1.colors[:100])
+
+
+def test_the_committed_zoo_json_reads_as_seed_0():
+    # a zoo JSON written before the seeds (one entry per scene, no "seed") gives back its own summary
+    from codgs_warp.zoo import zoo_rule, zoo_summary
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    path = os.path.join(root, "benchmarks", "results", "zoo_cpu_quality_crf14.json")  # a run of 2026-12, kept
+    with open(path) as f:
+        d = json.load(f)
+    summary = zoo_summary(d["scenes"], d["presets"])
+    for p in d["presets"]:
+        for key in ("delta_psnr", "delta_psnr_last", "static_drift_mm"):
+            old, new = d["summary"][p][key], summary[p][key]
+            assert new["median"] == pytest.approx(old["median"]) and new["worst_scene"] == old["worst_scene"]
+            assert new["seeds"] == 1 and new["seed_spread"] is None
+    rule = zoo_rule(d["scenes"], d["presets"][1], d["presets"][0])
+    assert rule["scenes"] == len(d["scenes"]) and rule["seeds"] == 1 and not rule["noise_measured"]
