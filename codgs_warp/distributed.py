@@ -143,19 +143,22 @@ def ray_available() -> bool:
 
 
 # ---------------------------------------------------------------------------------------------------- unit functions
-def _zoo_unit(*, scene: str, preset: str, device, quick: bool, decode, encoder, share=None) -> dict[str, Any]:
+def _zoo_unit(
+    *, scene: str, preset: str, device, quick: bool, decode, encoder, seed=None, share=None
+) -> dict[str, Any]:
     from .zoo import scene_job
 
-    return scene_job(scene, (preset,), device, quick, decode, False, encoder)
+    return scene_job(scene, (preset,), device, quick, decode, False, encoder, seed=seed)
 
 
-def _zoo_dataset_unit(*, scene: str, device, quick: bool, encoder, share=None) -> dict[str, Any]:
+def _zoo_dataset_unit(*, scene: str, device, quick: bool, encoder, seed=None, share=None) -> dict[str, Any]:
     from .synth.cache import synthetic_dataset
     from .zoo import zoo_scene
 
     e = zoo_scene(scene)
     frames = e.quick_frames if quick else e.frames
-    path = synthetic_dataset(e.synth, frames=frames, gop=e.gop, seed=e.seed, device=device, progress=False, **encoder)
+    seed = e.seed if seed is None else int(seed)
+    path = synthetic_dataset(e.synth, frames=frames, gop=e.gop, seed=seed, device=device, progress=False, **encoder)
     return {"dataset": path}
 
 
@@ -559,35 +562,34 @@ def zoo_units(
     threads: int | None = None,
     decode_backend: str = "thread",
     crf: float | None = None,
+    seeds=None,
 ) -> list[Unit]:
-    """One unit per zoo scene x preset (and, with several presets, one per scene that generates its dataset first)."""
-    from .zoo import ZOO, scene_cost, zoo_scene
+    """One unit per zoo scene x seed x preset (and, with several presets, one per scene and seed that generates its
+    dataset first). ``scenes``, ``seeds``: as :func:`codgs_warp.zoo.run_zoo`'s; a unit's name carries its seed where
+    it is not the scene's own (``dome8 #1 x medium``)."""
+    from .zoo import scene_cost, zoo_jobs
 
-    names = (
-        list(ZOO)
-        if scenes is None
-        else [s.strip() for s in (scenes.split(",") if isinstance(scenes, str) else scenes) if s.strip()]
-    )
-    entries = [zoo_scene(n) for n in names]
+    work = zoo_jobs(scenes, seeds)
     encoder = _zoo_encoder(presets, crf)
     decode = {"threads": threads, "decode_backend": decode_backend}
     units = []
-    for e in entries:
+    for e, seed in work:
+        tag = e.name if seed == e.seed else f"{e.name} #{seed}"
         after = None
         if len(presets) > 1:  # the scene's units would all generate its dataset at once
-            after = f"{e.name} dataset"
+            after = f"{tag} dataset"
             units.append(
                 Unit(
                     after,
                     "zoo-dataset",
-                    {"scene": e.name, "device": device, "quick": quick, "encoder": encoder},
+                    {"scene": e.name, "device": device, "quick": quick, "encoder": encoder, "seed": seed},
                     cost=1e12,
                 )
             )
         for p in presets:
             units.append(
                 Unit(
-                    f"{e.name} x {p}",
+                    f"{tag} x {p}",
                     "zoo",
                     {
                         "scene": e.name,
@@ -596,8 +598,9 @@ def zoo_units(
                         "quick": quick,
                         "decode": decode,
                         "encoder": encoder,
+                        "seed": seed,
                     },
-                    key=(e.name, p),
+                    key=(e.name, seed, p),
                     after=after,
                     cost=scene_cost(e, quick),
                 )
@@ -671,25 +674,27 @@ def gather_zoo(
     """The zoo JSON (:func:`codgs_warp.zoo.run_zoo`'s form) from the units' outcomes; units skipped take their rows
     from ``old`` (the earlier run's JSON); ``missing`` lists the units without a result and their errors."""
     from .config import UpdateConfig
-    from .zoo import zoo_summary
+    from .zoo import zoo_rule, zoo_summary
 
     presets = header["presets"]
-    old_scenes = {sc["scene"]: sc for sc in (old or {}).get("scenes", [])}
+    old_scenes = {(sc["scene"], sc.get("seed", 0)): sc for sc in (old or {}).get("scenes", [])}
     scenes = []
-    for scene in dict.fromkeys(u.kwargs["scene"] for u in units if u.kind == "zoo"):
+    for job in dict.fromkeys((u.kwargs["scene"], u.kwargs["seed"]) for u in units if u.kind == "zoo"):
         parts = {}
         for u in units:
-            if u.kind != "zoo" or u.kwargs["scene"] != scene:
+            if u.kind != "zoo" or (u.kwargs["scene"], u.kwargs["seed"]) != job:
                 continue
             o = outcomes.get(u.name)
             if o is not None and o.error is None:
-                parts[u.kwargs["preset"]] = old_scenes[scene] if o.skipped else o.result
+                parts[u.kwargs["preset"]] = old_scenes[job] if o.skipped else o.result
         if parts:
             scenes.append(_merge_scene(parts, presets))
     out = dict(header)
     out["scenes"] = scenes
     photo = any(UpdateConfig.from_spec(p).photo_iterations > 0 for p in presets)
     out["summary"] = zoo_summary(scenes, list(presets) + ["flow"] + (["flow+photo"] if photo else []))
+    ref = header.get("reference")
+    out["zoo_rule"] = {p: zoo_rule(scenes, p, ref) for p in presets if p != ref} if ref else {}
     out["missing"] = _missing(outcomes)
     out["pending"] = [u.name for u in units if u.name not in outcomes]
     out["complete"] = all(u.name in outcomes and outcomes[u.name].error is None for u in units)
@@ -701,7 +706,12 @@ def _zoo_done(units: Sequence[Unit], old: dict[str, Any] | None, commit: str | N
     """Outcomes of the units an earlier run (``old``) wrote at this commit: (scene, preset) rows present."""
     if not old or commit is None or old.get("commit") != commit:
         return {}
-    have = {(sc["scene"], r["label"]) for sc in old.get("scenes", []) for r in sc["rows"] if r["group"] == "preset"}
+    have = {
+        (sc["scene"], sc.get("seed", 0), r["label"])
+        for sc in old.get("scenes", [])
+        for r in sc["rows"]
+        if r["group"] == "preset"
+    }
     missing = {m["unit"] for m in old.get("missing", [])}
     done = {}
     for u in units:
@@ -727,20 +737,31 @@ def run_zoo_units(
     json_path: str | None = None,
     on_update: Callable[[dict[str, Any]], None] | None = None,
     progress: bool = True,
+    seeds=None,
+    reference: str | None = None,
 ) -> dict[str, Any]:
     """The zoo as units (:func:`zoo_units`) through :func:`run_units`: the JSON of :func:`codgs_warp.zoo.run_zoo` with
     ``missing``, ``units`` (each one's seconds, overhead and worker) and ``run`` (:func:`run_totals`). With
     ``json_path`` an earlier run's JSON there is resumed: the units it wrote at this commit are not run again
     (ValueError naming the file when it holds a run with other settings). ``on_update`` gets the JSON after every
     unit (to write it as it grows)."""
-    from .zoo import zoo_header
+    from .zoo import zoo_header, zoo_reference
 
     units = zoo_units(
-        scenes, presets=presets, device=device, quick=quick, threads=threads, decode_backend=decode_backend, crf=crf
+        scenes,
+        presets=presets,
+        device=device,
+        quick=quick,
+        threads=threads,
+        decode_backend=decode_backend,
+        crf=crf,
+        seeds=seeds,
     )
     header = zoo_header(
         list(presets), device=device, quick=quick, threads=threads, decode_backend=decode_backend, jobs=jobs, crf=crf
     )
+    header.update(seeds=sorted({u.kwargs["seed"] for u in units if u.kind == "zoo"}))
+    header["reference"] = zoo_reference(presets, reference)
     old = _read_json(json_path, "zoo")
     if old is not None:
         _same_settings(json_path, old, header, ("quick", "device", "crf"))

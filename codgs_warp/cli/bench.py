@@ -66,8 +66,9 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
     )
     g.add_argument(
         "--presets",
-        default="light,medium,heavy",
-        help="comma list of presets (or variants: PRESET:knob=value;knob=value), or none (default light,medium,heavy)",
+        default=None,
+        help="comma list of presets (or variants: PRESET:knob=value;knob=value), or none (default light,medium,heavy; "
+        "--quick: light,medium; --zoo: medium)",
     )
     g.add_argument(
         "--sweep",
@@ -112,7 +113,23 @@ def _add_zoo_arguments(p: argparse.ArgumentParser) -> None:
         "runs/zoo_cpu_quality.json; the committed results are replaced only when --json names them)",
     )
     g.add_argument(
-        "--zoo-scenes", default=None, metavar="A,B", help="with --zoo: a comma list of zoo scenes (default all)"
+        "--zoo-scenes",
+        default=None,
+        metavar="A,B",
+        help="with --zoo: a comma list of zoo scenes, or small / large for a tier (default all)",
+    )
+    g.add_argument(
+        "--seeds",
+        default="0,1",
+        metavar="0,1",
+        help="with --zoo: the scene seeds, each scene streamed once per seed (default 0,1: the zoo rule needs two to "
+        "measure its noise); the summary takes per scene the mean over the seeds and reports their spread",
+    )
+    g.add_argument(
+        "--zoo-reference",
+        default=None,
+        metavar="PRESET",
+        help="with --zoo: the preset the zoo rule judges the others against (default medium when run, else the first)",
     )
     g.add_argument(
         "--zoo-crf",
@@ -151,9 +168,9 @@ def bench_command(args) -> int:
     if args.zoo:
         return _zoo_command(args)
     scenes = [s.strip() for s in (args.scene or ("tiny" if args.quick else "panoptic-like")).split(",") if s.strip()]
-    presets = [s for s in split_presets(args.presets) if s.lower() != "none"]
-    if args.quick and args.presets == "light,medium,heavy":
-        presets = ["light", "medium"]
+    # the defaults apply only where --presets is not given (light,medium,heavy asked for is run as asked)
+    spec = args.presets if args.presets is not None else ("light,medium" if args.quick else "light,medium,heavy")
+    presets = [s for s in split_presets(spec) if s.lower() != "none"]
     device = args.device or ("cpu" if args.quick else None)
     frames = args.frames or (QUICK_FRAMES if args.quick else DEFAULT_FRAMES)
     if frames < 2:
@@ -262,7 +279,7 @@ def _zoo_command(args) -> int:
     from ..outputs import write_json
     from ..zoo import DEFAULT_ZOO_JSON, format_zoo_table, run_zoo
 
-    presets = ["medium"] if args.presets == "light,medium,heavy" else split_presets(args.presets)
+    presets = ["medium"] if args.presets is None else split_presets(args.presets)
     path = args.json or DEFAULT_ZOO_JSON
     if os.path.dirname(path):
         os.makedirs(os.path.dirname(path), exist_ok=True)
@@ -278,6 +295,8 @@ def _zoo_command(args) -> int:
         jobs=args.jobs,
         on_scene=lambda partial: write_json(partial, path),
         crf=args.zoo_crf,
+        seeds=args.seeds,
+        reference=args.zoo_reference,
     )
     write_json(out, path)
     print(format_zoo_table(out))
@@ -301,6 +320,8 @@ def _zoo_units_command(args, presets, path: str) -> int:
         threads=args.threads,
         decode_backend=args.decode_backend,
         crf=args.zoo_crf,
+        seeds=args.seeds,
+        reference=args.zoo_reference,
         ray=args.ray,
         jobs=args.jobs if args.ray is None or args.jobs > 1 else None,
         json_path=path,
