@@ -302,3 +302,28 @@ def test_cuda_units_on_a_ray_without_gpus_are_refused(cluster):
 
     with pytest.raises(RuntimeError, match="has no GPU"):
         run_units([Unit("u", "capture", {})], ray=cluster[0], gpu=True)
+
+
+def test_zoo_units_are_a_scene_a_seed_and_a_preset():
+    # --seeds 0,1 with two presets: per scene and seed a dataset unit, then one unit per preset waiting for it, keyed
+    # by (scene, seed, preset); a seed that is the scene's own keeps the plain name (reruns of seedless JSONs match)
+    from codgs_warp.distributed import zoo_units
+    from codgs_warp.zoo import ZOO
+
+    own = ZOO["dome8"].seed
+    other = own + 1
+    units = zoo_units("dome8", presets=("medium", "light"), seeds=f"{own},{other}")
+    zoo = [u for u in units if u.kind == "zoo"]
+    assert [u.key for u in zoo] == [("dome8", s, p) for s in (own, other) for p in ("medium", "light")]
+    assert [u.name for u in zoo] == [
+        "dome8 x medium",
+        "dome8 x light",
+        f"dome8 #{other} x medium",
+        f"dome8 #{other} x light",
+    ]
+    data = {u.name: u for u in units if u.kind == "zoo-dataset"}
+    assert sorted(data) == sorted(["dome8 dataset", f"dome8 #{other} dataset"])
+    assert all(data[u.after].kwargs["seed"] == u.kwargs["seed"] for u in zoo)
+    assert [u.kind for u in zoo_units("dome8", presets=("medium",))] == ["zoo"]  # one preset: no dataset unit
+    with pytest.raises(ValueError, match="unknown scene"):
+        zoo_units("nosuch")
