@@ -1,0 +1,532 @@
+"""Photometric tracking (beyond the paper): each voxel's rigid motion since the keyframe, tracked on the decoded train
+pictures with a state that carries across frames (codgs_warp/track.py runs it).
+
+Why: the photometric refinement of kernels/photo.py corrects the codec fit, and is held to it (it starts there and its
+guard asks it to beat it). The codec's estimates are biased low, so a refinement anchored to them inherits the bias.
+The tracker instead keeps, per voxel v of the keyframe, its own rigid transform since the keyframe,
+``X' = c_v + t_v + R_v (X - c_v)`` (``c_v`` the centroid of the voxel's keyframe means, ``X`` a keyframe point), and
+per P-frame:
+
+* :func:`track_codec_fit`: the codec fit as a voxel transform (the mean displacement of the voxel's Gaussians and
+  the normalised mean of their rotations since the keyframe), and whether the codec left the voxel at its keyframe
+  pose (still: held there, it costs nothing);
+* :func:`track_start`: the cheapest of three start candidates by photometric cost (its own transform of frame t-1 at
+  constant velocity, the codec fit, staying put); a voxel with too few samples takes the codec fit;
+* :func:`track_visibility`: a sample enters only where its moved depth lies within ``occlusion_tol`` (relative) of
+  the depth the model renders at the start pose (a moving part that now covers the background hides its samples);
+* :func:`track_solve`: damped Gauss-Newton (Levenberg-Marquardt) on the Huber luminance residual, each step accepted
+  only where the cost falls, iterated only while it falls and the voxel is above the noise; the step is truncated
+  to the eigen-directions of the normal matrix the pictures constrain (a forward-facing rig barely sees motion along
+  its view rays: that direction gets no step rather than a noisy one);
+* :func:`track_guard`: the tracked pose is kept where it beats staying put by a margin from the measured noise
+  (``z sigma^2 sqrt(n)``), else the voxel stays put;
+* :func:`track_apply`: every Gaussian of a voxel takes its transform from the keyframe pose (Gaussians no train view
+  sees follow their voxel), and :func:`track_commit` shifts the state (t-1 becomes t-2).
+
+Determinism: samples are stored contiguously per voxel (``TrackSamples.start``) and one thread per voxel reduces its
+own segment in a fixed order; no float atomic feeds a decision (the noise histogram counts in integers).
+
+Units: world points float64 metres, luminance in [0, 1], pixels continuous (pixel (row i, col j) has centre
+(j + 0.5, i + 0.5)). The rotation parameters of a step are scaled by the voxel size (``lever``, metres) so that the
+eigen-truncation compares translation and rotation in the same unit (metres of motion at the voxel's edge).
+"""
+
+from __future__ import annotations
+
+import warp as wp
+
+from .anchor import quat_wxyz_to_rotation_f64, vec3_f64
+from .kabsch import mat66d, vec6d
+from .photo import (
+    HIST_BINS,
+    HIST_MAX,
+    PhotoRig,
+    bilinear_grad,
+    bilinear_lum,
+    huber_cost,
+    huber_weight,
+    inside_bilinear,
+    project_point,
+    rotation_from_vector,
+)
+from .update import quat_wxyz_from_rotation, quat_wxyz_multiply
+
+TRACK_STATS = 8
+"""Per-voxel statistics width (``TrackVoxels.stats``): samples of the guard, Huber cost and squared residual sum at
+staying put and at the kept pose, the start candidate (0 velocity, 1 codec, 2 staying put, -1 none), the steps
+accepted, the cost passes over the voxel's samples."""
+NOISE_SUBSAMPLE = 4
+"""Every this many-th sample of a still voxel enters the noise histogram (static content is plentiful)."""
+JACOBI_SWEEPS = 10
+"""Cyclic Jacobi sweeps of the 6 x 6 eigen-decomposition (converged to float64 precision well before)."""
+
+mat77d = wp.types.matrix(shape=(7, 7), dtype=wp.float64)
+"""A voxel's normal equations at one pose: [0:6, 0:6] J^T W J, [0:6, 6] J^T W r, [6, 6] the Huber cost, [6, 0] the
+samples, [6, 1] the squared residual sum."""
+
+
+@wp.struct
+class TrackSamples:
+    """The GOP's reference samples, stored contiguously per voxel (``start``)."""
+
+    point: wp.array(dtype=wp.vec3d)  # [P] X_0: keyframe surface point, metres, world
+    ref: wp.array2d(dtype=wp.float32)  # [L, P] keyframe luminance at each level's blur
+    gid: wp.array(dtype=wp.int32)  # [P] owning Gaussian
+    vid: wp.array(dtype=wp.int32)  # [P] the owner's voxel
+    cam: wp.array(dtype=wp.int32)  # [P] camera
+    visible: wp.array(dtype=wp.int32)  # [P] 1 where the sample passed this frame's occlusion test
+    start: wp.array(dtype=wp.int32)  # [V + 1] voxel v's samples are start[v] .. start[v + 1] - 1
+
+
+@wp.struct
+class TrackVoxels:
+    """The tracker's per-voxel state (V voxels of the GOP)."""
+
+    center: wp.array(dtype=wp.vec3d)  # [V] c_v: centroid of the voxel's keyframe means, metres
+    gstart: wp.array(dtype=wp.int32)  # [V + 1] voxel v's Gaussians are gorder[gstart[v] .. gstart[v + 1] - 1]
+    gorder: wp.array(dtype=wp.int32)  # [N'] Gaussian ids sorted by voxel
+    rot: wp.array(dtype=wp.mat33d)  # [V] R_v of frame t (being solved, then kept)
+    shift: wp.array(dtype=wp.vec3d)  # [V] t_v of frame t, metres
+    rot_prev: wp.array(dtype=wp.mat33d)  # [V] frame t-1's kept transform
+    shift_prev: wp.array(dtype=wp.vec3d)  # [V]
+    rot_prev2: wp.array(dtype=wp.mat33d)  # [V] frame t-2's
+    shift_prev2: wp.array(dtype=wp.vec3d)  # [V]
+    rot_codec: wp.array(dtype=wp.mat33d)  # [V] the codec fit as a voxel transform
+    shift_codec: wp.array(dtype=wp.vec3d)  # [V]
+    still: wp.array(dtype=wp.int32)  # [V] 1 where the codec left every Gaussian of the voxel at its keyframe pose
+    enter: wp.array(dtype=wp.int32)  # [V] 1 where the voxel is tracked this frame
+    choice: wp.array(dtype=wp.int32)  # [V] 0 staying put, 1 the codec fit, 2 tracked
+    stats: wp.array2d(dtype=wp.float64)  # [V, TRACK_STATS]
+
+
+@wp.struct
+class TrackFrame:
+    """Frame t's pictures at one level of blur and the per-frame constants."""
+
+    lum: wp.array3d(dtype=wp.float32)  # [C, H, W] luminance of frame t at this level's blur
+    grad: wp.array3d(dtype=wp.vec2)  # [C, H, W] its gradient, luminance per pixel
+    camera_ok: wp.array(dtype=wp.int32)  # [C] 1 where camera c's picture of frame t decoded
+    level: int  # row of TrackSamples.ref
+    huber: wp.float64  # Huber scale, luminance (k sigma)
+    use_visible: int  # 1: only samples with TrackSamples.visible take part
+
+
+@wp.func
+def moved_point(X: wp.vec3d, R: wp.mat33d, t: wp.vec3d, c: wp.vec3d) -> wp.vec3d:
+    """X' = c + t + R (X - c)."""
+    return c + t + R * (X - c)
+
+
+@wp.func
+def quat_to_rotation_d(q: wp.vec4d) -> wp.mat33d:
+    """Rotation (float64) of a wxyz quaternion (normalised here; zero gives the identity)."""
+    return quat_wxyz_to_rotation_f64(wp.vec4(float(q[0]), float(q[1]), float(q[2]), float(q[3])))
+
+
+@wp.func
+def voxel_system(
+    samples: TrackSamples,
+    rig: PhotoRig,
+    frame: TrackFrame,
+    v: int,
+    R: wp.mat33d,
+    t: wp.vec3d,
+    c: wp.vec3d,
+    lever: wp.float64,
+    with_jacobian: int,
+) -> mat77d:
+    """The normal equations (``with_jacobian``) or only the cost of voxel v's samples at the pose (R, t) about c,
+    summed over its segment in order (:data:`mat77d`); the rotation columns are scaled by 1 / ``lever``."""
+    out = mat77d()
+    for p in range(samples.start[v], samples.start[v + 1]):
+        cam = samples.cam[p]
+        if frame.camera_ok[cam] == 0 or (frame.use_visible != 0 and samples.visible[p] == 0):
+            continue
+        X = moved_point(samples.point[p], R, t, c)
+        uvz = project_point(rig.K[cam], rig.view_R[cam], rig.view_t[cam], X)
+        u = wp.vec2d(uvz[0], uvz[1])
+        if uvz[2] <= rig.near or not inside_bilinear(u, rig.width, rig.height):
+            continue
+        r = bilinear_lum(frame.lum, cam, u) - wp.float64(samples.ref[frame.level, p])
+        out[6, 6] = out[6, 6] + huber_cost(r, frame.huber)
+        out[6, 0] = out[6, 0] + wp.float64(1.0)
+        out[6, 1] = out[6, 1] + r * r
+        if with_jacobian != 0:
+            K = rig.K[cam]
+            Rw = rig.view_R[cam]
+            z = uvz[2]
+            Xc = Rw * X + rig.view_t[cam]
+            gi = bilinear_grad(frame.grad, cam, u)
+            du = wp.vec3d(K[0, 0] / z, wp.float64(0.0), -K[0, 0] * Xc[0] / (z * z))
+            dv = wp.vec3d(wp.float64(0.0), K[1, 1] / z, -K[1, 1] * Xc[1] / (z * z))
+            jd = wp.transpose(Rw) * (gi[0] * du + gi[1] * dv)  # d r / d (translation), per metre
+            jw = wp.cross(X - (c + t), jd) / lever  # d r / d (rotation x lever), per metre at the lever
+            J = vec6d(jd[0], jd[1], jd[2], jw[0], jw[1], jw[2])
+            w = huber_weight(r, frame.huber)
+            for a in range(6):
+                for b in range(6):
+                    out[a, b] = out[a, b] + w * J[a] * J[b]
+                out[a, 6] = out[a, 6] + w * J[a] * r
+    return out
+
+
+@wp.kernel
+def track_codec_fit(
+    vox: TrackVoxels,
+    key_means: wp.array(dtype=wp.vec3),  # [N] keyframe means, metres
+    key_quats: wp.array(dtype=wp.vec4),  # [N] keyframe quaternions, wxyz
+    means: wp.array(dtype=wp.vec3),  # [N] after the codec update
+    quats: wp.array(dtype=wp.vec4),  # [N]
+):
+    """Per voxel: the codec fit as (rot_codec, shift_codec) and ``still`` (every Gaussian exactly at its keyframe
+    pose). Rotation: the normalised mean of the Gaussians' rotation quaternions since the keyframe (sign-aligned);
+    translation: their mean displacement (the centroid moves by t_v)."""
+    v = wp.tid()
+    q = wp.vec4d()
+    d = wp.vec3d()
+    still = int(1)
+    n = vox.gstart[v + 1] - vox.gstart[v]
+    for i in range(vox.gstart[v], vox.gstart[v + 1]):
+        g = vox.gorder[i]
+        m = means[g]
+        km = key_means[g]
+        if m[0] != km[0] or m[1] != km[1] or m[2] != km[2] or quats[g][0] != key_quats[g][0]:
+            still = 0
+        d = d + vec3_f64(m) - vec3_f64(km)
+        Rg = quat_wxyz_to_rotation_f64(quats[g]) * wp.transpose(quat_wxyz_to_rotation_f64(key_quats[g]))
+        qg = quat_wxyz_from_rotation(Rg)
+        if wp.dot(qg, q) < wp.float64(0.0):
+            qg = -qg
+        q = q + qg
+    vox.still[v] = still
+    vox.rot_codec[v] = wp.identity(n=3, dtype=wp.float64)
+    vox.shift_codec[v] = wp.vec3d()
+    if n > 0 and still == 0:
+        vox.rot_codec[v] = quat_to_rotation_d(q)
+        vox.shift_codec[v] = d / wp.float64(n)
+
+
+@wp.func
+def velocity_pose_rot(vox: TrackVoxels, v: int, velocity: int) -> wp.mat33d:
+    """Frame t-1's rotation at constant velocity: (R_1 R_2^T) R_1 (``velocity`` 0: R_1)."""
+    R1 = vox.rot_prev[v]
+    if velocity == 0:
+        return R1
+    return R1 * wp.transpose(vox.rot_prev2[v]) * R1
+
+
+@wp.kernel
+def track_start(
+    samples: TrackSamples,
+    rig: PhotoRig,
+    frame: TrackFrame,  # the finest level, without the occlusion test
+    vox: TrackVoxels,
+    hold: int,  # 1: a still voxel (the codec saw no motion) stays put and costs nothing
+    velocity: int,  # 1: the t-1 candidate is extrapolated at constant velocity
+    min_samples: int,
+    lever: wp.float64,
+):
+    """Per voxel: the cheapest start candidate into (rot, shift), ``enter`` and the choice so far."""
+    v = wp.tid()
+    vox.enter[v] = 0
+    vox.stats[v, 4] = wp.float64(-1.0)
+    ident = wp.identity(n=3, dtype=wp.float64)
+    zero = wp.vec3d()
+    vox.rot[v] = vox.rot_codec[v]
+    vox.shift[v] = vox.shift_codec[v]
+    vox.choice[v] = 1
+    if vox.still[v] != 0 and hold != 0:
+        vox.rot[v] = ident
+        vox.shift[v] = zero
+        vox.choice[v] = 0
+        return
+    c = vox.center[v]
+    t1 = vox.shift_prev[v]
+    Rv = velocity_pose_rot(vox, v, velocity)
+    tv = t1
+    if velocity != 0:
+        tv = t1 + (t1 - vox.shift_prev2[v])
+    cv = voxel_system(samples, rig, frame, v, Rv, tv, c, lever, 0)
+    cc = voxel_system(samples, rig, frame, v, vox.rot_codec[v], vox.shift_codec[v], c, lever, 0)
+    ci = voxel_system(samples, rig, frame, v, ident, zero, c, lever, 0)
+    vox.stats[v, 7] = wp.float64(3.0)
+    if ci[6, 0] < wp.float64(min_samples):
+        return  # the pictures say too little here: the codec fit
+    best = int(1)
+    if cv[6, 6] < cc[6, 6]:
+        best = 0
+    if ci[6, 6] < wp.min(cv[6, 6], cc[6, 6]):
+        best = 2
+    if best == 0:
+        vox.rot[v] = Rv
+        vox.shift[v] = tv
+    elif best == 2:
+        vox.rot[v] = ident
+        vox.shift[v] = zero
+    vox.stats[v, 4] = wp.float64(best)
+    vox.enter[v] = 1
+    vox.choice[v] = 2
+
+
+@wp.kernel
+def track_visibility(
+    samples: TrackSamples,
+    rig: PhotoRig,
+    vox: TrackVoxels,
+    depth: wp.array3d(dtype=wp.float32),  # [C, Hd, Wd] z-depth of the model at the start pose, metres (0: none)
+    occlusion_tol: wp.float64,  # relative
+):
+    """Per sample of an entering voxel: visible where its moved depth is not behind the rendered depth by more than
+    ``occlusion_tol`` of it (at the depth map's own resolution)."""
+    p = wp.tid()
+    v = samples.vid[p]
+    samples.visible[p] = 0
+    if vox.enter[v] == 0:
+        return
+    cam = samples.cam[p]
+    X = moved_point(samples.point[p], vox.rot[v], vox.shift[v], vox.center[v])
+    uvz = project_point(rig.K[cam], rig.view_R[cam], rig.view_t[cam], X)
+    if uvz[2] <= rig.near:
+        return
+    Hd = depth.shape[1]
+    Wd = depth.shape[2]
+    dx = wp.clamp(int(wp.floor(uvz[0] * wp.float64(Wd) / wp.float64(rig.width))), 0, Wd - 1)
+    dy = wp.clamp(int(wp.floor(uvz[1] * wp.float64(Hd) / wp.float64(rig.height))), 0, Hd - 1)
+    D = wp.float64(depth[cam, dy, dx])
+    if D > wp.float64(0.0) and uvz[2] > D * (wp.float64(1.0) + occlusion_tol):
+        return
+    samples.visible[p] = 1
+
+
+@wp.func
+def jacobi_eigen6(A: mat66d) -> mat66d:
+    """Eigenvectors (columns) of the symmetric 6 x 6 ``A`` by cyclic Jacobi rotations, in a fixed order."""
+    V = wp.identity(n=6, dtype=wp.float64)
+    B = A
+    for _sweep in range(JACOBI_SWEEPS):
+        for p in range(5):
+            for q in range(p + 1, 6):
+                apq = B[p, q]
+                if wp.abs(apq) > wp.float64(1.0e-300):
+                    theta = (B[q, q] - B[p, p]) / (wp.float64(2.0) * apq)
+                    sg = wp.float64(1.0)
+                    if theta < wp.float64(0.0):
+                        sg = wp.float64(-1.0)
+                    tt = sg / (wp.abs(theta) + wp.sqrt(theta * theta + wp.float64(1.0)))
+                    cs = wp.float64(1.0) / wp.sqrt(tt * tt + wp.float64(1.0))
+                    sn = tt * cs
+                    for k in range(6):  # B <- B G (columns p, q)
+                        bkp = B[k, p]
+                        bkq = B[k, q]
+                        B[k, p] = cs * bkp - sn * bkq
+                        B[k, q] = sn * bkp + cs * bkq
+                    for k in range(6):  # B <- G^T B (rows p, q)
+                        bpk = B[p, k]
+                        bqk = B[q, k]
+                        B[p, k] = cs * bpk - sn * bqk
+                        B[q, k] = sn * bpk + cs * bqk
+                    for k in range(6):
+                        vkp = V[k, p]
+                        vkq = V[k, q]
+                        V[k, p] = cs * vkp - sn * vkq
+                        V[k, q] = sn * vkp + cs * vkq
+    return V
+
+
+@wp.func
+def truncated_step(S: mat77d, damping: wp.float64, weak: wp.float64) -> vec6d:
+    """The damped Gauss-Newton step -sum_i u_i (u_i . g) / (l_i + damping mean(l)) over the eigenpairs (l_i, u_i) of
+    J^T W J with l_i > ``weak`` max(l): directions the pictures barely constrain get no step."""
+    A = mat66d()
+    for a in range(6):
+        for b in range(6):
+            A[a, b] = S[a, b]
+    U = jacobi_eigen6(A)
+    lam = vec6d()
+    lmax = wp.float64(0.0)
+    lsum = wp.float64(0.0)
+    for i in range(6):
+        ui = vec6d(U[0, i], U[1, i], U[2, i], U[3, i], U[4, i], U[5, i])
+        lam[i] = wp.dot(ui, A * ui)
+        lmax = wp.max(lmax, lam[i])
+        lsum += lam[i]
+    x = vec6d()
+    if lmax <= wp.float64(0.0):
+        return x
+    mu = damping * lsum / wp.float64(6.0)
+    for i in range(6):
+        if lam[i] > weak * lmax:
+            ui = vec6d(U[0, i], U[1, i], U[2, i], U[3, i], U[4, i], U[5, i])
+            gi = wp.float64(0.0)
+            for a in range(6):
+                gi += ui[a] * S[a, 6]
+            x = x - ui * (gi / (lam[i] + mu))
+    return x
+
+
+@wp.kernel
+def track_solve(
+    samples: TrackSamples,
+    rig: PhotoRig,
+    frame: TrackFrame,  # this level's pictures, with the occlusion test
+    vox: TrackVoxels,
+    iterations: int,
+    damping: wp.float64,  # initial Levenberg-Marquardt damping (fraction of the mean eigenvalue)
+    weak: wp.float64,  # eigen-truncation: directions below this fraction of the largest eigenvalue get no step
+    quiet: wp.float64,  # a voxel whose mean cost is within this factor of the noise's (sigma^2 / 2) stops
+    noise_cost: wp.float64,  # sigma^2 / 2, the mean Huber cost of pure noise
+    lever: wp.float64,  # voxel size, metres
+    max_angle: wp.float64,  # largest rotation of one step, radians (the translation's: half a voxel)
+):
+    """Per entering voxel: up to ``iterations`` damped, eigen-truncated Gauss-Newton steps, each accepted only where
+    the cost falls (rejected: the damping grows tenfold; two rejections in a row end the solve)."""
+    v = wp.tid()
+    if vox.enter[v] == 0:
+        return
+    c = vox.center[v]
+    R = vox.rot[v]
+    t = vox.shift[v]
+    S = voxel_system(samples, rig, frame, v, R, t, c, lever, 1)
+    lm = damping
+    rejected = int(0)
+    for _it in range(iterations):
+        n = S[6, 0]
+        if n <= wp.float64(0.0) or S[6, 6] <= quiet * noise_cost * n or rejected >= 2:
+            break
+        x = truncated_step(S, lm, weak)
+        ed = wp.vec3d(x[0], x[1], x[2])
+        ew = wp.vec3d(x[3], x[4], x[5]) / lever
+        if wp.length(ed) > wp.float64(0.5) * lever:
+            ed = ed * (wp.float64(0.5) * lever / wp.length(ed))
+        if wp.length(ew) > max_angle:
+            ew = ew * (max_angle / wp.length(ew))
+        Rn = rotation_from_vector(ew) * R
+        tn = t + ed
+        trial = voxel_system(samples, rig, frame, v, Rn, tn, c, lever, 0)
+        vox.stats[v, 7] += wp.float64(1.0)
+        if trial[6, 6] < S[6, 6]:
+            R = Rn
+            t = tn
+            S = voxel_system(samples, rig, frame, v, R, t, c, lever, 1)
+            vox.stats[v, 7] += wp.float64(1.0)
+            vox.stats[v, 5] += wp.float64(1.0)
+            lm = wp.max(lm * wp.float64(0.3), wp.float64(1.0e-6))
+            rejected = 0
+        else:
+            lm = lm * wp.float64(10.0)
+            rejected += 1
+    vox.rot[v] = R
+    vox.shift[v] = t
+
+
+@wp.kernel
+def track_guard(
+    samples: TrackSamples,
+    rig: PhotoRig,
+    frame: TrackFrame,  # the finest level, with the occlusion test
+    vox: TrackVoxels,
+    sigma: wp.array(dtype=wp.float64),  # [1] noise level, luminance
+    margin: wp.float64,  # z: the tracked pose must beat staying put by z sigma^2 sqrt(n) (Huber cost)
+    lever: wp.float64,
+):
+    """Per entering voxel: the tracked pose where it beats staying put by the noise margin, else staying put; the
+    statistics of the kept pose and of staying put (over the same samples) for every voxel with samples."""
+    v = wp.tid()
+    if vox.enter[v] == 0:
+        return
+    c = vox.center[v]
+    ident = wp.identity(n=3, dtype=wp.float64)
+    sf = voxel_system(samples, rig, frame, v, vox.rot[v], vox.shift[v], c, lever, 0)
+    si = voxel_system(samples, rig, frame, v, ident, wp.vec3d(), c, lever, 0)
+    vox.stats[v, 7] += wp.float64(2.0)
+    n = si[6, 0]
+    s = sigma[0]
+    m = margin * s * s * wp.sqrt(n)
+    vox.stats[v, 0] = n
+    vox.stats[v, 1] = si[6, 6]
+    vox.stats[v, 2] = si[6, 1]
+    if n > wp.float64(0.0) and sf[6, 6] < si[6, 6] - m:
+        vox.stats[v, 3] = sf[6, 1]
+        vox.stats[v, 6] = sf[6, 6]
+        return
+    vox.choice[v] = 0
+    vox.rot[v] = ident
+    vox.shift[v] = wp.vec3d()
+    vox.stats[v, 3] = si[6, 1]
+    vox.stats[v, 6] = si[6, 6]
+
+
+@wp.kernel
+def track_noise_histogram(
+    samples: TrackSamples,
+    rig: PhotoRig,
+    frame: TrackFrame,  # the finest level
+    vox: TrackVoxels,  # ``still`` set (track_codec_fit)
+    hist: wp.array(dtype=wp.int32),  # [HIST_BINS] out (zeroed before): |r| at the keyframe pose, still voxels
+    hist_all: wp.array(dtype=wp.int32),  # [HIST_BINS] out (zeroed before): every voxel's (the fallback)
+):
+    """Every :data:`NOISE_SUBSAMPLE`-th sample: its residual at the keyframe pose in the histograms the noise level is
+    read from (kernels/photo.py ``noise_from_histogram``); integer counts, so the result is order-independent."""
+    i = wp.tid()
+    p = i * NOISE_SUBSAMPLE
+    if p >= samples.point.shape[0]:
+        return
+    cam = samples.cam[p]
+    if frame.camera_ok[cam] == 0:
+        return
+    uvz = project_point(rig.K[cam], rig.view_R[cam], rig.view_t[cam], samples.point[p])
+    u = wp.vec2d(uvz[0], uvz[1])
+    if uvz[2] <= rig.near or not inside_bilinear(u, rig.width, rig.height):
+        return
+    r = bilinear_lum(frame.lum, cam, u) - wp.float64(samples.ref[frame.level, p])
+    b = wp.min(int(wp.abs(r) / wp.float64(HIST_MAX) * wp.float64(HIST_BINS)), HIST_BINS - 1)
+    wp.atomic_add(hist_all, b, 1)
+    if vox.still[samples.vid[p]] != 0:
+        wp.atomic_add(hist, b, 1)
+
+
+@wp.kernel
+def track_apply(
+    gauss_vid: wp.array(dtype=wp.int32),  # [N] voxel of each Gaussian's keyframe mean (-1: none)
+    vox: TrackVoxels,
+    key_means: wp.array(dtype=wp.vec3),  # [N] metres
+    key_quats: wp.array(dtype=wp.vec4),  # [N] wxyz
+    means: wp.array(dtype=wp.vec3),  # [N] in/out: the codec's pose in, the voxel's choice out, metres
+    quats: wp.array(dtype=wp.vec4),  # [N] in/out, wxyz
+):
+    """Per Gaussian: its voxel's transform from the keyframe pose (staying put and tracked; the codec fit: unchanged).
+    mu = c + t + R (mu_key - c), q = q(R) q_key."""
+    g = wp.tid()
+    v = gauss_vid[g]
+    if v < 0 or vox.choice[v] == 1:
+        return
+    R = vox.rot[v]
+    m = moved_point(vec3_f64(key_means[g]), R, vox.shift[v], vox.center[v])
+    means[g] = wp.vec3(float(m[0]), float(m[1]), float(m[2]))
+    q = key_quats[g]
+    qd = wp.vec4d(wp.float64(q[0]), wp.float64(q[1]), wp.float64(q[2]), wp.float64(q[3]))
+    qn = quat_wxyz_multiply(quat_wxyz_from_rotation(R), qd)
+    ln = wp.length(qn)
+    if ln > wp.float64(0.0):
+        qn = qn / ln
+    quats[g] = wp.vec4(float(qn[0]), float(qn[1]), float(qn[2]), float(qn[3]))
+
+
+@wp.kernel
+def track_commit(vox: TrackVoxels, reset: int):
+    """Per voxel: the state shifts (t-1 -> t-2, t -> t-1); ``reset`` (the frame fell back to the keyframe): every
+    state is the identity."""
+    v = wp.tid()
+    ident = wp.identity(n=3, dtype=wp.float64)
+    if reset != 0:
+        vox.rot[v] = ident
+        vox.shift[v] = wp.vec3d()
+        vox.rot_prev[v] = ident
+        vox.shift_prev[v] = wp.vec3d()
+    elif vox.choice[v] == 1:
+        vox.rot[v] = vox.rot_codec[v]
+        vox.shift[v] = vox.shift_codec[v]
+    vox.rot_prev2[v] = vox.rot_prev[v]
+    vox.shift_prev2[v] = vox.shift_prev[v]
+    vox.rot_prev[v] = vox.rot[v]
+    vox.shift_prev[v] = vox.shift[v]
