@@ -99,6 +99,20 @@ SWEEP_KNOBS = (
     "photo_attribution",
     "photo_keyframe_attribution",
     "photo_hold",
+    "track_iterations",
+    "track_levels",
+    "track_scale",
+    "track_stride",
+    "track_huber",
+    "track_margin",
+    "track_weak",
+    "track_quiet",
+    "track_occlusion",
+    "track_occlusion_tol",
+    "track_hold",
+    "track_velocity",
+    "track_min_samples",
+    "track_edge_tol",
 )
 """The UpdateConfig knobs ``--sweep`` varies (one at a time around the medium preset)."""
 
@@ -163,6 +177,20 @@ def sweep_configs(base, knobs=SWEEP_KNOBS) -> list[tuple[str, str, Any]]:
         "photo_attribution": [False, True],
         "photo_keyframe_attribution": [False, True],
         "photo_hold": [False, True],
+        "track_iterations": [0, 2, 4, 8],
+        "track_levels": [1, 2, 3],
+        "track_scale": [0.025, 0.05, 0.1],
+        "track_stride": [1, 2, 4],
+        "track_huber": [1.5, 3.0, 10.0],
+        "track_margin": [0.0, 2.0, 8.0],
+        "track_weak": [0.0, 0.02, 0.1],
+        "track_quiet": [0.0, 1.5, 4.0],
+        "track_occlusion": [False, True],
+        "track_occlusion_tol": [0.01, 0.03, 0.05, 0.1],
+        "track_hold": [False, True],
+        "track_velocity": [False, True],
+        "track_min_samples": [6, 16, 32],
+        "track_edge_tol": [None, 0.02, 0.1],
     }
     out = []
     for knob in knobs:
@@ -209,6 +237,8 @@ def _variant(base, knob, value):
         changes["refine_passes"] = 1
     if knob.startswith("photo_") and knob != "photo_iterations" and base.photo_iterations == 0:
         changes["photo_iterations"] = 3  # a refinement knob acts only with the refinement on
+    if knob.startswith("track_") and knob != "track_iterations" and base.track_iterations == 0:
+        changes.update(track_iterations=4, photo_iterations=0)  # a tracker knob acts only with the tracker on
     if knob == "mv_refine_window" and base.mv_refine == 0:
         changes["mv_refine"] = 4  # the window acts only with the vector refinement on
     try:

@@ -18,7 +18,7 @@ from typing import Literal, Union
 
 import numpy as np
 
-__all__ = ["UpdateConfig", "AnchoredConfig", "PRESETS", "scene_length_scale", "chi2_quantile"]
+__all__ = ["UpdateConfig", "AnchoredConfig", "TrackKnobs", "PRESETS", "scene_length_scale", "chi2_quantile"]
 
 SamplesPerBlock = Union[Literal[1, 4, 16], Literal["all"]]
 
@@ -106,7 +106,74 @@ def _closed_choices() -> dict[str, tuple]:
 
 
 @dataclass(frozen=True)
-class UpdateConfig:
+class TrackKnobs:
+    """The photometric tracker's knobs (codgs_warp/track.py, kernels/track.py; ``track_iterations`` > 0 turns it on),
+    a base of :class:`UpdateConfig` (whose fields they are). Beyond the paper: each voxel's rigid motion since the
+    keyframe is tracked on the decoded train pictures from the cheapest of three starts (its own previous transform at
+    constant velocity, the codec fit, staying put), not refined toward the codec fit."""
+
+    track_iterations: int = 0
+    """Damped Gauss-Newton steps per level and P-frame of the tracker (0: off; each accepted only where the cost
+    falls, and a voxel stops once at the noise level)."""
+    track_levels: int = 2
+    """Levels of blur refined coarse to fine on the same voxels (1..4; each coarser level blurs twice as wide)."""
+    track_scale: float = 0.05
+    """Tracker voxel size, relative to L."""
+    track_stride: int = 2
+    """Pixels between the tracker's reference samples on each axis of the keyframe pictures."""
+    track_huber: float = 3.0
+    """Huber scale of the luminance residual, in units of the measured noise sigma (static content's residual)."""
+    track_margin: float = 2.0
+    """Guard: a voxel keeps its tracked pose where its Huber cost beats staying put's by ``z sigma^2 sqrt(n)`` (this
+    z, >= 0; n its samples)."""
+    track_weak: float = 0.02
+    """Eigen-truncation: a step has no component along eigen-directions of the normal matrix below this fraction of
+    its largest eigenvalue (motion the pictures barely see, such as along a forward-facing rig's rays), in [0, 1)."""
+    track_quiet: float = 1.5
+    """A voxel whose mean cost is within this factor of pure noise's (sigma^2 / 2) takes no step (>= 0)."""
+    track_occlusion: bool = True
+    """Occlusion test: a sample enters only where its moved depth is within ``track_occlusion_tol`` of the depth the
+    model renders at the start pose (one depth render per P-frame)."""
+    track_occlusion_tol: float = 0.03
+    """Relative depth tolerance of the tracker's occlusion test (> 0)."""
+    track_hold: bool = True
+    """A voxel the codec update left at its keyframe pose (every Gaussian) stays put, at no cost."""
+    track_velocity: bool = True
+    """The t-1 start candidate is extrapolated at constant velocity (False: t-1's transform itself)."""
+    track_min_samples: int = 16
+    """A voxel with fewer samples takes the codec fit (the pictures cannot tell six parameters apart)."""
+    track_edge_tol: float | None = 0.02
+    """Reference samples: a keyframe pixel whose 3 x 3 neighbours' depth differs by more than this (relative) is a
+    silhouette and gives no sample (None: off)."""
+
+    def _check_track(self) -> None:
+        """The tracker's knobs (ValueError naming them)."""
+        for name, lo, hi in (("track_iterations", 0, 64), ("track_levels", 1, 4), ("track_stride", 1, 64)) + (
+            ("track_min_samples", 1, 1 << 20),
+        ):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
+                raise ValueError(f"UpdateConfig: {name} must be an integer in {lo}..{hi}, got {v!r}")
+        if not (
+            self.track_scale > 0
+            and self.track_huber > 0
+            and self.track_margin >= 0
+            and 0 <= self.track_weak < 1
+            and self.track_quiet >= 0
+            and self.track_occlusion_tol > 0
+            and (self.track_edge_tol is None or self.track_edge_tol > 0)
+        ):
+            raise ValueError(
+                "UpdateConfig: track_scale, track_huber, track_occlusion_tol (and track_edge_tol when set) must be "
+                "> 0, "
+                "track_margin and track_quiet >= 0, track_weak in [0, 1); got "
+                f"{self.track_scale}, {self.track_huber}, {self.track_occlusion_tol}, {self.track_edge_tol}, "
+                f"{self.track_margin}, {self.track_quiet}, {self.track_weak}"
+            )
+
+
+@dataclass(frozen=True)
+class UpdateConfig(TrackKnobs):
     """Configuration of one CoDGS P-frame update (lift -> voxels -> Kabsch -> select -> apply).
 
     Relative lengths are fractions of the scene length scale ``L`` (see the module docstring); set the
@@ -293,11 +360,12 @@ class UpdateConfig:
     """Longest linear-probe sequence of the voxel hash table before an insert counts as failed."""
 
     def __post_init__(self):
-        """Every field checked (ValueError naming it), in three groups read in this order: the lift and the fit, the
-        anchored update's knobs and the tests, the photometric refinement."""
+        """Every field checked (ValueError naming it), in four groups read in this order: the lift and the fit, the
+        anchored update's knobs and the tests, the photometric refinement, the tracker."""
         self._check_lift_and_fit()
         self._check_anchored_and_tests()
         self._check_photo()
+        self._check_track()
 
     def _check_lift_and_fit(self) -> None:
         """Scales, the closed choices, the rule, samples per block, the fit and its refinement passes."""
@@ -565,6 +633,9 @@ PRESETS: dict[str, UpdateConfig] = {
     "medium-photo": UpdateConfig.compose(
         _ANCHORED_KNOBS, samples_per_block=16, photo_iterations=3, photo_keyframe_attribution=False, **_ANCHORED
     ),
+    "medium-track": UpdateConfig.compose(
+        replace(_ANCHORED_KNOBS, mv_refine=-1), samples_per_block=16, track_iterations=4, **_ANCHORED
+    ),
     "paper-light": UpdateConfig(scales=(0.2,), **_PAPER),
     "paper-medium": UpdateConfig(scales=(0.2, 0.1), **_PAPER),
     "paper-heavy": UpdateConfig(scales=(0.4, 0.2, 0.1), **_PAPER),
@@ -588,6 +659,9 @@ medium without the re-choice, which the zoo did not favour together with the ref
 (zoo_cpu_quality_variant_mv_refine_photo.json), and with the keyframe pose chosen per voxel
 (``photo_keyframe_attribution=False``: per Gaussian it cost tiny-300's 300-frame GOP,
 zoo_cpu_quality_variant_photo_guard.json).
+"medium-track" is medium with the photometric tracker (codgs_warp/track.py) in place of the guard: each voxel's motion
+since the keyframe tracked on the decoded train pictures from the cheapest of its own constant-velocity transform, the
+codec fit and staying put, with the occlusion test at the start pose and a noise-margin guard.
 "paper-light" / "paper-medium" / "paper-heavy" are the paper's own update (Algorithm 1: the lift
 at the depth of G(t-1), Kabsch, the fixed floor of Eq. 8, no significance test) at its 1 / 2 / 3 scales of 0.2 L and
 half / twice that. What each costs and gains is measured in benchmarks/results/ (README, "Quality")."""

@@ -30,6 +30,7 @@ import warp as wp
 from .cameras import CameraRig
 from .config import AnchoredConfig, UpdateConfig, scene_length_scale
 from .stages import UPDATE_STAGES, StageTimer
+from .track import TrackingStage
 from .update_stages import (
     RigArrays,
     build_voxels,
@@ -805,7 +806,7 @@ class PhotometricStage:
         return replace(stats, photo=ps)
 
 
-REFINEMENT_STAGES: tuple[type, ...] = (PhotometricStage,)
+REFINEMENT_STAGES: tuple[type, ...] = (PhotometricStage, TrackingStage)
 """The stages any strategy runs after its fit, in this order. Each class has ``FIELDS``, ``needs_keyframe_maps``,
 ``reads_pictures``, ``enabled(config)``, and per instance ``set_keyframe(gaussians, images, strategy)`` and
 ``run(gaussians, motions, stats, strategy) -> stats``; a new refinement is a class here (docs/EXTENDING.md)."""

@@ -122,6 +122,8 @@ def test_sweep_configs_vary_one_knob_each():
             assert changed <= {"index_by", "rule"}, (label, changed)
         elif knob.startswith("photo_") and base.photo_iterations == 0:  # a refinement knob turns the refinement on
             assert changed <= {knob, "photo_iterations"} and cfg.photo_iterations != 0, (label, changed)
+        elif knob.startswith("track_") and base.track_iterations == 0:  # a tracker knob turns the tracker on
+            assert changed <= {knob, "track_iterations", "photo_iterations"} and cfg.track_iterations > 0, label
         elif knob == "mv_refine_window" and base.mv_refine == 0:  # the window turns the vector refinement on
             assert changed == {knob, "mv_refine"} and cfg.mv_refine > 0, (label, changed)
         else:

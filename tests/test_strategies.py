@@ -11,6 +11,7 @@ import pytest
 from codgs_warp.cameras import CameraRig
 from codgs_warp.config import PRESETS, AnchoredConfig, UpdateConfig
 from codgs_warp.motion import MotionUpdater
+from codgs_warp.track import TrackingStage
 from codgs_warp.update_strategies import AnchoredUpdate, PaperUpdate, PhotometricStage, VoxelUpdate, strategy_for
 
 OWNERS = {
@@ -18,6 +19,7 @@ OWNERS = {
     "PaperUpdate": PaperUpdate.FIELDS,
     "AnchoredUpdate": AnchoredUpdate.FIELDS,
     "PhotometricStage": PhotometricStage.FIELDS,
+    "TrackingStage": TrackingStage.FIELDS,
     "the front (MotionUpdater picks the strategy)": ("anchor",),
 }
 
