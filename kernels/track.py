@@ -494,11 +494,16 @@ def track_apply(
     means: wp.array(dtype=wp.vec3),  # [N] in/out: the codec's pose in, the voxel's choice out, metres
     quats: wp.array(dtype=wp.vec4),  # [N] in/out, wxyz
 ):
-    """Per Gaussian: its voxel's transform from the keyframe pose (staying put and tracked; the codec fit: unchanged).
+    """Per Gaussian: its voxel's choice (staying put: the keyframe pose; tracked: the voxel's transform of it; the codec
+    fit: unchanged).
     mu = c + t + R (mu_key - c), q = q(R) q_key."""
     g = wp.tid()
     v = gauss_vid[g]
     if v < 0 or vox.choice[v] == 1:
+        return
+    if vox.choice[v] == 0:  # staying put: the keyframe pose bit for bit
+        means[g] = key_means[g]
+        quats[g] = key_quats[g]
         return
     R = vox.rot[v]
     m = moved_point(vec3_f64(key_means[g]), R, vox.shift[v], vox.center[v])
