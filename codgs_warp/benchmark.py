@@ -111,6 +111,7 @@ SWEEP_KNOBS = (
     "track_occlusion_tol",
     "track_hold",
     "track_velocity",
+    "track_attribution",
     "track_min_samples",
     "track_edge_tol",
 )
@@ -189,6 +190,7 @@ def sweep_configs(base, knobs=SWEEP_KNOBS) -> list[tuple[str, str, Any]]:
         "track_occlusion_tol": [0.01, 0.03, 0.05, 0.1],
         "track_hold": [False, True],
         "track_velocity": [False, True],
+        "track_attribution": [False, True],
         "track_min_samples": [6, 16, 32],
         "track_edge_tol": [None, 0.02, 0.1],
     }

@@ -140,6 +140,9 @@ class TrackKnobs:
     """A voxel the codec update left at its keyframe pose (every Gaussian) stays put, at no cost."""
     track_velocity: bool = True
     """The t-1 start candidate is extrapolated at constant velocity (False: t-1's transform itself)."""
+    track_attribution: bool = True
+    """A Gaussian of a tracked voxel whose own samples cost no more at staying put stays put (a voxel straddling a
+    moving part's edge does not drag the static content beside it); Gaussians without samples follow their voxel."""
     track_min_samples: int = 16
     """A voxel with fewer samples takes the codec fit (the pictures cannot tell six parameters apart)."""
     track_edge_tol: float | None = 0.02

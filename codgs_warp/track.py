@@ -103,11 +103,12 @@ def _alloc_voxels(V: int, centers: np.ndarray, gstart: np.ndarray, gorder: np.nd
 
 
 def sort_samples_by_voxel(gid: np.ndarray, vid: np.ndarray, V: int) -> tuple[np.ndarray, np.ndarray]:
-    """(order, start): the slots of the filled samples (``gid`` >= 0) sorted by voxel ``vid``, ties in slot order
-    (a stable sort: the order, and so every per-voxel sum, is fixed by the keyframe), and the [V + 1] segment
-    starts."""
-    slots = np.nonzero(np.asarray(gid) >= 0)[0]
-    order = slots[np.argsort(np.asarray(vid)[slots], kind="stable")]
+    """(order, start): the slots of the filled samples (``gid`` >= 0) sorted by voxel ``vid``, then by owner
+    ``gid`` (each Gaussian's samples a contiguous run), ties in slot order (the order, and so every per-voxel sum, is
+    fixed by the keyframe), and the [V + 1] segment starts."""
+    gid, vid = np.asarray(gid), np.asarray(vid)
+    slots = np.nonzero(gid >= 0)[0]
+    order = slots[np.lexsort((slots, gid[slots], vid[slots]))]
     start = np.searchsorted(np.asarray(vid)[order], np.arange(V + 1)).astype(np.int32)
     return order, start
 
@@ -158,6 +159,8 @@ class PhotoTracker:
         self.scale_m, self.num_voxels = size, V
         self.gauss_vid = wp.array(vid_g, dtype=wp.int32, device=d)
         self._key_means, self._key_quats = wp.clone(gaussians.means), wp.clone(gaussians.quats)
+        self.stay = wp.zeros(max(gaussians.count, 1), dtype=wp.int32, device=d)
+        """int32 [N]: 1 where a Gaussian stayed put this frame by its own samples (``track_attribution``)."""
         ph.rig.near = wp.float64(float(near))
         ph.upload(images)
         key_lum = wp.zeros(self._lum[0].shape, dtype=wp.float32, device=d)
@@ -271,6 +274,7 @@ def track_prepare(tracker: PhotoTracker, gaussians, *, device) -> None:
             inputs=[t.voxels, t._key_means, t._key_quats, gaussians.means, gaussians.quats],
             device=device,
         )
+    t.stay.zero_()
     t._hist.zero_()
     t._hist_all.zero_()
     t._huber = 1.0
@@ -306,7 +310,7 @@ def track_start_pose(tracker: PhotoTracker, gaussians, render_depth, *, device) 
     wp.launch(
         k.track_apply,
         dim=gaussians.count,
-        inputs=[t.gauss_vid, t.voxels, t._key_means, t._key_quats, gaussians.means, gaussians.quats],
+        inputs=[t.gauss_vid, t.voxels, t._key_means, t._key_quats, t.stay, gaussians.means, gaussians.quats],
         device=device,
     )
     depth = render_depth(gaussians)
@@ -337,7 +341,8 @@ def track_solve(tracker: PhotoTracker, level: int, *, device) -> None:
 
 def track_guard(tracker: PhotoTracker, *, device) -> None:
     """Stage ``photo`` (tracker): per entered voxel, the tracked pose or staying put by the noise margin
-    (``track_margin``, kernels/track.py ``track_guard``) on the finest level."""
+    (``track_margin``, kernels/track.py ``track_guard``) on the finest level; with ``track_attribution``, per
+    Gaussian of a tracked voxel, staying put where its own samples say so (``track_attribute``)."""
     k = _k()
     t = tracker
     wp.launch(
@@ -347,6 +352,13 @@ def track_guard(tracker: PhotoTracker, *, device) -> None:
         + [wp.float64(float(t.config.track_margin)), wp.float64(t.scale_m)],
         device=device,
     )
+    if t.config.track_attribution:
+        wp.launch(
+            k.track_attribute,
+            dim=t.num_voxels,
+            inputs=[t.samples, t.rig, t.frame_struct(-1, t._use_visible), t.voxels, t.stay],
+            device=device,
+        )
 
 
 def track_finish(tracker: PhotoTracker, gaussians, *, device) -> TrackStats:
@@ -359,7 +371,7 @@ def track_finish(tracker: PhotoTracker, gaussians, *, device) -> TrackStats:
     wp.launch(
         k.track_apply,
         dim=gaussians.count,
-        inputs=[t.gauss_vid, t.voxels, t._key_means, t._key_quats, gaussians.means, gaussians.quats],
+        inputs=[t.gauss_vid, t.voxels, t._key_means, t._key_quats, t.stay, gaussians.means, gaussians.quats],
         device=device,
     )
     V = t.num_voxels

@@ -20,11 +20,13 @@ per P-frame:
   its view rays: that direction gets no step rather than a noisy one);
 * :func:`track_guard`: the tracked pose is kept where it beats staying put by a margin from the measured noise
   (``z sigma^2 sqrt(n)``), else the voxel stays put;
+* :func:`track_attribute` (optional): a Gaussian whose own samples cost no more staying put stays put;
 * :func:`track_apply`: every Gaussian of a voxel takes its transform from the keyframe pose (Gaussians no train view
   sees follow their voxel), and :func:`track_commit` shifts the state (t-1 becomes t-2).
 
-Determinism: samples are stored contiguously per voxel (``TrackSamples.start``) and one thread per voxel reduces its
-own segment in a fixed order; no float atomic feeds a decision (the noise histogram counts in integers).
+Determinism: samples are stored contiguously per voxel (``TrackSamples.start``), within it by owner, and one thread
+per voxel reduces its own segment in a fixed order; no float atomic feeds a decision (the noise histogram counts in
+integers).
 
 Units: world points float64 metres, luminance in [0, 1], pixels continuous (pixel (row i, col j) has centre
 (j + 0.5, i + 0.5)). The rotation parameters of a step are scaled by the voxel size (``lever``, metres) so that the
@@ -75,7 +77,7 @@ class TrackSamples:
     vid: wp.array(dtype=wp.int32)  # [P] the owner's voxel
     cam: wp.array(dtype=wp.int32)  # [P] camera
     visible: wp.array(dtype=wp.int32)  # [P] 1 where the sample passed this frame's occlusion test
-    start: wp.array(dtype=wp.int32)  # [V + 1] voxel v's samples are start[v] .. start[v + 1] - 1
+    start: wp.array(dtype=wp.int32)  # [V + 1] voxel v's samples are start[v] .. start[v + 1] - 1 (sorted by owner)
 
 
 @wp.struct
@@ -456,6 +458,61 @@ def track_guard(
     vox.stats[v, 6] = si[6, 6]
 
 
+@wp.func
+def sample_cost(
+    samples: TrackSamples, rig: PhotoRig, frame: TrackFrame, p: int, R: wp.mat33d, t: wp.vec3d, c: wp.vec3d
+) -> wp.vec2d:
+    """(Huber cost, 1) of sample p at the pose (R, t) about c, or (0, 0) where it is not usable."""
+    cam = samples.cam[p]
+    if frame.camera_ok[cam] == 0 or (frame.use_visible != 0 and samples.visible[p] == 0):
+        return wp.vec2d()
+    X = moved_point(samples.point[p], R, t, c)
+    uvz = project_point(rig.K[cam], rig.view_R[cam], rig.view_t[cam], X)
+    u = wp.vec2d(uvz[0], uvz[1])
+    if uvz[2] <= rig.near or not inside_bilinear(u, rig.width, rig.height):
+        return wp.vec2d()
+    r = bilinear_lum(frame.lum, cam, u) - wp.float64(samples.ref[frame.level, p])
+    return wp.vec2d(huber_cost(r, frame.huber), wp.float64(1.0))
+
+
+@wp.kernel
+def track_attribute(
+    samples: TrackSamples,
+    rig: PhotoRig,
+    frame: TrackFrame,  # the finest level, with the occlusion test
+    vox: TrackVoxels,
+    stay: wp.array(dtype=wp.int32),  # [N] out (zeroed before): 1 where a Gaussian's own samples prefer staying put
+):
+    """Per tracked voxel: each Gaussian's own samples (a contiguous run: samples are sorted by voxel, then owner)
+    costed at the tracked pose and at staying put; one whose samples cost no more staying put stays (a voxel that
+    straddles a moving part's edge does not drag the static content beside it along). Gaussians without samples
+    follow their voxel."""
+    v = wp.tid()
+    if vox.choice[v] != 2:
+        return
+    c = vox.center[v]
+    R = vox.rot[v]
+    t = vox.shift[v]
+    ident = wp.identity(n=3, dtype=wp.float64)
+    p = samples.start[v]
+    end = samples.start[v + 1]
+    while p < end:
+        g = samples.gid[p]
+        ct = wp.float64(0.0)
+        ci = wp.float64(0.0)
+        n = wp.float64(0.0)
+        while p < end and samples.gid[p] == g:
+            a = sample_cost(samples, rig, frame, p, R, t, c)
+            b = sample_cost(samples, rig, frame, p, ident, wp.vec3d(), c)
+            if a[1] > wp.float64(0.0) and b[1] > wp.float64(0.0):
+                ct += a[0]
+                ci += b[0]
+                n += wp.float64(1.0)
+            p += 1
+        if n > wp.float64(0.0) and ci <= ct:
+            stay[g] = 1
+
+
 @wp.kernel
 def track_noise_histogram(
     samples: TrackSamples,
@@ -491,6 +548,7 @@ def track_apply(
     vox: TrackVoxels,
     key_means: wp.array(dtype=wp.vec3),  # [N] metres
     key_quats: wp.array(dtype=wp.vec4),  # [N] wxyz
+    stay: wp.array(dtype=wp.int32),  # [N] 1: the Gaussian stays put whatever its voxel's choice (track_attribute)
     means: wp.array(dtype=wp.vec3),  # [N] in/out: the codec's pose in, the voxel's choice out, metres
     quats: wp.array(dtype=wp.vec4),  # [N] in/out, wxyz
 ):
@@ -501,7 +559,7 @@ def track_apply(
     v = gauss_vid[g]
     if v < 0 or vox.choice[v] == 1:
         return
-    if vox.choice[v] == 0:  # staying put: the keyframe pose bit for bit
+    if vox.choice[v] == 0 or stay[g] != 0:  # staying put: the keyframe pose bit for bit
         means[g] = key_means[g]
         quats[g] = key_quats[g]
         return

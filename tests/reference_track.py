@@ -216,17 +216,44 @@ def track_frame_reference(S, vox, key_means, key_quats, means, quats, pics, rig,
         )
         if not (n > 0 and cf < ci - cfg.track_margin * sigma**2 * math.sqrt(n)):
             R[v], t[v], choice[v] = np.eye(3), np.zeros(3), 0
-    return dict(rot=R, shift=t, choice=choice, sigma=sigma, still=still)
+    stay = np.zeros(len(key_means), np.int32)
+    if cfg.track_attribution:
+        for v in np.nonzero(choice == 2)[0]:
+            _attribute(S, v, R[v], t[v], vox["center"][v], pics, rig, huber, visible, stay)
+    return dict(rot=R, shift=t, choice=choice, sigma=sigma, still=still, stay=stay)
 
 
-def apply_reference(gauss_vid, rot, shift, center, choice, key_means, key_quats, means, quats):
-    """The Gaussians moved by their voxel's choice (0: the keyframe pose, 1: as given, 2: the voxel's transform of the
-    keyframe pose)."""
+def _attribute(S, v, R, t, c, pics, rig, huber, visible, stay):
+    """Per Gaussian of tracked voxel v: stays put (stay = 1) where its own samples, usable at both poses, cost no
+    more at the keyframe pose than at the tracked one."""
+    Ks, Vm, W, H, near, ok = rig
+    lum = pics[-1][0]
+    costs = {}
+    for p in range(S["start"][v], S["start"][v + 1]):
+        cam = S["cam"][p]
+        if not ok[cam] or (visible is not None and not visible[p]):
+            continue
+        ref = float(S["ref"][-1, p])
+        ra, _ = _residual(c + t + R @ (S["point"][p] - c), cam, ref, lum, Ks, Vm, W, H, near)
+        rb, _ = _residual(S["point"][p], cam, ref, lum, Ks, Vm, W, H, near)
+        if ra is None or rb is None:
+            continue
+        a = costs.setdefault(int(S["gid"][p]), [0.0, 0.0])
+        a[0] += _huber(ra, huber)
+        a[1] += _huber(rb, huber)
+    for g, (ct, ci) in costs.items():
+        if ci <= ct:
+            stay[g] = 1
+
+
+def apply_reference(gauss_vid, rot, shift, center, choice, key_means, key_quats, means, quats, stay):
+    """The Gaussians moved by their voxel's choice (0, or ``stay``: the keyframe pose; 1: as given; 2: the voxel's
+    transform of the keyframe pose)."""
     m, q = means.astype(np.float64).copy(), quats.astype(np.float64).copy()
     for gi, v in enumerate(gauss_vid):
         if v < 0 or choice[v] == 1:
             continue
-        if choice[v] == 0:
+        if choice[v] == 0 or stay[gi]:
             m[gi], q[gi] = key_means[gi], key_quats[gi]
             continue
         m[gi] = center[v] + shift[v] + rot[v] @ (key_means[gi] - center[v])

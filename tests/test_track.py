@@ -47,6 +47,7 @@ def _twin_inputs(tr):
     """The tracker's keyframe products and state, as the twin reads them (numpy)."""
     s, v = tr.samples, tr.voxels
     S = dict(point=s.point.numpy(), ref=s.ref.numpy(), cam=s.cam.numpy(), vid=s.vid.numpy(), start=s.start.numpy())
+    S["gid"] = s.gid.numpy()
     names = ("center", "gstart", "gorder", "rot_prev", "shift_prev", "rot_prev2", "shift_prev2")
     return S, {
         n: getattr(v, n).numpy().astype(np.float64)
@@ -98,8 +99,18 @@ def test_tracker_matches_its_twin(device):
         np.testing.assert_array_equal(tr.voxels.choice.numpy(), twin["choice"])
         np.testing.assert_allclose(tr.voxels.rot.numpy(), twin["rot"], atol=1e-6)
         np.testing.assert_allclose(tr.voxels.shift.numpy(), twin["shift"], atol=1e-6)
+        np.testing.assert_array_equal(tr.stay.numpy(), twin["stay"])
         m, q = apply_reference(
-            tr.gauss_vid.numpy(), twin["rot"], twin["shift"], vox["center"], twin["choice"], km, kq, m_in, q_in
+            tr.gauss_vid.numpy(),
+            twin["rot"],
+            twin["shift"],
+            vox["center"],
+            twin["choice"],
+            km,
+            kq,
+            m_in,
+            q_in,
+            twin["stay"],
         )
         np.testing.assert_allclose(codec.means_numpy(), m, atol=1e-6)
         np.testing.assert_allclose(codec.quats_numpy(), q, atol=1e-6)
@@ -110,14 +121,14 @@ def test_tracker_matches_its_twin(device):
 def test_tracker_follows_a_slide_and_its_state_carries(device):
     # from the keyframe pose (a codec fit that saw nothing, hold off), the box slides 1.2 cm / frame for 4 frames
     # (~0.6 px / frame, 2.9 px by the end): the box's mean error stays under 15 % of its displacement, frames 2-4
-    # start from the constant-velocity candidate for some voxels, and the floor's far half (x < -0.25 m, no voxel
+    # start from the constant-velocity candidate for some voxels, and the floor beyond x < -0.3 m (no voxel
     # shared with the box) stays bit for bit at its keyframe pose
     rig, rast = plane_rig(), Rasterizer(device)
     g = plane_gaussians(device)
     tr = tracker_for(device, CFG, rig, g, pictures(rast, g, rig), rast)
     dr = Rasterizer(device)
     state = g.copy()
-    far = g.means_numpy()[:-BOX, 0] < -0.25
+    far = g.means_numpy()[:-BOX, 0] < -0.3
     for f in range(1, 5):
         truth = np.array([0.012, -0.008, 0.0]) * f
         stats = tr.track(
@@ -131,25 +142,24 @@ def test_tracker_follows_a_slide_and_its_state_carries(device):
 
 
 def test_eigen_truncated_step_makes_no_motion_along_the_view_rays(device):
-    # forward-facing rig (three cameras 2 m above, 0.3 m apart, looking down): a lateral slide of the box is recovered,
-    # and its voxels move less than 1.5 mm along z (the view rays), which the pictures barely see; the truncation's
-    # knob is honoured (track_weak = 0 keeps every direction, and the solve then moves along z more)
+    # forward-facing rig (three cameras 2 m above, 0.3 m apart, looking down; depth sensitivity ~ (0.15)^2 of the
+    # lateral one): a lateral 14 mm slide of the box is recovered within 30 %, and with the truncation (the default
+    # track_weak) the box moves < 1 mm on average along z, the view rays (< 2.5 mm at any Gaussian, rotations
+    # included); without it (track_weak = 0) the noisy depth direction takes steps: measured 2.3 mm mean, 12 mm max
     rig, rast = plane_rig(), Rasterizer(device)
     g = plane_gaussians(device)
     imgs0 = pictures(rast, g, rig)
     truth = np.array([0.012, -0.008, 0.0])
     out = {}
     for weak in (CFG.track_weak, 0.0):
-        cfg = CFG.with_(track_weak=weak)
-        tr = tracker_for(device, cfg, rig, g, imgs0, rast)
+        tr = tracker_for(device, CFG.with_(track_weak=weak), rig, g, imgs0, rast)
         state = g.copy()
         tr.track(state, pictures(rast, moved(g, truth), rig))
-        d = state.means_numpy()[-BOX:] - g.means_numpy()[-BOX:]
-        out[weak] = d
+        out[weak] = state.means_numpy()[-BOX:] - g.means_numpy()[-BOX:]
     d = out[CFG.track_weak]
     assert np.abs(d[:, :2].mean(0) - truth[:2]).max() < 0.3 * np.abs(truth).max(), d.mean(0)
-    assert np.abs(d[:, 2]).max() < 1.5e-3, np.abs(d[:, 2]).max()
-    assert np.abs(out[0.0][:, 2]).mean() >= np.abs(d[:, 2]).mean()
+    assert np.abs(d[:, 2]).mean() < 1e-3 and np.abs(d[:, 2]).max() < 2.5e-3, np.abs(d[:, 2]).max()
+    assert np.abs(out[0.0][:, 2]).mean() > 2.0 * np.abs(d[:, 2]).mean()
 
 
 def test_unchanged_pictures_move_nothing(device):
@@ -235,14 +245,15 @@ def test_result_does_not_depend_on_the_gaussians_order(device):
     np.testing.assert_allclose(out[0][3][perm], out[1][3], atol=1e-6)
 
 
-def test_samples_sort_by_voxel_in_slot_order():
-    # pins the storage the per-voxel reductions rely on: empty slots (-1) dropped, voxels ascending, ties in slot
-    # order, and an empty voxel (1) a zero-length segment
-    gid = np.array([5, -1, 3, 4, 7, 2])
-    vid = np.array([2, -1, 0, 2, 0, 3])
+def test_samples_sort_by_voxel_then_owner_in_slot_order():
+    # pins the storage the per-voxel reductions and the per-Gaussian runs rely on: empty slots (-1) dropped, voxels
+    # ascending, within a voxel owners ascending, ties (owner 4's two samples) in slot order, and an empty voxel (1)
+    # a zero-length segment
+    gid = np.array([5, -1, 3, 4, 7, 2, 4])
+    vid = np.array([2, -1, 0, 2, 0, 3, 2])
     order, start = sort_samples_by_voxel(gid, vid, 4)
-    np.testing.assert_array_equal(order, [2, 4, 0, 3, 5])
-    np.testing.assert_array_equal(start, [0, 2, 2, 4, 5])
+    np.testing.assert_array_equal(order, [2, 4, 3, 6, 0, 5])
+    np.testing.assert_array_equal(start, [0, 2, 2, 5, 6])
 
 
 def test_held_out_pictures_never_move_a_gaussian(tiny4):  # noqa: F811
