@@ -105,6 +105,7 @@ SWEEP_KNOBS = (
     "track_stride",
     "track_huber",
     "track_margin",
+    "track_f",
     "track_weak",
     "track_quiet",
     "track_occlusion",
@@ -112,6 +113,7 @@ SWEEP_KNOBS = (
     "track_hold",
     "track_velocity",
     "track_attribution",
+    "track_compose",
     "track_min_samples",
     "track_edge_tol",
 )
@@ -184,6 +186,7 @@ def sweep_configs(base, knobs=SWEEP_KNOBS) -> list[tuple[str, str, Any]]:
         "track_stride": [1, 2, 4],
         "track_huber": [1.5, 3.0, 10.0],
         "track_margin": [0.0, 2.0, 8.0],
+        "track_f": [0.0, 4.0, 10.0],
         "track_weak": [0.0, 0.02, 0.1],
         "track_quiet": [0.0, 1.5, 4.0],
         "track_occlusion": [False, True],
@@ -191,6 +194,7 @@ def sweep_configs(base, knobs=SWEEP_KNOBS) -> list[tuple[str, str, Any]]:
         "track_hold": [False, True],
         "track_velocity": [False, True],
         "track_attribution": [False, True],
+        "track_compose": [False, True],
         "track_min_samples": [6, 16, 32],
         "track_edge_tol": [None, 0.02, 0.1],
     }

@@ -126,6 +126,10 @@ class TrackKnobs:
     track_margin: float = 2.0
     """Guard: a voxel keeps its tracked pose where its Huber cost beats staying put's by ``z sigma^2 sqrt(n)`` (this
     z, >= 0; n its samples)."""
+    track_f: float = 4.0
+    """Guard: the tracked pose's six parameters must also buy more than ``track_f x 6`` x its own cost per residual
+    degree of freedom (independent observations - 6; >= 0), like an F test: a voxel with few samples does not chase
+    the noise."""
     track_weak: float = 0.02
     """Eigen-truncation: a step has no component along eigen-directions of the normal matrix below this fraction of
     its largest eigenvalue (motion the pictures barely see, such as along a forward-facing rig's rays), in [0, 1)."""
@@ -140,6 +144,10 @@ class TrackKnobs:
     """A voxel the codec update left at its keyframe pose (every Gaussian) stays put, at no cost."""
     track_velocity: bool = True
     """The t-1 start candidate is extrapolated at constant velocity (False: t-1's transform itself)."""
+    track_compose: bool = False
+    """A tracked voxel moves its Gaussians' codec poses by its correction of the codec's voxel fit (T_track T_codec^-1),
+    keeping what the codec moved apart inside the voxel (False: every Gaussian takes the voxel's transform of its
+    keyframe pose)."""
     track_attribution: bool = True
     """A Gaussian of a tracked voxel whose own samples cost no more at staying put stays put (a voxel straddling a
     moving part's edge does not drag the static content beside it); Gaussians without samples follow their voxel."""
@@ -161,6 +169,7 @@ class TrackKnobs:
             self.track_scale > 0
             and self.track_huber > 0
             and self.track_margin >= 0
+            and self.track_f >= 0
             and 0 <= self.track_weak < 1
             and self.track_quiet >= 0
             and self.track_occlusion_tol > 0
@@ -637,7 +646,7 @@ PRESETS: dict[str, UpdateConfig] = {
         _ANCHORED_KNOBS, samples_per_block=16, photo_iterations=3, photo_keyframe_attribution=False, **_ANCHORED
     ),
     "medium-track": UpdateConfig.compose(
-        replace(_ANCHORED_KNOBS, mv_refine=-1), samples_per_block=16, track_iterations=4, **_ANCHORED
+        replace(_ANCHORED_KNOBS, mv_refine=-1), samples_per_block=16, track_iterations=4, track_scale=0.025, **_ANCHORED
     ),
     "paper-light": UpdateConfig(scales=(0.2,), **_PAPER),
     "paper-medium": UpdateConfig(scales=(0.2, 0.1), **_PAPER),
@@ -664,7 +673,9 @@ medium without the re-choice, which the zoo did not favour together with the ref
 zoo_cpu_quality_variant_photo_guard.json).
 "medium-track" is medium with the photometric tracker (codgs_warp/track.py) in place of the guard: each voxel's motion
 since the keyframe tracked on the decoded train pictures from the cheapest of its own constant-velocity transform, the
-codec fit and staying put, with the occlusion test at the start pose and a noise-margin guard.
+codec fit and staying put, with the occlusion test at the start pose and a noise-margin guard, on voxels of 0.025 L
+(on dome8, room10-arm and dome6-smooth its GOP-mean gain was higher there than at 0.05 L on each: +3.56 / +2.34 /
++2.99 dB against +3.13 / +2.28 / +2.30).
 "paper-light" / "paper-medium" / "paper-heavy" are the paper's own update (Algorithm 1: the lift
 at the depth of G(t-1), Kabsch, the fixed floor of Eq. 8, no significance test) at its 1 / 2 / 3 scales of 0.2 L and
 half / twice that. What each costs and gains is measured in benchmarks/results/ (README, "Quality")."""

@@ -160,6 +160,7 @@ class PhotoTracker:
         self.gauss_vid = wp.array(vid_g, dtype=wp.int32, device=d)
         self._key_means, self._key_quats = wp.clone(gaussians.means), wp.clone(gaussians.quats)
         self.stay = wp.zeros(max(gaussians.count, 1), dtype=wp.int32, device=d)
+        self._codec_means, self._codec_quats = wp.clone(gaussians.means), wp.clone(gaussians.quats)
         """int32 [N]: 1 where a Gaussian stayed put this frame by its own samples (``track_attribution``)."""
         ph.rig.near = wp.float64(float(near))
         ph.upload(images)
@@ -220,6 +221,12 @@ class PhotoTracker:
         centers = np.stack([np.bincount(vid_g[ok], means[ok, a], V) for a in range(3)], 1) / cnt
         self.voxels = _alloc_voxels(max(V, 1), centers if V else np.zeros((1, 3)), gstart, gorder, d)
 
+    @property
+    def samples_per_observation(self) -> float:
+        """Reference samples that count as one independent observation: ``photo_correlation_px / track_stride^2``, at
+        least 1 (neighbouring samples share the pictures' blur)."""
+        return max(1.0, float(self.config.photo_correlation_px) / float(self.config.track_stride) ** 2)
+
     # ------------------------------------------------------------------ per P-frame
     def frame_struct(self, level: int, use_visible: bool):
         """The ``TrackFrame`` of ``level`` (0 coarsest; -1 the finest) of this frame's pictures."""
@@ -274,6 +281,8 @@ def track_prepare(tracker: PhotoTracker, gaussians, *, device) -> None:
             inputs=[t.voxels, t._key_means, t._key_quats, gaussians.means, gaussians.quats],
             device=device,
         )
+    wp.copy(t._codec_means, gaussians.means)
+    wp.copy(t._codec_quats, gaussians.quats)
     t.stay.zero_()
     t._hist.zero_()
     t._hist_all.zero_()
@@ -310,7 +319,8 @@ def track_start_pose(tracker: PhotoTracker, gaussians, render_depth, *, device) 
     wp.launch(
         k.track_apply,
         dim=gaussians.count,
-        inputs=[t.gauss_vid, t.voxels, t._key_means, t._key_quats, t.stay, gaussians.means, gaussians.quats],
+        inputs=[t.gauss_vid, t.voxels, t._key_means, t._key_quats, t.stay, t._codec_means, t._codec_quats]
+        + [gaussians.means, gaussians.quats, int(t.config.track_compose)],
         device=device,
     )
     depth = render_depth(gaussians)
@@ -349,7 +359,8 @@ def track_guard(tracker: PhotoTracker, *, device) -> None:
         k.track_guard,
         dim=t.num_voxels,
         inputs=[t.samples, t.rig, t.frame_struct(-1, t._use_visible), t.voxels, t._sigma]
-        + [wp.float64(float(t.config.track_margin)), wp.float64(t.scale_m)],
+        + [wp.float64(float(t.config.track_margin)), wp.float64(t.samples_per_observation)]
+        + [wp.float64(float(t.config.track_f)), wp.float64(t.scale_m)],
         device=device,
     )
     if t.config.track_attribution:
@@ -371,7 +382,8 @@ def track_finish(tracker: PhotoTracker, gaussians, *, device) -> TrackStats:
     wp.launch(
         k.track_apply,
         dim=gaussians.count,
-        inputs=[t.gauss_vid, t.voxels, t._key_means, t._key_quats, t.stay, gaussians.means, gaussians.quats],
+        inputs=[t.gauss_vid, t.voxels, t._key_means, t._key_quats, t.stay, t._codec_means, t._codec_quats]
+        + [gaussians.means, gaussians.quats, int(t.config.track_compose)],
         device=device,
     )
     V = t.num_voxels

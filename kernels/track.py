@@ -18,8 +18,8 @@ per P-frame:
   only where the cost falls, iterated only while it falls and the voxel is above the noise; the step is truncated
   to the eigen-directions of the normal matrix the pictures constrain (a forward-facing rig barely sees motion along
   its view rays: that direction gets no step rather than a noisy one);
-* :func:`track_guard`: the tracked pose is kept where it beats staying put by a margin from the measured noise
-  (``z sigma^2 sqrt(n)``), else the voxel stays put;
+* :func:`track_guard`: the tracked pose is kept where it beats staying put by a margin from the measured noise,
+  else staying put where that beats the codec fit by the margin, else the codec fit (the pictures cannot tell);
 * :func:`track_attribute` (optional): a Gaussian whose own samples cost no more staying put stays put;
 * :func:`track_apply`: every Gaussian of a voxel takes its transform from the keyframe pose (Gaussians no train view
   sees follow their voxel), and :func:`track_commit` shifts the state (t-1 becomes t-2).
@@ -428,11 +428,16 @@ def track_guard(
     frame: TrackFrame,  # the finest level, with the occlusion test
     vox: TrackVoxels,
     sigma: wp.array(dtype=wp.float64),  # [1] noise level, luminance
-    margin: wp.float64,  # z: the tracked pose must beat staying put by z sigma^2 sqrt(n) (Huber cost)
+    margin: wp.float64,  # z of the noise margin sigma^2 (z sqrt(n) + 3 dof_samples) (Huber cost)
+    dof_samples: wp.float64,  # samples per independent observation (neighbours share the blur)
+    f_ratio: wp.float64,  # F: the tracked pose's six parameters must also buy F x 6 x its cost per residual dof
     lever: wp.float64,
 ):
-    """Per entering voxel: the tracked pose where it beats staying put by the noise margin, else staying put; the
-    statistics of the kept pose and of staying put (over the same samples) for every voxel with samples."""
+    """Per entering voxel, over the same samples: the tracked pose where it beats staying put by the margin (the
+    noise's ``z sigma^2 sqrt(n)`` plus what six parameters fitted to pure noise buy, ``6 x sigma^2 / 2`` per
+    independent observation, and at least the F-test share of its own cost); else staying put where that beats the
+    codec fit by the noise margin; else the codec fit (the pictures cannot tell: the codec's estimate stands). The
+    statistics of the kept pose and of staying put."""
     v = wp.tid()
     if vox.enter[v] == 0:
         return
@@ -440,22 +445,35 @@ def track_guard(
     ident = wp.identity(n=3, dtype=wp.float64)
     sf = voxel_system(samples, rig, frame, v, vox.rot[v], vox.shift[v], c, lever, 0)
     si = voxel_system(samples, rig, frame, v, ident, wp.vec3d(), c, lever, 0)
-    vox.stats[v, 7] += wp.float64(2.0)
+    sc = voxel_system(samples, rig, frame, v, vox.rot_codec[v], vox.shift_codec[v], c, lever, 0)
+    vox.stats[v, 7] += wp.float64(3.0)
     n = si[6, 0]
     s = sigma[0]
-    m = margin * s * s * wp.sqrt(n)
+    m = s * s * (margin * wp.sqrt(n) + wp.float64(3.0) * dof_samples)
     vox.stats[v, 0] = n
     vox.stats[v, 1] = si[6, 6]
     vox.stats[v, 2] = si[6, 1]
-    if n > wp.float64(0.0) and sf[6, 6] < si[6, 6] - m:
-        vox.stats[v, 3] = sf[6, 1]
-        vox.stats[v, 6] = sf[6, 6]
-        return
-    vox.choice[v] = 0
-    vox.rot[v] = ident
-    vox.shift[v] = wp.vec3d()
-    vox.stats[v, 3] = si[6, 1]
-    vox.stats[v, 6] = si[6, 6]
+    # like an F test: six parameters fitted to these very samples must buy more than F x 6 x the cost they leave per
+    # residual degree of freedom (independent observations - 6); a voxel with fewer than 7 observations is not tracked
+    dof = n / dof_samples - wp.float64(6.0)
+    mt = wp.max(m, f_ratio * wp.float64(6.0) * sf[6, 6] / wp.max(dof, wp.float64(1.0e-9)))
+    if dof < wp.float64(1.0):
+        mt = wp.float64(1.0e300)
+    kept = sf
+    if n > wp.float64(0.0) and sf[6, 6] < si[6, 6] - mt:
+        kept = sf
+    elif n > wp.float64(0.0) and si[6, 6] < sc[6, 6] - m:
+        vox.choice[v] = 0
+        vox.rot[v] = ident
+        vox.shift[v] = wp.vec3d()
+        kept = si
+    else:
+        vox.choice[v] = 1
+        vox.rot[v] = vox.rot_codec[v]
+        vox.shift[v] = vox.shift_codec[v]
+        kept = sc
+    vox.stats[v, 3] = kept[6, 1]
+    vox.stats[v, 6] = kept[6, 6]
 
 
 @wp.func
@@ -549,24 +567,38 @@ def track_apply(
     key_means: wp.array(dtype=wp.vec3),  # [N] metres
     key_quats: wp.array(dtype=wp.vec4),  # [N] wxyz
     stay: wp.array(dtype=wp.int32),  # [N] 1: the Gaussian stays put whatever its voxel's choice (track_attribute)
-    means: wp.array(dtype=wp.vec3),  # [N] in/out: the codec's pose in, the voxel's choice out, metres
+    codec_means: wp.array(dtype=wp.vec3),  # [N] the codec update's pose (the choice "codec fit"), metres
+    codec_quats: wp.array(dtype=wp.vec4),  # [N] wxyz
+    means: wp.array(dtype=wp.vec3),  # [N] out: the voxel's choice, metres
     quats: wp.array(dtype=wp.vec4),  # [N] in/out, wxyz
+    compose: int,  # 1: a tracked voxel moves its Gaussians' codec poses by T_track T_codec^-1 (keeps their detail)
 ):
     """Per Gaussian: its voxel's choice (staying put: the keyframe pose; tracked: the voxel's transform of it; the codec
-    fit: unchanged).
-    mu = c + t + R (mu_key - c), q = q(R) q_key."""
+    fit: the codec update's own pose of the Gaussian).
+    mu = c + t + R (mu_key - c), q = q(R) q_key; with ``compose``, R = R_t R_c^T applied about c + t_c to the codec
+    pose: mu = c + t_t + R (mu_codec - c - t_c), q = q(R) q_codec (the same for a voxel the codec moved rigidly; where
+    it moved its Gaussians apart, the tracker corrects the voxel and keeps their relative motion)."""
     g = wp.tid()
     v = gauss_vid[g]
-    if v < 0 or vox.choice[v] == 1:
+    if v < 0:
+        return
+    if vox.choice[v] == 1:
+        means[g] = codec_means[g]
+        quats[g] = codec_quats[g]
         return
     if vox.choice[v] == 0 or stay[g] != 0:  # staying put: the keyframe pose bit for bit
         means[g] = key_means[g]
         quats[g] = key_quats[g]
         return
     R = vox.rot[v]
-    m = moved_point(vec3_f64(key_means[g]), R, vox.shift[v], vox.center[v])
-    means[g] = wp.vec3(float(m[0]), float(m[1]), float(m[2]))
+    base = vec3_f64(key_means[g])
     q = key_quats[g]
+    if compose != 0:
+        R = R * wp.transpose(vox.rot_codec[v])
+        base = vec3_f64(codec_means[g]) - vox.shift_codec[v]
+        q = codec_quats[g]
+    m = moved_point(base, R, vox.shift[v], vox.center[v])
+    means[g] = wp.vec3(float(m[0]), float(m[1]), float(m[2]))
     qd = wp.vec4d(wp.float64(q[0]), wp.float64(q[1]), wp.float64(q[2]), wp.float64(q[3]))
     qn = quat_wxyz_multiply(quat_wxyz_from_rotation(R), qd)
     ln = wp.length(qn)

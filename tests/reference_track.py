@@ -214,13 +214,22 @@ def track_frame_reference(S, vox, key_means, key_quats, means, quats, pics, rig,
         _, _, ci, n, _ = voxel_system_reference(
             S, v, np.eye(3), np.zeros(3), c, -1, pics, rig, huber, lever, False, visible
         )
-        if not (n > 0 and cf < ci - cfg.track_margin * sigma**2 * math.sqrt(n)):
+        cc = voxel_system_reference(S, v, Rc[v], tc[v], c, -1, pics, rig, huber, lever, False, visible)[2]
+        spo = max(1.0, cfg.photo_correlation_px / cfg.track_stride**2)
+        m = sigma**2 * (cfg.track_margin * math.sqrt(n) + 3.0 * spo)
+        dof = n / spo - 6.0
+        mt = max(m, cfg.track_f * 6.0 * cf / max(dof, 1e-9)) if dof >= 1.0 else math.inf
+        if n > 0 and cf < ci - mt:
+            continue
+        if n > 0 and ci < cc - m:
             R[v], t[v], choice[v] = np.eye(3), np.zeros(3), 0
+        else:
+            R[v], t[v], choice[v] = Rc[v], tc[v], 1
     stay = np.zeros(len(key_means), np.int32)
     if cfg.track_attribution:
         for v in np.nonzero(choice == 2)[0]:
             _attribute(S, v, R[v], t[v], vox["center"][v], pics, rig, huber, visible, stay)
-    return dict(rot=R, shift=t, choice=choice, sigma=sigma, still=still, stay=stay)
+    return dict(rot=R, shift=t, choice=choice, sigma=sigma, still=still, stay=stay, codec=(Rc, tc))
 
 
 def _attribute(S, v, R, t, c, pics, rig, huber, visible, stay):
@@ -246,9 +255,9 @@ def _attribute(S, v, R, t, c, pics, rig, huber, visible, stay):
             stay[g] = 1
 
 
-def apply_reference(gauss_vid, rot, shift, center, choice, key_means, key_quats, means, quats, stay):
+def apply_reference(gauss_vid, rot, shift, center, choice, key_means, key_quats, means, quats, stay, codec=None):
     """The Gaussians moved by their voxel's choice (0, or ``stay``: the keyframe pose; 1: as given; 2: the voxel's
-    transform of the keyframe pose)."""
+    transform of the keyframe pose, or with ``codec`` = (R_c, t_c) per voxel, R R_c^T of the given pose)."""
     m, q = means.astype(np.float64).copy(), quats.astype(np.float64).copy()
     for gi, v in enumerate(gauss_vid):
         if v < 0 or choice[v] == 1:
@@ -256,7 +265,11 @@ def apply_reference(gauss_vid, rot, shift, center, choice, key_means, key_quats,
         if choice[v] == 0 or stay[gi]:
             m[gi], q[gi] = key_means[gi], key_quats[gi]
             continue
-        m[gi] = center[v] + shift[v] + rot[v] @ (key_means[gi] - center[v])
-        qn = quat_multiply_reference(quat_from_rotation_reference(rot[v]), key_quats[gi].astype(np.float64))
+        R, base, qb = rot[v], key_means[gi], key_quats[gi].astype(np.float64)
+        if codec is not None:  # compose: (R_c, t_c) the codec's voxel fit, applied to the codec pose
+            Rc, tc = codec
+            R, base, qb = rot[v] @ Rc[v].T, means[gi].astype(np.float64) - tc[v], quats[gi].astype(np.float64)
+        m[gi] = center[v] + shift[v] + R @ (base - center[v])
+        qn = quat_multiply_reference(quat_from_rotation_reference(R), qb)
         q[gi] = qn / np.linalg.norm(qn)
     return m, q
