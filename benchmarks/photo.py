@@ -14,6 +14,10 @@ float64 terms per sample into its voxel): printed beside the times as bytes at `
 
     python benchmarks/photo.py --device cuda:0 --json benchmarks/results/photo_<card>.json
     python benchmarks/photo.py --device cpu --quick           # the tiny scene, a smoke run
+
+A preset with the tracker on (``track_iterations`` > 0, e.g. medium-track) gets the tracker's row instead
+(:func:`_track_row`): its time per P-frame and the counts its device cost follows (voxels and samples entered, the
+samples read over every cost pass and their bytes).
 """
 
 from __future__ import annotations
@@ -73,6 +77,9 @@ def run(scene_name: str, device: str, runs: int, warmup: int, presets) -> dict:
             if ":" not in name
             else UpdateConfig.preset(name.split(":")[0], **json.loads(name.split(":", 1)[1]))
         )
+        if cfg.track_iterations > 0:
+            rows.append(_track_row(name, cfg, rig, g0, g1, key_pics, pics, maps, L, depth_rast, device, runs, warmup))
+            continue
         if cfg.photo_iterations == 0:
             cfg = cfg.with_(photo_iterations=3)
         ph = PhotometricRefiner(cfg, rig, wp.get_device(device))
@@ -149,6 +156,69 @@ def run(scene_name: str, device: str, runs: int, warmup: int, presets) -> dict:
         "rows": rows,
         "notes": __doc__.split("\n\n")[1],
     }
+
+
+def _track_row(name, cfg, rig, g0, g1, key_pics, pics, maps, L, depth_rast, device, runs, warmup) -> dict:
+    """The tracker's row (``track_iterations`` > 0): one P-frame tracked from a codec stand-in that moved every
+    Gaussian half way to frame 1 (static ones stay exactly: the tracker holds them at no cost), timed as one call of
+    ``PhotoTracker.track``, with the counts its device cost follows (samples and voxels entered, samples read over
+    every cost pass, bytes)."""
+    import warp as wp
+
+    from codgs_warp.track import PhotoTracker
+
+    m0, m1 = g0.means_numpy(), g1.means_numpy()
+    codec = g0.copy()
+    codec.means.assign(wp.array(m0 + 0.5 * (m1 - m0), dtype=wp.vec3, device=device))
+    tr = PhotoTracker(cfg, rig, wp.get_device(device))
+    tr.set_keyframe(
+        g0,
+        key_pics,
+        *maps,
+        reference=np.median(m0.astype(np.float64), axis=0),
+        scale_m=cfg.track_scale * L,
+        alpha_threshold=cfg.alpha_threshold,
+        near=0.05 * L,
+    )
+    render = (lambda g: depth_rast.render(g, rig, mode="depth").depth) if cfg.track_occlusion else None
+    totals, stats = [], None
+    for i in range(warmup + runs):
+        tr.set_keyframe(  # the state back at the identity: every call is frame 1
+            g0,
+            key_pics,
+            *maps,
+            reference=np.median(m0.astype(np.float64), axis=0),
+            scale_m=cfg.track_scale * L,
+            alpha_threshold=cfg.alpha_threshold,
+            near=0.05 * L,
+        )
+        state = codec.copy()
+        stats, ms = _timed(lambda state=state: tr.track(state, pics, render_depth=render), device)
+        if i >= warmup:
+            totals.append(ms)
+    row = {
+        "preset": name,
+        "samples": int(tr.num_samples),
+        "voxels": int(tr.num_voxels),
+        "levels": int(cfg.track_levels),
+        "iterations": int(cfg.track_iterations),
+        "occlusion": bool(cfg.track_occlusion),
+        "total_ms": float(np.median(totals)),
+        "total_ms_p10_p90": [float(np.percentile(totals, 10)), float(np.percentile(totals, 90))],
+        "depth_renders": 1 if render is not None else 0,
+        "psnr_static": stats.psnr_static,
+        "psnr_chosen": stats.psnr_chosen,
+        "voxels_refined": stats.voxels_refined,
+        **{k: getattr(stats, k) for k in ("voxels_held", "voxels_entered", "samples_entered", "sample_passes")},
+        "bytes_per_frame": int(stats.bytes_read),
+    }
+    print(
+        f"{name} (tracker): {row['total_ms']:.2f} ms per P-frame; {stats.voxels_entered} of {tr.num_voxels} voxels "
+        f"entered ({stats.voxels_held} held), {stats.samples_entered} of {tr.num_samples} samples, "
+        f"{stats.sample_passes} sample reads, {stats.bytes_read / 1e6:.2f} MB; train luminance PSNR "
+        f"{stats.psnr_static:.2f} -> {stats.psnr_chosen:.2f} dB"
+    )
+    return row
 
 
 def main(argv=None) -> int:

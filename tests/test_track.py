@@ -24,17 +24,18 @@ SCALE = 0.2
 CFG = UpdateConfig.preset("medium-track", track_scale=SCALE, track_hold=False)
 
 
-def tracker_for(device, cfg, rig, g, images, rast):
-    """A :class:`PhotoTracker` at the keyframe ``g`` with its pictures ``images``."""
-    buf = rast.render(g, rig, mode="depth+id")
+def tracker_for(device, cfg, rig, g, images, rast, maps=None):
+    """A :class:`PhotoTracker` at the keyframe ``g`` with its pictures ``images`` (``maps``: its depth, alpha and
+    owner maps; None: rendered here)."""
+    if maps is None:
+        buf = rast.render(g, rig, mode="depth+id")
+        maps = (wp.clone(buf.depth), wp.clone(buf.alpha), wp.clone(buf.gaussian_id))
     tr = PhotoTracker(cfg, rig, wp.get_device(device))
     ref = np.median(g.means_numpy().astype(np.float64), axis=0)
     tr.set_keyframe(
         g,
         images,
-        wp.clone(buf.depth),
-        wp.clone(buf.alpha),
-        wp.clone(buf.gaussian_id),
+        *maps,
         reference=ref,
         scale_m=SCALE,
         alpha_threshold=cfg.alpha_threshold,
@@ -222,11 +223,13 @@ def test_thousand_frame_static_gop_does_not_drift():
 
 
 def test_result_does_not_depend_on_the_gaussians_order(device):
-    # the Gaussians permuted: samples are stored by voxel in pixel order and each voxel reduces its own segment, so
-    # the tracked transforms agree to float64 rounding of the codec fit's sums (1e-9 m) and the choices exactly
+    # the Gaussians permuted, with the same keyframe maps (owners relabelled; a render of the permuted set could break
+    # the floor's depth ties otherwise): samples are stored by voxel, owner and pixel, and each voxel reduces its own
+    # segment, so the tracked transforms agree to float64 rounding (1e-9 m / rad) and the choices exactly
     rig, rast = plane_rig(), Rasterizer(device)
     g = plane_gaussians(device)
     perm = np.random.default_rng(1).permutation(g.count)
+    inv = np.argsort(perm)
     gp = Gaussians.from_arrays(
         means=g.means_numpy()[perm],
         quats=g.quats_numpy()[perm],
@@ -235,19 +238,23 @@ def test_result_does_not_depend_on_the_gaussians_order(device):
         sh=g.sh_numpy()[perm],
         device=device,
     )
+    buf = rast.render(g, rig, mode="depth+id")
+    ids = buf.gaussian_id.numpy()
+    ids_p = np.where(ids >= 0, inv[np.maximum(ids, 0)], -1).astype(np.int32)
+    maps = (wp.clone(buf.depth), wp.clone(buf.alpha), wp.clone(buf.gaussian_id))
+    maps_p = (wp.clone(buf.depth), wp.clone(buf.alpha), wp.array(ids_p, dtype=wp.int32, device=device))
     imgs0 = pictures(rast, g, rig)
-    truth = (0.012, -0.008, 0.0)
-    imgs1 = pictures(rast, moved(g, truth), rig)
+    imgs1 = pictures(rast, moved(g, (0.012, -0.008, 0.0)), rig)
+    codec_means = moved(g, (0.006, -0.004, 0.0)).means_numpy()
     out = []
-    for gg, codec in ((g, moved(g, (0.006, -0.004, 0.0))), (gp, None)):
-        tr = tracker_for(device, CFG, rig, gg, imgs0, rast)
-        if codec is None:
-            m = moved(g, (0.006, -0.004, 0.0)).means_numpy()[perm]
-            codec = gg.copy()
-            codec.means.assign(wp.array(m, dtype=wp.vec3, device=device))
+    for gg, mp, m in ((g, maps, codec_means), (gp, maps_p, codec_means[perm])):
+        tr = tracker_for(device, CFG, rig, gg, imgs0, rast, maps=mp)
+        codec = gg.copy()
+        codec.means.assign(wp.array(m, dtype=wp.vec3, device=device))
         tr.track(codec, imgs1)
         out.append((tr.voxels.choice.numpy(), tr.voxels.shift.numpy(), tr.voxels.rot.numpy(), codec.means_numpy()))
     np.testing.assert_array_equal(out[0][0], out[1][0])
+    assert (out[0][0] == 2).any()
     np.testing.assert_allclose(out[0][1], out[1][1], atol=1e-9)
     np.testing.assert_allclose(out[0][2], out[1][2], atol=1e-9)
     np.testing.assert_allclose(out[0][3][perm], out[1][3], atol=1e-6)
