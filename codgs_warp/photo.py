@@ -507,31 +507,6 @@ class PhotometricRefiner:
             wp.copy(gaussians.quats, self._key_quats)
         return _photo_stats(tot, float(self._sigma.numpy()[0]), choices, fell_back)
 
-    def upload(self, images, pictures=None) -> None:
-        """Frame t's decoded train ``images`` (uint8 [H,W,3] RGB per camera, None: a camera that sits out) to the
-        device, copied from ``pictures`` (a ``DecodedLuminance``) where it has them already (the tracker reads the
-        pictures through this refiner)."""
-        self._upload(images, pictures)
-
-    def blurred(self, lum, radius: int, out=None):
-        """``lum`` [C,H,W] under a separable tent blur of ``radius`` pixels (into ``out``, or a new array)."""
-        return self._blurred(lum, radius, out)
-
-    @property
-    def device_pictures(self) -> wp.array:
-        """uint8 [C,H,W,3]: the last uploaded pictures on the device."""
-        return self._img
-
-    @property
-    def camera_mask(self) -> wp.array:
-        """int32 [C]: 1 where the last upload had camera c's picture."""
-        return self._camera_ok
-
-    @property
-    def backprojection(self) -> tuple:
-        """(K^-1, camera->world rotation, camera centre) [C] device arrays of the train rig (float64)."""
-        return self._backproject
-
     @property
     def exposure(self) -> np.ndarray:
         """float64 [C, 2]: the last frame's (gain, offset) per train camera of the exposure fit (1, 0 without it)."""

@@ -29,7 +29,7 @@ from .cameras import CameraRig
 from .config import TrackKnobs
 from .photo import PhotoStats, photo_voxel_ids
 
-__all__ = ["PhotoTracker", "TrackStats", "TrackingStage", "SAMPLE_BYTES"]
+__all__ = ["PhotoTracker", "TrackPictures", "TrackStats", "TrackingStage", "SAMPLE_BYTES"]
 
 SAMPLE_BYTES = 44
 """Bytes of one sample a cost pass reads: point (24), the level's reference (4), camera, voxel, visibility (4 each)
@@ -113,6 +113,66 @@ def sort_samples_by_voxel(gid: np.ndarray, vid: np.ndarray, V: int) -> tuple[np.
     return order, start
 
 
+class TrackPictures:
+    """The train rig as the photometric kernels read it (float64 ``PhotoRig``, the back-projection) and frame t's
+    decoded train pictures on the device (uint8 [C,H,W,3], with the mask of the cameras that have one)."""
+
+    def __init__(self, cameras: CameraRig, device):
+        kp = _kp()
+        self.device = device
+        V = np.asarray(cameras.viewmats, np.float64)
+        self._rig_arrays = (
+            wp.array(np.asarray(cameras.Ks, np.float64), dtype=wp.mat33d, device=device),
+            wp.array(np.ascontiguousarray(V[:, :3, :3]), dtype=wp.mat33d, device=device),
+            wp.array(np.ascontiguousarray(V[:, :3, 3]), dtype=wp.vec3d, device=device),
+        )
+        self.rig = kp.PhotoRig()
+        self.rig.K, self.rig.view_R, self.rig.view_t = self._rig_arrays
+        self.rig.width, self.rig.height = int(cameras.width), int(cameras.height)
+        self.rig.near = wp.float64(0.01)
+        c2w = cameras.cam_to_world
+        self.backprojection = (
+            wp.array(np.linalg.inv(np.asarray(cameras.Ks, np.float64)), dtype=wp.mat33d, device=device),
+            wp.array(np.ascontiguousarray(c2w[:, :3, :3]), dtype=wp.mat33d, device=device),
+            wp.array(np.ascontiguousarray(c2w[:, :3, 3]), dtype=wp.vec3d, device=device),
+        )
+        """(K^-1, camera->world rotation, camera centre) [C] of the train rig (float64)."""
+        C, H, W = len(cameras), int(cameras.height), int(cameras.width)
+        self.images = wp.zeros((C, H, W, 3), dtype=wp.uint8, device=device)
+        """uint8 [C,H,W,3]: the last uploaded pictures."""
+        pinned = device.is_cuda
+        self._host = wp.zeros((C, H, W, 3), dtype=wp.uint8, device="cpu", pinned=True) if pinned else None
+        self.camera_ok = wp.ones(C, dtype=wp.int32, device=device)
+        """int32 [C]: 1 where the last upload had camera c's picture."""
+        self._tmp = wp.zeros((C, H, W), dtype=wp.float32, device=device)
+
+    def upload(self, images, pictures=None) -> None:
+        """Frame t's decoded train ``images`` (uint8 [H,W,3] RGB per camera, None: a camera that sits out) to the
+        device, copied from ``pictures`` (a ``DecodedLuminance``) where it holds them already. ValueError where no
+        camera has a picture or a picture's shape is not the rig's."""
+        from .update_state import upload_pictures
+
+        if len(images) == self.images.shape[0] and all(im is None for im in images):
+            raise ValueError(
+                "photometric tracker: no camera has a decoded picture (open the reader with images: "
+                "MultiViewReader(with_images=True))"
+            )
+        shared = pictures.uploaded(images) if pictures is not None else None
+        if shared is not None and shared[0].shape == self.images.shape:
+            wp.copy(self.images, shared[0])
+            self.camera_ok.assign(np.asarray(shared[1], dtype=np.int32))
+            return
+        self.camera_ok.assign(upload_pictures(images, self.images, self._host, "photometric tracker"))
+
+    def blurred(self, lum, radius: int, out=None):
+        """``lum`` [C,H,W] under a separable tent blur of ``radius`` pixels (into ``out``, or a new array)."""
+        kp = _kp()
+        out = wp.zeros(lum.shape, dtype=wp.float32, device=self.device) if out is None else out
+        wp.launch(kp.blur_tent, dim=lum.shape, inputs=[lum, int(radius), 0], outputs=[self._tmp], device=self.device)
+        wp.launch(kp.blur_tent, dim=lum.shape, inputs=[self._tmp, int(radius), 1], outputs=[out], device=self.device)
+        return out
+
+
 class PhotoTracker:
     """Per-voxel photometric tracking of the Gaussians against the decoded train pictures.
 
@@ -123,11 +183,9 @@ class PhotoTracker:
     """
 
     def __init__(self, config, cameras: CameraRig, device):
-        from .photo import PhotometricRefiner
-
         self.config, self.cameras, self.device = config, cameras, device
-        # the refinement's rig, pictures and back-projection (one definition of how the stage sees the train rig)
-        self.pictures = PhotometricRefiner(config, cameras, device)
+        self.pictures = TrackPictures(cameras, device)
+        """Frame t's decoded train pictures on the device and the rig as the kernels read it."""
         self.rig = self.pictures.rig
         C, H, W = len(cameras), int(cameras.height), int(cameras.width)
         L = int(config.track_levels)
@@ -165,7 +223,7 @@ class PhotoTracker:
         ph.rig.near = wp.float64(float(near))
         ph.upload(images)
         key_lum = wp.zeros(self._lum[0].shape, dtype=wp.float32, device=d)
-        wp.launch(kp.blur_luminance, dim=key_lum.shape, inputs=[ph.device_pictures], outputs=[key_lum], device=d)
+        wp.launch(kp.blur_luminance, dim=key_lum.shape, inputs=[ph.images], outputs=[key_lum], device=d)
         s = int(self.config.track_stride)
         C, H, W = key_lum.shape
         Hs, Ws = (H + s - 1) // s, (W + s - 1) // s
@@ -233,7 +291,7 @@ class PhotoTracker:
         k = _k()
         level = level % len(self.blur)
         f = k.TrackFrame()
-        f.lum, f.grad, f.camera_ok = self._lum[level], self._grad[level], self.pictures.camera_mask
+        f.lum, f.grad, f.camera_ok = self._lum[level], self._grad[level], self.pictures.camera_ok
         f.level = level
         f.huber = wp.float64(self._huber)
         f.use_visible = 1 if use_visible else 0
@@ -270,7 +328,7 @@ def track_prepare(tracker: PhotoTracker, gaussians, *, device) -> None:
     ph = t.pictures
     shape = t._lum[0].shape
     for lev, radius in enumerate(t.blur):
-        wp.launch(kp.blur_luminance, dim=shape, inputs=[ph.device_pictures], outputs=[t._lum[lev]], device=device)
+        wp.launch(kp.blur_luminance, dim=shape, inputs=[ph.images], outputs=[t._lum[lev]], device=device)
         if radius:
             ph.blurred(t._lum[lev], radius, out=t._lum[lev])
         wp.launch(kp.luminance_gradient, dim=shape, inputs=[t._lum[lev]], outputs=[t._grad[lev]], device=device)
