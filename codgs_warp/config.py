@@ -675,7 +675,10 @@ zoo_cpu_quality_variant_photo_guard.json).
 since the keyframe tracked on the decoded train pictures from the cheapest of its own constant-velocity transform, the
 codec fit and staying put, with the occlusion test at the start pose and a noise-margin guard, on voxels of 0.025 L
 (on dome8, room10-arm and dome6-smooth its GOP-mean gain was higher there than at 0.05 L on each: +3.56 / +2.34 /
-+2.99 dB against +3.13 / +2.28 / +2.30).
++2.99 dB against +3.13 / +2.28 / +2.30). On the zoo (benchmarks/results/zoo_cpu_quality_variant_track.json) its
+GOP-mean gain is above medium's on 7 of the 8 domes (median +3.25 against +2.99 dB) but its last-frame median is lower
+(+2.18 against +2.49) and it loses on the smooth and forward-facing scenes and the 300-frame GOP (worst -1.54 / -2.90
+dB on tiny-300 against -0.35 / -0.31, static drift 24.7 mm there): "medium" stays the guard.
 "paper-light" / "paper-medium" / "paper-heavy" are the paper's own update (Algorithm 1: the lift
 at the depth of G(t-1), Kabsch, the fixed floor of Eq. 8, no significance test) at its 1 / 2 / 3 scales of 0.2 L and
 half / twice that. What each costs and gains is measured in benchmarks/results/ (README, "Quality")."""
