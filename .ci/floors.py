@@ -32,6 +32,7 @@ FLOOR_TESTS = (
     "tests/test_raster_grad.py",
     "tests/test_fit.py",
     "tests/test_photo.py",
+    "tests/test_track.py",
     "tests/test_codec.py",
 )
 _REQ = re.compile(r"^\s*([A-Za-z0-9][A-Za-z0-9._-]*)\s*(\[[^\]]*\])?\s*([^;]*)")

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Runs the project's GPU measurements on a one-GPU machine and writes JSON/PNG/logs under $OUT.
 # Usage: bash benchmarks/gpu.sh STEP[:SECONDS] [STEP[:SECONDS] ...]
-#   STEP in: smoke floor determinism photo bench-mv fit fit-gsplat refit refit-dense tests render render-gsplat decode launches motion bench bench-proc bench-n3dv bench-n3dv-proc sweep ladder ladder-n3dv longrun
+#   STEP in: smoke floor determinism photo bench-track bench-mv fit fit-gsplat refit refit-dense tests render render-gsplat decode launches motion bench bench-proc bench-n3dv bench-n3dv-proc sweep ladder ladder-n3dv longrun
 #   floor: the floor tests (.ci/floors.py --tests: every kernel module compiles, the kernels match their twins) on
 #     CUDA with whatever warp-lang is importable; it prints that version first. For the declared floor, put warp-lang
 #     1.19.0 first on PYTHONPATH (WARP_VERSION=1.19.0 bash ../shared/gpu/stage-wheels.sh stages it).
@@ -14,6 +14,9 @@
 #   refit-dense: refit.py on the zoo's 31-camera dome (27 train), where a cold fit is not limited by a sparse rig
 #     (on tiny's 5 train cameras a cold fit is below the streamed model), with 2000-iteration cold fits at the I-frames
 #   LONGRUN_FRAMES: frames of the long run (default 300)
+#   bench-track: the photometric tracker (medium-track) beside light and medium on panoptic-like
+#   The first step on a fresh machine compiles the kernels it uses for CUDA: on one H100 the bench's warm-up (light,
+#   medium, medium-track and the baselines) was still compiling after 390 s, so give the first step 600 s or more.
 #   SECONDS: a time limit for that step (default 900); a step past it is stopped, its JSON keeps the rows done so far.
 # Each step writes $OUT/<name>.json and a log (all logs bundled in $OUT/logs.tgz after every step); a failing step
 # does not stop the others. The card's name is printed first and is in every JSON.
@@ -58,6 +61,7 @@ for spec in "$@"; do
     fit)    cmd=(python benchmarks/fit.py --device cuda:0 --json "$OUT/fit.json") ;;
     refit)  cmd=(python benchmarks/refit.py --device cuda:0 --json "$OUT/refit.json") ;;
     refit-dense) cmd=(python benchmarks/refit.py --device cuda:0 --preset zoo:dome31 --frames 30 --gop 10 --iterations 0,200,1000 --cold-iterations 2000 --json "$OUT/refit_dome31.json") ;;
+    bench-track) cmd=(python -m codgs_warp.bench --scene panoptic-like --presets light,medium,medium-track --no-flow --decode-backend process --threads 16 --device cuda:0 --json "$OUT/bench_panoptic_track.json") ;;
     bench-mv) cmd=(python -m codgs_warp.bench --scene panoptic-like --presets 'medium,medium:mv_refine=0,medium:mv_refine=4,medium:photo_iterations=-1' --no-flow --decode-backend process --threads 16 --device cuda:0 --json "$OUT/bench_panoptic_mv.json") ;;
     photo)  cmd=(python benchmarks/photo.py --device cuda:0 --presets 'medium,medium-photo,medium-photo:{"photo_levels":2},medium-photo:{"photo_occlusion":false}' --json "$OUT/photo.json") ;;
     bench)  cmd=(python -m codgs_warp.bench --scene panoptic-like --presets light,medium,heavy,paper-medium --device cuda:0 --json "$OUT/bench_panoptic.json") ;;

@@ -554,7 +554,7 @@ def track_noise_histogram(
     if uvz[2] <= rig.near or not inside_bilinear(u, rig.width, rig.height):
         return
     r = bilinear_lum(frame.lum, cam, u) - wp.float64(samples.ref[frame.level, p])
-    b = wp.min(int(wp.abs(r) / wp.float64(HIST_MAX) * wp.float64(HIST_BINS)), HIST_BINS - 1)
+    b = wp.min(int(wp.abs(r) / wp.float64(HIST_MAX) * wp.float64(HIST_BINS)), wp.int32(HIST_BINS) - 1)
     wp.atomic_add(hist_all, b, 1)
     if vox.still[samples.vid[p]] != 0:
         wp.atomic_add(hist, b, 1)
