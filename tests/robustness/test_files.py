@@ -179,9 +179,9 @@ def test_metadata_missing_and_invalid_json(dataset_copy):
 
 
 def test_failed_run_keeps_earlier_outputs(dataset_copy, tiny_dataset, tmp_path):
-    """A good run writes metrics.json, frames.csv, the plot and the PLYs; a second run into the same --out that
-    fails (damaged metadata: at open; a missing keyframe: mid-stream) leaves every earlier file intact or replaces
-    it with a complete one — nothing truncated."""
+    """A good run writes metrics.json, frames.csv, the plot and the PLYs; a second run into the same --out
+    (``--overwrite``: without it a new run goes to a numbered sibling) that fails (damaged metadata: at open; a missing
+    keyframe: mid-stream) leaves every earlier file intact or replaces it with a complete one — nothing truncated."""
     out = tmp_path / "out"
     proc = run_stream(tiny_dataset, out, "--save-gaussians")
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -191,12 +191,12 @@ def test_failed_run_keeps_earlier_outputs(dataset_copy, tiny_dataset, tmp_path):
 
     bad = dataset_copy("bad")
     damage_meta(bad, "train_singular_k")
-    assert_clean_error(run_stream(bad, out, "--save-gaussians"), "train_meta.json")
+    assert_clean_error(run_stream(bad, out, "--save-gaussians", "--overwrite"), "train_meta.json")
     assert {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()} == before
 
     stop = dataset_copy("stop")
     (stop / "keyframes" / "000008.ply").unlink()  # the I-frame at 8 has no keyframe: the stream stops there
-    proc = run_stream(stop, out, "--save-gaussians")
+    proc = run_stream(stop, out, "--save-gaussians", "--overwrite")
     assert_clean_error(proc, "frame 8", "keyframe")
     m = json.loads((out / "metrics.json").read_text())
     assert m["complete"] is False and m["frames"] == 8
