@@ -17,6 +17,7 @@ the pictures it is handed.
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -93,6 +94,25 @@ def fixed_sums(acc: np.ndarray) -> np.ndarray:
 
     a = np.asarray(acc, np.int64)
     return (a[..., 0::2].astype(np.float64) + a[..., 1::2].astype(np.float64) / 2.0**LO_BITS) / 2.0**HI_BITS
+
+
+def keyframe_pictures_ready(stage, worker, images, what: str) -> bool:
+    """Whether a keyframe came with every train camera's decoded picture (``images``: one per camera, None where it
+    has none) for a photometric ``stage`` (its ``warned`` flag) and its ``worker`` (the refiner or tracker, whose
+    ``ready`` goes False without them): without them the stage does not run this GOP, and says so once (``what``:
+    the stage's name in the warning)."""
+    if images is not None and all(im is not None for im in images):
+        return True
+    worker.ready = False
+    if not stage.warned:
+        warnings.warn(
+            f"MotionUpdater: the {what} has no keyframe pictures for this GOP (set_keyframe(..., images=...)); it "
+            "does not run until a keyframe comes with them",
+            RuntimeWarning,
+            stacklevel=4,
+        )
+        stage.warned = True
+    return False
 
 
 def photo_voxel_ids(means: np.ndarray, origin: np.ndarray, size: float) -> tuple[np.ndarray, int]:

@@ -19,7 +19,6 @@ never read: the tracker sees only the train rig and the pictures it is handed.
 from __future__ import annotations
 
 import math
-import warnings
 from dataclasses import dataclass, fields
 
 import numpy as np
@@ -27,7 +26,7 @@ import warp as wp
 
 from .cameras import CameraRig
 from .config import TrackKnobs
-from .photo import PhotoStats, photo_voxel_ids
+from .photo import PhotoStats, keyframe_pictures_ready, photo_voxel_ids
 
 __all__ = ["PhotoTracker", "TrackPictures", "TrackStats", "TrackingStage", "SAMPLE_BYTES"]
 
@@ -508,16 +507,7 @@ class TrackingStage:
         without pictures it stays off for the GOP (warned once)."""
         if self.tracker is None:
             self.tracker = PhotoTracker(self.config, self.cameras, self.device)
-        if images is None or any(im is None for im in images):
-            self.tracker.ready = False
-            if not self.warned:
-                warnings.warn(
-                    "MotionUpdater: the photometric tracker has no keyframe pictures for this GOP; it does not run "
-                    "until a keyframe comes with them",
-                    RuntimeWarning,
-                    stacklevel=3,
-                )
-                self.warned = True
+        if not keyframe_pictures_ready(self, self.tracker, images, "photometric tracker"):
             return
         key, sc = strategy.key, strategy.scales
         self.tracker.set_keyframe(

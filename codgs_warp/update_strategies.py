@@ -756,20 +756,11 @@ class PhotometricStage:
     def set_keyframe(self, gaussians, images, strategy: VoxelUpdate) -> None:
         """The refinement's voxels and reference samples of this GOP from ``images`` (uint8 [H,W,3] per train camera,
         rig order) at the strategy's keyframe maps; without pictures it stays off for the GOP (warned once)."""
-        from .photo import PhotometricRefiner
+        from .photo import PhotometricRefiner, keyframe_pictures_ready
 
         if self.refiner is None:
             self.refiner = PhotometricRefiner(self.config, self.cameras, self.device)
-        if images is None or any(im is None for im in images):
-            self.refiner.ready = False
-            if not self.warned:
-                warnings.warn(
-                    "MotionUpdater: the photometric refinement has no keyframe pictures for this GOP "
-                    "(set_keyframe(..., images=...)); it does not run until a keyframe comes with them",
-                    RuntimeWarning,
-                    stacklevel=3,
-                )
-                self.warned = True
+        if not keyframe_pictures_ready(self, self.refiner, images, "photometric refinement"):
             return
         key, sc = strategy.key, strategy.scales
         self.refiner.set_keyframe(
