@@ -171,19 +171,9 @@ def _track_row(name, cfg, rig, g0, g1, key_pics, pics, maps, L, depth_rast, devi
     codec = g0.copy()
     codec.means.assign(wp.array(m0 + 0.5 * (m1 - m0), dtype=wp.vec3, device=device))
     tr = PhotoTracker(cfg, rig, wp.get_device(device))
-    tr.set_keyframe(
-        g0,
-        key_pics,
-        *maps,
-        reference=np.median(m0.astype(np.float64), axis=0),
-        scale_m=cfg.track_scale * L,
-        alpha_threshold=cfg.alpha_threshold,
-        near=0.05 * L,
-    )
-    render = (lambda g: depth_rast.render(g, rig, mode="depth").depth) if cfg.track_occlusion else None
-    totals, stats = [], None
-    for i in range(warmup + runs):
-        tr.set_keyframe(  # the state back at the identity: every call is frame 1
+
+    def start() -> None:  # the tracker's GOP from the keyframe, its state at the identity: the next call is frame 1
+        tr.set_keyframe(
             g0,
             key_pics,
             *maps,
@@ -192,6 +182,12 @@ def _track_row(name, cfg, rig, g0, g1, key_pics, pics, maps, L, depth_rast, devi
             alpha_threshold=cfg.alpha_threshold,
             near=0.05 * L,
         )
+
+    start()
+    render = (lambda g: depth_rast.render(g, rig, mode="depth").depth) if cfg.track_occlusion else None
+    totals, stats = [], None
+    for i in range(warmup + runs):
+        start()  # every call is frame 1
         state = codec.copy()
         stats, ms = _timed(lambda state=state: tr.track(state, pics, render_depth=render), device)
         if i >= warmup:

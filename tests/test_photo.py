@@ -462,17 +462,19 @@ def _stream_state(path, cfg, *, scramble_test=False):
     return ctl.gaussians.means_numpy(), ctl.gaussians.quats_numpy(), res
 
 
-def test_held_out_pictures_never_move_a_gaussian(tiny4):
-    # test-camera isolation: the refinement reads the train cameras' decoded pictures only; replacing the held-out
-    # pictures changes the metrics but leaves every Gaussian bit for bit where it was
-    cfg = UpdateConfig.preset("medium-photo")
+@pytest.mark.parametrize("preset, ran", [("medium-photo", "samples"), ("medium-track", "voxels")])
+def test_held_out_pictures_never_move_a_gaussian(tiny4, preset, ran):
+    # test-camera isolation: the refinement (medium-photo) and the tracker (medium-track) read the train cameras'
+    # decoded pictures only; replacing the held-out pictures changes the metrics but leaves every Gaussian bit for bit
+    # where it was
+    cfg = UpdateConfig.preset(preset)
     m0, q0, r0 = _stream_state(tiny4, cfg)
     m1, q1, r1 = _stream_state(tiny4, cfg, scramble_test=True)
     np.testing.assert_array_equal(m0, m1)
     np.testing.assert_array_equal(q0, q1)
     assert r0.frames[-1].methods["codec"].psnr != r1.frames[-1].methods["codec"].psnr
     photo = [f.methods["codec"].stats["photo"] for f in r0.frames[1:]]
-    assert all(p is not None and p["samples"] > 0 for p in photo)  # the refinement ran on every P-frame
+    assert all(p is not None and p[ran] > 0 for p in photo)  # the stage ran on every P-frame
 
 
 def test_refinement_off_is_the_open_loop_update(tiny4):

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import warp as wp
 from reference_track import apply_reference, level_pictures_reference, track_frame_reference
-from test_photo import BOX, _stream_state, moved, pictures, plane_gaussians, plane_rig, tiny4  # noqa: F401
+from test_photo import BOX, moved, pictures, plane_gaussians, plane_rig
 
 from codgs_warp.config import UpdateConfig
 from codgs_warp.gaussians import Gaussians
@@ -269,19 +269,6 @@ def test_samples_sort_by_voxel_then_owner_in_slot_order():
     order, start = sort_samples_by_voxel(gid, vid, 4)
     np.testing.assert_array_equal(order, [2, 4, 3, 6, 0, 5])
     np.testing.assert_array_equal(start, [0, 2, 2, 5, 6])
-
-
-def test_held_out_pictures_never_move_a_gaussian(tiny4):  # noqa: F811
-    # test-camera isolation: the tracker reads the train cameras' decoded pictures only; replacing the held-out
-    # pictures changes the metrics but leaves every Gaussian bit for bit where it was
-    cfg = UpdateConfig.preset("medium-track")
-    m0, q0, r0 = _stream_state(tiny4, cfg)
-    m1, q1, r1 = _stream_state(tiny4, cfg, scramble_test=True)
-    np.testing.assert_array_equal(m0, m1)
-    np.testing.assert_array_equal(q0, q1)
-    assert r0.frames[-1].methods["codec"].psnr != r1.frames[-1].methods["codec"].psnr
-    photo = [f.methods["codec"].stats["photo"] for f in r0.frames[1:]]
-    assert all(p is not None and p["voxels"] > 0 for p in photo)  # the tracker ran on every P-frame
 
 
 @pytest.mark.parametrize(
