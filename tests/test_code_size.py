@@ -106,7 +106,7 @@ def test_update_modules_have_at_most_five_long_functions():
 
 
 def test_library_counts_stay_under_their_ceilings():
-    sizes = [s for p in _python_files("codgs_warp", "kernels") for s in definition_sizes(_read(p))]
+    sizes = [s for p in _python_files("codgs_warp") for s in definition_sizes(_read(p))]
     counts = {
         "functions_over_100": sum(1 for kind, _, k in sizes if kind == "function" and k > 100),
         "functions_over_60": sum(1 for kind, _, k in sizes if kind == "function" and k > 60),

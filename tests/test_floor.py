@@ -36,7 +36,6 @@ def _release(version: str) -> tuple[int, ...]:
 
 
 def _kernel_modules() -> list[str]:
-    import codgs_warp  # noqa: F401 - makes codgs_warp.kernels importable from a source checkout
     import codgs_warp.kernels as kernels
 
     return sorted(m.name for m in pkgutil.iter_modules(kernels.__path__))

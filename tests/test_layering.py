@@ -25,7 +25,7 @@ README's commands): they import it and nothing imports them."""
 
 
 def _modules() -> dict[str, str]:
-    """Module name -> file of every module under codgs_warp/ (the kernels live in kernels/, installed beside)."""
+    """Module name -> file of every module under codgs_warp/ (the kernels among them, in codgs_warp/kernels/)."""
     out = {}
     for folder, _, files in os.walk(PACKAGE):
         for name in files:
