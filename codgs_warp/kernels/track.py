@@ -301,13 +301,18 @@ def track_visibility(
 
 
 @wp.func
-def jacobi_eigen6(A: mat66d) -> mat66d:
-    """Eigenvectors (columns) of the symmetric 6 x 6 ``A`` by cyclic Jacobi rotations, in a fixed order."""
+def jacobi_eigen6(A: mat66d, sweeps: int, n: int) -> mat66d:
+    """Eigenvectors (columns) of the symmetric 6 x 6 ``A`` by ``sweeps`` cyclic Jacobi rotations over its leading
+    ``n`` x ``n`` block (6), in a fixed order.
+
+    The counts are arguments, not constants, so that Warp keeps these loops as loops: unrolled (10 sweeps x 15 pairs x
+    3 row/column updates, each a copy of the 36-entry matrix) the module took NVRTC over fifteen minutes to compile
+    for one GPU. The floating-point operations and their order are the same either way."""
     V = wp.identity(n=6, dtype=wp.float64)
     B = A
-    for _sweep in range(JACOBI_SWEEPS):
-        for p in range(5):
-            for q in range(p + 1, 6):
+    for _sweep in range(sweeps):
+        for p in range(n - 1):
+            for q in range(p + 1, n):
                 apq = B[p, q]
                 if wp.abs(apq) > wp.float64(1.0e-300):
                     theta = (B[q, q] - B[p, p]) / (wp.float64(2.0) * apq)
@@ -317,17 +322,17 @@ def jacobi_eigen6(A: mat66d) -> mat66d:
                     tt = sg / (wp.abs(theta) + wp.sqrt(theta * theta + wp.float64(1.0)))
                     cs = wp.float64(1.0) / wp.sqrt(tt * tt + wp.float64(1.0))
                     sn = tt * cs
-                    for k in range(6):  # B <- B G (columns p, q)
+                    for k in range(n):  # B <- B G (columns p, q)
                         bkp = B[k, p]
                         bkq = B[k, q]
                         B[k, p] = cs * bkp - sn * bkq
                         B[k, q] = sn * bkp + cs * bkq
-                    for k in range(6):  # B <- G^T B (rows p, q)
+                    for k in range(n):  # B <- G^T B (rows p, q)
                         bpk = B[p, k]
                         bqk = B[q, k]
                         B[p, k] = cs * bpk - sn * bqk
                         B[q, k] = sn * bpk + cs * bqk
-                    for k in range(6):
+                    for k in range(n):
                         vkp = V[k, p]
                         vkq = V[k, q]
                         V[k, p] = cs * vkp - sn * vkq
@@ -343,7 +348,7 @@ def truncated_step(S: mat77d, damping: wp.float64, weak: wp.float64) -> vec6d:
     for a in range(6):
         for b in range(6):
             A[a, b] = S[a, b]
-    U = jacobi_eigen6(A)
+    U = jacobi_eigen6(A, JACOBI_SWEEPS, 6)
     lam = vec6d()
     lmax = wp.float64(0.0)
     lsum = wp.float64(0.0)
