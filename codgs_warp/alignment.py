@@ -28,6 +28,10 @@ from typing import Sequence
 
 import numpy as np
 
+from .codec.encode import iter_video_frames
+from .codec.errors import CodecError
+from .rendering import Rasterizer
+
 __all__ = [
     "AlignmentReport",
     "check_alignment",
@@ -169,9 +173,6 @@ def first_frames(videos: Sequence[str], *, missing: str = "raise"):
 
     ``missing="skip"``: a video whose first frame does not decode is left out instead of raising ValueError; returns
     (uint8 [C',H,W,3], the indices of the C' videos that gave a frame)."""
-    from .codec.encode import iter_video_frames
-    from .codec.errors import CodecError
-
     out, have = [], []
     for i, p in enumerate(videos):
         it = iter_video_frames(p)
@@ -266,9 +267,43 @@ def check_alignment(
         a keyframe that covers little of the views, and the general causes (another coordinate frame, wrong colours,
         another image scale).
     """
-    from .rendering import Rasterizer
-
     images = np.asarray(images)
+    rgb, alpha, ref = _render_at_cameras(gaussians, rig, images, background, rasterizer)
+    C = rig.count
+    coverage = [float((alpha[c] > 0.5).mean()) for c in range(C)]
+    colour = _colour_test(images, rgb, ref, min_psnr)
+    own, wrong, needed = _structure_test(rgb, ref, colour["sigma"])
+    psnr, thresholds = colour["psnr"], colour["thresholds"]
+    failed = _failed_cameras(rig.names, own, needed, psnr, thresholds)
+    finite = [p for p in psnr if math.isfinite(p)]
+    mean = float(np.mean(finite)) if finite else math.inf
+    ok, causes = _verdict(rig, rgb, ref, psnr, coverage, thresholds, training_cameras, failed)
+    return AlignmentReport(
+        frame=int(frame),
+        names=list(rig.names),
+        psnr_per_camera=psnr,
+        coverage_per_camera=coverage,
+        psnr=mean,
+        threshold=float(np.mean(thresholds)) if thresholds else 0.0,
+        ok=bool(ok),
+        causes=causes,
+        threshold_per_camera=thresholds,
+        noise_sigma_per_camera=colour["sigma"],
+        noise_psnr_per_camera=colour["noise_db"],
+        flat_psnr_per_camera=colour["flat_db"],
+        structure_per_camera=own,
+        structure_wrong_per_camera=wrong,
+        structure_needed_per_camera=needed,
+        failed=failed,
+    )
+
+
+def _render_at_cameras(
+    gaussians, rig, images: np.ndarray, background, rasterizer
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The keyframe rendered at the C cameras of ``rig`` and their frames to compare with: (rgb float32 [C,H,W,3]
+    clipped to [0,1], alpha float32 [C,H,W], the frames as float32 [C,H,W,3] in [0,1]). ValueError when ``images``
+    (uint8 [C,H,W,3]) is not one frame per camera at the calibration's size."""
     C, H, W = rig.count, rig.height, rig.width
     if images.shape != (C, H, W, 3):
         raise ValueError(
@@ -280,8 +315,15 @@ def check_alignment(
     rgb = np.clip(buf.rgb.numpy().reshape(C, H, W, 3), 0.0, 1.0)
     alpha = buf.alpha.numpy().reshape(C, H, W)
     ref = images.astype(np.float32) / 255.0
+    return rgb, alpha, ref
+
+
+def _colour_test(images: np.ndarray, rgb: np.ndarray, ref: np.ndarray, min_psnr: float | None) -> dict[str, list]:
+    """The colour test's figures per camera (module doc): ``psnr`` of the render (dB), the frame's noise ``sigma``
+    (8-bit levels), its noise floor ``noise_db`` (at most :data:`CODEC_FLOOR_DB`) and mean-colour ``flat_db``, and the
+    ``thresholds`` the render must reach (derived from those two, or ``min_psnr`` for every camera)."""
+    C = rgb.shape[0]
     psnr = [_psnr(rgb[c], ref[c]) for c in range(C)]
-    coverage = [float((alpha[c] > 0.5).mean()) for c in range(C)]
     sigma = [noise_sigma(images[c]) for c in range(C)]
     noise_db = [min(20.0 * math.log10(255.0 / max(s, 1e-3)), CODEC_FLOOR_DB) for s in sigma]
     flat_db = [_psnr(np.broadcast_to(ref[c].mean((0, 1)), ref[c].shape), ref[c]) for c in range(C)]
@@ -289,6 +331,16 @@ def check_alignment(
         thresholds = [f + COLOUR_SHARE * max(n - f, 0.0) for f, n in zip(flat_db, noise_db)]
     else:
         thresholds = [float(min_psnr)] * C
+    return {"psnr": psnr, "sigma": sigma, "noise_db": noise_db, "flat_db": flat_db, "thresholds": thresholds}
+
+
+def _structure_test(
+    rgb: np.ndarray, ref: np.ndarray, sigma: list[float]
+) -> tuple[list[float], list[float], list[float]]:
+    """The structure test's figures per camera (module doc): (the render's gradient correlation with the camera's own
+    frame, the best of it with any other camera's frame, what the own one must reach: the wrong one plus
+    :data:`STRUCTURE_SHARE` of the way to the ceiling that the frame's noise ``sigma``, 8-bit levels, allows)."""
+    C = rgb.shape[0]
     g_ref = [_gradients(ref[c]) for c in range(C)]
     g_rnd = [_gradients(rgb[c]) for c in range(C)]
     own = [_correlation(g_rnd[c], g_ref[c]) for c in range(C)]
@@ -304,48 +356,52 @@ def check_alignment(
         others = [d for d in range(C) if d != c and _correlation(g_ref[c], g_ref[d]) < 0.95 * ceilings[c]]
         wrong.append(max([_correlation(g_rnd[c], g_ref[d]) for d in others] or [0.0]))
         needed.append(wrong[c] + STRUCTURE_SHARE * max(ceilings[c] - wrong[c], 0.0))
+    return own, wrong, needed
+
+
+def _failed_cameras(
+    names: list[str], own: list[float], needed: list[float], psnr: list[float], thresholds: list[float]
+) -> dict[str, list[str]]:
+    """The cameras that fail a test: name -> "structure" (own gradient correlation below what it needs) and / or
+    "colour" (PSNR, dB, below the threshold), in rig order."""
     failed: dict[str, list[str]] = {}
-    for c in range(C):
+    for c, name in enumerate(names):
         why = []
         if own[c] < needed[c]:
             why.append("structure")
         if psnr[c] < thresholds[c]:
             why.append("colour")
         if why:
-            failed[rig.names[c]] = why
-    finite = [p for p in psnr if math.isfinite(p)]
-    mean = float(np.mean(finite)) if finite else math.inf
+            failed[name] = why
+    return failed
+
+
+def _verdict(
+    rig,
+    rgb: np.ndarray,
+    ref: np.ndarray,
+    psnr: list[float],
+    coverage: list[float],
+    thresholds: list[float],
+    training_cameras: dict | None,
+    failed: dict,
+) -> tuple[bool, list[str]]:
+    """(ok, causes) of the check from the ``failed`` cameras (name -> the tests it fails): the keyframe is wrong when
+    half the cameras or more fail, or videos are swapped; a few cameras failing alone are named as their own problem
+    (a damaged frame 0, another camera's video), not a verdict on the keyframe."""
+    C = rig.count
     outliers = [c for c in range(C) if rig.names[c] in failed]
     causes = (
         _likely_causes(rig, rgb, ref, psnr, coverage, outliers, thresholds, training_cameras, failed) if failed else []
     )
     swapped = any(c.startswith("wrong camera order") for c in causes)
-    # the keyframe is wrong when half the cameras or more fail, or videos are swapped; a few cameras failing alone
-    # are those cameras' problem (a damaged frame 0, another camera's video): named, not a verdict on the keyframe
     ok = not failed or (2 * len(failed) < C and not swapped)
     if ok and failed:
         causes = [
             f"{', '.join(failed)} alone do{'es' if len(failed) == 1 else ''} not match the keyframe while the other "
             f"{C - len(failed)} cameras do: a damaged frame 0, or the video of another camera"
         ]
-    return AlignmentReport(
-        frame=int(frame),
-        names=list(rig.names),
-        psnr_per_camera=psnr,
-        coverage_per_camera=coverage,
-        psnr=mean,
-        threshold=float(np.mean(thresholds)) if thresholds else 0.0,
-        ok=bool(ok),
-        causes=causes,
-        threshold_per_camera=thresholds,
-        noise_sigma_per_camera=sigma,
-        noise_psnr_per_camera=noise_db,
-        flat_psnr_per_camera=flat_db,
-        structure_per_camera=own,
-        structure_wrong_per_camera=wrong,
-        structure_needed_per_camera=needed,
-        failed=failed,
-    )
+    return ok, causes
 
 
 def _likely_causes(
