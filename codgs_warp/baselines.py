@@ -16,12 +16,15 @@ every baseline of a run without knowing their names. A new baseline is a subclas
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import time
 import warnings
+from concurrent.futures import ThreadPoolExecutor
 from typing import ClassVar, Sequence
 
 import numpy as np
+import warp as wp
 
 __all__ = [
     "Baseline",
@@ -65,7 +68,7 @@ class FlowEstimator:
     """
 
     def __init__(self, cameras: int, *, preset: str = "medium", block: int = FLOW_BLOCK, threads: int | None = None):
-        import cv2
+        import cv2  # deferred: --help imports this module; OpenCV loads with the flow
 
         if preset not in DIS_PRESETS:
             raise ValueError(
@@ -95,16 +98,14 @@ class FlowEstimator:
         jobs = list(range(len(self._dis)))
         if self.threads > 1:
             if self._pool is None:
-                from concurrent.futures import ThreadPoolExecutor
-
                 self._pool = ThreadPoolExecutor(max_workers=self.threads, thread_name_prefix="codgs-flow")
             return list(self._pool.map(lambda c: self._one(c, images_t[c], images_prev[c], index), jobs))
         return [self._one(c, images_t[c], images_prev[c], index) for c in jobs]
 
     def _one(self, cam: int, a, b, index: int):
-        import cv2
+        import cv2  # deferred: --help imports this module; OpenCV loads with the flow
 
-        from .codec import FrameMotion
+        from .codec import FrameMotion  # deferred: --help imports this module; PyAV loads with the flow
 
         if a is None or b is None:
             raise ValueError(f"optical flow baseline: camera {cam} has no decoded image at frame {index}")
@@ -228,8 +229,6 @@ class OracleBaseline(Baseline):
 
     def truth(self, state, mf, decode_ms: float) -> None:
         """Move the oracle's Gaussians to the frame's ground truth (``update`` ms: the upload)."""
-        import warp as wp
-
         st = self.stream
         ms = 0.0
         if state is not None:
@@ -267,7 +266,7 @@ class FlowBaseline(Baseline):
         self.previous: list | None = None
 
     def build(self) -> None:
-        from .motion import MotionUpdater
+        from .motion import MotionUpdater  # deferred: --help imports this module; the update loads with the flow
 
         st = self.stream
         # open loop: no photometric stage, and no re-choice of block vectors by the pictures (mv_refine refines the
@@ -294,8 +293,6 @@ class FlowBaseline(Baseline):
     def p_frame(self, mf, t: int) -> None:
         """DIS flow between this frame's and the previous frame's images, lifted through the baseline's updater
         (``flow`` ms, then the update's stages)."""
-        import dataclasses
-
         st, images = self.stream, self.images
         if self.previous is None:
             raise ValueError(
@@ -308,7 +305,7 @@ class FlowBaseline(Baseline):
         if len(live) == len(images):
             fm = self.estimator(images, self.previous, t)
         else:  # cameras without pictures (dropped out of the stream) give no vectors
-            from .codec import FrameMotion
+            from .codec import FrameMotion  # deferred: --help imports this module; PyAV loads with the flow
 
             z = np.zeros((0, 2), np.float32)
             blank = np.zeros((st.train.height, st.train.width, 3), np.uint8)

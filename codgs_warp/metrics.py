@@ -16,6 +16,11 @@ from __future__ import annotations
 
 import numpy as np
 
+try:
+    import cv2
+except ImportError:  # pragma: no cover - opencv is a dependency; filter_valid falls back to the NumPy loop
+    cv2 = None
+
 __all__ = [
     "psnr",
     "ssim",
@@ -110,9 +115,7 @@ def filter_valid(x: np.ndarray, g: np.ndarray) -> np.ndarray:
     The kept outputs read only image pixels (the padding enters only the cropped border), so they equal
     :func:`filter_valid_numpy` up to rounding.
     """
-    try:
-        import cv2
-    except ImportError:  # pragma: no cover - opencv is a dependency; the NumPy loop is the fallback
+    if cv2 is None:  # pragma: no cover - opencv is a dependency; the NumPy loop is the fallback
         return filter_valid_numpy(x, g)
     r = (g.shape[0] - 1) // 2
     H, W = x.shape[0], x.shape[1]

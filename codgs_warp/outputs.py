@@ -13,6 +13,8 @@ import json
 import math
 import os
 
+import av
+import cv2
 import numpy as np
 
 from .results import METRIC_SERIES, json_ready
@@ -71,8 +73,6 @@ def caption_strip(texts, widths, *, line_height: int | None = None, num_lines: i
     a caption too wide for its panel wraps at its " | " separators, and every panel gets the lines of the
     longest, so that the text stays legible on small images. ``num_lines`` fixes the number of lines (a longer
     caption's last line takes the rest, in a smaller font), for the frames of one video."""
-    import cv2
-
     font = cv2.FONT_HERSHEY_SIMPLEX
     lh = _caption_line_height(widths, line_height)
     (_, th1), _ = cv2.getTextSize("Ag", font, 1.0, 1)
@@ -140,8 +140,6 @@ class SideBySideVideo:
         """Append one frame: render float [H,W,3] in [0,1] (or uint8), reference uint8 [H,W,3] or None (black);
         ``captions`` (left, right) are written in a strip above the two panels (:func:`caption_strip`; keep their
         line count the same over the frames: the video's size is fixed by its first frame)."""
-        import av
-
         a = render if render.dtype == np.uint8 else (np.clip(render, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
         b = np.zeros_like(a) if reference is None else np.asarray(reference, dtype=np.uint8)
         if self.scale is None:  # the first frame fixes it (the video's size)

@@ -10,11 +10,16 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import platform
+import subprocess
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+import warp as wp
 
+from . import __version__
+from ._warp import get_device
 from .baselines import CEILING, FLOOR
 from .stages import REQUIRED_STAGES, STAGES
 
@@ -259,14 +264,6 @@ class StreamResult:
 
 def run_info(device=None) -> dict[str, Any]:
     """Versions (python, codgs_warp, warp, numpy, av, opencv), the git commit of the package and the device's name."""
-    import platform
-    import subprocess
-
-    import warp as wp
-
-    from . import __version__
-    from ._warp import get_device
-
     versions = {
         "python": platform.python_version(),
         "codgs_warp": __version__,
