@@ -148,6 +148,29 @@ def test_nan_update_is_rolled_back(tiny, monkeypatch):
     assert ctl.result.to_dict()["methods"]["codec"]["skipped_frames"] == [2]
 
 
+def test_the_controller_reads_its_parts(two_gop_run):
+    """The frame loop's public attributes of the baselines and the run's record are those of its two parts: the
+    Evaluator (baselines, methods, evaluate) and the RunInfo (cameras, near plane, alignment), whose description is
+    the result's ``info``; writing one writes the part."""
+    from codgs_warp.evaluation import Evaluator
+    from codgs_warp.run_info import RunInfo
+
+    ds, ctl, res, _ = two_gop_run
+    assert isinstance(ctl.evaluator, Evaluator) and isinstance(ctl.record, RunInfo)
+    assert ctl.baselines == ctl.evaluator.baselines == ("static", "oracle")
+    assert ctl.methods == ctl.evaluator.methods == res.methods == ("codec", "static", "oracle")
+    assert ctl.train is ds.train and ctl.test is ds.test and ctl.train is ctl.record.train
+    assert ctl.near_m == ctl.record.near_m == res.info["near_m"] > 0
+    assert ctl.alignment is ctl.record.alignment and ctl.alignment.ok
+    assert ctl.record.info is res.info and res.info["alignment"] == ctl.alignment.to_dict()
+    before = ctl.evaluate
+    try:
+        ctl.evaluate = False
+        assert ctl.evaluator.evaluate is False
+    finally:
+        ctl.evaluate = before
+
+
 def test_double_buffer_commits_only_what_is_committed(tiny):
     """DoubleBufferedGaussians: the scratch starts from the current means/quats and shares the arrays the update never
     moves; an uncommitted scratch changes nothing; a commit swaps the two states."""
