@@ -451,7 +451,7 @@ def run_ladder(scene: str, configs, *, frames: int = 16, device="cpu", rungs=RUN
             "2d_true_fine",
         ):  # 4x4 cells per block, one sample each: the codec rung's sample pixels
             up[r] = MotionUpdater(open_cfg.with_(samples_per_block=1, nominal_block_px=16), train, device=device)
-        photo_cfg = cfg if cfg.photo_iterations != 0 else cfg.with_(photo_iterations=3)
+        photo_cfg = cfg if cfg.photo.iterations != 0 else cfg.with_(photo_iterations=3)
         for r in PHOTO_RUNGS:
             up[r] = MotionUpdater(photo_cfg, train, device=device)
         pictures = stages_read_pictures(open_cfg)  # the open-loop update reads the decoded pictures (mv_refine)
@@ -477,7 +477,7 @@ def run_ladder(scene: str, configs, *, frames: int = 16, device="cpu", rungs=RUN
             gid, ok = _lookup(I1, cams, u)
             a, _ = _lookup(A1, cams, u)
             d, _ = _lookup(D1, cams, u)
-            ok &= (gid >= 0) & (a >= cfg.alpha_threshold) & (d > 0)
+            ok &= (gid >= 0) & (a >= cfg.lift.alpha_threshold) & (d > 0)
             u_v, c_v, g_v, d_v = u[ok], cams[ok], gid[ok], d[ok]
             pd = _back_project(train, c_v, u_v, d_v)
             R01 = _quat_to_rot(q1[g_v]) @ np.transpose(_quat_to_rot(q0[g_v]), (0, 2, 1))
@@ -487,7 +487,7 @@ def run_ladder(scene: str, configs, *, frames: int = 16, device="cpu", rungs=RUN
                 "3d_visible": (ps, pd, c_v),
                 "ray_visible": (ps, _ray_foot(train, c_v, u_v, ps), c_v),
             }
-            if cfg.anchor == "previous":
+            if cfg.lift.anchor == "previous":
                 us, _z = _project(train, c_v, ps)
                 ds_, okd = _lookup(D0, c_v, us)
                 keep = okd & (ds_ > 0)
@@ -530,7 +530,7 @@ def run_ladder(scene: str, configs, *, frames: int = 16, device="cpu", rungs=RUN
                             )
                             st = None
                         elif rung in ("codec", "codec_loose") + TRUE_2D_RUNGS + SPLIT_RUNGS:
-                            if cfg.anchor == "keyframe":  # a one-frame chain: the anchor restarts at t-1's truth
+                            if cfg.lift.anchor == "keyframe":  # a one-frame chain: the anchor restarts at t-1's truth
                                 up[rung].set_keyframe(g, images=[m.image for m in motions[t - 1]] if pictures else None)
                             mv = motions[t]
                             if rung in TRUE_2D_RUNGS:

@@ -214,7 +214,7 @@ def _stats(values):
 
 
 def validate(cfg, rig, g0, part, m_true, motions, device, check_cpu: bool) -> dict:
-    anchored = cfg.anchor == "keyframe"
+    anchored = cfg.lift.anchor == "keyframe"
     up = MotionUpdater(cfg, rig, device=device)
     g = g0.copy()
     st = up.step(g, motions)
@@ -242,7 +242,7 @@ def validate(cfg, rig, g0, part, m_true, motions, device, check_cpu: bool) -> di
     if not (np.median(err_after) < np.median(err_static)):
         raise SystemExit(f"validation: moving parts not moved towards the truth ({out})")
     # near the cylinders' feet coarse voxels move some floor
-    if cfg.significance is not None and (unchanged_static < 0.8 or unchanged_far < 0.95):
+    if cfg.rigid.significance is not None and (unchanged_static < 0.8 or unchanged_far < 0.95):
         raise SystemExit(f"validation: static content moved ({out})")
     if anchored:
         return out
@@ -269,7 +269,7 @@ def validate(cfg, rig, g0, part, m_true, motions, device, check_cpu: bool) -> di
 
 def time_preset(name, cfg, rig, g0, motions, device, runs, warmup) -> dict:
     dev = wp.get_device(device)
-    anchored = cfg.anchor == "keyframe"
+    anchored = cfg.lift.anchor == "keyframe"
     up = MotionUpdater(cfg, rig, device=device, timing=True)
     g = g0.copy()
     stages = {}
@@ -315,7 +315,7 @@ def time_preset(name, cfg, rig, g0, motions, device, runs, warmup) -> dict:
         if i >= warmup:
             total_nodepth.append((t3 - t2) * 1e3)
     solve = {}
-    for use_f32, label in ((0, "float64"), (1, "float32_refined")) if cfg.fit == "kabsch" else ((0, "float64"),):
+    for use_f32, label in ((0, "float64"), (1, "float32_refined")) if cfg.rigid.fit == "kabsch" else ((0, "float64"),):
         ts = []
         for i in range(warmup + runs):
             wp.synchronize_device(dev)
@@ -398,14 +398,14 @@ def main(argv=None) -> int:
     }
     for name in a.presets.split(","):
         cfg = UpdateConfig.preset(name, **over)
-        fit = cfg.fit
+        fit = cfg.rigid.fit
         val = validate(
-            cfg, rig, g0, part, m_true, motions, device, check_cpu=not a.no_cpu_check and cfg.anchor != "keyframe"
+            cfg, rig, g0, part, m_true, motions, device, check_cpu=not a.no_cpu_check and cfg.lift.anchor != "keyframe"
         )
         res = time_preset(name, cfg, rig, g0, motions, device, runs, warmup)
         res["fit"] = fit
-        res["anchor"] = cfg.anchor
-        res["samples_per_block"] = cfg.samples_per_block
+        res["anchor"] = cfg.lift.anchor
+        res["samples_per_block"] = cfg.lift.samples_per_block
         res["validation"] = val
         result["presets"].append(res)
         sm = res["stage_ms"]

@@ -77,10 +77,10 @@ def run(scene_name: str, device: str, runs: int, warmup: int, presets) -> dict:
             if ":" not in name
             else UpdateConfig.preset(name.split(":")[0], **json.loads(name.split(":", 1)[1]))
         )
-        if cfg.track_iterations > 0:
+        if cfg.track.iterations > 0:
             rows.append(_track_row(name, cfg, rig, g0, g1, key_pics, pics, maps, L, depth_rast, device, runs, warmup))
             continue
-        if cfg.photo_iterations == 0:
+        if cfg.photo.iterations == 0:
             cfg = cfg.with_(photo_iterations=3)
         ph = PhotometricRefiner(cfg, rig, wp.get_device(device))
         ph.set_keyframe(
@@ -89,10 +89,10 @@ def run(scene_name: str, device: str, runs: int, warmup: int, presets) -> dict:
             *maps,
             reference=np.median(means, axis=0),
             scale_m=cfg.photo_scale_metres(L),
-            alpha_threshold=cfg.alpha_threshold,
+            alpha_threshold=cfg.lift.alpha_threshold,
             near=0.05 * L,
         )
-        render = (lambda g: depth_rast.render(g, rig, mode="depth").depth) if cfg.photo_occlusion else None
+        render = (lambda g: depth_rast.render(g, rig, mode="depth").depth) if cfg.photo.occlusion else None
         state = g0.copy()
         stats = ph.refine(state, pics, render_depth=render)
         if not stats.psnr_chosen >= stats.psnr_static:
@@ -114,8 +114,8 @@ def run(scene_name: str, device: str, runs: int, warmup: int, presets) -> dict:
                 depth_ms.append(ms)
         # the guard alone (photo_iterations -1) runs the finest level only, with one depth render (the codec-updated
         # model's) and a cost pass of two candidates per sample; each Gauss-Newton level adds the tentative render
-        its = max(0, int(cfg.photo_iterations))
-        levels = int(cfg.photo_levels) if its else 1
+        its = max(0, int(cfg.photo.iterations))
+        levels = int(cfg.photo.levels) if its else 1
         P = ph.num_samples
         per_iter_bytes = P * (48 + 2 * 16) + ph.num_voxels * 29 * 8
         guard_bytes = P * (48 + (3 if its else 2) * 16) * levels
@@ -126,8 +126,8 @@ def run(scene_name: str, device: str, runs: int, warmup: int, presets) -> dict:
                 "samples": int(P),
                 "voxels": int(ph.num_voxels),
                 "levels": levels,
-                "iterations": int(cfg.photo_iterations),
-                "occlusion": bool(cfg.photo_occlusion),
+                "iterations": int(cfg.photo.iterations),
+                "occlusion": bool(cfg.photo.occlusion),
                 "total_ms": float(np.median(totals)),
                 "total_ms_p10_p90": [float(np.percentile(totals, 10)), float(np.percentile(totals, 90))],
                 "depth_render_ms": float(np.median(depth_ms)) if depth_ms else 0.0,
@@ -178,13 +178,13 @@ def _track_row(name, cfg, rig, g0, g1, key_pics, pics, maps, L, depth_rast, devi
             key_pics,
             *maps,
             reference=np.median(m0.astype(np.float64), axis=0),
-            scale_m=cfg.track_scale * L,
-            alpha_threshold=cfg.alpha_threshold,
+            scale_m=cfg.track.scale * L,
+            alpha_threshold=cfg.lift.alpha_threshold,
             near=0.05 * L,
         )
 
     start()
-    render = (lambda g: depth_rast.render(g, rig, mode="depth").depth) if cfg.track_occlusion else None
+    render = (lambda g: depth_rast.render(g, rig, mode="depth").depth) if cfg.track.occlusion else None
     totals, stats = [], None
     for i in range(warmup + runs):
         start()  # every call is frame 1
@@ -196,9 +196,9 @@ def _track_row(name, cfg, rig, g0, g1, key_pics, pics, maps, L, depth_rast, devi
         "preset": name,
         "samples": int(tr.num_samples),
         "voxels": int(tr.num_voxels),
-        "levels": int(cfg.track_levels),
-        "iterations": int(cfg.track_iterations),
-        "occlusion": bool(cfg.track_occlusion),
+        "levels": int(cfg.track.levels),
+        "iterations": int(cfg.track.iterations),
+        "occlusion": bool(cfg.track.occlusion),
         "total_ms": float(np.median(totals)),
         "total_ms_p10_p90": [float(np.percentile(totals, 10)), float(np.percentile(totals, 90))],
         "depth_renders": 1 if render is not None else 0,

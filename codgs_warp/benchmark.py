@@ -206,7 +206,7 @@ def sweep_configs(base, knobs=SWEEP_KNOBS) -> list[tuple[str, str, Any]]:
         if knob not in variants:
             raise ValueError(f"bench: unknown sweep knob {knob!r}; choose from {', '.join(SWEEP_KNOBS)}, encoder")
         for v in variants[knob]:
-            cur = getattr(base, knob)
+            cur = base.flat()[knob]
             if (tuple(cur) if isinstance(cur, (list, tuple)) else cur) == v:
                 continue
             cfg = _variant(base, knob, v)
@@ -236,19 +236,19 @@ def _variant(base, knob, value):
     if (knob == "anchor" and value == "previous") or (knob == "fit" and value == "kabsch"):
         changes.update({k: v for k, v in _ANCHORED_ONLY.items() if k != knob})
         changes["anchor"] = "previous"
-        if base.rule == "own":
+        if base.select.rule == "own":
             changes["rule"] = "fr"
         if knob == "fit":
             changes["refine_passes"] = 0
-    if knob == "index_by" and value in ("pd", "ps") and base.rule == "own":
+    if knob == "index_by" and value in ("pd", "ps") and base.select.rule == "own":
         changes["rule"] = "fr"  # the "own" rule scores voxels keyed by owner
-    if knob == "robust_k" and value is not None and base.refine_passes == 0:
+    if knob == "robust_k" and value is not None and base.rigid.refine_passes == 0:
         changes["refine_passes"] = 1
-    if knob.startswith("photo_") and knob != "photo_iterations" and base.photo_iterations == 0:
+    if knob.startswith("photo_") and knob != "photo_iterations" and base.photo.iterations == 0:
         changes["photo_iterations"] = 3  # a refinement knob acts only with the refinement on
-    if knob.startswith("track_") and knob != "track_iterations" and base.track_iterations == 0:
+    if knob.startswith("track_") and knob != "track_iterations" and base.track.iterations == 0:
         changes.update(track_iterations=4, photo_iterations=0)  # a tracker knob acts only with the tracker on
-    if knob == "mv_refine_window" and base.mv_refine == 0:
+    if knob == "mv_refine_window" and base.anchored.mv_refine == 0:
         changes["mv_refine"] = 4  # the window acts only with the vector refinement on
     try:
         return base.with_(**changes)

@@ -82,7 +82,7 @@ def configuration_warnings(
     inside the image of any train camera (nothing to lift) or of any test camera (the test views show background).
     """
     out: list[str] = []
-    K = int(getattr(config, "consensus", 1))
+    K = int(config.voxels.consensus) if hasattr(config, "voxels") else 1
     C = len(train)
     if C < K:
         out.append(

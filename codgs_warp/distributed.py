@@ -644,7 +644,7 @@ def _merge_scene(parts: dict[str, dict[str, Any]], presets: Sequence[str]) -> di
     first = next(parts[p] for p in presets if p in parts)
     sc = dict(first)
     rows = [r for r in first["rows"] if r["group"] == "baseline" and r["method"] != "flow+photo"]
-    photo = next((p for p in presets if UpdateConfig.from_spec(p).photo_iterations > 0), None)
+    photo = next((p for p in presets if UpdateConfig.from_spec(p).photo.iterations > 0), None)
     fp = None
     if photo is not None and photo in parts:
         fp = next((r for r in parts[photo]["rows"] if r["method"] == "flow+photo"), None)
@@ -691,7 +691,7 @@ def gather_zoo(
             scenes.append(_merge_scene(parts, presets))
     out = dict(header)
     out["scenes"] = scenes
-    photo = any(UpdateConfig.from_spec(p).photo_iterations > 0 for p in presets)
+    photo = any(UpdateConfig.from_spec(p).photo.iterations > 0 for p in presets)
     out["summary"] = zoo_summary(scenes, list(presets) + ["flow"] + (["flow+photo"] if photo else []))
     ref = header.get("reference")
     out["zoo_rule"] = {p: zoo_rule(scenes, p, ref) for p in presets if p != ref} if ref else {}

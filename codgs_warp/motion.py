@@ -330,7 +330,7 @@ class MotionUpdater:
         the rig's intrinsics, camera distances and samples per block instead of being calibrated per dataset."""
         cfg = self.config
         return tuple(
-            max(float(cfg.tau_min), float(cfg.auto_fraction) * self.expected_correspondences(means, s))
+            max(float(cfg.voxels.tau_min), float(cfg.voxels.auto_fraction) * self.expected_correspondences(means, s))
             for s in self.scales_m
         )
 

@@ -241,12 +241,12 @@ class PhotometricRefiner:
         self._anchor = wp.vec3d(*[float(x) for x in np.asarray(reference, np.float64)])
         self._key_means = wp.clone(gaussians.means)
         self._key_quats = wp.clone(gaussians.quats)
-        per_gaussian = cfg.photo_attribution or cfg.photo_keyframe_attribution
+        per_gaussian = cfg.photo.attribution or cfg.photo.keyframe_attribution
         self._gauss_costs = wp.zeros((gaussians.count if per_gaussian else 1, 8), dtype=wp.int64, device=d)
         self.rig.near = wp.float64(float(near))
         self._upload(images)
         wp.launch(k.blur_luminance, dim=self._key_lum.shape, inputs=[self._img], outputs=[self._key_lum], device=d)
-        s = int(cfg.photo_stride)
+        s = int(cfg.photo.stride)
         Hs, Ws = (H + s - 1) // s, (W + s - 1) // s
         P = C * Hs * Ws
         point, ref = wp.zeros(P, dtype=wp.vec3d, device=d), wp.zeros(P, dtype=wp.float32, device=d)
@@ -267,7 +267,7 @@ class PhotometricRefiner:
                 float(alpha_threshold),
                 *self._backproject,
                 self.levels[0].gauss_vid,
-                float(cfg.photo_edge_tol or 0.0),
+                float(cfg.photo.edge_tol or 0.0),
             ],
             outputs=[point, ref, gid, vid0, cam],
             device=d,
@@ -282,7 +282,7 @@ class PhotometricRefiner:
         pictures."""
         d = self.device
         means = gaussians.means_numpy().astype(np.float64)
-        L = int(self.config.photo_levels)
+        L = int(self.config.photo.levels)
         self.levels = []
         C, H, W = self._lum.shape
         for lev in range(L):
@@ -307,7 +307,7 @@ class PhotometricRefiner:
         Ws)."""
         k = _k()
         d = self.device
-        s = int(self.config.photo_stride)
+        s = int(self.config.photo.stride)
         P = int(point.shape[0])
         gid_host = gid.numpy()
         for lev, level in enumerate(self.levels):
@@ -357,7 +357,7 @@ class PhotometricRefiner:
     def samples_per_observation(self) -> float:
         """Reference samples that count as one independent observation: ``photo_correlation_px / photo_stride^2``, at
         least 1 (neighbouring samples share the blur)."""
-        return max(1.0, float(self.config.photo_correlation_px) / float(self.config.photo_stride) ** 2)
+        return max(1.0, float(self.config.photo.correlation_px) / float(self.config.photo.stride) ** 2)
 
     @property
     def num_voxels(self) -> int:
@@ -410,7 +410,7 @@ class PhotometricRefiner:
         f.lum, f.grad, f.exposure = self._lum, self._grad, self._exposure
         f.depth = f.depth_refined = self._no_depth
         f.use_depth = 0
-        f.occlusion_tol = wp.float64(float(cfg.photo_occlusion_tol))
+        f.occlusion_tol = wp.float64(float(cfg.photo.occlusion_tol))
         f.covered = covered if covered is not None else self._no_cover
         f.use_covered = 1 if covered is not None else 0
         f.camera_ok = self._camera_ok
@@ -446,13 +446,13 @@ class PhotometricRefiner:
         cfg = self.config
         d = self.device
         frame = self.frame_struct(covered)
-        iterations = max(0, int(cfg.photo_iterations))
+        iterations = max(0, int(cfg.photo.iterations))
         prepare_photometric(
             self,
             gaussians,
             frame,
-            exposure=bool(cfg.photo_exposure),
-            min_samples=int(cfg.photo_min_samples),
+            exposure=bool(cfg.photo.exposure),
+            min_samples=int(cfg.photo.min_samples),
             gradient=iterations > 0,
             device=d,
         )
@@ -469,10 +469,10 @@ class PhotometricRefiner:
                 gaussians,
                 frame,
                 iterations=iterations,
-                huber_k=float(cfg.photo_huber),
-                prior=float(cfg.photo_prior),
-                ray_prior=float(cfg.photo_ray_prior),
-                min_samples=int(cfg.photo_min_samples),
+                huber_k=float(cfg.photo.huber),
+                prior=float(cfg.photo.prior),
+                ray_prior=float(cfg.photo.ray_prior),
+                min_samples=int(cfg.photo.min_samples),
                 device=d,
             )
             frame.depth_refined = frame.depth
@@ -483,14 +483,14 @@ class PhotometricRefiner:
                 level,
                 gaussians,
                 frame,
-                huber_k=float(cfg.photo_huber),
-                margin=float(cfg.photo_margin),
-                f_ratio=float(cfg.photo_f),
+                huber_k=float(cfg.photo.huber),
+                margin=float(cfg.photo.margin),
+                f_ratio=float(cfg.photo.f),
                 samples_per_obs=self.samples_per_observation,
-                min_samples=int(cfg.photo_min_samples),
-                attribute=bool(cfg.photo_attribution),
-                attribute_keyframe=bool(cfg.photo_keyframe_attribution),
-                gauss_state=gauss_state if cfg.photo_hold else None,
+                min_samples=int(cfg.photo.min_samples),
+                attribute=bool(cfg.photo.attribution),
+                attribute_keyframe=bool(cfg.photo.keyframe_attribution),
+                gauss_state=gauss_state if cfg.photo.hold else None,
                 refined=iterations > 0,
                 device=d,
             )

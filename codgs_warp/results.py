@@ -305,7 +305,9 @@ def run_info(device=None) -> dict[str, Any]:
 
 def config_dict(config) -> dict[str, Any]:
     """A config (a dataclass, or any object with attributes) as a JSON-ready dict; tuples become lists."""
-    if dataclasses.is_dataclass(config):
+    if hasattr(config, "flat"):  # a nested UpdateConfig: its flat knob names
+        d = config.flat()
+    elif dataclasses.is_dataclass(config):
         d = dataclasses.asdict(config)
     else:
         d = dict(getattr(config, "__dict__", {}))

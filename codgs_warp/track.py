@@ -19,13 +19,13 @@ never read: the tracker sees only the train rig and the pictures it is handed.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
 import numpy as np
 import warp as wp
 
 from .cameras import CameraRig
-from .config import TrackKnobs
+from .config import flat_names
 from .photo import PhotoStats, keyframe_pictures_ready, photo_voxel_ids
 
 __all__ = ["PhotoTracker", "TrackPictures", "TrackStats", "TrackingStage", "SAMPLE_BYTES"]
@@ -187,7 +187,7 @@ class PhotoTracker:
         """Frame t's decoded train pictures on the device and the rig as the kernels read it."""
         self.rig = self.pictures.rig
         C, H, W = len(cameras), int(cameras.height), int(cameras.width)
-        L = int(config.track_levels)
+        L = int(config.track.levels)
         self.blur = [2 ** (L - 1 - lev) if lev < L - 1 else 0 for lev in range(L)]
         """Each level's tent-blur radius, pixels, coarse to fine (0: the finest, the pictures' own 3 x 3 blur)."""
         self._lum = [wp.zeros((C, H, W), dtype=wp.float32, device=device) for _ in range(L)]
@@ -223,14 +223,14 @@ class PhotoTracker:
         ph.upload(images)
         key_lum = wp.zeros(self._lum[0].shape, dtype=wp.float32, device=d)
         wp.launch(kp.blur_luminance, dim=key_lum.shape, inputs=[ph.images], outputs=[key_lum], device=d)
-        s = int(self.config.track_stride)
+        s = int(self.config.track.stride)
         C, H, W = key_lum.shape
         Hs, Ws = (H + s - 1) // s, (W + s - 1) // s
         P = C * Hs * Ws
         point, ref = wp.zeros(P, dtype=wp.vec3d, device=d), wp.zeros(P, dtype=wp.float32, device=d)
         gid, vid, cam = (wp.full(P, -1, dtype=wp.int32, device=d) for _ in range(3))
         Hd, Wd = key_depth.shape[1], key_depth.shape[2]
-        edge = float(self.config.track_edge_tol or 0.0)
+        edge = float(self.config.track.edge_tol or 0.0)
         wp.launch(
             kp.build_photo_samples,
             dim=(C, Hs, Ws),
@@ -251,7 +251,7 @@ class PhotoTracker:
         wp.launch(
             kp.sample_reference_luminance,
             dim=grid,
-            inputs=[blurred, int(self.config.track_stride), gid],
+            inputs=[blurred, int(self.config.track.stride), gid],
             outputs=[out],
             device=self.device,
         )
@@ -282,7 +282,7 @@ class PhotoTracker:
     def samples_per_observation(self) -> float:
         """Reference samples that count as one independent observation: ``photo_correlation_px / track_stride^2``, at
         least 1 (neighbouring samples share the pictures' blur)."""
-        return max(1.0, float(self.config.photo_correlation_px) / float(self.config.track_stride) ** 2)
+        return max(1.0, float(self.config.photo.correlation_px) / float(self.config.track.stride) ** 2)
 
     # ------------------------------------------------------------------ per P-frame
     def frame_struct(self, level: int, use_visible: bool):
@@ -353,7 +353,7 @@ def track_prepare(tracker: PhotoTracker, gaussians, *, device) -> None:
     )
     wp.launch(kp.noise_from_histogram, dim=1, inputs=[t._hist, t._hist_all, 256], outputs=[t._sigma], device=device)
     t.sigma = float(t._sigma.numpy()[0])
-    t._huber = float(t.config.track_huber) * t.sigma
+    t._huber = float(t.config.track.huber) * t.sigma
 
 
 def track_start_pose(tracker: PhotoTracker, gaussians, render_depth, *, device) -> None:
@@ -366,8 +366,8 @@ def track_start_pose(tracker: PhotoTracker, gaussians, render_depth, *, device) 
     wp.launch(
         k.track_start,
         dim=t.num_voxels,
-        inputs=[t.samples, t.rig, t.frame_struct(-1, False), t.voxels, int(cfg.track_hold), int(cfg.track_velocity)]
-        + [int(cfg.track_min_samples), wp.float64(t.scale_m)],
+        inputs=[t.samples, t.rig, t.frame_struct(-1, False), t.voxels, int(cfg.track.hold), int(cfg.track.velocity)]
+        + [int(cfg.track.min_samples), wp.float64(t.scale_m)],
         device=device,
     )
     t._use_visible = render_depth is not None
@@ -377,7 +377,7 @@ def track_start_pose(tracker: PhotoTracker, gaussians, render_depth, *, device) 
         k.track_apply,
         dim=gaussians.count,
         inputs=[t.gauss_vid, t.voxels, t._key_means, t._key_quats, t.stay, t._codec_means, t._codec_quats]
-        + [gaussians.means, gaussians.quats, int(t.config.track_compose)],
+        + [gaussians.means, gaussians.quats, int(t.config.track.compose)],
         device=device,
     )
     depth = render_depth(gaussians)
@@ -385,7 +385,7 @@ def track_start_pose(tracker: PhotoTracker, gaussians, render_depth, *, device) 
         wp.launch(
             k.track_visibility,
             dim=t.num_samples,
-            inputs=[t.samples, t.rig, t.voxels, depth, wp.float64(float(cfg.track_occlusion_tol))],
+            inputs=[t.samples, t.rig, t.voxels, depth, wp.float64(float(cfg.track.occlusion_tol))],
             device=device,
         )
 
@@ -399,8 +399,8 @@ def track_solve(tracker: PhotoTracker, level: int, *, device) -> None:
     wp.launch(
         k.track_solve,
         dim=t.num_voxels,
-        inputs=[t.samples, t.rig, t.frame_struct(level, t._use_visible), t.voxels, int(cfg.track_iterations)]
-        + [wp.float64(1.0e-3), wp.float64(float(cfg.track_weak)), wp.float64(float(cfg.track_quiet))]
+        inputs=[t.samples, t.rig, t.frame_struct(level, t._use_visible), t.voxels, int(cfg.track.iterations)]
+        + [wp.float64(1.0e-3), wp.float64(float(cfg.track.weak)), wp.float64(float(cfg.track.quiet))]
         + [wp.float64(0.5 * t.sigma**2), wp.float64(t.scale_m), wp.float64(0.2)],
         device=device,
     )
@@ -416,11 +416,11 @@ def track_guard(tracker: PhotoTracker, *, device) -> None:
         k.track_guard,
         dim=t.num_voxels,
         inputs=[t.samples, t.rig, t.frame_struct(-1, t._use_visible), t.voxels, t._sigma]
-        + [wp.float64(float(t.config.track_margin)), wp.float64(t.samples_per_observation)]
-        + [wp.float64(float(t.config.track_f)), wp.float64(t.scale_m)],
+        + [wp.float64(float(t.config.track.margin)), wp.float64(t.samples_per_observation)]
+        + [wp.float64(float(t.config.track.f)), wp.float64(t.scale_m)],
         device=device,
     )
-    if t.config.track_attribution:
+    if t.config.track.attribution:
         wp.launch(
             k.track_attribute,
             dim=t.num_voxels,
@@ -440,7 +440,7 @@ def track_finish(tracker: PhotoTracker, gaussians, *, device) -> TrackStats:
         k.track_apply,
         dim=gaussians.count,
         inputs=[t.gauss_vid, t.voxels, t._key_means, t._key_quats, t.stay, t._codec_means, t._codec_quats]
-        + [gaussians.means, gaussians.quats, int(t.config.track_compose)],
+        + [gaussians.means, gaussians.quats, int(t.config.track.compose)],
         device=device,
     )
     V = t.num_voxels
@@ -470,7 +470,7 @@ def track_finish(tracker: PhotoTracker, gaussians, *, device) -> TrackStats:
         psnr_chosen=_psnr(sq_kept, n),
         fell_back=fell_back,
         voxels=V,
-        voxels_held=int((still != 0).sum()) if t.config.track_hold else 0,
+        voxels_held=int((still != 0).sum()) if t.config.track.hold else 0,
         voxels_entered=int(enter.sum()),
         start_velocity=int((enter & (start == 0)).sum()),
         start_codec=int((enter & (start == 1)).sum()),
@@ -487,7 +487,7 @@ class TrackingStage:
     after its fit (``update_strategies.REFINEMENT_STAGES``): its reference samples from each keyframe's decoded train
     pictures, then per P-frame the codec-updated Gaussians tracked on frame t's pictures (``UpdateConfig.track_*``)."""
 
-    FIELDS = tuple(f.name for f in fields(TrackKnobs))
+    FIELDS = flat_names("track")
     """The configuration fields the stage reads."""
     needs_keyframe_maps = True
     reads_pictures = True
@@ -495,7 +495,7 @@ class TrackingStage:
     @staticmethod
     def enabled(config) -> bool:
         """Whether ``config`` turns the tracker on (``track_iterations`` > 0)."""
-        return config.track_iterations > 0
+        return config.track.iterations > 0
 
     def __init__(self, config, cameras: CameraRig, device):
         self.config, self.cameras, self.device = config, cameras, device
@@ -517,8 +517,8 @@ class TrackingStage:
             key.alpha,
             key.id,
             reference=sc.reference,
-            scale_m=self.config.track_scale * sc.length_scale,
-            alpha_threshold=self.config.alpha_threshold,
+            scale_m=self.config.track.scale * sc.length_scale,
+            alpha_threshold=self.config.lift.alpha_threshold,
             near=strategy.depth.near,
         )
 
@@ -542,7 +542,7 @@ class TrackingStage:
             return strategy.depth.render(g).depth
 
         shared = strategy.pictures if coverage else None
-        ts = tr.track(gaussians, images, render_depth=render if self.config.track_occlusion else None, pictures=shared)
+        ts = tr.track(gaussians, images, render_depth=render if self.config.track.occlusion else None, pictures=shared)
         timer.mark(PHOTO)
         if strategy.timing:
             strategy.stage_ms[PHOTO] = timer.ms[PHOTO]

@@ -528,36 +528,36 @@ def fit_voxels(
     the eta test (:func:`count_inliers`, Eq. 10, residual below ``tau_in`` metres). ``cfg``: the
     :class:`~codgs_warp.config.UpdateConfig`; ``vid`` [S, P] the correspondences' voxel ids from
     :func:`build_voxels`; ``unit`` the [S] voxel sizes, metres (the fixed-point unit of the moments and passes)."""
-    use_ray = 1 if cfg.fit == "ray" else 0
+    use_ray = 1 if cfg.rigid.fit == "ray" else 0
     solve_voxels(
         voxels,
         counters,
         base,
         floor,
         frame_params,
-        consensus=cfg.consensus,
-        significance=cfg.significance,
-        use_f32=cfg.svd == "float32",
+        consensus=cfg.voxels.consensus,
+        significance=cfg.rigid.significance,
+        use_f32=cfg.rigid.svd == "float32",
         use_ray=use_ray,
-        static_vote=cfg.static_vote or 0.0,
+        static_vote=cfg.select.static_vote or 0.0,
         unit=unit,
         device=device,
     )
-    for _ in range(cfg.refine_passes):
+    for _ in range(cfg.rigid.refine_passes):
         refine_voxels(
             corr,
             vid,
             voxels,
             cam_c=cam_c,
-            ray_eps=cfg.ray_epsilon,
-            robust_k=cfg.robust_k,
+            ray_eps=cfg.rigid.ray_epsilon,
+            robust_k=cfg.rigid.robust_k,
             counters=counters,
             base=base,
             unit=unit,
             device=device,
         )
     count_inliers(
-        corr, vid, voxels, cam_c=cam_c, tau_in=tau_in, use_ray=use_ray, ray_eps=cfg.ray_epsilon, device=device
+        corr, vid, voxels, cam_c=cam_c, tau_in=tau_in, use_ray=use_ray, ray_eps=cfg.rigid.ray_epsilon, device=device
     )
 
 

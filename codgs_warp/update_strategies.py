@@ -28,7 +28,7 @@ import numpy as np
 import warp as wp
 
 from .cameras import CameraRig
-from .config import AnchoredConfig, UpdateConfig, scene_length_scale
+from .config import AnchoredConfig, UpdateConfig, flat_names, scene_length_scale
 from .stages import UPDATE_STAGES, StageTimer
 from .track import TrackingStage
 from .update_stages import (
@@ -130,7 +130,11 @@ def expected_correspondences(config: UpdateConfig, cameras: CameraRig, means: np
     cos(theta) of a facing patch (1/2). Cameras that see no means contribute 0.
     """
     cfg = config
-    dens = 1.0 if cfg.samples_per_block == "all" else float(cfg.samples_per_block) / float(cfg.nominal_block_px)
+    dens = (
+        1.0
+        if cfg.lift.samples_per_block == "all"
+        else float(cfg.lift.samples_per_block) / float(cfg.voxels.nominal_block_px)
+    )
     m = np.asarray(means, np.float64).reshape(-1, 3)
     if m.shape[0] > 100_000:
         m = m[:: int(math.ceil(m.shape[0] / 100_000))]
@@ -202,34 +206,7 @@ class VoxelUpdate:
     anchored lift nor the photometric stage needs them). ``stage_ms`` holds the last timed step's stage times.
     """
 
-    FIELDS = (
-        "index_by",
-        "scales",
-        "scales_m",
-        "tau_obs",
-        "tau_0",
-        "tau_min",
-        "auto_fraction",
-        "nominal_block_px",
-        "consensus",
-        "tau_in",
-        "tau_in_m",
-        "rule",
-        "significance",
-        "fit",
-        "refine_passes",
-        "robust_k",
-        "ray_epsilon",
-        "static_vote",
-        "svd",
-        "max_voxels",
-        "max_probes",
-        "samples_per_block",
-        "alpha_threshold",
-        "tau_mot",
-        "tau_mot_m",
-        "depth_factor",
-    )
+    FIELDS = flat_names("lift", "voxels", "rigid", "select")
     """The :class:`~codgs_warp.config.UpdateConfig` fields both strategies read (one table of names; ``anchor`` is
     the front's choice of strategy, the ``photo_*`` fields :class:`PhotometricStage`'s)."""
 
@@ -246,24 +223,27 @@ class VoxelUpdate:
             wp.array(np.ascontiguousarray(c2w[:, :3, 3]), dtype=wp.vec3d, device=d),
         )
         self.rig_arg = rig_arg(self.rig)
-        self.depth = DepthRenders(cameras, config.depth_factor, d)
+        self.depth = DepthRenders(cameras, config.lift.depth_factor, d)
         self.scales: KeyframeScales | None = None
         self.counters = StepCounters(d)
         self.blocks = BlockBuffers(d, self.counters.num_blocks)
         self.samples = SampleBuffers(
             d,
-            anchored=config.anchor == "keyframe",
-            max_voxels=config.max_voxels,
-            max_probes=config.max_probes,
-            ray=config.fit == "ray",
-            refine=bool(config.refine_passes),
+            anchored=config.lift.anchor == "keyframe",
+            max_voxels=config.voxels.max_voxels,
+            max_probes=config.voxels.max_probes,
+            ray=config.rigid.fit == "ray",
+            refine=bool(config.rigid.refine_passes),
         )
-        gaussian_votes = config.static_vote is not None and config.static_vote_by == "gaussian"
+        gaussian_votes = config.select.static_vote is not None and config.anchored.static_vote_by == "gaussian"
         self.gauss = GaussianBuffers(
-            d, votes=gaussian_votes, scores=config.rule == "own", corrections=config.gaussian_prior is not None
+            d,
+            votes=gaussian_votes,
+            scores=config.select.rule == "own",
+            corrections=config.anchored.gaussian_prior is not None,
         )
         self.key = (
-            KeyframeMaps(d, smoothing=bool(config.mv_smoothing), refine=bool(config.mv_refine))
+            KeyframeMaps(d, smoothing=bool(config.anchored.mv_smoothing), refine=bool(config.anchored.mv_refine))
             if keyframe_maps
             else None
         )
@@ -297,11 +277,12 @@ class VoxelUpdate:
         floor = (
             tuple(
                 max(
-                    float(cfg.tau_min), float(cfg.auto_fraction) * expected_correspondences(cfg, self.cameras, means, s)
+                    float(cfg.voxels.tau_min),
+                    float(cfg.voxels.auto_fraction) * expected_correspondences(cfg, self.cameras, means, s),
                 )
                 for s in scales_m
             )
-            if cfg.tau_obs == "auto"
+            if cfg.voxels.tau_obs == "auto"
             else cfg.fixed_floor(scales_m)
         )
         S_before = None if self.scales is None else self.scales.num_scales
@@ -403,7 +384,7 @@ class VoxelUpdate:
             depth,
             alpha,
             image_size=self.image_size,
-            alpha_threshold=cfg.alpha_threshold,
+            alpha_threshold=cfg.lift.alpha_threshold,
             tau_mot=self.scales.tau_mot_m,
             corr=self.samples.corr_arg,
             counters=self.counters.counters,
@@ -439,8 +420,8 @@ class VoxelUpdate:
             sb.vid,
             sb.voxels,
             cam_c=self.rig.cam_c,
-            use_ray=1 if cfg.fit == "ray" else 0,
-            ray_eps=cfg.ray_epsilon,
+            use_ray=1 if cfg.rigid.fit == "ray" else 0,
+            ray_eps=cfg.rigid.ray_epsilon,
             counters=counters,
             base=COUNTER_BASE,
             device=d,
@@ -468,8 +449,8 @@ class VoxelUpdate:
         if any(stats.failed_inserts):
             warnings.warn(
                 f"MotionUpdater: {stats.failed_inserts} correspondences per scale could not be inserted into the voxel "
-                f"hash (probe limit {cfg.max_probes}, voxel capacity {sb.voxels.capacity}, or keys beyond +-2^20 "
-                "cells); raise UpdateConfig.max_voxels",
+                f"hash (probe limit {cfg.voxels.max_probes}, voxel capacity {sb.voxels.capacity}, or keys beyond "
+                "+-2^20 cells); raise UpdateConfig.max_voxels",
                 RuntimeWarning,
                 stacklevel=2,
             )
@@ -487,7 +468,7 @@ class VoxelUpdate:
         if not N:
             return
         hold = gb.hold_state(N)
-        if cfg.rule == "own":
+        if cfg.select.rule == "own":
             scores = score_gaussians(
                 sb.corr,
                 sb.gid,
@@ -495,7 +476,7 @@ class VoxelUpdate:
                 sb.voxels,
                 gb,
                 cam_c=self.rig.cam_c,
-                ray_eps=cfg.ray_epsilon,
+                ray_eps=cfg.rigid.ray_epsilon,
                 unit=self.scales.tau_mot_m,
                 device=d,
             )
@@ -507,7 +488,7 @@ class VoxelUpdate:
             self.scales.grid_arg,
             sb.table,
             sb.voxels.fit,
-            rule=cfg.rule,
+            rule=cfg.select.rule,
             hold=hold,
             scores=scores,
             key_pose=key_pose,
@@ -532,11 +513,11 @@ class VoxelUpdate:
             COUNTER_BASE,
             self.scales.floor_array,
             self.counters.params,
-            consensus=cfg.consensus,
-            significance=cfg.significance,
+            consensus=cfg.voxels.consensus,
+            significance=cfg.rigid.significance,
             use_f32=svd == "float32",
-            use_ray=cfg.fit == "ray",
-            static_vote=cfg.static_vote or 0.0,
+            use_ray=cfg.rigid.fit == "ray",
+            static_vote=cfg.select.static_vote or 0.0,
             unit=self.scales.grid.size,
             device=self.device,
         )
@@ -612,7 +593,7 @@ class AnchoredUpdate(VoxelUpdate):
     @staticmethod
     def reads_pictures(config: UpdateConfig) -> bool:
         """Whether the motion-vector refinement is on (``mv_refine`` != 0): it reads frames t and t-1's pictures."""
-        return config.mv_refine != 0
+        return config.anchored.mv_refine != 0
 
     def set_keyframe_pictures(self, images) -> None:
         """The keyframe's decoded train pictures (uint8 [H, W, 3] per camera, or None) become frame t-1 of the first
@@ -674,7 +655,7 @@ class AnchoredUpdate(VoxelUpdate):
             key.arg,
             self.rig_arg,
             gaussians,
-            alpha_threshold=cfg.alpha_threshold,
+            alpha_threshold=cfg.lift.alpha_threshold,
             tau_mot=self.scales.tau_mot_m,
             corr=sb.corr_arg,
             links=sb.links_arg,
@@ -689,7 +670,7 @@ class AnchoredUpdate(VoxelUpdate):
                 sb.gid,
                 sb.home,
                 self.gauss,
-                static_vote=cfg.static_vote,
+                static_vote=cfg.select.static_vote,
                 moving_frames=self.own.moving_frames,
                 count=gaussians.count,
                 device=d,
@@ -718,7 +699,7 @@ class AnchoredUpdate(VoxelUpdate):
                 gaussians,
                 gb,
                 cam_c=self.rig.cam_c,
-                ray_eps=cfg.ray_epsilon,
+                ray_eps=cfg.rigid.ray_epsilon,
                 prior=self.own.gaussian_prior,
                 tau_mot=self.scales.tau_mot_m,
                 device=d,
@@ -728,7 +709,7 @@ class AnchoredUpdate(VoxelUpdate):
 def strategy_for(config: UpdateConfig) -> type[VoxelUpdate]:
     """The strategy class of ``config``: :class:`AnchoredUpdate` for ``anchor="keyframe"``, else
     :class:`PaperUpdate`."""
-    return AnchoredUpdate if config.anchor == "keyframe" else PaperUpdate
+    return AnchoredUpdate if config.lift.anchor == "keyframe" else PaperUpdate
 
 
 class PhotometricStage:
@@ -736,7 +717,7 @@ class PhotometricStage:
     strategy runs after its fit: its reference samples from each keyframe's decoded train pictures, then per P-frame
     the codec-updated Gaussians refined against frame t's pictures (``UpdateConfig.photo_*``)."""
 
-    FIELDS = tuple(f.name for f in dataclass_fields(UpdateConfig) if f.name.startswith("photo_"))
+    FIELDS = flat_names("photo")
     """The configuration fields the stage reads (the ``photo_*`` knobs; any strategy's fields besides)."""
     needs_keyframe_maps = True
     """It reads the keyframe's depth, opacity and owner maps (the strategy keeps them, anchored or not)."""
@@ -746,7 +727,7 @@ class PhotometricStage:
     @staticmethod
     def enabled(config: UpdateConfig) -> bool:
         """Whether ``config`` turns the stage on (``photo_iterations`` not 0; -1: the guard alone)."""
-        return config.photo_iterations != 0
+        return config.photo.iterations != 0
 
     def __init__(self, config: UpdateConfig, cameras: CameraRig, device):
         self.config, self.cameras, self.device = config, cameras, device
@@ -771,7 +752,7 @@ class PhotometricStage:
             key.id,
             reference=sc.reference,
             scale_m=self.config.photo_scale_metres(sc.length_scale),
-            alpha_threshold=self.config.alpha_threshold,
+            alpha_threshold=self.config.lift.alpha_threshold,
             near=strategy.depth.near,
         )
 
@@ -790,7 +771,7 @@ class PhotometricStage:
             return stats
         images = [getattr(m, "image", None) for m in motions]
         render = None
-        if cfg.photo_occlusion:
+        if cfg.photo.occlusion:
 
             def render(g):
                 return strategy.depth.render(g).depth

@@ -546,7 +546,7 @@ def run_zoo(
     def finished(i: int, sc: dict[str, Any]) -> None:
         done[i] = sc
         out["scenes"] = [done[k] for k in sorted(done)]  # in the zoo's order, whatever order they finish in
-        photo = any(c.photo_iterations > 0 for c in configs.values())
+        photo = any(c.photo.iterations > 0 for c in configs.values())
         out["summary"] = zoo_summary(out["scenes"], list(presets) + ["flow"] + (["flow+photo"] if photo else []))
         out["zoo_rule"] = {p: zoo_rule(out["scenes"], p, reference) for p in presets if p != reference}
         out["wall_s"] = time.perf_counter() - t_start
@@ -748,11 +748,11 @@ def _run_scene(
             r["zoo"] = _zoo_metrics(method_series(base, method), static, unit, r)
             rows.append(r)
         flow = rows[-1]["zoo"]
-        photo = next((c for c in map(UpdateConfig.from_spec, presets) if c.photo_iterations > 0), None)
+        photo = next((c for c in map(UpdateConfig.from_spec, presets) if c.photo.iterations > 0), None)
         if photo is not None:
             # flow+photo: the flow vectors through the same closed loop as the photo preset's (the light preset with its
             # refinement), so the codec's advantage is also measured at equal design
-            fp_cfg = light.with_(**{f: getattr(photo, f) for f in photo.__dataclass_fields__ if f.startswith("photo_")})
+            fp_cfg = light.with_(photo=photo.photo)
             say(f"{entry.name}: flow+photo (DIS through the light preset and the refinement)")
             fp = stream(fp_cfg, baselines=("flow",), flow_photo=True)
             r = bench_row(

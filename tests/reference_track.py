@@ -135,13 +135,13 @@ def truncated_step_reference(A, g, damping, weak):
 
 def solve_reference(S, v, R, t, c, level, pics, rig, cfg, sigma, lever, visible):
     """The Levenberg-Marquardt loop of one voxel at one level (kernels/track.py track_solve)."""
-    huber = cfg.track_huber * sigma
+    huber = cfg.track.huber * sigma
     A, g, cost, n, _ = voxel_system_reference(S, v, R, t, c, level, pics, rig, huber, lever, True, visible)
     lm, rejected = 1.0e-3, 0
-    for _ in range(cfg.track_iterations):
-        if n <= 0 or cost <= cfg.track_quiet * 0.5 * sigma**2 * n or rejected >= 2:
+    for _ in range(cfg.track.iterations):
+        if n <= 0 or cost <= cfg.track.quiet * 0.5 * sigma**2 * n or rejected >= 2:
             break
-        x = truncated_step_reference(A, g, lm, cfg.track_weak)
+        x = truncated_step_reference(A, g, lm, cfg.track.weak)
         ed, ew = x[:3], x[3:] / lever
         if np.linalg.norm(ed) > 0.5 * lever:
             ed = ed * 0.5 * lever / np.linalg.norm(ed)
@@ -160,14 +160,14 @@ def solve_reference(S, v, R, t, c, level, pics, rig, cfg, sigma, lever, visible)
 
 def _start(S, vox, v, still, Rc, tc, pics, rig, cfg, huber, lever):
     """(R, t, choice, entered) of voxel v's start (kernels/track.py track_start)."""
-    if still[v] and cfg.track_hold:
+    if still[v] and cfg.track.hold:
         return np.eye(3), np.zeros(3), 0, False
     R1, t1 = vox["rot_prev"][v], vox["shift_prev"][v]
-    Rv, tv = (R1 @ vox["rot_prev2"][v].T @ R1, 2 * t1 - vox["shift_prev2"][v]) if cfg.track_velocity else (R1, t1)
+    Rv, tv = (R1 @ vox["rot_prev2"][v].T @ R1, 2 * t1 - vox["shift_prev2"][v]) if cfg.track.velocity else (R1, t1)
     cands = [(Rv, tv), (Rc[v], tc[v]), (np.eye(3), np.zeros(3))]
     c = vox["center"][v]
     costs = [voxel_system_reference(S, v, R, t, c, -1, pics, rig, huber, lever, False) for R, t in cands]
-    if costs[2][3] < cfg.track_min_samples:
+    if costs[2][3] < cfg.track.min_samples:
         return Rc[v], tc[v], 1, False
     best = 0 if costs[0][2] < costs[1][2] else 1
     if costs[2][2] < min(costs[0][2], costs[1][2]):
@@ -183,7 +183,7 @@ def track_frame_reference(S, vox, key_means, key_quats, means, quats, pics, rig,
     Ks, Vm, W, H, near, ok = rig
     Rc, tc, still = codec_fit_reference(vox, key_means, key_quats, means, quats)
     sigma = noise_reference(S, still, pics, rig)
-    huber = cfg.track_huber * sigma
+    huber = cfg.track.huber * sigma
     Vn = len(vox["center"])
     R, t, choice, enter = np.tile(np.eye(3), (Vn, 1, 1)), np.zeros((Vn, 3)), np.zeros(Vn, int), np.zeros(Vn, bool)
     for v in range(Vn):
@@ -203,7 +203,7 @@ def track_frame_reference(S, vox, key_means, key_quats, means, quats, pics, rig,
             dx = int(np.clip(math.floor(u[0] * Wd / W), 0, Wd - 1))
             dy = int(np.clip(math.floor(u[1] * Hd / H), 0, Hd - 1))
             D = float(depth[cam, dy, dx])
-            visible[p] = not (D > 0 and z > D * (1 + cfg.track_occlusion_tol))
+            visible[p] = not (D > 0 and z > D * (1 + cfg.track.occlusion_tol))
     for v in np.nonzero(enter)[0]:
         for level in range(len(pics)):
             R[v], t[v] = solve_reference(
@@ -215,10 +215,10 @@ def track_frame_reference(S, vox, key_means, key_quats, means, quats, pics, rig,
             S, v, np.eye(3), np.zeros(3), c, -1, pics, rig, huber, lever, False, visible
         )
         cc = voxel_system_reference(S, v, Rc[v], tc[v], c, -1, pics, rig, huber, lever, False, visible)[2]
-        spo = max(1.0, cfg.photo_correlation_px / cfg.track_stride**2)
-        m = sigma**2 * (cfg.track_margin * math.sqrt(n) + 3.0 * spo)
+        spo = max(1.0, cfg.photo.correlation_px / cfg.track.stride**2)
+        m = sigma**2 * (cfg.track.margin * math.sqrt(n) + 3.0 * spo)
         dof = n / spo - 6.0
-        mt = max(m, cfg.track_f * 6.0 * cf / max(dof, 1e-9)) if dof >= 1.0 else math.inf
+        mt = max(m, cfg.track.f * 6.0 * cf / max(dof, 1e-9)) if dof >= 1.0 else math.inf
         if n > 0 and cf < ci - mt:
             continue
         if n > 0 and ci < cc - m:
@@ -226,7 +226,7 @@ def track_frame_reference(S, vox, key_means, key_quats, means, quats, pics, rig,
         else:
             R[v], t[v], choice[v] = Rc[v], tc[v], 1
     stay = np.zeros(len(key_means), np.int32)
-    if cfg.track_attribution:
+    if cfg.track.attribution:
         for v in np.nonzero(choice == 2)[0]:
             _attribute(S, v, R[v], t[v], vox["center"][v], pics, rig, huber, visible, stay)
     return dict(rot=R, shift=t, choice=choice, sigma=sigma, still=still, stay=stay, codec=(Rc, tc))

@@ -588,7 +588,7 @@ def _half_moving_plane_step(device, rng, cfg, t=np.array([0.03, 0.0, 0.0]), edge
         src[mov] = project(rig, c, X[mov] - t) + rng.normal(0, noise_px, (int(mov.sum()), 2))
         mv.append(SimpleNamespace(dst=m.dst, src=src.astype(np.float32), size=m.size))
     up.step(g, mv)
-    state = up.gaussian_states() if cfg.static_vote_by == "gaussian" else None
+    state = up.gaussian_states() if cfg.anchored.static_vote_by == "gaussian" else None
     return state, m0, g.means_numpy(), m0[:, 0] > edge + 0.05
 
 

@@ -96,7 +96,7 @@ def test_presets_list_keeps_list_values_whole():
 
     specs = split_presets("medium, medium:scales=[0.05,0.025];photo_stride=1 ,,light")
     assert specs == ["medium", "medium:scales=[0.05,0.025];photo_stride=1", "light"]
-    assert UpdateConfig.from_spec(specs[1]).scales == (0.05, 0.025)
+    assert UpdateConfig.from_spec(specs[1]).voxels.scales == (0.05, 0.025)
     assert split_presets("none") == ["none"] and split_presets("") == []
 
 
@@ -108,24 +108,24 @@ def test_sweep_configs_vary_one_knob_each():
     out = sweep_configs(base)
     knobs = {g.split(":", 1)[1] for g, _, _ in out}
     assert knobs == set(SWEEP_KNOBS)
-    fields = [f for f in base.__dataclass_fields__]
+    fields = list(base.flat())
     leave_anchor = {"anchor", "rule", "refine_passes", *_ANCHORED_ONLY}
     for group, label, cfg in out:
         knob = group.split(":", 1)[1]
-        changed = {f for f in fields if getattr(cfg, f) != getattr(base, f)}
+        changed = {f for f in fields if cfg.flat()[f] != base.flat()[f]}
         assert knob in changed, label  # the swept knob differs (the base is not repeated)
         if knob in ("anchor", "fit"):  # leaving the anchored update resets what needs it
-            assert changed <= leave_anchor | {knob} and cfg.anchor == "previous", (label, changed)
+            assert changed <= leave_anchor | {knob} and cfg.lift.anchor == "previous", (label, changed)
         elif knob == "robust_k":
             assert changed <= {"robust_k", "refine_passes"}, (label, changed)
         elif knob == "index_by":
             assert changed <= {"index_by", "rule"}, (label, changed)
-        elif knob.startswith("photo_") and base.photo_iterations == 0:  # a refinement knob turns the refinement on
-            assert changed <= {knob, "photo_iterations"} and cfg.photo_iterations != 0, (label, changed)
-        elif knob.startswith("track_") and base.track_iterations == 0:  # a tracker knob turns the tracker on
-            assert changed <= {knob, "track_iterations", "photo_iterations"} and cfg.track_iterations > 0, label
-        elif knob == "mv_refine_window" and base.mv_refine == 0:  # the window turns the vector refinement on
-            assert changed == {knob, "mv_refine"} and cfg.mv_refine > 0, (label, changed)
+        elif knob.startswith("photo_") and base.photo.iterations == 0:  # a refinement knob turns the refinement on
+            assert changed <= {knob, "photo_iterations"} and cfg.photo.iterations != 0, (label, changed)
+        elif knob.startswith("track_") and base.track.iterations == 0:  # a tracker knob turns the tracker on
+            assert changed <= {knob, "track_iterations", "photo_iterations"} and cfg.track.iterations > 0, label
+        elif knob == "mv_refine_window" and base.anchored.mv_refine == 0:  # the window turns the vector refinement on
+            assert changed == {knob, "mv_refine"} and cfg.anchored.mv_refine > 0, (label, changed)
         else:
             assert changed == {knob}, (label, changed)
 

@@ -47,11 +47,11 @@ def test_the_flow_baseline_does_not_ask_for_the_vector_rechoice():
     from tests.test_motion import make_down_rig
 
     cfg = UpdateConfig.preset("medium")
-    assert cfg.mv_refine != 0
+    assert cfg.anchored.mv_refine != 0
     st = SimpleNamespace(config=cfg, flow_photo=False, train=make_down_rig(3), device="cpu")
     b = FlowBaseline(st)
     b.build()
-    assert b.updater.config.mv_refine == 0 and b.updater.config.scales_m == cfg.scales_m
+    assert b.updater.config.anchored.mv_refine == 0 and b.updater.config.voxels.scales_m == cfg.voxels.scales_m
 
 
 # ----------------------------------------------------------------------------------------- cameras

@@ -178,7 +178,7 @@ def reference_pipeline(up, cfg, rig, motions, depth, alpha, means, quats):
         rig.cam_to_world,
         depth,
         alpha,
-        cfg.alpha_threshold,
+        cfg.lift.alpha_threshold,
         up.tau_mot_m,
         W,
         H,
@@ -189,29 +189,29 @@ def reference_pipeline(up, cfg, rig, motions, depth, alpha, means, quats):
         vox = ref.accumulate_reference(ps, pd, pc, kept, up.grid_origins[s_i], s)
         solved = {}
         for cell, v in vox.items():
-            if cfg.fit == "ray":
+            if cfg.rigid.fit == "ray":
                 r = ref.solve_voxel_ray_reference(
                     v,
                     ps,
                     pd,
                     pc,
                     rig.centers,
-                    cfg.ray_epsilon,
+                    cfg.rigid.ray_epsilon,
                     up.floor[s_i],
-                    cfg.consensus,
-                    cfg.significance,
+                    cfg.voxels.consensus,
+                    cfg.rigid.significance,
                     spo,
                     up.tau_in_m,
                 )
             else:
                 r = ref.solve_voxel_reference(
-                    v, ps, pd, up.floor[s_i], cfg.consensus, cfg.significance, spo, up.tau_in_m
+                    v, ps, pd, up.floor[s_i], cfg.voxels.consensus, cfg.rigid.significance, spo, up.tau_in_m
                 )
             r["center"] = v["center"]
             r["mask"] = sum(1 << c for c in v["cams"])
             solved[cell] = r
         fields.append(solved)
-    m2, q2, sel = ref.select_and_apply_reference(means, quats, up.scales_m, up.grid_origins, fields, cfg.rule)
+    m2, q2, sel = ref.select_and_apply_reference(means, quats, up.scales_m, up.grid_origins, fields, cfg.select.rule)
     return dict(ps=ps[kept], pd=pd[kept], cam=pc[kept], fields=fields, means=m2, quats=q2, selected=sel)
 
 
@@ -225,19 +225,23 @@ def field_by_cell(up, s_i):
 def test_config_presets_and_lengths():
     # the paper's presets carry 1, 2, 3 scales, ours three fine ones that trade samples (codec and guard); relative
     # lengths scale with L; absolute overrides win; fields are frozen
-    assert [len(UpdateConfig.preset(p).scales) for p in ("paper-light", "paper-medium", "paper-heavy")] == [1, 2, 3]
-    assert [UpdateConfig.preset(p).samples_per_block for p in ("light", "medium", "heavy")] == [4, 16, 16]
+    assert [len(UpdateConfig.preset(p).voxels.scales) for p in ("paper-light", "paper-medium", "paper-heavy")] == [
+        1,
+        2,
+        3,
+    ]
+    assert [UpdateConfig.preset(p).lift.samples_per_block for p in ("light", "medium", "heavy")] == [4, 16, 16]
     # heavy is medium with the guard reading every keyframe pixel (four times the samples)
     assert UpdateConfig.preset("heavy") == UpdateConfig.preset("medium", photo_stride=1)
-    assert UpdateConfig.preset("medium").photo_stride == 2
-    assert all(UpdateConfig.preset(p).anchor == "keyframe" for p in ("light", "medium", "heavy"))
+    assert UpdateConfig.preset("medium").photo.stride == 2
+    assert all(UpdateConfig.preset(p).lift.anchor == "keyframe" for p in ("light", "medium", "heavy"))
     cfg = UpdateConfig.preset("paper-heavy")
     assert cfg.scales_metres(10.0) == pytest.approx((4.0, 2.0, 1.0))
     assert cfg.with_(scales_m=(0.3, 0.6)).scales_metres(10.0) == (0.6, 0.3)
     assert cfg.tau_mot_metres(4.0) == pytest.approx(0.2) and cfg.with_(tau_mot_m=0.5).tau_mot_metres(4.0) == 0.5
     assert cfg.fixed_floor((2.0, 1.0, 0.5)) == (64.0, 16.0, 8.0)  # Eq. 8 with tau_0 = 64, tau_min = 8
     with pytest.raises(dataclasses.FrozenInstanceError):
-        cfg.rule = "ff"
+        cfg.select.rule = "ff"
     for bad in (dict(rule="xx"), dict(samples_per_block=3), dict(scales=()), dict(significance=2.0), dict(svd="half")):
         with pytest.raises(ValueError):
             UpdateConfig(fit="kabsch", **bad)

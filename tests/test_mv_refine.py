@@ -257,7 +257,9 @@ def test_lucas_kanade_finds_a_sub_pixel_shift(device, rng):
 
 def test_mv_refine_config_and_pictures():
     # the knob's range, and that turning it on makes the stream decode the train pictures (the paper's update never)
-    assert UpdateConfig.preset("medium").mv_refine == -1 and UpdateConfig.preset("light").mv_refine == 0
+    assert (
+        UpdateConfig.preset("medium").anchored.mv_refine == -1 and UpdateConfig.preset("light").anchored.mv_refine == 0
+    )
     assert stages_read_pictures(UpdateConfig.preset("medium"))
     assert not stages_read_pictures(UpdateConfig.preset("light"))
     assert stages_read_pictures(UpdateConfig.preset("medium", mv_refine=4))
@@ -270,7 +272,7 @@ def test_mv_refine_config_and_pictures():
         with pytest.raises(ValueError, match="mv_refine_window"):
             UpdateConfig(mv_refine_window=bad)
     cfg = UpdateConfig.from_spec("medium:mv_refine=4;mv_refine_window=16")
-    assert (cfg.mv_refine, cfg.mv_refine_window) == (4, 16)
+    assert (cfg.anchored.mv_refine, cfg.anchored.mv_refine_window) == (4, 16)
     with pytest.raises(ValueError, match="not knob=value"):
         UpdateConfig.from_spec("medium:no_such_knob=1")
 

@@ -119,7 +119,7 @@ def refiner_for(device, cfg, rig, g, images, rast):
         wp.clone(buf.gaussian_id),
         reference=ref,
         scale_m=scale,
-        alpha_threshold=cfg.alpha_threshold,
+        alpha_threshold=cfg.lift.alpha_threshold,
         near=0.05,
     )
     return ph, buf
@@ -223,12 +223,12 @@ def test_samples_match_their_twin(device):
         buf.depth.numpy(),
         buf.alpha.numpy(),
         buf.gaussian_id.numpy(),
-        CFG.photo_stride,
-        CFG.alpha_threshold,
+        CFG.photo.stride,
+        CFG.lift.alpha_threshold,
         rig.Ks,
         c2w,
         vid,
-        CFG.photo_edge_tol,
+        CFG.photo.edge_tol,
     )
     got_gid = ph.samples.gid.numpy()
     np.testing.assert_array_equal(got_gid, gid)
@@ -272,15 +272,15 @@ def _twin(ph, rig, cfg, frame_imgs, key, quats, means, *, iterations, attribute_
         grad.astype(np.float32).astype(np.float64),
         anchor=np.median(key, axis=0),
         iterations=iterations,
-        huber_k=cfg.photo_huber,
-        prior=cfg.photo_prior,
-        ray_prior=cfg.photo_ray_prior,
-        margin=cfg.photo_margin,
-        f_ratio=cfg.photo_f,
-        min_samples=cfg.photo_min_samples,
+        huber_k=cfg.photo.huber,
+        prior=cfg.photo.prior,
+        ray_prior=cfg.photo.ray_prior,
+        margin=cfg.photo.margin,
+        f_ratio=cfg.photo.f,
+        min_samples=cfg.photo.min_samples,
         max_shift=0.5 * cfg.photo_scale_metres(1.0),
-        attribute=cfg.photo_attribution,
-        samples_per_obs=cfg.photo_correlation_px / cfg.photo_stride**2,
+        attribute=cfg.photo.attribution,
+        samples_per_obs=cfg.photo.correlation_px / cfg.photo.stride**2,
         attribute_keyframe=attribute_keyframe,
     )
 
@@ -295,7 +295,7 @@ def test_refinement_matches_its_twin(device):
     means0 = g.means_numpy().astype(np.float64)
     quats0 = g.quats_numpy().astype(np.float64)
     exp_means, exp_quats, exp_sigma, exp_choice = _twin(
-        ph, rig, CFG, frame_imgs, means0, quats0, means0, iterations=CFG.photo_iterations
+        ph, rig, CFG, frame_imgs, means0, quats0, means0, iterations=CFG.photo.iterations
     )
     stats = ph.refine(state, frame_imgs)
     assert stats.sigma == pytest.approx(exp_sigma, rel=1e-9)

@@ -38,7 +38,7 @@ def tracker_for(device, cfg, rig, g, images, rast, maps=None):
         *maps,
         reference=ref,
         scale_m=SCALE,
-        alpha_threshold=cfg.alpha_threshold,
+        alpha_threshold=cfg.lift.alpha_threshold,
         near=0.05,
     )
     return tr
@@ -112,7 +112,7 @@ def test_tracker_matches_its_twin(device):
             m_in,
             q_in,
             twin["stay"],
-            twin["codec"] if CFG.track_compose else None,
+            twin["codec"] if CFG.track.compose else None,
         )
         np.testing.assert_allclose(codec.means_numpy(), m, atol=1e-6)
         np.testing.assert_allclose(codec.quats_numpy(), q, atol=1e-6)
@@ -153,12 +153,12 @@ def test_eigen_truncated_step_makes_no_motion_along_the_view_rays(device):
     imgs0 = pictures(rast, g, rig)
     truth = np.array([0.012, -0.008, 0.0])
     out = {}
-    for weak in (CFG.track_weak, 0.0):
+    for weak in (CFG.track.weak, 0.0):
         tr = tracker_for(device, CFG.with_(track_weak=weak), rig, g, imgs0, rast)
         state = g.copy()
         tr.track(state, pictures(rast, moved(g, truth), rig))
         out[weak] = state.means_numpy()[-BOX:] - g.means_numpy()[-BOX:]
-    d = out[CFG.track_weak]
+    d = out[CFG.track.weak]
     assert np.abs(d[:, :2].mean(0) - truth[:2]).max() < 0.3 * np.abs(truth).max(), d.mean(0)
     assert np.abs(d[:, 2]).mean() < 1e-3 and np.abs(d[:, 2]).max() < 2.5e-3, np.abs(d[:, 2]).max()
     assert np.abs(out[0.0][:, 2]).mean() > 2.0 * np.abs(d[:, 2]).mean()
