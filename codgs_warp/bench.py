@@ -8,13 +8,13 @@ from __future__ import annotations
 
 import sys
 
+from .cli import main as cli_main
+
 __all__ = ["main"]
 
 
 def main(argv=None) -> int:
     """``codgs-warp bench ARGV`` (default: this process's arguments)."""
-    from .cli import main as cli_main
-
     return cli_main(["bench", *(sys.argv[1:] if argv is None else list(argv))])
 
 

@@ -29,8 +29,13 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from .results import config_dict, json_number, nanmean
+from .baselines import CEILING, FLOOR, FlowBaseline
+from .config import UpdateConfig
+from .io import open_dataset
+from .results import config_dict, json_number, nanmean, run_info
 from .stages import P_FRAME_STAGES
+from .stream import StreamController
+from .synth.cache import synthetic_dataset
 
 __all__ = [
     "run_bench",
@@ -43,6 +48,8 @@ __all__ = [
     "format_table",
     "SCENES",
     "SWEEP_KNOBS",
+    "SWEEP_VALUES",
+    "NOT_SWEPT",
     "ENCODER_VARIANTS",
     "DEFAULT_FRAMES",
     "QUICK_FRAMES",
@@ -62,65 +69,95 @@ ROW_STAGES = P_FRAME_STAGES + ("end_to_end", "loop")
 time."""
 
 
-SWEEP_KNOBS = (
-    "anchor",
-    "scales",
-    "samples_per_block",
-    "depth_factor",
-    "consensus",
-    "rule",
-    "tau_obs",
-    "tau_mot",
-    "significance",
-    "static_vote",
-    "static_vote_by",
-    "moving_frames",
-    "gaussian_prior",
-    "refine_passes",
-    "robust_k",
-    "mv_smoothing",
-    "mv_refine",
-    "mv_refine_window",
-    "index_by",
-    "fit",
-    "ray_epsilon",
-    "photo_iterations",
-    "photo_stride",
-    "photo_scale",
-    "photo_levels",
-    "photo_huber",
-    "photo_prior",
-    "photo_ray_prior",
-    "photo_margin",
-    "photo_f",
-    "photo_correlation_px",
-    "photo_edge_tol",
-    "photo_min_samples",
-    "photo_occlusion",
-    "photo_occlusion_tol",
-    "photo_exposure",
-    "photo_attribution",
-    "photo_keyframe_attribution",
-    "photo_hold",
-    "track_iterations",
-    "track_levels",
-    "track_scale",
-    "track_stride",
-    "track_huber",
-    "track_margin",
-    "track_f",
-    "track_weak",
-    "track_quiet",
-    "track_occlusion",
-    "track_occlusion_tol",
-    "track_hold",
-    "track_velocity",
-    "track_attribution",
-    "track_compose",
-    "track_min_samples",
-    "track_edge_tol",
-)
-"""The UpdateConfig knobs ``--sweep`` varies (one at a time around the medium preset)."""
+SWEEP_VALUES: dict[str, list] = {
+    "anchor": ["previous", "keyframe"],
+    "scales": [
+        (0.05,),
+        (0.05, 0.025),
+        (0.1, 0.05, 0.025, 0.0125),
+        (0.025, 0.0125, 0.00625),
+        (0.2, 0.1),
+        (0.1, 0.05),
+    ],
+    "samples_per_block": [1, 4, 16, "all"],
+    "depth_factor": [1.0, 0.5, 0.25],
+    "consensus": [1, 2, 3],
+    "rule": ["ff", "fr", "ir", "own"],
+    "tau_obs": ["fixed", "auto"],
+    "tau_mot": [0.005, 0.01, 0.02, 0.05],
+    "significance": [None, 1e-3],
+    "static_vote": [None, 0.3, 0.5, 0.7],
+    "static_vote_by": ["voxel", "gaussian"],
+    "moving_frames": [1, 2, 3],
+    "gaussian_prior": [None, 1.0, 4.0, 16.0],
+    "refine_passes": [0, 1, 2],
+    "robust_k": [None, 2.0],
+    "mv_smoothing": [0, 8],
+    "mv_refine": [0, -1, 2, 4],
+    "mv_refine_window": [8, 12, 16],
+    "index_by": ["pd", "ps"],
+    "fit": ["kabsch", "ray"],
+    "ray_epsilon": [0.02, 0.05, 0.2],
+    "photo_iterations": [-1, 0, 1, 3, 6],
+    "photo_stride": [1, 2, 4],
+    "photo_scale": [0.025, 0.05, 0.1],
+    "photo_levels": [1, 2, 3],
+    "photo_huber": [2.0, 5.0, 20.0],
+    "photo_prior": [0.0, 0.05, 0.2, 1.0, 3.0],
+    "photo_ray_prior": [0.0, 1.0, 3.0, 10.0],
+    "photo_margin": [0.0, 2.0, 8.0],
+    "photo_f": [0.0, 4.0, 10.0, 20.0],
+    "photo_correlation_px": [1.0, 4.0, 16.0, 64.0],
+    "photo_edge_tol": [None, 0.005, 0.02, 0.1],
+    "photo_min_samples": [6, 16, 32],
+    "photo_occlusion": [False, True],
+    "photo_occlusion_tol": [0.02, 0.05, 0.2],
+    "photo_exposure": [False, True],
+    "photo_attribution": [False, True],
+    "photo_keyframe_attribution": [False, True],
+    "photo_hold": [False, True],
+    "track_iterations": [0, 2, 4, 8],
+    "track_levels": [1, 2, 3],
+    "track_scale": [0.025, 0.05, 0.1],
+    "track_stride": [1, 2, 4],
+    "track_huber": [1.5, 3.0, 10.0],
+    "track_margin": [0.0, 2.0, 8.0],
+    "track_f": [0.0, 4.0, 10.0],
+    "track_weak": [0.0, 0.02, 0.1],
+    "track_quiet": [0.0, 1.5, 4.0],
+    "track_occlusion": [False, True],
+    "track_occlusion_tol": [0.01, 0.03, 0.05, 0.1],
+    "track_hold": [False, True],
+    "track_velocity": [False, True],
+    "track_attribution": [False, True],
+    "track_compose": [False, True],
+    "track_min_samples": [6, 16, 32],
+    "track_edge_tol": [None, 0.02, 0.1],
+}
+"""The values ``--sweep`` gives each knob (flat names of :data:`codgs_warp.config.FLAT`), one at a time around the
+medium preset, in the order the rows run."""
+
+SWEEP_KNOBS = tuple(SWEEP_VALUES)
+"""The UpdateConfig knobs ``--sweep`` varies (one at a time around the medium preset); the knobs it leaves out are
+:data:`NOT_SWEPT`."""
+
+NOT_SWEPT = {
+    "scales_m": "an absolute override of scales (swept)",
+    "tau_mot_m": "an absolute override of tau_mot (swept)",
+    "tau_in": "the inlier tolerance: read only by the 'ir' rule (rule is swept)",
+    "tau_in_m": "an absolute override of tau_in",
+    "photo_scale_m": "an absolute override of photo_scale (swept)",
+    "tau_min": "the floor's lower bound (tau_obs is swept)",
+    "tau_0": "the fixed floor's coarsest value (tau_obs is swept)",
+    "auto_fraction": "the auto floor's fraction (tau_obs is swept)",
+    "nominal_block_px": "the auto floor's assumed block area (tau_obs is swept)",
+    "alpha_threshold": "the background cut of the depth samples",
+    "svd": "a precision switch: both agree to ~1e-12",
+    "max_voxels": "a capacity: changes nothing until exceeded",
+    "max_probes": "a capacity: changes nothing until exceeded",
+}
+"""The flat knobs :data:`SWEEP_KNOBS` leaves out, each with why (a test keeps the two covering every knob)."""
+
 
 ENCODER_VARIANTS = {
     "ultrafast": {"x264_preset": "ultrafast"},
@@ -133,79 +170,15 @@ the synthetic writer's default); each variant is a dataset of its own (same scen
 def sweep_configs(base, knobs=SWEEP_KNOBS) -> list[tuple[str, str, Any]]:
     """(group, label, UpdateConfig) for every knob varied one at a time around ``base`` (the base itself excluded).
 
-    Knobs: :data:`SWEEP_KNOBS` (every field of :class:`~codgs_warp.config.UpdateConfig` that changes the result), each
-    over the values of the table below; variants that cannot exist around ``base`` are left out (:func:`_variant`).
+    Knobs: :data:`SWEEP_KNOBS` (every knob of :class:`~codgs_warp.config.UpdateConfig` that changes the result, by
+    its flat name), each over its values in :data:`SWEEP_VALUES`; variants that cannot exist around ``base`` are left
+    out (:func:`_variant`).
     """
-    variants = {
-        "anchor": ["previous", "keyframe"],
-        "scales": [
-            (0.05,),
-            (0.05, 0.025),
-            (0.1, 0.05, 0.025, 0.0125),
-            (0.025, 0.0125, 0.00625),
-            (0.2, 0.1),
-            (0.1, 0.05),
-        ],
-        "samples_per_block": [1, 4, 16, "all"],
-        "depth_factor": [1.0, 0.5, 0.25],
-        "consensus": [1, 2, 3],
-        "rule": ["ff", "fr", "ir", "own"],
-        "tau_obs": ["fixed", "auto"],
-        "tau_mot": [0.005, 0.01, 0.02, 0.05],
-        "significance": [None, 1e-3],
-        "static_vote": [None, 0.3, 0.5, 0.7],
-        "static_vote_by": ["voxel", "gaussian"],
-        "moving_frames": [1, 2, 3],
-        "gaussian_prior": [None, 1.0, 4.0, 16.0],
-        "refine_passes": [0, 1, 2],
-        "robust_k": [None, 2.0],
-        "mv_smoothing": [0, 8],
-        "mv_refine": [0, -1, 2, 4],
-        "mv_refine_window": [8, 12, 16],
-        "index_by": ["pd", "ps"],
-        "fit": ["kabsch", "ray"],
-        "ray_epsilon": [0.02, 0.05, 0.2],
-        "photo_iterations": [-1, 0, 1, 3, 6],
-        "photo_stride": [1, 2, 4],
-        "photo_scale": [0.025, 0.05, 0.1],
-        "photo_levels": [1, 2, 3],
-        "photo_huber": [2.0, 5.0, 20.0],
-        "photo_prior": [0.0, 0.05, 0.2, 1.0, 3.0],
-        "photo_ray_prior": [0.0, 1.0, 3.0, 10.0],
-        "photo_margin": [0.0, 2.0, 8.0],
-        "photo_f": [0.0, 4.0, 10.0, 20.0],
-        "photo_min_samples": [6, 16, 32],
-        "photo_edge_tol": [None, 0.005, 0.02, 0.1],
-        "photo_correlation_px": [1.0, 4.0, 16.0, 64.0],
-        "photo_occlusion": [False, True],
-        "photo_occlusion_tol": [0.02, 0.05, 0.2],
-        "photo_exposure": [False, True],
-        "photo_attribution": [False, True],
-        "photo_keyframe_attribution": [False, True],
-        "photo_hold": [False, True],
-        "track_iterations": [0, 2, 4, 8],
-        "track_levels": [1, 2, 3],
-        "track_scale": [0.025, 0.05, 0.1],
-        "track_stride": [1, 2, 4],
-        "track_huber": [1.5, 3.0, 10.0],
-        "track_margin": [0.0, 2.0, 8.0],
-        "track_f": [0.0, 4.0, 10.0],
-        "track_weak": [0.0, 0.02, 0.1],
-        "track_quiet": [0.0, 1.5, 4.0],
-        "track_occlusion": [False, True],
-        "track_occlusion_tol": [0.01, 0.03, 0.05, 0.1],
-        "track_hold": [False, True],
-        "track_velocity": [False, True],
-        "track_attribution": [False, True],
-        "track_compose": [False, True],
-        "track_min_samples": [6, 16, 32],
-        "track_edge_tol": [None, 0.02, 0.1],
-    }
     out = []
     for knob in knobs:
-        if knob not in variants:
+        if knob not in SWEEP_VALUES:
             raise ValueError(f"bench: unknown sweep knob {knob!r}; choose from {', '.join(SWEEP_KNOBS)}, encoder")
-        for v in variants[knob]:
+        for v in SWEEP_VALUES[knob]:
             cur = base.flat()[knob]
             if (tuple(cur) if isinstance(cur, (list, tuple)) else cur) == v:
                 continue
@@ -354,8 +327,6 @@ def method_series(result, method: str) -> dict[str, Any]:
 def _timing_pass(ds, cfg, device, frames, decode: dict[str, Any]) -> dict[str, Any]:
     """Stream with nothing else in the loop (no metrics, no baselines): loop ms and throughput. ``decode``: the
     StreamController's decoder arguments (threads, decode_backend)."""
-    from .stream import StreamController
-
     ctl = StreamController(ds, cfg, device=device, evaluate=False, **decode)
     t0 = time.perf_counter()
     res = ctl.run(frames)
@@ -450,22 +421,14 @@ def run_bench(
         on_row: called with the partial result dict after every row (e.g. to write the JSON as it grows, so that
             an interrupted run keeps its rows).
     """
-    from .io import open_dataset
-    from .synth.cache import synthetic_dataset
-
-    if scene not in SCENES:
-        raise ValueError(f"bench: unknown scene {scene!r}; choose from {', '.join(SCENES)}")
+    _check_scene(scene)
     configs, knobs = _configs(presets, sweep)
-    say = (lambda msg: sys.stderr.write(f"[bench {scene}] {msg}\n")) if progress else (lambda msg: None)
     t_start = time.perf_counter()
     decode = {"threads": threads, "decode_backend": decode_backend}
-    say(f"dataset: {frames} frames (cached after the first run)")
-    ds = open_dataset(synthetic_dataset(scene, frames=frames, gop=None, seed=0, device=device, progress=progress))
-    frames = min(frames, ds.num_frames)
-    run = _Runner(ds, device, frames, decode, say)
+    run = _scene_runner(scene, device, frames, decode, progress, announce=True)
     run.warm_up()
     rows, static, oracle = run.baseline_rows(flow)
-    out = _header(scene, ds, frames, device, decode, rows)
+    out = _header(scene, run.ds, run.frames, device, decode, rows)
 
     def done_row():
         out["wall_s"] = time.perf_counter() - t_start
@@ -474,7 +437,7 @@ def run_bench(
 
     done_row()
     for i, (group, label, cfg) in enumerate(configs):
-        say(f"[{i + 1}/{len(configs)}] {label}")
+        run.say(f"[{i + 1}/{len(configs)}] {label}")
         rows.append(run.config_row(group, label, cfg, static, oracle, timing=group == "preset" and timing_pass))
         done_row()
     if "encoder" in knobs:
@@ -486,11 +449,26 @@ def run_bench(
     return out
 
 
+def _check_scene(scene: str) -> None:
+    """ValueError for a scene that is not one of :data:`SCENES` (before anything runs)."""
+    if scene not in SCENES:
+        raise ValueError(f"bench: unknown scene {scene!r}; choose from {', '.join(SCENES)}")
+
+
+def _scene_runner(scene: str, device, frames: int, decode: dict[str, Any], progress: bool, *, announce=False):
+    """The :class:`_Runner` of ``scene``: its synthetic dataset of ``frames`` frames (generated once, then cached)
+    opened, the frames bounded by the dataset's; ``announce``: say so on stderr first (with ``progress``)."""
+    _check_scene(scene)
+    say = (lambda msg: sys.stderr.write(f"[bench {scene}] {msg}\n")) if progress else (lambda msg: None)
+    if announce:
+        say(f"dataset: {frames} frames (cached after the first run)")
+    ds = open_dataset(synthetic_dataset(scene, frames=frames, gop=None, seed=0, device=device, progress=progress))
+    return _Runner(ds, device, min(frames, ds.num_frames), decode, say)
+
+
 def _configs(presets, sweep) -> tuple[list[tuple[str, str, Any]], list[str]]:
     """(group, label, UpdateConfig) of every preset and swept knob (an unknown preset or knob fails now, not after the
     baselines), and the knobs swept ("encoder" among them when the encoder is)."""
-    from .config import UpdateConfig
-
     knobs = list(SWEEP_KNOBS) + ["encoder"] if sweep is True else list(sweep or [])
     configs = [("preset", name, UpdateConfig.from_spec(name)) for name in presets]  # or PRESET:knob=value;...
     configs += sweep_configs(UpdateConfig.preset("medium"), [k for k in knobs if k != "encoder"])
@@ -506,15 +484,10 @@ class _Runner:
 
     def stream(self, cfg, *, ds=None, **options):
         """One :class:`~codgs_warp.stream.StreamController` run of ``cfg`` over the bench's frames."""
-        from .stream import StreamController
-
         return StreamController(ds or self.ds, cfg, device=self.device, **self.decode, **options).run(self.frames)
 
     def warm_up(self) -> None:
         """A short stream without metrics that loads (on a first run compiles) the kernels before anything is timed."""
-        from .config import UpdateConfig
-        from .stream import StreamController
-
         self.say("warm-up (kernel compilation)")
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
@@ -534,9 +507,6 @@ class _Runner:
     def baseline_rows(self, flow: bool):
         """The baselines' run (through the light preset): rows of static, oracle (and flow), and the static and
         oracle :func:`method_series` every other row is compared with."""
-        from .baselines import CEILING, FLOOR, FlowBaseline
-        from .config import UpdateConfig
-
         baselines = (FLOOR, CEILING) + ((FlowBaseline.name,) if flow else ())
         self.say(f"baselines: {', '.join(baselines)} (through the light preset)")
         light = UpdateConfig.preset("light")
@@ -569,10 +539,6 @@ class _Runner:
 
     def encoder_row(self, scene: str, name: str, progress: bool, static, oracle) -> dict[str, Any]:
         """The row of the encoder variant ``name`` of :data:`ENCODER_VARIANTS`."""
-        from .config import UpdateConfig
-        from .io import open_dataset
-        from .synth.cache import synthetic_dataset
-
         medium = UpdateConfig.preset("medium")
         enc = ENCODER_VARIANTS[name]
         self.say(f"encoder {name}: re-encoded dataset (cached)")
@@ -602,8 +568,6 @@ class _Runner:
 
 def _header(scene: str, ds, frames: int, device, decode: dict[str, Any], rows: list) -> dict[str, Any]:
     """The bench JSON around its rows: the scene, its size, the device and versions, the decoder settings, the notes."""
-    from .results import run_info
-
     info = run_info(device)
     return {
         "scene": scene,
@@ -639,8 +603,6 @@ def bench_plan(presets, sweep) -> list[tuple[str, str, Any, str | None]]:
     configs, knobs = _configs(presets, sweep)
     plan = [(group, label, cfg, None) for group, label, cfg in configs]
     if "encoder" in knobs:
-        from .config import UpdateConfig
-
         plan += [("sweep:encoder", f"encoder={n}", UpdateConfig.preset("medium"), n) for n in ENCODER_VARIANTS]
     return plan
 
@@ -650,14 +612,8 @@ _WARM: set = set()
 
 
 def _unit_runner(scene: str, device, frames: int, decode: dict[str, Any], progress: bool) -> _Runner:
-    from .io import open_dataset
-    from .synth.cache import synthetic_dataset
-
-    if scene not in SCENES:
-        raise ValueError(f"bench: unknown scene {scene!r}; choose from {', '.join(SCENES)}")
-    say = (lambda msg: sys.stderr.write(f"[bench {scene}] {msg}\n")) if progress else (lambda msg: None)
-    ds = open_dataset(synthetic_dataset(scene, frames=frames, gop=None, seed=0, device=device, progress=progress))
-    run = _Runner(ds, device, min(frames, ds.num_frames), decode, say)
+    """The runner of a unit: :func:`_scene_runner`, warmed up once per (scene, frames, device) and process."""
+    run = _scene_runner(scene, device, frames, decode, progress)
     if (scene, frames, str(device)) not in _WARM:
         run.warm_up()
         _WARM.add((scene, frames, str(device)))

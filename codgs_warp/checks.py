@@ -71,7 +71,7 @@ def configuration_warnings(
     Args:
         train: the input cameras (whose motion vectors move the Gaussians).
         test: the held-out cameras that are rendered (None: not checked).
-        config: the :class:`~codgs_warp.config.UpdateConfig` (its ``consensus`` K).
+        config: the :class:`~codgs_warp.config.UpdateConfig` (its ``voxels.consensus`` K; 1 for another object).
         keyframe: the first keyframe, a :class:`~codgs_warp.gaussians.Gaussians` (one host read of its means and
             opacities) or anything with ``means_numpy()`` and ``opacities_numpy()``.
         near: the near plane of the renders, metres.
@@ -81,8 +81,14 @@ def configuration_warnings(
     again); a keyframe with no Gaussian, or none whose opacity reaches 1/255; no Gaussian centre in front of and
     inside the image of any train camera (nothing to lift) or of any test camera (the test views show background).
     """
-    out: list[str] = []
     K = int(config.voxels.consensus) if hasattr(config, "voxels") else 1
+    return _consensus_warnings(train, K) + _keyframe_warnings(train, test, keyframe, near)
+
+
+def _consensus_warnings(train: CameraRig, K: int) -> list[str]:
+    """The rig against the consensus K: fewer train cameras than K (no voxel can ever be valid), or train cameras
+    that are one physical view (counted more than once by the consensus)."""
+    out: list[str] = []
     C = len(train)
     if C < K:
         out.append(
@@ -105,6 +111,13 @@ def configuration_warnings(
                     f"train cameras {names} are one view (same pose and intrinsics): their motion vectors agree by "
                     f"construction, so one physical view can pass the consensus of {K} cameras"
                 )
+    return out
+
+
+def _keyframe_warnings(train: CameraRig, test: CameraRig | None, keyframe, near: float) -> list[str]:
+    """The keyframe against the cameras: no Gaussian, none opaque enough to render, or no visible centre in front of
+    and inside the image of any train (nothing to lift) or test camera (the test views show background)."""
+    out: list[str] = []
     means = np.asarray(keyframe.means_numpy(), np.float64).reshape(-1, 3)
     opac = np.asarray(keyframe.opacities_numpy(), np.float64).reshape(-1)
     N = means.shape[0]

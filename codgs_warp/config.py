@@ -23,10 +23,11 @@ applied on top of the groups given.
 A group set to None. ``UpdateConfig(photo=None)`` (or a group left out) is that group's defaults, which for the
 stages mean "off": ``photo`` and ``track`` are off at their defaults (``iterations=0``, flat ``photo_iterations=0`` /
 ``track_iterations=0``), and the anchored knobs are each off at theirs. The stored configuration always holds every
-group (None is normalised to the defaults), so a reader never tests for None, a knob of a stage that is off reads
-its default as it always did, and one configuration has one representation: ``from_flat(c.flat()) == c`` and
-``from_flat(d).flat() == d`` for every flat dict ``d``. The stages' own off-values are unchanged: ``photo.iterations``
-0 is off and -1 the guard alone; ``track.iterations`` 0 is off; ``anchored`` acts only with ``lift.anchor="keyframe"``.
+group (None is normalised to the defaults), so a reader never tests for None, a knob of a stage that is off keeps
+the value it was given (``metrics.json`` records it, as before), and one configuration has one representation:
+``from_flat(c.flat()) == c``, and ``from_flat(d).flat() == d`` for every flat dict ``d`` that names every knob. The
+stages' own off-values are unchanged: ``photo.iterations`` 0 is off and -1 the guard alone; ``track.iterations`` 0 is
+off; ``anchored`` acts only with ``lift.anchor="keyframe"``.
 
 Lengths are given *relative to a scene length scale* ``L`` so that one preset serves scenes of different size;
 every relative length has an absolute override in metres (``*_m``; ``None`` = use the relative one).
@@ -55,7 +56,6 @@ __all__ = [
     "AnchoredConfig",
     "PhotoConfig",
     "TrackConfig",
-    "TrackKnobs",
     "GROUPS",
     "FLAT",
     "flat_names",
@@ -617,9 +617,6 @@ class TrackConfig:
         """Whether the tracker runs (``iterations`` > 0)."""
         return self.iterations > 0
 
-
-TrackKnobs = TrackConfig
-"""The tracker's group under its former name (it was a base class of :class:`UpdateConfig`)."""
 
 GROUPS: dict[str, type] = {
     "lift": LiftConfig,

@@ -177,7 +177,7 @@ def stream_to(config, last=FRAME):
 
 
 updater, g, stats = stream_to(config)
-print(f"anchor={config.anchor!r}, fit={config.fit!r}, rule={config.rule!r}, scales={config.scales}")
+print(f"anchor={config.lift.anchor!r}, fit={config.rigid.fit!r}, rule={config.select.rule!r}, scales={config.voxels.scales}")
 print(f"{stats.samples} MV samples -> {stats.correspondences} correspondences")
 for k, s in enumerate(stats.scales_m):
     print(f"scale {k} ({s:.3f} m, floor {stats.floor[k]:.1f}): {stats.occupied_voxels[k]} occupied voxels, "
@@ -225,7 +225,7 @@ viz.plot_correspondences(p_s[moving], p_d[moving], cam[moving], rig=ds.train, vi
         "## The voxel motion field of each scale\nVoxel centres with the displacement their rigid fit gives them since the keyframe (the anchored update fits keyframe → frame 6), coloured by the length of that displacement; grey voxels failed the observation floor or the multi-view consensus (Eq. 9) and are not used, squares are valid voxels held static (their fit is within its noise, or the static vote kept them). All panels share one arrow factor and one colour scale; the arrow factor makes 90 % of the moving voxels' arrows at most 6 % of the view wide (`viz.visible_arrow_scale`), so that centimetre motions show in a view metres wide."
     ),
     code("""
-fields = [updater.voxel_field(i) for i in range(len(config.scales))]
+fields = [updater.voxel_field(i) for i in range(len(config.voxels.scales))]
 for f in fields:
     print(f"s = {f.scale:.3f} m: {len(f.valid)} occupied voxels, {int(np.sum(f.valid))} valid, {int(np.sum(f.moving))} moving")
 k_arrow = viz.visible_arrow_scale(fields, bounds=zoom)
@@ -279,7 +279,7 @@ true_d = gt_means - b0
 static_gt = ~truly_moving
 variants = {
     "paper-medium (the paper)": cw.UpdateConfig.preset("paper-medium"),
-    "lift at G(t-1), ray fit": cw.UpdateConfig.preset("paper-medium", fit="ray", significance=1e-3, tau_obs="auto", scales=config.scales),
+    "lift at G(t-1), ray fit": cw.UpdateConfig.preset("paper-medium", fit="ray", significance=1e-3, tau_obs="auto", scales=config.voxels.scales),
     "anchored, voxels only": config.with_(gaussian_prior=None, static_vote_by="voxel", rule="fr"),
     "medium (ours)": config,
 }

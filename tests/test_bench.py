@@ -130,6 +130,20 @@ def test_sweep_configs_vary_one_knob_each():
             assert changed == {knob}, (label, changed)
 
 
+def test_every_knob_is_swept_or_said_why_not():
+    # a new knob of UpdateConfig enters the sweep (its values in SWEEP_VALUES) or NOT_SWEPT with its reason; the
+    # sweep's names are the flat knob names, and --sweep's help lists them all
+    from codgs_warp.benchmark import NOT_SWEPT, SWEEP_KNOBS, SWEEP_VALUES
+    from codgs_warp.cli.bench import sweep_knobs_help
+    from codgs_warp.config import FLAT
+
+    assert tuple(SWEEP_VALUES) == SWEEP_KNOBS
+    assert not set(SWEEP_KNOBS) & set(NOT_SWEPT)
+    assert set(SWEEP_KNOBS) | set(NOT_SWEPT) == set(FLAT), sorted(set(FLAT) ^ (set(SWEEP_KNOBS) | set(NOT_SWEPT)))
+    listed = " ".join(sweep_knobs_help().split())
+    assert all(k in listed for k in SWEEP_KNOBS)
+
+
 def test_quick_bench_smoke(tmp_path, monkeypatch, capsys):
     """`python -m codgs_warp.bench --quick`: the tiny scene on the CPU, real pipeline, JSON + PNG + table."""
     monkeypatch.setenv("CODGS_WARP_CACHE", str(tmp_path / "cache"))

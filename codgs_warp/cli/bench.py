@@ -5,8 +5,13 @@ from __future__ import annotations
 
 import argparse
 import os
+import textwrap
 
 from ..benchmark import DEFAULT_FRAMES, QUICK_FRAMES, SCENES, SWEEP_KNOBS, format_table, run_bench, sweep_configs
+from ..config import UpdateConfig
+from ..distributed import run_sweep_units, run_zoo_units
+from ..outputs import write_json
+from ..zoo import DEFAULT_ZOO_JSON, format_zoo_table, run_zoo
 from .options import add_decoder_arguments, add_ray_argument
 
 __all__ = ["register", "bench_command", "BENCH_COLUMNS", "bench_columns_help", "sweep_knobs_help", "HELP_GROUPS"]
@@ -34,8 +39,6 @@ BENCH_COLUMNS = {
 
 
 def bench_columns_help() -> str:
-    import textwrap
-
     lines = ["The table, one row per baseline, preset or sweep variant (one I-frame, then P-frames):"]
     for k, v in BENCH_COLUMNS.items():
         lines.append(f"  {k}")
@@ -49,8 +52,6 @@ HELP_GROUPS = ("what to run", "the scene zoo", "device and decoding", "output")
 
 def sweep_knobs_help() -> str:
     """The knobs ``--sweep`` takes, wrapped (the epilog of ``bench --help``: one per line would be 40 lines)."""
-    import textwrap
-
     body = textwrap.wrap(", ".join([*SWEEP_KNOBS, "encoder"]), 96)
     return "\n".join(
         ["The knobs of --sweep (each varied alone around medium; all: every one):"] + [f"  {b}" for b in body]
@@ -163,8 +164,6 @@ def split_presets(text: str) -> list[str]:
 
 
 def bench_command(args) -> int:
-    from ..outputs import write_json
-
     if args.zoo:
         return _zoo_command(args)
     scenes = [s.strip() for s in (args.scene or ("tiny" if args.quick else "panoptic-like")).split(",") if s.strip()]
@@ -179,8 +178,6 @@ def bench_command(args) -> int:
         if s not in SCENES:
             raise ValueError(f"--scene: unknown scene {s!r}; choose from {', '.join(SCENES)}")
     for pr in presets:  # a preset, or a variant of one (PRESET:knob=value;...): a bad one fails now
-        from ..config import UpdateConfig
-
         try:
             UpdateConfig.from_spec(pr)
         except ValueError as e:
@@ -191,8 +188,6 @@ def bench_command(args) -> int:
         else ([k.strip() for k in args.sweep.split(",") if k.strip()] if args.sweep else False)
     )
     if sweep and sweep is not True:
-        from ..config import UpdateConfig
-
         sweep_configs(UpdateConfig.preset("medium"), [k for k in sweep if k != "encoder"])  # unknown knobs fail now
     paths = {}
     for scene in scenes:
@@ -225,8 +220,7 @@ def bench_command(args) -> int:
 
 def _write_bench(out, scene: str, json_path: str) -> None:
     """The bench JSON of one scene, its Pareto PNG beside it, the table printed."""
-    from ..outputs import write_json
-    from ..viz import plot_pareto, save_figure
+    from ..viz import plot_pareto, save_figure  # matplotlib, imported only where a plot is written
 
     write_json(out, json_path)
     png = os.path.splitext(json_path)[0] + ".png"
@@ -243,9 +237,6 @@ def _write_bench(out, scene: str, json_path: str) -> None:
 def _units_command(args, scenes, presets, sweep, device, frames, paths) -> int:
     """The bench as units (codgs_warp.distributed) on Ray (--ray) or a local pool (--jobs N): every scene's rows at
     once; a rerun with the same --json skips the rows already written at this commit. Exit 1 when a row is missing."""
-    from ..distributed import run_sweep_units
-    from ..outputs import write_json
-
     outs, totals = run_sweep_units(
         scenes,
         presets=presets,
@@ -276,9 +267,6 @@ def _units_command(args, scenes, presets, sweep, device, frames, paths) -> int:
 
 def _zoo_command(args) -> int:
     """``--zoo``: :func:`codgs_warp.zoo.run_zoo`, its JSON written after every scene, the table printed."""
-    from ..outputs import write_json
-    from ..zoo import DEFAULT_ZOO_JSON, format_zoo_table, run_zoo
-
     presets = ["medium"] if args.presets is None else split_presets(args.presets)
     path = args.json or DEFAULT_ZOO_JSON
     if os.path.dirname(path):
@@ -308,10 +296,6 @@ def _zoo_units_command(args, presets, path: str) -> int:
     """``--zoo --ray [ADDRESS]`` or ``--zoo --jobs N``: the zoo as units (a scene x a preset,
     codgs_warp.distributed); a rerun with the same --json skips the units written at this commit. Exit 1 when a unit
     is missing."""
-    from ..distributed import run_zoo_units
-    from ..outputs import write_json
-    from ..zoo import format_zoo_table
-
     out = run_zoo_units(
         args.zoo_scenes,
         presets=presets,
