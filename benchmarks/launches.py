@@ -242,7 +242,7 @@ def count_stream(
         "i_frame": summarize(per_frame[0][2]),
     }
     cfg = sc.config
-    out["config"] = {k: getattr(cfg, k) for k in ("voxel_sizes", "fit", "samples_per_axis") if hasattr(cfg, k)}
+    out["config"] = {"fit": cfg.rigid.fit, "samples_per_axis": cfg.samples_per_axis}
     for k, v in list(out["config"].items()):
         if isinstance(v, tuple):
             out["config"][k] = list(v)

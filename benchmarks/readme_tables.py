@@ -368,9 +368,7 @@ def _config():
 def _config_difference(run: dict, today: dict) -> str:
     """The knobs where the configuration a JSON row ran (``run``; a knob it lacks had the field's default) differs from
     ``today``'s, as ``knob=value`` of the run, comma-separated ("" when none)."""
-    import dataclasses
-
-    defaults = {f.name: f.default for f in dataclasses.fields(_config().UpdateConfig)}
+    defaults = _config().UpdateConfig().flat()
     out = []
     for k in sorted(today):
         mine = run.get(k, defaults.get(k))
