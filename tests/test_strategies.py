@@ -3,7 +3,8 @@ which fields each reads, how the presets are composed, which strategy the front 
 
 from __future__ import annotations
 
-from dataclasses import fields
+import pickle
+from dataclasses import fields, replace
 
 import numpy as np
 import pytest
@@ -80,6 +81,9 @@ def test_flat_round_trip_on_every_preset(name):
     assert UpdateConfig.from_spec(name) == cfg
     for knob, (group, field) in FLAT.items():
         assert getattr(getattr(cfg, group), field) == flat[knob]
+    # the copies the code makes keep the groups: with_, dataclasses.replace (flat knobs too), pickle (worker processes)
+    assert cfg.with_(photo_huber=1.0).photo.huber == 1.0 == replace(cfg, photo_huber=1.0).photo.huber
+    assert pickle.loads(pickle.dumps(cfg)) == cfg and hash(pickle.loads(pickle.dumps(cfg))) == hash(cfg)
 
 
 def test_unknown_flat_name_is_named_with_a_hint():
