@@ -16,7 +16,11 @@
 #   LONGRUN_FRAMES: frames of the long run (default 300)
 #   bench-track: the photometric tracker (medium-track) beside light and medium on panoptic-like
 #   The first step on a fresh machine compiles the kernels it uses for CUDA: on one H100 the bench's warm-up (light,
-#   medium, medium-track and the baselines) was still compiling after 390 s, so give the first step 600 s or more.
+#   medium, medium-track and the baselines) was still compiling after 390 s. Compile them ahead instead, on any machine
+#   with the same warp-lang (no GPU needed): python benchmarks/precompile.py --arch 90 --cache DIR, carry DIR, and run
+#   WARP_CACHE_PATH=DIR CODGS_WARP_CUDA_OUTPUT=cubin bash benchmarks/gpu.sh ... (load_kernels then took 1.06 s on an
+#   H100: benchmarks/results/gpu/precompiled_kernels_H100_80GB_HBM3.json). A kernel module changed since DIR was
+#   written compiles on the card as before.
 #   SECONDS: a time limit for that step (default 900); a step past it is stopped, its JSON keeps the rows done so far.
 # Each step writes $OUT/<name>.json and a log (all logs bundled in $OUT/logs.tgz after every step); a failing step
 # does not stop the others. The card's name is printed first and is in every JSON.
