@@ -79,6 +79,46 @@ def back_project(K_inv: wp.mat33d, cam_R: wp.mat33d, cam_c: wp.vec3d, u: wp.vec2
     return cam_R * (ray * d) + cam_c
 
 
+@wp.func
+def lift_block_sample(
+    depth: wp.array3d(dtype=wp.float32),
+    alpha: wp.array3d(dtype=wp.float32),
+    c: int,
+    us: wp.vec2d,
+    ud: wp.vec2d,
+    depth_scale: wp.vec2d,
+    alpha_threshold: float,
+    K_inv: wp.mat33d,
+    cam_R: wp.mat33d,
+    cam_c: wp.vec3d,
+    tau_mot: wp.float64,
+):
+    """Eq. 2-4 for one sample of camera ``c``: (kept, p_s, p_d), p_s the source pixel ``us`` back-projected at the
+    depth of G(t-1) there (``depth``, ``alpha`` [C, Hd, Wd], metres), p_d the destination ``ud`` at that same depth;
+    kept (1) where the depth is opaque and |p_d - p_s| <= ``tau_mot`` (metres), else 0 with p_s, p_d unset."""
+    Hd = depth.shape[1]
+    Wd = depth.shape[2]
+    ok = int(0)
+    ps = wp.vec3d()
+    pd = wp.vec3d()
+    xs = wp.floor(us[0] * depth_scale[0])
+    ys = wp.floor(us[1] * depth_scale[1])
+    if xs >= wp.float64(0.0) and ys >= wp.float64(0.0) and xs < wp.float64(Wd) and ys < wp.float64(Hd):
+        ix = int(xs)
+        iy = int(ys)
+        d = depth[c, iy, ix]
+        a = alpha[c, iy, ix]
+        if d > 0.0 and a >= alpha_threshold:
+            dd = wp.float64(d)
+            ps = back_project(K_inv, cam_R, cam_c, us, dd)
+            pd = back_project(K_inv, cam_R, cam_c, ud, dd)
+            # |p_d - p_s| from the pixel difference (exact, no cancellation far from the origin)
+            dv = K_inv * wp.vec3d(ud[0] - us[0], ud[1] - us[1], wp.float64(0.0))
+            if wp.length(dv) * dd <= tau_mot:
+                ok = 1
+    return ok, ps, pd
+
+
 @wp.kernel
 def lift_motion_vectors(
     blocks: MotionVectorsArg,  # this frame's blocks
@@ -116,8 +156,6 @@ def lift_motion_vectors(
     zero = int(0)
     if mv[0] == wp.float64(0.0) and mv[1] == wp.float64(0.0):
         zero = 1
-    Hd = depth.shape[1]
-    Wd = depth.shape[2]
     base = blocks.offset[b]
     kept = int(0)
     for j in range(n):
@@ -125,24 +163,12 @@ def lift_motion_vectors(
         ud = dst_c + block_sample_offset(size, samples_per_axis, j)
         us = ud + mv
         corr_cam[slot] = c
-        ok = int(0)
-        xs = wp.floor(us[0] * depth_scale[0])
-        ys = wp.floor(us[1] * depth_scale[1])
-        if xs >= wp.float64(0.0) and ys >= wp.float64(0.0) and xs < wp.float64(Wd) and ys < wp.float64(Hd):
-            ix = int(xs)
-            iy = int(ys)
-            d = depth[c, iy, ix]
-            a = alpha[c, iy, ix]
-            if d > 0.0 and a >= alpha_threshold:
-                dd = wp.float64(d)
-                ps = back_project(K_inv[c], cam_R[c], cam_c[c], us, dd)
-                pd = back_project(K_inv[c], cam_R[c], cam_c[c], ud, dd)
-                # |p_d - p_s| from the pixel difference (exact, no cancellation far from the origin)
-                dv = K_inv[c] * wp.vec3d(ud[0] - us[0], ud[1] - us[1], wp.float64(0.0))
-                if wp.length(dv) * dd <= tau_mot:
-                    corr_ps[slot] = ps
-                    corr_pd[slot] = pd
-                    ok = 1
+        ok, ps, pd = lift_block_sample(
+            depth, alpha, c, us, ud, depth_scale, alpha_threshold, K_inv[c], cam_R[c], cam_c[c], tau_mot
+        )
+        if ok == 1:
+            corr_ps[slot] = ps
+            corr_pd[slot] = pd
         corr_valid[slot] = ok
         corr_static[slot] = zero
         kept += ok
