@@ -233,6 +233,75 @@ class AnchorLinksArg:
     pk: wp.array(dtype=wp.vec3d)  # [P] the keyframe surface point, metres (per-Gaussian attribution)
 
 
+@wp.func
+def trace_keyframe_pixel(origin: wp.array3d(dtype=wp.vec2), c: int, ud: wp.vec2d):
+    """Where the content at continuous pixel ``ud`` of frame t was in the keyframe of camera ``c``: (known, O_t(ud),
+    home), the origin map's value at ``ud``'s pixel moved by ``ud``'s offset from that pixel's centre (full-resolution
+    pixels), known 0 outside the image or where the origin is :data:`UNKNOWN`, home 1 where the origin is within
+    :data:`HOME_PX` of ``ud`` itself."""
+    H = origin.shape[1]
+    W = origin.shape[2]
+    known = int(0)
+    home = int(0)
+    ox = wp.float64(0.0)
+    oy = wp.float64(0.0)
+    ix = int(wp.floor(ud[0]))
+    iy = int(wp.floor(ud[1]))
+    if ix >= 0 and iy >= 0 and ix < W and iy < H:
+        o = origin[c, iy, ix]
+        if origin_known(o):
+            known = 1
+            ox = wp.float64(o[0]) + ud[0] - (wp.float64(ix) + wp.float64(0.5))
+            oy = wp.float64(o[1]) + ud[1] - (wp.float64(iy) + wp.float64(0.5))
+            if wp.abs(ox - ud[0]) < wp.float64(HOME_PX) and wp.abs(oy - ud[1]) < wp.float64(HOME_PX):
+                home = 1
+    return known, wp.vec2d(ox, oy), home
+
+
+@wp.func
+def carry_keyframe_point(
+    key: KeyframeArg,
+    c: int,
+    o: wp.vec2d,
+    ud: wp.vec2d,
+    alpha_threshold: float,
+    Ki: wp.mat33d,
+    Rc: wp.mat33d,
+    C: wp.vec3d,
+    means: wp.array(dtype=wp.vec3),
+    quats: wp.array(dtype=wp.vec4),
+    tau_mot: wp.float64,
+):
+    """The keyframe surface point at origin ``o`` (keyframe pixels) of camera ``c`` carried to frame t: (kept, p_s,
+    p_d, owner, p_k), p_k back-projected at the keyframe's depth, p_s = p_k moved by its owner's rigid motion since the
+    keyframe, p_d the point of ``ud``'s view ray nearest to p_s (metres, world); kept 1 where the keyframe is opaque
+    there with an owner and |p_d - p_s| <= ``tau_mot``, else 0 (owner -1 where none was read)."""
+    Hd = key.depth.shape[1]
+    Wd = key.depth.shape[2]
+    ok = int(0)
+    g = int(-1)
+    ps = wp.vec3d()
+    pd = wp.vec3d()
+    pk = wp.vec3d()
+    xs = wp.floor(o[0] * key.depth_scale[0])
+    ys = wp.floor(o[1] * key.depth_scale[1])
+    if xs >= wp.float64(0.0) and ys >= wp.float64(0.0) and xs < wp.float64(Wd) and ys < wp.float64(Hd):
+        kx = int(xs)
+        ky = int(ys)
+        d = key.depth[c, ky, kx]
+        a = key.alpha[c, ky, kx]
+        g = key.gid[c, ky, kx]
+        if d > 0.0 and a >= alpha_threshold and g >= 0:
+            pk = back_project(Ki, Rc, C, wp.vec2d(o[0], o[1]), wp.float64(d))
+            Rg = quat_wxyz_to_rotation_f64(quats[g]) * wp.transpose(quat_wxyz_to_rotation_f64(key.quats[g]))
+            ps = vec3_f64(means[g]) + Rg * (pk - vec3_f64(key.means[g]))
+            r = wp.normalize(Rc * (Ki * wp.vec3d(ud[0], ud[1], wp.float64(1.0))))
+            pd = C + r * wp.dot(ps - C, r)
+            if wp.length(pd - ps) <= tau_mot:
+                ok = 1
+    return ok, ps, pd, g, pk
+
+
 @wp.kernel
 def lift_anchored_samples(
     blocks: MotionVectorsArg,  # this frame's blocks (src: for the static vote)
@@ -252,43 +321,20 @@ def lift_anchored_samples(
     by its owning Gaussian's motion so far (p_s) and the nearest point of u's ray (p_d) (module docstring)."""
     mv_dst = blocks.dst
     mv_src = blocks.src
-    mv_size = blocks.size
-    origin = key.origin
-    key_depth = key.depth
-    key_alpha = key.alpha
-    key_id = key.gid
-    depth_scale = key.depth_scale
-    key_means = key.means
-    key_quats = key.quats
-    K_inv = rig.K_inv
-    cam_R = rig.cam_R
-    cam_c = rig.cam_c
-    corr_ps = corr.ps
-    corr_pd = corr.pd
     corr_cam = corr.cam
-    corr_valid = corr.valid
-    corr_static = corr.is_static
-    corr_owner = links.owner
-    corr_gid = links.gid
-    corr_home = links.home
-    corr_pk = links.pk
     b = wp.tid()
     if b >= blocks.num_blocks[0]:
         return
-    size = mv_size[b]
+    size = blocks.size[b]
     n = block_sample_count(size, samples_per_axis)
     c = blocks.cam[b]
     dst_c = wp.vec2d(wp.float64(mv_dst[b][0]), wp.float64(mv_dst[b][1]))
     still = int(0)
     if mv_src[b][0] == mv_dst[b][0] and mv_src[b][1] == mv_dst[b][1]:
         still = 1
-    H = origin.shape[1]
-    W = origin.shape[2]
-    Hd = key_depth.shape[1]
-    Wd = key_depth.shape[2]
-    Ki = K_inv[c]
-    Rc = cam_R[c]
-    C = cam_c[c]
+    Ki = rig.K_inv[c]
+    Rc = rig.cam_R[c]
+    C = rig.cam_c[c]
     base = blocks.offset[b]
     kept = int(0)
     for j in range(n):
@@ -296,40 +342,18 @@ def lift_anchored_samples(
         ud = dst_c + block_sample_offset(size, samples_per_axis, j)
         corr_cam[slot] = c
         ok = int(0)
-        home = int(0)
-        ix = int(wp.floor(ud[0]))
-        iy = int(wp.floor(ud[1]))
-        if ix >= 0 and iy >= 0 and ix < W and iy < H:
-            o = origin[c, iy, ix]
-            if origin_known(o):
-                ox = wp.float64(o[0]) + ud[0] - (wp.float64(ix) + wp.float64(0.5))
-                oy = wp.float64(o[1]) + ud[1] - (wp.float64(iy) + wp.float64(0.5))
-                if wp.abs(ox - ud[0]) < wp.float64(HOME_PX) and wp.abs(oy - ud[1]) < wp.float64(HOME_PX):
-                    home = 1
-                xs = wp.floor(ox * depth_scale[0])
-                ys = wp.floor(oy * depth_scale[1])
-                if xs >= wp.float64(0.0) and ys >= wp.float64(0.0) and xs < wp.float64(Wd) and ys < wp.float64(Hd):
-                    kx = int(xs)
-                    ky = int(ys)
-                    d = key_depth[c, ky, kx]
-                    a = key_alpha[c, ky, kx]
-                    g = key_id[c, ky, kx]
-                    if d > 0.0 and a >= alpha_threshold and g >= 0:
-                        pk = back_project(Ki, Rc, C, wp.vec2d(ox, oy), wp.float64(d))
-                        Rg = quat_wxyz_to_rotation_f64(quats[g]) * wp.transpose(quat_wxyz_to_rotation_f64(key_quats[g]))
-                        ps = vec3_f64(means[g]) + Rg * (pk - vec3_f64(key_means[g]))
-                        r = wp.normalize(Rc * (Ki * wp.vec3d(ud[0], ud[1], wp.float64(1.0))))
-                        pd = C + r * wp.dot(ps - C, r)
-                        if wp.length(pd - ps) <= tau_mot:
-                            corr_ps[slot] = ps
-                            corr_pd[slot] = pd
-                            corr_owner[slot] = vec3_f64(means[g])
-                            corr_gid[slot] = g
-                            corr_pk[slot] = pk
-                            ok = 1
-        corr_valid[slot] = ok
-        corr_static[slot] = still
-        corr_home[slot] = home
+        known, o, home = trace_keyframe_pixel(key.origin, c, ud)
+        if known == 1:
+            ok, ps, pd, g, pk = carry_keyframe_point(key, c, o, ud, alpha_threshold, Ki, Rc, C, means, quats, tau_mot)
+            if ok == 1:
+                corr.ps[slot] = ps
+                corr.pd[slot] = pd
+                links.owner[slot] = vec3_f64(means[g])
+                links.gid[slot] = g
+                links.pk[slot] = pk
+        corr.valid[slot] = ok
+        corr.is_static[slot] = still
+        links.home[slot] = home
         kept += ok
     if kept > 0:
         wp.atomic_add(counters, 0, kept)
