@@ -84,6 +84,62 @@ class GaussianVotesArg:
     key_quats: wp.array(dtype=wp.vec4)  # [N] keyframe quaternions
 
 
+@wp.func
+def score_voxel_scale(fit: VoxelFitArg, votes: GaussianVotesArg, rule: int, i: int, s: int, vid: int) -> wp.float64:
+    """Score of voxel ``vid`` of scale ``s`` for Gaussian ``i`` under ``rule`` (module docstring; larger is better):
+    0 ff, 1 fr -rho (metres), 2 ir the inlier ratio, 3 own -RMS of the Gaussian's own observations (-rho without)."""
+    score = wp.float64(0.0)
+    if rule == 1:
+        score = -fit.rho[s, vid]
+    elif rule == 3:
+        # own: the mean residual of this scale's motion on the Gaussian's own observations (FR without them)
+        score = -fit.rho[s, vid]
+        if votes.score_count[i, s] > 0:
+            score = -wp.sqrt(votes.score[i, s] / wp.float64(votes.score_count[i, s]))
+    elif rule == 2:
+        score = wp.float64(fit.inliers[s, vid]) / wp.float64(wp.max(fit.count[s, vid], 1))
+    return score
+
+
+@wp.func
+def select_voxel_scale(
+    g: wp.vec3d, grid: VoxelGridArg, table: VoxelHash, fit: VoxelFitArg, votes: GaussianVotesArg, rule: int, i: int
+):
+    """The scale of Gaussian ``i`` (mean ``g``, metres) by ``rule``: (scale, voxel id), (-1, -1) where none of its
+    voxels is valid (a moving Gaussian, state 2, takes only moving voxels); ties go to the finer scale."""
+    S = grid.size.shape[0]
+    best_s = int(-1)
+    best_v = int(-1)
+    best_score = wp.float64(0.0)
+    for s in range(S):
+        cell = point_cell(g, grid.origin[s], grid.size[s])
+        if cell_in_range(cell):
+            vid = find_voxel(table, s, pack_cell(cell))
+            if vid >= 0:
+                skip = False
+                if votes.use_state == 1:
+                    skip = votes.state[i] == 2 and fit.valid[s, vid] != VALID_MOVING
+                if fit.valid[s, vid] != VALID_NONE and not skip:
+                    score = score_voxel_scale(fit, votes, rule, i, s, vid)
+                    # scales are descending, so a later s is finer: ">=" sends ties to the finer scale
+                    if best_s < 0 or score >= best_score:
+                        best_s = s
+                        best_v = vid
+                        best_score = score
+    return best_s, best_v
+
+
+@wp.func
+def move_gaussian_rigidly(c: wp.vec3d, R: wp.mat33d, t: wp.vec3d, g: wp.vec3d, qf: wp.vec4):
+    """Eq. 12 about the voxel centre ``c`` (metres): (c + t_rel + R (g - c), q(R) (x) q renormalised), float32 as the
+    Gaussians store them, computed in float64."""
+    gn = c + t + R * (g - c)
+    q = wp.vec4d(wp.float64(qf[0]), wp.float64(qf[1]), wp.float64(qf[2]), wp.float64(qf[3]))
+    qn = wp.normalize(quat_wxyz_multiply(quat_wxyz_from_rotation(R), q))
+    mean = wp.vec3(wp.float32(gn[0]), wp.float32(gn[1]), wp.float32(gn[2]))
+    return mean, wp.vec4(wp.float32(qn[0]), wp.float32(qn[1]), wp.float32(qn[2]), wp.float32(qn[3]))
+
+
 @wp.kernel
 def select_and_apply_voxel_motion(
     means: wp.array(dtype=wp.vec3),  # [N] in/out, metres, world
@@ -100,70 +156,24 @@ def select_and_apply_voxel_motion(
 ):
     """One thread per Gaussian: its voxel at every scale looked up, one valid scale picked by ``rule`` (module
     docstring), the rigid motion applied in place."""
-    grid_origin = grid.origin
-    grid_size = grid.size
-    voxel_center = fit.center
-    voxel_R = fit.R
-    voxel_t = fit.t
-    voxel_rho = fit.rho
-    voxel_valid = fit.valid
-    voxel_count = fit.count
-    voxel_inliers = fit.inliers
-    gauss_state = votes.state
-    use_state = votes.use_state
-    gauss_score = votes.score
-    gauss_count = votes.score_count
-    key_means = votes.key_means
-    key_quats = votes.key_quats
     i = wp.tid()
     gf = means[i]
     g = wp.vec3d(wp.float64(gf[0]), wp.float64(gf[1]), wp.float64(gf[2]))
-    S = grid_size.shape[0]
-    best_s = int(-1)
-    best_v = int(-1)
-    best_score = wp.float64(0.0)
-    for s in range(S):
-        cell = point_cell(g, grid_origin[s], grid_size[s])
-        if cell_in_range(cell):
-            vid = find_voxel(table, s, pack_cell(cell))
-            if vid >= 0:
-                skip = False
-                if use_state == 1:
-                    skip = gauss_state[i] == 2 and voxel_valid[s, vid] != VALID_MOVING
-                if voxel_valid[s, vid] != VALID_NONE and not skip:
-                    score = wp.float64(0.0)
-                    if rule == 1:
-                        score = -voxel_rho[s, vid]
-                    elif rule == 3:
-                        # own: the mean residual of this scale's motion on the Gaussian's own observations (FR without
-                        # them)
-                        score = -voxel_rho[s, vid]
-                        if gauss_count[i, s] > 0:
-                            score = -wp.sqrt(gauss_score[i, s] / wp.float64(gauss_count[i, s]))
-                    elif rule == 2:
-                        score = wp.float64(voxel_inliers[s, vid]) / wp.float64(wp.max(voxel_count[s, vid], 1))
-                    # scales are descending, so a later s is finer: ">=" sends ties to the finer scale
-                    if best_s < 0 or score >= best_score:
-                        best_s = s
-                        best_v = vid
-                        best_score = score
+    best_s, best_v = select_voxel_scale(g, grid, table, fit, votes, rule, i)
     selected[i] = best_s
     moved[i] = 0
     held = False
-    if use_state == 1:
-        held = gauss_state[i] == 1 or gauss_state[i] == 3
-        if gauss_state[i] == 3:
-            means[i] = key_means[i]
-            quats[i] = key_quats[i]
+    if votes.use_state == 1:
+        held = votes.state[i] == 1 or votes.state[i] == 3
+        if votes.state[i] == 3:
+            means[i] = votes.key_means[i]
+            quats[i] = votes.key_quats[i]
     if best_s >= 0 and not held:
-        if voxel_valid[best_s, best_v] == VALID_MOVING:
-            c = voxel_center[best_s, best_v]
-            R = voxel_R[best_s, best_v]
-            gn = c + voxel_t[best_s, best_v] + R * (g - c)
-            means[i] = wp.vec3(wp.float32(gn[0]), wp.float32(gn[1]), wp.float32(gn[2]))
-            qf = quats[i]
-            q = wp.vec4d(wp.float64(qf[0]), wp.float64(qf[1]), wp.float64(qf[2]), wp.float64(qf[3]))
-            qn = wp.normalize(quat_wxyz_multiply(quat_wxyz_from_rotation(R), q))
-            quats[i] = wp.vec4(wp.float32(qn[0]), wp.float32(qn[1]), wp.float32(qn[2]), wp.float32(qn[3]))
+        if fit.valid[best_s, best_v] == VALID_MOVING:
+            mean, quat = move_gaussian_rigidly(
+                fit.center[best_s, best_v], fit.R[best_s, best_v], fit.t[best_s, best_v], g, quats[i]
+            )
+            means[i] = mean
+            quats[i] = quat
             wp.atomic_add(counters, counter_base + 5 * best_s + 2, 1)
             moved[i] = 1
