@@ -249,6 +249,100 @@ def popcount64(m: wp.int64) -> int:
     return n
 
 
+@wp.func
+def fit_ray_motion(moments: VoxelMoments, s: int, v: int, u: wp.float64, n: int):
+    """The ray fit of voxel ``v`` of scale ``s`` (module docstring) from its ray moments (unit ``u``, metres): (R, t,
+    ss0, ss1), ss0 and ss1 the ray-projected squared residual sums (m^2) of the static motion and of the fit;
+    translation only (R = I) with fewer than three correspondences."""
+    # minimise sum |P_i (R a_i + t - b_i)|^2 linearised at R = I: A x = y, x = (omega, t)
+    R = wp.identity(n=3, dtype=wp.float64)
+    t = wp.vec3d()
+    A = mat66d()
+    y = vec6d()
+    for ii in range(6):
+        y[ii] = moment_ray(moments, s, v, 36 + ii, u)
+        for jj in range(6):
+            A[ii, jj] = moment_ray(moments, s, v, ii * 6 + jj, u)
+    x = vec6d()
+    if n >= 3:
+        x = cholesky_solve6(regularized_ray_system(A), y)
+        R = rodrigues(wp.vec3d(x[0], x[1], x[2]))
+        t = wp.vec3d(x[3], x[4], x[5])
+    else:  # translation only: the t-block A22 t = y2
+        A22 = wp.mat33d(A[3, 3], A[3, 4], A[3, 5], A[4, 3], A[4, 4], A[4, 5], A[5, 3], A[5, 4], A[5, 5])
+        t = wp.inverse(A22) * wp.vec3d(y[3], y[4], y[5])
+        for ii in range(3):
+            x[3 + ii] = t[ii]
+    c0 = moment_ray(moments, s, v, 42, u)
+    ss1 = wp.max(c0 - wp.float64(2.0) * wp.dot(x, y) + wp.dot(x, A * x), wp.float64(0.0))
+    return R, t, c0, ss1
+
+
+@wp.func
+def fit_kabsch_motion(H: wp.mat33d, ma: wp.vec3d, mb: wp.vec3d, saa: wp.float64, sbb: wp.float64, n: int, use_f32: int):
+    """Eq. 5-7 and 10 from the centred moments (cross-covariance ``H``, means ``ma``, ``mb``, centred sums of squares
+    ``saa``, ``sbb``, metres): (R, t_rel, sum |R a'_i - b'_i|^2), R = I with fewer than three correspondences."""
+    R = wp.identity(n=3, dtype=wp.float64)
+    if n >= 3:
+        if use_f32 == 1:
+            R = kabsch_rotation_f32(H)
+        else:
+            R = kabsch_rotation_f64(H)
+    t = mb - R * ma  # Eq. 7 (R = I for fewer than three correspondences)
+    # Eq. 10 in closed form: sum |R a'_i - b'_i|^2 = S_aa + S_bb - 2 tr(R H)
+    ss1 = wp.max(saa + sbb - wp.float64(2.0) * wp.trace(R * H), wp.float64(0.0))
+    return R, t, ss1
+
+
+@wp.func
+def fit_voxel_motion(moments: VoxelMoments, s: int, v: int, u: wp.float64, n: int, use_ray: int, use_f32: int):
+    """The motion of voxel ``v`` of scale ``s`` from its ``n`` > 0 correspondences' moments (unit ``u``, metres): (R,
+    t_rel, ss0, ss1, residual dimensions per correspondence), ss0 and ss1 the squared residual sums (m^2) of the
+    static motion (R = I, t = 0) and of the fit; the ray fit with ``use_ray``, else Kabsch (float32 SVD with
+    ``use_f32``)."""
+    fn = wp.float64(n)
+    ma = moment_sum_a(moments, s, v, u) / fn
+    mb = moment_sum_b(moments, s, v, u) / fn
+    sab = moment_sum_ab(moments, s, v, u)
+    sq = moment_sum_sq(moments, s, v, u)
+    H = sab - wp.outer(ma, mb) * fn  # Eq. 6, centred cross-covariance
+    saa = wp.max(sq[0] - fn * wp.dot(ma, ma), wp.float64(0.0))
+    sbb = wp.max(sq[1] - fn * wp.dot(mb, mb), wp.float64(0.0))
+    # residual of "static" (R = I, t = 0): sum |a_i - b_i|^2 from the raw moments
+    ss0 = wp.max(sq[0] + sq[1] - wp.float64(2.0) * wp.trace(sab), wp.float64(0.0))
+    if use_ray == 1:
+        R, t, c0, ss1 = fit_ray_motion(moments, s, v, u, n)
+        return R, t, c0, ss1, wp.float64(2.0)
+    R, t, ss1 = fit_kabsch_motion(H, ma, mb, saa, sbb, n, use_f32)
+    return R, t, ss0, ss1, wp.float64(3.0)
+
+
+@wp.func
+def fit_is_significant(
+    n: int,
+    fn: wp.float64,
+    obs_dims: wp.float64,
+    ss0: wp.float64,
+    ss1: wp.float64,
+    chi2_trans: wp.float64,
+    chi2_rigid: wp.float64,
+    obs_per_corr: wp.float64,
+) -> bool:
+    """The significance test: the fit's gain ss0 - ss1 over the static motion (m^2) beats the chi-square threshold of
+    its dof (3 translation only, below three correspondences; 6 rigid) times its residual variance, counted in
+    independent observations (``obs_per_corr`` correspondences each; ``obs_dims`` residual dimensions per
+    correspondence)."""
+    dof = wp.float64(6.0)
+    thr = chi2_rigid
+    if n < 3:
+        dof = wp.float64(3.0)
+        thr = chi2_trans
+    dof_res = wp.max(obs_dims * fn - dof, wp.float64(1.0))
+    sigma2 = ss1 / dof_res
+    gain = ss0 - ss1
+    return gain > thr * sigma2 * obs_per_corr and ss0 > wp.float64(0.0)
+
+
 @wp.kernel
 def solve_voxel_kabsch(
     # reads voxels allocated [base + 5 s], adds valid [base + 5 s + 1] and moving [base + 5 s + 4] voxels
@@ -286,71 +380,19 @@ def solve_voxel_kabsch(
     rho = wp.float64(0.0)
     valid = VALID_NONE
     if n > 0:
-        u = unit[s]
-        ma = moment_sum_a(moments, s, v, u) / fn
-        mb = moment_sum_b(moments, s, v, u) / fn
-        sab = moment_sum_ab(moments, s, v, u)
-        sq = moment_sum_sq(moments, s, v, u)
-        H = sab - wp.outer(ma, mb) * fn  # Eq. 6, centred cross-covariance
-        saa = wp.max(sq[0] - fn * wp.dot(ma, ma), wp.float64(0.0))
-        sbb = wp.max(sq[1] - fn * wp.dot(mb, mb), wp.float64(0.0))
-        # residual of "static" (R = I, t = 0): sum |a_i - b_i|^2 from the raw moments
-        ss0 = wp.max(sq[0] + sq[1] - wp.float64(2.0) * wp.trace(sab), wp.float64(0.0))
-        ss1 = wp.float64(0.0)
-        obs_dims = wp.float64(3.0)  # residual dimensions per correspondence
-        if use_ray == 1:
-            # minimise sum |P_i (R a_i + t - b_i)|^2 linearised at R = I: A x = y, x = (omega, t)
-            A = mat66d()
-            y = vec6d()
-            for ii in range(6):
-                y[ii] = moment_ray(moments, s, v, 36 + ii, u)
-                for jj in range(6):
-                    A[ii, jj] = moment_ray(moments, s, v, ii * 6 + jj, u)
-            x = vec6d()
-            if n >= 3:
-                x = cholesky_solve6(regularized_ray_system(A), y)
-                R = rodrigues(wp.vec3d(x[0], x[1], x[2]))
-                t = wp.vec3d(x[3], x[4], x[5])
-            else:  # translation only: the t-block A22 t = y2
-                A22 = wp.mat33d(A[3, 3], A[3, 4], A[3, 5], A[4, 3], A[4, 4], A[4, 5], A[5, 3], A[5, 4], A[5, 5])
-                t = wp.inverse(A22) * wp.vec3d(y[3], y[4], y[5])
-                for ii in range(3):
-                    x[3 + ii] = t[ii]
-            c0 = moment_ray(moments, s, v, 42, u)
-            ss0 = c0
-            ss1 = wp.max(c0 - wp.float64(2.0) * wp.dot(x, y) + wp.dot(x, A * x), wp.float64(0.0))
-            obs_dims = wp.float64(2.0)
-        else:
-            if n >= 3:
-                if use_f32 == 1:
-                    R = kabsch_rotation_f32(H)
-                else:
-                    R = kabsch_rotation_f64(H)
-            t = mb - R * ma  # Eq. 7 (R = I for fewer than three correspondences)
-            # Eq. 10 in closed form: sum |R a'_i - b'_i|^2 = S_aa + S_bb - 2 tr(R H)
-            ss1 = wp.max(saa + sbb - wp.float64(2.0) * wp.trace(R * H), wp.float64(0.0))
+        R, t, ss0, ss1, obs_dims = fit_voxel_motion(moments, s, v, unit[s], n, use_ray, use_f32)
         rho = wp.sqrt(ss1 / fn)
         if fn >= floor[s] and ncam >= consensus:
             valid = VALID_MOVING
             if static_vote > wp.float64(0.0) and wp.float64(moments.votes[s, v]) >= static_vote * fn:
                 valid = VALID_STATIC
-                R = wp.identity(n=3, dtype=wp.float64)
-                t = wp.vec3d()
-                rho = wp.sqrt(ss0 / fn)
             elif use_significance == 1:
-                dof = wp.float64(6.0)
-                thr = chi2_rigid
-                if n < 3:
-                    dof = wp.float64(3.0)
-                    thr = chi2_trans
-                dof_res = wp.max(obs_dims * fn - dof, wp.float64(1.0))
-                sigma2 = ss1 / dof_res
-                gain = ss0 - ss1
-                if not (gain > thr * sigma2 * frame_params[0] and ss0 > wp.float64(0.0)):
+                if not fit_is_significant(n, fn, obs_dims, ss0, ss1, chi2_trans, chi2_rigid, frame_params[0]):
                     valid = VALID_STATIC
-                    R = wp.identity(n=3, dtype=wp.float64)
-                    t = wp.vec3d()
-                    rho = wp.sqrt(ss0 / fn)
+        if valid == VALID_STATIC:
+            R = wp.identity(n=3, dtype=wp.float64)
+            t = wp.vec3d()
+            rho = wp.sqrt(ss0 / fn)
     voxel_R[s, v] = R
     voxel_t[s, v] = t
     voxel_rho[s, v] = rho
