@@ -721,32 +721,13 @@ def moment(vox: PhotoVoxels, v: int, k: int) -> wp.float64:
     return fixed_value(vox.moments, v, k, wp.float64(1.0))
 
 
-@wp.kernel
-def solve_photo_step(
-    vox: PhotoVoxels,
-    sigma: wp.array(dtype=wp.float64),  # [1] noise level, luminance
-    min_samples: int,  # a voxel with fewer usable samples is not refined
-    prior: wp.float64,  # prior weight: fraction of each block's mean eigenvalue (trace / 3) added to its diagonal
-    ray_prior: wp.float64,  # translation prior along the voxel's mean view direction m: ray_prior (trace / 3) m m^T
-    damping: wp.float64,  # Levenberg-Marquardt: this fraction of the diagonal added
-    quiet: wp.float64,  # a voxel whose mean cost is within this factor of the noise's (sigma^2 / 2) is not refined
-    first: int,  # 1 on the first iteration (the moments are at the codec fit: the quiet test reads them)
-    max_shift: wp.float64,  # largest translation step, metres
-    max_angle: wp.float64,  # largest rotation step, radians
+@wp.func
+def build_photo_system(
+    vox: PhotoVoxels, v: int, n: wp.float64, prior: wp.float64, ray_prior: wp.float64, damping: wp.float64
 ):
-    """Per active voxel: (H + prior + damping) eps = -(g + prior x) with x the correction so far, then the step
-    composed into (R_v, d_v). The prior pulls toward the codec fit only in directions the pictures leave weak."""
-    v = wp.tid()
-    if vox.active[v] == 0:
-        return
-    n = moment(vox, v, 28)
-    s = sigma[0]
-    if n < wp.float64(min_samples):
-        vox.active[v] = 0
-        return
-    if first != 0 and moment(vox, v, 27) / n <= quiet * wp.float64(0.5) * s * s:
-        vox.active[v] = 0  # already at the noise level: nothing to refine
-        return
+    """Voxel ``v``'s damped normal equations with the priors, (A, g) of (A) eps = -g, eps = (translation (metres),
+    rotation (radians)): the moments' H and gradient, each block's prior toward the codec fit (``prior`` of its mean
+    eigenvalue, on the correction so far) and the ray prior along the samples' mean view direction (``n`` samples)."""
     A = mat66d()
     k = int(0)
     for a in range(6):
@@ -778,7 +759,13 @@ def solve_photo_step(
             pr = ray_prior * trd * m[a] * m[b]
             A[a, b] = A[a, b] + pr
             g[a] = g[a] + pr * sh[b]
-    x = cholesky_solve6(A, -g)
+    return A, g
+
+
+@wp.func
+def clamp_photo_step(x: vec6d, max_shift: wp.float64, max_angle: wp.float64):
+    """The step ``x`` = (translation, rotation) split and clamped: (translation of length <= ``max_shift`` metres,
+    rotation vector of length <= ``max_angle`` radians), each scaled down along its own direction."""
     ed = wp.vec3d(x[0], x[1], x[2])
     ew = wp.vec3d(x[3], x[4], x[5])
     ld = wp.length(ed)
@@ -787,9 +774,108 @@ def solve_photo_step(
     lw = wp.length(ew)
     if lw > max_angle:
         ew = ew * (max_angle / lw)
-    vox.shift[v] = sh + ed
+    return ed, ew
+
+
+@wp.kernel
+def solve_photo_step(
+    vox: PhotoVoxels,
+    sigma: wp.array(dtype=wp.float64),  # [1] noise level, luminance
+    min_samples: int,  # a voxel with fewer usable samples is not refined
+    prior: wp.float64,  # prior weight: fraction of each block's mean eigenvalue (trace / 3) added to its diagonal
+    ray_prior: wp.float64,  # translation prior along the voxel's mean view direction m: ray_prior (trace / 3) m m^T
+    damping: wp.float64,  # Levenberg-Marquardt: this fraction of the diagonal added
+    quiet: wp.float64,  # a voxel whose mean cost is within this factor of the noise's (sigma^2 / 2) is not refined
+    first: int,  # 1 on the first iteration (the moments are at the codec fit: the quiet test reads them)
+    max_shift: wp.float64,  # largest translation step, metres
+    max_angle: wp.float64,  # largest rotation step, radians
+):
+    """Per active voxel: (H + prior + damping) eps = -(g + prior x) with x the correction so far, then the step
+    composed into (R_v, d_v). The prior pulls toward the codec fit only in directions the pictures leave weak."""
+    v = wp.tid()
+    if vox.active[v] == 0:
+        return
+    n = moment(vox, v, 28)
+    s = sigma[0]
+    if n < wp.float64(min_samples):
+        vox.active[v] = 0
+        return
+    if first != 0 and moment(vox, v, 27) / n <= quiet * wp.float64(0.5) * s * s:
+        vox.active[v] = 0  # already at the noise level: nothing to refine
+        return
+    A, g = build_photo_system(vox, v, n, prior, ray_prior, damping)
+    ed, ew = clamp_photo_step(cholesky_solve6(A, -g), max_shift, max_angle)
+    vox.shift[v] = vox.shift[v] + ed
     vox.rot[v] = rotation_from_vector(ew) * vox.rot[v]
-    vox.omega[v] = om + ew
+    vox.omega[v] = vox.omega[v] + ew
+
+
+@wp.func
+def project_photo_candidates(
+    X0: wp.vec3d, Xt: wp.vec3d, v: int, c: int, rig: PhotoRig, frame: PhotoFrame, vox: PhotoVoxels, refined: int
+):
+    """A sample's three candidates projected into camera ``c``: (usable at all three, (u, v, z) of the keyframe pose
+    ``X0``, of the codec pose ``Xt``, of the refined pose (``Xt`` itself without ``refined``)). Each candidate's
+    visibility is tested in its own model: the codec pose against the codec-updated model's depth, the refined pose
+    against the refined model's (a neighbour that the refinement moved over a sample hides it); the keyframe pose is a
+    keyframe sample, seen there by construction (only its image bounds and near plane)."""
+    K = rig.K[c]
+    Rw = rig.view_R[c]
+    tw = rig.view_t[c]
+    u0 = project_point(K, Rw, tw, X0)
+    u1 = project_point(K, Rw, tw, Xt)
+    W = rig.width
+    H = rig.height
+    if not usable_in_frame(u1, c, rig, frame):
+        return False, u0, u1, u1
+    u2 = u1
+    if refined != 0:
+        u2 = project_point(K, Rw, tw, refined_point(Xt, v, vox))
+        if not sample_usable(
+            u2, c, W, H, rig.near, frame.depth_refined, frame.use_depth, frame.occlusion_tol, frame.covered, 0
+        ):
+            return False, u0, u1, u2
+    if u0[2] <= rig.near or not inside_bilinear(wp.vec2d(u0[0], u0[1]), W, H):
+        return False, u0, u1, u2
+    return True, u0, u1, u2
+
+
+@wp.func
+def add_candidate_costs(
+    vox: PhotoVoxels,
+    totals: wp.array2d(dtype=wp.int64),
+    gauss_costs: wp.array2d(dtype=wp.int64),
+    attribute: int,
+    g: int,
+    v: int,
+    r0: wp.float64,
+    r1: wp.float64,
+    r2: wp.float64,
+    s: wp.float64,
+):
+    """A sample's residuals at the keyframe, codec and refined pose (``r0``, ``r1``, ``r2``, luminance) added as
+    Huber costs (scale ``s``) and squares to voxel ``v``'s ``vox.costs``, as squares to ``totals`` and, with
+    ``attribute``, as Huber costs to its owner ``g``'s ``gauss_costs`` (fixed point of unit 1)."""
+    one = wp.float64(1.0)
+    h0 = huber_cost(r0, s)
+    h1 = huber_cost(r1, s)
+    h2 = huber_cost(r2, s)
+    fixed_add(vox.costs, v, 0, h0, one)
+    fixed_add(vox.costs, v, 1, h1, one)
+    fixed_add(vox.costs, v, 2, h2, one)
+    fixed_add(vox.costs, v, 3, one, one)
+    fixed_add(vox.costs, v, 4, r0 * r0, one)
+    fixed_add(vox.costs, v, 5, r1 * r1, one)
+    fixed_add(vox.costs, v, 6, r2 * r2, one)
+    fixed_add(totals, 0, 0, r0 * r0, one)
+    fixed_add(totals, 0, 1, r1 * r1, one)
+    fixed_add(totals, 0, 2, r2 * r2, one)
+    fixed_add(totals, 0, 3, one, one)
+    if attribute != 0:
+        fixed_add(gauss_costs, g, 0, h1, one)
+        fixed_add(gauss_costs, g, 1, h2, one)
+        fixed_add(gauss_costs, g, 2, one, one)
+        fixed_add(gauss_costs, g, 3, h0, one)
 
 
 @wp.kernel
@@ -824,26 +910,8 @@ def accumulate_photo_costs(
         return
     X0 = samples.point[p]
     Xt = carried_point(X0, g, pose.key_means, pose.key_quats, pose.means, pose.quats)
-    K = rig.K[c]
-    Rw = rig.view_R[c]
-    tw = rig.view_t[c]
-    u0 = project_point(K, Rw, tw, X0)
-    u1 = project_point(K, Rw, tw, Xt)
-    W = rig.width
-    H = rig.height
-    # each candidate's visibility in its own model: the codec pose against the codec-updated model's depth, the refined
-    # pose against the refined model's (a neighbour that the refinement moved over a sample hides it), over the same
-    # samples for all three; the keyframe pose is a keyframe sample, seen there by construction
-    if not usable_in_frame(u1, c, rig, frame):
-        return
-    u2 = u1
-    if refined != 0:
-        u2 = project_point(K, Rw, tw, refined_point(Xt, v, vox))
-        if not sample_usable(
-            u2, c, W, H, rig.near, frame.depth_refined, frame.use_depth, frame.occlusion_tol, frame.covered, 0
-        ):
-            return
-    if u0[2] <= rig.near or not inside_bilinear(wp.vec2d(u0[0], u0[1]), W, H):
+    usable, u0, u1, u2 = project_photo_candidates(X0, Xt, v, c, rig, frame, vox, refined)
+    if not usable:
         return
     e = frame.exposure[c]
     ref = e[0] * wp.float64(samples.ref[p]) + e[1]
@@ -852,27 +920,7 @@ def accumulate_photo_costs(
     r2 = r1
     if refined != 0:
         r2 = bilinear_lum(frame.lum, c, wp.vec2d(u2[0], u2[1])) - ref
-    s = huber_k * sigma[0]
-    one = wp.float64(1.0)
-    h0 = huber_cost(r0, s)
-    h1 = huber_cost(r1, s)
-    h2 = huber_cost(r2, s)
-    fixed_add(vox.costs, v, 0, h0, one)
-    fixed_add(vox.costs, v, 1, h1, one)
-    fixed_add(vox.costs, v, 2, h2, one)
-    fixed_add(vox.costs, v, 3, one, one)
-    fixed_add(vox.costs, v, 4, r0 * r0, one)
-    fixed_add(vox.costs, v, 5, r1 * r1, one)
-    fixed_add(vox.costs, v, 6, r2 * r2, one)
-    fixed_add(totals, 0, 0, r0 * r0, one)
-    fixed_add(totals, 0, 1, r1 * r1, one)
-    fixed_add(totals, 0, 2, r2 * r2, one)
-    fixed_add(totals, 0, 3, one, one)
-    if attribute != 0:
-        fixed_add(gauss_costs, g, 0, h1, one)
-        fixed_add(gauss_costs, g, 1, h2, one)
-        fixed_add(gauss_costs, g, 2, one, one)
-        fixed_add(gauss_costs, g, 3, h0, one)
+    add_candidate_costs(vox, totals, gauss_costs, attribute, g, v, r0, r1, r2, huber_k * sigma[0])
 
 
 @wp.kernel
@@ -927,6 +975,23 @@ def gauss_cost(gauss_costs: wp.array2d(dtype=wp.int64), g: int, k: int) -> wp.fl
     return fixed_value(gauss_costs, g, k, wp.float64(1.0))
 
 
+@wp.func
+def correct_gaussian_pose(vox: PhotoVoxels, v: int, mean: wp.vec3, quat: wp.vec4):
+    """Voxel ``v``'s refined correction applied to one Gaussian (float64, returned as float32): (mu', q'),
+    mu' = c_v + d_v + R_v (mu - c_v) metres, q' = q(R_v) q renormalised (wxyz; left as is where its norm is 0)."""
+    c = vox.center[v]
+    R = vox.rot[v]
+    m = c + vox.shift[v] + R * (vec3_f64(mean) - c)
+    qd = wp.vec4d(wp.float64(quat[0]), wp.float64(quat[1]), wp.float64(quat[2]), wp.float64(quat[3]))
+    qn = quat_wxyz_multiply(quat_wxyz_from_rotation(R), qd)
+    ln = wp.sqrt(qn[0] * qn[0] + qn[1] * qn[1] + qn[2] * qn[2] + qn[3] * qn[3])
+    if ln > wp.float64(0.0):
+        qn = qn / ln
+    return wp.vec3(float(m[0]), float(m[1]), float(m[2])), wp.vec4(
+        float(qn[0]), float(qn[1]), float(qn[2]), float(qn[3])
+    )
+
+
 @wp.kernel
 def apply_photo_motion(
     gauss_vid: wp.array(dtype=wp.int32),  # [N] voxel of each Gaussian (-1: none)
@@ -979,14 +1044,6 @@ def apply_photo_motion(
         means[g] = key_means[g]
         quats[g] = key_quats[g]
     elif ch == 2:
-        c = vox.center[v]
-        R = vox.rot[v]
-        m = c + vox.shift[v] + R * (vec3_f64(means[g]) - c)
-        means[g] = wp.vec3(float(m[0]), float(m[1]), float(m[2]))
-        q = quats[g]
-        qd = wp.vec4d(wp.float64(q[0]), wp.float64(q[1]), wp.float64(q[2]), wp.float64(q[3]))
-        qn = quat_wxyz_multiply(quat_wxyz_from_rotation(R), qd)
-        ln = wp.sqrt(qn[0] * qn[0] + qn[1] * qn[1] + qn[2] * qn[2] + qn[3] * qn[3])
-        if ln > wp.float64(0.0):
-            qn = qn / ln
-        quats[g] = wp.vec4(float(qn[0]), float(qn[1]), float(qn[2]), float(qn[3]))
+        mean, quat = correct_gaussian_pose(vox, v, means[g], quats[g])
+        means[g] = mean
+        quats[g] = quat
