@@ -70,6 +70,8 @@ def make_raster_grad_kernels(scalar) -> SimpleNamespace:
 
 
 def _build(S):  # noqa: C901 (one factory: every kernel of one precision)
+    """Every kernel and function of scalar type ``S``; one closure, over 100 lines, as Warp needs each precision's
+    kernels and their ``@wp.func`` steps defined in a closure of their own."""
     if S is wp.float32:
         vec2, vec3, vec4, mat33, mat44 = wp.vec2, wp.vec3, wp.vec4, wp.mat33, wp.mat44
     else:
@@ -190,7 +192,204 @@ def _build(S):  # noqa: C901 (one factory: every kernel of one precision)
     def camera_rt(V: mat44) -> mat33:
         return mat33(V[0, 0], V[0, 1], V[0, 2], V[1, 0], V[1, 1], V[1, 2], V[2, 0], V[2, 1], V[2, 2])
 
-    # Longer than 60 lines, like kernels/raster.py's projection: one thread's projection, written as the formula.
+    @wp.func
+    def pixel_of(idx: int, width: int, height: int, tiles_x: int, tiles_per_cam: int):
+        """Pixel ``idx`` of the camera-major [C*H*W] images: (its tile's index in the [C*T] lists, the pixel centre's
+        x, y in px)."""
+        hw = width * height
+        cam = idx // hw
+        rem = idx - cam * hw
+        py = rem // width
+        px = rem - py * width
+        blk = cam * tiles_per_cam + (py // TILE_SIZE) * tiles_x + px // TILE_SIZE
+        return blk, S(px) + S(0.5), S(py) + S(0.5)
+
+    @wp.func
+    def splat_alpha_backward(xy: vec2, conic: vec3, o: S, px: S, py: S):
+        """:func:`splat_alpha` with what its derivative needs: (alpha (0 where skipped), G = exp(-sigma), 1 where
+        alpha was clamped at ALPHA_MAX (gradient 0), dx, dy: the splat mean's offset from (px, py), px)."""
+        dx = xy[0] - px
+        dy = xy[1] - py
+        sigma = S(0.5) * (conic[0] * dx * dx + conic[2] * dy * dy) + conic[1] * dx * dy
+        alpha = S(0.0)
+        G = S(0.0)
+        clamped = int(0)
+        if sigma >= S(0.0) and sigma <= S(SIGMA_MAX):
+            G = wp.exp(-sigma)
+            a = o * G
+            if a > S(ALPHA_MAX):
+                a = S(ALPHA_MAX)
+                clamped = 1
+            if a >= S(ALPHA_MIN):
+                alpha = a
+        return alpha, G, clamped, dx, dy
+
+    @wp.func
+    def depth_alpha_grad(T: S, z: S, rest_z: S, rest_w: S, one_m: S, D: S) -> S:
+        """W dD/dalpha (metres) of a splat of depth ``z`` in front of ``rest_z`` = sum w z and ``rest_w`` = sum w of
+        the splats behind it: D = Z / W, dZ/dalpha = T z - rest_z / (1 - alpha), dW/dalpha = T - rest_w / (1 - alpha)
+        (``one_m`` = 1 - alpha)."""
+        dZ = T * z - rest_z / one_m
+        dW = T - rest_w / one_m
+        return dZ - D * dW
+
+    @wp.func
+    def add_sigma_grads(
+        g_xy: wp.array(dtype=vec2), g_conic: wp.array(dtype=vec3), s: int, dsigma: S, conic: vec3, dx: S, dy: S
+    ):
+        """dL/d sigma = ``dsigma`` of splat ``s`` at offset (dx, dy) px carried to its image mean (``g_xy``) and its
+        conic (``g_conic``), added (atomics: many pixels touch one splat)."""
+        wp.atomic_add(
+            g_xy,
+            s,
+            vec2(dsigma * (conic[0] * dx + conic[1] * dy), dsigma * (conic[2] * dy + conic[1] * dx)),
+        )
+        wp.atomic_add(g_conic, s, vec3(S(0.5) * dsigma * dx * dx, dsigma * dx * dy, S(0.5) * dsigma * dy * dy))
+
+    @wp.func
+    def project_covariance(R: mat33, Rq: mat33, sc: vec3) -> mat33:
+        """The Gaussian's covariance in the camera frame, R (M M^T) R^T with M = Rq diag(scales), m^2."""
+        M = Rq * wp.diag(sc)
+        return R * (M * wp.transpose(M)) * wp.transpose(R)
+
+    @wp.func
+    def ewa_jacobian(p: vec3, K: mat33, width: int, height: int):
+        """The two rows (j0, j1) of d(u, v) / d p at the camera-frame mean ``p`` (px per metre), with the tangents
+        p_x / z, p_y / z clamped to FOV_CLAMP times the half image (as 3DGS does for splats far off-screen)."""
+        z = p[2]
+        fx = K[0, 0]
+        fy = K[1, 1]
+        sk = K[0, 1]
+        k10 = K[1, 0]
+        lim_x = S(FOV_CLAMP) * S(0.5) * S(width) / fx
+        lim_y = S(FOV_CLAMP) * S(0.5) * S(height) / fy
+        txz = wp.clamp(p[0] / z, -lim_x, lim_x)
+        tyz = wp.clamp(p[1] / z, -lim_y, lim_y)
+        j0 = vec3(fx / z, sk / z, -(fx * txz + sk * tyz) / z)
+        j1 = vec3(k10 / z, fy / z, -(k10 * txz + fy * tyz) / z)
+        return j0, j1
+
+    @wp.func
+    def splat_covariance(j0: vec3, j1: vec3, cov_c: mat33) -> vec3:
+        """(a, b, c) of the splat's image covariance [[a, b], [b, c]] (px^2), the 0.3 px^2 low-pass added."""
+        a = wp.dot(j0, cov_c * j0) + S(LOWPASS)
+        b = wp.dot(j0, cov_c * j1)
+        c = wp.dot(j1, cov_c * j1) + S(LOWPASS)
+        return vec3(a, b, c)
+
+    @wp.func
+    def backward_color(
+        g: vec3, centre: vec3, sh: wp.array2d(dtype=vec3), n: int, gc: vec3, grad_sh: wp.array2d(dtype=vec3)
+    ) -> vec3:
+        """The SH colour's chain rule for Gaussian ``n`` (mean ``g``, camera centre ``centre``, metres) from
+        dL/d colour ``gc``: dL/d sh added to ``grad_sh[n]``, and dL/d mean through the view direction returned
+        (the colour's clamp at 0 has gradient 0)."""
+        v = g - centre
+        vn = wp.length(v)
+        d = v / vn
+        basis = sh_basis(d)
+        raw = vec3(S(0.5), S(0.5), S(0.5))
+        for k in range(sh.shape[1]):
+            raw = raw + basis[k] * sh[n, k]
+        gcm = vec3(S(0.0), S(0.0), S(0.0))
+        if raw[0] > S(0.0):
+            gcm[0] = gc[0]
+        if raw[1] > S(0.0):
+            gcm[1] = gc[1]
+        if raw[2] > S(0.0):
+            gcm[2] = gc[2]
+        gdir = vec3(S(0.0), S(0.0), S(0.0))
+        for k in range(sh.shape[1]):
+            wp.atomic_add(grad_sh, n, k, basis[k] * gcm)
+            if k > 0:
+                gdir = gdir + wp.dot(gcm, sh[n, k]) * sh_basis_grad(k, d)
+        return (gdir - d * wp.dot(d, gdir)) / vn
+
+    @wp.func
+    def backward_covariance(gq: vec3, abc: vec3, det: S, j0: vec3, j1: vec3, cov_c: mat33):
+        """(dL/d cov_c, dL/d j0, dL/d j1) from dL/d conic ``gq``: conic (A, B, C) = (c, -b, a) / det of the image
+        covariance (a, b, c) = (j0 cov_c j0 + low-pass, j0 cov_c j1, j1 cov_c j1 + low-pass)."""
+        a = abc[0]
+        b = abc[1]
+        c = abc[2]
+        i2 = S(1.0) / (det * det)
+        ga = (-gq[0] * c * c + gq[1] * b * c - gq[2] * b * b) * i2
+        gb = (S(2.0) * gq[0] * b * c - gq[1] * (det + S(2.0) * b * b) + S(2.0) * gq[2] * a * b) * i2
+        gcc = (-gq[0] * b * b + gq[1] * a * b - gq[2] * a * a) * i2
+        gcov = ga * wp.outer(j0, j0) + gb * wp.outer(j0, j1) + gcc * wp.outer(j1, j1)
+        dj0 = S(2.0) * ga * (cov_c * j0) + gb * (cov_c * j1)
+        dj1 = S(2.0) * gcc * (cov_c * j1) + gb * (cov_c * j0)
+        return gcov, dj0, dj1
+
+    @wp.func
+    def backward_view_point(
+        dj0: vec3, dj1: vec3, j0: vec3, j1: vec3, p: vec3, K: mat33, width: int, height: int, gxy: vec2, gz: S
+    ) -> vec3:
+        """dL/d p (the camera-frame mean, metres) from the Jacobian rows' gradients ``dj0``, ``dj1`` (through z and
+        the tangents, 0 where clamped), the image mean's ``gxy`` and the depth's ``gz``."""
+        z = p[2]
+        fx = K[0, 0]
+        fy = K[1, 1]
+        sk = K[0, 1]
+        k10 = K[1, 0]
+        lim_x = S(FOV_CLAMP) * S(0.5) * S(width) / fx
+        lim_y = S(FOV_CLAMP) * S(0.5) * S(height) / fy
+        rx = p[0] / z
+        ry = p[1] / z
+        # Jacobian rows -> z and the (clamped) tangents
+        dp = vec3(S(0.0), S(0.0), gz)
+        dp[2] = dp[2] - (wp.dot(dj0, j0) + wp.dot(dj1, j1)) / z
+        dtx = -(dj0[2] * fx + dj1[2] * k10) / z
+        dty = -(dj0[2] * sk + dj1[2] * fy) / z
+        if rx > -lim_x and rx < lim_x:
+            dp[0] = dp[0] + dtx / z
+            dp[2] = dp[2] - dtx * rx / z
+        if ry > -lim_y and ry < lim_y:
+            dp[1] = dp[1] + dty / z
+            dp[2] = dp[2] - dty * ry / z
+        # image mean
+        dp[0] = dp[0] + (gxy[0] * fx + gxy[1] * k10) / z
+        dp[1] = dp[1] + (gxy[0] * sk + gxy[1] * fy) / z
+        dp[2] = dp[2] - (gxy[0] * (fx * p[0] + sk * p[1]) + gxy[1] * (k10 * p[0] + fy * p[1])) / (z * z)
+        return dp
+
+    @wp.func
+    def backward_shape(gcov: mat33, R: mat33, Rq: mat33, sc: vec3):
+        """(dL/d log-scales, dL/d Rq) from dL/d cov_c, cov_c = R M M^T R^T with M = Rq diag(sc)."""
+        gw = wp.transpose(R) * gcov * R
+        dM = (gw + wp.transpose(gw)) * (Rq * wp.diag(sc))
+        gls = vec3(S(0.0), S(0.0), S(0.0))
+        for kk in range(3):
+            acc = S(0.0)
+            for r in range(3):
+                acc = acc + dM[r, kk] * Rq[r, kk]
+            gls[kk] = acc * sc[kk]
+        return gls, dM * wp.diag(sc)
+
+    @wp.func
+    def backward_quat(q: vec4, qn: S, dRq: mat33) -> vec4:
+        """dL/d q of the raw quaternion ``q`` (norm ``qn`` > 0) from dL/d Rq: through the rotation of the unit
+        quaternion, then projected across it and divided by the norm (the normalisation's Jacobian)."""
+        w = q[0] / qn
+        x = q[1] / qn
+        y = q[2] / qn
+        zq = q[3] / qn
+        two = S(2.0)
+        four = S(4.0)
+        gwq = two * (-zq * dRq[0, 1] + y * dRq[0, 2] + zq * dRq[1, 0] - x * dRq[1, 2] - y * dRq[2, 0] + x * dRq[2, 1])
+        gxq = two * (
+            y * dRq[0, 1] + zq * dRq[0, 2] + y * dRq[1, 0] - w * dRq[1, 2] + zq * dRq[2, 0] + w * dRq[2, 1]
+        ) - four * x * (dRq[1, 1] + dRq[2, 2])
+        gyq = two * (
+            x * dRq[0, 1] + w * dRq[0, 2] + x * dRq[1, 0] + zq * dRq[1, 2] - w * dRq[2, 0] + zq * dRq[2, 1]
+        ) - four * y * (dRq[0, 0] + dRq[2, 2])
+        gzq = two * (
+            -w * dRq[0, 1] + x * dRq[0, 2] + w * dRq[1, 0] + y * dRq[1, 2] + x * dRq[2, 0] + y * dRq[2, 1]
+        ) - four * zq * (dRq[0, 0] + dRq[1, 1])
+        gqh = vec4(gwq, gxq, gyq, gzq)
+        qh = vec4(w, x, y, zq)
+        return (gqh - qh * wp.dot(qh, gqh)) / qn
+
     @wp.kernel(enable_backward=False)
     def project_values(
         means: wp.array(dtype=vec3),  # [N] metres, world
@@ -225,26 +424,18 @@ def _build(S):  # noqa: C901 (one factory: every kernel of one precision)
         opacity = S(0.0)
         if z >= near:
             K = Ks[cam]
-            fx = K[0, 0]
-            fy = K[1, 1]
-            sk = K[0, 1]
-            k10 = K[1, 0]
-            Rq = quat_rotation(quats[n])
             ls = log_scales[n]
-            M = Rq * wp.diag(vec3(wp.exp(ls[0]), wp.exp(ls[1]), wp.exp(ls[2])))
-            cov_c = R * (M * wp.transpose(M)) * wp.transpose(R)
-            lim_x = S(FOV_CLAMP) * S(0.5) * S(width) / fx
-            lim_y = S(FOV_CLAMP) * S(0.5) * S(height) / fy
-            txz = wp.clamp(p[0] / z, -lim_x, lim_x)
-            tyz = wp.clamp(p[1] / z, -lim_y, lim_y)
-            j0 = vec3(fx / z, sk / z, -(fx * txz + sk * tyz) / z)
-            j1 = vec3(k10 / z, fy / z, -(k10 * txz + fy * tyz) / z)
-            a = wp.dot(j0, cov_c * j0) + S(LOWPASS)
-            b = wp.dot(j0, cov_c * j1)
-            c = wp.dot(j1, cov_c * j1) + S(LOWPASS)
+            cov_c = project_covariance(R, quat_rotation(quats[n]), vec3(wp.exp(ls[0]), wp.exp(ls[1]), wp.exp(ls[2])))
+            j0, j1 = ewa_jacobian(p, K, width, height)
+            abc = splat_covariance(j0, j1, cov_c)
+            a = abc[0]
+            b = abc[1]
+            c = abc[2]
             det = a * c - b * b
             if det > S(0.0):
-                xy = vec2((fx * p[0] + sk * p[1]) / z + K[0, 2], (k10 * p[0] + fy * p[1]) / z + K[1, 2])
+                xy = vec2(
+                    (K[0, 0] * p[0] + K[0, 1] * p[1]) / z + K[0, 2], (K[1, 0] * p[0] + K[1, 1] * p[1]) / z + K[1, 2]
+                )
                 conic = vec3(c / det, -b / det, a / det)
                 opacity = S(1.0) / (S(1.0) + wp.exp(-opacity_logits[n]))
                 centre = -(wp.transpose(R) * t)
@@ -282,14 +473,7 @@ def _build(S):  # noqa: C901 (one factory: every kernel of one precision)
         out_last: wp.array(dtype=wp.int32),  # [C*H*W] one past the last contributor's position in the sorted list
     ):
         idx = wp.tid()
-        hw = width * height
-        cam = idx // hw
-        rem = idx - cam * hw
-        py = rem // width
-        px = rem - py * width
-        blk = cam * tiles_per_cam + (py // TILE_SIZE) * tiles_x + px // TILE_SIZE
-        fpx = S(px) + S(0.5)
-        fpy = S(py) + S(0.5)
+        blk, fpx, fpy = pixel_of(idx, width, height, tiles_x, tiles_per_cam)
         T = S(1.0)
         acc = vec3(S(0.0), S(0.0), S(0.0))
         acc_z = S(0.0)
@@ -316,7 +500,6 @@ def _build(S):  # noqa: C901 (one factory: every kernel of one precision)
         out_T[idx] = T
         out_last[idx] = last
 
-    # Longer than 60 lines: the back-to-front walk of one pixel, with the running sums every term needs.
     @wp.kernel(enable_backward=False)
     def composite_backward(
         tile_start: wp.array(dtype=wp.int32),  # [C*T]
@@ -344,14 +527,7 @@ def _build(S):  # noqa: C901 (one factory: every kernel of one precision)
         g_color: wp.array(dtype=vec3),  # [N*C] out
     ):
         idx = wp.tid()
-        hw = width * height
-        cam = idx // hw
-        rem = idx - cam * hw
-        py = rem // width
-        px = rem - py * width
-        blk = cam * tiles_per_cam + (py // TILE_SIZE) * tiles_x + px // TILE_SIZE
-        fpx = S(px) + S(0.5)
-        fpy = S(py) + S(0.5)
+        blk, fpx, fpy = pixel_of(idx, width, height, tiles_x, tiles_per_cam)
         T_final = pix_T[idx]
         W = S(1.0) - T_final  # sum of the weights
         D = pix_depth[idx]
@@ -365,25 +541,9 @@ def _build(S):  # noqa: C901 (one factory: every kernel of one precision)
         start = tile_start[blk]
         last = pix_last[idx]
         for jj in range(last - start):
-            j = last - 1 - jj
-            s = values[j]
-            xy = xys[s]
+            s = values[last - 1 - jj]  # back to front
             conic = conics[s]
-            o = opacities[s]
-            dx = xy[0] - fpx
-            dy = xy[1] - fpy
-            sigma = S(0.5) * (conic[0] * dx * dx + conic[2] * dy * dy) + conic[1] * dx * dy
-            alpha = S(0.0)
-            G = S(0.0)
-            clamped = int(0)
-            if sigma >= S(0.0) and sigma <= S(SIGMA_MAX):
-                G = wp.exp(-sigma)
-                a = o * G
-                if a > S(ALPHA_MAX):
-                    a = S(ALPHA_MAX)
-                    clamped = 1
-                if a >= S(ALPHA_MIN):
-                    alpha = a
+            alpha, G, clamped, dx, dy = splat_alpha_backward(xys[s], conic, opacities[s], fpx, fpy)
             if alpha > S(0.0):
                 one_m = S(1.0) - alpha
                 T = T / one_m  # the transmittance in front of this splat
@@ -393,27 +553,15 @@ def _build(S):  # noqa: C901 (one factory: every kernel of one precision)
                 wp.atomic_add(g_color, s, w * gC)
                 dalpha = wp.dot(gC, T * c - rest_rgb / one_m) + gA * T_final / one_m
                 if W > S(0.0):
-                    # D = Z / W: dZ/dalpha = T z - rest_z / (1 - alpha); dW/dalpha = T - rest_w / (1 - alpha)
-                    dZ = T * z - rest_z / one_m
-                    dW = T - rest_w / one_m
-                    dalpha = dalpha + gD * (dZ - D * dW) / W
+                    dalpha = dalpha + gD * depth_alpha_grad(T, z, rest_z, rest_w, one_m, D) / W
                     wp.atomic_add(g_depth, s, gD * w / W)
                 rest_rgb = rest_rgb + w * c
                 rest_z = rest_z + w * z
                 rest_w = rest_w + w
                 if clamped == 0:
                     wp.atomic_add(g_opacity, s, dalpha * G)
-                    dsigma = -dalpha * alpha
-                    wp.atomic_add(
-                        g_xy,
-                        s,
-                        vec2(dsigma * (conic[0] * dx + conic[1] * dy), dsigma * (conic[2] * dy + conic[1] * dx)),
-                    )
-                    wp.atomic_add(
-                        g_conic, s, vec3(S(0.5) * dsigma * dx * dx, dsigma * dx * dy, S(0.5) * dsigma * dy * dy)
-                    )
+                    add_sigma_grads(g_xy, g_conic, s, -dalpha * alpha, conic, dx, dy)
 
-    # Longer than 60 lines: the chain rule through one splat's projection, step by step as in project_values.
     @wp.kernel(enable_backward=False)
     def project_backward(
         means: wp.array(dtype=vec3),  # [N]
@@ -450,117 +598,31 @@ def _build(S):  # noqa: C901 (one factory: every kernel of one precision)
         if z < near:
             return
         K = Ks[cam]
-        fx = K[0, 0]
-        fy = K[1, 1]
-        sk = K[0, 1]
-        k10 = K[1, 0]
         q = quats[n]
-        qn = wp.length(q)
         Rq = quat_rotation(q)
         ls = log_scales[n]
         sc = vec3(wp.exp(ls[0]), wp.exp(ls[1]), wp.exp(ls[2]))
-        M = Rq * wp.diag(sc)
-        cov_c = R * (M * wp.transpose(M)) * wp.transpose(R)
-        lim_x = S(FOV_CLAMP) * S(0.5) * S(width) / fx
-        lim_y = S(FOV_CLAMP) * S(0.5) * S(height) / fy
-        rx = p[0] / z
-        ry = p[1] / z
-        txz = wp.clamp(rx, -lim_x, lim_x)
-        tyz = wp.clamp(ry, -lim_y, lim_y)
-        j0 = vec3(fx / z, sk / z, -(fx * txz + sk * tyz) / z)
-        j1 = vec3(k10 / z, fy / z, -(k10 * txz + fy * tyz) / z)
-        a = wp.dot(j0, cov_c * j0) + S(LOWPASS)
-        b = wp.dot(j0, cov_c * j1)
-        c = wp.dot(j1, cov_c * j1) + S(LOWPASS)
-        det = a * c - b * b
+        cov_c = project_covariance(R, Rq, sc)
+        j0, j1 = ewa_jacobian(p, K, width, height)
+        abc = splat_covariance(j0, j1, cov_c)
+        det = abc[0] * abc[2] - abc[1] * abc[1]
         if det <= S(0.0):
             return
         # opacity
         o = S(1.0) / (S(1.0) + wp.exp(-opacity_logits[n]))
         wp.atomic_add(grad_opacity_logits, n, g_opacity[i] * o * (S(1.0) - o))
         # colour: SH coefficients and the view direction
-        centre = -(wp.transpose(R) * t)
-        v = g - centre
-        vn = wp.length(v)
-        d = v / vn
-        basis = sh_basis(d)
-        raw = vec3(S(0.5), S(0.5), S(0.5))
-        for k in range(sh.shape[1]):
-            raw = raw + basis[k] * sh[n, k]
-        gc = g_color[i]
-        gcm = vec3(S(0.0), S(0.0), S(0.0))
-        if raw[0] > S(0.0):
-            gcm[0] = gc[0]
-        if raw[1] > S(0.0):
-            gcm[1] = gc[1]
-        if raw[2] > S(0.0):
-            gcm[2] = gc[2]
-        gdir = vec3(S(0.0), S(0.0), S(0.0))
-        for k in range(sh.shape[1]):
-            wp.atomic_add(grad_sh, n, k, basis[k] * gcm)
-            if k > 0:
-                gdir = gdir + wp.dot(gcm, sh[n, k]) * sh_basis_grad(k, d)
-        dmean = (gdir - d * wp.dot(d, gdir)) / vn
-        # conic (A, B, C) = (c, -b, a) / det -> (a, b, c)
-        gq = g_conic[i]
-        i2 = S(1.0) / (det * det)
-        ga = (-gq[0] * c * c + gq[1] * b * c - gq[2] * b * b) * i2
-        gb = (S(2.0) * gq[0] * b * c - gq[1] * (det + S(2.0) * b * b) + S(2.0) * gq[2] * a * b) * i2
-        gcc = (-gq[0] * b * b + gq[1] * a * b - gq[2] * a * a) * i2
-        # (a, b, c) -> the camera covariance and the two Jacobian rows
-        gcov = ga * wp.outer(j0, j0) + gb * wp.outer(j0, j1) + gcc * wp.outer(j1, j1)
-        dj0 = S(2.0) * ga * (cov_c * j0) + gb * (cov_c * j1)
-        dj1 = S(2.0) * gcc * (cov_c * j1) + gb * (cov_c * j0)
-        # Jacobian rows -> z and the (clamped) tangents
-        dp = vec3(S(0.0), S(0.0), g_depth[i])
-        dp[2] = dp[2] - (wp.dot(dj0, j0) + wp.dot(dj1, j1)) / z
-        dtx = -(dj0[2] * fx + dj1[2] * k10) / z
-        dty = -(dj0[2] * sk + dj1[2] * fy) / z
-        if rx > -lim_x and rx < lim_x:
-            dp[0] = dp[0] + dtx / z
-            dp[2] = dp[2] - dtx * rx / z
-        if ry > -lim_y and ry < lim_y:
-            dp[1] = dp[1] + dty / z
-            dp[2] = dp[2] - dty * ry / z
-        # image mean
-        gxy = g_xy[i]
-        dp[0] = dp[0] + (gxy[0] * fx + gxy[1] * k10) / z
-        dp[1] = dp[1] + (gxy[0] * sk + gxy[1] * fy) / z
-        dp[2] = dp[2] - (gxy[0] * (fx * p[0] + sk * p[1]) + gxy[1] * (k10 * p[0] + fy * p[1])) / (z * z)
+        dmean = backward_color(g, -(wp.transpose(R) * t), sh, n, g_color[i], grad_sh)
+        # conic -> (a, b, c) -> the camera covariance and the two Jacobian rows
+        gcov, dj0, dj1 = backward_covariance(g_conic[i], abc, det, j0, j1, cov_c)
+        dp = backward_view_point(dj0, dj1, j0, j1, p, K, width, height, g_xy[i], g_depth[i])
         wp.atomic_add(grad_means, n, wp.transpose(R) * dp + dmean)
         # covariance: cov_c = R M M^T R^T, M = Rq diag(s)
-        gw = wp.transpose(R) * gcov * R
-        dM = (gw + wp.transpose(gw)) * M
-        dRq = dM * wp.diag(sc)
-        gls = vec3(S(0.0), S(0.0), S(0.0))
-        for kk in range(3):
-            acc = S(0.0)
-            for r in range(3):
-                acc = acc + dM[r, kk] * Rq[r, kk]
-            gls[kk] = acc * sc[kk]
+        gls, dRq = backward_shape(gcov, R, Rq, sc)
         wp.atomic_add(grad_log_scales, n, gls)
+        qn = wp.length(q)
         if qn > S(0.0):
-            w = q[0] / qn
-            x = q[1] / qn
-            y = q[2] / qn
-            zq = q[3] / qn
-            two = S(2.0)
-            four = S(4.0)
-            gwq = two * (
-                -zq * dRq[0, 1] + y * dRq[0, 2] + zq * dRq[1, 0] - x * dRq[1, 2] - y * dRq[2, 0] + x * dRq[2, 1]
-            )
-            gxq = two * (
-                y * dRq[0, 1] + zq * dRq[0, 2] + y * dRq[1, 0] - w * dRq[1, 2] + zq * dRq[2, 0] + w * dRq[2, 1]
-            ) - four * x * (dRq[1, 1] + dRq[2, 2])
-            gyq = two * (
-                x * dRq[0, 1] + w * dRq[0, 2] + x * dRq[1, 0] + zq * dRq[1, 2] - w * dRq[2, 0] + zq * dRq[2, 1]
-            ) - four * y * (dRq[0, 0] + dRq[2, 2])
-            gzq = two * (
-                -w * dRq[0, 1] + x * dRq[0, 2] + w * dRq[1, 0] + y * dRq[1, 2] + x * dRq[2, 0] + y * dRq[2, 1]
-            ) - four * zq * (dRq[0, 0] + dRq[1, 1])
-            gqh = vec4(gwq, gxq, gyq, gzq)
-            qh = vec4(w, x, y, zq)
-            wp.atomic_add(grad_quats, n, (gqh - qh * wp.dot(qh, gqh)) / qn)
+            wp.atomic_add(grad_quats, n, backward_quat(q, qn, dRq))
 
     @wp.kernel(enable_backward=False)
     def accumulate_screen_grads(
