@@ -50,6 +50,8 @@ def make_loss_kernels(scalar) -> SimpleNamespace:
 
 
 def _build(S):
+    """The kernels of scalar type ``S``; one closure, over 100 lines, as Warp needs each precision's kernels defined
+    in a closure of their own."""
     vec3 = wp.vec3 if S is wp.float32 else wp.vec3d
     win = ssim_window()
     taps = wp.types.vector(len(win), S)
