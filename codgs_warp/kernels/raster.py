@@ -116,10 +116,67 @@ def splat_tile_rect(s: vec8, tiles_x: int, tiles_y: int) -> wp.vec4i:
     )
 
 
+@wp.func
+def camera_covariance(R: wp.mat33, q: wp.vec4, ls: wp.vec3) -> wp.mat33:
+    """The 3D covariance ``Rq S S^T Rq^T`` (m^2) of the Gaussian of wxyz quaternion ``q`` and log-scales ``ls``,
+    turned into the camera frame by the world->camera rotation ``R``."""
+    Rq = quat_to_rotation(q)
+    M = Rq * wp.diag(wp.vec3(wp.exp(ls[0]), wp.exp(ls[1]), wp.exp(ls[2])))
+    cov_w = M * wp.transpose(M)
+    return R * cov_w * wp.transpose(R)
+
+
+@wp.func
+def image_covariance(p: wp.vec3, K: wp.mat33, cov_c: wp.mat33, width: int, height: int) -> wp.vec3:
+    """(a, b, c) of ``cov2d = J cov_c J^T + 0.3 I`` = [[a, b], [b, c]] (px^2) at the camera point ``p`` (metres,
+    z > 0), J the EWA Jacobian of the full K with the tangents clamped (module docstring)."""
+    z = p[2]
+    fx = K[0, 0]
+    fy = K[1, 1]
+    sk = K[0, 1]  # skew
+    k10 = K[1, 0]
+    lim_x = float(FOV_CLAMP) * 0.5 * float(width) / fx
+    lim_y = float(FOV_CLAMP) * 0.5 * float(height) / fy
+    txz = wp.clamp(p[0] / z, -lim_x, lim_x)
+    tyz = wp.clamp(p[1] / z, -lim_y, lim_y)
+    # J = A Jn, A = K[:2, :2], Jn = [[1/z, 0, -tx/z], [0, 1/z, -ty/z]] (= the skew-free J when sk = k10 = 0)
+    j0 = wp.vec3(fx / z, sk / z, -(fx * txz + sk * tyz) / z)
+    j1 = wp.vec3(k10 / z, fy / z, -(k10 * txz + fy * tyz) / z)
+    a = wp.dot(j0, cov_c * j0) + float(LOWPASS)
+    b = wp.dot(j0, cov_c * j1)
+    c = wp.dot(j1, cov_c * j1) + float(LOWPASS)
+    return wp.vec3(a, b, c)
+
+
+@wp.func
+def pack_splat(p: wp.vec3, K: wp.mat33, abc: wp.vec3, det: float, opacity_logit: float) -> vec8:
+    """The projected splat (:data:`vec8`) of camera point ``p`` (metres) with image covariance ``abc`` (px^2,
+    determinant ``det`` > 0): image mean, conic, opacity, depth and the 3-sigma radius (module docstring)."""
+    z = p[2]
+    a = abc[0]
+    b = abc[1]
+    c = abc[2]
+    u = (K[0, 0] * p[0] + K[0, 1] * p[1]) / z + K[0, 2]  # skew-free: fx p.x / z + cx, bit for bit
+    v = (K[1, 0] * p[0] + K[1, 1] * p[1]) / z + K[1, 2]
+    mid = 0.5 * (a + c)
+    lam = mid + wp.sqrt(wp.max(mid * mid - det, 0.0))
+    r = wp.ceil(3.0 * wp.sqrt(lam))
+    inv = 1.0 / det
+    s = vec8()
+    s[0] = u
+    s[1] = v
+    s[2] = c * inv
+    s[3] = -b * inv
+    s[4] = a * inv
+    s[5] = 1.0 / (1.0 + wp.exp(-opacity_logit))
+    s[6] = z
+    s[7] = r
+    return s
+
+
 def _make_project_kernel(with_color: bool):
-    # Longer than 60 lines: one thread's whole projection (camera transform, covariance, EWA Jacobian, conic, radius,
-    # tile rectangle, SH colour) reads as the formula it implements, step by step, each a @wp.func where it has a
-    # NumPy twin of its own; cutting the rest into functions would only pass a dozen registers back and forth.
+    """The projection kernel, with the SH colour per camera (``with_color``, rgb modes) or without (depth mode)."""
+
     @wp.kernel(enable_backward=False)
     def project_gaussians(
         means: wp.array[wp.vec3],  # [N] metres, world
@@ -154,44 +211,10 @@ def _make_project_kernel(with_color: bool):
             wp.atomic_add(counts, 2, wp.int64(1))  # rare unless the near plane does not fit the scene
         if z >= near:
             K = Ks[cam]
-            fx = K[0, 0]
-            fy = K[1, 1]
-            sk = K[0, 1]  # skew
-            k10 = K[1, 0]
-            cx = K[0, 2]
-            cy = K[1, 2]
-            Rq = quat_to_rotation(quats[n])
-            ls = log_scales[n]
-            M = Rq * wp.diag(wp.vec3(wp.exp(ls[0]), wp.exp(ls[1]), wp.exp(ls[2])))
-            cov_w = M * wp.transpose(M)
-            cov_c = R * cov_w * wp.transpose(R)
-            lim_x = float(FOV_CLAMP) * 0.5 * float(width) / fx
-            lim_y = float(FOV_CLAMP) * 0.5 * float(height) / fy
-            txz = wp.clamp(p[0] / z, -lim_x, lim_x)
-            tyz = wp.clamp(p[1] / z, -lim_y, lim_y)
-            # J = A Jn, A = K[:2, :2], Jn = [[1/z, 0, -tx/z], [0, 1/z, -ty/z]] (= the skew-free J when sk = k10 = 0)
-            j0 = wp.vec3(fx / z, sk / z, -(fx * txz + sk * tyz) / z)
-            j1 = wp.vec3(k10 / z, fy / z, -(k10 * txz + fy * tyz) / z)
-            a = wp.dot(j0, cov_c * j0) + float(LOWPASS)
-            b = wp.dot(j0, cov_c * j1)
-            c = wp.dot(j1, cov_c * j1) + float(LOWPASS)
-            det = a * c - b * b
+            abc = image_covariance(p, K, camera_covariance(R, quats[n], log_scales[n]), width, height)
+            det = abc[0] * abc[2] - abc[1] * abc[1]
             if det > 0.0:
-                u = (fx * p[0] + sk * p[1]) / z + cx  # skew-free: fx p.x / z + cx, bit for bit
-                v = (k10 * p[0] + fy * p[1]) / z + cy
-                mid = 0.5 * (a + c)
-                lam = mid + wp.sqrt(wp.max(mid * mid - det, 0.0))
-                r = wp.ceil(3.0 * wp.sqrt(lam))
-                inv = 1.0 / det
-                s = vec8()
-                s[0] = u
-                s[1] = v
-                s[2] = c * inv
-                s[3] = -b * inv
-                s[4] = a * inv
-                s[5] = 1.0 / (1.0 + wp.exp(-opacity_logits[n]))
-                s[6] = z
-                s[7] = r
+                s = pack_splat(p, K, abc, det, opacity_logits[n])
                 rect = splat_tile_rect(s, tiles_x, tiles_y)
                 count = wp.int64((rect[1] - rect[0]) * (rect[3] - rect[2]))
                 if count > wp.int64(0):
@@ -355,9 +378,10 @@ def sample_depth_points(
 
 
 def _make_composite_kernel(with_rgb: bool, with_depth: bool, with_id: bool = False):
-    # Longer than 60 lines: the per-tile loop (shared-memory batch load, per-pixel front-to-back compositing, the
-    # block-uniform stop) must stay in one kernel body: every lane has to reach every tile operation, which a split
-    # into functions that return early would break.
+    """The compositing kernel of one output set; over 60 lines, as the per-tile loop (shared-memory batch load,
+    per-pixel front-to-back compositing, the block-uniform stop) must stay in one kernel body: every lane has to reach
+    every tile operation, which a split into functions that return early would break."""
+
     @wp.kernel(enable_backward=False)
     def composite_tiles(
         tile_start: wp.array[wp.int32],  # [C*T]
