@@ -318,7 +318,7 @@ def fit_voxel_motion(moments: VoxelMoments, s: int, v: int, u: wp.float64, n: in
 
 
 @wp.func
-def fit_is_significant(
+def check_significance(
     n: int,
     fn: wp.float64,
     obs_dims: wp.float64,
@@ -387,7 +387,7 @@ def solve_voxel_kabsch(
             if static_vote > wp.float64(0.0) and wp.float64(moments.votes[s, v]) >= static_vote * fn:
                 valid = VALID_STATIC
             elif use_significance == 1:
-                if not fit_is_significant(n, fn, obs_dims, ss0, ss1, chi2_trans, chi2_rigid, frame_params[0]):
+                if not check_significance(n, fn, obs_dims, ss0, ss1, chi2_trans, chi2_rigid, frame_params[0]):
                     valid = VALID_STATIC
         if valid == VALID_STATIC:
             R = wp.identity(n=3, dtype=wp.float64)

@@ -117,7 +117,7 @@ def splat_tile_rect(s: vec8, tiles_x: int, tiles_y: int) -> wp.vec4i:
 
 
 @wp.func
-def camera_covariance(R: wp.mat33, q: wp.vec4, ls: wp.vec3) -> wp.mat33:
+def transform_covariance(R: wp.mat33, q: wp.vec4, ls: wp.vec3) -> wp.mat33:
     """The 3D covariance ``Rq S S^T Rq^T`` (m^2) of the Gaussian of wxyz quaternion ``q`` and log-scales ``ls``,
     turned into the camera frame by the world->camera rotation ``R``."""
     Rq = quat_to_rotation(q)
@@ -127,7 +127,7 @@ def camera_covariance(R: wp.mat33, q: wp.vec4, ls: wp.vec3) -> wp.mat33:
 
 
 @wp.func
-def image_covariance(p: wp.vec3, K: wp.mat33, cov_c: wp.mat33, width: int, height: int) -> wp.vec3:
+def project_covariance(p: wp.vec3, K: wp.mat33, cov_c: wp.mat33, width: int, height: int) -> wp.vec3:
     """(a, b, c) of ``cov2d = J cov_c J^T + 0.3 I`` = [[a, b], [b, c]] (px^2) at the camera point ``p`` (metres,
     z > 0), J the EWA Jacobian of the full K with the tangents clamped (module docstring)."""
     z = p[2]
@@ -211,7 +211,7 @@ def _make_project_kernel(with_color: bool):
             wp.atomic_add(counts, 2, wp.int64(1))  # rare unless the near plane does not fit the scene
         if z >= near:
             K = Ks[cam]
-            abc = image_covariance(p, K, camera_covariance(R, quats[n], log_scales[n]), width, height)
+            abc = project_covariance(p, K, transform_covariance(R, quats[n], log_scales[n]), width, height)
             det = abc[0] * abc[2] - abc[1] * abc[1]
             if det > 0.0:
                 s = pack_splat(p, K, abc, det, opacity_logits[n])

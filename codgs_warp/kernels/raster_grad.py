@@ -193,7 +193,7 @@ def _build(S):  # noqa: C901 (one factory: every kernel of one precision)
         return mat33(V[0, 0], V[0, 1], V[0, 2], V[1, 0], V[1, 1], V[1, 2], V[2, 0], V[2, 1], V[2, 2])
 
     @wp.func
-    def pixel_of(idx: int, width: int, height: int, tiles_x: int, tiles_per_cam: int):
+    def locate_pixel(idx: int, width: int, height: int, tiles_x: int, tiles_per_cam: int):
         """Pixel ``idx`` of the camera-major [C*H*W] images: (its tile's index in the [C*T] lists, the pixel centre's
         x, y in px)."""
         hw = width * height
@@ -205,7 +205,7 @@ def _build(S):  # noqa: C901 (one factory: every kernel of one precision)
         return blk, S(px) + S(0.5), S(py) + S(0.5)
 
     @wp.func
-    def splat_alpha_backward(xy: vec2, conic: vec3, o: S, px: S, py: S):
+    def evaluate_splat_alpha(xy: vec2, conic: vec3, o: S, px: S, py: S):
         """:func:`splat_alpha` with what its derivative needs: (alpha (0 where skipped), G = exp(-sigma), 1 where
         alpha was clamped at ALPHA_MAX (gradient 0), dx, dy: the splat mean's offset from (px, py), px)."""
         dx = xy[0] - px
@@ -225,7 +225,7 @@ def _build(S):  # noqa: C901 (one factory: every kernel of one precision)
         return alpha, G, clamped, dx, dy
 
     @wp.func
-    def depth_alpha_grad(T: S, z: S, rest_z: S, rest_w: S, one_m: S, D: S) -> S:
+    def differentiate_depth(T: S, z: S, rest_z: S, rest_w: S, one_m: S, D: S) -> S:
         """W dD/dalpha (metres) of a splat of depth ``z`` in front of ``rest_z`` = sum w z and ``rest_w`` = sum w of
         the splats behind it: D = Z / W, dZ/dalpha = T z - rest_z / (1 - alpha), dW/dalpha = T - rest_w / (1 - alpha)
         (``one_m`` = 1 - alpha)."""
@@ -247,13 +247,13 @@ def _build(S):  # noqa: C901 (one factory: every kernel of one precision)
         wp.atomic_add(g_conic, s, vec3(S(0.5) * dsigma * dx * dx, dsigma * dx * dy, S(0.5) * dsigma * dy * dy))
 
     @wp.func
-    def project_covariance(R: mat33, Rq: mat33, sc: vec3) -> mat33:
+    def transform_covariance(R: mat33, Rq: mat33, sc: vec3) -> mat33:
         """The Gaussian's covariance in the camera frame, R (M M^T) R^T with M = Rq diag(scales), m^2."""
         M = Rq * wp.diag(sc)
         return R * (M * wp.transpose(M)) * wp.transpose(R)
 
     @wp.func
-    def ewa_jacobian(p: vec3, K: mat33, width: int, height: int):
+    def linearize_projection(p: vec3, K: mat33, width: int, height: int):
         """The two rows (j0, j1) of d(u, v) / d p at the camera-frame mean ``p`` (px per metre), with the tangents
         p_x / z, p_y / z clamped to FOV_CLAMP times the half image (as 3DGS does for splats far off-screen)."""
         z = p[2]
@@ -270,7 +270,7 @@ def _build(S):  # noqa: C901 (one factory: every kernel of one precision)
         return j0, j1
 
     @wp.func
-    def splat_covariance(j0: vec3, j1: vec3, cov_c: mat33) -> vec3:
+    def propagate_covariance(j0: vec3, j1: vec3, cov_c: mat33) -> vec3:
         """(a, b, c) of the splat's image covariance [[a, b], [b, c]] (px^2), the 0.3 px^2 low-pass added."""
         a = wp.dot(j0, cov_c * j0) + S(LOWPASS)
         b = wp.dot(j0, cov_c * j1)
@@ -278,7 +278,7 @@ def _build(S):  # noqa: C901 (one factory: every kernel of one precision)
         return vec3(a, b, c)
 
     @wp.func
-    def backward_color(
+    def backprop_color(
         g: vec3, centre: vec3, sh: wp.array2d(dtype=vec3), n: int, gc: vec3, grad_sh: wp.array2d(dtype=vec3)
     ) -> vec3:
         """The SH colour's chain rule for Gaussian ``n`` (mean ``g``, camera centre ``centre``, metres) from
@@ -306,7 +306,7 @@ def _build(S):  # noqa: C901 (one factory: every kernel of one precision)
         return (gdir - d * wp.dot(d, gdir)) / vn
 
     @wp.func
-    def backward_covariance(gq: vec3, abc: vec3, det: S, j0: vec3, j1: vec3, cov_c: mat33):
+    def backprop_covariance(gq: vec3, abc: vec3, det: S, j0: vec3, j1: vec3, cov_c: mat33):
         """(dL/d cov_c, dL/d j0, dL/d j1) from dL/d conic ``gq``: conic (A, B, C) = (c, -b, a) / det of the image
         covariance (a, b, c) = (j0 cov_c j0 + low-pass, j0 cov_c j1, j1 cov_c j1 + low-pass)."""
         a = abc[0]
@@ -322,7 +322,7 @@ def _build(S):  # noqa: C901 (one factory: every kernel of one precision)
         return gcov, dj0, dj1
 
     @wp.func
-    def backward_view_point(
+    def backprop_view_point(
         dj0: vec3, dj1: vec3, j0: vec3, j1: vec3, p: vec3, K: mat33, width: int, height: int, gxy: vec2, gz: S
     ) -> vec3:
         """dL/d p (the camera-frame mean, metres) from the Jacobian rows' gradients ``dj0``, ``dj1`` (through z and
@@ -354,7 +354,7 @@ def _build(S):  # noqa: C901 (one factory: every kernel of one precision)
         return dp
 
     @wp.func
-    def backward_shape(gcov: mat33, R: mat33, Rq: mat33, sc: vec3):
+    def backprop_shape(gcov: mat33, R: mat33, Rq: mat33, sc: vec3):
         """(dL/d log-scales, dL/d Rq) from dL/d cov_c, cov_c = R M M^T R^T with M = Rq diag(sc)."""
         gw = wp.transpose(R) * gcov * R
         dM = (gw + wp.transpose(gw)) * (Rq * wp.diag(sc))
@@ -367,7 +367,7 @@ def _build(S):  # noqa: C901 (one factory: every kernel of one precision)
         return gls, dM * wp.diag(sc)
 
     @wp.func
-    def backward_quat(q: vec4, qn: S, dRq: mat33) -> vec4:
+    def backprop_quat(q: vec4, qn: S, dRq: mat33) -> vec4:
         """dL/d q of the raw quaternion ``q`` (norm ``qn`` > 0) from dL/d Rq: through the rotation of the unit
         quaternion, then projected across it and divided by the norm (the normalisation's Jacobian)."""
         w = q[0] / qn
@@ -425,9 +425,9 @@ def _build(S):  # noqa: C901 (one factory: every kernel of one precision)
         if z >= near:
             K = Ks[cam]
             ls = log_scales[n]
-            cov_c = project_covariance(R, quat_rotation(quats[n]), vec3(wp.exp(ls[0]), wp.exp(ls[1]), wp.exp(ls[2])))
-            j0, j1 = ewa_jacobian(p, K, width, height)
-            abc = splat_covariance(j0, j1, cov_c)
+            cov_c = transform_covariance(R, quat_rotation(quats[n]), vec3(wp.exp(ls[0]), wp.exp(ls[1]), wp.exp(ls[2])))
+            j0, j1 = linearize_projection(p, K, width, height)
+            abc = propagate_covariance(j0, j1, cov_c)
             a = abc[0]
             b = abc[1]
             c = abc[2]
@@ -473,7 +473,7 @@ def _build(S):  # noqa: C901 (one factory: every kernel of one precision)
         out_last: wp.array(dtype=wp.int32),  # [C*H*W] one past the last contributor's position in the sorted list
     ):
         idx = wp.tid()
-        blk, fpx, fpy = pixel_of(idx, width, height, tiles_x, tiles_per_cam)
+        blk, fpx, fpy = locate_pixel(idx, width, height, tiles_x, tiles_per_cam)
         T = S(1.0)
         acc = vec3(S(0.0), S(0.0), S(0.0))
         acc_z = S(0.0)
@@ -527,7 +527,7 @@ def _build(S):  # noqa: C901 (one factory: every kernel of one precision)
         g_color: wp.array(dtype=vec3),  # [N*C] out
     ):
         idx = wp.tid()
-        blk, fpx, fpy = pixel_of(idx, width, height, tiles_x, tiles_per_cam)
+        blk, fpx, fpy = locate_pixel(idx, width, height, tiles_x, tiles_per_cam)
         T_final = pix_T[idx]
         W = S(1.0) - T_final  # sum of the weights
         D = pix_depth[idx]
@@ -543,7 +543,7 @@ def _build(S):  # noqa: C901 (one factory: every kernel of one precision)
         for jj in range(last - start):
             s = values[last - 1 - jj]  # back to front
             conic = conics[s]
-            alpha, G, clamped, dx, dy = splat_alpha_backward(xys[s], conic, opacities[s], fpx, fpy)
+            alpha, G, clamped, dx, dy = evaluate_splat_alpha(xys[s], conic, opacities[s], fpx, fpy)
             if alpha > S(0.0):
                 one_m = S(1.0) - alpha
                 T = T / one_m  # the transmittance in front of this splat
@@ -553,7 +553,7 @@ def _build(S):  # noqa: C901 (one factory: every kernel of one precision)
                 wp.atomic_add(g_color, s, w * gC)
                 dalpha = wp.dot(gC, T * c - rest_rgb / one_m) + gA * T_final / one_m
                 if W > S(0.0):
-                    dalpha = dalpha + gD * depth_alpha_grad(T, z, rest_z, rest_w, one_m, D) / W
+                    dalpha = dalpha + gD * differentiate_depth(T, z, rest_z, rest_w, one_m, D) / W
                     wp.atomic_add(g_depth, s, gD * w / W)
                 rest_rgb = rest_rgb + w * c
                 rest_z = rest_z + w * z
@@ -602,9 +602,9 @@ def _build(S):  # noqa: C901 (one factory: every kernel of one precision)
         Rq = quat_rotation(q)
         ls = log_scales[n]
         sc = vec3(wp.exp(ls[0]), wp.exp(ls[1]), wp.exp(ls[2]))
-        cov_c = project_covariance(R, Rq, sc)
-        j0, j1 = ewa_jacobian(p, K, width, height)
-        abc = splat_covariance(j0, j1, cov_c)
+        cov_c = transform_covariance(R, Rq, sc)
+        j0, j1 = linearize_projection(p, K, width, height)
+        abc = propagate_covariance(j0, j1, cov_c)
         det = abc[0] * abc[2] - abc[1] * abc[1]
         if det <= S(0.0):
             return
@@ -612,17 +612,17 @@ def _build(S):  # noqa: C901 (one factory: every kernel of one precision)
         o = S(1.0) / (S(1.0) + wp.exp(-opacity_logits[n]))
         wp.atomic_add(grad_opacity_logits, n, g_opacity[i] * o * (S(1.0) - o))
         # colour: SH coefficients and the view direction
-        dmean = backward_color(g, -(wp.transpose(R) * t), sh, n, g_color[i], grad_sh)
+        dmean = backprop_color(g, -(wp.transpose(R) * t), sh, n, g_color[i], grad_sh)
         # conic -> (a, b, c) -> the camera covariance and the two Jacobian rows
-        gcov, dj0, dj1 = backward_covariance(g_conic[i], abc, det, j0, j1, cov_c)
-        dp = backward_view_point(dj0, dj1, j0, j1, p, K, width, height, g_xy[i], g_depth[i])
+        gcov, dj0, dj1 = backprop_covariance(g_conic[i], abc, det, j0, j1, cov_c)
+        dp = backprop_view_point(dj0, dj1, j0, j1, p, K, width, height, g_xy[i], g_depth[i])
         wp.atomic_add(grad_means, n, wp.transpose(R) * dp + dmean)
         # covariance: cov_c = R M M^T R^T, M = Rq diag(s)
-        gls, dRq = backward_shape(gcov, R, Rq, sc)
+        gls, dRq = backprop_shape(gcov, R, Rq, sc)
         wp.atomic_add(grad_log_scales, n, gls)
         qn = wp.length(q)
         if qn > S(0.0):
-            wp.atomic_add(grad_quats, n, backward_quat(q, qn, dRq))
+            wp.atomic_add(grad_quats, n, backprop_quat(q, qn, dRq))
 
     @wp.kernel(enable_backward=False)
     def accumulate_screen_grads(
