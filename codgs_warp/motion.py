@@ -38,8 +38,6 @@ the keyframe (one read of the means; call :meth:`MotionUpdater.set_keyframe` ahe
 from __future__ import annotations
 
 import warnings
-from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 import warp as wp
@@ -47,8 +45,8 @@ import warp as wp
 from ._warp import get_device
 from .cameras import CameraRig
 from .config import UpdateConfig
-from .update_stages import Correspondences, accumulate_moments, solve_voxels
-from .update_state import VoxelBuffers
+from .update_stages import accumulate_moments, solve_voxels
+from .update_state import Correspondences, UpdateStats, VoxelBuffers, VoxelField
 from .update_strategies import (
     PhotometricStage,
     VoxelUpdate,
@@ -61,66 +59,6 @@ from .update_strategies import (
 __all__ = ["MotionUpdater", "UpdateStats", "VoxelField", "kabsch"]
 
 _MAX_CAMERAS = 64
-
-
-@dataclass(frozen=True)
-class UpdateStats:
-    """What one :meth:`MotionUpdater.step` did.
-
-    Attributes:
-        samples: MV samples lifted (blocks x samples per block).
-        correspondences: correspondences kept after the background and tau_mot tests.
-        occupied_voxels: per scale, voxels holding at least one correspondence.
-        valid_voxels: per scale, voxels passing the floor and consensus tests (Eq. 9).
-        moving_voxels: per scale, valid voxels that also pass the significance test (= valid when it is off).
-        moved_gaussians: per scale, Gaussians moved by a voxel of that scale.
-        failed_inserts: per scale, correspondences not accumulated (hash probe limit, voxel capacity, key range).
-        scales_m: the voxel sizes, metres, descending.
-        floor: the observation floor per scale, correspondences.
-        photo: the photometric refinement's :class:`~codgs_warp.photo.PhotoStats` (None where it did not run).
-    """
-
-    samples: int
-    correspondences: int
-    occupied_voxels: tuple[int, ...]
-    valid_voxels: tuple[int, ...]
-    moving_voxels: tuple[int, ...]
-    moved_gaussians: tuple[int, ...]
-    failed_inserts: tuple[int, ...]
-    scales_m: tuple[float, ...]
-    floor: tuple[float, ...]
-    photo: Any = None
-
-
-@dataclass(frozen=True)
-class VoxelField:
-    """The rigid motion field of one scale, for plots (numpy, one row per occupied voxel).
-
-    Attributes:
-        scale: voxel size, metres.
-        centers: [V,3] float64 voxel centres, metres, world.
-        R: [V,3,3] float64 rotations (identity for invalid, static or fewer-than-3 voxels).
-        t: [V,3] float64 world translations (p_d = R p_s + t), metres.
-        rho: [V] float64 RMS fit residual, metres (of the transform stored, identity for static voxels).
-        eta: [V] float64 inlier ratio in [0, 1].
-        count: [V] int32 correspondences.
-        n_cams: [V] int32 distinct cameras.
-        camera_mask: [V] int64 bitmask of the contributing cameras (bit c = camera c of the rig).
-        valid: [V] bool, passes floor and consensus (Eq. 9).
-        moving: [V] bool, valid and significantly moving (the transform applied is not the identity).
-    """
-
-    scale: float
-    centers: np.ndarray
-    R: np.ndarray
-    t: np.ndarray
-    rho: np.ndarray
-    eta: np.ndarray
-    count: np.ndarray
-    n_cams: np.ndarray
-    camera_mask: np.ndarray
-    valid: np.ndarray
-    moving: np.ndarray
 
 
 class MotionUpdater:

@@ -18,40 +18,34 @@ capturable (see the :mod:`codgs_warp.motion` docstring). The stages and their ke
     guard_photometric  kernels/photo.py       the refined, codec and keyframe poses compared; the choice applied
 
 The arrays that always travel together are bundled. Host-side named tuples: :class:`MotionVectors`,
-:class:`RigArrays`, :class:`Correspondences`, :class:`VoxelGrid`. Device structs (``@wp.struct`` of
-kernels/voxel_hash.py, built once per allocation): ``VoxelHash`` (keys, voxel ids, probe limit; :func:`voxel_hash`)
-and ``VoxelMoments`` (:func:`voxel_moments`). ``voxels`` is a :class:`~codgs_warp.update_state.VoxelBuffers` (its
-fields [S, V] each, ``ray`` [S, V, 43], and ``moments``, the ``VoxelMoments`` over the same arrays); ``key`` a
-:class:`~codgs_warp.update_state.KeyframeMaps`; ``gauss`` a :class:`~codgs_warp.update_state.GaussianBuffers`.
-Counters are the int32 array read at ``counters[base + 5 s + k]`` (kernels/voxel_hash.py); every launcher here takes
-``base`` explicitly.
+:class:`RigArrays`, :class:`Correspondences`, :class:`VoxelGrid` (declared in :mod:`codgs_warp.update_state`).
+Device structs (``@wp.struct``, built once per allocation by the group that owns the arrays): ``VoxelHash``
+(``SampleBuffers.table_value``) and ``VoxelMoments`` (``VoxelBuffers.moments_value``). ``voxels`` is a
+:class:`~codgs_warp.update_state.VoxelBuffers` (its fields [S, V] each, ``ray`` [S, V, 43], and ``moments``, the
+``VoxelMoments`` over the same arrays); ``key`` a :class:`~codgs_warp.update_state.KeyframeMaps`; ``gauss`` a
+:class:`~codgs_warp.update_state.GaussianBuffers`. Counters are the int32 array read at ``counters[base + 5 s + k]``
+(kernels/voxel_hash.py); every launcher here takes ``base`` explicitly.
 """
 
 from __future__ import annotations
 
-from typing import NamedTuple
-
 import warp as wp
 
 from .config import chi2_quantile
+from .kernels import anchor as k_anchor
+from .kernels import attribution as k_attr
+from .kernels import kabsch as k_kabsch
+from .kernels import lift as k_lift
+from .kernels import mv_refine as k_mv
+from .kernels import photo as k_photo
+from .kernels import update as k_update
+from .kernels import voxel_hash as k_hash
+from .update_state import Correspondences, MotionVectors, VoxelGrid
 
 __all__ = [
-    "MotionVectors",
-    "RigArrays",
-    "Correspondences",
-    "VoxelGrid",
     "lift",
     "chain_origins",
     "lift_anchored",
-    "voxel_hash",
-    "motion_vectors_arg",
-    "rig_arg",
-    "correspondences_arg",
-    "anchor_links_arg",
-    "keyframe_arg",
-    "voxel_grid_arg",
-    "voxel_fit_arg",
-    "voxel_moments",
     "build_voxels",
     "accumulate_moments",
     "solve_voxels",
@@ -73,139 +67,6 @@ RULES = {"ff": 0, "fr": 1, "ir": 2, "own": 3}
 """``UpdateConfig.rule`` -> the rule code of kernels/update.py."""
 
 
-class MotionVectors(NamedTuple):
-    """This frame's codec blocks on the device, [B] each (B = the block capacity; ``num_blocks[0]`` in use)."""
-
-    dst: wp.array  # vec2, block centre in frame t, pixels
-    src: wp.array  # vec2, block centre in frame t-1, pixels
-    size: wp.array  # vec2i, block (w, h), pixels
-    cam: wp.array  # int32, camera index (rig order)
-    offset: wp.array  # int32, first correspondence slot of the block
-
-
-class RigArrays(NamedTuple):
-    """The input rig on the device, [C] each: what back-projects a pixel (full resolution)."""
-
-    K_inv: wp.array  # mat33d inverse intrinsics
-    cam_R: wp.array  # mat33d camera->world rotation
-    cam_c: wp.array  # vec3d camera centre, metres, world
-
-
-class Correspondences(NamedTuple):
-    """The lift's output, [P] each (P = the correspondence capacity; ``num[0]`` slots in use)."""
-
-    ps: wp.array  # vec3d p_s, metres, world
-    pd: wp.array  # vec3d p_d, metres, world
-    cam: wp.array  # int32 camera index
-    valid: wp.array  # int32 1 = kept
-    static: wp.array  # int32 1 = the block's vector is exactly zero (static vote)
-    num: wp.array  # int32 [1] slots in use this frame
-
-
-class VoxelGrid(NamedTuple):
-    """Where the voxels of every scale lie, [S] each."""
-
-    origin: wp.array  # vec3d grid origin, metres, world
-    size: wp.array  # float64 voxel size s, metres, descending
-
-
-def voxel_hash(keys, vid, max_probes: int):
-    """The ``@wp.struct`` ``VoxelHash`` (kernels/voxel_hash.py) over ``keys`` int64 [S, T] (packed cell keys, -1 =
-    free) and ``vid`` int32 [S, T] (compact voxel ids), with the probing limit ``max_probes``: what the insert fills
-    and the update looks voxels up in. Build it once per allocation."""
-    from .kernels import voxel_hash as k_hash
-
-    table = k_hash.VoxelHash()
-    table.keys, table.vid, table.max_probes = keys, vid, int(max_probes)
-    return table
-
-
-def voxel_moments(voxels):
-    """The ``@wp.struct`` ``VoxelMoments`` (kernels/voxel_hash.py) over the moment arrays of ``voxels`` (count, mask,
-    votes and the fixed-point sums; the same arrays, not copies): what the hash insert clears, the moment
-    pass accumulates and the fit reads. Build it once per allocation (a struct is a host object each launch copies)."""
-    from .kernels import voxel_hash as k_hash
-
-    m = k_hash.VoxelMoments()
-    for name in type(voxels).MOMENT_FIELDS:
-        setattr(m, name, getattr(voxels, name))
-    return m
-
-
-def motion_vectors_arg(mv: MotionVectors, num_blocks):
-    """The ``@wp.struct`` ``MotionVectorsArg`` (kernels/lift.py) over the block arrays ``mv`` and the int32 [1] count
-    ``num_blocks`` (the same arrays, not copies). Build it once per allocation."""
-    from .kernels import lift as k_lift
-
-    a = k_lift.MotionVectorsArg()
-    a.dst, a.src, a.size, a.cam, a.offset = mv
-    a.num_blocks = num_blocks
-    return a
-
-
-def rig_arg(rig: RigArrays):
-    """The ``@wp.struct`` ``RigArg`` (kernels/lift.py) over the rig arrays (built once: the rig is fixed)."""
-    from .kernels import lift as k_lift
-
-    a = k_lift.RigArg()
-    a.K_inv, a.cam_R, a.cam_c = rig
-    return a
-
-
-def correspondences_arg(corr: Correspondences):
-    """The ``@wp.struct`` ``CorrespondencesArg`` (kernels/lift.py) over what a lift writes (p_s, p_d, camera, kept,
-    static of ``corr``). Build it once per allocation."""
-    from .kernels import lift as k_lift
-
-    a = k_lift.CorrespondencesArg()
-    a.ps, a.pd, a.cam, a.valid, a.is_static = corr[:5]
-    return a
-
-
-def anchor_links_arg(owner, gid, home, pk):
-    """The ``@wp.struct`` ``AnchorLinksArg`` (kernels/anchor.py) over the anchored lift's per-sample outputs ([P]
-    each). Build it once per allocation."""
-    from .kernels import anchor as k_anchor
-
-    a = k_anchor.AnchorLinksArg()
-    a.owner, a.gid, a.home, a.pk = owner, gid, home, pk
-    return a
-
-
-def keyframe_arg(key, image_size: tuple[int, int]):
-    """The ``@wp.struct`` ``KeyframeArg`` (kernels/anchor.py) over the keyframe maps ``key`` (origin, depth, alpha,
-    owner id, keyframe pose) with the scale from full-resolution pixels ``image_size`` (W, H) to the depth maps'.
-    Build it once per allocation; the origin field follows the maps' swap (``KeyframeMaps.swap_origins``)."""
-    from .kernels import anchor as k_anchor
-
-    W, H = image_size
-    a = k_anchor.KeyframeArg()
-    a.origin, a.depth, a.alpha, a.gid = key.origin, key.depth, key.alpha, key.id
-    a.depth_scale = wp.vec2d(key.depth.shape[2] / W, key.depth.shape[1] / H)
-    a.means, a.quats = key.means, key.quats
-    return a
-
-
-def voxel_grid_arg(grid: VoxelGrid):
-    """The ``@wp.struct`` ``VoxelGridArg`` (kernels/update.py) over ``grid`` (built once per keyframe)."""
-    from .kernels import update as k_update
-
-    a = k_update.VoxelGridArg()
-    a.origin, a.size = grid
-    return a
-
-
-def voxel_fit_arg(voxels):
-    """The ``@wp.struct`` ``VoxelFitArg`` (kernels/update.py) over the fit arrays of ``voxels`` (centre, R, t, rho,
-    valid, count, inliers). Build it once per allocation."""
-    from .kernels import update as k_update
-
-    a = k_update.VoxelFitArg()
-    for name in ("center", "R", "t", "rho", "valid", "count", "inliers"):
-        setattr(a, name, getattr(voxels, name))
-    return a
-
-
 def lift(
     mv,
     samples_per_axis: int,
@@ -222,13 +83,12 @@ def lift(
 ) -> None:
     """Stage ``lift`` (the paper's): each block's MV samples back-projected at the depth of G(t-1) (kernels/lift.py).
 
-    ``mv``: the ``MotionVectorsArg`` of this frame's blocks (:func:`motion_vectors_arg`); ``rig``: the ``RigArg``
-    (:func:`rig_arg`). ``depth``, ``alpha``: float32 [C, Hd, Wd] z-depth (metres) and opacity of G(t-1), any
+    ``mv``: the ``MotionVectorsArg`` of this frame's blocks (``MotionVectors.arg_value``); ``rig``: the ``RigArg``
+    (``RigArrays.arg_value``). ``depth``, ``alpha``: float32 [C, Hd, Wd] z-depth (metres) and opacity of G(t-1), any
     resolution: full-resolution pixel u is read at floor(u * (Wd / W, Hd / H)), (W, H) = ``image_size``. ``tau_mot``:
     the largest accepted |p_d - p_s|, metres. Writes ``corr`` (a ``CorrespondencesArg``: p_s, p_d, camera, kept,
     static) and adds the kept correspondences to ``counters[0]``.
     """
-    from .kernels import lift as k_lift
 
     W, H = image_size
     wp.launch(
@@ -261,7 +121,6 @@ def chain_origins(
     keyframe pixels; swapped here, so ``key.origin`` is O_t afterwards), ``pixel_mv`` (vec2), ``covered`` (int32,
     zeroed here) and, with smoothing / refinement, ``smooth_mv`` / ``refined_mv`` (vec2, allocated by the caller).
     """
-    from .kernels import anchor as k_anchor
 
     C, H, W = key.origin.shape
     key.covered.zero_()
@@ -300,7 +159,6 @@ def refine_vectors(key, pictures, *, iterations: int, window: int, device) -> No
     re-estimated per 4x4 tile against ``pictures.cur`` / ``pictures.prev`` (float32 [C, H, W] luminance of frames t
     and t-1) into ``key.refined_mv``: the neighbours' best vector, then ``iterations`` Lucas-Kanade steps over a
     ``window``-pixel square (-1: the selection alone)."""
-    from .kernels import mv_refine as k_mv
 
     C, H, W = key.pixel_mv.shape
     wp.launch(
@@ -340,12 +198,11 @@ def lift_anchored(
     view ray.
 
     ``mv``, ``rig``: as :func:`lift`. ``key``: the ``KeyframeArg`` of the keyframe maps (``origin`` [C, H, W] O_t;
-    ``depth``, ``alpha``, ``gid`` [C, Hd, Wd]; ``means``, ``quats`` [N] the keyframe pose; :func:`keyframe_arg`).
+    ``depth``, ``alpha``, ``gid`` [C, Hd, Wd]; ``means``, ``quats`` [N] the keyframe pose; ``KeyframeMaps.arg_value``).
     Writes ``corr`` and ``links`` (an ``AnchorLinksArg``, [P] each: ``owner`` vec3d current mean of the owning
     Gaussian, metres; ``gid`` int32 owning Gaussian; ``home`` int32 1 = no image motion since the keyframe; ``pk``
     vec3d keyframe surface point, metres); adds the kept correspondences to ``counters[0]``.
     """
-    from .kernels import anchor as k_anchor
 
     wp.launch(
         k_anchor.lift_anchored_samples,
@@ -386,7 +243,6 @@ def build_voxels(
     accumulated (:func:`accumulate_moments`). ``slot``, ``vid``: int32 [S, P] out, the table slot and the voxel id of
     each correspondence (-1: none). The hash must be empty (keys -1) and the counters zero before the first scale.
     """
-    from .kernels import voxel_hash as k_hash
 
     S, P = slot.shape
     v = voxels
@@ -433,7 +289,6 @@ def accumulate_moments(
     |a|^2, |b|^2 (float64, metres), its ray normal equations (``use_ray``) and static vote; ``vid`` [S, P] out. The
     sums accumulate as fixed point in ``unit`` ([S] float64, metres: the voxel size), so no order of the
     correspondences changes them (kernels/fixed_point.py); the solve (:func:`solve_voxels`) reads them in that unit."""
-    from .kernels import voxel_hash as k_hash
 
     S, P = slot.shape
     v = voxels
@@ -481,7 +336,6 @@ def solve_voxels(
     ``frame_params[0]`` (correspondences per independent observation), the static vote (``static_vote``, 0 = off);
     ``unit`` [S] float64 the unit the moments were summed in (:func:`accumulate_moments`).
     Writes ``R``, ``t``, ``rho``, ``valid``, ``ncams`` and zeroes ``inliers`` of ``voxels``."""
-    from .kernels import kabsch as k_kabsch
 
     v = voxels
     p = significance if significance is not None else 1e-3  # the thresholds are unread without the test
@@ -509,7 +363,6 @@ def solve_voxels(
 
 
 def fit_voxels(
-    cfg,
     corr: Correspondences,
     vid,
     voxels,
@@ -518,47 +371,54 @@ def fit_voxels(
     frame_params,
     cam_c,
     tau_in: float,
+    consensus: int,
+    significance: float | None,
+    use_f32: bool,
+    use_ray: bool,
+    static_vote: float,
+    refine_passes: int,
+    robust_k: float | None,
+    ray_eps: float,
     counters,
     base: int,
     unit,
     device,
 ) -> None:
-    """Stage ``kabsch``: the fit of every occupied voxel (:func:`solve_voxels`), ``cfg.refine_passes`` reweighted
-    ray-fit passes over the correspondences (:func:`refine_voxels`, Huber ``cfg.robust_k``), then the inlier count of
-    the eta test (:func:`count_inliers`, Eq. 10, residual below ``tau_in`` metres). ``cfg``: the
-    :class:`~codgs_warp.config.UpdateConfig`; ``vid`` [S, P] the correspondences' voxel ids from
-    :func:`build_voxels`; ``unit`` the [S] voxel sizes, metres (the fixed-point unit of the moments and passes)."""
-    use_ray = 1 if cfg.fit == "ray" else 0
+    """Stage ``kabsch``: the fit of every occupied voxel (:func:`solve_voxels`, its knobs ``consensus`` to
+    ``static_vote`` as there), ``refine_passes`` reweighted ray-fit passes over the correspondences
+    (:func:`refine_voxels`, Huber ``robust_k``), then the inlier count of the eta test (:func:`count_inliers`, Eq. 10,
+    residual below ``tau_in`` metres; across the view ray with ``use_ray``, ``ray_eps`` its depth floor). ``vid``
+    [S, P] the correspondences' voxel ids from :func:`build_voxels`; ``unit`` the [S] voxel sizes, metres (the
+    fixed-point unit of the moments and passes)."""
+    ray = 1 if use_ray else 0
     solve_voxels(
         voxels,
         counters,
         base,
         floor,
         frame_params,
-        consensus=cfg.consensus,
-        significance=cfg.significance,
-        use_f32=cfg.svd == "float32",
-        use_ray=use_ray,
-        static_vote=cfg.static_vote or 0.0,
+        consensus=consensus,
+        significance=significance,
+        use_f32=use_f32,
+        use_ray=ray,
+        static_vote=static_vote,
         unit=unit,
         device=device,
     )
-    for _ in range(cfg.refine_passes):
+    for _ in range(refine_passes):
         refine_voxels(
             corr,
             vid,
             voxels,
             cam_c=cam_c,
-            ray_eps=cfg.ray_epsilon,
-            robust_k=cfg.robust_k,
+            ray_eps=ray_eps,
+            robust_k=robust_k,
             counters=counters,
             base=base,
             unit=unit,
             device=device,
         )
-    count_inliers(
-        corr, vid, voxels, cam_c=cam_c, tau_in=tau_in, use_ray=use_ray, ray_eps=cfg.ray_epsilon, device=device
-    )
+    count_inliers(corr, vid, voxels, cam_c=cam_c, tau_in=tau_in, use_ray=ray, ray_eps=ray_eps, device=device)
 
 
 def refine_voxels(
@@ -577,8 +437,6 @@ def refine_voxels(
     """One reweighted pass of the ray fit (kernels/kabsch.py ``refine_voxel_ray``): the ray normal equations and the
     Huber weights (``robust_k``; None: least squares) of every valid voxel summed again under the current fit, in fixed
     point of ``unit`` ([S] voxel sizes, metres: no order changes the sums), then R, t, rho solved from them."""
-    from .kernels import kabsch as k_kabsch
-    from .kernels import voxel_hash as k_hash
 
     v, SV = voxels, voxels.count.shape
     wp.launch(
@@ -627,7 +485,6 @@ def count_inliers(
 ) -> None:
     """The inlier count of the eta test (Eq. 10; kernels/kabsch.py ``count_voxel_inliers``): per voxel, its
     correspondences whose residual under the fit is below ``tau_in`` metres (across the view ray with ``use_ray``)."""
-    from .kernels import kabsch as k_kabsch
 
     v = voxels
     wp.launch(
@@ -671,15 +528,14 @@ def select_and_apply(
     """Stage ``update``: per Gaussian, its voxel at every scale looked up, one valid scale picked by ``rule`` ("ff",
     "fr", "ir" or "own"; Eq. 11) and g' = R g + t, q' = q(R) q applied in place (Eq. 12; kernels/update.py).
 
-    ``grid``: the ``VoxelGridArg`` (:func:`voxel_grid_arg`); ``fit``: the ``VoxelFitArg`` of the voxels
-    (:func:`voxel_fit_arg`). ``hold``: (int32 [N] per-Gaussian vote state, use it 0/1); ``scores``: (float64 [N, S]
+    ``grid``: the ``VoxelGridArg`` (``VoxelGrid.arg_value``); ``fit``: the ``VoxelFitArg`` of the voxels
+    (``VoxelBuffers.fit_value``). ``hold``: (int32 [N] per-Gaussian vote state, use it 0/1); ``scores``: (float64 [N, S]
     own-observation residual, int32 [N, S] count) of rule "own"; ``key_pose``: (vec3 [N] keyframe means, vec4 [N]
     quats) for the "home" state; each a [1] placeholder where unused (they travel as one ``GaussianVotesArg``, built
     here: ``hold`` changes from frame to frame). ``selected`` int32 [N] out: the scale taken (-1: none); ``moved``
     int32 [N] out: 1 where a moving voxel moved the Gaussian. Adds the moved Gaussians of scale s to
     ``counters[base + 5 s + 2]``.
     """
-    from .kernels import update as k_update
 
     votes = k_update.GaussianVotesArg()
     votes.state, votes.use_state = hold[0], int(hold[1])
@@ -702,7 +558,6 @@ def vote_gaussians(
     when its origin is its own pixel (``home`` [P]); Gaussians whose observations are mostly still are held this frame,
     those observed moving for ``moving_frames`` frames take no static voxel. Writes ``gauss.obs``, ``still``, ``home``
     (zeroed here), ``moving_run`` and ``hold`` ([N], N = ``count``)."""
-    from .kernels import attribution as k_attr
 
     gauss.obs.zero_()
     gauss.still.zero_()
@@ -730,7 +585,6 @@ def score_gaussians(
     under that scale's fit (kernels/attribution.py), summed in fixed point of ``unit`` metres squared (no order changes
     the sums). ``gid`` [P] owning Gaussians, ``vid`` [S, P] voxel ids. Writes and returns (``gauss.score`` float64
     [N, S], ``gauss.score_count`` int32 [N, S]), zeroed here."""
-    from .kernels import attribution as k_attr
 
     v = voxels
     gauss.score_fixed.zero_()
@@ -772,7 +626,6 @@ def correct_gaussians(
     to its voxel's motion by ``prior`` observations' worth and clipped to ``tau_mot`` metres (kernels/attribution.py;
     the sums in fixed point of ``tau_mot``, so no order changes them). Moves ``gaussians.means`` in place;
     ``gauss.corr_fixed``, ``corr_n`` zeroed and written here."""
-    from .kernels import attribution as k_attr
 
     gauss.corr_fixed.zero_()
     gauss.corr_n.zero_()
@@ -815,21 +668,22 @@ def prepare_photometric(
     the pictures' noise level from the residual histogram of the samples whose owner the codec fit left at its keyframe
     pose (kernels/photo.py). ``refiner``: the :class:`~codgs_warp.photo.PhotometricRefiner` (its pictures of frame t
     uploaded); ``frame``: its ``PhotoFrame``."""
-    from .kernels import photo as k
 
     d = device
     r = refiner
     shape = r._lum.shape
-    wp.launch(k.blur_luminance, dim=shape, inputs=[r._img], outputs=[r._lum], device=d)
+    wp.launch(k_photo.blur_luminance, dim=shape, inputs=[r._img], outputs=[r._lum], device=d)
     if gradient:
-        wp.launch(k.luminance_gradient, dim=shape, inputs=[r._lum], outputs=[r._grad], device=d)
+        wp.launch(k_photo.luminance_gradient, dim=shape, inputs=[r._lum], outputs=[r._grad], device=d)
     pose = r.pose_struct(gaussians)
     P = r.num_samples
     if exposure:
         r._exposure_sums.zero_()
-        wp.launch(k.accumulate_exposure, dim=P, inputs=[r.samples, pose, r.rig, frame, r._exposure_sums], device=d)
         wp.launch(
-            k.solve_exposure,
+            k_photo.accumulate_exposure, dim=P, inputs=[r.samples, pose, r.rig, frame, r._exposure_sums], device=d
+        )
+        wp.launch(
+            k_photo.solve_exposure,
             dim=r._exposure.shape[0],
             inputs=[r._exposure_sums, max(int(min_samples), 64)],
             outputs=[r._exposure],
@@ -837,8 +691,10 @@ def prepare_photometric(
         )
     r._hist.zero_()
     r._hist_all.zero_()
-    wp.launch(k.histogram_residuals, dim=P, inputs=[r.samples, pose, r.rig, frame, r._hist, r._hist_all], device=d)
-    wp.launch(k.noise_from_histogram, dim=1, inputs=[r._hist, r._hist_all, 256], outputs=[r._sigma], device=d)
+    wp.launch(
+        k_photo.histogram_residuals, dim=P, inputs=[r.samples, pose, r.rig, frame, r._hist, r._hist_all], device=d
+    )
+    wp.launch(k_photo.noise_from_histogram, dim=1, inputs=[r._hist, r._hist_all, 256], outputs=[r._sigma], device=d)
 
 
 def refine_photometric(
@@ -857,7 +713,6 @@ def refine_photometric(
     """Stage ``photo``, per level (a :class:`~codgs_warp.photo.PhotoLevel`, coarse to fine): the voxel centres, every
     correction reset to the identity (the pose the codec fit, or the level above, left), then ``iterations`` x (normal
     equations, damped solve). The Gaussians are not moved here: :func:`guard_photometric` chooses and moves."""
-    from .kernels import photo as k
 
     d = device
     r = refiner
@@ -869,23 +724,23 @@ def refine_photometric(
     vox.count.zero_()
     if N:
         wp.launch(
-            k.accumulate_voxel_centers,
+            k_photo.accumulate_voxel_centers,
             dim=N,
             inputs=[level.gauss_vid, gaussians.means, vox, level.centre_sum, r._anchor],
             device=d,
         )
-    wp.launch(k.reset_photo_voxels, dim=V, inputs=[level.centre_sum, r._anchor, vox], device=d)
+    wp.launch(k_photo.reset_photo_voxels, dim=V, inputs=[level.centre_sum, r._anchor, vox], device=d)
     max_shift = 0.5 * float(level.scale_m)  # a step moves a voxel by at most half its size
     for it in range(int(iterations)):
         vox.moments.zero_()
         wp.launch(
-            k.accumulate_photo_normals,
+            k_photo.accumulate_photo_normals,
             dim=r.num_samples,
             inputs=[level.samples, pose, r.rig, frame, vox, r._sigma, wp.float64(huber_k)],
             device=d,
         )
         wp.launch(
-            k.solve_photo_step,
+            k_photo.solve_photo_step,
             dim=V,
             inputs=[
                 vox,
@@ -893,11 +748,11 @@ def refine_photometric(
                 int(min_samples),
                 wp.float64(prior),
                 wp.float64(ray_prior),
-                wp.float64(k.LM_DAMPING),
-                wp.float64(k.QUIET_FACTOR),
+                wp.float64(k_photo.LM_DAMPING),
+                wp.float64(k_photo.QUIET_FACTOR),
                 1 if it == 0 else 0,
                 wp.float64(max_shift),
-                wp.float64(k.MAX_STEP_ANGLE),
+                wp.float64(k_photo.MAX_STEP_ANGLE),
             ],
             device=d,
         )
@@ -906,14 +761,13 @@ def refine_photometric(
 def tentative_photometric(refiner, level, gaussians, out_means, out_quats, *, device) -> None:
     """The refined model of ``level`` with every voxel's correction applied (into ``out_means`` / ``out_quats`` [N],
     copies of the current pose made here), for the depth render of the guard's occlusion test."""
-    from .kernels import photo as k
 
     r = refiner
     wp.copy(out_means, gaussians.means)
     wp.copy(out_quats, gaussians.quats)
     if gaussians.count:
         wp.launch(
-            k.apply_photo_motion,
+            k_photo.apply_photo_motion,
             dim=gaussians.count,
             inputs=[level.gauss_vid, level.voxels, r._key_means, r._key_quats, 1, r._gauss_costs, 0, 0, r._no_state, 0],
             outputs=[out_means, out_quats],
@@ -944,7 +798,6 @@ def guard_photometric(
     each Gaussian's own samples veto its voxel's refined correction, ``attribute_keyframe``: its voxel's return to the
     keyframe pose; ``gauss_state``: the codec update's per-Gaussian state [N], whose still and home Gaussians keep the
     codec pose; ``samples_per_obs``: samples that count as one independent observation in the F test)."""
-    from .kernels import photo as k
 
     d = device
     r = refiner
@@ -957,20 +810,23 @@ def guard_photometric(
         r._gauss_costs.zero_()
     costs_in = [level.samples, pose, r.rig, frame, vox, r._sigma, wp.float64(huber_k)]
     wp.launch(
-        k.accumulate_photo_costs,
+        k_photo.accumulate_photo_costs,
         dim=r.num_samples,
         inputs=[*costs_in, r._totals, r._gauss_costs, per_gaussian, 1 if refined else 0],
         device=d,
     )
     tests = [wp.float64(margin), wp.float64(f_ratio), wp.float64(samples_per_obs), int(min_samples)]
     wp.launch(
-        k.select_photo_motion, dim=vox.center.shape[0], inputs=[vox, r._sigma, *tests, r._choices, r._totals], device=d
+        k_photo.select_photo_motion,
+        dim=vox.center.shape[0],
+        inputs=[vox, r._sigma, *tests, r._choices, r._totals],
+        device=d,
     )
     if gaussians.count:
         vetoes = [r._gauss_costs, 1 if attribute else 0, 1 if attribute_keyframe else 0]
         state = [r._no_state, 0] if gauss_state is None else [gauss_state, 1]
         wp.launch(
-            k.apply_photo_motion,
+            k_photo.apply_photo_motion,
             dim=gaussians.count,
             inputs=[level.gauss_vid, vox, r._key_means, r._key_quats, 0, *vetoes, *state],
             outputs=[gaussians.means, gaussians.quats],

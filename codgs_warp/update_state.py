@@ -20,24 +20,25 @@ are told not to read.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from typing import Any, NamedTuple
+
 import numpy as np
 import warp as wp
 
-from .update_stages import (
-    Correspondences,
-    MotionVectors,
-    VoxelGrid,
-    anchor_links_arg,
-    correspondences_arg,
-    keyframe_arg,
-    motion_vectors_arg,
-    voxel_fit_arg,
-    voxel_grid_arg,
-    voxel_hash,
-    voxel_moments,
-)
+from .kernels import anchor as k_anchor
+from .kernels import lift as k_lift
+from .kernels import update as k_update
+from .kernels import voxel_hash as k_hash
+from .kernels.mv_refine import picture_luminance
 
 __all__ = [
+    "UpdateStats",
+    "VoxelField",
+    "MotionVectors",
+    "RigArrays",
+    "Correspondences",
+    "VoxelGrid",
     "KeyframeScales",
     "StepCounters",
     "BlockBuffers",
@@ -45,8 +46,133 @@ __all__ = [
     "VoxelBuffers",
     "GaussianBuffers",
     "KeyframeMaps",
+    "DecodedLuminance",
+    "upload_pictures",
     "next_pow2",
 ]
+
+
+@dataclass(frozen=True)
+class UpdateStats:
+    """What one :meth:`MotionUpdater.step` did.
+
+    Attributes:
+        samples: MV samples lifted (blocks x samples per block).
+        correspondences: correspondences kept after the background and tau_mot tests.
+        occupied_voxels: per scale, voxels holding at least one correspondence.
+        valid_voxels: per scale, voxels passing the floor and consensus tests (Eq. 9).
+        moving_voxels: per scale, valid voxels that also pass the significance test (= valid when it is off).
+        moved_gaussians: per scale, Gaussians moved by a voxel of that scale.
+        failed_inserts: per scale, correspondences not accumulated (hash probe limit, voxel capacity, key range).
+        scales_m: the voxel sizes, metres, descending.
+        floor: the observation floor per scale, correspondences.
+        photo: the photometric refinement's :class:`~codgs_warp.photo.PhotoStats` (None where it did not run).
+    """
+
+    samples: int
+    correspondences: int
+    occupied_voxels: tuple[int, ...]
+    valid_voxels: tuple[int, ...]
+    moving_voxels: tuple[int, ...]
+    moved_gaussians: tuple[int, ...]
+    failed_inserts: tuple[int, ...]
+    scales_m: tuple[float, ...]
+    floor: tuple[float, ...]
+    photo: Any = None
+
+
+@dataclass(frozen=True)
+class VoxelField:
+    """The rigid motion field of one scale, for plots (numpy, one row per occupied voxel).
+
+    Attributes:
+        scale: voxel size, metres.
+        centers: [V,3] float64 voxel centres, metres, world.
+        R: [V,3,3] float64 rotations (identity for invalid, static or fewer-than-3 voxels).
+        t: [V,3] float64 world translations (p_d = R p_s + t), metres.
+        rho: [V] float64 RMS fit residual, metres (of the transform stored, identity for static voxels).
+        eta: [V] float64 inlier ratio in [0, 1].
+        count: [V] int32 correspondences.
+        n_cams: [V] int32 distinct cameras.
+        camera_mask: [V] int64 bitmask of the contributing cameras (bit c = camera c of the rig).
+        valid: [V] bool, passes floor and consensus (Eq. 9).
+        moving: [V] bool, valid and significantly moving (the transform applied is not the identity).
+    """
+
+    scale: float
+    centers: np.ndarray
+    R: np.ndarray
+    t: np.ndarray
+    rho: np.ndarray
+    eta: np.ndarray
+    count: np.ndarray
+    n_cams: np.ndarray
+    camera_mask: np.ndarray
+    valid: np.ndarray
+    moving: np.ndarray
+
+
+class MotionVectors(NamedTuple):
+    """This frame's codec blocks on the device, [B] each (B = the block capacity; ``num_blocks[0]`` in use)."""
+
+    dst: wp.array  # vec2, block centre in frame t, pixels
+    src: wp.array  # vec2, block centre in frame t-1, pixels
+    size: wp.array  # vec2i, block (w, h), pixels
+    cam: wp.array  # int32, camera index (rig order)
+    offset: wp.array  # int32, first correspondence slot of the block
+
+    def arg_value(self, num_blocks):
+        """The ``@wp.struct`` ``MotionVectorsArg`` (kernels/lift.py) over these arrays and the int32 [1] block count
+        ``num_blocks`` (the same arrays, not copies). Build it once per allocation."""
+        a = k_lift.MotionVectorsArg()
+        a.dst, a.src, a.size, a.cam, a.offset = self
+        a.num_blocks = num_blocks
+        return a
+
+
+class RigArrays(NamedTuple):
+    """The input rig on the device, [C] each: what back-projects a pixel (full resolution)."""
+
+    K_inv: wp.array  # mat33d inverse intrinsics
+    cam_R: wp.array  # mat33d camera->world rotation
+    cam_c: wp.array  # vec3d camera centre, metres, world
+
+    def arg_value(self):
+        """The ``@wp.struct`` ``RigArg`` (kernels/lift.py) over these arrays (built once: the rig is fixed)."""
+        a = k_lift.RigArg()
+        a.K_inv, a.cam_R, a.cam_c = self
+        return a
+
+
+class Correspondences(NamedTuple):
+    """The lift's output, [P] each (P = the correspondence capacity; ``num[0]`` slots in use)."""
+
+    ps: wp.array  # vec3d p_s, metres, world
+    pd: wp.array  # vec3d p_d, metres, world
+    cam: wp.array  # int32 camera index
+    valid: wp.array  # int32 1 = kept
+    static: wp.array  # int32 1 = the block's vector is exactly zero (static vote)
+    num: wp.array  # int32 [1] slots in use this frame
+
+    def arg_value(self):
+        """The ``@wp.struct`` ``CorrespondencesArg`` (kernels/lift.py) over what a lift writes (p_s, p_d, camera,
+        kept, static). Build it once per allocation."""
+        a = k_lift.CorrespondencesArg()
+        a.ps, a.pd, a.cam, a.valid, a.is_static = self[:5]
+        return a
+
+
+class VoxelGrid(NamedTuple):
+    """Where the voxels of every scale lie, [S] each."""
+
+    origin: wp.array  # vec3d grid origin, metres, world
+    size: wp.array  # float64 voxel size s, metres, descending
+
+    def arg_value(self):
+        """The ``@wp.struct`` ``VoxelGridArg`` (kernels/update.py) over the grid (built once per keyframe)."""
+        a = k_update.VoxelGridArg()
+        a.origin, a.size = self
+        return a
 
 
 def next_pow2(n: int) -> int:
@@ -63,7 +189,7 @@ class KeyframeScales:
         scales_m: voxel sizes, metres, descending ([S]).
         tau_mot_m, tau_in_m: the motion gate and the inlier radius, metres.
         floor: the observation floor per scale, correspondences ([S]).
-        grid: :class:`~codgs_warp.update_stages.VoxelGrid` (origin vec3d [S] metres, size float64 [S] metres).
+        grid: :class:`~codgs_warp.update_state.VoxelGrid` (origin vec3d [S] metres, size float64 [S] metres).
         grid_arg: the same as the ``VoxelGridArg`` ``@wp.struct`` (kernels/update.py).
         floor_array: float64 [S] ``floor`` on the device.
     """
@@ -84,7 +210,7 @@ class KeyframeScales:
             wp.array(origins, dtype=wp.vec3d, device=device),
             wp.array(np.asarray(scales_m, np.float64), dtype=wp.float64, device=device),
         )
-        self.grid_arg = voxel_grid_arg(self.grid)
+        self.grid_arg = self.grid.arg_value()
         self.floor_array = wp.array(np.asarray(floor, np.float64), dtype=wp.float64, device=device)
 
     @property
@@ -139,7 +265,7 @@ class BlockBuffers:
         size: vec2i [B] block (w, h), pixels.
         cam: int32 [B] camera index (rig order).
         offset: int32 [B] the block's first correspondence slot.
-        motions: the five as a :class:`~codgs_warp.update_stages.MotionVectors`.
+        motions: the five as a :class:`~codgs_warp.update_state.MotionVectors`.
         arg: the five and the frame's block count as the ``MotionVectorsArg`` ``@wp.struct`` (kernels/lift.py).
         host: their host staging, same order (pinned on CUDA, so the per-frame copies are asynchronous; on the CPU
             device the device arrays themselves, written directly).
@@ -161,7 +287,7 @@ class BlockBuffers:
         self.cam = wp.zeros(B, dtype=wp.int32, device=d)
         self.offset = wp.zeros(B, dtype=wp.int32, device=d)
         self.motions = MotionVectors(self.dst, self.src, self.size, self.cam, self.offset)
-        self.arg = motion_vectors_arg(self.motions, self.num_blocks)
+        self.arg = self.motions.arg_value(self.num_blocks)
         cuda = d.is_cuda
         self.host = tuple(wp.empty(B, dtype=a.dtype, device="cpu", pinned=True) if cuda else a for a in self.motions)
 
@@ -218,8 +344,6 @@ class VoxelBuffers:
 
     def allocate(self, num_scales: int, capacity: int) -> None:
         """Zeroed arrays for ``num_scales`` x ``capacity`` voxels."""
-        from .kernels import voxel_hash as k_hash
-
         d, S, V = self.device, int(num_scales), int(capacity)
         self.shape = (S, V)
         self.center = wp.zeros((S, V), dtype=wp.vec3d, device=d)
@@ -239,8 +363,25 @@ class VoxelBuffers:
         self.ray = wp.zeros((S, V if self.refine else 1, k_hash.RAY_MOMENTS), dtype=wp.float64, device=d)
         sums = k_hash.PLAIN_MOMENTS + (k_hash.RAY_MOMENTS if self.ray_fit else 0)
         self.fixed = wp.zeros((S * V, 2 * sums), dtype=wp.int64, device=d)
-        self.moments = voxel_moments(self)
-        self.fit = voxel_fit_arg(self)
+        self.moments = self.moments_value()
+        self.fit = self.fit_value()
+
+    def moments_value(self):
+        """The ``@wp.struct`` ``VoxelMoments`` (kernels/voxel_hash.py) over the moment arrays (count, mask, votes and
+        the fixed-point sums; the same arrays, not copies): what the hash insert clears, the moment pass accumulates
+        and the fit reads. Built once per allocation (a struct is a host object each launch copies)."""
+        m = k_hash.VoxelMoments()
+        for name in self.MOMENT_FIELDS:
+            setattr(m, name, getattr(self, name))
+        return m
+
+    def fit_value(self):
+        """The ``@wp.struct`` ``VoxelFitArg`` (kernels/update.py) over the fit arrays (centre, R, t, rho, valid,
+        count, inliers). Built once per allocation."""
+        a = k_update.VoxelFitArg()
+        for name in ("center", "R", "t", "rho", "valid", "count", "inliers"):
+            setattr(a, name, getattr(self, name))
+        return a
 
     @property
     def capacity(self) -> int:
@@ -264,7 +405,7 @@ class SampleBuffers:
         slot, vid: int32 [S, P] the hash slot and the voxel id of each correspondence per scale (-1: none).
         table_keys: int64 [S, T] packed cell keys (-1 free), T = next power of two >= 2 P (load <= 0.5).
         table_vid: int32 [S, T] compact voxel id of each slot.
-        corr: the first five and the sample count as a :class:`~codgs_warp.update_stages.Correspondences`.
+        corr: the first five and the sample count as a :class:`~codgs_warp.update_state.Correspondences`.
         corr_arg: the first five as the ``CorrespondencesArg`` ``@wp.struct``, what a lift writes (kernels/lift.py).
         links_arg: owner, gid, home, pk as the ``AnchorLinksArg`` ``@wp.struct`` (kernels/anchor.py).
         table: the ``VoxelHash`` ``@wp.struct`` over the table (kernels/voxel_hash.py).
@@ -300,11 +441,26 @@ class SampleBuffers:
         self.table_keys = wp.full((S, T), -1, dtype=wp.int64, device=d)
         self.table_vid = wp.zeros((S, T), dtype=wp.int32, device=d)
         self.corr = Correspondences(self.ps, self.pd, self.cam, self.valid, self.static, num_samples)
-        self.corr_arg = correspondences_arg(self.corr)
-        self.links_arg = anchor_links_arg(self.owner, self.gid, self.home, self.pk)
-        self.table = voxel_hash(self.table_keys, self.table_vid, self.max_probes)
+        self.corr_arg = self.corr.arg_value()
+        self.links_arg = self.links_value()
+        self.table = self.table_value()
         self.voxels = VoxelBuffers(d, ray=self.ray, refine=self.refine)
         self.voxels.allocate(S, min(P, self.max_voxels))
+
+    def links_value(self):
+        """The ``@wp.struct`` ``AnchorLinksArg`` (kernels/anchor.py) over the anchored lift's per-sample outputs
+        (owner, gid, home, pk). Built once per allocation."""
+        a = k_anchor.AnchorLinksArg()
+        a.owner, a.gid, a.home, a.pk = self.owner, self.gid, self.home, self.pk
+        return a
+
+    def table_value(self):
+        """The ``@wp.struct`` ``VoxelHash`` (kernels/voxel_hash.py) over ``table_keys`` / ``table_vid`` with the
+        probing limit ``max_probes``: what the insert fills and the update looks voxels up in. Built once per
+        allocation."""
+        table = k_hash.VoxelHash()
+        table.keys, table.vid, table.max_probes = self.table_keys, self.table_vid, int(self.max_probes)
+        return table
 
     def grow(self, samples: int, num_scales: int, num_samples) -> None:
         """Reallocate (to the next power of two, at least 1024) when a frame brings more than :attr:`capacity`
@@ -434,7 +590,18 @@ class KeyframeMaps:
         self.covered = wp.zeros((C, H, W), dtype=wp.int32, device=d)
         self.smooth_mv = wp.zeros_like(self.pixel_mv) if self.smoothing else None
         self.refined_mv = wp.zeros_like(self.pixel_mv) if self.refine else None
-        self.arg = keyframe_arg(self, (W, H))
+        self.arg = self.arg_value((W, H))
+
+    def arg_value(self, image_size: tuple[int, int]):
+        """The ``@wp.struct`` ``KeyframeArg`` (kernels/anchor.py) over these maps (origin, depth, alpha, owner id,
+        keyframe pose) with the scale from full-resolution pixels ``image_size`` (W, H) to the depth maps'. Built once
+        per allocation; its origin field follows :meth:`swap_origins`."""
+        W, H = image_size
+        a = k_anchor.KeyframeArg()
+        a.origin, a.depth, a.alpha, a.gid = self.origin, self.depth, self.alpha, self.id
+        a.depth_scale = wp.vec2d(self.depth.shape[2] / W, self.depth.shape[1] / H)
+        a.means, a.quats = self.means, self.quats
+        return a
 
     def swap_origins(self) -> None:
         """O_t becomes the input of the next frame's chain."""
@@ -497,8 +664,6 @@ class DecodedLuminance:
     def load(self, images, height: int, width: int) -> None:
         """Frame t's pictures (uint8 [H, W, 3] RGB per camera, rig order; None for a camera without one) into ``cur``,
         and ``camera_ok`` for the pair; raises ValueError naming the camera whose picture has another shape."""
-        from .kernels.mv_refine import picture_luminance
-
         C, H, W, d = len(images), int(height), int(width), wp.get_device(self.device)
         if self.cur is None or self.cur.shape != (C, H, W):
             self.cur = wp.zeros((C, H, W), dtype=wp.float32, device=d)

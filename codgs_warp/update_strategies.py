@@ -22,7 +22,6 @@ import time
 import warnings
 from collections.abc import Callable
 from dataclasses import fields as dataclass_fields
-from typing import TYPE_CHECKING
 
 import numpy as np
 import warp as wp
@@ -32,14 +31,12 @@ from .config import AnchoredConfig, UpdateConfig, scene_length_scale
 from .stages import UPDATE_STAGES, StageTimer
 from .track import TrackingStage
 from .update_stages import (
-    RigArrays,
     build_voxels,
     chain_origins,
     correct_gaussians,
     fit_voxels,
     lift,
     lift_anchored,
-    rig_arg,
     score_gaussians,
     select_and_apply,
     solve_voxels,
@@ -51,12 +48,11 @@ from .update_state import (
     GaussianBuffers,
     KeyframeMaps,
     KeyframeScales,
+    RigArrays,
     SampleBuffers,
     StepCounters,
+    UpdateStats,
 )
-
-if TYPE_CHECKING:
-    from .motion import UpdateStats
 
 __all__ = [
     "DepthRenders",
@@ -245,7 +241,7 @@ class VoxelUpdate:
             wp.array(np.ascontiguousarray(c2w[:, :3, :3]), dtype=wp.mat33d, device=d),
             wp.array(np.ascontiguousarray(c2w[:, :3, 3]), dtype=wp.vec3d, device=d),
         )
-        self.rig_arg = rig_arg(self.rig)
+        self.rig_arg = self.rig.arg_value()
         self.depth = DepthRenders(cameras, config.depth_factor, d)
         self.scales: KeyframeScales | None = None
         self.counters = StepCounters(d)
@@ -447,7 +443,6 @@ class VoxelUpdate:
         )
         timer.mark(VOXELS)
         fit_voxels(
-            cfg,
             sb.corr,
             sb.vid,
             sb.voxels,
@@ -455,6 +450,14 @@ class VoxelUpdate:
             frame_params=self.counters.params,
             cam_c=self.rig.cam_c,
             tau_in=self.scales.tau_in_m,
+            consensus=cfg.consensus,
+            significance=cfg.significance,
+            use_f32=cfg.svd == "float32",
+            use_ray=cfg.fit == "ray",
+            static_vote=cfg.static_vote or 0.0,
+            refine_passes=cfg.refine_passes,
+            robust_k=cfg.robust_k,
+            ray_eps=cfg.ray_epsilon,
             counters=counters,
             base=COUNTER_BASE,
             unit=self.scales.grid.size,
@@ -544,8 +547,6 @@ class VoxelUpdate:
     def read_stats(self) -> UpdateStats:
         """The :class:`~codgs_warp.motion.UpdateStats` of the step just run: one read of the counters (4 (1 + 5 S)
         bytes)."""
-        from .motion import UpdateStats
-
         cnt = self.counters.counters.numpy()
         V = self.samples.voxels.capacity
         per = cnt[1:].reshape(self.scales.num_scales, 5)
