@@ -45,10 +45,10 @@ import warp as wp
 from ._warp import get_device
 from .cameras import CameraRig
 from .config import UpdateConfig
+from .photo import PhotometricRefiner
 from .update_stages import accumulate_moments, solve_voxels
 from .update_state import Correspondences, UpdateStats, VoxelBuffers, VoxelField
 from .update_strategies import (
-    PhotometricStage,
     VoxelUpdate,
     expected_correspondences,
     keyframe_means,
@@ -118,7 +118,7 @@ class MotionUpdater:
         self.strategy.set_keyframe(gaussians, keyframe_means(gaussians))
         self.strategy.set_keyframe_pictures(images)
         for stage in self.stages:
-            stage.set_keyframe(gaussians, images, self.strategy)
+            stage.start_gop(gaussians, images, self.strategy)
 
     # ------------------------------------------------------------------ the update
     def step(self, gaussians, motions) -> UpdateStats:
@@ -313,15 +313,16 @@ class MotionUpdater:
         return self.strategy.keyframe_ms
 
     @property
-    def photo(self):
-        """The :class:`~codgs_warp.photo.PhotometricRefiner` (None when ``photo_iterations`` is 0 or before a
-        keyframe)."""
-        return None if self.photo_stage is None else self.photo_stage.refiner
+    def photo(self) -> PhotometricRefiner | None:
+        """The :class:`~codgs_warp.photo.PhotometricRefiner` among :attr:`stages` (None when ``photo_iterations`` is
+        0); its ``ready`` says whether a keyframe with pictures started it."""
+        return self.photo_stage
 
     @property
-    def photo_stage(self) -> PhotometricStage | None:
-        """The :class:`~codgs_warp.update_strategies.PhotometricStage` among :attr:`stages` (None when it is off)."""
-        return next((s for s in self.stages if isinstance(s, PhotometricStage)), None)
+    def photo_stage(self) -> PhotometricRefiner | None:
+        """The photometric refinement stage (:class:`~codgs_warp.photo.PhotometricRefiner`) among :attr:`stages`
+        (None when it is off)."""
+        return next((s for s in self.stages if isinstance(s, PhotometricRefiner)), None)
 
     # ------------------------------------------------------------------ inspection (host reads)
     def _require_run(self, what):

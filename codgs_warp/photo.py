@@ -18,20 +18,32 @@ from __future__ import annotations
 
 import math
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from dataclasses import fields as dataclass_fields
 
 import numpy as np
 import warp as wp
 
 from .cameras import CameraRig
+from .config import UpdateConfig
+from .gaussians import Gaussians
+from .kernels import photo as k_photo
+from .kernels.fixed_point import HI_BITS, LO_BITS
+from .stages import UPDATE_STAGES, StageTimer
+from .update_stages import (
+    blur_tent,
+    guard_photometric,
+    level_pictures,
+    prepare_photometric,
+    refine_photometric,
+    tentative_photometric,
+)
+from .update_state import DeviceRig, PhotoBuffers, PhotoKeyframe, PhotoLevel, upload_pictures
 
 __all__ = ["PhotometricRefiner", "PhotoLevel", "PhotoStats", "photo_voxel_ids"]
 
-
-def _k():
-    from .kernels import photo
-
-    return photo
+PHOTO = UPDATE_STAGES[-1]
+"""The ``stage_ms`` key of the refinement stages (the registry's last update stage)."""
 
 
 @dataclass(frozen=True)
@@ -90,20 +102,18 @@ def _photo_stats(tot: np.ndarray, sigma: float, choices: np.ndarray, fell_back: 
 def fixed_sums(acc: np.ndarray) -> np.ndarray:
     """The float64 values [..., K] of fixed-point sums ``acc`` int64 [..., 2 K] of unit 1 (kernels/fixed_point.py: the
     host's read-back of what ``fixed_value`` reads on the device, the same float64 operations)."""
-    from .kernels.fixed_point import HI_BITS, LO_BITS
-
     a = np.asarray(acc, np.int64)
     return (a[..., 0::2].astype(np.float64) + a[..., 1::2].astype(np.float64) / 2.0**LO_BITS) / 2.0**HI_BITS
 
 
-def keyframe_pictures_ready(stage, worker, images, what: str) -> bool:
+def keyframe_pictures_ready(stage, images, what: str) -> bool:
     """Whether a keyframe came with every train camera's decoded picture (``images``: one per camera, None where it
-    has none) for a photometric ``stage`` (its ``warned`` flag) and its ``worker`` (the refiner or tracker, whose
-    ``ready`` goes False without them): without them the stage does not run this GOP, and says so once (``what``:
-    the stage's name in the warning)."""
+    has none) for a photometric ``stage`` (the refiner or the tracker: its ``ready`` goes False without them, its
+    ``warned`` says whether it warned already): without them the stage does not run this GOP, and says so once
+    (``what``: the stage's name in the warning)."""
     if images is not None and all(im is not None for im in images):
         return True
-    worker.ready = False
+    stage.ready = False
     if not stage.warned:
         warnings.warn(
             f"MotionUpdater: the {what} has no keyframe pictures for this GOP (set_keyframe(..., images=...)); it "
@@ -130,90 +140,99 @@ def photo_voxel_ids(means: np.ndarray, origin: np.ndarray, size: float) -> tuple
     return vid, int(inv.max()) + 1
 
 
-@dataclass
-class PhotoLevel:
-    """One scale of the refinement: the voxels of the GOP at ``scale_m`` and their device state.
-
-    Attributes:
-        scale_m: voxel size, metres.
-        gauss_vid: int32 [N] voxel of each Gaussian's keyframe mean (-1: none), device.
-        num_voxels: V, occupied voxels.
-        samples: the ``PhotoSamples`` struct with this level's voxel of every sample.
-        voxels: the ``PhotoVoxels`` struct ([V] state; the normal equations [V, 2 x 32] and the costs [V, 2 x 7] as
-            fixed-point sums).
-        centre_sum: int64 [V, 6] scratch of the voxel centres (fixed-point sums of the means, kernels/fixed_point.py).
-        blur_px: radius of the tent blur this level adds to the pictures (0 at the finest level; coarser levels blur in
-            proportion to their voxels, which widens the basin of their steps).
-        lum, grad: [C,H,W] this level's blurred luminance of frame t and its gradient (the finest level uses the
-            refiner's own).
-    """
-
-    scale_m: float
-    gauss_vid: wp.array
-    num_voxels: int
-    blur_px: int = 0
-    samples: object = None
-    voxels: object = None
-    centre_sum: wp.array | None = None
-    lum: wp.array | None = None
-    grad: wp.array | None = None
-
-
 class PhotometricRefiner:
-    """Per-voxel photometric refinement of the Gaussians' motion against the decoded train pictures.
+    """Per-voxel photometric refinement of the Gaussians' motion against the decoded train pictures, and the
+    refinement stage any strategy runs after its fit (``update_strategies.REFINEMENT_STAGES``): its reference samples
+    from each keyframe's decoded train pictures (:meth:`start_gop`), then per P-frame the codec-updated Gaussians
+    refined against frame t's pictures (:meth:`run`).
+
+    State (declared in :mod:`codgs_warp.update_state`): :attr:`buffers` (:class:`PhotoBuffers`, per frame),
+    :attr:`key` (:class:`PhotoKeyframe`, per GOP; None before a keyframe), :attr:`rig` (the ``PhotoRig`` at the
+    keyframe's near plane). The launchers are those of :mod:`codgs_warp.update_stages` (``*_photometric``).
 
     Args:
         config: the :class:`~codgs_warp.config.UpdateConfig` (its ``photo_*`` fields).
         cameras: the train rig (the pictures come in its order).
         device: Warp device.
+        rig: the rig on the device (:class:`~codgs_warp.update_state.DeviceRig`; None: uploaded here).
     """
 
-    def __init__(self, config, cameras: CameraRig, device):
+    FIELDS = tuple(f.name for f in dataclass_fields(UpdateConfig) if f.name.startswith("photo_"))
+    """The configuration fields the stage reads (the ``photo_*`` knobs; any strategy's fields besides)."""
+    needs_keyframe_maps = True
+    """It reads the keyframe's depth, opacity and owner maps (the strategy keeps them, anchored or not)."""
+    reads_pictures = True
+    """It reads the decoded train pictures of every frame, keyframes included (the stream decodes them to RGB)."""
+
+    @staticmethod
+    def enabled(config: UpdateConfig) -> bool:
+        """Whether ``config`` turns the stage on (``photo_iterations`` not 0; -1: the guard alone)."""
+        return config.photo_iterations != 0
+
+    def __init__(self, config, cameras: CameraRig, device, *, rig: DeviceRig | None = None):
         self.config = config
         self.cameras = cameras
         self.device = device
-        k = _k()
-        d = device
-        V = np.asarray(cameras.viewmats, np.float64)
-        self._rig_arrays = (
-            wp.array(np.asarray(cameras.Ks, np.float64), dtype=wp.mat33d, device=d),
-            wp.array(np.ascontiguousarray(V[:, :3, :3]), dtype=wp.mat33d, device=d),
-            wp.array(np.ascontiguousarray(V[:, :3, 3]), dtype=wp.vec3d, device=d),
-        )
-        self.rig = k.PhotoRig()
-        self.rig.K, self.rig.view_R, self.rig.view_t = self._rig_arrays
-        self.rig.width, self.rig.height = int(cameras.width), int(cameras.height)
-        self.rig.near = wp.float64(0.01)
-        c2w = cameras.cam_to_world  # the back-projection of the reference samples (set_keyframe)
-        self._backproject = (
-            wp.array(np.linalg.inv(np.asarray(cameras.Ks, np.float64)), dtype=wp.mat33d, device=d),
-            wp.array(np.ascontiguousarray(c2w[:, :3, :3]), dtype=wp.mat33d, device=d),
-            wp.array(np.ascontiguousarray(c2w[:, :3, 3]), dtype=wp.vec3d, device=d),
-        )
-        C, H, W = len(cameras), int(cameras.height), int(cameras.width)
-        self._img = wp.zeros((C, H, W, 3), dtype=wp.uint8, device=d)
-        self._img_host = wp.zeros((C, H, W, 3), dtype=wp.uint8, device="cpu", pinned=True) if d.is_cuda else None
-        self._lum = wp.zeros((C, H, W), dtype=wp.float32, device=d)
-        self._key_lum = wp.zeros((C, H, W), dtype=wp.float32, device=d)
-        self._grad = wp.zeros((C, H, W), dtype=wp.vec2, device=d)
-        self._exposure = wp.array(np.tile([1.0, 0.0], (C, 1)), dtype=wp.vec2d, device=d)
-        self._exposure_sums = wp.zeros((C, 10), dtype=wp.int64, device=d)
-        self._sigma = wp.zeros(1, dtype=wp.float64, device=d)
-        self._hist = wp.zeros(k.HIST_BINS, dtype=wp.int32, device=d)
-        self._hist_all = wp.zeros(k.HIST_BINS, dtype=wp.int32, device=d)
-        self._totals = wp.zeros((1, 10), dtype=wp.int64, device=d)
-        self._choices = wp.zeros(3, dtype=wp.int32, device=d)
-        self._no_depth = wp.zeros((1, 1, 1), dtype=wp.float32, device=d)
-        self._no_cover = wp.zeros((1, 1, 1), dtype=wp.int32, device=d)
-        self._no_state = wp.zeros(1, dtype=wp.int32, device=d)
-        self._camera_ok = wp.ones(C, dtype=wp.int32, device=d)
-        self.levels: list[PhotoLevel] = []
-        """The refinement's scales, coarse to fine (:meth:`set_keyframe`)."""
+        self.device_rig = rig if rig is not None else DeviceRig(cameras, device)
+        self.buffers = PhotoBuffers(len(cameras), cameras.height, cameras.width, device)
+        self.rig = None
+        """The ``PhotoRig`` of the train rig at the keyframe's near plane (:meth:`set_keyframe`)."""
+        self.key: PhotoKeyframe | None = None
         self._tentative = None  # the tentatively refined model (occlusion test of the guard)
         self._depth = None  # the current model's depth of the occlusion test (a copy: the renderer reuses its buffer)
         self.ready = False
         """True once a keyframe with its pictures set the reference samples (:meth:`set_keyframe`)."""
+        self.warned = False
+        """Whether a keyframe without pictures was warned about (once per run)."""
         self.last: PhotoStats | None = None
+
+    # ------------------------------------------------------------------ the stage
+    def start_gop(self, gaussians, images, strategy) -> None:
+        """The refinement's voxels and reference samples of this GOP from ``images`` (uint8 [H,W,3] per train camera,
+        rig order) at the strategy's keyframe maps; without pictures it stays off for the GOP (warned once)."""
+        if not keyframe_pictures_ready(self, images, "photometric refinement"):
+            return
+        key, sc = strategy.key, strategy.scales
+        self.set_keyframe(
+            gaussians,
+            images,
+            key.depth,
+            key.alpha,
+            key.id,
+            reference=sc.reference,
+            scale_m=self.config.photo_scale_metres(sc.length_scale),
+            alpha_threshold=self.config.alpha_threshold,
+            near=strategy.depth.near,
+        )
+
+    def run(self, gaussians, motions, stats, strategy, *, coverage: bool = True):
+        """Stage ``photo``: the refinement of the codec-updated ``gaussians`` against frame t's decoded train pictures
+        (``motions[c].image``), with the occlusion test on a depth render of the codec-updated model
+        (``photo_occlusion``) and, anchored, the blocks' coverage (intra blocks are new content; ``coverage=False``
+        where no codec fit ran this frame, so there is no coverage of it). Returns ``stats`` with its ``photo`` field
+        set (unchanged where the refinement is not ready)."""
+        cfg = self.config
+        timer = StageTimer(self.device, strategy.timing)
+        if not self.ready:
+            return stats
+        images = [getattr(m, "image", None) for m in motions]
+        render = None
+        if cfg.photo_occlusion:
+
+            def render(g):
+                return strategy.depth.render(g).depth
+
+        covered = strategy.key.covered if coverage and strategy.anchored and strategy.key.depth is not None else None
+        gb = strategy.gauss
+        state = gb.hold if gb.votes and gb.vote_count is not None else None
+        # the strategy's device copy of frame t's pictures only right after its own step loaded them (coverage: a
+        # codec fit ran this frame), never from an earlier frame whose arrays a decoder might have reused
+        shared = strategy.pictures if coverage else None
+        ps = self.refine(gaussians, images, render_depth=render, covered=covered, gauss_state=state, pictures=shared)
+        timer.mark(PHOTO)
+        if strategy.timing:
+            strategy.stage_ms[PHOTO] = timer.ms[PHOTO]
+        return replace(stats, photo=ps)
 
     # ------------------------------------------------------------------ per GOP
     def set_keyframe(
@@ -232,59 +251,54 @@ class PhotometricRefiner:
         """The GOP's voxels and reference samples from the keyframe ``gaussians``, its decoded train ``images`` (one
         uint8 [H,W,3] RGB picture per train camera) and its depth / alpha / owner maps ([C,Hd,Wd] device arrays).
         ``scale_m``: the finest level's voxel size, metres; ``UpdateConfig.photo_levels`` levels of twice the size
-        each sit above it (refined coarse to fine)."""
-        k = _k()
-        d = self.device
+        each sit above it (refined coarse to fine). ``near``: the near plane of the photometric projection, metres."""
+        d, b = self.device, self.buffers
         cfg = self.config
-        C, H, W = self._lum.shape
-        self._build_levels(gaussians, reference, scale_m)
-        self._anchor = wp.vec3d(*[float(x) for x in np.asarray(reference, np.float64)])
-        self._key_means = wp.clone(gaussians.means)
-        self._key_quats = wp.clone(gaussians.quats)
+        C, H, W = b.shape
         per_gaussian = cfg.photo_attribution or cfg.photo_keyframe_attribution
-        self._gauss_costs = wp.zeros((gaussians.count if per_gaussian else 1, 8), dtype=wp.int64, device=d)
-        self.rig.near = wp.float64(float(near))
+        self.key = key = PhotoKeyframe(gaussians, reference, per_gaussian=per_gaussian, device=d)
+        key.levels = self._build_levels(gaussians, reference, scale_m)
+        self.rig = self.device_rig.photo_value(near)
         self._upload(images)
-        wp.launch(k.blur_luminance, dim=self._key_lum.shape, inputs=[self._img], outputs=[self._key_lum], device=d)
+        wp.launch(k_photo.blur_luminance, dim=b.key_lum.shape, inputs=[b.img], outputs=[b.key_lum], device=d)
         s = int(cfg.photo_stride)
         Hs, Ws = (H + s - 1) // s, (W + s - 1) // s
         P = C * Hs * Ws
         point, ref = wp.zeros(P, dtype=wp.vec3d, device=d), wp.zeros(P, dtype=wp.float32, device=d)
         gid, vid0 = wp.full(P, -1, dtype=wp.int32, device=d), wp.full(P, -1, dtype=wp.int32, device=d)
         cam = wp.zeros(P, dtype=wp.int32, device=d)
-        self.num_samples = P
+        key.num_samples = P
         Hd, Wd = key_depth.shape[1], key_depth.shape[2]
         wp.launch(
-            k.build_photo_samples,
+            k_photo.build_photo_samples,
             dim=(C, Hs, Ws),
             inputs=[
-                self._key_lum,
+                b.key_lum,
                 key_depth,
                 key_alpha,
                 key_id,
                 wp.vec2d(Wd / W, Hd / H),
                 s,
                 float(alpha_threshold),
-                *self._backproject,
-                self.levels[0].gauss_vid,
+                *self.device_rig.lift,
+                key.levels[0].gauss_vid,
                 float(cfg.photo_edge_tol or 0.0),
             ],
             outputs=[point, ref, gid, vid0, cam],
             device=d,
         )
         self._level_samples(point, ref, gid, vid0, cam, (C, Hs, Ws))
-        self.samples = self.levels[-1].samples
+        key.samples = key.levels[-1].samples
         self.ready = True
 
-    def _build_levels(self, gaussians, reference: np.ndarray, scale_m: float) -> None:
-        """:attr:`levels`, coarse to fine: each level's voxels of the keyframe means (cells of twice the size per level
+    def _build_levels(self, gaussians, reference: np.ndarray, scale_m: float) -> list[PhotoLevel]:
+        """The levels, coarse to fine: each level's voxels of the keyframe means (cells of twice the size per level
         above the finest ``scale_m``, centred on ``reference``), their device state and, blurred levels, their
         pictures."""
         d = self.device
         means = gaussians.means_numpy().astype(np.float64)
         L = int(self.config.photo_levels)
-        self.levels = []
-        C, H, W = self._lum.shape
+        levels = []
         for lev in range(L):
             size = float(scale_m) * 2.0 ** (L - 1 - lev)
             # each level's cells are centred on the keyframe's reference point (as the codec's voxel grids)
@@ -293,31 +307,27 @@ class PhotometricRefiner:
             level = PhotoLevel(
                 scale_m=size, gauss_vid=wp.array(vid, dtype=wp.int32, device=d), num_voxels=V, blur_px=blur
             )
-            level.voxels, level.centre_sum = self._alloc_voxels(max(V, 1), size)
-            if blur:
-                level.lum = wp.zeros((C, H, W), dtype=wp.float32, device=d)
-                level.grad = wp.zeros((C, H, W), dtype=wp.vec2, device=d)
-            else:
-                level.lum, level.grad = self._lum, self._grad
-            self.levels.append(level)
+            level.allocate(self.buffers, d)
+            levels.append(level)
+        return levels
 
     def _level_samples(self, point, ref, gid, vid0, cam, grid: tuple[int, int, int]) -> None:
         """Each level's ``PhotoSamples``: the finest-grid samples (``point``, ``ref``, ``gid``, ``vid0``, ``cam`` [P])
         with the reference at the level's blur and each sample in its owner's voxel of that level; ``grid`` = (C, Hs,
         Ws)."""
-        k = _k()
-        d = self.device
+        d, b = self.device, self.buffers
         s = int(self.config.photo_stride)
         P = int(point.shape[0])
         gid_host = gid.numpy()
         for lev, level in enumerate(self.levels):
-            samples = k.PhotoSamples()
+            samples = k_photo.PhotoSamples()
             samples.point, samples.ref, samples.gid, samples.cam = point, ref, gid, cam
             if level.blur_px:  # the reference at this level's blur
-                blurred = self._blurred(self._key_lum, level.blur_px)
+                blurred = wp.zeros(b.shape, dtype=wp.float32, device=d)
+                blur_tent(b.key_lum, level.blur_px, b.blur_tmp, blurred, device=d)
                 samples.ref = wp.zeros(P, dtype=wp.float32, device=d)
                 wp.launch(
-                    k.sample_reference_luminance,
+                    k_photo.sample_reference_luminance,
                     dim=grid,
                     inputs=[blurred, s, gid],
                     outputs=[samples.ref],
@@ -332,26 +342,20 @@ class PhotometricRefiner:
                 )
             level.samples = samples
 
-    def _blurred(self, lum, radius: int, out=None):
-        """``lum`` [C,H,W] under a separable tent blur of ``radius`` pixels (into ``out``, or a new array)."""
-        k = _k()
-        d = self.device
-        if getattr(self, "_blur_tmp", None) is None or self._blur_tmp.shape != lum.shape:
-            self._blur_tmp = wp.zeros(lum.shape, dtype=wp.float32, device=d)
-        out = wp.zeros(lum.shape, dtype=wp.float32, device=d) if out is None else out
-        wp.launch(k.blur_tent, dim=lum.shape, inputs=[lum, int(radius), 0], outputs=[self._blur_tmp], device=d)
-        wp.launch(k.blur_tent, dim=lum.shape, inputs=[self._blur_tmp, int(radius), 1], outputs=[out], device=d)
-        return out
+    @property
+    def levels(self) -> list[PhotoLevel]:
+        """The refinement's scales, coarse to fine (empty before a keyframe)."""
+        return self.key.levels if self.key is not None else []
 
-    def prepare_level(self, level, frame) -> None:
-        """Point ``frame`` (a ``PhotoFrame``) at ``level``'s pictures, blurring frame t's luminance for it first."""
-        k = _k()
-        if level.blur_px:
-            self._blurred(self._lum, level.blur_px, out=level.lum)
-            wp.launch(
-                k.luminance_gradient, dim=level.lum.shape, inputs=[level.lum], outputs=[level.grad], device=self.device
-            )
-        frame.lum, frame.grad = level.lum, level.grad
+    @property
+    def samples(self):
+        """The finest level's ``PhotoSamples`` (None before a keyframe)."""
+        return self.key.samples if self.key is not None else None
+
+    @property
+    def num_samples(self) -> int:
+        """P, the reference sample slots of the GOP (0 before a keyframe)."""
+        return self.key.num_samples if self.key is not None else 0
 
     @property
     def samples_per_observation(self) -> float:
@@ -369,60 +373,21 @@ class PhotometricRefiner:
         """The finest level's voxel size, metres."""
         return self.levels[-1].scale_m
 
-    def _alloc_voxels(self, V: int, size: float):
-        k = _k()
-        d = self.device
-        vox = k.PhotoVoxels()
-        vox.center = wp.zeros(V, dtype=wp.vec3d, device=d)
-        vox.count = wp.zeros(V, dtype=wp.int32, device=d)
-        vox.rot = wp.zeros(V, dtype=wp.mat33d, device=d)
-        vox.shift = wp.zeros(V, dtype=wp.vec3d, device=d)
-        vox.omega = wp.zeros(V, dtype=wp.vec3d, device=d)
-        vox.active = wp.zeros(V, dtype=wp.int32, device=d)
-        vox.moments = wp.zeros((V, 2 * k.PHOTO_MOMENTS), dtype=wp.int64, device=d)
-        vox.costs = wp.zeros((V, 2 * 7), dtype=wp.int64, device=d)
-        vox.choice = wp.ones(V, dtype=wp.int32, device=d)
-        vox.size = wp.float64(size)
-        return vox, wp.zeros((V, 6), dtype=wp.int64, device=d)
-
     def _upload(self, images, pictures=None) -> None:
         """Frame t's ``images`` to the device, copied from ``pictures`` (a ``DecodedLuminance``) where it has them."""
-        from .update_state import upload_pictures
-
-        if len(images) == self._lum.shape[0] and all(im is None for im in images):
+        b = self.buffers
+        if len(images) == b.shape[0] and all(im is None for im in images):
             raise ValueError(
                 "photometric refinement: no camera has a decoded picture (open the reader with images: "
                 "MultiViewReader(with_images=True))"
             )
         shared = pictures.uploaded(images) if pictures is not None else None
-        if shared is not None and shared[0].shape == self._img.shape:
-            wp.copy(self._img, shared[0])
-            return self._camera_ok.assign(np.asarray(shared[1], dtype=np.int32))
-        self._camera_ok.assign(upload_pictures(images, self._img, self._img_host, "photometric refinement"))
+        if shared is not None and shared[0].shape == b.img.shape:
+            wp.copy(b.img, shared[0])
+            return b.camera_ok.assign(np.asarray(shared[1], dtype=np.int32))
+        b.camera_ok.assign(upload_pictures(images, b.img, b.img_host, "photometric refinement"))
 
     # ------------------------------------------------------------------ per P-frame
-    def frame_struct(self, covered=None):
-        """The ``PhotoFrame`` of this frame's pictures (blurred and differentiated by the stage itself), without depth
-        (:meth:`refine` points it at the occlusion renders)."""
-        k = _k()
-        cfg = self.config
-        f = k.PhotoFrame()
-        f.lum, f.grad, f.exposure = self._lum, self._grad, self._exposure
-        f.depth = f.depth_refined = self._no_depth
-        f.use_depth = 0
-        f.occlusion_tol = wp.float64(float(cfg.photo_occlusion_tol))
-        f.covered = covered if covered is not None else self._no_cover
-        f.use_covered = 1 if covered is not None else 0
-        f.camera_ok = self._camera_ok
-        return f
-
-    def pose_struct(self, gaussians):
-        """The ``PhotoPose``: the keyframe pose and ``gaussians``' current one."""
-        k = _k()
-        p = k.PhotoPose()
-        p.key_means, p.key_quats, p.means, p.quats = self._key_means, self._key_quats, gaussians.means, gaussians.quats
-        return p
-
     def refine(
         self, gaussians, images, *, render_depth=None, covered=None, gauss_state=None, pictures=None
     ) -> PhotoStats | None:
@@ -433,70 +398,79 @@ class PhotometricRefiner:
         codec update's per-Gaussian state [N] (kernels/attribution.py), whose still Gaussians are held (None: none).
         ``pictures``: a ``DecodedLuminance`` that may hold ``images`` on the device already (not uploaded again).
         Returns the :class:`PhotoStats` (one small host read), or None before a keyframe with pictures."""
-        from .update_stages import guard_photometric, prepare_photometric, refine_photometric
-
         if not self.ready:
             return None
-        if gaussians.count != self._key_means.shape[0]:
+        if gaussians.count != self.key.means.shape[0]:
             raise ValueError(
                 f"photometric refinement: the Gaussians have {gaussians.count} entries, the keyframe had "
-                f"{self._key_means.shape[0]}"
+                f"{self.key.means.shape[0]}"
             )
         self._upload(images, pictures)
         cfg = self.config
-        d = self.device
-        frame = self.frame_struct(covered)
+        frame = self.buffers.frame_value(cfg.photo_occlusion_tol, covered)
         iterations = max(0, int(cfg.photo_iterations))
         prepare_photometric(
-            self,
+            self.buffers,
+            self.key,
+            self.rig,
             gaussians,
             frame,
             exposure=bool(cfg.photo_exposure),
             min_samples=int(cfg.photo_min_samples),
             gradient=iterations > 0,
-            device=d,
+            device=self.device,
         )
         choices = np.zeros(3, np.int64)
         # coarse to fine: each level refines the pose the one above it chose; the guard alone (-1) has nothing to
         # refine coarse, so it runs on the finest level only, whose refined candidate is the codec fit itself
         for level in self.levels if iterations else self.levels[-1:]:
-            self.prepare_level(level, frame)
-            if render_depth is not None:
-                frame.depth, frame.use_depth = self._current_depth(gaussians, render_depth), 1
-            refine_photometric(
-                self,
-                level,
-                gaussians,
-                frame,
-                iterations=iterations,
-                huber_k=float(cfg.photo_huber),
-                prior=float(cfg.photo_prior),
-                ray_prior=float(cfg.photo_ray_prior),
-                min_samples=int(cfg.photo_min_samples),
-                device=d,
-            )
-            frame.depth_refined = frame.depth
-            if render_depth is not None and iterations:
-                frame.depth_refined = self._tentative_depth(level, gaussians, render_depth)
-            guard_photometric(
-                self,
-                level,
-                gaussians,
-                frame,
-                huber_k=float(cfg.photo_huber),
-                margin=float(cfg.photo_margin),
-                f_ratio=float(cfg.photo_f),
-                samples_per_obs=self.samples_per_observation,
-                min_samples=int(cfg.photo_min_samples),
-                attribute=bool(cfg.photo_attribution),
-                attribute_keyframe=bool(cfg.photo_keyframe_attribution),
-                gauss_state=gauss_state if cfg.photo_hold else None,
-                refined=iterations > 0,
-                device=d,
-            )
-            choices += self._choices.numpy()
+            self._refine_level(level, gaussians, frame, iterations, render_depth, gauss_state)
+            choices += self.buffers.choices.numpy()
         self.last = self._frame_guard(gaussians, choices)
         return self.last
+
+    def _refine_level(self, level, gaussians, frame, iterations: int, render_depth, gauss_state) -> None:
+        """One level of :meth:`refine`: its pictures, the occlusion render of the current model, ``iterations``
+        Gauss-Newton steps per voxel, the refined model's occlusion render and the guard, which moves ``gaussians``."""
+        cfg, d, b = self.config, self.device, self.buffers
+        level_pictures(b, level, frame, device=d)
+        if render_depth is not None:
+            frame.depth, frame.use_depth = self._current_depth(gaussians, render_depth), 1
+        refine_photometric(
+            b,
+            self.key,
+            self.rig,
+            level,
+            gaussians,
+            frame,
+            iterations=iterations,
+            huber_k=float(cfg.photo_huber),
+            prior=float(cfg.photo_prior),
+            ray_prior=float(cfg.photo_ray_prior),
+            min_samples=int(cfg.photo_min_samples),
+            device=d,
+        )
+        frame.depth_refined = frame.depth
+        if render_depth is not None and iterations:
+            frame.depth_refined = self._tentative_depth(level, gaussians, render_depth)
+        guard_photometric(
+            b,
+            self.key,
+            self.rig,
+            level,
+            gaussians,
+            frame,
+            huber_k=float(cfg.photo_huber),
+            margin=float(cfg.photo_margin),
+            f_ratio=float(cfg.photo_f),
+            samples_per_obs=self.samples_per_observation,
+            min_samples=int(cfg.photo_min_samples),
+            attribute=bool(cfg.photo_attribution),
+            attribute_keyframe=bool(cfg.photo_keyframe_attribution),
+            gauss_state=gauss_state if cfg.photo_hold else None,
+            refined=iterations > 0,
+            device=d,
+        )
 
     def _current_depth(self, gaussians, render_depth):
         """The current model's depth [C,Hd,Wd] for the occlusion test, kept apart from the renderer's buffer it
@@ -510,11 +484,7 @@ class PhotometricRefiner:
     def _tentative_depth(self, level, gaussians, render_depth):
         """The depth [C,Hd,Wd] of the model with every voxel's refined correction of ``level`` applied (a scratch copy
         of the means and quaternions; scales, opacities and colours shared): the guard's occlusion test of that pose."""
-        from .update_stages import tentative_photometric
-
         if self._tentative is None or self._tentative.count != gaussians.count:
-            from .gaussians import Gaussians
-
             self._tentative = Gaussians(
                 wp.empty_like(gaussians.means),
                 wp.empty_like(gaussians.quats),
@@ -524,24 +494,24 @@ class PhotometricRefiner:
             )
         t = self._tentative
         t.log_scales, t.opacity_logits, t.sh = gaussians.log_scales, gaussians.opacity_logits, gaussians.sh
-        tentative_photometric(self, level, gaussians, t.means, t.quats, device=self.device)
+        tentative_photometric(self.buffers, self.key, level, gaussians, t.means, t.quats, device=self.device)
         return render_depth(t)
 
     def _frame_guard(self, gaussians, choices: np.ndarray) -> PhotoStats:
         """The per-frame guard on the finest level's totals (its samples at the pictures' own blur): where the chosen
         state is worse than the static keyframe on the train views, every Gaussian goes back to its keyframe pose.
         Returns the frame's :class:`PhotoStats` (``choices``: voxels per choice, summed over the levels)."""
-        tot = fixed_sums(self._totals.numpy())[0]
+        tot = fixed_sums(self.buffers.totals.numpy())[0]
         fell_back = bool(tot[3] > 0 and tot[4] > tot[0])
         if fell_back:
-            wp.copy(gaussians.means, self._key_means)
-            wp.copy(gaussians.quats, self._key_quats)
-        return _photo_stats(tot, float(self._sigma.numpy()[0]), choices, fell_back)
+            wp.copy(gaussians.means, self.key.means)
+            wp.copy(gaussians.quats, self.key.quats)
+        return _photo_stats(tot, float(self.buffers.sigma.numpy()[0]), choices, fell_back)
 
     @property
     def exposure(self) -> np.ndarray:
         """float64 [C, 2]: the last frame's (gain, offset) per train camera of the exposure fit (1, 0 without it)."""
-        return self._exposure.numpy().copy()
+        return self.buffers.exposure.numpy().copy()
 
     @property
     def gauss_voxel(self) -> np.ndarray:

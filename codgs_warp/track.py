@@ -198,6 +198,7 @@ class PhotoTracker:
         self._sigma = wp.zeros(1, dtype=wp.float64, device=device)
         self.ready = False
         """True once a keyframe with its pictures set the reference samples (:meth:`set_keyframe`)."""
+        self.warned = False
         self.last: TrackStats | None = None
 
     # ------------------------------------------------------------------ per GOP
@@ -502,12 +503,12 @@ class TrackingStage:
         self.tracker = None  # created by the first keyframe
         self.warned = False
 
-    def set_keyframe(self, gaussians, images, strategy) -> None:
+    def start_gop(self, gaussians, images, strategy) -> None:
         """The tracker's voxels and reference samples of this GOP from ``images`` at the strategy's keyframe maps;
         without pictures it stays off for the GOP (warned once)."""
         if self.tracker is None:
             self.tracker = PhotoTracker(self.config, self.cameras, self.device)
-        if not keyframe_pictures_ready(self, self.tracker, images, "photometric tracker"):
+        if not keyframe_pictures_ready(self.tracker, images, "photometric tracker"):
             return
         key, sc = strategy.key, strategy.scales
         self.tracker.set_keyframe(

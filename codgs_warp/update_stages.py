@@ -56,6 +56,8 @@ __all__ = [
     "vote_gaussians",
     "score_gaussians",
     "correct_gaussians",
+    "blur_tent",
+    "level_pictures",
     "prepare_photometric",
     "refine_photometric",
     "tentative_photometric",
@@ -660,45 +662,63 @@ def correct_gaussians(
     )
 
 
-def prepare_photometric(
-    refiner, gaussians, frame, *, exposure: bool, min_samples: int, gradient: bool = True, device
-) -> None:
-    """Stage ``photo``, first: frame t's pictures blurred and differentiated (``gradient``: only the Gauss-Newton steps
-    read the gradient, so the guard alone skips it), the cameras' exposure (``exposure``) and
-    the pictures' noise level from the residual histogram of the samples whose owner the codec fit left at its keyframe
-    pose (kernels/photo.py). ``refiner``: the :class:`~codgs_warp.photo.PhotometricRefiner` (its pictures of frame t
-    uploaded); ``frame``: its ``PhotoFrame``."""
+ON, OFF = 1, 0
+"""The int flags of a kernel's on / off inputs (``use_*``, the per-Gaussian vetoes), named at the launch."""
 
-    d = device
-    r = refiner
-    shape = r._lum.shape
-    wp.launch(k_photo.blur_luminance, dim=shape, inputs=[r._img], outputs=[r._lum], device=d)
-    if gradient:
-        wp.launch(k_photo.luminance_gradient, dim=shape, inputs=[r._lum], outputs=[r._grad], device=d)
-    pose = r.pose_struct(gaussians)
-    P = r.num_samples
-    if exposure:
-        r._exposure_sums.zero_()
+
+def blur_tent(src, radius: int, tmp, out, *, device) -> None:
+    """``src`` float32 [C, H, W] under a separable tent blur of ``radius`` pixels into ``out`` (same shape), through
+    the scratch ``tmp`` (kernels/photo.py ``blur_tent``: x, then y)."""
+    wp.launch(k_photo.blur_tent, dim=src.shape, inputs=[src, int(radius), 0], outputs=[tmp], device=device)
+    wp.launch(k_photo.blur_tent, dim=src.shape, inputs=[tmp, int(radius), 1], outputs=[out], device=device)
+
+
+def level_pictures(buffers, level, frame, *, device) -> None:
+    """Point ``frame`` (a ``PhotoFrame``) at ``level``'s pictures (a :class:`~codgs_warp.update_state.PhotoLevel`),
+    blurring frame t's luminance ``buffers.lum`` for it first where the level blurs (and differentiating it)."""
+    if level.blur_px:
+        blur_tent(buffers.lum, level.blur_px, buffers.blur_tmp, level.lum, device=device)
         wp.launch(
-            k_photo.accumulate_exposure, dim=P, inputs=[r.samples, pose, r.rig, frame, r._exposure_sums], device=d
+            k_photo.luminance_gradient, dim=level.lum.shape, inputs=[level.lum], outputs=[level.grad], device=device
         )
+    frame.lum, frame.grad = level.lum, level.grad
+
+
+def prepare_photometric(
+    buffers, key, rig, gaussians, frame, *, exposure: bool, min_samples: int, gradient: bool = True, device
+) -> None:
+    """Stage ``photo``, first: frame t's pictures ``buffers.img`` blurred and differentiated (``gradient``: only the
+    Gauss-Newton steps read the gradient, so the guard alone skips it), the cameras' exposure (``exposure``) and the
+    pictures' noise level from the residual histogram of the samples whose owner the codec fit left at its keyframe
+    pose (kernels/photo.py). ``buffers``: the :class:`~codgs_warp.update_state.PhotoBuffers`; ``key``: the GOP's
+    :class:`~codgs_warp.update_state.PhotoKeyframe`; ``rig``: the ``PhotoRig``; ``frame``: the ``PhotoFrame``."""
+    b, d = buffers, device
+    shape = b.lum.shape
+    wp.launch(k_photo.blur_luminance, dim=shape, inputs=[b.img], outputs=[b.lum], device=d)
+    if gradient:
+        wp.launch(k_photo.luminance_gradient, dim=shape, inputs=[b.lum], outputs=[b.grad], device=d)
+    pose = key.pose_value(gaussians)
+    P = key.num_samples
+    if exposure:
+        b.exposure_sums.zero_()
+        wp.launch(k_photo.accumulate_exposure, dim=P, inputs=[key.samples, pose, rig, frame, b.exposure_sums], device=d)
         wp.launch(
             k_photo.solve_exposure,
-            dim=r._exposure.shape[0],
-            inputs=[r._exposure_sums, max(int(min_samples), 64)],
-            outputs=[r._exposure],
+            dim=b.exposure.shape[0],
+            inputs=[b.exposure_sums, max(int(min_samples), 64)],
+            outputs=[b.exposure],
             device=d,
         )
-    r._hist.zero_()
-    r._hist_all.zero_()
-    wp.launch(
-        k_photo.histogram_residuals, dim=P, inputs=[r.samples, pose, r.rig, frame, r._hist, r._hist_all], device=d
-    )
-    wp.launch(k_photo.noise_from_histogram, dim=1, inputs=[r._hist, r._hist_all, 256], outputs=[r._sigma], device=d)
+    b.hist.zero_()
+    b.hist_all.zero_()
+    wp.launch(k_photo.histogram_residuals, dim=P, inputs=[key.samples, pose, rig, frame, b.hist, b.hist_all], device=d)
+    wp.launch(k_photo.noise_from_histogram, dim=1, inputs=[b.hist, b.hist_all, 256], outputs=[b.sigma], device=d)
 
 
 def refine_photometric(
-    refiner,
+    buffers,
+    key,
+    rig,
     level,
     gaussians,
     frame,
@@ -710,47 +730,47 @@ def refine_photometric(
     min_samples: int,
     device,
 ) -> None:
-    """Stage ``photo``, per level (a :class:`~codgs_warp.photo.PhotoLevel`, coarse to fine): the voxel centres, every
-    correction reset to the identity (the pose the codec fit, or the level above, left), then ``iterations`` x (normal
-    equations, damped solve). The Gaussians are not moved here: :func:`guard_photometric` chooses and moves."""
-
+    """Stage ``photo``, per level (a :class:`~codgs_warp.update_state.PhotoLevel`, coarse to fine): the voxel centres,
+    every correction reset to the identity (the pose the codec fit, or the level above, left), then ``iterations`` x
+    (normal equations, damped solve). The Gaussians are not moved here: :func:`guard_photometric` chooses and moves.
+    ``buffers``, ``key``, ``rig``, ``frame`` as in :func:`prepare_photometric`."""
     d = device
-    r = refiner
     N = gaussians.count
     vox = level.voxels
     V = vox.center.shape[0]
-    pose = r.pose_struct(gaussians)
+    pose = key.pose_value(gaussians)
     level.centre_sum.zero_()
     vox.count.zero_()
     if N:
         wp.launch(
             k_photo.accumulate_voxel_centers,
             dim=N,
-            inputs=[level.gauss_vid, gaussians.means, vox, level.centre_sum, r._anchor],
+            inputs=[level.gauss_vid, gaussians.means, vox, level.centre_sum, key.anchor],
             device=d,
         )
-    wp.launch(k_photo.reset_photo_voxels, dim=V, inputs=[level.centre_sum, r._anchor, vox], device=d)
+    wp.launch(k_photo.reset_photo_voxels, dim=V, inputs=[level.centre_sum, key.anchor, vox], device=d)
     max_shift = 0.5 * float(level.scale_m)  # a step moves a voxel by at most half its size
     for it in range(int(iterations)):
         vox.moments.zero_()
         wp.launch(
             k_photo.accumulate_photo_normals,
-            dim=r.num_samples,
-            inputs=[level.samples, pose, r.rig, frame, vox, r._sigma, wp.float64(huber_k)],
+            dim=key.num_samples,
+            inputs=[level.samples, pose, rig, frame, vox, buffers.sigma, wp.float64(huber_k)],
             device=d,
         )
+        first_step = ON if it == 0 else OFF
         wp.launch(
             k_photo.solve_photo_step,
             dim=V,
             inputs=[
                 vox,
-                r._sigma,
+                buffers.sigma,
                 int(min_samples),
                 wp.float64(prior),
                 wp.float64(ray_prior),
                 wp.float64(k_photo.LM_DAMPING),
                 wp.float64(k_photo.QUIET_FACTOR),
-                1 if it == 0 else 0,
+                first_step,
                 wp.float64(max_shift),
                 wp.float64(k_photo.MAX_STEP_ANGLE),
             ],
@@ -758,25 +778,26 @@ def refine_photometric(
         )
 
 
-def tentative_photometric(refiner, level, gaussians, out_means, out_quats, *, device) -> None:
+def tentative_photometric(buffers, key, level, gaussians, out_means, out_quats, *, device) -> None:
     """The refined model of ``level`` with every voxel's correction applied (into ``out_means`` / ``out_quats`` [N],
     copies of the current pose made here), for the depth render of the guard's occlusion test."""
-
-    r = refiner
     wp.copy(out_means, gaussians.means)
     wp.copy(out_quats, gaussians.quats)
     if gaussians.count:
+        tentative, vetoes, state = ON, [key.gauss_costs, OFF, OFF], [buffers.no_state, OFF]
         wp.launch(
             k_photo.apply_photo_motion,
             dim=gaussians.count,
-            inputs=[level.gauss_vid, level.voxels, r._key_means, r._key_quats, 1, r._gauss_costs, 0, 0, r._no_state, 0],
+            inputs=[level.gauss_vid, level.voxels, key.means, key.quats, tentative, *vetoes, *state],
             outputs=[out_means, out_quats],
             device=device,
         )
 
 
 def guard_photometric(
-    refiner,
+    buffers,
+    key,
+    rig,
     level,
     gaussians,
     frame,
@@ -797,38 +818,38 @@ def guard_photometric(
     choice per voxel (kernels/photo.py, select_photo_motion) and the move of ``gaussians`` in place (``attribute``:
     each Gaussian's own samples veto its voxel's refined correction, ``attribute_keyframe``: its voxel's return to the
     keyframe pose; ``gauss_state``: the codec update's per-Gaussian state [N], whose still and home Gaussians keep the
-    codec pose; ``samples_per_obs``: samples that count as one independent observation in the F test)."""
-
-    d = device
-    r = refiner
+    codec pose; ``samples_per_obs``: samples that count as one independent observation in the F test). Writes
+    ``buffers.totals`` and ``buffers.choices`` (zeroed here)."""
+    d, b = device, buffers
     vox = level.voxels
-    pose = r.pose_struct(gaussians)
-    r._totals.zero_()
-    r._choices.zero_()
-    per_gaussian = 1 if attribute or attribute_keyframe else 0
+    pose = key.pose_value(gaussians)
+    b.totals.zero_()
+    b.choices.zero_()
+    per_gaussian = ON if attribute or attribute_keyframe else OFF
     if per_gaussian:
-        r._gauss_costs.zero_()
-    costs_in = [level.samples, pose, r.rig, frame, vox, r._sigma, wp.float64(huber_k)]
+        key.gauss_costs.zero_()
+    costs_in = [level.samples, pose, rig, frame, vox, b.sigma, wp.float64(huber_k)]
     wp.launch(
         k_photo.accumulate_photo_costs,
-        dim=r.num_samples,
-        inputs=[*costs_in, r._totals, r._gauss_costs, per_gaussian, 1 if refined else 0],
+        dim=key.num_samples,
+        inputs=[*costs_in, b.totals, key.gauss_costs, per_gaussian, ON if refined else OFF],
         device=d,
     )
     tests = [wp.float64(margin), wp.float64(f_ratio), wp.float64(samples_per_obs), int(min_samples)]
     wp.launch(
         k_photo.select_photo_motion,
         dim=vox.center.shape[0],
-        inputs=[vox, r._sigma, *tests, r._choices, r._totals],
+        inputs=[vox, b.sigma, *tests, b.choices, b.totals],
         device=d,
     )
     if gaussians.count:
-        vetoes = [r._gauss_costs, 1 if attribute else 0, 1 if attribute_keyframe else 0]
-        state = [r._no_state, 0] if gauss_state is None else [gauss_state, 1]
+        tentative = OFF
+        vetoes = [key.gauss_costs, ON if attribute else OFF, ON if attribute_keyframe else OFF]
+        state = [b.no_state, OFF] if gauss_state is None else [gauss_state, ON]
         wp.launch(
             k_photo.apply_photo_motion,
             dim=gaussians.count,
-            inputs=[level.gauss_vid, vox, r._key_means, r._key_quats, 0, *vetoes, *state],
+            inputs=[level.gauss_vid, vox, key.means, key.quats, tentative, *vetoes, *state],
             outputs=[gaussians.means, gaussians.quats],
             device=d,
         )

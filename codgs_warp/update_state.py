@@ -28,6 +28,7 @@ import warp as wp
 
 from .kernels import anchor as k_anchor
 from .kernels import lift as k_lift
+from .kernels import photo as k_photo
 from .kernels import update as k_update
 from .kernels import voxel_hash as k_hash
 from .kernels.mv_refine import picture_luminance
@@ -48,6 +49,10 @@ __all__ = [
     "KeyframeMaps",
     "DecodedLuminance",
     "upload_pictures",
+    "DeviceRig",
+    "PhotoBuffers",
+    "PhotoLevel",
+    "PhotoKeyframe",
     "next_pow2",
 ]
 
@@ -696,3 +701,176 @@ class DecodedLuminance:
             return
         self.cur, self.prev = self.prev, self.cur
         self._ok_prev, self._ok_cur = self._ok_cur, None
+
+
+class DeviceRig:
+    """The train rig on the device, [C] float64 arrays uploaded once per run: what back-projects a pixel (the lifts,
+    the photometric reference samples) and what projects a point (the photometric kernels).
+
+    Attributes:
+        lift: the :class:`RigArrays` (K^-1 mat33d, camera->world rotation mat33d, camera centre vec3d, metres).
+        K: mat33d [C] intrinsics, pixels.
+        view_R: mat33d [C] world->camera rotation; view_t: vec3d [C] world->camera translation, metres.
+        width, height: W, H of the full-resolution pictures, pixels.
+    """
+
+    def __init__(self, cameras, device):
+        c2w, V = cameras.cam_to_world, np.asarray(cameras.viewmats, np.float64)
+        self.lift = RigArrays(
+            wp.array(np.linalg.inv(np.asarray(cameras.Ks, np.float64)), dtype=wp.mat33d, device=device),
+            wp.array(np.ascontiguousarray(c2w[:, :3, :3]), dtype=wp.mat33d, device=device),
+            wp.array(np.ascontiguousarray(c2w[:, :3, 3]), dtype=wp.vec3d, device=device),
+        )
+        self.K = wp.array(np.asarray(cameras.Ks, np.float64), dtype=wp.mat33d, device=device)
+        self.view_R = wp.array(np.ascontiguousarray(V[:, :3, :3]), dtype=wp.mat33d, device=device)
+        self.view_t = wp.array(np.ascontiguousarray(V[:, :3, 3]), dtype=wp.vec3d, device=device)
+        self.width, self.height = int(cameras.width), int(cameras.height)
+
+    def photo_value(self, near: float):
+        """The ``@wp.struct`` ``PhotoRig`` (kernels/photo.py) over the projection arrays, with the near plane ``near``
+        (metres) below which a sample is not seen."""
+        r = k_photo.PhotoRig()
+        r.K, r.view_R, r.view_t = self.K, self.view_R, self.view_t
+        r.width, r.height = self.width, self.height
+        r.near = wp.float64(float(near))
+        return r
+
+
+class PhotoBuffers:
+    """The photometric refinement's per-frame device state (kernels/photo.py), per train camera: C cameras of H x W
+    full-resolution pixels, allocated once by the refiner.
+
+    Attributes:
+        img: uint8 [C, H, W, 3] frame t's decoded pictures, RGB (the keyframe's during :meth:`set_keyframe`).
+        img_host: uint8 [C, H, W, 3] their pinned host staging on CUDA (None on the CPU).
+        lum: float32 [C, H, W] frame t's luminance under the 3 x 3 binomial blur, in [0, 1].
+        key_lum: float32 [C, H, W] the keyframe's, the same blur.
+        grad: vec2 [C, H, W] the gradient of ``lum``, luminance per pixel.
+        blur_tmp: float32 [C, H, W] the first pass of a separable tent blur.
+        exposure: vec2d [C] (gain, offset) per camera: keyframe luminance -> frame t ((1, 0) without the exposure fit).
+        exposure_sums: int64 [C, 10] the exposure fit's normal equations, fixed point (kernels/fixed_point.py).
+        sigma: float64 [1] the pictures' noise, luminance.
+        hist, hist_all: int32 [HIST_BINS] residual histograms of the still samples and of all samples.
+        totals: int64 [1, 10] the level's cost sums, fixed point: squared residuals at the keyframe / codec / refined
+            poses, samples, and at the chosen pose (luminance^2, samples).
+        choices: int32 [3] voxels per choice (keyframe pose, codec fit, refined).
+        camera_ok: int32 [C] 1 where camera c has frame t's picture (0: its samples sit out).
+        no_depth: float32 [1, 1, 1], no_cover: int32 [1, 1, 1], no_state: int32 [1]: the placeholders a kernel gets
+            for an input it is told not to read.
+    """
+
+    def __init__(self, cameras: int, height: int, width: int, device):
+        C, H, W, d = int(cameras), int(height), int(width), device
+        self.img = wp.zeros((C, H, W, 3), dtype=wp.uint8, device=d)
+        self.img_host = wp.zeros((C, H, W, 3), dtype=wp.uint8, device="cpu", pinned=True) if d.is_cuda else None
+        self.lum = wp.zeros((C, H, W), dtype=wp.float32, device=d)
+        self.key_lum = wp.zeros((C, H, W), dtype=wp.float32, device=d)
+        self.grad = wp.zeros((C, H, W), dtype=wp.vec2, device=d)
+        self.blur_tmp = wp.zeros((C, H, W), dtype=wp.float32, device=d)
+        self.exposure = wp.array(np.tile([1.0, 0.0], (C, 1)), dtype=wp.vec2d, device=d)
+        self.exposure_sums = wp.zeros((C, 10), dtype=wp.int64, device=d)
+        self.sigma = wp.zeros(1, dtype=wp.float64, device=d)
+        self.hist = wp.zeros(k_photo.HIST_BINS, dtype=wp.int32, device=d)
+        self.hist_all = wp.zeros(k_photo.HIST_BINS, dtype=wp.int32, device=d)
+        self.totals = wp.zeros((1, 10), dtype=wp.int64, device=d)
+        self.choices = wp.zeros(3, dtype=wp.int32, device=d)
+        self.camera_ok = wp.ones(C, dtype=wp.int32, device=d)
+        self.no_depth = wp.zeros((1, 1, 1), dtype=wp.float32, device=d)
+        self.no_cover = wp.zeros((1, 1, 1), dtype=wp.int32, device=d)
+        self.no_state = wp.zeros(1, dtype=wp.int32, device=d)
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        """(C, H, W) of the pictures."""
+        return tuple(self.lum.shape)
+
+    def frame_value(self, occlusion_tol: float, covered=None):
+        """The ``@wp.struct`` ``PhotoFrame`` (kernels/photo.py) of this frame's pictures (``lum``, ``grad``,
+        ``exposure``, ``camera_ok``) without depth (the refiner points it at its occlusion renders), with the relative
+        depth tolerance ``occlusion_tol`` and ``covered`` (int32 [C, H, W] codec block coverage; None: no test)."""
+        f = k_photo.PhotoFrame()
+        f.lum, f.grad, f.exposure = self.lum, self.grad, self.exposure
+        f.depth = f.depth_refined = self.no_depth
+        f.use_depth = 0
+        f.occlusion_tol = wp.float64(float(occlusion_tol))
+        f.covered = covered if covered is not None else self.no_cover
+        f.use_covered = 1 if covered is not None else 0
+        f.camera_ok = self.camera_ok
+        return f
+
+
+@dataclass
+class PhotoLevel:
+    """One scale of the photometric refinement: the voxels of the GOP at ``scale_m`` and their device state.
+
+    Attributes:
+        scale_m: voxel size, metres.
+        gauss_vid: int32 [N] voxel of each Gaussian's keyframe mean (-1: none), device.
+        num_voxels: V, occupied voxels.
+        blur_px: radius of the tent blur this level adds to the pictures, pixels (0 at the finest level; coarser
+            levels blur in proportion to their voxels, which widens the basin of their steps).
+        samples: the ``PhotoSamples`` struct with this level's voxel of every sample ([P] each).
+        voxels: the ``PhotoVoxels`` struct ([V] state; the normal equations [V, 2 x 32] and the costs [V, 2 x 7] as
+            fixed-point sums; :meth:`allocate`).
+        centre_sum: int64 [V, 6] scratch of the voxel centres (fixed-point sums of the means, kernels/fixed_point.py).
+        lum, grad: float32 / vec2 [C, H, W] this level's blurred luminance of frame t and its gradient (the finest
+            level shares the :class:`PhotoBuffers`' own).
+    """
+
+    scale_m: float
+    gauss_vid: wp.array
+    num_voxels: int
+    blur_px: int = 0
+    samples: object = None
+    voxels: object = None
+    centre_sum: wp.array | None = None
+    lum: wp.array | None = None
+    grad: wp.array | None = None
+
+    def allocate(self, buffers: PhotoBuffers, device) -> None:
+        """The level's ``PhotoVoxels`` (at least one voxel) and centre sums, and its pictures: its own [C, H, W]
+        luminance and gradient where it blurs, the ``buffers``' where it does not."""
+        V, d = max(self.num_voxels, 1), device
+        vox = k_photo.PhotoVoxels()
+        vox.center = wp.zeros(V, dtype=wp.vec3d, device=d)
+        vox.count = wp.zeros(V, dtype=wp.int32, device=d)
+        vox.rot = wp.zeros(V, dtype=wp.mat33d, device=d)
+        vox.shift = wp.zeros(V, dtype=wp.vec3d, device=d)
+        vox.omega = wp.zeros(V, dtype=wp.vec3d, device=d)
+        vox.active = wp.zeros(V, dtype=wp.int32, device=d)
+        vox.moments = wp.zeros((V, 2 * k_photo.PHOTO_MOMENTS), dtype=wp.int64, device=d)
+        vox.costs = wp.zeros((V, 2 * 7), dtype=wp.int64, device=d)
+        vox.choice = wp.ones(V, dtype=wp.int32, device=d)
+        vox.size = wp.float64(self.scale_m)
+        self.voxels, self.centre_sum = vox, wp.zeros((V, 6), dtype=wp.int64, device=d)
+        if self.blur_px:
+            self.lum = wp.zeros(buffers.shape, dtype=wp.float32, device=d)
+            self.grad = wp.zeros(buffers.shape, dtype=wp.vec2, device=d)
+        else:
+            self.lum, self.grad = buffers.lum, buffers.grad
+
+
+class PhotoKeyframe:
+    """What a keyframe fixes for the photometric refinement's GOP.
+
+    Attributes:
+        means: vec3 [N] keyframe means, metres; quats: vec4 [N] keyframe quaternions (wxyz).
+        anchor: vec3d the keyframe's reference point, metres (the voxel centres are summed relative to it).
+        gauss_costs: int64 [N, 8] each Gaussian's own cost sums, fixed point (the per-Gaussian vetoes; [1, 8] without).
+        levels: the :class:`PhotoLevel` list, coarse to fine.
+        samples: the finest level's ``PhotoSamples``; num_samples: P, sample slots (C x ceil(H / s) x ceil(W / s)).
+    """
+
+    def __init__(self, gaussians, reference, *, per_gaussian: bool, device):
+        self.means, self.quats = wp.clone(gaussians.means), wp.clone(gaussians.quats)
+        self.anchor = wp.vec3d(*[float(x) for x in np.asarray(reference, np.float64)])
+        self.gauss_costs = wp.zeros((gaussians.count if per_gaussian else 1, 8), dtype=wp.int64, device=device)
+        self.levels: list[PhotoLevel] = []
+        self.samples = None
+        self.num_samples = 0
+
+    def pose_value(self, gaussians):
+        """The ``@wp.struct`` ``PhotoPose`` (kernels/photo.py): the keyframe pose and ``gaussians``' current one."""
+        p = k_photo.PhotoPose()
+        p.key_means, p.key_quats, p.means, p.quats = self.means, self.quats, gaussians.means, gaussians.quats
+        return p

@@ -7,7 +7,6 @@
     AnchoredUpdate   the keyframe-anchored update (``anchor="keyframe"``): the origin maps chained from the keyframe,
                      the samples lifted at the keyframe's depth, per-Gaussian votes, voxels -> fit -> select / apply
                      (with the "own" rule's scores and the per-Gaussian corrections)
-    PhotometricStage the refinement against the decoded train pictures, a stage any strategy runs after its fit
 
 Both strategies share :class:`VoxelUpdate`: what a keyframe fixes (scales, floor, grids), the motion-vector upload,
 the voxel stages and the statistics. Each reads only its own fields of the configuration, listed in
@@ -28,6 +27,7 @@ import warp as wp
 
 from .cameras import CameraRig
 from .config import AnchoredConfig, UpdateConfig, scene_length_scale
+from .photo import PhotometricRefiner
 from .stages import UPDATE_STAGES, StageTimer
 from .track import TrackingStage
 from .update_stages import (
@@ -60,7 +60,6 @@ __all__ = [
     "VoxelUpdate",
     "PaperUpdate",
     "AnchoredUpdate",
-    "PhotometricStage",
     "REFINEMENT_STAGES",
     "refinement_stages",
     "stages_read_pictures",
@@ -227,7 +226,7 @@ class VoxelUpdate:
         "depth_factor",
     )
     """The :class:`~codgs_warp.config.UpdateConfig` fields both strategies read (one table of names; ``anchor`` is
-    the front's choice of strategy, the ``photo_*`` fields :class:`PhotometricStage`'s)."""
+    the front's choice of strategy, the ``photo_*`` fields :class:`~codgs_warp.photo.PhotometricRefiner`'s)."""
 
     anchored = False
     """Whether the lift is anchored at the keyframe (``anchor="keyframe"``)."""
@@ -732,86 +731,9 @@ def strategy_for(config: UpdateConfig) -> type[VoxelUpdate]:
     return AnchoredUpdate if config.anchor == "keyframe" else PaperUpdate
 
 
-class PhotometricStage:
-    """The photometric refinement (:class:`~codgs_warp.photo.PhotometricRefiner`, kernels/photo.py) as a stage any
-    strategy runs after its fit: its reference samples from each keyframe's decoded train pictures, then per P-frame
-    the codec-updated Gaussians refined against frame t's pictures (``UpdateConfig.photo_*``)."""
-
-    FIELDS = tuple(f.name for f in dataclass_fields(UpdateConfig) if f.name.startswith("photo_"))
-    """The configuration fields the stage reads (the ``photo_*`` knobs; any strategy's fields besides)."""
-    needs_keyframe_maps = True
-    """It reads the keyframe's depth, opacity and owner maps (the strategy keeps them, anchored or not)."""
-    reads_pictures = True
-    """It reads the decoded train pictures of every frame, keyframes included (the stream decodes them to RGB)."""
-
-    @staticmethod
-    def enabled(config: UpdateConfig) -> bool:
-        """Whether ``config`` turns the stage on (``photo_iterations`` not 0; -1: the guard alone)."""
-        return config.photo_iterations != 0
-
-    def __init__(self, config: UpdateConfig, cameras: CameraRig, device):
-        self.config, self.cameras, self.device = config, cameras, device
-        self.refiner = None  # created by the first keyframe
-        self.warned = False
-
-    def set_keyframe(self, gaussians, images, strategy: VoxelUpdate) -> None:
-        """The refinement's voxels and reference samples of this GOP from ``images`` (uint8 [H,W,3] per train camera,
-        rig order) at the strategy's keyframe maps; without pictures it stays off for the GOP (warned once)."""
-        from .photo import PhotometricRefiner, keyframe_pictures_ready
-
-        if self.refiner is None:
-            self.refiner = PhotometricRefiner(self.config, self.cameras, self.device)
-        if not keyframe_pictures_ready(self, self.refiner, images, "photometric refinement"):
-            return
-        key, sc = strategy.key, strategy.scales
-        self.refiner.set_keyframe(
-            gaussians,
-            images,
-            key.depth,
-            key.alpha,
-            key.id,
-            reference=sc.reference,
-            scale_m=self.config.photo_scale_metres(sc.length_scale),
-            alpha_threshold=self.config.alpha_threshold,
-            near=strategy.depth.near,
-        )
-
-    def run(self, gaussians, motions, stats, strategy: VoxelUpdate, *, coverage: bool = True):
-        """Stage ``photo``: the refinement of the codec-updated ``gaussians`` against frame t's decoded train pictures
-        (``motions[c].image``), with the occlusion test on a depth render of the codec-updated model
-        (``photo_occlusion``) and, anchored, the blocks' coverage (intra blocks are new content; ``coverage=False``
-        where no codec fit ran this frame, so there is no coverage of it). Returns ``stats`` with its ``photo`` field
-        set (unchanged where the refinement is not ready)."""
-        from dataclasses import replace
-
-        cfg = self.config
-        timer = StageTimer(self.device, strategy.timing)
-        ph = self.refiner
-        if ph is None or not ph.ready:
-            return stats
-        images = [getattr(m, "image", None) for m in motions]
-        render = None
-        if cfg.photo_occlusion:
-
-            def render(g):
-                return strategy.depth.render(g).depth
-
-        covered = strategy.key.covered if coverage and strategy.anchored and strategy.key.depth is not None else None
-        gb = strategy.gauss
-        state = gb.hold if gb.votes and gb.vote_count is not None else None
-        # the strategy's device copy of frame t's pictures only right after its own step loaded them (coverage: a
-        # codec fit ran this frame), never from an earlier frame whose arrays a decoder might have reused
-        shared = strategy.pictures if coverage else None
-        ps = ph.refine(gaussians, images, render_depth=render, covered=covered, gauss_state=state, pictures=shared)
-        timer.mark(PHOTO)
-        if strategy.timing:
-            strategy.stage_ms[PHOTO] = timer.ms[PHOTO]
-        return replace(stats, photo=ps)
-
-
-REFINEMENT_STAGES: tuple[type, ...] = (PhotometricStage, TrackingStage)
+REFINEMENT_STAGES: tuple[type, ...] = (PhotometricRefiner, TrackingStage)
 """The stages any strategy runs after its fit, in this order. Each class has ``FIELDS``, ``needs_keyframe_maps``,
-``reads_pictures``, ``enabled(config)``, and per instance ``set_keyframe(gaussians, images, strategy)`` and
+``reads_pictures``, ``enabled(config)``, and per instance ``start_gop(gaussians, images, strategy)`` and
 ``run(gaussians, motions, stats, strategy) -> stats``; a new refinement is a class here (docs/EXTENDING.md)."""
 
 

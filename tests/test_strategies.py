@@ -11,14 +11,15 @@ import pytest
 from codgs_warp.cameras import CameraRig
 from codgs_warp.config import PRESETS, AnchoredConfig, UpdateConfig
 from codgs_warp.motion import MotionUpdater
+from codgs_warp.photo import PhotometricRefiner
 from codgs_warp.track import TrackingStage
-from codgs_warp.update_strategies import AnchoredUpdate, PaperUpdate, PhotometricStage, VoxelUpdate, strategy_for
+from codgs_warp.update_strategies import AnchoredUpdate, PaperUpdate, VoxelUpdate, strategy_for
 
 OWNERS = {
     "shared (VoxelUpdate)": VoxelUpdate.FIELDS,
     "PaperUpdate": PaperUpdate.FIELDS,
     "AnchoredUpdate": AnchoredUpdate.FIELDS,
-    "PhotometricStage": PhotometricStage.FIELDS,
+    "PhotometricRefiner": PhotometricRefiner.FIELDS,
     "TrackingStage": TrackingStage.FIELDS,
     "the front (MotionUpdater picks the strategy)": ("anchor",),
 }
@@ -66,7 +67,7 @@ def test_the_front_picks_the_strategy_of_the_anchor(preset, strategy):
     up = MotionUpdater(cfg, _rig(), device="cpu")
     assert type(up.strategy) is strategy and up.strategy.config is cfg
     assert (up.photo_stage is not None) == (cfg.photo_iterations != 0)
-    assert [type(s) for s in up.stages] == ([PhotometricStage] if cfg.photo_iterations != 0 else [])
+    assert [type(s) for s in up.stages] == ([PhotometricRefiner] if cfg.photo_iterations != 0 else [])
     # the keyframe maps exist where the anchored lift or the photometric stage reads them, not otherwise
     assert (up.strategy.key is not None) == (strategy is AnchoredUpdate or cfg.photo_iterations != 0)
     if strategy is AnchoredUpdate:
