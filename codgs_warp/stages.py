@@ -126,7 +126,7 @@ class StageTimer:
     def mark(self, name: str) -> None:
         """Close stage ``name``: its time since the previous mark, after the device finished its work."""
         if self.enabled:
-            import warp as wp
+            import warp as wp  # deferred: the command line reads the stage registry without loading warp
 
             wp.synchronize_device(self.device)
             now = time.perf_counter()

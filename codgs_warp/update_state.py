@@ -29,6 +29,7 @@ import warp as wp
 from .kernels import anchor as k_anchor
 from .kernels import lift as k_lift
 from .kernels import photo as k_photo
+from .kernels import track as k_track
 from .kernels import update as k_update
 from .kernels import voxel_hash as k_hash
 from .kernels.mv_refine import picture_luminance
@@ -53,6 +54,9 @@ __all__ = [
     "PhotoBuffers",
     "PhotoLevel",
     "PhotoKeyframe",
+    "TrackBuffers",
+    "TrackKeyframe",
+    "sort_samples_by_voxel",
     "next_pow2",
 ]
 
@@ -874,3 +878,131 @@ class PhotoKeyframe:
         p = k_photo.PhotoPose()
         p.key_means, p.key_quats, p.means, p.quats = self.means, self.quats, gaussians.means, gaussians.quats
         return p
+
+
+class TrackBuffers:
+    """The photometric tracker's per-frame state (kernels/track.py), per train camera: C cameras of H x W
+    full-resolution pixels and L levels of blur, allocated once by the tracker.
+
+    Attributes:
+        img: uint8 [C, H, W, 3] frame t's decoded pictures, RGB (the keyframe's during ``set_keyframe``).
+        img_host: uint8 [C, H, W, 3] their pinned host staging on CUDA (None on the CPU).
+        camera_ok: int32 [C] 1 where camera c has frame t's picture (0: its samples sit out).
+        blur_tmp: float32 [C, H, W] the first pass of a separable tent blur.
+        blur: int [L] each level's tent-blur radius, pixels, coarse to fine (0: the finest, the pictures' own 3 x 3
+            blur).
+        lum: L x float32 [C, H, W] frame t's luminance at each level's blur, in [0, 1]; grad: L x vec2 [C, H, W]
+            their gradients, luminance per pixel.
+        hist, hist_all: int32 [HIST_BINS] residual histograms of the still voxels' samples and of all samples.
+        sigma: float64 [1] the pictures' noise, luminance; sigma_value: its host copy (one read per frame).
+        huber: the Huber scale of the cost passes, luminance (``track_huber`` x sigma; 1 for the noise pass).
+        use_visible: whether this frame's cost passes read the samples' visibility (an occlusion render ran).
+    """
+
+    def __init__(self, cameras: int, height: int, width: int, levels: int, device):
+        C, H, W, L, d = int(cameras), int(height), int(width), int(levels), device
+        self.img = wp.zeros((C, H, W, 3), dtype=wp.uint8, device=d)
+        self.img_host = wp.zeros((C, H, W, 3), dtype=wp.uint8, device="cpu", pinned=True) if d.is_cuda else None
+        self.camera_ok = wp.ones(C, dtype=wp.int32, device=d)
+        self.blur_tmp = wp.zeros((C, H, W), dtype=wp.float32, device=d)
+        self.blur = [2 ** (L - 1 - lev) if lev < L - 1 else 0 for lev in range(L)]
+        self.lum = [wp.zeros((C, H, W), dtype=wp.float32, device=d) for _ in range(L)]
+        self.grad = [wp.zeros((C, H, W), dtype=wp.vec2, device=d) for _ in range(L)]
+        self.hist = wp.zeros(k_photo.HIST_BINS, dtype=wp.int32, device=d)
+        self.hist_all = wp.zeros(k_photo.HIST_BINS, dtype=wp.int32, device=d)
+        self.sigma = wp.zeros(1, dtype=wp.float64, device=d)
+        self.sigma_value = 0.0
+        self.huber = 1.0
+        self.use_visible = False
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        """(C, H, W) of the pictures."""
+        return tuple(self.lum[0].shape)
+
+    def frame_value(self, level: int, use_visible: bool):
+        """The ``@wp.struct`` ``TrackFrame`` (kernels/track.py) of ``level`` (0 coarsest; -1 the finest) of this
+        frame's pictures, at the current :attr:`huber` scale; ``use_visible``: the cost passes read the samples'
+        visibility."""
+        level = level % len(self.blur)
+        f = k_track.TrackFrame()
+        f.lum, f.grad, f.camera_ok = self.lum[level], self.grad[level], self.camera_ok
+        f.level = level
+        f.huber = wp.float64(self.huber)
+        f.use_visible = 1 if use_visible else 0
+        return f
+
+
+def sort_samples_by_voxel(gid: np.ndarray, vid: np.ndarray, V: int) -> tuple[np.ndarray, np.ndarray]:
+    """(order, start): the slots of the filled samples (``gid`` >= 0) sorted by voxel ``vid``, then by owner
+    ``gid`` (each Gaussian's samples a contiguous run), ties in slot order (the order, and so every per-voxel sum, is
+    fixed by the keyframe), and the [V + 1] segment starts."""
+    gid, vid = np.asarray(gid), np.asarray(vid)
+    slots = np.nonzero(gid >= 0)[0]
+    order = slots[np.lexsort((slots, gid[slots], vid[slots]))]
+    start = np.searchsorted(np.asarray(vid)[order], np.arange(V + 1)).astype(np.int32)
+    return order, start
+
+
+class TrackKeyframe:
+    """What a keyframe fixes for the tracker's GOP (kernels/track.py), and the voxels' state it carries across frames.
+
+    Attributes:
+        scale_m: voxel size, metres; num_voxels: V, occupied voxels.
+        gauss_vid: int32 [N] voxel of each Gaussian's keyframe mean (-1: none).
+        means, quats: vec3 / vec4 [N] the keyframe pose (metres, wxyz).
+        codec_means, codec_quats: vec3 / vec4 [N] this frame's codec pose (copied in per frame).
+        stay: int32 [max(N, 1)] 1 where a Gaussian stayed put this frame by its own samples (``track_attribution``).
+        samples: the ``TrackSamples`` sorted by voxel ([P] each, ``ref`` [L, P], ``start`` [V + 1]); num_samples: P.
+        voxels: the ``TrackVoxels`` ([max(V, 1)] each; ``stats`` [V, TRACK_STATS]).
+    """
+
+    def __init__(self, gaussians, vid: np.ndarray, num_voxels: int, scale_m: float, device):
+        self.device = device
+        self.scale_m, self.num_voxels = float(scale_m), int(num_voxels)
+        self.gauss_vid = wp.array(vid, dtype=wp.int32, device=device)
+        self.means, self.quats = wp.clone(gaussians.means), wp.clone(gaussians.quats)
+        self.stay = wp.zeros(max(gaussians.count, 1), dtype=wp.int32, device=device)
+        self.codec_means, self.codec_quats = wp.clone(gaussians.means), wp.clone(gaussians.quats)
+        self.samples = self.voxels = None
+        self.num_samples = 0
+
+    def set_samples(self, point, refs, gid, vid, cam, means, vid_g) -> None:
+        """The device samples (host ``point`` [P, 3], ``refs`` [L, P], ``gid``, ``vid``, ``cam`` [P]) sorted by voxel,
+        and the voxels at the identity: their centroids of the keyframe ``means`` [N, 3] (metres) and their Gaussians
+        by voxel (``vid_g`` [N])."""
+        d, V = self.device, self.num_voxels
+        order, start = sort_samples_by_voxel(gid, vid, V)
+        sm = k_track.TrackSamples()
+        sm.point = wp.array(point[order], dtype=wp.vec3d, device=d)
+        sm.ref = wp.array(np.ascontiguousarray(refs[:, order]), dtype=wp.float32, device=d)
+        sm.gid = wp.array(gid[order], dtype=wp.int32, device=d)
+        sm.vid = wp.array(vid[order], dtype=wp.int32, device=d)
+        sm.cam = wp.array(cam[order], dtype=wp.int32, device=d)
+        sm.visible = wp.ones(len(order), dtype=wp.int32, device=d)
+        sm.start = wp.array(start, dtype=wp.int32, device=d)
+        self.samples, self.num_samples = sm, int(len(order))
+        ok = vid_g >= 0
+        gorder = np.nonzero(ok)[0][np.argsort(vid_g[ok], kind="stable")]
+        gstart = np.searchsorted(vid_g[gorder], np.arange(V + 1))
+        cnt = np.maximum(np.diff(gstart), 1)[:, None]
+        centers = np.stack([np.bincount(vid_g[ok], means[ok, a], V) for a in range(3)], 1) / cnt
+        self.voxels = self.voxels_value(max(V, 1), centers if V else np.zeros((1, 3)), gstart, gorder)
+
+    def voxels_value(self, V: int, centers: np.ndarray, gstart: np.ndarray, gorder: np.ndarray):
+        """The ``TrackVoxels`` of ``V`` voxels at the identity (``centers`` [V, 3] metres; ``gstart`` [V + 1] and
+        ``gorder`` [N'] the Gaussians by voxel)."""
+        d = self.device
+        vox = k_track.TrackVoxels()
+        vox.center = wp.array(centers, dtype=wp.vec3d, device=d)
+        vox.gstart = wp.array(gstart.astype(np.int32), dtype=wp.int32, device=d)
+        vox.gorder = wp.array(gorder.astype(np.int32), dtype=wp.int32, device=d)
+        eye = np.tile(np.eye(3), (V, 1, 1))
+        for name in ("rot", "rot_prev", "rot_prev2", "rot_codec"):
+            setattr(vox, name, wp.array(eye, dtype=wp.mat33d, device=d))
+        for name in ("shift", "shift_prev", "shift_prev2", "shift_codec"):
+            setattr(vox, name, wp.zeros(V, dtype=wp.vec3d, device=d))
+        for name in ("still", "enter", "choice"):
+            setattr(vox, name, wp.zeros(V, dtype=wp.int32, device=d))
+        vox.stats = wp.zeros((V, k_track.TRACK_STATS), dtype=wp.float64, device=d)
+        return vox

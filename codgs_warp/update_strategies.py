@@ -27,9 +27,11 @@ import warp as wp
 
 from .cameras import CameraRig
 from .config import AnchoredConfig, UpdateConfig, scene_length_scale
+from .kernels import anchor as k_anchor
 from .photo import PhotometricRefiner
+from .rendering import DEFAULT_NEAR, Rasterizer, check_near
 from .stages import UPDATE_STAGES, StageTimer
-from .track import TrackingStage
+from .track import PhotoTracker
 from .update_stages import (
     build_voxels,
     chain_origins,
@@ -89,15 +91,11 @@ class DepthRenders:
     def near(self) -> float:
         """The near plane of the renders, metres (``rendering.DEFAULT_NEAR`` until :meth:`set_near`)."""
         if self.near_m is None:
-            from .rendering import DEFAULT_NEAR
-
             return DEFAULT_NEAR
         return self.near_m
 
     def set_near(self, near: float) -> None:
         """Set :attr:`near`, metres (positive, finite; ValueError otherwise)."""
-        from .rendering import check_near
-
         self.near_m = check_near(near, "MotionUpdater")
         if self.rasterizer is not None:
             self.rasterizer.near = self.near_m
@@ -105,8 +103,6 @@ class DepthRenders:
     def get_rasterizer(self):
         """The rasterizer of the renders (created on first use)."""
         if self.rasterizer is None:
-            from .rendering import Rasterizer
-
             self.rasterizer = Rasterizer(self.device, near=self.near)
         return self.rasterizer
 
@@ -323,8 +319,6 @@ class VoxelUpdate:
     def set_keyframe_maps(self, gaussians) -> None:
         """Keyframe depth / alpha / owning Gaussian per input camera (kernels/anchor.py), the keyframe pose of every
         Gaussian, and the origin maps O_0(u) = u; the per-Gaussian moving-frame runs start again."""
-        from .kernels import anchor as k_anchor
-
         d, key = self.device, self.key
         t0 = time.perf_counter()
         buf = self.depth.render(gaussians, mode="depth+id")
@@ -731,7 +725,7 @@ def strategy_for(config: UpdateConfig) -> type[VoxelUpdate]:
     return AnchoredUpdate if config.anchor == "keyframe" else PaperUpdate
 
 
-REFINEMENT_STAGES: tuple[type, ...] = (PhotometricRefiner, TrackingStage)
+REFINEMENT_STAGES: tuple[type, ...] = (PhotometricRefiner, PhotoTracker)
 """The stages any strategy runs after its fit, in this order. Each class has ``FIELDS``, ``needs_keyframe_maps``,
 ``reads_pictures``, ``enabled(config)``, and per instance ``start_gop(gaussians, images, strategy)`` and
 ``run(gaussians, motions, stats, strategy) -> stats``; a new refinement is a class here (docs/EXTENDING.md)."""

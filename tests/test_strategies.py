@@ -12,7 +12,7 @@ from codgs_warp.cameras import CameraRig
 from codgs_warp.config import PRESETS, AnchoredConfig, UpdateConfig
 from codgs_warp.motion import MotionUpdater
 from codgs_warp.photo import PhotometricRefiner
-from codgs_warp.track import TrackingStage
+from codgs_warp.track import PhotoTracker
 from codgs_warp.update_strategies import AnchoredUpdate, PaperUpdate, VoxelUpdate, strategy_for
 
 OWNERS = {
@@ -20,7 +20,7 @@ OWNERS = {
     "PaperUpdate": PaperUpdate.FIELDS,
     "AnchoredUpdate": AnchoredUpdate.FIELDS,
     "PhotometricRefiner": PhotometricRefiner.FIELDS,
-    "TrackingStage": TrackingStage.FIELDS,
+    "PhotoTracker": PhotoTracker.FIELDS,
     "the front (MotionUpdater picks the strategy)": ("anchor",),
 }
 
