@@ -47,12 +47,21 @@ from .cameras import CameraRig
 from .config import UpdateConfig
 from .photo import PhotometricRefiner
 from .update_stages import accumulate_moments, solve_voxels
-from .update_state import Correspondences, UpdateStats, VoxelBuffers, VoxelField
+from .update_state import (
+    Correspondences,
+    DeviceRig,
+    FrameInput,
+    PictureBuffers,
+    UpdateStats,
+    VoxelBuffers,
+    VoxelField,
+)
 from .update_strategies import (
     VoxelUpdate,
     expected_correspondences,
     keyframe_means,
     refinement_stages,
+    stages_read_pictures,
     strategy_for,
 )
 
@@ -93,12 +102,35 @@ class MotionUpdater:
         self.cameras = cameras
         self.device = get_device(device)
         self.timing = bool(timing)
-        self.stages = refinement_stages(config, cameras, self.device)
+        self.rig = DeviceRig(cameras, self.device)
+        """The train rig on the device, uploaded once per run: the strategy's lifts and every stage read it."""
+        C, H, W = len(cameras), cameras.height, cameras.width
+        self.pictures = PictureBuffers(C, H, W, self.device) if stages_read_pictures(config) else None
+        """Each frame's decoded train pictures on the device, uploaded once per frame by :meth:`frame_input` (None
+        where neither the strategy nor a stage reads pictures)."""
+        self.stages = refinement_stages(config, cameras, self.device, rig=self.rig, pictures=self.pictures)
         maps = any(stage.needs_keyframe_maps for stage in self.stages)
         self.strategy: VoxelUpdate = strategy_for(config)(
-            config, cameras, self.device, timing=self.timing, keyframe_maps=maps
+            config, cameras, self.device, timing=self.timing, keyframe_maps=maps, rig=self.rig
         )
-        self.strategy.request_keyframe = self.set_keyframe
+
+    def frame_input(self, motions=None, images=None, *, coverage: bool = True, means=None) -> FrameInput:
+        """The :class:`~codgs_warp.update_state.FrameInput` of one frame: its blocks ``motions`` (None for a
+        keyframe), its decoded train pictures (``images``; None: those the blocks carry, ``motions[c].image``)
+        uploaded to :attr:`pictures` once here where something reads them, and the near plane of the update."""
+        if images is None and motions is not None:
+            images = [getattr(m, "image", None) for m in motions]
+        pictures = self.pictures if images is not None else None
+        if pictures is not None and motions is not None and len(images) != len(self.cameras):
+            pictures = None  # the strategy's check of the blocks says what is wrong
+        if pictures is not None and any(im is not None for im in images):
+            pictures.upload(images, "MotionUpdater")
+        return FrameInput(motions, images, pictures, self.strategy.depth.near, coverage, means)
+
+    def _keyframe_first(self, gaussians) -> None:
+        """A first step that comes before any keyframe sets one from its Gaussians (without pictures)."""
+        if self.strategy.needs_keyframe():
+            self.set_keyframe(gaussians)
 
     # ------------------------------------------------------------------ keyframe
     def set_keyframe(self, gaussians, images=None) -> None:
@@ -115,10 +147,12 @@ class MotionUpdater:
         order), which the photometric refinement (``photo_iterations`` not 0) takes its reference samples from; without
         them the refinement does not run in this GOP (warned once). The motion-vector refinement (``mv_refine``)
         compares the first P-frame's pictures with them."""
-        self.strategy.set_keyframe(gaussians, keyframe_means(gaussians))
-        self.strategy.set_keyframe_pictures(images)
+        means = keyframe_means(gaussians)
+        self.strategy.set_keyframe(gaussians, means)
+        frame = self.frame_input(images=images, means=means)
+        self.strategy.set_keyframe_pictures(frame)
         for stage in self.stages:
-            stage.start_gop(gaussians, images, self.strategy)
+            stage.start_gop(gaussians, frame, self.strategy)
 
     # ------------------------------------------------------------------ the update
     def step(self, gaussians, motions) -> UpdateStats:
@@ -129,9 +163,11 @@ class MotionUpdater:
         ``motions``: one object per camera (rig order) with ``dst``, ``src`` float32 [M,2] block centres (pixels)
         and ``size`` int32 [M,2] block (w, h) (e.g. ``codgs_warp.codec.FrameMotion``).
         """
-        stats = self.strategy.step(gaussians, motions)
+        self._keyframe_first(gaussians)
+        frame = self.frame_input(motions)
+        stats = self.strategy.step(gaussians, frame)
         for stage in self.stages:
-            stats = stage.run(gaussians, motions, stats, self.strategy)
+            stats = stage.run(gaussians, frame, stats, self.strategy)
         return stats
 
     def refine_photometric(self, gaussians, motions):
@@ -146,7 +182,8 @@ class MotionUpdater:
                 "MotionUpdater.refine_photometric: the configuration has no refinement (photo_iterations = 0)"
             )
         empty = UpdateStats(0, 0, (), (), (), (), (), (), ())
-        return self.photo_stage.run(gaussians, motions, empty, self.strategy, coverage=False).photo
+        frame = self.frame_input(motions, coverage=False)
+        return self.photo_stage.run(gaussians, frame, empty, self.strategy).photo
 
     def step_with_depth(self, gaussians, motions, depth, alpha) -> UpdateStats:
         """The update after the depth rendering: lift -> voxels -> Kabsch -> select/apply, in place.
@@ -166,7 +203,8 @@ class MotionUpdater:
             raise ValueError(
                 f"MotionUpdater: depth {depth.shape} and alpha {alpha.shape} must both be [C={len(self.cameras)}, H, W]"
             )
-        return self.strategy.step_with_depth(gaussians, motions, depth, alpha)
+        frame = FrameInput(motions, None, None, self.strategy.depth.near)  # the lift alone reads no pictures
+        return self.strategy.step_with_depth(gaussians, frame, depth, alpha)
 
     def step_from_correspondences(self, gaussians, ps, pd, cameras, *, index_by: str | None = None) -> UpdateStats:
         """The update after the lift, on given correspondences: voxels -> fit -> select/apply, in place.

@@ -38,7 +38,7 @@ from .update_stages import (
     refine_photometric,
     tentative_photometric,
 )
-from .update_state import DeviceRig, PhotoBuffers, PhotoKeyframe, PhotoLevel, upload_pictures
+from .update_state import DeviceRig, FrameInput, PhotoBuffers, PhotoKeyframe, PhotoLevel, PictureBuffers
 
 __all__ = ["PhotometricRefiner", "PhotoLevel", "PhotoStats", "photo_voxel_ids"]
 
@@ -106,12 +106,11 @@ def fixed_sums(acc: np.ndarray) -> np.ndarray:
     return (a[..., 0::2].astype(np.float64) + a[..., 1::2].astype(np.float64) / 2.0**LO_BITS) / 2.0**HI_BITS
 
 
-def keyframe_pictures_ready(stage, images, what: str) -> bool:
-    """Whether a keyframe came with every train camera's decoded picture (``images``: one per camera, None where it
-    has none) for a photometric ``stage`` (the refiner or the tracker: its ``ready`` goes False without them, its
-    ``warned`` says whether it warned already): without them the stage does not run this GOP, and says so once
-    (``what``: the stage's name in the warning)."""
-    if images is not None and all(im is not None for im in images):
+def keyframe_pictures_ready(stage, frame: FrameInput, what: str) -> bool:
+    """Whether a keyframe ``frame`` came with every train camera's decoded picture for a photometric ``stage`` (the
+    refiner or the tracker: its ``ready`` goes False without them, its ``warned`` says whether it warned already):
+    without them the stage does not run this GOP, and says so once (``what``: the stage's name in the warning)."""
+    if frame.all_pictures:
         return True
     stage.ready = False
     if not stage.warned:
@@ -123,6 +122,27 @@ def keyframe_pictures_ready(stage, images, what: str) -> bool:
         )
         stage.warned = True
     return False
+
+
+def frame_pictures(own: PictureBuffers, images, frame: FrameInput | None, what: str) -> PictureBuffers:
+    """Frame t's pictures on the device for a photometric stage (``what``: its name in the errors): ``frame``'s
+    (uploaded once by the front), or host ``images`` (uint8 [H,W,3] per camera, None where one has none) uploaded to
+    the stage's ``own`` buffers. ValueError where no camera has a picture, or (the upload) for a count or a shape
+    other than the rig's."""
+    C = own.img.shape[0]
+    if frame is not None:
+        if not frame.has_pictures:
+            raise ValueError(
+                f"{what}: no camera has a decoded picture (open the reader with images: "
+                "MultiViewReader(with_images=True))"
+            )
+        return frame.pictures
+    if len(images) == C and all(im is None for im in images):
+        raise ValueError(
+            f"{what}: no camera has a decoded picture (open the reader with images: MultiViewReader(with_images=True))"
+        )
+    own.upload(images, what)
+    return own
 
 
 def photo_voxel_ids(means: np.ndarray, origin: np.ndarray, size: float) -> tuple[np.ndarray, int]:
@@ -155,6 +175,8 @@ class PhotometricRefiner:
         cameras: the train rig (the pictures come in its order).
         device: Warp device.
         rig: the rig on the device (:class:`~codgs_warp.update_state.DeviceRig`; None: uploaded here).
+        pictures: the :class:`~codgs_warp.update_state.PictureBuffers` that :meth:`refine` uploads host pictures to
+            (None: its own; the front shares its one, which its :class:`~codgs_warp.update_state.FrameInput` fills).
     """
 
     FIELDS = tuple(f.name for f in dataclass_fields(UpdateConfig) if f.name.startswith("photo_"))
@@ -169,12 +191,14 @@ class PhotometricRefiner:
         """Whether ``config`` turns the stage on (``photo_iterations`` not 0; -1: the guard alone)."""
         return config.photo_iterations != 0
 
-    def __init__(self, config, cameras: CameraRig, device, *, rig: DeviceRig | None = None):
+    def __init__(self, config, cameras: CameraRig, device, *, rig: DeviceRig | None = None, pictures=None):
         self.config = config
         self.cameras = cameras
         self.device = device
+        C, H, W = len(cameras), cameras.height, cameras.width
         self.device_rig = rig if rig is not None else DeviceRig(cameras, device)
-        self.buffers = PhotoBuffers(len(cameras), cameras.height, cameras.width, device)
+        self.pictures = pictures if pictures is not None else PictureBuffers(C, H, W, device)
+        self.buffers = PhotoBuffers(C, H, W, device)
         self.rig = None
         """The ``PhotoRig`` of the train rig at the keyframe's near plane (:meth:`set_keyframe`)."""
         self.key: PhotoKeyframe | None = None
@@ -187,48 +211,46 @@ class PhotometricRefiner:
         self.last: PhotoStats | None = None
 
     # ------------------------------------------------------------------ the stage
-    def start_gop(self, gaussians, images, strategy) -> None:
-        """The refinement's voxels and reference samples of this GOP from ``images`` (uint8 [H,W,3] per train camera,
-        rig order) at the strategy's keyframe maps; without pictures it stays off for the GOP (warned once)."""
-        if not keyframe_pictures_ready(self, images, "photometric refinement"):
+    def start_gop(self, gaussians, frame: FrameInput, strategy) -> None:
+        """The refinement's voxels and reference samples of this GOP from the keyframe ``frame``'s pictures at the
+        strategy's keyframe maps; without pictures it stays off for the GOP (warned once)."""
+        if not keyframe_pictures_ready(self, frame, "photometric refinement"):
             return
         key, sc = strategy.key, strategy.scales
         self.set_keyframe(
             gaussians,
-            images,
+            None,
             key.depth,
             key.alpha,
             key.id,
             reference=sc.reference,
             scale_m=self.config.photo_scale_metres(sc.length_scale),
             alpha_threshold=self.config.alpha_threshold,
-            near=strategy.depth.near,
+            near=frame.near,
+            frame=frame,
         )
 
-    def run(self, gaussians, motions, stats, strategy, *, coverage: bool = True):
-        """Stage ``photo``: the refinement of the codec-updated ``gaussians`` against frame t's decoded train pictures
-        (``motions[c].image``), with the occlusion test on a depth render of the codec-updated model
-        (``photo_occlusion``) and, anchored, the blocks' coverage (intra blocks are new content; ``coverage=False``
-        where no codec fit ran this frame, so there is no coverage of it). Returns ``stats`` with its ``photo`` field
-        set (unchanged where the refinement is not ready)."""
+    def run(self, gaussians, frame: FrameInput, stats, strategy):
+        """Stage ``photo``: the refinement of the codec-updated ``gaussians`` against ``frame``'s decoded train
+        pictures, with the occlusion test on a depth render of the codec-updated model (``photo_occlusion``) and,
+        anchored, the blocks' coverage (intra blocks are new content; none where no codec fit ran this frame,
+        ``frame.coverage`` False). Returns ``stats`` with its ``photo`` field set (unchanged where the refinement is
+        not ready)."""
         cfg = self.config
         timer = StageTimer(self.device, strategy.timing)
         if not self.ready:
             return stats
-        images = [getattr(m, "image", None) for m in motions]
         render = None
         if cfg.photo_occlusion:
 
             def render(g):
                 return strategy.depth.render(g).depth
 
-        covered = strategy.key.covered if coverage and strategy.anchored and strategy.key.depth is not None else None
+        coverage = frame.coverage and strategy.anchored and strategy.key.depth is not None
+        covered = strategy.key.covered if coverage else None
         gb = strategy.gauss
         state = gb.hold if gb.votes and gb.vote_count is not None else None
-        # the strategy's device copy of frame t's pictures only right after its own step loaded them (coverage: a
-        # codec fit ran this frame), never from an earlier frame whose arrays a decoder might have reused
-        shared = strategy.pictures if coverage else None
-        ps = self.refine(gaussians, images, render_depth=render, covered=covered, gauss_state=state, pictures=shared)
+        ps = self.refine(gaussians, frame.images, render_depth=render, covered=covered, gauss_state=state, frame=frame)
         timer.mark(PHOTO)
         if strategy.timing:
             strategy.stage_ms[PHOTO] = timer.ms[PHOTO]
@@ -247,9 +269,11 @@ class PhotometricRefiner:
         scale_m: float,
         alpha_threshold: float,
         near: float,
+        frame: FrameInput | None = None,
     ) -> None:
         """The GOP's voxels and reference samples from the keyframe ``gaussians``, its decoded train ``images`` (one
-        uint8 [H,W,3] RGB picture per train camera) and its depth / alpha / owner maps ([C,Hd,Wd] device arrays).
+        uint8 [H,W,3] RGB picture per train camera; or the pictures and the means read back of the keyframe
+        ``frame``, already on the device) and its depth / alpha / owner maps ([C,Hd,Wd] device arrays).
         ``scale_m``: the finest level's voxel size, metres; ``UpdateConfig.photo_levels`` levels of twice the size
         each sit above it (refined coarse to fine). ``near``: the near plane of the photometric projection, metres."""
         d, b = self.device, self.buffers
@@ -257,10 +281,11 @@ class PhotometricRefiner:
         C, H, W = b.shape
         per_gaussian = cfg.photo_attribution or cfg.photo_keyframe_attribution
         self.key = key = PhotoKeyframe(gaussians, reference, per_gaussian=per_gaussian, device=d)
-        key.levels = self._build_levels(gaussians, reference, scale_m)
+        means = frame.means if frame is not None and frame.means is not None else None
+        key.levels = self._build_levels(gaussians, reference, scale_m, means)
         self.rig = self.device_rig.photo_value(near)
-        self._upload(images)
-        wp.launch(k_photo.blur_luminance, dim=b.key_lum.shape, inputs=[b.img], outputs=[b.key_lum], device=d)
+        pictures = self._frame_pictures(images, frame)
+        wp.launch(k_photo.blur_luminance, dim=b.key_lum.shape, inputs=[pictures.img], outputs=[b.key_lum], device=d)
         s = int(cfg.photo_stride)
         Hs, Ws = (H + s - 1) // s, (W + s - 1) // s
         P = C * Hs * Ws
@@ -291,12 +316,12 @@ class PhotometricRefiner:
         key.samples = key.levels[-1].samples
         self.ready = True
 
-    def _build_levels(self, gaussians, reference: np.ndarray, scale_m: float) -> list[PhotoLevel]:
-        """The levels, coarse to fine: each level's voxels of the keyframe means (cells of twice the size per level
-        above the finest ``scale_m``, centred on ``reference``), their device state and, blurred levels, their
-        pictures."""
+    def _build_levels(self, gaussians, reference: np.ndarray, scale_m: float, means=None) -> list[PhotoLevel]:
+        """The levels, coarse to fine: each level's voxels of the keyframe means (``means`` float64 [N, 3], metres;
+        None: read back here; cells of twice the size per level above the finest ``scale_m``, centred on
+        ``reference``), their device state and, blurred levels, their pictures."""
         d = self.device
-        means = gaussians.means_numpy().astype(np.float64)
+        means = gaussians.means_numpy().astype(np.float64) if means is None else means
         L = int(self.config.photo_levels)
         levels = []
         for lev in range(L):
@@ -373,31 +398,23 @@ class PhotometricRefiner:
         """The finest level's voxel size, metres."""
         return self.levels[-1].scale_m
 
-    def _upload(self, images, pictures=None) -> None:
-        """Frame t's ``images`` to the device, copied from ``pictures`` (a ``DecodedLuminance``) where it has them."""
-        b = self.buffers
-        if len(images) == b.shape[0] and all(im is None for im in images):
-            raise ValueError(
-                "photometric refinement: no camera has a decoded picture (open the reader with images: "
-                "MultiViewReader(with_images=True))"
-            )
-        shared = pictures.uploaded(images) if pictures is not None else None
-        if shared is not None and shared[0].shape == b.img.shape:
-            wp.copy(b.img, shared[0])
-            return b.camera_ok.assign(np.asarray(shared[1], dtype=np.int32))
-        b.camera_ok.assign(upload_pictures(images, b.img, b.img_host, "photometric refinement"))
+    def _frame_pictures(self, images, frame: FrameInput | None) -> PictureBuffers:
+        """Frame t's pictures on the device: ``frame``'s (uploaded once by the front), or host ``images`` uploaded to
+        :attr:`pictures` (a call from outside the front). ValueError where no camera has a picture."""
+        return frame_pictures(self.pictures, images, frame, "photometric refinement")
 
     # ------------------------------------------------------------------ per P-frame
     def refine(
-        self, gaussians, images, *, render_depth=None, covered=None, gauss_state=None, pictures=None
+        self, gaussians, images, *, render_depth=None, covered=None, gauss_state=None, frame: FrameInput | None = None
     ) -> PhotoStats | None:
         """Refine ``gaussians`` (moved in place) against frame t's decoded train ``images``. ``render_depth``: a
         function ``Gaussians -> [C,Hd,Wd] depth`` (device array, metres) of the train cameras for the occlusion tests
         (None: no test); it renders the codec-updated model before the iterations and the tentatively refined one
         before the guard. ``covered``: [C,H,W] codec block coverage (None: no intra-block test). ``gauss_state``: the
         codec update's per-Gaussian state [N] (kernels/attribution.py), whose still Gaussians are held (None: none).
-        ``pictures``: a ``DecodedLuminance`` that may hold ``images`` on the device already (not uploaded again).
-        Returns the :class:`PhotoStats` (one small host read), or None before a keyframe with pictures."""
+        ``frame``: the front's :class:`~codgs_warp.update_state.FrameInput`, whose pictures are on the device already
+        (``images`` is then not read). Returns the :class:`PhotoStats` (one small host read), or None before a
+        keyframe with pictures."""
         if not self.ready:
             return None
         if gaussians.count != self.key.means.shape[0]:
@@ -405,16 +422,17 @@ class PhotometricRefiner:
                 f"photometric refinement: the Gaussians have {gaussians.count} entries, the keyframe had "
                 f"{self.key.means.shape[0]}"
             )
-        self._upload(images, pictures)
+        pictures = self._frame_pictures(images, frame)
         cfg = self.config
-        frame = self.buffers.frame_value(cfg.photo_occlusion_tol, covered)
+        photo_frame = self.buffers.frame_value(cfg.photo_occlusion_tol, pictures.camera_ok, covered)
         iterations = max(0, int(cfg.photo_iterations))
         prepare_photometric(
             self.buffers,
             self.key,
             self.rig,
+            pictures.img,
             gaussians,
-            frame,
+            photo_frame,
             exposure=bool(cfg.photo_exposure),
             min_samples=int(cfg.photo_min_samples),
             gradient=iterations > 0,
@@ -424,7 +442,7 @@ class PhotometricRefiner:
         # coarse to fine: each level refines the pose the one above it chose; the guard alone (-1) has nothing to
         # refine coarse, so it runs on the finest level only, whose refined candidate is the codec fit itself
         for level in self.levels if iterations else self.levels[-1:]:
-            self._refine_level(level, gaussians, frame, iterations, render_depth, gauss_state)
+            self._refine_level(level, gaussians, photo_frame, iterations, render_depth, gauss_state)
             choices += self.buffers.choices.numpy()
         self.last = self._frame_guard(gaussians, choices)
         return self.last

@@ -33,10 +33,17 @@ from .cameras import CameraRig
 from .config import TrackKnobs
 from .kernels import photo as k_photo
 from .kernels import track as k_track
-from .photo import PhotoStats, keyframe_pictures_ready, photo_voxel_ids
+from .photo import PhotoStats, frame_pictures, keyframe_pictures_ready, photo_voxel_ids
 from .stages import UPDATE_STAGES, StageTimer
 from .update_stages import blur_tent
-from .update_state import DeviceRig, TrackBuffers, TrackKeyframe, sort_samples_by_voxel, upload_pictures
+from .update_state import (
+    DeviceRig,
+    FrameInput,
+    PictureBuffers,
+    TrackBuffers,
+    TrackKeyframe,
+    sort_samples_by_voxel,
+)
 
 __all__ = ["PhotoTracker", "TrackStats", "SAMPLE_BYTES", "sort_samples_by_voxel"]
 
@@ -105,6 +112,8 @@ class PhotoTracker:
         cameras: the train rig (the pictures come in its order).
         device: Warp device.
         rig: the rig on the device (:class:`~codgs_warp.update_state.DeviceRig`; None: uploaded here).
+        pictures: the :class:`~codgs_warp.update_state.PictureBuffers` that :meth:`track` uploads host pictures to
+            (None: its own; the front shares its one, which its :class:`~codgs_warp.update_state.FrameInput` fills).
     """
 
     FIELDS = tuple(f.name for f in fields(TrackKnobs))
@@ -117,11 +126,12 @@ class PhotoTracker:
         """Whether ``config`` turns the tracker on (``track_iterations`` > 0)."""
         return config.track_iterations > 0
 
-    def __init__(self, config, cameras: CameraRig, device, *, rig: DeviceRig | None = None):
+    def __init__(self, config, cameras: CameraRig, device, *, rig: DeviceRig | None = None, pictures=None):
         self.config, self.cameras, self.device = config, cameras, device
+        C, H, W = len(cameras), cameras.height, cameras.width
         self.device_rig = rig if rig is not None else DeviceRig(cameras, device)
-        L = int(config.track_levels)
-        self.buffers = TrackBuffers(len(cameras), cameras.height, cameras.width, L, device)
+        self.pictures = pictures if pictures is not None else PictureBuffers(C, H, W, device)
+        self.buffers = TrackBuffers(C, H, W, int(config.track_levels), device)
         self.rig = None
         """The ``PhotoRig`` of the train rig at the keyframe's near plane (:meth:`set_keyframe`)."""
         self.key: TrackKeyframe | None = None
@@ -132,40 +142,38 @@ class PhotoTracker:
         self.last: TrackStats | None = None
 
     # ------------------------------------------------------------------ the stage
-    def start_gop(self, gaussians, images, strategy) -> None:
-        """The tracker's voxels and reference samples of this GOP from ``images`` at the strategy's keyframe maps;
-        without pictures it stays off for the GOP (warned once)."""
-        if not keyframe_pictures_ready(self, images, "photometric tracker"):
+    def start_gop(self, gaussians, frame: FrameInput, strategy) -> None:
+        """The tracker's voxels and reference samples of this GOP from the keyframe ``frame``'s pictures at the
+        strategy's keyframe maps; without pictures it stays off for the GOP (warned once)."""
+        if not keyframe_pictures_ready(self, frame, "photometric tracker"):
             return
         key, sc = strategy.key, strategy.scales
         self.set_keyframe(
             gaussians,
-            images,
+            None,
             key.depth,
             key.alpha,
             key.id,
             reference=sc.reference,
             scale_m=self.config.track_scale * sc.length_scale,
             alpha_threshold=self.config.alpha_threshold,
-            near=strategy.depth.near,
+            near=frame.near,
+            frame=frame,
         )
 
-    def run(self, gaussians, motions, stats, strategy, *, coverage: bool = True):
-        """Stage ``photo``: the tracker on the codec-updated ``gaussians`` with frame t's decoded train pictures
-        (``motions[c].image``) and the occlusion test on depth renders of the strategy's rig. Returns ``stats`` with
-        its ``photo`` field set (unchanged where the tracker is not ready)."""
+    def run(self, gaussians, frame: FrameInput, stats, strategy):
+        """Stage ``photo``: the tracker on the codec-updated ``gaussians`` with ``frame``'s decoded train pictures and
+        the occlusion test on depth renders of the strategy's rig. Returns ``stats`` with its ``photo`` field set
+        (unchanged where the tracker is not ready)."""
         timer = StageTimer(self.device, strategy.timing)
         if not self.ready:
             return stats
-        images = [getattr(m, "image", None) for m in motions]
 
         def render(g):
             return strategy.depth.render(g).depth
 
-        shared = strategy.pictures if coverage else None
-        ts = self.track(
-            gaussians, images, render_depth=render if self.config.track_occlusion else None, pictures=shared
-        )
+        occlusion = render if self.config.track_occlusion else None
+        ts = self.track(gaussians, frame.images, render_depth=occlusion, frame=frame)
         timer.mark(PHOTO)
         if strategy.timing:
             strategy.stage_ms[PHOTO] = timer.ms[PHOTO]
@@ -173,21 +181,25 @@ class PhotoTracker:
 
     # ------------------------------------------------------------------ per GOP
     def set_keyframe(
-        self, gaussians, images, key_depth, key_alpha, key_id, *, reference, scale_m, alpha_threshold, near
+        self, gaussians, images, key_depth, key_alpha, key_id, *, reference, scale_m, alpha_threshold, near, frame=None
     ) -> None:
         """The GOP's voxels (cells of ``scale_m`` metres centred on ``reference`` [3]) and reference samples from the
-        keyframe ``gaussians``, its decoded train ``images`` (uint8 [H,W,3] RGB per train camera) and its depth /
+        keyframe ``gaussians``, its decoded train ``images`` (uint8 [H,W,3] RGB per train camera; or the pictures and
+        the means read back of the keyframe ``frame``, a :class:`~codgs_warp.update_state.FrameInput`) and its depth /
         alpha / owner maps ([C,Hd,Wd] device arrays); the tracker's state starts at the identity. ``near``: the near
         plane of the photometric projection, metres."""
         d, b = self.device, self.buffers
-        means = gaussians.means_numpy().astype(np.float64)
+        if frame is not None and frame.means is not None:
+            means = frame.means
+        else:
+            means = gaussians.means_numpy().astype(np.float64)
         size = float(scale_m)
         vid_g, V = photo_voxel_ids(means, np.asarray(reference, np.float64) - 0.5 * size, size)
         self.key = key = TrackKeyframe(gaussians, vid_g, V, size, d)
         self.rig = self.device_rig.photo_value(near)
-        self._upload(images)
+        pictures = frame_pictures(self.pictures, images, frame, "photometric tracker")
         key_lum = wp.zeros(b.shape, dtype=wp.float32, device=d)
-        wp.launch(k_photo.blur_luminance, dim=key_lum.shape, inputs=[b.img], outputs=[key_lum], device=d)
+        wp.launch(k_photo.blur_luminance, dim=key_lum.shape, inputs=[pictures.img], outputs=[key_lum], device=d)
         s = int(self.config.track_stride)
         C, H, W = key_lum.shape
         Hs, Ws = (H + s - 1) // s, (W + s - 1) // s
@@ -222,23 +234,6 @@ class PhotoTracker:
             device=d,
         )
         return out.numpy()
-
-    def _upload(self, images, pictures=None) -> None:
-        """Frame t's decoded train ``images`` (uint8 [H,W,3] RGB per camera, None: a camera that sits out) to the
-        device, copied from ``pictures`` (a ``DecodedLuminance``) where it holds them already. ValueError where no
-        camera has a picture or a picture's shape is not the rig's."""
-        b = self.buffers
-        if len(images) == b.img.shape[0] and all(im is None for im in images):
-            raise ValueError(
-                "photometric tracker: no camera has a decoded picture (open the reader with images: "
-                "MultiViewReader(with_images=True))"
-            )
-        shared = pictures.uploaded(images) if pictures is not None else None
-        if shared is not None and shared[0].shape == b.img.shape:
-            wp.copy(b.img, shared[0])
-            b.camera_ok.assign(np.asarray(shared[1], dtype=np.int32))
-            return
-        b.camera_ok.assign(upload_pictures(images, b.img, b.img_host, "photometric tracker"))
 
     @property
     def blur(self) -> list[int]:
@@ -282,10 +277,11 @@ class PhotoTracker:
         return self.key.gauss_vid if self.key is not None else None
 
     # ------------------------------------------------------------------ per P-frame
-    def track(self, gaussians, images, *, render_depth=None, pictures=None) -> TrackStats | None:
+    def track(self, gaussians, images, *, render_depth=None, frame: FrameInput | None = None) -> TrackStats | None:
         """Track ``gaussians`` (the codec update's pose in, the tracked pose out, in place) on frame t's decoded train
         ``images``. ``render_depth``: ``Gaussians -> [C,Hd,Wd]`` depth (metres) of the train cameras for the occlusion
-        test (None: none). ``pictures``: a ``DecodedLuminance`` that may hold ``images`` on the device already.
+        test (None: none). ``frame``: the front's :class:`~codgs_warp.update_state.FrameInput`, whose pictures are on
+        the device already (``images`` is then not read).
         Returns the :class:`TrackStats` (one small host read), or None before a keyframe with pictures."""
         if not self.ready:
             return None
@@ -294,10 +290,11 @@ class PhotoTracker:
                 f"photometric tracker: the Gaussians have {gaussians.count} entries, the keyframe had "
                 f"{self.key.means.shape[0]}"
             )
-        self._upload(images, pictures)
+        pictures = frame_pictures(self.pictures, images, frame, "photometric tracker")
         cfg, d, b, key, rig = self.config, self.device, self.buffers, self.key, self.rig
+        b.camera_ok = pictures.camera_ok
         b.huber = 1.0  # the noise pass measures the residuals without a Huber scale
-        track_prepare(b, key, rig, gaussians, device=d)
+        track_prepare(b, key, rig, pictures.img, gaussians, device=d)
         b.sigma_value = float(b.sigma.numpy()[0])
         b.huber = float(cfg.track_huber) * b.sigma_value
         b.use_visible = render_depth is not None
@@ -341,15 +338,16 @@ class PhotoTracker:
         return self.last
 
 
-def track_prepare(buffers: TrackBuffers, key: TrackKeyframe, rig, gaussians, *, device) -> None:
-    """Stage ``photo`` (tracker), first: every level's luminance of frame t (``buffers.img``) and its gradient, the
+def track_prepare(buffers: TrackBuffers, key: TrackKeyframe, rig, img, gaussians, *, device) -> None:
+    """Stage ``photo`` (tracker), first: every level's luminance of frame t (``img``, uint8 [C, H, W, 3] RGB) and its
+    gradient, the
     codec fit as a voxel transform (kernels/track.py ``track_codec_fit``, the codec pose kept in ``key``), and the
     pictures' noise ``buffers.sigma`` from the residual of the still voxels' samples at the keyframe pose, at the
     Huber scale ``buffers.huber``."""
     b = buffers
     shape = b.lum[0].shape
     for lev, radius in enumerate(b.blur):
-        wp.launch(k_photo.blur_luminance, dim=shape, inputs=[b.img], outputs=[b.lum[lev]], device=device)
+        wp.launch(k_photo.blur_luminance, dim=shape, inputs=[img], outputs=[b.lum[lev]], device=device)
         if radius:
             blur_tent(b.lum[lev], radius, b.blur_tmp, b.lum[lev], device=device)
         wp.launch(k_photo.luminance_gradient, dim=shape, inputs=[b.lum[lev]], outputs=[b.grad[lev]], device=device)

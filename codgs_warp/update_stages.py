@@ -685,16 +685,17 @@ def level_pictures(buffers, level, frame, *, device) -> None:
 
 
 def prepare_photometric(
-    buffers, key, rig, gaussians, frame, *, exposure: bool, min_samples: int, gradient: bool = True, device
+    buffers, key, rig, img, gaussians, frame, *, exposure: bool, min_samples: int, gradient: bool = True, device
 ) -> None:
-    """Stage ``photo``, first: frame t's pictures ``buffers.img`` blurred and differentiated (``gradient``: only the
-    Gauss-Newton steps read the gradient, so the guard alone skips it), the cameras' exposure (``exposure``) and the
-    pictures' noise level from the residual histogram of the samples whose owner the codec fit left at its keyframe
-    pose (kernels/photo.py). ``buffers``: the :class:`~codgs_warp.update_state.PhotoBuffers`; ``key``: the GOP's
-    :class:`~codgs_warp.update_state.PhotoKeyframe`; ``rig``: the ``PhotoRig``; ``frame``: the ``PhotoFrame``."""
+    """Stage ``photo``, first: frame t's pictures ``img`` (uint8 [C, H, W, 3], RGB) blurred and differentiated
+    (``gradient``: only the Gauss-Newton steps read the gradient, so the guard alone skips it), the cameras' exposure
+    (``exposure``) and the pictures' noise level from the residual histogram of the samples whose owner the codec fit
+    left at its keyframe pose (kernels/photo.py). ``buffers``: the :class:`~codgs_warp.update_state.PhotoBuffers`;
+    ``key``: the GOP's :class:`~codgs_warp.update_state.PhotoKeyframe`; ``rig``: the ``PhotoRig``; ``frame``: the
+    ``PhotoFrame``."""
     b, d = buffers, device
     shape = b.lum.shape
-    wp.launch(k_photo.blur_luminance, dim=shape, inputs=[b.img], outputs=[b.lum], device=d)
+    wp.launch(k_photo.blur_luminance, dim=shape, inputs=[img], outputs=[b.lum], device=d)
     if gradient:
         wp.launch(k_photo.luminance_gradient, dim=shape, inputs=[b.lum], outputs=[b.grad], device=d)
     pose = key.pose_value(gaussians)

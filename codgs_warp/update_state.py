@@ -49,6 +49,8 @@ __all__ = [
     "GaussianBuffers",
     "KeyframeMaps",
     "DecodedLuminance",
+    "PictureBuffers",
+    "FrameInput",
     "upload_pictures",
     "DeviceRig",
     "PhotoBuffers",
@@ -646,20 +648,84 @@ def upload_pictures(images, device_img, host_img, where: str) -> np.ndarray:
     return ok
 
 
+class PictureBuffers:
+    """Frame t's decoded train pictures on the device, uploaded once per frame (:meth:`upload`) for every stage that
+    reads them (the vector refinement, the photometric refinement, the tracker).
+
+    Attributes:
+        img: uint8 [C, H, W, 3] the pictures, RGB (zero for a camera without one).
+        img_host: uint8 [C, H, W, 3] their pinned host staging on CUDA (None on the CPU).
+        camera_ok: int32 [C] 1 where camera c had a picture at the last upload (0: its samples sit out).
+        ok: bool [C] the same on the host.
+        uploads: how many uploads ran (what a test counts: one per frame).
+    """
+
+    def __init__(self, cameras: int, height: int, width: int, device):
+        C, H, W, d = int(cameras), int(height), int(width), device
+        self.img = wp.zeros((C, H, W, 3), dtype=wp.uint8, device=d)
+        self.img_host = wp.zeros((C, H, W, 3), dtype=wp.uint8, device="cpu", pinned=True) if d.is_cuda else None
+        self.camera_ok = wp.ones(C, dtype=wp.int32, device=d)
+        self.ok = np.zeros(C, bool)
+        self.uploads = 0
+
+    def upload(self, images, where: str) -> np.ndarray:
+        """``images`` (uint8 [H, W, 3] RGB per camera, rig order; None for a camera without one) to :attr:`img` and
+        :attr:`camera_ok` (:func:`upload_pictures`; ``where`` names the caller in its errors). Returns :attr:`ok`."""
+        ok = upload_pictures(images, self.img, self.img_host, where)
+        self.camera_ok.assign(ok)
+        self.ok = ok.astype(bool)
+        self.uploads += 1
+        return self.ok
+
+
+@dataclass
+class FrameInput:
+    """One frame's input to the motion update, built once per frame by the front (:class:`~codgs_warp.motion.
+    MotionUpdater`) and handed to its strategy and to every refinement stage.
+
+    Attributes:
+        motions: the codec blocks, one object per camera (rig order) with ``dst``, ``src`` float32 [M, 2] block
+            centres (pixels) and ``size`` int32 [M, 2] (e.g. ``codec.FrameMotion``); None for a keyframe.
+        images: the decoded pictures on the host, uint8 [H, W, 3] RGB per camera (None where a camera has none; None:
+            no pictures came).
+        pictures: the :class:`PictureBuffers` holding ``images`` on the device, uploaded once for this frame (None
+            where nothing reads pictures).
+        near: the near plane of the update's renders and of the photometric projection, metres.
+        coverage: whether a codec fit runs on this frame (the anchored blocks' coverage is this frame's; False where a
+            refinement runs alone).
+        means: float64 [N, 3] the keyframe means read back once (keyframes only; None otherwise).
+    """
+
+    motions: Any
+    images: Any
+    pictures: PictureBuffers | None
+    near: float
+    coverage: bool = True
+    means: np.ndarray | None = None
+
+    @property
+    def has_pictures(self) -> bool:
+        """Whether some camera has a picture of this frame on the device."""
+        return self.pictures is not None and self.images is not None and any(im is not None for im in self.images)
+
+    @property
+    def all_pictures(self) -> bool:
+        """Whether every camera has a picture of this frame (what a keyframe's reference samples need)."""
+        return self.images is not None and all(im is not None for im in self.images)
+
+
 class DecodedLuminance:
     """The luminance of the decoded train pictures of frames t (``cur``) and t-1 (``prev``), float32 [C, H, W] in
     [0, 1] each, for the motion-vector refinement (kernels/mv_refine.py), and per camera whether both pictures are
     there (``camera_ok``, int32 [C]: a camera whose stream ended or broke sits the frame out).
 
-    :meth:`load` writes frame t's pictures into ``cur``; :meth:`advance` makes them frame t+1's ``prev``;
-    :meth:`restart` forgets ``prev`` (a keyframe without pictures)."""
+    :meth:`load` reads frame t's pictures (the front's :class:`PictureBuffers`) into ``cur``; :meth:`advance` makes
+    them frame t+1's ``prev``; :meth:`restart` forgets ``prev`` (a keyframe without pictures)."""
 
     def __init__(self, device):
         self.device = device
-        self.cur = self.prev = self.camera_ok = self._img = self._img_host = None
+        self.cur = self.prev = self.camera_ok = None
         self._ok_cur = self._ok_prev = None
-        self._loaded: tuple = ()  # the pictures of the last load and which cameras had one (:meth:`uploaded`)
-        self._loaded_ok = None
 
     @property
     def ready(self) -> bool:
@@ -670,34 +736,22 @@ class DecodedLuminance:
         """No frame t-1 pictures (the next :meth:`load` cannot be refined against anything)."""
         self._ok_prev = None
 
-    def load(self, images, height: int, width: int) -> None:
-        """Frame t's pictures (uint8 [H, W, 3] RGB per camera, rig order; None for a camera without one) into ``cur``,
-        and ``camera_ok`` for the pair; raises ValueError naming the camera whose picture has another shape."""
-        C, H, W, d = len(images), int(height), int(width), wp.get_device(self.device)
+    def load(self, pictures: PictureBuffers, has_pictures: bool = True) -> None:
+        """Frame t's pictures (``pictures.img`` uint8 [C, H, W, 3], uploaded by the front; ``has_pictures`` False:
+        none came, every camera sits out) into ``cur``, and ``camera_ok`` for the pair."""
+        C, H, W = pictures.img.shape[:3]
+        d = wp.get_device(self.device)
         if self.cur is None or self.cur.shape != (C, H, W):
             self.cur = wp.zeros((C, H, W), dtype=wp.float32, device=d)
             self.prev = wp.zeros((C, H, W), dtype=wp.float32, device=d)
-            self._img = wp.zeros((C, H, W, 3), dtype=wp.uint8, device=d)
-            self._img_host = wp.zeros((C, H, W, 3), dtype=wp.uint8, device="cpu", pinned=True) if d.is_cuda else None
             self.camera_ok = wp.zeros(C, dtype=wp.int32, device=d)
             self._ok_prev = None
-        ok = upload_pictures(images, self._img, self._img_host, "motion-vector refinement").astype(bool)
+        ok = pictures.ok.copy() if has_pictures else np.zeros(C, bool)
         self._ok_cur = ok
-        self._loaded, self._loaded_ok = tuple(images), ok
         if ok.any():
-            wp.launch(picture_luminance, dim=(C, H, W), inputs=[self._img], outputs=[self.cur], device=d)
+            wp.launch(picture_luminance, dim=(C, H, W), inputs=[pictures.img], outputs=[self.cur], device=d)
         both = ok & self._ok_prev if self._ok_prev is not None else np.zeros(C, bool)
         self.camera_ok.assign(both.astype(np.int32))
-
-    def uploaded(self, images):
-        """The device copy of ``images`` when they are the very pictures (the same arrays, rig order) that the last
-        :meth:`load` uploaded: (uint8 [C, H, W, 3] device array, bool [C] whether each camera had one); None otherwise.
-        Another stage that reads frame t's pictures takes them from here rather than upload them again."""
-        if self._img is None or self._loaded_ok is None or len(images) != len(self._loaded):
-            return None
-        if not all(a is b for a, b in zip(images, self._loaded, strict=True)):
-            return None
-        return self._img, self._loaded_ok
 
     def advance(self) -> None:
         """Frame t's pictures become the next frame's t-1."""
@@ -745,8 +799,6 @@ class PhotoBuffers:
     full-resolution pixels, allocated once by the refiner.
 
     Attributes:
-        img: uint8 [C, H, W, 3] frame t's decoded pictures, RGB (the keyframe's during :meth:`set_keyframe`).
-        img_host: uint8 [C, H, W, 3] their pinned host staging on CUDA (None on the CPU).
         lum: float32 [C, H, W] frame t's luminance under the 3 x 3 binomial blur, in [0, 1].
         key_lum: float32 [C, H, W] the keyframe's, the same blur.
         grad: vec2 [C, H, W] the gradient of ``lum``, luminance per pixel.
@@ -758,15 +810,12 @@ class PhotoBuffers:
         totals: int64 [1, 10] the level's cost sums, fixed point: squared residuals at the keyframe / codec / refined
             poses, samples, and at the chosen pose (luminance^2, samples).
         choices: int32 [3] voxels per choice (keyframe pose, codec fit, refined).
-        camera_ok: int32 [C] 1 where camera c has frame t's picture (0: its samples sit out).
         no_depth: float32 [1, 1, 1], no_cover: int32 [1, 1, 1], no_state: int32 [1]: the placeholders a kernel gets
             for an input it is told not to read.
     """
 
     def __init__(self, cameras: int, height: int, width: int, device):
         C, H, W, d = int(cameras), int(height), int(width), device
-        self.img = wp.zeros((C, H, W, 3), dtype=wp.uint8, device=d)
-        self.img_host = wp.zeros((C, H, W, 3), dtype=wp.uint8, device="cpu", pinned=True) if d.is_cuda else None
         self.lum = wp.zeros((C, H, W), dtype=wp.float32, device=d)
         self.key_lum = wp.zeros((C, H, W), dtype=wp.float32, device=d)
         self.grad = wp.zeros((C, H, W), dtype=wp.vec2, device=d)
@@ -778,7 +827,6 @@ class PhotoBuffers:
         self.hist_all = wp.zeros(k_photo.HIST_BINS, dtype=wp.int32, device=d)
         self.totals = wp.zeros((1, 10), dtype=wp.int64, device=d)
         self.choices = wp.zeros(3, dtype=wp.int32, device=d)
-        self.camera_ok = wp.ones(C, dtype=wp.int32, device=d)
         self.no_depth = wp.zeros((1, 1, 1), dtype=wp.float32, device=d)
         self.no_cover = wp.zeros((1, 1, 1), dtype=wp.int32, device=d)
         self.no_state = wp.zeros(1, dtype=wp.int32, device=d)
@@ -788,10 +836,11 @@ class PhotoBuffers:
         """(C, H, W) of the pictures."""
         return tuple(self.lum.shape)
 
-    def frame_value(self, occlusion_tol: float, covered=None):
+    def frame_value(self, occlusion_tol: float, camera_ok, covered=None):
         """The ``@wp.struct`` ``PhotoFrame`` (kernels/photo.py) of this frame's pictures (``lum``, ``grad``,
-        ``exposure``, ``camera_ok``) without depth (the refiner points it at its occlusion renders), with the relative
-        depth tolerance ``occlusion_tol`` and ``covered`` (int32 [C, H, W] codec block coverage; None: no test)."""
+        ``exposure``; ``camera_ok`` int32 [C] the cameras with a picture) without depth (the refiner points it at its
+        occlusion renders), with the relative depth tolerance ``occlusion_tol`` and ``covered`` (int32 [C, H, W] codec
+        block coverage; None: no test)."""
         f = k_photo.PhotoFrame()
         f.lum, f.grad, f.exposure = self.lum, self.grad, self.exposure
         f.depth = f.depth_refined = self.no_depth
@@ -799,7 +848,7 @@ class PhotoBuffers:
         f.occlusion_tol = wp.float64(float(occlusion_tol))
         f.covered = covered if covered is not None else self.no_cover
         f.use_covered = 1 if covered is not None else 0
-        f.camera_ok = self.camera_ok
+        f.camera_ok = camera_ok
         return f
 
 
@@ -885,9 +934,7 @@ class TrackBuffers:
     full-resolution pixels and L levels of blur, allocated once by the tracker.
 
     Attributes:
-        img: uint8 [C, H, W, 3] frame t's decoded pictures, RGB (the keyframe's during ``set_keyframe``).
-        img_host: uint8 [C, H, W, 3] their pinned host staging on CUDA (None on the CPU).
-        camera_ok: int32 [C] 1 where camera c has frame t's picture (0: its samples sit out).
+        camera_ok: int32 [C] 1 where camera c has frame t's picture (0: its samples sit out; the pictures' own).
         blur_tmp: float32 [C, H, W] the first pass of a separable tent blur.
         blur: int [L] each level's tent-blur radius, pixels, coarse to fine (0: the finest, the pictures' own 3 x 3
             blur).
@@ -901,9 +948,7 @@ class TrackBuffers:
 
     def __init__(self, cameras: int, height: int, width: int, levels: int, device):
         C, H, W, L, d = int(cameras), int(height), int(width), int(levels), device
-        self.img = wp.zeros((C, H, W, 3), dtype=wp.uint8, device=d)
-        self.img_host = wp.zeros((C, H, W, 3), dtype=wp.uint8, device="cpu", pinned=True) if d.is_cuda else None
-        self.camera_ok = wp.ones(C, dtype=wp.int32, device=d)
+        self.camera_ok = None
         self.blur_tmp = wp.zeros((C, H, W), dtype=wp.float32, device=d)
         self.blur = [2 ** (L - 1 - lev) if lev < L - 1 else 0 for lev in range(L)]
         self.lum = [wp.zeros((C, H, W), dtype=wp.float32, device=d) for _ in range(L)]

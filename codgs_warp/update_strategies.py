@@ -1,5 +1,6 @@
 """The update strategies: one class per algorithm of the P-frame update, each with its declared device state
-(:mod:`codgs_warp.update_state`) and a ``step(gaussians, motions) -> UpdateStats`` that runs the stage launchers of
+(:mod:`codgs_warp.update_state`) and a ``step(gaussians, frame) -> UpdateStats`` (``frame`` the front's
+:class:`~codgs_warp.update_state.FrameInput`) that runs the stage launchers of
 :mod:`codgs_warp.update_stages` in order.
 
     PaperUpdate      the paper's update (Algorithm 1, ``anchor="previous"``): depth of G(t-1) rendered, the MV
@@ -19,7 +20,6 @@ from __future__ import annotations
 import math
 import time
 import warnings
-from collections.abc import Callable
 from dataclasses import fields as dataclass_fields
 
 import numpy as np
@@ -47,6 +47,8 @@ from .update_stages import (
 from .update_state import (
     BlockBuffers,
     DecodedLuminance,
+    DeviceRig,
+    FrameInput,
     GaussianBuffers,
     KeyframeMaps,
     KeyframeScales,
@@ -227,15 +229,21 @@ class VoxelUpdate:
     anchored = False
     """Whether the lift is anchored at the keyframe (``anchor="keyframe"``)."""
 
-    def __init__(self, config: UpdateConfig, cameras: CameraRig, device, *, timing: bool, keyframe_maps: bool):
+    def __init__(
+        self,
+        config: UpdateConfig,
+        cameras: CameraRig,
+        device,
+        *,
+        timing: bool,
+        keyframe_maps: bool,
+        rig: DeviceRig | None = None,
+    ):
         self.config, self.cameras, self.device, self.timing = config, cameras, device, bool(timing)
         d = device
-        c2w = cameras.cam_to_world
-        self.rig = RigArrays(
-            wp.array(np.linalg.inv(cameras.Ks), dtype=wp.mat33d, device=d),
-            wp.array(np.ascontiguousarray(c2w[:, :3, :3]), dtype=wp.mat33d, device=d),
-            wp.array(np.ascontiguousarray(c2w[:, :3, 3]), dtype=wp.vec3d, device=d),
-        )
+        self.device_rig = rig if rig is not None else DeviceRig(cameras, d)
+        """The train rig on the device (the front's, uploaded once per run; None: uploaded here)."""
+        self.rig: RigArrays = self.device_rig.lift
         self.rig_arg = self.rig.arg_value()
         self.depth = DepthRenders(cameras, config.depth_factor, d)
         self.scales: KeyframeScales | None = None
@@ -258,16 +266,12 @@ class VoxelUpdate:
             if keyframe_maps
             else None
         )
-        self.request_keyframe: Callable[[object], None] = lambda g: self.set_keyframe(g, keyframe_means(g))
-        """Called with the Gaussians of a first step that comes before any keyframe: the front sets it to its own
-        ``set_keyframe`` (which also starts the photometric stage)."""
         self.num_samples = 0
         self.has_run = False
         self.stage_ms: dict[str, float] = {}
         self.keyframe_ms = 0.0
         self.pictures: DecodedLuminance | None = None
-        """The decoded train pictures this strategy uploaded for its own use (a strategy that reads them), which the
-        refinement stages reuse rather than upload the same frame again; None: none."""
+        """The luminance of the decoded train pictures of frames t and t-1 (a strategy that reads them; None: none)."""
 
     # ------------------------------------------------------------------ keyframe
     @staticmethod
@@ -275,8 +279,17 @@ class VoxelUpdate:
         """Whether this strategy reads the decoded train pictures under ``config`` (the paper's update does not)."""
         return False
 
-    def set_keyframe_pictures(self, images) -> None:
-        """The keyframe's decoded train pictures, for a strategy that reads pictures (this one does not)."""
+    def set_keyframe_pictures(self, frame: FrameInput) -> None:
+        """The keyframe ``frame``'s decoded train pictures, for a strategy that reads pictures (this one does not)."""
+
+    def needs_keyframe(self) -> bool:
+        """Whether no keyframe has been set yet (the front then sets one from the Gaussians of the first step)."""
+        return self.scales is None
+
+    def require_keyframe(self) -> None:
+        """RuntimeError where :meth:`needs_keyframe` (a step needs what the keyframe fixes)."""
+        if self.needs_keyframe():
+            raise RuntimeError("MotionUpdater: no keyframe yet (call set_keyframe before the first step)")
 
     def set_keyframe(self, gaussians, means: np.ndarray) -> None:
         """What keyframe ``gaussians`` (its means ``means`` float64 [N,3] read back once) fixes: L, the reference
@@ -377,14 +390,13 @@ class VoxelUpdate:
         sb.static.zero_()
 
     # ------------------------------------------------------------------ the paper's lift (both strategies can run it)
-    def step_with_depth(self, gaussians, motions, depth, alpha) -> UpdateStats:
-        """The paper's lift on a given depth of G(t-1) (float32 [C, Hd, Wd] Warp arrays on the device), then voxels ->
-        fit -> select / apply, in place."""
+    def step_with_depth(self, gaussians, frame: FrameInput, depth, alpha) -> UpdateStats:
+        """The paper's lift of ``frame``'s blocks on a given depth of G(t-1) (float32 [C, Hd, Wd] Warp arrays on the
+        device), then voxels -> fit -> select / apply, in place."""
         cfg = self.config
-        if self.scales is None:
-            self.request_keyframe(gaussians)
+        self.require_keyframe()
         timer = StageTimer(self.device, self.timing)
-        self.begin_frame(motions)
+        self.begin_frame(frame.motions)
         lift(
             self.blocks.arg,
             cfg.samples_per_axis,
@@ -568,16 +580,19 @@ class PaperUpdate(VoxelUpdate):
     """The configuration fields only this strategy reads (besides :data:`VoxelUpdate.FIELDS`): none, the paper's
     presets choose among the shared ones (Kabsch, the fixed floor, voxels keyed by p_d, no significance test)."""
 
-    def __init__(self, config: UpdateConfig, cameras: CameraRig, device, *, timing: bool, keyframe_maps: bool = False):
-        super().__init__(config, cameras, device, timing=timing, keyframe_maps=keyframe_maps)
+    def __init__(
+        self, config: UpdateConfig, cameras: CameraRig, device, *, timing: bool, keyframe_maps: bool = False, rig=None
+    ):
+        super().__init__(config, cameras, device, timing=timing, keyframe_maps=keyframe_maps, rig=rig)
 
-    def step(self, gaussians, motions) -> UpdateStats:
+    def step(self, gaussians, frame: FrameInput) -> UpdateStats:
         """One P-frame: the depth of ``gaussians`` (G(t-1)) rendered, then :meth:`step_with_depth`; moves
         ``gaussians`` in place."""
+        self.require_keyframe()
         timer = StageTimer(self.device, self.timing)
         buf = self.depth.render(gaussians)
         timer.mark(DEPTH)
-        stats = self.step_with_depth(gaussians, motions, buf.depth, buf.alpha)
+        stats = self.step_with_depth(gaussians, frame, buf.depth, buf.alpha)
         if self.timing:
             self.stage_ms[DEPTH] = timer.ms[DEPTH]
         return stats
@@ -596,8 +611,10 @@ class AnchoredUpdate(VoxelUpdate):
 
     anchored = True
 
-    def __init__(self, config: UpdateConfig, cameras: CameraRig, device, *, timing: bool, keyframe_maps: bool = True):
-        super().__init__(config, cameras, device, timing=timing, keyframe_maps=True)  # the lift reads the maps
+    def __init__(
+        self, config: UpdateConfig, cameras: CameraRig, device, *, timing: bool, keyframe_maps: bool = True, rig=None
+    ):
+        super().__init__(config, cameras, device, timing=timing, keyframe_maps=True, rig=rig)  # the lift reads the maps
         self.own = AnchoredConfig.of(config)
         self.lift_parts_ms: dict[str, float] = {}
         self.pictures = DecodedLuminance(device) if self.own.mv_refine else None
@@ -608,24 +625,27 @@ class AnchoredUpdate(VoxelUpdate):
         """Whether the motion-vector refinement is on (``mv_refine`` != 0): it reads frames t and t-1's pictures."""
         return config.mv_refine != 0
 
-    def set_keyframe_pictures(self, images) -> None:
-        """The keyframe's decoded train pictures (uint8 [H, W, 3] per camera, or None) become frame t-1 of the first
+    def set_keyframe_pictures(self, frame: FrameInput) -> None:
+        """The keyframe ``frame``'s decoded train pictures (on the device, or none) become frame t-1 of the first
         P-frame's vector refinement; without them that frame is not refined."""
         if self.pictures is None:
             return
-        if images is None or all(im is None for im in images):
+        if not frame.has_pictures:
             self.pictures.restart()
             return
-        self.pictures.load(images, self.cameras.height, self.cameras.width)
+        self.pictures.load(frame.pictures)
         self.pictures.advance()
 
-    def _frame_pictures(self, motions):
+    def needs_keyframe(self) -> bool:
+        """Whether no keyframe (or no keyframe maps) has been set yet: the anchored lift reads the maps."""
+        return self.key.depth is None or self.scales is None
+
+    def _frame_pictures(self, frame: FrameInput):
         """Frame t's pictures loaded for the vector refinement: the ``DecodedLuminance`` when frames t and t-1 both
         have some (None otherwise; warned once when a frame comes without any)."""
         if self.pictures is None:
             return None
-        images = [getattr(m, "image", None) for m in motions]
-        if all(im is None for im in images) and not self._warned_pictures:
+        if not frame.has_pictures and not self._warned_pictures:
             warnings.warn(
                 "MotionUpdater: mv_refine is on but a P-frame came without decoded pictures, so its vectors are not "
                 "refined (on the command line: a preset without the re-choice, --preset light; from Python: open the "
@@ -634,13 +654,13 @@ class AnchoredUpdate(VoxelUpdate):
                 stacklevel=4,
             )
             self._warned_pictures = True
-        self.pictures.load(images, self.cameras.height, self.cameras.width)
+        self.pictures.load(frame.pictures, frame.has_pictures)
         return self.pictures if self.pictures.ready else None
 
-    def step(self, gaussians, motions) -> UpdateStats:
-        """One P-frame of the anchored update, in place (the keyframe must have been set for these Gaussians)."""
-        if self.key.depth is None or self.scales is None:
-            self.request_keyframe(gaussians)
+    def step(self, gaussians, frame: FrameInput) -> UpdateStats:
+        """One P-frame of the anchored update (``frame``'s blocks and pictures), in place (the keyframe must have been
+        set for these Gaussians)."""
+        self.require_keyframe()
         cfg, d, key, sb = self.config, self.device, self.key, self.samples
         if key.means.shape[0] != gaussians.count:
             raise ValueError(
@@ -648,7 +668,7 @@ class AnchoredUpdate(VoxelUpdate):
                 "call set_keyframe on a new keyframe"
             )
         timer, parts = StageTimer(d, self.timing), StageTimer(d, self.timing)
-        self.begin_frame(motions)
+        self.begin_frame(frame.motions)
         parts.mark("upload")
         chain_origins(
             self.blocks.motions,
@@ -656,7 +676,7 @@ class AnchoredUpdate(VoxelUpdate):
             key,
             mv_smoothing=self.own.mv_smoothing,
             device=d,
-            pictures=self._frame_pictures(motions),
+            pictures=self._frame_pictures(frame),
             refine=(self.own.mv_refine, self.own.mv_refine_window),
         )
         if self.pictures is not None:
@@ -727,13 +747,17 @@ def strategy_for(config: UpdateConfig) -> type[VoxelUpdate]:
 
 REFINEMENT_STAGES: tuple[type, ...] = (PhotometricRefiner, PhotoTracker)
 """The stages any strategy runs after its fit, in this order. Each class has ``FIELDS``, ``needs_keyframe_maps``,
-``reads_pictures``, ``enabled(config)``, and per instance ``start_gop(gaussians, images, strategy)`` and
-``run(gaussians, motions, stats, strategy) -> stats``; a new refinement is a class here (docs/EXTENDING.md)."""
+``reads_pictures``, ``enabled(config)``, a constructor ``(config, cameras, device, *, rig, pictures)`` and per
+instance ``start_gop(gaussians, frame, strategy)`` and ``run(gaussians, frame, stats, strategy) -> stats`` (``frame``
+the front's :class:`~codgs_warp.update_state.FrameInput`); a new refinement is a class here (docs/EXTENDING.md)."""
 
 
-def refinement_stages(config: UpdateConfig, cameras: CameraRig, device) -> list:
-    """The refinement stages ``config`` turns on (:data:`REFINEMENT_STAGES`), constructed in order."""
-    return [cls(config, cameras, device) for cls in REFINEMENT_STAGES if cls.enabled(config)]
+def refinement_stages(config: UpdateConfig, cameras: CameraRig, device, *, rig=None, pictures=None) -> list:
+    """The refinement stages ``config`` turns on (:data:`REFINEMENT_STAGES`), constructed in order, on the front's
+    rig and picture buffers (``rig``, ``pictures``; None: each its own)."""
+    return [
+        cls(config, cameras, device, rig=rig, pictures=pictures) for cls in REFINEMENT_STAGES if cls.enabled(config)
+    ]
 
 
 def stages_read_pictures(config: UpdateConfig) -> bool:

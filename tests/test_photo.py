@@ -516,45 +516,29 @@ def test_guard_alone_keeps_the_codec_fit_or_the_keyframe_pose(tiny4):
     assert not np.array_equal(mc, mk)  # the codec fit moved something, so the test tells the two poses apart
 
 
-def test_refinement_reuses_the_vector_refinements_upload(tiny4, monkeypatch):
-    # medium re-chooses the vectors on the decoded pictures (mv_refine) and then runs the guard on the same frame: the
-    # guard copies the pictures the re-choice put on the device rather than upload them again; with the shared copy
-    # refused (each stage uploads its own) every Gaussian ends bit for bit where it did
-    from codgs_warp.update_state import DecodedLuminance
+@pytest.mark.parametrize("preset", ["medium", "medium-photo", "medium-track"])
+def test_each_frames_pictures_go_to_the_device_once(tiny4, monkeypatch, preset):
+    # the front uploads every frame's decoded train pictures once (MotionUpdater.frame_input) and the vector
+    # refinement (medium's mv_refine), the guard or the refinement (medium-photo) and the tracker (medium-track) all
+    # read that one copy: one upload per streamed frame, keyframes included, and none by a stage of its own
+    from codgs_warp.update_state import PictureBuffers, upload_pictures
 
-    calls = []
-    shared = DecodedLuminance.uploaded
+    uploads, where = [], []
+    counted = PictureBuffers.upload
 
-    def counted(self, images):
-        out = shared(self, images)
-        calls.append(out is not None)
-        return out
+    def upload(self, images, caller):
+        uploads.append(id(self))
+        return counted(self, images, caller)
 
-    monkeypatch.setattr(DecodedLuminance, "uploaded", counted)
-    m0, q0, _ = _stream_state(tiny4, UpdateConfig.preset("medium"))
-    assert calls and all(calls)  # every P-frame took the shared pictures
-    monkeypatch.setattr(DecodedLuminance, "uploaded", lambda self, images: None)
-    m1, q1, _ = _stream_state(tiny4, UpdateConfig.preset("medium"))
-    np.testing.assert_array_equal(m0, m1)
-    np.testing.assert_array_equal(q0, q1)
+    def direct(images, device_img, host_img, caller):
+        where.append(caller)
+        return upload_pictures(images, device_img, host_img, caller)
 
-
-def test_decoded_pictures_are_shared_only_for_the_same_frame():
-    # DecodedLuminance.uploaded hands out its device copy only for the very arrays it loaded: another frame's pictures
-    # (equal values, other arrays), a shorter list or nothing loaded yet get None
-    from codgs_warp.update_state import DecodedLuminance
-
-    pics = DecodedLuminance("cpu")
-    a = [np.full((4, 6, 3), 7, np.uint8), None]
-    assert pics.uploaded(a) is None
-    pics.load(a, 4, 6)
-    img, ok = pics.uploaded(a)
-    assert img.shape == (2, 4, 6, 3) and ok.tolist() == [True, False]
-    assert np.all(img.numpy()[0] == 7)
-    assert pics.uploaded([a[0].copy(), None]) is None
-    assert pics.uploaded(a[:1]) is None
-    pics.advance()  # frame t becomes t-1: the device pictures are still frame t's
-    assert pics.uploaded(a) is not None
+    monkeypatch.setattr(PictureBuffers, "upload", upload)
+    monkeypatch.setattr("codgs_warp.update_state.upload_pictures", direct)
+    _, _, res = _stream_state(tiny4, UpdateConfig.preset(preset))
+    assert len(uploads) == len(res.frames) and len(set(uploads)) == 1
+    assert where == ["MotionUpdater"] * len(res.frames)
 
 
 def test_flow_photo_puts_the_flow_baseline_through_the_closed_loop(tiny4):
