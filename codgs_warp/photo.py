@@ -38,7 +38,15 @@ from .update_stages import (
     refine_photometric,
     tentative_photometric,
 )
-from .update_state import DeviceRig, FrameInput, PhotoBuffers, PhotoKeyframe, PhotoLevel, PictureBuffers
+from .update_state import (
+    DeviceRig,
+    FrameInput,
+    PhotoBuffers,
+    PhotoKeyframe,
+    PhotoLevel,
+    PictureBuffers,
+    photo_voxel_ids,
+)
 
 __all__ = ["PhotometricRefiner", "PhotoLevel", "PhotoStats", "photo_voxel_ids"]
 
@@ -143,21 +151,6 @@ def frame_pictures(own: PictureBuffers, images, frame: FrameInput | None, what: 
         )
     own.upload(images, what)
     return own
-
-
-def photo_voxel_ids(means: np.ndarray, origin: np.ndarray, size: float) -> tuple[np.ndarray, int]:
-    """Voxel id of every point of ``means`` [N,3] (metres) on the grid of cell ``size`` (metres) anchored at ``origin``
-    [3]: (int32 [N] ids in 0..V-1 numbered in the lexicographic order of the cells, V occupied cells). Non-finite
-    points get -1."""
-    m = np.asarray(means, np.float64).reshape(-1, 3)
-    ok = np.isfinite(m).all(axis=1)
-    vid = np.full(m.shape[0], -1, np.int32)
-    if not ok.any():
-        return vid, 0
-    cells = np.floor((m[ok] - np.asarray(origin, np.float64)) / float(size)).astype(np.int64)
-    _, inv = np.unique(cells, axis=0, return_inverse=True)
-    vid[ok] = inv.reshape(-1).astype(np.int32)
-    return vid, int(inv.max()) + 1
 
 
 class PhotometricRefiner:
@@ -281,8 +274,11 @@ class PhotometricRefiner:
         C, H, W = b.shape
         per_gaussian = cfg.photo_attribution or cfg.photo_keyframe_attribution
         self.key = key = PhotoKeyframe(gaussians, reference, per_gaussian=per_gaussian, device=d)
-        means = frame.means if frame is not None and frame.means is not None else None
-        key.levels = self._build_levels(gaussians, reference, scale_m, means)
+        if frame is not None and frame.means is not None:
+            means = frame.means
+        else:
+            means = gaussians.means_numpy().astype(np.float64)
+        key.build_levels(means, reference, scale_m, int(cfg.photo_levels), b)
         self.rig = self.device_rig.photo_value(near)
         pictures = self._frame_pictures(images, frame)
         wp.launch(k_photo.blur_luminance, dim=b.key_lum.shape, inputs=[pictures.img], outputs=[b.key_lum], device=d)
@@ -315,26 +311,6 @@ class PhotometricRefiner:
         self._level_samples(point, ref, gid, vid0, cam, (C, Hs, Ws))
         key.samples = key.levels[-1].samples
         self.ready = True
-
-    def _build_levels(self, gaussians, reference: np.ndarray, scale_m: float, means=None) -> list[PhotoLevel]:
-        """The levels, coarse to fine: each level's voxels of the keyframe means (``means`` float64 [N, 3], metres;
-        None: read back here; cells of twice the size per level above the finest ``scale_m``, centred on
-        ``reference``), their device state and, blurred levels, their pictures."""
-        d = self.device
-        means = gaussians.means_numpy().astype(np.float64) if means is None else means
-        L = int(self.config.photo_levels)
-        levels = []
-        for lev in range(L):
-            size = float(scale_m) * 2.0 ** (L - 1 - lev)
-            # each level's cells are centred on the keyframe's reference point (as the codec's voxel grids)
-            vid, V = photo_voxel_ids(means, np.asarray(reference, np.float64) - 0.5 * size, size)
-            blur = 0 if lev == L - 1 else 2 ** (L - 1 - lev)
-            level = PhotoLevel(
-                scale_m=size, gauss_vid=wp.array(vid, dtype=wp.int32, device=d), num_voxels=V, blur_px=blur
-            )
-            level.allocate(self.buffers, d)
-            levels.append(level)
-        return levels
 
     def _level_samples(self, point, ref, gid, vid0, cam, grid: tuple[int, int, int]) -> None:
         """Each level's ``PhotoSamples``: the finest-grid samples (``point``, ``ref``, ``gid``, ``vid0``, ``cam`` [P])

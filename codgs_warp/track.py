@@ -33,15 +33,16 @@ from .cameras import CameraRig
 from .config import TrackKnobs
 from .kernels import photo as k_photo
 from .kernels import track as k_track
-from .photo import PhotoStats, frame_pictures, keyframe_pictures_ready, photo_voxel_ids
+from .photo import PhotoStats, frame_pictures, keyframe_pictures_ready
 from .stages import UPDATE_STAGES, StageTimer
-from .update_stages import blur_tent
+from .update_stages import NOISE_MIN_SAMPLES, blur_tent
 from .update_state import (
     DeviceRig,
     FrameInput,
     PictureBuffers,
     TrackBuffers,
     TrackKeyframe,
+    photo_voxel_ids,
     sort_samples_by_voxel,
 )
 
@@ -370,7 +371,13 @@ def track_prepare(buffers: TrackBuffers, key: TrackKeyframe, rig, img, gaussians
         inputs=[key.samples, rig, b.frame_value(-1, False), key.voxels, b.hist, b.hist_all],
         device=device,
     )
-    wp.launch(k_photo.noise_from_histogram, dim=1, inputs=[b.hist, b.hist_all, 256], outputs=[b.sigma], device=device)
+    wp.launch(
+        k_photo.noise_from_histogram,
+        dim=1,
+        inputs=[b.hist, b.hist_all, NOISE_MIN_SAMPLES],
+        outputs=[b.sigma],
+        device=device,
+    )
 
 
 def track_move(key: TrackKeyframe, gaussians, *, compose: bool, device) -> None:

@@ -63,10 +63,28 @@ __all__ = [
     "tentative_photometric",
     "guard_photometric",
     "RULES",
+    "ON",
+    "OFF",
+    "AXIS_X",
+    "AXIS_Y",
+    "SMOOTH_AGREE_PX",
+    "NOISE_MIN_SAMPLES",
 ]
 
 RULES = {"ff": 0, "fr": 1, "ir": 2, "own": 3}
 """``UpdateConfig.rule`` -> the rule code of kernels/update.py."""
+
+ON, OFF = 1, 0
+"""The int flags of a kernel's on / off inputs (``use_*``, the per-Gaussian vetoes), named at the launch."""
+
+AXIS_X, AXIS_Y = 0, 1
+"""The axis of one pass of the separable tent blur (kernels/photo.py ``blur_tent``)."""
+
+SMOOTH_AGREE_PX = 1.0
+"""The smoothing of the painted vectors uses a tap whose vector is within this of the pixel's own, pixels."""
+
+NOISE_MIN_SAMPLES = 256
+"""Fewer still samples than this and the pictures' noise is read from every usable sample's residual."""
 
 
 def lift(
@@ -141,7 +159,7 @@ def chain_origins(
         wp.launch(
             k_anchor.smooth_block_motion,
             dim=(C, H, W),
-            inputs=[field, key.covered, int(mv_smoothing), 1.0],
+            inputs=[field, key.covered, int(mv_smoothing), SMOOTH_AGREE_PX],
             outputs=[key.smooth_mv],
             device=device,
         )
@@ -662,15 +680,11 @@ def correct_gaussians(
     )
 
 
-ON, OFF = 1, 0
-"""The int flags of a kernel's on / off inputs (``use_*``, the per-Gaussian vetoes), named at the launch."""
-
-
 def blur_tent(src, radius: int, tmp, out, *, device) -> None:
     """``src`` float32 [C, H, W] under a separable tent blur of ``radius`` pixels into ``out`` (same shape), through
     the scratch ``tmp`` (kernels/photo.py ``blur_tent``: x, then y)."""
-    wp.launch(k_photo.blur_tent, dim=src.shape, inputs=[src, int(radius), 0], outputs=[tmp], device=device)
-    wp.launch(k_photo.blur_tent, dim=src.shape, inputs=[tmp, int(radius), 1], outputs=[out], device=device)
+    wp.launch(k_photo.blur_tent, dim=src.shape, inputs=[src, int(radius), AXIS_X], outputs=[tmp], device=device)
+    wp.launch(k_photo.blur_tent, dim=src.shape, inputs=[tmp, int(radius), AXIS_Y], outputs=[out], device=device)
 
 
 def level_pictures(buffers, level, frame, *, device) -> None:
@@ -713,7 +727,9 @@ def prepare_photometric(
     b.hist.zero_()
     b.hist_all.zero_()
     wp.launch(k_photo.histogram_residuals, dim=P, inputs=[key.samples, pose, rig, frame, b.hist, b.hist_all], device=d)
-    wp.launch(k_photo.noise_from_histogram, dim=1, inputs=[b.hist, b.hist_all, 256], outputs=[b.sigma], device=d)
+    wp.launch(
+        k_photo.noise_from_histogram, dim=1, inputs=[b.hist, b.hist_all, NOISE_MIN_SAMPLES], outputs=[b.sigma], device=d
+    )
 
 
 def refine_photometric(
@@ -733,8 +749,7 @@ def refine_photometric(
 ) -> None:
     """Stage ``photo``, per level (a :class:`~codgs_warp.update_state.PhotoLevel`, coarse to fine): the voxel centres,
     every correction reset to the identity (the pose the codec fit, or the level above, left), then ``iterations`` x
-    (normal equations, damped solve). The Gaussians are not moved here: :func:`guard_photometric` chooses and moves.
-    ``buffers``, ``key``, ``rig``, ``frame`` as in :func:`prepare_photometric`."""
+    (normal equations, damped solve); the rest as in :func:`prepare_photometric`. :func:`guard_photometric` moves."""
     d = device
     N = gaussians.count
     vox = level.voxels

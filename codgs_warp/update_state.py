@@ -56,6 +56,7 @@ __all__ = [
     "PhotoBuffers",
     "PhotoLevel",
     "PhotoKeyframe",
+    "photo_voxel_ids",
     "TrackBuffers",
     "TrackKeyframe",
     "sort_samples_by_voxel",
@@ -903,6 +904,21 @@ class PhotoLevel:
             self.lum, self.grad = buffers.lum, buffers.grad
 
 
+def photo_voxel_ids(means: np.ndarray, origin: np.ndarray, size: float) -> tuple[np.ndarray, int]:
+    """Voxel id of every point of ``means`` [N,3] (metres) on the grid of cell ``size`` (metres) anchored at ``origin``
+    [3]: (int32 [N] ids in 0..V-1 numbered in the lexicographic order of the cells, V occupied cells). Non-finite
+    points get -1."""
+    m = np.asarray(means, np.float64).reshape(-1, 3)
+    ok = np.isfinite(m).all(axis=1)
+    vid = np.full(m.shape[0], -1, np.int32)
+    if not ok.any():
+        return vid, 0
+    cells = np.floor((m[ok] - np.asarray(origin, np.float64)) / float(size)).astype(np.int64)
+    _, inv = np.unique(cells, axis=0, return_inverse=True)
+    vid[ok] = inv.reshape(-1).astype(np.int32)
+    return vid, int(inv.max()) + 1
+
+
 class PhotoKeyframe:
     """What a keyframe fixes for the photometric refinement's GOP.
 
@@ -918,9 +934,27 @@ class PhotoKeyframe:
         self.means, self.quats = wp.clone(gaussians.means), wp.clone(gaussians.quats)
         self.anchor = wp.vec3d(*[float(x) for x in np.asarray(reference, np.float64)])
         self.gauss_costs = wp.zeros((gaussians.count if per_gaussian else 1, 8), dtype=wp.int64, device=device)
+        self.device = device
         self.levels: list[PhotoLevel] = []
         self.samples = None
         self.num_samples = 0
+
+    def build_levels(self, means: np.ndarray, reference, scale_m: float, count: int, buffers: PhotoBuffers) -> None:
+        """:attr:`levels`, coarse to fine: ``count`` levels of the keyframe ``means`` (float64 [N, 3], metres) in
+        cells of twice the size per level above the finest ``scale_m`` (metres), each level's cells centred on
+        ``reference`` [3] (as the codec's voxel grids), with their device state and, blurred levels, their pictures
+        (:meth:`PhotoLevel.allocate` on ``buffers``)."""
+        d, L = self.device, int(count)
+        self.levels = []
+        for lev in range(L):
+            size = float(scale_m) * 2.0 ** (L - 1 - lev)
+            vid, V = photo_voxel_ids(means, np.asarray(reference, np.float64) - 0.5 * size, size)
+            blur = 0 if lev == L - 1 else 2 ** (L - 1 - lev)
+            level = PhotoLevel(
+                scale_m=size, gauss_vid=wp.array(vid, dtype=wp.int32, device=d), num_voxels=V, blur_px=blur
+            )
+            level.allocate(buffers, d)
+            self.levels.append(level)
 
     def pose_value(self, gaussians):
         """The ``@wp.struct`` ``PhotoPose`` (kernels/photo.py): the keyframe pose and ``gaussians``' current one."""

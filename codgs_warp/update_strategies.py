@@ -447,6 +447,29 @@ class VoxelUpdate:
             device=d,
         )
         timer.mark(VOXELS)
+        self.fit()
+        timer.mark(FIT)
+        self.select_and_apply(gaussians, index_points)
+        timer.mark(UPDATE)
+        self.has_run = True
+        stats = self.read_stats()
+        if any(stats.failed_inserts):
+            warnings.warn(
+                f"MotionUpdater: {stats.failed_inserts} correspondences per scale could not be inserted into the voxel "
+                f"hash (probe limit {cfg.max_probes}, voxel capacity {sb.voxels.capacity}, or keys beyond +-2^20 "
+                "cells); raise UpdateConfig.max_voxels",
+                RuntimeWarning,
+                stacklevel=2,
+            )
+        if self.timing and timer.ms:
+            self.stage_ms = timer.ms
+        return stats
+
+    def fit(self) -> None:
+        """Stage ``kabsch``: :func:`~codgs_warp.update_stages.fit_voxels` on this frame's voxels with the
+        configuration's fit knobs, the keyframe's floor and inlier radius and this frame's sample scale."""
+        cfg, d, sb = self.config, self.device, self.samples
+        counters = self.counters.counters
         fit_voxels(
             sb.corr,
             sb.vid,
@@ -468,22 +491,6 @@ class VoxelUpdate:
             unit=self.scales.grid.size,
             device=d,
         )
-        timer.mark(FIT)
-        self.select_and_apply(gaussians, index_points)
-        timer.mark(UPDATE)
-        self.has_run = True
-        stats = self.read_stats()
-        if any(stats.failed_inserts):
-            warnings.warn(
-                f"MotionUpdater: {stats.failed_inserts} correspondences per scale could not be inserted into the voxel "
-                f"hash (probe limit {cfg.max_probes}, voxel capacity {sb.voxels.capacity}, or keys beyond +-2^20 "
-                "cells); raise UpdateConfig.max_voxels",
-                RuntimeWarning,
-                stacklevel=2,
-            )
-        if self.timing and timer.ms:
-            self.stage_ms = timer.ms
-        return stats
 
     def select_and_apply(self, gaussians, index_points) -> None:
         """Stage ``update``: :func:`~codgs_warp.update_stages.select_and_apply` with this frame's per-Gaussian votes,
