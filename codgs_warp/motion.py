@@ -76,7 +76,10 @@ class MotionUpdater:
     The front of the update: :attr:`strategy` is the :class:`~codgs_warp.update_strategies.PaperUpdate` or
     :class:`~codgs_warp.update_strategies.AnchoredUpdate` of ``config.anchor`` (which owns the device state), and
     :attr:`stages` the refinement stages the configuration turns on (``update_strategies.REFINEMENT_STAGES``: the
-    photometric refinement when ``config.photo_iterations`` is not 0), run after the strategy's step.
+    photometric refinement when ``config.photo_iterations`` is not 0), run after the strategy's step. The front
+    uploads the train rig once (:attr:`rig`) and, per frame, builds the one
+    :class:`~codgs_warp.update_state.FrameInput` that the strategy and every stage read (:meth:`frame_input`: the
+    decoded pictures go to the device once, into :attr:`pictures`).
 
     Args:
         config: the :class:`~codgs_warp.config.UpdateConfig`.
@@ -238,7 +241,7 @@ class MotionUpdater:
             self.set_keyframe(gaussians)
         st = self.strategy
         st.load_correspondences(ps, pd, cam)
-        return st.run_voxels(gaussians, index_points=st.samples.ps if index_by == "ps" else None)
+        return st.run_voxels(gaussians, index_by="ps" if index_by == "ps" else None)
 
     def _as_depth(self, a, name):
         if isinstance(a, wp.array):

@@ -14,8 +14,15 @@ capturable (see the :mod:`codgs_warp.motion` docstring). The stages and their ke
     vote_gaussians     kernels/attribution.py anchored: per-Gaussian static votes and states
     score_gaussians    kernels/attribution.py anchored, rule "own": each scale scored by the Gaussian's own samples
     correct_gaussians  kernels/attribution.py anchored: per-Gaussian corrections towards their own observations
-    refine_photometric kernels/photo.py       beyond the paper: per voxel, Gauss-Newton on the decoded train pictures
-    guard_photometric  kernels/photo.py       the refined, codec and keyframe poses compared; the choice applied
+    prepare_photometric  kernels/photo.py     beyond the paper: frame t's luminance, gradient, exposure and noise
+    level_pictures       kernels/photo.py     a coarser level's blurred pictures (``blur_tent``: the tent blur)
+    refine_photometric   kernels/photo.py     per voxel, Gauss-Newton on the decoded train pictures
+    tentative_photometric kernels/photo.py    the refined model, for the guard's occlusion render
+    guard_photometric    kernels/photo.py     the refined, codec and keyframe poses compared; the choice applied
+
+The photometric launchers take the refinement's groups (``PhotoBuffers``, ``PhotoKeyframe``, ``PhotoLevel`` of
+:mod:`codgs_warp.update_state`), the ``PhotoRig`` and scalars; the tracker's (``track_*``) sit beside their solver in
+:mod:`codgs_warp.track`.
 
 The arrays that always travel together are bundled. Host-side named tuples: :class:`MotionVectors`,
 :class:`RigArrays`, :class:`Correspondences`, :class:`VoxelGrid` (declared in :mod:`codgs_warp.update_state`).

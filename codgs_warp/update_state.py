@@ -1,5 +1,7 @@
-"""The declared device state of the motion update: one class per group of buffers, each field with its dtype, shape
-and unit, allocated by one ``allocate`` and resized by one ``grow`` (as warp's ``Model`` / ``State``).
+"""The declared device state of the motion update, its ground floor: one class per group of buffers, each field with
+its dtype, shape and unit, allocated by one ``allocate`` (or its constructor) and resized by one ``grow`` (as warp's
+``Model`` / ``State``), and the ``@wp.struct`` views the kernels read as methods of the group that owns the arrays (as
+warp.fem's ``cell_arg_value``). It imports the kernels and nothing of the update above it.
 
 The groups, by what indexes them::
 
@@ -11,11 +13,24 @@ The groups, by what indexes them::
     GaussianBuffers  per Gaussian N the scale each Gaussian took, the per-Gaussian votes, scores and corrections
     KeyframeMaps     per pixel      the anchored update's keyframe depth / owner maps and origin maps, and the
                                     keyframe pose of every Gaussian
+    DecodedLuminance per pixel      the luminance of frames t and t-1 for the motion-vector refinement
+    DeviceRig        per camera C   the train rig on the device, uploaded once per run by the front
+    PictureBuffers   per pixel      a frame's decoded pictures on the device, uploaded once per frame by the front
+    FrameInput       per frame      one frame's input: blocks, pictures (host and device), near plane, keyframe means
+    PhotoBuffers     per pixel      the photometric refinement's per-frame luminance, exposure, noise and totals
+    PhotoLevel       per voxel      one level of the refinement: its voxels, samples and pictures
+    PhotoKeyframe    per GOP        the refinement's keyframe pose, anchor, per-Gaussian costs, levels and samples
+    TrackBuffers     per pixel      the tracker's per-frame luminance of every level, noise and Huber scale
+    TrackKeyframe    per GOP        the tracker's keyframe and codec pose, samples sorted by voxel, voxel state
 
-The update strategies (:mod:`codgs_warp.update_strategies`) own one of each and hand their arrays to the stage
-launchers (:mod:`codgs_warp.update_stages`); nothing here launches a kernel but the clearing of a buffer, and no
-buffer is created on first use: a group that a configuration does not use holds [1] placeholders, which the kernels
-are told not to read.
+and the records ``UpdateStats`` (what one step did) and ``VoxelField`` (a scale's motion field, for plots), with the
+host-side named tuples ``MotionVectors``, ``RigArrays``, ``Correspondences``, ``VoxelGrid``.
+
+The update strategies (:mod:`codgs_warp.update_strategies`) and the refinement stages (:mod:`codgs_warp.photo`,
+:mod:`codgs_warp.track`) own their groups and hand them to the stage launchers (:mod:`codgs_warp.update_stages`);
+nothing here launches a kernel but the clearing of a buffer and the luminance of the vector refinement's pictures,
+and no buffer is created on first use: a group that a configuration does not use holds [1] placeholders, which the
+kernels are told not to read.
 """
 
 from __future__ import annotations

@@ -411,7 +411,7 @@ class VoxelUpdate:
             device=self.device,
         )
         timer.mark(LIFT)
-        return self.run_voxels(gaussians, timer, index_points=self.samples.points(cfg.voxel_key))
+        return self.run_voxels(gaussians, timer, index_by=cfg.voxel_key)
 
     @property
     def image_size(self) -> tuple:
@@ -419,12 +419,12 @@ class VoxelUpdate:
         return self.cameras.width, self.cameras.height
 
     # ------------------------------------------------------------------ voxels -> fit -> select / apply
-    def run_voxels(self, gaussians, timer: StageTimer | None = None, index_points=None) -> UpdateStats:
+    def run_voxels(self, gaussians, timer: StageTimer | None = None, index_by: str | None = None) -> UpdateStats:
         """voxels -> fit -> select / apply on the correspondence buffers as the lift left them.
 
         ``timer``: the step's :class:`~codgs_warp.stages.StageTimer` (None: a direct call, which clears the counters
-        and the voxel hash itself and leaves :attr:`stage_ms` as it was); ``index_points``: the [P] points that pick
-        the voxels (None: p_d).
+        and the voxel hash itself and leaves :attr:`stage_ms` as it was); ``index_by``: the points that pick the
+        voxels, "pd", "ps" or "owner" (:meth:`~codgs_warp.update_state.SampleBuffers.points`; None: p_d).
         """
         cfg, d, sb = self.config, self.device, self.samples
         counters = self.counters.counters
@@ -432,7 +432,7 @@ class VoxelUpdate:
             timer = StageTimer(d, False)
             self.clear()
         build_voxels(
-            sb.pd if index_points is None else index_points,
+            sb.points(index_by or "pd"),
             sb.corr,
             self.scales.grid,
             sb.table,
@@ -449,7 +449,7 @@ class VoxelUpdate:
         timer.mark(VOXELS)
         self.fit()
         timer.mark(FIT)
-        self.select_and_apply(gaussians, index_points)
+        self.select_and_apply(gaussians, index_by)
         timer.mark(UPDATE)
         self.has_run = True
         stats = self.read_stats()
@@ -492,10 +492,10 @@ class VoxelUpdate:
             device=d,
         )
 
-    def select_and_apply(self, gaussians, index_points) -> None:
+    def select_and_apply(self, gaussians, index_by: str | None) -> None:
         """Stage ``update``: :func:`~codgs_warp.update_stages.select_and_apply` with this frame's per-Gaussian votes,
-        scores and keyframe pose (``index_points``: the points that picked the voxels, which a strategy's own
-        corrections may look at)."""
+        scores and keyframe pose (``index_by``: the points that picked the voxels, as :meth:`run_voxels`, which a
+        strategy's own corrections may look at)."""
         cfg, d, sb, gb = self.config, self.device, self.samples, self.gauss
         N = gaussians.count
         gb.grow(N, self.scales.num_scales)
@@ -721,16 +721,16 @@ class AnchoredUpdate(VoxelUpdate):
             self.lift_parts_ms = parts.ms
         timer.mark(LIFT)
         timer.ms[DEPTH] = 0.0
-        return self.run_voxels(gaussians, timer, index_points=sb.points(cfg.voxel_key))
+        return self.run_voxels(gaussians, timer, index_by=cfg.voxel_key)
 
-    def select_and_apply(self, gaussians, index_points) -> None:
+    def select_and_apply(self, gaussians, index_by: str | None) -> None:
         """Stage ``update``: the shared selection and rigid update, then each moved Gaussian corrected towards its own
         observations (``gaussian_prior``; voxels keyed by the owner, kernels/attribution.py)."""
-        super().select_and_apply(gaussians, index_points)
+        super().select_and_apply(gaussians, index_by)
         if not gaussians.count:
             return
         cfg, d, sb, gb = self.config, self.device, self.samples, self.gauss
-        if self.own.gaussian_prior is not None and index_points is not None and index_points is sb.owner:
+        if self.own.gaussian_prior is not None and index_by == "owner":
             correct_gaussians(
                 sb.corr,
                 sb.gid,

@@ -14,8 +14,13 @@ GUIDE = os.path.join(ROOT, "docs", "EXTENDING.md")
 
 NAMES = [
     ("codgs_warp.update_state", ["SampleBuffers", "VoxelBuffers", "GaussianBuffers", "KeyframeMaps"]),
-    ("codgs_warp.update_stages", ["vote_gaussians", "score_gaussians", "correct_gaussians", "keyframe_arg"]),
-    ("codgs_warp.update_strategies", ["VoxelUpdate", "PaperUpdate", "AnchoredUpdate", "PhotometricStage"]),
+    ("codgs_warp.update_state", ["PhotoBuffers", "PhotoKeyframe", "TrackBuffers", "FrameInput", "PictureBuffers"]),
+    ("codgs_warp.update_state", ["DeviceRig"]),
+    ("codgs_warp.update_stages", ["vote_gaussians", "score_gaussians", "correct_gaussians", "guard_photometric"]),
+    ("codgs_warp.update_stages", ["ON", "OFF"]),
+    ("codgs_warp.update_strategies", ["VoxelUpdate", "PaperUpdate", "AnchoredUpdate"]),
+    ("codgs_warp.photo", ["PhotometricRefiner"]),
+    ("codgs_warp.track", ["PhotoTracker"]),
     ("codgs_warp.update_strategies", ["strategy_for", "REFINEMENT_STAGES", "refinement_stages"]),
     ("codgs_warp.stages", ["STAGE_REGISTRY", "Stage", "StageTimer"]),
     ("codgs_warp.config", ["UpdateConfig", "AnchoredConfig", "PRESETS"]),
