@@ -1,8 +1,13 @@
 """The photometric refinement stage: the motion update's loop closed on the decoded train pictures.
 
-:class:`PhotometricRefiner` owns the stage's device state and runs it (kernels/photo.py; the kernel sequence is
-:func:`codgs_warp.update_stages.refine_photometric`). Any update strategy can run it after its own fit:
-:class:`~codgs_warp.motion.MotionUpdater` does when ``UpdateConfig.photo_iterations`` is not 0 (-1: the guard alone).
+:class:`PhotometricRefiner` is the stage (``update_strategies.REFINEMENT_STAGES``: any update strategy runs it after
+its own fit; :class:`~codgs_warp.motion.MotionUpdater` does when ``UpdateConfig.photo_iterations`` is not 0, -1: the
+guard alone) and its solver. Its state is declared in :mod:`codgs_warp.update_state`
+(:class:`~codgs_warp.update_state.PhotoBuffers` per frame, :class:`~codgs_warp.update_state.PhotoKeyframe` and its
+:class:`~codgs_warp.update_state.PhotoLevel` list per GOP), its kernel sequences are the launchers of
+:mod:`codgs_warp.update_stages` (``prepare_photometric``, ``refine_photometric``, ``tentative_photometric``,
+``guard_photometric``), and it reads the front's :class:`~codgs_warp.update_state.FrameInput` (the pictures on the
+device once per frame, the near plane, the keyframe means read back once).
 
 Per GOP (:meth:`PhotometricRefiner.set_keyframe`): the voxel of every Gaussian's keyframe mean at scale
 ``photo_scale`` (a sparse list of the occupied cells, one host pass over the keyframe means, which the keyframe has read
@@ -153,6 +158,34 @@ def frame_pictures(own: PictureBuffers, images, frame: FrameInput | None, what: 
     return own
 
 
+def reference_samples(
+    key_lum, key_depth, key_alpha, key_id, *, stride: int, alpha_threshold: float, rig, gauss_vid, edge_tol, device
+):
+    """The reference samples of a GOP (kernels/photo.py ``build_photo_samples``), shared by the refinement and the
+    tracker: one slot per pixel of a ``stride`` grid of every train camera, filled where the keyframe render is opaque
+    (``key_alpha`` >= ``alpha_threshold``), owned (``key_id``) and no silhouette (``edge_tol``), back-projected at the
+    keyframe depth through ``rig`` (a :class:`~codgs_warp.update_state.DeviceRig`). ``key_lum``: float32 [C, H, W]
+    the keyframe's blurred luminance; ``key_depth`` / ``key_alpha`` / ``key_id``: [C, Hd, Wd]; ``gauss_vid``: int32
+    [N] the owners' voxels. Returns (point vec3d [P] metres, ref float32 [P], gid, vid, cam int32 [P] (-1: empty
+    slot), the grid (C, Hs, Ws)), P = C Hs Ws, allocated here (once per GOP)."""
+    C, H, W = key_lum.shape
+    s, d = int(stride), device
+    Hs, Ws = (H + s - 1) // s, (W + s - 1) // s
+    P = C * Hs * Ws
+    point, ref = wp.zeros(P, dtype=wp.vec3d, device=d), wp.zeros(P, dtype=wp.float32, device=d)
+    gid, vid, cam = (wp.full(P, -1, dtype=wp.int32, device=d) for _ in range(3))
+    Hd, Wd = key_depth.shape[1], key_depth.shape[2]
+    wp.launch(
+        k_photo.build_photo_samples,
+        dim=(C, Hs, Ws),
+        inputs=[key_lum, key_depth, key_alpha, key_id, wp.vec2d(Wd / W, Hd / H), s, float(alpha_threshold)]
+        + [*rig.lift, gauss_vid, float(edge_tol)],
+        outputs=[point, ref, gid, vid, cam],
+        device=d,
+    )
+    return point, ref, gid, vid, cam, (C, Hs, Ws)
+
+
 class PhotometricRefiner:
     """Per-voxel photometric refinement of the Gaussians' motion against the decoded train pictures, and the
     refinement stage any strategy runs after its fit (``update_strategies.REFINEMENT_STAGES``): its reference samples
@@ -271,7 +304,6 @@ class PhotometricRefiner:
         each sit above it (refined coarse to fine). ``near``: the near plane of the photometric projection, metres."""
         d, b = self.device, self.buffers
         cfg = self.config
-        C, H, W = b.shape
         per_gaussian = cfg.photo_attribution or cfg.photo_keyframe_attribution
         self.key = key = PhotoKeyframe(gaussians, reference, per_gaussian=per_gaussian, device=d)
         if frame is not None and frame.means is not None:
@@ -282,33 +314,20 @@ class PhotometricRefiner:
         self.rig = self.device_rig.photo_value(near)
         pictures = self._frame_pictures(images, frame)
         wp.launch(k_photo.blur_luminance, dim=b.key_lum.shape, inputs=[pictures.img], outputs=[b.key_lum], device=d)
-        s = int(cfg.photo_stride)
-        Hs, Ws = (H + s - 1) // s, (W + s - 1) // s
-        P = C * Hs * Ws
-        point, ref = wp.zeros(P, dtype=wp.vec3d, device=d), wp.zeros(P, dtype=wp.float32, device=d)
-        gid, vid0 = wp.full(P, -1, dtype=wp.int32, device=d), wp.full(P, -1, dtype=wp.int32, device=d)
-        cam = wp.zeros(P, dtype=wp.int32, device=d)
-        key.num_samples = P
-        Hd, Wd = key_depth.shape[1], key_depth.shape[2]
-        wp.launch(
-            k_photo.build_photo_samples,
-            dim=(C, Hs, Ws),
-            inputs=[
-                b.key_lum,
-                key_depth,
-                key_alpha,
-                key_id,
-                wp.vec2d(Wd / W, Hd / H),
-                s,
-                float(alpha_threshold),
-                *self.device_rig.lift,
-                key.levels[0].gauss_vid,
-                float(cfg.photo_edge_tol or 0.0),
-            ],
-            outputs=[point, ref, gid, vid0, cam],
+        point, ref, gid, vid0, cam, grid = reference_samples(
+            b.key_lum,
+            key_depth,
+            key_alpha,
+            key_id,
+            stride=int(cfg.photo_stride),
+            alpha_threshold=alpha_threshold,
+            rig=self.device_rig,
+            gauss_vid=key.levels[0].gauss_vid,
+            edge_tol=float(cfg.photo_edge_tol or 0.0),
             device=d,
         )
-        self._level_samples(point, ref, gid, vid0, cam, (C, Hs, Ws))
+        key.num_samples = int(point.shape[0])
+        self._level_samples(point, ref, gid, vid0, cam, grid)
         key.samples = key.levels[-1].samples
         self.ready = True
 

@@ -33,7 +33,7 @@ from .cameras import CameraRig
 from .config import TrackKnobs
 from .kernels import photo as k_photo
 from .kernels import track as k_track
-from .photo import PhotoStats, frame_pictures, keyframe_pictures_ready
+from .photo import PhotoStats, frame_pictures, keyframe_pictures_ready, reference_samples
 from .stages import UPDATE_STAGES, StageTimer
 from .update_stages import NOISE_MIN_SAMPLES, blur_tent
 from .update_state import (
@@ -201,23 +201,19 @@ class PhotoTracker:
         pictures = frame_pictures(self.pictures, images, frame, "photometric tracker")
         key_lum = wp.zeros(b.shape, dtype=wp.float32, device=d)
         wp.launch(k_photo.blur_luminance, dim=key_lum.shape, inputs=[pictures.img], outputs=[key_lum], device=d)
-        s = int(self.config.track_stride)
-        C, H, W = key_lum.shape
-        Hs, Ws = (H + s - 1) // s, (W + s - 1) // s
-        P = C * Hs * Ws
-        point, ref = wp.zeros(P, dtype=wp.vec3d, device=d), wp.zeros(P, dtype=wp.float32, device=d)
-        gid, vid, cam = (wp.full(P, -1, dtype=wp.int32, device=d) for _ in range(3))
-        Hd, Wd = key_depth.shape[1], key_depth.shape[2]
-        edge = float(self.config.track_edge_tol or 0.0)
-        wp.launch(
-            k_photo.build_photo_samples,
-            dim=(C, Hs, Ws),
-            inputs=[key_lum, key_depth, key_alpha, key_id, wp.vec2d(Wd / W, Hd / H), s, float(alpha_threshold)]
-            + [*self.device_rig.lift, key.gauss_vid, edge],
-            outputs=[point, ref, gid, vid, cam],
+        point, ref, gid, vid, cam, grid = reference_samples(
+            key_lum,
+            key_depth,
+            key_alpha,
+            key_id,
+            stride=int(self.config.track_stride),
+            alpha_threshold=alpha_threshold,
+            rig=self.device_rig,
+            gauss_vid=key.gauss_vid,
+            edge_tol=float(self.config.track_edge_tol or 0.0),
             device=d,
         )
-        refs = [ref.numpy() if r == 0 else self._level_reference(key_lum, r, gid, (C, Hs, Ws)) for r in b.blur]
+        refs = [ref.numpy() if r == 0 else self._level_reference(key_lum, r, gid, grid) for r in b.blur]
         key.set_samples(point.numpy(), np.stack(refs), gid.numpy(), vid.numpy(), cam.numpy(), means, vid_g)
         self.ready = True
 

@@ -541,6 +541,43 @@ def test_each_frames_pictures_go_to_the_device_once(tiny4, monkeypatch, preset):
     assert where == ["MotionUpdater"] * len(res.frames)
 
 
+@pytest.mark.parametrize("preset", ["medium-photo", "medium-track"])
+def test_a_keyframe_reads_its_means_back_once(tiny4, monkeypatch, preset):
+    # the front reads a keyframe's means back once (MotionUpdater.set_keyframe) and hands them to the strategy and to
+    # the refinement or the tracker in its FrameInput: inside set_keyframe nothing reads them a second time
+    import codgs_warp.motion as motion
+    from codgs_warp.gaussians import Gaussians
+
+    reads, inside = [], []
+    front_read, means_numpy, set_keyframe = (
+        motion.keyframe_means,
+        Gaussians.means_numpy,
+        motion.MotionUpdater.set_keyframe,
+    )
+
+    def counted_front(g):
+        reads.append("front")
+        return front_read(g)
+
+    def counted_stage(self):
+        if inside:
+            reads.append("stage")
+        return means_numpy(self)
+
+    def keyframe(self, *args, **kwargs):
+        inside.append(True)
+        try:
+            return set_keyframe(self, *args, **kwargs)
+        finally:
+            inside.pop()
+
+    monkeypatch.setattr(motion, "keyframe_means", counted_front)
+    monkeypatch.setattr(Gaussians, "means_numpy", counted_stage)
+    monkeypatch.setattr(motion.MotionUpdater, "set_keyframe", keyframe)
+    _, _, res = _stream_state(tiny4, UpdateConfig.preset(preset))
+    assert reads and set(reads) == {"front"}
+
+
 def test_flow_photo_puts_the_flow_baseline_through_the_closed_loop(tiny4):
     # flow_photo: the flow baseline's vectors go through the same refinement (its stats carry the refinement's);
     # without it the flow baseline stays open loop
