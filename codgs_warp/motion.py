@@ -175,11 +175,11 @@ class MotionUpdater:
 
     def refine_photometric(self, gaussians, motions):
         """The photometric refinement alone (stage ``photo``, ``photo_iterations`` not 0), from whatever pose
-        ``gaussians``
-        are in, moved in place: what :meth:`step` runs after the codec fit. The loss ladder starts it at frame t's truth
-        (how far the photometric objective's minimum lies from the truth) and at t-1's (its reach without the codec).
-        ``motions`` as in :meth:`step`, with frame t's decoded train pictures (``image``). None before a keyframe with
-        pictures; else its :class:`~codgs_warp.photo.PhotoStats`."""
+        ``gaussians`` are in, moved in place: what :meth:`step` runs after the codec fit. The loss ladder starts it at
+        frame t's truth (how far the photometric objective's minimum lies from the truth) and at t-1's (its reach
+        without the codec). ``motions`` as in :meth:`step`, with frame t's decoded train pictures (``image``, uploaded
+        once here; no coverage: no codec fit ran). None before a keyframe with pictures; else its
+        :class:`~codgs_warp.photo.PhotoStats`."""
         if self.photo_stage is None:
             raise ValueError(
                 "MotionUpdater.refine_photometric: the configuration has no refinement (photo_iterations = 0)"
