@@ -11,8 +11,8 @@ configures (the table is :data:`GROUPS`):
 - ``rigid``, :class:`RigidConfig`: the per-voxel rigid fit (Kabsch or ray fit, its passes, the significance test);
 - ``select``, :class:`SelectConfig`: the selection and application (the scale rule, the static vote);
 - ``anchored``, :class:`AnchoredConfig`: the keyframe-anchored update's own knobs (``AnchoredUpdate``);
-- ``photo``, :class:`PhotoConfig`: the photometric refinement (``PhotometricStage``; flat names ``photo_*``);
-- ``track``, :class:`TrackConfig`: the photometric tracker (``TrackingStage``; flat names ``track_*``).
+- ``photo``, :class:`PhotoConfig`: the photometric refinement (``photo.PhotometricRefiner``; flat names ``photo_*``);
+- ``track``, :class:`TrackConfig`: the photometric tracker (``track.PhotoTracker``; flat names ``track_*``).
 
 Flat names. Every knob keeps the one flat name it always had (``photo_huber`` is ``photo.huber``, ``consensus`` is
 ``voxels.consensus``): :meth:`UpdateConfig.flat` / :meth:`UpdateConfig.from_flat` convert, and ``metrics.json``,

@@ -38,8 +38,6 @@ the keyframe (one read of the means; call :meth:`MotionUpdater.set_keyframe` ahe
 from __future__ import annotations
 
 import warnings
-from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 import warp as wp
@@ -47,14 +45,23 @@ import warp as wp
 from ._warp import get_device
 from .cameras import CameraRig
 from .config import UpdateConfig
-from .update_stages import Correspondences, accumulate_moments, solve_voxels
-from .update_state import VoxelBuffers
+from .photo import PhotometricRefiner
+from .update_stages import accumulate_moments, solve_voxels
+from .update_state import (
+    Correspondences,
+    DeviceRig,
+    FrameInput,
+    PictureBuffers,
+    UpdateStats,
+    VoxelBuffers,
+    VoxelField,
+)
 from .update_strategies import (
-    PhotometricStage,
     VoxelUpdate,
     expected_correspondences,
     keyframe_means,
     refinement_stages,
+    stages_read_pictures,
     strategy_for,
 )
 
@@ -63,73 +70,16 @@ __all__ = ["MotionUpdater", "UpdateStats", "VoxelField", "kabsch"]
 _MAX_CAMERAS = 64
 
 
-@dataclass(frozen=True)
-class UpdateStats:
-    """What one :meth:`MotionUpdater.step` did.
-
-    Attributes:
-        samples: MV samples lifted (blocks x samples per block).
-        correspondences: correspondences kept after the background and tau_mot tests.
-        occupied_voxels: per scale, voxels holding at least one correspondence.
-        valid_voxels: per scale, voxels passing the floor and consensus tests (Eq. 9).
-        moving_voxels: per scale, valid voxels that also pass the significance test (= valid when it is off).
-        moved_gaussians: per scale, Gaussians moved by a voxel of that scale.
-        failed_inserts: per scale, correspondences not accumulated (hash probe limit, voxel capacity, key range).
-        scales_m: the voxel sizes, metres, descending.
-        floor: the observation floor per scale, correspondences.
-        photo: the photometric refinement's :class:`~codgs_warp.photo.PhotoStats` (None where it did not run).
-    """
-
-    samples: int
-    correspondences: int
-    occupied_voxels: tuple[int, ...]
-    valid_voxels: tuple[int, ...]
-    moving_voxels: tuple[int, ...]
-    moved_gaussians: tuple[int, ...]
-    failed_inserts: tuple[int, ...]
-    scales_m: tuple[float, ...]
-    floor: tuple[float, ...]
-    photo: Any = None
-
-
-@dataclass(frozen=True)
-class VoxelField:
-    """The rigid motion field of one scale, for plots (numpy, one row per occupied voxel).
-
-    Attributes:
-        scale: voxel size, metres.
-        centers: [V,3] float64 voxel centres, metres, world.
-        R: [V,3,3] float64 rotations (identity for invalid, static or fewer-than-3 voxels).
-        t: [V,3] float64 world translations (p_d = R p_s + t), metres.
-        rho: [V] float64 RMS fit residual, metres (of the transform stored, identity for static voxels).
-        eta: [V] float64 inlier ratio in [0, 1].
-        count: [V] int32 correspondences.
-        n_cams: [V] int32 distinct cameras.
-        camera_mask: [V] int64 bitmask of the contributing cameras (bit c = camera c of the rig).
-        valid: [V] bool, passes floor and consensus (Eq. 9).
-        moving: [V] bool, valid and significantly moving (the transform applied is not the identity).
-    """
-
-    scale: float
-    centers: np.ndarray
-    R: np.ndarray
-    t: np.ndarray
-    rho: np.ndarray
-    eta: np.ndarray
-    count: np.ndarray
-    n_cams: np.ndarray
-    camera_mask: np.ndarray
-    valid: np.ndarray
-    moving: np.ndarray
-
-
 class MotionUpdater:
     """Moves Gaussians in place from the codec motion vectors of one P-frame (Algorithm 1, or the anchored update).
 
     The front of the update: :attr:`strategy` is the :class:`~codgs_warp.update_strategies.PaperUpdate` or
     :class:`~codgs_warp.update_strategies.AnchoredUpdate` of ``config.anchor`` (which owns the device state), and
     :attr:`stages` the refinement stages the configuration turns on (``update_strategies.REFINEMENT_STAGES``: the
-    photometric refinement when ``config.photo_iterations`` is not 0), run after the strategy's step.
+    photometric refinement when ``config.photo_iterations`` is not 0), run after the strategy's step. The front
+    uploads the train rig once (:attr:`rig`) and, per frame, builds the one
+    :class:`~codgs_warp.update_state.FrameInput` that the strategy and every stage read (:meth:`frame_input`: the
+    decoded pictures go to the device once, into :attr:`pictures`).
 
     Args:
         config: the :class:`~codgs_warp.config.UpdateConfig`.
@@ -155,12 +105,35 @@ class MotionUpdater:
         self.cameras = cameras
         self.device = get_device(device)
         self.timing = bool(timing)
-        self.stages = refinement_stages(config, cameras, self.device)
+        self.rig = DeviceRig(cameras, self.device)
+        """The train rig on the device, uploaded once per run: the strategy's lifts and every stage read it."""
+        C, H, W = len(cameras), cameras.height, cameras.width
+        self.pictures = PictureBuffers(C, H, W, self.device) if stages_read_pictures(config) else None
+        """Each frame's decoded train pictures on the device, uploaded once per frame by :meth:`frame_input` (None
+        where neither the strategy nor a stage reads pictures)."""
+        self.stages = refinement_stages(config, cameras, self.device, rig=self.rig, pictures=self.pictures)
         maps = any(stage.needs_keyframe_maps for stage in self.stages)
         self.strategy: VoxelUpdate = strategy_for(config)(
-            config, cameras, self.device, timing=self.timing, keyframe_maps=maps
+            config, cameras, self.device, timing=self.timing, keyframe_maps=maps, rig=self.rig
         )
-        self.strategy.request_keyframe = self.set_keyframe
+
+    def frame_input(self, motions=None, images=None, *, coverage: bool = True, means=None) -> FrameInput:
+        """The :class:`~codgs_warp.update_state.FrameInput` of one frame: its blocks ``motions`` (None for a
+        keyframe), its decoded train pictures (``images``; None: those the blocks carry, ``motions[c].image``)
+        uploaded to :attr:`pictures` once here where something reads them, and the near plane of the update."""
+        if images is None and motions is not None:
+            images = [getattr(m, "image", None) for m in motions]
+        pictures = self.pictures if images is not None else None
+        if pictures is not None and motions is not None and len(images) != len(self.cameras):
+            pictures = None  # the strategy's check of the blocks says what is wrong
+        if pictures is not None and any(im is not None for im in images):
+            pictures.upload(images, "MotionUpdater")
+        return FrameInput(motions, images, pictures, self.strategy.depth.near, coverage, means)
+
+    def _keyframe_first(self, gaussians) -> None:
+        """A first step that comes before any keyframe sets one from its Gaussians (without pictures)."""
+        if self.strategy.needs_keyframe():
+            self.set_keyframe(gaussians)
 
     # ------------------------------------------------------------------ keyframe
     def set_keyframe(self, gaussians, images=None) -> None:
@@ -177,10 +150,12 @@ class MotionUpdater:
         order), which the photometric refinement (``photo_iterations`` not 0) takes its reference samples from; without
         them the refinement does not run in this GOP (warned once). The motion-vector refinement (``mv_refine``)
         compares the first P-frame's pictures with them."""
-        self.strategy.set_keyframe(gaussians, keyframe_means(gaussians))
-        self.strategy.set_keyframe_pictures(images)
+        means = keyframe_means(gaussians)
+        self.strategy.set_keyframe(gaussians, means)
+        frame = self.frame_input(images=images, means=means)
+        self.strategy.set_keyframe_pictures(frame)
         for stage in self.stages:
-            stage.set_keyframe(gaussians, images, self.strategy)
+            stage.start_gop(gaussians, frame, self.strategy)
 
     # ------------------------------------------------------------------ the update
     def step(self, gaussians, motions) -> UpdateStats:
@@ -191,24 +166,27 @@ class MotionUpdater:
         ``motions``: one object per camera (rig order) with ``dst``, ``src`` float32 [M,2] block centres (pixels)
         and ``size`` int32 [M,2] block (w, h) (e.g. ``codgs_warp.codec.FrameMotion``).
         """
-        stats = self.strategy.step(gaussians, motions)
+        self._keyframe_first(gaussians)
+        frame = self.frame_input(motions)
+        stats = self.strategy.step(gaussians, frame)
         for stage in self.stages:
-            stats = stage.run(gaussians, motions, stats, self.strategy)
+            stats = stage.run(gaussians, frame, stats, self.strategy)
         return stats
 
     def refine_photometric(self, gaussians, motions):
         """The photometric refinement alone (stage ``photo``, ``photo_iterations`` not 0), from whatever pose
-        ``gaussians``
-        are in, moved in place: what :meth:`step` runs after the codec fit. The loss ladder starts it at frame t's truth
-        (how far the photometric objective's minimum lies from the truth) and at t-1's (its reach without the codec).
-        ``motions`` as in :meth:`step`, with frame t's decoded train pictures (``image``). None before a keyframe with
-        pictures; else its :class:`~codgs_warp.photo.PhotoStats`."""
+        ``gaussians`` are in, moved in place: what :meth:`step` runs after the codec fit. The loss ladder starts it at
+        frame t's truth (how far the photometric objective's minimum lies from the truth) and at t-1's (its reach
+        without the codec). ``motions`` as in :meth:`step`, with frame t's decoded train pictures (``image``, uploaded
+        once here; no coverage: no codec fit ran). None before a keyframe with pictures; else its
+        :class:`~codgs_warp.photo.PhotoStats`."""
         if self.photo_stage is None:
             raise ValueError(
                 "MotionUpdater.refine_photometric: the configuration has no refinement (photo_iterations = 0)"
             )
         empty = UpdateStats(0, 0, (), (), (), (), (), (), ())
-        return self.photo_stage.run(gaussians, motions, empty, self.strategy, coverage=False).photo
+        frame = self.frame_input(motions, coverage=False)
+        return self.photo_stage.run(gaussians, frame, empty, self.strategy).photo
 
     def step_with_depth(self, gaussians, motions, depth, alpha) -> UpdateStats:
         """The update after the depth rendering: lift -> voxels -> Kabsch -> select/apply, in place.
@@ -228,7 +206,8 @@ class MotionUpdater:
             raise ValueError(
                 f"MotionUpdater: depth {depth.shape} and alpha {alpha.shape} must both be [C={len(self.cameras)}, H, W]"
             )
-        return self.strategy.step_with_depth(gaussians, motions, depth, alpha)
+        frame = FrameInput(motions, None, None, self.strategy.depth.near)  # the lift alone reads no pictures
+        return self.strategy.step_with_depth(gaussians, frame, depth, alpha)
 
     def step_from_correspondences(self, gaussians, ps, pd, cameras, *, index_by: str | None = None) -> UpdateStats:
         """The update after the lift, on given correspondences: voxels -> fit -> select/apply, in place.
@@ -262,7 +241,7 @@ class MotionUpdater:
             self.set_keyframe(gaussians)
         st = self.strategy
         st.load_correspondences(ps, pd, cam)
-        return st.run_voxels(gaussians, index_points=st.samples.ps if index_by == "ps" else None)
+        return st.run_voxels(gaussians, index_by="ps" if index_by == "ps" else None)
 
     def _as_depth(self, a, name):
         if isinstance(a, wp.array):
@@ -375,15 +354,16 @@ class MotionUpdater:
         return self.strategy.keyframe_ms
 
     @property
-    def photo(self):
-        """The :class:`~codgs_warp.photo.PhotometricRefiner` (None when ``photo_iterations`` is 0 or before a
-        keyframe)."""
-        return None if self.photo_stage is None else self.photo_stage.refiner
+    def photo(self) -> PhotometricRefiner | None:
+        """The :class:`~codgs_warp.photo.PhotometricRefiner` among :attr:`stages` (None when ``photo_iterations`` is
+        0); its ``ready`` says whether a keyframe with pictures started it."""
+        return self.photo_stage
 
     @property
-    def photo_stage(self) -> PhotometricStage | None:
-        """The :class:`~codgs_warp.update_strategies.PhotometricStage` among :attr:`stages` (None when it is off)."""
-        return next((s for s in self.stages if isinstance(s, PhotometricStage)), None)
+    def photo_stage(self) -> PhotometricRefiner | None:
+        """The photometric refinement stage (:class:`~codgs_warp.photo.PhotometricRefiner`) among :attr:`stages`
+        (None when it is off)."""
+        return next((s for s in self.stages if isinstance(s, PhotometricRefiner)), None)
 
     # ------------------------------------------------------------------ inspection (host reads)
     def _require_run(self, what):

@@ -1,5 +1,7 @@
-"""The declared device state of the motion update: one class per group of buffers, each field with its dtype, shape
-and unit, allocated by one ``allocate`` and resized by one ``grow`` (as warp's ``Model`` / ``State``).
+"""The declared device state of the motion update, its ground floor: one class per group of buffers, each field with
+its dtype, shape and unit, allocated by one ``allocate`` (or its constructor) and resized by one ``grow`` (as warp's
+``Model`` / ``State``), and the ``@wp.struct`` views the kernels read as methods of the group that owns the arrays (as
+warp.fem's ``cell_arg_value``). It imports the kernels and nothing of the update above it.
 
 The groups, by what indexes them::
 
@@ -11,33 +13,49 @@ The groups, by what indexes them::
     GaussianBuffers  per Gaussian N the scale each Gaussian took, the per-Gaussian votes, scores and corrections
     KeyframeMaps     per pixel      the anchored update's keyframe depth / owner maps and origin maps, and the
                                     keyframe pose of every Gaussian
+    DecodedLuminance per pixel      the luminance of frames t and t-1 for the motion-vector refinement
+    DeviceRig        per camera C   the train rig on the device, uploaded once per run by the front
+    PictureBuffers   per pixel      a frame's decoded pictures on the device, uploaded once per frame by the front
+    FrameInput       per frame      one frame's input: blocks, pictures (host and device), near plane, keyframe means
+    PhotoBuffers     per pixel      the photometric refinement's per-frame luminance, exposure, noise and totals
+    PhotoLevel       per voxel      one level of the refinement: its voxels, samples and pictures
+    PhotoKeyframe    per GOP        the refinement's keyframe pose, anchor, per-Gaussian costs, levels and samples
+    TrackBuffers     per pixel      the tracker's per-frame luminance of every level, noise and Huber scale
+    TrackKeyframe    per GOP        the tracker's keyframe and codec pose, samples sorted by voxel, voxel state
 
-The update strategies (:mod:`codgs_warp.update_strategies`) own one of each and hand their arrays to the stage
-launchers (:mod:`codgs_warp.update_stages`); nothing here launches a kernel but the clearing of a buffer, and no
-buffer is created on first use: a group that a configuration does not use holds [1] placeholders, which the kernels
-are told not to read.
+and the records ``UpdateStats`` (what one step did) and ``VoxelField`` (a scale's motion field, for plots), with the
+host-side named tuples ``MotionVectors``, ``RigArrays``, ``Correspondences``, ``VoxelGrid``.
+
+The update strategies (:mod:`codgs_warp.update_strategies`) and the refinement stages (:mod:`codgs_warp.photo`,
+:mod:`codgs_warp.track`) own their groups and hand them to the stage launchers (:mod:`codgs_warp.update_stages`);
+nothing here launches a kernel but the clearing of a buffer and the luminance of the vector refinement's pictures,
+and no buffer is created on first use: a group that a configuration does not use holds [1] placeholders, which the
+kernels are told not to read.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from typing import Any, NamedTuple
+
 import numpy as np
 import warp as wp
 
-from .update_stages import (
-    Correspondences,
-    MotionVectors,
-    VoxelGrid,
-    anchor_links_arg,
-    correspondences_arg,
-    keyframe_arg,
-    motion_vectors_arg,
-    voxel_fit_arg,
-    voxel_grid_arg,
-    voxel_hash,
-    voxel_moments,
-)
+from .kernels import anchor as k_anchor
+from .kernels import lift as k_lift
+from .kernels import photo as k_photo
+from .kernels import track as k_track
+from .kernels import update as k_update
+from .kernels import voxel_hash as k_hash
+from .kernels.mv_refine import picture_luminance
 
 __all__ = [
+    "UpdateStats",
+    "VoxelField",
+    "MotionVectors",
+    "RigArrays",
+    "Correspondences",
+    "VoxelGrid",
     "KeyframeScales",
     "StepCounters",
     "BlockBuffers",
@@ -45,8 +63,143 @@ __all__ = [
     "VoxelBuffers",
     "GaussianBuffers",
     "KeyframeMaps",
+    "DecodedLuminance",
+    "PictureBuffers",
+    "FrameInput",
+    "upload_pictures",
+    "DeviceRig",
+    "PhotoBuffers",
+    "PhotoLevel",
+    "PhotoKeyframe",
+    "photo_voxel_ids",
+    "TrackBuffers",
+    "TrackKeyframe",
+    "sort_samples_by_voxel",
     "next_pow2",
 ]
+
+
+@dataclass(frozen=True)
+class UpdateStats:
+    """What one :meth:`MotionUpdater.step` did.
+
+    Attributes:
+        samples: MV samples lifted (blocks x samples per block).
+        correspondences: correspondences kept after the background and tau_mot tests.
+        occupied_voxels: per scale, voxels holding at least one correspondence.
+        valid_voxels: per scale, voxels passing the floor and consensus tests (Eq. 9).
+        moving_voxels: per scale, valid voxels that also pass the significance test (= valid when it is off).
+        moved_gaussians: per scale, Gaussians moved by a voxel of that scale.
+        failed_inserts: per scale, correspondences not accumulated (hash probe limit, voxel capacity, key range).
+        scales_m: the voxel sizes, metres, descending.
+        floor: the observation floor per scale, correspondences.
+        photo: the photometric refinement's :class:`~codgs_warp.photo.PhotoStats` (None where it did not run).
+    """
+
+    samples: int
+    correspondences: int
+    occupied_voxels: tuple[int, ...]
+    valid_voxels: tuple[int, ...]
+    moving_voxels: tuple[int, ...]
+    moved_gaussians: tuple[int, ...]
+    failed_inserts: tuple[int, ...]
+    scales_m: tuple[float, ...]
+    floor: tuple[float, ...]
+    photo: Any = None
+
+
+@dataclass(frozen=True)
+class VoxelField:
+    """The rigid motion field of one scale, for plots (numpy, one row per occupied voxel).
+
+    Attributes:
+        scale: voxel size, metres.
+        centers: [V,3] float64 voxel centres, metres, world.
+        R: [V,3,3] float64 rotations (identity for invalid, static or fewer-than-3 voxels).
+        t: [V,3] float64 world translations (p_d = R p_s + t), metres.
+        rho: [V] float64 RMS fit residual, metres (of the transform stored, identity for static voxels).
+        eta: [V] float64 inlier ratio in [0, 1].
+        count: [V] int32 correspondences.
+        n_cams: [V] int32 distinct cameras.
+        camera_mask: [V] int64 bitmask of the contributing cameras (bit c = camera c of the rig).
+        valid: [V] bool, passes floor and consensus (Eq. 9).
+        moving: [V] bool, valid and significantly moving (the transform applied is not the identity).
+    """
+
+    scale: float
+    centers: np.ndarray
+    R: np.ndarray
+    t: np.ndarray
+    rho: np.ndarray
+    eta: np.ndarray
+    count: np.ndarray
+    n_cams: np.ndarray
+    camera_mask: np.ndarray
+    valid: np.ndarray
+    moving: np.ndarray
+
+
+class MotionVectors(NamedTuple):
+    """This frame's codec blocks on the device, [B] each (B = the block capacity; ``num_blocks[0]`` in use)."""
+
+    dst: wp.array  # vec2, block centre in frame t, pixels
+    src: wp.array  # vec2, block centre in frame t-1, pixels
+    size: wp.array  # vec2i, block (w, h), pixels
+    cam: wp.array  # int32, camera index (rig order)
+    offset: wp.array  # int32, first correspondence slot of the block
+
+    def arg_value(self, num_blocks):
+        """The ``@wp.struct`` ``MotionVectorsArg`` (kernels/lift.py) over these arrays and the int32 [1] block count
+        ``num_blocks`` (the same arrays, not copies). Build it once per allocation."""
+        a = k_lift.MotionVectorsArg()
+        a.dst, a.src, a.size, a.cam, a.offset = self
+        a.num_blocks = num_blocks
+        return a
+
+
+class RigArrays(NamedTuple):
+    """The input rig on the device, [C] each: what back-projects a pixel (full resolution)."""
+
+    K_inv: wp.array  # mat33d inverse intrinsics
+    cam_R: wp.array  # mat33d camera->world rotation
+    cam_c: wp.array  # vec3d camera centre, metres, world
+
+    def arg_value(self):
+        """The ``@wp.struct`` ``RigArg`` (kernels/lift.py) over these arrays (built once: the rig is fixed)."""
+        a = k_lift.RigArg()
+        a.K_inv, a.cam_R, a.cam_c = self
+        return a
+
+
+class Correspondences(NamedTuple):
+    """The lift's output, [P] each (P = the correspondence capacity; ``num[0]`` slots in use)."""
+
+    ps: wp.array  # vec3d p_s, metres, world
+    pd: wp.array  # vec3d p_d, metres, world
+    cam: wp.array  # int32 camera index
+    valid: wp.array  # int32 1 = kept
+    static: wp.array  # int32 1 = the block's vector is exactly zero (static vote)
+    num: wp.array  # int32 [1] slots in use this frame
+
+    def arg_value(self):
+        """The ``@wp.struct`` ``CorrespondencesArg`` (kernels/lift.py) over what a lift writes (p_s, p_d, camera,
+        kept, static). Build it once per allocation."""
+        a = k_lift.CorrespondencesArg()
+        a.ps, a.pd, a.cam, a.valid, a.is_static = self[:5]
+        return a
+
+
+class VoxelGrid(NamedTuple):
+    """Where the voxels of every scale lie, [S] each."""
+
+    origin: wp.array  # vec3d grid origin, metres, world
+    size: wp.array  # float64 voxel size s, metres, descending
+
+    def arg_value(self):
+        """The ``@wp.struct`` ``VoxelGridArg`` (kernels/update.py) over the grid (built once per keyframe)."""
+        a = k_update.VoxelGridArg()
+        a.origin, a.size = self
+        return a
 
 
 def next_pow2(n: int) -> int:
@@ -63,7 +216,7 @@ class KeyframeScales:
         scales_m: voxel sizes, metres, descending ([S]).
         tau_mot_m, tau_in_m: the motion gate and the inlier radius, metres.
         floor: the observation floor per scale, correspondences ([S]).
-        grid: :class:`~codgs_warp.update_stages.VoxelGrid` (origin vec3d [S] metres, size float64 [S] metres).
+        grid: :class:`~codgs_warp.update_state.VoxelGrid` (origin vec3d [S] metres, size float64 [S] metres).
         grid_arg: the same as the ``VoxelGridArg`` ``@wp.struct`` (kernels/update.py).
         floor_array: float64 [S] ``floor`` on the device.
     """
@@ -84,7 +237,7 @@ class KeyframeScales:
             wp.array(origins, dtype=wp.vec3d, device=device),
             wp.array(np.asarray(scales_m, np.float64), dtype=wp.float64, device=device),
         )
-        self.grid_arg = voxel_grid_arg(self.grid)
+        self.grid_arg = self.grid.arg_value()
         self.floor_array = wp.array(np.asarray(floor, np.float64), dtype=wp.float64, device=device)
 
     @property
@@ -139,7 +292,7 @@ class BlockBuffers:
         size: vec2i [B] block (w, h), pixels.
         cam: int32 [B] camera index (rig order).
         offset: int32 [B] the block's first correspondence slot.
-        motions: the five as a :class:`~codgs_warp.update_stages.MotionVectors`.
+        motions: the five as a :class:`~codgs_warp.update_state.MotionVectors`.
         arg: the five and the frame's block count as the ``MotionVectorsArg`` ``@wp.struct`` (kernels/lift.py).
         host: their host staging, same order (pinned on CUDA, so the per-frame copies are asynchronous; on the CPU
             device the device arrays themselves, written directly).
@@ -161,7 +314,7 @@ class BlockBuffers:
         self.cam = wp.zeros(B, dtype=wp.int32, device=d)
         self.offset = wp.zeros(B, dtype=wp.int32, device=d)
         self.motions = MotionVectors(self.dst, self.src, self.size, self.cam, self.offset)
-        self.arg = motion_vectors_arg(self.motions, self.num_blocks)
+        self.arg = self.motions.arg_value(self.num_blocks)
         cuda = d.is_cuda
         self.host = tuple(wp.empty(B, dtype=a.dtype, device="cpu", pinned=True) if cuda else a for a in self.motions)
 
@@ -218,8 +371,6 @@ class VoxelBuffers:
 
     def allocate(self, num_scales: int, capacity: int) -> None:
         """Zeroed arrays for ``num_scales`` x ``capacity`` voxels."""
-        from .kernels import voxel_hash as k_hash
-
         d, S, V = self.device, int(num_scales), int(capacity)
         self.shape = (S, V)
         self.center = wp.zeros((S, V), dtype=wp.vec3d, device=d)
@@ -239,8 +390,25 @@ class VoxelBuffers:
         self.ray = wp.zeros((S, V if self.refine else 1, k_hash.RAY_MOMENTS), dtype=wp.float64, device=d)
         sums = k_hash.PLAIN_MOMENTS + (k_hash.RAY_MOMENTS if self.ray_fit else 0)
         self.fixed = wp.zeros((S * V, 2 * sums), dtype=wp.int64, device=d)
-        self.moments = voxel_moments(self)
-        self.fit = voxel_fit_arg(self)
+        self.moments = self.moments_value()
+        self.fit = self.fit_value()
+
+    def moments_value(self):
+        """The ``@wp.struct`` ``VoxelMoments`` (kernels/voxel_hash.py) over the moment arrays (count, mask, votes and
+        the fixed-point sums; the same arrays, not copies): what the hash insert clears, the moment pass accumulates
+        and the fit reads. Built once per allocation (a struct is a host object each launch copies)."""
+        m = k_hash.VoxelMoments()
+        for name in self.MOMENT_FIELDS:
+            setattr(m, name, getattr(self, name))
+        return m
+
+    def fit_value(self):
+        """The ``@wp.struct`` ``VoxelFitArg`` (kernels/update.py) over the fit arrays (centre, R, t, rho, valid,
+        count, inliers). Built once per allocation."""
+        a = k_update.VoxelFitArg()
+        for name in ("center", "R", "t", "rho", "valid", "count", "inliers"):
+            setattr(a, name, getattr(self, name))
+        return a
 
     @property
     def capacity(self) -> int:
@@ -264,7 +432,7 @@ class SampleBuffers:
         slot, vid: int32 [S, P] the hash slot and the voxel id of each correspondence per scale (-1: none).
         table_keys: int64 [S, T] packed cell keys (-1 free), T = next power of two >= 2 P (load <= 0.5).
         table_vid: int32 [S, T] compact voxel id of each slot.
-        corr: the first five and the sample count as a :class:`~codgs_warp.update_stages.Correspondences`.
+        corr: the first five and the sample count as a :class:`~codgs_warp.update_state.Correspondences`.
         corr_arg: the first five as the ``CorrespondencesArg`` ``@wp.struct``, what a lift writes (kernels/lift.py).
         links_arg: owner, gid, home, pk as the ``AnchorLinksArg`` ``@wp.struct`` (kernels/anchor.py).
         table: the ``VoxelHash`` ``@wp.struct`` over the table (kernels/voxel_hash.py).
@@ -300,11 +468,26 @@ class SampleBuffers:
         self.table_keys = wp.full((S, T), -1, dtype=wp.int64, device=d)
         self.table_vid = wp.zeros((S, T), dtype=wp.int32, device=d)
         self.corr = Correspondences(self.ps, self.pd, self.cam, self.valid, self.static, num_samples)
-        self.corr_arg = correspondences_arg(self.corr)
-        self.links_arg = anchor_links_arg(self.owner, self.gid, self.home, self.pk)
-        self.table = voxel_hash(self.table_keys, self.table_vid, self.max_probes)
+        self.corr_arg = self.corr.arg_value()
+        self.links_arg = self.links_value()
+        self.table = self.table_value()
         self.voxels = VoxelBuffers(d, ray=self.ray, refine=self.refine)
         self.voxels.allocate(S, min(P, self.max_voxels))
+
+    def links_value(self):
+        """The ``@wp.struct`` ``AnchorLinksArg`` (kernels/anchor.py) over the anchored lift's per-sample outputs
+        (owner, gid, home, pk). Built once per allocation."""
+        a = k_anchor.AnchorLinksArg()
+        a.owner, a.gid, a.home, a.pk = self.owner, self.gid, self.home, self.pk
+        return a
+
+    def table_value(self):
+        """The ``@wp.struct`` ``VoxelHash`` (kernels/voxel_hash.py) over ``table_keys`` / ``table_vid`` with the
+        probing limit ``max_probes``: what the insert fills and the update looks voxels up in. Built once per
+        allocation."""
+        table = k_hash.VoxelHash()
+        table.keys, table.vid, table.max_probes = self.table_keys, self.table_vid, int(self.max_probes)
+        return table
 
     def grow(self, samples: int, num_scales: int, num_samples) -> None:
         """Reallocate (to the next power of two, at least 1024) when a frame brings more than :attr:`capacity`
@@ -434,7 +617,18 @@ class KeyframeMaps:
         self.covered = wp.zeros((C, H, W), dtype=wp.int32, device=d)
         self.smooth_mv = wp.zeros_like(self.pixel_mv) if self.smoothing else None
         self.refined_mv = wp.zeros_like(self.pixel_mv) if self.refine else None
-        self.arg = keyframe_arg(self, (W, H))
+        self.arg = self.arg_value((W, H))
+
+    def arg_value(self, image_size: tuple[int, int]):
+        """The ``@wp.struct`` ``KeyframeArg`` (kernels/anchor.py) over these maps (origin, depth, alpha, owner id,
+        keyframe pose) with the scale from full-resolution pixels ``image_size`` (W, H) to the depth maps'. Built once
+        per allocation; its origin field follows :meth:`swap_origins`."""
+        W, H = image_size
+        a = k_anchor.KeyframeArg()
+        a.origin, a.depth, a.alpha, a.gid = self.origin, self.depth, self.alpha, self.id
+        a.depth_scale = wp.vec2d(self.depth.shape[2] / W, self.depth.shape[1] / H)
+        a.means, a.quats = self.means, self.quats
+        return a
 
     def swap_origins(self) -> None:
         """O_t becomes the input of the next frame's chain."""
@@ -470,20 +664,84 @@ def upload_pictures(images, device_img, host_img, where: str) -> np.ndarray:
     return ok
 
 
+class PictureBuffers:
+    """Frame t's decoded train pictures on the device, uploaded once per frame (:meth:`upload`) for every stage that
+    reads them (the vector refinement, the photometric refinement, the tracker).
+
+    Attributes:
+        img: uint8 [C, H, W, 3] the pictures, RGB (zero for a camera without one).
+        img_host: uint8 [C, H, W, 3] their pinned host staging on CUDA (None on the CPU).
+        camera_ok: int32 [C] 1 where camera c had a picture at the last upload (0: its samples sit out).
+        ok: bool [C] the same on the host.
+        uploads: how many uploads ran (what a test counts: one per frame).
+    """
+
+    def __init__(self, cameras: int, height: int, width: int, device):
+        C, H, W, d = int(cameras), int(height), int(width), device
+        self.img = wp.zeros((C, H, W, 3), dtype=wp.uint8, device=d)
+        self.img_host = wp.zeros((C, H, W, 3), dtype=wp.uint8, device="cpu", pinned=True) if d.is_cuda else None
+        self.camera_ok = wp.ones(C, dtype=wp.int32, device=d)
+        self.ok = np.zeros(C, bool)
+        self.uploads = 0
+
+    def upload(self, images, where: str) -> np.ndarray:
+        """``images`` (uint8 [H, W, 3] RGB per camera, rig order; None for a camera without one) to :attr:`img` and
+        :attr:`camera_ok` (:func:`upload_pictures`; ``where`` names the caller in its errors). Returns :attr:`ok`."""
+        ok = upload_pictures(images, self.img, self.img_host, where)
+        self.camera_ok.assign(ok)
+        self.ok = ok.astype(bool)
+        self.uploads += 1
+        return self.ok
+
+
+@dataclass
+class FrameInput:
+    """One frame's input to the motion update, built once per frame by the front (:class:`~codgs_warp.motion.
+    MotionUpdater`) and handed to its strategy and to every refinement stage.
+
+    Attributes:
+        motions: the codec blocks, one object per camera (rig order) with ``dst``, ``src`` float32 [M, 2] block
+            centres (pixels) and ``size`` int32 [M, 2] (e.g. ``codec.FrameMotion``); None for a keyframe.
+        images: the decoded pictures on the host, uint8 [H, W, 3] RGB per camera (None where a camera has none; None:
+            no pictures came).
+        pictures: the :class:`PictureBuffers` holding ``images`` on the device, uploaded once for this frame (None
+            where nothing reads pictures).
+        near: the near plane of the update's renders and of the photometric projection, metres.
+        coverage: whether a codec fit runs on this frame (the anchored blocks' coverage is this frame's; False where a
+            refinement runs alone).
+        means: float64 [N, 3] the keyframe means read back once (keyframes only; None otherwise).
+    """
+
+    motions: Any
+    images: Any
+    pictures: PictureBuffers | None
+    near: float
+    coverage: bool = True
+    means: np.ndarray | None = None
+
+    @property
+    def has_pictures(self) -> bool:
+        """Whether some camera has a picture of this frame on the device."""
+        return self.pictures is not None and self.images is not None and any(im is not None for im in self.images)
+
+    @property
+    def all_pictures(self) -> bool:
+        """Whether every camera has a picture of this frame (what a keyframe's reference samples need)."""
+        return self.images is not None and all(im is not None for im in self.images)
+
+
 class DecodedLuminance:
     """The luminance of the decoded train pictures of frames t (``cur``) and t-1 (``prev``), float32 [C, H, W] in
     [0, 1] each, for the motion-vector refinement (kernels/mv_refine.py), and per camera whether both pictures are
     there (``camera_ok``, int32 [C]: a camera whose stream ended or broke sits the frame out).
 
-    :meth:`load` writes frame t's pictures into ``cur``; :meth:`advance` makes them frame t+1's ``prev``;
-    :meth:`restart` forgets ``prev`` (a keyframe without pictures)."""
+    :meth:`load` reads frame t's pictures (the front's :class:`PictureBuffers`) into ``cur``; :meth:`advance` makes
+    them frame t+1's ``prev``; :meth:`restart` forgets ``prev`` (a keyframe without pictures)."""
 
     def __init__(self, device):
         self.device = device
-        self.cur = self.prev = self.camera_ok = self._img = self._img_host = None
+        self.cur = self.prev = self.camera_ok = None
         self._ok_cur = self._ok_prev = None
-        self._loaded: tuple = ()  # the pictures of the last load and which cameras had one (:meth:`uploaded`)
-        self._loaded_ok = None
 
     @property
     def ready(self) -> bool:
@@ -494,36 +752,22 @@ class DecodedLuminance:
         """No frame t-1 pictures (the next :meth:`load` cannot be refined against anything)."""
         self._ok_prev = None
 
-    def load(self, images, height: int, width: int) -> None:
-        """Frame t's pictures (uint8 [H, W, 3] RGB per camera, rig order; None for a camera without one) into ``cur``,
-        and ``camera_ok`` for the pair; raises ValueError naming the camera whose picture has another shape."""
-        from .kernels.mv_refine import picture_luminance
-
-        C, H, W, d = len(images), int(height), int(width), wp.get_device(self.device)
+    def load(self, pictures: PictureBuffers, has_pictures: bool = True) -> None:
+        """Frame t's pictures (``pictures.img`` uint8 [C, H, W, 3], uploaded by the front; ``has_pictures`` False:
+        none came, every camera sits out) into ``cur``, and ``camera_ok`` for the pair."""
+        C, H, W = pictures.img.shape[:3]
+        d = wp.get_device(self.device)
         if self.cur is None or self.cur.shape != (C, H, W):
             self.cur = wp.zeros((C, H, W), dtype=wp.float32, device=d)
             self.prev = wp.zeros((C, H, W), dtype=wp.float32, device=d)
-            self._img = wp.zeros((C, H, W, 3), dtype=wp.uint8, device=d)
-            self._img_host = wp.zeros((C, H, W, 3), dtype=wp.uint8, device="cpu", pinned=True) if d.is_cuda else None
             self.camera_ok = wp.zeros(C, dtype=wp.int32, device=d)
             self._ok_prev = None
-        ok = upload_pictures(images, self._img, self._img_host, "motion-vector refinement").astype(bool)
+        ok = pictures.ok.copy() if has_pictures else np.zeros(C, bool)
         self._ok_cur = ok
-        self._loaded, self._loaded_ok = tuple(images), ok
         if ok.any():
-            wp.launch(picture_luminance, dim=(C, H, W), inputs=[self._img], outputs=[self.cur], device=d)
+            wp.launch(picture_luminance, dim=(C, H, W), inputs=[pictures.img], outputs=[self.cur], device=d)
         both = ok & self._ok_prev if self._ok_prev is not None else np.zeros(C, bool)
         self.camera_ok.assign(both.astype(np.int32))
-
-    def uploaded(self, images):
-        """The device copy of ``images`` when they are the very pictures (the same arrays, rig order) that the last
-        :meth:`load` uploaded: (uint8 [C, H, W, 3] device array, bool [C] whether each camera had one); None otherwise.
-        Another stage that reads frame t's pictures takes them from here rather than upload them again."""
-        if self._img is None or self._loaded_ok is None or len(images) != len(self._loaded):
-            return None
-        if not all(a is b for a, b in zip(images, self._loaded, strict=True)):
-            return None
-        return self._img, self._loaded_ok
 
     def advance(self) -> None:
         """Frame t's pictures become the next frame's t-1."""
@@ -531,3 +775,328 @@ class DecodedLuminance:
             return
         self.cur, self.prev = self.prev, self.cur
         self._ok_prev, self._ok_cur = self._ok_cur, None
+
+
+class DeviceRig:
+    """The train rig on the device, [C] float64 arrays uploaded once per run: what back-projects a pixel (the lifts,
+    the photometric reference samples) and what projects a point (the photometric kernels).
+
+    Attributes:
+        lift: the :class:`RigArrays` (K^-1 mat33d, camera->world rotation mat33d, camera centre vec3d, metres).
+        K: mat33d [C] intrinsics, pixels.
+        view_R: mat33d [C] world->camera rotation; view_t: vec3d [C] world->camera translation, metres.
+        width, height: W, H of the full-resolution pictures, pixels.
+    """
+
+    def __init__(self, cameras, device):
+        c2w, V = cameras.cam_to_world, np.asarray(cameras.viewmats, np.float64)
+        self.lift = RigArrays(
+            wp.array(np.linalg.inv(np.asarray(cameras.Ks, np.float64)), dtype=wp.mat33d, device=device),
+            wp.array(np.ascontiguousarray(c2w[:, :3, :3]), dtype=wp.mat33d, device=device),
+            wp.array(np.ascontiguousarray(c2w[:, :3, 3]), dtype=wp.vec3d, device=device),
+        )
+        self.K = wp.array(np.asarray(cameras.Ks, np.float64), dtype=wp.mat33d, device=device)
+        self.view_R = wp.array(np.ascontiguousarray(V[:, :3, :3]), dtype=wp.mat33d, device=device)
+        self.view_t = wp.array(np.ascontiguousarray(V[:, :3, 3]), dtype=wp.vec3d, device=device)
+        self.width, self.height = int(cameras.width), int(cameras.height)
+
+    def photo_value(self, near: float):
+        """The ``@wp.struct`` ``PhotoRig`` (kernels/photo.py) over the projection arrays, with the near plane ``near``
+        (metres) below which a sample is not seen."""
+        r = k_photo.PhotoRig()
+        r.K, r.view_R, r.view_t = self.K, self.view_R, self.view_t
+        r.width, r.height = self.width, self.height
+        r.near = wp.float64(float(near))
+        return r
+
+
+class PhotoBuffers:
+    """The photometric refinement's per-frame device state (kernels/photo.py), per train camera: C cameras of H x W
+    full-resolution pixels, allocated once by the refiner.
+
+    Attributes:
+        lum: float32 [C, H, W] frame t's luminance under the 3 x 3 binomial blur, in [0, 1].
+        key_lum: float32 [C, H, W] the keyframe's, the same blur.
+        grad: vec2 [C, H, W] the gradient of ``lum``, luminance per pixel.
+        blur_tmp: float32 [C, H, W] the first pass of a separable tent blur.
+        exposure: vec2d [C] (gain, offset) per camera: keyframe luminance -> frame t ((1, 0) without the exposure fit).
+        exposure_sums: int64 [C, 10] the exposure fit's normal equations, fixed point (kernels/fixed_point.py).
+        sigma: float64 [1] the pictures' noise, luminance.
+        hist, hist_all: int32 [HIST_BINS] residual histograms of the still samples and of all samples.
+        totals: int64 [1, 10] the level's cost sums, fixed point: squared residuals at the keyframe / codec / refined
+            poses, samples, and at the chosen pose (luminance^2, samples).
+        choices: int32 [3] voxels per choice (keyframe pose, codec fit, refined).
+        no_depth: float32 [1, 1, 1], no_cover: int32 [1, 1, 1], no_state: int32 [1]: the placeholders a kernel gets
+            for an input it is told not to read.
+    """
+
+    def __init__(self, cameras: int, height: int, width: int, device):
+        C, H, W, d = int(cameras), int(height), int(width), device
+        self.lum = wp.zeros((C, H, W), dtype=wp.float32, device=d)
+        self.key_lum = wp.zeros((C, H, W), dtype=wp.float32, device=d)
+        self.grad = wp.zeros((C, H, W), dtype=wp.vec2, device=d)
+        self.blur_tmp = wp.zeros((C, H, W), dtype=wp.float32, device=d)
+        self.exposure = wp.array(np.tile([1.0, 0.0], (C, 1)), dtype=wp.vec2d, device=d)
+        self.exposure_sums = wp.zeros((C, 10), dtype=wp.int64, device=d)
+        self.sigma = wp.zeros(1, dtype=wp.float64, device=d)
+        self.hist = wp.zeros(k_photo.HIST_BINS, dtype=wp.int32, device=d)
+        self.hist_all = wp.zeros(k_photo.HIST_BINS, dtype=wp.int32, device=d)
+        self.totals = wp.zeros((1, 10), dtype=wp.int64, device=d)
+        self.choices = wp.zeros(3, dtype=wp.int32, device=d)
+        self.no_depth = wp.zeros((1, 1, 1), dtype=wp.float32, device=d)
+        self.no_cover = wp.zeros((1, 1, 1), dtype=wp.int32, device=d)
+        self.no_state = wp.zeros(1, dtype=wp.int32, device=d)
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        """(C, H, W) of the pictures."""
+        return tuple(self.lum.shape)
+
+    def frame_value(self, occlusion_tol: float, camera_ok, covered=None):
+        """The ``@wp.struct`` ``PhotoFrame`` (kernels/photo.py) of this frame's pictures (``lum``, ``grad``,
+        ``exposure``; ``camera_ok`` int32 [C] the cameras with a picture) without depth (the refiner points it at its
+        occlusion renders), with the relative depth tolerance ``occlusion_tol`` and ``covered`` (int32 [C, H, W] codec
+        block coverage; None: no test)."""
+        f = k_photo.PhotoFrame()
+        f.lum, f.grad, f.exposure = self.lum, self.grad, self.exposure
+        f.depth = f.depth_refined = self.no_depth
+        f.use_depth = 0
+        f.occlusion_tol = wp.float64(float(occlusion_tol))
+        f.covered = covered if covered is not None else self.no_cover
+        f.use_covered = 1 if covered is not None else 0
+        f.camera_ok = camera_ok
+        return f
+
+
+@dataclass
+class PhotoLevel:
+    """One scale of the photometric refinement: the voxels of the GOP at ``scale_m`` and their device state.
+
+    Attributes:
+        scale_m: voxel size, metres.
+        gauss_vid: int32 [N] voxel of each Gaussian's keyframe mean (-1: none), device.
+        num_voxels: V, occupied voxels.
+        blur_px: radius of the tent blur this level adds to the pictures, pixels (0 at the finest level; coarser
+            levels blur in proportion to their voxels, which widens the basin of their steps).
+        samples: the ``PhotoSamples`` struct with this level's voxel of every sample ([P] each).
+        voxels: the ``PhotoVoxels`` struct ([V] state; the normal equations [V, 2 x 32] and the costs [V, 2 x 7] as
+            fixed-point sums; :meth:`allocate`).
+        centre_sum: int64 [V, 6] scratch of the voxel centres (fixed-point sums of the means, kernels/fixed_point.py).
+        lum, grad: float32 / vec2 [C, H, W] this level's blurred luminance of frame t and its gradient (the finest
+            level shares the :class:`PhotoBuffers`' own).
+    """
+
+    scale_m: float
+    gauss_vid: wp.array
+    num_voxels: int
+    blur_px: int = 0
+    samples: object = None
+    voxels: object = None
+    centre_sum: wp.array | None = None
+    lum: wp.array | None = None
+    grad: wp.array | None = None
+
+    def allocate(self, buffers: PhotoBuffers, device) -> None:
+        """The level's ``PhotoVoxels`` (at least one voxel) and centre sums, and its pictures: its own [C, H, W]
+        luminance and gradient where it blurs, the ``buffers``' where it does not."""
+        V, d = max(self.num_voxels, 1), device
+        vox = k_photo.PhotoVoxels()
+        vox.center = wp.zeros(V, dtype=wp.vec3d, device=d)
+        vox.count = wp.zeros(V, dtype=wp.int32, device=d)
+        vox.rot = wp.zeros(V, dtype=wp.mat33d, device=d)
+        vox.shift = wp.zeros(V, dtype=wp.vec3d, device=d)
+        vox.omega = wp.zeros(V, dtype=wp.vec3d, device=d)
+        vox.active = wp.zeros(V, dtype=wp.int32, device=d)
+        vox.moments = wp.zeros((V, 2 * k_photo.PHOTO_MOMENTS), dtype=wp.int64, device=d)
+        vox.costs = wp.zeros((V, 2 * 7), dtype=wp.int64, device=d)
+        vox.choice = wp.ones(V, dtype=wp.int32, device=d)
+        vox.size = wp.float64(self.scale_m)
+        self.voxels, self.centre_sum = vox, wp.zeros((V, 6), dtype=wp.int64, device=d)
+        if self.blur_px:
+            self.lum = wp.zeros(buffers.shape, dtype=wp.float32, device=d)
+            self.grad = wp.zeros(buffers.shape, dtype=wp.vec2, device=d)
+        else:
+            self.lum, self.grad = buffers.lum, buffers.grad
+
+
+def photo_voxel_ids(means: np.ndarray, origin: np.ndarray, size: float) -> tuple[np.ndarray, int]:
+    """Voxel id of every point of ``means`` [N,3] (metres) on the grid of cell ``size`` (metres) anchored at ``origin``
+    [3]: (int32 [N] ids in 0..V-1 numbered in the lexicographic order of the cells, V occupied cells). Non-finite
+    points get -1."""
+    m = np.asarray(means, np.float64).reshape(-1, 3)
+    ok = np.isfinite(m).all(axis=1)
+    vid = np.full(m.shape[0], -1, np.int32)
+    if not ok.any():
+        return vid, 0
+    cells = np.floor((m[ok] - np.asarray(origin, np.float64)) / float(size)).astype(np.int64)
+    _, inv = np.unique(cells, axis=0, return_inverse=True)
+    vid[ok] = inv.reshape(-1).astype(np.int32)
+    return vid, int(inv.max()) + 1
+
+
+class PhotoKeyframe:
+    """What a keyframe fixes for the photometric refinement's GOP.
+
+    Attributes:
+        means: vec3 [N] keyframe means, metres; quats: vec4 [N] keyframe quaternions (wxyz).
+        anchor: vec3d the keyframe's reference point, metres (the voxel centres are summed relative to it).
+        gauss_costs: int64 [N, 8] each Gaussian's own cost sums, fixed point (the per-Gaussian vetoes; [1, 8] without).
+        levels: the :class:`PhotoLevel` list, coarse to fine.
+        samples: the finest level's ``PhotoSamples``; num_samples: P, sample slots (C x ceil(H / s) x ceil(W / s)).
+    """
+
+    def __init__(self, gaussians, reference, *, per_gaussian: bool, device):
+        self.means, self.quats = wp.clone(gaussians.means), wp.clone(gaussians.quats)
+        self.anchor = wp.vec3d(*[float(x) for x in np.asarray(reference, np.float64)])
+        self.gauss_costs = wp.zeros((gaussians.count if per_gaussian else 1, 8), dtype=wp.int64, device=device)
+        self.device = device
+        self.levels: list[PhotoLevel] = []
+        self.samples = None
+        self.num_samples = 0
+
+    def build_levels(self, means: np.ndarray, reference, scale_m: float, count: int, buffers: PhotoBuffers) -> None:
+        """:attr:`levels`, coarse to fine: ``count`` levels of the keyframe ``means`` (float64 [N, 3], metres) in
+        cells of twice the size per level above the finest ``scale_m`` (metres), each level's cells centred on
+        ``reference`` [3] (as the codec's voxel grids), with their device state and, blurred levels, their pictures
+        (:meth:`PhotoLevel.allocate` on ``buffers``)."""
+        d, L = self.device, int(count)
+        self.levels = []
+        for lev in range(L):
+            size = float(scale_m) * 2.0 ** (L - 1 - lev)
+            vid, V = photo_voxel_ids(means, np.asarray(reference, np.float64) - 0.5 * size, size)
+            blur = 0 if lev == L - 1 else 2 ** (L - 1 - lev)
+            level = PhotoLevel(
+                scale_m=size, gauss_vid=wp.array(vid, dtype=wp.int32, device=d), num_voxels=V, blur_px=blur
+            )
+            level.allocate(buffers, d)
+            self.levels.append(level)
+
+    def pose_value(self, gaussians):
+        """The ``@wp.struct`` ``PhotoPose`` (kernels/photo.py): the keyframe pose and ``gaussians``' current one."""
+        p = k_photo.PhotoPose()
+        p.key_means, p.key_quats, p.means, p.quats = self.means, self.quats, gaussians.means, gaussians.quats
+        return p
+
+
+class TrackBuffers:
+    """The photometric tracker's per-frame state (kernels/track.py), per train camera: C cameras of H x W
+    full-resolution pixels and L levels of blur, allocated once by the tracker.
+
+    Attributes:
+        camera_ok: int32 [C] 1 where camera c has frame t's picture (0: its samples sit out; the pictures' own).
+        blur_tmp: float32 [C, H, W] the first pass of a separable tent blur.
+        blur: int [L] each level's tent-blur radius, pixels, coarse to fine (0: the finest, the pictures' own 3 x 3
+            blur).
+        lum: L x float32 [C, H, W] frame t's luminance at each level's blur, in [0, 1]; grad: L x vec2 [C, H, W]
+            their gradients, luminance per pixel.
+        hist, hist_all: int32 [HIST_BINS] residual histograms of the still voxels' samples and of all samples.
+        sigma: float64 [1] the pictures' noise, luminance; sigma_value: its host copy (one read per frame).
+        huber: the Huber scale of the cost passes, luminance (``track_huber`` x sigma; 1 for the noise pass).
+        use_visible: whether this frame's cost passes read the samples' visibility (an occlusion render ran).
+    """
+
+    def __init__(self, cameras: int, height: int, width: int, levels: int, device):
+        C, H, W, L, d = int(cameras), int(height), int(width), int(levels), device
+        self.camera_ok = None
+        self.blur_tmp = wp.zeros((C, H, W), dtype=wp.float32, device=d)
+        self.blur = [2 ** (L - 1 - lev) if lev < L - 1 else 0 for lev in range(L)]
+        self.lum = [wp.zeros((C, H, W), dtype=wp.float32, device=d) for _ in range(L)]
+        self.grad = [wp.zeros((C, H, W), dtype=wp.vec2, device=d) for _ in range(L)]
+        self.hist = wp.zeros(k_photo.HIST_BINS, dtype=wp.int32, device=d)
+        self.hist_all = wp.zeros(k_photo.HIST_BINS, dtype=wp.int32, device=d)
+        self.sigma = wp.zeros(1, dtype=wp.float64, device=d)
+        self.sigma_value = 0.0
+        self.huber = 1.0
+        self.use_visible = False
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        """(C, H, W) of the pictures."""
+        return tuple(self.lum[0].shape)
+
+    def frame_value(self, level: int, use_visible: bool):
+        """The ``@wp.struct`` ``TrackFrame`` (kernels/track.py) of ``level`` (0 coarsest; -1 the finest) of this
+        frame's pictures, at the current :attr:`huber` scale; ``use_visible``: the cost passes read the samples'
+        visibility."""
+        level = level % len(self.blur)
+        f = k_track.TrackFrame()
+        f.lum, f.grad, f.camera_ok = self.lum[level], self.grad[level], self.camera_ok
+        f.level = level
+        f.huber = wp.float64(self.huber)
+        f.use_visible = 1 if use_visible else 0
+        return f
+
+
+def sort_samples_by_voxel(gid: np.ndarray, vid: np.ndarray, V: int) -> tuple[np.ndarray, np.ndarray]:
+    """(order, start): the slots of the filled samples (``gid`` >= 0) sorted by voxel ``vid``, then by owner
+    ``gid`` (each Gaussian's samples a contiguous run), ties in slot order (the order, and so every per-voxel sum, is
+    fixed by the keyframe), and the [V + 1] segment starts."""
+    gid, vid = np.asarray(gid), np.asarray(vid)
+    slots = np.nonzero(gid >= 0)[0]
+    order = slots[np.lexsort((slots, gid[slots], vid[slots]))]
+    start = np.searchsorted(np.asarray(vid)[order], np.arange(V + 1)).astype(np.int32)
+    return order, start
+
+
+class TrackKeyframe:
+    """What a keyframe fixes for the tracker's GOP (kernels/track.py), and the voxels' state it carries across frames.
+
+    Attributes:
+        scale_m: voxel size, metres; num_voxels: V, occupied voxels.
+        gauss_vid: int32 [N] voxel of each Gaussian's keyframe mean (-1: none).
+        means, quats: vec3 / vec4 [N] the keyframe pose (metres, wxyz).
+        codec_means, codec_quats: vec3 / vec4 [N] this frame's codec pose (copied in per frame).
+        stay: int32 [max(N, 1)] 1 where a Gaussian stayed put this frame by its own samples (``track_attribution``).
+        samples: the ``TrackSamples`` sorted by voxel ([P] each, ``ref`` [L, P], ``start`` [V + 1]); num_samples: P.
+        voxels: the ``TrackVoxels`` ([max(V, 1)] each; ``stats`` [V, TRACK_STATS]).
+    """
+
+    def __init__(self, gaussians, vid: np.ndarray, num_voxels: int, scale_m: float, device):
+        self.device = device
+        self.scale_m, self.num_voxels = float(scale_m), int(num_voxels)
+        self.gauss_vid = wp.array(vid, dtype=wp.int32, device=device)
+        self.means, self.quats = wp.clone(gaussians.means), wp.clone(gaussians.quats)
+        self.stay = wp.zeros(max(gaussians.count, 1), dtype=wp.int32, device=device)
+        self.codec_means, self.codec_quats = wp.clone(gaussians.means), wp.clone(gaussians.quats)
+        self.samples = self.voxels = None
+        self.num_samples = 0
+
+    def set_samples(self, point, refs, gid, vid, cam, means, vid_g) -> None:
+        """The device samples (host ``point`` [P, 3], ``refs`` [L, P], ``gid``, ``vid``, ``cam`` [P]) sorted by voxel,
+        and the voxels at the identity: their centroids of the keyframe ``means`` [N, 3] (metres) and their Gaussians
+        by voxel (``vid_g`` [N])."""
+        d, V = self.device, self.num_voxels
+        order, start = sort_samples_by_voxel(gid, vid, V)
+        sm = k_track.TrackSamples()
+        sm.point = wp.array(point[order], dtype=wp.vec3d, device=d)
+        sm.ref = wp.array(np.ascontiguousarray(refs[:, order]), dtype=wp.float32, device=d)
+        sm.gid = wp.array(gid[order], dtype=wp.int32, device=d)
+        sm.vid = wp.array(vid[order], dtype=wp.int32, device=d)
+        sm.cam = wp.array(cam[order], dtype=wp.int32, device=d)
+        sm.visible = wp.ones(len(order), dtype=wp.int32, device=d)
+        sm.start = wp.array(start, dtype=wp.int32, device=d)
+        self.samples, self.num_samples = sm, int(len(order))
+        ok = vid_g >= 0
+        gorder = np.nonzero(ok)[0][np.argsort(vid_g[ok], kind="stable")]
+        gstart = np.searchsorted(vid_g[gorder], np.arange(V + 1))
+        cnt = np.maximum(np.diff(gstart), 1)[:, None]
+        centers = np.stack([np.bincount(vid_g[ok], means[ok, a], V) for a in range(3)], 1) / cnt
+        self.voxels = self.voxels_value(max(V, 1), centers if V else np.zeros((1, 3)), gstart, gorder)
+
+    def voxels_value(self, V: int, centers: np.ndarray, gstart: np.ndarray, gorder: np.ndarray):
+        """The ``TrackVoxels`` of ``V`` voxels at the identity (``centers`` [V, 3] metres; ``gstart`` [V + 1] and
+        ``gorder`` [N'] the Gaussians by voxel)."""
+        d = self.device
+        vox = k_track.TrackVoxels()
+        vox.center = wp.array(centers, dtype=wp.vec3d, device=d)
+        vox.gstart = wp.array(gstart.astype(np.int32), dtype=wp.int32, device=d)
+        vox.gorder = wp.array(gorder.astype(np.int32), dtype=wp.int32, device=d)
+        eye = np.tile(np.eye(3), (V, 1, 1))
+        for name in ("rot", "rot_prev", "rot_prev2", "rot_codec"):
+            setattr(vox, name, wp.array(eye, dtype=wp.mat33d, device=d))
+        for name in ("shift", "shift_prev", "shift_prev2", "shift_codec"):
+            setattr(vox, name, wp.zeros(V, dtype=wp.vec3d, device=d))
+        for name in ("still", "enter", "choice"):
+            setattr(vox, name, wp.zeros(V, dtype=wp.int32, device=d))
+        vox.stats = wp.zeros((V, k_track.TRACK_STATS), dtype=wp.float64, device=d)
+        return vox

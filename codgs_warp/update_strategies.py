@@ -1,5 +1,6 @@
 """The update strategies: one class per algorithm of the P-frame update, each with its declared device state
-(:mod:`codgs_warp.update_state`) and a ``step(gaussians, motions) -> UpdateStats`` that runs the stage launchers of
+(:mod:`codgs_warp.update_state`) and a ``step(gaussians, frame) -> UpdateStats`` (``frame`` the front's
+:class:`~codgs_warp.update_state.FrameInput`) that runs the stage launchers of
 :mod:`codgs_warp.update_stages` in order.
 
     PaperUpdate      the paper's update (Algorithm 1, ``anchor="previous"``): depth of G(t-1) rendered, the MV
@@ -7,7 +8,6 @@
     AnchoredUpdate   the keyframe-anchored update (``anchor="keyframe"``): the origin maps chained from the keyframe,
                      the samples lifted at the keyframe's depth, per-Gaussian votes, voxels -> fit -> select / apply
                      (with the "own" rule's scores and the per-Gaussian corrections)
-    PhotometricStage the refinement against the decoded train pictures, a stage any strategy runs after its fit
 
 Both strategies share :class:`VoxelUpdate`: what a keyframe fixes (scales, floor, grids), the motion-vector upload,
 the voxel stages and the statistics. Each reads only its own fields of the configuration, listed in
@@ -20,26 +20,25 @@ from __future__ import annotations
 import math
 import time
 import warnings
-from collections.abc import Callable
 from dataclasses import fields as dataclass_fields
-from typing import TYPE_CHECKING
 
 import numpy as np
 import warp as wp
 
 from .cameras import CameraRig
 from .config import AnchoredConfig, UpdateConfig, flat_names, scene_length_scale
+from .kernels import anchor as k_anchor
+from .photo import PhotometricRefiner
+from .rendering import DEFAULT_NEAR, Rasterizer, check_near
 from .stages import UPDATE_STAGES, StageTimer
-from .track import TrackingStage
+from .track import PhotoTracker
 from .update_stages import (
-    RigArrays,
     build_voxels,
     chain_origins,
     correct_gaussians,
     fit_voxels,
     lift,
     lift_anchored,
-    rig_arg,
     score_gaussians,
     select_and_apply,
     solve_voxels,
@@ -48,15 +47,16 @@ from .update_stages import (
 from .update_state import (
     BlockBuffers,
     DecodedLuminance,
+    DeviceRig,
+    FrameInput,
     GaussianBuffers,
     KeyframeMaps,
     KeyframeScales,
+    RigArrays,
     SampleBuffers,
     StepCounters,
+    UpdateStats,
 )
-
-if TYPE_CHECKING:
-    from .motion import UpdateStats
 
 __all__ = [
     "DepthRenders",
@@ -64,7 +64,6 @@ __all__ = [
     "VoxelUpdate",
     "PaperUpdate",
     "AnchoredUpdate",
-    "PhotometricStage",
     "REFINEMENT_STAGES",
     "refinement_stages",
     "stages_read_pictures",
@@ -94,15 +93,11 @@ class DepthRenders:
     def near(self) -> float:
         """The near plane of the renders, metres (``rendering.DEFAULT_NEAR`` until :meth:`set_near`)."""
         if self.near_m is None:
-            from .rendering import DEFAULT_NEAR
-
             return DEFAULT_NEAR
         return self.near_m
 
     def set_near(self, near: float) -> None:
         """Set :attr:`near`, metres (positive, finite; ValueError otherwise)."""
-        from .rendering import check_near
-
         self.near_m = check_near(near, "MotionUpdater")
         if self.rasterizer is not None:
             self.rasterizer.near = self.near_m
@@ -110,8 +105,6 @@ class DepthRenders:
     def get_rasterizer(self):
         """The rasterizer of the renders (created on first use)."""
         if self.rasterizer is None:
-            from .rendering import Rasterizer
-
             self.rasterizer = Rasterizer(self.device, near=self.near)
         return self.rasterizer
 
@@ -207,22 +200,28 @@ class VoxelUpdate:
     """
 
     FIELDS = flat_names("lift", "voxels", "rigid", "select")
-    """The :class:`~codgs_warp.config.UpdateConfig` fields both strategies read (one table of names; ``anchor`` is
-    the front's choice of strategy, the ``photo_*`` fields :class:`PhotometricStage`'s)."""
+    """The flat knobs both strategies read: those of the groups lift (``anchor`` picks the strategy), voxels, rigid
+    and select (the ``photo_*`` / ``track_*`` knobs are the stages')."""
 
     anchored = False
     """Whether the lift is anchored at the keyframe (``anchor="keyframe"``)."""
 
-    def __init__(self, config: UpdateConfig, cameras: CameraRig, device, *, timing: bool, keyframe_maps: bool):
+    def __init__(
+        self,
+        config: UpdateConfig,
+        cameras: CameraRig,
+        device,
+        *,
+        timing: bool,
+        keyframe_maps: bool,
+        rig: DeviceRig | None = None,
+    ):
         self.config, self.cameras, self.device, self.timing = config, cameras, device, bool(timing)
         d = device
-        c2w = cameras.cam_to_world
-        self.rig = RigArrays(
-            wp.array(np.linalg.inv(cameras.Ks), dtype=wp.mat33d, device=d),
-            wp.array(np.ascontiguousarray(c2w[:, :3, :3]), dtype=wp.mat33d, device=d),
-            wp.array(np.ascontiguousarray(c2w[:, :3, 3]), dtype=wp.vec3d, device=d),
-        )
-        self.rig_arg = rig_arg(self.rig)
+        self.device_rig = rig if rig is not None else DeviceRig(cameras, d)
+        """The train rig on the device (the front's, uploaded once per run; None: uploaded here)."""
+        self.rig: RigArrays = self.device_rig.lift
+        self.rig_arg = self.rig.arg_value()
         self.depth = DepthRenders(cameras, config.lift.depth_factor, d)
         self.scales: KeyframeScales | None = None
         self.counters = StepCounters(d)
@@ -247,16 +246,12 @@ class VoxelUpdate:
             if keyframe_maps
             else None
         )
-        self.request_keyframe: Callable[[object], None] = lambda g: self.set_keyframe(g, keyframe_means(g))
-        """Called with the Gaussians of a first step that comes before any keyframe: the front sets it to its own
-        ``set_keyframe`` (which also starts the photometric stage)."""
         self.num_samples = 0
         self.has_run = False
         self.stage_ms: dict[str, float] = {}
         self.keyframe_ms = 0.0
         self.pictures: DecodedLuminance | None = None
-        """The decoded train pictures this strategy uploaded for its own use (a strategy that reads them), which the
-        refinement stages reuse rather than upload the same frame again; None: none."""
+        """The luminance of the decoded train pictures of frames t and t-1 (a strategy that reads them; None: none)."""
 
     # ------------------------------------------------------------------ keyframe
     @staticmethod
@@ -264,8 +259,17 @@ class VoxelUpdate:
         """Whether this strategy reads the decoded train pictures under ``config`` (the paper's update does not)."""
         return False
 
-    def set_keyframe_pictures(self, images) -> None:
-        """The keyframe's decoded train pictures, for a strategy that reads pictures (this one does not)."""
+    def set_keyframe_pictures(self, frame: FrameInput) -> None:
+        """The keyframe ``frame``'s decoded train pictures, for a strategy that reads pictures (this one does not)."""
+
+    def needs_keyframe(self) -> bool:
+        """Whether no keyframe has been set yet (the front then sets one from the Gaussians of the first step)."""
+        return self.scales is None
+
+    def require_keyframe(self) -> None:
+        """RuntimeError where :meth:`needs_keyframe` (a step needs what the keyframe fixes)."""
+        if self.needs_keyframe():
+            raise RuntimeError("MotionUpdater: no keyframe yet (call set_keyframe before the first step)")
 
     def set_keyframe(self, gaussians, means: np.ndarray) -> None:
         """What keyframe ``gaussians`` (its means ``means`` float64 [N,3] read back once) fixes: L, the reference
@@ -309,8 +313,6 @@ class VoxelUpdate:
     def set_keyframe_maps(self, gaussians) -> None:
         """Keyframe depth / alpha / owning Gaussian per input camera (kernels/anchor.py), the keyframe pose of every
         Gaussian, and the origin maps O_0(u) = u; the per-Gaussian moving-frame runs start again."""
-        from .kernels import anchor as k_anchor
-
         d, key = self.device, self.key
         t0 = time.perf_counter()
         buf = self.depth.render(gaussians, mode="depth+id")
@@ -369,14 +371,13 @@ class VoxelUpdate:
         sb.static.zero_()
 
     # ------------------------------------------------------------------ the paper's lift (both strategies can run it)
-    def step_with_depth(self, gaussians, motions, depth, alpha) -> UpdateStats:
-        """The paper's lift on a given depth of G(t-1) (float32 [C, Hd, Wd] Warp arrays on the device), then voxels ->
-        fit -> select / apply, in place."""
+    def step_with_depth(self, gaussians, frame: FrameInput, depth, alpha) -> UpdateStats:
+        """The paper's lift of ``frame``'s blocks on a given depth of G(t-1) (float32 [C, Hd, Wd] Warp arrays on the
+        device), then voxels -> fit -> select / apply, in place."""
         cfg = self.config
-        if self.scales is None:
-            self.request_keyframe(gaussians)
+        self.require_keyframe()
         timer = StageTimer(self.device, self.timing)
-        self.begin_frame(motions)
+        self.begin_frame(frame.motions)
         lift(
             self.blocks.arg,
             cfg.samples_per_axis,
@@ -391,7 +392,7 @@ class VoxelUpdate:
             device=self.device,
         )
         timer.mark(LIFT)
-        return self.run_voxels(gaussians, timer, index_points=self.samples.points(cfg.voxel_key))
+        return self.run_voxels(gaussians, timer, index_by=cfg.voxel_key)
 
     @property
     def image_size(self) -> tuple:
@@ -399,12 +400,12 @@ class VoxelUpdate:
         return self.cameras.width, self.cameras.height
 
     # ------------------------------------------------------------------ voxels -> fit -> select / apply
-    def run_voxels(self, gaussians, timer: StageTimer | None = None, index_points=None) -> UpdateStats:
+    def run_voxels(self, gaussians, timer: StageTimer | None = None, index_by: str | None = None) -> UpdateStats:
         """voxels -> fit -> select / apply on the correspondence buffers as the lift left them.
 
         ``timer``: the step's :class:`~codgs_warp.stages.StageTimer` (None: a direct call, which clears the counters
-        and the voxel hash itself and leaves :attr:`stage_ms` as it was); ``index_points``: the [P] points that pick
-        the voxels (None: p_d).
+        and the voxel hash itself and leaves :attr:`stage_ms` as it was); ``index_by``: the points that pick the
+        voxels, "pd", "ps" or "owner" (:meth:`~codgs_warp.update_state.SampleBuffers.points`; None: p_d).
         """
         cfg, d, sb = self.config, self.device, self.samples
         counters = self.counters.counters
@@ -412,7 +413,7 @@ class VoxelUpdate:
             timer = StageTimer(d, False)
             self.clear()
         build_voxels(
-            sb.pd if index_points is None else index_points,
+            sb.points(index_by or "pd"),
             sb.corr,
             self.scales.grid,
             sb.table,
@@ -427,22 +428,9 @@ class VoxelUpdate:
             device=d,
         )
         timer.mark(VOXELS)
-        fit_voxels(
-            cfg,
-            sb.corr,
-            sb.vid,
-            sb.voxels,
-            floor=self.scales.floor_array,
-            frame_params=self.counters.params,
-            cam_c=self.rig.cam_c,
-            tau_in=self.scales.tau_in_m,
-            counters=counters,
-            base=COUNTER_BASE,
-            unit=self.scales.grid.size,
-            device=d,
-        )
+        self.fit()
         timer.mark(FIT)
-        self.select_and_apply(gaussians, index_points)
+        self.select_and_apply(gaussians, index_by)
         timer.mark(UPDATE)
         self.has_run = True
         stats = self.read_stats()
@@ -458,10 +446,37 @@ class VoxelUpdate:
             self.stage_ms = timer.ms
         return stats
 
-    def select_and_apply(self, gaussians, index_points) -> None:
+    def fit(self) -> None:
+        """Stage ``kabsch``: :func:`~codgs_warp.update_stages.fit_voxels` on this frame's voxels with the
+        configuration's fit knobs, the keyframe's floor and inlier radius and this frame's sample scale."""
+        cfg, d, sb = self.config, self.device, self.samples
+        counters = self.counters.counters
+        fit_voxels(
+            sb.corr,
+            sb.vid,
+            sb.voxels,
+            floor=self.scales.floor_array,
+            frame_params=self.counters.params,
+            cam_c=self.rig.cam_c,
+            tau_in=self.scales.tau_in_m,
+            consensus=cfg.voxels.consensus,
+            significance=cfg.rigid.significance,
+            use_f32=cfg.rigid.svd == "float32",
+            use_ray=cfg.rigid.fit == "ray",
+            static_vote=cfg.select.static_vote or 0.0,
+            refine_passes=cfg.rigid.refine_passes,
+            robust_k=cfg.rigid.robust_k,
+            ray_eps=cfg.rigid.ray_epsilon,
+            counters=counters,
+            base=COUNTER_BASE,
+            unit=self.scales.grid.size,
+            device=d,
+        )
+
+    def select_and_apply(self, gaussians, index_by: str | None) -> None:
         """Stage ``update``: :func:`~codgs_warp.update_stages.select_and_apply` with this frame's per-Gaussian votes,
-        scores and keyframe pose (``index_points``: the points that picked the voxels, which a strategy's own
-        corrections may look at)."""
+        scores and keyframe pose (``index_by``: the points that picked the voxels, as :meth:`run_voxels`, which a
+        strategy's own corrections may look at)."""
         cfg, d, sb, gb = self.config, self.device, self.samples, self.gauss
         N = gaussians.count
         gb.grow(N, self.scales.num_scales)
@@ -525,8 +540,6 @@ class VoxelUpdate:
     def read_stats(self) -> UpdateStats:
         """The :class:`~codgs_warp.motion.UpdateStats` of the step just run: one read of the counters (4 (1 + 5 S)
         bytes)."""
-        from .motion import UpdateStats
-
         cnt = self.counters.counters.numpy()
         V = self.samples.voxels.capacity
         per = cnt[1:].reshape(self.scales.num_scales, 5)
@@ -555,16 +568,19 @@ class PaperUpdate(VoxelUpdate):
     """The configuration fields only this strategy reads (besides :data:`VoxelUpdate.FIELDS`): none, the paper's
     presets choose among the shared ones (Kabsch, the fixed floor, voxels keyed by p_d, no significance test)."""
 
-    def __init__(self, config: UpdateConfig, cameras: CameraRig, device, *, timing: bool, keyframe_maps: bool = False):
-        super().__init__(config, cameras, device, timing=timing, keyframe_maps=keyframe_maps)
+    def __init__(
+        self, config: UpdateConfig, cameras: CameraRig, device, *, timing: bool, keyframe_maps: bool = False, rig=None
+    ):
+        super().__init__(config, cameras, device, timing=timing, keyframe_maps=keyframe_maps, rig=rig)
 
-    def step(self, gaussians, motions) -> UpdateStats:
+    def step(self, gaussians, frame: FrameInput) -> UpdateStats:
         """One P-frame: the depth of ``gaussians`` (G(t-1)) rendered, then :meth:`step_with_depth`; moves
         ``gaussians`` in place."""
+        self.require_keyframe()
         timer = StageTimer(self.device, self.timing)
         buf = self.depth.render(gaussians)
         timer.mark(DEPTH)
-        stats = self.step_with_depth(gaussians, motions, buf.depth, buf.alpha)
+        stats = self.step_with_depth(gaussians, frame, buf.depth, buf.alpha)
         if self.timing:
             self.stage_ms[DEPTH] = timer.ms[DEPTH]
         return stats
@@ -583,8 +599,10 @@ class AnchoredUpdate(VoxelUpdate):
 
     anchored = True
 
-    def __init__(self, config: UpdateConfig, cameras: CameraRig, device, *, timing: bool, keyframe_maps: bool = True):
-        super().__init__(config, cameras, device, timing=timing, keyframe_maps=True)  # the lift reads the maps
+    def __init__(
+        self, config: UpdateConfig, cameras: CameraRig, device, *, timing: bool, keyframe_maps: bool = True, rig=None
+    ):
+        super().__init__(config, cameras, device, timing=timing, keyframe_maps=True, rig=rig)  # the lift reads the maps
         self.own = AnchoredConfig.of(config)
         self.lift_parts_ms: dict[str, float] = {}
         self.pictures = DecodedLuminance(device) if self.own.mv_refine else None
@@ -595,24 +613,27 @@ class AnchoredUpdate(VoxelUpdate):
         """Whether the motion-vector refinement is on (``mv_refine`` != 0): it reads frames t and t-1's pictures."""
         return config.anchored.mv_refine != 0
 
-    def set_keyframe_pictures(self, images) -> None:
-        """The keyframe's decoded train pictures (uint8 [H, W, 3] per camera, or None) become frame t-1 of the first
+    def set_keyframe_pictures(self, frame: FrameInput) -> None:
+        """The keyframe ``frame``'s decoded train pictures (on the device, or none) become frame t-1 of the first
         P-frame's vector refinement; without them that frame is not refined."""
         if self.pictures is None:
             return
-        if images is None or all(im is None for im in images):
+        if not frame.has_pictures:
             self.pictures.restart()
             return
-        self.pictures.load(images, self.cameras.height, self.cameras.width)
+        self.pictures.load(frame.pictures)
         self.pictures.advance()
 
-    def _frame_pictures(self, motions):
+    def needs_keyframe(self) -> bool:
+        """Whether no keyframe (or no keyframe maps) has been set yet: the anchored lift reads the maps."""
+        return self.key.depth is None or self.scales is None
+
+    def _frame_pictures(self, frame: FrameInput):
         """Frame t's pictures loaded for the vector refinement: the ``DecodedLuminance`` when frames t and t-1 both
         have some (None otherwise; warned once when a frame comes without any)."""
         if self.pictures is None:
             return None
-        images = [getattr(m, "image", None) for m in motions]
-        if all(im is None for im in images) and not self._warned_pictures:
+        if not frame.has_pictures and not self._warned_pictures:
             warnings.warn(
                 "MotionUpdater: mv_refine is on but a P-frame came without decoded pictures, so its vectors are not "
                 "refined (on the command line: a preset without the re-choice, --preset light; from Python: open the "
@@ -621,13 +642,13 @@ class AnchoredUpdate(VoxelUpdate):
                 stacklevel=4,
             )
             self._warned_pictures = True
-        self.pictures.load(images, self.cameras.height, self.cameras.width)
+        self.pictures.load(frame.pictures, frame.has_pictures)
         return self.pictures if self.pictures.ready else None
 
-    def step(self, gaussians, motions) -> UpdateStats:
-        """One P-frame of the anchored update, in place (the keyframe must have been set for these Gaussians)."""
-        if self.key.depth is None or self.scales is None:
-            self.request_keyframe(gaussians)
+    def step(self, gaussians, frame: FrameInput) -> UpdateStats:
+        """One P-frame of the anchored update (``frame``'s blocks and pictures), in place (the keyframe must have been
+        set for these Gaussians)."""
+        self.require_keyframe()
         cfg, d, key, sb = self.config, self.device, self.key, self.samples
         if key.means.shape[0] != gaussians.count:
             raise ValueError(
@@ -635,7 +656,7 @@ class AnchoredUpdate(VoxelUpdate):
                 "call set_keyframe on a new keyframe"
             )
         timer, parts = StageTimer(d, self.timing), StageTimer(d, self.timing)
-        self.begin_frame(motions)
+        self.begin_frame(frame.motions)
         parts.mark("upload")
         chain_origins(
             self.blocks.motions,
@@ -643,7 +664,7 @@ class AnchoredUpdate(VoxelUpdate):
             key,
             mv_smoothing=self.own.mv_smoothing,
             device=d,
-            pictures=self._frame_pictures(motions),
+            pictures=self._frame_pictures(frame),
             refine=(self.own.mv_refine, self.own.mv_refine_window),
         )
         if self.pictures is not None:
@@ -681,16 +702,16 @@ class AnchoredUpdate(VoxelUpdate):
             self.lift_parts_ms = parts.ms
         timer.mark(LIFT)
         timer.ms[DEPTH] = 0.0
-        return self.run_voxels(gaussians, timer, index_points=sb.points(cfg.voxel_key))
+        return self.run_voxels(gaussians, timer, index_by=cfg.voxel_key)
 
-    def select_and_apply(self, gaussians, index_points) -> None:
+    def select_and_apply(self, gaussians, index_by: str | None) -> None:
         """Stage ``update``: the shared selection and rigid update, then each moved Gaussian corrected towards its own
         observations (``gaussian_prior``; voxels keyed by the owner, kernels/attribution.py)."""
-        super().select_and_apply(gaussians, index_points)
+        super().select_and_apply(gaussians, index_by)
         if not gaussians.count:
             return
         cfg, d, sb, gb = self.config, self.device, self.samples, self.gauss
-        if self.own.gaussian_prior is not None and index_points is not None and index_points is sb.owner:
+        if self.own.gaussian_prior is not None and index_by == "owner":
             correct_gaussians(
                 sb.corr,
                 sb.gid,
@@ -712,92 +733,19 @@ def strategy_for(config: UpdateConfig) -> type[VoxelUpdate]:
     return AnchoredUpdate if config.lift.anchor == "keyframe" else PaperUpdate
 
 
-class PhotometricStage:
-    """The photometric refinement (:class:`~codgs_warp.photo.PhotometricRefiner`, kernels/photo.py) as a stage any
-    strategy runs after its fit: its reference samples from each keyframe's decoded train pictures, then per P-frame
-    the codec-updated Gaussians refined against frame t's pictures (``UpdateConfig.photo_*``)."""
-
-    FIELDS = flat_names("photo")
-    """The configuration fields the stage reads (the ``photo_*`` knobs; any strategy's fields besides)."""
-    needs_keyframe_maps = True
-    """It reads the keyframe's depth, opacity and owner maps (the strategy keeps them, anchored or not)."""
-    reads_pictures = True
-    """It reads the decoded train pictures of every frame, keyframes included (the stream decodes them to RGB)."""
-
-    @staticmethod
-    def enabled(config: UpdateConfig) -> bool:
-        """Whether ``config`` turns the stage on (``photo_iterations`` not 0; -1: the guard alone)."""
-        return config.photo.iterations != 0
-
-    def __init__(self, config: UpdateConfig, cameras: CameraRig, device):
-        self.config, self.cameras, self.device = config, cameras, device
-        self.refiner = None  # created by the first keyframe
-        self.warned = False
-
-    def set_keyframe(self, gaussians, images, strategy: VoxelUpdate) -> None:
-        """The refinement's voxels and reference samples of this GOP from ``images`` (uint8 [H,W,3] per train camera,
-        rig order) at the strategy's keyframe maps; without pictures it stays off for the GOP (warned once)."""
-        from .photo import PhotometricRefiner, keyframe_pictures_ready
-
-        if self.refiner is None:
-            self.refiner = PhotometricRefiner(self.config, self.cameras, self.device)
-        if not keyframe_pictures_ready(self, self.refiner, images, "photometric refinement"):
-            return
-        key, sc = strategy.key, strategy.scales
-        self.refiner.set_keyframe(
-            gaussians,
-            images,
-            key.depth,
-            key.alpha,
-            key.id,
-            reference=sc.reference,
-            scale_m=self.config.photo_scale_metres(sc.length_scale),
-            alpha_threshold=self.config.lift.alpha_threshold,
-            near=strategy.depth.near,
-        )
-
-    def run(self, gaussians, motions, stats, strategy: VoxelUpdate, *, coverage: bool = True):
-        """Stage ``photo``: the refinement of the codec-updated ``gaussians`` against frame t's decoded train pictures
-        (``motions[c].image``), with the occlusion test on a depth render of the codec-updated model
-        (``photo_occlusion``) and, anchored, the blocks' coverage (intra blocks are new content; ``coverage=False``
-        where no codec fit ran this frame, so there is no coverage of it). Returns ``stats`` with its ``photo`` field
-        set (unchanged where the refinement is not ready)."""
-        from dataclasses import replace
-
-        cfg = self.config
-        timer = StageTimer(self.device, strategy.timing)
-        ph = self.refiner
-        if ph is None or not ph.ready:
-            return stats
-        images = [getattr(m, "image", None) for m in motions]
-        render = None
-        if cfg.photo.occlusion:
-
-            def render(g):
-                return strategy.depth.render(g).depth
-
-        covered = strategy.key.covered if coverage and strategy.anchored and strategy.key.depth is not None else None
-        gb = strategy.gauss
-        state = gb.hold if gb.votes and gb.vote_count is not None else None
-        # the strategy's device copy of frame t's pictures only right after its own step loaded them (coverage: a
-        # codec fit ran this frame), never from an earlier frame whose arrays a decoder might have reused
-        shared = strategy.pictures if coverage else None
-        ps = ph.refine(gaussians, images, render_depth=render, covered=covered, gauss_state=state, pictures=shared)
-        timer.mark(PHOTO)
-        if strategy.timing:
-            strategy.stage_ms[PHOTO] = timer.ms[PHOTO]
-        return replace(stats, photo=ps)
-
-
-REFINEMENT_STAGES: tuple[type, ...] = (PhotometricStage, TrackingStage)
+REFINEMENT_STAGES: tuple[type, ...] = (PhotometricRefiner, PhotoTracker)
 """The stages any strategy runs after its fit, in this order. Each class has ``FIELDS``, ``needs_keyframe_maps``,
-``reads_pictures``, ``enabled(config)``, and per instance ``set_keyframe(gaussians, images, strategy)`` and
-``run(gaussians, motions, stats, strategy) -> stats``; a new refinement is a class here (docs/EXTENDING.md)."""
+``reads_pictures``, ``enabled(config)``, a constructor ``(config, cameras, device, *, rig, pictures)`` and per
+instance ``start_gop(gaussians, frame, strategy)`` and ``run(gaussians, frame, stats, strategy) -> stats`` (``frame``
+the front's :class:`~codgs_warp.update_state.FrameInput`); a new refinement is a class here (docs/EXTENDING.md)."""
 
 
-def refinement_stages(config: UpdateConfig, cameras: CameraRig, device) -> list:
-    """The refinement stages ``config`` turns on (:data:`REFINEMENT_STAGES`), constructed in order."""
-    return [cls(config, cameras, device) for cls in REFINEMENT_STAGES if cls.enabled(config)]
+def refinement_stages(config: UpdateConfig, cameras: CameraRig, device, *, rig=None, pictures=None) -> list:
+    """The refinement stages ``config`` turns on (:data:`REFINEMENT_STAGES`), constructed in order, on the front's
+    rig and picture buffers (``rig``, ``pictures``; None: each its own)."""
+    return [
+        cls(config, cameras, device, rig=rig, pictures=pictures) for cls in REFINEMENT_STAGES if cls.enabled(config)
+    ]
 
 
 def stages_read_pictures(config: UpdateConfig) -> bool:

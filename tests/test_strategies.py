@@ -24,15 +24,16 @@ from codgs_warp.config import (
     VoxelConfig,
 )
 from codgs_warp.motion import MotionUpdater
-from codgs_warp.track import TrackingStage
-from codgs_warp.update_strategies import AnchoredUpdate, PaperUpdate, PhotometricStage, VoxelUpdate, strategy_for
+from codgs_warp.photo import PhotometricRefiner
+from codgs_warp.track import PhotoTracker
+from codgs_warp.update_strategies import AnchoredUpdate, PaperUpdate, VoxelUpdate, strategy_for
 
 OWNERS = {
     "shared (VoxelUpdate)": VoxelUpdate.FIELDS,
     "PaperUpdate": PaperUpdate.FIELDS,
     "AnchoredUpdate": AnchoredUpdate.FIELDS,
-    "PhotometricStage": PhotometricStage.FIELDS,
-    "TrackingStage": TrackingStage.FIELDS,
+    "PhotometricRefiner": PhotometricRefiner.FIELDS,
+    "PhotoTracker": PhotoTracker.FIELDS,
 }
 
 
@@ -144,7 +145,7 @@ def test_the_front_picks_the_strategy_of_the_anchor(preset, strategy):
     up = MotionUpdater(cfg, _rig(), device="cpu")
     assert type(up.strategy) is strategy and up.strategy.config is cfg
     assert (up.photo_stage is not None) == (cfg.photo.iterations != 0)
-    assert [type(s) for s in up.stages] == ([PhotometricStage] if cfg.photo.iterations != 0 else [])
+    assert [type(s) for s in up.stages] == ([PhotometricRefiner] if cfg.photo.iterations != 0 else [])
     # the keyframe maps exist where the anchored lift or the photometric stage reads them, not otherwise
     assert (up.strategy.key is not None) == (strategy is AnchoredUpdate or cfg.photo.iterations != 0)
     if strategy is AnchoredUpdate:
