@@ -1,6 +1,7 @@
 """The package's layers, read from its source: the command line (``codgs_warp.cli``) sits on top and the library
 never imports it; the browser viewer is application code the library never imports; no private name
-(``_something``) is imported from another module of the package.
+(``_something``) is imported from another module of the package; no two modules import each other, directly or
+round a longer circle.
 
 The walk reads every ``import`` statement of every module, those inside functions included (the package imports
 lazily), and resolves relative imports against the module's own package.
@@ -92,6 +93,82 @@ def test_the_library_never_imports_the_layers_on_top(layer):
             hits = [target] if _in(target, layer) else [f"{target}.{n}" for n in names if _in(f"{target}.{n}", layer)]
             bad += [f"{os.path.relpath(path, ROOT)}:{line} imports {h}" for h in hits]
     assert not bad, "\n".join(bad)
+
+
+def _module_of(name: str) -> str | None:
+    """The package module that an imported name lives in (``codgs_warp.io.base.Dataset`` -> ``codgs_warp.io.base``)."""
+    while name and name not in MODULES:
+        name = name.rpartition(".")[0]
+    return name or None
+
+
+def import_graph(modules: dict[str, str]) -> dict[str, set[str]]:
+    """Module -> the package modules it imports (every statement, those inside functions too). The package root is
+    left out as a target: its public names are a lazy map of strings (``codgs_warp._PUBLIC``), not imports."""
+    graph = {}
+    for module, path in modules.items():
+        edges = set()
+        for _, target, names in _imports(module, path):
+            for t in [f"{target}.{n}" for n in names] or [target]:
+                m = _module_of(t) if t.startswith("codgs_warp") else None
+                if m and m not in (module, "codgs_warp"):
+                    edges.add(m)
+        graph[module] = edges
+    return graph
+
+
+def import_circles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected components of more than one module (Tarjan, iterative): each is an import circle."""
+    index, low, on, stack, out, counter = {}, {}, set(), [], [], [0]
+    for root in sorted(graph):
+        if root in index:
+            continue
+        work = [(root, iter(sorted(graph[root])))]
+        index[root] = low[root] = counter[0]
+        counter[0] += 1
+        stack.append(root)
+        on.add(root)
+        while work:
+            v, it = work[-1]
+            w = next(it, None)
+            if w is not None:
+                if w not in graph:
+                    continue
+                if w not in index:
+                    index[w] = low[w] = counter[0]
+                    counter[0] += 1
+                    stack.append(w)
+                    on.add(w)
+                    work.append((w, iter(sorted(graph[w]))))
+                elif w in on:
+                    low[v] = min(low[v], index[w])
+                continue
+            work.pop()
+            if work:
+                low[work[-1][0]] = min(low[work[-1][0]], low[v])
+            if low[v] == index[v]:
+                comp = []
+                while True:
+                    w = stack.pop()
+                    on.discard(w)
+                    comp.append(w)
+                    if w == v:
+                        break
+                if len(comp) > 1:
+                    out.append(sorted(comp))
+    return out
+
+
+def test_the_circle_finder_sees_a_circle():
+    assert import_circles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
+    assert import_circles({"a": {"b"}, "b": set()}) == []
+
+
+def test_no_import_circles():
+    """No module imports one that imports it back, directly or round a longer circle (imports inside functions
+    count: a circle hidden in a function is still a circle)."""
+    circles = import_circles(import_graph(MODULES))
+    assert not circles, "import circles: " + "; ".join(" <-> ".join(c) for c in circles)
 
 
 BELOW = {"codgs_warp.io": ("codgs_warp.synth",)}
