@@ -31,7 +31,9 @@ from typing import Callable
 
 import numpy as np
 
+from .._warp import get_device
 from ..cameras import CameraRig
+from ..gaussians import Gaussians
 from .geometry import quat_from_matrix, quat_mul, rot_z
 from .motion import ArmMotion, ClothWave, Figure, FlyInMotion, OrbitMotion, RollMotion, SlideMotion, SpinMotion
 from .presets import SynthPreset, get_preset
@@ -164,9 +166,6 @@ class SynthScene:
 
     def gaussians_at(self, t: float, device=None):
         """The :class:`~codgs_warp.gaussians.Gaussians` of frame ``t`` on ``device`` (None: CUDA if present)."""
-        from .._warp import get_device
-        from ..gaussians import Gaussians
-
         means, quats = self.state(t)
         return Gaussians.from_arrays(
             means=means,
@@ -421,12 +420,119 @@ def _scaled_rig(rig: CameraRig, s: float) -> CameraRig:
     )
 
 
+def _add_static(b: _Builder, name: str, s: SurfaceSamples, R, x, texture) -> None:
+    """Add the static part ``name``: the samples ``s`` placed by p -> R p + x (R [3,3], x [3] metres) and coloured by
+    ``texture`` at their unplaced points, so that a prop's texture does not depend on where it stands."""
+    b.add(name, "static", s.transformed(R, x), texture, tex_points=s.points, pose=_static_pose())
+
+
+def _figure_textures(tex, shirt: str) -> dict:
+    """The figure's textures by limb class (shirt, skin, pants, shoe), drawn in that order; ``shirt``: the shirt's
+    texture kind."""
+    return {
+        "shirt": tex(shirt, 0.08),
+        "skin": tex("skin", 0.1),
+        "pants": tex("fabric", 0.15),
+        "shoe": tex("blobs", 0.05),
+    }
+
+
+def _add_thrown_ball(
+    b: _Builder,
+    p: SynthPreset,
+    rig: CameraRig,
+    spacing: float,
+    tex,
+    texture: tuple[str, float],
+    *,
+    radius: float,
+    land: np.ndarray,
+    incoming: np.ndarray,
+    speed: float,
+    spin_axis: tuple,
+    spin: float,
+    roll_direction: tuple,
+    roll_speed: float,
+) -> None:
+    """Add the entering part "thrown_ball": a ball of ``radius`` (m) flying in along ``incoming`` at ``speed`` (m/s),
+    landing at ``land`` [3] (m) and rolling on, timed so that no camera of ``rig`` sees it before ``p.enter_frame``.
+    ``texture``: the (kind, scale) drawn from ``tex`` after the ball's samples (the scene's draw order)."""
+    fps = p.fps
+    t_land = _entering_time(rig, land, incoming, radius + _SPLAT_REACH * spacing, speed / fps, p.enter_frame)
+    s = sample_sphere(radius, spacing, b.rng)
+    b.add(
+        "thrown_ball",
+        "entering",
+        s,
+        tex(*texture),
+        pose=FlyInMotion(
+            land=tuple(land),
+            incoming=tuple(incoming),
+            speed=speed,
+            t_land=t_land,
+            spin_axis=spin_axis,
+            spin=spin,
+            roll_direction=roll_direction,
+            roll_speed=roll_speed,
+            radius=radius,
+            fps=fps,
+        ).pose,
+    )
+
+
 def _build_dome(p: SynthPreset, rig: CameraRig, rng: np.random.Generator, correction: float = 1.0) -> _Builder:
+    """The dome scene's parts (see the module docstring) at the base spacing sized for ``p.num_gaussians`` times
+    ``correction`` (:func:`make_scene`'s second pass). Every draw comes from ``rng`` in a fixed order, so one seed
+    gives one scene."""
     s0 = correction * float(np.sqrt(sum(a / m**2 for a, m in _area_estimate("dome")) / p.num_gaussians))
     b = _Builder(rng, s0)
     fps = p.fps
     tex = _texture_factory(p, rng)
-    # ---- static set
+    pole_xy = _dome_static_set(b, s0, rng, tex)
+    sd = 0.8 * s0
+    _dome_rigid_parts(b, sd, rng, tex, fps)
+    # ---- articulated figure at the centre
+    fig = Figure(placement_R=rot_z(0.3), placement_x=np.array([0.0, 0.0, 0.0]), tempo=0.75, fps=fps)
+    _figure_parts(b, fig, sd, "figure", _figure_textures(tex, "stripes"))
+    # ---- deforming flag on the pole
+    L, H = 1.0, 0.65
+    cloth = ClothWave(
+        placement_R=rot_z(-0.5),
+        placement_x=np.array([pole_xy[0] + 0.03, pole_xy[1], 1.3]),
+        length=L,
+        height=H,
+        amplitude=0.12,
+        wavelength=0.9,
+        freq=1.2,
+        fps=fps,
+    )
+    _add_cloth(b, cloth, sd, tex("plaid", 0.12))
+    # ---- entering: a ball thrown in from above, landing near the figure and rolling on
+    _add_thrown_ball(
+        b,
+        p,
+        rig,
+        sd,
+        tex,
+        ("blobs", 0.07),
+        radius=0.13,
+        land=np.array([0.7, -0.6, 0.13]),
+        incoming=np.array([0.35, -0.25, 1.0]),
+        speed=2.0,  # m/s, 6.7 cm per frame (about 10 px at 640x360)
+        spin_axis=(1.0, 0.3, 0.2),
+        spin=4.0,
+        roll_direction=(-0.8, -0.6, 0.0),
+        roll_speed=0.8,
+    )
+    if p.arm:  # on the floor beside the barrel, clear of the slider's circle and the ball's path
+        _add_arm(b, ArmMotion(placement_x=(-0.6, 2.2, 0.0), placement_yaw=-0.4, fps=fps), sd, tex)
+    return b
+
+
+def _dome_static_set(b: _Builder, s0: float, rng: np.random.Generator, tex) -> np.ndarray:
+    """Add the dome's static set: the dome (radius 6 m), the floor (a fine disc of 3 m and a coarse ring to 6 m), two
+    crates, a bench, a barrel, the flag's pole and the propeller's mast, at base spacing ``s0`` (m). Returns the pole's
+    floor position [2] (m), where the flag hangs."""
     b.add("dome", "static", sample_dome(6.0, 4.0 * s0, rng), tex("panels", 0.9), pose=_static_pose())
     floor_tex = tex("tiles", 0.5)
     b.add("floor", "static", sample_disk(3.0, 1.3 * s0, rng), floor_tex, pose=_static_pose())
@@ -445,39 +551,20 @@ def _build_dome(p: SynthPreset, rig: CameraRig, rng: np.random.Generator, correc
         ("bench", (1.2, 0.35, 0.45), (-2.0, 0.6), 1.2, "wood"),
     ):
         s = sample_box(size, s0, rng, bottom=False)
-        R = rot_z(yaw)
-        x = np.array([xy[0], xy[1], size[2] / 2])
-        b.add(name, "static", s.transformed(R, x), tex(kind, 0.3), tex_points=s.points, pose=_static_pose())
+        _add_static(b, name, s, rot_z(yaw), np.array([xy[0], xy[1], size[2] / 2]), tex(kind, 0.3))
     s = sample_cylinder(0.25, 0.7, s0, rng)
-    b.add(
-        "barrel",
-        "static",
-        s.transformed(np.eye(3), [1.1, 2.1, 0.0]),
-        tex("marble", 0.3),
-        tex_points=s.points,
-        pose=_static_pose(),
-    )
+    _add_static(b, "barrel", s, np.eye(3), [1.1, 2.1, 0.0], tex("marble", 0.3))
     pole_xy = np.array([-2.0, 1.7])
     s = sample_cylinder(0.03, 2.0, s0, rng)
-    b.add(
-        "pole",
-        "static",
-        s.transformed(np.eye(3), [pole_xy[0], pole_xy[1], 0.0]),
-        tex("stripes", 0.2),
-        tex_points=s.points,
-        pose=_static_pose(),
-    )
+    _add_static(b, "pole", s, np.eye(3), [pole_xy[0], pole_xy[1], 0.0], tex("stripes", 0.2))
     s = sample_cylinder(0.04, 1.2, s0, rng)
-    b.add(
-        "mast",
-        "static",
-        s.transformed(np.eye(3), [2.2, 0.9, 0.0]),
-        tex("stripes", 0.2),
-        tex_points=s.points,
-        pose=_static_pose(),
-    )
-    # ---- rigid: a crate on a circle, a rolling ball, a propeller
-    sd = 0.8 * s0
+    _add_static(b, "mast", s, np.eye(3), [2.2, 0.9, 0.0], tex("stripes", 0.2))
+    return pole_xy
+
+
+def _dome_rigid_parts(b: _Builder, sd: float, rng: np.random.Generator, tex, fps: float) -> None:
+    """Add the dome's rigid parts at the dynamic spacing ``sd`` (m): a crate sliding on a circle while spinning, a
+    rolling ball and the propeller on its mast."""
     s = sample_box((0.35, 0.35, 0.35), sd, rng)
     b.add(
         "slider",
@@ -506,60 +593,11 @@ def _build_dome(p: SynthPreset, rig: CameraRig, rng: np.random.Generator, correc
         tex("plaid", 0.1),
         pose=SpinMotion(center=(2.2, 0.9, 1.22), axis=(0.0, 0.0, 1.0), rate=1.6, fps=fps).pose,
     )
-    # ---- articulated figure at the centre
-    fig = Figure(placement_R=rot_z(0.3), placement_x=np.array([0.0, 0.0, 0.0]), tempo=0.75, fps=fps)
-    ftex = {
-        "shirt": tex("stripes", 0.08),
-        "skin": tex("skin", 0.1),
-        "pants": tex("fabric", 0.15),
-        "shoe": tex("blobs", 0.05),
-    }
-    _figure_parts(b, fig, sd, "figure", ftex)
-    # ---- deforming flag on the pole
-    L, H = 1.0, 0.65
-    flag_R = rot_z(-0.5)
-    cloth = ClothWave(
-        placement_R=flag_R,
-        placement_x=np.array([pole_xy[0] + 0.03, pole_xy[1], 1.3]),
-        length=L,
-        height=H,
-        amplitude=0.12,
-        wavelength=0.9,
-        freq=1.2,
-        fps=fps,
-    )
-    _add_cloth(b, cloth, sd, tex("plaid", 0.12))
-    # ---- entering: a ball thrown in from above, landing near the figure and rolling on
-    r = 0.13
-    land = np.array([0.7, -0.6, r])
-    incoming = np.array([0.35, -0.25, 1.0])
-    v = 2.0  # m/s, 6.7 cm per frame (about 10 px at 640x360)
-    t_land = _entering_time(rig, land, incoming, r + _SPLAT_REACH * sd, v / fps, p.enter_frame)
-    s = sample_sphere(r, sd, rng)
-    b.add(
-        "thrown_ball",
-        "entering",
-        s,
-        tex("blobs", 0.07),
-        pose=FlyInMotion(
-            land=tuple(land),
-            incoming=tuple(incoming),
-            speed=v,
-            t_land=t_land,
-            spin_axis=(1.0, 0.3, 0.2),
-            spin=4.0,
-            roll_direction=(-0.8, -0.6, 0.0),
-            roll_speed=0.8,
-            radius=r,
-            fps=fps,
-        ).pose,
-    )
-    if p.arm:  # on the floor beside the barrel, clear of the slider's circle and the ball's path
-        _add_arm(b, ArmMotion(placement_x=(-0.6, 2.2, 0.0), placement_yaw=-0.4, fps=fps), sd, tex)
-    return b
 
 
 def _add_cloth(b: _Builder, cloth: ClothWave, spacing: float, texture) -> None:
+    """Add the deforming part "flag": a rectangle sheet of ``cloth``'s size sampled at ``spacing`` (m), its rest sheet
+    coordinates (uv, m) kept for ``cloth.deform``."""
     s = sample_rect(cloth.length, cloth.height, spacing, b.rng)
     uv = s.uv.copy()
     uv[:, 0] = np.clip(uv[:, 0], 0.0, cloth.length)
@@ -569,120 +607,107 @@ def _add_cloth(b: _Builder, cloth: ClothWave, spacing: float, texture) -> None:
     b.add("flag", "deforming", SurfaceSamples(local, frames, spacing), texture, deform=cloth.deform, uv=uv)
 
 
+_ROOM_WALL_Y = 2.6
+"""The room's back wall plane y (m); the shelves and the curtain rod hang from it."""
+
+
+def _curtain_rod_R() -> np.ndarray:
+    """[3,3] rotation of the room's curtain rod and curtain: local z -> world x, local x -> world -z."""
+    return np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])
+
+
 def _build_room(p: SynthPreset, rig: CameraRig, rng: np.random.Generator, correction: float = 1.0) -> _Builder:
+    """The forward-facing room scene's parts (see the module docstring) at the base spacing sized for
+    ``p.num_gaussians`` times ``correction`` (:func:`make_scene`'s second pass). Every draw comes from ``rng`` in a
+    fixed order, so one seed gives one scene."""
     s0 = correction * float(np.sqrt(sum(a / m**2 for a, m in _area_estimate("room")) / p.num_gaussians))
     b = _Builder(rng, s0)
     fps = p.fps
     tex = _texture_factory(p, rng)
-    wall_y = 2.6
-    # ---- static set: back wall (normal -y), floor, table with things, shelves
+    wall_y = _ROOM_WALL_Y
+    _room_wall_floor_table(b, s0, rng, tex)
+    _room_shelves_and_rod(b, s0, rng, tex)
+    sd = 0.8 * s0
+    _room_person(b, sd, rng, tex, fps)
+    _room_rigid_parts(b, sd, rng, tex, fps)
+    # ---- deforming curtain hanging from the rod (pinned along its top edge: the flag turned on its side)
+    cloth = ClothWave(
+        placement_R=_curtain_rod_R(),
+        placement_x=np.array([1.1, wall_y - 0.35, 2.6]),
+        length=1.6,
+        height=1.4,
+        amplitude=0.12,
+        wavelength=1.2,
+        freq=0.8,
+        fps=fps,
+    )
+    _add_cloth(b, cloth, sd, tex("plaid", 0.15))
+    # ---- entering: a ball thrown in from the left, landing on the table top
+    _add_thrown_ball(
+        b,
+        p,
+        rig,
+        sd,
+        tex,
+        ("blobs", 0.06),
+        radius=0.09,
+        land=np.array([-0.55, 0.1, 0.825 + 0.09]),
+        incoming=np.array([-1.0, -0.15, 0.3]),
+        speed=1.0,  # m/s, 3.3 cm per frame (about 15 px at 1352x1014, 2.5 m away)
+        spin_axis=(0.2, 1.0, 0.3),
+        spin=5.0,
+        roll_direction=(1.0, -0.1, 0.0),
+        roll_speed=0.25,
+    )
+    if p.arm:  # on the floor right of the table, in front of the curtain
+        _add_arm(
+            b,
+            ArmMotion(placement_x=(1.35, 0.3, 0.0), placement_yaw=0.3, base_height=0.5, upper_length=0.6, fps=fps),
+            sd,
+            tex,
+        )
+    return b
+
+
+def _room_wall_floor_table(b: _Builder, s0: float, rng: np.random.Generator, tex) -> None:
+    """Add the room's back wall (normal -y), its floor and the table with three jars and a board on it, at base
+    spacing ``s0`` (m)."""
+    wall_y = _ROOM_WALL_Y
     s = sample_rect(9.0, 3.6, 1.6 * s0, rng)
     Rw = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])  # rect (x,y,z) -> (x, z, -y)
-    b.add(
-        "wall",
-        "static",
-        s.transformed(Rw, [0.0, wall_y, 1.8]),
-        tex("tiles", 0.3),
-        tex_points=s.points,
-        pose=_static_pose(),
-    )
+    _add_static(b, "wall", s, Rw, [0.0, wall_y, 1.8], tex("tiles", 0.3))
     s = sample_rect(9.0, 4.2, 1.6 * s0, rng)
-    b.add(
-        "floor",
-        "static",
-        s.transformed(np.eye(3), [0.0, wall_y - 2.1, 0.0]),
-        tex("wood", 0.6),
-        tex_points=s.points,
-        pose=_static_pose(),
-    )
+    _add_static(b, "floor", s, np.eye(3), [0.0, wall_y - 2.1, 0.0], tex("wood", 0.6))
     table_c = np.array([0.0, 0.35, 0.0])
     s = sample_box((1.8, 0.8, 0.05), s0, rng)
-    b.add(
-        "table_top",
-        "static",
-        s.transformed(np.eye(3), table_c + [0, 0, 0.8]),
-        tex("marble", 0.4),
-        tex_points=s.points,
-        pose=_static_pose(),
-    )
+    _add_static(b, "table_top", s, np.eye(3), table_c + [0, 0, 0.8], tex("marble", 0.4))
     for i, (dx, dy) in enumerate(((-0.85, -0.35), (0.85, -0.35), (-0.85, 0.35), (0.85, 0.35))):
         s = sample_box((0.05, 0.05, 0.78), s0, rng, bottom=False)
-        b.add(
-            f"table_leg_{i}",
-            "static",
-            s.transformed(np.eye(3), table_c + [dx, dy, 0.39]),
-            tex("wood", 0.2),
-            tex_points=s.points,
-            pose=_static_pose(),
-        )
+        _add_static(b, f"table_leg_{i}", s, np.eye(3), table_c + [dx, dy, 0.39], tex("wood", 0.2))
     for i, (x, y, rad, h, kind) in enumerate(
         ((-0.7, 0.55, 0.06, 0.22, "stripes"), (-0.5, 0.6, 0.08, 0.15, "blobs"), (0.65, 0.55, 0.05, 0.3, "marble"))
     ):
         s = sample_cylinder(rad, h, s0, rng)
-        b.add(
-            f"jar_{i}",
-            "static",
-            s.transformed(np.eye(3), [x, y, 0.825]),
-            tex(kind, 0.05),
-            tex_points=s.points,
-            pose=_static_pose(),
-        )
+        _add_static(b, f"jar_{i}", s, np.eye(3), [x, y, 0.825], tex(kind, 0.05))
     s = sample_box((0.4, 0.25, 0.02), s0, rng, bottom=False)
-    b.add(
-        "board",
-        "static",
-        s.transformed(rot_z(0.2), [0.3, 0.15, 0.835]),
-        tex("wood", 0.1),
-        tex_points=s.points,
-        pose=_static_pose(),
-    )
+    _add_static(b, "board", s, rot_z(0.2), [0.3, 0.15, 0.835], tex("wood", 0.1))
+
+
+def _room_shelves_and_rod(b: _Builder, s0: float, rng: np.random.Generator, tex) -> None:
+    """Add the three shelves on the back wall, a box on each, and the curtain rod, at base spacing ``s0`` (m)."""
+    wall_y = _ROOM_WALL_Y
     for i, (x, z, w, h) in enumerate(((-2.4, 1.6, 1.4, 0.04), (-2.4, 2.1, 1.4, 0.04), (-0.9, 2.4, 1.0, 0.04))):
         s = sample_box((w, 0.3, h), s0, rng)
-        b.add(
-            f"shelf_{i}",
-            "static",
-            s.transformed(np.eye(3), [x, wall_y - 0.15, z]),
-            tex("wood", 0.2),
-            tex_points=s.points,
-            pose=_static_pose(),
-        )
+        _add_static(b, f"shelf_{i}", s, np.eye(3), [x, wall_y - 0.15, z], tex("wood", 0.2))
         s = sample_box((0.25, 0.2, 0.3), s0, rng, bottom=False)
-        b.add(
-            f"shelf_box_{i}",
-            "static",
-            s.transformed(rot_z(0.1 * i), [x - 0.3, wall_y - 0.15, z + 0.17]),
-            tex("stripes", 0.06),
-            tex_points=s.points,
-            pose=_static_pose(),
-        )
-    rod_R = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])  # local z -> world x, local x -> world -z
+        _add_static(b, f"shelf_box_{i}", s, rot_z(0.1 * i), [x - 0.3, wall_y - 0.15, z + 0.17], tex("stripes", 0.06))
     s = sample_cylinder(0.025, 1.7, s0, rng)
-    b.add(
-        "curtain_rod",
-        "static",
-        s.transformed(rod_R, [1.0, wall_y - 0.35, 2.6]),
-        tex("stripes", 0.2),
-        tex_points=s.points,
-        pose=_static_pose(),
-    )
-    # ---- articulated person behind the table, facing the cameras, holding a pan
-    sd = 0.8 * s0
-    fig = Figure(placement_R=rot_z(np.pi), placement_x=np.array([0.1, 1.15, 0.0]), tempo=0.6, fps=fps)
-    ftex = {
-        "shirt": tex("plaid", 0.08),
-        "skin": tex("skin", 0.1),
-        "pants": tex("fabric", 0.15),
-        "shoe": tex("blobs", 0.05),
-    }
-    pan = concat_samples(
-        [
-            sample_cylinder(0.12, 0.04, sd, rng),
-            sample_box((0.03, 0.25, 0.02), sd, rng).transformed(np.eye(3), [0, -0.22, 0.03]),
-        ]
-    )
-    pan = pan.transformed(np.eye(3), [0.0, 0.25, -0.26])  # held in front of the right hand, frame of forearm_r
-    _figure_parts(b, fig, sd, "person", ftex, extra=[("pan", "forearm_r", pan, tex("blobs", 0.05))])
-    # ---- rigid: a bowl-like box pushed on the table, a small turntable
+    _add_static(b, "curtain_rod", s, _curtain_rod_R(), [1.0, wall_y - 0.35, 2.6], tex("stripes", 0.2))
+
+
+def _room_rigid_parts(b: _Builder, sd: float, rng: np.random.Generator, tex, fps: float) -> None:
+    """Add the room's rigid parts at the dynamic spacing ``sd`` (m): a bowl-like box pushed to and fro on the table
+    and a small turntable."""
     s = sample_box((0.22, 0.22, 0.12), sd, rng, bottom=False)
     b.add(
         "bowl",
@@ -701,51 +726,21 @@ def _build_room(p: SynthPreset, rig: CameraRig, rng: np.random.Generator, correc
         tex("blobs", 0.05),
         pose=SpinMotion(center=(0.6, 0.2, 0.825), axis=(0.0, 0.0, 1.0), rate=1.5, fps=fps).pose,
     )
-    # ---- deforming curtain hanging from the rod (pinned along its top edge: the flag turned on its side)
-    cloth = ClothWave(
-        placement_R=rod_R,
-        placement_x=np.array([1.1, wall_y - 0.35, 2.6]),
-        length=1.6,
-        height=1.4,
-        amplitude=0.12,
-        wavelength=1.2,
-        freq=0.8,
-        fps=fps,
+
+
+def _room_person(b: _Builder, sd: float, rng: np.random.Generator, tex, fps: float) -> None:
+    """Add the articulated person behind the table, facing the cameras and holding a pan in the right hand (the pan
+    rides on the forearm's frame), at the dynamic spacing ``sd`` (m)."""
+    fig = Figure(placement_R=rot_z(np.pi), placement_x=np.array([0.1, 1.15, 0.0]), tempo=0.6, fps=fps)
+    ftex = _figure_textures(tex, "plaid")
+    pan = concat_samples(
+        [
+            sample_cylinder(0.12, 0.04, sd, rng),
+            sample_box((0.03, 0.25, 0.02), sd, rng).transformed(np.eye(3), [0, -0.22, 0.03]),
+        ]
     )
-    _add_cloth(b, cloth, sd, tex("plaid", 0.15))
-    # ---- entering: a ball thrown in from the left, landing on the floor in front of the table
-    r = 0.09
-    land = np.array([-0.55, 0.1, 0.825 + r])  # on the table top
-    incoming = np.array([-1.0, -0.15, 0.3])
-    v = 1.0  # m/s, 3.3 cm per frame (about 15 px at 1352x1014, 2.5 m away)
-    t_land = _entering_time(rig, land, incoming, r + _SPLAT_REACH * sd, v / fps, p.enter_frame)
-    s = sample_sphere(r, sd, rng)
-    b.add(
-        "thrown_ball",
-        "entering",
-        s,
-        tex("blobs", 0.06),
-        pose=FlyInMotion(
-            land=tuple(land),
-            incoming=tuple(incoming),
-            speed=v,
-            t_land=t_land,
-            spin_axis=(0.2, 1.0, 0.3),
-            spin=5.0,
-            roll_direction=(1.0, -0.1, 0.0),
-            roll_speed=0.25,
-            radius=r,
-            fps=fps,
-        ).pose,
-    )
-    if p.arm:  # on the floor right of the table, in front of the curtain
-        _add_arm(
-            b,
-            ArmMotion(placement_x=(1.35, 0.3, 0.0), placement_yaw=0.3, base_height=0.5, upper_length=0.6, fps=fps),
-            sd,
-            tex,
-        )
-    return b
+    pan = pan.transformed(np.eye(3), [0.0, 0.25, -0.26])  # held in front of the right hand, frame of forearm_r
+    _figure_parts(b, fig, sd, "person", ftex, extra=[("pan", "forearm_r", pan, tex("blobs", 0.05))])
 
 
 def make_scene(preset="tiny", *, seed: int = 0) -> SynthScene:
