@@ -611,30 +611,15 @@ class KeyframeFitter:
         the loss, the train PSNR and the count with ``progress``."""
         self.config = self.base_config if iterations is None else self.base_config.for_iterations(int(iterations))
         c = self.config
-        K = (c.sh_degree + 1) ** 2
-        src = init.to("cpu") if init.device != wp.get_device("cpu") else init
-        n = src.count
-        sh = np.zeros((n, max(K, src.sh_coeffs), 3), np.float32)
-        sh[:, : src.sh_coeffs] = src.sh_numpy()
-        self.set_state(
-            {
-                "means": src.means_numpy(),
-                "quats": src.quats_numpy(),
-                "log_scales": src.log_scales.numpy().reshape(n, 3),
-                "opacity_logits": src.opacity_logits.numpy().reshape(n),
-                "sh": sh,
-            }
-        )
-        self.dr.near = scene_near_plane(src.means_numpy(), self.cameras)
+        self._load_init(init)
         t0 = time.perf_counter()
         history: list[dict] = []
         bar = None
         if progress:
-            from tqdm import tqdm
+            from tqdm import tqdm  # deferred: the command line's startup imports this module, tqdm only draws a bar
 
             bar = tqdm(total=c.iterations, desc=desc, unit="it", leave=False, dynamic_ncols=True)
         reset_seen = False
-        C, W, H = len(self.cameras), self.cameras.width, self.cameras.height
         rgb = None
         try:
             for it in range(c.iterations):
@@ -643,34 +628,10 @@ class KeyframeFitter:
                 grad_rgb = self.loss.backward(rgb)
                 grads = self.dr.backward(grad_rgb)
                 if it < c.densify_until:
-                    grid = self.dr.grid
-                    wp.launch(
-                        self._grad_k.accumulate_screen_grads,
-                        dim=grid.splats,
-                        inputs=[
-                            self.dr.splat_grads.xy,
-                            self.dr.raster.buffers.tiles_touched,
-                            C,
-                            0.5 * W * C,
-                            0.5 * H * C,
-                        ],
-                        outputs=[self.grad_sum, self.grad_count],
-                        device=self.device,
-                    )
+                    self._accumulate_screen_grads()
                 self.adam_step(it, grads)
                 if it % c.log_every == 0 or it == c.iterations - 1:
-                    loss, l1, ssim = self.loss.value()
-                    rec = {
-                        "iteration": it,
-                        "loss": loss,
-                        "l1": l1,
-                        "ssim": ssim,
-                        "psnr": self._train_psnr(rgb),
-                        "gaussians": self.params["means"].shape[0],
-                    }
-                    history.append(rec)
-                    if bar is not None:
-                        bar.set_postfix(loss=f"{loss:.4f}", psnr=f"{rec['psnr']:.2f}", n=rec["gaussians"])
+                    history.append(self._record(it, rgb, bar))
                 step = it + 1
                 if c.densify_from <= step < c.densify_until and step % c.densify_every == 0 and step < c.iterations:
                     self._densify(step, reset_seen)
@@ -690,6 +651,59 @@ class KeyframeFitter:
         return FitResult(
             gaussians=out, history=history, train_psnr=psnr, seconds=time.perf_counter() - t0, iterations=c.iterations
         )
+
+    def _load_init(self, init: Gaussians) -> None:
+        """Start the fit's state from ``init`` (copied to the host; its SH padded with zeros to the config's degree)
+        and set the rasterizer's near plane for its scene."""
+        K = (self.config.sh_degree + 1) ** 2
+        src = init.to("cpu") if init.device != wp.get_device("cpu") else init
+        n = src.count
+        sh = np.zeros((n, max(K, src.sh_coeffs), 3), np.float32)
+        sh[:, : src.sh_coeffs] = src.sh_numpy()
+        self.set_state(
+            {
+                "means": src.means_numpy(),
+                "quats": src.quats_numpy(),
+                "log_scales": src.log_scales.numpy().reshape(n, 3),
+                "opacity_logits": src.opacity_logits.numpy().reshape(n),
+                "sh": sh,
+            }
+        )
+        self.dr.near = scene_near_plane(src.means_numpy(), self.cameras)
+
+    def _accumulate_screen_grads(self) -> None:
+        """Add this iteration's screen-space gradient norms (NDC units) of every Gaussian, and the number of views
+        that see it, to the densification's sums (``grad_sum``, ``grad_count``)."""
+        C, W, H = len(self.cameras), self.cameras.width, self.cameras.height
+        wp.launch(
+            self._grad_k.accumulate_screen_grads,
+            dim=self.dr.grid.splats,
+            inputs=[
+                self.dr.splat_grads.xy,
+                self.dr.raster.buffers.tiles_touched,
+                C,
+                0.5 * W * C,
+                0.5 * H * C,
+            ],
+            outputs=[self.grad_sum, self.grad_count],
+            device=self.device,
+        )
+
+    def _record(self, it: int, rgb: wp.array, bar) -> dict:
+        """The history record of iteration ``it`` (loss, L1, SSIM, train PSNR of the render ``rgb``, count), shown on
+        the progress ``bar`` (or None)."""
+        loss, l1, ssim = self.loss.value()
+        rec = {
+            "iteration": it,
+            "loss": loss,
+            "l1": l1,
+            "ssim": ssim,
+            "psnr": self._train_psnr(rgb),
+            "gaussians": self.params["means"].shape[0],
+        }
+        if bar is not None:
+            bar.set_postfix(loss=f"{loss:.4f}", psnr=f"{rec['psnr']:.2f}", n=rec["gaussians"])
+        return rec
 
 
 def _quat_rotation(q: np.ndarray) -> np.ndarray:

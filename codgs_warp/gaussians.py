@@ -25,6 +25,8 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
+from .ply import read_ply_vertices, write_ply_vertices
+
 __all__ = ["Gaussians", "SH_C0", "rgb_to_sh", "sh_to_rgb"]
 
 SH_C0 = 0.28209479177387814
@@ -110,43 +112,8 @@ class Gaussians:
             sh: [N,K,3] SH coefficients, K in {1,4,9,16}.
             device: Warp device; None = Warp's default.
         """
-        means = np.asarray(means, dtype=np.float32).reshape(-1, 3)
-        n = means.shape[0]
-        scales = np.asarray(scales, dtype=np.float64).reshape(-1, 3)
-        opac = np.asarray(opacities, dtype=np.float64).reshape(-1)
-        for name, arr, shape in (
-            ("quats", np.asarray(quats), (n, 4)),
-            ("scales", scales, (n, 3)),
-            ("opacities", opac, (n,)),
-        ):
-            if arr.reshape(-1).size != int(np.prod(shape)):
-                raise ValueError(f"Gaussians.from_arrays: '{name}' has {arr.size} values, expected shape {shape}")
-        for name, arr in (
-            ("means", means),
-            ("quats", np.asarray(quats, dtype=np.float64)),
-            ("scales", scales),
-            ("opacities", opac),
-        ):
-            _check_finite(name, arr, "Gaussians.from_arrays")
-        if (scales < 0).any():
-            raise ValueError("Gaussians.from_arrays: 'scales' must be >= 0")
-        if ((opac < 0) | (opac > 1)).any():
-            raise ValueError("Gaussians.from_arrays: 'opacities' must lie in [0, 1]")
-        if (colors is None) == (sh is None):
-            raise ValueError("Gaussians.from_arrays: give exactly one of 'colors' [N,3] or 'sh' [N,K,3]")
-        if colors is not None:
-            colors = np.asarray(colors, dtype=np.float64)
-            if colors.shape != (n, 3):
-                raise ValueError(f"Gaussians.from_arrays: 'colors' has shape {colors.shape}, expected {(n, 3)}")
-            _check_finite("colors", colors, "Gaussians.from_arrays")
-            sh_arr = rgb_to_sh(colors).reshape(n, 1, 3)
-        else:
-            sh_arr = np.asarray(sh, dtype=np.float32)
-            if sh_arr.ndim != 3 or sh_arr.shape[0] != n or sh_arr.shape[2] != 3 or sh_arr.shape[1] not in (1, 4, 9, 16):
-                raise ValueError(
-                    f"Gaussians.from_arrays: 'sh' has shape {sh_arr.shape}, expected [N,K,3] with K in 1,4,9,16"
-                )
-            _check_finite("sh", sh_arr, "Gaussians.from_arrays")
+        means, scales, opac = _checked_arrays(means, quats, scales, opacities)
+        sh_arr = _checked_sh(colors, sh, means.shape[0])
         with np.errstate(divide="ignore"):
             log_scales = np.log(scales).astype(np.float32)
         log_scales = np.maximum(log_scales, np.float32(-30.0))  # zero scale -> exp(-30) m, numerically flat
@@ -264,8 +231,6 @@ class Gaussians:
         Raises ``ValueError`` naming the file and the property for a missing property, an SH count that is
         not 3*((d+1)^2-1), a NaN/Inf value, a zero-norm quaternion or zero vertices.
         """
-        from .ply import read_ply_vertices
-
         path = os.fspath(path)
         props = read_ply_vertices(path)
         n = next(iter(props.values())).shape[0] if props else 0
@@ -318,8 +283,6 @@ class Gaussians:
 
     def save_ply(self, path) -> None:
         """Write an INRIA 3DGS binary PLY (atomically: a temporary file renamed into place)."""
-        from .ply import write_ply_vertices
-
         n = self.count
         sh = self.sh_numpy()
         k_rest = sh.shape[1] - 1
@@ -340,3 +303,52 @@ class Gaussians:
         for i in range(4):
             cols[f"rot_{i}"] = q[:, i]
         write_ply_vertices(os.fspath(path), cols)
+
+
+def _checked_arrays(means, quats, scales, opacities) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(means [N,3] float32, scales [N,3] float64, opacities [N] float64) of :meth:`Gaussians.from_arrays` once their
+    sizes, finiteness and ranges are checked (and the quaternions' sizes and finiteness). Raises ``ValueError``."""
+    means = np.asarray(means, dtype=np.float32).reshape(-1, 3)
+    n = means.shape[0]
+    scales = np.asarray(scales, dtype=np.float64).reshape(-1, 3)
+    opac = np.asarray(opacities, dtype=np.float64).reshape(-1)
+    for name, arr, shape in (
+        ("quats", np.asarray(quats), (n, 4)),
+        ("scales", scales, (n, 3)),
+        ("opacities", opac, (n,)),
+    ):
+        if arr.reshape(-1).size != int(np.prod(shape)):
+            raise ValueError(f"Gaussians.from_arrays: '{name}' has {arr.size} values, expected shape {shape}")
+    for name, arr in (
+        ("means", means),
+        ("quats", np.asarray(quats, dtype=np.float64)),
+        ("scales", scales),
+        ("opacities", opac),
+    ):
+        _check_finite(name, arr, "Gaussians.from_arrays")
+    if (scales < 0).any():
+        raise ValueError("Gaussians.from_arrays: 'scales' must be >= 0")
+    if ((opac < 0) | (opac > 1)).any():
+        raise ValueError("Gaussians.from_arrays: 'opacities' must lie in [0, 1]")
+    return means, scales, opac
+
+
+def _checked_sh(colors, sh, n: int) -> np.ndarray:
+    """The SH coefficients [n,K,3] of :meth:`Gaussians.from_arrays`: ``colors`` [n,3] RGB as degree 0, or ``sh`` as
+    given (K in 1, 4, 9, 16), exactly one of them. Raises ``ValueError``."""
+    if (colors is None) == (sh is None):
+        raise ValueError("Gaussians.from_arrays: give exactly one of 'colors' [N,3] or 'sh' [N,K,3]")
+    if colors is not None:
+        colors = np.asarray(colors, dtype=np.float64)
+        if colors.shape != (n, 3):
+            raise ValueError(f"Gaussians.from_arrays: 'colors' has shape {colors.shape}, expected {(n, 3)}")
+        _check_finite("colors", colors, "Gaussians.from_arrays")
+        sh_arr = rgb_to_sh(colors).reshape(n, 1, 3)
+    else:
+        sh_arr = np.asarray(sh, dtype=np.float32)
+        if sh_arr.ndim != 3 or sh_arr.shape[0] != n or sh_arr.shape[2] != 3 or sh_arr.shape[1] not in (1, 4, 9, 16):
+            raise ValueError(
+                f"Gaussians.from_arrays: 'sh' has shape {sh_arr.shape}, expected [N,K,3] with K in 1,4,9,16"
+            )
+        _check_finite("sh", sh_arr, "Gaussians.from_arrays")
+    return sh_arr

@@ -17,13 +17,17 @@ from __future__ import annotations
 
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import numpy as np
 
 from .cameras import CameraRig
 from .fitting import FIT_PRESETS, FitConfig, FitResult, fit_keyframe
+from .io.colmap import find_model, read_model
+from .io.videos import iter_decodable_frames
+from .metrics import psnr
+from .rendering import render, scene_near_plane
 
 __all__ = [
     "decode_train_frame",
@@ -46,8 +50,6 @@ def decode_train_frame(paths, names, frame: int, width: int, height: int, transf
     Raises ``ValueError`` naming the file: a video of which no frame decodes, one that ends (or stops decoding) before
     ``frame``, one whose pictures are not ``width`` x ``height``.
     """
-    from .io.videos import iter_decodable_frames
-
     out = []
     tfs = list(transforms) if transforms is not None else [None] * len(paths)
     for path, name, tf in zip(paths, names, tfs):
@@ -96,8 +98,6 @@ def capture_points(ds) -> tuple[np.ndarray, np.ndarray, str] | None:
     layout has none or the model's points3D is missing or empty."""
     if getattr(ds, "layout", "") != "colmap":
         return None
-    from .io.colmap import find_model, read_model
-
     folder = find_model(ds.root)
     model = read_model(folder, points=True)
     if len(model.points) == 0:
@@ -113,9 +113,6 @@ def held_out_psnr(
     gaussians, cameras: CameraRig, references: np.ndarray, *, background=(0.0, 0.0, 0.0), device=None
 ) -> list[float]:
     """PSNR (dB) of ``gaussians`` rendered for each camera against ``references`` (uint8 [C,H,W,3])."""
-    from .metrics import psnr
-    from .rendering import render, scene_near_plane
-
     out = render(
         gaussians, cameras, mode="rgb", device=device, near=scene_near_plane(gaussians, cameras), background=background
     )
@@ -148,6 +145,8 @@ class KeyframeReport:
     seconds: float = 0.0
 
     def to_dict(self) -> dict:
+        """The report as a JSON-ready dict (means of the PSNR lists, None for an empty one; the fit's history)."""
+
         def mean(v):
             return None if not v else float(np.mean(v))
 
@@ -194,30 +193,9 @@ def fit_capture_keyframe(
     """
     t0 = time.perf_counter()
     frame = ds.check_frame(frame)
-    cfg = FIT_PRESETS[config] if isinstance(config, str) else config
-    if random_points is not None:
-        if random_points < 1:
-            raise ValueError(f"random_points must be >= 1, got {random_points}")
-        from dataclasses import replace
-
-        cfg = replace(cfg, random_points=int(random_points))
-    if init not in ("auto", "points", "random"):
-        raise ValueError(f"init must be 'auto', 'points' or 'random', got {init!r}")
-    pts = None if init == "random" else capture_points(ds)
-    if init == "points" and pts is None:
-        where = ds.root if ds.layout == "colmap" else f"{ds.root} ({ds.layout} layout)"
-        raise ValueError(
-            f"{where}: the capture has no sparse points (COLMAP points3D.bin|txt, missing or empty); initialise "
-            f"from a random "
-            "cloud instead (--init random or auto)"
-        )
+    cfg = _fit_config(config, random_points)
+    points, colors, desc = _initial_points(ds, init, cfg)
     images = train_pictures(ds, frame)
-    if pts is not None:
-        desc = f"points ({pts[2]}, {len(pts[0])} points)"
-        points, colors = pts[0], pts[1]
-    else:
-        desc = f"random cloud in the cameras' common frustum ({cfg.random_points} points)"
-        points, colors = None, None
     if notify is not None:
         notify(f"initialisation: {desc}")
     res = fit_keyframe(
@@ -232,13 +210,7 @@ def fit_capture_keyframe(
         seed=seed,
         progress=progress,
     )
-    test, true = [], None
-    refs = ds.reference_images(frame) if ds.test.count else None
-    if refs is not None and len(refs):
-        test = held_out_psnr(res.gaussians, ds.test, refs, background=ds.background, device=res.gaussians.device)
-        kf = ds.load_keyframe(frame, device=res.gaussians.device) if frame in ds.keyframe_indices else None
-        if kf is not None:
-            true = held_out_psnr(kf, ds.test, refs, background=ds.background, device=res.gaussians.device)
+    test, true = _held_out_psnrs(ds, frame, res.gaussians)
     return KeyframeReport(
         gaussians=res.gaussians,
         frame=frame,
@@ -249,3 +221,50 @@ def fit_capture_keyframe(
         init=desc,
         seconds=time.perf_counter() - t0,
     )
+
+
+def _initial_points(ds, init: InitMode, cfg: FitConfig) -> tuple[np.ndarray | None, np.ndarray | None, str]:
+    """(points [P,3] metres or None, their colours uint8 [P,3] or None, the notice's description) the fit starts
+    from: the capture's sparse points, or None for a random cloud (see :func:`fit_capture_keyframe`'s ``init``).
+    Raises ``ValueError`` for an unknown ``init``, and for ``init="points"`` on a capture without points."""
+    if init not in ("auto", "points", "random"):
+        raise ValueError(f"init must be 'auto', 'points' or 'random', got {init!r}")
+    pts = None if init == "random" else capture_points(ds)
+    if init == "points" and pts is None:
+        where = ds.root if ds.layout == "colmap" else f"{ds.root} ({ds.layout} layout)"
+        raise ValueError(
+            f"{where}: the capture has no sparse points (COLMAP points3D.bin|txt, missing or empty); initialise "
+            f"from a random "
+            "cloud instead (--init random or auto)"
+        )
+    if pts is not None:
+        desc = f"points ({pts[2]}, {len(pts[0])} points)"
+        points, colors = pts[0], pts[1]
+    else:
+        desc = f"random cloud in the cameras' common frustum ({cfg.random_points} points)"
+        points, colors = None, None
+    return points, colors, desc
+
+
+def _fit_config(config: FitConfig | str, random_points: int | None) -> FitConfig:
+    """The :class:`FitConfig` of ``config`` (or of its :data:`~codgs_warp.fitting.FIT_PRESETS` name), with
+    ``random_points`` for the random cloud when given (``ValueError`` below 1)."""
+    cfg = FIT_PRESETS[config] if isinstance(config, str) else config
+    if random_points is not None:
+        if random_points < 1:
+            raise ValueError(f"random_points must be >= 1, got {random_points}")
+        cfg = replace(cfg, random_points=int(random_points))
+    return cfg
+
+
+def _held_out_psnrs(ds, frame: int, gaussians) -> tuple[list[float], list[float] | None]:
+    """(PSNR dB per held-out camera of the fitted ``gaussians`` at ``frame``, the same for the capture's own keyframe
+    of that frame or None where it has none); ([], None) without held-out cameras or reference images."""
+    test, true = [], None
+    refs = ds.reference_images(frame) if ds.test.count else None
+    if refs is not None and len(refs):
+        test = held_out_psnr(gaussians, ds.test, refs, background=ds.background, device=gaussians.device)
+        kf = ds.load_keyframe(frame, device=gaussians.device) if frame in ds.keyframe_indices else None
+        if kf is not None:
+            true = held_out_psnr(kf, ds.test, refs, background=ds.background, device=gaussians.device)
+    return test, true

@@ -23,6 +23,7 @@ from dataclasses import replace
 
 from .fitting import FIT_PRESETS, FitConfig, KeyframeFitter
 from .io.keyframes import KeyframeSource, open_keyframes
+from .io.videos import SequentialFrames
 
 __all__ = ["RefitKeyframes"]
 
@@ -93,8 +94,6 @@ class RefitKeyframes(KeyframeSource):
         (rig, uint8 [C',H,W,3], names). A camera whose video ended before ``t`` (cut or damaged) is skipped with a
         warning naming it and the frame (the refit fits the others); ``ValueError`` naming the frame when none is left.
         """
-        from .io.videos import SequentialFrames
-
         ds = self.dataset
         if self._frames is None:
             self._frames = SequentialFrames(list(ds.train_videos), [None] * ds.train.count, ds.num_frames)

@@ -17,7 +17,7 @@ __all__ = ["MOTION_KINDS", "PRESETS", "Part", "SynthPreset", "SynthScene", "get_
 
 def __getattr__(name):
     if name == "write_dataset":
-        from .dataset import write_dataset
+        from .dataset import write_dataset  # deferred: the command line's startup imports synth, not the writer's codec
 
         return write_dataset
     raise AttributeError(f"module 'codgs_warp.synth' has no attribute '{name}'")

@@ -12,9 +12,13 @@ reader opens what it writes): io never imports synth.
 from __future__ import annotations
 
 import os
+import shutil
 import warnings
 
-from ..io.base import user_cache_dir
+from ..codec.encode import process_alive
+from ..io import open_dataset
+from ..io.base import load_json, user_cache_dir
+from .dataset import DATASET_FORMAT, preset_spec, write_dataset
 
 __all__ = ["synthetic_dataset", "cached_dataset_ok", "demo_dataset", "DEMO_FRAMES", "DEMO_GOP", "DEMO_NAME"]
 
@@ -46,15 +50,8 @@ def synthetic_dataset(
     Generation writes to a temporary sibling folder ``<name>.partial<pid>`` renamed into place, so an interrupted
     run leaves no half dataset behind; the folders of killed runs (their process gone) are removed here.
     """
-    import shutil
-
-    from .dataset import write_dataset
-
-    spec = None
-    if not isinstance(preset, str):  # a SynthPreset: cached under its name, checked field by field
-        from .dataset import preset_spec
-
-        spec = preset_spec(preset)
+    # a SynthPreset: cached under its name, checked field by field
+    spec = None if isinstance(preset, str) else preset_spec(preset)
     label = preset if spec is None else spec["name"]
     root = root or user_cache_dir()
     crf = encoder.get("crf")
@@ -68,17 +65,28 @@ def synthetic_dataset(
         return path
     os.makedirs(root, exist_ok=True)
     _remove_stale_partials(root, name)
+    _write_renamed(
+        path,
+        lambda tmp: write_dataset(
+            tmp, preset=preset, frames=frames, gop=gop, seed=seed, device=device, progress=progress, **encoder
+        ),
+        lambda: cached_dataset_ok(
+            path, preset=label, frames=frames, gop=gop, seed=seed, warn=False, x264_preset=x264_preset, spec=spec
+        ),
+    )
+    return path
+
+
+def _write_renamed(path: str, write, finished) -> None:
+    """Run ``write(tmp)`` into the temporary sibling ``<path>.partial<pid>`` and rename it to ``path``, unless
+    ``finished()`` says that another process completed ``path`` first (then the copy is dropped). On any error the
+    copy is removed and the error raised, so that no half dataset is left under either name."""
     tmp = f"{path}.partial{os.getpid()}"
     if os.path.exists(tmp):
         shutil.rmtree(tmp)
     try:
-        write_dataset(
-            tmp, preset=preset, frames=frames, gop=gop, seed=seed, device=device, progress=progress, **encoder
-        )
-        # another process finished first
-        if cached_dataset_ok(
-            path, preset=label, frames=frames, gop=gop, seed=seed, warn=False, x264_preset=x264_preset, spec=spec
-        ):
+        write(tmp)
+        if finished():  # another process finished first
             shutil.rmtree(tmp, ignore_errors=True)
         else:
             if os.path.exists(path):
@@ -87,15 +95,10 @@ def synthetic_dataset(
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    return path
 
 
 def _remove_stale_partials(root: str, name: str) -> None:
     """Remove ``<root>/<name>.partial<pid>`` folders left by runs that were killed (no process with that pid)."""
-    import shutil
-
-    from ..codec.encode import process_alive
-
     prefix = f"{name}.partial"
     for entry in os.listdir(root):
         if entry.startswith(prefix) and entry[len(prefix) :].isdigit():
@@ -123,13 +126,8 @@ def cached_dataset_ok(
     djson = os.path.join(path, "dataset.json")
     if not os.path.isfile(djson):
         return False
-    from ..io import open_dataset
-    from ..io.base import load_json
-
     try:
         info = load_json(djson)
-        from .dataset import DATASET_FORMAT
-
         want = {"preset": preset, "frames": frames, "gop": gop, "seed": seed, "format": DATASET_FORMAT}
         if x264_preset is not None:
             want["x264_preset"] = x264_preset

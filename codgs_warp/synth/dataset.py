@@ -18,14 +18,22 @@ exist only in ``videos/`` and the test frames in ``gt_images/``.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import queue
+import shutil
 import threading
 import time
 
+import cv2
 import numpy as np
+from tqdm import tqdm
 
+from .._warp import get_device
+from ..codec import encode_video
+from ..io.panoptic import write_meta
+from ..rendering import DEFAULT_NEAR, Rasterizer
 from .scene import MOTION_KINDS, SynthScene, make_scene
 
 __all__ = ["write_dataset", "visible_mask", "exposure_cameras", "preset_spec", "DATASET_FORMAT"]
@@ -62,8 +70,6 @@ class _EncoderThread:
             self.seconds += time.perf_counter() - t0
 
     def _run(self):
-        from ..codec import encode_video
-
         try:
             self.summary = encode_video(self._frames(), self.path, **self.kw)
         except BaseException as e:  # reported by put()/close() on the main thread
@@ -153,6 +159,8 @@ def exposure_cameras(scene: SynthScene) -> list[int]:
 
 
 def _check_out(out: str, overwrite: bool) -> None:
+    """Refuse to write into ``out`` unless it is absent, empty or (with ``overwrite``) an earlier dataset, whose files
+    are then removed (so that no stale frame survives). Raises ``ValueError``."""
     if os.path.exists(out) and not os.path.isdir(out):
         raise ValueError(f"{out}: exists and is not a folder")
     if os.path.isdir(out):
@@ -166,8 +174,6 @@ def _check_out(out: str, overwrite: bool) -> None:
                 f"{out}: a dataset is already there (dataset.json); pass overwrite=True / --overwrite to replace it"
             )
         if entries:  # replace: remove what a previous run wrote, so that no stale frame survives
-            import shutil
-
             os.unlink(os.path.join(out, "dataset.json"))
             for sub in ("videos", "keyframes", "gt", "gt_images", "ims", ".codgs_cache"):
                 shutil.rmtree(os.path.join(out, sub), ignore_errors=True)
@@ -217,8 +223,6 @@ def write_dataset(
     Returns:
         ``out`` as a string.
     """
-    from .._warp import get_device
-
     out = os.fspath(out)
     frames, gop = _check_write_args(frames, gop, noise)
     noise_rng = np.random.default_rng([int(seed), 0x5E2501])
@@ -227,34 +231,9 @@ def write_dataset(
     dev = get_device(device)
     _write_layout(out, scene, frames, images)
     i_frames = [t for t in range(frames) if (t == 0 if gop is None else t % gop == 0)]
-    summaries, render_s = _render_and_encode(
-        out,
-        scene,
-        dev,
-        frames,
-        i_frames,
-        gop=gop,
-        crf=crf,
-        x264_preset=x264_preset,
-        x264_params=x264_params,
-        noise=noise,
-        noise_rng=noise_rng,
-        images=images,
-        progress=progress,
-    )
-    info = _dataset_info(
-        scene,
-        seed=seed,
-        frames=frames,
-        gop=gop,
-        crf=crf,
-        noise=noise,
-        x264_preset=x264_preset,
-        summaries=summaries,
-        i_frames=i_frames,
-        device=dev,
-        render_s=render_s,
-    )
+    encoder = {"gop": gop, "crf": crf, "preset": x264_preset, "x264_params": x264_params}  # every stream's x264
+    encoded = _render_and_encode(out, scene, dev, frames, i_frames, encoder, noise, noise_rng, images, progress)
+    info = _dataset_info(scene, seed, frames, noise, encoder, encoded, i_frames, dev)
     tmp = os.path.join(out, ".dataset.json.tmp")
     with open(tmp, "w") as f:
         json.dump(info, f, indent=1)
@@ -268,37 +247,20 @@ def _render_and_encode(
     dev,
     frames: int,
     i_frames: list[int],
-    *,
-    gop,
-    crf,
-    x264_preset,
-    x264_params,
-    noise,
+    encoder: dict,
+    noise: float,
     noise_rng,
     images: bool,
     progress: bool,
-):
-    """Every frame through :func:`_write_frame`, one encoder thread per camera; returns (the encoders' summaries, the
+) -> tuple[list, float]:
+    """Every frame through :func:`_write_frame`, one encoder thread per camera (``encoder``: the x264 settings of
+    :func:`~codgs_warp.codec.encode_video`: gop, crf, preset, x264_params); returns (the encoders' summaries, the
     renders' seconds). On any error the encoders are closed and the error raised."""
-    from tqdm import tqdm
-
-    from ..rendering import DEFAULT_NEAR, Rasterizer
-
     p, names = scene.preset, list(scene.rig.names)
     g = scene.gaussians_at(0, dev)
     raster = Rasterizer(dev, near=DEFAULT_NEAR * p.length_scale)  # 1 cm at scale 1, the same in any unit
     cam_arrays = scene.rig.warp_arrays(dev)
-    encoders = [
-        _EncoderThread(
-            os.path.join(out, "videos", f"{n}.mp4"),
-            fps=p.fps,
-            gop=gop,
-            crf=crf,
-            preset=x264_preset,
-            x264_params=x264_params,
-        )
-        for n in names
-    ]
+    encoders = [_EncoderThread(os.path.join(out, "videos", f"{n}.mp4"), fps=p.fps, **encoder) for n in names]
     render_s = 0.0
     bar = tqdm(
         total=frames, desc=f"synth {p.name}: render + encode {len(names)} cameras", unit="frame", disable=not progress
@@ -311,19 +273,22 @@ def _render_and_encode(
             )
             bar.update(1)
             bar.set_postfix(render_ms=f"{1000 * render_s / (t + 1):.0f}")
-        summaries = []
-        for enc in encoders:
-            summaries.append(enc.close())
+        summaries = [enc.close() for enc in encoders]
         ok = True
     finally:
         bar.close()
         if not ok:
-            for enc in encoders:
-                try:
-                    enc.close()
-                except BaseException:
-                    pass
+            _close_quietly(encoders)
     return summaries, render_s
+
+
+def _close_quietly(encoders) -> None:
+    """Close every encoder after an error, ignoring theirs: the first error is the one raised."""
+    for enc in encoders:
+        try:
+            enc.close()
+        except BaseException:
+            pass
 
 
 def _check_write_args(frames, gop, noise) -> tuple[int, int | None]:
@@ -349,8 +314,6 @@ def _check_write_args(frames, gop, noise) -> tuple[int, int | None]:
 
 def _write_layout(out: str, scene: SynthScene, frames: int, images: bool) -> None:
     """The dataset's folders, its PanopticSports metadata (train / test) and the motion labels ``gt/labels.npz``."""
-    from ..io.panoptic import write_meta
-
     rig = scene.rig
     names = list(rig.names)
     for sub in ("videos", "keyframes", "gt"):
@@ -391,8 +354,6 @@ def _write_frame(
 ) -> float:
     """Frame ``t``: render every camera, hand the captured (noisy) images to the encoders, write the ground truth,
     the test cameras' clean images (and ``ims/``, and the keyframe PLY at an I-frame). Returns the render's seconds."""
-    import cv2
-
     rig, names = scene.rig, list(scene.rig.names)
     means, quats = scene.state(t)
     g.means.assign(means)
@@ -436,11 +397,14 @@ def _write_frame(
 
 
 def _dataset_info(
-    scene: SynthScene, *, seed, frames, gop, crf, noise, x264_preset, summaries, i_frames, device, render_s
+    scene: SynthScene, seed, frames: int, noise, encoder: dict, encoded: tuple, i_frames: list[int], device
 ) -> dict:
-    """The ``dataset.json`` of a written dataset: the settings, the rig's cameras, the parts and their motion kinds,
-    the encoders' bytes per frame."""
+    """The ``dataset.json`` of a written dataset: the settings (``encoder``: the streams' gop, crf, preset and
+    x264_params), the rig's cameras, the parts and their motion kinds, the encoders' bytes per frame (``encoded``:
+    :func:`_render_and_encode`'s summaries and render seconds)."""
     p, names = scene.preset, list(scene.rig.names)
+    summaries, render_s = encoded
+    gop, crf, x264_preset = encoder["gop"], encoder["crf"], encoder["preset"]
     return {
         "layout": "synthetic",
         "format": DATASET_FORMAT,
@@ -473,6 +437,4 @@ def _dataset_info(
 def preset_spec(p) -> dict:
     """The :class:`~codgs_warp.synth.SynthPreset` ``p`` as a JSON-ready dict (``dataset.json`` key ``synth_preset``:
     what the cache compares, so that a dataset of a changed preset is written again)."""
-    import dataclasses
-
     return json.loads(json.dumps(dataclasses.asdict(p)))

@@ -83,8 +83,125 @@ def fbm(
 
 
 def _smoothstep(e0, e1, x):
+    """Hermite step of ``x`` from 0 at ``e0`` to 1 at ``e1`` (C1-continuous)."""
     t = np.clip((x - e0) / (e1 - e0), 0.0, 1.0)
     return t * t * (3.0 - 2.0 * t)
+
+
+def _mix(pal: np.ndarray, a: int, b: int, t: np.ndarray) -> np.ndarray:
+    """[N,3]: palette colour ``a`` blended towards colour ``b`` by ``t`` [N] in [0, 1]."""
+    return pal[a][None] * (1.0 - t[:, None]) + pal[b][None] * t[:, None]
+
+
+def _tiles(p, pal, s: float, sd: int, mw: float, detail, fine) -> np.ndarray:
+    """Square tiles with dark grout, per-tile tint, stains."""
+    cell = np.floor(p[:, :2] / s)
+    frac = p[:, :2] / s - cell
+    edge = np.minimum(frac, 1.0 - frac).min(1) * s
+    grout = 1.0 - _smoothstep(0.004, 0.004 + mw, edge)
+    tint = _hash3(cell[:, 0], cell[:, 1], np.zeros_like(cell[:, 0]), sd)
+    col = _mix(pal, 0, 1, 0.5 + 0.5 * tint)
+    col = col * (1.0 + 0.18 * detail)[:, None]
+    col = col * (1.0 - grout)[:, None] + pal[2][None] * grout[:, None]
+    return col
+
+
+def _panels(p, pal, s: float, sd: int, mw: float, detail, fine) -> np.ndarray:
+    """Large panels with seams and a few bright markers (a capture dome's interior)."""
+    ang = np.arctan2(p[:, 1], p[:, 0])
+    r = np.linalg.norm(p, axis=1)
+    elev = np.arcsin(np.clip(p[:, 2] / np.maximum(r, 1e-9), -1, 1))
+    u, v = ang * r / s, elev * r / s
+    cu, cv = np.floor(u), np.floor(v)
+    fu, fv = u - cu, v - cv
+    seam = 1.0 - _smoothstep(0.01, 0.01 + mw / s, np.minimum(np.minimum(fu, 1 - fu), np.minimum(fv, 1 - fv)))
+    tint = _hash3(cu, cv, np.zeros_like(cu), sd)
+    col = _mix(pal, 0, 1, 0.5 + 0.5 * tint) * (1.0 + 0.12 * detail)[:, None]
+    marker = (np.hypot(fu - 0.5, fv - 0.5) < 0.12) & (_hash3(cu, cv, np.ones_like(cu), sd) > 0.6)
+    col[marker] = pal[3 % len(pal)]
+    col = col * (1.0 - seam)[:, None] + pal[2][None] * seam[:, None]
+    return col
+
+
+def _wood(p, pal, s: float, sd: int, mw: float, detail, fine) -> np.ndarray:
+    """Growth rings around a wavy axis plus grain."""
+    r = np.hypot(p[:, 0] + 0.3 * s * detail, p[:, 2] + 0.3 * s * fine)
+    ring = 0.5 + 0.5 * np.sin(2 * np.pi * r / (0.2 * s) + 2.0 * detail)
+    col = _mix(pal, 0, 1, ring) * (1.0 + 0.1 * fine)[:, None]
+    return col
+
+
+def _stripes(p, pal, s: float, sd: int, mw: float, detail, fine) -> np.ndarray:
+    """Sharp-edged stripes bent by noise."""
+    ph = (p @ np.array([0.3, 0.5, 0.81])) / s + 0.15 * detail
+    band = np.floor(ph).astype(np.int64) % 3
+    col = pal[band] * (1.0 + 0.15 * fine)[:, None]
+    return col
+
+
+def _plaid(p, pal, s: float, sd: int, mw: float, detail, fine) -> np.ndarray:
+    """Two crossing stripe sets (cloth)."""
+    a = 0.5 + 0.5 * np.sign(np.sin(2 * np.pi * p[:, 0] / s))
+    b = 0.5 + 0.5 * np.sign(np.sin(2 * np.pi * (p[:, 2] + p[:, 1]) / s))
+    col = _mix(pal, 0, 1, 0.5 * (a + b)) * (1.0 + 0.12 * fine)[:, None]
+    thin = np.abs(np.sin(2 * np.pi * p[:, 0] / (0.5 * s))) < 0.12
+    col[thin] = pal[2]
+    return col
+
+
+def _blobs(p, pal, s: float, sd: int, mw: float, detail, fine) -> np.ndarray:
+    """Spots of distinct colour on a noisy ground."""
+    cell = np.floor(p / s)
+    frac = p / s - cell
+    cx = 0.5 + 0.3 * np.stack([_hash3(cell[:, 0], cell[:, 1], cell[:, 2], sd + i) for i in range(3)], 1)
+    d = np.linalg.norm(frac - cx, axis=1)
+    rad = 0.22 + 0.1 * _hash3(cell[:, 0], cell[:, 1], cell[:, 2], sd + 9)
+    spot = 1.0 - _smoothstep(rad - 0.02, rad + 0.02 + mw / s, d)
+    which = 1 + (np.abs(_hash3(cell[:, 0], cell[:, 1], cell[:, 2], sd + 5)) * (len(pal) - 1)).astype(np.int64).clip(
+        0, len(pal) - 2
+    )
+    col = pal[0][None] * (1.0 + 0.2 * detail)[:, None]
+    col = col * (1.0 - spot)[:, None] + pal[which] * spot[:, None]
+    return col
+
+
+def _marble(p, pal, s: float, sd: int, mw: float, detail, fine) -> np.ndarray:
+    """Veins: |sin| of a noise-warped coordinate."""
+    v = np.abs(np.sin((p[:, 0] + p[:, 1] * 0.7) / s * 3.0 + 2.5 * detail))
+    col = _mix(pal, 1, 0, _smoothstep(0.0, 0.35, v)) * (1.0 + 0.08 * fine)[:, None]
+    return col
+
+
+def _skin(p, pal, s: float, sd: int, mw: float, detail, fine) -> np.ndarray:
+    """Low-contrast smooth variation with darker features."""
+    col = _mix(pal, 0, 1, 0.5 + 0.25 * detail)
+    dark = fine > 1.3
+    col[dark] = pal[2]
+    return col
+
+
+def _fabric(p, pal, s: float, sd: int, mw: float, detail, fine) -> np.ndarray:
+    """Woven noise with a fine diagonal twill."""
+    tw = 0.5 + 0.5 * np.sin(2 * np.pi * (p[:, 0] + p[:, 2]) / max(4 * mw, 0.1 * s))
+    col = _mix(pal, 0, 1, np.clip(0.5 + 0.3 * detail, 0, 1)) * (0.85 + 0.15 * tw)[:, None]
+    seam = np.abs(np.sin(np.pi * p[:, 2] / s)) < 0.05
+    col[seam] = pal[2]
+    return col
+
+
+_PATTERNS = {
+    "tiles": _tiles,
+    "panels": _panels,
+    "wood": _wood,
+    "stripes": _stripes,
+    "plaid": _plaid,
+    "blobs": _blobs,
+    "marble": _marble,
+    "skin": _skin,
+    "fabric": _fabric,
+}
+"""The pattern of each kind of :data:`TEXTURE_KINDS`: ``(p [N,3] m, palette [P,3], scale m, seed, finest wavelength m,
+detail [N], fine [N]) -> [N,3]`` RGB before the final clip (``detail`` / ``fine``: the texture's two fbm layers)."""
 
 
 @dataclass(frozen=True)
@@ -116,74 +233,10 @@ class Texture:
             )
         detail = fbm(p, base_wavelength=s * 2.0, min_wavelength=mw, seed=sd)
         fine = fbm(p, base_wavelength=max(s * 0.25, 2 * mw), min_wavelength=mw, seed=sd + 7)
-
-        def mix(a, b, t):
-            return pal[a][None] * (1.0 - t[:, None]) + pal[b][None] * t[:, None]
-
-        k = self.kind
-        if k == "tiles":  # square tiles with dark grout, per-tile tint, stains
-            cell = np.floor(p[:, :2] / s)
-            frac = p[:, :2] / s - cell
-            edge = np.minimum(frac, 1.0 - frac).min(1) * s
-            grout = 1.0 - _smoothstep(0.004, 0.004 + mw, edge)
-            tint = _hash3(cell[:, 0], cell[:, 1], np.zeros_like(cell[:, 0]), sd)
-            col = mix(0, 1, 0.5 + 0.5 * tint)
-            col = col * (1.0 + 0.18 * detail)[:, None]
-            col = col * (1.0 - grout)[:, None] + pal[2][None] * grout[:, None]
-        elif k == "panels":  # large panels with seams and a few bright markers (a capture dome's interior)
-            ang = np.arctan2(p[:, 1], p[:, 0])
-            r = np.linalg.norm(p, axis=1)
-            elev = np.arcsin(np.clip(p[:, 2] / np.maximum(r, 1e-9), -1, 1))
-            u, v = ang * r / s, elev * r / s
-            cu, cv = np.floor(u), np.floor(v)
-            fu, fv = u - cu, v - cv
-            seam = 1.0 - _smoothstep(0.01, 0.01 + mw / s, np.minimum(np.minimum(fu, 1 - fu), np.minimum(fv, 1 - fv)))
-            tint = _hash3(cu, cv, np.zeros_like(cu), sd)
-            col = mix(0, 1, 0.5 + 0.5 * tint) * (1.0 + 0.12 * detail)[:, None]
-            marker = (np.hypot(fu - 0.5, fv - 0.5) < 0.12) & (_hash3(cu, cv, np.ones_like(cu), sd) > 0.6)
-            col[marker] = pal[3 % len(pal)]
-            col = col * (1.0 - seam)[:, None] + pal[2][None] * seam[:, None]
-        elif k == "wood":  # growth rings around a wavy axis plus grain
-            r = np.hypot(p[:, 0] + 0.3 * s * detail, p[:, 2] + 0.3 * s * fine)
-            ring = 0.5 + 0.5 * np.sin(2 * np.pi * r / (0.2 * s) + 2.0 * detail)
-            col = mix(0, 1, ring) * (1.0 + 0.1 * fine)[:, None]
-        elif k == "stripes":  # sharp-edged stripes bent by noise
-            ph = (p @ np.array([0.3, 0.5, 0.81])) / s + 0.15 * detail
-            band = np.floor(ph).astype(np.int64) % 3
-            col = pal[band] * (1.0 + 0.15 * fine)[:, None]
-        elif k == "plaid":  # two crossing stripe sets (cloth)
-            a = 0.5 + 0.5 * np.sign(np.sin(2 * np.pi * p[:, 0] / s))
-            b = 0.5 + 0.5 * np.sign(np.sin(2 * np.pi * (p[:, 2] + p[:, 1]) / s))
-            col = mix(0, 1, 0.5 * (a + b)) * (1.0 + 0.12 * fine)[:, None]
-            thin = np.abs(np.sin(2 * np.pi * p[:, 0] / (0.5 * s))) < 0.12
-            col[thin] = pal[2]
-        elif k == "blobs":  # spots of distinct colour on a noisy ground
-            cell = np.floor(p / s)
-            frac = p / s - cell
-            cx = 0.5 + 0.3 * np.stack([_hash3(cell[:, 0], cell[:, 1], cell[:, 2], sd + i) for i in range(3)], 1)
-            d = np.linalg.norm(frac - cx, axis=1)
-            rad = 0.22 + 0.1 * _hash3(cell[:, 0], cell[:, 1], cell[:, 2], sd + 9)
-            spot = 1.0 - _smoothstep(rad - 0.02, rad + 0.02 + mw / s, d)
-            which = 1 + (np.abs(_hash3(cell[:, 0], cell[:, 1], cell[:, 2], sd + 5)) * (len(pal) - 1)).astype(
-                np.int64
-            ).clip(0, len(pal) - 2)
-            col = pal[0][None] * (1.0 + 0.2 * detail)[:, None]
-            col = col * (1.0 - spot)[:, None] + pal[which] * spot[:, None]
-        elif k == "marble":  # veins: |sin| of a noise-warped coordinate
-            v = np.abs(np.sin((p[:, 0] + p[:, 1] * 0.7) / s * 3.0 + 2.5 * detail))
-            col = mix(1, 0, _smoothstep(0.0, 0.35, v)) * (1.0 + 0.08 * fine)[:, None]
-        elif k == "skin":  # low-contrast smooth variation with darker features
-            col = mix(0, 1, 0.5 + 0.25 * detail)
-            dark = fine > 1.3
-            col[dark] = pal[2]
-        elif k == "fabric":  # woven noise with a fine diagonal twill
-            tw = 0.5 + 0.5 * np.sin(2 * np.pi * (p[:, 0] + p[:, 2]) / max(4 * mw, 0.1 * s))
-            col = mix(0, 1, np.clip(0.5 + 0.3 * detail, 0, 1)) * (0.85 + 0.15 * tw)[:, None]
-            seam = np.abs(np.sin(np.pi * p[:, 2] / s)) < 0.05
-            col[seam] = pal[2]
-        else:
-            raise ValueError(f"Texture: unknown kind '{k}', expected one of {TEXTURE_KINDS}")
-        return np.clip(col, 0.02, 0.98)
+        fn = _PATTERNS.get(self.kind)
+        if fn is None:
+            raise ValueError(f"Texture: unknown kind '{self.kind}', expected one of {TEXTURE_KINDS}")
+        return np.clip(fn(p, pal, s, sd, mw, detail, fine), 0.02, 0.98)
 
 
 def _palette(rng: np.random.Generator, kind: str) -> tuple:

@@ -69,18 +69,33 @@ def true_block_motion(
     count = np.zeros(dst.shape[0], np.int32)
     if p1.shape[0] == 0 or dst.shape[0] == 0:
         return motion, count
-    # bucket the projected centres by 8x8 cell so that each block looks only at its own cells
-    cell = 8
-    W, H = rig.width, rig.height
-    cx, cy = (W + cell - 1) // cell, (H + cell - 1) // cell
-    ij = np.floor(p1 / cell).astype(np.int64)
-    ok = (ij[:, 0] >= 0) & (ij[:, 0] < cx) & (ij[:, 1] >= 0) & (ij[:, 1] < cy)
-    key = np.where(ok, ij[:, 1] * cx + ij[:, 0], -1)
-    order = np.argsort(key, kind="stable")
-    key_sorted = key[order]
+    cells = _CellBuckets(p1, rig.width, rig.height)
     for b in range(dst.shape[0]):
         x0, y0 = dst[b] - size[b] / 2
         x1, y1 = dst[b] + size[b] / 2
+        idx = cells.inside(x0, y0, x1, y1)
+        count[b] = idx.size
+        if idx.size >= min_gaussians:
+            motion[b] = np.median(p0[idx] - p1[idx], axis=0)
+    return motion, count
+
+
+class _CellBuckets:
+    """Projected points [M,2] (pixels) bucketed by ``cell`` x ``cell`` pixel cells of a ``width`` x ``height`` image,
+    so that a block looks only at the points of its own cells."""
+
+    def __init__(self, points: np.ndarray, width: int, height: int, cell: int = 8):
+        self.points, self.cell = points, cell
+        self.cx, self.cy = (width + cell - 1) // cell, (height + cell - 1) // cell
+        ij = np.floor(points / cell).astype(np.int64)
+        ok = (ij[:, 0] >= 0) & (ij[:, 0] < self.cx) & (ij[:, 1] >= 0) & (ij[:, 1] < self.cy)
+        key = np.where(ok, ij[:, 1] * self.cx + ij[:, 0], -1)
+        self.order = np.argsort(key, kind="stable")
+        self.key_sorted = key[self.order]
+
+    def inside(self, x0: float, y0: float, x1: float, y1: float) -> np.ndarray:
+        """Indices (int64, in cell then point order) of the points inside the pixel box [x0, x1) x [y0, y1)."""
+        cell, cx, cy, order, key_sorted = self.cell, self.cx, self.cy, self.order, self.key_sorted
         cells = [
             j * cx + i
             for j in range(max(0, int(y0 // cell)), min(cy, int(np.ceil(y1 / cell))))
@@ -94,9 +109,6 @@ def true_block_motion(
             else np.zeros(0, np.int64)
         )
         if idx.size:
-            q = p1[idx]
+            q = self.points[idx]
             idx = idx[(q[:, 0] >= x0) & (q[:, 0] < x1) & (q[:, 1] >= y0) & (q[:, 1] < y1)]
-        count[b] = idx.size
-        if idx.size >= min_gaussians:
-            motion[b] = np.median(p0[idx] - p1[idx], axis=0)
-    return motion, count
+        return idx
