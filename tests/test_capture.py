@@ -12,10 +12,27 @@ import os
 import re
 import shutil
 
+import av
+import cv2
 import numpy as np
 import pytest
+import warp as wp
 
+from codgs_warp.alignment import check_alignment, first_frames
 from codgs_warp.cli import main
+from codgs_warp.codec import check_low_delay, encode_video
+from codgs_warp.codec.encode import iter_video_frames
+from codgs_warp.codec.synthetic import translating_frames
+from codgs_warp.gaussians import Gaussians
+from codgs_warp.io import detect_layout, open_dataset, user_cache_dir
+from codgs_warp.io.colmap import ColmapCamera, ColmapImage, read_model, rotmat_to_qvec, write_model
+from codgs_warp.io.keyframes import open_keyframes, write_inria_output
+from codgs_warp.io.videos import stream_problem
+from codgs_warp.metrics import psnr
+from codgs_warp.stream import StreamController
+from codgs_warp.synth import make_scene
+from codgs_warp.synth.export import _write_params
+from codgs_warp.synth.geometry import axis_angle_matrix
 
 FRAMES = 5
 
@@ -28,9 +45,6 @@ def _cli(argv, capsys):
 
 def _bframes(path, frames, fps=30, size=None):
     """Re-encode ``frames`` to ``path`` with B-frames and 3 references (x264 defaults), as cameras write them."""
-    import av
-    import cv2
-
     with av.open(str(path), "w") as c:
         s = c.add_stream("libx264", rate=fps)
         h, w = frames[0].shape[:2] if size is None else (size[1], size[0])
@@ -48,8 +62,6 @@ def _bframes(path, frames, fps=30, size=None):
 
 
 def _frames(path):
-    from codgs_warp.codec.encode import iter_video_frames
-
     return list(iter_video_frames(str(path)))
 
 
@@ -76,8 +88,6 @@ def export_colmap(tmp_path_factory):
 @pytest.fixture(scope="module")
 def bframe_capture(export_colmap, tmp_path_factory):
     """The COLMAP export with every video re-encoded with B-frames (a camera's own file)."""
-    from codgs_warp.codec import check_low_delay
-
     cap = tmp_path_factory.mktemp("capture") / "bframes"
     shutil.copytree(export_colmap, cap)
     for v in sorted((cap / "videos").iterdir()):
@@ -91,8 +101,6 @@ def bframe_capture_form(request, bframe_capture, tmp_path_factory):
     """The B-frame capture with its model in binary form, or converted to the text form (the .bin files removed)."""
     if request.param == "bin":
         return bframe_capture
-    from codgs_warp.io.colmap import read_model, write_model
-
     cap = tmp_path_factory.mktemp("capture") / "bframes_txt"
     shutil.copytree(bframe_capture, cap)
     model = read_model(cap)
@@ -107,9 +115,6 @@ def bframe_capture_form(request, bframe_capture, tmp_path_factory):
 
 
 def test_colmap_capture_with_bframes_streams_and_reports_the_held_out_camera(bframe_capture_form, tmp_path, capsys):
-    from codgs_warp.codec import check_low_delay
-    from codgs_warp.io import user_cache_dir
-
     bframe_capture = bframe_capture_form
     assert os.path.isfile(
         bframe_capture / "sparse" / "0" / ("cameras.txt" if "txt" in bframe_capture.name else "cameras.bin")
@@ -156,8 +161,6 @@ def test_colmap_capture_with_bframes_streams_and_reports_the_held_out_camera(bfr
         and "best wrong camera" in stdout
     )
     # the streams that ran are low delay and live in the cache; a second open reuses them (no re-encode)
-    from codgs_warp.io import open_dataset
-
     ds = open_dataset(bframe_capture, test_cameras=["cam00"], progress=False)
     vids = ds.train_videos
     assert all(v.startswith(user_cache_dir()) for v in vids)
@@ -171,8 +174,6 @@ def test_colmap_capture_with_bframes_streams_and_reports_the_held_out_camera(bfr
 def test_binary_and_text_models_give_the_same_rig(export_colmap, tmp_path, capsys):
     """pins: the text form of the same model (SIMPLE_PINHOLE cameras, from synth --colmap-format txt) reads to the
     rig of the binary PINHOLE export: names, K and viewmats within 1e-9; low-delay videos are used as they are."""
-    from codgs_warp.io import detect_layout, open_dataset
-
     txt = tmp_path / "txt"
     rc, _, err = _cli(
         [
@@ -207,16 +208,12 @@ def test_binary_and_text_models_give_the_same_rig(export_colmap, tmp_path, capsy
     assert a.train_videos == [str(export_colmap / "videos" / f"{n}.mp4") for n in a.train.names]
     assert a.notes == []
     # the export's rig is the synthetic scene's
-    from codgs_warp.synth import make_scene
-
     rig = make_scene("tiny").rig
     np.testing.assert_allclose(a.train.viewmats, rig.viewmats[1:], atol=1e-9)
     np.testing.assert_allclose(a.train.Ks, rig.Ks[1:], atol=1e-9)
 
 
 def test_test_cameras_by_name_or_index(export_colmap):
-    from codgs_warp.io import open_dataset
-
     ds = open_dataset(export_colmap, test_cameras=["2", "cam04"], progress=False)
     assert ds.test.names == ("cam02", "cam04") and ds.train.names == ("cam00", "cam01", "cam03", "cam05")
     with pytest.raises(
@@ -229,8 +226,6 @@ def test_test_cameras_by_name_or_index(export_colmap):
 
 
 def test_videos_and_images_that_do_not_pair_up(export_colmap, tmp_path):
-    from codgs_warp.io import open_dataset
-
     cap = tmp_path / "cap"
     shutil.copytree(export_colmap, cap)
     os.rename(cap / "videos" / "cam05.mp4", cap / "videos" / "extra.mp4")
@@ -241,8 +236,6 @@ def test_videos_and_images_that_do_not_pair_up(export_colmap, tmp_path):
     assert any("1 video(s) are not in the COLMAP model and are left out: extra" in m for m in msgs)
     assert ds.train.names == ("cam01", "cam02", "cam03", "cam04")
     # images of several frames of one camera in a folder per camera: the first by name calibrates it
-    from codgs_warp.io.colmap import ColmapImage, read_model, write_model
-
     m = read_model(cap / "sparse" / "0")
     ims = {}
     for k, im in m.images.items():
@@ -274,8 +267,6 @@ def test_videos_and_images_that_do_not_pair_up(export_colmap, tmp_path):
 def _distort_frame(img, K, dist):
     """The image a lens with OpenCV distortion ``dist`` sees of the pinhole image ``img`` (same K; COLMAP's
     half-integer pixel centres): the forward model, for fixtures."""
-    import cv2
-
     H, W = img.shape[:2]
     Kc = K.copy()
     Kc[0, 2] -= 0.5
@@ -291,12 +282,6 @@ def test_distorted_cameras_are_undistorted_once(export_colmap, tmp_path, model, 
     """pins: cameras with SIMPLE_RADIAL / OPENCV distortion and videos as such a lens films them stream undistorted
     (a notice says so); one camera's video at twice the size is resized to the calibration; the alignment check
     passes on the undistorted streams; the re-encoded frame 0 matches the pinhole original (PSNR > 26 dB inside)."""
-    from codgs_warp.alignment import check_alignment, first_frames
-    from codgs_warp.gaussians import Gaussians
-    from codgs_warp.io import open_dataset
-    from codgs_warp.io.colmap import ColmapCamera, read_model, write_model
-    from codgs_warp.metrics import psnr
-
     cap = tmp_path / "cap"
     shutil.copytree(export_colmap, cap)
     m = read_model(cap / "sparse" / "0")
@@ -334,9 +319,6 @@ def test_distorted_cameras_are_undistorted_once(export_colmap, tmp_path, model, 
 
 
 def test_models_that_cannot_be_undistorted_are_refused(export_colmap, tmp_path):
-    from codgs_warp.io import open_dataset
-    from codgs_warp.io.colmap import ColmapCamera, read_model, write_model
-
     cap = tmp_path / "cap"
     shutil.copytree(export_colmap, cap)
     m = read_model(cap / "sparse" / "0")
@@ -365,9 +347,6 @@ def test_models_that_cannot_be_undistorted_are_refused(export_colmap, tmp_path):
 def test_gop_option_sets_the_i_frames_of_the_re_encode(bframe_capture, tmp_path, capsys):
     """pins: --gop 3 re-encodes with I-frames at 0 and 3; a keyframe only for frame 0 then stops the stream at
     frame 3 with a message naming --propagate and --gop; --propagate streams through it."""
-    from codgs_warp.codec import check_low_delay
-    from codgs_warp.io import open_dataset
-
     ds = open_dataset(bframe_capture, gop=3, progress=False)
     assert check_low_delay(ds.train_videos[0]).i_frames == [0, 3]
     out = tmp_path / "run"
@@ -421,9 +400,6 @@ def test_gop_option_sets_the_i_frames_of_the_re_encode(bframe_capture, tmp_path,
 
 
 def test_keyframe_sources(export_colmap, tmp_path):
-    from codgs_warp.gaussians import Gaussians
-    from codgs_warp.io.keyframes import open_keyframes
-
     model = export_colmap / "model"
     ply = model / "point_cloud" / "iteration_30000" / "point_cloud.ply"
     g = Gaussians.load_ply(str(ply), device="cpu")
@@ -456,8 +432,6 @@ def test_keyframe_sources(export_colmap, tmp_path):
     f = open_keyframes(folder)
     assert f.kind == "ply-folder" and f.indices == [0, 4] and "frames 0, 4" in f.describe()
     # params.npz, given as the file or as its folder
-    from codgs_warp.synth.export import _write_params
-
     _write_params(str(tmp_path / "params.npz"), g)
     p = open_keyframes(tmp_path / "params.npz")
     assert p.kind == "params" and p.indices == [0]
@@ -553,10 +527,6 @@ def test_n3dv_export_streams_with_an_inria_keyframe(tmp_path, capsys):
 
 def _moved(g, R=None, t=(0.0, 0.0, 0.0)):
     """``g`` moved rigidly about its median: means and rotations (a keyframe in another frame)."""
-    import warp as wp
-
-    from codgs_warp.io.colmap import rotmat_to_qvec
-
     out = g.copy()
     m = g.means_numpy().astype(np.float64)
     c = np.median(m, 0)
@@ -585,10 +555,6 @@ def test_a_keyframe_in_the_wrong_frame_is_caught(export_colmap, tmp_path, capsys
     keyframe of another coordinate frame) fails the alignment check: an error with the figures and the likely causes
     (exit 2, nothing written); with --force a warning, ``alignment.ok`` false in metrics.json, and a FAILED line under
     the console summary."""
-    from codgs_warp.gaussians import Gaussians
-    from codgs_warp.io.keyframes import write_inria_output
-    from codgs_warp.synth.geometry import axis_angle_matrix
-
     ply = export_colmap / "model" / "point_cloud" / "iteration_30000" / "point_cloud.ply"
     g = Gaussians.load_ply(str(ply), device="cpu")
     bad = (
@@ -596,12 +562,8 @@ def test_a_keyframe_in_the_wrong_frame_is_caught(export_colmap, tmp_path, capsys
         if how == "translated"
         else _moved(g, R=axis_angle_matrix([0.0, 0.0, 1.0], np.deg2rad(15.0)))
     )
-    from codgs_warp.io import open_dataset
-
     ds = open_dataset(export_colmap, progress=False)
     kdir = write_inria_output(tmp_path / "model", bad, ds.train)
-    from codgs_warp.stream import StreamController
-
     with pytest.raises(
         ValueError,
         match=r"alignment check failed: .* \((\d+\.\d) dB PSNR, mean over 5 cameras; 5 fail: .*structure"
@@ -669,11 +631,6 @@ def test_a_keyframe_in_the_wrong_frame_is_caught(export_colmap, tmp_path, capsys
 def test_alignment_diagnoses_swapped_videos_and_a_foreign_calibration(export_colmap, tmp_path):
     """pins: two videos exchanged -> 'wrong camera order' naming both; an INRIA cameras.json that puts the cameras
     elsewhere -> named as a cause; the same keyframe and videos pass (PSNR > 28 dB)."""
-    from codgs_warp.alignment import check_alignment, first_frames
-    from codgs_warp.gaussians import Gaussians
-    from codgs_warp.io import open_dataset
-    from codgs_warp.io.keyframes import open_keyframes
-
     ds = open_dataset(export_colmap, progress=False)
     src = open_keyframes(export_colmap / "model")
     g = src.load(0, "cpu")
@@ -703,8 +660,6 @@ def test_alignment_diagnoses_swapped_videos_and_a_foreign_calibration(export_col
 
 
 def _encode(path, frames, codec="libx264", options=None, fps=30):
-    import av
-
     with av.open(str(path), "w") as c:
         s = c.add_stream(codec, rate=fps)
         s.width, s.height, s.pix_fmt = frames[0].shape[1], frames[0].shape[0], "yuv420p"
@@ -721,10 +676,6 @@ def _encode(path, frames, codec="libx264", options=None, fps=30):
 def test_stream_problem_names_why_a_video_is_re_encoded(tmp_path):
     """pins: each reason a camera file cannot stream as it is (B-frames, several references, scene-cut I-frames,
     HEVC, another frame count) and the low-delay file that can; the frame-type check is cached by size and time."""
-    from codgs_warp.codec import encode_video
-    from codgs_warp.codec.synthetic import translating_frames
-    from codgs_warp.io.videos import stream_problem
-
     fr = list(translating_frames(96, 160, 6, (1.5, 0.5), seed=0))
     encode_video(fr, tmp_path / "ok.mp4")
     encode_video(fr, tmp_path / "gop2.mp4", gop=2)
@@ -743,8 +694,6 @@ def test_stream_problem_names_why_a_video_is_re_encoded(tmp_path):
     assert stream_problem(str(tmp_path / "b.mp4"), frames=6, gop=None) == "has B-frames"
     _encode(tmp_path / "refs.mp4", fr, options={"x264-params": "bframes=0:ref=3:scenecut=0:keyint=100"})
     assert stream_problem(str(tmp_path / "refs.mp4"), frames=6, gop=None) == "uses 3 reference frames"
-    import av
-
     if "libx265" in av.codecs_available:
         _encode(tmp_path / "hevc.mp4", fr, codec="libx265", options={"x265-params": "log-level=none"})
         assert (

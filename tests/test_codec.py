@@ -5,14 +5,21 @@ The videos are small (128x96, 8-16 frames) and written by the tests into tmp_pat
 
 from __future__ import annotations
 
+import json
 import os
+import subprocess
+import sys
 import threading
 import warnings
 
 import av
+import cv2
 import numpy as np
+import numpy.lib.recfunctions as rfn
 import pytest
 
+import codgs_warp.codec.multiview as mvmod
+from codgs_warp.cli import main
 from codgs_warp.codec import (
     CameraMismatchError,
     CodecError,
@@ -27,9 +34,12 @@ from codgs_warp.codec import (
     encode_video,
     h264_max_ref_frames,
     load_motion_npz,
+    motion_from_side_data,
     probe,
     read_motion,
+    reencode_low_delay,
     save_motion_npz,
+    scaled_size,
 )
 from codgs_warp.codec.synthetic import make_texture, translating_frames
 
@@ -163,9 +173,6 @@ print(hashlib.sha1(open(sys.argv[1], "rb").read()).hexdigest())
 def test_encoder_bitstream_does_not_depend_on_the_core_count(tmp_path):
     # pins the default threads=1: x264's automatic thread count follows the cores it may use, and its motion search
     # (so every MV) changes with the thread count; at 640x360 one core and two cores gave different files before.
-    import subprocess
-    import sys
-
     script = tmp_path / "enc.py"
     script.write_text(_ENCODE_ONE)
     cores = sorted(os.sched_getaffinity(0))
@@ -266,8 +273,6 @@ def test_mvs_match_a_known_subpixel_translation(tmp_path, velocity):
 
 def test_src_points_to_where_the_content_was_in_the_previous_decoded_frame(tmp_path):
     """Motion compensation with (dst, src) predicts decoded frame t from decoded frame t-1 (paper, Eq. 1)."""
-    import cv2
-
     frames = _frames(5, (2.25, 0.75), seed=5)
     encode_video(frames, tmp_path / "plane.mp4", crf=16)
     ms = read_motion(tmp_path / "plane.mp4", with_images=True)
@@ -325,10 +330,6 @@ def _ffmpeg_mv_records(rng, n):
 
 
 def test_motion_from_side_data_matches_a_per_record_loop(rng):
-    import numpy.lib.recfunctions as rfn
-
-    from codgs_warp.codec import motion_from_side_data
-
     a = _ffmpeg_mv_records(rng, 500)
     fast = motion_from_side_data(a, 7)  # FFmpeg layout: the byte-view path
     reordered = rfn.repack_fields(a[["motion_x", "source", "dst_y", "w", "dst_x", "h", "motion_y", "motion_scale"]])
@@ -422,8 +423,6 @@ def test_b_frame_stream_is_refused_with_a_re_encode_hint(tmp_path):
             with pytest.raises(NotLowDelayError, match="B-frame"):
                 list(mv)
     # re-encoding it fixes it (here also halving the size, as the N3DV loader does)
-    from codgs_warp.codec import reencode_low_delay, scaled_size
-
     size = scaled_size(W, H, 0.5)
     s = reencode_low_delay(path, tmp_path / "fixed.mp4", size=size, gop=6)
     assert (s.frames, s.width, s.height, s.i_frames) == (12, 64, 48, [0, 6])
@@ -666,10 +665,6 @@ def test_multiview_reports_disagreeing_cameras_by_name(tmp_path):
 
 
 def test_cli_encode_and_mvs(tmp_path, capsys):
-    import cv2
-
-    from codgs_warp.cli import main
-
     imgs = tmp_path / "imgs"
     imgs.mkdir()
     for i, f in enumerate(_frames(8)):
@@ -685,8 +680,6 @@ def test_cli_encode_and_mvs(tmp_path, capsys):
     text = capsys.readouterr().out
     assert "8 frames" in text and "MVs per P-frame" in text
     assert len(load_motion_npz(tmp_path / "mv.npz")) == 8
-    import json
-
     st = json.loads((tmp_path / "mv.json").read_text())
     assert st["i_frames"] == [0, 4] and st["p_frames"] == 6 and st["mvs_per_p_frame_mean"] > 0
     # video → low-delay video, resized
@@ -736,8 +729,6 @@ def _assert_same_frame(f, singles, t):
 def test_multiview_process_shared_memory_grows_and_leaves_no_name(tmp_path, monkeypatch):
     """A slot too small for a frame makes the worker create a larger block (named in that batch's header); the
     frames stay identical, images included; no shared-memory name is left once the reader is open."""
-    import codgs_warp.codec.multiview as mvmod
-
     paths = _cameras(tmp_path, n_cams=3, n=6)
     singles = [read_motion(p, with_images=True) for p in paths]
     monkeypatch.setattr(mvmod, "_SLOT_BYTES", 4096)  # far less than one 128x96 RGB frame plus its vectors
@@ -780,8 +771,6 @@ def test_multiview_process_protect_copies_queued_views(tmp_path):
 def test_skip_loop_filter_keeps_motion_vectors(tmp_path):
     """The decoders skip deblocking unless images are wanted; the vectors are the same bit for bit, the pictures
     are not (the filter's work is skipped, so they differ somewhere)."""
-    from codgs_warp.codec import MotionVectorReader
-
     p = tmp_path / "cam.mp4"
     encode_video(translating_frames(96, 160, 12, (1.25, -0.5), seed=3), p, gop=6, crf=30)
     assert MotionVectorReader(p).skip_loop_filter and not MotionVectorReader(p, with_images=True).skip_loop_filter

@@ -7,14 +7,20 @@ import json
 import os
 import shutil
 
+import av
 import cv2
 import numpy as np
 import pytest
 
-from codgs_warp.io import open_dataset
+from codgs_warp.codec import check_low_delay, encode_video, probe
+from codgs_warp.codec.encode import iter_video_frames
+from codgs_warp.codec.synthetic import translating_frames
+from codgs_warp.io import open_dataset, user_cache_dir
+from codgs_warp.io.base import cache_tag
 from codgs_warp.io.n3dv import llff_to_opencv, opencv_to_llff, read_poses_bounds, write_poses_bounds
 from codgs_warp.io.panoptic import read_meta, write_meta
-from codgs_warp.synth import make_scene
+from codgs_warp.rendering import render
+from codgs_warp.synth import make_scene, write_dataset
 
 T = 3  # frames in the fixtures
 
@@ -27,8 +33,6 @@ def scene():
 @pytest.fixture(scope="module")
 def frames(scene):
     """uint8 [T,C,H,W,3] renders of the scene's first frames, for every camera."""
-    from codgs_warp.rendering import render
-
     out = []
     for t in range(T):
         rgb = render(scene.gaussians_at(t, "cpu"), scene.rig, mode="rgb").rgb
@@ -48,8 +52,6 @@ def _same_rig(a, b):
 
 @pytest.fixture(scope="module")
 def synthetic(tmp_path_factory):
-    from codgs_warp.synth import write_dataset
-
     out = tmp_path_factory.mktemp("io") / "synthetic"
     write_dataset(out, preset="tiny", frames=T, gop=2, device="cpu", progress=False)
     return str(out)
@@ -108,8 +110,6 @@ def test_synthetic_malformed(synthetic, tmp_path):
     with pytest.raises(ValueError, match=r"dataset\.json: missing key 'frames'"):
         open_dataset(d)
     d = _copy(synthetic, tmp_path, "small_video")
-    from codgs_warp.codec import encode_video
-
     name = open_dataset(d).train.names[1]
     encode_video((np.full((48, 80, 3), 100, np.uint8) for _ in range(T)), d / "videos" / f"{name}.mp4")
     with pytest.raises(ValueError, match=rf"{name}\.mp4: video is 80x48 but .*train_meta\.json keys 'w', 'h'"):
@@ -154,8 +154,6 @@ def panoptic(tmp_path_factory, scene, frames):
 
 
 def test_panoptic_layout_reads_back(panoptic, scene, frames):
-    from codgs_warp.codec import check_low_delay
-
     ds = open_dataset(panoptic, progress=False)
     assert ds.layout == "panoptic" and not ds.has_ground_truth
     _same_rig(ds.train, scene.train_rig)
@@ -170,8 +168,6 @@ def test_panoptic_layout_reads_back(panoptic, scene, frames):
     ref = ds.reference_images(2)
     assert ref.shape == (1, 96, 160, 3) and np.abs(ref.astype(int) - frames[2, scene.test_indices[0]]).mean() < 3
     # each train camera encoded once to a low-delay stream, cached in the user cache, not in the dataset folder
-    from codgs_warp.io import user_cache_dir
-
     vids = ds.train_videos
     assert len(vids) == ds.train.count
     assert all(os.path.dirname(v).startswith(os.path.join(user_cache_dir(), "datasets")) for v in vids)
@@ -300,8 +296,6 @@ def test_llff_axes_conversion():
 
 def _write_bframes_video(path, frames, fps=30):
     """An mp4 with B-frames and several references (x264's defaults), as N3DV's originals are."""
-    import av
-
     with av.open(str(path), "w") as c:
         s = c.add_stream("libx264", rate=fps)
         s.width, s.height, s.pix_fmt = frames[0].shape[1], frames[0].shape[0], "yuv420p"
@@ -320,9 +314,6 @@ N3DV_FRAMES = 8
 
 @pytest.fixture(scope="module")
 def n3dv(tmp_path_factory, scene):
-    from codgs_warp.codec import encode_video
-    from codgs_warp.codec.synthetic import translating_frames
-
     root = tmp_path_factory.mktemp("io") / "n3dv"
     root.mkdir(exist_ok=True)
     write_poses_bounds(root / "poses_bounds.npy", scene.rig, np.tile([0.5, 12.0], (scene.rig.count, 1)))
@@ -336,8 +327,6 @@ def n3dv(tmp_path_factory, scene):
 
 
 def test_n3dv_layout_reads_back(n3dv, scene):
-    from codgs_warp.codec import check_low_delay
-
     assert check_low_delay(os.path.join(n3dv, "cam01.mp4")).problem() is not None  # the fixture has B-frames
     ds = open_dataset(n3dv, downsample=1.0, progress=False)
     assert ds.layout == "n3dv" and not ds.has_ground_truth
@@ -360,13 +349,9 @@ def test_n3dv_layout_reads_back(n3dv, scene):
     vids = ds.train_videos
     # low-delay inputs at full size are used as they are; the B-frame camera is re-encoded into the cache
     assert vids[1] == os.path.join(n3dv, "cam02.mp4")
-    from codgs_warp.io import user_cache_dir
-
     assert vids[0] != os.path.join(n3dv, "cam01.mp4") and vids[0].startswith(user_cache_dir())
     chk = check_low_delay(vids[0])
     assert chk.problem() is None and chk.frames == N3DV_FRAMES
-    from codgs_warp.codec.encode import iter_video_frames
-
     orig = list(iter_video_frames(os.path.join(n3dv, "cam00.mp4")))
     assert np.array_equal(ds.reference_images(3)[0], orig[3])
     assert np.array_equal(ds.reference_images(1)[0], orig[1])  # a backwards request restarts the decoder
@@ -374,8 +359,6 @@ def test_n3dv_layout_reads_back(n3dv, scene):
 
 
 def test_n3dv_downsampled(n3dv, scene):
-    from codgs_warp.codec import probe
-
     ds = open_dataset(n3dv, progress=False)  # default factor 0.5
     assert (ds.train.width, ds.train.height) == (80, 48)
     half = scene.rig.resized(0.5)
@@ -434,8 +417,6 @@ def test_open_dataset_refuses_an_unknown_folder(tmp_path):
 
 def test_synthetic_with_images_is_a_panoptic_dataset(tmp_path, scene):
     """With images=True the synthetic folder is also a complete PanopticSports set (fn names real files)."""
-    from codgs_warp.synth import write_dataset
-
     out = write_dataset(tmp_path / "s", preset="tiny", frames=2, device="cpu", images=True, progress=False)
     as_synth = open_dataset(out)
     as_pan = open_dataset(out, layout="panoptic", progress=False)
@@ -447,8 +428,6 @@ def test_synthetic_with_images_is_a_panoptic_dataset(tmp_path, scene):
 
 def test_cache_tag_names_the_settings():
     # pins the cache folder names of existing caches (panoptic / n3dv re-encodes): a change would re-encode them
-    from codgs_warp.io.base import cache_tag
-
     s = dict(gop=None, crf=20.0, preset="veryfast", x264_params=None)
     assert cache_tag("panoptic", s) == "panoptic-g0-crf20-veryfast"
     assert cache_tag("n3dv-x0.5", dict(s, gop=30, crf=18.5)) == "n3dv-x0.5-g30-crf18.5-veryfast"

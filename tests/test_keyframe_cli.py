@@ -10,6 +10,7 @@ import shutil
 
 import numpy as np
 import pytest
+from test_own_capture import _cut_before_packet
 
 from codgs_warp.cli import main
 from codgs_warp.gaussians import Gaussians
@@ -86,8 +87,6 @@ def test_frame_past_the_end(capture, tmp_path, capsys):
 def test_video_that_ends_before_the_frame_and_one_that_never_decodes(capture, tmp_path):
     """The decoder's errors name the file and the camera: a video cut after frame 0 has no frame 1 (and says how many it
     has); a video of which nothing decodes says so."""
-    from test_own_capture import _cut_before_packet
-
     cut = tmp_path / "cut.mp4"
     shutil.copy(capture / "videos" / "cam02.mp4", cut)
     _cut_before_packet(cut, 1)

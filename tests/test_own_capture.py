@@ -4,12 +4,32 @@ the alignment check's verdict on wrong keyframes, the worked example's keyframes
 
 from __future__ import annotations
 
+import ast
+import importlib.util
 import json
+import re
+import shlex
 import shutil
+import sys
+import time
+import tomllib
+from pathlib import Path
+from types import SimpleNamespace
 
+import av
+import numpy as np
 import pytest
 
+from codgs_warp.alignment import check_alignment, first_frames
+from codgs_warp.benchmark import format_table
 from codgs_warp.cli import main
+from codgs_warp.cli.bench import BENCH_COLUMNS
+from codgs_warp.cli.run import HELP_GROUPS, SUMMARY_COLUMNS
+from codgs_warp.cli.synth import EXPORT_GOP
+from codgs_warp.codec.encode import iter_video_frames
+from codgs_warp.gaussians import Gaussians
+from codgs_warp.io import open_dataset
+from codgs_warp.io.keyframes import open_keyframes, write_inria_output
 
 FRAMES = 12
 
@@ -34,8 +54,6 @@ def capture_copy(capture, tmp_path):
 
 def _cut_before_packet(path, k: int) -> None:
     """Cut ``path`` (an mp4 with its index in front) at the byte where packet ``k`` starts: frames 0..k-1 remain."""
-    import av
-
     with av.open(str(path)) as c:
         pos = [p.pos for p in c.demux(c.streams.video[0]) if p.size]
     data = path.read_bytes()
@@ -97,13 +115,8 @@ def test_unreadable_train_video_leaves_the_camera_out(capture_copy, tmp_path, ca
 def test_unopenable_train_video_leaves_the_camera_out(capture_copy, tmp_path, capsys):
     """A camera file with its index at the end (as cameras write them), cut in half: it cannot be opened at all; the
     camera is left out with a warning naming the file (it stopped the run with exit 2)."""
-    import av
-    import numpy as np
-
     cap = capture_copy()
     p = cap / "videos" / "cam04.mp4"
-    from codgs_warp.codec.encode import iter_video_frames
-
     frames = list(iter_video_frames(p))
     with av.open(str(p), "w") as c:  # the mp4 muxer's default: index (moov) after the data
         s = c.add_stream("libx264", rate=30)
@@ -178,12 +191,6 @@ def test_mistyped_view_dataset(capture, monkeypatch, capsys):
 # ---------------------------------------------------------------------------------------------- 3. the alignment check
 def _wrong_keyframe(cap, tmp_path, how: str):
     """The capture's keyframe with its colour channels swapped (in place, other colours) or shifted by 2 m along x."""
-    import numpy as np
-
-    from codgs_warp.gaussians import Gaussians
-    from codgs_warp.io import open_dataset
-    from codgs_warp.io.keyframes import write_inria_output
-
     g = Gaussians.load_ply(str(cap / "model" / "point_cloud" / "iteration_30000" / "point_cloud.ply"), device="cpu")
     means, sh = g.means_numpy().copy(), g.sh_numpy().copy()
     if how == "recoloured":
@@ -247,10 +254,6 @@ def test_a_wrong_keyframe_stops_the_run_unless_forced(capture, tmp_path, capsys,
 
 def test_the_right_keyframe_passes_with_a_margin(capture):
     """The capture's own keyframe passes both tests, with the own-frame structure well above the best wrong camera's."""
-    from codgs_warp.alignment import check_alignment, first_frames
-    from codgs_warp.io import open_dataset
-    from codgs_warp.io.keyframes import open_keyframes
-
     ds = open_dataset(capture, test_cameras=["cam00"], progress=False)
     rep = check_alignment(open_keyframes(capture / "model").load(0, "cpu"), ds.train, first_frames(ds.train_videos))
     assert rep.ok, rep.message()
@@ -271,10 +274,6 @@ def three_gops(tmp_path_factory):
 def test_the_summary_reports_per_gop(three_gops, tmp_path, capsys):
     """With several GOPs the 'last' columns were one GOP's end among many (point 5): the summary now has the PSNR at
     each GOP's end and the gains over static (mean and end of GOP), each averaged over the GOPs."""
-    import numpy as np
-
-    from codgs_warp.cli.run import SUMMARY_COLUMNS
-
     out = tmp_path / "out"
     assert (
         main(["run", str(three_gops), "--device", "cpu", "--baselines", "static", "--no-video", "--out", str(out)]) == 0
@@ -296,12 +295,6 @@ def test_the_summary_reports_per_gop(three_gops, tmp_path, capsys):
 def test_every_console_column_is_defined_in_help_and_readme(capsys):
     """Every column of the run summary and of the bench table is defined in its --help and in docs/OUTPUTS.md (what a
     run prints and writes, which the README links)."""
-    from pathlib import Path
-
-    from codgs_warp.benchmark import format_table
-    from codgs_warp.cli.bench import BENCH_COLUMNS
-    from codgs_warp.cli.run import SUMMARY_COLUMNS
-
     readme = (Path(__file__).resolve().parents[1] / "docs" / "OUTPUTS.md").read_text()
     with pytest.raises(SystemExit):
         main(["run", "--help"])
@@ -313,8 +306,6 @@ def test_every_console_column_is_defined_in_help_and_readme(capsys):
         main(["bench", "--help"])
     bench_help = capsys.readouterr().out
     defined = {c for k in BENCH_COLUMNS for c in k.split(", ")}
-    import re
-
     for col in re.split(r"\s{2,}", format_table([]).strip()):
         assert col in defined, col
         assert f"`{col}`" in readme, col
@@ -326,10 +317,6 @@ def test_every_console_column_is_defined_in_help_and_readme(capsys):
 def test_run_help_is_grouped_with_an_example_each(capsys):
     """``run --help`` was a flat list of 20 options (point 6): argument groups in order, each with one example, and
     no option left outside them."""
-    import re
-
-    from codgs_warp.cli.run import HELP_GROUPS
-
     with pytest.raises(SystemExit):
         main(["run", "--help"])
     text = capsys.readouterr().out
@@ -354,10 +341,6 @@ def test_the_worked_example_has_a_keyframe_per_gop(tmp_path, capsys):
     """``synth --layout colmap --frames 20`` wrote one keyframe and a command streaming every frame from it (point 4):
     it now writes the keyframe of every I-frame (a GOP of 15 by default) and prints the command that uses them, which
     streams with both keyframes installed."""
-    import shlex
-
-    from codgs_warp.cli.synth import EXPORT_GOP
-
     out = tmp_path / "example"
     assert main(["synth", str(out), "--layout", "colmap", "--frames", "20", "--device", "cpu", "--quiet"]) == 0
     printed = capsys.readouterr().out
@@ -378,8 +361,6 @@ def test_side_by_side_video_is_watchable_and_named_last(three_gops, tmp_path, ca
     """The demo's video was 320x122 (two 160x96 renders and a caption) (point 8): the panels are upscaled 4x by
     pixel replication (no smoothing: every 4x4 block is one colour, up to the codec), captioned, and the last line
     of the run names the file."""
-    import av
-
     out = tmp_path / "out"
     assert (
         main(["run", str(three_gops), "--device", "cpu", "--baselines", "static", "--frames", "3", "--out", str(out)])
@@ -404,13 +385,6 @@ def test_the_notebooks_extra_brings_what_they_import():
     """``pip install -e .[notebooks]`` (point 10): an extra that holds a Jupyter front end, its kernel and what
     regenerates the notebooks; every module the notebooks' cells and their generator import is in the standard
     library, the package, its dependencies or that extra; both READMEs give the command where they mention them."""
-    import ast
-    import importlib.util
-    import re
-    import sys
-    import tomllib
-    from pathlib import Path
-
     root = Path(__file__).resolve().parents[1]
     project = tomllib.loads((root / "pyproject.toml").read_text())["project"]
     extra = project["optional-dependencies"]["notebooks"]
@@ -467,14 +441,9 @@ def test_the_notebooks_extra_brings_what_they_import():
 def test_viewer_renders_full_resolution_once_the_camera_rests_while_playing():
     """On the CPU the view stayed at the low-resolution preview for as long as the stream played (point 7): the
     preview is now for a moving camera only; a camera at rest gets the full-resolution frame, playing or not."""
-    import time
-    from types import SimpleNamespace
-
-    import numpy as np
-
     pytest.importorskip("viser")
-    from codgs_warp.viewer import app as viewer_app
-    from codgs_warp.viewer.camera import fit_size
+    from codgs_warp.viewer import app as viewer_app  # optional: the viewer needs viser (skipped above without it)
+    from codgs_warp.viewer.camera import fit_size  # optional: viser, as above
 
     shown = []
     player = SimpleNamespace(current=object(), playing=True, background=(0.0, 0.0, 0.0))
@@ -514,9 +483,6 @@ def test_viewer_renders_full_resolution_once_the_camera_rests_while_playing():
 # ---------------------------------------------------------------------------------------------- 9. notebook 02's voxel
 # field
 def _notebook_generator():
-    import importlib.util
-    from pathlib import Path
-
     path = Path(__file__).resolve().parents[1] / "notebooks" / "make_notebooks.py"
     spec = importlib.util.spec_from_file_location("make_notebooks_02", path)
     gen = importlib.util.module_from_spec(spec)
@@ -546,11 +512,7 @@ def test_true_voxel_field_and_visible_arrows():
     """``viz.true_voxel_field``: the mean true displacement of the Gaussians in each voxel's cell;
     ``visible_arrow_scale``:
     one outlier does not shrink the other arrows (the 90 % quantile is drawn 6 % of the view wide)."""
-    from types import SimpleNamespace
-
-    import numpy as np
-
-    from codgs_warp import viz
+    from codgs_warp import viz  # deferred: viz brings matplotlib, which only this test of the module draws with
 
     c = np.array([[0.05, 0.05, 0.05], [0.15, 0.05, 0.05], [0.25, 0.05, 0.05]])
     field = SimpleNamespace(
@@ -636,10 +598,6 @@ def test_cut_videos_in_the_n3dv_layout(n3dv_capture, tmp_path, capsys):
 def test_one_camera_alone_failing_is_named_not_a_wrong_keyframe(capture):
     """A damaged frame 0 of one camera (or a foreign video) is that camera's problem: the check passes, names it and
     says why; swapping two cameras' videos still fails the check (a systematic error)."""
-    from codgs_warp.alignment import check_alignment, first_frames
-    from codgs_warp.io import open_dataset
-    from codgs_warp.io.keyframes import open_keyframes
-
     ds = open_dataset(capture, test_cameras=["cam00"], progress=False)
     g = open_keyframes(capture / "model").load(0, "cpu")
     imgs = first_frames(ds.train_videos)

@@ -7,6 +7,7 @@ import json
 import shutil
 import warnings
 
+import av
 import numpy as np
 import pytest
 
@@ -87,8 +88,6 @@ def test_refit_zero_installs_the_streamed_model(dataset):
 
 def _cut_before_packet(path, k: int) -> None:
     """Cut the mp4 ``path`` at the byte where packet ``k`` starts: frames 0..k-1 remain (a cut file)."""
-    import av
-
     with av.open(str(path)) as c:
         pos = [p.pos for p in c.demux(c.streams.video[0]) if p.size]
     path.write_bytes(path.read_bytes()[: pos[k]])

@@ -6,14 +6,20 @@ import functools
 import json
 import os
 
+import cv2
 import numpy as np
 import pytest
 import warp as wp
 
-from codgs_warp.synth import MOTION_KINDS, PRESETS
+from codgs_warp.cli import main
+from codgs_warp.codec import MotionVectorReader, check_low_delay
+from codgs_warp.gaussians import Gaussians
+from codgs_warp.rendering import render
+from codgs_warp.synth import MOTION_KINDS, PRESETS, write_dataset
 from codgs_warp.synth import make_scene as _make_scene
 from codgs_warp.synth.geometry import look_at_viewmat, matrix_from_quat, quat_from_matrix, quat_mul
 from codgs_warp.synth.textures import TEXTURE_KINDS, make_texture
+from codgs_warp.synth.truth import true_block_motion
 
 _DEVICES = ["cpu"] + (["cuda:0"] if wp.is_cuda_available() else [])
 make_scene = functools.lru_cache(maxsize=8)(_make_scene)  # scenes are deterministic: build each once per session
@@ -253,8 +259,6 @@ def test_textures_have_natural_image_statistics(kind):
 @pytest.fixture(scope="module", params=_DEVICES)
 def written(request, tmp_path_factory):
     """(folder, device) of a tiny dataset of 5 frames, I-frames every 3, rendered on each device."""
-    from codgs_warp.synth import write_dataset
-
     out = tmp_path_factory.mktemp("synth") / "tiny"
     write_dataset(out, preset="tiny", frames=5, gop=3, device=request.param, progress=False)
     return str(out), request.param
@@ -286,8 +290,6 @@ def test_write_dataset_layout(written, tiny):
 
 
 def test_written_streams_are_low_delay_with_i_frames_at_the_gop(written, tiny):
-    from codgs_warp.codec import check_low_delay
-
     written, _ = written
     for n in tiny.rig.names[:2]:
         chk = check_low_delay(os.path.join(written, "videos", f"{n}.mp4"))
@@ -295,8 +297,6 @@ def test_written_streams_are_low_delay_with_i_frames_at_the_gop(written, tiny):
 
 
 def test_keyframes_are_the_ground_truth(written, tiny):
-    from codgs_warp.gaussians import Gaussians
-
     written, _ = written
     for t in (0, 3):
         g = Gaussians.load_ply(os.path.join(written, "keyframes", f"{t:06d}.ply"), device="cpu")
@@ -307,9 +307,6 @@ def test_keyframes_are_the_ground_truth(written, tiny):
 @pytest.mark.parametrize("t", [0, 1, 4])
 def test_ground_truth_at_t_renders_to_the_encoded_frame_t(written, tiny, t):
     """Decode frame t of a camera's stream and compare with a fresh render of the ground truth of frame t."""
-    from codgs_warp.codec import MotionVectorReader
-    from codgs_warp.rendering import render
-
     written, dev = written
     cams = [tiny.test_indices[0], tiny.train_indices[2]]
     for c in cams:
@@ -326,8 +323,6 @@ def test_ground_truth_at_t_renders_to_the_encoded_frame_t(written, tiny, t):
 
 
 def test_synth_cli(tmp_path):
-    from codgs_warp.cli import main
-
     out = str(tmp_path / "cli")
     assert main(["synth", out, "--preset", "tiny", "--frames", "2", "--quiet", "--device", "cpu"]) == 0
     info = json.load(open(os.path.join(out, "dataset.json")))
@@ -358,8 +353,6 @@ def test_synth_cli(tmp_path):
 
 
 def test_write_dataset_refuses_a_foreign_folder(tmp_path):
-    from codgs_warp.synth import write_dataset
-
     (tmp_path / "notes.txt").write_text("mine")
     with pytest.raises(ValueError, match="not empty"):
         write_dataset(tmp_path, preset="tiny", frames=1, device="cpu", progress=False)
@@ -370,10 +363,6 @@ def test_write_dataset_refuses_a_foreign_folder(tmp_path):
 def test_codec_motion_vectors_follow_the_true_image_motion(written, tiny):
     """The codec's motion search on the synthetic textures finds the true image motion of the moving content
     (the textures behave as real video does), and zero on the static set."""
-    from codgs_warp.codec import MotionVectorReader
-    from codgs_warp.rendering import render
-    from codgs_warp.synth.truth import true_block_motion
-
     written, dev = written
     moving, static, mags = [], [], []
     for c in tiny.train_indices:
@@ -398,8 +387,6 @@ def test_codec_motion_vectors_follow_the_true_image_motion(written, tiny):
 
 def test_sensor_noise_is_on_the_captured_frames_only(tmp_path):
     """noise > 0 perturbs the captured frames (ims/, videos) but not the ground-truth images."""
-    from codgs_warp.synth import write_dataset
-
     diffs = {}
     for noise in (0.0, 4.0):
         out = write_dataset(
@@ -422,8 +409,6 @@ def test_sensor_noise_is_on_the_captured_frames_only(tmp_path):
 
 
 def cv2_read(path):
-    import cv2
-
     img = cv2.imread(path, cv2.IMREAD_COLOR)
     assert img is not None, path
     return img

@@ -8,6 +8,7 @@ multiples of the GOP length. The options go through ``x264-params``: libx264 ign
 
 from __future__ import annotations
 
+import itertools
 import os
 import re
 import tempfile
@@ -15,10 +16,12 @@ from dataclasses import dataclass
 from typing import Iterable, Iterator
 
 import av
+import cv2
 import numpy as np
 
+from ..ply import current_umask
 from .errors import CorruptVideoError, EncodeError, VideoFileError
-from .probe import av_message, check_low_delay, fps_fraction, open_input, probe
+from .probe import StreamCheck, av_message, check_low_delay, fps_fraction, open_input, probe
 
 # Keys that make a stream low delay; encode_video sets them and refuses conflicting user values.
 _RESERVED = ("bframes", "ref", "scenecut", "keyint", "min-keyint", "open-gop", "b-pyramid", "intra-refresh")
@@ -124,8 +127,6 @@ def temporary_file(path, suffix: str = ".tmp") -> str:
     two writers of one ``path`` never share a temporary). The pid lets :func:`remove_stale_temporaries` tell the
     temporaries of a killed writer from those of a live one. ``suffix`` starts with ``.part.`` or is ``.tmp``. The file
     has the permissions :func:`open` would give it (umask), not mkstemp's 0600."""
-    from ..ply import current_umask
-
     out = os.fspath(path)
     fd, tmp = tempfile.mkstemp(
         prefix=f".{os.path.basename(out)}.{os.getpid()}.", suffix=suffix, dir=os.path.dirname(os.path.abspath(out))
@@ -264,15 +265,7 @@ def encode_video(
         raise VideoFileError(f"{out_path}: cannot write in {folder} ({e.strerror or e})") from e
     try:
         n, width, height = _write(frames, tmp, out_path, fmt, rate, crf, preset, params, pad_odd)
-        check = check_low_delay(tmp)
-        expected = list(range(0, n, gop)) if gop else [0]
-        problem = check.problem()
-        if check.frames != n:
-            problem = f"{check.frames} frames decode, {n} were encoded"
-        elif problem is None and check.i_frames != expected:
-            problem = f"I-frames at {check.i_frames[:12]}, expected {expected[:12]}"
-        if problem:
-            raise EncodeError(f"{out_path}: the encoded stream is not low delay: {problem} (x264-params {params})")
+        check = _check_written(tmp, out_path, n, gop, params)
         os.replace(tmp, out_path)
     except BaseException:
         if os.path.exists(tmp):
@@ -281,6 +274,21 @@ def encode_video(
     return EncodeSummary(
         out_path, n, width, height, check.i_frames, os.path.getsize(out_path), float(rate), gop, params
     )
+
+
+def _check_written(tmp: str, out_path: str, n: int, gop: int | None, params) -> StreamCheck:
+    """The decode check of the stream just written to ``tmp`` (for ``out_path``); ``EncodeError`` when it is not low
+    delay, does not decode all ``n`` frames, or has its I-frames elsewhere than at the multiples of ``gop``."""
+    check = check_low_delay(tmp)
+    expected = list(range(0, n, gop)) if gop else [0]
+    problem = check.problem()
+    if check.frames != n:
+        problem = f"{check.frames} frames decode, {n} were encoded"
+    elif problem is None and check.i_frames != expected:
+        problem = f"I-frames at {check.i_frames[:12]}, expected {expected[:12]}"
+    if problem:
+        raise EncodeError(f"{out_path}: the encoded stream is not low delay: {problem} (x264-params {params})")
+    return check
 
 
 def _write(frames, tmp, out_path, fmt, rate, crf, preset, params, pad_odd):
@@ -353,8 +361,6 @@ def list_images(folder) -> list[str]:
 
 def iter_images(paths) -> Iterator[np.ndarray]:
     """Read image files as uint8 [H, W, 3] RGB, one at a time."""
-    import cv2
-
     for p in paths:
         img = cv2.imread(os.fspath(p), cv2.IMREAD_COLOR)
         if img is None:
@@ -385,8 +391,6 @@ def iter_source_frames(source) -> Iterator[np.ndarray]:
 
 def resize_frames(frames: Iterable[np.ndarray], size) -> Iterator[np.ndarray]:
     """Resize uint8 [H, W, 3] frames to ``size`` = (width, height) (area averaging when shrinking)."""
-    import cv2
-
     w, h = int(size[0]), int(size[1])
     for f in frames:
         if f.shape[1] == w and f.shape[0] == h:
@@ -421,8 +425,6 @@ def reencode_low_delay(
     source's (30 if unknown). Use it for camera videos with B-frames or several reference frames, which the
     motion-vector reader refuses or warns about (``check_low_delay(src).low_delay`` tells).
     """
-    import itertools
-
     info = probe(src)
     frames = iter_video_frames(src)
     if max_frames is not None:

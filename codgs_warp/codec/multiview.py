@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import pickle
 import time
 import warnings
 from concurrent.futures import ThreadPoolExecutor
@@ -289,8 +290,6 @@ def _process_worker(conn, items, with_images, on_error, skip_loop_filter, slot_b
 
 
 def _picklable(e: BaseException) -> BaseException:
-    import pickle
-
     try:
         pickle.loads(pickle.dumps(e))
         return e
@@ -451,6 +450,25 @@ def _frame_from_slot(data: np.ndarray, head) -> FrameMotion:
     return FrameMotion(index, kind, arrays[0], arrays[1], arrays[2], image)
 
 
+def _camera_names(paths: list[str], names, *, backend: str, threads, on_camera_end: str) -> list[str]:
+    """The camera names of :class:`MultiViewReader` (default: the videos' file names without extension) once its
+    arguments are known good; ``ValueError`` naming the bad one."""
+    if on_camera_end not in ("error", "drop"):
+        raise ValueError(f"on_camera_end must be 'error' or 'drop', got {on_camera_end!r}")
+    if not paths:
+        raise ValueError("MultiViewReader needs at least one video path")
+    if names is None:
+        names = [os.path.splitext(os.path.basename(p))[0] for p in paths]
+    names = [str(n) for n in names]
+    if len(names) != len(paths):
+        raise ValueError(f"MultiViewReader: {len(names)} names for {len(paths)} paths")
+    if backend not in ("thread", "process"):
+        raise ValueError(f"backend must be 'thread' or 'process', got {backend!r}")
+    if threads is not None and (isinstance(threads, bool) or int(threads) < 1):
+        raise ValueError(f"threads must be a positive integer or None, got {threads!r}")
+    return names
+
+
 class MultiViewReader:
     """Iterate several cameras' videos in lockstep as :class:`MultiViewFrame`.
 
@@ -496,22 +514,10 @@ class MultiViewReader:
         on_camera_end: Literal["error", "drop"] = "error",
     ):
         self.paths = [os.fspath(p) for p in paths]
-        if on_camera_end not in ("error", "drop"):
-            raise ValueError(f"on_camera_end must be 'error' or 'drop', got {on_camera_end!r}")
+        self.names = _camera_names(self.paths, names, backend=backend, threads=threads, on_camera_end=on_camera_end)
         self.on_camera_end = on_camera_end
         self.dropped: dict[str, int] = {}
         """Camera name -> the first frame it did not have (``on_camera_end="drop"``)."""
-        if not self.paths:
-            raise ValueError("MultiViewReader needs at least one video path")
-        if names is None:
-            names = [os.path.splitext(os.path.basename(p))[0] for p in self.paths]
-        self.names = [str(n) for n in names]
-        if len(self.names) != len(self.paths):
-            raise ValueError(f"MultiViewReader: {len(self.names)} names for {len(self.paths)} paths")
-        if backend not in ("thread", "process"):
-            raise ValueError(f"backend must be 'thread' or 'process', got {backend!r}")
-        if threads is not None and (isinstance(threads, bool) or int(threads) < 1):
-            raise ValueError(f"threads must be a positive integer or None, got {threads!r}")
         self.backend_name = backend
         self.prefetch = bool(prefetch)
         self.threads = min(int(threads) if threads else (os.cpu_count() or 1), len(self.paths))

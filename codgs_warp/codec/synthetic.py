@@ -8,13 +8,12 @@ motion search behaves as on camera footage, not as on white noise (which it cann
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 
 def make_texture(height: int, width: int, *, seed: int = 0, octaves: int = 6, edges: int = 24) -> np.ndarray:
     """float32 [height, width] texture in [0, 1]: multi-octave smoothed noise plus hard-edged shapes."""
-    import cv2
-
     rng = np.random.default_rng(seed)
     tex = np.zeros((height, width), np.float32)
     for o in range(octaves):
@@ -52,8 +51,6 @@ def shifted_view(texture: np.ndarray, shift_xy, out_hw) -> np.ndarray:
     Content moves by +shift: output pixel (u, v) shows texture point (u - sx + m, v - sy + m), where the
     margin m = ((H - h) / 2, (W - w) / 2) keeps the window inside the texture. Bicubic resampling.
     """
-    import cv2
-
     h, w = out_hw
     H, W = texture.shape[:2]
     mx, my = (W - w) / 2.0, (H - h) / 2.0

@@ -31,7 +31,7 @@ def _has(name: str) -> Callable[[str], bool]:
 
 
 def _is_colmap(folder: str) -> bool:
-    from .capture import is_colmap_capture
+    from .capture import is_colmap_capture  # deferred: capture brings the codec (PyAV); the startup imports io
 
     return is_colmap_capture(folder)
 

@@ -6,6 +6,7 @@ import hashlib
 import json
 import os
 import tempfile
+import warnings
 from concurrent.futures import ThreadPoolExecutor
 from typing import Callable, Sequence
 
@@ -130,8 +131,6 @@ def leave_out_unreadable(
     """The verdict on the videos that cannot be opened: ``bad`` (camera index, problem) pairs of the cameras ``names``.
     An unreadable held-out camera (an index in ``held_out``) or no ``readable`` video at all is an error; every other
     unreadable camera is left out with a warning naming it."""
-    import warnings
-
     for i, msg in bad:
         if i in held_out:
             raise ValueError(f"{msg} (the video of held-out camera {names[i]}: choose another with --test-cameras)")
@@ -181,6 +180,7 @@ def cache_tag(prefix: str, encode: dict) -> str:
 
 
 def _fingerprint(sources: Sequence[str]) -> list:
+    """[basename, size in bytes, mtime in ns] of each source file: what identifies an encode's input."""
     out = []
     for s in sources:
         st = os.stat(s)
@@ -213,10 +213,9 @@ def encode_cached(
     file; the temporaries of writers that were killed are removed here. A folder that cannot be written raises
     ``OSError`` saying it is the encode cache and how to move it.
     """
-    from tqdm import tqdm
+    from tqdm import tqdm  # deferred: the command line's startup imports io, tqdm only draws the bar
 
-    from ..codec import encode_video
-    from ..codec.encode import remove_stale_temporaries, temporary_file
+    from ..codec.encode import remove_stale_temporaries  # deferred: the startup imports io, not PyAV
 
     problem = _write_problem(folder)
     if problem is not None:
@@ -226,6 +225,22 @@ def encode_cached(
         )
     remove_stale_temporaries(folder)
     enc_kw = {k: settings[k] for k in ("fps", "gop", "crf", "preset", "x264_params") if k in settings}
+    paths, todo = _stale_jobs(jobs, folder, settings)
+    if not todo:
+        return paths
+
+    workers = workers or max(1, min(len(todo), os.cpu_count() or 1))
+    with tqdm(total=len(todo), desc=desc, unit="camera", disable=not progress) as bar:
+        with ThreadPoolExecutor(max_workers=workers) as ex:
+            for _ in ex.map(lambda item: _encode_job(item, enc_kw), todo):
+                bar.update(1)
+    return paths
+
+
+def _stale_jobs(jobs, folder: str, settings: dict) -> tuple[list[str], list[tuple]]:
+    """(the mp4 path of every job in ``folder``, in ``jobs`` order; the jobs to encode: (name, mp4, meta, the
+    fingerprint wanted, frames factory) of those whose stream is missing or whose ``<name>.json`` records other
+    settings or sources)."""
     paths, todo = [], []
     for name, sources, factory in jobs:
         mp4 = os.path.join(folder, f"{name}.mp4")
@@ -243,27 +258,24 @@ def encode_cached(
         paths.append(mp4)
         if not fresh:
             todo.append((name, mp4, meta, want, factory))
-    if not todo:
-        return paths
+    return paths, todo
 
-    def run(item):
-        name, mp4, meta, want, factory = item
-        summary = encode_video(factory(), mp4, **enc_kw)
-        want = dict(want, frames=summary.frames, width=summary.width, height=summary.height)
-        tmp = temporary_file(meta)
-        try:
-            with open(tmp, "w") as f:
-                json.dump(want, f)
-            os.replace(tmp, meta)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
-        return name
 
-    workers = workers or max(1, min(len(todo), os.cpu_count() or 1))
-    with tqdm(total=len(todo), desc=desc, unit="camera", disable=not progress) as bar:
-        with ThreadPoolExecutor(max_workers=workers) as ex:
-            for _ in ex.map(run, todo):
-                bar.update(1)
-    return paths
+def _encode_job(item: tuple, enc_kw: dict) -> str:
+    """Encode one job of :func:`_stale_jobs` with the x264 settings ``enc_kw``, then write its fingerprint (with the
+    stream's frames and size) under a temporary name renamed into place; returns the camera name."""
+    from ..codec.encode import encode_video, temporary_file  # deferred: the startup imports io, not PyAV
+
+    name, mp4, meta, want, factory = item
+    summary = encode_video(factory(), mp4, **enc_kw)
+    want = dict(want, frames=summary.frames, width=summary.width, height=summary.height)
+    tmp = temporary_file(meta)
+    try:
+        with open(tmp, "w") as f:
+            json.dump(want, f)
+        os.replace(tmp, meta)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return name

@@ -33,6 +33,7 @@ the lossy re-encode).
 
 from __future__ import annotations
 
+import functools
 import os
 import re
 import sys
@@ -42,9 +43,11 @@ from typing import Callable, Sequence
 import numpy as np
 
 from ..cameras import CameraRig
+from ..codec import check_low_delay, probe
 from ..codec.errors import CodecError, CorruptVideoError
 from .base import Dataset, cache_root, cache_tag, encode_cached, leave_out_unreadable
-from .colmap import ColmapModel, find_model, read_model
+from .colmap import CAMERA_MODELS, ColmapModel, find_model, read_model
+from .panoptic import load_ply_keyframe, ply_keyframes
 from .videos import (
     VIDEO_SUFFIXES,
     FrameTransform,
@@ -119,6 +122,7 @@ def select_cameras(
 
 
 def _even(n: float) -> int:
+    """``n`` pixels rounded to an even count of at least 16 (yuv420p H.264 needs even sizes)."""
     n = max(16, int(round(n)))
     return n - (n % 2)
 
@@ -162,134 +166,13 @@ class ColmapDataset(Dataset):
         self.model: ColmapModel = read_model(find_model(root), points=False)
         mpath = self.model.path
         vdir = os.path.join(root, "videos")
-        if not os.path.isdir(vdir):
-            raise OSError(
-                f"{vdir}: not found; the COLMAP layout needs one video per camera in {vdir} (named as the COLMAP "
-                "images)"
-            )
-        videos = self._list_videos(vdir)
-        if not videos:
-            raise OSError(f"{vdir}: holds no video ({', '.join(VIDEO_SUFFIXES)})")
-        cams = []  # (name, image, video)
-        used: dict[str, str] = {}
-        dupes: dict[str, list[str]] = {}
-        missing = []
-        for im in sorted(self.model.images.values(), key=lambda im: natural_key(im.name)):
-            stem = os.path.splitext(im.name)[0].replace("\\", "/")
-            cands = [stem, stem.split("/")[0], os.path.basename(stem)]
-            key = next((c for c in cands if c in videos), None)
-            if key is None:
-                missing.append(im.name)
-                continue
-            # several images of one camera (a model over several frames): the first by name calibrates it
-            if key in used:
-                dupes.setdefault(key, []).append(im.name)
-                continue
-            used[key] = im.name
-            cams.append((key, im, videos[key]))
-        self.left_out: dict[str, str] = {
-            os.path.basename(os.path.splitext(m)[0]): f"its video is missing (no videos/"
-            f"{os.path.basename(os.path.splitext(m)[0])}.mp4, .mov or .mkv for COLMAP image {m})"
-            for m in missing
-        }
+        cams, self.left_out = _match_videos(self.model, vdir, self._list_videos(vdir))
         """Camera name -> why it was left out (an image without a video, a video that cannot be opened)."""
-        if not cams:
-            raise ValueError(
-                f"{mpath}: none of its {len(self.model.images)} images "
-                f"({', '.join(sorted(im.name for im in self.model.images.values())[:4])} ...) has a video in {vdir} "
-                f"({', '.join(sorted(videos)[:4])} ...); name each video as its COLMAP image without the extension"
-            )
-        if dupes:
-            shown = "; ".join(
-                f"{used[k]} and {', '.join(v[:2])}{' ...' if len(v) > 2 else ''} -> {os.path.basename(videos[k])}"
-                for k, v in list(dupes.items())[:3]
-            )
-            warnings.warn(
-                f"{mpath}: {len(dupes)} video(s) match several COLMAP images "
-                f"({shown}{' ...' if len(dupes) > 3 else ''}); each camera is calibrated by its first image by name "
-                "(a model of one frame of the rig, one image per camera, calibrates each as you mean it)"
-            )
-        if missing:
-            warnings.warn(
-                f"{mpath}: {len(missing)} COLMAP image(s) have no video in {vdir} and are left out: "
-                f"{', '.join(missing[:6])}"
-                + (" ..." if len(missing) > 6 else "")
-                + "; to stream them, add their videos named as the images (cam03.png -> videos/cam03.mp4)"
-            )
-        extra = sorted(set(videos) - set(used), key=natural_key)
-        if extra:
-            warnings.warn(
-                f"{vdir}: {len(extra)} video(s) are not in the COLMAP model and are left out: {', '.join(extra[:6])}; "
-                "to stream them, name each as its COLMAP image without the extension"
-            )
-        cams.sort(key=lambda c: natural_key(c[0]))
         cams, probes = self._readable(cams, test_cameras, root, self.left_out)
         names = [c[0] for c in cams]
-        sizes = {(self.model.cameras[im.camera_id].width, self.model.cameras[im.camera_id].height) for _, im, _ in cams}
-        if len(sizes) > 1:
-            raise ValueError(
-                f"{mpath}: the cameras have different image sizes {sorted(sizes)}; all cameras of a capture must share "
-                "one size"
-            )
-        Wc, Hc = sizes.pop()
-        W, H = _even(Wc * downsample), _even(Hc * downsample)  # yuv420p H.264 needs even sizes (K follows the resize)
-        Ks, Vs, transforms, infos = [], [], [], []
-        self.distortion: dict[str, str] = {}
-        for name, im, video in cams:
-            cam = self.model.cameras[im.camera_id]
-            try:
-                dist = cam.opencv_distortion()
-            except ValueError as e:
-                raise ValueError(f"{mpath}: {e} (image {im.name})") from None
-            info = probes[name]
-            infos.append(info)
-            aspect_v, aspect_c = info.width / info.height, Wc / Hc
-            if abs(aspect_v / aspect_c - 1) > 0.01:
-                raise ValueError(
-                    f"{video}: video is {info.width}x{info.height} but COLMAP camera {cam.camera_id} (image {im.name}) "
-                    f"is {Wc}x{Hc}: not the same aspect ratio, so the calibration does not describe this video "
-                    "(cropped or another camera?)"
-                )
-            K = cam.K
-            Kw = K.copy()
-            Kw[0] *= W / Wc
-            Kw[1] *= H / Hc
-            Kw[2] = [0.0, 0.0, 1.0]
-            if dist is not None:
-                Ksrc = K.copy()
-                Ksrc[0] *= info.width / Wc
-                Ksrc[1] *= info.height / Hc
-                Ksrc[2] = [0.0, 0.0, 1.0]
-                tf = FrameTransform((info.width, info.height), (W, H), K_src=Ksrc, distortion=dist, K_dst=Kw)
-                self.distortion[name] = f"{cam.model} " + ", ".join(
-                    f"{p}={v:.4g}"
-                    for p, v in zip(_param_names(cam.model), cam.params)
-                    if p not in ("f", "fx", "fy", "cx", "cy")
-                )
-            else:
-                tf = FrameTransform((info.width, info.height), (W, H))
-            transforms.append(tf)
-            Ks.append(Kw)
-            Vs.append(im.viewmat)
-        rig = CameraRig.from_arrays(Ks=np.stack(Ks), viewmats=np.stack(Vs), width=W, height=H, names=names, where=mpath)
-        test_idx = select_cameras(test_cameras, names, root, default=names[:1], left_out=self.left_out)
-        if len(test_idx) >= len(names):
-            raise ValueError(f"{root}: every camera ({len(names)}) is a test camera; at least one must stream")
-        train_idx = [i for i in range(len(names)) if i not in test_idx]
-        counts = [i.frames for i in infos]
-        if any(c is None for c in counts):
-            from ..codec import check_low_delay
-
-            counts = [c if c is not None else check_low_delay(v).frames for c, (_, _, v) in zip(counts, cams)]
-        T = min(counts)
-        if len(set(counts)) > 1:
-            warnings.warn(
-                f"{vdir}: the videos disagree on frame count ({min(counts)}..{max(counts)}); using the first {T} "
-                "frames (--frames N streams fewer)"
-            )
-        fps = next((i.fps for i in infos if i.fps), 30.0)
-        from .panoptic import ply_keyframes
-
+        rig, self.colmap_size, transforms, self.distortion = _calibrated_rig(self.model, cams, probes, downsample)
+        train_idx, test_idx = _split_cameras(test_cameras, names, root, self.left_out)
+        T, fps = _frame_count(cams, [probes[n] for n in names], vdir)
         self._plys = ply_keyframes(os.path.join(root, "keyframes"))
         super().__init__(
             root,
@@ -299,7 +182,6 @@ class ColmapDataset(Dataset):
             fps=fps,
             keyframe_indices=[t for t in self._plys if t < T],
         )
-        self.colmap_size = (Wc, Hc)
         self.downsample = float(downsample)
         self.notes: list[str] = []
         self._sources = {n: c[2] for n, c in zip(names, cams)}
@@ -320,11 +202,7 @@ class ColmapDataset(Dataset):
         """Train camera name -> how many of its frames decode, for the videos that are cut or damaged (they drop out
         of the update from that frame)."""
         if self.distortion:
-            self._note(
-                f"{mpath}: {len(self.distortion)} camera(s) with lens distortion "
-                f"({next(iter(self.distortion.values()))} ...) are "
-                "undistorted once to the pinhole camera of the same fx, fy, cx, cy"
-            )
+            self._note(_distortion_notice(mpath, self.distortion))
 
     @staticmethod
     def _readable(cams, test_cameras, root: str, left_out: dict[str, str]):
@@ -332,8 +210,6 @@ class ColmapDataset(Dataset):
         before its index, or damaged) leaves its camera out with a warning naming the file and the problem; a
         held-out camera named by ``test_cameras`` that is unreadable, or no readable camera at all, is an error. The
         cameras left out are added to ``left_out`` (name -> why)."""
-        from ..codec import probe
-
         out, probes, bad = [], {}, []
         for c in cams:
             try:
@@ -355,6 +231,14 @@ class ColmapDataset(Dataset):
 
     @staticmethod
     def _list_videos(vdir: str) -> dict[str, str]:
+        """Camera name (the path under ``vdir`` without the extension, "/"-separated) -> video file, for every video
+        in the folder ``vdir`` and its sub-folders. ``OSError`` when the folder is missing, ``ValueError`` for two
+        videos of one name."""
+        if not os.path.isdir(vdir):
+            raise OSError(
+                f"{vdir}: not found; the COLMAP layout needs one video per camera in {vdir} (named as the COLMAP "
+                "images)"
+            )
         out: dict[str, str] = {}
         for dirpath, _, files in os.walk(vdir):
             for f in files:
@@ -385,29 +269,10 @@ class ColmapDataset(Dataset):
         checks = os.path.join(self._cache_folder(), "checks")
         for name in self.train.names:
             src, tf = self._sources[name], self._transforms[name]
-            reason = tf.describe() if not tf.identity else None
-            found: dict = {}
-            n = None
-            try:
-                problem = stream_problem(
-                    src, frames=self.num_frames, gop=self._encode["gop"], check_cache=checks, found=found
-                )
-                reason = reason or problem
-                if found.get("frames", self.num_frames) < self.num_frames:
-                    n = found["frames"]  # the container lists more frames than the file holds: cut
-            except CorruptVideoError:  # damaged or cut: the frames that decode stream, the camera drops out after them
-                n = decodable_frames(src)
+            reason, n = _stream_reason(src, tf, self.num_frames, self._encode["gop"], checks)
             if n is not None:
                 self.damaged[name] = n
-                warnings.warn(
-                    f"{src}: frame {n} does not decode (the file is cut or damaged; its index lists {self.num_frames} "
-                    "frames); "
-                    + (
-                        f"camera {name} streams frames 0..{n - 1}"
-                        if n
-                        else f"no frame decodes, camera {name} is left out"
-                    )
-                )
+                _warn_damaged(src, name, n, self.num_frames)
                 if n == 0:
                     continue  # left out of the train rig below
                 reason = f"damaged after frame {n - 1}"
@@ -415,14 +280,15 @@ class ColmapDataset(Dataset):
                 out[name] = src
                 continue
             why.append(f"{name}: {reason}")
+            jobs.append((name, [src], functools.partial(_calibrated_frames, src, tf, self.num_frames)))
+        self._drop_undecodable()
+        if jobs:
+            out.update(self._reencode(jobs, why))
+        self._videos = out
+        return out
 
-            def frames(src=src, tf=tf, T=self.num_frames):
-                for t, img in enumerate(iter_decodable_frames(src)):
-                    if t >= T:
-                        break
-                    yield tf(img)
-
-            jobs.append((name, [src], frames))
+    def _drop_undecodable(self) -> None:
+        """Take the train cameras of which no frame decodes out of the train rig (``ValueError`` when that is all)."""
         dead = [n for n in self.train.names if self.damaged.get(n) == 0]
         if dead:
             if len(dead) == self.train.count:
@@ -431,32 +297,33 @@ class ColmapDataset(Dataset):
                     f"({', '.join(self._sources[n] for n in dead[:3])} ...)"
                 )
             self.train = self.train.subset([i for i, n in enumerate(self.train.names) if n not in dead])
-        if jobs:
-            tag = cache_tag(f"colmap-x{self.downsample:g}", self._encode)
-            folder = os.path.join(self._cache_folder(), tag)
-            settings = dict(
-                self._encode,
-                layout="colmap",
-                frames=self.num_frames,
-                size=[self.train.width, self.train.height],
-                transforms={n: self._transforms[n].key() for n, _, _ in jobs},
-            )
-            gop = self._encode["gop"]
-            self._note(
-                f"{self.root}: {len(jobs)} of {self.train.count} train videos are re-encoded once to low-delay H.264 "
-                f"(I/P frames, one reference, I-frames {'every ' + str(gop) if gop else 'at frame 0 only'}; "
-                f"{'; '.join(why[:3])}{' ...' if len(why) > 3 else ''}); kept in {folder}"
-            )
-            paths = encode_cached(
-                jobs,
-                folder,
-                settings,
-                progress=self._progress,
-                desc=f"re-encode {os.path.basename(os.path.abspath(self.root))} low delay (once, cached)",
-            )
-            out.update({name: p for (name, _, _), p in zip(jobs, paths)})
-        self._videos = out
-        return out
+
+    def _reencode(self, jobs, why: list[str]) -> dict[str, str]:
+        """Re-encode the ``jobs`` (name, sources, frames factory) once into the cache, with a notice saying why
+        (``why``: one "name: reason" per job); returns camera name -> the low-delay stream."""
+        tag = cache_tag(f"colmap-x{self.downsample:g}", self._encode)
+        folder = os.path.join(self._cache_folder(), tag)
+        settings = dict(
+            self._encode,
+            layout="colmap",
+            frames=self.num_frames,
+            size=[self.train.width, self.train.height],
+            transforms={n: self._transforms[n].key() for n, _, _ in jobs},
+        )
+        gop = self._encode["gop"]
+        self._note(
+            f"{self.root}: {len(jobs)} of {self.train.count} train videos are re-encoded once to low-delay H.264 "
+            f"(I/P frames, one reference, I-frames {'every ' + str(gop) if gop else 'at frame 0 only'}; "
+            f"{'; '.join(why[:3])}{' ...' if len(why) > 3 else ''}); kept in {folder}"
+        )
+        paths = encode_cached(
+            jobs,
+            folder,
+            settings,
+            progress=self._progress,
+            desc=f"re-encode {os.path.basename(os.path.abspath(self.root))} low delay (once, cached)",
+        )
+        return {name: p for (name, _, _), p in zip(jobs, paths)}
 
     @property
     def train_videos(self) -> list[str]:
@@ -475,8 +342,6 @@ class ColmapDataset(Dataset):
 
     # ------------------------------------------------------------------ content
     def load_keyframe(self, t: int, device=None):
-        from .panoptic import load_ply_keyframe
-
         return load_ply_keyframe(self._plys, self.check_frame(t), device)
 
     def reference_images(self, t: int) -> np.ndarray:
@@ -496,6 +361,213 @@ class ColmapDataset(Dataset):
 
 
 def _param_names(model: str) -> tuple[str, ...]:
-    from .colmap import CAMERA_MODELS
-
+    """The parameter names of the COLMAP camera model ``model``, in its order."""
     return CAMERA_MODELS[model][1]
+
+
+def _match_videos(
+    model: ColmapModel, vdir: str, videos: dict[str, str]
+) -> tuple[list[tuple[str, object, str]], dict[str, str]]:
+    """The cameras of the capture, (name, COLMAP image, video path) sorted by name, and the cameras left out (name ->
+    why): each registered image paired with its video in ``videos`` (camera name -> path, of the folder ``vdir``;
+    see the module docstring), the first image by name calibrating a camera that several map to. Warns about those
+    several, the images without a video and the videos without an image; ``OSError`` without a video at all,
+    ``ValueError`` when no image has one."""
+    mpath = model.path
+    if not videos:
+        raise OSError(f"{vdir}: holds no video ({', '.join(VIDEO_SUFFIXES)})")
+    cams = []  # (name, image, video)
+    used: dict[str, str] = {}
+    dupes: dict[str, list[str]] = {}
+    missing = []
+    for im in sorted(model.images.values(), key=lambda im: natural_key(im.name)):
+        stem = os.path.splitext(im.name)[0].replace("\\", "/")
+        cands = [stem, stem.split("/")[0], os.path.basename(stem)]
+        key = next((c for c in cands if c in videos), None)
+        if key is None:
+            missing.append(im.name)
+            continue
+        # several images of one camera (a model over several frames): the first by name calibrates it
+        if key in used:
+            dupes.setdefault(key, []).append(im.name)
+            continue
+        used[key] = im.name
+        cams.append((key, im, videos[key]))
+    left_out = {
+        os.path.basename(os.path.splitext(m)[0]): f"its video is missing (no videos/"
+        f"{os.path.basename(os.path.splitext(m)[0])}.mp4, .mov or .mkv for COLMAP image {m})"
+        for m in missing
+    }
+    if not cams:
+        raise ValueError(
+            f"{mpath}: none of its {len(model.images)} images "
+            f"({', '.join(sorted(im.name for im in model.images.values())[:4])} ...) has a video in {vdir} "
+            f"({', '.join(sorted(videos)[:4])} ...); name each video as its COLMAP image without the extension"
+        )
+    _warn_unmatched(mpath, vdir, videos, used, dupes, missing)
+    cams.sort(key=lambda c: natural_key(c[0]))
+    return cams, left_out
+
+
+def _warn_unmatched(
+    mpath: str, vdir: str, videos: dict[str, str], used: dict[str, str], dupes: dict[str, list[str]], missing: list
+) -> None:
+    """The warnings of :func:`_match_videos`: videos that several COLMAP images map to (``dupes``: video -> the images
+    after the first, ``used``: video -> the first), images without a video (``missing``) and videos of no image."""
+    if dupes:
+        shown = "; ".join(
+            f"{used[k]} and {', '.join(v[:2])}{' ...' if len(v) > 2 else ''} -> {os.path.basename(videos[k])}"
+            for k, v in list(dupes.items())[:3]
+        )
+        warnings.warn(
+            f"{mpath}: {len(dupes)} video(s) match several COLMAP images "
+            f"({shown}{' ...' if len(dupes) > 3 else ''}); each camera is calibrated by its first image by name "
+            "(a model of one frame of the rig, one image per camera, calibrates each as you mean it)"
+        )
+    if missing:
+        warnings.warn(
+            f"{mpath}: {len(missing)} COLMAP image(s) have no video in {vdir} and are left out: "
+            f"{', '.join(missing[:6])}"
+            + (" ..." if len(missing) > 6 else "")
+            + "; to stream them, add their videos named as the images (cam03.png -> videos/cam03.mp4)"
+        )
+    extra = sorted(set(videos) - set(used), key=natural_key)
+    if extra:
+        warnings.warn(
+            f"{vdir}: {len(extra)} video(s) are not in the COLMAP model and are left out: {', '.join(extra[:6])}; "
+            "to stream them, name each as its COLMAP image without the extension"
+        )
+
+
+def _calibrated_rig(
+    model: ColmapModel, cams, probes: dict, downsample: float
+) -> tuple[CameraRig, tuple[int, int], list[FrameTransform], dict[str, str]]:
+    """(the rig of ``cams`` at the working size, the COLMAP image size (W, H), each camera's transform from its video
+    to the calibrated frame, the distortion of the cameras that have one: name -> its model and parameters). The
+    working size is the COLMAP size times ``downsample`` in even pixels (yuv420p H.264), K follows the resize.
+    ``ValueError`` for cameras of different image sizes."""
+    mpath = model.path
+    sizes = {(model.cameras[im.camera_id].width, model.cameras[im.camera_id].height) for _, im, _ in cams}
+    if len(sizes) > 1:
+        raise ValueError(
+            f"{mpath}: the cameras have different image sizes {sorted(sizes)}; all cameras of a capture must share "
+            "one size"
+        )
+    Wc, Hc = sizes.pop()
+    W, H = _even(Wc * downsample), _even(Hc * downsample)  # yuv420p H.264 needs even sizes (K follows the resize)
+    Ks, Vs, transforms = [], [], []
+    distortion: dict[str, str] = {}
+    for name, im, video in cams:
+        Kw, tf, dist = _calibrated_camera(model, im, video, probes[name], (Wc, Hc), (W, H))
+        if dist is not None:
+            distortion[name] = dist
+        transforms.append(tf)
+        Ks.append(Kw)
+        Vs.append(im.viewmat)
+    names = [c[0] for c in cams]
+    rig = CameraRig.from_arrays(Ks=np.stack(Ks), viewmats=np.stack(Vs), width=W, height=H, names=names, where=mpath)
+    return rig, (Wc, Hc), transforms, distortion
+
+
+def _calibrated_camera(model: ColmapModel, im, video: str, info, colmap_size, size):
+    """(K [3,3] at the working ``size`` (W, H), the transform of the video's pictures (``info``: its probe) to the
+    calibrated frame: resized, and undistorted to the pinhole camera of the same fx, fy, cx, cy where the COLMAP
+    camera has a distortion; that distortion in words, or None). ``ValueError`` for a camera model that cannot be
+    undistorted and for a video of another aspect ratio than its COLMAP camera (``colmap_size``)."""
+    (Wc, Hc), (W, H) = colmap_size, size
+    cam = model.cameras[im.camera_id]
+    try:
+        dist = cam.opencv_distortion()
+    except ValueError as e:
+        raise ValueError(f"{model.path}: {e} (image {im.name})") from None
+    aspect_v, aspect_c = info.width / info.height, Wc / Hc
+    if abs(aspect_v / aspect_c - 1) > 0.01:
+        raise ValueError(
+            f"{video}: video is {info.width}x{info.height} but COLMAP camera {cam.camera_id} (image {im.name}) "
+            f"is {Wc}x{Hc}: not the same aspect ratio, so the calibration does not describe this video "
+            "(cropped or another camera?)"
+        )
+    K = cam.K
+    Kw = K.copy()
+    Kw[0] *= W / Wc
+    Kw[1] *= H / Hc
+    Kw[2] = [0.0, 0.0, 1.0]
+    if dist is None:
+        return Kw, FrameTransform((info.width, info.height), (W, H)), None
+    Ksrc = K.copy()
+    Ksrc[0] *= info.width / Wc
+    Ksrc[1] *= info.height / Hc
+    Ksrc[2] = [0.0, 0.0, 1.0]
+    tf = FrameTransform((info.width, info.height), (W, H), K_src=Ksrc, distortion=dist, K_dst=Kw)
+    desc = f"{cam.model} " + ", ".join(
+        f"{p}={v:.4g}" for p, v in zip(_param_names(cam.model), cam.params) if p not in ("f", "fx", "fy", "cx", "cy")
+    )
+    return Kw, tf, desc
+
+
+def _frame_count(cams, infos, vdir: str) -> tuple[int, float]:
+    """(frames T, fps) of the capture: the fewest of its videos' frames (counted by decoding where the container does
+    not say; a warning when they disagree), and the first frame rate a video states (else 30)."""
+    counts = [i.frames for i in infos]
+    if any(c is None for c in counts):
+        counts = [c if c is not None else check_low_delay(v).frames for c, (_, _, v) in zip(counts, cams)]
+    T = min(counts)
+    if len(set(counts)) > 1:
+        warnings.warn(
+            f"{vdir}: the videos disagree on frame count ({min(counts)}..{max(counts)}); using the first {T} "
+            "frames (--frames N streams fewer)"
+        )
+    fps = next((i.fps for i in infos if i.fps), 30.0)
+    return T, fps
+
+
+def _stream_reason(src: str, tf: FrameTransform, frames: int, gop, checks: str) -> tuple[str | None, int | None]:
+    """(why the video ``src`` cannot stream as it is, or None; how many of its frames decode where it is cut or
+    damaged, else None): its transform to the calibrated frame, or what :func:`~codgs_warp.io.videos.stream_problem`
+    finds against ``frames`` and ``gop`` (cached under ``checks``)."""
+    reason = tf.describe() if not tf.identity else None
+    found: dict = {}
+    n = None
+    try:
+        problem = stream_problem(src, frames=frames, gop=gop, check_cache=checks, found=found)
+        reason = reason or problem
+        if found.get("frames", frames) < frames:
+            n = found["frames"]  # the container lists more frames than the file holds: cut
+    except CorruptVideoError:  # damaged or cut: the frames that decode stream, the camera drops out after them
+        n = decodable_frames(src)
+    return reason, n
+
+
+def _warn_damaged(src: str, name: str, n: int, frames: int) -> None:
+    """Warn that frame ``n`` of camera ``name``'s video ``src`` does not decode (its index lists ``frames``)."""
+    warnings.warn(
+        f"{src}: frame {n} does not decode (the file is cut or damaged; its index lists {frames} "
+        "frames); "
+        + (f"camera {name} streams frames 0..{n - 1}" if n else f"no frame decodes, camera {name} is left out")
+    )
+
+
+def _calibrated_frames(src: str, tf: FrameTransform, frames: int):
+    """The first ``frames`` decodable pictures of the video ``src``, each through ``tf`` (uint8 [H,W,3])."""
+    for t, img in enumerate(iter_decodable_frames(src)):
+        if t >= frames:
+            break
+        yield tf(img)
+
+
+def _split_cameras(test_cameras, names: list[str], root: str, left_out: dict[str, str]) -> tuple[list[int], list[int]]:
+    """(train, test) camera indices into ``names``: ``test_cameras`` held out (default the first camera; see
+    :func:`select_cameras`), the others streaming. ``ValueError`` when none is left to stream."""
+    test_idx = select_cameras(test_cameras, names, root, default=names[:1], left_out=left_out)
+    if len(test_idx) >= len(names):
+        raise ValueError(f"{root}: every camera ({len(names)}) is a test camera; at least one must stream")
+    return [i for i in range(len(names)) if i not in test_idx], test_idx
+
+
+def _distortion_notice(mpath: str, distortion: dict[str, str]) -> str:
+    """The notice that the cameras of ``distortion`` (name -> the distortion in words) are undistorted once."""
+    return (
+        f"{mpath}: {len(distortion)} camera(s) with lens distortion "
+        f"({next(iter(distortion.values()))} ...) are "
+        "undistorted once to the pinhole camera of the same fx, fy, cx, cy"
+    )

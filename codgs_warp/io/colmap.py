@@ -35,8 +35,10 @@ from __future__ import annotations
 
 import os
 import struct
+import tempfile
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 
 __all__ = [
@@ -547,8 +549,7 @@ def read_model(folder, *, points: bool = True) -> ColmapModel:
 
 
 def _atomic_write(path: str, data: bytes) -> None:
-    import tempfile
-
+    """Write ``data`` to ``path`` through a temporary sibling renamed into place."""
     fd, tmp = tempfile.mkstemp(
         prefix="." + os.path.basename(path) + ".", suffix=".part", dir=os.path.dirname(os.path.abspath(path))
     )
@@ -576,51 +577,76 @@ def write_model(folder, model: ColmapModel, *, text: bool = False) -> str:
                 f"{d}: camera {c.camera_id}: model {c.model} with {len(c.params)} parameters is not a COLMAP camera"
             )
     if text:
-        lines = [
-            "# Camera list with one line of data per camera:",
-            "#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]",
-            f"# Number of cameras: {len(cams)}",
-        ]
-        lines += [
-            f"{c.camera_id} {c.model} {c.width} {c.height} " + " ".join(repr(float(p)) for p in c.params) for c in cams
-        ]
-        _atomic_write(os.path.join(d, "cameras.txt"), ("\n".join(lines) + "\n").encode())
-        lines = [
-            "# Image list with two lines of data per image:",
-            "#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME",
-            "#   POINTS2D[] as (X, Y, POINT3D_ID)",
-            f"# Number of images: {len(ims)}",
-        ]
-        for im in ims:
-            lines.append(
-                f"{im.image_id} "
-                + " ".join(repr(float(v)) for v in (*im.qvec, *im.tvec))
-                + f" {im.camera_id} {im.name}"
-            )
-            lines.append(" ".join(f"{x!r} {y!r} {int(i)}" for (x, y), i in zip(im.xys.tolist(), im.point3d_ids)))
-        _atomic_write(os.path.join(d, "images.txt"), ("\n".join(lines) + "\n").encode())
-        lines = [
-            "# 3D point list with one line of data per point:",
-            "#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)",
-            f"# Number of points: {len(P)}",
-        ]
-        for i in range(len(P)):
-            tr = " ".join(str(int(v)) for v in np.asarray(P.tracks[i]).reshape(-1))
-            lines.append(
-                f"{int(P.ids[i])} "
-                + " ".join(repr(float(v)) for v in P.xyz[i])
-                + " "
-                + " ".join(str(int(v)) for v in P.rgb[i])
-                + f" {float(P.error[i])!r}"
-                + (f" {tr}" if tr else "")
-            )
-        _atomic_write(os.path.join(d, "points3D.txt"), ("\n".join(lines) + "\n").encode())
+        _atomic_write(os.path.join(d, "cameras.txt"), _cameras_txt(cams))
+        _atomic_write(os.path.join(d, "images.txt"), _images_txt(ims))
+        _atomic_write(os.path.join(d, "points3D.txt"), _points_txt(P))
         return d
+    _atomic_write(os.path.join(d, "cameras.bin"), _cameras_bin(cams))
+    _atomic_write(os.path.join(d, "images.bin"), _images_bin(ims))
+    _atomic_write(os.path.join(d, "points3D.bin"), _points_bin(P))
+    return d
+
+
+def _cameras_txt(cams: list[ColmapCamera]) -> bytes:
+    """COLMAP's ``cameras.txt`` of ``cams`` (parameters as Python's shortest round-trip floats)."""
+    lines = [
+        "# Camera list with one line of data per camera:",
+        "#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]",
+        f"# Number of cameras: {len(cams)}",
+    ]
+    lines += [
+        f"{c.camera_id} {c.model} {c.width} {c.height} " + " ".join(repr(float(p)) for p in c.params) for c in cams
+    ]
+    return ("\n".join(lines) + "\n").encode()
+
+
+def _images_txt(ims: list[ColmapImage]) -> bytes:
+    """COLMAP's ``images.txt`` of ``ims``: per image its pose line and its 2D points line."""
+    lines = [
+        "# Image list with two lines of data per image:",
+        "#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME",
+        "#   POINTS2D[] as (X, Y, POINT3D_ID)",
+        f"# Number of images: {len(ims)}",
+    ]
+    for im in ims:
+        lines.append(
+            f"{im.image_id} " + " ".join(repr(float(v)) for v in (*im.qvec, *im.tvec)) + f" {im.camera_id} {im.name}"
+        )
+        lines.append(" ".join(f"{x!r} {y!r} {int(i)}" for (x, y), i in zip(im.xys.tolist(), im.point3d_ids)))
+    return ("\n".join(lines) + "\n").encode()
+
+
+def _points_txt(P: ColmapPoints) -> bytes:
+    """COLMAP's ``points3D.txt`` of ``P``: per point its id, position, colour, error and track."""
+    lines = [
+        "# 3D point list with one line of data per point:",
+        "#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)",
+        f"# Number of points: {len(P)}",
+    ]
+    for i in range(len(P)):
+        tr = " ".join(str(int(v)) for v in np.asarray(P.tracks[i]).reshape(-1))
+        lines.append(
+            f"{int(P.ids[i])} "
+            + " ".join(repr(float(v)) for v in P.xyz[i])
+            + " "
+            + " ".join(str(int(v)) for v in P.rgb[i])
+            + f" {float(P.error[i])!r}"
+            + (f" {tr}" if tr else "")
+        )
+    return ("\n".join(lines) + "\n").encode()
+
+
+def _cameras_bin(cams: list[ColmapCamera]) -> bytes:
+    """COLMAP's ``cameras.bin`` of ``cams`` (little-endian)."""
     buf = [struct.pack("<Q", len(cams))]
     for c in cams:
         buf.append(struct.pack("<iiQQ", c.camera_id, CAMERA_MODELS[c.model][0], c.width, c.height))
         buf.append(np.asarray(c.params, "<f8").tobytes())
-    _atomic_write(os.path.join(d, "cameras.bin"), b"".join(buf))
+    return b"".join(buf)
+
+
+def _images_bin(ims: list[ColmapImage]) -> bytes:
+    """COLMAP's ``images.bin`` of ``ims`` (little-endian; names NUL-terminated UTF-8)."""
     buf = [struct.pack("<Q", len(ims))]
     pt = np.dtype([("x", "<f8"), ("y", "<f8"), ("id", "<i8")])
     for im in ims:
@@ -629,7 +655,11 @@ def write_model(folder, model: ColmapModel, *, text: bool = False) -> str:
         a = np.zeros(im.xys.shape[0], pt)
         a["x"], a["y"], a["id"] = im.xys[:, 0], im.xys[:, 1], im.point3d_ids
         buf.append(struct.pack("<Q", a.shape[0]) + a.tobytes())
-    _atomic_write(os.path.join(d, "images.bin"), b"".join(buf))
+    return b"".join(buf)
+
+
+def _points_bin(P: ColmapPoints) -> bytes:
+    """COLMAP's ``points3D.bin`` of ``P`` (little-endian)."""
     buf = [struct.pack("<Q", len(P))]
     for i in range(len(P)):
         tr = np.asarray(P.tracks[i], "<i4").reshape(-1, 2)
@@ -639,8 +669,7 @@ def write_model(folder, model: ColmapModel, *, text: bool = False) -> str:
             )
         )
         buf.append(tr.tobytes())
-    _atomic_write(os.path.join(d, "points3D.bin"), b"".join(buf))
-    return d
+    return b"".join(buf)
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -657,8 +686,6 @@ def undistort_maps(
     for OpenCV and the maps are in OpenCV's pixel indices, so that pixel (i, j) of the output is the pinhole
     image at continuous coordinate (j + 0.5, i + 0.5) of :mod:`codgs_warp.cameras`.
     """
-    import cv2
-
     Ks = np.asarray(K, dtype=np.float64).copy()
     Kd = Ks.copy() if K_new is None else np.asarray(K_new, dtype=np.float64).copy()
     for M in (Ks, Kd):

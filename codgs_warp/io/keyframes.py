@@ -16,11 +16,16 @@ re-centring or re-scaling the scene); :mod:`codgs_warp.alignment` checks it befo
 
 from __future__ import annotations
 
+import json
 import os
 import re
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from .._warp import get_device
+from ..gaussians import Gaussians
+from .panoptic import load_params_keyframe, params_keyframe_count, ply_keyframes
 
 __all__ = [
     "KeyframeSource",
@@ -61,8 +66,6 @@ def inria_point_cloud(folder) -> tuple[str, int] | None:
 def read_inria_cameras(path) -> dict[str, dict]:
     """The cameras of an INRIA ``cameras.json``: {image name without extension: {"center" [3], "c2w_rotation"
     [3,3], "fx", "fy", "width", "height"}} (metres and pixels of the trainer). ``ValueError`` for a malformed file."""
-    import json
-
     p = os.fspath(path)
     try:
         with open(p) as f:
@@ -96,8 +99,6 @@ def read_inria_cameras(path) -> dict[str, dict]:
 def write_inria_output(folder, gaussians, rig, *, iteration: int = 30000, image_ext: str = ".png") -> str:
     """Write ``gaussians`` as an INRIA 3DGS output folder: ``point_cloud/iteration_<iteration>/point_cloud.ply`` and
     ``cameras.json`` of ``rig`` (the cameras it was trained with). Returns the folder."""
-    import json
-
     f = os.fspath(folder)
     d = os.path.join(f, "point_cloud", f"iteration_{int(iteration)}")
     os.makedirs(d, exist_ok=True)
@@ -150,24 +151,18 @@ class KeyframeSource:
 
     def load(self, t: int, device=None):
         """The :class:`~codgs_warp.gaussians.Gaussians` of frame ``t`` on ``device``, or None when ``t`` has none."""
-        from .._warp import get_device
-        from ..gaussians import Gaussians
-
         t = int(t)
         if t not in self.indices:
             return None
         dev = get_device(device)
         if self.kind == "params":
-            from .panoptic import load_params_keyframe
-
             return load_params_keyframe(self.path, t, device=dev)
         path = self._plys[t] if self.kind == "ply-folder" else self.path
         return Gaussians.load_ply(path, device=dev)
 
 
 def _params_source(path: str) -> KeyframeSource:
-    from .panoptic import params_keyframe_count
-
+    """The keyframe source of a Dynamic 3D Gaussians ``params.npz``: every frame it holds a full state of."""
     return KeyframeSource("params", path, list(range(params_keyframe_count(path))))
 
 
@@ -193,8 +188,6 @@ def open_keyframes(path) -> KeyframeSource:
         if os.path.isfile(cj):
             cams = read_inria_cameras(cj)
         return KeyframeSource("inria", inria[0], [0], cameras=cams)
-    from .panoptic import ply_keyframes
-
     plys = ply_keyframes(p)
     if plys:
         return KeyframeSource("ply-folder", p, sorted(plys), _plys=plys)

@@ -31,11 +31,16 @@ import re
 import sys
 import warnings
 
+import cv2
 import numpy as np
 
 from ..cameras import CameraRig
+from ..codec import check_low_delay, probe
+from ..codec.errors import CodecError, CorruptVideoError
 from .base import Dataset, cache_root, cache_tag, encode_cached, leave_out_unreadable
+from .capture import select_cameras
 from .panoptic import load_ply_keyframe, ply_keyframes
+from .videos import decodable_frames, iter_decodable_frames, stream_problem
 
 __all__ = ["N3DVDataset", "read_poses_bounds", "write_poses_bounds", "llff_to_opencv", "opencv_to_llff"]
 
@@ -123,8 +128,68 @@ def read_poses_bounds(path) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndar
 
 
 def _even(n: float) -> int:
+    """``n`` pixels rounded to an even count of at least 2 (yuv420p H.264 needs even sizes)."""
     n = max(2, int(round(n)))
     return n - (n % 2)
+
+
+def _videos_and_poses(root: str, pb: str) -> tuple[list[str], np.ndarray, np.ndarray, np.ndarray]:
+    """(the ``camXX.mp4`` files of ``root`` in camera order, and the rows of ``pb`` as :func:`read_poses_bounds` reads
+    them: w2c [C,4,4], hwf [C,3], bounds [C,2]). ``OSError`` without a video, ``ValueError`` when the rows and the
+    videos disagree in number."""
+    videos = sorted((f for f in os.listdir(root) if _CAM.match(f)), key=lambda f: int(_CAM.match(f).group(1)))
+    if not videos:
+        raise OSError(f"{root}: holds no camXX.mp4 videos")
+    V, hwf, bounds, _ = read_poses_bounds(pb)
+    if V.shape[0] != len(videos):
+        raise ValueError(
+            f"{pb}: {V.shape[0]} pose rows but {len(videos)} camXX.mp4 videos in {root}; every camera needs one row"
+        )
+    return videos, V, hwf, bounds
+
+
+def _working_rig(pb: str, V, hwf, names, paths, infos, rows: int, downsample: float):
+    """(the rig of the cameras ``names`` at the working size, the videos' size (W0, H0)): pinhole cameras of focal
+    ``hwf[:, 2]`` (pixels) and the principal point at the centre, scaled by ``downsample`` to even sizes. ``rows``:
+    the number of videos listed (the intrinsics' rows). ``ValueError`` for cameras of different sizes and a video
+    (``infos``: the probes of ``paths``) of another size than its row says."""
+    H0, W0 = int(round(hwf[0, 0])), int(round(hwf[0, 1]))
+    for c, (p, info) in enumerate(zip(paths, infos)):
+        h, w = int(round(hwf[c, 0])), int(round(hwf[c, 1]))
+        if (h, w) != (H0, W0):
+            raise ValueError(
+                f"{pb}: row {c} field 'hwf' says {w}x{h} but row 0 says {W0}x{H0}; all cameras must share one size"
+            )
+        if (info.width, info.height) != (w, h):
+            raise ValueError(f"{p}: video is {info.width}x{info.height} but {pb} row {c} field 'hwf' says {w}x{h}")
+    f = hwf[:, 2]
+    K0 = np.zeros((rows, 3, 3))
+    K0[:, 0, 0] = f
+    K0[:, 1, 1] = f
+    K0[:, 0, 2] = W0 / 2
+    K0[:, 1, 2] = H0 / 2
+    K0[:, 2, 2] = 1.0
+    full = CameraRig.from_arrays(Ks=K0, viewmats=V, width=W0, height=H0, names=names, where=pb)
+    W, H = _even(W0 * downsample), _even(H0 * downsample)
+    if (W, H) != (W0, H0):
+        Ks = full.Ks.copy()
+        Ks[:, 0, :] *= W / W0
+        Ks[:, 1, :] *= H / H0
+        Ks[:, 2, :] = [0.0, 0.0, 1.0]
+        full = CameraRig(Ks=Ks, viewmats=full.viewmats, width=W, height=H, names=full.names)
+    return full, (W0, H0)
+
+
+def _frame_count(root: str, infos) -> int | None:
+    """The fewest frames the videos' containers state (a warning when they disagree), or None when none states it."""
+    counts = [i.frames for i in infos]
+    known = [c for c in counts if c is not None]
+    T = min(known) if known else None
+    if known and len(set(known)) > 1:
+        warnings.warn(
+            f"{root}: the videos disagree on frame count ({min(known)}..{max(known)}); using the first {T} frames"
+        )
+    return T
 
 
 class N3DVDataset(Dataset):
@@ -159,57 +224,19 @@ class N3DVDataset(Dataset):
             raise OSError(f"{pb}: not found")
         if not downsample > 0:
             raise ValueError(f"{root}: downsample must be positive, got {downsample!r}")
-        videos = sorted((f for f in os.listdir(root) if _CAM.match(f)), key=lambda f: int(_CAM.match(f).group(1)))
-        if not videos:
-            raise OSError(f"{root}: holds no camXX.mp4 videos")
-        V, hwf, bounds, _ = read_poses_bounds(pb)
-        if V.shape[0] != len(videos):
-            raise ValueError(
-                f"{pb}: {V.shape[0]} pose rows but {len(videos)} camXX.mp4 videos in {root}; every camera needs one row"
-            )
+        videos, V, hwf, bounds = _videos_and_poses(root, pb)
         names = [os.path.splitext(v)[0].lower() for v in videos]
         paths = [os.path.join(root, v) for v in videos]
         keep, infos = self._readable(names, paths, test_cameras, root)
         if len(keep) < len(names):  # a video that cannot be opened leaves its camera (and its pose row) out
             names, paths = [names[i] for i in keep], [paths[i] for i in keep]
             V, hwf, bounds = V[keep], hwf[keep], bounds[keep]
-        H0, W0 = int(round(hwf[0, 0])), int(round(hwf[0, 1]))
-        for c, (p, info) in enumerate(zip(paths, infos)):
-            h, w = int(round(hwf[c, 0])), int(round(hwf[c, 1]))
-            if (h, w) != (H0, W0):
-                raise ValueError(
-                    f"{pb}: row {c} field 'hwf' says {w}x{h} but row 0 says {W0}x{H0}; all cameras must share one size"
-                )
-            if (info.width, info.height) != (w, h):
-                raise ValueError(f"{p}: video is {info.width}x{info.height} but {pb} row {c} field 'hwf' says {w}x{h}")
-        f = hwf[:, 2]
-        K0 = np.zeros((len(videos), 3, 3))
-        K0[:, 0, 0] = f
-        K0[:, 1, 1] = f
-        K0[:, 0, 2] = W0 / 2
-        K0[:, 1, 2] = H0 / 2
-        K0[:, 2, 2] = 1.0
-        full = CameraRig.from_arrays(Ks=K0, viewmats=V, width=W0, height=H0, names=names, where=pb)
-        W, H = _even(W0 * downsample), _even(H0 * downsample)
-        if (W, H) != (W0, H0):
-            Ks = full.Ks.copy()
-            Ks[:, 0, :] *= W / W0
-            Ks[:, 1, :] *= H / H0
-            Ks[:, 2, :] = [0.0, 0.0, 1.0]
-            full = CameraRig(Ks=Ks, viewmats=full.viewmats, width=W, height=H, names=full.names)
-        from .capture import select_cameras
-
+        full, (W0, H0) = _working_rig(pb, V, hwf, names, paths, infos, len(videos), downsample)
         test_idx = select_cameras(test_cameras, names, root)  # names (camXX) or indices into the camXX order
         if len(test_idx) >= len(names):
             raise ValueError(f"{root}: every camera ({len(names)}) is a test camera; at least one must stream")
         train_idx = [i for i in range(len(names)) if i not in test_idx]
-        counts = [i.frames for i in infos]
-        known = [c for c in counts if c is not None]
-        T = min(known) if known else None
-        if known and len(set(known)) > 1:
-            warnings.warn(
-                f"{root}: the videos disagree on frame count ({min(known)}..{max(known)}); using the first {T} frames"
-            )
+        T = _frame_count(root, infos)
         fps = next((i.fps for i in infos if i.fps), 30.0)
         self._plys = ply_keyframes(os.path.join(root, "keyframes"))
         super().__init__(
@@ -221,8 +248,6 @@ class N3DVDataset(Dataset):
             keyframe_indices=[t for t in self._plys if T is None or t < T],
         )
         if T is None:
-            from ..codec import check_low_delay
-
             self.num_frames = min(check_low_delay(p).frames for p in paths)
         self.bounds = bounds
         self.downsample = float(downsample)
@@ -236,18 +261,13 @@ class N3DVDataset(Dataset):
         self._ref_ended: dict[int, int] = {}
         self.damaged: dict[str, int] = {}
         """Camera name -> how many of its frames decode, for the videos that are cut or damaged."""
-        self.notes: list[
-            str
-        ] = []  # one-line notices (a re-encode: why and where), also written to stderr with progress
+        # one-line notices (a re-encode: why and where), also written to stderr with progress
+        self.notes: list[str] = []
 
     @staticmethod
     def _readable(names, paths, test_cameras, root: str):
         """(indices of the cameras whose video opens, their probes). One that cannot be opened (cut before its index,
         damaged) is left out with a warning naming the file; an unreadable held-out camera is an error."""
-        from ..codec import probe
-        from ..codec.errors import CodecError
-        from .capture import select_cameras
-
         keep, infos, bad = [], [], []
         for i, p in enumerate(paths):
             try:
@@ -263,10 +283,6 @@ class N3DVDataset(Dataset):
     def _frames(self, name: str):
         """Frames of camera ``name`` at the working size (first ``num_frames``; fewer where the file is cut or
         damaged), uint8 [H,W,3]."""
-        import cv2
-
-        from .videos import iter_decodable_frames
-
         W, H = self.train.width, self.train.height
         for t, img in enumerate(iter_decodable_frames(self._sources[name])):
             if t >= self.num_frames:
@@ -278,8 +294,6 @@ class N3DVDataset(Dataset):
     def train_sources(self) -> tuple[list[str], list]:
         """(the train cameras' own files, each one's resize to the working size), in rig order: what a reader of
         single frames decodes instead of the low-delay re-encode (:attr:`train_videos`)."""
-        import cv2
-
         W, H = self.train.width, self.train.height
 
         def fit(img):
@@ -291,9 +305,6 @@ class N3DVDataset(Dataset):
         """Why camera ``name``'s file cannot stream as it is (None: it can); see
         :func:`codgs_warp.io.videos.stream_problem`.
         A cut or damaged file is recorded in :attr:`damaged` (warned): the frames that decode stream."""
-        from ..codec.errors import CorruptVideoError
-        from .videos import decodable_frames, stream_problem
-
         src = self._sources[name]
         found: dict = {}
         n = None

@@ -21,11 +21,15 @@ images or encoder settings re-encodes.
 
 from __future__ import annotations
 
+import json
 import os
 
+import cv2
 import numpy as np
 
+from .._warp import get_device
 from ..cameras import CameraRig
+from ..gaussians import Gaussians, normalize_quats, rgb_to_sh
 from .base import Dataset, cache_root, cache_tag, encode_cached, load_json, require
 
 __all__ = ["PanopticDataset", "read_meta", "write_meta", "load_params_keyframe", "params_keyframe_count"]
@@ -58,8 +62,6 @@ def write_meta(path, rig: CameraRig, *, frames: int, cam_ids=None, fn_pattern: s
         "fn": [[fn_pattern.format(cam=c, frame=t) for c in cam_ids] for t in range(frames)],
         "cam_id": [list(cam_ids) for _ in range(frames)],
     }
-    import json
-
     tmp = path + ".tmp"
     with open(tmp, "w") as f:
         json.dump(md, f)
@@ -97,46 +99,11 @@ def read_meta(path) -> tuple[CameraRig, list[list[str]], int]:
     W, H = int(md["w"]), int(md["h"])
     k = _array(md, "k", path, (3, 3))
     w2c = _array(md, "w2c", path, (4, 4))
-    fn = require(md, "fn", path)
-    cam_id = require(md, "cam_id", path)
-    if not isinstance(fn, list) or not all(isinstance(r, list) and all(isinstance(s, str) for s in r) for r in fn):
-        raise ValueError(f"{path}: key 'fn' must be a [T][C] list of file names")
-    try:
-        ids = np.asarray(cam_id)
-    except ValueError:
-        ids = None
-    if ids is None or ids.ndim != 2 or not np.issubdtype(ids.dtype, np.integer):
-        raise ValueError(f"{path}: key 'cam_id' must be a [T][C] list of integers")
-    T, C = k.shape[:2]
-    for key, shape in (("w2c", w2c.shape[:2]), ("fn", (len(fn), len(fn[0]) if fn else 0)), ("cam_id", ids.shape)):
-        if shape[0] != T:
-            raise ValueError(f"{path}: key '{key}' has {shape[0]} frames but 'k' has {T}")
-        if shape[1] != C:
-            raise ValueError(f"{path}: key '{key}' has {shape[1]} cameras but 'k' has {C}")
-    for t, row in enumerate(fn):
-        if len(row) != C:
-            raise ValueError(f"{path}: key 'fn' frame {t} has {len(row)} cameras, expected {C}")
-    if T == 0 or C == 0:
-        raise ValueError(f"{path}: key 'k' holds no frame or no camera")
-    for c in range(C):
-        K = k[0, c]
-        if not np.all(np.isfinite(K)) or abs(np.linalg.det(K)) < 1e-12 or abs(K[0, 0]) < 1e-9 or abs(K[1, 1]) < 1e-9:
-            raise ValueError(
-                f"{path}: key 'k' camera {c} (cam_id {int(ids[0, c])}) is not an invertible intrinsic matrix: "
-                f"{K.tolist()}"
-            )
+    fn, ids = _names_and_ids(md, path)
+    T, C = _check_counts(path, k, w2c, fn, ids)
+    _check_intrinsics(path, k, ids)
     if T > 1:
-        dk = np.abs(k - k[:1]).max(axis=(1, 2, 3))
-        dv = np.abs(w2c - w2c[:1]).max(axis=(1, 2, 3))
-        for key, d, scale in (("k", dk, max(1.0, np.abs(k[0]).max())), ("w2c", dv, max(1.0, np.abs(w2c[0]).max()))):
-            bad = np.flatnonzero(d > 1e-6 * scale)
-            if bad.size:
-                raise ValueError(
-                    f"{path}: key '{key}' changes between frame 0 and frame {int(bad[0])}; CoDGS needs static cameras"
-                )
-        if np.any(ids != ids[:1]):
-            t = int(np.flatnonzero(np.any(ids != ids[:1], axis=1))[0])
-            raise ValueError(f"{path}: key 'cam_id' changes order between frame 0 and frame {t}")
+        _check_static(path, k, w2c, ids)
     try:
         rig = CameraRig.from_arrays(
             Ks=k[0],
@@ -149,6 +116,64 @@ def read_meta(path) -> tuple[CameraRig, list[list[str]], int]:
     except ValueError as e:
         raise ValueError(str(e)) from None
     return rig, [list(r) for r in fn], T
+
+
+def _names_and_ids(md: dict, path: str) -> tuple[list, np.ndarray]:
+    """The meta file's ``fn`` ([T][C] file names) and ``cam_id`` ([T,C] integers), checked for their types."""
+    fn = require(md, "fn", path)
+    cam_id = require(md, "cam_id", path)
+    if not isinstance(fn, list) or not all(isinstance(r, list) and all(isinstance(s, str) for s in r) for r in fn):
+        raise ValueError(f"{path}: key 'fn' must be a [T][C] list of file names")
+    try:
+        ids = np.asarray(cam_id)
+    except ValueError:
+        ids = None
+    if ids is None or ids.ndim != 2 or not np.issubdtype(ids.dtype, np.integer):
+        raise ValueError(f"{path}: key 'cam_id' must be a [T][C] list of integers")
+    return fn, ids
+
+
+def _check_counts(path: str, k: np.ndarray, w2c: np.ndarray, fn: list, ids: np.ndarray) -> tuple[int, int]:
+    """(T, C): the frames and cameras of ``k`` [T,C,3,3], once every key agrees with them and they are not zero."""
+    T, C = k.shape[:2]
+    for key, shape in (("w2c", w2c.shape[:2]), ("fn", (len(fn), len(fn[0]) if fn else 0)), ("cam_id", ids.shape)):
+        if shape[0] != T:
+            raise ValueError(f"{path}: key '{key}' has {shape[0]} frames but 'k' has {T}")
+        if shape[1] != C:
+            raise ValueError(f"{path}: key '{key}' has {shape[1]} cameras but 'k' has {C}")
+    for t, row in enumerate(fn):
+        if len(row) != C:
+            raise ValueError(f"{path}: key 'fn' frame {t} has {len(row)} cameras, expected {C}")
+    if T == 0 or C == 0:
+        raise ValueError(f"{path}: key 'k' holds no frame or no camera")
+    return T, C
+
+
+def _check_intrinsics(path: str, k: np.ndarray, ids: np.ndarray) -> None:
+    """``ValueError`` for a camera whose frame-0 ``k`` is not a finite invertible intrinsic matrix."""
+    for c in range(k.shape[1]):
+        K = k[0, c]
+        if not np.all(np.isfinite(K)) or abs(np.linalg.det(K)) < 1e-12 or abs(K[0, 0]) < 1e-9 or abs(K[1, 1]) < 1e-9:
+            raise ValueError(
+                f"{path}: key 'k' camera {c} (cam_id {int(ids[0, c])}) is not an invertible intrinsic matrix: "
+                f"{K.tolist()}"
+            )
+
+
+def _check_static(path: str, k: np.ndarray, w2c: np.ndarray, ids: np.ndarray) -> None:
+    """``ValueError`` for cameras whose ``k`` or ``w2c`` change after frame 0 (beyond 1e-6 of their scale) or whose
+    ``cam_id`` order changes: CoDGS needs a static rig."""
+    dk = np.abs(k - k[:1]).max(axis=(1, 2, 3))
+    dv = np.abs(w2c - w2c[:1]).max(axis=(1, 2, 3))
+    for key, d, scale in (("k", dk, max(1.0, np.abs(k[0]).max())), ("w2c", dv, max(1.0, np.abs(w2c[0]).max()))):
+        bad = np.flatnonzero(d > 1e-6 * scale)
+        if bad.size:
+            raise ValueError(
+                f"{path}: key '{key}' changes between frame 0 and frame {int(bad[0])}; CoDGS needs static cameras"
+            )
+    if np.any(ids != ids[:1]):
+        t = int(np.flatnonzero(np.any(ids != ids[:1], axis=1))[0])
+        raise ValueError(f"{path}: key 'cam_id' changes order between frame 0 and frame {t}")
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -198,8 +223,6 @@ def params_keyframe_count(path) -> int:
 
 def load_params_keyframe(path, t: int = 0, device=None):
     """The Gaussians of frame ``t`` of a Dynamic 3D Gaussians ``params.npz`` (colours as degree-0 SH)."""
-    from ..gaussians import Gaussians, normalize_quats, rgb_to_sh
-
     path = os.fspath(path)
     p = _load_params(path)
 
@@ -243,16 +266,11 @@ def load_ply_keyframe(plys: dict[int, str], t: int, device=None):
     """The Gaussians of ``plys[t]`` (a :func:`ply_keyframes` dict) on ``device``, or None when frame ``t`` has none."""
     if t not in plys:
         return None
-    from .._warp import get_device
-    from ..gaussians import Gaussians
-
     return Gaussians.load_ply(plys[t], device=get_device(device))
 
 
 def read_image(path: str, width: int, height: int, where: str) -> np.ndarray:
     """uint8 [H,W,3] RGB of an image file, checked against the calibrated size."""
-    import cv2
-
     img = cv2.imread(path, cv2.IMREAD_COLOR)
     if img is None:
         raise OSError(f"{path}: cannot read as an image")
@@ -347,8 +365,6 @@ class PanopticDataset(Dataset):
             return None
         if self._plys:
             return load_ply_keyframe(self._plys, t, device)
-        from .._warp import get_device
-
         return load_params_keyframe(self._params, t, device=get_device(device))
 
     def reference_images(self, t: int) -> np.ndarray:

@@ -12,6 +12,7 @@ import os
 
 import numpy as np
 
+from ..codec import probe
 from .base import Dataset, load_json, require
 from .panoptic import load_ply_keyframe, ply_keyframes, read_image, read_meta
 
@@ -75,8 +76,6 @@ class SyntheticDataset(Dataset):
             self._check_videos()
 
     def _check_videos(self) -> None:
-        from ..codec import probe
-
         for rig, paths, meta in (
             (self.train, self._train_videos, "train_meta.json"),
             (self.test, self._test_videos, "test_meta.json"),

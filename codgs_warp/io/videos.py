@@ -9,13 +9,21 @@ another resolution. :func:`stream_problem` names the first such reason; the layo
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import tempfile
 from dataclasses import dataclass
 from typing import Sequence
 
+import cv2
 import numpy as np
+
+from ..codec import check_low_delay, h264_max_ref_frames, probe
+from ..codec.encode import iter_video_frames
+from ..codec.errors import CodecError
+from ..codec.probe import MV_CODECS, open_input
+from .colmap import undistort_maps
 
 __all__ = [
     "FrameTransform",
@@ -73,14 +81,10 @@ class FrameTransform:
     def maps(self):
         """cv2.remap maps (x, y float32 [H_dst, W_dst]): :func:`codgs_warp.io.colmap.undistort_maps` from ``K_src`` to
         ``K_dst``."""
-        from .colmap import undistort_maps
-
         return undistort_maps(self.K_src, self.distortion, *self.dst_size, K_new=self.K_dst)
 
     def __call__(self, frame: np.ndarray) -> np.ndarray:
         """uint8 [H_src,W_src,3] -> uint8 [H_dst,W_dst,3]."""
-        import cv2
-
         if frame.shape[1] != self.src_size[0] or frame.shape[0] != self.src_size[1]:
             raise ValueError(
                 f"frame of {frame.shape[1]}x{frame.shape[0]}, expected {self.src_size[0]}x{self.src_size[1]}"
@@ -131,9 +135,23 @@ def stream_problem(
     decoded once for it. ``found`` (a dict), when given, receives ``"frames"``: how many frames decode (where the
     frame types were read).
     """
-    from ..codec import check_low_delay, h264_max_ref_frames, probe
-    from ..codec.probe import MV_CODECS, open_input
+    problem = _header_problem(path)
+    if problem is not None:
+        return problem
+    kinds, problem = _frame_kinds(path, check_cache)
+    if problem is not None:
+        return problem
+    n = len(kinds)
+    if found is not None:
+        found["frames"] = n
+    if frames is not None and n != frames:  # every camera's stream must end at the same frame (the reader checks)
+        return f"has {n} frames, the capture streams {frames}"
+    return _i_frame_problem(kinds, gop)
 
+
+def _header_problem(path: str) -> str | None:
+    """What the headers of the video ``path`` say against streaming it as it is: a codec without motion-vector
+    export, B-frames, several reference frames (None: nothing)."""
     container, stream = open_input(path)
     try:
         codec = stream.codec_context.name
@@ -146,11 +164,15 @@ def stream_problem(
     refs = h264_max_ref_frames(path) if codec == "h264" else None
     if refs is not None and refs > 1:
         return f"uses {refs} reference frames"
+    return None
+
+
+def _frame_kinds(path: str, check_cache: str | None) -> tuple[list[str] | None, str | None]:
+    """(the frame types of the video ``path``, "I" / "P" per frame, or None; why it is not low delay, or None): read
+    from ``check_cache`` (a folder) when an entry of the file's size and time is there, else decoded and kept there."""
     entry = None
     if check_cache:
         os.makedirs(check_cache, exist_ok=True)
-        import hashlib
-
         entry = os.path.join(check_cache, hashlib.sha1(os.path.abspath(path).encode()).hexdigest()[:16] + ".json")
         try:
             with open(entry) as f:
@@ -163,19 +185,19 @@ def stream_problem(
             kinds = None
     else:
         kinds = None
+    problem = None
     if kinds is None:
         chk = check_low_delay(path)
         problem = chk.problem()
         kinds = chk.kinds if problem is None else None
         if entry is not None and kinds is not None:
             _atomic_json(entry, {"source": _fingerprint(path), "kinds": kinds})
-        if problem is not None:
-            return problem
-    n = len(kinds)
-    if found is not None:
-        found["frames"] = n
-    if frames is not None and n != frames:  # every camera's stream must end at the same frame (the reader checks)
-        return f"has {n} frames, the capture streams {frames}"
+    return kinds, problem
+
+
+def _i_frame_problem(kinds: list[str], gop: int | None) -> str | None:
+    """Where the I-frames of ``kinds`` are against the multiples of ``gop`` (None: frame 0 only), or None when they
+    are exactly there."""
     used = kinds
     i_frames = [i for i, k in enumerate(used) if k == "I"]
     expected = list(range(0, len(used), gop)) if gop else [0]
@@ -191,9 +213,6 @@ def stream_problem(
 def iter_decodable_frames(path):
     """uint8 [H,W,3] RGB frames of ``path`` up to the first that does not decode (a cut or damaged file ends there,
     without raising)."""
-    from ..codec.encode import iter_video_frames
-    from ..codec.errors import CodecError
-
     it = iter_video_frames(path)
     try:
         while True:
@@ -208,9 +227,6 @@ def iter_decodable_frames(path):
 
 def decodable_frames(path) -> int:
     """How many frames of ``path`` decode before the first that does not (all of them for an intact file)."""
-    from ..codec import check_low_delay
-    from ..codec.errors import CodecError
-
     try:
         return check_low_delay(path).frames
     except CodecError:
