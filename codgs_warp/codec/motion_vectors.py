@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import os
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Iterator, Literal
 
 import av
@@ -274,22 +274,21 @@ class MotionVectorReader:
         return f"MotionVectorReader({self.path!r}, {self.width}x{self.height}, frames={self.num_frames})"
 
     # -- internals
-    def _skip(self, index: int, why: str) -> None:
+    def _skip(self, index: int, why: str, depth: int = 0) -> None:
+        """Record frame ``index`` as skipped (``why``: the reason), with a warning pointing at the caller's iteration
+        (``depth``: how many helpers below :meth:`_frames` this is called from), or raise with ``on_error="raise"``."""
         self.skipped.append(index)
         msg = f"{self.path}: frame {index} skipped: {why}"
         if self.on_error == "raise":
             raise CorruptVideoError(msg)
-        warnings.warn(msg, stacklevel=3)
+        warnings.warn(msg, stacklevel=3 + depth)
 
     def _frames(self) -> Iterator[FrameMotion]:
-        # Longer than 60 lines: one decode loop that keeps the demux position, the packet -> frame index map and the
-        # skip bookkeeping (next_index) together; every branch updates them, and its warnings' stacklevel points at
-        # the caller's iteration. Split, each part would take and return that whole state.
+        """The decode loop: demux each packet (numbering it in decode order, which is the frame index of a low-delay
+        stream), decode it and hand each picture to :meth:`_motion_of`; the bookkeeping travels in one
+        :class:`_DecodeState`. The warnings of the helpers point at the caller's iteration, as the loop's own do."""
         container, stream = self._container, self._stream
-        ordinal: dict[int, int] = {}  # packet pts -> its position in decode order (= the frame index, low delay)
-        demuxed = 0
-        first_size = None
-        next_index = 0
+        st = _DecodeState()
         try:
             packets = container.demux(stream)
             while True:
@@ -299,87 +298,116 @@ class MotionVectorReader:
                     break
                 except av.error.FFmpegError as e:
                     raise CorruptVideoError(
-                        f"{self.path}: cannot read past frame {next_index} ({av_message(e)}); truncated or corrupt"
+                        f"{self.path}: cannot read past frame {st.next_index} ({av_message(e)}); truncated or corrupt"
                     ) from e
                 if packet.size > 0:
-                    if packet.pts is not None and packet.pts not in ordinal:
-                        ordinal[packet.pts] = demuxed
-                    demuxed += 1
+                    if packet.pts is not None and packet.pts not in st.ordinal:
+                        st.ordinal[packet.pts] = st.demuxed
+                    st.demuxed += 1
                 try:
                     frames = packet.decode()
                 except av.error.FFmpegError as e:
                     if packet.size == 0:  # the flush at the end
                         break
-                    idx = ordinal.pop(packet.pts, None) if packet.pts is not None else None
-                    idx = next_index if idx is None or idx < next_index else idx
-                    for k in range(next_index, idx):  # frames the decoder dropped before this packet
-                        self._skip(k, "missing from the decoder output")
-                    self._skip(idx, f"does not decode ({av_message(e)})")
-                    next_index = idx + 1
+                    self._skip_undecodable(packet, e, st)
                     continue
                 for frame in frames:
-                    code = int(frame.pict_type)
-                    kind = PICT_TYPES.get(code, "?")
-                    idx = ordinal.pop(frame.pts, None) if frame.pts is not None else None
-                    idx = next_index if idx is None or idx < next_index else idx
-                    if kind not in ("I", "P"):
-                        if kind in ("B", "b"):
-                            raise NotLowDelayError(
-                                f"{self.path}: frame {idx} is a B-frame; CoDGS needs a low-delay stream of I- "
-                                f"and P-frames only; {RE_ENCODE_HINT}"
-                            )
-                        if kind == "?":
-                            for k in range(next_index, idx + 1):
-                                self._skip(k, "decoder gave a frame of no picture type")
-                            next_index = idx + 1
-                            continue
-                        raise NotLowDelayError(
-                            f"{self.path}: frame {idx} has picture type {kind!r}, not I or P; {RE_ENCODE_HINT}"
-                        )
-                    for k in range(next_index, idx):
-                        if k not in self.skipped:
-                            self._skip(k, "missing from the decoder output")
-                    next_index = idx + 1
-                    size = (int(frame.width), int(frame.height))
-                    if first_size is None:
-                        first_size = size
-                        self.width, self.height = size
-                    elif size != first_size:
-                        raise ResolutionChangeError(
-                            f"{self.path}: frame {idx} is {size[0]}x{size[1]} but the frames before it are "
-                            f"{first_size[0]}x{first_size[1]}: the resolution changes inside the stream, and motion "
-                            "vectors of another pixel grid cannot be used; split the file or re-encode it at one size"
-                        )
-                    if getattr(frame, "is_corrupt", False):
-                        self.corrupt.append(idx)
-                        msg = (
-                            f"{self.path}: frame {idx} decoded with errors (damaged data concealed by FFmpeg); "
-                            "its motion vectors may be wrong"
-                        )
-                        if self.on_error == "raise":
-                            raise CorruptVideoError(msg)
-                        warnings.warn(msg, stacklevel=2)
-                    image = frame.to_ndarray(format="rgb24") if self.with_images else None
-                    sd = frame.side_data.get("MOTION_VECTORS") if kind == "P" else None
-                    if sd is None:
-                        fm = _no_blocks(idx, kind, image)
-                    else:
-                        fm = motion_from_side_data(sd.to_ndarray(), idx, kind, image)
-                    self.frames_read += 1
-                    yield fm
-            if self.num_frames is not None and next_index < self.num_frames:
-                self.skipped.extend(range(next_index, self.num_frames))
-                msg = (
-                    f"{self.path}: its index lists {self.num_frames} frames but the file holds no data for frames "
-                    f"{next_index}-{self.num_frames - 1} (truncated file?)"
-                )
-                if self.on_error == "raise":
-                    raise CorruptVideoError(msg)
-                warnings.warn(msg, stacklevel=2)
-            if self.frames_read == 0:
-                raise CorruptVideoError(f"{self.path}: no frame decodes (truncated or corrupt file)")
+                    fm = self._motion_of(frame, st)
+                    if fm is not None:
+                        self.frames_read += 1
+                        yield fm
+            self._check_end(st.next_index)
         finally:
             self._close_container()
+
+    def _skip_undecodable(self, packet, error, st: _DecodeState) -> None:
+        """Skip the frame of ``packet``, whose decode raised ``error``, and those the decoder dropped before it."""
+        idx = st.ordinal.pop(packet.pts, None) if packet.pts is not None else None
+        idx = st.next_index if idx is None or idx < st.next_index else idx
+        for k in range(st.next_index, idx):  # frames the decoder dropped before this packet
+            self._skip(k, "missing from the decoder output", depth=1)
+        self._skip(idx, f"does not decode ({av_message(error)})", depth=1)
+        st.next_index = idx + 1
+
+    def _motion_of(self, frame, st: _DecodeState) -> FrameMotion | None:
+        """The :class:`FrameMotion` of the decoded picture ``frame``, or None for a picture of no type (skipped).
+        Raises for a B-frame or another non-I/P picture and for a size change; a picture decoded with concealed errors
+        is warned about (or raises with ``on_error="raise"``)."""
+        kind = PICT_TYPES.get(int(frame.pict_type), "?")
+        idx = st.ordinal.pop(frame.pts, None) if frame.pts is not None else None
+        idx = st.next_index if idx is None or idx < st.next_index else idx
+        if kind not in ("I", "P"):
+            if kind in ("B", "b"):
+                raise NotLowDelayError(
+                    f"{self.path}: frame {idx} is a B-frame; CoDGS needs a low-delay stream of I- "
+                    f"and P-frames only; {RE_ENCODE_HINT}"
+                )
+            if kind == "?":
+                for k in range(st.next_index, idx + 1):
+                    self._skip(k, "decoder gave a frame of no picture type", depth=1)
+                st.next_index = idx + 1
+                return None
+            raise NotLowDelayError(f"{self.path}: frame {idx} has picture type {kind!r}, not I or P; {RE_ENCODE_HINT}")
+        for k in range(st.next_index, idx):
+            if k not in self.skipped:
+                self._skip(k, "missing from the decoder output", depth=1)
+        st.next_index = idx + 1
+        self._check_size(frame, idx, st)
+        if getattr(frame, "is_corrupt", False):
+            self.corrupt.append(idx)
+            msg = (
+                f"{self.path}: frame {idx} decoded with errors (damaged data concealed by FFmpeg); "
+                "its motion vectors may be wrong"
+            )
+            if self.on_error == "raise":
+                raise CorruptVideoError(msg)
+            warnings.warn(msg, stacklevel=3)
+        image = frame.to_ndarray(format="rgb24") if self.with_images else None
+        sd = frame.side_data.get("MOTION_VECTORS") if kind == "P" else None
+        if sd is None:
+            return _no_blocks(idx, kind, image)
+        return motion_from_side_data(sd.to_ndarray(), idx, kind, image)
+
+    def _check_size(self, frame, idx: int, st: _DecodeState) -> None:
+        """Take the first picture's size as the reader's ``width`` / ``height``; ``ResolutionChangeError`` for a later
+        picture of another size (its vectors are in another pixel grid)."""
+        size = (int(frame.width), int(frame.height))
+        if st.first_size is None:
+            st.first_size = size
+            self.width, self.height = size
+        elif size != st.first_size:
+            raise ResolutionChangeError(
+                f"{self.path}: frame {idx} is {size[0]}x{size[1]} but the frames before it are "
+                f"{st.first_size[0]}x{st.first_size[1]}: the resolution changes inside the stream, and motion "
+                "vectors of another pixel grid cannot be used; split the file or re-encode it at one size"
+            )
+
+    def _check_end(self, next_index: int) -> None:
+        """At the end of the file: report the frames the container index lists but the file does not hold (a cut file;
+        warned, or raised with ``on_error="raise"``); ``CorruptVideoError`` when no frame decoded at all."""
+        if self.num_frames is not None and next_index < self.num_frames:
+            self.skipped.extend(range(next_index, self.num_frames))
+            msg = (
+                f"{self.path}: its index lists {self.num_frames} frames but the file holds no data for frames "
+                f"{next_index}-{self.num_frames - 1} (truncated file?)"
+            )
+            if self.on_error == "raise":
+                raise CorruptVideoError(msg)
+            warnings.warn(msg, stacklevel=3)
+        if self.frames_read == 0:
+            raise CorruptVideoError(f"{self.path}: no frame decodes (truncated or corrupt file)")
+
+
+@dataclass
+class _DecodeState:
+    """The bookkeeping of :meth:`MotionVectorReader._frames`: ``ordinal`` packet pts -> its position in decode order
+    (= the frame index, low delay), ``demuxed`` packets so far, ``first_size`` (width, height) of the first picture,
+    ``next_index`` the frame expected next."""
+
+    ordinal: dict = field(default_factory=dict)
+    demuxed: int = 0
+    first_size: tuple | None = None
+    next_index: int = 0
 
 
 def read_motion(path, *, with_images: bool = False, on_error: Literal["warn", "raise"] = "warn") -> list[FrameMotion]:
