@@ -1,9 +1,10 @@
 """The size of the code and the reach of the tests into it, counted from the source.
 
-The motion update is meant to grow by additions (a stage, a strategy, a knob) rather than by surgery, so its modules
-keep small units: no class over 400 lines, no function over 100, at most five over 60. For the rest of the library the
-counts are ceilings that may only go down (lower them here when a refactoring does). Tests and benchmarks read the
-library through its public names only: no ``obj._private`` attribute of anything but their own ``self``.
+The library is meant to grow by additions (a stage, a strategy, a knob) rather than by surgery, so it keeps small
+units: no class over 400 lines and no function over 100 anywhere (but two named kernel factories), at most five
+functions over 60 in the motion update's modules, and a ceiling on the whole library's functions over 60 that may
+only go down. Nothing reads an ``obj._private`` attribute of anything but its own ``self``: not the library, not the
+tests, not the benchmarks.
 
 Lines are counted from a definition's first line (its decorators excluded) to its last, docstring included.
 """
@@ -22,23 +23,31 @@ UPDATE_MODULES = (
     "codgs_warp/update_state.py",
     "codgs_warp/update_strategies.py",
     "codgs_warp/update_stages.py",
+    "codgs_warp/photo.py",
+    "codgs_warp/track.py",
     "codgs_warp/config.py",
     "codgs_warp/stages.py",
     "codgs_warp/baselines.py",
 )
-"""The modules of the motion update and its configuration, held to the limits below."""
+"""The modules of the motion update, its photometric stages and its configuration: at most five functions over 60
+lines among them."""
 
 CLASS_LINES, FUNCTION_LINES, LONG_FUNCTION_LINES, LONG_FUNCTIONS = 400, 100, 60, 5
-"""No class over 400 lines, no function over 100, at most five functions over 60 (in :data:`UPDATE_MODULES`)."""
+"""No class over 400 lines and no function over 100 anywhere in the library (but :data:`LONG_FACTORIES`); at most
+five functions over 60 in :data:`UPDATE_MODULES`."""
 
-LIBRARY_CEILINGS = {"functions_over_100": 12, "functions_over_60": 60, "classes_over_400": 4}
-"""The whole library's counts (codgs_warp/ and kernels/) when the update met its limits: they may only go down. The
-differentiable rasterizer and fitter (issue 23), written beside the refactoring and merged after it, added 3 functions
-over 100 lines and 8 over 60 (the kernel factories of kernels/raster_grad.py and kernels/fit_loss.py with their
-projection and compositing backward kernels, fitting.fit, keyframes_fit.fit_capture_keyframe, cli/keyframe._keyframe):
-the ceilings count them until they are split. Formatting the photometric refinement's files (left unformatted while
-that work was in flight) put three of kernels/photo.py's kernels over 60 lines (accumulate_photo_normals,
-solve_photo_step, accumulate_photo_costs) while PhotometricRefiner.set_keyframe and refine were split below it: +1."""
+LONG_FACTORIES = {
+    ("codgs_warp/kernels/raster_grad.py", "_build"),
+    ("codgs_warp/kernels/fit_loss.py", "_build"),
+}
+"""Functions allowed over 100 lines: kernel factories, which must define each scalar type's kernels and their
+``@wp.func`` steps in one closure of their own (the differentiable rasterizer, the fitting loss)."""
+
+LIBRARY_CEILINGS = {"functions_over_60": LONG_FUNCTIONS_CEILING_PLACEHOLDER}
+"""The whole library's count of functions over 60 lines (codgs_warp/, its kernels included), which may only go down
+(lower it here when a refactoring does). Issue 33 brought it from 59 to this; the rest are the two kernel factories,
+the tile compositor (every lane must reach every tile operation, so its loop stays in one kernel body) and its
+factory, and the ones listed by the test's failure message when it grows."""
 
 
 def _python_files(*folders: str) -> list[str]:
@@ -86,13 +95,24 @@ def test_the_counters_see_what_they_count():
     assert private_accesses("a._b\nself._c\ncls._d\na.__e\nx.y._z\n") == [(1, "a._b"), (5, "x.y._z")]
 
 
-@pytest.mark.parametrize("module", UPDATE_MODULES)
-def test_update_modules_keep_small_units(module):
-    sizes = definition_sizes(_read(os.path.join(ROOT, module)))
-    big_classes = [(n, k) for kind, n, k in sizes if kind == "class" and k > CLASS_LINES]
-    big_functions = [(n, k) for kind, n, k in sizes if kind == "function" and k > FUNCTION_LINES]
-    assert not big_classes, f"{module}: classes over {CLASS_LINES} lines: {big_classes}"
-    assert not big_functions, f"{module}: functions over {FUNCTION_LINES} lines: {big_functions}"
+def _library() -> list[str]:
+    return _python_files("codgs_warp")
+
+
+def test_no_class_over_400_lines_and_no_function_over_100_in_the_library():
+    big, factories = [], set()
+    for p in _library():
+        rel = os.path.relpath(p, ROOT)
+        for kind, n, k in definition_sizes(_read(p)):
+            if kind == "class" and k > CLASS_LINES:
+                big.append(f"{rel}: class {n} {k} lines")
+            elif kind == "function" and k > FUNCTION_LINES:
+                if (rel, n) in LONG_FACTORIES:
+                    factories.add((rel, n))
+                else:
+                    big.append(f"{rel}: function {n} {k} lines")
+    assert not big, "\n".join(big)
+    assert factories <= LONG_FACTORIES  # the allowed ones are named, not a count that hides a new one
 
 
 def test_update_modules_have_at_most_five_long_functions():
@@ -105,15 +125,26 @@ def test_update_modules_have_at_most_five_long_functions():
     assert len(long) <= LONG_FUNCTIONS, f"functions over {LONG_FUNCTION_LINES} lines: {long}"
 
 
-def test_library_counts_stay_under_their_ceilings():
-    sizes = [s for p in _python_files("codgs_warp") for s in definition_sizes(_read(p))]
-    counts = {
-        "functions_over_100": sum(1 for kind, _, k in sizes if kind == "function" and k > 100),
-        "functions_over_60": sum(1 for kind, _, k in sizes if kind == "function" and k > 60),
-        "classes_over_400": sum(1 for kind, _, k in sizes if kind == "class" and k > 400),
-    }
-    over = {k: (v, LIBRARY_CEILINGS[k]) for k, v in counts.items() if v > LIBRARY_CEILINGS[k]}
-    assert not over, f"counts above their ceilings (count, ceiling): {over}"
+def test_library_long_functions_stay_under_their_ceiling():
+    long = [
+        f"{os.path.relpath(p, ROOT)}: {n} {k}"
+        for p in _library()
+        for kind, n, k in definition_sizes(_read(p))
+        if kind == "function" and k > LONG_FUNCTION_LINES
+    ]
+    ceiling = LIBRARY_CEILINGS["functions_over_60"]
+    assert len(long) <= ceiling, f"{len(long)} functions over {LONG_FUNCTION_LINES} lines (ceiling {ceiling}):\n" + (
+        "\n".join(long)
+    )
+
+
+def test_the_library_reads_no_private_attribute_of_another_object():
+    """A class's private fields are its own: a launcher or another class takes declared groups and public names
+    (issue 33 took 73 such reads out of the update's launchers and the tracker)."""
+    found = [
+        f"{os.path.relpath(p, ROOT)}:{line} {expr}" for p in _library() for line, expr in private_accesses(_read(p))
+    ]
+    assert not found, "\n".join(found)
 
 
 def test_tests_and_benchmarks_touch_no_private_attribute():
