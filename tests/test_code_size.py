@@ -14,8 +14,6 @@ from __future__ import annotations
 import ast
 import os
 
-import pytest
-
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 UPDATE_MODULES = (
@@ -43,7 +41,7 @@ LONG_FACTORIES = {
 """Functions allowed over 100 lines: kernel factories, which must define each scalar type's kernels and their
 ``@wp.func`` steps in one closure of their own (the differentiable rasterizer, the fitting loss)."""
 
-LIBRARY_CEILINGS = {"functions_over_60": LONG_FUNCTIONS_CEILING_PLACEHOLDER}
+LIBRARY_CEILINGS = {"functions_over_60": 20}
 """The whole library's count of functions over 60 lines (codgs_warp/, its kernels included), which may only go down
 (lower it here when a refactoring does). Issue 33 brought it from 59 to this; the rest are the two kernel factories,
 the tile compositor (every lane must reach every tile operation, so its loop stays in one kernel body) and its
