@@ -440,6 +440,41 @@ def sample_points(
         )
 
 
+def _sample_arrays(points, camera_index, cameras: CameraRig, d) -> tuple[wp.array, wp.array]:
+    """``points`` / ``camera_index`` of :meth:`Rasterizer.sample_depth` as Warp arrays on device ``d`` (uploaded when
+    given as array-likes): ``wp.vec2`` [P] and ``wp.int32`` [P]; TypeError for a wrong dtype, ValueError for a wrong
+    shape, value or device."""
+    if not isinstance(points, wp.array):
+        pts = np.asarray(points, dtype=np.float32)
+        if pts.ndim != 2 or pts.shape[1] != 2 or not np.all(np.isfinite(pts)):
+            raise ValueError(
+                f"sample_depth: 'points' must be finite [P, 2] (u, v) pixel coordinates, got shape {pts.shape}"
+            )
+        points = wp.array(pts, dtype=wp.vec2, device=d)
+    elif points.dtype != wp.vec2:
+        raise TypeError(f"sample_depth: 'points' must be a wp.vec2 array, got dtype {wp.types.type_repr(points.dtype)}")
+    elif points.ndim != 1 or points.device != d:
+        raise ValueError(f"sample_depth: 'points' must be a 1-d wp.vec2 array on {d}")
+    if not isinstance(camera_index, wp.array):
+        ci = np.asarray(camera_index)
+        if not np.issubdtype(ci.dtype, np.integer):
+            raise TypeError(f"sample_depth: 'camera_index' must hold integers, got {ci.dtype}")
+        if ci.shape != (points.shape[0],):
+            raise ValueError(
+                f"sample_depth: 'camera_index' must be [P] = [{points.shape[0]}] integers, got shape {ci.shape}"
+            )
+        if ci.size and (ci.min() < 0 or ci.max() >= len(cameras)):
+            raise ValueError(f"sample_depth: 'camera_index' values must lie in [0, {len(cameras)})")
+        camera_index = wp.array(ci.astype(np.int32), dtype=wp.int32, device=d)
+    elif camera_index.dtype != wp.int32:
+        raise TypeError(
+            f"sample_depth: 'camera_index' must be a wp.int32 array, got dtype {wp.types.type_repr(camera_index.dtype)}"
+        )
+    elif camera_index.shape != (points.shape[0],) or camera_index.device != d:
+        raise ValueError(f"sample_depth: 'camera_index' must be a wp.int32 array of shape [{points.shape[0]}] on {d}")
+    return points, camera_index
+
+
 class Rasterizer:
     """Renders :class:`~codgs_warp.gaussians.Gaussians` for a :class:`~codgs_warp.cameras.CameraRig`.
 
@@ -669,7 +704,7 @@ class Rasterizer:
             :class:`SampleBuffers` (depth, alpha: float32 [P]) owned by the rasterizer.
         """
         _, near = self._check(gaussians, cameras, "depth", near, (0.0, 0.0, 0.0))
-        points, camera_index = self._sample_inputs(points, camera_index, cameras)
+        points, camera_index = _sample_arrays(points, camera_index, cameras, self.device)
         P = points.shape[0]
         if P > self._sample_cap:
             self._sample_cap = _grow(P, self._sample_cap)
@@ -684,45 +719,6 @@ class Rasterizer:
             self._sample(grid, points, camera_index, out)
         self._finish_marks()
         return SampleBuffers(depth=self._sample_depth[:P], alpha=self._sample_alpha[:P])
-
-    def _sample_inputs(self, points, camera_index, cameras: CameraRig) -> tuple[wp.array, wp.array]:
-        """``points`` / ``camera_index`` of :meth:`sample_depth` as Warp arrays on this device (uploaded when given as
-        array-likes); TypeError for a wrong dtype, ValueError for a wrong shape, value or device."""
-        d = self.device
-        if not isinstance(points, wp.array):
-            pts = np.asarray(points, dtype=np.float32)
-            if pts.ndim != 2 or pts.shape[1] != 2 or not np.all(np.isfinite(pts)):
-                raise ValueError(
-                    f"sample_depth: 'points' must be finite [P, 2] (u, v) pixel coordinates, got shape {pts.shape}"
-                )
-            points = wp.array(pts, dtype=wp.vec2, device=d)
-        elif points.dtype != wp.vec2:
-            raise TypeError(
-                f"sample_depth: 'points' must be a wp.vec2 array, got dtype {wp.types.type_repr(points.dtype)}"
-            )
-        elif points.ndim != 1 or points.device != d:
-            raise ValueError(f"sample_depth: 'points' must be a 1-d wp.vec2 array on {d}")
-        if not isinstance(camera_index, wp.array):
-            ci = np.asarray(camera_index)
-            if not np.issubdtype(ci.dtype, np.integer):
-                raise TypeError(f"sample_depth: 'camera_index' must hold integers, got {ci.dtype}")
-            if ci.shape != (points.shape[0],):
-                raise ValueError(
-                    f"sample_depth: 'camera_index' must be [P] = [{points.shape[0]}] integers, got shape {ci.shape}"
-                )
-            if ci.size and (ci.min() < 0 or ci.max() >= len(cameras)):
-                raise ValueError(f"sample_depth: 'camera_index' values must lie in [0, {len(cameras)})")
-            camera_index = wp.array(ci.astype(np.int32), dtype=wp.int32, device=d)
-        elif camera_index.dtype != wp.int32:
-            raise TypeError(
-                "sample_depth: 'camera_index' must be a wp.int32 array, got dtype "
-                f"{wp.types.type_repr(camera_index.dtype)}"
-            )
-        elif camera_index.shape != (points.shape[0],) or camera_index.device != d:
-            raise ValueError(
-                f"sample_depth: 'camera_index' must be a wp.int32 array of shape [{points.shape[0]}] on {d}"
-            )
-        return points, camera_index
 
     # ------------------------------------------------------------------ the stages, in order
     def _project_and_bin(

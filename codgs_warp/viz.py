@@ -20,14 +20,22 @@ import json
 import math
 import os
 from collections.abc import Mapping, Sequence
+from types import SimpleNamespace
 from typing import Any, Literal
 
 import numpy as np
+from matplotlib import colormaps
 from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.collections import LineCollection
 from matplotlib.colors import BoundaryNorm, ListedColormap, Normalize
 from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
+from matplotlib.ticker import MaxNLocator
+from mpl_toolkits.mplot3d.art3d import Line3DCollection
+from PIL import Image
 
 from .baselines import BASELINE_REGISTRY, CEILING, FLOOR
+from .stages import END_TO_END_STAGES
 
 __all__ = [
     "new_figure",
@@ -80,8 +88,6 @@ def figure_png(fig: Figure, *, dpi: int = 64, colors: int | None = 256) -> bytes
     fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight", facecolor="white")
     if not colors:
         return buf.getvalue()
-    from PIL import Image
-
     buf.seek(0)
     im = Image.open(buf).convert("RGB").quantize(colors=int(colors), dither=Image.Dither.NONE)
     out = io.BytesIO()
@@ -93,7 +99,7 @@ def enable_notebook_png(*, dpi: int = 64, colors: int | None = 256) -> bool:
     """In IPython / Jupyter, display every matplotlib Figure (those returned here) as
     a :func:`figure_png` image. Returns False outside IPython (nothing to do)."""
     try:
-        from IPython import get_ipython
+        from IPython import get_ipython  # optional dependency: only inside a notebook
     except ImportError:
         return False
     ip = get_ipython()
@@ -169,8 +175,6 @@ def _label_plane(ax, up: Axis) -> None:
 
 
 def _segments3d(ax, a: np.ndarray, b: np.ndarray, colors, lw: float = 1.0, alpha: float = 1.0):
-    from mpl_toolkits.mplot3d.art3d import Line3DCollection
-
     segs = np.stack([a, b], axis=1)
     lc = Line3DCollection(segs, colors=colors, linewidths=lw, alpha=alpha)
     ax.add_collection3d(lc)
@@ -226,22 +230,7 @@ def plot_rig(
     d = frustum_depth if frustum_depth is not None else 0.15 * max(extent, 1e-3)
     hl = set(int(i) for i in (highlight or ()))
     for k, ((r, colour), centres) in enumerate(zip(rigs, centres_of)):
-        Ks = np.asarray(r.Ks, np.float64)
-        c2w = np.linalg.inv(np.asarray(r.viewmats, np.float64)) if len(Ks) else np.zeros((0, 4, 4))
-        W, H = r.width, r.height
-        corners_px = np.array([[0, 0, 1], [W, 0, 1], [W, H, 1], [0, H, 1]], np.float64)
-        cols = ["tab:orange" if (k == 0 and i in hl) else colour for i in range(len(Ks))]
-        for i in range(len(Ks)):
-            rays = (np.linalg.inv(Ks[i]) @ corners_px.T).T * d  # camera frame, at depth d
-            world = (c2w[i, :3, :3] @ rays.T).T + centres[i]
-            _segments3d(ax, np.repeat(centres[i][None], 4, 0), world, cols[i], lw=0.8)
-            _segments3d(ax, world, np.roll(world, -1, axis=0), cols[i], lw=0.8)
-            if labels and len(r.names) == len(Ks):
-                ax.text(*centres[i], f" {r.names[i]}", fontsize=6, color=cols[i])
-        if len(Ks):
-            ax.scatter(
-                *centres.T, s=12, c=cols, depthshade=False, label=("train" if k == 0 else "test") + f" ({len(Ks)})"
-            )
+        _draw_frustums(ax, r, centres, colour, d, hl if k == 0 else set(), labels, "train" if k == 0 else "test")
     if P is not None and len(P):
         ax.scatter(*P.T, s=1, c="0.3", alpha=0.4, depthshade=False)
     _set_equal_3d(ax, span)
@@ -249,6 +238,26 @@ def plot_rig(
         ax.legend(fontsize=7, loc="upper left")
     ax.set_title(title or f"camera rig: {len(rig)} cameras, {rig.width}x{rig.height} px")
     return fig
+
+
+def _draw_frustums(ax, r, centres: np.ndarray, colour, d: float, highlight: set, labels: bool, kind: str) -> None:
+    """Rig ``r``'s cameras on the 3D axis ``ax``: each frustum (centre to the image corners at depth ``d`` metres, and
+    the image rectangle there), the centres (``centres`` [C,3] m) as dots labelled ``kind`` in the legend, the
+    cameras of ``highlight`` in orange, the names beside the centres with ``labels``."""
+    Ks = np.asarray(r.Ks, np.float64)
+    c2w = np.linalg.inv(np.asarray(r.viewmats, np.float64)) if len(Ks) else np.zeros((0, 4, 4))
+    W, H = r.width, r.height
+    corners_px = np.array([[0, 0, 1], [W, 0, 1], [W, H, 1], [0, H, 1]], np.float64)
+    cols = ["tab:orange" if i in highlight else colour for i in range(len(Ks))]
+    for i in range(len(Ks)):
+        rays = (np.linalg.inv(Ks[i]) @ corners_px.T).T * d  # camera frame, at depth d
+        world = (c2w[i, :3, :3] @ rays.T).T + centres[i]
+        _segments3d(ax, np.repeat(centres[i][None], 4, 0), world, cols[i], lw=0.8)
+        _segments3d(ax, world, np.roll(world, -1, axis=0), cols[i], lw=0.8)
+        if labels and len(r.names) == len(Ks):
+            ax.text(*centres[i], f" {r.names[i]}", fontsize=6, color=cols[i])
+    if len(Ks):
+        ax.scatter(*centres.T, s=12, c=cols, depthshade=False, label=kind + f" ({len(Ks)})")
 
 
 # ----------------------------------------------------------------------------------------------- 2-D MVs
@@ -389,8 +398,21 @@ def plot_correspondences(
     if view not in ("3d", "top"):
         raise ValueError(f"plot_correspondences: view must be '3d' or 'top', got {view!r}")
     ax = _draw_segments(fig, view, up, a, tip, cols, rig.centers if rig is not None and bounds is None else None)
-    from matplotlib.lines import Line2D
+    _camera_legend(ax, cams, cam, colour_of, names)
+    disp = np.linalg.norm(p_d - p_s, axis=1)
+    med = float(np.median(disp)) * 1e3 if len(disp) else 0.0
+    ax.set_title(
+        title
+        or f"{len(p_s)} correspondences from {len(cams)} cameras, median |p_d - p_s| {med:.2f} mm"
+        + (f", drawn x{arrow_scale:g}" if arrow_scale != 1 else ""),
+        fontsize=9,
+    )
+    return fig
 
+
+def _camera_legend(ax, cams: np.ndarray, cam: np.ndarray, colour_of: dict, names) -> None:
+    """The legend of :func:`plot_correspondences`: one line per camera (the first 12 of ``cams``), in its colour, with
+    its name (``names``, else "cam k") and how many of the correspondences ``cam`` [P] it produced."""
     handles = [
         Line2D(
             [],
@@ -404,15 +426,6 @@ def plot_correspondences(
     ]
     if handles:
         ax.legend(handles=handles, fontsize=6, loc="upper left", title="camera (count)", title_fontsize=6)
-    disp = np.linalg.norm(p_d - p_s, axis=1)
-    med = float(np.median(disp)) * 1e3 if len(disp) else 0.0
-    ax.set_title(
-        title
-        or f"{len(p_s)} correspondences from {len(cams)} cameras, median |p_d - p_s| {med:.2f} mm"
-        + (f", drawn x{arrow_scale:g}" if arrow_scale != 1 else ""),
-        fontsize=9,
-    )
-    return fig
 
 
 def _draw_segments(fig, view: str, up: Axis, a: np.ndarray, tip: np.ndarray, cols, centers):
@@ -430,8 +443,6 @@ def _draw_segments(fig, view: str, up: Axis, a: np.ndarray, tip: np.ndarray, col
             pts.append(cen)
         _set_equal_3d(ax, np.concatenate(pts) if len(a) or centers is not None else np.zeros((1, 3)))
         return ax
-    from matplotlib.collections import LineCollection
-
     i, j = _plane(up)
     ax = fig.add_subplot()
     if len(a):
@@ -446,8 +457,6 @@ def _draw_segments(fig, view: str, up: Axis, a: np.ndarray, tip: np.ndarray, col
 
 
 def _tab_colours(n: int):
-    from matplotlib import colormaps
-
     base = colormaps["tab10" if n <= 10 else "tab20"]
     return [base(i % base.N) for i in range(n)]
 
@@ -509,8 +518,6 @@ def voxel_colours(
     Returns ``(rgb [V,3] float in [0,1], (vmin, vmax), label)``: valid voxels on the figure's colour map over the
     valid voxels' range of :func:`voxel_values`, invalid ones grey; the range and colour-bar label of that scale.
     """
-    from matplotlib import colormaps
-
     val = voxel_values(field, color_by)  # checks color_by
     label, _, cmap = _COLOR_BY[color_by]
     valid = _np(field.valid, bool).reshape(-1)
@@ -580,32 +587,39 @@ def plot_voxel_field(
         if v.valid.any():
             fig.colorbar(sc, ax=ax, label=label, shrink=0.7, pad=0.12 if view == "3d" else 0.02)
         if k == 0:
-            from matplotlib.lines import Line2D
-
-            ax.legend(
-                handles=[
-                    Line2D([], [], ls="", marker="o", mfc="w", mec="k", label="valid, moving"),
-                    Line2D([], [], ls="", marker="s", mfc="w", mec="k", label="valid, static (identity)"),
-                    Line2D([], [], ls="", marker="o", mfc=INVALID_GREY, mec=INVALID_GREY, ms=4, label="invalid"),
-                ],
-                fontsize=6,
-                loc="upper left",
-            )
-        mv = getattr(f, "moving", None)
-        moving = f", {int(np.sum(mv))} moving" if mv is not None else ""
-        if panel_titles is not None:
-            ax.set_title(f"{panel_titles[k]} (s = {v.s:.3g} m, arrows x{v.k_arrow:.3g})", fontsize=9)
-        else:
-            ax.set_title(
-                title
-                if (title and n == 1)
-                else f"s = {v.s:.3g} m: {int(v.valid_all.sum())}/{len(v.valid_all)} valid{moving}, arrows "
-                f"x{v.k_arrow:.3g}",
-                fontsize=9,
-            )
+            _voxel_legend(ax)
+        ax.set_title(
+            _voxel_panel_title(f, v, panel_titles[k] if panel_titles is not None else None, title, n), fontsize=9
+        )
     if title and n > 1:
         fig.suptitle(title)
     return fig
+
+
+def _voxel_legend(ax) -> None:
+    """The marker legend of :func:`plot_voxel_field`'s first panel: valid moving, valid static, invalid."""
+    ax.legend(
+        handles=[
+            Line2D([], [], ls="", marker="o", mfc="w", mec="k", label="valid, moving"),
+            Line2D([], [], ls="", marker="s", mfc="w", mec="k", label="valid, static (identity)"),
+            Line2D([], [], ls="", marker="o", mfc=INVALID_GREY, mec=INVALID_GREY, ms=4, label="invalid"),
+        ],
+        fontsize=6,
+        loc="upper left",
+    )
+
+
+def _voxel_panel_title(f, v, panel_title: str | None, title: str | None, n: int) -> str:
+    """The title of a :func:`plot_voxel_field` panel (one of ``n``): its ``panel_title`` with the edge and the arrow
+    factor; else the figure's ``title`` when it is the only panel; else the edge, valid (and moving) voxels of all of
+    ``f`` and the arrow factor of the panel data ``v``."""
+    if panel_title is not None:
+        return f"{panel_title} (s = {v.s:.3g} m, arrows x{v.k_arrow:.3g})"
+    if title and n == 1:
+        return title
+    mv = getattr(f, "moving", None)
+    moving = f", {int(np.sum(mv))} moving" if mv is not None else ""
+    return f"s = {v.s:.3g} m: {int(v.valid_all.sum())}/{len(v.valid_all)} valid{moving}, arrows x{v.k_arrow:.3g}"
 
 
 def true_voxel_field(field, means_from, means_to, *, min_motion: float = 1e-3):
@@ -622,8 +636,6 @@ def true_voxel_field(field, means_from, means_to, *, min_motion: float = 1e-3):
         a field with ``centers``, ``R`` (identity), ``t`` (the mean displacement), ``count`` (Gaussians in the cell),
         ``valid`` (the cell holds some), ``moving``, ``rho`` = 0, ``eta`` = 1, ``n_cams`` = 0 and ``scale``.
     """
-    from types import SimpleNamespace
-
     c = _centers(field)
     s = float(field.scale)
     a = np.asarray(means_from, np.float64).reshape(-1, 3)
@@ -687,10 +699,6 @@ def _voxel_panel_data(f, color_by: str, cmap: str, arrow_scale, bounds, value_ra
     """What one panel of :func:`plot_voxel_field` draws: the voxels inside ``bounds`` (centres ``c``, displacements
     ``d``, ``valid``; of the valid ones ``moving_v`` and the values ``vv`` with their ``norm``, colour map ``cm`` and
     colours ``cols``), the arrow factor ``k_arrow`` and tips ``tip``, the edge ``s`` and ``valid_all`` (all voxels)."""
-    from types import SimpleNamespace
-
-    from matplotlib import colormaps
-
     c_all = _centers(f)
     valid_all = _np(f.valid, bool).reshape(-1)
     keep = _inside(c_all, bounds)
@@ -912,37 +920,11 @@ def plot_gaussian_motion(
     still = ~moved & inside
     ax.scatter(b[still, i], b[still, j], s=1, c=[INVALID_GREY], linewidths=0)
     if t is not None:
-        td = t - b
-        true_moving = np.flatnonzero((np.linalg.norm(td, axis=1) > min_motion) & inside)
-        true_moving = true_moving[_subsample(len(true_moving), max_arrows)]
-        if len(true_moving):
-            ax.quiver(
-                b[true_moving, i],
-                b[true_moving, j],
-                arrow_scale * td[true_moving, i],
-                arrow_scale * td[true_moving, j],
-                color="k",
-                alpha=0.35,
-                angles="xy",
-                scale_units="xy",
-                scale=1.0,
-                width=0.002,
-            )
+        _true_motion_arrows(ax, b, t - b, inside, (i, j), min_motion, max_arrows, arrow_scale)
     sel = np.flatnonzero(moved & inside)
     sel = sel[_subsample(len(sel), max_arrows)]
-    if len(sel):
-        q = ax.quiver(
-            b[sel, i],
-            b[sel, j],
-            arrow_scale * d[sel, i],
-            arrow_scale * d[sel, j],
-            dist[sel] * 1e3,
-            cmap="viridis",
-            angles="xy",
-            scale_units="xy",
-            scale=1.0,
-            width=0.003,
-        )
+    q = _top_arrows(ax, b[sel], arrow_scale * d[sel], (i, j), dist[sel] * 1e3, cmap="viridis", width=0.003)
+    if q is not None:
         fig.colorbar(q, ax=ax, label="moved by the update (mm)", shrink=0.8)
     _label_plane(ax, up)
     ax.set_title(
@@ -956,6 +938,26 @@ def plot_gaussian_motion(
     if title:
         fig.suptitle(title)
     return fig
+
+
+def _true_motion_arrows(ax, b, td, inside, plane, min_motion: float, max_arrows: int | None, arrow_scale: float):
+    """The true motion ``td`` [N,3] m of the Gaussians at ``b`` [N,3] m as faint black arrows in the top view, for
+    those ``inside`` the bounds that truly move more than ``min_motion`` m (at most ``max_arrows``)."""
+    true_moving = np.flatnonzero((np.linalg.norm(td, axis=1) > min_motion) & inside)
+    true_moving = true_moving[_subsample(len(true_moving), max_arrows)]
+    _top_arrows(ax, b[true_moving], arrow_scale * td[true_moving], plane, color="k", alpha=0.35, width=0.002)
+
+
+def _top_arrows(ax, start: np.ndarray, vec: np.ndarray, plane: tuple[int, int], *values, **style):
+    """Arrows from ``start`` [K,3] along ``vec`` [K,3] (metres, already scaled) in the top view of the world axes
+    ``plane``, at their true length in axis units, optionally coloured by ``values`` [K]; returns the quiver (None
+    when K = 0: nothing is drawn)."""
+    if not len(start):
+        return None
+    i, j = plane
+    return ax.quiver(
+        start[:, i], start[:, j], vec[:, i], vec[:, j], *values, angles="xy", scale_units="xy", scale=1.0, **style
+    )
 
 
 def _motion_error_histogram(ax2, b: np.ndarray, a: np.ndarray, t: np.ndarray, min_motion: float) -> None:
@@ -1129,8 +1131,6 @@ def plot_gop(metrics, *, title: str | None = None, path: str | os.PathLike | Non
 def _mark_i_frames(axes, x_i: np.ndarray) -> None:
     """The GOP figure's common decoration: a dotted line at every I-frame, a grid, integer frame ticks, "frame" under
     the bottom row, and in the first panel the legend of every curve drawn on any panel."""
-    from matplotlib.ticker import MaxNLocator
-
     for ax in axes.ravel():
         first = ax is axes[0, 0]
         for xi in x_i:
@@ -1386,8 +1386,6 @@ def plot_stage_times(metrics, *, method: str = "codec", title: str | None = None
             took time left out) and ``kinds`` ([F] "I" | "P", written under the bars).
         method: which method's timings ("codec", "static", "oracle", "flow").
     """
-    from codgs_warp.stages import END_TO_END_STAGES  # the stages end_to_end sums, in pipeline order
-
     m = _load_json(metrics)
     methods = m.get("methods") or {}
     if method not in methods:
