@@ -10,11 +10,17 @@ Each module of this package exposes ``register(subparsers)``, which adds its par
 from __future__ import annotations
 
 import argparse
+import difflib
 import importlib
 import os
+import re
 import signal
 import sys
 import warnings
+
+import warp as wp
+
+from .. import __version__
 
 __all__ = ["main", "build_parser", "SUBCOMMANDS", "Terminated", "Parser"]
 
@@ -28,9 +34,6 @@ class Parser(argparse.ArgumentParser):
     choices are listed (``--help``); every other error keeps argparse's usage and message."""
 
     def error(self, message: str):
-        import difflib
-        import re
-
         m = re.match(
             r"argument (?P<opt>\S+): invalid choice: '(?P<got>[^']*)' \(choose from (?P<choices>.*)\)$", message
         )
@@ -47,8 +50,7 @@ class Parser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from .. import __version__
-
+    """The ``codgs-warp`` parser: ``--version`` and one subparser per module of :data:`SUBCOMMANDS`, in help order."""
     parser = Parser(prog="codgs-warp", description="Codec-driven 3D Gaussian Splatting streaming (CoDGS) on Warp.")
     parser.add_argument("--version", action="version", version=f"codgs-warp {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
@@ -71,8 +73,6 @@ def _warning_line(message, category, filename, lineno, file=None, line=None):
 
 def main(argv=None) -> int:
     if os.environ.get("CODGS_WARP_VERBOSE", "0") != "1":
-        import warp as wp
-
         wp.config.log_level = wp.LOG_WARNING  # before any module initialises Warp: no banner on the command line
     parser = build_parser()
     args = parser.parse_args(argv)

@@ -6,12 +6,15 @@ from __future__ import annotations
 
 import os
 
+from ..baselines import check_baselines
+from ..config import UpdateConfig
 from .options import add_decoder_arguments, add_ray_argument, check_exists, check_out_parent
 
 __all__ = ["register", "batch_command"]
 
 
 def register(subparsers) -> None:
+    """Add ``batch``: the captures, the preset, the output folder, the baselines, the device, the pool or Ray."""
     p = subparsers.add_parser(
         "batch",
         help="stream many captures with one preset, each into its own folder (local processes or Ray)",
@@ -41,9 +44,7 @@ def register(subparsers) -> None:
 
 def batch_command(args) -> int:
     """Check the arguments (every capture must exist), run the batch, print the table; exit 1 when a capture failed."""
-    from ..baselines import check_baselines
-    from ..config import UpdateConfig
-    from ..distributed import format_batch_table, run_batch
+    from ..distributed import format_batch_table, run_batch  # deferred: keeps `codgs-warp --help` fast
 
     for c in args.captures:
         check_exists(c, "CAPTURE")

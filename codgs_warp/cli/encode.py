@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import os
 
 from .options import short_list
@@ -33,8 +34,9 @@ def register(subparsers) -> None:
 
 
 def _encode(args) -> int:
-    import itertools
-
+    """``codgs-warp encode``: the source's frames (at most ``--max-frames``, resized by ``--scale``) encoded with x264
+    into a low-delay H.264 video."""
+    # deferred: keeps `codgs-warp --help` fast (the codec module imports PyAV)
     from ..codec import EncodeError, encode_video, iter_source_frames, probe, resize_frames, scaled_size
 
     fps = args.fps
@@ -60,7 +62,7 @@ def _encode(args) -> int:
         size = scaled_size(first.shape[1], first.shape[0], args.scale)
         frames = resize_frames(itertools.chain([first], frames), size)
     try:
-        from tqdm import tqdm
+        from tqdm import tqdm  # deferred: keeps `codgs-warp --help` fast
 
         frames = tqdm(frames, desc=f"encode {os.path.basename(args.out)}", unit="frame", disable=None, leave=False)
     except ImportError:

@@ -15,17 +15,22 @@ there is one to compare with).
 from __future__ import annotations
 
 import json
+import math
 import os
+import re
+import shlex
 import sys
 
+from .._warp import get_device
+from ..fitting import FIT_PRESETS
+from ..io import detect_layout, open_dataset
 from .options import check_exists, check_out_parent
 
 __all__ = ["register"]
 
 
 def register(subparsers) -> None:
-    from ..fitting import FIT_PRESETS
-
+    """Add ``keyframe``: the capture, the frame and the output folder, the fit's settings, the device."""
     p = subparsers.add_parser(
         "keyframe",
         help="fit the 3DGS keyframe of a frame from the capture's own videos (no external trainer)",
@@ -77,11 +82,37 @@ def register(subparsers) -> None:
 
 
 def _keyframe(args) -> int:
-    from .._warp import get_device
-    from ..io import detect_layout, open_dataset
-    from ..keyframes_fit import fit_capture_keyframe
+    """``codgs-warp keyframe``: check the options, open the capture, fit the frame, write the PLY and its JSON, print
+    the PSNRs and the ``run`` command that streams with the folder."""
+    from ..keyframes_fit import fit_capture_keyframe  # deferred: keeps `codgs-warp --help` fast
 
     device = get_device(args.device)
+    out = _check_args(args)
+    layout = args.layout or detect_layout(args.capture)
+    ds = open_dataset(args.capture, layout=layout, **_dataset_options(args, layout))
+    ds.check_frame(args.frame)  # before any decoding: "frame F outside 0..T-1", naming the capture
+    report = fit_capture_keyframe(
+        ds,
+        args.frame,
+        iterations=args.iterations,
+        config=args.preset,
+        device=device,
+        seed=args.seed,
+        init=args.init,
+        random_points=args.random_points,
+        progress=not args.quiet,
+        notify=lambda m: print(m, file=sys.stderr),
+    )
+    ply = _write_outputs(args, out, report, ds, layout, device)
+    _print_report(args, ply, report, ds)
+    for line in follow_up(args.capture, out, ds, layout):
+        print(line)
+    return 0
+
+
+def _check_args(args) -> str:
+    """The output folder of ``--out`` after the checks that need no decoding: CAPTURE exists, ``--iterations`` and
+    ``--frame`` are in range, ``--out`` is no file and its parent exists."""
     check_exists(args.capture, "CAPTURE")
     if args.iterations is not None and args.iterations < 1:
         raise ValueError(f"--iterations must be >= 1, got {args.iterations}")
@@ -91,7 +122,11 @@ def _keyframe(args) -> int:
     if os.path.exists(out) and not os.path.isdir(out):
         raise ValueError(f"{out}: --out names a file, not a folder")
     check_out_parent(out)
-    layout = args.layout or detect_layout(args.capture)
+    return out
+
+
+def _dataset_options(args, layout: str) -> dict:
+    """open_dataset options: ``--test-cameras`` (COLMAP and N3DV only) and the decoders' progress bar."""
     opts = {}
     if args.test_cameras is not None:
         if layout not in ("colmap", "n3dv"):
@@ -106,20 +141,11 @@ def _keyframe(args) -> int:
         opts["test_cameras"] = tokens
     if layout in ("colmap", "panoptic", "n3dv"):
         opts["progress"] = not args.quiet
-    ds = open_dataset(args.capture, layout=layout, **opts)
-    ds.check_frame(args.frame)  # before any decoding: "frame F outside 0..T-1", naming the capture
-    report = fit_capture_keyframe(
-        ds,
-        args.frame,
-        iterations=args.iterations,
-        config=args.preset,
-        device=device,
-        seed=args.seed,
-        init=args.init,
-        random_points=args.random_points,
-        progress=not args.quiet,
-        notify=lambda m: print(m, file=sys.stderr),
-    )
+    return opts
+
+
+def _write_outputs(args, out: str, report, ds, layout: str, device) -> str:
+    """Write ``%06d.ply`` and ``fit_%06d.json`` (atomically) into ``out``; returns the PLY's path."""
     os.makedirs(out, exist_ok=True)
     ply = os.path.join(out, f"{args.frame:06d}.ply")
     report.gaussians.save_ply(ply)
@@ -138,6 +164,11 @@ def _keyframe(args) -> int:
     with open(tmp, "w") as f:
         json.dump(info, f, indent=1)
     os.replace(tmp, os.path.join(out, f"fit_{args.frame:06d}.json"))
+    return ply
+
+
+def _print_report(args, ply: str, report, ds) -> None:
+    """Print what was fitted, the train PSNR and the held-out PSNR (and the capture's own keyframe's)."""
     print(
         f"{ply}: {report.gaussians.count} Gaussians fitted to frame {args.frame} of {ds.train.count} train cameras in "
         f"{report.fit.iterations} iterations ({report.fit.seconds:.1f} s, {report.init})"
@@ -151,15 +182,10 @@ def _keyframe(args) -> int:
         print(line)
     else:
         print("held-out PSNR: - (the capture has no held-out camera with reference pictures)")
-    for line in follow_up(args.capture, out, ds, layout):
-        print(line)
-    return 0
 
 
 def keyframe_frames(folder: str) -> list[int]:
     """The frames of the ``%06d.ply`` keyframes in ``folder``, sorted."""
-    import re
-
     try:
         names = os.listdir(folder)
     except OSError:
@@ -170,9 +196,6 @@ def keyframe_frames(folder: str) -> list[int]:
 def follow_up(capture: str, out: str, ds, layout: str) -> list[str]:
     """The lines that say how to stream with the keyframes in ``out``: the whole ``run`` command (with ``--gop`` from
     the frames fitted so far and the held-out cameras), or what to fit first."""
-    import math
-    import shlex
-
     frames = keyframe_frames(out)
     cmd = f"codgs-warp run {shlex.quote(os.fspath(capture))} --keyframes {shlex.quote(out)}"
     if layout in ("colmap", "n3dv") and ds.test.count:

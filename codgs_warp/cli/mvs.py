@@ -28,7 +28,7 @@ def register(subparsers) -> None:
 def _mvs(args) -> int:
     """Print per-frame lines (``--per-frame``) and the statistics; save the vectors (``--npz``) and the statistics
     (``--json``)."""
-    from ..codec import MotionVectorReader, motion_stats, save_motion_npz
+    from ..codec import MotionVectorReader, motion_stats, save_motion_npz  # deferred: keeps `--help` fast (PyAV)
 
     motions = []
     with MotionVectorReader(args.video) as r:

@@ -5,6 +5,8 @@ from __future__ import annotations
 import difflib
 import os
 
+from ..io import LAYOUTS
+
 __all__ = [
     "add_decoder_arguments",
     "add_ray_argument",
@@ -44,8 +46,6 @@ def add_ray_argument(p, where: str) -> None:
 def add_dataset_argument(p) -> None:
     """The positional DATASET folder (optional: ``--demo`` may stand for it), its help naming the layouts of
     ``io.LAYOUTS``."""
-    from ..io import LAYOUTS
-
     titles = [layout.title for layout in LAYOUTS.values()]
     names = ", ".join(titles[:-1]) + " or " + titles[-1]
     p.add_argument("dataset", nargs="?", help=f"dataset folder ({names} capture layout)")
@@ -53,8 +53,6 @@ def add_dataset_argument(p) -> None:
 
 def add_layout_argument(p) -> None:
     """``--layout``: one of ``io.LAYOUTS`` (default: detected, ``io.detect_layout``)."""
-    from ..io import LAYOUTS
-
     p.add_argument("--layout", default=None, choices=list(LAYOUTS), help="force the dataset layout (default: detected)")
 
 

@@ -12,8 +12,11 @@ import time
 
 import numpy as np
 
+from .._warp import get_device
 from ..cameras import CameraRig
 from ..gaussians import Gaussians, rgb_to_sh
+from ..rendering import render
+from ..synth.geometry import look_at_viewmat
 
 __all__ = ["demo_scene", "demo_rig", "register"]
 
@@ -35,60 +38,29 @@ def demo_scene(num_gaussians: int = 6000, *, seed: int = 0, device=None) -> Gaus
     if num_gaussians < 30:
         raise ValueError(f"demo_scene: 'num_gaussians' must be at least 30, got {num_gaussians}")
     rng = np.random.default_rng(seed)
-    parts = []  # (means, normals, tangent sigma, rgb, sh1)
-
-    def plane(n, origin, du, dv, normal, color_fn):
-        side = int(np.ceil(np.sqrt(n * np.linalg.norm(du) / np.linalg.norm(dv))))
-        other = int(np.ceil(n / side))
-        a, b = np.meshgrid((np.arange(side) + 0.5) / side, (np.arange(other) + 0.5) / other, indexing="ij")
-        a = (a.ravel() + rng.uniform(-0.3, 0.3, a.size) / side)[:n]
-        b = (b.ravel() + rng.uniform(-0.3, 0.3, b.size) / other)[:n]
-        means = origin + a[:, None] * du + b[:, None] * dv
-        spacing = np.linalg.norm(du) / side
-        parts.append((means, np.broadcast_to(normal, means.shape), 0.6 * spacing, color_fn(a, b), None))
-
     n_floor, n_wall = int(0.45 * num_gaussians), int(0.30 * num_gaussians)
     n_sphere = num_gaussians - n_floor - n_wall
-
-    def checker(a, b):
-        c = ((np.floor(a * 16) + np.floor(b * 16)) % 2)[:, None]
-        return c * np.array([0.85, 0.85, 0.8]) + (1 - c) * np.array([0.15, 0.2, 0.3])
-
-    def stripes(a, b):
-        t = 0.5 + 0.5 * np.sin(a * 2 * np.pi * 6)[:, None]
-        return t * np.array([0.9, 0.4, 0.1]) + (1 - t) * np.array([0.2, 0.5, 0.8]) * (0.6 + 0.4 * b[:, None])
-
-    plane(
-        n_floor,
-        np.array([-2.0, 0.0, -2.0]),
-        np.array([4.0, 0.0, 0.0]),
-        np.array([0.0, 0.0, 4.0]),
-        np.array([0.0, 1.0, 0.0]),
-        checker,
-    )
-    plane(
-        n_wall,
-        np.array([-2.0, 0.0, 2.0]),
-        np.array([4.0, 0.0, 0.0]),
-        np.array([0.0, 2.0, 0.0]),
-        np.array([0.0, 0.0, -1.0]),
-        stripes,
-    )
-
-    # sphere: Fibonacci points, colour by latitude, degree-1 SH sheen that follows the view direction
-    k = np.arange(n_sphere) + 0.5
-    phi = np.arccos(1 - 2 * k / n_sphere)
-    theta = np.pi * (1 + 5**0.5) * k
-    nrm = np.stack([np.cos(theta) * np.sin(phi), np.cos(phi), np.sin(theta) * np.sin(phi)], 1)
-    centre, radius = np.array([0.0, 0.6, 0.0]), 0.5
-    lat = (nrm[:, 1:2] + 1) / 2
-    rgb = lat * np.array([0.95, 0.8, 0.2]) + (1 - lat) * np.array([0.7, 0.1, 0.4])
-    sh1 = np.zeros((n_sphere, 3, 3))
-    sh1[:, 0, :] = -0.3 * nrm[:, 1:2]  # y term, brighter seen from above
-    sh1[:, 2, :] = -0.3 * nrm[:, 0:1]  # x term
-    spacing = radius * np.sqrt(4 * np.pi / n_sphere)
-    parts.append((centre + radius * nrm, nrm, 0.6 * spacing, rgb, sh1))
-
+    parts = [  # (means, normals, tangent sigma, rgb, sh1); the floor draws from rng first, then the wall
+        _plane(
+            rng,
+            n_floor,
+            np.array([-2.0, 0.0, -2.0]),
+            np.array([4.0, 0.0, 0.0]),
+            np.array([0.0, 0.0, 4.0]),
+            np.array([0.0, 1.0, 0.0]),
+            _checker,
+        ),
+        _plane(
+            rng,
+            n_wall,
+            np.array([-2.0, 0.0, 2.0]),
+            np.array([4.0, 0.0, 0.0]),
+            np.array([0.0, 2.0, 0.0]),
+            np.array([0.0, 0.0, -1.0]),
+            _stripes,
+        ),
+        _sphere(n_sphere),
+    ]
     means = np.concatenate([p[0] for p in parts])
     normals = np.concatenate([p[1] for p in parts])
     tangent = np.concatenate([np.full(len(p[0]), p[2]) for p in parts])
@@ -103,10 +75,51 @@ def demo_scene(num_gaussians: int = 6000, *, seed: int = 0, device=None) -> Gaus
     )
 
 
+def _plane(rng, n: int, origin, du, dv, normal, color_fn) -> tuple:
+    """One flat part of the demo scene: ``n`` Gaussians on a jittered grid over the parallelogram ``origin + a du +
+    b dv`` (a, b in [0, 1], metres), facing ``normal``, coloured by ``color_fn(a, b)`` -> [n,3] RGB; returns (means
+    [n,3], normals [n,3], tangent sigma m, rgb [n,3], None: no SH sheen)."""
+    side = int(np.ceil(np.sqrt(n * np.linalg.norm(du) / np.linalg.norm(dv))))
+    other = int(np.ceil(n / side))
+    a, b = np.meshgrid((np.arange(side) + 0.5) / side, (np.arange(other) + 0.5) / other, indexing="ij")
+    a = (a.ravel() + rng.uniform(-0.3, 0.3, a.size) / side)[:n]
+    b = (b.ravel() + rng.uniform(-0.3, 0.3, b.size) / other)[:n]
+    means = origin + a[:, None] * du + b[:, None] * dv
+    spacing = np.linalg.norm(du) / side
+    return (means, np.broadcast_to(normal, means.shape), 0.6 * spacing, color_fn(a, b), None)
+
+
+def _checker(a, b) -> np.ndarray:
+    """The floor's colours: a 16 x 16 checkerboard over (a, b) in [0, 1], [n,3] RGB."""
+    c = ((np.floor(a * 16) + np.floor(b * 16)) % 2)[:, None]
+    return c * np.array([0.85, 0.85, 0.8]) + (1 - c) * np.array([0.15, 0.2, 0.3])
+
+
+def _stripes(a, b) -> np.ndarray:
+    """The wall's colours: six vertical stripes along a, darker towards b = 0, [n,3] RGB."""
+    t = 0.5 + 0.5 * np.sin(a * 2 * np.pi * 6)[:, None]
+    return t * np.array([0.9, 0.4, 0.1]) + (1 - t) * np.array([0.2, 0.5, 0.8]) * (0.6 + 0.4 * b[:, None])
+
+
+def _sphere(n: int) -> tuple:
+    """The demo sphere (radius 0.5 m at (0, 0.6, 0)): ``n`` Fibonacci points coloured by latitude, with a degree-1
+    SH sheen that follows the view direction; returns (means, normals, tangent sigma, rgb, sh1 [n,3,3])."""
+    k = np.arange(n) + 0.5
+    phi = np.arccos(1 - 2 * k / n)
+    theta = np.pi * (1 + 5**0.5) * k
+    nrm = np.stack([np.cos(theta) * np.sin(phi), np.cos(phi), np.sin(theta) * np.sin(phi)], 1)
+    centre, radius = np.array([0.0, 0.6, 0.0]), 0.5
+    lat = (nrm[:, 1:2] + 1) / 2
+    rgb = lat * np.array([0.95, 0.8, 0.2]) + (1 - lat) * np.array([0.7, 0.1, 0.4])
+    sh1 = np.zeros((n, 3, 3))
+    sh1[:, 0, :] = -0.3 * nrm[:, 1:2]  # y term, brighter seen from above
+    sh1[:, 2, :] = -0.3 * nrm[:, 0:1]  # x term
+    spacing = radius * np.sqrt(4 * np.pi / n)
+    return (centre + radius * nrm, nrm, 0.6 * spacing, rgb, sh1)
+
+
 def demo_rig(num_cameras: int = 4, *, width: int = 320, height: int = 180, fov_deg: float = 60.0) -> CameraRig:
     """``num_cameras`` cameras on an arc (radius 4 m, 1.2 m high) facing the demo scene."""
-    from ..synth.geometry import look_at_viewmat  # lazy: keeps `codgs-warp` start-up free of the synth package
-
     if num_cameras < 1:
         raise ValueError(f"demo_rig: 'num_cameras' must be >= 1, got {num_cameras}")
     if width < 1 or height < 1:
@@ -120,7 +133,7 @@ def demo_rig(num_cameras: int = 4, *, width: int = 320, height: int = 180, fov_d
 
 def _depth_to_color(depth: np.ndarray) -> np.ndarray:
     """[H,W] metres -> uint8 [H,W,3] RGB (turbo, near = warm; black where nothing is hit)."""
-    import matplotlib
+    import matplotlib  # deferred: keeps `codgs-warp --help` free of matplotlib
 
     hit = depth > 0
     out = np.zeros(depth.shape + (3,), np.uint8)
@@ -133,13 +146,15 @@ def _depth_to_color(depth: np.ndarray) -> np.ndarray:
 
 
 def _write_png(path: str, rgb_u8: np.ndarray) -> None:
-    import cv2
+    """Write ``rgb_u8`` (uint8 [H,W,3] RGB) to ``path`` as a PNG; OSError when it cannot be written."""
+    import cv2  # deferred: keeps `codgs-warp --help` free of cv2
 
     if not cv2.imwrite(path, np.ascontiguousarray(rgb_u8[..., ::-1])):
         raise OSError(f"{path}: could not write the PNG")
 
 
 def register(subparsers) -> None:
+    """Add ``render``: the scene, the rig's size, the mode and background, the device."""
     p = subparsers.add_parser(
         "render",
         help="render the built-in demo scene (or a PLY) to PNG files for a small camera rig",
@@ -162,9 +177,7 @@ def register(subparsers) -> None:
 
 
 def _run(args) -> int:
-    from .._warp import get_device
-    from ..rendering import render
-
+    """``codgs-warp render``: the scene (demo or PLY) rendered for the demo rig, one PNG per camera and output."""
     device = get_device(args.device)
     if args.ply:
         g = Gaussians.load_ply(args.ply, device=device)

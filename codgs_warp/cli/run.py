@@ -17,12 +17,26 @@ check runs (:mod:`codgs_warp.alignment`); its result is printed under the summar
 
 from __future__ import annotations
 
+import argparse
 import math
 import os
+import shutil
 import sys
+import textwrap
 import warnings
 
-from .options import add_decoder_arguments, check_exists, check_out_parent, short_list
+from .._warp import get_device, kernel_cache_dir
+from ..baselines import BASELINE_REGISTRY, CEILING, FLOOR, check_baselines
+from ..config import DEFAULT_PRESET, PRESETS, UpdateConfig
+from ..io import LAYOUTS, detect_layout, open_dataset, user_cache_dir
+from .options import (
+    add_dataset_argument,
+    add_decoder_arguments,
+    add_layout_argument,
+    check_exists,
+    check_out_parent,
+    short_list,
+)
 
 __all__ = [
     "register",
@@ -64,8 +78,6 @@ SUMMARY_COLUMNS = {
 
 def columns_help() -> str:
     """The definitions of :data:`SUMMARY_COLUMNS` as an indented block (the epilog of ``run --help``)."""
-    import textwrap
-
     w = max(len(k) for k in SUMMARY_COLUMNS)
     lines = ["The console summary, one row per method (a GOP runs from an I-frame to the frame before the next):"]
     for k, v in SUMMARY_COLUMNS.items():
@@ -84,8 +96,6 @@ def summary_table(metrics: dict) -> str:
 
     def f(v, fmt):
         return "-" if v is None or (isinstance(v, float) and not math.isfinite(v)) else format(v, fmt)
-
-    from ..baselines import CEILING, FLOOR
 
     for name, m in metrics["methods"].items():
         s = m.get("summary", {})
@@ -115,16 +125,9 @@ def summary_table(metrics: dict) -> str:
 
 
 def run_notes(metrics: dict) -> str:
-    """The lines printed under the summary table: frames streamed of those asked, kernel warm-up, alignment check."""
-    lines = []
-    n, req = metrics.get("frames"), metrics.get("frames_requested")
-    avail = metrics.get("frames_available")
-    line = f"frames: {n} streamed"
-    if req is not None and req != n:
-        line += f" of {req} requested" + (
-            f" (the stream has {avail})" if avail is not None and avail < req else " (stopped early)"
-        )
-    lines.append(line + "; PSNR/SSIM on the held-out cameras, ms per P-frame (mean)")
+    """The lines printed under the summary table: frames streamed of those asked, GOPs, cameras that dropped out,
+    the cameras, refits, kernel warm-up, alignment check."""
+    lines = [_frames_note(metrics)]
     codec = (metrics.get("methods") or {}).get("codec", {}).get("summary", {})
     if codec.get("gops"):
         starts = codec.get("gop_starts") or []
@@ -132,6 +135,33 @@ def run_notes(metrics: dict) -> str:
             f"GOPs: {codec['gops']} (starting at frame{'s' if len(starts) > 1 else ''} {short_list(starts)[1:-1]}); "
             "'P' columns: mean over the P-frames; 'end' columns: at the last frame of each GOP, averaged over the GOPs"
         )
+    lines += _ended_camera_notes(metrics)
+    lines += camera_notes(metrics)
+    lines += refit_notes(metrics)
+    w = metrics.get("warmup_ms")
+    if w is not None:
+        lines.append(_warmup_note(metrics, w))
+    a = metrics.get("alignment")
+    if a:
+        lines.append(_alignment_note(a))
+    return "\n".join(lines)
+
+
+def _frames_note(metrics: dict) -> str:
+    """The first line of :func:`run_notes`: frames streamed, of how many requested and why fewer."""
+    n, req = metrics.get("frames"), metrics.get("frames_requested")
+    avail = metrics.get("frames_available")
+    line = f"frames: {n} streamed"
+    if req is not None and req != n:
+        line += f" of {req} requested" + (
+            f" (the stream has {avail})" if avail is not None and avail < req else " (stopped early)"
+        )
+    return line + "; PSNR/SSIM on the held-out cameras, ms per P-frame (mean)"
+
+
+def _ended_camera_notes(metrics: dict) -> list[str]:
+    """One line per train camera that dropped out of the update and per held-out camera whose video ended early."""
+    lines = []
     for name, t in (metrics.get("dropped_cameras") or {}).items():
         lines.append(
             f"train camera {name}: its video does not decode from frame {t} on (cut or damaged); it dropped out of the "
@@ -144,53 +174,55 @@ def run_notes(metrics: dict) -> str:
             f"held-out camera {name}: its video does not decode from frame {t} on (cut or damaged); "
             + (f"its metrics end at frame {t - 1}" if t else "it has no metrics")
         )
-    lines += camera_notes(metrics)
-    lines += refit_notes(metrics)
-    w = metrics.get("warmup_ms")
-    if w is not None:
-        n, where = metrics.get("warmup_compiled_modules"), metrics.get("kernel_cache")
-        at = f" (Warp's kernel cache: {where})" if where else ""
-        if n:
-            how = f"compiled ({n} module{'s' if n != 1 else ''} not yet in the cache) and loaded"
-        else:
-            how = "loaded from the cache"
-        lines.append(f"Warp kernels {how} in {w / 1000:.1f} s before the first frame{at}; not in the timings")
-    a = metrics.get("alignment")
-    if a:
-        psnr = a.get("psnr")
-        fig = "-" if psnr is None else f"{psnr:.1f} dB"
-        thr = a.get("threshold")
-        thr = "-" if thr is None else f"{thr:.1f} dB"
-        st, wr = a.get("structure_per_camera") or [], a.get("structure_wrong_per_camera") or []
-        struct = ""
-        if st and wr:
-            struct = (
-                f", gradient correlation {sum(st) / len(st):.2f} with the own frames against {sum(wr) / len(wr):.2f} "
-                "with the best wrong camera's"
+    return lines
+
+
+def _warmup_note(metrics: dict, w: float) -> str:
+    """The kernel warm-up line: ``w`` ms before the first frame, compiled or loaded from Warp's kernel cache."""
+    n, where = metrics.get("warmup_compiled_modules"), metrics.get("kernel_cache")
+    at = f" (Warp's kernel cache: {where})" if where else ""
+    if n:
+        how = f"compiled ({n} module{'s' if n != 1 else ''} not yet in the cache) and loaded"
+    else:
+        how = "loaded from the cache"
+    return f"Warp kernels {how} in {w / 1000:.1f} s before the first frame{at}; not in the timings"
+
+
+def _alignment_note(a: dict) -> str:
+    """The alignment check's line from ``metrics["alignment"]``: PSNR against its threshold, the gradient
+    correlation, the cameras that alone fail (passed) or the failing ones and the likely causes (failed)."""
+    psnr = a.get("psnr")
+    fig = "-" if psnr is None else f"{psnr:.1f} dB"
+    thr = a.get("threshold")
+    thr = "-" if thr is None else f"{thr:.1f} dB"
+    st, wr = a.get("structure_per_camera") or [], a.get("structure_wrong_per_camera") or []
+    struct = ""
+    if st and wr:
+        struct = (
+            f", gradient correlation {sum(st) / len(st):.2f} with the own frames against {sum(wr) / len(wr):.2f} "
+            "with the best wrong camera's"
+        )
+    if a.get("ok"):
+        odd = list(a.get("failed") or {})
+        odd = (
+            (
+                f"; {', '.join(odd)} alone do{'es' if len(odd) == 1 else ''} not match (a damaged frame 0 or "
+                "another camera's video)"
             )
-        if a.get("ok"):
-            odd = list(a.get("failed") or {})
-            odd = (
-                (
-                    f"; {', '.join(odd)} alone do{'es' if len(odd) == 1 else ''} not match (a damaged frame 0 or "
-                    "another camera's video)"
-                )
-                if odd
-                else ""
-            )
-            lines.append(
-                f"alignment check: keyframe vs decoded frame {a.get('frame', 0)} of the train cameras {fig} PSNR "
-                f"(ok: threshold {thr} from the frames' mean colour and noise floor{struct}{odd})"
-            )
-        else:
-            failed = ", ".join(f"{n} ({' and '.join(w)})" for n, w in list((a.get("failed") or {}).items())[:6])
-            lines.append(
-                f"alignment check FAILED (streamed anyway, --force): {fig} PSNR (threshold {thr}{struct}; failing: "
-                f"{failed}): "
-                "the keyframe does not match this calibration and videos, so the numbers above do not mean what they "
-                "say. " + " ".join(a.get("causes") or [])
-            )
-    return "\n".join(lines)
+            if odd
+            else ""
+        )
+        return (
+            f"alignment check: keyframe vs decoded frame {a.get('frame', 0)} of the train cameras {fig} PSNR "
+            f"(ok: threshold {thr} from the frames' mean colour and noise floor{struct}{odd})"
+        )
+    failed = ", ".join(f"{n} ({' and '.join(w)})" for n, w in list((a.get("failed") or {}).items())[:6])
+    return (
+        f"alignment check FAILED (streamed anyway, --force): {fig} PSNR (threshold {thr}{struct}; failing: "
+        f"{failed}): "
+        "the keyframe does not match this calibration and videos, so the numbers above do not mean what they "
+        "say. " + " ".join(a.get("causes") or [])
+    )
 
 
 def _names(xs, n: int = 8) -> str:
@@ -255,8 +287,8 @@ HELP_GROUPS = ("input", "keyframes", "update", "baselines and evaluation", "outp
 
 
 def register(subparsers) -> None:
-    import argparse
-
+    """Add ``run`` to ``subparsers``: its parser, then one argument group per entry of :data:`HELP_GROUPS`, in that
+    order."""
     p = subparsers.add_parser(
         "run",
         help="stream a dataset: decode, update from codec MVs, render the test views; metrics, baselines, videos",
@@ -265,9 +297,17 @@ def register(subparsers) -> None:
         epilog=columns_help(),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    from ..config import DEFAULT_PRESET, PRESETS
-    from .options import add_dataset_argument, add_layout_argument
+    _add_input_arguments(p)
+    _add_keyframe_arguments(p)
+    _add_update_arguments(p)
+    _add_evaluation_arguments(p)
+    _add_output_arguments(p)
+    _add_device_arguments(p)
+    p.set_defaults(func=run_command)
 
+
+def _add_input_arguments(p) -> None:
+    """The "input" group: DATASET or ``--demo``, the layout, the frames, the re-encode (``--gop``, ``--downsample``)."""
     g = p.add_argument_group(
         "input", "what to stream\nexample: codgs-warp run capture/ --test-cameras cam00 --gop 30 --frames 90"
     )
@@ -291,6 +331,9 @@ def register(subparsers) -> None:
         help="working resolution as a factor of the calibrated image size (COLMAP default 1, N3DV default 0.5)",
     )
 
+
+def _add_keyframe_arguments(p) -> None:
+    """The "keyframes" group: the keyframe source, what happens without one, the refit and the alignment check."""
     g = p.add_argument_group(
         "keyframes",
         "the 3DGS installed at every I-frame, and the check that it matches the videos\nexample: --keyframes "
@@ -332,6 +375,9 @@ def register(subparsers) -> None:
     )
     g.add_argument("--no-alignment-check", action="store_true", help="skip the alignment check before streaming")
 
+
+def _add_update_arguments(p) -> None:
+    """The "update" group: the preset of the motion update."""
     g = p.add_argument_group("update", "how the Gaussians are moved between keyframes\nexample: --preset heavy")
     g.add_argument(
         "--preset",
@@ -342,13 +388,14 @@ def register(subparsers) -> None:
         "(codgs_warp.config.PRESETS)",
     )
 
+
+def _add_evaluation_arguments(p) -> None:
+    """The "baselines and evaluation" group: the baselines and the held-out cameras."""
     g = p.add_argument_group(
         "baselines and evaluation",
         "what the update is compared with, and on which cameras\n"
         "example: --baselines static --test-cameras cam00,cam05",
     )
-    from ..baselines import BASELINE_REGISTRY
-
     truth = [b for b, cls in BASELINE_REGISTRY.items() if cls.needs_ground_truth]
     g.add_argument(
         "--baselines",
@@ -364,6 +411,9 @@ def register(subparsers) -> None:
         "layouts; default: the first camera, cam00 for N3DV); the others stream",
     )
 
+
+def _add_output_arguments(p) -> None:
+    """The "output" group: the folder and what is written into it."""
     g = p.add_argument_group("output", "what is written\nexample: --out runs/mine --no-video")
     g.add_argument(
         "--out", default=None, help="output folder (default: runs/<dataset>-<preset>; its parent must exist)"
@@ -379,20 +429,20 @@ def register(subparsers) -> None:
         "--save-gaussians", action="store_true", help="write the codec Gaussians of every frame as gaussians/%%06d.ply"
     )
 
+
+def _add_device_arguments(p) -> None:
+    """The "device and performance" group: the Warp device and the decoders."""
     g = p.add_argument_group(
         "device and performance",
         "where it runs and how decoding is spread\nexample: --device cuda:0 --decode-backend process --threads 8",
     )
     g.add_argument("--device", default=None, help="Warp device, e.g. cuda:0 or cpu (default: CUDA when present)")
     add_decoder_arguments(g)
-    p.set_defaults(func=run_command)
 
 
 def _parse_baselines(text: str, has_gt: bool, explicit: bool) -> list[str]:
     """``--baselines`` as a list ('none' or empty: none); the oracle is refused without ground truth when asked for
     explicitly, and dropped from the default."""
-    from ..baselines import BASELINE_REGISTRY, check_baselines
-
     if text is None or text.strip().lower() in ("", "none"):
         return []
     out = list(check_baselines(text.split(","), where="--baselines"))
@@ -422,8 +472,6 @@ def _check_out(out) -> None:
 def _dataset_options(args, layout: str) -> dict:
     """open_dataset options from --test-cameras, --gop, --downsample, refused where the layout has no such choice
     (what each layout takes is in its :class:`~codgs_warp.io.Layout` entry of ``io.LAYOUTS``)."""
-    from ..io import LAYOUTS
-
     spec = LAYOUTS[layout]
 
     def takers(field: str) -> str:
@@ -464,8 +512,6 @@ def _dataset_options(args, layout: str) -> dict:
 
 def _remove_if_empty(folder: str) -> None:
     """Remove ``folder`` (created by this run) when no file was written under it."""
-    import shutil
-
     if os.path.isdir(folder) and not any(files for _, _, files in os.walk(folder)):
         shutil.rmtree(folder, ignore_errors=True)
 
@@ -473,7 +519,7 @@ def _remove_if_empty(folder: str) -> None:
 def video_captions(fr, c: int, cam: str, method: str = "codec") -> tuple[str, str]:
     """The (left, right) captions of test camera ``c``'s video frame: the method, the frame and its PSNR; the
     reference."""
-    from ..viz import METHOD_STYLE
+    from ..viz import METHOD_STYLE  # deferred: keeps `codgs-warp --help` free of matplotlib
 
     m = fr.methods[method]
     p = m.psnr_per_camera[c] if c < len(m.psnr_per_camera) else m.psnr
@@ -484,8 +530,6 @@ def video_captions(fr, c: int, cam: str, method: str = "codec") -> tuple[str, st
 
 def run_command(args) -> int:
     """``codgs-warp run``: open the dataset (or the demo), stream it, write the outputs, print the summary."""
-    from .._warp import get_device
-
     device = get_device(args.device)  # an unknown device fails here, before anything is written
     path = _dataset_path(args, device)
     if args.frames is not None and args.frames <= 0:
@@ -504,8 +548,6 @@ def run_command(args) -> int:
         sys.stderr.write(f"codgs-warp: {moved}\n")
     created = not os.path.exists(out)
     if ctl.warmup or ctl.alignment_check:
-        from .._warp import kernel_cache_dir
-
         sys.stderr.write(
             f"codgs-warp: loading the Warp kernels (those not yet in Warp's kernel cache, {kernel_cache_dir()}, are "
             "compiled first: a minute or more on a first run) and checking the keyframe against frame 0 of the train "
@@ -545,8 +587,7 @@ def run_command(args) -> int:
 def _dataset_path(args, device) -> str:
     """The DATASET argument, or the demo scene (generated into the cache once) with ``--demo``."""
     if args.demo:
-        from ..io import user_cache_dir
-        from ..synth.cache import DEMO_NAME, demo_dataset
+        from ..synth.cache import DEMO_NAME, demo_dataset  # deferred: keeps `codgs-warp --help` fast
 
         if args.dataset:
             raise ValueError("run: give a DATASET or --demo, not both")
@@ -559,9 +600,7 @@ def _dataset_path(args, device) -> str:
 
 def _controller(args, path: str, device):
     """(dataset, StreamController, dataset name, output folder) from the command's options."""
-    from ..config import UpdateConfig
-    from ..io import detect_layout, open_dataset
-    from ..stream import StreamController
+    from ..stream import StreamController  # deferred: keeps `codgs-warp --help` fast
 
     layout = args.layout or detect_layout(path if os.path.isdir(path) else os.path.dirname(os.path.abspath(path)))
     ds = open_dataset(path, layout=layout, **_dataset_options(args, layout))
@@ -572,7 +611,7 @@ def _controller(args, path: str, device):
     out = args.out if args.out is not None else os.path.join("runs", f"{name}-{args.preset}")
     keyframes = args.keyframes
     if getattr(args, "refit_keyframes", None) is not None:
-        from ..refit import RefitKeyframes
+        from ..refit import RefitKeyframes  # deferred: keeps `codgs-warp --help` fast
 
         keyframes = RefitKeyframes(ds, args.refit_keyframes, base=args.keyframes)
     ctl = StreamController(
@@ -596,7 +635,7 @@ def _controller(args, path: str, device):
 
 def _open_videos(args, ds, out: str) -> dict:
     """One side-by-side video per test camera (none with ``--no-video``); the ``gaussians/`` folder when asked for."""
-    from ..outputs import SideBySideVideo
+    from ..outputs import SideBySideVideo  # deferred: keeps `codgs-warp --help` fast
 
     videos = {}
     if not args.no_video:
@@ -621,7 +660,7 @@ def _close_videos(videos: dict) -> None:
 
 def _stream_to(ctl, total: int, videos: dict, args, ds, out: str) -> None:
     """Stream ``total`` frames under a progress bar, writing each frame's video frames (and PLY) as it comes."""
-    from tqdm import tqdm
+    from tqdm import tqdm  # deferred: keeps `codgs-warp --help` fast
 
     with tqdm(total=total, desc="stream", unit="frame", file=sys.stderr, disable=None) as bar:
         for fr in ctl.stream(total):
@@ -642,8 +681,8 @@ def _stream_to(ctl, total: int, videos: dict, args, ds, out: str) -> None:
 
 def _write_results(result, args, ds, out: str, name: str, total: int, complete: bool) -> dict:
     """Write ``metrics.json``, ``frames.csv`` and the GOP plot of the frames streamed; returns the metrics dict."""
-    from ..outputs import write_frames_csv, write_json
-    from ..viz import plot_gop, save_figure
+    from ..outputs import write_frames_csv, write_json  # deferred: keeps `codgs-warp --help` fast
+    from ..viz import plot_gop, save_figure  # deferred: keeps `codgs-warp --help` free of matplotlib
 
     metrics = result.to_dict()
     metrics["frames_requested"] = args.frames if args.frames is not None else ds.num_frames
@@ -651,8 +690,6 @@ def _write_results(result, args, ds, out: str, name: str, total: int, complete: 
     metrics["complete"] = bool(complete and len(result.frames) == total)
     metrics["preset"] = args.preset
     if "cameras" in metrics:
-        from ..io import LAYOUTS
-
         spec = LAYOUTS.get(getattr(ds, "layout", None))
         chooses = spec is not None and spec.test_cameras
         metrics["cameras"]["held_out_by"] = (

@@ -16,6 +16,7 @@ it."""
 
 
 def register(subparsers) -> None:
+    """Add ``synth``: the output folder, the scene and its capture, the layout written."""
     p = subparsers.add_parser(
         "synth",
         help="write a synthetic dynamic multi-view dataset with ground truth",
@@ -25,6 +26,15 @@ def register(subparsers) -> None:
         "states per frame and ground-truth images of the test cameras.",
     )
     p.add_argument("out", help="output folder")
+    _add_scene_arguments(p)
+    _add_layout_arguments(p)
+    p.add_argument("--overwrite", action="store_true", help="replace an existing dataset in OUT")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_run)
+
+
+def _add_scene_arguments(p) -> None:
+    """What is synthesized and how it is captured: the preset, frames, GOP, seed, device, encoder, images, noise."""
     p.add_argument(
         "--preset",
         default="tiny",
@@ -54,6 +64,10 @@ def register(subparsers) -> None:
         default=1.0,
         help="sensor noise of the captured frames, std in 8-bit levels (default 1; 0: noise-free)",
     )
+
+
+def _add_layout_arguments(p) -> None:
+    """The folder layout written (``--layout``) and the COLMAP export's model format and camera model."""
     p.add_argument(
         "--layout",
         default="synthetic",
@@ -74,13 +88,12 @@ def register(subparsers) -> None:
         choices=["PINHOLE", "SIMPLE_PINHOLE"],
         help="--layout colmap: COLMAP camera model (default PINHOLE)",
     )
-    p.add_argument("--overwrite", action="store_true", help="replace an existing dataset in OUT")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.set_defaults(func=_run)
 
 
 def _run(args) -> int:
-    from ..synth.dataset import write_dataset
+    """``codgs-warp synth``: write the synthetic dataset, or the export in a capture layout; print what was written."""
+    from ..synth.dataset import write_dataset  # deferred: keeps `codgs-warp --help` fast
+    from ..synth.export import export_layout  # deferred: keeps `codgs-warp --help` fast
 
     if args.frames < 1:
         raise ValueError(f"--frames must be >= 1, got {args.frames}")
@@ -88,8 +101,6 @@ def _run(args) -> int:
         raise ValueError(f"--gop must be >= 1, got {args.gop}")
     t0 = time.perf_counter()
     if args.layout != "synthetic":
-        from ..synth.export import export_layout
-
         gop = EXPORT_GOP if args.gop is None else args.gop
         summary = export_layout(
             args.out,
