@@ -26,13 +26,30 @@ on any thread count); only the timings differ (:func:`quality_rows` drops them f
 
 from __future__ import annotations
 
+import importlib.util
+import json
 import math
+import multiprocessing
 import os
 import socket
 import sys
 import time
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor
+from concurrent.futures import wait as wait_futures
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from typing import Any, Callable, Sequence
+
+from .baselines import BASELINE_REGISTRY
+from .benchmark import bench_baselines_unit, bench_config_unit, bench_plan
+from .config import UpdateConfig
+from .io import open_dataset
+from .outputs import write_frames_csv, write_json
+from .results import run_info
+from .stream import StreamController
+from .synth.cache import synthetic_dataset
+from .viz import plot_gop, save_figure
+from .zoo import scene_cost, scene_job, zoo_header, zoo_jobs, zoo_reference, zoo_rule, zoo_scene, zoo_summary
 
 __all__ = [
     "Unit",
@@ -137,8 +154,6 @@ class Outcome:
 
 def ray_available() -> bool:
     """Whether Ray can be imported (``pip install "codgs-warp[ray]"``)."""
-    import importlib.util
-
     return importlib.util.find_spec("ray") is not None
 
 
@@ -146,15 +161,10 @@ def ray_available() -> bool:
 def _zoo_unit(
     *, scene: str, preset: str, device, quick: bool, decode, encoder, seed=None, share=None
 ) -> dict[str, Any]:
-    from .zoo import scene_job
-
     return scene_job(scene, (preset,), device, quick, decode, False, encoder, seed=seed)
 
 
 def _zoo_dataset_unit(*, scene: str, device, quick: bool, encoder, seed=None, share=None) -> dict[str, Any]:
-    from .synth.cache import synthetic_dataset
-    from .zoo import zoo_scene
-
     e = zoo_scene(scene)
     frames = e.quick_frames if quick else e.frames
     seed = e.seed if seed is None else int(seed)
@@ -163,14 +173,10 @@ def _zoo_dataset_unit(*, scene: str, device, quick: bool, encoder, seed=None, sh
 
 
 def _bench_baselines(*, share=None, **kw) -> dict[str, Any]:
-    from .benchmark import bench_baselines_unit
-
     return bench_baselines_unit(**kw)
 
 
 def _bench_row(*, share, **kw) -> dict[str, Any]:
-    from .benchmark import bench_config_unit
-
     return bench_config_unit(share=share, **kw)
 
 
@@ -245,9 +251,6 @@ class _Pool:
         self.futures: dict = {}
 
     def _new(self):
-        import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor
-
         return ProcessPoolExecutor(max_workers=self.slots, mp_context=multiprocessing.get_context("spawn"))
 
     def submit(self, unit: Unit, share):
@@ -256,10 +259,6 @@ class _Pool:
         return fut
 
     def wait(self, handles):
-        from concurrent.futures import FIRST_COMPLETED
-        from concurrent.futures import wait as wait_futures
-        from concurrent.futures.process import BrokenProcessPool
-
         finished, _ = wait_futures(list(self.futures), return_when=FIRST_COMPLETED)
         out, broken = [], False
         for fut in finished:
@@ -294,7 +293,7 @@ class _Ray:
 
     def __init__(self, address: str, *, jobs: int | None, gpu: bool):
         try:
-            import ray
+            import ray  # optional dependency (the ``ray`` extra); the one import of Ray, kept as self.ray
         except ImportError:
             raise RuntimeError(
                 f'--ray: Ray is not installed; pip install "codgs-warp[ray]" ({RAY_PIN}), or run with --jobs N on '
@@ -517,16 +516,12 @@ def _missing(outcomes: dict[str, Outcome]) -> list[dict[str, Any]]:
 
 
 def _commit(device) -> str | None:
-    from .results import run_info
-
     return run_info(device)["commit"]
 
 
 def _read_json(path: str, kind: str) -> dict[str, Any] | None:
     """The JSON an earlier run wrote at ``path`` (None when there is none); ValueError naming the file when it is not
     JSON or not a ``kind`` result."""
-    import json
-
     if not path or not os.path.exists(path):
         return None
     try:
@@ -567,8 +562,6 @@ def zoo_units(
     """One unit per zoo scene x seed x preset (and, with several presets, one per scene and seed that generates its
     dataset first). ``scenes``, ``seeds``: as :func:`codgs_warp.zoo.run_zoo`'s; a unit's name carries its seed where
     it is not the scene's own (``dome8 #1 x medium``)."""
-    from .zoo import scene_cost, zoo_jobs
-
     work = zoo_jobs(scenes, seeds)
     encoder = _zoo_encoder(presets, crf)
     decode = {"threads": threads, "decode_backend": decode_backend}
@@ -610,8 +603,6 @@ def zoo_units(
 
 def _zoo_encoder(presets: Sequence[str], crf) -> dict[str, Any]:
     """The writer's x264 options of ``crf``; ValueError for an unknown preset or a CRF outside 0..51."""
-    from .config import UpdateConfig
-
     for p in presets:
         try:
             UpdateConfig.from_spec(p)
@@ -639,8 +630,6 @@ def _merge_scene(parts: dict[str, dict[str, Any]], presets: Sequence[str]) -> di
     """One scene's entry of the zoo JSON from the entries of its units ({preset: entry}), as run_zoo writes it with
     all the presets in one job: the baselines' rows once, flow+photo from the first preset with the refinement, then
     every preset's row."""
-    from .config import UpdateConfig
-
     first = next(parts[p] for p in presets if p in parts)
     sc = dict(first)
     rows = [r for r in first["rows"] if r["group"] == "baseline" and r["method"] != "flow+photo"]
@@ -673,9 +662,6 @@ def gather_zoo(
 ) -> dict[str, Any]:
     """The zoo JSON (:func:`codgs_warp.zoo.run_zoo`'s form) from the units' outcomes; units skipped take their rows
     from ``old`` (the earlier run's JSON); ``missing`` lists the units without a result and their errors."""
-    from .config import UpdateConfig
-    from .zoo import zoo_rule, zoo_summary
-
     presets = header["presets"]
     old_scenes = {(sc["scene"], sc.get("seed", 0)): sc for sc in (old or {}).get("scenes", [])}
     scenes = []
@@ -745,8 +731,6 @@ def run_zoo_units(
     ``json_path`` an earlier run's JSON there is resumed: the units it wrote at this commit are not run again
     (ValueError naming the file when it holds a run with other settings). ``on_update`` gets the JSON after every
     unit (to write it as it grows)."""
-    from .zoo import zoo_header, zoo_reference
-
     units = zoo_units(
         scenes,
         presets=presets,
@@ -757,11 +741,7 @@ def run_zoo_units(
         crf=crf,
         seeds=seeds,
     )
-    header = zoo_header(
-        list(presets), device=device, quick=quick, threads=threads, decode_backend=decode_backend, jobs=jobs, crf=crf
-    )
-    header.update(seeds=sorted({u.kwargs["seed"] for u in units if u.kind == "zoo"}))
-    header["reference"] = zoo_reference(presets, reference)
+    header = _zoo_run_header(units, presets, device, quick, threads, decode_backend, jobs, crf, reference)
     old = _read_json(json_path, "zoo")
     if old is not None:
         _same_settings(json_path, old, header, ("quick", "device", "crf"))
@@ -790,6 +770,17 @@ def run_zoo_units(
     return out
 
 
+def _zoo_run_header(units, presets, device, quick, threads, decode_backend, jobs, crf, reference) -> dict[str, Any]:
+    """The zoo JSON before its scenes (:func:`codgs_warp.zoo.zoo_header`) with the seeds of ``units`` and the zoo
+    rule's reference preset."""
+    header = zoo_header(
+        list(presets), device=device, quick=quick, threads=threads, decode_backend=decode_backend, jobs=jobs, crf=crf
+    )
+    header.update(seeds=sorted({u.kwargs["seed"] for u in units if u.kind == "zoo"}))
+    header["reference"] = zoo_reference(presets, reference)
+    return header
+
+
 def _gpu(device) -> bool:
     return device is not None and str(device).startswith("cuda")
 
@@ -808,8 +799,6 @@ def sweep_units(
 ) -> list[Unit]:
     """The bench of one scene as units: the baselines' run, then one unit per preset, swept knob and encoder variant
     (:func:`codgs_warp.benchmark.bench_plan`), each waiting for the baselines' series."""
-    from .benchmark import bench_plan
-
     plan = bench_plan(presets, sweep)
     decode = {"threads": threads, "decode_backend": decode_backend}
     common = {"scene": scene, "device": device, "frames": frames, "decode": decode}
@@ -950,16 +939,8 @@ def run_capture(
     """Stream the capture at ``path`` with ``preset`` into the folder ``out``: ``metrics.json``, ``frames.csv`` and
     ``gop_psnr_ssim.png`` as ``codgs-warp run --no-video`` writes them (what was streamed is written even when the
     stream stops early). Returns the batch's summary row of the capture."""
-    from .config import UpdateConfig
-    from .io import open_dataset
-    from .outputs import write_frames_csv, write_json
-    from .stream import StreamController
-    from .viz import plot_gop, save_figure
-
     ds = open_dataset(path)
     has_gt = bool(getattr(ds, "has_ground_truth", False))
-    from .baselines import BASELINE_REGISTRY
-
     base = [b for b in baselines if has_gt or not BASELINE_REGISTRY[b].needs_ground_truth]
     ctl = StreamController(
         ds,
@@ -1049,8 +1030,6 @@ def capture_units(
 
 def _capture_done(units: Sequence[Unit], commit: str | None) -> dict[str, Outcome]:
     """Captures whose output folder holds a complete ``metrics.json`` of this preset, capture and commit."""
-    import json
-
     done = {}
     for u in units:
         p = os.path.join(u.kwargs["out"], "metrics.json")
@@ -1101,8 +1080,6 @@ def run_batch(
     """Stream every capture with ``preset``, each into its own folder under ``out_root`` (:func:`capture_units`),
     through :func:`run_units`; captures already streamed at this commit are skipped. Returns the batch JSON (also
     written to ``<out_root>/batch.json`` after every capture): ``rows``, ``missing``, ``units``, ``run``."""
-    from .outputs import write_json
-
     opts = {"device": device, "frames": frames, "baselines": baselines, "threads": threads}
     units = capture_units(captures, preset=preset, out_root=out_root, decode_backend=decode_backend, **opts)
     commit = _commit(device)

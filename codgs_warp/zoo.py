@@ -30,16 +30,24 @@ same numbers on any thread count).
 from __future__ import annotations
 
 import math
+import multiprocessing
 import os
 import sys
 import time
 import warnings
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, replace
 from typing import Any, Sequence
 
 import numpy as np
 
-from .results import json_number
+from .benchmark import bench_row, method_series
+from .config import UpdateConfig
+from .io import open_dataset
+from .results import json_number, run_info
+from .stream import StreamController
+from .synth import make_scene
+from .synth.cache import synthetic_dataset
 from .synth.presets import Exposure, SynthPreset, get_preset
 
 __all__ = [
@@ -176,7 +184,15 @@ def _large_zoo() -> list[ZooScene]:
 
 
 def _zoo() -> dict[str, ZooScene]:
-    entries = [
+    """:data:`ZOO`: the small tier (the domes, then the forward-facing rigs and the long GOP), then the large tier."""
+    entries = _small_domes() + _small_rooms_and_long_gop()
+    return {e.name: e for e in entries + _large_zoo()}
+
+
+def _small_domes() -> list[ZooScene]:
+    """The small tier's capture domes: 6 to 31 cameras, smooth and photographic textures, the same scene in mm, m and
+    km, a fast part, a dimming light and a robot arm."""
+    return [
         ZooScene(
             "dome6-smooth",
             _dome("dome6-smooth", 6, textures="smooth", enter_frame=6),
@@ -228,6 +244,12 @@ def _zoo() -> dict[str, ZooScene]:
             "the panoptic-like rig (31 cameras, 4 held out) at 224x128",
             ("dome", "cameras:31", "photographic", "rigid", "articulated", "cloth", "entering", "gop:16"),
         ),
+    ]
+
+
+def _small_rooms_and_long_gop() -> list[ZooScene]:
+    """The small tier's forward-facing rigs (photographic with an arm, smooth) and the tiny preset over 300 frames."""
+    return [
         ZooScene(
             "room10-arm",
             _room("room10-arm", 10, enter_frame=6, arm=True),
@@ -248,7 +270,6 @@ def _zoo() -> dict[str, ZooScene]:
             frames=300,
         ),
     ]
-    return {e.name: e for e in entries + _large_zoo()}
 
 
 ZOO: dict[str, ZooScene] = _zoo()
@@ -541,6 +562,20 @@ def run_zoo(
     )
     out.update(seeds=list(seed_list) if seed_list else None, reference=reference)
     say(f"{len(work)} jobs (scene, seed), about {sum(_cost(e, quick) for e, _ in work) / 60 / jobs:.0f} min")
+    finished = _collector(out, configs, presets, reference, t_start, on_scene)
+    decode = {"threads": threads, "decode_backend": decode_backend}
+    encoder = {} if crf is None else {"crf": float(crf)}
+    args = dict(presets=tuple(presets), device=device, quick=quick, decode=decode, progress=progress, encoder=encoder)
+    _run_jobs(work, args, jobs=jobs, say=say, finished=finished)
+    out["complete"] = True
+    out["wall_s"] = time.perf_counter() - t_start
+    return out
+
+
+def _collector(out: dict[str, Any], configs, presets, reference: str, t_start: float, on_scene):
+    """:func:`run_zoo`'s ``finished(index, scene entry)``: the entry goes into ``out["scenes"]`` in the zoo's order
+    (whatever order the jobs finish in), then the summary, the zoo rule and the wall time are brought up to date and
+    ``on_scene(out)`` is called."""
     done: dict[int, dict[str, Any]] = {}
 
     def finished(i: int, sc: dict[str, Any]) -> None:
@@ -553,25 +588,12 @@ def run_zoo(
         if on_scene is not None:
             on_scene(out)
 
-    args = {
-        "presets": tuple(presets),
-        "device": device,
-        "quick": quick,
-        "decode": {"threads": threads, "decode_backend": decode_backend},
-        "progress": progress,
-        "encoder": {} if crf is None else {"crf": float(crf)},
-    }
-    _run_jobs(work, args, jobs=jobs, say=say, finished=finished)
-    out["complete"] = True
-    out["wall_s"] = time.perf_counter() - t_start
-    return out
+    return finished
 
 
 def _checked(presets, *, jobs, reference, crf, count: int):
     """``run_zoo``'s arguments checked (ValueError naming the bad one): the presets' configs, the processes to run
     (at most ``count``, the jobs), the zoo rule's reference preset."""
-    from .config import UpdateConfig
-
     try:
         configs = {p: UpdateConfig.from_spec(p) for p in presets}
     except ValueError as e:
@@ -599,9 +621,6 @@ def _run_jobs(work: list[tuple[ZooScene, int]], args: dict[str, Any], *, jobs: i
             say(f"[{i + 1}/{len(work)}] {entry.name} (seed {seed}): {entry.note}")
             finished(i, _run_scene(entry, **{**args, "presets": list(args["presets"])}, say=say, seed=seed))
         return
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor, as_completed
-
     # the longest scenes first, so that no process is left with a long one at the end
     order = sorted(range(len(work)), key=lambda i: -_cost(work[i][0], args["quick"]))
     a = args
@@ -622,8 +641,6 @@ def _run_jobs(work: list[tuple[ZooScene, int]], args: dict[str, Any], *, jobs: i
 
 def _zoo_header(presets, *, device, quick: bool, threads, decode_backend: str, jobs: int, crf) -> dict[str, Any]:
     """The zoo JSON before its scenes: the run's description, its presets and the metrics' definitions."""
-    from .results import run_info
-
     info = run_info(device)
     out: dict[str, Any] = {
         "kind": "zoo",
@@ -711,13 +728,6 @@ def _run_scene(
 ) -> dict[str, Any]:
     """One scene and seed (None: the entry's :attr:`ZooScene.seed`): its dataset (cached; ``encoder``: the writer's x264
     options, e.g. ``crf``), the baselines' run, one run per preset; the scene's entry of the zoo JSON."""
-    from .benchmark import bench_row, method_series
-    from .config import UpdateConfig
-    from .io import open_dataset
-    from .stream import StreamController
-    from .synth import make_scene
-    from .synth.cache import synthetic_dataset
-
     t0 = time.perf_counter()
     frames = entry.quick_frames if quick else entry.frames
     seed = entry.seed if seed is None else int(seed)
@@ -738,34 +748,10 @@ def _run_scene(
         say(f"{entry.name}: baselines static, oracle, flow (DIS through the light preset)")
         base = stream(light, baselines=("static", "oracle", "flow"))
         static, oracle = method_series(base, "static"), method_series(base, "oracle")
-        rows = []
-        for method, label, cfg in (
-            ("static", "static", None),
-            ("oracle", "oracle", None),
-            ("flow", "flow (DIS, light)", light),
-        ):
-            r = bench_row(base, method, label=label, group="baseline", config=cfg, static=static, oracle=oracle)
-            r["zoo"] = _zoo_metrics(method_series(base, method), static, unit, r)
-            rows.append(r)
+        rows = _baseline_rows(base, light, static, oracle, unit)
         flow = rows[-1]["zoo"]
-        photo = next((c for c in map(UpdateConfig.from_spec, presets) if c.photo_iterations > 0), None)
-        if photo is not None:
-            # flow+photo: the flow vectors through the same closed loop as the photo preset's (the light preset with its
-            # refinement), so the codec's advantage is also measured at equal design
-            fp_cfg = light.with_(**{f: getattr(photo, f) for f in photo.__dataclass_fields__ if f.startswith("photo_")})
-            say(f"{entry.name}: flow+photo (DIS through the light preset and the refinement)")
-            fp = stream(fp_cfg, baselines=("flow",), flow_photo=True)
-            r = bench_row(
-                fp,
-                "flow",
-                label="flow+photo (DIS, light + refinement)",
-                group="baseline",
-                config=fp_cfg,
-                static=static,
-                oracle=oracle,
-            )
-            r["method"] = "flow+photo"
-            r["zoo"] = _zoo_metrics(method_series(fp, "flow"), static, unit, r)
+        r = _flow_photo_row(entry, presets, stream, light, static, oracle, unit, say)
+        if r is not None:
             rows.append(r)
         for name in presets:
             say(f"{entry.name}: preset {name}")
@@ -774,27 +760,85 @@ def _run_scene(
             r = bench_row(res, "codec", label=name, group="preset", config=cfg, static=static, oracle=oracle)
             r["zoo"] = _zoo_metrics(method_series(res, "codec"), static, unit, r)
             rows.append(r)
-        flow_photo = next((r["zoo"] for r in rows if r["method"] == "flow+photo"), None)
-        for r in rows:  # the presets against the flow baselines (null for the baselines themselves)
-            z = r["zoo"]
-            for key, src in (("codec_minus_flow_last", "delta_psnr_last"), ("codec_minus_flow", "delta_psnr")):
-                z[key] = (
-                    None
-                    if r["method"] != "codec" or z.get(src) is None or flow.get(src) is None
-                    else z[src] - flow[src]
-                )
-            for key, src in (
-                ("codec_minus_flow_photo_last", "delta_psnr_last"),
-                ("codec_minus_flow_photo", "delta_psnr"),
-            ):
-                z[key] = (
-                    None
-                    if flow_photo is None or r["method"] != "codec" or z.get(src) is None or flow_photo.get(src) is None
-                    else z[src] - flow_photo[src]
-                )
+        _against_flow(rows, flow)
         caught = sorted({str(x.message).splitlines()[0] for x in w})
     scene = make_scene(entry.synth, seed=seed)
-    sc: dict[str, Any] = {
+    sc = _scene_entry(entry, seed, frames, base, ds, scene, unit)
+    sc.update(dataset_s=dataset_s, wall_s=time.perf_counter() - t0, warnings=caught, rows=rows)
+    if entry.fast_part:
+        px = part_image_motion_px(scene, entry.fast_part, frames=frames)
+        sc["fast_part"] = {
+            "part": entry.fast_part,
+            "px_per_frame_max_view_median": json_number(np.nanmedian(np.nanmax(px, axis=1))),
+        }
+    return sc
+
+
+def _baseline_rows(base, light, static, oracle, unit: float) -> list[dict[str, Any]]:
+    """The rows of the static, oracle and flow baselines (one run ``base`` of the light preset ``light``), each with
+    its ``zoo`` figures (``unit``: the scene's length scale)."""
+    rows = []
+    for method, label, cfg in (
+        ("static", "static", None),
+        ("oracle", "oracle", None),
+        ("flow", "flow (DIS, light)", light),
+    ):
+        r = bench_row(base, method, label=label, group="baseline", config=cfg, static=static, oracle=oracle)
+        r["zoo"] = _zoo_metrics(method_series(base, method), static, unit, r)
+        rows.append(r)
+    return rows
+
+
+def _flow_photo_row(entry: ZooScene, presets, stream, light, static, oracle, unit: float, say):
+    """The flow+photo baseline's row when a preset runs the photometric refinement (else None): the flow vectors
+    through the same closed loop as the photo preset's (the light preset with its refinement), so the codec's advantage
+    is also measured at equal design. ``stream(cfg, **options)`` runs the scene."""
+    photo = next((c for c in map(UpdateConfig.from_spec, presets) if c.photo_iterations > 0), None)
+    if photo is None:
+        return None
+    fp_cfg = light.with_(**{f: getattr(photo, f) for f in photo.__dataclass_fields__ if f.startswith("photo_")})
+    say(f"{entry.name}: flow+photo (DIS through the light preset and the refinement)")
+    fp = stream(fp_cfg, baselines=("flow",), flow_photo=True)
+    r = bench_row(
+        fp,
+        "flow",
+        label="flow+photo (DIS, light + refinement)",
+        group="baseline",
+        config=fp_cfg,
+        static=static,
+        oracle=oracle,
+    )
+    r["method"] = "flow+photo"
+    r["zoo"] = _zoo_metrics(method_series(fp, "flow"), static, unit, r)
+    return r
+
+
+def _against_flow(rows: list[dict[str, Any]], flow: dict[str, Any]) -> None:
+    """The presets against the flow baselines, into each row's ``zoo`` figures: ``codec_minus_flow(_last)`` against
+    ``flow`` (the flow row's figures) and ``codec_minus_flow_photo(_last)`` against flow+photo's (null for the
+    baselines themselves, and where a figure is missing)."""
+    flow_photo = next((r["zoo"] for r in rows if r["method"] == "flow+photo"), None)
+    for r in rows:
+        z = r["zoo"]
+        for key, src in (("codec_minus_flow_last", "delta_psnr_last"), ("codec_minus_flow", "delta_psnr")):
+            z[key] = (
+                None if r["method"] != "codec" or z.get(src) is None or flow.get(src) is None else z[src] - flow[src]
+            )
+        for key, src in (
+            ("codec_minus_flow_photo_last", "delta_psnr_last"),
+            ("codec_minus_flow_photo", "delta_psnr"),
+        ):
+            z[key] = (
+                None
+                if flow_photo is None or r["method"] != "codec" or z.get(src) is None or flow_photo.get(src) is None
+                else z[src] - flow_photo[src]
+            )
+
+
+def _scene_entry(entry: ZooScene, seed: int, frames: int, base, ds, scene, unit: float) -> dict[str, Any]:
+    """The description part of a scene's zoo entry: the scene, its seed and tier, the rig, frames, cameras,
+    resolution, Gaussians and length scale (the caller adds the timings, warnings and rows, in that order)."""
+    return {
         "scene": entry.name,
         "seed": seed,
         "tier": entry.tier,
@@ -810,18 +854,7 @@ def _run_scene(
         "resolution": [int(ds.train.width), int(ds.train.height)],
         "gaussians": int(scene.num_gaussians),
         "length_scale": unit,
-        "dataset_s": dataset_s,
-        "wall_s": time.perf_counter() - t0,
-        "warnings": caught,
-        "rows": rows,
     }
-    if entry.fast_part:
-        px = part_image_motion_px(scene, entry.fast_part, frames=frames)
-        sc["fast_part"] = {
-            "part": entry.fast_part,
-            "px_per_frame_max_view_median": json_number(np.nanmedian(np.nanmax(px, axis=1))),
-        }
-    return sc
 
 
 # ---------------------------------------------------------------------------------------------------- the table
