@@ -3,8 +3,15 @@
 from __future__ import annotations
 
 import os
+import signal
 import sys
+import threading
 import time
+import warnings
+
+from ..config import PRESETS
+from ..io import open_dataset, user_cache_dir
+from .options import add_dataset_argument, add_decoder_arguments, add_layout_argument, check_exists
 
 __all__ = ["register", "view_command", "require_viser"]
 
@@ -14,7 +21,7 @@ DEFAULT_HISTORY_MB = 1024
 def require_viser():
     """Import viser, or raise a one-line RuntimeError that says how to install the viewer."""
     try:
-        import viser
+        import viser  # optional dependency (the ``view`` extra)
     except ImportError:
         raise RuntimeError(
             'view: the browser viewer needs viser; install it with  pip install -e ".[view]"  (or pip install '
@@ -24,9 +31,7 @@ def require_viser():
 
 
 def register(subparsers) -> None:
-    from ..config import PRESETS
-    from .options import add_dataset_argument, add_decoder_arguments, add_layout_argument
-
+    """Add ``view``: the dataset, the preset and device, the server's address, the playback, the decoders."""
     p = subparsers.add_parser(
         "view",
         help="watch the stream in a browser from any viewpoint (viser page: orbit, timeline, overlays)",
@@ -86,35 +91,17 @@ def register(subparsers) -> None:
 
 
 def view_command(args) -> int:
+    """``codgs-warp view``: check the options, open the dataset, start the player and the server, serve until Ctrl-C
+    or SIGTERM, then stop everything in order."""
     require_viser()
-    import warnings
-
-    from ..io import open_dataset
-    from ..viewer.app import ViewerServer, check_port_free
-    from ..viewer.player import StreamPlayer
-    from .options import check_exists
+    from ..viewer.app import ViewerServer, check_port_free  # deferred: viser is optional; keeps `--help` fast
+    from ..viewer.player import StreamPlayer  # deferred: keeps `codgs-warp --help` fast
 
     check_port_free(args.host, args.port)  # before any work: a second server on a taken port stops here
     # a tab that closes while its frame is in flight: viser warns that the frame went nowhere, which is expected
     warnings.filterwarnings("ignore", message="Queued a .* on a closed connection")
-
-    if args.demo:
-        if args.dataset:
-            raise ValueError("view: give a DATASET or --demo, not both")
-        from ..io import user_cache_dir
-        from ..synth.cache import DEMO_NAME, demo_dataset
-
-        sys.stderr.write(f"codgs-warp: demo scene in {os.path.join(user_cache_dir(), DEMO_NAME)}\n")
-        path = demo_dataset(device=args.device)
-    elif args.dataset:
-        path = check_exists(args.dataset)
-    else:
-        raise ValueError("view: give a DATASET folder or --demo")
-    if args.frames is not None and args.frames <= 0:
-        raise ValueError(f"--frames must be positive, got {args.frames}")
-    if not args.speed > 0:
-        raise ValueError(f"--speed must be positive, got {args.speed}")
-    check_exists(args.keyframes, "--keyframes")
+    path = _dataset_path(args)
+    _check_args(args)
     ds = open_dataset(path, layout=args.layout)
     player = server = None
     try:
@@ -136,14 +123,7 @@ def view_command(args) -> int:
         max_size = args.max_size if args.max_size is not None else (1280 if player.device.is_cuda else 512)
         server = ViewerServer(player, host=args.host, port=args.port, max_size=max_size)
         player.start()
-        where = "this machine only" if args.host in ("127.0.0.1", "localhost", "::1") else f"listening on {args.host}"
-        print(
-            f"codgs-warp view: {server.url}  ({where}; {ds.num_frames} frames, preset {args.preset}, "
-            f"device {player.device}; Ctrl-C stops)",
-            flush=True,
-        )
-        while True:
-            time.sleep(0.25)
+        _serve(args, ds, player, server)
     except KeyboardInterrupt as e:  # Ctrl-C, or SIGTERM (raised as a KeyboardInterrupt subclass by the CLI)
         how = "terminated" if type(e).__name__ == "Terminated" else "interrupted"
         sys.stderr.write(f"codgs-warp: view: {how}, stopping (a render in flight finishes first)\n")
@@ -156,13 +136,46 @@ def view_command(args) -> int:
         _shutdown(server, player)
 
 
+def _dataset_path(args) -> str:
+    """The DATASET argument, or the demo scene (synthesised into the cache once) with ``--demo``."""
+    if args.demo:
+        if args.dataset:
+            raise ValueError("view: give a DATASET or --demo, not both")
+        from ..synth.cache import DEMO_NAME, demo_dataset  # deferred: keeps `codgs-warp --help` fast
+
+        sys.stderr.write(f"codgs-warp: demo scene in {os.path.join(user_cache_dir(), DEMO_NAME)}\n")
+        return demo_dataset(device=args.device)
+    if args.dataset:
+        return check_exists(args.dataset)
+    raise ValueError("view: give a DATASET folder or --demo")
+
+
+def _check_args(args) -> None:
+    """``--frames`` and ``--speed`` positive, the ``--keyframes`` folder there: before the dataset is opened."""
+    if args.frames is not None and args.frames <= 0:
+        raise ValueError(f"--frames must be positive, got {args.frames}")
+    if not args.speed > 0:
+        raise ValueError(f"--speed must be positive, got {args.speed}")
+    check_exists(args.keyframes, "--keyframes")
+
+
+def _serve(args, ds, player, server) -> None:
+    """Print the viewer's address, then wait (the player and the server work on their own threads) until Ctrl-C or
+    SIGTERM raises."""
+    where = "this machine only" if args.host in ("127.0.0.1", "localhost", "::1") else f"listening on {args.host}"
+    print(
+        f"codgs-warp view: {server.url}  ({where}; {ds.num_frames} frames, preset {args.preset}, "
+        f"device {player.device}; Ctrl-C stops)",
+        flush=True,
+    )
+    while True:
+        time.sleep(0.25)
+
+
 def _shutdown(server, player) -> list[str]:
     """Stop in order, each waited for: the render threads and the panel, the server, then the stream (its decoders);
     a second Ctrl-C or SIGTERM meanwhile is ignored, so the shutdown is not cut short (that left a render thread
     running into the interpreter's exit, which aborted the process). Returns the threads still alive."""
-    import signal
-    import threading
-
     left: list[str] = []
     saved = {}
     if threading.current_thread() is threading.main_thread():

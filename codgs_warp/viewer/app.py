@@ -9,8 +9,9 @@ stream plays or not: a playing stream at rest is shown at full resolution, at th
 Bandwidth thus follows the canvas, not the number of Gaussians (the nerfview pattern).
 
 Everything else is shared by all tabs: the playhead (:class:`~codgs_warp.viewer.player.StreamPlayer`), the GUI
-panel and the scene: the rig's cameras as frustums (held-out ones red; a click looks through one), and the
-current P-frame's overlays from :mod:`codgs_warp.viewer.compose`. Closing a tab stops only its render thread.
+panel (:class:`~codgs_warp.viewer.panel.ViewerPanel`, whose widgets call the server's setters) and the scene: the
+rig's cameras as frustums (held-out ones red; a click looks through one), and the current P-frame's overlays from
+:mod:`codgs_warp.viewer.compose`. Closing a tab stops only its render thread.
 """
 
 from __future__ import annotations
@@ -25,8 +26,7 @@ import time
 
 import numpy as np
 
-from ..stages import END_TO_END_STAGES
-from .camera import fit_size, viewer_camera, viewer_pose
+from .camera import fit_size, quat_to_matrix, viewer_camera, viewer_pose
 from .compose import (
     ViewRenderer,
     correspondence_segments,
@@ -37,18 +37,13 @@ from .compose import (
     voxel_overlay,
 )
 from .history import HistoryFrame
-from .player import PRESET_NAMES, StreamPlayer
+from .panel import SHOW_MODES, ViewerPanel
+from .player import StreamPlayer
 
 __all__ = ["ViewerServer", "ClientView", "PortInUseError", "check_port_free", "SHOW_MODES", "VISER_VERSION", "REST_S"]
 
 VISER_VERSION = "1.1.1"
 """The viser release the viewer is built and tested against (pinned by the ``view`` extra)."""
-
-SHOW_MODES = ("stream", "stream | keyframe", "stream | reference")
-"""What the main view shows: the streamed Gaussians; beside them the GOP's static keyframe at the same camera; or
-beside them the reference image of a held-out camera (choosing it looks through that camera). Each half keeps the
-browser camera's vertical field of view (a centred crop); the 3D scene (frustums, overlays) is hidden in the two
-side-by-side modes, where it would not line up with the halves."""
 
 _TRAIN_COLOUR = (40, 110, 220)
 _TEST_COLOUR = (220, 40, 40)
@@ -96,14 +91,6 @@ def _world_up(rig) -> np.ndarray:
         u = np.zeros(3)
         u[k] = 1.0 if ups.mean(0)[k] > 0 else -1.0
     return u
-
-
-def _fmt(v, spec: str, unit: str = "") -> str:
-    try:
-        v = float(v)
-    except (TypeError, ValueError):
-        return "–"
-    return format(v, spec) + unit if math.isfinite(v) else "–"
 
 
 class ClientView(threading.Thread):
@@ -241,7 +228,7 @@ class ViewerServer:
         moving_ms: float = 80.0,
         depth_composite: bool = True,
     ):
-        import viser
+        import viser  # optional dependency (the ``view`` extra)
 
         if int(max_size) < 16:
             raise ValueError(f"--max-size must be at least 16 pixels, got {max_size}")
@@ -262,7 +249,6 @@ class ViewerServer:
         self._stopping = False
         self._overlay_handles: dict[str, object] = {}
         self._overlay_key = None
-        self._md_text: dict[int, str] = {}
         self._mv_key = None
         self._mv_renderer = ViewRenderer(player.device, player.background, lock=player.device_lock)
 
@@ -279,7 +265,7 @@ class ViewerServer:
         self.url = f"http://{shown}:{self.port}"
 
         self._setup_scene()
-        self._setup_gui()
+        self.panel = ViewerPanel(self)
         self.server.on_client_connect(self._on_connect)
         self.server.on_client_disconnect(self._on_disconnect)
         player.add_listener(self._dirty.set)
@@ -334,8 +320,8 @@ class ViewerServer:
         ic.fov = float(fov)
 
     def _look_at(self, pos, wxyz) -> np.ndarray:
-        from .camera import quat_to_matrix
-
+        """The point ``client.camera.look_at`` gets for a camera at ``pos`` looking along ``wxyz``'s z axis: where the
+        view axis passes the scene centre (at least 5 % of the scene's extent ahead)."""
         fwd = quat_to_matrix(wxyz)[:, 2]
         d = float(np.dot(self.scene_centre - pos, fwd))
         return np.asarray(pos) + fwd * max(d, 0.05 * self.extent)
@@ -360,171 +346,39 @@ class ViewerServer:
             v.moved_at = time.monotonic()
             v.wake.set()
 
-    # ------------------------------------------------------------------ GUI
-    def _setup_gui(self) -> None:
-        # Longer than 60 lines: the panel's widgets in the order the page shows them, one folder after the other; the
-        # callbacks are methods of their own, so what is left is the layout itself, read best in one place.
-        p = self.player
-        gui = self.server.gui
-        gui.configure_theme(control_width="large", show_share_button=False)
-        gui.set_panel_label("codgs-warp view")
-        with gui.add_folder("Playback"):
-            self.play_button = gui.add_button("Play", icon=None, visible=not p.playing, hint="play the stream")
-            self.pause_button = gui.add_button("Pause", visible=p.playing, hint="pause (the stream waits too)")
-            self.step_back = gui.add_button("Step back", hint="previous frame held")
-            self.step_fwd = gui.add_button("Step forward", hint="next frame (streamed if needed)")
-            self.frame_slider = gui.add_slider(
-                "Frame",
-                min=0,
-                max=max(1, p.num_frames - 1),
-                step=1,
-                initial_value=0,
-                hint="frames already streamed (kept up to --history-mb)",
-            )
-            self.speed_slider = gui.add_slider(
-                "Speed",
-                min=0.1,
-                max=4.0,
-                step=0.1,
-                initial_value=float(min(max(p.speed, 0.1), 4.0)),
-                hint="x the dataset's frame rate",
-            )
-            self.loop_box = gui.add_checkbox("Loop", initial_value=p.loop)
-            self.status_md = gui.add_markdown("starting…")
-        with gui.add_folder("View"):
-            self.show_dd = gui.add_dropdown("Show", SHOW_MODES, initial_value=SHOW_MODES[0])
-            names = ["free"] + [f"train {n}" for n in p.train.names] + [f"held-out {n}" for n in p.test.names]
-            self.through_dd = gui.add_dropdown("Look through", names, initial_value="free", hint="or click a frustum")
-            if p.test.count:
-                self.ref_dd = gui.add_dropdown(
-                    "Reference",
-                    [f"held-out {n}" for n in p.test.names],
-                    initial_value=f"held-out {p.test.names[0]}",
-                    hint="held-out camera of 'stream | reference'",
-                )
-            else:
-                self.ref_dd = None
-            self.size_slider = gui.add_slider(
-                "Max size",
-                min=64,
-                max=2048,
-                step=32,
-                initial_value=int(min(max(self.max_size, 64), 2048)),
-                hint="longest side of a full-resolution render, px",
-            )
-            self.frustum_box = gui.add_checkbox("Frustums", initial_value=True)
-        with gui.add_folder("Overlays"):
-            self.corr_box = gui.add_checkbox(
-                "Lifted MVs",
-                initial_value=False,
-                hint="the 3D correspondences p_s -> p_d lifted from the motion vectors, coloured by camera",
-            )
-            self.voxel_box = gui.add_checkbox(
-                "Voxel motion field", initial_value=False, hint="valid voxels coloured by motion"
-            )
-            self.scale_dd = gui.add_dropdown("Voxel scale", ["all"], initial_value="all")
-            self.invalid_box = gui.add_checkbox("Invalid voxels", initial_value=False)
-            self.exaggerate = gui.add_slider(
-                "Exaggerate", min=1, max=200, step=1, initial_value=20, hint="motion drawn this many times its length"
-            )
-            self.mv_box = gui.add_checkbox(
-                "Motion vectors", initial_value=False, hint="the codec's vectors of one train camera"
-            )
-            self.mv_dd = gui.add_dropdown(
-                "MV camera", [f"train {n}" for n in p.train.names], initial_value=f"train {p.train.names[0]}"
-            )
-            self.mv_image = gui.add_image(np.full((8, 8, 3), 40, np.uint8), label="motion vectors", visible=False)
-            self.overlay_md = gui.add_markdown("")
-        with gui.add_folder("Stream"):
-            self.preset_dd = gui.add_dropdown(
-                "Preset", PRESET_NAMES, initial_value=p.preset, hint="restarts from the last I-frame"
-            )
-            self.stats_md = gui.add_markdown("waiting for the first frame…")
+    # ------------------------------------------------------------------ settings (the panel's widgets call these)
+    def set_show_mode(self, mode: str, client=None) -> None:
+        """Show ``mode`` (one of :data:`SHOW_MODES`) in every tab; choosing the reference mode from ``client`` looks
+        through the reference camera there."""
+        self.show_mode = mode
+        self.version += 1
+        # frustums and overlays are drawn for the whole canvas: they would not line up with the halves
+        self.server.scene.set_global_visibility(self.show_mode == SHOW_MODES[0])
+        if self.show_mode == "stream | reference" and client is not None and self.player.test.count:
+            self.look_through(client, "held-out", self.reference_index)
+        self.wake_views()
 
-        @self.play_button.on_click
-        def _(ev) -> None:
-            p.play()
+    def set_reference(self, index: int, client=None) -> None:
+        """Compare with held-out camera ``index`` in the reference mode (where ``client`` then looks through it)."""
+        self.reference_index = index
+        self.version += 1
+        if client is not None and self.show_mode == "stream | reference":
+            self.look_through(client, "held-out", self.reference_index)
+        self.wake_views()
 
-        @self.pause_button.on_click
-        def _(ev) -> None:
-            p.pause()
+    def set_max_size(self, max_size: int) -> None:
+        """Render full-resolution frames at most ``max_size`` pixels on the long side from now on."""
+        self.max_size = int(max_size)
+        self.wake_views()
 
-        @self.step_back.on_click
-        def _(ev) -> None:
-            p.step(-1)
+    def show_frustums(self, on: bool) -> None:
+        """Show or hide the rig's frustums (and the held-out cameras' labels)."""
+        for h in self.frustums:
+            h.visible = bool(on)
 
-        @self.step_fwd.on_click
-        def _(ev) -> None:
-            p.step(+1)
-
-        @self.frame_slider.on_update
-        def _(ev) -> None:
-            if ev.client is not None:  # a user's move, not the playhead's echo
-                p.seek(int(self.frame_slider.value))
-
-        @self.speed_slider.on_update
-        def _(ev) -> None:
-            p.speed = float(self.speed_slider.value)
-
-        @self.loop_box.on_update
-        def _(ev) -> None:
-            p.loop = bool(self.loop_box.value)
-
-        @self.show_dd.on_update
-        def _(ev) -> None:
-            self.show_mode = self.show_dd.value
-            self.version += 1
-            # frustums and overlays are drawn for the whole canvas: they would not line up with the halves
-            self.server.scene.set_global_visibility(self.show_mode == SHOW_MODES[0])
-            if self.show_mode == "stream | reference" and ev.client is not None and p.test.count:
-                self.look_through(ev.client, "held-out", self.reference_index)
-            self._wake_views()
-
-        @self.through_dd.on_update
-        def _(ev) -> None:
-            v = self.through_dd.value
-            if ev.client is None or v == "free":
-                return
-            kind, _, name = v.partition(" ")
-            rig = self.rigs[kind]
-            self.look_through(ev.client, kind, list(rig.names).index(name))
-            self.through_dd.value = "free"  # an action, not a state: the same camera can be chosen again
-
-        if self.ref_dd is not None:
-
-            @self.ref_dd.on_update
-            def _(ev) -> None:
-                self.reference_index = list(p.test.names).index(self.ref_dd.value.partition(" ")[2])
-                self.version += 1
-                if ev.client is not None and self.show_mode == "stream | reference":
-                    self.look_through(ev.client, "held-out", self.reference_index)
-                self._wake_views()
-
-        @self.size_slider.on_update
-        def _(ev) -> None:
-            self.max_size = int(self.size_slider.value)
-            self._wake_views()
-
-        @self.frustum_box.on_update
-        def _(ev) -> None:
-            for h in self.frustums:
-                h.visible = bool(self.frustum_box.value)
-
-        for box in (
-            self.corr_box,
-            self.voxel_box,
-            self.scale_dd,
-            self.invalid_box,
-            self.exaggerate,
-            self.mv_box,
-            self.mv_dd,
-        ):
-            box.on_update(lambda ev: self._dirty.set())
-
-        @self.preset_dd.on_update
-        def _(ev) -> None:
-            if ev.client is not None:
-                p.set_preset(self.preset_dd.value)
+    def overlays_changed(self) -> None:
+        """An overlay setting changed: the panel thread redraws the overlays."""
+        self._dirty.set()
 
     # ------------------------------------------------------------------ clients
     def _on_connect(self, client) -> None:
@@ -543,7 +397,8 @@ class ViewerServer:
             v.running = False
             v.wake.set()
 
-    def _wake_views(self) -> None:
+    def wake_views(self) -> None:
+        """Wake every tab's render thread (what it renders may have changed)."""
         with self._views_lock:
             views = list(self._views.values())
         for v in views:
@@ -578,11 +433,11 @@ class ViewerServer:
                 break
             try:
                 frame = self.player.current
-                self._update_controls(frame)
+                self.panel.update_controls(frame)
                 if frame is not last_frame:
                     last_frame = frame
-                    self._wake_views()
-                    self._update_stats(frame)
+                    self.wake_views()
+                    self.panel.update_stats(frame)
                 self._update_overlays(frame)
             except Exception as e:  # noqa: BLE001 - the panel must not take the server down
                 sys.stderr.write(
@@ -591,138 +446,87 @@ class ViewerServer:
                 )
                 time.sleep(0.2)
 
-    def _set_content(self, md, text: str) -> None:
-        """Set a markdown panel only when its text changes (each assignment is a message to every tab)."""
-        if self._md_text.get(id(md)) != text:
-            md.content = text
-            self._md_text[id(md)] = text
-
-    def _update_controls(self, frame: HistoryFrame | None) -> None:
-        p = self.player
-        st = p.status()
-        self.play_button.visible = not st["playing"]
-        self.pause_button.visible = st["playing"]
-        if frame is not None:
-            self.frame_slider.value = int(frame.index)
-        if self.preset_dd.value != st["preset"]:
-            self.preset_dd.value = st["preset"]
-        lines = []
-        what = f"playing at {st['speed']:.1f}×" if st["playing"] else "paused"
-        fr = "–" if st["frame"] is None else str(st["frame"])
-        lines.append(f"**frame {fr}** of 0–{st['num_frames'] - 1} · {what}")
-        if st["kept"]:
-            lo, hi, n = st["kept"]
-            lines.append(
-                f"kept: {n} frames ({lo}–{hi}), {st['history_bytes'] / 2**20:.1f} of {st['history_limit'] / 2**20:.0f} "
-                "MiB" + (f", {st['evicted']} dropped" if st["evicted"] else "")
-            )
-        if st["restarting_from"] is not None:
-            lines.append(f"restarting from I-frame {st['restarting_from']} with **{st['preset']}**…")
-        elif st["target"] != st["frame"] and st["frame"] is not None:
-            lines.append(f"streaming frame {st['target']}…")
-        if st["error"]:
-            lines.append(f"**stream stopped:** {st['error']}")
-        self._set_content(self.status_md, "  \n".join(lines))
-
-    def _update_stats(self, frame: HistoryFrame | None) -> None:
-        if frame is None:
-            return
-        p = self.player
-        ms = frame.ms
-        rows = [
-            (k, ms[k]) for k in END_TO_END_STAGES + ("end_to_end",) if k in ms
-        ]  # the stages the sum adds, then the sum
-        out = [
-            f"**frame {frame.index}** ({frame.kind}) · preset **{frame.preset}** · {frame.means.shape[0]:,} Gaussians"
-            + (" · update rolled back (NaN)" if frame.skipped else ""),
-            "",
-            "| stage | ms |",
-            "|---|---:|",
-        ]
-        out += [f"| {k.replace('_', ' ')} | {v:.1f} |" for k, v in rows]
-        m = frame.metrics
-        out.append("")
-        if math.isfinite(m.get("psnr", math.nan)):
-            per = ", ".join(f"{n}: {_fmt(v, '.2f', ' dB')}" for n, v in zip(p.test.names, m.get("psnr_per_camera", [])))
-            out.append(
-                f"PSNR **{_fmt(m['psnr'], '.2f', ' dB')}** · SSIM **{_fmt(m.get('ssim'), '.4f')}** on the held-out "
-                f"cameras (PSNR of {per})"
-            )
-        else:
-            out.append("PSNR / SSIM: no reference image for this frame")
-        if math.isfinite(m.get("motion_error_mm", math.nan)):
-            out.append("")
-            out.append(f"motion error {_fmt(m['motion_error_mm'], '.2f', ' mm')} (against the ground truth)")
-        self._set_content(self.stats_md, "\n".join(out))
-
     def _update_overlays(self, frame: HistoryFrame | None) -> None:
-        p = self.player
-        sc = self.server.scene
+        """The 3D overlays of ``frame`` as the panel's Overlays folder asks (redrawn only when that or the frame
+        changed), their notes in the panel, then the motion-vector image."""
+        w = self.panel
         fields = frame.voxel_fields if frame is not None else None
         if fields:
             opts = ["all"] + [f"s{k + 1} = {f.scale:.3g} m" for k, f in enumerate(fields)]
-            if tuple(self.scale_dd.options) != tuple(opts):
-                keep = self.scale_dd.value if self.scale_dd.value in opts else "all"
-                self.scale_dd.options = opts
-                self.scale_dd.value = keep
+            if tuple(w.scale_dd.options) != tuple(opts):
+                keep = w.scale_dd.value if w.scale_dd.value in opts else "all"
+                w.scale_dd.options = opts
+                w.scale_dd.value = keep
         key = (
             frame,
-            self.corr_box.value,
-            self.voxel_box.value,
-            self.scale_dd.value,
-            self.invalid_box.value,
-            float(self.exaggerate.value),
+            w.corr_box.value,
+            w.voxel_box.value,
+            w.scale_dd.value,
+            w.invalid_box.value,
+            float(w.exaggerate.value),
         )
         if key != self._overlay_key:
             self._overlay_key = key
-            k = float(self.exaggerate.value)
-            want: dict[str, tuple] = {}
-            notes = []
-            if frame is not None and frame.kind != "P":
-                notes.append(f"frame {frame.index} is an I-frame: the keyframe, no motion")
-            if self.corr_box.value and frame is not None and frame.correspondences is not None:
-                ps, pd, cam = frame.correspondences
-                pts, col = correspondence_segments(ps, pd, cam, p.train.count, exaggerate=k)
-                if len(pts):
-                    want["/overlays/correspondences"] = ("lines", pts, col)
-                notes.append(f"{len(ps):,} correspondences (x{k:g}, coloured by camera)")
-            if self.voxel_box.value and fields:
-                sel = self.scale_dd.value
-                for s, f in enumerate(fields):
-                    if sel != "all" and not sel.startswith(f"s{s + 1} "):
-                        continue
-                    ov = voxel_overlay(f, exaggerate=k, show_invalid=bool(self.invalid_box.value))
-                    if len(ov["points"]):
-                        want[f"/overlays/voxels/s{s + 1}"] = ("points", ov["points"], ov["colors"], 0.12 * ov["scale"])
-                    if len(ov["segments"]):
-                        want[f"/overlays/voxels/s{s + 1}_motion"] = ("lines", ov["segments"], ov["segment_colors"])
-                    lo, hi = ov["range_mm"]
-                    colour = f"motion {lo:.2f}–{hi:.2f} mm (viridis)" if hi > lo else f"all move {hi:.2f} mm"
-                    notes.append(
-                        f"s{s + 1} = {ov['scale']:.3g} m: {ov['valid']} valid of {ov['occupied']} voxels, "
-                        f"{ov['moving']} moving; {colour}"
-                    )
-            for name in [n for n in self._overlay_handles if n not in want]:
-                self._overlay_handles.pop(name).remove()
-            for name, spec in want.items():
-                if spec[0] == "lines":
-                    self._overlay_handles[name] = sc.add_line_segments(
-                        name, spec[1], spec[2], thickness=2.0, thickness_units="screen"
-                    )
-                else:
-                    self._overlay_handles[name] = sc.add_point_cloud(
-                        name, spec[1], spec[2], point_size=spec[3], point_shape="rounded", point_shading="flat"
-                    )
-            self._set_content(self.overlay_md, "  \n".join(notes))
+            want, notes = self._overlay_specs(frame, fields)
+            self._draw_overlays(want)
+            w.set_content(w.overlay_md, "  \n".join(notes))
         self._update_motion_vectors(frame)
+
+    def _overlay_specs(self, frame: HistoryFrame | None, fields) -> tuple[dict[str, tuple], list[str]]:
+        """What the overlays of ``frame`` should be: {scene name: ("lines", segments, colours) | ("points", points,
+        colours, size)} for the lifted correspondences and the chosen scales' voxel fields, and one note per item."""
+        w = self.panel
+        k = float(w.exaggerate.value)
+        want: dict[str, tuple] = {}
+        notes = []
+        if frame is not None and frame.kind != "P":
+            notes.append(f"frame {frame.index} is an I-frame: the keyframe, no motion")
+        if w.corr_box.value and frame is not None and frame.correspondences is not None:
+            ps, pd, cam = frame.correspondences
+            pts, col = correspondence_segments(ps, pd, cam, self.player.train.count, exaggerate=k)
+            if len(pts):
+                want["/overlays/correspondences"] = ("lines", pts, col)
+            notes.append(f"{len(ps):,} correspondences (x{k:g}, coloured by camera)")
+        if w.voxel_box.value and fields:
+            sel = w.scale_dd.value
+            for s, f in enumerate(fields):
+                if sel != "all" and not sel.startswith(f"s{s + 1} "):
+                    continue
+                ov = voxel_overlay(f, exaggerate=k, show_invalid=bool(w.invalid_box.value))
+                if len(ov["points"]):
+                    want[f"/overlays/voxels/s{s + 1}"] = ("points", ov["points"], ov["colors"], 0.12 * ov["scale"])
+                if len(ov["segments"]):
+                    want[f"/overlays/voxels/s{s + 1}_motion"] = ("lines", ov["segments"], ov["segment_colors"])
+                lo, hi = ov["range_mm"]
+                colour = f"motion {lo:.2f}–{hi:.2f} mm (viridis)" if hi > lo else f"all move {hi:.2f} mm"
+                notes.append(
+                    f"s{s + 1} = {ov['scale']:.3g} m: {ov['valid']} valid of {ov['occupied']} voxels, "
+                    f"{ov['moving']} moving; {colour}"
+                )
+        return want, notes
+
+    def _draw_overlays(self, want: dict[str, tuple]) -> None:
+        """Remove the overlays not in ``want`` and (re)draw those in it (see :meth:`_overlay_specs`)."""
+        sc = self.server.scene
+        for name in [n for n in self._overlay_handles if n not in want]:
+            self._overlay_handles.pop(name).remove()
+        for name, spec in want.items():
+            if spec[0] == "lines":
+                self._overlay_handles[name] = sc.add_line_segments(
+                    name, spec[1], spec[2], thickness=2.0, thickness_units="screen"
+                )
+            else:
+                self._overlay_handles[name] = sc.add_point_cloud(
+                    name, spec[1], spec[2], point_size=spec[3], point_shape="rounded", point_shading="flat"
+                )
 
     def _update_motion_vectors(self, frame: HistoryFrame | None) -> None:
         p = self.player
-        on = bool(self.mv_box.value)
-        self.mv_image.visible = on
+        on = bool(self.panel.mv_box.value)
+        self.panel.mv_image.visible = on
         if not on or frame is None:
             return
-        c = list(p.train.names).index(self.mv_dd.value.partition(" ")[2])
+        c = list(p.train.names).index(self.panel.mv_dd.value.partition(" ")[2])
         key = (frame, c)
         if key == self._mv_key:
             return
@@ -737,7 +541,7 @@ class ViewerServer:
                 under,
                 title=f"train {p.train.names[c]}, frame {frame.index}: {frame.motions[c].num_blocks} blocks",
             )
-        self.mv_image.image = img
+        self.panel.mv_image.image = img
 
     # ------------------------------------------------------------------ shutdown
     def stop(self, timeout: float = 60.0) -> list[str]:

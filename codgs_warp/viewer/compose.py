@@ -7,12 +7,16 @@ The colours and quantities come from :mod:`codgs_warp.viz` (``camera_colours``, 
 
 from __future__ import annotations
 
+import contextlib
 import time
 
+import cv2
 import numpy as np
 import warp as wp
 
 from ..cameras import Camera, CameraRig
+from ..rendering import Rasterizer
+from ..viz import camera_colours, figure_png, plot_motion_vectors, voxel_colours, voxel_displacements
 from .history import HistoryFrame
 
 __all__ = [
@@ -50,10 +54,6 @@ class ViewRenderer:
     """
 
     def __init__(self, device=None, background=(0.0, 0.0, 0.0), *, lock=None):
-        import contextlib
-
-        from ..rendering import Rasterizer
-
         self._lock = lock if lock is not None else contextlib.nullcontext()
         self.rasterizer = Rasterizer(device)
         self.device = self.rasterizer.device
@@ -122,8 +122,6 @@ class ViewRenderer:
 def fit_cover(image: np.ndarray, width: int, height: int, background=(0, 0, 0)) -> np.ndarray:
     """``image`` [h,w,3] uint8 scaled to ``height`` rows (aspect kept) and centred in ``width`` columns, cropped or
     padded with ``background`` (uint8 RGB): the same vertical field of view as a render of that height."""
-    import cv2
-
     img = np.asarray(image, dtype=np.uint8)
     h, w = img.shape[:2]
     H, W = int(height), int(width)
@@ -154,8 +152,6 @@ def side_by_side(left: np.ndarray, right: np.ndarray, *, divider: int = 2) -> np
 
 def put_label(image: np.ndarray, text: str) -> np.ndarray:
     """Write ``text`` in the top-left corner of a uint8 image (in place; white on a dark box) and return it."""
-    import cv2
-
     H = image.shape[0]
     scale = max(0.35, min(1.0, H / 700.0))
     th = max(1, int(round(scale * 2)))
@@ -187,8 +183,6 @@ def correspondence_segments(
     Returns:
         (points float32 [P',2,3], colours uint8 [P',2,3]).
     """
-    from ..viz import camera_colours
-
     ps = np.asarray(p_s, np.float64).reshape(-1, 3)
     pd = np.asarray(p_d, np.float64).reshape(-1, 3)
     c = np.asarray(cam, np.int64).reshape(-1)
@@ -210,8 +204,6 @@ def voxel_overlay(field, *, exaggerate: float = 1.0, show_invalid: bool = False)
         ``segment_colors`` uint8 [Vv,2,3], ``range_mm`` (min, max of the valid voxels' motion, mm), ``valid`` and
         ``occupied`` counts, ``moving`` count and ``scale`` (m).
     """
-    from ..viz import voxel_colours, voxel_displacements
-
     c = np.asarray(field.centers, np.float64).reshape(-1, 3)
     valid = np.asarray(field.valid, bool).reshape(-1)
     rgb, _, _ = voxel_colours(field, "motion")
@@ -238,10 +230,6 @@ def motion_vector_image(
 ) -> np.ndarray:
     """``viz.plot_motion_vectors`` of one camera's P-frame (over ``image``, e.g. a render of that camera) as a uint8
     RGB image, for a panel."""
-    import cv2
-
-    from ..viz import figure_png, plot_motion_vectors
-
     fig = plot_motion_vectors(frame_motion, image=image, title=title)
     png = figure_png(fig, dpi=dpi, colors=None)
     bgr = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)

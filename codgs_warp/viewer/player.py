@@ -24,16 +24,18 @@ import os
 import sys
 import threading
 import time
+import traceback
 from typing import Callable
 
 import numpy as np
 
 from .._warp import get_device
+from ..config import PRESETS, UpdateConfig
+from ..io import open_dataset
 from .history import FrameHistory, HistoryFrame, gaussians_nbytes
+from .source import StreamSource
 
 __all__ = ["StreamPlayer", "PRESET_NAMES"]
-
-from ..config import PRESETS
 
 PRESET_NAMES = tuple(PRESETS)
 """The update presets the viewer offers: those of ``codgs_warp.config.PRESETS``."""
@@ -80,45 +82,46 @@ class StreamPlayer:
         on_missing_keyframe: str = "error",
         on_misalignment: str = "error",
     ):
-        from ..stream import StreamController
-
         if isinstance(dataset, (str, os.PathLike)):
-            from ..io import open_dataset
-
             dataset = open_dataset(dataset)
         if preset not in PRESET_NAMES:
             raise ValueError(f"unknown preset {preset!r}: choose from {', '.join(PRESET_NAMES)}")
         if not (history_mb > 0 and math.isfinite(history_mb)):
             raise ValueError(f"--history-mb must be a positive number of MiB, got {history_mb}")
-        self.dataset = dataset
-        self.device = get_device(device)
-        root = getattr(dataset, "root", "dataset")
-        total = int(dataset.num_frames) if frames is None else min(int(frames), int(dataset.num_frames))
-        if total <= 0:
-            raise ValueError(f"{root}: nothing to stream ({total} frames)")
-        self.num_frames = total
-        self.fps = float(getattr(dataset, "fps", None) or 30.0)
-        self.keyframes = keyframes
-        self.threads = threads
-        self.decode_backend = decode_backend
-        self.on_missing_keyframe = on_missing_keyframe
-        self.on_misalignment = on_misalignment
-        self.lookahead = max(0, int(lookahead))
-        self.history = FrameHistory(history_mb * 1024 * 1024)
-        self.train = dataset.train
-        self.test = dataset.test
-        self.background = tuple(float(x) for x in getattr(dataset, "background", (0.0, 0.0, 0.0)))
-        # the first controller is built here so that a bad dataset fails at start-up, not in the thread
-        self._ctl = StreamController(
+        self.source = StreamSource(
             dataset,
-            preset,
-            device=self.device,
+            get_device(device),
             keyframes=keyframes,
             threads=threads,
             decode_backend=decode_backend,
             on_missing_keyframe=on_missing_keyframe,
             on_misalignment=on_misalignment,
         )
+        """The dataset, its keyframes and the controller's options (:class:`~codgs_warp.viewer.source.StreamSource`)."""
+        self.dataset = dataset
+        self.device = self.source.device
+        self.keyframes = keyframes
+        self.num_frames = _frame_count(dataset, frames)
+        self.fps = float(getattr(dataset, "fps", None) or 30.0)
+        self.lookahead = max(0, int(lookahead))
+        self.history = FrameHistory(history_mb * 1024 * 1024)
+        self.train = dataset.train
+        self.test = dataset.test
+        self.background = tuple(float(x) for x in getattr(dataset, "background", (0.0, 0.0, 0.0)))
+        # the first controller is built here so that a bad dataset fails at start-up, not in the thread
+        self._ctl = self.source.controller(preset)
+        self._init_shared_state(preset, playing, speed, loop)
+        self.error: str | None = None
+        """One line: why the stream stopped early (None while it is fine)."""
+        self.device_lock = threading.RLock()
+        """Held around every use of the Warp device in the viewer (a frame of the stream, a render): Warp's CPU tile
+        kernels share one process-wide scratch arena, so two of them must never run at once."""
+        self._listeners: list[Callable[[], None]] = []
+        self._threads: list[threading.Thread] = []
+
+    def _init_shared_state(self, preset: str, playing: bool, speed: float, loop: bool) -> None:
+        """The state the controls, the producer and the clock share, guarded by ``_cond``: the playhead (playing,
+        speed, loop, the frame shown and the one it heads for) and the producer's runs (preset, restart, progress)."""
         self._cond = threading.Condition(threading.RLock())
         self._preset = preset
         self._playing = bool(playing)
@@ -133,13 +136,6 @@ class StreamPlayer:
         self._produced = -1  # last frame the current run yielded
         self._run_done = False
         self._stopping = False
-        self.error: str | None = None
-        """One line: why the stream stopped early (None while it is fine)."""
-        self.device_lock = threading.RLock()
-        """Held around every use of the Warp device in the viewer (a frame of the stream, a render): Warp's CPU tile
-        kernels share one process-wide scratch arena, so two of them must never run at once."""
-        self._listeners: list[Callable[[], None]] = []
-        self._threads: list[threading.Thread] = []
         self._next_time = 0.0
 
     # ------------------------------------------------------------------ state
@@ -218,26 +214,12 @@ class StreamPlayer:
     def last_keyframe(self, index: int) -> int:
         """The last frame at or before ``index`` that the stream can restart from (a keyframe of the dataset, or of
         the ``keyframes`` folder); frame 0 when none is earlier."""
-        if self.keyframes is not None:
-            ks = [int(n[:-4]) for n in os.listdir(self.keyframes) if n.endswith(".ply") and n[:-4].isdigit()]
-        else:
-            ks = [int(k) for k in getattr(self.dataset, "keyframe_indices", [0])]
-        earlier = [k for k in ks if k <= int(index)]
-        return max(earlier) if earlier else 0
+        return self.source.last_keyframe(index)
 
     def first_keyframe_means(self) -> np.ndarray | None:
         """float32 [N,3] centres of the stream's first keyframe (metres), None when it cannot be read: where the
         viewer aims its first camera and how large it draws the frustums."""
-        from ..gaussians import Gaussians
-
-        try:
-            if self.keyframes is not None:
-                g = Gaussians.load_ply(os.path.join(self.keyframes, f"{0:06d}.ply"), device="cpu")
-            else:
-                g = self.dataset.load_keyframe(0, device="cpu")
-        except (OSError, ValueError):
-            return None
-        return None if g is None else np.array(g.means_numpy(), copy=True)
+        return self.source.first_keyframe_means()
 
     # ------------------------------------------------------------------ controls
     def play(self) -> None:
@@ -349,8 +331,8 @@ class StreamPlayer:
         return produced + 1 < self.num_frames and produced < self._target + ahead
 
     def _producer(self) -> None:
-        from ..stream import StreamController
-
+        """The producer thread: one run of the stream after the other (a run ends at the last frame, at a restart or
+        at an error), each from its start frame with the preset asked for then."""
         start = 0
         ctl = self._ctl
         while True:
@@ -365,22 +347,11 @@ class StreamPlayer:
                 run, preset = self._run, self._preset
                 self._run_done = False
             try:
-                if ctl is None or ctl.config != _preset_config(preset):
-                    ctl = StreamController(
-                        self.dataset,
-                        preset,
-                        device=self.device,
-                        keyframes=self.keyframes,
-                        threads=self.threads,
-                        decode_backend=self.decode_backend,
-                        on_missing_keyframe=self.on_missing_keyframe,
-                        on_misalignment=self.on_misalignment,
-                    )
+                if ctl is None or ctl.config != UpdateConfig.preset(preset):
+                    ctl = self.source.controller(preset)
                 self._play_run(ctl, run, preset, start)
             except Exception as e:  # noqa: BLE001 - reported in the panel and on stderr; the server goes on
                 if os.environ.get("CODGS_WARP_DEBUG") == "1":
-                    import traceback
-
                     traceback.print_exc()
                 with self._cond:
                     self.error = _one_line(e)
@@ -456,10 +427,12 @@ class StreamPlayer:
                 self._notify()
 
 
-def _preset_config(preset: str):
-    from ..config import UpdateConfig
-
-    return UpdateConfig.preset(preset)
+def _frame_count(dataset, frames: int | None) -> int:
+    """The frames to stream: all of the dataset's, or the first ``frames``; ValueError when that is none."""
+    total = int(dataset.num_frames) if frames is None else min(int(frames), int(dataset.num_frames))
+    if total <= 0:
+        raise ValueError(f"{getattr(dataset, 'root', 'dataset')}: nothing to stream ({total} frames)")
+    return total
 
 
 def _snapshot(ctl, fr, key: tuple, preset: str, run: int) -> HistoryFrame:
