@@ -41,11 +41,11 @@ LONG_FACTORIES = {
 """Functions allowed over 100 lines: kernel factories, which must define each scalar type's kernels and their
 ``@wp.func`` steps in one closure of their own (the differentiable rasterizer, the fitting loss)."""
 
-LIBRARY_CEILINGS = {"functions_over_60": 20}
+LIBRARY_CEILINGS = {"functions_over_60": 4}
 """The whole library's count of functions over 60 lines (codgs_warp/, its kernels included), which may only go down
-(lower it here when a refactoring does). Issue 33 brought it from 59 to this; the rest are the two kernel factories,
-the tile compositor (every lane must reach every tile operation, so its loop stays in one kernel body) and its
-factory, and the ones listed by the test's failure message when it grows."""
+(lower it here when a refactoring does). Issue 33 brought it from 59 to 4: the two kernel factories of
+:data:`LONG_FACTORIES` and the tile compositor of kernels/raster.py with its factory (every lane must reach every
+tile operation, so its loop stays in one kernel body)."""
 
 
 def _python_files(*folders: str) -> list[str]:

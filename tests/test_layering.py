@@ -102,13 +102,28 @@ def _module_of(name: str) -> str | None:
     return name or None
 
 
+def _type_checking_lines(path: str) -> set[int]:
+    """Lines of the imports under ``if TYPE_CHECKING:``: names for annotations only, never imported at run time."""
+    with open(path, encoding="utf-8") as f:
+        tree = ast.parse(f.read(), path)
+    out = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test):
+            out |= {n.lineno for b in node.body for n in ast.walk(b) if isinstance(n, (ast.Import, ast.ImportFrom))}
+    return out
+
+
 def import_graph(modules: dict[str, str]) -> dict[str, set[str]]:
-    """Module -> the package modules it imports (every statement, those inside functions too). The package root is
-    left out as a target: its public names are a lazy map of strings (``codgs_warp._PUBLIC``), not imports."""
+    """Module -> the package modules it imports at run time (every statement, those inside functions too; not those
+    under ``if TYPE_CHECKING:``). The package root is left out as a target: its public names are a lazy map of strings
+    (``codgs_warp._PUBLIC``), not imports."""
     graph = {}
     for module, path in modules.items():
         edges = set()
-        for _, target, names in _imports(module, path):
+        annotations_only = _type_checking_lines(path)
+        for line, target, names in _imports(module, path):
+            if line in annotations_only:
+                continue
             for t in [f"{target}.{n}" for n in names] or [target]:
                 m = _module_of(t) if t.startswith("codgs_warp") else None
                 if m and m not in (module, "codgs_warp"):
