@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Runs the project's GPU measurements on a one-GPU machine and writes JSON/PNG/logs under $OUT.
 # Usage: bash benchmarks/gpu.sh STEP[:SECONDS] [STEP[:SECONDS] ...]
-#   STEP in: smoke floor determinism photo bench-track bench-mv fit fit-gsplat refit refit-dense tests render render-gsplat decode launches motion bench bench-proc bench-n3dv bench-n3dv-proc sweep ladder ladder-n3dv longrun
+#   STEP in: warm smoke floor determinism photo bench-track bench-mv fit fit-gsplat refit refit-dense tests render render-gsplat decode launches motion bench bench-proc bench-n3dv bench-n3dv-proc sweep ladder ladder-n3dv longrun
+#   warm: load_kernels on cuda:0 timed, with the modules it had to compile (a cold cache compiles them in parallel)
 #   floor: the floor tests (.ci/floors.py --tests: every kernel module compiles, the kernels match their twins) on
 #     CUDA with whatever warp-lang is importable; it prints that version first. For the declared floor, put warp-lang
 #     1.19.0 first on PYTHONPATH (WARP_VERSION=1.19.0 bash ../shared/gpu/stage-wheels.sh stages it).
@@ -46,6 +47,12 @@ for spec in "$@"; do
   [[ "$spec" == *:* ]] && limit=${spec#*:}
   t0=$(date +%s)
   case "$step" in
+    warm)   cmd=(python -c 'import json, sys, time
+from codgs_warp._warp import init, kernel_cache_entries, load_kernels
+init(); before = kernel_cache_entries(); t = time.perf_counter(); load_kernels("cuda:0"); s = time.perf_counter() - t
+new = sorted(kernel_cache_entries() - before)
+json.dump({"load_kernels_s": round(s, 2), "compiled_on_card": new}, open(sys.argv[1], "w"), indent=1)
+print(f"load_kernels {s:.1f} s, {len(new)} modules compiled on the card")' "$OUT/load_kernels.json") ;;
     smoke)  cmd=(python -m pytest -q tests/test_render.py tests/test_kabsch.py tests/test_motion.py tests/test_synth.py -k cuda -p no:cacheprovider) ;;
     floor)  cmd=(bash -c 'python -c "import warp, numpy; print(\"warp-lang\", warp.config.version, \"numpy\", numpy.__version__)" && python -m pytest -q $(python .ci/floors.py --tests) -k cuda -p no:cacheprovider -o faulthandler_timeout=120') ;;
     determinism) cmd=(bash -c 'rc=0; for c in light medium; do python tests/robustness/longrun.py --preset panoptic-like --frames 30 --config "$c" --device cuda:0 --check --determinism-frames 30 --every 10 --quiet --json "$0/determinism_$c.json" || rc=1; done; exit $rc' "$OUT") ;;
