@@ -192,6 +192,7 @@ def _track_row(name, cfg, rig, g0, g1, key_pics, pics, maps, L, depth_rast, devi
         stats, ms = _timed(lambda state=state: tr.track(state, pics, render_depth=render), device)
         if i >= warmup:
             totals.append(ms)
+    counts = _track_counts(tr, codec, pics, render, start)
     row = {
         "preset": name,
         "samples": int(tr.num_samples),
@@ -207,6 +208,7 @@ def _track_row(name, cfg, rig, g0, g1, key_pics, pics, maps, L, depth_rast, devi
         "voxels_refined": stats.voxels_refined,
         **{k: getattr(stats, k) for k in ("voxels_held", "voxels_entered", "samples_entered", "sample_passes")},
         "bytes_per_frame": int(stats.bytes_read),
+        "counts": counts,
     }
     print(
         f"{name} (tracker): {row['total_ms']:.2f} ms per P-frame; {stats.voxels_entered} of {tr.num_voxels} voxels "
@@ -214,7 +216,81 @@ def _track_row(name, cfg, rig, g0, g1, key_pics, pics, maps, L, depth_rast, devi
         f"{stats.sample_passes} sample reads, {stats.bytes_read / 1e6:.2f} MB; train luminance PSNR "
         f"{stats.psnr_static:.2f} -> {stats.psnr_chosen:.2f} dB"
     )
+    print(
+        f"  {counts['launches']} launches per P-frame ({counts['tracker_launches']} of the tracker's kernels); "
+        f"longest serial chain per thread: {counts['longest_chain']} sample evaluations in one launch, "
+        f"{counts['chain_per_frame']} over the frame's launches in sequence"
+    )
     return row
+
+
+TRACK_CHAIN_RULES = {
+    # samples one thread of the kernel evaluates in sequence (pose evaluations of a sample count one each):
+    # "stats": a thread per voxel looping over its segment once per cost pass it counts in stats[:, 7] (the tracker
+    # before its per-sample sums); "attr": a thread per tracked voxel, two costs per sample; an int: a fixed count;
+    # ("chunk", k): a thread per chunk of at most TRACK_CHUNK contiguous samples, k pose evaluations each
+    "track_start": "stats",
+    "track_solve": "stats",
+    "track_guard": "stats",
+    "track_attribute": "attr",
+    "track_visibility": 1,
+    "track_noise_histogram": 1,
+    "track_chunk_costs": ("chunk", 3),
+    "track_chunk_systems": ("chunk", 1),
+    "track_chunk_attribute": ("chunk", 2),
+}
+"""Kernels of kernels/track.py that loop over samples and how long one thread's loop is (the others: none)."""
+
+
+def _track_counts(tr, codec, pics, render, start) -> dict:
+    """What the device sees of one tracked P-frame (frame 1 again): every ``wp.launch`` inside ``PhotoTracker.track``
+    counted by kernel, and per launch the longest serial chain of sample evaluations one thread runs
+    (:data:`TRACK_CHAIN_RULES`; per-voxel loops measured from the pass counter ``stats[:, 7]`` around the launch)."""
+    import warp as wp
+
+    from codgs_warp.kernels import track as k_track
+
+    start()
+    state = codec.copy()
+    launches, chains = {}, []
+    real = wp.launch
+    seg = np.diff(tr.samples.start.numpy()).astype(np.int64)
+    chunk = int(getattr(k_track, "TRACK_CHUNK", 0))
+
+    def counted(kernel, *args, **kwargs):
+        name = kernel.key
+        launches[name] = launches.get(name, 0) + 1
+        rule = TRACK_CHAIN_RULES.get(name) if kernel.module.name == k_track.__name__ else None
+        before = tr.voxels.stats.numpy()[: len(seg), 7].copy() if rule == "stats" else None
+        out = real(kernel, *args, **kwargs)
+        if rule == "stats":
+            passes = tr.voxels.stats.numpy()[: len(seg), 7] - before
+            chains.append((name, int((passes * seg).max(initial=0))))
+        elif rule == "attr":
+            chains.append((name, int(2 * seg[tr.voxels.choice.numpy()[: len(seg)] == 2].max(initial=0))))
+        elif isinstance(rule, tuple):
+            chains.append((name, rule[1] * min(chunk, int(seg.max(initial=0)))))
+        elif rule is not None:
+            chains.append((name, int(rule)))
+        return out
+
+    wp.launch = counted
+    try:
+        tr.track(state, pics, render_depth=render)
+    finally:
+        wp.launch = real
+    mine = {k: n for k, n in launches.items() if k.startswith("track_")}
+    return {
+        "launches": int(sum(launches.values())),
+        "tracker_launches": int(sum(mine.values())),
+        "by_kernel": launches,
+        "longest_chain": max((c for _, c in chains), default=0),
+        "chain_per_frame": int(sum(c for _, c in chains)),
+        "chains": chains,
+        "chunk": chunk,
+        "max_voxel_samples": int(seg.max(initial=0)),
+        "max_entered_voxel_samples": int(seg[tr.voxels.enter.numpy()[: len(seg)] != 0].max(initial=0)),
+    }
 
 
 def main(argv=None) -> int:

@@ -14,8 +14,9 @@ scalars only.
 
 Per GOP (:meth:`PhotoTracker.set_keyframe`): the voxels of the keyframe means at ``track_scale`` (one host pass, as the
 refinement's), reference samples on a ``track_stride`` grid of the train cameras' decoded I-frame pictures, sorted by
-voxel so that one thread per voxel reduces its own samples in a fixed order (no float atomics: runs are repeatable on
-CUDA too), and the luminance of each sample at every level's blur.
+voxel and cut into chunks of contiguous samples (``TRACK_CHUNK``): every pass gives a chunk a thread, which sums its
+samples in order and adds them to its voxel's sums in fixed point (no float atomics: runs are repeatable on CUDA too),
+and the luminance of each sample at every level's blur.
 
 Per P-frame (:meth:`PhotoTracker.track`): the kernel sequence of the launchers below (``track_*``). Test cameras are
 never read: the tracker sees only the train rig and the pictures it is handed.
@@ -406,11 +407,18 @@ def track_start_pose(
     the constant-velocity candidate, ``min_samples`` to enter), the model moved there and, with ``render_depth``, its
     depth render and each sample's occlusion test at relative tolerance ``occlusion_tol`` (``track_visibility``)."""
     key.voxels.stats.zero_()
+    if key.num_chunks:
+        wp.launch(
+            k_track.track_chunk_costs,
+            dim=key.num_chunks,
+            inputs=[key.samples, rig, buffers.frame_value(-1, False), key.voxels, k_track.START_POSES, int(hold)]
+            + [int(velocity)],
+            device=device,
+        )
     wp.launch(
         k_track.track_start,
         dim=key.num_voxels,
-        inputs=[key.samples, rig, buffers.frame_value(-1, False), key.voxels, int(hold), int(velocity)]
-        + [int(min_samples), wp.float64(key.scale_m)],
+        inputs=[key.voxels, int(hold), int(velocity), int(min_samples)],
         device=device,
     )
     if render_depth is None:
@@ -430,16 +438,27 @@ def track_solve(
     buffers: TrackBuffers, key: TrackKeyframe, rig, level: int, *, iterations: int, weak: float, quiet: float, device
 ) -> None:
     """Stage ``photo`` (tracker), per level coarse to fine: ``iterations`` damped, eigen-truncated Gauss-Newton steps
-    per entered voxel (kernels/track.py ``track_solve``; ``weak``, ``quiet`` as there)."""
+    per entered voxel (kernels/track.py ``track_solve_update``; ``weak``, ``quiet`` as there): a pass of
+    ``track_chunk_systems`` at the current pose, then per iteration the voxels' step and a pass at its trial pose,
+    and the last accept / reject; 2 (``iterations`` + 1) launches, a voxel that stopped skips the rest."""
     b = buffers
-    wp.launch(
-        k_track.track_solve,
-        dim=key.num_voxels,
-        inputs=[key.samples, rig, b.frame_value(level, b.use_visible), key.voxels, int(iterations)]
-        + [wp.float64(SOLVE_DAMPING), wp.float64(weak), wp.float64(quiet)]
-        + [wp.float64(0.5 * b.sigma_value**2), wp.float64(key.scale_m), wp.float64(SOLVE_MAX_ANGLE)],
-        device=device,
-    )
+    frame = b.frame_value(level, b.use_visible)
+    lever = wp.float64(key.scale_m)
+    consts = [wp.float64(SOLVE_DAMPING), wp.float64(weak), wp.float64(quiet), wp.float64(0.5 * b.sigma_value**2)]
+    for it in range(int(iterations) + 1):
+        if key.num_chunks:
+            wp.launch(
+                k_track.track_chunk_systems,
+                dim=key.num_chunks,
+                inputs=[key.samples, rig, frame, key.voxels, lever, int(it == 0)],
+                device=device,
+            )
+        wp.launch(
+            k_track.track_solve_update,
+            dim=key.num_voxels,
+            inputs=[key.voxels, int(it == 0), int(it == iterations)] + consts + [lever, wp.float64(SOLVE_MAX_ANGLE)],
+            device=device,
+        )
 
 
 def track_guard(
@@ -456,21 +475,33 @@ def track_guard(
     """Stage ``photo`` (tracker): per entered voxel, the tracked pose or staying put by the noise ``margin``
     (kernels/track.py ``track_guard``, the F test at ``f_ratio`` with ``samples_per_obs`` samples per observation) on
     the finest level; with ``attribution``, per Gaussian of a tracked voxel, staying put where its own samples say so
-    (``track_attribute``)."""
+    (``track_chunk_attribute``, ``track_attribute_decide``)."""
     b = buffers
+    frame = b.frame_value(-1, b.use_visible)
+    if key.num_chunks:
+        wp.launch(
+            k_track.track_chunk_costs,
+            dim=key.num_chunks,
+            inputs=[key.samples, rig, frame, key.voxels, k_track.GUARD_POSES, 0, 0],
+            device=device,
+        )
     wp.launch(
         k_track.track_guard,
         dim=key.num_voxels,
-        inputs=[key.samples, rig, b.frame_value(-1, b.use_visible), key.voxels, b.sigma]
-        + [wp.float64(margin), wp.float64(samples_per_obs)]
-        + [wp.float64(f_ratio), wp.float64(key.scale_m)],
+        inputs=[key.voxels, b.sigma, wp.float64(margin), wp.float64(samples_per_obs), wp.float64(f_ratio)],
         device=device,
     )
-    if attribution:
+    if attribution and key.num_chunks:
         wp.launch(
-            k_track.track_attribute,
-            dim=key.num_voxels,
-            inputs=[key.samples, rig, b.frame_value(-1, b.use_visible), key.voxels, key.stay],
+            k_track.track_chunk_attribute,
+            dim=key.num_chunks,
+            inputs=[key.samples, rig, frame, key.voxels, key.gauss_sums],
+            device=device,
+        )
+        wp.launch(
+            k_track.track_attribute_decide,
+            dim=int(key.gauss_vid.shape[0]),
+            inputs=[key.gauss_vid, key.voxels, key.gauss_sums, key.stay],
             device=device,
         )
 

@@ -1047,8 +1047,11 @@ class TrackKeyframe:
         means, quats: vec3 / vec4 [N] the keyframe pose (metres, wxyz).
         codec_means, codec_quats: vec3 / vec4 [N] this frame's codec pose (copied in per frame).
         stay: int32 [max(N, 1)] 1 where a Gaussian stayed put this frame by its own samples (``track_attribution``).
-        samples: the ``TrackSamples`` sorted by voxel ([P] each, ``ref`` [L, P], ``start`` [V + 1]); num_samples: P.
-        voxels: the ``TrackVoxels`` ([max(V, 1)] each; ``stats`` [V, TRACK_STATS]).
+        samples: the ``TrackSamples`` sorted by voxel ([P] each, ``ref`` [L, P], ``start`` [V + 1], ``chunk_voxel`` /
+            ``chunk_begin`` [max(K, 1)]); num_samples: P; num_chunks: K, the chunks of at most ``TRACK_CHUNK``
+            contiguous samples of one voxel that the passes give a thread each (:meth:`chunk_table`).
+        voxels: the ``TrackVoxels`` ([max(V, 1)] each; ``stats`` [V, TRACK_STATS], ``sums`` [V, 2 TRACK_SUMS]).
+        gauss_sums: int64 [max(N, 1), 6] the attribution's per-Gaussian fixed-point sums (zero between frames).
     """
 
     def __init__(self, gaussians, vid: np.ndarray, num_voxels: int, scale_m: float, device):
@@ -1058,8 +1061,22 @@ class TrackKeyframe:
         self.means, self.quats = wp.clone(gaussians.means), wp.clone(gaussians.quats)
         self.stay = wp.zeros(max(gaussians.count, 1), dtype=wp.int32, device=device)
         self.codec_means, self.codec_quats = wp.clone(gaussians.means), wp.clone(gaussians.quats)
+        self.gauss_sums = wp.zeros((max(gaussians.count, 1), 6), dtype=wp.int64, device=device)
         self.samples = self.voxels = None
-        self.num_samples = 0
+        self.num_samples = self.num_chunks = 0
+
+    @staticmethod
+    def chunk_table(start: np.ndarray, chunk: int) -> tuple[np.ndarray, np.ndarray]:
+        """(chunk_voxel, chunk_begin) int32 [K]: voxel v's segment ``start[v]`` .. ``start[v + 1]`` - 1 cut into
+        ceil(n_v / ``chunk``) chunks of ``chunk`` contiguous samples (its last one shorter), voxels ascending, chunks
+        of a voxel in order; a voxel without samples has none."""
+        start = np.asarray(start, np.int64)
+        n = np.diff(start)
+        per = (n + chunk - 1) // chunk
+        voxel = np.repeat(np.arange(len(n)), per)
+        first = np.cumsum(per) - per  # each voxel's first chunk
+        begin = start[voxel] + (np.arange(len(voxel)) - first[voxel]) * chunk
+        return voxel.astype(np.int32), begin.astype(np.int32)
 
     def set_samples(self, point, refs, gid, vid, cam, means, vid_g) -> None:
         """The device samples (host ``point`` [P, 3], ``refs`` [L, P], ``gid``, ``vid``, ``cam`` [P]) sorted by voxel,
@@ -1075,6 +1092,10 @@ class TrackKeyframe:
         sm.cam = wp.array(cam[order], dtype=wp.int32, device=d)
         sm.visible = wp.ones(len(order), dtype=wp.int32, device=d)
         sm.start = wp.array(start, dtype=wp.int32, device=d)
+        chunk_voxel, chunk_begin = self.chunk_table(start, k_track.TRACK_CHUNK)
+        self.num_chunks = len(chunk_voxel)
+        sm.chunk_voxel = wp.array(chunk_voxel if len(chunk_voxel) else [0], dtype=wp.int32, device=d)
+        sm.chunk_begin = wp.array(chunk_begin if len(chunk_begin) else [0], dtype=wp.int32, device=d)
         self.samples, self.num_samples = sm, int(len(order))
         ok = vid_g >= 0
         gorder = np.nonzero(ok)[0][np.argsort(vid_g[ok], kind="stable")]
@@ -1099,4 +1120,11 @@ class TrackKeyframe:
         for name in ("still", "enter", "choice"):
             setattr(vox, name, wp.zeros(V, dtype=wp.int32, device=d))
         vox.stats = wp.zeros((V, k_track.TRACK_STATS), dtype=wp.float64, device=d)
+        vox.sums = wp.zeros((V, 2 * k_track.TRACK_SUMS), dtype=wp.int64, device=d)
+        vox.system = wp.zeros(V, dtype=k_track.mat77d, device=d)
+        vox.trial_rot = wp.array(eye, dtype=wp.mat33d, device=d)
+        vox.trial_shift = wp.zeros(V, dtype=wp.vec3d, device=d)
+        vox.active = wp.zeros(V, dtype=wp.int32, device=d)
+        vox.rejected = wp.zeros(V, dtype=wp.int32, device=d)
+        vox.damping = wp.zeros(V, dtype=wp.float64, device=d)
         return vox

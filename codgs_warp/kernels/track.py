@@ -11,22 +11,33 @@ per P-frame:
   the normalised mean of their rotations since the keyframe), and whether the codec left the voxel at its keyframe
   pose (still: held there, it costs nothing);
 * :func:`track_start`: the cheapest of three start candidates by photometric cost (its own transform of frame t-1 at
-  constant velocity, the codec fit, staying put); a voxel with too few samples takes the codec fit;
+  constant velocity, the codec fit, staying put; :func:`track_chunk_costs` sums them); a voxel with too few samples
+  takes the codec fit;
 * :func:`track_visibility`: a sample enters only where its moved depth lies within ``occlusion_tol`` (relative) of
   the depth the model renders at the start pose (a moving part that now covers the background hides its samples);
-* :func:`track_solve`: damped Gauss-Newton (Levenberg-Marquardt) on the Huber luminance residual, each step accepted
-  only where the cost falls, iterated only while it falls and the voxel is above the noise; the step is truncated
-  to the eigen-directions of the normal matrix the pictures constrain (a forward-facing rig barely sees motion along
-  its view rays: that direction gets no step rather than a noisy one);
-* :func:`track_guard`: the tracked pose is kept where it beats staying put by a margin from the measured noise,
-  else staying put where that beats the codec fit by the margin, else the codec fit (the pictures cannot tell);
-* :func:`track_attribute` (optional): a Gaussian whose own samples cost no more staying put stays put;
+* :func:`track_solve_update`: damped Gauss-Newton (Levenberg-Marquardt) on the Huber luminance residual, one
+  iteration per launch after a pass of :func:`track_chunk_systems`, each step accepted only where the cost falls,
+  iterated only while it falls and the voxel is above the noise; the step is truncated to the eigen-directions of
+  the normal matrix the pictures constrain (a forward-facing rig barely sees motion along its view rays: that
+  direction gets no step rather than a noisy one);
+* :func:`track_guard` (after :func:`track_chunk_costs`): the tracked pose is kept where it beats staying put by a
+  margin from the measured noise, else staying put where that beats the codec fit by the margin, else the codec fit
+  (the pictures cannot tell);
+* :func:`track_chunk_attribute` then :func:`track_attribute_decide` (optional): a Gaussian whose own samples cost no
+  more staying put stays put;
 * :func:`track_apply`: every Gaussian of a voxel takes its transform from the keyframe pose (Gaussians no train view
   sees follow their voxel), and :func:`track_commit` shifts the state (t-1 becomes t-2).
 
-Determinism: samples are stored contiguously per voxel (``TrackSamples.start``), within it by owner, and one thread
-per voxel reduces its own segment in a fixed order; no float atomic feeds a decision (the noise histogram counts in
-integers).
+Parallel sums: samples are stored contiguously per voxel (``TrackSamples.start``), within it by owner, and cut into
+chunks of at most :data:`TRACK_CHUNK` contiguous samples of one voxel (``TrackSamples.chunk_voxel`` /
+``chunk_begin``). Every pass over the samples is one thread per chunk (``track_chunk_*``): it sums its samples'
+residuals, costs and normal equations in sample order in float64 and adds the chunk's sums to its voxel's row of
+``TrackVoxels.sums`` as two-word fixed point (kernels/fixed_point.py). One thread per voxel then reads the row (and
+clears it for the next pass) and decides: the start candidate, the Levenberg-Marquardt accept / reject and its next
+step (``track_solve_update``: the 6 x 6 eigen-solve stays per voxel), the guard. Integer addition is associative, so
+the sums, and every decision on them, are the same bits whatever order the chunks run in (on CUDA too); no float
+atomic feeds a decision (the noise histogram counts in integers). A thread's serial chain is at most
+:data:`TRACK_CHUNK` samples per pass, whatever a voxel's size.
 
 Units: world points float64 metres, luminance in [0, 1], pixels continuous (pixel (row i, col j) has centre
 (j + 0.5, i + 0.5)). The rotation parameters of a step are scaled by the voxel size (``lever``, metres) so that the
@@ -38,6 +49,7 @@ from __future__ import annotations
 import warp as wp
 
 from .anchor import quat_wxyz_to_rotation_f64, vec3_f64
+from .fixed_point import fixed_add, fixed_clear, fixed_value
 from .kabsch import mat66d, vec6d
 from .photo import (
     HIST_BINS,
@@ -62,6 +74,19 @@ NOISE_SUBSAMPLE = 4
 JACOBI_SWEEPS = 10
 """Cyclic Jacobi sweeps of the 6 x 6 eigen-decomposition (converged to float64 precision well before)."""
 
+TRACK_CHUNK = 16
+"""Samples one thread of a pass sums in sequence: a voxel's segment is cut into chunks of at most this many contiguous
+samples (the longest serial chain per thread and pass, against a voxel's whole segment before)."""
+TRACK_SUMS = 30
+"""Fixed-point sums per voxel row of ``TrackVoxels.sums``: a Jacobian pass's 21 entries of J^T W J (upper triangle,
+row by row; unit lever^-2), 6 of J^T W r (unit lever^-1), the Huber cost, the samples and the squared residual sum
+(unit 1); a pass over three poses (:func:`track_chunk_costs`) uses sums 3 j + (0 cost, 1 samples, 2 squares) of
+pose j."""
+START_POSES = 0
+"""``track_chunk_costs`` mode: the start candidates (velocity, codec fit, staying put) of the voxels not held."""
+GUARD_POSES = 1
+"""``track_chunk_costs`` mode: the guard's poses (tracked, staying put, codec fit) of the entered voxels."""
+
 mat77d = wp.types.matrix(shape=(7, 7), dtype=wp.float64)
 """A voxel's normal equations at one pose: [0:6, 0:6] J^T W J, [0:6, 6] J^T W r, [6, 6] the Huber cost, [6, 0] the
 samples, [6, 1] the squared residual sum."""
@@ -78,6 +103,8 @@ class TrackSamples:
     cam: wp.array(dtype=wp.int32)  # [P] camera
     visible: wp.array(dtype=wp.int32)  # [P] 1 where the sample passed this frame's occlusion test
     start: wp.array(dtype=wp.int32)  # [V + 1] voxel v's samples are start[v] .. start[v + 1] - 1 (sorted by owner)
+    chunk_voxel: wp.array(dtype=wp.int32)  # [K] the voxel of chunk k (chunks of a voxel in order, voxels ascending)
+    chunk_begin: wp.array(dtype=wp.int32)  # [K] its first sample; it ends at min(+ TRACK_CHUNK, its voxel's end)
 
 
 @wp.struct
@@ -99,6 +126,13 @@ class TrackVoxels:
     enter: wp.array(dtype=wp.int32)  # [V] 1 where the voxel is tracked this frame
     choice: wp.array(dtype=wp.int32)  # [V] 0 staying put, 1 the codec fit, 2 tracked
     stats: wp.array2d(dtype=wp.float64)  # [V, TRACK_STATS]
+    sums: wp.array2d(dtype=wp.int64)  # [V, 2 TRACK_SUMS] this pass's sums, fixed point (zero between passes)
+    system: wp.array(dtype=mat77d)  # [V] the normal equations at the accepted pose (track_solve_update)
+    trial_rot: wp.array(dtype=wp.mat33d)  # [V] the pose of the step under trial
+    trial_shift: wp.array(dtype=wp.vec3d)  # [V] metres
+    active: wp.array(dtype=wp.int32)  # [V] 1 where the voxel's chunks sum the trial pose in this pass
+    damping: wp.array(dtype=wp.float64)  # [V] the Levenberg-Marquardt damping of the voxel's next step
+    rejected: wp.array(dtype=wp.int32)  # [V] steps rejected in a row
 
 
 @wp.struct
@@ -126,21 +160,38 @@ def quat_to_rotation_d(q: wp.vec4d) -> wp.mat33d:
 
 
 @wp.func
-def voxel_system(
+def sample_residual(
+    samples: TrackSamples, rig: PhotoRig, frame: TrackFrame, p: int, R: wp.mat33d, t: wp.vec3d, c: wp.vec3d
+) -> wp.vec2d:
+    """(r, 1): sample p's luminance residual at the pose (R, t) about c, or (0, 0) where it is not usable (camera
+    without a picture, occluded, behind the near plane or outside the image)."""
+    cam = samples.cam[p]
+    if frame.camera_ok[cam] == 0 or (frame.use_visible != 0 and samples.visible[p] == 0):
+        return wp.vec2d()
+    X = moved_point(samples.point[p], R, t, c)
+    uvz = project_point(rig.K[cam], rig.view_R[cam], rig.view_t[cam], X)
+    u = wp.vec2d(uvz[0], uvz[1])
+    if uvz[2] <= rig.near or not inside_bilinear(u, rig.width, rig.height):
+        return wp.vec2d()
+    return wp.vec2d(bilinear_lum(frame.lum, cam, u) - wp.float64(samples.ref[frame.level, p]), wp.float64(1.0))
+
+
+@wp.func
+def range_system(
     samples: TrackSamples,
     rig: PhotoRig,
     frame: TrackFrame,
-    v: int,
+    begin: int,
+    end: int,
     R: wp.mat33d,
     t: wp.vec3d,
     c: wp.vec3d,
     lever: wp.float64,
-    with_jacobian: int,
 ) -> mat77d:
-    """The normal equations (``with_jacobian``) or only the cost of voxel v's samples at the pose (R, t) about c,
-    summed over its segment in order (:data:`mat77d`); the rotation columns are scaled by 1 / ``lever``."""
+    """The normal equations (:data:`mat77d`) of samples ``begin`` .. ``end`` - 1 of one voxel at the pose (R, t)
+    about c, summed in sample order; the rotation columns are scaled by 1 / ``lever``."""
     out = mat77d()
-    for p in range(samples.start[v], samples.start[v + 1]):
+    for p in range(begin, end):
         cam = samples.cam[p]
         if frame.camera_ok[cam] == 0 or (frame.use_visible != 0 and samples.visible[p] == 0):
             continue
@@ -153,23 +204,102 @@ def voxel_system(
         out[6, 6] = out[6, 6] + huber_cost(r, frame.huber)
         out[6, 0] = out[6, 0] + wp.float64(1.0)
         out[6, 1] = out[6, 1] + r * r
-        if with_jacobian != 0:
-            K = rig.K[cam]
-            Rw = rig.view_R[cam]
-            z = uvz[2]
-            Xc = Rw * X + rig.view_t[cam]
-            gi = bilinear_grad(frame.grad, cam, u)
-            du = wp.vec3d(K[0, 0] / z, wp.float64(0.0), -K[0, 0] * Xc[0] / (z * z))
-            dv = wp.vec3d(wp.float64(0.0), K[1, 1] / z, -K[1, 1] * Xc[1] / (z * z))
-            jd = wp.transpose(Rw) * (gi[0] * du + gi[1] * dv)  # d r / d (translation), per metre
-            jw = wp.cross(X - (c + t), jd) / lever  # d r / d (rotation x lever), per metre at the lever
-            J = vec6d(jd[0], jd[1], jd[2], jw[0], jw[1], jw[2])
-            w = huber_weight(r, frame.huber)
-            for a in range(6):
-                for b in range(6):
-                    out[a, b] = out[a, b] + w * J[a] * J[b]
-                out[a, 6] = out[a, 6] + w * J[a] * r
+        K = rig.K[cam]
+        Rw = rig.view_R[cam]
+        z = uvz[2]
+        Xc = Rw * X + rig.view_t[cam]
+        gi = bilinear_grad(frame.grad, cam, u)
+        du = wp.vec3d(K[0, 0] / z, wp.float64(0.0), -K[0, 0] * Xc[0] / (z * z))
+        dv = wp.vec3d(wp.float64(0.0), K[1, 1] / z, -K[1, 1] * Xc[1] / (z * z))
+        jd = wp.transpose(Rw) * (gi[0] * du + gi[1] * dv)  # d r / d (translation), per metre
+        jw = wp.cross(X - (c + t), jd) / lever  # d r / d (rotation x lever), per metre at the lever
+        J = vec6d(jd[0], jd[1], jd[2], jw[0], jw[1], jw[2])
+        w = huber_weight(r, frame.huber)
+        for a in range(6):
+            for b in range(6):
+                out[a, b] = out[a, b] + w * J[a] * J[b]
+            out[a, 6] = out[a, 6] + w * J[a] * r
     return out
+
+
+@wp.func
+def chunk_range(samples: TrackSamples, k: int) -> wp.vec2i:
+    """(begin, end) of chunk k's samples."""
+    b = samples.chunk_begin[k]
+    return wp.vec2i(b, wp.min(b + TRACK_CHUNK, samples.start[samples.chunk_voxel[k] + 1]))
+
+
+@wp.func
+def add_system(sums: wp.array2d(dtype=wp.int64), v: int, S: mat77d, lever: wp.float64):
+    """Add the normal equations ``S`` to row v of ``sums`` (:data:`TRACK_SUMS`' layout)."""
+    one = wp.float64(1.0)
+    ua = one / (lever * lever)
+    ug = one / lever
+    k = int(0)
+    for a in range(6):
+        for b in range(a, 6):
+            fixed_add(sums, v, k, S[a, b], ua)
+            k += 1
+        fixed_add(sums, v, 21 + a, S[a, 6], ug)
+    fixed_add(sums, v, 27, S[6, 6], one)
+    fixed_add(sums, v, 28, S[6, 0], one)
+    fixed_add(sums, v, 29, S[6, 1], one)
+
+
+@wp.func
+def read_system(sums: wp.array2d(dtype=wp.int64), v: int, lever: wp.float64) -> mat77d:
+    """Row v of ``sums`` as normal equations (the inverse of :func:`add_system`), and the row cleared."""
+    one = wp.float64(1.0)
+    ua = one / (lever * lever)
+    ug = one / lever
+    S = mat77d()
+    k = int(0)
+    for a in range(6):
+        for b in range(a, 6):
+            x = fixed_value(sums, v, k, ua)
+            S[a, b] = x
+            S[b, a] = x
+            k += 1
+        S[a, 6] = fixed_value(sums, v, 21 + a, ug)
+    S[6, 6] = fixed_value(sums, v, 27, one)
+    S[6, 0] = fixed_value(sums, v, 28, one)
+    S[6, 1] = fixed_value(sums, v, 29, one)
+    fixed_clear(sums, v)
+    return S
+
+
+@wp.func
+def read_pose_cost(sums: wp.array2d(dtype=wp.int64), v: int, j: int) -> wp.vec3d:
+    """(Huber cost, samples, squared residual sum) of pose j of a three-pose pass (row v of ``sums``)."""
+    one = wp.float64(1.0)
+    return wp.vec3d(
+        fixed_value(sums, v, 3 * j, one), fixed_value(sums, v, 3 * j + 1, one), fixed_value(sums, v, 3 * j + 2, one)
+    )
+
+
+@wp.kernel
+def track_chunk_systems(
+    samples: TrackSamples,
+    rig: PhotoRig,
+    frame: TrackFrame,
+    vox: TrackVoxels,
+    lever: wp.float64,  # voxel size, metres
+    at_current: int,  # 1: the entered voxels at their current pose (rot, shift); 0: the active ones at the trial pose
+):
+    """Per chunk: its samples' normal equations at its voxel's pose, added to the voxel's ``sums`` row."""
+    k = wp.tid()
+    v = samples.chunk_voxel[k]
+    R = vox.trial_rot[v]
+    t = vox.trial_shift[v]
+    if at_current != 0:
+        if vox.enter[v] == 0:
+            return
+        R = vox.rot[v]
+        t = vox.shift[v]
+    elif vox.active[v] == 0:
+        return
+    e = chunk_range(samples, k)
+    add_system(vox.sums, v, range_system(samples, rig, frame, e[0], e[1], R, t, vox.center[v], lever), lever)
 
 
 @wp.kernel
@@ -217,18 +347,95 @@ def velocity_pose_rot(vox: TrackVoxels, v: int, velocity: int) -> wp.mat33d:
     return R1 * wp.transpose(vox.rot_prev2[v]) * R1
 
 
-@wp.kernel
-def track_start(
+@wp.func
+def velocity_pose_shift(vox: TrackVoxels, v: int, velocity: int) -> wp.vec3d:
+    """Frame t-1's translation at constant velocity: t_1 + (t_1 - t_2) (``velocity`` 0: t_1)."""
+    t1 = vox.shift_prev[v]
+    if velocity == 0:
+        return t1
+    return t1 + (t1 - vox.shift_prev2[v])
+
+
+@wp.func
+def add_pose_costs(
     samples: TrackSamples,
     rig: PhotoRig,
-    frame: TrackFrame,  # the finest level, without the occlusion test
+    frame: TrackFrame,
+    sums: wp.array2d(dtype=wp.int64),
+    v: int,
+    begin: int,
+    end: int,
+    R: wp.mat33d,
+    t: wp.vec3d,
+    c: wp.vec3d,
+    j: int,
+):
+    """Add the Huber cost, the usable samples and the squared residuals of samples ``begin`` .. ``end`` - 1 at the
+    pose (R, t) about c, summed in sample order, to sums 3 j .. 3 j + 2 of row v (unit 1)."""
+    cost = wp.float64(0.0)
+    n = wp.float64(0.0)
+    sq = wp.float64(0.0)
+    for p in range(begin, end):
+        rr = sample_residual(samples, rig, frame, p, R, t, c)
+        if rr[1] != wp.float64(0.0):
+            cost += huber_cost(rr[0], frame.huber)
+            n += wp.float64(1.0)
+            sq += rr[0] * rr[0]
+    one = wp.float64(1.0)
+    fixed_add(sums, v, 3 * j, cost, one)
+    fixed_add(sums, v, 3 * j + 1, n, one)
+    fixed_add(sums, v, 3 * j + 2, sq, one)
+
+
+@wp.kernel
+def track_chunk_costs(
+    samples: TrackSamples,
+    rig: PhotoRig,
+    frame: TrackFrame,
     vox: TrackVoxels,
+    mode: int,  # START_POSES or GUARD_POSES
+    hold: int,  # START_POSES: 1 where a still voxel is held (no pass)
+    velocity: int,  # START_POSES: 1 where the t-1 candidate is extrapolated at constant velocity
+):
+    """Per chunk: the costs of its samples at three poses of its voxel into the voxel's ``sums`` row: at
+    ``START_POSES`` (voxels not held) the constant-velocity candidate, the codec fit and staying put; at
+    ``GUARD_POSES`` (entered voxels) the tracked pose, staying put and the codec fit."""
+    k = wp.tid()
+    v = samples.chunk_voxel[k]
+    ident = wp.identity(n=3, dtype=wp.float64)
+    R0 = vox.rot[v]
+    t0 = vox.shift[v]
+    R1 = ident
+    t1 = wp.vec3d()
+    R2 = vox.rot_codec[v]
+    t2 = vox.shift_codec[v]
+    if mode == START_POSES:
+        if vox.still[v] != 0 and hold != 0:
+            return
+        R0 = velocity_pose_rot(vox, v, velocity)
+        t0 = velocity_pose_shift(vox, v, velocity)
+        R1 = vox.rot_codec[v]
+        t1 = vox.shift_codec[v]
+        R2 = ident
+        t2 = wp.vec3d()
+    elif vox.enter[v] == 0:
+        return
+    e = chunk_range(samples, k)
+    c = vox.center[v]
+    add_pose_costs(samples, rig, frame, vox.sums, v, e[0], e[1], R0, t0, c, 0)
+    add_pose_costs(samples, rig, frame, vox.sums, v, e[0], e[1], R1, t1, c, 1)
+    add_pose_costs(samples, rig, frame, vox.sums, v, e[0], e[1], R2, t2, c, 2)
+
+
+@wp.kernel
+def track_start(
+    vox: TrackVoxels,  # sums: the three candidates' costs (track_chunk_costs at START_POSES)
     hold: int,  # 1: a still voxel (the codec saw no motion) stays put and costs nothing
     velocity: int,  # 1: the t-1 candidate is extrapolated at constant velocity
     min_samples: int,
-    lever: wp.float64,
 ):
-    """Per voxel: the cheapest start candidate into (rot, shift), ``enter`` and the choice so far."""
+    """Per voxel: the cheapest start candidate into (rot, shift), ``enter`` and the choice so far (its ``sums`` row
+    read and cleared)."""
     v = wp.tid()
     vox.enter[v] = 0
     vox.stats[v, 4] = wp.float64(-1.0)
@@ -242,26 +449,21 @@ def track_start(
         vox.shift[v] = zero
         vox.choice[v] = 0
         return
-    c = vox.center[v]
-    t1 = vox.shift_prev[v]
-    Rv = velocity_pose_rot(vox, v, velocity)
-    tv = t1
-    if velocity != 0:
-        tv = t1 + (t1 - vox.shift_prev2[v])
-    cv = voxel_system(samples, rig, frame, v, Rv, tv, c, lever, 0)
-    cc = voxel_system(samples, rig, frame, v, vox.rot_codec[v], vox.shift_codec[v], c, lever, 0)
-    ci = voxel_system(samples, rig, frame, v, ident, zero, c, lever, 0)
+    cv = read_pose_cost(vox.sums, v, 0)
+    cc = read_pose_cost(vox.sums, v, 1)
+    ci = read_pose_cost(vox.sums, v, 2)
+    fixed_clear(vox.sums, v)
     vox.stats[v, 7] = wp.float64(3.0)
-    if ci[6, 0] < wp.float64(min_samples):
+    if ci[1] < wp.float64(min_samples):
         return  # the pictures say too little here: the codec fit
     best = int(1)
-    if cv[6, 6] < cc[6, 6]:
+    if cv[0] < cc[0]:
         best = 0
-    if ci[6, 6] < wp.min(cv[6, 6], cc[6, 6]):
+    if ci[0] < wp.min(cv[0], cc[0]):
         best = 2
     if best == 0:
-        vox.rot[v] = Rv
-        vox.shift[v] = tv
+        vox.rot[v] = velocity_pose_rot(vox, v, velocity)
+        vox.shift[v] = velocity_pose_shift(vox, v, velocity)
     elif best == 2:
         vox.rot[v] = ident
         vox.shift[v] = zero
@@ -371,13 +573,28 @@ def truncated_step(S: mat77d, damping: wp.float64, weak: wp.float64) -> vec6d:
     return x
 
 
+@wp.func
+def set_trial_pose(
+    vox: TrackVoxels, v: int, S: mat77d, damping: wp.float64, weak: wp.float64, lever: wp.float64, max_angle: wp.float64
+):
+    """Voxel v's trial pose: the damped, eigen-truncated step of the normal equations ``S`` from its pose (rot,
+    shift), the translation held to half a voxel and the rotation to ``max_angle``."""
+    x = truncated_step(S, damping, weak)
+    ed = wp.vec3d(x[0], x[1], x[2])
+    ew = wp.vec3d(x[3], x[4], x[5]) / lever
+    if wp.length(ed) > wp.float64(0.5) * lever:
+        ed = ed * (wp.float64(0.5) * lever / wp.length(ed))
+    if wp.length(ew) > max_angle:
+        ew = ew * (max_angle / wp.length(ew))
+    vox.trial_rot[v] = rotation_from_vector(ew) * vox.rot[v]
+    vox.trial_shift[v] = vox.shift[v] + ed
+
+
 @wp.kernel
-def track_solve(
-    samples: TrackSamples,
-    rig: PhotoRig,
-    frame: TrackFrame,  # this level's pictures, with the occlusion test
-    vox: TrackVoxels,
-    iterations: int,
+def track_solve_update(
+    vox: TrackVoxels,  # sums: the normal equations of this pass (track_chunk_systems)
+    first: int,  # 1: the pass was at the current pose (a level's start); 0: at the trial pose of the last step
+    last: int,  # 1: no further step (the level's last pass)
     damping: wp.float64,  # initial Levenberg-Marquardt damping (fraction of the mean eigenvalue)
     weak: wp.float64,  # eigen-truncation: directions below this fraction of the largest eigenvalue get no step
     quiet: wp.float64,  # a voxel whose mean cost is within this factor of the noise's (sigma^2 / 2) stops
@@ -385,60 +602,49 @@ def track_solve(
     lever: wp.float64,  # voxel size, metres
     max_angle: wp.float64,  # largest rotation of one step, radians (the translation's: half a voxel)
 ):
-    """Per entering voxel: up to ``iterations`` damped, eigen-truncated Gauss-Newton steps, each accepted only where
-    the cost falls (rejected: the damping grows tenfold; two rejections in a row end the solve)."""
+    """Per entered voxel, after a pass of :func:`track_chunk_systems`: one damped, eigen-truncated Gauss-Newton
+    iteration of the Levenberg-Marquardt loop. The trial step is accepted only where the cost falls (rejected: the
+    damping grows tenfold; two rejections in a row end the solve), then, unless ``last``, the next step is set where
+    the voxel is still above the noise (``active``). A level is a pass at the current pose (``first``), then up to
+    ``iterations`` pairs (pass at the trial pose, this kernel), the last with ``last``."""
     v = wp.tid()
-    if vox.enter[v] == 0:
+    if vox.enter[v] == 0 or (first == 0 and vox.active[v] == 0):
         return
-    c = vox.center[v]
-    R = vox.rot[v]
-    t = vox.shift[v]
-    S = voxel_system(samples, rig, frame, v, R, t, c, lever, 1)
-    lm = damping
-    rejected = int(0)
-    for _it in range(iterations):
-        n = S[6, 0]
-        if n <= wp.float64(0.0) or S[6, 6] <= quiet * noise_cost * n or rejected >= 2:
-            break
-        x = truncated_step(S, lm, weak)
-        ed = wp.vec3d(x[0], x[1], x[2])
-        ew = wp.vec3d(x[3], x[4], x[5]) / lever
-        if wp.length(ed) > wp.float64(0.5) * lever:
-            ed = ed * (wp.float64(0.5) * lever / wp.length(ed))
-        if wp.length(ew) > max_angle:
-            ew = ew * (max_angle / wp.length(ew))
-        Rn = rotation_from_vector(ew) * R
-        tn = t + ed
-        trial = voxel_system(samples, rig, frame, v, Rn, tn, c, lever, 0)
-        vox.stats[v, 7] += wp.float64(1.0)
-        if trial[6, 6] < S[6, 6]:
-            R = Rn
-            t = tn
-            S = voxel_system(samples, rig, frame, v, R, t, c, lever, 1)
-            vox.stats[v, 7] += wp.float64(1.0)
-            vox.stats[v, 5] += wp.float64(1.0)
-            lm = wp.max(lm * wp.float64(0.3), wp.float64(1.0e-6))
-            rejected = 0
-        else:
-            lm = lm * wp.float64(10.0)
-            rejected += 1
-    vox.rot[v] = R
-    vox.shift[v] = t
+    T = read_system(vox.sums, v, lever)
+    vox.stats[v, 7] += wp.float64(1.0)
+    vox.active[v] = 0
+    if first != 0:
+        vox.system[v] = T
+        vox.damping[v] = damping
+        vox.rejected[v] = 0
+    elif T[6, 6] < vox.system[v][6, 6]:
+        vox.rot[v] = vox.trial_rot[v]
+        vox.shift[v] = vox.trial_shift[v]
+        vox.system[v] = T
+        vox.stats[v, 5] += wp.float64(1.0)
+        vox.damping[v] = wp.max(vox.damping[v] * wp.float64(0.3), wp.float64(1.0e-6))
+        vox.rejected[v] = 0
+    else:
+        vox.damping[v] = vox.damping[v] * wp.float64(10.0)
+        vox.rejected[v] += 1
+    S = vox.system[v]
+    n = S[6, 0]
+    if last != 0 or n <= wp.float64(0.0) or S[6, 6] <= quiet * noise_cost * n or vox.rejected[v] >= 2:
+        return
+    set_trial_pose(vox, v, S, vox.damping[v], weak, lever, max_angle)
+    vox.active[v] = 1
 
 
 @wp.kernel
 def track_guard(
-    samples: TrackSamples,
-    rig: PhotoRig,
-    frame: TrackFrame,  # the finest level, with the occlusion test
-    vox: TrackVoxels,
+    vox: TrackVoxels,  # sums: the costs at the tracked pose, staying put and the codec fit (GUARD_POSES)
     sigma: wp.array(dtype=wp.float64),  # [1] noise level, luminance
     margin: wp.float64,  # z of the noise margin sigma^2 (z sqrt(n) + 3 dof_samples) (Huber cost)
     dof_samples: wp.float64,  # samples per independent observation (neighbours share the blur)
     f_ratio: wp.float64,  # F: the tracked pose's six parameters must also buy F x 6 x its cost per residual dof
-    lever: wp.float64,
 ):
-    """Per entering voxel, over the same samples: the tracked pose where it beats staying put by the margin (the
+    """Per entering voxel, over the same samples (the finest level, with the occlusion test; its ``sums`` row read
+    and cleared): the tracked pose where it beats staying put by the margin (the
     noise's ``z sigma^2 sqrt(n)`` plus what six parameters fitted to pure noise buy, ``6 x sigma^2 / 2`` per
     independent observation, and at least the F-test share of its own cost); else staying put where that beats the
     codec fit by the noise margin; else the codec fit (the pictures cannot tell: the codec's estimate stands). The
@@ -446,28 +652,28 @@ def track_guard(
     v = wp.tid()
     if vox.enter[v] == 0:
         return
-    c = vox.center[v]
     ident = wp.identity(n=3, dtype=wp.float64)
-    sf = voxel_system(samples, rig, frame, v, vox.rot[v], vox.shift[v], c, lever, 0)
-    si = voxel_system(samples, rig, frame, v, ident, wp.vec3d(), c, lever, 0)
-    sc = voxel_system(samples, rig, frame, v, vox.rot_codec[v], vox.shift_codec[v], c, lever, 0)
+    sf = read_pose_cost(vox.sums, v, 0)
+    si = read_pose_cost(vox.sums, v, 1)
+    sc = read_pose_cost(vox.sums, v, 2)
+    fixed_clear(vox.sums, v)
     vox.stats[v, 7] += wp.float64(3.0)
-    n = si[6, 0]
+    n = si[1]
     s = sigma[0]
     m = s * s * (margin * wp.sqrt(n) + wp.float64(3.0) * dof_samples)
     vox.stats[v, 0] = n
-    vox.stats[v, 1] = si[6, 6]
-    vox.stats[v, 2] = si[6, 1]
+    vox.stats[v, 1] = si[0]
+    vox.stats[v, 2] = si[2]
     # like an F test: six parameters fitted to these very samples must buy more than F x 6 x the cost they leave per
     # residual degree of freedom (independent observations - 6); a voxel with fewer than 7 observations is not tracked
     dof = n / dof_samples - wp.float64(6.0)
-    mt = wp.max(m, f_ratio * wp.float64(6.0) * sf[6, 6] / wp.max(dof, wp.float64(1.0e-9)))
+    mt = wp.max(m, f_ratio * wp.float64(6.0) * sf[0] / wp.max(dof, wp.float64(1.0e-9)))
     if dof < wp.float64(1.0):
         mt = wp.float64(1.0e300)
     kept = sf
-    if n > wp.float64(0.0) and sf[6, 6] < si[6, 6] - mt:
+    if n > wp.float64(0.0) and sf[0] < si[0] - mt:
         kept = sf
-    elif n > wp.float64(0.0) and si[6, 6] < sc[6, 6] - m:
+    elif n > wp.float64(0.0) and si[0] < sc[0] - m:
         vox.choice[v] = 0
         vox.rot[v] = ident
         vox.shift[v] = wp.vec3d()
@@ -477,63 +683,75 @@ def track_guard(
         vox.rot[v] = vox.rot_codec[v]
         vox.shift[v] = vox.shift_codec[v]
         kept = sc
-    vox.stats[v, 3] = kept[6, 1]
-    vox.stats[v, 6] = kept[6, 6]
-
-
-@wp.func
-def sample_cost(
-    samples: TrackSamples, rig: PhotoRig, frame: TrackFrame, p: int, R: wp.mat33d, t: wp.vec3d, c: wp.vec3d
-) -> wp.vec2d:
-    """(Huber cost, 1) of sample p at the pose (R, t) about c, or (0, 0) where it is not usable."""
-    cam = samples.cam[p]
-    if frame.camera_ok[cam] == 0 or (frame.use_visible != 0 and samples.visible[p] == 0):
-        return wp.vec2d()
-    X = moved_point(samples.point[p], R, t, c)
-    uvz = project_point(rig.K[cam], rig.view_R[cam], rig.view_t[cam], X)
-    u = wp.vec2d(uvz[0], uvz[1])
-    if uvz[2] <= rig.near or not inside_bilinear(u, rig.width, rig.height):
-        return wp.vec2d()
-    r = bilinear_lum(frame.lum, cam, u) - wp.float64(samples.ref[frame.level, p])
-    return wp.vec2d(huber_cost(r, frame.huber), wp.float64(1.0))
+    vox.stats[v, 3] = kept[2]
+    vox.stats[v, 6] = kept[0]
 
 
 @wp.kernel
-def track_attribute(
+def track_chunk_attribute(
     samples: TrackSamples,
     rig: PhotoRig,
     frame: TrackFrame,  # the finest level, with the occlusion test
     vox: TrackVoxels,
-    stay: wp.array(dtype=wp.int32),  # [N] out (zeroed before): 1 where a Gaussian's own samples prefer staying put
+    # [N, 2 x 3] out (zero before; track_attribute_decide clears what it reads): per Gaussian the Huber cost of its
+    # own samples at the tracked pose and at staying put, and their count (those usable at both); fixed point, unit 1
+    gauss_sums: wp.array2d(dtype=wp.int64),
 ):
-    """Per tracked voxel: each Gaussian's own samples (a contiguous run: samples are sorted by voxel, then owner)
-    costed at the tracked pose and at staying put; one whose samples cost no more staying put stays (a voxel that
-    straddles a moving part's edge does not drag the static content beside it along). Gaussians without samples
-    follow their voxel."""
-    v = wp.tid()
+    """Per chunk of a tracked voxel: each owner's run of samples in it (samples are sorted by voxel, then owner: a
+    Gaussian's samples are contiguous, and may span chunks) costed at the tracked pose and at staying put, the run's
+    sums added to its owner's row."""
+    k = wp.tid()
+    v = samples.chunk_voxel[k]
     if vox.choice[v] != 2:
         return
     c = vox.center[v]
     R = vox.rot[v]
     t = vox.shift[v]
     ident = wp.identity(n=3, dtype=wp.float64)
-    p = samples.start[v]
-    end = samples.start[v + 1]
-    while p < end:
+    e = chunk_range(samples, k)
+    one = wp.float64(1.0)
+    p = e[0]
+    while p < e[1]:
         g = samples.gid[p]
         ct = wp.float64(0.0)
         ci = wp.float64(0.0)
         n = wp.float64(0.0)
-        while p < end and samples.gid[p] == g:
-            a = sample_cost(samples, rig, frame, p, R, t, c)
-            b = sample_cost(samples, rig, frame, p, ident, wp.vec3d(), c)
+        while p < e[1] and samples.gid[p] == g:
+            a = sample_residual(samples, rig, frame, p, R, t, c)
+            b = sample_residual(samples, rig, frame, p, ident, wp.vec3d(), c)
             if a[1] > wp.float64(0.0) and b[1] > wp.float64(0.0):
-                ct += a[0]
-                ci += b[0]
-                n += wp.float64(1.0)
+                ct += huber_cost(a[0], frame.huber)
+                ci += huber_cost(b[0], frame.huber)
+                n += one
             p += 1
-        if n > wp.float64(0.0) and ci <= ct:
-            stay[g] = 1
+        fixed_add(gauss_sums, g, 0, ct, one)
+        fixed_add(gauss_sums, g, 1, ci, one)
+        fixed_add(gauss_sums, g, 2, n, one)
+
+
+@wp.kernel
+def track_attribute_decide(
+    gauss_vid: wp.array(dtype=wp.int32),  # [N] voxel of each Gaussian's keyframe mean (-1: none)
+    vox: TrackVoxels,
+    gauss_sums: wp.array2d(dtype=wp.int64),  # [N, 2 x 3] track_chunk_attribute's sums (read and cleared)
+    stay: wp.array(dtype=wp.int32),  # [N] out (zeroed before): 1 where a Gaussian's own samples prefer staying put
+):
+    """Per Gaussian of a tracked voxel: it stays put where its own samples cost no more staying put than at the
+    tracked pose (a voxel that straddles a moving part's edge does not drag the static content beside it along).
+    Gaussians without samples follow their voxel."""
+    g = wp.tid()
+    v = gauss_vid[g]
+    if v < 0:
+        return
+    if vox.choice[v] != 2:
+        return
+    one = wp.float64(1.0)
+    ct = fixed_value(gauss_sums, g, 0, one)
+    ci = fixed_value(gauss_sums, g, 1, one)
+    n = fixed_value(gauss_sums, g, 2, one)
+    fixed_clear(gauss_sums, g)
+    if n > wp.float64(0.0) and ci <= ct:
+        stay[g] = 1
 
 
 @wp.kernel
@@ -571,7 +789,9 @@ def track_apply(
     vox: TrackVoxels,
     key_means: wp.array(dtype=wp.vec3),  # [N] metres
     key_quats: wp.array(dtype=wp.vec4),  # [N] wxyz
-    stay: wp.array(dtype=wp.int32),  # [N] 1: the Gaussian stays put whatever its voxel's choice (track_attribute)
+    stay: wp.array(
+        dtype=wp.int32
+    ),  # [N] 1: the Gaussian stays put whatever its voxel's choice (track_attribute_decide)
     codec_means: wp.array(dtype=wp.vec3),  # [N] the codec update's pose (the choice "codec fit"), metres
     codec_quats: wp.array(dtype=wp.vec4),  # [N] wxyz
     means: wp.array(dtype=wp.vec3),  # [N] out: the voxel's choice, metres
