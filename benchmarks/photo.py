@@ -227,7 +227,7 @@ def _track_row(name, cfg, rig, g0, g1, key_pics, pics, maps, L, depth_rast, devi
 TRACK_CHAIN_RULES = {
     # samples one thread of the kernel evaluates in sequence (pose evaluations of a sample count one each):
     # "stats": a thread per voxel looping over its segment once per cost pass it counts in stats[:, 7] (the tracker
-    # before its per-sample sums); "attr": a thread per tracked voxel, two costs per sample; an int: a fixed count;
+    # before its per-chunk sums; the kernels of that name since read their voxel's sums and loop over no sample); "attr": a thread per tracked voxel, two costs per sample; an int: a fixed count;
     # ("chunk", k): a thread per chunk of at most TRACK_CHUNK contiguous samples, k pose evaluations each
     "track_start": "stats",
     "track_solve": "stats",
@@ -261,6 +261,8 @@ def _track_counts(tr, codec, pics, render, start) -> dict:
         name = kernel.key
         launches[name] = launches.get(name, 0) + 1
         rule = TRACK_CHAIN_RULES.get(name) if kernel.module.name == k_track.__name__ else None
+        if rule == "stats" and "samples" not in [a.label for a in kernel.adj.args]:
+            rule = None  # a per-voxel kernel that reads its voxel's sums (the tracker since its per-chunk passes)
         before = tr.voxels.stats.numpy()[: len(seg), 7].copy() if rule == "stats" else None
         out = real(kernel, *args, **kwargs)
         if rule == "stats":

@@ -273,3 +273,26 @@ def apply_reference(gauss_vid, rot, shift, center, choice, key_means, key_quats,
         qn = quat_multiply_reference(quat_from_rotation_reference(R), qb)
         q[gi] = qn / np.linalg.norm(qn)
     return m, q
+
+
+def chunk_table_reference(start, chunk):
+    """(chunk_voxel, chunk_begin) of the per-voxel segments ``start`` [V + 1] cut into chunks of ``chunk`` samples,
+    by a plain loop (kernels/track.py ``TrackSamples.chunk_voxel`` / ``chunk_begin``)."""
+    voxel, begin = [], []
+    for v in range(len(start) - 1):
+        for b in range(int(start[v]), int(start[v + 1]), chunk):
+            voxel.append(v)
+            begin.append(b)
+    return np.array(voxel, np.int64), np.array(begin, np.int64)
+
+
+def fixed_sums_reference(acc, lever, poses=None):
+    """The float64 values of the fixed-point sums ``acc`` [V, 2 x 30] (kernels/track.py ``TrackVoxels.sums``,
+    kernels/fixed_point.py words): [V, 30] of a Jacobian pass (J^T W J upper triangle row by row, unit lever^-2;
+    J^T W r, unit lever^-1; cost, samples, squares) or, ``poses`` = 3, [V, 9] of a three-pose pass (unit 1)."""
+    acc = np.asarray(acc)
+    x = (acc[:, 0::2].astype(np.float64) + acc[:, 1::2].astype(np.float64) / 2.0**32) / 2.0**24
+    if poses is not None:
+        return x[:, : 3 * poses]
+    unit = np.concatenate([np.full(21, lever**-2.0), np.full(6, 1.0 / lever), np.ones(3)])
+    return x * unit

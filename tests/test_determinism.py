@@ -147,3 +147,36 @@ def test_voxel_update_does_not_depend_on_the_order_of_its_inputs(rng, preset):
     assert np.any(means != g0)  # the update moved something
     np.testing.assert_array_equal(means_p, means)
     np.testing.assert_array_equal(quats_p, quats)
+
+
+def test_tracker_does_not_depend_on_the_order_its_chunks_run_in(rng):
+    # the photometric tracker (kernels/track.py) streams two frames of a sliding box twice, the second time with its
+    # chunk table permuted (every chunk's fixed-point sums arrive at its voxel in another order, the CPU's stand-in
+    # for another CUDA schedule): the voxels' transforms, choices, statistics and the Gaussians are the same bit for bit
+    from codgs_warp.rendering import Rasterizer
+    from tests.test_photo import moved, pictures, plane_gaussians, plane_rig
+    from tests.test_track import CFG, tracker_for
+
+    rig, rast = plane_rig(), Rasterizer("cpu")
+    g = plane_gaussians("cpu")
+    key_pics = pictures(rast, g, rig)
+    frames = [pictures(rast, moved(g, np.array([0.012, -0.008, 0.0]) * f), rig) for f in (1, 2)]
+    out = []
+    for permute in (False, True):
+        tr = tracker_for("cpu", CFG, rig, g, key_pics, rast)
+        if permute:
+            p = rng.permutation(tr.key.num_chunks)
+            sm = tr.samples
+            sm.chunk_voxel = wp.array(sm.chunk_voxel.numpy()[p], dtype=wp.int32, device="cpu")
+            sm.chunk_begin = wp.array(sm.chunk_begin.numpy()[p], dtype=wp.int32, device="cpu")
+        state, got = g.copy(), []
+        for imgs in frames:
+            stats = tr.track(state, imgs, render_depth=lambda m: rast.render(m, rig, mode="depth").depth)
+            v = tr.voxels
+            got.append([v.rot.numpy(), v.shift.numpy(), v.choice.numpy(), v.stats.numpy(), tr.stay.numpy()])
+            got[-1] += [state.means_numpy().copy(), state.quats_numpy().copy()]
+        assert stats.voxels_refined > 0
+        out.append(got)
+    for a, b in zip(out[0], out[1], strict=True):
+        for x, y in zip(a, b, strict=True):
+            np.testing.assert_array_equal(x, y)

@@ -11,13 +11,24 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import warp as wp
-from reference_track import apply_reference, level_pictures_reference, track_frame_reference
+from reference_motion import rotation_from_quat_reference
+from reference_track import (
+    _attribute,
+    apply_reference,
+    chunk_table_reference,
+    fixed_sums_reference,
+    level_pictures_reference,
+    track_frame_reference,
+    voxel_system_reference,
+)
 from test_photo import BOX, moved, pictures, plane_gaussians, plane_rig
 
 from codgs_warp.config import UpdateConfig
 from codgs_warp.gaussians import Gaussians
+from codgs_warp.kernels import track as k_track
 from codgs_warp.rendering import Rasterizer
 from codgs_warp.track import PhotoTracker, sort_samples_by_voxel
+from codgs_warp.update_state import TrackKeyframe
 
 SCALE = 0.2
 """Tracker voxel size of the tests, metres (the 1 m plane scene: 45 voxels)."""
@@ -287,3 +298,155 @@ def test_samples_sort_by_voxel_then_owner_in_slot_order():
 def test_track_config_is_validated(bad):
     with pytest.raises(ValueError, match="track_"):
         UpdateConfig(**bad)
+
+
+SEGMENTS = (0, 1, 16, 17, 45, 3, 0, 33)
+"""Hand-built voxel segments of the chunked passes' twin test (TRACK_CHUNK = 16): a voxel without samples (0, 6),
+with one (1), exactly one full chunk (2), a full chunk and one sample (3), three chunks with a short last one (4), a
+short chunk (5), three chunks with a one-sample last one (7)."""
+RUNS = {1: (1,), 2: (16,), 3: (5, 12), 4: (10, 20, 15), 5: (3,), 7: (32, 1)}
+"""The owners' runs of samples per voxel (a Gaussian's samples are contiguous; runs of 12, 20 and 32 span a chunk
+boundary)."""
+
+
+def _random_rotations(rng, n, angle):
+    q = np.concatenate([np.ones((n, 1)), rng.normal(0.0, angle / 2.0, (n, 3))], axis=1)
+    return np.stack([rotation_from_quat_reference(x / np.linalg.norm(x)) for x in q])
+
+
+def _chunked_scene(device, rng):
+    """A tracker after one frame (its pictures at every level on the device, its Huber scale set), and a hand-built
+    sample set over its first samples: :data:`SEGMENTS`' voxels, :data:`RUNS`' owners, random visibility, and
+    random poses (current, trial, codec, t-1, t-2) within a few degrees and centimetres."""
+    rig, rast = plane_rig(), Rasterizer(device)
+    g = plane_gaussians(device)
+    tr = tracker_for(device, CFG, rig, g, pictures(rast, g, rig), rast)
+    tr.track(moved(g, (0.012, -0.008, 0.0)), pictures(rast, moved(g, (0.012, -0.008, 0.0)), rig))
+    V, P = len(SEGMENTS), sum(SEGMENTS)
+    start = np.concatenate([[0], np.cumsum(SEGMENTS)]).astype(np.int32)
+    owners = [(v, n) for v in range(V) for n in RUNS.get(v, ())]
+    gid = np.repeat(np.arange(len(owners)), [n for _, n in owners]).astype(np.int32)
+    gauss_vid = np.array([v for v, _ in owners], np.int32)
+    src = tr.samples
+    pick = rng.permutation(tr.num_samples)[:P]
+    sm = k_track.TrackSamples()
+    for name in ("point", "cam"):
+        setattr(sm, name, wp.array(getattr(src, name).numpy()[pick], dtype=getattr(src, name).dtype, device=device))
+    sm.ref = wp.array(np.ascontiguousarray(src.ref.numpy()[:, pick]), dtype=wp.float32, device=device)
+    sm.gid = wp.array(gid, dtype=wp.int32, device=device)
+    sm.vid = wp.array(gauss_vid[gid], dtype=wp.int32, device=device)
+    visible = (rng.random(P) < 0.8).astype(np.int32)
+    sm.visible = wp.array(visible, dtype=wp.int32, device=device)
+    sm.start = wp.array(start, dtype=wp.int32, device=device)
+    cv, cb = TrackKeyframe.chunk_table(start, k_track.TRACK_CHUNK)
+    sm.chunk_voxel = wp.array(cv, dtype=wp.int32, device=device)
+    sm.chunk_begin = wp.array(cb, dtype=wp.int32, device=device)
+    centers = tr.voxels.center.numpy()[rng.integers(0, tr.num_voxels, V)]
+    vox = tr.key.voxels_value(V, centers, np.zeros(V + 1, np.int64), np.zeros(1, np.int64))
+    poses = {}
+    for r, t in (("rot", "shift"), ("trial_rot", "trial_shift"), ("rot_codec", "shift_codec")):
+        poses[r], poses[t] = _random_rotations(rng, V, 0.05), rng.normal(0.0, 0.01, (V, 3))
+    for r, t in (("rot_prev", "shift_prev"), ("rot_prev2", "shift_prev2")):
+        poses[r], poses[t] = _random_rotations(rng, V, 0.05), rng.normal(0.0, 0.01, (V, 3))
+    for name, x in poses.items():
+        setattr(vox, name, wp.array(x, dtype=wp.mat33d if "rot" in name else wp.vec3d, device=device))
+    flags = {n: rng.integers(0, 2, V).astype(np.int32) for n in ("still", "enter", "active")}
+    flags["choice"] = rng.integers(0, 3, V).astype(np.int32)
+    for name, x in flags.items():
+        setattr(vox, name, wp.array(x, dtype=wp.int32, device=device))
+    S = dict(point=sm.point.numpy(), ref=sm.ref.numpy(), cam=sm.cam.numpy(), start=start, gid=gid)
+    pics = [(tr.buffers.lum[i].numpy(), tr.buffers.grad[i].numpy()) for i in range(len(tr.blur))]
+    twin = dict(S=S, pics=pics, rig=_rig_tuple(rig), visible=visible.astype(bool), poses=poses, flags=flags)
+    return tr, sm, vox, gauss_vid, twin
+
+
+def test_chunk_table_hand_built():
+    # voxels of 0, 1, 16, 17 and 33 samples at TRACK_CHUNK 16: none, one, one, two (16 + 1) and three (16 + 16 + 1)
+    # chunks, in voxel order, each beginning at its voxel's start plus whole chunks
+    start = np.array([0, 0, 1, 17, 34, 67])
+    cv, cb = TrackKeyframe.chunk_table(start, 16)
+    np.testing.assert_array_equal(cv, [1, 2, 3, 3, 4, 4, 4])
+    np.testing.assert_array_equal(cb, [0, 1, 17, 33, 34, 50, 66])
+    np.testing.assert_array_equal(np.stack(chunk_table_reference(start, 16)), np.stack([cv, cb]))
+    cv, cb = TrackKeyframe.chunk_table(np.zeros(4, np.int64), 16)  # no samples at all: no chunk
+    assert len(cv) == len(cb) == 0
+
+
+def test_chunked_passes_match_their_twin(device, rng):
+    # fresh random poses and visibility over SEGMENTS' hand-built voxels: per voxel, the chunks' fixed-point sums
+    # equal the float64 twin's serial sums over its whole segment (normal equations at the current pose for the
+    # entered voxels and at the trial pose for the active ones; the three start candidates of the voxels not held;
+    # the guard's three poses of the entered voxels): costs, samples and squares to 1e-9 relative, the normal
+    # equations to the float32 gradient's 1e-5; voxels that take no part keep zero sums
+    tr, sm, vox, _, tw = _chunked_scene(device, rng)
+    frame, lever = tr.buffers.frame_value(-1, True), SCALE
+    K, V, huber = len(sm.chunk_voxel), len(SEGMENTS), tr.buffers.huber
+    P, F = tw["poses"], tw["flags"]
+    S, pics, rig, vis = tw["S"], tw["pics"], tw["rig"], tw["visible"]
+    center = vox.center.numpy()
+
+    def twin(v, R, t, jac):
+        return voxel_system_reference(S, v, R, t, center[v], -1, pics, rig, huber, lever, jac, vis)
+
+    for at_current, on, (r, t) in ((1, F["enter"], ("rot", "shift")), (0, F["active"], ("trial_rot", "trial_shift"))):
+        wp.launch(k_track.track_chunk_systems, dim=K, inputs=[sm, tr.rig, frame, vox, lever, at_current], device=device)
+        got = fixed_sums_reference(vox.sums.numpy(), lever)
+        vox.sums.zero_()
+        for v in range(V):
+            A, g, cost, n, sq = twin(v, P[r][v], P[t][v], True) if on[v] else (np.zeros((6, 6)), np.zeros(6), 0, 0, 0)
+            want = np.concatenate([A[np.triu_indices(6)], g, [cost, n, sq]])
+            # the Jacobian's gradient is read bilinearly in float32 on the device, in float64 by the twin: 1e-5
+            tol = 1e-5 * (1.0 + np.abs(want[:27]).max())
+            np.testing.assert_allclose(got[v, :27], want[:27], rtol=1e-5, atol=tol)
+            np.testing.assert_allclose(got[v, 27:], want[27:], rtol=1e-9, atol=1e-15)
+    ident = (np.eye(3), np.zeros(3))
+    for mode, hold in ((k_track.START_POSES, 1), (k_track.GUARD_POSES, 0)):
+        wp.launch(k_track.track_chunk_costs, dim=K, inputs=[sm, tr.rig, frame, vox, mode, hold, 1], device=device)
+        got = fixed_sums_reference(vox.sums.numpy(), lever, poses=3)
+        vox.sums.zero_()
+        for v in range(V):
+            vel = (
+                P["rot_prev"][v] @ P["rot_prev2"][v].T @ P["rot_prev"][v],
+                2 * P["shift_prev"][v] - P["shift_prev2"][v],
+            )
+            codec = (P["rot_codec"][v], P["shift_codec"][v])
+            cur = (P["rot"][v], P["shift"][v])
+            on = not F["still"][v] if mode == k_track.START_POSES else F["enter"][v]
+            want = np.zeros(9)
+            if on:
+                cands = (vel, codec, ident) if mode == k_track.START_POSES else (cur, ident, codec)
+                want = np.concatenate([twin(v, R, t, False)[2:] for R, t in cands])
+            np.testing.assert_allclose(got[v], want, rtol=1e-9, atol=1e-15)
+
+
+def test_chunked_attribution_matches_its_twin(device, rng):
+    # RUNS' owners (runs spanning chunk boundaries): per Gaussian of a tracked voxel (choice 2), its own samples'
+    # costs at the tracked pose and at staying put, summed over its chunks, decide as the twin's serial sums do; the
+    # per-Gaussian sums are cleared once read (zero for the next frame)
+    tr, sm, vox, gauss_vid, tw = _chunked_scene(device, rng)
+    frame, K = tr.buffers.frame_value(-1, True), len(sm.chunk_voxel)
+    N = len(gauss_vid)
+    gsums = wp.zeros((N, 6), dtype=wp.int64, device=device)
+    stay = wp.zeros(N, dtype=wp.int32, device=device)
+    wp.launch(k_track.track_chunk_attribute, dim=K, inputs=[sm, tr.rig, frame, vox, gsums], device=device)
+    raw = gsums.numpy().copy()
+    gv = wp.array(gauss_vid, dtype=wp.int32, device=device)
+    wp.launch(k_track.track_attribute_decide, dim=N, inputs=[gv, vox, gsums, stay], device=device)
+    want = np.zeros(N, np.int32)
+    P, choice = tw["poses"], tw["flags"]["choice"]
+    center = vox.center.numpy()
+    for v in np.nonzero(choice == 2)[0]:
+        _attribute(
+            tw["S"],
+            v,
+            P["rot"][v],
+            P["shift"][v],
+            center[v],
+            tw["pics"],
+            tw["rig"],
+            tr.buffers.huber,
+            tw["visible"],
+            want,
+        )
+    np.testing.assert_array_equal(stay.numpy(), want)
+    assert (raw[choice[gauss_vid] != 2] == 0).all() and not gsums.numpy().any()
