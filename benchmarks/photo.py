@@ -227,8 +227,9 @@ def _track_row(name, cfg, rig, g0, g1, key_pics, pics, maps, L, depth_rast, devi
 TRACK_CHAIN_RULES = {
     # samples one thread of the kernel evaluates in sequence (pose evaluations of a sample count one each):
     # "stats": a thread per voxel looping over its segment once per cost pass it counts in stats[:, 7] (the tracker
-    # before its per-chunk sums; the kernels of that name since read their voxel's sums and loop over no sample); "attr": a thread per tracked voxel, two costs per sample; an int: a fixed count;
-    # ("chunk", k): a thread per chunk of at most TRACK_CHUNK contiguous samples, k pose evaluations each
+    # before its per-chunk sums; the kernels of that name since read their voxel's sums and loop over no sample);
+    # "attr": a thread per tracked voxel, two costs per sample; an int: a fixed count; ("chunk", k): a thread per
+    # chunk of at most TRACK_CHUNK contiguous samples, k pose evaluations each
     "track_start": "stats",
     "track_solve": "stats",
     "track_guard": "stats",
@@ -290,6 +291,10 @@ def _track_counts(tr, codec, pics, render, start) -> dict:
         "chain_per_frame": int(sum(c for _, c in chains)),
         "chains": chains,
         "chunk": chunk,
+        "chunks": int(getattr(tr.key, "num_chunks", 0)),
+        "chunks_entered": int(((seg[tr.voxels.enter.numpy()[: len(seg)] != 0] + chunk - 1) // chunk).sum())
+        if chunk
+        else 0,
         "max_voxel_samples": int(seg.max(initial=0)),
         "max_entered_voxel_samples": int(seg[tr.voxels.enter.numpy()[: len(seg)] != 0].max(initial=0)),
     }
