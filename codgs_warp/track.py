@@ -57,7 +57,8 @@ PHOTO = UPDATE_STAGES[-1]
 """The ``stage_ms`` key of the refinement stages (the registry's last update stage)."""
 
 SOLVE_DAMPING = 1.0e-3
-"""The initial Levenberg-Marquardt damping of ``track_solve``, a fraction of the mean eigenvalue."""
+"""The initial Levenberg-Marquardt damping of ``track_solve`` (kernels/track.py ``track_solve_update``), a fraction of
+the mean eigenvalue."""
 
 SOLVE_MAX_ANGLE = 0.2
 """The largest rotation of one ``track_solve`` step, radians (the translation's: half a voxel)."""

@@ -134,7 +134,8 @@ def truncated_step_reference(A, g, damping, weak):
 
 
 def solve_reference(S, v, R, t, c, level, pics, rig, cfg, sigma, lever, visible):
-    """The Levenberg-Marquardt loop of one voxel at one level (kernels/track.py track_solve)."""
+    """The Levenberg-Marquardt loop of one voxel at one level (kernels/track.py track_solve_update, one iteration a
+    launch)."""
     huber = cfg.track.huber * sigma
     A, g, cost, n, _ = voxel_system_reference(S, v, R, t, c, level, pics, rig, huber, lever, True, visible)
     lm, rejected = 1.0e-3, 0
