@@ -289,15 +289,13 @@ def track_chunk_systems(
     """Per chunk: its samples' normal equations at its voxel's pose, added to the voxel's ``sums`` row."""
     k = wp.tid()
     v = samples.chunk_voxel[k]
+    if (at_current != 0 and vox.enter[v] == 0) or (at_current == 0 and vox.active[v] == 0):
+        return
     R = vox.trial_rot[v]
     t = vox.trial_shift[v]
     if at_current != 0:
-        if vox.enter[v] == 0:
-            return
         R = vox.rot[v]
         t = vox.shift[v]
-    elif vox.active[v] == 0:
-        return
     e = chunk_range(samples, k)
     add_system(vox.sums, v, range_system(samples, rig, frame, e[0], e[1], R, t, vox.center[v], lever), lever)
 
@@ -402,6 +400,8 @@ def track_chunk_costs(
     ``GUARD_POSES`` (entered voxels) the tracked pose, staying put and the codec fit."""
     k = wp.tid()
     v = samples.chunk_voxel[k]
+    if (mode == START_POSES and vox.still[v] != 0 and hold != 0) or (mode != START_POSES and vox.enter[v] == 0):
+        return
     ident = wp.identity(n=3, dtype=wp.float64)
     R0 = vox.rot[v]
     t0 = vox.shift[v]
@@ -410,16 +410,12 @@ def track_chunk_costs(
     R2 = vox.rot_codec[v]
     t2 = vox.shift_codec[v]
     if mode == START_POSES:
-        if vox.still[v] != 0 and hold != 0:
-            return
         R0 = velocity_pose_rot(vox, v, velocity)
         t0 = velocity_pose_shift(vox, v, velocity)
         R1 = vox.rot_codec[v]
         t1 = vox.shift_codec[v]
         R2 = ident
         t2 = wp.vec3d()
-    elif vox.enter[v] == 0:
-        return
     e = chunk_range(samples, k)
     c = vox.center[v]
     add_pose_costs(samples, rig, frame, vox.sums, v, e[0], e[1], R0, t0, c, 0)
