@@ -216,11 +216,6 @@ def _track_row(name, cfg, rig, g0, g1, key_pics, pics, maps, L, depth_rast, devi
         f"{stats.sample_passes} sample reads, {stats.bytes_read / 1e6:.2f} MB; train luminance PSNR "
         f"{stats.psnr_static:.2f} -> {stats.psnr_chosen:.2f} dB"
     )
-    print(
-        f"  {counts['launches']} launches per P-frame ({counts['tracker_launches']} of the tracker's kernels); "
-        f"longest serial chain per thread: {counts['longest_chain']} sample evaluations in one launch, "
-        f"{counts['chain_per_frame']} over the frame's launches in sequence"
-    )
     return row
 
 
@@ -244,9 +239,8 @@ TRACK_CHAIN_RULES = {
 
 
 def _track_counts(tr, codec, pics, render, start) -> dict:
-    """What the device sees of one tracked P-frame (frame 1 again): every ``wp.launch`` inside ``PhotoTracker.track``
-    counted by kernel, and per launch the longest serial chain of sample evaluations one thread runs
-    (:data:`TRACK_CHAIN_RULES`; per-voxel loops measured from the pass counter ``stats[:, 7]`` around the launch)."""
+    """What the device sees of one tracked P-frame (frame 1 again): the ``wp.launch`` calls of ``PhotoTracker.track``
+    by kernel, and per launch the longest serial chain of samples of one thread (:data:`TRACK_CHAIN_RULES`)."""
     import warp as wp
 
     from codgs_warp.kernels import track as k_track
@@ -283,12 +277,17 @@ def _track_counts(tr, codec, pics, render, start) -> dict:
     finally:
         wp.launch = real
     mine = {k: n for k, n in launches.items() if k.startswith("track_")}
+    longest, per_frame = max((c for _, c in chains), default=0), int(sum(c for _, c in chains))
+    print(
+        f"  {sum(launches.values())} launches per P-frame ({sum(mine.values())} of the tracker's kernels); longest "
+        f"serial chain per thread: {longest} sample evaluations in one launch, {per_frame} over the frame's launches"
+    )
     return {
         "launches": int(sum(launches.values())),
         "tracker_launches": int(sum(mine.values())),
         "by_kernel": launches,
-        "longest_chain": max((c for _, c in chains), default=0),
-        "chain_per_frame": int(sum(c for _, c in chains)),
+        "longest_chain": longest,
+        "chain_per_frame": per_frame,
         "chains": chains,
         "chunk": chunk,
         "chunks": int(getattr(tr.key, "num_chunks", 0)),
