@@ -78,7 +78,7 @@ class TrackStats(PhotoStats):
         start_velocity / start_codec / start_still: the entered voxels' start candidate.
         samples_entered: samples of the entered voxels (those the solver reads).
         steps_accepted: Gauss-Newton steps accepted, over all voxels.
-        sample_passes: samples read, summed over every cost pass of every voxel.
+        sample_passes: samples read, summed over every cost pass of every voxel (a three-pose pass counts three).
         bytes_read: ``sample_passes`` x :data:`SAMPLE_BYTES`.
     """
 

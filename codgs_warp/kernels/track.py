@@ -68,7 +68,8 @@ from .update import quat_wxyz_from_rotation, quat_wxyz_multiply
 TRACK_STATS = 8
 """Per-voxel statistics width (``TrackVoxels.stats``): samples of the guard, Huber cost and squared residual sum at
 staying put and at the kept pose, the start candidate (0 velocity, 1 codec, 2 staying put, -1 none), the steps
-accepted, the cost passes over the voxel's samples."""
+accepted, the cost passes over the voxel's samples (a pass that costs three poses counts three; a Jacobian pass,
+which also gives its pose's cost, one)."""
 NOISE_SUBSAMPLE = 4
 """Every this many-th sample of a still voxel enters the noise histogram (static content is plentiful)."""
 JACOBI_SWEEPS = 10
