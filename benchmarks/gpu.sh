@@ -6,7 +6,7 @@
 #   floor: the floor tests (.ci/floors.py --tests: every kernel module compiles, the kernels match their twins) on
 #     CUDA with whatever warp-lang is importable; it prints that version first. For the declared floor, put warp-lang
 #     1.19.0 first on PYTHONPATH (WARP_VERSION=1.19.0 bash ../shared/gpu/stage-wheels.sh stages it).
-#   determinism: longrun.py --check on panoptic-like, light then medium, 30 frames each streamed twice: fails (rc 1,
+#   determinism: longrun.py --check on panoptic-like, light, medium and medium-track, 30 frames each streamed twice: fails (rc 1,
 #     a "longrun: not deterministic" line) when the two streams end in Gaussians that differ in any bit.
 #   render-gsplat: render.py with --gsplat (ours and gsplat side by side); gsplat comes from .gpu/c/gsplat-*.whl
 #     (GSPLAT=1 ../shared/gpu/stage-wheels.sh; carry .gpu/c) unless it imports already, and compiles its CUDA at the
@@ -55,7 +55,7 @@ json.dump({"load_kernels_s": round(s, 2), "compiled_on_card": new}, open(sys.arg
 print(f"load_kernels {s:.1f} s, {len(new)} modules compiled on the card")' "$OUT/load_kernels.json") ;;
     smoke)  cmd=(python -m pytest -q tests/test_render.py tests/test_kabsch.py tests/test_motion.py tests/test_synth.py -k cuda -p no:cacheprovider) ;;
     floor)  cmd=(bash -c 'python -c "import warp, numpy; print(\"warp-lang\", warp.config.version, \"numpy\", numpy.__version__)" && python -m pytest -q $(python .ci/floors.py --tests) -k cuda -p no:cacheprovider -o faulthandler_timeout=120') ;;
-    determinism) cmd=(bash -c 'rc=0; for c in light medium; do python tests/robustness/longrun.py --preset panoptic-like --frames 30 --config "$c" --device cuda:0 --check --determinism-frames 30 --every 10 --quiet --json "$0/determinism_$c.json" || rc=1; done; exit $rc' "$OUT") ;;
+    determinism) cmd=(bash -c 'rc=0; for c in light medium medium-track; do python tests/robustness/longrun.py --preset panoptic-like --frames 30 --config "$c" --device cuda:0 --check --determinism-frames 30 --every 10 --quiet --json "$0/determinism_$c.json" || rc=1; done; exit $rc' "$OUT") ;;
     tests)  cmd=(python -m pytest -q tests --ignore=tests/test_notebooks.py -k cuda -p no:cacheprovider -o faulthandler_timeout=120) ;;
     render) cmd=(python benchmarks/render.py --device cuda:0 --json "$OUT/render.json") ;;
     render-gsplat) gsplat_site
