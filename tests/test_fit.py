@@ -71,6 +71,8 @@ def test_loss_matches_twin_and_finite_differences(rng, device):
         val, l1, ssim = loss.value()
         assert abs(val - ref_val) <= vtol and abs(l1 - ref_l1) <= vtol and abs(ssim - ref_ssim) <= vtol, precision
         assert np.linalg.norm(g - ref_grad) / np.linalg.norm(ref_grad) <= gtol, precision
+    if device != "cpu":
+        return  # the finite differences run once, in the CPU instance (a CUDA-only Warp build has no CPU device)
     loss = PhotometricLoss(y, W, H, device="cpu", precision="float64")
     g = loss.backward(wp.array(x.reshape(-1, 3), dtype=wp.vec3d)).numpy().reshape(-1)
     h = 1e-6
