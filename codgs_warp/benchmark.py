@@ -116,6 +116,7 @@ SWEEP_VALUES: dict[str, list] = {
     "photo_attribution": [False, True],
     "photo_keyframe_attribution": [False, True],
     "photo_hold": [False, True],
+    "photo_enter": ["all", "moved"],
     "track_iterations": [0, 2, 4, 8],
     "track_levels": [1, 2, 3],
     "track_scale": [0.025, 0.05, 0.1],

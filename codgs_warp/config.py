@@ -426,6 +426,8 @@ class PhotoConfig:
 
     PREFIX = "photo_"
     """Flat names of this group: ``photo_`` + the field name."""
+    ENTER = ("all", "moved")
+    """The values of ``enter`` (``photo_enter``)."""
 
     iterations: int = 0
     """Beyond the paper: Gauss-Newton iterations per P-frame of the photometric refinement (codgs_warp/photo.py,
@@ -493,6 +495,12 @@ class PhotoConfig:
     exposure: bool = True
     """Refinement: estimate a per-camera gain and bias of the luminance from static-owned samples each frame, so a
     brightness change is not read as motion."""
+    enter: str = "all"
+    """Refinement and guard: which voxels the stage reads each P-frame. ``"all"``: every voxel and reference sample of
+    the keyframe. ``"moved"``: only a voxel the codec fit moved this frame (a Gaussian of it off its keyframe pose),
+    or whose pictures changed beyond the noise at its samples' pixels (kernels/photo.py ``enter_photo_voxels``); its
+    samples are gathered per frame, the other voxels keep the codec fit and read no sample (static content costs
+    nothing). The exposure and the noise then come from the pictures at the still voxels' sample pixels."""
 
     def __post_init__(self):
         """The refinement's knobs (ValueError naming their flat names)."""
@@ -523,6 +531,8 @@ class PhotoConfig:
                 "UpdateConfig: photo_huber and photo_occlusion_tol must be > 0, photo_prior and photo_margin >= 0, got "
                 f"{self.huber}, {self.occlusion_tol}, {self.prior}, {self.margin}"
             )
+        if self.enter not in self.ENTER:
+            raise ValueError(f"UpdateConfig: photo_enter must be one of {self.ENTER}, got {self.enter!r}")
 
     @property
     def enabled(self) -> bool:

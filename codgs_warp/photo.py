@@ -36,6 +36,8 @@ from .kernels.fixed_point import HI_BITS, LO_BITS
 from .stages import UPDATE_STAGES, StageTimer
 from .update_stages import (
     blur_tent,
+    enter_photometric,
+    gather_photometric,
     guard_photometric,
     level_pictures,
     prepare_photometric,
@@ -46,6 +48,7 @@ from .update_state import (
     DeviceRig,
     FrameInput,
     PhotoBuffers,
+    PhotoEntry,
     PhotoKeyframe,
     PhotoLevel,
     PictureBuffers,
@@ -72,6 +75,8 @@ class PhotoStats:
             with several levels the coarser levels' choice), its refined pose, and the pose each voxel kept.
         fell_back: the chosen state was worse than the static keyframe on those samples, so every Gaussian went back
             to its keyframe pose this frame (the per-frame guard; the per-voxel guard makes it rare).
+        With ``photo_enter="moved"`` the PSNR figures are over the samples of the voxels that entered only
+        (:attr:`PhotometricRefiner.entered`).
     """
 
     sigma: float
@@ -234,6 +239,10 @@ class PhotometricRefiner:
         self.warned = False
         """Whether a keyframe without pictures was warned about (once per run)."""
         self.last: PhotoStats | None = None
+        self.entered = (0, 0)
+        """(voxels, sample slots) the last frame's sample passes read, summed over the levels that ran
+        (``photo_enter="all"``: every voxel and slot of each level; ``"moved"``: those of the voxels the codec moved or
+        whose pictures changed beyond the noise)."""
 
     # ------------------------------------------------------------------ the stage
     def start_gop(self, gaussians, frame: FrameInput, strategy) -> None:
@@ -326,6 +335,7 @@ class PhotometricRefiner:
             device=d,
         )
         key.num_samples = int(point.shape[0])
+        key.slot_grid, key.stride = grid, int(cfg.photo.stride)
         self._level_samples(point, ref, gid, vid0, cam, grid)
         key.samples = key.levels[-1].samples
         self.ready = True
@@ -360,6 +370,9 @@ class PhotometricRefiner:
                     np.where(gid_host >= 0, gv[np.maximum(gid_host, 0)], -1).astype(np.int32), dtype=wp.int32, device=d
                 )
             level.samples = samples
+            level.active, level.active_count = samples, P
+            if self.config.photo.enter == "moved":  # the samples by voxel, which a voxel that enters reads
+                level.entry = PhotoEntry(samples, level.num_voxels, d)
 
     @property
     def levels(self) -> list[PhotoLevel]:
@@ -430,16 +443,43 @@ class PhotometricRefiner:
             exposure=bool(cfg.photo.exposure),
             min_samples=int(cfg.photo.min_samples),
             gradient=iterations > 0,
+            screen=cfg.photo.enter == "moved",
             device=self.device,
         )
-        choices = np.zeros(3, np.int64)
+        choices, entered = np.zeros(3, np.int64), np.zeros(2, np.int64)
         # coarse to fine: each level refines the pose the one above it chose; the guard alone (-1) has nothing to
         # refine coarse, so it runs on the finest level only, whose refined candidate is the codec fit itself
-        for level in self.levels if iterations else self.levels[-1:]:
+        run = self.levels if iterations else self.levels[-1:]
+        for i, level in enumerate(run):
+            entered += self._enter(level, gaussians, photo_frame, mark=i > 0 or level is not self.levels[-1])
+            if level.active_count == 0:  # nothing entered: the level reads nothing and moves nothing
+                self._skip_level(level)
+                continue
             self._refine_level(level, gaussians, photo_frame, iterations, render_depth, gauss_state)
             choices += self.buffers.choices.numpy()
+        self.entered = (int(entered[0]), int(entered[1]))
         self.last = self._frame_guard(gaussians, choices)
         return self.last
+
+    def _enter(self, level, gaussians, frame, *, mark: bool) -> np.ndarray:
+        """The voxels of ``level`` that enter this frame and their samples, (voxels, samples): with ``photo_enter
+        ="moved"`` those the codec moved (``mark``: marked here; the finest level's first are the screen's) or whose
+        pictures changed beyond the noise, gathered (one small host read); else every voxel and slot."""
+        if level.entry is None:
+            return np.array([level.num_voxels, level.active_count], np.int64)
+        huber_k = float(self.config.photo.huber)
+        enter_photometric(
+            self.buffers, self.key, level, gaussians, frame, huber_k=huber_k, mark=mark, device=self.device
+        )
+        voxels, samples = (int(x) for x in level.entry.totals.numpy())
+        gather_photometric(level, samples, device=self.device)
+        return np.array([voxels, samples], np.int64)
+
+    def _skip_level(self, level) -> None:
+        """A level no voxel of which entered: every voxel keeps the codec fit, and the level's sums are empty."""
+        level.voxels.choice.fill_(1)
+        self.buffers.totals.zero_()
+        self.buffers.choices.zero_()
 
     def _refine_level(self, level, gaussians, frame, iterations: int, render_depth, gauss_state) -> None:
         """One level of :meth:`refine`: its pictures, the occlusion render of the current model, ``iterations``

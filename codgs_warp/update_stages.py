@@ -15,6 +15,8 @@ capturable (see the :mod:`codgs_warp.motion` docstring). The stages and their ke
     score_gaussians    kernels/attribution.py anchored, rule "own": each scale scored by the Gaussian's own samples
     correct_gaussians  kernels/attribution.py anchored: per-Gaussian corrections towards their own observations
     prepare_photometric  kernels/photo.py     beyond the paper: frame t's luminance, gradient, exposure and noise
+    enter_photometric    kernels/photo.py     ``photo_enter="moved"``: the voxels moved, or whose pixels changed
+    gather_photometric   kernels/photo.py     ``photo_enter="moved"``: the entered voxels' samples, gathered
     level_pictures       kernels/photo.py     a coarser level's blurred pictures (``blur_tent``: the tent blur)
     refine_photometric   kernels/photo.py     per voxel, Gauss-Newton on the decoded train pictures
     tentative_photometric kernels/photo.py    the refined model, for the guard's occlusion render
@@ -66,6 +68,9 @@ __all__ = [
     "blur_tent",
     "level_pictures",
     "prepare_photometric",
+    "screen_photometric",
+    "enter_photometric",
+    "gather_photometric",
     "refine_photometric",
     "tentative_photometric",
     "guard_photometric",
@@ -706,19 +711,34 @@ def level_pictures(buffers, level, frame, *, device) -> None:
 
 
 def prepare_photometric(
-    buffers, key, rig, img, gaussians, frame, *, exposure: bool, min_samples: int, gradient: bool = True, device
+    buffers,
+    key,
+    rig,
+    img,
+    gaussians,
+    frame,
+    *,
+    exposure: bool,
+    min_samples: int,
+    gradient: bool = True,
+    screen: bool = False,
+    device,
 ) -> None:
     """Stage ``photo``, first: frame t's pictures ``img`` (uint8 [C, H, W, 3], RGB) blurred and differentiated
     (``gradient``: only the Gauss-Newton steps read the gradient, so the guard alone skips it), the cameras' exposure
     (``exposure``) and the pictures' noise level from the residual histogram of the samples whose owner the codec fit
     left at its keyframe pose (kernels/photo.py). ``buffers``: the :class:`~codgs_warp.update_state.PhotoBuffers`;
     ``key``: the GOP's :class:`~codgs_warp.update_state.PhotoKeyframe`; ``rig``: the ``PhotoRig``; ``frame``: the
-    ``PhotoFrame``."""
+    ``PhotoFrame``. ``screen`` (``photo_enter="moved"``): the exposure and the noise from the pictures at the slots
+    of the voxels the codec left still (:func:`screen_photometric`), no sample read."""
     b, d = buffers, device
     shape = b.lum.shape
     wp.launch(k_photo.blur_luminance, dim=shape, inputs=[img], outputs=[b.lum], device=d)
     if gradient:
         wp.launch(k_photo.luminance_gradient, dim=shape, inputs=[b.lum], outputs=[b.grad], device=d)
+    if screen:
+        screen_photometric(b, key, gaussians, frame, exposure=exposure, min_samples=min_samples, device=d)
+        return
     pose = key.pose_value(gaussians)
     P = key.num_samples
     if exposure:
@@ -737,6 +757,104 @@ def prepare_photometric(
     wp.launch(
         k_photo.noise_from_histogram, dim=1, inputs=[b.hist, b.hist_all, NOISE_MIN_SAMPLES], outputs=[b.sigma], device=d
     )
+
+
+def slot_grid(buffers, stride: int) -> tuple[int, int, int]:
+    """(C, Hs, Ws): the sample slots' grid of ``buffers``' pictures at ``stride`` (kernels/photo.py
+    ``build_photo_samples``)."""
+    C, H, W = buffers.shape
+    s = int(stride)
+    return C, (H + s - 1) // s, (W + s - 1) // s
+
+
+def mark_moved(key, level, gaussians, *, device) -> None:
+    """``level.entry.moved``: 1 for each voxel of ``level`` a Gaussian of which the codec fit moved this frame."""
+    e = level.entry
+    e.moved.zero_()
+    if gaussians.count:
+        wp.launch(
+            k_photo.mark_moved_voxels,
+            dim=gaussians.count,
+            inputs=[level.gauss_vid, key.means, key.quats, gaussians.means, gaussians.quats],
+            outputs=[e.moved],
+            device=device,
+        )
+
+
+def screen_photometric(buffers, key, gaussians, frame, *, exposure: bool, min_samples: int, device) -> None:
+    """``photo_enter="moved"``, first: the finest level's moved voxels, then the exposure and the noise of
+    :func:`prepare_photometric` from frame t's pictures at the slots of the voxels the codec left still (the residual
+    of such a sample at its start is its pixel's difference to the keyframe's: kernels/photo.py ``screen_*``)."""
+    b, d, level = buffers, device, key.levels[-1]
+    mark_moved(key, level, gaussians, device=d)
+    grid, stride, vid, moved = key.slot_grid, key.stride, level.samples.vid, level.entry.moved
+    if exposure:
+        b.exposure_sums.zero_()
+        wp.launch(
+            k_photo.screen_exposure,
+            dim=grid,
+            inputs=[vid, moved, b.lum, b.key_lum, frame.camera_ok, stride, b.exposure_sums],
+            device=d,
+        )
+        wp.launch(
+            k_photo.solve_exposure,
+            dim=b.exposure.shape[0],
+            inputs=[b.exposure_sums, max(int(min_samples), 64)],
+            outputs=[b.exposure],
+            device=d,
+        )
+    b.hist.zero_()
+    b.hist_all.zero_()
+    hist_in = [vid, moved, b.lum, b.key_lum, b.exposure, frame.camera_ok, stride, b.hist, b.hist_all]
+    wp.launch(k_photo.screen_residuals, dim=grid, inputs=hist_in, device=d)
+    wp.launch(
+        k_photo.noise_from_histogram, dim=1, inputs=[b.hist, b.hist_all, NOISE_MIN_SAMPLES], outputs=[b.sigma], device=d
+    )
+
+
+def enter_photometric(buffers, key, level, gaussians, frame, *, huber_k: float, mark: bool, device) -> None:
+    """``photo_enter="moved"``, per level: which voxels enter (the codec moved them, ``mark``: marked here, else by
+    :func:`screen_photometric`; or their pixels changed beyond the noise), their samples per voxel in
+    ``level.entry.counts`` and the voxels and samples entered in ``level.entry.totals`` (which the stage reads back
+    to size :func:`gather_photometric`)."""
+    b, d, e = buffers, device, level.entry
+    if mark:
+        mark_moved(key, level, gaussians, device=d)
+    e.changed.zero_()
+    e.totals.zero_()
+    k = wp.float64(float(huber_k))
+    wp.launch(
+        k_photo.screen_changed,
+        dim=key.slot_grid,
+        inputs=[level.samples.vid, b.lum, b.key_lum, b.exposure, frame.camera_ok, key.stride, b.sigma, k],
+        outputs=[e.changed],
+        device=d,
+    )
+    V = e.moved.shape[0]
+    wp.launch(
+        k_photo.enter_photo_voxels,
+        dim=V,
+        inputs=[e.moved, e.changed, e.start, k],
+        outputs=[e.counts, e.totals],
+        device=d,
+    )
+
+
+def gather_photometric(level, samples: int, *, device) -> None:
+    """``photo_enter="moved"``: the ``samples`` samples of the voxels that entered (:func:`enter_photometric`)
+    gathered voxel by voxel into ``level.entry.compact``, which the level's sample passes then read
+    (``level.active``)."""
+    e = level.entry
+    if samples:
+        wp.utils.array_scan(e.counts, e.ends, inclusive=True)
+        wp.launch(
+            k_photo.gather_entered_samples,
+            dim=samples,
+            inputs=[e.ends, e.counts, e.start, e.order, level.samples],
+            outputs=[e.compact],
+            device=device,
+        )
+    level.active, level.active_count = e.compact, int(samples)
 
 
 def refine_photometric(
@@ -775,12 +893,13 @@ def refine_photometric(
     max_shift = 0.5 * float(level.scale_m)  # a step moves a voxel by at most half its size
     for it in range(int(iterations)):
         vox.moments.zero_()
-        wp.launch(
-            k_photo.accumulate_photo_normals,
-            dim=key.num_samples,
-            inputs=[level.samples, pose, rig, frame, vox, buffers.sigma, wp.float64(huber_k)],
-            device=d,
-        )
+        if level.active_count:
+            wp.launch(
+                k_photo.accumulate_photo_normals,
+                dim=level.active_count,
+                inputs=[level.active, pose, rig, frame, vox, buffers.sigma, wp.float64(huber_k)],
+                device=d,
+            )
         first_step = ON if it == 0 else OFF
         wp.launch(
             k_photo.solve_photo_step,
@@ -851,13 +970,14 @@ def guard_photometric(
     per_gaussian = ON if attribute or attribute_keyframe else OFF
     if per_gaussian:
         key.gauss_costs.zero_()
-    costs_in = [level.samples, pose, rig, frame, vox, b.sigma, wp.float64(huber_k)]
-    wp.launch(
-        k_photo.accumulate_photo_costs,
-        dim=key.num_samples,
-        inputs=[*costs_in, b.totals, key.gauss_costs, per_gaussian, ON if refined else OFF],
-        device=d,
-    )
+    costs_in = [level.active, pose, rig, frame, vox, b.sigma, wp.float64(huber_k)]
+    if level.active_count:
+        wp.launch(
+            k_photo.accumulate_photo_costs,
+            dim=level.active_count,
+            inputs=[*costs_in, b.totals, key.gauss_costs, per_gaussian, ON if refined else OFF],
+            device=d,
+        )
     tests = [wp.float64(margin), wp.float64(f_ratio), wp.float64(samples_per_obs), int(min_samples)]
     wp.launch(
         k_photo.select_photo_motion,

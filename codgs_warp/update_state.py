@@ -884,6 +884,9 @@ class PhotoLevel:
         centre_sum: int64 [V, 6] scratch of the voxel centres (fixed-point sums of the means, kernels/fixed_point.py).
         lum, grad: float32 / vec2 [C, H, W] this level's blurred luminance of frame t and its gradient (the finest
             level shares the :class:`PhotoBuffers`' own).
+        active, active_count: the ``PhotoSamples`` the frame's sample passes read and how many (``samples`` and P by
+            default; with ``photo_enter="moved"`` the entered voxels' samples gathered into ``entry.compact``).
+        entry: the :class:`PhotoEntry` of ``photo_enter="moved"`` (None: every voxel enters).
     """
 
     scale_m: float
@@ -895,6 +898,9 @@ class PhotoLevel:
     centre_sum: wp.array | None = None
     lum: wp.array | None = None
     grad: wp.array | None = None
+    active: object = None
+    active_count: int = 0
+    entry: PhotoEntry | None = None
 
     def allocate(self, buffers: PhotoBuffers, device) -> None:
         """The level's ``PhotoVoxels`` (at least one voxel) and centre sums, and its pictures: its own [C, H, W]
@@ -917,6 +923,33 @@ class PhotoLevel:
             self.grad = wp.zeros(buffers.shape, dtype=wp.vec2, device=d)
         else:
             self.lum, self.grad = buffers.lum, buffers.grad
+
+
+class PhotoEntry:
+    """A level's state of the entry test (``photo_enter="moved"``, kernels/photo.py ``enter_photo_voxels``): its
+    samples sorted by voxel once per GOP, and per frame which voxels enter and their samples gathered.
+
+    Attributes:
+        order: int32 [P'] the filled sample slots sorted by voxel; start: int32 [V + 1] each voxel's run in it.
+        moved: int32 [V] 1 where the codec moved the voxel this frame; changed: int32 [V] its slots whose pixel
+            changed beyond the noise; counts / ends: int32 [V] the entered voxels' samples and their inclusive scan.
+        totals: int32 [2] voxels and samples entered this frame.
+        compact: the ``PhotoSamples`` of the entered voxels ([P'] capacity, the first ``totals[1]`` filled).
+    """
+
+    def __init__(self, samples, num_voxels: int, device):
+        V, d = max(int(num_voxels), 1), device
+        gid, vid = samples.gid.numpy(), samples.vid.numpy()
+        order, start = sort_samples_by_voxel(gid, vid, V)
+        self.order = wp.array(order.astype(np.int32), dtype=wp.int32, device=d)
+        self.start = wp.array(start, dtype=wp.int32, device=d)
+        self.moved, self.changed, self.counts, self.ends = (wp.zeros(V, dtype=wp.int32, device=d) for _ in range(4))
+        self.totals = wp.zeros(2, dtype=wp.int32, device=d)
+        n = max(len(order), 1)
+        c = k_photo.PhotoSamples()
+        c.point, c.ref = wp.zeros(n, dtype=wp.vec3d, device=d), wp.zeros(n, dtype=wp.float32, device=d)
+        c.gid, c.vid, c.cam = (wp.zeros(n, dtype=wp.int32, device=d) for _ in range(3))
+        self.compact = c
 
 
 def photo_voxel_ids(means: np.ndarray, origin: np.ndarray, size: float) -> tuple[np.ndarray, int]:
@@ -943,6 +976,7 @@ class PhotoKeyframe:
         gauss_costs: int64 [N, 8] each Gaussian's own cost sums, fixed point (the per-Gaussian vetoes; [1, 8] without).
         levels: the :class:`PhotoLevel` list, coarse to fine.
         samples: the finest level's ``PhotoSamples``; num_samples: P, sample slots (C x ceil(H / s) x ceil(W / s)).
+        slot_grid: (C, Hs, Ws) the slots' grid; stride: s, pixels between slots (the entry screen's pixels).
     """
 
     def __init__(self, gaussians, reference, *, per_gaussian: bool, device):
@@ -953,6 +987,8 @@ class PhotoKeyframe:
         self.levels: list[PhotoLevel] = []
         self.samples = None
         self.num_samples = 0
+        self.slot_grid: tuple[int, int, int] = (0, 0, 0)
+        self.stride = 1
 
     def build_levels(self, means: np.ndarray, reference, scale_m: float, count: int, buffers: PhotoBuffers) -> None:
         """:attr:`levels`, coarse to fine: ``count`` levels of the keyframe ``means`` (float64 [N, 3], metres) in

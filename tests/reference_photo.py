@@ -342,3 +342,67 @@ def exposure_reference(x, y, cam, C, min_count):
             a = np.clip((np.mean(xs * ys) - xs.mean() * ys.mean()) / vxx, 0.5, 2.0)
             out[c] = (a, ys.mean() - a * xs.mean())
     return out
+
+
+def mark_moved_reference(gauss_vid, key_means, key_quats, means, quats, V):
+    """int [V]: 1 where a Gaussian of the voxel is not bit for bit at its keyframe pose."""
+    moved = np.zeros(V, np.int64)
+    for g, v in enumerate(gauss_vid):
+        if v >= 0 and (np.any(key_means[g] != means[g]) or np.any(key_quats[g] != quats[g])):
+            moved[v] = 1
+    return moved
+
+
+def _slots(slot_vid, C, H, W, stride):
+    """(c, j, i, p, py, px) of every sample slot of the (C, Hs, Ws) grid."""
+    Hs, Ws = (H + stride - 1) // stride, (W + stride - 1) // stride
+    for c in range(C):
+        for j in range(Hs):
+            for i in range(Ws):
+                yield c, (c * Hs + j) * Ws + i, j * stride, i * stride
+
+
+def screen_reference(slot_vid, moved, lum, key_lum, exposure, camera_ok, stride):
+    """The entry screen's exposure data and histograms: (x, y, cam) of the still voxels' filled slots (keyframe and
+    frame-t luminance at the slot's pixel), and the residual histograms (still voxels', every filled slot's) under
+    ``exposure`` [C, 2]."""
+    C, H, W = lum.shape
+    xs, ys, cs = [], [], []
+    hist, hist_all = np.zeros(HIST_BINS, np.int64), np.zeros(HIST_BINS, np.int64)
+    for c, p, py, px in _slots(slot_vid, C, H, W, stride):
+        v = slot_vid[p]
+        if v < 0 or not camera_ok[c]:
+            continue
+        x, y = float(key_lum[c, py, px]), float(lum[c, py, px])
+        b = min(int(abs(y - (exposure[c, 0] * x + exposure[c, 1])) / HIST_MAX * HIST_BINS), HIST_BINS - 1)
+        hist_all[b] += 1
+        if not moved[v]:
+            xs.append(x), ys.append(y), cs.append(c)
+            hist[b] += 1
+    return np.array(xs), np.array(ys), np.array(cs, np.int64), hist, hist_all
+
+
+def changed_reference(slot_vid, lum, key_lum, exposure, camera_ok, stride, sigma, k, V):
+    """int [V]: the voxel's slots whose pixel differs from the keyframe's by more than ``k sigma``."""
+    C, H, W = lum.shape
+    changed = np.zeros(V, np.int64)
+    for c, p, py, px in _slots(slot_vid, C, H, W, stride):
+        if not camera_ok[c]:
+            continue
+        x, y = float(key_lum[c, py, px]), float(lum[c, py, px])
+        if abs(y - (exposure[c, 0] * x + exposure[c, 1])) > k * sigma and slot_vid[p] >= 0:
+            changed[slot_vid[p]] += 1
+    return changed
+
+
+def enter_reference(moved, changed, start, k, share=0.5):
+    """(counts [V], voxels entered, samples entered): a voxel enters where moved or ``changed k^2 > share n``."""
+    n = np.diff(np.asarray(start, np.int64))
+    enter = (np.asarray(moved) != 0) | (np.asarray(changed, np.float64) * k * k > share * n)
+    counts = np.where(enter & (n > 0), n, 0)
+    return counts, int((counts > 0).sum()), int(counts.sum())
+
+
+def gather_reference(counts, start, order):
+    """The slots of the entered voxels' samples, voxel by voxel, each voxel's in its sorted order."""
+    return np.concatenate([order[start[v] : start[v] + counts[v]] for v in range(len(counts))] + [np.zeros(0, int)])

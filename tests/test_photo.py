@@ -13,9 +13,14 @@ from reference_photo import (
     blur_luminance_reference,
     blur_tent_reference,
     build_samples_reference,
+    changed_reference,
+    enter_reference,
     exposure_reference,
+    gather_reference,
     luminance_gradient_reference,
+    mark_moved_reference,
     refine_reference,
+    screen_reference,
 )
 
 from codgs_warp.cameras import CameraRig
@@ -432,6 +437,7 @@ def test_missing_or_wrong_pictures_raise_clear_errors(device):
         dict(photo_margin=-1.0),
         dict(photo_huber=0.0),
         dict(photo_iterations=True),
+        dict(photo_enter="some"),
     ],
 )
 def test_photo_config_is_validated(bad):
@@ -657,3 +663,195 @@ def test_stage_does_not_depend_on_the_order_of_its_samples(device, rng, iteratio
     np.testing.assert_array_equal(m1, m0)
     np.testing.assert_array_equal(q1, q0)
     assert (s1.psnr_static, s1.psnr_codec, s1.psnr_chosen) == (s0.psnr_static, s0.psnr_codec, s0.psnr_chosen)
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# photo_enter="moved": the voxels the codec moved or whose pictures changed enter; the rest read no sample
+
+
+def _entry_inputs(device, rng, C=2, H=9, W=11, stride=2, V=7, N=40):
+    """Random inputs of the entry kernels: slot voxels (some empty), Gaussians (some moved), pictures (some pixels
+    changed), exposure, one camera without a picture."""
+    Hs, Ws = (H + stride - 1) // stride, (W + stride - 1) // stride
+    slot_vid = rng.integers(-1, V, size=C * Hs * Ws).astype(np.int32)
+    gvid = rng.integers(-1, V, size=N).astype(np.int32)
+    km = rng.normal(size=(N, 3)).astype(np.float32)
+    kq = rng.normal(size=(N, 4)).astype(np.float32)
+    m, q = km.copy(), kq.copy()
+    m[(gvid == 2) & (rng.random(N) < 0.5)] += np.float32(1e-3)  # the codec moved voxels 2 and 3
+    q[gvid == 3, 2] += np.float32(1e-3)
+    key_lum = rng.random((C, H, W)).astype(np.float32)
+    lum = key_lum + rng.normal(0.0, 0.01, size=(C, H, W)).astype(np.float32)
+    # the pictures changed at random pixels, at the slots of voxels 0 and 1 mostly
+    slot_px = np.zeros((C, H, W), bool)
+    slot_px[:, ::stride, ::stride] = np.isin(slot_vid.reshape(C, Hs, Ws), (0, 1))
+    lum[(rng.random((C, H, W)) < 0.02) | (slot_px & (rng.random((C, H, W)) < 0.5))] += np.float32(0.3)
+    exposure = np.stack([1.0 + 0.1 * rng.random(C), 0.02 * rng.random(C)], 1)
+    camera_ok = np.ones(C, np.int32)
+    camera_ok[-1] = 0 if C > 2 else 1
+    return dict(
+        slot_vid=slot_vid,
+        gvid=gvid,
+        km=km,
+        kq=kq,
+        m=m,
+        q=q,
+        key_lum=key_lum,
+        lum=lum,
+        exposure=exposure,
+        camera_ok=camera_ok,
+        stride=stride,
+        V=V,
+        grid=(C, Hs, Ws),
+    )
+
+
+def test_entry_kernels_match_their_twins(device, rng):
+    # the entry of photo_enter="moved" (kernels/photo.py: mark_moved_voxels, screen_exposure, screen_residuals,
+    # screen_changed, enter_photo_voxels, gather_entered_samples) against the NumPy twins on random inputs: the moved
+    # voxels, the histograms, the changed counts and the entry exactly, the exposure sums to 1e-9, the gathered samples
+    # bit for bit in the voxel-sorted order
+    from codgs_warp.kernels import photo as k
+    from codgs_warp.photo import fixed_sums
+    from codgs_warp.update_state import sort_samples_by_voxel
+
+    x = _entry_inputs(device, rng, C=3)
+    d, V, grid, s = device, x["V"], x["grid"], x["stride"]
+    arr = lambda a, t: wp.array(a, dtype=t, device=d)  # noqa: E731
+    slot_vid, moved = arr(x["slot_vid"], wp.int32), wp.zeros(V, dtype=wp.int32, device=d)
+    wp.launch(
+        k.mark_moved_voxels,
+        dim=len(x["gvid"]),
+        inputs=[
+            arr(x["gvid"], wp.int32),
+            arr(x["km"], wp.vec3),
+            arr(x["kq"], wp.vec4),
+            arr(x["m"], wp.vec3),
+            arr(x["q"], wp.vec4),
+        ],
+        outputs=[moved],
+        device=d,
+    )
+    exp_moved = mark_moved_reference(x["gvid"], x["km"], x["kq"], x["m"], x["q"], V)
+    np.testing.assert_array_equal(moved.numpy(), exp_moved)
+    lum, key_lum, ok = arr(x["lum"], wp.float32), arr(x["key_lum"], wp.float32), arr(x["camera_ok"], wp.int32)
+    sums = wp.zeros((grid[0], 10), dtype=wp.int64, device=d)
+    wp.launch(k.screen_exposure, dim=grid, inputs=[slot_vid, moved, lum, key_lum, ok, s, sums], device=d)
+    exposure = arr(x["exposure"], wp.vec2d)
+    hist, hist_all = (wp.zeros(k.HIST_BINS, dtype=wp.int32, device=d) for _ in range(2))
+    wp.launch(
+        k.screen_residuals, dim=grid, inputs=[slot_vid, moved, lum, key_lum, exposure, ok, s, hist, hist_all], device=d
+    )
+    xs, ys, cs, eh, eh_all = screen_reference(
+        x["slot_vid"], exp_moved, x["lum"], x["key_lum"], x["exposure"], x["camera_ok"], s
+    )
+    got = fixed_sums(sums.numpy())
+    for c in range(grid[0]):
+        m = cs == c
+        exp = [m.sum(), xs[m].sum(), ys[m].sum(), (xs[m] ** 2).sum(), (xs[m] * ys[m]).sum()]
+        np.testing.assert_allclose(got[c], exp, atol=1e-9)
+    np.testing.assert_array_equal(hist.numpy(), eh)
+    np.testing.assert_array_equal(hist_all.numpy(), eh_all)
+    sigma, kk = 0.02, 5.0
+    changed = wp.zeros(V, dtype=wp.int32, device=d)
+    wp.launch(
+        k.screen_changed,
+        dim=grid,
+        inputs=[slot_vid, lum, key_lum, exposure, ok, s, arr(np.array([sigma]), wp.float64), wp.float64(kk)],
+        outputs=[changed],
+        device=d,
+    )
+    exp_changed = changed_reference(
+        x["slot_vid"], x["lum"], x["key_lum"], x["exposure"], x["camera_ok"], s, sigma, kk, V
+    )
+    np.testing.assert_array_equal(changed.numpy(), exp_changed)
+    gid = np.where(x["slot_vid"] >= 0, rng.integers(0, 40, size=len(x["slot_vid"])), -1).astype(np.int32)
+    order, start = sort_samples_by_voxel(gid, x["slot_vid"], V)
+    counts, ends, totals = (wp.zeros(n, dtype=wp.int32, device=d) for n in (V, V, 2))
+    wp.launch(
+        k.enter_photo_voxels,
+        dim=V,
+        inputs=[moved, changed, arr(start, wp.int32), wp.float64(kk)],
+        outputs=[counts, totals],
+        device=d,
+    )
+    exp_counts, exp_v, exp_n = enter_reference(exp_moved, exp_changed, start, kk, share=k.ENTER_SHARE)
+    np.testing.assert_array_equal(counts.numpy(), exp_counts)
+    assert tuple(totals.numpy()) == (exp_v, exp_n) and 0 < exp_n < len(order)
+    src = k.PhotoSamples()
+    P = len(gid)
+    src.point, src.ref = arr(rng.normal(size=(P, 3)), wp.vec3d), arr(rng.random(P).astype(np.float32), wp.float32)
+    src.gid, src.vid, src.cam = arr(gid, wp.int32), slot_vid, arr(rng.integers(0, 3, P).astype(np.int32), wp.int32)
+    dst = k.PhotoSamples()
+    dst.point, dst.ref = wp.zeros(exp_n, dtype=wp.vec3d, device=d), wp.zeros(exp_n, dtype=wp.float32, device=d)
+    dst.gid, dst.vid, dst.cam = (wp.zeros(exp_n, dtype=wp.int32, device=d) for _ in range(3))
+    wp.utils.array_scan(counts, ends, inclusive=True)
+    wp.launch(
+        k.gather_entered_samples,
+        dim=exp_n,
+        inputs=[ends, counts, arr(start, wp.int32), arr(order.astype(np.int32), wp.int32), src],
+        outputs=[dst],
+        device=d,
+    )
+    slots = gather_reference(exp_counts, start, order)
+    for name in ("point", "ref", "gid", "vid", "cam"):
+        np.testing.assert_array_equal(getattr(dst, name).numpy(), getattr(src, name).numpy()[slots])
+
+
+def _noisy(imgs, seed):
+    """``imgs`` with +-1 grey level of noise (a decoder's at the noise floor)."""
+    r = np.random.default_rng(seed)
+    return [np.clip(im.astype(np.int16) + r.integers(-1, 2, size=im.shape), 0, 255).astype(np.uint8) for im in imgs]
+
+
+@pytest.mark.parametrize("iterations", [-1, 3])
+def test_moved_entry_reads_a_still_voxel_at_the_noise_not_at_all(device, iterations):
+    # photo_enter="moved", the hand-built edge case: frame t's pictures are the keyframe's at the noise (+-1 grey
+    # level); the codec fit moved one floor Gaussian by 1 mm and left the rest at their keyframe pose. Exactly that
+    # Gaussian's voxel enters, with its own samples (the still voxels at the noise read none), and the still
+    # Gaussians stay bit for bit
+    cfg = CFG.with_(photo_iterations=iterations, photo_enter="moved", photo_exposure=True)
+    rig, rast, g, imgs, ph = plane_setup(device, cfg)
+    vid = ph.samples.vid.numpy()
+    v = int(np.bincount(vid[vid >= 0]).argmax())  # a voxel with samples
+    gi = int(np.nonzero(ph.gauss_voxel == v)[0][0])
+    state = g.copy()
+    m = state.means_numpy()
+    m[gi] += np.float32(1e-3)
+    state.means.assign(wp.array(m, dtype=wp.vec3, device=g.device))
+    ph.refine(state, _noisy(imgs, 1))
+    own = int((vid == v).sum())
+    assert ph.entered == (1, own) and 0 < own < int((vid >= 0).sum())
+    still = np.arange(g.count) != gi
+    np.testing.assert_array_equal(state.means_numpy()[still], g.means_numpy()[still])
+
+
+def test_moved_entry_a_still_scene_reads_no_sample(device):
+    # photo_enter="moved" on a still scene: five P-frames of the keyframe's pictures at the noise, the codec fit at the
+    # keyframe pose: every frame enters no voxel and reads no sample, and nothing moves (refinement and guard alike)
+    for iterations in (-1, 3):
+        cfg = CFG.with_(photo_iterations=iterations, photo_enter="moved", photo_exposure=True)
+        rig, rast, g, imgs, ph = plane_setup(device, cfg)
+        state = g.copy()
+        for t in range(5):
+            stats = ph.refine(state, _noisy(imgs, t))
+            assert ph.entered == (0, 0), (t, stats)
+        np.testing.assert_array_equal(state.means_numpy(), g.means_numpy())
+        np.testing.assert_array_equal(state.quats_numpy(), g.quats_numpy())
+
+
+def test_moved_entry_refines_what_every_voxel_refines(device):
+    # the box slid 1.5 cm in frame t's pictures and the codec fit missed it: with photo_enter="moved" the voxels whose
+    # pictures changed enter (fewer samples than the keyframe's), and the refinement makes the same choices as with
+    # every voxel entering; the static floor stays where it is
+    results = {}
+    for enter in ("all", "moved"):
+        rig, rast, g, _, ph = plane_setup(device, CFG.with_(photo_enter=enter))
+        state = g.copy()
+        stats = ph.refine(state, pictures(rast, moved(g, (0.015, -0.01, 0.0)), rig))
+        results[enter] = (state.means_numpy(), ph.voxel_choice(), stats, ph.entered[1])
+    (ma, ca, sa, na), (mm, cm, sm, nm) = results["all"], results["moved"]
+    assert 0 < nm < na and sm.voxels_refined == sa.voxels_refined > 0
+    np.testing.assert_array_equal(cm[ca == 2], 2)
+    np.testing.assert_array_equal(mm[:-BOX], ma[:-BOX])
+    np.testing.assert_allclose(mm[-BOX:], ma[-BOX:], atol=2e-3)

@@ -1047,3 +1047,191 @@ def apply_photo_motion(
         mean, quat = correct_gaussian_pose(vox, v, means[g], quats[g])
         means[g] = mean
         quats[g] = quat
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# Entry (``photo_enter="moved"``): a voxel enters the stage only where the codec moved it or its pictures changed; the
+# samples of the voxels that enter are gathered, the rest read nothing.
+
+ENTER_SHARE = QUIET_FACTOR - 1.0
+"""A voxel the codec left still enters where more than ``ENTER_SHARE / k^2`` of its samples' pixels changed by more
+than the Huber scale ``k sigma``: that share of residuals at ``k sigma`` lifts the voxel's mean Huber cost above the
+quiet test's ``QUIET_FACTOR sigma^2 / 2`` (:func:`solve_photo_step`; ``(k sigma)^2 / 2`` each, against the
+``sigma^2 / 2`` of the noise), so below it the stage would find the voxel at the noise."""
+
+
+@wp.kernel
+def mark_moved_voxels(
+    gauss_vid: wp.array(dtype=wp.int32),  # [N] voxel of each Gaussian (-1: none)
+    key_means: wp.array(dtype=wp.vec3),  # [N] keyframe means, metres
+    key_quats: wp.array(dtype=wp.vec4),  # [N] keyframe quaternions, wxyz
+    means: wp.array(dtype=wp.vec3),  # [N] current means (the codec fit), metres
+    quats: wp.array(dtype=wp.vec4),  # [N] current quaternions
+    moved: wp.array(dtype=wp.int32),  # [V] out (zeroed before): 1 where a Gaussian of the voxel left its keyframe pose
+):
+    """Per Gaussian: its voxel is moved where the Gaussian is not bit for bit at its keyframe pose (a plain store of
+    1, the same whatever the order)."""
+    g = wp.tid()
+    v = gauss_vid[g]
+    if v < 0:
+        return
+    km = key_means[g]
+    m = means[g]
+    kq = key_quats[g]
+    q = quats[g]
+    same = km[0] == m[0] and km[1] == m[1] and km[2] == m[2]
+    same = same and kq[0] == q[0] and kq[1] == q[1] and kq[2] == q[2] and kq[3] == q[3]
+    if not same:
+        moved[v] = 1
+
+
+@wp.func
+def still_slot_residual(
+    c: int, j: int, i: int, stride: int, lum: wp.array3d(dtype=wp.float32), key_lum: wp.array3d(dtype=wp.float32)
+) -> wp.vec2d:
+    """(keyframe luminance x, frame t's y) at the pixel of sample slot (c, j, i): a sample whose voxel stayed at its
+    keyframe pose projects there (the cameras are fixed), so ``y - (a x + b)`` is its residual at the start."""
+    py = j * stride
+    px = i * stride
+    return wp.vec2d(wp.float64(key_lum[c, py, px]), wp.float64(lum[c, py, px]))
+
+
+@wp.kernel
+def screen_exposure(
+    slot_vid: wp.array(dtype=wp.int32),  # [C Hs Ws] each sample slot's voxel (-1: empty), the slot layout
+    moved: wp.array(dtype=wp.int32),  # [V] 1 where the codec moved the voxel
+    lum: wp.array3d(dtype=wp.float32),  # [C, H, W] frame t's blurred luminance
+    key_lum: wp.array3d(dtype=wp.float32),  # [C, H, W] the keyframe's
+    camera_ok: wp.array(dtype=wp.int32),  # [C]
+    stride: int,
+    sums: wp.array2d(dtype=wp.int64),  # [C, 2 x 5] out (zeroed before), as :func:`accumulate_exposure`
+):
+    """:func:`accumulate_exposure` over the pictures at the slots of the still voxels (no sample read)."""
+    c, j, i = wp.tid()
+    Hs = slot_vid.shape[0] // (lum.shape[0] * ((lum.shape[2] + stride - 1) // stride))
+    Ws = (lum.shape[2] + stride - 1) // stride
+    v = slot_vid[(c * Hs + j) * Ws + i]
+    if v < 0 or camera_ok[c] == 0:
+        return
+    if moved[v] != 0:
+        return
+    xy = still_slot_residual(c, j, i, stride, lum, key_lum)
+    one = wp.float64(1.0)
+    fixed_add(sums, c, 0, one, one)
+    fixed_add(sums, c, 1, xy[0], one)
+    fixed_add(sums, c, 2, xy[1], one)
+    fixed_add(sums, c, 3, xy[0] * xy[0], one)
+    fixed_add(sums, c, 4, xy[0] * xy[1], one)
+
+
+@wp.func
+def residual_bin(r: wp.float64) -> int:
+    """The histogram bin of residual ``r`` (:func:`histogram_residuals`)."""
+    b = int(wp.abs(r) / wp.float64(HIST_MAX) * wp.float64(HIST_BINS))
+    return wp.min(b, wp.int32(HIST_BINS) - 1)
+
+
+@wp.kernel
+def screen_residuals(
+    slot_vid: wp.array(dtype=wp.int32),  # [C Hs Ws] each sample slot's voxel (-1: empty)
+    moved: wp.array(dtype=wp.int32),  # [V]
+    lum: wp.array3d(dtype=wp.float32),
+    key_lum: wp.array3d(dtype=wp.float32),
+    exposure: wp.array(dtype=wp.vec2d),  # [C] (gain, bias)
+    camera_ok: wp.array(dtype=wp.int32),
+    stride: int,
+    hist: wp.array(dtype=wp.int32),  # [HIST_BINS] out (zeroed before): |r| of the still voxels' slots
+    hist_all: wp.array(dtype=wp.int32),  # [HIST_BINS] out (zeroed before): every filled slot's
+):
+    """:func:`histogram_residuals` on the pictures at the slots (the noise of the still voxels; no sample read)."""
+    c, j, i = wp.tid()
+    Hs = slot_vid.shape[0] // (lum.shape[0] * ((lum.shape[2] + stride - 1) // stride))
+    Ws = (lum.shape[2] + stride - 1) // stride
+    v = slot_vid[(c * Hs + j) * Ws + i]
+    if v < 0 or camera_ok[c] == 0:
+        return
+    xy = still_slot_residual(c, j, i, stride, lum, key_lum)
+    e = exposure[c]
+    b = residual_bin(xy[1] - (e[0] * xy[0] + e[1]))
+    wp.atomic_add(hist_all, b, 1)
+    if moved[v] == 0:
+        wp.atomic_add(hist, b, 1)
+
+
+@wp.kernel
+def screen_changed(
+    slot_vid: wp.array(dtype=wp.int32),  # [C Hs Ws] each sample slot's voxel of the level (-1: empty)
+    lum: wp.array3d(dtype=wp.float32),
+    key_lum: wp.array3d(dtype=wp.float32),
+    exposure: wp.array(dtype=wp.vec2d),
+    camera_ok: wp.array(dtype=wp.int32),
+    stride: int,
+    sigma: wp.array(dtype=wp.float64),  # [1] the noise
+    huber_k: wp.float64,  # the change threshold, in units of sigma
+    changed: wp.array(dtype=wp.int32),  # [V] out (zeroed before): slots of the voxel whose pixel changed
+):
+    """Per slot: where frame t's pixel differs from the keyframe's (under the exposure) by more than ``huber_k
+    sigma``, one more changed slot of its voxel (integer sums); the slot's voxel id is read only there."""
+    c, j, i = wp.tid()
+    if camera_ok[c] == 0:
+        return
+    xy = still_slot_residual(c, j, i, stride, lum, key_lum)
+    e = exposure[c]
+    if wp.abs(xy[1] - (e[0] * xy[0] + e[1])) <= huber_k * sigma[0]:
+        return
+    Hs = slot_vid.shape[0] // (lum.shape[0] * ((lum.shape[2] + stride - 1) // stride))
+    Ws = (lum.shape[2] + stride - 1) // stride
+    p = (c * Hs + j) * Ws + i
+    v = slot_vid[p]
+    if v >= 0:
+        wp.atomic_add(changed, v, 1)
+
+
+@wp.kernel
+def enter_photo_voxels(
+    moved: wp.array(dtype=wp.int32),  # [V] 1 where the codec moved the voxel
+    changed: wp.array(dtype=wp.int32),  # [V] its slots whose pixel changed (:func:`screen_changed`)
+    start: wp.array(dtype=wp.int32),  # [V + 1] the voxel's samples in the voxel-sorted order
+    huber_k: wp.float64,
+    counts: wp.array(dtype=wp.int32),  # [V] out: the voxel's samples where it enters, else 0
+    totals: wp.array(dtype=wp.int32),  # [2] out (zeroed before): voxels entered, samples entered
+):
+    """Per voxel: it enters where the codec moved it, or where its changed slots exceed ``ENTER_SHARE / k^2`` of its
+    samples (then the stage's quiet test would not call it still)."""
+    v = wp.tid()
+    n = start[v + 1] - start[v]
+    k2 = huber_k * huber_k
+    enter = moved[v] != 0 or wp.float64(changed[v]) * k2 > wp.float64(ENTER_SHARE) * wp.float64(n)
+    counts[v] = 0
+    if enter and n > 0:
+        counts[v] = n
+        wp.atomic_add(totals, 0, 1)
+        wp.atomic_add(totals, 1, n)
+
+
+@wp.kernel
+def gather_entered_samples(
+    ends: wp.array(dtype=wp.int32),  # [V] inclusive scan of the entered voxels' sample counts
+    counts: wp.array(dtype=wp.int32),  # [V]
+    start: wp.array(dtype=wp.int32),  # [V + 1] the voxels' samples in ``order``
+    order: wp.array(dtype=wp.int32),  # [P'] the filled slots sorted by voxel
+    src: PhotoSamples,  # the level's samples, slot layout
+    dst: PhotoSamples,  # out: the entered voxels' samples, voxel by voxel
+):
+    """One thread per entered sample k: its voxel is the first whose scan end exceeds k (a binary search, no atomics),
+    its slot the voxel's (k - its first entered index)-th; its sample copied to ``dst[k]``."""
+    k = wp.tid()
+    lo = int(0)
+    hi = ends.shape[0] - 1
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if ends[mid] > k:
+            hi = mid
+        else:
+            lo = mid + 1
+    s = order[start[lo] + k - (ends[lo] - counts[lo])]
+    dst.point[k] = src.point[s]
+    dst.ref[k] = src.ref[s]
+    dst.gid[k] = src.gid[s]
+    dst.vid[k] = src.vid[s]
+    dst.cam[k] = src.cam[s]
