@@ -14,6 +14,7 @@ float64 terms per sample into its voxel): printed beside the times as bytes at `
 
     python benchmarks/photo.py --device cuda:0 --json benchmarks/results/photo_<card>.json
     python benchmarks/photo.py --device cpu --quick           # the tiny scene, a smoke run
+    python benchmarks/photo.py --scene tiny --stream 16 --presets 'medium,medium:{"photo_enter":"moved"}'
 
 A preset with the tracker on (``track_iterations`` > 0, e.g. medium-track) gets the tracker's row instead
 (:func:`_track_row`): its time per P-frame and the counts its device cost follows (voxels and samples entered, the
@@ -117,9 +118,8 @@ def run(scene_name: str, device: str, runs: int, warmup: int, presets) -> dict:
         its = max(0, int(cfg.photo.iterations))
         levels = int(cfg.photo.levels) if its else 1
         P = ph.num_samples
-        per_iter_bytes = P * (48 + 2 * 16) + ph.num_voxels * 29 * 8
-        guard_bytes = P * (48 + (3 if its else 2) * 16) * levels
-        bytes_frame = per_iter_bytes * its * levels + guard_bytes + C * H * W * (3 + 4 + 8) * (1 + levels)
+        counts = _entry_counts(ph, cfg, g0.count, (C, H, W))
+        bytes_frame = counts["bytes_per_frame"]
         rows.append(
             {
                 "preset": name,
@@ -132,7 +132,8 @@ def run(scene_name: str, device: str, runs: int, warmup: int, presets) -> dict:
                 "total_ms_p10_p90": [float(np.percentile(totals, 10)), float(np.percentile(totals, 90))],
                 "depth_render_ms": float(np.median(depth_ms)) if depth_ms else 0.0,
                 "depth_renders": ((2 if its else 1) * levels) if render is not None else 0,
-                "bytes_per_frame": int(bytes_frame),
+                "enter": cfg.photo.enter,
+                **counts,
                 "psnr_static": stats.psnr_static,
                 "psnr_chosen": stats.psnr_chosen,
                 "voxels_refined": stats.voxels_refined,
@@ -142,7 +143,9 @@ def run(scene_name: str, device: str, runs: int, warmup: int, presets) -> dict:
             f"{name}: {rows[-1]['total_ms']:.2f} ms per P-frame ({P} samples, {ph.num_voxels} voxels, {levels} "
             f"level(s), "
             f"{rows[-1]['depth_renders']} depth renders of {rows[-1]['depth_render_ms']:.2f} ms); train luminance PSNR "
-            f"{stats.psnr_static:.2f} -> {stats.psnr_chosen:.2f} dB; {bytes_frame / 1e6:.1f} MB moved"
+            f"{stats.psnr_static:.2f} -> {stats.psnr_chosen:.2f} dB; {bytes_frame / 1e6:.1f} MB moved; enter "
+            f"{cfg.photo.enter}: {counts['voxels_entered']} voxels and {counts['samples_entered']} samples entered, "
+            f"{counts['sample_reads']} sample reads"
         )
     info = run_info(device)
     return {
@@ -155,6 +158,35 @@ def run(scene_name: str, device: str, runs: int, warmup: int, presets) -> dict:
         "warmup": warmup,
         "rows": rows,
         "notes": __doc__.split("\n\n")[1],
+    }
+
+
+def _entry_counts(ph, cfg, N: int, shape) -> dict:
+    """What the refiner ``ph``'s last frame read (``PhotometricRefiner.entered``: voxels and samples entered, summed
+    over its levels) and the bytes it moved: per entered sample and pass its 48 bytes and 16 per bilinear read (2 per
+    Gauss-Newton pass, 2 or 3 in the guard's cost pass), 29 float64 moments per voxel and iteration; the noise (and
+    exposure) passes over every slot (``photo_enter="all"``: the sample and one read each) or over the pictures at
+    the slots (``"moved"``: 16 bytes a slot, the changed screen 12 a slot per level, 60 bytes a Gaussian for the moved
+    marks, 84 a gathered sample); the pictures' blur (7 bytes a pixel: RGB in, luminance out) and, with Gauss-Newton
+    steps, gradients and the levels' blurs (15 bytes a pixel per level and the frame's)."""
+    C, H, W = shape
+    its = max(0, int(cfg.photo.iterations))
+    levels = int(cfg.photo.levels) if its else 1
+    voxels, samples = ph.entered
+    P = ph.num_samples
+    prepare_passes = 2 if cfg.photo.exposure else 1
+    sample_bytes = samples * ((48 + 2 * 16) * its + 48 + (3 if its else 2) * 16) + voxels * 29 * 8 * its
+    if cfg.photo.enter == "moved":
+        reads = samples * (its + 1)
+        prepare = P * 16 * prepare_passes + (P * 12 + N * 60) * levels + samples * 84
+    else:
+        reads = samples * (its + 1) + P * prepare_passes
+        prepare = P * (48 + 16) * prepare_passes
+    return {
+        "voxels_entered": int(voxels),
+        "samples_entered": int(samples),
+        "sample_reads": int(reads),
+        "bytes_per_frame": int(sample_bytes + prepare + C * H * W * ((3 + 4 + 8) * (1 + levels) if its else 3 + 4)),
     }
 
 
@@ -217,6 +249,54 @@ def _track_row(name, cfg, rig, g0, g1, key_pics, pics, maps, L, depth_rast, devi
     return row
 
 
+def stream_counts(scene_name: str, presets, frames: int) -> dict:
+    """Per P-frame, through a stream of the codec's own vectors (``--stream``: the synthetic ``scene_name`` dataset,
+    ``frames`` frames, one GOP, CPU): the voxels and sample slots the photometric stage of each preset entered
+    (``PhotometricRefiner.entered``) and its choices, with ``photo_enter`` as the preset says."""
+    import tempfile
+
+    import warp as wp
+
+    from codgs_warp.codec import MultiViewReader
+    from codgs_warp.config import UpdateConfig
+    from codgs_warp.io import open_dataset
+    from codgs_warp.motion import MotionUpdater
+    from codgs_warp.synth import write_dataset
+
+    root = os.path.join(tempfile.mkdtemp(), "scene")
+    write_dataset(root, preset=scene_name, frames=frames, gop=None, seed=0, device="cpu")
+    ds = open_dataset(root)
+    with MultiViewReader(list(ds.train_videos), names=list(ds.train.names), with_images=True) as reader:
+        motions = [f.motions for f, _ in zip(reader, range(frames))]
+    rows = []
+    for name in presets:
+        base, _, over = name.partition(":")
+        cfg = UpdateConfig.preset(base, **(json.loads(over) if over else {}))
+        up = MotionUpdater(cfg, ds.train, device=wp.get_device("cpu"))
+        g = ds.load_keyframe(0, device="cpu")
+        up.set_keyframe(g, images=[m.image for m in motions[0]])
+        ph, per_frame = up.photo_stage, []
+        for t in range(1, len(motions)):
+            st = up.step(g, motions[t])
+            per_frame.append([*ph.entered, st.photo.voxels_keyframe, st.photo.voxels_refined])
+        r = np.array(per_frame, np.float64)
+        rows.append(
+            {
+                "preset": name,
+                "voxels": int(ph.num_voxels),
+                "slots": int(ph.num_samples),
+                "per_frame_voxels_samples_keyframe_refined": per_frame,
+                "mean_voxels_entered": float(r[:, 0].mean()),
+                "mean_samples_entered": float(r[:, 1].mean()),
+            }
+        )
+        print(
+            f"{name}: {r[:, 0].mean():.1f} of {ph.num_voxels} voxels and {r[:, 1].mean():.0f} of {ph.num_samples} "
+            f"slots entered per P-frame; voxels back to the keyframe {int(r[:, 2].sum())}, refined {int(r[:, 3].sum())}"
+        )
+    return {"scene": scene_name, "frames": frames, "rows": rows, "notes": stream_counts.__doc__}
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--scene", default="panoptic-like")
@@ -225,11 +305,13 @@ def main(argv=None) -> int:
     p.add_argument("--warmup", type=int, default=3)
     p.add_argument("--presets", default="medium-photo", help="comma list of presets (PRESET:{json overrides} allowed)")
     p.add_argument("--quick", action="store_true", help="the tiny scene, 2 runs (a smoke test)")
+    p.add_argument("--stream", type=int, default=0, help="frames of a stream of the codec's vectors (CPU): the counts")
     p.add_argument("--json", default=None)
     a = p.parse_args(argv)
     if a.quick:
         a.scene, a.runs, a.warmup = "tiny", 2, 1
-    out = run(a.scene, a.device, a.runs, a.warmup, [s for s in a.presets.split(",") if s])
+    presets = [s for s in a.presets.split(",") if s]
+    out = stream_counts(a.scene, presets, a.stream) if a.stream else run(a.scene, a.device, a.runs, a.warmup, presets)
     if a.json:
         os.makedirs(os.path.dirname(os.path.abspath(a.json)), exist_ok=True)
         with open(a.json, "w") as f:
