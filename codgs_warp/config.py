@@ -497,10 +497,11 @@ class PhotoConfig:
     brightness change is not read as motion."""
     enter: str = "all"
     """Refinement and guard: which voxels the stage reads each P-frame. ``"all"``: every voxel and reference sample of
-    the keyframe. ``"moved"``: only a voxel the codec fit moved this frame (a Gaussian of it off its keyframe pose),
-    or whose pictures changed beyond the noise at its samples' pixels (kernels/photo.py ``enter_photo_voxels``); its
-    samples are gathered per frame, the other voxels keep the codec fit and read no sample (static content costs
-    nothing). The exposure and the noise then come from the pictures at the still voxels' sample pixels."""
+    the keyframe. ``"moved"``: only a voxel the codec fit moved this frame (a Gaussian of it off its keyframe pose)
+    or, with Gauss-Newton steps, whose pictures' mean Huber cost at its samples' pixels is above the noise's quiet
+    level (kernels/photo.py ``enter_photo_voxels``); its samples are gathered per frame, the other voxels keep the
+    codec fit and read no sample (static content costs nothing). The exposure and the noise then come from the
+    pictures at the still voxels' sample pixels."""
 
     def __post_init__(self):
         """The refinement's knobs (ValueError naming their flat names)."""

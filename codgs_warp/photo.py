@@ -463,13 +463,24 @@ class PhotometricRefiner:
 
     def _enter(self, level, gaussians, frame, *, mark: bool) -> np.ndarray:
         """The voxels of ``level`` that enter this frame and their samples, (voxels, samples): with ``photo_enter
-        ="moved"`` those the codec moved (``mark``: marked here; the finest level's first are the screen's) or whose
-        pictures changed beyond the noise, gathered (one small host read); else every voxel and slot."""
+        ="moved"`` those the codec moved (``mark``: marked here; the finest level's first are the screen's) or, with
+        Gauss-Newton steps, whose pictures' cost at the start is above the quiet test's, gathered (one small host
+        read); else every voxel and slot."""
         if level.entry is None:
             return np.array([level.num_voxels, level.active_count], np.int64)
-        huber_k = float(self.config.photo.huber)
+        cfg = self.config.photo
+        quiet = k_photo.QUIET_FACTOR if cfg.iterations > 0 else 0.0  # the guard alone: the moved voxels only
         enter_photometric(
-            self.buffers, self.key, level, gaussians, frame, huber_k=huber_k, mark=mark, device=self.device
+            self.buffers,
+            self.key,
+            level,
+            gaussians,
+            frame,
+            huber_k=cfg.huber,
+            quiet=quiet,
+            min_samples=cfg.min_samples,
+            mark=mark,
+            device=self.device,
         )
         voxels, samples = (int(x) for x in level.entry.totals.numpy())
         gather_photometric(level, samples, device=self.device)

@@ -15,7 +15,7 @@ capturable (see the :mod:`codgs_warp.motion` docstring). The stages and their ke
     score_gaussians    kernels/attribution.py anchored, rule "own": each scale scored by the Gaussian's own samples
     correct_gaussians  kernels/attribution.py anchored: per-Gaussian corrections towards their own observations
     prepare_photometric  kernels/photo.py     beyond the paper: frame t's luminance, gradient, exposure and noise
-    enter_photometric    kernels/photo.py     ``photo_enter="moved"``: the voxels moved, or whose pixels changed
+    enter_photometric    kernels/photo.py     ``photo_enter="moved"``: the voxels moved, or not quiet at the start
     gather_photometric   kernels/photo.py     ``photo_enter="moved"``: the entered voxels' samples, gathered
     level_pictures       kernels/photo.py     a coarser level's blurred pictures (``blur_tent``: the tent blur)
     refine_photometric   kernels/photo.py     per voxel, Gauss-Newton on the decoded train pictures
@@ -812,29 +812,32 @@ def screen_photometric(buffers, key, gaussians, frame, *, exposure: bool, min_sa
     )
 
 
-def enter_photometric(buffers, key, level, gaussians, frame, *, huber_k: float, mark: bool, device) -> None:
+def enter_photometric(
+    buffers, key, level, gaussians, frame, *, huber_k: float, quiet: float, min_samples: int, mark: bool, device
+) -> None:
     """``photo_enter="moved"``, per level: which voxels enter (the codec moved them, ``mark``: marked here, else by
-    :func:`screen_photometric`; or their pixels changed beyond the noise), their samples per voxel in
-    ``level.entry.counts`` and the voxels and samples entered in ``level.entry.totals`` (which the stage reads back
-    to size :func:`gather_photometric`)."""
+    :func:`screen_photometric`; or, ``quiet`` > 0, their pictures' mean Huber cost at the start exceeds ``quiet
+    sigma^2 / 2`` over at least ``min_samples`` samples), their samples per voxel in ``level.entry.counts`` and the
+    voxels and samples entered in ``level.entry.totals`` (which the stage reads back to size
+    :func:`gather_photometric`)."""
     b, d, e = buffers, device, level.entry
     if mark:
         mark_moved(key, level, gaussians, device=d)
-    e.changed.zero_()
     e.totals.zero_()
-    k = wp.float64(float(huber_k))
-    wp.launch(
-        k_photo.screen_changed,
-        dim=key.slot_grid,
-        inputs=[level.samples.vid, b.lum, b.key_lum, b.exposure, frame.camera_ok, key.stride, b.sigma, k],
-        outputs=[e.changed],
-        device=d,
-    )
-    V = e.moved.shape[0]
+    if quiet > 0:
+        e.costs.zero_()
+        k = wp.float64(float(huber_k))
+        wp.launch(
+            k_photo.screen_costs,
+            dim=key.slot_grid,
+            inputs=[level.samples.vid, b.lum, b.key_lum, b.exposure, frame.camera_ok, key.stride, b.sigma, k],
+            outputs=[e.costs],
+            device=d,
+        )
     wp.launch(
         k_photo.enter_photo_voxels,
-        dim=V,
-        inputs=[e.moved, e.changed, e.start, k],
+        dim=e.moved.shape[0],
+        inputs=[e.moved, e.costs, e.start, b.sigma, wp.float64(float(quiet)), int(min_samples)],
         outputs=[e.counts, e.totals],
         device=d,
     )

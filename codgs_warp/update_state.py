@@ -931,8 +931,9 @@ class PhotoEntry:
 
     Attributes:
         order: int32 [P'] the filled sample slots sorted by voxel; start: int32 [V + 1] each voxel's run in it.
-        moved: int32 [V] 1 where the codec moved the voxel this frame; changed: int32 [V] its slots whose pixel
-            changed beyond the noise; counts / ends: int32 [V] the entered voxels' samples and their inclusive scan.
+        moved: int32 [V] 1 where the codec moved the voxel this frame; costs: int64 [V, 4] its slots' Huber cost at
+            their start and their count, fixed point; counts / ends: int32 [V] the entered voxels' samples and their
+            inclusive scan.
         totals: int32 [2] voxels and samples entered this frame.
         compact: the ``PhotoSamples`` of the entered voxels ([P'] capacity, the first ``totals[1]`` filled).
     """
@@ -943,7 +944,8 @@ class PhotoEntry:
         order, start = sort_samples_by_voxel(gid, vid, V)
         self.order = wp.array(order.astype(np.int32), dtype=wp.int32, device=d)
         self.start = wp.array(start, dtype=wp.int32, device=d)
-        self.moved, self.changed, self.counts, self.ends = (wp.zeros(V, dtype=wp.int32, device=d) for _ in range(4))
+        self.moved, self.counts, self.ends = (wp.zeros(V, dtype=wp.int32, device=d) for _ in range(3))
+        self.costs = wp.zeros((V, 4), dtype=wp.int64, device=d)
         self.totals = wp.zeros(2, dtype=wp.int32, device=d)
         n = max(len(order), 1)
         c = k_photo.PhotoSamples()

@@ -382,23 +382,26 @@ def screen_reference(slot_vid, moved, lum, key_lum, exposure, camera_ok, stride)
     return np.array(xs), np.array(ys), np.array(cs, np.int64), hist, hist_all
 
 
-def changed_reference(slot_vid, lum, key_lum, exposure, camera_ok, stride, sigma, k, V):
-    """int [V]: the voxel's slots whose pixel differs from the keyframe's by more than ``k sigma``."""
+def still_costs_reference(slot_vid, lum, key_lum, exposure, camera_ok, stride, sigma, k, V):
+    """float [V, 2]: per voxel, the Huber cost (scale ``k sigma``) of its slots' pixel differences to the keyframe's
+    under ``exposure``, and their count."""
     C, H, W = lum.shape
-    changed = np.zeros(V, np.int64)
+    costs = np.zeros((V, 2))
     for c, p, py, px in _slots(slot_vid, C, H, W, stride):
-        if not camera_ok[c]:
+        if not camera_ok[c] or slot_vid[p] < 0:
             continue
         x, y = float(key_lum[c, py, px]), float(lum[c, py, px])
-        if abs(y - (exposure[c, 0] * x + exposure[c, 1])) > k * sigma and slot_vid[p] >= 0:
-            changed[slot_vid[p]] += 1
-    return changed
+        costs[slot_vid[p]] += (_huber(y - (exposure[c, 0] * x + exposure[c, 1]), k * sigma), 1.0)
+    return costs
 
 
-def enter_reference(moved, changed, start, k, share=0.5):
-    """(counts [V], voxels entered, samples entered): a voxel enters where moved or ``changed k^2 > share n``."""
+def enter_reference(moved, costs, start, sigma, quiet, min_samples):
+    """(counts [V], voxels entered, samples entered): a voxel enters where moved or, ``quiet`` > 0 and at least
+    ``min_samples`` samples, where its mean still cost exceeds ``quiet sigma^2 / 2``."""
     n = np.diff(np.asarray(start, np.int64))
-    enter = (np.asarray(moved) != 0) | (np.asarray(changed, np.float64) * k * k > share * n)
+    noisy = (costs[:, 1] > 0) & (costs[:, 0] > quiet * 0.5 * sigma * sigma * np.maximum(costs[:, 1], 1e-300))
+    noisy &= n >= min_samples
+    enter = (np.asarray(moved) != 0) | ((quiet > 0) & noisy)
     counts = np.where(enter & (n > 0), n, 0)
     return counts, int((counts > 0).sum()), int(counts.sum())
 

@@ -13,7 +13,6 @@ from reference_photo import (
     blur_luminance_reference,
     blur_tent_reference,
     build_samples_reference,
-    changed_reference,
     enter_reference,
     exposure_reference,
     gather_reference,
@@ -21,6 +20,7 @@ from reference_photo import (
     mark_moved_reference,
     refine_reference,
     screen_reference,
+    still_costs_reference,
 )
 
 from codgs_warp.cameras import CameraRig
@@ -681,12 +681,14 @@ def _entry_inputs(device, rng, C=2, H=9, W=11, stride=2, V=7, N=40):
     m[(gvid == 2) & (rng.random(N) < 0.5)] += np.float32(1e-3)  # the codec moved voxels 2 and 3
     q[gvid == 3, 2] += np.float32(1e-3)
     key_lum = rng.random((C, H, W)).astype(np.float32)
-    lum = key_lum + rng.normal(0.0, 0.01, size=(C, H, W)).astype(np.float32)
-    # the pictures changed at random pixels, at the slots of voxels 0 and 1 mostly
+    exposure = np.stack([1.0 + 0.1 * rng.random(C), 0.02 * rng.random(C)], 1)
+    lum = (exposure[:, :1, None] * key_lum + exposure[:, 1:, None] + rng.normal(0.0, 0.01, size=(C, H, W))).astype(
+        np.float32
+    )
+    # the pictures changed at the slots of voxels 0 and 1 (half of them)
     slot_px = np.zeros((C, H, W), bool)
     slot_px[:, ::stride, ::stride] = np.isin(slot_vid.reshape(C, Hs, Ws), (0, 1))
-    lum[(rng.random((C, H, W)) < 0.02) | (slot_px & (rng.random((C, H, W)) < 0.5))] += np.float32(0.3)
-    exposure = np.stack([1.0 + 0.1 * rng.random(C), 0.02 * rng.random(C)], 1)
+    lum[slot_px & (rng.random((C, H, W)) < 0.5)] += np.float32(0.3)
     camera_ok = np.ones(C, np.int32)
     camera_ok[-1] = 0 if C > 2 else 1
     return dict(
@@ -708,8 +710,8 @@ def _entry_inputs(device, rng, C=2, H=9, W=11, stride=2, V=7, N=40):
 
 def test_entry_kernels_match_their_twins(device, rng):
     # the entry of photo_enter="moved" (kernels/photo.py: mark_moved_voxels, screen_exposure, screen_residuals,
-    # screen_changed, enter_photo_voxels, gather_entered_samples) against the NumPy twins on random inputs: the moved
-    # voxels, the histograms, the changed counts and the entry exactly, the exposure sums to 1e-9, the gathered samples
+    # screen_costs, enter_photo_voxels, gather_entered_samples) against the NumPy twins on random inputs: the moved
+    # voxels, the histograms and the entry exactly, the exposure and cost sums to 1e-9 / 1e-12, the gathered samples
     # bit for bit in the voxel-sorted order
     from codgs_warp.kernels import photo as k
     from codgs_warp.photo import fixed_sums
@@ -753,31 +755,33 @@ def test_entry_kernels_match_their_twins(device, rng):
     np.testing.assert_array_equal(hist.numpy(), eh)
     np.testing.assert_array_equal(hist_all.numpy(), eh_all)
     sigma, kk = 0.02, 5.0
-    changed = wp.zeros(V, dtype=wp.int32, device=d)
+    sig = arr(np.array([sigma]), wp.float64)
+    costs = wp.zeros((V, 4), dtype=wp.int64, device=d)
     wp.launch(
-        k.screen_changed,
+        k.screen_costs,
         dim=grid,
-        inputs=[slot_vid, lum, key_lum, exposure, ok, s, arr(np.array([sigma]), wp.float64), wp.float64(kk)],
-        outputs=[changed],
+        inputs=[slot_vid, lum, key_lum, exposure, ok, s, sig, wp.float64(kk)],
+        outputs=[costs],
         device=d,
     )
-    exp_changed = changed_reference(
+    exp_costs = still_costs_reference(
         x["slot_vid"], x["lum"], x["key_lum"], x["exposure"], x["camera_ok"], s, sigma, kk, V
     )
-    np.testing.assert_array_equal(changed.numpy(), exp_changed)
+    np.testing.assert_allclose(fixed_sums(costs.numpy()), exp_costs, rtol=1e-12, atol=1e-12)
     gid = np.where(x["slot_vid"] >= 0, rng.integers(0, 40, size=len(x["slot_vid"])), -1).astype(np.int32)
     order, start = sort_samples_by_voxel(gid, x["slot_vid"], V)
-    counts, ends, totals = (wp.zeros(n, dtype=wp.int32, device=d) for n in (V, V, 2))
-    wp.launch(
-        k.enter_photo_voxels,
-        dim=V,
-        inputs=[moved, changed, arr(start, wp.int32), wp.float64(kk)],
-        outputs=[counts, totals],
-        device=d,
-    )
-    exp_counts, exp_v, exp_n = enter_reference(exp_moved, exp_changed, start, kk, share=k.ENTER_SHARE)
-    np.testing.assert_array_equal(counts.numpy(), exp_counts)
-    assert tuple(totals.numpy()) == (exp_v, exp_n) and 0 < exp_n < len(order)
+    for quiet in (0.0, k.QUIET_FACTOR):  # the guard alone (the moved voxels only), the Gauss-Newton steps
+        counts, ends, totals = (wp.zeros(n, dtype=wp.int32, device=d) for n in (V, V, 2))
+        wp.launch(
+            k.enter_photo_voxels,
+            dim=V,
+            inputs=[moved, costs, arr(start, wp.int32), sig, wp.float64(quiet), 8],
+            outputs=[counts, totals],
+            device=d,
+        )
+        exp_counts, exp_v, exp_n = enter_reference(exp_moved, exp_costs, start, sigma, quiet, 8)
+        np.testing.assert_array_equal(counts.numpy(), exp_counts)
+        assert tuple(totals.numpy()) == (exp_v, exp_n) and 0 < exp_n < len(order)
     src = k.PhotoSamples()
     P = len(gid)
     src.point, src.ref = arr(rng.normal(size=(P, 3)), wp.vec3d), arr(rng.random(P).astype(np.float32), wp.float32)

@@ -1050,14 +1050,10 @@ def apply_photo_motion(
 
 
 # ---------------------------------------------------------------------------------------------------------------------
-# Entry (``photo_enter="moved"``): a voxel enters the stage only where the codec moved it or its pictures changed; the
-# samples of the voxels that enter are gathered, the rest read nothing.
-
-ENTER_SHARE = QUIET_FACTOR - 1.0
-"""A voxel the codec left still enters where more than ``ENTER_SHARE / k^2`` of its samples' pixels changed by more
-than the Huber scale ``k sigma``: that share of residuals at ``k sigma`` lifts the voxel's mean Huber cost above the
-quiet test's ``QUIET_FACTOR sigma^2 / 2`` (:func:`solve_photo_step`; ``(k sigma)^2 / 2`` each, against the
-``sigma^2 / 2`` of the noise), so below it the stage would find the voxel at the noise."""
+# Entry (``photo_enter="moved"``): a voxel enters the stage only where the codec moved it or (with Gauss-Newton steps)
+# its pictures' cost at its start is above the quiet test's; the samples of the voxels that enter are gathered, the
+# rest read nothing. The guard alone needs no cost screen: a still voxel's keyframe pose is its codec fit, so its
+# choice is the codec fit whatever its pictures.
 
 
 @wp.kernel
@@ -1159,7 +1155,7 @@ def screen_residuals(
 
 
 @wp.kernel
-def screen_changed(
+def screen_costs(
     slot_vid: wp.array(dtype=wp.int32),  # [C Hs Ws] each sample slot's voxel of the level (-1: empty)
     lum: wp.array3d(dtype=wp.float32),
     key_lum: wp.array3d(dtype=wp.float32),
@@ -1167,41 +1163,48 @@ def screen_changed(
     camera_ok: wp.array(dtype=wp.int32),
     stride: int,
     sigma: wp.array(dtype=wp.float64),  # [1] the noise
-    huber_k: wp.float64,  # the change threshold, in units of sigma
-    changed: wp.array(dtype=wp.int32),  # [V] out (zeroed before): slots of the voxel whose pixel changed
+    huber_k: wp.float64,  # Huber scale in units of sigma
+    costs: wp.array2d(dtype=wp.int64),  # [V, 2 x 2] out (zeroed before): Huber cost, slots; fixed point of unit 1
 ):
-    """Per slot: where frame t's pixel differs from the keyframe's (under the exposure) by more than ``huber_k
-    sigma``, one more changed slot of its voxel (integer sums); the slot's voxel id is read only there."""
+    """Per slot: the Huber cost of its pixel's difference to the keyframe's (under the exposure), which is the cost at
+    its start of a sample whose voxel stayed still, added to its voxel (fixed-point sums, no sample read)."""
     c, j, i = wp.tid()
     if camera_ok[c] == 0:
         return
-    xy = still_slot_residual(c, j, i, stride, lum, key_lum)
-    e = exposure[c]
-    if wp.abs(xy[1] - (e[0] * xy[0] + e[1])) <= huber_k * sigma[0]:
-        return
     Hs = slot_vid.shape[0] // (lum.shape[0] * ((lum.shape[2] + stride - 1) // stride))
     Ws = (lum.shape[2] + stride - 1) // stride
-    p = (c * Hs + j) * Ws + i
-    v = slot_vid[p]
-    if v >= 0:
-        wp.atomic_add(changed, v, 1)
+    v = slot_vid[(c * Hs + j) * Ws + i]
+    if v < 0:
+        return
+    xy = still_slot_residual(c, j, i, stride, lum, key_lum)
+    e = exposure[c]
+    one = wp.float64(1.0)
+    fixed_add(costs, v, 0, huber_cost(xy[1] - (e[0] * xy[0] + e[1]), huber_k * sigma[0]), one)
+    fixed_add(costs, v, 1, one, one)
 
 
 @wp.kernel
 def enter_photo_voxels(
     moved: wp.array(dtype=wp.int32),  # [V] 1 where the codec moved the voxel
-    changed: wp.array(dtype=wp.int32),  # [V] its slots whose pixel changed (:func:`screen_changed`)
+    costs: wp.array2d(dtype=wp.int64),  # [V, 2 x 2] the still cost sums (:func:`screen_costs`)
     start: wp.array(dtype=wp.int32),  # [V + 1] the voxel's samples in the voxel-sorted order
-    huber_k: wp.float64,
+    sigma: wp.array(dtype=wp.float64),  # [1] the noise
+    quiet: wp.float64,  # the quiet test's factor (:func:`solve_photo_step`); <= 0: the moved voxels only
+    min_samples: int,  # a still voxel with fewer samples is never refined (:func:`solve_photo_step`), so never enters
     counts: wp.array(dtype=wp.int32),  # [V] out: the voxel's samples where it enters, else 0
     totals: wp.array(dtype=wp.int32),  # [2] out (zeroed before): voxels entered, samples entered
 ):
-    """Per voxel: it enters where the codec moved it, or where its changed slots exceed ``ENTER_SHARE / k^2`` of its
-    samples (then the stage's quiet test would not call it still)."""
+    """Per voxel: it enters where the codec moved it or, with ``quiet`` > 0, where its mean Huber cost at its start
+    exceeds the quiet test's ``quiet sigma^2 / 2`` (the Gauss-Newton steps would not call it still) over at least
+    ``min_samples`` samples."""
     v = wp.tid()
     n = start[v + 1] - start[v]
-    k2 = huber_k * huber_k
-    enter = moved[v] != 0 or wp.float64(changed[v]) * k2 > wp.float64(ENTER_SHARE) * wp.float64(n)
+    enter = moved[v] != 0
+    if not enter and quiet > wp.float64(0.0) and n >= min_samples:
+        one = wp.float64(1.0)
+        m = fixed_value(costs, v, 1, one)
+        s = sigma[0]
+        enter = m > wp.float64(0.0) and fixed_value(costs, v, 0, one) / m > quiet * wp.float64(0.5) * s * s
     counts[v] = 0
     if enter and n > 0:
         counts[v] = n
