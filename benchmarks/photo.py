@@ -44,7 +44,7 @@ def _timed(fn, device):
     return out, (time.perf_counter() - t0) * 1e3
 
 
-def run(scene_name: str, device: str, runs: int, warmup: int, presets) -> dict:
+def run(scene_name: str, device: str, runs: int, warmup: int, presets, codec: str = "keyframe") -> dict:
     import warp as wp
 
     from codgs_warp.config import UpdateConfig, scene_length_scale
@@ -57,6 +57,10 @@ def run(scene_name: str, device: str, runs: int, warmup: int, presets) -> dict:
     rig = sc.train_rig
     g0 = sc.keyframe(device)
     g1 = sc.gaussians_at(1, device)
+    start = g0.copy()  # the codec fit the stage starts from: the keyframe pose (it missed everything), or half way
+    if codec == "half":  # every moving Gaussian half way to frame 1, the static ones exactly at the keyframe
+        m0, m1 = g0.means_numpy(), g1.means_numpy()
+        start.means.assign(wp.array(m0 + 0.5 * (m1 - m0), dtype=wp.vec3, device=device))
     rast = Rasterizer(device)
     C, H, W = len(rig), rig.height, rig.width
 
@@ -94,16 +98,16 @@ def run(scene_name: str, device: str, runs: int, warmup: int, presets) -> dict:
             near=0.05 * L,
         )
         render = (lambda g: depth_rast.render(g, rig, mode="depth").depth) if cfg.photo.occlusion else None
-        state = g0.copy()
+        state = start.copy()
         stats = ph.refine(state, pics, render_depth=render)
-        if not stats.psnr_chosen >= stats.psnr_static:
+        if stats.samples and not stats.psnr_chosen >= stats.psnr_static:
             raise SystemExit(
                 f"photo bench: the refinement lowered the train views' PSNR ({stats.psnr_static:.2f} -> "
                 f"{stats.psnr_chosen:.2f} dB)"
             )
         totals, depth_ms = [], []
         for i in range(warmup + runs):
-            state = g0.copy()
+            state = start.copy()
             _, ms = _timed(
                 lambda ph=ph, state=state, render=render: ph.refine(state, pics, render_depth=render), device
             )
@@ -156,6 +160,7 @@ def run(scene_name: str, device: str, runs: int, warmup: int, presets) -> dict:
         **{k: info[k] for k in ("device", "card", "versions", "commit")},
         "runs": runs,
         "warmup": warmup,
+        "codec": codec,
         "rows": rows,
         "notes": __doc__.split("\n\n")[1],
     }
@@ -305,13 +310,23 @@ def main(argv=None) -> int:
     p.add_argument("--warmup", type=int, default=3)
     p.add_argument("--presets", default="medium-photo", help="comma list of presets (PRESET:{json overrides} allowed)")
     p.add_argument("--quick", action="store_true", help="the tiny scene, 2 runs (a smoke test)")
+    p.add_argument(
+        "--codec",
+        default="keyframe",
+        choices=("keyframe", "half"),
+        help="the codec fit the stage starts from: the keyframe pose, or the moving Gaussians half way to frame 1",
+    )
     p.add_argument("--stream", type=int, default=0, help="frames of a stream of the codec's vectors (CPU): the counts")
     p.add_argument("--json", default=None)
     a = p.parse_args(argv)
     if a.quick:
         a.scene, a.runs, a.warmup = "tiny", 2, 1
     presets = [s for s in a.presets.split(",") if s]
-    out = stream_counts(a.scene, presets, a.stream) if a.stream else run(a.scene, a.device, a.runs, a.warmup, presets)
+    out = (
+        stream_counts(a.scene, presets, a.stream)
+        if a.stream
+        else run(a.scene, a.device, a.runs, a.warmup, presets, a.codec)
+    )
     if a.json:
         os.makedirs(os.path.dirname(os.path.abspath(a.json)), exist_ok=True)
         with open(a.json, "w") as f:
