@@ -135,7 +135,9 @@ def run(scene_name: str, device: str, runs: int, warmup: int, presets, codec: st
                 "total_ms": float(np.median(totals)),
                 "total_ms_p10_p90": [float(np.percentile(totals, 10)), float(np.percentile(totals, 90))],
                 "depth_render_ms": float(np.median(depth_ms)) if depth_ms else 0.0,
-                "depth_renders": ((2 if its else 1) * levels) if render is not None else 0,
+                "depth_renders": ((2 if its else 1) * levels)
+                if render is not None and counts["samples_entered"]
+                else 0,
                 "enter": cfg.photo.enter,
                 **counts,
                 "psnr_static": stats.psnr_static,
@@ -171,9 +173,9 @@ def _entry_counts(ph, cfg, N: int, shape) -> dict:
     over its levels) and the bytes it moved: per entered sample and pass its 48 bytes and 16 per bilinear read (2 per
     Gauss-Newton pass, 2 or 3 in the guard's cost pass), 29 float64 moments per voxel and iteration; the noise (and
     exposure) passes over every slot (``photo_enter="all"``: the sample and one read each) or over the pictures at
-    the slots (``"moved"``: 16 bytes a slot, the changed screen 12 a slot per level, 60 bytes a Gaussian for the moved
-    marks, 84 a gathered sample); the pictures' blur (7 bytes a pixel: RGB in, luminance out) and, with Gauss-Newton
-    steps, gradients and the levels' blurs (15 bytes a pixel per level and the frame's)."""
+    the slots (``"moved"``: 16 bytes a slot, with Gauss-Newton steps the cost screen's 12 a slot per level, 60 bytes a
+    Gaussian for the moved marks, 84 a gathered sample); the pictures' blur (7 bytes a pixel: RGB in, luminance out)
+    and, with Gauss-Newton steps, gradients and the levels' blurs (15 bytes a pixel per level and the frame's)."""
     C, H, W = shape
     its = max(0, int(cfg.photo.iterations))
     levels = int(cfg.photo.levels) if its else 1
@@ -183,7 +185,8 @@ def _entry_counts(ph, cfg, N: int, shape) -> dict:
     sample_bytes = samples * ((48 + 2 * 16) * its + 48 + (3 if its else 2) * 16) + voxels * 29 * 8 * its
     if cfg.photo.enter == "moved":
         reads = samples * (its + 1)
-        prepare = P * 16 * prepare_passes + (P * 12 + N * 60) * levels + samples * 84
+        screens = P * 16 * prepare_passes + (P * 12 if its else 0) * levels  # the cost screen with steps only
+        prepare = screens + N * 60 * levels + samples * 84
     else:
         reads = samples * (its + 1) + P * prepare_passes
         prepare = P * (48 + 16) * prepare_passes
