@@ -10,7 +10,8 @@ quality columns). ``compare`` reads two recordings and reports every array or va
     python benchmarks/identity.py compare BEFORE_DIR AFTER_DIR
 
 On the CPU device the pipeline is deterministic (every kernel runs its threads in order), so two recordings of the
-same code and the same cached dataset are identical; ``compare`` exits 1 when anything differs.
+same code and the same cached dataset are identical; ``compare`` exits 1 when anything differs. A configuration knob
+that only the later recording has, at its default value, is a knob added since and not a difference.
 """
 
 from __future__ import annotations
@@ -104,9 +105,21 @@ def record(out: str, scenes, presets, *, frames: int, device: str) -> None:
                 json.dump({"metrics": metrics, "rows": rows}, f, indent=1, sort_keys=True)
 
 
+def _new_knob_at_default(key: str, value) -> bool:
+    """Whether ``key`` is a configuration knob that the code under test has and the recording before did not, with
+    its default value: a knob added since, which leaves the run as it was (a recording made before a knob existed
+    cannot hold it)."""
+    from codgs_warp.config import UpdateConfig
+
+    defaults = UpdateConfig().flat()
+    return key in defaults and defaults[key] == value
+
+
 def _diff(a, b, where: str, out: list[str]) -> None:
     if isinstance(a, dict) and isinstance(b, dict):
         for k in sorted(set(a) | set(b)):
+            if k not in a and _new_knob_at_default(k, b[k]):
+                continue
             if k not in a or k not in b:
                 out.append(f"{where}.{k}: only in {'after' if k not in a else 'before'}")
             else:
