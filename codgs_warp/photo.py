@@ -320,7 +320,7 @@ class PhotometricRefiner:
             means = gaussians.means_numpy().astype(np.float64)
         key.build_levels(means, reference, scale_m, int(cfg.photo.levels), b)
         self.rig = self.device_rig.photo_value(near)
-        pictures = self._frame_pictures(images, frame)
+        pictures = frame_pictures(self.pictures, images, frame, "photometric refinement")
         wp.launch(k_photo.blur_luminance, dim=b.key_lum.shape, inputs=[pictures.img], outputs=[b.key_lum], device=d)
         point, ref, gid, vid0, cam, grid = reference_samples(
             b.key_lum,
@@ -405,11 +405,6 @@ class PhotometricRefiner:
         """The finest level's voxel size, metres."""
         return self.levels[-1].scale_m
 
-    def _frame_pictures(self, images, frame: FrameInput | None) -> PictureBuffers:
-        """Frame t's pictures on the device: ``frame``'s (uploaded once by the front), or host ``images`` uploaded to
-        :attr:`pictures` (a call from outside the front). ValueError where no camera has a picture."""
-        return frame_pictures(self.pictures, images, frame, "photometric refinement")
-
     # ------------------------------------------------------------------ per P-frame
     def refine(
         self, gaussians, images, *, render_depth=None, covered=None, gauss_state=None, frame: FrameInput | None = None
@@ -429,7 +424,7 @@ class PhotometricRefiner:
                 f"photometric refinement: the Gaussians have {gaussians.count} entries, the keyframe had "
                 f"{self.key.means.shape[0]}"
             )
-        pictures = self._frame_pictures(images, frame)
+        pictures = frame_pictures(self.pictures, images, frame, "photometric refinement")
         cfg = self.config
         photo_frame = self.buffers.frame_value(cfg.photo.occlusion_tol, pictures.camera_ok, covered)
         iterations = max(0, int(cfg.photo.iterations))

@@ -860,6 +860,24 @@ def gather_photometric(level, samples: int, *, device) -> None:
     level.active, level.active_count = e.compact, int(samples)
 
 
+def reset_photo_level(key, level, gaussians, *, device) -> None:
+    """The voxel centres of ``level`` from the Gaussians' means, and every correction reset to the identity (the pose
+    the codec fit, or the level above, left): the start of :func:`refine_photometric`."""
+    vox = level.voxels
+    level.centre_sum.zero_()
+    vox.count.zero_()
+    if gaussians.count:
+        wp.launch(
+            k_photo.accumulate_voxel_centers,
+            dim=gaussians.count,
+            inputs=[level.gauss_vid, gaussians.means, vox, level.centre_sum, key.anchor],
+            device=device,
+        )
+    wp.launch(
+        k_photo.reset_photo_voxels, dim=vox.center.shape[0], inputs=[level.centre_sum, key.anchor, vox], device=device
+    )
+
+
 def refine_photometric(
     buffers,
     key,
@@ -879,20 +897,10 @@ def refine_photometric(
     every correction reset to the identity (the pose the codec fit, or the level above, left), then ``iterations`` x
     (normal equations, damped solve); the rest as in :func:`prepare_photometric`. :func:`guard_photometric` moves."""
     d = device
-    N = gaussians.count
     vox = level.voxels
     V = vox.center.shape[0]
     pose = key.pose_value(gaussians)
-    level.centre_sum.zero_()
-    vox.count.zero_()
-    if N:
-        wp.launch(
-            k_photo.accumulate_voxel_centers,
-            dim=N,
-            inputs=[level.gauss_vid, gaussians.means, vox, level.centre_sum, key.anchor],
-            device=d,
-        )
-    wp.launch(k_photo.reset_photo_voxels, dim=V, inputs=[level.centre_sum, key.anchor, vox], device=d)
+    reset_photo_level(key, level, gaussians, device=d)
     max_shift = 0.5 * float(level.scale_m)  # a step moves a voxel by at most half its size
     for it in range(int(iterations)):
         vox.moments.zero_()
