@@ -189,6 +189,9 @@ class StreamController:
         self.device = get_device(device)
         self.keyframe_source = _keyframe_source(keyframes)
         self.keyframes_dir = None if self.keyframe_source is None else self.keyframe_source.path  # the path read
+        # the streams first: resolving them takes a camera whose video does not decode at all out of the dataset's
+        # train rig, which the record then reads
+        _check_streams(self.dataset)
         self.record = RunInfo(
             self.dataset,
             near=near,
@@ -205,7 +208,6 @@ class StreamController:
         self.keep_renders = keep_renders
         self.threads, self.decode_backend, self.flow_preset = threads, decode_backend, flow_preset
         self.flow_photo = bool(flow_photo)
-        _check_streams(self.dataset)
         self.states: dict[str, Gaussians] = {}
         """Method -> its current Gaussians (those of the frame last yielded)."""
         self._buffers: dict[str, DoubleBufferedGaussians] = {}
