@@ -13,6 +13,9 @@ from __future__ import annotations
 
 import ast
 import os
+import subprocess
+
+import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -152,3 +155,20 @@ def test_tests_and_benchmarks_touch_no_private_attribute():
         for line, expr in private_accesses(_read(p))
     ]
     assert not found, "\n".join(found)
+
+
+TRACKED_LIMIT_BYTES = 10 * 1024 * 1024
+"""The tracked tree's ceiling: data is generated, videos are not committed, result JSON is written compactly."""
+
+
+def test_the_tracked_tree_stays_under_ten_mib():
+    try:
+        out = subprocess.run(["git", "ls-files", "-z"], cwd=ROOT, capture_output=True, check=True).stdout
+    except (OSError, subprocess.CalledProcessError):
+        pytest.skip("not a git checkout")
+    paths = [p for p in out.decode().split("\0") if p]
+    total = sum(os.path.getsize(os.path.join(ROOT, p)) for p in paths if os.path.isfile(os.path.join(ROOT, p)))
+    big = sorted(
+        paths, key=lambda p: -os.path.getsize(os.path.join(ROOT, p)) if os.path.isfile(os.path.join(ROOT, p)) else 0
+    )[:5]
+    assert total <= TRACKED_LIMIT_BYTES, f"the tracked tree is {total / 2**20:.2f} MiB (> 10 MiB); largest: {big}"
