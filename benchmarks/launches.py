@@ -217,9 +217,12 @@ def make_dataset(root: str, frames: int, device: str) -> str:
 def count_stream(
     dataset, preset: str, device: str, frames: int, counter: Counter, decode_backend: str = "thread"
 ) -> dict:
+    from codgs_warp.config import UpdateConfig
     from codgs_warp.stream import StreamController
 
-    sc = StreamController(dataset, preset, device=device, evaluate=False, baselines=(), decode_backend=decode_backend)
+    # a preset or a variant of one, PRESET:knob=value;...
+    cfg = UpdateConfig.from_spec(preset)
+    sc = StreamController(dataset, cfg, device=device, evaluate=False, baselines=(), decode_backend=decode_backend)
     per_frame = []
     counter.enabled = True
     try:
