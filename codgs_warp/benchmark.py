@@ -326,9 +326,10 @@ def method_series(result, method: str) -> dict[str, Any]:
 
 
 def _timing_pass(ds, cfg, device, frames, decode: dict[str, Any]) -> dict[str, Any]:
-    """Stream with nothing else in the loop (no metrics, no baselines): loop ms and throughput. ``decode``: the
-    StreamController's decoder arguments (threads, decode_backend)."""
-    ctl = StreamController(ds, cfg, device=device, evaluate=False, **decode)
+    """Stream with nothing else in the loop (no metrics, no baselines, no per-stage device synchronisation: the host
+    queues each stage while the device runs the previous one, as a player streams): loop ms and throughput.
+    ``decode``: the StreamController's decoder arguments (threads, decode_backend)."""
+    ctl = StreamController(ds, cfg, device=device, evaluate=False, stage_timing=False, **decode)
     t0 = time.perf_counter()
     res = ctl.run(frames)
     wall = time.perf_counter() - t0
@@ -586,7 +587,8 @@ def _header(scene: str, ds, frames: int, device, decode: dict[str, Any], rows: l
         "rows": rows,
         "notes": "ms: medians over the P-frames (p10/p90 in ms_p10_p90), device-synchronised per stage, decode as wall "
         "time; end_to_end = decode + update stages + render, run one after the other; loop_ms/throughput_fps from a "
-        "pass with nothing else in the loop (decode of t+1 overlapped). psnr/ssim/delta_psnr: means over the P-frames "
+        "pass with nothing else in the loop (decode of t+1 overlapped, no per-stage synchronisation). "
+        "psnr/ssim/delta_psnr: means over the P-frames "
         "on the test cameras; oracle_share = sum of the PSNR gain over static / sum of the oracle's; "
         "displacement_recovered = 1 - motion error of the moving parts / that of the static keyframe (mean over the "
         "P-frames); the table's 'drift' column is the error of the static content at the last frame, mm.",

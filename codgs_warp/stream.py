@@ -154,6 +154,10 @@ class StreamController:
         on_misalignment: "error" (default: a failed alignment check raises ValueError with its figures and the likely
             causes, before anything is streamed) or "warn" (warn and stream on; the report says it failed).
         warmup: load the Warp kernels before the first frame (default True), so that compilation is not timed.
+        stage_timing: time each stage of the update with a device synchronisation at its end (default True: the
+            stage ms of every :class:`MethodFrame`). False: the update runs without those waits, so the host queues
+            a stage's launches while the device still runs the previous one, as a player streams; the update's
+            ms are then one figure, ``update`` (what the bench's throughput pass measures).
 
     :attr:`baselines`, :attr:`methods` and :attr:`evaluate` are those of :attr:`evaluator`; :attr:`train`,
     :attr:`test`, :attr:`background`, :attr:`near`, :attr:`near_m` and the alignment check's attributes those of
@@ -180,6 +184,7 @@ class StreamController:
         min_alignment_psnr: float | None = None,
         on_misalignment: Literal["error", "warn"] = "error",
         warmup: bool = True,
+        stage_timing: bool = True,
     ):
         self.dataset, self.config, baselines = _resolve(dataset, config, baselines)
         if on_missing_keyframe not in ("error", "propagate"):
@@ -201,6 +206,7 @@ class StreamController:
         )
         """The run's record (:class:`~codgs_warp.run_info.RunInfo`): cameras, near plane, alignment, dropped cameras."""
         self.warmup = bool(warmup)
+        self.stage_timing = bool(stage_timing)
         self.kernels_compiled = 0
         """Kernel modules that :meth:`warm_up` compiled (0: every one came from Warp's kernel cache)."""
         self._prepared: dict | None = None
@@ -348,7 +354,7 @@ class StreamController:
     # ------------------------------------------------------------------ building blocks
     def _build(self) -> None:
         """The updaters (codec, and flow when it runs), the test views' rasterizer and their camera arrays."""
-        self._updater = MotionUpdater(self.config, self.train, device=self.device, timing=True)
+        self._updater = MotionUpdater(self.config, self.train, device=self.device, timing=self.stage_timing)
         self.evaluator.build()
         self._rasterizer = Rasterizer(device=self.device)
         self._test_arrays = self.test.warp_arrays(self.device)

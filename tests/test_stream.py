@@ -59,6 +59,21 @@ def test_gop_structure_and_reset(two_gop_run):
     assert np.abs(states[2] - states[0]).max() > 1e-5  # metres
 
 
+def test_stream_without_stage_timing_moves_the_same_gaussians(two_gop_run):
+    """``stage_timing=False`` drops the per-stage synchronisations only: the same Gaussians bit for bit (exact), and
+    the update's time is one figure, ``update``."""
+    from codgs_warp.stream import StreamController
+
+    ds, _, res, states = two_gop_run
+    ctl = StreamController(ds, "light", device="cpu", evaluate=False, stage_timing=False)
+    for t, fr in enumerate(ctl.stream()):
+        np.testing.assert_array_equal(ctl.gaussians.means_numpy(), states[t])
+        if fr.kind == "P":
+            ms = fr.methods["codec"].ms
+            assert "update" in ms and "lift" not in ms and ms["update"] >= 0.0
+            assert ms["loop"] > 0.0
+
+
 def test_metrics_recomputed_from_renders(two_gop_run):
     ds, ctl, res, _ = two_gop_run
     for f in res.frames:
