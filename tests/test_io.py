@@ -398,6 +398,24 @@ def test_n3dv_malformed(n3dv, tmp_path):
         open_dataset(d)
 
 
+def test_n3dv_a_video_that_does_not_open_leaves_its_camera_out(n3dv, tmp_path):
+    """A camXX.mp4 cut to a few bytes: the camera and its pose row leave the rig with a warning naming the file; the
+    other five keep their poses and intrinsics (exact)."""
+    d = tmp_path / "cut"
+    shutil.copytree(n3dv, d, ignore=shutil.ignore_patterns(".codgs_cache"))
+    whole = open_dataset(n3dv, downsample=1.0, progress=False)
+    with open(d / "cam03.mp4", "r+b") as f:
+        f.truncate(64)
+    with pytest.warns(UserWarning, match=r"cam03\.mp4"):
+        ds = open_dataset(d, downsample=1.0, progress=False)
+    assert list(ds.train.names) + list(ds.test.names) == [
+        n for n in whole.train.names + whole.test.names if n != "cam03"
+    ]
+    keep = [i for i, n in enumerate(whole.train.names) if n != "cam03"]
+    np.testing.assert_array_equal(ds.train.viewmats, whole.train.viewmats[keep])
+    np.testing.assert_array_equal(ds.train.Ks, whole.train.Ks[keep])
+
+
 def test_poses_bounds_round_trip(tmp_path, scene):
     write_poses_bounds(tmp_path / "pb.npy", scene.rig, [0.5, 10.0])
     V, hwf, bounds, _ = read_poses_bounds(tmp_path / "pb.npy")

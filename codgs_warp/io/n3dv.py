@@ -148,11 +148,11 @@ def _videos_and_poses(root: str, pb: str) -> tuple[list[str], np.ndarray, np.nda
     return videos, V, hwf, bounds
 
 
-def _working_rig(pb: str, V, hwf, names, paths, infos, rows: int, downsample: float):
+def _working_rig(pb: str, V, hwf, names, paths, infos, downsample: float):
     """(the rig of the cameras ``names`` at the working size, the videos' size (W0, H0)): pinhole cameras of focal
-    ``hwf[:, 2]`` (pixels) and the principal point at the centre, scaled by ``downsample`` to even sizes. ``rows``:
-    the number of videos listed (the intrinsics' rows). ``ValueError`` for cameras of different sizes and a video
-    (``infos``: the probes of ``paths``) of another size than its row says."""
+    ``hwf[:, 2]`` (pixels) and the principal point at the centre, scaled by ``downsample`` to even sizes. ``V``,
+    ``hwf``, ``paths`` and ``infos`` (the probes of ``paths``) have one row per camera of ``names``: the videos that
+    open. ``ValueError`` for cameras of different sizes and a video of another size than its row says."""
     H0, W0 = int(round(hwf[0, 0])), int(round(hwf[0, 1]))
     for c, (p, info) in enumerate(zip(paths, infos)):
         h, w = int(round(hwf[c, 0])), int(round(hwf[c, 1]))
@@ -163,7 +163,7 @@ def _working_rig(pb: str, V, hwf, names, paths, infos, rows: int, downsample: fl
         if (info.width, info.height) != (w, h):
             raise ValueError(f"{p}: video is {info.width}x{info.height} but {pb} row {c} field 'hwf' says {w}x{h}")
     f = hwf[:, 2]
-    K0 = np.zeros((rows, 3, 3))
+    K0 = np.zeros((len(names), 3, 3))
     K0[:, 0, 0] = f
     K0[:, 1, 1] = f
     K0[:, 0, 2] = W0 / 2
@@ -231,7 +231,7 @@ class N3DVDataset(Dataset):
         if len(keep) < len(names):  # a video that cannot be opened leaves its camera (and its pose row) out
             names, paths = [names[i] for i in keep], [paths[i] for i in keep]
             V, hwf, bounds = V[keep], hwf[keep], bounds[keep]
-        full, (W0, H0) = _working_rig(pb, V, hwf, names, paths, infos, len(videos), downsample)
+        full, (W0, H0) = _working_rig(pb, V, hwf, names, paths, infos, downsample)
         test_idx = select_cameras(test_cameras, names, root)  # names (camXX) or indices into the camXX order
         if len(test_idx) >= len(names):
             raise ValueError(f"{root}: every camera ({len(names)}) is a test camera; at least one must stream")
