@@ -207,6 +207,11 @@ def _track_row(name, cfg, rig, g0, g1, key_pics, pics, maps, L, depth_rast, devi
 
     from codgs_warp.track import PhotoTracker
 
+    try:
+        from codgs_warp.track import DepthProbe
+    except ImportError:  # a checkout before the occlusion test's probe (its counts, for a before / after)
+        DepthProbe = None
+
     m0, m1 = g0.means_numpy(), g1.means_numpy()
     codec = g0.copy()
     codec.means.assign(wp.array(m0 + 0.5 * (m1 - m0), dtype=wp.vec3, device=device))
@@ -225,14 +230,18 @@ def _track_row(name, cfg, rig, g0, g1, key_pics, pics, maps, L, depth_rast, devi
 
     start()
     render = (lambda g: depth_rast.render(g, rig, mode="depth").depth) if cfg.track.occlusion else None
+    occlusion = {"render_depth": render}
+    if render is not None and DepthProbe is not None:  # as the stream does: the depth at the pixels the test reads
+        sample = lambda g, pts, cams: depth_rast.sample_depth(g, rig, pts, cams).depth  # noqa: E731
+        occlusion = {"render_depth": DepthProbe(sample, rig.width, rig.height)}
     totals, stats = [], None
     for i in range(warmup + runs):
         start()  # every call is frame 1
         state = codec.copy()
-        stats, ms = _timed(lambda state=state: tr.track(state, pics, render_depth=render), device)
+        stats, ms = _timed(lambda state=state: tr.track(state, pics, **occlusion), device)
         if i >= warmup:
             totals.append(ms)
-    counts = _track_counts(tr, codec, pics, render, start)
+    counts = _track_counts(tr, codec, pics, occlusion, start)
     row = {
         "preset": name,
         "samples": int(tr.num_samples),
@@ -242,7 +251,8 @@ def _track_row(name, cfg, rig, g0, g1, key_pics, pics, maps, L, depth_rast, devi
         "occlusion": bool(cfg.track.occlusion),
         "total_ms": float(np.median(totals)),
         "total_ms_p10_p90": [float(np.percentile(totals, 10)), float(np.percentile(totals, 90))],
-        "depth_renders": 1 if render is not None else 0,
+        "depth_renders": 1 if callable(occlusion["render_depth"]) else 0,
+        "depth_probes": 1 if occlusion["render_depth"] is not None and not callable(occlusion["render_depth"]) else 0,
         "psnr_static": stats.psnr_static,
         "psnr_chosen": stats.psnr_chosen,
         "voxels_refined": stats.voxels_refined,
@@ -274,11 +284,29 @@ TRACK_CHAIN_RULES = {
     "track_chunk_costs": ("chunk", 3),
     "track_chunk_systems": ("chunk", 1),
     "track_chunk_attribute": ("chunk", 2),
+    "track_chunk_visibility": ("chunk", 1),
+    "track_chunk_depth_points": ("chunk", 1),
+    "track_chunk_visibility_at": ("chunk", 1),
 }
 """Kernels of kernels/track.py that loop over samples and how long one thread's loop is (the others: none)."""
 
 
-def _track_counts(tr, codec, pics, render, start) -> dict:
+def _track_step() -> str:
+    """The tracker's step (a function of codgs_warp/track.py, or the depth render inside it) that made a call: the
+    innermost frame of the stack in codgs_warp/track.py, ``render`` where a rasterizer frame lies inside it."""
+    f = sys._getframe(2)
+    rendering = False
+    while f is not None:
+        mod = f.f_globals.get("__name__", "")
+        if mod == "codgs_warp.rendering" or mod.startswith("codgs_warp.kernels.raster"):
+            rendering = True
+        if mod == "codgs_warp.track":
+            return "render" if rendering else f.f_code.co_name
+        f = f.f_back
+    return "?"
+
+
+def _track_counts(tr, codec, pics, occlusion, start) -> dict:
     """What the device sees of one tracked P-frame (frame 1 again): the ``wp.launch`` calls of ``PhotoTracker.track``
     by kernel, and per launch the longest serial chain of samples of one thread (:data:`TRACK_CHAIN_RULES`)."""
     import warp as wp
@@ -292,10 +320,16 @@ def _track_counts(tr, codec, pics, render, start) -> dict:
     seg = np.diff(tr.samples.start.numpy()).astype(np.int64)
     chunk = int(getattr(k_track, "TRACK_CHUNK", 0))
 
+    threads, steps = {}, []
+
     def counted(kernel, *args, **kwargs):
         name = kernel.key
         launches[name] = launches.get(name, 0) + 1
-        rule = TRACK_CHAIN_RULES.get(name) if kernel.module.name == k_track.__name__ else None
+        dim = kwargs.get("dim", args[0] if args else 1)
+        n = int(np.prod(dim if isinstance(dim, (tuple, list)) else [dim]))
+        threads[name] = threads.get(name, 0) + n
+        steps.append((_track_step(), name, n))
+        rule = TRACK_CHAIN_RULES.get(name) if kernel.module.name.startswith(k_track.__name__) else None
         if rule == "stats" and "samples" not in [a.label for a in kernel.adj.args]:
             rule = None  # a per-voxel kernel that reads its voxel's sums (the tracker since its per-chunk passes)
         before = tr.voxels.stats.numpy()[: len(seg), 7].copy() if rule == "stats" else None
@@ -311,21 +345,59 @@ def _track_counts(tr, codec, pics, render, start) -> dict:
             chains.append((name, int(rule)))
         return out
 
-    wp.launch = counted
+    reads, calls, real_tiled = [], [], wp.launch_tiled
+
+    def tiled(kernel, *args, **kwargs):  # a block of block_dim threads per point of dim
+        dim = kwargs.get("dim", args[0] if args else 1)
+        n = int(np.prod(dim if isinstance(dim, (tuple, list)) else [dim])) * int(kwargs.get("block_dim", 256))
+        launches[kernel.key] = launches.get(kernel.key, 0) + 1
+        threads[kernel.key] = threads.get(kernel.key, 0) + n
+        steps.append((_track_step(), kernel.key, n))
+        return real_tiled(kernel, *args, **kwargs)
+
+    def wrapped(owner, name, log):
+        orig = getattr(owner, name)
+
+        def call(*args, **kwargs):
+            log.append((_track_step(), name))
+            return orig(*args, **kwargs)
+
+        return owner, name, orig, call
+
+    patches = [(wp, "launch", real, counted), (wp, "launch_tiled", real_tiled, tiled)]
+    patches += [wrapped(wp.array, "numpy", reads)]  # a host read of device memory: a sync on CUDA (a view on the CPU)
+    patches += [wrapped(wp.utils, n, calls) for n in ("array_scan", "radix_sort_pairs", "array_sum")]
+    patches += [wrapped(wp, "copy", calls), wrapped(wp.array, "zero_", calls)]
+    for owner, name, _, new in patches:
+        setattr(owner, name, new)
     try:
-        tr.track(state, pics, render_depth=render)
+        tr.track(state, pics, **occlusion)
     finally:
-        wp.launch = real
+        for owner, name, orig, _ in patches:
+            setattr(owner, name, orig)
     mine = {k: n for k, n in launches.items() if k.startswith("track_")}
     longest, per_frame = max((c for _, c in chains), default=0), int(sum(c for _, c in chains))
     print(
         f"  {sum(launches.values())} launches per P-frame ({sum(mine.values())} of the tracker's kernels); longest "
         f"serial chain per thread: {longest} sample evaluations in one launch, {per_frame} over the frame's launches"
     )
+    by_step = {}
+    for step, _, n in steps:
+        row = by_step.setdefault(step, {"launches": 0, "threads": 0})
+        row["launches"] += 1
+        row["threads"] += n
+    print(f"  threads launched {sum(threads.values())}; host reads {len(reads)}; by step {by_step}")
     return {
         "launches": int(sum(launches.values())),
         "tracker_launches": int(sum(mine.values())),
         "by_kernel": launches,
+        "threads_by_kernel": threads,
+        "threads": int(sum(threads.values())),
+        "by_step": by_step,
+        "launch_list": steps,
+        "host_reads": len(reads),
+        "host_reads_by_step": {k: [r[0] for r in reads].count(k) for k in dict.fromkeys(r[0] for r in reads)},
+        "other_calls": {f"{st}:{n}": calls.count((st, n)) for st, n in dict.fromkeys(calls)},
         "longest_chain": longest,
         "chain_per_frame": per_frame,
         "chains": chains,

@@ -25,6 +25,7 @@ never read: the tracker sees only the train rig and the pictures it is handed.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -34,6 +35,7 @@ from .cameras import CameraRig
 from .config import flat_names
 from .kernels import photo as k_photo
 from .kernels import track as k_track
+from .kernels import track_schedule as k_schedule
 from .photo import PhotoStats, frame_pictures, keyframe_pictures_ready, reference_samples
 from .stages import UPDATE_STAGES, StageTimer
 from .update_stages import NOISE_MIN_SAMPLES, blur_tent
@@ -47,7 +49,7 @@ from .update_state import (
     sort_samples_by_voxel,
 )
 
-__all__ = ["PhotoTracker", "TrackStats", "SAMPLE_BYTES", "sort_samples_by_voxel"]
+__all__ = ["DepthProbe", "PhotoTracker", "TrackStats", "SAMPLE_BYTES", "sort_samples_by_voxel"]
 
 SAMPLE_BYTES = 44
 """Bytes of one sample a cost pass reads: point (24), the level's reference (4), camera, voxel, visibility (4 each)
@@ -92,6 +94,19 @@ class TrackStats(PhotoStats):
     steps_accepted: int = 0
     sample_passes: int = 0
     bytes_read: int = 0
+
+
+@dataclass(frozen=True)
+class DepthProbe:
+    """The occlusion test's depth at the pixels it reads rather than a whole render of every train camera:
+    ``sample(gaussians, points, camera_index)`` gives the model's expected depth (float32 [P], metres, 0: none) at
+    ``points`` (wp.vec2 [P], continuous pixels of a ``width`` x ``height`` depth rig) of cameras ``camera_index``
+    (wp.int32 [P], -1: none), as ``Rasterizer.sample_depth`` does: at a pixel centre the render's own depth, bit for
+    bit, so the test is the same whichever the tracker is given."""
+
+    sample: Callable
+    width: int
+    height: int
 
 
 def _psnr(sq: float, n: float) -> float:
@@ -172,11 +187,14 @@ class PhotoTracker:
         if not self.ready:
             return stats
 
-        def render(g):
-            return strategy.depth.render(g).depth
+        depth = strategy.depth
 
-        occlusion = render if self.config.track.occlusion else None
-        ts = self.track(gaussians, frame.images, render_depth=occlusion, frame=frame)
+        def sample(g, points, camera_index):
+            rast = depth.get_rasterizer()
+            return rast.sample_depth(g, depth.rig, points, camera_index, camera_arrays=depth.arrays).depth
+
+        probe = DepthProbe(sample, int(depth.rig.width), int(depth.rig.height)) if self.config.track.occlusion else None
+        ts = self.track(gaussians, frame.images, render_depth=probe, frame=frame)
         timer.mark(PHOTO)
         if strategy.timing:
             strategy.stage_ms[PHOTO] = timer.ms[PHOTO]
@@ -279,8 +297,9 @@ class PhotoTracker:
     def track(self, gaussians, images, *, render_depth=None, frame: FrameInput | None = None) -> TrackStats | None:
         """Track ``gaussians`` (the codec update's pose in, the tracked pose out, in place) on frame t's decoded train
         ``images``. ``render_depth``: ``Gaussians -> [C,Hd,Wd]`` depth (metres) of the train cameras for the occlusion
-        test (None: none). ``frame``: the front's :class:`~codgs_warp.update_state.FrameInput`, whose pictures are on
-        the device already (``images`` is then not read).
+        test, or a :class:`DepthProbe` (the same test on the depth at the pixels it reads; None: no test). ``frame``:
+        the front's :class:`~codgs_warp.update_state.FrameInput`, whose pictures are on the device already (``images``
+        is then not read).
         Returns the :class:`TrackStats` (one small host read), or None before a keyframe with pictures."""
         if not self.ready:
             return None
@@ -294,7 +313,7 @@ class PhotoTracker:
         b.camera_ok = pictures.camera_ok
         b.huber = 1.0  # the noise pass measures the residuals without a Huber scale
         track_prepare(b, key, rig, pictures.img, gaussians, device=d)
-        b.sigma_value = float(b.sigma.numpy()[0])
+        listed = track_schedule(b, key, pictures.img, hold=bool(cfg.track.hold), device=d)
         b.huber = float(cfg.track.huber) * b.sigma_value
         b.use_visible = render_depth is not None
         track_start_pose(
@@ -310,7 +329,7 @@ class PhotoTracker:
             occlusion_tol=float(cfg.track.occlusion_tol),
             device=d,
         )
-        for level in range(len(b.blur)):
+        for level in range(len(b.blur) if listed else 0):  # no voxel can enter: no step, no guard (no voxel has one)
             track_solve(
                 b,
                 key,
@@ -337,19 +356,35 @@ class PhotoTracker:
         return self.last
 
 
-def track_prepare(buffers: TrackBuffers, key: TrackKeyframe, rig, img, gaussians, *, device) -> None:
-    """Stage ``photo`` (tracker), first: every level's luminance of frame t (``img``, uint8 [C, H, W, 3] RGB) and its
-    gradient, the
-    codec fit as a voxel transform (kernels/track.py ``track_codec_fit``, the codec pose kept in ``key``), and the
-    pictures' noise ``buffers.sigma`` from the residual of the still voxels' samples at the keyframe pose, at the
-    Huber scale ``buffers.huber``."""
+def track_luminance(buffers: TrackBuffers, img, level: int, *, device) -> None:
+    """Level ``level``'s luminance of frame t (``img``, uint8 [C, H, W, 3] RGB) into ``buffers.lum[level]``: the
+    pictures' 3 x 3 blur, then the level's tent blur."""
     b = buffers
-    shape = b.lum[0].shape
-    for lev, radius in enumerate(b.blur):
-        wp.launch(k_photo.blur_luminance, dim=shape, inputs=[img], outputs=[b.lum[lev]], device=device)
-        if radius:
-            blur_tent(b.lum[lev], radius, b.blur_tmp, b.lum[lev], device=device)
-        wp.launch(k_photo.luminance_gradient, dim=shape, inputs=[b.lum[lev]], outputs=[b.grad[lev]], device=device)
+    wp.launch(k_photo.blur_luminance, dim=b.lum[level].shape, inputs=[img], outputs=[b.lum[level]], device=device)
+    if b.blur[level]:
+        blur_tent(b.lum[level], b.blur[level], b.blur_tmp, b.lum[level], device=device)
+
+
+def track_level_pictures(buffers: TrackBuffers, img, *, device) -> None:
+    """Stage ``photo`` (tracker), once a voxel can enter: the coarser levels' luminance of frame t and every level's
+    gradient (``track_prepare`` made the finest level's luminance, which the noise reads). Only the passes over
+    entering voxels read them, so a frame where no voxel can enter skips this."""
+    b = buffers
+    for lev in range(len(b.blur)):
+        if lev != len(b.blur) - 1:
+            track_luminance(b, img, lev, device=device)
+        wp.launch(
+            k_photo.luminance_gradient, dim=b.lum[lev].shape, inputs=[b.lum[lev]], outputs=[b.grad[lev]], device=device
+        )
+
+
+def track_prepare(buffers: TrackBuffers, key: TrackKeyframe, rig, img, gaussians, *, device) -> None:
+    """Stage ``photo`` (tracker), first: the finest level's luminance of frame t (``img``, uint8 [C, H, W, 3] RGB;
+    the other levels and the gradients: :func:`track_level_pictures`), the codec fit as a voxel transform
+    (kernels/track.py ``track_codec_fit``, the codec pose kept in ``key``), and the pictures' noise ``buffers.sigma``
+    from the residual of the still voxels' samples at the keyframe pose, at the Huber scale ``buffers.huber``."""
+    b = buffers
+    track_luminance(b, img, len(b.blur) - 1, device=device)
     if gaussians.count:
         wp.launch(
             k_track.track_codec_fit,
@@ -374,6 +409,53 @@ def track_prepare(buffers: TrackBuffers, key: TrackKeyframe, rig, img, gaussians
         dim=1,
         inputs=[b.hist, b.hist_all, NOISE_MIN_SAMPLES],
         outputs=[b.sigma],
+        device=device,
+    )
+
+
+def track_schedule(buffers: TrackBuffers, key: TrackKeyframe, img, *, hold: bool, device) -> int:
+    """Stage ``photo`` (tracker), after :func:`track_prepare`: this frame's list of the chunks of the voxels that can
+    enter (not held where ``hold``), built on the device (:class:`~codgs_warp.update_state.TrackSchedule`,
+    kernels/track_schedule.py), which every chunk pass of the frame launches over (:func:`listed_chunks`) rather
+    than the GOP's whole table; then the host reads of the noise level (``buffers.sigma_value``) and of the list's
+    length (the first read drains the queue, the second copies 4 bytes), and, where a voxel can enter, the pictures
+    only its passes read (:func:`track_level_pictures`). Returns the list's length (0: no voxel can enter, and no
+    step, occlusion render or guard runs this frame)."""
+    key.schedule.build(key.voxels, hold)
+    buffers.sigma_value = float(buffers.sigma.numpy()[0])
+    listed = key.schedule.read_count()
+    if listed:
+        track_level_pictures(buffers, img, device=device)
+    return listed
+
+
+def listed_chunks(key: TrackKeyframe):
+    """(samples, count): the ``TrackSamples`` whose chunk table is this frame's list, and its length (host), the
+    ``dim`` of a chunk pass. A voxel not listed is held, and no pass has work on it (the kernels' own tests pick the
+    entered, active or tracked voxels among the listed)."""
+    return key.schedule.samples, key.schedule.count
+
+
+def track_probe_visibility(key: TrackKeyframe, rig, gaussians, probe: DepthProbe, *, occlusion_tol: float, device):
+    """The occlusion test of the listed chunks' samples on the model's depth at the pixels it reads: per sample slot
+    the depth-map pixel centre (kernels/track_schedule.py ``track_chunk_depth_points``), the depth there
+    (``probe.sample``: TRACK_CHUNK points per listed chunk, where a render composites every pixel of every train
+    camera) and the test (``track_chunk_visibility_at``). The same bits as the test on a whole render."""
+    sched, (listed, count) = key.schedule, listed_chunks(key)
+    n = count * k_track.TRACK_CHUNK
+    points, cams = sched.points[:n], sched.camera_index[:n]
+    size = [int(probe.width), int(probe.height)]
+    wp.launch(
+        k_schedule.track_chunk_depth_points,
+        dim=count,
+        inputs=[listed, rig, key.voxels, *size, points, cams],
+        device=device,
+    )
+    depth = probe.sample(gaussians, points, cams)
+    wp.launch(
+        k_schedule.track_chunk_visibility_at,
+        dim=count,
+        inputs=[listed, rig, key.voxels, *size, depth, wp.float64(occlusion_tol)],
         device=device,
     )
 
@@ -405,14 +487,17 @@ def track_start_pose(
     device,
 ) -> None:
     """Stage ``photo`` (tracker): each voxel's start candidate (``track_start``: ``hold`` still voxels, ``velocity``
-    the constant-velocity candidate, ``min_samples`` to enter), the model moved there and, with ``render_depth``, its
-    depth render and each sample's occlusion test at relative tolerance ``occlusion_tol`` (``track_visibility``)."""
+    the constant-velocity candidate, ``min_samples`` to enter), the model moved there and, with ``render_depth`` (a
+    render ``Gaussians -> [C, Hd, Wd]`` depth, or a :class:`DepthProbe`), its depth and each entering sample's
+    occlusion test at relative tolerance ``occlusion_tol`` (kernels/track_schedule.py ``track_chunk_visibility``, or
+    :func:`track_probe_visibility`)."""
     key.voxels.stats.zero_()
-    if key.num_chunks:
+    listed, count = listed_chunks(key)
+    if count:
         wp.launch(
             k_track.track_chunk_costs,
-            dim=key.num_chunks,
-            inputs=[key.samples, rig, buffers.frame_value(-1, False), key.voxels, k_track.START_POSES, int(hold)]
+            dim=count,
+            inputs=[listed, rig, buffers.frame_value(-1, False), key.voxels, k_track.START_POSES, int(hold)]
             + [int(velocity)],
             device=device,
         )
@@ -422,17 +507,19 @@ def track_start_pose(
         inputs=[key.voxels, int(hold), int(velocity), int(min_samples)],
         device=device,
     )
-    if render_depth is None:
+    if render_depth is None or not count:  # no voxel can enter: no pass reads the occlusion test (nor the move)
         return
     track_move(key, gaussians, compose=compose, device=device)
+    if isinstance(render_depth, DepthProbe):
+        track_probe_visibility(key, rig, gaussians, render_depth, occlusion_tol=occlusion_tol, device=device)
+        return
     depth = render_depth(gaussians)
-    if key.num_samples:
-        wp.launch(
-            k_track.track_visibility,
-            dim=key.num_samples,
-            inputs=[key.samples, rig, key.voxels, depth, wp.float64(occlusion_tol)],
-            device=device,
-        )
+    wp.launch(
+        k_schedule.track_chunk_visibility,
+        dim=count,
+        inputs=[listed, rig, key.voxels, depth, wp.float64(occlusion_tol)],
+        device=device,
+    )
 
 
 def track_solve(
@@ -446,12 +533,13 @@ def track_solve(
     frame = b.frame_value(level, b.use_visible)
     lever = wp.float64(key.scale_m)
     consts = [wp.float64(SOLVE_DAMPING), wp.float64(weak), wp.float64(quiet), wp.float64(0.5 * b.sigma_value**2)]
+    listed, count = listed_chunks(key)
     for it in range(int(iterations) + 1):
-        if key.num_chunks:
+        if count:
             wp.launch(
                 k_track.track_chunk_systems,
-                dim=key.num_chunks,
-                inputs=[key.samples, rig, frame, key.voxels, lever, int(it == 0)],
+                dim=count,
+                inputs=[listed, rig, frame, key.voxels, lever, int(it == 0)],
                 device=device,
             )
         wp.launch(
@@ -479,24 +567,26 @@ def track_guard(
     (``track_chunk_attribute``, ``track_attribute_decide``)."""
     b = buffers
     frame = b.frame_value(-1, b.use_visible)
-    if key.num_chunks:
-        wp.launch(
-            k_track.track_chunk_costs,
-            dim=key.num_chunks,
-            inputs=[key.samples, rig, frame, key.voxels, k_track.GUARD_POSES, 0, 0],
-            device=device,
-        )
+    listed, count = listed_chunks(key)
+    if not count:  # no voxel could enter: none has a pose to guard, none is tracked
+        return
+    wp.launch(
+        k_track.track_chunk_costs,
+        dim=count,
+        inputs=[listed, rig, frame, key.voxels, k_track.GUARD_POSES, 0, 0],
+        device=device,
+    )
     wp.launch(
         k_track.track_guard,
         dim=key.num_voxels,
         inputs=[key.voxels, b.sigma, wp.float64(margin), wp.float64(samples_per_obs), wp.float64(f_ratio)],
         device=device,
     )
-    if attribution and key.num_chunks:
+    if attribution:
         wp.launch(
             k_track.track_chunk_attribute,
-            dim=key.num_chunks,
-            inputs=[key.samples, rig, frame, key.voxels, key.gauss_sums],
+            dim=count,
+            inputs=[listed, rig, frame, key.voxels, key.gauss_sums],
             device=device,
         )
         wp.launch(

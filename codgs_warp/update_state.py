@@ -45,6 +45,7 @@ from .kernels import anchor as k_anchor
 from .kernels import lift as k_lift
 from .kernels import photo as k_photo
 from .kernels import track as k_track
+from .kernels import track_schedule as k_schedule
 from .kernels import update as k_update
 from .kernels import voxel_hash as k_hash
 from .kernels.mv_refine import picture_luminance
@@ -1089,6 +1090,7 @@ class TrackKeyframe:
             ``chunk_begin`` [max(K, 1)]); num_samples: P; num_chunks: K, the chunks of at most ``TRACK_CHUNK``
             contiguous samples of one voxel that the passes give a thread each (:meth:`chunk_table`).
         voxels: the ``TrackVoxels`` ([max(V, 1)] each; ``stats`` [V, TRACK_STATS], ``sums`` [V, 2 TRACK_SUMS]).
+        schedule: the :class:`TrackSchedule` of :attr:`samples` (this frame's chunks that the passes launch over).
         gauss_sums: int64 [max(N, 1), 6] the attribution's per-Gaussian fixed-point sums (zero between frames).
     """
 
@@ -1100,7 +1102,7 @@ class TrackKeyframe:
         self.stay = wp.zeros(max(gaussians.count, 1), dtype=wp.int32, device=device)
         self.codec_means, self.codec_quats = wp.clone(gaussians.means), wp.clone(gaussians.quats)
         self.gauss_sums = wp.zeros((max(gaussians.count, 1), 6), dtype=wp.int64, device=device)
-        self.samples = self.voxels = None
+        self.samples = self.voxels = self.schedule = None
         self.num_samples = self.num_chunks = 0
 
     @staticmethod
@@ -1135,6 +1137,7 @@ class TrackKeyframe:
         sm.chunk_voxel = wp.array(chunk_voxel if len(chunk_voxel) else [0], dtype=wp.int32, device=d)
         sm.chunk_begin = wp.array(chunk_begin if len(chunk_begin) else [0], dtype=wp.int32, device=d)
         self.samples, self.num_samples = sm, int(len(order))
+        self.schedule = TrackSchedule(sm, V, self.num_chunks, d)
         ok = vid_g >= 0
         gorder = np.nonzero(ok)[0][np.argsort(vid_g[ok], kind="stable")]
         gstart = np.searchsorted(vid_g[gorder], np.arange(V + 1))
@@ -1166,3 +1169,56 @@ class TrackKeyframe:
         vox.rejected = wp.zeros(V, dtype=wp.int32, device=d)
         vox.damping = wp.zeros(V, dtype=wp.float64, device=d)
         return vox
+
+
+class TrackSchedule:
+    """This frame's chunks of the tracker's samples that its passes launch over (kernels/track_schedule.py): those of
+    the voxels that can enter (not held), listed on the device once the codec fit is known, in the GOP table's order.
+
+    Attributes:
+        samples: the ``TrackSamples`` of the GOP with ``chunk_voxel`` / ``chunk_begin`` this frame's list (int32
+            [max(K, 1)], the first :attr:`count` entries filled); every other field is the GOP's own array.
+        counts, offsets: int32 [V] listed chunks per voxel and their exclusive scan.
+        total: int32 [1] the list's length on the device; count: its host copy (one read per frame, after the noise
+            level's, which has drained the queue already).
+        points, camera_index: vec2 / int32 [TRACK_CHUNK max(K, 1)] the depth-map pixel centre (pixels) and camera
+            (-1: none) of the occlusion test of sample i of listed chunk k, at slot k TRACK_CHUNK + i.
+    """
+
+    def __init__(self, samples, num_voxels: int, num_chunks: int, device):
+        d, V, cap = device, int(num_voxels), max(int(num_chunks), 1)
+        self.device, self.num_voxels = d, V
+        sm = k_track.TrackSamples()
+        for name in ("point", "ref", "gid", "vid", "cam", "visible", "start"):
+            setattr(sm, name, getattr(samples, name))
+        sm.chunk_voxel = wp.zeros(cap, dtype=wp.int32, device=d)
+        sm.chunk_begin = wp.zeros(cap, dtype=wp.int32, device=d)
+        self.samples = sm
+        self.counts = wp.zeros(max(V, 1), dtype=wp.int32, device=d)
+        self.offsets = wp.zeros(max(V, 1), dtype=wp.int32, device=d)
+        self.total = wp.zeros(1, dtype=wp.int32, device=d)
+        self.count = 0
+        self.points = wp.zeros(cap * k_track.TRACK_CHUNK, dtype=wp.vec2, device=d)
+        self.camera_index = wp.zeros(cap * k_track.TRACK_CHUNK, dtype=wp.int32, device=d)
+
+    def build(self, voxels, hold: bool) -> None:
+        """List the chunks of the voxels of ``voxels`` (``TrackVoxels``, ``still`` set this frame) that are not held
+        (``hold``: still voxels are), on the device (no host read; :meth:`read_count` reads the length)."""
+        d, V, sm = self.device, self.num_voxels, self.samples
+        if V == 0:
+            self.total.zero_()
+            return
+        counts, offsets = self.counts, self.offsets
+        wp.launch(k_schedule.track_list_counts, dim=V, inputs=[sm, voxels, int(hold), counts], device=d)
+        wp.utils.array_scan(counts, offsets, inclusive=False)
+        wp.launch(
+            k_schedule.track_list_fill,
+            dim=V,
+            inputs=[sm, counts, offsets, sm.chunk_voxel, sm.chunk_begin, self.total],
+            device=d,
+        )
+
+    def read_count(self) -> int:
+        """:attr:`count` read back from :attr:`total` (a host read)."""
+        self.count = int(self.total.numpy()[0])
+        return self.count

@@ -469,6 +469,53 @@ def track_start(
     vox.choice[v] = 2
 
 
+@wp.func
+def occlusion_probe(samples: TrackSamples, rig: PhotoRig, vox: TrackVoxels, p: int, Wd: int, Hd: int) -> wp.vec3d:
+    """(dx, dy, z) of the occlusion test of sample p: the pixel of a ``Wd`` x ``Hd`` depth map that its moved point
+    falls in (clamped to the map) and its z-depth, metres; (0, 0, 0) where its voxel does not enter or the point lies
+    at or behind the near plane (the sample is then not visible; an accepted z is above the positive near plane)."""
+    v = samples.vid[p]
+    if vox.enter[v] == 0:
+        return wp.vec3d()
+    cam = samples.cam[p]
+    X = moved_point(samples.point[p], vox.rot[v], vox.shift[v], vox.center[v])
+    uvz = project_point(rig.K[cam], rig.view_R[cam], rig.view_t[cam], X)
+    if uvz[2] <= rig.near:
+        return wp.vec3d()
+    dx = wp.clamp(int(wp.floor(uvz[0] * wp.float64(Wd) / wp.float64(rig.width))), 0, Wd - 1)
+    dy = wp.clamp(int(wp.floor(uvz[1] * wp.float64(Hd) / wp.float64(rig.height))), 0, Hd - 1)
+    return wp.vec3d(wp.float64(dx), wp.float64(dy), uvz[2])
+
+
+@wp.func
+def probe_visible(probe: wp.vec3d, D: wp.float64, occlusion_tol: wp.float64) -> int:
+    """1 where the probed sample (:func:`occlusion_probe`) is usable and its depth is not behind the model's depth
+    ``D`` at its pixel (metres, 0: none) by more than ``occlusion_tol`` of it, else 0."""
+    if probe[2] == wp.float64(0.0):
+        return 0
+    if D > wp.float64(0.0) and probe[2] > D * (wp.float64(1.0) + occlusion_tol):
+        return 0
+    return 1
+
+
+@wp.func
+def sample_visibility(
+    samples: TrackSamples,
+    rig: PhotoRig,
+    vox: TrackVoxels,
+    depth: wp.array3d(dtype=wp.float32),
+    occlusion_tol: wp.float64,
+    p: int,
+) -> int:
+    """1 where sample p's voxel enters and its moved depth is not behind the rendered ``depth`` [C, Hd, Wd] by more
+    than ``occlusion_tol`` of it (at the depth map's own resolution), else 0."""
+    probe = occlusion_probe(samples, rig, vox, p, depth.shape[2], depth.shape[1])
+    if probe[2] == wp.float64(0.0):
+        return 0
+    D = wp.float64(depth[samples.cam[p], int(probe[1]), int(probe[0])])
+    return probe_visible(probe, D, occlusion_tol)
+
+
 @wp.kernel
 def track_visibility(
     samples: TrackSamples,
@@ -477,26 +524,11 @@ def track_visibility(
     depth: wp.array3d(dtype=wp.float32),  # [C, Hd, Wd] z-depth of the model at the start pose, metres (0: none)
     occlusion_tol: wp.float64,  # relative
 ):
-    """Per sample of an entering voxel: visible where its moved depth is not behind the rendered depth by more than
-    ``occlusion_tol`` of it (at the depth map's own resolution)."""
+    """Per sample: visible where its voxel enters and its moved depth is not behind the rendered depth by more than
+    ``occlusion_tol`` of it (:func:`sample_visibility`; the tracker runs kernels/track_schedule.py
+    ``track_chunk_visibility`` on its listed chunks instead)."""
     p = wp.tid()
-    v = samples.vid[p]
-    samples.visible[p] = 0
-    if vox.enter[v] == 0:
-        return
-    cam = samples.cam[p]
-    X = moved_point(samples.point[p], vox.rot[v], vox.shift[v], vox.center[v])
-    uvz = project_point(rig.K[cam], rig.view_R[cam], rig.view_t[cam], X)
-    if uvz[2] <= rig.near:
-        return
-    Hd = depth.shape[1]
-    Wd = depth.shape[2]
-    dx = wp.clamp(int(wp.floor(uvz[0] * wp.float64(Wd) / wp.float64(rig.width))), 0, Wd - 1)
-    dy = wp.clamp(int(wp.floor(uvz[1] * wp.float64(Hd) / wp.float64(rig.height))), 0, Hd - 1)
-    D = wp.float64(depth[cam, dy, dx])
-    if D > wp.float64(0.0) and uvz[2] > D * (wp.float64(1.0) + occlusion_tol):
-        return
-    samples.visible[p] = 1
+    samples.visible[p] = sample_visibility(samples, rig, vox, depth, occlusion_tol, p)
 
 
 @wp.func
