@@ -24,6 +24,7 @@ samples read over every cost pass and their bytes).
 from __future__ import annotations
 
 import argparse
+import inspect
 import json
 import os
 import sys
@@ -83,7 +84,8 @@ def run(scene_name: str, device: str, runs: int, warmup: int, presets, codec: st
             else UpdateConfig.preset(name.split(":")[0], **json.loads(name.split(":", 1)[1]))
         )
         if cfg.track.iterations > 0:
-            rows.append(_track_row(name, cfg, rig, g0, g1, key_pics, pics, maps, L, depth_rast, device, runs, warmup))
+            row = _track_row(name, cfg, rig, g0, g1, key_pics, pics, maps, L, depth_rast, device, runs, warmup, codec)
+            rows.append(row)
             continue
         if cfg.photo.iterations == 0:
             cfg = cfg.with_(photo_iterations=3)
@@ -198,9 +200,10 @@ def _entry_counts(ph, cfg, N: int, shape) -> dict:
     }
 
 
-def _track_row(name, cfg, rig, g0, g1, key_pics, pics, maps, L, depth_rast, device, runs, warmup) -> dict:
+def _track_row(name, cfg, rig, g0, g1, key_pics, pics, maps, L, depth_rast, device, runs, warmup, codec_fit) -> dict:
     """The tracker's row (``track_iterations`` > 0): one P-frame tracked from a codec stand-in that moved every
-    Gaussian half way to frame 1 (static ones stay exactly: the tracker holds them at no cost), timed as one call of
+    Gaussian half way to frame 1 (static ones stay exactly: the tracker holds them at no cost; ``codec_fit`` "still":
+    none moved, so every voxel is held), timed as one call of
     ``PhotoTracker.track``, with the counts its device cost follows (samples and voxels entered, samples read over
     every cost pass, bytes)."""
     import warp as wp
@@ -214,7 +217,8 @@ def _track_row(name, cfg, rig, g0, g1, key_pics, pics, maps, L, depth_rast, devi
 
     m0, m1 = g0.means_numpy(), g1.means_numpy()
     codec = g0.copy()
-    codec.means.assign(wp.array(m0 + 0.5 * (m1 - m0), dtype=wp.vec3, device=device))
+    if codec_fit != "still":  # "still": the codec moved nothing (every voxel is held, none can enter)
+        codec.means.assign(wp.array(m0 + 0.5 * (m1 - m0), dtype=wp.vec3, device=device))
     tr = PhotoTracker(cfg, rig, wp.get_device(device))
 
     def start() -> None:  # the tracker's GOP from the keyframe, its state at the identity: the next call is frame 1
@@ -294,7 +298,7 @@ TRACK_CHAIN_RULES = {
 def _track_step() -> str:
     """The tracker's step (a function of codgs_warp/track.py, or the depth render inside it) that made a call: the
     innermost frame of the stack in codgs_warp/track.py, ``render`` where a rasterizer frame lies inside it."""
-    f = sys._getframe(2)
+    f = inspect.currentframe().f_back.f_back
     rendering = False
     while f is not None:
         mod = f.f_globals.get("__name__", "")
@@ -470,8 +474,9 @@ def main(argv=None) -> int:
     p.add_argument(
         "--codec",
         default="keyframe",
-        choices=("keyframe", "half"),
-        help="the codec fit the stage starts from: the keyframe pose, or the moving Gaussians half way to frame 1",
+        choices=("keyframe", "half", "still"),
+        help="the codec fit the stage starts from: the keyframe pose, or the moving Gaussians half way to frame 1 (the "
+        "tracker's rows: half way unless 'still', every Gaussian at its keyframe pose, so no voxel can enter)",
     )
     p.add_argument("--stream", type=int, default=0, help="frames of a stream of the codec's vectors (CPU): the counts")
     p.add_argument("--json", default=None)

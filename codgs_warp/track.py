@@ -18,8 +18,12 @@ voxel and cut into chunks of contiguous samples (``TRACK_CHUNK``): every pass gi
 samples in order and adds them to its voxel's sums in fixed point (no float atomics: runs are repeatable on CUDA too),
 and the luminance of each sample at every level's blur.
 
-Per P-frame (:meth:`PhotoTracker.track`): the kernel sequence of the launchers below (``track_*``). Test cameras are
-never read: the tracker sees only the train rig and the pictures it is handed.
+Per P-frame (:meth:`PhotoTracker.track`): the kernel sequence of the launchers below (``track_*``). Once the codec fit
+is known, :func:`track_schedule` lists on the device the chunks of the voxels that can enter (those the codec moved;
+kernels/track_schedule.py), and every chunk pass of the frame launches over that list rather than over the GOP's
+whole table; the occlusion test reads the model's depth at the pixels it tests only (:class:`DepthProbe`), and a
+frame where no voxel can enter runs no step, render or guard. Test cameras are never read: the tracker sees only the
+train rig and the pictures it is handed.
 """
 
 from __future__ import annotations
