@@ -236,7 +236,7 @@ def _track_row(name, cfg, rig, g0, g1, key_pics, pics, maps, L, depth_rast, devi
     render = (lambda g: depth_rast.render(g, rig, mode="depth").depth) if cfg.track.occlusion else None
     occlusion = {"render_depth": render}
     if render is not None and DepthProbe is not None:  # as the stream does: the depth at the pixels the test reads
-        sample = lambda g, pts, cams: depth_rast.sample_depth(g, rig, pts, cams).depth  # noqa: E731
+        sample = lambda g, pts, cams: depth_rast.sample_depth(g, rig, pts, cams, tiles_only=True).depth  # noqa: E731
         occlusion = {"render_depth": DepthProbe(sample, rig.width, rig.height)}
     totals, stats = [], None
     for i in range(warmup + runs):

@@ -259,6 +259,7 @@ class SplatBuffers:
         tiles_touched: ``int64`` [>= M] tiles of each splat's rectangle (0: culled).
         tile_offsets: ``int64`` [>= M] inclusive prefix sum of ``tiles_touched``.
         tile_start, tile_end: ``int32`` [>= C*T] each camera tile's range of sorted intersections.
+        tile_mask: ``int32`` [>= C*T] the tiles a masked bin fills (:meth:`Rasterizer.sample_depth`, ``tiles_only``).
         keys: ``int64`` [2 * capacity] (camera tile id << 32 | depth bits), the first half sorted.
         values: ``int32`` [2 * capacity] splat index of each key.
         counts: ``int64`` [3] intersections in total, intersections kept (at most the capacity), camera-Gaussian pairs
@@ -271,6 +272,7 @@ class SplatBuffers:
     tile_offsets: wp.array
     tile_start: wp.array
     tile_end: wp.array
+    tile_mask: wp.array
     keys: wp.array
     values: wp.array
     counts: wp.array
@@ -315,15 +317,37 @@ def project_splats(
     )
 
 
+def mask_tile_counts(buf: SplatBuffers, grid: TileGrid, points: wp.array, camera_index: wp.array) -> None:
+    """Stage 1b of a masked bin (:meth:`Rasterizer.sample_depth`, ``tiles_only``): ``tile_mask`` = the camera tiles
+    that hold one of the P ``points`` (wp.vec2 [P], cameras ``camera_index`` wp.int32 [P]), and each splat's
+    ``tiles_touched`` cut to them: every marked tile then gets the same sorted list as in a whole bin, the others
+    none."""
+    T = grid.cameras * grid.tiles_per_camera
+    buf.tile_mask[:T].zero_()
+    d = buf.keys.device
+    if points.shape[0] > 0:
+        dims = [grid.cameras, grid.width, grid.height, grid.tiles_x, grid.tiles_per_camera]
+        wp.launch(
+            _k.mark_point_tiles, dim=points.shape[0], inputs=[points, camera_index, *dims, buf.tile_mask], device=d
+        )
+    wp.launch(
+        _k.mask_tiles_touched,
+        dim=grid.splats,
+        inputs=[buf.splats, buf.tile_mask, grid.cameras, grid.tiles_x, grid.tiles_y, buf.tiles_touched],
+        device=d,
+    )
+
+
 def scan_tile_counts(buf: SplatBuffers, grid: TileGrid) -> None:
     """Stage 2: ``tile_offsets`` = inclusive prefix sum of ``tiles_touched`` over the M splats."""
     wp.utils.array_scan(buf.tiles_touched[: grid.splats], buf.tile_offsets[: grid.splats], inclusive=True)
 
 
-def emit_intersections(buf: SplatBuffers, grid: TileGrid, capacity: int) -> None:
-    """Stage 3: one (key, value) per camera tile a splat touches, at most ``capacity`` (the rest are dropped and
-    counted: ``counts[0]`` is the total, ``counts[1]`` the entries kept); the keys past the count are padded with a
-    sentinel that sorts last, so that the sort can cover the whole capacity without a host read."""
+def emit_intersections(buf: SplatBuffers, grid: TileGrid, capacity: int, masked: bool = False) -> None:
+    """Stage 3: one (key, value) per camera tile a splat touches (``masked``: per tile of ``tile_mask``), at most
+    ``capacity`` (the rest are dropped and counted: ``counts[0]`` is the total, ``counts[1]`` the entries kept); the
+    keys past the count are padded with a sentinel that sorts last, so that the sort can cover the whole capacity
+    without a host read."""
     d = buf.keys.device
     wp.launch(
         _k.emit_intersections,
@@ -336,6 +360,8 @@ def emit_intersections(buf: SplatBuffers, grid: TileGrid, capacity: int) -> None
             grid.tiles_x,
             grid.tiles_y,
             wp.int64(capacity),
+            buf.tile_mask,
+            int(masked),
         ],
         outputs=[buf.keys, buf.values],
         device=d,
@@ -521,6 +547,7 @@ class Rasterizer:
             tile_offsets=none[wp.int64],
             tile_start=none[wp.int32],
             tile_end=none[wp.int32],
+            tile_mask=none[wp.int32],
             keys=none[wp.int64],
             values=none[wp.int32],
             counts=wp.zeros(3, dtype=wp.int64, device=d),
@@ -584,6 +611,7 @@ class Rasterizer:
             cap = _grow(n, self._tile_cap)
             self._buf.tile_start = wp.zeros(cap, dtype=wp.int32, device=self.device)
             self._buf.tile_end = wp.zeros(cap, dtype=wp.int32, device=self.device)
+            self._buf.tile_mask = wp.zeros(cap, dtype=wp.int32, device=self.device)
             self._tile_cap = cap
 
     def _ensure_isect(self) -> None:
@@ -684,6 +712,7 @@ class Rasterizer:
         *,
         near: float | None = None,
         camera_arrays: tuple[wp.array, wp.array] | None = None,
+        tiles_only: bool = False,
     ) -> SampleBuffers:
         """Expected depth and alpha at P continuous image points, without rendering whole images.
 
@@ -699,6 +728,9 @@ class Rasterizer:
                 Points outside the image or with a camera index outside [0, C) get depth 0 and alpha 0.
             near: near plane, metres (None: :attr:`near`).
             camera_arrays: optional ``cameras.warp_arrays(device)`` computed once.
+            tiles_only: bin the splats only into the tiles that hold a point (:func:`mask_tile_counts`): the same
+                values, bit for bit, at a binning cost that follows the points' tiles (the intersections counted,
+                sorted and, from the next call on, the sort's capacity).
 
         Returns:
             :class:`SampleBuffers` (depth, alpha: float32 [P]) owned by the rasterizer.
@@ -712,19 +744,29 @@ class Rasterizer:
             self._sample_alpha = wp.zeros(self._sample_cap, dtype=wp.float32, device=self.device)
         out = SampleBuffers(depth=self._sample_depth, alpha=self._sample_alpha)
         grid = TileGrid.of(gaussians, cameras)
-        self._project_and_bin(grid, gaussians, cameras, camera_arrays, float(near), with_rgb=False)
+        mask = (points, camera_index) if tiles_only else None
+        self._project_and_bin(grid, gaussians, cameras, camera_arrays, float(near), with_rgb=False, mask=mask)
         self._sample(grid, points, camera_index, out)
         if self._after_render(grid, float(near)):  # the capacity overflowed and grew: bin and sample again
-            self._bin(grid)
+            self._bin(grid, masked=tiles_only)
             self._sample(grid, points, camera_index, out)
         self._finish_marks()
         return SampleBuffers(depth=self._sample_depth[:P], alpha=self._sample_alpha[:P])
 
     # ------------------------------------------------------------------ the stages, in order
     def _project_and_bin(
-        self, grid: TileGrid, gaussians: Gaussians, cameras: CameraRig, camera_arrays, near: float, *, with_rgb: bool
+        self,
+        grid: TileGrid,
+        gaussians: Gaussians,
+        cameras: CameraRig,
+        camera_arrays,
+        near: float,
+        *,
+        with_rgb: bool,
+        mask=None,
     ) -> None:
-        """Stages 1-5: the buffers sized for ``grid``, then project, scan and bin (emit, sort, ranges)."""
+        """Stages 1-5: the buffers sized for ``grid``, then project, scan and bin (emit, sort, ranges); ``mask``:
+        (points, camera_index) whose tiles alone are binned (:func:`mask_tile_counts`)."""
         if camera_arrays is None:
             Ks, viewmats = cameras.warp_arrays(self.device)
         else:
@@ -748,19 +790,22 @@ class Rasterizer:
                 with_rgb=with_rgb,
             )
             self._mark("project")
+            if mask is not None:
+                mask_tile_counts(self._buf, grid, *mask)
             scan_tile_counts(self._buf, grid)
             self._mark("scan")
-        self._bin(grid)
+        self._bin(grid, masked=mask is not None)
 
-    def _bin(self, grid: TileGrid) -> None:
-        """Stages 3-5 over the current capacity (with no splat, only empty tile ranges and zero counts)."""
+    def _bin(self, grid: TileGrid, masked: bool = False) -> None:
+        """Stages 3-5 over the current capacity (with no splat, only empty tile ranges and zero counts; ``masked``:
+        into ``tile_mask``'s tiles only)."""
         b = self._buf
         if grid.splats == 0:
             b.tile_start.zero_()
             b.tile_end.zero_()
             b.counts.zero_()
             return
-        emit_intersections(b, grid, self._capacity)
+        emit_intersections(b, grid, self._capacity, masked)
         self._mark("emit")
         sort_intersections(b, grid, self._capacity)
         self._mark("sort")

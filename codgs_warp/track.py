@@ -106,7 +106,8 @@ class DepthProbe:
     ``sample(gaussians, points, camera_index)`` gives the model's expected depth (float32 [P], metres, 0: none) at
     ``points`` (wp.vec2 [P], continuous pixels of a ``width`` x ``height`` depth rig) of cameras ``camera_index``
     (wp.int32 [P], -1: none), as ``Rasterizer.sample_depth`` does: at a pixel centre the render's own depth, bit for
-    bit, so the test is the same whichever the tracker is given."""
+    bit, so the test is the same whichever the tracker is given (the stage's probe bins the splats only into the tiles
+    that hold a point, ``tiles_only``, which keeps those bits)."""
 
     sample: Callable
     width: int
@@ -195,7 +196,9 @@ class PhotoTracker:
 
         def sample(g, points, camera_index):
             rast = depth.get_rasterizer()
-            return rast.sample_depth(g, depth.rig, points, camera_index, camera_arrays=depth.arrays).depth
+            return rast.sample_depth(
+                g, depth.rig, points, camera_index, camera_arrays=depth.arrays, tiles_only=True
+            ).depth
 
         probe = DepthProbe(sample, int(depth.rig.width), int(depth.rig.height)) if self.config.track.occlusion else None
         ts = self.track(gaussians, frame.images, render_depth=probe, frame=frame)

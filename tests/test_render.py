@@ -749,3 +749,61 @@ def test_quat_to_rotation_matches_twin(device, rng):
     ref = np.stack([quat_to_rotation_reference(qi) for qi in q.astype(np.float32)])
     np.testing.assert_allclose(out.numpy(), ref, atol=1e-6)
     np.testing.assert_array_equal(out.numpy()[0], np.eye(3))
+
+
+@pytest.mark.parametrize("points_per_camera", [0, 1, 7, 60])
+def test_sample_depth_tiles_only_is_bit_identical(device, rng, points_per_camera):
+    # tiles_only bins the splats into the tiles that hold a point only: at fresh random points (and at pixel centres)
+    # of a random scene the depth and alpha are the whole bin's bit for bit, and the intersections sorted are at most
+    # the whole bin's (none where no point lies in a camera)
+    g = _random_scene(rng, 300, device)
+    rig = _rig(3, rng)
+    n = max(3 * points_per_camera, 3)
+    cam = rng.integers(-1, 3, n) if points_per_camera else np.full(n, -1)  # -1: a point of no camera (depth 0)
+    pts = np.stack([rng.uniform(-2.0, W + 2.0, n), rng.uniform(-2.0, H + 2.0, n)], 1)
+    pts[: n // 2] = np.floor(pts[: n // 2]) + 0.5
+    pts = wp.array(pts.astype(np.float32), dtype=wp.vec2, device=device)
+    cam = wp.array(cam.astype(np.int32), dtype=wp.int32, device=device)  # as arrays: camera -1 allowed
+    whole, masked = Rasterizer(device), Rasterizer(device)
+    a = whole.sample_depth(g, rig, pts, cam)
+    b = masked.sample_depth(g, rig, pts, cam, tiles_only=True)
+    np.testing.assert_array_equal(b.depth.numpy(), a.depth.numpy())
+    np.testing.assert_array_equal(b.alpha.numpy(), a.alpha.numpy())
+    assert masked.intersection_count() <= whole.intersection_count()
+    if not points_per_camera:  # no point in any camera: nothing is binned
+        assert masked.intersection_count() == 0
+
+
+def test_tile_mask_kernels_match_their_twin(device, rng):
+    # mark_point_tiles marks exactly the tiles of the valid points (the twin: the same tile arithmetic in NumPy);
+    # mask_tiles_touched cuts each splat's count to the marked tiles of its rectangle, so the masked emission gives
+    # every marked tile the whole bin's entries in the whole bin's order (the twin: the whole bin filtered to them)
+    g = _random_scene(rng, 200, device)
+    rig = _rig(3, rng)
+    C, n = 3, 40
+    cam = rng.integers(-1, 3, n)
+    pts = np.stack([rng.uniform(-2.0, W + 2.0, n), rng.uniform(-2.0, H + 2.0, n)], 1).astype(np.float32)
+    tx_n, ty_n = (W + TILE - 1) // TILE, (H + TILE - 1) // TILE
+    T = tx_n * ty_n
+    want = np.zeros(C * T, np.int32)
+    for (u, v), c in zip(pts, cam):
+        if 0 <= c < C and 0 <= u < W and 0 <= v < H:
+            want[c * T + (int(v) // TILE) * tx_n + min(int(u) // TILE, tx_n - 1)] = 1
+    mask = wp.zeros(C * T, dtype=wp.int32, device=device)
+    pts = wp.array(pts, dtype=wp.vec2, device=device)
+    cam = wp.array(cam.astype(np.int32), dtype=wp.int32, device=device)
+    wp.launch(kr.mark_point_tiles, dim=n, inputs=[pts, cam, C, W, H, tx_n, T, mask], device=device)
+    np.testing.assert_array_equal(mask.numpy(), want)
+    whole, masked = Rasterizer(device), Rasterizer(device)
+    whole.sample_depth(g, rig, pts, cam)
+    masked.sample_depth(g, rig, pts, cam, tiles_only=True)
+    full, cut = _bins(whole, C * T), _bins(masked, C * T)
+    for t in range(C * T):
+        assert cut[t] == (full[t] if want[t] else []), t
+
+
+def _bins(ras, tiles):
+    """Each camera tile's sorted splat indices after the rasterizer's last bin (its SplatBuffers)."""
+    b = ras.buffers
+    start, end, values = b.tile_start.numpy()[:tiles], b.tile_end.numpy()[:tiles], b.values.numpy()
+    return [values[start[t] : end[t]].tolist() for t in range(tiles)]

@@ -171,7 +171,9 @@ def _two_frames(device, monkeypatch, full: bool, hold: bool, probe: bool = False
         codec = moved(state, 0.6 * np.array([0.012, -0.008, 0.0]))
         imgs = pictures(rast, moved(g, truth), rig)
         if probe:
-            sampler = DepthProbe(lambda m, pts, cams: dr.sample_depth(m, rig, pts, cams).depth, rig.width, rig.height)
+            sampler = DepthProbe(
+                lambda m, p, c: dr.sample_depth(m, rig, p, c, tiles_only=True).depth, rig.width, rig.height
+            )
             stats = tr.track(codec, imgs, render_depth=sampler)
         else:
             stats = tr.track(codec, imgs, render_depth=lambda m: dr.render(m, rig, mode="depth").depth)

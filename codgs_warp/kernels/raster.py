@@ -244,11 +244,13 @@ def emit_intersections(
     tiles_x: int,
     tiles_y: int,
     capacity: wp.int64,
+    tile_mask: wp.array[wp.int32],  # [C*T] with ``masked``: 1 where a tile is binned (mask_tiles_touched's counts)
+    masked: int,  # 1: only the tiles of ``tile_mask`` get entries; 0: every tile of the rectangle
     keys: wp.array[wp.int64],  # [2*capacity] out: (cam tile id << 32) | depth bits
     values: wp.array[wp.int32],  # [2*capacity] out: splat index
 ):
-    """Write one (key, value) per tile of each splat's rectangle; entries at or past ``capacity`` are dropped
-    (the caller detects that from the total in ``tile_offsets[-1]``)."""
+    """Write one (key, value) per tile of each splat's rectangle (with ``masked``, per tile of it in ``tile_mask``);
+    entries at or past ``capacity`` are dropped (the caller detects that from the total in ``tile_offsets[-1]``)."""
     i = wp.tid()
     cnt = tiles_touched[i]
     if cnt == wp.int64(0):
@@ -263,11 +265,57 @@ def emit_intersections(
     tile_base = cam * tiles_x * tiles_y
     for ty in range(rect[2], rect[3]):
         for tx in range(rect[0], rect[1]):
-            if k < capacity:
-                tid = wp.int64(tile_base + ty * tiles_x + tx)
-                keys[k] = (tid << wp.int64(32)) | depth_bits
-                values[k] = i
-            k += wp.int64(1)
+            tid = tile_base + ty * tiles_x + tx
+            if masked == 0 or tile_mask[tid] != 0:
+                if k < capacity:
+                    keys[k] = (wp.int64(tid) << wp.int64(32)) | depth_bits
+                    values[k] = i
+                k += wp.int64(1)
+
+
+@wp.kernel(enable_backward=False)
+def mark_point_tiles(
+    points: wp.array[wp.vec2],  # [P] continuous pixel coordinates (u, v)
+    camera_index: wp.array[wp.int32],  # [P]
+    num_cameras: int,
+    width: int,
+    height: int,
+    tiles_x: int,
+    tiles_per_cam: int,
+    tile_mask: wp.array[wp.int32],  # [C*T] in/out (zeroed before): 1 at each tile that holds a point
+):
+    """Per point of :func:`sample_depth_points`: its camera tile marked (the same test and tile as there)."""
+    k = wp.tid()
+    p = points[k]
+    cam = camera_index[k]
+    if cam >= 0 and cam < num_cameras and p[0] >= 0.0 and p[0] < float(width) and p[1] >= 0.0 and p[1] < float(height):
+        tx = wp.min(int(p[0]) // TILE_SIZE, tiles_x - 1)
+        ty = int(p[1]) // TILE_SIZE
+        tile_mask[cam * tiles_per_cam + ty * tiles_x + tx] = 1
+
+
+@wp.kernel(enable_backward=False)
+def mask_tiles_touched(
+    splats: wp.array[vec8],  # [C*N]
+    tile_mask: wp.array[wp.int32],  # [C*T] mark_point_tiles'
+    num_cameras: int,
+    tiles_x: int,
+    tiles_y: int,
+    tiles_touched: wp.array[wp.int64],  # [C*N] in/out: a splat's tiles, then those of them in ``tile_mask``
+):
+    """Per splat: its count of tiles cut to the marked ones (a masked bin gives every marked tile the very list, in
+    the very order, of a whole bin: the same splats, and the sort keeps equal keys in splat order)."""
+    i = wp.tid()
+    if tiles_touched[i] == wp.int64(0):
+        return
+    rect = splat_tile_rect(splats[i], tiles_x, tiles_y)
+    tile_base = (i % num_cameras) * tiles_x * tiles_y
+    count = wp.int64(0)
+    for ty in range(rect[2], rect[3]):
+        for tx in range(rect[0], rect[1]):
+            if tile_mask[tile_base + ty * tiles_x + tx] != 0:
+                count += wp.int64(1)
+    tiles_touched[i] = count
 
 
 @wp.kernel(enable_backward=False)
