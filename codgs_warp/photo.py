@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import math
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -36,6 +37,7 @@ from .kernels.fixed_point import HI_BITS, LO_BITS
 from .stages import UPDATE_STAGES, StageTimer
 from .update_stages import (
     blur_tent,
+    codec_depth_points,
     enter_photometric,
     gather_photometric,
     guard_photometric,
@@ -55,10 +57,75 @@ from .update_state import (
     photo_voxel_ids,
 )
 
-__all__ = ["PhotometricRefiner", "PhotoLevel", "PhotoStats", "photo_voxel_ids"]
+__all__ = ["DepthProbe", "PhotometricRefiner", "PhotoLevel", "PhotoStats", "photo_voxel_ids"]
 
 PHOTO = UPDATE_STAGES[-1]
 """The ``stage_ms`` key of the refinement stages (the registry's last update stage)."""
+
+
+@dataclass(frozen=True)
+class DepthProbe:
+    """The model's depth at chosen pixels rather than a whole render of every train camera: ``sample(gaussians,
+    points, cams)`` gives the expected depth (float32 [P] device array, metres, 0: none) at ``points`` (wp.vec2 [P],
+    continuous pixels of the ``width`` x ``height`` depth rig) of cameras ``cams`` (wp.int32 [P], -1: none), as
+    ``Rasterizer.sample_depth`` does: at a pixel centre the render's own value, bit for bit."""
+
+    sample: Callable
+    width: int
+    height: int
+
+
+def occlusion_functions(depths) -> tuple[Callable, DepthProbe]:
+    """(render, probe) of the strategy's depth renders ``depths`` (``update_strategies.DepthRenders``): a whole depth
+    render of the depth rig (``Gaussians -> [C,Hd,Wd]``) and a :class:`DepthProbe` of the same rig."""
+
+    def render(g):
+        return depths.render(g).depth
+
+    def sample(g, points, cams):
+        rast = depths.get_rasterizer()
+        return rast.sample_depth(g, depths.rig, points, cams, camera_arrays=depths.arrays).depth
+
+    return render, DepthProbe(sample, depths.rig.width, depths.rig.height)
+
+
+class OcclusionDepth:
+    """The occlusion test's depth map of the current model, float32 [C, Hd, Wd] metres, kept apart from the renderer's
+    buffer it reuses. With Gauss-Newton steps the tentative poses read pixels no one knows before the steps, so the
+    map is rendered whole (:meth:`render`); the guard alone tests each sample at its codec pose only, so there the
+    depth is composited at the pixels the test reads (:meth:`probe`: a :class:`DepthProbe` at those pixels' centres,
+    written into the map, whose other pixels the test does not read): the same bits at a fraction of the pixels."""
+
+    def __init__(self, device):
+        self.device = device
+        self.depth = None
+        self.points = self.cams = self.pixels = None
+
+    def _map(self, shape) -> wp.array:
+        """The map, (re)allocated for ``shape`` [C, Hd, Wd]."""
+        if self.depth is None or tuple(self.depth.shape) != tuple(shape):
+            self.depth = wp.zeros(shape, dtype=wp.float32, device=self.device)
+        return self.depth
+
+    def render(self, gaussians, render_depth) -> wp.array:
+        """The whole map: ``render_depth(gaussians)`` ([C,Hd,Wd]) copied into :attr:`depth`."""
+        depth = render_depth(gaussians)
+        wp.copy(self._map(depth.shape), depth)
+        return self.depth
+
+    def probe(self, gaussians, probe: DepthProbe, level, key, rig, frame) -> wp.array:
+        """The map at the pixels that the codec poses of ``level``'s samples read (``key``: the GOP's
+        :class:`PhotoKeyframe`; ``rig``: the ``PhotoRig``; ``frame``: the ``PhotoFrame``)."""
+        C, P = rig.K.shape[0], int(level.active_count)
+        if self.points is None or self.points.shape[0] < P:
+            cap = max(P, 1024)
+            self.points = wp.zeros(cap, dtype=wp.vec2, device=self.device)
+            self.cams = wp.zeros(cap, dtype=wp.int32, device=self.device)
+            self.pixels = wp.zeros(cap, dtype=wp.int32, device=self.device)
+        out = self._map((C, probe.height, probe.width))
+        points, cams, pixels = self.points[:P], self.cams[:P], self.pixels[:P]
+        codec_depth_points(level, key, rig, gaussians, frame, (points, cams, pixels), out, probe, device=self.device)
+        return out
 
 
 @dataclass(frozen=True)
@@ -233,7 +300,7 @@ class PhotometricRefiner:
         """The ``PhotoRig`` of the train rig at the keyframe's near plane (:meth:`set_keyframe`)."""
         self.key: PhotoKeyframe | None = None
         self._tentative = None  # the tentatively refined model (occlusion test of the guard)
-        self._depth = None  # the current model's depth of the occlusion test (a copy: the renderer reuses its buffer)
+        self.occlusion = OcclusionDepth(device)  # the occlusion test's depth map (rendered, or probed where read)
         self.ready = False
         """True once a keyframe with its pictures set the reference samples (:meth:`set_keyframe`)."""
         self.warned = False
@@ -274,17 +341,15 @@ class PhotometricRefiner:
         timer = StageTimer(self.device, strategy.timing)
         if not self.ready:
             return stats
-        render = None
-        if cfg.photo.occlusion:
-
-            def render(g):
-                return strategy.depth.render(g).depth
+        render, probe = occlusion_functions(strategy.depth) if cfg.photo.occlusion else (None, None)
 
         coverage = frame.coverage and strategy.anchored and strategy.key.depth is not None
         covered = strategy.key.covered if coverage else None
         gb = strategy.gauss
         state = gb.hold if gb.votes and gb.vote_count is not None else None
-        ps = self.refine(gaussians, frame.images, render_depth=render, covered=covered, gauss_state=state, frame=frame)
+        ps = self.refine(
+            gaussians, frame.images, render_depth=render, covered=covered, gauss_state=state, frame=frame, probe=probe
+        )
         timer.mark(PHOTO)
         if strategy.timing:
             strategy.stage_ms[PHOTO] = timer.ms[PHOTO]
@@ -407,7 +472,15 @@ class PhotometricRefiner:
 
     # ------------------------------------------------------------------ per P-frame
     def refine(
-        self, gaussians, images, *, render_depth=None, covered=None, gauss_state=None, frame: FrameInput | None = None
+        self,
+        gaussians,
+        images,
+        *,
+        render_depth=None,
+        covered=None,
+        gauss_state=None,
+        frame: FrameInput | None = None,
+        probe: DepthProbe | None = None,
     ) -> PhotoStats | None:
         """Refine ``gaussians`` (moved in place) against frame t's decoded train ``images``. ``render_depth``: a
         function ``Gaussians -> [C,Hd,Wd] depth`` (device array, metres) of the train cameras for the occlusion tests
@@ -415,8 +488,9 @@ class PhotometricRefiner:
         before the guard. ``covered``: [C,H,W] codec block coverage (None: no intra-block test). ``gauss_state``: the
         codec update's per-Gaussian state [N] (kernels/attribution.py), whose still Gaussians are held (None: none).
         ``frame``: the front's :class:`~codgs_warp.update_state.FrameInput`, whose pictures are on the device already
-        (``images`` is then not read). Returns the :class:`PhotoStats` (one small host read), or None before a
-        keyframe with pictures."""
+        (``images`` is then not read). ``probe``: the same model's depth at chosen pixels (a :class:`DepthProbe` on
+        ``render_depth``'s rig); with it the guard alone composites the depth only where its test reads it (the same
+        result). Returns the :class:`PhotoStats` (one small host read), or None before a keyframe with pictures."""
         if not self.ready:
             return None
         if gaussians.count != self.key.means.shape[0]:
@@ -450,7 +524,8 @@ class PhotometricRefiner:
             if level.active_count == 0:  # nothing entered: the level reads nothing and moves nothing
                 self._skip_level(level)
                 continue
-            self._refine_level(level, gaussians, photo_frame, iterations, render_depth, gauss_state)
+            depth = (render_depth, probe if iterations == 0 else None)
+            self._refine_level(level, gaussians, photo_frame, iterations, depth, gauss_state)
             choices += self.buffers.choices.numpy()
         self.entered = (int(entered[0]), int(entered[1]))
         self.last = self._frame_guard(gaussians, choices)
@@ -487,13 +562,17 @@ class PhotometricRefiner:
         self.buffers.totals.zero_()
         self.buffers.choices.zero_()
 
-    def _refine_level(self, level, gaussians, frame, iterations: int, render_depth, gauss_state) -> None:
-        """One level of :meth:`refine`: its pictures, the occlusion render of the current model, ``iterations``
-        Gauss-Newton steps per voxel, the refined model's occlusion render and the guard, which moves ``gaussians``."""
+    def _refine_level(self, level, gaussians, frame, iterations: int, depth, gauss_state) -> None:
+        """One level of :meth:`refine`: its pictures, the occlusion depth of the current model (``depth``: (the
+        render function or None, the :class:`DepthProbe` to use instead or None)), ``iterations`` Gauss-Newton steps
+        per voxel, the refined model's occlusion render and the guard, which moves ``gaussians``."""
         cfg, d, b = self.config, self.device, self.buffers
+        render_depth, probe = depth
         level_pictures(b, level, frame, device=d)
-        if render_depth is not None:
-            frame.depth, frame.use_depth = self._current_depth(gaussians, render_depth), 1
+        if probe is not None and render_depth is not None:
+            frame.depth, frame.use_depth = self.occlusion.probe(gaussians, probe, level, self.key, self.rig, frame), 1
+        elif render_depth is not None:
+            frame.depth, frame.use_depth = self.occlusion.render(gaussians, render_depth), 1
         refine_photometric(
             b,
             self.key,
@@ -529,15 +608,6 @@ class PhotometricRefiner:
             refined=iterations > 0,
             device=d,
         )
-
-    def _current_depth(self, gaussians, render_depth):
-        """The current model's depth [C,Hd,Wd] for the occlusion test, kept apart from the renderer's buffer it
-        reuses."""
-        depth = render_depth(gaussians)
-        if self._depth is None or self._depth.shape != depth.shape:
-            self._depth = wp.empty_like(depth)
-        wp.copy(self._depth, depth)
-        return self._depth
 
     def _tentative_depth(self, level, gaussians, render_depth):
         """The depth [C,Hd,Wd] of the model with every voxel's refined correction of ``level`` applied (a scratch copy

@@ -931,6 +931,29 @@ def refine_photometric(
         )
 
 
+def codec_depth_points(level, key, rig, gaussians, frame, scratch, out, probe, *, device) -> None:
+    """Stage ``photo``, the guard alone, before its costs: the occlusion test's depth of the codec-updated model at
+    the pixels that test reads and nowhere else (kernels/photo.py ``codec_depth_points``: per sample of ``level``'s
+    active list the depth-map pixel its codec pose reads; ``probe.sample`` composites the model's depth at those
+    pixels' centres; ``scatter_depth_points`` writes them into ``out`` [C, Hd, Wd]). ``scratch``: (points wp.vec2,
+    cams int32, pixels int32), each [P] for the P = ``level.active_count`` samples."""
+    points, cams, pixels = scratch
+    P = points.shape[0]
+    if P == 0:
+        return
+    pose = key.pose_value(gaussians)
+    Hd, Wd = out.shape[1], out.shape[2]
+    wp.launch(
+        k_photo.codec_depth_points,
+        dim=P,
+        inputs=[level.active, pose, rig, frame, int(Wd), int(Hd)],
+        outputs=[points, cams, pixels],
+        device=device,
+    )
+    values = probe.sample(gaussians, points, cams)
+    wp.launch(k_photo.scatter_depth_points, dim=P, inputs=[cams, pixels, values], outputs=[out], device=device)
+
+
 def tentative_photometric(buffers, key, level, gaussians, out_means, out_quats, *, device) -> None:
     """The refined model of ``level`` with every voxel's correction applied (into ``out_means`` / ``out_quats`` [N],
     copies of the current pose made here), for the depth render of the guard's occlusion test."""

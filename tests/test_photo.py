@@ -859,3 +859,40 @@ def test_moved_entry_refines_what_every_voxel_refines(device):
     np.testing.assert_array_equal(cm[ca == 2], 2)
     np.testing.assert_array_equal(mm[:-BOX], ma[:-BOX])
     np.testing.assert_allclose(mm[-BOX:], ma[-BOX:], atol=2e-3)
+
+
+def test_the_guard_probes_the_depth_where_its_test_reads_it(device):
+    # the guard alone with the occlusion test: the depth composited only at the pixels the test reads (a DepthProbe,
+    # Rasterizer.sample_depth at those pixels' centres) gives the same Gaussians, choices and statistics bit for bit
+    # (exact) as the whole render of every train camera, with every voxel entering and with photo_enter="moved"; the
+    # codec fit moved the box 60 % of its true 1.5 cm slide, so the box's voxels enter and are tested
+    from codgs_warp.photo import DepthProbe
+
+    truth = np.array([0.015, -0.01, 0.0])
+    for enter in ("all", "moved"):
+        cfg = CFG.with_(photo_iterations=-1, photo_occlusion=True, photo_enter=enter)
+        got = []
+        for use_probe in (False, True):
+            rig, rast, g, _, ph = plane_setup(device, cfg)
+            depth_rast = Rasterizer(device)
+            state = moved(g, 0.6 * truth)
+            probe = DepthProbe(
+                lambda m, p, c, r=depth_rast, rig=rig: r.sample_depth(m, rig, p, c).depth, rig.width, rig.height
+            )
+            stats = ph.refine(
+                state,
+                pictures(rast, moved(g, truth), rig),
+                render_depth=lambda m, r=depth_rast, rig=rig: r.render(m, rig, mode="depth").depth,
+                probe=probe if use_probe else None,
+            )
+            got.append((state.means_numpy(), state.quats_numpy(), ph.voxel_choice(), stats))
+            probed = ph.occlusion.points is not None
+            assert probed == use_probe
+            if use_probe:  # fewer points than the pixels of the rig
+                assert 0 < ph.entered[1] < len(rig) * rig.width * rig.height
+        (m0, q0, c0, s0), (m1, q1, c1, s1) = got
+        np.testing.assert_array_equal(m1, m0)
+        np.testing.assert_array_equal(q1, q0)
+        np.testing.assert_array_equal(c1, c0)
+        assert s1 == s0, (enter, s0, s1)
+        assert s0.samples > 0

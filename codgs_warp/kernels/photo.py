@@ -1238,3 +1238,77 @@ def gather_entered_samples(
     dst.gid[k] = src.gid[s]
     dst.vid[k] = src.vid[s]
     dst.cam[k] = src.cam[s]
+
+
+# ------------------------------------------------------------------ the occlusion test's depth where it is read
+@wp.func
+def depth_pixel_read(uvz: wp.vec3d, c: int, rig: PhotoRig, frame: PhotoFrame, Wd: int, Hd: int) -> int:
+    """The depth-map pixel (``y Wd + x``) that :func:`usable_in_frame` reads for the projected sample ``uvz`` of
+    camera ``c``, or -1 where it returns before reading the depth (behind the near plane, outside the image, on an
+    intra block): the same tests and the same arithmetic, so the pixel is the one the test reads."""
+    if uvz[2] <= rig.near:
+        return -1
+    u = wp.vec2d(uvz[0], uvz[1])
+    if not inside_bilinear(u, rig.width, rig.height):
+        return -1
+    if frame.use_covered != 0:
+        if frame.covered[c, int(wp.floor(u[1])), int(wp.floor(u[0]))] == 0:
+            return -1
+    dx = int(wp.floor(u[0] * wp.float64(Wd) / wp.float64(rig.width)))
+    dy = int(wp.floor(u[1] * wp.float64(Hd) / wp.float64(rig.height)))
+    dx = wp.clamp(dx, 0, Wd - 1)
+    dy = wp.clamp(dy, 0, Hd - 1)
+    return dy * Wd + dx
+
+
+@wp.kernel
+def codec_depth_points(
+    samples: PhotoSamples,
+    pose: PhotoPose,
+    rig: PhotoRig,
+    frame: PhotoFrame,
+    Wd: int,  # the depth map's width, pixels
+    Hd: int,  # its height, pixels
+    points: wp.array(dtype=wp.vec2),  # [P] out: the centre of the depth-map pixel the test reads (x + 0.5, y + 0.5)
+    cams: wp.array(dtype=wp.int32),  # [P] out: its camera (-1: the test reads no depth for this sample)
+    pixels: wp.array(dtype=wp.int32),  # [P] out: that pixel, y Wd + x
+):
+    """Per sample: the depth-map pixel the occlusion test of its codec pose reads (:func:`accumulate_photo_costs`
+    without Gauss-Newton steps, where the codec pose is the only one tested against the model's depth), so that the
+    depth is composited at those pixels only (``Rasterizer.sample_depth``) instead of over every train picture."""
+    p = wp.tid()
+    cams[p] = -1
+    g = samples.gid[p]
+    if g < 0:
+        return
+    c = samples.cam[p]
+    if frame.camera_ok[c] == 0:
+        return
+    Xt = carried_point(samples.point[p], g, pose.key_means, pose.key_quats, pose.means, pose.quats)
+    uvz = project_point(rig.K[c], rig.view_R[c], rig.view_t[c], Xt)
+    px = depth_pixel_read(uvz, c, rig, frame, Wd, Hd)
+    if px < 0:
+        return
+    x = px % Wd
+    y = px // Wd
+    points[p] = wp.vec2(float(x) + 0.5, float(y) + 0.5)
+    cams[p] = c
+    pixels[p] = px
+
+
+@wp.kernel
+def scatter_depth_points(
+    cams: wp.array(dtype=wp.int32),  # [P] camera of each point (-1: none)
+    pixels: wp.array(dtype=wp.int32),  # [P] its depth-map pixel, y Wd + x
+    values: wp.array(dtype=wp.float32),  # [P] the model's depth there, metres
+    depth: wp.array3d(dtype=wp.float32),  # [C, Hd, Wd] out: written at those pixels only
+):
+    """The sampled depths into the depth map at their pixels (points of one pixel carry the same value: the same
+    composite); the other pixels are not read by the test and keep whatever they held."""
+    p = wp.tid()
+    c = cams[p]
+    if c < 0:
+        return
+    Wd = depth.shape[2]
+    px = pixels[p]
+    depth[c, px // Wd, px % Wd] = values[p]
