@@ -35,6 +35,16 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 
+def _depth_probe_class():
+    """``codgs_warp.photo.DepthProbe``, or None in a checkout before the occlusion test's probe (its counts, for a
+    before / after)."""
+    try:
+        from codgs_warp.photo import DepthProbe
+    except ImportError:
+        return None
+    return DepthProbe
+
+
 def _timed(fn, device):
     import warp as wp
 
@@ -100,8 +110,12 @@ def run(scene_name: str, device: str, runs: int, warmup: int, presets, codec: st
             near=0.05 * L,
         )
         render = (lambda g: depth_rast.render(g, rig, mode="depth").depth) if cfg.photo.occlusion else None
+        occlusion, DepthProbe = {"render_depth": render}, _depth_probe_class()
+        if render is not None and DepthProbe is not None:  # as the stream does: the guard's depth where it reads it
+            sample = lambda g, pts, cams: depth_rast.sample_depth(g, rig, pts, cams, tiles_only=True).depth  # noqa: E731
+            occlusion["probe"] = DepthProbe(sample, rig.width, rig.height)
         state = start.copy()
-        stats = ph.refine(state, pics, render_depth=render)
+        stats = ph.refine(state, pics, **occlusion)
         if stats.samples and not stats.psnr_chosen >= stats.psnr_static:
             raise SystemExit(
                 f"photo bench: the refinement lowered the train views' PSNR ({stats.psnr_static:.2f} -> "
@@ -110,9 +124,7 @@ def run(scene_name: str, device: str, runs: int, warmup: int, presets, codec: st
         totals, depth_ms = [], []
         for i in range(warmup + runs):
             state = start.copy()
-            _, ms = _timed(
-                lambda ph=ph, state=state, render=render: ph.refine(state, pics, render_depth=render), device
-            )
+            _, ms = _timed(lambda ph=ph, state=state, occ=occlusion: ph.refine(state, pics, **occ), device)
             if i >= warmup:
                 totals.append(ms)
         if render is not None:
@@ -210,10 +222,7 @@ def _track_row(name, cfg, rig, g0, g1, key_pics, pics, maps, L, depth_rast, devi
 
     from codgs_warp.track import PhotoTracker
 
-    try:
-        from codgs_warp.track import DepthProbe
-    except ImportError:  # a checkout before the occlusion test's probe (its counts, for a before / after)
-        DepthProbe = None
+    DepthProbe = _depth_probe_class()
 
     m0, m1 = g0.means_numpy(), g1.means_numpy()
     codec = g0.copy()

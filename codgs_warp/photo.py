@@ -57,7 +57,7 @@ from .update_state import (
     photo_voxel_ids,
 )
 
-__all__ = ["DepthProbe", "PhotometricRefiner", "PhotoLevel", "PhotoStats", "photo_voxel_ids"]
+__all__ = ["DepthProbe", "PhotometricRefiner", "PhotoLevel", "PhotoStats", "depth_probe", "photo_voxel_ids"]
 
 PHOTO = UPDATE_STAGES[-1]
 """The ``stage_ms`` key of the refinement stages (the registry's last update stage)."""
@@ -75,18 +75,26 @@ class DepthProbe:
     height: int
 
 
+def depth_probe(depths) -> DepthProbe:
+    """The :class:`DepthProbe` of the strategy's depth renders ``depths`` (``update_strategies.DepthRenders``): its
+    rasterizer's ``sample_depth`` on the depth rig, binning the splats only into the tiles that hold a point
+    (``tiles_only``, which keeps the render's bits there)."""
+
+    def sample(g, points, cams):
+        rast = depths.get_rasterizer()
+        return rast.sample_depth(g, depths.rig, points, cams, camera_arrays=depths.arrays, tiles_only=True).depth
+
+    return DepthProbe(sample, int(depths.rig.width), int(depths.rig.height))
+
+
 def occlusion_functions(depths) -> tuple[Callable, DepthProbe]:
-    """(render, probe) of the strategy's depth renders ``depths`` (``update_strategies.DepthRenders``): a whole depth
-    render of the depth rig (``Gaussians -> [C,Hd,Wd]``) and a :class:`DepthProbe` of the same rig."""
+    """(render, probe) of the strategy's depth renders ``depths``: a whole depth render of the depth rig
+    (``Gaussians -> [C,Hd,Wd]``) and its :func:`depth_probe`."""
 
     def render(g):
         return depths.render(g).depth
 
-    def sample(g, points, cams):
-        rast = depths.get_rasterizer()
-        return rast.sample_depth(g, depths.rig, points, cams, camera_arrays=depths.arrays).depth
-
-    return render, DepthProbe(sample, depths.rig.width, depths.rig.height)
+    return render, depth_probe(depths)
 
 
 class OcclusionDepth:

@@ -205,13 +205,11 @@ class StreamController:
             on_misalignment=on_misalignment,
         )
         """The run's record (:class:`~codgs_warp.run_info.RunInfo`): cameras, near plane, alignment, dropped cameras."""
-        self.warmup = bool(warmup)
-        self.stage_timing = bool(stage_timing)
+        self.warmup, self.stage_timing = bool(warmup), bool(stage_timing)
         self.kernels_compiled = 0
         """Kernel modules that :meth:`warm_up` compiled (0: every one came from Warp's kernel cache)."""
         self._prepared: dict | None = None
-        self.on_missing_keyframe = on_missing_keyframe
-        self.keep_renders = keep_renders
+        self.on_missing_keyframe, self.keep_renders = on_missing_keyframe, keep_renders
         self.threads, self.decode_backend, self.flow_preset = threads, decode_backend, flow_preset
         self.flow_photo = bool(flow_photo)
         self.states: dict[str, Gaussians] = {}

@@ -29,7 +29,6 @@ train rig and the pictures it is handed.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -40,7 +39,7 @@ from .config import flat_names
 from .kernels import photo as k_photo
 from .kernels import track as k_track
 from .kernels import track_schedule as k_schedule
-from .photo import PhotoStats, frame_pictures, keyframe_pictures_ready, reference_samples
+from .photo import DepthProbe, PhotoStats, depth_probe, frame_pictures, keyframe_pictures_ready, reference_samples
 from .stages import UPDATE_STAGES, StageTimer
 from .update_stages import NOISE_MIN_SAMPLES, blur_tent
 from .update_state import (
@@ -53,7 +52,7 @@ from .update_state import (
     sort_samples_by_voxel,
 )
 
-__all__ = ["DepthProbe", "PhotoTracker", "TrackStats", "SAMPLE_BYTES", "sort_samples_by_voxel"]
+__all__ = ["PhotoTracker", "TrackStats", "SAMPLE_BYTES", "sort_samples_by_voxel"]
 
 SAMPLE_BYTES = 44
 """Bytes of one sample a cost pass reads: point (24), the level's reference (4), camera, voxel, visibility (4 each)
@@ -98,20 +97,6 @@ class TrackStats(PhotoStats):
     steps_accepted: int = 0
     sample_passes: int = 0
     bytes_read: int = 0
-
-
-@dataclass(frozen=True)
-class DepthProbe:
-    """The occlusion test's depth at the pixels it reads rather than a whole render of every train camera:
-    ``sample(gaussians, points, camera_index)`` gives the model's expected depth (float32 [P], metres, 0: none) at
-    ``points`` (wp.vec2 [P], continuous pixels of a ``width`` x ``height`` depth rig) of cameras ``camera_index``
-    (wp.int32 [P], -1: none), as ``Rasterizer.sample_depth`` does: at a pixel centre the render's own depth, bit for
-    bit, so the test is the same whichever the tracker is given (the stage's probe bins the splats only into the tiles
-    that hold a point, ``tiles_only``, which keeps those bits)."""
-
-    sample: Callable
-    width: int
-    height: int
 
 
 def _psnr(sq: float, n: float) -> float:
@@ -192,15 +177,7 @@ class PhotoTracker:
         if not self.ready:
             return stats
 
-        depth = strategy.depth
-
-        def sample(g, points, camera_index):
-            rast = depth.get_rasterizer()
-            return rast.sample_depth(
-                g, depth.rig, points, camera_index, camera_arrays=depth.arrays, tiles_only=True
-            ).depth
-
-        probe = DepthProbe(sample, int(depth.rig.width), int(depth.rig.height)) if self.config.track.occlusion else None
+        probe = depth_probe(strategy.depth) if self.config.track.occlusion else None
         ts = self.track(gaussians, frame.images, render_depth=probe, frame=frame)
         timer.mark(PHOTO)
         if strategy.timing:

@@ -20,8 +20,8 @@ from test_track import CFG, _chunked_scene, tracker_for
 import codgs_warp.track as track_module
 from codgs_warp.kernels import track as k_track
 from codgs_warp.kernels import track_schedule as k_schedule
+from codgs_warp.photo import DepthProbe
 from codgs_warp.rendering import Rasterizer
-from codgs_warp.track import DepthProbe
 from codgs_warp.update_state import TrackKeyframe, TrackSchedule
 
 CHUNK = k_track.TRACK_CHUNK
