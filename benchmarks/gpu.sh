@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Runs the project's GPU measurements on a one-GPU machine and writes JSON/PNG/logs under $OUT.
 # Usage: bash benchmarks/gpu.sh STEP[:SECONDS] [STEP[:SECONDS] ...]
-#   STEP in: warm kernel-times smoke floor determinism photo bench-track bench-guard bench-mv fit fit-gsplat refit refit-dense tests render render-gsplat decode launches motion bench bench-proc bench-n3dv bench-n3dv-proc sweep ladder ladder-n3dv longrun
+#   STEP in: warm kernel-times bench-probe probe-tests smoke floor determinism photo bench-track bench-guard bench-mv fit fit-gsplat refit refit-dense tests render render-gsplat decode launches motion bench bench-proc bench-n3dv bench-n3dv-proc sweep ladder ladder-n3dv longrun
 #   warm: load_kernels on cuda:0 timed, with the modules it had to compile (a cold cache compiles them in parallel)
 #   floor: the floor tests (.ci/floors.py --tests: every kernel module compiles, the kernels match their twins) on
 #     CUDA with whatever warp-lang is importable; it prints that version first. For the declared floor, put warp-lang
@@ -18,6 +18,10 @@
 #   bench-track: the photometric tracker (medium-track) beside light and medium on panoptic-like
 #   kernel-times: benchmarks/kernel_times.py, each kernel's device ms per P-frame beside the stage walls (light, medium,
 #     medium with photo_enter=moved, medium-track on panoptic-like): the host's share of each stage
+#   bench-probe: light, medium, medium with photo_enter=moved and medium-track on panoptic-like (the occlusion tests'
+#     depth probes; BENCH_PRESETS overrides the list)
+#   probe-tests: the depth probe against the whole render bit for bit on cuda:0 (sample_depth, tiles_only, the guard's
+#     and the tracker's probes)
 #   bench-guard: the photometric stage with photo_enter=moved (voxels the codec left still read nothing) beside "all"
 #   The first step on a fresh machine compiles the kernels it uses for CUDA: on one H100 the bench's warm-up (light,
 #   medium, medium-track and the baselines) was still compiling after 390 s. Compile them ahead instead, on any machine
@@ -77,6 +81,8 @@ print(f"load_kernels {s:.1f} s, {len(new)} modules compiled on the card")' "$OUT
     refit-dense) cmd=(python benchmarks/refit.py --device cuda:0 --preset zoo:dome31 --frames 30 --gop 10 --iterations 0,200,1000 --cold-iterations 2000 --json "$OUT/refit_dome31.json") ;;
     bench-track) cmd=(python -m codgs_warp.bench --scene panoptic-like --presets light,medium,medium-track --no-flow --decode-backend process --threads 16 --device cuda:0 --json "$OUT/bench_panoptic_track.json") ;;
     bench-guard) cmd=(python -m codgs_warp.bench --scene panoptic-like --presets 'light,medium,medium:photo_enter=moved,medium-photo,medium-photo:photo_enter=moved,medium-track' --no-flow --decode-backend process --threads 16 --device cuda:0 --json "$OUT/bench_panoptic_guard.json") ;;
+    bench-probe) cmd=(python -m codgs_warp.bench --scene panoptic-like --presets "${BENCH_PRESETS:-light,medium,medium:photo_enter=moved,medium-track}" --no-flow --decode-backend process --threads 16 --device cuda:0 --json "$OUT/bench_panoptic_probe.json") ;;
+    probe-tests) cmd=(python -m pytest -q tests/test_track_schedule.py tests/test_render.py tests/test_photo.py -k "cuda and (sample_depth or tiles_only or probe)" -p no:cacheprovider -o faulthandler_timeout=120) ;;
     kernel-times) cmd=(python benchmarks/kernel_times.py --scene panoptic-like --presets 'light,medium,medium:photo_enter=moved,medium-track' --frames 8 --decode-backend process --threads 16 --device cuda:0 --json "$OUT/kernel_times.json") ;;
     bench-mv) cmd=(python -m codgs_warp.bench --scene panoptic-like --presets 'medium,medium:mv_refine=0,medium:mv_refine=4,medium:photo_iterations=-1' --no-flow --decode-backend process --threads 16 --device cuda:0 --json "$OUT/bench_panoptic_mv.json") ;;
     photo)  cmd=(python benchmarks/photo.py --device cuda:0 --presets 'medium,medium-photo,medium-photo:{"photo_levels":2},medium-photo:{"photo_occlusion":false}' --json "$OUT/photo.json") ;;
