@@ -416,6 +416,7 @@ class StreamController:
             with_images=self.evaluator.reads_pictures() or self._stages_read_pictures,
             threads=self.threads,
             backend=self.decode_backend,
+            keeps_pictures=self.evaluator.reads_pictures(),
         )
         try:
             for frame, loop_t0 in _next_frames(reader, total, start, getattr(self.dataset, "root", "dataset")):
@@ -577,11 +578,14 @@ def _frame_count(ds, frames: int | None, start: int) -> int:
     return total
 
 
-def _open_reader(ds, *, with_images: bool, threads: int | None, backend: str) -> MultiViewReader:
+def _open_reader(
+    ds, *, with_images: bool, threads: int | None, backend: str, keeps_pictures: bool = False
+) -> MultiViewReader:
     """The train cameras' MultiViewReader of ``ds``, prefetching one frame (``with_images``: the pictures decoded to RGB
-    too). ``copy=False`` without pictures: with the process backend the vectors are views of the decoders' shared
-    memory, read before the next frame is (the flow baseline keeps the previous frame's images, so it needs frames of
-    their own)."""
+    too). ``copy=False`` unless a frame's pictures are kept past the next frame (``keeps_pictures``: the flow baseline
+    keeps the previous frame's images, so it needs frames of their own): with the process backend the vectors and the
+    pictures are then views of the decoders' shared memory, read before the next frame is (the update copies the
+    pictures once, into its upload staging, within the frame), and no frame allocates a copy of them."""
     return MultiViewReader(
         list(ds.train_videos),
         names=list(ds.train.names),
@@ -589,7 +593,7 @@ def _open_reader(ds, *, with_images: bool, threads: int | None, backend: str) ->
         threads=threads,
         prefetch=True,
         backend=backend,
-        copy=with_images,
+        copy=bool(keeps_pictures),
         on_camera_end="drop",
     )
 

@@ -7,7 +7,8 @@ The groups, by what indexes them::
 
     KeyframeScales   per scale S    what a keyframe fixes: length scale L, voxel sizes, floor, grid origins
     StepCounters     per scale S    the int32 counters every stage adds to, and this frame's block / sample counts
-    BlockBuffers     per block B    this frame's codec blocks on the device (and their host staging)
+    BlockBuffers     per block B    this frame's codec blocks on the device, in one buffer (and its host staging,
+                                    written per camera: one copy per frame)
     SampleBuffers    per sample P   the lift's correspondences, their voxel slots and the voxel hash table
     VoxelBuffers     per voxel      [S, V] moments and fit of every occupied voxel of every scale
     GaussianBuffers  per Gaussian N the scale each Gaussian took, the per-Gaussian votes, scores and corrections
@@ -59,6 +60,10 @@ __all__ = [
     "KeyframeScales",
     "StepCounters",
     "BlockBuffers",
+    "BLOCK_WORDS",
+    "camera_blocks",
+    "typed_views",
+    "host_twin",
     "SampleBuffers",
     "VoxelBuffers",
     "GaussianBuffers",
@@ -246,6 +251,28 @@ class KeyframeScales:
         return len(self.scales_m)
 
 
+def typed_views(base, layout) -> tuple:
+    """Warp arrays of the dtypes and lengths ``layout`` ((dtype, length), ...) laid end to end in ``base`` (an array
+    of 4-byte words on one device, large enough), without copies: one copy of ``base`` moves them all. The views do
+    not own their memory; the caller keeps ``base``."""
+    out, offset = [], 0
+    for dtype, length in layout:
+        out.append(wp.array(ptr=base.ptr + offset, dtype=dtype, shape=(int(length),), device=base.device))
+        offset += int(length) * wp.types.type_size_in_bytes(dtype)
+    if offset > base.size * 4:
+        raise ValueError(f"typed_views: {offset} bytes do not fit a base of {base.size * 4}")
+    return tuple(out)
+
+
+def host_twin(base, staged: bool):
+    """The host staging of device array ``base``: a pinned host array of its shape and dtype where ``staged`` (a
+    CUDA device: the copy to the device is then asynchronous; on the CPU device a plain host array, which runs the
+    CUDA path's copies), else ``base`` itself (the CPU device writes the device array directly)."""
+    if not staged:
+        return base
+    return wp.zeros(base.shape, dtype=base.dtype, device="cpu", pinned=base.device.is_cuda)
+
+
 class StepCounters:
     """The counters of one step and this frame's sizes.
 
@@ -255,36 +282,62 @@ class StepCounters:
         frame: int32 [2] (blocks, MV samples) of this frame; ``num_blocks`` and ``num_samples`` are its [1] views.
         params: float64 [1] MV samples per independent observation (the significance test's scale; 1 until a frame
             of codec blocks sets it).
-        frame_host, params_host: their host staging (pinned on CUDA; the device arrays themselves on the CPU).
+        sizes: int32 [4] the words ``frame`` and ``params`` lie in (one copy uploads both).
+        sizes_host: its host staging (:func:`host_twin`; ``staged`` None: staged on a CUDA device).
     """
 
-    def __init__(self, device):
+    def __init__(self, device, staged: bool | None = None):
         self.device = device
         self.counters = None
-        self.frame = wp.zeros(2, dtype=wp.int32, device=device)
+        self.sizes = wp.zeros(4, dtype=wp.int32, device=device)
+        self.frame, self.params = typed_views(self.sizes, ((wp.int32, 2), (wp.float64, 1)))
+        self.params.fill_(1.0)
         self.num_blocks = self.frame[0:1]
         self.num_samples = self.frame[1:2]
-        self.params = wp.ones(1, dtype=wp.float64, device=device)
-        cuda = device.is_cuda
-        self.frame_host = wp.zeros(2, dtype=wp.int32, device="cpu", pinned=True) if cuda else self.frame
-        self.params_host = wp.zeros(1, dtype=wp.float64, device="cpu", pinned=True) if cuda else self.params
+        self.staged = device.is_cuda if staged is None else bool(staged)
+        self.sizes_host = host_twin(self.sizes, self.staged)
+        self.frame_host, self.params_host = (
+            typed_views(self.sizes_host, ((wp.int32, 2), (wp.float64, 1))) if self.staged else (self.frame, self.params)
+        )
 
     def allocate(self, num_scales: int) -> None:
         """The counters of ``num_scales`` scales (zeros)."""
         self.counters = wp.zeros(1 + 5 * num_scales, dtype=wp.int32, device=self.device)
 
     def upload(self, blocks: int, samples: int, samples_per_obs: float) -> None:
-        """This frame's sizes to the device (asynchronously on CUDA)."""
+        """This frame's sizes to the device (one copy, asynchronous on CUDA)."""
         self.frame_host.numpy()[:] = (blocks, samples)
         self.params_host.numpy()[0] = samples_per_obs
-        if self.device.is_cuda:
-            wp.copy(self.frame, self.frame_host)
-            wp.copy(self.params, self.params_host)
+        if self.staged:
+            wp.copy(self.sizes, self.sizes_host)
+
+
+BLOCK_WORDS = 8
+"""4-byte words per block in :class:`BlockBuffers`: dst (2), src (2), size (2), camera (1), first slot (1)."""
+
+
+def camera_blocks(motions, cameras: int) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """The blocks of one frame per camera as (dst float32 [M,2], src float32 [M,2], size int32 [M,2]) views (a copy
+    only where a camera's arrays have another dtype); ValueError, naming the camera, for a camera count other than
+    ``cameras`` or shapes other than [M,2] (:meth:`BlockBuffers.write` checks the sizes, in one pass)."""
+    if len(motions) != cameras:
+        raise ValueError(f"MotionUpdater: got motion vectors for {len(motions)} cameras, the rig has {cameras}")
+    out = []
+    for c, m in enumerate(motions):
+        md = np.asarray(m.dst, np.float32).reshape(-1, 2)
+        ms = np.asarray(m.src, np.float32).reshape(-1, 2)
+        mz = np.asarray(m.size, np.int32).reshape(-1, 2)
+        if not (md.shape == ms.shape == mz.shape):
+            raise ValueError(
+                f"MotionUpdater: camera {c}: dst {md.shape}, src {ms.shape} and size {mz.shape} must all be [M,2]"
+            )
+        out.append((md, ms, mz))
+    return out
 
 
 class BlockBuffers:
     """This frame's codec blocks on the device, [B] each (B = :attr:`capacity`, a power of two >= 256; the frame's
-    count in ``StepCounters.num_blocks``).
+    count in ``StepCounters.num_blocks``), laid end to end in one buffer so that one copy uploads them.
 
     Attributes:
         dst: vec2 [B] block centre in frame t, pixels.
@@ -292,14 +345,18 @@ class BlockBuffers:
         size: vec2i [B] block (w, h), pixels.
         cam: int32 [B] camera index (rig order).
         offset: int32 [B] the block's first correspondence slot.
+        data: int32 [BLOCK_WORDS B] the words the five lie in (views, in this order).
         motions: the five as a :class:`~codgs_warp.update_state.MotionVectors`.
         arg: the five and the frame's block count as the ``MotionVectorsArg`` ``@wp.struct`` (kernels/lift.py).
-        host: their host staging, same order (pinned on CUDA, so the per-frame copies are asynchronous; on the CPU
-            device the device arrays themselves, written directly).
+        host: NumPy views of the five in the host staging of ``data`` (:func:`host_twin`: pinned on CUDA, so the
+            per-frame copy is asynchronous; on the CPU device the device arrays themselves, written directly):
+            dst, src float32 [B, 2], size int32 [B, 2], cam, offset int32 [B].
+        ramp: int32 [B] 0 .. B-1 (the first slots of blocks with a fixed sample count are its multiples).
     """
 
-    def __init__(self, device, num_blocks):
+    def __init__(self, device, num_blocks, staged: bool | None = None):
         self.device, self.num_blocks = device, num_blocks
+        self.staged = device.is_cuda if staged is None else bool(staged)
         self.capacity = 0
         self.motions: MotionVectors | None = None
         self.host: tuple | None = None
@@ -308,32 +365,62 @@ class BlockBuffers:
         """Buffers for ``capacity`` blocks (zeros)."""
         d, B = self.device, int(capacity)
         self.capacity = B
-        self.dst = wp.zeros(B, dtype=wp.vec2, device=d)
-        self.src = wp.zeros(B, dtype=wp.vec2, device=d)
-        self.size = wp.zeros(B, dtype=wp.vec2i, device=d)
-        self.cam = wp.zeros(B, dtype=wp.int32, device=d)
-        self.offset = wp.zeros(B, dtype=wp.int32, device=d)
+        layout = ((wp.vec2, B), (wp.vec2, B), (wp.vec2i, B), (wp.int32, B), (wp.int32, B))
+        self.data = wp.zeros(BLOCK_WORDS * B, dtype=wp.int32, device=d)
+        self.dst, self.src, self.size, self.cam, self.offset = typed_views(self.data, layout)
         self.motions = MotionVectors(self.dst, self.src, self.size, self.cam, self.offset)
         self.arg = self.motions.arg_value(self.num_blocks)
-        cuda = d.is_cuda
-        self.host = tuple(wp.empty(B, dtype=a.dtype, device="cpu", pinned=True) if cuda else a for a in self.motions)
+        self.data_host = host_twin(self.data, self.staged)
+        words = self.data_host.numpy()
+        self.host = (
+            words[: 2 * B].view(np.float32).reshape(B, 2),
+            words[2 * B : 4 * B].view(np.float32).reshape(B, 2),
+            words[4 * B : 6 * B].reshape(B, 2),
+            words[6 * B : 7 * B],
+            words[7 * B :],
+        )
+        self.ramp = np.arange(B, dtype=np.int32)
 
     def grow(self, blocks: int) -> None:
         """Reallocate (to the next power of two, at least 256) when a frame brings more than :attr:`capacity`."""
         if blocks > self.capacity or self.motions is None:
             self.allocate(next_pow2(max(blocks, 256)))
 
-    def upload(self, columns) -> None:
-        """Write this frame's ``columns`` (dst, src, size, cam, offset numpy arrays of B rows) and copy them to the
-        device on CUDA."""
-        B = columns[0].shape[0]
-        if not B:
-            return
-        cuda = self.device.is_cuda
-        for host, dev, val in zip(self.host, self.motions, columns):
-            host.numpy().reshape(host.shape[0], -1)[:B] = val.reshape(B, -1)
-            if cuda:
-                wp.copy(dev, host, count=B)
+    def write(self, motions, cameras: int, samples_per_axis: int) -> tuple[int, int]:
+        """This frame's blocks (one object per camera with ``dst``, ``src``, ``size`` [M,2], rig order) written per
+        camera straight into the host staging (no concatenation), with each block's camera and first correspondence
+        slot (``samples_per_axis`` squared samples per block; 0: one per pixel of the block), then one copy to the
+        device on CUDA. Returns (blocks, MV samples); ValueError as :func:`camera_blocks`, or for more samples than
+        the int32 slots hold."""
+        per_camera = camera_blocks(motions, cameras)
+        B = sum(md.shape[0] for md, _, _ in per_camera)
+        spa = int(samples_per_axis)
+        if spa:
+            total = B * spa * spa
+        else:
+            total = sum(int(mz[:, 0].astype(np.int64) @ mz[:, 1]) for _, _, mz in per_camera)
+        if total >= 2**31:
+            raise ValueError(f"MotionUpdater: {total} MV samples exceed the int32 slot range")
+        self.grow(B)
+        dst, src, size, cam, offset = self.host
+        start, first = 0, 0
+        for c, (md, ms, mz) in enumerate(per_camera):
+            end = start + md.shape[0]
+            dst[start:end], src[start:end], size[start:end], cam[start:end] = md, ms, mz, c
+            if not spa and end > start:
+                per_block = mz[:, 0].astype(np.int64) * mz[:, 1]
+                offset[start] = first
+                offset[start + 1 : end] = first + np.cumsum(per_block[:-1])
+                first += int(per_block.sum())
+            start = end
+        if B and size[:B].min() <= 0:
+            c = int(cam[np.flatnonzero(size[:B].min(axis=1) <= 0)[0]])
+            raise ValueError(f"MotionUpdater: camera {c}: block sizes must be positive")
+        if spa and B:
+            np.multiply(self.ramp[:B], spa * spa, out=offset[:B])
+        if self.staged and B:
+            wp.copy(self.data, self.data_host)
+        return B, total
 
 
 class VoxelBuffers:
@@ -637,50 +724,55 @@ class KeyframeMaps:
 
 
 def upload_pictures(images, device_img, host_img, where: str) -> np.ndarray:
-    """Frame t's decoded pictures (uint8 [H, W, 3] RGB per camera, rig order; None for a camera whose stream ended or
-    broke) into ``device_img`` (a uint8 [C, H, W, 3] Warp array), through ``host_img`` (a pinned uint8 Warp array of
-    the same shape on a CUDA device, None on the CPU). Missing cameras are zero. Returns the int32 [C] mask of the
-    cameras with a picture; raises ValueError (``where`` names the caller) for a count or a shape other than the
-    rig's. Shared by the photometric refinement and the motion-vector refinement."""
+    """Frame t's decoded pictures (uint8 [H, W, 3] RGB per camera, rig order, e.g. views of the process decoder's
+    shared memory; None for a camera whose stream ended or broke) into ``device_img`` (a uint8 [C, H, W, 3] Warp
+    array): each copied once into ``host_img`` (its host staging, a uint8 Warp array of the same shape, pinned on a
+    CUDA device: then one copy to the device for all of them) or, with ``host_img`` None (the CPU device), straight
+    into ``device_img``. Missing cameras are zero; where no camera has a picture nothing is written. Returns the
+    int32 [C] mask of the cameras with a picture; raises ValueError (``where`` names the caller) for a count or a
+    shape other than the rig's, before anything is written. Shared by the photometric refinement and the
+    motion-vector refinement."""
     C, H, W = device_img.shape[:3]
     if len(images) != C:
         raise ValueError(f"{where}: got {len(images)} pictures, the train rig has {C} cameras")
-    dst = host_img.numpy() if host_img is not None else np.empty((C, H, W, 3), np.uint8)
     ok = np.ones(C, np.int32)
     for c, im in enumerate(images):
         if im is None:  # its samples sit out this frame
             ok[c] = 0
-            dst[c] = 0
-            continue
-        a = np.asarray(im)
-        if a.shape != (H, W, 3):
-            raise ValueError(f"{where}: camera {c}'s picture has shape {a.shape}, the rig's is {(H, W, 3)}")
-        dst[c] = a
-    if ok.any():
-        if host_img is not None:
-            wp.copy(device_img, host_img)
-        else:
-            device_img.assign(dst)
+        elif np.shape(im) != (H, W, 3):
+            raise ValueError(f"{where}: camera {c}'s picture has shape {np.shape(im)}, the rig's is {(H, W, 3)}")
+    if not ok.any():
+        return ok
+    dst = (host_img if host_img is not None else device_img).numpy()
+    for c, im in enumerate(images):
+        dst[c] = 0 if im is None else im
+    if host_img is not None:
+        wp.copy(device_img, host_img)
     return ok
 
 
 class PictureBuffers:
     """Frame t's decoded train pictures on the device, uploaded once per frame (:meth:`upload`) for every stage that
-    reads them (the vector refinement, the photometric refinement, the tracker).
+    reads them (the vector refinement, the photometric refinement, the tracker). Every reader takes their Rec. 601
+    luminance on the device (kernels/photo.py ``rgb_luminance``), so the RGB bytes are what crosses the bus.
 
     Attributes:
         img: uint8 [C, H, W, 3] the pictures, RGB (zero for a camera without one).
-        img_host: uint8 [C, H, W, 3] their pinned host staging on CUDA (None on the CPU).
-        camera_ok: int32 [C] 1 where camera c had a picture at the last upload (0: its samples sit out).
+        img_host: uint8 [C, H, W, 3] their host staging (:func:`host_twin`: pinned on CUDA; None where not
+            ``staged``, the CPU device, which writes ``img`` directly).
+        camera_ok: int32 [C] 1 where camera c had a picture at the last upload (0: its samples sit out); copied to
+            the device only when it changes (every camera has its picture in most frames).
         ok: bool [C] the same on the host.
         uploads: how many uploads ran (what a test counts: one per frame).
     """
 
-    def __init__(self, cameras: int, height: int, width: int, device):
+    def __init__(self, cameras: int, height: int, width: int, device, staged: bool | None = None):
         C, H, W, d = int(cameras), int(height), int(width), device
         self.img = wp.zeros((C, H, W, 3), dtype=wp.uint8, device=d)
-        self.img_host = wp.zeros((C, H, W, 3), dtype=wp.uint8, device="cpu", pinned=True) if d.is_cuda else None
+        staged = d.is_cuda if staged is None else bool(staged)
+        self.img_host = host_twin(self.img, True) if staged else None
         self.camera_ok = wp.ones(C, dtype=wp.int32, device=d)
+        self.camera_ok_host = np.ones(C, np.int32)  # what camera_ok holds
         self.ok = np.zeros(C, bool)
         self.uploads = 0
 
@@ -688,7 +780,9 @@ class PictureBuffers:
         """``images`` (uint8 [H, W, 3] RGB per camera, rig order; None for a camera without one) to :attr:`img` and
         :attr:`camera_ok` (:func:`upload_pictures`; ``where`` names the caller in its errors). Returns :attr:`ok`."""
         ok = upload_pictures(images, self.img, self.img_host, where)
-        self.camera_ok.assign(ok)
+        if not np.array_equal(ok, self.camera_ok_host):
+            self.camera_ok.assign(ok)
+            self.camera_ok_host = ok
         self.ok = ok.astype(bool)
         self.uploads += 1
         return self.ok
@@ -741,7 +835,7 @@ class DecodedLuminance:
     def __init__(self, device):
         self.device = device
         self.cur = self.prev = self.camera_ok = None
-        self._ok_cur = self._ok_prev = None
+        self._ok_cur = self._ok_prev = self._ok_device = None
 
     @property
     def ready(self) -> bool:
@@ -762,12 +856,15 @@ class DecodedLuminance:
             self.prev = wp.zeros((C, H, W), dtype=wp.float32, device=d)
             self.camera_ok = wp.zeros(C, dtype=wp.int32, device=d)
             self._ok_prev = None
+            self._ok_device = np.zeros(C, np.int32)  # what camera_ok holds: copied only when it changes
         ok = pictures.ok.copy() if has_pictures else np.zeros(C, bool)
         self._ok_cur = ok
         if ok.any():
             wp.launch(picture_luminance, dim=(C, H, W), inputs=[pictures.img], outputs=[self.cur], device=d)
-        both = ok & self._ok_prev if self._ok_prev is not None else np.zeros(C, bool)
-        self.camera_ok.assign(both.astype(np.int32))
+        both = (ok & self._ok_prev if self._ok_prev is not None else np.zeros(C, bool)).astype(np.int32)
+        if not np.array_equal(both, self._ok_device):
+            self.camera_ok.assign(both)
+            self._ok_device = both
 
     def advance(self) -> None:
         """Frame t's pictures become the next frame's t-1."""

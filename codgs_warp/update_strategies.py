@@ -149,39 +149,6 @@ def expected_correspondences(config: UpdateConfig, cameras: CameraRig, means: np
     return 0.25 * total
 
 
-def motion_columns(motions, cameras: int, samples_per_axis: int) -> tuple[tuple[np.ndarray, ...], int]:
-    """The blocks of one frame as device columns: ((dst float32 [B,2], src float32 [B,2], size int32 [B,2], cam int32
-    [B], first slot int32 [B]), total MV samples); ValueError for a wrong camera count, shapes or block sizes."""
-    if len(motions) != cameras:
-        raise ValueError(f"MotionUpdater: got motion vectors for {len(motions)} cameras, the rig has {cameras}")
-    dst, src, size, cam = [], [], [], []
-    for c, m in enumerate(motions):
-        md = np.asarray(m.dst, np.float32).reshape(-1, 2)
-        ms = np.asarray(m.src, np.float32).reshape(-1, 2)
-        mz = np.asarray(m.size, np.int32).reshape(-1, 2)
-        if not (md.shape == ms.shape == mz.shape):
-            raise ValueError(
-                f"MotionUpdater: camera {c}: dst {md.shape}, src {ms.shape} and size {mz.shape} must all be [M,2]"
-            )
-        if mz.size and mz.min() <= 0:
-            raise ValueError(f"MotionUpdater: camera {c}: block sizes must be positive")
-        dst.append(md)
-        src.append(ms)
-        size.append(mz)
-        cam.append(np.full(md.shape[0], c, np.int32))
-    dst = np.concatenate(dst) if dst else np.zeros((0, 2), np.float32)
-    src, size, cam = np.concatenate(src), np.concatenate(size), np.concatenate(cam)
-    spa = samples_per_axis
-    per_block = (size[:, 0].astype(np.int64) * size[:, 1]) if spa == 0 else np.full(size.shape[0], spa * spa, np.int64)
-    offsets = np.zeros(size.shape[0], np.int64)
-    if size.shape[0]:
-        offsets[1:] = np.cumsum(per_block)[:-1]
-    total = int(per_block.sum())
-    if total >= 2**31:
-        raise ValueError(f"MotionUpdater: {total} MV samples exceed the int32 slot range")
-    return (dst, src, size, cam, offsets.astype(np.int32)), total
-
-
 def keyframe_means(gaussians) -> np.ndarray:
     """float64 [N,3] means of a :class:`~codgs_warp.gaussians.Gaussians` or of an array of points (a host read)."""
     if hasattr(gaussians, "means"):
@@ -333,13 +300,12 @@ class VoxelUpdate:
 
     # ------------------------------------------------------------------ frame input
     def begin_frame(self, motions) -> None:
-        """This frame's MVs to the device, the counters zeroed and the voxel hash emptied."""
+        """This frame's MVs to the device (written per camera into the blocks' host staging, one copy:
+        :meth:`~codgs_warp.update_state.BlockBuffers.write`), the counters zeroed and the voxel hash emptied."""
         cfg = self.config
-        columns, total = motion_columns(motions, len(self.cameras), cfg.samples_per_axis)
-        B = columns[0].shape[0]
+        B, total = self.blocks.write(motions, len(self.cameras), cfg.samples_per_axis)
         self.ensure_capacity(B, total)
         self.num_samples = total
-        self.blocks.upload(columns)
         spa = cfg.samples_per_axis
         spb = float(total) / B if (spa == 0 and B) else float(max(spa * spa, 1))
         self.counters.upload(B, total, max(spb, 1.0))

@@ -320,6 +320,31 @@ def test_demo_synthesises_once_and_streams(tmp_path, monkeypatch, capsys):
     assert not [p for p in cache.iterdir() if "partial" in p.name]
 
 
+@pytest.mark.parametrize(
+    "preset, baselines, want",
+    [("medium", (), (True, False)), ("light", ("flow",), (True, True)), ("light", (), (False, False))],
+)
+def test_the_reader_copies_frames_only_where_pictures_are_kept(tiny, monkeypatch, preset, baselines, want):
+    """The stream's reader hands the decoders' shared memory over as views (``copy=False``) unless a frame's pictures
+    are kept past the next frame (the flow baseline keeps the previous frame's): the update's stages copy the pictures
+    once, into their upload staging, within the frame. (with_images, copy) per run."""
+    import codgs_warp.stream as stream
+    from codgs_warp.io import open_dataset
+
+    seen = []
+    real = stream.MultiViewReader
+
+    def reader(*a, **kw):
+        seen.append((kw["with_images"], kw["copy"]))
+        return real(*a, **kw)
+
+    monkeypatch.setattr(stream, "MultiViewReader", reader)
+    ctl = stream.StreamController(open_dataset(tiny), preset, device="cpu", baselines=baselines, evaluate=False)
+    for _ in ctl.stream(1):
+        pass
+    assert seen == [want]
+
+
 def test_cli_process_decode_matches_threads(tiny, tmp_path, capsys):
     """`--decode-backend process` (spawned decoders) streams the same frames as the thread backend: the codec
     method's PSNR per frame agrees exactly (same motion vectors, same update)."""
