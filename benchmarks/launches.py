@@ -398,10 +398,10 @@ def lift_host_parts(preset: str, runs: int, counter: Counter) -> dict:
 
         parts["pictures_staging_numpy"] = _part(into_staging, counter, runs)
         per_worker = -(-sum(m.num_blocks * 24 + m.image.nbytes for m in motions) // 16)
-        slot = np.full(per_worker, 7, np.uint8)
+        slots = [np.full(per_worker, w, np.uint8) for w in range(16)]  # one block per worker, as the decoders'
 
         def handover():
-            for _ in range(16):
+            for slot in slots:
                 data = np.empty(per_worker, np.uint8)
                 data[:] = slot
 

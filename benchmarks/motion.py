@@ -2,6 +2,7 @@
 
     python benchmarks/motion.py --device cuda:0 --json benchmarks/results/motion_<card>.json
     python benchmarks/motion.py --quick          # small, on the CPU: checks the script itself
+    python benchmarks/motion.py --presets light,medium --pictures   # with the train pictures (medium reads them)
 
 Scene (Y up): 200k surface Gaussians on a floor disc (r 2.5 m), four person-sized cylinders (r 0.2 m, 1.7 m)
 and three boxes; 27 cameras 640x360 on a ring 5 m out, 2 m up, looking at (0, 0.9, 0). Frame t moves the four
@@ -29,6 +30,7 @@ float32-refined SVD.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime
 import json
 import math
@@ -203,6 +205,15 @@ def synth_motion_vectors(rig, depth_t, part_motions_, rng, block=16, noise=0.25)
 
 
 # ----------------------------------------------------------------------------------------------- measurement
+def _plain(v):
+    """A step statistic as JSON: tuples as lists, the photometric stage's record as a dict."""
+    if isinstance(v, tuple):
+        return list(v)
+    if dataclasses.is_dataclass(v):
+        return {k: _plain(x) for k, x in dataclasses.asdict(v).items()}
+    return v
+
+
 def _stats(values):
     a = np.asarray(values, np.float64)
     return {
@@ -267,7 +278,15 @@ def validate(cfg, rig, g0, part, m_true, motions, device, check_cpu: bool) -> di
     return out
 
 
-def time_preset(name, cfg, rig, g0, motions, device, runs, warmup) -> dict:
+def rendered_pictures(gaussians, rig, device) -> list:
+    """uint8 [H, W, 3] RGB pictures of ``gaussians`` for every camera of ``rig`` (what a decoder hands over)."""
+    from codgs_warp.rendering import Rasterizer
+
+    rgb = Rasterizer(device).render(gaussians, rig, mode="rgb").rgb.numpy()
+    return list(np.clip(rgb * 255.0 + 0.5, 0, 255).astype(np.uint8))
+
+
+def time_preset(name, cfg, rig, g0, motions, device, runs, warmup, key_images=None) -> dict:
     dev = wp.get_device(device)
     anchored = cfg.lift.anchor == "keyframe"
     up = MotionUpdater(cfg, rig, device=device, timing=True)
@@ -277,7 +296,7 @@ def time_preset(name, cfg, rig, g0, motions, device, runs, warmup) -> dict:
         g.assign(g0)
         if anchored:
             # untimed: the origin maps back to the identity, the keyframe's depth and owners rendered
-            up.set_keyframe(g)
+            up.set_keyframe(g, images=key_images)
         wp.synchronize_device(dev)
         up.step(g, motions)
         if i >= warmup:
@@ -296,7 +315,7 @@ def time_preset(name, cfg, rig, g0, motions, device, runs, warmup) -> dict:
     for i in range(warmup + runs):
         g.assign(g0)
         if anchored:
-            up_total.set_keyframe(g)
+            up_total.set_keyframe(g, images=key_images)
         wp.synchronize_device(dev)
         t0 = time.perf_counter()
         st = up_total.step(g, motions)
@@ -329,7 +348,7 @@ def time_preset(name, cfg, rig, g0, motions, device, runs, warmup) -> dict:
         "preset": name,
         "scales_m": list(st.scales_m),
         "floor": list(st.floor),
-        "counts": {k: (list(v) if isinstance(v, tuple) else v) for k, v in st.__dict__.items()},
+        "counts": {k: _plain(v) for k, v in st.__dict__.items()},
         "stage_ms": {k: _stats(v) for k, v in stages.items()},
         "step_ms": _stats(total),
         "step_with_depth_ms": _stats(total_nodepth) if total_nodepth else _stats(total),
@@ -360,6 +379,12 @@ def main(argv=None) -> int:
     p.add_argument("--presets", default="light,medium,heavy,paper-light,paper-medium,paper-heavy")
     p.add_argument("--samples", default=None, help="MV samples per block: 1, 4, 16 or all (default: each preset's own)")
     p.add_argument("--no-cpu-check", action="store_true", help="skip the CUDA-vs-CPU agreement check")
+    p.add_argument(
+        "--pictures",
+        action="store_true",
+        help="hand the train pictures over (frames t-1 and t rendered in RGB, uint8, as the decoder gives them): the "
+        "presets that read pictures (medium's vector re-choice and guard) run their picture stages",
+    )
     a = p.parse_args(argv)
     wp.config.log_level = wp.LOG_WARNING
     wp.init()
@@ -385,6 +410,11 @@ def main(argv=None) -> int:
 
     dt = Rasterizer(device).render(g1, rig, mode="depth").depth.numpy()
     motions = synth_motion_vectors(rig, dt, pm, np.random.default_rng(2))
+    key_images = None
+    if a.pictures:
+        key_images = rendered_pictures(g0, rig, device)
+        for m, image in zip(motions, rendered_pictures(g1, rig, device)):
+            m.image = image
     result = {
         "versions": versions(device),
         "scene": {
@@ -393,16 +423,17 @@ def main(argv=None) -> int:
             "height": H,
             "gaussians": N,
             "blocks_per_camera": float(np.mean([len(m.dst) for m in motions])),
+            "pictures": bool(a.pictures),
         },
         "presets": [],
     }
     for name in a.presets.split(","):
-        cfg = UpdateConfig.preset(name, **over)
+        cfg = UpdateConfig.from_spec(name).with_(**over) if over else UpdateConfig.from_spec(name)
         fit = cfg.rigid.fit
         val = validate(
             cfg, rig, g0, part, m_true, motions, device, check_cpu=not a.no_cpu_check and cfg.lift.anchor != "keyframe"
         )
-        res = time_preset(name, cfg, rig, g0, motions, device, runs, warmup)
+        res = time_preset(name, cfg, rig, g0, motions, device, runs, warmup, key_images)
         res["fit"] = fit
         res["anchor"] = cfg.lift.anchor
         res["samples_per_block"] = cfg.lift.samples_per_block
