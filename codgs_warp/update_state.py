@@ -267,8 +267,11 @@ def typed_views(base, layout) -> tuple:
 def host_twin(base, staged: bool):
     """The host staging of device array ``base``: a pinned host array of its shape and dtype where ``staged`` (a
     CUDA device: the copy to the device is then asynchronous; on the CPU device a plain host array, which runs the
-    CUDA path's copies), else ``base`` itself (the CPU device writes the device array directly)."""
+    CUDA path's copies), else ``base`` itself (the CPU device writes the device array directly; ValueError on a
+    CUDA device, whose arrays the host cannot write)."""
     if not staged:
+        if base.device.is_cuda:
+            raise ValueError(f"host_twin: an array on {base.device} needs a host staging (staged=True)")
         return base
     return wp.zeros(base.shape, dtype=base.dtype, device="cpu", pinned=base.device.is_cuda)
 
@@ -770,7 +773,8 @@ class PictureBuffers:
         C, H, W, d = int(cameras), int(height), int(width), device
         self.img = wp.zeros((C, H, W, 3), dtype=wp.uint8, device=d)
         staged = d.is_cuda if staged is None else bool(staged)
-        self.img_host = host_twin(self.img, True) if staged else None
+        twin = host_twin(self.img, staged)  # ValueError for a CUDA device without a staging
+        self.img_host = twin if staged else None
         self.camera_ok = wp.ones(C, dtype=wp.int32, device=d)
         self.camera_ok_host = np.ones(C, np.int32)  # what camera_ok holds
         self.ok = np.zeros(C, bool)

@@ -231,3 +231,29 @@ def test_camera_masks_are_copied_only_when_they_change(monkeypatch):
     lum.load(buf)
     assert assigns == []  # as in the frame before: nothing to copy
     assert buf.camera_ok.numpy().all() and lum.camera_ok.numpy().all()
+
+
+def test_each_device_default_path(device):
+    # the default for the device: on CUDA the pinned staging and one copy each (the path the card runs), on the CPU
+    # device direct writes; blocks, frame sizes and pictures as the references have them
+    rng = np.random.default_rng(6)
+    d = wp.get_device(device)
+    motions = random_motions(rng, [int(x) for x in rng.integers(0, 200, 6)], ended=(2,))
+    blocks = BlockBuffers(d, wp.zeros(1, dtype=wp.int32, device=d))
+    assert blocks.staged == d.is_cuda
+    ref, total = reference_columns(motions, 6, 2)
+    B, got_total = blocks.write(motions, 6, 2)
+    assert (B, got_total) == (ref[0].shape[0], total)
+    for got, want in zip(device_columns(blocks, B), ref):
+        np.testing.assert_array_equal(got.reshape(want.shape), want)
+    counters = StepCounters(d)
+    counters.upload(B, total, 4.0)
+    assert counters.frame.numpy().tolist() == [B, total] and counters.params.numpy().tolist() == [4.0]
+    buf = PictureBuffers(6, 10, 14, d)
+    images = pictures_of(rng, 6, 10, 14, missing=(2,))
+    assert buf.upload(images, "test").tolist() == [c != 2 for c in range(6)]
+    np.testing.assert_array_equal(buf.img.numpy(), reference_pictures(images, (6, 10, 14, 3)))
+    assert buf.camera_ok.numpy().tolist() == [int(c != 2) for c in range(6)]
+    if d.is_cuda:
+        with pytest.raises(ValueError, match="needs a host staging"):
+            BlockBuffers(d, wp.zeros(1, dtype=wp.int32, device=d), staged=False).grow(1)
