@@ -289,7 +289,7 @@ def rendered_pictures(gaussians, rig, device) -> list:
 def time_preset(name, cfg, rig, g0, motions, device, runs, warmup, key_images=None) -> dict:
     dev = wp.get_device(device)
     anchored = cfg.lift.anchor == "keyframe"
-    up = MotionUpdater(cfg, rig, device=device, timing=True)
+    up = MotionUpdater(cfg, rig, device=device, timing="parts")
     g = g0.copy()
     stages = {}
     for i in range(warmup + runs):

@@ -88,12 +88,13 @@ class MotionUpdater:
         timing: when True, :attr:`stage_ms` holds device-synchronised stage times of the last step, ms:
             ``depth`` (render), ``lift`` (MV upload + lift), ``voxels`` (hash insert + moments), ``kabsch``
             (fits, validity, eta pass), ``update`` (select + apply). The synchronisations cost a little.
-            With ``anchor="keyframe"`` :attr:`lift_parts_ms` splits ``lift`` into ``upload`` (MVs to the device),
-            ``chain`` (block vectors painted, origin maps chained), ``samples`` (the anchored lift) and ``votes``
-            (per-Gaussian static votes); a diagnosis of the lift's cost, not a stage of its own.
+            ``"parts"``: the same, and with ``anchor="keyframe"`` :attr:`lift_parts_ms` splits ``lift`` into
+            ``upload`` (MVs to the device), ``chain`` (block vectors painted, origin maps chained), ``samples`` (the
+            anchored lift) and ``votes`` (per-Gaussian static votes); a diagnosis of the lift's cost, not a stage of
+            its own, whose four synchronisations inside the lift drain the queue (so True leaves them out).
     """
 
-    def __init__(self, config: UpdateConfig, cameras: CameraRig, *, device=None, timing: bool = False):
+    def __init__(self, config: UpdateConfig, cameras: CameraRig, *, device=None, timing: bool | str = False):
         if len(cameras) > _MAX_CAMERAS:
             raise ValueError(
                 f"MotionUpdater: the rig has {len(cameras)} cameras; the camera set of a voxel is a 64-bit mask, so "
@@ -104,6 +105,8 @@ class MotionUpdater:
         self.config = config
         self.cameras = cameras
         self.device = get_device(device)
+        if timing not in (False, True, "parts"):
+            raise ValueError(f"MotionUpdater: timing must be False, True or 'parts', got {timing!r}")
         self.timing = bool(timing)
         self.rig = DeviceRig(cameras, self.device)
         """The train rig on the device, uploaded once per run: the strategy's lifts and every stage read it."""
@@ -114,7 +117,7 @@ class MotionUpdater:
         self.stages = refinement_stages(config, cameras, self.device, rig=self.rig, pictures=self.pictures)
         maps = any(stage.needs_keyframe_maps for stage in self.stages)
         self.strategy: VoxelUpdate = strategy_for(config)(
-            config, cameras, self.device, timing=self.timing, keyframe_maps=maps, rig=self.rig
+            config, cameras, self.device, timing=timing, keyframe_maps=maps, rig=self.rig
         )
 
     def frame_input(self, motions=None, images=None, *, coverage: bool = True, means=None) -> FrameInput:

@@ -179,11 +179,13 @@ class VoxelUpdate:
         cameras: CameraRig,
         device,
         *,
-        timing: bool,
+        timing: bool | str,
         keyframe_maps: bool,
         rig: DeviceRig | None = None,
     ):
         self.config, self.cameras, self.device, self.timing = config, cameras, device, bool(timing)
+        self.time_parts = timing == "parts"
+        """Whether a strategy also times the parts of its lift (``timing="parts"``; its syncs fall inside the lift)."""
         d = device
         self.device_rig = rig if rig is not None else DeviceRig(cameras, d)
         """The train rig on the device (the front's, uploaded once per run; None: uploaded here)."""
@@ -535,7 +537,14 @@ class PaperUpdate(VoxelUpdate):
     presets choose among the shared ones (Kabsch, the fixed floor, voxels keyed by p_d, no significance test)."""
 
     def __init__(
-        self, config: UpdateConfig, cameras: CameraRig, device, *, timing: bool, keyframe_maps: bool = False, rig=None
+        self,
+        config: UpdateConfig,
+        cameras: CameraRig,
+        device,
+        *,
+        timing: bool | str,
+        keyframe_maps: bool = False,
+        rig=None,
     ):
         super().__init__(config, cameras, device, timing=timing, keyframe_maps=keyframe_maps, rig=rig)
 
@@ -557,7 +566,7 @@ class AnchoredUpdate(VoxelUpdate):
     origin maps chained from the keyframe, each sample lifted at the keyframe's depth and carried by its owning
     Gaussian to the current state, per-Gaussian votes, then the shared voxel stages (voxels keyed by the owner or
     p_s, where the model is) with the "own" rule's scores and the per-Gaussian corrections. No depth is rendered per
-    P-frame. ``lift_parts_ms`` splits the lift's time into upload, chain, samples and votes (with ``timing``)."""
+    P-frame. ``lift_parts_ms`` splits the lift's time into upload, chain, samples and votes (``timing="parts"``)."""
 
     FIELDS = tuple(f.name for f in dataclass_fields(AnchoredConfig))
     """The configuration fields only this strategy reads (besides :data:`VoxelUpdate.FIELDS`): those of its own
@@ -566,7 +575,14 @@ class AnchoredUpdate(VoxelUpdate):
     anchored = True
 
     def __init__(
-        self, config: UpdateConfig, cameras: CameraRig, device, *, timing: bool, keyframe_maps: bool = True, rig=None
+        self,
+        config: UpdateConfig,
+        cameras: CameraRig,
+        device,
+        *,
+        timing: bool | str,
+        keyframe_maps: bool = True,
+        rig=None,
     ):
         super().__init__(config, cameras, device, timing=timing, keyframe_maps=True, rig=rig)  # the lift reads the maps
         self.own = AnchoredConfig.of(config)
@@ -621,7 +637,7 @@ class AnchoredUpdate(VoxelUpdate):
                 f"MotionUpdater: the Gaussians have {gaussians.count} entries, the keyframe had {key.means.shape[0]}; "
                 "call set_keyframe on a new keyframe"
             )
-        timer, parts = StageTimer(d, self.timing), StageTimer(d, self.timing)
+        timer, parts = StageTimer(d, self.timing), StageTimer(d, self.time_parts)
         self.begin_frame(frame.motions)
         parts.mark("upload")
         chain_origins(
@@ -664,7 +680,7 @@ class AnchoredUpdate(VoxelUpdate):
             )
             self.gauss.vote_count = gaussians.count
         parts.mark("votes")
-        if self.timing:
+        if self.time_parts:
             self.lift_parts_ms = parts.ms
         timer.mark(LIFT)
         timer.ms[DEPTH] = 0.0

@@ -723,6 +723,21 @@ def test_oblique_views_lift_bias(device, rng, fit):
         assert np.median(ratio) < 0.2 and np.percentile(ratio, 90) < 0.3
 
 
+@pytest.mark.parametrize("timing, parts", [(True, False), ("parts", True)])
+def test_lift_parts_are_timed_only_when_asked(timing, parts):
+    # timing=True gives the stage times without the lift's four part syncs; "parts" adds lift_parts_ms
+    rig = make_rig(4)
+    cfg = UpdateConfig.preset("light")
+    up = MotionUpdater(cfg, rig, device="cpu", timing=timing)
+    g = plane_gaussians(40, device="cpu")
+    R, t = rigid(0.0, (0.02, 0.0, 0.0))
+    up.step(g, plane_motion_vectors(rig, R, t))
+    assert {"lift", "voxels", "kabsch", "update"} <= set(up.stage_ms)
+    assert set(up.lift_parts_ms) == ({"upload", "chain", "samples", "votes"} if parts else set())
+    with pytest.raises(ValueError, match="timing must be False, True or 'parts'"):
+        MotionUpdater(cfg, rig, device="cpu", timing="yes")
+
+
 def test_step_renders_depth_with_the_rasterizer(device, rng):
     # step() = Rasterizer depth on cameras.resized(depth_factor) + step_with_depth: a dense plane translating 2 cm
     # in-plane moves by 2 cm, within 2.5 mm (median) and 12 mm (max) where selected (rendered expected depth is smooth
