@@ -61,7 +61,8 @@ class HistoryFrame:
             on synthetic data, ``motion_error_mm``: floats (nan where there is no reference).
         stats: the update's statistics of this frame (``MethodFrame.stats``), None on I-frames.
         skipped: the update produced NaN/Inf and was rolled back.
-        motions: P-frames: one ``FrameMotion`` per train camera (rig order); None otherwise.
+        motions: P-frames: one ``FrameMotion`` per train camera (rig order), its vectors copies of the reader's and
+            no picture; None otherwise.
         correspondences: P-frames: (p_s [P,3], p_d [P,3] float32 metres, camera [P] int32); None otherwise.
         voxel_fields: P-frames: the ``VoxelField`` of every scale (coarsest first); None otherwise.
         run: which stream (restart) produced the frame.

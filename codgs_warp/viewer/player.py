@@ -30,6 +30,7 @@ from typing import Callable
 import numpy as np
 
 from .._warp import get_device
+from ..codec import FrameMotion
 from ..config import PRESETS, UpdateConfig
 from ..io import open_dataset
 from .history import FrameHistory, HistoryFrame, gaussians_nbytes
@@ -435,6 +436,12 @@ def _frame_count(dataset, frames: int | None) -> int:
     return total
 
 
+def _kept_vectors(m) -> FrameMotion:
+    """One camera's blocks as the history keeps them: the vectors copied (the reader's may be views of the decoders'
+    shared memory, rewritten two frames later) and no picture (the overlay draws over a render)."""
+    return FrameMotion(m.index, m.kind, np.array(m.dst), np.array(m.src), np.array(m.size), None)
+
+
 def _snapshot(ctl, fr, key: tuple, preset: str, run: int) -> HistoryFrame:
     """What the viewer keeps of one streamed frame (host copies; the controller moves its Gaussians next frame)."""
     g = ctl.gaussians
@@ -461,7 +468,7 @@ def _snapshot(ctl, fr, key: tuple, preset: str, run: int) -> HistoryFrame:
     )
     up = ctl.updater
     if fr.kind == "P" and not fr.keyframe and mf.stats is not None and up is not None:
-        entry.motions = list(ctl.motions or [])
+        entry.motions = [_kept_vectors(m) for m in ctl.motions or []]
         ps, pd, cam = up.correspondences()
         entry.correspondences = (ps.astype(np.float32), pd.astype(np.float32), cam.astype(np.int32))
         entry.voxel_fields = [up.voxel_field(s) for s in range(len(up.scales_m))]
