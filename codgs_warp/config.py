@@ -554,6 +554,8 @@ class TrackConfig:
 
     PREFIX = "track_"
     """Flat names of this group: ``track_`` + the field name."""
+    FEW = ("codec", "guard")
+    """The values of ``few`` (``track_few``)."""
 
     iterations: int = 0
     """Damped Gauss-Newton steps per level and P-frame of the tracker (0: off; each accepted only where the cost
@@ -595,7 +597,13 @@ class TrackConfig:
     """A Gaussian of a tracked voxel whose own samples cost no more at staying put stays put (a voxel straddling a
     moving part's edge does not drag the static content beside it); Gaussians without samples follow their voxel."""
     min_samples: int = 16
-    """A voxel with fewer samples takes the codec fit (the pictures cannot tell six parameters apart)."""
+    """A voxel with fewer samples is not tracked (the pictures cannot tell six parameters apart): it takes what
+    ``track_few`` says."""
+    few: str = "codec"
+    """A voxel with too few samples to track (fewer than ``track_min_samples``, at least one): "codec" takes the codec
+    fit; "guard" takes staying put where that beats the codec fit on its samples by the noise margin (``track_margin``
+    z sigma^2 sqrt(n); two fixed poses, nothing fitted), else the codec fit, as the photometric guard does (small voxels
+    on a low-resolution rig are mostly below the count, and the codec's drift there was left unchecked)."""
     edge_tol: float | None = 0.02
     """Reference samples: a keyframe pixel whose 3 x 3 neighbours' depth differs by more than this (relative) is a
     silhouette and gives no sample (None: off)."""
@@ -622,6 +630,8 @@ class TrackConfig:
                 f"{self.scale}, {self.huber}, {self.occlusion_tol}, {self.edge_tol}, "
                 f"{self.margin}, {self.quiet}, {self.weak}"
             )
+        if self.few not in self.FEW:
+            raise ValueError(f"UpdateConfig: track_few must be one of {self.FEW}, got {self.few!r}")
 
     @property
     def enabled(self) -> bool:

@@ -306,6 +306,8 @@ class PhotoTracker:
             hold=bool(cfg.track.hold),
             velocity=bool(cfg.track.velocity),
             min_samples=int(cfg.track.min_samples),
+            few=cfg.track.few == "guard",
+            margin=float(cfg.track.margin),
             compose=bool(cfg.track.compose),
             occlusion_tol=float(cfg.track.occlusion_tol),
             device=d,
@@ -400,12 +402,15 @@ def track_start_pose(
     hold: bool,
     velocity: bool,
     min_samples: int,
+    few: bool,
+    margin: float,
     compose: bool,
     occlusion_tol: float,
     device,
 ) -> None:
     """Stage ``photo`` (tracker): each voxel's start candidate (``track_start``: ``hold`` still voxels, ``velocity``
-    the constant-velocity candidate, ``min_samples`` to enter), the model moved there and, with ``render_depth``, its
+    the constant-velocity candidate, ``min_samples`` to enter; ``few``: one with fewer stays put where that beats the
+    codec fit by the noise margin ``margin``), the model moved there and, with ``render_depth``, its
     depth render and each sample's occlusion test at relative tolerance ``occlusion_tol`` (``track_visibility``)."""
     key.voxels.stats.zero_()
     if key.num_chunks:
@@ -419,7 +424,7 @@ def track_start_pose(
     wp.launch(
         k_track.track_start,
         dim=key.num_voxels,
-        inputs=[key.voxels, int(hold), int(velocity), int(min_samples)],
+        inputs=[key.voxels, int(hold), int(velocity), int(min_samples), int(few), buffers.sigma, wp.float64(margin)],
         device=device,
     )
     if render_depth is None:

@@ -159,8 +159,9 @@ def solve_reference(S, v, R, t, c, level, pics, rig, cfg, sigma, lever, visible)
     return R, t
 
 
-def _start(S, vox, v, still, Rc, tc, pics, rig, cfg, huber, lever):
-    """(R, t, choice, entered) of voxel v's start (kernels/track.py track_start)."""
+def _start(S, vox, v, still, Rc, tc, pics, rig, cfg, huber, lever, sigma):
+    """(R, t, choice, entered) of voxel v's start (kernels/track.py track_start; ``track_few="guard"``: a voxel with
+    too few samples stays put where that beats the codec fit by the noise margin)."""
     if still[v] and cfg.track.hold:
         return np.eye(3), np.zeros(3), 0, False
     R1, t1 = vox["rot_prev"][v], vox["shift_prev"][v]
@@ -169,6 +170,9 @@ def _start(S, vox, v, still, Rc, tc, pics, rig, cfg, huber, lever):
     c = vox["center"][v]
     costs = [voxel_system_reference(S, v, R, t, c, -1, pics, rig, huber, lever, False) for R, t in cands]
     if costs[2][3] < cfg.track.min_samples:
+        n, m = costs[2][3], cfg.track.margin * sigma**2 * math.sqrt(costs[2][3])
+        if cfg.track.few == "guard" and n > 0 and costs[2][2] < costs[1][2] - m:
+            return np.eye(3), np.zeros(3), 0, False
         return Rc[v], tc[v], 1, False
     best = 0 if costs[0][2] < costs[1][2] else 1
     if costs[2][2] < min(costs[0][2], costs[1][2]):
@@ -188,7 +192,7 @@ def track_frame_reference(S, vox, key_means, key_quats, means, quats, pics, rig,
     Vn = len(vox["center"])
     R, t, choice, enter = np.tile(np.eye(3), (Vn, 1, 1)), np.zeros((Vn, 3)), np.zeros(Vn, int), np.zeros(Vn, bool)
     for v in range(Vn):
-        R[v], t[v], choice[v], enter[v] = _start(S, vox, v, still, Rc, tc, pics, rig, cfg, huber, lever)
+        R[v], t[v], choice[v], enter[v] = _start(S, vox, v, still, Rc, tc, pics, rig, cfg, huber, lever, sigma)
     visible = None
     if depth is not None:
         visible = np.zeros(len(S["cam"]), bool)

@@ -80,19 +80,28 @@ def _rig_tuple(rig):
     )
 
 
-def test_tracker_matches_its_twin(device):
+@pytest.mark.parametrize("variant", [{}, {"track_few": "guard"}], ids=["default", "few-guard"])
+def test_tracker_matches_its_twin(device, variant):
     # two P-frames of a box sliding 1.2 cm / frame, the codec fit (the input pose) 60 % of the way, with the occlusion
     # test on the depth the tracker renders: per voxel the choice, the transform (1e-6 m / rad: float32 pictures read
-    # in float64 by both) and the moved Gaussians (1e-6 m) match the float64 twin; frame 2 checks the state carried
+    # in float64 by both) and the moved Gaussians (1e-6 m) match the float64 twin; frame 2 checks the state carried.
+    # few-guard: the codec fit also drifts the floor 8 mm, and the 18 of 45 voxels with 1..15 samples (under
+    # track_min_samples) choose between staying put and the codec fit by the noise margin, as the twin does (some stay
+    # put)
+    cfg = CFG.with_(**variant)
     rig, rast = plane_rig(), Rasterizer(device)
     g = plane_gaussians(device)
-    tr = tracker_for(device, CFG, rig, g, pictures(rast, g, rig), rast)
+    tr = tracker_for(device, cfg, rig, g, pictures(rast, g, rig), rast)
     dr = Rasterizer(device)
     state = g.copy()
     km, kq = g.means_numpy().astype(np.float64), g.quats_numpy().astype(np.float64)
     for f in (1, 2):
         truth = np.array([0.012, -0.008, 0.0]) * f
         codec = moved(state, 0.6 * np.array([0.012, -0.008, 0.0]))
+        if variant:
+            drift = codec.means_numpy().copy()
+            drift[:-BOX, 0] += 0.008
+            codec.means.assign(wp.array(drift, dtype=wp.vec3, device=device))
         imgs = pictures(rast, moved(g, truth), rig)
         S, vox = _twin_inputs(tr)
         seen = {}
@@ -105,7 +114,7 @@ def test_tracker_matches_its_twin(device):
         stats = tr.track(codec, imgs, render_depth=render)
         pics = level_pictures_reference(np.stack(imgs), tr.blur)
         twin = track_frame_reference(
-            S, vox, km, kq, m_in, q_in, pics, _rig_tuple(rig), CFG, SCALE, depth=seen["depth"].numpy()
+            S, vox, km, kq, m_in, q_in, pics, _rig_tuple(rig), cfg, SCALE, depth=seen["depth"].numpy()
         )
         assert stats.sigma == pytest.approx(twin["sigma"], rel=1e-9)
         np.testing.assert_array_equal(tr.voxels.choice.numpy(), twin["choice"])
@@ -123,11 +132,14 @@ def test_tracker_matches_its_twin(device):
             m_in,
             q_in,
             twin["stay"],
-            twin["codec"] if CFG.track.compose else None,
+            twin["codec"] if cfg.track.compose else None,
         )
         np.testing.assert_allclose(codec.means_numpy(), m, atol=1e-6)
         np.testing.assert_allclose(codec.quats_numpy(), q, atol=1e-6)
         assert stats.voxels_refined > 0 and not stats.fell_back
+        few = (tr.voxels.enter.numpy() == 0) & (np.diff(S["start"]) > 0)
+        if variant:  # some few-sample voxels stay put, by the margin, where the codec fit drifted them
+            assert (few & (twin["choice"] == 0)).any()
         state = codec
 
 

@@ -424,15 +424,31 @@ def track_chunk_costs(
     add_pose_costs(samples, rig, frame, vox.sums, v, e[0], e[1], R2, t2, c, 2)
 
 
+@wp.func
+def few_sample_choice(vox: TrackVoxels, v: int, ci: wp.vec3d, cc: wp.vec3d, s: wp.float64, margin: wp.float64):
+    """Voxel v, with too few samples to track: staying put (choice 0 at the identity) where its Huber cost ``ci`` (cost,
+    samples, squares) beats the codec fit's ``cc`` by the noise margin ``margin s^2 sqrt(n)``; else it keeps the codec
+    fit. Both are fixed poses (nothing is fitted to these samples), so the noise margin alone guards the choice."""
+    n = ci[1]
+    if n > wp.float64(0.0) and ci[0] < cc[0] - margin * s * s * wp.sqrt(n):
+        vox.rot[v] = wp.identity(n=3, dtype=wp.float64)
+        vox.shift[v] = wp.vec3d()
+        vox.choice[v] = 0
+
+
 @wp.kernel
 def track_start(
     vox: TrackVoxels,  # sums: the three candidates' costs (track_chunk_costs at START_POSES)
     hold: int,  # 1: a still voxel (the codec saw no motion) stays put and costs nothing
     velocity: int,  # 1: the t-1 candidate is extrapolated at constant velocity
     min_samples: int,
+    few: int,  # 1: a voxel with too few samples stays put where that beats the codec fit by the noise margin
+    sigma: wp.array(dtype=wp.float64),  # [1] noise level, luminance (``few``)
+    margin: wp.float64,  # z of the noise margin z sigma^2 sqrt(n) (``few``; Huber cost)
 ):
     """Per voxel: the cheapest start candidate into (rot, shift), ``enter`` and the choice so far (its ``sums`` row
-    read and cleared)."""
+    read and cleared). A voxel with fewer than ``min_samples`` samples is not entered: it keeps the codec fit, or
+    with ``few`` :func:`few_sample_choice`."""
     v = wp.tid()
     vox.enter[v] = 0
     vox.stats[v, 4] = wp.float64(-1.0)
@@ -452,7 +468,9 @@ def track_start(
     fixed_clear(vox.sums, v)
     vox.stats[v, 7] = wp.float64(3.0)
     if ci[1] < wp.float64(min_samples):
-        return  # the pictures say too little here: the codec fit
+        if few != 0:
+            few_sample_choice(vox, v, ci, cc, sigma[0], margin)
+        return  # the pictures say too little here to track: the codec fit (or staying put, ``few``)
     best = int(1)
     if cv[0] < cc[0]:
         best = 0
