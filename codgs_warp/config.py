@@ -556,6 +556,8 @@ class TrackConfig:
     """Flat names of this group: ``track_`` + the field name."""
     FEW = ("codec", "guard")
     """The values of ``few`` (``track_few``)."""
+    UNSEEN = ("codec", "follow")
+    """The values of ``unseen`` (``track_unseen``)."""
 
     iterations: int = 0
     """Damped Gauss-Newton steps per level and P-frame of the tracker (0: off; each accepted only where the cost
@@ -607,6 +609,11 @@ class TrackConfig:
     edge_tol: float | None = 0.02
     """Reference samples: a keyframe pixel whose 3 x 3 neighbours' depth differs by more than this (relative) is a
     silhouette and gives no sample (None: off)."""
+    unseen: str = "codec"
+    """A voxel no train view sees (no reference sample) that the codec moved: "codec" keeps the codec fit; "follow"
+    takes the choice of the nearest voxel with samples among its 26 neighbours (by centroid distance): staying put,
+    the codec fit, or its tracked rigid motion (then about the neighbour's centre); none within reach: the codec
+    fit."""
 
     def __post_init__(self):
         """The tracker's knobs (ValueError naming their flat names)."""
@@ -632,6 +639,8 @@ class TrackConfig:
             )
         if self.few not in self.FEW:
             raise ValueError(f"UpdateConfig: track_few must be one of {self.FEW}, got {self.few!r}")
+        if self.unseen not in self.UNSEEN:
+            raise ValueError(f"UpdateConfig: track_unseen must be one of {self.UNSEEN}, got {self.unseen!r}")
 
     @property
     def enabled(self) -> bool:

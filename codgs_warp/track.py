@@ -217,7 +217,23 @@ class PhotoTracker:
         )
         refs = [ref.numpy() if r == 0 else self._level_reference(key_lum, r, gid, grid) for r in b.blur]
         key.set_samples(point.numpy(), np.stack(refs), gid.numpy(), vid.numpy(), cam.numpy(), means, vid_g)
+        if self.config.track.unseen == "follow":
+            self._set_donors(means, vid_g, np.asarray(reference, np.float64) - 0.5 * size, size)
         self.ready = True
+
+    def _set_donors(self, means: np.ndarray, vid_g: np.ndarray, origin: np.ndarray, size: float) -> None:
+        """``key.donor`` (``track_unseen="follow"``): per voxel without samples, its nearest neighbour with samples
+        (:func:`unseen_donors` on the cells of the keyframe ``means`` [N, 3], metres, on the grid at ``origin`` [3] of
+        cell ``size``, metres)."""
+        key = self.key
+        V = key.num_voxels
+        ok = vid_g >= 0
+        cells = np.zeros((max(V, 1), 3), np.int64)
+        cells[vid_g[ok]] = np.floor((np.asarray(means, np.float64)[ok] - origin) / size).astype(np.int64)
+        counts = np.diff(key.samples.start.numpy())[:V]
+        centers = key.voxels.center.numpy()[:V]
+        donor = unseen_donors(cells[:V], centers, counts) if V else np.full(1, -1, np.int32)
+        key.donor = wp.array(donor, dtype=wp.int32, device=self.device)
 
     def _level_reference(self, key_lum, radius: int, gid, grid) -> np.ndarray:
         """The keyframe luminance of every sample slot at a coarse level's tent blur of ``radius`` pixels."""
@@ -333,6 +349,8 @@ class PhotoTracker:
             attribution=bool(self.config.track.attribution),
             device=d,
         )
+        if cfg.track.unseen == "follow":
+            track_follow(key, hold=bool(cfg.track.hold), device=d)
         self.last = track_finish(
             b, key, gaussians, compose=bool(self.config.track.compose), hold=bool(self.config.track.hold), device=d
         )
@@ -510,6 +528,46 @@ def track_guard(
             inputs=[key.gauss_vid, key.voxels, key.gauss_sums, key.stay],
             device=device,
         )
+
+
+def unseen_donors(cells: np.ndarray, centers: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """Per voxel without samples (``counts`` [V] == 0), the voxel it follows (``track_unseen="follow"``): the nearest
+    by centroid (``centers`` [V, 3], metres) among the voxels with samples in its 26-neighbourhood of integer
+    ``cells`` [V, 3] (ties: the lower id); -1 where there is none and for voxels with samples. int32 [V]. Host, once
+    per GOP."""
+    cells, centers, counts = np.asarray(cells, np.int64), np.asarray(centers, np.float64), np.asarray(counts)
+    V = len(counts)
+    donor = np.full(V, -1, np.int32)
+    need = np.nonzero(counts == 0)[0]
+    have = np.nonzero(counts > 0)[0]
+    if not len(need) or not len(have):
+        return donor
+    lo = cells.min(0) - 1
+    span = cells.max(0) - lo + 2
+    key = ((cells[:, 0] - lo[0]) * span[1] + cells[:, 1] - lo[1]) * span[2] + cells[:, 2] - lo[2]
+    order = have[np.argsort(key[have], kind="stable")]
+    sorted_keys = key[order]
+    best = np.full(len(need), np.inf)
+    for off in np.stack(np.meshgrid(*[np.arange(-1, 2)] * 3, indexing="ij"), -1).reshape(-1, 3):
+        if not off.any():
+            continue
+        k = key[need] + (off[0] * span[1] + off[1]) * span[2] + off[2]
+        i = np.minimum(np.searchsorted(sorted_keys, k), len(order) - 1)
+        hit = sorted_keys[i] == k
+        cand = order[i]
+        dist = np.where(hit, np.linalg.norm(centers[cand] - centers[need], axis=1), np.inf)
+        better = (dist < best) | ((dist == best) & hit & (cand < donor[need]))
+        donor[need] = np.where(better, cand, donor[need])
+        best = np.minimum(best, dist)
+    return donor
+
+
+def track_follow(key: TrackKeyframe, *, hold: bool, device) -> None:
+    """Stage ``photo`` (tracker), after the guard (``track_unseen="follow"``): every voxel without samples takes the
+    choice of its donor (kernels/track.py ``track_follow``; ``hold``: still voxels stay held)."""
+    if key.donor is None or not key.num_voxels:
+        return
+    wp.launch(k_track.track_follow, dim=key.num_voxels, inputs=[key.voxels, key.donor, int(hold)], device=device)
 
 
 def track_finish(buffers: TrackBuffers, key: TrackKeyframe, gaussians, *, compose: bool, hold: bool, device):

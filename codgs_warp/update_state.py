@@ -1090,6 +1090,8 @@ class TrackKeyframe:
             contiguous samples of one voxel that the passes give a thread each (:meth:`chunk_table`).
         voxels: the ``TrackVoxels`` ([max(V, 1)] each; ``stats`` [V, TRACK_STATS], ``sums`` [V, 2 TRACK_SUMS]).
         gauss_sums: int64 [max(N, 1), 6] the attribution's per-Gaussian fixed-point sums (zero between frames).
+        donor: int32 [max(V, 1)] per voxel without samples, the nearest neighbour with samples whose choice it takes
+            (``track_unseen="follow"``; -1: none, or it has samples); None where the knob is off.
     """
 
     def __init__(self, gaussians, vid: np.ndarray, num_voxels: int, scale_m: float, device):
@@ -1102,6 +1104,7 @@ class TrackKeyframe:
         self.gauss_sums = wp.zeros((max(gaussians.count, 1), 6), dtype=wp.int64, device=device)
         self.samples = self.voxels = None
         self.num_samples = self.num_chunks = 0
+        self.donor = None
 
     @staticmethod
     def chunk_table(start: np.ndarray, chunk: int) -> tuple[np.ndarray, np.ndarray]:

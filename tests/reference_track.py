@@ -180,11 +180,12 @@ def _start(S, vox, v, still, Rc, tc, pics, rig, cfg, huber, lever, sigma):
     return cands[best][0], cands[best][1], 2, True
 
 
-def track_frame_reference(S, vox, key_means, key_quats, means, quats, pics, rig, cfg, lever, depth=None):
+def track_frame_reference(S, vox, key_means, key_quats, means, quats, pics, rig, cfg, lever, depth=None, donor=None):
     """One P-frame of the tracker. ``S``: the tracker's samples (numpy: point, ref [L,P], cam, vid, start); ``vox``:
     its voxels (center, gstart, gorder, rot_prev, shift_prev, rot_prev2, shift_prev2); ``pics``: per level (lum,
     grad); ``rig``: (Ks, viewmats, W, H, near, camera_ok); ``depth``: [C,Hd,Wd] depth render at the start pose (None:
-    no occlusion test). Returns dict(rot, shift, choice, sigma, means, quats)."""
+    no occlusion test); ``donor``: [V] the voxel each voxel without samples follows (``track_unseen="follow"``; -1:
+    none). Returns dict(rot, shift, choice, sigma, means, quats)."""
     Ks, Vm, W, H, near, ok = rig
     Rc, tc, still = codec_fit_reference(vox, key_means, key_quats, means, quats)
     sigma = noise_reference(S, still, pics, rig)
@@ -230,11 +231,45 @@ def track_frame_reference(S, vox, key_means, key_quats, means, quats, pics, rig,
             R[v], t[v], choice[v] = np.eye(3), np.zeros(3), 0
         else:
             R[v], t[v], choice[v] = Rc[v], tc[v], 1
+    if cfg.track.unseen == "follow" and donor is not None:
+        _follow(donor, still, R, t, choice, vox["center"], cfg.track.hold)
     stay = np.zeros(len(key_means), np.int32)
     if cfg.track.attribution:
         for v in np.nonzero(choice == 2)[0]:
             _attribute(S, v, R[v], t[v], vox["center"][v], pics, rig, huber, visible, stay)
     return dict(rot=R, shift=t, choice=choice, sigma=sigma, still=still, stay=stay, codec=(Rc, tc))
+
+
+def _follow(donor, still, R, t, choice, center, hold):
+    """Every voxel without samples (``donor`` >= 0) takes its donor's choice: staying put, the codec fit, or the
+    donor's rigid motion about the donor's centre (kernels/track.py track_follow); in place."""
+    for v, d in enumerate(donor):
+        if d < 0 or (hold and still[v]):
+            continue
+        if choice[d] == 0:
+            R[v], t[v], choice[v] = np.eye(3), np.zeros(3), 0
+        elif choice[d] == 2:
+            R[v] = R[d]
+            t[v] = center[d] + t[d] + R[d] @ (center[v] - center[d]) - center[v]
+            choice[v] = 2
+
+
+def unseen_donors_reference(cells, centers, counts):
+    """Brute force of codgs_warp/track.py unseen_donors: per voxel without samples, the nearest (centroid distance,
+    then the lower id) voxel with samples whose cell is one of its 26 neighbours; -1 otherwise."""
+    V = len(counts)
+    out = np.full(V, -1, np.int32)
+    for v in range(V):
+        if counts[v] > 0:
+            continue
+        best = (math.inf, -1)
+        for u in range(V):
+            step = np.abs(np.asarray(cells[u]) - np.asarray(cells[v])).max()
+            if counts[u] == 0 or step != 1:
+                continue
+            best = min(best, (float(np.linalg.norm(np.asarray(centers[u]) - np.asarray(centers[v]))), u))
+        out[v] = best[1]
+    return out
 
 
 def _attribute(S, v, R, t, c, pics, rig, huber, visible, stay):

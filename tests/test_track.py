@@ -19,6 +19,7 @@ from reference_track import (
     fixed_sums_reference,
     level_pictures_reference,
     track_frame_reference,
+    unseen_donors_reference,
     voxel_system_reference,
 )
 from test_photo import BOX, moved, pictures, plane_gaussians, plane_rig
@@ -27,7 +28,7 @@ from codgs_warp.config import UpdateConfig
 from codgs_warp.gaussians import Gaussians
 from codgs_warp.kernels import track as k_track
 from codgs_warp.rendering import Rasterizer
-from codgs_warp.track import PhotoTracker, sort_samples_by_voxel
+from codgs_warp.track import PhotoTracker, sort_samples_by_voxel, unseen_donors
 from codgs_warp.update_state import TrackKeyframe
 
 SCALE = 0.2
@@ -80,14 +81,18 @@ def _rig_tuple(rig):
     )
 
 
-@pytest.mark.parametrize("variant", [{}, {"track_few": "guard"}], ids=["default", "few-guard"])
+@pytest.mark.parametrize(
+    "variant",
+    [{}, {"track_few": "guard"}, {"track_few": "guard", "track_unseen": "follow"}],
+    ids=["default", "few-guard", "few-guard-follow"],
+)
 def test_tracker_matches_its_twin(device, variant):
     # two P-frames of a box sliding 1.2 cm / frame, the codec fit (the input pose) 60 % of the way, with the occlusion
     # test on the depth the tracker renders: per voxel the choice, the transform (1e-6 m / rad: float32 pictures read
     # in float64 by both) and the moved Gaussians (1e-6 m) match the float64 twin; frame 2 checks the state carried.
     # few-guard: the codec fit also drifts the floor 8 mm, and the 18 of 45 voxels with 1..15 samples (under
     # track_min_samples) choose between staying put and the codec fit by the noise margin, as the twin does (some stay
-    # put)
+    # put); follow: the 2 voxels without samples take their nearest sampled neighbour's choice, as the twin does
     cfg = CFG.with_(**variant)
     rig, rast = plane_rig(), Rasterizer(device)
     g = plane_gaussians(device)
@@ -114,7 +119,18 @@ def test_tracker_matches_its_twin(device, variant):
         stats = tr.track(codec, imgs, render_depth=render)
         pics = level_pictures_reference(np.stack(imgs), tr.blur)
         twin = track_frame_reference(
-            S, vox, km, kq, m_in, q_in, pics, _rig_tuple(rig), cfg, SCALE, depth=seen["depth"].numpy()
+            S,
+            vox,
+            km,
+            kq,
+            m_in,
+            q_in,
+            pics,
+            _rig_tuple(rig),
+            cfg,
+            SCALE,
+            depth=seen["depth"].numpy(),
+            donor=None if tr.key.donor is None else tr.key.donor.numpy(),
         )
         assert stats.sigma == pytest.approx(twin["sigma"], rel=1e-9)
         np.testing.assert_array_equal(tr.voxels.choice.numpy(), twin["choice"])
@@ -140,6 +156,8 @@ def test_tracker_matches_its_twin(device, variant):
         few = (tr.voxels.enter.numpy() == 0) & (np.diff(S["start"]) > 0)
         if variant:  # some few-sample voxels stay put, by the margin, where the codec fit drifted them
             assert (few & (twin["choice"] == 0)).any()
+        if "track_unseen" in variant:
+            assert (tr.key.donor.numpy() >= 0).sum() == (np.diff(S["start"]) == 0).sum() == 2
         state = codec
 
 
@@ -462,3 +480,25 @@ def test_chunked_attribution_matches_its_twin(device, rng):
         )
     np.testing.assert_array_equal(stay.numpy(), want)
     assert (raw[choice[gauss_vid] != 2] == 0).all() and not gsums.numpy().any()
+
+
+def test_unseen_donors_match_their_twin(rng):
+    # random occupied cells of a 5^3 grid (a third without samples) with centroids inside their cells: the vectorised
+    # table equals the brute-force twin exactly; edge cases: no voxel with samples (all -1), a voxel two cells away
+    # (no donor), a tie in distance (the lower id), a voxel with samples (-1)
+    for _ in range(5):
+        cells = rng.permutation(np.stack(np.meshgrid(*[np.arange(5)] * 3, indexing="ij"), -1).reshape(-1, 3))[:60]
+        centers = (cells + rng.uniform(0.05, 0.95, cells.shape)) * 0.1
+        counts = np.where(rng.uniform(size=60) < 0.33, 0, rng.integers(1, 50, 60))
+        np.testing.assert_array_equal(
+            unseen_donors(cells, centers, counts), unseen_donors_reference(cells, centers, counts)
+        )
+    np.testing.assert_array_equal(unseen_donors(cells, centers, np.zeros(60, int)), np.full(60, -1))
+    cells = np.array([[0, 0, 0], [2, 0, 0], [1, 1, 0], [1, -1, 0], [1, 0, 0]])
+    centers = cells + 0.5
+    counts = np.array([3, 0, 5, 5, 0])
+    # voxel 1: its neighbours 2, 3 (tie at sqrt(2)) and 4 (no samples): 2; voxel 4: 0, 2, 3 at 1 (tie): 0
+    np.testing.assert_array_equal(unseen_donors(cells, centers, counts), [-1, 2, -1, -1, 0])
+    np.testing.assert_array_equal(unseen_donors_reference(cells, centers, counts), [-1, 2, -1, -1, 0])
+    far = np.array([[0, 0, 0], [2, 0, 0]])
+    np.testing.assert_array_equal(unseen_donors(far, far + 0.5, np.array([1, 0])), [-1, -1])

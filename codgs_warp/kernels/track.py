@@ -23,6 +23,7 @@ per P-frame:
 * :func:`track_guard` (after :func:`track_chunk_costs`): the tracked pose is kept where it beats staying put by a
   margin from the measured noise, else staying put where that beats the codec fit by the margin, else the codec fit
   (the pictures cannot tell);
+* :func:`track_follow` (optional): a voxel no train view sees takes the choice of its nearest neighbour with samples;
 * :func:`track_chunk_attribute` then :func:`track_attribute_decide` (optional): a Gaussian whose own samples cost no
   more staying put stays put;
 * :func:`track_apply`: every Gaussian of a voxel takes its transform from the keyframe pose (Gaussians no train view
@@ -700,6 +701,32 @@ def track_guard(
         kept = sc
     vox.stats[v, 3] = kept[2]
     vox.stats[v, 6] = kept[0]
+
+
+@wp.kernel
+def track_follow(
+    vox: TrackVoxels,  # the choices of the voxels with samples made (track_start, track_guard)
+    donor: wp.array(dtype=wp.int32),  # [V] the nearest voxel with samples of a voxel without any (-1: none, or has)
+    hold: int,  # 1: a still voxel stays held
+):
+    """Per voxel without samples (``donor`` >= 0; ``track_unseen="follow"``): the choice of its donor, the nearest
+    neighbour the pictures decided: staying put, the codec fit (its own), or the donor's tracked rigid motion about
+    the donor's centre, ``X' = c_d + t_d + R_d (X - c_d)``, as the voxel's own (R_d, c_d + t_d + R_d (c_v - c_d) -
+    c_v). Donors have samples and followers none, so no thread reads what another writes."""
+    v = wp.tid()
+    d = donor[v]
+    if d < 0 or (hold != 0 and vox.still[v] != 0):
+        return
+    ch = vox.choice[d]
+    if ch == 0:
+        vox.rot[v] = wp.identity(n=3, dtype=wp.float64)
+        vox.shift[v] = wp.vec3d()
+        vox.choice[v] = 0
+    elif ch == 2:
+        R = vox.rot[d]
+        vox.rot[v] = R
+        vox.shift[v] = vox.center[d] + vox.shift[d] + R * (vox.center[v] - vox.center[d]) - vox.center[v]
+        vox.choice[v] = 2
 
 
 @wp.kernel
