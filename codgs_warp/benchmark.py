@@ -135,6 +135,7 @@ SWEEP_VALUES: dict[str, list] = {
     "track_min_samples": [6, 16, 32],
     "track_few": ["codec", "guard"],
     "track_unseen": ["codec", "follow"],
+    "track_beat_codec": [False, True],
     "track_edge_tol": [None, 0.02, 0.1],
 }
 """The values ``--sweep`` gives each knob (flat names of :data:`codgs_warp.config.FLAT`), one at a time around the

@@ -609,6 +609,10 @@ class TrackConfig:
     edge_tol: float | None = 0.02
     """Reference samples: a keyframe pixel whose 3 x 3 neighbours' depth differs by more than this (relative) is a
     silhouette and gives no sample (None: off)."""
+    beat_codec: bool = False
+    """Guard: the tracked pose must also beat the codec fit by the same margin (``track_margin``, ``track_f``), else
+    the voxel stays put or keeps the codec fit as the guard says (where the pictures barely constrain a voxel, as on
+    smooth textures, a lock that only beats staying put can lie far from the motion)."""
     unseen: str = "codec"
     """A voxel no train view sees (no reference sample) that the codec moved: "codec" keeps the codec fit; "follow"
     takes the choice of the nearest voxel with samples among its 26 neighbours (by centroid distance): staying put,

@@ -346,6 +346,7 @@ class PhotoTracker:
             margin=float(self.config.track.margin),
             samples_per_obs=self.samples_per_observation,
             f_ratio=float(self.config.track.f),
+            beat_codec=bool(self.config.track.beat_codec),
             attribution=bool(self.config.track.attribution),
             device=d,
         )
@@ -495,11 +496,13 @@ def track_guard(
     f_ratio: float,
     attribution: bool,
     device,
+    beat_codec: bool = False,
 ) -> None:
     """Stage ``photo`` (tracker): per entered voxel, the tracked pose or staying put by the noise ``margin``
     (kernels/track.py ``track_guard``, the F test at ``f_ratio`` with ``samples_per_obs`` samples per observation) on
-    the finest level; with ``attribution``, per Gaussian of a tracked voxel, staying put where its own samples say so
-    (``track_chunk_attribute``, ``track_attribute_decide``)."""
+    the finest level (``beat_codec``: it must beat the codec fit by the margin too); with ``attribution``, per
+    Gaussian of a tracked voxel, staying put where its own samples say so (``track_chunk_attribute``,
+    ``track_attribute_decide``)."""
     b = buffers
     frame = b.frame_value(-1, b.use_visible)
     if key.num_chunks:
@@ -512,7 +515,8 @@ def track_guard(
     wp.launch(
         k_track.track_guard,
         dim=key.num_voxels,
-        inputs=[key.voxels, b.sigma, wp.float64(margin), wp.float64(samples_per_obs), wp.float64(f_ratio)],
+        inputs=[key.voxels, b.sigma, wp.float64(margin), wp.float64(samples_per_obs), wp.float64(f_ratio)]
+        + [int(beat_codec)],
         device=device,
     )
     if attribution and key.num_chunks:

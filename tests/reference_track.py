@@ -225,7 +225,7 @@ def track_frame_reference(S, vox, key_means, key_quats, means, quats, pics, rig,
         m = sigma**2 * (cfg.track.margin * math.sqrt(n) + 3.0 * spo)
         dof = n / spo - 6.0
         mt = max(m, cfg.track.f * 6.0 * cf / max(dof, 1e-9)) if dof >= 1.0 else math.inf
-        if n > 0 and cf < ci - mt:
+        if n > 0 and cf < ci - mt and (not cfg.track.beat_codec or cf < cc - mt):
             continue
         if n > 0 and ci < cc - m:
             R[v], t[v], choice[v] = np.eye(3), np.zeros(3), 0

@@ -83,8 +83,13 @@ def _rig_tuple(rig):
 
 @pytest.mark.parametrize(
     "variant",
-    [{}, {"track_few": "guard"}, {"track_few": "guard", "track_unseen": "follow"}],
-    ids=["default", "few-guard", "few-guard-follow"],
+    [
+        {},
+        {"track_few": "guard"},
+        {"track_few": "guard", "track_unseen": "follow"},
+        {"track_few": "guard", "track_unseen": "follow", "track_beat_codec": True},
+    ],
+    ids=["default", "few-guard", "few-guard-follow", "few-guard-follow-beat-codec"],
 )
 def test_tracker_matches_its_twin(device, variant):
     # two P-frames of a box sliding 1.2 cm / frame, the codec fit (the input pose) 60 % of the way, with the occlusion
@@ -92,7 +97,8 @@ def test_tracker_matches_its_twin(device, variant):
     # in float64 by both) and the moved Gaussians (1e-6 m) match the float64 twin; frame 2 checks the state carried.
     # few-guard: the codec fit also drifts the floor 8 mm, and the 18 of 45 voxels with 1..15 samples (under
     # track_min_samples) choose between staying put and the codec fit by the noise margin, as the twin does (some stay
-    # put); follow: the 2 voxels without samples take their nearest sampled neighbour's choice, as the twin does
+    # put); follow: the 2 voxels without samples take their nearest sampled neighbour's choice, as the twin does;
+    # beat-codec: the tracked pose must beat the codec fit by the margin too
     cfg = CFG.with_(**variant)
     rig, rast = plane_rig(), Rasterizer(device)
     g = plane_gaussians(device)

@@ -658,13 +658,15 @@ def track_guard(
     margin: wp.float64,  # z of the noise margin sigma^2 (z sqrt(n) + 3 dof_samples) (Huber cost)
     dof_samples: wp.float64,  # samples per independent observation (neighbours share the blur)
     f_ratio: wp.float64,  # F: the tracked pose's six parameters must also buy F x 6 x its cost per residual dof
+    beat_codec: int,  # 1: the tracked pose must beat the codec fit by the same margin too (``track_beat_codec``)
 ):
     """Per entering voxel, over the same samples (the finest level, with the occlusion test; its ``sums`` row read
     and cleared): the tracked pose where it beats staying put by the margin (the
     noise's ``z sigma^2 sqrt(n)`` plus what six parameters fitted to pure noise buy, ``6 x sigma^2 / 2`` per
     independent observation, and at least the F-test share of its own cost); else staying put where that beats the
-    codec fit by the noise margin; else the codec fit (the pictures cannot tell: the codec's estimate stands). The
-    statistics of the kept pose and of staying put."""
+    codec fit by the noise margin; else the codec fit (the pictures cannot tell: the codec's estimate stands). With
+    ``beat_codec`` the tracked pose must beat the codec fit by the same margin as well. The statistics of the kept
+    pose and of staying put."""
     v = wp.tid()
     if vox.enter[v] == 0:
         return
@@ -687,7 +689,7 @@ def track_guard(
     if dof < wp.float64(1.0):
         mt = wp.float64(1.0e300)
     kept = sf
-    if n > wp.float64(0.0) and sf[0] < si[0] - mt:
+    if n > wp.float64(0.0) and sf[0] < si[0] - mt and (beat_codec == 0 or sf[0] < sc[0] - mt):
         kept = sf
     elif n > wp.float64(0.0) and si[0] < sc[0] - m:
         vox.choice[v] = 0
