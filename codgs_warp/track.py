@@ -339,23 +339,30 @@ class PhotoTracker:
                 quiet=float(cfg.track.quiet),
                 device=d,
             )
-        track_guard(
-            b,
-            key,
-            rig,
-            margin=float(self.config.track.margin),
-            samples_per_obs=self.samples_per_observation,
-            f_ratio=float(self.config.track.f),
-            beat_codec=bool(self.config.track.beat_codec),
-            attribution=bool(self.config.track.attribution),
-            device=d,
-        )
-        if cfg.track.unseen == "follow":
-            track_follow(key, hold=bool(cfg.track.hold), device=d)
+        self._decide()
         self.last = track_finish(
             b, key, gaussians, compose=bool(self.config.track.compose), hold=bool(self.config.track.hold), device=d
         )
         return self.last
+
+    def _decide(self) -> None:
+        """Each voxel's choice after the solve: the guard's for the entered voxels (``track_guard``, with the
+        attribution per Gaussian) and, with ``track_unseen="follow"``, that of the voxels without samples
+        (``track_follow``)."""
+        cfg = self.config.track
+        track_guard(
+            self.buffers,
+            self.key,
+            self.rig,
+            margin=float(cfg.margin),
+            samples_per_obs=self.samples_per_observation,
+            f_ratio=float(cfg.f),
+            beat_codec=bool(cfg.beat_codec),
+            attribution=bool(cfg.attribution),
+            device=self.device,
+        )
+        if cfg.unseen == "follow":
+            track_follow(self.key, hold=bool(cfg.hold), device=self.device)
 
 
 def track_prepare(buffers: TrackBuffers, key: TrackKeyframe, rig, img, gaussians, *, device) -> None:

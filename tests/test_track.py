@@ -329,6 +329,8 @@ def test_samples_sort_by_voxel_then_owner_in_slot_order():
         dict(track_weak=1.0),
         dict(track_occlusion_tol=0.0),
         dict(track_iterations=True),
+        dict(track_few="stay"),
+        dict(track_unseen="nearest"),
     ],
 )
 def test_track_config_is_validated(bad):
