@@ -159,8 +159,9 @@ def solve_reference(S, v, R, t, c, level, pics, rig, cfg, sigma, lever, visible)
     return R, t
 
 
-def _start(S, vox, v, still, Rc, tc, pics, rig, cfg, huber, lever):
-    """(R, t, choice, entered) of voxel v's start (kernels/track.py track_start)."""
+def _start(S, vox, v, still, Rc, tc, pics, rig, cfg, huber, lever, sigma):
+    """(R, t, choice, entered) of voxel v's start (kernels/track.py track_start; ``track_few="guard"``: a voxel with
+    too few samples stays put where that beats the codec fit by the noise margin)."""
     if still[v] and cfg.track.hold:
         return np.eye(3), np.zeros(3), 0, False
     R1, t1 = vox["rot_prev"][v], vox["shift_prev"][v]
@@ -169,6 +170,9 @@ def _start(S, vox, v, still, Rc, tc, pics, rig, cfg, huber, lever):
     c = vox["center"][v]
     costs = [voxel_system_reference(S, v, R, t, c, -1, pics, rig, huber, lever, False) for R, t in cands]
     if costs[2][3] < cfg.track.min_samples:
+        n, m = costs[2][3], cfg.track.margin * sigma**2 * math.sqrt(costs[2][3])
+        if cfg.track.few == "guard" and n > 0 and costs[2][2] < costs[1][2] - m:
+            return np.eye(3), np.zeros(3), 0, False
         return Rc[v], tc[v], 1, False
     best = 0 if costs[0][2] < costs[1][2] else 1
     if costs[2][2] < min(costs[0][2], costs[1][2]):
@@ -176,11 +180,12 @@ def _start(S, vox, v, still, Rc, tc, pics, rig, cfg, huber, lever):
     return cands[best][0], cands[best][1], 2, True
 
 
-def track_frame_reference(S, vox, key_means, key_quats, means, quats, pics, rig, cfg, lever, depth=None):
+def track_frame_reference(S, vox, key_means, key_quats, means, quats, pics, rig, cfg, lever, depth=None, donor=None):
     """One P-frame of the tracker. ``S``: the tracker's samples (numpy: point, ref [L,P], cam, vid, start); ``vox``:
     its voxels (center, gstart, gorder, rot_prev, shift_prev, rot_prev2, shift_prev2); ``pics``: per level (lum,
     grad); ``rig``: (Ks, viewmats, W, H, near, camera_ok); ``depth``: [C,Hd,Wd] depth render at the start pose (None:
-    no occlusion test). Returns dict(rot, shift, choice, sigma, means, quats)."""
+    no occlusion test); ``donor``: [V] the voxel each voxel without samples follows (``track_unseen="follow"``; -1:
+    none). Returns dict(rot, shift, choice, sigma, means, quats)."""
     Ks, Vm, W, H, near, ok = rig
     Rc, tc, still = codec_fit_reference(vox, key_means, key_quats, means, quats)
     sigma = noise_reference(S, still, pics, rig)
@@ -188,7 +193,7 @@ def track_frame_reference(S, vox, key_means, key_quats, means, quats, pics, rig,
     Vn = len(vox["center"])
     R, t, choice, enter = np.tile(np.eye(3), (Vn, 1, 1)), np.zeros((Vn, 3)), np.zeros(Vn, int), np.zeros(Vn, bool)
     for v in range(Vn):
-        R[v], t[v], choice[v], enter[v] = _start(S, vox, v, still, Rc, tc, pics, rig, cfg, huber, lever)
+        R[v], t[v], choice[v], enter[v] = _start(S, vox, v, still, Rc, tc, pics, rig, cfg, huber, lever, sigma)
     visible = None
     if depth is not None:
         visible = np.zeros(len(S["cam"]), bool)
@@ -220,17 +225,51 @@ def track_frame_reference(S, vox, key_means, key_quats, means, quats, pics, rig,
         m = sigma**2 * (cfg.track.margin * math.sqrt(n) + 3.0 * spo)
         dof = n / spo - 6.0
         mt = max(m, cfg.track.f * 6.0 * cf / max(dof, 1e-9)) if dof >= 1.0 else math.inf
-        if n > 0 and cf < ci - mt:
+        if n > 0 and cf < ci - mt and (not cfg.track.beat_codec or cf < cc - mt):
             continue
         if n > 0 and ci < cc - m:
             R[v], t[v], choice[v] = np.eye(3), np.zeros(3), 0
         else:
             R[v], t[v], choice[v] = Rc[v], tc[v], 1
+    if cfg.track.unseen == "follow" and donor is not None:
+        _follow(donor, still, R, t, choice, vox["center"], cfg.track.hold)
     stay = np.zeros(len(key_means), np.int32)
     if cfg.track.attribution:
         for v in np.nonzero(choice == 2)[0]:
             _attribute(S, v, R[v], t[v], vox["center"][v], pics, rig, huber, visible, stay)
     return dict(rot=R, shift=t, choice=choice, sigma=sigma, still=still, stay=stay, codec=(Rc, tc))
+
+
+def _follow(donor, still, R, t, choice, center, hold):
+    """Every voxel without samples (``donor`` >= 0) takes its donor's choice: staying put, the codec fit, or the
+    donor's rigid motion about the donor's centre (kernels/track.py track_follow); in place."""
+    for v, d in enumerate(donor):
+        if d < 0 or (hold and still[v]):
+            continue
+        if choice[d] == 0:
+            R[v], t[v], choice[v] = np.eye(3), np.zeros(3), 0
+        elif choice[d] == 2:
+            R[v] = R[d]
+            t[v] = center[d] + t[d] + R[d] @ (center[v] - center[d]) - center[v]
+            choice[v] = 2
+
+
+def unseen_donors_reference(cells, centers, counts):
+    """Brute force of codgs_warp/track.py unseen_donors: per voxel without samples, the nearest (centroid distance,
+    then the lower id) voxel with samples whose cell is one of its 26 neighbours; -1 otherwise."""
+    V = len(counts)
+    out = np.full(V, -1, np.int32)
+    for v in range(V):
+        if counts[v] > 0:
+            continue
+        best = (math.inf, -1)
+        for u in range(V):
+            step = np.abs(np.asarray(cells[u]) - np.asarray(cells[v])).max()
+            if counts[u] == 0 or step != 1:
+                continue
+            best = min(best, (float(np.linalg.norm(np.asarray(centers[u]) - np.asarray(centers[v]))), u))
+        out[v] = best[1]
+    return out
 
 
 def _attribute(S, v, R, t, c, pics, rig, huber, visible, stay):

@@ -23,6 +23,7 @@ per P-frame:
 * :func:`track_guard` (after :func:`track_chunk_costs`): the tracked pose is kept where it beats staying put by a
   margin from the measured noise, else staying put where that beats the codec fit by the margin, else the codec fit
   (the pictures cannot tell);
+* :func:`track_follow` (optional): a voxel no train view sees takes the choice of its nearest neighbour with samples;
 * :func:`track_chunk_attribute` then :func:`track_attribute_decide` (optional): a Gaussian whose own samples cost no
   more staying put stays put;
 * :func:`track_apply`: every Gaussian of a voxel takes its transform from the keyframe pose (Gaussians no train view
@@ -424,15 +425,31 @@ def track_chunk_costs(
     add_pose_costs(samples, rig, frame, vox.sums, v, e[0], e[1], R2, t2, c, 2)
 
 
+@wp.func
+def few_sample_choice(vox: TrackVoxels, v: int, ci: wp.vec3d, cc: wp.vec3d, s: wp.float64, margin: wp.float64):
+    """Voxel v, with too few samples to track: staying put (choice 0 at the identity) where its Huber cost ``ci`` (cost,
+    samples, squares) beats the codec fit's ``cc`` by the noise margin ``margin s^2 sqrt(n)``; else it keeps the codec
+    fit. Both are fixed poses (nothing is fitted to these samples), so the noise margin alone guards the choice."""
+    n = ci[1]
+    if n > wp.float64(0.0) and ci[0] < cc[0] - margin * s * s * wp.sqrt(n):
+        vox.rot[v] = wp.identity(n=3, dtype=wp.float64)
+        vox.shift[v] = wp.vec3d()
+        vox.choice[v] = 0
+
+
 @wp.kernel
 def track_start(
     vox: TrackVoxels,  # sums: the three candidates' costs (track_chunk_costs at START_POSES)
     hold: int,  # 1: a still voxel (the codec saw no motion) stays put and costs nothing
     velocity: int,  # 1: the t-1 candidate is extrapolated at constant velocity
     min_samples: int,
+    few: int,  # 1: a voxel with too few samples stays put where that beats the codec fit by the noise margin
+    sigma: wp.array(dtype=wp.float64),  # [1] noise level, luminance (``few``)
+    margin: wp.float64,  # z of the noise margin z sigma^2 sqrt(n) (``few``; Huber cost)
 ):
     """Per voxel: the cheapest start candidate into (rot, shift), ``enter`` and the choice so far (its ``sums`` row
-    read and cleared)."""
+    read and cleared). A voxel with fewer than ``min_samples`` samples is not entered: it keeps the codec fit, or
+    with ``few`` :func:`few_sample_choice`."""
     v = wp.tid()
     vox.enter[v] = 0
     vox.stats[v, 4] = wp.float64(-1.0)
@@ -452,7 +469,9 @@ def track_start(
     fixed_clear(vox.sums, v)
     vox.stats[v, 7] = wp.float64(3.0)
     if ci[1] < wp.float64(min_samples):
-        return  # the pictures say too little here: the codec fit
+        if few != 0:
+            few_sample_choice(vox, v, ci, cc, sigma[0], margin)
+        return  # the pictures say too little here to track: the codec fit (or staying put, ``few``)
     best = int(1)
     if cv[0] < cc[0]:
         best = 0
@@ -671,13 +690,15 @@ def track_guard(
     margin: wp.float64,  # z of the noise margin sigma^2 (z sqrt(n) + 3 dof_samples) (Huber cost)
     dof_samples: wp.float64,  # samples per independent observation (neighbours share the blur)
     f_ratio: wp.float64,  # F: the tracked pose's six parameters must also buy F x 6 x its cost per residual dof
+    beat_codec: int,  # 1: the tracked pose must beat the codec fit by the same margin too (``track_beat_codec``)
 ):
     """Per entering voxel, over the same samples (the finest level, with the occlusion test; its ``sums`` row read
     and cleared): the tracked pose where it beats staying put by the margin (the
     noise's ``z sigma^2 sqrt(n)`` plus what six parameters fitted to pure noise buy, ``6 x sigma^2 / 2`` per
     independent observation, and at least the F-test share of its own cost); else staying put where that beats the
-    codec fit by the noise margin; else the codec fit (the pictures cannot tell: the codec's estimate stands). The
-    statistics of the kept pose and of staying put."""
+    codec fit by the noise margin; else the codec fit (the pictures cannot tell: the codec's estimate stands). With
+    ``beat_codec`` the tracked pose must beat the codec fit by the same margin as well. The statistics of the kept
+    pose and of staying put."""
     v = wp.tid()
     if vox.enter[v] == 0:
         return
@@ -700,7 +721,7 @@ def track_guard(
     if dof < wp.float64(1.0):
         mt = wp.float64(1.0e300)
     kept = sf
-    if n > wp.float64(0.0) and sf[0] < si[0] - mt:
+    if n > wp.float64(0.0) and sf[0] < si[0] - mt and (beat_codec == 0 or sf[0] < sc[0] - mt):
         kept = sf
     elif n > wp.float64(0.0) and si[0] < sc[0] - m:
         vox.choice[v] = 0
@@ -714,6 +735,32 @@ def track_guard(
         kept = sc
     vox.stats[v, 3] = kept[2]
     vox.stats[v, 6] = kept[0]
+
+
+@wp.kernel
+def track_follow(
+    vox: TrackVoxels,  # the choices of the voxels with samples made (track_start, track_guard)
+    donor: wp.array(dtype=wp.int32),  # [V] the nearest voxel with samples of a voxel without any (-1: none, or has)
+    hold: int,  # 1: a still voxel stays held
+):
+    """Per voxel without samples (``donor`` >= 0; ``track_unseen="follow"``): the choice of its donor, the nearest
+    neighbour the pictures decided: staying put, the codec fit (its own), or the donor's tracked rigid motion about
+    the donor's centre, ``X' = c_d + t_d + R_d (X - c_d)``, as the voxel's own (R_d, c_d + t_d + R_d (c_v - c_d) -
+    c_v). Donors have samples and followers none, so no thread reads what another writes."""
+    v = wp.tid()
+    d = donor[v]
+    if d < 0 or (hold != 0 and vox.still[v] != 0):
+        return
+    ch = vox.choice[d]
+    if ch == 0:
+        vox.rot[v] = wp.identity(n=3, dtype=wp.float64)
+        vox.shift[v] = wp.vec3d()
+        vox.choice[v] = 0
+    elif ch == 2:
+        R = vox.rot[d]
+        vox.rot[v] = R
+        vox.shift[v] = vox.center[d] + vox.shift[d] + R * (vox.center[v] - vox.center[d]) - vox.center[v]
+        vox.choice[v] = 2
 
 
 @wp.kernel
