@@ -653,6 +653,8 @@ def _register():
     TABLES["zoo-summary-crf14"] = (zoo_summary_table, "zoo_cpu_quality_crf14.json")
     TABLES["zoo-summary-heavy"] = (zoo_summary_table, "zoo_cpu_quality_variant_heavy.json")
     TABLES["zoo-summary-track"] = (zoo_summary_table, "zoo_cpu_quality_variant_track.json")
+    TABLES["zoo-summary-track-few"] = (zoo_summary_table, "zoo_cpu_quality_variant_track_few_unseen.json")
+    TABLES["zoo-summary-track-few-domes"] = (zoo_summary_table, "zoo_cpu_quality_variant_track_few_unseen_domes.json")
     TABLES["zoo-summary-large"] = (zoo_summary_table, "zoo_cpu_quality_large.json")
     TABLES["zoo-noise"] = (zoo_noise_table, "zoo_cpu_quality.json")
     TABLES["zoo-noise-heavy"] = (zoo_noise_table, "zoo_cpu_quality_variant_heavy.json")

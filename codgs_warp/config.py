@@ -888,7 +888,9 @@ PRESETS: dict[str, UpdateConfig] = {
     "medium": _anchored(16, _RECHOOSE, photo=PhotoConfig(iterations=-1)),
     "heavy": _anchored(16, _RECHOOSE, photo=PhotoConfig(iterations=-1, stride=1)),
     "medium-photo": _anchored(16, _ANCHORED_KNOBS, photo=PhotoConfig(iterations=3, keyframe_attribution=False)),
-    "medium-track": _anchored(16, _RECHOOSE, track=TrackConfig(iterations=4, scale=0.025)),
+    "medium-track": _anchored(
+        16, _RECHOOSE, track=TrackConfig(iterations=4, scale=0.025, few="guard", unseen="follow")
+    ),
     "paper-light": _paper(0.2),
     "paper-medium": _paper(0.2, 0.1),
     "paper-heavy": _paper(0.4, 0.2, 0.1),
@@ -919,7 +921,15 @@ codec fit and staying put, with the occlusion test at the start pose and a noise
 +2.99 dB against +3.13 / +2.28 / +2.30). On the zoo (benchmarks/results/zoo_cpu_quality_variant_track.json) its
 GOP-mean gain is above medium's on 7 of the 8 domes (median +3.25 against +2.99 dB) but its last-frame median is lower
 (+2.18 against +2.49) and it loses on the smooth and forward-facing scenes and the 300-frame GOP (worst -1.54 / -2.90
-dB on tiny-300 against -0.35 / -0.31, static drift 24.7 mm there): "medium" stays the guard.
+dB on tiny-300 against -0.35 / -0.31, static drift 24.7 mm there). Its voxels with too few samples to track stay
+put where that beats the codec fit by the noise margin (``track_few="guard"``) and those without any sample take their
+nearest sampled neighbour's choice (``track_unseen="follow"``): on room10-arm, room16-smooth, dome8 and dome8-dim with
+two seeds (zoo_cpu_quality_variant_track_few_unseen.json) the GOP-mean median / worst went from +3.44 / +2.55 to
++3.49 / +2.70 dB and the last frame's from +2.18 / +1.35 to +2.54 / +1.89; on the other five small domes
+(zoo_cpu_quality_variant_track_few_unseen_domes.json) the zoo rule passes (median +3.64 against +3.75 within the
+seeds' noise of 0.14, worst +0.72 against +0.71 on dome8-fast), and tiny-300's GOP mean, streamed outside the zoo,
+went from -0.65 to -0.01 dB over its first 119 frames. "medium" stays the guard: the tracker's worst scenes are still
+below medium's (room10-arm +2.70 against +2.98).
 "paper-light" / "paper-medium" / "paper-heavy" are the paper's own update (Algorithm 1: the lift
 at the depth of G(t-1), Kabsch, the fixed floor of Eq. 8, no significance test) at its 1 / 2 / 3 scales of 0.2 L and
 half / twice that. What each costs and gains is measured in benchmarks/results/ (docs/RESULTS.md)."""

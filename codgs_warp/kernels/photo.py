@@ -341,6 +341,17 @@ def project_point(K: wp.mat33d, view_R: wp.mat33d, view_t: wp.vec3d, X: wp.vec3d
 
 
 @wp.func
+def depth_pixel(u: wp.vec2d, W: int, H: int, Wd: int, Hd: int) -> int:
+    """The pixel ``y Wd + x`` of a ``Wd`` x ``Hd`` depth map that holds the continuous pixel ``u`` of a ``W`` x ``H``
+    picture (clamped to the map): where the occlusion test reads the model's depth."""
+    dx = int(wp.floor(u[0] * wp.float64(Wd) / wp.float64(W)))
+    dy = int(wp.floor(u[1] * wp.float64(Hd) / wp.float64(H)))
+    dx = wp.clamp(dx, 0, Wd - 1)
+    dy = wp.clamp(dy, 0, Hd - 1)
+    return dy * Wd + dx
+
+
+@wp.func
 def sample_usable(
     uvz: wp.vec3d,
     c: int,
@@ -365,13 +376,9 @@ def sample_usable(
         if covered[c, int(wp.floor(u[1])), int(wp.floor(u[0]))] == 0:
             return False
     if use_depth != 0:
-        Hd = depth.shape[1]
         Wd = depth.shape[2]
-        dx = int(wp.floor(u[0] * wp.float64(Wd) / wp.float64(W)))
-        dy = int(wp.floor(u[1] * wp.float64(Hd) / wp.float64(H)))
-        dx = wp.clamp(dx, 0, Wd - 1)
-        dy = wp.clamp(dy, 0, Hd - 1)
-        D = wp.float64(depth[c, dy, dx])
+        px = depth_pixel(u, W, H, Wd, depth.shape[1])
+        D = wp.float64(depth[c, px // Wd, px % Wd])
         if D > wp.float64(0.0) and uvz[2] > D * (wp.float64(1.0) + occlusion_tol):
             return False
     return True
@@ -1254,11 +1261,7 @@ def depth_pixel_read(uvz: wp.vec3d, c: int, rig: PhotoRig, frame: PhotoFrame, Wd
     if frame.use_covered != 0:
         if frame.covered[c, int(wp.floor(u[1])), int(wp.floor(u[0]))] == 0:
             return -1
-    dx = int(wp.floor(u[0] * wp.float64(Wd) / wp.float64(rig.width)))
-    dy = int(wp.floor(u[1] * wp.float64(Hd) / wp.float64(rig.height)))
-    dx = wp.clamp(dx, 0, Wd - 1)
-    dy = wp.clamp(dy, 0, Hd - 1)
-    return dy * Wd + dx
+    return depth_pixel(u, rig.width, rig.height, Wd, Hd)
 
 
 @wp.kernel
