@@ -31,7 +31,6 @@ import json
 import math
 import multiprocessing
 import os
-import socket
 import sys
 import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor
@@ -203,7 +202,16 @@ def execute(kind: str, name: str, kwargs: dict[str, Any], share=None) -> dict[st
             f.write(str(os.getpid()))
     t0 = time.perf_counter()
     result = UNIT_FUNCTIONS[kind](share=share, **kwargs)
-    return {"result": result, "task_s": time.perf_counter() - t0, "worker": f"{socket.gethostname()}:{os.getpid()}"}
+    return {"result": result, "task_s": time.perf_counter() - t0, "worker": worker_label()}
+
+
+def worker_label() -> str:
+    """Which worker ran a unit, as results record it: ``local:PID``, or ``ray:NODE:PID`` with the first 8 hex digits
+    of the Ray node's id inside a Ray worker. Results name no host: they are committed and shared."""
+    ray = sys.modules.get("ray")
+    if ray is not None and ray.is_initialized():
+        return f"ray:{ray.get_runtime_context().get_node_id()[:8]}:{os.getpid()}"
+    return f"local:{os.getpid()}"
 
 
 def unit_file_name(name: str) -> str:

@@ -738,7 +738,7 @@ class Rasterizer:
         _, near = self._check(gaussians, cameras, "depth", near, (0.0, 0.0, 0.0))
         points, camera_index = _sample_arrays(points, camera_index, cameras, self.device)
         P = points.shape[0]
-        if P > self._sample_cap:
+        if P > self._sample_cap or self._sample_cap == 0:  # a first call with no points still gets its buffers
             self._sample_cap = _grow(P, self._sample_cap)
             self._sample_depth = wp.zeros(self._sample_cap, dtype=wp.float32, device=self.device)
             self._sample_alpha = wp.zeros(self._sample_cap, dtype=wp.float32, device=self.device)

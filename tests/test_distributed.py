@@ -327,3 +327,14 @@ def test_zoo_units_are_a_scene_a_seed_and_a_preset():
     assert [u.kind for u in zoo_units("dome8", presets=("medium",))] == ["zoo"]  # one preset: no dataset unit
     with pytest.raises(ValueError, match="unknown scene"):
         zoo_units("nosuch")
+
+
+def test_a_local_unit_names_its_worker_by_process_id_only(monkeypatch):
+    # results are committed and shared: a unit run outside Ray is labelled local:PID, with no host name in it
+    from codgs_warp import distributed
+
+    monkeypatch.setitem(distributed.UNIT_FUNCTIONS, "echo", lambda share=None, **kw: kw)
+    out = distributed.execute("echo", "unit one", {"a": 1})
+    assert out["result"] == {"a": 1} and out["task_s"] >= 0
+    assert out["worker"] == f"local:{os.getpid()}"
+    assert socket.gethostname() not in out["worker"]

@@ -774,6 +774,22 @@ def test_sample_depth_tiles_only_is_bit_identical(device, rng, points_per_camera
         assert masked.intersection_count() == 0
 
 
+def test_sample_depth_with_no_points(device, rng):
+    # an empty frame's probe: zero points on a fresh rasterizer (and after a call with points) give empty depth and
+    # alpha arrays, whole bin or tiles only, and bin nothing with tiles_only (exact)
+    g = _random_scene(rng, 50, device)
+    rig = _rig(2, rng)
+    none_pts, none_cam = np.zeros((0, 2), np.float32), np.zeros(0, np.int32)
+    for tiles_only in (False, True):
+        ras = Rasterizer(device)
+        out = ras.sample_depth(g, rig, none_pts, none_cam, tiles_only=tiles_only)
+        assert out.depth.shape == (0,) and out.alpha.shape == (0,)
+        if tiles_only:
+            assert ras.intersection_count() == 0
+        ras.sample_depth(g, rig, np.full((4, 2), 8.5, np.float32), np.zeros(4, np.int32), tiles_only=tiles_only)
+        assert ras.sample_depth(g, rig, none_pts, none_cam, tiles_only=tiles_only).depth.shape == (0,)
+
+
 def test_tile_mask_kernels_match_their_twin(device, rng):
     # mark_point_tiles marks exactly the tiles of the valid points (the twin: the same tile arithmetic in NumPy);
     # mask_tiles_touched cuts each splat's count to the marked tiles of its rectangle, so the masked emission gives
