@@ -6,7 +6,7 @@
 #   floor: the floor tests (.ci/floors.py --tests: every kernel module compiles, the kernels match their twins) on
 #     CUDA with whatever warp-lang is importable; it prints that version first. For the declared floor, put warp-lang
 #     1.19.0 first on PYTHONPATH (WARP_VERSION=1.19.0 bash ../shared/gpu/stage-wheels.sh stages it).
-#   determinism: longrun.py --check on panoptic-like, light, medium and medium-track, 30 frames each streamed twice: fails (rc 1,
+#   determinism: longrun.py --check on panoptic-like, light, medium and medium-guard, 30 frames each streamed twice: fails (rc 1,
 #     a "longrun: not deterministic" line) when the two streams end in Gaussians that differ in any bit.
 #   render-gsplat: render.py with --gsplat (ours and gsplat side by side); gsplat comes from .gpu/c/gsplat-*.whl
 #     (GSPLAT=1 ../shared/gpu/stage-wheels.sh; carry .gpu/c) unless it imports already, and compiles its CUDA at the
@@ -15,16 +15,16 @@
 #   refit-dense: refit.py on the zoo's 31-camera dome (27 train), where a cold fit is not limited by a sparse rig
 #     (on tiny's 5 train cameras a cold fit is below the streamed model), with 2000-iteration cold fits at the I-frames
 #   LONGRUN_FRAMES: frames of the long run (default 300)
-#   bench-track: the photometric tracker (medium-track) beside light and medium on panoptic-like
+#   bench-track: the photometric tracker (medium) beside light and the guard (medium-guard) on panoptic-like
 #   kernel-times: benchmarks/kernel_times.py, each kernel's device ms per P-frame beside the stage walls (light, medium,
-#     medium with photo_enter=moved, medium-track on panoptic-like): the host's share of each stage
-#   bench-probe: light, medium, medium with photo_enter=moved and medium-track on panoptic-like (the occlusion tests'
+#     medium-guard and medium-guard with photo_enter=moved on panoptic-like): the host's share of each stage
+#   bench-probe: light, medium (the tracker), medium-guard and medium-guard with photo_enter=moved on panoptic-like (the occlusion tests'
 #     depth probes; BENCH_PRESETS overrides the list)
 #   probe-tests: the depth probe against the whole render bit for bit on cuda:0 (sample_depth, tiles_only, the guard's
 #     and the tracker's probes)
 #   bench-guard: the photometric stage with photo_enter=moved (voxels the codec left still read nothing) beside "all"
 #   The first step on a fresh machine compiles the kernels it uses for CUDA: on one H100 the bench's warm-up (light,
-#   medium, medium-track and the baselines) was still compiling after 390 s. Compile them ahead instead, on any machine
+#   medium, medium-guard and the baselines) was still compiling after 390 s. Compile them ahead instead, on any machine
 #   with the same warp-lang (no GPU needed): python benchmarks/precompile.py --arch 90 --cache DIR, carry DIR, and run
 #   WARP_CACHE_PATH=DIR CODGS_WARP_CUDA_OUTPUT=cubin bash benchmarks/gpu.sh ... (load_kernels then took 1.06 s on an
 #   H100: benchmarks/results/gpu/precompiled_kernels_H100_80GB_HBM3.json). A kernel module changed since DIR was
@@ -62,7 +62,7 @@ json.dump({"load_kernels_s": round(s, 2), "compiled_on_card": new}, open(sys.arg
 print(f"load_kernels {s:.1f} s, {len(new)} modules compiled on the card")' "$OUT/load_kernels.json") ;;
     smoke)  cmd=(python -m pytest -q tests/test_render.py tests/test_kabsch.py tests/test_motion.py tests/test_synth.py -k cuda -p no:cacheprovider) ;;
     floor)  cmd=(bash -c 'python -c "import warp, numpy; print(\"warp-lang\", warp.config.version, \"numpy\", numpy.__version__)" && python -m pytest -q $(python .ci/floors.py --tests) -k cuda -p no:cacheprovider -o faulthandler_timeout=120') ;;
-    determinism) cmd=(bash -c 'rc=0; for c in light medium medium-track; do python tests/robustness/longrun.py --preset panoptic-like --frames 30 --config "$c" --device cuda:0 --check --determinism-frames 30 --every 10 --quiet --json "$0/determinism_$c.json" || rc=1; done; exit $rc' "$OUT") ;;
+    determinism) cmd=(bash -c 'rc=0; for c in light medium medium-guard; do python tests/robustness/longrun.py --preset panoptic-like --frames 30 --config "$c" --device cuda:0 --check --determinism-frames 30 --every 10 --quiet --json "$0/determinism_$c.json" || rc=1; done; exit $rc' "$OUT") ;;
     tests)  cmd=(python -m pytest -q tests --ignore=tests/test_notebooks.py -k cuda -p no:cacheprovider -o faulthandler_timeout=120) ;;
     render) cmd=(python benchmarks/render.py --device cuda:0 --json "$OUT/render.json") ;;
     render-gsplat) gsplat_site
@@ -79,13 +79,13 @@ print(f"load_kernels {s:.1f} s, {len(new)} modules compiled on the card")' "$OUT
     fit)    cmd=(python benchmarks/fit.py --device cuda:0 --json "$OUT/fit.json") ;;
     refit)  cmd=(python benchmarks/refit.py --device cuda:0 --json "$OUT/refit.json") ;;
     refit-dense) cmd=(python benchmarks/refit.py --device cuda:0 --preset zoo:dome31 --frames 30 --gop 10 --iterations 0,200,1000 --cold-iterations 2000 --json "$OUT/refit_dome31.json") ;;
-    bench-track) cmd=(python -m codgs_warp.bench --scene panoptic-like --presets light,medium,medium-track --no-flow --decode-backend process --threads 16 --device cuda:0 --json "$OUT/bench_panoptic_track.json") ;;
-    bench-guard) cmd=(python -m codgs_warp.bench --scene panoptic-like --presets 'light,medium,medium:photo_enter=moved,medium-photo,medium-photo:photo_enter=moved,medium-track' --no-flow --decode-backend process --threads 16 --device cuda:0 --json "$OUT/bench_panoptic_guard.json") ;;
-    bench-probe) cmd=(python -m codgs_warp.bench --scene panoptic-like --presets "${BENCH_PRESETS:-light,medium,medium:photo_enter=moved,medium-track}" --no-flow --decode-backend process --threads 16 --device cuda:0 --json "$OUT/bench_panoptic_probe.json") ;;
+    bench-track) cmd=(python -m codgs_warp.bench --scene panoptic-like --presets light,medium,medium-guard --no-flow --decode-backend process --threads 16 --device cuda:0 --json "$OUT/bench_panoptic_track.json") ;;
+    bench-guard) cmd=(python -m codgs_warp.bench --scene panoptic-like --presets 'light,medium-guard,medium-guard:photo_enter=moved,medium-photo,medium-photo:photo_enter=moved,medium' --no-flow --decode-backend process --threads 16 --device cuda:0 --json "$OUT/bench_panoptic_guard.json") ;;
+    bench-probe) cmd=(python -m codgs_warp.bench --scene panoptic-like --presets "${BENCH_PRESETS:-light,medium,medium-guard,medium-guard:photo_enter=moved}" --no-flow --decode-backend process --threads 16 --device cuda:0 --json "$OUT/bench_panoptic_probe.json") ;;
     probe-tests) cmd=(python -m pytest -q tests/test_track_schedule.py tests/test_render.py tests/test_photo.py -k "cuda and (sample_depth or tiles_only or probe)" -p no:cacheprovider -o faulthandler_timeout=120) ;;
-    kernel-times) cmd=(python benchmarks/kernel_times.py --scene panoptic-like --presets 'light,medium,medium:photo_enter=moved,medium-track' --frames 8 --decode-backend process --threads 16 --device cuda:0 --json "$OUT/kernel_times.json") ;;
-    bench-mv) cmd=(python -m codgs_warp.bench --scene panoptic-like --presets 'medium,medium:mv_refine=0,medium:mv_refine=4,medium:photo_iterations=-1' --no-flow --decode-backend process --threads 16 --device cuda:0 --json "$OUT/bench_panoptic_mv.json") ;;
-    photo)  cmd=(python benchmarks/photo.py --device cuda:0 --presets 'medium,medium-photo,medium-photo:{"photo_levels":2},medium-photo:{"photo_occlusion":false}' --json "$OUT/photo.json") ;;
+    kernel-times) cmd=(python benchmarks/kernel_times.py --scene panoptic-like --presets 'light,medium,medium-guard,medium-guard:photo_enter=moved' --frames 8 --decode-backend process --threads 16 --device cuda:0 --json "$OUT/kernel_times.json") ;;
+    bench-mv) cmd=(python -m codgs_warp.bench --scene panoptic-like --presets 'medium-guard,medium-guard:mv_refine=0,medium-guard:mv_refine=4,medium-guard:photo_iterations=-1' --no-flow --decode-backend process --threads 16 --device cuda:0 --json "$OUT/bench_panoptic_mv.json") ;;
+    photo)  cmd=(python benchmarks/photo.py --device cuda:0 --presets 'medium-guard,medium-photo,medium-photo:{"photo_levels":2},medium-photo:{"photo_occlusion":false},medium' --json "$OUT/photo.json") ;;
     bench)  cmd=(python -m codgs_warp.bench --scene panoptic-like --presets light,medium,heavy,paper-medium --device cuda:0 --json "$OUT/bench_panoptic.json") ;;
     bench-proc) cmd=(python -m codgs_warp.bench --scene panoptic-like --presets light,medium,heavy,paper-medium --decode-backend process --threads 16 --device cuda:0 --json "$OUT/bench_panoptic_process.json") ;;
     bench-n3dv) cmd=(python -m codgs_warp.bench --scene n3dv-like --presets light,medium,heavy,paper-medium --device cuda:0 --json "$OUT/bench_n3dv.json") ;;

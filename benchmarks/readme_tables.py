@@ -365,9 +365,9 @@ def _config():
     return config
 
 
-def _config_difference(run: dict, today: dict) -> str:
+def _config_knobs(run: dict, today: dict) -> list[str]:
     """The knobs where the configuration a JSON row ran (``run``; a knob it lacks had the field's default) differs from
-    ``today``'s, as ``knob=value`` of the run, comma-separated ("" when none)."""
+    ``today``'s, as ``knob=value`` of the run, sorted."""
     defaults = _config().UpdateConfig().flat()
     out = []
     for k in sorted(today):
@@ -378,7 +378,31 @@ def _config_difference(run: dict, today: dict) -> str:
             same = mine == today[k] or (isinstance(mine, (list, tuple)) and list(mine) == list(today[k] or []))
         if not same:
             out.append(f"{k}={mine}")
+    return out
+
+
+def _config_difference(run: dict, today: dict) -> str:
+    """:func:`_config_knobs` comma-separated, the first four and a count of the rest ("" when none)."""
+    out = _config_knobs(run, today)
     return ", ".join(out[:4]) + (f" and {len(out) - 4} more knobs" if len(out) > 4 else "")
+
+
+def _ran_as(run: dict, today: dict) -> str:
+    """How a JSON row's configuration (``run``) stands to ``today``'s preset: "" where it is the same, "run as P" where
+    it is today's preset P (the default having changed since), else "run with" the knobs that differ."""
+    knobs = _config_knobs(run, today)
+    if not knobs:
+        return ""
+    cfg = _config()
+    sys.path.insert(0, ROOT)
+    try:
+        from codgs_warp.results import config_dict
+    finally:
+        sys.path.pop(0)
+    same = [p for p, c in cfg.PRESETS.items() if not _config_knobs(run, config_dict(c))]
+    if same:
+        return f"run as {same[0]}"
+    return "run with " + ", ".join(knobs[:2]) + (f" and {len(knobs) - 2} more" if len(knobs) > 2 else "")
 
 
 def default_table(_name: str) -> str:
@@ -418,14 +442,14 @@ def default_table(_name: str) -> str:
             st = g.get("ms", {})
             upd = sum(st.get(k) or 0.0 for k in ("depth", "lift", "voxels", "kabsch", "update", "photo"))
             ms = f"{_ms(upd)} / {_ms(st.get('end_to_end'))}"
-            diff = _config_difference(g.get("config") or {}, today)
+            diff = _ran_as(g.get("config") or {}, today)
             if diff:  # the GPU run's configuration, where it is not today's preset
-                ms += f" (run with {diff})"
+                ms += f" ({diff})"
         res = q.get("resolution") or [None, None]
-        diff = _config_difference(m.get("config") or {}, today)
+        diff = _ran_as(m.get("config") or {}, today)
         rows.append(
             [
-                scene + ("" if q is not gpu else " (H100 run)") + (f" (run with {diff})" if diff else ""),
+                scene + ("" if q is not gpu else " (H100 run)") + (f" ({diff})" if diff else ""),
                 f"{q.get('train_cameras')} / {q.get('test_cameras')}, {res[0]}×{res[1]}",
                 f"{_f(m.get('delta_psnr_last'), '+.2f')} ({_f(m.get('delta_psnr'), '+.2f')}) dB",
                 _f(m.get("ssim_last"), ".4f"),

@@ -885,12 +885,10 @@ _RECHOOSE = replace(_ANCHORED_KNOBS, mv_refine=-1)
 
 PRESETS: dict[str, UpdateConfig] = {
     "light": _anchored(4, _ANCHORED_KNOBS),
-    "medium": _anchored(16, _RECHOOSE, photo=PhotoConfig(iterations=-1)),
+    "medium": _anchored(16, _RECHOOSE, track=TrackConfig(iterations=4, scale=0.025, few="guard", unseen="follow")),
+    "medium-guard": _anchored(16, _RECHOOSE, photo=PhotoConfig(iterations=-1)),
     "heavy": _anchored(16, _RECHOOSE, photo=PhotoConfig(iterations=-1, stride=1)),
     "medium-photo": _anchored(16, _ANCHORED_KNOBS, photo=PhotoConfig(iterations=3, keyframe_attribution=False)),
-    "medium-track": _anchored(
-        16, _RECHOOSE, track=TrackConfig(iterations=4, scale=0.025, few="guard", unseen="follow")
-    ),
     "paper-light": _paper(0.2),
     "paper-medium": _paper(0.2, 0.1),
     "paper-heavy": _paper(0.4, 0.2, 0.1),
@@ -899,37 +897,33 @@ PRESETS: dict[str, UpdateConfig] = {
 
 "light" / "medium" / "heavy" are this project's update: the keyframe-anchored lift (``anchor="keyframe"``) at three
 voxel scales (0.05, 0.025, 0.0125) L with per-Gaussian attribution (votes, the "own" rule, ``gaussian_prior``); they
-trade speed for accuracy by the samples per codec block (4 / 16) and the closed loop's guard. Medium also re-chooses
-each 4x4 tile's vector among its neighbours' on the decoded pictures (``mv_refine=-1``, kernels/mv_refine.py) and
-runs the photometric guard alone on them (``photo_iterations=-1``: each voxel, and within it each Gaussian by its own
-samples, keeps the codec fit or goes back to its keyframe pose, and the frame falls back to the keyframe where it is
-worse than static on the train views), both of which the zoo favoured (benchmarks/results/
-zoo_cpu_quality_variant_mv_refine.json, zoo_cpu_quality_variant_photo_guard.json). "heavy" is medium with the guard
-reading every pixel of the keyframe pictures (``photo_stride=1``, four times medium's samples): on the zoo its
-GOP-mean gain is medium's within the metric's noise on every scene but the 300-frame GOP, where it is 0.5 dB higher
-(benchmarks/results/zoo_cpu_quality_variant_heavy.json; the previous heavy, two robust refinement passes of the ray
-fit, was below medium on every zoo scene, zoo_cpu_quality_variant_light_heavy_guard.json).
-"medium-photo" is the photometric refinement (the loop closed on the decoded train pictures, codgs_warp/photo.py) on
-medium without the re-choice, which the zoo did not favour together with the refinement
+trade speed for accuracy by the samples per codec block (4 / 16) and by what reads the decoded train pictures.
+"medium" and "medium-guard" also re-choose each 4x4 tile's vector among its neighbours' on the decoded pictures
+(``mv_refine=-1``, kernels/mv_refine.py; the zoo favoured it, benchmarks/results/zoo_cpu_quality_variant_mv_refine.json).
+"medium" is the photometric tracker (codgs_warp/track.py): each voxel of 0.025 L tracks its motion since the keyframe
+on the decoded train pictures from the cheapest of its own constant-velocity transform, the codec fit and staying
+put, with the occlusion test at the start pose and a noise-margin guard (at 0.025 L its GOP-mean gain was higher than
+at 0.05 L on dome8, room10-arm and dome6-smooth: +3.56 / +2.34 / +2.99 dB against +3.13 / +2.28 / +2.30). A voxel
+with too few samples to track stays put where that beats the codec fit by the noise margin (``track_few="guard"``),
+and one without any sample takes its nearest sampled neighbour's choice (``track_unseen="follow"``): on room10-arm,
+room16-smooth, dome8 and dome8-dim with two seeds (zoo_cpu_quality_variant_track_few_unseen.json) the GOP-mean
+median / worst went from +3.44 / +2.55 to +3.49 / +2.70 dB with them. The zoo chose it over the guard on all 14
+scenes with seeds 0 and 1 (benchmarks/results/zoo_rule_medium_track_vs_medium.json, ``benchmarks/zoo_rule.py``): GOP
+mean median +3.63 against +2.98 dB, worst +0.09 against -0.42 (tiny-300); last frame median +2.48 against +2.27,
+worst -0.34 against -0.65. It gains most on the domes (dome10-large +1.12 dB) and loses on the forward-facing and
+smooth scenes (dome6-smooth -0.68, room10-large -0.49, room16-smooth -0.48, room10-arm -0.27).
+"medium-guard" is the previous medium: the photometric guard alone on the codec fit (``photo_iterations=-1``: each
+voxel, and within it each Gaussian by its own samples, keeps the codec fit or goes back to its keyframe pose, and the
+frame falls back to the keyframe where it is worse than static on the train views;
+zoo_cpu_quality_variant_photo_guard.json). "heavy" is medium-guard with the guard reading every pixel of the keyframe
+pictures (``photo_stride=1``, four times its samples): on the zoo its GOP-mean gain is medium-guard's within the
+metric's noise on every scene but the 300-frame GOP, where it is 0.5 dB higher
+(benchmarks/results/zoo_cpu_quality_variant_heavy.json).
+"medium-photo" is the photometric refinement (the loop closed on the decoded train pictures, codgs_warp/photo.py)
+without the re-choice, which the zoo did not favour together with the refinement
 (zoo_cpu_quality_variant_mv_refine_photo.json), and with the keyframe pose chosen per voxel
 (``photo_keyframe_attribution=False``: per Gaussian it cost tiny-300's 300-frame GOP,
 zoo_cpu_quality_variant_photo_guard.json).
-"medium-track" is medium with the photometric tracker (codgs_warp/track.py) in place of the guard: each voxel's motion
-since the keyframe tracked on the decoded train pictures from the cheapest of its own constant-velocity transform, the
-codec fit and staying put, with the occlusion test at the start pose and a noise-margin guard, on voxels of 0.025 L
-(on dome8, room10-arm and dome6-smooth its GOP-mean gain was higher there than at 0.05 L on each: +3.56 / +2.34 /
-+2.99 dB against +3.13 / +2.28 / +2.30). On the zoo (benchmarks/results/zoo_cpu_quality_variant_track.json) its
-GOP-mean gain is above medium's on 7 of the 8 domes (median +3.25 against +2.99 dB) but its last-frame median is lower
-(+2.18 against +2.49) and it loses on the smooth and forward-facing scenes and the 300-frame GOP (worst -1.54 / -2.90
-dB on tiny-300 against -0.35 / -0.31, static drift 24.7 mm there). Its voxels with too few samples to track stay
-put where that beats the codec fit by the noise margin (``track_few="guard"``) and those without any sample take their
-nearest sampled neighbour's choice (``track_unseen="follow"``): on room10-arm, room16-smooth, dome8 and dome8-dim with
-two seeds (zoo_cpu_quality_variant_track_few_unseen.json) the GOP-mean median / worst went from +3.44 / +2.55 to
-+3.49 / +2.70 dB and the last frame's from +2.18 / +1.35 to +2.54 / +1.89; on the other five small domes
-(zoo_cpu_quality_variant_track_few_unseen_domes.json) the zoo rule passes (median +3.64 against +3.75 within the
-seeds' noise of 0.14, worst +0.72 against +0.71 on dome8-fast), and tiny-300's GOP mean, streamed outside the zoo,
-went from -0.65 to -0.01 dB over its first 119 frames. "medium" stays the guard: the tracker's worst scenes are still
-below medium's (room10-arm +2.70 against +2.98).
 "paper-light" / "paper-medium" / "paper-heavy" are the paper's own update (Algorithm 1: the lift
 at the depth of G(t-1), Kabsch, the fixed floor of Eq. 8, no significance test) at its 1 / 2 / 3 scales of 0.2 L and
 half / twice that. What each costs and gains is measured in benchmarks/results/ (docs/RESULTS.md)."""

@@ -301,8 +301,8 @@ def _plane_frames(rng, rig, n):
 
 
 def test_update_with_mv_refine_reads_the_pictures(device, rng):
-    # through MotionUpdater: off (medium without it), no picture is read; on, the refinement runs from the keyframe's
-    # pictures on, the state stays finite, and a frame without pictures is warned about once, not refined (medium's
+    # through MotionUpdater: off (medium-guard without it), no picture is read; on, the refinement runs from the keyframe's
+    # pictures on, the state stays finite, and a frame without pictures is warned about once, not refined (medium-guard's
     # photometric guard off: the vectors alone are under test)
     from tests.test_motion import make_down_rig, plane_gaussians
 
@@ -311,8 +311,8 @@ def test_update_with_mv_refine_reads_the_pictures(device, rng):
     base = dict(scales_m=(1.0, 0.5), tau_obs="fixed", tau_min=5, tau_0=5, significance=None, photo_iterations=0)
     g_off = plane_gaussians(20, device=device, rng=np.random.default_rng(1))
     g_on = plane_gaussians(20, device=device, rng=np.random.default_rng(1))
-    off = MotionUpdater(UpdateConfig.preset("medium", mv_refine=0, **base), rig, device=device)
-    on = MotionUpdater(UpdateConfig.preset("medium", mv_refine=3, **base), rig, device=device)
+    off = MotionUpdater(UpdateConfig.preset("medium-guard", mv_refine=0, **base), rig, device=device)
+    on = MotionUpdater(UpdateConfig.preset("medium-guard", mv_refine=3, **base), rig, device=device)
     off.set_keyframe(g_off, images=images[0])
     on.set_keyframe(g_on, images=images[0])
     for t in (1, 2):

@@ -468,9 +468,9 @@ def _stream_state(path, cfg, *, scramble_test=False):
     return ctl.gaussians.means_numpy(), ctl.gaussians.quats_numpy(), res
 
 
-@pytest.mark.parametrize("preset, ran", [("medium-photo", "samples"), ("medium-track", "voxels")])
+@pytest.mark.parametrize("preset, ran", [("medium-photo", "samples"), ("medium", "voxels")])
 def test_held_out_pictures_never_move_a_gaussian(tiny4, preset, ran):
-    # test-camera isolation: the refinement (medium-photo) and the tracker (medium-track) read the train cameras'
+    # test-camera isolation: the refinement (medium-photo) and the tracker (medium) read the train cameras'
     # decoded pictures only; replacing the held-out pictures changes the metrics but leaves every Gaussian bit for bit
     # where it was
     cfg = UpdateConfig.preset(preset)
@@ -485,9 +485,9 @@ def test_held_out_pictures_never_move_a_gaussian(tiny4, preset, ran):
 
 def test_refinement_off_is_the_open_loop_update(tiny4):
     # photo_iterations = 0 is the open-loop update bit for bit (the refinement is an addition), and no pictures are
-    # decoded for it; medium-photo's open-loop part is medium without the vector re-choice (mv_refine = 0) and without
+    # decoded for it; medium-photo's open-loop part is medium-guard without the vector re-choice (mv_refine = 0) and without
     # its guard (photo_iterations = -1)
-    m0, q0, _ = _stream_state(tiny4, UpdateConfig.preset("medium", mv_refine=0, photo_iterations=0))
+    m0, q0, _ = _stream_state(tiny4, UpdateConfig.preset("medium-guard", mv_refine=0, photo_iterations=0))
     m1, q1, r1 = _stream_state(tiny4, UpdateConfig.preset("medium-photo", photo_iterations=0))
     np.testing.assert_array_equal(m0, m1)
     np.testing.assert_array_equal(q0, q1)
@@ -507,7 +507,7 @@ def test_guard_alone_keeps_the_codec_fit_or_the_keyframe_pose(tiny4):
     key = ds.load_keyframe(0, device="cpu")
     poses = {}
     for it in (0, -1):
-        up = MotionUpdater(UpdateConfig.preset("medium", photo_iterations=it), ds.train, device="cpu")
+        up = MotionUpdater(UpdateConfig.preset("medium-guard", photo_iterations=it), ds.train, device="cpu")
         g = key.copy()
         up.set_keyframe(g, images=[m.image for m in frames[0]])
         st = up.step(g, frames[1])
@@ -522,10 +522,10 @@ def test_guard_alone_keeps_the_codec_fit_or_the_keyframe_pose(tiny4):
     assert not np.array_equal(mc, mk)  # the codec fit moved something, so the test tells the two poses apart
 
 
-@pytest.mark.parametrize("preset", ["medium", "medium-photo", "medium-track"])
+@pytest.mark.parametrize("preset", ["medium-guard", "medium-photo", "medium"])
 def test_each_frames_pictures_go_to_the_device_once(tiny4, monkeypatch, preset):
     # the front uploads every frame's decoded train pictures once (MotionUpdater.frame_input) and the vector
-    # refinement (medium's mv_refine), the guard or the refinement (medium-photo) and the tracker (medium-track) all
+    # refinement (mv_refine), the guard (medium-guard), the refinement (medium-photo) and the tracker (medium) all
     # read that one copy: one upload per streamed frame, keyframes included, and none by a stage of its own
     from codgs_warp.update_state import PictureBuffers, upload_pictures
 
@@ -547,7 +547,7 @@ def test_each_frames_pictures_go_to_the_device_once(tiny4, monkeypatch, preset):
     assert where == ["MotionUpdater"] * len(res.frames)
 
 
-@pytest.mark.parametrize("preset", ["medium-photo", "medium-track"])
+@pytest.mark.parametrize("preset", ["medium-photo", "medium"])
 def test_a_keyframe_reads_its_means_back_once(tiny4, monkeypatch, preset):
     # the front reads a keyframe's means back once (MotionUpdater.set_keyframe) and hands them to the strategy and to
     # the refinement or the tracker in its FrameInput: inside set_keyframe nothing reads them a second time

@@ -54,7 +54,7 @@ def test_presets_compose_the_anchored_group():
     group = AnchoredConfig(static_vote_by="gaussian", gaussian_prior=4.0)
     for name in ("light", "medium-photo"):
         assert AnchoredConfig.of(PRESETS[name]) == group == PRESETS[name].anchored
-    for name in ("medium", "heavy"):
+    for name in ("medium", "medium-guard", "heavy"):
         assert AnchoredConfig.of(PRESETS[name]) == AnchoredConfig(
             static_vote_by="gaussian", gaussian_prior=4.0, mv_refine=-1
         )
@@ -102,9 +102,9 @@ def test_unknown_flat_name_is_named_with_a_hint():
 
 def test_a_group_set_to_none_is_the_stage_off():
     # None (or a group left out) is the group's defaults, the stage off: stored as the group, never as None
-    cfg = UpdateConfig.preset("medium").with_(photo=None, track=None)
+    cfg = UpdateConfig.preset("medium-guard").with_(photo=None, track=None)
     assert cfg.photo == PhotoConfig() and not cfg.photo.enabled and not cfg.track.enabled
-    assert cfg == UpdateConfig.preset("medium", photo_iterations=0)
+    assert cfg == UpdateConfig.preset("medium-guard", photo_iterations=0)
     assert cfg.flat()["photo_iterations"] == 0 and cfg.flat()["track_iterations"] == 0
     # a stage off keeps the knobs it was given (they are recorded, and read back)
     off = UpdateConfig(photo_huber=7.0)
@@ -137,7 +137,7 @@ def _rig():
 
 
 @pytest.mark.parametrize(
-    "preset, strategy", [("medium", AnchoredUpdate), ("paper-medium", PaperUpdate), ("medium-photo", AnchoredUpdate)]
+    "preset, strategy", [("medium-guard", AnchoredUpdate), ("paper-medium", PaperUpdate), ("medium-photo", AnchoredUpdate)]
 )
 def test_the_front_picks_the_strategy_of_the_anchor(preset, strategy):
     cfg = UpdateConfig.preset(preset)

@@ -33,7 +33,7 @@ from codgs_warp.update_state import TrackKeyframe
 
 SCALE = 0.2
 """Tracker voxel size of the tests, metres (the 1 m plane scene: 45 voxels)."""
-CFG = UpdateConfig.preset("medium-track", track_scale=SCALE, track_hold=False)
+CFG = UpdateConfig.preset("medium", track_scale=SCALE, track_hold=False)
 
 
 def tracker_for(device, cfg, rig, g, images, rast, maps=None):
