@@ -899,7 +899,8 @@ PRESETS: dict[str, UpdateConfig] = {
 voxel scales (0.05, 0.025, 0.0125) L with per-Gaussian attribution (votes, the "own" rule, ``gaussian_prior``); they
 trade speed for accuracy by the samples per codec block (4 / 16) and by what reads the decoded train pictures.
 "medium" and "medium-guard" also re-choose each 4x4 tile's vector among its neighbours' on the decoded pictures
-(``mv_refine=-1``, kernels/mv_refine.py; the zoo favoured it, benchmarks/results/zoo_cpu_quality_variant_mv_refine.json).
+(``mv_refine=-1``, kernels/mv_refine.py; the zoo favoured it: benchmarks/results/
+zoo_cpu_quality_variant_mv_refine.json).
 "medium" is the photometric tracker (codgs_warp/track.py): each voxel of 0.025 L tracks its motion since the keyframe
 on the decoded train pictures from the cheapest of its own constant-velocity transform, the codec fit and staying
 put, with the occlusion test at the start pose and a noise-margin guard (at 0.025 L its GOP-mean gain was higher than

@@ -301,9 +301,9 @@ def _plane_frames(rng, rig, n):
 
 
 def test_update_with_mv_refine_reads_the_pictures(device, rng):
-    # through MotionUpdater: off (medium-guard without it), no picture is read; on, the refinement runs from the keyframe's
-    # pictures on, the state stays finite, and a frame without pictures is warned about once, not refined (medium-guard's
-    # photometric guard off: the vectors alone are under test)
+    # through MotionUpdater: off (medium-guard without it), no picture is read; on, the refinement runs from the
+    # keyframe's pictures on, the state stays finite, and a frame without pictures is warned about once, not refined
+    # (medium-guard's photometric guard off: the vectors alone are under test)
     from tests.test_motion import make_down_rig, plane_gaussians
 
     rig = make_down_rig(3)

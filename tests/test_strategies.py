@@ -137,7 +137,8 @@ def _rig():
 
 
 @pytest.mark.parametrize(
-    "preset, strategy", [("medium-guard", AnchoredUpdate), ("paper-medium", PaperUpdate), ("medium-photo", AnchoredUpdate)]
+    "preset, strategy",
+    [("medium-guard", AnchoredUpdate), ("paper-medium", PaperUpdate), ("medium-photo", AnchoredUpdate)],
 )
 def test_the_front_picks_the_strategy_of_the_anchor(preset, strategy):
     cfg = UpdateConfig.preset(preset)
