@@ -485,8 +485,8 @@ def test_held_out_pictures_never_move_a_gaussian(tiny4, preset, ran):
 
 def test_refinement_off_is_the_open_loop_update(tiny4):
     # photo_iterations = 0 is the open-loop update bit for bit (the refinement is an addition), and no pictures are
-    # decoded for it; medium-photo's open-loop part is medium-guard without the vector re-choice (mv_refine = 0) and without
-    # its guard (photo_iterations = -1)
+    # decoded for it; medium-photo's open-loop part is medium-guard without the vector re-choice (mv_refine = 0) and
+    # without its guard (photo_iterations = -1)
     m0, q0, _ = _stream_state(tiny4, UpdateConfig.preset("medium-guard", mv_refine=0, photo_iterations=0))
     m1, q1, r1 = _stream_state(tiny4, UpdateConfig.preset("medium-photo", photo_iterations=0))
     np.testing.assert_array_equal(m0, m1)
