@@ -620,6 +620,39 @@ def zoo_summary_table(name: str) -> str:
     return _table(head, rows)
 
 
+def zoo_rule_table(name: str) -> str:
+    """The zoo rule of a ``benchmarks/zoo_rule.py`` JSON: per scene the candidate's and the reference's figure (means
+    over the seeds), their difference and the paired seed noise, sorted by the difference; then the median and the
+    worst scene with the verdict."""
+    d = _load(name)
+    rule = d["rule"]
+    c, r = d["candidate"], d["reference"]
+    head = ["scene", c, r, "difference", "noise (paired)", "seeds"]
+    rows = [
+        [n, _f(v["candidate"], "+.2f"), _f(v["reference"], "+.2f"), _f(v["delta"], "+.2f"), _f(v["noise"], ".2f")]
+        + [",".join(str(k) for k in v["seeds"])]
+        for n, v in sorted(rule["per_scene"].items(), key=lambda kv: kv[1]["delta"])
+    ]
+    m, w = rule["median"], rule["worst"]
+    rows.append(["**median**", _f(m["candidate"], "+.2f"), _f(m["reference"], "+.2f")])
+    rows[-1] += [
+        _f(m["candidate"] - m["reference"], "+.2f"),
+        _f(m["noise"], ".2f"),
+        "passes" if m["passes"] else "fails",
+    ]
+    rows.append(
+        [
+            "**worst**",
+            f"{_f(w['candidate'], '+.2f')} ({w['candidate_scene']})",
+            f"{_f(w['reference'], '+.2f')} ({w['reference_scene']})",
+            _f(w["candidate"] - w["reference"], "+.2f"),
+            _f(w["noise"], ".2f"),
+            "passes" if w["passes"] else "fails",
+        ]
+    )
+    return _table(head, rows)
+
+
 def zoo_noise_table(name: str) -> str:
     """The zoo's own noise, per method of a zoo JSON: the spread (largest - smallest) of the ΔPSNR over the copies of
     one scene in other units (``dome8``, ``dome8-mm``, ``dome8-km``: the same pictures, so every difference between
@@ -681,6 +714,11 @@ def _register():
     TABLES["zoo-summary-track-few-domes"] = (zoo_summary_table, "zoo_cpu_quality_variant_track_few_unseen_domes.json")
     TABLES["zoo-summary-large"] = (zoo_summary_table, "zoo_cpu_quality_large.json")
     TABLES["zoo-noise"] = (zoo_noise_table, "zoo_cpu_quality.json")
+    TABLES["zoo-rule-tracker"] = (zoo_rule_table, "zoo_rule_medium_track_vs_medium.json")
+    TABLES["zoo-rule-heavy"] = (zoo_rule_table, "zoo_rule_track_stride1_vs_medium.json")
+    TABLES["zoo-rule-tracker-last"] = (zoo_rule_table, "zoo_rule_medium_track_vs_medium_last.json")
+    TABLES["zoo-summary-track-large"] = (zoo_summary_table, "zoo_cpu_quality_large_medium_track.json")
+    TABLES["zoo-summary-track-long-dense"] = (zoo_summary_table, "zoo_cpu_quality_variant_track_long_dense.json")
     TABLES["zoo-noise-heavy"] = (zoo_noise_table, "zoo_cpu_quality_variant_heavy.json")
 
 

@@ -883,11 +883,15 @@ def _anchored(samples_per_block: int, anchored: AnchoredConfig, **stages) -> Upd
 _RECHOOSE = replace(_ANCHORED_KNOBS, mv_refine=-1)
 """The anchored knobs with the vectors re-chosen per 4x4 tile on the decoded pictures (``mv_refine=-1``)."""
 
+_TRACKER = TrackConfig(iterations=4, scale=0.025, few="guard", unseen="follow")
+"""The tracker of medium and heavy: four steps per level on voxels of 0.025 L, the guard for voxels with few samples
+and the nearest sampled neighbour's choice for those without."""
+
 PRESETS: dict[str, UpdateConfig] = {
     "light": _anchored(4, _ANCHORED_KNOBS),
-    "medium": _anchored(16, _RECHOOSE, track=TrackConfig(iterations=4, scale=0.025, few="guard", unseen="follow")),
+    "medium": _anchored(16, _RECHOOSE, track=_TRACKER),
     "medium-guard": _anchored(16, _RECHOOSE, photo=PhotoConfig(iterations=-1)),
-    "heavy": _anchored(16, _RECHOOSE, photo=PhotoConfig(iterations=-1, stride=1)),
+    "heavy": _anchored(16, _RECHOOSE, track=replace(_TRACKER, stride=1)),
     "medium-photo": _anchored(16, _ANCHORED_KNOBS, photo=PhotoConfig(iterations=3, keyframe_attribution=False)),
     "paper-light": _paper(0.2),
     "paper-medium": _paper(0.2, 0.1),
@@ -916,10 +920,12 @@ smooth scenes (dome6-smooth -0.68, room10-large -0.49, room16-smooth -0.48, room
 "medium-guard" is the previous medium: the photometric guard alone on the codec fit (``photo_iterations=-1``: each
 voxel, and within it each Gaussian by its own samples, keeps the codec fit or goes back to its keyframe pose, and the
 frame falls back to the keyframe where it is worse than static on the train views;
-zoo_cpu_quality_variant_photo_guard.json). "heavy" is medium-guard with the guard reading every pixel of the keyframe
-pictures (``photo_stride=1``, four times its samples): on the zoo its GOP-mean gain is medium-guard's within the
-metric's noise on every scene but the 300-frame GOP, where it is 0.5 dB higher
-(benchmarks/results/zoo_cpu_quality_variant_heavy.json).
+zoo_cpu_quality_variant_photo_guard.json).
+"heavy" is medium with the tracker's reference samples at every keyframe pixel (``track_stride=1``, four times
+medium's): on all 14 zoo scenes with seeds 0 and 1 (zoo_rule_track_stride1_vs_medium.json) its GOP-mean median /
+worst is +3.70 / +0.23 dB against medium's +3.63 / +0.09 (tiny-300), higher on 11 scenes and lower beyond the noise on
+none but dome6-smooth (-0.41, noise 0.29), at about 1.4x medium's CPU update time. (The heavy before it, the guard at
+stride 1, was the guard's gain within the noise at twice its GPU time: zoo_cpu_quality_variant_heavy.json.)
 "medium-photo" is the photometric refinement (the loop closed on the decoded train pictures, codgs_warp/photo.py)
 without the re-choice, which the zoo did not favour together with the refinement
 (zoo_cpu_quality_variant_mv_refine_photo.json), and with the keyframe pose chosen per voxel

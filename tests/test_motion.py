@@ -231,9 +231,9 @@ def test_config_presets_and_lengths():
         3,
     ]
     assert [UpdateConfig.preset(p).lift.samples_per_block for p in ("light", "medium", "heavy")] == [4, 16, 16]
-    # heavy is medium-guard with the guard reading every keyframe pixel (four times the samples); medium is the tracker
-    assert UpdateConfig.preset("heavy") == UpdateConfig.preset("medium-guard", photo_stride=1)
-    assert UpdateConfig.preset("medium-guard").photo.stride == 2
+    # medium is the tracker, heavy the tracker reading every keyframe pixel (four times the samples)
+    assert UpdateConfig.preset("heavy") == UpdateConfig.preset("medium", track_stride=1)
+    assert UpdateConfig.preset("medium").track.stride == 2 and UpdateConfig.preset("medium-guard").photo.stride == 2
     assert UpdateConfig.preset("medium").track.enabled and not UpdateConfig.preset("medium").photo.enabled
     assert all(UpdateConfig.preset(p).lift.anchor == "keyframe" for p in ("light", "medium", "heavy"))
     cfg = UpdateConfig.preset("paper-heavy")
