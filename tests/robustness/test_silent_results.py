@@ -141,16 +141,17 @@ def metre_gop(tiny_dataset):
 )
 def test_update_far_from_the_origin(dataset_copy, metre_gop, preset, offset, frame_db, mean_db):
     # issue 16 item 7: the scene and cameras moved along (1, -0.5, 0.3) by a fraction of a voxel (0.137 m), 1e4 m and
-    # 1e5 m; tolerances on the codec update's gain over static, per P-frame and over the GOP's mean, against the
-    # origin run, for the guard (medium-guard) and the tracker (medium). The voxel grids are placed by the keyframe's
-    # own reference point, so a shift moves the cell borders with the scene: at 0.137 m the gain is the origin run's
-    # (measured 0.000 dB for the guard, 0.001 dB per frame for the tracker). Far away the float32 means and depth renders (1 mm apart at 1e4 m, 8 mm at 1e5 m,
-    # against motions of a few mm per frame) are the limit, as for the renderer. The guard: measured within 0.14 dB
-    # per frame and 0.10 dB on the mean at 1e4 m; at 1e5 m 1.4 dB at frame 1 and 0.26 dB on the mean. The tracker,
-    # whose reference samples are lifted from the float32 depth render, locks differently at frame 1 at 1e4 m
-    # (measured 0.39 dB there, at most 0.07 dB on every later frame, 0.09 dB on the mean; at 1e5 m 1.13 dB per frame
-    # and 0.13 dB on the mean). Neither ever falls below the static keyframe. Before the grids followed the keyframe, they sat on multiples of the voxel size from the
-    # world origin and the update lost 0.6 dB within 4 frames at 1e4 m
+    # 1e5 m; tolerances on the codec update's gain over static, per P-frame and over the GOP's mean, against the origin
+    # run, for the guard (medium-guard) and the tracker (medium). The voxel grids are placed by the keyframe's own
+    # reference point, so a shift moves the cell borders with the scene: at 0.137 m the gain is the origin run's
+    # (measured 0.000 dB for the guard, 0.001 dB per frame for the tracker). Far away the float32 means and depth
+    # renders (1 mm apart at 1e4 m, 8 mm at 1e5 m, against motions of a few mm per frame) are the limit, as for the
+    # renderer. The guard: measured within 0.14 dB per frame and 0.10 dB on the mean at 1e4 m; at 1e5 m 1.4 dB at frame
+    # 1 and 0.26 dB on the mean. The tracker, whose reference samples are lifted from the float32 depth render, locks
+    # differently at frame 1 at 1e4 m (measured 0.39 dB there, at most 0.07 dB on every later frame, 0.09 dB on the
+    # mean; at 1e5 m 1.13 dB per frame and 0.13 dB on the mean). Neither ever falls below the static keyframe. Before
+    # the grids followed the keyframe, they sat on multiples of the voxel size from the world origin and the update lost
+    # 0.6 dB within 4 frames at 1e4 m
     root = dataset_copy(f"off{offset:g}")
     transform_dataset(root, offset=offset * np.array([1.0, -0.5, 0.3]))
     res = StreamController(root, preset, device="cpu", baselines=("static",)).run(8)
