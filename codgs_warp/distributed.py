@@ -685,6 +685,8 @@ def gather_zoo(
             scenes.append(_merge_scene(parts, presets))
     out = dict(header)
     out["scenes"] = scenes
+    if (old or {}).get("configs"):  # the configurations of the rows taken from the earlier run (zoo_compact)
+        out["configs"] = dict(old["configs"])
     photo = any(UpdateConfig.from_spec(p).photo.iterations > 0 for p in presets)
     out["summary"] = zoo_summary(scenes, list(presets) + ["flow"] + (["flow+photo"] if photo else []))
     ref = header.get("reference")

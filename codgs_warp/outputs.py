@@ -31,9 +31,11 @@ def atomic_write_text(path, text: str) -> None:
     os.replace(tmp, path)
 
 
-def write_json(obj, path) -> None:
-    """Write ``obj`` as indented JSON atomically; NaN/Inf become null (:func:`codgs_warp.results.json_ready`)."""
-    atomic_write_text(path, json.dumps(json_ready(obj), indent=1) + "\n")
+def write_json(obj, path, *, compact: bool = False) -> None:
+    """Write ``obj`` as JSON atomically, indented (``compact``: on one line, no spaces, for results that are committed
+    and large); NaN/Inf become null (:func:`codgs_warp.results.json_ready`)."""
+    text = json.dumps(json_ready(obj), separators=(",", ":")) if compact else json.dumps(json_ready(obj), indent=1)
+    atomic_write_text(path, text + "\n")
 
 
 def write_frames_csv(metrics: dict, path) -> None:

@@ -60,6 +60,8 @@ __all__ = [
     "zoo_seed_values",
     "zoo_jobs",
     "ZOO_RULE",
+    "zoo_compact",
+    "zoo_row_config",
     "format_zoo_table",
     "part_image_motion_px",
     "DEFAULT_ZOO_JSON",
@@ -468,6 +470,28 @@ def zoo_rule(
     worst.update(candidate_scene=wc, reference_scene=wr, noise=max(per[wc]["noise"], per[wr]["noise"]))
     worst["passes"] = worst["candidate"] >= worst["reference"] - worst["noise"]
     return {**out, "passes": bool(med["passes"] and worst["passes"]), "median": med, "worst": worst}
+
+
+def zoo_compact(out: dict[str, Any]) -> dict[str, Any]:
+    """A zoo JSON as it is written: each method's configuration once, in ``out["configs"]`` by its row label, instead
+    of in every (scene, seed) row (the rows of one label hold one configuration; a row whose configuration differs
+    from its label's first keeps its own). A shallow copy: ``out`` and its rows are not changed."""
+    configs: dict[str, Any] = dict(out.get("configs") or {})
+    scenes = []
+    for sc in out.get("scenes", []):
+        rows = []
+        for r in sc.get("rows", []):
+            cfg = r.get("config")
+            if cfg is not None and configs.setdefault(r["label"], cfg) == cfg:
+                r = {k: v for k, v in r.items() if k != "config"}
+            rows.append(r)
+        scenes.append({**sc, "rows": rows})
+    return {**out, "configs": configs, "scenes": scenes}
+
+
+def zoo_row_config(zoo: dict[str, Any], row: dict[str, Any]) -> dict[str, Any] | None:
+    """The configuration a zoo JSON row ran (its own, else its label's in ``zoo["configs"]``; None: not recorded)."""
+    return row.get("config") or (zoo.get("configs") or {}).get(row["label"])
 
 
 # ---------------------------------------------------------------------------------------------------- the runner

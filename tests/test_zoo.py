@@ -394,3 +394,30 @@ def test_the_committed_zoo_json_reads_as_seed_0():
             assert new["seeds"] == 1 and new["seed_spread"] is None
     rule = zoo_rule(d["scenes"], d["presets"][1], d["presets"][0])
     assert rule["scenes"] == len(d["scenes"]) and rule["seeds"] == 1 and not rule["noise_measured"]
+
+
+def test_zoo_compact_keeps_every_rows_configuration():
+    # a zoo JSON is written with each label's configuration once (zoo_compact): zoo_row_config gives every row the
+    # configuration it had, a row whose configuration differs from its label's first keeps its own, baselines
+    # without one stay without, and the input is left as it was (exact)
+    import copy
+
+    from codgs_warp.zoo import zoo_compact, zoo_row_config
+
+    a, b = {"lift_samples_per_block": 16}, {"lift_samples_per_block": 4}
+    out = {
+        "kind": "zoo",
+        "scenes": [
+            {"scene": "s", "seed": 0, "rows": [{"label": "static"}, {"label": "m", "config": a}]},
+            {"scene": "s", "seed": 1, "rows": [{"label": "m", "config": dict(a)}, {"label": "l", "config": b}]},
+            {"scene": "t", "seed": 0, "rows": [{"label": "m", "config": b}]},
+        ],
+    }
+    before = copy.deepcopy(out)
+    small = zoo_compact(out)
+    assert out == before
+    assert small["configs"] == {"m": a, "l": b}
+    rows = [(r, o) for sc, so in zip(small["scenes"], out["scenes"]) for r, o in zip(sc["rows"], so["rows"])]
+    assert [("config" in r) for r, _ in rows] == [False, False, False, False, True]
+    assert all(zoo_row_config(small, r) == o.get("config") for r, o in rows)
+    assert zoo_compact(small) == small  # once compact, compact again changes nothing

@@ -11,7 +11,7 @@ from ..benchmark import DEFAULT_FRAMES, QUICK_FRAMES, SCENES, SWEEP_KNOBS, forma
 from ..config import UpdateConfig
 from ..distributed import run_sweep_units, run_zoo_units
 from ..outputs import write_json
-from ..zoo import DEFAULT_ZOO_JSON, format_zoo_table, run_zoo
+from ..zoo import DEFAULT_ZOO_JSON, format_zoo_table, run_zoo, zoo_compact
 from .options import add_decoder_arguments, add_ray_argument
 
 __all__ = ["register", "bench_command", "BENCH_COLUMNS", "bench_columns_help", "sweep_knobs_help", "HELP_GROUPS"]
@@ -281,12 +281,12 @@ def _zoo_command(args) -> int:
         threads=args.threads,
         decode_backend=args.decode_backend,
         jobs=args.jobs,
-        on_scene=lambda partial: write_json(partial, path),
+        on_scene=lambda partial: write_json(zoo_compact(partial), path, compact=True),
         crf=args.zoo_crf,
         seeds=args.seeds,
         reference=args.zoo_reference,
     )
-    write_json(out, path)
+    write_json(zoo_compact(out), path, compact=True)
     print(format_zoo_table(out))
     print(f"wrote {path} ({out['wall_s']:.0f} s)")
     return 0
@@ -309,9 +309,9 @@ def _zoo_units_command(args, presets, path: str) -> int:
         ray=args.ray,
         jobs=args.jobs if args.ray is None or args.jobs > 1 else None,
         json_path=path,
-        on_update=lambda partial: write_json(partial, path),
+        on_update=lambda partial: write_json(zoo_compact(partial), path, compact=True),
     )
-    write_json(out, path)
+    write_json(zoo_compact(out), path, compact=True)
     print(format_zoo_table(out))
     print(f"wrote {path} ({out['wall_s']:.0f} s)")
     if out["missing"]:
