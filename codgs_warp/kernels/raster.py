@@ -273,6 +273,19 @@ def emit_intersections(
                 k += wp.int64(1)
 
 
+@wp.func
+def point_tile(
+    p: wp.vec2, cam: int, num_cameras: int, width: int, height: int, tiles_x: int, tiles_per_cam: int
+) -> int:
+    """The tile (camera-major index into [C*T]) that holds the continuous point ``p`` = (u, v) of camera ``cam``; -1
+    for a camera outside [0, C) or a point outside the image."""
+    if cam >= 0 and cam < num_cameras and p[0] >= 0.0 and p[0] < float(width) and p[1] >= 0.0 and p[1] < float(height):
+        tx = wp.min(int(p[0]) // TILE_SIZE, tiles_x - 1)
+        ty = int(p[1]) // TILE_SIZE
+        return cam * tiles_per_cam + ty * tiles_x + tx
+    return -1
+
+
 @wp.kernel(enable_backward=False)
 def mark_point_tiles(
     points: wp.array[wp.vec2],  # [P] continuous pixel coordinates (u, v)
@@ -284,14 +297,11 @@ def mark_point_tiles(
     tiles_per_cam: int,
     tile_mask: wp.array[wp.int32],  # [C*T] in/out (zeroed before): 1 at each tile that holds a point
 ):
-    """Per point of :func:`sample_depth_points`: its camera tile marked (the same test and tile as there)."""
+    """Per point of :func:`sample_depth_points`: its camera tile marked (:func:`point_tile`, as there)."""
     k = wp.tid()
-    p = points[k]
-    cam = camera_index[k]
-    if cam >= 0 and cam < num_cameras and p[0] >= 0.0 and p[0] < float(width) and p[1] >= 0.0 and p[1] < float(height):
-        tx = wp.min(int(p[0]) // TILE_SIZE, tiles_x - 1)
-        ty = int(p[1]) // TILE_SIZE
-        tile_mask[cam * tiles_per_cam + ty * tiles_x + tx] = 1
+    blk = point_tile(points[k], camera_index[k], num_cameras, width, height, tiles_x, tiles_per_cam)
+    if blk >= 0:
+        tile_mask[blk] = 1
 
 
 @wp.kernel(enable_backward=False)
@@ -399,13 +409,10 @@ def sample_depth_points(
     one thread per point, walking the sorted list of the tile that contains the point."""
     k = wp.tid()
     p = points[k]
-    cam = camera_index[k]
     d = float(0.0)
     T = float(1.0)
-    if cam >= 0 and cam < num_cameras and p[0] >= 0.0 and p[0] < float(width) and p[1] >= 0.0 and p[1] < float(height):
-        tx = wp.min(int(p[0]) // TILE_SIZE, tiles_x - 1)
-        ty = int(p[1]) // TILE_SIZE
-        blk = cam * tiles_per_cam + ty * tiles_x + tx
+    blk = point_tile(p, camera_index[k], num_cameras, width, height, tiles_x, tiles_per_cam)
+    if blk >= 0:
         acc_z = float(0.0)
         acc_w = float(0.0)
         for j in range(tile_start[blk], tile_end[blk]):
