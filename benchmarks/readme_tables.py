@@ -387,19 +387,24 @@ def _config_difference(run: dict, today: dict) -> str:
     return ", ".join(out[:4]) + (f" and {len(out) - 4} more knobs" if len(out) > 4 else "")
 
 
-def _ran_as(run: dict, today: dict) -> str:
-    """How a JSON row's configuration (``run``) stands to ``today``'s preset: "" where it is the same, "run as P" where
-    it is today's preset P (the default having changed since), else "run with" the knobs that differ."""
-    knobs = _config_knobs(run, today)
-    if not knobs:
-        return ""
+def _preset_configs() -> dict[str, dict]:
+    """Every preset of this checkout as the flat configuration dict a JSON row records (``results.config_dict``)."""
     cfg = _config()
     sys.path.insert(0, ROOT)
     try:
         from codgs_warp.results import config_dict
     finally:
         sys.path.pop(0)
-    same = [p for p, c in cfg.PRESETS.items() if not _config_knobs(run, config_dict(c))]
+    return {p: config_dict(c) for p, c in cfg.PRESETS.items()}
+
+
+def _ran_as(run: dict, today: dict) -> str:
+    """How a JSON row's configuration (``run``) stands to ``today``'s preset: "" where it is the same, "run as P" where
+    it is today's preset P (the default having changed since), else "run with" the knobs that differ."""
+    knobs = _config_knobs(run, today)
+    if not knobs:
+        return ""
+    same = [p for p, c in _preset_configs().items() if not _config_knobs(run, c)]
     if same:
         return f"run as {same[0]}"
     return "run with " + ", ".join(knobs[:2]) + (f" and {len(knobs) - 2} more" if len(knobs) > 2 else "")
@@ -411,12 +416,7 @@ def default_table(_name: str) -> str:
     times per P-frame from the H100 bench JSON."""
     cfg = _config()
     preset = cfg.DEFAULT_PRESET
-    sys.path.insert(0, ROOT)
-    try:
-        from codgs_warp.results import config_dict
-    finally:
-        sys.path.pop(0)
-    today = config_dict(cfg.PRESETS[preset])
+    today = _preset_configs()[preset]
     head = [
         "scene",
         "cameras (train / test), size",

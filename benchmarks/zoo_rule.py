@@ -87,10 +87,10 @@ def main(argv=None) -> int:
     ap.add_argument("--json", default=None, help="write the merged verdict here")
     a = ap.parse_args(argv)
     methods = {a.candidate, a.reference}
-    scenes, sources = gather(a.files, methods, _alias(a.alias))
+    alias = _alias(a.alias)
+    scenes, sources = gather(a.files, methods, alias)
     rule = zoo_rule(scenes, a.candidate, a.reference, key=a.key, noise=a.noise)
-    both = {n for n in rule["per_scene"]}
-    kept = [sc for sc in scenes if sc["scene"] in both]
+    kept = [sc for sc in scenes if sc["scene"] in rule["per_scene"]]
     rows_from = {
         f"{sc['scene']}#{sc['seed']}": {r["label"]: sources[r["source"]]["file"] for r in sc["rows"]} for sc in kept
     }
@@ -99,7 +99,7 @@ def main(argv=None) -> int:
         "candidate": a.candidate,
         "reference": a.reference,
         "key": a.key,
-        "alias": _alias(a.alias),
+        "alias": alias,
         "sources": sources,
         "rows_from": rows_from,
         "rule": rule,
